@@ -1,0 +1,1 @@
+"""parscale server: scene, particle store, physical models, integrators and service."""

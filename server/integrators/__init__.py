@@ -1,0 +1,16 @@
+"""Batched integrators, one method per file, registered in one table."""
+
+from parscale.server.integrators.auto import AutoIntegrator
+from parscale.server.integrators.base import BatchIntegrator, StepReport
+from parscale.server.integrators.cvode import CvodeIntegrator
+from parscale.server.integrators.exact import ExactIntegrator
+
+#: Integrator name -> class; the scene's ``solver.integrator`` picks from here.
+INTEGRATORS: dict[str, type[BatchIntegrator]] = {
+    "auto": AutoIntegrator,
+    "exact": ExactIntegrator,
+    "cvode": CvodeIntegrator,
+}
+
+__all__ = ["INTEGRATORS", "AutoIntegrator", "BatchIntegrator", "CvodeIntegrator",
+           "ExactIntegrator", "StepReport"]

@@ -1,0 +1,49 @@
+"""``auto``: the cheapest integrator that meets the scene, chosen per step and reported.
+
+Linear scenes use the exact propagator unless the batch needs so many distinct
+propagator classes (radius, h) that building them costs more than CVODE; then,
+and for nonlinear scenes, batch CVODE.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from parscale.server.integrators.base import BatchIntegrator, StepReport, StepResult
+from parscale.server.integrators.cvode import CvodeIntegrator
+from parscale.server.integrators.exact import ExactIntegrator
+from parscale.server.models.heat import Boundary, HeatConduction
+from parscale.server.scene import SolverSpec
+
+#: Building one propagator class costs about as much as this many particle-steps of CVODE.
+CLASS_BUILD_COST = 64.0
+
+
+class AutoIntegrator(BatchIntegrator):
+    """Picks ``exact`` or ``cvode`` for each batch and says which in the report."""
+
+    name = "auto"
+
+    def __init__(self, model: HeatConduction, solver: SolverSpec) -> None:
+        super().__init__(model, solver)
+        self.exact = ExactIntegrator(model, solver) if model.is_linear else None
+        self.cvode = CvodeIntegrator(model, solver)
+
+    def choose(self, radius: np.ndarray, bc: Boundary, dt: float) -> BatchIntegrator:
+        """The integrator this batch will use."""
+        if self.exact is None:
+            return self.cvode
+        _, new = self.exact.classes_needed(radius, bc, dt)
+        if new * CLASS_BUILD_COST > max(radius.size, 1):
+            return self.cvode
+        return self.exact
+
+    def advance(self, T: np.ndarray, radius: np.ndarray, bc: Boundary, dt: float) -> StepReport:
+        """Advance with the chosen method; ``report.method`` names it."""
+        chosen = self.choose(radius, bc, dt) if T.shape[0] else self.cvode
+        report = chosen.advance(T, radius, bc, dt)
+        for key, value in report.counters.items():
+            self.totals[f"{chosen.name}.{key}"] = self.totals.get(f"{chosen.name}.{key}", 0) + value
+        return report
+
+    def _step(self, T, radius, bc, dt) -> StepResult:  # pragma: no cover - advance overrides
+        raise NotImplementedError

@@ -1,0 +1,36 @@
+"""Helpers shared by the integrator method files."""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def phi_functions(x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Return ``exp(x)``, ``phi1(x) = (e^x - 1)/x`` and ``phi2(x) = (e^x - 1 - x)/x^2``.
+
+    Accurate for all ``x <= 0`` including ``x -> 0`` (Taylor series below 1e-3).
+    """
+    x = np.asarray(x, float)
+    small = np.abs(x) < 1e-3
+    xs = np.where(small, 1.0, x)
+    em1 = np.expm1(xs)
+    phi1 = np.where(small, 1.0 + x / 2 + x**2 / 6 + x**3 / 24, em1 / xs)
+    phi2 = np.where(small, 0.5 + x / 6 + x**2 / 24 + x**3 / 120, (em1 - xs) / xs**2)
+    return np.exp(x), phi1, phi2
+
+
+def group_rows(keys: np.ndarray) -> tuple[np.ndarray, list[np.ndarray]]:
+    """Group rows of ``keys`` (shape (n, k)) that are exactly equal.
+
+    Returns the unique keys (shape (c, k)) and, per unique key, the rows holding it.
+    """
+    n = keys.shape[0]
+    if n == 0:
+        return keys[:0], []
+    if (keys == keys[0]).all():
+        return keys[:1], [np.arange(n)]
+    unique, inverse = np.unique(keys, axis=0, return_inverse=True)
+    inverse = inverse.ravel()
+    order = np.argsort(inverse, kind="stable")
+    bounds = np.searchsorted(inverse[order], np.arange(unique.shape[0] + 1))
+    return unique, [order[bounds[i]:bounds[i + 1]] for i in range(unique.shape[0])]

@@ -1,0 +1,147 @@
+"""Exact propagator for linear, constant-property scenes.
+
+With boundary data held constant over a coupling step, the semi-discrete system
+``C dT/dt = -K T + f`` is integrated exactly in time through the eigen-
+decomposition of the symmetric matrix ``C^{-1/2} K C^{-1/2}``::
+
+    T(dt)   = Phi T(0) + Gamma f            Phi = exp(-C^{-1} K dt)
+    mean(T) = Psi T(0) + Xi f               (mean over the step, for Q_mean)
+
+The matrices depend only on (radius, h, dt), so they are built once per class
+and cached; a step is then one matrix product per class, ``out = T @ P_T + U @ P_U``.
+Dirichlet scenes solve the interior nodes with the held surface node as input.
+"""
+
+from __future__ import annotations
+
+from collections import OrderedDict
+
+import numpy as np
+from parscale.server.integrators.base import BatchIntegrator, StepResult
+from parscale.server.integrators.common import group_rows, phi_functions
+from parscale.server.models.heat import Boundary, HeatConduction
+from parscale.server.scene import SolverSpec
+
+
+class ExactIntegrator(BatchIntegrator):
+    """Exact-in-time modal propagator, cached per (radius, h, dt) class.
+
+    Parameters
+    ----------
+    model : HeatConduction
+        A linear model (no radiation).
+    solver : SolverSpec
+        Unused tolerances (the method is exact in time).
+    cache_size : int
+        Classes kept in the LRU cache.
+
+    """
+
+    name = "exact"
+
+    def __init__(self, model: HeatConduction, solver: SolverSpec, cache_size: int = 4096) -> None:
+        if not model.is_linear:
+            raise ValueError("the exact propagator needs a linear scene (no radiation)")
+        super().__init__(model, solver)
+        self.cache_size = int(cache_size)
+        self._cache: OrderedDict[tuple[float, float, float], tuple[np.ndarray, np.ndarray]] = (
+            OrderedDict())
+
+    def class_keys(self, radius: np.ndarray, bc: Boundary) -> np.ndarray:
+        """Class key per particle, shape (n, 2): radius and h (0 for Dirichlet scenes)."""
+        h = np.zeros_like(radius) if self.model.dirichlet else bc["h_fluid"]
+        return np.stack([radius, h], axis=1)
+
+    def classes_needed(self, radius: np.ndarray, bc: Boundary, dt: float) -> tuple[int, int]:
+        """Distinct propagator classes the batch needs, and how many are not cached yet."""
+        keys, _ = group_rows(self.class_keys(radius, bc))
+        missing = sum((float(dt), float(r), float(h)) not in self._cache for r, h in keys)
+        return keys.shape[0], missing
+
+    def _step(self, T: np.ndarray, radius: np.ndarray, bc: Boundary, dt: float) -> StepResult:
+        m = self.model.n_nodes
+        keys, groups = group_rows(self.class_keys(radius, bc))
+        P_T, P_U, built = self._propagators(keys, dt)
+        U = np.stack([self.model.surface_input(radius, bc), bc["q_source"]], axis=1)
+        if len(groups) == 1:
+            out = T @ P_T[0]
+            out += U @ P_U[0]
+        else:
+            out = np.empty((T.shape[0], m + 2))
+            for c, rows in enumerate(groups):
+                out[rows] = T[rows] @ P_T[c] + U[rows] @ P_U[c]
+        T_new = np.ascontiguousarray(out[:, :m])
+        mean_edge = out[:, [m + 1, m]]          # mean T_{M-2}, T_{M-1} over the step
+        q_mean = self.model.surface_flow(mean_edge, radius, bc)
+        return StepResult(T_new, q_mean, np.ones(T.shape[0], bool),
+                          {"classes": len(groups), "classes_built": built})
+
+    def _propagators(self, keys: np.ndarray, dt: float) -> tuple[list, list, int]:
+        wanted = [(float(dt), float(r), float(h)) for r, h in keys]
+        missing = [i for i, k in enumerate(wanted) if k not in self._cache]
+        if missing:
+            P_T, P_U = self.build(keys[missing, 0], keys[missing, 1], dt)
+            for j, i in enumerate(missing):
+                self._cache[wanted[i]] = (P_T[j], P_U[j])
+        out_T, out_U = [], []
+        for k in wanted:
+            self._cache.move_to_end(k)
+            pt, pu = self._cache[k]
+            out_T.append(pt)
+            out_U.append(pu)
+        while len(self._cache) > max(self.cache_size, len(wanted)):
+            self._cache.popitem(last=False)
+        return out_T, out_U, len(missing)
+
+    def build(self, radius: np.ndarray, h: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
+        """Propagator matrices for classes (radius, h) and step ``dt``.
+
+        Returns
+        -------
+        P_T : ndarray, shape (k, M, M + 2)
+            Maps the start state to ``[T(dt), mean T_{M-1}, mean T_{M-2}]``.
+        P_U : ndarray, shape (k, 2, M + 2)
+            Maps the inputs ``[u_s (W), q_source (W/m^3)]`` to the same.
+
+        """
+        model = self.model
+        m = model.n_nodes
+        k = radius.size
+        A, _ = model.linear_system(radius, h)
+        C = model.capacity(radius)
+        K = -A * C[:, :, None]                      # symmetric conduction (+ Robin) matrix
+        mi = m - 1 if model.dirichlet else m
+        s = 1.0 / np.sqrt(C[:, :mi])                # C^{-1/2}
+        lam, Q = np.linalg.eigh(s[:, :, None] * K[:, :mi, :mi] * s[:, None, :])
+        _, p1, p2 = phi_functions(-np.clip(lam, 0.0, None) * dt)
+        e = np.exp(-np.clip(lam, 0.0, None) * dt)
+        left = s[:, :, None] * Q                    # C^{-1/2} Q
+        Qt = np.swapaxes(Q, 1, 2)
+        state_right = Qt / s[:, None, :]            # Q^T C^{1/2}
+        force_right = Qt * s[:, None, :]            # Q^T C^{-1/2}
+        Phi = (left * e[:, None, :]) @ state_right
+        Psi = (left * p1[:, None, :]) @ state_right
+        Gam = (left * (dt * p1)[:, None, :]) @ force_right
+        Xi = (left * (dt * p2)[:, None, :]) @ force_right
+        # forcing vectors (W per unit input) of the solved nodes
+        F = np.zeros((k, mi, 2))
+        F[:, :, 1] = np.multiply.outer(radius**3, model.grid.volume[:mi])
+        if not model.dirichlet:
+            F[:, -1, 0] = 1.0
+        full_T = np.zeros((k, m + 2, m))            # rows: T(dt) nodes, mean T_s, mean T_{M-2}
+        full_U = np.zeros((k, m + 2, 2))
+        full_T[:, :mi, :mi] = Phi
+        full_U[:, :mi] = Gam @ F
+        mean_T = np.zeros((k, m, m))
+        mean_U = np.zeros((k, m, 2))
+        mean_T[:, :mi, :mi] = Psi
+        mean_U[:, :mi] = Xi @ F
+        if model.dirichlet:                         # held surface node drives the interior
+            f_s = -K[:, :mi, m - 1]
+            full_T[:, :mi, m - 1] = (Gam @ f_s[:, :, None])[:, :, 0]
+            full_T[:, m - 1, m - 1] = 1.0
+            mean_T[:, :mi, m - 1] = (Xi @ f_s[:, :, None])[:, :, 0]
+            mean_T[:, m - 1, m - 1] = 1.0
+        full_T[:, m:] = mean_T[:, [m - 1, m - 2]]
+        full_U[:, m:] = mean_U[:, [m - 1, m - 2]]
+        return np.swapaxes(full_T, 1, 2).copy(), np.swapaxes(full_U, 1, 2).copy()

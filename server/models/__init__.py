@@ -1,0 +1,1 @@
+"""Physical models: one model per module (material properties, heat conduction)."""

@@ -1,0 +1,173 @@
+"""Transient heat conduction in a sphere (ParScale paper, Eq. 1), batched over particles.
+
+    rho c_p dT/dt = div(lambda grad T) + q_source
+
+discretised with vertex-centred conservative finite volumes on
+:class:`~parscale.server.grid.SphericalGrid`. For node ``i`` with capacity
+``C_i = rho c_p R^3 v_i`` and face conductance ``G_f = lambda R a_f / dxi``::
+
+    C_i dT_i/dt = G_{i} (T_{i+1} - T_i) - G_{i-1} (T_i - T_{i-1}) + R^3 v_i q_source
+                  + [i = M-1] Q_in
+
+Interior face flows cancel in the sum, so the stored energy changes exactly by
+``Q_in + q_source V``. The surface flow ``Q_in`` (W, + into the particle) is
+
+* ``flux`` scenes: ``h 4 pi R^2 (T_fluid - T_s) + Q_contact + Q_imposed
+  + emissivity sigma 4 pi R^2 (T_radiation^4 - T_s^4)`` (all terms add, unlike the
+  original, which dropped the contact flow in convective mode);
+* ``dirichlet`` scenes: the surface node is held at ``T_wall`` and ``Q_in`` is what
+  it conducts into the interior, ``G_{M-2} (T_s - T_{M-2})``.
+
+Arrays: ``T`` has shape (n, M) in K, centre first; per-particle data shape (n,).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+
+import numpy as np
+from parscale.server.grid import SphericalGrid
+from parscale.server.models.material import STEFAN_BOLTZMANN, Material
+
+Boundary = Mapping[str, np.ndarray]
+
+
+class HeatConduction:
+    """Batched heat-conduction model for one scene's grid, material and surface kind.
+
+    Parameters
+    ----------
+    grid : SphericalGrid
+        Radial grid.
+    material : Material
+        Constant material properties.
+    surface : str
+        ``"flux"`` or ``"dirichlet"``.
+
+    """
+
+    def __init__(self, grid: SphericalGrid, material: Material, surface: str) -> None:
+        self.grid = grid
+        self.material = material
+        self.surface = surface
+        self.dirichlet = surface == "dirichlet"
+        self.radiates = material.radiates and not self.dirichlet
+        rho_c = material.volumetric_heat_capacity
+        #: capacity per R^3, J/(K m^3), shape (M,)
+        self.capacity_unit = rho_c * grid.volume
+        #: conductance per R, W/(K m), shape (M - 1,)
+        self.conductance_unit = material.conductivity * grid.face_area / grid.dxi
+
+    @property
+    def n_nodes(self) -> int:
+        """Radial nodes M."""
+        return self.grid.nodes
+
+    @property
+    def is_linear(self) -> bool:
+        """Whether the semi-discrete system is linear (no radiation)."""
+        return not self.radiates
+
+    # -- geometry scaled to each particle -------------------------------------
+    def capacity(self, radius: np.ndarray) -> np.ndarray:
+        """Node heat capacities ``C_i`` in J/K, shape (n, M)."""
+        return np.multiply.outer(radius**3, self.capacity_unit)
+
+    def conductance(self, radius: np.ndarray) -> np.ndarray:
+        """Face conductances ``G_f`` in W/K, shape (n, M - 1)."""
+        return np.multiply.outer(radius, self.conductance_unit)
+
+    def energy(self, T: np.ndarray, radius: np.ndarray) -> np.ndarray:
+        """Stored energy ``sum_i C_i T_i`` in J, shape (n,)."""
+        return radius**3 * (T @ self.capacity_unit)
+
+    def volume(self, radius: np.ndarray) -> np.ndarray:
+        """Particle volume in m^3, shape (n,)."""
+        return self.grid.total_volume * radius**3
+
+    # -- right-hand side -------------------------------------------------------
+    def surface_flow(self, T: np.ndarray, radius: np.ndarray, bc: Boundary) -> np.ndarray:
+        """Instantaneous heat flow into the particle through its surface, W, shape (n,)."""
+        Ts = T[:, -1]
+        if self.dirichlet:
+            return radius * self.conductance_unit[-1] * (Ts - T[:, -2])
+        area = self.grid.surface_area * radius**2
+        q = area * bc["h_fluid"] * (bc["T_fluid"] - Ts) + bc["Q_contact"] + bc["Q_imposed"]
+        if self.radiates:
+            q = q + (self.material.emissivity * STEFAN_BOLTZMANN) * area * (
+                bc["T_radiation"] ** 4 - Ts**4)
+        return q
+
+    def rhs(self, T: np.ndarray, radius: np.ndarray, bc: Boundary,
+            out: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Time derivative ``dT/dt`` (K/s, shape (n, M)) and the surface flow ``Q_in`` (W, (n,))."""
+        if out is None:
+            out = np.empty_like(T)
+        flow = np.diff(T, axis=1)
+        flow *= self.conductance_unit
+        flow *= radius[:, None]          # W from node i+1 into node i
+        out[:, :-1] = flow
+        out[:, -1] = 0.0
+        out[:, 1:] -= flow
+        q_in = self.surface_flow(T, radius, bc)
+        r3 = radius**3
+        out += np.multiply.outer(r3 * bc["q_source"], self.grid.volume)
+        if self.dirichlet:
+            out[:, -1] = 0.0
+        else:
+            out[:, -1] += q_in
+        out /= self.capacity_unit
+        out /= r3[:, None]
+        return out, q_in
+
+    # -- linear form for the exact propagator ---------------------------------
+    def linear_system(self, radius: np.ndarray, h: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Matrices of ``dT/dt = A T + B u`` with inputs ``u = [u_s, q_source]``.
+
+        ``u_s = h 4 pi R^2 T_fluid + Q_contact + Q_imposed`` (W) for flux scenes and
+        0 for Dirichlet scenes (the held surface node carries ``T_wall``).
+
+        Parameters
+        ----------
+        radius, h : ndarray, shape (k,)
+            Radius (m) and heat-transfer coefficient (W/(m^2 K)) of each class.
+
+        Returns
+        -------
+        A : ndarray, shape (k, M, M), 1/s
+        B : ndarray, shape (k, M, 2), K/J and K m^3/J
+
+        """
+        if self.radiates:
+            raise ValueError("radiation makes the heat equation nonlinear: no linear system")
+        k, m = radius.size, self.n_nodes
+        g = self.conductance(radius)                       # (k, M-1)
+        lap = np.zeros((k, m, m))
+        i = np.arange(m - 1)
+        lap[:, i, i] += g
+        lap[:, i + 1, i + 1] += g
+        lap[:, i, i + 1] -= g
+        lap[:, i + 1, i] -= g
+        inv_c = 1.0 / self.capacity(radius)                # (k, M)
+        B = np.zeros((k, m, 2))
+        B[:, :, 1] = 1.0 / self.material.volumetric_heat_capacity
+        if self.dirichlet:
+            lap[:, -1, :] = 0.0
+            B[:, -1, 1] = 0.0
+        else:
+            lap[:, -1, -1] += self.grid.surface_area * radius**2 * h
+            B[:, -1, 0] = inv_c[:, -1]
+        A = -lap * inv_c[:, :, None]
+        return A, B
+
+    def surface_input(self, radius: np.ndarray, bc: Boundary) -> np.ndarray:
+        """The input ``u_s`` of :meth:`linear_system` in W, shape (n,)."""
+        if self.dirichlet:
+            return np.zeros_like(radius)
+        return (self.grid.surface_area * radius**2 * bc["h_fluid"] * bc["T_fluid"]
+                + bc["Q_contact"] + bc["Q_imposed"])
+
+    # -- outputs --------------------------------------------------------------
+    def mean_temperature(self, T: np.ndarray) -> np.ndarray:
+        """Volume-average temperature in K, shape (n,)."""
+        return T @ (self.grid.volume / self.grid.total_volume)

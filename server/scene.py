@@ -1,0 +1,148 @@
+"""A scene: what kind of particles a server run holds, read from TOML and validated once.
+
+Example::
+
+    [grid]
+    nodes = 20
+
+    [material]                # or [material.phases.<name>] tables
+    density = 1000.0          # kg/m^3
+    heat_capacity = 300.0     # J/(kg K)
+    conductivity = 1.0        # W/(m K)
+    emissivity = 0.0          # > 0 switches radiation on
+
+    [boundary]
+    kind = "flux"             # "flux": convection + contact + imposed + radiation
+                              # "dirichlet": imposed surface temperature T_wall
+    T_fluid = 300.0           # defaults for the boundary fields, held until sent
+    h_fluid = 100.0
+
+    [solver]
+    integrator = "auto"       # auto | exact | cvode
+    rtol = 1e-6
+    atol = 1e-6               # K
+"""
+
+from __future__ import annotations
+
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from types import MappingProxyType
+from typing import Any
+
+from parscale.protocol.fields import BOUNDARY_FIELDS
+from parscale.server.config import Table, config_error
+from parscale.server.grid import SphericalGrid
+from parscale.server.models.material import Material
+
+SURFACE_KINDS = ("flux", "dirichlet")
+INTEGRATORS = ("auto", "exact", "cvode")
+
+#: Boundary fields a scene of each kind accepts, and their default values.
+_FLUX_DEFAULTS = {"T_fluid": 300.0, "h_fluid": 0.0, "Q_contact": 0.0, "Q_imposed": 0.0,
+                  "T_radiation": 300.0, "q_source": 0.0}
+_DIRICHLET_DEFAULTS = {"T_wall": 300.0, "q_source": 0.0}
+#: Fields that may not be negative.
+NON_NEGATIVE = frozenset({"h_fluid"})
+#: Temperatures: must be > 0 K.
+TEMPERATURES = frozenset({"T_fluid", "T_wall", "T_radiation", "T_reset"})
+
+
+@dataclass(frozen=True)
+class BoundarySpec:
+    """Surface boundary of every particle in the scene.
+
+    Attributes
+    ----------
+    kind : str
+        ``"flux"`` or ``"dirichlet"``.
+    defaults : mapping of str to float
+        Default value of each boundary field this kind accepts.
+
+    """
+
+    kind: str
+    defaults: MappingProxyType
+
+    @property
+    def fields(self) -> tuple[str, ...]:
+        """Boundary fields this scene accepts (``T_reset`` is always accepted)."""
+        return (*self.defaults, "T_reset")
+
+
+@dataclass(frozen=True)
+class SolverSpec:
+    """Integrator choice and tolerances (rtol relative, atol in K)."""
+
+    integrator: str = "auto"
+    rtol: float = 1e-6
+    atol: float = 1e-6
+    max_steps: int = 10000
+
+
+@dataclass(frozen=True)
+class Scene:
+    """Validated scene."""
+
+    grid: SphericalGrid
+    material: Material
+    boundary: BoundarySpec
+    solver: SolverSpec = field(default_factory=SolverSpec)
+
+    @property
+    def is_linear(self) -> bool:
+        """Whether the heat equation is linear with constant coefficients (no radiation)."""
+        return not (self.boundary.kind == "flux" and self.material.radiates)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any], path: str = "") -> Scene:
+        """Build a scene from a parsed TOML mapping; ``path`` prefixes error keys."""
+        root = Table(data, path)
+        grid_t = root.table("grid")
+        nodes = grid_t.integer("nodes", minimum=3, maximum=512)
+        grid_t.done()
+        material = Material.from_table(root.table("material"))
+        boundary = _read_boundary(root.table("boundary", {}))
+        solver_t = root.table("solver", {})
+        solver = SolverSpec(
+            integrator=solver_t.choice("integrator", INTEGRATORS, "auto"),
+            rtol=solver_t.number("rtol", 1e-6, minimum=1e-14, maximum=1e-1),
+            atol=solver_t.number("atol", 1e-6, minimum=0.0, exclusive=True),
+            max_steps=solver_t.integer("max_steps", 10000, minimum=10),
+        )
+        solver_t.done()
+        root.done()
+        if solver.integrator == "exact" and boundary.kind == "flux" and material.radiates:
+            raise config_error(root.key("solver.integrator"),
+                               "'exact' needs a linear scene, but material.emissivity > 0 "
+                               "makes the radiation boundary nonlinear; use 'cvode' or 'auto'")
+        return cls(SphericalGrid(nodes), material, boundary, solver)
+
+    @classmethod
+    def from_file(cls, path: str | Path) -> Scene:
+        """Read and validate a scene TOML file."""
+        with open(path, "rb") as f:
+            try:
+                data = tomllib.load(f)
+            except tomllib.TOMLDecodeError as exc:
+                raise config_error(str(path), f"not valid TOML: {exc}") from None
+        return cls.from_dict(data)
+
+
+def _read_boundary(table: Table) -> BoundarySpec:
+    kind = table.choice("kind", SURFACE_KINDS, "flux")
+    defaults = dict(_FLUX_DEFAULTS if kind == "flux" else _DIRICHLET_DEFAULTS)
+    for name in defaults:
+        lower = 0.0 if name in NON_NEGATIVE else None
+        exclusive = name in TEMPERATURES
+        if name in TEMPERATURES:
+            lower = 0.0
+        defaults[name] = table.number(name, defaults[name], minimum=lower, exclusive=exclusive)
+    for name in table.names():
+        if name in BOUNDARY_FIELDS and name not in defaults and name != "kind":
+            raise config_error(table.key(name),
+                               f"not a boundary field of a {kind!r} scene; "
+                               f"accepted: {', '.join(defaults)}")
+    table.done()
+    return BoundarySpec(kind=kind, defaults=MappingProxyType(defaults))

@@ -1,0 +1,188 @@
+"""Particle store: struct-of-arrays state keyed by global particle id.
+
+All per-particle data live in contiguous arrays with spare capacity; row ``k``
+of every array belongs to the same particle. Insertion appends; removal moves
+the last rows into the holes, so rows stay dense. Every particle carries its
+own time. The id -> row map is a sorted index rebuilt lazily after a change,
+so look-ups are vectorised (no Python loop over particles).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+
+import numpy as np
+from parscale.protocol.errors import ErrorCode, ParscaleError
+
+
+def as_id_array(ids, field: str = "ids") -> np.ndarray:
+    """Return ``ids`` as a 1-D int64 array, refusing non-integers and duplicates."""
+    arr = np.asarray(ids)
+    if arr.ndim != 1:
+        raise ParscaleError(ErrorCode.SHAPE_MISMATCH,
+                            f"expected a 1-D array of ids, got shape {arr.shape}", field)
+    if arr.size and not np.issubdtype(arr.dtype, np.integer):
+        raise ParscaleError(ErrorCode.SHAPE_MISMATCH,
+                            f"expected integer ids, got dtype {arr.dtype}", field)
+    arr = arr.astype(np.int64, copy=False)
+    if arr.size > 1:
+        s = np.sort(arr)
+        dup = s[1:][s[1:] == s[:-1]]
+        if dup.size:
+            raise ParscaleError(ErrorCode.DUPLICATE_ID, "ids must be unique",
+                                field, np.unique(dup))
+    return arr
+
+
+class ParticleStore:
+    """Dense per-particle arrays.
+
+    Parameters
+    ----------
+    n_nodes : int
+        Radial nodes per particle (M).
+    boundary_defaults : mapping of str to float
+        Boundary fields held per particle and the value a new particle starts with.
+    capacity : int
+        Initial number of rows allocated.
+
+    """
+
+    def __init__(self, n_nodes: int, boundary_defaults: Mapping[str, float],
+                 capacity: int = 64) -> None:
+        self.n_nodes = int(n_nodes)
+        self.boundary_defaults = dict(boundary_defaults)
+        self.n = 0
+        self.version = 0  # bumped on every add/remove (row layout change)
+        cap = max(int(capacity), 1)
+        self._ids = np.empty(cap, np.int64)
+        self._radius = np.empty(cap)
+        self._time = np.empty(cap)
+        self._T = np.empty((cap, self.n_nodes))
+        self._q_surface = np.zeros(cap)
+        self._boundary = {k: np.empty(cap) for k in self.boundary_defaults}
+        self._sorted_ids: np.ndarray | None = None
+        self._sorted_rows: np.ndarray | None = None
+
+    # -- views ---------------------------------------------------------------
+    @property
+    def ids(self) -> np.ndarray:
+        """Global ids, shape (n,)."""
+        return self._ids[: self.n]
+
+    @property
+    def radius(self) -> np.ndarray:
+        """Radii in m, shape (n,)."""
+        return self._radius[: self.n]
+
+    @property
+    def time(self) -> np.ndarray:
+        """Each particle's own time in s, shape (n,)."""
+        return self._time[: self.n]
+
+    @property
+    def T(self) -> np.ndarray:
+        """Node temperatures in K, shape (n, M), centre first."""
+        return self._T[: self.n]
+
+    @property
+    def Q_surface(self) -> np.ndarray:
+        """Mean heat flow into each particle over its last step, W, shape (n,)."""
+        return self._q_surface[: self.n]
+
+    def boundary(self, name: str) -> np.ndarray:
+        """Held boundary values of field ``name``, shape (n,)."""
+        return self._boundary[name][: self.n]
+
+    @property
+    def boundary_names(self) -> tuple[str, ...]:
+        """Boundary fields the store holds."""
+        return tuple(self._boundary)
+
+    # -- id lookup -----------------------------------------------------------
+    def rows(self, ids: np.ndarray, field: str = "ids") -> np.ndarray:
+        """Rows of the given unique ids; raises UNKNOWN_ID naming the missing ones."""
+        ids = np.asarray(ids, np.int64)
+        if ids.size == self.n and np.array_equal(ids, self.ids):
+            return np.arange(self.n)
+        if self._sorted_ids is None:
+            order = np.argsort(self.ids, kind="stable")
+            self._sorted_ids, self._sorted_rows = self.ids[order], order
+        pos = np.searchsorted(self._sorted_ids, ids)
+        pos_c = np.minimum(pos, max(self.n - 1, 0))
+        found = (pos < self.n) & (self._sorted_ids[pos_c] == ids) if self.n else \
+            np.zeros(ids.size, bool)
+        if not found.all():
+            raise ParscaleError(ErrorCode.UNKNOWN_ID, "no particle with these ids", field,
+                                ids[~found])
+        return self._sorted_rows[pos_c]
+
+    def contains(self, ids: np.ndarray) -> np.ndarray:
+        """Boolean mask: which of ``ids`` are held."""
+        ids = np.asarray(ids, np.int64)
+        if self.n == 0:
+            return np.zeros(ids.size, bool)
+        s = np.sort(self.ids)
+        pos = np.minimum(np.searchsorted(s, ids), self.n - 1)
+        return s[pos] == ids
+
+    # -- changes -------------------------------------------------------------
+    def add(self, ids: np.ndarray, radius: np.ndarray, T: np.ndarray,
+            time: np.ndarray) -> np.ndarray:
+        """Append particles (inputs already validated); return their rows."""
+        k = ids.size
+        present = self.contains(ids)
+        if present.any():
+            raise ParscaleError(ErrorCode.DUPLICATE_ID, "particles with these ids already exist",
+                                "ids", ids[present])
+        self._reserve(self.n + k)
+        rows = np.arange(self.n, self.n + k)
+        self._ids[rows] = ids
+        self._radius[rows] = radius
+        self._time[rows] = time
+        self._T[rows] = T
+        self._q_surface[rows] = 0.0
+        for name, arr in self._boundary.items():
+            arr[rows] = self.boundary_defaults[name]
+        self.n += k
+        self._changed()
+        return rows
+
+    def remove(self, ids: np.ndarray) -> None:
+        """Remove particles by id; the last rows move into the holes."""
+        rows = np.sort(self.rows(ids))
+        k = rows.size
+        if k == 0:
+            return
+        new_n = self.n - k
+        holes = rows[rows < new_n]
+        tail = np.ones(k, bool)
+        tail[rows[rows >= new_n] - new_n] = False
+        movers = np.arange(new_n, self.n)[tail]
+        for arr in self._arrays():
+            arr[holes] = arr[movers]
+        self.n = new_n
+        self._changed()
+
+    def _arrays(self) -> list[np.ndarray]:
+        return [self._ids, self._radius, self._time, self._T, self._q_surface,
+                *self._boundary.values()]
+
+    def _reserve(self, n: int) -> None:
+        cap = self._ids.shape[0]
+        if n <= cap:
+            return
+        new_cap = max(n, 2 * cap)
+
+        def grow(a: np.ndarray) -> np.ndarray:
+            b = np.empty((new_cap, *a.shape[1:]), a.dtype)
+            b[: self.n] = a[: self.n]
+            return b
+
+        self._ids, self._radius, self._time = grow(self._ids), grow(self._radius), grow(self._time)
+        self._T, self._q_surface = grow(self._T), grow(self._q_surface)
+        self._boundary = {k: grow(v) for k, v in self._boundary.items()}
+
+    def _changed(self) -> None:
+        self.version += 1
+        self._sorted_ids = self._sorted_rows = None
