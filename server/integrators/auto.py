@@ -1,8 +1,10 @@
 """``auto``: the cheapest integrator that meets the scene, chosen per step and reported.
 
-Linear scenes use the exact propagator unless the batch needs so many distinct
-propagator classes (radius, h) that building them costs more than CVODE; then,
-and for nonlinear scenes, batch CVODE.
+Linear scenes use the exact propagator unless a step needs so many propagator
+classes (radius, h) that are not cached yet that building them would cost more
+than CVODE (h set per particle and changing every step, say); then, and for
+nonlinear scenes, batch CVODE. Cached classes are reused in later steps, so a few
+new classes per step are always worth building.
 """
 
 from __future__ import annotations
@@ -16,6 +18,8 @@ from parscale.server.scene import SolverSpec
 
 #: Building one propagator class costs about as much as this many particle-steps of CVODE.
 CLASS_BUILD_COST = 64.0
+#: New classes per step that are always built (they are cached for the next steps).
+FREE_CLASSES = 16
 
 
 class AutoIntegrator(BatchIntegrator):
@@ -33,7 +37,7 @@ class AutoIntegrator(BatchIntegrator):
         if self.exact is None:
             return self.cvode
         _, new = self.exact.classes_needed(radius, bc, dt)
-        if new * CLASS_BUILD_COST > max(radius.size, 1):
+        if new > max(FREE_CLASSES, radius.size / CLASS_BUILD_COST):
             return self.cvode
         return self.exact
 

@@ -16,7 +16,8 @@ Interior face flows cancel in the sum, so the stored energy changes exactly by
   + emissivity sigma 4 pi R^2 (T_radiation^4 - T_s^4)`` (all terms add, unlike the
   original, which dropped the contact flow in convective mode);
 * ``dirichlet`` scenes: the surface node is held at ``T_wall`` and ``Q_in`` is what
-  it conducts into the interior, ``G_{M-2} (T_s - T_{M-2})``.
+  it conducts into the interior less the source released in its own half cell,
+  ``G_{M-2} (T_s - T_{M-2}) - R^3 v_{M-1} q_source``.
 
 Arrays: ``T`` has shape (n, M) in K, centre first; per-particle data shape (n,).
 """
@@ -89,8 +90,9 @@ class HeatConduction:
     def surface_flow(self, T: np.ndarray, radius: np.ndarray, bc: Boundary) -> np.ndarray:
         """Instantaneous heat flow into the particle through its surface, W, shape (n,)."""
         Ts = T[:, -1]
-        if self.dirichlet:
-            return radius * self.conductance_unit[-1] * (Ts - T[:, -2])
+        if self.dirichlet:   # what the held node conducts inward, less the source it absorbs
+            return (radius * self.conductance_unit[-1] * (Ts - T[:, -2])
+                    - radius**3 * self.grid.volume[-1] * bc["q_source"])
         area = self.grid.surface_area * radius**2
         q = area * bc["h_fluid"] * (bc["T_fluid"] - Ts) + bc["Q_contact"] + bc["Q_imposed"]
         if self.radiates:

@@ -1,0 +1,272 @@
+"""Stand-alone runs: a case = scene + particles + time control + boundary values.
+
+Example (``parscale run CASE.toml --out DIR``)::
+
+    scene = "scene.toml"            # or an inline [scene] table
+    [particles]
+    count = 4                       # or ids = [...]
+    radius = 5e-3                   # m, scalar or one per particle
+    T_initial = 800.0               # K, scalar or one per particle
+    [time]
+    end = 10.0                      # s
+    dt = 1e-3                       # coupling step, s
+    output = [2.0, 5.0, 8.0, 10.0]  # or output_every = 0.5 (t = 0 is always written)
+    [boundary]                      # constants (scalar or per particle), or tables
+    T_fluid = 300.0
+    h_fluid = { t = [0.0, 5.0], value = [100.0, 50.0] }   # piecewise linear in time
+
+Boundary tables are evaluated at the middle of each coupling step and held
+constant over it (second order for ramps), exactly as a DEM client drives the
+server. Results go to ``DIR/results.npz`` and ``DIR/summary.txt``.
+"""
+
+from __future__ import annotations
+
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, TextIO
+
+import numpy as np
+from parscale.server.config import Table, check_number, config_error
+from parscale.server.progress import Progress
+from parscale.server.scene import Scene
+from parscale.server.system import ParticleSystem
+
+EXAMPLES_DIR = Path(__file__).parent / "examples"
+
+
+@dataclass(frozen=True)
+class BoundaryTable:
+    """Piecewise-linear boundary value in time (held constant beyond the ends)."""
+
+    t: np.ndarray
+    value: np.ndarray
+
+    def __call__(self, t: float) -> float:
+        """Value at time ``t``."""
+        return float(np.interp(t, self.t, self.value))
+
+
+@dataclass(frozen=True)
+class Case:
+    """A validated stand-alone case."""
+
+    scene: Scene
+    ids: np.ndarray
+    radius: np.ndarray
+    T_initial: np.ndarray
+    end: float
+    dt: float
+    output_steps: np.ndarray
+    boundary: dict[str, np.ndarray | BoundaryTable]
+
+    @property
+    def n_steps(self) -> int:
+        """Number of coupling steps."""
+        return int(self.output_steps[-1])
+
+    @classmethod
+    def from_file(cls, path: str | Path) -> Case:
+        """Read and validate a case TOML file (a relative ``scene`` path is relative to it)."""
+        path = Path(path)
+        try:
+            with open(path, "rb") as f:
+                data = tomllib.load(f)
+        except FileNotFoundError:
+            raise config_error(str(path), "case file not found") from None
+        except tomllib.TOMLDecodeError as exc:
+            raise config_error(str(path), f"not valid TOML: {exc}") from None
+        return cls.from_dict(data, base=path.parent)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any], base: Path = Path(".")) -> Case:
+        """Build a case from a parsed mapping."""
+        root = Table(data)
+        scene_value = root.raw("scene")
+        if isinstance(scene_value, str):
+            scene = Scene.from_file(base / scene_value)
+        else:
+            scene = Scene.from_dict(scene_value, "scene")
+        ids, radius, T0 = _read_particles(root.table("particles"))
+        end, dt, output_steps = _read_time(root.table("time"))
+        boundary = _read_boundary(root.table("boundary", {}), scene, ids.size)
+        root.done()
+        return cls(scene, ids, radius, T0, end, dt, output_steps, boundary)
+
+    def boundary_at(self, t: float) -> dict[str, np.ndarray | float]:
+        """Boundary values for the step starting at ``t`` (tables at the step middle)."""
+        mid = t + 0.5 * self.dt
+        return {k: (v(mid) if isinstance(v, BoundaryTable) else v)
+                for k, v in self.boundary.items()}
+
+
+def _per_particle(table: Table, name: str, n: int, *, minimum: float) -> np.ndarray:
+    value = table.raw(name)
+    key = table.key(name)
+    if isinstance(value, list):
+        if len(value) != n:
+            raise config_error(key, f"expected {n} values (one per particle), got {len(value)}")
+        return np.array([check_number(f"{key}[{i}]", v, minimum=minimum, exclusive=True)
+                         for i, v in enumerate(value)])
+    return np.full(n, check_number(key, value, minimum=minimum, exclusive=True))
+
+
+def _read_particles(t: Table) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    if t.has("ids") == t.has("count"):
+        raise config_error(t.key("count"), "give exactly one of 'count' or 'ids'")
+    if t.has("count"):
+        ids = np.arange(t.integer("count", minimum=1), dtype=np.int64)
+    else:
+        raw = t.raw("ids")
+        if not isinstance(raw, list) or not raw or not all(
+                isinstance(i, int) and not isinstance(i, bool) for i in raw):
+            raise config_error(t.key("ids"), "expected a non-empty list of integers")
+        ids = np.array(raw, dtype=np.int64)
+        if np.unique(ids).size != ids.size:
+            raise config_error(t.key("ids"), "ids must be unique")
+    radius = _per_particle(t, "radius", ids.size, minimum=0.0)
+    T0 = _per_particle(t, "T_initial", ids.size, minimum=0.0)
+    t.done()
+    return ids, radius, T0
+
+
+def _read_time(t: Table) -> tuple[float, float, np.ndarray]:
+    end = t.number("end", minimum=0.0, exclusive=True)
+    dt = t.number("dt", minimum=0.0, exclusive=True)
+    n_steps = round(end / dt)
+    if abs(n_steps * dt - end) > 1e-9 * end:
+        raise config_error(t.key("end"), f"must be a whole number of steps dt = {dt}, got {end}")
+    if t.has("output") and t.has("output_every"):
+        raise config_error(t.key("output"), "give either 'output' or 'output_every', not both")
+    if t.has("output"):
+        raw = t.raw("output")
+        if not isinstance(raw, list):
+            raise config_error(t.key("output"), "expected a list of times in s")
+        times = [check_number(f"{t.key('output')}[{i}]", v, minimum=0.0, maximum=end)
+                 for i, v in enumerate(raw)]
+    else:
+        every = t.number("output_every", end, minimum=0.0, exclusive=True)
+        times = list(np.arange(1, int(np.floor(end / every * (1 + 1e-12))) + 1) * every)
+    steps = []
+    for i, time_ in enumerate(times):
+        k = round(time_ / dt)
+        if abs(k * dt - time_) > 1e-9 * max(time_, dt):
+            raise config_error(f"{t.key('output')}[{i}]",
+                               f"output time {time_} s is not a multiple of dt = {dt} s")
+        steps.append(k)
+    steps = np.unique(np.array([0, *steps, n_steps], dtype=np.int64))
+    t.done()
+    return end, dt, steps
+
+
+def _read_boundary(t: Table, scene: Scene, n: int) -> dict[str, np.ndarray | BoundaryTable]:
+    accepted = scene.boundary.fields
+    out: dict[str, np.ndarray | BoundaryTable] = {}
+    for name in t.names():
+        key = t.key(name)
+        if name not in accepted or name == "T_reset":
+            raise config_error(key, f"not a boundary field of this {scene.boundary.kind!r} "
+                               f"scene; accepted: {', '.join(f for f in accepted if f != 'T_reset')}")
+        value = t.raw(name)
+        if isinstance(value, dict):
+            tab = Table(value, key)
+            times = np.array([check_number(f"{key}.t", v) for v in tab.raw("t")])
+            values = np.array([check_number(f"{key}.value", v) for v in tab.raw("value")])
+            tab.done()
+            if times.size == 0 or times.size != values.size or np.any(np.diff(times) <= 0):
+                raise config_error(key, "a table needs equally long 't' and 'value' lists with "
+                                   "strictly increasing 't'")
+            out[name] = BoundaryTable(times, values)
+        elif isinstance(value, list):
+            if len(value) != n:
+                raise config_error(key, f"expected {n} values (one per particle), got {len(value)}")
+            out[name] = np.array([check_number(f"{key}[{i}]", v) for i, v in enumerate(value)])
+        else:
+            out[name] = np.full(n, check_number(key, value))
+    t.done()
+    return out
+
+
+def run_case(case: Case, out_dir: str | Path, *, integrator: str | None = None,
+             progress: TextIO | None = None) -> dict[str, np.ndarray]:
+    """Run a case, write ``results.npz`` and ``summary.txt`` to ``out_dir``, return the results.
+
+    Returns
+    -------
+    dict
+        ``times`` (n_t,), ``ids`` (n_p,), ``xi`` (M,), ``T`` (n_t, n_p, M) and
+        ``T_mean``, ``T_surface``, ``T_centre``, ``Q_surface`` (n_t, n_p); K, W, s.
+
+    """
+    system = ParticleSystem(case.scene, integrator)
+    system.add(case.ids, case.radius, case.T_initial)
+    names = ("T_profile", "T_mean", "T_surface", "T_centre", "Q_surface")
+    n_out = case.output_steps.size
+    record = {k: np.empty((n_out, case.ids.size) + ((case.scene.grid.nodes,)
+                                                   if k == "T_profile" else ()))
+              for k in names}
+
+    def save(j: int, values: dict[str, np.ndarray]) -> None:
+        for k in names:
+            record[k][j] = values[k]
+
+    save(0, system.outputs(case.ids, names))
+    bar = Progress(case.n_steps, "parscale run", progress)
+    failures = 0
+    j = 1
+    for step in range(case.n_steps):
+        result = system.advance(case.ids, case.dt, case.boundary_at(step * case.dt),
+                                outputs=names if step + 1 == case.output_steps[j] else ())
+        failures += int((~result.ok).sum())
+        if step + 1 == case.output_steps[j]:
+            save(j, result.outputs)
+            j += 1
+        bar.update(step + 1, f"t = {(step + 1) * case.dt:.4g} s")
+    results = {
+        "times": case.output_steps * case.dt,
+        "ids": case.ids,
+        "xi": np.asarray(case.scene.grid.xi),
+        "T": record["T_profile"],
+        **{k: record[k] for k in names if k != "T_profile"},
+    }
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    np.savez(out / "results.npz", **results)
+    (out / "summary.txt").write_text(summary(case, system, results, failures))
+    return results
+
+
+def summary(case: Case, system: ParticleSystem, results: dict[str, np.ndarray],
+            failures: int) -> str:
+    """Short human-readable account of a finished run."""
+    s = system.stats()
+    m = case.scene.material
+    lines = [
+        "parscale stand-alone run",
+        f"particles: {case.ids.size}, nodes: {case.scene.grid.nodes}, "
+        f"surface: {case.scene.boundary.kind}",
+        f"material: rho = {m.density:g} kg/m^3, c_p = {m.heat_capacity:g} J/(kg K), "
+        f"lambda = {m.conductivity:g} W/(m K), emissivity = {m.emissivity:g}",
+        f"time: 0 .. {case.end:g} s in {case.n_steps} steps of {case.dt:g} s",
+        f"integrator: {s['integrator']}, used: "
+        + ", ".join(f"{k} ({v} particle-steps)" for k, v in s["methods"].items()),
+        f"failed particle-steps: {failures}",
+        "",
+        f"{'t (s)':>10} {'T_centre':>12} {'T_mean':>12} {'T_surface':>12} {'Q_surface':>12}"
+        "   (particle-averaged; K, W)",
+    ]
+    for j, t in enumerate(results["times"]):
+        lines.append(f"{t:10.4g} {results['T_centre'][j].mean():12.4f} "
+                     f"{results['T_mean'][j].mean():12.4f} {results['T_surface'][j].mean():12.4f} "
+                     f"{results['Q_surface'][j].mean():12.5g}")
+    return "\n".join(lines) + "\n"
+
+
+def example_path(name: str) -> Path:
+    """Path of a built-in example case; raises naming the known examples."""
+    path = EXAMPLES_DIR / f"{name}.toml"
+    if not path.is_file():
+        known = ", ".join(sorted(p.stem for p in EXAMPLES_DIR.glob("*.toml")))
+        raise config_error("--example", f"unknown example {name!r}; known: {known}")
+    return path
