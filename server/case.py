@@ -166,8 +166,9 @@ def _read_boundary(t: Table, scene: Scene, n: int) -> dict[str, np.ndarray | Bou
     for name in t.names():
         key = t.key(name)
         if name not in accepted or name == "T_reset":
+            allowed = ", ".join(f for f in accepted if f != "T_reset")
             raise config_error(key, f"not a boundary field of this {scene.boundary.kind!r} "
-                               f"scene; accepted: {', '.join(f for f in accepted if f != 'T_reset')}")
+                               f"scene; accepted: {allowed}")
         value = t.raw(name)
         if isinstance(value, dict):
             tab = Table(value, key)

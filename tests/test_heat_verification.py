@@ -20,7 +20,7 @@ def run_cooled(nodes, integrator, dt=1e-3, times=TIMES, **kw):
                          rho=c["rho"], c=c["c"], lam=c["lam"], **kw)
     ids = np.arange(1)
     bc = {"T_fluid": np.array([c["T_env"]]), "h_fluid": np.array([c["h"]])}
-    out, t, step = {}, 0.0, 0
+    out, step = {}, 0
     for target in times:
         while step < round(target / dt):
             system.advance(ids, dt, bc)
