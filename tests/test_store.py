@@ -1,0 +1,54 @@
+import numpy as np
+import pytest
+from parscale.protocol.errors import ErrorCode, ParscaleError
+from parscale.server.store import ParticleStore, as_id_array
+
+
+def filled(n=6, m=4):
+    s = ParticleStore(m, {"T_fluid": 300.0}, capacity=2)
+    ids = np.arange(10, 10 + n)
+    s.add(ids, np.linspace(1, 2, n), np.arange(n)[:, None] * np.ones(m) + 300, np.zeros(n))
+    return s
+
+
+def test_add_grows_and_maps_ids():
+    s = filled()
+    assert s.n == 6 and s.T.shape == (6, 4)
+    np.testing.assert_array_equal(s.rows(np.array([15, 10, 12])), [5, 0, 2])
+    assert (s.boundary("T_fluid") == 300.0).all()
+
+
+def test_remove_moves_last_rows_into_holes_and_keeps_data_with_ids():
+    s = filled()
+    before = {int(i): s.T[k].copy() for k, i in enumerate(s.ids)}
+    s.remove(np.array([11, 15, 13]))
+    assert s.n == 3
+    assert sorted(s.ids.tolist()) == [10, 12, 14]
+    for k, i in enumerate(s.ids):
+        np.testing.assert_array_equal(s.T[k], before[int(i)])
+    s.add(np.array([99]), np.array([3.0]), np.full((1, 4), 500.0), np.zeros(1))
+    assert s.rows(np.array([99]))[0] == 3
+
+
+def test_unknown_and_duplicate_ids_are_named():
+    s = filled()
+    with pytest.raises(ParscaleError) as info:
+        s.rows(np.array([10, 77, 78]))
+    assert info.value.code == ErrorCode.UNKNOWN_ID and info.value.ids == [77, 78]
+    with pytest.raises(ParscaleError) as info:
+        as_id_array([1, 2, 2, 3, 3])
+    assert info.value.code == ErrorCode.DUPLICATE_ID and info.value.ids == [2, 3]
+    with pytest.raises(ParscaleError) as info:
+        s.add(np.array([12, 50]), np.ones(2), np.full((2, 4), 300.0), np.zeros(2))
+    assert info.value.code == ErrorCode.DUPLICATE_ID and info.value.ids == [12]
+    assert s.n == 6
+
+
+def test_remove_everything_then_add():
+    s = filled()
+    s.remove(s.ids.copy())
+    assert s.n == 0
+    with pytest.raises(ParscaleError):
+        s.rows(np.array([10]))
+    s.add(np.array([1]), np.ones(1), np.full((1, 4), 300.0), np.zeros(1))
+    assert s.rows(np.array([1]))[0] == 0
