@@ -125,7 +125,8 @@ class Reply:
     v: int = PROTOCOL_VERSION
 
     def __post_init__(self) -> None:
-        if not isinstance(self.op, Op) and self.op in Op._value2member_map_:
+        if isinstance(self.op, str) and not isinstance(self.op, Op) and \
+                self.op in Op._value2member_map_:
             self.op = Op(self.op)
 
     def raise_for_error(self) -> Reply:

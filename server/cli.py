@@ -7,6 +7,7 @@ import sys
 from pathlib import Path
 
 from parscale.protocol.errors import ParscaleError
+from parscale.protocol.messages import DEFAULT_ENDPOINT
 
 DESCRIPTION = """\
 parscale resolves what happens inside DEM particles: radial temperature profiles,
@@ -15,6 +16,8 @@ heat flows and stored energy, integrated per particle in batches.
   parscale run CASE.toml --out DIR      stand-alone run of a case file
   parscale run --example cooled_sphere  run a built-in example (see 'parscale examples')
   parscale examples                     list the built-in examples
+  parscale serve --scene SCENE.toml     start the coupling server for DEM clients
+  parscale ping [--server ADDR]         check that a server answers
 """
 
 
@@ -39,6 +42,34 @@ def _build_parser() -> argparse.ArgumentParser:
     run.add_argument("--quiet", action="store_true", help="no progress bar")
 
     sub.add_parser("examples", help="list the built-in example cases")
+
+    serve = sub.add_parser(
+        "serve", help="start the coupling server (ZeroMQ ROUTER) for DEM clients",
+        description="Hold the particles of one scene and integrate them for DEM clients that "
+        "connect over ZeroMQ (protocol: protocol/README.md). Stops on SIGTERM, SIGINT or a "
+        "'shutdown' request.")
+    scene = serve.add_mutually_exclusive_group(required=True)
+    scene.add_argument("--scene", type=Path, help="scene TOML file")
+    scene.add_argument("--example", metavar="NAME",
+                       help="use the scene of a built-in example case")
+    serve.add_argument("--bind", default=DEFAULT_ENDPOINT, metavar="ADDR",
+                       help=f"endpoint to bind (default {DEFAULT_ENDPOINT}; loopback only unless "
+                       "you say otherwise; ipc:///path works too)")
+    serve.add_argument("--integrator", choices=("auto", "exact", "cvode"),
+                       help="override the scene's solver.integrator")
+    serve.add_argument("--max-message-mb", type=float, default=1024.0, metavar="MB",
+                       help="largest message accepted (default 1024)")
+    serve.add_argument("--heartbeat", type=float, default=2.0, metavar="S",
+                       help="ZMTP heartbeat interval in s (default 2; timeout 5x)")
+    serve.add_argument("--client-timeout", type=float, default=300.0, metavar="S",
+                       help="forget a client's cached replies after S s of silence (default 300)")
+    serve.add_argument("--log-level", default="INFO",
+                       choices=("DEBUG", "INFO", "WARNING", "ERROR"), help="stderr log level")
+
+    ping = sub.add_parser("ping", help="check that a server answers (exit 0) or not (exit 1)")
+    ping.add_argument("--server", default=DEFAULT_ENDPOINT, metavar="ADDR",
+                      help=f"server endpoint (default {DEFAULT_ENDPOINT})")
+    ping.add_argument("--timeout", type=float, default=3.0, metavar="S", help="seconds to wait")
     return parser
 
 
@@ -55,6 +86,48 @@ def _run(args: argparse.Namespace) -> int:
         png = plot_results(results, args.out / "plot.png")
         print(f"plot: {png}" if png else "plot: skipped (pip install 'parscale[plot]')")
     print(f"results: {args.out / 'results.npz'}")
+    return 0
+
+
+def _serve(args: argparse.Namespace) -> int:
+    import logging
+
+    from parscale.server.case import Case, example_path
+    from parscale.server.clients import ClientTable
+    from parscale.server.handler import RequestHandler
+    from parscale.server.scene import Scene
+    from parscale.server.service import Service, ServiceOptions
+    from parscale.server.system import ParticleSystem
+
+    logging.basicConfig(level=args.log_level, stream=sys.stderr,
+                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    scene = (Case.from_file(example_path(args.example)).scene if args.example
+             else Scene.from_file(args.scene))
+    options = ServiceOptions(bind=args.bind, max_message_bytes=int(args.max_message_mb * 2**20),
+                             heartbeat_interval=args.heartbeat,
+                             heartbeat_timeout=5 * args.heartbeat,
+                             client_timeout=args.client_timeout)
+    handler = RequestHandler(ParticleSystem(scene, args.integrator),
+                             ClientTable(timeout=args.client_timeout),
+                             max_bytes=options.max_message_bytes)
+    service = Service(handler, options)
+    service.install_signal_handlers()
+    service.serve_forever()
+    return 0
+
+
+def _ping(args: argparse.Namespace) -> int:
+    from parscale.client import Client, ClientTimeout
+
+    try:
+        with Client(args.server, timeout=args.timeout, name="parscale ping") as client:
+            client.ping()
+            info = client.scene
+    except ClientTimeout as exc:
+        print(f"parscale: {exc}", file=sys.stderr)
+        return 1
+    print(f"{args.server}: parscale server, {info.get('nodes')} nodes, "
+          f"{info.get('surface')} surface")
     return 0
 
 
@@ -76,6 +149,10 @@ def main(argv: list[str] | None = None) -> int:
             return _run(args)
         if args.command == "examples":
             return _examples()
+        if args.command == "serve":
+            return _serve(args)
+        if args.command == "ping":
+            return _ping(args)
     except ParscaleError as exc:
         print(f"parscale: error: {exc}", file=sys.stderr)
         return 2

@@ -16,7 +16,7 @@ from parscale.protocol.errors import ErrorCode, ParscaleError
 
 
 def as_id_array(ids, field: str = "ids") -> np.ndarray:
-    """Return ``ids`` as a 1-D int64 array, refusing non-integers and duplicates."""
+    """Return ``ids`` as a 1-D int64 array, refusing non-integers (duplicates: see rows)."""
     arr = np.asarray(ids)
     if arr.ndim != 1:
         raise ParscaleError(ErrorCode.SHAPE_MISMATCH,
@@ -24,14 +24,17 @@ def as_id_array(ids, field: str = "ids") -> np.ndarray:
     if arr.size and not np.issubdtype(arr.dtype, np.integer):
         raise ParscaleError(ErrorCode.SHAPE_MISMATCH,
                             f"expected integer ids, got dtype {arr.dtype}", field)
-    arr = arr.astype(np.int64, copy=False)
-    if arr.size > 1:
-        s = np.sort(arr)
+    return arr.astype(np.int64, copy=False)
+
+
+def check_unique(ids: np.ndarray, field: str = "ids") -> None:
+    """Raise DUPLICATE_ID naming every id that occurs more than once."""
+    if ids.size > 1:
+        s = np.sort(ids)
         dup = s[1:][s[1:] == s[:-1]]
         if dup.size:
-            raise ParscaleError(ErrorCode.DUPLICATE_ID, "ids must be unique",
-                                field, np.unique(dup))
-    return arr
+            raise ParscaleError(ErrorCode.DUPLICATE_ID, "ids must be unique", field,
+                                np.unique(dup))
 
 
 class ParticleStore:
@@ -101,10 +104,15 @@ class ParticleStore:
 
     # -- id lookup -----------------------------------------------------------
     def rows(self, ids: np.ndarray, field: str = "ids") -> np.ndarray:
-        """Rows of the given unique ids; raises UNKNOWN_ID naming the missing ones."""
+        """Rows of the given ids; raises UNKNOWN_ID or DUPLICATE_ID naming the offenders.
+
+        The common case of a DEM client sending all ids in store order is O(n) with
+        no sort; any other order costs one sorted look-up.
+        """
         ids = np.asarray(ids, np.int64)
         if ids.size == self.n and np.array_equal(ids, self.ids):
             return np.arange(self.n)
+        check_unique(ids, field)
         if self._sorted_ids is None:
             order = np.argsort(self.ids, kind="stable")
             self._sorted_ids, self._sorted_rows = self.ids[order], order
@@ -131,6 +139,7 @@ class ParticleStore:
             time: np.ndarray) -> np.ndarray:
         """Append particles (inputs already validated); return their rows."""
         k = ids.size
+        check_unique(ids)
         present = self.contains(ids)
         if present.any():
             raise ParscaleError(ErrorCode.DUPLICATE_ID, "particles with these ids already exist",

@@ -225,28 +225,32 @@ class ParticleSystem:
         radius = store.radius if full else store.radius[rows]
         bc = {name: (store.boundary(name) if full else store.boundary(name)[rows])
               for name in store.boundary_names}
-        T_start = T.copy()
+        surface_start = T[:, -1].copy()
         jump = 0.0
         if self.model.dirichlet:
-            jump = self.model.capacity_unit[-1] * radius**3 * (bc["T_wall"] - T[:, -1])
+            jump = self.model.capacity_unit[-1] * radius**3 * (bc["T_wall"] - surface_start)
             T[:, -1] = bc["T_wall"]
-        report = self.integrator.advance(T, radius, bc, dt)
+        report = self.integrator.advance(T, radius, bc, dt)   # writes only successful rows
         ok = report.ok
-        if not ok.all():
-            T[~ok] = T_start[~ok]
-        q_mean = np.where(ok, report.Q_mean + jump / dt, 0.0)
+        all_ok = bool(ok.all())
+        if not all_ok:
+            T[~ok, -1] = surface_start[~ok]
+        q_mean = report.Q_mean + jump / dt
         if full:
-            store.Q_surface[:] = np.where(ok, q_mean, store.Q_surface)
-            store.time[ok] += dt
+            if all_ok:
+                store.Q_surface[:] = q_mean
+                store.time[:] += dt
+            else:
+                store.Q_surface[ok] = q_mean[ok]
+                store.time[ok] += dt
         else:
             store.T[rows] = T
             store.Q_surface[rows[ok]] = q_mean[ok]
             store.time[rows[ok]] += dt
         self.steps += 1
         self.particle_steps += int(ok.sum())
-        for method in np.unique(report.methods):
-            self.method_counts[str(method)] = self.method_counts.get(str(method), 0) + int(
-                (report.methods == method).sum())
+        for method, count in report.methods.items():
+            self.method_counts[method] = self.method_counts.get(method, 0) + count
         return AdvanceResult(ids, ok, self.outputs(ids, outputs, rows=rows), report, ids[~ok])
 
     # -- outputs -----------------------------------------------------------------
@@ -267,16 +271,24 @@ class ParticleSystem:
             ids = as_id_array(ids)
             rows = self.store.rows(ids)
         s = self.store
-        T = s.T[rows]
+        full = rows.size == s.n and rows.size and rows[0] == 0 and rows[-1] == s.n - 1 and \
+            np.array_equal(rows, np.arange(s.n))
+        # full batch: read the store directly (copies only what leaves); else gather rows
+        take = (lambda a: a.copy()) if full else (lambda a: a[rows])
+        T = s.T if full else None
+
+        def profile() -> np.ndarray:
+            return T if T is not None else s.T[rows]
+
         getters = {
-            "T_surface": lambda: T[:, -1],
-            "T_centre": lambda: T[:, 0],
-            "T_mean": lambda: self.model.mean_temperature(T),
-            "Q_surface": lambda: s.Q_surface[rows],
-            "energy": lambda: self.model.energy(T, s.radius[rows]),
-            "time": lambda: s.time[rows],
-            "radius": lambda: s.radius[rows],
-            "T_profile": lambda: T,
+            "T_surface": lambda: take(s.T[:, -1]),
+            "T_centre": lambda: take(s.T[:, 0]),
+            "T_mean": lambda: self.model.mean_temperature(profile()),
+            "Q_surface": lambda: take(s.Q_surface),
+            "energy": lambda: self.model.energy(profile(), s.radius if full else s.radius[rows]),
+            "time": lambda: take(s.time),
+            "radius": lambda: take(s.radius),
+            "T_profile": lambda: take(s.T),
         }
         return {name: np.ascontiguousarray(getters[name]()) for name in names}
 

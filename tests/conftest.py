@@ -33,3 +33,74 @@ def make_system(nodes=20, n=1, *, radius=5e-3, T0=800.0, **scene_kw) -> Particle
 @pytest.fixture
 def rng():
     return np.random.default_rng(12345)
+
+
+SCENE_TOML = """
+[grid]
+nodes = {nodes}
+[material]
+density = 1000.0
+heat_capacity = 300.0
+conductivity = 1.0
+[boundary]
+T_fluid = 300.0
+h_fluid = 100.0
+[solver]
+integrator = "{integrator}"
+"""
+
+
+class ServerProcess:
+    """A real ``parscale serve`` process on a free loopback port."""
+
+    def __init__(self, tmp_path, nodes=12, integrator="auto", bind="tcp://127.0.0.1:*",
+                 extra=()):
+        import re
+        import subprocess
+        import time
+
+        scene = tmp_path / "scene.toml"
+        scene.write_text(SCENE_TOML.format(nodes=nodes, integrator=integrator))
+        self.scene_path = scene
+        self.log_path = tmp_path / "server.log"
+        self._log = open(self.log_path, "w+")
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "parscale.server.cli", "serve", "--scene", str(scene),
+             "--bind", bind, "--log-level", "DEBUG", *extra],
+            stdout=subprocess.DEVNULL, stderr=self._log)
+        deadline = time.monotonic() + 20
+        self.address = None
+        while time.monotonic() < deadline and self.address is None:
+            match = re.search(r"listening on (\S+)", self.log_path.read_text())
+            if match:
+                self.address = match.group(1)
+            elif self.proc.poll() is not None:
+                break
+            else:
+                time.sleep(0.05)
+        if self.address is None:
+            self.stop()
+            raise RuntimeError(f"server did not start:\n{self.log_path.read_text()}")
+
+    def log(self) -> str:
+        return self.log_path.read_text()
+
+    def alive(self) -> bool:
+        return self.proc.poll() is None
+
+    def stop(self):
+        if self.proc.poll() is None:
+            self.proc.terminate()
+            try:
+                self.proc.wait(10)
+            except Exception:
+                self.proc.kill()
+                self.proc.wait()
+        self._log.close()
+
+
+@pytest.fixture
+def server(tmp_path):
+    proc = ServerProcess(tmp_path)
+    yield proc
+    proc.stop()

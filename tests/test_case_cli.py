@@ -6,7 +6,6 @@ import sys
 import numpy as np
 import pytest
 from analytic import robin_sphere
-
 from parscale.protocol.errors import ParscaleError
 from parscale.server.case import BoundaryTable, Case, example_path
 

@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 from parscale.protocol.errors import ErrorCode, ParscaleError
-from parscale.server.store import ParticleStore, as_id_array
+from parscale.server.store import ParticleStore, check_unique
 
 
 def filled(n=6, m=4):
@@ -36,7 +36,7 @@ def test_unknown_and_duplicate_ids_are_named():
         s.rows(np.array([10, 77, 78]))
     assert info.value.code == ErrorCode.UNKNOWN_ID and info.value.ids == [77, 78]
     with pytest.raises(ParscaleError) as info:
-        as_id_array([1, 2, 2, 3, 3])
+        check_unique(np.array([1, 2, 2, 3, 3]))
     assert info.value.code == ErrorCode.DUPLICATE_ID and info.value.ids == [2, 3]
     with pytest.raises(ParscaleError) as info:
         s.add(np.array([12, 50]), np.ones(2), np.full((2, 4), 300.0), np.zeros(2))

@@ -27,13 +27,13 @@ class StepReport:
     Attributes
     ----------
     method : str
-        Integrator name (``auto`` reports the method each particle got in ``methods``).
+        Integrator that did the work (``auto`` reports the one it chose).
     ok : ndarray of bool, shape (n,)
         Particles that advanced; the others kept their start state.
     Q_mean : ndarray, shape (n,)
         Mean heat flow into each particle over the step, W.
-    methods : ndarray of str, shape (n,)
-        Method used per particle.
+    methods : dict of str to int
+        Particles advanced successfully per method.
     counters : dict of str to int
         Work counters (rhs evaluations, steps, classes built, ...).
     wall_time : float
@@ -46,7 +46,7 @@ class StepReport:
     method: str
     ok: np.ndarray
     Q_mean: np.ndarray
-    methods: np.ndarray
+    methods: dict[str, int]
     counters: dict[str, int] = field(default_factory=dict)
     wall_time: float = 0.0
     messages: list[str] = field(default_factory=list)
@@ -61,6 +61,19 @@ class StepResult:
     ok: np.ndarray
     counters: dict[str, int] = field(default_factory=dict)
     messages: list[str] = field(default_factory=list)
+
+
+def valid_rows(T: np.ndarray) -> np.ndarray:
+    """Rows of ``T`` (shape (n, M)) that are finite and > 0 K everywhere.
+
+    Two whole-array reductions decide the common all-valid case; rows are checked
+    one by one (vectorised) only when something is wrong.
+    """
+    with np.errstate(invalid="ignore", over="ignore"):
+        if T.size and T.min() > 0.0 and np.isfinite(T.sum()):
+            return np.ones(T.shape[0], bool)
+        return (T.min(axis=1) > 0.0) & np.isfinite(T.sum(axis=1)) if T.size else \
+            np.ones(T.shape[0], bool)
 
 
 class BatchIntegrator(ABC):
@@ -103,23 +116,20 @@ class BatchIntegrator(ABC):
         n = T.shape[0]
         if n == 0 or dt == 0.0:
             q = self.model.surface_flow(T, radius, bc) if n else np.zeros(0)
-            return StepReport(self.name, np.ones(n, bool), q, np.full(n, self.name),
+            return StepReport(self.name, np.ones(n, bool), q, {self.name: n} if n else {},
                               wall_time=time.perf_counter() - start)
         result = self._step(T, radius, bc, dt)
-        ok = result.ok & np.isfinite(result.T).all(axis=1) & (result.T > 0.0).all(axis=1)
-        ok &= np.isfinite(result.Q_mean)
-        if ok.all():
+        ok = result.ok & valid_rows(result.T) & np.isfinite(result.Q_mean)
+        n_ok = int(ok.sum())
+        if n_ok == n:
             T[...] = result.T
         else:
             T[ok] = result.T[ok]
         q = np.where(ok, result.Q_mean, 0.0)
         for key, value in result.counters.items():
             self.totals[key] = self.totals.get(key, 0) + int(value)
-        return StepReport(self.name, ok, q, self._methods(n), result.counters,
+        return StepReport(self.name, ok, q, {self.name: n_ok} if n_ok else {}, result.counters,
                           time.perf_counter() - start, result.messages)
-
-    def _methods(self, n: int) -> np.ndarray:
-        return np.full(n, self.name)
 
     @abstractmethod
     def _step(self, T: np.ndarray, radius: np.ndarray, bc: Boundary, dt: float) -> StepResult:

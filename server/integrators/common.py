@@ -27,7 +27,7 @@ def group_rows(keys: np.ndarray) -> tuple[np.ndarray, list[np.ndarray]]:
     n = keys.shape[0]
     if n == 0:
         return keys[:0], []
-    if (keys == keys[0]).all():
+    if (keys.min(axis=0) == keys.max(axis=0)).all():
         return keys[:1], [np.arange(n)]
     unique, inverse = np.unique(keys, axis=0, return_inverse=True)
     inverse = inverse.ravel()

@@ -8,7 +8,7 @@ decomposition of the symmetric matrix ``C^{-1/2} K C^{-1/2}``::
     mean(T) = Psi T(0) + Xi f               (mean over the step, for Q_mean)
 
 The matrices depend only on (radius, h, dt), so they are built once per class
-and cached; a step is then one matrix product per class, ``out = T @ P_T + U @ P_U``.
+and cached; a step is then one matrix product per class, ``[T, u] @ P``.
 Dirichlet scenes solve the interior nodes with the held surface node as input.
 """
 
@@ -44,8 +44,8 @@ class ExactIntegrator(BatchIntegrator):
             raise ValueError("the exact propagator needs a linear scene (no radiation)")
         super().__init__(model, solver)
         self.cache_size = int(cache_size)
-        self._cache: OrderedDict[tuple[float, float, float], tuple[np.ndarray, np.ndarray]] = (
-            OrderedDict())
+        self._cache: OrderedDict[tuple[float, float, float], np.ndarray] = OrderedDict()
+        self._buffers = [np.empty((0, 0)), np.empty((0, 0))]
 
     def class_keys(self, radius: np.ndarray, bc: Boundary) -> np.ndarray:
         """Class key per particle, shape (n, 2): radius and h (0 for Dirichlet scenes)."""
@@ -61,47 +61,52 @@ class ExactIntegrator(BatchIntegrator):
     def _step(self, T: np.ndarray, radius: np.ndarray, bc: Boundary, dt: float) -> StepResult:
         m = self.model.n_nodes
         keys, groups = group_rows(self.class_keys(radius, bc))
-        P_T, P_U, built = self._propagators(keys, dt)
-        U = np.stack([self.model.surface_input(radius, bc), bc["q_source"]], axis=1)
+        P, built = self._propagators(keys, dt)
+        X = self._scratch(T.shape[0], m + 2)     # [T, u_s, q_source]: one product per class
+        X[:, :m] = T
+        X[:, m] = self.model.surface_input(radius, bc)
+        X[:, m + 1] = bc["q_source"]
         if len(groups) == 1:
-            out = T @ P_T[0]
-            out += U @ P_U[0]
+            out = np.matmul(X, P[0], out=self._scratch(T.shape[0], m + 2, 1))
         else:
-            out = np.empty((T.shape[0], m + 2))
+            out = np.empty_like(X)
             for c, rows in enumerate(groups):
-                out[rows] = T[rows] @ P_T[c] + U[rows] @ P_U[c]
-        T_new = np.ascontiguousarray(out[:, :m])
+                out[rows] = X[rows] @ P[c]
         mean_edge = out[:, [m + 1, m]]          # mean T_{M-2}, T_{M-1} over the step
         q_mean = self.model.surface_flow(mean_edge, radius, bc)
-        return StepResult(T_new, q_mean, np.ones(T.shape[0], bool),
+        return StepResult(out[:, :m], q_mean, np.ones(T.shape[0], bool),
                           {"classes": len(groups), "classes_built": built})
 
-    def _propagators(self, keys: np.ndarray, dt: float) -> tuple[list, list, int]:
+    def _scratch(self, n: int, width: int, which: int = 0) -> np.ndarray:
+        """Reused work arrays (no fresh pages every step); valid until the next step."""
+        buf = self._buffers[which]
+        if buf.shape[0] < n or buf.shape[1] != width:
+            buf = self._buffers[which] = np.empty((max(n, 2 * buf.shape[0]), width))
+        return buf[:n]
+
+    def _propagators(self, keys: np.ndarray, dt: float) -> tuple[list[np.ndarray], int]:
         wanted = [(float(dt), float(r), float(h)) for r, h in keys]
         missing = [i for i, k in enumerate(wanted) if k not in self._cache]
         if missing:
-            P_T, P_U = self.build(keys[missing, 0], keys[missing, 1], dt)
+            built = self.build(keys[missing, 0], keys[missing, 1], dt)
             for j, i in enumerate(missing):
-                self._cache[wanted[i]] = (P_T[j], P_U[j])
-        out_T, out_U = [], []
+                self._cache[wanted[i]] = built[j]
+        out = []
         for k in wanted:
             self._cache.move_to_end(k)
-            pt, pu = self._cache[k]
-            out_T.append(pt)
-            out_U.append(pu)
+            out.append(self._cache[k])
         while len(self._cache) > max(self.cache_size, len(wanted)):
             self._cache.popitem(last=False)
-        return out_T, out_U, len(missing)
+        return out, len(missing)
 
-    def build(self, radius: np.ndarray, h: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    def build(self, radius: np.ndarray, h: np.ndarray, dt: float) -> np.ndarray:
         """Propagator matrices for classes (radius, h) and step ``dt``.
 
         Returns
         -------
-        P_T : ndarray, shape (k, M, M + 2)
-            Maps the start state to ``[T(dt), mean T_{M-1}, mean T_{M-2}]``.
-        P_U : ndarray, shape (k, 2, M + 2)
-            Maps the inputs ``[u_s (W), q_source (W/m^3)]`` to the same.
+        P : ndarray, shape (k, M + 2, M + 2)
+            Right-multiplies the row ``[T(0), u_s (W), q_source (W/m^3)]`` to give
+            ``[T(dt), mean T_{M-1}, mean T_{M-2}]`` (means over the step).
 
         """
         model = self.model
@@ -144,4 +149,4 @@ class ExactIntegrator(BatchIntegrator):
             mean_T[:, m - 1, m - 1] = 1.0
         full_T[:, m:] = mean_T[:, [m - 1, m - 2]]
         full_U[:, m:] = mean_U[:, [m - 1, m - 2]]
-        return np.swapaxes(full_T, 1, 2).copy(), np.swapaxes(full_U, 1, 2).copy()
+        return np.ascontiguousarray(np.swapaxes(np.concatenate([full_T, full_U], axis=2), 1, 2))

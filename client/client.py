@@ -1,0 +1,195 @@
+"""The library a DEM code calls: numpy arrays in, numpy arrays out, one round trip per step."""
+
+from __future__ import annotations
+
+import itertools
+from collections.abc import Iterable, Mapping
+from typing import Any
+
+import numpy as np
+import zmq
+from numpy.typing import ArrayLike
+from parscale.protocol.codec import decode_reply, encode_request
+from parscale.protocol.errors import ErrorCode, ParscaleError
+from parscale.protocol.messages import DEFAULT_ENDPOINT, PROTOCOL_VERSION, Op, Reply, Request
+
+DEFAULT_OUTPUTS = ("T_surface", "T_centre", "T_mean", "Q_surface")
+
+
+class ClientTimeout(TimeoutError):
+    """The server did not answer within the client's timeout."""
+
+
+class Client:
+    """A connection to a parscale server (ZeroMQ DEALER).
+
+    Parameters
+    ----------
+    address : str
+        Server endpoint, e.g. ``"tcp://127.0.0.1:5557"`` or ``"ipc:///tmp/parscale"``.
+    timeout : float
+        Seconds to wait for each reply before retrying or raising :class:`ClientTimeout`.
+    retries : int
+        Times a request is re-sent with the same request id after a timeout; the server
+        answers a retry from its reply cache, so it is never applied twice.
+    name : str
+        Shown in the server's log and ``stats``.
+    context : zmq.Context, optional
+        Shared ZeroMQ context.
+
+    Raises
+    ------
+    ParscaleError
+        Any refused request (``code``, ``field`` and ``ids`` say why), including a protocol
+        version mismatch at connect.
+
+    Examples
+    --------
+    >>> with Client("tcp://127.0.0.1:5557") as c:          # doctest: +SKIP
+    ...     c.add(ids, radius=1e-3, T_initial=300.0)
+    ...     out = c.step(t, dt, ids, T_fluid=T_f, h_fluid=h, Q_contact=q)
+    ...     out["T_surface"]
+
+    """
+
+    def __init__(self, address: str = DEFAULT_ENDPOINT, *, timeout: float = 30.0,
+                 retries: int = 0, name: str = "", context: zmq.Context | None = None) -> None:
+        self.address = address
+        self.timeout = float(timeout)
+        self.retries = int(retries)
+        self._own_context = context is None
+        self.context = context or zmq.Context()
+        self.socket = self.context.socket(zmq.DEALER)
+        self.socket.setsockopt(zmq.LINGER, 0)
+        self.socket.connect(address)
+        self._req = itertools.count(1)
+        self.server_info: dict[str, Any] = {}
+        try:
+            self.server_info = self.call(Op.HELLO, {"protocol": PROTOCOL_VERSION,
+                                                    "client": name}).params
+        except BaseException:
+            self.close()
+            raise
+
+    # -- plumbing ----------------------------------------------------------------
+    def call(self, op: Op | str, params: Mapping[str, Any] | None = None,
+             arrays: Mapping[str, np.ndarray] | None = None) -> Reply:
+        """Send one request and return its (ok) reply; raises the server's error otherwise."""
+        request = Request(op, next(self._req), dict(params or {}), dict(arrays or {}))
+        frames = encode_request(request)
+        for _attempt in range(self.retries + 1):
+            self.socket.send_multipart(frames, copy=False)
+            reply = self._wait(request.req)
+            if reply is not None:
+                return reply.raise_for_error()
+        raise ClientTimeout(f"no reply to {request.op.value!r} (request {request.req}) from "
+                            f"{self.address} within {self.timeout} s")
+
+    def _wait(self, req: int) -> Reply | None:
+        deadline_ms = int(self.timeout * 1000)
+        while self.socket.poll(deadline_ms, zmq.POLLIN):
+            reply = decode_reply(self.socket.recv_multipart(copy=False))
+            if reply.req == req or reply.req == -1:
+                return reply
+            # a late reply to an earlier, timed-out request: drop it
+        return None
+
+    def close(self) -> None:
+        """Close the socket (and the context if the client made it)."""
+        if not self.socket.closed:
+            self.socket.close()
+        if self._own_context:
+            self.context.term()
+
+    def __enter__(self) -> Client:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # -- operations ----------------------------------------------------------------
+    @property
+    def scene(self) -> dict[str, Any]:
+        """The server's scene summary (nodes, surface kind, boundary fields, outputs)."""
+        return self.server_info.get("scene", {})
+
+    def add(self, ids: ArrayLike, radius: ArrayLike, T_initial: ArrayLike,
+            time: float = 0.0) -> int:
+        """Add particles: ids (n,), radius (m, scalar or (n,)), T_initial (K, (n,) or (n, M))."""
+        ids = _ids(ids)
+        n = ids.size
+        arrays = {"ids": ids, "radius": _floats(radius, n),
+                  "T_initial": np.asarray(T_initial, np.float64)
+                  if np.ndim(T_initial) == 2 else _floats(T_initial, n)}
+        return self.call(Op.ADD, {"time": float(time)}, arrays).params["n"]
+
+    def remove(self, ids: ArrayLike) -> int:
+        """Remove particles by id."""
+        return self.call(Op.REMOVE, {}, {"ids": _ids(ids)}).params["n"]
+
+    def step(self, t: float, dt: float, ids: ArrayLike, *,
+             outputs: Iterable[str] = DEFAULT_OUTPUTS,
+             **boundary: ArrayLike) -> dict[str, np.ndarray]:
+        """Push boundary values, advance ``ids`` from time ``t`` by ``dt``, return outputs.
+
+        Parameters
+        ----------
+        t : float
+            Time (s) the caller believes these particles are at; the server refuses a mismatch.
+        dt : float
+            Coupling step in s.
+        ids : array_like of int, shape (n,)
+            Particles to advance.
+        outputs : iterable of str
+            Output fields wanted (``T_surface``, ``T_centre``, ``T_mean``, ``Q_surface``, ...).
+        **boundary : float or array_like of shape (n,)
+            Boundary fields (``T_fluid`` K, ``h_fluid`` W/(m^2 K), ``Q_contact`` W, ...).
+
+        Returns
+        -------
+        dict of str to ndarray
+            Each requested output in the order of ``ids``, plus ``failed_ids`` (particles
+            whose step failed; they kept their state and time).
+
+        """
+        ids = _ids(ids)
+        arrays = {"ids": ids, **{k: _floats(v, ids.size) for k, v in boundary.items()}}
+        reply = self.call(Op.STEP, {"t": float(t), "dt": float(dt), "outputs": list(outputs)},
+                          arrays)
+        self.last_step_info = reply.params
+        return dict(reply.arrays)
+
+    def get(self, ids: ArrayLike, fields: Iterable[str] = ("T_profile",)) -> dict[str, np.ndarray]:
+        """Output fields of held particles without stepping (``T_profile`` has shape (n, M))."""
+        return dict(self.call(Op.GET, {"fields": list(fields)}, {"ids": _ids(ids)}).arrays)
+
+    def set(self, ids: ArrayLike, **boundary: ArrayLike) -> int:
+        """Set held boundary values now; ``T_reset`` resets whole profiles."""
+        ids = _ids(ids)
+        arrays = {"ids": ids, **{k: _floats(v, ids.size) for k, v in boundary.items()}}
+        return self.call(Op.SET, {}, arrays).params["n"]
+
+    def stats(self) -> dict[str, Any]:
+        """Server counters: particles, steps, solve vs transport time, integrator choices."""
+        return self.call(Op.STATS).params
+
+    def ping(self) -> dict[str, Any]:
+        """Liveness check."""
+        return self.call(Op.PING).params
+
+    def shutdown(self) -> None:
+        """Ask the server to stop."""
+        self.call(Op.SHUTDOWN)
+
+
+def _ids(ids: ArrayLike) -> np.ndarray:
+    arr = np.asarray(ids)
+    if arr.size and not np.issubdtype(arr.dtype, np.integer):
+        raise ParscaleError(ErrorCode.SHAPE_MISMATCH, f"expected integer ids, got {arr.dtype}",
+                            "ids")
+    return np.ascontiguousarray(arr.astype(np.int64, copy=False).ravel())
+
+
+def _floats(value: ArrayLike, n: int) -> np.ndarray:
+    arr = np.asarray(value, dtype=np.float64)
+    return np.full(n, float(arr)) if arr.ndim == 0 else np.ascontiguousarray(arr)

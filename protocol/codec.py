@@ -1,0 +1,523 @@
+"""Bytes in, bytes out: both directions of every message, free of any transport.
+
+A message is a list of frames. Frame 0 is a msgpack map, the header; then one
+raw frame per array, in the order the header's ``"arrays"`` lists them, each
+little-endian and C-contiguous. Decoding checks the framing completely before
+it looks at any content or builds any array:
+
+1. the header frame is at most :data:`MAX_HEADER_BYTES` and unpacks (with bounded
+   msgpack limits) to a map with the declared keys and types;
+2. every ``[name, dtype, shape]`` triple is well formed, names are unique, the
+   dtype is in :data:`WIRE_DTYPES`, the shape has at most :data:`MAX_NDIM`
+   non-negative ints;
+3. the declared total bytes (Python ints, no overflow) are within ``max_bytes``;
+4. the frame count is ``1 + len(arrays)`` and every frame length equals
+   ``prod(shape) * itemsize``;
+
+and only then wraps each frame with :func:`numpy.frombuffer` (zero-copy,
+read-only). Every failure is a :class:`~parscale.protocol.errors.ParscaleError`;
+nothing else escapes, whatever the bytes.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+import msgpack
+import numpy as np
+from parscale.protocol.errors import ErrorCode, ParscaleError
+from parscale.protocol.messages import (
+    PROTOCOL_VERSION,
+    Op,
+    Reply,
+    Request,
+    as_op,
+    error_reply,
+)
+
+__all__ = [
+    "DEFAULT_MAX_BYTES",
+    "MAX_ERROR_IDS",
+    "MAX_HEADER_BYTES",
+    "MAX_NDIM",
+    "WIRE_DTYPES",
+    "ZERO_COPY_BYTES",
+    "decode_reply",
+    "decode_request",
+    "encode_reply",
+    "encode_request",
+    "error_reply",
+    "peek_header",
+]
+
+#: The dtypes an array may travel as (numpy ``dtype.str``) and their meaning.
+WIRE_DTYPES: dict[str, str] = {
+    "<f8": "float64, IEEE 754 binary64, little-endian",
+    "<f4": "float32, IEEE 754 binary32, little-endian",
+    "<i8": "int64, two's complement, little-endian",
+    "<i4": "int32, two's complement, little-endian",
+    "|u1": "uint8",
+    "|b1": "bool, one byte, 0 or 1",
+}
+#: Default limit on the declared bytes of all arrays of one message.
+DEFAULT_MAX_BYTES = 1 << 30
+#: Limit on the header frame.
+MAX_HEADER_BYTES = 1 << 20
+#: Most dimensions an array may have.
+MAX_NDIM = 3
+#: Arrays of at least this many bytes are framed as a memoryview (zero-copy).
+ZERO_COPY_BYTES = 64 * 1024
+#: An error reply carries at most this many ids (the message says how many were cut).
+MAX_ERROR_IDS = 65536
+#: Deepest nesting of lists and maps allowed in ``params``.
+MAX_DEPTH = 8
+
+_UNPACK_LIMITS = {
+    "max_str_len": MAX_HEADER_BYTES,
+    "max_bin_len": 0,  # no binary data in the header: arrays travel as frames
+    "max_ext_len": 0,  # no extension types
+    "max_array_len": MAX_ERROR_IDS + 16,
+    "max_map_len": 4096,
+}
+_REQUEST_KEYS = frozenset({"v", "op", "req", "params", "arrays"})
+_REPLY_KEYS = _REQUEST_KEYS | {"ok", "error"}
+_ERROR_KEYS = frozenset({"code", "name", "message", "field", "ids"})
+_INT64 = (-(1 << 63), (1 << 64) - 1)  # what msgpack can carry
+
+
+def _malformed(message: str, field: str | None = None) -> ParscaleError:
+    return ParscaleError(ErrorCode.MALFORMED, message, field)
+
+
+def _is_int(value: object) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool)
+
+
+def _type_name(value: object) -> str:
+    return "nil" if value is None else type(value).__name__
+
+
+# ---------------------------------------------------------------------------
+# Encoding
+# ---------------------------------------------------------------------------
+
+
+def _plain(value: Any, path: str, depth: int = 0) -> Any:
+    """Return ``value`` as msgpack-ready Python objects (numpy scalars unwrapped)."""
+    if depth > MAX_DEPTH:
+        raise ParscaleError(ErrorCode.INVALID_VALUE, f"nested deeper than {MAX_DEPTH}", path)
+    if isinstance(value, np.generic) and not isinstance(value, np.void):
+        value = value.item()
+    if value is None or isinstance(value, bool | str | float):
+        return value
+    if isinstance(value, int):
+        if not _INT64[0] <= value <= _INT64[1]:
+            raise ParscaleError(ErrorCode.INVALID_VALUE,
+                                f"expected an integer in [-2**63, 2**64), got {value}", path)
+        return value
+    if isinstance(value, list | tuple):
+        return [_plain(v, f"{path}[{i}]", depth + 1) for i, v in enumerate(value)]
+    if isinstance(value, Mapping):
+        out = {}
+        for k, v in value.items():
+            if not isinstance(k, str):
+                raise ParscaleError(ErrorCode.INVALID_VALUE,
+                                    f"expected str keys, got {_type_name(k)} {k!r}",
+                                    path or "params")
+            out[k] = _plain(v, f"{path}.{k}" if path else k, depth + 1)
+        return out
+    raise ParscaleError(ErrorCode.INVALID_VALUE,
+                        f"expected nil, bool, int, float, str, list or map, got "
+                        f"{_type_name(value)}", path)
+
+
+def _wire_array(name: object, value: Any) -> np.ndarray:
+    """Return ``value`` as a little-endian, C-contiguous array of a wire dtype."""
+    if not isinstance(name, str) or not name:
+        raise _malformed(f"expected a non-empty str array name, got {name!r}", "arrays")
+    try:
+        arr = np.asarray(value)
+        target = arr.dtype.newbyteorder("<")
+    except (TypeError, ValueError) as exc:
+        raise ParscaleError(ErrorCode.SHAPE_MISMATCH, f"expected an array, got {exc}",
+                            name) from None
+    if target.str not in WIRE_DTYPES:
+        raise ParscaleError(ErrorCode.SHAPE_MISMATCH,
+                            f"expected a dtype in {', '.join(WIRE_DTYPES)}, got "
+                            f"{arr.dtype.str} ({arr.dtype})", name)
+    if arr.ndim > MAX_NDIM:
+        raise ParscaleError(ErrorCode.SHAPE_MISMATCH,
+                            f"expected at most {MAX_NDIM} dimensions, got shape {arr.shape}", name)
+    return arr.astype(target, order="C", copy=False)
+
+
+def _frame(arr: np.ndarray) -> bytes | memoryview:
+    flat = arr.reshape(-1).view(np.uint8)
+    return memoryview(flat) if flat.nbytes >= ZERO_COPY_BYTES else flat.tobytes()
+
+
+def _encode(header: dict[str, Any], params: Mapping[str, Any],
+            arrays: Mapping[str, Any]) -> list[bytes | memoryview]:
+    if not isinstance(params, Mapping):
+        raise ParscaleError(ErrorCode.INVALID_VALUE,
+                            f"expected a map of parameters, got {_type_name(params)}", "params")
+    if not isinstance(arrays, Mapping):
+        raise _malformed(f"expected a map of arrays, got {_type_name(arrays)}", "arrays")
+    wire = {name: _wire_array(name, value) for name, value in arrays.items()}
+    header["params"] = _plain(dict(params), "")
+    header["arrays"] = [[name, a.dtype.str, list(a.shape)] for name, a in wire.items()]
+    try:
+        packed = msgpack.packb(header, use_bin_type=True)
+    except (TypeError, ValueError, OverflowError) as exc:  # pragma: no cover - _plain guards
+        raise ParscaleError(ErrorCode.INVALID_VALUE, f"header does not pack: {exc}") from None
+    if len(packed) > MAX_HEADER_BYTES:
+        raise ParscaleError(ErrorCode.TOO_LARGE,
+                            f"expected a header of at most {MAX_HEADER_BYTES} bytes, got "
+                            f"{len(packed)}", "header")
+    return [packed, *(_frame(a) for a in wire.values())]
+
+
+def _check_req(req: object, minimum: int) -> int:
+    if not _is_int(req) or not minimum <= req <= _INT64[1]:
+        raise _malformed(f"expected an int >= {minimum}, got {_type_name(req)} {req!r}", "req")
+    return req
+
+
+def _check_v(v: object) -> int:
+    if not _is_int(v) or not _INT64[0] <= v <= _INT64[1]:
+        raise _malformed(f"expected an int protocol version, got {_type_name(v)} {v!r}", "v")
+    return v
+
+
+def encode_request(request: Request) -> list[bytes | memoryview]:
+    """Encode a request into frames.
+
+    Arrays are converted to little-endian, C-contiguous form if needed (else
+    used as they are); those of at least :data:`ZERO_COPY_BYTES` are framed as a
+    memoryview of that memory, so they must not be modified until sent.
+
+    Parameters
+    ----------
+    request : Request
+        The request. Its content is not checked against the op table (see
+        :func:`~parscale.protocol.messages.validate_request`), only its encodability.
+
+    Returns
+    -------
+    list of bytes or memoryview
+        ``[header, array frames...]``, ready for a multipart send.
+
+    Raises
+    ------
+    ParscaleError
+        MALFORMED (bad op, req or array name), SHAPE_MISMATCH (dtype outside
+        :data:`WIRE_DTYPES`, too many dimensions), INVALID_VALUE (unencodable
+        parameter) or TOO_LARGE (header).
+
+    """
+    header = {"v": _check_v(request.v), "op": as_op(request.op).value,
+              "req": _check_req(request.req, 0)}
+    return _encode(header, request.params, request.arrays)
+
+
+def encode_reply(reply: Reply) -> list[bytes | memoryview]:
+    """Encode a reply into frames (see :func:`encode_request` for arrays).
+
+    An error carrying more than :data:`MAX_ERROR_IDS` ids is cut to the first
+    ones, and its message says how many there were.
+
+    Parameters
+    ----------
+    reply : Reply
+        The reply; ``error`` must be set exactly when ``ok`` is false.
+
+    Returns
+    -------
+    list of bytes or memoryview
+        ``[header, array frames...]``.
+
+    """
+    op = reply.op.value if isinstance(reply.op, Op) else reply.op
+    if not isinstance(op, str):
+        raise _malformed(f"expected an operation name, got {_type_name(op)}", "op")
+    if not isinstance(reply.ok, bool):
+        raise _malformed(f"expected a bool, got {_type_name(reply.ok)}", "ok")
+    header: dict[str, Any] = {"v": _check_v(reply.v), "op": op,
+                              "req": _check_req(reply.req, 0 if reply.ok else -1),
+                              "ok": reply.ok}
+    if reply.ok != (reply.error is None):
+        raise _malformed("expected an error exactly when ok is false, got "
+                         f"ok={reply.ok} and error={reply.error!r}", "error")
+    if reply.error is not None:
+        error = reply.error.to_dict()
+        if len(error["ids"]) > MAX_ERROR_IDS:
+            error["message"] += (f" (ids cut to the first {MAX_ERROR_IDS} of "
+                                 f"{len(error['ids'])})")
+            error["ids"] = error["ids"][:MAX_ERROR_IDS]
+        header["error"] = error
+    return _encode(header, reply.params, reply.arrays)
+
+
+# ---------------------------------------------------------------------------
+# Decoding
+# ---------------------------------------------------------------------------
+
+
+def _buffer(frame: object, index: int) -> memoryview:
+    """Return a frame as a flat byte view (bytes, bytearray, memoryview, zmq.Frame...)."""
+    if isinstance(frame, str):
+        raise _malformed(f"expected frame {index} to be bytes-like, got str")
+    try:
+        view = memoryview(frame)  # type: ignore[arg-type]
+        return view if view.ndim == 1 and view.format == "B" else view.cast("B")
+    except (TypeError, ValueError) as exc:
+        raise _malformed(f"expected frame {index} to be bytes-like, got "
+                         f"{_type_name(frame)} ({exc})") from None
+
+
+def _frames(frames: object) -> list[object]:
+    if isinstance(frames, bytes | bytearray | memoryview | str) or \
+            not isinstance(frames, Sequence):
+        raise _malformed(f"expected a list of frames, got {_type_name(frames)}")
+    if not frames:
+        raise _malformed("expected at least a header frame, got 0 frames")
+    return list(frames)
+
+
+def _unpack_header(frame: object) -> dict[str, Any]:
+    view = _buffer(frame, 0)
+    if view.nbytes > MAX_HEADER_BYTES:
+        raise ParscaleError(ErrorCode.TOO_LARGE,
+                            f"expected a header of at most {MAX_HEADER_BYTES} bytes, got "
+                            f"{view.nbytes}", "header")
+    try:
+        header = msgpack.unpackb(view, raw=False, strict_map_key=True, use_list=True,
+                                 **_UNPACK_LIMITS)
+    except Exception as exc:  # noqa: BLE001 - any failure on garbage is MALFORMED
+        raise _malformed(f"expected a msgpack header, got undecodable bytes "
+                         f"({type(exc).__name__}: {exc})", "header") from None
+    if not isinstance(header, dict):
+        raise _malformed(f"expected the header to be a msgpack map, got {_type_name(header)}",
+                         "header")
+    return header
+
+
+def _check_plain(value: Any, path: str, depth: int = 0) -> None:
+    """Refuse what msgpack can carry but a parameter may not (bin, non-str keys, deep nesting)."""
+    if depth > MAX_DEPTH:
+        raise _malformed(f"expected nesting of at most {MAX_DEPTH}, got deeper", path)
+    if isinstance(value, list):
+        for i, v in enumerate(value):
+            _check_plain(v, f"{path}[{i}]", depth + 1)
+    elif isinstance(value, dict):
+        for k, v in value.items():
+            if not isinstance(k, str):
+                raise _malformed(f"expected str keys, got {_type_name(k)}", path or "params")
+            _check_plain(v, f"{path}.{k}" if path else k, depth + 1)
+    elif not (value is None or isinstance(value, bool | int | float | str)):
+        raise _malformed(f"expected nil, bool, int, float, str, list or map, got "
+                         f"{_type_name(value)}", path or "params")
+
+
+def _array_specs(declared: object) -> list[tuple[str, np.dtype, tuple[int, ...]]]:
+    if not isinstance(declared, list):
+        raise _malformed(f"expected a list of [name, dtype, shape], got {_type_name(declared)}",
+                         "arrays")
+    specs: list[tuple[str, np.dtype, tuple[int, ...]]] = []
+    seen: set[str] = set()
+    for i, entry in enumerate(declared):
+        if not isinstance(entry, list) or len(entry) != 3:
+            raise _malformed(f"expected arrays[{i}] to be [name, dtype, shape], got {entry!r}",
+                             "arrays")
+        name, dtype, shape = entry
+        if not isinstance(name, str) or not name:
+            raise _malformed(f"expected arrays[{i}] to have a non-empty str name, got {name!r}",
+                             "arrays")
+        if name in seen:
+            raise _malformed(f"expected unique array names, got {name!r} twice", name)
+        seen.add(name)
+        if not isinstance(dtype, str) or dtype not in WIRE_DTYPES:
+            raise ParscaleError(ErrorCode.SHAPE_MISMATCH,
+                                f"expected a dtype in {', '.join(WIRE_DTYPES)}, got {dtype!r}",
+                                name)
+        if not isinstance(shape, list) or len(shape) > MAX_NDIM or \
+                not all(_is_int(s) and s >= 0 for s in shape):
+            raise ParscaleError(ErrorCode.SHAPE_MISMATCH,
+                                f"expected a shape of at most {MAX_NDIM} non-negative ints, "
+                                f"got {shape!r}", name)
+        specs.append((name, np.dtype(dtype), tuple(shape)))
+    return specs
+
+
+def _arrays(specs: list[tuple[str, np.dtype, tuple[int, ...]]], frames: list[object],
+            max_bytes: int) -> dict[str, np.ndarray]:
+    """Check sizes, frame count and frame lengths, then wrap each frame (zero-copy)."""
+    sizes = [math.prod(shape) * dtype.itemsize for _, dtype, shape in specs]  # Python ints
+    if sum(sizes) > max_bytes:
+        largest = specs[sizes.index(max(sizes))][0]
+        raise ParscaleError(ErrorCode.TOO_LARGE,
+                            f"expected at most {max_bytes} bytes of arrays, got {sum(sizes)} "
+                            f"declared (largest: {largest!r})", largest)
+    if len(frames) != 1 + len(specs):
+        raise _malformed(f"expected {1 + len(specs)} frames (the header and one per declared "
+                         f"array), got {len(frames)}", "arrays")
+    views = [_buffer(f, i) for i, f in enumerate(frames[1:], start=1)]
+    for (name, dtype, shape), size, view in zip(specs, sizes, views, strict=True):
+        if view.nbytes != size:
+            raise ParscaleError(ErrorCode.SHAPE_MISMATCH,
+                                f"expected {size} bytes (shape {list(shape)} of {dtype.str}, "
+                                f"{dtype.itemsize} bytes each), got {view.nbytes}", name)
+    out = {}
+    for (name, dtype, shape), view in zip(specs, views, strict=True):
+        arr = np.frombuffer(view, dtype=dtype).reshape(shape)
+        arr.flags.writeable = False
+        out[name] = arr
+    return out
+
+
+def _envelope(header: dict[str, Any], reply: bool) -> ParscaleError | None:
+    """Check the header keys and the types of op, req (and ok, error); return the error."""
+    keys = _REPLY_KEYS if reply else _REQUEST_KEYS
+    for key in header:
+        if key not in keys:
+            raise _malformed(f"unknown header key; expected: {', '.join(sorted(keys))}",
+                             key if isinstance(key, str) else repr(key))
+    for key in ("op", "req", "ok") if reply else ("op", "req"):
+        if key not in header:
+            raise _malformed(f"expected header key {key!r}, got none", key)
+    if not isinstance(header["op"], str):
+        raise _malformed(f"expected a str, got {_type_name(header['op'])}", "op")
+    if not reply:
+        _check_req(header["req"], 0)
+        return None
+    ok = header["ok"]
+    if not isinstance(ok, bool):
+        raise _malformed(f"expected a bool, got {_type_name(ok)}", "ok")
+    _check_req(header["req"], 0 if ok else -1)
+    if ok:
+        if "error" in header:
+            raise _malformed("expected no error in a reply with ok = true, got one", "error")
+        return None
+    return _error(header.get("error"))
+
+
+def _decode(frames: object, max_bytes: int, reply: bool) -> Request | Reply:
+    frame_list = _frames(frames)
+    header = _unpack_header(frame_list[0])
+    if "v" not in header:
+        raise _malformed("expected a protocol version, got none", "v")
+    v = _check_v(header["v"])
+    try:
+        error = _envelope(header, reply)
+        params = header.get("params", {})
+        if not isinstance(params, dict):
+            raise _malformed(f"expected a map, got {_type_name(params)}", "params")
+        _check_plain(params, "")
+        specs = _array_specs(header.get("arrays", []))
+        arrays = _arrays(specs, frame_list, max_bytes)
+        # framing has passed: now the content
+        if reply:
+            return Reply(header["op"], header["req"], header["ok"], params, arrays, error, v)
+        return Request(as_op(header["op"]), header["req"], params, arrays, v)
+    except ParscaleError as exc:
+        if v == PROTOCOL_VERSION:
+            raise
+        raise ParscaleError(ErrorCode.VERSION_MISMATCH,
+                            f"expected protocol version {PROTOCOL_VERSION}, got {v}, and the "
+                            f"message does not decode as version {PROTOCOL_VERSION}: {exc}",
+                            "v") from None
+
+
+def decode_request(frames: Sequence[object], max_bytes: int = DEFAULT_MAX_BYTES) -> Request:
+    """Decode a request, checking all framing before any content.
+
+    Parameters
+    ----------
+    frames : sequence of bytes-like
+        ``[header, array frames...]`` (bytes, bytearray, memoryview, zmq.Frame, ...).
+    max_bytes : int
+        Limit on the declared bytes of all arrays together.
+
+    Returns
+    -------
+    Request
+        With ``v`` as sent: the caller checks it with
+        :func:`~parscale.protocol.messages.check_version`. Arrays are read-only
+        views of the frames.
+
+    Raises
+    ------
+    ParscaleError
+        MALFORMED, TOO_LARGE, SHAPE_MISMATCH or (after the framing) UNKNOWN_OPERATION,
+        naming the field; VERSION_MISMATCH if the header says another version and the
+        rest does not decode as this one. Never any other exception.
+
+    """
+    return _decode(frames, max_bytes, reply=False)  # type: ignore[return-value]
+
+
+def decode_reply(frames: Sequence[object], max_bytes: int = DEFAULT_MAX_BYTES) -> Reply:
+    """Decode a reply, checking all framing before any content.
+
+    Parameters
+    ----------
+    frames : sequence of bytes-like
+        ``[header, array frames...]``.
+    max_bytes : int
+        Limit on the declared bytes of all arrays together.
+
+    Returns
+    -------
+    Reply
+        ``op`` is an :class:`~parscale.protocol.messages.Op` when known, else the
+        str sent; ``error`` is rebuilt with
+        :meth:`~parscale.protocol.errors.ParscaleError.from_dict`.
+
+    Raises
+    ------
+    ParscaleError
+        As :func:`decode_request`. A well-formed error reply is returned, not raised
+        (see :meth:`~parscale.protocol.messages.Reply.raise_for_error`).
+
+    """
+    return _decode(frames, max_bytes, reply=True)  # type: ignore[return-value]
+
+
+def _error(error: object) -> ParscaleError:
+    if not isinstance(error, dict):
+        raise _malformed(f"expected an error map in a reply with ok = false, got "
+                         f"{_type_name(error)}", "error")
+    missing = _ERROR_KEYS - set(error)
+    if missing:
+        raise _malformed(f"expected error keys {', '.join(sorted(_ERROR_KEYS))}, missing "
+                         f"{', '.join(sorted(missing))}", "error")
+    checks = {
+        "code": _is_int(error["code"]),
+        "name": isinstance(error["name"], str),
+        "message": isinstance(error["message"], str),
+        "field": error["field"] is None or isinstance(error["field"], str),
+        "ids": isinstance(error["ids"], list) and all(_is_int(i) for i in error["ids"]),
+    }
+    for key, ok in checks.items():
+        if not ok:
+            raise _malformed(f"expected a well-typed error.{key}, got {error[key]!r}",
+                             f"error.{key}")
+    return ParscaleError.from_dict(error)
+
+
+def peek_header(frames: object) -> tuple[str, int]:
+    """Best-effort ``(op, req)`` of a message that failed to decode, for the error reply.
+
+    Never raises: returns ``""`` for an unreadable op and ``-1`` for an unreadable
+    request id.
+    """
+    try:
+        header = _unpack_header(_frames(frames)[0])
+    except ParscaleError:
+        return "", -1
+    op = header.get("op")
+    req = header.get("req")
+    return (op if isinstance(op, str) else "",
+            req if _is_int(req) and 0 <= req <= _INT64[1] else -1)

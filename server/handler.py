@@ -1,0 +1,195 @@
+"""Bytes in, bytes out: the request handler at the core of the service, free of sockets.
+
+:class:`RequestHandler` decodes a message, answers a retried request id from the
+reply cache, dispatches through one table with an explicit reply for anything
+unknown, and encodes the reply. Every failure becomes a structured error reply;
+nothing a client sends can raise out of :meth:`RequestHandler.handle`.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable, Sequence
+
+import numpy as np
+from parscale.protocol.codec import decode_request, encode_reply, peek_header
+from parscale.protocol.errors import ErrorCode, ParscaleError
+from parscale.protocol.fields import OUTPUT_FIELDS
+from parscale.protocol.messages import (
+    PROTOCOL_VERSION,
+    SERVER_NAME,
+    Op,
+    Reply,
+    Request,
+    check_version,
+    error_reply,
+    validate_request,
+)
+from parscale.server.clients import ClientRecord, ClientTable, ReplyCache
+from parscale.server.system import ParticleSystem
+
+log = logging.getLogger("parscale.server")
+
+Handled = tuple[dict, dict[str, np.ndarray]]
+
+
+class RequestHandler:
+    """Serve decoded requests against one :class:`ParticleSystem`.
+
+    Parameters
+    ----------
+    system : ParticleSystem
+        The particles.
+    clients : ClientTable
+        Last-seen table.
+    cache : ReplyCache
+        Replies by (client, request id).
+    max_bytes : int
+        Largest total array payload accepted in one message.
+
+    """
+
+    def __init__(self, system: ParticleSystem, clients: ClientTable | None = None,
+                 cache: ReplyCache | None = None, max_bytes: int = 1 << 30) -> None:
+        self.system = system
+        self.clients = clients if clients is not None else ClientTable()
+        self.cache = cache if cache is not None else ReplyCache()
+        self.max_bytes = int(max_bytes)
+        self.stop_requested = False
+        self.requests: dict[str, int] = {}
+        self.errors: dict[str, int] = {}
+        self.solve_time = 0.0    # s integrating
+        self.handle_time = 0.0   # s in handle(): decode + validate + solve + encode
+        self.socket_time = 0.0   # s in socket send/receive (the service adds it)
+        self._dispatch: dict[Op, Callable[[Request, ClientRecord], Handled]] = {
+            Op.HELLO: self._hello, Op.ADD: self._add, Op.REMOVE: self._remove,
+            Op.STEP: self._step, Op.GET: self._get, Op.SET: self._set,
+            Op.STATS: self._stats, Op.PING: self._ping, Op.SHUTDOWN: self._shutdown,
+        }
+
+    def handle(self, identity: bytes, frames: Sequence[bytes]) -> list:
+        """Answer one message from client ``identity``; returns the reply frames."""
+        start = time.perf_counter()
+        record = self.clients.seen(identity)
+        try:
+            request = decode_request(frames, self.max_bytes)
+        except ParscaleError as err:
+            op, req = peek_header(frames)
+            return self._refuse(record, op, req, err, start)
+        cached = self.cache.get(identity, request.req)
+        if cached is not None:
+            log.info("client %s: request %d retried, answered from cache", identity.hex(),
+                     request.req)
+            return cached
+        try:
+            check_version(request.v)
+            validate_request(request)
+            params, arrays = self._dispatch[request.op](request, record)
+            reply = Reply(request.op, request.req, True, params, arrays)
+        except ParscaleError as err:
+            reply = self._error(record, request.op.value, err)
+            reply.req = request.req
+        except Exception as exc:  # a bug: report it, keep serving
+            log.exception("internal error while serving %s", request.op.value)
+            err = ParscaleError(ErrorCode.INTERNAL, f"{type(exc).__name__}: {exc}")
+            reply = self._error(record, request.op.value, err)
+            reply.req = request.req
+        out = encode_reply(reply)
+        self.cache.put(identity, request.req, out)
+        self.requests[request.op.value] = self.requests.get(request.op.value, 0) + 1
+        self.handle_time += time.perf_counter() - start
+        return out
+
+    def _refuse(self, record: ClientRecord, op: str, req: int, err: ParscaleError,
+                start: float) -> list:
+        reply = self._error(record, op, err)
+        reply.req = req
+        self.handle_time += time.perf_counter() - start
+        return encode_reply(reply)
+
+    def _error(self, record: ClientRecord, op: str, err: ParscaleError) -> Reply:
+        record.errors += 1
+        self.errors[err.code.name] = self.errors.get(err.code.name, 0) + 1
+        log.warning("client %s: %s refused: %s", record.identity.hex(), op or "?", err)
+        return error_reply(op, -1, err)
+
+    def forget(self, identity: bytes) -> None:
+        """Drop cached replies of a client that is gone."""
+        self.cache.forget(identity)
+
+    # -- operations -------------------------------------------------------------
+    def scene_summary(self) -> dict:
+        """What a client needs to know about the scene."""
+        scene = self.system.scene
+        m = scene.material
+        return {
+            "nodes": scene.grid.nodes,
+            "surface": scene.boundary.kind,
+            "boundary_fields": list(scene.boundary.fields),
+            "boundary_defaults": dict(scene.boundary.defaults),
+            "outputs": list(OUTPUT_FIELDS),
+            "integrator": scene.solver.integrator,
+            "material": {"density": m.density, "heat_capacity": m.heat_capacity,
+                         "conductivity": m.conductivity, "emissivity": m.emissivity},
+        }
+
+    def _hello(self, request: Request, record: ClientRecord) -> Handled:
+        check_version(request.params["protocol"], "protocol")
+        record.name = str(request.params.get("client", ""))
+        log.info("client %s (%s) connected", record.identity.hex(), record.name or "unnamed")
+        return {"server": SERVER_NAME, "protocol": PROTOCOL_VERSION,
+                "scene": self.scene_summary()}, {}
+
+    def _add(self, request: Request, record: ClientRecord) -> Handled:
+        a = request.arrays
+        self.system.add(a["ids"], a["radius"], a["T_initial"], request.params.get("time", 0.0))
+        return {"n": int(a["ids"].size)}, {}
+
+    def _remove(self, request: Request, record: ClientRecord) -> Handled:
+        self.system.remove(request.arrays["ids"])
+        return {"n": int(request.arrays["ids"].size)}, {}
+
+    def _step(self, request: Request, record: ClientRecord) -> Handled:
+        arrays = dict(request.arrays)
+        ids = arrays.pop("ids")
+        p = request.params
+        start = time.perf_counter()
+        result = self.system.advance(ids, p["dt"], arrays, t=p["t"], outputs=p["outputs"])
+        elapsed = time.perf_counter() - start
+        self.solve_time += elapsed
+        params = {"methods": dict(result.report.methods), "solve_time": elapsed,
+                  "failed": int(result.failed_ids.size)}
+        if result.report.messages:
+            params["messages"] = result.report.messages[:10]
+        return params, {**result.outputs, "failed_ids": result.failed_ids}
+
+    def _get(self, request: Request, record: ClientRecord) -> Handled:
+        return {}, self.system.outputs(request.arrays["ids"], request.params["fields"])
+
+    def _set(self, request: Request, record: ClientRecord) -> Handled:
+        arrays = dict(request.arrays)
+        ids = arrays.pop("ids")
+        self.system.set_boundary(ids, **arrays)
+        return {"n": int(ids.size)}, {}
+
+    def _stats(self, request: Request, record: ClientRecord) -> Handled:
+        s = self.system.stats()
+        return {
+            "particles": s["particles"], "steps": s["steps"], "methods": s["methods"],
+            "particle_steps": s["particle_steps"], "integrator": s["integrator"],
+            "counters": s["counters"], "requests": dict(self.requests),
+            "errors": dict(self.errors), "solve_time": self.solve_time,
+            "handle_time": self.handle_time,
+            "socket_time": self.socket_time,
+            "transport_time": max(self.handle_time - self.solve_time, 0.0) + self.socket_time,
+            "cache_hits": self.cache.hits, "clients": self.clients.summary(),
+        }, {}
+
+    def _ping(self, request: Request, record: ClientRecord) -> Handled:
+        return {"time": time.time()}, {}
+
+    def _shutdown(self, request: Request, record: ClientRecord) -> Handled:
+        log.info("shutdown requested by client %s", record.identity.hex())
+        self.stop_requested = True
+        return {}, {}

@@ -1,0 +1,126 @@
+"""The ZeroMQ shell around :class:`~parscale.server.handler.RequestHandler`.
+
+One ROUTER socket, bound to a loopback TCP address by default (``ipc://`` works
+too). Clients are DEALER sockets sending ``[header, frames...]``; the ROUTER adds
+the routing id in front. Robustness settings: a maximum message size, ZMTP
+heartbeats, ``ROUTER_MANDATORY`` (a reply to a vanished client is dropped and
+logged, not queued), a non-zero linger, and the application-level last-seen table.
+"""
+
+from __future__ import annotations
+
+import logging
+import signal
+import time
+from dataclasses import dataclass
+
+import zmq
+from parscale.protocol.messages import DEFAULT_ENDPOINT
+from parscale.server.handler import RequestHandler
+
+log = logging.getLogger("parscale.server")
+
+
+@dataclass(frozen=True)
+class ServiceOptions:
+    """Transport settings (times in s, sizes in bytes)."""
+
+    bind: str = DEFAULT_ENDPOINT
+    max_message_bytes: int = 1 << 30
+    heartbeat_interval: float = 2.0
+    heartbeat_timeout: float = 10.0
+    client_timeout: float = 300.0
+    linger: float = 1.0
+    poll_interval: float = 0.2
+
+
+class Service:
+    """Serve one handler on one ROUTER socket until stopped.
+
+    Parameters
+    ----------
+    handler : RequestHandler
+        The transport-free core.
+    options : ServiceOptions
+        Endpoint and limits.
+    context : zmq.Context, optional
+        Shared context (a new one by default).
+
+    """
+
+    def __init__(self, handler: RequestHandler, options: ServiceOptions = ServiceOptions(),
+                 context: zmq.Context | None = None) -> None:
+        self.handler = handler
+        self.options = options
+        self._own_context = context is None
+        self.context = context or zmq.Context()
+        self.socket = self.context.socket(zmq.ROUTER)
+        o = options
+        self.socket.setsockopt(zmq.MAXMSGSIZE, int(o.max_message_bytes) + (1 << 20))
+        self.socket.setsockopt(zmq.ROUTER_MANDATORY, 1)
+        self.socket.setsockopt(zmq.LINGER, int(o.linger * 1000))
+        self.socket.setsockopt(zmq.HEARTBEAT_IVL, int(o.heartbeat_interval * 1000))
+        self.socket.setsockopt(zmq.HEARTBEAT_TIMEOUT, int(o.heartbeat_timeout * 1000))
+        self.socket.setsockopt(zmq.HEARTBEAT_TTL, int(o.heartbeat_timeout * 1000))
+        self.socket.bind(o.bind)
+        self.endpoint = self.socket.getsockopt_string(zmq.LAST_ENDPOINT)
+        self._stop = False
+        log.info("parscale server listening on %s", self.endpoint)
+
+    def stop(self) -> None:
+        """Ask the loop to finish after the current message (safe from a signal handler)."""
+        self._stop = True
+
+    def install_signal_handlers(self) -> None:
+        """Stop cleanly on SIGTERM and SIGINT (call from the main thread)."""
+        def handler(signum, frame):
+            log.info("signal %d received, stopping", signum)
+            self.stop()
+        signal.signal(signal.SIGTERM, handler)
+        signal.signal(signal.SIGINT, handler)
+
+    def serve_forever(self) -> None:
+        """Receive, handle and reply until :meth:`stop` or a ``shutdown`` request."""
+        poller = zmq.Poller()
+        poller.register(self.socket, zmq.POLLIN)
+        timeout_ms = int(self.options.poll_interval * 1000)
+        try:
+            while not self._stop and not self.handler.stop_requested:
+                if not poller.poll(timeout_ms):
+                    self._expire()
+                    continue
+                self._serve_one()
+        finally:
+            self.close()
+
+    def _serve_one(self) -> None:
+        t0 = time.perf_counter()
+        try:
+            message = self.socket.recv_multipart(copy=False, flags=zmq.NOBLOCK)
+        except zmq.Again:
+            return
+        t1 = time.perf_counter()
+        identity = message[0].bytes
+        frames = [f.buffer for f in message[1:]]
+        reply = self.handler.handle(identity, frames)
+        t2 = time.perf_counter()
+        try:
+            self.socket.send_multipart([identity, *reply], copy=False)
+        except zmq.ZMQError as exc:  # EHOSTUNREACH: the client vanished before the reply
+            log.warning("client %s gone before its reply: %s", identity.hex(), exc)
+            self.handler.forget(identity)
+        self.handler.socket_time += (t1 - t0) + (time.perf_counter() - t2)
+
+    def _expire(self) -> None:
+        for record in self.handler.clients.expire():
+            log.info("client %s (%s) silent for %.0f s: dropped", record.identity.hex(),
+                     record.name or "unnamed", self.options.client_timeout)
+            self.handler.forget(record.identity)
+
+    def close(self) -> None:
+        """Close the socket (and the context if this service made it)."""
+        if not self.socket.closed:
+            self.socket.close()
+            log.info("parscale server stopped")
+        if self._own_context:
+            self.context.term()
