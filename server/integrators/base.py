@@ -54,13 +54,19 @@ class StepReport:
 
 @dataclass
 class StepResult:
-    """What :meth:`BatchIntegrator._step` returns (arrays over the batch)."""
+    """What :meth:`BatchIntegrator._step` returns (arrays over the batch).
+
+    ``T`` is either a new array, or the input array itself updated in place; in the
+    latter case ``start`` must hold a copy of the start state, so that failed rows
+    can be put back.
+    """
 
     T: np.ndarray
     Q_mean: np.ndarray
     ok: np.ndarray
     counters: dict[str, int] = field(default_factory=dict)
     messages: list[str] = field(default_factory=list)
+    start: np.ndarray | None = None
 
 
 def valid_rows(T: np.ndarray) -> np.ndarray:
@@ -121,7 +127,10 @@ class BatchIntegrator(ABC):
         result = self._step(T, radius, bc, dt)
         ok = result.ok & valid_rows(result.T) & np.isfinite(result.Q_mean)
         n_ok = int(ok.sum())
-        if n_ok == n:
+        if result.T is T:                 # updated in place: put failed rows back
+            if n_ok < n:
+                T[~ok] = result.start[~ok]
+        elif n_ok == n:
             T[...] = result.T
         else:
             T[ok] = result.T[ok]

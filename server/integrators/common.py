@@ -19,16 +19,18 @@ def phi_functions(x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return np.exp(x), phi1, phi2
 
 
-def group_rows(keys: np.ndarray) -> tuple[np.ndarray, list[np.ndarray]]:
-    """Group rows of ``keys`` (shape (n, k)) that are exactly equal.
+def group_rows(*columns: np.ndarray) -> tuple[np.ndarray, list[np.ndarray]]:
+    """Group the rows whose values in all ``columns`` (1-D, length n) are exactly equal.
 
-    Returns the unique keys (shape (c, k)) and, per unique key, the rows holding it.
+    Returns the unique key rows (shape (c, k)) and, per key, the rows holding it.
+    The all-equal case costs two reductions per column and no sort.
     """
-    n = keys.shape[0]
+    n = columns[0].shape[0]
     if n == 0:
-        return keys[:0], []
-    if (keys.min(axis=0) == keys.max(axis=0)).all():
-        return keys[:1], [np.arange(n)]
+        return np.empty((0, len(columns))), []
+    if all(c.min() == c.max() for c in columns):
+        return np.array([[c[0] for c in columns]]), [np.arange(n)]
+    keys = np.stack(columns, axis=1)
     unique, inverse = np.unique(keys, axis=0, return_inverse=True)
     inverse = inverse.ravel()
     order = np.argsort(inverse, kind="stable")

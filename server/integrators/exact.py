@@ -44,38 +44,45 @@ class ExactIntegrator(BatchIntegrator):
             raise ValueError("the exact propagator needs a linear scene (no radiation)")
         super().__init__(model, solver)
         self.cache_size = int(cache_size)
-        self._cache: OrderedDict[tuple[float, float, float], np.ndarray] = OrderedDict()
+        self._cache: OrderedDict[tuple[float, float, float], tuple] = OrderedDict()
         self._buffers = [np.empty((0, 0)), np.empty((0, 0))]
 
-    def class_keys(self, radius: np.ndarray, bc: Boundary) -> np.ndarray:
-        """Class key per particle, shape (n, 2): radius and h (0 for Dirichlet scenes)."""
+    def class_keys(self, radius: np.ndarray, bc: Boundary) -> tuple[np.ndarray, np.ndarray]:
+        """Class key columns per particle: radius and h (0 for Dirichlet scenes)."""
         h = np.zeros_like(radius) if self.model.dirichlet else bc["h_fluid"]
-        return np.stack([radius, h], axis=1)
+        return radius, h
 
     def classes_needed(self, radius: np.ndarray, bc: Boundary, dt: float) -> tuple[int, int]:
         """Distinct propagator classes the batch needs, and how many are not cached yet."""
-        keys, _ = group_rows(self.class_keys(radius, bc))
+        keys, _ = group_rows(*self.class_keys(radius, bc))
         missing = sum((float(dt), float(r), float(h)) not in self._cache for r, h in keys)
         return keys.shape[0], missing
 
     def _step(self, T: np.ndarray, radius: np.ndarray, bc: Boundary, dt: float) -> StepResult:
         m = self.model.n_nodes
-        keys, groups = group_rows(self.class_keys(radius, bc))
+        keys, groups = group_rows(*self.class_keys(radius, bc))
         P, built = self._propagators(keys, dt)
         X = self._scratch(T.shape[0], m + 2)     # [T, u_s, q_source]: one product per class
         X[:, :m] = T
         X[:, m] = self.model.surface_input(radius, bc)
         X[:, m + 1] = bc["q_source"]
+        mean_edge = self._scratch(T.shape[0], 2, 1)  # mean T_{M-1}, T_{M-2} over the step
         if len(groups) == 1:
-            out = np.matmul(X, P[0], out=self._scratch(T.shape[0], m + 2, 1))
+            in_place = T.flags.c_contiguous
+            T_new = T if in_place else np.empty_like(T)
+            np.matmul(X, P[0][1], out=T_new)
+            np.matmul(X, P[0][2], out=mean_edge)
         else:
-            out = np.empty_like(X)
+            in_place = False
+            T_new = np.empty_like(T)
             for c, rows in enumerate(groups):
-                out[rows] = X[rows] @ P[c]
-        mean_edge = out[:, [m + 1, m]]          # mean T_{M-2}, T_{M-1} over the step
-        q_mean = self.model.surface_flow(mean_edge, radius, bc)
-        return StepResult(out[:, :m], q_mean, np.ones(T.shape[0], bool),
-                          {"classes": len(groups), "classes_built": built})
+                out = X[rows] @ P[c][0]
+                T_new[rows] = out[:, :m]
+                mean_edge[rows] = out[:, m:]
+        q_mean = self.model.surface_flow(mean_edge[:, ::-1], radius, bc)
+        return StepResult(T_new, q_mean, np.ones(T.shape[0], bool),
+                          {"classes": len(groups), "classes_built": built},
+                          start=X[:, :m] if in_place else None)
 
     def _scratch(self, n: int, width: int, which: int = 0) -> np.ndarray:
         """Reused work arrays (no fresh pages every step); valid until the next step."""
@@ -84,13 +91,15 @@ class ExactIntegrator(BatchIntegrator):
             buf = self._buffers[which] = np.empty((max(n, 2 * buf.shape[0]), width))
         return buf[:n]
 
-    def _propagators(self, keys: np.ndarray, dt: float) -> tuple[list[np.ndarray], int]:
+    def _propagators(self, keys: np.ndarray, dt: float) -> tuple[list[tuple], int]:
         wanted = [(float(dt), float(r), float(h)) for r, h in keys]
         missing = [i for i, k in enumerate(wanted) if k not in self._cache]
         if missing:
             built = self.build(keys[missing, 0], keys[missing, 1], dt)
-            for j, i in enumerate(missing):
-                self._cache[wanted[i]] = built[j]
+            m = self.model.n_nodes
+            for j, i in enumerate(missing):   # contiguous halves: state part and step means
+                self._cache[wanted[i]] = (built[j], np.ascontiguousarray(built[j][:, :m]),
+                                          np.ascontiguousarray(built[j][:, m:]))
         out = []
         for k in wanted:
             self._cache.move_to_end(k)
