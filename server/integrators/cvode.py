@@ -26,6 +26,10 @@ class CvodeIntegrator(BatchIntegrator):
 
     name = "cvode"
 
+    def __init__(self, model, solver) -> None:
+        super().__init__(model, solver)
+        self._contexts: dict[int, _SolverContext] = {}
+
     def _step(self, T: np.ndarray, radius: np.ndarray, bc: Boundary, dt: float) -> StepResult:
         counters = {"rhs": 0, "jac": 0, "solves": 0, "bisections": 0}
         T_new = T.copy()
@@ -55,31 +59,57 @@ class CvodeIntegrator(BatchIntegrator):
     def _solve_batch(self, T, radius, bc, dt, counters) -> tuple[bool, np.ndarray, str]:
         n, m = T.shape
         width = m + 1
-        model = self.model
-        scratch = np.empty((n, m))
-
-        def rhs(t: float, y: np.ndarray, yp: np.ndarray) -> None:
-            Y = y.reshape(n, width)
-            dT, q_in = model.rhs(Y[:, :m], radius, bc, out=scratch)
-            out = yp.reshape(n, width)
-            out[:, :m] = dT
-            out[:, m] = q_in
-
-        tol = self.solver
-        atol = np.full((n, width), tol.atol)
-        atol[:, m] = 1e30  # the quadrature does not steer the step size
-        solver = CVODE(rhs, method="BDF", linsolver="band", lband=2, uband=1,
-                       rtol=tol.rtol, atol=atol.ravel(), max_num_steps=tol.max_steps)
+        context = self._context(n, width)
+        context.batch = self.model.prepare(radius, bc)
         y0 = np.zeros((n, width))
         y0[:, :m] = T
         try:
-            solver.init_step(0.0, y0.ravel())
-            res = solver.step(dt, tstop=dt)
+            context.solver.init_step(0.0, y0.ravel())
+            res = context.solver.step(dt, tstop=dt)
         except Exception as exc:  # sundials errors surface as RuntimeError/ValueError
             return False, y0, f"{type(exc).__name__}: {exc}"
+        finally:
+            context.batch = None
         counters["rhs"] += int(getattr(res, "nfev", 0) or 0)
         counters["jac"] += int(getattr(res, "njev", 0) or 0)
         counters["solves"] += 1
         if not res.success:
             return False, y0, str(res.message)
         return True, np.asarray(res.y).reshape(n, width), ""
+
+    def _context(self, n: int, width: int) -> _SolverContext:
+        """A CVODE instance for batches of ``n`` particles, reused across steps.
+
+        Creating one costs O(n) Python work in scikit-sundae (the tolerance vector is
+        checked element by element), so instances are kept per batch size.
+        """
+        context = self._contexts.pop(n, None)
+        if context is None:
+            context = _SolverContext(self.model, n, width)
+            tol = self.solver
+            atol = np.full((n, width), tol.atol)
+            atol[:, width - 1] = 1e30  # the quadrature does not steer the step size
+            context.solver = CVODE(context.rhs, method="BDF", linsolver="band", lband=2,
+                                   uband=1, rtol=tol.rtol, atol=atol.ravel(),
+                                   max_num_steps=tol.max_steps)
+        self._contexts[n] = context
+        while len(self._contexts) > 4:
+            self._contexts.pop(next(iter(self._contexts)))
+        return context
+
+
+class _SolverContext:
+    """One CVODE instance and the batch its right-hand side currently reads."""
+
+    def __init__(self, model, n: int, width: int) -> None:
+        self.model = model
+        self.n, self.width = n, width
+        self.batch = None
+        self.solver: CVODE | None = None
+
+    def rhs(self, t: float, y: np.ndarray, yp: np.ndarray) -> None:
+        m = self.width - 1
+        Y = y.reshape(self.n, self.width)
+        out = yp.reshape(self.n, self.width)
+        _, q_in = self.model.rhs_batch(Y[:, :m], self.batch, out[:, :m])
+        out[:, m] = q_in

@@ -25,12 +25,42 @@ Arrays: ``T`` has shape (n, M) in K, centre first; per-particle data shape (n,).
 from __future__ import annotations
 
 from collections.abc import Mapping
+from dataclasses import dataclass
 
 import numpy as np
 from parscale.server.grid import SphericalGrid
 from parscale.server.models.material import STEFAN_BOLTZMANN, Material
 
 Boundary = Mapping[str, np.ndarray]
+
+
+@dataclass
+class HeatBatch:
+    """Constants of the right-hand side for one batch and coupling step (see ``prepare``).
+
+    Attributes
+    ----------
+    radius : ndarray, shape (n,)
+        m.
+    bc : mapping of str to ndarray, shape (n,)
+        Boundary values.
+    conductance : ndarray, shape (n, M - 1)
+        Face conductances, W/K.
+    inv_capacity : ndarray, shape (n, M)
+        Inverse node capacities, K/J.
+    source : ndarray, shape (n, M), or None
+        Volumetric source per node, W (None when there is none).
+    flow : ndarray, shape (n, M - 1)
+        Scratch for face flows.
+
+    """
+
+    radius: np.ndarray
+    bc: Boundary
+    conductance: np.ndarray
+    inv_capacity: np.ndarray
+    source: np.ndarray | None
+    flow: np.ndarray
 
 
 class HeatConduction:
@@ -100,26 +130,40 @@ class HeatConduction:
                 bc["T_radiation"] ** 4 - Ts**4)
         return q
 
+    def prepare(self, radius: np.ndarray, bc: Boundary) -> HeatBatch:
+        """Per-batch constants of the right-hand side, computed once per coupling step."""
+        r3 = radius**3
+        source = None
+        if np.any(bc["q_source"] != 0.0):
+            source = np.multiply.outer(r3 * bc["q_source"], self.grid.volume)
+            if self.dirichlet:
+                source[:, -1] = 0.0
+        return HeatBatch(radius=radius, bc=bc, conductance=self.conductance(radius),
+                         inv_capacity=1.0 / self.capacity(radius), source=source,
+                         flow=np.empty((radius.size, self.n_nodes - 1)))
+
     def rhs(self, T: np.ndarray, radius: np.ndarray, bc: Boundary,
             out: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Time derivative ``dT/dt`` (K/s, shape (n, M)) and the surface flow ``Q_in`` (W, (n,))."""
-        if out is None:
-            out = np.empty_like(T)
-        flow = np.diff(T, axis=1)
-        flow *= self.conductance_unit
-        flow *= radius[:, None]          # W from node i+1 into node i
+        return self.rhs_batch(T, self.prepare(radius, bc), np.empty_like(T) if out is None
+                              else out)
+
+    def rhs_batch(self, T: np.ndarray, batch: HeatBatch,
+                  out: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`rhs` with the constants of :meth:`prepare`; ``out`` may be a strided view."""
+        flow = np.subtract(T[:, 1:], T[:, :-1], out=batch.flow)
+        flow *= batch.conductance            # W from node i+1 into node i
         out[:, :-1] = flow
         out[:, -1] = 0.0
         out[:, 1:] -= flow
-        q_in = self.surface_flow(T, radius, bc)
-        r3 = radius**3
-        out += np.multiply.outer(r3 * bc["q_source"], self.grid.volume)
+        if batch.source is not None:
+            out += batch.source
+        q_in = self.surface_flow(T, batch.radius, batch.bc)
         if self.dirichlet:
-            out[:, -1] = 0.0
+            out[:, -1] = 0.0                 # the held surface node does not change
         else:
             out[:, -1] += q_in
-        out /= self.capacity_unit
-        out /= r3[:, None]
+        out *= batch.inv_capacity
         return out, q_in
 
     # -- linear form for the exact propagator ---------------------------------
