@@ -18,6 +18,8 @@ heat flows and stored energy, integrated per particle in batches.
   parscale examples                     list the built-in examples
   parscale serve --scene SCENE.toml     start the coupling server for DEM clients
   parscale ping [--server ADDR]         check that a server answers
+  parscale liggghts IN --server ADDR --couple-every N
+                                        run a LIGGGHTS input coupled to a server
 """
 
 
@@ -70,6 +72,10 @@ def _build_parser() -> argparse.ArgumentParser:
     ping.add_argument("--server", default=DEFAULT_ENDPOINT, metavar="ADDR",
                       help=f"server endpoint (default {DEFAULT_ENDPOINT})")
     ping.add_argument("--timeout", type=float, default=3.0, metavar="S", help="seconds to wait")
+
+    from parscale.client.liggghts_cli import add_parser as add_liggghts_parser
+
+    add_liggghts_parser(sub)
     return parser
 
 
@@ -153,6 +159,8 @@ def main(argv: list[str] | None = None) -> int:
             return _serve(args)
         if args.command == "ping":
             return _ping(args)
+        if args.command == "liggghts":
+            return args.func(args)
     except ParscaleError as exc:
         print(f"parscale: error: {exc}", file=sys.stderr)
         return 2
