@@ -64,6 +64,7 @@ class Client:
         self.socket.connect(address)
         self._req = itertools.count(1)
         self.server_info: dict[str, Any] = {}
+        self.last_step_info: dict[str, Any] = {}
         try:
             self.server_info = self.call(Op.HELLO, {"protocol": PROTOCOL_VERSION,
                                                     "client": name}).params

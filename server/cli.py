@@ -18,6 +18,7 @@ heat flows and stored energy, integrated per particle in batches.
   parscale examples                     list the built-in examples
   parscale serve --scene SCENE.toml     start the coupling server for DEM clients
   parscale ping [--server ADDR]         check that a server answers
+  parscale mock-dem --server ADDR       a small Python DEM coupled to a server
   parscale liggghts IN --server ADDR --couple-every N
                                         run a LIGGGHTS input coupled to a server
 """
@@ -74,7 +75,9 @@ def _build_parser() -> argparse.ArgumentParser:
     ping.add_argument("--timeout", type=float, default=3.0, metavar="S", help="seconds to wait")
 
     from parscale.client.liggghts_cli import add_parser as add_liggghts_parser
+    from parscale.client.mock_dem_cli import add_parser as add_mock_dem_parser
 
+    add_mock_dem_parser(sub)
     add_liggghts_parser(sub)
     return parser
 
@@ -161,6 +164,10 @@ def main(argv: list[str] | None = None) -> int:
             return _ping(args)
         if args.command == "liggghts":
             return args.func(args)
+        if args.command == "mock-dem":
+            from parscale.client.mock_dem_cli import run as run_mock_dem
+
+            return run_mock_dem(args)
     except ParscaleError as exc:
         print(f"parscale: error: {exc}", file=sys.stderr)
         return 2

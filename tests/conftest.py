@@ -54,13 +54,14 @@ class ServerProcess:
     """A real ``parscale serve`` process on a free loopback port."""
 
     def __init__(self, tmp_path, nodes=12, integrator="auto", bind="tcp://127.0.0.1:*",
-                 extra=()):
+                 extra=(), scene_toml=None):
         import re
         import subprocess
         import time
 
         scene = tmp_path / "scene.toml"
-        scene.write_text(SCENE_TOML.format(nodes=nodes, integrator=integrator))
+        scene.write_text(scene_toml if scene_toml is not None
+                         else SCENE_TOML.format(nodes=nodes, integrator=integrator))
         self.scene_path = scene
         self.log_path = tmp_path / "server.log"
         self._log = open(self.log_path, "w+")
@@ -104,3 +105,12 @@ def server(tmp_path):
     proc = ServerProcess(tmp_path)
     yield proc
     proc.stop()
+
+
+class SceneServer(ServerProcess):
+    """A ``parscale serve`` process on a scene written by the test (``scene_toml``);
+    ``material`` is that scene's material, to compare with what ``hello`` reports."""
+
+    def __init__(self, tmp_path, scene_toml, **kw):
+        super().__init__(tmp_path, scene_toml=scene_toml, **kw)
+        self.material = Scene.from_file(self.scene_path).material

@@ -17,7 +17,6 @@ import subprocess
 import sys
 from pathlib import Path
 
-import conftest
 import numpy as np
 import pytest
 from conftest import ServerProcess
@@ -32,7 +31,7 @@ STEPS = 2000
 #: The server scene: LIGGGHTS' particle density and heat capacity, no fluid (h = 0).
 SCENE = """
 [grid]
-nodes = {{nodes}}
+nodes = {nodes}
 [material]
 density = 2500.0
 heat_capacity = 800.0
@@ -41,7 +40,7 @@ conductivity = {conductivity}
 T_fluid = 300.0
 h_fluid = 0.0
 [solver]
-integrator = "{{integrator}}"
+integrator = "exact"
 """
 
 
@@ -61,9 +60,7 @@ needs_liggghts = pytest.mark.skipif(
 
 def start_server(path: Path, conductivity: float, nodes: int = 12) -> ServerProcess:
     path.mkdir(parents=True, exist_ok=True)
-    with pytest.MonkeyPatch.context() as mp:
-        mp.setattr(conftest, "SCENE_TOML", SCENE.format(conductivity=conductivity))
-        return ServerProcess(path, nodes=nodes, integrator="exact")
+    return ServerProcess(path, scene_toml=SCENE.format(conductivity=conductivity, nodes=nodes))
 
 
 def cli(in_file, out, *options, server=None):
