@@ -119,3 +119,12 @@ def test_auto_reports_its_choice():
     assert res.report.method == "cvode"
     assert many.stats()["methods"] == {"cvode": n}
     assert make_system(8, emissivity=0.5).advance([0], 1e-3).report.method == "cvode"
+
+
+def test_auto_builds_recurring_classes_for_continuous_radii():
+    """300 distinct radii with steady h: CVODE for the first step, exact from then on."""
+    rng = np.random.default_rng(5)
+    n = 300
+    system = make_system(8, n=n, radius=rng.uniform(5e-4, 2e-3, n), h_fluid=50.0)
+    methods = [system.advance(np.arange(n), 1e-3).report.method for _ in range(4)]
+    assert methods == ["cvode", "exact", "exact", "exact"]

@@ -31,13 +31,23 @@ class AutoIntegrator(BatchIntegrator):
         super().__init__(model, solver)
         self.exact = ExactIntegrator(model, solver) if model.is_linear else None
         self.cvode = CvodeIntegrator(model, solver)
+        self._last_keys: np.ndarray | None = None
 
     def choose(self, radius: np.ndarray, bc: Boundary, dt: float) -> BatchIntegrator:
-        """The integrator this batch will use."""
+        """The integrator this batch will use.
+
+        Many uncached classes go to CVODE, unless they are the same classes as in the
+        previous step (continuous radii with steady h, say): those recur, so building
+        them once pays for itself in the following steps.
+        """
         if self.exact is None:
             return self.cvode
-        _, new = self.exact.classes_needed(radius, bc, dt)
-        if new > max(FREE_CLASSES, radius.size / CLASS_BUILD_COST):
+        keys, new = self.exact.classes_needed(radius, bc, dt)
+        recurring = (self._last_keys is not None and keys.shape == self._last_keys.shape
+                     and np.array_equal(keys, self._last_keys)
+                     and keys.shape[0] <= self.exact.cache_size)
+        self._last_keys = keys
+        if new > max(FREE_CLASSES, radius.size / CLASS_BUILD_COST) and not recurring:
             return self.cvode
         return self.exact
 

@@ -52,11 +52,14 @@ class ExactIntegrator(BatchIntegrator):
         h = np.zeros_like(radius) if self.model.dirichlet else bc["h_fluid"]
         return radius, h
 
-    def classes_needed(self, radius: np.ndarray, bc: Boundary, dt: float) -> tuple[int, int]:
-        """Distinct propagator classes the batch needs, and how many are not cached yet."""
+    def classes_needed(self, radius: np.ndarray, bc: Boundary,
+                       dt: float) -> tuple[np.ndarray, int]:
+        """Distinct propagator class keys the batch needs (shape (c, 2)) and how many are
+        not cached yet.
+        """
         keys, _ = group_rows(*self.class_keys(radius, bc))
         missing = sum((float(dt), float(r), float(h)) not in self._cache for r, h in keys)
-        return keys.shape[0], missing
+        return keys, missing
 
     def _step(self, T: np.ndarray, radius: np.ndarray, bc: Boundary, dt: float) -> StepResult:
         m = self.model.n_nodes
