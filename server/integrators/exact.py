@@ -54,9 +54,7 @@ class ExactIntegrator(BatchIntegrator):
 
     def classes_needed(self, radius: np.ndarray, bc: Boundary,
                        dt: float) -> tuple[np.ndarray, int]:
-        """Distinct propagator class keys the batch needs (shape (c, 2)) and how many are
-        not cached yet.
-        """
+        """Class keys the batch needs (shape (c, 2)) and how many are not cached yet."""
         keys, _ = group_rows(*self.class_keys(radius, bc))
         missing = sum((float(dt), float(r), float(h)) not in self._cache for r, h in keys)
         return keys, missing
