@@ -13,6 +13,7 @@ DESCRIPTION = """\
 parscale resolves what happens inside DEM particles: radial temperature profiles,
 heat flows and stored energy, integrated per particle in batches.
 
+  parscale demo --out DIR               a coupled run: server + mock DEM, end to end
   parscale run CASE.toml --out DIR      stand-alone run of a case file
   parscale run --example cooled_sphere  run a built-in example (see 'parscale examples')
   parscale examples                     list the built-in examples
@@ -45,6 +46,18 @@ def _build_parser() -> argparse.ArgumentParser:
     run.add_argument("--quiet", action="store_true", help="no progress bar")
 
     sub.add_parser("examples", help="list the built-in example cases")
+
+    demo = sub.add_parser(
+        "demo", help="start a server and couple the mock DEM to it (a complete coupled run)",
+        description="Start 'parscale serve' on a free loopback port with the scene of a built-in "
+        "example, run 'parscale mock-dem' against it, then shut the server down. Writes "
+        "DIR/mock_dem.npz, DIR/mock_dem.png and DIR/server.log.")
+    demo.add_argument("--out", type=Path, default=Path("demo"), metavar="DIR",
+                      help="output directory (default: ./demo)")
+    demo.add_argument("--example", default="heated_bed", metavar="NAME",
+                      help="example whose scene the server runs (default: heated_bed)")
+    demo.add_argument("mock_dem_args", nargs=argparse.REMAINDER,
+                      help="further options for mock-dem (see 'parscale mock-dem --help')")
 
     serve = sub.add_parser(
         "serve", help="start the coupling server (ZeroMQ ROUTER) for DEM clients",
@@ -140,6 +153,48 @@ def _ping(args: argparse.Namespace) -> int:
     return 0
 
 
+#: mock-dem options of the demo (later options given by the user win).
+DEMO_DEFAULTS = ("--steps", "20000", "--couple-every", "20", "--ranks", "2", "--h", "1000",
+                 "--insert", "40@0.05")
+
+
+def _demo(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
+    import re
+    import subprocess
+    import time
+
+    from parscale.client.mock_dem_cli import run as run_mock_dem
+
+    args.out.mkdir(parents=True, exist_ok=True)
+    log_path = args.out / "server.log"
+    with open(log_path, "w") as log:
+        server = subprocess.Popen(
+            [sys.executable, "-m", "parscale.server.cli", "serve", "--example", args.example,
+             "--bind", "tcp://127.0.0.1:*", "--log-level", "INFO"],
+            stdout=subprocess.DEVNULL, stderr=log)
+    try:
+        address = None
+        deadline = time.monotonic() + 30
+        while address is None and time.monotonic() < deadline and server.poll() is None:
+            match = re.search(r"listening on (\S+)", log_path.read_text())
+            address = match.group(1) if match else time.sleep(0.05)
+        if address is None:
+            print(f"parscale: error: the server did not start; see {log_path}:\n"
+                  f"{log_path.read_text()}", file=sys.stderr)
+            return 1
+        print(f"server: {address} (scene of example {args.example!r}, log {log_path})")
+        extra = [a for a in args.mock_dem_args if a != "--"]
+        mock_args = parser.parse_args(["mock-dem", "--server", address, "--out",
+                                       str(args.out), *DEMO_DEFAULTS, *extra])
+        return run_mock_dem(mock_args)
+    finally:
+        server.terminate()
+        try:
+            server.wait(10)
+        except subprocess.TimeoutExpired:
+            server.kill()
+
+
 def _examples() -> int:
     from parscale.server.case import EXAMPLES_DIR
 
@@ -158,6 +213,8 @@ def main(argv: list[str] | None = None) -> int:
             return _run(args)
         if args.command == "examples":
             return _examples()
+        if args.command == "demo":
+            return _demo(args, parser)
         if args.command == "serve":
             return _serve(args)
         if args.command == "ping":
