@@ -7,7 +7,6 @@ from pathlib import Path
 
 import pytest
 import yaml
-
 from parscale.server.case import example_path
 from parscale.server.cli import _build_parser
 
