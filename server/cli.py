@@ -3,11 +3,18 @@
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from pathlib import Path
 
-from parscale.protocol.errors import ParscaleError
-from parscale.protocol.messages import DEFAULT_ENDPOINT
+# One BLAS thread per process unless the user says otherwise (PARSCALE_BLAS_THREADS): the
+# batched products are small, and on a machine shared with the DEM, threaded BLAS measured
+# 4x slower (bench/README.md). Must be set before numpy is imported.
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, os.environ.get("PARSCALE_BLAS_THREADS", "1"))
+
+from parscale.protocol.errors import ParscaleError  # noqa: E402
+from parscale.protocol.messages import DEFAULT_ENDPOINT  # noqa: E402
 
 DESCRIPTION = """\
 parscale resolves what happens inside DEM particles: radial temperature profiles,

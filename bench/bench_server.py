@@ -1,0 +1,775 @@
+"""Server round trip: what one DEM coupling step costs through a real ``parscale serve``.
+
+    python bench/bench_server.py [--quick] [--out DIR]      (default DIR: bench/out/server)
+
+A DEM client calls ``Client.step`` once per coupling step: three boundary arrays in
+(``T_fluid``, ``h_fluid``, ``Q_contact``), three outputs back (``T_surface``, ``T_mean``,
+``Q_surface``). For N = 1e3, 1e4, 1e5 particles this script starts real ``parscale serve``
+processes (tcp on a free loopback port, and ipc) with the cooled-sphere scene (rho = 1000
+kg/m^3, c = 300 J/(kg K), lambda = 1 W/(m K), h = 100 W/(m^2 K), T_fluid = 300 K, M = 20
+nodes, integrator auto) and times the round trip against two baselines of the same run,
+interleaved block by block so that machine noise hits all of them alike:
+
+* ``in-process advance``: ``ParticleSystem.advance`` alone (the solve: no codec, no sockets);
+* ``in-process handler``: ``encode_request`` -> ``RequestHandler.handle`` -> ``decode_reply``,
+  everything a round trip does except the sockets.
+
+The round trip is split with the server's counters (``stats``: ``solve_time``,
+``handle_time`` - ``solve_time`` = decode/validate/encode, ``socket_time``), the client's
+codec time (handler lane), and the client's socket calls timed by a proxy around the
+client's ZeroMQ socket (send, the wait in poll, receive); the wait minus the server's
+handle and socket time is the ZeroMQ transit and wake-ups. Process CPU time is recorded
+too, to expose busy-waiting threads.
+
+The whole measurement runs twice, each in a fresh child process: with the environment as
+inherited, and with ``OPENBLAS_NUM_THREADS=1`` (servers and in-process lanes alike).
+Writes DIR/report.md, DIR/results.json and DIR/server_roundtrip.png. The target (issue):
+the whole round trip under 1 ms at 1e4 particles, where a LIGGGHTS DEM step costs ~3 ms.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import gc
+import json
+import os
+import platform
+import re
+import signal
+import struct
+import subprocess
+import sys
+import tempfile
+import time
+import tomllib
+from pathlib import Path
+
+import numpy as np
+import zmq
+from parscale.client import Client
+from parscale.protocol.codec import decode_reply, encode_request
+from parscale.protocol.messages import Op, Request
+from parscale.server.handler import RequestHandler
+from parscale.server.scene import Scene
+from parscale.server.system import ParticleSystem
+
+HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE))
+from _common import (  # noqa: E402
+    THREAD_VARIABLES,
+    Clock,
+    load_average,
+    machine_info,
+    markdown_table,
+)
+
+SCENE_TOML = """\
+# cooled sphere (ParScale paper, Table 1)
+[grid]
+nodes = 20
+[material]
+density = 1000.0
+heat_capacity = 300.0
+conductivity = 1.0
+[boundary]
+kind = "flux"
+T_fluid = 300.0
+h_fluid = 100.0
+[solver]
+integrator = "auto"
+"""
+RADIUS = 5e-3        # m
+T0 = 800.0           # K
+DT = 1e-3            # s, coupling step
+H = 100.0            # W/(m^2 K), the same for every particle (one propagator class)
+OUTPUTS = ("T_surface", "T_mean", "Q_surface")
+TARGET_N, TARGET_MS, DEM_STEP_MS = 10_000, 1.0, 3.0
+#: timed steps per lane and N (split into interleaved blocks), blocks
+PLANS = {"full": ({1_000: 1600, 10_000: 320, 100_000: 32}, 8),
+         "quick": ({1_000: 180, 10_000: 48, 100_000: 6}, 3)}
+WARMUP = 3
+PING_REPEATS = {"full": 500, "quick": 100}
+ADVANCE, HANDLER, TCP, IPC = "in-process advance", "in-process handler", "tcp", "ipc"
+ECHO = "raw pyzmq echo"
+LANES = (ADVANCE, HANDLER, TCP, IPC, ECHO)
+SOCKETS = "server socket calls + zmq transit + wake-ups"
+PARTS = ("solve", "server decode/validate/encode", "client encode+decode",
+         "client socket calls", SOCKETS, "client other")
+CLK_TCK = os.sysconf("SC_CLK_TCK")
+
+
+def scene() -> Scene:
+    return Scene.from_dict(tomllib.loads(SCENE_TOML))
+
+
+def ms_summary(values) -> dict[str, float]:
+    """min/median/p90/max/mean of seconds, in ms (``_common.summary`` has no p90)."""
+    a = np.asarray(values, float) * 1e3
+    return {"min": float(a.min()), "median": float(np.median(a)),
+            "p90": float(np.percentile(a, 90)), "max": float(a.max()), "mean": float(a.mean())}
+
+
+def load() -> str:
+    avg = load_average()
+    return " ".join(f"{x:.2f}" for x in avg) if avg else "unknown"
+
+
+# -- machine and noise -----------------------------------------------------------------
+def machine() -> dict:
+    """``_common.machine_info`` plus what a transport benchmark needs (libzmq, BLAS)."""
+    info = machine_info(("numpy", "pyzmq", "msgpack", "parscale"), repo=HERE.parent)
+    blas = np.__config__.CONFIG.get("Build Dependencies", {}).get("blas", {})
+    info["versions"] = {**info["versions"], "libzmq": zmq.zmq_version(),
+                        "blas": f"{blas.get('name', '?')} {blas.get('version', '')}"}
+    info["kernel"] = platform.release()
+    return info
+
+
+def noise_sample(k: int = 7) -> list[float]:
+    """Times (s) of a fixed Python + numpy workload: their spread is the machine's noise."""
+    x = np.random.default_rng(0).random(20_000)
+    out = []
+    for _ in range(k):
+        t = time.perf_counter()
+        sum(i * i for i in range(20_000))
+        np.sort(x)
+        out.append(time.perf_counter() - t)
+    return out
+
+
+def machine_busy() -> float:
+    """CPU seconds all processes of the machine have used (all cores, from /proc/stat)."""
+    user, nice, system, _idle, _iowait, irq, softirq, steal = \
+        map(int, Path("/proc/stat").read_text().split("\n", 1)[0].split()[1:9])
+    return (user + nice + system + irq + softirq + steal) / CLK_TCK
+
+
+def process_cpu(pid: int) -> float:
+    """CPU seconds (user + system, all threads) used so far by process ``pid``."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / CLK_TCK
+
+
+# -- server process ----------------------------------------------------------------------
+class ServerProcess:
+    """A real ``parscale serve`` subprocess, stopped with the ``shutdown`` op."""
+
+    def __init__(self, scene_path: Path, bind: str, log_path: Path) -> None:
+        self.log_path = log_path
+        self._log = open(log_path, "w")  # closed in stop()
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "parscale.server.cli", "serve", "--scene", str(scene_path),
+             "--bind", bind, "--log-level", "INFO"],
+            stdout=subprocess.DEVNULL, stderr=self._log,
+            start_new_session=True)  # Ctrl-C reaches only the bench, which sends 'shutdown'
+        self.address = ""
+        self.stopped_by = ""
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline and self.proc.poll() is None:
+            found = re.search(r"listening on (\S+)", log_path.read_text())
+            if found:
+                self.address = found.group(1)
+                return
+            time.sleep(0.05)
+        self.stop()
+        raise RuntimeError(f"server did not start:\n{log_path.read_text()}")
+
+    def stop(self) -> None:
+        if self.proc.poll() is None:
+            try:
+                with Client(self.address, timeout=10.0, name="bench shutdown") as c:
+                    c.shutdown()
+                self.proc.wait(10)
+                self.stopped_by = "shutdown op"
+            except Exception:  # fall back to a signal, then kill
+                self.proc.terminate()
+                try:
+                    self.proc.wait(10)
+                    self.stopped_by = "SIGTERM"
+                except subprocess.TimeoutExpired:
+                    self.proc.kill()
+                    self.proc.wait()
+                    self.stopped_by = "SIGKILL"
+        self._log.close()
+
+
+class TimedSocket:
+    """Wraps the client's ZeroMQ socket and adds up the time spent in send, poll and recv."""
+
+    def __init__(self, socket: zmq.Socket) -> None:
+        self._socket = socket
+        self.totals = {"send": 0.0, "poll": 0.0, "recv": 0.0}
+
+    def _timed(self, key: str, fn, *args, **kwargs):
+        start = time.perf_counter()
+        try:
+            return fn(*args, **kwargs)
+        finally:
+            self.totals[key] += time.perf_counter() - start
+
+    def send_multipart(self, *args, **kwargs):
+        return self._timed("send", self._socket.send_multipart, *args, **kwargs)
+
+    def poll(self, *args, **kwargs):
+        return self._timed("poll", self._socket.poll, *args, **kwargs)
+
+    def recv_multipart(self, *args, **kwargs):
+        return self._timed("recv", self._socket.recv_multipart, *args, **kwargs)
+
+    def __getattr__(self, name: str):
+        return getattr(self._socket, name)
+
+
+# -- lanes: one way each of doing a coupling step ----------------------------------------
+class Lane:
+    """Steps N particles again and again; records round trip, solve and counters."""
+
+    name = ""
+
+    def setup(self, ids: np.ndarray, boundary: dict[str, np.ndarray]) -> None:
+        self.ids, self.boundary, self.t = ids, boundary, 0.0
+        self.rtt: list[float] = []
+        self.solve: list[float] = []
+        self.warm: list[float] = []           # solve times of the warm-up steps
+        self.totals: dict[str, float] = {}
+
+    def one(self) -> tuple[float, float]:
+        raise NotImplementedError
+
+    def counters(self, start: bool) -> dict[str, float]:
+        return {"bench_cpu": time.process_time()}
+
+    def block(self, steps: int, record: bool = True) -> None:
+        before = self.counters(start=True)
+        wall = time.perf_counter()
+        for _ in range(steps):
+            rtt, solve = self.one()
+            self.t += DT
+            if record:
+                self.rtt.append(rtt)
+                self.solve.append(solve)
+            else:
+                self.warm.append(solve)
+        wall = time.perf_counter() - wall
+        after = self.counters(start=False)
+        if record:
+            for k, v in {"wall": wall, **{k: after[k] - before[k] for k in after}}.items():
+                self.totals[k] = self.totals.get(k, 0.0) + v
+
+
+class AdvanceLane(Lane):
+    name = ADVANCE
+
+    def setup(self, ids, boundary) -> None:
+        super().setup(ids, boundary)
+        self.system = ParticleSystem(scene())
+        self.system.add(ids, RADIUS, T0)
+
+    def one(self) -> tuple[float, float]:
+        start = time.perf_counter()
+        self.system.advance(self.ids, DT, self.boundary, t=self.t, outputs=OUTPUTS)
+        elapsed = time.perf_counter() - start
+        return elapsed, elapsed
+
+
+class HandlerLane(Lane):
+    """The client's and the server's code, bytes in and bytes out, without sockets."""
+
+    name = HANDLER
+    identity = b"bench"
+
+    def setup(self, ids, boundary) -> None:
+        super().setup(ids, boundary)
+        self.handler = RequestHandler(ParticleSystem(scene()))
+        self.req = 0
+        self.call(Op.ADD, {"time": 0.0}, {"ids": ids, "radius": np.full(ids.size, RADIUS),
+                                          "T_initial": np.full(ids.size, T0)})
+
+    def call(self, op: Op, params: dict, arrays: dict):
+        self.req += 1
+        t0 = time.perf_counter()
+        frames = encode_request(Request(op, self.req, params, arrays))
+        t1 = time.perf_counter()
+        out = self.handler.handle(self.identity, frames)
+        t2 = time.perf_counter()
+        reply = decode_reply(out).raise_for_error()
+        t3 = time.perf_counter()
+        self.last = (frames, out, t1 - t0, t3 - t2)
+        return reply
+
+    def one(self) -> tuple[float, float]:
+        start = time.perf_counter()
+        reply = self.call(Op.STEP, {"t": self.t, "dt": DT, "outputs": list(OUTPUTS)},
+                          {"ids": self.ids, **self.boundary})
+        elapsed = time.perf_counter() - start
+        _, _, enc, dec = self.last
+        self.totals["encode"] = self.totals.get("encode", 0.0) + enc
+        self.totals["decode"] = self.totals.get("decode", 0.0) + dec
+        return elapsed, reply.params["solve_time"]
+
+    def counters(self, start: bool) -> dict[str, float]:
+        h = self.handler
+        return {**super().counters(start), "solve_time": h.solve_time,
+                "handle_time": h.handle_time}
+
+
+class ServerLane(Lane):
+    def __init__(self, name: str, server: ServerProcess) -> None:
+        self.name, self.server = name, server
+        self.client = Client(server.address, timeout=120.0, name=f"bench {name}")
+        self.sock = self.client.socket = TimedSocket(self.client.socket)
+        self.held: np.ndarray | None = None
+
+    def setup(self, ids, boundary) -> None:
+        super().setup(ids, boundary)
+        if self.held is not None:
+            self.client.remove(self.held)
+        self.client.add(ids, RADIUS, T0, time=0.0)
+        self.held = ids
+
+    def one(self) -> tuple[float, float]:
+        start = time.perf_counter()
+        self.client.step(self.t, DT, self.ids, outputs=OUTPUTS, **self.boundary)
+        elapsed = time.perf_counter() - start
+        return elapsed, self.client.last_step_info["solve_time"]
+
+    def counters(self, start: bool) -> dict[str, float]:
+        # the proxy's totals are read so as to leave out the stats requests themselves
+        sock = dict(self.sock.totals) if not start else None
+        s = self.client.stats()
+        out = {**super().counters(start), **{k: s[k] for k in
+                                             ("solve_time", "handle_time", "socket_time")},
+               "server_cpu": process_cpu(self.server.proc.pid)}
+        return {**out, **(sock or self.sock.totals)}
+
+    def ping(self, k: int) -> dict[str, float]:
+        times = []
+        for _ in range(k):
+            start = time.perf_counter()
+            self.client.ping()
+            times.append(time.perf_counter() - start)
+        return ms_summary(times)
+
+
+class EchoLane(Lane):
+    """The transport floor: a bare pyzmq DEALER against a bare ROUTER (``--echo-server``)
+    that busy-waits as long as the parscale server's solve, then replies with frames of the
+    sizes a parscale reply has. No codec, no validation, no parscale."""
+
+    name = ECHO
+
+    def __init__(self, log_path: Path) -> None:
+        self._log = open(log_path, "w")  # closed in stop()
+        self.proc = subprocess.Popen([sys.executable, __file__, "--echo-server"],
+                                     stdout=subprocess.PIPE, stderr=self._log, text=True,
+                                     start_new_session=True)
+        address = self.proc.stdout.readline().strip()
+        if not address:
+            raise RuntimeError(f"echo server did not start:\n{log_path.read_text()}")
+        self.context = zmq.Context()
+        self.sock = self.context.socket(zmq.DEALER)
+        self.sock.setsockopt(zmq.LINGER, 0)
+        self.sock.connect(address)
+        self.busy = 0.0
+
+    def setup(self, ids, boundary) -> None:
+        super().setup(ids, boundary)
+        self.frames = [memoryview(a.view(np.uint8)) for a in (ids, *boundary.values())]
+
+    def one(self) -> tuple[float, float]:
+        header = struct.pack("<qd", self.ids.size, self.busy).ljust(160, b"\0")
+        start = time.perf_counter()
+        self.sock.send_multipart([header, *self.frames], copy=False)
+        self.sock.recv_multipart(copy=False)
+        return time.perf_counter() - start, self.busy
+
+    def stop(self) -> None:
+        with contextlib.suppress(zmq.ZMQError):
+            self.sock.send_multipart([struct.pack("<qd", -1, 0.0)])
+        self.sock.close()
+        self.context.term()
+        try:
+            self.proc.wait(5)
+        except subprocess.TimeoutExpired:
+            self.proc.terminate()
+            self.proc.wait()
+        self._log.close()
+
+
+def echo_server() -> None:
+    """``--echo-server``: a bare ROUTER answering like a parscale server, without parscale."""
+    context = zmq.Context()
+    sock = context.socket(zmq.ROUTER)
+    sock.bind("tcp://127.0.0.1:*")
+    print(sock.getsockopt_string(zmq.LAST_ENDPOINT), flush=True)
+    replies: dict[int, list] = {}
+    while True:
+        identity, header, *_ = sock.recv_multipart(copy=False)
+        n, busy = struct.unpack("<qd", header.bytes[:16])
+        if n < 0:
+            break
+        end = time.perf_counter() + busy
+        while time.perf_counter() < end:
+            pass
+        if n not in replies:   # header, the 3 outputs, failed_ids (empty)
+            replies = {n: [b"\0" * 157, *(np.zeros(n).view(np.uint8) for _ in OUTPUTS), b""]}
+        sock.send_multipart([identity, *replies[n]], copy=False)
+    sock.close()
+    context.term()
+
+
+# -- measurement (child process) -----------------------------------------------------------
+def parts_of(lane: Lane, codec: dict[str, float]) -> dict[str, float]:
+    """Mean seconds per step in each of PARTS."""
+    k = len(lane.rtt)
+    e = {key: v / k for key, v in lane.totals.items()}
+    rtt = float(np.mean(lane.rtt))
+    p = dict.fromkeys(PARTS, 0.0)
+    if lane.name == ADVANCE:
+        p["solve"] = rtt
+        return p
+    if lane.name == ECHO:                    # its "solve" is the echo server's busy-wait
+        busy = float(np.mean(lane.solve))
+        p["solve"], p[SOCKETS] = busy, rtt - busy
+        return p
+    p["solve"] = e["solve_time"]
+    p["server decode/validate/encode"] = e["handle_time"] - e["solve_time"]
+    p["client encode+decode"] = codec["encode"] + codec["decode"]
+    if lane.name == HANDLER:
+        p["client other"] = rtt - e["handle_time"] - p["client encode+decode"]
+        return p
+    # the client's wait less the server's handling: the server's own send/receive calls
+    # (socket_time) are inside it, but not all of them on the critical path (see report)
+    p[SOCKETS] = e["poll"] - e["handle_time"]
+    p["client socket calls"] = e["send"] + e["recv"]
+    p["client other"] = rtt - e["send"] - e["poll"] - e["recv"] - p["client encode+decode"]
+    return p
+
+
+def measure_n(n: int, steps: int, blocks: int, lanes: dict[str, Lane]) -> dict:
+    rng = np.random.default_rng(n)
+    ids = np.arange(1, n + 1, dtype=np.int64) * 7          # sparse global ids, store order
+    boundary = {"T_fluid": 300.0 + 5.0 * rng.standard_normal(n),
+                "h_fluid": np.full(n, H),
+                "Q_contact": 1e-3 * rng.standard_normal(n)}
+    for lane in lanes.values():
+        lane.setup(ids, boundary)
+        lane.block(WARMUP, record=False)
+    echo = lanes.get(ECHO)
+    if isinstance(echo, EchoLane):            # its server is kept as busy as parscale's
+        echo.busy = float(np.median(lanes[TCP].warm))
+    order = list(lanes.values())
+    per_block = max(1, steps // blocks)
+    for b in range(blocks):                                 # interleaved, order rotated
+        for lane in order[b % len(order):] + order[: b % len(order)]:
+            gc.collect()
+            lane.block(per_block)
+            if isinstance(echo, EchoLane) and lane.name == TCP:
+                echo.busy = float(np.median(lane.solve))
+    handler: HandlerLane = lanes[HANDLER]                   # type: ignore[assignment]
+    frames, out, *_ = handler.last
+    codec = {k: handler.totals[k] / len(handler.rtt) for k in ("encode", "decode")}
+    row = {"n": n, "steps": per_block * blocks, "blocks": blocks,
+           "bytes": {"request_header": len(frames[0]),
+                     "request": sum(memoryview(f).nbytes for f in frames),
+                     "reply_header": len(out[0]),
+                     "reply": sum(memoryview(f).nbytes for f in out)},
+           "client_codec_ms": {k: v * 1e3 for k, v in codec.items()}, "lanes": {}}
+    base = float(np.median(lanes[ADVANCE].rtt))
+    for name, lane in lanes.items():
+        rtt, solve = np.asarray(lane.rtt), np.asarray(lane.solve)
+        tot, k = lane.totals, len(lane.rtt)
+        cpu = {"bench_cpu_per_step_ms": 1e3 * tot["bench_cpu"] / k,
+               "bench_cpu_over_wall": tot["bench_cpu"] / tot["wall"]}
+        if "server_cpu" in tot:
+            cpu.update(server_cpu_per_step_ms=1e3 * tot["server_cpu"] / k,
+                       server_cpu_over_wall=tot["server_cpu"] / tot["wall"],
+                       server_socket_time_ms=1e3 * tot["socket_time"] / k,
+                       client_wait_ms=1e3 * tot["poll"] / k)
+        row["lanes"][name] = {
+            "rtt_ms": ms_summary(rtt), "solve_ms": ms_summary(solve),
+            "transport_ms": ms_summary(rtt - solve),
+            "ratio_to_in_process": float(np.median(rtt)) / base,
+            "parts_mean_ms": {p: v * 1e3 for p, v in parts_of(lane, codec).items()},
+            "cpu": cpu}
+    return row
+
+
+def measure_all(mode: str, out_dir: Path) -> dict:
+    """Everything for one thread environment; runs in a child process."""
+    plan, blocks = PLANS[mode]
+    clock = Clock()
+    threads = {name: os.environ.get(name, "(unset)") for name in THREAD_VARIABLES}
+    res: dict = {"threads": threads, "load_start": load(), "sizes": []}
+    tag = f"blas-{threads['OPENBLAS_NUM_THREADS'].strip('()')}"
+    noise = noise_sample()
+    servers: dict[str, ServerProcess] = {}
+    with tempfile.TemporaryDirectory(prefix="psb") as tmp, contextlib.ExitStack() as stack:
+        scene_path = Path(tmp) / "scene.toml"
+        scene_path.write_text(SCENE_TOML)
+        for name, bind in ((TCP, "tcp://127.0.0.1:*"), (IPC, f"ipc://{tmp}/parscale.sock")):
+            servers[name] = ServerProcess(scene_path, bind, out_dir / f"server-{name}-{tag}.log")
+            stack.callback(servers[name].stop)
+        lanes: dict[str, Lane] = {ADVANCE: AdvanceLane(), HANDLER: HandlerLane()}
+        for name, server in servers.items():
+            lanes[name] = lane = ServerLane(name, server)
+            stack.callback(lane.client.close)              # closes before its server stops
+        lanes[ECHO] = echo = EchoLane(out_dir / f"echo-{tag}.log")
+        stack.callback(echo.stop)
+        res["ping_ms"] = {name: lanes[name].ping(PING_REPEATS[mode]) for name in servers}
+        ours = [os.getpid(), *(s.proc.pid for s in servers.values())]
+        busy0, ours0, wall0 = machine_busy(), sum(map(process_cpu, ours)), time.perf_counter()
+        for n, steps in plan.items():
+            clock.log(f"OPENBLAS_NUM_THREADS {threads['OPENBLAS_NUM_THREADS']}: N = {n}, "
+                      f"{steps} steps per lane")
+            row = measure_n(n, steps, blocks, lanes)
+            res["sizes"].append(row)
+            for name, e in row["lanes"].items():
+                print(f"    {name:20s} median {e['rtt_ms']['median']:8.3f} ms   solve "
+                      f"{e['solve_ms']['median']:8.3f} ms   ratio "
+                      f"{e['ratio_to_in_process']:5.2f}", flush=True)
+            noise += noise_sample()
+        res["background_cores"] = (machine_busy() - busy0 - sum(map(process_cpu, ours))
+                                   + ours0) / (time.perf_counter() - wall0)
+    res["stopped_by"] = {k: f"{s.stopped_by or 'already stopped'}, exit {s.proc.returncode}"
+                         for k, s in servers.items()}
+    res["noise_ms"] = {"k": len(noise), **ms_summary(noise)}
+    res["load_end"] = load()
+    res["elapsed_s"] = clock()
+    return res
+
+
+def run_child(mode: str, out_dir: Path, one_thread: bool) -> dict:
+    env = dict(os.environ)
+    if one_thread:
+        env.update(dict.fromkeys(THREAD_VARIABLES, "1"))
+    with tempfile.NamedTemporaryFile(suffix=".json") as tmp:
+        proc = subprocess.Popen([sys.executable, __file__, "--out", str(out_dir),
+                                 *(["--quick"] if mode == "quick" else []),
+                                 "--child", tmp.name], env=env)
+        try:
+            code = proc.wait()
+        except KeyboardInterrupt:        # let the child stop its servers ('shutdown' op)
+            proc.send_signal(signal.SIGINT)  # it has it already after a Ctrl-C: harmless
+            proc.wait(60)
+            raise
+        if code:
+            raise RuntimeError(f"measurement child failed with exit code {code}")
+        return json.loads(Path(tmp.name).read_text())
+
+
+# -- output ---------------------------------------------------------------------------------
+def plot(results: dict, path: Path) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    configs = results["configs"]
+    ncols = len(next(iter(configs.values()))["sizes"])
+    fig, axes = plt.subplots(len(configs), ncols, figsize=(4.4 * ncols, 3.9 * len(configs)),
+                             squeeze=False)
+    for r, (label, cfg) in enumerate(configs.items()):
+        for ax, row in zip(axes[r], cfg["sizes"], strict=True):
+            x = np.arange(len(LANES))
+            solve = np.array([row["lanes"][ln]["solve_ms"]["median"] for ln in LANES])
+            transport = np.array([max(row["lanes"][ln]["transport_ms"]["median"], 0.0)
+                                  for ln in LANES])
+            med = [row["lanes"][ln]["rtt_ms"]["median"] for ln in LANES]
+            p90 = [row["lanes"][ln]["rtt_ms"]["p90"] for ln in LANES]
+            ax.bar(x, solve, 0.6, color="tab:blue", label="solve (median)")
+            ax.bar(x, transport, 0.6, bottom=solve, color="tab:red",
+                   label="transport = round trip − solve (median)")
+            ax.scatter(x, med, marker="D", color="k", zorder=3, label="round trip median")
+            ax.scatter(x, p90, marker="_", s=300, color="k", zorder=3, label="round trip p90")
+            for xi, v in zip(x, med, strict=True):
+                ax.annotate(f"{v:.3g}", (xi, v), textcoords="offset points", xytext=(9, 2),
+                            fontsize=7)
+            bottom = solve + transport
+            top = max(max(p90), bottom.max())
+            if row["n"] == TARGET_N:
+                ax.axhline(TARGET_MS, color="tab:purple", ls="--", label="target 1 ms")
+                ax.axhline(DEM_STEP_MS, color="tab:brown", ls=":", label="LIGGGHTS step 3 ms")
+                top = max(top, DEM_STEP_MS)
+            ax.set_ylim(0, 1.12 * top)
+            ax.set_xticks(x, ["advance\nin-process", "handler\nin-process", "tcp", "ipc",
+                              "raw pyzmq\necho (tcp)"], fontsize=8)
+            ax.set_title(f"N = {row['n']:.0e}, {label}", fontsize=9)
+            ax.set_ylabel("ms per coupling step", fontsize=8)
+    handles, labels = axes[0][min(1, ncols - 1)].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="lower center", bbox_to_anchor=(0.5, 0.025), ncol=6,
+               fontsize=8, frameon=False)
+    fig.text(0.5, 0.005, "the split of the transport (server codec, client codec, sockets, "
+             "ZeroMQ) is in report.md", ha="center", fontsize=7, color="0.4")
+    m = results["machine"]
+    fig.suptitle(f"parscale step round trip, M = 20, 3 arrays in / 3 out: solve vs transport "
+                 f"({m['cpu']}, {m['logical_cores']} cores, {results['mode']}, "
+                 f"git {m.get('git', '?')})", fontsize=10)
+    fig.tight_layout(rect=(0, 0.07, 1, 1))
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def verdict(label: str, cfg: dict) -> tuple[bool, list[str]]:
+    row = next(r for r in cfg["sizes"] if r["n"] == TARGET_N)
+    tcp = row["lanes"][TCP]
+    med = tcp["rtt_ms"]["median"]
+    ok = med < TARGET_MS
+    p = tcp["parts_mean_ms"]
+    total = tcp["rtt_ms"]["mean"]
+    solve = row["lanes"][ADVANCE]["rtt_ms"]["median"]
+    transport = tcp["transport_ms"]["median"]
+    return ok, [
+        f"**{'PASS' if ok else 'FAIL'}** ({label}): median tcp round trip at N = {TARGET_N} is "
+        f"{med:.3f} ms (min {tcp['rtt_ms']['min']:.3f}, p90 {tcp['rtt_ms']['p90']:.3f}; ipc "
+        f"median {row['lanes'][IPC]['rtt_ms']['median']:.3f}) against the {TARGET_MS} ms "
+        f"target; {tcp['ratio_to_in_process']:.2f}x the in-process solve.",
+        f"Mean tcp round trip {total:.3f} ms = " + " + ".join(
+            f"{k} {v:.3f} ({100 * v / total:.0f} %)" for k, v in p.items()) + ".",
+        f"The solve alone (in-process advance, median) takes {solve:.3f} ms and the transport "
+        f"(round trip − server solve_time, median) {transport:.3f} ms"
+        + (f"; even with no transport at all the solve misses the {TARGET_MS} ms budget"
+           if solve >= TARGET_MS else "")
+        + ("; even with a free solve the transport misses it" if transport >= TARGET_MS
+           else "") + ". "
+        f"A bare pyzmq DEALER/ROUTER echo of frames of the same sizes, its server busy for "
+        f"{row['lanes'][ECHO]['parts_mean_ms']['solve']:.3f} ms like parscale's, takes "
+        f"{row['lanes'][ECHO]['transport_ms']['median']:.3f} ms beyond its busy time (median): "
+        "what ZeroMQ from Python costs here without any of parscale's code."]
+
+
+def _f(x: float) -> str:
+    return f"{x:.3f}"
+
+
+def report(results: dict, path: Path) -> list[str]:
+    m = results["machine"]
+    facts = [(k, " ".join(f"{x:.2f}" for x in v) if isinstance(v, list | tuple) else v)
+             for k, v in m.items() if not isinstance(v, dict)]
+    facts += [(k, v) for k, v in m["versions"].items()]
+    for label, cfg in results["configs"].items():
+        nz = cfg["noise_ms"]
+        facts += [(f"{label}: thread variables", ", ".join(f"{k}={v}" for k, v in
+                                                           cfg["threads"].items())),
+                  (f"{label}: load average start / end", f"{cfg['load_start']} / "
+                   f"{cfg['load_end']}"),
+                  (f"{label}: CPU used by other processes during the run",
+                   f"{cfg['background_cores']:.2f} of {m['logical_cores']} cores"),
+                  (f"{label}: noise, fixed workload ms (min / median / max of {nz['k']})",
+                   f"{nz['min']:.2f} / {nz['median']:.2f} / {nz['max']:.2f} "
+                   f"(max/min {nz['max'] / nz['min']:.1f})")]
+    verdict_lines: list[str] = []
+    for label, cfg in results["configs"].items():
+        verdict_lines += [*verdict(label, cfg)[1], ""]
+    out = [f"# Server round trip ({results['mode']})", "",
+           f"`python bench/bench_server.py{' --quick' if results['mode'] == 'quick' else ''}`, "
+           f"{results['elapsed_s']:.0f} s in all.", "",
+           markdown_table(["machine", ""], facts, "ll"), "",
+           "## Verdict (target: whole round trip < 1 ms at N = 1e4)", "", *verdict_lines,
+           "## Method", "",
+           "Cooled-sphere scene, M = 20, integrator auto (here always the exact propagator, "
+           f"one class), dt = {DT} s. Per step 3 arrays in (T_fluid, h_fluid = {H} constant, "
+           "Q_contact), 3 out (T_surface, T_mean, Q_surface). The lanes run interleaved in "
+           "blocks (order rotated) in one process per configuration; each configuration is a "
+           "fresh child process with its own two servers. *transport* = round trip − the "
+           "step's server `solve_time`; *ratio* = median / median in-process advance. Parts "
+           "are means per step: the server's are deltas of its `stats` over the timed steps "
+           "(solve_time; handle_time − solve_time); client encode+decode is `encode_request` "
+           "+ `decode_reply` timed in the handler lane; client socket calls (send + recv) and "
+           "the wait (poll) are timed by a proxy around `Client.socket`; *" + SOCKETS + "* = "
+           "client wait − server handle_time, what the round trip spends in ZeroMQ and the "
+           "kernel at both ends; *client other* = round trip − everything timed on the client "
+           "side. The server's own `socket_time` (its recv + send calls) is listed apart: it "
+           "is not all on the critical path — its send call can return after the client "
+           "already holds the reply (the server thread is preempted once ZeroMQ has the "
+           "message), so subtracting it from the wait can go negative. CPU/wall: process CPU "
+           "(all threads) over the lane's wall time; > 1 means more than one busy thread "
+           "(BLAS workers), < 1 that the process waited (for its peer, or for a CPU on a "
+           "loaded machine).", ""]
+    for label, cfg in results["configs"].items():
+        rows = [(f"{row['n']:.0e}", name, row["steps"],
+                 *(_f(e["rtt_ms"][k]) for k in ("min", "median", "p90", "max")),
+                 _f(e["solve_ms"]["median"]), _f(e["transport_ms"]["median"]),
+                 _f(e["transport_ms"]["p90"]), f"{e['ratio_to_in_process']:.2f}")
+                for row in cfg["sizes"] for name, e in row["lanes"].items()]
+        parts = []
+        for row in cfg["sizes"]:
+            for name, e in row["lanes"].items():
+                c, remote = e["cpu"], "server_cpu_over_wall" in e["cpu"]
+                parts.append((f"{row['n']:.0e}", name, *(_f(e["parts_mean_ms"][k]) for k in PARTS),
+                              _f(e["rtt_ms"]["mean"]),
+                              _f(c["server_socket_time_ms"]) if remote else "",
+                              f"{c['bench_cpu_over_wall']:.2f}",
+                              f"{c['server_cpu_over_wall']:.2f}" if remote else ""))
+        out += [f"## {label}", "", "### Round trip per step (ms)", "",
+                markdown_table(["N", "lane", "steps", "min", "median", "p90", "max",
+                                "solve median", "transport median", "transport p90", "ratio"],
+                               rows, "ll" + "r" * 9), "",
+                "### Where the time goes (means per step, ms)", "",
+                markdown_table(["N", "lane", *PARTS, "mean round trip", "server socket_time",
+                                "bench CPU/wall", "server CPU/wall"], parts,
+                               "ll" + "r" * (len(PARTS) + 4)), "",
+                "`ping` round trip (no arrays), ms: " + "; ".join(
+                    f"{k} min {_f(v['min'])} / median {_f(v['median'])} / p90 {_f(v['p90'])} / "
+                    f"max {_f(v['max'])}" for k, v in cfg["ping_ms"].items()) + ".", "",
+                "Servers stopped by: " + "; ".join(f"{k}: {v}" for k, v in
+                                                   cfg["stopped_by"].items()) + ".", ""]
+    first = next(iter(results["configs"].values()))
+    out += ["## Bytes per step message (payload: header + array frames)", "",
+            markdown_table(["N", "request bytes (header)", "reply bytes (header)",
+                            "client encode ms", "client decode ms"],
+                           [(f"{row['n']:.0e}",
+                             f"{row['bytes']['request']:,} ({row['bytes']['request_header']})",
+                             f"{row['bytes']['reply']:,} ({row['bytes']['reply_header']})",
+                             f"{row['client_codec_ms']['encode']:.4f}",
+                             f"{row['client_codec_ms']['decode']:.4f}")
+                            for row in first["sizes"]]), "",
+            "![solve vs transport](server_roundtrip.png)", ""]
+    path.write_text("\n".join(out))
+    return verdict_lines
+
+
+def _interrupt(signum, frame) -> None:
+    raise KeyboardInterrupt(f"signal {signum}")
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="fewer steps (under a minute)")
+    parser.add_argument("--out", type=Path, default=HERE / "out" / "server", metavar="DIR",
+                        help="output directory (default bench/out/server)")
+    parser.add_argument("--child", metavar="JSON", help=argparse.SUPPRESS)
+    parser.add_argument("--echo-server", action="store_true", help=argparse.SUPPRESS)
+    args = parser.parse_args(argv)
+    if args.echo_server:
+        echo_server()
+        return 0
+    signal.signal(signal.SIGTERM, _interrupt)   # 'kill' cleans up like Ctrl-C does
+    mode = "quick" if args.quick else "full"
+    args.out.mkdir(parents=True, exist_ok=True)
+    if args.child:
+        Path(args.child).write_text(json.dumps(measure_all(mode, args.out)))
+        return 0
+    clock = Clock()
+    configs = {"BLAS threads as inherited": False}   # the variables are in the report
+    if any(os.environ.get(k) != "1" for k in THREAD_VARIABLES):
+        configs["1 BLAS thread"] = True
+    results = {"mode": mode, "machine": machine(), "scene_toml": SCENE_TOML,
+               "configs": {label: run_child(mode, args.out, one)
+                           for label, one in configs.items()}}
+    results["elapsed_s"] = clock()
+    results["pass"] = {label: verdict(label, cfg)[0] for label, cfg in results["configs"].items()}
+    (args.out / "results.json").write_text(json.dumps(results, indent=1))
+    plot(results, args.out / "server_roundtrip.png")
+    print("\n".join(report(results, args.out / "report.md")))
+    print(f"wrote {args.out}/report.md, results.json, server_roundtrip.png "
+          f"({results['elapsed_s']:.0f} s)")
+    return 0
+
+
+if __name__ == "__main__":
+    try:
+        sys.exit(main())
+    except KeyboardInterrupt:
+        print("bench_server: interrupted (servers stopped)", file=sys.stderr)
+        sys.exit(130)
