@@ -53,7 +53,7 @@ def per_particle(name: str, value, k: int, ids: np.ndarray | None = None) -> np.
     if arr.shape != (k,):
         raise ParscaleError(ErrorCode.SHAPE_MISMATCH,
                             f"expected shape ({k},) (one value per id), got {arr.shape}", name)
-    if not np.issubdtype(arr.dtype, np.number) or np.issubdtype(arr.dtype, np.complexfloating):
+    if arr.dtype.kind not in "fiu":
         raise ParscaleError(ErrorCode.SHAPE_MISMATCH, f"expected real numbers, got {arr.dtype}",
                             name)
     arr = arr.astype(float, copy=False)

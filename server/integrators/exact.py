@@ -46,6 +46,7 @@ class ExactIntegrator(BatchIntegrator):
         self.cache_size = int(cache_size)
         self._cache: OrderedDict[tuple[float, float, float], tuple] = OrderedDict()
         self._buffers = [np.empty((0, 0)), np.empty((0, 0))]
+        self._grouped: tuple | None = None
 
     def class_keys(self, radius: np.ndarray, bc: Boundary) -> tuple[np.ndarray, np.ndarray]:
         """Class key columns per particle: radius and h (0 for Dirichlet scenes)."""
@@ -55,13 +56,25 @@ class ExactIntegrator(BatchIntegrator):
     def classes_needed(self, radius: np.ndarray, bc: Boundary,
                        dt: float) -> tuple[np.ndarray, int]:
         """Class keys the batch needs (shape (c, 2)) and how many are not cached yet."""
-        keys, _ = group_rows(*self.class_keys(radius, bc))
+        columns = self.class_keys(radius, bc)
+        keys, groups = group_rows(*columns)
+        self._grouped = (columns, keys, groups)   # reused by the step that follows
         missing = sum((float(dt), float(r), float(h)) not in self._cache for r, h in keys)
         return keys, missing
 
+    def _groups(self, radius: np.ndarray, bc: Boundary) -> tuple[np.ndarray, list[np.ndarray]]:
+        columns = self.class_keys(radius, bc)
+        if self._grouped is not None and all(
+                a is b for a, b in zip(self._grouped[0], columns, strict=True)):
+            _, keys, groups = self._grouped
+        else:
+            keys, groups = group_rows(*columns)
+        self._grouped = None
+        return keys, groups
+
     def _step(self, T: np.ndarray, radius: np.ndarray, bc: Boundary, dt: float) -> StepResult:
         m = self.model.n_nodes
-        keys, groups = group_rows(*self.class_keys(radius, bc))
+        keys, groups = self._groups(radius, bc)
         P, built = self._propagators(keys, dt)
         X = self._scratch(T.shape[0], m + 2)     # [T, u_s, q_source]: one product per class
         X[:, :m] = T
