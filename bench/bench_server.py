@@ -21,38 +21,48 @@ client's ZeroMQ socket (send, the wait in poll, receive); the wait minus the ser
 handle and socket time is the ZeroMQ transit and wake-ups. Process CPU time is recorded
 too, to expose busy-waiting threads.
 
-The whole measurement runs twice, each in a fresh child process: with the environment as
-inherited, and with ``OPENBLAS_NUM_THREADS=1`` (servers and in-process lanes alike).
+A ``raw pyzmq echo`` lane (bare DEALER/ROUTER, the server busy as long as parscale's solve)
+shows what ZeroMQ from Python costs without any of parscale's code. The whole measurement runs
+twice, each in a fresh child process: with parscale's default of one BLAS thread (the rule of
+``server/cli.py``), and with a threaded BLAS (all cores), servers and in-process lanes alike.
 Writes DIR/report.md, DIR/results.json and DIR/server_roundtrip.png. The target (issue):
 the whole round trip under 1 ms at 1e4 particles, where a LIGGGHTS DEM step costs ~3 ms.
 """
 
 from __future__ import annotations
 
-import argparse
-import contextlib
-import gc
-import json
 import os
-import platform
-import re
-import signal
-import struct
-import subprocess
-import sys
-import tempfile
-import time
-import tomllib
-from pathlib import Path
 
-import numpy as np
-import zmq
-from parscale.client import Client
-from parscale.protocol.codec import decode_reply, encode_request
-from parscale.protocol.messages import Op, Request
-from parscale.server.handler import RequestHandler
-from parscale.server.scene import Scene
-from parscale.server.system import ParticleSystem
+# Like `parscale serve` (server/cli.py): one BLAS thread unless PARSCALE_BLAS_THREADS or the
+# variables themselves say otherwise, set before numpy loads, so that the in-process lanes run
+# like the servers (which inherit this environment). The "threaded BLAS" configuration sets
+# them to the core count instead.
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, os.environ.get("PARSCALE_BLAS_THREADS", "1"))
+
+import argparse  # noqa: E402
+import contextlib  # noqa: E402
+import gc  # noqa: E402
+import json  # noqa: E402
+import platform  # noqa: E402
+import re  # noqa: E402
+import signal  # noqa: E402
+import struct  # noqa: E402
+import subprocess  # noqa: E402
+import sys  # noqa: E402
+import tempfile  # noqa: E402
+import time  # noqa: E402
+import tomllib  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import numpy as np  # noqa: E402
+import zmq  # noqa: E402
+from parscale.client import Client  # noqa: E402
+from parscale.protocol.codec import decode_reply, encode_request  # noqa: E402
+from parscale.protocol.messages import Op, Request  # noqa: E402
+from parscale.server.handler import RequestHandler  # noqa: E402
+from parscale.server.scene import Scene  # noqa: E402
+from parscale.server.system import ParticleSystem  # noqa: E402
 
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
@@ -138,11 +148,11 @@ def noise_sample(k: int = 7) -> list[float]:
     return out
 
 
-def machine_busy() -> float:
-    """CPU seconds all processes of the machine have used (all cores, from /proc/stat)."""
+def machine_busy() -> tuple[float, float]:
+    """CPU seconds used by all processes of the machine, and stolen by the hypervisor."""
     user, nice, system, _idle, _iowait, irq, softirq, steal = \
         map(int, Path("/proc/stat").read_text().split("\n", 1)[0].split()[1:9])
-    return (user + nice + system + irq + softirq + steal) / CLK_TCK
+    return (user + nice + system + irq + softirq) / CLK_TCK, steal / CLK_TCK
 
 
 def process_cpu(pid: int) -> float:
@@ -471,6 +481,8 @@ def measure_n(n: int, steps: int, blocks: int, lanes: dict[str, Lane]) -> dict:
     frames, out, *_ = handler.last
     codec = {k: handler.totals[k] / len(handler.rtt) for k in ("encode", "decode")}
     row = {"n": n, "steps": per_block * blocks, "blocks": blocks,
+           "methods": lanes[TCP].client.last_step_info["methods"]  # type: ignore[attr-defined]
+           if TCP in lanes else {},
            "bytes": {"request_header": len(frames[0]),
                      "request": sum(memoryview(f).nbytes for f in frames),
                      "reply_header": len(out[0]),
@@ -519,7 +531,8 @@ def measure_all(mode: str, out_dir: Path) -> dict:
         stack.callback(echo.stop)
         res["ping_ms"] = {name: lanes[name].ping(PING_REPEATS[mode]) for name in servers}
         ours = [os.getpid(), *(s.proc.pid for s in servers.values())]
-        busy0, ours0, wall0 = machine_busy(), sum(map(process_cpu, ours)), time.perf_counter()
+        (busy0, steal0), ours0 = machine_busy(), sum(map(process_cpu, ours))
+        wall0 = time.perf_counter()
         for n, steps in plan.items():
             clock.log(f"OPENBLAS_NUM_THREADS {threads['OPENBLAS_NUM_THREADS']}: N = {n}, "
                       f"{steps} steps per lane")
@@ -530,8 +543,10 @@ def measure_all(mode: str, out_dir: Path) -> dict:
                       f"{e['solve_ms']['median']:8.3f} ms   ratio "
                       f"{e['ratio_to_in_process']:5.2f}", flush=True)
             noise += noise_sample()
-        res["background_cores"] = (machine_busy() - busy0 - sum(map(process_cpu, ours))
-                                   + ours0) / (time.perf_counter() - wall0)
+        busy, steal = machine_busy()
+        wall = time.perf_counter() - wall0
+        res["background_cores"] = (busy - busy0 - sum(map(process_cpu, ours)) + ours0) / wall
+        res["steal_cores"] = (steal - steal0) / wall
     res["stopped_by"] = {k: f"{s.stopped_by or 'already stopped'}, exit {s.proc.returncode}"
                          for k, s in servers.items()}
     res["noise_ms"] = {"k": len(noise), **ms_summary(noise)}
@@ -540,10 +555,10 @@ def measure_all(mode: str, out_dir: Path) -> dict:
     return res
 
 
-def run_child(mode: str, out_dir: Path, one_thread: bool) -> dict:
+def run_child(mode: str, out_dir: Path, threads: str | None) -> dict:
     env = dict(os.environ)
-    if one_thread:
-        env.update(dict.fromkeys(THREAD_VARIABLES, "1"))
+    if threads is not None:
+        env.update(dict.fromkeys(THREAD_VARIABLES, threads), PARSCALE_BLAS_THREADS=threads)
     with tempfile.NamedTemporaryFile(suffix=".json") as tmp:
         proc = subprocess.Popen([sys.executable, __file__, "--out", str(out_dir),
                                  *(["--quick"] if mode == "quick" else []),
@@ -653,8 +668,9 @@ def report(results: dict, path: Path) -> list[str]:
                                                            cfg["threads"].items())),
                   (f"{label}: load average start / end", f"{cfg['load_start']} / "
                    f"{cfg['load_end']}"),
-                  (f"{label}: CPU used by other processes during the run",
-                   f"{cfg['background_cores']:.2f} of {m['logical_cores']} cores"),
+                  (f"{label}: CPU used by other processes / stolen by the hypervisor",
+                   f"{cfg['background_cores']:.2f} / {cfg['steal_cores']:.2f} of "
+                   f"{m['logical_cores']} cores"),
                   (f"{label}: noise, fixed workload ms (min / median / max of {nz['k']})",
                    f"{nz['min']:.2f} / {nz['median']:.2f} / {nz['max']:.2f} "
                    f"(max/min {nz['max'] / nz['min']:.1f})")]
@@ -667,8 +683,10 @@ def report(results: dict, path: Path) -> list[str]:
            markdown_table(["machine", ""], facts, "ll"), "",
            "## Verdict (target: whole round trip < 1 ms at N = 1e4)", "", *verdict_lines,
            "## Method", "",
-           "Cooled-sphere scene, M = 20, integrator auto (here always the exact propagator, "
-           f"one class), dt = {DT} s. Per step 3 arrays in (T_fluid, h_fluid = {H} constant, "
+           "Cooled-sphere scene, M = 20, integrator auto (methods of the tcp server's last "
+           "step: " + "; ".join(f"N = {row['n']:.0e}: {row['methods']}" for row in
+                                 next(iter(results["configs"].values()))["sizes"])
+           + f"), dt = {DT} s. Per step 3 arrays in (T_fluid, h_fluid = {H} constant, "
            "Q_contact), 3 out (T_surface, T_mean, Q_surface). The lanes run interleaved in "
            "blocks (order rotated) in one process per configuration; each configuration is a "
            "fresh child process with its own two servers. *transport* = round trip − the "
@@ -751,12 +769,13 @@ def main(argv: list[str] | None = None) -> int:
         Path(args.child).write_text(json.dumps(measure_all(mode, args.out)))
         return 0
     clock = Clock()
-    configs = {"BLAS threads as inherited": False}   # the variables are in the report
-    if any(os.environ.get(k) != "1" for k in THREAD_VARIABLES):
-        configs["1 BLAS thread"] = True
+    cores = str(os.cpu_count())
+    configs: dict[str, str | None] = {"parscale default": None}   # the values: in the report
+    if any(os.environ.get(k) != cores for k in THREAD_VARIABLES):
+        configs[f"threaded BLAS ({cores})"] = cores
     results = {"mode": mode, "machine": machine(), "scene_toml": SCENE_TOML,
-               "configs": {label: run_child(mode, args.out, one)
-                           for label, one in configs.items()}}
+               "configs": {label: run_child(mode, args.out, threads)
+                           for label, threads in configs.items()}}
     results["elapsed_s"] = clock()
     results["pass"] = {label: verdict(label, cfg)[0] for label, cfg in results["configs"].items()}
     (args.out / "results.json").write_text(json.dumps(results, indent=1))

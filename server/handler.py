@@ -61,7 +61,7 @@ class RequestHandler:
         self.errors: dict[str, int] = {}
         self.solve_time = 0.0    # s integrating
         self.handle_time = 0.0   # s in handle(): decode + validate + solve + encode
-        self.socket_time = 0.0   # s in socket send/receive (the service adds it)
+        self.socket_time = 0.0   # CPU s in socket send/receive (the service adds it)
         self._dispatch: dict[Op, Callable[[Request, ClientRecord], Handled]] = {
             Op.HELLO: self._hello, Op.ADD: self._add, Op.REMOVE: self._remove,
             Op.STEP: self._step, Op.GET: self._get, Op.SET: self._set,
