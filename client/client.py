@@ -3,11 +3,14 @@
 from __future__ import annotations
 
 import itertools
+import os
+import time
 from collections.abc import Iterable, Mapping
 from typing import Any
 
 import numpy as np
 import zmq
+import zmq.auth
 from numpy.typing import ArrayLike
 from parscale.protocol.codec import decode_reply, encode_request
 from parscale.protocol.errors import ErrorCode, ParscaleError
@@ -36,6 +39,21 @@ class Client:
         Shown in the server's log and ``stats``.
     context : zmq.Context, optional
         Shared ZeroMQ context.
+    routing_id : bytes, optional
+        A stable ZeroMQ routing id (``ZMQ_ROUTING_ID``), unique per client, e.g.
+        ``b"liggghts-<job>-rank3"``; 1 to 255 bytes, not starting with a zero byte.
+        With one, a request retried after :meth:`reconnect` is still answered from the
+        server's reply cache; without one every new socket is a new client to the server
+        (protocol/README.md, "Failure semantics"). Request ids then start at the time in
+        microseconds, so that a restarted process never reuses the previous one's ids.
+    curve_server_key : bytes, str or path, optional
+        The server's CURVE public key (40-character Z85) or its public certificate file
+        (``parscale keys``); switches CURVE authentication and encryption on.
+    curve_secret_key : bytes, str or path, optional
+        This client's CURVE secret key (Z85) or its secret certificate file
+        (``NAME.key_secret``, which holds both keys); required with ``curve_server_key``.
+    curve_public_key : bytes or str, optional
+        This client's CURVE public key (Z85); read from the certificate file if not given.
 
     Raises
     ------
@@ -53,16 +71,20 @@ class Client:
     """
 
     def __init__(self, address: str = DEFAULT_ENDPOINT, *, timeout: float = 30.0,
-                 retries: int = 0, name: str = "", context: zmq.Context | None = None) -> None:
+                 retries: int = 0, name: str = "", context: zmq.Context | None = None,
+                 routing_id: bytes | None = None,
+                 curve_server_key: bytes | str | os.PathLike | None = None,
+                 curve_secret_key: bytes | str | os.PathLike | None = None,
+                 curve_public_key: bytes | str | None = None) -> None:
         self.address = address
         self.timeout = float(timeout)
         self.retries = int(retries)
+        self.routing_id = _check_routing_id(routing_id)
+        self._curve = _curve_keys(curve_server_key, curve_secret_key, curve_public_key)
         self._own_context = context is None
         self.context = context or zmq.Context()
-        self.socket = self.context.socket(zmq.DEALER)
-        self.socket.setsockopt(zmq.LINGER, 0)
-        self.socket.connect(address)
-        self._req = itertools.count(1)
+        self.socket = self._connect()
+        self._req = itertools.count(1 if routing_id is None else time.time_ns() // 1000)
         self.server_info: dict[str, Any] = {}
         self.last_step_info: dict[str, Any] = {}
         try:
@@ -73,6 +95,27 @@ class Client:
             raise
 
     # -- plumbing ----------------------------------------------------------------
+    def _connect(self) -> zmq.Socket:
+        sock = self.context.socket(zmq.DEALER)
+        sock.setsockopt(zmq.LINGER, 0)
+        if self.routing_id is not None:
+            sock.setsockopt(zmq.ROUTING_ID, self.routing_id)
+        if self._curve is not None:
+            sock.curve_serverkey, sock.curve_publickey, sock.curve_secretkey = self._curve
+        sock.connect(self.address)
+        return sock
+
+    def reconnect(self) -> None:
+        """Replace the DEALER socket by a new one (same routing id, if one was given).
+
+        Replies still queued on the old socket are lost. The request counter goes on, so
+        re-sending a request after a reconnect reuses its id: with a stable
+        ``routing_id`` the server answers it from its reply cache, without one it is a
+        new client's request (a repeated ``step`` is then refused with TIME_MISMATCH).
+        """
+        self.socket.close()
+        self.socket = self._connect()
+
     def call(self, op: Op | str, params: Mapping[str, Any] | None = None,
              arrays: Mapping[str, np.ndarray] | None = None) -> Reply:
         """Send one request and return its (ok) reply; raises the server's error otherwise."""
@@ -170,6 +213,24 @@ class Client:
         arrays = {"ids": ids, **{k: _floats(v, ids.size) for k, v in boundary.items()}}
         return self.call(Op.SET, {}, arrays).params["n"]
 
+    def checkpoint(self, path: str | os.PathLike | None = None) -> dict[str, Any]:
+        """Have the server write its whole particle state to a checkpoint file now.
+
+        Parameters
+        ----------
+        path : str or path-like, optional
+            File on the *server's* machine (relative paths: to the server's working
+            directory); default: the server's ``--checkpoint`` file.
+
+        Returns
+        -------
+        dict
+            ``path`` (absolute), ``particles``, ``bytes`` (file size), ``seconds`` (write time).
+
+        """
+        params = {} if path is None else {"path": os.fspath(path)}
+        return self.call(Op.CHECKPOINT, params).params
+
     def stats(self) -> dict[str, Any]:
         """Server counters: particles, steps, solve vs transport time, integrator choices."""
         return self.call(Op.STATS).params
@@ -181,6 +242,54 @@ class Client:
     def shutdown(self) -> None:
         """Ask the server to stop."""
         self.call(Op.SHUTDOWN)
+
+
+def _check_routing_id(routing_id: bytes | None) -> bytes | None:
+    if routing_id is None:
+        return None
+    if not isinstance(routing_id, bytes) or not 1 <= len(routing_id) <= 255 or \
+            routing_id[0] == 0:
+        raise ParscaleError(ErrorCode.INVALID_VALUE, "expected 1 to 255 bytes not starting "
+                            f"with a zero byte, got {routing_id!r}", "routing_id")
+    return routing_id
+
+
+def _curve_key(value: bytes | str | os.PathLike, field: str,
+               secret: bool) -> tuple[bytes, bytes | None]:
+    """A Z85 key given as such, or the (public, secret) keys of a certificate file."""
+    if isinstance(value, bytes | str) and len(value) == 40 and not os.path.exists(value):
+        key = value.encode() if isinstance(value, str) else value
+        return (b"", key) if secret else (key, None)
+    try:
+        public, secret_key = zmq.auth.load_certificate(value)
+    except (OSError, ValueError) as exc:
+        raise ParscaleError(ErrorCode.INVALID_VALUE, "expected a 40-character Z85 key or a "
+                            f"certificate file, got {value!r} ({exc})", field) from None
+    if secret and secret_key is None:
+        raise ParscaleError(ErrorCode.INVALID_VALUE, f"expected a secret certificate file "
+                            f"(NAME.key_secret), got the public one {value!r}", field)
+    return public, secret_key
+
+
+def _curve_keys(server_key, secret_key, public_key) -> tuple[bytes, bytes, bytes] | None:
+    """(server public, client public, client secret) Z85 keys, or None without CURVE."""
+    if server_key is None:
+        if secret_key is not None or public_key is not None:
+            raise ParscaleError(ErrorCode.INVALID_VALUE, "expected the server's public key "
+                                "too, got only client keys", "curve_server_key")
+        return None
+    if secret_key is None:
+        raise ParscaleError(ErrorCode.INVALID_VALUE, "expected this client's secret key or "
+                            "certificate file with curve_server_key, got none",
+                            "curve_secret_key")
+    server, _ = _curve_key(server_key, "curve_server_key", secret=False)
+    own_public, own_secret = _curve_key(secret_key, "curve_secret_key", secret=True)
+    if public_key is not None:
+        own_public = public_key.encode() if isinstance(public_key, str) else public_key
+    if len(own_public) != 40:
+        raise ParscaleError(ErrorCode.INVALID_VALUE, "expected this client's 40-character "
+                            f"Z85 public key, got {own_public!r}", "curve_public_key")
+    return server, own_public, own_secret
 
 
 def _ids(ids: ArrayLike) -> np.ndarray:

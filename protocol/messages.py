@@ -41,6 +41,7 @@ class Op(str, Enum):  # noqa: UP042 - the wire value is the str; StrEnum changes
     STEP = "step"
     GET = "get"
     SET = "set"
+    CHECKPOINT = "checkpoint"
     STATS = "stats"
     PING = "ping"
     SHUTDOWN = "shutdown"
@@ -385,6 +386,15 @@ OPS: dict[Op, OpSpec] = _ops(
            arrays=(IDS,), reply_arrays=_OUTPUT_ARRAYS),
     OpSpec(Op.SET, "Set held boundary values now (T_reset resets the profile at once).",
            arrays=(IDS, *_BOUNDARY_ARRAYS), reply_params=(N_REPLY,)),
+    OpSpec(Op.CHECKPOINT, "Write the whole particle state to a checkpoint file now, atomically.",
+           params=(Param("path", Kind.STR, False,
+                         doc="file on the server's machine; default: the server's "
+                         "--checkpoint file"),),
+           reply_params=(Param("path", Kind.STR, doc="absolute path of the file written"),
+                         Param("particles", Kind.INT, doc="particles written"),
+                         Param("bytes", Kind.INT, doc="size of the file in bytes"),
+                         Param("seconds", Kind.FLOAT, unit="s",
+                               doc="server wall time spent writing"))),
     OpSpec(Op.STATS, "Counters: particles held, steps, integrator work.",
            reply_params=(Param("particles", Kind.INT, doc="particles held"),
                          Param("steps", Kind.INT, doc="step requests served"),

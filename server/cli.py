@@ -26,6 +26,7 @@ heat flows and stored energy, integrated per particle in batches.
   parscale examples                     list the built-in examples
   parscale serve --scene SCENE.toml     start the coupling server for DEM clients
   parscale ping [--server ADDR]         check that a server answers
+  parscale keys DIR NAME                write a CURVE keypair (for serve --curve-*)
   parscale mock-dem --server ADDR       a small Python DEM coupled to a server
   parscale liggghts IN --server ADDR --couple-every N
                                         run a LIGGGHTS input coupled to a server
@@ -70,11 +71,21 @@ def _build_parser() -> argparse.ArgumentParser:
         "serve", help="start the coupling server (ZeroMQ ROUTER) for DEM clients",
         description="Hold the particles of one scene and integrate them for DEM clients that "
         "connect over ZeroMQ (protocol: protocol/README.md). Stops on SIGTERM, SIGINT or a "
-        "'shutdown' request.")
+        "'shutdown' request, writing a last checkpoint first if --checkpoint is given "
+        "(format: server/CHECKPOINT.md).")
     scene = serve.add_mutually_exclusive_group(required=True)
     scene.add_argument("--scene", type=Path, help="scene TOML file")
     scene.add_argument("--example", metavar="NAME",
                        help="use the scene of a built-in example case")
+    scene.add_argument("--restore", type=Path, metavar="FILE",
+                       help="start from a checkpoint: its scene, particles, times and held "
+                       "boundary values (instead of --scene/--example)")
+    serve.add_argument("--checkpoint", type=Path, metavar="FILE",
+                       help="checkpoint file: written atomically every --checkpoint-every "
+                       "steps, at stop, and on a 'checkpoint' request without a path")
+    serve.add_argument("--checkpoint-every", type=int, default=0, metavar="K",
+                       help="write --checkpoint after every K step requests (default 0: "
+                       "only on request and at stop)")
     serve.add_argument("--bind", default=DEFAULT_ENDPOINT, metavar="ADDR",
                        help=f"endpoint to bind (default {DEFAULT_ENDPOINT}; loopback only unless "
                        "you say otherwise; ipc:///path works too)")
@@ -86,8 +97,23 @@ def _build_parser() -> argparse.ArgumentParser:
                        help="ZMTP heartbeat interval in s (default 2; timeout 5x)")
     serve.add_argument("--client-timeout", type=float, default=300.0, metavar="S",
                        help="forget a client's cached replies after S s of silence (default 300)")
+    serve.add_argument("--curve-secret-key", type=Path, metavar="FILE",
+                       help="switch CURVE authentication + encryption on with this server "
+                       "secret certificate (NAME.key_secret from 'parscale keys'); for TCP "
+                       "beyond the local machine. Needs --curve-allowed")
+    serve.add_argument("--curve-allowed", type=Path, metavar="DIR",
+                       help="directory of the client public keys (*.key) the server admits; "
+                       "any other client gets no reply")
     serve.add_argument("--log-level", default="INFO",
                        choices=("DEBUG", "INFO", "WARNING", "ERROR"), help="stderr log level")
+
+    keys = sub.add_parser(
+        "keys", help="write a CURVE keypair: DIR/NAME.key (public) and DIR/NAME.key_secret",
+        description="Write a new CURVE keypair with zmq.auth. Give the server its "
+        "NAME.key_secret (serve --curve-secret-key) and every client the server's NAME.key; "
+        "copy each client's NAME.key into the server's --curve-allowed directory.")
+    keys.add_argument("dir", type=Path, metavar="DIR", help="directory to write to")
+    keys.add_argument("name", metavar="NAME", help="base name, e.g. server or rank0")
 
     ping = sub.add_parser("ping", help="check that a server answers (exit 0) or not (exit 1)")
     ping.add_argument("--server", default=DEFAULT_ENDPOINT, metavar="ADDR",
@@ -122,6 +148,7 @@ def _serve(args: argparse.Namespace) -> int:
     import logging
 
     from parscale.server.case import Case, example_path
+    from parscale.server.checkpoint import Checkpointer, restore_system
     from parscale.server.clients import ClientTable
     from parscale.server.handler import RequestHandler
     from parscale.server.scene import Scene
@@ -130,18 +157,40 @@ def _serve(args: argparse.Namespace) -> int:
 
     logging.basicConfig(level=args.log_level, stream=sys.stderr,
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    scene = (Case.from_file(example_path(args.example)).scene if args.example
-             else Scene.from_file(args.scene))
+    # everything is read and checked before the socket is bound: a bad file starts nothing
+    checkpointer = Checkpointer(args.checkpoint, args.checkpoint_every)
+    if args.restore:
+        system = restore_system(args.restore, args.integrator)
+        logging.getLogger("parscale.server").info(
+            "restored %d particles (%d steps served before) from %s", system.n, system.steps,
+            args.restore)
+    else:
+        scene = (Case.from_file(example_path(args.example)).scene if args.example
+                 else Scene.from_file(args.scene))
+        system = ParticleSystem(scene, args.integrator)
     options = ServiceOptions(bind=args.bind, max_message_bytes=int(args.max_message_mb * 2**20),
                              heartbeat_interval=args.heartbeat,
                              heartbeat_timeout=5 * args.heartbeat,
-                             client_timeout=args.client_timeout)
-    handler = RequestHandler(ParticleSystem(scene, args.integrator),
-                             ClientTable(timeout=args.client_timeout),
-                             max_bytes=options.max_message_bytes)
+                             client_timeout=args.client_timeout,
+                             curve_secret_key=args.curve_secret_key,
+                             curve_allowed=args.curve_allowed)
+    handler = RequestHandler(system, ClientTable(timeout=args.client_timeout),
+                             max_bytes=options.max_message_bytes, checkpointer=checkpointer)
     service = Service(handler, options)
     service.install_signal_handlers()
     service.serve_forever()
+    if not handler.final_checkpoint():
+        print(f"parscale: error: the last checkpoint could not be written to {args.checkpoint} "
+              "(see the log); the previous one there, if any, is unchanged", file=sys.stderr)
+        return 1
+    return 0
+
+
+def _keys(args: argparse.Namespace) -> int:
+    from parscale.server.security import write_keypair
+
+    public, secret = write_keypair(args.dir, args.name)
+    print(f"public key: {public}\nsecret key: {secret} (keep it private)")
     return 0
 
 
@@ -226,6 +275,8 @@ def main(argv: list[str] | None = None) -> int:
             return _serve(args)
         if args.command == "ping":
             return _ping(args)
+        if args.command == "keys":
+            return _keys(args)
         if args.command == "liggghts":
             return args.func(args)
         if args.command == "mock-dem":

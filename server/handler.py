@@ -26,6 +26,7 @@ from parscale.protocol.messages import (
     error_reply,
     validate_request,
 )
+from parscale.server.checkpoint import Checkpointer
 from parscale.server.clients import ClientRecord, ClientTable, ReplyCache
 from parscale.server.system import ParticleSystem
 
@@ -47,12 +48,17 @@ class RequestHandler:
         Replies by (client, request id).
     max_bytes : int
         Largest total array payload accepted in one message.
+    checkpointer : Checkpointer, optional
+        Where and when checkpoints are written (default: only where a ``checkpoint``
+        request says).
 
     """
 
     def __init__(self, system: ParticleSystem, clients: ClientTable | None = None,
-                 cache: ReplyCache | None = None, max_bytes: int = 1 << 30) -> None:
+                 cache: ReplyCache | None = None, max_bytes: int = 1 << 30,
+                 checkpointer: Checkpointer | None = None) -> None:
         self.system = system
+        self.checkpointer = checkpointer if checkpointer is not None else Checkpointer()
         self.clients = clients if clients is not None else ClientTable()
         self.cache = cache if cache is not None else ReplyCache()
         self.max_bytes = int(max_bytes)
@@ -65,7 +71,8 @@ class RequestHandler:
         self._dispatch: dict[Op, Callable[[Request, ClientRecord], Handled]] = {
             Op.HELLO: self._hello, Op.ADD: self._add, Op.REMOVE: self._remove,
             Op.STEP: self._step, Op.GET: self._get, Op.SET: self._set,
-            Op.STATS: self._stats, Op.PING: self._ping, Op.SHUTDOWN: self._shutdown,
+            Op.CHECKPOINT: self._checkpoint, Op.STATS: self._stats, Op.PING: self._ping,
+            Op.SHUTDOWN: self._shutdown,
         }
 
     def handle(self, identity: bytes, frames: Sequence[bytes]) -> list:
@@ -118,6 +125,35 @@ class RequestHandler:
         """Drop cached replies of a client that is gone."""
         self.cache.forget(identity)
 
+    # -- checkpoints outside requests -----------------------------------------------
+    def after_reply(self) -> None:
+        """Work due once a reply has been sent: the periodic checkpoint (``--checkpoint-every``).
+
+        A failed write is logged and counted (``stats``), never raised: the server keeps
+        serving, and the previous checkpoint file is unchanged.
+        """
+        if self.checkpointer.due:
+            self._write_checkpoint("periodic")
+
+    def final_checkpoint(self) -> bool:
+        """Write the server's checkpoint file, if it has one, as the service stops.
+
+        Returns False if the write failed (logged), True otherwise.
+        """
+        if self.checkpointer.path is None:
+            return True
+        return self._write_checkpoint("final")
+
+    def _write_checkpoint(self, reason: str) -> bool:
+        try:
+            info = self.checkpointer.write(self.system)
+        except ParscaleError as err:
+            log.error("%s checkpoint failed: %s", reason, err)
+            return False
+        log.info("%s checkpoint written: %s (%d particles, %d bytes, %.3f s, after %d steps)",
+                 reason, info.path, info.particles, info.bytes, info.seconds, self.system.steps)
+        return True
+
     # -- operations -------------------------------------------------------------
     def scene_summary(self) -> dict:
         """What a client needs to know about the scene."""
@@ -162,6 +198,7 @@ class RequestHandler:
                   "failed": int(result.failed_ids.size)}
         if result.report.messages:
             params["messages"] = result.report.messages[:10]
+        self.checkpointer.step_done()
         return params, {**result.outputs, "failed_ids": result.failed_ids}
 
     def _get(self, request: Request, record: ClientRecord) -> Handled:
@@ -172,6 +209,14 @@ class RequestHandler:
         ids = arrays.pop("ids")
         self.system.set_boundary(ids, **arrays)
         return {"n": int(ids.size)}, {}
+
+    def _checkpoint(self, request: Request, record: ClientRecord) -> Handled:
+        info = self.checkpointer.write(self.system, request.params.get("path"))
+        log.info("checkpoint written on request of client %s: %s (%d particles, %d bytes, "
+                 "%.3f s)", record.identity.hex(), info.path, info.particles, info.bytes,
+                 info.seconds)
+        return {"path": str(info.path), "particles": info.particles, "bytes": info.bytes,
+                "seconds": info.seconds}, {}
 
     def _stats(self, request: Request, record: ClientRecord) -> Handled:
         s = self.system.stats()
@@ -184,6 +229,7 @@ class RequestHandler:
             "socket_time": self.socket_time,
             "transport_time": max(self.handle_time - self.solve_time, 0.0) + self.socket_time,
             "cache_hits": self.cache.hits, "clients": self.clients.summary(),
+            "checkpoint": self.checkpointer.summary(),
         }, {}
 
     def _ping(self, request: Request, record: ClientRecord) -> Handled:

@@ -25,6 +25,7 @@ Example::
 
 from __future__ import annotations
 
+import copy
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -83,12 +84,18 @@ class SolverSpec:
 
 @dataclass(frozen=True)
 class Scene:
-    """Validated scene."""
+    """Validated scene.
+
+    ``source`` is the mapping the scene was built from (a deep copy, as parsed from
+    TOML); checkpoints write it back, so a restored server rebuilds the scene with
+    :meth:`from_dict`. It takes no part in comparison.
+    """
 
     grid: SphericalGrid
     material: Material
     boundary: BoundarySpec
     solver: SolverSpec = field(default_factory=SolverSpec)
+    source: dict[str, Any] = field(default_factory=dict, compare=False, repr=False)
 
     @property
     def is_linear(self) -> bool:
@@ -117,7 +124,7 @@ class Scene:
             raise config_error(root.key("solver.integrator"),
                                "'exact' needs a linear scene, but material.emissivity > 0 "
                                "makes the radiation boundary nonlinear; use 'cvode' or 'auto'")
-        return cls(SphericalGrid(nodes), material, boundary, solver)
+        return cls(SphericalGrid(nodes), material, boundary, solver, copy.deepcopy(data))
 
     @classmethod
     def from_file(cls, path: str | Path) -> Scene:

@@ -4,7 +4,11 @@ One ROUTER socket, bound to a loopback TCP address by default (``ipc://`` works
 too). Clients are DEALER sockets sending ``[header, frames...]``; the ROUTER adds
 the routing id in front. Robustness settings: a maximum message size, ZMTP
 heartbeats, ``ROUTER_MANDATORY`` (a reply to a vanished client is dropped and
-logged, not queued), a non-zero linger, and the application-level last-seen table.
+logged, not queued), ``ROUTER_HANDOVER`` (a client reconnecting under its stable
+routing id takes it over), non-blocking sends (a client that stops reading loses
+replies instead of stalling everyone), a non-zero linger, the application-level
+last-seen table, and optional CURVE (:mod:`parscale.server.security`). Failure
+semantics: protocol/README.md §9.
 """
 
 from __future__ import annotations
@@ -13,10 +17,12 @@ import logging
 import signal
 import time
 from dataclasses import dataclass
+from pathlib import Path
 
 import zmq
 from parscale.protocol.messages import DEFAULT_ENDPOINT
 from parscale.server.handler import RequestHandler
+from parscale.server.security import CurveServerKeys, enable_curve_server
 
 log = logging.getLogger("parscale.server")
 
@@ -32,6 +38,8 @@ class ServiceOptions:
     client_timeout: float = 300.0
     linger: float = 1.0
     poll_interval: float = 0.2
+    curve_secret_key: Path | None = None  # server's NAME.key_secret: CURVE on (security.py)
+    curve_allowed: Path | None = None     # directory of allowed client public keys (*.key)
 
 
 class Service:
@@ -52,12 +60,18 @@ class Service:
                  context: zmq.Context | None = None) -> None:
         self.handler = handler
         self.options = options
+        o = options
+        curve = (CurveServerKeys.load(o.curve_secret_key, o.curve_allowed)
+                 if o.curve_secret_key is not None or o.curve_allowed is not None else None)
         self._own_context = context is None
         self.context = context or zmq.Context()
         self.socket = self.context.socket(zmq.ROUTER)
-        o = options
+        self._auth = enable_curve_server(self.context, self.socket, curve) if curve else None
         self.socket.setsockopt(zmq.MAXMSGSIZE, int(o.max_message_bytes) + (1 << 20))
         self.socket.setsockopt(zmq.ROUTER_MANDATORY, 1)
+        # a client reconnecting with its stable routing id takes it over at once; without
+        # this, the new connection is ignored while the server still holds the old one
+        self.socket.setsockopt(zmq.ROUTER_HANDOVER, 1)
         self.socket.setsockopt(zmq.LINGER, int(o.linger * 1000))
         self.socket.setsockopt(zmq.HEARTBEAT_IVL, int(o.heartbeat_interval * 1000))
         self.socket.setsockopt(zmq.HEARTBEAT_TIMEOUT, int(o.heartbeat_timeout * 1000))
@@ -84,32 +98,40 @@ class Service:
         poller = zmq.Poller()
         poller.register(self.socket, zmq.POLLIN)
         timeout_ms = int(self.options.poll_interval * 1000)
+        next_expire = time.monotonic() + self.options.poll_interval
         try:
             while not self._stop and not self.handler.stop_requested:
-                if not poller.poll(timeout_ms):
+                if poller.poll(timeout_ms):
+                    self._serve_one()
+                if time.monotonic() >= next_expire:   # also while other clients keep it busy
                     self._expire()
-                    continue
-                self._serve_one()
+                    next_expire = time.monotonic() + self.options.poll_interval
         finally:
             self.close()
 
     def _serve_one(self) -> None:
-        t0 = time.perf_counter()
+        # socket_time counts this thread's CPU in the socket calls: by the wall clock, a send
+        # can include a preemption after ZeroMQ already has the message
+        t0 = time.thread_time()
         try:
             message = self.socket.recv_multipart(copy=False, flags=zmq.NOBLOCK)
         except zmq.Again:
             return
-        t1 = time.perf_counter()
+        t1 = time.thread_time()
         identity = message[0].bytes
         frames = [f.buffer for f in message[1:]]
         reply = self.handler.handle(identity, frames)
-        t2 = time.perf_counter()
-        try:
-            self.socket.send_multipart([identity, *reply], copy=False)
+        t2 = time.thread_time()
+        try:  # never block on one client: a full queue means it stopped reading
+            self.socket.send_multipart([identity, *reply], copy=False, flags=zmq.NOBLOCK)
+        except zmq.Again:
+            log.warning("client %s not reading its replies (send queue full): reply dropped; "
+                        "a retry is answered from the cache", identity.hex())
         except zmq.ZMQError as exc:  # EHOSTUNREACH: the client vanished before the reply
             log.warning("client %s gone before its reply: %s", identity.hex(), exc)
             self.handler.forget(identity)
-        self.handler.socket_time += (t1 - t0) + (time.perf_counter() - t2)
+        self.handler.socket_time += (t1 - t0) + (time.thread_time() - t2)
+        self.handler.after_reply()   # a periodic checkpoint, once the client has its reply
 
     def _expire(self) -> None:
         for record in self.handler.clients.expire():
@@ -122,5 +144,8 @@ class Service:
         if not self.socket.closed:
             self.socket.close()
             log.info("parscale server stopped")
+        if self._auth is not None:
+            self._auth.stop()
+            self._auth = None
         if self._own_context:
             self.context.term()

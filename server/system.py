@@ -10,6 +10,7 @@ from __future__ import annotations
 
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 from parscale.protocol.errors import ErrorCode, ParscaleError
@@ -43,6 +44,58 @@ class AdvanceResult:
     outputs: dict[str, np.ndarray]
     report: StepReport
     failed_ids: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+
+
+@dataclass
+class SystemState:
+    """Everything needed to continue a :class:`ParticleSystem` bit for bit (arrays in row order).
+
+    Attributes
+    ----------
+    ids : ndarray of int64, shape (n,)
+    radius : ndarray, shape (n,)
+        m.
+    time : ndarray, shape (n,)
+        Each particle's own time, s.
+    T : ndarray, shape (n, M)
+        Node temperatures, K, centre first.
+    Q_surface : ndarray, shape (n,)
+        Mean heat flow into each particle over its last step, W.
+    boundary : dict of str to ndarray, shape (n,)
+        Held boundary values, one entry per boundary field of the scene.
+    integrator : str
+        Integrator name in use.
+    integrator_state : dict of str to ndarray
+        What the integrator remembers between steps and bases its choices on:
+        ``exact_cache`` (c, 3) = (dt s, radius m, h W/(m^2 K)) of the cached propagator
+        classes, least recently used first; ``auto_last_keys`` (k, 2) = (radius, h) of
+        the classes ``auto`` saw in its last step. Missing when the integrator has none.
+    counters : dict
+        ``steps``, ``particle_steps``, ``methods`` (dict) and ``integrator_totals`` (dict).
+
+    """
+
+    ids: np.ndarray
+    radius: np.ndarray
+    time: np.ndarray
+    T: np.ndarray
+    Q_surface: np.ndarray
+    boundary: dict[str, np.ndarray]
+    integrator: str
+    integrator_state: dict[str, np.ndarray] = field(default_factory=dict)
+    counters: dict[str, Any] = field(default_factory=dict)
+
+
+def row_block(rows: np.ndarray) -> slice | np.ndarray:
+    """``slice(a, b)`` when ``rows`` is the ascending block ``a, a+1, ..., b-1``, else ``rows``.
+
+    A DEM rank sends its particles in the order it added them, so its rows are one
+    block and the store can be read and written through views instead of gathers.
+    """
+    if rows.size and rows[-1] - rows[0] + 1 == rows.size and (
+            rows.size == 1 or bool((np.diff(rows) == 1).all())):
+        return slice(int(rows[0]), int(rows[-1]) + 1)
+    return rows
 
 
 def per_particle(name: str, value, k: int, ids: np.ndarray | None = None) -> np.ndarray:
@@ -219,12 +272,12 @@ class ParticleSystem:
             self.check_time(ids, rows, t)
         # everything is valid: from here on, state changes
         self._apply_boundary(rows, values)
-        full = rows.size == self.store.n and np.array_equal(rows, np.arange(rows.size))
         store = self.store
-        T = store.T if full else store.T[rows]
-        radius = store.radius if full else store.radius[rows]
-        bc = {name: (store.boundary(name) if full else store.boundary(name)[rows])
-              for name in store.boundary_names}
+        sel = row_block(rows)             # a slice for a contiguous block: views, no gather
+        view = isinstance(sel, slice)
+        T = store.T[sel]
+        radius = store.radius[sel]
+        bc = {name: store.boundary(name)[sel] for name in store.boundary_names}
         surface_start = T[:, -1].copy()
         jump = 0.0
         if self.model.dirichlet:
@@ -236,17 +289,11 @@ class ParticleSystem:
         if not all_ok:
             T[~ok, -1] = surface_start[~ok]
         q_mean = report.Q_mean + jump / dt
-        if full:
-            if all_ok:
-                store.Q_surface[:] = q_mean
-                store.time[:] += dt
-            else:
-                store.Q_surface[ok] = q_mean[ok]
-                store.time[ok] += dt
-        else:
+        if not view:
             store.T[rows] = T
-            store.Q_surface[rows[ok]] = q_mean[ok]
-            store.time[rows[ok]] += dt
+        done = sel if all_ok else rows[ok]
+        store.Q_surface[done] = q_mean if all_ok else q_mean[ok]
+        store.time[done] += dt
         self.steps += 1
         self.particle_steps += int(ok.sum())
         for method, count in report.methods.items():
@@ -271,11 +318,11 @@ class ParticleSystem:
             ids = as_id_array(ids)
             rows = self.store.rows(ids)
         s = self.store
-        full = rows.size == s.n and rows.size and rows[0] == 0 and rows[-1] == s.n - 1 and \
-            np.array_equal(rows, np.arange(s.n))
-        # full batch: read the store directly (copies only what leaves); else gather rows
-        take = (lambda a: a.copy()) if full else (lambda a: a[rows])
-        T = s.T if full else None
+        sel = row_block(rows)
+        view = isinstance(sel, slice)
+        # a contiguous block: read the store through views (copies only what leaves)
+        take = (lambda a: a[sel].copy()) if view else (lambda a: a[rows])
+        T = s.T[sel] if view else None
 
         def profile() -> np.ndarray:
             return T if T is not None else s.T[rows]
@@ -285,7 +332,7 @@ class ParticleSystem:
             "T_centre": lambda: take(s.T[:, 0]),
             "T_mean": lambda: self.model.mean_temperature(profile()),
             "Q_surface": lambda: take(s.Q_surface),
-            "energy": lambda: self.model.energy(profile(), s.radius if full else s.radius[rows]),
+            "energy": lambda: self.model.energy(profile(), s.radius[sel]),
             "time": lambda: take(s.time),
             "radius": lambda: take(s.radius),
             "T_profile": lambda: take(s.T),
@@ -302,3 +349,61 @@ class ParticleSystem:
             "methods": dict(self.method_counts),
             "counters": dict(self.integrator.totals),
         }
+
+    # -- checkpoint support --------------------------------------------------------
+    def export_state(self) -> SystemState:
+        """Copy of the whole state, in store row order (see :class:`SystemState`)."""
+        s = self.store
+        return SystemState(
+            ids=s.ids.copy(), radius=s.radius.copy(), time=s.time.copy(), T=s.T.copy(),
+            Q_surface=s.Q_surface.copy(),
+            boundary={name: s.boundary(name).copy() for name in s.boundary_names},
+            integrator=self.integrator.name,
+            integrator_state=self.integrator.export_memory(),
+            counters={"steps": self.steps, "particle_steps": self.particle_steps,
+                      "methods": dict(self.method_counts),
+                      "integrator_totals": dict(self.integrator.totals)})
+
+    @classmethod
+    def from_state(cls, scene: Scene, state: SystemState,
+                   integrator: str | None = None) -> ParticleSystem:
+        """A new system holding ``state``, validated as strictly as ``add`` and ``set``.
+
+        Rows keep their order, so a restored system steps bit for bit like the one
+        that was saved. ``integrator`` overrides ``state.integrator``; the integrator's
+        remembered classes are restored only when the name is unchanged.
+
+        Raises
+        ------
+        ParscaleError
+            Naming the field that is wrong (shape, NaN, T <= 0, duplicate id, ...).
+
+        """
+        system = cls(scene, integrator or state.integrator)
+        names = system.store.boundary_names
+        if set(state.boundary) != set(names):
+            raise ParscaleError(ErrorCode.CONFIG, f"expected the boundary fields of a "
+                                f"{scene.boundary.kind!r} scene ({', '.join(names)}), got "
+                                f"{', '.join(state.boundary) or 'none'}", "boundary")
+        ids = as_id_array(state.ids)
+        T = np.asarray(state.T, dtype=float)
+        if T.ndim != 2:
+            raise ParscaleError(ErrorCode.SHAPE_MISMATCH,
+                                f"expected shape ({ids.size}, {scene.grid.nodes}), got {T.shape}",
+                                "T")
+        system.add(ids, state.radius, T, state.time)
+        values = system._validated_boundary(ids, state.boundary)
+        q = per_particle("Q_surface", state.Q_surface, ids.size, ids)
+        rows = np.arange(ids.size)
+        system._apply_boundary(rows, values)
+        system.store.Q_surface[:] = q
+        c = state.counters
+        system.steps = int(c.get("steps", 0))
+        system.particle_steps = int(c.get("particle_steps", 0))
+        system.method_counts = {str(k): int(v) for k, v in c.get("methods", {}).items()}
+        system.integrator.totals = {str(k): int(v)
+                                    for k, v in c.get("integrator_totals", {}).items()}
+        if system.integrator.name == state.integrator:
+            system.integrator.import_memory(state.integrator_state)
+        return system
+

@@ -126,15 +126,35 @@ def test_retried_request_is_answered_from_cache_not_applied_twice(server):
                    {"ids": np.array([1])})
     frames = encode_request(step)
     sock.send_multipart(frames)
-    first = recv(sock)
-    sock.send_multipart(frames)     # the retry after a "lost" reply
-    second = recv(sock)
-    assert first.ok and second.ok
-    np.testing.assert_array_equal(first.arrays["T_mean"], second.arrays["T_mean"])
-    assert second.arrays["time"][0] == 1e-3           # applied once
+    assert sock.poll(5000)
+    first_bytes = sock.recv_multipart()
+    first = decode_reply(first_bytes)
+    for _ in range(2):                  # the retries after a "lost" reply
+        sock.send_multipart(frames)
+        assert sock.poll(5000)
+        assert sock.recv_multipart() == first_bytes   # the cached bytes, not a recomputation
+    assert first.ok and first.arrays["time"][0] == 1e-3
+    # a refused request is cached too: its retry gets the same error, nothing changes
+    wrong_t = encode_request(Request(Op.STEP, 3, {"t": 5.0, "dt": 1e-3, "outputs": []},
+                                     {"ids": np.array([1])}))
+    sock.send_multipart(wrong_t)
+    refused = sock.recv_multipart() if sock.poll(5000) else None
+    sock.send_multipart(wrong_t)
+    assert sock.poll(5000) and sock.recv_multipart() == refused
+    assert decode_reply(refused).error.code == ErrorCode.TIME_MISMATCH
+    with Client(server.address) as c:
+        assert c.get([1], ["time"])["time"][0] == 1e-3   # applied once
+        assert c.stats()["cache_hits"] == 3
+    # the cache holds the last 8 replies per client: after 8 newer requests, a retry of
+    # request 2 is a new request, and the time check refuses it (still applied once)
+    for req in range(4, 12):
+        sock.send_multipart(encode_request(Request(Op.PING, req)))
+        assert recv(sock).ok
+    sock.send_multipart(frames)
+    late = recv(sock)
+    assert not late.ok and late.error.code == ErrorCode.TIME_MISMATCH and late.error.ids == [1]
     with Client(server.address) as c:
         assert c.get([1], ["time"])["time"][0] == 1e-3
-        assert c.stats()["cache_hits"] == 1
     sock.close()
 
 

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 from parscale.server.integrators.base import BatchIntegrator, StepReport, StepResult
+from parscale.server.integrators.common import check_class_keys
 from parscale.server.integrators.cvode import CvodeIntegrator
 from parscale.server.integrators.exact import ExactIntegrator
 from parscale.server.models.heat import Boundary, HeatConduction
@@ -50,6 +51,26 @@ class AutoIntegrator(BatchIntegrator):
         if new > max(FREE_CLASSES, radius.size / CLASS_BUILD_COST) and not recurring:
             return self.cvode
         return self.exact
+
+    def export_memory(self) -> dict[str, np.ndarray]:
+        """The exact part's cache and ``auto_last_keys`` (k, 2).
+
+        ``auto_last_keys`` are the (radius, h) classes of the last step; with the cache
+        they steer the next choice.
+        """
+        memory = self.exact.export_memory() if self.exact is not None else {}
+        if self._last_keys is not None:
+            memory["auto_last_keys"] = np.array(self._last_keys, dtype=float).reshape(-1, 2)
+        return memory
+
+    def import_memory(self, memory: dict[str, np.ndarray]) -> None:
+        """Restore :meth:`export_memory`."""
+        last = memory.get("auto_last_keys")
+        if last is not None:
+            last = check_class_keys("auto_last_keys", last, 2).copy()
+        if self.exact is not None:
+            self.exact.import_memory(memory)
+        self._last_keys = last
 
     def advance(self, T: np.ndarray, radius: np.ndarray, bc: Boundary, dt: float) -> StepReport:
         """Advance with the chosen method; ``report.method`` names it."""

@@ -140,6 +140,17 @@ class BatchIntegrator(ABC):
         return StepReport(self.name, ok, q, {self.name: n_ok} if n_ok else {}, result.counters,
                           time.perf_counter() - start, result.messages)
 
+    def export_memory(self) -> dict[str, np.ndarray]:
+        """What the integrator remembers between steps and bases its choices on.
+
+        For checkpoints: an integrator given it by :meth:`import_memory` continues bit
+        for bit. None by default.
+        """
+        return {}
+
+    def import_memory(self, memory: dict[str, np.ndarray]) -> None:  # noqa: B027 - no memory
+        """Restore :meth:`export_memory` (validated; raises CONFIG naming a bad entry)."""
+
     @abstractmethod
     def _step(self, T: np.ndarray, radius: np.ndarray, bc: Boundary, dt: float) -> StepResult:
         """Return the state after ``dt``; must not modify ``T``."""

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+from parscale.protocol.errors import ErrorCode, ParscaleError
 
 
 def phi_functions(x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -36,3 +37,16 @@ def group_rows(*columns: np.ndarray) -> tuple[np.ndarray, list[np.ndarray]]:
     order = np.argsort(inverse, kind="stable")
     bounds = np.searchsorted(inverse[order], np.arange(unique.shape[0] + 1))
     return unique, [order[bounds[i]:bounds[i + 1]] for i in range(unique.shape[0])]
+
+
+def check_class_keys(name: str, keys: np.ndarray, width: int) -> np.ndarray:
+    """Validate restored class keys; raise CONFIG naming ``name`` if they are bad.
+
+    Expected: shape (c, width), finite, every column but the last > 0, the last (h) >= 0.
+    """
+    keys = np.asarray(keys, dtype=float)
+    if keys.ndim != 2 or keys.shape[1] != width or not np.isfinite(keys).all() or \
+            (keys[:, :-1] <= 0).any() or (keys[:, -1] < 0).any():
+        raise ParscaleError(ErrorCode.CONFIG, f"expected finite class keys of shape (c, {width})"
+                            " with dt, radius > 0 and h >= 0", name)
+    return keys

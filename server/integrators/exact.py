@@ -18,7 +18,7 @@ from collections import OrderedDict
 
 import numpy as np
 from parscale.server.integrators.base import BatchIntegrator, StepResult
-from parscale.server.integrators.common import group_rows, phi_functions
+from parscale.server.integrators.common import check_class_keys, group_rows, phi_functions
 from parscale.server.models.heat import Boundary, HeatConduction
 from parscale.server.scene import SolverSpec
 
@@ -97,6 +97,24 @@ class ExactIntegrator(BatchIntegrator):
         return StepResult(T_new, q_mean, np.ones(T.shape[0], bool),
                           {"classes": len(groups), "classes_built": built},
                           start=X[:, :m] if in_place else None)
+
+    def export_memory(self) -> dict[str, np.ndarray]:
+        """``exact_cache``: (c, 3) keys (dt s, radius m, h W/(m^2 K)), least recent first."""
+        return {"exact_cache": np.array(list(self._cache), dtype=float).reshape(-1, 3)}
+
+    def import_memory(self, memory: dict[str, np.ndarray]) -> None:
+        """Rebuild the cached classes (one batched build per dt) in their LRU order.
+
+        A class built alone is bit-equal to the same class built in a batch, so the
+        restored propagators are the saved ones.
+        """
+        if memory.get("exact_cache") is None:
+            return
+        keys = check_class_keys("exact_cache", memory["exact_cache"], 3)[-self.cache_size:]
+        for dt in dict.fromkeys(keys[:, 0].tolist()):
+            self._propagators(keys[keys[:, 0] == dt, 1:], dt)
+        for key in keys.tolist():
+            self._cache.move_to_end(tuple(key))
 
     def _scratch(self, n: int, width: int, which: int = 0) -> np.ndarray:
         """Reused work arrays (no fresh pages every step); valid until the next step."""
