@@ -77,20 +77,25 @@ class ReplyCache:
 
     def __init__(self, per_client: int = 8) -> None:
         self.per_client = int(per_client)
-        self._cache: dict[bytes, OrderedDict[int, list]] = {}
+        self._cache: dict[bytes, OrderedDict[int, tuple[bytes, list]]] = {}
         self.hits = 0
 
-    def get(self, identity: bytes, req: int) -> list | None:
-        """The frames replied to ``(identity, req)``, or None."""
-        frames = self._cache.get(identity, {}).get(req)
-        if frames is not None:
-            self.hits += 1
-        return frames
+    def get(self, identity: bytes, req: int, digest: bytes = b"") -> list | None:
+        """The frames replied to ``(identity, req)``, or None.
 
-    def put(self, identity: bytes, req: int, frames: list) -> None:
-        """Remember the reply frames of ``(identity, req)``."""
+        ``digest`` identifies the request (a hash of its header): a different request
+        that reuses the id, from a restarted client say, is not a retry and gets None.
+        """
+        entry = self._cache.get(identity, {}).get(req)
+        if entry is None or entry[0] != digest:
+            return None
+        self.hits += 1
+        return entry[1]
+
+    def put(self, identity: bytes, req: int, frames: list, digest: bytes = b"") -> None:
+        """Remember the reply frames of ``(identity, req)`` for the request ``digest``."""
         entries = self._cache.setdefault(identity, OrderedDict())
-        entries[req] = frames
+        entries[req] = (digest, frames)
         entries.move_to_end(req)
         while len(entries) > self.per_client:
             entries.popitem(last=False)

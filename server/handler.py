@@ -8,6 +8,7 @@ nothing a client sends can raise out of :meth:`RequestHandler.handle`.
 
 from __future__ import annotations
 
+import hashlib
 import logging
 import time
 from collections.abc import Callable, Sequence
@@ -84,7 +85,9 @@ class RequestHandler:
         except ParscaleError as err:
             op, req = peek_header(frames)
             return self._refuse(record, op, req, err, start)
-        cached = self.cache.get(identity, request.req)
+        # a retry repeats the header (op, req, params, array specs) byte for byte
+        digest = hashlib.blake2b(bytes(frames[0]), digest_size=16).digest()
+        cached = self.cache.get(identity, request.req, digest)
         if cached is not None:
             log.info("client %s: request %d retried, answered from cache", identity.hex(),
                      request.req)
@@ -103,7 +106,7 @@ class RequestHandler:
             reply = self._error(record, request.op.value, err)
             reply.req = request.req
         out = encode_reply(reply)
-        self.cache.put(identity, request.req, out)
+        self.cache.put(identity, request.req, out, digest)
         self.requests[request.op.value] = self.requests.get(request.op.value, 0) + 1
         self.handle_time += time.perf_counter() - start
         return out

@@ -28,11 +28,11 @@ from parscale.server.system import ParticleSystem
 
 DT = 1e-3
 
-#: A DEM rank in its own process. mode "loop": step forever; mode "stdin": one step per
-#: line read. Prints "sending t" before a step and "done t" (new time), "error CODE" or
-#: "timeout" after it.
+#: A DEM rank in its own process. mode "loop": make cfg["steps"] steps, then idle; mode
+#: "stdin": one step per line read. Prints "sending t" before a step and "done t" (new
+#: time), "error CODE" or "timeout" after it.
 WORKER = r"""
-import json, sys
+import json, sys, time
 import numpy as np
 from parscale.client import Client, ClientTimeout, ParscaleError
 cfg = json.loads(sys.argv[1])
@@ -54,16 +54,18 @@ def step():
     print("done", repr(t), flush=True)
 print("ready", flush=True)
 if cfg["mode"] == "loop":
-    while True:
+    for _ in range(cfg["steps"]):
         step()
+    time.sleep(3600)
 for _ in sys.stdin:
     step()
 """
 
 
-def start_worker(address, ids, *, mode, name="worker", t=0.0, timeout=30.0, retries=0):
+def start_worker(address, ids, *, mode, name="worker", t=0.0, timeout=30.0, retries=0,
+                 steps=0):
     cfg = {"address": address, "ids": [int(i) for i in ids], "mode": mode, "name": name,
-           "t": t, "dt": DT, "timeout": timeout, "retries": retries}
+           "t": t, "dt": DT, "timeout": timeout, "retries": retries, "steps": steps}
     proc = subprocess.Popen([sys.executable, "-c", WORKER, json.dumps(cfg)],
                             stdin=subprocess.PIPE, stdout=subprocess.PIPE, bufsize=0)
     assert read_line(proc, 20) == "ready"
@@ -112,15 +114,24 @@ def client_names(client):
 # ---------------------------------------------------------------------------
 
 
+@pytest.fixture
+def slow_server(tmp_path):
+    """A server whose steps of 20000 particles of 24 nodes take ~0.5 s."""
+    srv = ServerProcess(tmp_path, nodes=24)
+    yield srv
+    srv.stop()
+
+
 @pytest.mark.parametrize("delay", [0.0, 0.05])
-def test_client_killed_mid_step_is_applied_once_or_not_at_all(server, delay):
-    """SIGKILL of a DEM rank while its step is in flight (delay 0: maybe not sent yet;
-    0.05 s: sent, and the server is still integrating 20000 particles)."""
+def test_client_killed_mid_step_is_applied_once_or_not_at_all(slow_server, delay):
+    """SIGKILL of a DEM rank while its third step is in flight (delay 0: maybe not sent
+    yet; 0.05 s: sent, and the server is still integrating 20000 particles)."""
+    server = slow_server
     rng = np.random.default_rng(11)
     ids = np.arange(20_000)
     with Client(server.address, timeout=30) as c:
         c.add(ids, rng.uniform(5e-4, 3e-3, ids.size), 700.0)
-    victim = start_worker(server.address, ids, mode="loop", name="victim")
+    victim = start_worker(server.address, ids, mode="loop", name="victim", steps=3)
     try:
         while (line := read_line(victim)) != f"sending {2 * DT!r}":   # two steps acknowledged
             assert line.split()[0] in ("sending", "done"), line
