@@ -54,19 +54,24 @@ class ServerProcess:
     """A real ``parscale serve`` process on a free loopback port."""
 
     def __init__(self, tmp_path, nodes=12, integrator="auto", bind="tcp://127.0.0.1:*",
-                 extra=(), scene_toml=None):
+                 extra=(), scene_toml=None, *, args=None, name="server"):
+        """``args`` replaces the scene options (e.g. ``["--restore", FILE]``); ``name``
+        names the log file, so that several servers can share ``tmp_path``."""
         import re
         import subprocess
         import time
 
-        scene = tmp_path / "scene.toml"
-        scene.write_text(scene_toml if scene_toml is not None
-                         else SCENE_TOML.format(nodes=nodes, integrator=integrator))
-        self.scene_path = scene
-        self.log_path = tmp_path / "server.log"
+        self.scene_path = None
+        if args is None:
+            scene = tmp_path / "scene.toml"
+            scene.write_text(scene_toml if scene_toml is not None
+                             else SCENE_TOML.format(nodes=nodes, integrator=integrator))
+            self.scene_path = scene
+            args = ["--scene", str(scene)]
+        self.log_path = tmp_path / f"{name}.log"
         self._log = open(self.log_path, "w+")
         self.proc = subprocess.Popen(
-            [sys.executable, "-m", "parscale.server.cli", "serve", "--scene", str(scene),
+            [sys.executable, "-m", "parscale.server.cli", "serve", *args,
              "--bind", bind, "--log-level", "DEBUG", *extra],
             stdout=subprocess.DEVNULL, stderr=self._log)
         deadline = time.monotonic() + 20
@@ -89,15 +94,20 @@ class ServerProcess:
     def alive(self) -> bool:
         return self.proc.poll() is None
 
-    def stop(self):
+    def stop(self, sig=None) -> int:
+        """Stop with ``sig`` (SIGTERM by default) and return the exit code."""
+        import signal
+        import subprocess
+
         if self.proc.poll() is None:
-            self.proc.terminate()
+            self.proc.send_signal(signal.SIGTERM if sig is None else sig)
             try:
                 self.proc.wait(10)
-            except Exception:
+            except subprocess.TimeoutExpired:
                 self.proc.kill()
                 self.proc.wait()
         self._log.close()
+        return self.proc.returncode
 
 
 @pytest.fixture

@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import SCENE_TOML, make_scene
+from conftest import SCENE_TOML, ServerProcess, make_scene
 from parscale.client import Client
 from parscale.protocol.codec import decode_reply, encode_request
 from parscale.protocol.errors import ErrorCode, ParscaleError
@@ -420,39 +420,9 @@ def test_checkpointer_refuses_bad_settings(tmp_path):
 # ---------------------------------------------------------------------------
 
 
-class Serve:
-    """``parscale serve ARGS`` on a free loopback port (conftest.ServerProcess always
-    passes --scene, which --restore excludes)."""
-
-    def __init__(self, tmp_path: Path, *args: str, name: str = "server"):
-        self.log_path = tmp_path / f"{name}.log"
-        self._log = open(self.log_path, "w")
-        self.proc = subprocess.Popen(
-            [sys.executable, "-m", "parscale.server.cli", "serve", "--bind",
-             "tcp://127.0.0.1:*", "--log-level", "INFO", *args],
-            stdout=subprocess.DEVNULL, stderr=self._log)
-        self.address = None
-        deadline = time.monotonic() + 20
-        while self.address is None and time.monotonic() < deadline and self.proc.poll() is None:
-            match = re.search(r"listening on (\S+)", self.log_path.read_text())
-            self.address = match.group(1) if match else time.sleep(0.05)
-        if self.address is None:
-            self.stop()
-            raise RuntimeError(f"server did not start:\n{self.log_path.read_text()}")
-
-    def log(self) -> str:
-        return self.log_path.read_text()
-
-    def stop(self, sig=signal.SIGTERM) -> int:
-        if self.proc.poll() is None:
-            self.proc.send_signal(sig)
-            try:
-                self.proc.wait(10)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait()
-        self._log.close()
-        return self.proc.returncode
+def Serve(tmp_path: Path, *args: str, name: str = "server") -> ServerProcess:  # noqa: N802
+    """``parscale serve ARGS`` on a free loopback port (ARGS replace the scene options)."""
+    return ServerProcess(tmp_path, args=list(args), name=name)
 
 
 def write_scene(tmp_path: Path) -> Path:
