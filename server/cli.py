@@ -48,7 +48,7 @@ def _build_parser() -> argparse.ArgumentParser:
     src.add_argument("--example", metavar="NAME", help="a built-in example case instead")
     run.add_argument("--out", type=Path, default=Path("results"), metavar="DIR",
                      help="output directory (default: ./results)")
-    run.add_argument("--integrator", choices=("auto", "exact", "cvode"),
+    run.add_argument("--integrator", choices=("auto", "exact", "cvode", "lumped"),
                      help="override the scene's solver.integrator")
     run.add_argument("--no-plot", action="store_true", help="do not write plot.png")
     run.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -89,7 +89,7 @@ def _build_parser() -> argparse.ArgumentParser:
     serve.add_argument("--bind", default=DEFAULT_ENDPOINT, metavar="ADDR",
                        help=f"endpoint to bind (default {DEFAULT_ENDPOINT}; loopback only unless "
                        "you say otherwise; ipc:///path works too)")
-    serve.add_argument("--integrator", choices=("auto", "exact", "cvode"),
+    serve.add_argument("--integrator", choices=("auto", "exact", "cvode", "lumped"),
                        help="override the scene's solver.integrator")
     serve.add_argument("--max-message-mb", type=float, default=1024.0, metavar="MB",
                        help="largest message accepted (default 1024)")

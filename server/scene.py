@@ -18,7 +18,8 @@ Example::
     h_fluid = 100.0
 
     [solver]
-    integrator = "auto"       # auto | exact | cvode
+    integrator = "auto"       # auto | exact | cvode | lumped
+    accuracy = 0.1            # K, optional: auto lumps particles predicted within it
     rtol = 1e-6
     atol = 1e-6               # K
 """
@@ -38,7 +39,7 @@ from parscale.server.grid import SphericalGrid
 from parscale.server.models.material import Material
 
 SURFACE_KINDS = ("flux", "dirichlet")
-INTEGRATORS = ("auto", "exact", "cvode")
+INTEGRATORS = ("auto", "exact", "cvode", "lumped")
 
 #: Boundary fields a scene of each kind accepts, and their default values.
 _FLUX_DEFAULTS = {"T_fluid": 300.0, "h_fluid": 0.0, "Q_contact": 0.0, "Q_imposed": 0.0,
@@ -80,6 +81,7 @@ class SolverSpec:
     rtol: float = 1e-6
     atol: float = 1e-6
     max_steps: int = 10000
+    accuracy: float | None = None   # K: ``auto`` lumps particles predicted within it
 
 
 @dataclass(frozen=True)
@@ -117,6 +119,8 @@ class Scene:
             rtol=solver_t.number("rtol", 1e-6, minimum=1e-14, maximum=1e-1),
             atol=solver_t.number("atol", 1e-6, minimum=0.0, exclusive=True),
             max_steps=solver_t.integer("max_steps", 10000, minimum=10),
+            accuracy=solver_t.number("accuracy", None, minimum=0.0, exclusive=True)
+            if solver_t.has("accuracy") else None,
         )
         solver_t.done()
         root.done()
@@ -124,6 +128,10 @@ class Scene:
             raise config_error(root.key("solver.integrator"),
                                "'exact' needs a linear scene, but material.emissivity > 0 "
                                "makes the radiation boundary nonlinear; use 'cvode' or 'auto'")
+        if solver.integrator == "lumped" and (boundary.kind != "flux" or material.radiates):
+            raise config_error(root.key("solver.integrator"),
+                               "'lumped' needs a linear flux scene (no Dirichlet surface, "
+                               "emissivity 0); use 'auto' with solver.accuracy instead")
         return cls(SphericalGrid(nodes), material, boundary, solver, copy.deepcopy(data))
 
     @classmethod

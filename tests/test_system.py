@@ -128,3 +128,61 @@ def test_auto_builds_recurring_classes_for_continuous_radii():
     system = make_system(8, n=n, radius=rng.uniform(5e-4, 2e-3, n), h_fluid=50.0)
     methods = [system.advance(np.arange(n), 1e-3).report.method for _ in range(4)]
     assert methods == ["cvode", "exact", "exact", "exact"]
+
+
+def test_auto_lumps_particles_within_the_accuracy_target_and_stays_within_it():
+    """Half the particles at tiny Biot number take the lumped model; every output stays within
+    solver.accuracy of the fully resolved run, with data changing every step."""
+    from parscale.server.scene import Scene
+    from parscale.server.system import ParticleSystem
+
+    rng = np.random.default_rng(9)
+    n = 40
+    radius = np.where(np.arange(n) % 2 == 0, 2e-4, 5e-3)       # Bi 2e-4 and 5e-3 at h = 1
+    T0 = rng.uniform(300, 900, n)
+
+    def system(integrator, accuracy=None):
+        data = {"grid": {"nodes": 16},
+                "material": {"density": 1000.0, "heat_capacity": 300.0, "conductivity": 1.0},
+                "boundary": {"h_fluid": 1.0},
+                "solver": {"integrator": integrator,
+                           **({"accuracy": accuracy} if accuracy else {})}}
+        s = ParticleSystem(Scene.from_dict(data))
+        s.add(np.arange(n), radius, T0)
+        return s
+
+    target = 0.1
+    mixed, resolved = system("auto", target), system("exact")
+    names = ["T_surface", "T_centre", "T_mean", "energy"]
+    lumped_steps = 0
+    for _ in range(100):
+        bc = {"T_fluid": rng.uniform(300, 900, n), "Q_contact": rng.normal(0, 1e-6, n)}
+        a = mixed.advance(np.arange(n), 1e-2, bc, outputs=names)
+        b = resolved.advance(np.arange(n), 1e-2, bc, outputs=names)
+        lumped_steps += a.report.methods.get("lumped", 0)
+        for k in ("T_surface", "T_centre", "T_mean"):
+            assert np.abs(a.outputs[k] - b.outputs[k]).max() <= target, k
+    # the small particles always (their bound is ~0.02 K), a big one only while its drive is
+    # small enough for its bound to fit the target
+    assert 100 * n // 2 <= lumped_steps < 0.6 * 100 * n
+    assert a.report.methods["lumped"] >= n // 2 and a.report.methods["exact"] > 0
+
+
+def test_lumped_model_conserves_energy_and_matches_the_exact_mean():
+    system = make_system(10, n=3, radius=np.array([1e-4, 2e-4, 3e-4]), T0=800.0,
+                         integrator="lumped")
+    E0 = system.outputs(np.arange(3), ["energy"])["energy"]
+    total = np.zeros(3)
+    for _ in range(50):
+        res = system.advance(np.arange(3), 1e-2, {"T_fluid": 300.0, "h_fluid": 50.0,
+                                                  "Q_contact": 1e-3}, outputs=["Q_surface"])
+        total += res.outputs["Q_surface"] * 1e-2
+    dE = system.outputs(np.arange(3), ["energy"])["energy"] - E0
+    np.testing.assert_allclose(dE, total, rtol=1e-10)
+    # lumped with the Bi/5 correction against the exponential of the exact lumped ODE
+    R, C = 1e-4, 1000.0 * 300.0 * 4 / 3 * np.pi * 1e-12
+    h_eff = 50.0 / (1 + 50.0 * R / 1.0 / 5)
+    k = h_eff * 4 * np.pi * R**2 / C
+    T_inf = 300.0 + 1e-3 / (1 + 50.0 * R / 5) / (h_eff * 4 * np.pi * R**2)
+    expected = T_inf + (800.0 - T_inf) * np.exp(-k * 0.5)
+    assert system.outputs([0], ["T_mean"])["T_mean"][0] == pytest.approx(expected, rel=1e-12)

@@ -4,13 +4,15 @@ from parscale.server.integrators.auto import AutoIntegrator
 from parscale.server.integrators.base import BatchIntegrator, StepReport
 from parscale.server.integrators.cvode import CvodeIntegrator
 from parscale.server.integrators.exact import ExactIntegrator
+from parscale.server.integrators.lumped import LumpedIntegrator
 
 #: Integrator name -> class; the scene's ``solver.integrator`` picks from here.
 INTEGRATORS: dict[str, type[BatchIntegrator]] = {
     "auto": AutoIntegrator,
     "exact": ExactIntegrator,
     "cvode": CvodeIntegrator,
+    "lumped": LumpedIntegrator,
 }
 
 __all__ = ["INTEGRATORS", "AutoIntegrator", "BatchIntegrator", "CvodeIntegrator",
-           "ExactIntegrator", "StepReport"]
+           "ExactIntegrator", "LumpedIntegrator", "StepReport"]

@@ -14,6 +14,7 @@ from parscale.server.integrators.base import BatchIntegrator, StepReport, StepRe
 from parscale.server.integrators.common import check_class_keys
 from parscale.server.integrators.cvode import CvodeIntegrator
 from parscale.server.integrators.exact import ExactIntegrator
+from parscale.server.integrators.lumped import LumpedIntegrator, predicted_error
 from parscale.server.models.heat import Boundary, HeatConduction
 from parscale.server.scene import SolverSpec
 
@@ -32,6 +33,8 @@ class AutoIntegrator(BatchIntegrator):
         super().__init__(model, solver)
         self.exact = ExactIntegrator(model, solver) if model.is_linear else None
         self.cvode = CvodeIntegrator(model, solver)
+        self.lumped = (LumpedIntegrator(model, solver) if solver.accuracy is not None
+                       and model.is_linear and not model.dirichlet else None)
         self._last_keys: np.ndarray | None = None
 
     def choose(self, radius: np.ndarray, bc: Boundary, dt: float) -> BatchIntegrator:
@@ -73,12 +76,48 @@ class AutoIntegrator(BatchIntegrator):
         self._last_keys = last
 
     def advance(self, T: np.ndarray, radius: np.ndarray, bc: Boundary, dt: float) -> StepReport:
-        """Advance with the chosen method; ``report.method`` names it."""
+        """Advance with the chosen method(s); ``report.methods`` counts particles per method.
+
+        With ``solver.accuracy`` set, particles whose predicted lumped error
+        (:func:`~parscale.server.integrators.lumped.predicted_error`) is within it take the
+        lumped model, the rest the resolved method.
+        """
+        if self.lumped is not None and T.shape[0]:
+            lump = predicted_error(self.model, T, radius, bc) <= self.solver.accuracy
+            if lump.all():
+                return self._run(self.lumped, T, radius, bc, dt)
+            if lump.any():
+                return self._split(lump, T, radius, bc, dt)
         chosen = self.choose(radius, bc, dt) if T.shape[0] else self.cvode
-        report = chosen.advance(T, radius, bc, dt)
+        return self._run(chosen, T, radius, bc, dt)
+
+    def _run(self, method: BatchIntegrator, T, radius, bc, dt) -> StepReport:
+        report = method.advance(T, radius, bc, dt)
         for key, value in report.counters.items():
-            self.totals[f"{chosen.name}.{key}"] = self.totals.get(f"{chosen.name}.{key}", 0) + value
+            self.totals[f"{method.name}.{key}"] = self.totals.get(f"{method.name}.{key}", 0) + value
         return report
+
+    def _split(self, lump: np.ndarray, T, radius, bc, dt) -> StepReport:
+        """Lumped particles and resolved particles as two sub-batches, one report."""
+        parts = []
+        for mask in (lump, ~lump):
+            sub_T = T[mask]
+            sub_bc = {k: v[mask] for k, v in bc.items()}
+            method = self.lumped if mask is lump else self.choose(radius[mask], sub_bc, dt)
+            report = self._run(method, sub_T, radius[mask], sub_bc, dt)
+            T[mask] = sub_T
+            parts.append((mask, report))
+        ok = np.empty(T.shape[0], bool)
+        q = np.empty(T.shape[0])
+        methods: dict[str, int] = {}
+        for mask, report in parts:
+            ok[mask], q[mask] = report.ok, report.Q_mean
+            for name, count in report.methods.items():
+                methods[name] = methods.get(name, 0) + count
+        counters = {f"{r.method}.{k}": v for _, r in parts for k, v in r.counters.items()}
+        return StepReport("auto", ok, q, methods, counters,
+                          sum(r.wall_time for _, r in parts),
+                          [m for _, r in parts for m in r.messages])
 
     def _step(self, T, radius, bc, dt) -> StepResult:  # pragma: no cover - advance overrides
         raise NotImplementedError
