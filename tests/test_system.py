@@ -186,3 +186,26 @@ def test_lumped_model_conserves_energy_and_matches_the_exact_mean():
     T_inf = 300.0 + 1e-3 / (1 + 50.0 * R / 5) / (h_eff * 4 * np.pi * R**2)
     expected = T_inf + (800.0 - T_inf) * np.exp(-k * 0.5)
     assert system.outputs([0], ["T_mean"])["T_mean"][0] == pytest.approx(expected, rel=1e-12)
+
+
+def test_auto_skips_particles_in_equilibrium_until_their_data_change():
+    from parscale.server.scene import Scene
+    from parscale.server.system import ParticleSystem
+
+    scene = Scene.from_dict({"grid": {"nodes": 12},
+                             "material": {"density": 1000.0, "heat_capacity": 300.0,
+                                          "conductivity": 1.0},
+                             "boundary": {"h_fluid": 20.0, "T_fluid": 400.0},
+                             "solver": {"accuracy": 0.05}})
+    s = ParticleSystem(scene)
+    s.add(np.arange(4), 5e-3, [400.0, 400.01, 420.0, 400.0])
+    E0 = s.outputs(np.arange(4), ["energy"])["energy"]
+    res = s.advance(np.arange(4), 1e-2, {"Q_contact": [0.0, 0.0, 0.0, 1e-3]})
+    assert res.report.methods["skipped"] == 2                   # ids 0 and 1
+    np.testing.assert_array_equal(s.store.T[:2], [[400.0] * 12, [400.01] * 12])
+    np.testing.assert_array_equal(res.outputs["Q_surface"][:2], 0.0)
+    dE = s.outputs(np.arange(4), ["energy"])["energy"] - E0
+    np.testing.assert_allclose(dE, res.outputs["Q_surface"] * 1e-2, rtol=1e-10, atol=1e-15)
+    res = s.advance(np.arange(4), 1e-2, {"T_fluid": 500.0})        # data change: integrated
+    assert "skipped" not in res.report.methods
+    np.testing.assert_array_equal(s.store.time, 2e-2)

@@ -78,18 +78,28 @@ class AutoIntegrator(BatchIntegrator):
     def advance(self, T: np.ndarray, radius: np.ndarray, bc: Boundary, dt: float) -> StepReport:
         """Advance with the chosen method(s); ``report.methods`` counts particles per method.
 
-        With ``solver.accuracy`` set, particles whose predicted lumped error
-        (:func:`~parscale.server.integrators.lumped.predicted_error`) is within it take the
-        lumped model, the rest the resolved method.
+        With ``solver.accuracy`` set: particles in equilibrium (every node within the
+        accuracy of ``T_fluid``, no imposed or contact flow, no source) are not integrated
+        ("skipped": state unchanged, no heat flow); particles whose predicted lumped error
+        (:func:`~parscale.server.integrators.lumped.predicted_error`) fits take the lumped
+        model; the rest the resolved method.
         """
-        if self.lumped is not None and T.shape[0]:
-            lump = predicted_error(self.model, T, radius, bc) <= self.solver.accuracy
-            if lump.all():
-                return self._run(self.lumped, T, radius, bc, dt)
-            if lump.any():
-                return self._split(lump, T, radius, bc, dt)
-        chosen = self.choose(radius, bc, dt) if T.shape[0] else self.cvode
+        n = T.shape[0]
+        if self.lumped is not None and n:
+            skip = self.equilibrium(T, bc)
+            lump = ~skip & (predicted_error(self.model, T, radius, bc) <= self.solver.accuracy)
+            if skip.any() or lump.any():
+                return self._partition(skip, lump, T, radius, bc, dt)
+        chosen = self.choose(radius, bc, dt) if n else self.cvode
         return self._run(chosen, T, radius, bc, dt)
+
+    def equilibrium(self, T: np.ndarray, bc: Boundary) -> np.ndarray:
+        """Particles with nothing to integrate at the accuracy target, shape (n,) bool."""
+        quiet = (bc["Q_contact"] == 0.0) & (bc["Q_imposed"] == 0.0) & (bc["q_source"] == 0.0)
+        if not quiet.any():
+            return quiet
+        spread = np.abs(T - bc["T_fluid"][:, None]).max(axis=1)
+        return quiet & (spread <= self.solver.accuracy)
 
     def _run(self, method: BatchIntegrator, T, radius, bc, dt) -> StepReport:
         report = method.advance(T, radius, bc, dt)
@@ -97,27 +107,30 @@ class AutoIntegrator(BatchIntegrator):
             self.totals[f"{method.name}.{key}"] = self.totals.get(f"{method.name}.{key}", 0) + value
         return report
 
-    def _split(self, lump: np.ndarray, T, radius, bc, dt) -> StepReport:
-        """Lumped particles and resolved particles as two sub-batches, one report."""
-        parts = []
-        for mask in (lump, ~lump):
+    def _partition(self, skip: np.ndarray, lump: np.ndarray, T, radius, bc, dt) -> StepReport:
+        """Skipped, lumped and resolved particles as sub-batches, one report."""
+        n = T.shape[0]
+        ok = np.ones(n, bool)
+        q = np.zeros(n)                           # skipped: no heat flow, state unchanged
+        methods: dict[str, int] = {"skipped": int(skip.sum())} if skip.any() else {}
+        counters: dict[str, int] = {}
+        messages: list[str] = []
+        wall = 0.0
+        for mask, lumped in ((lump, True), (~(skip | lump), False)):
+            if not mask.any():
+                continue
             sub_T = T[mask]
             sub_bc = {k: v[mask] for k, v in bc.items()}
-            method = self.lumped if mask is lump else self.choose(radius[mask], sub_bc, dt)
+            method = self.lumped if lumped else self.choose(radius[mask], sub_bc, dt)
             report = self._run(method, sub_T, radius[mask], sub_bc, dt)
             T[mask] = sub_T
-            parts.append((mask, report))
-        ok = np.empty(T.shape[0], bool)
-        q = np.empty(T.shape[0])
-        methods: dict[str, int] = {}
-        for mask, report in parts:
             ok[mask], q[mask] = report.ok, report.Q_mean
             for name, count in report.methods.items():
                 methods[name] = methods.get(name, 0) + count
-        counters = {f"{r.method}.{k}": v for _, r in parts for k, v in r.counters.items()}
-        return StepReport("auto", ok, q, methods, counters,
-                          sum(r.wall_time for _, r in parts),
-                          [m for _, r in parts for m in r.messages])
+            counters.update({f"{report.method}.{k}": v for k, v in report.counters.items()})
+            messages += report.messages
+            wall += report.wall_time
+        return StepReport("auto", ok, q, methods, counters, wall, messages)
 
     def _step(self, T, radius, bc, dt) -> StepResult:  # pragma: no cover - advance overrides
         raise NotImplementedError
