@@ -56,25 +56,27 @@ class ExactIntegrator(BatchIntegrator):
     def classes_needed(self, radius: np.ndarray, bc: Boundary,
                        dt: float) -> tuple[np.ndarray, int]:
         """Class keys the batch needs (shape (c, 2)) and how many are not cached yet."""
-        columns = self.class_keys(radius, bc)
-        keys, groups = group_rows(*columns)
-        self._grouped = (columns, keys, groups)   # reused by the step that follows
+        keys, _ = self._grouping(*self.class_keys(radius, bc))
         missing = sum((float(dt), float(r), float(h)) not in self._cache for r, h in keys)
         return keys, missing
 
-    def _groups(self, radius: np.ndarray, bc: Boundary) -> tuple[np.ndarray, list[np.ndarray]]:
-        columns = self.class_keys(radius, bc)
-        if self._grouped is not None and all(
-                a is b for a, b in zip(self._grouped[0], columns, strict=True)):
-            _, keys, groups = self._grouped
-        else:
-            keys, groups = group_rows(*columns)
-        self._grouped = None
+    def _grouping(self, *columns: np.ndarray) -> tuple[np.ndarray, list[np.ndarray]]:
+        """:func:`group_rows`, remembered while the columns keep their values.
+
+        Several classes need a sort; radii and h rarely change between coupling steps, so
+        the last multi-class grouping is kept and reused after an O(n) comparison.
+        """
+        last = self._grouped
+        if last is not None and all(a.shape == b.shape and np.array_equal(a, b)
+                                    for a, b in zip(last[0], columns, strict=True)):
+            return last[1], last[2]
+        keys, groups = group_rows(*columns)
+        self._grouped = ([c.copy() for c in columns], keys, groups) if len(groups) > 1 else None
         return keys, groups
 
     def _step(self, T: np.ndarray, radius: np.ndarray, bc: Boundary, dt: float) -> StepResult:
         m = self.model.n_nodes
-        keys, groups = self._groups(radius, bc)
+        keys, groups = self._grouping(*self.class_keys(radius, bc))
         P, built = self._propagators(keys, dt)
         X = self._scratch(T.shape[0], m + 2)     # [T, u_s, q_source]: one product per class
         X[:, :m] = T
