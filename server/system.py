@@ -16,7 +16,7 @@ import numpy as np
 from parscale.protocol.errors import ErrorCode, ParscaleError
 from parscale.protocol.fields import OUTPUT_FIELDS
 from parscale.server.integrators import INTEGRATORS, StepReport
-from parscale.server.models.heat import HeatConduction
+from parscale.server.models.heat import HeatConduction, cube
 from parscale.server.scene import NON_NEGATIVE, TEMPERATURES, Scene
 from parscale.server.store import ParticleStore, as_id_array
 
@@ -281,7 +281,7 @@ class ParticleSystem:
         surface_start = T[:, -1].copy()
         jump = 0.0
         if self.model.dirichlet:
-            jump = self.model.capacity_unit[-1] * radius**3 * (bc["T_wall"] - surface_start)
+            jump = self.model.capacity_unit[-1] * cube(radius) * (bc["T_wall"] - surface_start)
             T[:, -1] = bc["T_wall"]
         report = self.integrator.advance(T, radius, bc, dt)   # writes only successful rows
         ok = report.ok

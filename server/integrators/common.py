@@ -15,8 +15,10 @@ def phi_functions(x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     small = np.abs(x) < 1e-3
     xs = np.where(small, 1.0, x)
     em1 = np.expm1(xs)
-    phi1 = np.where(small, 1.0 + x / 2 + x**2 / 6 + x**3 / 24, em1 / xs)
-    phi2 = np.where(small, 0.5 + x / 6 + x**2 / 24 + x**3 / 120, (em1 - xs) / xs**2)
+    x2 = x * x
+    x3 = x2 * x           # not x**3: numpy's pow for exponent 3 is ~100x slower
+    phi1 = np.where(small, 1.0 + x / 2 + x2 / 6 + x3 / 24, em1 / xs)
+    phi2 = np.where(small, 0.5 + x / 6 + x2 / 24 + x3 / 120, (em1 - xs) / (xs * xs))
     return np.exp(x), phi1, phi2
 
 

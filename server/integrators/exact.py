@@ -19,7 +19,7 @@ from collections import OrderedDict
 import numpy as np
 from parscale.server.integrators.base import BatchIntegrator, StepResult
 from parscale.server.integrators.common import check_class_keys, group_rows, phi_functions
-from parscale.server.models.heat import Boundary, HeatConduction
+from parscale.server.models.heat import Boundary, HeatConduction, cube
 from parscale.server.scene import SolverSpec
 
 
@@ -173,7 +173,7 @@ class ExactIntegrator(BatchIntegrator):
         Xi = (left * (dt * p2)[:, None, :]) @ force_right
         # forcing vectors (W per unit input) of the solved nodes
         F = np.zeros((k, mi, 2))
-        F[:, :, 1] = np.multiply.outer(radius**3, model.grid.volume[:mi])
+        F[:, :, 1] = np.multiply.outer(cube(radius), model.grid.volume[:mi])
         if not model.dirichlet:
             F[:, -1, 0] = 1.0
         full_T = np.zeros((k, m + 2, m))            # rows: T(dt) nodes, mean T_s, mean T_{M-2}

@@ -19,7 +19,7 @@ from __future__ import annotations
 import numpy as np
 from parscale.server.integrators.base import BatchIntegrator, StepResult
 from parscale.server.integrators.common import phi_functions
-from parscale.server.models.heat import Boundary, HeatConduction
+from parscale.server.models.heat import Boundary, HeatConduction, cube
 from parscale.server.scene import SolverSpec
 
 #: Error of the corrected model against the resolved profile: right after a jump in the
@@ -71,7 +71,7 @@ class LumpedIntegrator(BatchIntegrator):
         rho_c = model.material.volumetric_heat_capacity
         R = radius
         area = model.grid.surface_area * R**2
-        C = rho_c * model.grid.total_volume * R**3
+        C = rho_c * model.grid.total_volume * cube(R)
         corr = 1.0 / (1.0 + biot(model, R, bc["h_fluid"]) / 5.0)
         q_extra = bc["Q_contact"] + bc["Q_imposed"]
         k = bc["h_fluid"] * area * corr / C                            # 1/s

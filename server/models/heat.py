@@ -34,6 +34,17 @@ from parscale.server.models.material import STEFAN_BOLTZMANN, Material
 Boundary = Mapping[str, np.ndarray]
 
 
+def cube(x: np.ndarray) -> np.ndarray:
+    """``x**3`` by multiplication (numpy's pow for exponent 3 is ~100x slower)."""
+    return x * x * x
+
+
+def fourth(x: np.ndarray) -> np.ndarray:
+    """``x**4`` by multiplication."""
+    x2 = x * x
+    return x2 * x2
+
+
 @dataclass
 class HeatBatch:
     """Constants of the right-hand side for one batch and coupling step (see ``prepare``).
@@ -102,7 +113,7 @@ class HeatConduction:
     # -- geometry scaled to each particle -------------------------------------
     def capacity(self, radius: np.ndarray) -> np.ndarray:
         """Node heat capacities ``C_i`` in J/K, shape (n, M)."""
-        return np.multiply.outer(radius**3, self.capacity_unit)
+        return np.multiply.outer(cube(radius), self.capacity_unit)
 
     def conductance(self, radius: np.ndarray) -> np.ndarray:
         """Face conductances ``G_f`` in W/K, shape (n, M - 1)."""
@@ -110,11 +121,11 @@ class HeatConduction:
 
     def energy(self, T: np.ndarray, radius: np.ndarray) -> np.ndarray:
         """Stored energy ``sum_i C_i T_i`` in J, shape (n,)."""
-        return radius**3 * (T @ self.capacity_unit)
+        return cube(radius) * (T @ self.capacity_unit)
 
     def volume(self, radius: np.ndarray) -> np.ndarray:
         """Particle volume in m^3, shape (n,)."""
-        return self.grid.total_volume * radius**3
+        return self.grid.total_volume * cube(radius)
 
     # -- right-hand side -------------------------------------------------------
     def surface_flow(self, T: np.ndarray, radius: np.ndarray, bc: Boundary) -> np.ndarray:
@@ -122,17 +133,17 @@ class HeatConduction:
         Ts = T[:, -1]
         if self.dirichlet:   # what the held node conducts inward, less the source it absorbs
             return (radius * self.conductance_unit[-1] * (Ts - T[:, -2])
-                    - radius**3 * self.grid.volume[-1] * bc["q_source"])
+                    - cube(radius) * self.grid.volume[-1] * bc["q_source"])
         area = self.grid.surface_area * radius**2
         q = area * bc["h_fluid"] * (bc["T_fluid"] - Ts) + bc["Q_contact"] + bc["Q_imposed"]
         if self.radiates:
             q = q + (self.material.emissivity * STEFAN_BOLTZMANN) * area * (
-                bc["T_radiation"] ** 4 - Ts**4)
+                fourth(bc["T_radiation"]) - fourth(Ts))
         return q
 
     def prepare(self, radius: np.ndarray, bc: Boundary) -> HeatBatch:
         """Per-batch constants of the right-hand side, computed once per coupling step."""
-        r3 = radius**3
+        r3 = cube(radius)
         source = None
         if np.any(bc["q_source"] != 0.0):
             source = np.multiply.outer(r3 * bc["q_source"], self.grid.volume)
