@@ -298,7 +298,8 @@ class ParticleSystem:
         self.particle_steps += int(ok.sum())
         for method, count in report.methods.items():
             self.method_counts[method] = self.method_counts.get(method, 0) + count
-        return AdvanceResult(ids, ok, self.outputs(ids, outputs, rows=rows), report, ids[~ok])
+        return AdvanceResult(ids, ok, self.outputs(ids, outputs, rows=rows, sel=sel), report,
+                             ids[~ok])
 
     # -- outputs -----------------------------------------------------------------
     @staticmethod
@@ -311,14 +312,16 @@ class ParticleSystem:
         return names
 
     def outputs(self, ids, names: Iterable[str] = DEFAULT_OUTPUTS, *,
-                rows: np.ndarray | None = None) -> dict[str, np.ndarray]:
+                rows: np.ndarray | None = None,
+                sel: slice | np.ndarray | None = None) -> dict[str, np.ndarray]:
         """Current per-particle outputs for ``ids`` (see ``OUTPUT_FIELDS``), in the order of ids."""
         names = self._check_outputs(names)
         if rows is None:
             ids = as_id_array(ids)
             rows = self.store.rows(ids)
         s = self.store
-        sel = row_block(rows)
+        if sel is None:
+            sel = row_block(rows)
         view = isinstance(sel, slice)
         # a contiguous block: read the store through views (copies only what leaves)
         take = (lambda a: a[sel].copy()) if view else (lambda a: a[rows])
