@@ -40,6 +40,10 @@ class StepReport:
         Seconds spent in the call.
     messages : list of str
         Diagnostics for failed particles.
+    extra : ndarray, shape (n, k), or None
+        Mean rates of the model's further quadratures over the step (reactive
+        models: reaction heat in W, then the molar flow of each gas species into
+        the particle in kmol/s); zero for failed particles.
 
     """
 
@@ -50,14 +54,15 @@ class StepReport:
     counters: dict[str, int] = field(default_factory=dict)
     wall_time: float = 0.0
     messages: list[str] = field(default_factory=list)
+    extra: np.ndarray | None = None
 
 
 @dataclass
 class StepResult:
     """What :meth:`BatchIntegrator._step` returns (arrays over the batch).
 
-    ``T`` is either a new array, or the input array itself updated in place; in the
-    latter case ``start`` must hold a copy of the start state, so that failed rows
+    ``T`` (the state, whatever the model's layout) is either a new array, or the
+    input array itself updated in place; in the latter case ``start`` must hold a copy of the start state, so that failed rows
     can be put back.
     """
 
@@ -67,19 +72,7 @@ class StepResult:
     counters: dict[str, int] = field(default_factory=dict)
     messages: list[str] = field(default_factory=list)
     start: np.ndarray | None = None
-
-
-def valid_rows(T: np.ndarray) -> np.ndarray:
-    """Rows of ``T`` (shape (n, M)) that are finite and > 0 K everywhere.
-
-    Two whole-array reductions decide the common all-valid case; rows are checked
-    one by one (vectorised) only when something is wrong.
-    """
-    with np.errstate(invalid="ignore", over="ignore"):
-        if T.size and T.min() > 0.0 and np.isfinite(T.sum()):
-            return np.ones(T.shape[0], bool)
-        return (T.min(axis=1) > 0.0) & np.isfinite(T.sum(axis=1)) if T.size else \
-            np.ones(T.shape[0], bool)
+    extra: np.ndarray | None = None
 
 
 class BatchIntegrator(ABC):
@@ -87,8 +80,9 @@ class BatchIntegrator(ABC):
 
     Parameters
     ----------
-    model : HeatConduction
-        The physics.
+    model : HeatConduction or PorousParticle
+        The physics: it supplies ``valid_rows(state)`` and
+        ``instant_rates(state, radius, bc, **context)``.
     solver : SolverSpec
         Tolerances and limits.
 
@@ -101,19 +95,25 @@ class BatchIntegrator(ABC):
         self.solver = solver
         self.totals: dict[str, int] = {}
 
-    def advance(self, T: np.ndarray, radius: np.ndarray, bc: Boundary, dt: float) -> StepReport:
-        """Advance ``T`` (shape (n, M), updated in place for particles that succeed) by ``dt``.
+    def advance(self, T: np.ndarray, radius: np.ndarray, bc: Boundary, dt: float,
+                **context) -> StepReport:
+        """Advance the state ``T`` (updated in place for particles that succeed) by ``dt``.
 
         Parameters
         ----------
-        T : ndarray, shape (n, M)
-            Node temperatures in K.
+        T : ndarray, shape (n, width)
+            The state: node temperatures in K, shape (n, M), for heat models; the
+            flattened node-interleaved state for reactive models.
         radius : ndarray, shape (n,)
             Radii in m.
         bc : mapping of str to ndarray, shape (n,)
             Boundary values of the scene's surface kind.
         dt : float
             Step in s (>= 0).
+        **context
+            Further per-particle inputs a model needs (reactive models: ``T_fixed``,
+            the held temperatures of isothermal scenes, and ``step_hint``, a per-particle
+            internal step size the integrator reads and updates).
 
         """
         if not np.isfinite(dt) or dt < 0:
@@ -121,11 +121,14 @@ class BatchIntegrator(ABC):
         start = time.perf_counter()
         n = T.shape[0]
         if n == 0 or dt == 0.0:
-            q = self.model.surface_flow(T, radius, bc) if n else np.zeros(0)
+            q, extra = self.model.instant_rates(T, radius, bc, **context)
             return StepReport(self.name, np.ones(n, bool), q, {self.name: n} if n else {},
-                              wall_time=time.perf_counter() - start)
-        result = self._step(T, radius, bc, dt)
-        ok = result.ok & valid_rows(result.T) & np.isfinite(result.Q_mean)
+                              wall_time=time.perf_counter() - start, extra=extra)
+        result = self._step(T, radius, bc, dt, **context)
+        ok = result.ok & self.model.valid_rows(result.T) & np.isfinite(result.Q_mean)
+        extra = result.extra
+        if extra is not None:
+            ok &= np.isfinite(extra).all(axis=1)
         n_ok = int(ok.sum())
         if result.T is T:                 # updated in place: put failed rows back
             if n_ok < n:
@@ -135,10 +138,12 @@ class BatchIntegrator(ABC):
         else:
             T[ok] = result.T[ok]
         q = np.where(ok, result.Q_mean, 0.0)
+        if extra is not None:
+            extra = np.where(ok[:, None], extra, 0.0)
         for key, value in result.counters.items():
             self.totals[key] = self.totals.get(key, 0) + int(value)
         return StepReport(self.name, ok, q, {self.name: n_ok} if n_ok else {}, result.counters,
-                          time.perf_counter() - start, result.messages)
+                          time.perf_counter() - start, result.messages, extra)
 
     def export_memory(self) -> dict[str, np.ndarray]:
         """What the integrator remembers between steps and bases its choices on.
@@ -152,5 +157,6 @@ class BatchIntegrator(ABC):
         """Restore :meth:`export_memory` (validated; raises CONFIG naming a bad entry)."""
 
     @abstractmethod
-    def _step(self, T: np.ndarray, radius: np.ndarray, bc: Boundary, dt: float) -> StepResult:
-        """Return the state after ``dt``; must not modify ``T``."""
+    def _step(self, T: np.ndarray, radius: np.ndarray, bc: Boundary, dt: float,
+              **context) -> StepResult:
+        """Return the state after ``dt``; must not modify ``T`` unless ``start`` is set."""

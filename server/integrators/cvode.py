@@ -1,11 +1,14 @@
 """CVODE (SUNDIALS BDF, via scikit-sundae) on the whole batch, band linear solver.
 
-The state of particle ``p`` is ``[T_0 .. T_{M-1}, E_in]`` where ``E_in`` is the
-heat that entered through the surface during the step (a quadrature, so that the
-reported mean flow ``E_in / dt`` comes from the boundary law and the energy
-balance is a real check of the scheme). Particles are stacked one after
-another, so the Jacobian is banded with lower bandwidth 2 and upper bandwidth 1;
-CVODE builds it by difference quotients (4 batched rhs calls).
+The state of particle ``p`` is its model state followed by the model's
+quadratures: for heat, ``[T_0 .. T_{M-1}, E_in]`` where ``E_in`` is the heat that
+entered through the surface during the step (a quadrature, so that the reported
+mean flow ``E_in / dt`` comes from the boundary law and the energy balance is a
+real check of the scheme); for a reactive particle, its node-interleaved state
+and ``[E_in, E_reaction, N_in per gas species]``. Particles are stacked one after
+another, so the Jacobian is banded (heat: lower bandwidth 2, upper 1; reactive:
+about the number of variables per node); CVODE builds it by difference quotients.
+The quadratures are left out of the error test.
 
 Boundary data jump at every coupling step, so the integrator is re-initialised
 each step (a BDF method carried across the jump would degrade to first order).
@@ -30,23 +33,29 @@ class CvodeIntegrator(BatchIntegrator):
         super().__init__(model, solver)
         self._contexts: dict[int, _SolverContext] = {}
 
-    def _step(self, T: np.ndarray, radius: np.ndarray, bc: Boundary, dt: float) -> StepResult:
+    def _step(self, T: np.ndarray, radius: np.ndarray, bc: Boundary, dt: float,
+              **context) -> StepResult:
         counters = {"rhs": 0, "jac": 0, "solves": 0, "bisections": 0}
         T_new = T.copy()
-        q = np.zeros(T.shape[0])
+        quad = np.zeros((T.shape[0], self.model.n_quad))
         ok = np.zeros(T.shape[0], bool)
         messages: list[str] = []
-        self._solve(np.arange(T.shape[0]), T, radius, bc, dt, T_new, q, ok, counters, messages)
-        return StepResult(T_new, q, ok, counters, messages)
+        self._solve(np.arange(T.shape[0]), T, radius, bc, dt, context, T_new, quad, ok,
+                    counters, messages)
+        return StepResult(T_new, quad[:, 0], ok, counters, messages,
+                          extra=quad[:, 1:] if quad.shape[1] > 1 else None)
 
-    def _solve(self, rows, T, radius, bc, dt, T_new, q, ok, counters, messages) -> None:
+    def _solve(self, rows, T, radius, bc, dt, context, T_new, quad, ok, counters,
+               messages) -> None:
         # failure isolation: bisect a failing batch (a per-particle loop only on failure)
+        sub = {k: v[rows] for k, v in context.items() if v is not None}
         success, y, msg = self._solve_batch(T[rows], radius[rows],
-                                            {k: v[rows] for k, v in bc.items()}, dt, counters)
+                                            {k: v[rows] for k, v in bc.items()}, dt, sub,
+                                            counters)
         if success:
-            m = self.model.n_nodes
-            T_new[rows] = y[:, :m]
-            q[rows] = y[:, m] / dt
+            w = self.model.width
+            T_new[rows] = y[:, :w]
+            quad[rows] = y[:, w:] / dt
             ok[rows] = True
         elif rows.size == 1:
             messages.append(f"row {int(rows[0])}: CVODE failed: {msg}")
@@ -54,13 +63,14 @@ class CvodeIntegrator(BatchIntegrator):
             counters["bisections"] += 1
             half = rows.size // 2
             for part in (rows[:half], rows[half:]):
-                self._solve(part, T, radius, bc, dt, T_new, q, ok, counters, messages)
+                self._solve(part, T, radius, bc, dt, context, T_new, quad, ok, counters,
+                            messages)
 
-    def _solve_batch(self, T, radius, bc, dt, counters) -> tuple[bool, np.ndarray, str]:
+    def _solve_batch(self, T, radius, bc, dt, extra, counters) -> tuple[bool, np.ndarray, str]:
         n, m = T.shape
-        width = m + 1
+        width = m + self.model.n_quad
         context = self._context(n, width)
-        context.batch = self.model.prepare(radius, bc)
+        context.batch = self.model.cvode_prepare(T, radius, bc, **extra)
         y0 = np.zeros((n, width))
         y0[:, :m] = T
         try:
@@ -88,9 +98,11 @@ class CvodeIntegrator(BatchIntegrator):
             context = _SolverContext(self.model, n, width)
             tol = self.solver
             atol = np.full((n, width), tol.atol)
-            atol[:, width - 1] = 1e30  # the quadrature does not steer the step size
-            context.solver = CVODE(context.rhs, method="BDF", linsolver="band", lband=2,
-                                   uband=1, rtol=tol.rtol, atol=atol.ravel(),
+            atol[:, : self.model.width] = self.model.absolute_tolerance(tol)
+            atol[:, self.model.width:] = 1e30  # the quadratures do not steer the step size
+            lband, uband = self.model.cvode_band
+            context.solver = CVODE(context.rhs, method="BDF", linsolver="band", lband=lband,
+                                   uband=uband, rtol=tol.rtol, atol=atol.ravel(),
                                    max_num_steps=tol.max_steps)
         self._contexts[n] = context
         while len(self._contexts) > 4:
@@ -108,8 +120,7 @@ class _SolverContext:
         self.solver: CVODE | None = None
 
     def rhs(self, t: float, y: np.ndarray, yp: np.ndarray) -> None:
-        m = self.width - 1
+        m = self.model.width
         Y = y.reshape(self.n, self.width)
         out = yp.reshape(self.n, self.width)
-        _, q_in = self.model.rhs_batch(Y[:, :m], self.batch, out[:, :m])
-        out[:, m] = q_in
+        self.model.cvode_rhs(Y[:, :m], self.batch, out[:, :m], out[:, m:])

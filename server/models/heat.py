@@ -39,6 +39,19 @@ def cube(x: np.ndarray) -> np.ndarray:
     return x * x * x
 
 
+def valid_temperatures(T: np.ndarray) -> np.ndarray:
+    """Rows of ``T`` (shape (n, M)) that are finite and > 0 K everywhere.
+
+    Two whole-array reductions decide the common all-valid case; rows are checked
+    one by one (vectorised) only when something is wrong.
+    """
+    with np.errstate(invalid="ignore", over="ignore"):
+        if T.size and T.min() > 0.0 and np.isfinite(T.sum()):
+            return np.ones(T.shape[0], bool)
+        return (T.min(axis=1) > 0.0) & np.isfinite(T.sum(axis=1)) if T.size else \
+            np.ones(T.shape[0], bool)
+
+
 def fourth(x: np.ndarray) -> np.ndarray:
     """``x**4`` by multiplication."""
     x2 = x * x
@@ -109,6 +122,42 @@ class HeatConduction:
     def is_linear(self) -> bool:
         """Whether the semi-discrete system is linear (no radiation)."""
         return not self.radiates
+
+    # -- the interface the integrators' base and CVODE use ----------------------
+    #: quadratures CVODE carries per particle: the heat that entered, J
+    n_quad = 1
+    #: lower and upper bandwidth of one particle's [T_0 .. T_{M-1}, E_in]
+    cvode_band = (2, 1)
+
+    @property
+    def width(self) -> int:
+        """State values per particle (M)."""
+        return self.grid.nodes
+
+    @staticmethod
+    def valid_rows(T: np.ndarray) -> np.ndarray:
+        """Rows that are finite and > 0 K everywhere."""
+        return valid_temperatures(T)
+
+    def instant_rates(self, T: np.ndarray, radius: np.ndarray,
+                      bc: Boundary) -> tuple[np.ndarray, None]:
+        """Heat flow into each particle now (W) and no further rates."""
+        return (self.surface_flow(T, radius, bc) if T.shape[0] else np.zeros(0)), None
+
+    @staticmethod
+    def absolute_tolerance(solver) -> float:
+        """CVODE's absolute tolerance on the state, K."""
+        return solver.atol
+
+    def cvode_prepare(self, T: np.ndarray, radius: np.ndarray, bc: Boundary) -> HeatBatch:
+        """Per-batch constants for :meth:`cvode_rhs`."""
+        return self.prepare(radius, bc)
+
+    def cvode_rhs(self, T: np.ndarray, batch: HeatBatch, out: np.ndarray,
+                  out_quad: np.ndarray) -> None:
+        """Write ``dT/dt`` into ``out`` and the heat flow in W into ``out_quad[:, 0]``."""
+        _, q_in = self.rhs_batch(T, batch, out)
+        out_quad[:, 0] = q_in
 
     # -- geometry scaled to each particle -------------------------------------
     def capacity(self, radius: np.ndarray) -> np.ndarray:
