@@ -14,6 +14,7 @@ import zmq.auth
 from numpy.typing import ArrayLike
 from parscale.protocol.codec import decode_reply, encode_request
 from parscale.protocol.errors import ErrorCode, ParscaleError
+from parscale.protocol.fields import BOUNDARY_FIELDS
 from parscale.protocol.messages import DEFAULT_ENDPOINT, PROTOCOL_VERSION, Op, Reply, Request
 
 DEFAULT_OUTPUTS = ("T_surface", "T_centre", "T_mean", "Q_surface")
@@ -158,13 +159,19 @@ class Client:
         return self.server_info.get("scene", {})
 
     def add(self, ids: ArrayLike, radius: ArrayLike, T_initial: ArrayLike,
-            time: float = 0.0) -> int:
-        """Add particles: ids (n,), radius (m, scalar or (n,)), T_initial (K, (n,) or (n, M))."""
+            time: float = 0.0, c_initial: ArrayLike | None = None) -> int:
+        """Add particles: ids (n,), radius (m, scalar or (n,)), T_initial (K, (n,) or (n, M)).
+
+        ``c_initial`` (scenes with species): kmol/m^3, shape (n, K) or (n, M, K), species
+        in the order of ``scene["species"]``; default the scene's initial values.
+        """
         ids = _ids(ids)
         n = ids.size
         arrays = {"ids": ids, "radius": _floats(radius, n),
                   "T_initial": np.asarray(T_initial, np.float64)
                   if np.ndim(T_initial) == 2 else _floats(T_initial, n)}
+        if c_initial is not None:
+            arrays["c_initial"] = np.ascontiguousarray(c_initial, dtype=np.float64)
         return self.call(Op.ADD, {"time": float(time)}, arrays).params["n"]
 
     def remove(self, ids: ArrayLike) -> int:
@@ -187,7 +194,9 @@ class Client:
         outputs : iterable of str
             Output fields wanted (``T_surface``, ``T_centre``, ``T_mean``, ``Q_surface``, ...).
         **boundary : float or array_like of shape (n,)
-            Boundary fields (``T_fluid`` K, ``h_fluid`` W/(m^2 K), ``Q_contact`` W, ...).
+            Boundary fields (``T_fluid`` K, ``h_fluid`` W/(m^2 K), ``Q_contact`` W, ...);
+            per-gas-species fields (``c_fluid``, ``k_mass``, ``N_imposed``, ``c_wall``) take
+            shape (n, G), or a scalar for all.
 
         Returns
         -------
@@ -197,7 +206,7 @@ class Client:
 
         """
         ids = _ids(ids)
-        arrays = {"ids": ids, **{k: _floats(v, ids.size) for k, v in boundary.items()}}
+        arrays = {"ids": ids, **self._boundary_arrays(boundary, ids.size)}
         reply = self.call(Op.STEP, {"t": float(t), "dt": float(dt), "outputs": list(outputs)},
                           arrays)
         self.last_step_info = reply.params
@@ -210,8 +219,19 @@ class Client:
     def set(self, ids: ArrayLike, **boundary: ArrayLike) -> int:
         """Set held boundary values now; ``T_reset`` resets whole profiles."""
         ids = _ids(ids)
-        arrays = {"ids": ids, **{k: _floats(v, ids.size) for k, v in boundary.items()}}
+        arrays = {"ids": ids, **self._boundary_arrays(boundary, ids.size)}
         return self.call(Op.SET, {}, arrays).params["n"]
+
+    def _boundary_arrays(self, boundary: dict[str, ArrayLike], n: int) -> dict[str, np.ndarray]:
+        """Boundary values as float64 arrays; scalars of per-species fields fill (n, G)."""
+        gas = len((self.scene or {}).get("gas_species", ()))
+        out = {}
+        for name, value in boundary.items():
+            if name in SPECIES_FIELDS and np.ndim(value) == 0 and gas:
+                out[name] = np.full((n, gas), float(value))
+            else:
+                out[name] = _floats(value, n)
+        return out
 
     def checkpoint(self, path: str | os.PathLike | None = None) -> dict[str, Any]:
         """Have the server write its whole particle state to a checkpoint file now.
@@ -298,6 +318,10 @@ def _ids(ids: ArrayLike) -> np.ndarray:
         raise ParscaleError(ErrorCode.SHAPE_MISMATCH, f"expected integer ids, got {arr.dtype}",
                             "ids")
     return np.ascontiguousarray(arr.astype(np.int64, copy=False).ravel())
+
+
+#: Boundary fields with one column per gas species.
+SPECIES_FIELDS = frozenset(name for name, f in BOUNDARY_FIELDS.items() if f.shape == "n,G")
 
 
 def _floats(value: ArrayLike, n: int) -> np.ndarray:

@@ -2,8 +2,14 @@
 
 Server, client, stand-alone runs and the protocol documentation all take their
 names from here. Every field is float64 on the wire. ``shape`` is a rule:
-``"n"`` is one value per particle, ``"n,M"`` one value per particle and node.
-Heat flows are rates in W, positive into the particle.
+``"n"`` is one value per particle, ``"n,M"`` one value per particle and node;
+in scenes with species, ``"n,G"`` has one column per gas species, ``"n,S"`` one
+per solid species and ``"n,K"`` one per species (gas first, then solid, in the
+order the server's ``hello`` reply lists them), ``"n,M,K"`` one value per
+particle, node and species. A per-gas-species input may also be sent with shape
+(n,) when the scene has one gas species. Heat flows are rates in W, molar flows
+in kmol/s, both positive into the particle; gas concentrations are per m^3 of
+pore gas, solid ones per m^3 of particle.
 """
 
 from __future__ import annotations
@@ -22,7 +28,8 @@ class Field:
     unit : str
         SI unit.
     shape : str
-        ``"n"`` (per particle) or ``"n,M"`` (per particle and radial node).
+        ``"n"`` (per particle), ``"n,M"`` (per particle and radial node), or a
+        per-species rule ``"n,G"``, ``"n,S"``, ``"n,K"``, ``"n,M,K"``.
     doc : str
         One-line meaning.
     liggghts : str
@@ -56,7 +63,19 @@ BOUNDARY_FIELDS: dict[str, Field] = _table(
     Field("q_source", "W/m^3", "n", "uniform volumetric heat source in the particle"),
     Field("T_reset", "K", "n", "set every node to this value before the step (acts once)",
           "heatReset"),
+    Field("c_fluid", "kmol/m^3", "n,G", "ambient concentration of each gas species",
+          "<species>Fluid"),
+    Field("k_mass", "m/s", "n,G", "film mass-transfer coefficient of each gas species",
+          "<species>TransCoeff"),
+    Field("N_imposed", "kmol/s", "n,G", "imposed molar flow of each gas species, + into "
+          "the particle", "<species>Flux"),
+    Field("c_wall", "kmol/m^3", "n,G", "held surface concentration (gas species declared "
+          "surface = \"dirichlet\")"),
 )
+
+#: Shape rules of the per-species fields and the scene size they count.
+SPECIES_SHAPES = {"n,G": "gas species", "n,S": "solid species", "n,K": "species",
+                  "n,M,K": "nodes x species"}
 
 #: Per-particle results a client may request.
 OUTPUT_FIELDS: dict[str, Field] = _table(
@@ -69,4 +88,11 @@ OUTPUT_FIELDS: dict[str, Field] = _table(
     Field("time", "s", "n", "the particle's own time"),
     Field("radius", "m", "n", "particle radius", "radius"),
     Field("T_profile", "K", "n,M", "temperature at every radial node, centre first"),
+    Field("N_surface", "kmol/s", "n,G", "mean molar flow of each gas species into the "
+          "particle over the last step"),
+    Field("Q_reaction", "W", "n", "mean heat released by reactions over the last step"),
+    Field("conversion", "1", "n,S", "conversion 1 - mean c / c_initial of each solid species"),
+    Field("c_mean", "kmol/m^3", "n,K", "volume-average concentration of each species"),
+    Field("c_surface", "kmol/m^3", "n,K", "surface-node concentration of each species"),
+    Field("c_profile", "kmol/m^3", "n,M,K", "concentration of every species at every node"),
 )

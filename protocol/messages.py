@@ -297,8 +297,10 @@ class Array:
 
 
 def field_array(f: Field, required: bool = False) -> Array:
-    """Return the wire :class:`Array` of a per-particle field (float64, (n,) or (n,M))."""
-    shape = {"n": ((1,), "(n,)"), "n,M": ((2,), "(n,M)")}[f.shape]
+    """Return the wire :class:`Array` of a per-particle field (float64; shape by its rule)."""
+    shape = {"n": ((1,), "(n,)"), "n,M": ((2,), "(n,M)"), "n,G": ((1, 2), "(n,G) or (n,)"),
+             "n,S": ((2,), "(n,S)"), "n,K": ((2,), "(n,K)"),
+             "n,M,K": ((3,), "(n,M,K)")}[f.shape]
     return Array(f.name, "<f8", shape[0], shape[1], required, f.unit, f.doc)
 
 
@@ -365,7 +367,10 @@ OPS: dict[Op, OpSpec] = _ops(
            arrays=(IDS,
                    Array("radius", "<f8", (1,), "(n,)", unit="m", doc="radius, > 0"),
                    Array("T_initial", "<f8", (1, 2), "(n,) or (n,M)", unit="K",
-                         doc="uniform initial temperature, or a full profile (centre first)")),
+                         doc="uniform initial temperature, or a full profile (centre first)"),
+                   Array("c_initial", "<f8", (2, 3), "(n,K) or (n,M,K)", False, "kmol/m^3",
+                         doc="scenes with species: uniform initial concentrations, or full "
+                         "profiles (default: the scene's initial values)")),
            reply_params=(N_REPLY,)),
     OpSpec(Op.REMOVE, "Remove particles (all ids must be held).",
            arrays=(IDS,), reply_params=(N_REPLY,)),

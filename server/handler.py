@@ -16,7 +16,6 @@ from collections.abc import Callable, Sequence
 import numpy as np
 from parscale.protocol.codec import decode_request, encode_reply, peek_header
 from parscale.protocol.errors import ErrorCode, ParscaleError
-from parscale.protocol.fields import OUTPUT_FIELDS
 from parscale.protocol.messages import (
     PROTOCOL_VERSION,
     SERVER_NAME,
@@ -160,18 +159,28 @@ class RequestHandler:
     # -- operations -------------------------------------------------------------
     def scene_summary(self) -> dict:
         """What a client needs to know about the scene."""
-        scene = self.system.scene
+        system = self.system
+        scene = system.scene
         m = scene.material
-        return {
+        summary = {
             "nodes": scene.grid.nodes,
             "surface": scene.boundary.kind,
-            "boundary_fields": list(scene.boundary.fields),
-            "boundary_defaults": dict(scene.boundary.defaults),
-            "outputs": list(OUTPUT_FIELDS),
-            "integrator": scene.solver.integrator,
-            "material": {"density": m.density, "heat_capacity": m.heat_capacity,
-                         "conductivity": m.conductivity, "emissivity": m.emissivity},
+            "boundary_fields": list(system.boundary_fields),
+            "boundary_defaults": {k: v.tolist() for k, v in
+                                  system.store.boundary_defaults.items()},
+            "outputs": list(system.output_names),
+            "integrator": system.integrator.name,
+            "material": None if m is None else {
+                "density": m.density, "heat_capacity": m.heat_capacity,
+                "conductivity": m.conductivity, "emissivity": m.emissivity},
         }
+        if scene.chemistry is not None:
+            chem = scene.chemistry
+            summary["species"] = list(chem.names)
+            summary["gas_species"] = [s.name for s in chem.gas]
+            summary["solid_species"] = [s.name for s in chem.solid]
+            summary["reactions"] = [r.name for r in chem.network.reactions]
+        return summary
 
     def _hello(self, request: Request, record: ClientRecord) -> Handled:
         check_version(request.params["protocol"], "protocol")
@@ -182,7 +191,8 @@ class RequestHandler:
 
     def _add(self, request: Request, record: ClientRecord) -> Handled:
         a = request.arrays
-        self.system.add(a["ids"], a["radius"], a["T_initial"], request.params.get("time", 0.0))
+        self.system.add(a["ids"], a["radius"], a["T_initial"], request.params.get("time", 0.0),
+                        a.get("c_initial"))
         return {"n": int(a["ids"].size)}, {}
 
     def _remove(self, request: Request, record: ClientRecord) -> Handled:

@@ -37,9 +37,10 @@ from parscale.protocol.fields import BOUNDARY_FIELDS
 from parscale.server.config import Table, config_error
 from parscale.server.grid import SphericalGrid
 from parscale.server.models.material import Material
+from parscale.server.models.species import Chemistry, read_chemistry
 
-SURFACE_KINDS = ("flux", "dirichlet")
-INTEGRATORS = ("auto", "exact", "cvode", "lumped")
+SURFACE_KINDS = ("flux", "dirichlet")   # "isothermal" is set, never read
+INTEGRATORS = ("auto", "exact", "cvode", "lumped", "rosenbrock")
 
 #: Boundary fields a scene of each kind accepts, and their default values.
 _FLUX_DEFAULTS = {"T_fluid": 300.0, "h_fluid": 0.0, "Q_contact": 0.0, "Q_imposed": 0.0,
@@ -82,6 +83,7 @@ class SolverSpec:
     atol: float = 1e-6
     max_steps: int = 10000
     accuracy: float | None = None   # K: ``auto`` lumps particles predicted within it
+    atol_concentration: float = 1e-10   # kmol/m^3, reactive scenes
 
 
 @dataclass(frozen=True)
@@ -94,15 +96,27 @@ class Scene:
     """
 
     grid: SphericalGrid
-    material: Material
+    material: Material | None
     boundary: BoundarySpec
     solver: SolverSpec = field(default_factory=SolverSpec)
     source: dict[str, Any] = field(default_factory=dict, compare=False, repr=False)
+    chemistry: Chemistry | None = None
 
     @property
     def is_linear(self) -> bool:
-        """Whether the heat equation is linear with constant coefficients (no radiation)."""
-        return not (self.boundary.kind == "flux" and self.material.radiates)
+        """Whether the scene is plain linear heat conduction (no radiation, no chemistry)."""
+        return self.chemistry is None and not (
+            self.boundary.kind == "flux" and self.material.radiates)
+
+    @property
+    def reactive(self) -> bool:
+        """Whether the scene declares species (and so uses the porous-particle model)."""
+        return self.chemistry is not None
+
+    @property
+    def isothermal(self) -> bool:
+        """Whether the scene has no heat equation (species without ``[material]``)."""
+        return self.material is None
 
     @classmethod
     def from_dict(cls, data: dict[str, Any], path: str = "") -> Scene:
@@ -111,8 +125,13 @@ class Scene:
         grid_t = root.table("grid")
         nodes = grid_t.integer("nodes", minimum=3, maximum=512)
         grid_t.done()
-        material = Material.from_table(root.table("material"))
-        boundary = _read_boundary(root.table("boundary", {}))
+        chemistry = read_chemistry(root)
+        if chemistry is not None and not root.has("material"):
+            material = None                     # isothermal: no heat equation
+            boundary = _read_isothermal_boundary(root)
+        else:
+            material = Material.from_table(root.table("material"))
+            boundary = _read_boundary(root.table("boundary", {}))
         solver_t = root.table("solver", {})
         solver = SolverSpec(
             integrator=solver_t.choice("integrator", INTEGRATORS, "auto"),
@@ -121,18 +140,15 @@ class Scene:
             max_steps=solver_t.integer("max_steps", 10000, minimum=10),
             accuracy=solver_t.number("accuracy", None, minimum=0.0, exclusive=True)
             if solver_t.has("accuracy") else None,
+            atol_concentration=solver_t.number("atol_concentration", 1e-10, minimum=0.0,
+                                               exclusive=True),
         )
         solver_t.done()
         root.done()
-        if solver.integrator == "exact" and boundary.kind == "flux" and material.radiates:
-            raise config_error(root.key("solver.integrator"),
-                               "'exact' needs a linear scene, but material.emissivity > 0 "
-                               "makes the radiation boundary nonlinear; use 'cvode' or 'auto'")
-        if solver.integrator == "lumped" and (boundary.kind != "flux" or material.radiates):
-            raise config_error(root.key("solver.integrator"),
-                               "'lumped' needs a linear flux scene (no Dirichlet surface, "
-                               "emissivity 0); use 'auto' with solver.accuracy instead")
-        return cls(SphericalGrid(nodes), material, boundary, solver, copy.deepcopy(data))
+        scene = cls(SphericalGrid(nodes), material, boundary, solver, copy.deepcopy(data),
+                    chemistry)
+        _check_integrator(scene, root.key("solver.integrator"))
+        return scene
 
     @classmethod
     def from_file(cls, path: str | Path) -> Scene:
@@ -143,6 +159,36 @@ class Scene:
             except tomllib.TOMLDecodeError as exc:
                 raise config_error(str(path), f"not valid TOML: {exc}") from None
         return cls.from_dict(data)
+
+
+def _check_integrator(scene: Scene, key: str) -> None:
+    """Refuse an integrator that cannot run the scene, saying what to use instead."""
+    solver, material, boundary = scene.solver, scene.material, scene.boundary
+    if scene.reactive:
+        if solver.integrator in ("exact", "lumped"):
+            raise config_error(key, f"{solver.integrator!r} is for plain heat conduction; a "
+                               "scene with species needs 'rosenbrock', 'cvode' or 'auto'")
+        if solver.accuracy is not None:
+            raise config_error("solver.accuracy", "model skipping by accuracy is for plain heat "
+                               "conduction scenes; remove it from a scene with species")
+        return
+    if solver.integrator == "rosenbrock":
+        raise config_error(key, "'rosenbrock' is for scenes with species; use 'auto', "
+                           "'exact' or 'cvode' for plain heat conduction")
+    if solver.integrator == "exact" and boundary.kind == "flux" and material.radiates:
+        raise config_error(key, "'exact' needs a linear scene, but material.emissivity > 0 "
+                           "makes the radiation boundary nonlinear; use 'cvode' or 'auto'")
+    if solver.integrator == "lumped" and (boundary.kind != "flux" or material.radiates):
+        raise config_error(key, "'lumped' needs a linear flux scene (no Dirichlet surface, "
+                           "emissivity 0); use 'auto' with solver.accuracy instead")
+
+
+def _read_isothermal_boundary(root: Table) -> BoundarySpec:
+    """An isothermal scene has no heat boundary; only ``T_reset`` sets temperatures."""
+    if root.has("boundary"):
+        raise config_error(root.key("boundary"), "an isothermal scene (species, no [material]) "
+                           "has no heat boundary; per-species boundaries go in [species.<name>]")
+    return BoundarySpec(kind="isothermal", defaults=MappingProxyType({}))
 
 
 def _read_boundary(table: Table) -> BoundarySpec:

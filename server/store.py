@@ -44,17 +44,23 @@ class ParticleStore:
     ----------
     n_nodes : int
         Radial nodes per particle (M).
-    boundary_defaults : mapping of str to float
-        Boundary fields held per particle and the value a new particle starts with.
+    boundary_defaults : mapping of str to float or ndarray
+        Boundary fields held per particle and the value a new particle starts with
+        (an array of shape (G,) for per-species fields: one column per gas species).
     capacity : int
         Initial number of rows allocated.
+    extras : mapping of str to (shape, default)
+        Further per-particle arrays a scene needs (concentrations, reaction rates,
+        step sizes, ...): the shape of one particle's entry and its initial value.
 
     """
 
-    def __init__(self, n_nodes: int, boundary_defaults: Mapping[str, float],
-                 capacity: int = 64) -> None:
+    def __init__(self, n_nodes: int, boundary_defaults: Mapping[str, float | np.ndarray],
+                 capacity: int = 64,
+                 extras: Mapping[str, tuple[tuple[int, ...], float]] | None = None) -> None:
         self.n_nodes = int(n_nodes)
-        self.boundary_defaults = dict(boundary_defaults)
+        self.boundary_defaults = {k: np.asarray(v, float) for k, v in boundary_defaults.items()}
+        self.extra_defaults = {k: float(d) for k, (_, d) in (extras or {}).items()}
         self.n = 0
         self.version = 0  # bumped on every add/remove (row layout change)
         cap = max(int(capacity), 1)
@@ -63,7 +69,8 @@ class ParticleStore:
         self._time = np.empty(cap)
         self._T = np.empty((cap, self.n_nodes))
         self._q_surface = np.zeros(cap)
-        self._boundary = {k: np.empty(cap) for k in self.boundary_defaults}
+        self._boundary = {k: np.empty((cap, *v.shape)) for k, v in self.boundary_defaults.items()}
+        self._extras = {k: np.empty((cap, *shape)) for k, (shape, _) in (extras or {}).items()}
         self._sorted_ids: np.ndarray | None = None
         self._sorted_rows: np.ndarray | None = None
 
@@ -96,6 +103,15 @@ class ParticleStore:
     def boundary(self, name: str) -> np.ndarray:
         """Held boundary values of field ``name``, shape (n,)."""
         return self._boundary[name][: self.n]
+
+    def extra(self, name: str) -> np.ndarray:
+        """Per-particle array ``name`` declared in ``extras``, shape (n, ...)."""
+        return self._extras[name][: self.n]
+
+    @property
+    def extra_names(self) -> tuple[str, ...]:
+        """Names of the extra per-particle arrays."""
+        return tuple(self._extras)
 
     @property
     def boundary_names(self) -> tuple[str, ...]:
@@ -153,6 +169,8 @@ class ParticleStore:
         self._q_surface[rows] = 0.0
         for name, arr in self._boundary.items():
             arr[rows] = self.boundary_defaults[name]
+        for name, arr in self._extras.items():
+            arr[rows] = self.extra_defaults[name]
         self.n += k
         self._changed()
         return rows
@@ -175,7 +193,7 @@ class ParticleStore:
 
     def _arrays(self) -> list[np.ndarray]:
         return [self._ids, self._radius, self._time, self._T, self._q_surface,
-                *self._boundary.values()]
+                *self._boundary.values(), *self._extras.values()]
 
     def _reserve(self, n: int) -> None:
         cap = self._ids.shape[0]
@@ -191,6 +209,7 @@ class ParticleStore:
         self._ids, self._radius, self._time = grow(self._ids), grow(self._radius), grow(self._time)
         self._T, self._q_surface = grow(self._T), grow(self._q_surface)
         self._boundary = {k: grow(v) for k, v in self._boundary.items()}
+        self._extras = {k: grow(v) for k, v in self._extras.items()}
 
     def _changed(self) -> None:
         self.version += 1

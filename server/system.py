@@ -17,10 +17,19 @@ from parscale.protocol.errors import ErrorCode, ParscaleError
 from parscale.protocol.fields import OUTPUT_FIELDS
 from parscale.server.integrators import INTEGRATORS, StepReport
 from parscale.server.models.heat import HeatConduction, cube
+from parscale.server.models.porous import PorousParticle
+from parscale.server.models.species import SPECIES_BOUNDARY_DEFAULTS
 from parscale.server.scene import NON_NEGATIVE, TEMPERATURES, Scene
 from parscale.server.store import ParticleStore, as_id_array
 
 DEFAULT_OUTPUTS = ("T_surface", "T_centre", "T_mean", "Q_surface")
+#: Outputs of scenes with species only, and those that need a heat equation.
+SPECIES_OUTPUTS = ("N_surface", "Q_reaction", "conversion", "c_mean", "c_surface", "c_profile")
+HEAT_ONLY_OUTPUTS = ("energy",)
+#: Integrators that run scenes with species (``auto`` means ``rosenbrock`` there).
+REACTIVE_INTEGRATORS = ("rosenbrock", "cvode")
+#: Per-species boundary fields that may not be negative (N_imposed may).
+_NON_NEGATIVE_SPECIES = ("c_fluid", "k_mass", "c_wall")
 
 
 @dataclass
@@ -140,13 +149,48 @@ class ParticleSystem:
 
     def __init__(self, scene: Scene, integrator: str | None = None) -> None:
         self.scene = scene
-        self.model = HeatConduction(scene.grid, scene.material, scene.boundary.kind)
         name = integrator or scene.solver.integrator
         if name not in INTEGRATORS:
             raise ParscaleError(ErrorCode.CONFIG, f"unknown integrator {name!r}; known: "
                                 f"{', '.join(INTEGRATORS)}", "solver.integrator")
+        defaults: dict[str, Any] = dict(scene.boundary.defaults)
+        extras = None
+        self.reactive = scene.reactive
+        self.n_gas = 0
+        if self.reactive:
+            chem = scene.chemistry
+            surface = "flux" if scene.isothermal else scene.boundary.kind
+            self.model = PorousParticle(scene.grid, chem, scene.material, surface,
+                                        c_floor=100.0 * scene.solver.atol_concentration)
+            name = "rosenbrock" if name == "auto" else name
+            if name not in REACTIVE_INTEGRATORS:
+                raise ParscaleError(ErrorCode.CONFIG, f"integrator {name!r} cannot run a scene "
+                                    f"with species; use one of {', '.join(REACTIVE_INTEGRATORS)}"
+                                    " or auto", "solver.integrator")
+            self.n_gas = len(chem.gas)
+            if self.n_gas:
+                defaults.update({f: chem.boundary_defaults(f) for f in SPECIES_BOUNDARY_DEFAULTS})
+            m, k = scene.grid.nodes, len(chem.species)
+            extras = {"C": ((m, k), 0.0), "Q_reaction": ((), 0.0),
+                      "N_surface": ((self.n_gas,), 0.0), "step_hint": ((), 0.0)}
+        else:
+            self.model = HeatConduction(scene.grid, scene.material, scene.boundary.kind)
+            if name == "rosenbrock":
+                raise ParscaleError(ErrorCode.CONFIG, "'rosenbrock' is for scenes with species",
+                                    "solver.integrator")
         self.integrator = INTEGRATORS[name](self.model, scene.solver)
-        self.store = ParticleStore(scene.grid.nodes, scene.boundary.defaults)
+        self.store = ParticleStore(scene.grid.nodes, defaults, extras=extras)
+        #: boundary fields this scene accepts (``T_reset`` always)
+        self.boundary_fields = (*scene.boundary.fields,
+                                *(SPECIES_BOUNDARY_DEFAULTS if self.n_gas else ()))
+        excluded = (HEAT_ONLY_OUTPUTS if scene.isothermal else ()) + (
+            () if self.reactive else SPECIES_OUTPUTS)
+        #: outputs this scene can return
+        self.output_names = tuple(n for n in OUTPUT_FIELDS if n not in excluded)
+        volume = scene.grid.volume
+        self._mean_weights = volume / scene.grid.total_volume
+        self._capacity_unit = (scene.material.volumetric_heat_capacity * volume
+                               if scene.material is not None else None)
         self.steps = 0
         self.particle_steps = 0
         self.method_counts: dict[str, int] = {}
@@ -157,7 +201,7 @@ class ParticleSystem:
         return self.store.n
 
     # -- membership ----------------------------------------------------------
-    def add(self, ids, radius, T_initial, time=0.0) -> None:
+    def add(self, ids, radius, T_initial, time=0.0, c_initial=None) -> None:
         """Add particles.
 
         Parameters
@@ -170,6 +214,9 @@ class ParticleSystem:
             Uniform initial temperature per particle, or a full profile, in K (> 0).
         time : float or array_like, shape (k,)
             Each particle's start time in s.
+        c_initial : array_like of shape (k, K) or (k, M, K), optional
+            Scenes with species: initial concentrations in kmol/m^3 (>= 0), uniform or
+            as profiles; default the scene's ``species.<name>.initial`` values.
 
         """
         ids = as_id_array(ids)
@@ -191,7 +238,34 @@ class ParticleSystem:
         if bad.any():
             raise ParscaleError(ErrorCode.INVALID_VALUE, "expected finite temperatures > 0 K",
                                 "T_initial", ids[bad])
-        self.store.add(ids, radius, np.broadcast_to(flat, (k, m)), time)
+        C = self._initial_concentrations(ids, c_initial)
+        rows = self.store.add(ids, radius, np.broadcast_to(flat, (k, m)), time)
+        if C is not None:
+            self.store.extra("C")[rows] = C
+
+    def _initial_concentrations(self, ids: np.ndarray, c_initial) -> np.ndarray | None:
+        """Validated initial concentrations (k, M, K), or None for scenes without species."""
+        if not self.reactive:
+            if c_initial is not None:
+                raise ParscaleError(ErrorCode.UNKNOWN_FIELD, "this scene declares no species",
+                                    "c_initial")
+            return None
+        k, m, n_k = ids.size, self.scene.grid.nodes, self.model.n_species
+        if c_initial is None:
+            return np.broadcast_to(self.model.c0, (k, m, n_k))
+        C = np.asarray(c_initial, dtype=float)
+        if C.shape == (k, n_k):
+            C = C[:, None, :]
+        elif C.shape != (k, m, n_k):
+            names = ", ".join(self.model.chemistry.names)
+            raise ParscaleError(ErrorCode.SHAPE_MISMATCH, f"expected shape ({k}, {n_k}) or "
+                                f"({k}, {m}, {n_k}) (species {names}), got {C.shape}",
+                                "c_initial")
+        bad = ~(np.isfinite(C) & (C >= 0)).all(axis=(1, 2))
+        if bad.any():
+            raise ParscaleError(ErrorCode.INVALID_VALUE, "expected finite concentrations >= 0",
+                                "c_initial", ids[bad])
+        return np.broadcast_to(C, (k, m, n_k))
 
     def remove(self, ids) -> None:
         """Remove particles by id (all must exist)."""
@@ -200,13 +274,16 @@ class ParticleSystem:
     # -- boundary data ---------------------------------------------------------
     def _validated_boundary(self, ids: np.ndarray,
                             boundary: Mapping[str, object]) -> dict[str, np.ndarray]:
-        accepted = self.scene.boundary.fields
+        accepted = self.boundary_fields
         values = {}
         for name, value in boundary.items():
             if name not in accepted:
                 raise ParscaleError(ErrorCode.UNKNOWN_FIELD,
                                     f"not a boundary field of this {self.scene.boundary.kind!r} "
                                     f"scene; accepted: {', '.join(accepted)}", name)
+            if name in SPECIES_BOUNDARY_DEFAULTS:
+                values[name] = self._per_gas_species(name, value, ids)
+                continue
             arr = per_particle(name, value, ids.size, ids)
             if name in TEMPERATURES:
                 check_positive(name, arr, ids, strict=True)
@@ -214,6 +291,31 @@ class ParticleSystem:
                 check_positive(name, arr, ids, strict=False)
             values[name] = arr
         return values
+
+    def _per_gas_species(self, name: str, value, ids: np.ndarray) -> np.ndarray:
+        """A per-gas-species boundary array as shape (k, G), validated."""
+        k, g = ids.size, self.n_gas
+        arr = np.asarray(value, dtype=float) if not isinstance(value, np.ndarray) else value
+        if arr.ndim == 0:
+            arr = np.full((k, g), float(arr))
+        elif arr.shape == (k,) and g == 1:
+            arr = arr[:, None]
+        if arr.shape != (k, g) or arr.dtype.kind not in "fiu":
+            gas = ", ".join(s.name for s in self.model.chemistry.gas)
+            raise ParscaleError(ErrorCode.SHAPE_MISMATCH, f"expected real numbers of shape "
+                                f"({k}, {g}) (one column per gas species: {gas}), got "
+                                f"{arr.shape} {arr.dtype}", name)
+        arr = arr.astype(float, copy=False)
+        bad = ~np.isfinite(arr).all(axis=1)
+        if bad.any():
+            raise ParscaleError(ErrorCode.INVALID_VALUE, "expected finite values, got NaN or inf",
+                                name, ids[bad])
+        if name in _NON_NEGATIVE_SPECIES:
+            bad = (arr < 0).any(axis=1)
+            if bad.any():
+                raise ParscaleError(ErrorCode.INVALID_VALUE, f"expected >= 0, got "
+                                    f"{arr[bad][:3].tolist()}", name, ids[bad])
+        return arr
 
     def set_boundary(self, ids, **boundary) -> None:
         """Set held boundary values of the given particles (``T_reset`` resets now)."""
@@ -272,8 +374,21 @@ class ParticleSystem:
             self.check_time(ids, rows, t)
         # everything is valid: from here on, state changes
         self._apply_boundary(rows, values)
-        store = self.store
         sel = row_block(rows)             # a slice for a contiguous block: views, no gather
+        if self.reactive:
+            report = self._advance_reactive(rows, sel, dt)
+        else:
+            report = self._advance_heat(rows, sel, dt)
+        ok = report.ok
+        self.steps += 1
+        self.particle_steps += int(ok.sum())
+        for method, count in report.methods.items():
+            self.method_counts[method] = self.method_counts.get(method, 0) + count
+        return AdvanceResult(ids, ok, self.outputs(ids, outputs, rows=rows, sel=sel), report,
+                             ids[~ok])
+
+    def _advance_heat(self, rows: np.ndarray, sel: slice | np.ndarray, dt: float) -> StepReport:
+        store = self.store
         view = isinstance(sel, slice)
         T = store.T[sel]
         radius = store.radius[sel]
@@ -294,21 +409,47 @@ class ParticleSystem:
         done = sel if all_ok else rows[ok]
         store.Q_surface[done] = q_mean if all_ok else q_mean[ok]
         store.time[done] += dt
-        self.steps += 1
-        self.particle_steps += int(ok.sum())
-        for method, count in report.methods.items():
-            self.method_counts[method] = self.method_counts.get(method, 0) + count
-        return AdvanceResult(ids, ok, self.outputs(ids, outputs, rows=rows, sel=sel), report,
-                             ids[~ok])
+        return report
+
+    def _advance_reactive(self, rows: np.ndarray, sel: slice | np.ndarray,
+                          dt: float) -> StepReport:
+        store, model = self.store, self.model
+        T = store.T[sel]
+        radius = store.radius[sel]
+        bc = {name: store.boundary(name)[sel] for name in store.boundary_names}
+        Y = model.pack(T, store.extra("C")[sel])
+        T_fixed = None if model.heat else T
+        jump = 0.0
+        if model.any_held:
+            jump = model.impose_held(Y, model.prepare(radius, bc,
+                                                      model.start_temperature(Y, T_fixed)))
+        hint = store.extra("step_hint")[sel].copy()
+        report = self.integrator.advance(Y.reshape(Y.shape[0], -1), radius, bc, dt,
+                                         T_fixed=T_fixed, step_hint=hint)
+        ok = report.ok
+        means = np.concatenate([report.Q_mean[:, None], report.extra], axis=1) + jump / dt
+        done = sel if ok.all() else rows[ok]
+        if not ok.all():
+            Y, means, hint = Y[ok], means[ok], hint[ok]
+        if model.heat:
+            store.T[done] = Y[..., 0]
+        store.extra("C")[done] = Y[..., model.species]
+        store.Q_surface[done] = means[:, 0]
+        store.extra("Q_reaction")[done] = means[:, 1]
+        store.extra("N_surface")[done] = means[:, 2:]
+        store.extra("step_hint")[done] = hint
+        store.time[done] += dt
+        return report
 
     # -- outputs -----------------------------------------------------------------
-    @staticmethod
-    def _check_outputs(names: Iterable[str]) -> tuple[str, ...]:
+    def _check_outputs(self, names: Iterable[str]) -> tuple[str, ...]:
         names = tuple(names)
         for name in names:
-            if name not in OUTPUT_FIELDS:
+            if name not in self.output_names:
+                what = "not an output of this scene" if name in OUTPUT_FIELDS else \
+                    "unknown output"
                 raise ParscaleError(ErrorCode.UNKNOWN_FIELD,
-                                    f"unknown output; known: {', '.join(OUTPUT_FIELDS)}", name)
+                                    f"{what}; available: {', '.join(self.output_names)}", name)
         return names
 
     def outputs(self, ids, names: Iterable[str] = DEFAULT_OUTPUTS, *,
@@ -330,15 +471,24 @@ class ParticleSystem:
         def profile() -> np.ndarray:
             return T if T is not None else s.T[rows]
 
+        def conc() -> np.ndarray:       # no negative concentration leaves the server
+            return np.maximum(s.extra("C")[sel] if view else s.extra("C")[rows], 0.0)
+
         getters = {
             "T_surface": lambda: take(s.T[:, -1]),
             "T_centre": lambda: take(s.T[:, 0]),
-            "T_mean": lambda: self.model.mean_temperature(profile()),
+            "T_mean": lambda: profile() @ self._mean_weights,
             "Q_surface": lambda: take(s.Q_surface),
-            "energy": lambda: self.model.energy(profile(), s.radius[sel]),
+            "energy": lambda: cube(s.radius[sel]) * (profile() @ self._capacity_unit),
             "time": lambda: take(s.time),
             "radius": lambda: take(s.radius),
             "T_profile": lambda: take(s.T),
+            "N_surface": lambda: take(s.extra("N_surface")),
+            "Q_reaction": lambda: take(s.extra("Q_reaction")),
+            "conversion": lambda: self.model.conversion(conc()),
+            "c_mean": lambda: self.model.mean_concentration(conc()),
+            "c_surface": lambda: conc()[:, -1, :],
+            "c_profile": conc,
         }
         return {name: np.ascontiguousarray(getters[name]()) for name in names}
 
@@ -356,6 +506,9 @@ class ParticleSystem:
     # -- checkpoint support --------------------------------------------------------
     def export_state(self) -> SystemState:
         """Copy of the whole state, in store row order (see :class:`SystemState`)."""
+        if self.reactive:
+            raise ParscaleError(ErrorCode.CONFIG, "checkpoints of scenes with species are not "
+                                "supported yet (only plain heat-conduction scenes)", "checkpoint")
         s = self.store
         return SystemState(
             ids=s.ids.copy(), radius=s.radius.copy(), time=s.time.copy(), T=s.T.copy(),

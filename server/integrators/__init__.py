@@ -5,6 +5,7 @@ from parscale.server.integrators.base import BatchIntegrator, StepReport
 from parscale.server.integrators.cvode import CvodeIntegrator
 from parscale.server.integrators.exact import ExactIntegrator
 from parscale.server.integrators.lumped import LumpedIntegrator
+from parscale.server.integrators.rosenbrock import RosenbrockIntegrator
 
 #: Integrator name -> class; the scene's ``solver.integrator`` picks from here.
 INTEGRATORS: dict[str, type[BatchIntegrator]] = {
@@ -12,7 +13,8 @@ INTEGRATORS: dict[str, type[BatchIntegrator]] = {
     "exact": ExactIntegrator,
     "cvode": CvodeIntegrator,
     "lumped": LumpedIntegrator,
+    "rosenbrock": RosenbrockIntegrator,
 }
 
 __all__ = ["INTEGRATORS", "AutoIntegrator", "BatchIntegrator", "CvodeIntegrator",
-           "ExactIntegrator", "LumpedIntegrator", "StepReport"]
+           "ExactIntegrator", "LumpedIntegrator", "RosenbrockIntegrator", "StepReport"]

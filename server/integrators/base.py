@@ -62,8 +62,8 @@ class StepResult:
     """What :meth:`BatchIntegrator._step` returns (arrays over the batch).
 
     ``T`` (the state, whatever the model's layout) is either a new array, or the
-    input array itself updated in place; in the latter case ``start`` must hold a copy of the start state, so that failed rows
-    can be put back.
+    input array itself updated in place; in the latter case ``start`` must hold a
+    copy of the start state, so that failed rows can be put back.
     """
 
     T: np.ndarray
@@ -129,6 +129,10 @@ class BatchIntegrator(ABC):
         extra = result.extra
         if extra is not None:
             ok &= np.isfinite(extra).all(axis=1)
+        unphysical = np.flatnonzero(result.ok & ~ok)
+        messages = list(result.messages) + [
+            f"row {int(r)}: {self.name} returned a state that is not physical (non-finite, "
+            "T <= 0 K or a negative concentration)" for r in unphysical[:10]]
         n_ok = int(ok.sum())
         if result.T is T:                 # updated in place: put failed rows back
             if n_ok < n:
@@ -143,7 +147,7 @@ class BatchIntegrator(ABC):
         for key, value in result.counters.items():
             self.totals[key] = self.totals.get(key, 0) + int(value)
         return StepReport(self.name, ok, q, {self.name: n_ok} if n_ok else {}, result.counters,
-                          time.perf_counter() - start, result.messages, extra)
+                          time.perf_counter() - start, messages, extra)
 
     def export_memory(self) -> dict[str, np.ndarray]:
         """What the integrator remembers between steps and bases its choices on.

@@ -1,0 +1,196 @@
+"""Factorisation of ``I - s J`` for a batch of particles (block tridiagonal J).
+
+One particle's Jacobian on the node-interleaved layout is block tridiagonal:
+V x V blocks on the diagonal (local reactions couple all variables of a node) and
+diagonal blocks off it (transport couples a variable only to itself in the
+neighbouring nodes). Two factorisations, same interface, chosen by :func:`factor`:
+
+* :class:`BandedLU` — the whole batch as one banded matrix (``kl = ku = V``),
+  LAPACK ``dgbtrf``/``dgbtrs`` with partial pivoting: no Python loop at all, the
+  fastest for a few particles. Particles stay decoupled under pivoting: a row of the
+  next particle has no entry in a column of this one, so it is never chosen as a
+  pivot unless the column is zero — a singular particle, whose own rows then turn
+  non-finite.
+* :class:`BlockThomas` — the block Thomas algorithm, a Python loop over the M
+  nodes vectorised over the particles (on the last, contiguous axis), diagonal
+  blocks inverted by Gauss-Jordan without pivoting: ``I - s J`` tends to the
+  identity as the step ``s`` shrinks, so a particle whose pivot vanishes (reported
+  in ``ok``) is cured by a smaller step. LAPACK's unblocked band code pays a few
+  BLAS calls per row, so this is the faster one for many particles.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.linalg import lapack
+
+#: Pivots smaller than this (relative to the block's largest entry) count as singular.
+PIVOT_TOLERANCE = 1e-12
+
+
+#: From this many particles on, :func:`factor` uses the block Thomas algorithm.
+THOMAS_MIN_PARTICLES = 256
+
+
+def factor(diag: np.ndarray, lower: np.ndarray, upper: np.ndarray, scale: np.ndarray,
+           layouts: dict | None = None) -> BandedLU | BlockThomas:
+    """Factor ``I - s J`` with the faster method for the batch size (see module docstring).
+
+    ``layouts`` is a cache of band index arrays the caller keeps between calls.
+    """
+    if diag.shape[0] >= THOMAS_MIN_PARTICLES:
+        return BlockThomas(diag, lower, upper, scale)
+    return BandedLU(diag, lower, upper, scale, layouts)
+
+
+class BandedLU:
+    """LU factorisation of ``I - s J`` for a batch of particles, one banded LAPACK matrix.
+
+    Parameters
+    ----------
+    diag : ndarray, shape (n, M, V, V)
+        Diagonal blocks of ``J``.
+    lower, upper : ndarray, shape (n, M, V)
+        Couplings of row ``i`` to node ``i - 1`` and ``i + 1`` (entries 0 and M-1 unused).
+    scale : ndarray, shape (n,)
+        ``s`` per particle (gamma h for a Rosenbrock method), s.
+
+    Attributes
+    ----------
+    ok : ndarray of bool, shape (n,)
+        False for particles whose matrix is singular.
+
+    """
+
+    def __init__(self, diag: np.ndarray, lower: np.ndarray, upper: np.ndarray,
+                 scale: np.ndarray, layouts: dict | None = None) -> None:
+        n, m, v, _ = diag.shape
+        self.shape = (n, m, v)
+        self.kl = self.ku = v
+        size = n * m * v
+        rows = 2 * self.kl + self.ku + 1
+        ab = np.zeros((rows, size))
+        d_idx, l_idx, u_idx = band_indices(n, m, v, layouts)
+        s = -scale
+        flat = ab.reshape(-1)
+        flat[d_idx] = (diag * s[:, None, None, None]).ravel()
+        flat[l_idx] = (lower[:, 1:, :] * s[:, None, None]).ravel()
+        flat[u_idx] = (upper[:, :-1, :] * s[:, None, None]).ravel()
+        ab[self.kl + self.ku] += 1.0                       # the identity on the main diagonal
+        self.lu, self.piv, info = lapack.dgbtrf(ab, self.kl, self.ku, overwrite_ab=True)
+        if info < 0:   # pragma: no cover - argument error, a bug here
+            raise RuntimeError(f"dgbtrf: illegal argument {-info}")
+        diag_u = self.lu[self.kl + self.ku].reshape(n, m * v)
+        self.ok = (diag_u != 0.0).all(axis=1)
+
+    def solve(self, r: np.ndarray) -> np.ndarray:
+        """Solve ``(I - s J) x = r`` for ``r`` of shape (n, M, V); returns x, same shape."""
+        x, info = lapack.dgbtrs(self.lu, self.kl, self.ku, r.reshape(-1), self.piv)
+        if info < 0:   # pragma: no cover
+            raise RuntimeError(f"dgbtrs: illegal argument {-info}")
+        x = x.reshape(self.shape)
+        if not self.ok.all():
+            self.ok &= np.isfinite(x).all(axis=(1, 2))
+        return x
+
+
+class BlockThomas:
+    """Block Thomas factorisation of ``I - s J`` (same parameters as :class:`BandedLU`)."""
+
+    def __init__(self, diag: np.ndarray, lower: np.ndarray, upper: np.ndarray,
+                 scale: np.ndarray) -> None:
+        n, m, v, _ = diag.shape
+        s = -scale
+        # particles last: (M, V, V, n) and (M, V, n)
+        A = np.ascontiguousarray(np.moveaxis(diag * s[:, None, None, None], 0, -1))
+        idx = np.arange(v)
+        A[:, idx, idx, :] += 1.0
+        self.a = np.ascontiguousarray(np.moveaxis(lower * s[:, None, None], 0, -1))
+        self.b = np.ascontiguousarray(np.moveaxis(upper * s[:, None, None], 0, -1))
+        self.inv = np.empty_like(A)
+        ok = np.ones(n, bool)
+        for i in range(m):
+            W = A[i]
+            if i:   # Schur complement: W_i = A_i - diag(a_i) W_{i-1}^{-1} diag(b_{i-1})
+                W = W - self.a[i][:, None, :] * self.inv[i - 1] * self.b[i - 1][None, :, :]
+            self.inv[i], good = _invert(W)
+            ok &= good
+        self.ok = ok
+        self.n, self.m, self.v = n, m, v
+
+    def solve(self, r: np.ndarray) -> np.ndarray:
+        """Solve ``(I - s J) x = r`` for ``r`` of shape (n, M, V); returns x, same shape."""
+        rt = np.moveaxis(r, 0, -1)                              # (M, V, n)
+        z = np.empty((self.m, self.v, self.n))
+        inv, a, b = self.inv, self.a, self.b
+        z[0] = _matvec(inv[0], rt[0])
+        for i in range(1, self.m):
+            z[i] = _matvec(inv[i], rt[i] - a[i] * z[i - 1])
+        for i in range(self.m - 2, -1, -1):
+            z[i] -= _matvec(inv[i], b[i] * z[i + 1])
+        return np.ascontiguousarray(np.moveaxis(z, -1, 0))
+
+
+def _matvec(A: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """``A x`` for A of shape (V, V, n) and x of shape (V, n)."""
+    out = A[:, 0] * x[0]
+    for w in range(1, A.shape[1]):
+        out += A[:, w] * x[w]
+    return out
+
+
+def _invert(W: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Inverses of the blocks W (V, V, n) by Gauss-Jordan, and a mask of the regular ones."""
+    v = W.shape[0]
+    if v == 1:
+        ok = np.abs(W[0, 0]) > 0
+        with np.errstate(divide="ignore"):
+            return 1.0 / np.where(ok, W, 1.0), ok
+    A = W.copy()
+    inv = np.zeros_like(W)
+    idx = np.arange(v)
+    inv[idx, idx, :] = 1.0
+    scale = np.abs(W).max(axis=(0, 1))
+    ok = scale > 0
+    for k in range(v):
+        p = A[k, k].copy()
+        small = np.abs(p) <= PIVOT_TOLERANCE * scale
+        ok &= ~small
+        p[small] = 1.0
+        r = 1.0 / p
+        A[k] *= r
+        inv[k] *= r
+        for i in range(v):
+            if i != k:
+                f = A[i, k].copy()
+                A[i] -= f * A[k]
+                inv[i] -= f * inv[k]
+    return inv, ok
+
+
+def band_indices(n: int, m: int, v: int, cache: dict | None = None) -> tuple[np.ndarray, ...]:
+    """Flat indices into the band storage ``ab`` (2V+V+1 rows x N) of the three block kinds.
+
+    LAPACK stores ``A[i, j]`` at ``ab[kl + ku + i - j, j]``, here ``kl = ku = V``.
+    Pure functions of the sizes, kept in ``cache`` (the caller's) per (n, M, V).
+    """
+    key = (n, m, v)
+    hit = cache.get(key) if cache is not None else None
+    if hit is not None:
+        return hit
+    size = n * m * v
+    off = 2 * v
+    base = (np.arange(n)[:, None] * m + np.arange(m)[None, :]) * v          # (n, M)
+    a = np.arange(v)
+    r = base[:, :, None, None] + a[None, None, :, None]                      # row
+    c = base[:, :, None, None] + a[None, None, None, :]                      # column
+    d_idx = ((off + r - c) * size + c).ravel()
+    rl = (base[:, 1:, None] + a).ravel()                                     # rows of nodes 1..
+    l_idx = (off + v) * size + (rl - v)
+    ru = (base[:, :-1, None] + a).ravel()
+    u_idx = (off - v) * size + (ru + v)
+    if cache is not None:
+        if len(cache) > 16:
+            cache.pop(next(iter(cache)))
+        cache[key] = (d_idx, l_idx, u_idx)
+    return d_idx, l_idx, u_idx

@@ -1,0 +1,355 @@
+"""A reactive porous particle: heat, gas species in the pores, solids and reactions, coupled.
+
+Per unit particle volume, on the vertex-centred finite-volume grid of
+:mod:`~parscale.server.grid` (ParScale paper Eqs. 1-4, solved as one system)::
+
+    rho c_p dT/dt  = div(lambda grad T)    + sum_r (-dH_r) q_r + q_source     (heat, optional)
+    eps dc_g/dt    = div(D_eff,g grad c_g) + sum_r nu_gr q_r                  (gas species)
+    dc_s/dt        =                         sum_r nu_sr q_r                  (solid species)
+
+with the surface boundaries of :mod:`~parscale.server.models.heat` (convection +
+contact + imposed + radiation, or Dirichlet) and of
+:mod:`~parscale.server.models.species`. A scene without ``[material]`` is
+isothermal: each particle keeps its temperature profile (``T_reset`` changes it).
+
+State layout: ``Y`` of shape (n, M, V), node-interleaved, ``V = [heat] + G + S``
+variables per node (``T`` first if present, then gas, then solid concentrations),
+so that the Jacobian of one particle is block tridiagonal with V x V blocks and
+the flattened system is banded with bandwidth V. Quadratures (the time integrals
+reported as mean rates): ``[Q_in (W), Q_reaction (W), N_in per gas species (kmol/s)]``.
+
+Interior face flows cancel in the sums, so energy changes exactly by
+``Q_in + Q_reaction + q_source V`` and the moles of any combination ``w`` of
+species with ``w . nu_r = 0`` for every reaction change exactly by ``w . N_in``.
+Face diffusivities with Knudsen diffusion are taken at the temperatures at the
+start of each coupling step (a lag in that weak dependence only).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, fields
+
+import numpy as np
+from parscale.server.grid import SphericalGrid
+from parscale.server.models.heat import cube, fourth
+from parscale.server.models.material import STEFAN_BOLTZMANN, Material
+from parscale.server.models.species import Chemistry
+
+
+@dataclass
+class PorousBatch:
+    """Constants of one batch for one coupling step (see :meth:`PorousParticle.prepare`)."""
+
+    radius: np.ndarray
+    T_fixed: np.ndarray | None      # (n, M) K, isothermal scenes
+    conductance: np.ndarray         # (n, M-1, V) per-face conductance, W/K or m^3/s
+    inv_capacity: np.ndarray        # (n, M, V)
+    volume: np.ndarray              # (n, M) node volumes, m^3
+    surface_in: np.ndarray          # (n, V) constant part of the surface flow
+    surface_coeff: np.ndarray       # (n, V) linear coefficient of the surface flow (<= 0)
+    radiation: np.ndarray | None    # (n,) emissivity sigma A, W/K^4
+    held: np.ndarray                # (n, V) values of held (Dirichlet) surface variables
+    source: np.ndarray | None       # (n, M) volumetric heat source per node, W
+
+    def take(self, rows: np.ndarray) -> PorousBatch:
+        """The constants of a subset of the batch's particles."""
+        return PorousBatch(**{f.name: None if (a := getattr(self, f.name)) is None else a[rows]
+                              for f in fields(self)})
+
+
+class PorousParticle:
+    """Batched reactive porous-particle model for one scene.
+
+    Parameters
+    ----------
+    grid : SphericalGrid
+    chemistry : Chemistry
+    material : Material or None
+        Thermal properties; None makes the scene isothermal.
+    heat_surface : str
+        ``"flux"`` or ``"dirichlet"`` for the heat equation.
+    c_floor : float
+        Concentrations below ``-c_floor`` (kmol/m^3) make a state invalid.
+
+    """
+
+    def __init__(self, grid: SphericalGrid, chemistry: Chemistry, material: Material | None,
+                 heat_surface: str = "flux", c_floor: float = 1e-9) -> None:
+        self.grid = grid
+        self.chemistry = chemistry
+        self.network = chemistry.network
+        self.material = material
+        self.heat = material is not None
+        self.surface = heat_surface
+        self.c_floor = c_floor
+        h = int(self.heat)
+        self.n_gas = len(chemistry.gas)
+        self.n_species = len(chemistry.species)
+        self.n_vars = h + self.n_species
+        self.gas = slice(h, h + self.n_gas)
+        self.species = slice(h, self.n_vars)
+        self.radiates = bool(self.heat and heat_surface == "flux" and material.radiates)
+        cap = np.ones(self.n_vars)
+        cap[self.gas] = chemistry.pores.porosity
+        if self.heat:
+            cap[0] = material.volumetric_heat_capacity
+        #: capacity per unit volume of each variable (rho c_p, eps, 1)
+        self.capacity_unit = cap
+        held = np.zeros(self.n_vars, bool)
+        held[0] = self.heat and heat_surface == "dirichlet"
+        held[self.gas] = [s.surface == "dirichlet" for s in chemistry.gas]
+        #: which variables are held at the surface (Dirichlet)
+        self.held = held
+        self.any_held = bool(held.any())
+        self.n_quad = 2 + self.n_gas
+        self.c0 = np.array([s.initial for s in chemistry.species])
+        self._solid = np.array([s.phase == "solid" for s in chemistry.species])
+        # heat and species sources from reaction rates: (n_r, V)
+        src = np.zeros((self.network.n_reactions, self.n_vars))
+        src[:, self.species] = self.network.nu.T
+        self._heat_of_reaction = self.network.exothermic_heat.copy()
+        if self.heat:
+            src[:, 0] = self._heat_of_reaction
+        self._source_matrix = src
+
+    # -- sizes ---------------------------------------------------------------
+    @property
+    def n_nodes(self) -> int:
+        """Radial nodes M."""
+        return self.grid.nodes
+
+    @property
+    def width(self) -> int:
+        """State values per particle, M V."""
+        return self.grid.nodes * self.n_vars
+
+    @property
+    def cvode_band(self) -> tuple[int, int]:
+        """Lower and upper bandwidth of one particle's state + quadratures."""
+        return self.n_vars + self.n_quad - 1, self.n_vars
+
+    is_linear = False
+
+    # -- state ----------------------------------------------------------------
+    def pack(self, T: np.ndarray, C: np.ndarray) -> np.ndarray:
+        """State ``Y`` (n, M, V) from temperatures (n, M) and concentrations (n, M, K)."""
+        Y = np.empty((T.shape[0], self.n_nodes, self.n_vars))
+        if self.heat:
+            Y[..., 0] = T
+        Y[..., self.species] = C
+        return Y
+
+    def temperature(self, Y: np.ndarray, batch: PorousBatch) -> np.ndarray:
+        """Node temperatures (n, M) in K."""
+        return Y[..., 0] if self.heat else batch.T_fixed
+
+    # -- per step constants ---------------------------------------------------
+    def prepare(self, radius: np.ndarray, bc, T_start: np.ndarray) -> PorousBatch:
+        """Constants of the right-hand side for a batch, computed once per coupling step.
+
+        ``bc`` maps boundary field names to arrays ((n,) for heat fields, (n, G) for
+        species fields); ``T_start`` (n, M) is the temperature at the start of the step.
+        """
+        n, m, v = radius.size, self.n_nodes, self.n_vars
+        g = self.grid
+        area = g.surface_area * radius * radius
+        face = np.multiply.outer(radius, g.face_area / g.dxi)             # (n, M-1)
+        cond = np.zeros((n, m - 1, v))
+        if self.heat:
+            cond[..., 0] = face * self.material.conductivity
+        if self.n_gas:
+            T_face = 0.5 * (T_start[:, 1:] + T_start[:, :-1])
+            cond[..., self.gas] = face[..., None] * self.chemistry.effective_diffusivity(T_face)
+        volume = np.multiply.outer(cube(radius), g.volume)                # (n, M)
+        inv_cap = 1.0 / (volume[..., None] * self.capacity_unit)
+        s_in = np.zeros((n, v))
+        s_co = np.zeros((n, v))
+        held = np.zeros((n, v))
+        radiation = None
+        source = None
+        if self.heat:
+            if self.surface == "flux":
+                s_in[:, 0] = (area * bc["h_fluid"] * bc["T_fluid"] + bc["Q_contact"]
+                              + bc["Q_imposed"])
+                s_co[:, 0] = -area * bc["h_fluid"]
+                if self.radiates:
+                    radiation = self.material.emissivity * STEFAN_BOLTZMANN * area
+                    s_in[:, 0] += radiation * fourth(bc["T_radiation"])
+            else:
+                held[:, 0] = bc["T_wall"]
+            if np.any(bc["q_source"] != 0.0):
+                source = volume * bc["q_source"][:, None]
+        if self.n_gas:
+            km = area[:, None] * bc["k_mass"]
+            s_in[:, self.gas] = km * bc["c_fluid"] + bc["N_imposed"]
+            s_co[:, self.gas] = -km
+            held[:, self.gas] = bc["c_wall"]
+        s_in[:, self.held] = 0.0
+        s_co[:, self.held] = 0.0
+        return PorousBatch(radius, None if self.heat else T_start, cond, inv_cap, volume,
+                           s_in, s_co, radiation, held, source)
+
+    def impose_held(self, Y: np.ndarray, batch: PorousBatch) -> np.ndarray:
+        """Set held surface values; return what that added, per quadrature (n, n_quad)."""
+        jump = np.zeros((Y.shape[0], self.n_quad))
+        if not self.any_held:
+            return jump
+        s = Y[:, -1, :]
+        delta = (batch.held - s) / batch.inv_capacity[:, -1, :]
+        delta[:, ~self.held] = 0.0
+        jump[:, 0] = delta[:, 0] if self.heat else 0.0
+        jump[:, 2:] = delta[:, self.gas]
+        s[:, self.held] = batch.held[:, self.held]
+        return jump
+
+    # -- right-hand side -------------------------------------------------------
+    def rhs(self, Y: np.ndarray, batch: PorousBatch) -> tuple[np.ndarray, np.ndarray]:
+        """``dY/dt`` (n, M, V) and the quadrature rates (n, n_quad)."""
+        T = self.temperature(Y, batch)
+        C = Y[..., self.species]
+        q = self.network.rates(T, C)                                      # (n, M, n_r)
+        vol = batch.volume
+        net = np.zeros_like(Y)
+        flow = (Y[:, 1:, :] - Y[:, :-1, :]) * batch.conductance
+        net[:, :-1, :] += flow
+        net[:, 1:, :] -= flow
+        net += vol[..., None] * (q @ self._source_matrix)
+        quad = np.empty((Y.shape[0], self.n_quad))
+        quad[:, 1] = np.einsum("nm,nmr,r->n", vol, q, self._heat_of_reaction)
+        if batch.source is not None:
+            net[..., 0] += batch.source
+        surf = batch.surface_in + batch.surface_coeff * Y[:, -1, :]
+        if batch.radiation is not None:
+            surf[:, 0] -= batch.radiation * fourth(Y[:, -1, 0])
+        if self.any_held:   # a held node's inflow is what keeps it in balance
+            surf[:, self.held] = -net[:, -1, self.held]
+        net[:, -1, :] += surf
+        quad[:, 0] = surf[:, 0] if self.heat else 0.0
+        quad[:, 2:] = surf[:, self.gas]
+        if self.any_held:
+            net[:, -1, self.held] = 0.0
+        net *= batch.inv_capacity
+        return net, quad
+
+    def jacobian(self, Y: np.ndarray, batch: PorousBatch):
+        """Block-tridiagonal Jacobian of :meth:`rhs` and the quadratures' gradient.
+
+        Returns
+        -------
+        diag : ndarray, shape (n, M, V, V)
+            d f_i / d Y_i.
+        lower, upper : ndarray, shape (n, M, V)
+            d f_{i,v} / d Y_{i-1,v} and d f_{i,v} / d Y_{i+1,v} (diagonal couplings).
+        quad : ndarray, shape (n, M, V, n_quad)
+            d quadrature rate / d Y.
+
+        """
+        n, m, v = Y.shape
+        T = self.temperature(Y, batch)
+        C = Y[..., self.species]
+        _, dq_dT, dq_dC = self.network.rates(T, C, derivatives=True)
+        vol = batch.volume
+        dq = np.zeros((n, m, self.network.n_reactions, v))               # dq/dY
+        dq[..., self.species] = dq_dC
+        if self.heat:
+            dq[..., 0] = dq_dT
+        diag = np.einsum("rv,nmrw->nmvw", self._source_matrix, dq) * vol[..., None, None]
+        G = batch.conductance
+        lower = np.zeros((n, m, v))
+        upper = np.zeros((n, m, v))
+        upper[:, :-1, :] = G
+        lower[:, 1:, :] = G
+        idx = np.arange(v)
+        diag[:, :-1, idx, idx] -= G
+        diag[:, 1:, idx, idx] -= G
+        quad = np.zeros((n, m, v, self.n_quad))
+        quad[..., 1] = np.einsum("nmrw,r->nmw", dq, self._heat_of_reaction) * vol[..., None]
+        d_surf = batch.surface_coeff.copy()
+        if batch.radiation is not None:
+            Ts = Y[:, -1, 0]
+            d_surf[:, 0] -= 4.0 * batch.radiation * Ts * Ts * Ts
+        if self.any_held:
+            for var in np.flatnonzero(self.held):
+                # inflow = -(net of the surface node without boundary): its gradient
+                col = 0 if var == 0 else 2 + (var - int(self.heat))
+                quad[:, -1, :, col] = -diag[:, -1, var, :]
+                quad[:, -2, var, col] = -lower[:, -1, var]
+        if self.heat and not self.held[0]:
+            quad[:, -1, 0, 0] = d_surf[:, 0]
+        for g in range(self.n_gas):
+            var = self.gas.start + g
+            if not self.held[var]:
+                quad[:, -1, var, 2 + g] = d_surf[:, var]
+        diag[:, -1, idx, idx] += d_surf
+        if self.any_held:
+            diag[:, -1, self.held, :] = 0.0
+            lower[:, -1, self.held] = 0.0
+        diag *= batch.inv_capacity[..., None]
+        lower *= batch.inv_capacity
+        upper *= batch.inv_capacity
+        return diag, lower, upper, quad
+
+    # -- the interface the integrators use ---------------------------------------
+    def start_temperature(self, Y: np.ndarray, T_fixed: np.ndarray | None) -> np.ndarray:
+        """Temperatures (n, M) at the start of a step: from the state, or the held ones."""
+        return Y.reshape(Y.shape[0], self.n_nodes, self.n_vars)[..., 0] if self.heat \
+            else T_fixed
+
+    def absolute_tolerance(self, solver) -> np.ndarray:
+        """Absolute tolerance per state value (K for T, kmol/m^3 for c), shape (M V,)."""
+        atol = np.full(self.n_vars, solver.atol_concentration)
+        if self.heat:
+            atol[0] = solver.atol
+        return np.tile(atol, self.n_nodes)
+
+    def instant_rates(self, Y: np.ndarray, radius: np.ndarray, bc, *, T_fixed=None,
+                      step_hint=None) -> tuple[np.ndarray, np.ndarray]:
+        """Surface heat flow (W) and the further quadrature rates now, (n,), (n, n_quad - 1)."""
+        n = Y.shape[0]
+        if n == 0:
+            return np.zeros(0), np.zeros((0, self.n_quad - 1))
+        Y3 = Y.reshape(n, self.n_nodes, self.n_vars)
+        batch = self.prepare(radius, bc, self.start_temperature(Y, T_fixed))
+        _, quad = self.rhs(Y3, batch)
+        return quad[:, 0], quad[:, 1:]
+
+    def cvode_prepare(self, Y: np.ndarray, radius: np.ndarray, bc, *, T_fixed=None,
+                      step_hint=None) -> PorousBatch:
+        """Per-batch constants for :meth:`cvode_rhs`."""
+        return self.prepare(radius, bc, self.start_temperature(Y, T_fixed))
+
+    def cvode_rhs(self, Y: np.ndarray, batch: PorousBatch, out: np.ndarray,
+                  out_quad: np.ndarray) -> None:
+        """Write the flattened ``dY/dt`` into ``out`` and the quadrature rates into ``out_quad``."""
+        n = Y.shape[0]
+        f, quad = self.rhs(Y.reshape(n, self.n_nodes, self.n_vars), batch)
+        out[...] = f.reshape(n, -1)
+        out_quad[...] = quad
+
+    # -- checks and outputs -----------------------------------------------------
+    def valid_rows(self, Y: np.ndarray) -> np.ndarray:
+        """Rows that are finite, with T > 0 and every concentration >= -c_floor."""
+        Y = Y.reshape(Y.shape[0], self.n_nodes, self.n_vars)
+        with np.errstate(invalid="ignore"):
+            ok = np.isfinite(Y).all(axis=(1, 2))
+            if self.heat:
+                ok &= (Y[..., 0] > 0.0).all(axis=1)
+            if self.n_species:
+                ok &= (Y[..., self.species] >= -self.c_floor).all(axis=(1, 2))
+        return ok
+
+    def amounts(self, C: np.ndarray, radius: np.ndarray) -> np.ndarray:
+        """Moles of each species in each particle, kmol, shape (n, K)."""
+        vol = np.multiply.outer(cube(radius), self.grid.volume)
+        weight = np.where(self._solid, 1.0, self.chemistry.pores.porosity)
+        return np.einsum("nm,nmk->nk", vol, C) * weight
+
+    def mean_concentration(self, C: np.ndarray) -> np.ndarray:
+        """Volume-average concentration of each species (gas: of the pore gas), (n, K)."""
+        return np.einsum("m,nmk->nk", self.grid.volume / self.grid.total_volume, C)
+
+    def conversion(self, C: np.ndarray) -> np.ndarray:
+        """Conversion ``1 - mean c / c_0`` of each solid species, shape (n, S) (0 if c_0 = 0)."""
+        mean = self.mean_concentration(C)[:, self._solid]
+        c0 = self.c0[self._solid]
+        return np.where(c0 > 0, 1.0 - mean / np.where(c0 > 0, c0, 1.0), 0.0)
