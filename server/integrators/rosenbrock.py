@@ -7,6 +7,9 @@ ROS2 (Verwer, Spee, Blom, Hundsdorfer 1999, SIAM J. Sci. Comput. 20), with
     (I - gamma h J) k2 = f(y_n + h k1) - 2 k1
     y_{n+1} = y_n + h (3/2 k1 + 1/2 k2)          error estimate  h/2 (k1 + k2)
 
+(the estimate filtered through ``(I - gamma h J)^-1``, so that stiff modes in
+equilibrium do not hold the step size down),
+
 second order (also for an approximate J) and L-stable, one factorisation per
 step. Every particle has its own step size, error test and accept/reject
 decision: the batch loop takes one step for all particles still short of the
@@ -84,7 +87,11 @@ class RosenbrockIntegrator(BatchIntegrator):
             k2z = g1 - 2.0 * k1z + gh * np.einsum("nmv,nmvq->nq", k2, Gq)
             with np.errstate(all="ignore"):
                 y_new = yb + hb[:, None, None] * (1.5 * k1 + 0.5 * k2)
-                err = (0.5 * hb)[:, None, None] * (k1 + k2)
+                # the embedded estimate h/2 (k1 + k2) does not vanish for stiff modes
+                # (it tends to 0.41 of their amplitude); filtering it through
+                # (I - gamma h J)^-1 damps those by 1/(gamma h |lambda|) and leaves the
+                # smooth components as they are (Shampine's filter, as in Radau codes)
+                err = lu.solve((0.5 * hb)[:, None, None] * (k1 + k2))
                 scale = atol + rtol * np.maximum(np.abs(yb), np.abs(y_new))
                 norm = np.sqrt(np.mean((err / scale) ** 2, axis=(1, 2)))
             valid = lu.ok & model.valid_rows(y_new) & np.isfinite(norm)   # after the solves

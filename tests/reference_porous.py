@@ -1,0 +1,265 @@
+"""Independent reference solutions for a reacting porous sphere (species, reaction, heat).
+
+Used by the verification tests of ``parscale``; depends only on :mod:`numpy` and
+:mod:`scipy`, never on ``parscale``.  SI units throughout, concentrations in kmol/m^3
+(gas per m^3 of pore gas, solid per m^3 of particle), ``R_GAS`` in J/(kmol K).
+
+Model (sphere of radius ``R``, symmetric centre, ``D_e = eps D / tau``)::
+
+    eps  dc/dt   = r^-2 d/dr(r^2 D_e dc/dr) + nu_A q        gas species A
+         dcS/dt  = nu_S q                                   solid species S
+    rho_cp dT/dt = r^-2 d/dr(r^2 lam dT/dr) + (-dH) q       heat
+    q = k(T) c^nA g(cS),   k(T) = A T^beta exp(-E / (R_GAS T))   [kmol/(m^3 s)]
+    r = R:  D_e dc/dr = k_m (c_fluid - c),   lam dT/dr = h (T_fluid - T)
+
+``g(cS) = cS`` (``solid_order = 1``) or ``g = 1`` (``solid_order = 0``); with
+``solid_order = 0`` and ``c_minimum > 0`` the rate is ramped linearly to zero,
+``g = min(1, cS / c_minimum)``.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import scipy.sparse as sp
+from scipy.integrate import solve_ivp
+from scipy.optimize import brentq
+
+__all__ = [
+    "IGNITION_CASE",
+    "R_GAS",
+    "WEN_CASE",
+    "WEN_TABLE",
+    "effectiveness_factor",
+    "ignition_time",
+    "solve_reactive_sphere",
+    "steady_profile",
+]
+
+R_GAS = 8314.4621  # J/(kmol K)
+
+#: Wen's isothermal gas-solid case (pseudo-steady conversion table in ``WEN_TABLE``).
+WEN_CASE = dict(R=5e-4, eps=0.5, tau=1.0, D=2e-4, k_m=10.0, c_fluid=2.12e-3, c0=0.0,
+                cS0=14.1, nu_A=-0.5, nu_S=-1.0, A=2000.0, beta=0.0, E=0.0, nA=1.0,
+                solid_order=0, c_minimum=1e-3, dH=0.0, rho_cp=1e6, lam=1.0, h=0.0,
+                T_fluid=300.0, T0=300.0)
+#: Wen's pseudo-steady solid conversion X at t = 0.5, 1.0, ..., 4.5 s.
+WEN_TABLE = (np.arange(1, 10) * 0.5,
+             np.array([0.12825, 0.25647, 0.38469, 0.51291, 0.64111, 0.76933, 0.89482,
+                       0.96980, 0.99762]))
+
+#: Exothermic ignition case: a cold particle (300 K) in hot gas (900 K).  Heat-up alone
+#: would take R rho_cp / (3 h) = 10 s; the reaction (activation temperature 15000 K,
+#: k(350 K) ~ 1 1/s) runs away after ~1 s.  dH = -1.5e8 J/kmol gives the adiabatic rise
+#: estimate (-dH) cS0 / (|nu_S| rho_cp) = 1000 K.  Reference: ``ignition_time`` = 0.870 s.
+IGNITION_CASE = dict(R=1e-3, eps=0.4, tau=2.0, D=1e-5, k_m=0.05, c_fluid=0.01, c0=0.0,
+                     cS0=10.0, nu_A=-1.0, nu_S=-1.0, A=4e18, beta=0.0, E=15000.0 * R_GAS,
+                     nA=1.0, solid_order=1, dH=-1.5e8, rho_cp=1.5e6, lam=0.5, h=50.0,
+                     T_fluid=900.0, T0=300.0)
+
+
+# --------------------------------------------------------------------------------------
+# Steady isothermal first-order reaction: closed form
+# --------------------------------------------------------------------------------------
+
+
+def _phi_coth_m1(phi: np.ndarray) -> np.ndarray:
+    """phi coth(phi) - 1, with its Taylor series for small phi (no cancellation)."""
+    p2 = phi * phi
+    series = p2 / 3.0 * (1.0 - p2 / 15.0 * (1.0 - p2 * 2.0 / 21.0 * (1.0 - p2 * 3.0 / 20.0)))
+    safe = np.where(phi < 0.05, 1.0, phi)
+    return np.where(phi < 0.05, series, safe / np.tanh(safe) - 1.0)
+
+
+def effectiveness_factor(thiele, sherwood=math.inf):
+    """Effectiveness factor of a first-order isothermal reaction in a sphere with film.
+
+    Steady state of ``D_e r^-2 (r^2 c')' = k_eff c`` with ``c'(0) = 0`` and
+    ``D_e c'(R) = k_m (c_fluid - c(R))``; ``thiele = R sqrt(k_eff / D_e)`` (-),
+    ``sherwood = k_m R / D_e`` (-, ``inf`` = no film).  ``eta`` is the mean consumption
+    divided by ``k_eff c_fluid`` (whole particle at the fluid concentration)::
+
+        eta_0 = 3 (phi coth(phi) - 1) / phi^2             (no film)
+        1/eta = 1/eta_0 + phi^2 / (3 Sh)                  (film resistance in series)
+
+    Derivation: ``c/c_fluid = B sinh(phi xi)/xi`` (see :func:`steady_profile`) and
+    ``eta = 3 u'(1) / phi^2`` (volume integral of the ODE) with ``u'(1) = Sh (1 - u(1))``.
+    Broadcasts over ``thiele`` and ``sherwood``; ``thiele = 0`` gives 1.
+    """
+    phi = np.asarray(thiele, dtype=float)
+    sh = np.asarray(sherwood, dtype=float)
+    p2 = phi * phi
+    small = phi < 0.05
+    eta0 = np.where(small, 1.0 - p2 / 15.0 * (1.0 - p2 * 2.0 / 21.0),
+                    3.0 * _phi_coth_m1(phi) / np.where(small, 1.0, p2))
+    eta = 1.0 / (1.0 / eta0 + p2 / (3.0 * sh))
+    return float(eta) if eta.ndim == 0 else eta
+
+
+def steady_profile(xi, thiele, sherwood=math.inf):
+    """Steady concentration ratio ``c(r) / c_fluid`` at ``xi = r / R`` (see above).
+
+    ``u(xi) = sinh(phi xi) / (xi sinh(phi)) / (1 + (phi coth(phi) - 1) / Sh)``, i.e.
+    ``u = B sinh(phi xi)/xi`` with ``B = Sh / (phi cosh(phi) + (Sh - 1) sinh(phi))``;
+    ``u(0) = phi / sinh(phi)`` times the same film factor.  Overflow-free for large
+    ``phi``; requires ``thiele > 0``.
+    """
+    xi = np.asarray(xi, dtype=float)
+    phi = float(thiele)
+    x = np.where(xi > 0.0, xi, 1.0)
+    ratio = np.where(xi > 0.0, -np.expm1(-2.0 * phi * x) / x, 2.0 * phi)  # 2 e^-phi x sinh/x
+    shape = np.exp(phi * (xi - 1.0)) * ratio / -np.expm1(-2.0 * phi)
+    return shape / (1.0 + float(_phi_coth_m1(np.asarray(phi))) / float(sherwood))
+
+
+# --------------------------------------------------------------------------------------
+# Transient non-isothermal solver: cell-centred finite volumes + BDF
+# --------------------------------------------------------------------------------------
+
+
+class _Sphere:
+    """Cell-centred FV discretisation on ``n`` equal-width shells; state [c, cS, T]."""
+
+    def __init__(self, p: dict, n: int):
+        self.p, self.n = p, n
+        R = p["R"]
+        self.dr = dr = R / n
+        rf = np.linspace(0.0, R, n + 1)
+        self.vol = np.diff(rf**3) / 3.0  # shell volumes / (4 pi)
+        self.vfrac = self.vol / (R**3 / 3.0)
+        d_e = p["eps"] * p["D"] / p["tau"]
+        # surface conductances (film in series with the outer half cell), m/s and W/(m^2 K)
+        self.g_m = 1.0 / (1.0 / p["k_m"] + 0.5 * dr / d_e)
+        self.g_h = 1.0 / (1.0 / p["h"] + 0.5 * dr / p["lam"]) if p["h"] > 0 else 0.0
+        self.Lc, self.bc = self._operator(rf, d_e, self.g_m, p["c_fluid"], p["eps"])
+        self.LT, self.bT = self._operator(rf, p["lam"], self.g_h, p["T_fluid"], p["rho_cp"])
+
+    def _operator(self, rf, coef, g_surf, u_fluid, capacity):
+        """Sparse matrix L and vector b with (cap V)^-1 sum(A F) = L u + b."""
+        n, dr = self.n, self.dr
+        t = rf[1:-1] ** 2 * coef / dr  # interior face transmissibilities / (4 pi)
+        diag = -np.concatenate([[0.0], t]) - np.concatenate([t, [0.0]])
+        diag[-1] -= rf[-1] ** 2 * g_surf
+        L = sp.diags([t, diag, t], [-1, 0, 1], shape=(n, n))
+        L = sp.diags(1.0 / (capacity * self.vol)) @ L
+        b = np.zeros(n)
+        b[-1] = rf[-1] ** 2 * g_surf * u_fluid / (capacity * self.vol[-1])
+        return L.tocsr(), b
+
+    def rate(self, c, cs, T):
+        """Rate q and its partial derivatives (dq/dc, dq/dcS, dq/dT)."""
+        p = self.p
+        k = p["A"] * T ** p["beta"] * np.exp(-p["E"] / (R_GAS * T))
+        na = p["nA"]
+        cp = np.maximum(c, 1e-300)
+        cn = np.where(c > 0.0, cp**na, 0.0)
+        dcn = np.where(c > 0.0, na * cp ** (na - 1.0), 0.0 if na > 1 else float(na == 1))
+        if p["solid_order"] == 1:
+            g, dg = np.maximum(cs, 0.0), (cs > 0.0).astype(float)
+        elif p.get("c_minimum", 0.0) > 0.0:
+            g = np.clip(cs / p["c_minimum"], 0.0, 1.0)
+            dg = ((cs > 0.0) & (cs < p["c_minimum"])) / p["c_minimum"]
+        else:
+            g, dg = np.ones_like(cs), np.zeros_like(cs)
+        q = k * cn * g
+        dkdT = k * (p["beta"] / T + p["E"] / (R_GAS * T * T))
+        return q, k * dcn * g, k * cn * dg, dkdT * cn * g
+
+    def rhs(self, _t, y):
+        p, n = self.p, self.n
+        c, cs, T = y[:n], y[n:2 * n], y[2 * n:]
+        q = self.rate(c, cs, T)[0]
+        return np.concatenate([self.Lc @ c + self.bc + p["nu_A"] * q / p["eps"],
+                               p["nu_S"] * q,
+                               self.LT @ T + self.bT - p["dH"] * q / p["rho_cp"]])
+
+    def jac(self, _t, y):
+        p, n = self.p, self.n
+        _, qc, qs, qT = self.rate(y[:n], y[n:2 * n], y[2 * n:])
+        rows = [p["nu_A"] / p["eps"], p["nu_S"], -p["dH"] / p["rho_cp"]]
+        blocks = [[sp.diags(f * d) for d in (qc, qs, qT)] for f in rows]
+        blocks[0][0] = blocks[0][0] + self.Lc
+        blocks[2][2] = blocks[2][2] + self.LT
+        return sp.bmat(blocks, format="csc")
+
+    def outputs(self, y):
+        """Derived quantities for states ``y`` of shape (3 n, k)."""
+        p, n, R = self.p, self.n, self.p["R"]
+        c, cs, T = y[:n], y[n:2 * n], y[2 * n:]
+        heat = 4.0 * np.pi * R**2 * self.g_h * (p["T_fluid"] - T[-1])
+        cs_mean = self.vfrac @ cs
+        return dict(
+            T_centre=(9.0 * T[0] - T[1]) / 8.0,  # even quadratic through first two cells
+            T_surface=T[-1] + self.g_h * (p["T_fluid"] - T[-1]) * 0.5 * self.dr / p["lam"],
+            T_mean=self.vfrac @ T, c_mean=self.vfrac @ c, cS_mean=cs_mean,
+            X=1.0 - cs_mean / p["cS0"], heat_flow=heat,
+            molar_flow=4.0 * np.pi * R**2 * self.g_m * (p["c_fluid"] - c[-1]))
+
+    def solve(self, t_end, rtol, **kw):
+        p, n = self.p, self.n
+        y0 = np.concatenate([np.full(n, p["c0"]), np.full(n, p["cS0"]), np.full(n, p["T0"])])
+        c_scale = max(p["c_fluid"], p["c0"], 1e-30)
+        t_scale = max(p["T_fluid"], p["T0"])
+        atol = np.repeat([1e-4 * rtol * c_scale, 1e-4 * rtol * p["cS0"],
+                          1e-4 * rtol * t_scale], n)
+        sol = solve_ivp(self.rhs, (0.0, t_end), y0, method="BDF", jac=self.jac,
+                        rtol=rtol, atol=atol, **kw)
+        if not sol.success:
+            raise RuntimeError(sol.message)
+        return sol
+
+
+def solve_reactive_sphere(params: dict, t_eval, nodes: int = 400, rtol: float = 1e-10):
+    """Transient reference solution of the coupled model (module docstring).
+
+    ``params``: plain dict with ``R`` [m], ``eps`` [-], ``tau`` [-], ``D`` [m^2/s],
+    ``k_m`` [m/s] (``inf`` allowed), ``c_fluid``, ``c0`` [kmol/m^3 gas], ``cS0``
+    [kmol/m^3 particle], ``nu_A``, ``nu_S`` [-], ``A`` [(kmol/m^3)^(1-nA) K^-beta / s
+    for g = 1], ``beta`` [-], ``E`` [J/kmol], ``nA`` [-], ``solid_order`` (0 or 1),
+    optional ``c_minimum`` [kmol/m^3], ``dH`` [J/kmol], ``rho_cp`` [J/(m^3 K)],
+    ``lam`` [W/(m K)], ``h`` [W/(m^2 K)] (``inf`` allowed), ``T_fluid``, ``T0`` [K].
+
+    Discretisation: ``nodes`` cell-centred finite volumes of equal width (second order;
+    film in series with the outer half cell), time integration by ``solve_ivp`` BDF with
+    an analytic sparse Jacobian, ``rtol`` and ``atol = 1e-4 rtol * scale`` per field.
+
+    Returns a dict of arrays over ``t_eval`` [s]: ``t``, ``T_centre``, ``T_surface``,
+    ``T_mean`` [K] (volume average), ``c_mean`` [kmol/m^3] (pore-gas average),
+    ``cS_mean`` [kmol/m^3], ``X`` = 1 - cS_mean / cS0, ``heat_flow`` [W] =
+    4 pi R^2 h (T_fluid - T(R)) and ``molar_flow`` [kmol/s] of A into the particle.
+    """
+    t_eval = np.asarray(t_eval, dtype=float)
+    model = _Sphere(params, nodes)
+    sol = model.solve(float(t_eval[-1]), rtol, t_eval=t_eval)
+    return dict(t=sol.t, **model.outputs(sol.y))
+
+
+def ignition_time(params: dict, t_end: float = 5.0, nodes: int = 400, rtol: float = 1e-10):
+    """Ignition time [s]: the instant of maximum heating rate ``dT_centre/dt``.
+
+    The heating rate ``dT_centre/dt`` (exact linear combination of the ODE right-hand
+    side) is sampled on the dense output over ``(0, t_end]``; the maximum is bracketed
+    on that sample and located as the root of its time derivative (central difference
+    of the dense output, ``brentq`` to 1e-12 s).  Raises ``ValueError`` if the maximum
+    lies at an end of the interval (no ignition within ``t_end``).
+    """
+    model = _Sphere(params, nodes)
+    sol = model.solve(t_end, rtol, dense_output=True)
+    w = np.zeros(3 * nodes)
+    w[2 * nodes], w[2 * nodes + 1] = 9.0 / 8.0, -1.0 / 8.0  # T_centre = w . y
+
+    def rate(t):
+        return w @ model.rhs(t, sol.sol(t))
+
+    ts = np.union1d(sol.t, np.linspace(0.0, t_end, 2001))
+    g = np.array([rate(t) for t in ts])
+    i = int(np.argmax(g))
+    if i == 0 or i == ts.size - 1:
+        raise ValueError("no interior maximum of dT_centre/dt: no ignition before t_end")
+    dt = 1e-7 * t_end
+
+    def slope(t):
+        return rate(t + dt) - rate(t - dt)
+
+    return brentq(slope, ts[i - 1], ts[i + 1], xtol=1e-12)
