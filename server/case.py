@@ -14,10 +14,13 @@ Example (``parscale run CASE.toml --out DIR``)::
     [boundary]                      # constants (scalar or per particle), or tables
     T_fluid = 300.0
     h_fluid = { t = [0.0, 5.0], value = [100.0, 50.0] }   # piecewise linear in time
+    c_fluid = [0.01, 0.0]           # scenes with species: one value per gas species
 
 Boundary tables are evaluated at the middle of each coupling step and held
 constant over it (second order for ramps), exactly as a DEM client drives the
-server. Results go to ``DIR/results.npz`` and ``DIR/summary.txt``.
+server. Per-gas-species fields (``c_fluid``, ``k_mass``, ``N_imposed``, ``c_wall``)
+are constants: one number for all species or a list with one per gas species.
+Results go to ``DIR/results.npz`` and ``DIR/summary.txt``.
 """
 
 from __future__ import annotations
@@ -29,6 +32,7 @@ from typing import Any, TextIO
 
 import numpy as np
 from parscale.server.config import Table, check_number, config_error
+from parscale.server.models.species import SPECIES_BOUNDARY_DEFAULTS
 from parscale.server.progress import Progress
 from parscale.server.scene import Scene
 from parscale.server.system import ParticleSystem
@@ -161,7 +165,7 @@ def _read_time(t: Table) -> tuple[float, float, np.ndarray]:
 
 
 def _read_boundary(t: Table, scene: Scene, n: int) -> dict[str, np.ndarray | BoundaryTable]:
-    accepted = scene.boundary.fields
+    accepted = scene.boundary_fields
     out: dict[str, np.ndarray | BoundaryTable] = {}
     for name in t.names():
         key = t.key(name)
@@ -170,7 +174,15 @@ def _read_boundary(t: Table, scene: Scene, n: int) -> dict[str, np.ndarray | Bou
             raise config_error(key, f"not a boundary field of this {scene.boundary.kind!r} "
                                f"scene; accepted: {allowed}")
         value = t.raw(name)
-        if isinstance(value, dict):
+        if name in SPECIES_BOUNDARY_DEFAULTS:
+            gas = [s.name for s in scene.chemistry.gas]
+            values = value if isinstance(value, list) else [value] * len(gas)
+            if len(values) != len(gas):
+                raise config_error(key, f"expected one number or {len(gas)} (one per gas "
+                                   f"species: {', '.join(gas)}), got {len(values)}")
+            row = [check_number(f"{key}[{i}]", v) for i, v in enumerate(values)]
+            out[name] = np.tile(row, (n, 1))
+        elif isinstance(value, dict):
             tab = Table(value, key)
             times = np.array([check_number(f"{key}.t", v) for v in tab.raw("t")])
             values = np.array([check_number(f"{key}.value", v) for v in tab.raw("value")])
@@ -198,21 +210,25 @@ def run_case(case: Case, out_dir: str | Path, *, integrator: str | None = None,
     dict
         ``times`` (n_t,), ``ids`` (n_p,), ``xi`` (M,), ``T`` (n_t, n_p, M) and
         ``T_mean``, ``T_surface``, ``T_centre``, ``Q_surface`` (n_t, n_p); K, W, s.
+        Scenes with species add ``species`` (K,) names, ``c`` (n_t, n_p, M, K) kmol/m^3,
+        ``conversion`` (n_t, n_p, S), ``N_surface`` (n_t, n_p, G) kmol/s and
+        ``Q_reaction`` (n_t, n_p) W.
 
     """
     system = ParticleSystem(case.scene, integrator)
     system.add(case.ids, case.radius, case.T_initial)
     names = ("T_profile", "T_mean", "T_surface", "T_centre", "Q_surface")
+    if case.scene.reactive:
+        names += ("c_profile", "conversion", "N_surface", "Q_reaction")
     n_out = case.output_steps.size
-    record = {k: np.empty((n_out, case.ids.size) + ((case.scene.grid.nodes,)
-                                                   if k == "T_profile" else ()))
-              for k in names}
+    first = system.outputs(case.ids, names)
+    record = {k: np.empty((n_out, *v.shape)) for k, v in first.items()}
 
     def save(j: int, values: dict[str, np.ndarray]) -> None:
         for k in names:
             record[k][j] = values[k]
 
-    save(0, system.outputs(case.ids, names))
+    save(0, first)
     bar = Progress(case.n_steps, "parscale run", progress)
     failures = 0
     j = 1
@@ -229,8 +245,11 @@ def run_case(case: Case, out_dir: str | Path, *, integrator: str | None = None,
         "ids": case.ids,
         "xi": np.asarray(case.scene.grid.xi),
         "T": record["T_profile"],
-        **{k: record[k] for k in names if k != "T_profile"},
+        **{k: record[k] for k in names if k not in ("T_profile", "c_profile")},
     }
+    if case.scene.reactive:
+        results["c"] = record["c_profile"]
+        results["species"] = np.array(case.scene.chemistry.names)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     np.savez(out / "results.npz", **results)
@@ -243,24 +262,32 @@ def summary(case: Case, system: ParticleSystem, results: dict[str, np.ndarray],
     """Short human-readable account of a finished run."""
     s = system.stats()
     m = case.scene.material
+    chem = case.scene.chemistry
     lines = [
         "parscale stand-alone run",
         f"particles: {case.ids.size}, nodes: {case.scene.grid.nodes}, "
         f"surface: {case.scene.boundary.kind}",
+        "material: none (isothermal)" if m is None else
         f"material: rho = {m.density:g} kg/m^3, c_p = {m.heat_capacity:g} J/(kg K), "
         f"lambda = {m.conductivity:g} W/(m K), emissivity = {m.emissivity:g}",
+        *([f"species: {', '.join(chem.names)}; reactions: "
+           f"{', '.join(r.name for r in chem.network.reactions) or 'none'}"] if chem else []),
         f"time: 0 .. {case.end:g} s in {case.n_steps} steps of {case.dt:g} s",
         f"integrator: {s['integrator']}, used: "
         + ", ".join(f"{k} ({v} particle-steps)" for k, v in s["methods"].items()),
         f"failed particle-steps: {failures}",
         "",
         f"{'t (s)':>10} {'T_centre':>12} {'T_mean':>12} {'T_surface':>12} {'Q_surface':>12}"
-        "   (particle-averaged; K, W)",
+        + (f" {'X_' + chem.solid[0].name:>12}" if chem and chem.solid else "")
+        + "   (particle-averaged; K, W, conversion of the first solid)",
     ]
     for j, t in enumerate(results["times"]):
-        lines.append(f"{t:10.4g} {results['T_centre'][j].mean():12.4f} "
-                     f"{results['T_mean'][j].mean():12.4f} {results['T_surface'][j].mean():12.4f} "
-                     f"{results['Q_surface'][j].mean():12.5g}")
+        row = (f"{t:10.4g} {results['T_centre'][j].mean():12.4f} "
+               f"{results['T_mean'][j].mean():12.4f} {results['T_surface'][j].mean():12.4f} "
+               f"{results['Q_surface'][j].mean():12.5g}")
+        if chem and chem.solid:
+            row += f" {results['conversion'][j, :, 0].mean():12.5f}"
+        lines.append(row)
     return "\n".join(lines) + "\n"
 
 

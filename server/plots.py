@@ -8,9 +8,11 @@ import numpy as np
 
 
 def plot_results(results: dict[str, np.ndarray], path: str | Path) -> Path | None:
-    """Write centre / mean / surface temperature over time and the final profiles to ``path``.
+    """Write the temperatures over time and the final profiles to ``path``.
 
-    Returns the path, or ``None`` when matplotlib is not installed.
+    Scenes with species add the solid conversion over time; isothermal ones show the
+    concentration profiles (the reaction front) instead of the temperatures. Returns
+    the path, or ``None`` when matplotlib is not installed.
     """
     try:
         import matplotlib
@@ -19,7 +21,30 @@ def plot_results(results: dict[str, np.ndarray], path: str | Path) -> Path | Non
         import matplotlib.pyplot as plt
     except ImportError:
         return None
-    fig, (ax_t, ax_r) = plt.subplots(1, 2, figsize=(10, 4))
+    reactive = "conversion" in results and results["conversion"].shape[-1] > 0
+    fig, axes = plt.subplots(1, 3 if reactive else 2, figsize=(15 if reactive else 10, 4))
+    ax_t, ax_r = axes[0], axes[1]
+    t = results["times"]
+    if reactive and np.ptp(results["T"]) == 0.0:      # isothermal: show the fronts instead
+        _concentration_fronts(results, ax_t, ax_r)
+    else:
+        _temperatures(results, ax_t, ax_r)
+    if reactive:
+        solid = [str(s) for s in results["species"]][-results["conversion"].shape[-1]:]
+        for p in range(min(results["ids"].size, 6)):
+            for k, name in enumerate(solid):
+                axes[2].plot(t, results["conversion"][:, p, k],
+                             label=f"id {int(results['ids'][p])} {name}")
+        axes[2].set(xlabel="t (s)", ylabel="conversion X", title="solid conversion")
+        axes[2].legend(fontsize=7)
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def _temperatures(results, ax_t, ax_r) -> None:
     t = results["times"]
     for p in range(min(results["ids"].size, 6)):
         pid = int(results["ids"][p])
@@ -30,8 +55,27 @@ def plot_results(results: dict[str, np.ndarray], path: str | Path) -> Path | Non
     ax_t.set(xlabel="t (s)", ylabel="T (K)", title="mean (solid), centre (--), surface (:)")
     ax_t.legend(fontsize=7)
     ax_r.set(xlabel="r / R", ylabel="T (K)", title=f"profiles at t = {t[-1]:g} s")
-    fig.tight_layout()
-    path = Path(path)
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+
+
+def _concentration_fronts(results, ax_gas, ax_solid) -> None:
+    """Profiles of the first gas and the first solid species of particle 0 at each output."""
+    names = [str(s) for s in results["species"]]
+    n_solid = results["conversion"].shape[-1]
+    colours = matplotlib_colours(results["times"].size)
+    for j, t in enumerate(results["times"]):
+        c = results["c"][j, 0]
+        if len(names) > n_solid:
+            ax_gas.plot(results["xi"], c[:, 0], color=colours[j], lw=1, label=f"{t:g} s")
+        ax_solid.plot(results["xi"], c[:, len(names) - n_solid], color=colours[j], lw=1)
+    ax_gas.set(xlabel="r / R", ylabel="c (kmol/m^3)",
+               title=f"gas {names[0]} in the pores, particle {int(results['ids'][0])}")
+    ax_gas.legend(fontsize=6, ncol=2)
+    ax_solid.set(xlabel="r / R", ylabel="c (kmol/m^3)",
+                 title=f"solid {names[len(names) - n_solid]}: the reaction front")
+
+
+def matplotlib_colours(n: int) -> list:
+    """``n`` colours from dark to light (viridis)."""
+    import matplotlib
+
+    return [matplotlib.colormaps["viridis"](x) for x in np.linspace(0.0, 0.9, max(n, 1))]

@@ -37,7 +37,11 @@ from parscale.protocol.fields import BOUNDARY_FIELDS
 from parscale.server.config import Table, config_error
 from parscale.server.grid import SphericalGrid
 from parscale.server.models.material import Material
-from parscale.server.models.species import Chemistry, read_chemistry
+from parscale.server.models.species import (
+    SPECIES_BOUNDARY_DEFAULTS,
+    Chemistry,
+    read_chemistry,
+)
 
 SURFACE_KINDS = ("flux", "dirichlet")   # "isothermal" is set, never read
 INTEGRATORS = ("auto", "exact", "cvode", "lumped", "rosenbrock")
@@ -112,6 +116,12 @@ class Scene:
     def reactive(self) -> bool:
         """Whether the scene declares species (and so uses the porous-particle model)."""
         return self.chemistry is not None
+
+    @property
+    def boundary_fields(self) -> tuple[str, ...]:
+        """Every boundary field the scene accepts (heat fields, T_reset, gas-species fields)."""
+        gas = self.chemistry is not None and bool(self.chemistry.gas)
+        return (*self.boundary.fields, *(SPECIES_BOUNDARY_DEFAULTS if gas else ()))
 
     @property
     def isothermal(self) -> bool:

@@ -181,8 +181,7 @@ class ParticleSystem:
         self.integrator = INTEGRATORS[name](self.model, scene.solver)
         self.store = ParticleStore(scene.grid.nodes, defaults, extras=extras)
         #: boundary fields this scene accepts (``T_reset`` always)
-        self.boundary_fields = (*scene.boundary.fields,
-                                *(SPECIES_BOUNDARY_DEFAULTS if self.n_gas else ()))
+        self.boundary_fields = scene.boundary_fields
         excluded = (HEAT_ONLY_OUTPUTS if scene.isothermal else ()) + (
             () if self.reactive else SPECIES_OUTPUTS)
         #: outputs this scene can return

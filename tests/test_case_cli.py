@@ -48,6 +48,20 @@ def test_examples_all_run(tmp_path):
     assert (tmp_path / "heated_bed" / "plot.png").stat().st_size > 1000
 
 
+def test_reaction_example_reproduces_wen(tmp_path):
+    """The built-in Wen example: conversion against Wen's pseudo-steady table (2e-3)."""
+    out = tmp_path / "wen"
+    proc = subprocess.run([*CLI, "run", "--example", "wen_reaction", "--out", str(out),
+                           "--quiet"], capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr
+    res = np.load(out / "results.npz")
+    assert list(res["species"]) == ["A", "S"] and res["c"].shape == (13, 1, 18, 2)
+    wen = [0.12825, 0.25647, 0.38469, 0.51291, 0.64111, 0.76933, 0.89482, 0.96980, 0.99762]
+    assert np.abs(res["conversion"][1:10, 0, 0] - wen).max() < 2e-3
+    assert "X_S" in (out / "summary.txt").read_text()
+    assert (out / "plot.png").stat().st_size > 1000
+
+
 def test_bad_case_gives_named_error_and_exit_code(tmp_path):
     case = tmp_path / "bad.toml"
     case.write_text(example_path("cooled_sphere").read_text().replace("h_fluid", "h_fluidd"))

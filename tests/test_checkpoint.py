@@ -38,10 +38,10 @@ from parscale.server.checkpoint import (
 from parscale.server.cli import main
 from parscale.server.handler import RequestHandler
 from parscale.server.scene import Scene
-from parscale.server.system import ParticleSystem
+from parscale.server.system import SPECIES_OUTPUTS, ParticleSystem
 
 DOC = Path(__file__).resolve().parent.parent / "server" / "CHECKPOINT.md"
-OUTPUTS = list(OUTPUT_FIELDS)
+OUTPUTS = [f for f in OUTPUT_FIELDS if f not in SPECIES_OUTPUTS]   # a heat scene
 DT = 1e-3
 
 

@@ -650,7 +650,7 @@ def render_fields() -> str:
     for direction, table in (("client → server", BOUNDARY_FIELDS),
                              ("server → client", OUTPUT_FIELDS)):
         for f in table.values():
-            shape = {"n": "(n,)", "n,M": "(n,M)"}[f.shape]
+            shape = f"({f.shape})" if f.shape != "n" else "(n,)"
             rows.append(f"| `{f.name}` | {direction} | {f.unit} | {shape} | {f.doc} | "
                         f"{f.liggghts} |")
     return "\n".join(rows)
