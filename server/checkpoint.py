@@ -35,6 +35,7 @@ import numpy as np
 from parscale.protocol.errors import ErrorCode, ParscaleError
 from parscale.protocol.messages import PROTOCOL_VERSION
 from parscale.server.integrators import INTEGRATORS
+from parscale.server.models.species import SPECIES_BOUNDARY_DEFAULTS
 from parscale.server.scene import Scene
 from parscale.server.system import ParticleSystem, SystemState
 
@@ -52,7 +53,8 @@ HEADER_KEYS: dict[str, str] = {
     "protocol_version": "wire protocol version of the server that wrote the file (information)",
     "parscale_version": "parscale package version that wrote the file (information)",
     "created": "UTC time of writing, ISO 8601",
-    "integrator": "integrator in use: auto, exact or cvode (after any `--integrator` override)",
+    "integrator": "integrator in use: auto, exact, cvode, lumped or rosenbrock (after any "
+                  "`--integrator` override)",
     "scene": "the scene as its TOML mapping, a JSON object; rebuilt with `Scene.from_dict`",
     "particles": "number of particles n",
     "nodes": "radial nodes M of the scene",
@@ -82,9 +84,19 @@ ARRAYS: dict[str, ArraySpec] = {
     "T": ArraySpec("<f8", "(n,M)", "K", "node temperatures, centre first"),
     "Q_surface": ArraySpec("<f8", "(n,)", "W",
                            "mean heat flow into the particle over its last step"),
-    "boundary.<name>": ArraySpec("<f8", "(n,)", "of the field",
+    "boundary.<name>": ArraySpec("<f8", "(n,) or (n,G)", "of the field",
                                  "held value of the boundary field named after the dot "
-                                 "(protocol/README.md §5)"),
+                                 "(protocol/README.md §5); (n,G) for per-gas-species fields"),
+    "species.C": ArraySpec("<f8", "(n,M,K)", "kmol/m^3", "concentrations of every species at "
+                           "every node (scenes with species only)", required=False),
+    "species.Q_reaction": ArraySpec("<f8", "(n,)", "W", "mean reaction heat over the last "
+                                    "step (scenes with species only)", required=False),
+    "species.N_surface": ArraySpec("<f8", "(n,G)", "kmol/s", "mean molar flow of each gas "
+                                   "species into the particle over the last step (scenes "
+                                   "with species only)", required=False),
+    "species.step_hint": ArraySpec("<f8", "(n,)", "s", "the integrator's next internal step "
+                                   "per particle, 0 = none yet (scenes with species only)",
+                                   required=False),
     "integrator.exact_cache": ArraySpec(
         "<f8", "(c,3)", "s, m, W/(m^2 K)",
         "(dt, radius, h) of the exact propagator classes cached, least recently used first",
@@ -95,6 +107,7 @@ ARRAYS: dict[str, ArraySpec] = {
 }
 _INTEGRATOR_PREFIX = "integrator."
 _BOUNDARY_PREFIX = "boundary."
+_SPECIES_PREFIX = "species."
 
 
 @dataclass(frozen=True)
@@ -188,6 +201,7 @@ def _arrays(system: ParticleSystem, state: SystemState) -> dict[str, np.ndarray]
               "time": np.asarray(state.time, f8), "T": np.asarray(state.T, f8),
               "Q_surface": np.asarray(state.Q_surface, f8)}
     arrays.update({_BOUNDARY_PREFIX + k: np.asarray(v, f8) for k, v in state.boundary.items()})
+    arrays.update({_SPECIES_PREFIX + k: np.asarray(v, f8) for k, v in state.species.items()})
     arrays.update({_INTEGRATOR_PREFIX + k: np.asarray(v, f8)
                    for k, v in state.integrator_state.items()})
     return arrays
@@ -280,10 +294,22 @@ def read_checkpoint(path: str | os.PathLike) -> Checkpoint:
     header = _read_header(members.pop("header", None), fail)
     n, m = header["particles"], header["nodes"]
     boundary = header["boundary_fields"]
+    try:
+        scene = Scene.from_dict(header["scene"])
+    except ParscaleError as err:
+        raise fail(f"the stored scene is invalid: {err}") from None
+    if scene.grid.nodes != m:
+        raise fail(f"header says {m} nodes but the stored scene has {scene.grid.nodes}")
+    chem = scene.chemistry
+    gas = len(chem.gas) if chem else 0
     expected = {"ids": (n,), "radius": (n,), "time": (n,), "T": (n, m), "Q_surface": (n,),
-                **{_BOUNDARY_PREFIX + b: (n,) for b in boundary}}
+                **{_BOUNDARY_PREFIX + b: (n, gas) if b in SPECIES_BOUNDARY_DEFAULTS else (n,)
+                   for b in boundary}}
+    if chem is not None:
+        expected.update({"species.C": (n, m, len(chem.species)), "species.Q_reaction": (n,),
+                         "species.N_surface": (n, gas), "species.step_hint": (n,)})
     for name in members:
-        known = name in expected or name in ARRAYS and not ARRAYS[name].required
+        known = name in expected or name.startswith(_INTEGRATOR_PREFIX) and name in ARRAYS
         if not known:
             raise fail(f"unknown array {name!r}; expected: {', '.join(expected)}")
     for name, shape in expected.items():
@@ -295,12 +321,6 @@ def read_checkpoint(path: str | os.PathLike) -> Checkpoint:
         if name in members:
             rows = members[name].shape[0] if members[name].ndim else 0
             _check_array(name, members[name], "<f8", (rows, width), fail)
-    try:
-        scene = Scene.from_dict(header["scene"])
-    except ParscaleError as err:
-        raise fail(f"the stored scene is invalid: {err}") from None
-    if scene.grid.nodes != m:
-        raise fail(f"header says {m} nodes but the stored scene has {scene.grid.nodes}")
     state = SystemState(
         ids=members["ids"], radius=members["radius"], time=members["time"], T=members["T"],
         Q_surface=members["Q_surface"],
@@ -308,7 +328,9 @@ def read_checkpoint(path: str | os.PathLike) -> Checkpoint:
         integrator=header["integrator"],
         integrator_state={k[len(_INTEGRATOR_PREFIX):]: v for k, v in members.items()
                           if k.startswith(_INTEGRATOR_PREFIX)},
-        counters=header["counters"])
+        counters=header["counters"],
+        species={k[len(_SPECIES_PREFIX):]: v for k, v in members.items()
+                 if k.startswith(_SPECIES_PREFIX)})
     return Checkpoint(path, header, scene, state)
 
 

@@ -81,6 +81,11 @@ class SystemState:
         the classes ``auto`` saw in its last step. Missing when the integrator has none.
     counters : dict
         ``steps``, ``particle_steps``, ``methods`` (dict) and ``integrator_totals`` (dict).
+    species : dict of str to ndarray
+        Scenes with species only: ``C`` (n, M, K) concentrations in kmol/m^3,
+        ``Q_reaction`` (n,) W and ``N_surface`` (n, G) kmol/s over the last step, and
+        ``step_hint`` (n,) s, the integrator's next internal step per particle.
+        Per-gas-species boundary fields have shape (n, G).
 
     """
 
@@ -93,6 +98,7 @@ class SystemState:
     integrator: str
     integrator_state: dict[str, np.ndarray] = field(default_factory=dict)
     counters: dict[str, Any] = field(default_factory=dict)
+    species: dict[str, np.ndarray] = field(default_factory=dict)
 
 
 def row_block(rows: np.ndarray) -> slice | np.ndarray:
@@ -505,9 +511,6 @@ class ParticleSystem:
     # -- checkpoint support --------------------------------------------------------
     def export_state(self) -> SystemState:
         """Copy of the whole state, in store row order (see :class:`SystemState`)."""
-        if self.reactive:
-            raise ParscaleError(ErrorCode.CONFIG, "checkpoints of scenes with species are not "
-                                "supported yet (only plain heat-conduction scenes)", "checkpoint")
         s = self.store
         return SystemState(
             ids=s.ids.copy(), radius=s.radius.copy(), time=s.time.copy(), T=s.T.copy(),
@@ -517,7 +520,8 @@ class ParticleSystem:
             integrator_state=self.integrator.export_memory(),
             counters={"steps": self.steps, "particle_steps": self.particle_steps,
                       "methods": dict(self.method_counts),
-                      "integrator_totals": dict(self.integrator.totals)})
+                      "integrator_totals": dict(self.integrator.totals)},
+            species={name: s.extra(name).copy() for name in s.extra_names})
 
     @classmethod
     def from_state(cls, scene: Scene, state: SystemState,
@@ -546,12 +550,29 @@ class ParticleSystem:
             raise ParscaleError(ErrorCode.SHAPE_MISMATCH,
                                 f"expected shape ({ids.size}, {scene.grid.nodes}), got {T.shape}",
                                 "T")
-        system.add(ids, state.radius, T, state.time)
+        species = dict(state.species)
+        if set(species) != set(system.store.extra_names):
+            raise ParscaleError(ErrorCode.CONFIG, "expected the species arrays "
+                                f"{', '.join(system.store.extra_names) or 'none'} for this "
+                                f"scene, got {', '.join(species) or 'none'}", "species")
+        system.add(ids, state.radius, T, state.time, species.get("C"))
         values = system._validated_boundary(ids, state.boundary)
         q = per_particle("Q_surface", state.Q_surface, ids.size, ids)
         rows = np.arange(ids.size)
         system._apply_boundary(rows, values)
         system.store.Q_surface[:] = q
+        if system.reactive:
+            n_gas = system.n_gas
+            for name, shape in (("Q_reaction", ()), ("N_surface", (n_gas,)),
+                                ("step_hint", ())):
+                arr = np.asarray(species[name], dtype=float)
+                if arr.shape != (ids.size, *shape) or not np.isfinite(arr).all():
+                    raise ParscaleError(ErrorCode.INVALID_VALUE, f"expected finite values of "
+                                        f"shape {(ids.size, *shape)}, got {arr.shape}", name)
+                system.store.extra(name)[:] = arr
+            if (system.store.extra("step_hint") < 0).any():
+                raise ParscaleError(ErrorCode.INVALID_VALUE, "expected step sizes >= 0",
+                                    "step_hint")
         c = state.counters
         system.steps = int(c.get("steps", 0))
         system.particle_steps = int(c.get("particle_steps", 0))

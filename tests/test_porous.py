@@ -353,3 +353,33 @@ def steady_effectiveness(thiele, nodes, sherwood=20.0):
         assert res.ok.all(), res.report.messages
     eta = res.outputs["N_surface"][0, 0] / (k * cf * 4 / 3 * np.pi * R**3)
     return eta, effectiveness_factor(thiele, sherwood)
+
+
+# -- checkpoints ------------------------------------------------------------------------------
+@pytest.mark.parametrize("integ", ["rosenbrock", "cvode"])
+def test_checkpoint_of_a_reactive_scene_continues_bit_for_bit(tmp_path, integ):
+    from parscale.server.checkpoint import restore_system, write_checkpoint
+
+    ids = np.array([4, 1, 8])
+    bc = {"c_fluid": [[0.01, 0.001], [0.02, 0.0], [0.005, 0.003]], "T_fluid": 850.0}
+    outs = ["T_profile", "c_profile", "N_surface", "Q_reaction", "conversion", "Q_surface"]
+
+    def build():
+        s = ParticleSystem(scene(RICH, integrator=integ, rtol=1e-4, atol=1e-3,
+                                 atol_concentration=1e-7))
+        s.add(ids, [1e-3, 2e-3, 5e-4], [700.0, 800.0, 900.0])
+        for _ in range(3):
+            s.advance(ids, 1e-2, bc)
+        return s
+
+    original = build()
+    write_checkpoint(tmp_path / "r.npz", original)
+    restored = restore_system(tmp_path / "r.npz")
+    assert restored.integrator.name == integ and restored.n_gas == 2
+    np.testing.assert_array_equal(restored.store.extra("step_hint"),
+                                  original.store.extra("step_hint"))
+    for _ in range(2):
+        a = original.advance(ids, 1e-2, bc, outputs=outs).outputs
+        b = restored.advance(ids, 1e-2, bc, outputs=outs).outputs
+    for name in outs:
+        np.testing.assert_array_equal(a[name], b[name], err_msg=name)
