@@ -80,11 +80,11 @@ class RosenbrockIntegrator(BatchIntegrator):
             lu = factor(D, L, U, GAMMA * hb, self._layouts)
             gh = (GAMMA * hb)[:, None]
             k1 = lu.solve(f0)
-            k1z = g0 + gh * np.einsum("nmv,nmvq->nq", k1, Gq)
+            k1z = g0 + gh * _directional(Gq, k1)
             with np.errstate(all="ignore"):
                 f1, g1 = model.rhs(yb + hb[:, None, None] * k1, sub)
             k2 = lu.solve(f1 - 2.0 * k1)
-            k2z = g1 - 2.0 * k1z + gh * np.einsum("nmv,nmvq->nq", k2, Gq)
+            k2z = g1 - 2.0 * k1z + gh * _directional(Gq, k2)
             with np.errstate(all="ignore"):
                 y_new = yb + hb[:, None, None] * (1.5 * k1 + 0.5 * k2)
                 # the embedded estimate h/2 (k1 + k2) does not vanish for stiff modes
@@ -127,3 +127,9 @@ class RosenbrockIntegrator(BatchIntegrator):
             step_hint[~failed] = h[~failed]
         return StepResult(y.reshape(n, m * v), z[:, 0] / dt, ~failed, counters, messages,
                           extra=z[:, 1:] / dt)
+
+
+def _directional(G: np.ndarray, k: np.ndarray) -> np.ndarray:
+    """``sum_{m, v} G[n, m, v, q] k[n, m, v]``: the quadratures' change along ``k``, (n, q)."""
+    n = k.shape[0]
+    return np.einsum("ni,niq->nq", k.reshape(n, -1), G.reshape(n, k[0].size, -1))

@@ -208,14 +208,15 @@ class PorousParticle:
         T = self.temperature(Y, batch)
         C = Y[..., self.species]
         q = self.network.rates(T, C)                                      # (n, M, n_r)
+        n, m, v = Y.shape
         vol = batch.volume
-        net = np.zeros_like(Y)
+        q *= vol[..., None]                                               # kmol/s per node
         flow = (Y[:, 1:, :] - Y[:, :-1, :]) * batch.conductance
+        net = (q.reshape(n * m, -1) @ self._source_matrix).reshape(n, m, v)  # one GEMM
         net[:, :-1, :] += flow
         net[:, 1:, :] -= flow
-        net += vol[..., None] * (q @ self._source_matrix)
-        quad = np.empty((Y.shape[0], self.n_quad))
-        quad[:, 1] = np.einsum("nm,nmr,r->n", vol, q, self._heat_of_reaction)
+        quad = np.empty((n, self.n_quad))
+        quad[:, 1] = (q.reshape(n * m, -1) @ self._heat_of_reaction).reshape(n, m).sum(axis=1)
         if batch.source is not None:
             net[..., 0] += batch.source
         surf = batch.surface_in + batch.surface_coeff * Y[:, -1, :]
@@ -253,17 +254,27 @@ class PorousParticle:
         dq[..., self.species] = dq_dC
         if self.heat:
             dq[..., 0] = dq_dT
-        diag = np.einsum("rv,nmrw->nmvw", self._source_matrix, dq) * vol[..., None, None]
+        dq *= vol[..., None, None]
+        # d source_v / d Y_w = sum_r S_rv dq_r/dY_w: a short loop over reactions of
+        # broadcast products (einsum and stacked matmul are slow for these small blocks)
+        diag = np.zeros((n, m, v, v))
+        rxn_heat = np.zeros((n, m, v))
+        for r, (S_r, heat_r) in enumerate(zip(self._source_matrix, self._heat_of_reaction,
+                                             strict=True)):
+            dq_r = dq[:, :, r, :]
+            diag += S_r[:, None] * dq_r[:, :, None, :]          # one contiguous pass
+            if heat_r:
+                rxn_heat += heat_r * dq_r
         G = batch.conductance
         lower = np.zeros((n, m, v))
         upper = np.zeros((n, m, v))
         upper[:, :-1, :] = G
         lower[:, 1:, :] = G
-        idx = np.arange(v)
-        diag[:, :-1, idx, idx] -= G
-        diag[:, 1:, idx, idx] -= G
+        on_diag = diag.reshape(n, m, v * v)[:, :, :: v + 1]    # a view of the block diagonals
+        on_diag[:, :-1] -= G
+        on_diag[:, 1:] -= G
         quad = np.zeros((n, m, v, self.n_quad))
-        quad[..., 1] = np.einsum("nmrw,r->nmw", dq, self._heat_of_reaction) * vol[..., None]
+        quad[..., 1] = rxn_heat
         d_surf = batch.surface_coeff.copy()
         if batch.radiation is not None:
             Ts = Y[:, -1, 0]
@@ -280,7 +291,7 @@ class PorousParticle:
             var = self.gas.start + g
             if not self.held[var]:
                 quad[:, -1, var, 2 + g] = d_surf[:, var]
-        diag[:, -1, idx, idx] += d_surf
+        on_diag[:, -1] += d_surf
         if self.any_held:
             diag[:, -1, self.held, :] = 0.0
             lower[:, -1, self.held] = 0.0
