@@ -24,10 +24,11 @@ import math
 import numpy as np
 import scipy.sparse as sp
 from scipy.integrate import solve_ivp
-from scipy.optimize import brentq
 
 __all__ = [
     "IGNITION_CASE",
+    "IGNITION_THRESHOLD",
+    "IGNITION_TIME",
     "R_GAS",
     "WEN_CASE",
     "WEN_TABLE",
@@ -49,14 +50,26 @@ WEN_TABLE = (np.arange(1, 10) * 0.5,
              np.array([0.12825, 0.25647, 0.38469, 0.51291, 0.64111, 0.76933, 0.89482,
                        0.96980, 0.99762]))
 
-#: Exothermic ignition case: a cold particle (300 K) in hot gas (900 K).  Heat-up alone
-#: would take R rho_cp / (3 h) = 10 s; the reaction (activation temperature 15000 K,
-#: k(350 K) ~ 1 1/s) runs away after ~1 s.  dH = -1.5e8 J/kmol gives the adiabatic rise
-#: estimate (-dH) cS0 / (|nu_S| rho_cp) = 1000 K.  Reference: ``ignition_time`` = 0.870 s.
+#: Exothermic ignition case: a cold particle (T0 = 300 K) in hot gas (T_fluid = 900 K).
+#: Chosen: A = 4e18 m^3/(kmol s) (k(350 K) ~ 1) and dH = -1.5e8 J/kmol, so the
+#: adiabatic-rise estimate (-dH) cS0 / (|nu_S| rho_cp) = 1000 K.  Inert heat-up alone is
+#: slow (R rho_cp / (3 h) = 10 s, ~57 K/s initially); the surface ignites at ~1.1 s (when
+#: the reaction heat release overtakes the convective input and the uptake of A becomes
+#: film limited, max 4 pi R^2 k_m c_fluid = 6.28e-9 kmol/s), after which the heating rate
+#: of the mean temperature roughly triples (57 -> ~165 K/s).  With ``IGNITION_THRESHOLD``
+#: the reference ignition time is ``IGNITION_TIME`` (Richardson-extrapolated from 800 and
+#: 1600 cells; error < 1e-6 s).
 IGNITION_CASE = dict(R=1e-3, eps=0.4, tau=2.0, D=1e-5, k_m=0.05, c_fluid=0.01, c0=0.0,
                      cS0=10.0, nu_A=-1.0, nu_S=-1.0, A=4e18, beta=0.0, E=15000.0 * R_GAS,
                      nA=1.0, solid_order=1, dH=-1.5e8, rho_cp=1.5e6, lam=0.5, h=50.0,
                      T_fluid=900.0, T0=300.0)
+#: Centre temperature [K] defining ignition for ``IGNITION_CASE``.  At this instant the
+#: centre is ~10 K above the inert heat-up curve, the surface is at ~438 K (inert: 386 K)
+#: and the uptake is ~83 % of the film limit.  It is reached before the first shell burns
+#: out, so the reference stays cheap and spatially converged (the later shrinking-core
+#: front, with k ~ 1e14 at 1500 K, is unresolvable on any practical grid).
+IGNITION_THRESHOLD = 370.0
+IGNITION_TIME = 1.3795252  # s
 
 
 # --------------------------------------------------------------------------------------
@@ -130,7 +143,7 @@ class _Sphere:
         self.vfrac = self.vol / (R**3 / 3.0)
         d_e = p["eps"] * p["D"] / p["tau"]
         # surface conductances (film in series with the outer half cell), m/s and W/(m^2 K)
-        self.g_m = 1.0 / (1.0 / p["k_m"] + 0.5 * dr / d_e)
+        self.g_m = 1.0 / (1.0 / p["k_m"] + 0.5 * dr / d_e) if p["k_m"] > 0 else 0.0
         self.g_h = 1.0 / (1.0 / p["h"] + 0.5 * dr / p["lam"]) if p["h"] > 0 else 0.0
         self.Lc, self.bc = self._operator(rf, d_e, self.g_m, p["c_fluid"], p["eps"])
         self.LT, self.bT = self._operator(rf, p["lam"], self.g_h, p["T_fluid"], p["rho_cp"])
@@ -152,11 +165,14 @@ class _Sphere:
         p = self.p
         k = p["A"] * T ** p["beta"] * np.exp(-p["E"] / (R_GAS * T))
         na = p["nA"]
-        cp = np.maximum(c, 1e-300)
-        cn = np.where(c > 0.0, cp**na, 0.0)
-        dcn = np.where(c > 0.0, na * cp ** (na - 1.0), 0.0 if na > 1 else float(na == 1))
+        if na == 1.0:  # linear (smooth through round-off negatives)
+            cn, dcn = c, np.ones_like(c)
+        else:
+            cp = np.maximum(c, 1e-300)
+            cn = np.where(c > 0.0, cp**na, 0.0)
+            dcn = np.where(c > 0.0, na * cp ** (na - 1.0), 0.0)
         if p["solid_order"] == 1:
-            g, dg = np.maximum(cs, 0.0), (cs > 0.0).astype(float)
+            g, dg = cs, np.ones_like(cs)
         elif p.get("c_minimum", 0.0) > 0.0:
             g = np.clip(cs / p["c_minimum"], 0.0, 1.0)
             dg = ((cs > 0.0) & (cs < p["c_minimum"])) / p["c_minimum"]
@@ -201,8 +217,7 @@ class _Sphere:
         y0 = np.concatenate([np.full(n, p["c0"]), np.full(n, p["cS0"]), np.full(n, p["T0"])])
         c_scale = max(p["c_fluid"], p["c0"], 1e-30)
         t_scale = max(p["T_fluid"], p["T0"])
-        atol = np.repeat([1e-4 * rtol * c_scale, 1e-4 * rtol * p["cS0"],
-                          1e-4 * rtol * t_scale], n)
+        atol = np.repeat([1e-3 * rtol * c_scale, rtol * p["cS0"], rtol * t_scale], n)
         sol = solve_ivp(self.rhs, (0.0, t_end), y0, method="BDF", jac=self.jac,
                         rtol=rtol, atol=atol, **kw)
         if not sol.success:
@@ -210,19 +225,23 @@ class _Sphere:
         return sol
 
 
-def solve_reactive_sphere(params: dict, t_eval, nodes: int = 400, rtol: float = 1e-10):
+def solve_reactive_sphere(params: dict, t_eval, nodes: int = 400, rtol: float = 1e-8):
     """Transient reference solution of the coupled model (module docstring).
 
     ``params``: plain dict with ``R`` [m], ``eps`` [-], ``tau`` [-], ``D`` [m^2/s],
     ``k_m`` [m/s] (``inf`` allowed), ``c_fluid``, ``c0`` [kmol/m^3 gas], ``cS0``
-    [kmol/m^3 particle], ``nu_A``, ``nu_S`` [-], ``A`` [(kmol/m^3)^(1-nA) K^-beta / s
-    for g = 1], ``beta`` [-], ``E`` [J/kmol], ``nA`` [-], ``solid_order`` (0 or 1),
+    [kmol/m^3 particle], ``nu_A``, ``nu_S`` [-], ``A`` [units making q kmol/(m^3 s)],
+    ``beta`` [-], ``E`` [J/kmol], ``nA`` [-], ``solid_order`` (0 or 1),
     optional ``c_minimum`` [kmol/m^3], ``dH`` [J/kmol], ``rho_cp`` [J/(m^3 K)],
     ``lam`` [W/(m K)], ``h`` [W/(m^2 K)] (``inf`` allowed), ``T_fluid``, ``T0`` [K].
 
     Discretisation: ``nodes`` cell-centred finite volumes of equal width (second order;
     film in series with the outer half cell), time integration by ``solve_ivp`` BDF with
-    an analytic sparse Jacobian, ``rtol`` and ``atol = 1e-4 rtol * scale`` per field.
+    an analytic sparse Jacobian, ``rtol`` and ``atol = rtol * scale`` per field (1e-3
+    ``c_fluid``, ``cS0``, ``max(T0, T_fluid)``).  The default ``rtol = 1e-8`` leaves a
+    temporal error far below the spatial one (WEN_CASE: X identical to 1e-10 for rtol
+    1e-7 ... 1e-9); on fine grids ``rtol <= 1e-10`` makes scipy's BDF Newton iteration
+    stall on round-off of the stiff diffusion operator (~100x more steps, same answer).
 
     Returns a dict of arrays over ``t_eval`` [s]: ``t``, ``T_centre``, ``T_surface``,
     ``T_mean`` [K] (volume average), ``c_mean`` [kmol/m^3] (pore-gas average),
@@ -235,31 +254,29 @@ def solve_reactive_sphere(params: dict, t_eval, nodes: int = 400, rtol: float = 
     return dict(t=sol.t, **model.outputs(sol.y))
 
 
-def ignition_time(params: dict, t_end: float = 5.0, nodes: int = 400, rtol: float = 1e-10):
-    """Ignition time [s]: the instant of maximum heating rate ``dT_centre/dt``.
+def ignition_time(params: dict, threshold: float, t_end: float = 5.0, nodes: int = 800,
+                  rtol: float = 1e-10) -> float:
+    """Ignition time [s]: the first time ``T_centre`` rises through ``threshold`` [K].
 
-    The heating rate ``dT_centre/dt`` (exact linear combination of the ODE right-hand
-    side) is sampled on the dense output over ``(0, t_end]``; the maximum is bracketed
-    on that sample and located as the root of its time derivative (central difference
-    of the dense output, ``brentq`` to 1e-12 s).  Raises ``ValueError`` if the maximum
-    lies at an end of the interval (no ignition within ``t_end``).
+    Definition chosen over "maximum dT_centre/dt" (a flat maximum, ill-conditioned, and
+    for ``IGNITION_CASE`` only reached in the unresolvable front regime) and over
+    "T_fluid + dT_ad / 2" (not reached while the solution is resolvable): a fixed
+    temperature crossing is well conditioned (dt = dT / (dT_centre/dt)) and easy to
+    evaluate on any other model's output.  Use ``IGNITION_THRESHOLD`` with
+    ``IGNITION_CASE``.  The crossing is a terminal ``solve_ivp`` event on
+    ``T_centre = (9 T_1 - T_2) / 8`` (linear in the state), located by root finding on
+    the dense output to machine precision; the spatial error at 800 cells is ~3e-6 s
+    (second order).  Raises ``ValueError`` if ``threshold`` is not reached before
+    ``t_end`` (keep ``t_end`` short: a burning front makes the integration very slow).
     """
     model = _Sphere(params, nodes)
-    sol = model.solve(t_end, rtol, dense_output=True)
-    w = np.zeros(3 * nodes)
-    w[2 * nodes], w[2 * nodes + 1] = 9.0 / 8.0, -1.0 / 8.0  # T_centre = w . y
+    n = nodes
 
-    def rate(t):
-        return w @ model.rhs(t, sol.sol(t))
+    def crossing(_t, y):
+        return (9.0 * y[2 * n] - y[2 * n + 1]) / 8.0 - threshold
 
-    ts = np.union1d(sol.t, np.linspace(0.0, t_end, 2001))
-    g = np.array([rate(t) for t in ts])
-    i = int(np.argmax(g))
-    if i == 0 or i == ts.size - 1:
-        raise ValueError("no interior maximum of dT_centre/dt: no ignition before t_end")
-    dt = 1e-7 * t_end
-
-    def slope(t):
-        return rate(t + dt) - rate(t - dt)
-
-    return brentq(slope, ts[i - 1], ts[i + 1], xtol=1e-12)
+    crossing.terminal, crossing.direction = True, 1.0
+    sol = model.solve(t_end, rtol, events=crossing)
+    if sol.t_events[0].size == 0:
+        raise ValueError(f"T_centre does not reach {threshold} K before t_end = {t_end} s")
+    return float(sol.t_events[0][0])

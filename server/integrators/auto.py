@@ -75,8 +75,12 @@ class AutoIntegrator(BatchIntegrator):
             self.exact.import_memory(memory)
         self._last_keys = last
 
-    def advance(self, T: np.ndarray, radius: np.ndarray, bc: Boundary, dt: float) -> StepReport:
+    def advance(self, T: np.ndarray, radius: np.ndarray, bc: Boundary, dt: float,
+                **context) -> StepReport:
         """Advance with the chosen method(s); ``report.methods`` counts particles per method.
+
+        ``auto`` runs plain heat scenes only (with species the system uses ``rosenbrock``),
+        so there is no ``context`` to pass on.
 
         With ``solver.accuracy`` set: particles in equilibrium (every node within the
         accuracy of ``T_fluid``, no imposed or contact flow, no source) are not integrated
