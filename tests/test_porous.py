@@ -383,3 +383,55 @@ def test_checkpoint_of_a_reactive_scene_continues_bit_for_bit(tmp_path, integ):
         b = restored.advance(ids, 1e-2, bc, outputs=outs).outputs
     for name in outs:
         np.testing.assert_array_equal(a[name], b[name], err_msg=name)
+
+
+# -- the coupled non-isothermal model against an independent solver ---------------------------
+def ignition_scene(nodes, integrator, rtol):
+    from reference_porous import IGNITION_CASE as P
+
+    return Scene.from_dict({
+        "grid": {"nodes": nodes},
+        "material": {"density": P["rho_cp"] / 1000.0, "heat_capacity": 1000.0,
+                     "conductivity": P["lam"]},
+        "boundary": {"T_fluid": P["T_fluid"], "h_fluid": P["h"]},
+        "pores": {"porosity": P["eps"], "tortuosity": P["tau"]},
+        "species": {"A": {"phase": "gas", "diffusivity": P["D"], "c_fluid": P["c_fluid"],
+                          "k_mass": P["k_m"], "initial": P["c0"]},
+                    "S": {"phase": "solid", "initial": P["cS0"]}},
+        "reactions": [{"stoichiometry": {"A": P["nu_A"], "S": P["nu_S"]},
+                       "orders": {"A": P["nA"], "S": 1.0}, "A": P["A"], "E": P["E"],
+                       "enthalpy": P["dH"]}],
+        "solver": {"integrator": integrator, "rtol": rtol, "atol": 1e-6,
+                   "atol_concentration": 1e-12}})
+
+
+def ignition_time(nodes, integrator, rtol, dt=1e-3):
+    """First crossing of the reference's threshold by T_centre, interpolated in time."""
+    from reference_porous import IGNITION_CASE as P
+    from reference_porous import IGNITION_THRESHOLD
+
+    s = ParticleSystem(ignition_scene(nodes, integrator, rtol))
+    s.add([0], P["R"], P["T0"])
+    t_prev, T_prev = 0.0, P["T0"]
+    for k in range(1, 2001):
+        res = s.advance([0], dt, outputs=["T_centre"])
+        assert res.ok.all(), res.report.messages
+        T = res.outputs["T_centre"][0]
+        if T >= IGNITION_THRESHOLD:
+            return t_prev + (IGNITION_THRESHOLD - T_prev) / (T - T_prev) * dt
+        t_prev, T_prev = k * dt, T
+    raise AssertionError("no ignition within 2 s")
+
+
+def test_ignition_time_converges_to_the_independent_reference():
+    """Exothermic gas-solid ignition (activation temperature 15,000 K, adiabatic rise
+    1,000 K) against tests/reference_porous.py: cell-centred FV on 400-1600 cells with
+    scipy BDF, ignition at 1.3795252 s. Measured errors: 6.85 ms (M = 20), 1.79 ms (40)."""
+    from reference_porous import IGNITION_TIME
+
+    times = {m: ignition_time(m, "cvode", 1e-8) for m in (20, 40)}
+    errors = [abs(times[m] - IGNITION_TIME) for m in (20, 40)]
+    assert errors[1] < 2.5e-3
+    assert np.log2(errors[0] / errors[1]) > 1.8
+    # the per-particle-step integrator lands on the same discrete solution
+    assert abs(ignition_time(20, "rosenbrock", 1e-6) - times[20]) < 1e-4
