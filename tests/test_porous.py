@@ -276,10 +276,13 @@ def test_rosenbrock_and_cvode_agree_with_a_tight_reference():
 
 
 def test_rosenbrock_error_shrinks_with_tolerance():
-    """Error-per-step control of an order-2 method: global error ~ rtol^(2/3)."""
-    ref = run_rich("cvode", 1e-10)["T_profile"]
-    errors = [np.abs(run_rich("rosenbrock", r)["T_profile"] - ref).max() for r in (1e-3, 1e-5)]
-    assert errors[1] < errors[0] / 10, errors     # 100x tighter: 21x expected
+    """Tolerance proportionality of the adaptive RODAS4 (error per step, order 3 estimate):
+    measured 2.0e-5, 2.9e-6, 3.1e-7 K at rtol 1e-5, 1e-6, 1e-7 (CVODE at the same rtol:
+    5.3e-4, 5.0e-5, 9.2e-6 K). Looser tolerances are capped by the coupling step."""
+    ref = run_rich("cvode", 1e-11)["T_profile"]
+    errors = [np.abs(run_rich("rosenbrock", r)["T_profile"] - ref).max() for r in (1e-5, 1e-7)]
+    assert errors[0] < 1e-5 * 900 / 10
+    assert errors[1] < errors[0] / 20, errors     # 100x tighter: ~64x measured
 
 
 # -- positivity and failure isolation ---------------------------------------------------------

@@ -1,24 +1,21 @@
-"""``rosenbrock``: L-stable two-stage Rosenbrock method with per-particle step control.
+"""``rosenbrock``: L-stable Rosenbrock method RODAS4 with per-particle step control.
 
-ROS2 (Verwer, Spee, Blom, Hundsdorfer 1999, SIAM J. Sci. Comput. 20), with
-``gamma = 1 + 1/sqrt(2)``::
+RODAS4 (Hairer & Wanner, Solving ODEs II, 2nd ed., Sec. IV.7; coefficients of their
+``rodas.f``): six stages, order 4 with an embedded order-3 estimate, L-stable and
+stiffly accurate, one factorisation of ``I - gamma h J`` per step. For the
+autonomous system ``y' = f(y)`` (boundary data are constant over a coupling step)::
 
-    (I - gamma h J) k1 = f(y_n)
-    (I - gamma h J) k2 = f(y_n + h k1) - 2 k1
-    y_{n+1} = y_n + h (3/2 k1 + 1/2 k2)          error estimate  h/2 (k1 + k2)
+    (I/(gamma h) - J) U_i = f(Y_i) + sum_{j<i} C_ij U_j / h,    Y_i = y_n + sum_{j<i} a_ij U_j
+    Y_6 = Y_5 + U_5,   y_{n+1} = Y_6 + U_6,   error estimate U_6
 
-(the estimate filtered through ``(I - gamma h J)^-1``, so that stiff modes in
-equilibrium do not hold the step size down),
-
-second order (also for an approximate J) and L-stable, one factorisation per
-step. Every particle has its own step size, error test and accept/reject
-decision: the batch loop takes one step for all particles still short of the
-end of the coupling step, so a particle that ignites takes many small steps
-while the others finish in one or two and drop out — one stiff particle never
-forces its step size on the batch, as one CVODE over the batch does. A step is
-also rejected (and the step size cut by 4) if it produces a non-finite value,
-T <= 0 or a concentration below ``-c_floor``, so what leaves the integrator is
-physical. Each particle's last step size is remembered for the next coupling step.
+Every particle has its own step size, error test and accept/reject decision: the
+batch loop takes one step for all particles still short of the end of the
+coupling step, so a particle that ignites takes many small steps while the others
+finish in a few and drop out — one stiff particle never forces its step size on
+the batch, as one CVODE over the batch does. A step is also rejected (and the
+step size cut by 4) if it produces a non-finite value, T <= 0 or a concentration
+below ``-c_floor``, so what leaves the integrator is physical. Each particle's last
+step size is remembered for the next coupling step.
 
 The quadratures (heat and moles that crossed the surface, reaction heat) are
 integrated as extra components of the same method with their exact Jacobian
@@ -32,15 +29,26 @@ import numpy as np
 from parscale.server.integrators.base import BatchIntegrator, StepResult
 from parscale.server.integrators.block_tridiagonal import factor
 
-GAMMA = 1.0 + 1.0 / np.sqrt(2.0)
-#: Step-size change limits per step, and the safety factor.
-GROW, SHRINK, SAFETY = 5.0, 0.2, 0.9
+#: RODAS4: gamma, a_ij (stages 2-5) and C_ij (stages 2-6), from Hairer & Wanner's rodas.f.
+GAMMA = 0.25
+A_COEF = {2: (1.544000000000000,),
+          3: (0.9466785280815826, 0.2557011698983284),
+          4: (3.314825187068521, 2.896124015972201, 0.9986419139977817),
+          5: (1.221224509226641, 6.019134481288629, 12.53708332932087, -0.6878860361058950)}
+C_COEF = {2: (-5.668800000000000,),
+          3: (-2.430093356833875, -0.2063599157091915),
+          4: (-0.1073529058151375, -9.594562251023355, -20.47028614809616),
+          5: (7.496443313967647, -10.24680431464352, -33.99990352819905, 11.70890893206160),
+          6: (8.083246795921522, -7.981132988064893, -31.52159432874371, 16.31930543123136,
+              -6.058818238834054)}
+#: Step-size change limits per step, the safety factor, and the estimate's order + 1.
+GROW, SHRINK, SAFETY, EXPONENT = 6.0, 0.2, 0.9, 0.25
 #: A particle fails when its step falls below this fraction of the coupling step.
 MIN_STEP_FRACTION = 1e-12
 
 
 class RosenbrockIntegrator(BatchIntegrator):
-    """Batched ROS2 with per-particle adaptive steps (reactive models)."""
+    """Batched RODAS4 with per-particle adaptive steps (reactive models)."""
 
     name = "rosenbrock"
 
@@ -74,24 +82,11 @@ class RosenbrockIntegrator(BatchIntegrator):
             remaining = dt - t[rows]
             hb = np.minimum(h[rows], remaining)
             clipped = hb < h[rows]
-            # -- one ROS2 step for every active particle ------------------------------
-            f0, g0 = model.rhs(yb, sub)
-            D, L, U, Gq = model.jacobian(yb, sub)
-            lu = factor(D, L, U, GAMMA * hb, self._layouts)
-            gh = (GAMMA * hb)[:, None]
-            k1 = lu.solve(f0)
-            k1z = g0 + gh * _directional(Gq, k1)
+            # -- one RODAS4 step for every active particle ------------------------------
+            D, L, U_, Gq = model.jacobian(yb, sub)
+            lu = factor(D, L, U_, GAMMA * hb, self._layouts)
+            y_new, z_new, err = self._rodas4(yb, sub, hb, lu, Gq)
             with np.errstate(all="ignore"):
-                f1, g1 = model.rhs(yb + hb[:, None, None] * k1, sub)
-            k2 = lu.solve(f1 - 2.0 * k1)
-            k2z = g1 - 2.0 * k1z + gh * _directional(Gq, k2)
-            with np.errstate(all="ignore"):
-                y_new = yb + hb[:, None, None] * (1.5 * k1 + 0.5 * k2)
-                # the embedded estimate h/2 (k1 + k2) does not vanish for stiff modes
-                # (it tends to 0.41 of their amplitude); filtering it through
-                # (I - gamma h J)^-1 damps those by 1/(gamma h |lambda|) and leaves the
-                # smooth components as they are (Shampine's filter, as in Radau codes)
-                err = lu.solve((0.5 * hb)[:, None, None] * (k1 + k2))
                 scale = atol + rtol * np.maximum(np.abs(yb), np.abs(y_new))
                 norm = np.sqrt(np.mean((err / scale) ** 2, axis=(1, 2)))
             valid = lu.ok & model.valid_rows(y_new) & np.isfinite(norm)   # after the solves
@@ -100,10 +95,10 @@ class RosenbrockIntegrator(BatchIntegrator):
             idx = np.arange(n)[rows]
             acc = idx[accept]
             y[acc] = y_new[accept]
-            z[acc] += (hb[:, None] * (1.5 * k1z + 0.5 * k2z))[accept]
+            z[acc] += z_new[accept]
             t[acc] += hb[accept]
             with np.errstate(divide="ignore"):
-                grow = np.where(valid, np.clip(SAFETY / np.sqrt(np.maximum(norm, 1e-10)),
+                grow = np.where(valid, np.clip(SAFETY * np.maximum(norm, 1e-10) ** -EXPONENT,
                                                  SHRINK, GROW), 0.25)
             h_next = hb * grow
             h_next = np.where(accept & clipped, np.maximum(h_next, h[rows]), h_next)
@@ -111,7 +106,7 @@ class RosenbrockIntegrator(BatchIntegrator):
             steps[rows] += 1
             counters["steps"] += hb.size
             counters["rejected"] += int(hb.size - accept.sum())
-            counters["rhs"] += 2 * hb.size
+            counters["rhs"] += 6 * hb.size
             counters["jac"] += hb.size
             counters["iterations"] += 1
             done = dt - t[rows] <= 1e-12 * dt
@@ -127,6 +122,37 @@ class RosenbrockIntegrator(BatchIntegrator):
             step_hint[~failed] = h[~failed]
         return StepResult(y.reshape(n, m * v), z[:, 0] / dt, ~failed, counters, messages,
                           extra=z[:, 1:] / dt)
+
+    def _rodas4(self, y, batch, h, lu, Gq):
+        """One RODAS4 step of size ``h`` (n,) from ``y`` (n, M, V).
+
+        Returns the new state, the quadrature increments (n, n_quad) and the error
+        estimate (n, M, V). Stage values may be unphysical; only the result is checked.
+        """
+        model = self.model
+        gh = GAMMA * h
+        inv_h = 1.0 / h
+        U: list[np.ndarray] = []
+        Uz: list[np.ndarray] = []
+        Y = y
+        with np.errstate(all="ignore"):
+            for i in range(1, 7):
+                if 2 <= i <= 5:
+                    Y = y + sum(a * u for a, u in zip(A_COEF[i], U, strict=False))
+                elif i == 6:
+                    Y = Y + U[4]                          # Y_6 = Y_5 + U_5
+                f, g = model.rhs(Y, batch)
+                if i > 1:
+                    coupling = sum(c * u for c, u in zip(C_COEF[i], U, strict=False))
+                    f = f + inv_h[:, None, None] * coupling
+                    g = g + inv_h[:, None] * sum(c * u for c, u in zip(C_COEF[i], Uz,
+                                                                       strict=False))
+                u_i = gh[:, None, None] * lu.solve(f)
+                U.append(u_i)
+                Uz.append(gh[:, None] * (g + _directional(Gq, u_i)))
+        # Y_6 = y + sum(a_5j U_j) + U_5 and y_{n+1} = Y_6 + U_6; the same for the quadratures
+        z_new = sum(a * u for a, u in zip(A_COEF[5], Uz, strict=False)) + Uz[4] + Uz[5]
+        return Y + U[5], z_new, U[5]
 
 
 def _directional(G: np.ndarray, k: np.ndarray) -> np.ndarray:
