@@ -18,10 +18,45 @@ Example::
     h_fluid = 100.0
 
     [solver]
-    integrator = "auto"       # auto | exact | cvode | lumped
+    integrator = "auto"       # auto | exact | cvode | lumped | rosenbrock (species)
     accuracy = 0.1            # K, optional: auto lumps particles predicted within it
     rtol = 1e-6
     atol = 1e-6               # K
+    atol_concentration = 1e-10   # kmol/m^3 (scenes with species)
+
+A porous particle with species and reactions adds (``[material]`` optional: without it
+the scene is isothermal; see :mod:`~parscale.server.models.species` and
+:mod:`~parscale.server.models.kinetics`)::
+
+    [pores]
+    porosity = 0.5
+    tortuosity = 1.0
+    pore_radius = 5e-8        # m, optional: Knudsen diffusion (needs molar_mass)
+
+    [species.A]
+    phase = "gas"             # gas | solid
+    diffusivity = 2e-4        # m^2/s (molecular)
+    molar_mass = 28.0         # kg/kmol
+    initial = 0.0             # kmol/m^3 of pore gas
+    surface = "flux"          # flux (film + imposed flow) | dirichlet (c_wall)
+    c_fluid = 2.12e-3         # defaults for the per-species boundary fields
+    k_mass = 10.0             # m/s
+
+    [species.S]
+    phase = "solid"
+    initial = 14.1            # kmol/m^3 of particle
+
+    [[reactions]]
+    name = "r1"
+    stoichiometry = { A = -0.5, S = -1.0 }
+    orders = { A = 1.0, S = 0.0 }   # default: -nu of each reactant
+    A = 2000.0                # k = A T^beta exp(-E / (R T))
+    beta = 0.0
+    E = 0.0                   # J/kmol
+    enthalpy = 0.0            # J/kmol of reaction (default: sum nu_i H_i of the species)
+    c_minimum = 1e-3          # kmol/m^3: orders < 1 ramp linearly to 0 below it
+    grain_model = "none"      # none | volumetric | grainClassical | randomPore | powerLaw
+    reversible = false        # true: reverse_A, reverse_beta, reverse_E, reverse_orders
 """
 
 from __future__ import annotations
