@@ -84,6 +84,7 @@ class RosenbrockIntegrator(BatchIntegrator):
             clipped = hb < h[rows]
             # -- one RODAS4 step for every active particle ------------------------------
             D, L, U_, Gq = model.jacobian(yb, sub)
+            Gq = _Gradient(Gq)
             lu = factor(D, L, U_, GAMMA * hb, self._layouts)
             y_new, z_new, err = self._rodas4(yb, sub, hb, lu, Gq)
             with np.errstate(all="ignore"):
@@ -155,7 +156,23 @@ class RosenbrockIntegrator(BatchIntegrator):
         return Y + U[5], z_new, U[5]
 
 
-def _directional(G: np.ndarray, k: np.ndarray) -> np.ndarray:
+class _Gradient:
+    """The quadratures' gradient (n, M, V, n_quad), stored by its structure.
+
+    The boundary flows depend on the two outermost nodes only; the reaction heat
+    (column 1) on every node. Keeping those two parts makes the directional
+    derivative O(n (M V + 2 V q)) instead of O(n M V q).
+    """
+
+    def __init__(self, G: np.ndarray) -> None:
+        self.rxn = np.ascontiguousarray(G[..., 1])                     # (n, M, V)
+        surface = G[:, -2:].copy()                                     # (n, 2, V, q)
+        surface[..., 1] = 0.0
+        self.surface = surface
+
+
+def _directional(G: _Gradient, k: np.ndarray) -> np.ndarray:
     """``sum_{m, v} G[n, m, v, q] k[n, m, v]``: the quadratures' change along ``k``, (n, q)."""
-    n = k.shape[0]
-    return np.einsum("ni,niq->nq", k.reshape(n, -1), G.reshape(n, k[0].size, -1))
+    out = np.einsum("nmv,nmvq->nq", k[:, -2:], G.surface)
+    out[:, 1] += np.einsum("nmv,nmv->n", k, G.rxn)
+    return out

@@ -82,11 +82,20 @@ class Reaction:
     grain_parameter: float = 0.0
 
 
-def arrhenius(T: np.ndarray, A: float, beta: float, E: float) -> tuple[np.ndarray, np.ndarray]:
-    """Rate constant ``A T^beta exp(-E/(R T))`` and its derivative ``dk/dT``."""
-    k = np.full_like(T, A) if E == 0.0 else A * np.exp(-E / (GAS_CONSTANT * T))
+def arrhenius(T: np.ndarray, A: float, beta: float, E: float,
+              derivative: bool = True) -> tuple[np.ndarray, np.ndarray | None]:
+    """Rate constant ``A T^beta exp(-E/(R T))`` and its derivative ``dk/dT`` (None unless asked)."""
+    if E == 0.0:
+        k = np.full_like(T, A)
+    else:
+        k = np.multiply(T, GAS_CONSTANT / -E)          # -R T / E, then its reciprocal
+        np.reciprocal(k, out=k)
+        np.exp(k, out=k)
+        k *= A
     if beta != 0.0:
         k = k * T**beta
+    if not derivative:
+        return k, None
     dk = k * (beta / T + E / (GAS_CONSTANT * T * T)) if (beta or E) else np.zeros_like(T)
     return k, dk
 
@@ -196,7 +205,7 @@ def _mass_action(T, C, A, beta, E, orders, involved, c_minimum, derivatives):
     Involved are the reactants and any species given an order: a zero-order reactant
     still ramps out below ``c_minimum``.
     """
-    k, dk = arrhenius(T, A, beta, E)
+    k, dk = arrhenius(T, A, beta, E, derivatives)
     active = np.flatnonzero(involved)
     terms = [order_term(C[..., i], float(orders[i]), c_minimum) for i in active]
     prod = k.copy()
