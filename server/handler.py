@@ -172,7 +172,9 @@ class RequestHandler:
             "integrator": system.integrator.name,
             "material": None if m is None else {
                 "density": m.density, "heat_capacity": m.heat_capacity,
-                "conductivity": m.conductivity, "emissivity": m.emissivity},
+                "conductivity": m.conductivity, "emissivity": m.emissivity,
+                **({"conductivity_law": m.conductivity_law.describe()}
+                   if m.conductivity_law is not None else {})},
         }
         if scene.chemistry is not None:
             chem = scene.chemistry

@@ -8,7 +8,8 @@ Example::
     [material]                # or [material.phases.<name>] tables
     density = 1000.0          # kg/m^3
     heat_capacity = 300.0     # J/(kg K)
-    conductivity = 1.0        # W/(m K)
+    conductivity = 1.0        # W/(m K), or a law of T: { polynomial = [a0, a1, ...] }
+                              # or { T = [...], value = [...] } (piecewise linear)
     emissivity = 0.0          # > 0 switches radiation on
 
     [boundary]
@@ -144,7 +145,7 @@ class Scene:
     @property
     def is_linear(self) -> bool:
         """Whether the scene is plain linear heat conduction (no radiation, no chemistry)."""
-        return self.chemistry is None and not (
+        return self.chemistry is None and self.material.constant and not (
             self.boundary.kind == "flux" and self.material.radiates)
 
     @property
@@ -210,6 +211,9 @@ def _check_integrator(scene: Scene, key: str) -> None:
     """Refuse an integrator that cannot run the scene, saying what to use instead."""
     solver, material, boundary = scene.solver, scene.material, scene.boundary
     if scene.reactive:
+        if material is not None and not material.constant:
+            raise config_error("material.conductivity", "a temperature-dependent "
+                               "conductivity is not supported with species yet; give a number")
         if solver.integrator in ("exact", "lumped"):
             raise config_error(key, f"{solver.integrator!r} is for plain heat conduction; a "
                                "scene with species needs 'rosenbrock', 'cvode' or 'auto'")
@@ -220,6 +224,9 @@ def _check_integrator(scene: Scene, key: str) -> None:
     if solver.integrator == "rosenbrock":
         raise config_error(key, "'rosenbrock' is for scenes with species; use 'auto', "
                            "'exact' or 'cvode' for plain heat conduction")
+    if solver.integrator in ("exact", "lumped") and not material.constant:
+        raise config_error(key, f"{solver.integrator!r} needs constant properties, but "
+                           "material.conductivity is a law of temperature; use 'cvode' or 'auto'")
     if solver.integrator == "exact" and boundary.kind == "flux" and material.radiates:
         raise config_error(key, "'exact' needs a linear scene, but material.emissivity > 0 "
                            "makes the radiation boundary nonlinear; use 'cvode' or 'auto'")

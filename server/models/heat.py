@@ -85,6 +85,7 @@ class HeatBatch:
     inv_capacity: np.ndarray
     source: np.ndarray | None
     flow: np.ndarray
+    face_geometry: np.ndarray | None = None   # (n, M-1) R a_f / dxi, m: variable conductivity
 
 
 class HeatConduction:
@@ -110,8 +111,12 @@ class HeatConduction:
         rho_c = material.volumetric_heat_capacity
         #: capacity per R^3, J/(K m^3), shape (M,)
         self.capacity_unit = rho_c * grid.volume
-        #: conductance per R, W/(K m), shape (M - 1,)
-        self.conductance_unit = material.conductivity * grid.face_area / grid.dxi
+        #: face area over node spacing per R, shape (M - 1,)
+        self.face_unit = grid.face_area / grid.dxi
+        #: conductance per R, W/(K m), shape (M - 1,) (at the reference temperature for a law)
+        self.conductance_unit = material.conductivity * self.face_unit
+        #: lambda(T), or None for a constant conductivity
+        self.conductivity_law = material.conductivity_law
 
     @property
     def n_nodes(self) -> int:
@@ -120,8 +125,16 @@ class HeatConduction:
 
     @property
     def is_linear(self) -> bool:
-        """Whether the semi-discrete system is linear (no radiation)."""
-        return not self.radiates
+        """Whether the semi-discrete system is linear (no radiation, constant lambda)."""
+        return not self.radiates and self.conductivity_law is None
+
+    def face_conductance(self, T: np.ndarray, geometry: np.ndarray) -> np.ndarray:
+        """Face conductances (n, M - 1) in W/K for a temperature-dependent conductivity.
+
+        ``lambda`` at each face is the mean of its two nodes' values.
+        """
+        lam = self.conductivity_law(T)
+        return 0.5 * (lam[:, 1:] + lam[:, :-1]) * geometry
 
     # -- the interface the integrators' base and CVODE use ----------------------
     #: quadratures CVODE carries per particle: the heat that entered, J
@@ -181,8 +194,11 @@ class HeatConduction:
         """Instantaneous heat flow into the particle through its surface, W, shape (n,)."""
         Ts = T[:, -1]
         if self.dirichlet:   # what the held node conducts inward, less the source it absorbs
-            return (radius * self.conductance_unit[-1] * (Ts - T[:, -2])
-                    - cube(radius) * self.grid.volume[-1] * bc["q_source"])
+            g = radius * self.conductance_unit[-1]
+            if self.conductivity_law is not None:
+                lam = self.conductivity_law(T[:, -2:])
+                g = radius * self.face_unit[-1] * 0.5 * (lam[:, 0] + lam[:, 1])
+            return g * (Ts - T[:, -2]) - cube(radius) * self.grid.volume[-1] * bc["q_source"]
         area = self.grid.surface_area * radius**2
         q = area * bc["h_fluid"] * (bc["T_fluid"] - Ts) + bc["Q_contact"] + bc["Q_imposed"]
         if self.radiates:
@@ -198,9 +214,12 @@ class HeatConduction:
             source = np.multiply.outer(r3 * bc["q_source"], self.grid.volume)
             if self.dirichlet:
                 source[:, -1] = 0.0
+        geometry = (np.multiply.outer(radius, self.face_unit)
+                    if self.conductivity_law is not None else None)
         return HeatBatch(radius=radius, bc=bc, conductance=self.conductance(radius),
                          inv_capacity=1.0 / self.capacity(radius), source=source,
-                         flow=np.empty((radius.size, self.n_nodes - 1)))
+                         flow=np.empty((radius.size, self.n_nodes - 1)),
+                         face_geometry=geometry)
 
     def rhs(self, T: np.ndarray, radius: np.ndarray, bc: Boundary,
             out: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
@@ -212,7 +231,10 @@ class HeatConduction:
                   out: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """:meth:`rhs` with the constants of :meth:`prepare`; ``out`` may be a strided view."""
         flow = np.subtract(T[:, 1:], T[:, :-1], out=batch.flow)
-        flow *= batch.conductance            # W from node i+1 into node i
+        if batch.face_geometry is not None:
+            flow *= self.face_conductance(T, batch.face_geometry)
+        else:
+            flow *= batch.conductance        # W from node i+1 into node i
         out[:, :-1] = flow
         out[:, -1] = 0.0
         out[:, 1:] -= flow
@@ -244,8 +266,9 @@ class HeatConduction:
         B : ndarray, shape (k, M, 2), K/J and K m^3/J
 
         """
-        if self.radiates:
-            raise ValueError("radiation makes the heat equation nonlinear: no linear system")
+        if not self.is_linear:
+            raise ValueError("radiation or a temperature-dependent conductivity makes the "
+                             "heat equation nonlinear: no linear system")
         k, m = radius.size, self.n_nodes
         g = self.conductance(radius)                       # (k, M-1)
         lap = np.zeros((k, m, m))

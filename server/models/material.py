@@ -1,5 +1,9 @@
 """Material properties of a particle: constant, or a porous mixture of phases.
 
+The conductivity may also be a law of temperature (:class:`PropertyLaw`: a
+polynomial or a piecewise-linear table); the heat model then evaluates it per node
+and takes each face's conductivity as the mean of its two nodes'.
+
 A porous particle is given as phases (solid, liquid, gas, ...) with volume
 fractions summing to one. Like the original ParScale, conductivity and density
 are volume-fraction averages of the phase values. The volumetric heat capacity
@@ -11,11 +15,82 @@ one heat capacity.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
-from parscale.server.config import Table, config_error
+import numpy as np
+from parscale.server.config import Table, check_number, config_error
 
 STEFAN_BOLTZMANN = 5.670374419e-8  # W/(m^2 K^4)
+
+
+#: Temperature at which a property law's representative value is reported, K.
+REFERENCE_TEMPERATURE = 300.0
+
+
+@dataclass(frozen=True)
+class PropertyLaw:
+    """A property as a function of temperature: a polynomial or a piecewise-linear table.
+
+    ``kind = "polynomial"``: ``value(T) = sum_k coefficients[k] T^k``;
+    ``kind = "table"``: linear interpolation in ``(T, values)``, constant beyond the ends.
+    """
+
+    kind: str
+    T: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    values: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    coefficients: np.ndarray = field(default_factory=lambda: np.zeros(0))
+
+    def __call__(self, T: np.ndarray) -> np.ndarray:
+        """The property at temperatures ``T`` (any shape)."""
+        if self.kind == "table":
+            return np.interp(T, self.T, self.values)
+        out = np.full(np.shape(T), self.coefficients[-1])
+        for c in self.coefficients[-2::-1]:        # Horner
+            out = out * T + c
+        return out
+
+    def describe(self) -> dict:
+        """The law as the scene wrote it (for ``hello`` and summaries)."""
+        if self.kind == "table":
+            return {"T": self.T.tolist(), "value": self.values.tolist()}
+        return {"polynomial": self.coefficients.tolist()}
+
+    @classmethod
+    def read(cls, value, key: str, minimum: float = 0.0) -> PropertyLaw:
+        """Read ``{ T = [...], value = [...] }`` or ``{ polynomial = [a0, a1, ...] }``.
+
+        The law must stay > ``minimum`` where it is used: tables are checked at their
+        points; polynomials on 1-5000 K.
+        """
+        t = Table(value, key)
+        if t.has("polynomial") == t.has("T"):
+            raise config_error(key, "give either { polynomial = [a0, a1, ...] } or "
+                               "{ T = [...], value = [...] }")
+        if t.has("polynomial"):
+            raw = t.raw("polynomial")
+            if not isinstance(raw, list) or not raw:
+                raise config_error(t.key("polynomial"), "expected a non-empty list of numbers")
+            coef = np.array([check_number(f"{key}.polynomial[{i}]", v)
+                             for i, v in enumerate(raw)])
+            t.done()
+            law = cls("polynomial", coefficients=coef)
+            probe = law(np.linspace(1.0, 5000.0, 5000))
+            if (probe <= minimum).any():
+                raise config_error(key, f"the polynomial must stay > {minimum:g} for "
+                                   "1 K <= T <= 5000 K")
+            return law
+        Ts, vals = t.raw("T"), t.raw("value")
+        if not isinstance(Ts, list) or not isinstance(vals, list) or len(Ts) != len(vals) or \
+                not Ts:
+            raise config_error(key, "a table needs equally long, non-empty 'T' and 'value' lists")
+        T = np.array([check_number(f"{key}.T[{i}]", v, minimum=0.0, exclusive=True)
+                      for i, v in enumerate(Ts)])
+        v = np.array([check_number(f"{key}.value[{i}]", x, minimum=minimum, exclusive=True)
+                      for i, x in enumerate(vals)])
+        t.done()
+        if np.any(np.diff(T) <= 0):
+            raise config_error(t.key("T"), "temperatures must increase strictly")
+        return cls("table", T=T, values=v)
 
 
 @dataclass(frozen=True)
@@ -45,6 +120,9 @@ class Material:
         Surface emissivity in [0, 1]; 0 switches radiation off.
     phases : tuple of Phase
         The phases the values were averaged from (empty for a plain solid).
+    conductivity_law : PropertyLaw or None
+        Temperature-dependent conductivity (then ``conductivity`` is its value at
+        :data:`REFERENCE_TEMPERATURE`); None for a constant.
 
     """
 
@@ -53,6 +131,12 @@ class Material:
     conductivity: float
     emissivity: float = 0.0
     phases: tuple[Phase, ...] = ()
+    conductivity_law: PropertyLaw | None = None
+
+    @property
+    def constant(self) -> bool:
+        """Whether every property is a constant."""
+        return self.conductivity_law is None
 
     @property
     def volumetric_heat_capacity(self) -> float:
@@ -80,11 +164,19 @@ class Material:
                                        "give either constant properties or phases, not both")
             material = cls._mixture(table.table("phases"), emissivity)
         else:
+            law = None
+            raw = table.raw("conductivity")
+            if isinstance(raw, dict):
+                law = PropertyLaw.read(raw, table.key("conductivity"))
+                conductivity = float(law(REFERENCE_TEMPERATURE))
+            else:
+                conductivity = table.number("conductivity", minimum=0.0, exclusive=True)
             material = cls(
                 density=table.number("density", minimum=0.0, exclusive=True),
                 heat_capacity=table.number("heat_capacity", minimum=0.0, exclusive=True),
-                conductivity=table.number("conductivity", minimum=0.0, exclusive=True),
+                conductivity=conductivity,
                 emissivity=emissivity,
+                conductivity_law=law,
             )
         table.done()
         return material

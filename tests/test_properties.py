@@ -1,0 +1,119 @@
+"""Temperature-dependent conductivity: the law, the steady Kirchhoff solution, energy balance."""
+
+import numpy as np
+import pytest
+from parscale.protocol.errors import ErrorCode, ParscaleError
+from parscale.server.scene import Scene
+from parscale.server.system import ParticleSystem
+
+R, Q, T_WALL = 5e-3, 1e8, 300.0
+A, B = 1.0, 2e-3                     # lambda(T) = A + B T, W/(m K)
+
+
+def scene(nodes, conductivity, kind="dirichlet", integrator="cvode", rtol=1e-10):
+    boundary = ({"kind": "dirichlet", "T_wall": T_WALL, "q_source": Q} if kind == "dirichlet"
+                else {"T_fluid": 300.0, "h_fluid": 150.0})
+    return Scene.from_dict({"grid": {"nodes": nodes},
+                            "material": {"density": 1000.0, "heat_capacity": 300.0,
+                                         "conductivity": conductivity},
+                            "boundary": boundary,
+                            "solver": {"integrator": integrator, "rtol": rtol, "atol": 1e-10}})
+
+
+def kirchhoff_steady(xi, coefficients):
+    """Steady T(r) for lambda(T) = sum c_k T^k, uniform source Q, surface at T_WALL.
+
+    The Kirchhoff variable U(T) = int lambda dT turns div(lambda grad T) = -Q into a
+    Poisson equation: U(r) = U(T_WALL) + Q (R^2 - r^2) / 6; T follows by Newton
+    (U is increasing since lambda > 0).
+    """
+    c = np.asarray(coefficients)
+
+    def U(T):
+        return sum(ck * T ** (k + 1) / (k + 1) for k, ck in enumerate(c))
+
+    target = U(T_WALL) + Q * R**2 * (1.0 - xi**2) / 6.0
+    T = np.full_like(xi, T_WALL)
+    for _ in range(50):
+        T = T - (U(T) - target) / sum(ck * T**k for k, ck in enumerate(c))
+    return T
+
+
+def test_property_laws():
+    poly = Scene.from_dict({"grid": {"nodes": 5}, "material": {
+        "density": 1.0, "heat_capacity": 1.0, "conductivity": {"polynomial": [1.0, 2e-3]}}})
+    law = poly.material.conductivity_law
+    assert law(np.array([0.0, 500.0])).tolist() == pytest.approx([1.0, 2.0])
+    assert poly.material.conductivity == pytest.approx(1.6) and not poly.is_linear
+    table = Scene.from_dict({"grid": {"nodes": 5}, "material": {
+        "density": 1.0, "heat_capacity": 1.0,
+        "conductivity": {"T": [300.0, 500.0], "value": [2.0, 1.0]}}}).material.conductivity_law
+    assert table(np.array([200.0, 400.0, 900.0])).tolist() == pytest.approx([2.0, 1.5, 1.0])
+
+
+@pytest.mark.parametrize("conductivity, key", [
+    ({"polynomial": [1.0, -1e-3]}, "material.conductivity"),          # negative above 1000 K
+    ({"T": [300.0, 300.0], "value": [1.0, 2.0]}, "material.conductivity.T"),
+    ({"T": [300.0], "value": [1.0, 2.0]}, "material.conductivity"),
+    ({"T": [300.0], "value": [-1.0]}, "material.conductivity.value[0]"),
+    ({"polynomial": [1.0], "T": [1.0], "value": [1.0]}, "material.conductivity"),
+])
+def test_bad_laws_name_the_key(conductivity, key):
+    with pytest.raises(ParscaleError) as err:
+        scene(5, conductivity)
+    assert err.value.code == ErrorCode.CONFIG and err.value.field == key
+
+
+def test_exact_and_lumped_refuse_a_temperature_dependent_conductivity():
+    for integ in ("exact", "lumped"):
+        with pytest.raises(ParscaleError) as err:
+            scene(5, {"polynomial": [A, B]}, kind="flux", integrator=integ)
+        assert err.value.field == "solver.integrator"
+    assert ParticleSystem(scene(5, {"polynomial": [A, B]}, integrator="auto")) \
+        .advance([], 1e-3).report is not None
+
+
+def steady_error(nodes, coefficients):
+    s = ParticleSystem(scene(nodes, {"polynomial": list(coefficients)}))
+    s.add([0], R, T_WALL)
+    for _ in range(30):
+        res = s.advance([0], 2.0, outputs=["T_profile"])
+        assert res.ok.all()
+    return np.abs(res.outputs["T_profile"][0] - kirchhoff_steady(s.scene.grid.xi,
+                                                                 coefficients)).max()
+
+
+def test_linear_conductivity_steady_profile_is_exact():
+    """lambda = A + B T with face lambda = mean of the nodes': the face flow is exactly the
+    Kirchhoff difference lambda-bar (T_j - T_i) = U(T_j) - U(T_i), so the steady profile
+    (centre 528 K, lambda 1.6 to 2.06 W/(m K)) is reproduced to round-off."""
+    assert steady_error(10, [A, B]) < 1e-9
+
+
+def test_steady_profile_against_the_kirchhoff_solution_second_order():
+    """lambda = 1 + 2e-3 T + 3e-6 T^2 (1.87 W/(m K) at 300 K, centre at 485 K): measured
+    max node errors 0.036, 0.0082, 0.0020 K at M = 10, 20, 40 (orders 2.14, 2.07)."""
+    coefficients = [A, B, 3e-6]
+    errors = [steady_error(m, coefficients) for m in (10, 20, 40)]
+    assert errors[2] < 0.05                          # K
+    orders = np.log2(np.array(errors[:-1]) / np.array(errors[1:]))
+    assert (orders > 1.8).all(), (errors, orders)
+
+
+def test_energy_balance_to_round_off_with_a_varying_conductivity():
+    law = {"T": [300.0, 600.0, 900.0], "value": [0.5, 3.0, 1.0]}
+    s = ParticleSystem(scene(12, law, kind="flux", rtol=1e-6))
+    ids = np.arange(3)
+    s.add(ids, [1e-3, 3e-3, 5e-3], [900.0, 700.0, 400.0])
+    E0 = s.outputs(ids, ["energy"])["energy"]
+    rng = np.random.default_rng(0)
+    heat = np.zeros(3)
+    for _ in range(40):
+        dt = rng.uniform(1e-3, 5e-2)
+        res = s.advance(ids, dt, {"T_fluid": rng.uniform(300, 1000, 3),
+                                  "h_fluid": rng.uniform(10, 500, 3),
+                                  "Q_contact": rng.uniform(-0.2, 0.2, 3)},
+                        outputs=["Q_surface", "energy"])
+        assert res.ok.all() and res.report.method == "cvode"
+        heat += res.outputs["Q_surface"] * dt
+    assert np.abs(res.outputs["energy"] - E0 - heat).max() <= 1e-10 * np.abs(heat).max()
