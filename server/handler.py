@@ -173,8 +173,9 @@ class RequestHandler:
             "material": None if m is None else {
                 "density": m.density, "heat_capacity": m.heat_capacity,
                 "conductivity": m.conductivity, "emissivity": m.emissivity,
-                **({"conductivity_law": m.conductivity_law.describe()}
-                   if m.conductivity_law is not None else {})},
+                **{f"{name}_law": law.describe() for name, law in (
+                    ("conductivity", m.conductivity_law),
+                    ("heat_capacity", m.heat_capacity_law)) if law is not None}},
         }
         if scene.chemistry is not None:
             chem = scene.chemistry

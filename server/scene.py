@@ -7,7 +7,7 @@ Example::
 
     [material]                # or [material.phases.<name>] tables
     density = 1000.0          # kg/m^3
-    heat_capacity = 300.0     # J/(kg K)
+    heat_capacity = 300.0     # J/(kg K), or a law of T as for the conductivity
     conductivity = 1.0        # W/(m K), or a law of T: { polynomial = [a0, a1, ...] }
                               # or { T = [...], value = [...] } (piecewise linear)
     emissivity = 0.0          # > 0 switches radiation on
@@ -212,8 +212,9 @@ def _check_integrator(scene: Scene, key: str) -> None:
     solver, material, boundary = scene.solver, scene.material, scene.boundary
     if scene.reactive:
         if material is not None and not material.constant:
-            raise config_error("material.conductivity", "a temperature-dependent "
-                               "conductivity is not supported with species yet; give a number")
+            name = "conductivity" if material.conductivity_law is not None else "heat_capacity"
+            raise config_error(f"material.{name}", "temperature-dependent properties are not "
+                               "supported with species yet; give a number")
         if solver.integrator in ("exact", "lumped"):
             raise config_error(key, f"{solver.integrator!r} is for plain heat conduction; a "
                                "scene with species needs 'rosenbrock', 'cvode' or 'auto'")
@@ -225,8 +226,8 @@ def _check_integrator(scene: Scene, key: str) -> None:
         raise config_error(key, "'rosenbrock' is for scenes with species; use 'auto', "
                            "'exact' or 'cvode' for plain heat conduction")
     if solver.integrator in ("exact", "lumped") and not material.constant:
-        raise config_error(key, f"{solver.integrator!r} needs constant properties, but "
-                           "material.conductivity is a law of temperature; use 'cvode' or 'auto'")
+        raise config_error(key, f"{solver.integrator!r} needs constant properties, but the "
+                           "material has a law of temperature; use 'cvode' or 'auto'")
     if solver.integrator == "exact" and boundary.kind == "flux" and material.radiates:
         raise config_error(key, "'exact' needs a linear scene, but material.emissivity > 0 "
                            "makes the radiation boundary nonlinear; use 'cvode' or 'auto'")

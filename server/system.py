@@ -401,7 +401,7 @@ class ParticleSystem:
         surface_start = T[:, -1].copy()
         jump = 0.0
         if self.model.dirichlet:
-            jump = self.model.capacity_unit[-1] * cube(radius) * (bc["T_wall"] - surface_start)
+            jump = self.model.surface_energy_jump(radius, surface_start, bc["T_wall"])
             T[:, -1] = bc["T_wall"]
         report = self.integrator.advance(T, radius, bc, dt)   # writes only successful rows
         ok = report.ok
@@ -484,7 +484,8 @@ class ParticleSystem:
             "T_centre": lambda: take(s.T[:, 0]),
             "T_mean": lambda: profile() @ self._mean_weights,
             "Q_surface": lambda: take(s.Q_surface),
-            "energy": lambda: cube(s.radius[sel]) * (profile() @ self._capacity_unit),
+            "energy": lambda: (cube(s.radius[sel]) * (profile() @ self._capacity_unit)
+                               if self.reactive else self.model.energy(profile(), s.radius[sel])),
             "time": lambda: take(s.time),
             "radius": lambda: take(s.radius),
             "T_profile": lambda: take(s.T),

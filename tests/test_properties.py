@@ -1,4 +1,5 @@
-"""Temperature-dependent conductivity: the law, the steady Kirchhoff solution, energy balance."""
+"""Temperature-dependent properties: the laws, the steady Kirchhoff solution for lambda(T),
+the lumped cooling time for c_p(T), and energy balances to round-off."""
 
 import numpy as np
 import pytest
@@ -117,3 +118,56 @@ def test_energy_balance_to_round_off_with_a_varying_conductivity():
         assert res.ok.all() and res.report.method == "cvode"
         heat += res.outputs["Q_surface"] * dt
     assert np.abs(res.outputs["energy"] - E0 - heat).max() <= 1e-10 * np.abs(heat).max()
+
+
+# -- temperature-dependent heat capacity: CVODE integrates the enthalpies -------------------
+def lumped_scene(cp_law, nodes=8):
+    return Scene.from_dict({"grid": {"nodes": nodes},
+                            "material": {"density": 1000.0, "heat_capacity": cp_law,
+                                         "conductivity": 5.0},
+                            "boundary": {"T_fluid": 300.0, "h_fluid": 10.0},
+                            "solver": {"integrator": "auto", "rtol": 1e-9, "atol": 1e-9}})
+
+
+def test_heat_capacity_law_in_the_lumped_limit_against_the_analytic_cooling_time():
+    """Bi = 2e-4: rho V c_p(T) dT/dt = h A (T_f - T) with c_p = a + b T integrates to
+    t(T) = rho R / (3 h) [(a + b T_f) ln((T0 - T_f)/(T - T_f)) + b (T0 - T)]."""
+    a, b, R_small, T0, Tf = 400.0, 1.0, 1e-4, 900.0, 300.0
+    s = ParticleSystem(lumped_scene({"polynomial": [a, b]}))
+    assert s.integrator.name == "auto"
+    s.add([0], R_small, T0)
+    for _ in range(20):
+        res = s.advance([0], 0.25, outputs=["T_mean", "time"])
+        assert res.report.methods == {"cvode": 1}
+    T, t = res.outputs["T_mean"][0], res.outputs["time"][0]
+    t_exact = 1000.0 * R_small / (3 * 10.0) * ((a + b * Tf) * np.log((T0 - Tf) / (T - Tf))
+                                              + b * (T0 - T))
+    assert t_exact == pytest.approx(t, rel=4e-4)      # measured 3.9e-5 (the Bi-size profile)
+    # the constant-c_p solution would be 31 % off at this point: the law matters
+    t_const = 1000.0 * R_small * (a + b * 300.0) / 30.0 * np.log((T0 - Tf) / (T - Tf))
+    assert abs(t_const - t) > 0.05 * t
+
+
+def test_energy_balance_to_round_off_with_both_laws():
+    cp = {"T": [300.0, 700.0, 1100.0], "value": [600.0, 1400.0, 900.0]}
+    lam = {"polynomial": [0.5, 2e-3]}
+    for kind in ("flux", "dirichlet"):
+        boundary = ({"T_fluid": 300.0, "h_fluid": 100.0} if kind == "flux"
+                    else {"kind": "dirichlet", "T_wall": 500.0})
+        s = ParticleSystem(Scene.from_dict({
+            "grid": {"nodes": 12},
+            "material": {"density": 1500.0, "heat_capacity": cp, "conductivity": lam},
+            "boundary": boundary, "solver": {"integrator": "cvode", "rtol": 1e-6}}))
+        ids = np.arange(3)
+        s.add(ids, [1e-3, 3e-3, 5e-3], [1000.0, 700.0, 400.0])
+        E0 = s.outputs(ids, ["energy"])["energy"]
+        rng = np.random.default_rng(1)
+        heat = np.zeros(3)
+        for _ in range(30):
+            dt = rng.uniform(1e-3, 5e-2)
+            bc = ({"T_fluid": rng.uniform(300, 1100, 3), "Q_contact": rng.uniform(-0.2, 0.2, 3)}
+                  if kind == "flux" else {"T_wall": rng.uniform(300, 1100, 3)})
+            res = s.advance(ids, dt, bc, outputs=["Q_surface", "energy", "T_profile"])
+            assert res.ok.all()
+            heat += res.outputs["Q_surface"] * dt
+        assert np.abs(res.outputs["energy"] - E0 - heat).max() <= 1e-10 * np.abs(heat).max(), kind

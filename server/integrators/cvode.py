@@ -54,7 +54,7 @@ class CvodeIntegrator(BatchIntegrator):
                                             counters)
         if success:
             w = self.model.width
-            T_new[rows] = y[:, :w]
+            T_new[rows] = self.model.from_cvode(y[:, :w], T[rows])
             quad[rows] = y[:, w:] / dt
             ok[rows] = True
         elif rows.size == 1:
@@ -72,7 +72,7 @@ class CvodeIntegrator(BatchIntegrator):
         context = self._context(n, width)
         context.batch = self.model.cvode_prepare(T, radius, bc, **extra)
         y0 = np.zeros((n, width))
-        y0[:, :m] = T
+        y0[:, :m] = self.model.to_cvode(T)
         try:
             context.solver.init_step(0.0, y0.ravel())
             res = context.solver.step(dt, tstop=dt)

@@ -86,6 +86,7 @@ class HeatBatch:
     source: np.ndarray | None
     flow: np.ndarray
     face_geometry: np.ndarray | None = None   # (n, M-1) R a_f / dxi, m: variable conductivity
+    T_guess: np.ndarray | None = None         # last temperatures, for the enthalpy inversion
 
 
 class HeatConduction:
@@ -117,6 +118,9 @@ class HeatConduction:
         self.conductance_unit = material.conductivity * self.face_unit
         #: lambda(T), or None for a constant conductivity
         self.conductivity_law = material.conductivity_law
+        #: c_p(T), or None for a constant heat capacity; with a law CVODE integrates the
+        #: node enthalpies rho H(T) (J/m^3), so that energy is a linear invariant
+        self.capacity_law = material.heat_capacity_law
 
     @property
     def n_nodes(self) -> int:
@@ -126,7 +130,7 @@ class HeatConduction:
     @property
     def is_linear(self) -> bool:
         """Whether the semi-discrete system is linear (no radiation, constant lambda)."""
-        return not self.radiates and self.conductivity_law is None
+        return not self.radiates and self.conductivity_law is None and self.capacity_law is None
 
     def face_conductance(self, T: np.ndarray, geometry: np.ndarray) -> np.ndarray:
         """Face conductances (n, M - 1) in W/K for a temperature-dependent conductivity.
@@ -157,18 +161,36 @@ class HeatConduction:
         """Heat flow into each particle now (W) and no further rates."""
         return (self.surface_flow(T, radius, bc) if T.shape[0] else np.zeros(0)), None
 
-    @staticmethod
-    def absolute_tolerance(solver) -> float:
-        """CVODE's absolute tolerance on the state, K."""
+    def absolute_tolerance(self, solver) -> float:
+        """CVODE's absolute tolerance on the state: K, or J/m^3 for enthalpies."""
+        if self.capacity_law is not None:
+            return solver.atol * self.material.volumetric_heat_capacity
         return solver.atol
+
+    def to_cvode(self, T: np.ndarray) -> np.ndarray:
+        """CVODE's state from temperatures: T, or rho H(T) with a heat-capacity law."""
+        if self.capacity_law is None:
+            return T
+        return self.material.density * self.capacity_law.integral(T)
+
+    def from_cvode(self, Y: np.ndarray, T_guess: np.ndarray) -> np.ndarray:
+        """Temperatures from CVODE's state (Newton from ``T_guess`` for enthalpies)."""
+        if self.capacity_law is None:
+            return Y
+        return self.capacity_law.inverse_integral(Y / self.material.density, T_guess)
 
     def cvode_prepare(self, T: np.ndarray, radius: np.ndarray, bc: Boundary) -> HeatBatch:
         """Per-batch constants for :meth:`cvode_rhs`."""
-        return self.prepare(radius, bc)
+        batch = self.prepare(radius, bc)
+        batch.T_guess = T.copy()
+        return batch
 
-    def cvode_rhs(self, T: np.ndarray, batch: HeatBatch, out: np.ndarray,
+    def cvode_rhs(self, Y: np.ndarray, batch: HeatBatch, out: np.ndarray,
                   out_quad: np.ndarray) -> None:
-        """Write ``dT/dt`` into ``out`` and the heat flow in W into ``out_quad[:, 0]``."""
+        """Write the state's derivative into ``out`` and the heat flow (W) into ``out_quad``."""
+        T = Y
+        if self.capacity_law is not None:
+            T = batch.T_guess = self.from_cvode(Y, batch.T_guess)
         _, q_in = self.rhs_batch(T, batch, out)
         out_quad[:, 0] = q_in
 
@@ -182,8 +204,19 @@ class HeatConduction:
         return np.multiply.outer(radius, self.conductance_unit)
 
     def energy(self, T: np.ndarray, radius: np.ndarray) -> np.ndarray:
-        """Stored energy ``sum_i C_i T_i`` in J, shape (n,)."""
+        """Stored energy ``sum_i rho V_i H(T_i)`` in J, shape (n,) (``H = c_p T`` if constant)."""
+        if self.capacity_law is not None:
+            H = self.capacity_law.integral(T)
+            return cube(radius) * (H @ (self.material.density * self.grid.volume))
         return cube(radius) * (T @ self.capacity_unit)
+
+    def surface_energy_jump(self, radius: np.ndarray, T_old: np.ndarray,
+                            T_new: np.ndarray) -> np.ndarray:
+        """Energy (J) that setting the surface node from ``T_old`` to ``T_new`` adds."""
+        if self.capacity_law is not None:
+            dH = self.capacity_law.integral(T_new) - self.capacity_law.integral(T_old)
+            return self.material.density * self.grid.volume[-1] * cube(radius) * dH
+        return self.capacity_unit[-1] * cube(radius) * (T_new - T_old)
 
     def volume(self, radius: np.ndarray) -> np.ndarray:
         """Particle volume in m^3, shape (n,)."""
@@ -216,8 +249,10 @@ class HeatConduction:
                 source[:, -1] = 0.0
         geometry = (np.multiply.outer(radius, self.face_unit)
                     if self.conductivity_law is not None else None)
+        inv_capacity = (1.0 / np.multiply.outer(r3, self.grid.volume)   # -> d(rho H)/dt
+                        if self.capacity_law is not None else 1.0 / self.capacity(radius))
         return HeatBatch(radius=radius, bc=bc, conductance=self.conductance(radius),
-                         inv_capacity=1.0 / self.capacity(radius), source=source,
+                         inv_capacity=inv_capacity, source=source,
                          flow=np.empty((radius.size, self.n_nodes - 1)),
                          face_geometry=geometry)
 

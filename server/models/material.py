@@ -49,6 +49,39 @@ class PropertyLaw:
             out = out * T + c
         return out
 
+    def integral(self, T: np.ndarray) -> np.ndarray:
+        """``int_0^T value dT'`` (the specific enthalpy for a heat capacity), any shape."""
+        T = np.asarray(T, float)
+        if self.kind == "polynomial":
+            out = np.zeros_like(T)
+            for k in range(self.coefficients.size - 1, -1, -1):
+                out = (out + self.coefficients[k] / (k + 1)) * T if k else \
+                    (out + self.coefficients[0]) * T
+            return out
+        Tp, v = self.T, self.values
+        # cumulative integral at the table points: v[0] T below the first point, trapezoids
+        at_points = v[0] * Tp[0] + np.concatenate(
+            ([0.0], np.cumsum(0.5 * (v[1:] + v[:-1]) * np.diff(Tp))))
+        j = np.clip(np.searchsorted(Tp, T, side="right") - 1, 0, Tp.size - 1)
+        dT = T - Tp[j]
+        slope = np.zeros_like(T)
+        inner = (T > Tp[0]) & (j < Tp.size - 1)
+        jj = np.minimum(j, Tp.size - 2) if Tp.size > 1 else j
+        if Tp.size > 1:
+            slope = np.where(inner, (v[jj + 1] - v[jj]) / (Tp[jj + 1] - Tp[jj]), 0.0)
+        below = T < Tp[0]
+        return np.where(below, v[0] * T, at_points[j] + v[j] * dT + 0.5 * slope * dT * dT)
+
+    def inverse_integral(self, H: np.ndarray, T_guess: np.ndarray) -> np.ndarray:
+        """``T`` with ``integral(T) = H`` (the law must be > 0), by Newton from ``T_guess``."""
+        T = np.array(T_guess, float, copy=True)
+        for _ in range(30):
+            step = (self.integral(T) - H) / self(T)
+            T -= step
+            if np.all(np.abs(step) <= 1e-13 * np.abs(T)):
+                break
+        return T
+
     def describe(self) -> dict:
         """The law as the scene wrote it (for ``hello`` and summaries)."""
         if self.kind == "table":
@@ -120,9 +153,10 @@ class Material:
         Surface emissivity in [0, 1]; 0 switches radiation off.
     phases : tuple of Phase
         The phases the values were averaged from (empty for a plain solid).
-    conductivity_law : PropertyLaw or None
-        Temperature-dependent conductivity (then ``conductivity`` is its value at
-        :data:`REFERENCE_TEMPERATURE`); None for a constant.
+    conductivity_law, heat_capacity_law : PropertyLaw or None
+        Temperature-dependent conductivity or heat capacity (then ``conductivity`` or
+        ``heat_capacity`` is its value at :data:`REFERENCE_TEMPERATURE`); None for a
+        constant.
 
     """
 
@@ -132,11 +166,12 @@ class Material:
     emissivity: float = 0.0
     phases: tuple[Phase, ...] = ()
     conductivity_law: PropertyLaw | None = None
+    heat_capacity_law: PropertyLaw | None = None
 
     @property
     def constant(self) -> bool:
         """Whether every property is a constant."""
-        return self.conductivity_law is None
+        return self.conductivity_law is None and self.heat_capacity_law is None
 
     @property
     def volumetric_heat_capacity(self) -> float:
@@ -164,19 +199,21 @@ class Material:
                                        "give either constant properties or phases, not both")
             material = cls._mixture(table.table("phases"), emissivity)
         else:
-            law = None
-            raw = table.raw("conductivity")
-            if isinstance(raw, dict):
-                law = PropertyLaw.read(raw, table.key("conductivity"))
-                conductivity = float(law(REFERENCE_TEMPERATURE))
-            else:
-                conductivity = table.number("conductivity", minimum=0.0, exclusive=True)
+            laws, values = {}, {}
+            for name in ("conductivity", "heat_capacity"):
+                raw = table.raw(name)
+                if isinstance(raw, dict):
+                    laws[name] = PropertyLaw.read(raw, table.key(name))
+                    values[name] = float(laws[name](REFERENCE_TEMPERATURE))
+                else:
+                    values[name] = table.number(name, minimum=0.0, exclusive=True)
             material = cls(
                 density=table.number("density", minimum=0.0, exclusive=True),
-                heat_capacity=table.number("heat_capacity", minimum=0.0, exclusive=True),
-                conductivity=conductivity,
+                heat_capacity=values["heat_capacity"],
+                conductivity=values["conductivity"],
                 emissivity=emissivity,
-                conductivity_law=law,
+                conductivity_law=laws.get("conductivity"),
+                heat_capacity_law=laws.get("heat_capacity"),
             )
         table.done()
         return material

@@ -306,6 +306,16 @@ class PorousParticle:
         return Y.reshape(Y.shape[0], self.n_nodes, self.n_vars)[..., 0] if self.heat \
             else T_fixed
 
+    @staticmethod
+    def to_cvode(Y: np.ndarray) -> np.ndarray:
+        """CVODE's state is the model state itself."""
+        return Y
+
+    @staticmethod
+    def from_cvode(Y: np.ndarray, start: np.ndarray) -> np.ndarray:
+        """The model state from CVODE's (the same)."""
+        return Y
+
     def absolute_tolerance(self, solver) -> np.ndarray:
         """Absolute tolerance per state value (K for T, kmol/m^3 for c), shape (M V,)."""
         atol = np.full(self.n_vars, solver.atol_concentration)
