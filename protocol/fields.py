@@ -63,6 +63,9 @@ BOUNDARY_FIELDS: dict[str, Field] = _table(
     Field("q_source", "W/m^3", "n", "uniform volumetric heat source in the particle"),
     Field("T_reset", "K", "n", "set every node to this value before the step (acts once)",
           "heatReset"),
+    Field("radius", "m", "n", "set the particle radius now (acts once): profiles are remapped "
+          "conservatively, material beyond a smaller radius leaves, a larger one adds surface "
+          "material", "radius"),
     Field("c_fluid", "kmol/m^3", "n,G", "ambient concentration of each gas species",
           "<species>Fluid"),
     Field("k_mass", "m/s", "n,G", "film mass-transfer coefficient of each gas species",
@@ -88,6 +91,10 @@ OUTPUT_FIELDS: dict[str, Field] = _table(
     Field("time", "s", "n", "the particle's own time"),
     Field("radius", "m", "n", "particle radius", "radius"),
     Field("T_profile", "K", "n,M", "temperature at every radial node, centre first"),
+    Field("E_resize", "J", "n", "energy added (+) or removed (-) by radius changes since the "
+          "particle's previous step"),
+    Field("N_resize", "kmol", "n,K", "moles of each species added (+) or removed (-) by radius "
+          "changes since the particle's previous step"),
     Field("N_surface", "kmol/s", "n,G", "mean molar flow of each gas species into the "
           "particle over the last step"),
     Field("Q_reaction", "W", "n", "mean heat released by reactions over the last step"),

@@ -87,16 +87,22 @@ ARRAYS: dict[str, ArraySpec] = {
     "boundary.<name>": ArraySpec("<f8", "(n,) or (n,G)", "of the field",
                                  "held value of the boundary field named after the dot "
                                  "(protocol/README.md §5); (n,G) for per-gas-species fields"),
-    "species.C": ArraySpec("<f8", "(n,M,K)", "kmol/m^3", "concentrations of every species at "
-                           "every node (scenes with species only)", required=False),
-    "species.Q_reaction": ArraySpec("<f8", "(n,)", "W", "mean reaction heat over the last "
-                                    "step (scenes with species only)", required=False),
-    "species.N_surface": ArraySpec("<f8", "(n,G)", "kmol/s", "mean molar flow of each gas "
-                                   "species into the particle over the last step (scenes "
-                                   "with species only)", required=False),
-    "species.step_hint": ArraySpec("<f8", "(n,)", "s", "the integrator's next internal step "
-                                   "per particle, 0 = none yet (scenes with species only)",
-                                   required=False),
+    "state.E_resize": ArraySpec("<f8", "(n,)", "J", "energy added or removed by radius "
+                                "changes since the particle's previous step (0 if absent)",
+                                required=False),
+    "state.C": ArraySpec("<f8", "(n,M,K)", "kmol/m^3", "concentrations of every species at "
+                         "every node (scenes with species only)", required=False),
+    "state.Q_reaction": ArraySpec("<f8", "(n,)", "W", "mean reaction heat over the last "
+                                  "step (scenes with species only)", required=False),
+    "state.N_surface": ArraySpec("<f8", "(n,G)", "kmol/s", "mean molar flow of each gas "
+                                 "species into the particle over the last step (scenes "
+                                 "with species only)", required=False),
+    "state.step_hint": ArraySpec("<f8", "(n,)", "s", "the integrator's next internal step "
+                                 "per particle, 0 = none yet (scenes with species only)",
+                                 required=False),
+    "state.N_resize": ArraySpec("<f8", "(n,K)", "kmol", "moles added or removed by radius "
+                                "changes since the previous step (scenes with species only)",
+                                required=False),
     "integrator.exact_cache": ArraySpec(
         "<f8", "(c,3)", "s, m, W/(m^2 K)",
         "(dt, radius, h) of the exact propagator classes cached, least recently used first",
@@ -107,7 +113,7 @@ ARRAYS: dict[str, ArraySpec] = {
 }
 _INTEGRATOR_PREFIX = "integrator."
 _BOUNDARY_PREFIX = "boundary."
-_SPECIES_PREFIX = "species."
+_STATE_PREFIX = "state."
 
 
 @dataclass(frozen=True)
@@ -201,7 +207,7 @@ def _arrays(system: ParticleSystem, state: SystemState) -> dict[str, np.ndarray]
               "time": np.asarray(state.time, f8), "T": np.asarray(state.T, f8),
               "Q_surface": np.asarray(state.Q_surface, f8)}
     arrays.update({_BOUNDARY_PREFIX + k: np.asarray(v, f8) for k, v in state.boundary.items()})
-    arrays.update({_SPECIES_PREFIX + k: np.asarray(v, f8) for k, v in state.species.items()})
+    arrays.update({_STATE_PREFIX + k: np.asarray(v, f8) for k, v in state.extras.items()})
     arrays.update({_INTEGRATOR_PREFIX + k: np.asarray(v, f8)
                    for k, v in state.integrator_state.items()})
     return arrays
@@ -305,9 +311,12 @@ def read_checkpoint(path: str | os.PathLike) -> Checkpoint:
     expected = {"ids": (n,), "radius": (n,), "time": (n,), "T": (n, m), "Q_surface": (n,),
                 **{_BOUNDARY_PREFIX + b: (n, gas) if b in SPECIES_BOUNDARY_DEFAULTS else (n,)
                    for b in boundary}}
+    if "state.E_resize" in members:       # absent from files written before it existed
+        expected["state.E_resize"] = (n,)
     if chem is not None:
-        expected.update({"species.C": (n, m, len(chem.species)), "species.Q_reaction": (n,),
-                         "species.N_surface": (n, gas), "species.step_hint": (n,)})
+        expected.update({"state.C": (n, m, len(chem.species)), "state.Q_reaction": (n,),
+                         "state.N_surface": (n, gas), "state.step_hint": (n,),
+                         "state.N_resize": (n, len(chem.species))})
     for name in members:
         known = name in expected or name.startswith(_INTEGRATOR_PREFIX) and name in ARRAYS
         if not known:
@@ -329,8 +338,9 @@ def read_checkpoint(path: str | os.PathLike) -> Checkpoint:
         integrator_state={k[len(_INTEGRATOR_PREFIX):]: v for k, v in members.items()
                           if k.startswith(_INTEGRATOR_PREFIX)},
         counters=header["counters"],
-        species={k[len(_SPECIES_PREFIX):]: v for k, v in members.items()
-                 if k.startswith(_SPECIES_PREFIX)})
+        extras={"E_resize": np.zeros(n),
+                **{k[len(_STATE_PREFIX):]: v for k, v in members.items()
+                   if k.startswith(_STATE_PREFIX)}})
     return Checkpoint(path, header, scene, state)
 
 

@@ -90,6 +90,8 @@ _DIRICHLET_DEFAULTS = {"T_wall": 300.0, "q_source": 0.0}
 NON_NEGATIVE = frozenset({"h_fluid"})
 #: Temperatures: must be > 0 K.
 TEMPERATURES = frozenset({"T_fluid", "T_wall", "T_radiation", "T_reset"})
+#: Fields that act once when sent and are not held.
+ONCE = frozenset({"T_reset", "radius"})
 
 
 @dataclass(frozen=True)
@@ -110,8 +112,8 @@ class BoundarySpec:
 
     @property
     def fields(self) -> tuple[str, ...]:
-        """Boundary fields this scene accepts (``T_reset`` is always accepted)."""
-        return (*self.defaults, "T_reset")
+        """Boundary fields this scene accepts (``T_reset`` and ``radius`` always: they act once)."""
+        return (*self.defaults, "T_reset", "radius")
 
 
 @dataclass(frozen=True)

@@ -61,6 +61,9 @@ class ParticleStore:
         self.n_nodes = int(n_nodes)
         self.boundary_defaults = {k: np.asarray(v, float) for k, v in boundary_defaults.items()}
         self.extra_defaults = {k: float(d) for k, (_, d) in (extras or {}).items()}
+        #: shape of one particle's entry and default of each extra array
+        self.extra_specs = {k: (tuple(shape), float(d)) for k, (shape, d) in
+                            (extras or {}).items()}
         self.n = 0
         self.version = 0  # bumped on every add/remove (row layout change)
         cap = max(int(capacity), 1)

@@ -19,13 +19,15 @@ from parscale.server.integrators import INTEGRATORS, StepReport
 from parscale.server.models.heat import HeatConduction, cube
 from parscale.server.models.porous import PorousParticle
 from parscale.server.models.species import SPECIES_BOUNDARY_DEFAULTS
+from parscale.server.remap import remap
 from parscale.server.scene import NON_NEGATIVE, TEMPERATURES, Scene
 from parscale.server.store import ParticleStore, as_id_array
 
 DEFAULT_OUTPUTS = ("T_surface", "T_centre", "T_mean", "Q_surface")
 #: Outputs of scenes with species only, and those that need a heat equation.
-SPECIES_OUTPUTS = ("N_surface", "Q_reaction", "conversion", "c_mean", "c_surface", "c_profile")
-HEAT_ONLY_OUTPUTS = ("energy",)
+SPECIES_OUTPUTS = ("N_surface", "Q_reaction", "conversion", "c_mean", "c_surface", "c_profile",
+                   "N_resize")
+HEAT_ONLY_OUTPUTS = ("energy", "E_resize")
 #: Integrators that run scenes with species (``auto`` means ``rosenbrock`` there).
 REACTIVE_INTEGRATORS = ("rosenbrock", "cvode")
 #: Per-species boundary fields that may not be negative (N_imposed may).
@@ -81,11 +83,11 @@ class SystemState:
         the classes ``auto`` saw in its last step. Missing when the integrator has none.
     counters : dict
         ``steps``, ``particle_steps``, ``methods`` (dict) and ``integrator_totals`` (dict).
-    species : dict of str to ndarray
-        Scenes with species only: ``C`` (n, M, K) concentrations in kmol/m^3,
-        ``Q_reaction`` (n,) W and ``N_surface`` (n, G) kmol/s over the last step, and
-        ``step_hint`` (n,) s, the integrator's next internal step per particle.
-        Per-gas-species boundary fields have shape (n, G).
+    extras : dict of str to ndarray
+        ``E_resize`` (n,) J; scenes with species add ``C`` (n, M, K) concentrations in
+        kmol/m^3, ``Q_reaction`` (n,) W and ``N_surface`` (n, G) kmol/s over the last
+        step, ``N_resize`` (n, K) kmol, and ``step_hint`` (n,) s, the integrator's next
+        internal step per particle. Per-gas-species boundary fields have shape (n, G).
 
     """
 
@@ -98,7 +100,7 @@ class SystemState:
     integrator: str
     integrator_state: dict[str, np.ndarray] = field(default_factory=dict)
     counters: dict[str, Any] = field(default_factory=dict)
-    species: dict[str, np.ndarray] = field(default_factory=dict)
+    extras: dict[str, np.ndarray] = field(default_factory=dict)
 
 
 def row_block(rows: np.ndarray) -> slice | np.ndarray:
@@ -160,7 +162,7 @@ class ParticleSystem:
             raise ParscaleError(ErrorCode.CONFIG, f"unknown integrator {name!r}; known: "
                                 f"{', '.join(INTEGRATORS)}", "solver.integrator")
         defaults: dict[str, Any] = dict(scene.boundary.defaults)
-        extras = None
+        extras: dict[str, tuple[tuple[int, ...], float]] = {"E_resize": ((), 0.0)}
         self.reactive = scene.reactive
         self.n_gas = 0
         if self.reactive:
@@ -177,8 +179,9 @@ class ParticleSystem:
             if self.n_gas:
                 defaults.update({f: chem.boundary_defaults(f) for f in SPECIES_BOUNDARY_DEFAULTS})
             m, k = scene.grid.nodes, len(chem.species)
-            extras = {"C": ((m, k), 0.0), "Q_reaction": ((), 0.0),
-                      "N_surface": ((self.n_gas,), 0.0), "step_hint": ((), 0.0)}
+            extras.update({"C": ((m, k), 0.0), "Q_reaction": ((), 0.0),
+                           "N_surface": ((self.n_gas,), 0.0), "step_hint": ((), 0.0),
+                           "N_resize": ((k,), 0.0)})
         else:
             self.model = HeatConduction(scene.grid, scene.material, scene.boundary.kind)
             if name == "rosenbrock":
@@ -290,7 +293,7 @@ class ParticleSystem:
                 values[name] = self._per_gas_species(name, value, ids)
                 continue
             arr = per_particle(name, value, ids.size, ids)
-            if name in TEMPERATURES:
+            if name in TEMPERATURES or name == "radius":
                 check_positive(name, arr, ids, strict=True)
             elif name in NON_NEGATIVE:
                 check_positive(name, arr, ids, strict=False)
@@ -333,8 +336,41 @@ class ParticleSystem:
         for name, arr in values.items():
             if name == "T_reset":
                 self.store.T[rows] = arr[:, None]
+            elif name == "radius":
+                self._resize(rows, arr)
             else:
                 self.store.boundary(name)[rows] = arr
+
+    def _resize(self, rows: np.ndarray, R_new: np.ndarray) -> None:
+        """Set new radii, remapping profiles conservatively (see :mod:`parscale.server.remap`).
+
+        The energy (J) and moles (kmol) that enter (+) or leave (-) with the change are
+        added to ``E_resize`` and ``N_resize``.
+        """
+        store, grid = self.store, self.scene.grid
+        R_old = store.radius[rows]
+        T = store.T[rows]
+        energy = np.zeros(rows.size)
+        if self.reactive:
+            C, dn = remap(store.extra("C")[rows], R_old, R_new, grid)
+            chem = self.model.chemistry
+            weight = np.where([sp.phase == "gas" for sp in chem.species],
+                              chem.pores.porosity, 1.0)
+            store.extra("C")[rows] = C
+            store.extra("N_resize")[rows] += dn * weight
+            if self.model.heat:
+                T_new, dT = remap(T[:, :, None], R_old, R_new, grid)
+                store.T[rows] = T_new[:, :, 0]
+                energy = dT[:, 0] * self.scene.material.volumetric_heat_capacity
+        else:
+            model = self.model            # T, or rho H(T) with a heat-capacity law
+            density, de = remap(model.to_cvode(T)[:, :, None], R_old, R_new, grid)
+            store.T[rows] = model.from_cvode(density[:, :, 0], T)
+            scale = 1.0 if model.capacity_law is not None else \
+                self.scene.material.volumetric_heat_capacity
+            energy = de[:, 0] * scale
+        store.extra("E_resize")[rows] += energy
+        store.radius[rows] = R_new
 
     def check_time(self, ids: np.ndarray, rows: np.ndarray, t) -> None:
         """Refuse the request if the client's time ``t`` differs from the particles' times."""
@@ -378,6 +414,9 @@ class ParticleSystem:
         if t is not None:
             self.check_time(ids, rows, t)
         # everything is valid: from here on, state changes
+        self.store.extra("E_resize")[rows] = 0.0     # changes since the previous step
+        if self.reactive:
+            self.store.extra("N_resize")[rows] = 0.0
         self._apply_boundary(rows, values)
         sel = row_block(rows)             # a slice for a contiguous block: views, no gather
         if self.reactive:
@@ -495,6 +534,8 @@ class ParticleSystem:
             "c_mean": lambda: self.model.mean_concentration(conc()),
             "c_surface": lambda: conc()[:, -1, :],
             "c_profile": conc,
+            "E_resize": lambda: take(s.extra("E_resize")),
+            "N_resize": lambda: take(s.extra("N_resize")),
         }
         return {name: np.ascontiguousarray(getters[name]()) for name in names}
 
@@ -522,7 +563,7 @@ class ParticleSystem:
             counters={"steps": self.steps, "particle_steps": self.particle_steps,
                       "methods": dict(self.method_counts),
                       "integrator_totals": dict(self.integrator.totals)},
-            species={name: s.extra(name).copy() for name in s.extra_names})
+            extras={name: s.extra(name).copy() for name in s.extra_names})
 
     @classmethod
     def from_state(cls, scene: Scene, state: SystemState,
@@ -551,29 +592,28 @@ class ParticleSystem:
             raise ParscaleError(ErrorCode.SHAPE_MISMATCH,
                                 f"expected shape ({ids.size}, {scene.grid.nodes}), got {T.shape}",
                                 "T")
-        species = dict(state.species)
-        if set(species) != set(system.store.extra_names):
-            raise ParscaleError(ErrorCode.CONFIG, "expected the species arrays "
-                                f"{', '.join(system.store.extra_names) or 'none'} for this "
-                                f"scene, got {', '.join(species) or 'none'}", "species")
-        system.add(ids, state.radius, T, state.time, species.get("C"))
+        extras = dict(state.extras)
+        if set(extras) != set(system.store.extra_names):
+            raise ParscaleError(ErrorCode.CONFIG, "expected the state arrays "
+                                f"{', '.join(system.store.extra_names)} for this "
+                                f"scene, got {', '.join(extras) or 'none'}", "state")
+        system.add(ids, state.radius, T, state.time, extras.get("C"))
         values = system._validated_boundary(ids, state.boundary)
         q = per_particle("Q_surface", state.Q_surface, ids.size, ids)
         rows = np.arange(ids.size)
         system._apply_boundary(rows, values)
         system.store.Q_surface[:] = q
-        if system.reactive:
-            n_gas = system.n_gas
-            for name, shape in (("Q_reaction", ()), ("N_surface", (n_gas,)),
-                                ("step_hint", ())):
-                arr = np.asarray(species[name], dtype=float)
-                if arr.shape != (ids.size, *shape) or not np.isfinite(arr).all():
-                    raise ParscaleError(ErrorCode.INVALID_VALUE, f"expected finite values of "
-                                        f"shape {(ids.size, *shape)}, got {arr.shape}", name)
-                system.store.extra(name)[:] = arr
-            if (system.store.extra("step_hint") < 0).any():
-                raise ParscaleError(ErrorCode.INVALID_VALUE, "expected step sizes >= 0",
-                                    "step_hint")
+        for name, (shape, _) in system.store.extra_specs.items():
+            if name == "C":
+                continue
+            arr = np.asarray(extras[name], dtype=float)
+            if arr.shape != (ids.size, *shape) or not np.isfinite(arr).all():
+                raise ParscaleError(ErrorCode.INVALID_VALUE, f"expected finite values of "
+                                    f"shape {(ids.size, *shape)}, got {arr.shape}", name)
+            system.store.extra(name)[:] = arr
+        if system.reactive and (system.store.extra("step_hint") < 0).any():
+            raise ParscaleError(ErrorCode.INVALID_VALUE, "expected step sizes >= 0",
+                                "step_hint")
         c = state.counters
         system.steps = int(c.get("steps", 0))
         system.particle_steps = int(c.get("particle_steps", 0))

@@ -76,4 +76,5 @@ def test_defaults_and_linearity():
     assert s.boundary.kind == "flux" and s.is_linear
     assert set(s.boundary.fields) >= {"T_fluid", "h_fluid", "Q_contact", "T_reset"}
     assert not make_scene(emissivity=0.3).is_linear
-    assert make_scene(kind="dirichlet").boundary.fields == ("T_wall", "q_source", "T_reset")
+    assert make_scene(kind="dirichlet").boundary.fields == ("T_wall", "q_source", "T_reset",
+                                                           "radius")
