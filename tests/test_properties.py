@@ -101,23 +101,28 @@ def test_steady_profile_against_the_kirchhoff_solution_second_order():
     assert (orders > 1.8).all(), (errors, orders)
 
 
-def test_energy_balance_to_round_off_with_a_varying_conductivity():
-    law = {"T": [300.0, 600.0, 900.0], "value": [0.5, 3.0, 1.0]}
-    s = ParticleSystem(scene(12, law, kind="flux", rtol=1e-6))
+def energy_balance(system, draw_boundary, steps, seed):
+    """Stored-energy change and the integrated surface heat of 3 particles, J."""
     ids = np.arange(3)
-    s.add(ids, [1e-3, 3e-3, 5e-3], [900.0, 700.0, 400.0])
-    E0 = s.outputs(ids, ["energy"])["energy"]
-    rng = np.random.default_rng(0)
+    system.add(ids, [1e-3, 3e-3, 5e-3], [1000.0, 700.0, 400.0])
+    E0 = system.outputs(ids, ["energy"])["energy"]
+    rng = np.random.default_rng(seed)
     heat = np.zeros(3)
-    for _ in range(40):
+    for _ in range(steps):
         dt = rng.uniform(1e-3, 5e-2)
-        res = s.advance(ids, dt, {"T_fluid": rng.uniform(300, 1000, 3),
-                                  "h_fluid": rng.uniform(10, 500, 3),
-                                  "Q_contact": rng.uniform(-0.2, 0.2, 3)},
-                        outputs=["Q_surface", "energy"])
+        res = system.advance(ids, dt, draw_boundary(rng), outputs=["Q_surface", "energy"])
         assert res.ok.all() and res.report.method == "cvode"
         heat += res.outputs["Q_surface"] * dt
-    assert np.abs(res.outputs["energy"] - E0 - heat).max() <= 1e-10 * np.abs(heat).max()
+    return res.outputs["energy"] - E0, heat
+
+
+def test_energy_balance_to_round_off_with_a_varying_conductivity():
+    law = {"T": [300.0, 600.0, 900.0], "value": [0.5, 3.0, 1.0]}
+    dE, heat = energy_balance(
+        ParticleSystem(scene(12, law, kind="flux", rtol=1e-6)),
+        lambda rng: {"T_fluid": rng.uniform(300, 1000, 3), "h_fluid": rng.uniform(10, 500, 3),
+                     "Q_contact": rng.uniform(-0.2, 0.2, 3)}, 40, 0)
+    assert np.abs(dE - heat).max() <= 1e-10 * np.abs(heat).max()
 
 
 # -- temperature-dependent heat capacity: CVODE integrates the enthalpies -------------------
@@ -154,20 +159,12 @@ def test_energy_balance_to_round_off_with_both_laws():
     for kind in ("flux", "dirichlet"):
         boundary = ({"T_fluid": 300.0, "h_fluid": 100.0} if kind == "flux"
                     else {"kind": "dirichlet", "T_wall": 500.0})
-        s = ParticleSystem(Scene.from_dict({
+        system = ParticleSystem(Scene.from_dict({
             "grid": {"nodes": 12},
             "material": {"density": 1500.0, "heat_capacity": cp, "conductivity": lam},
             "boundary": boundary, "solver": {"integrator": "cvode", "rtol": 1e-6}}))
-        ids = np.arange(3)
-        s.add(ids, [1e-3, 3e-3, 5e-3], [1000.0, 700.0, 400.0])
-        E0 = s.outputs(ids, ["energy"])["energy"]
-        rng = np.random.default_rng(1)
-        heat = np.zeros(3)
-        for _ in range(30):
-            dt = rng.uniform(1e-3, 5e-2)
-            bc = ({"T_fluid": rng.uniform(300, 1100, 3), "Q_contact": rng.uniform(-0.2, 0.2, 3)}
-                  if kind == "flux" else {"T_wall": rng.uniform(300, 1100, 3)})
-            res = s.advance(ids, dt, bc, outputs=["Q_surface", "energy", "T_profile"])
-            assert res.ok.all()
-            heat += res.outputs["Q_surface"] * dt
-        assert np.abs(res.outputs["energy"] - E0 - heat).max() <= 1e-10 * np.abs(heat).max(), kind
+        dE, heat = energy_balance(
+            system, (lambda rng: {"T_fluid": rng.uniform(300, 1100, 3),
+                                  "Q_contact": rng.uniform(-0.2, 0.2, 3)}) if kind == "flux"
+            else (lambda rng: {"T_wall": rng.uniform(300, 1100, 3)}), 30, 1)
+        assert np.abs(dE - heat).max() <= 1e-10 * np.abs(heat).max(), kind
