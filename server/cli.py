@@ -15,6 +15,7 @@ for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
 
 from parscale.protocol.errors import ParscaleError  # noqa: E402
 from parscale.protocol.messages import DEFAULT_ENDPOINT  # noqa: E402
+from parscale.server.scene import INTEGRATORS  # noqa: E402
 
 DESCRIPTION = """\
 parscale resolves what happens inside DEM particles: radial temperature profiles,
@@ -48,7 +49,7 @@ def _build_parser() -> argparse.ArgumentParser:
     src.add_argument("--example", metavar="NAME", help="a built-in example case instead")
     run.add_argument("--out", type=Path, default=Path("results"), metavar="DIR",
                      help="output directory (default: ./results)")
-    run.add_argument("--integrator", choices=("auto", "exact", "cvode", "lumped"),
+    run.add_argument("--integrator", choices=INTEGRATORS,
                      help="override the scene's solver.integrator")
     run.add_argument("--no-plot", action="store_true", help="do not write plot.png")
     run.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -89,7 +90,7 @@ def _build_parser() -> argparse.ArgumentParser:
     serve.add_argument("--bind", default=DEFAULT_ENDPOINT, metavar="ADDR",
                        help=f"endpoint to bind (default {DEFAULT_ENDPOINT}; loopback only unless "
                        "you say otherwise; ipc:///path works too)")
-    serve.add_argument("--integrator", choices=("auto", "exact", "cvode", "lumped"),
+    serve.add_argument("--integrator", choices=INTEGRATORS,
                        help="override the scene's solver.integrator")
     serve.add_argument("--max-message-mb", type=float, default=1024.0, metavar="MB",
                        help="largest message accepted (default 1024)")

@@ -62,6 +62,12 @@ class SphericalGrid:
         """Surface area divided by R**2 (4 pi)."""
         return 4.0 * np.pi
 
+    def volume_average(self, values: np.ndarray) -> np.ndarray:
+        """Volume average over the nodes (axis 1) of ``values`` (n, M, ...), shape (n, ...)."""
+        return np.tensordot(values, self.volume / self.total_volume, axes=([1], [0])) \
+            if values.ndim == 2 else np.einsum("m,nm...->n...", self.volume / self.total_volume,
+                                               values)
+
     @property
     def total_volume(self) -> float:
         """Sphere volume divided by R**3 (4 pi / 3)."""

@@ -16,7 +16,7 @@ import numpy as np
 from parscale.protocol.errors import ErrorCode, ParscaleError
 from parscale.protocol.fields import OUTPUT_FIELDS
 from parscale.server.integrators import INTEGRATORS, StepReport
-from parscale.server.models.heat import HeatConduction, cube
+from parscale.server.models.heat import HeatConduction
 from parscale.server.models.porous import PorousParticle
 from parscale.server.models.species import SPECIES_BOUNDARY_DEFAULTS
 from parscale.server.remap import remap
@@ -195,10 +195,6 @@ class ParticleSystem:
             () if self.reactive else SPECIES_OUTPUTS)
         #: outputs this scene can return
         self.output_names = tuple(n for n in OUTPUT_FIELDS if n not in excluded)
-        volume = scene.grid.volume
-        self._mean_weights = volume / scene.grid.total_volume
-        self._capacity_unit = (scene.material.volumetric_heat_capacity * volume
-                               if scene.material is not None else None)
         self.steps = 0
         self.particle_steps = 0
         self.method_counts: dict[str, int] = {}
@@ -465,8 +461,7 @@ class ParticleSystem:
         T_fixed = None if model.heat else T
         jump = 0.0
         if model.any_held:
-            jump = model.impose_held(Y, model.prepare(radius, bc,
-                                                      model.start_temperature(Y, T_fixed)))
+            jump = model.impose_held(Y, radius, bc)
         hint = store.extra("step_hint")[sel].copy()
         report = self.integrator.advance(Y.reshape(Y.shape[0], -1), radius, bc, dt,
                                          T_fixed=T_fixed, step_hint=hint)
@@ -521,10 +516,9 @@ class ParticleSystem:
         getters = {
             "T_surface": lambda: take(s.T[:, -1]),
             "T_centre": lambda: take(s.T[:, 0]),
-            "T_mean": lambda: profile() @ self._mean_weights,
+            "T_mean": lambda: self.scene.grid.volume_average(profile()),
             "Q_surface": lambda: take(s.Q_surface),
-            "energy": lambda: (cube(s.radius[sel]) * (profile() @ self._capacity_unit)
-                               if self.reactive else self.model.energy(profile(), s.radius[sel])),
+            "energy": lambda: self.model.energy(profile(), s.radius[sel]),
             "time": lambda: take(s.time),
             "radius": lambda: take(s.radius),
             "T_profile": lambda: take(s.T),

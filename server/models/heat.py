@@ -334,4 +334,4 @@ class HeatConduction:
     # -- outputs --------------------------------------------------------------
     def mean_temperature(self, T: np.ndarray) -> np.ndarray:
         """Volume-average temperature in K, shape (n,)."""
-        return T @ (self.grid.volume / self.grid.total_volume)
+        return self.grid.volume_average(T)

@@ -164,7 +164,6 @@ class PorousParticle:
         inv_cap = 1.0 / (volume[..., None] * self.capacity_unit)
         s_in = np.zeros((n, v))
         s_co = np.zeros((n, v))
-        held = np.zeros((n, v))
         radiation = None
         source = None
         if self.heat:
@@ -175,31 +174,43 @@ class PorousParticle:
                 if self.radiates:
                     radiation = self.material.emissivity * STEFAN_BOLTZMANN * area
                     s_in[:, 0] += radiation * fourth(bc["T_radiation"])
-            else:
-                held[:, 0] = bc["T_wall"]
             if np.any(bc["q_source"] != 0.0):
                 source = volume * bc["q_source"][:, None]
         if self.n_gas:
             km = area[:, None] * bc["k_mass"]
             s_in[:, self.gas] = km * bc["c_fluid"] + bc["N_imposed"]
             s_co[:, self.gas] = -km
-            held[:, self.gas] = bc["c_wall"]
+        held = self._held_values(bc, n)
         s_in[:, self.held] = 0.0
         s_co[:, self.held] = 0.0
         return PorousBatch(radius, None if self.heat else T_start, cond, inv_cap, volume,
                            s_in, s_co, radiation, held, source)
 
-    def impose_held(self, Y: np.ndarray, batch: PorousBatch) -> np.ndarray:
+    def _held_values(self, bc, n: int) -> np.ndarray:
+        """Values of the held (Dirichlet) surface variables, (n, V); 0 where not held."""
+        held = np.zeros((n, self.n_vars))
+        if self.held[0] and self.heat:
+            held[:, 0] = bc["T_wall"]
+        if self.n_gas:
+            held[:, self.gas] = bc["c_wall"]
+        held[:, ~self.held] = 0.0
+        return held
+
+    def impose_held(self, Y: np.ndarray, radius: np.ndarray, bc) -> np.ndarray:
         """Set held surface values; return what that added, per quadrature (n, n_quad)."""
-        jump = np.zeros((Y.shape[0], self.n_quad))
+        n = Y.shape[0]
+        jump = np.zeros((n, self.n_quad))
         if not self.any_held:
             return jump
+        held = self._held_values(bc, n)
         s = Y[:, -1, :]
-        delta = (batch.held - s) / batch.inv_capacity[:, -1, :]
+        surface_capacity = np.multiply.outer(cube(radius) * self.grid.volume[-1],
+                                             self.capacity_unit)          # (n, V)
+        delta = (held - s) * surface_capacity
         delta[:, ~self.held] = 0.0
         jump[:, 0] = delta[:, 0] if self.heat else 0.0
         jump[:, 2:] = delta[:, self.gas]
-        s[:, self.held] = batch.held[:, self.held]
+        s[:, self.held] = held[:, self.held]
         return jump
 
     # -- right-hand side -------------------------------------------------------
@@ -367,7 +378,11 @@ class PorousParticle:
 
     def mean_concentration(self, C: np.ndarray) -> np.ndarray:
         """Volume-average concentration of each species (gas: of the pore gas), (n, K)."""
-        return np.einsum("m,nmk->nk", self.grid.volume / self.grid.total_volume, C)
+        return self.grid.volume_average(C)
+
+    def energy(self, T: np.ndarray, radius: np.ndarray) -> np.ndarray:
+        """Stored thermal energy ``sum_i rho c_p V_i T_i`` in J, shape (n,) (heat scenes)."""
+        return cube(radius) * (T @ (self.capacity_unit[0] * self.grid.volume))
 
     def conversion(self, C: np.ndarray) -> np.ndarray:
         """Conversion ``1 - mean c / c_0`` of each solid species, shape (n, S) (0 if c_0 = 0)."""
