@@ -424,8 +424,9 @@ class ParticleSystem:
         self.particle_steps += int(ok.sum())
         for method, count in report.methods.items():
             self.method_counts[method] = self.method_counts.get(method, 0) + count
-        return AdvanceResult(ids, ok, self.outputs(ids, outputs, rows=rows, sel=sel), report,
-                             ids[~ok])
+        known = report.known if report.known and bool(ok.all()) else None
+        return AdvanceResult(ids, ok, self.outputs(ids, outputs, rows=rows, sel=sel,
+                                                   known=known), report, ids[~ok])
 
     def _advance_heat(self, rows: np.ndarray, sel: slice | np.ndarray, dt: float) -> StepReport:
         store = self.store
@@ -433,15 +434,15 @@ class ParticleSystem:
         T = store.T[sel]
         radius = store.radius[sel]
         bc = {name: store.boundary(name)[sel] for name in store.boundary_names}
-        surface_start = T[:, -1].copy()
         jump = 0.0
         if self.model.dirichlet:
+            surface_start = T[:, -1].copy()
             jump = self.model.surface_energy_jump(radius, surface_start, bc["T_wall"])
             T[:, -1] = bc["T_wall"]
         report = self.integrator.advance(T, radius, bc, dt)   # writes only successful rows
         ok = report.ok
         all_ok = bool(ok.all())
-        if not all_ok:
+        if not all_ok and self.model.dirichlet:
             T[~ok, -1] = surface_start[~ok]
         q_mean = report.Q_mean + jump / dt
         if not view:
@@ -492,9 +493,13 @@ class ParticleSystem:
         return names
 
     def outputs(self, ids, names: Iterable[str] = DEFAULT_OUTPUTS, *,
-                rows: np.ndarray | None = None,
-                sel: slice | np.ndarray | None = None) -> dict[str, np.ndarray]:
-        """Current per-particle outputs for ``ids`` (see ``OUTPUT_FIELDS``), in the order of ids."""
+                rows: np.ndarray | None = None, sel: slice | np.ndarray | None = None,
+                known: Mapping[str, np.ndarray] | None = None) -> dict[str, np.ndarray]:
+        """Current per-particle outputs for ``ids`` (see ``OUTPUT_FIELDS``), in the order of ids.
+
+        ``known`` holds outputs of the current state that the last step already computed
+        (in the order of ``ids``); they are returned instead of being computed again.
+        """
         names = self._check_outputs(names)
         if rows is None:
             ids = as_id_array(ids)
@@ -531,7 +536,9 @@ class ParticleSystem:
             "E_resize": lambda: take(s.extra("E_resize")),
             "N_resize": lambda: take(s.extra("N_resize")),
         }
-        return {name: np.ascontiguousarray(getters[name]()) for name in names}
+        known = known or {}
+        return {name: np.ascontiguousarray(known[name] if name in known else getters[name]())
+                for name in names}
 
     def stats(self) -> dict:
         """Counts and integrator totals."""

@@ -134,7 +134,9 @@ def test_contact_heat_flows_hot_to_cold_and_energy_is_conserved(tmp_path, server
         got = c.get(r["ids"], ["T_surface", "T_mean", "T_centre", "time", "energy"])
         assert c.stats()["particles"] == r["ids"].size
     np.testing.assert_array_equal(got["T_surface"], r["Temp"])
-    np.testing.assert_array_equal(got["T_mean"], r["T_mean"])
+    # the exact propagator computes the step's T_mean in its matrix product (a different
+    # summation order than the volume average of the stored profile): equal to round-off
+    np.testing.assert_allclose(got["T_mean"], r["T_mean"], rtol=1e-15, atol=0)
     np.testing.assert_array_equal(got["T_centre"], r["T_centre"])
     np.testing.assert_allclose(got["time"], STEPS * 1e-5, rtol=1e-12)
     assert got["energy"].sum() == pytest.approx(energy[-1], rel=1e-14)

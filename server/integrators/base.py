@@ -44,6 +44,10 @@ class StepReport:
         Mean rates of the model's further quadratures over the step (reactive
         models: reaction heat in W, then the molar flow of each gas species into
         the particle in kmol/s); zero for failed particles.
+    known : dict of str to ndarray, shape (n,)
+        Outputs of the new state the method computed on the way (the exact
+        propagator: ``T_mean``, equal to the state's volume average to round-off),
+        so that they need not be computed again; valid for the rows in ``ok``.
 
     """
 
@@ -55,6 +59,7 @@ class StepReport:
     wall_time: float = 0.0
     messages: list[str] = field(default_factory=list)
     extra: np.ndarray | None = None
+    known: dict[str, np.ndarray] = field(default_factory=dict)
 
 
 @dataclass
@@ -63,7 +68,10 @@ class StepResult:
 
     ``T`` (the state, whatever the model's layout) is either a new array, or the
     input array itself updated in place; in the latter case ``start`` must hold a
-    copy of the start state, so that failed rows can be put back.
+    copy of the start state, so that failed rows can be put back. A method that
+    establishes the validity of its rows itself sets ``checked`` (``ok`` is then
+    final; the base skips the model's whole-state check) and may return
+    ``known`` outputs of the new state (see :class:`StepReport`).
     """
 
     T: np.ndarray
@@ -73,6 +81,8 @@ class StepResult:
     messages: list[str] = field(default_factory=list)
     start: np.ndarray | None = None
     extra: np.ndarray | None = None
+    checked: bool = False
+    known: dict[str, np.ndarray] = field(default_factory=dict)
 
 
 class BatchIntegrator(ABC):
@@ -125,7 +135,8 @@ class BatchIntegrator(ABC):
             return StepReport(self.name, np.ones(n, bool), q, {self.name: n} if n else {},
                               wall_time=time.perf_counter() - start, extra=extra)
         result = self._step(T, radius, bc, dt, **context)
-        ok = result.ok & self.model.valid_rows(result.T) & np.isfinite(result.Q_mean)
+        ok = result.ok if result.checked else result.ok & self.model.valid_rows(result.T)
+        ok = ok & np.isfinite(result.Q_mean)
         extra = result.extra
         if extra is not None:
             ok &= np.isfinite(extra).all(axis=1)
@@ -147,7 +158,7 @@ class BatchIntegrator(ABC):
         for key, value in result.counters.items():
             self.totals[key] = self.totals.get(key, 0) + int(value)
         return StepReport(self.name, ok, q, {self.name: n_ok} if n_ok else {}, result.counters,
-                          time.perf_counter() - start, messages, extra)
+                          time.perf_counter() - start, messages, extra, result.known)
 
     def export_memory(self) -> dict[str, np.ndarray]:
         """What the integrator remembers between steps and bases its choices on.

@@ -8,7 +8,9 @@ decomposition of the symmetric matrix ``C^{-1/2} K C^{-1/2}``::
     mean(T) = Psi T(0) + Xi f               (mean over the step, for Q_mean)
 
 The matrices depend only on (radius, h, dt), so they are built once per class
-and cached; a step is then one matrix product per class, ``[T, u] @ P``.
+and cached; a step is then one matrix product per class, ``[T, u] @ P``, whose
+extra columns also give the mean temperature of the new state (an output a DEM
+client asks for every step), so the new state need not be read again for it.
 Dirichlet scenes solve the interior nodes with the held surface node as input.
 """
 
@@ -21,6 +23,11 @@ from parscale.server.integrators.base import BatchIntegrator, StepResult
 from parscale.server.integrators.common import check_class_keys, group_rows, phi_functions
 from parscale.server.models.heat import Boundary, HeatConduction, cube
 from parscale.server.scene import SolverSpec
+
+#: Columns the propagator computes besides the new state: the means over the step of
+#: the surface node and its neighbour (for the surface flow), then outputs of the new state.
+#: The fourth is padding: BLAS is markedly slower for three, five or six columns.
+SIDE_COLUMNS = ("mean_surface", "mean_inner", "T_mean", "padding")
 
 
 class ExactIntegrator(BatchIntegrator):
@@ -80,25 +87,43 @@ class ExactIntegrator(BatchIntegrator):
         P, built = self._propagators(keys, dt)
         X = self._scratch(T.shape[0], m + 2)     # [T, u_s, q_source]: one product per class
         X[:, :m] = T
-        X[:, m] = self.model.surface_input(radius, bc)
+        u = X[:, m]
+        u[...] = self.model.surface_input(radius, bc)
         X[:, m + 1] = bc["q_source"]
-        mean_edge = self._scratch(T.shape[0], 2, 1)  # mean T_{M-1}, T_{M-2} over the step
+        side = self._scratch(T.shape[0], len(SIDE_COLUMNS), 1)
         if len(groups) == 1:
             in_place = T.flags.c_contiguous
             T_new = T if in_place else np.empty_like(T)
             np.matmul(X, P[0][1], out=T_new)
-            np.matmul(X, P[0][2], out=mean_edge)
+            np.matmul(X, P[0][2], out=side)
         else:
             in_place = False
             T_new = np.empty_like(T)
             for c, rows in enumerate(groups):
                 out = X[rows] @ P[c][0]
                 T_new[rows] = out[:, :m]
-                mean_edge[rows] = out[:, m:]
-        q_mean = self.model.surface_flow(mean_edge[:, ::-1], radius, bc)
-        return StepResult(T_new, q_mean, np.ones(T.shape[0], bool),
+                side[rows] = out[:, m:]
+        q_mean = self.model.surface_flow(side[:, 1::-1], radius, bc)
+        return StepResult(T_new, q_mean, self._valid(T_new, side[:, 2], u, bc),
                           {"classes": len(groups), "classes_built": built},
-                          start=X[:, :m] if in_place else None)
+                          start=X[:, :m] if in_place else None, checked=True,
+                          known={"T_mean": side[:, 2]})
+
+    def _valid(self, T_new: np.ndarray, T_mean: np.ndarray, u: np.ndarray,
+               bc: Boundary) -> np.ndarray:
+        """Rows whose new state is finite and > 0 K, mostly without reading the state.
+
+        Every node weighs in the mean, so a non-finite node makes it non-finite. The
+        propagator of an M-matrix is entrywise non-negative, so a particle that was
+        valid and whose inputs are non-negative (``u_s >= 0``, ``q_source >= 0``, and a
+        held wall temperature > 0) stays > 0 K: only the others are read.
+        """
+        ok = np.isfinite(T_mean)
+        doubtful = (u < 0.0) | (bc["q_source"] < 0.0)
+        if doubtful.any():
+            rows = np.flatnonzero(doubtful)
+            ok[rows] &= T_new[rows].min(axis=1) > 0.0
+        return ok
 
     def export_memory(self) -> dict[str, np.ndarray]:
         """``exact_cache``: (c, 3) keys (dt s, radius m, h W/(m^2 K)), least recent first."""
@@ -147,9 +172,10 @@ class ExactIntegrator(BatchIntegrator):
 
         Returns
         -------
-        P : ndarray, shape (k, M + 2, M + 2)
+        P : ndarray, shape (k, M + 2, M + 5)
             Right-multiplies the row ``[T(0), u_s (W), q_source (W/m^3)]`` to give
-            ``[T(dt), mean T_{M-1}, mean T_{M-2}]`` (means over the step).
+            ``[T(dt), mean T_{M-1}, mean T_{M-2}]`` (means over the step), then
+            ``T_mean`` at ``dt`` and a zero column (see :data:`SIDE_COLUMNS`).
 
         """
         model = self.model
@@ -192,4 +218,8 @@ class ExactIntegrator(BatchIntegrator):
             mean_T[:, m - 1, m - 1] = 1.0
         full_T[:, m:] = mean_T[:, [m - 1, m - 2]]
         full_U[:, m:] = mean_U[:, [m - 1, m - 2]]
-        return np.ascontiguousarray(np.swapaxes(np.concatenate([full_T, full_U], axis=2), 1, 2))
+        P = np.swapaxes(np.concatenate([full_T, full_U], axis=2), 1, 2)   # (k, M+2, M+2)
+        weights = model.grid.volume / model.grid.total_volume
+        state = P[:, :, :m]
+        outputs = np.stack([state @ weights, np.zeros(state.shape[:2])], axis=2)
+        return np.ascontiguousarray(np.concatenate([P, outputs], axis=2))
