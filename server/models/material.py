@@ -73,14 +73,19 @@ class PropertyLaw:
         return np.where(below, v[0] * T, at_points[j] + v[j] * dT + 0.5 * slope * dT * dT)
 
     def inverse_integral(self, H: np.ndarray, T_guess: np.ndarray) -> np.ndarray:
-        """``T`` with ``integral(T) = H`` (the law must be > 0), by Newton from ``T_guess``."""
+        """``T`` with ``integral(T) = H`` (the law must be > 0), by Newton from ``T_guess``.
+
+        Entries that have not converged after 30 iterations are NaN, so that the
+        state is refused as not physical rather than returned silently wrong.
+        """
         T = np.array(T_guess, float, copy=True)
         for _ in range(30):
             step = (self.integral(T) - H) / self(T)
             T -= step
-            if np.all(np.abs(step) <= 1e-13 * np.abs(T)):
-                break
-        return T
+            converged = np.abs(step) <= 1e-13 * np.abs(T)
+            if np.all(converged):
+                return T
+        return np.where(converged, T, np.nan)
 
     def describe(self) -> dict:
         """The law as the scene wrote it (for ``hello`` and summaries)."""
