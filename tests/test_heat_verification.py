@@ -78,9 +78,11 @@ def test_cvode_agrees_with_exact_within_tolerance():
     for rtol in (1e-6, 1e-9):
         _, cv = run_cooled(20, "cvode", dt=1e-2, times=(0.5,), rtol=rtol, atol=rtol)
         diff[rtol] = np.abs(ex[0.5] - cv[0.5]).max()
-        # 50 re-initialised coupling steps, each within ~2 rtol |T| (measured 1.2 rtol |T|)
+        # 50 coupling steps, each within ~2 rtol |T|
         assert diff[rtol] < 2 * 50 * rtol * 800.0, (rtol, diff[rtol])
-    assert diff[1e-9] < diff[1e-6] / 100     # tolerance proportionality (measured 490x)
+    # tighter is better (measured 22x: with constant data CVODE continues from its
+    # history after the first step and is far inside the looser tolerance already)
+    assert diff[1e-9] < diff[1e-6] / 10
 
 
 def test_constant_surface_temperature():

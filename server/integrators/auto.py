@@ -59,9 +59,10 @@ class AutoIntegrator(BatchIntegrator):
         """The exact part's cache and ``auto_last_keys`` (k, 2).
 
         ``auto_last_keys`` are the (radius, h) classes of the last step; with the cache
-        they steer the next choice.
+        they steer the next choice. (The CVODE part saves nothing, but starts cold next.)
         """
         memory = self.exact.export_memory() if self.exact is not None else {}
+        memory.update(self.cvode.export_memory())
         if self._last_keys is not None:
             memory["auto_last_keys"] = np.array(self._last_keys, dtype=float).reshape(-1, 2)
         return memory

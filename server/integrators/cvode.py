@@ -10,10 +10,17 @@ another, so the Jacobian is banded (heat: lower bandwidth 2, upper 1; reactive:
 about the number of variables per node); CVODE builds it by difference quotients.
 The quadratures are left out of the error test.
 
-Boundary data jump at every coupling step, so the integrator is re-initialised
-each step (a BDF method carried across the jump would degrade to first order).
-If the batch fails, it is bisected so that only the particles that really fail
-are reported and the others still advance.
+Warm continuation: when a batch starts exactly where the previous step of the
+same CVODE instance ended (the same state, bit for bit, and the same radii), the
+integrator continues from its own history with the new boundary data instead of
+re-initialising: BDF keeps its order and step size, so a coupling step costs one
+or two internal steps instead of the dozen a restart at order one needs. The jump
+in the right-hand side at the coupling time is handled by CVODE's error test like
+any other rapid change (a step across it fails the test and is retried smaller).
+Anything that changes the state from outside (a reset, a resize, a different set
+of particles, a failed row put back, a checkpoint) makes the next step a cold
+start. If the batch fails, it is retried cold, then bisected so that only the
+particles that really fail are reported and the others still advance.
 """
 
 from __future__ import annotations
@@ -22,6 +29,10 @@ import numpy as np
 from parscale.server.integrators.base import BatchIntegrator, StepResult
 from parscale.server.models.heat import Boundary
 from sksundae.cvode import CVODE
+
+#: A change of boundary data whose effect over a step is below this fraction of the
+#: tolerance lets CVODE continue from its history (see :meth:`CvodeIntegrator._jump_is_small`).
+JUMP_FRACTION = 0.1
 
 
 class CvodeIntegrator(BatchIntegrator):
@@ -35,7 +46,7 @@ class CvodeIntegrator(BatchIntegrator):
 
     def _step(self, T: np.ndarray, radius: np.ndarray, bc: Boundary, dt: float,
               **context) -> StepResult:
-        counters = {"rhs": 0, "jac": 0, "solves": 0, "bisections": 0}
+        counters = {"rhs": 0, "jac": 0, "solves": 0, "warm": 0, "bisections": 0}
         T_new = T.copy()
         quad = np.zeros((T.shape[0], self.model.n_quad))
         ok = np.zeros(T.shape[0], bool)
@@ -49,13 +60,12 @@ class CvodeIntegrator(BatchIntegrator):
                messages) -> None:
         # failure isolation: bisect a failing batch (a per-particle loop only on failure)
         sub = {k: v[rows] for k, v in context.items() if v is not None}
-        success, y, msg = self._solve_batch(T[rows], radius[rows],
-                                            {k: v[rows] for k, v in bc.items()}, dt, sub,
-                                            counters)
+        success, state, q, msg = self._solve_batch(T[rows], radius[rows],
+                                                   {k: v[rows] for k, v in bc.items()}, dt,
+                                                   sub, counters)
         if success:
-            w = self.model.width
-            T_new[rows] = self.model.from_cvode(y[:, :w], T[rows])
-            quad[rows] = y[:, w:] / dt
+            T_new[rows] = state
+            quad[rows] = q / dt
             ok[rows] = True
         elif rows.size == 1:
             messages.append(f"row {int(rows[0])}: CVODE failed: {msg}")
@@ -66,26 +76,77 @@ class CvodeIntegrator(BatchIntegrator):
                 self._solve(part, T, radius, bc, dt, context, T_new, quad, ok, counters,
                             messages)
 
-    def _solve_batch(self, T, radius, bc, dt, extra, counters) -> tuple[bool, np.ndarray, str]:
+    def _solve_batch(self, T, radius, bc, dt, extra, counters
+                     ) -> tuple[bool, np.ndarray | None, np.ndarray | None, str]:
+        """One CVODE solve of a batch: (success, new state, quadratures, message)."""
         n, m = T.shape
         width = m + self.model.n_quad
         context = self._context(n, width)
-        context.batch = self.model.cvode_prepare(T, radius, bc, **extra)
-        y0 = np.zeros((n, width))
-        y0[:, :m] = self.model.to_cvode(T)
+        batch = context.batch = self.model.cvode_prepare(T, radius, bc, **extra)
+        inputs = {**bc, **{k: v for k, v in extra.items() if k != "step_hint"}}
+        warm = context.continues(T, radius) and self._jump_is_small(context, inputs, dt,
+                                                                    counters)
         try:
-            context.solver.init_step(0.0, y0.ravel())
-            res = context.solver.step(dt, tstop=dt)
-        except Exception as exc:  # sundials errors surface as RuntimeError/ValueError
-            return False, y0, f"{type(exc).__name__}: {exc}"
+            for attempt in ("warm", "cold") if warm else ("cold",):
+                if attempt == "cold":
+                    y0 = np.zeros((n, width))
+                    y0[:, :m] = self.model.to_cvode(T)
+                    context.solver.init_step(0.0, y0.ravel())
+                    context.t, context.quad = 0.0, np.zeros((n, width - m))
+                    context.counts = (0, 0)
+                t_end = context.t + dt
+                try:
+                    res = context.solver.step(t_end, tstop=t_end)
+                except Exception as exc:  # sundials errors surface as RuntimeError etc.
+                    res, msg = None, f"{type(exc).__name__}: {exc}"
+                if res is not None:   # CVODE counts since its last initialisation
+                    counts = (int(getattr(res, "nfev", 0) or 0), int(getattr(res, "njev", 0) or 0))
+                    counters["rhs"] += counts[0] - context.counts[0]
+                    counters["jac"] += counts[1] - context.counts[1]
+                    counters["solves"] += 1
+                    context.counts = counts
+                    msg = str(res.message)
+                    if res.success:
+                        break
+                context.forget()
+            else:
+                return False, None, None, msg
         finally:
             context.batch = None
-        counters["rhs"] += int(getattr(res, "nfev", 0) or 0)
-        counters["jac"] += int(getattr(res, "njev", 0) or 0)
-        counters["solves"] += 1
-        if not res.success:
-            return False, y0, str(res.message)
-        return True, np.asarray(res.y).reshape(n, width), ""
+        counters["warm"] += attempt == "warm"
+        y = np.asarray(res.y).reshape(n, width)
+        state = self.model.from_cvode(y[:, :m], T)
+        quad = y[:, m:] - context.quad
+        context.remember(t_end, y, state, radius, inputs, batch)
+        return True, state, quad, ""
+
+    def _jump_is_small(self, context: _SolverContext, inputs: dict, dt: float,
+                       counters: dict) -> bool:
+        """Whether the new boundary data change the right-hand side by less than the tolerance.
+
+        Continuing BDF across a jump in ``f`` is only as accurate as CVODE's error
+        estimate of the first step after it, which underestimates large jumps; so the
+        history is kept only if ``|f_new - f_old| dt <= JUMP_FRACTION (rtol |y| + atol)``
+        for every state value at the start (checked with two right-hand sides,
+        skipped when the data are unchanged): the jump's effect over a whole step is
+        then a small part of the tolerance.
+        """
+        if all(np.array_equal(v, context.inputs.get(k)) for k, v in inputs.items()):
+            return True
+        y = context.y[:, :self.model.width]
+        f_old, f_new = np.empty_like(y), np.empty_like(y)
+        q = np.empty((y.shape[0], self.model.n_quad))
+        self.model.cvode_rhs(y, context.previous, f_old, q)
+        self.model.cvode_rhs(y, context.batch, f_new, q)
+        counters["rhs"] += 2
+        weight = self.solver.rtol * np.abs(y) + context.atol
+        return bool(np.all(np.abs(f_new - f_old) * dt <= JUMP_FRACTION * weight))
+
+    def export_memory(self) -> dict[str, np.ndarray]:
+        """Nothing is saved, but the next step starts cold (as a restored run does)."""
+        for context in self._contexts.values():
+            context.forget()
+        return {}
 
     def _context(self, n: int, width: int) -> _SolverContext:
         """A CVODE instance for batches of ``n`` particles, reused across steps.
@@ -101,6 +162,7 @@ class CvodeIntegrator(BatchIntegrator):
             atol[:, : self.model.width] = self.model.absolute_tolerance(tol)
             atol[:, self.model.width:] = 1e30  # the quadratures do not steer the step size
             lband, uband = self.model.cvode_band
+            context.atol = atol[:, : self.model.width]
             context.solver = CVODE(context.rhs, method="BDF", linsolver="band", lband=lband,
                                    uband=uband, rtol=tol.rtol, atol=atol.ravel(),
                                    max_num_steps=tol.max_steps)
@@ -111,13 +173,46 @@ class CvodeIntegrator(BatchIntegrator):
 
 
 class _SolverContext:
-    """One CVODE instance and the batch its right-hand side currently reads."""
+    """One CVODE instance, the batch its right-hand side currently reads, and where it ended.
+
+    ``t`` (s, CVODE's own clock) and ``quad`` (its quadratures there) are where the
+    last successful solve ended; ``state`` and ``radius`` what it returned, so
+    that a batch starting from exactly that can be continued.
+    """
 
     def __init__(self, model, n: int, width: int) -> None:
         self.model = model
         self.n, self.width = n, width
         self.batch = None
         self.solver: CVODE | None = None
+        self.atol: np.ndarray | None = None   # (n, model width)
+        self.t = 0.0
+        self.counts = (0, 0)            # CVODE's rhs and Jacobian counts at ``t``
+        self.quad: np.ndarray | None = None
+        self.y: np.ndarray | None = None         # CVODE's state at ``t``
+        self.state: np.ndarray | None = None
+        self.radius: np.ndarray | None = None
+        self.inputs: dict[str, np.ndarray] = {}  # boundary data of the last solve
+        self.previous = None                     # and its prepared batch
+
+    def continues(self, state: np.ndarray, radius: np.ndarray) -> bool:
+        """Whether a batch starting at ``state`` with ``radius`` is where this one ended."""
+        return self.state is not None and np.array_equal(self.state, state) and \
+            np.array_equal(self.radius, radius)
+
+    def remember(self, t: float, y: np.ndarray, state: np.ndarray, radius: np.ndarray,
+                 inputs: dict[str, np.ndarray], batch) -> None:
+        """Record where a successful solve ended (CVODE's ``y``, the model state, its data)."""
+        width = self.model.width
+        self.t, self.y, self.quad = t, y.copy(), y[:, width:].copy()
+        self.state, self.radius = state.copy(), radius.copy()
+        self.inputs = {k: np.array(v, copy=True) for k, v in inputs.items()}
+        self.previous = batch
+
+    def forget(self) -> None:
+        """Make the next solve a cold start."""
+        self.state = self.radius = self.y = self.previous = None
+        self.inputs = {}
 
     def rhs(self, t: float, y: np.ndarray, yp: np.ndarray) -> None:
         m = self.model.width

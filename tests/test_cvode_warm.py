@@ -1,0 +1,95 @@
+"""CVODE's warm continuation across coupling steps (server/integrators/cvode.py).
+
+CVODE continues from its own history when a batch starts exactly where the last
+solve ended and the boundary data change the right-hand side by less than a small
+fraction of the tolerance; anything else starts cold. Checked here: it is used when
+it should be and not otherwise, and it stays within the tolerance of the exact
+propagator on the same semi-discrete system.
+"""
+
+import numpy as np
+import pytest
+from conftest import make_system
+
+DT = 1e-3
+N = 6
+
+
+def drive(system, steps, boundary_of_step):
+    ids = np.arange(N)
+    warm = cold = 0
+    for k in range(steps):
+        report = system.advance(ids, DT, boundary_of_step(k)).report
+        warm += report.counters.get("warm", 0)
+        cold += report.counters.get("solves", 0) - report.counters.get("warm", 0)
+    return warm, cold
+
+
+def constant(k):
+    return {"T_fluid": np.full(N, 300.0), "h_fluid": np.full(N, 100.0)}
+
+
+def jumping(k):
+    """T_fluid jumping by 40 K every step: far beyond the tolerance over a step."""
+    return {"T_fluid": np.full(N, 300.0 + 40.0 * (k % 2)), "h_fluid": np.full(N, 100.0)}
+
+
+def drifting(k):
+    """T_fluid drifting by 1e-7 K per step: within a small part of the tolerance."""
+    return {"T_fluid": np.full(N, 300.0 + 1e-7 * k), "h_fluid": np.full(N, 100.0)}
+
+
+@pytest.mark.parametrize(("boundary", "expect_warm"),
+                         [(constant, True), (drifting, True), (jumping, False)])
+def test_continues_only_across_small_changes_and_stays_within_tolerance(boundary,
+                                                                         expect_warm):
+    rtol = 1e-6
+    cv = make_system(20, N, integrator="cvode", rtol=rtol, atol=rtol)
+    ex = make_system(20, N, integrator="exact")
+    warm, cold = drive(cv, 200, boundary)
+    drive(ex, 200, boundary)
+    if expect_warm:
+        assert (warm, cold) == (199, 1)           # only the very first step is cold
+    else:
+        assert warm == 0 and cold == 200
+    err = np.abs(cv.store.T - ex.store.T).max()
+    assert err < 200 * rtol * 800.0, err          # within rtol |T| per step
+    if expect_warm:                               # and far better than a cold restart
+        assert err < 1e-3, err
+
+
+def test_outside_changes_start_cold():
+    """A reset, a resize, a different set of particles and a checkpoint break the chain."""
+    system = make_system(20, N, integrator="cvode")
+    ids = np.arange(N)
+
+    def is_warm(step_ids=ids, **bc):
+        data = {k: v[:step_ids.size] for k, v in constant(0).items()}
+        return system.advance(step_ids, DT, {**data, **bc}).report.counters["warm"]
+
+    assert is_warm() == 0 and is_warm() == 1
+    assert is_warm(T_reset=np.full(N, 700.0)) == 0 and is_warm() == 1
+    assert is_warm(radius=np.full(N, 4e-3)) == 0 and is_warm() == 1
+    assert is_warm(ids[:3]) == 0 and is_warm(ids[3:]) == 0 and is_warm() == 0
+    assert is_warm() == 1
+    system.export_state()
+    assert is_warm() == 0 and is_warm() == 1
+
+
+def test_warm_is_cheaper_and_more_accurate_than_cold_restarts():
+    """The point of it: one internal step per coupling step instead of a restart."""
+    rtol = 1e-6
+    ex = make_system(20, N, integrator="exact")
+    drive(ex, 300, constant)
+    results = {}
+    for label in ("warm", "cold"):
+        cv = make_system(20, N, integrator="cvode", rtol=rtol, atol=rtol)
+        rhs = 0
+        for k in range(300):
+            if label == "cold":
+                cv.integrator.export_memory()     # forget the history every step
+            rhs += cv.advance(np.arange(N), DT, constant(k)).report.counters["rhs"]
+        results[label] = (rhs, np.abs(cv.store.T - ex.store.T).max())
+    (rhs_w, err_w), (rhs_c, err_c) = results["warm"], results["cold"]
+    assert rhs_w < rhs_c / 3, results             # measured ~1 vs ~6 per coupling step
+    assert err_w < err_c / 100, results           # measured 7e-7 vs 3e-3 K
