@@ -175,7 +175,7 @@ def _read_boundary(t: Table, scene: Scene, n: int) -> dict[str, np.ndarray | Bou
                                f"scene; accepted: {allowed}")
         value = t.raw(name)
         if name in SPECIES_BOUNDARY_DEFAULTS:
-            gas = [s.name for s in scene.chemistry.gas]
+            gas = list(scene.gas_names)
             values = value if isinstance(value, list) else [value] * len(gas)
             if len(values) != len(gas):
                 raise config_error(key, f"expected one number or {len(gas)} (one per gas "
@@ -220,6 +220,8 @@ def run_case(case: Case, out_dir: str | Path, *, integrator: str | None = None,
     names = ("T_profile", "T_mean", "T_surface", "T_centre", "Q_surface")
     if case.scene.reactive:
         names += ("c_profile", "conversion", "N_surface", "Q_reaction")
+    elif case.scene.core is not None:
+        names += ("conversion", "N_surface", "Q_reaction")
     n_out = case.output_steps.size
     first = system.outputs(case.ids, names)
     record = {k: np.empty((n_out, *v.shape)) for k, v in first.items()}
@@ -250,6 +252,8 @@ def run_case(case: Case, out_dir: str | Path, *, integrator: str | None = None,
     if case.scene.reactive:
         results["c"] = record["c_profile"]
         results["species"] = np.array(case.scene.chemistry.names)
+    elif case.scene.core is not None:
+        results["species"] = np.array([*case.scene.gas_names, *case.scene.solid_names])
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     np.savez(out / "results.npz", **results)
@@ -263,6 +267,8 @@ def summary(case: Case, system: ParticleSystem, results: dict[str, np.ndarray],
     s = system.stats()
     m = case.scene.material
     chem = case.scene.chemistry
+    core = case.scene.core
+    solids = case.scene.solid_names
     lines = [
         "parscale stand-alone run",
         f"particles: {case.ids.size}, nodes: {case.scene.grid.nodes}, "
@@ -272,20 +278,22 @@ def summary(case: Case, system: ParticleSystem, results: dict[str, np.ndarray],
         f"lambda = {m.conductivity:g} W/(m K), emissivity = {m.emissivity:g}",
         *([f"species: {', '.join(chem.names)}; reactions: "
            f"{', '.join(r.name for r in chem.network.reactions) or 'none'}"] if chem else []),
+        *([f"shrinking core: {core.gas} + {core.b:g} {core.solid} (film, ash layer "
+           f"D_e = {core.D_e:g} m^2/s, surface reaction)"] if core else []),
         f"time: 0 .. {case.end:g} s in {case.n_steps} steps of {case.dt:g} s",
         f"integrator: {s['integrator']}, used: "
         + ", ".join(f"{k} ({v} particle-steps)" for k, v in s["methods"].items()),
         f"failed particle-steps: {failures}",
         "",
         f"{'t (s)':>10} {'T_centre':>12} {'T_mean':>12} {'T_surface':>12} {'Q_surface':>12}"
-        + (f" {'X_' + chem.solid[0].name:>12}" if chem and chem.solid else "")
+        + (f" {'X_' + solids[0]:>12}" if solids else "")
         + "   (particle-averaged; K, W, conversion of the first solid)",
     ]
     for j, t in enumerate(results["times"]):
         row = (f"{t:10.4g} {results['T_centre'][j].mean():12.4f} "
                f"{results['T_mean'][j].mean():12.4f} {results['T_surface'][j].mean():12.4f} "
                f"{results['Q_surface'][j].mean():12.5g}")
-        if chem and chem.solid:
+        if solids:
             row += f" {results['conversion'][j, :, 0].mean():12.5f}"
         lines.append(row)
     return "\n".join(lines) + "\n"

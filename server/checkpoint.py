@@ -54,7 +54,8 @@ HEADER_KEYS: dict[str, str] = {
     "parscale_version": "parscale package version that wrote the file (information)",
     "created": "UTC time of writing, ISO 8601",
     "integrator": "integrator in use: auto, exact, cvode, lumped or rosenbrock (after any "
-                  "`--integrator` override)",
+                  "`--integrator` override), or shrinking_core (isothermal shrinking-core "
+                  "scenes)",
     "scene": "the scene as its TOML mapping, a JSON object; rebuilt with `Scene.from_dict`",
     "particles": "number of particles n",
     "nodes": "radial nodes M of the scene",
@@ -93,10 +94,13 @@ ARRAYS: dict[str, ArraySpec] = {
     "state.C": ArraySpec("<f8", "(n,M,K)", "kmol/m^3", "concentrations of every species at "
                          "every node (scenes with species only)", required=False),
     "state.Q_reaction": ArraySpec("<f8", "(n,)", "W", "mean reaction heat over the last "
-                                  "step (scenes with species only)", required=False),
+                                  "step (scenes with species or a shrinking core)", required=False),
     "state.N_surface": ArraySpec("<f8", "(n,G)", "kmol/s", "mean molar flow of each gas "
                                  "species into the particle over the last step (scenes "
-                                 "with species only)", required=False),
+                                 "with species or a shrinking core)", required=False),
+    "state.core_fraction": ArraySpec("<f8", "(n,)", "", "core radius / particle radius of "
+                                     "the shrinking-core model, 1 = unreacted (its scenes "
+                                     "only)", required=False),
     "state.step_hint": ArraySpec("<f8", "(n,)", "s", "the integrator's next internal step "
                                  "per particle, 0 = none yet (scenes with species only)",
                                  required=False),
@@ -307,7 +311,7 @@ def read_checkpoint(path: str | os.PathLike) -> Checkpoint:
     if scene.grid.nodes != m:
         raise fail(f"header says {m} nodes but the stored scene has {scene.grid.nodes}")
     chem = scene.chemistry
-    gas = len(chem.gas) if chem else 0
+    gas = len(scene.gas_names)
     expected = {"ids": (n,), "radius": (n,), "time": (n,), "T": (n, m), "Q_surface": (n,),
                 **{_BOUNDARY_PREFIX + b: (n, gas) if b in SPECIES_BOUNDARY_DEFAULTS else (n,)
                    for b in boundary}}
@@ -317,6 +321,9 @@ def read_checkpoint(path: str | os.PathLike) -> Checkpoint:
         expected.update({"state.C": (n, m, len(chem.species)), "state.Q_reaction": (n,),
                          "state.N_surface": (n, gas), "state.step_hint": (n,),
                          "state.N_resize": (n, len(chem.species))})
+    if scene.core is not None:
+        expected.update({"state.core_fraction": (n,), "state.Q_reaction": (n,),
+                         "state.N_surface": (n, gas)})
     for name in members:
         known = name in expected or name.startswith(_INTEGRATOR_PREFIX) and name in ARRAYS
         if not known:
@@ -416,7 +423,7 @@ def _read_header(raw: np.ndarray | None,
     checks = {
         "particles": lambda v: isinstance(v, int) and not isinstance(v, bool) and v >= 0,
         "nodes": lambda v: isinstance(v, int) and not isinstance(v, bool) and v >= 1,
-        "integrator": lambda v: v in INTEGRATORS,
+        "integrator": lambda v: v in (*INTEGRATORS, "shrinking_core"),
         "scene": lambda v: isinstance(v, dict),
         "boundary_fields": lambda v: isinstance(v, list) and all(isinstance(b, str) for b in v)
         and len(set(v)) == len(v),

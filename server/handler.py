@@ -177,12 +177,16 @@ class RequestHandler:
                     ("conductivity", m.conductivity_law),
                     ("heat_capacity", m.heat_capacity_law)) if law is not None}},
         }
+        summary["model"] = scene.model_name
         if scene.chemistry is not None:
             chem = scene.chemistry
             summary["species"] = list(chem.names)
-            summary["gas_species"] = [s.name for s in chem.gas]
-            summary["solid_species"] = [s.name for s in chem.solid]
             summary["reactions"] = [r.name for r in chem.network.reactions]
+        elif scene.core is not None:
+            summary["species"] = [*scene.gas_names, *scene.solid_names]
+        if scene.chemistry is not None or scene.core is not None:
+            summary["gas_species"] = list(scene.gas_names)
+            summary["solid_species"] = list(scene.solid_names)
         return summary
 
     def _hello(self, request: Request, record: ClientRecord) -> Handled:

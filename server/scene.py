@@ -58,6 +58,23 @@ the scene is isothermal; see :mod:`~parscale.server.models.species` and
     c_minimum = 1e-3          # kmol/m^3: orders < 1 ramp linearly to 0 below it
     grain_model = "none"      # none | volumetric | grainClassical | randomPore | powerLaw
     reversible = false        # true: reverse_A, reverse_beta, reverse_E, reverse_orders
+
+Instead of resolved species, a scene may declare the reduced shrinking-core model
+(film + ash-layer diffusion + surface reaction in series, exact in time; see
+:mod:`~parscale.server.models.shrinking_core`), with or without ``[material]``
+(with it, the reaction heat heats the particle)::
+
+    [shrinking_core]
+    gas = "O2"                # the reacting gas A (its boundary fields: c_fluid, k_mass)
+    solid = "C"               # the solid B it consumes
+    b = 1.0                   # kmol B per kmol A
+    rho_B = 20.0              # kmol/m^3 of B in the unreacted core
+    D_e = 3e-6                # m^2/s, ash layer
+    k_s = 0.3                 # m/s, or A, beta, E (Arrhenius in the particle temperature)
+    enthalpy = -3.9e8         # J per kmol A
+    products = { CO2 = 1.0 }  # gas released per kmol A
+    c_fluid = 0.01            # defaults of A's boundary fields
+    k_mass = 0.5
 """
 
 from __future__ import annotations
@@ -73,6 +90,11 @@ from parscale.protocol.fields import BOUNDARY_FIELDS
 from parscale.server.config import Table, config_error
 from parscale.server.grid import SphericalGrid
 from parscale.server.models.material import Material
+from parscale.server.models.shrinking_core import (
+    SHRINKING_CORE_BOUNDARY,
+    ShrinkingCore,
+    read_shrinking_core,
+)
 from parscale.server.models.species import (
     SPECIES_BOUNDARY_DEFAULTS,
     Chemistry,
@@ -143,12 +165,37 @@ class Scene:
     solver: SolverSpec = field(default_factory=SolverSpec)
     source: dict[str, Any] = field(default_factory=dict, compare=False, repr=False)
     chemistry: Chemistry | None = None
+    core: ShrinkingCore | None = None
 
     @property
     def is_linear(self) -> bool:
-        """Whether the scene is plain linear heat conduction (no radiation, no chemistry)."""
-        return self.chemistry is None and self.material.constant and not (
-            self.boundary.kind == "flux" and self.material.radiates)
+        """Whether the heat equation is linear and carries no resolved chemistry.
+
+        Constant properties, no radiation; a shrinking core only adds a source to it.
+        """
+        return self.chemistry is None and self.material is not None and \
+            self.material.constant and not (self.boundary.kind == "flux"
+                                            and self.material.radiates)
+
+    @property
+    def gas_names(self) -> tuple[str, ...]:
+        """Gas species, in the column order of the per-gas-species fields."""
+        if self.chemistry is not None:
+            return tuple(s.name for s in self.chemistry.gas)
+        return self.core.gas_names if self.core is not None else ()
+
+    @property
+    def solid_names(self) -> tuple[str, ...]:
+        """Solid species, in the column order of ``conversion``."""
+        if self.chemistry is not None:
+            return tuple(s.name for s in self.chemistry.solid)
+        return (self.core.solid,) if self.core is not None else ()
+
+    @property
+    def model_name(self) -> str:
+        """``heat``, ``porous`` (resolved species) or ``shrinking_core``."""
+        return "porous" if self.chemistry is not None else \
+            "shrinking_core" if self.core is not None else "heat"
 
     @property
     def reactive(self) -> bool:
@@ -158,12 +205,14 @@ class Scene:
     @property
     def boundary_fields(self) -> tuple[str, ...]:
         """Every boundary field the scene accepts (heat fields, T_reset, gas-species fields)."""
+        if self.core is not None:
+            return (*self.boundary.fields, *SHRINKING_CORE_BOUNDARY)
         gas = self.chemistry is not None and bool(self.chemistry.gas)
         return (*self.boundary.fields, *(SPECIES_BOUNDARY_DEFAULTS if gas else ()))
 
     @property
     def isothermal(self) -> bool:
-        """Whether the scene has no heat equation (species without ``[material]``)."""
+        """Whether the scene has no heat equation (species or a core, no ``[material]``)."""
         return self.material is None
 
     @classmethod
@@ -174,7 +223,14 @@ class Scene:
         nodes = grid_t.integer("nodes", minimum=3, maximum=512)
         grid_t.done()
         chemistry = read_chemistry(root)
-        if chemistry is not None and not root.has("material"):
+        core = None
+        if root.has("shrinking_core"):
+            if chemistry is not None:
+                raise config_error(root.key("shrinking_core"), "a scene has either resolved "
+                                   "species ([species], [[reactions]]) or a shrinking core, "
+                                   "not both")
+            core = read_shrinking_core(root.table("shrinking_core"))
+        if (chemistry is not None or core is not None) and not root.has("material"):
             material = None                     # isothermal: no heat equation
             boundary = _read_isothermal_boundary(root)
         else:
@@ -194,7 +250,7 @@ class Scene:
         solver_t.done()
         root.done()
         scene = cls(SphericalGrid(nodes), material, boundary, solver, copy.deepcopy(data),
-                    chemistry)
+                    chemistry, core)
         _check_integrator(scene, root.key("solver.integrator"))
         return scene
 
@@ -212,6 +268,11 @@ class Scene:
 def _check_integrator(scene: Scene, key: str) -> None:
     """Refuse an integrator that cannot run the scene, saying what to use instead."""
     solver, material, boundary = scene.solver, scene.material, scene.boundary
+    if scene.core is not None and material is None:
+        if solver.integrator not in ("auto", "exact"):
+            raise config_error(key, "an isothermal shrinking-core scene is stepped exactly "
+                               "in time; leave solver.integrator at 'auto'")
+        return
     if scene.reactive:
         if material is not None and not material.constant:
             name = "conductivity" if material.conductivity_law is not None else "heat_capacity"
@@ -241,8 +302,9 @@ def _check_integrator(scene: Scene, key: str) -> None:
 def _read_isothermal_boundary(root: Table) -> BoundarySpec:
     """An isothermal scene has no heat boundary; only ``T_reset`` sets temperatures."""
     if root.has("boundary"):
-        raise config_error(root.key("boundary"), "an isothermal scene (species, no [material]) "
-                           "has no heat boundary; per-species boundaries go in [species.<name>]")
+        raise config_error(root.key("boundary"), "an isothermal scene (species or a shrinking "
+                           "core, no [material]) has no heat boundary; per-species boundaries "
+                           "go in [species.<name>] or [shrinking_core]")
     return BoundarySpec(kind="isothermal", defaults=MappingProxyType({}))
 
 

@@ -16,8 +16,10 @@ import numpy as np
 from parscale.protocol.errors import ErrorCode, ParscaleError
 from parscale.protocol.fields import OUTPUT_FIELDS
 from parscale.server.integrators import INTEGRATORS, StepReport
+from parscale.server.integrators.shrinking_core import ShrinkingCoreIntegrator
 from parscale.server.models.heat import HeatConduction
 from parscale.server.models.porous import PorousParticle
+from parscale.server.models.shrinking_core import SHRINKING_CORE_BOUNDARY
 from parscale.server.models.species import SPECIES_BOUNDARY_DEFAULTS
 from parscale.server.remap import remap
 from parscale.server.scene import NON_NEGATIVE, TEMPERATURES, Scene
@@ -28,6 +30,8 @@ DEFAULT_OUTPUTS = ("T_surface", "T_centre", "T_mean", "Q_surface")
 SPECIES_OUTPUTS = ("N_surface", "Q_reaction", "conversion", "c_mean", "c_surface", "c_profile",
                    "N_resize")
 HEAT_ONLY_OUTPUTS = ("energy", "E_resize")
+#: Outputs of the resolved species model that a shrinking core does not have.
+PROFILE_SPECIES_OUTPUTS = ("c_mean", "c_surface", "c_profile", "N_resize")
 #: Integrators that run scenes with species (``auto`` means ``rosenbrock`` there).
 REACTIVE_INTEGRATORS = ("rosenbrock", "cvode")
 #: Per-species boundary fields that may not be negative (N_imposed may).
@@ -158,7 +162,14 @@ class ParticleSystem:
     def __init__(self, scene: Scene, integrator: str | None = None) -> None:
         self.scene = scene
         name = integrator or scene.solver.integrator
-        if name not in INTEGRATORS:
+        #: the shrinking-core model and its exact step (None unless the scene has one)
+        self.core = scene.core
+        self.core_stepper = None if self.core is None else \
+            ShrinkingCoreIntegrator(self.core, scene.solver)
+        if self.core is not None and scene.isothermal and name in ("auto", "exact",
+                                                                   "shrinking_core"):
+            name = "shrinking_core"
+        elif name not in INTEGRATORS:
             raise ParscaleError(ErrorCode.CONFIG, f"unknown integrator {name!r}; known: "
                                 f"{', '.join(INTEGRATORS)}", "solver.integrator")
         defaults: dict[str, Any] = dict(scene.boundary.defaults)
@@ -182,17 +193,30 @@ class ParticleSystem:
             extras.update({"C": ((m, k), 0.0), "Q_reaction": ((), 0.0),
                            "N_surface": ((self.n_gas,), 0.0), "step_hint": ((), 0.0),
                            "N_resize": ((k,), 0.0)})
+        elif self.core is not None:
+            self.n_gas = len(scene.gas_names)
+            defaults.update({f: self.core.boundary_defaults(f) for f in SHRINKING_CORE_BOUNDARY})
+            extras.update({"core_fraction": ((), 1.0), "Q_reaction": ((), 0.0),
+                           "N_surface": ((self.n_gas,), 0.0)})
+            self.model = None if scene.isothermal else \
+                HeatConduction(scene.grid, scene.material, scene.boundary.kind)
         else:
             self.model = HeatConduction(scene.grid, scene.material, scene.boundary.kind)
-            if name == "rosenbrock":
-                raise ParscaleError(ErrorCode.CONFIG, "'rosenbrock' is for scenes with species",
-                                    "solver.integrator")
-        self.integrator = INTEGRATORS[name](self.model, scene.solver)
+        if name == "rosenbrock" and not self.reactive:
+            raise ParscaleError(ErrorCode.CONFIG, "'rosenbrock' is for scenes with species",
+                                "solver.integrator")
+        if name == "shrinking_core" and self.model is not None:
+            raise ParscaleError(ErrorCode.CONFIG, "'shrinking_core' is implied by an isothermal "
+                                "shrinking-core scene; the heat equation needs a heat "
+                                "integrator", "solver.integrator")
+        self.integrator = self.core_stepper if name == "shrinking_core" else \
+            INTEGRATORS[name](self.model, scene.solver)
         self.store = ParticleStore(scene.grid.nodes, defaults, extras=extras)
         #: boundary fields this scene accepts (``T_reset`` always)
         self.boundary_fields = scene.boundary_fields
         excluded = (HEAT_ONLY_OUTPUTS if scene.isothermal else ()) + (
-            () if self.reactive else SPECIES_OUTPUTS)
+            () if self.reactive else PROFILE_SPECIES_OUTPUTS if self.core is not None
+            else SPECIES_OUTPUTS)
         #: outputs this scene can return
         self.output_names = tuple(n for n in OUTPUT_FIELDS if n not in excluded)
         self.steps = 0
@@ -291,6 +315,12 @@ class ParticleSystem:
             arr = per_particle(name, value, ids.size, ids)
             if name in TEMPERATURES or name == "radius":
                 check_positive(name, arr, ids, strict=True)
+            if name == "radius" and self.core is not None:
+                bad = arr != self.store.radius[self.store.rows(ids)]
+                if bad.any():
+                    raise ParscaleError(ErrorCode.INVALID_VALUE, "a shrinking-core particle "
+                                        "keeps its radius (its core fraction is relative to "
+                                        "it): expected the current radius", name, ids[bad])
             elif name in NON_NEGATIVE:
                 check_positive(name, arr, ids, strict=False)
             values[name] = arr
@@ -305,7 +335,7 @@ class ParticleSystem:
         elif arr.shape == (k,) and g == 1:
             arr = arr[:, None]
         if arr.shape != (k, g) or arr.dtype.kind not in "fiu":
-            gas = ", ".join(s.name for s in self.model.chemistry.gas)
+            gas = ", ".join(self.scene.gas_names)
             raise ParscaleError(ErrorCode.SHAPE_MISMATCH, f"expected real numbers of shape "
                                 f"({k}, {g}) (one column per gas species: {gas}), got "
                                 f"{arr.shape} {arr.dtype}", name)
@@ -333,7 +363,8 @@ class ParticleSystem:
             if name == "T_reset":
                 self.store.T[rows] = arr[:, None]
             elif name == "radius":
-                self._resize(rows, arr)
+                if self.core is None:         # a core's radius was checked to be unchanged
+                    self._resize(rows, arr)
             else:
                 self.store.boundary(name)[rows] = arr
 
@@ -417,6 +448,8 @@ class ParticleSystem:
         sel = row_block(rows)             # a slice for a contiguous block: views, no gather
         if self.reactive:
             report = self._advance_reactive(rows, sel, dt)
+        elif self.core is not None:
+            report = self._advance_core(rows, sel, dt)
         else:
             report = self._advance_heat(rows, sel, dt)
         ok = report.ok
@@ -428,12 +461,16 @@ class ParticleSystem:
         return AdvanceResult(ids, ok, self.outputs(ids, outputs, rows=rows, sel=sel,
                                                    known=known), report, ids[~ok])
 
-    def _advance_heat(self, rows: np.ndarray, sel: slice | np.ndarray, dt: float) -> StepReport:
+    def _advance_heat(self, rows: np.ndarray, sel: slice | np.ndarray, dt: float,
+                      heat_source: np.ndarray | None = None) -> StepReport:
+        """Heat scenes; ``heat_source`` (W/m^3, per row) adds to ``q_source`` for the step."""
         store = self.store
         view = isinstance(sel, slice)
         T = store.T[sel]
         radius = store.radius[sel]
         bc = {name: store.boundary(name)[sel] for name in store.boundary_names}
+        if heat_source is not None:
+            bc["q_source"] = bc["q_source"] + heat_source
         jump = 0.0
         if self.model.dirichlet:
             surface_start = T[:, -1].copy()
@@ -482,6 +519,48 @@ class ParticleSystem:
         return report
 
     # -- outputs -----------------------------------------------------------------
+    def _advance_core(self, rows: np.ndarray, sel: slice | np.ndarray,
+                      dt: float) -> StepReport:
+        """Shrinking-core scenes: the exact core step, then heat with the reaction heat.
+
+        The core is stepped at the particle's mean temperature at the start of the
+        step; its mean reaction heat over the step is a uniform source of the heat
+        step, so the energy balance closes exactly (the temperature dependence of the
+        surface rate lags by one step). A particle whose heat step fails keeps its
+        start state, core included.
+        """
+        store = self.store
+        radius = store.radius[sel]
+        bc = {name: store.boundary(name)[sel] for name in SHRINKING_CORE_BOUNDARY}
+        U = store.extra("core_fraction")[sel][:, None].copy()
+        T_particle = self.scene.grid.volume_average(store.T[sel])
+        core = self.core_stepper.advance(U, radius, bc, dt, T_particle=T_particle)
+        ok = core.ok
+        Q_reaction = core.extra[:, 0]
+        if self.model is None:                       # isothermal: temperatures are held
+            done = rows[ok]
+            store.time[done] += dt
+            report = core
+        else:
+            source = Q_reaction / self.model.volume(radius)
+            part = np.flatnonzero(ok)
+            whole = part.size == rows.size
+            heat = self._advance_heat(rows if whole else rows[part],
+                                      sel if whole else row_block(rows[part]), dt,
+                                      source if whole else source[part])
+            ok = np.zeros(rows.size, bool)
+            ok[part] = heat.ok
+            done = rows[ok]
+            methods = {**heat.methods, self.core_stepper.name: int(ok.sum())}
+            report = StepReport(heat.method, ok, np.zeros(rows.size), methods,
+                                {**core.counters, **heat.counters},
+                                core.wall_time + heat.wall_time, core.messages + heat.messages,
+                                known=heat.known if whole else {})
+        store.extra("core_fraction")[done] = U[ok, 0]
+        store.extra("Q_reaction")[done] = Q_reaction[ok]
+        store.extra("N_surface")[done] = core.extra[ok, 1:]
+        return report
+
     def _check_outputs(self, names: Iterable[str]) -> tuple[str, ...]:
         names = tuple(names)
         for name in names:
@@ -529,7 +608,8 @@ class ParticleSystem:
             "T_profile": lambda: take(s.T),
             "N_surface": lambda: take(s.extra("N_surface")),
             "Q_reaction": lambda: take(s.extra("Q_reaction")),
-            "conversion": lambda: self.model.conversion(conc()),
+            "conversion": lambda: self.core.conversion(take(s.extra("core_fraction")))
+            if self.core is not None else self.model.conversion(conc()),
             "c_mean": lambda: self.model.mean_concentration(conc()),
             "c_surface": lambda: conc()[:, -1, :],
             "c_profile": conc,
@@ -612,6 +692,10 @@ class ParticleSystem:
                 raise ParscaleError(ErrorCode.INVALID_VALUE, f"expected finite values of "
                                     f"shape {(ids.size, *shape)}, got {arr.shape}", name)
             system.store.extra(name)[:] = arr
+        if system.core is not None and not system.core.valid_rows(
+                system.store.extra("core_fraction")).all():
+            raise ParscaleError(ErrorCode.INVALID_VALUE, "expected core fractions in [0, 1]",
+                                "core_fraction")
         if system.reactive and (system.store.extra("step_hint") < 0).any():
             raise ParscaleError(ErrorCode.INVALID_VALUE, "expected step sizes >= 0",
                                 "step_hint")
