@@ -87,8 +87,7 @@ class ExactIntegrator(BatchIntegrator):
         P, built = self._propagators(keys, dt)
         X = self._scratch(T.shape[0], m + 2)     # [T, u_s, q_source]: one product per class
         X[:, :m] = T
-        u = X[:, m]
-        u[...] = self.model.surface_input(radius, bc)
+        X[:, m] = self.model.surface_input(radius, bc)
         X[:, m + 1] = bc["q_source"]
         side = self._scratch(T.shape[0], len(SIDE_COLUMNS), 1)
         if len(groups) == 1:
@@ -104,25 +103,24 @@ class ExactIntegrator(BatchIntegrator):
                 T_new[rows] = out[:, :m]
                 side[rows] = out[:, m:]
         q_mean = self.model.surface_flow(side[:, 1::-1], radius, bc)
-        return StepResult(T_new, q_mean, self._valid(T_new, side[:, 2], u, bc),
+        return StepResult(T_new, q_mean, self._valid(T_new, side[:, 2]),
                           {"classes": len(groups), "classes_built": built},
                           start=X[:, :m] if in_place else None, checked=True,
                           known={"T_mean": side[:, 2]})
 
-    def _valid(self, T_new: np.ndarray, T_mean: np.ndarray, u: np.ndarray,
-               bc: Boundary) -> np.ndarray:
-        """Rows whose new state is finite and > 0 K, mostly without reading the state.
+    @staticmethod
+    def _valid(T_new: np.ndarray, T_mean: np.ndarray) -> np.ndarray:
+        """Rows whose new state is finite and > 0 K, with one reduction in the common case.
 
-        Every node weighs in the mean, so a non-finite node makes it non-finite. The
-        propagator of an M-matrix is entrywise non-negative, so a particle that was
-        valid and whose inputs are non-negative (``u_s >= 0``, ``q_source >= 0``, and a
-        held wall temperature > 0) stays > 0 K: only the others are read.
+        Every node weighs in the mean, so a non-finite node makes the mean non-finite;
+        positivity is one minimum over the batch, per row only if it fails. (T can reach
+        0 K from round-off only: the propagator is entrywise non-negative, but a
+        particle added at 1e-300 K underflows.)
         """
         ok = np.isfinite(T_mean)
-        doubtful = (u < 0.0) | (bc["q_source"] < 0.0)
-        if doubtful.any():
-            rows = np.flatnonzero(doubtful)
-            ok[rows] &= T_new[rows].min(axis=1) > 0.0
+        with np.errstate(invalid="ignore"):
+            if T_new.size and not T_new.min() > 0.0:
+                ok &= T_new.min(axis=1) > 0.0
         return ok
 
     def export_memory(self) -> dict[str, np.ndarray]:
