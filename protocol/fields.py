@@ -63,9 +63,9 @@ BOUNDARY_FIELDS: dict[str, Field] = _table(
     Field("q_source", "W/m^3", "n", "uniform volumetric heat source in the particle"),
     Field("T_reset", "K", "n", "set every node to this value before the step (acts once)",
           "heatReset"),
-    Field("radius", "m", "n", "set the particle radius now (acts once): profiles are remapped "
-          "conservatively, material beyond a smaller radius leaves, a larger one adds surface "
-          "material", "radius"),
+    Field("radius", "m", "n", "set the particle radius (1e-9 .. 1e3 m) now (acts once): "
+          "profiles are remapped conservatively, material beyond a smaller radius leaves, a "
+          "larger one adds surface material", "radius"),
     Field("c_fluid", "kmol/m^3", "n,G", "ambient concentration of each gas species",
           "<species>Fluid"),
     Field("k_mass", "m/s", "n,G", "film mass-transfer coefficient of each gas species",

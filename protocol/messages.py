@@ -365,7 +365,7 @@ OPS: dict[Op, OpSpec] = _ops(
            params=(Param("time", Kind.FLOAT, False, "s",
                          "start time of every new particle (default 0)"),),
            arrays=(IDS,
-                   Array("radius", "<f8", (1,), "(n,)", unit="m", doc="radius, > 0"),
+                   Array("radius", "<f8", (1,), "(n,)", unit="m", doc="radius, 1e-9 .. 1e3"),
                    Array("T_initial", "<f8", (1, 2), "(n,) or (n,M)", unit="K",
                          doc="uniform initial temperature, or a full profile (centre first)"),
                    Array("c_initial", "<f8", (2, 3), "(n,K) or (n,M,K)", False, "kmol/m^3",

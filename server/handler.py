@@ -181,7 +181,9 @@ class RequestHandler:
         if scene.chemistry is not None:
             chem = scene.chemistry
             summary["species"] = list(chem.names)
+            summary["liquid_species"] = list(scene.liquid_names)
             summary["reactions"] = [r.name for r in chem.network.reactions]
+            summary["evaporation"] = [e.name for e in chem.evaporation.processes]
         elif scene.core is not None:
             summary["species"] = [*scene.gas_names, *scene.solid_names]
         if scene.chemistry is not None or scene.core is not None:

@@ -46,6 +46,20 @@ the scene is isothermal; see :mod:`~parscale.server.models.species` and
     [species.S]
     phase = "solid"
     initial = 14.1            # kmol/m^3 of particle
+    core_radius = 1.0         # r/R inside which `initial` applies (any species)
+
+    [species.W]               # a liquid in the pores (drying): it fills part of them,
+    phase = "liquid"          # eps_g = eps - c_W M_W / rho_W
+    molar_mass = 18.0         # kg/kmol
+    density = 998.0           # kg/m^3, the liquid's own
+    initial = 20.0            # kmol/m^3 of particle
+
+    [[evaporation]]           # W -> its vapour (a gas species), mole for mole
+    liquid = "W"
+    vapour = "H2O"
+    antoine = [8.07131, 1730.63, -39.724]   # p* = 133.32 10^(A - B/(C + T)) Pa, T in K
+    k = 1e5                   # 1/s: rate k (c*(T) - c_vapour) while liquid is left
+    latent_heat = 4.07e7      # J/kmol
 
     [[reactions]]
     name = "r1"
@@ -190,6 +204,11 @@ class Scene:
         if self.chemistry is not None:
             return tuple(s.name for s in self.chemistry.solid)
         return (self.core.solid,) if self.core is not None else ()
+
+    @property
+    def liquid_names(self) -> tuple[str, ...]:
+        """Liquid species (after gas and solid in the per-species columns)."""
+        return tuple(s.name for s in self.chemistry.liquid) if self.chemistry else ()
 
     @property
     def model_name(self) -> str:

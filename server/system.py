@@ -138,6 +138,20 @@ def per_particle(name: str, value, k: int, ids: np.ndarray | None = None) -> np.
     return arr
 
 
+#: Radii a particle may have, m: 1 nm to 1 km (volumes ~ R^3 stay far from under- and
+#: overflow, and the remap between any two of them stays exact to round-off).
+RADIUS_RANGE = (1e-9, 1e3)
+
+
+def check_radius(arr: np.ndarray, ids: np.ndarray) -> None:
+    """Raise INVALID_VALUE naming the ids whose radius lies outside :data:`RADIUS_RANGE`."""
+    lo, hi = RADIUS_RANGE
+    bad = ~((arr >= lo) & (arr <= hi))
+    if bad.any():
+        raise ParscaleError(ErrorCode.INVALID_VALUE, f"expected {lo:g} m <= radius <= {hi:g} m,"
+                            f" got {arr[bad][:3].tolist()}", "radius", ids[bad])
+
+
 def check_positive(name: str, arr: np.ndarray, ids: np.ndarray, strict: bool) -> None:
     """Raise INVALID_VALUE naming the ids where ``arr`` is negative (or zero if ``strict``)."""
     bad = arr <= 0 if strict else arr < 0
@@ -250,7 +264,7 @@ class ParticleSystem:
         ids = as_id_array(ids)
         k = ids.size
         radius = per_particle("radius", radius, k, ids)
-        check_positive("radius", radius, ids, strict=True)
+        check_radius(radius, ids)
         time = per_particle("time", time, k, ids)
         T = np.asarray(T_initial, dtype=float)
         m = self.scene.grid.nodes
@@ -293,7 +307,18 @@ class ParticleSystem:
         if bad.any():
             raise ParscaleError(ErrorCode.INVALID_VALUE, "expected finite concentrations >= 0",
                                 "c_initial", ids[bad])
-        return np.broadcast_to(C, (k, m, n_k))
+        C = np.broadcast_to(C, (k, m, n_k))
+        if self.model.wet:    # gas given per m^3 of pore gas; the state holds amounts
+            chem = self.model.chemistry
+            filled = (C @ chem.molar_volumes > chem.pores.porosity).any(axis=1)
+            if filled.any():
+                raise ParscaleError(ErrorCode.INVALID_VALUE, "expected liquid volumes within "
+                                    f"the pores (porosity {chem.pores.porosity:g})",
+                                    "c_initial", ids[filled])
+            C = C.copy()
+            g = self.model.n_gas
+            C[..., :g] = C[..., :g] * chem.gas_porosity(C)[..., None]
+        return C
 
     def remove(self, ids) -> None:
         """Remove particles by id (all must exist)."""
@@ -313,8 +338,10 @@ class ParticleSystem:
                 values[name] = self._per_gas_species(name, value, ids)
                 continue
             arr = per_particle(name, value, ids.size, ids)
-            if name in TEMPERATURES or name == "radius":
+            if name in TEMPERATURES:
                 check_positive(name, arr, ids, strict=True)
+            elif name == "radius":
+                check_radius(arr, ids)
             if name == "radius" and self.core is not None:
                 bad = arr != self.store.radius[self.store.rows(ids)]
                 if bad.any():
@@ -380,11 +407,8 @@ class ParticleSystem:
         energy = np.zeros(rows.size)
         if self.reactive:
             C, dn = remap(store.extra("C")[rows], R_old, R_new, grid)
-            chem = self.model.chemistry
-            weight = np.where([sp.phase == "gas" for sp in chem.species],
-                              chem.pores.porosity, 1.0)
             store.extra("C")[rows] = C
-            store.extra("N_resize")[rows] += dn * weight
+            store.extra("N_resize")[rows] += dn * self.model.amount_weight
             if self.model.heat:
                 T_new, dT = remap(T[:, :, None], R_old, R_new, grid)
                 store.T[rows] = T_new[:, :, 0]
@@ -595,7 +619,8 @@ class ParticleSystem:
             return T if T is not None else s.T[rows]
 
         def conc() -> np.ndarray:       # no negative concentration leaves the server
-            return np.maximum(s.extra("C")[sel] if view else s.extra("C")[rows], 0.0)
+            state = np.maximum(s.extra("C")[sel] if view else s.extra("C")[rows], 0.0)
+            return self.model.pore_gas_concentration(state)   # gas per m^3 of pore gas
 
         getters = {
             "T_surface": lambda: take(s.T[:, -1]),

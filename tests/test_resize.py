@@ -89,3 +89,26 @@ def test_bad_radius_is_refused_and_changes_nothing():
     after = s.outputs([1, 2], ["T_profile", "radius", "time"])
     for name in before:
         np.testing.assert_array_equal(before[name], after[name])
+
+
+@pytest.mark.parametrize("radius", [5e-324, 1e-110, 0.5e-9, 2e3, 1e300, np.inf, np.nan])
+def test_radius_outside_its_range_is_refused_and_changes_nothing(radius):
+    """Found by the fuzz test: a resize to 1e-110 m or 1e120 m made NaN profiles (the
+    shell volumes under- or overflow); radii are held to 1 nm .. 1 km."""
+    from conftest import make_scene
+    system = ParticleSystem(make_scene(8, h_fluid=50.0))
+    system.add([1, 2], [1e-3, 2e-3], 500.0)
+    system.advance([1, 2], 1e-3, {"T_fluid": 800.0})
+    T, R = system.store.T.copy(), system.store.radius.copy()
+    for attempt in (lambda: system.set_boundary([2, 1], radius=[1e-3, radius]),
+                    lambda: system.advance([2, 1], 1e-3, {"radius": [1e-3, radius]}),
+                    lambda: system.add([3], radius, 500.0)):
+        with pytest.raises(ParscaleError) as err:
+            attempt()
+        assert err.value.code == ErrorCode.INVALID_VALUE and err.value.field == "radius"
+        assert list(err.value.ids) in ([1], [3])
+    np.testing.assert_array_equal(system.store.T, T)
+    np.testing.assert_array_equal(system.store.radius, R)
+    system.set_boundary([1], radius=[1e-9])      # the ends of the range work
+    system.set_boundary([1], radius=[1e3])
+    assert np.isfinite(system.store.T).all() and (system.store.T > 0).all()

@@ -1,4 +1,4 @@
-"""A reactive porous particle: heat, gas species in the pores, solids and reactions, coupled.
+"""A reactive porous particle: heat, gas species in the pores, solids, liquids, reactions.
 
 Per unit particle volume, on the vertex-centred finite-volume grid of
 :mod:`~parscale.server.grid` (ParScale paper Eqs. 1-4, solved as one system)::
@@ -7,16 +7,46 @@ Per unit particle volume, on the vertex-centred finite-volume grid of
     eps dc_g/dt    = div(D_eff,g grad c_g) + sum_r nu_gr q_r                  (gas species)
     dc_s/dt        =                         sum_r nu_sr q_r                  (solid species)
 
+and, in scenes with a liquid phase (:mod:`~parscale.server.models.evaporation`;
+``e`` the evaporation processes, rates ``r_e``, latent heats ``dH_e``)::
+
+    rho c_p dT/dt   = ... + sum_e (-dH_e) r_e
+    d(eps_g c_g)/dt = div(D_eff,g(eps_g) grad c_g) + sum_r nu_gr q_r + sum_e nu_ge r_e
+    dc_l/dt         =                                sum_r nu_lr q_r + sum_e nu_le r_e
+    eps_g = eps - sum_l c_l M_l / rho_l            (floored, see species.GAS_POROSITY_FLOOR)
+
 with the surface boundaries of :mod:`~parscale.server.models.heat` (convection +
 contact + imposed + radiation, or Dirichlet) and of
 :mod:`~parscale.server.models.species`. A scene without ``[material]`` is
 isothermal: each particle keeps its temperature profile (``T_reset`` changes it).
 
-State layout: ``Y`` of shape (n, M, V), node-interleaved, ``V = [heat] + G + S``
-variables per node (``T`` first if present, then gas, then solid concentrations),
+State layout: ``Y`` of shape (n, M, V), node-interleaved, ``V = [heat] + G + S + L``
+variables per node (``T`` first if present, then gas, solid and liquid concentrations),
 so that the Jacobian of one particle is block tridiagonal with V x V blocks and
 the flattened system is banded with bandwidth V. Quadratures (the time integrals
-reported as mean rates): ``[Q_in (W), Q_reaction (W), N_in per gas species (kmol/s)]``.
+reported as mean rates): ``[Q_in (W), Q_reaction (W), N_in per gas species (kmol/s)]``;
+``Q_reaction`` includes the latent heat of evaporation.
+
+With a liquid phase the gas porosity changes as the liquid leaves, so the state of
+a gas species is its amount per m^3 of particle, ``a_g = eps_g c_g`` (kmol/m^3),
+which keeps every mole balance linear in the state; ``c_g = a_g / eps_g`` is
+formed with ``eps_g`` taken at the start of each coupling step, in the face
+diffusivities, the surface film, the reactions and the evaporation drive alike
+(a lag, like that of the Knudsen diffusivities, that keeps the off-diagonal
+Jacobian blocks diagonal; moles still balance to round-off). It matters only at the
+drying front, where a node's porosity changes within a few coupling steps: in the
+original's drying case the time to 99.9 % dry moves by 1e-4 relative between 0.02
+and 0.005 s steps at 21 nodes, 1.2e-4 and 2.3e-4 from the sharp-front value at 41
+and 81 nodes with 0.01 s steps (tests/test_drying.py). The face gas porosity is the
+larger of its two nodes' (a receding front lies inside the wetter node's shell, so
+the face is on its dry side; the mean would halve the conductance at the front and
+lengthen that drying time by 11 % at 21 nodes). Nodes the liquid fills completely
+keep the floor porosity, ``GAS_POROSITY_FLOOR eps``, holding saturated vapour
+(about 1e-3 of a dry node's) and passing almost none. Scenes with a liquid phase
+store gas species as these amounts; what crosses the system's boundary
+(``c_initial``, ``c_profile``, ``c_surface``, ``c_mean``) is per m^3 of pore gas, as
+in every other scene (:meth:`PorousParticle.pore_gas_concentration` converts).
+Without a liquid the gas state is ``c_g`` itself.
 
 Interior face flows cancel in the sums, so energy changes exactly by
 ``Q_in + Q_reaction + q_source V`` and the moles of any combination ``w`` of
@@ -36,6 +66,18 @@ from parscale.server.models.material import STEFAN_BOLTZMANN, Material
 from parscale.server.models.species import Chemistry
 
 
+@dataclass(frozen=True)
+class StepStart:
+    """What the constants of a coupling step depend on in a scene with a liquid phase.
+
+    ``T`` (n, M) K, the temperatures, and ``C`` (n, M, K), the state concentrations
+    (gas as amounts per m^3 of particle), at the start of the step.
+    """
+
+    T: np.ndarray
+    C: np.ndarray
+
+
 @dataclass
 class PorousBatch:
     """Constants of one batch for one coupling step (see :meth:`PorousParticle.prepare`)."""
@@ -50,6 +92,7 @@ class PorousBatch:
     radiation: np.ndarray | None    # (n,) emissivity sigma A, W/K^4
     held: np.ndarray                # (n, V) values of held (Dirichlet) surface variables
     source: np.ndarray | None       # (n, M) volumetric heat source per node, W
+    scale: np.ndarray | None = None  # (n, M, V) state -> potential (1/eps_g for wet gas)
 
     def take(self, rows: np.ndarray) -> PorousBatch:
         """The constants of a subset of the batch's particles."""
@@ -83,17 +126,23 @@ class PorousParticle:
         self.surface = heat_surface
         self.c_floor = c_floor
         h = int(self.heat)
+        self.evaporation = chemistry.evaporation
         self.n_gas = len(chemistry.gas)
         self.n_species = len(chemistry.species)
         self.n_vars = h + self.n_species
         self.gas = slice(h, h + self.n_gas)
         self.species = slice(h, self.n_vars)
+        #: whether the scene has a liquid phase (gas state: amount per m^3 of particle)
+        self.wet = bool(chemistry.liquid)
         self.radiates = bool(self.heat and heat_surface == "flux" and material.radiates)
+        is_gas = np.array([s.phase == "gas" for s in chemistry.species], bool)
+        #: per species, moles per m^3 of particle of one unit of state concentration
+        self.amount_weight = np.where(is_gas & (not self.wet), chemistry.pores.porosity, 1.0)
         cap = np.ones(self.n_vars)
-        cap[self.gas] = chemistry.pores.porosity
+        cap[self.gas] = 1.0 if self.wet else chemistry.pores.porosity
         if self.heat:
             cap[0] = material.volumetric_heat_capacity
-        #: capacity per unit volume of each variable (rho c_p, eps, 1)
+        #: capacity per unit volume of each variable (rho c_p; eps, or 1 with a liquid; 1)
         self.capacity_unit = cap
         held = np.zeros(self.n_vars, bool)
         held[0] = self.heat and heat_surface == "dirichlet"
@@ -102,15 +151,43 @@ class PorousParticle:
         self.held = held
         self.any_held = bool(held.any())
         self.n_quad = 2 + self.n_gas
-        self.c0 = np.array([s.initial for s in chemistry.species])
+        #: initial state concentrations, (K,), or (M, K) with cores or a liquid phase
+        self.c0 = self._initial_state()
         self._solid = np.array([s.phase == "solid" for s in chemistry.species])
-        # heat and species sources from reaction rates: (n_r, V)
-        src = np.zeros((self.network.n_reactions, self.n_vars))
-        src[:, self.species] = self.network.nu.T
-        self._heat_of_reaction = self.network.exothermic_heat.copy()
+        self._c_reference = self.c0 if self.c0.ndim == 1 else \
+            self.grid.volume_average(self.c0[None])[0]
+        # heat and species sources from reaction and evaporation rates: (n_r + n_e, V)
+        nu = self.network.nu.T
+        heats = self.network.exothermic_heat.copy()
+        if len(self.evaporation):
+            nu = np.concatenate((nu, self.evaporation.nu.T))
+            heats = np.concatenate((heats, self.evaporation.heat))
+        src = np.zeros((nu.shape[0], self.n_vars))
+        src[:, self.species] = nu
+        self._heat_of_reaction = heats
         if self.heat:
             src[:, 0] = self._heat_of_reaction
         self._source_matrix = src
+
+    def _initial_state(self) -> np.ndarray:
+        """Initial state concentrations from the species' ``initial`` and ``core_radius``.
+
+        Each node gets the share of its shell inside the core; gas species of a wet
+        scene are stored as amounts, ``eps_g c``.
+        """
+        species = self.chemistry.species
+        c0 = np.array([s.initial for s in species])
+        core = np.array([s.core_radius for s in species])
+        if (core == 1.0).all() and not self.wet:
+            return c0
+        xi = self.grid.xi
+        edges = np.concatenate(([0.0], 0.5 * (xi[:-1] + xi[1:]), [1.0]))
+        lo, hi = edges[:-1, None], edges[1:, None]                        # (M, 1)
+        inside = np.clip(np.minimum(hi, core) ** 3 - lo**3, 0.0, None) / (hi**3 - lo**3)
+        profile = c0 * inside                                             # (M, K)
+        if self.wet:
+            profile[:, :self.n_gas] *= self.chemistry.gas_porosity(profile)[:, None]
+        return profile
 
     # -- sizes ---------------------------------------------------------------
     @property
@@ -144,22 +221,35 @@ class PorousParticle:
         return Y[..., 0] if self.heat else batch.T_fixed
 
     # -- per step constants ---------------------------------------------------
-    def prepare(self, radius: np.ndarray, bc, T_start: np.ndarray) -> PorousBatch:
+    def prepare(self, radius: np.ndarray, bc, start: np.ndarray | StepStart) -> PorousBatch:
         """Constants of the right-hand side for a batch, computed once per coupling step.
 
         ``bc`` maps boundary field names to arrays ((n,) for heat fields, (n, G) for
-        species fields); ``T_start`` (n, M) is the temperature at the start of the step.
+        species fields); ``start`` is what :meth:`start_temperature` returns: the
+        temperatures (n, M) at the start of the step, or, in a scene with a liquid
+        phase, a :class:`StepStart` that adds the concentrations.
         """
+        T_start = start.T if isinstance(start, StepStart) else start
         n, m, v = radius.size, self.n_nodes, self.n_vars
         g = self.grid
         area = g.surface_area * radius * radius
         face = np.multiply.outer(radius, g.face_area / g.dxi)             # (n, M-1)
         cond = np.zeros((n, m - 1, v))
+        scale = eps_gas = None
+        if self.wet:
+            if not isinstance(start, StepStart):
+                raise TypeError("a scene with a liquid phase needs a StepStart (see "
+                                "start_temperature), got an array")
+            eps_gas = self.chemistry.gas_porosity(start.C)                # (n, M)
+            scale = np.ones((n, m, v))
+            scale[..., self.gas] = 1.0 / eps_gas[..., None]
         if self.heat:
             cond[..., 0] = face * self.material.conductivity
         if self.n_gas:
             T_face = 0.5 * (T_start[:, 1:] + T_start[:, :-1])
-            cond[..., self.gas] = face[..., None] * self.chemistry.effective_diffusivity(T_face)
+            eps_face = None if eps_gas is None else np.maximum(eps_gas[:, 1:], eps_gas[:, :-1])
+            cond[..., self.gas] = face[..., None] * self.chemistry.effective_diffusivity(
+                T_face, eps_face)
         volume = np.multiply.outer(cube(radius), g.volume)                # (n, M)
         inv_cap = 1.0 / (volume[..., None] * self.capacity_unit)
         s_in = np.zeros((n, v))
@@ -180,19 +270,25 @@ class PorousParticle:
             km = area[:, None] * bc["k_mass"]
             s_in[:, self.gas] = km * bc["c_fluid"] + bc["N_imposed"]
             s_co[:, self.gas] = -km
-        held = self._held_values(bc, n)
+        held = self._held_values(bc, n, None if scale is None else scale[:, -1])
         s_in[:, self.held] = 0.0
         s_co[:, self.held] = 0.0
         return PorousBatch(radius, None if self.heat else T_start, cond, inv_cap, volume,
-                           s_in, s_co, radiation, held, source)
+                           s_in, s_co, radiation, held, source, scale)
 
-    def _held_values(self, bc, n: int) -> np.ndarray:
-        """Values of the held (Dirichlet) surface variables, (n, V); 0 where not held."""
+    def _held_values(self, bc, n: int, scale: np.ndarray | None = None) -> np.ndarray:
+        """Values of the held (Dirichlet) surface state variables, (n, V); 0 where not held.
+
+        ``scale`` (n, V) converts state to potential at the surface node (wet scenes:
+        the held gas state is the amount ``eps_g c_wall``).
+        """
         held = np.zeros((n, self.n_vars))
         if self.held[0] and self.heat:
             held[:, 0] = bc["T_wall"]
         if self.n_gas:
             held[:, self.gas] = bc["c_wall"]
+        if scale is not None:
+            held /= scale
         held[:, ~self.held] = 0.0
         return held
 
@@ -202,7 +298,12 @@ class PorousParticle:
         jump = np.zeros((n, self.n_quad))
         if not self.any_held:
             return jump
-        held = self._held_values(bc, n)
+        scale = None
+        if self.wet:
+            scale = np.ones((n, self.n_vars))
+            scale[:, self.gas] = 1.0 / self.chemistry.gas_porosity(
+                Y[:, -1, self.species])[:, None]
+        held = self._held_values(bc, n, scale)
         s = Y[:, -1, :]
         surface_capacity = np.multiply.outer(cube(radius) * self.grid.volume[-1],
                                              self.capacity_unit)          # (n, V)
@@ -217,12 +318,13 @@ class PorousParticle:
     def rhs(self, Y: np.ndarray, batch: PorousBatch) -> tuple[np.ndarray, np.ndarray]:
         """``dY/dt`` (n, M, V) and the quadrature rates (n, n_quad)."""
         T = self.temperature(Y, batch)
-        C = Y[..., self.species]
-        q = self.network.rates(T, C)                                      # (n, M, n_r)
+        X = Y if batch.scale is None else Y * batch.scale                 # potentials
+        C = X[..., self.species]
+        q = self._rates(T, C)                                             # (n, M, n_r + n_e)
         n, m, v = Y.shape
         vol = batch.volume
         q *= vol[..., None]                                               # kmol/s per node
-        flow = (Y[:, 1:, :] - Y[:, :-1, :]) * batch.conductance
+        flow = (X[:, 1:, :] - X[:, :-1, :]) * batch.conductance
         net = (q.reshape(n * m, -1) @ self._source_matrix).reshape(n, m, v)  # one GEMM
         net[:, :-1, :] += flow
         net[:, 1:, :] -= flow
@@ -230,9 +332,9 @@ class PorousParticle:
         quad[:, 1] = (q.reshape(n * m, -1) @ self._heat_of_reaction).reshape(n, m).sum(axis=1)
         if batch.source is not None:
             net[..., 0] += batch.source
-        surf = batch.surface_in + batch.surface_coeff * Y[:, -1, :]
+        surf = batch.surface_in + batch.surface_coeff * X[:, -1, :]
         if batch.radiation is not None:
-            surf[:, 0] -= batch.radiation * fourth(Y[:, -1, 0])
+            surf[:, 0] -= batch.radiation * fourth(X[:, -1, 0])
         if self.any_held:   # a held node's inflow is what keeps it in balance
             surf[:, self.held] = -net[:, -1, self.held]
         net[:, -1, :] += surf
@@ -243,8 +345,22 @@ class PorousParticle:
         net *= batch.inv_capacity
         return net, quad
 
+    def _rates(self, T: np.ndarray, C: np.ndarray, derivatives: bool = False):
+        """Reaction then evaporation rates per m^3 of particle (see ``ReactionNetwork.rates``)."""
+        q = self.network.rates(T, C, derivatives)
+        if not len(self.evaporation):
+            return q
+        e = self.evaporation.rates(T, C, derivatives)
+        if not derivatives:
+            return np.concatenate((q, e), axis=-1)
+        return tuple(np.concatenate((a, b), axis=2) for a, b in zip(q, e, strict=True))
+
     def jacobian(self, Y: np.ndarray, batch: PorousBatch):
         """Block-tridiagonal Jacobian of :meth:`rhs` and the quadratures' gradient.
+
+        With a liquid phase everything is first taken with respect to the potentials
+        ``X = scale Y`` (T, c_g, c_s, c_l), then the columns are scaled (``scale``
+        is constant over the step).
 
         Returns
         -------
@@ -258,10 +374,11 @@ class PorousParticle:
         """
         n, m, v = Y.shape
         T = self.temperature(Y, batch)
-        C = Y[..., self.species]
-        _, dq_dT, dq_dC = self.network.rates(T, C, derivatives=True)
+        X = Y if batch.scale is None else Y * batch.scale
+        C = X[..., self.species]
+        _, dq_dT, dq_dC = self._rates(T, C, derivatives=True)
         vol = batch.volume
-        dq = np.zeros((n, m, self.network.n_reactions, v))               # dq/dY
+        dq = np.zeros((n, m, self._source_matrix.shape[0], v))           # dq/dX
         dq[..., self.species] = dq_dC
         if self.heat:
             dq[..., 0] = dq_dT
@@ -288,12 +405,12 @@ class PorousParticle:
         quad[..., 1] = rxn_heat
         d_surf = batch.surface_coeff.copy()
         if batch.radiation is not None:
-            Ts = Y[:, -1, 0]
+            Ts = X[:, -1, 0]
             d_surf[:, 0] -= 4.0 * batch.radiation * Ts * Ts * Ts
         if self.any_held:
             for var in np.flatnonzero(self.held):
                 # inflow = -(net of the surface node without boundary): its gradient
-                col = 0 if var == 0 else 2 + (var - int(self.heat))
+                col = 0 if self.heat and var == 0 else 2 + (var - int(self.heat))
                 quad[:, -1, :, col] = -diag[:, -1, var, :]
                 quad[:, -2, var, col] = -lower[:, -1, var]
         if self.heat and not self.held[0]:
@@ -309,13 +426,25 @@ class PorousParticle:
         diag *= batch.inv_capacity[..., None]
         lower *= batch.inv_capacity
         upper *= batch.inv_capacity
+        if batch.scale is not None:       # d/dY = d/dX scale: scale the columns
+            sc = batch.scale
+            diag *= sc[:, :, None, :]
+            lower[:, 1:] *= sc[:, :-1]
+            upper[:, :-1] *= sc[:, 1:]
+            quad *= sc[..., None]
         return diag, lower, upper, quad
 
     # -- the interface the integrators use ---------------------------------------
-    def start_temperature(self, Y: np.ndarray, T_fixed: np.ndarray | None) -> np.ndarray:
-        """Temperatures (n, M) at the start of a step: from the state, or the held ones."""
-        return Y.reshape(Y.shape[0], self.n_nodes, self.n_vars)[..., 0] if self.heat \
-            else T_fixed
+    def start_temperature(self, Y: np.ndarray, T_fixed: np.ndarray | None
+                          ) -> np.ndarray | StepStart:
+        """What :meth:`prepare` needs of the state at the start of a step.
+
+        The temperatures (n, M), from the state or the held ones; in a scene with a
+        liquid phase a :class:`StepStart` with the concentrations as well.
+        """
+        Y3 = Y.reshape(Y.shape[0], self.n_nodes, self.n_vars)
+        T = Y3[..., 0] if self.heat else T_fixed
+        return StepStart(T, Y3[..., self.species].copy()) if self.wet else T
 
     @staticmethod
     def to_cvode(Y: np.ndarray) -> np.ndarray:
@@ -373,12 +502,31 @@ class PorousParticle:
     def amounts(self, C: np.ndarray, radius: np.ndarray) -> np.ndarray:
         """Moles of each species in each particle, kmol, shape (n, K)."""
         vol = np.multiply.outer(cube(radius), self.grid.volume)
-        weight = np.where(self._solid, 1.0, self.chemistry.pores.porosity)
-        return np.einsum("nm,nmk->nk", vol, C) * weight
+        return np.einsum("nm,nmk->nk", vol, C) * self.amount_weight
 
     def mean_concentration(self, C: np.ndarray) -> np.ndarray:
-        """Volume-average concentration of each species (gas: of the pore gas), (n, K)."""
+        """Volume average of each concentration in ``C`` (n, M, K), (n, K), kmol/m^3.
+
+        The system passes pore-gas concentrations for gas species (see
+        :meth:`pore_gas_concentration`).
+        """
         return self.grid.volume_average(C)
+
+    def pore_gas_concentration(self, C: np.ndarray) -> np.ndarray:
+        """State concentrations (n, M, K) with gas species per m^3 of pore gas, kmol/m^3.
+
+        The identity without a liquid phase; with one, gas amounts divided by the
+        (floored) gas porosity of each node.
+        """
+        if not self.wet:
+            return C
+        out = C.copy()
+        out[..., :self.n_gas] /= self.chemistry.gas_porosity(C)[..., None]
+        return out
+
+    def gas_porosity(self, C: np.ndarray) -> np.ndarray:
+        """Gas porosity of every node, (n, M), from state concentrations (n, M, K)."""
+        return self.chemistry.gas_porosity(C)
 
     def energy(self, T: np.ndarray, radius: np.ndarray) -> np.ndarray:
         """Stored thermal energy ``sum_i rho c_p V_i T_i`` in J, shape (n,) (heat scenes)."""
@@ -387,5 +535,5 @@ class PorousParticle:
     def conversion(self, C: np.ndarray) -> np.ndarray:
         """Conversion ``1 - mean c / c_0`` of each solid species, shape (n, S) (0 if c_0 = 0)."""
         mean = self.mean_concentration(C)[:, self._solid]
-        c0 = self.c0[self._solid]
+        c0 = self._c_reference[self._solid]
         return np.where(c0 > 0, 1.0 - mean / np.where(c0 > 0, c0, 1.0), 0.0)

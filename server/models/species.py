@@ -3,26 +3,40 @@
 Gas species live in the pore gas (concentration per m^3 of pore gas) and diffuse
 with the effective diffusivity (original ParScale, paper Eq. 3)::
 
-    D_eff = eps / (1/D_K + tau/D)     with Knudsen   D_K = (2/3) r_pore sqrt(8 R T / (pi M))
-    D_eff = eps D / tau               without (no pore radius given)
+    D_eff = eps_g / (1/D_K + tau/D)   with Knudsen   D_K = (2/3) r_pore sqrt(8 R T / (pi M))
+    D_eff = eps_g D / tau             without (no pore radius given)
 
-Solid species (per m^3 of particle) do not move. Each gas species has its own
-surface boundary: ``flux`` (film mass transfer ``k_mass 4 pi R^2 (c_fluid - c_s)``
-plus an imposed molar flow ``N_imposed``, kmol/s, + into the particle) or
-``dirichlet`` (surface concentration held at ``c_wall``).
+Solid species (per m^3 of particle) do not move. Liquid species (per m^3 of
+particle, with their own molar mass and density) do not move either, but fill
+part of the pores: the gas porosity is ``eps_g = eps - sum_L c_L M_L / rho_L``,
+floored at :data:`GAS_POROSITY_FLOOR` ``* eps`` for pores the liquid fills
+completely, and enters gas storage and ``D_eff``. Liquids evaporate through
+``[[evaporation]]`` processes (:mod:`~parscale.server.models.evaporation`).
 
-Scene tables read here: ``[pores]`` and ``[species.<name>]``; see :func:`read_chemistry`.
+Each gas species has its own surface boundary: ``flux`` (film mass transfer
+``k_mass 4 pi R^2 (c_fluid - c_s)`` plus an imposed molar flow ``N_imposed``,
+kmol/s, + into the particle) or ``dirichlet`` (surface concentration held at
+``c_wall``).
+
+Any species may start in a core only: ``core_radius = 0.5`` puts ``initial`` inside
+r/R < 0.5 and nothing outside, each node getting the share of its shell inside.
+
+Scene tables read here: ``[pores]``, ``[species.<name>]`` and ``[[evaporation]]``;
+see :func:`read_chemistry`.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from parscale.server.config import Table, config_error
+from parscale.server.models.evaporation import EvaporationSet, read_evaporation
 from parscale.server.models.kinetics import GAS_CONSTANT, ReactionNetwork, read_reactions
 
-PHASES = ("gas", "solid")
+PHASES = ("gas", "solid", "liquid")
+#: Smallest gas porosity, as a fraction of the porosity, of pores a liquid fills.
+GAS_POROSITY_FLOOR = 1e-3
 SPECIES_SURFACE_KINDS = ("flux", "dirichlet")
 #: Per-gas-species boundary fields and their defaults (kmol/m^3, m/s, kmol/s, kmol/m^3).
 SPECIES_BOUNDARY_DEFAULTS = {"c_fluid": 0.0, "k_mass": 0.0, "N_imposed": 0.0, "c_wall": 0.0}
@@ -36,17 +50,22 @@ class Species:
     ----------
     name, phase : str
     initial : float
-        Initial concentration, kmol/m^3 (of pore gas for gas species).
+        Initial concentration, kmol/m^3 (of pore gas for gas species, of particle
+        for solid and liquid ones).
     diffusivity : float
         Molecular diffusivity D, m^2/s (gas only).
     molar_mass : float
-        kg/kmol (gas only; needed for Knudsen diffusion).
+        kg/kmol (gas: needed for Knudsen diffusion; liquid: for its volume).
     enthalpy : float
         Formation enthalpy, J/kmol (reaction enthalpies default to sum nu_i H_i).
     surface : str
         ``"flux"`` or ``"dirichlet"`` (gas only).
     defaults : dict of str to float
         Default boundary values (gas only; see :data:`SPECIES_BOUNDARY_DEFAULTS`).
+    density : float
+        The liquid's own density, kg/m^3 (liquid only).
+    core_radius : float
+        r/R inside which ``initial`` applies (1: everywhere).
 
     """
 
@@ -58,6 +77,13 @@ class Species:
     enthalpy: float = 0.0
     surface: str = "flux"
     defaults: tuple[tuple[str, float], ...] = ()
+    density: float = 0.0
+    core_radius: float = 1.0
+
+    @property
+    def molar_volume(self) -> float:
+        """Volume one kmol takes in the pores, m^3/kmol (liquid; 0 for other phases)."""
+        return self.molar_mass / self.density if self.phase == "liquid" else 0.0
 
 
 @dataclass(frozen=True)
@@ -71,15 +97,32 @@ class Pores:
 
 @dataclass(frozen=True)
 class Chemistry:
-    """What a reactive scene adds to heat: species, pores and the reaction network.
+    """What a reactive scene adds to heat: species, pores, reactions and evaporation.
 
-    ``species`` are ordered gas first, then solid; this order is the column order of
-    every per-species array on the wire and in results.
+    ``species`` are ordered gas first, then solid, then liquid; this order is the
+    column order of every per-species array on the wire and in results.
     """
 
     species: tuple[Species, ...]
     pores: Pores
     network: ReactionNetwork
+    evaporation: EvaporationSet = field(default_factory=EvaporationSet)
+
+    @property
+    def liquid(self) -> tuple[Species, ...]:
+        """Liquid species, in column order."""
+        return tuple(s for s in self.species if s.phase == "liquid")
+
+    @property
+    def molar_volumes(self) -> np.ndarray:
+        """Pore volume per kmol of each species, m^3/kmol (non-zero for liquids), (K,)."""
+        return np.array([s.molar_volume for s in self.species])
+
+    def gas_porosity(self, C: np.ndarray) -> np.ndarray:
+        """Gas porosity ``max(eps - sum_L c_L M_L / rho_L, floor)`` of ``C`` (..., K), (...)."""
+        eps = self.pores.porosity
+        liquid = C @ self.molar_volumes if self.liquid else np.zeros(C.shape[:-1])
+        return np.maximum(eps - liquid, GAS_POROSITY_FLOOR * eps)
 
     @property
     def gas(self) -> tuple[Species, ...]:
@@ -100,9 +143,15 @@ class Chemistry:
         """Default values of a per-gas-species boundary field, shape (G,)."""
         return np.array([dict(s.defaults)[field] for s in self.gas])
 
-    def effective_diffusivity(self, T: np.ndarray) -> np.ndarray:
-        """D_eff of every gas species at temperatures ``T`` (any shape), m^2/s, shape (..., G)."""
-        eps, tau, r_pore = self.pores.porosity, self.pores.tortuosity, self.pores.pore_radius
+    def effective_diffusivity(self, T: np.ndarray, porosity: np.ndarray | None = None
+                              ) -> np.ndarray:
+        """D_eff of every gas species, m^2/s, shape (..., G).
+
+        At temperatures ``T`` (any shape, K) and gas porosities ``porosity`` (same
+        shape; default the porosity of the dry pores).
+        """
+        tau, r_pore = self.pores.tortuosity, self.pores.pore_radius
+        eps = self.pores.porosity if porosity is None else np.asarray(porosity)
         out = np.empty((*np.shape(T), len(self.gas)))
         for g, s in enumerate(self.gas):
             if r_pore is None:
@@ -115,9 +164,12 @@ class Chemistry:
 
 
 def read_chemistry(root: Table) -> Chemistry | None:
-    """Read ``[pores]``, ``[species.*]`` and ``[[reactions]]``; None if no species are declared."""
+    """Read ``[pores]``, ``[species.*]``, ``[[reactions]]`` and ``[[evaporation]]``.
+
+    Returns None if no species are declared.
+    """
     if not root.has("species"):
-        for name in ("pores", "reactions"):
+        for name in ("pores", "reactions", "evaporation"):
             if root.has(name):
                 raise config_error(root.key(name), "needs [species.<name>] tables")
         return None
@@ -128,11 +180,9 @@ def read_chemistry(root: Table) -> Chemistry | None:
     table.done()
     if not declared:
         raise config_error(table.key(""), "declare at least one [species.<name>] table")
-    species = tuple([s for s in declared if s.phase == "gas"] +
-                    [s for s in declared if s.phase == "solid"])
-    has_gas = any(s.phase == "gas" for s in species)
+    species = tuple(s for phase in PHASES for s in declared if s.phase == phase)
     pores = None
-    if root.has("pores") or has_gas:
+    if root.has("pores") or any(s.phase != "solid" for s in species):
         pt = root.table("pores")
         pores = Pores(porosity=pt.number("porosity", minimum=0.0, exclusive=True, maximum=1.0),
                       tortuosity=pt.number("tortuosity", 1.0, minimum=1.0),
@@ -146,25 +196,44 @@ def read_chemistry(root: Table) -> Chemistry | None:
                                        "Knudsen diffusion, since pores.pore_radius is given")
     else:
         pores = Pores(porosity=1.0)
+    filled = sum(s.initial * s.molar_volume for s in species)
+    if filled > pores.porosity:
+        raise config_error(table.key([s.name for s in species if s.phase == "liquid"][-1]),
+                           f"the liquids' initial volume fraction {filled:.6g} exceeds "
+                           f"pores.porosity = {pores.porosity:g}")
     names = [s.name for s in species]
     reactions = read_reactions(root.raw("reactions", []), names,
                                {s.name for s in species if s.phase == "solid"},
                                {s.name: s.initial for s in species},
                                {s.name: s.enthalpy for s in species}, root.key("reactions"))
-    return Chemistry(species, pores, ReactionNetwork(reactions, len(species)))
+    evaporation = read_evaporation(root.raw("evaporation", []),
+                                   {s.name: s.phase for s in species},
+                                   {s.name: s.enthalpy for s in species},
+                                   root.key("evaporation"))
+    return Chemistry(species, pores, ReactionNetwork(reactions, len(species)),
+                     EvaporationSet(evaporation, len(species)))
 
 
 def _read_species(t: Table, name: str) -> Species:
     phase = t.choice("phase", PHASES)
     initial = t.number("initial", 0.0, minimum=0.0)
     enthalpy = t.number("enthalpy", 0.0)
-    if phase == "solid":
-        for key in ("diffusivity", "molar_mass", "surface", *SPECIES_BOUNDARY_DEFAULTS):
+    core = t.number("core_radius", 1.0, minimum=0.0, exclusive=True, maximum=1.0)
+    if phase != "gas":
+        fixed = ("diffusivity", "surface", *SPECIES_BOUNDARY_DEFAULTS)
+        for key in ("molar_mass", *fixed) if phase == "solid" else fixed:
             if t.has(key):
-                raise config_error(t.key(key), "solid species do not move: no transport or "
-                                   "surface boundary")
+                raise config_error(t.key(key), f"{phase} species do not move: no transport "
+                                   "or surface boundary")
+    if phase == "solid":
         t.done()
-        return Species(name, phase, initial, enthalpy=enthalpy)
+        return Species(name, phase, initial, enthalpy=enthalpy, core_radius=core)
+    if phase == "liquid":
+        molar_mass = t.number("molar_mass", minimum=0.0, exclusive=True)
+        density = t.number("density", minimum=0.0, exclusive=True)
+        t.done()
+        return Species(name, phase, initial, molar_mass=molar_mass, enthalpy=enthalpy,
+                       density=density, core_radius=core)
     diffusivity = t.number("diffusivity", minimum=0.0, exclusive=True)
     molar_mass = t.number("molar_mass", 0.0, minimum=0.0)
     surface = t.choice("surface", SPECIES_SURFACE_KINDS, "flux")
@@ -174,4 +243,4 @@ def _read_species(t: Table, name: str) -> Species:
         defaults[key] = t.number(key, value, minimum=lower)
     t.done()
     return Species(name, phase, initial, diffusivity, molar_mass, enthalpy, surface,
-                   tuple(defaults.items()))
+                   tuple(defaults.items()), core_radius=core)
