@@ -550,8 +550,10 @@ class ParticleSystem:
         The core is stepped at the particle's mean temperature at the start of the
         step; its mean reaction heat over the step is a uniform source of the heat
         step, so the energy balance closes exactly (the temperature dependence of the
-        surface rate lags by one step). A particle whose heat step fails keeps its
-        start state, core included.
+        surface rate lags by one step). A shrinking particle then takes its new
+        radius, the heat profile remapped (what the burnt shell held leaves as
+        ``E_resize``). A particle whose heat step fails keeps its start state, core
+        included.
         """
         store = self.store
         radius = store.radius[sel]
@@ -580,9 +582,16 @@ class ParticleSystem:
                                 {**core.counters, **heat.counters},
                                 core.wall_time + heat.wall_time, core.messages + heat.messages,
                                 known=heat.known if whole else {})
+        u_old = store.extra("core_fraction")[done]
         store.extra("core_fraction")[done] = U[ok, 0]
         store.extra("Q_reaction")[done] = Q_reaction[ok]
         store.extra("N_surface")[done] = core.extra[ok, 1:]
+        if self.core.shrinking:          # the particle shrinks with its core
+            R_new = self.core.radius_after(u_old, U[ok, 0], radius[ok])
+            if self.model is None:
+                store.radius[done] = R_new
+            else:                         # the heat of the burnt shell leaves: E_resize
+                self._resize(done, R_new)
         return report
 
     def _check_outputs(self, names: Iterable[str]) -> tuple[str, ...]:

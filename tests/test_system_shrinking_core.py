@@ -196,3 +196,78 @@ k_mass = 0.5
             assert np.allclose(c.get(ids, ["time"])["time"], t)
     finally:
         proc.stop()
+
+
+# -- shrinking particles (size = "shrinking": no ash layer, the radius follows the core) --
+SHRINK = {k: v for k, v in CORE.items() if k != "D_e"} | {"size": "shrinking"}
+
+
+def shrinking_scene(heat=False, **core) -> Scene:
+    return Scene.from_dict({"grid": {"nodes": 8}, "shrinking_core": {**SHRINK, **core},
+                            **(HEAT if heat else {})})
+
+
+def test_shrinking_particle_reaction_control_is_levenspiel_to_round_off():
+    """Film and reaction in series, held data: R falls linearly; with k_m large,
+    Levenspiel's reaction control t = rho_B R0 / (b k_s c) (1 - (1 - X)^(1/3))."""
+    system = ParticleSystem(shrinking_scene(k_mass=1e12))
+    ids = np.arange(2)
+    system.add(ids, [1e-3, 2e-3], 900.0)
+    for k in range(1, 41):
+        got = system.advance(ids, 0.1, outputs=["conversion", "radius", "N_surface"]).outputs
+        t = 0.1 * k
+        tau = RHO_B * np.array([1e-3, 2e-3]) / (0.3 * 0.01)
+        X = got["conversion"][:, 0]
+        np.testing.assert_allclose(tau * (1 - (1 - X) ** (1 / 3)), t, rtol=1e-11)
+        np.testing.assert_allclose(got["radius"], [1e-3, 2e-3] * (1 - X) ** (1 / 3),
+                                   rtol=1e-13)
+    with pytest.raises(ParscaleError) as err:                 # D_e makes no sense here
+        shrinking_scene(D_e=1e-5)
+    assert err.value.field == "shrinking_core.D_e"
+
+
+def test_shrinking_particle_with_a_size_dependent_film_converges_to_levenspiel():
+    """The DEM sends k_m = D/R (Sh = 2) every step: film control gives Levenspiel's
+    small-particle law t = rho_B R0^2 / (2 b c D) (1 - (1 - X)^(2/3)); k_m held over a
+    step is first order in dt."""
+    D, R0, c = 2e-5, 1e-3, 0.01
+    tau = RHO_B * R0**2 / (2 * c * D)                          # 50 s
+    errors = []
+    for dt in (0.5, 0.25, 0.125):
+        system = ParticleSystem(shrinking_scene(k_s=1e12))
+        system.add([0], R0, 900.0)
+        radius = np.array([R0])
+        for _ in range(int(round(25.0 / dt))):
+            got = system.advance([0], dt, {"k_mass": np.array([[D, D]]) / radius[:, None]},
+                                 outputs=["conversion", "radius"]).outputs
+            radius = got["radius"]
+        X = got["conversion"][0, 0]
+        errors.append(abs(tau * (1 - (1 - X) ** (2 / 3)) - 25.0) / 25.0)
+    order = np.log2(np.array(errors[:-1]) / np.array(errors[1:]))
+    assert errors[-1] < 2e-3 and (order > 0.9).all(), (errors, order)
+
+
+def test_shrinking_particle_balances_and_burns_out():
+    system = ParticleSystem(shrinking_scene(heat=True))
+    ids = np.arange(3)
+    R0 = np.array([1e-3, 1.5e-3, 2e-3])
+    system.add(ids, R0, 900.0)
+    out = ["energy", "Q_surface", "Q_reaction", "E_resize", "N_surface", "conversion",
+           "radius"]
+    e0 = system.outputs(ids, ["energy"])["energy"]
+    budget = np.zeros(3)
+    consumed = np.zeros(3)
+    for k in range(600):
+        got = system.advance(ids, 0.1, {"T_fluid": 900.0 + 30.0 * (k % 2)}, outputs=out)
+        assert got.ok.all()
+        got = got.outputs
+        budget += (got["Q_surface"] + got["Q_reaction"]) * 0.1 + got["E_resize"]
+        consumed += got["N_surface"][:, 0] * 0.1
+        assert (got["E_resize"] <= 0).all()                # the burnt shell takes heat away
+    scale = np.abs(e0).max()
+    np.testing.assert_allclose(got["energy"] - e0, budget, rtol=0, atol=1e-10 * scale)
+    moles = RHO_B * 4 / 3 * np.pi * R0**3 * got["conversion"][:, 0]
+    np.testing.assert_allclose(consumed, moles, rtol=1e-12)
+    # burnt out: the smallest particle stopped at 1e-3 of its radius, and no more flows
+    assert got["radius"][0] == pytest.approx(1e-6, rel=1e-12)
+    assert got["N_surface"][0, 0] == 0.0 and got["Q_reaction"][0] == 0.0

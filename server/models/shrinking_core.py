@@ -41,6 +41,15 @@ large), *not* ``k_s = sqrt(k_A D_e)``: the solid converted ahead of the front of
 the reaction zone's resistance. It lags by ``rho_B / (2 b k_A c_Ag) = 3 tau_ash / phi^2``
 (see tests/test_shrinking_core.py).
 
+A particle whose product does not stay (an ash-free burning char, ``size =
+"shrinking"``: Levenspiel's shrinking spherical particle) has no ash layer: the
+whole particle is the core, ``r = R`` shrinks, and with film and reaction in series
+``dR/dt = -b c_Ag / (rho_B (1/k_m + 1/k_s))``: constant for held data, so the step is
+exact again, ``R(t + dt) = R - b c_Ag dt / (rho_B (1/k_m + 1/k_s))``. The state is then
+``u = R / R_0`` (``X = 1 - u^3``) and the particle's radius changes with it; it stops
+at ``u = SHRINK_FLOOR`` (or the smallest radius a particle may have), where it is
+burnt out for every practical purpose and should be removed by the DEM.
+
 Units: lengths m, concentrations kmol/m^3, molar flows kmol/s (+ into the
 particle), heat W (+ released in the particle), enthalpy J per kmol of A.
 """
@@ -58,6 +67,10 @@ from parscale.server.models.kinetics import arrhenius
 SHRINKING_CORE_BOUNDARY = ("c_fluid", "k_mass")
 #: Newton iterations allowed before a particle is reported unconverged (bisection bound: 64).
 MAX_ITERATIONS = 100
+#: ``R / R_0`` at which a shrinking particle stops (X = 1 - 1e-9), and the smallest radius, m.
+SHRINK_FLOOR, RADIUS_FLOOR = 1e-3, 1e-9
+#: What ``size`` may be: the particle keeps its size (an ash layer grows), or shrinks.
+SIZES = ("unchanging", "shrinking")
 _EPS = np.finfo(float).eps
 
 
@@ -234,6 +247,9 @@ class ShrinkingCore:
         Name of the solid B (names the conversion column).
     defaults : tuple of (str, tuple of float)
         Default boundary values per field, one per gas species.
+    shrinking : bool
+        True for a shrinking particle (no ash layer; ``D_e`` unused, the radius
+        follows ``u``), False for a shrinking core in a particle of unchanging size.
 
     """
 
@@ -248,6 +264,7 @@ class ShrinkingCore:
     products: tuple[tuple[str, float], ...] = ()
     solid: str = "B"
     defaults: tuple[tuple[str, tuple[float, ...]], ...] = ()
+    shrinking: bool = False
 
     # -- what the model declares ------------------------------------------------
     @property
@@ -306,8 +323,16 @@ class ShrinkingCore:
         ks = self.surface_rate(T)
         blocked = (km <= 0.0) | (ks <= 0.0) | (u <= 0.0)
         km_, ks_ = np.where(blocked, 1.0, km), np.where(blocked, 1.0, ks)
+        if self.shrinking:             # R is the current radius, the whole particle reacts
+            blocked |= u <= self._floor(R / np.where(u > 0, u, 1.0))
+            return np.where(blocked, 0.0, 4.0 * np.pi * R * R * c / (1.0 / km_ + 1.0 / ks_))
         resist = u * u / km_ + R * u * (1.0 - u) / self.D_e + 1.0 / ks_
         return np.where(blocked, 0.0, 4.0 * np.pi * R * R * c * u * u / resist)
+
+    @staticmethod
+    def _floor(R0: np.ndarray) -> np.ndarray:
+        """Smallest ``u`` a shrinking particle of initial radius ``R0`` (m) reaches."""
+        return np.maximum(SHRINK_FLOOR, RADIUS_FLOOR / R0)
 
     def step(self, core, radius, bc: Mapping[str, np.ndarray], T, dt: float) -> ShrinkingCoreStep:
         """Advance the core fractions (n,) exactly over ``dt`` (s) with data held.
@@ -337,6 +362,8 @@ class ShrinkingCore:
         c, km = self._column(bc, "c_fluid", n), self._column(bc, "k_mass", n)
         ks = np.broadcast_to(self.surface_rate(T), (n,))
         flows = (c > 0.0) & (km > 0.0) & (ks > 0.0) & (u > 0.0)
+        if self.shrinking:
+            return self._shrink(u, R, c, km, ks, flows, dt, bc, T)
         a = time_scales(R, np.where(flows, km, 1.0), self.D_e, np.where(flows, ks, 1.0))
         target = np.where(flows, self.b * c * dt / self.rho_B, 0.0)
         d, ok, iterations = core_decrease(u, target, *a)
@@ -346,6 +373,27 @@ class ShrinkingCore:
         return ShrinkingCoreStep(u - d, consumed, rate[:, None] * self.nu_gas,
                                  -self.enthalpy * rate, ok, iterations)
 
+    def _shrink(self, u, R, c, km, ks, flows, dt, bc, T) -> ShrinkingCoreStep:
+        """The exact step of a shrinking particle: its radius falls linearly in time."""
+        R0 = R / np.where(u > 0, u, 1.0)
+        km_, ks_ = np.where(flows, km, 1.0), np.where(flows, ks, 1.0)
+        speed = np.where(flows, self.b * c / (self.rho_B * (1.0 / km_ + 1.0 / ks_)), 0.0)
+        R_new = np.maximum(R - speed * dt, np.minimum(R, self._floor(R0) * R0))
+        consumed = (self.rho_B / self.b) * (4.0 * np.pi / 3.0) * (R - R_new) * (
+            R * R + R * R_new + R_new * R_new)
+        rate = consumed / dt if dt > 0 else self.molar_flow(u, R, bc, T)
+        return ShrinkingCoreStep(R_new / R0, consumed, rate[:, None] * self.nu_gas,
+                                 -self.enthalpy * rate, np.ones(u.shape, bool), 0)
+
+    def radius_after(self, core_before, core_after, radius) -> np.ndarray:
+        """The particle radius (m) after a step from ``core_before`` to ``core_after``.
+
+        Unchanged for a shrinking core; ``R u_after / u_before`` for a shrinking particle.
+        """
+        if not self.shrinking:
+            return np.asarray(radius, float)
+        return radius * np.asarray(core_after) / np.asarray(core_before)
+
     # -- state checks and outputs -----------------------------------------------------
     @staticmethod
     def conversion(core) -> np.ndarray:
@@ -354,8 +402,9 @@ class ShrinkingCore:
         return (1.0 - u**3)[:, None]
 
     def amount(self, core, radius) -> np.ndarray:
-        """Amount of unreacted B in each particle, kmol, shape (n,)."""
-        return self.rho_B * (4.0 * np.pi / 3.0) * (np.asarray(radius) * np.asarray(core)) ** 3
+        """Amount of unreacted B in each particle, kmol, shape (n,) (``radius``: current)."""
+        r = np.asarray(radius) if self.shrinking else np.asarray(radius) * np.asarray(core)
+        return self.rho_B * (4.0 * np.pi / 3.0) * r**3
 
     @staticmethod
     def valid_rows(core) -> np.ndarray:
@@ -394,17 +443,22 @@ class ShrinkingCore:
 def read_shrinking_core(t: Table) -> ShrinkingCore:
     """Read a ``[shrinking_core]`` table (see the module docstring for the symbols).
 
-    Keys: ``gas`` (name of A, required), ``solid`` (name of B, default ``"B"``), ``b``
-    (default 1), ``rho_B`` (kmol/m^3, required), ``D_e`` (m^2/s, required), either
+    Keys: ``gas`` (name of A, required), ``solid`` (name of B, default ``"B"``),
+    ``size`` (``"unchanging"``, default, or ``"shrinking"``), ``b`` (default 1),
+    ``rho_B`` (kmol/m^3, required), ``D_e`` (m^2/s, required unless shrinking), either
     ``k_s`` (m/s) or ``A`` (m/s) with optional ``beta`` and ``E`` (J/kmol),
     ``enthalpy`` (J per kmol of A, default 0), ``products`` (table gas name -> kmol
     per kmol of A), and defaults ``c_fluid`` (kmol/m^3) and ``k_mass`` (m/s) for A.
     """
     gas = _name(t, "gas", ...)
     solid = _name(t, "solid", "B")
+    shrinking = t.choice("size", SIZES, "unchanging") == "shrinking"
     b = t.number("b", 1.0, minimum=0.0, exclusive=True)
     rho_B = t.number("rho_B", minimum=0.0, exclusive=True)
-    D_e = t.number("D_e", minimum=0.0, exclusive=True)
+    if shrinking and t.has("D_e"):
+        raise config_error(t.key("D_e"), 'a shrinking particle (size = "shrinking") has no '
+                           "ash layer: remove D_e")
+    D_e = np.inf if shrinking else t.number("D_e", minimum=0.0, exclusive=True)
     has_ks, has_A = t.has("k_s"), t.has("A")
     if has_ks == has_A:
         raise config_error(t.key("k_s"), "give either k_s (m/s) or the Arrhenius A (with "
@@ -432,7 +486,7 @@ def read_shrinking_core(t: Table) -> ShrinkingCore:
                      for key in SHRINKING_CORE_BOUNDARY)
     t.done()
     return ShrinkingCore(gas, b, rho_B, D_e, A, beta, E, enthalpy, tuple(products), solid,
-                         defaults)
+                         defaults, shrinking)
 
 
 def _name(t: Table, key: str, default) -> str:
