@@ -11,6 +11,8 @@ Example::
     conductivity = 1.0        # W/(m K), or a law of T: { polynomial = [a0, a1, ...] }
                               # or { T = [...], value = [...] } (piecewise linear)
     emissivity = 0.0          # > 0 switches radiation on
+    reference_temperature = 298.15  # K, only with species heat capacities: where the
+                              # species, reaction and latent enthalpies apply
 
     [boundary]
     kind = "flux"             # "flux": convection + contact + imposed + radiation
@@ -26,8 +28,9 @@ Example::
     atol_concentration = 1e-10   # kmol/m^3 (scenes with species)
 
 A porous particle with species and reactions adds (``[material]`` optional: without it
-the scene is isothermal; see :mod:`~parscale.server.models.species` and
-:mod:`~parscale.server.models.kinetics`)::
+the scene is isothermal; see :mod:`~parscale.server.models.species`,
+:mod:`~parscale.server.models.kinetics` and, for properties that follow temperature
+and composition, :mod:`~parscale.server.models.porous`)::
 
     [pores]
     porosity = 0.5
@@ -42,11 +45,16 @@ the scene is isothermal; see :mod:`~parscale.server.models.species` and
     surface = "flux"          # flux (film + imposed flow) | dirichlet (c_wall)
     c_fluid = 2.12e-3         # defaults for the per-species boundary fields
     k_mass = 10.0             # m/s
+    diffusivity_exponent = 1.75   # optional: D (T / diffusivity_T_ref)^1.75, lagged per step
+    diffusivity_T_ref = 300.0     # K
 
     [species.S]
     phase = "solid"
     initial = 14.1            # kmol/m^3 of particle
     core_radius = 1.0         # r/R inside which `initial` applies (any species)
+    heat_capacity = 1.2e4     # J/(kmol K), optional (solid, liquid): rho c_p += c cp
+    conductivity = 0.3        # W/(m K), optional: this solid's share of lambda at `initial`
+                              # (a liquid's: its own lambda, times its volume fraction)
 
     [species.W]               # a liquid in the pores (drying): it fills part of them,
     phase = "liquid"          # eps_g = eps - c_W M_W / rho_W
@@ -292,11 +300,18 @@ def _check_integrator(scene: Scene, key: str) -> None:
             raise config_error(key, "an isothermal shrinking-core scene is stepped exactly "
                                "in time; leave solver.integrator at 'auto'")
         return
+    if material is not None and material.reference_temperature is not None and not (
+            scene.reactive and any(s.heat_capacity for s in scene.chemistry.species)):
+        raise config_error("material.reference_temperature", "sets where species enthalpies "
+                           "apply when species carry heat capacities; this scene has none, "
+                           "remove it")
     if scene.reactive:
-        if material is not None and not material.constant:
-            name = "conductivity" if material.conductivity_law is not None else "heat_capacity"
-            raise config_error(f"material.{name}", "temperature-dependent properties are not "
-                               "supported with species yet; give a number")
+        if material is None:
+            for s in scene.chemistry.species:
+                for name in ("heat_capacity", "conductivity"):
+                    if getattr(s, name):
+                        raise config_error(f"species.{s.name}.{name}", "an isothermal scene "
+                                           "(no [material]) has no heat equation; remove it")
         if solver.integrator in ("exact", "lumped"):
             raise config_error(key, f"{solver.integrator!r} is for plain heat conduction; a "
                                "scene with species needs 'rosenbrock', 'cvode' or 'auto'")

@@ -406,10 +406,16 @@ class ParticleSystem:
         T = store.T[rows]
         energy = np.zeros(rows.size)
         if self.reactive:
-            C, dn = remap(store.extra("C")[rows], R_old, R_new, grid)
+            C_old = store.extra("C")[rows]
+            C, dn = remap(C_old, R_old, R_new, grid)
             store.extra("C")[rows] = C
             store.extra("N_resize")[rows] += dn * self.model.amount_weight
-            if self.model.heat:
+            if self.model.stores_energy:     # remap the energy density, then T from it
+                density, de = remap(self.model.energy_density(T, C_old)[:, :, None], R_old,
+                                    R_new, grid)
+                store.T[rows] = self.model.temperature_from_energy(density[:, :, 0], C, T)
+                energy = de[:, 0]
+            elif self.model.heat:
                 T_new, dT = remap(T[:, :, None], R_old, R_new, grid)
                 store.T[rows] = T_new[:, :, 0]
                 energy = dT[:, 0] * self.scene.material.volumetric_heat_capacity
@@ -524,16 +530,19 @@ class ParticleSystem:
         jump = 0.0
         if model.any_held:
             jump = model.impose_held(Y, radius, bc)
+        start = model.start_temperature(Y, T_fixed) if model.stores_energy else None
         hint = store.extra("step_hint")[sel].copy()
         report = self.integrator.advance(Y.reshape(Y.shape[0], -1), radius, bc, dt,
                                          T_fixed=T_fixed, step_hint=hint)
         ok = report.ok
         means = np.concatenate([report.Q_mean[:, None], report.extra], axis=1) + jump / dt
         done = sel if ok.all() else rows[ok]
+        T_new = model.end_temperature(Y, start) if model.heat else None   # T, not u
         if not ok.all():
             Y, means, hint = Y[ok], means[ok], hint[ok]
+            T_new = None if T_new is None else T_new[ok]
         if model.heat:
-            store.T[done] = Y[..., 0]
+            store.T[done] = T_new
         store.extra("C")[done] = Y[..., model.species]
         store.Q_surface[done] = means[:, 0]
         store.extra("Q_reaction")[done] = means[:, 1]
@@ -636,7 +645,8 @@ class ParticleSystem:
             "T_centre": lambda: take(s.T[:, 0]),
             "T_mean": lambda: self.scene.grid.volume_average(profile()),
             "Q_surface": lambda: take(s.Q_surface),
-            "energy": lambda: self.model.energy(profile(), s.radius[sel]),
+            "energy": lambda: self.model.energy(profile(), s.radius[sel], *(
+                (s.extra("C")[sel],) if self.reactive else ())),
             "time": lambda: take(s.time),
             "radius": lambda: take(s.radius),
             "T_profile": lambda: take(s.T),

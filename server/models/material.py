@@ -1,8 +1,11 @@
 """Material properties of a particle: constant, or a porous mixture of phases.
 
-The conductivity may also be a law of temperature (:class:`PropertyLaw`: a
-polynomial or a piecewise-linear table); the heat model then evaluates it per node
-and takes each face's conductivity as the mean of its two nodes'.
+The conductivity and the heat capacity may also be laws of temperature
+(:class:`PropertyLaw`: a polynomial or a piecewise-linear table, with exact
+integral, derivative and Newton inverse); the heat and porous models evaluate them
+per node and take each face's conductivity as the mean of its two nodes'. A porous
+particle's node energy ``rho H(T) + offset T`` and its inverse are
+:meth:`Material.enthalpy_density` and :meth:`Material.solve_energy_density`.
 
 A porous particle is given as phases (solid, liquid, gas, ...) with volume
 fractions summing to one. Like the original ParScale, conductivity and density
@@ -15,7 +18,7 @@ one heat capacity.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 from parscale.server.config import Table, check_number, config_error
@@ -25,6 +28,9 @@ STEFAN_BOLTZMANN = 5.670374419e-8  # W/(m^2 K^4)
 
 #: Temperature at which a property law's representative value is reported, K.
 REFERENCE_TEMPERATURE = 300.0
+#: Default temperature of a porous particle's species enthalpies, K (see
+#: ``Material.reference_temperature``).
+ENTHALPY_REFERENCE_TEMPERATURE = 298.15
 
 
 @dataclass(frozen=True)
@@ -71,6 +77,26 @@ class PropertyLaw:
             slope = np.where(inner, (v[jj + 1] - v[jj]) / (Tp[jj + 1] - Tp[jj]), 0.0)
         below = T < Tp[0]
         return np.where(below, v[0] * T, at_points[j] + v[j] * dT + 0.5 * slope * dT * dT)
+
+    def derivative(self, T: np.ndarray) -> np.ndarray:
+        """``d value / dT`` at temperatures ``T`` (any shape); a table's is its segment's slope.
+
+        Tables are constant beyond their ends (slope 0); at a table point the slope is
+        that of the segment above it.
+        """
+        T = np.asarray(T, float)
+        if self.kind == "polynomial":
+            c = self.coefficients
+            out = np.full(T.shape, (c.size - 1) * c[-1] if c.size > 1 else 0.0)
+            for k in range(c.size - 2, 0, -1):     # Horner on sum k c_k T^(k-1)
+                out = out * T + k * c[k]
+            return out
+        Tp, v = self.T, self.values
+        if Tp.size < 2:
+            return np.zeros_like(T)
+        j = np.clip(np.searchsorted(Tp, T, side="right") - 1, 0, Tp.size - 2)
+        slope = (v[j + 1] - v[j]) / (Tp[j + 1] - Tp[j])
+        return np.where((T < Tp[0]) | (T >= Tp[-1]), 0.0, slope)
 
     def inverse_integral(self, H: np.ndarray, T_guess: np.ndarray) -> np.ndarray:
         """``T`` with ``integral(T) = H`` (the law must be > 0), by Newton from ``T_guess``.
@@ -162,6 +188,11 @@ class Material:
         Temperature-dependent conductivity or heat capacity (then ``conductivity`` or
         ``heat_capacity`` is its value at :data:`REFERENCE_TEMPERATURE`); None for a
         constant.
+    reference_temperature : float or None
+        K: where the formation, reaction and latent enthalpies of a porous particle's
+        species apply when species carry heat capacities (see
+        :mod:`~parscale.server.models.porous`); None when not given
+        (:data:`ENTHALPY_REFERENCE_TEMPERATURE`).
 
     """
 
@@ -172,6 +203,7 @@ class Material:
     phases: tuple[Phase, ...] = ()
     conductivity_law: PropertyLaw | None = None
     heat_capacity_law: PropertyLaw | None = None
+    reference_temperature: float | None = None
 
     @property
     def constant(self) -> bool:
@@ -193,10 +225,48 @@ class Material:
         """Whether the surface exchanges radiation."""
         return self.emissivity > 0.0
 
+    # -- energy densities (a porous particle's node energy; see models.porous) ----------
+    def enthalpy_density(self, T: np.ndarray) -> np.ndarray:
+        """``rho H(T)`` in J/m^3 (``H = int_0^T c_p``; ``rho c_p T`` if constant), any shape."""
+        if self.heat_capacity_law is None:
+            return self.volumetric_heat_capacity * T
+        return self.density * self.heat_capacity_law.integral(T)
+
+    def volumetric_heat_capacity_at(self, T: np.ndarray) -> np.ndarray:
+        """``rho c_p(T)`` in J/(m^3 K), the shape of ``T``."""
+        if self.heat_capacity_law is None:
+            return np.full(np.shape(T), self.volumetric_heat_capacity)
+        return self.density * self.heat_capacity_law(T)
+
+    def solve_energy_density(self, y: np.ndarray, offset: np.ndarray,
+                             T_guess: np.ndarray | None = None) -> np.ndarray:
+        """``T`` with ``rho H(T) + offset T = y`` (J/m^3; ``offset`` >= 0 in J/(m^3 K)).
+
+        Exact for a constant heat capacity; Newton from ``T_guess`` (default: the
+        solution for the heat capacity at :data:`REFERENCE_TEMPERATURE`) for a law.
+        Entries not converged after 50 iterations are NaN (the state is then refused).
+        """
+        if self.heat_capacity_law is None:
+            return y / (self.volumetric_heat_capacity + offset)
+        law, rho = self.heat_capacity_law, self.density
+        T = y / (self.volumetric_heat_capacity + offset) if T_guess is None else \
+            np.array(T_guess, float, copy=True)
+        converged = np.zeros(np.shape(T), bool)
+        with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+            for _ in range(50):
+                step = (rho * law.integral(T) + offset * T - y) / (rho * law(T) + offset)
+                T = T - step
+                converged = np.abs(step) <= 1e-13 * np.abs(T)
+                if np.all(converged):
+                    return T
+        return np.where(converged, T, np.nan)
+
     @classmethod
     def from_table(cls, table: Table) -> Material:
         """Read ``[material]``: either the three constants or ``[material.phases.*]``."""
         emissivity = table.number("emissivity", 0.0, minimum=0.0, maximum=1.0)
+        reference = table.number("reference_temperature", minimum=0.0, exclusive=True) \
+            if table.has("reference_temperature") else None
         if table.has("phases"):
             for name in ("density", "heat_capacity", "conductivity"):
                 if table.has(name):
@@ -221,6 +291,8 @@ class Material:
                 heat_capacity_law=laws.get("heat_capacity"),
             )
         table.done()
+        if reference is not None:
+            material = replace(material, reference_temperature=reference)
         return material
 
     @classmethod

@@ -51,8 +51,49 @@ Without a liquid the gas state is ``c_g`` itself.
 Interior face flows cancel in the sums, so energy changes exactly by
 ``Q_in + Q_reaction + q_source V`` and the moles of any combination ``w`` of
 species with ``w . nu_r = 0`` for every reaction change exactly by ``w . N_in``.
-Face diffusivities with Knudsen diffusion are taken at the temperatures at the
+Face diffusivities with Knudsen diffusion, or with a molecular diffusivity
+``D (T / T_ref)^n`` (``diffusivity_exponent``), are taken at the temperatures at the
 start of each coupling step (a lag in that weak dependence only).
+
+Properties that follow temperature and composition (all optional; without them the
+scheme above is unchanged bit for bit). With species heat capacities ``cp_k``
+(J/(kmol K), solid and liquid species) and conductivities (``a_k``, W/(m K) per
+kmol/m^3; see :mod:`~parscale.server.models.species`) a node has::
+
+    rho c_p = rho c(T) + beta,   beta  = sum_k c_k cp_k
+    lambda  = lambda(T) + kappa, kappa = sum_k c_k a_k
+
+``c(T)`` and ``lambda(T)`` the material's values or laws. As in the heat model each
+node's ``lambda`` is evaluated at its temperature and a face takes the mean of its two
+nodes'; the Jacobian carries ``d lambda/dT`` (it couples T only to the neighbouring
+T). The stored energy per m^3 of particle is ``e = rho H(T) + beta (T - T_ref)``,
+``H = int_0^T c dT``, with ``T_ref = material.reference_temperature`` (298.15 K by
+default) where the species' formation enthalpies and the reaction and latent heats
+``dH_r`` apply. With a c_p(T) law or species heat capacities the heat variable of the
+state is not T but, over a coupling step from temperatures ``T_0`` and offsets
+``beta_0``, the energy density ``u`` (:attr:`PorousParticle.stores_energy`)::
+
+    u = rho H(T) + beta_0 T
+    du/dt = div(lambda grad T) + sum_r (-dH_r(T_0)) q_r + q_source
+    dH_r(T_0) = dH_r + dcp_r (T_0 - T_ref),   dcp_r = sum_k nu_kr cp_k   (Kirchhoff)
+
+and at the end of the step T follows from the stored energy with the new composition,
+``e = u + (beta - beta_0) T_0 - beta T_ref`` (:meth:`PorousParticle.end_temperature`).
+``sum V e`` then changes exactly by ``Q_in + Q_reaction + q_source V``, ``Q_reaction``
+the reaction heats at ``T_ref``: a linear invariant of the (u, c) state that both
+integrators keep to round-off. Within the step T depends on its own node's ``u``
+only, so the off-diagonal Jacobian blocks stay diagonal (``dT/du = 1 / (rho c(T) +
+beta_0)`` scales the columns, as ``1/eps_g`` does for a wet gas), and ``u > 0`` exactly
+when ``T > 0``. The lags: within a step the heat capacity keeps the composition, and
+the Kirchhoff correction the temperature, of the step's start; the end-of-step
+conversion restores the energy, so only the timing errs, by ``O(d beta dT)`` per step
+(second order in the step in the adiabatic case of tests/test_porous_properties.py);
+``kappa`` is likewise taken at the start of each step. For a c_p(T) law, Newton
+starts from ``T_0`` at every evaluation, which keeps the right-hand side a function of
+the state alone (a guess carried between calls let CVODE's difference-quotient
+Jacobian lose energy at 1e-9). The system stores and reports temperatures:
+:meth:`PorousParticle.pack` forms ``u``, :meth:`PorousParticle.end_temperature`
+recovers T.
 """
 
 from __future__ import annotations
@@ -62,7 +103,11 @@ from dataclasses import dataclass, fields
 import numpy as np
 from parscale.server.grid import SphericalGrid
 from parscale.server.models.heat import cube, fourth
-from parscale.server.models.material import STEFAN_BOLTZMANN, Material
+from parscale.server.models.material import (
+    ENTHALPY_REFERENCE_TEMPERATURE,
+    STEFAN_BOLTZMANN,
+    Material,
+)
 from parscale.server.models.species import Chemistry
 
 
@@ -93,6 +138,11 @@ class PorousBatch:
     held: np.ndarray                # (n, V) values of held (Dirichlet) surface variables
     source: np.ndarray | None       # (n, M) volumetric heat source per node, W
     scale: np.ndarray | None = None  # (n, M, V) state -> potential (1/eps_g for wet gas)
+    # scenes whose heat variable is an energy density (see PorousParticle.stores_energy):
+    heat_offset: np.ndarray | None = None   # (n, M) beta_0 = sum_k c_k cp_k, J/(m^3 K)
+    T_guess: np.ndarray | None = None       # (n, M) K, Newton's start (c_p(T)): T_0
+    kirchhoff: np.ndarray | None = None     # (n, M) T_0 - T_ref, K (species heat capacities)
+    kappa: np.ndarray | None = None         # (n, M) composition part of lambda, W/(m K)
 
     def take(self, rows: np.ndarray) -> PorousBatch:
         """The constants of a subset of the batch's particles."""
@@ -138,9 +188,27 @@ class PorousParticle:
         is_gas = np.array([s.phase == "gas" for s in chemistry.species], bool)
         #: per species, moles per m^3 of particle of one unit of state concentration
         self.amount_weight = np.where(is_gas & (not self.wet), chemistry.pores.porosity, 1.0)
+        zeros = np.zeros(self.n_species)
+        #: per species, heat capacity (J/(kmol K)) and conductivity slope (W/(m K) per
+        #: kmol/m^3) of one unit of state concentration (solid and liquid species only)
+        self.species_heat_capacity = chemistry.heat_capacities if self.heat else zeros
+        self.species_conductivity = chemistry.conductivity_coefficients if self.heat else zeros
+        self.capacity_follows_composition = bool(np.any(self.species_heat_capacity != 0))
+        self.conductivity_follows_composition = bool(np.any(self.species_conductivity != 0))
+        #: lambda(T), or None for a constant conductivity
+        self.conductivity_law = material.conductivity_law if self.heat else None
+        #: whether the heat variable of the state is the energy density u (J/m^3), not T
+        self.stores_energy = self.heat and (material.heat_capacity_law is not None
+                                            or self.capacity_follows_composition)
+        #: what the step's constants need of its start besides T (see StepStart)
+        self.needs_composition = self.wet or self.capacity_follows_composition or \
+            self.conductivity_follows_composition
+        #: K, where reaction and latent enthalpies apply (species heat capacities)
+        self.reference_temperature = ENTHALPY_REFERENCE_TEMPERATURE if not self.heat or \
+            material.reference_temperature is None else material.reference_temperature
         cap = np.ones(self.n_vars)
         cap[self.gas] = 1.0 if self.wet else chemistry.pores.porosity
-        if self.heat:
+        if self.heat and not self.stores_energy:
             cap[0] = material.volumetric_heat_capacity
         #: capacity per unit volume of each variable (rho c_p; eps, or 1 with a liquid; 1)
         self.capacity_unit = cap
@@ -168,6 +236,8 @@ class PorousParticle:
         if self.heat:
             src[:, 0] = self._heat_of_reaction
         self._source_matrix = src
+        #: change of the heat capacity per unit of each reaction and evaporation, J/(kmol K)
+        self._capacity_change = nu @ self.species_heat_capacity
 
     def _initial_state(self) -> np.ndarray:
         """Initial state concentrations from the species' ``initial`` and ``core_radius``.
@@ -211,14 +281,42 @@ class PorousParticle:
     def pack(self, T: np.ndarray, C: np.ndarray) -> np.ndarray:
         """State ``Y`` (n, M, V) from temperatures (n, M) and concentrations (n, M, K)."""
         Y = np.empty((T.shape[0], self.n_nodes, self.n_vars))
-        if self.heat:
+        if self.stores_energy:
+            Y[..., 0] = self.material.enthalpy_density(T) + self._capacity_offset(C) * T
+        elif self.heat:
             Y[..., 0] = T
         Y[..., self.species] = C
         return Y
 
     def temperature(self, Y: np.ndarray, batch: PorousBatch) -> np.ndarray:
-        """Node temperatures (n, M) in K."""
-        return Y[..., 0] if self.heat else batch.T_fixed
+        """Node temperatures (n, M) in K (from the energy density if the state holds it)."""
+        if not self.heat:
+            return batch.T_fixed
+        if not self.stores_energy:
+            return Y[..., 0]
+        # Newton (c_p(T)) starts from the step's start temperatures every time, so that
+        # the right-hand side is a function of the state alone: with a guess carried from
+        # call to call, CVODE's difference-quotient Jacobian lost energy at 1e-9
+        return self.material.solve_energy_density(Y[..., 0], batch.heat_offset, batch.T_guess)
+
+    def _potentials(self, Y: np.ndarray, T: np.ndarray, batch: PorousBatch) -> np.ndarray:
+        """What drives the flows, (n, M, V): T, c_g (pore gas), c_s, c_l."""
+        if not self.stores_energy:
+            return Y if batch.scale is None else Y * batch.scale
+        X = Y * batch.scale if batch.scale is not None else Y.copy()
+        X[..., 0] = T
+        return X
+
+    def _capacity_offset(self, C: np.ndarray) -> np.ndarray:
+        """``beta = sum_k c_k cp_k`` (J/(m^3 K)) of state concentrations (..., K), (...)."""
+        if not self.capacity_follows_composition:
+            return np.zeros(C.shape[:-1])
+        return C @ self.species_heat_capacity
+
+    def _node_conductivity(self, T: np.ndarray, batch: PorousBatch) -> np.ndarray:
+        """``lambda(T) + kappa`` per node (n, M), W/(m K), for a conductivity law."""
+        lam = self.conductivity_law(T)
+        return lam if batch.kappa is None else lam + batch.kappa
 
     # -- per step constants ---------------------------------------------------
     def prepare(self, radius: np.ndarray, bc, start: np.ndarray | StepStart) -> PorousBatch:
@@ -230,6 +328,9 @@ class PorousParticle:
         phase, a :class:`StepStart` that adds the concentrations.
         """
         T_start = start.T if isinstance(start, StepStart) else start
+        if self.needs_composition and not isinstance(start, StepStart):
+            raise TypeError("this scene's step constants depend on the composition: prepare "
+                            "needs a StepStart (see start_temperature), got an array")
         n, m, v = radius.size, self.n_nodes, self.n_vars
         g = self.grid
         area = g.surface_area * radius * radius
@@ -237,14 +338,21 @@ class PorousParticle:
         cond = np.zeros((n, m - 1, v))
         scale = eps_gas = None
         if self.wet:
-            if not isinstance(start, StepStart):
-                raise TypeError("a scene with a liquid phase needs a StepStart (see "
-                                "start_temperature), got an array")
             eps_gas = self.chemistry.gas_porosity(start.C)                # (n, M)
             scale = np.ones((n, m, v))
             scale[..., self.gas] = 1.0 / eps_gas[..., None]
+        thermal = {}
         if self.heat:
-            cond[..., 0] = face * self.material.conductivity
+            thermal = self._thermal_constants(T_start, start)
+            kappa = thermal.get("kappa")
+            if self.conductivity_law is not None:
+                cond[..., 0] = face           # times the face conductivity in rhs
+            elif kappa is not None:
+                cond[..., 0] = face * (self.material.conductivity
+                                       + 0.5 * (kappa[:, 1:] + kappa[:, :-1]))
+                thermal.pop("kappa")
+            else:
+                cond[..., 0] = face * self.material.conductivity
         if self.n_gas:
             T_face = 0.5 * (T_start[:, 1:] + T_start[:, :-1])
             eps_face = None if eps_gas is None else np.maximum(eps_gas[:, 1:], eps_gas[:, :-1])
@@ -270,21 +378,49 @@ class PorousParticle:
             km = area[:, None] * bc["k_mass"]
             s_in[:, self.gas] = km * bc["c_fluid"] + bc["N_imposed"]
             s_co[:, self.gas] = -km
-        held = self._held_values(bc, n, None if scale is None else scale[:, -1])
+        offset = thermal.get("heat_offset")
+        held = self._held_values(bc, n, None if scale is None else scale[:, -1],
+                                 None if offset is None else offset[:, -1])
         s_in[:, self.held] = 0.0
         s_co[:, self.held] = 0.0
         return PorousBatch(radius, None if self.heat else T_start, cond, inv_cap, volume,
-                           s_in, s_co, radiation, held, source, scale)
+                           s_in, s_co, radiation, held, source, scale, **thermal)
 
-    def _held_values(self, bc, n: int, scale: np.ndarray | None = None) -> np.ndarray:
+    def _thermal_constants(self, T_start: np.ndarray, start) -> dict[str, np.ndarray]:
+        """The heat equation's step constants that follow the composition and c_p(T).
+
+        ``heat_offset`` (beta_0) and ``T_guess`` for an energy state, ``kirchhoff``
+        (T_0 - T_ref) with species heat capacities, ``kappa`` (the composition part
+        of every node's conductivity) with species conductivities; all taken at the
+        start of the step (see the module docstring).
+        """
+        out = {}
+        C = start.C if isinstance(start, StepStart) else None
+        if self.stores_energy:
+            out["heat_offset"] = self._capacity_offset(C) if C is not None else \
+                np.zeros_like(T_start)
+            if self.material.heat_capacity_law is not None:
+                out["T_guess"] = np.array(T_start, float, copy=True)
+        if self.capacity_follows_composition:
+            out["kirchhoff"] = T_start - self.reference_temperature
+        if self.conductivity_follows_composition:
+            out["kappa"] = C @ self.species_conductivity
+        return out
+
+    def _held_values(self, bc, n: int, scale: np.ndarray | None = None,
+                     offset: np.ndarray | None = None) -> np.ndarray:
         """Values of the held (Dirichlet) surface state variables, (n, V); 0 where not held.
 
         ``scale`` (n, V) converts state to potential at the surface node (wet scenes:
-        the held gas state is the amount ``eps_g c_wall``).
+        the held gas state is the amount ``eps_g c_wall``); ``offset`` (n,) is beta_0
+        of the surface node for an energy state (held ``u = rho H(T_wall) + beta_0 T_wall``).
         """
         held = np.zeros((n, self.n_vars))
         if self.held[0] and self.heat:
-            held[:, 0] = bc["T_wall"]
+            T_wall = bc["T_wall"]
+            held[:, 0] = T_wall if not self.stores_energy else \
+                self.material.enthalpy_density(T_wall) + (0.0 if offset is None
+                                                          else offset) * T_wall
         if self.n_gas:
             held[:, self.gas] = bc["c_wall"]
         if scale is not None:
@@ -303,7 +439,8 @@ class PorousParticle:
             scale = np.ones((n, self.n_vars))
             scale[:, self.gas] = 1.0 / self.chemistry.gas_porosity(
                 Y[:, -1, self.species])[:, None]
-        held = self._held_values(bc, n, scale)
+        offset = self._capacity_offset(Y[:, -1, self.species]) if self.stores_energy else None
+        held = self._held_values(bc, n, scale, offset)
         s = Y[:, -1, :]
         surface_capacity = np.multiply.outer(cube(radius) * self.grid.volume[-1],
                                              self.capacity_unit)          # (n, V)
@@ -318,14 +455,20 @@ class PorousParticle:
     def rhs(self, Y: np.ndarray, batch: PorousBatch) -> tuple[np.ndarray, np.ndarray]:
         """``dY/dt`` (n, M, V) and the quadrature rates (n, n_quad)."""
         T = self.temperature(Y, batch)
-        X = Y if batch.scale is None else Y * batch.scale                 # potentials
+        X = self._potentials(Y, T, batch)
         C = X[..., self.species]
         q = self._rates(T, C)                                             # (n, M, n_r + n_e)
         n, m, v = Y.shape
         vol = batch.volume
         q *= vol[..., None]                                               # kmol/s per node
         flow = (X[:, 1:, :] - X[:, :-1, :]) * batch.conductance
+        if self.conductivity_law is not None:      # lambda of a face: mean of its nodes'
+            lam = self._node_conductivity(T, batch)
+            flow[..., 0] *= 0.5 * (lam[:, 1:] + lam[:, :-1])
         net = (q.reshape(n * m, -1) @ self._source_matrix).reshape(n, m, v)  # one GEMM
+        if batch.kirchhoff is not None:   # reaction heats at T_0: dH + dcp (T_0 - T_ref)
+            net[..., 0] -= batch.kirchhoff * (q.reshape(n * m, -1)
+                                              @ self._capacity_change).reshape(n, m)
         net[:, :-1, :] += flow
         net[:, 1:, :] -= flow
         quad = np.empty((n, self.n_quad))
@@ -374,7 +517,7 @@ class PorousParticle:
         """
         n, m, v = Y.shape
         T = self.temperature(Y, batch)
-        X = Y if batch.scale is None else Y * batch.scale
+        X = self._potentials(Y, T, batch)
         C = X[..., self.species]
         _, dq_dT, dq_dC = self._rates(T, C, derivatives=True)
         vol = batch.volume
@@ -393,7 +536,14 @@ class PorousParticle:
             diag += S_r[:, None] * dq_r[:, :, None, :]          # one contiguous pass
             if heat_r:
                 rxn_heat += heat_r * dq_r
+        if batch.kirchhoff is not None:
+            diag[:, :, 0, :] -= batch.kirchhoff[..., None] * np.einsum(
+                "nmrv,r->nmv", dq, self._capacity_change)
         G = batch.conductance
+        if self.conductivity_law is not None:
+            lam = self._node_conductivity(T, batch)
+            G = G.copy()
+            G[..., 0] *= 0.5 * (lam[:, 1:] + lam[:, :-1])
         lower = np.zeros((n, m, v))
         upper = np.zeros((n, m, v))
         upper[:, :-1, :] = G
@@ -401,6 +551,13 @@ class PorousParticle:
         on_diag = diag.reshape(n, m, v * v)[:, :, :: v + 1]    # a view of the block diagonals
         on_diag[:, :-1] -= G
         on_diag[:, 1:] -= G
+        if self.conductivity_law is not None:   # d lambda / dT of both nodes of each face
+            slope = self.conductivity_law.derivative(T)
+            a = 0.5 * batch.conductance[..., 0] * (T[:, 1:] - T[:, :-1])  # (n, M-1)
+            on_diag[:, :-1, 0] += a * slope[:, :-1]
+            upper[:, :-1, 0] += a * slope[:, 1:]
+            lower[:, 1:, 0] -= a * slope[:, :-1]
+            on_diag[:, 1:, 0] -= a * slope[:, 1:]
         quad = np.zeros((n, m, v, self.n_quad))
         quad[..., 1] = rxn_heat
         d_surf = batch.surface_coeff.copy()
@@ -426,13 +583,25 @@ class PorousParticle:
         diag *= batch.inv_capacity[..., None]
         lower *= batch.inv_capacity
         upper *= batch.inv_capacity
-        if batch.scale is not None:       # d/dY = d/dX scale: scale the columns
-            sc = batch.scale
+        sc = self._column_scale(T, batch)
+        if sc is not None:                # d/dY = d/dX dX/dY: scale the columns
             diag *= sc[:, :, None, :]
             lower[:, 1:] *= sc[:, :-1]
             upper[:, :-1] *= sc[:, 1:]
             quad *= sc[..., None]
         return diag, lower, upper, quad
+
+    def _column_scale(self, T: np.ndarray, batch: PorousBatch) -> np.ndarray | None:
+        """``dX/dY`` per node and variable (n, M, V), or None for the identity.
+
+        Each potential depends on its own state value only: ``1/eps_g`` for a wet gas
+        (constant over the step), ``dT/du = 1 / (rho c_p(T) + beta_0)`` for an energy state.
+        """
+        if not self.stores_energy:
+            return batch.scale
+        sc = np.ones(T.shape + (self.n_vars,)) if batch.scale is None else batch.scale.copy()
+        sc[..., 0] = 1.0 / (self.material.volumetric_heat_capacity_at(T) + batch.heat_offset)
+        return sc
 
     # -- the interface the integrators use ---------------------------------------
     def start_temperature(self, Y: np.ndarray, T_fixed: np.ndarray | None
@@ -444,7 +613,42 @@ class PorousParticle:
         """
         Y3 = Y.reshape(Y.shape[0], self.n_nodes, self.n_vars)
         T = Y3[..., 0] if self.heat else T_fixed
-        return StepStart(T, Y3[..., self.species].copy()) if self.wet else T
+        if self.stores_energy:
+            T = self.material.solve_energy_density(
+                Y3[..., 0], self._capacity_offset(Y3[..., self.species]))
+        return StepStart(T, Y3[..., self.species].copy()) if self.needs_composition else T
+
+    def end_temperature(self, Y: np.ndarray, start: np.ndarray | StepStart | None
+                        ) -> np.ndarray:
+        """Node temperatures (n, M) of the state ``Y`` (n, M, V) at the end of a step.
+
+        ``start`` is what :meth:`start_temperature` returned for the step's start (None
+        unless :attr:`stores_energy`). For an energy state, the stored energy density
+        ``u + (beta - beta_0) T_0 - beta T_ref`` is turned into T with the new
+        composition (see the module docstring); otherwise T is the state's own.
+        """
+        if not self.stores_energy:
+            return Y[..., 0]
+        T0 = start.T if isinstance(start, StepStart) else start
+        beta = self._capacity_offset(Y[..., self.species])
+        y = Y[..., 0]
+        if self.capacity_follows_composition:
+            y = y + (beta - self._capacity_offset(start.C)) * T0
+        return self.material.solve_energy_density(y, beta, T0)
+
+    def energy_density(self, T: np.ndarray, C: np.ndarray) -> np.ndarray:
+        """Stored energy per m^3 of particle, ``rho H(T) + beta (T - T_ref)``, J/m^3, (n, M)."""
+        e = self.material.enthalpy_density(T)
+        if self.capacity_follows_composition:
+            e = e + self._capacity_offset(C) * (T - self.reference_temperature)
+        return e
+
+    def temperature_from_energy(self, e: np.ndarray, C: np.ndarray,
+                                T_guess: np.ndarray | None = None) -> np.ndarray:
+        """T (n, M) with :meth:`energy_density` ``(T, C) = e`` (Newton from ``T_guess``)."""
+        beta = self._capacity_offset(C)
+        return self.material.solve_energy_density(e + beta * self.reference_temperature, beta,
+                                                  T_guess)
 
     @staticmethod
     def to_cvode(Y: np.ndarray) -> np.ndarray:
@@ -459,7 +663,10 @@ class PorousParticle:
     def absolute_tolerance(self, solver) -> np.ndarray:
         """Absolute tolerance per state value (K for T, kmol/m^3 for c), shape (M V,)."""
         atol = np.full(self.n_vars, solver.atol_concentration)
-        if self.heat:
+        if self.stores_energy:           # J/m^3: atol in K times a representative capacity
+            atol[0] = solver.atol * (self.material.volumetric_heat_capacity
+                                     + self._capacity_offset(self._c_reference))
+        elif self.heat:
             atol[0] = solver.atol
         return np.tile(atol, self.n_nodes)
 
@@ -528,8 +735,17 @@ class PorousParticle:
         """Gas porosity of every node, (n, M), from state concentrations (n, M, K)."""
         return self.chemistry.gas_porosity(C)
 
-    def energy(self, T: np.ndarray, radius: np.ndarray) -> np.ndarray:
-        """Stored thermal energy ``sum_i rho c_p V_i T_i`` in J, shape (n,) (heat scenes)."""
+    def energy(self, T: np.ndarray, radius: np.ndarray, C: np.ndarray | None = None
+               ) -> np.ndarray:
+        """Stored thermal energy in J, shape (n,) (heat scenes).
+
+        ``sum_i rho c_p V_i T_i``; with an energy state ``sum_i V_i`` :meth:`energy_density`,
+        which needs the state concentrations ``C`` (n, M, K) if species carry heat capacities.
+        """
+        if self.stores_energy:
+            if C is None and self.capacity_follows_composition:
+                raise TypeError("the stored energy follows the composition: pass C")
+            return cube(radius) * (self.energy_density(T, C) @ self.grid.volume)
         return cube(radius) * (T @ (self.capacity_unit[0] * self.grid.volume))
 
     def conversion(self, C: np.ndarray) -> np.ndarray:

@@ -21,6 +21,22 @@ kmol/s, + into the particle) or ``dirichlet`` (surface concentration held at
 Any species may start in a core only: ``core_radius = 0.5`` puts ``initial`` inside
 r/R < 0.5 and nothing outside, each node getting the share of its shell inside.
 
+Properties that follow the composition (optional; used by
+:mod:`~parscale.server.models.porous` in scenes with ``[material]``):
+
+* ``diffusivity_exponent = n`` with ``diffusivity_T_ref`` (gas): the molecular
+  diffusivity is ``D (T / T_ref)^n``, taken at the face temperatures at the start
+  of each coupling step (like the Knudsen diffusivity);
+* ``heat_capacity`` (solid, liquid; J/(kmol K)): adds ``c cp`` to the node's
+  volumetric heat capacity;
+* ``conductivity`` (solid, liquid; W/(m K)): adds to the node's conductivity, a
+  liquid's weighted by its volume fraction ``c M / rho`` (the original's
+  eps-weighted average), a solid's scaled by its content relative to ``initial``
+  (``conductivity`` is its share at ``initial``).
+
+Gas species carry neither: their heat capacity per m^3 of particle is ~1e-3 of a
+solid's, and counting it would need the enthalpy they carry by diffusion.
+
 Scene tables read here: ``[pores]``, ``[species.<name>]`` and ``[[evaporation]]``;
 see :func:`read_chemistry`.
 """
@@ -66,6 +82,13 @@ class Species:
         The liquid's own density, kg/m^3 (liquid only).
     core_radius : float
         r/R inside which ``initial`` applies (1: everywhere).
+    diffusivity_exponent, diffusivity_T_ref : float
+        ``D(T) = diffusivity (T / diffusivity_T_ref)^diffusivity_exponent`` (gas;
+        exponent 0: constant).
+    heat_capacity : float
+        J/(kmol K), the species' contribution to the heat capacity (solid, liquid).
+    conductivity : float
+        W/(m K), its phase's conductivity (liquid) or its share at ``initial`` (solid).
 
     """
 
@@ -79,6 +102,19 @@ class Species:
     defaults: tuple[tuple[str, float], ...] = ()
     density: float = 0.0
     core_radius: float = 1.0
+    diffusivity_exponent: float = 0.0
+    diffusivity_T_ref: float = 1.0
+    heat_capacity: float = 0.0
+    conductivity: float = 0.0
+
+    @property
+    def conductivity_coefficient(self) -> float:
+        """W/(m K) per kmol/m^3: the node conductivity's slope in this species' concentration."""
+        if self.conductivity == 0.0:
+            return 0.0
+        if self.phase == "liquid":
+            return self.conductivity * self.molar_volume
+        return self.conductivity / self.initial
 
     @property
     def molar_volume(self) -> float:
@@ -125,6 +161,16 @@ class Chemistry:
         return np.maximum(eps - liquid, GAS_POROSITY_FLOOR * eps)
 
     @property
+    def heat_capacities(self) -> np.ndarray:
+        """Heat capacity per kmol of each species' state concentration, J/(kmol K), (K,)."""
+        return np.array([s.heat_capacity for s in self.species])
+
+    @property
+    def conductivity_coefficients(self) -> np.ndarray:
+        """Conductivity per kmol/m^3 of each species, W/(m K) / (kmol/m^3), (K,)."""
+        return np.array([s.conductivity_coefficient for s in self.species])
+
+    @property
     def gas(self) -> tuple[Species, ...]:
         """Gas species, in column order."""
         return tuple(s for s in self.species if s.phase == "gas")
@@ -154,12 +200,15 @@ class Chemistry:
         eps = self.pores.porosity if porosity is None else np.asarray(porosity)
         out = np.empty((*np.shape(T), len(self.gas)))
         for g, s in enumerate(self.gas):
+            D = s.diffusivity
+            if s.diffusivity_exponent != 0.0:
+                D = D * (np.asarray(T) / s.diffusivity_T_ref) ** s.diffusivity_exponent
             if r_pore is None:
-                out[..., g] = eps * s.diffusivity / tau
+                out[..., g] = eps * D / tau
             else:
                 knudsen = (2.0 / 3.0) * r_pore * np.sqrt(
                     8.0 * GAS_CONSTANT * np.asarray(T) / (np.pi * s.molar_mass))
-                out[..., g] = eps / (1.0 / knudsen + tau / s.diffusivity)
+                out[..., g] = eps / (1.0 / knudsen + tau / D)
         return out
 
 
@@ -220,27 +269,47 @@ def _read_species(t: Table, name: str) -> Species:
     enthalpy = t.number("enthalpy", 0.0)
     core = t.number("core_radius", 1.0, minimum=0.0, exclusive=True, maximum=1.0)
     if phase != "gas":
-        fixed = ("diffusivity", "surface", *SPECIES_BOUNDARY_DEFAULTS)
+        fixed = ("diffusivity", "diffusivity_exponent", "diffusivity_T_ref", "surface",
+                 *SPECIES_BOUNDARY_DEFAULTS)
         for key in ("molar_mass", *fixed) if phase == "solid" else fixed:
             if t.has(key):
                 raise config_error(t.key(key), f"{phase} species do not move: no transport "
                                    "or surface boundary")
+        thermal = {"heat_capacity": t.number("heat_capacity", 0.0, minimum=0.0),
+                   "conductivity": t.number("conductivity", 0.0, minimum=0.0)}
+        if phase == "solid" and thermal["conductivity"] > 0.0 and initial == 0.0:
+            raise config_error(t.key("conductivity"), "a solid's conductivity is its share at "
+                               "`initial`, which is 0 here; give initial > 0")
+    else:
+        for key in ("heat_capacity", "conductivity"):
+            if t.has(key):
+                raise config_error(t.key(key), "gas species carry no heat capacity or "
+                                   "conductivity of their own (the material's include the "
+                                   "pore gas); give them to solid or liquid species")
     if phase == "solid":
         t.done()
-        return Species(name, phase, initial, enthalpy=enthalpy, core_radius=core)
+        return Species(name, phase, initial, enthalpy=enthalpy, core_radius=core, **thermal)
     if phase == "liquid":
         molar_mass = t.number("molar_mass", minimum=0.0, exclusive=True)
         density = t.number("density", minimum=0.0, exclusive=True)
         t.done()
         return Species(name, phase, initial, molar_mass=molar_mass, enthalpy=enthalpy,
-                       density=density, core_radius=core)
+                       density=density, core_radius=core, **thermal)
     diffusivity = t.number("diffusivity", minimum=0.0, exclusive=True)
     molar_mass = t.number("molar_mass", 0.0, minimum=0.0)
     surface = t.choice("surface", SPECIES_SURFACE_KINDS, "flux")
+    exponent, T_ref = 0.0, 1.0
+    if t.has("diffusivity_exponent"):
+        exponent = t.number("diffusivity_exponent", minimum=-5.0, maximum=5.0)
+        T_ref = t.number("diffusivity_T_ref", minimum=0.0, exclusive=True)
+    elif t.has("diffusivity_T_ref"):
+        raise config_error(t.key("diffusivity_T_ref"), "only with diffusivity_exponent "
+                           "(D(T) = diffusivity (T / diffusivity_T_ref)^diffusivity_exponent)")
     defaults = {}
     for key, value in SPECIES_BOUNDARY_DEFAULTS.items():
         lower = None if key == "N_imposed" else 0.0
         defaults[key] = t.number(key, value, minimum=lower)
     t.done()
     return Species(name, phase, initial, diffusivity, molar_mass, enthalpy, surface,
-                   tuple(defaults.items()), core_radius=core)
+                   tuple(defaults.items()), core_radius=core, diffusivity_exponent=exponent,
+                   diffusivity_T_ref=T_ref)
