@@ -89,9 +89,11 @@ Instead of resolved species, a scene may declare the reduced shrinking-core mode
     [shrinking_core]
     gas = "O2"                # the reacting gas A (its boundary fields: c_fluid, k_mass)
     solid = "C"               # the solid B it consumes
+    size = "unchanging"       # an ash layer grows; "shrinking": no ash, the radius follows
+                              # the core (no D_e), and the server owns the radius
     b = 1.0                   # kmol B per kmol A
     rho_B = 20.0              # kmol/m^3 of B in the unreacted core
-    D_e = 3e-6                # m^2/s, ash layer
+    D_e = 3e-6                # m^2/s, ash layer (size = "unchanging" only)
     k_s = 0.3                 # m/s, or A, beta, E (Arrhenius in the particle temperature)
     enthalpy = -3.9e8         # J per kmol A
     products = { CO2 = 1.0 }  # gas released per kmol A
