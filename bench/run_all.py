@@ -68,6 +68,7 @@ def main(argv: list[str] | None = None) -> int:
         cmd = [sys.executable, str(HERE / script), "--out", str(out)]
         if args.quick:
             cmd.append("--quick")
+        (out / "report.md").unlink(missing_ok=True)     # no stale verdicts if it crashes
         print(f"[{i}/{len(names)}] {name}: {' '.join(cmd[1:])}", flush=True)
         t0 = time.perf_counter()
         rc = subprocess.call(cmd)

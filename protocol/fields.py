@@ -51,6 +51,9 @@ def _table(*fields: Field) -> dict[str, Field]:
     return table
 
 
+#: Radii a particle may have, m: 1 nm to 1 km (a ``radius`` outside is refused).
+RADIUS_RANGE = (1e-9, 1e3)
+
 #: Boundary data a DEM client pushes each coupling step. A value, once sent,
 #: holds until it is sent again (``T_reset`` acts once).
 BOUNDARY_FIELDS: dict[str, Field] = _table(
@@ -63,7 +66,8 @@ BOUNDARY_FIELDS: dict[str, Field] = _table(
     Field("q_source", "W/m^3", "n", "uniform volumetric heat source in the particle"),
     Field("T_reset", "K", "n", "set every node to this value before the step (acts once)",
           "heatReset"),
-    Field("radius", "m", "n", "set the particle radius (1e-9 .. 1e3 m) now (acts once): "
+    Field("radius", "m", "n", f"set the particle radius ({RADIUS_RANGE[0]:g} .. "
+          f"{RADIUS_RANGE[1]:g} m) now (acts once): "
           "profiles are remapped conservatively, material beyond a smaller radius leaves, a "
           "larger one adds surface material", "radius"),
     Field("c_fluid", "kmol/m^3", "n,G", "ambient concentration of each gas species",

@@ -278,7 +278,9 @@ def summary(case: Case, system: ParticleSystem, results: dict[str, np.ndarray],
         f"lambda = {m.conductivity:g} W/(m K), emissivity = {m.emissivity:g}",
         *([f"species: {', '.join(chem.names)}; reactions: "
            f"{', '.join(r.name for r in chem.network.reactions) or 'none'}"] if chem else []),
-        *([f"shrinking core: {core.gas} + {core.b:g} {core.solid} (film, ash layer "
+        *([f"shrinking particle: {core.gas} + {core.b:g} {core.solid} (film, surface "
+           "reaction; no ash layer)" if core.shrinking else
+           f"shrinking core: {core.gas} + {core.b:g} {core.solid} (film, ash layer "
            f"D_e = {core.D_e:g} m^2/s, surface reaction)"] if core else []),
         f"time: 0 .. {case.end:g} s in {case.n_steps} steps of {case.dt:g} s",
         f"integrator: {s['integrator']}, used: "

@@ -91,16 +91,19 @@ ARRAYS: dict[str, ArraySpec] = {
     "state.E_resize": ArraySpec("<f8", "(n,)", "J", "energy added or removed by radius "
                                 "changes since the particle's previous step (0 if absent)",
                                 required=False),
-    "state.C": ArraySpec("<f8", "(n,M,K)", "kmol/m^3", "concentrations of every species at "
-                         "every node (scenes with species only)", required=False),
+    "state.C": ArraySpec("<f8", "(n,M,K)", "kmol/m^3", "the species state at every node "
+                         "(scenes with species only): concentrations, gas per m^3 of pore "
+                         "gas; in scenes with a liquid, gas as amounts per m^3 of particle "
+                         "(eps_g c)", required=False),
     "state.Q_reaction": ArraySpec("<f8", "(n,)", "W", "mean reaction heat over the last "
                                   "step (scenes with species or a shrinking core)", required=False),
     "state.N_surface": ArraySpec("<f8", "(n,G)", "kmol/s", "mean molar flow of each gas "
                                  "species into the particle over the last step (scenes "
                                  "with species or a shrinking core)", required=False),
-    "state.core_fraction": ArraySpec("<f8", "(n,)", "", "core radius / particle radius of "
-                                     "the shrinking-core model, 1 = unreacted (its scenes "
-                                     "only)", required=False),
+    "state.core_fraction": ArraySpec("<f8", "(n,)", "", "shrinking-core scenes only: core "
+                                     "radius / particle radius, 1 = unreacted (a shrinking "
+                                     "particle: radius / initial radius, > 0)",
+                                     required=False),
     "state.step_hint": ArraySpec("<f8", "(n,)", "s", "the integrator's next internal step "
                                  "per particle, 0 = none yet (scenes with species only)",
                                  required=False),

@@ -186,6 +186,7 @@ class RequestHandler:
             summary["evaporation"] = [e.name for e in chem.evaporation.processes]
         elif scene.core is not None:
             summary["species"] = [*scene.gas_names, *scene.solid_names]
+            summary["size"] = "shrinking" if scene.core.shrinking else "unchanging"
         if scene.chemistry is not None or scene.core is not None:
             summary["gas_species"] = list(scene.gas_names)
             summary["solid_species"] = list(scene.solid_names)

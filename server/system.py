@@ -14,7 +14,7 @@ from typing import Any
 
 import numpy as np
 from parscale.protocol.errors import ErrorCode, ParscaleError
-from parscale.protocol.fields import OUTPUT_FIELDS
+from parscale.protocol.fields import OUTPUT_FIELDS, RADIUS_RANGE
 from parscale.server.integrators import INTEGRATORS, StepReport
 from parscale.server.integrators.shrinking_core import ShrinkingCoreIntegrator
 from parscale.server.models.heat import HeatConduction
@@ -138,13 +138,12 @@ def per_particle(name: str, value, k: int, ids: np.ndarray | None = None) -> np.
     return arr
 
 
-#: Radii a particle may have, m: 1 nm to 1 km (volumes ~ R^3 stay far from under- and
-#: overflow, and the remap between any two of them stays exact to round-off).
-RADIUS_RANGE = (1e-9, 1e3)
-
-
 def check_radius(arr: np.ndarray, ids: np.ndarray) -> None:
-    """Raise INVALID_VALUE naming the ids whose radius lies outside :data:`RADIUS_RANGE`."""
+    """Raise INVALID_VALUE naming the ids whose radius lies outside ``RADIUS_RANGE``.
+
+    (Volumes ~ R^3 then stay far from under- and overflow, and the remap between any
+    two radii stays exact to round-off.)
+    """
     lo, hi = RADIUS_RANGE
     bad = ~((arr >= lo) & (arr <= hi))
     if bad.any():
@@ -251,14 +250,15 @@ class ParticleSystem:
         ids : array_like of int, shape (k,)
             New, unique global ids.
         radius : float or array_like, shape (k,)
-            Radii in m (> 0).
+            Radii in m, within ``RADIUS_RANGE`` (1e-9 .. 1e3 m).
         T_initial : float, array_like of shape (k,) or (k, M)
             Uniform initial temperature per particle, or a full profile, in K (> 0).
         time : float or array_like, shape (k,)
             Each particle's start time in s.
         c_initial : array_like of shape (k, K) or (k, M, K), optional
-            Scenes with species: initial concentrations in kmol/m^3 (>= 0), uniform or
-            as profiles; default the scene's ``species.<name>.initial`` values.
+            Scenes with species: initial concentrations in kmol/m^3 (>= 0; gas per m^3
+            of pore gas, solid and liquid per m^3 of particle), uniform or as profiles;
+            default the scene's ``species.<name>.initial`` values.
 
         """
         ids = as_id_array(ids)
@@ -342,16 +342,22 @@ class ParticleSystem:
                 check_positive(name, arr, ids, strict=True)
             elif name == "radius":
                 check_radius(arr, ids)
-            if name == "radius" and self.core is not None:
-                bad = arr != self.store.radius[self.store.rows(ids)]
-                if bad.any():
-                    raise ParscaleError(ErrorCode.INVALID_VALUE, "a shrinking-core particle "
-                                        "keeps its radius (its core fraction is relative to "
-                                        "it): expected the current radius", name, ids[bad])
+                if self.core is not None:
+                    self._check_core_radius(arr, ids)
             elif name in NON_NEGATIVE:
                 check_positive(name, arr, ids, strict=False)
             values[name] = arr
         return values
+
+    def _check_core_radius(self, radius: np.ndarray, ids: np.ndarray) -> None:
+        """A shrinking-core particle's radius is the server's: only its own may be sent."""
+        bad = radius != self.store.radius[self.store.rows(ids)]
+        if bad.any():
+            what = "its radius follows its burning core" if self.core.shrinking else \
+                "its core fraction is relative to its radius"
+            raise ParscaleError(ErrorCode.INVALID_VALUE, f"a shrinking-core particle keeps "
+                                f"the server's radius ({what}): expected the current radius "
+                                "(the radius output)", "radius", ids[bad])
 
     def _per_gas_species(self, name: str, value, ids: np.ndarray) -> np.ndarray:
         """A per-gas-species boundary array as shape (k, G), validated."""
@@ -587,10 +593,12 @@ class ParticleSystem:
             ok[part] = heat.ok
             done = rows[ok]
             methods = {**heat.methods, self.core_stepper.name: int(ok.sum())}
-            report = StepReport(heat.method, ok, np.zeros(rows.size), methods,
+            q_mean = np.zeros(rows.size)
+            q_mean[part] = heat.Q_mean
+            report = StepReport(heat.method, ok, q_mean, methods,
                                 {**core.counters, **heat.counters},
                                 core.wall_time + heat.wall_time, core.messages + heat.messages,
-                                known=heat.known if whole else {})
+                                known=heat.known if whole and not self.core.shrinking else {})
         u_old = store.extra("core_fraction")[done]
         store.extra("core_fraction")[done] = U[ok, 0]
         store.extra("Q_reaction")[done] = Q_reaction[ok]
@@ -722,24 +730,26 @@ class ParticleSystem:
             raise ParscaleError(ErrorCode.CONFIG, "expected the state arrays "
                                 f"{', '.join(system.store.extra_names)} for this "
                                 f"scene, got {', '.join(extras) or 'none'}", "state")
-        system.add(ids, state.radius, T, state.time, extras.get("C"))
+        system.add(ids, state.radius, T, state.time)  # C is the state itself: set below
         values = system._validated_boundary(ids, state.boundary)
         q = per_particle("Q_surface", state.Q_surface, ids.size, ids)
         rows = np.arange(ids.size)
         system._apply_boundary(rows, values)
         system.store.Q_surface[:] = q
         for name, (shape, _) in system.store.extra_specs.items():
-            if name == "C":
-                continue
             arr = np.asarray(extras[name], dtype=float)
             if arr.shape != (ids.size, *shape) or not np.isfinite(arr).all():
                 raise ParscaleError(ErrorCode.INVALID_VALUE, f"expected finite values of "
                                     f"shape {(ids.size, *shape)}, got {arr.shape}", name)
             system.store.extra(name)[:] = arr
+        if system.reactive and not system.model.valid_rows(
+                system.model.pack(system.store.T, system.store.extra("C"))).all():
+            raise ParscaleError(ErrorCode.INVALID_VALUE, "expected concentrations >= "
+                                f"-{system.model.c_floor:g} kmol/m^3", "C")
         if system.core is not None and not system.core.valid_rows(
                 system.store.extra("core_fraction")).all():
-            raise ParscaleError(ErrorCode.INVALID_VALUE, "expected core fractions in [0, 1]",
-                                "core_fraction")
+            raise ParscaleError(ErrorCode.INVALID_VALUE, "expected core fractions in [0, 1] "
+                                "(a shrinking particle: in (0, 1])", "core_fraction")
         if system.reactive and (system.store.extra("step_hint") < 0).any():
             raise ParscaleError(ErrorCode.INVALID_VALUE, "expected step sizes >= 0",
                                 "step_hint")

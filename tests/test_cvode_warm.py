@@ -10,6 +10,7 @@ propagator on the same semi-discrete system.
 import numpy as np
 import pytest
 from conftest import make_system
+from parscale.server.system import ParticleSystem
 
 DT = 1e-3
 N = 6
@@ -93,3 +94,25 @@ def test_warm_is_cheaper_and_more_accurate_than_cold_restarts():
     (rhs_w, err_w), (rhs_c, err_c) = results["warm"], results["cold"]
     assert rhs_w < rhs_c / 3, results             # measured ~1 vs ~6 per coupling step
     assert err_w < err_c / 100, results           # measured 7e-7 vs 3e-3 K
+
+
+def test_the_unchanged_data_shortcut_only_where_the_constants_follow_the_data():
+    """Review finding: porous step constants may depend on the start state (wet porosity,
+    Knudsen and D(T) diffusivities, composition): there the jump is always checked."""
+    from parscale.server.models.heat import HeatConduction
+    from test_drying import drying_scene
+    from test_porous import RICH, scene
+    assert HeatConduction.constants_follow_state is False
+    assert ParticleSystem(drying_scene(11)).model.constants_follow_state is True
+    assert ParticleSystem(scene(RICH)).model.constants_follow_state in (True, False)
+
+
+def test_single_particle_mean_is_not_overwritten_by_the_next_step():
+    """Review finding: the exact path's T_mean was a view of a reused buffer."""
+    system = make_system(20, 1, integrator="exact")
+    first = system.advance([0], DT, {"T_fluid": np.array([300.0])},
+                           outputs=["T_mean"]).outputs["T_mean"]
+    kept = first.copy()
+    system.advance([0], DT, {"T_fluid": np.array([900.0]), "h_fluid": np.array([100.0])},
+                   outputs=["T_mean"])
+    np.testing.assert_array_equal(first, kept)

@@ -433,3 +433,21 @@ def test_gas_crosses_the_system_boundary_per_pore_volume_in_wet_scenes():
     with pytest.raises(ParscaleError) as err:              # more liquid than pore volume
         s.add([5], R, T_DRY, c_initial=[[0.0, 1.1 * C_LIQUID]])
     assert err.value.field == "c_initial" and list(err.value.ids) == [5]
+
+
+def test_wet_checkpoint_restores_the_gas_state_bit_for_bit(tmp_path):
+    """Review finding: the restore used to treat the stored gas amounts as pore-gas
+    concentrations and multiply them by eps_g again."""
+    from parscale.server.checkpoint import restore_system, write_checkpoint
+    a = ParticleSystem(drying_scene(11))
+    a.add([0, 1], R, T_DRY)
+    for _ in range(20):
+        a.advance([0, 1], 0.01)
+    write_checkpoint(tmp_path / "wet.npz", a)
+    b = restore_system(tmp_path / "wet.npz")
+    np.testing.assert_array_equal(b.store.extra("C"), a.store.extra("C"))
+    for _ in range(5):
+        out_a = a.advance([0, 1], 0.01, outputs=["c_profile", "N_surface"]).outputs
+        out_b = b.advance([0, 1], 0.01, outputs=["c_profile", "N_surface"]).outputs
+        for name in out_a:
+            np.testing.assert_array_equal(out_a[name], out_b[name], err_msg=name)

@@ -271,3 +271,27 @@ def test_shrinking_particle_balances_and_burns_out():
     # burnt out: the smallest particle stopped at 1e-3 of its radius, and no more flows
     assert got["radius"][0] == pytest.approx(1e-6, rel=1e-12)
     assert got["N_surface"][0, 0] == 0.0 and got["Q_reaction"][0] == 0.0
+
+
+def test_shrinking_particle_outputs_and_restore_at_the_floor(tmp_path):
+    """Review findings: the step's T_mean is the resized state's; a particle burnt down to
+    the 1 nm floor keeps a radius the server itself accepts; u = 0 is refused on restore."""
+    system = ParticleSystem(Scene.from_dict({
+        "grid": {"nodes": 8}, "shrinking_core": {**SHRINK}, **HEAT,
+        "solver": {"integrator": "exact"}}))
+    ids = np.arange(2)
+    system.add(ids, [3.3e-7, 1e-3], 900.0)
+    for _ in range(30):
+        got = system.advance(ids, 0.2, outputs=["T_mean", "T_profile", "radius"]).outputs
+        np.testing.assert_allclose(got["T_mean"],
+                                   system.scene.grid.volume_average(got["T_profile"]),
+                                   rtol=1e-14)
+    assert got["radius"][0] >= 1e-9 and got["radius"][0] == pytest.approx(1e-9, rel=1e-12)
+    write_checkpoint(tmp_path / "c.npz", system)
+    restored = restore_system(tmp_path / "c.npz")
+    np.testing.assert_array_equal(restored.store.radius, system.store.radius)
+    state = system.export_state()
+    state.extras["core_fraction"][0] = 0.0
+    with pytest.raises(ParscaleError) as err:
+        ParticleSystem.from_state(system.scene, state)
+    assert err.value.field == "core_fraction"

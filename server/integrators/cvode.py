@@ -33,10 +33,12 @@ from sksundae.cvode import CVODE
 #: A change of boundary data whose effect over a step is below this fraction of the
 #: tolerance lets CVODE continue from its history (see :meth:`CvodeIntegrator._jump_is_small`).
 JUMP_FRACTION = 0.1
+#: Warm steps after which CVODE's clock is restarted (its t + dt keeps dt to ~1e-10).
+CLOCK_STEPS = 2**20
 
 
 class CvodeIntegrator(BatchIntegrator):
-    """Batch CVODE-BDF with the band solver, re-initialised every coupling step."""
+    """Batch CVODE-BDF with the band solver, warm across steps where that is safe."""
 
     name = "cvode"
 
@@ -127,11 +129,17 @@ class CvodeIntegrator(BatchIntegrator):
         Continuing BDF across a jump in ``f`` is only as accurate as CVODE's error
         estimate of the first step after it, which underestimates large jumps; so the
         history is kept only if ``|f_new - f_old| dt <= JUMP_FRACTION (rtol |y| + atol)``
-        for every state value at the start (checked with two right-hand sides,
-        skipped when the data are unchanged): the jump's effect over a whole step is
-        then a small part of the tolerance.
+        for every state value at the start (checked with two right-hand sides): the
+        jump's effect over a whole step is then a small part of the tolerance. The
+        check is skipped when the data are unchanged and the model's per-step
+        constants depend on nothing else (``model.constants_follow_state`` false).
+        CVODE's clock restarts (cold) after ``CLOCK_STEPS`` warm steps, so that
+        ``t + dt - t`` stays ``dt`` to round-off.
         """
-        if all(np.array_equal(v, context.inputs.get(k)) for k, v in inputs.items()):
+        if context.t > CLOCK_STEPS * dt:
+            return False
+        unchanged = all(np.array_equal(v, context.inputs.get(k)) for k, v in inputs.items())
+        if unchanged and not getattr(self.model, "constants_follow_state", True):
             return True
         y = context.y[:, :self.model.width]
         f_old, f_new = np.empty_like(y), np.empty_like(y)

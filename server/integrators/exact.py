@@ -106,7 +106,7 @@ class ExactIntegrator(BatchIntegrator):
         return StepResult(T_new, q_mean, self._valid(T_new, side[:, 2]),
                           {"classes": len(groups), "classes_built": built},
                           start=X[:, :m] if in_place else None, checked=True,
-                          known={"T_mean": side[:, 2]})
+                          known={"T_mean": side[:, 2].copy()})
 
     @staticmethod
     def _valid(T_new: np.ndarray, T_mean: np.ndarray) -> np.ndarray:

@@ -223,6 +223,9 @@ class HeatConduction:
         return self.grid.total_volume * cube(radius)
 
     # -- right-hand side -------------------------------------------------------
+    #: the per-step constants depend on the boundary data only (see CvodeIntegrator)
+    constants_follow_state = False
+
     def surface_flow(self, T: np.ndarray, radius: np.ndarray, bc: Boundary) -> np.ndarray:
         """Instantaneous heat flow into the particle through its surface, W, shape (n,)."""
         Ts = T[:, -1]

@@ -203,6 +203,11 @@ class PorousParticle:
         #: what the step's constants need of its start besides T (see StepStart)
         self.needs_composition = self.wet or self.capacity_follows_composition or \
             self.conductivity_follows_composition
+        #: whether :meth:`prepare` reads the start state, not only the boundary data
+        #: (composition, or temperatures for Knudsen and D(T) diffusivities)
+        self.constants_follow_state = self.needs_composition or self.stores_energy or \
+            chemistry.pores.pore_radius is not None or \
+            any(s.diffusivity_exponent != 0.0 for s in chemistry.gas)
         #: K, where reaction and latent enthalpies apply (species heat capacities)
         self.reference_temperature = ENTHALPY_REFERENCE_TEMPERATURE if not self.heat or \
             material.reference_temperature is None else material.reference_temperature

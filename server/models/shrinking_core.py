@@ -60,6 +60,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 
 import numpy as np
+from parscale.protocol.fields import RADIUS_RANGE
 from parscale.server.config import Table, config_error
 from parscale.server.models.kinetics import arrhenius
 
@@ -68,7 +69,7 @@ SHRINKING_CORE_BOUNDARY = ("c_fluid", "k_mass")
 #: Newton iterations allowed before a particle is reported unconverged (bisection bound: 64).
 MAX_ITERATIONS = 100
 #: ``R / R_0`` at which a shrinking particle stops (X = 1 - 1e-9), and the smallest radius, m.
-SHRINK_FLOOR, RADIUS_FLOOR = 1e-3, 1e-9
+SHRINK_FLOOR, RADIUS_FLOOR = 1e-3, RADIUS_RANGE[0]
 #: What ``size`` may be: the particle keeps its size (an ash layer grows), or shrinks.
 SIZES = ("unchanging", "shrinking")
 _EPS = np.finfo(float).eps
@@ -334,6 +335,11 @@ class ShrinkingCore:
         """Smallest ``u`` a shrinking particle of initial radius ``R0`` (m) reaches."""
         return np.maximum(SHRINK_FLOOR, RADIUS_FLOOR / R0)
 
+    @staticmethod
+    def _floor_radius(R0: np.ndarray) -> np.ndarray:
+        """Smallest radius (m) a shrinking particle of initial radius ``R0`` reaches."""
+        return np.maximum(SHRINK_FLOOR * R0, RADIUS_FLOOR)
+
     def step(self, core, radius, bc: Mapping[str, np.ndarray], T, dt: float) -> ShrinkingCoreStep:
         """Advance the core fractions (n,) exactly over ``dt`` (s) with data held.
 
@@ -378,7 +384,7 @@ class ShrinkingCore:
         R0 = R / np.where(u > 0, u, 1.0)
         km_, ks_ = np.where(flows, km, 1.0), np.where(flows, ks, 1.0)
         speed = np.where(flows, self.b * c / (self.rho_B * (1.0 / km_ + 1.0 / ks_)), 0.0)
-        R_new = np.maximum(R - speed * dt, np.minimum(R, self._floor(R0) * R0))
+        R_new = np.maximum(R - speed * dt, np.minimum(R, self._floor_radius(R0)))
         consumed = (self.rho_B / self.b) * (4.0 * np.pi / 3.0) * (R - R_new) * (
             R * R + R * R_new + R_new * R_new)
         rate = consumed / dt if dt > 0 else self.molar_flow(u, R, bc, T)
@@ -392,7 +398,8 @@ class ShrinkingCore:
         """
         if not self.shrinking:
             return np.asarray(radius, float)
-        return radius * np.asarray(core_after) / np.asarray(core_before)
+        R_new = radius * (np.asarray(core_after) / np.asarray(core_before))
+        return np.maximum(R_new, np.minimum(radius, RADIUS_FLOOR))   # round-off at the floor
 
     # -- state checks and outputs -----------------------------------------------------
     @staticmethod
@@ -406,13 +413,15 @@ class ShrinkingCore:
         r = np.asarray(radius) if self.shrinking else np.asarray(radius) * np.asarray(core)
         return self.rho_B * (4.0 * np.pi / 3.0) * r**3
 
-    @staticmethod
-    def valid_rows(core) -> np.ndarray:
-        """Rows whose core fraction is finite and within [0, 1]; ``core`` (n,) or (n, 1)."""
+    def valid_rows(self, core) -> np.ndarray:
+        """Rows whose core fraction is finite and within [0, 1]; ``core`` (n,) or (n, 1).
+
+        A shrinking particle's must be > 0 (it is its radius over the initial one).
+        """
         u = np.asarray(core, float)
         u = u.reshape(u.shape[0], -1) if u.ndim else u
         with np.errstate(invalid="ignore"):
-            ok = np.isfinite(u) & (u >= 0.0) & (u <= 1.0)
+            ok = np.isfinite(u) & ((u > 0.0) if self.shrinking else (u >= 0.0)) & (u <= 1.0)
         return ok.all(axis=1) if ok.ndim == 2 else ok
 
     def instant_rates(self, core, radius, bc: Mapping[str, np.ndarray], *,
