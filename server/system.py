@@ -14,7 +14,7 @@ from typing import Any
 
 import numpy as np
 from parscale.protocol.errors import ErrorCode, ParscaleError
-from parscale.protocol.fields import OUTPUT_FIELDS, RADIUS_RANGE
+from parscale.protocol.fields import OUTPUT_FIELDS
 from parscale.server.integrators import INTEGRATORS, StepReport
 from parscale.server.integrators.shrinking_core import ShrinkingCoreIntegrator
 from parscale.server.models.heat import HeatConduction
@@ -24,6 +24,13 @@ from parscale.server.models.species import SPECIES_BOUNDARY_DEFAULTS
 from parscale.server.remap import remap
 from parscale.server.scene import NON_NEGATIVE, TEMPERATURES, Scene
 from parscale.server.store import ParticleStore, as_id_array
+from parscale.server.validation import (
+    check_positive,
+    check_radius,
+    per_gas_species,
+    per_particle,
+    row_block,
+)
 
 DEFAULT_OUTPUTS = ("T_surface", "T_centre", "T_mean", "Q_surface")
 #: Outputs of scenes with species only, and those that need a heat equation.
@@ -34,8 +41,6 @@ HEAT_ONLY_OUTPUTS = ("energy", "E_resize")
 PROFILE_SPECIES_OUTPUTS = ("c_mean", "c_surface", "c_profile", "N_resize")
 #: Integrators that run scenes with species (``auto`` means ``rosenbrock`` there).
 REACTIVE_INTEGRATORS = ("rosenbrock", "cvode")
-#: Per-species boundary fields that may not be negative (N_imposed may).
-_NON_NEGATIVE_SPECIES = ("c_fluid", "k_mass", "c_wall")
 
 
 @dataclass
@@ -105,59 +110,6 @@ class SystemState:
     integrator_state: dict[str, np.ndarray] = field(default_factory=dict)
     counters: dict[str, Any] = field(default_factory=dict)
     extras: dict[str, np.ndarray] = field(default_factory=dict)
-
-
-def row_block(rows: np.ndarray) -> slice | np.ndarray:
-    """``slice(a, b)`` when ``rows`` is the ascending block ``a, a+1, ..., b-1``, else ``rows``.
-
-    A DEM rank sends its particles in the order it added them, so its rows are one
-    block and the store can be read and written through views instead of gathers.
-    """
-    if rows.size and rows[-1] - rows[0] + 1 == rows.size and (
-            rows.size == 1 or bool((np.diff(rows) == 1).all())):
-        return slice(int(rows[0]), int(rows[-1]) + 1)
-    return rows
-
-
-def per_particle(name: str, value, k: int, ids: np.ndarray | None = None) -> np.ndarray:
-    """Return ``value`` as a finite float64 array of shape (k,) (scalars broadcast)."""
-    arr = np.asarray(value, dtype=float) if not isinstance(value, np.ndarray) else value
-    if arr.ndim == 0:
-        arr = np.full(k, float(arr))
-    if arr.shape != (k,):
-        raise ParscaleError(ErrorCode.SHAPE_MISMATCH,
-                            f"expected shape ({k},) (one value per id), got {arr.shape}", name)
-    if arr.dtype.kind not in "fiu":
-        raise ParscaleError(ErrorCode.SHAPE_MISMATCH, f"expected real numbers, got {arr.dtype}",
-                            name)
-    arr = arr.astype(float, copy=False)
-    bad = ~np.isfinite(arr)
-    if bad.any():
-        raise ParscaleError(ErrorCode.INVALID_VALUE, "expected finite values, got NaN or inf",
-                            name, ids[bad] if ids is not None else None)
-    return arr
-
-
-def check_radius(arr: np.ndarray, ids: np.ndarray) -> None:
-    """Raise INVALID_VALUE naming the ids whose radius lies outside ``RADIUS_RANGE``.
-
-    (Volumes ~ R^3 then stay far from under- and overflow, and the remap between any
-    two radii stays exact to round-off.)
-    """
-    lo, hi = RADIUS_RANGE
-    bad = ~((arr >= lo) & (arr <= hi))
-    if bad.any():
-        raise ParscaleError(ErrorCode.INVALID_VALUE, f"expected {lo:g} m <= radius <= {hi:g} m,"
-                            f" got {arr[bad][:3].tolist()}", "radius", ids[bad])
-
-
-def check_positive(name: str, arr: np.ndarray, ids: np.ndarray, strict: bool) -> None:
-    """Raise INVALID_VALUE naming the ids where ``arr`` is negative (or zero if ``strict``)."""
-    bad = arr <= 0 if strict else arr < 0
-    if bad.any():
-        relation = "> 0" if strict else ">= 0"
-        raise ParscaleError(ErrorCode.INVALID_VALUE,
-                            f"expected {relation}, got {arr[bad][:5].tolist()}", name, ids[bad])
 
 
 class ParticleSystem:
@@ -335,7 +287,7 @@ class ParticleSystem:
                                     f"not a boundary field of this {self.scene.boundary.kind!r} "
                                     f"scene; accepted: {', '.join(accepted)}", name)
             if name in SPECIES_BOUNDARY_DEFAULTS:
-                values[name] = self._per_gas_species(name, value, ids)
+                values[name] = per_gas_species(name, value, ids, self.scene.gas_names)
                 continue
             arr = per_particle(name, value, ids.size, ids)
             if name in TEMPERATURES:
@@ -358,31 +310,6 @@ class ParticleSystem:
             raise ParscaleError(ErrorCode.INVALID_VALUE, f"a shrinking-core particle keeps "
                                 f"the server's radius ({what}): expected the current radius "
                                 "(the radius output)", "radius", ids[bad])
-
-    def _per_gas_species(self, name: str, value, ids: np.ndarray) -> np.ndarray:
-        """A per-gas-species boundary array as shape (k, G), validated."""
-        k, g = ids.size, self.n_gas
-        arr = np.asarray(value, dtype=float) if not isinstance(value, np.ndarray) else value
-        if arr.ndim == 0:
-            arr = np.full((k, g), float(arr))
-        elif arr.shape == (k,) and g == 1:
-            arr = arr[:, None]
-        if arr.shape != (k, g) or arr.dtype.kind not in "fiu":
-            gas = ", ".join(self.scene.gas_names)
-            raise ParscaleError(ErrorCode.SHAPE_MISMATCH, f"expected real numbers of shape "
-                                f"({k}, {g}) (one column per gas species: {gas}), got "
-                                f"{arr.shape} {arr.dtype}", name)
-        arr = arr.astype(float, copy=False)
-        bad = ~np.isfinite(arr).all(axis=1)
-        if bad.any():
-            raise ParscaleError(ErrorCode.INVALID_VALUE, "expected finite values, got NaN or inf",
-                                name, ids[bad])
-        if name in _NON_NEGATIVE_SPECIES:
-            bad = (arr < 0).any(axis=1)
-            if bad.any():
-                raise ParscaleError(ErrorCode.INVALID_VALUE, f"expected >= 0, got "
-                                    f"{arr[bad][:3].tolist()}", name, ids[bad])
-        return arr
 
     def set_boundary(self, ids, **boundary) -> None:
         """Set held boundary values of the given particles (``T_reset`` resets now)."""

@@ -1,0 +1,97 @@
+"""Validation of per-particle input arrays, shared by the system's operations.
+
+Every check raises :class:`~parscale.protocol.errors.ParscaleError` naming the field,
+the ids at fault and what was expected; none changes anything.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from parscale.protocol.errors import ErrorCode, ParscaleError
+from parscale.protocol.fields import RADIUS_RANGE
+
+#: Per-species boundary fields that may not be negative (N_imposed may).
+NON_NEGATIVE_SPECIES = ("c_fluid", "k_mass", "c_wall")
+
+
+def row_block(rows: np.ndarray) -> slice | np.ndarray:
+    """``slice(a, b)`` when ``rows`` is the ascending block ``a, a+1, ..., b-1``, else ``rows``.
+
+    A DEM rank sends its particles in the order it added them, so its rows are one
+    block and the store can be read and written through views instead of gathers.
+    """
+    if rows.size and rows[-1] - rows[0] + 1 == rows.size and (
+            rows.size == 1 or bool((np.diff(rows) == 1).all())):
+        return slice(int(rows[0]), int(rows[-1]) + 1)
+    return rows
+
+
+def per_particle(name: str, value, k: int, ids: np.ndarray | None = None) -> np.ndarray:
+    """Return ``value`` as a finite float64 array of shape (k,) (scalars broadcast)."""
+    arr = np.asarray(value, dtype=float) if not isinstance(value, np.ndarray) else value
+    if arr.ndim == 0:
+        arr = np.full(k, float(arr))
+    if arr.shape != (k,):
+        raise ParscaleError(ErrorCode.SHAPE_MISMATCH,
+                            f"expected shape ({k},) (one value per id), got {arr.shape}", name)
+    if arr.dtype.kind not in "fiu":
+        raise ParscaleError(ErrorCode.SHAPE_MISMATCH, f"expected real numbers, got {arr.dtype}",
+                            name)
+    arr = arr.astype(float, copy=False)
+    bad = ~np.isfinite(arr)
+    if bad.any():
+        raise ParscaleError(ErrorCode.INVALID_VALUE, "expected finite values, got NaN or inf",
+                            name, ids[bad] if ids is not None else None)
+    return arr
+
+
+def check_radius(arr: np.ndarray, ids: np.ndarray) -> None:
+    """Raise INVALID_VALUE naming the ids whose radius lies outside ``RADIUS_RANGE``.
+
+    (Volumes ~ R^3 then stay far from under- and overflow, and the remap between any
+    two radii stays exact to round-off.)
+    """
+    lo, hi = RADIUS_RANGE
+    bad = ~((arr >= lo) & (arr <= hi))
+    if bad.any():
+        raise ParscaleError(ErrorCode.INVALID_VALUE, f"expected {lo:g} m <= radius <= {hi:g} m,"
+                            f" got {arr[bad][:3].tolist()}", "radius", ids[bad])
+
+
+def check_positive(name: str, arr: np.ndarray, ids: np.ndarray, strict: bool) -> None:
+    """Raise INVALID_VALUE naming the ids where ``arr`` is negative (or zero if ``strict``)."""
+    bad = arr <= 0 if strict else arr < 0
+    if bad.any():
+        relation = "> 0" if strict else ">= 0"
+        raise ParscaleError(ErrorCode.INVALID_VALUE,
+                            f"expected {relation}, got {arr[bad][:5].tolist()}", name, ids[bad])
+
+
+def per_gas_species(name: str, value, ids: np.ndarray,
+                    gas_names: tuple[str, ...]) -> np.ndarray:
+    """A per-gas-species boundary array as shape (k, G) (G = ``len(gas_names)``), validated.
+
+    A scalar broadcasts; (k,) is accepted for a single gas species.
+    """
+    k, g = ids.size, len(gas_names)
+    arr = np.asarray(value, dtype=float) if not isinstance(value, np.ndarray) else value
+    if arr.ndim == 0:
+        arr = np.full((k, g), float(arr))
+    elif arr.shape == (k,) and g == 1:
+        arr = arr[:, None]
+    if arr.shape != (k, g) or arr.dtype.kind not in "fiu":
+        gas = ", ".join(gas_names)
+        raise ParscaleError(ErrorCode.SHAPE_MISMATCH, f"expected real numbers of shape "
+                            f"({k}, {g}) (one column per gas species: {gas}), got "
+                            f"{arr.shape} {arr.dtype}", name)
+    arr = arr.astype(float, copy=False)
+    bad = ~np.isfinite(arr).all(axis=1)
+    if bad.any():
+        raise ParscaleError(ErrorCode.INVALID_VALUE, "expected finite values, got NaN or inf",
+                            name, ids[bad])
+    if name in NON_NEGATIVE_SPECIES:
+        bad = (arr < 0).any(axis=1)
+        if bad.any():
+            raise ParscaleError(ErrorCode.INVALID_VALUE, f"expected >= 0, got "
+                                f"{arr[bad][:3].tolist()}", name, ids[bad])
+    return arr
