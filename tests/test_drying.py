@@ -4,6 +4,7 @@ import copy
 
 import numpy as np
 import pytest
+from jacobian_check import assert_jacobian_matches
 from parscale.protocol.errors import ErrorCode, ParscaleError
 from parscale.server.models.evaporation import saturation_concentration
 from parscale.server.models.kinetics import GAS_CONSTANT
@@ -221,32 +222,7 @@ def test_jacobian_matches_finite_differences(dirichlet, rng):
           {**sc.boundary.defaults, "c_fluid": [0.002, 0.03], "k_mass": [0.1, 0.1],
            "N_imposed": [1e-12, 0.0], "c_wall": [0.001, 0.0]}.items()}
     batch = model.prepare(radius, bc, model.start_temperature(Y.reshape(n, -1), None))
-    D, L, U, G = model.jacobian(Y, batch)
-    J = np.zeros((n, m, v, m, v))
-    for i in range(m):
-        J[:, i, :, i, :] = D[:, i]
-        if i:
-            J[:, i, np.arange(v), i - 1, np.arange(v)] = L[:, i]
-        if i < m - 1:
-            J[:, i, np.arange(v), i + 1, np.arange(v)] = U[:, i]
-    for i in range(m):
-        for w in range(v):
-            h = 1e-6 * np.abs(Y[:, i, w])
-            if (i, w) == (2, 4):
-                h[0] = 1e-9                            # stay inside the ramp
-            Yp, Ym = Y.copy(), Y.copy()
-            Yp[:, i, w] += h
-            Ym[:, i, w] -= h
-            (fp, qp), (fm, qm) = model.rhs(Yp, batch), model.rhs(Ym, batch)
-            fd = (fp - fm) / (2 * h[:, None, None])
-            scale = np.abs(J[:, :, :, i, w]).max() + np.abs(fd).max()
-            roundoff = 1e-14 * np.abs(fp).max() / h.min()
-            assert np.abs(fd - J[:, :, :, i, w]).max() <= 1e-6 * scale + roundoff, (i, w)
-            gd = (qp - qm) / (2 * h[:, None])
-            gscale = np.abs(G[:, i, w]).max(axis=0) + np.abs(gd).max(axis=0)
-            g_roundoff = 1e-14 * np.abs(qp).max(axis=0) / h.min()
-            assert (np.abs(gd - G[:, i, w]).max(axis=0) <= 1e-6 * gscale + g_roundoff).all(), \
-                (i, w)
+    assert_jacobian_matches(model, Y, batch, 1e-6, capped={(2, 4): 1e-9})   # the ramp
 
 
 def drive_wet(steps=12, adiabatic=False):

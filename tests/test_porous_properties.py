@@ -19,6 +19,7 @@ from functools import cache
 
 import numpy as np
 import pytest
+from jacobian_check import assert_jacobian_matches
 from parscale.protocol.errors import ErrorCode, ParscaleError
 from parscale.server.models.kinetics import GAS_CONSTANT
 from parscale.server.models.porous import PorousParticle
@@ -259,40 +260,10 @@ def test_rosenbrock_and_cvode_agree_with_laws():
 
 
 # -- the Jacobian --------------------------------------------------------------------------
-def full_jacobian(D, L, U):
-    n, m, v, _ = D.shape
-    J = np.zeros((n, m, v, m, v))
-    for i in range(m):
-        J[:, i, :, i, :] = D[:, i]
-        if i:
-            J[:, i, np.arange(v), i - 1, np.arange(v)] = L[:, i]
-        if i < m - 1:
-            J[:, i, np.arange(v), i + 1, np.arange(v)] = U[:, i]
-    return J
-
-
 def check_jacobian(model, Y, radius, bc):
     """Central differences of rhs and quadratures against the analytic Jacobian."""
     batch = model.prepare(radius, bc, model.start_temperature(Y, None))
-    D, L, U, G = model.jacobian(Y, batch)
-    J = full_jacobian(D, L, U)
-    m, v = Y.shape[1:]
-    for i in range(m):
-        for w in range(v):
-            h = 1e-5 * np.abs(Y[:, i, w])                 # central differences: error ~1e-10
-            Yp, Ym = Y.copy(), Y.copy()
-            Yp[:, i, w] += h
-            Ym[:, i, w] -= h
-            (fp, qp), (fm, qm) = model.rhs(Yp, batch), model.rhs(Ym, batch)
-            fd = (fp - fm) / (2 * h[:, None, None])
-            scale = np.abs(J[:, :, :, i, w]).max() + np.abs(fd).max()
-            roundoff = 1e-14 * np.abs(fp).max() / h.min()
-            assert np.abs(fd - J[:, :, :, i, w]).max() <= 1e-6 * scale + roundoff, (i, w)
-            gd = (qp - qm) / (2 * h[:, None])
-            gscale = np.abs(G[:, i, w]).max(axis=0) + np.abs(gd).max(axis=0)
-            g_roundoff = 1e-14 * np.abs(qp).max(axis=0) / h.min()
-            assert (np.abs(gd - G[:, i, w]).max(axis=0) <= 1e-6 * gscale + g_roundoff).all(), \
-                (i, w)
+    assert_jacobian_matches(model, Y, batch)
 
 
 def boundary(sc, n, **species):
