@@ -92,8 +92,28 @@ def test_warm_is_cheaper_and_more_accurate_than_cold_restarts():
             rhs += cv.advance(np.arange(N), DT, constant(k)).report.counters["rhs"]
         results[label] = (rhs, np.abs(cv.store.T - ex.store.T).max())
     (rhs_w, err_w), (rhs_c, err_c) = results["warm"], results["cold"]
-    assert rhs_w < rhs_c / 3, results             # measured ~1 vs ~6 per coupling step
-    assert err_w < err_c / 100, results           # measured 7e-7 vs 3e-3 K
+    # steady data: CVODE steps past the coupling times with its own step size and
+    # interpolates back (measured 65 vs 1896 rhs over 300 steps), within its tolerance
+    assert rhs_w < rhs_c / 10, results
+    assert err_w < min(err_c, 10 * rtol * 800.0), results   # measured 6e-4 vs 5e-3 K
+
+
+def test_data_changing_after_a_steady_stretch_starts_cold_and_stays_accurate():
+    """After unchanged data CVODE's own time may lie past the coupling time; the first
+    step with new data must then start from the state it returned, not its history."""
+    rtol = 1e-6
+    cv = make_system(20, N, integrator="cvode", rtol=rtol, atol=rtol)
+    ex = make_system(20, N, integrator="exact")
+    ids = np.arange(N)
+    data = [constant(0)] * 20 + [jumping(1)] + [constant(0)] * 5
+    warm = []
+    for bc in data:
+        warm.append(cv.advance(ids, DT, bc).report.counters["warm"])
+        ex.advance(ids, DT, bc)
+    assert warm[0] == 0 and all(warm[1:20]) and warm[20] == 0 and warm[21] == 0
+    # a few rtol |T| (measured 2.9e-3 K = 3.6 rtol |T|, most of it from the large steps
+    # CVODE takes in the initial transient while the data are steady)
+    assert np.abs(cv.store.T - ex.store.T).max() < 10 * rtol * 800.0
 
 
 def test_the_unchanged_data_shortcut_only_where_the_constants_follow_the_data():

@@ -274,6 +274,8 @@ def test_fast_reaction_keeps_concentrations_non_negative():
         s.add([1, 2], [5e-4, 1e-3], 300.0)
         failures[integ] = 0
         for _ in range(30):
+            if integ == "cvode":    # restart every step (as when the data jump): CVODE
+                s.integrator.export_memory()   # warm across steady data does not go negative
             res = s.advance([1, 2], 5e-2, outputs=["c_profile", "c_mean", "c_surface",
                                                    "conversion"])
             failures[integ] += res.failed_ids.size

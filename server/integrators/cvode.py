@@ -19,8 +19,12 @@ in the right-hand side at the coupling time is handled by CVODE's error test lik
 any other rapid change (a step across it fails the test and is retried smaller).
 Anything that changes the state from outside (a reset, a resize, a different set
 of particles, a failed row put back, a checkpoint) makes the next step a cold
-start. If the batch fails, it is retried cold, then bisected so that only the
-particles that really fail are reported and the others still advance.
+start. While the right-hand side stays the same from step to step (unchanged data),
+CVODE is not stopped at the coupling times: it steps past them with its own step
+size and interpolates back (its dense output, accurate to the tolerance), and a step
+whose data then change starts cold. If the batch fails, it is retried cold, then
+bisected so that only the particles that really fail are reported and the others
+still advance.
 """
 
 from __future__ import annotations
@@ -86,8 +90,10 @@ class CvodeIntegrator(BatchIntegrator):
         context = self._context(n, width)
         batch = context.batch = self.model.cvode_prepare(T, radius, bc, **extra)
         inputs = {**bc, **{k: v for k, v in extra.items() if k != "step_hint"}}
-        warm = context.continues(T, radius) and self._jump_is_small(context, inputs, dt,
-                                                                    counters)
+        steady = self._same_right_hand_side(context, inputs)
+        warm = context.continues(T, radius) and context.t <= CLOCK_STEPS * dt and (
+            steady if context.overshot else
+            steady or self._jump_is_small(context, dt, counters))
         try:
             for attempt in ("warm", "cold") if warm else ("cold",):
                 if attempt == "cold":
@@ -97,8 +103,10 @@ class CvodeIntegrator(BatchIntegrator):
                     context.t, context.quad = 0.0, np.zeros((n, width - m))
                     context.counts = (0, 0)
                 t_end = context.t + dt
+                # steady data: CVODE may step past t_end and interpolate back to it
+                tstop = None if attempt == "warm" and steady else t_end
                 try:
-                    res = context.solver.step(t_end, tstop=t_end)
+                    res = context.solver.step(t_end, tstop=tstop)
                 except Exception as exc:  # sundials errors surface as RuntimeError etc.
                     res, msg = None, f"{type(exc).__name__}: {exc}"
                 if res is not None:   # CVODE counts since its last initialisation
@@ -120,27 +128,28 @@ class CvodeIntegrator(BatchIntegrator):
         state = self.model.from_cvode(y[:, :m], T)
         quad = y[:, m:] - context.quad
         context.remember(t_end, y, state, radius, inputs, batch)
+        context.overshot = tstop is None
         return True, state, quad, ""
 
-    def _jump_is_small(self, context: _SolverContext, inputs: dict, dt: float,
-                       counters: dict) -> bool:
+    def _same_right_hand_side(self, context: _SolverContext, inputs: dict) -> bool:
+        """Whether this step's right-hand side is the last one's.
+
+        The same data, and a model whose per-step constants follow the data alone
+        (``model.constants_follow_state`` false).
+        """
+        return not getattr(self.model, "constants_follow_state", True) and bool(
+            context.inputs) and all(np.array_equal(v, context.inputs.get(k))
+                                    for k, v in inputs.items())
+
+    def _jump_is_small(self, context: _SolverContext, dt: float, counters: dict) -> bool:
         """Whether the new boundary data change the right-hand side by less than the tolerance.
 
         Continuing BDF across a jump in ``f`` is only as accurate as CVODE's error
         estimate of the first step after it, which underestimates large jumps; so the
         history is kept only if ``|f_new - f_old| dt <= JUMP_FRACTION (rtol |y| + atol)``
         for every state value at the start (checked with two right-hand sides): the
-        jump's effect over a whole step is then a small part of the tolerance. The
-        check is skipped when the data are unchanged and the model's per-step
-        constants depend on nothing else (``model.constants_follow_state`` false).
-        CVODE's clock restarts (cold) after ``CLOCK_STEPS`` warm steps, so that
-        ``t + dt - t`` stays ``dt`` to round-off.
+        jump's effect over a whole step is then a small part of the tolerance.
         """
-        if context.t > CLOCK_STEPS * dt:
-            return False
-        unchanged = all(np.array_equal(v, context.inputs.get(k)) for k, v in inputs.items())
-        if unchanged and not getattr(self.model, "constants_follow_state", True):
-            return True
         y = context.y[:, :self.model.width]
         f_old, f_new = np.empty_like(y), np.empty_like(y)
         q = np.empty((y.shape[0], self.model.n_quad))
@@ -202,6 +211,7 @@ class _SolverContext:
         self.radius: np.ndarray | None = None
         self.inputs: dict[str, np.ndarray] = {}  # boundary data of the last solve
         self.previous = None                     # and its prepared batch
+        self.overshot = False     # CVODE's own time may lie past ``t`` (steady data)
 
     def continues(self, state: np.ndarray, radius: np.ndarray) -> bool:
         """Whether a batch starting at ``state`` with ``radius`` is where this one ended."""
@@ -221,6 +231,7 @@ class _SolverContext:
         """Make the next solve a cold start."""
         self.state = self.radius = self.y = self.previous = None
         self.inputs = {}
+        self.overshot = False
 
     def rhs(self, t: float, y: np.ndarray, yp: np.ndarray) -> None:
         m = self.model.width
