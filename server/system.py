@@ -500,38 +500,40 @@ class ParticleSystem:
         store = self.store
         radius = store.radius[sel]
         bc = {name: store.boundary(name)[sel] for name in SHRINKING_CORE_BOUNDARY}
-        U = store.extra("core_fraction")[sel][:, None].copy()
+        fraction = store.extra("core_fraction")[sel][:, None].copy()
         T_particle = self.scene.grid.volume_average(store.T[sel])
-        core = self.core_stepper.advance(U, radius, bc, dt, T_particle=T_particle)
-        ok = core.ok
-        Q_reaction = core.extra[:, 0]
+        core_report = self.core_stepper.advance(fraction, radius, bc, dt,
+                                                T_particle=T_particle)
+        ok = core_report.ok
+        Q_reaction = core_report.extra[:, 0]
         if self.model is None:                       # isothermal: temperatures are held
             done = rows[ok]
             store.time[done] += dt
-            report = core
+            report = core_report
         else:
             source = Q_reaction / self.model.volume(radius)
-            part = np.flatnonzero(ok)
-            whole = part.size == rows.size
-            heat = self._advance_heat(rows if whole else rows[part],
-                                      sel if whole else row_block(rows[part]), dt,
-                                      source if whole else source[part])
+            core_ok_rows = np.flatnonzero(ok)
+            all_core_ok = core_ok_rows.size == rows.size
+            heat = self._advance_heat(rows if all_core_ok else rows[core_ok_rows],
+                                      sel if all_core_ok else row_block(rows[core_ok_rows]), dt,
+                                      source if all_core_ok else source[core_ok_rows])
             ok = np.zeros(rows.size, bool)
-            ok[part] = heat.ok
+            ok[core_ok_rows] = heat.ok
             done = rows[ok]
             methods = {**heat.methods, self.core_stepper.name: int(ok.sum())}
             q_mean = np.zeros(rows.size)
-            q_mean[part] = heat.Q_mean
+            q_mean[core_ok_rows] = heat.Q_mean
             report = StepReport(heat.method, ok, q_mean, methods,
-                                {**core.counters, **heat.counters},
-                                core.wall_time + heat.wall_time, core.messages + heat.messages,
-                                known=heat.known if whole and not self.core.shrinking else {})
+                                {**core_report.counters, **heat.counters},
+                                core_report.wall_time + heat.wall_time,
+                                core_report.messages + heat.messages,
+                                known=heat.known if all_core_ok and not self.core.shrinking else {})
         u_old = store.extra("core_fraction")[done]
-        store.extra("core_fraction")[done] = U[ok, 0]
+        store.extra("core_fraction")[done] = fraction[ok, 0]
         store.extra("Q_reaction")[done] = Q_reaction[ok]
-        store.extra("N_surface")[done] = core.extra[ok, 1:]
+        store.extra("N_surface")[done] = core_report.extra[ok, 1:]
         if self.core.shrinking:          # the particle shrinks with its core
-            R_new = self.core.radius_after(u_old, U[ok, 0], radius[ok])
+            R_new = self.core.radius_after(u_old, fraction[ok, 0], radius[ok])
             if self.model is None:
                 store.radius[done] = R_new
             else:                         # the heat of the burnt shell leaves: E_resize
