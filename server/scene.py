@@ -127,6 +127,8 @@ from parscale.server.models.species import (
 
 SURFACE_KINDS = ("flux", "dirichlet")   # "isothermal" is set, never read
 INTEGRATORS = ("auto", "exact", "cvode", "lumped", "rosenbrock")
+#: Integrators a scene implies and no user chooses (an isothermal shrinking core).
+IMPLIED_INTEGRATORS = ("shrinking_core",)
 
 #: Boundary fields a scene of each kind accepts, and their default values.
 _FLUX_DEFAULTS = {"T_fluid": 300.0, "h_fluid": 0.0, "Q_contact": 0.0, "Q_imposed": 0.0,

@@ -267,9 +267,7 @@ class ParticleSystem:
                 raise ParscaleError(ErrorCode.INVALID_VALUE, "expected liquid volumes within "
                                     f"the pores (porosity {chem.pores.porosity:g})",
                                     "c_initial", ids[filled])
-            C = C.copy()
-            g = self.model.n_gas
-            C[..., :g] = C[..., :g] * chem.gas_porosity(C)[..., None]
+            C = self.model.state_from_pore_gas(C)
         return C
 
     def remove(self, ids) -> None:

@@ -33,6 +33,24 @@ REFERENCE_TEMPERATURE = 300.0
 ENTHALPY_REFERENCE_TEMPERATURE = 298.15
 
 
+def newton_inverse(law: PropertyLaw, y: np.ndarray, T: np.ndarray, iterations: int,
+                   scale: float = 1.0, offset=0.0) -> np.ndarray:
+    """``T`` with ``scale integral(T) + offset T = y``, by Newton from ``T`` (updated).
+
+    ``law`` > 0 and ``offset`` >= 0 make the left side increasing. Entries that have
+    not converged to 1e-13 relative after ``iterations`` are NaN, so that the state is
+    refused as not physical rather than returned silently wrong.
+    """
+    converged = np.zeros(np.shape(T), bool)
+    for _ in range(iterations):
+        step = (scale * law.integral(T) + offset * T - y) / (scale * law(T) + offset)
+        T = T - step
+        converged = np.abs(step) <= 1e-13 * np.abs(T)
+        if np.all(converged):
+            return T
+    return np.where(converged, T, np.nan)
+
+
 @dataclass(frozen=True)
 class PropertyLaw:
     """A property as a function of temperature: a polynomial or a piecewise-linear table.
@@ -101,17 +119,9 @@ class PropertyLaw:
     def inverse_integral(self, H: np.ndarray, T_guess: np.ndarray) -> np.ndarray:
         """``T`` with ``integral(T) = H`` (the law must be > 0), by Newton from ``T_guess``.
 
-        Entries that have not converged after 30 iterations are NaN, so that the
-        state is refused as not physical rather than returned silently wrong.
+        Entries not converged after 30 iterations are NaN (see :func:`newton_inverse`).
         """
-        T = np.array(T_guess, float, copy=True)
-        for _ in range(30):
-            step = (self.integral(T) - H) / self(T)
-            T -= step
-            converged = np.abs(step) <= 1e-13 * np.abs(T)
-            if np.all(converged):
-                return T
-        return np.where(converged, T, np.nan)
+        return newton_inverse(self, H, np.array(T_guess, float, copy=True), 30)
 
     def describe(self) -> dict:
         """The law as the scene wrote it (for ``hello`` and summaries)."""
@@ -248,18 +258,10 @@ class Material:
         """
         if self.heat_capacity_law is None:
             return y / (self.volumetric_heat_capacity + offset)
-        law, rho = self.heat_capacity_law, self.density
         T = y / (self.volumetric_heat_capacity + offset) if T_guess is None else \
             np.array(T_guess, float, copy=True)
-        converged = np.zeros(np.shape(T), bool)
         with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
-            for _ in range(50):
-                step = (rho * law.integral(T) + offset * T - y) / (rho * law(T) + offset)
-                T = T - step
-                converged = np.abs(step) <= 1e-13 * np.abs(T)
-                if np.all(converged):
-                    return T
-        return np.where(converged, T, np.nan)
+            return newton_inverse(self.heat_capacity_law, y, T, 50, self.density, offset)
 
     @classmethod
     def from_table(cls, table: Table) -> Material:

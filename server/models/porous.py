@@ -220,9 +220,7 @@ class PorousParticle:
         lo, hi = edges[:-1, None], edges[1:, None]                        # (M, 1)
         inside = np.clip(np.minimum(hi, core) ** 3 - lo**3, 0.0, None) / (hi**3 - lo**3)
         profile = c0 * inside                                             # (M, K)
-        if self.wet:
-            profile[:, :self.n_gas] *= self.chemistry.gas_porosity(profile)[:, None]
-        return profile
+        return self.state_from_pore_gas(profile)
 
     # -- sizes ---------------------------------------------------------------
     @property
@@ -304,8 +302,7 @@ class PorousParticle:
         scale = eps_gas = None
         if self.wet:
             eps_gas = self.chemistry.gas_porosity(start.C)                # (n, M)
-            scale = np.ones((n, m, v))
-            scale[..., self.gas] = 1.0 / eps_gas[..., None]
+            scale = self._gas_scale(eps_gas)
         thermal = {}
         if self.heat:
             thermal = self._thermal_constants(T_start, start)
@@ -401,9 +398,7 @@ class PorousParticle:
             return jump
         scale = None
         if self.wet:
-            scale = np.ones((n, self.n_vars))
-            scale[:, self.gas] = 1.0 / self.chemistry.gas_porosity(
-                Y[:, -1, self.species])[:, None]
+            scale = self._gas_scale(self.chemistry.gas_porosity(Y[:, -1, self.species]))
         offset = self._capacity_offset(Y[:, -1, self.species]) if self.stores_energy else None
         held = self._held_values(bc, n, scale, offset)
         s = Y[:, -1, :]
@@ -695,6 +690,23 @@ class PorousParticle:
         out = C.copy()
         out[..., :self.n_gas] /= self.chemistry.gas_porosity(C)[..., None]
         return out
+
+    def state_from_pore_gas(self, C: np.ndarray) -> np.ndarray:
+        """The inverse of :meth:`pore_gas_concentration`, for ``C`` (..., K).
+
+        Gas amounts ``eps_g c`` in wet scenes; the identity otherwise.
+        """
+        if not self.wet:
+            return C
+        out = C.copy()
+        out[..., :self.n_gas] *= self.chemistry.gas_porosity(C)[..., None]
+        return out
+
+    def _gas_scale(self, eps_gas: np.ndarray) -> np.ndarray:
+        """State -> potential factors (..., V) for gas porosities (...): 1/eps_g for gas."""
+        scale = np.ones((*eps_gas.shape, self.n_vars))
+        scale[..., self.gas] = 1.0 / eps_gas[..., None]
+        return scale
 
     def gas_porosity(self, C: np.ndarray) -> np.ndarray:
         """Gas porosity of every node, (n, M), from state concentrations (n, M, K)."""

@@ -325,7 +325,7 @@ class ShrinkingCore:
         blocked = (km <= 0.0) | (ks <= 0.0) | (u <= 0.0)
         km_, ks_ = np.where(blocked, 1.0, km), np.where(blocked, 1.0, ks)
         if self.shrinking:             # R is the current radius, the whole particle reacts
-            blocked |= u <= self._floor(R / np.where(u > 0, u, 1.0))
+            blocked |= u <= self._floor(_initial_radius(u, R))
             return np.where(blocked, 0.0, 4.0 * np.pi * R * R * c / (1.0 / km_ + 1.0 / ks_))
         resist = u * u / km_ + R * u * (1.0 - u) / self.D_e + 1.0 / ks_
         return np.where(blocked, 0.0, 4.0 * np.pi * R * R * c * u * u / resist)
@@ -381,7 +381,7 @@ class ShrinkingCore:
 
     def _shrink(self, u, R, c, km, ks, flows, dt, bc, T) -> ShrinkingCoreStep:
         """The exact step of a shrinking particle: its radius falls linearly in time."""
-        R0 = R / np.where(u > 0, u, 1.0)
+        R0 = _initial_radius(u, R)
         km_, ks_ = np.where(flows, km, 1.0), np.where(flows, ks, 1.0)
         speed = np.where(flows, self.b * c / (self.rho_B * (1.0 / km_ + 1.0 / ks_)), 0.0)
         R_new = np.maximum(R - speed * dt, np.minimum(R, self._floor_radius(R0)))
@@ -447,6 +447,11 @@ class ShrinkingCore:
             raise ValueError(f"boundary field {name!r}: expected shape ({n}, G) or ({n},), "
                              f"got {arr.shape}")
         return col
+
+
+def _initial_radius(u: np.ndarray, R: np.ndarray) -> np.ndarray:
+    """A shrinking particle's initial radius ``R / u`` (m; ``R`` where ``u`` is 0)."""
+    return R / np.where(u > 0, u, 1.0)
 
 
 def read_shrinking_core(t: Table) -> ShrinkingCore:
