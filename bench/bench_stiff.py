@@ -26,12 +26,20 @@ cell that ignites at ~10 s; ``--rtol`` overrides):
   one-step mode; the states are checked to agree with ``advance``. Wall time of the ``advance``
   call, min / median / max over the repeats.
 
+* **target: N particles igniting at different times** (the issue's <= 10 us per particle-step
+  with zero failures): the scene of ``stiff_cases.TARGET_SCENE`` (Bi 1, Da 1, M = 20, dt 1 ms,
+  160 steps), N = 1e3 and 1e4 particles whose initial and gas temperatures are spread so that
+  they ignite over steps 59-135, every step one ``advance`` with per-particle ``T_fluid``. Cost
+  per particle-step (wall min / median / max, CPU), failed particle-steps, ignitions, and
+  ignition-time errors on 32 particles against cvode at rtol 1e-10; a verdict per method.
+
 Outputs in ``--out`` (default ``bench/out/stiff``): ``report.md`` (machine, tables),
 ``results.json`` (raw numbers), ``stiff_ignition.png`` (T_centre(t) of the igniting particles
 vs the reference for one cell; ignition-time errors of every cell against the tolerance).
 
     python bench/bench_stiff.py            # all cells, 3 repeats, N up to 512   (~8 min)
     python bench/bench_stiff.py --quick    # default-test cells, 2 repeats, N up to 32 (~2 min)
+    python bench/bench_stiff.py --only target --target 10000   # the target alone
 """
 
 from __future__ import annotations
@@ -191,6 +199,118 @@ def run_batches(sizes, repeats, clock) -> list[dict]:
     return rows
 
 
+# -- the issue's target: N particles igniting at different times ----------------------------------
+
+#: The issue's target, per particle-step at the largest N (wall, median over the repeats).
+TARGET_US = 10.0
+
+
+def run_target(sizes, repeats, clock) -> list[dict]:
+    """Per N: a reference on a 32-particle subset, then ``repeats`` x (rosenbrock, cvode)."""
+    rows = []
+    for n in sizes:
+        subset = sc.target_subset(n)
+        ref = sc.simulate_target(n, sc.REFERENCE_METHOD, sc.RTOL_REFERENCE, subset=subset)
+        tol = sc.ignition_tolerance(ref.t_ign)
+        row = {"N": n, "subset": subset.size, "reference": {
+            "wall": ref.wall, "failed": ref.failed, "ignited": int(np.isfinite(ref.t_ign).sum()),
+            "t_ign_min": float(np.nanmin(ref.t_ign)), "t_ign_max": float(np.nanmax(ref.t_ign))},
+            "methods": {}}
+        for r in range(repeats):
+            for method in sc.METHODS:
+                gc.collect()
+                gc.disable()
+                try:
+                    run = sc.simulate_target(n, method)
+                finally:
+                    gc.enable()
+                v = row["methods"].setdefault(method, {"wall": [], "cpu": [], "failed": []})
+                v["wall"].append(run.wall / run.particle_steps)
+                v["cpu"].append(run.cpu / run.particle_steps)
+                v["failed"].append(run.failed)
+                if r:
+                    continue
+                d = np.abs(run.t_ign[subset] - ref.t_ign)
+                d[np.isnan(run.t_ign[subset]) != np.isnan(ref.t_ign)] = np.inf
+                lit = np.isfinite(ref.t_ign)
+                v.update(ignited=int(np.isfinite(run.t_ign).sum()),
+                         t_ign_min=float(np.nanmin(run.t_ign)),
+                         t_ign_max=float(np.nanmax(run.t_ign)),
+                         max_d_ign=float(np.max(d[lit])) if lit.any() else float("nan"),
+                         ign_ok=bool((d[lit] <= tol[lit]).all()
+                                     and np.isnan(run.t_ign[subset][~lit]).all()),
+                         tol_ign=float(tol[lit].min()) if lit.any() else float("nan"),
+                         counters=run.counters, messages=run.messages[:3],
+                         internal_steps_per_particle_step=run.counters.get(
+                             "steps", float("nan")) / run.particle_steps)
+        for v in row["methods"].values():
+            v["pass"] = bool(statistics.median(v["wall"]) * 1e6 <= TARGET_US
+                             and max(v["failed"]) == 0 and v["ign_ok"]
+                             and v["ignited"] == n)
+        row["ratio"] = [a / b for a, b in zip(row["methods"]["rosenbrock"]["wall"],
+                                              row["methods"]["cvode"]["wall"], strict=True)]
+        clock.log(f"target N = {n}: " + ", ".join(
+            f"{m} {format_time(statistics.median(v['wall']))}/particle-step, "
+            f"{max(v['failed'])} failed, max dt_ign {v['max_d_ign'] * 1e3:.3g} ms"
+            for m, v in row["methods"].items()))
+        rows.append(row)
+    return rows
+
+
+def target_table(rows) -> str:
+    out = []
+    for r in rows:
+        for method, v in r["methods"].items():
+            w, cpu = summary(v["wall"]), summary(v["cpu"])
+            out.append([r["N"], method, *(format_time(w[k]) for k in ("min", "median", "max")),
+                        format_time(cpu["median"]),
+                        _g(v["internal_steps_per_particle_step"], "{:.2f}"), max(v["failed"]),
+                        f"{v['ignited']}/{r['N']}",
+                        f"{v['t_ign_min'] * 1e3:.1f}-{v['t_ign_max'] * 1e3:.1f}",
+                        _g(v["max_d_ign"] * 1e3), _g(v["tol_ign"] * 1e3),
+                        f"{statistics.median(r['ratio']):.2f}" if method == "rosenbrock" else "",
+                        "PASS" if v["pass"] else "FAIL"])
+    return markdown_table(["N", "method", "wall min", "median", "max", "CPU median",
+                           "internal steps / particle-step", "failed particle-steps",
+                           "ignited", "t_ign ms", "max abs dt_ign ms (subset)", "tol ms",
+                           "rosenbrock / cvode (median)", "<= 10 us, 0 failed, t_ign"], out,
+                          "rlrrrrrrrrrrrl")
+
+
+def target_text(rows, repeats) -> list[str]:
+    """The target section of the report: scene, table, verdict line."""
+    big = rows[-1]
+    lo, hi = sc.TARGET_T0
+    flo, fhi = sc.TARGET_T_FLUID
+    ref = big["reference"]
+    verdict = ", ".join(f"{m} {'PASS' if v['pass'] else 'FAIL'} "
+                        f"({statistics.median(v['wall']) * 1e6:.1f} us, {max(v['failed'])} "
+                        f"failed, max dt_ign {v['max_d_ign'] * 1e3:.2g} ms)"
+                        for m, v in big["methods"].items())
+    k = sc.TARGET_SCENE
+    return [
+        "## Target: N particles igniting at different times",
+        f"The issue's target: <= {TARGET_US:g} us per particle-step (wall, median over "
+        f"{repeats} repeats, one core) at the largest N with zero failed particle-steps and "
+        "ignition times within the suite's tolerance. Scene: decomposition S -> A (exothermic, "
+        f"first order, T_act 15000 K, dT_ad 1000 K), Bi {k['biot']:g}, Da {k['speed']:g}, "
+        f"t_heat {k['t_heat'] * 1e3:g} ms, R = 1 mm, M = {k['nodes']} nodes, rtol "
+        f"{sc.RTOL_RUN:g}; {sc.TARGET_STEPS} coupling steps of {sc.TARGET_DT * 1e3:g} ms, "
+        "every one an `advance` of all N particles with per-particle `T_fluid` and outputs "
+        f"{', '.join(sc.TARGET_OUTPUTS)}. Spread: the particle of rank k in [0, 1] (ranks "
+        f"shuffled over the ids) starts at {lo:g} + {hi - lo:g} k K in gas at {flo:g} + "
+        f"{fhi - flo:g} k K, so ignitions (T_centre > 1550 K) run from "
+        f"{ref['t_ign_min'] * 1e3:.0f} to {ref['t_ign_max'] * 1e3:.0f} ms (steps "
+        f"{ref['t_ign_min'] / sc.TARGET_DT:.0f}-{ref['t_ign_max'] / sc.TARGET_DT:.0f}). "
+        f"Reference: {sc.REFERENCE_METHOD} at rtol {sc.RTOL_REFERENCE:g} on {big['subset']} "
+        "particles spread evenly over the ignition order (the same trajectories as in the "
+        "batch: particles do not interact); tolerance min(1 ms, 1 % t_ign_ref). *ignited*: "
+        "particles of the whole batch whose T_centre crossed the threshold.",
+        target_table(rows),
+        f"**Target verdict at N = {big['N']}: {verdict}.**",
+    ]
+
+
 # -- report ---------------------------------------------------------------------------------------
 
 def _g(x, fmt="{:.3g}"):
@@ -330,6 +450,12 @@ def main(argv=None) -> int:
     parser.add_argument("--batch", type=int, nargs="+", metavar="N", default=None,
                         help="batch sizes of the one-igniting-particle measurement "
                         "(default 1 8 32 128 512, quick 1 8 32)")
+    parser.add_argument("--target", type=int, nargs="+", metavar="N", default=None,
+                        help="particle counts of the target measurement (default 1000 10000, "
+                        "quick 1000)")
+    parser.add_argument("--only", nargs="+", choices=("matrix", "batch", "target"),
+                        default=("matrix", "batch", "target"),
+                        help="run only these sections (default all)")
     parser.add_argument("--out", type=Path, default=ROOT / "bench" / "out" / "stiff",
                         help="output folder (default bench/out/stiff)")
     args = parser.parse_args(argv)
@@ -338,19 +464,42 @@ def main(argv=None) -> int:
     sizes = args.batch or ([1, 8, 32] if args.quick else [1, 8, 32, 128, 512])
     cells = [sc.cell(n) for n in args.cells] if args.cells else [
         c for c in sc.CELLS if not (args.quick and c.slow)]
-    results = run_matrix(cells, repeats, args.rtol, clock)
-    batches = run_batches(sizes, repeats, clock)
+    targets = args.target or ([1000] if args.quick else [1000, 10000])
+    results = run_matrix(cells, repeats, args.rtol, clock) if "matrix" in args.only else {}
+    batches = run_batches(sizes, repeats, clock) if "batch" in args.only else []
+    target = run_target(targets, repeats, clock) if "target" in args.only else []
     args.out.mkdir(parents=True, exist_ok=True)
     png = args.out / "stiff_ignition.png"
+    parts = ["# Stiff-stability stress suite"]
+    if results:
+        parts += matrix_text(results, cells, repeats, args.rtol, png)
+    if batches:
+        parts += batch_text(batches, repeats)
+    if target:
+        parts += target_text(target, repeats)
+    parts.append("Machine: " + json.dumps(machine_info(("numpy", "scipy", "scikit-sundae"), ROOT)))
+    report = "\n\n".join(parts)
+    (args.out / "report.md").write_text(report + "\n")
+    for e in results.values():
+        e.pop("runs")
+        e.pop("reference_run")
+    (args.out / "results.json").write_text(json.dumps(
+        {"cells": results, "batches": batches, "target": target, "repeats": repeats,
+         "rtol": args.rtol}, indent=1, default=float))
+    print(report)
+    clock.log(f"done; report in {args.out}")
+    return 0
+
+
+def matrix_text(results, cells, repeats, rtol, png) -> list[str]:
+    """The matrix sections of the report (and the plot)."""
     plot(results, png)
     passed = sum(v["pass"] for e in results.values() for v in e["methods"].values())
     total = sum(len(e["methods"]) for e in results.values())
     ratios = [statistics.median(e["ratio"]) for e in results.values()]
-    big = batches[-1]
-    report = "\n\n".join([
-        "# Stiff-stability stress suite",
+    return [
         f"{len(cells)} cells x {len(sc.METHODS)} methods, 3 particles each, {repeats} timed "
-        f"repeats; run rtol {args.rtol or 'per cell (1e-4; ignite_dt1e-1 1e-5)'}, reference "
+        f"repeats; run rtol {rtol or 'per cell (1e-4; ignite_dt1e-1 1e-5)'}, reference "
         f"{sc.REFERENCE_METHOD} at rtol {sc.RTOL_REFERENCE:g} (same coupling dt and schedule). "
         "Ignition time: first time T_centre exceeds T_fluid,max + dT_ad/4 = 1550 K, linearly "
         "interpolated between coupling outputs; tolerance min(1 ms, 1 % t_ign_ref). "
@@ -365,6 +514,14 @@ def main(argv=None) -> int:
         f"median; across cells {min(ratios):.2f} .. {max(ratios):.2f} "
         f"(median {statistics.median(ratios):.2f}).",
         cost_table(results),
+        f"![T_centre and ignition-time errors]({png.name})",
+    ]
+
+
+def batch_text(batches, repeats) -> list[str]:
+    """The one-igniting-particle section of the report."""
+    big = batches[-1]
+    return [
         "## One igniting particle in a quiet batch",
         f"One coupling step of {sc.BATCH_DT * 1e3:g} ms. Particle 0 starts at 1250 K in "
         "1300 K gas and ignites and burns out during the step; the other N-1 are at "
@@ -378,19 +535,7 @@ def main(argv=None) -> int:
         f"particle takes {big['rosenbrock']['quiet_per_particle']:.1f} steps with rosenbrock, "
         f"{big['cvode']['batch_steps']} with cvode (the batch moves at the igniting "
         "particle's pace).",
-        f"![T_centre and ignition-time errors]({png.name})",
-        "Machine: " + json.dumps(machine_info(("numpy", "scipy", "scikit-sundae"), ROOT)),
-    ])
-    (args.out / "report.md").write_text(report + "\n")
-    for e in results.values():
-        e.pop("runs")
-        e.pop("reference_run")
-    (args.out / "results.json").write_text(json.dumps(
-        {"cells": results, "batches": batches, "repeats": repeats, "rtol": args.rtol},
-        indent=1, default=float))
-    print(report)
-    clock.log(f"done; report in {args.out}")
-    return 0
+    ]
 
 
 if __name__ == "__main__":

@@ -529,3 +529,90 @@ def held_state(system: ParticleSystem, ids: np.ndarray) -> np.ndarray:
     store = system.store
     rows = store.rows(np.asarray(ids))
     return system.model.pack(store.T[rows], store.extra("C")[rows]).reshape(rows.size, -1)
+
+
+# ------------------------------------------------------------------------------------------
+# the issue's target: many particles igniting at different times
+# ------------------------------------------------------------------------------------------
+
+#: The target scene: the family's decomposition scene (``S -> A``, exothermic, first order)
+#: at Bi 1, Da 1, t_heat 50 ms, M = 20 nodes, coupling step 1 ms for TARGET_STEPS steps.
+TARGET_SCENE = dict(biot=1.0, speed=1.0, t_heat=0.05, nodes=20)
+TARGET_DT = 1e-3
+TARGET_STEPS = 160
+#: The spread: particle of rank ``k`` in [0, 1] starts at ``T0 = 300 + 600 k`` K in gas at
+#: ``T_fluid = 1200 + 100 k`` K; the ranks are shuffled over the ids (fixed seed). Ignition
+#: (T_centre > 1550 K) from ~59 ms (k = 1) to ~135 ms (k = 0), i.e. over steps 59-135.
+TARGET_T0 = (300.0, 900.0)
+TARGET_T_FLUID = (1200.0, 1300.0)
+TARGET_OUTPUTS = ("time", "T_centre", "Q_surface")
+
+
+def target_data(n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Initial temperatures and fluid temperatures (K, (n,) each) of the target's ``n`` ids."""
+    rank = np.random.default_rng(20).permutation(n) / max(n - 1, 1)
+    T0 = TARGET_T0[0] + (TARGET_T0[1] - TARGET_T0[0]) * rank
+    T_fluid = TARGET_T_FLUID[0] + (TARGET_T_FLUID[1] - TARGET_T_FLUID[0]) * rank
+    return T0, T_fluid
+
+
+@dataclass
+class TargetRun:
+    """One run of the target scene: ignition times (s, NaN: none) per particle, failed
+    particle-steps, and the time spent in ``advance`` calls (s)."""
+
+    method: str
+    rtol: float
+    ids: np.ndarray
+    t_ign: np.ndarray
+    failed: int
+    wall: float
+    cpu: float
+    counters: dict[str, int]
+    messages: list[str]
+
+    @property
+    def particle_steps(self) -> int:
+        """Coupling particle-steps requested."""
+        return self.ids.size * TARGET_STEPS
+
+
+def simulate_target(n: int, method: str, rtol: float = RTOL_RUN,
+                    subset: np.ndarray | None = None, steps: int = TARGET_STEPS) -> TargetRun:
+    """Run ``subset`` (default all) of the target's ``n`` particles with ``method``.
+
+    Every step sends each particle's ``T_fluid`` with ``advance``, as a DEM coupling would.
+    Particles do not interact, so a subset follows the same trajectories as in the full batch.
+    """
+    T0, T_fluid = target_data(n)
+    ids = np.arange(n) if subset is None else np.asarray(subset)
+    max_steps = 10000 if rtol >= 1e-6 else 100000
+    mapping = scene_mapping(**TARGET_SCENE, rtol=rtol, integrator=method, max_steps=max_steps)
+    system = ParticleSystem(Scene.from_dict(mapping), method)
+    system.add(ids, R_REF, T0[ids])
+    boundary = {"T_fluid": T_fluid[ids]}
+    t = np.empty((steps + 1, ids.size))
+    Tc = np.empty((steps + 1, ids.size))
+    start = system.outputs(ids, ("time", "T_centre"))
+    t[0], Tc[0] = start["time"], start["T_centre"]
+    wall = cpu = 0.0
+    failed, counters, messages = 0, {}, []
+    for k in range(steps):
+        begin, begin_cpu = time.perf_counter(), time.process_time()
+        res = system.advance(ids, TARGET_DT, boundary, outputs=TARGET_OUTPUTS)
+        wall += time.perf_counter() - begin
+        cpu += time.process_time() - begin_cpu
+        failed += int((~res.ok).sum())
+        messages += res.report.messages[:max(0, 5 - len(messages))]
+        t[k + 1], Tc[k + 1] = res.outputs["time"], res.outputs["T_centre"]
+        for key, value in res.report.counters.items():
+            counters[key] = counters.get(key, 0) + int(value)
+    threshold = T_HOT + 0.25 * 1000.0
+    return TargetRun(method, rtol, ids, ignition_times(t, Tc, threshold), failed, wall, cpu,
+                     counters, messages)
+
+
+def target_subset(n: int, k: int = 32) -> np.ndarray:
+    """``k`` ids of the target's ``n`` spread evenly over the ignition order (ranks)."""
+    order = np.argsort(target_data(n)[0])
+    return np.sort(order[np.linspace(0, n - 1, min(k, n)).round().astype(int)])
