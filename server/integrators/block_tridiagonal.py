@@ -33,14 +33,37 @@ THOMAS_MIN_PARTICLES = 256
 
 
 def factor(diag: np.ndarray, lower: np.ndarray, upper: np.ndarray, scale: np.ndarray,
-           layouts: dict | None = None) -> BandedLU | BlockThomas:
+           layouts: dict | None = None, workspace: Workspace | None = None
+           ) -> BandedLU | BlockThomas:
     """Factor ``I - s J`` with the faster method for the batch size (see module docstring).
 
-    ``layouts`` is a cache of band index arrays the caller keeps between calls.
+    ``layouts`` is a cache of band index arrays the caller keeps between calls;
+    ``workspace`` one of scratch arrays (the factorisation is valid until the next
+    call with the same workspace).
     """
     if diag.shape[0] >= THOMAS_MIN_PARTICLES:
-        return BlockThomas(diag, lower, upper, scale)
+        return BlockThomas(diag, lower, upper, scale, workspace)
     return BandedLU(diag, lower, upper, scale, layouts)
+
+
+class Workspace:
+    """Scratch arrays kept between calls, by name, reused while they are big enough.
+
+    A fresh array of a few MB costs its page faults on first touch, as much as several
+    passes over it; a batch loop that reuses its arrays pays them once. An array from
+    :meth:`get` is valid until the next :meth:`get` of the same name.
+    """
+
+    def __init__(self) -> None:
+        self._arrays: dict[str, np.ndarray] = {}
+
+    def get(self, name: str, shape: tuple[int, ...]) -> np.ndarray:
+        """An uninitialised float array of ``shape`` (C order) under ``name``."""
+        size = int(np.prod(shape))
+        a = self._arrays.get(name)
+        if a is None or a.size < size:
+            a = self._arrays[name] = np.empty(size)
+        return a[:size].reshape(shape)
 
 
 class BandedLU:
@@ -83,89 +106,124 @@ class BandedLU:
         diag_u = self.lu[self.kl + self.ku].reshape(n, m * v)
         self.ok = (diag_u != 0.0).all(axis=1)
 
-    def solve(self, r: np.ndarray) -> np.ndarray:
-        """Solve ``(I - s J) x = r`` for ``r`` of shape (n, M, V); returns x, same shape."""
+    def solve(self, r: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+        """Solve ``(I - s J) x = r`` for ``r`` of shape (n, M, V); returns x, same shape.
+
+        ``out`` (n, M, V), if given, receives x.
+        """
         x, info = lapack.dgbtrs(self.lu, self.kl, self.ku, r.reshape(-1), self.piv)
         if info < 0:   # pragma: no cover
             raise RuntimeError(f"dgbtrs: illegal argument {-info}")
         x = x.reshape(self.shape)
         if not self.ok.all():
             self.ok &= np.isfinite(x).all(axis=(1, 2))
-        return x
+        if out is None:
+            return x
+        out[...] = x
+        return out
 
 
 class BlockThomas:
-    """Block Thomas factorisation of ``I - s J`` (same parameters as :class:`BandedLU`)."""
+    """Block Thomas factorisation of ``I - s J`` (same parameters as :class:`BandedLU`).
+
+    Works on preallocated arrays with the particles on the last axis, so that every
+    operation of the loops over nodes is one contiguous pass without temporaries.
+    """
 
     def __init__(self, diag: np.ndarray, lower: np.ndarray, upper: np.ndarray,
-                 scale: np.ndarray) -> None:
+                 scale: np.ndarray, workspace: Workspace | None = None) -> None:
         n, m, v, _ = diag.shape
         s = -scale
+        ws = self._ws = workspace or Workspace()
         # particles last: (M, V, V, n) and (M, V, n)
-        A = np.ascontiguousarray(np.moveaxis(diag * s[:, None, None, None], 0, -1))
+        A = ws.get("thomas.A", (m, v, v, n))
+        np.multiply(diag.transpose(1, 2, 3, 0), s, out=A)
         idx = np.arange(v)
         A[:, idx, idx, :] += 1.0
-        self.a = np.ascontiguousarray(np.moveaxis(lower * s[:, None, None], 0, -1))
-        self.b = np.ascontiguousarray(np.moveaxis(upper * s[:, None, None], 0, -1))
-        self.inv = np.empty_like(A)
+        self.a = ws.get("thomas.a", (m, v, n))
+        np.multiply(lower.transpose(1, 2, 0), s, out=self.a)
+        self.b = ws.get("thomas.b", (m, v, n))
+        np.multiply(upper.transpose(1, 2, 0), s, out=self.b)
+        self.inv = ws.get("thomas.inv", (m, v, v, n))
         ok = np.ones(n, bool)
+        W = ws.get("thomas.W", (v, v, n))
+        work = ws.get("thomas.work", (v, v, n))
         for i in range(m):
-            W = A[i]
             if i:   # Schur complement: W_i = A_i - diag(a_i) W_{i-1}^{-1} diag(b_{i-1})
-                W = W - self.a[i][:, None, :] * self.inv[i - 1] * self.b[i - 1][None, :, :]
-            self.inv[i], good = _invert(W)
-            ok &= good
+                np.multiply(self.a[i][:, None, :], self.inv[i - 1], out=W)
+                W *= self.b[i - 1][None, :, :]
+                np.subtract(A[i], W, out=W)
+            else:
+                W[...] = A[0]
+            ok &= _invert(W, self.inv[i], work)
         self.ok = ok
         self.n, self.m, self.v = n, m, v
 
-    def solve(self, r: np.ndarray) -> np.ndarray:
-        """Solve ``(I - s J) x = r`` for ``r`` of shape (n, M, V); returns x, same shape."""
-        rt = np.moveaxis(r, 0, -1)                              # (M, V, n)
-        z = np.empty((self.m, self.v, self.n))
+    def solve(self, r: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+        """Solve ``(I - s J) x = r`` for ``r`` of shape (n, M, V); returns x, same shape.
+
+        ``out`` (n, M, V), if given, receives x.
+        """
+        m = self.m
+        ws = self._ws
+        rt = ws.get("thomas.r", (m, self.v, self.n))   # (M, V, n), a copy: scratch below
+        rt[...] = r.transpose(1, 2, 0)
+        z = ws.get("thomas.z", (m, self.v, self.n))
+        w = ws.get("thomas.w", (self.v, self.n))
         inv, a, b = self.inv, self.a, self.b
-        z[0] = _matvec(inv[0], rt[0])
-        for i in range(1, self.m):
-            z[i] = _matvec(inv[i], rt[i] - a[i] * z[i - 1])
-        for i in range(self.m - 2, -1, -1):
-            z[i] -= _matvec(inv[i], b[i] * z[i + 1])
-        return np.ascontiguousarray(np.moveaxis(z, -1, 0))
+        _matvec(inv[0], rt[0], z[0])
+        for i in range(1, m):
+            np.multiply(a[i], z[i - 1], out=w)
+            np.subtract(rt[i], w, out=w)
+            _matvec(inv[i], w, z[i])
+        for i in range(m - 2, -1, -1):
+            np.multiply(b[i], z[i + 1], out=w)
+            _matvec(inv[i], w, rt[i])
+            z[i] -= rt[i]
+        if out is None:
+            return np.ascontiguousarray(z.transpose(2, 0, 1))
+        out[...] = z.transpose(2, 0, 1)
+        return out
 
 
-def _matvec(A: np.ndarray, x: np.ndarray) -> np.ndarray:
-    """``A x`` for A of shape (V, V, n) and x of shape (V, n)."""
-    out = A[:, 0] * x[0]
-    for w in range(1, A.shape[1]):
-        out += A[:, w] * x[w]
-    return out
+def _matvec(A: np.ndarray, x: np.ndarray, out: np.ndarray) -> np.ndarray:
+    """``A x`` into ``out`` for A of shape (V, V, n) and x of shape (V, n)."""
+    return np.einsum("vwn,wn->vn", A, x, out=out)
 
 
-def _invert(W: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Inverses of the blocks W (V, V, n) by Gauss-Jordan, and a mask of the regular ones."""
+def _invert(W: np.ndarray, inv: np.ndarray, work: np.ndarray) -> np.ndarray:
+    """Gauss-Jordan: the inverses of the blocks W (V, V, n) into ``inv``; the regular ones.
+
+    ``W`` is overwritten, ``work`` (V, V, n) is scratch. Each elimination updates all rows
+    at once (row k with factor 0, which leaves it unchanged).
+    """
     v = W.shape[0]
     if v == 1:
         ok = np.abs(W[0, 0]) > 0
         with np.errstate(divide="ignore"):
-            return 1.0 / np.where(ok, W, 1.0), ok
-    A = W.copy()
-    inv = np.zeros_like(W)
+            np.divide(1.0, np.where(ok, W, 1.0), out=inv)
+        return ok
+    inv[...] = 0.0
     idx = np.arange(v)
     inv[idx, idx, :] = 1.0
     scale = np.abs(W).max(axis=(0, 1))
     ok = scale > 0
+    f = np.empty((v, 1, W.shape[2]))
     for k in range(v):
-        p = A[k, k].copy()
+        p = W[k, k].copy()
         small = np.abs(p) <= PIVOT_TOLERANCE * scale
         ok &= ~small
         p[small] = 1.0
         r = 1.0 / p
-        A[k] *= r
+        W[k] *= r
         inv[k] *= r
-        for i in range(v):
-            if i != k:
-                f = A[i, k].copy()
-                A[i] -= f * A[k]
-                inv[i] -= f * inv[k]
-    return inv, ok
+        f[:, 0] = W[:, k]
+        f[k] = 0.0
+        np.multiply(f, W[k][None], out=work)
+        W -= work
+        np.multiply(f, inv[k][None], out=work)
+        inv -= work
+    return ok
 
 
 def band_indices(n: int, m: int, v: int, cache: dict | None = None) -> tuple[np.ndarray, ...]:

@@ -27,7 +27,7 @@ from __future__ import annotations
 
 import numpy as np
 from parscale.server.integrators.base import BatchIntegrator, StepResult
-from parscale.server.integrators.block_tridiagonal import factor
+from parscale.server.integrators.block_tridiagonal import Workspace, factor
 
 #: RODAS4: gamma, a_ij (stages 2-5) and C_ij (stages 2-6), from Hairer & Wanner's rodas.f.
 GAMMA = 0.25
@@ -41,6 +41,12 @@ C_COEF = {2: (-5.668800000000000,),
           5: (7.496443313967647, -10.24680431464352, -33.99990352819905, 11.70890893206160),
           6: (8.083246795921522, -7.981132988064893, -31.52159432874371, 16.31930543123136,
               -6.058818238834054)}
+#: Per stage i >= 2, the rows multiplying the stacked increments U_1..U_{i-1}: a_ij
+#: (stages 2-5) and gamma C_ij.
+STAGE = {i: np.array(([A_COEF[i]] if i <= 5 else []) + [[GAMMA * c for c in C_COEF[i]]])
+         for i in range(2, 7)}
+#: z_{n+1} - z_n = sum(a_5j Uz_j) + Uz_5 + Uz_6, as weights of Uz_1..Uz_6.
+A_COEF_5_Z = np.array([*A_COEF[5], 1.0, 1.0])
 #: Step-size change limits per step, the safety factor, and the estimate's order + 1.
 GROW, SHRINK, SAFETY, EXPONENT = 6.0, 0.2, 0.9, 0.25
 #: A particle fails when its step falls below this fraction of the coupling step.
@@ -55,6 +61,7 @@ class RosenbrockIntegrator(BatchIntegrator):
     def __init__(self, model, solver) -> None:
         super().__init__(model, solver)
         self._layouts: dict = {}     # band index arrays per batch shape
+        self._work = Workspace()     # stage increments and factorisation scratch
 
     def _step(self, Y: np.ndarray, radius: np.ndarray, bc, dt: float, *, T_fixed=None,
               step_hint=None) -> StepResult:
@@ -85,7 +92,7 @@ class RosenbrockIntegrator(BatchIntegrator):
             # -- one RODAS4 step for every active particle ------------------------------
             D, L, U_, Gq = model.jacobian(yb, sub)
             Gq = _Gradient(Gq)
-            lu = factor(D, L, U_, GAMMA * hb, self._layouts)
+            lu = factor(D, L, U_, GAMMA * hb, self._layouts, self._work)
             y_new, z_new, err = self._rodas4(yb, sub, hb, lu, Gq)
             with np.errstate(all="ignore"):
                 scale = atol + rtol * np.maximum(np.abs(yb), np.abs(y_new))
@@ -129,31 +136,42 @@ class RosenbrockIntegrator(BatchIntegrator):
 
         Returns the new state, the quadrature increments (n, n_quad) and the error
         estimate (n, M, V). Stage values may be unphysical; only the result is checked.
+
+        The stage sums are one small GEMM each over the stacked increments (``STAGE``:
+        ``a_ij`` and ``gamma C_ij``), and the solve takes ``gamma h f + gamma sum C_ij U_j``,
+        i.e. ``gamma h`` times the stage equation's right-hand side (the solve is linear).
         """
         model = self.model
+        n = y.shape[0]
+        width = y[0].size
         gh = GAMMA * h
-        inv_h = 1.0 / h
-        U: list[np.ndarray] = []
-        Uz: list[np.ndarray] = []
+        U = self._work.get("U", (6, n, width))        # stage increments, flattened per particle
+        Uz = self._work.get("Uz", (6, n, model.n_quad))
+        flat = y.reshape(n, width)
         Y = y
         with np.errstate(all="ignore"):
             for i in range(1, 7):
-                if 2 <= i <= 5:
-                    Y = y + sum(a * u for a, u in zip(A_COEF[i], U, strict=False))
-                elif i == 6:
-                    Y = Y + U[4]                          # Y_6 = Y_5 + U_5
-                f, g = model.rhs(Y, batch)
                 if i > 1:
-                    coupling = sum(c * u for c, u in zip(C_COEF[i], U, strict=False))
-                    f = f + inv_h[:, None, None] * coupling
-                    g = g + inv_h[:, None] * sum(c * u for c, u in zip(C_COEF[i], Uz,
-                                                                       strict=False))
-                u_i = gh[:, None, None] * lu.solve(f)
-                U.append(u_i)
-                Uz.append(gh[:, None] * (g + _directional(Gq, u_i)))
+                    # rows: a_ij (stages 2-5), gamma C_ij; one pass over the increments
+                    sums = STAGE[i] @ U[:i - 1].reshape(i - 1, n * width)
+                    if i <= 5:
+                        Y = (sums[0].reshape(n, width) + flat).reshape(y.shape)
+                    else:
+                        Y = Y + U[4].reshape(y.shape)              # Y_6 = Y_5 + U_5
+                f, g = model.rhs(Y, batch)
+                f = f.reshape(n, width)
+                f *= gh[:, None]
+                g *= gh[:, None]
+                if i > 1:
+                    f += sums[-1].reshape(n, width)
+                    g += np.tensordot(STAGE[i][-1], Uz[:i - 1], axes=1)
+                u_i = lu.solve(f.reshape(y.shape), out=U[i - 1].reshape(y.shape))
+                Uz[i - 1] = g
+                Uz[i - 1] += gh[:, None] * _directional(Gq, u_i)
         # Y_6 = y + sum(a_5j U_j) + U_5 and y_{n+1} = Y_6 + U_6; the same for the quadratures
-        z_new = sum(a * u for a, u in zip(A_COEF[5], Uz, strict=False)) + Uz[4] + Uz[5]
-        return Y + U[5], z_new, U[5]
+        z_new = np.tensordot(A_COEF_5_Z, Uz, axes=1)
+        err = U[5].reshape(y.shape)
+        return Y + err, z_new, err
 
 
 class _Gradient:

@@ -421,7 +421,8 @@ class PorousParticle:
         n, m, v = Y.shape
         vol = batch.volume
         q *= vol[..., None]                                               # kmol/s per node
-        flow = (X[:, 1:, :] - X[:, :-1, :]) * batch.conductance
+        flow = np.subtract(X[:, 1:, :], X[:, :-1, :])
+        flow *= batch.conductance
         if self.conductivity_law is not None:      # lambda of a face: mean of its nodes'
             lam = self._node_conductivity(T, batch)
             flow[..., 0] *= 0.5 * (lam[:, 1:] + lam[:, :-1])
@@ -488,14 +489,24 @@ class PorousParticle:
         dq *= vol[..., None, None]
         # d source_v / d Y_w = sum_r S_rv dq_r/dY_w: a short loop over reactions of
         # broadcast products (einsum and stacked matmul are slow for these small blocks)
-        diag = np.zeros((n, m, v, v))
+        # (the first reaction writes the arrays: no zero fill, no temporary of the blocks' size)
+        diag = np.zeros((n, m, v, v)) if not len(self._source_matrix) else np.empty((n, m, v, v))
+        work = np.empty_like(diag) if len(self._source_matrix) > 1 else None
         rxn_heat = np.zeros((n, m, v))
+        first_heat = True
         for r, (S_r, heat_r) in enumerate(zip(self._source_matrix, self._heat_of_reaction,
                                              strict=True)):
             dq_r = dq[:, :, r, :]
-            diag += S_r[:, None] * dq_r[:, :, None, :]          # one contiguous pass
+            if r == 0:
+                np.multiply(S_r[:, None], dq_r[:, :, None, :], out=diag)   # one contiguous pass
+            else:
+                diag += np.multiply(S_r[:, None], dq_r[:, :, None, :], out=work)
             if heat_r:
-                rxn_heat += heat_r * dq_r
+                if first_heat:
+                    np.multiply(heat_r, dq_r, out=rxn_heat)
+                    first_heat = False
+                else:
+                    rxn_heat += heat_r * dq_r
         if batch.kirchhoff is not None:
             diag[:, :, 0, :] -= batch.kirchhoff[..., None] * np.einsum(
                 "nmrv,r->nmv", dq, self._capacity_change)
