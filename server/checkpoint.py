@@ -110,6 +110,13 @@ ARRAYS: dict[str, ArraySpec] = {
     "state.N_resize": ArraySpec("<f8", "(n,K)", "kmol", "moles added or removed by radius "
                                 "changes since the previous step (scenes with species only)",
                                 required=False),
+    "state.accuracy_spent": ArraySpec("<f8", "(n,)", "K", "`auto` with `solver.accuracy`: "
+                                      "bound on the error earlier skipping or lumping left "
+                                      "in the particle (0 if absent)", required=False),
+    "state.episode_error": ArraySpec("<f8", "(n,)", "K", "`auto` with `solver.accuracy`: "
+                                     "largest error bound of the particle's current skipped "
+                                     "or lumped episode, -1 = resolved (-1 if absent)",
+                                     required=False),
     "integrator.exact_cache": ArraySpec(
         "<f8", "(c,3)", "s, m, W/(m^2 K)",
         "(dt, radius, h) of the exact propagator classes cached, least recently used first",
@@ -318,8 +325,9 @@ def read_checkpoint(path: str | os.PathLike) -> Checkpoint:
     expected = {"ids": (n,), "radius": (n,), "time": (n,), "T": (n, m), "Q_surface": (n,),
                 **{_BOUNDARY_PREFIX + b: (n, gas) if b in SPECIES_BOUNDARY_DEFAULTS else (n,)
                    for b in boundary}}
-    if "state.E_resize" in members:       # absent from files written before it existed
-        expected["state.E_resize"] = (n,)
+    for name in ("state.E_resize", "state.accuracy_spent", "state.episode_error"):
+        if name in members:               # absent from files written before they existed
+            expected[name] = (n,)
     if chem is not None:
         expected.update({"state.C": (n, m, len(chem.species)), "state.Q_reaction": (n,),
                          "state.N_surface": (n, gas), "state.step_hint": (n,),

@@ -4,7 +4,10 @@ All per-particle data live in contiguous arrays with spare capacity; row ``k``
 of every array belongs to the same particle. Insertion appends; removal moves
 the last rows into the holes, so rows stay dense. Every particle carries its
 own time. The id -> row map is a sorted index rebuilt lazily after a change,
-so look-ups are vectorised (no Python loop over particles).
+so look-ups are vectorised (no Python loop over particles); the rows of the
+last large look-up are remembered. Row order is internal: the system may
+permute rows (:meth:`ParticleStore.permute`) to keep particles stepped together
+adjacent.
 """
 
 from __future__ import annotations
@@ -35,6 +38,10 @@ def check_unique(ids: np.ndarray, field: str = "ids") -> None:
         if dup.size:
             raise ParscaleError(ErrorCode.DUPLICATE_ID, "ids must be unique", field,
                                 np.unique(dup))
+
+
+#: Look-ups of at least this many ids are remembered until the next change of the rows.
+LOOKUP_CACHE_MIN = 64
 
 
 class ParticleStore:
@@ -76,6 +83,7 @@ class ParticleStore:
         self._extras = {k: np.empty((cap, *shape)) for k, (shape, _) in (extras or {}).items()}
         self._sorted_ids: np.ndarray | None = None
         self._sorted_rows: np.ndarray | None = None
+        self._last_lookup: tuple[np.ndarray, np.ndarray] | None = None
 
     # -- views ---------------------------------------------------------------
     @property
@@ -131,6 +139,9 @@ class ParticleStore:
         ids = np.asarray(ids, np.int64)
         if ids.size == self.n and np.array_equal(ids, self.ids):
             return np.arange(self.n)
+        last = self._last_lookup
+        if last is not None and last[0].shape == ids.shape and np.array_equal(last[0], ids):
+            return last[1].copy()
         check_unique(ids, field)
         if self._sorted_ids is None:
             order = np.argsort(self.ids, kind="stable")
@@ -142,7 +153,10 @@ class ParticleStore:
         if not found.all():
             raise ParscaleError(ErrorCode.UNKNOWN_ID, "no particle with these ids", field,
                                 ids[~found])
-        return self._sorted_rows[pos_c]
+        rows = self._sorted_rows[pos_c]
+        if ids.size >= LOOKUP_CACHE_MIN:      # a DEM rank sends the same ids step after step
+            self._last_lookup = (ids.copy(), rows.copy())
+        return rows
 
     def contains(self, ids: np.ndarray) -> np.ndarray:
         """Boolean mask: which of ``ids`` are held."""
@@ -194,6 +208,17 @@ class ParticleStore:
         self.n = new_n
         self._changed()
 
+    def permute(self, start: int, order: np.ndarray) -> None:
+        """Reorder the rows ``start .. start + len(order) - 1`` by ``order``.
+
+        Row ``start + i`` gets the particle of row ``start + order[i]`` (``order`` is a
+        permutation of ``0 .. len(order) - 1``); ids follow their rows.
+        """
+        block = slice(start, start + order.size)
+        for arr in self._arrays():
+            arr[block] = arr[block][order]
+        self._changed()
+
     def _arrays(self) -> list[np.ndarray]:
         return [self._ids, self._radius, self._time, self._T, self._q_surface,
                 *self._boundary.values(), *self._extras.values()]
@@ -216,4 +241,4 @@ class ParticleStore:
 
     def _changed(self) -> None:
         self.version += 1
-        self._sorted_ids = self._sorted_rows = None
+        self._sorted_ids = self._sorted_rows = self._last_lookup = None

@@ -9,13 +9,14 @@ changes anything; errors name the field, the ids and what was expected.
 from __future__ import annotations
 
 from collections.abc import Iterable, Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
 from parscale.protocol.errors import ErrorCode, ParscaleError
 from parscale.protocol.fields import OUTPUT_FIELDS
 from parscale.server.integrators import INTEGRATORS, StepReport
+from parscale.server.integrators.auto import ACCURACY_STATE
 from parscale.server.integrators.shrinking_core import ShrinkingCoreIntegrator
 from parscale.server.models.heat import HeatConduction
 from parscale.server.models.porous import PorousParticle
@@ -29,6 +30,7 @@ from parscale.server.validation import (
     check_radius,
     per_gas_species,
     per_particle,
+    permuted_block,
     row_block,
 )
 
@@ -41,6 +43,8 @@ HEAT_ONLY_OUTPUTS = ("energy", "E_resize")
 PROFILE_SPECIES_OUTPUTS = ("c_mean", "c_surface", "c_profile", "N_resize")
 #: Integrators that run scenes with species (``auto`` means ``rosenbrock`` there).
 REACTIVE_INTEGRATORS = ("rosenbrock", "cvode")
+#: Blocks of at least this many rows are kept sorted by the integrator's row labels.
+GROUP_MIN_ROWS = 256
 
 
 @dataclass
@@ -176,6 +180,10 @@ class ParticleSystem:
                                 "integrator", "solver.integrator")
         self.integrator = self.core_stepper if name == "shrinking_core" else \
             INTEGRATORS[name](self.model, scene.solver)
+        #: the per-particle ledger of ``auto``'s accuracy target, if it keeps one
+        self.ledger = tuple(ACCURACY_STATE) if getattr(self.integrator, "tracks_accuracy",
+                                                       False) else ()
+        extras.update({k: ((), ACCURACY_STATE[k]) for k in self.ledger})
         self.store = ParticleStore(scene.grid.nodes, defaults, extras=extras)
         #: boundary fields this scene accepts (``T_reset`` always)
         self.boundary_fields = scene.boundary_fields
@@ -407,6 +415,13 @@ class ParticleSystem:
             self.store.extra("N_resize")[rows] = 0.0
         self._apply_boundary(rows, values)
         sel = row_block(rows)             # a slice for a contiguous block: views, no gather
+        request_ids, position = ids, None
+        if not isinstance(sel, slice):    # the rows of a block in another order: step the block
+            block = permuted_block(rows)  # through views, reorder only per-particle results
+            if block is not None:
+                sel, position = block, rows - block.start
+                rows = np.arange(block.start, block.stop)
+                ids = self.store.ids[sel].copy()
         if self.reactive:
             report = self._advance_reactive(rows, sel, dt)
         elif self.core is not None:
@@ -419,8 +434,33 @@ class ParticleSystem:
         for method, count in report.methods.items():
             self.method_counts[method] = self.method_counts.get(method, 0) + count
         known = report.known if report.known and bool(ok.all()) else None
-        return AdvanceResult(ids, ok, self.outputs(ids, outputs, rows=rows, sel=sel,
-                                                   known=known), report, ids[~ok])
+        out = self.outputs(ids, outputs, rows=rows, sel=sel, known=known)
+        if position is not None:          # back to the order of the request
+            out = {name: np.ascontiguousarray(value[position]) for name, value in out.items()}
+            report = replace(report, ok=ok[position], Q_mean=report.Q_mean[position],
+                             extra=None if report.extra is None else report.extra[position],
+                             known={k: v[position] for k, v in report.known.items()})
+            ok = report.ok
+        if isinstance(sel, slice):
+            self._keep_groups_together(sel)
+        return AdvanceResult(request_ids, ok, out, report, request_ids[~ok])
+
+    def _keep_groups_together(self, block: slice) -> None:
+        """Sort the rows of a stepped block by the integrator's :meth:`row_labels`.
+
+        Rows integrated together then form blocks, stepped through views next time
+        (the request's order does not matter: see :meth:`advance`). Only blocks of
+        :data:`GROUP_MIN_ROWS` or more are sorted, and only when their groups are split
+        into many runs, so rows that change group now and then cost no sort.
+        """
+        n = block.stop - block.start
+        labels = self.integrator.row_labels() if n >= GROUP_MIN_ROWS else None
+        if labels is None or labels.size != n:
+            return
+        runs = int(np.count_nonzero(labels[1:] != labels[:-1])) + 1
+        if runs <= 2 * int(labels.max()) + 2 + n // GROUP_MIN_ROWS:
+            return
+        self.store.permute(block.start, np.argsort(labels, kind="stable"))
 
     def _advance_heat(self, rows: np.ndarray, sel: slice | np.ndarray, dt: float,
                       heat_source: np.ndarray | None = None) -> StepReport:
@@ -437,7 +477,8 @@ class ParticleSystem:
             surface_start = T[:, -1].copy()
             jump = self.model.surface_energy_jump(radius, surface_start, bc["T_wall"])
             T[:, -1] = bc["T_wall"]
-        report = self.integrator.advance(T, radius, bc, dt)   # writes only successful rows
+        ledger = {k: store.extra(k)[sel] for k in self.ledger}   # updated in place
+        report = self.integrator.advance(T, radius, bc, dt, **ledger)   # writes successful rows
         ok = report.ok
         all_ok = bool(ok.all())
         if not all_ok and self.model.dirichlet:
@@ -445,6 +486,8 @@ class ParticleSystem:
         q_mean = report.Q_mean + jump / dt
         if not view:
             store.T[rows] = T
+            for name, values in ledger.items():
+                store.extra(name)[rows] = values
         done = sel if all_ok else rows[ok]
         store.Q_surface[done] = q_mean if all_ok else q_mean[ok]
         store.time[done] += dt
@@ -653,6 +696,11 @@ class ParticleSystem:
                                 f"expected shape ({ids.size}, {scene.grid.nodes}), got {T.shape}",
                                 "T")
         extras = dict(state.extras)
+        for name, initial in ACCURACY_STATE.items():   # a ledger only where it is kept
+            if name in system.ledger:
+                extras.setdefault(name, np.full(ids.size, initial))
+            else:
+                extras.pop(name, None)
         if set(extras) != set(system.store.extra_names):
             raise ParscaleError(ErrorCode.CONFIG, "expected the state arrays "
                                 f"{', '.join(system.store.extra_names)} for this "

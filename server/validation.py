@@ -26,6 +26,14 @@ def row_block(rows: np.ndarray) -> slice | np.ndarray:
     return rows
 
 
+def permuted_block(rows: np.ndarray) -> slice | None:
+    """``slice(a, b)`` if the distinct ``rows`` are ``a .. b-1`` in any order, else None."""
+    if rows.size < 2:
+        return None
+    lo, hi = int(rows.min()), int(rows.max())
+    return slice(lo, hi + 1) if hi - lo + 1 == rows.size else None
+
+
 def per_particle(name: str, value, k: int, ids: np.ndarray | None = None) -> np.ndarray:
     """Return ``value`` as a finite float64 array of shape (k,) (scalars broadcast)."""
     arr = np.asarray(value, dtype=float) if not isinstance(value, np.ndarray) else value

@@ -583,3 +583,35 @@ if __name__ == "__main__":  # print the generated blocks of server/CHECKPOINT.md
     for block_name, block in generated_blocks().items():
         print(f"<!-- BEGIN GENERATED {block_name} -->\n{block}\n"
               f"<!-- END GENERATED {block_name} -->\n")
+
+
+def test_the_accuracy_ledger_of_auto_is_saved_and_the_run_continues_bit_for_bit(tmp_path):
+    """auto with solver.accuracy keeps a per-particle ledger of the error its skipping and
+    lumping spent (and sorts its rows into blocks): both survive a checkpoint, so the
+    restored run makes the same choices; without the ledger it would not."""
+    scene = Scene.from_dict({"grid": {"nodes": 12}, "boundary": {"h_fluid": 100.0},
+                             "material": {"density": 1000.0, "heat_capacity": 300.0,
+                                          "conductivity": 1.0},
+                             "solver": {"accuracy": 0.1}})
+    n = 600
+    rng = np.random.default_rng(8)
+    data = [{"T_fluid": 600.0 + 3.0 * np.sin(0.3 * k) + rng.normal(0.0, 0.3, n)}
+            for k in range(30)]
+
+    def run(system, k0, k1):
+        return [system.advance(np.arange(n), DT, data[k], outputs=OUTPUTS) for k in range(k0, k1)]
+
+    a = ParticleSystem(scene)
+    a.add(np.arange(n), np.where(np.arange(n) % 2 == 0, 1e-5, 5e-3), 600.0)
+    run(a, 0, 15)
+    assert (a.store.extra("accuracy_spent") > 0).any()
+    write_checkpoint(tmp_path / "a.npz", a)
+    assert {"accuracy_spent", "episode_error"} <= set(read_checkpoint(tmp_path / "a.npz")
+                                                      .state.extras)
+    b = restore_system(tmp_path / "a.npz")
+    for ra, rb in zip(run(a, 15, 30), run(b, 15, 30), strict=True):
+        assert ra.report.methods == rb.report.methods
+        for name in OUTPUTS:
+            assert np.array_equal(ra.outputs[name], rb.outputs[name]), name
+    exact = restore_system(tmp_path / "a.npz", integrator="exact")   # no ledger there
+    assert "accuracy_spent" not in exact.store.extra_names

@@ -209,3 +209,93 @@ def test_auto_skips_particles_in_equilibrium_until_their_data_change():
     res = s.advance(np.arange(4), 1e-2, {"T_fluid": 500.0})        # data change: integrated
     assert "skipped" not in res.report.methods
     np.testing.assert_array_equal(s.store.time, 2e-2)
+
+
+def test_a_block_requested_in_another_order_steps_through_views_and_answers_in_that_order():
+    """ids of a contiguous block of rows in a shuffled order: the block is stepped in row
+    order (views) and every per-particle result comes back in the order of the request,
+    bit for bit what stepping in row order gives, failed ids included."""
+    rng = np.random.default_rng(3)
+    n = 12
+    a, b = make_system(6, n=n, T0=500.0), make_system(6, n=n, T0=500.0)
+    b.integrator = FailOdd(b.model, b.scene.solver)
+    a.integrator = FailOdd(a.model, a.scene.solver)
+    order = rng.permutation(n)
+    T_fluid = rng.uniform(300.0, 700.0, n)
+    names = ["T_surface", "T_mean", "Q_surface", "time", "T_profile"]
+    ra = a.advance(np.arange(n), 1e-3, {"T_fluid": T_fluid}, outputs=names)
+    rb = b.advance(order, 1e-3, {"T_fluid": T_fluid[order]}, outputs=names)
+    np.testing.assert_array_equal(rb.ids, order)
+    np.testing.assert_array_equal(rb.ok, ra.ok[order])
+    np.testing.assert_array_equal(rb.failed_ids, order[~ra.ok[order]])
+    np.testing.assert_array_equal(rb.report.ok, rb.ok)
+    for name in names:
+        np.testing.assert_array_equal(rb.outputs[name], ra.outputs[name][order], err_msg=name)
+    np.testing.assert_array_equal(b.store.T, a.store.T)
+
+
+def test_rows_of_one_propagator_class_are_kept_together_and_results_do_not_change():
+    """Radii alternating between two classes: after a step the store holds each class as
+    one block (stepped through views, no gathers); the outputs, asked in id order, equal
+    those of a system whose particles were added class by class, over steps with data
+    changing every step; a get by id still finds every particle."""
+    from parscale.server.system import GROUP_MIN_ROWS
+
+    rng = np.random.default_rng(4)
+    n = 2 * GROUP_MIN_ROWS
+    radius = np.where(np.arange(n) % 2 == 0, 1e-3, 4e-3)
+    T0 = rng.uniform(400.0, 800.0, n)
+    mixed = make_system(10, n=0)
+    mixed.add(np.arange(n), radius, T0)
+    by_class = make_system(10, n=0)
+    first = np.argsort(radius, kind="stable")
+    by_class.add(first, radius[first], T0[first])
+    ids = np.arange(n)
+    names = ["T_surface", "T_centre", "T_mean", "Q_surface", "energy"]
+    for step in range(5):
+        bc = {"T_fluid": rng.uniform(300.0, 700.0, n), "h_fluid": rng.choice([20.0, 20.0], n)}
+        ra = mixed.advance(ids, 1e-3, bc, outputs=names)
+        rb = by_class.advance(ids, 1e-3, bc, outputs=names)
+        if step == 0:
+            runs = np.count_nonzero(np.diff(mixed.store.radius)) + 1
+            assert runs == 2, "the classes should now be blocks"
+        for name in names:
+            np.testing.assert_allclose(ra.outputs[name], rb.outputs[name], rtol=1e-13,
+                                       atol=1e-13, err_msg=name)
+    np.testing.assert_array_equal(mixed.outputs(ids, ["radius"])["radius"], radius)
+    assert ra.report.counters["classes"] == 2
+
+
+def test_auto_keeps_lumped_and_resolved_rows_apart_and_stays_within_its_accuracy():
+    """A large mixed batch (half Bi 1e-3, half Bi 0.5, interleaved by id): the store is sorted
+    into a lumped and a resolved block, and every output stays within solver.accuracy of
+    the exact propagator over steps with fluctuating fluid temperatures."""
+    from parscale.server.scene import Scene
+    from parscale.server.system import GROUP_MIN_ROWS, ParticleSystem
+
+    rng = np.random.default_rng(6)
+    n = 2 * GROUP_MIN_ROWS
+    radius = np.where(np.arange(n) % 2 == 0, 1e-5, 5e-3)
+
+    def system(integrator, accuracy=None):
+        s = ParticleSystem(Scene.from_dict({
+            "grid": {"nodes": 20}, "boundary": {"h_fluid": 100.0},
+            "material": {"density": 1000.0, "heat_capacity": 300.0, "conductivity": 1.0},
+            "solver": {"integrator": integrator, **({"accuracy": accuracy} if accuracy else {})}}))
+        s.add(np.arange(n), radius, 600.0)
+        return s
+
+    auto, exact = system("auto", 0.1), system("exact")
+    ids = np.arange(n)
+    names = ["T_surface", "T_centre", "T_mean"]
+    worst = 0.0
+    for k in range(60):
+        bc = {"T_fluid": 600.0 + 5.0 * np.sin(0.05 * k) + rng.normal(0, 0.5, n)}
+        a = auto.advance(ids, 1e-3, bc, outputs=names)
+        b = exact.advance(ids, 1e-3, bc, outputs=names)
+        worst = max(worst, max(np.abs(a.outputs[m] - b.outputs[m]).max() for m in names))
+    assert worst <= 0.1
+    small = auto.store.radius < 1e-4            # interleaved by id: n runs before the sort
+    assert np.count_nonzero(np.diff(small)) < 8, "lumped and resolved rows should be blocks"
+    assert a.report.methods.get("lumped", 0) + a.report.methods.get("skipped", 0) >= n // 2
+    assert a.report.methods["exact"] == n // 2

@@ -9,19 +9,53 @@ new classes per step are always worth building.
 
 from __future__ import annotations
 
+import time
+from collections.abc import Iterator, Mapping
+
 import numpy as np
 from parscale.server.integrators.base import BatchIntegrator, StepReport, StepResult
 from parscale.server.integrators.common import check_class_keys
 from parscale.server.integrators.cvode import CvodeIntegrator
 from parscale.server.integrators.exact import ExactIntegrator
-from parscale.server.integrators.lumped import LumpedIntegrator, predicted_error
+from parscale.server.integrators.lumped import (
+    LumpedConstants,
+    LumpedIntegrator,
+    drive_error,
+    has_flows,
+    lumped_step,
+)
 from parscale.server.models.heat import Boundary, HeatConduction
 from parscale.server.scene import SolverSpec
+from parscale.server.validation import row_block
 
 #: Building one propagator class costs about as much as this many particle-steps of CVODE.
 CLASS_BUILD_COST = 64.0
 #: New classes per step that are always built (they are cached for the next steps).
 FREE_CLASSES = 16
+
+
+#: Per-particle ledger of the accuracy target (see :meth:`AutoIntegrator.advance`): the
+#: store arrays and their initial values.
+ACCURACY_STATE = {"accuracy_spent": 0.0, "episode_error": -1.0}
+
+
+class RowsOf(Mapping):
+    """The boundary arrays of some rows of a batch, each gathered on first use."""
+
+    def __init__(self, bc: Boundary, rows: np.ndarray) -> None:
+        self._bc, self._rows, self._taken = bc, rows, {}
+
+    def __getitem__(self, name: str) -> np.ndarray:
+        taken = self._taken.get(name)
+        if taken is None:
+            taken = self._taken[name] = self._bc[name][self._rows]
+        return taken
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(self._bc)
+
+    def __len__(self) -> int:
+        return len(self._bc)
 
 
 class AutoIntegrator(BatchIntegrator):
@@ -36,6 +70,7 @@ class AutoIntegrator(BatchIntegrator):
         self.lumped = (LumpedIntegrator(model, solver) if solver.accuracy is not None
                        and model.is_linear and not model.dirichlet else None)
         self._last_keys: np.ndarray | None = None
+        self._labels: np.ndarray | None = None
 
     def choose(self, radius: np.ndarray, bc: Boundary, dt: float) -> BatchIntegrator:
         """The integrator this batch will use.
@@ -76,35 +111,87 @@ class AutoIntegrator(BatchIntegrator):
             self.exact.import_memory(memory)
         self._last_keys = last
 
+    @property
+    def tracks_accuracy(self) -> bool:
+        """Whether this integrator keeps the per-particle :data:`ACCURACY_STATE`."""
+        return self.lumped is not None
+
     def advance(self, T: np.ndarray, radius: np.ndarray, bc: Boundary, dt: float,
-                **context) -> StepReport:
+                accuracy_spent: np.ndarray | None = None,
+                episode_error: np.ndarray | None = None) -> StepReport:
         """Advance with the chosen method(s); ``report.methods`` counts particles per method.
 
-        ``auto`` runs plain heat scenes only (with species the system uses ``rosenbrock``),
-        so there is no ``context`` to pass on.
+        With ``solver.accuracy`` set, particles are skipped (state unchanged, no heat
+        flow: no imposed or contact flow, no source, every node near ``T_fluid``) or
+        lumped where the error this costs, added to what earlier skipping or lumping
+        left in the profile, stays within the accuracy; the rest take the resolved
+        method. The ledger (:data:`ACCURACY_STATE`, K, shape (n,), updated in place):
 
-        With ``solver.accuracy`` set: particles in equilibrium (every node within the
-        accuracy of ``T_fluid``, no imposed or contact flow, no source) are not integrated
-        ("skipped": state unchanged, no heat flow); particles whose predicted lumped error
-        (:func:`~parscale.server.integrators.lumped.predicted_error`) fits take the lumped
-        model; the rest the resolved method.
+        * ``accuracy_spent``: bound on what earlier cheap episodes left in the state.
+          Entering an episode adds the spread ``|T_surface - T_centre|`` the parabola
+          may replace; leaving adds the episode's error; while resolved it decays with
+          the particle's slowest (lumped) rate ``exp(-k dt)``, since the heat equation
+          damps every deviation at least that fast.
+        * ``episode_error``: the largest per-step bound of the current episode (-1:
+          resolved), :func:`~parscale.server.integrators.lumped.drive_error` when lumped,
+          ``2 max |T - T_fluid|`` when skipped (both runs stay within the hull of the
+          nodes and the fluid temperatures).
+
+        Without the ledger arrays every particle counts as entering afresh.
         """
         n = T.shape[0]
         if self.lumped is not None and n:
-            skip = self.equilibrium(T, bc)
-            lump = ~skip & (predicted_error(self.model, T, radius, bc) <= self.solver.accuracy)
+            skip, lump, T_mean, constants = self._decide(T, radius, bc, dt,
+                                                         accuracy_spent, episode_error)
             if skip.any() or lump.any():
-                return self._partition(skip, lump, T, radius, bc, dt)
+                return self._partition(skip, lump, T, T_mean, radius, bc, dt, constants)
         chosen = self.choose(radius, bc, dt) if n else self.cvode
-        return self._run(chosen, T, radius, bc, dt)
+        report = self._run(chosen, T, radius, bc, dt)
+        self._labels = chosen.row_labels()
+        return report
 
-    def equilibrium(self, T: np.ndarray, bc: Boundary) -> np.ndarray:
-        """Particles with nothing to integrate at the accuracy target, shape (n,) bool."""
-        quiet = (bc["Q_contact"] == 0.0) & (bc["Q_imposed"] == 0.0) & (bc["q_source"] == 0.0)
-        if not quiet.any():
-            return quiet
-        spread = np.abs(T - bc["T_fluid"][:, None]).max(axis=1)
-        return quiet & (spread <= self.solver.accuracy)
+    def _decide(self, T, radius, bc, dt, spent, episode):
+        """Masks of the particles to skip and to lump, and the ledger update (in place)."""
+        n = T.shape[0]
+        acc = self.solver.accuracy
+        spent = np.zeros(n) if spent is None else spent
+        episode = np.full(n, -1.0) if episode is None else episode
+        T_mean = self.model.mean_temperature(T)
+        constants = self.lumped.constants(radius, bc["h_fluid"], dt)
+        entering = episode < 0.0
+        so_far = np.maximum(episode, 0.0)
+        base = np.where(entering, np.abs(T[:, -1] - T[:, 0]), 0.0)
+        base += spent
+        lump_error = drive_error(radius, bc, T_mean, constants)
+        lump = base + np.maximum(so_far, lump_error) <= acc
+        skip_error = self.equilibrium_error(T, bc, T_mean, acc - base)
+        skip = base + np.maximum(so_far, skip_error) <= acc
+        lump &= ~skip
+        cheap = skip | lump
+        leaving = ~cheap & ~entering
+        spent += np.where(entering, base - spent, 0.0) * cheap      # the spread, on entry
+        spent += np.where(leaving, so_far, 0.0)
+        spent *= np.where(cheap, 1.0, constants.decay)
+        episode[...] = np.where(cheap, np.maximum(so_far, np.where(skip, skip_error, lump_error)),
+                                -1.0)
+        return skip, lump, T_mean, constants
+
+    def equilibrium_error(self, T: np.ndarray, bc: Boundary, T_mean: np.ndarray,
+                          within: np.ndarray | float) -> np.ndarray:
+        """``2 max |T - T_fluid|`` (K, shape (n,)) where skipping could fit ``within``, else inf.
+
+        Only particles with no imposed or contact flow and no source qualify. A node
+        deviates from ``T_fluid`` at least as much as the volume mean ``T_mean`` (K)
+        does, so only particles whose mean is close enough have their nodes checked.
+        """
+        deviation = np.abs(T_mean - bc["T_fluid"])
+        quiet = 2.0 * deviation <= within
+        if has_flows(bc) and quiet.any():
+            quiet &= (bc["Q_contact"] == 0.0) & (bc["Q_imposed"] == 0.0) & (bc["q_source"] == 0.0)
+        error = np.full(T.shape[0], np.inf)
+        rows = np.flatnonzero(quiet)
+        error[rows] = 2.0 * np.abs(T[rows] - bc["T_fluid"][rows, None]).max(axis=1)
+        return error
 
     def _run(self, method: BatchIntegrator, T, radius, bc, dt) -> StepReport:
         report = method.advance(T, radius, bc, dt)
@@ -112,30 +199,81 @@ class AutoIntegrator(BatchIntegrator):
             self.totals[f"{method.name}.{key}"] = self.totals.get(f"{method.name}.{key}", 0) + value
         return report
 
-    def _partition(self, skip: np.ndarray, lump: np.ndarray, T, radius, bc, dt) -> StepReport:
-        """Skipped, lumped and resolved particles as sub-batches, one report."""
+    def _partition(self, skip: np.ndarray, lump: np.ndarray, T: np.ndarray, T_mean: np.ndarray,
+                   radius: np.ndarray, bc: Boundary, dt: float,
+                   constants: LumpedConstants) -> StepReport:
+        """Skipped, lumped and resolved particles, one report (``T_mean``: start means, K).
+
+        Lumped particles need only their means: their profiles are written, not read.
+        Where the lumped (with the skipped) and the resolved rows each form a block of
+        the batch, as they do once the system has sorted its rows by
+        :meth:`row_labels`, both are stepped through views; otherwise gathered.
+        """
+        start = time.perf_counter()
         n = T.shape[0]
         ok = np.ones(n, bool)
         q = np.zeros(n)                           # skipped: no heat flow, state unchanged
+        mean_new = T_mean.copy()
         methods: dict[str, int] = {"skipped": int(skip.sum())} if skip.any() else {}
         counters: dict[str, int] = {}
         messages: list[str] = []
-        wall = 0.0
-        for mask, lumped in ((lump, True), (~(skip | lump), False)):
-            if not mask.any():
-                continue
-            sub_T = T[mask]
-            sub_bc = {k: v[mask] for k, v in bc.items()}
-            method = self.lumped if lumped else self.choose(radius[mask], sub_bc, dt)
-            report = self._run(method, sub_T, radius[mask], sub_bc, dt)
-            T[mask] = sub_T
-            ok[mask], q[mask] = report.ok, report.Q_mean
+        known = True
+        cheap = skip | lump
+        labels = np.zeros(n, np.int64)            # 0: lumped or skipped, 1 + class: resolved
+        if lump.any():
+            rows = row_block(np.flatnonzero(cheap if skip.any() else lump))
+            if not isinstance(rows, slice):
+                rows = np.flatnonzero(lump)
+            mine = lump[rows]                     # the lumped ones among these rows
+            R = radius[rows]
+            T1, flux_in, q_lump = lumped_step(T_mean[rows], RowsOf(bc, rows),
+                                              constants.take(rows), dt)
+            amplitude = self.lumped.amplitude(flux_in, R)
+            taken = mine & self.lumped.valid(T1, amplitude) & np.isfinite(q_lump)
+            held = np.flatnonzero(~taken)         # skipped or failed: keep their state
+            if isinstance(rows, slice):
+                held += rows.start
+                kept = T[held]
+                self.lumped.profile(T1, amplitude, out=T[rows])
+                T[held] = kept
+            else:
+                T[rows[taken]] = self.lumped.profile(T1[taken], amplitude[taken])
+            failed = mine & ~taken
+            if failed.any():
+                ok[np.arange(n)[rows][failed]] = False
+                messages += [f"row {int(r)}: the lumped model gave a state that is not physical"
+                             for r in np.arange(n)[rows][failed][:10]]
+            q[rows] = np.where(taken, q_lump, 0.0)
+            mean_new[rows] = np.where(taken, T1, mean_new[rows])
+            if taken.any():
+                methods["lumped"] = int(taken.sum())
+        rows = row_block(np.flatnonzero(~cheap))
+        if not isinstance(rows, slice) or rows.stop > rows.start:
+            view = isinstance(rows, slice)
+            sub_T = T[rows]
+            sub_bc = RowsOf(bc, rows)
+            method = self.choose(radius[rows], sub_bc, dt)
+            report = self._run(method, sub_T, radius[rows], sub_bc, dt)
+            if not view:
+                T[rows] = sub_T
+            ok[rows], q[rows] = report.ok, report.Q_mean
             for name, count in report.methods.items():
                 methods[name] = methods.get(name, 0) + count
             counters.update({f"{report.method}.{k}": v for k, v in report.counters.items()})
-            messages += report.messages
-            wall += report.wall_time
-        return StepReport("auto", ok, q, methods, counters, wall, messages)
+            messages += [f"{m} (of the resolved sub-batch)" for m in report.messages]
+            if "T_mean" in report.known:
+                mean_new[rows] = report.known["T_mean"]
+            else:
+                known = False
+            sub_labels = method.row_labels()
+            labels[rows] = 1 if sub_labels is None else 1 + sub_labels
+        self._labels = labels
+        return StepReport("auto", ok, q, methods, counters, time.perf_counter() - start,
+                          messages, known={"T_mean": mean_new} if known else {})
+
+    def row_labels(self) -> np.ndarray | None:
+        """0 for rows lumped or skipped in the last step; 1 + the resolved method's label."""
+        return self._labels
 
     def _step(self, T, radius, bc, dt) -> StepResult:  # pragma: no cover - advance overrides
         raise NotImplementedError

@@ -160,6 +160,15 @@ class BatchIntegrator(ABC):
         return StepReport(self.name, ok, q, {self.name: n_ok} if n_ok else {}, result.counters,
                           time.perf_counter() - start, messages, extra, result.known)
 
+    def row_labels(self) -> np.ndarray | None:
+        """Which rows of the last batch were integrated together, shape (n,) int, or None.
+
+        Rows with equal labels share a method and its constants (a propagator class,
+        say). The system keeps them adjacent in the store, so that each group is a
+        block stepped through views instead of gathered. None: no preference.
+        """
+        return None
+
     def export_memory(self) -> dict[str, np.ndarray]:
         """What the integrator remembers between steps and bases its choices on.
 

@@ -23,6 +23,7 @@ from parscale.server.integrators.base import BatchIntegrator, StepResult
 from parscale.server.integrators.common import check_class_keys, group_rows, phi_functions
 from parscale.server.models.heat import Boundary, HeatConduction, cube
 from parscale.server.scene import SolverSpec
+from parscale.server.validation import row_block
 
 #: Columns the propagator computes besides the new state: the means over the step of
 #: the surface node and its neighbour (for the surface flow), then outputs of the new state.
@@ -78,8 +79,19 @@ class ExactIntegrator(BatchIntegrator):
                                     for a, b in zip(last[0], columns, strict=True)):
             return last[1], last[2]
         keys, groups = group_rows(*columns)
+        groups = [row_block(rows) for rows in groups]
         self._grouped = ([c.copy() for c in columns], keys, groups) if len(groups) > 1 else None
         return keys, groups
+
+    def row_labels(self) -> np.ndarray | None:
+        """The propagator class of each row of the last batch (None: a single class)."""
+        if self._grouped is None:
+            return None
+        columns, _, groups = self._grouped
+        labels = np.empty(columns[0].shape[0], np.int64)
+        for c, rows in enumerate(groups):
+            labels[rows] = c
+        return labels
 
     def _step(self, T: np.ndarray, radius: np.ndarray, bc: Boundary, dt: float) -> StepResult:
         m = self.model.n_nodes
@@ -95,10 +107,14 @@ class ExactIntegrator(BatchIntegrator):
             T_new = T if in_place else np.empty_like(T)
             np.matmul(X, P[0][1], out=T_new)
             np.matmul(X, P[0][2], out=side)
-        else:
-            in_place = False
-            T_new = np.empty_like(T)
+        else:                                    # X keeps the start state for failed rows
+            in_place = T.flags.c_contiguous
+            T_new = T if in_place else np.empty_like(T)
             for c, rows in enumerate(groups):
+                if isinstance(rows, slice):          # a block of rows: views, no gather
+                    np.matmul(X[rows], P[c][1], out=T_new[rows])
+                    np.matmul(X[rows], P[c][2], out=side[rows])
+                    continue
                 out = X[rows] @ P[c][0]
                 T_new[rows] = out[:, :m]
                 side[rows] = out[:, m:]

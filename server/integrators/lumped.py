@@ -16,10 +16,12 @@ about 0.14 Bi); :func:`predicted_error` is the bound ``auto`` uses.
 
 from __future__ import annotations
 
+from dataclasses import dataclass, fields
+
 import numpy as np
 from parscale.server.integrators.base import BatchIntegrator, StepResult
 from parscale.server.integrators.common import phi_functions
-from parscale.server.models.heat import Boundary, HeatConduction, cube
+from parscale.server.models.heat import Boundary, HeatConduction
 from parscale.server.scene import SolverSpec
 
 #: Error of the corrected model against the resolved profile: right after a jump in the
@@ -36,21 +38,103 @@ def biot(model: HeatConduction, radius: np.ndarray, h: np.ndarray) -> np.ndarray
     return h * radius / model.material.conductivity
 
 
+@dataclass
+class LumpedConstants:
+    """Per-particle constants of the lumped step for radii R, coefficients h and a step dt.
+
+    Arrays of shape (n,): ``area`` 4 pi R^2 (m^2), ``hA`` h A (W/K), ``corr`` 1/(1 + Bi/5),
+    ``capacity`` rho c V (J/K), ``decay`` exp(-k dt) and ``gain`` dt phi1(-k dt) (s) with
+    ``k = h A corr / C``, ``volume`` (m^3), and the factors of :func:`predicted_error`:
+    ``drive_factor`` 0.35 Bi (1) and ``flow_factor`` 0.6 R / lambda (K m^2/W).
+    """
+
+    area: np.ndarray
+    hA: np.ndarray
+    corr: np.ndarray
+    capacity: np.ndarray
+    decay: np.ndarray
+    gain: np.ndarray
+    volume: np.ndarray
+    drive_factor: np.ndarray
+    flow_factor: np.ndarray
+
+    @classmethod
+    def build(cls, model: HeatConduction, radius: np.ndarray, h: np.ndarray,
+              dt: float) -> LumpedConstants:
+        """The constants for radii ``radius`` (m), ``h`` (W/(m^2 K)) and ``dt`` (s)."""
+        lam = model.material.conductivity
+        R = radius
+        area = model.grid.surface_area * R * R
+        bi = biot(model, R, h)
+        corr = 1.0 / (1.0 + bi / 5.0)
+        volume = model.volume(R)
+        capacity = model.material.volumetric_heat_capacity * volume
+        hA = h * area
+        e, p1, _ = phi_functions(-hA * corr / capacity * dt)
+        return cls(area, hA, corr, capacity, e, dt * p1, volume, CONVECTIVE_ERROR * bi,
+                   FLUX_ERROR * R / lam)
+
+    def take(self, rows: slice | np.ndarray) -> LumpedConstants:
+        """The constants of some rows."""
+        return LumpedConstants(*(getattr(self, f.name)[rows] for f in fields(self)))
+
+
+def has_flows(bc: Boundary) -> bool:
+    """Whether any particle has a contact or imposed heat flow or a volumetric source."""
+    return bool(bc["Q_contact"].any() or bc["Q_imposed"].any() or bc["q_source"].any())
+
+
+def drive_error(radius: np.ndarray, bc: Boundary, T_mean: np.ndarray,
+                c: LumpedConstants) -> np.ndarray:
+    """Bound on the lumped model's error from its drive, K, shape (n,).
+
+    ``0.35 Bi |T_fluid - T_mean| + 0.6 (|Q_contact + Q_imposed| / A + |q| R / 3) R / lambda``:
+    what a jump of the boundary data to their current values can cost before the
+    quasi-steady profile forms (see the constants above).
+    """
+    error = np.abs(bc["T_fluid"] - T_mean)
+    error *= c.drive_factor
+    if has_flows(bc):
+        flux = np.abs(bc["Q_contact"] + bc["Q_imposed"]) / c.area + \
+            np.abs(bc["q_source"]) * radius / 3
+        error += c.flow_factor * flux
+    return error
+
+
 def predicted_error(model: HeatConduction, T: np.ndarray, radius: np.ndarray,
                     bc: Boundary) -> np.ndarray:
-    """Bound on the lumped model's error in surface, centre and mean temperature, K, (n,).
+    """Bound on the error of lumping a resolved profile now, K, shape (n,).
 
-    ``0.35 Bi |T_fluid - T_mean| + 0.6 (|Q_contact + Q_imposed| / A + |q| R / 3) R / lambda``,
-    what a jump of the boundary data to its current values can cost before the
-    quasi-steady profile forms (see the constants above), plus the spread
-    ``|T_surface - T_centre|`` of the current profile, which lumping would replace.
+    :func:`drive_error` plus the spread ``|T_surface - T_centre|`` of the current
+    profile, which the parabola replaces.
     """
-    lam = model.material.conductivity
-    area = model.grid.surface_area * radius**2
-    flux = np.abs(bc["Q_contact"] + bc["Q_imposed"]) / area + np.abs(bc["q_source"]) * radius / 3
-    return (CONVECTIVE_ERROR * biot(model, radius, bc["h_fluid"])
-            * np.abs(bc["T_fluid"] - model.mean_temperature(T))
-            + FLUX_ERROR * flux * radius / lam + np.abs(T[:, -1] - T[:, 0]))
+    c = LumpedConstants.build(model, radius, bc["h_fluid"], 1.0)
+    return drive_error(radius, bc, model.mean_temperature(T), c) + np.abs(T[:, -1] - T[:, 0])
+
+
+def lumped_step(T_mean: np.ndarray, bc: Boundary, c: LumpedConstants,
+                dt: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """One exact step of the corrected lumped model from the mean temperatures ``T_mean`` (K).
+
+    Returns the new mean temperature (K), the surface flux at the end of the step
+    (W/m^2, into the particle) that shapes the profile, and the mean surface heat flow
+    over the step (W), each of shape (n,). ``c`` holds the constants for ``dt``.
+    """
+    q_extra = bc["Q_contact"] + bc["Q_imposed"]
+    drive = c.hA * bc["T_fluid"]
+    drive += q_extra                                                 # W
+    drive *= c.corr
+    source = bc["q_source"] * c.volume                               # W
+    rate = (drive + source) / c.capacity                             # K/s at T = 0
+    T1 = c.decay * T_mean
+    T1 += c.gain * rate                                              # exact for constant data
+    flux_in = (bc["T_fluid"] - T1) * (c.hA / c.area)
+    flux_in += q_extra / c.area
+    flux_in *= c.corr
+    # mean surface flow over the step from the model's own energy balance
+    q_mean = (T1 - T_mean) * (c.capacity / dt)
+    q_mean -= source
+    return T1, flux_in, q_mean
 
 
 class LumpedIntegrator(BatchIntegrator):
@@ -63,25 +147,44 @@ class LumpedIntegrator(BatchIntegrator):
             raise ValueError("the lumped model needs a linear flux scene")
         super().__init__(model, solver)
         g = model.grid
-        self._xi2_mean = float(g.volume @ g.xi**2 / g.total_volume)
+        #: node shape of the parabola, xi^2 - <xi^2>, shape (M,)
+        self.shape = g.xi**2 - float(g.volume @ g.xi**2 / g.total_volume)
+        self._basis = np.stack([np.ones_like(self.shape), self.shape])
+        self._constants: tuple | None = None
+
+    def constants(self, radius: np.ndarray, h: np.ndarray, dt: float) -> LumpedConstants:
+        """:class:`LumpedConstants`, kept while radii, h and dt stay the same."""
+        last = self._constants
+        if last is not None and last[2] == dt and last[0].shape == radius.shape and \
+                np.array_equal(last[0], radius) and np.array_equal(last[1], h):
+            return last[3]
+        c = LumpedConstants.build(self.model, radius, h, dt)
+        self._constants = (radius.copy(), h.copy(), dt, c)
+        return c
+
+    def amplitude(self, flux_in: np.ndarray, radius: np.ndarray) -> np.ndarray:
+        """Parabola amplitude ``F_in R / (2 lambda)`` in K for the surface flux ``F_in``."""
+        return flux_in * radius * (0.5 / self.model.material.conductivity)
+
+    def profile(self, T_mean: np.ndarray, amplitude: np.ndarray,
+                out: np.ndarray | None = None) -> np.ndarray:
+        """Node temperatures (n, M) of the parabola with mean ``T_mean`` and ``amplitude``, K.
+
+        One product ``[T_mean, amplitude] @ [1, shape]`` (BLAS writes the rows far faster
+        than a broadcast does).
+        """
+        coefficients = np.stack([T_mean, amplitude], axis=1)
+        return np.matmul(coefficients, self._basis, out=out)
+
+    def valid(self, T_mean: np.ndarray, amplitude: np.ndarray) -> np.ndarray:
+        """Finite and > 0 K everywhere: a parabola in xi^2 is extreme at the centre or surface."""
+        with np.errstate(invalid="ignore"):
+            ends = np.minimum(amplitude * self.shape[0], amplitude * self.shape[-1])
+            return np.isfinite(T_mean) & np.isfinite(amplitude) & (T_mean + ends > 0.0)
 
     def _step(self, T: np.ndarray, radius: np.ndarray, bc: Boundary, dt: float) -> StepResult:
-        model = self.model
-        lam = model.material.conductivity
-        rho_c = model.material.volumetric_heat_capacity
-        R = radius
-        area = model.grid.surface_area * R**2
-        C = rho_c * model.grid.total_volume * cube(R)
-        corr = 1.0 / (1.0 + biot(model, R, bc["h_fluid"]) / 5.0)
-        q_extra = bc["Q_contact"] + bc["Q_imposed"]
-        k = bc["h_fluid"] * area * corr / C                            # 1/s
-        b = (bc["h_fluid"] * area * bc["T_fluid"] + q_extra) * corr / C + bc["q_source"] / rho_c
-        T0 = model.mean_temperature(T)
-        e, p1, _ = phi_functions(-k * dt)
-        T1 = e * T0 + dt * p1 * b                                       # exact for constant b
-        flux_in = (bc["h_fluid"] * (bc["T_fluid"] - T1) + q_extra / area) * corr
-        shape = model.grid.xi**2 - self._xi2_mean
-        T_new = T1[:, None] + (flux_in * R / (2.0 * lam))[:, None] * shape
-        # mean surface flow over the step from the model's own energy balance
-        q_mean = C * (T1 - T0) / dt - bc["q_source"] * model.volume(R)
-        return StepResult(T_new, q_mean, np.ones(T.shape[0], bool))
+        c = self.constants(radius, bc["h_fluid"], dt)
+        T1, flux_in, q_mean = lumped_step(self.model.mean_temperature(T), bc, c, dt)
+        amplitude = self.amplitude(flux_in, radius)
+        return StepResult(self.profile(T1, amplitude), q_mean, self.valid(T1, amplitude),
+                          checked=True, known={"T_mean": T1})
