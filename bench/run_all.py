@@ -28,6 +28,8 @@ from _common import machine_info  # noqa: E402
 SUITE = {
     "heat": ("bench_heat.py", "heat scene: cost per particle-step against N and against "
              "accuracy for every integrator, the original's pattern as baseline"),
+    "nonlinear": ("bench_nonlinear.py", "nonlinear heat scene (lambda(T), c_p(T)): ros2 "
+                  "against batch CVODE, cost per particle-step against error"),
     "skip": ("bench_skip.py", "skipping: a mixed scene, auto with an accuracy target against "
              "the fully resolved run"),
     "stiff": ("bench_stiff.py", "reactive stiff scenes: ignition at different times, failures, "

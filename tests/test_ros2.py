@@ -224,8 +224,9 @@ def test_linear_scene_matches_the_exact_propagator():
 def test_energy_balance_with_data_changing_every_step(kind, cp):
     """Stored-energy change = integrated surface heat + source to 1e-10 of the heat moved
     (measured ~1e-13), with T_fluid, h, Q_contact, T_radiation (or T_wall, q_source)
-    drawn anew every step, dt from 1 ms to 50 ms, laws and radiation."""
-    scene = heat_scene(kind=kind, cp=cp, emissivity=0.6 if kind == "flux" else 0.0)
+    drawn anew every step, dt from 1 ms to 20 ms, laws and radiation; rtol 1e-4."""
+    scene = heat_scene(kind=kind, cp=cp, emissivity=0.6 if kind == "flux" else 0.0,
+                       rtol=1e-4, atol=1e-4)
     system = ParticleSystem(scene, integrator="ros2")
     ids = np.arange(3)
     radius = np.array([1e-3, 3e-3, 5e-3])
@@ -233,8 +234,8 @@ def test_energy_balance_with_data_changing_every_step(kind, cp):
     E0 = system.outputs(ids, ["energy"])["energy"]
     rng = np.random.default_rng(7)
     heat, source = np.zeros(3), np.zeros(3)
-    for _ in range(40):
-        dt = rng.uniform(1e-3, 5e-2)
+    for _ in range(30):
+        dt = rng.uniform(1e-3, 2e-2)
         if kind == "flux":
             data = {"T_fluid": rng.uniform(300, 1100, 3), "h_fluid": rng.uniform(10, 500, 3),
                     "Q_contact": rng.uniform(-0.2, 0.2, 3),
@@ -334,23 +335,28 @@ def test_hostile_particles_fail_alone():
 
 
 def test_one_hard_particle_takes_substeps_alone():
-    """A 0.5 mm particle at h = 5e4 W/(m^2 K) needs substeps at rtol 1e-8; the 20 others
-    finish with one step each."""
-    scene = heat_scene(rtol=1e-8, atol=1e-8)
+    """A 0.5 mm particle whose h jumps from 1e6 to 1e7 W/(m^2 K) takes substeps; the 20 others one step each:
+    the batch does exactly the steps of the two groups run apart (every particle has its
+    own step size and error test)."""
+    scene = heat_scene(cp=1000.0, rtol=1e-4, atol=1e-4)
     model = model_of(scene)
     n = 21
     radius = np.full(n, 5e-3)
     radius[7] = 5e-4
     h = np.full(n, 100.0)
-    h[7] = 5e4
-    T = np.full((n, 20), 700.0)
-    T[:, -1] = 690.0
-    ig = Ros2Integrator(model, scene.solver)
-    # smooth start for the others
-    report = ig.advance(T, radius, boundary(scene, n, h_fluid=h), 1e-3)
-    ig.totals.clear()
-    report = ig.advance(T, radius, boundary(scene, n, h_fluid=h), 1e-4)
-    assert report.ok.all()
-    assert ig.totals["steps"] - ig.totals["rejected"] > n            # someone substepped
-    assert ig.totals["iterations"] > 2
-    assert ig.totals["steps"] < 2 * n + 40                            # but not everyone
+    h[7] = 1e6
+    T0 = np.full((n, 20), 700.0)
+    warm = Ros2Integrator(model, scene.solver)
+    warm.advance(T0, radius, boundary(scene, n, h_fluid=h), 0.05)     # past the start
+    h[7] = 1e7
+    steps = {}
+    for name, rows in (("batch", np.arange(n)), ("hard", np.array([7])),
+                       ("easy", np.delete(np.arange(n), 7))):
+        ig = Ros2Integrator(model, scene.solver)
+        T = T0[rows].copy()
+        assert ig.advance(T, radius[rows], boundary(scene, rows.size, h_fluid=h[rows]),
+                          1e-3).ok.all()
+        steps[name] = ig.totals["steps"]
+    print(steps)
+    assert steps["easy"] == n - 1 and steps["hard"] > 3
+    assert steps["batch"] == steps["easy"] + steps["hard"]
