@@ -1,10 +1,17 @@
 """Skipping what a scene does not need: a mixed scene, resolved vs auto with an accuracy target.
 
-Half the particles are small (Bi = 1e-3 at h = 100), half large (Bi = 0.5). Driven like a
-DEM client (T_fluid changing per particle and step, dt = 1 ms, M = 20): the fully resolved run
-(exact propagator for everyone) against ``auto`` with ``solver.accuracy`` = 0.1 K, which lumps
-the particles whose predicted error fits. Reports cost per particle-step (min / median / max of
-repeats, wall and CPU), the ratio to the resolved run measured in the same run, and the max
+Two scenes, each with half the particles small and half large, interleaved by id, driven
+like a DEM client (T_fluid changing per particle and step, dt = 1 ms, M = 20):
+
+* ``linear``: convection only, Bi = 1e-3 and 0.5 at h = 100; resolved = the exact
+  propagator for everyone;
+* ``radiating``: 1000 K particles in 1000 K gas, walls at 900 K (emissivity 0.8), Bi about
+  2e-3 and 0.4 with radiation; resolved = what ``auto`` does without an accuracy target
+  (a nonlinear scene: batch CVODE).
+
+Each against ``auto`` with ``solver.accuracy`` = 0.1 K, which skips and lumps the particles
+whose error ledger allows. Reports cost per particle-step (min / median / max of repeats,
+wall and CPU), the ratio to the resolved run measured in the same run, and the max
 difference of T_surface / T_centre / T_mean against the resolved run.
 
     python bench/bench_skip.py [--quick] [--out DIR]
@@ -38,24 +45,30 @@ ROOT = Path(__file__).resolve().parent.parent
 TARGET_RATIO = 0.6
 ACCURACY = 0.1
 
+#: scene name -> (material, boundary, (small, large) radius m, initial K, T_fluid mean K)
+SCENES = {
+    "linear": ({"density": 1000.0, "heat_capacity": 300.0, "conductivity": 1.0},
+               {"h_fluid": 100.0}, (1e-5, 5e-3), 600.0, 600.0),
+    "radiating": ({"density": 2000.0, "heat_capacity": 800.0, "conductivity": 2.0,
+                   "emissivity": 0.8},
+                  {"h_fluid": 50.0, "T_radiation": 900.0}, (2e-5, 5e-3), 1000.0, 1000.0),
+}
 
-def make(n: int, accuracy: float | None, integrator: str) -> ParticleSystem:
-    solver = {"integrator": integrator, **({"accuracy": accuracy} if accuracy else {})}
-    scene = Scene.from_dict({"grid": {"nodes": 20},
-                             "material": {"density": 1000.0, "heat_capacity": 300.0,
-                                          "conductivity": 1.0},
-                             "boundary": {"h_fluid": 100.0}, "solver": solver})
-    system = ParticleSystem(scene)
-    radius = np.where(np.arange(n) % 2 == 0, 1e-5, 5e-3)      # Bi 1e-3 and 0.5
-    system.add(np.arange(n), radius, 600.0)
+
+def make(scene: str, n: int, accuracy: float | None) -> ParticleSystem:
+    material, boundary, (small, large), T0, _ = SCENES[scene]
+    solver = {"integrator": "auto", **({"accuracy": accuracy} if accuracy else {})}
+    system = ParticleSystem(Scene.from_dict({"grid": {"nodes": 20}, "material": material,
+                                             "boundary": boundary, "solver": solver}))
+    system.add(np.arange(n), np.where(np.arange(n) % 2 == 0, small, large), T0)
     return system
 
 
-def drive(systems, n, steps, seed=0):
+def drive(systems, n, steps, T_fluid, seed=0):
     """Advance all systems with the same data; return per-system wall/cpu and max deviations."""
     rng = np.random.default_rng(seed)
     ids = np.arange(n)
-    data = [{"T_fluid": 600.0 + 5.0 * np.sin(0.01 * k) + rng.normal(0, 0.5, n)}
+    data = [{"T_fluid": T_fluid + 5.0 * np.sin(0.01 * k) + rng.normal(0, 0.5, n)}
             for k in range(steps)]
     outs = {}
     for name, system in systems.items():
@@ -68,6 +81,35 @@ def drive(systems, n, steps, seed=0):
     return outs
 
 
+def measure(scene: str, n: int, steps: int, repeats: int, clock: Clock) -> dict:
+    """Repeats of the resolved and the auto run of one scene, with the same data."""
+    walls = {"resolved": [], "auto": []}
+    cpus = {"resolved": [], "auto": []}
+    dev = 0.0
+    methods = {}
+    for r in range(repeats):
+        systems = {"resolved": make(scene, n, None), "auto": make(scene, n, ACCURACY)}
+        for s in systems.values():                  # warm-up: propagators, row order
+            s.advance(np.arange(n), 1e-3, {"T_fluid": SCENES[scene][4]})
+        out = drive(systems, n, steps, SCENES[scene][4], seed=r)
+        for name in walls:
+            walls[name].append(out[name][0] / (n * steps))
+            cpus[name].append(out[name][1] / (n * steps))
+        dev = max(dev, max(np.abs(out["auto"][2][k] - out["resolved"][2][k]).max()
+                           for k in out["auto"][2]))
+        methods = {"resolved": out["resolved"][3], "auto": out["auto"][3]}
+        clock.log(f"{scene} repeat {r + 1}/{repeats}: resolved "
+                  f"{format_time(walls['resolved'][-1])}, auto {format_time(walls['auto'][-1])}"
+                  " per particle-step")
+    ratio = [a / b for a, b in zip(walls["auto"], walls["resolved"], strict=True)]
+    cpu_ratio = [a / b for a, b in zip(cpus["auto"], cpus["resolved"], strict=True)]
+    med = summary(ratio)["median"]
+    return {"walls": walls, "cpus": cpus, "ratio": ratio, "cpu_ratio": cpu_ratio,
+            "median_ratio": med, "max_deviation_K": dev, "methods": methods, "steps": steps,
+            "repeats": repeats,
+            "verdict": "PASS" if med <= TARGET_RATIO and dev <= ACCURACY else "FAIL"}
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -75,45 +117,35 @@ def main(argv=None) -> int:
     parser.add_argument("--out", type=Path, default=ROOT / "bench" / "out" / "skip")
     args = parser.parse_args(argv)
     clock = Clock()
-    n, steps, repeats = (1000, 100, 3) if args.quick else (10000, 200, 5)
-    walls = {"resolved": [], "auto": []}
-    cpus = {"resolved": [], "auto": []}
-    dev = 0.0
-    methods = {}
-    for r in range(repeats):
-        systems = {"resolved": make(n, None, "exact"), "auto": make(n, ACCURACY, "auto")}
-        for s in systems.values():                  # warm-up: build propagators
-            s.advance(np.arange(n), 1e-3, {"T_fluid": 600.0})
-        out = drive(systems, n, steps, seed=r)
-        for name in walls:
-            walls[name].append(out[name][0] / (n * steps))
-            cpus[name].append(out[name][1] / (n * steps))
-        dev = max(dev, max(np.abs(out["auto"][2][k] - out["resolved"][2][k]).max()
-                           for k in out["auto"][2]))
-        methods = out["auto"][3]
-        clock.log(f"repeat {r + 1}/{repeats}: resolved {format_time(walls['resolved'][-1])}, "
-                  f"auto {format_time(walls['auto'][-1])} per particle-step")
-    ratio = [a / b for a, b in zip(walls["auto"], walls["resolved"], strict=True)]
-    cpu_ratio = [a / b for a, b in zip(cpus["auto"], cpus["resolved"], strict=True)]
-    med = summary(ratio)["median"]
-    verdict = "PASS" if med <= TARGET_RATIO and dev <= ACCURACY else "FAIL"
-    rows = [[name, *(format_time(summary(walls[name])[k]) for k in ("min", "median", "max")),
-             format_time(summary(cpus[name])["median"])] for name in walls]
-    report = "\n\n".join([
-        "# Skipping: mixed scene, resolved vs auto with an accuracy target",
-        f"N = {n} (half Bi = 1e-3, half Bi = 0.5), M = 20, dt = 1 ms, {steps} steps x "
-        f"{repeats} repeats; solver.accuracy = {ACCURACY} K.",
-        markdown_table(["run", "min", "median", "max", "CPU median"], rows),
-        f"auto / resolved: median {med:.3f} (wall), {summary(cpu_ratio)['median']:.3f} (CPU); "
-        f"target <= {TARGET_RATIO}. Max deviation from the resolved run: {dev:.3g} K "
-        f"(target {ACCURACY} K). Methods used by auto: {methods}. **{verdict}**",
-        "Machine: " + json.dumps(machine_info(("numpy", "scipy"), ROOT)),
-    ])
+    n = 1000 if args.quick else 10000
+    plan = {"linear": (100, 3) if args.quick else (200, 5),
+            "radiating": (30, 2) if args.quick else (60, 3)}
+    results = {scene: measure(scene, n, *plan[scene], clock) for scene in SCENES}
+    sections = ["# Skipping: mixed scenes, resolved vs auto with an accuracy target",
+                f"N = {n}, half small and half large particles interleaved by id, M = 20, "
+                f"dt = 1 ms; solver.accuracy = {ACCURACY} K; T_fluid = mean + 5 sin(0.01 k) "
+                "+ N(0, 0.5) K per particle and step."]
+    for scene, res in results.items():
+        material, boundary, (small, large), T0, _ = SCENES[scene]
+        rows = [[name, *(format_time(summary(res["walls"][name])[k])
+                         for k in ("min", "median", "max")),
+                 format_time(summary(res["cpus"][name])["median"])] for name in res["walls"]]
+        sections += [
+            f"## {scene}",
+            f"Material {material}, boundary {boundary}, radii {small:g} / {large:g} m, "
+            f"T0 = {T0:g} K; {res['steps']} steps x {res['repeats']} repeats.",
+            markdown_table(["run", "min", "median", "max", "CPU median"], rows),
+            f"{scene}: auto / resolved median {res['median_ratio']:.3f} (wall), "
+            f"{summary(res['cpu_ratio'])['median']:.3f} (CPU); target <= {TARGET_RATIO}. "
+            f"Max deviation from the resolved run: {res['max_deviation_K']:.3g} K (target "
+            f"{ACCURACY} K). Methods: resolved {res['methods']['resolved']}, auto "
+            f"{res['methods']['auto']}. **{res['verdict']}**"]
+    sections.append("Machine: " + json.dumps(machine_info(("numpy", "scipy", "scikit-sundae"),
+                                                          ROOT)))
+    report = "\n\n".join(sections)
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "report.md").write_text(report + "\n")
-    (args.out / "results.json").write_text(json.dumps(
-        {"walls": walls, "cpus": cpus, "ratio": ratio, "max_deviation_K": dev,
-         "methods": methods, "verdict": verdict}, indent=1))
+    (args.out / "results.json").write_text(json.dumps(results, indent=1))
     print(report)
     return 0
 

@@ -332,9 +332,9 @@ def _check_integrator(scene: Scene, key: str) -> None:
     if solver.integrator == "exact" and boundary.kind == "flux" and material.radiates:
         raise config_error(key, "'exact' needs a linear scene, but material.emissivity > 0 "
                            "makes the radiation boundary nonlinear; use 'cvode' or 'auto'")
-    if solver.integrator == "lumped" and (boundary.kind != "flux" or material.radiates):
-        raise config_error(key, "'lumped' needs a linear flux scene (no Dirichlet surface, "
-                           "emissivity 0); use 'auto' with solver.accuracy instead")
+    if solver.integrator == "lumped" and boundary.kind != "flux":
+        raise config_error(key, "'lumped' needs a flux scene (no Dirichlet surface); use "
+                           "'auto' with solver.accuracy instead")
 
 
 def _read_isothermal_boundary(root: Table) -> BoundarySpec:

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Iterator, Mapping
+from dataclasses import dataclass
 
 import numpy as np
 from parscale.server.integrators.base import BatchIntegrator, StepReport, StepResult
@@ -22,7 +23,6 @@ from parscale.server.integrators.lumped import (
     LumpedIntegrator,
     drive_error,
     has_flows,
-    lumped_step,
 )
 from parscale.server.models.heat import Boundary, HeatConduction
 from parscale.server.scene import SolverSpec
@@ -58,6 +58,37 @@ class RowsOf(Mapping):
         return len(self._bc)
 
 
+@dataclass
+class _Plan:
+    """One step's choice of skipped and lumped particles and the ledger it updates.
+
+    ``error``: the per-step bound of each particle's cheap method, K; ``room``: what its
+    accuracy leaves for the lumped step's time error, K (arrays of shape (n,)).
+    """
+
+    skip: np.ndarray
+    lump: np.ndarray
+    T_mean: np.ndarray
+    constants: LumpedConstants
+    spent: np.ndarray
+    episode: np.ndarray
+    entering: np.ndarray
+    so_far: np.ndarray
+    base: np.ndarray
+    error: np.ndarray
+    room: np.ndarray
+
+    def settle(self) -> None:
+        """Write the ledger for the particles finally skipped or lumped (in place)."""
+        cheap = self.skip | self.lump
+        leaving = ~cheap & ~self.entering
+        spent = self.spent
+        spent += np.where(self.entering & cheap, self.base - spent, 0.0)  # the spread, on entry
+        spent += np.where(leaving, self.so_far, 0.0)
+        spent *= np.where(cheap, 1.0, self.constants.decay)
+        self.episode[...] = np.where(cheap, np.maximum(self.so_far, self.error), -1.0)
+
+
 class AutoIntegrator(BatchIntegrator):
     """Picks ``exact`` or ``cvode`` for each batch and says which in the report."""
 
@@ -68,7 +99,8 @@ class AutoIntegrator(BatchIntegrator):
         self.exact = ExactIntegrator(model, solver) if model.is_linear else None
         self.cvode = CvodeIntegrator(model, solver)
         self.lumped = (LumpedIntegrator(model, solver) if solver.accuracy is not None
-                       and model.is_linear and not model.dirichlet else None)
+                       and not model.dirichlet and model.conductivity_law is None
+                       and model.capacity_law is None else None)
         self._last_keys: np.ndarray | None = None
         self._labels: np.ndarray | None = None
 
@@ -141,17 +173,19 @@ class AutoIntegrator(BatchIntegrator):
         """
         n = T.shape[0]
         if self.lumped is not None and n:
-            skip, lump, T_mean, constants = self._decide(T, radius, bc, dt,
-                                                         accuracy_spent, episode_error)
-            if skip.any() or lump.any():
-                return self._partition(skip, lump, T, T_mean, radius, bc, dt, constants)
+            plan = self._plan(T, radius, bc, dt, accuracy_spent, episode_error)
+            if plan.skip.any() or plan.lump.any():
+                report = self._partition(plan, T, radius, bc, dt)
+                plan.settle()
+                return report
+            plan.settle()
         chosen = self.choose(radius, bc, dt) if n else self.cvode
         report = self._run(chosen, T, radius, bc, dt)
         self._labels = chosen.row_labels()
         return report
 
-    def _decide(self, T, radius, bc, dt, spent, episode):
-        """Masks of the particles to skip and to lump, and the ledger update (in place)."""
+    def _plan(self, T, radius, bc, dt, spent, episode) -> _Plan:
+        """Which particles to skip and to lump this step, against the ledger."""
         n = T.shape[0]
         acc = self.solver.accuracy
         spent = np.zeros(n) if spent is None else spent
@@ -162,35 +196,37 @@ class AutoIntegrator(BatchIntegrator):
         so_far = np.maximum(episode, 0.0)
         base = np.where(entering, np.abs(T[:, -1] - T[:, 0]), 0.0)
         base += spent
-        lump_error = drive_error(radius, bc, T_mean, constants)
-        lump = base + np.maximum(so_far, lump_error) <= acc
+        lump_error = drive_error(radius, bc, T_mean, constants, self.lumped.emissive)
+        room = acc - base - np.maximum(so_far, lump_error)     # left for the time error
         skip_error = self.equilibrium_error(T, bc, T_mean, acc - base)
         skip = base + np.maximum(so_far, skip_error) <= acc
-        lump &= ~skip
-        cheap = skip | lump
-        leaving = ~cheap & ~entering
-        spent += np.where(entering, base - spent, 0.0) * cheap      # the spread, on entry
-        spent += np.where(leaving, so_far, 0.0)
-        spent *= np.where(cheap, 1.0, constants.decay)
-        episode[...] = np.where(cheap, np.maximum(so_far, np.where(skip, skip_error, lump_error)),
-                                -1.0)
-        return skip, lump, T_mean, constants
+        lump = (room >= 0.0) & ~skip
+        return _Plan(skip, lump, T_mean, constants, spent, episode, entering, so_far, base,
+                     np.where(skip, skip_error, lump_error), room)
 
     def equilibrium_error(self, T: np.ndarray, bc: Boundary, T_mean: np.ndarray,
                           within: np.ndarray | float) -> np.ndarray:
-        """``2 max |T - T_fluid|`` (K, shape (n,)) where skipping could fit ``within``, else inf.
+        """Bound on the error of skipping a step, K, shape (n,), where it could fit ``within``.
 
-        Only particles with no imposed or contact flow and no source qualify. A node
-        deviates from ``T_fluid`` at least as much as the volume mean ``T_mean`` (K)
-        does, so only particles whose mean is close enough have their nodes checked.
+        ``2 max |T - T_ambient|`` over the nodes and the ambient temperatures (``T_fluid``,
+        and ``T_radiation`` in radiating scenes): both the held state and the resolved
+        one stay within their hull. Only particles with no imposed or contact flow and
+        no source qualify (inf for the others). A node deviates from an ambient
+        temperature at least as much as the volume mean ``T_mean`` (K) does, so only
+        particles whose mean is close enough have their nodes checked.
         """
-        deviation = np.abs(T_mean - bc["T_fluid"])
+        ambient = [bc["T_fluid"]] + ([bc["T_radiation"]] if self.lumped.emissive else [])
+        deviation = np.abs(T_mean - ambient[0])
+        for T_amb in ambient[1:]:
+            deviation = np.maximum(deviation, np.abs(T_mean - T_amb))
         quiet = 2.0 * deviation <= within
         if has_flows(bc) and quiet.any():
             quiet &= (bc["Q_contact"] == 0.0) & (bc["Q_imposed"] == 0.0) & (bc["q_source"] == 0.0)
         error = np.full(T.shape[0], np.inf)
         rows = np.flatnonzero(quiet)
-        error[rows] = 2.0 * np.abs(T[rows] - bc["T_fluid"][rows, None]).max(axis=1)
+        if rows.size:
+            error[rows] = 2.0 * np.max([np.abs(T[rows] - T_amb[rows, None]).max(axis=1)
+                                        for T_amb in ambient], axis=0)
         return error
 
     def _run(self, method: BatchIntegrator, T, radius, bc, dt) -> StepReport:
@@ -199,17 +235,19 @@ class AutoIntegrator(BatchIntegrator):
             self.totals[f"{method.name}.{key}"] = self.totals.get(f"{method.name}.{key}", 0) + value
         return report
 
-    def _partition(self, skip: np.ndarray, lump: np.ndarray, T: np.ndarray, T_mean: np.ndarray,
-                   radius: np.ndarray, bc: Boundary, dt: float,
-                   constants: LumpedConstants) -> StepReport:
-        """Skipped, lumped and resolved particles, one report (``T_mean``: start means, K).
+    def _partition(self, plan: _Plan, T: np.ndarray, radius: np.ndarray, bc: Boundary,
+                   dt: float) -> StepReport:
+        """Skipped, lumped and resolved particles, one report.
 
         Lumped particles need only their means: their profiles are written, not read.
-        Where the lumped (with the skipped) and the resolved rows each form a block of
-        the batch, as they do once the system has sorted its rows by
+        A planned lumped particle whose step is not physical, or whose time error (with
+        radiation) exceeds the room left in its accuracy, goes to the resolved method
+        instead. Where the lumped (with the skipped) and the resolved rows each form a
+        block of the batch, as they do once the system has sorted its rows by
         :meth:`row_labels`, both are stepped through views; otherwise gathered.
         """
         start = time.perf_counter()
+        skip, lump, T_mean = plan.skip, plan.lump, plan.T_mean
         n = T.shape[0]
         ok = np.ones(n, bool)
         q = np.zeros(n)                           # skipped: no heat flow, state unchanged
@@ -218,19 +256,21 @@ class AutoIntegrator(BatchIntegrator):
         counters: dict[str, int] = {}
         messages: list[str] = []
         known = True
-        cheap = skip | lump
         labels = np.zeros(n, np.int64)            # 0: lumped or skipped, 1 + class: resolved
         if lump.any():
-            rows = row_block(np.flatnonzero(cheap if skip.any() else lump))
+            rows = row_block(np.flatnonzero(skip | lump if skip.any() else lump))
             if not isinstance(rows, slice):
                 rows = np.flatnonzero(lump)
             mine = lump[rows]                     # the lumped ones among these rows
             R = radius[rows]
-            T1, flux_in, q_lump = lumped_step(T_mean[rows], RowsOf(bc, rows),
-                                              constants.take(rows), dt)
+            T1, flux_in, q_lump, time_error = self.lumped.step(
+                T_mean[rows], R, RowsOf(bc, rows), plan.constants.take(rows), dt)
             amplitude = self.lumped.amplitude(flux_in, R)
             taken = mine & self.lumped.valid(T1, amplitude) & np.isfinite(q_lump)
-            held = np.flatnonzero(~taken)         # skipped or failed: keep their state
+            if time_error is not None:
+                taken &= time_error <= plan.room[rows]
+                plan.error[rows] += np.where(taken, time_error, 0.0)
+            held = np.flatnonzero(~taken)         # skipped or handed on: keep their state
             if isinstance(rows, slice):
                 held += rows.start
                 kept = T[held]
@@ -238,15 +278,13 @@ class AutoIntegrator(BatchIntegrator):
                 T[held] = kept
             else:
                 T[rows[taken]] = self.lumped.profile(T1[taken], amplitude[taken])
-            failed = mine & ~taken
-            if failed.any():
-                ok[np.arange(n)[rows][failed]] = False
-                messages += [f"row {int(r)}: the lumped model gave a state that is not physical"
-                             for r in np.arange(n)[rows][failed][:10]]
+            if not taken[mine].all():
+                lump[np.arange(n)[rows][mine & ~taken]] = False
             q[rows] = np.where(taken, q_lump, 0.0)
             mean_new[rows] = np.where(taken, T1, mean_new[rows])
             if taken.any():
                 methods["lumped"] = int(taken.sum())
+        cheap = skip | lump
         rows = row_block(np.flatnonzero(~cheap))
         if not isinstance(rows, slice) or rows.stop > rows.start:
             view = isinstance(rows, slice)

@@ -21,7 +21,8 @@ from dataclasses import dataclass, fields
 import numpy as np
 from parscale.server.integrators.base import BatchIntegrator, StepResult
 from parscale.server.integrators.common import phi_functions
-from parscale.server.models.heat import Boundary, HeatConduction
+from parscale.server.models.heat import Boundary, HeatConduction, fourth
+from parscale.server.models.material import STEFAN_BOLTZMANN
 from parscale.server.scene import SolverSpec
 
 #: Error of the corrected model against the resolved profile: right after a jump in the
@@ -85,15 +86,21 @@ def has_flows(bc: Boundary) -> bool:
 
 
 def drive_error(radius: np.ndarray, bc: Boundary, T_mean: np.ndarray,
-                c: LumpedConstants) -> np.ndarray:
+                c: LumpedConstants, emissive: float = 0.0) -> np.ndarray:
     """Bound on the lumped model's error from its drive, K, shape (n,).
 
     ``0.35 Bi |T_fluid - T_mean| + 0.6 (|Q_contact + Q_imposed| / A + |q| R / 3) R / lambda``:
     what a jump of the boundary data to their current values can cost before the
-    quasi-steady profile forms (see the constants above).
+    quasi-steady profile forms (see the constants above). Radiation
+    (``emissive`` = emissivity sigma, W/(m^2 K^4)) drives like convection:
+    ``+ 0.35 emissive |T_radiation^4 - T_mean^4| R / lambda``.
     """
     error = np.abs(bc["T_fluid"] - T_mean)
     error *= c.drive_factor
+    if emissive:
+        T2 = T_mean * T_mean
+        error += (CONVECTIVE_ERROR * emissive) * c.flow_factor / FLUX_ERROR * np.abs(
+            fourth(bc["T_radiation"]) - T2 * T2)
     if has_flows(bc):
         flux = np.abs(bc["Q_contact"] + bc["Q_imposed"]) / c.area + \
             np.abs(bc["q_source"]) * radius / 3
@@ -109,7 +116,9 @@ def predicted_error(model: HeatConduction, T: np.ndarray, radius: np.ndarray,
     profile, which the parabola replaces.
     """
     c = LumpedConstants.build(model, radius, bc["h_fluid"], 1.0)
-    return drive_error(radius, bc, model.mean_temperature(T), c) + np.abs(T[:, -1] - T[:, 0])
+    emissive = model.material.emissivity * STEFAN_BOLTZMANN if model.radiates else 0.0
+    return drive_error(radius, bc, model.mean_temperature(T), c, emissive) + \
+        np.abs(T[:, -1] - T[:, 0])
 
 
 def lumped_step(T_mean: np.ndarray, bc: Boundary, c: LumpedConstants,
@@ -137,15 +146,70 @@ def lumped_step(T_mean: np.ndarray, bc: Boundary, c: LumpedConstants,
     return T1, flux_in, q_mean
 
 
+#: Newton iterations for the surface temperature of a radiating lumped particle.
+SURFACE_NEWTON = 6
+
+
+def surface_state(T_mean: np.ndarray, bc: Boundary, c: LumpedConstants, emissive: float,
+                  beta: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Surface temperature, flux into the surface and its effective h of a radiating particle.
+
+    Solves ``T_s = T_mean + beta F(T_s)`` with ``beta = R / (5 lambda)`` and
+    ``F = h (T_fluid - T_s) + emissive (T_radiation^4 - T_s^4) + (Q_contact + Q_imposed) / A``
+    by Newton (the residual is increasing and convex in ``T_s``, so the iterates
+    converge monotonically after the first). Returns ``T_s`` (K), ``F`` (W/m^2) and
+    ``h + 4 emissive T_s^3`` (W/(m^2 K)), shape (n,).
+    """
+    h = c.hA / c.area
+    extra = (bc["Q_contact"] + bc["Q_imposed"]) / c.area
+    T_rad4 = fourth(bc["T_radiation"])
+    Ts = T_mean.copy()
+    for _ in range(SURFACE_NEWTON):
+        Ts2 = Ts * Ts
+        F = h * (bc["T_fluid"] - Ts) + emissive * (T_rad4 - Ts2 * Ts2) + extra
+        slope = 1.0 + beta * (h + 4.0 * emissive * Ts2 * Ts)
+        Ts = np.maximum(Ts - (Ts - T_mean - beta * F) / slope, 1e-3)
+    Ts2 = Ts * Ts
+    F = h * (bc["T_fluid"] - Ts) + emissive * (T_rad4 - Ts2 * Ts2) + extra
+    return Ts, F, h + 4.0 * emissive * Ts2 * Ts
+
+
+def radiating_step(T_mean: np.ndarray, bc: Boundary, c: LumpedConstants, dt: float,
+                   emissive: float, beta: np.ndarray
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """One exponential-Euler step of the corrected lumped model with radiation.
+
+    ``C dT/dt = A F(T_s(T)) + q V`` linearised at the start, ``T_1 = T_0 + dt phi1(J dt)
+    f(T_0)``: exact for the linear part, second order in dt for the T^4. Returns
+    :func:`lumped_step`'s three arrays and an estimate of the step's time error, K:
+    ``dt |f(T_1) - f(T_0) - J (T_1 - T_0)| / 2``.
+    """
+    source = bc["q_source"] * c.volume                               # W
+    _, F0, h0 = surface_state(T_mean, bc, c, emissive, beta)
+    rate = (c.area * F0 + source) / c.capacity                       # K/s
+    jac = -(c.area / c.capacity) * h0 / (1.0 + beta * h0)            # 1/s
+    _, p1, _ = phi_functions(jac * dt)
+    T1 = T_mean + dt * p1 * rate
+    _, F1, _ = surface_state(T1, bc, c, emissive, beta)
+    rate1 = (c.area * F1 + source) / c.capacity
+    time_error = 0.5 * dt * np.abs(rate1 - rate - jac * (T1 - T_mean))
+    q_mean = (T1 - T_mean) * (c.capacity / dt)
+    q_mean -= source
+    return T1, F1, q_mean, time_error
+
+
 class LumpedIntegrator(BatchIntegrator):
     """One exact exponential per particle; the profile is the quasi-steady parabola."""
 
     name = "lumped"
 
     def __init__(self, model: HeatConduction, solver: SolverSpec) -> None:
-        if model.dirichlet or model.radiates:
-            raise ValueError("the lumped model needs a linear flux scene")
+        if model.dirichlet or model.conductivity_law is not None or \
+                model.capacity_law is not None:
+            raise ValueError("the lumped model needs a flux scene with constant properties")
         super().__init__(model, solver)
+        #: emissivity sigma, W/(m^2 K^4) (0: no radiation, the step is exact)
+        self.emissive = model.material.emissivity * STEFAN_BOLTZMANN if model.radiates else 0.0
         g = model.grid
         #: node shape of the parabola, xi^2 - <xi^2>, shape (M,)
         self.shape = g.xi**2 - float(g.volume @ g.xi**2 / g.total_volume)
@@ -161,6 +225,19 @@ class LumpedIntegrator(BatchIntegrator):
         c = LumpedConstants.build(self.model, radius, h, dt)
         self._constants = (radius.copy(), h.copy(), dt, c)
         return c
+
+    def step(self, T_mean: np.ndarray, radius: np.ndarray, bc: Boundary,
+             c: LumpedConstants, dt: float
+             ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]:
+        """:func:`lumped_step`, or :func:`radiating_step` with radiation.
+
+        Returns the new mean (K), the end-of-step surface flux (W/m^2), the mean surface
+        heat flow (W) and the time-error estimate (K; None for the exact linear step).
+        """
+        if not self.emissive:
+            return (*lumped_step(T_mean, bc, c, dt), None)
+        beta = radius * (0.2 / self.model.material.conductivity)
+        return radiating_step(T_mean, bc, c, dt, self.emissive, beta)
 
     def amplitude(self, flux_in: np.ndarray, radius: np.ndarray) -> np.ndarray:
         """Parabola amplitude ``F_in R / (2 lambda)`` in K for the surface flux ``F_in``."""
@@ -184,7 +261,7 @@ class LumpedIntegrator(BatchIntegrator):
 
     def _step(self, T: np.ndarray, radius: np.ndarray, bc: Boundary, dt: float) -> StepResult:
         c = self.constants(radius, bc["h_fluid"], dt)
-        T1, flux_in, q_mean = lumped_step(self.model.mean_temperature(T), bc, c, dt)
+        T1, flux_in, q_mean, _ = self.step(self.model.mean_temperature(T), radius, bc, c, dt)
         amplitude = self.amplitude(flux_in, radius)
         return StepResult(self.profile(T1, amplitude), q_mean, self.valid(T1, amplitude),
                           checked=True, known={"T_mean": T1})
