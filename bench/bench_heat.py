@@ -6,7 +6,8 @@ client: ``ParticleSystem.advance(ids, dt, boundary={...})`` every step with the 
 arrays passed every step. Measured here:
 
 * scaling: seconds per particle-step (wall time of the advance loop / (N * steps)), with
-  repeats, for the integrators ``exact``, ``cvode``, ``auto`` and N = 1 ... 1e5;
+  repeats, for the integrators ``exact``, ``cvode``, ``auto`` and N = 1 ... 1e6 (cvode to
+  1e4, auto to 1e5);
 * a run with boundary data that change every step and per particle (T_fluid);
 * the baseline: the original ParScale's pattern from Python -- one CVODE per particle,
   re-initialised every coupling step, a serial loop over particles, parscale's
@@ -70,7 +71,8 @@ BASELINE = "baseline"
 # target: seconds per timed loop (its step count follows from a warm-up step); t_end: end of
 # the accuracy runs; n_acc: particles in them (baseline: n_acc_baseline -- it is a serial loop,
 # its cost per particle-step does not depend on N).
-FULL = dict(ns=(1, 10, 100, 1_000, 10_000, 100_000), max_n={"cvode": 10_000},
+FULL = dict(ns=(1, 10, 100, 1_000, 10_000, 100_000, 1_000_000),
+            max_n={"cvode": 10_000, "auto": 100_000},
             baseline_ns=(1, 10, 100), repeats=5, target=0.4, t_end=1.0, n_acc=10,
             n_acc_baseline=10, wp_nodes=(10, 20, 40), wp_rtols=(1e-4, 1e-6, 1e-8),
             n_change=10_000)
@@ -80,6 +82,9 @@ QUICK = dict(ns=(1, 10, 100, 1_000, 10_000), max_n={"cvode": 10_000},
              n_change=10_000)
 N_TARGET = 10_000
 TARGETS = {"exact": 100e-9, "cvode": 1e-6}   # s per particle-step at N = 1e4 (the issue)
+#: (method, N, s per particle-step, issue): every target row of the report
+TARGET_ROWS = [("exact", N_TARGET, 100e-9, "#2"), ("cvode", N_TARGET, 1e-6, "#2"),
+               ("exact", 100_000, 20e-9, "#6")]
 #: The original C++ ParScale, measured on this machine kind (reference/parscale-original.md).
 ORIGINAL_CPP = {"nodes": 25, "cost": (7e-6, 11e-6), "max_error": 0.039,
                 "ladder": [(10, 4e-6, 0.31), (25, 9e-6, 0.039), (40, 10.5e-6, 0.024)]}
@@ -567,17 +572,17 @@ def _load(load) -> str:
 
 def _section_targets(scaling: list[dict]) -> list[str]:
     rows = []
-    for method, limit in TARGETS.items():
-        wall = median_of(scaling, method, N_TARGET)
-        cpu = median_of(scaling, method, N_TARGET, "cpu_per_particle_step")
+    for method, n, limit, issue in TARGET_ROWS:
+        wall = median_of(scaling, method, n)
+        cpu = median_of(scaling, method, n, "cpu_per_particle_step")
         verdict = ("not measured" if wall is None else "PASS" if wall <= limit else "FAIL")
         cpu_verdict = ("-" if cpu is None else "PASS" if cpu <= limit else "FAIL")
-        rows.append([method, f"<= {format_time(limit)}", ns(wall),
+        rows.append([method, f"{n:g}", issue, f"<= {format_time(limit)}", ns(wall),
                      "-" if wall is None else f"{wall / limit:.3g}x", verdict, ns(cpu),
                      cpu_verdict])
-    return ["## Targets (from the issue, at N = 1e4)", "",
-            markdown_table(["method", "target", "wall (median)", "wall / target", "verdict",
-                            "CPU (median)", "on CPU time"], rows), ""]
+    return ["## Targets (from the issues)", "",
+            markdown_table(["method", "N", "issue", "target", "wall (median)", "wall / target",
+                            "verdict", "CPU (median)", "on CPU time"], rows), ""]
 
 
 def _section_scaling(scaling: list[dict]) -> list[str]:
