@@ -403,7 +403,12 @@ OPS: dict[Op, OpSpec] = _ops(
     OpSpec(Op.STATS, "Counters: particles held, steps, integrator work.",
            reply_params=(Param("particles", Kind.INT, doc="particles held"),
                          Param("steps", Kind.INT, doc="step requests served"),
-                         Param("methods", Kind.MAP, doc="particle steps per method"))),
+                         Param("methods", Kind.MAP, doc="particle steps per method"),
+                         Param("accuracy", Kind.MAP, False,
+                               doc="with `solver.accuracy` under `auto`: `target` (K), "
+                               "`bound_max` and `bound_mean` (K, the error bound of the "
+                               "particles' skipping and lumping so far), `cheap` (particles "
+                               "skipped or lumped in their last step)"))),
     OpSpec(Op.PING, "Liveness check; changes nothing."),
     OpSpec(Op.SHUTDOWN, "Ask the server to stop after replying."),
 )

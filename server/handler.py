@@ -253,6 +253,7 @@ class RequestHandler:
             "transport_time": max(self.handle_time - self.solve_time, 0.0) + self.socket_time,
             "cache_hits": self.cache.hits, "clients": self.clients.summary(),
             "checkpoint": self.checkpointer.summary(),
+            **({"accuracy": s["accuracy"]} if "accuracy" in s else {}),
         }, {}
 
     def _ping(self, request: Request, record: ClientRecord) -> Handled:

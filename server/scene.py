@@ -21,8 +21,8 @@ Example::
     h_fluid = 100.0
 
     [solver]
-    integrator = "auto"       # auto | exact | cvode | lumped | rosenbrock (species)
-    accuracy = 0.1            # K, optional: auto lumps particles predicted within it
+    integrator = "auto"       # auto | exact | cvode | lumped | ros2 | rosenbrock (species)
+    accuracy = 0.1            # K, optional: auto skips and lumps particles within it
     rtol = 1e-6
     atol = 1e-6               # K
     atol_concentration = 1e-10   # kmol/m^3 (scenes with species)
@@ -126,7 +126,7 @@ from parscale.server.models.species import (
 )
 
 SURFACE_KINDS = ("flux", "dirichlet")   # "isothermal" is set, never read
-INTEGRATORS = ("auto", "exact", "cvode", "lumped", "rosenbrock")
+INTEGRATORS = ("auto", "exact", "cvode", "lumped", "ros2", "rosenbrock")
 #: Integrators a scene implies and no user chooses (an isothermal shrinking core).
 IMPLIED_INTEGRATORS = ("shrinking_core",)
 
@@ -172,7 +172,7 @@ class SolverSpec:
     rtol: float = 1e-6
     atol: float = 1e-6
     max_steps: int = 10000
-    accuracy: float | None = None   # K: ``auto`` lumps particles predicted within it
+    accuracy: float | None = None   # K: ``auto`` skips and lumps particles within it
     atol_concentration: float = 1e-10   # kmol/m^3, reactive scenes
 
 
@@ -316,7 +316,7 @@ def _check_integrator(scene: Scene, key: str) -> None:
                     if getattr(s, name):
                         raise config_error(f"species.{s.name}.{name}", "an isothermal scene "
                                            "(no [material]) has no heat equation; remove it")
-        if solver.integrator in ("exact", "lumped"):
+        if solver.integrator in ("exact", "lumped", "ros2"):
             raise config_error(key, f"{solver.integrator!r} is for plain heat conduction; a "
                                "scene with species needs 'rosenbrock', 'cvode' or 'auto'")
         if solver.accuracy is not None:
@@ -325,7 +325,7 @@ def _check_integrator(scene: Scene, key: str) -> None:
         return
     if solver.integrator == "rosenbrock":
         raise config_error(key, "'rosenbrock' is for scenes with species; use 'auto', "
-                           "'exact' or 'cvode' for plain heat conduction")
+                           "'exact', 'ros2' or 'cvode' for plain heat conduction")
     if solver.integrator in ("exact", "lumped") and not material.constant:
         raise config_error(key, f"{solver.integrator!r} needs constant properties, but the "
                            "material has a law of temperature; use 'cvode' or 'auto'")

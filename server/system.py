@@ -643,8 +643,13 @@ class ParticleSystem:
                 for name in names}
 
     def stats(self) -> dict:
-        """Counts and integrator totals."""
-        return {
+        """Counts and integrator totals; with ``auto``'s accuracy ledger its error bounds.
+
+        ``accuracy``: ``target`` (K), ``bound_max`` / ``bound_mean`` (K) of each particle's
+        bound on the error its skipping and lumping has cost so far (spent plus the
+        current episode), ``cheap`` (particles skipped or lumped in their last step).
+        """
+        stats = {
             "particles": self.n,
             "steps": self.steps,
             "particle_steps": self.particle_steps,
@@ -652,6 +657,14 @@ class ParticleSystem:
             "methods": dict(self.method_counts),
             "counters": dict(self.integrator.totals),
         }
+        if self.ledger:
+            episode = self.store.extra("episode_error")
+            bound = self.store.extra("accuracy_spent") + np.maximum(episode, 0.0)
+            stats["accuracy"] = {"target": float(self.scene.solver.accuracy),
+                                 "bound_max": float(bound.max()) if bound.size else 0.0,
+                                 "bound_mean": float(bound.mean()) if bound.size else 0.0,
+                                 "cheap": int(np.count_nonzero(episode >= 0.0))}
+        return stats
 
     # -- checkpoint support --------------------------------------------------------
     def export_state(self) -> SystemState:

@@ -42,9 +42,10 @@ def test_energy_balance_changing_data(integrator, kind, rng):
     assert np.abs(dE - integrated).max() <= 1e-10 * scale, np.abs(dE - integrated).max() / scale
 
 
-def test_energy_balance_with_radiation(rng):
+@pytest.mark.parametrize("integrator, method", [("auto", "ros2"), ("cvode", "cvode")])
+def test_energy_balance_with_radiation(rng, integrator, method):
     n = 4
-    system = make_system(12, n=n, radius=1e-3, T0=900.0, emissivity=0.9, integrator="auto")
+    system = make_system(12, n=n, radius=1e-3, T0=900.0, emissivity=0.9, integrator=integrator)
     ids = np.arange(n)
     E0 = system.outputs(ids, ["energy"])["energy"]
     total = np.zeros(n)
@@ -52,6 +53,6 @@ def test_energy_balance_with_radiation(rng):
         res = system.advance(ids, 1e-2, {"T_radiation": rng.uniform(300, 1500, n),
                                          "h_fluid": 20.0}, outputs=["Q_surface"])
         total += res.outputs["Q_surface"] * 1e-2
-    assert res.report.method == "cvode"
+    assert res.report.method == method
     dE = system.outputs(ids, ["energy"])["energy"] - E0
     assert np.abs(dE - total).max() <= 1e-10 * np.abs(total).max()

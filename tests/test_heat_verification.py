@@ -161,7 +161,8 @@ def test_three_phase_repository_case():
     assert errs[49] < errs[25] / 3.5   # second order: (48/24)^2 = 4
 
 
-def test_radiation_lumped_limit():
+@pytest.mark.parametrize("integrator, tol", [("cvode", 1e-9), ("ros2", 1e-6)])
+def test_radiation_lumped_limit(integrator, tol):
     """Radiation only, tiny Biot number: the mean follows the lumped T^4 law.
 
     dT/dt = -k (T^4 - Tr^4) with k = 3 eps sigma / (rho c R); its exact inverse is
@@ -171,10 +172,10 @@ def test_radiation_lumped_limit():
 
     R, rho, c, eps, Tr, T0 = 1e-3, 2000.0, 500.0, 0.8, 300.0, 1000.0
     system = make_system(10, radius=R, T0=T0, rho=rho, c=c, lam=200.0, emissivity=eps,
-                         integrator="auto", rtol=1e-9, atol=1e-9)
+                         integrator=integrator, rtol=tol, atol=tol)
     for _ in range(100):
         report = system.advance([0], 0.1, {"T_radiation": Tr}).report
-    assert report.method == "cvode"
+    assert report.method == integrator
     k = 3 * eps * STEFAN_BOLTZMANN / (rho * c * R)
 
     def t_of(T):

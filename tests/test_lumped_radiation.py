@@ -80,8 +80,9 @@ def test_radiating_lumped_model_conserves_energy_with_data_changing_every_step()
 
 def test_auto_lumps_radiating_small_particles_within_its_accuracy_against_resolved_cvode():
     """Half the particles small (Bi ~ 2e-3 incl. radiation), half large (Bi ~ 1): auto with
-    accuracy 0.1 K lumps the small ones; every output stays within 0.1 K of CVODE at rtol
-    1e-9 over steps with changing gas and wall temperatures; energy closes to 1e-10."""
+    accuracy 0.1 K lumps the small ones (ros2 or CVODE resolve the rest); every output within
+    0.1 K of CVODE at rtol 1e-9 over steps with changing gas and wall temperatures; energy
+    closes to 1e-10."""
     rng = np.random.default_rng(2)
     n = 40
     radius = np.where(np.arange(n) % 2 == 0, 2e-5, 1e-2)
@@ -105,7 +106,7 @@ def test_auto_lumps_radiating_small_particles_within_its_accuracy_against_resolv
         for m in ("T_surface", "T_centre", "T_mean"):
             assert np.abs(a.outputs[m] - b.outputs[m]).max() <= 0.1, (k, m)
     assert lumped >= 60 * n // 2 * 0.9
-    assert a.report.methods.get("cvode", 0) > 0
+    assert a.report.methods.get("ros2", 0) + a.report.methods.get("cvode", 0) > 0
     np.testing.assert_allclose(auto.outputs(ids, ["energy"])["energy"] - E0, heat, rtol=1e-10)
 
 
@@ -119,6 +120,6 @@ def test_a_lumped_step_whose_time_error_is_too_large_is_handed_to_the_resolved_m
     bc = {"T_fluid": 300.0, "T_radiation": 300.0}
     a = auto.advance([0, 1], 2.0, bc, outputs=["T_mean"])
     b = ref.advance([0, 1], 2.0, bc, outputs=["T_mean"])
-    assert a.report.methods.get("cvode", 0) == 1          # the hot one
+    assert a.report.methods.get("cvode", 0) == 1   # the hot one (2 s: too long for ros2)
     assert a.report.methods.get("skipped", 0) == 1        # the cold one is in equilibrium
     assert a.outputs["T_mean"] == pytest.approx(b.outputs["T_mean"], abs=0.1)

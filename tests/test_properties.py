@@ -143,7 +143,7 @@ def test_heat_capacity_law_in_the_lumped_limit_against_the_analytic_cooling_time
     s.add([0], R_small, T0)
     for _ in range(20):
         res = s.advance([0], 0.25, outputs=["T_mean", "time"])
-        assert res.report.methods == {"cvode": 1}
+        assert res.report.methods == {"cvode": 1}      # ros2 would take ~2000 steps
     T, t = res.outputs["T_mean"][0], res.outputs["time"][0]
     t_exact = 1000.0 * R_small / (3 * 10.0) * ((a + b * Tf) * np.log((T0 - Tf) / (T - Tf))
                                               + b * (T0 - T))

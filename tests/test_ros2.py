@@ -335,9 +335,9 @@ def test_hostile_particles_fail_alone():
 
 
 def test_one_hard_particle_takes_substeps_alone():
-    """A 0.5 mm particle whose h jumps from 1e6 to 1e7 W/(m^2 K) takes substeps; the 20 others one step each:
-    the batch does exactly the steps of the two groups run apart (every particle has its
-    own step size and error test)."""
+    """A 0.5 mm particle whose h jumps from 1e6 to 1e7 W/(m^2 K) takes substeps; the 20
+    others one step each: the batch does exactly the steps of the two groups run apart
+    (every particle has its own step size and error test)."""
     scene = heat_scene(cp=1000.0, rtol=1e-4, atol=1e-4)
     model = model_of(scene)
     n = 21

@@ -118,7 +118,7 @@ def test_auto_reports_its_choice():
     res = many.advance(np.arange(n), 1e-3, {"h_fluid": rng.uniform(1, 100, n)})
     assert res.report.method == "cvode"
     assert many.stats()["methods"] == {"cvode": n}
-    assert make_system(8, emissivity=0.5).advance([0], 1e-3).report.method == "cvode"
+    assert make_system(8, emissivity=0.5).advance([0], 1e-3).report.method == "ros2"
 
 
 def test_auto_builds_recurring_classes_for_continuous_radii():
@@ -299,3 +299,23 @@ def test_auto_keeps_lumped_and_resolved_rows_apart_and_stays_within_its_accuracy
     assert np.count_nonzero(np.diff(small)) < 8, "lumped and resolved rows should be blocks"
     assert a.report.methods.get("lumped", 0) + a.report.methods.get("skipped", 0) >= n // 2
     assert a.report.methods["exact"] == n // 2
+
+
+def test_auto_takes_ros2_for_nonlinear_scenes_unless_it_would_take_many_steps():
+    """Radiation: a DEM-sized step goes to ros2; a step spanning many diffusion times goes
+    to CVODE; after ros2 took more than ROS2_MAX_STEPS internal steps, CVODE runs ROS2_RETRY
+    steps before ros2 is tried again, twice as many if the retry is still slow."""
+    from parscale.server.integrators.auto import ROS2_MAX_STEPS, ROS2_RETRY
+
+    system = make_system(8, n=3, radius=1e-3, T0=900.0, emissivity=0.8, h_fluid=20.0)
+    assert system.advance(np.arange(3), 1e-3).report.method == "ros2"
+    assert system.advance(np.arange(3), 100.0).report.method == "cvode"   # tau ~ 0.3 s
+    auto = system.integrator
+    auto._ros2_load[:] = (ROS2_MAX_STEPS + 1, 0, ROS2_RETRY)
+    methods = [system.advance(np.arange(3), 1e-3).report.method for _ in range(ROS2_RETRY + 1)]
+    assert methods == ["cvode"] * ROS2_RETRY + ["ros2"]
+    assert auto._ros2_load[0] <= ROS2_MAX_STEPS
+    np.testing.assert_array_equal(auto.export_memory()["auto_ros2_load"][1:], [0, ROS2_RETRY])
+    auto._ros2_load[:] = (ROS2_MAX_STEPS + 1, ROS2_RETRY, ROS2_RETRY)   # a retry still slow:
+    assert auto._nonlinear_choice(np.full(3, 1e-3), 1e-3) is auto.ros2
+    assert auto._ros2_load[2] == 2 * ROS2_RETRY                           # waits twice as long

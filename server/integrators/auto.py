@@ -2,9 +2,12 @@
 
 Linear scenes use the exact propagator unless a step needs so many propagator
 classes (radius, h) that are not cached yet that building them would cost more
-than CVODE (h set per particle and changing every step, say); then, and for
-nonlinear scenes, batch CVODE. Cached classes are reused in later steps, so a few
-new classes per step are always worth building.
+than CVODE (h set per particle and changing every step, say); then batch CVODE.
+Cached classes are reused in later steps, so a few new classes per step are always
+worth building. Nonlinear scenes (radiation, temperature laws) use ``ros2``, which
+with data changing every step costs a fraction of batch CVODE
+(``bench/bench_nonlinear.py``). With ``solver.accuracy`` particles are also skipped
+or lumped (see :meth:`AutoIntegrator.advance`).
 """
 
 from __future__ import annotations
@@ -14,6 +17,7 @@ from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
 
 import numpy as np
+from parscale.protocol.errors import ErrorCode, ParscaleError
 from parscale.server.integrators.base import BatchIntegrator, StepReport, StepResult
 from parscale.server.integrators.common import check_class_keys
 from parscale.server.integrators.cvode import CvodeIntegrator
@@ -24,6 +28,7 @@ from parscale.server.integrators.lumped import (
     drive_error,
     has_flows,
 )
+from parscale.server.integrators.ros2 import Ros2Integrator
 from parscale.server.models.heat import Boundary, HeatConduction
 from parscale.server.scene import SolverSpec
 from parscale.server.validation import row_block
@@ -32,6 +37,14 @@ from parscale.server.validation import row_block
 CLASS_BUILD_COST = 64.0
 #: New classes per step that are always built (they are cached for the next steps).
 FREE_CLASSES = 16
+#: ros2 internal steps per particle-step above which batch CVODE (higher order) is
+#: cheaper: one ros2 step costs about a tenth of a cold CVODE particle-step
+#: (bench_nonlinear, N = 1e4: 2.3 us against 21 us).
+ROS2_MAX_STEPS = 8.0
+#: After ros2 took more steps than that, CVODE runs this many steps before ros2 again.
+ROS2_RETRY = 32
+#: Coupling steps longer than this many diffusion times of the smallest particle go to CVODE.
+ROS2_MAX_DIFFUSION_TIMES = 8.0
 
 
 #: Per-particle ledger of the accuracy target (see :meth:`AutoIntegrator.advance`): the
@@ -90,7 +103,7 @@ class _Plan:
 
 
 class AutoIntegrator(BatchIntegrator):
-    """Picks ``exact`` or ``cvode`` for each batch and says which in the report."""
+    """Picks ``exact``, ``cvode`` or ``ros2`` (and ``lumped``) and says which in the report."""
 
     name = "auto"
 
@@ -98,21 +111,25 @@ class AutoIntegrator(BatchIntegrator):
         super().__init__(model, solver)
         self.exact = ExactIntegrator(model, solver) if model.is_linear else None
         self.cvode = CvodeIntegrator(model, solver)
+        self.ros2 = None if model.is_linear else Ros2Integrator(model, solver)
         self.lumped = (LumpedIntegrator(model, solver) if solver.accuracy is not None
                        and not model.dirichlet and model.conductivity_law is None
                        and model.capacity_law is None else None)
         self._last_keys: np.ndarray | None = None
         self._labels: np.ndarray | None = None
+        #: ros2 steps per particle-step, CVODE steps since, steps to wait before a retry
+        self._ros2_load = np.array([0.0, 0.0, ROS2_RETRY])
 
     def choose(self, radius: np.ndarray, bc: Boundary, dt: float) -> BatchIntegrator:
         """The integrator this batch will use.
 
-        Many uncached classes go to CVODE, unless they are the same classes as in the
-        previous step (continuous radii with steady h, say): those recur, so building
-        them once pays for itself in the following steps.
+        Nonlinear scenes: ``ros2``. Linear ones: many uncached classes go to CVODE,
+        unless they are the same classes as in the previous step (continuous radii with
+        steady h, say): those recur, so building them once pays for itself in the
+        following steps.
         """
         if self.exact is None:
-            return self.cvode
+            return self._nonlinear_choice(radius, dt)
         keys, new = self.exact.classes_needed(radius, bc, dt)
         recurring = (self._last_keys is not None and keys.shape == self._last_keys.shape
                      and np.array_equal(keys, self._last_keys)
@@ -122,16 +139,45 @@ class AutoIntegrator(BatchIntegrator):
             return self.cvode
         return self.exact
 
+    def _nonlinear_choice(self, radius: np.ndarray, dt: float) -> BatchIntegrator:
+        """``ros2``, unless it would take many internal steps per coupling step.
+
+        A step longer than :data:`ROS2_MAX_DIFFUSION_TIMES` diffusion times
+        ``R^2 rho c / lambda`` of the smallest particle goes to CVODE (its higher order
+        crosses a whole transient in far fewer steps). So does every step after ros2
+        needed more than :data:`ROS2_MAX_STEPS` internal steps per particle, until ros2
+        is tried again after :data:`ROS2_RETRY` steps; each retry that is still too slow
+        doubles that wait (up to 64 times).
+        """
+        steps, streak, wait = self._ros2_load
+        if steps > ROS2_MAX_STEPS and streak < wait:
+            self._ros2_load[1] += 1
+            return self.cvode
+        material = self.model.material
+        tau = float(radius.min()) ** 2 * material.volumetric_heat_capacity / \
+            material.conductivity
+        if dt > ROS2_MAX_DIFFUSION_TIMES * tau:
+            return self.cvode
+        if steps > ROS2_MAX_STEPS:            # a retry: wait longer if it is still slow
+            self._ros2_load[2] = min(2.0 * wait, 64.0 * ROS2_RETRY)
+        self._ros2_load[1] = 0.0
+        return self.ros2
+
     def export_memory(self) -> dict[str, np.ndarray]:
-        """The exact part's cache and ``auto_last_keys`` (k, 2).
+        """The exact part's cache, ``auto_last_keys`` (k, 2) and ``auto_ros2_load`` (3,).
 
         ``auto_last_keys`` are the (radius, h) classes of the last step; with the cache
-        they steer the next choice. (The CVODE part saves nothing, but starts cold next.)
+        they steer the next choice. ``auto_ros2_load``: ros2's internal steps per
+        particle-step when it last ran, the steps CVODE has run since it took too many,
+        and how many to wait before ros2 is tried again. (The CVODE part saves nothing,
+        but starts cold next.)
         """
         memory = self.exact.export_memory() if self.exact is not None else {}
         memory.update(self.cvode.export_memory())
         if self._last_keys is not None:
             memory["auto_last_keys"] = np.array(self._last_keys, dtype=float).reshape(-1, 2)
+        if self.ros2 is not None:
+            memory["auto_ros2_load"] = self._ros2_load.copy()
         return memory
 
     def import_memory(self, memory: dict[str, np.ndarray]) -> None:
@@ -139,6 +185,14 @@ class AutoIntegrator(BatchIntegrator):
         last = memory.get("auto_last_keys")
         if last is not None:
             last = check_class_keys("auto_last_keys", last, 2).copy()
+        load = memory.get("auto_ros2_load")
+        if load is not None:
+            load = np.asarray(load, dtype=float)
+            if load.shape != (3,) or not np.isfinite(load).all() or (load < 0).any():
+                raise ParscaleError(ErrorCode.CONFIG, "expected 3 finite values >= 0 (ros2 "
+                                    "steps per particle-step, CVODE steps since, steps to "
+                                    "wait)", "auto_ros2_load")
+            self._ros2_load = load.copy()
         if self.exact is not None:
             self.exact.import_memory(memory)
         self._last_keys = last
@@ -179,7 +233,7 @@ class AutoIntegrator(BatchIntegrator):
                 plan.settle()
                 return report
             plan.settle()
-        chosen = self.choose(radius, bc, dt) if n else self.cvode
+        chosen = self.choose(radius, bc, dt) if n else (self.ros2 or self.cvode)
         report = self._run(chosen, T, radius, bc, dt)
         self._labels = chosen.row_labels()
         return report
@@ -231,6 +285,10 @@ class AutoIntegrator(BatchIntegrator):
 
     def _run(self, method: BatchIntegrator, T, radius, bc, dt) -> StepReport:
         report = method.advance(T, radius, bc, dt)
+        if method is self.ros2 and T.shape[0]:
+            self._ros2_load[0] = report.counters.get("steps", 0) / T.shape[0]
+            if self._ros2_load[0] <= ROS2_MAX_STEPS:
+                self._ros2_load[2] = ROS2_RETRY
         for key, value in report.counters.items():
             self.totals[f"{method.name}.{key}"] = self.totals.get(f"{method.name}.{key}", 0) + value
         return report
