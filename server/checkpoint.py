@@ -121,10 +121,11 @@ ARRAYS: dict[str, ArraySpec] = {
         "<f8", "(c,3)", "s, m, W/(m^2 K)",
         "(dt, radius, h) of the exact propagator classes cached, least recently used first",
         required=False),
-    "integrator.auto_ros2_load": ArraySpec(
-        "<f8", "(3,)", "1", "nonlinear scenes under `auto`: ros2's internal steps per "
+    "integrator.auto_choice": ArraySpec(
+        "<f8", "(5,)", "1", "what steers `auto`'s next choices: ros2's internal steps per "
         "particle-step when it last ran, the steps batch CVODE has run since ros2 took too "
-        "many, and the steps to wait before ros2 is tried again", required=False),
+        "many, the steps to wait before ros2 is tried again; the fraction of particles "
+        "skipped or lumped when it last looked, and the steps since", required=False),
     "integrator.auto_last_keys": ArraySpec(
         "<f8", "(k,2)", "m, W/(m^2 K)",
         "(radius, h) of the classes `auto` saw in its last step", required=False),
@@ -348,9 +349,9 @@ def read_checkpoint(path: str | os.PathLike) -> Checkpoint:
             raise fail(f"array {name!r} is missing")
         spec = ARRAYS.get(name, ARRAYS["boundary.<name>"])
         _check_array(name, members[name], spec.dtype, shape, fail)
-    if "integrator.auto_ros2_load" in members:
-        _check_array("integrator.auto_ros2_load", members["integrator.auto_ros2_load"], "<f8",
-                     (3,), fail)
+    if "integrator.auto_choice" in members:
+        _check_array("integrator.auto_choice", members["integrator.auto_choice"], "<f8",
+                     (5,), fail)
     for name, width in (("integrator.exact_cache", 3), ("integrator.auto_last_keys", 2)):
         if name in members:
             rows = members[name].shape[0] if members[name].ndim else 0

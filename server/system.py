@@ -45,6 +45,10 @@ PROFILE_SPECIES_OUTPUTS = ("c_mean", "c_surface", "c_profile", "N_resize")
 REACTIVE_INTEGRATORS = ("rosenbrock", "cvode")
 #: Blocks of at least this many rows are kept sorted by the integrator's row labels.
 GROUP_MIN_ROWS = 256
+#: ... when their groups are split into more than (2 per label + 1 per this many rows) runs:
+#: rows that change group now and then (or two integrators' labels that differ in a few
+#: rows) cost no sort.
+GROUP_SORT_SLACK = 32
 
 
 @dataclass
@@ -458,7 +462,7 @@ class ParticleSystem:
         if labels is None or labels.size != n:
             return
         runs = int(np.count_nonzero(labels[1:] != labels[:-1])) + 1
-        if runs <= 2 * int(labels.max()) + 2 + n // GROUP_MIN_ROWS:
+        if runs <= 2 * int(labels.max()) + 2 + n // GROUP_SORT_SLACK:
             return
         self.store.permute(block.start, np.argsort(labels, kind="stable"))
 

@@ -200,7 +200,7 @@ def test_auto_would_choose_differently_without_its_memory(tmp_path):
     drive(a, ids, 0, 7, "flux")
     write_checkpoint(tmp_path / "a.npz", a)
     stored = read_checkpoint(tmp_path / "a.npz")
-    assert set(stored.state.integrator_state) == {"exact_cache", "auto_last_keys"}
+    assert set(stored.state.integrator_state) == {"exact_cache", "auto_last_keys", "auto_choice"}
     forgetful = ParticleSystem.from_state(stored.scene, stored.state.__class__(
         **{**stored.state.__dict__, "integrator_state": {}}))
     run_a, run_f = drive(a, ids, 7, 9, "flux"), drive(forgetful, ids, 7, 9, "flux")

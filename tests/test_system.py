@@ -131,14 +131,14 @@ def test_auto_builds_recurring_classes_for_continuous_radii():
 
 
 def test_auto_lumps_particles_within_the_accuracy_target_and_stays_within_it():
-    """Half the particles at tiny Biot number take the lumped model; every output stays within
-    solver.accuracy of the fully resolved run, with data changing every step."""
+    """Three quarters of the particles at tiny Biot number take the lumped model; every output
+    stays within solver.accuracy of the fully resolved run, with data changing every step."""
     from parscale.server.scene import Scene
     from parscale.server.system import ParticleSystem
 
     rng = np.random.default_rng(9)
     n = 40
-    radius = np.where(np.arange(n) % 2 == 0, 2e-4, 5e-3)       # Bi 2e-4 and 5e-3 at h = 1
+    radius = np.where(np.arange(n) % 4 != 0, 2e-4, 5e-3)       # Bi 2e-4 and 5e-3 at h = 1
     T0 = rng.uniform(300, 900, n)
 
     def system(integrator, accuracy=None):
@@ -164,8 +164,8 @@ def test_auto_lumps_particles_within_the_accuracy_target_and_stays_within_it():
             assert np.abs(a.outputs[k] - b.outputs[k]).max() <= target, k
     # the small particles always (their bound is ~0.02 K), a big one only while its drive is
     # small enough for its bound to fit the target
-    assert 100 * n // 2 <= lumped_steps < 0.6 * 100 * n
-    assert a.report.methods["lumped"] >= n // 2 and a.report.methods["exact"] > 0
+    assert 100 * 3 * n // 4 <= lumped_steps < 0.85 * 100 * n
+    assert a.report.methods["lumped"] >= 3 * n // 4 and a.report.methods["exact"] > 0
 
 
 def test_lumped_model_conserves_energy_and_matches_the_exact_mean():
@@ -267,15 +267,15 @@ def test_rows_of_one_propagator_class_are_kept_together_and_results_do_not_chang
 
 
 def test_auto_keeps_lumped_and_resolved_rows_apart_and_stays_within_its_accuracy():
-    """A large mixed batch (half Bi 1e-3, half Bi 0.5, interleaved by id): the store is sorted
-    into a lumped and a resolved block, and every output stays within solver.accuracy of
-    the exact propagator over steps with fluctuating fluid temperatures."""
+    """A large mixed batch (3/4 at Bi 1e-3, 1/4 at Bi 0.5, interleaved by id): the store is
+    sorted into a lumped and a resolved block, and every output stays within
+    solver.accuracy of the exact propagator over steps with fluctuating fluid temperatures."""
     from parscale.server.scene import Scene
     from parscale.server.system import GROUP_MIN_ROWS, ParticleSystem
 
     rng = np.random.default_rng(6)
     n = 2 * GROUP_MIN_ROWS
-    radius = np.where(np.arange(n) % 2 == 0, 1e-5, 5e-3)
+    radius = np.where(np.arange(n) % 4 != 0, 1e-5, 5e-3)
 
     def system(integrator, accuracy=None):
         s = ParticleSystem(Scene.from_dict({
@@ -297,8 +297,20 @@ def test_auto_keeps_lumped_and_resolved_rows_apart_and_stays_within_its_accuracy
     assert worst <= 0.1
     small = auto.store.radius < 1e-4            # interleaved by id: n runs before the sort
     assert np.count_nonzero(np.diff(small)) < 8, "lumped and resolved rows should be blocks"
-    assert a.report.methods.get("lumped", 0) + a.report.methods.get("skipped", 0) >= n // 2
-    assert a.report.methods["exact"] == n // 2
+    assert a.report.methods.get("lumped", 0) + a.report.methods.get("skipped", 0) >= 3 * n // 4
+    assert a.report.methods["exact"] == n // 4
+
+    # half and half: lumping does not pay against the exact path, so after one look auto
+    # resolves everyone for PLAN_EVERY steps, then looks again
+    from parscale.server.integrators.auto import PLAN_EVERY
+
+    radius[:] = np.where(np.arange(n) % 2 == 0, 1e-5, 5e-3)
+    half = system("auto", 0.1)
+    runs = [half.advance(ids, 1e-3, {"T_fluid": 650.0 + rng.normal(0, 0.5, n)}).report.methods
+            for _ in range(PLAN_EVERY + 2)]                 # the large ones are far off
+    assert "lumped" in runs[0] and "lumped" in runs[PLAN_EVERY + 1]
+    assert all(r == {"exact": n} for r in runs[1:PLAN_EVERY + 1])
+    assert half.stats()["accuracy"]["bound_max"] <= 0.1
 
 
 def test_auto_takes_ros2_for_nonlinear_scenes_unless_it_would_take_many_steps():
@@ -311,11 +323,11 @@ def test_auto_takes_ros2_for_nonlinear_scenes_unless_it_would_take_many_steps():
     assert system.advance(np.arange(3), 1e-3).report.method == "ros2"
     assert system.advance(np.arange(3), 100.0).report.method == "cvode"   # tau ~ 0.3 s
     auto = system.integrator
-    auto._ros2_load[:] = (ROS2_MAX_STEPS + 1, 0, ROS2_RETRY)
+    auto._state[:3] = (ROS2_MAX_STEPS + 1, 0, ROS2_RETRY)
     methods = [system.advance(np.arange(3), 1e-3).report.method for _ in range(ROS2_RETRY + 1)]
     assert methods == ["cvode"] * ROS2_RETRY + ["ros2"]
-    assert auto._ros2_load[0] <= ROS2_MAX_STEPS
-    np.testing.assert_array_equal(auto.export_memory()["auto_ros2_load"][1:], [0, ROS2_RETRY])
-    auto._ros2_load[:] = (ROS2_MAX_STEPS + 1, ROS2_RETRY, ROS2_RETRY)   # a retry still slow:
+    assert auto._state[0] <= ROS2_MAX_STEPS
+    np.testing.assert_array_equal(auto.export_memory()["auto_choice"][1:3], [0, ROS2_RETRY])
+    auto._state[:3] = (ROS2_MAX_STEPS + 1, ROS2_RETRY, ROS2_RETRY)   # a retry still slow:
     assert auto._nonlinear_choice(np.full(3, 1e-3), 1e-3) is auto.ros2
-    assert auto._ros2_load[2] == 2 * ROS2_RETRY                           # waits twice as long
+    assert auto._state[2] == 2 * ROS2_RETRY                           # waits twice as long

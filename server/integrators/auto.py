@@ -45,6 +45,11 @@ ROS2_MAX_STEPS = 8.0
 ROS2_RETRY = 32
 #: Coupling steps longer than this many diffusion times of the smallest particle go to CVODE.
 ROS2_MAX_DIFFUSION_TIMES = 8.0
+#: Linear scenes: below this fraction of particles skipped or lumped, lumping costs more
+#: than it saves (bench_skip: exact ~65 ns, the look ~40 ns, lumped ~25 ns per particle)...
+CHEAP_FRACTION_MIN = 0.75
+#: ... and auto resolves everyone for this many steps before it looks again.
+PLAN_EVERY = 16
 
 
 #: Per-particle ledger of the accuracy target (see :meth:`AutoIntegrator.advance`): the
@@ -117,8 +122,9 @@ class AutoIntegrator(BatchIntegrator):
                        and model.capacity_law is None else None)
         self._last_keys: np.ndarray | None = None
         self._labels: np.ndarray | None = None
-        #: ros2 steps per particle-step, CVODE steps since, steps to wait before a retry
-        self._ros2_load = np.array([0.0, 0.0, ROS2_RETRY])
+        #: ros2 steps per particle-step, CVODE steps since, steps to wait before a retry;
+        #: the fraction skipped or lumped when last planned, steps since
+        self._state = np.array([0.0, 0.0, ROS2_RETRY, 1.0, 0.0])
 
     def choose(self, radius: np.ndarray, bc: Boundary, dt: float) -> BatchIntegrator:
         """The integrator this batch will use.
@@ -149,9 +155,9 @@ class AutoIntegrator(BatchIntegrator):
         is tried again after :data:`ROS2_RETRY` steps; each retry that is still too slow
         doubles that wait (up to 64 times).
         """
-        steps, streak, wait = self._ros2_load
+        steps, streak, wait = self._state[:3]
         if steps > ROS2_MAX_STEPS and streak < wait:
-            self._ros2_load[1] += 1
+            self._state[1] += 1
             return self.cvode
         material = self.model.material
         tau = float(radius.min()) ** 2 * material.volumetric_heat_capacity / \
@@ -159,25 +165,25 @@ class AutoIntegrator(BatchIntegrator):
         if dt > ROS2_MAX_DIFFUSION_TIMES * tau:
             return self.cvode
         if steps > ROS2_MAX_STEPS:            # a retry: wait longer if it is still slow
-            self._ros2_load[2] = min(2.0 * wait, 64.0 * ROS2_RETRY)
-        self._ros2_load[1] = 0.0
+            self._state[2] = min(2.0 * wait, 64.0 * ROS2_RETRY)
+        self._state[1] = 0.0
         return self.ros2
 
     def export_memory(self) -> dict[str, np.ndarray]:
-        """The exact part's cache, ``auto_last_keys`` (k, 2) and ``auto_ros2_load`` (3,).
+        """The exact part's cache, ``auto_last_keys`` (k, 2) and ``auto_choice`` (5,).
 
         ``auto_last_keys`` are the (radius, h) classes of the last step; with the cache
-        they steer the next choice. ``auto_ros2_load``: ros2's internal steps per
+        they steer the next choice. ``auto_choice``: ros2's internal steps per
         particle-step when it last ran, the steps CVODE has run since it took too many,
-        and how many to wait before ros2 is tried again. (The CVODE part saves nothing,
-        but starts cold next.)
+        how many to wait before ros2 is tried again; the fraction of particles skipped
+        or lumped when auto last planned, and the steps since. (The CVODE part saves
+        nothing, but starts cold next.)
         """
         memory = self.exact.export_memory() if self.exact is not None else {}
         memory.update(self.cvode.export_memory())
         if self._last_keys is not None:
             memory["auto_last_keys"] = np.array(self._last_keys, dtype=float).reshape(-1, 2)
-        if self.ros2 is not None:
-            memory["auto_ros2_load"] = self._ros2_load.copy()
+        memory["auto_choice"] = self._state.copy()
         return memory
 
     def import_memory(self, memory: dict[str, np.ndarray]) -> None:
@@ -185,14 +191,15 @@ class AutoIntegrator(BatchIntegrator):
         last = memory.get("auto_last_keys")
         if last is not None:
             last = check_class_keys("auto_last_keys", last, 2).copy()
-        load = memory.get("auto_ros2_load")
-        if load is not None:
-            load = np.asarray(load, dtype=float)
-            if load.shape != (3,) or not np.isfinite(load).all() or (load < 0).any():
-                raise ParscaleError(ErrorCode.CONFIG, "expected 3 finite values >= 0 (ros2 "
+        state = memory.get("auto_choice")
+        if state is not None:
+            state = np.asarray(state, dtype=float)
+            if state.shape != (5,) or not np.isfinite(state).all() or (state < 0).any():
+                raise ParscaleError(ErrorCode.CONFIG, "expected 5 finite values >= 0 (ros2 "
                                     "steps per particle-step, CVODE steps since, steps to "
-                                    "wait)", "auto_ros2_load")
-            self._ros2_load = load.copy()
+                                    "wait; fraction skipped or lumped, steps since)",
+                                    "auto_choice")
+            self._state = state.copy()
         if self.exact is not None:
             self.exact.import_memory(memory)
         self._last_keys = last
@@ -226,17 +233,41 @@ class AutoIntegrator(BatchIntegrator):
         Without the ledger arrays every particle counts as entering afresh.
         """
         n = T.shape[0]
-        if self.lumped is not None and n:
+        if self.lumped is not None and n and self._worth_planning():
             plan = self._plan(T, radius, bc, dt, accuracy_spent, episode_error)
+            self._state[3:] = (np.count_nonzero(plan.skip | plan.lump) / n, 0.0)
             if plan.skip.any() or plan.lump.any():
                 report = self._partition(plan, T, radius, bc, dt)
                 plan.settle()
                 return report
             plan.settle()
+        elif self.lumped is not None and n and accuracy_spent is not None:
+            self._resolve_all(radius, bc, dt, accuracy_spent, episode_error)
         chosen = self.choose(radius, bc, dt) if n else (self.ros2 or self.cvode)
         report = self._run(chosen, T, radius, bc, dt)
         self._labels = chosen.row_labels()
         return report
+
+    def _worth_planning(self) -> bool:
+        """Whether to look for particles to skip or lump in this step.
+
+        Always in nonlinear scenes. In linear ones the exact path costs about as much per
+        particle as the look (``bench/bench_skip.py``), so after a look found fewer than
+        :data:`CHEAP_FRACTION_MIN` of the particles cheap, everyone is resolved for the
+        next :data:`PLAN_EVERY` steps (resolving is always within the accuracy).
+        """
+        if self.exact is None or self._state[3] >= CHEAP_FRACTION_MIN or \
+                self._state[4] >= PLAN_EVERY:
+            return True
+        self._state[4] += 1
+        return False
+
+    def _resolve_all(self, radius, bc, dt, spent, episode) -> None:
+        """The ledger of a step without a look: open episodes close, spent errors decay."""
+        if episode.size and episode.max() >= 0.0:
+            spent += np.maximum(episode, 0.0)
+            episode[...] = -1.0
+        spent *= self.lumped.constants(radius, bc["h_fluid"], dt).decay
 
     def _plan(self, T, radius, bc, dt, spent, episode) -> _Plan:
         """Which particles to skip and to lump this step, against the ledger."""
@@ -286,9 +317,9 @@ class AutoIntegrator(BatchIntegrator):
     def _run(self, method: BatchIntegrator, T, radius, bc, dt) -> StepReport:
         report = method.advance(T, radius, bc, dt)
         if method is self.ros2 and T.shape[0]:
-            self._ros2_load[0] = report.counters.get("steps", 0) / T.shape[0]
-            if self._ros2_load[0] <= ROS2_MAX_STEPS:
-                self._ros2_load[2] = ROS2_RETRY
+            self._state[0] = report.counters.get("steps", 0) / T.shape[0]
+            if self._state[0] <= ROS2_MAX_STEPS:
+                self._state[2] = ROS2_RETRY
         for key, value in report.counters.items():
             self.totals[f"{method.name}.{key}"] = self.totals.get(f"{method.name}.{key}", 0) + value
         return report

@@ -54,7 +54,9 @@ class ExactIntegrator(BatchIntegrator):
         self.cache_size = int(cache_size)
         self._cache: OrderedDict[tuple[float, float, float], tuple] = OrderedDict()
         self._buffers = [np.empty((0, 0)), np.empty((0, 0))]
-        self._grouped: tuple | None = None
+        self._grouped: tuple | None = None      # the last multi-class grouping
+        self._last_groups: list = []              # the groups of the last batch, and its size
+        self._last_size = 0
 
     def class_keys(self, radius: np.ndarray, bc: Boundary) -> tuple[np.ndarray, np.ndarray]:
         """Class key columns per particle: radius and h (0 for Dirichlet scenes)."""
@@ -72,23 +74,27 @@ class ExactIntegrator(BatchIntegrator):
         """:func:`group_rows`, remembered while the columns keep their values.
 
         Several classes need a sort; radii and h rarely change between coupling steps, so
-        the last multi-class grouping is kept and reused after an O(n) comparison.
+        the last multi-class grouping is kept and reused after an O(n) comparison (also
+        across single-class batches in between, as ``auto``'s sub-batches are).
         """
         last = self._grouped
         if last is not None and all(a.shape == b.shape and np.array_equal(a, b)
                                     for a, b in zip(last[0], columns, strict=True)):
+            self._last_groups, self._last_size = last[2], columns[0].shape[0]
             return last[1], last[2]
         keys, groups = group_rows(*columns)
         groups = [row_block(rows) for rows in groups]
-        self._grouped = ([c.copy() for c in columns], keys, groups) if len(groups) > 1 else None
+        if len(groups) > 1:
+            self._grouped = ([c.copy() for c in columns], keys, groups)
+        self._last_groups, self._last_size = groups, columns[0].shape[0]
         return keys, groups
 
     def row_labels(self) -> np.ndarray | None:
         """The propagator class of each row of the last batch (None: a single class)."""
-        if self._grouped is None:
+        groups = self._last_groups
+        if len(groups) < 2:
             return None
-        columns, _, groups = self._grouped
-        labels = np.empty(columns[0].shape[0], np.int64)
+        labels = np.empty(self._last_size, np.int64)
         for c, rows in enumerate(groups):
             labels[rows] = c
         return labels
