@@ -299,3 +299,32 @@ def test_client_timeout_is_raised():
         Client(f"tcp://127.0.0.1:{port}", timeout=0.3, retries=1, context=ctx)
     router.close(0)
     ctx.term()
+
+
+def test_stats_report_the_accuracy_ledger_of_auto(tmp_path):
+    """A scene with solver.accuracy: the server's stats carry the target and the largest
+    error bound its skipping and lumping has spent, within the target."""
+    scene = """
+[grid]
+nodes = 8
+[material]
+density = 1000.0
+heat_capacity = 300.0
+conductivity = 1.0
+[boundary]
+h_fluid = 100.0
+T_fluid = 600.0
+[solver]
+accuracy = 0.1
+"""
+    server = ServerProcess(tmp_path, scene_toml=scene)
+    try:
+        with Client(server.address, timeout=10) as c:
+            c.add(np.arange(6), [1e-5, 1e-5, 1e-5, 1e-5, 1e-5, 5e-3], 600.0)
+            for k in range(5):
+                c.step(k * 1e-3, 1e-3, np.arange(6), T_fluid=600.0 + k)
+            acc = c.stats()["accuracy"]
+        assert acc["target"] == 0.1 and 0.0 <= acc["bound_mean"] <= acc["bound_max"] <= 0.1
+        assert acc["cheap"] >= 5
+    finally:
+        server.stop()
