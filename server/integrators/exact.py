@@ -25,10 +25,10 @@ from parscale.server.models.heat import Boundary, HeatConduction, cube
 from parscale.server.scene import SolverSpec
 from parscale.server.validation import row_block
 
-#: Columns the propagator computes besides the new state: the means over the step of
-#: the surface node and its neighbour (for the surface flow), then outputs of the new state.
-#: The fourth is padding: BLAS is markedly slower for three, five or six columns.
-SIDE_COLUMNS = ("mean_surface", "mean_inner", "T_mean", "padding")
+#: Columns the propagator computes besides the new state: the mean surface heat flow over
+#: the step (W), the mean temperature of the new state (an output a DEM client asks for
+#: every step), and padding: BLAS is markedly slower for two, three or five columns.
+SIDE_COLUMNS = ("Q_mean", "T_mean", "padding", "padding")
 
 
 class ExactIntegrator(BatchIntegrator):
@@ -124,11 +124,11 @@ class ExactIntegrator(BatchIntegrator):
                 out = X[rows] @ P[c][0]
                 T_new[rows] = out[:, :m]
                 side[rows] = out[:, m:]
-        q_mean = self.model.surface_flow(side[:, 1::-1], radius, bc)
-        return StepResult(T_new, q_mean, self._valid(T_new, side[:, 2]),
+        T_mean = side[:, 1].copy()
+        return StepResult(T_new, side[:, 0].copy(), self._valid(T_new, T_mean),
                           {"classes": len(groups), "classes_built": built},
                           start=X[:, :m] if in_place else None, checked=True,
-                          known={"T_mean": side[:, 2].copy()})
+                          known={"T_mean": T_mean})
 
     @staticmethod
     def _valid(T_new: np.ndarray, T_mean: np.ndarray) -> np.ndarray:
@@ -192,10 +192,10 @@ class ExactIntegrator(BatchIntegrator):
 
         Returns
         -------
-        P : ndarray, shape (k, M + 2, M + 5)
+        P : ndarray, shape (k, M + 2, M + 4)
             Right-multiplies the row ``[T(0), u_s (W), q_source (W/m^3)]`` to give
-            ``[T(dt), mean T_{M-1}, mean T_{M-2}]`` (means over the step), then
-            ``T_mean`` at ``dt`` and a zero column (see :data:`SIDE_COLUMNS`).
+            ``T(dt)``, the mean surface heat flow over the step (W), ``T_mean`` at ``dt``
+            and two zero columns (see :data:`SIDE_COLUMNS`).
 
         """
         model = self.model
@@ -239,7 +239,14 @@ class ExactIntegrator(BatchIntegrator):
         full_T[:, m:] = mean_T[:, [m - 1, m - 2]]
         full_U[:, m:] = mean_U[:, [m - 1, m - 2]]
         P = np.swapaxes(np.concatenate([full_T, full_U], axis=2), 1, 2)   # (k, M+2, M+2)
+        state, mean_s, mean_in = P[:, :, :m], P[:, :, m], P[:, :, m + 1]
+        if model.dirichlet:    # what the held node conducts inward, less the source it absorbs
+            q_mean = (radius * model.conductance_unit[-1])[:, None] * (mean_s - mean_in)
+            q_mean[:, m + 1] -= cube(radius) * model.grid.volume[-1]
+        else:                  # u_s - h A T_s
+            q_mean = -(model.grid.surface_area * radius**2 * h)[:, None] * mean_s
+            q_mean[:, m] += 1.0
         weights = model.grid.volume / model.grid.total_volume
-        state = P[:, :, :m]
-        outputs = np.stack([state @ weights, np.zeros(state.shape[:2])], axis=2)
-        return np.ascontiguousarray(np.concatenate([P, outputs], axis=2))
+        zero = np.zeros(state.shape[:2])
+        outputs = np.stack([q_mean, state @ weights, zero, zero], axis=2)
+        return np.ascontiguousarray(np.concatenate([state, outputs], axis=2))
