@@ -295,3 +295,34 @@ def test_shrinking_particle_outputs_and_restore_at_the_floor(tmp_path):
     with pytest.raises(ParscaleError) as err:
         ParticleSystem.from_state(system.scene, state)
     assert err.value.field == "core_fraction"
+
+
+def test_accuracy_target_holds_with_the_reaction_heat_as_a_source():
+    """auto with solver.accuracy in a shrinking-core scene with heat: the reaction heat is
+    a volumetric source of the heat step, which the lumped bound includes; small burning
+    particles are lumped, every temperature stays within the target of the resolved run,
+    and energy closes."""
+    data = {"grid": {"nodes": 8}, "shrinking_core": {**CORE, "c_fluid": 1e-4}, **HEAT}
+    resolved = ParticleSystem(Scene.from_dict(data))
+    target = ParticleSystem(Scene.from_dict({**data, "solver": {"accuracy": 0.5}}))
+    n = 8
+    ids = np.arange(n)
+    radius = np.geomspace(1e-5, 4e-5, n)           # reaction heat spread q R^2/(6 lambda) < 0.1 K
+    for s in (resolved, target):
+        s.add(ids, radius, 900.0)
+    names = ["T_surface", "T_centre", "T_mean", "Q_surface", "Q_reaction", "energy"]
+    e0 = target.outputs(ids, ["energy"])["energy"]
+    budget = np.zeros(n)
+    lumped = 0
+    for k in range(100):
+        bc = {"T_fluid": 900.0 + 20.0 * np.sin(0.3 * k)}
+        a = target.advance(ids, 1e-3, bc, outputs=names)
+        b = resolved.advance(ids, 1e-3, bc, outputs=names)
+        lumped += a.report.methods.get("lumped", 0)
+        budget += (a.outputs["Q_surface"] + a.outputs["Q_reaction"]) * 1e-3
+        for m in ("T_surface", "T_centre", "T_mean"):
+            assert np.abs(a.outputs[m] - b.outputs[m]).max() <= 0.5, (k, m)
+    assert lumped > 0.9 * 100 * n
+    assert target.stats()["accuracy"]["bound_max"] <= 0.5
+    np.testing.assert_allclose(a.outputs["energy"] - e0, budget,
+                               rtol=1e-10 * e0.max() / np.abs(budget).max())
