@@ -331,3 +331,27 @@ def test_auto_takes_ros2_for_nonlinear_scenes_unless_it_would_take_many_steps():
     auto._state[:3] = (ROS2_MAX_STEPS + 1, ROS2_RETRY, ROS2_RETRY)   # a retry still slow:
     assert auto._nonlinear_choice(np.full(3, 1e-3), 1e-3) is auto.ros2
     assert auto._state[2] == 2 * ROS2_RETRY                           # waits twice as long
+
+
+def test_a_profile_hot_inside_is_not_lumped_although_its_ends_agree():
+    """Centre and surface at T_fluid, a hot shell in between (heated, then cooled from the
+    surface): replacing it by a parabola would cost the shell's excess, so auto resolves
+    it, and the outputs match the exact propagator."""
+    from parscale.server.scene import Scene
+    from parscale.server.system import ParticleSystem
+
+    def system(integrator, accuracy=None):
+        s = ParticleSystem(Scene.from_dict({
+            "grid": {"nodes": 12}, "boundary": {"h_fluid": 1.0, "T_fluid": 500.0},
+            "material": {"density": 1000.0, "heat_capacity": 300.0, "conductivity": 1.0},
+            "solver": {"integrator": integrator, **({"accuracy": accuracy} if accuracy else {})}}))
+        xi = np.linspace(0.0, 1.0, 12)
+        s.add([0, 1], [1e-4, 1e-4], np.stack([500.0 + 5.0 * np.sin(np.pi * xi)] * 2))
+        return s
+
+    auto, exact = system("auto", 0.1), system("exact")
+    a = auto.advance([0, 1], 1e-6, outputs=["T_centre", "T_surface", "T_mean"])
+    b = exact.advance([0, 1], 1e-6, outputs=["T_centre", "T_surface", "T_mean"])
+    assert a.report.methods == {"exact": 2}
+    for name in ("T_centre", "T_surface", "T_mean"):
+        np.testing.assert_allclose(a.outputs[name], b.outputs[name], atol=1e-9)

@@ -221,8 +221,8 @@ class AutoIntegrator(BatchIntegrator):
         method. The ledger (:data:`ACCURACY_STATE`, K, shape (n,), updated in place):
 
         * ``accuracy_spent``: bound on what earlier cheap episodes left in the state.
-          Entering an episode adds the spread ``|T_surface - T_centre|`` the parabola
-          may replace; leaving adds the episode's error; while resolved it decays with
+          Entering an episode adds the node spread ``max T - min T`` the parabola may
+          replace; leaving adds the episode's error; while resolved it decays with
           the particle's slowest (lumped) rate ``exp(-k dt)``, since the heat equation
           damps every deviation at least that fast.
         * ``episode_error``: the largest per-step bound of the current episode (-1:
@@ -279,9 +279,17 @@ class AutoIntegrator(BatchIntegrator):
         constants = self.lumped.constants(radius, bc["h_fluid"], dt)
         entering = episode < 0.0
         so_far = np.maximum(episode, 0.0)
-        base = np.where(entering, np.abs(T[:, -1] - T[:, 0]), 0.0)
-        base += spent
         lump_error = drive_error(radius, bc, T_mean, constants, self.lumped.emissive)
+        # entering an episode spends the node spread max T - min T, which the parabola may
+        # replace; it is looked at only where the episode could fit without it
+        fits = spent + np.maximum(so_far, np.minimum(
+            lump_error, 2.0 * np.abs(T_mean - bc["T_fluid"]))) <= acc
+        base = np.where(entering, np.inf, 0.0)
+        rows = row_block(np.flatnonzero(entering & fits))
+        if not isinstance(rows, slice) or rows.stop > rows.start:
+            nodes = T[rows]
+            base[rows] = nodes.max(axis=1) - nodes.min(axis=1)
+        base += spent
         room = acc - base - np.maximum(so_far, lump_error)     # left for the time error
         skip_error = self.equilibrium_error(T, bc, T_mean, acc - base)
         skip = base + np.maximum(so_far, skip_error) <= acc

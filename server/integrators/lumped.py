@@ -11,7 +11,7 @@ a linear ODE integrated exactly over the coupling step. The node profile is the
 parabola ``T_mean + F_in R / (2 lambda) (xi^2 - <xi^2>)``, with ``<xi^2>`` the
 finite-volume mean, so the stored energy is exactly ``C T_mean``. The error against
 the resolved profile is of order Bi^2 of the temperature difference (uncorrected:
-about 0.14 Bi); :func:`predicted_error` is the bound ``auto`` uses.
+about 0.14 Bi); :func:`drive_error` is the bound ``auto`` uses.
 """
 
 from __future__ import annotations
@@ -45,7 +45,7 @@ class LumpedConstants:
 
     Arrays of shape (n,): ``area`` 4 pi R^2 (m^2), ``hA`` h A (W/K), ``corr`` 1/(1 + Bi/5),
     ``capacity`` rho c V (J/K), ``decay`` exp(-k dt) and ``gain`` dt phi1(-k dt) (s) with
-    ``k = h A corr / C``, ``volume`` (m^3), and the factors of :func:`predicted_error`:
+    ``k = h A corr / C``, ``volume`` (m^3), and the factors of :func:`drive_error`:
     ``drive_factor`` 0.35 Bi (1) and ``flow_factor`` 0.6 R / lambda (K m^2/W).
     """
 
@@ -106,19 +106,6 @@ def drive_error(radius: np.ndarray, bc: Boundary, T_mean: np.ndarray,
             np.abs(bc["q_source"]) * radius / 3
         error += c.flow_factor * flux
     return error
-
-
-def predicted_error(model: HeatConduction, T: np.ndarray, radius: np.ndarray,
-                    bc: Boundary) -> np.ndarray:
-    """Bound on the error of lumping a resolved profile now, K, shape (n,).
-
-    :func:`drive_error` plus the spread ``|T_surface - T_centre|`` of the current
-    profile, which the parabola replaces.
-    """
-    c = LumpedConstants.build(model, radius, bc["h_fluid"], 1.0)
-    emissive = model.material.emissivity * STEFAN_BOLTZMANN if model.radiates else 0.0
-    return drive_error(radius, bc, model.mean_temperature(T), c, emissive) + \
-        np.abs(T[:, -1] - T[:, 0])
 
 
 def lumped_step(T_mean: np.ndarray, bc: Boundary, c: LumpedConstants,
