@@ -175,6 +175,9 @@ SCENES = {
     "auto, continuous radii": dict(integrator="auto", h_fluid=100.0),
     "exact, dirichlet": dict(integrator="exact", kind="dirichlet"),
     "cvode, radiation": dict(integrator="auto", emissivity=0.6, h_fluid=20.0),
+    "ros2, radiation, laws": dict(integrator="ros2", emissivity=0.6, h_fluid=20.0,
+                                  c={"polynomial": [600.0, 0.5, 2e-4]},
+                                  lam={"polynomial": [0.7, 1e-3]}),
 }
 
 

@@ -358,5 +358,79 @@ def test_one_hard_particle_takes_substeps_alone():
                           1e-3).ok.all()
         steps[name] = ig.totals["steps"]
     print(steps)
-    assert steps["easy"] == n - 1 and steps["hard"] > 3
+    assert steps["easy"] == n - 1 and steps["hard"] >= 3     # 3: its first step predicted
     assert steps["batch"] == steps["easy"] + steps["hard"]
+
+
+# -- the predicted first step and the small-batch LAPACK path ----------------------------------
+def test_prediction_is_the_error_estimate_for_an_affine_scene(rng):
+    """Constant properties, no radiation (f affine): the predicted error norm of a step
+    (one more solve after the first stage) equals the embedded estimate's to round-off."""
+    scene = heat_scene(cp=1000.0, lam=1.5, rtol=1e-8, atol=1e-8)
+    model = model_of(scene)
+    n = 7
+    T = profile(scene, n, rng).T.copy()
+    radius = rng.uniform(1e-3, 6e-3, n)
+    ig = Ros2Integrator(model, scene.solver)
+    batch = ig.prepare(radius, bc_for(scene, n, rng))
+    w = ig._buffers(n)
+    h = np.full(n, 5e-3)
+    counters = {"rhs": 0, "jac": 0}
+    z1, grad, node, _ = ig._stage1(T, batch, h, w, counters)
+    predicted = ig._predict(T, w).copy()
+    _, _, _, err = ig._stage2(T, None, batch, h, z1, grad, node, w, counters)
+    actual = ig._norm(err, w["iw"])
+    print(predicted, actual)
+    assert predicted.min() > 1.0                           # the test is not vacuous
+    np.testing.assert_allclose(predicted, actual, rtol=1e-9)
+
+
+def test_predicted_first_steps_replace_rejected_ones(monkeypatch):
+    """Nonlinear cooled sphere from the uniform start, T_fluid changing every step, rtol
+    1e-6, 60 steps of 6 particles: with the prediction 1.2 % of the steps are rejected
+    (the start transient; without it 26 %, every coupling step starting with a full-dt
+    attempt) and the particles take 25 % fewer steps; the result stays within 10 rtol T0
+    of CVODE at rtol 1e-10 (measured 1.9e-3 K, without prediction 2.4e-3 K)."""
+    from parscale.server.integrators import ros2
+
+    ref, _ = run_system(heat_scene(rtol=1e-10, atol=1e-10), "cvode", 60, 6, 3)
+    totals, errors = {}, {}
+    for name, limit in (("predicted", ros2.PREDICT_LIMIT), ("plain", np.inf)):
+        monkeypatch.setattr(ros2, "PREDICT_LIMIT", limit)
+        T, system = run_system(heat_scene(rtol=1e-6, atol=1e-6), "ros2", 60, 6, 3)
+        totals[name] = dict(system.integrator.totals)
+        errors[name] = np.abs(T - ref).max()
+    print(totals, errors)
+    assert totals["predicted"]["rejected"] <= 0.02 * totals["predicted"]["steps"]
+    assert totals["plain"]["predicted"] == 0
+    assert totals["plain"]["rejected"] > 0.2 * totals["plain"]["steps"]
+    assert totals["predicted"]["steps"] < 0.8 * totals["plain"]["steps"]
+    assert max(errors.values()) <= 10.0 * 1e-6 * 800.0
+
+
+@pytest.mark.parametrize("case", CASES)
+def test_lapack_and_thomas_agree_to_round_off(case, rng, monkeypatch):
+    """The small-batch path (LAPACK dgttrf/dgttrs on the batch as one tridiagonal system)
+    and the Thomas sweep give the same steps, and temperatures and heat to ~1e-13."""
+    from parscale.server.integrators import ros2
+
+    scene = heat_scene(**CASES[case])
+    model = model_of(scene)
+    n = 12
+    T0 = profile(scene, n, rng)
+    radius = rng.uniform(1e-3, 6e-3, n)
+    bc = bc_for(scene, n, rng)
+    if model.dirichlet:
+        T0[:, -1] = bc["T_wall"]
+    out = {}
+    for name, limit in (("lapack", ros2.LAPACK_MAX), ("thomas", 0)):
+        monkeypatch.setattr(ros2, "LAPACK_MAX", limit)
+        ig = Ros2Integrator(model, scene.solver)
+        T = T0.copy()
+        report = ig.advance(T, radius, bc, 2e-3)
+        assert report.ok.all()
+        out[name] = (T, report.Q_mean, ig.totals["steps"])
+    assert out["lapack"][2] == out["thomas"][2]
+    np.testing.assert_allclose(out["lapack"][0], out["thomas"][0], rtol=1e-13)
+    np.testing.assert_allclose(out["lapack"][1], out["thomas"][1], rtol=1e-11,
+                               atol=1e-13 * np.abs(out["thomas"][1]).max())

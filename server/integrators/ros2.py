@@ -47,17 +47,29 @@ import numpy as np
 from parscale.server.integrators.base import BatchIntegrator, StepResult
 from parscale.server.models.heat import Boundary, HeatConduction
 from parscale.server.models.material import STEFAN_BOLTZMANN, PropertyLaw
+from scipy.linalg.lapack import dgttrf, dgttrs
 
 GAMMA = 1.0 + 1.0 / np.sqrt(2.0)
 #: Step-size change limits per step, the safety factor, and 1 / (estimate's order + 1).
 GROW, SHRINK, SAFETY, EXPONENT = 5.0, 0.2, 0.9, 0.5
+#: The error estimate's factor for affine f (see ``Ros2Integrator._predict``), and the
+#: predicted error norm above which a particle does not attempt the full coupling step.
+PREDICT_FACTOR, PREDICT_LIMIT = (1.0 - 2.0 * GAMMA) / (2.0 * GAMMA), 1.0
+#: Below this, the prediction without the solve (an upper estimate) is taken as it is.
+PROXY_LIMIT = 0.5
 #: A particle fails when its step falls below this fraction of the coupling step.
 MIN_STEP_FRACTION = 1e-10
 #: Newton on ``rho H(T) = y`` stops when its remaining error is below this relative size.
 NEWTON_TOLERANCE = 1e-14
-#: Particles per block: the batch is stepped in blocks of this size, whose working set
-#: (~20 arrays of M x CHUNK) stays in the cache.
-CHUNK = 4096
+#: Up to this many particles per block, W is factorised by LAPACK (``dgttrf``/``dgttrs``
+#: on the block as one tridiagonal system), above by the vectorised Thomas sweep:
+#: measured crossover ~350 at M = 20 (LAPACK 14x faster at N = 10, 2x slower at 1e3).
+LAPACK_MAX = 320
+#: Particles per block: the batch is stepped in blocks of this size (one block up to
+#: 1.5 CHUNK). Measured at N = 1e4, rtol 1e-6: larger blocks are faster (fewer numpy
+#: calls): 512, 1024, 2048, 4096, 1e4 per block cost 10.3, 8.1, 7.4, 6.5, 5.9 us per
+#: particle-step; at N = 3e4 4096 to 16384 are alike.
+CHUNK = 8192
 
 
 class _Law:
@@ -201,22 +213,28 @@ class Ros2Integrator(BatchIntegrator):
                 d = np.polynomial.polynomial.polyder(d) if d.size > 1 else np.zeros(1)
             self.taylor = derivs                        # coefficient polynomials of q_1..q_K
         self.cp_bound = None if self.cp_law is None else self.cp_law.curvature_bound()
-        self._work: dict[int, dict[str, np.ndarray]] = {}
+        self._work: dict[str, tuple[int, dict[str, np.ndarray]]] = {}
 
     # -- buffers -------------------------------------------------------------------------
-    def _buffers(self, n: int) -> dict[str, np.ndarray]:
-        work = self._work.get(n)
-        if work is None:
+    def _buffers(self, n: int, pool: str = "full") -> dict[str, np.ndarray]:
+        """Work arrays for ``n`` particles: the first ``n`` columns of a pool's arrays.
+
+        The pools (``"full"``: a chunk, ``"sub"``: subsets of it) never alias and are kept
+        between calls, so that steps do not touch freshly mapped memory.
+        """
+        cap, work = self._work.get(pool, (0, None))
+        if cap < n:
             m = self.m
             full = ("lam", "c", "d1", "ne", "q2", "U1", "U2", "T2", "Wd", "inv", "tmp",
-                    "tmp2", "Tn", "yn", "y", "Tt", "sd1")
+                    "tmp2", "Tn", "yn", "y", "Tt", "sd1", "hf", "Tb",
+                    "iw")
             face = ("dT", "S", "F", "Wl", "Wu", "mult", "ftmp")
             work = {name: np.empty((m, n)) for name in full}
             work.update({name: np.empty((m - 1, n)) for name in face})
-            while len(self._work) >= 4:
-                self._work.pop(next(iter(self._work)))
-            self._work[n] = work
-        return work
+            cap = n
+            self._work[pool] = (cap, work)
+        return work if n == cap else {name: a[:, :n] for name, a in work.items()
+                                      if isinstance(a, np.ndarray) and a.ndim == 2}
 
     # -- the model in the nodes x particles layout -------------------------------------------
     def _flows(self, T: np.ndarray, w: dict) -> np.ndarray:
@@ -360,35 +378,88 @@ class Ros2Integrator(BatchIntegrator):
         return Wd, Wl, Wu, grad, node
 
     # -- linear algebra ------------------------------------------------------------------------
+    def _factor(self, Wd: np.ndarray, Wl: np.ndarray, Wu: np.ndarray, w: dict) -> None:
+        """Factorise the tridiagonal W (M, n): LAPACK below :data:`LAPACK_MAX` particles."""
+        w["lu"] = None
+        if Wd.shape[1] <= LAPACK_MAX:
+            self._lapack_factor(Wd, Wl, Wu, w)
+        if w["lu"] is None:
+            self._thomas_factor(Wd, Wl, Wu, w)
+
+    def _solve(self, r: np.ndarray, Wu: np.ndarray, w: dict, out: np.ndarray | None = None
+               ) -> np.ndarray:
+        """Solve ``W x = r`` (r: (M, n)) into ``out`` (default: in place) with :meth:`_factor`."""
+        out = r if out is None else out
+        if w["lu"] is not None:
+            return self._lapack_solve(r, w, out)
+        return self._thomas_solve(r, Wu, w, out)
+
     @staticmethod
-    def _factor(Wd: np.ndarray, Wl: np.ndarray, Wu: np.ndarray, w: dict) -> None:
+    def _lapack_factor(Wd: np.ndarray, Wl: np.ndarray, Wu: np.ndarray, w: dict) -> None:
+        """``dgttrf`` of the whole batch as one tridiagonal system, particle after particle.
+
+        The entries between particles are zero. Leaves ``w["lu"]`` None if LAPACK finds
+        an exactly singular pivot (Thomas then); keeps W for :meth:`_lapack_solve`.
+        """
+        m, n = Wd.shape
+        d = Wd.T.copy()
+        dl = np.zeros((n, m))
+        dl[:, :-1] = Wl.T
+        du = np.zeros((n, m))
+        du[:, :-1] = Wu.T
+        dl, d, du, du2, ipiv, info = dgttrf(dl.reshape(-1)[:-1], d.reshape(-1),
+                                            du.reshape(-1)[:-1], 1, 1, 1)
+        if info == 0:
+            w["lu"] = (dl, d, du, du2, ipiv, Wd, Wl, Wu)
+
+    def _lapack_solve(self, r: np.ndarray, w: dict, out: np.ndarray) -> np.ndarray:
+        """``dgttrs`` with :meth:`_lapack_factor`'s factors.
+
+        A non-finite value in one particle could reach its neighbours through the zero
+        entries between them (0 * inf); then this and later solves of the step use the
+        Thomas sweep, which keeps particles apart.
+        """
+        dl, d, du, du2, ipiv, Wd, Wl, Wu = w["lu"]
+        m, n = r.shape
+        x, _ = dgttrs(dl, d, du, du2, ipiv, r.T.copy().reshape(-1, 1), overwrite_b=1)
+        if not np.isfinite(x).all():
+            w["lu"] = None
+            self._thomas_factor(Wd, Wl, Wu, w)
+            return self._thomas_solve(r, Wu, w, out)
+        out[...] = x.reshape(n, m).T
+        return out
+
+    @staticmethod
+    def _thomas_factor(Wd: np.ndarray, Wl: np.ndarray, Wu: np.ndarray, w: dict) -> None:
         """Thomas factorisation of the tridiagonal W: inverse pivots and multipliers.
 
         No pivoting: ``W = I - gamma h J`` tends to I as h shrinks, so a particle with a
         vanishing pivot (non-finite result) is cured by the step rejection.
         """
-        inv, mult = w["inv"], w["mult"]
+        inv, mult, piv = w["inv"], w["mult"], w["tmp2"][0]
         np.divide(1.0, Wd[0], out=inv[0])
         for i in range(1, Wd.shape[0]):
             mi = np.multiply(Wl[i - 1], inv[i - 1], out=mult[i - 1])
-            piv = np.multiply(mi, Wu[i - 1], out=Wd[i - 1])      # Wd[i-1] is no longer needed
+            np.multiply(mi, Wu[i - 1], out=piv)                  # W itself is kept
             np.subtract(Wd[i], piv, out=piv)
             np.divide(1.0, piv, out=inv[i])
 
     @staticmethod
-    def _solve(r: np.ndarray, Wu: np.ndarray, w: dict) -> np.ndarray:
-        """Solve ``W x = r`` in place (r: (M, n)) with the factorisation of :meth:`_factor`."""
+    def _thomas_solve(r: np.ndarray, Wu: np.ndarray, w: dict, out: np.ndarray) -> np.ndarray:
+        """Solve ``W x = r`` into ``out`` (may be ``r``) with :meth:`_thomas_factor`'s."""
         inv, mult, tmp = w["inv"], w["mult"], w["tmp2"][0]
         m = r.shape[0]
+        if out is not r:
+            out[0] = r[0]
         for i in range(1, m):
-            np.multiply(mult[i - 1], r[i - 1], out=tmp)
-            r[i] -= tmp
-        r[-1] *= inv[-1]
+            np.multiply(mult[i - 1], out[i - 1], out=tmp)
+            np.subtract(r[i], tmp, out=out[i])
+        out[-1] *= inv[-1]
         for i in range(m - 2, -1, -1):
-            np.multiply(Wu[i], r[i + 1], out=tmp)
-            r[i] -= tmp
-            r[i] *= inv[i]
-        return r
+            np.multiply(Wu[i], out[i + 1], out=tmp)
+            out[i] -= tmp
+            out[i] *= inv[i]
+        return out
 
     # -- from the state back to temperatures ----------------------------------------------
     def _inverse(self, T: np.ndarray, y: np.ndarray | None, dy: np.ndarray, w: dict
@@ -483,17 +554,17 @@ class Ros2Integrator(BatchIntegrator):
         return T
 
     # -- one ROS2 step -----------------------------------------------------------------------------
-    def _ros2(self, T: np.ndarray, y: np.ndarray | None, batch: _Batch, h: np.ndarray,
-              w: dict, counters: dict):
-        """One step of size ``h`` (n,) from temperatures ``T`` (M, n).
+    def _stage1(self, T: np.ndarray, batch: _Batch, h: np.ndarray, w: dict, counters: dict):
+        """First stage of a step of size ``h`` (n,) from temperatures ``T`` (M, n).
 
-        ``y`` is the state ``rho H(T)`` for a table heat-capacity law (else unused).
-        Returns the new temperatures (a buffer of ``w``), the state change (M, n), the
-        surface heat of the step (J, (n,)) and the error estimate measured against
-        ``rtol |T| + atol`` (M, n).
+        Factorises ``W`` (kept in ``w["Wd"]``, ``w["Wl"]``, ``w["Wu"]``), solves ``U_1``
+        (in ``w["U1"]``) from ``h f(y_n)`` (kept in ``w["hf"]``; for :meth:`_predict`,
+        :meth:`_shorten`). Also evaluates the heat-capacity law at
+        ``T`` (``w["d1"]``, ``w["ne"]``, the Taylor coefficients). Returns the surface
+        heat of the stage ``z_1`` (J, (n,)), ``dQ/dy`` at the surface node (W per unit
+        of y, (n,)), that node's index and the surface flow at ``T`` (W, (n,)).
         """
         hs = h * batch.inv_r2
-        gh = GAMMA * h
         cp = self.cp_law
         F = self._flows(T, w)
         scale = -GAMMA * hs
@@ -510,19 +581,107 @@ class Ros2Integrator(BatchIntegrator):
         else:
             col = scale
         U1 = w["U1"]
-        hf, q1 = self._h_rhs(T, F, batch, h, hs, w, U1)
+        hf, q1 = self._h_rhs(T, F, batch, h, hs, w, w["hf"])
         Wd, Wl, Wu, grad, node = self._assemble(T, batch, w, col, identity=True)
         if cp is not None:
             grad = grad * d1[node]                               # dQ/dy
         self._factor(Wd, Wl, Wu, w)
-        self._solve(hf, Wu, w)                                   # U1 in place
-        z1 = h * q1 + gh * grad * U1[node]
-        # stage 2 at y + U1
+        self._solve(hf, Wu, w, out=U1)
+        z1 = h * q1 + GAMMA * h * grad * U1[node]
+        counters["rhs"] += h.size
+        counters["jac"] += h.size
+        if np.ndim(grad) == 0:
+            grad = np.full(h.shape, grad)
+        return z1, grad, node, q1
+
+    def _predict(self, T: np.ndarray, w: dict) -> np.ndarray:
+        """Predicted error norm (n,) of the step whose first stage :meth:`_stage1` left in ``w``.
+
+        For an affine ``f`` the estimate is exactly ``(1 - 2 gamma) / (2 gamma)
+        W^-1 (U_1 - h f(y_n))`` (``h J = (I - W) / gamma``), one more solve instead of
+        the second stage; for the nonlinear scenes it differs by the stage's curvature
+        terms. Uses ``w["U2"]``.
+        """
+        P = np.subtract(w["U1"], w["hf"], out=w["U2"])
+        iw = self._weights(T, w)
+        # without W^-1 (a contraction for the heat equation's W): if even that is small,
+        # no particle is late and the solve is skipped
+        proxy = self._norm(np.multiply(P, 1.0, out=w["tmp"]), iw)
+        proxy *= abs(PREDICT_FACTOR)
+        if np.fmax.reduce(proxy) <= PROXY_LIMIT:
+            w["predicted"] = proxy
+            return proxy
+        self._solve(P, w["Wu"], w)
+        predicted = self._norm(P, iw)
+        predicted *= abs(PREDICT_FACTOR)
+        w["predicted"] = predicted
+        return predicted
+
+    def _weights(self, T: np.ndarray, w: dict) -> np.ndarray:
+        """``dT/dy / (rtol T + atol)`` (M, n, 1/state units) into ``w["iw"]``.
+
+        It turns a state error into its weighted size; needs :meth:`_stage1` at ``T``
+        first (which leaves ``dT/dy``).
+        """
+        iw = np.multiply(T, self.solver.rtol, out=w["iw"])         # T > 0: |T| = T
+        iw += self.solver.atol
+        return np.divide(w["d1"] if self.cp_law is not None else 1.0, iw, out=iw)
+
+    def _norm(self, err: np.ndarray, iw: np.ndarray) -> np.ndarray:
+        """RMS over the nodes of ``err iw`` (n,), ``err`` a state error (M, n), overwritten."""
+        err *= iw
+        return np.sqrt(np.einsum("ij,ij->j", err, err) / err.shape[0])
+
+    def _shorten(self, late: np.ndarray, dt: float, q1: np.ndarray, grad: np.ndarray,
+                 node: int, run: _Run, w: dict, counters: dict) -> np.ndarray:
+        """Redo :meth:`_stage1` with ``h = dt / k`` for the ``late`` columns (n,) bool.
+
+        ``k`` is the fewest equal substeps with a predicted error norm within
+        ``SAFETY^2 PREDICT_LIMIT`` (the norm goes as ``h^2``; at most ``1 / SHRINK``),
+        ``w["predicted"]`` the prediction. Everything but the factorisation carries over
+        (kept by :meth:`_stage1`): ``W(h) = I + h / dt (W(dt) - I)``, ``h f`` is
+        proportional to ``h``. The other columns get back exactly the same factorisation
+        and ``U_1``.
+        Sets ``run.h``; returns the stage's surface heat ``z_1`` (J, (n,)).
+        """
+        predicted = w["predicted"]
+        k = np.ceil(np.sqrt(predicted[late] / PREDICT_LIMIT) / SAFETY)
+        ratio = np.ones_like(predicted)
+        ratio[late] = 1.0 / np.minimum(k, 1.0 / SHRINK)
+        counters["predicted"] += int(late.sum())
+        counters["jac"] += int(late.sum())
+        Wd, Wl, Wu, U1 = w["Wd"], w["Wl"], w["Wu"], w["U1"]
+        new = np.subtract(Wd, 1.0, out=w["tmp"])
+        new *= ratio
+        new += 1.0
+        np.copyto(Wd, new, where=late)
+        Wl *= ratio
+        Wu *= ratio
+        np.multiply(w["hf"], ratio, out=U1)
+        self._factor(Wd, Wl, Wu, w)
+        self._solve(U1, Wu, w)
+        h = run.h
+        h *= ratio
+        return h * q1 + GAMMA * h * grad * U1[node]
+
+    def _stage2(self, T: np.ndarray, y: np.ndarray | None, batch: _Batch, h: np.ndarray,
+                z1: np.ndarray, grad: np.ndarray, node: int, w: dict, counters: dict):
+        """Second stage and the step's result, after :meth:`_stage1` (state in ``w``).
+
+        ``y`` is the state ``rho H(T)`` for a table heat-capacity law (else unused).
+        Returns the new temperatures (a buffer of ``w``), the state change (M, n), the
+        surface heat of the step (J, (n,)) and the error estimate (M, n, state units).
+        """
+        hs = h * batch.inv_r2
+        gh = GAMMA * h
+        cp = self.cp_law
+        U1 = w["U1"]
         T2 = w["T2"]
         if cp is None:
             np.add(T, U1, out=T2)
         else:
-            u = np.multiply(ne, U1, out=w["tmp"])
+            d1 = w["d1"]
+            u = np.multiply(w["ne"], U1, out=w["tmp"])
             np.subtract(1.0, u, out=u)
             u *= U1
             u *= d1
@@ -532,7 +691,7 @@ class Ros2Integrator(BatchIntegrator):
         hf2, q2_ = self._h_rhs(T2, F2, batch, h, hs, w, U2)
         hf2 -= U1
         hf2 -= U1
-        self._solve(hf2, Wu, w)
+        self._solve(hf2, w["Wu"], w)
         z2 = h * q2_ - 2.0 * z1 + gh * grad * U2[node]
         dz = 1.5 * z1 + 0.5 * z2
         # error (U1 + U2) / 2 (in U2) and the change 3/2 U1 + 1/2 U2 = U1 + error (in U1)
@@ -541,15 +700,19 @@ class Ros2Integrator(BatchIntegrator):
         err *= 0.5
         dy = U1
         dy += err
-        counters["rhs"] += 2 * h.size
-        counters["jac"] += h.size
+        counters["rhs"] += h.size
         if cp is None:
             return np.add(T, dy, out=w["Tn"]), dy, dz, err
         T_new = self._inverse(T, y, dy, w)
         if self.model.dirichlet:
             T_new[-1] = T[-1]
-        np.multiply(err, d1, out=err)                            # in K
         return T_new, dy, dz, err
+
+    def _ros2(self, T: np.ndarray, y: np.ndarray | None, batch: _Batch, h: np.ndarray,
+              w: dict, counters: dict):
+        """One step of size ``h`` (n,) from ``T`` (M, n): :meth:`_stage1`, :meth:`_stage2`."""
+        z1, grad, node, _ = self._stage1(T, batch, h, w, counters)
+        return self._stage2(T, y, batch, h, z1, grad, node, w, counters)
 
     def _taylor_coefficients(self, T: np.ndarray, c: np.ndarray, q2: np.ndarray, w: dict
                              ) -> None:
@@ -577,7 +740,7 @@ class Ros2Integrator(BatchIntegrator):
         n = T.shape[0]
         Q = np.empty(n)
         ok = np.empty(n, bool)
-        counters = {"steps": 0, "rejected": 0, "rhs": 0, "jac": 0, "iterations": 0}
+        counters = {"steps": 0, "rejected": 0, "predicted": 0, "rhs": 0, "jac": 0, "iterations": 0}
         messages: list[str] = []
         out = np.empty_like(T)
         batch = _Batch(self.model, radius, bc, self.c0)
@@ -592,73 +755,99 @@ class Ros2Integrator(BatchIntegrator):
 
     def _advance(self, T: np.ndarray, batch: _Batch, dt: float, counters: dict,
                  messages: list, offset: int):
-        """Advance one chunk (T: (n, M)) by ``dt``; returns (T_new.T, Q_mean, ok)."""
-        model = self.model
+        """Advance one chunk (T: (n, M)) by ``dt``; returns (T_new.T, Q_mean, ok).
+
+        The first attempt (``h = dt`` for all) is predicted from its first stage
+        (:meth:`_predict`): a particle whose predicted error norm exceeds
+        :data:`PREDICT_LIMIT` does not finish it but starts with ``dt / k``, ``k`` the
+        fewest equal substeps the prediction allows (counter ``predicted``), from the
+        same first-stage work (:meth:`_rescaled`).
+        """
         n = T.shape[0]
-        rtol, atol = self.solver.rtol, self.solver.atol
         w_full = self._buffers(n)
         Tt = w_full["Tt"]
         np.copyto(Tt, T.T)                                    # (M, n)
         table = self.cp_law is not None and self.taylor is None
         y = self.cp_law.integral(Tt, w_full["y"]) if table else None
-        z = np.zeros(n)
-        t = np.zeros(n)
-        h = np.full(n, dt)
-        steps = np.zeros(n, np.int64)
-        failed = np.zeros(n, bool)
-        active = np.arange(n)
-        while active.size:
-            full = active.size == n
-            if full:
-                Tb, yb, sub, w = Tt, y, batch, w_full
-                h_prev = h
-                hb = np.minimum(h, dt - t)
-            else:
-                w = self._buffers(active.size)
-                Tb = Tt[:, active]
-                yb = y[:, active] if table else None
-                sub = batch.take(active)
-                h_prev = h[active]
-                hb = np.minimum(h_prev, dt - t[active])
-            clipped = hb < h_prev
-            with np.errstate(all="ignore"):
-                T_new, dy, dz, err = self._ros2(Tb, yb, sub, hb, w, counters)
-                weight = np.multiply(Tb, rtol, out=w["tmp"])    # T > 0: |T| = T
-                weight += atol
-                err /= weight
-                err *= err
-                norm = np.sqrt(err.mean(axis=0))
-                valid = model.valid_rows(T_new.T) & np.isfinite(norm) & np.isfinite(dz)
-            accept = valid & (norm <= 1.0)
-            counters["steps"] += hb.size
+        run = _Run(n, dt, Tt, y)
+        # the first attempt, h = dt for all
+        h = run.h
+        with np.errstate(all="ignore"):
+            z1, grad, node, q1 = self._stage1(Tt, batch, h, w_full, counters)
+            late = self._predict(Tt, w_full) > PREDICT_LIMIT     # NaN: tried (and rejected)
+            if late.any():
+                z1 = self._shorten(late, dt, q1, grad, node, run, w_full, counters)
+            T_new, dy, dz, err = self._stage2(Tt, y, batch, h, z1, grad, node, w_full,
+                                              counters)
+            norm = self._norm(err, w_full["iw"])
+        valid = self.model.valid_rows(T_new.T) & np.isfinite(norm) & np.isfinite(dz)
+        if not late.any() and valid.all() and (norm <= 1.0).all():
+            counters["steps"] += n
             counters["iterations"] += 1
-            if full and accept.all() and np.all(hb >= dt - t):
-                z += dz                 # the common case: one step for the whole chunk
-                return T_new.T, z / dt, np.ones(n, bool)
-            counters["rejected"] += int(hb.size - accept.sum())
-            with np.errstate(divide="ignore", invalid="ignore"):
-                grow = np.where(valid, np.clip(SAFETY * np.maximum(norm, 1e-10) ** -EXPONENT,
-                                               SHRINK, GROW), 0.25)
-            h_next = hb * grow
-            h_next = np.where(accept & clipped, np.maximum(h_next, h_prev), h_next)
-            idx = active
-            acc = idx[accept]
-            if acc.size:
-                Tt[:, acc] = T_new[:, accept]
-                if table:
-                    y[:, acc] += dy[:, accept]
-                z[acc] += dz[accept]
-                t[acc] += hb[accept]
-            h[idx] = h_next
-            steps[idx] += 1
-            done = dt - t[idx] <= 1e-12 * dt
-            t[idx[done]] = dt
-            stuck = ~done & ((h_next < MIN_STEP_FRACTION * dt)
-                             | (steps[idx] >= self.solver.max_steps))
-            for r in idx[stuck][:10]:
-                messages.append(f"row {int(r) + offset}: ros2 found no acceptable step at "
-                                f"t = {t[r]:.6g} s of {dt:.6g} s (step {h[r]:.3g} s after "
-                                f"{int(steps[r])} steps)")
-            failed[idx[stuck]] = True
-            active = idx[~done & ~stuck]
-        return Tt.T, z / dt, ~failed
+            return T_new.T, dz / dt, np.ones(n, bool)       # the common case: one step
+        active = self._settle(run, run.rows, h.copy(), h.copy(), T_new, dy, dz, valid, norm,
+                              counters, messages, offset)
+        # the particles that need more steps, each with its own step size
+        while active.size:
+            w = self._buffers(active.size, "sub")
+            Tb = np.take(Tt, active, axis=1, out=w["Tb"])
+            yb = y[:, active] if table else None
+            h_prev = run.h[active]
+            hb = np.minimum(h_prev, dt - run.t[active])
+            with np.errstate(all="ignore"):
+                T_new, dy, dz, err = self._ros2(Tb, yb, batch.take(active), hb, w, counters)
+                norm = self._norm(err, self._weights(Tb, w))
+            valid = self.model.valid_rows(T_new.T) & np.isfinite(norm) & np.isfinite(dz)
+            active = self._settle(run, active, hb, h_prev, T_new, dy, dz, valid, norm,
+                                  counters, messages, offset)
+        return Tt.T, run.z / dt, ~run.failed
+
+    def _settle(self, run: _Run, idx: np.ndarray, hb: np.ndarray, h_prev: np.ndarray,
+                T_new: np.ndarray, dy: np.ndarray, dz: np.ndarray, valid: np.ndarray,
+                norm: np.ndarray, counters: dict, messages: list, offset: int) -> np.ndarray:
+        """Accept or reject the steps ``hb`` of the rows ``idx``; the rows still going on.
+
+        ``h_prev`` is the step size the rows had before ``hb`` was clipped to the end.
+        """
+        dt = run.dt
+        accept = valid & (norm <= 1.0)
+        counters["steps"] += hb.size
+        counters["iterations"] += 1
+        counters["rejected"] += int(hb.size - accept.sum())
+        with np.errstate(divide="ignore", invalid="ignore"):
+            grow = np.where(valid, np.clip(SAFETY * np.maximum(norm, 1e-10) ** -EXPONENT,
+                                           SHRINK, GROW), 0.25)
+        h_next = hb * grow
+        h_next = np.where(accept & (hb < h_prev), np.maximum(h_next, h_prev), h_next)
+        acc = idx[accept]
+        if acc.size:
+            run.Tt[:, acc] = T_new[:, accept]
+            if run.y is not None:
+                run.y[:, acc] += dy[:, accept]
+            run.z[acc] += dz[accept]
+            run.t[acc] += hb[accept]
+        run.h[idx] = h_next
+        run.steps[idx] += 1
+        done = dt - run.t[idx] <= 1e-12 * dt
+        run.t[idx[done]] = dt
+        stuck = ~done & ((h_next < MIN_STEP_FRACTION * dt)
+                         | (run.steps[idx] >= self.solver.max_steps))
+        for r in idx[stuck][:10]:
+            messages.append(f"row {int(r) + offset}: ros2 found no acceptable step at "
+                            f"t = {run.t[r]:.6g} s of {dt:.6g} s (step {run.h[r]:.3g} s "
+                            f"after {int(run.steps[r])} steps)")
+        run.failed[idx[stuck]] = True
+        return idx[~done & ~stuck]
+
+
+class _Run:
+    """Per-particle progress of one chunk through a coupling step (arrays of shape (n,))."""
+
+    def __init__(self, n: int, dt: float, Tt: np.ndarray, y: np.ndarray | None) -> None:
+        self.dt, self.Tt, self.y = dt, Tt, y
+        self.rows = np.arange(n)
+        self.z = np.zeros(n)                     # surface heat so far, J
+        self.t = np.zeros(n)                     # time reached, s
+        self.h = np.full(n, dt)                  # next step size, s
+        self.steps = np.zeros(n, np.int64)
+        self.failed = np.zeros(n, bool)
