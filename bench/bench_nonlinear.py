@@ -13,6 +13,8 @@ same steps with the same data. Measured:
   (the scene default) and 1e-8 (atol = rtol K);
 * max node error at the end against CVODE at rtol 1e-10 on a subset of the particles
   with the same data;
+* ros2's internal steps per particle-step, the fraction of them rejected, and how often
+  its first step was shortened by the prediction (``predicted``);
 * the verdict against the issue target: ros2 <= 300 ns per particle-step at N = 1e4 at
   its default tolerance.
 
@@ -222,11 +224,15 @@ def report(data: dict, path: Path) -> str:
         s, c = r["per_particle_step"], r["cpu_per_particle_step"]
         cv = find(rows, "cvode", r["rtol"], r["n"])
         steps = r["counters"].get("steps")
+        rejected, predicted = r["counters"].get("rejected"), r["counters"].get("predicted")
         table.append([r["method"], f"{r['rtol']:.0e}", f"{r['n']:g}", format_time(s["min"]),
                       format_time(s["median"]), format_time(s["max"]), format_time(c["median"]),
                       f"{r['max_error']:.2e}",
                       f"{s['median'] / cv['per_particle_step']['median']:.3f}" if cv else "-",
-                      "-" if steps is None else f"{steps / (r['n'] * r['steps_total']):.2f}"])
+                      "-" if steps is None else f"{steps / (r['n'] * r['steps_total']):.2f}",
+                      "-" if rejected is None or not steps else f"{rejected / steps:.3f}",
+                      "-" if predicted is None else
+                      f"{predicted / (r['n'] * r['steps_total']):.3f}"])
     lines = [
         "# Nonlinear heat scene benchmark: ros2 against batch CVODE", "",
         "`" + " ".join(["python bench/bench_nonlinear.py", *data["argv"]]) + "`", "",
@@ -252,7 +258,9 @@ def report(data: dict, path: Path) -> str:
         "## Cost and error", "",
         markdown_table(["method", "rtol", "N", "wall min", "wall median", "wall max",
                         "CPU median", "max error, K", "wall / cvode (same rtol, N)",
-                        "internal steps per particle-step"], table), "",
+                        "internal steps per particle-step", "rejected / steps",
+                        "first step shortened by the prediction, per particle-step"],
+                       table), "",
         "![work-precision](nonlinear_work_precision.png)", ""]
     text = "\n".join(lines)
     path.write_text(text)

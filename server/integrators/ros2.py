@@ -185,6 +185,9 @@ class Ros2Integrator(BatchIntegrator):
         mat = model.material
         self.cp_law = None if model.capacity_law is None else _Law(model.capacity_law,
                                                                    mat.density)
+        #: rho c_p / 2 (its slope is q_2; the factor 1/2 is exact in the coefficients)
+        self.cp_half = None if model.capacity_law is None else _Law(model.capacity_law,
+                                                                    0.5 * mat.density)
         # y = rho H(T) (J/m^3) with a heat-capacity law, else T: c0 converts W/m^3 to dy/dt
         self.c0 = 1.0 if self.cp_law is not None else mat.volumetric_heat_capacity
         self.lam_law = None if model.conductivity_law is None else _Law(model.conductivity_law)
@@ -571,8 +574,7 @@ class Ros2Integrator(BatchIntegrator):
         if cp is not None:
             c = cp.value(T, w["c"])                              # rho c_p = q_1
             d1 = np.divide(1.0, c, out=w["d1"])                  # dT/dy
-            q2 = cp.slope(T, w["q2"])
-            q2 *= 0.5                                            # q_2 = rho c_p' / 2
+            q2 = self.cp_half.slope(T, w["q2"])                  # q_2 = rho c_p' / 2
             ne = np.multiply(q2, d1, out=w["ne"])
             ne *= d1                                             # T(y + u) = T + u d1 (1 - ne u)
             col = np.multiply(d1, scale, out=w["sd1"])
@@ -606,7 +608,7 @@ class Ros2Integrator(BatchIntegrator):
         iw = self._weights(T, w)
         # without W^-1 (a contraction for the heat equation's W): if even that is small,
         # no particle is late and the solve is skipped
-        proxy = self._norm(np.multiply(P, 1.0, out=w["tmp"]), iw)
+        proxy = self._norm(np.multiply(P, iw, out=w["tmp"]), 1.0)
         proxy *= abs(PREDICT_FACTOR)
         if np.fmax.reduce(proxy) <= PROXY_LIMIT:
             w["predicted"] = proxy
@@ -627,9 +629,10 @@ class Ros2Integrator(BatchIntegrator):
         iw += self.solver.atol
         return np.divide(w["d1"] if self.cp_law is not None else 1.0, iw, out=iw)
 
-    def _norm(self, err: np.ndarray, iw: np.ndarray) -> np.ndarray:
+    def _norm(self, err: np.ndarray, iw: np.ndarray | float) -> np.ndarray:
         """RMS over the nodes of ``err iw`` (n,), ``err`` a state error (M, n), overwritten."""
-        err *= iw
+        if not isinstance(iw, float):
+            err *= iw
         return np.sqrt(np.einsum("ij,ij->j", err, err) / err.shape[0])
 
     def _shorten(self, late: np.ndarray, dt: float, q1: np.ndarray, grad: np.ndarray,
