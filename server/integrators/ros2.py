@@ -55,6 +55,8 @@ GROW, SHRINK, SAFETY, EXPONENT = 5.0, 0.2, 0.9, 0.5
 #: The error estimate's factor for affine f (see ``Ros2Integrator._predict``), and the
 #: predicted error norm above which a particle does not attempt the full coupling step.
 PREDICT_FACTOR, PREDICT_LIMIT = (1.0 - 2.0 * GAMMA) / (2.0 * GAMMA), 1.0
+#: The first step of a late particle is at least dt / MAX_SPLIT.
+MAX_SPLIT = 100.0
 #: Below this, the prediction without the solve (an upper estimate) is taken as it is.
 PROXY_LIMIT = 0.5
 #: A particle fails when its step falls below this fraction of the coupling step.
@@ -66,10 +68,10 @@ NEWTON_TOLERANCE = 1e-14
 #: measured crossover ~350 at M = 20 (LAPACK 14x faster at N = 10, 2x slower at 1e3).
 LAPACK_MAX = 320
 #: Particles per block: the batch is stepped in blocks of this size (one block up to
-#: 1.5 CHUNK). Measured at N = 1e4, rtol 1e-6: larger blocks are faster (fewer numpy
-#: calls): 512, 1024, 2048, 4096, 1e4 per block cost 10.3, 8.1, 7.4, 6.5, 5.9 us per
-#: particle-step; at N = 3e4 4096 to 16384 are alike.
-CHUNK = 8192
+#: 1.5 CHUNK) whose working set stays in the cache. Measured at N = 1e4 (CPU per
+#: particle-step): 1024, 2048, 4096, 8192 cost 5.8, 5.2, 5.2, 5.3 us at rtol 1e-6 and
+#: 2048, 4096, 1e4 2.07, 2.17, 2.53 us at rtol 1e-4.
+CHUNK = 2048
 
 
 class _Law:
@@ -216,28 +218,28 @@ class Ros2Integrator(BatchIntegrator):
                 d = np.polynomial.polynomial.polyder(d) if d.size > 1 else np.zeros(1)
             self.taylor = derivs                        # coefficient polynomials of q_1..q_K
         self.cp_bound = None if self.cp_law is None else self.cp_law.curvature_bound()
-        self._work: dict[str, tuple[int, dict[str, np.ndarray]]] = {}
+        self._work: dict[str, tuple] = {}
 
     # -- buffers -------------------------------------------------------------------------
     def _buffers(self, n: int, pool: str = "full") -> dict[str, np.ndarray]:
-        """Work arrays for ``n`` particles: the first ``n`` columns of a pool's arrays.
+        """Work arrays (M or M - 1, n), contiguous, over the start of a pool's buffers.
 
         The pools (``"full"``: a chunk, ``"sub"``: subsets of it) never alias and are kept
         between calls, so that steps do not touch freshly mapped memory.
         """
-        cap, work = self._work.get(pool, (0, None))
+        cap, flat, work = self._work.get(pool, (0, None, None))
         if cap < n:
             m = self.m
-            full = ("lam", "c", "d1", "ne", "q2", "U1", "U2", "T2", "Wd", "inv", "tmp",
-                    "tmp2", "Tn", "yn", "y", "Tt", "sd1", "hf", "Tb",
-                    "iw")
+            names = ("lam", "c", "d1", "ne", "q2", "U1", "U2", "T2", "Wd", "inv", "tmp",
+                     "tmp2", "Tn", "yn", "y", "Tt", "sd1", "hf", "Tb", "iw")
             face = ("dT", "S", "F", "Wl", "Wu", "mult", "ftmp")
-            work = {name: np.empty((m, n)) for name in full}
-            work.update({name: np.empty((m - 1, n)) for name in face})
-            cap = n
-            self._work[pool] = (cap, work)
-        return work if n == cap else {name: a[:, :n] for name, a in work.items()
-                                      if isinstance(a, np.ndarray) and a.ndim == 2}
+            flat = {name: (m, np.empty(m * n)) for name in names}
+            flat.update({name: (m - 1, np.empty((m - 1) * n)) for name in face})
+            cap, work = n, None
+        if work is None or work["Tt"].shape[1] != n:
+            work = {name: buf[:rows * n].reshape(rows, n) for name, (rows, buf) in flat.items()}
+        self._work[pool] = (cap, flat, work)
+        return work
 
     # -- the model in the nodes x particles layout -------------------------------------------
     def _flows(self, T: np.ndarray, w: dict) -> np.ndarray:
@@ -640,7 +642,7 @@ class Ros2Integrator(BatchIntegrator):
         """Redo :meth:`_stage1` with ``h = dt / k`` for the ``late`` columns (n,) bool.
 
         ``k`` is the fewest equal substeps with a predicted error norm within
-        ``SAFETY^2 PREDICT_LIMIT`` (the norm goes as ``h^2``; at most ``1 / SHRINK``),
+        ``SAFETY^2 PREDICT_LIMIT`` (the norm goes as ``h^2``; at most :data:`MAX_SPLIT`),
         ``w["predicted"]`` the prediction. Everything but the factorisation carries over
         (kept by :meth:`_stage1`): ``W(h) = I + h / dt (W(dt) - I)``, ``h f`` is
         proportional to ``h``. The other columns get back exactly the same factorisation
@@ -650,7 +652,7 @@ class Ros2Integrator(BatchIntegrator):
         predicted = w["predicted"]
         k = np.ceil(np.sqrt(predicted[late] / PREDICT_LIMIT) / SAFETY)
         ratio = np.ones_like(predicted)
-        ratio[late] = 1.0 / np.minimum(k, 1.0 / SHRINK)
+        ratio[late] = 1.0 / np.minimum(k, MAX_SPLIT)
         counters["predicted"] += int(late.sum())
         counters["jac"] += int(late.sum())
         Wd, Wl, Wu, U1 = w["Wd"], w["Wl"], w["Wu"], w["U1"]
