@@ -15,7 +15,9 @@ expansion of a step is ``y + h f + h^2 f' f / 2 + O(h^3)`` for *any* matrix in p
 of ``J`` (order 2 as a W-method). One factorisation of the tridiagonal ``W`` per step
 serves both stages: a Thomas sweep over the M nodes, vectorised over the particles
 (the nodes x particles layout makes every node's row contiguous; at N = 1e4 it is
-~10x faster than LAPACK ``dgttrf``/``dgttrs`` on the whole batch as one system).
+~10x faster than LAPACK ``dgttrf``/``dgttrs`` on the whole batch as one system), or
+below :data:`LAPACK_MAX` particles LAPACK (14x faster at N = 10, where the sweep's
+~40 numpy calls per solve dominate).
 
 State: the node temperatures, or with a heat-capacity law the node enthalpy
 densities ``rho H(T_i)`` (J/m^3) as CVODE uses, so that the stored energy is a linear
@@ -32,11 +34,15 @@ including the ``d lambda / dT`` terms, the heat-capacity law's ``dT/dy``, Robin
 ``h A``, radiation ``4 eps sigma A T_s^3``, the held Dirichlet surface node (row 0).
 
 Step control per particle, as in :mod:`~parscale.server.integrators.rosenbrock`:
-every particle starts the coupling step with one step of ``dt``; one whose RMS
-error (against ``rtol |y_n| + atol``) exceeds 1 takes substeps of its own while the
-others are done; a step with a non-finite value or T <= 0 is rejected and retried
-4x smaller; a particle whose step falls below ``MIN_STEP_FRACTION dt`` (or that
-needs more than ``max_steps``) fails alone.
+every particle starts the coupling step with one step of ``dt``, whose error is
+first predicted from its first stage (exact for affine ``f``, one more solve): a
+particle whose prediction exceeds 1 takes ``dt / k`` instead, from the same first
+stage, without a rejected attempt. No memory between calls (rows move), so a
+restored run continues bit for bit. One whose RMS error (against ``rtol |T_n| +
+atol``) exceeds 1 takes substeps of its own while the others are done; a step
+with a non-finite value or T <= 0 is rejected and retried 4x smaller; a particle
+whose step falls below ``MIN_STEP_FRACTION dt`` (or that needs more than
+``max_steps``) fails alone.
 """
 
 from __future__ import annotations
@@ -57,7 +63,7 @@ GROW, SHRINK, SAFETY, EXPONENT = 5.0, 0.2, 0.9, 0.5
 PREDICT_FACTOR, PREDICT_LIMIT = (1.0 - 2.0 * GAMMA) / (2.0 * GAMMA), 1.0
 #: The first step of a late particle is at least dt / MAX_SPLIT.
 MAX_SPLIT = 100.0
-#: Below this, the prediction without the solve (an upper estimate) is taken as it is.
+#: Below this, the prediction without the solve (W^-1 damps: larger as a rule) is taken.
 PROXY_LIMIT = 0.5
 #: A particle fails when its step falls below this fraction of the coupling step.
 MIN_STEP_FRACTION = 1e-10
@@ -65,7 +71,9 @@ MIN_STEP_FRACTION = 1e-10
 NEWTON_TOLERANCE = 1e-14
 #: Up to this many particles per block, W is factorised by LAPACK (``dgttrf``/``dgttrs``
 #: on the block as one tridiagonal system), above by the vectorised Thomas sweep:
-#: measured crossover ~350 at M = 20 (LAPACK 14x faster at N = 10, 2x slower at 1e3).
+#: measured crossover ~350 at M = 20 (factor + 2 solves: LAPACK 14x faster at N = 10, 2x
+#: slower at 1e3; whole ros2 at rtol 1e-6, CPU per particle-step, LAPACK / Thomas:
+#: N = 100 19.8 / 27.9 us, 320 11.1 / 11.4 us, 500 9.6 / 8.4 us).
 LAPACK_MAX = 320
 #: Particles per block: the batch is stepped in blocks of this size (one block up to
 #: 1.5 CHUNK) whose working set stays in the cache. Measured at N = 1e4 (CPU per
@@ -608,7 +616,7 @@ class Ros2Integrator(BatchIntegrator):
         """
         P = np.subtract(w["U1"], w["hf"], out=w["U2"])
         iw = self._weights(T, w)
-        # without W^-1 (a contraction for the heat equation's W): if even that is small,
+        # without W^-1 (which damps, so this is larger as a rule): if even that is small,
         # no particle is late and the solve is skipped
         proxy = self._norm(np.multiply(P, iw, out=w["tmp"]), 1.0)
         proxy *= abs(PREDICT_FACTOR)
