@@ -824,33 +824,50 @@ class Ros2Integrator(BatchIntegrator):
         """
         dt = run.dt
         accept = valid & (norm <= 1.0)
+        every = accept.all()
         counters["steps"] += hb.size
         counters["iterations"] += 1
-        counters["rejected"] += int(hb.size - accept.sum())
+        counters["rejected"] += 0 if every else int(hb.size - np.count_nonzero(accept))
         with np.errstate(divide="ignore", invalid="ignore"):
-            grow = np.where(valid, np.clip(SAFETY * np.maximum(norm, 1e-10) ** -EXPONENT,
-                                           SHRINK, GROW), 0.25)
-        h_next = hb * grow
-        h_next = np.where(accept & (hb < h_prev), np.maximum(h_next, h_prev), h_next)
-        acc = idx[accept]
-        if acc.size:
+            grow = np.maximum(norm, 1e-10)
+            grow **= -EXPONENT
+            grow *= SAFETY
+            np.minimum(grow, GROW, out=grow)
+            np.maximum(grow, SHRINK, out=grow)
+        if not valid.all():
+            grow[~valid] = 0.25
+        h_next = np.multiply(hb, grow, out=grow)
+        grown = accept & (hb < h_prev)           # clipped to the end: keep the longer step
+        if grown.any():
+            h_next[grown] = np.maximum(h_next[grown], h_prev[grown])
+        if every:
+            run.Tt[:, idx] = T_new
+            if run.y is not None:
+                run.y[:, idx] += dy
+            run.z[idx] += dz
+            run.t[idx] += hb
+        elif accept.any():
+            acc = idx[accept]
             run.Tt[:, acc] = T_new[:, accept]
             if run.y is not None:
                 run.y[:, acc] += dy[:, accept]
             run.z[acc] += dz[accept]
             run.t[acc] += hb[accept]
         run.h[idx] = h_next
-        run.steps[idx] += 1
+        steps = run.steps[idx]
+        steps += 1
+        run.steps[idx] = steps
         done = dt - run.t[idx] <= 1e-12 * dt
         run.t[idx[done]] = dt
-        stuck = ~done & ((h_next < MIN_STEP_FRACTION * dt)
-                         | (run.steps[idx] >= self.solver.max_steps))
-        for r in idx[stuck][:10]:
-            messages.append(f"row {int(r) + offset}: ros2 found no acceptable step at "
-                            f"t = {run.t[r]:.6g} s of {dt:.6g} s (step {run.h[r]:.3g} s "
-                            f"after {int(run.steps[r])} steps)")
-        run.failed[idx[stuck]] = True
-        return idx[~done & ~stuck]
+        stuck = ~done & ((h_next < MIN_STEP_FRACTION * dt) | (steps >= self.solver.max_steps))
+        if stuck.any():
+            for r in idx[stuck][:10]:
+                messages.append(f"row {int(r) + offset}: ros2 found no acceptable step at "
+                                f"t = {run.t[r]:.6g} s of {dt:.6g} s (step {run.h[r]:.3g} s "
+                                f"after {int(run.steps[r])} steps)")
+            run.failed[idx[stuck]] = True
+            return idx[~done & ~stuck]
+        return idx[~done]
 
 
 class _Run:
