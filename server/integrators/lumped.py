@@ -7,7 +7,10 @@ convection that gives (Bi = h R / lambda)::
     F_in = [h (T_fluid - T_mean) + (Q_contact + Q_imposed) / A] / (1 + Bi / 5)
     C dT_mean/dt = A F_in + q_source V
 
-a linear ODE integrated exactly over the coupling step. The node profile is the
+a linear ODE integrated exactly over the coupling step. With radiation the flux gains
+``emissivity sigma (T_radiation^4 - T_s^4)`` at ``T_s = T_mean + F_in R / (5 lambda)``
+(solved by Newton) and the step is exponential Euler, second order, with an
+a-posteriori estimate of its time error (:func:`radiating_step`). The node profile is the
 parabola ``T_mean + F_in R / (2 lambda) (xi^2 - <xi^2>)``, with ``<xi^2>`` the
 finite-volume mean, so the stored energy is exactly ``C T_mean``. The error against
 the resolved profile is of order Bi^2 of the temperature difference (uncorrected:
