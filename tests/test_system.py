@@ -329,7 +329,7 @@ def test_auto_takes_ros2_for_nonlinear_scenes_unless_it_would_take_many_steps():
     assert auto._state[0] <= ROS2_MAX_STEPS
     np.testing.assert_array_equal(auto.export_memory()["auto_choice"][1:3], [0, ROS2_RETRY])
     auto._state[:3] = (ROS2_MAX_STEPS + 1, ROS2_RETRY, ROS2_RETRY)   # a retry still slow:
-    assert auto._nonlinear_choice(np.full(3, 1e-3), 1e-3) is auto.ros2
+    assert auto._ros2_rows(np.full(3, 1e-3), 1e-3).all()
     assert auto._state[2] == 2 * ROS2_RETRY                           # waits twice as long
 
 
@@ -355,3 +355,32 @@ def test_a_profile_hot_inside_is_not_lumped_although_its_ends_agree():
     assert a.report.methods == {"exact": 2}
     for name in ("T_centre", "T_surface", "T_mean"):
         np.testing.assert_allclose(a.outputs[name], b.outputs[name], atol=1e-9)
+
+
+def test_auto_splits_a_nonlinear_batch_between_ros2_and_cvode_by_diffusion_time():
+    """Radiation, large and tiny particles interleaved: the large take ros2, the tiny ones
+    (a coupling step of many diffusion times) CVODE, each group as a block of the sorted
+    store; the outputs match CVODE at a tight tolerance and energy closes."""
+    from parscale.server.system import GROUP_MIN_ROWS
+
+    n = 2 * GROUP_MIN_ROWS
+    radius = np.where(np.arange(n) % 2 == 0, 5e-3, 2e-5)     # tau 7.5 s and 1.2e-4 s
+    kw = dict(T0=1000.0, emissivity=0.8, h_fluid=20.0, T_radiation=900.0)
+    auto = make_system(10, n=0, **kw)
+    tight = make_system(10, n=0, integrator="cvode", rtol=1e-9, atol=1e-9, **kw)
+    for s in (auto, tight):
+        s.add(np.arange(n), radius, 1000.0)
+    ids = np.arange(n)
+    E0 = auto.outputs(ids, ["energy"])["energy"]
+    heat = np.zeros(n)
+    rng = np.random.default_rng(3)
+    for _ in range(20):
+        bc = {"T_fluid": 1000.0 + rng.normal(0.0, 2.0, n)}
+        a = auto.advance(ids, 2e-3, bc, outputs=["T_mean", "T_surface", "Q_surface"])
+        b = tight.advance(ids, 2e-3, bc, outputs=["T_mean", "T_surface"])
+        heat += a.outputs["Q_surface"] * 2e-3
+        assert a.report.methods == {"ros2": n // 2, "cvode": n // 2}
+        for name in ("T_mean", "T_surface"):
+            np.testing.assert_allclose(a.outputs[name], b.outputs[name], atol=1e-2)  # 10 rtol T
+    assert np.count_nonzero(np.diff(auto.store.radius)) == 1      # two blocks
+    np.testing.assert_allclose(auto.outputs(ids, ["energy"])["energy"] - E0, heat, rtol=1e-9)

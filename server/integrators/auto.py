@@ -129,13 +129,13 @@ class AutoIntegrator(BatchIntegrator):
     def choose(self, radius: np.ndarray, bc: Boundary, dt: float) -> BatchIntegrator:
         """The integrator this batch will use.
 
-        Nonlinear scenes: ``ros2``. Linear ones: many uncached classes go to CVODE,
-        unless they are the same classes as in the previous step (continuous radii with
-        steady h, say): those recur, so building them once pays for itself in the
-        following steps.
+        Linear scenes (nonlinear ones split by :meth:`_ros2_rows`): many uncached classes
+        go to CVODE, unless they are the same classes as in the previous step (continuous
+        radii with steady h, say): those recur, so building them once pays for itself in
+        the following steps.
         """
         if self.exact is None:
-            return self._nonlinear_choice(radius, dt)
+            raise ValueError("a nonlinear scene's batch is split by _ros2_rows, not chosen")
         keys, new = self.exact.classes_needed(radius, bc, dt)
         recurring = (self._last_keys is not None and keys.shape == self._last_keys.shape
                      and np.array_equal(keys, self._last_keys)
@@ -145,29 +145,64 @@ class AutoIntegrator(BatchIntegrator):
             return self.cvode
         return self.exact
 
-    def _nonlinear_choice(self, radius: np.ndarray, dt: float) -> BatchIntegrator:
-        """``ros2``, unless it would take many internal steps per coupling step.
+    def _ros2_rows(self, radius: np.ndarray, dt: float) -> np.ndarray:
+        """The particles ``ros2`` takes in a nonlinear scene (the rest: CVODE), shape (n,) bool.
 
         A step longer than :data:`ROS2_MAX_DIFFUSION_TIMES` diffusion times
-        ``R^2 rho c / lambda`` of the smallest particle goes to CVODE (its higher order
-        crosses a whole transient in far fewer steps). So does every step after ros2
-        needed more than :data:`ROS2_MAX_STEPS` internal steps per particle, until ros2
-        is tried again after :data:`ROS2_RETRY` steps; each retry that is still too slow
-        doubles that wait (up to 64 times).
+        ``R^2 rho c / lambda`` of a particle goes to CVODE (its higher order crosses a
+        whole transient in far fewer steps). Every particle does, after ros2 needed more
+        than :data:`ROS2_MAX_STEPS` internal steps per particle, until ros2 is tried
+        again after :data:`ROS2_RETRY` steps; each retry that is still too slow doubles
+        that wait (up to 64 times).
         """
         steps, streak, wait = self._state[:3]
         if steps > ROS2_MAX_STEPS and streak < wait:
             self._state[1] += 1
-            return self.cvode
+            return np.zeros(radius.size, bool)
         material = self.model.material
-        tau = float(radius.min()) ** 2 * material.volumetric_heat_capacity / \
-            material.conductivity
-        if dt > ROS2_MAX_DIFFUSION_TIMES * tau:
-            return self.cvode
-        if steps > ROS2_MAX_STEPS:            # a retry: wait longer if it is still slow
-            self._state[2] = min(2.0 * wait, 64.0 * ROS2_RETRY)
-        self._state[1] = 0.0
-        return self.ros2
+        tau = radius * radius * (material.volumetric_heat_capacity / material.conductivity)
+        fast = dt <= ROS2_MAX_DIFFUSION_TIMES * tau
+        if fast.any():
+            if steps > ROS2_MAX_STEPS:        # a retry: wait longer if it is still slow
+                self._state[2] = min(2.0 * wait, 64.0 * ROS2_RETRY)
+            self._state[1] = 0.0
+        return fast
+
+    def _resolve(self, T: np.ndarray, radius: np.ndarray, bc: Boundary,
+                 dt: float) -> tuple[StepReport, np.ndarray | None]:
+        """The resolved step of a batch, and its row labels.
+
+        Linear scenes: one method (:meth:`choose`). Nonlinear ones: ``ros2`` for the
+        particles :meth:`_ros2_rows` gives it, CVODE for the others, each as its own
+        sub-batch (a block of rows once the system has sorted them by the labels,
+        0 = ros2, 1 = CVODE); one report.
+        """
+        n = T.shape[0]
+        if self.exact is not None or n == 0:
+            method = self.choose(radius, bc, dt) if n else self.cvode
+            return self._run(method, T, radius, bc, dt), method.row_labels()
+        fast = self._ros2_rows(radius, dt)
+        if fast.all() or not fast.any():
+            method = self.ros2 if fast.all() else self.cvode
+            return self._run(method, T, radius, bc, dt), None
+        start = time.perf_counter()
+        ok, q = np.ones(n, bool), np.zeros(n)
+        methods: dict[str, int] = {}
+        counters: dict[str, int] = {}
+        messages: list[str] = []
+        for mask, method in ((fast, self.ros2), (~fast, self.cvode)):
+            rows = row_block(np.flatnonzero(mask))
+            sub_T = T[rows]
+            report = self._run(method, sub_T, radius[rows], RowsOf(bc, rows), dt)
+            if not isinstance(rows, slice):
+                T[rows] = sub_T
+            ok[rows], q[rows] = report.ok, report.Q_mean
+            methods.update(report.methods)
+            counters.update({f"{method.name}.{k}": v for k, v in report.counters.items()})
+            messages += [f"{m} (of the {method.name} sub-batch)" for m in report.messages]
+        report = StepReport("auto", ok, q, methods, counters, time.perf_counter() - start,
+                            messages)
+        return report, (~fast).astype(np.int64)
 
     def export_memory(self) -> dict[str, np.ndarray]:
         """The exact part's cache, ``auto_last_keys`` (k, 2) and ``auto_choice`` (5,).
@@ -243,9 +278,7 @@ class AutoIntegrator(BatchIntegrator):
             plan.settle()
         elif self.lumped is not None and n and accuracy_spent is not None:
             self._resolve_all(radius, bc, dt, accuracy_spent, episode_error)
-        chosen = self.choose(radius, bc, dt) if n else (self.ros2 or self.cvode)
-        report = self._run(chosen, T, radius, bc, dt)
-        self._labels = chosen.row_labels()
+        report, self._labels = self._resolve(T, radius, bc, dt)
         return report
 
     def _worth_planning(self) -> bool:
@@ -387,20 +420,19 @@ class AutoIntegrator(BatchIntegrator):
             view = isinstance(rows, slice)
             sub_T = T[rows]
             sub_bc = RowsOf(bc, rows)
-            method = self.choose(radius[rows], sub_bc, dt)
-            report = self._run(method, sub_T, radius[rows], sub_bc, dt)
+            report, sub_labels = self._resolve(sub_T, radius[rows], sub_bc, dt)
             if not view:
                 T[rows] = sub_T
             ok[rows], q[rows] = report.ok, report.Q_mean
             for name, count in report.methods.items():
                 methods[name] = methods.get(name, 0) + count
-            counters.update({f"{report.method}.{k}": v for k, v in report.counters.items()})
+            counters.update(report.counters if report.method == "auto" else
+                            {f"{report.method}.{k}": v for k, v in report.counters.items()})
             messages += [f"{m} (of the resolved sub-batch)" for m in report.messages]
             if "T_mean" in report.known:
                 mean_new[rows] = report.known["T_mean"]
             else:
                 known = False
-            sub_labels = method.row_labels()
             labels[rows] = 1 if sub_labels is None else 1 + sub_labels
         self._labels = labels
         return StepReport("auto", ok, q, methods, counters, time.perf_counter() - start,
