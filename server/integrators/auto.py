@@ -50,6 +50,8 @@ ROS2_MAX_DIFFUSION_TIMES = 8.0
 CHEAP_FRACTION_MIN = 0.75
 #: ... and auto resolves everyone for this many steps before it looks again.
 PLAN_EVERY = 16
+#: What ``auto_choice`` (``AutoIntegrator._state``) holds at each index.
+ROS2_STEPS, CVODE_STREAK, ROS2_WAIT, CHEAP_FRACTION, SINCE_LOOK = range(5)
 
 
 #: Per-particle ledger of the accuracy target (see :meth:`AutoIntegrator.advance`): the
@@ -74,6 +76,43 @@ class RowsOf(Mapping):
 
     def __len__(self) -> int:
         return len(self._bc)
+
+
+class _Combined:
+    """The reports of a batch's sub-batches merged into one, arrays over the whole batch."""
+
+    def __init__(self, n: int) -> None:
+        self.ok = np.ones(n, bool)
+        self.q = np.zeros(n)                      # rows no method touched: no heat flow
+        self.methods: dict[str, int] = {}
+        self.counters: dict[str, int] = {}
+        self.messages: list[str] = []
+
+    def add(self, rows: slice | np.ndarray, report: StepReport, what: str) -> None:
+        """Take ``report`` of the sub-batch ``rows`` (``what``: its name in messages)."""
+        self.ok[rows], self.q[rows] = report.ok, report.Q_mean
+        for name, count in report.methods.items():
+            self.methods[name] = self.methods.get(name, 0) + count
+        self.counters.update(report.counters if report.method == "auto" else
+                             {f"{report.method}.{k}": v for k, v in report.counters.items()})
+        self.messages += [f"{m} (of the {what} sub-batch)" for m in report.messages]
+
+    def report(self, start: float, known: dict[str, np.ndarray] | None = None) -> StepReport:
+        """One ``auto`` report (``start``: its perf_counter start time)."""
+        return StepReport("auto", self.ok, self.q, self.methods, self.counters,
+                          time.perf_counter() - start, self.messages, known=known or {})
+
+
+def on_rows(T: np.ndarray, rows: slice | np.ndarray, step):
+    """``step(sub_T)`` on some rows of the state ``T``, which it may update in place.
+
+    A block of rows is passed as a view; other rows are gathered and written back.
+    """
+    sub_T = T[rows]
+    result = step(sub_T)
+    if not isinstance(rows, slice):
+        T[rows] = sub_T
+    return result
 
 
 @dataclass
@@ -137,8 +176,7 @@ class AutoIntegrator(BatchIntegrator):
         if self.exact is None:
             raise ValueError("a nonlinear scene's batch is split by _ros2_rows, not chosen")
         keys, new = self.exact.classes_needed(radius, bc, dt)
-        recurring = (self._last_keys is not None and keys.shape == self._last_keys.shape
-                     and np.array_equal(keys, self._last_keys)
+        recurring = (self._last_keys is not None and np.array_equal(keys, self._last_keys)
                      and keys.shape[0] <= self.exact.cache_size)
         self._last_keys = keys
         if new > max(FREE_CLASSES, radius.size / CLASS_BUILD_COST) and not recurring:
@@ -155,17 +193,17 @@ class AutoIntegrator(BatchIntegrator):
         again after :data:`ROS2_RETRY` steps; each retry that is still too slow doubles
         that wait (up to 64 times).
         """
-        steps, streak, wait = self._state[:3]
+        steps, streak, wait = self._state[[ROS2_STEPS, CVODE_STREAK, ROS2_WAIT]]
         if steps > ROS2_MAX_STEPS and streak < wait:
-            self._state[1] += 1
+            self._state[CVODE_STREAK] += 1
             return np.zeros(radius.size, bool)
         material = self.model.material
         tau = radius * radius * (material.volumetric_heat_capacity / material.conductivity)
         fast = dt <= ROS2_MAX_DIFFUSION_TIMES * tau
         if fast.any():
             if steps > ROS2_MAX_STEPS:        # a retry: wait longer if it is still slow
-                self._state[2] = min(2.0 * wait, 64.0 * ROS2_RETRY)
-            self._state[1] = 0.0
+                self._state[ROS2_WAIT] = min(2.0 * wait, 64.0 * ROS2_RETRY)
+            self._state[CVODE_STREAK] = 0.0
         return fast
 
     def _resolve(self, T: np.ndarray, radius: np.ndarray, bc: Boundary,
@@ -186,23 +224,13 @@ class AutoIntegrator(BatchIntegrator):
             method = self.ros2 if fast.all() else self.cvode
             return self._run(method, T, radius, bc, dt), None
         start = time.perf_counter()
-        ok, q = np.ones(n, bool), np.zeros(n)
-        methods: dict[str, int] = {}
-        counters: dict[str, int] = {}
-        messages: list[str] = []
+        combined = _Combined(n)
         for mask, method in ((fast, self.ros2), (~fast, self.cvode)):
             rows = row_block(np.flatnonzero(mask))
-            sub_T = T[rows]
-            report = self._run(method, sub_T, radius[rows], RowsOf(bc, rows), dt)
-            if not isinstance(rows, slice):
-                T[rows] = sub_T
-            ok[rows], q[rows] = report.ok, report.Q_mean
-            methods.update(report.methods)
-            counters.update({f"{method.name}.{k}": v for k, v in report.counters.items()})
-            messages += [f"{m} (of the {method.name} sub-batch)" for m in report.messages]
-        report = StepReport("auto", ok, q, methods, counters, time.perf_counter() - start,
-                            messages)
-        return report, (~fast).astype(np.int64)
+            report = on_rows(T, rows, lambda sub_T, method=method, rows=rows: self._run(
+                method, sub_T, radius[rows], RowsOf(bc, rows), dt))
+            combined.add(rows, report, method.name)
+        return combined.report(start), (~fast).astype(np.int64)
 
     def export_memory(self) -> dict[str, np.ndarray]:
         """The exact part's cache, ``auto_last_keys`` (k, 2) and ``auto_choice`` (5,).
@@ -270,7 +298,8 @@ class AutoIntegrator(BatchIntegrator):
         n = T.shape[0]
         if self.lumped is not None and n and self._worth_planning():
             plan = self._plan(T, radius, bc, dt, accuracy_spent, episode_error)
-            self._state[3:] = (np.count_nonzero(plan.skip | plan.lump) / n, 0.0)
+            self._state[[CHEAP_FRACTION, SINCE_LOOK]] = (
+                np.count_nonzero(plan.skip | plan.lump) / n, 0.0)
             if plan.skip.any() or plan.lump.any():
                 report = self._partition(plan, T, radius, bc, dt)
                 plan.settle()
@@ -289,10 +318,10 @@ class AutoIntegrator(BatchIntegrator):
         :data:`CHEAP_FRACTION_MIN` of the particles cheap, everyone is resolved for the
         next :data:`PLAN_EVERY` steps (resolving is always within the accuracy).
         """
-        if self.exact is None or self._state[3] >= CHEAP_FRACTION_MIN or \
-                self._state[4] >= PLAN_EVERY:
+        if self.exact is None or self._state[CHEAP_FRACTION] >= CHEAP_FRACTION_MIN or \
+                self._state[SINCE_LOOK] >= PLAN_EVERY:
             return True
-        self._state[4] += 1
+        self._state[SINCE_LOOK] += 1
         return False
 
     def _resolve_all(self, radius, bc, dt, spent, episode) -> None:
@@ -358,9 +387,9 @@ class AutoIntegrator(BatchIntegrator):
     def _run(self, method: BatchIntegrator, T, radius, bc, dt) -> StepReport:
         report = method.advance(T, radius, bc, dt)
         if method is self.ros2 and T.shape[0]:
-            self._state[0] = report.counters.get("steps", 0) / T.shape[0]
-            if self._state[0] <= ROS2_MAX_STEPS:
-                self._state[2] = ROS2_RETRY
+            self._state[ROS2_STEPS] = report.counters.get("steps", 0) / T.shape[0]
+            if self._state[ROS2_STEPS] <= ROS2_MAX_STEPS:
+                self._state[ROS2_WAIT] = ROS2_RETRY
         for key, value in report.counters.items():
             self.totals[f"{method.name}.{key}"] = self.totals.get(f"{method.name}.{key}", 0) + value
         return report
@@ -379,12 +408,10 @@ class AutoIntegrator(BatchIntegrator):
         start = time.perf_counter()
         skip, lump, T_mean = plan.skip, plan.lump, plan.T_mean
         n = T.shape[0]
-        ok = np.ones(n, bool)
-        q = np.zeros(n)                           # skipped: no heat flow, state unchanged
+        combined = _Combined(n)                   # skipped: no heat flow, state unchanged
+        if skip.any():
+            combined.methods["skipped"] = int(skip.sum())
         mean_new = T_mean.copy()
-        methods: dict[str, int] = {"skipped": int(skip.sum())} if skip.any() else {}
-        counters: dict[str, int] = {}
-        messages: list[str] = []
         known = True
         labels = np.zeros(n, np.int64)            # 0: lumped or skipped, 1 + class: resolved
         if lump.any():
@@ -410,33 +437,23 @@ class AutoIntegrator(BatchIntegrator):
                 T[rows[taken]] = self.lumped.profile(T1[taken], amplitude[taken])
             if not taken[mine].all():
                 lump[np.arange(n)[rows][mine & ~taken]] = False
-            q[rows] = np.where(taken, q_lump, 0.0)
+            combined.q[rows] = np.where(taken, q_lump, 0.0)
             mean_new[rows] = np.where(taken, T1, mean_new[rows])
             if taken.any():
-                methods["lumped"] = int(taken.sum())
+                combined.methods["lumped"] = int(taken.sum())
         cheap = skip | lump
         rows = row_block(np.flatnonzero(~cheap))
         if not isinstance(rows, slice) or rows.stop > rows.start:
-            view = isinstance(rows, slice)
-            sub_T = T[rows]
-            sub_bc = RowsOf(bc, rows)
-            report, sub_labels = self._resolve(sub_T, radius[rows], sub_bc, dt)
-            if not view:
-                T[rows] = sub_T
-            ok[rows], q[rows] = report.ok, report.Q_mean
-            for name, count in report.methods.items():
-                methods[name] = methods.get(name, 0) + count
-            counters.update(report.counters if report.method == "auto" else
-                            {f"{report.method}.{k}": v for k, v in report.counters.items()})
-            messages += [f"{m} (of the resolved sub-batch)" for m in report.messages]
+            report, sub_labels = on_rows(T, rows, lambda sub_T: self._resolve(
+                sub_T, radius[rows], RowsOf(bc, rows), dt))
+            combined.add(rows, report, "resolved")
             if "T_mean" in report.known:
                 mean_new[rows] = report.known["T_mean"]
             else:
                 known = False
             labels[rows] = 1 if sub_labels is None else 1 + sub_labels
         self._labels = labels
-        return StepReport("auto", ok, q, methods, counters, time.perf_counter() - start,
-                          messages, known={"T_mean": mean_new} if known else {})
+        return combined.report(start, {"T_mean": mean_new} if known else None)
 
     def row_labels(self) -> np.ndarray | None:
         """0 for rows lumped or skipped in the last step; 1 + the resolved method's label."""

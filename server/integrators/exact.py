@@ -78,7 +78,7 @@ class ExactIntegrator(BatchIntegrator):
         across single-class batches in between, as ``auto``'s sub-batches are).
         """
         last = self._grouped
-        if last is not None and all(a.shape == b.shape and np.array_equal(a, b)
+        if last is not None and all(np.array_equal(a, b)
                                     for a, b in zip(last[0], columns, strict=True)):
             self._last_groups, self._last_size = last[2], columns[0].shape[0]
             return last[1], last[2]

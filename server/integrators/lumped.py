@@ -49,7 +49,7 @@ class LumpedConstants:
     Arrays of shape (n,): ``area`` 4 pi R^2 (m^2), ``hA`` h A (W/K), ``corr`` 1/(1 + Bi/5),
     ``capacity`` rho c V (J/K), ``decay`` exp(-k dt) and ``gain`` dt phi1(-k dt) (s) with
     ``k = h A corr / C``, ``volume`` (m^3), and the factors of :func:`drive_error`:
-    ``drive_factor`` 0.35 Bi (1) and ``flow_factor`` 0.6 R / lambda (K m^2/W).
+    ``drive_factor`` 0.35 Bi (1) and ``resistance`` R / lambda (K m^2/W).
     """
 
     area: np.ndarray
@@ -60,7 +60,7 @@ class LumpedConstants:
     gain: np.ndarray
     volume: np.ndarray
     drive_factor: np.ndarray
-    flow_factor: np.ndarray
+    resistance: np.ndarray
 
     @classmethod
     def build(cls, model: HeatConduction, radius: np.ndarray, h: np.ndarray,
@@ -75,8 +75,7 @@ class LumpedConstants:
         capacity = model.material.volumetric_heat_capacity * volume
         hA = h * area
         e, p1, _ = phi_functions(-hA * corr / capacity * dt)
-        return cls(area, hA, corr, capacity, e, dt * p1, volume, CONVECTIVE_ERROR * bi,
-                   FLUX_ERROR * R / lam)
+        return cls(area, hA, corr, capacity, e, dt * p1, volume, CONVECTIVE_ERROR * bi, R / lam)
 
     def take(self, rows: slice | np.ndarray) -> LumpedConstants:
         """The constants of some rows."""
@@ -102,12 +101,12 @@ def drive_error(radius: np.ndarray, bc: Boundary, T_mean: np.ndarray,
     error *= c.drive_factor
     if emissive:
         T2 = T_mean * T_mean
-        error += (CONVECTIVE_ERROR * emissive) * c.flow_factor / FLUX_ERROR * np.abs(
+        error += (CONVECTIVE_ERROR * emissive) * c.resistance * np.abs(
             fourth(bc["T_radiation"]) - T2 * T2)
     if has_flows(bc):
         flux = np.abs(bc["Q_contact"] + bc["Q_imposed"]) / c.area + \
             np.abs(bc["q_source"]) * radius / 3
-        error += c.flow_factor * flux
+        error += FLUX_ERROR * c.resistance * flux
     return error
 
 
@@ -209,8 +208,8 @@ class LumpedIntegrator(BatchIntegrator):
     def constants(self, radius: np.ndarray, h: np.ndarray, dt: float) -> LumpedConstants:
         """:class:`LumpedConstants`, kept while radii, h and dt stay the same."""
         last = self._constants
-        if last is not None and last[2] == dt and last[0].shape == radius.shape and \
-                np.array_equal(last[0], radius) and np.array_equal(last[1], h):
+        if last is not None and last[2] == dt and np.array_equal(last[0], radius) and \
+                np.array_equal(last[1], h):
             return last[3]
         c = LumpedConstants.build(self.model, radius, h, dt)
         self._constants = (radius.copy(), h.copy(), dt, c)
