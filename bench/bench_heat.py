@@ -75,16 +75,24 @@ FULL = dict(ns=(1, 10, 100, 1_000, 10_000, 100_000, 1_000_000),
             max_n={"cvode": 10_000, "auto": 100_000},
             baseline_ns=(1, 10, 100), repeats=5, target=0.4, t_end=1.0, n_acc=10,
             n_acc_baseline=10, wp_nodes=(10, 20, 40), wp_rtols=(1e-4, 1e-6, 1e-8),
-            n_change=10_000)
+            n_change=10_000, full_repeats=3)
 QUICK = dict(ns=(1, 10, 100, 1_000, 10_000), max_n={"cvode": 10_000},
              baseline_ns=(1, 10, 100), repeats=3, target=0.05, t_end=0.2, n_acc=10,
              n_acc_baseline=1, wp_nodes=(10, 20, 40), wp_rtols=(1e-4, 1e-6, 1e-8),
-             n_change=10_000)
+             n_change=10_000, full_repeats=1)
 N_TARGET = 10_000
 TARGETS = {"exact": 100e-9, "cvode": 1e-6}   # s per particle-step at N = 1e4 (the issue)
-#: (method, N, s per particle-step, issue): every target row of the report
-TARGET_ROWS = [("exact", N_TARGET, 100e-9, "#2"), ("cvode", N_TARGET, 1e-6, "#2"),
-               ("exact", 100_000, 20e-9, "#6")]
+#: (method, N, s per particle-step, issue, measurement): every target row of the report.
+#: "full run" is the original's own measurement (N = 1e4, 1011 coupling steps from t = 0,
+#: the workload behind the quoted 7-11 us); "loop" is the scaling loop right after the start.
+TARGET_ROWS = [("exact", N_TARGET, 100e-9, "#2", "full run"),
+               ("cvode", N_TARGET, 1e-6, "#2", "full run"),
+               ("exact", N_TARGET, 100e-9, "#2", "loop"), ("cvode", N_TARGET, 1e-6, "#2", "loop"),
+               ("exact", 100_000, 20e-9, "#6", "loop")]
+#: Coupling steps of the full run: the original measured 10,000 particles over 1011 steps.
+FULL_RUN_STEPS = 1011
+#: The full run samples the profile (untimed) this many times to give its max error.
+FULL_RUN_SAMPLES = 10
 #: The original C++ ParScale, measured on this machine kind (reference/parscale-original.md).
 ORIGINAL_CPP = {"nodes": 25, "cost": (7e-6, 11e-6), "max_error": 0.039,
                 "ladder": [(10, 4e-6, 0.31), (25, 9e-6, 0.039), (40, 10.5e-6, 0.024)]}
@@ -289,6 +297,58 @@ def accuracy_run(method: str, nodes: int, rtol: float, n: int, t_end: float) -> 
             "centre_error": float(np.abs(T[:, 0] - reference[0]).max()),
             "surface_error": float(np.abs(T[:, -1] - reference[-1]).max()),
             "profile": T[0].tolist(), "methods": driver.info()["methods"]}
+
+
+def full_run(method: str, n: int) -> dict:
+    """The original's measurement: N particles from t = 0 over FULL_RUN_STEPS coupling steps.
+
+    Timed as one loop (the profile is sampled FULL_RUN_SAMPLES times for the max error over
+    the run, outside the timed parts); returns wall and CPU per particle-step and the errors
+    against Crank's series.
+    """
+    driver = make_driver(method, n)
+    step = driver.stepper([constant_boundary(n)])
+    marks = np.linspace(0, FULL_RUN_STEPS, FULL_RUN_SAMPLES + 1).round().astype(int)
+    wall = cpu = 0.0
+    max_error = 0.0
+    gc.collect()
+    gc.disable()
+    try:
+        for a, b in zip(marks[:-1], marks[1:], strict=True):
+            start, start_cpu = time.perf_counter(), time.process_time()
+            for k in range(a, b):
+                step(k)
+            wall += time.perf_counter() - start
+            cpu += time.process_time() - start_cpu
+            T, t = driver.state()
+            max_error = max(max_error, float(np.abs(T - crank(driver.xi, t)).max()))
+    finally:
+        gc.enable()
+    T, t = driver.state()
+    return {"method": method, "n": n, "steps": FULL_RUN_STEPS, "t": t, "wall_s": wall,
+            "cpu_s": cpu, "per_particle_step": wall / (n * FULL_RUN_STEPS),
+            "cpu_per_particle_step": cpu / (n * FULL_RUN_STEPS),
+            "end_error": float(np.abs(T - crank(driver.xi, t)).max()),
+            "max_error": max_error, **driver.info()}
+
+
+def run_full(cfg: dict, clock: Clock) -> list[dict]:
+    """:func:`full_run` of every method at N_TARGET, ``full_repeats`` times each."""
+    rows = []
+    for method in METHODS:
+        runs = [full_run(method, N_TARGET) for _ in range(cfg["full_repeats"])]
+        row = {**runs[-1],
+               "per_particle_step": summary([r["per_particle_step"] for r in runs]),
+               "cpu_per_particle_step": summary([r["cpu_per_particle_step"] for r in runs]),
+               "repeats": len(runs)}
+        rows.append(row)
+        s, c = row["per_particle_step"], row["cpu_per_particle_step"]
+        clock.log(f"full run {method:8s} N={N_TARGET} x {FULL_RUN_STEPS} steps: median "
+                  f"{format_time(s['median'])} [{format_time(s['min'])} .. "
+                  f"{format_time(s['max'])}] per particle-step, CPU {format_time(c['median'])}; "
+                  f"max error {row['max_error']:.3e} K over the run (ran "
+                  f"{', '.join(row['methods'])})")
+    return rows
 
 
 def probe(spec: str) -> None:
@@ -570,19 +630,47 @@ def _load(load) -> str:
     return "-" if not load else " / ".join(f"{v:.2f}" for v in load)
 
 
-def _section_targets(scaling: list[dict]) -> list[str]:
+def _section_targets(scaling: list[dict], full: list[dict]) -> list[str]:
     rows = []
-    for method, n, limit, issue in TARGET_ROWS:
-        wall = median_of(scaling, method, n)
-        cpu = median_of(scaling, method, n, "cpu_per_particle_step")
+    for method, n, limit, issue, measurement in TARGET_ROWS:
+        source = full if measurement == "full run" else scaling
+        wall = median_of(source, method, n)
+        cpu = median_of(source, method, n, "cpu_per_particle_step")
         verdict = ("not measured" if wall is None else "PASS" if wall <= limit else "FAIL")
         cpu_verdict = ("-" if cpu is None else "PASS" if cpu <= limit else "FAIL")
-        rows.append([method, f"{n:g}", issue, f"<= {format_time(limit)}", ns(wall),
+        rows.append([method, f"{n:g}", issue, measurement, f"<= {format_time(limit)}", ns(wall),
                      "-" if wall is None else f"{wall / limit:.3g}x", verdict, ns(cpu),
                      cpu_verdict])
     return ["## Targets (from the issues)", "",
-            markdown_table(["method", "N", "issue", "target", "wall (median)", "wall / target",
-                            "verdict", "CPU (median)", "on CPU time"], rows), ""]
+            f"**full run**: the original's own measurement, N = {N_TARGET:g} particles over "
+            f"{FULL_RUN_STEPS} coupling steps from t = 0 (the workload behind its quoted 7-11 "
+            "us), timed as one loop; the #2 targets are judged on it. **loop**: the scaling "
+            "loop below, a few steps right after the start, where CVODE still takes an "
+            "internal step at most coupling steps (later it steps past several coupling times "
+            "and interpolates back).", "",
+            markdown_table(["method", "N", "issue", "measured on", "target", "wall (median)",
+                            "wall / target", "verdict", "CPU (median)", "on CPU time"], rows),
+            ""]
+
+
+def _section_full(data: dict) -> list[str]:
+    rows = []
+    for r in data["full"]:
+        s, c = r["per_particle_step"], r["cpu_per_particle_step"]
+        rows.append([r["method"], ns(s["min"]), ns(s["median"]), ns(s["max"]), ns(c["median"]),
+                     f"{r['max_error']:.3e}", f"{r['end_error']:.3e}", r["repeats"],
+                     ", ".join(f"{k} {v}" for k, v in r["methods"].items())])
+    lo_c, hi_c = ORIGINAL_CPP["cost"]
+    return ["## Full run: the original's measurement", "",
+            f"N = {N_TARGET:g}, {FULL_RUN_STEPS} coupling steps from t = 0 with constant "
+            f"boundary arrays; cost per particle-step = time of the whole loop / (N x "
+            f"{FULL_RUN_STEPS}); max error = max over nodes and {FULL_RUN_SAMPLES} sample "
+            "times (sampling not timed) of |T - Crank series|. The original C++ (quoted): "
+            f"{format_time(lo_c)} - {format_time(hi_c)} CPU per particle-step, max error "
+            f"{ORIGINAL_CPP['max_error']} K at {ORIGINAL_CPP['nodes']} nodes.", "",
+            markdown_table(["method", "min", "median", "max", "CPU", "max error over the run, K",
+                            "error at the end, K", "repeats", "particle-steps by method"],
+                           rows), ""]
 
 
 def _section_scaling(scaling: list[dict]) -> list[str]:
@@ -698,8 +786,8 @@ def _section_accuracy(data: dict) -> list[str]:
 
 
 def write_report(path: Path, data: dict) -> str:
-    lines = [*_section_machine(data), *_section_targets(data["scaling"]),
-             *_section_scaling(data["scaling"]), *_section_ratios(data),
+    lines = [*_section_machine(data), *_section_targets(data["scaling"], data["full"]),
+             *_section_full(data), *_section_scaling(data["scaling"]), *_section_ratios(data),
              *_section_changing(data), *_section_accuracy(data)]
     if data.get("blas_probe"):
         p, c = data["blas_probe"]["per_particle_step"], data["blas_probe"]["cpu_per_particle_step"]
@@ -749,14 +837,16 @@ def main(argv: list[str] | None = None) -> int:
     clock.log(f"{info['cpu']}, {info['usable_cores']} cores, load {info['load_average']}, "
               f"parscale {info.get('git')}; {'quick' if args.quick else 'full'} run -> {out}")
 
+    full = run_full(cfg, clock)
     scaling = run_scaling(cfg, clock)
     changing = run_changing(cfg, clock)
     work_precision = run_work_precision(cfg, clock)
     blas = None if args.no_blas_probe else blas_threads_probe(clock, N_TARGET, cfg)
     data = {"argv": list(argv if argv is not None else sys.argv[1:]), "config": cfg,
-            "machine": info, "scaling": scaling, "changing": changing,
+            "machine": info, "full": full, "scaling": scaling, "changing": changing,
             "ratios": ratios(scaling), "work_precision": work_precision, "blas_probe": blas,
-            "targets": {m: {"limit": v, "measured_median": median_of(scaling, m, N_TARGET)}
+            "targets": {m: {"limit": v, "full_run_median": median_of(full, m, N_TARGET),
+                            "loop_median": median_of(scaling, m, N_TARGET)}
                         for m, v in TARGETS.items()},
             "original_cpp_quoted": ORIGINAL_CPP, "load_average_end": None, "wall_s": None,
             "cpu_s": None}
