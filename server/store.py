@@ -77,7 +77,7 @@ class ParticleStore:
         self._ids = np.empty(cap, np.int64)
         self._radius = np.empty(cap)
         self._time = np.empty(cap)
-        self._T = np.empty((cap, self.n_nodes))
+        self._T = np.empty((cap, self.n_nodes), order="F")   # node-major: see ``T``
         self._q_surface = np.zeros(cap)
         self._boundary = {k: np.empty((cap, *v.shape)) for k, v in self.boundary_defaults.items()}
         self._extras = {k: np.empty((cap, *shape)) for k, (shape, _) in (extras or {}).items()}
@@ -103,7 +103,13 @@ class ParticleStore:
 
     @property
     def T(self) -> np.ndarray:
-        """Node temperatures in K, shape (n, M), centre first."""
+        """Node temperatures in K, shape (n, M), centre first.
+
+        Held node-major (Fortran order: each node's values of all particles are
+        contiguous), so ``T.T`` of a block of rows is a matrix with contiguous rows, the
+        layout in which a batch of propagator products is one fast BLAS call, and the
+        surface and centre columns are contiguous.
+        """
         return self._T[: self.n]
 
     @property
@@ -229,13 +235,13 @@ class ParticleStore:
             return
         new_cap = max(n, 2 * cap)
 
-        def grow(a: np.ndarray) -> np.ndarray:
-            b = np.empty((new_cap, *a.shape[1:]), a.dtype)
+        def grow(a: np.ndarray, order: str = "C") -> np.ndarray:
+            b = np.empty((new_cap, *a.shape[1:]), a.dtype, order=order)
             b[: self.n] = a[: self.n]
             return b
 
         self._ids, self._radius, self._time = grow(self._ids), grow(self._radius), grow(self._time)
-        self._T, self._q_surface = grow(self._T), grow(self._q_surface)
+        self._T, self._q_surface = grow(self._T, "F"), grow(self._q_surface)
         self._boundary = {k: grow(v) for k, v in self._boundary.items()}
         self._extras = {k: grow(v) for k, v in self._extras.items()}
 

@@ -8,9 +8,10 @@ decomposition of the symmetric matrix ``C^{-1/2} K C^{-1/2}``::
     mean(T) = Psi T(0) + Xi f               (mean over the step, for Q_mean)
 
 The matrices depend only on (radius, h, dt), so they are built once per class
-and cached; a step is then one matrix product per class, ``[T, u] @ P``, whose
-extra columns also give the mean temperature of the new state (an output a DEM
-client asks for every step), so the new state need not be read again for it.
+and cached; a step is then one matrix product per class, node-major (one column
+per particle, as the store holds T): ``P^T [T; u]``, whose extra rows also give
+the mean temperature of the new state (an output a DEM client asks for every
+step), so the new state need not be read again for it.
 Dirichlet scenes solve the interior nodes with the held surface node as input.
 """
 
@@ -103,36 +104,40 @@ class ExactIntegrator(BatchIntegrator):
         m = self.model.n_nodes
         keys, groups = self._grouping(*self.class_keys(radius, bc))
         P, built = self._propagators(keys, dt)
-        X = self._scratch(T.shape[0], m + 2)     # [T, u_s, q_source]: one product per class
-        X[:, :m] = T
-        X[:, m] = self.model.surface_input(radius, bc)
-        X[:, m + 1] = bc["q_source"]
-        side = self._scratch(T.shape[0], len(SIDE_COLUMNS), 1)
+        n = T.shape[0]
+        # node-major ("columns are particles"): X = [T; u_s; q_source], shape (M + 2, n), so
+        # that each class is one product P^T X with the long dimension last, BLAS's fast case
+        X = self._scratch(m + 2, n)
+        X[:m] = T.T
+        X[m] = self.model.surface_input(radius, bc)
+        X[m + 1] = bc["q_source"]
+        side = self._scratch(len(SIDE_COLUMNS), n, 1)
+        # the store keeps T node-major, so T.T is a matrix with contiguous rows: write into it
+        in_place = T.strides[0] == T.itemsize
+        T_new = T.T if in_place else np.empty((m, n))
         if len(groups) == 1:
-            in_place = T.flags.c_contiguous
-            T_new = T if in_place else np.empty_like(T)
-            np.matmul(X, P[0][1], out=T_new)
-            np.matmul(X, P[0][2], out=side)
+            np.matmul(P[0][1], X, out=T_new)
+            np.matmul(P[0][2], X, out=side)
         else:                                    # X keeps the start state for failed rows
-            in_place = T.flags.c_contiguous
-            T_new = T if in_place else np.empty_like(T)
             for c, rows in enumerate(groups):
                 if isinstance(rows, slice):          # a block of rows: views, no gather
-                    np.matmul(X[rows], P[c][1], out=T_new[rows])
-                    np.matmul(X[rows], P[c][2], out=side[rows])
+                    np.matmul(P[c][1], X[:, rows], out=T_new[:, rows])
+                    np.matmul(P[c][2], X[:, rows], out=side[:, rows])
                     continue
-                out = X[rows] @ P[c][0]
-                T_new[rows] = out[:, :m]
-                side[rows] = out[:, m:]
-        T_mean = side[:, 1].copy()
-        return StepResult(T_new, side[:, 0].copy(), self._valid(T_new, T_mean),
+                out = P[c][0] @ X[:, rows]
+                T_new[:, rows] = out[:m]
+                side[:, rows] = out[m:]
+        T_mean = side[1].copy()
+        return StepResult(T_new.T, side[0].copy(), self._valid(T_new, T_mean),
                           {"classes": len(groups), "classes_built": built},
-                          start=X[:, :m] if in_place else None, checked=True,
+                          start=X[:m].T if in_place else None, checked=True,
                           known={"T_mean": T_mean})
 
     @staticmethod
     def _valid(T_new: np.ndarray, T_mean: np.ndarray) -> np.ndarray:
-        """Rows whose new state is finite and > 0 K, with one reduction in the common case.
+        """Particles whose new state (``T_new`` node-major, (M, n)) is finite and > 0 K.
+
+        One reduction in the common case.
 
         Every node weighs in the mean, so a non-finite node makes the mean non-finite;
         positivity is one minimum over the batch, per row only if it fails. (T can reach
@@ -142,7 +147,7 @@ class ExactIntegrator(BatchIntegrator):
         ok = np.isfinite(T_mean)
         with np.errstate(invalid="ignore"):
             if T_new.size and not T_new.min() > 0.0:
-                ok &= T_new.min(axis=1) > 0.0
+                ok &= T_new.min(axis=0) > 0.0
         return ok
 
     def export_memory(self) -> dict[str, np.ndarray]:
@@ -163,12 +168,15 @@ class ExactIntegrator(BatchIntegrator):
         for key in keys.tolist():
             self._cache.move_to_end(tuple(key))
 
-    def _scratch(self, n: int, width: int, which: int = 0) -> np.ndarray:
-        """Reused work arrays (no fresh pages every step); valid until the next step."""
+    def _scratch(self, height: int, n: int, which: int = 0) -> np.ndarray:
+        """Reused node-major work arrays (no fresh pages every step), shape (height, n).
+
+        Valid until the next step.
+        """
         buf = self._buffers[which]
-        if buf.shape[0] < n or buf.shape[1] != width:
-            buf = self._buffers[which] = np.empty((max(n, 2 * buf.shape[0]), width))
-        return buf[:n]
+        if buf.shape[1] < n or buf.shape[0] != height:
+            buf = self._buffers[which] = np.empty((height, max(n, 2 * buf.shape[1])))
+        return buf[:, :n]
 
     def _propagators(self, keys: np.ndarray, dt: float) -> tuple[list[tuple], int]:
         wanted = [(float(dt), float(r), float(h)) for r, h in keys]
@@ -176,9 +184,10 @@ class ExactIntegrator(BatchIntegrator):
         if missing:
             built = self.build(keys[missing, 0], keys[missing, 1], dt)
             m = self.model.n_nodes
-            for j, i in enumerate(missing):   # contiguous halves: state part and step means
-                self._cache[wanted[i]] = (built[j], np.ascontiguousarray(built[j][:, :m]),
-                                          np.ascontiguousarray(built[j][:, m:]))
+            for j, i in enumerate(missing):   # node-major: P^T, its state rows, its side rows
+                P_t = np.ascontiguousarray(built[j].T)
+                self._cache[wanted[i]] = (P_t, np.ascontiguousarray(P_t[:m]),
+                                          np.ascontiguousarray(P_t[m:]))
         out = []
         for k in wanted:
             self._cache.move_to_end(k)
