@@ -328,13 +328,16 @@ class ParticleSystem:
         values = self._validated_boundary(ids, boundary)
         self._apply_boundary(rows, values)
 
-    def _apply_boundary(self, rows: np.ndarray, values: Mapping[str, np.ndarray]) -> None:
+    def _apply_boundary(self, rows: np.ndarray | slice,
+                        values: Mapping[str, np.ndarray]) -> None:
+        """Write validated boundary values (in the order of ``rows``: indices or a block)."""
         for name, arr in values.items():
             if name == "T_reset":
                 self.store.T[rows] = arr[:, None]
             elif name == "radius":
                 if self.core is None:         # a core's radius was checked to be unchanged
-                    self._resize(rows, arr)
+                    self._resize(np.arange(rows.start, rows.stop) if isinstance(rows, slice)
+                                 else rows, arr)     # (gathers: it reads old and new)
             else:
                 self.store.boundary(name)[rows] = arr
 
@@ -414,11 +417,11 @@ class ParticleSystem:
         if t is not None:
             self.check_time(ids, rows, t)
         # everything is valid: from here on, state changes
-        self.store.extra("E_resize")[rows] = 0.0     # changes since the previous step
-        if self.reactive:
-            self.store.extra("N_resize")[rows] = 0.0
-        self._apply_boundary(rows, values)
         sel = row_block(rows)             # a slice for a contiguous block: views, no gather
+        self.store.extra("E_resize")[sel] = 0.0     # changes since the previous step
+        if self.reactive:
+            self.store.extra("N_resize")[sel] = 0.0
+        self._apply_boundary(sel, values)
         request_ids, position = ids, None
         if not isinstance(sel, slice):    # the rows of a block in another order: step the block
             block = permuted_block(rows)  # through views, reorder only per-particle results

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 from parscale.protocol.errors import ErrorCode, ParscaleError
+from parscale.server.validation import row_block
 
 
 def phi_functions(x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -22,23 +23,24 @@ def phi_functions(x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return np.exp(x), phi1, phi2
 
 
-def group_rows(*columns: np.ndarray) -> tuple[np.ndarray, list[np.ndarray]]:
+def group_rows(*columns: np.ndarray) -> tuple[np.ndarray, list[slice | np.ndarray]]:
     """Group the rows whose values in all ``columns`` (1-D, length n) are exactly equal.
 
-    Returns the unique key rows (shape (c, k)) and, per key, the rows holding it.
-    The all-equal case costs two reductions per column and no sort.
+    Returns the unique key rows (shape (c, k)) and, per key, the rows holding it: a
+    slice when they are a block (:func:`~parscale.server.validation.row_block`). The
+    all-equal case costs two reductions per column and no sort.
     """
     n = columns[0].shape[0]
     if n == 0:
         return np.empty((0, len(columns))), []
     if all(c.min() == c.max() for c in columns):
-        return np.array([[c[0] for c in columns]]), [np.arange(n)]
+        return np.array([[c[0] for c in columns]]), [slice(0, n)]
     keys = np.stack(columns, axis=1)
     unique, inverse = np.unique(keys, axis=0, return_inverse=True)
     inverse = inverse.ravel()
     order = np.argsort(inverse, kind="stable")
     bounds = np.searchsorted(inverse[order], np.arange(unique.shape[0] + 1))
-    return unique, [order[bounds[i]:bounds[i + 1]] for i in range(unique.shape[0])]
+    return unique, [row_block(order[bounds[i]:bounds[i + 1]]) for i in range(unique.shape[0])]
 
 
 def check_class_keys(name: str, keys: np.ndarray, width: int) -> np.ndarray:

@@ -24,12 +24,11 @@ from parscale.server.integrators.base import BatchIntegrator, StepResult
 from parscale.server.integrators.common import check_class_keys, group_rows, phi_functions
 from parscale.server.models.heat import Boundary, HeatConduction, cube
 from parscale.server.scene import SolverSpec
-from parscale.server.validation import row_block
 
 #: Columns the propagator computes besides the new state: the mean surface heat flow over
 #: the step (W), the mean temperature of the new state (an output a DEM client asks for
-#: every step), and padding: BLAS is markedly slower for two, three or five columns.
-SIDE_COLUMNS = ("Q_mean", "T_mean", "padding", "padding")
+#: every step).
+SIDE_COLUMNS = ("Q_mean", "T_mean")
 
 
 class ExactIntegrator(BatchIntegrator):
@@ -84,7 +83,6 @@ class ExactIntegrator(BatchIntegrator):
             self._last_groups, self._last_size = last[2], columns[0].shape[0]
             return last[1], last[2]
         keys, groups = group_rows(*columns)
-        groups = [row_block(rows) for rows in groups]
         if len(groups) > 1:
             self._grouped = ([c.copy() for c in columns], keys, groups)
         self._last_groups, self._last_size = groups, columns[0].shape[0]
@@ -109,7 +107,7 @@ class ExactIntegrator(BatchIntegrator):
         # that each class is one product P^T X with the long dimension last, BLAS's fast case
         X = self._scratch(m + 2, n)
         X[:m] = T.T
-        X[m] = self.model.surface_input(radius, bc)
+        self.model.surface_input(radius, bc, out=X[m])
         X[m + 1] = bc["q_source"]
         side = self._scratch(len(SIDE_COLUMNS), n, 1)
         # the store keeps T node-major, so T.T is a matrix with contiguous rows: write into it
@@ -201,10 +199,10 @@ class ExactIntegrator(BatchIntegrator):
 
         Returns
         -------
-        P : ndarray, shape (k, M + 2, M + 4)
+        P : ndarray, shape (k, M + 2, M + 2)
             Right-multiplies the row ``[T(0), u_s (W), q_source (W/m^3)]`` to give
-            ``T(dt)``, the mean surface heat flow over the step (W), ``T_mean`` at ``dt``
-            and two zero columns (see :data:`SIDE_COLUMNS`).
+            ``T(dt)``, the mean surface heat flow over the step (W) and ``T_mean`` at ``dt``
+            (see :data:`SIDE_COLUMNS`); the step uses its transpose.
 
         """
         model = self.model
@@ -256,6 +254,5 @@ class ExactIntegrator(BatchIntegrator):
             q_mean = -(model.grid.surface_area * radius**2 * h)[:, None] * mean_s
             q_mean[:, m] += 1.0
         weights = model.grid.volume / model.grid.total_volume
-        zero = np.zeros(state.shape[:2])
-        outputs = np.stack([q_mean, state @ weights, zero, zero], axis=2)
+        outputs = np.stack([q_mean, state @ weights], axis=2)
         return np.ascontiguousarray(np.concatenate([state, outputs], axis=2))

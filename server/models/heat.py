@@ -327,12 +327,21 @@ class HeatConduction:
         A = -lap * inv_c[:, :, None]
         return A, B
 
-    def surface_input(self, radius: np.ndarray, bc: Boundary) -> np.ndarray:
-        """The input ``u_s`` of :meth:`linear_system` in W, shape (n,)."""
+    def surface_input(self, radius: np.ndarray, bc: Boundary,
+                      out: np.ndarray | None = None) -> np.ndarray:
+        """The input ``u_s`` of :meth:`linear_system` in W, shape (n,) (into ``out`` if given)."""
         if self.dirichlet:
-            return np.zeros_like(radius)
-        return (self.grid.surface_area * radius**2 * bc["h_fluid"] * bc["T_fluid"]
-                + bc["Q_contact"] + bc["Q_imposed"])
+            if out is None:
+                return np.zeros_like(radius)
+            out[...] = 0.0
+            return out
+        u = np.multiply(radius, radius, out=out)      # in place: no temporaries
+        u *= self.grid.surface_area
+        u *= bc["h_fluid"]
+        u *= bc["T_fluid"]
+        u += bc["Q_contact"]
+        u += bc["Q_imposed"]
+        return u
 
     # -- outputs --------------------------------------------------------------
     def mean_temperature(self, T: np.ndarray) -> np.ndarray:
