@@ -53,12 +53,23 @@ class CvodeIntegrator(BatchIntegrator):
     def _step(self, T: np.ndarray, radius: np.ndarray, bc: Boundary, dt: float,
               **context) -> StepResult:
         counters = {"rhs": 0, "jac": 0, "solves": 0, "warm": 0, "bisections": 0}
+        n = T.shape[0]
+        # copies: the prepared constants keep them, and the store's arrays change next step
+        extra = {k: v.copy() for k, v in context.items() if v is not None}
+        success, state, q, _ = self._solve_batch(T, radius, {k: v.copy() for k, v in bc.items()},
+                                                 dt, extra, counters)
+        if success:                      # the common case: the whole batch, no gathers
+            q = q / dt
+            return StepResult(state, q[:, 0], np.ones(n, bool), counters,
+                              extra=q[:, 1:] if q.shape[1] > 1 else None)
         T_new = T.copy()
-        quad = np.zeros((T.shape[0], self.model.n_quad))
-        ok = np.zeros(T.shape[0], bool)
+        quad = np.zeros((n, self.model.n_quad))
+        ok = np.zeros(n, bool)
         messages: list[str] = []
-        self._solve(np.arange(T.shape[0]), T, radius, bc, dt, context, T_new, quad, ok,
-                    counters, messages)
+        counters["bisections"] += 1
+        half = n // 2
+        for part in (np.arange(half), np.arange(half, n)):
+            self._solve(part, T, radius, bc, dt, context, T_new, quad, ok, counters, messages)
         return StepResult(T_new, quad[:, 0], ok, counters, messages,
                           extra=quad[:, 1:] if quad.shape[1] > 1 else None)
 
@@ -84,14 +95,21 @@ class CvodeIntegrator(BatchIntegrator):
 
     def _solve_batch(self, T, radius, bc, dt, extra, counters
                      ) -> tuple[bool, np.ndarray | None, np.ndarray | None, str]:
-        """One CVODE solve of a batch: (success, new state, quadratures, message)."""
+        """One CVODE solve of a batch: (success, new state, quadratures, message).
+
+        The new state and quadratures are views of CVODE's output (a fresh array per
+        call), which the context keeps as its history: callers copy them, never write.
+        """
         n, m = T.shape
         width = m + self.model.n_quad
         context = self._context(n, width)
-        batch = context.batch = self.model.cvode_prepare(T, radius, bc, **extra)
         inputs = {**bc, **{k: v for k, v in extra.items() if k != "step_hint"}}
         steady = self._same_right_hand_side(context, inputs)
-        warm = context.continues(T, radius) and context.t <= CLOCK_STEPS * dt and (
+        continues = context.continues(T, radius)
+        # the same data on the same particles: the last step's constants still hold
+        batch = context.batch = context.previous if steady and continues else \
+            self.model.cvode_prepare(T, radius, bc, **extra)
+        warm = continues and context.t <= CLOCK_STEPS * dt and (
             steady if context.overshot else
             steady or self._jump_is_small(context, dt, counters))
         try:
@@ -220,10 +238,14 @@ class _SolverContext:
 
     def remember(self, t: float, y: np.ndarray, state: np.ndarray, radius: np.ndarray,
                  inputs: dict[str, np.ndarray], batch) -> None:
-        """Record where a successful solve ended (CVODE's ``y``, the model state, its data)."""
+        """Record where a successful solve ended (CVODE's ``y``, the model state, its data).
+
+        ``y`` and ``state`` (a view of ``y`` or computed from it) are CVODE's fresh output,
+        kept as they are; ``radius`` and the inputs are copied (they view the store).
+        """
         width = self.model.width
-        self.t, self.y, self.quad = t, y.copy(), y[:, width:].copy()
-        self.state, self.radius = state.copy(), radius.copy()
+        self.t, self.y, self.quad = t, y, y[:, width:]
+        self.state, self.radius = state, radius.copy()
         self.inputs = {k: np.array(v, copy=True) for k, v in inputs.items()}
         self.previous = batch
 
