@@ -384,3 +384,30 @@ def test_auto_splits_a_nonlinear_batch_between_ros2_and_cvode_by_diffusion_time(
             np.testing.assert_allclose(a.outputs[name], b.outputs[name], atol=1e-2)  # 10 rtol T
     assert np.count_nonzero(np.diff(auto.store.radius)) == 1      # two blocks
     np.testing.assert_allclose(auto.outputs(ids, ["energy"])["energy"] - E0, heat, rtol=1e-9)
+
+
+@pytest.mark.parametrize("case", ["block", "gathered", "two radii interleaved"])
+def test_exact_failures_keep_their_start_state_in_every_chunk(case):
+    """Particles the exact step would drive to T <= 0 fail alone, in any chunk and layout."""
+    from parscale.server.integrators.exact import CHUNK
+    n = 2 * CHUNK + 7
+    radius = np.where(np.arange(n) % 2 == 0, 5e-3, 1e-3) if case == "two radii interleaved" \
+        else 5e-3
+    ids = np.arange(n) if case != "gathered" else np.arange(0, n, 2)
+    bad = ids[[0, 3, ids.size // 2, -1]]                  # first, second and last chunk
+    q = np.zeros(ids.size)
+    q[np.isin(ids, bad)] = -1e9                           # W: far more than the heat held
+    systems = [make_system(20, n, radius=radius, T0=500.0, integrator="exact")
+               for _ in range(2)]
+    res = systems[0].advance(ids, 1e-3, {"Q_contact": q})
+    ref = systems[1].advance(ids, 1e-3, {"Q_contact": np.where(q < 0, 0.0, q)})
+    np.testing.assert_array_equal(res.failed_ids, np.sort(bad))
+    assert ref.ok.all()
+    held = systems[0].outputs(ids, ["T_profile", "time"])
+    good = ~np.isin(ids, bad)
+    np.testing.assert_array_equal(held["T_profile"][~good], 500.0)
+    np.testing.assert_array_equal(held["time"], np.where(good, 1e-3, 0.0))
+    expected = systems[1].outputs(ids, ["T_profile"])["T_profile"]
+    np.testing.assert_allclose(held["T_profile"][good], expected[good], rtol=1e-14)
+    np.testing.assert_allclose(res.outputs["T_mean"][good], ref.outputs["T_mean"][good],
+                               rtol=1e-14)

@@ -68,7 +68,8 @@ class StepResult:
 
     ``T`` (the state, whatever the model's layout) is either a new array, or the
     input array itself updated in place; in the latter case ``start`` must hold a
-    copy of the start state, so that failed rows can be put back. A method that
+    copy of the start state, so that failed rows can be put back, unless the method
+    put them back itself (``checked`` set, ``start`` None). A method that
     establishes the validity of its rows itself sets ``checked`` (``ok`` is then
     final; the base skips the model's whole-state check) and may return
     ``known`` outputs of the new state (see :class:`StepReport`).
@@ -146,7 +147,7 @@ class BatchIntegrator(ABC):
             "T <= 0 K or a negative concentration)" for r in unphysical[:10]]
         n_ok = int(ok.sum())
         if result.T is T:                 # updated in place: put failed rows back
-            if n_ok < n:
+            if n_ok < n and result.start is not None:
                 T[~ok] = result.start[~ok]
         elif n_ok == n:
             T[...] = result.T

@@ -29,6 +29,9 @@ from parscale.server.scene import SolverSpec
 #: the step (W), the mean temperature of the new state (an output a DEM client asks for
 #: every step).
 SIDE_COLUMNS = ("Q_mean", "T_mean")
+#: Particles per product: a chunk's work array stays in the core's cache (with 2 MB of
+#: L2 here, at N = 1e4 0.8x and at N = 1e5 0.5x the time of one product over the batch).
+CHUNK = 2048
 
 
 class ExactIntegrator(BatchIntegrator):
@@ -53,7 +56,7 @@ class ExactIntegrator(BatchIntegrator):
         super().__init__(model, solver)
         self.cache_size = int(cache_size)
         self._cache: OrderedDict[tuple[float, float, float], tuple] = OrderedDict()
-        self._buffers = [np.empty((0, 0)), np.empty((0, 0))]
+        self._buffers = [np.empty((0, 0)), np.empty((0, 0)), np.empty((0, 0))]
         self._grouped: tuple | None = None      # the last multi-class grouping
         self._last_groups: list = []              # the groups of the last batch, and its size
         self._last_size = 0
@@ -103,50 +106,57 @@ class ExactIntegrator(BatchIntegrator):
         keys, groups = self._grouping(*self.class_keys(radius, bc))
         P, built = self._propagators(keys, dt)
         n = T.shape[0]
-        # node-major ("columns are particles"): X = [T; u_s; q_source], shape (M + 2, n), so
-        # that each class is one product P^T X with the long dimension last, BLAS's fast case
-        X = self._scratch(m + 2, n)
-        X[:m] = T.T
-        self.model.surface_input(radius, bc, out=X[m])
-        X[m + 1] = bc["q_source"]
+        u = self._scratch(2, n)                  # the inputs u_s (W) and q_source (W/m^3)
+        self.model.surface_input(radius, bc, out=u[0])
+        u[1] = bc["q_source"]
         side = self._scratch(len(SIDE_COLUMNS), n, 1)
         # the store keeps T node-major, so T.T is a matrix with contiguous rows: write into it
         in_place = T.strides[0] == T.itemsize
         T_new = T.T if in_place else np.empty((m, n))
-        if len(groups) == 1:
-            np.matmul(P[0][1], X, out=T_new)
-            np.matmul(P[0][2], X, out=side)
-        else:                                    # X keeps the start state for failed rows
-            for c, rows in enumerate(groups):
-                if isinstance(rows, slice):          # a block of rows: views, no gather
-                    np.matmul(P[c][1], X[:, rows], out=T_new[:, rows])
-                    np.matmul(P[c][2], X[:, rows], out=side[:, rows])
-                    continue
-                out = P[c][0] @ X[:, rows]
-                T_new[:, rows] = out[:m]
-                side[:, rows] = out[m:]
-        T_mean = side[1].copy()
-        return StepResult(T_new.T, side[0].copy(), self._valid(T_new, T_mean),
-                          {"classes": len(groups), "classes_built": built},
-                          start=X[:m].T if in_place else None, checked=True,
-                          known={"T_mean": T_mean})
+        ok = np.ones(n, bool)
+        for c, rows in enumerate(groups):
+            if isinstance(rows, slice):          # a block of rows: views, no gather
+                for a in range(rows.start, rows.stop, CHUNK):
+                    self._product(P[c], T.T, u, T_new, side, ok,
+                                  slice(a, min(a + CHUNK, rows.stop)))
+            else:
+                self._product(P[c], T.T, u, T_new, side, ok, rows)
+        return StepResult(T if in_place else T_new.T, side[0].copy(), ok,
+                          {"classes": len(groups), "classes_built": built}, checked=True,
+                          known={"T_mean": side[1].copy()})
 
-    @staticmethod
-    def _valid(T_new: np.ndarray, T_mean: np.ndarray) -> np.ndarray:
-        """Particles whose new state (``T_new`` node-major, (M, n)) is finite and > 0 K.
+    def _product(self, P: tuple, T: np.ndarray, u: np.ndarray, T_new: np.ndarray,
+                 side: np.ndarray, ok: np.ndarray, cols: slice | np.ndarray) -> None:
+        """``T_new[:, cols], side[:, cols] = P^T [T; u][:, cols]`` (all node-major).
 
-        One reduction in the common case.
-
-        Every node weighs in the mean, so a non-finite node makes the mean non-finite;
-        positivity is one minimum over the batch, per row only if it fails. (T can reach
-        0 K from round-off only: the propagator is entrywise non-negative, but a
-        particle added at 1e-300 K underflows.)
+        ``[T; u]`` is copied into a work array first (the product may write over ``T``);
+        particles whose new state is not finite or not > 0 K keep their start state and
+        are cleared in ``ok``, decided by two reductions in the common case. (Every node
+        weighs in ``T_mean``, so a non-finite node makes it non-finite; T can reach 0 K
+        from round-off only: the propagator is entrywise non-negative, but a particle
+        added at 1e-300 K underflows.)
         """
-        ok = np.isfinite(T_mean)
+        m = T.shape[0]
+        block = isinstance(cols, slice)
+        x = self._scratch(m + 2, cols.stop - cols.start, 2) if block else \
+            np.empty((m + 2, cols.size))
+        x[:m] = T[:, cols]
+        x[m:] = u[:, cols]
+        if block:
+            out_T, out_side = T_new[:, cols], side[:, cols]
+            np.matmul(P[1], x, out=out_T)
+            np.matmul(P[2], x, out=out_side)
+        else:
+            out = P[0] @ x
+            out_T, out_side = out[:m], out[m:]
         with np.errstate(invalid="ignore"):
-            if T_new.size and not T_new.min() > 0.0:
-                ok &= T_new.min(axis=0) > 0.0
-        return ok
+            if not (out_T.min() > 0.0 and np.isfinite(out_side.sum())):
+                bad = ~((out_T.min(axis=0) > 0.0) & np.isfinite(out_side).all(axis=0))
+                out_T[:, bad] = x[:m, bad]
+                ok[cols] &= ~bad
+        if not block:
+            T_new[:, cols] = out_T
+            side[:, cols] = out_side
 
     def export_memory(self) -> dict[str, np.ndarray]:
         """``exact_cache``: (c, 3) keys (dt s, radius m, h W/(m^2 K)), least recent first."""
