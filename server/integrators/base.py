@@ -136,6 +136,15 @@ class BatchIntegrator(ABC):
             return StepReport(self.name, np.ones(n, bool), q, {self.name: n} if n else {},
                               wall_time=time.perf_counter() - start, extra=extra)
         result = self._step(T, radius, bc, dt, **context)
+        if result.checked and result.extra is None and result.ok.all() and \
+                np.isfinite(result.Q_mean).all():          # the common case, in short
+            if result.T is not T:
+                T[...] = result.T
+            for key, value in result.counters.items():
+                self.totals[key] = self.totals.get(key, 0) + int(value)
+            return StepReport(self.name, result.ok, result.Q_mean.copy(), {self.name: n},
+                              result.counters, time.perf_counter() - start,
+                              list(result.messages), None, result.known)
         ok = result.ok if result.checked else result.ok & self.model.valid_rows(result.T)
         ok = ok & np.isfinite(result.Q_mean)
         extra = result.extra

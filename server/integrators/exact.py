@@ -187,6 +187,12 @@ class ExactIntegrator(BatchIntegrator):
         return buf[:, :n]
 
     def _propagators(self, keys: np.ndarray, dt: float) -> tuple[list[tuple], int]:
+        if keys.shape[0] == 1:                   # one cached class: the common case, in short
+            key = (float(dt), float(keys[0, 0]), float(keys[0, 1]))
+            entry = self._cache.get(key)
+            if entry is not None:
+                self._cache.move_to_end(key)
+                return [entry], 0
         wanted = [(float(dt), float(r), float(h)) for r, h in keys]
         missing = [i for i, k in enumerate(wanted) if k not in self._cache]
         if missing:
