@@ -136,3 +136,22 @@ def test_single_particle_mean_is_not_overwritten_by_the_next_step():
     system.advance([0], DT, {"T_fluid": np.array([900.0]), "h_fluid": np.array([100.0])},
                    outputs=["T_mean"])
     np.testing.assert_array_equal(first, kept)
+
+
+@pytest.mark.parametrize("n", [1, 2, 3])
+def test_a_batch_cvode_cannot_finish_fails_particle_by_particle(n):
+    """Too few internal steps allowed: every particle fails alone, state and time kept."""
+    from parscale.server.scene import Scene
+    scene = Scene.from_dict({
+        "grid": {"nodes": 8},
+        "material": {"density": 1000.0, "heat_capacity": 300.0, "conductivity": 1.0},
+        "boundary": {"kind": "flux"},
+        "solver": {"integrator": "cvode", "rtol": 1e-10, "atol": 1e-10, "max_steps": 10}})
+    system = ParticleSystem(scene)
+    system.add(np.arange(n), 5e-3, 800.0)
+    res = system.advance(np.arange(n), 100.0, {"T_fluid": np.full(n, 300.0),
+                                                "h_fluid": np.full(n, 1e3)})
+    np.testing.assert_array_equal(res.failed_ids, np.arange(n))
+    assert [m.split(":")[0] for m in res.report.messages] == [f"row {i}" for i in range(n)]
+    np.testing.assert_array_equal(system.store.T, 800.0)
+    np.testing.assert_array_equal(system.store.time, 0.0)

@@ -158,6 +158,9 @@ class BatchIntegrator(ABC):
         if result.T is T:                 # updated in place: put failed rows back
             if n_ok < n and result.start is not None:
                 T[~ok] = result.start[~ok]
+            elif n_ok < n and not (result.checked and np.array_equal(ok, result.ok)):
+                raise RuntimeError(f"{self.name} updated the state in place without a start "
+                                   "copy, and rows it did not put back are not valid")
         elif n_ok == n:
             T[...] = result.T
         else:

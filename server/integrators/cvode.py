@@ -56,8 +56,9 @@ class CvodeIntegrator(BatchIntegrator):
         n = T.shape[0]
         # copies: the prepared constants keep them, and the store's arrays change next step
         extra = {k: v.copy() for k, v in context.items() if v is not None}
-        success, state, q, _ = self._solve_batch(T, radius, {k: v.copy() for k, v in bc.items()},
-                                                 dt, extra, counters)
+        success, state, q, msg = self._solve_batch(T, radius,
+                                                   {k: v.copy() for k, v in bc.items()},
+                                                   dt, extra, counters)
         if success:                      # the common case: the whole batch, no gathers
             q = q / dt
             return StepResult(state, q[:, 0], np.ones(n, bool), counters,
@@ -66,6 +67,9 @@ class CvodeIntegrator(BatchIntegrator):
         quad = np.zeros((n, self.model.n_quad))
         ok = np.zeros(n, bool)
         messages: list[str] = []
+        if n == 1:
+            messages.append(f"row 0: CVODE failed: {msg}")
+            return StepResult(T_new, quad[:, 0], ok, counters, messages)
         counters["bisections"] += 1
         half = n // 2
         for part in (np.arange(half), np.arange(half, n)):
@@ -106,7 +110,9 @@ class CvodeIntegrator(BatchIntegrator):
         inputs = {**bc, **{k: v for k, v in extra.items() if k != "step_hint"}}
         steady = self._same_right_hand_side(context, inputs)
         continues = context.continues(T, radius)
-        # the same data on the same particles: the last step's constants still hold
+        # the same data on the same particles: the last step's constants still hold (with a
+        # heat-capacity law the kept batch also keeps its last Newton guess for T(rho H),
+        # which changes the result only within the Newton tolerance)
         batch = context.batch = context.previous if steady and continues else \
             self.model.cvode_prepare(T, radius, bc, **extra)
         warm = continues and context.t <= CLOCK_STEPS * dt and (
