@@ -29,8 +29,9 @@ from parscale.server.scene import SolverSpec
 #: the step (W), the mean temperature of the new state (an output a DEM client asks for
 #: every step).
 SIDE_COLUMNS = ("Q_mean", "T_mean")
-#: Particles per product: a chunk's work array stays in the core's cache (with 2 MB of
-#: L2 here, at N = 1e4 0.8x and at N = 1e5 0.5x the time of one product over the batch).
+#: Particles per product: a chunk's work array stays in the core's cache (2 MB of L2
+#: here: the products alone take 0.8x at N = 1e4 and 0.5x at N = 1e5 the time of one
+#: product over the batch; whole steps 0.66x at N = 1e5, the same within noise at 1e4).
 CHUNK = 2048
 
 
