@@ -70,17 +70,24 @@ def bc_for(scene, n, rng):
                     q_source=rng.uniform(0.0, 1e7, n))
 
 
-@pytest.mark.parametrize("case", CASES)
-def test_rhs_is_the_models(case, rng):
-    """ros2's reformulated right-hand side equals HeatConduction.cvode_rhs to round-off."""
+def random_batch(case, n, rng, held=True):
+    """Scene, model, random profiles (n, M), radii and boundary data of ``CASES[case]``;
+    with ``held``, a Dirichlet scene's surface node is at its wall temperature."""
     scene = heat_scene(**CASES[case])
     model = model_of(scene)
-    n = 6
     T = profile(scene, n, rng)
     radius = rng.uniform(1e-3, 6e-3, n)
     bc = bc_for(scene, n, rng)
-    if model.dirichlet:
+    if held and model.dirichlet:
         T[:, -1] = bc["T_wall"]
+    return scene, model, T, radius, bc
+
+
+@pytest.mark.parametrize("case", CASES)
+def test_rhs_is_the_models(case, rng):
+    """ros2's reformulated right-hand side equals HeatConduction.cvode_rhs to round-off."""
+    n = 6
+    scene, model, T, radius, bc = random_batch(case, n, rng)
     ig = Ros2Integrator(model, scene.solver)
     f, q = ig.rhs(T.T.copy(), ig.prepare(radius, bc))
     ref, ref_q = np.empty_like(T), np.empty((n, 1))
@@ -118,12 +125,8 @@ class _Adapter:
 def test_jacobian_against_central_differences(case, rng):
     """Exact analytic Jacobian (lambda(T) with its slope terms, c_p(T) through dT/dy,
     Robin h, radiation 4 eps sigma A T^3, the held Dirichlet node) and dQ/dy."""
-    scene = heat_scene(**CASES[case])
-    model = model_of(scene)
     n = 4
-    T = profile(scene, n, rng)
-    radius = rng.uniform(1e-3, 6e-3, n)
-    bc = bc_for(scene, n, rng)
+    scene, model, T, radius, bc = random_batch(case, n, rng, held=False)
     ig = Ros2Integrator(model, scene.solver)
     Y = model.to_cvode(T)[:, :, None]
     assert_jacobian_matches(_Adapter(ig, model), Y, ig.prepare(radius, bc))
@@ -414,14 +417,8 @@ def test_lapack_and_thomas_agree_to_round_off(case, rng, monkeypatch):
     and the Thomas sweep give the same steps, and temperatures and heat to ~1e-13."""
     from parscale.server.integrators import ros2
 
-    scene = heat_scene(**CASES[case])
-    model = model_of(scene)
     n = 12
-    T0 = profile(scene, n, rng)
-    radius = rng.uniform(1e-3, 6e-3, n)
-    bc = bc_for(scene, n, rng)
-    if model.dirichlet:
-        T0[:, -1] = bc["T_wall"]
+    scene, model, T0, radius, bc = random_batch(case, n, rng)
     out = {}
     for name, limit in (("lapack", ros2.LAPACK_MAX), ("thomas", 0)):
         monkeypatch.setattr(ros2, "LAPACK_MAX", limit)

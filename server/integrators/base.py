@@ -140,8 +140,7 @@ class BatchIntegrator(ABC):
                 np.isfinite(result.Q_mean).all():          # the common case, in short
             if result.T is not T:
                 T[...] = result.T
-            for key, value in result.counters.items():
-                self.totals[key] = self.totals.get(key, 0) + int(value)
+            self._add_totals(result.counters)
             return StepReport(self.name, result.ok, result.Q_mean.copy(), {self.name: n},
                               result.counters, time.perf_counter() - start,
                               list(result.messages), None, result.known)
@@ -168,10 +167,13 @@ class BatchIntegrator(ABC):
         q = np.where(ok, result.Q_mean, 0.0)
         if extra is not None:
             extra = np.where(ok[:, None], extra, 0.0)
-        for key, value in result.counters.items():
-            self.totals[key] = self.totals.get(key, 0) + int(value)
+        self._add_totals(result.counters)
         return StepReport(self.name, ok, q, {self.name: n_ok} if n_ok else {}, result.counters,
                           time.perf_counter() - start, messages, extra, result.known)
+
+    def _add_totals(self, counters: dict[str, int]) -> None:
+        for key, value in counters.items():
+            self.totals[key] = self.totals.get(key, 0) + int(value)
 
     def row_labels(self) -> np.ndarray | None:
         """Which rows of the last batch were integrated together, shape (n,) int, or None.

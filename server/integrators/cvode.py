@@ -67,13 +67,8 @@ class CvodeIntegrator(BatchIntegrator):
         quad = np.zeros((n, self.model.n_quad))
         ok = np.zeros(n, bool)
         messages: list[str] = []
-        if n == 1:
-            messages.append(f"row 0: CVODE failed: {msg}")
-            return StepResult(T_new, quad[:, 0], ok, counters, messages)
-        counters["bisections"] += 1
-        half = n // 2
-        for part in (np.arange(half), np.arange(half, n)):
-            self._solve(part, T, radius, bc, dt, context, T_new, quad, ok, counters, messages)
+        self._isolate(np.arange(n), msg, T, radius, bc, dt, context, T_new, quad, ok, counters,
+                      messages)
         return StepResult(T_new, quad[:, 0], ok, counters, messages,
                           extra=quad[:, 1:] if quad.shape[1] > 1 else None)
 
@@ -88,14 +83,20 @@ class CvodeIntegrator(BatchIntegrator):
             T_new[rows] = state
             quad[rows] = q / dt
             ok[rows] = True
-        elif rows.size == 1:
-            messages.append(f"row {int(rows[0])}: CVODE failed: {msg}")
         else:
-            counters["bisections"] += 1
-            half = rows.size // 2
-            for part in (rows[:half], rows[half:]):
-                self._solve(part, T, radius, bc, dt, context, T_new, quad, ok, counters,
-                            messages)
+            self._isolate(rows, msg, T, radius, bc, dt, context, T_new, quad, ok, counters,
+                          messages)
+
+    def _isolate(self, rows, msg, T, radius, bc, dt, context, T_new, quad, ok, counters,
+                 messages) -> None:
+        """After ``rows`` failed together: report a single particle, else solve each half."""
+        if rows.size == 1:
+            messages.append(f"row {int(rows[0])}: CVODE failed: {msg}")
+            return
+        counters["bisections"] += 1
+        half = rows.size // 2
+        for part in (rows[:half], rows[half:]):
+            self._solve(part, T, radius, bc, dt, context, T_new, quad, ok, counters, messages)
 
     def _solve_batch(self, T, radius, bc, dt, extra, counters
                      ) -> tuple[bool, np.ndarray | None, np.ndarray | None, str]:
