@@ -16,6 +16,7 @@ from collections.abc import Mapping
 
 import numpy as np
 from parscale.protocol.errors import ErrorCode, ParscaleError
+from parscale.server.validation import row_block
 
 
 def as_id_array(ids, field: str = "ids") -> np.ndarray:
@@ -142,9 +143,22 @@ class ParticleStore:
         The common case of a DEM client sending all ids in store order is O(n) with
         no sort; any other order costs one sorted look-up.
         """
+        return self.lookup(ids, field)[0]
+
+    def lookup(self, ids: np.ndarray, field: str = "ids") -> tuple[np.ndarray,
+                                                                    slice | np.ndarray]:
+        """:meth:`rows` and :func:`~parscale.server.validation.row_block` of them.
+
+        All ids in store order (a DEM client's common case) are the block of all rows
+        without looking at the rows again.
+        """
         ids = np.asarray(ids, np.int64)
-        if ids.size == self.n and np.array_equal(ids, self.ids):
-            return np.arange(self.n)
+        if ids.size == self.n and self.n and bool((ids == self.ids).all()):
+            return np.arange(self.n), slice(0, self.n)
+        rows = self._rows_of(ids, field)
+        return rows, row_block(rows)
+
+    def _rows_of(self, ids: np.ndarray, field: str) -> np.ndarray:
         last = self._last_lookup
         if last is not None and last[0].shape == ids.shape and np.array_equal(last[0], ids):
             return last[1].copy()

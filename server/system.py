@@ -406,7 +406,7 @@ class ParticleSystem:
 
         """
         ids = as_id_array(ids)
-        rows = self.store.rows(ids)
+        rows, sel = self.store.lookup(ids)
         if isinstance(dt, bool) or not isinstance(dt, int | float | np.floating) or \
                 not np.isfinite(dt) or dt <= 0:
             raise ParscaleError(ErrorCode.INVALID_VALUE, f"expected a finite dt > 0 s, got {dt!r}",
@@ -416,8 +416,8 @@ class ParticleSystem:
         values = self._validated_boundary(ids, boundary or {})
         if t is not None:
             self.check_time(ids, rows, t)
-        # everything is valid: from here on, state changes
-        sel = row_block(rows)             # a slice for a contiguous block: views, no gather
+        # everything is valid: from here on, state changes (sel: a slice for a contiguous
+        # block of rows, read and written through views, no gathers)
         self.store.extra("E_resize")[sel] = 0.0     # changes since the previous step
         if self.reactive:
             self.store.extra("N_resize")[sel] = 0.0
@@ -436,11 +436,12 @@ class ParticleSystem:
         else:
             report = self._advance_heat(rows, sel, dt)
         ok = report.ok
+        all_ok = bool(ok.all())
         self.steps += 1
-        self.particle_steps += int(ok.sum())
+        self.particle_steps += ok.size if all_ok else int(ok.sum())
         for method, count in report.methods.items():
             self.method_counts[method] = self.method_counts.get(method, 0) + count
-        known = report.known if report.known and bool(ok.all()) else None
+        known = report.known if report.known and all_ok else None
         out = self.outputs(ids, outputs, rows=rows, sel=sel, known=known)
         if position is not None:          # back to the order of the request
             out = {name: np.ascontiguousarray(value[position]) for name, value in out.items()}
@@ -450,7 +451,8 @@ class ParticleSystem:
             ok = report.ok
         if isinstance(sel, slice):
             self._keep_groups_together(sel)
-        return AdvanceResult(request_ids, ok, out, report, request_ids[~ok])
+        return AdvanceResult(request_ids, ok, out, report,
+                             request_ids[:0].copy() if all_ok else request_ids[~ok])
 
     def _keep_groups_together(self, block: slice) -> None:
         """Sort the rows of a stepped block by the integrator's :meth:`row_labels`.
@@ -490,7 +492,7 @@ class ParticleSystem:
         all_ok = bool(ok.all())
         if not all_ok and self.model.dirichlet:
             T[~ok, -1] = surface_start[~ok]
-        q_mean = report.Q_mean + jump / dt
+        q_mean = report.Q_mean + jump / dt if self.model.dirichlet else report.Q_mean
         if not view:
             store.T[rows] = T
             for name, values in ledger.items():

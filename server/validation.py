@@ -21,7 +21,7 @@ def row_block(rows: np.ndarray) -> slice | np.ndarray:
     block and the store can be read and written through views instead of gathers.
     """
     if rows.size and rows[-1] - rows[0] + 1 == rows.size and (
-            rows.size == 1 or bool((np.diff(rows) == 1).all())):
+            rows.size == 1 or bool((rows[1:] - rows[:-1] == 1).all())):
         return slice(int(rows[0]), int(rows[-1]) + 1)
     return rows
 
@@ -46,10 +46,13 @@ def per_particle(name: str, value, k: int, ids: np.ndarray | None = None) -> np.
         raise ParscaleError(ErrorCode.SHAPE_MISMATCH, f"expected real numbers, got {arr.dtype}",
                             name)
     arr = arr.astype(float, copy=False)
-    bad = ~np.isfinite(arr)
-    if bad.any():
-        raise ParscaleError(ErrorCode.INVALID_VALUE, "expected finite values, got NaN or inf",
-                            name, ids[bad] if ids is not None else None)
+    # one reduction in the common case: a finite sum means finite values (a sum that
+    # overflows only sends the check to the elementwise look)
+    if arr.size and not np.isfinite(np.add.reduce(arr)):
+        bad = ~np.isfinite(arr)
+        if bad.any():
+            raise ParscaleError(ErrorCode.INVALID_VALUE, "expected finite values, got NaN or "
+                                "inf", name, ids[bad] if ids is not None else None)
     return arr
 
 
@@ -67,7 +70,15 @@ def check_radius(arr: np.ndarray, ids: np.ndarray) -> None:
 
 
 def check_positive(name: str, arr: np.ndarray, ids: np.ndarray, strict: bool) -> None:
-    """Raise INVALID_VALUE naming the ids where ``arr`` is negative (or zero if ``strict``)."""
+    """Raise INVALID_VALUE naming the ids where ``arr`` is negative (or zero if ``strict``).
+
+    One reduction in the common case (``arr`` finite: see :func:`per_particle`).
+    """
+    if not arr.size:
+        return
+    lowest = np.minimum.reduce(arr)
+    if lowest > 0 or (lowest == 0 and not strict):
+        return
     bad = arr <= 0 if strict else arr < 0
     if bad.any():
         relation = "> 0" if strict else ">= 0"

@@ -33,7 +33,7 @@ def group_rows(*columns: np.ndarray) -> tuple[np.ndarray, list[slice | np.ndarra
     n = columns[0].shape[0]
     if n == 0:
         return np.empty((0, len(columns))), []
-    if all(c.min() == c.max() for c in columns):
+    if all(np.minimum.reduce(c) == np.maximum.reduce(c) for c in columns):
         return np.array([[c[0] for c in columns]]), [slice(0, n)]
     keys = np.stack(columns, axis=1)
     unique, inverse = np.unique(keys, axis=0, return_inverse=True)

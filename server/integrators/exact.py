@@ -115,13 +115,14 @@ class ExactIntegrator(BatchIntegrator):
         in_place = T.strides[0] == T.itemsize
         T_new = T.T if in_place else np.empty((m, n))
         ok = np.ones(n, bool)
-        for c, rows in enumerate(groups):
-            if isinstance(rows, slice):          # a block of rows: views, no gather
-                for a in range(rows.start, rows.stop, CHUNK):
-                    self._product(P[c], T.T, u, T_new, side, ok,
-                                  slice(a, min(a + CHUNK, rows.stop)))
-            else:
-                self._product(P[c], T.T, u, T_new, side, ok, rows)
+        with np.errstate(invalid="ignore", over="ignore"):   # inf and NaN are found, not warned
+            for c, rows in enumerate(groups):
+                if isinstance(rows, slice):      # a block of rows: views, no gather
+                    for a in range(rows.start, rows.stop, CHUNK):
+                        self._product(P[c], T.T, u, T_new, side, ok,
+                                      slice(a, min(a + CHUNK, rows.stop)))
+                else:
+                    self._product(P[c], T.T, u, T_new, side, ok, rows)
         return StepResult(T if in_place else T_new.T, side[0].copy(), ok,
                           {"classes": len(groups), "classes_built": built}, checked=True,
                           known={"T_mean": side[1].copy()})
@@ -132,10 +133,11 @@ class ExactIntegrator(BatchIntegrator):
 
         ``[T; u]`` is copied into a work array first (the product may write over ``T``);
         particles whose new state is not finite or not > 0 K keep their start state and
-        are cleared in ``ok``, decided by two reductions in the common case. (Every node
-        weighs in ``T_mean``, so a non-finite node makes it non-finite; T can reach 0 K
-        from round-off only: the propagator is entrywise non-negative, but a particle
-        added at 1e-300 K underflows.)
+        are cleared in ``ok``, decided by two reductions in the common case: the minimum
+        node (NaN fails ``> 0``; reduced along the contiguous rows first, twice as fast)
+        and the side outputs (every node weighs in ``T_mean``, so an infinite node makes
+        it non-finite). T can reach 0 K from round-off only: the propagator is entrywise
+        non-negative, but a particle added at 1e-300 K underflows.
         """
         m = T.shape[0]
         block = isinstance(cols, slice)
@@ -150,11 +152,11 @@ class ExactIntegrator(BatchIntegrator):
         else:
             out = P[0] @ x
             out_T, out_side = out[:m], out[m:]
-        with np.errstate(invalid="ignore"):
-            if not (out_T.min() > 0.0 and np.isfinite(out_side.sum())):
-                bad = ~((out_T.min(axis=0) > 0.0) & np.isfinite(out_side).all(axis=0))
-                out_T[:, bad] = x[:m, bad]
-                ok[cols] &= ~bad
+        if not (np.minimum.reduce(np.minimum.reduce(out_T, axis=1)) > 0.0 and
+                np.isfinite(np.add.reduce(out_side, axis=1)).all()):
+            bad = ~((out_T.min(axis=0) > 0.0) & np.isfinite(out_side).all(axis=0))
+            out_T[:, bad] = x[:m, bad]
+            ok[cols] &= ~bad
         if not block:
             T_new[:, cols] = out_T
             side[:, cols] = out_side
