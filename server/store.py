@@ -60,13 +60,18 @@ class ParticleStore:
     extras : mapping of str to (shape, default)
         Further per-particle arrays a scene needs (concentrations, reaction rates,
         step sizes, ...): the shape of one particle's entry and its initial value.
+    spare_nodes : int
+        Scratch columns held after the M node columns of the state (see
+        :meth:`state_buffers`); 0: none, and no second buffer.
 
     """
 
     def __init__(self, n_nodes: int, boundary_defaults: Mapping[str, float | np.ndarray],
                  capacity: int = 64,
-                 extras: Mapping[str, tuple[tuple[int, ...], float]] | None = None) -> None:
+                 extras: Mapping[str, tuple[tuple[int, ...], float]] | None = None,
+                 spare_nodes: int = 0) -> None:
         self.n_nodes = int(n_nodes)
+        self.spare_nodes = int(spare_nodes)
         self.boundary_defaults = {k: np.asarray(v, float) for k, v in boundary_defaults.items()}
         self.extra_defaults = {k: float(d) for k, (_, d) in (extras or {}).items()}
         #: shape of one particle's entry and default of each extra array
@@ -78,7 +83,10 @@ class ParticleStore:
         self._ids = np.empty(cap, np.int64)
         self._radius = np.empty(cap)
         self._time = np.empty(cap)
-        self._T = np.empty((cap, self.n_nodes), order="F")   # node-major: see ``T``
+        # node-major (see ``T``), the spare columns after the nodes; the second buffer of
+        # state_buffers is allocated when first asked for
+        self._T = np.empty((cap, self.n_nodes + self.spare_nodes), order="F")
+        self._T_next: np.ndarray | None = None
         self._q_surface = np.zeros(cap)
         self._boundary = {k: np.empty((cap, *v.shape)) for k, v in self.boundary_defaults.items()}
         self._extras = {k: np.empty((cap, *shape)) for k, (shape, _) in (extras or {}).items()}
@@ -111,7 +119,27 @@ class ParticleStore:
         layout in which a batch of propagator products is one fast BLAS call, and the
         surface and centre columns are contiguous.
         """
-        return self._T[: self.n]
+        return self._T[: self.n, : self.n_nodes]
+
+    def state_buffers(self) -> tuple[np.ndarray, np.ndarray]:
+        """The state with its spare columns and a second buffer, each (n, M + spare).
+
+        Both node-major like :attr:`T`. For a step of the whole store that reads the
+        state and writes the next one elsewhere (no copy of the start state): write all
+        rows of the second buffer's first M columns, then call :meth:`swap_state`. The
+        spare columns of both are scratch, and so is the second buffer between steps.
+        """
+        if self.spare_nodes == 0:
+            raise ValueError("a store without spare nodes has no second state buffer")
+        if self._T_next is None or self._T_next.shape != self._T.shape:
+            self._T_next = np.empty(self._T.shape, order="F")
+        return self._T[: self.n], self._T_next[: self.n]
+
+    def swap_state(self) -> None:
+        """Make the second buffer of :meth:`state_buffers` the state (views of the old go stale)."""
+        if self._T_next is None:
+            raise ValueError("swap_state without state_buffers")
+        self._T, self._T_next = self._T_next, self._T
 
     @property
     def Q_surface(self) -> np.ndarray:
@@ -202,7 +230,7 @@ class ParticleStore:
         self._ids[rows] = ids
         self._radius[rows] = radius
         self._time[rows] = time
-        self._T[rows] = T
+        self._T[rows, : self.n_nodes] = T
         self._q_surface[rows] = 0.0
         for name, arr in self._boundary.items():
             arr[rows] = self.boundary_defaults[name]
@@ -256,6 +284,7 @@ class ParticleStore:
 
         self._ids, self._radius, self._time = grow(self._ids), grow(self._radius), grow(self._time)
         self._T, self._q_surface = grow(self._T, "F"), grow(self._q_surface)
+        self._T_next = None
         self._boundary = {k: grow(v) for k, v in self._boundary.items()}
         self._extras = {k: grow(v) for k, v in self._extras.items()}
 

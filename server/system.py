@@ -188,7 +188,8 @@ class ParticleSystem:
         self.ledger = tuple(ACCURACY_STATE) if getattr(self.integrator, "tracks_accuracy",
                                                        False) else ()
         extras.update({k: ((), ACCURACY_STATE[k]) for k in self.ledger})
-        self.store = ParticleStore(scene.grid.nodes, defaults, extras=extras)
+        self.store = ParticleStore(scene.grid.nodes, defaults, extras=extras,
+                                   spare_nodes=self._swap_columns())
         #: boundary fields this scene accepts (``T_reset`` always)
         self.boundary_fields = scene.boundary_fields
         excluded = (HEAT_ONLY_OUTPUTS if scene.isothermal else ()) + (
@@ -471,9 +472,19 @@ class ParticleSystem:
             return
         self.store.permute(block.start, np.argsort(labels, kind="stable"))
 
+    def _swap_columns(self) -> int:
+        """Spare state columns the store keeps for the integrator's buffer-to-buffer steps."""
+        return getattr(self.integrator, "spare_nodes", 0) if not self.reactive and \
+            self.core is None else 0
+
     def _advance_heat(self, rows: np.ndarray, sel: slice | np.ndarray, dt: float,
                       heat_source: np.ndarray | None = None) -> StepReport:
-        """Heat scenes; ``heat_source`` (W/m^3, per row) adds to ``q_source`` for the step."""
+        """Heat scenes; ``heat_source`` (W/m^3, per row) adds to ``q_source`` for the step.
+
+        A step of the whole store by an integrator that can (the exact propagator, for a
+        store that fits its :meth:`~ExactIntegrator.swaps`) goes from the state into the
+        store's second buffer, which then becomes the state.
+        """
         store = self.store
         view = isinstance(sel, slice)
         T = store.T[sel]
@@ -487,7 +498,13 @@ class ParticleSystem:
             jump = self.model.surface_energy_jump(radius, surface_start, bc["T_wall"])
             T[:, -1] = bc["T_wall"]
         ledger = {k: store.extra(k)[sel] for k in self.ledger}   # updated in place
-        report = self.integrator.advance(T, radius, bc, dt, **ledger)   # writes successful rows
+        if store.spare_nodes and view and sel.stop - sel.start == store.n and \
+                not ledger and self.integrator.swaps(store.n):
+            report = self.integrator.advance_buffers(*store.state_buffers(), radius, bc, dt)
+            store.swap_state()
+            T = store.T
+        else:
+            report = self.integrator.advance(T, radius, bc, dt, **ledger)   # successful rows
         ok = report.ok
         all_ok = bool(ok.all())
         if not all_ok and self.model.dirichlet:

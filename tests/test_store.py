@@ -52,3 +52,35 @@ def test_remove_everything_then_add():
         s.rows(np.array([10]))
     s.add(np.array([1]), np.ones(1), np.full((1, 4), 300.0), np.zeros(1))
     assert s.rows(np.array([1]))[0] == 0
+
+
+def test_state_buffers_swap_into_the_state_and_keep_the_spare_columns_out_of_it():
+    s = ParticleStore(4, {"T_fluid": 300.0}, capacity=2, spare_nodes=2)
+    ids = np.arange(5)
+    s.add(ids, np.ones(5), np.arange(20.0).reshape(5, 4) + 300, np.zeros(5))
+    assert s.T.shape == (5, 4) and s.T.strides[0] == s.T.itemsize    # node-major, no spares
+    state, nxt = s.state_buffers()
+    assert state.shape == nxt.shape == (5, 6) and nxt.strides[0] == nxt.itemsize
+    np.testing.assert_array_equal(state[:, :4], s.T)
+    state[:, 4:] = -1.0                                  # scratch: never part of T
+    nxt[:, :4] = s.T + 1.0
+    before = s.T.copy()
+    s.swap_state()
+    np.testing.assert_array_equal(s.T, before + 1.0)
+    # rows keep their particles through remove, permute and growth, spares or not
+    s.remove(np.array([1]))
+    s.permute(0, np.array([3, 2, 1, 0]))
+    s.add(np.arange(10, 20), np.ones(10), np.full((10, 4), 900.0), np.zeros(10))
+    for i, row in zip(s.ids, s.T, strict=True):
+        expected = 900.0 if i >= 10 else before[i] + 1.0
+        np.testing.assert_array_equal(row, expected)
+    state, nxt = s.state_buffers()                       # the second buffer grew with the store
+    assert state.shape == nxt.shape == (14, 6)
+
+
+def test_a_store_without_spare_nodes_has_no_second_buffer():
+    s = filled()
+    with pytest.raises(ValueError, match="spare"):
+        s.state_buffers()
+    with pytest.raises(ValueError, match="swap_state"):
+        s.swap_state()

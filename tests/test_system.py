@@ -411,3 +411,38 @@ def test_exact_failures_keep_their_start_state_in_every_chunk(case):
     np.testing.assert_allclose(held["T_profile"][good], expected[good], rtol=1e-14)
     np.testing.assert_allclose(res.outputs["T_mean"][good], ref.outputs["T_mean"][good],
                                rtol=1e-14)
+
+
+@pytest.mark.parametrize("kind", ["flux", "dirichlet"])
+def test_whole_store_exact_steps_swap_buffers_and_match_the_in_place_steps(kind, monkeypatch):
+    """The exact step of the whole store (state into the second buffer, then swapped) gives
+    the chunked in-place step's states, heat flows, means and failures to round-off."""
+    from parscale.server.integrators import exact
+    n = exact.CHUNK + 5                                   # two chunks, two interleaved classes
+    radius = np.where(np.arange(n) % 3 == 0, 2e-3, 5e-3)
+    rng = np.random.default_rng(3)
+    data = [{"T_fluid": rng.uniform(300.0, 900.0, n), "h_fluid": np.full(n, 80.0)}
+            if kind == "flux" else {"T_wall": rng.uniform(300.0, 900.0, n)} for _ in range(6)]
+    if kind == "flux":                                    # one particle driven below 0 K
+        data[3]["Q_contact"] = np.where(np.arange(n) == 7, -1e9, 0.0)
+    runs = {}
+    for label, limit in (("swap", exact.SWAP_MAX_BYTES), ("in place", 0)):
+        monkeypatch.setattr(exact, "SWAP_MAX_BYTES", limit)
+        system = make_system(20, n, radius=radius, T0=600.0, kind=kind, integrator="exact")
+        assert system.integrator.swaps(n) == (label == "swap")
+        results, buffers = [], set()
+        for d in data:
+            results.append(system.advance(np.arange(n), 1e-3, d, outputs=[
+                "T_mean", "Q_surface", "T_surface", "T_profile"]))
+            buffers.add(system.store.T.__array_interface__["data"][0])
+        assert len(buffers) == (2 if label == "swap" else 1)   # the state moves, or not
+        runs[label] = (results, system.outputs(np.arange(n), ["T_profile", "time", "energy"]))
+    for a, b in zip(runs["swap"][0], runs["in place"][0], strict=True):
+        np.testing.assert_array_equal(a.failed_ids, b.failed_ids)
+        for name in a.outputs:
+            np.testing.assert_allclose(a.outputs[name], b.outputs[name], rtol=1e-13,
+                                       atol=1e-9 if name == "Q_surface" else 0.0)
+    if kind == "flux":
+        np.testing.assert_array_equal(runs["swap"][0][3].failed_ids, [7])
+    for name in ("T_profile", "time", "energy"):
+        np.testing.assert_allclose(runs["swap"][1][name], runs["in place"][1][name], rtol=1e-13)

@@ -140,10 +140,7 @@ class BatchIntegrator(ABC):
                 np.isfinite(result.Q_mean).all():          # the common case, in short
             if result.T is not T:
                 T[...] = result.T
-            self._add_totals(result.counters)
-            return StepReport(self.name, result.ok, result.Q_mean.copy(), {self.name: n},
-                              result.counters, time.perf_counter() - start,
-                              list(result.messages), None, result.known)
+            return self.report_in_place(result, start)
         ok = result.ok if result.checked else result.ok & self.model.valid_rows(result.T)
         ok = ok & np.isfinite(result.Q_mean)
         extra = result.extra
@@ -170,6 +167,29 @@ class BatchIntegrator(ABC):
         self._add_totals(result.counters)
         return StepReport(self.name, ok, q, {self.name: n_ok} if n_ok else {}, result.counters,
                           time.perf_counter() - start, messages, extra, result.known)
+
+    def report_in_place(self, result: StepResult, start: float) -> StepReport:
+        """The report of a ``checked`` result whose state is where it belongs.
+
+        For methods that wrote every row's new state (failed rows: their start state)
+        themselves; ``result.ok`` is final (it covers ``Q_mean``), ``start`` is the
+        call's ``perf_counter`` start time.
+        """
+        if not result.checked or result.extra is not None:
+            raise ValueError("report_in_place needs a checked result without extra rates")
+        ok = result.ok
+        n, n_ok = ok.size, int(ok.sum())
+        messages = list(result.messages)
+        q = result.Q_mean.copy()
+        if n_ok < n:
+            messages += [f"row {int(r)}: {self.name} returned a state that is not physical "
+                         "(non-finite, T <= 0 K or a negative concentration)"
+                         for r in np.flatnonzero(~ok)[:10]]
+            q[~ok] = 0.0
+        self._add_totals(result.counters)
+        return StepReport(self.name, ok, q, {self.name: n_ok} if n_ok else {},
+                          result.counters, time.perf_counter() - start, messages, None,
+                          result.known)
 
     def _add_totals(self, counters: dict[str, int]) -> None:
         for key, value in counters.items():

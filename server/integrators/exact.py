@@ -17,10 +17,11 @@ Dirichlet scenes solve the interior nodes with the held surface node as input.
 
 from __future__ import annotations
 
+import time
 from collections import OrderedDict
 
 import numpy as np
-from parscale.server.integrators.base import BatchIntegrator, StepResult
+from parscale.server.integrators.base import BatchIntegrator, StepReport, StepResult
 from parscale.server.integrators.common import check_class_keys, group_rows, phi_functions
 from parscale.server.models.heat import Boundary, HeatConduction, cube
 from parscale.server.scene import SolverSpec
@@ -29,10 +30,36 @@ from parscale.server.scene import SolverSpec
 #: the step (W), the mean temperature of the new state (an output a DEM client asks for
 #: every step).
 SIDE_COLUMNS = ("Q_mean", "T_mean")
+#: A step of the whole store goes from its state into a second buffer (no copy of the
+#: start state, one product for state and side rows) while both buffers take at most this
+#: many bytes; beyond, they stream from memory and the chunked product in place wins.
+#: Products alone at M = 20: 39 against 60 ns per particle-step at N = 1e4 and 5e4,
+#: 70 against 61 at 1e5 (the crossing lies between 5e4 and 7e4).
+SWAP_MAX_BYTES = 16 * 2**20
 #: Particles per product: a chunk's work array stays in the core's cache (2 MB of L2
 #: here: the products alone take 0.8x at N = 1e4 and 0.5x at N = 1e5 the time of one
 #: product over the batch; whole steps 0.66x at N = 1e5, the same within noise at 1e4).
 CHUNK = 2048
+
+
+def keep_failed(out_T: np.ndarray, out_side: np.ndarray, start: np.ndarray, ok: np.ndarray,
+                cols: slice | np.ndarray) -> None:
+    """Give the columns of a product that failed their start state back, clear them in ``ok``.
+
+    ``out_T`` (M, k) is the new state and ``out_side`` (2, k) the side rows, node-major,
+    of the particles ``cols`` of the batch; ``start`` (M, k) their start state. A
+    particle fails if a node is not finite or not > 0 K. Decided by two reductions in
+    the common case: the minimum node (NaN fails ``> 0``; reduced along the contiguous
+    rows first, twice as fast) and the sums of the side rows (every node weighs in
+    ``T_mean``, so an infinite node makes it non-finite). T can reach 0 K from
+    round-off only: the propagator is entrywise non-negative, but a particle added at
+    1e-300 K underflows.
+    """
+    if not (np.minimum.reduce(np.minimum.reduce(out_T, axis=1)) > 0.0 and
+            np.isfinite(np.add.reduce(out_side, axis=1)).all()):
+        bad = ~((out_T.min(axis=0) > 0.0) & np.isfinite(out_side).all(axis=0))
+        out_T[:, bad] = start[:, bad]
+        ok[cols] &= ~bad
 
 
 class ExactIntegrator(BatchIntegrator):
@@ -50,6 +77,9 @@ class ExactIntegrator(BatchIntegrator):
     """
 
     name = "exact"
+    #: Spare state columns :meth:`advance_buffers` needs: the inputs of a step in the
+    #: state, its side outputs in the next one.
+    spare_nodes = len(SIDE_COLUMNS)
 
     def __init__(self, model: HeatConduction, solver: SolverSpec, cache_size: int = 4096) -> None:
         if not model.is_linear:
@@ -127,17 +157,59 @@ class ExactIntegrator(BatchIntegrator):
                           {"classes": len(groups), "classes_built": built}, checked=True,
                           known={"T_mean": side[1].copy()})
 
+    def swaps(self, n: int) -> bool:
+        """Whether a whole store of ``n`` particles is best stepped by :meth:`advance_buffers`."""
+        return 2 * n * (self.model.n_nodes + self.spare_nodes) * 8 <= SWAP_MAX_BYTES
+
+    def advance_buffers(self, state: np.ndarray, next_state: np.ndarray, radius: np.ndarray,
+                        bc: Boundary, dt: float) -> StepReport:
+        """:meth:`advance` from ``state`` into ``next_state`` (see ``ParticleStore.state_buffers``).
+
+        Both have shape (n, M + 2), node-major; the first M columns of ``state`` (the
+        node temperatures, K) are left unchanged, the first M of ``next_state`` receive
+        the new state of every row (failed rows: their start state). The spare columns
+        are scratch: the step's inputs in ``state``, its side outputs in
+        ``next_state``, so that each chunk is one product read straight from the store.
+        """
+        start = time.perf_counter()
+        m = self.model.n_nodes
+        n = state.shape[0]
+        if state.shape != (n, m + self.spare_nodes) or next_state.shape != state.shape or \
+                state.strides[0] != state.itemsize or next_state.strides[0] != state.itemsize:
+            raise ValueError("expected two node-major buffers of shape (n, M + 2)")
+        if n == 0 or dt == 0.0 or not np.isfinite(dt) or dt < 0:
+            next_state[:, :m] = state[:, :m]
+            return self.advance(next_state[:, :m], radius, bc, dt)
+        keys, groups = self._grouping(*self.class_keys(radius, bc))
+        P, built = self._propagators(keys, dt)
+        x, y = state.T, next_state.T
+        self.model.surface_input(radius, bc, out=x[m])
+        x[m + 1] = bc["q_source"]
+        ok = np.ones(n, bool)
+        with np.errstate(invalid="ignore", over="ignore"):
+            for c, rows in enumerate(groups):
+                if isinstance(rows, slice):
+                    for a in range(rows.start, rows.stop, CHUNK):
+                        cols = slice(a, min(a + CHUNK, rows.stop))
+                        out = y[:, cols]
+                        np.matmul(P[c][0], x[:, cols], out=out)
+                        keep_failed(out[:m], out[m:], x[:m, cols], ok, cols)
+                else:
+                    start_x = x[:, rows]
+                    out = P[c][0] @ start_x
+                    keep_failed(out[:m], out[m:], start_x[:m], ok, rows)
+                    y[:, rows] = out
+        result = StepResult(next_state[:, :m], y[m].copy(), ok,
+                            {"classes": len(groups), "classes_built": built}, checked=True,
+                            known={"T_mean": y[m + 1].copy()})
+        return self.report_in_place(result, start)
+
     def _product(self, P: tuple, T: np.ndarray, u: np.ndarray, T_new: np.ndarray,
                  side: np.ndarray, ok: np.ndarray, cols: slice | np.ndarray) -> None:
         """``T_new[:, cols], side[:, cols] = P^T [T; u][:, cols]`` (all node-major).
 
         ``[T; u]`` is copied into a work array first (the product may write over ``T``);
-        particles whose new state is not finite or not > 0 K keep their start state and
-        are cleared in ``ok``, decided by two reductions in the common case: the minimum
-        node (NaN fails ``> 0``; reduced along the contiguous rows first, twice as fast)
-        and the side outputs (every node weighs in ``T_mean``, so an infinite node makes
-        it non-finite). T can reach 0 K from round-off only: the propagator is entrywise
-        non-negative, but a particle added at 1e-300 K underflows.
+        failed particles keep their start state (:func:`keep_failed`).
         """
         m = T.shape[0]
         block = isinstance(cols, slice)
@@ -152,11 +224,7 @@ class ExactIntegrator(BatchIntegrator):
         else:
             out = P[0] @ x
             out_T, out_side = out[:m], out[m:]
-        if not (np.minimum.reduce(np.minimum.reduce(out_T, axis=1)) > 0.0 and
-                np.isfinite(np.add.reduce(out_side, axis=1)).all()):
-            bad = ~((out_T.min(axis=0) > 0.0) & np.isfinite(out_side).all(axis=0))
-            out_T[:, bad] = x[:m, bad]
-            ok[cols] &= ~bad
+        keep_failed(out_T, out_side, x[:m], ok, cols)
         if not block:
             T_new[:, cols] = out_T
             side[:, cols] = out_side
