@@ -498,8 +498,9 @@ class ParticleSystem:
             jump = self.model.surface_energy_jump(radius, surface_start, bc["T_wall"])
             T[:, -1] = bc["T_wall"]
         ledger = {k: store.extra(k)[sel] for k in self.ledger}   # updated in place
-        if store.spare_nodes and view and sel.stop - sel.start == store.n and \
-                not ledger and self.integrator.swaps(store.n):
+        swaps = getattr(self.integrator, "swaps", None)
+        if view and sel.stop - sel.start == store.n and not ledger and swaps is not None and \
+                store.spare_nodes == self.integrator.spare_nodes and swaps(store.n):
             report = self.integrator.advance_buffers(*store.state_buffers(), radius, bc, dt)
             store.swap_state()
             T = store.T

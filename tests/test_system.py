@@ -413,8 +413,10 @@ def test_exact_failures_keep_their_start_state_in_every_chunk(case):
                                rtol=1e-14)
 
 
-@pytest.mark.parametrize("kind", ["flux", "dirichlet"])
-def test_whole_store_exact_steps_swap_buffers_and_match_the_in_place_steps(kind, monkeypatch):
+@pytest.mark.parametrize(("kind", "integrator"),
+                         [("flux", "exact"), ("dirichlet", "exact"), ("flux", "auto")])
+def test_whole_store_exact_steps_swap_buffers_and_match_the_in_place_steps(kind, integrator,
+                                                                           monkeypatch):
     """The exact step of the whole store (state into the second buffer, then swapped) gives
     the chunked in-place step's states, heat flows, means and failures to round-off."""
     from parscale.server.integrators import exact
@@ -428,7 +430,7 @@ def test_whole_store_exact_steps_swap_buffers_and_match_the_in_place_steps(kind,
     runs = {}
     for label, limit in (("swap", exact.SWAP_MAX_BYTES), ("in place", 0)):
         monkeypatch.setattr(exact, "SWAP_MAX_BYTES", limit)
-        system = make_system(20, n, radius=radius, T0=600.0, kind=kind, integrator="exact")
+        system = make_system(20, n, radius=radius, T0=600.0, kind=kind, integrator=integrator)
         assert system.integrator.swaps(n) == (label == "swap")
         results, buffers = [], set()
         for d in data:
@@ -436,6 +438,7 @@ def test_whole_store_exact_steps_swap_buffers_and_match_the_in_place_steps(kind,
                 "T_mean", "Q_surface", "T_surface", "T_profile"]))
             buffers.add(system.store.T.__array_interface__["data"][0])
         assert len(buffers) == (2 if label == "swap" else 1)   # the state moves, or not
+        assert all(r.report.methods == {"exact": n - r.failed_ids.size} for r in results)
         runs[label] = (results, system.outputs(np.arange(n), ["T_profile", "time", "energy"]))
     for a, b in zip(runs["swap"][0], runs["in place"][0], strict=True):
         np.testing.assert_array_equal(a.failed_ids, b.failed_ids)
@@ -446,3 +449,24 @@ def test_whole_store_exact_steps_swap_buffers_and_match_the_in_place_steps(kind,
         np.testing.assert_array_equal(runs["swap"][0][3].failed_ids, [7])
     for name in ("T_profile", "time", "energy"):
         np.testing.assert_allclose(runs["swap"][1][name], runs["in place"][1][name], rtol=1e-13)
+
+
+def test_auto_whole_store_steps_that_choose_cvode_match_the_in_place_steps(monkeypatch):
+    """A whole store that auto gives to CVODE (h differs per particle and step) advances
+    as it does in place, when the state is copied into the second buffer first."""
+    from parscale.server.integrators import exact
+    n = 40
+    rng = np.random.default_rng(5)
+    data = [{"T_fluid": rng.uniform(300.0, 900.0, n), "h_fluid": rng.uniform(50.0, 150.0, n)}
+            for _ in range(3)]
+    runs = []
+    for limit in (exact.SWAP_MAX_BYTES, 0):
+        monkeypatch.setattr(exact, "SWAP_MAX_BYTES", limit)
+        system = make_system(12, n, T0=600.0, integrator="auto")
+        results = [system.advance(np.arange(n), 1e-3, d) for d in data]
+        assert all(r.report.methods == {"cvode": n} for r in results)
+        runs.append((results, system.outputs(np.arange(n), ["T_profile"])["T_profile"]))
+    for a, b in zip(runs[0][0], runs[1][0], strict=True):
+        for name in a.outputs:
+            np.testing.assert_array_equal(a.outputs[name], b.outputs[name])
+    np.testing.assert_array_equal(runs[0][1], runs[1][1])

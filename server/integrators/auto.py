@@ -385,13 +385,44 @@ class AutoIntegrator(BatchIntegrator):
         return error
 
     def _run(self, method: BatchIntegrator, T, radius, bc, dt) -> StepReport:
-        report = method.advance(T, radius, bc, dt)
-        if method is self.ros2 and T.shape[0]:
-            self._state[ROS2_STEPS] = report.counters.get("steps", 0) / T.shape[0]
+        return self._count(method, method.advance(T, radius, bc, dt), T.shape[0])
+
+    def _count(self, method: BatchIntegrator, report: StepReport, n: int) -> StepReport:
+        """Take the counters of ``method``'s ``report`` of ``n`` particles; return it."""
+        if method is self.ros2 and n:
+            self._state[ROS2_STEPS] = report.counters.get("steps", 0) / n
             if self._state[ROS2_STEPS] <= ROS2_MAX_STEPS:
                 self._state[ROS2_WAIT] = ROS2_RETRY
         for key, value in report.counters.items():
             self.totals[f"{method.name}.{key}"] = self.totals.get(f"{method.name}.{key}", 0) + value
+        return report
+
+    @property
+    def spare_nodes(self) -> int:
+        """The exact part's spare state columns, in linear scenes without an accuracy target."""
+        return self.exact.spare_nodes if self.exact is not None and self.lumped is None else 0
+
+    def swaps(self, n: int) -> bool:
+        """Whether a whole store of ``n`` is best stepped by :meth:`advance_buffers`."""
+        return self.spare_nodes > 0 and self.exact.swaps(n)
+
+    def advance_buffers(self, state: np.ndarray, next_state: np.ndarray, radius: np.ndarray,
+                        bc: Boundary, dt: float) -> StepReport:
+        """``ExactIntegrator.advance_buffers`` when :meth:`choose` picks the exact path.
+
+        Otherwise the state is copied into ``next_state`` and advanced there in place.
+        """
+        if not self.spare_nodes:
+            raise ValueError("auto steps buffers only in linear scenes without an accuracy target")
+        n, m = state.shape[0], self.model.n_nodes
+        method = self.choose(radius, bc, dt) if n else self.cvode
+        if method is self.exact:
+            report = self._count(method, method.advance_buffers(state, next_state, radius,
+                                                                bc, dt), n)
+        else:
+            next_state[:, :m] = state[:, :m]
+            report = self._run(method, next_state[:, :m], radius, bc, dt)
+        self._labels = method.row_labels()
         return report
 
     def _partition(self, plan: _Plan, T: np.ndarray, radius: np.ndarray, bc: Boundary,
