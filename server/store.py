@@ -43,6 +43,18 @@ def check_unique(ids: np.ndarray, field: str = "ids") -> None:
 
 #: Look-ups of at least this many ids are remembered until the next change of the rows.
 LOOKUP_CACHE_MIN = 64
+#: Row capacities that are multiples of this are padded by ``CAPACITY_PAD`` rows: the
+#: node-major state's column stride would be a multiple of 4 KiB, so the rows of a
+#: propagator product would share cache sets (products at N = 1e4, M = 20: 47-51 ns per
+#: particle for capacities 10240, 12288, 16384 or 32768, 30-35 ns for 16448 or 20000).
+#: Doubling from 64, as a store filled by many small adds does, hits them all.
+ALIASING_ROWS = 512
+CAPACITY_PAD = 64
+
+
+def padded_capacity(rows: int) -> int:
+    """``rows``, or ``rows + CAPACITY_PAD`` if it is a multiple of ``ALIASING_ROWS``."""
+    return rows + CAPACITY_PAD if rows % ALIASING_ROWS == 0 else rows
 
 
 class ParticleStore:
@@ -79,7 +91,7 @@ class ParticleStore:
                             (extras or {}).items()}
         self.n = 0
         self.version = 0  # bumped on every add/remove (row layout change)
-        cap = max(int(capacity), 1)
+        cap = padded_capacity(max(int(capacity), 1))
         self._ids = np.empty(cap, np.int64)
         self._radius = np.empty(cap)
         self._time = np.empty(cap)
@@ -275,7 +287,7 @@ class ParticleStore:
         cap = self._ids.shape[0]
         if n <= cap:
             return
-        new_cap = max(n, 2 * cap)
+        new_cap = padded_capacity(max(n, 2 * cap))
 
         def grow(a: np.ndarray, order: str = "C") -> np.ndarray:
             b = np.empty((new_cap, *a.shape[1:]), a.dtype, order=order)

@@ -84,3 +84,16 @@ def test_a_store_without_spare_nodes_has_no_second_buffer():
         s.state_buffers()
     with pytest.raises(ValueError, match="swap_state"):
         s.swap_state()
+
+
+def test_capacities_never_make_the_state_columns_a_multiple_of_4_kib_apart():
+    from parscale.server.store import ALIASING_ROWS
+    s = ParticleStore(3, {"T_fluid": 300.0}, capacity=ALIASING_ROWS, spare_nodes=2)
+    strides = set()
+    for k in range(40):                                  # small adds: the capacity doubles
+        s.add(np.arange(100 * k, 100 * k + 100), np.ones(100), np.full((100, 3), 300.0),
+              np.zeros(100))
+        for buffer in s.state_buffers():
+            strides.add(buffer.strides[1])
+    assert len(strides) > 3 and all(stride % 4096 != 0 for stride in strides)
+    np.testing.assert_array_equal(s.ids, np.arange(4000))
