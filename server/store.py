@@ -44,11 +44,12 @@ def check_unique(ids: np.ndarray, field: str = "ids") -> None:
 #: Look-ups of at least this many ids are remembered until the next change of the rows.
 LOOKUP_CACHE_MIN = 64
 #: Row capacities that are multiples of this are padded by ``CAPACITY_PAD`` rows: the
-#: node-major state's column stride would be a multiple of 4 KiB, so the rows of a
-#: propagator product would share cache sets (products at N = 1e4, M = 20: 47-51 ns per
-#: particle for capacities 10240, 12288, 16384 or 32768, 30-35 ns for 16448 or 20000).
-#: Doubling from 64, as a store filled by many small adds does, hits them all.
-ALIASING_ROWS = 512
+#: node-major state's column stride would be a multiple of 2 or 4 KiB, so the rows of a
+#: propagator product would share cache sets (products at N = 1e4, M = 20, per particle:
+#: 39-52 ns for capacities 10240, 16384, 32768 (4 KiB), 35-39 ns for 10496, 18688 (2 KiB),
+#: 30-32 ns for 10000, 10560, 16448, 20000). Doubling from 64, as a store filled by many
+#: small adds does, hits them all.
+ALIASING_ROWS = 256
 CAPACITY_PAD = 64
 
 
@@ -99,6 +100,7 @@ class ParticleStore:
         # state_buffers is allocated when first asked for
         self._T = np.empty((cap, self.n_nodes + self.spare_nodes), order="F")
         self._T_next: np.ndarray | None = None
+        self._next_handed_out = False
         self._q_surface = np.zeros(cap)
         self._boundary = {k: np.empty((cap, *v.shape)) for k, v in self.boundary_defaults.items()}
         self._extras = {k: np.empty((cap, *shape)) for k, (shape, _) in (extras or {}).items()}
@@ -145,13 +147,18 @@ class ParticleStore:
             raise ValueError("a store without spare nodes has no second state buffer")
         if self._T_next is None or self._T_next.shape != self._T.shape:
             self._T_next = np.empty(self._T.shape, order="F")
+        self._next_handed_out = True
         return self._T[: self.n], self._T_next[: self.n]
 
     def swap_state(self) -> None:
-        """Make the second buffer of :meth:`state_buffers` the state (views of the old go stale)."""
-        if self._T_next is None:
-            raise ValueError("swap_state without state_buffers")
+        """Make the second buffer of :meth:`state_buffers` the state (views of the old go stale).
+
+        Only right after :meth:`state_buffers`, with no add, remove or reordering between.
+        """
+        if not self._next_handed_out:
+            raise ValueError("swap_state without state_buffers since the last change")
         self._T, self._T_next = self._T_next, self._T
+        self._next_handed_out = False
 
     @property
     def Q_surface(self) -> np.ndarray:
@@ -280,7 +287,7 @@ class ParticleStore:
         self._changed()
 
     def _arrays(self) -> list[np.ndarray]:
-        return [self._ids, self._radius, self._time, self._T, self._q_surface,
+        return [self._ids, self._radius, self._time, self._T[:, : self.n_nodes], self._q_surface,
                 *self._boundary.values(), *self._extras.values()]
 
     def _reserve(self, n: int) -> None:
@@ -302,4 +309,5 @@ class ParticleStore:
 
     def _changed(self) -> None:
         self.version += 1
+        self._next_handed_out = False
         self._sorted_ids = self._sorted_rows = self._last_lookup = None

@@ -46,9 +46,8 @@ def per_particle(name: str, value, k: int, ids: np.ndarray | None = None) -> np.
         raise ParscaleError(ErrorCode.SHAPE_MISMATCH, f"expected real numbers, got {arr.dtype}",
                             name)
     arr = arr.astype(float, copy=False)
-    # one reduction in the common case: a finite sum means finite values (a sum that
-    # overflows only sends the check to the elementwise look)
-    if arr.size and not np.isfinite(np.add.reduce(arr)):
+    # two reductions in the common case, no temporaries: NaN propagates into the minimum
+    if arr.size and not (-np.inf < np.minimum.reduce(arr) and np.maximum.reduce(arr) < np.inf):
         bad = ~np.isfinite(arr)
         if bad.any():
             raise ParscaleError(ErrorCode.INVALID_VALUE, "expected finite values, got NaN or "

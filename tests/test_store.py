@@ -97,3 +97,19 @@ def test_capacities_never_make_the_state_columns_a_multiple_of_4_kib_apart():
             strides.add(buffer.strides[1])
     assert len(strides) > 3 and all(stride % 4096 != 0 for stride in strides)
     np.testing.assert_array_equal(s.ids, np.arange(4000))
+
+
+def test_swap_state_only_right_after_state_buffers():
+    s = ParticleStore(4, {"T_fluid": 300.0}, capacity=2, spare_nodes=2)
+    s.add(np.arange(3), np.ones(3), np.full((3, 4), 300.0), np.zeros(3))
+    with pytest.raises(ValueError, match="swap_state"):
+        s.swap_state()                                   # never handed out
+    s.state_buffers()
+    s.add(np.array([7]), np.ones(1), np.full((1, 4), 400.0), np.zeros(1))
+    with pytest.raises(ValueError, match="swap_state"):
+        s.swap_state()                                   # the rows changed since
+    s.state_buffers()[1][:, :4] = 500.0
+    s.swap_state()
+    np.testing.assert_array_equal(s.T, 500.0)
+    with pytest.raises(ValueError, match="swap_state"):
+        s.swap_state()                                   # once per hand-out

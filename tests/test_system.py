@@ -442,6 +442,8 @@ def test_whole_store_exact_steps_swap_buffers_and_match_the_in_place_steps(kind,
         runs[label] = (results, system.outputs(np.arange(n), ["T_profile", "time", "energy"]))
     for a, b in zip(runs["swap"][0], runs["in place"][0], strict=True):
         np.testing.assert_array_equal(a.failed_ids, b.failed_ids)
+        assert a.report.messages == b.report.messages
+        assert bool(a.report.messages) == bool(a.failed_ids.size)
         for name in a.outputs:
             np.testing.assert_allclose(a.outputs[name], b.outputs[name], rtol=1e-13,
                                        atol=1e-9 if name == "Q_surface" else 0.0)
@@ -470,3 +472,40 @@ def test_auto_whole_store_steps_that_choose_cvode_match_the_in_place_steps(monke
         for name in a.outputs:
             np.testing.assert_array_equal(a.outputs[name], b.outputs[name])
     np.testing.assert_array_equal(runs[0][1], runs[1][1])
+
+
+@pytest.mark.parametrize("path", ["swap", "in place"])
+def test_an_exact_step_that_overflows_one_node_fails_and_keeps_its_state(path, monkeypatch):
+    """A node that overflows to inf fails its particle, even where the mean (its own
+    propagator row) stays finite; the others advance, and a message says which row."""
+    from parscale.server.integrators import exact
+    if path == "in place":
+        monkeypatch.setattr(exact, "SWAP_MAX_BYTES", 0)
+    radius, n = 1e-9, 3
+    dt = 0.01 * radius**2 * 1000.0 * 300.0                 # 1 % of a diffusion time
+    system = make_system(20, n, radius=radius, T0=600.0, integrator="exact")
+    overflowing = np.logspace(290, 308, 400)
+    found = 0
+    for q in overflowing:                                 # the largest flows overflow a node
+        res = system.advance(np.arange(n), dt, {"Q_imposed": np.array([0.0, q, 0.0])},
+                             outputs=["T_profile", "T_mean", "time"])
+        assert np.isfinite(res.outputs["T_profile"]).all()    # no inf leaves the server
+        if res.failed_ids.size:
+            np.testing.assert_array_equal(res.failed_ids, [1])
+            assert res.report.messages and res.report.messages[0].startswith("row 1:")
+            found += 1
+    assert found > 0
+    times = system.outputs(np.arange(n), ["time"])["time"]
+    assert times[0] == times[2] > times[1] > 0.0
+
+
+def test_huge_finite_boundary_values_are_accepted_without_warnings():
+    import warnings
+    system = make_system(6, 3, integrator="exact")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        values = system._validated_boundary(np.arange(3), {"Q_imposed": [1.7e308, 1.7e308, 1.0]})
+        np.testing.assert_array_equal(values["Q_imposed"], [1.7e308, 1.7e308, 1.0])
+        with pytest.raises(ParscaleError) as info:
+            system._validated_boundary(np.arange(3), {"Q_imposed": [np.inf, -np.inf, 1.0]})
+    assert info.value.field == "Q_imposed" and info.value.ids == [0, 1]

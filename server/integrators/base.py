@@ -172,24 +172,20 @@ class BatchIntegrator(ABC):
         """The report of a ``checked`` result whose state is where it belongs.
 
         For methods that wrote every row's new state (failed rows: their start state)
-        themselves; ``result.ok`` is final (it covers ``Q_mean``), ``start`` is the
-        call's ``perf_counter`` start time.
+        themselves; ``result.ok`` is final (it covers ``Q_mean``) and its messages say
+        why rows failed; ``start`` is the call's ``perf_counter`` start time.
         """
         if not result.checked or result.extra is not None:
             raise ValueError("report_in_place needs a checked result without extra rates")
         ok = result.ok
         n, n_ok = ok.size, int(ok.sum())
-        messages = list(result.messages)
         q = result.Q_mean.copy()
         if n_ok < n:
-            messages += [f"row {int(r)}: {self.name} returned a state that is not physical "
-                         "(non-finite, T <= 0 K or a negative concentration)"
-                         for r in np.flatnonzero(~ok)[:10]]
             q[~ok] = 0.0
         self._add_totals(result.counters)
         return StepReport(self.name, ok, q, {self.name: n_ok} if n_ok else {},
-                          result.counters, time.perf_counter() - start, messages, None,
-                          result.known)
+                          result.counters, time.perf_counter() - start,
+                          list(result.messages), None, result.known)
 
     def _add_totals(self, counters: dict[str, int]) -> None:
         for key, value in counters.items():

@@ -31,8 +31,9 @@ from parscale.server.scene import SolverSpec
 #: every step).
 SIDE_COLUMNS = ("Q_mean", "T_mean")
 #: A step of the whole store goes from its state into a second buffer (no copy of the
-#: start state, one product for state and side rows) while both buffers take at most this
-#: many bytes; beyond, they stream from memory and the chunked product in place wins.
+#: start state, one product for state and side rows) while the rows it reads and writes
+#: in both take at most this many bytes; beyond, they stream from memory and the chunked
+#: product in place wins.
 #: Products alone at M = 20: 39 against 60 ns per particle-step at N = 1e4 and 5e4,
 #: 70 against 61 at 1e5 (the crossing lies between 5e4 and 7e4).
 SWAP_MAX_BYTES = 16 * 2**20
@@ -48,18 +49,28 @@ def keep_failed(out_T: np.ndarray, out_side: np.ndarray, start: np.ndarray, ok: 
 
     ``out_T`` (M, k) is the new state and ``out_side`` (2, k) the side rows, node-major,
     of the particles ``cols`` of the batch; ``start`` (M, k) their start state. A
-    particle fails if a node is not finite or not > 0 K. Decided by two reductions in
-    the common case: the minimum node (NaN fails ``> 0``; reduced along the contiguous
-    rows first, twice as fast) and the sums of the side rows (every node weighs in
-    ``T_mean``, so an infinite node makes it non-finite). T can reach 0 K from
-    round-off only: the propagator is entrywise non-negative, but a particle added at
-    1e-300 K underflows.
+    particle fails if a node or a side output is not finite, or a node is not > 0 K.
+    Decided in the common case by the smallest and the largest node (reduced along the
+    contiguous rows first, twice as fast; NaN fails ``> 0``) and the side rows' sums.
+    (``T_mean`` is its own row of the propagator, not the nodes' mean: a node can
+    overflow while it stays finite.) T can reach 0 K from round-off only: the
+    propagator is entrywise non-negative, but a particle added at 1e-300 K underflows.
+    Call it under ``np.errstate(invalid="ignore", over="ignore")``: the sums may overflow.
     """
     if not (np.minimum.reduce(np.minimum.reduce(out_T, axis=1)) > 0.0 and
+            np.maximum.reduce(np.maximum.reduce(out_T, axis=1)) < np.inf and
             np.isfinite(np.add.reduce(out_side, axis=1)).all()):
-        bad = ~((out_T.min(axis=0) > 0.0) & np.isfinite(out_side).all(axis=0))
+        bad = ~((out_T.min(axis=0) > 0.0) & np.isfinite(out_T).all(axis=0) &
+                np.isfinite(out_side).all(axis=0))
         out_T[:, bad] = start[:, bad]
         ok[cols] &= ~bad
+
+
+def failure_messages(ok: np.ndarray) -> list[str]:
+    """Diagnostics for the first ten particles whose exact step was not physical."""
+    return [f"row {int(r)}: exact's new state is not physical (a node not finite or "
+            "<= 0 K, or a non-finite heat flow or mean); start state kept"
+            for r in np.flatnonzero(~ok)[:10]]
 
 
 class ExactIntegrator(BatchIntegrator):
@@ -154,7 +165,8 @@ class ExactIntegrator(BatchIntegrator):
                 else:
                     self._product(P[c], T.T, u, T_new, side, ok, rows)
         return StepResult(T if in_place else T_new.T, side[0].copy(), ok,
-                          {"classes": len(groups), "classes_built": built}, checked=True,
+                          {"classes": len(groups), "classes_built": built},
+                          [] if ok.all() else failure_messages(ok), checked=True,
                           known={"T_mean": side[1].copy()})
 
     def swaps(self, n: int) -> bool:
@@ -176,7 +188,8 @@ class ExactIntegrator(BatchIntegrator):
         n = state.shape[0]
         if state.shape != (n, m + self.spare_nodes) or next_state.shape != state.shape or \
                 state.strides[0] != state.itemsize or next_state.strides[0] != state.itemsize:
-            raise ValueError("expected two node-major buffers of shape (n, M + 2)")
+            raise ValueError(f"expected two node-major buffers of shape (n, M + "
+                             f"{self.spare_nodes})")
         if n == 0 or dt == 0.0 or not np.isfinite(dt) or dt < 0:
             next_state[:, :m] = state[:, :m]
             return self.advance(next_state[:, :m], radius, bc, dt)
@@ -200,7 +213,8 @@ class ExactIntegrator(BatchIntegrator):
                     keep_failed(out[:m], out[m:], start_x[:m], ok, rows)
                     y[:, rows] = out
         result = StepResult(next_state[:, :m], y[m].copy(), ok,
-                            {"classes": len(groups), "classes_built": built}, checked=True,
+                            {"classes": len(groups), "classes_built": built},
+                            [] if ok.all() else failure_messages(ok), checked=True,
                             known={"T_mean": y[m + 1].copy()})
         return self.report_in_place(result, start)
 
