@@ -66,6 +66,8 @@ class RequestHandler:
         self.requests: dict[str, int] = {}
         self.errors: dict[str, int] = {}
         self.solve_time = 0.0    # s integrating
+        self.finish_time = 0.0   # s of it finishing deferred steps after their replies
+        self.deferred_steps = 0  # steps whose new state was computed after the reply
         self.handle_time = 0.0   # s in handle(): decode + validate + solve + encode
         self.socket_time = 0.0   # CPU s in socket send/receive (the service adds it)
         self._dispatch: dict[Op, Callable[[Request, ClientRecord], Handled]] = {
@@ -129,11 +131,17 @@ class RequestHandler:
 
     # -- checkpoints outside requests -----------------------------------------------
     def after_reply(self) -> None:
-        """Work due once a reply has been sent: the periodic checkpoint (``--checkpoint-every``).
+        """Work due once a reply has been sent: the rest of a deferred step, then checkpoints.
+
+        The deferred step's new state is computed while the client works on its own step;
+        the periodic checkpoint follows (``--checkpoint-every``).
 
         A failed write is logged and counted (``stats``), never raised: the server keeps
         serving, and the previous checkpoint file is unchanged.
         """
+        finished = self.system.finish_step()
+        self.solve_time += finished
+        self.finish_time += finished
         if self.checkpointer.due:
             self._write_checkpoint("periodic")
 
@@ -214,9 +222,12 @@ class RequestHandler:
         ids = arrays.pop("ids")
         p = request.params
         start = time.perf_counter()
-        result = self.system.advance(ids, p["dt"], arrays, t=p["t"], outputs=p["outputs"])
+        # the reply goes out before the rest of the step (after_reply, or the next request)
+        result = self.system.advance(ids, p["dt"], arrays, t=p["t"], outputs=p["outputs"],
+                                     defer=True)
         elapsed = time.perf_counter() - start
         self.solve_time += elapsed
+        self.deferred_steps += result.deferred
         params = {"methods": dict(result.report.methods), "solve_time": elapsed,
                   "failed": int(result.failed_ids.size)}
         if result.report.messages:
@@ -250,7 +261,9 @@ class RequestHandler:
             "errors": dict(self.errors), "solve_time": self.solve_time,
             "handle_time": self.handle_time,
             "socket_time": self.socket_time,
-            "transport_time": max(self.handle_time - self.solve_time, 0.0) + self.socket_time,
+            "transport_time": max(self.handle_time - self.solve_time + self.finish_time, 0.0)
+            + self.socket_time,
+            "deferred_steps": self.deferred_steps, "deferred_time": self.finish_time,
             "cache_hits": self.cache.hits, "clients": self.clients.summary(),
             "checkpoint": self.checkpointer.summary(),
             **({"accuracy": s["accuracy"]} if "accuracy" in s else {}),

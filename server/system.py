@@ -8,7 +8,8 @@ changes anything; errors name the field, the ids and what was expected.
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Mapping
+import time
+from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field, replace
 from typing import Any
 
@@ -35,6 +36,9 @@ from parscale.server.validation import (
 )
 
 DEFAULT_OUTPUTS = ("T_surface", "T_centre", "T_mean", "Q_surface")
+#: Outputs that do not read the new state: with these and the ones the step computed on
+#: the way (its ``known``), the rest of a step may wait until after the reply.
+AFTER_REPLY_OUTPUTS = frozenset({"Q_surface", "time", "radius", "E_resize"})
 #: Outputs of scenes with species only, and those that need a heat equation.
 SPECIES_OUTPUTS = ("N_surface", "Q_reaction", "conversion", "c_mean", "c_surface", "c_profile",
                    "N_resize")
@@ -64,6 +68,11 @@ class AdvanceResult:
         Requested outputs (see :data:`parscale.protocol.fields.OUTPUT_FIELDS`).
     report : StepReport
         Integrator report (method, counters, wall time).
+    failed_ids : ndarray of int64
+        The ids not ok.
+    deferred : bool
+        The new state is not computed yet: :meth:`ParticleSystem.finish_step` (which
+        every other method of the system runs first) computes it.
 
     """
 
@@ -72,6 +81,7 @@ class AdvanceResult:
     outputs: dict[str, np.ndarray]
     report: StepReport
     failed_ids: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+    deferred: bool = False
 
 
 @dataclass
@@ -200,6 +210,8 @@ class ParticleSystem:
         self.steps = 0
         self.particle_steps = 0
         self.method_counts: dict[str, int] = {}
+        #: the rest of a deferred step (see :meth:`advance`), run by :meth:`finish_step`
+        self._pending: list[Callable[[], None]] = []
 
     @property
     def n(self) -> int:
@@ -226,6 +238,7 @@ class ParticleSystem:
             default the scene's ``species.<name>.initial`` values.
 
         """
+        self.finish_step()
         ids = as_id_array(ids)
         k = ids.size
         radius = per_particle("radius", radius, k, ids)
@@ -285,6 +298,7 @@ class ParticleSystem:
 
     def remove(self, ids) -> None:
         """Remove particles by id (all must exist)."""
+        self.finish_step()
         self.store.remove(as_id_array(ids))
 
     # -- boundary data ---------------------------------------------------------
@@ -324,6 +338,7 @@ class ParticleSystem:
 
     def set_boundary(self, ids, **boundary) -> None:
         """Set held boundary values of the given particles (``T_reset`` resets now)."""
+        self.finish_step()
         ids = as_id_array(ids)
         rows = self.store.rows(ids)
         values = self._validated_boundary(ids, boundary)
@@ -378,6 +393,7 @@ class ParticleSystem:
 
     def check_time(self, ids: np.ndarray, rows: np.ndarray, t) -> None:
         """Refuse the request if the client's time ``t`` differs from the particles' times."""
+        self.finish_step()
         t = per_particle("t", t, ids.size, ids)
         own = self.store.time[rows]
         bad = np.abs(own - t) > 1e-9 * np.maximum(1.0, np.abs(own))
@@ -388,7 +404,8 @@ class ParticleSystem:
 
     # -- stepping ----------------------------------------------------------------
     def advance(self, ids, dt: float, boundary: Mapping[str, object] | None = None, *,
-                t=None, outputs: Iterable[str] = DEFAULT_OUTPUTS) -> AdvanceResult:
+                t=None, outputs: Iterable[str] = DEFAULT_OUTPUTS,
+                defer: bool = False) -> AdvanceResult:
         """Advance the given particles by one coupling step ``dt``.
 
         Parameters
@@ -404,8 +421,15 @@ class ParticleSystem:
             The time the caller believes the particles are at; a mismatch is refused.
         outputs : iterable of str
             Names from :data:`~parscale.protocol.fields.OUTPUT_FIELDS` to return.
+        defer : bool
+            Return as soon as the outputs are known and leave the rest of the step (the
+            exact propagator's product for the new state, when it proved the step valid
+            from its inputs' ranges) to :meth:`finish_step`, which every other method
+            runs first: a server replies in between. The results are the same bit for
+            bit either way; only outputs in :data:`AFTER_REPLY_OUTPUTS` allow it.
 
         """
+        self.finish_step()
         ids = as_id_array(ids)
         rows, sel = self.store.lookup(ids)
         if isinstance(dt, bool) or not isinstance(dt, int | float | np.floating) or \
@@ -443,7 +467,10 @@ class ParticleSystem:
         for method, count in report.methods.items():
             self.method_counts[method] = self.method_counts.get(method, 0) + count
         known = report.known if report.known and all_ok else None
-        out = self.outputs(ids, outputs, rows=rows, sel=sel, known=known)
+        if self._pending and not (known is not None and
+                                  set(outputs) <= AFTER_REPLY_OUTPUTS.union(known)):
+            self.finish_step()
+        out = self._outputs(ids, outputs, rows=rows, sel=sel, known=known)
         if position is not None:          # back to the order of the request
             out = {name: np.ascontiguousarray(value[position]) for name, value in out.items()}
             report = replace(report, ok=ok[position], Q_mean=report.Q_mean[position],
@@ -451,9 +478,25 @@ class ParticleSystem:
                              known={k: v[position] for k, v in report.known.items()})
             ok = report.ok
         if isinstance(sel, slice):
-            self._keep_groups_together(sel)
+            if self._pending:
+                self._pending.append(lambda: self._keep_groups_together(sel))
+            else:
+                self._keep_groups_together(sel)
+        deferred = bool(self._pending) and defer
+        if not deferred:
+            self.finish_step()
         return AdvanceResult(request_ids, ok, out, report,
-                             request_ids[:0].copy() if all_ok else request_ids[~ok])
+                             request_ids[:0].copy() if all_ok else request_ids[~ok], deferred)
+
+    def finish_step(self) -> float:
+        """Run the rest of a step :meth:`advance` deferred; returns its wall time in s (0: none)."""
+        if not self._pending:
+            return 0.0
+        start = time.perf_counter()
+        pending, self._pending = self._pending, []
+        for part in pending:
+            part()
+        return time.perf_counter() - start
 
     def _keep_groups_together(self, block: slice) -> None:
         """Sort the rows of a stepped block by the integrator's :meth:`row_labels`.
@@ -501,9 +544,13 @@ class ParticleSystem:
         swaps = getattr(self.integrator, "swaps", None)
         if view and sel.stop - sel.start == store.n and not ledger and swaps is not None and \
                 store.spare_nodes == self.integrator.spare_nodes and swaps(store.n):
-            report = self.integrator.advance_buffers(*store.state_buffers(), radius, bc, dt)
-            store.swap_state()
-            T = store.T
+            report = self.integrator.advance_buffers(*store.state_buffers(), radius, bc, dt,
+                                                     defer=True)
+            if report.finish is None:
+                store.swap_state()
+                T = store.T
+            else:                         # the new state later (see advance's defer)
+                self._pending += [report.finish, store.swap_state]
         else:
             report = self.integrator.advance(T, radius, bc, dt, **ledger)   # successful rows
         ok = report.ok
@@ -626,6 +673,13 @@ class ParticleSystem:
         ``known`` holds outputs of the current state that the last step already computed
         (in the order of ``ids``); they are returned instead of being computed again.
         """
+        self.finish_step()
+        return self._outputs(ids, names, rows=rows, sel=sel, known=known)
+
+    def _outputs(self, ids, names: Iterable[str], *, rows: np.ndarray | None = None,
+                 sel: slice | np.ndarray | None = None,
+                 known: Mapping[str, np.ndarray] | None = None) -> dict[str, np.ndarray]:
+        """:meth:`outputs` without finishing a deferred step (its names must allow that)."""
         names = self._check_outputs(names)
         if rows is None:
             ids = as_id_array(ids)
@@ -676,6 +730,7 @@ class ParticleSystem:
         bound on the error its skipping and lumping has cost so far (spent plus the
         current episode), ``cheap`` (particles skipped or lumped in their last step).
         """
+        self.finish_step()
         stats = {
             "particles": self.n,
             "steps": self.steps,
@@ -696,6 +751,7 @@ class ParticleSystem:
     # -- checkpoint support --------------------------------------------------------
     def export_state(self) -> SystemState:
         """Copy of the whole state, in store row order (see :class:`SystemState`)."""
+        self.finish_step()
         s = self.store
         return SystemState(
             ids=s.ids.copy(), radius=s.radius.copy(), time=s.time.copy(), T=s.T.copy(),

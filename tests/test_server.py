@@ -68,6 +68,34 @@ def test_results_identical_to_driving_the_core(server):
                 np.testing.assert_array_equal(remote[k], local[k])
 
 
+def test_steps_finished_after_their_reply_are_identical_to_the_core(server):
+    """Two radius classes: the exact step replies first and finishes the state afterwards;
+    every reply, and every profile a later request reads, equals the core's bit for bit."""
+    rng = np.random.default_rng(9)
+    ids = np.arange(60)
+    radius = np.where(ids % 2 == 0, 1e-3, 2e-3)
+    direct = ParticleSystem(Scene.from_file(server.scene_path))
+    direct.add(ids, radius, 700.0)
+    with Client(server.address) as c, Client(server.address) as other:
+        c.add(ids, radius, 700.0)
+        before = c.stats()["deferred_steps"]
+        t = 0.0
+        for k in range(12):
+            bc = {"T_fluid": rng.uniform(300, 900, ids.size), "Q_contact": rng.normal(0, .01, 60)}
+            remote = c.step(t, 1e-3, ids, outputs=OUT, **bc)
+            local = direct.advance(ids, 1e-3, bc, outputs=OUT).outputs
+            t += 1e-3
+            for name in OUT:
+                np.testing.assert_array_equal(remote[name], local[name])
+            if k % 3 == 0:    # another client reads right after the reply
+                got = other.get(ids, ["T_profile", "time"])
+                np.testing.assert_array_equal(got["T_profile"],
+                                              direct.outputs(ids, ["T_profile"])["T_profile"])
+                np.testing.assert_array_equal(got["T_profile"][:, -1], remote["T_surface"])
+        s = c.stats()
+    assert s["deferred_steps"] - before == 12 and s["deferred_time"] > 0.0
+
+
 def test_clients_step_disjoint_sets_and_particles_migrate(server):
     """Two DEM 'ranks' step their own particles; ids 5..9 move from rank A to rank B."""
     ids = np.arange(20)

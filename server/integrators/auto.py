@@ -407,10 +407,11 @@ class AutoIntegrator(BatchIntegrator):
         return self.spare_nodes > 0 and self.exact.swaps(n)
 
     def advance_buffers(self, state: np.ndarray, next_state: np.ndarray, radius: np.ndarray,
-                        bc: Boundary, dt: float) -> StepReport:
+                        bc: Boundary, dt: float, defer: bool = False) -> StepReport:
         """``ExactIntegrator.advance_buffers`` when :meth:`choose` picks the exact path.
 
-        Otherwise the state is copied into ``next_state`` and advanced there in place.
+        Otherwise the state is copied into ``next_state`` and advanced there in place
+        (nothing deferred).
         """
         if not self.spare_nodes:
             raise ValueError("auto steps buffers only in linear scenes without an accuracy target")
@@ -418,7 +419,7 @@ class AutoIntegrator(BatchIntegrator):
         method = self.choose(radius, bc, dt) if n else self.cvode
         if method is self.exact:
             report = self._count(method, method.advance_buffers(state, next_state, radius,
-                                                                bc, dt), n)
+                                                                bc, dt, defer), n)
         else:
             next_state[:, :m] = state[:, :m]
             report = self._run(method, next_state[:, :m], radius, bc, dt)

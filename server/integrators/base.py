@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import time
 from abc import ABC, abstractmethod
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -48,6 +49,10 @@ class StepReport:
         Outputs of the new state the method computed on the way (the exact
         propagator: ``T_mean``, equal to the state's volume average to round-off),
         so that they need not be computed again; valid for the rows in ``ok``.
+    finish : callable or None
+        The rest of the step, left to the caller (``advance_buffers(..., defer=True)``):
+        it writes the new state; nothing may read the state or change the batch before
+        it ran. ``ok``, ``Q_mean`` and ``known`` are final already. None: nothing left.
 
     """
 
@@ -60,6 +65,7 @@ class StepReport:
     messages: list[str] = field(default_factory=list)
     extra: np.ndarray | None = None
     known: dict[str, np.ndarray] = field(default_factory=dict)
+    finish: Callable[[], None] | None = None
 
 
 @dataclass

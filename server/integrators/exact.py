@@ -17,8 +17,11 @@ Dirichlet scenes solve the interior nodes with the held surface node as input.
 
 from __future__ import annotations
 
+import math
 import time
 from collections import OrderedDict
+from collections.abc import Sequence
+from dataclasses import dataclass
 
 import numpy as np
 from parscale.server.integrators.base import BatchIntegrator, StepReport, StepResult
@@ -41,6 +44,71 @@ SWAP_MAX_BYTES = 16 * 2**20
 #: here: the products alone take 0.8x at N = 1e4 and 0.5x at N = 1e5 the time of one
 #: product over the batch; whole steps 0.66x at N = 1e5, the same within noise at 1e4).
 CHUNK = 2048
+#: The reply-first step (:meth:`ExactIntegrator.advance_buffers` with ``defer``) is taken
+#: for batches of at most this many propagator classes (one check per class).
+OUTPUTS_FIRST_CLASSES = 16
+#: Output rows the reply-first step computes first, in this order: the new surface and
+#: centre node, the mean surface heat flow over the step, the new mean temperature.
+FIRST_OUTPUTS = ("T_surface", "T_centre", "Q_mean", "T_mean")
+
+
+@dataclass(frozen=True)
+class Propagator:
+    """One class's step, node-major: ``[T(dt); Q_mean; T_mean] = full @ [T(0); u_s; q_source]``.
+
+    ``full`` is the transpose of :meth:`ExactIntegrator.build`'s matrix, shape (M + 2, M + 2);
+    ``state`` and ``side`` are its first M and last 2 rows, ``outputs`` its rows
+    :data:`FIRST_OUTPUTS`. The scalars bound the new nodes from ranges of the inputs
+    (:meth:`proves_valid`): ``keep_min`` and ``mix_max`` are the smallest row sum of the
+    state block's positive entries and the largest of its negative ones' magnitudes
+    (round-off: the exact block is non-negative), ``gain_min`` and ``gain_max`` (2,) the
+    smallest and largest node response to a unit ``u_s`` (K/W) and ``q_source``
+    (K m^3/W), ``magnitude`` the largest absolute row sum of ``full``.
+    """
+
+    full: np.ndarray
+    state: np.ndarray
+    side: np.ndarray
+    outputs: np.ndarray
+    keep_min: float
+    mix_max: float
+    gain_min: tuple[float, float]
+    gain_max: tuple[float, float]
+    magnitude: float
+
+    @classmethod
+    def from_matrix(cls, P_t: np.ndarray) -> Propagator:
+        """Parts and bounds of the node-major step matrix ``P_t`` (M + 2, M + 2)."""
+        m = P_t.shape[0] - 2
+        block, gains = P_t[:m, :m], P_t[:m, m:]
+        return cls(np.ascontiguousarray(P_t), np.ascontiguousarray(P_t[:m]),
+                   np.ascontiguousarray(P_t[m:]),
+                   np.ascontiguousarray(P_t[[m - 1, 0, m, m + 1]]),
+                   float(np.maximum(block, 0.0).sum(axis=1).min()),
+                   float(np.maximum(-block, 0.0).sum(axis=1).max()),
+                   tuple(gains.min(axis=0).tolist()), tuple(gains.max(axis=0).tolist()),
+                   float(np.abs(P_t).sum(axis=1).max()))
+
+    def proves_valid(self, T_low: float, T_high: float, u_low: Sequence[float],
+                     u_high: Sequence[float]) -> bool:
+        """Whether all particles of these ranges step to finite nodes > 0 K and side outputs.
+
+        Ranges: the start nodes in [T_low, T_high] K, the inputs in [u_low, u_high]
+        (``u_s`` W, ``q_source`` W/m^3). Each new node is ``sum_k P_jk T_k + g_j . u``:
+        at least ``keep_min T_low - mix_max T_high`` plus the least of ``g . u`` over the
+        input box (bilinear: attained at a corner of gains and inputs), at most
+        ``magnitude`` times the largest input in size. Positive with a margin far above the
+        products' round-off (``1e-12`` of that size).
+        """
+        size = max(T_high, *map(abs, u_low), *map(abs, u_high))
+        bound = self.magnitude * size
+        if not bound < 1e300:     # (in Python floats: scalar numpy costs ~10 us a call)
+            return False
+        low = self.keep_min * T_low - self.mix_max * T_high
+        for lo, hi, g_lo, g_hi in zip(u_low, u_high, self.gain_min, self.gain_max,
+                                      strict=True):
+            low += min(lo * g_lo, lo * g_hi, hi * g_lo, hi * g_hi)
+        return low > 1e-12 * bound
 
 
 def keep_failed(out_T: np.ndarray, out_side: np.ndarray, start: np.ndarray, ok: np.ndarray,
@@ -97,7 +165,7 @@ class ExactIntegrator(BatchIntegrator):
             raise ValueError("the exact propagator needs a linear scene (no radiation)")
         super().__init__(model, solver)
         self.cache_size = int(cache_size)
-        self._cache: OrderedDict[tuple[float, float, float], tuple] = OrderedDict()
+        self._cache: OrderedDict[tuple[float, float, float], Propagator] = OrderedDict()
         self._buffers = [np.empty((0, 0)), np.empty((0, 0)), np.empty((0, 0))]
         self._grouped: tuple | None = None      # the last multi-class grouping
         self._last_groups: list = []              # the groups of the last batch, and its size
@@ -174,7 +242,7 @@ class ExactIntegrator(BatchIntegrator):
         return 2 * n * (self.model.n_nodes + self.spare_nodes) * 8 <= SWAP_MAX_BYTES
 
     def advance_buffers(self, state: np.ndarray, next_state: np.ndarray, radius: np.ndarray,
-                        bc: Boundary, dt: float) -> StepReport:
+                        bc: Boundary, dt: float, defer: bool = False) -> StepReport:
         """:meth:`advance` from ``state`` into ``next_state`` (see ``ParticleStore.state_buffers``).
 
         Both have shape (n, M + 2), node-major; the first M columns of ``state`` (the
@@ -182,6 +250,16 @@ class ExactIntegrator(BatchIntegrator):
         the new state of every row (failed rows: their start state). The spare columns
         are scratch: the step's inputs in ``state``, its side outputs in
         ``next_state``, so that each chunk is one product read straight from the store.
+
+        Outputs first: when the ranges of the start nodes and of the inputs prove that
+        every particle steps to a valid state (:meth:`Propagator.proves_valid`, for up to
+        :data:`OUTPUTS_FIRST_CLASSES` classes), only the rows :data:`FIRST_OUTPUTS` are
+        computed at once (``known`` holds ``T_surface``, ``T_centre`` and ``T_mean``), and
+        the new state's product is the report's ``finish``: run before return, or, with
+        ``defer``, left to the caller, who must run it before anything reads
+        ``next_state`` or writes ``state`` (a server replies in between). The new state's
+        surface and centre nodes are the reported ones, bit for bit. Otherwise the whole
+        product is computed and checked particle by particle, as :meth:`advance` does.
         """
         start = time.perf_counter()
         m = self.model.n_nodes
@@ -198,6 +276,38 @@ class ExactIntegrator(BatchIntegrator):
         x, y = state.T, next_state.T
         self.model.surface_input(radius, bc, out=x[m])
         x[m + 1] = bc["q_source"]
+        counters = {"classes": len(groups), "classes_built": built}
+        if len(groups) <= OUTPUTS_FIRST_CLASSES and self._proven_valid(P, groups, x, m):
+            first = np.empty((len(FIRST_OUTPUTS), n))
+            for c, rows in enumerate(groups):
+                if isinstance(rows, slice):
+                    for a in range(rows.start, rows.stop, CHUNK):
+                        cols = slice(a, min(a + CHUNK, rows.stop))
+                        np.matmul(P[c].outputs, x[:, cols], out=first[:, cols])
+                else:
+                    first[:, rows] = P[c].outputs @ x[:, rows]
+
+            def finish() -> None:
+                for c, rows in enumerate(groups):
+                    if isinstance(rows, slice):
+                        for a in range(rows.start, rows.stop, CHUNK):
+                            cols = slice(a, min(a + CHUNK, rows.stop))
+                            np.matmul(P[c].state, x[:, cols], out=y[:m, cols])
+                    else:
+                        y[:m, rows] = P[c].state @ x[:, rows]
+                y[m - 1] = first[0]      # the nodes the caller was given
+                y[0] = first[1]
+
+            result = StepResult(next_state[:, :m], first[2], np.ones(n, bool),
+                                {**counters, "outputs_first": 1}, checked=True,
+                                known={"T_surface": first[0], "T_centre": first[1],
+                                       "T_mean": first[3]})
+            report = self.report_in_place(result, start)
+            if defer:
+                report.finish = finish
+            else:
+                finish()
+            return report
         ok = np.ones(n, bool)
         with np.errstate(invalid="ignore", over="ignore"):
             for c, rows in enumerate(groups):
@@ -205,20 +315,40 @@ class ExactIntegrator(BatchIntegrator):
                     for a in range(rows.start, rows.stop, CHUNK):
                         cols = slice(a, min(a + CHUNK, rows.stop))
                         out = y[:, cols]
-                        np.matmul(P[c][0], x[:, cols], out=out)
+                        np.matmul(P[c].full, x[:, cols], out=out)
                         keep_failed(out[:m], out[m:], x[:m, cols], ok, cols)
                 else:
                     start_x = x[:, rows]
-                    out = P[c][0] @ start_x
+                    out = P[c].full @ start_x
                     keep_failed(out[:m], out[m:], start_x[:m], ok, rows)
                     y[:, rows] = out
-        result = StepResult(next_state[:, :m], y[m].copy(), ok,
-                            {"classes": len(groups), "classes_built": built},
+        result = StepResult(next_state[:, :m], y[m].copy(), ok, counters,
                             [] if ok.all() else failure_messages(ok), checked=True,
                             known={"T_mean": y[m + 1].copy()})
         return self.report_in_place(result, start)
 
-    def _product(self, P: tuple, T: np.ndarray, u: np.ndarray, T_new: np.ndarray,
+    @staticmethod
+    def _proven_valid(P: list[Propagator], groups: list, x: np.ndarray, m: int) -> bool:
+        """Whether the start nodes' range and each class's input range prove the step valid.
+
+        ``x`` is the node-major state with its two input rows (M + 2, n); reductions along
+        the contiguous rows first.
+        """
+        low = np.minimum.reduce(x, axis=1).tolist()     # per row: nodes, then the inputs
+        high = np.maximum.reduce(x, axis=1).tolist()
+        T_low, T_high = min(low[:m]), max(high[:m])
+        if not (T_low > 0.0 and T_high < math.inf):     # (NaN fails)
+            return False
+        if len(groups) == 1:
+            return P[0].proves_valid(T_low, T_high, low[m:], high[m:])
+        for prop, rows in zip(P, groups, strict=True):
+            u = x[m:, rows]
+            if not prop.proves_valid(T_low, T_high, np.minimum.reduce(u, axis=1).tolist(),
+                                     np.maximum.reduce(u, axis=1).tolist()):
+                return False
+        return True
+
+    def _product(self, P: Propagator, T: np.ndarray, u: np.ndarray, T_new: np.ndarray,
                  side: np.ndarray, ok: np.ndarray, cols: slice | np.ndarray) -> None:
         """``T_new[:, cols], side[:, cols] = P^T [T; u][:, cols]`` (all node-major).
 
@@ -233,10 +363,10 @@ class ExactIntegrator(BatchIntegrator):
         x[m:] = u[:, cols]
         if block:
             out_T, out_side = T_new[:, cols], side[:, cols]
-            np.matmul(P[1], x, out=out_T)
-            np.matmul(P[2], x, out=out_side)
+            np.matmul(P.state, x, out=out_T)
+            np.matmul(P.side, x, out=out_side)
         else:
-            out = P[0] @ x
+            out = P.full @ x
             out_T, out_side = out[:m], out[m:]
         keep_failed(out_T, out_side, x[:m], ok, cols)
         if not block:
@@ -271,7 +401,7 @@ class ExactIntegrator(BatchIntegrator):
             buf = self._buffers[which] = np.empty((height, max(n, 2 * buf.shape[1])))
         return buf[:, :n]
 
-    def _propagators(self, keys: np.ndarray, dt: float) -> tuple[list[tuple], int]:
+    def _propagators(self, keys: np.ndarray, dt: float) -> tuple[list[Propagator], int]:
         if keys.shape[0] == 1:                   # one cached class: the common case, in short
             key = (float(dt), float(keys[0, 0]), float(keys[0, 1]))
             entry = self._cache.get(key)
@@ -282,11 +412,8 @@ class ExactIntegrator(BatchIntegrator):
         missing = [i for i, k in enumerate(wanted) if k not in self._cache]
         if missing:
             built = self.build(keys[missing, 0], keys[missing, 1], dt)
-            m = self.model.n_nodes
-            for j, i in enumerate(missing):   # node-major: P^T, its state rows, its side rows
-                P_t = np.ascontiguousarray(built[j].T)
-                self._cache[wanted[i]] = (P_t, np.ascontiguousarray(P_t[:m]),
-                                          np.ascontiguousarray(P_t[m:]))
+            for j, i in enumerate(missing):   # node-major: P^T and its parts
+                self._cache[wanted[i]] = Propagator.from_matrix(built[j].T)
         out = []
         for k in wanted:
             self._cache.move_to_end(k)

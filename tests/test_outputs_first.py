@@ -1,0 +1,174 @@
+"""The exact step's outputs first: its bound proves validity, deferred steps change nothing.
+
+A whole-store exact step whose input ranges prove every particle valid computes the
+reply's rows first and the new state after (``advance(..., defer=True)`` leaves that to
+``finish_step``, which a server runs once the reply is out). These tests check the bound
+is sound (never accepts a step that a particle fails) and not idle (accepts physical
+data), and that deferring gives the same results, bit for bit, whatever comes next.
+"""
+
+import numpy as np
+import pytest
+from conftest import make_system
+from parscale.server.integrators.exact import CHUNK, Propagator
+
+N_CHECK = 400
+
+
+def propagators(radius, h, dt, kind="flux", nodes=20):
+    system = make_system(nodes, 1, kind=kind, integrator="exact")
+    built = system.integrator.build(np.asarray(radius, float), np.asarray(h, float), dt)
+    return [Propagator.from_matrix(P.T) for P in built]
+
+
+def test_the_bound_never_accepts_a_step_that_fails_and_accepts_physical_data():
+    """Random start profiles and inputs around the failure edge: whenever the bound
+    says valid, every sampled particle's full product is finite and > 0 K; on the
+    cooled sphere's own data (and heating, and moderate contact flows) it says valid."""
+    rng = np.random.default_rng(11)
+    props = propagators([5e-3, 2e-4, 1e-6], [100.0, 1000.0, 10.0], 1e-3)
+    accepted = refused = refused_valid = 0
+    for prop in props:
+        m = prop.state.shape[0]
+        g_surface = float(prop.gain_max[0])           # K per W of u_s on the surface node
+        for _ in range(150):
+            T_low = 10.0 ** rng.uniform(-3, 3)
+            T = rng.uniform(T_low, T_low * rng.uniform(1, 20), (m, N_CHECK))
+            # surface inputs that can take the surface node to about 0 K and beyond
+            edge = rng.uniform(-1.5, 0.2)
+            u_s = rng.uniform(edge, edge + 0.5, N_CHECK) * T.min() / g_surface
+            q = rng.normal(0.0, 1.0, N_CHECK) * 10.0 ** rng.uniform(-3, 10)
+            x = np.vstack([T, u_s, q])
+            new = prop.full @ x
+            valid = bool((new[:m] > 0).all() and np.isfinite(new).all())
+            claim = prop.proves_valid(float(T.min()), float(T.max()),
+                                      x[m:].min(axis=1), x[m:].max(axis=1))
+            if claim:
+                assert valid, "the bound accepted a step in which a particle fails"
+                accepted += 1
+            else:
+                refused += 1
+                refused_valid += valid
+    assert accepted > 50 and refused > 50           # both sides of the edge were sampled
+    assert refused_valid < refused                  # and some refused ones do fail
+    for prop in props:                              # physical data: cooling and heating
+        u = lambda T_f, Q: np.array([100.0 * T_f + Q, 0.0])  # noqa: E731 (any h A > 0)
+        assert prop.proves_valid(300.0, 800.0, u(300.0, -1.0), u(900.0, 1.0))
+        assert prop.proves_valid(300.0, 300.0, u(300.0, 0.0), u(300.0, 0.0))
+
+
+@pytest.mark.parametrize("T_high, u", [(1e306, 0.0), (500.0, 1e307), (500.0, -1e307)])
+def test_the_bound_refuses_sizes_that_may_overflow(T_high, u):
+    prop = propagators([5e-3], [100.0], 1e-3)[0]
+    assert not prop.proves_valid(300.0, T_high, np.array([min(u, 0.0), 0.0]),
+                                 np.array([max(u, 0.0), 0.0]))
+
+
+def run(defer, data, kind="flux", outputs=("T_surface", "T_centre", "T_mean", "Q_surface")):
+    """Steps of two interleaved radius classes over two chunks; profiles read in between."""
+    n = CHUNK + 9
+    radius = np.where(np.arange(n) % 3 == 0, 2e-3, 5e-3)
+    system = make_system(20, n, radius=radius, T0=600.0, kind=kind, integrator="exact")
+    ids = np.arange(n)
+    replies, reads = [], []
+    for k, d in enumerate(data):
+        res = system.advance(ids, 1e-3, d, outputs=list(outputs), defer=defer)
+        replies.append(res)
+        if k % 2:                                 # a read right after a (deferred) step
+            reads.append(system.outputs(ids, ["T_profile", "energy", "time"]))
+    reads.append(system.outputs(ids, ["T_profile", "energy", "time"]))
+    return system, replies, reads
+
+
+@pytest.mark.parametrize("kind", ["flux", "dirichlet"])
+def test_deferred_steps_give_the_same_results_bit_for_bit(kind):
+    rng = np.random.default_rng(4)
+    n = CHUNK + 9
+    data = [{"T_fluid": rng.uniform(300.0, 900.0, n), "h_fluid": np.full(n, 80.0),
+             "Q_contact": rng.uniform(-0.1, 0.1, n)} if kind == "flux"
+            else {"T_wall": rng.uniform(300.0, 900.0, n)} for _ in range(5)]
+    now, deferred = run(False, data, kind), run(True, data, kind)
+    assert not any(r.deferred for r in now[1])
+    assert all(r.deferred for r in deferred[1])
+    assert all(r.report.counters.get("outputs_first") for r in now[1] + deferred[1])
+    for a, b in zip(now[1], deferred[1], strict=True):
+        assert a.ok.all() and b.ok.all()
+        for name in a.outputs:
+            np.testing.assert_array_equal(a.outputs[name], b.outputs[name], err_msg=name)
+    for a, b in zip(now[2], deferred[2], strict=True):
+        for name in a:
+            np.testing.assert_array_equal(a[name], b[name], err_msg=name)
+    profile = deferred[2][-1]["T_profile"]         # the state holds the reported nodes
+    np.testing.assert_array_equal(profile[:, -1], deferred[1][-1].outputs["T_surface"])
+    np.testing.assert_array_equal(profile[:, 0], deferred[1][-1].outputs["T_centre"])
+    np.testing.assert_allclose(profile @ deferred[0].scene.grid.volume /
+                               deferred[0].scene.grid.total_volume,
+                               deferred[1][-1].outputs["T_mean"], rtol=1e-13)
+
+
+def test_the_reply_first_step_agrees_with_the_checked_product():
+    """Outputs first and the whole checked product (the bound switched off) agree."""
+    from parscale.server.integrators import exact
+    rng = np.random.default_rng(8)
+    n = 300
+    data = [{"T_fluid": rng.uniform(300.0, 900.0, n)} for _ in range(4)]
+    first = make_system(16, n, T0=700.0, integrator="exact")
+    checked = make_system(16, n, T0=700.0, integrator="exact")
+    limit = exact.OUTPUTS_FIRST_CLASSES
+    for d in data:
+        a = first.advance(np.arange(n), 1e-3, d)
+        exact.OUTPUTS_FIRST_CLASSES = 0
+        try:
+            b = checked.advance(np.arange(n), 1e-3, d)
+        finally:
+            exact.OUTPUTS_FIRST_CLASSES = limit
+        assert a.report.counters.get("outputs_first") and \
+            not b.report.counters.get("outputs_first")
+        for name in a.outputs:
+            np.testing.assert_allclose(a.outputs[name], b.outputs[name], rtol=1e-13,
+                                       atol=1e-9 if name == "Q_surface" else 0.0)
+    np.testing.assert_allclose(first.outputs(np.arange(n), ["T_profile"])["T_profile"],
+                               checked.outputs(np.arange(n), ["T_profile"])["T_profile"],
+                               rtol=1e-13)
+
+
+def test_what_cannot_wait_is_not_deferred():
+    """A profile asked for, a step the bound cannot prove, another integrator: the new
+    state is there when advance returns."""
+    system = make_system(12, 50, T0=500.0, integrator="exact")
+    ids = np.arange(50)
+    res = system.advance(ids, 1e-3, outputs=["T_mean", "T_profile"], defer=True)
+    assert not res.deferred and res.report.counters.get("outputs_first")
+    np.testing.assert_array_equal(res.outputs["T_profile"],
+                                  system.store.T[system.store.rows(ids)])
+    q = np.where(ids == 7, -1e9, 0.0)                   # drives particle 7 below 0 K
+    res = system.advance(ids, 1e-3, {"Q_contact": q}, t=1e-3, defer=True)
+    assert not res.deferred and not res.report.counters.get("outputs_first")
+    np.testing.assert_array_equal(res.failed_ids, [7])
+    cvode = make_system(12, 50, T0=500.0, integrator="cvode")
+    assert not cvode.advance(ids, 1e-3, defer=True).deferred
+
+
+def test_every_method_of_the_system_finishes_a_deferred_step_first():
+    """add, remove, set_boundary, outputs, stats and export_state see the new state."""
+    calls = {
+        "add": lambda s: s.add([99], 5e-3, 400.0, time=1e-3),
+        "remove": lambda s: s.remove([3]),
+        "set_boundary": lambda s: s.set_boundary([1], T_fluid=350.0),
+        "outputs": lambda s: s.outputs([0], ["T_mean"]),
+        "stats": lambda s: s.stats(),
+        "export_state": lambda s: s.export_state(),
+        "advance": lambda s: s.advance(np.arange(5), 1e-3, t=1e-3),
+    }
+    reference = make_system(12, 5, T0=500.0, integrator="exact")
+    reference.advance(np.arange(5), 1e-3)
+    want = reference.store.T.copy()
+    for name, call in calls.items():
+        system = make_system(12, 5, T0=500.0, integrator="exact")
+        assert system.advance(np.arange(5), 1e-3, defer=True).deferred
+        call(system)
+        assert not system._pending, name
+        rows = system.store.rows(np.array([0, 1, 2, 4]))
+        if name != "advance":
+            np.testing.assert_array_equal(system.store.T[rows], want[[0, 1, 2, 4]],
+                                          err_msg=name)
