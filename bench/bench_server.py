@@ -1,6 +1,7 @@
 """Server round trip: what one DEM coupling step costs through a real ``parscale serve``.
 
-    python bench/bench_server.py [--quick] [--out DIR]      (default DIR: bench/out/server)
+    python bench/bench_server.py [--quick] [--out DIR] [--dem-step-ms D]
+                                                      (default DIR: bench/out/server, D: 3)
 
 A DEM client calls ``Client.step`` once per coupling step: three boundary arrays in
 (``T_fluid``, ``h_fluid``, ``Q_contact``), three outputs back (``T_surface``, ``T_mean``,
@@ -25,8 +26,20 @@ A ``raw pyzmq echo`` lane (bare DEALER/ROUTER, the server busy as long as parsca
 shows what ZeroMQ from Python costs without any of parscale's code. The whole measurement runs
 twice, each in a fresh child process: with parscale's default of one BLAS thread (the rule of
 ``server/cli.py``), and with a threaded BLAS (all cores), servers and in-process lanes alike.
-Writes DIR/report.md, DIR/results.json and DIR/server_roundtrip.png. The target (issue):
-the whole round trip under 1 ms at 1e4 particles, where a LIGGGHTS DEM step costs ~3 ms.
+
+The lanes above step back to back. The ``coupled`` lanes (tcp, ipc: the same servers and
+particles, in the same blocks) step like a DEM client coupling every step: ``Client.step``,
+then D ms of DEM work busy-waited on ``time.perf_counter`` (computing, not sleeping), and
+again. They record each ``Client.step`` call and what coupling adds per coupled step, loop
+wall time / steps - D, next to the back-to-back round trip: a server that replies as soon as
+the outputs are known and finishes its state update during the DEM's step adds less than its
+back-to-back round trip, which back-to-back steps cannot show. The busy client holds one
+core and the server needs the other, so on a 2-core machine shared with other jobs these
+numbers are noisy.
+
+Writes DIR/report.md, DIR/results.json and DIR/server_roundtrip.png. The targets (issue):
+the whole round trip under 1 ms at 1e4 particles, where a LIGGGHTS DEM step costs ~3 ms, so
+that coupling every step adds well under half of that (< 1 ms per coupled step).
 """
 
 from __future__ import annotations
@@ -102,6 +115,7 @@ WARMUP = 3
 PING_REPEATS = {"full": 500, "quick": 100}
 ADVANCE, HANDLER, TCP, IPC = "in-process advance", "in-process handler", "tcp", "ipc"
 ECHO = "raw pyzmq echo"
+COUPLED = "coupled"
 LANES = (ADVANCE, HANDLER, TCP, IPC, ECHO)
 SOCKETS = "server socket calls + zmq transit + wake-ups"
 PARTS = ("solve", "server decode/validate/encode", "client encode+decode",
@@ -350,6 +364,7 @@ class ServerLane(Lane):
         s = self.client.stats()
         out = {**super().counters(start), **{k: s[k] for k in
                                              ("solve_time", "handle_time", "socket_time")},
+               "deferred_time": s.get("deferred_time", 0.0),   # servers that defer steps
                "server_cpu": process_cpu(self.server.proc.pid)}
         return {**out, **(sock or self.sock.totals)}
 
@@ -360,6 +375,74 @@ class ServerLane(Lane):
             self.client.ping()
             times.append(time.perf_counter() - start)
         return ms_summary(times)
+
+
+class CoupledLane:
+    """A DEM client coupling every step: ``Client.step``, then ``dem`` s of busy-waited DEM
+    work, again and again. Steps the particles (and the time) of a ``ServerLane``."""
+
+    def __init__(self, base: ServerLane, dem: float) -> None:
+        self.base, self.dem, self.name = base, dem, f"{base.name} {COUPLED}"
+
+    def setup(self, ids, boundary) -> None:     # after base.setup, which adds the particles
+        self.call: list[float] = []              # each Client.step call, s
+        self.solve: list[float] = []             # its reply's solve_time
+        self.loops: list[tuple[int, float, float]] = []   # (steps, wall, mean call) per loop
+        self.totals = {"wall": 0.0, "bench_cpu": 0.0, "server_cpu": 0.0, "dem_cpu": 0.0}
+
+    def busy(self, until: float) -> None:
+        while time.perf_counter() < until:     # computing, like a DEM: no sleep
+            pass
+
+    def server(self) -> dict[str, float]:
+        s = self.base.client.stats()
+        return {k: s.get(k, np.nan) for k in ("solve_time", "handle_time", "deferred_time")}
+
+    def block(self, steps: int, record: bool = True) -> None:
+        b, pid = self.base, self.base.server.proc.pid
+        before = self.server()
+        self.busy(time.perf_counter() + self.dem)   # the DEM step before the first coupled one
+        calls, solves, dem_cpu = [], [], 0.0
+        cpu0, server0 = time.process_time(), process_cpu(pid)
+        wall = time.perf_counter()
+        for _ in range(steps):
+            start = time.perf_counter()
+            b.client.step(b.t, DT, b.ids, outputs=OUTPUTS, **b.boundary)
+            stop = time.perf_counter()
+            b.t += DT
+            calls.append(stop - start)
+            solves.append(b.client.last_step_info.get("solve_time", np.nan))
+            cpu = time.thread_time()             # the core time the DEM work actually got
+            self.busy(stop + self.dem)
+            dem_cpu += time.thread_time() - cpu
+        wall = time.perf_counter() - wall
+        if record:              # the last step's deferred part is done by the stats reply
+            for k, v in self.server().items():
+                self.totals[k] = self.totals.get(k, 0.0) + v - before[k]
+            self.call += calls
+            self.solve += solves
+            self.loops.append((steps, wall, float(np.mean(calls))))
+            for k, v in (("wall", wall), ("bench_cpu", time.process_time() - cpu0),
+                         ("server_cpu", process_cpu(pid) - server0), ("dem_cpu", dem_cpu)):
+                self.totals[k] += v
+
+    def result(self, back_to_back: dict) -> dict:
+        """Per loop: mean call and added time = wall / steps - dem; summaries over loops."""
+        added = [wall / k - self.dem for k, wall, _ in self.loops]
+        out = {"dem_step_ms": 1e3 * self.dem, "loops": len(self.loops),
+               "steps_per_loop": self.loops[0][0], "added_ms": ms_summary(added),
+               "call_loop_mean_ms": ms_summary([c for *_, c in self.loops]),
+               "call_ms": ms_summary(self.call), "solve_ms": ms_summary(self.solve),
+               "server_mean_ms": {k: 1e3 * self.totals[k] / len(self.call)
+                                  for k in ("solve_time", "handle_time", "deferred_time")},
+               "back_to_back_rtt_ms": {k: back_to_back["rtt_ms"][k] for k in ("median", "mean")},
+               "cpu": {f"{k}_over_wall": self.totals[k] / self.totals["wall"]
+                       for k in ("bench_cpu", "server_cpu")}}
+        dem_time = self.dem * sum(k for k, *_ in self.loops)
+        out["cpu"]["dem_cpu_over_dem"] = self.totals["dem_cpu"] / dem_time if dem_time else np.nan
+        out["added_ms"]["values"] = [1e3 * a for a in added]
+        out["ratio_to_back_to_back"] = out["added_ms"]["median"] / back_to_back["rtt_ms"]["mean"]
+        return out
 
 
 class EchoLane(Lane):
@@ -443,33 +526,37 @@ def parts_of(lane: Lane, codec: dict[str, float]) -> dict[str, float]:
         busy = float(np.mean(lane.solve))
         p["solve"], p[SOCKETS] = busy, rtt - busy
         return p
+    # a server that defers the rest of a step past its reply counts that part (deferred_time)
+    # in solve_time but not in handle_time: back to back, the next request waits for it
+    deferred = e.get("deferred_time", 0.0)
     p["solve"] = e["solve_time"]
-    p["server decode/validate/encode"] = e["handle_time"] - e["solve_time"]
+    p["server decode/validate/encode"] = e["handle_time"] - e["solve_time"] + deferred
     p["client encode+decode"] = codec["encode"] + codec["decode"]
     if lane.name == HANDLER:
         p["client other"] = rtt - e["handle_time"] - p["client encode+decode"]
         return p
     # the client's wait less the server's handling: the server's own send/receive calls
     # (socket_time) are inside it, but not all of them on the critical path (see report)
-    p[SOCKETS] = e["poll"] - e["handle_time"]
+    p[SOCKETS] = e["poll"] - e["handle_time"] - deferred
     p["client socket calls"] = e["send"] + e["recv"]
     p["client other"] = rtt - e["send"] - e["poll"] - e["recv"] - p["client encode+decode"]
     return p
 
 
-def measure_n(n: int, steps: int, blocks: int, lanes: dict[str, Lane]) -> dict:
+def measure_n(n: int, steps: int, blocks: int, lanes: dict[str, Lane],
+              coupled: dict[str, CoupledLane]) -> dict:
     rng = np.random.default_rng(n)
     ids = np.arange(1, n + 1, dtype=np.int64) * 7          # sparse global ids, store order
     boundary = {"T_fluid": 300.0 + 5.0 * rng.standard_normal(n),
                 "h_fluid": np.full(n, H),
                 "Q_contact": 1e-3 * rng.standard_normal(n)}
-    for lane in lanes.values():
+    for lane in (*lanes.values(), *coupled.values()):     # coupled after their servers'
         lane.setup(ids, boundary)
         lane.block(WARMUP, record=False)
     echo = lanes.get(ECHO)
     if isinstance(echo, EchoLane):            # its server is kept as busy as parscale's
         echo.busy = float(np.median(lanes[TCP].warm))
-    order = list(lanes.values())
+    order = [*lanes.values(), *coupled.values()]
     per_block = max(1, steps // blocks)
     for b in range(blocks):                                 # interleaved, order rotated
         for lane in order[b % len(order):] + order[: b % len(order)]:
@@ -487,7 +574,8 @@ def measure_n(n: int, steps: int, blocks: int, lanes: dict[str, Lane]) -> dict:
                      "request": sum(memoryview(f).nbytes for f in frames),
                      "reply_header": len(out[0]),
                      "reply": sum(memoryview(f).nbytes for f in out)},
-           "client_codec_ms": {k: v * 1e3 for k, v in codec.items()}, "lanes": {}}
+           "client_codec_ms": {k: v * 1e3 for k, v in codec.items()}, "lanes": {},
+           "coupled": {}}
     base = float(np.median(lanes[ADVANCE].rtt))
     for name, lane in lanes.items():
         rtt, solve = np.asarray(lane.rtt), np.asarray(lane.solve)
@@ -505,10 +593,12 @@ def measure_n(n: int, steps: int, blocks: int, lanes: dict[str, Lane]) -> dict:
             "ratio_to_in_process": float(np.median(rtt)) / base,
             "parts_mean_ms": {p: v * 1e3 for p, v in parts_of(lane, codec).items()},
             "cpu": cpu}
+    for name, lane in coupled.items():
+        row["coupled"][name] = lane.result(row["lanes"][lane.base.name])
     return row
 
 
-def measure_all(mode: str, out_dir: Path) -> dict:
+def measure_all(mode: str, out_dir: Path, dem: float) -> dict:
     """Everything for one thread environment; runs in a child process."""
     plan, blocks = PLANS[mode]
     clock = Clock()
@@ -529,6 +619,7 @@ def measure_all(mode: str, out_dir: Path) -> dict:
             stack.callback(lane.client.close)              # closes before its server stops
         lanes[ECHO] = echo = EchoLane(out_dir / f"echo-{tag}.log")
         stack.callback(echo.stop)
+        coupled = {c.name: c for c in (CoupledLane(lanes[name], dem) for name in servers)}
         res["ping_ms"] = {name: lanes[name].ping(PING_REPEATS[mode]) for name in servers}
         ours = [os.getpid(), *(s.proc.pid for s in servers.values())]
         (busy0, steal0), ours0 = machine_busy(), sum(map(process_cpu, ours))
@@ -536,12 +627,16 @@ def measure_all(mode: str, out_dir: Path) -> dict:
         for n, steps in plan.items():
             clock.log(f"OPENBLAS_NUM_THREADS {threads['OPENBLAS_NUM_THREADS']}: N = {n}, "
                       f"{steps} steps per lane")
-            row = measure_n(n, steps, blocks, lanes)
+            row = measure_n(n, steps, blocks, lanes, coupled)
             res["sizes"].append(row)
             for name, e in row["lanes"].items():
                 print(f"    {name:20s} median {e['rtt_ms']['median']:8.3f} ms   solve "
                       f"{e['solve_ms']['median']:8.3f} ms   ratio "
                       f"{e['ratio_to_in_process']:5.2f}", flush=True)
+            for name, e in row["coupled"].items():
+                print(f"    {name:20s} adds   {e['added_ms']['median']:8.3f} ms   call  "
+                      f"{e['call_loop_mean_ms']['median']:8.3f} ms   ratio "
+                      f"{e['ratio_to_back_to_back']:5.2f} (to back-to-back)", flush=True)
             noise += noise_sample()
         busy, steal = machine_busy()
         wall = time.perf_counter() - wall0
@@ -555,14 +650,14 @@ def measure_all(mode: str, out_dir: Path) -> dict:
     return res
 
 
-def run_child(mode: str, out_dir: Path, threads: str | None) -> dict:
+def run_child(mode: str, out_dir: Path, threads: str | None, dem_ms: float) -> dict:
     env = dict(os.environ)
     if threads is not None:
         env.update(dict.fromkeys(THREAD_VARIABLES, threads), PARSCALE_BLAS_THREADS=threads)
     with tempfile.NamedTemporaryFile(suffix=".json") as tmp:
         proc = subprocess.Popen([sys.executable, __file__, "--out", str(out_dir),
                                  *(["--quick"] if mode == "quick" else []),
-                                 "--child", tmp.name], env=env)
+                                 "--dem-step-ms", repr(dem_ms), "--child", tmp.name], env=env)
         try:
             code = proc.wait()
         except KeyboardInterrupt:        # let the child stop its servers ('shutdown' op)
@@ -653,6 +748,24 @@ def verdict(label: str, cfg: dict) -> tuple[bool, list[str]]:
         "what ZeroMQ from Python costs here without any of parscale's code."]
 
 
+def coupled_verdict(label: str, cfg: dict) -> tuple[bool, list[str]]:
+    row = next(r for r in cfg["sizes"] if r["n"] == TARGET_N)
+    tcp, ipc = row["coupled"][f"{TCP} {COUPLED}"], row["coupled"][f"{IPC} {COUPLED}"]
+    added, b2b = tcp["added_ms"], tcp["back_to_back_rtt_ms"]
+    ok = added["median"] < TARGET_MS
+    return ok, [
+        f"**{'PASS' if ok else 'FAIL'}** ({label}): coupling adds < {TARGET_MS:g} ms per "
+        f"coupled step at N = 1e4 (with a {tcp['dem_step_ms']:g} ms DEM step): tcp adds "
+        f"{added['median']:.3f} ms (median of {tcp['loops']} loops of {tcp['steps_per_loop']} "
+        f"steps; min {added['min']:.3f}, max {added['max']:.3f}; ipc median "
+        f"{ipc['added_ms']['median']:.3f}), {tcp['ratio_to_back_to_back']:.2f}x the "
+        f"back-to-back tcp round trip of the same run (mean {b2b['mean']:.3f}, median "
+        f"{b2b['median']:.3f} ms); the `Client.step` call itself takes "
+        f"{tcp['call_loop_mean_ms']['median']:.3f} ms (loop means, median); the DEM work had "
+        f"a core for {tcp['cpu']['dem_cpu_over_dem']:.2f} of its D, the server's CPU over the "
+        f"loops' wall time is {tcp['cpu']['server_cpu_over_wall']:.2f}."]
+
+
 def _f(x: float) -> str:
     return f"{x:.3f}"
 
@@ -676,7 +789,7 @@ def report(results: dict, path: Path) -> list[str]:
                    f"(max/min {nz['max'] / nz['min']:.1f})")]
     verdict_lines: list[str] = []
     for label, cfg in results["configs"].items():
-        verdict_lines += [*verdict(label, cfg)[1], ""]
+        verdict_lines += [*verdict(label, cfg)[1], *coupled_verdict(label, cfg)[1], ""]
     out = [f"# Server round trip ({results['mode']})", "",
            f"`python bench/bench_server.py{' --quick' if results['mode'] == 'quick' else ''}`, "
            f"{results['elapsed_s']:.0f} s in all.", "",
@@ -703,7 +816,25 @@ def report(results: dict, path: Path) -> list[str]:
            "message), so subtracting it from the wait can go negative. CPU/wall: process CPU "
            "(all threads) over the lane's wall time; > 1 means more than one busy thread "
            "(BLAS workers), < 1 that the process waited (for its peer, or for a CPU on a "
-           "loaded machine).", ""]
+           "loaded machine).", "",
+           f"*Coupled loop* (lanes *tcp/ipc {COUPLED}*: the same servers and particles, in the "
+           "same interleaved blocks): per block one loop of `Client.step`, then "
+           f"D = {results['dem_step_ms']:g} ms of busy-waiting on `time.perf_counter` (a DEM "
+           "computing, not sleeping), after one untimed D. *step call* = the loop's mean "
+           "`Client.step` time (send to reply decoded); *added* = loop wall time / steps − D, "
+           "what coupling every step adds to the DEM's step; both min / median / max over the "
+           "loops. A server that replies as soon as the outputs are known and finishes its "
+           "state update during the DEM's step makes *added* smaller than the back-to-back "
+           "round trip; *added / back-to-back* = median added / mean back-to-back round trip "
+           "of the same server (both are means over steps); *server after reply* = the "
+           "server's `deferred_time` per step (`stats` deltas over the loops: the part of its "
+           "steps it finished after replying; nan if it does not report it). The busy client "
+           "holds one core "
+           "and the server needs the other: *DEM CPU / D* = the bench thread's CPU time during "
+           "the busy-waits / their wall time; below 1 the DEM was preempted (a real DEM step "
+           "would then have lasted longer, which *added* does not show). *server CPU/wall* is "
+           "over the loops' wall time. On 2 cores shared with other jobs these numbers are "
+           "noisy.", ""]
     for label, cfg in results["configs"].items():
         rows = [(f"{row['n']:.0e}", name, row["steps"],
                  *(_f(e["rtt_ms"][k]) for k in ("min", "median", "p90", "max")),
@@ -727,6 +858,24 @@ def report(results: dict, path: Path) -> list[str]:
                 markdown_table(["N", "lane", *PARTS, "mean round trip", "server socket_time",
                                 "bench CPU/wall", "server CPU/wall"], parts,
                                "ll" + "r" * (len(PARTS) + 4)), "",
+                f"### Coupled loop: `Client.step`, then a {results['dem_step_ms']:g} ms DEM "
+                "step (ms per coupled step)", "",
+                markdown_table(["N", "lane", "loops x steps", "step call min", "call median",
+                                "call max", "added min", "added median", "added max",
+                                "back-to-back mean", "back-to-back median",
+                                "added / back-to-back", "server after reply",
+                                "DEM CPU / D", "server CPU/wall"],
+                               [(f"{row['n']:.0e}", name,
+                                 f"{e['loops']} x {e['steps_per_loop']}",
+                                 *(_f(e["call_loop_mean_ms"][k]) for k in ("min", "median", "max")),
+                                 *(_f(e["added_ms"][k]) for k in ("min", "median", "max")),
+                                 *(_f(e["back_to_back_rtt_ms"][k]) for k in ("mean", "median")),
+                                 f"{e['ratio_to_back_to_back']:.2f}",
+                                 _f(e["server_mean_ms"]["deferred_time"]),
+                                 f"{e['cpu']['dem_cpu_over_dem']:.2f}",
+                                 f"{e['cpu']['server_cpu_over_wall']:.2f}")
+                                for row in cfg["sizes"] for name, e in row["coupled"].items()],
+                               "lll" + "r" * 12), "",
                 "`ping` round trip (no arrays), ms: " + "; ".join(
                     f"{k} min {_f(v['min'])} / median {_f(v['median'])} / p90 {_f(v['p90'])} / "
                     f"max {_f(v['max'])}" for k, v in cfg["ping_ms"].items()) + ".", "",
@@ -756,17 +905,23 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--quick", action="store_true", help="fewer steps (under a minute)")
     parser.add_argument("--out", type=Path, default=HERE / "out" / "server", metavar="DIR",
                         help="output directory (default bench/out/server)")
+    parser.add_argument("--dem-step-ms", type=float, default=DEM_STEP_MS, metavar="D",
+                        help="DEM work (busy-wait) between two steps of the coupled loop, ms "
+                             f"(default {DEM_STEP_MS:g})")
     parser.add_argument("--child", metavar="JSON", help=argparse.SUPPRESS)
     parser.add_argument("--echo-server", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     if args.echo_server:
         echo_server()
         return 0
+    if args.dem_step_ms < 0:
+        parser.error("--dem-step-ms must be >= 0")
     signal.signal(signal.SIGTERM, _interrupt)   # 'kill' cleans up like Ctrl-C does
     mode = "quick" if args.quick else "full"
     args.out.mkdir(parents=True, exist_ok=True)
     if args.child:
-        Path(args.child).write_text(json.dumps(measure_all(mode, args.out)))
+        Path(args.child).write_text(json.dumps(measure_all(mode, args.out,
+                                                           args.dem_step_ms / 1e3)))
         return 0
     clock = Clock()
     cores = str(os.cpu_count())
@@ -774,10 +929,13 @@ def main(argv: list[str] | None = None) -> int:
     if any(os.environ.get(k) != cores for k in THREAD_VARIABLES):
         configs[f"threaded BLAS ({cores})"] = cores
     results = {"mode": mode, "machine": machine(), "scene_toml": SCENE_TOML,
-               "configs": {label: run_child(mode, args.out, threads)
+               "dem_step_ms": args.dem_step_ms,
+               "configs": {label: run_child(mode, args.out, threads, args.dem_step_ms)
                            for label, threads in configs.items()}}
     results["elapsed_s"] = clock()
     results["pass"] = {label: verdict(label, cfg)[0] for label, cfg in results["configs"].items()}
+    results["pass_coupled"] = {label: coupled_verdict(label, cfg)[0]
+                               for label, cfg in results["configs"].items()}
     (args.out / "results.json").write_text(json.dumps(results, indent=1))
     plot(results, args.out / "server_roundtrip.png")
     print("\n".join(report(results, args.out / "report.md")))
