@@ -383,7 +383,8 @@ OPS: dict[Op, OpSpec] = _ops(
            arrays=(IDS, *_BOUNDARY_ARRAYS),
            reply_params=(Param("methods", Kind.MAP, doc="particles advanced per method"),
                          Param("solve_time", Kind.FLOAT, unit="s",
-                               doc="server wall time spent integrating")),
+                               doc="server wall time spent integrating before the reply "
+                                   "(see 6. Semantics: the reply comes first)")),
            reply_arrays=(*_OUTPUT_ARRAYS, FAILED_IDS)),
     OpSpec(Op.GET, "Return output fields of held particles without stepping.",
            params=(Param("fields", Kind.STR_LIST, doc="output fields to return",

@@ -139,7 +139,12 @@ class RequestHandler:
         A failed write is logged and counted (``stats``), never raised: the server keeps
         serving, and the previous checkpoint file is unchanged.
         """
-        finished = self.system.finish_step()
+        try:
+            finished = self.system.finish_step()
+        except Exception:  # a bug: the reply is out; log it, keep serving
+            log.exception("internal error while finishing a step after its reply")
+            self.errors["INTERNAL"] = self.errors.get("INTERNAL", 0) + 1
+            return
         self.solve_time += finished
         self.finish_time += finished
         if self.checkpointer.due:

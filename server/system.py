@@ -551,6 +551,7 @@ class ParticleSystem:
                 T = store.T
             else:                         # the new state later (see advance's defer)
                 self._pending += [report.finish, store.swap_state]
+                report.finish = None      # queued once
         else:
             report = self.integrator.advance(T, radius, bc, dt, **ledger)   # successful rows
         ok = report.ok

@@ -10,6 +10,7 @@ data), and that deferring gives the same results, bit for bit, whatever comes ne
 import numpy as np
 import pytest
 from conftest import make_system
+from parscale.server.integrators import exact
 from parscale.server.integrators.exact import CHUNK, Propagator
 
 N_CHECK = 400
@@ -89,7 +90,9 @@ def test_deferred_steps_give_the_same_results_bit_for_bit(kind):
             else {"T_wall": rng.uniform(300.0, 900.0, n)} for _ in range(5)]
     now, deferred = run(False, data, kind), run(True, data, kind)
     assert not any(r.deferred for r in now[1])
-    assert all(r.deferred for r in deferred[1])
+    # the first step gathers the interleaved classes (not deferred), then the store keeps
+    # each class in a block
+    assert not deferred[1][0].deferred and all(r.deferred for r in deferred[1][1:])
     assert all(r.report.counters.get("outputs_first") for r in now[1] + deferred[1])
     for a, b in zip(now[1], deferred[1], strict=True):
         assert a.ok.all() and b.ok.all()
@@ -108,7 +111,6 @@ def test_deferred_steps_give_the_same_results_bit_for_bit(kind):
 
 def test_the_reply_first_step_agrees_with_the_checked_product():
     """Outputs first and the whole checked product (the bound switched off) agree."""
-    from parscale.server.integrators import exact
     rng = np.random.default_rng(8)
     n = 300
     data = [{"T_fluid": rng.uniform(300.0, 900.0, n)} for _ in range(4)]
@@ -172,3 +174,99 @@ def test_every_method_of_the_system_finishes_a_deferred_step_first():
         if name != "advance":
             np.testing.assert_array_equal(system.store.T[rows], want[[0, 1, 2, 4]],
                                           err_msg=name)
+
+
+def stepped(mode, kind, n, radii, order, steps=4, q_scale=0.0):
+    """``steps`` steps of ``n`` particles of cycling ``radii``, ids sent in ``order(k)``;
+    mode: "defer", "now" or "checked" (outputs first switched off). Outputs by id."""
+    rng = np.random.default_rng(2)
+    radius = np.asarray(radii)[np.arange(n) % len(radii)]
+    system = make_system(12, n, radius=radius, T0=600.0, kind=kind, integrator="exact")
+    small = radius == min(radii)
+    limit = exact.OUTPUTS_FIRST_CLASSES
+    results = []
+    for k in range(steps):
+        ids = order(n, k)
+        d = {"T_wall": rng.uniform(300, 900, n)} if kind == "dirichlet" else {
+            "T_fluid": rng.uniform(300, 900, n), "h_fluid": rng.choice([50.0, 80.0], n),
+            "Q_contact": np.where(small, q_scale, 0.0)}
+        if mode == "checked":
+            exact.OUTPUTS_FIRST_CLASSES = 0
+        try:
+            res = system.advance(ids, 1e-3, {key: v[ids] for key, v in d.items()},
+                                 defer=mode == "defer")
+        finally:
+            exact.OUTPUTS_FIRST_CLASSES = limit
+        back = np.argsort(ids)
+        results.append((res.report.counters.get("outputs_first"), np.sort(res.failed_ids),
+                        {key: v[back] for key, v in res.outputs.items()}))
+        if mode == "defer" and k == steps - 1:
+            system.finish_step()
+    return results, system.outputs(np.arange(n), ["T_profile", "time"])
+
+
+ORDERS = {"ids": lambda n, k: np.arange(n),
+          "shuffled": lambda n, k: np.random.default_rng(k).permutation(n)}
+
+
+@pytest.mark.parametrize("kind", ["flux", "dirichlet"])
+@pytest.mark.parametrize("order", ORDERS)
+def test_several_classes_in_any_order_agree_with_the_checked_product(kind, order):
+    """Three classes (gathered on the first step, blocks after the store sorted them), ids
+    in store order or shuffled: deferred = undeferred bit for bit, both = checked."""
+    n, radii = CHUNK + 50, [1e-3, 2e-3, 5e-3]
+    runs = {mode: stepped(mode, kind, n, radii, ORDERS[order]) for mode in
+            ("defer", "now", "checked")}
+    assert all(first for first, *_ in runs["defer"][0])
+    assert not any(first for first, *_ in runs["checked"][0])
+    for step in range(4):
+        for name, value in runs["now"][0][step][2].items():
+            np.testing.assert_array_equal(runs["defer"][0][step][2][name], value)
+            np.testing.assert_allclose(runs["checked"][0][step][2][name], value, rtol=1e-12,
+                                       atol=1e-9 if name == "Q_surface" else 0.0)
+    np.testing.assert_array_equal(runs["defer"][1]["T_profile"], runs["now"][1]["T_profile"])
+    np.testing.assert_allclose(runs["checked"][1]["T_profile"], runs["now"][1]["T_profile"],
+                               rtol=1e-12)
+
+
+def test_a_class_driven_below_zero_is_caught_whatever_the_other_classes():
+    """The small particles' contact flow takes them below 0 K, the large ones' not: the bound
+    of the small class refuses, the step is checked, they fail alone, as in the checked path."""
+    prop = propagators([1e-3], [80.0], 1e-3)[0]
+    q = -2.0 * 900.0 / prop.gain_max[0]                  # twice what empties its surface
+    runs = {mode: stepped(mode, "flux", 300, [1e-3, 5e-3], ORDERS["ids"], q_scale=q)
+            for mode in ("defer", "checked")}
+    for (first, failed, out), (_, want_failed, want) in zip(*(runs[m][0] for m in runs),
+                                                            strict=True):
+        assert not first
+        np.testing.assert_array_equal(failed, want_failed)
+        assert failed.size == 150                          # the small ones, every step
+        for name, value in want.items():
+            np.testing.assert_allclose(out[name], value, rtol=1e-12, atol=1e-9)
+    assert (runs["defer"][1]["T_profile"] > 0.0).all()
+
+
+def test_subnormal_temperatures_are_not_proven_valid():
+    """Nodes of 5e-324 K round to 0 K in a long step: checked, failed, as without the bound."""
+    prop = propagators([5e-3], [0.0], 1.0)[0]
+    assert not prop.proves_valid(5e-324, 5e-324, [0.0, 0.0], [0.0, 0.0])
+    system = make_system(20, 3, T0=5e-324, integrator="exact", h_fluid=0.0)
+    res = system.advance(np.arange(3), 1.0, defer=True)
+    assert not res.report.counters.get("outputs_first") and not res.deferred
+    np.testing.assert_array_equal(res.failed_ids, [0, 1, 2])
+    np.testing.assert_array_equal(system.outputs(np.arange(3), ["T_profile"])["T_profile"],
+                                  5e-324)
+
+
+def test_a_failure_while_finishing_after_the_reply_is_logged_and_serving_goes_on(caplog):
+    from parscale.server.handler import RequestHandler
+    system = make_system(12, 5, T0=500.0, integrator="exact")
+    handler = RequestHandler(system)
+    assert system.advance(np.arange(5), 1e-3, defer=True).deferred
+
+    def broken():
+        raise RuntimeError("simulated")
+    system._pending[0] = broken
+    handler.after_reply()                                 # does not raise
+    assert handler.errors == {"INTERNAL": 1} and not system._pending
+    assert "finishing a step after its reply" in caplog.text

@@ -73,7 +73,7 @@ def test_steps_finished_after_their_reply_are_identical_to_the_core(server):
     every reply, and every profile a later request reads, equals the core's bit for bit."""
     rng = np.random.default_rng(9)
     ids = np.arange(60)
-    radius = np.where(ids % 2 == 0, 1e-3, 2e-3)
+    radius = np.where(ids < 25, 1e-3, 2e-3)    # two blocks (classes interleaved: gathered)
     direct = ParticleSystem(Scene.from_file(server.scene_path))
     direct.add(ids, radius, 700.0)
     with Client(server.address) as c, Client(server.address) as other:

@@ -50,6 +50,9 @@ OUTPUTS_FIRST_CLASSES = 16
 #: Output rows the reply-first step computes first, in this order: the new surface and
 #: centre node, the mean surface heat flow over the step, the new mean temperature.
 FIRST_OUTPUTS = ("T_surface", "T_centre", "Q_mean", "T_mean")
+#: The bound proves nothing for start nodes below this (K): products of subnormal
+#: temperatures round to 0 K, below any relative margin.
+PROVEN_T_MIN = 1e-100
 
 
 @dataclass(frozen=True)
@@ -98,8 +101,10 @@ class Propagator:
         at least ``keep_min T_low - mix_max T_high`` plus the least of ``g . u`` over the
         input box (bilinear: attained at a corner of gains and inputs), at most
         ``magnitude`` times the largest input in size. Positive with a margin far above the
-        products' round-off (``1e-12`` of that size).
+        products' round-off (``1e-12`` of that size); nothing below :data:`PROVEN_T_MIN`.
         """
+        if not T_low > PROVEN_T_MIN:
+            return False
         size = max(T_high, *map(abs, u_low), *map(abs, u_high))
         bound = self.magnitude * size
         if not bound < 1e300:     # (in Python floats: scalar numpy costs ~10 us a call)
@@ -260,6 +265,8 @@ class ExactIntegrator(BatchIntegrator):
         ``next_state`` or writes ``state`` (a server replies in between). The new state's
         surface and centre nodes are the reported ones, bit for bit. Otherwise the whole
         product is computed and checked particle by particle, as :meth:`advance` does.
+        Only steps whose classes are blocks of rows are deferred (``finish`` allocates
+        nothing: the products write into ``next_state``).
         """
         start = time.perf_counter()
         m = self.model.n_nodes
@@ -298,15 +305,15 @@ class ExactIntegrator(BatchIntegrator):
                 y[m - 1] = first[0]      # the nodes the caller was given
                 y[0] = first[1]
 
+            later = defer and all(isinstance(rows, slice) for rows in groups)
+            if not later:
+                finish()
             result = StepResult(next_state[:, :m], first[2], np.ones(n, bool),
                                 {**counters, "outputs_first": 1}, checked=True,
                                 known={"T_surface": first[0], "T_centre": first[1],
                                        "T_mean": first[3]})
             report = self.report_in_place(result, start)
-            if defer:
-                report.finish = finish
-            else:
-                finish()
+            report.finish = finish if later else None
             return report
         ok = np.ones(n, bool)
         with np.errstate(invalid="ignore", over="ignore"):
