@@ -39,6 +39,8 @@ DEFAULT_OUTPUTS = ("T_surface", "T_centre", "T_mean", "Q_surface")
 #: Outputs that do not read the new state: with these and the ones the step computed on
 #: the way (its ``known``), the rest of a step may wait until after the reply.
 AFTER_REPLY_OUTPUTS = frozenset({"Q_surface", "time", "radius", "E_resize"})
+#: What a deferred step can answer: those, and what the exact step computes first.
+DEFERRABLE_OUTPUTS = AFTER_REPLY_OUTPUTS | {"T_surface", "T_centre", "T_mean"}
 #: Outputs of scenes with species only, and those that need a heat equation.
 SPECIES_OUTPUTS = ("N_surface", "Q_reaction", "conversion", "c_mean", "c_surface", "c_profile",
                    "N_resize")
@@ -425,8 +427,9 @@ class ParticleSystem:
             Return as soon as the outputs are known and leave the rest of the step (the
             exact propagator's product for the new state, when it proved the step valid
             from its inputs' ranges) to :meth:`finish_step`, which every other method
-            runs first: a server replies in between. The results are the same bit for
-            bit either way; only outputs in :data:`AFTER_REPLY_OUTPUTS` allow it.
+            runs first: a server replies in between. Only :data:`DEFERRABLE_OUTPUTS`
+            allow it. The results agree with an undeferred step's to round-off, and do
+            not depend on when the step is finished.
 
         """
         self.finish_step()
@@ -459,7 +462,8 @@ class ParticleSystem:
         elif self.core is not None:
             report = self._advance_core(rows, sel, dt)
         else:
-            report = self._advance_heat(rows, sel, dt)
+            report = self._advance_heat(rows, sel, dt,
+                                        defer=defer and set(outputs) <= DEFERRABLE_OUTPUTS)
         ok = report.ok
         all_ok = bool(ok.all())
         self.steps += 1
@@ -521,8 +525,10 @@ class ParticleSystem:
             self.core is None else 0
 
     def _advance_heat(self, rows: np.ndarray, sel: slice | np.ndarray, dt: float,
-                      heat_source: np.ndarray | None = None) -> StepReport:
+                      heat_source: np.ndarray | None = None, defer: bool = False) -> StepReport:
         """Heat scenes; ``heat_source`` (W/m^3, per row) adds to ``q_source`` for the step.
+
+        ``defer``: the integrator may leave the new state to :meth:`finish_step`.
 
         A step of the whole store by an integrator that can (the exact propagator, for a
         store that fits its :meth:`~ExactIntegrator.swaps`) goes from the state into the
@@ -545,7 +551,7 @@ class ParticleSystem:
         if view and sel.stop - sel.start == store.n and not ledger and swaps is not None and \
                 store.spare_nodes == self.integrator.spare_nodes and swaps(store.n):
             report = self.integrator.advance_buffers(*store.state_buffers(), radius, bc, dt,
-                                                     defer=True)
+                                                     defer=defer)
             if report.finish is None:
                 store.swap_state()
                 T = store.T

@@ -1,10 +1,11 @@
 """The exact step's outputs first: its bound proves validity, deferred steps change nothing.
 
-A whole-store exact step whose input ranges prove every particle valid computes the
-reply's rows first and the new state after (``advance(..., defer=True)`` leaves that to
-``finish_step``, which a server runs once the reply is out). These tests check the bound
+With ``advance(..., defer=True)`` a whole-store exact step whose input ranges prove every
+particle valid computes the reply's rows first and leaves the new state to
+``finish_step``, which a server runs once the reply is out. These tests check the bound
 is sound (never accepts a step that a particle fails) and not idle (accepts physical
-data), and that deferring gives the same results, bit for bit, whatever comes next.
+data), that deferred steps give the same results bit for bit whatever is read in
+between, and the undeferred (checked) step's to round-off.
 """
 
 import numpy as np
@@ -65,42 +66,49 @@ def test_the_bound_refuses_sizes_that_may_overflow(T_high, u):
                                  np.array([max(u, 0.0), 0.0]))
 
 
-def run(defer, data, kind="flux", outputs=("T_surface", "T_centre", "T_mean", "Q_surface")):
-    """Steps of two interleaved radius classes over two chunks; profiles read in between."""
+def run(defer, data, kind="flux", outputs=("T_surface", "T_centre", "T_mean", "Q_surface"),
+        reads=True):
+    """Steps of two interleaved radius classes over two chunks; profiles read in between
+    (every second step, if ``reads``) and at the end."""
     n = CHUNK + 9
     radius = np.where(np.arange(n) % 3 == 0, 2e-3, 5e-3)
     system = make_system(20, n, radius=radius, T0=600.0, kind=kind, integrator="exact")
     ids = np.arange(n)
-    replies, reads = [], []
+    replies, held = [], []
     for k, d in enumerate(data):
         res = system.advance(ids, 1e-3, d, outputs=list(outputs), defer=defer)
         replies.append(res)
-        if k % 2:                                 # a read right after a (deferred) step
-            reads.append(system.outputs(ids, ["T_profile", "energy", "time"]))
-    reads.append(system.outputs(ids, ["T_profile", "energy", "time"]))
-    return system, replies, reads
+        if reads and k % 2:                       # a read right after a (deferred) step
+            held.append(system.outputs(ids, ["T_profile", "energy", "time"]))
+    held.append(system.outputs(ids, ["T_profile", "energy", "time"]))
+    return system, replies, held
 
 
 @pytest.mark.parametrize("kind", ["flux", "dirichlet"])
-def test_deferred_steps_give_the_same_results_bit_for_bit(kind):
+def test_deferred_steps_do_not_depend_on_reads_and_agree_with_undeferred_ones(kind):
     rng = np.random.default_rng(4)
     n = CHUNK + 9
     data = [{"T_fluid": rng.uniform(300.0, 900.0, n), "h_fluid": np.full(n, 80.0),
              "Q_contact": rng.uniform(-0.1, 0.1, n)} if kind == "flux"
             else {"T_wall": rng.uniform(300.0, 900.0, n)} for _ in range(5)]
     now, deferred = run(False, data, kind), run(True, data, kind)
-    assert not any(r.deferred for r in now[1])
-    # the first step gathers the interleaved classes (not deferred), then the store keeps
-    # each class in a block
-    assert not deferred[1][0].deferred and all(r.deferred for r in deferred[1][1:])
-    assert all(r.report.counters.get("outputs_first") for r in now[1] + deferred[1])
-    for a, b in zip(now[1], deferred[1], strict=True):
+    unread = run(True, data, kind, reads=False)
+    assert not any(r.deferred or r.report.counters.get("outputs_first") for r in now[1])
+    # the first step gathers the interleaved classes (checked, not deferred), then the
+    # store keeps each class in a block
+    for r in (deferred, unread):
+        assert not r[1][0].deferred and all(s.deferred for s in r[1][1:])
+    for a, b, c in zip(now[1], deferred[1], unread[1], strict=True):
         assert a.ok.all() and b.ok.all()
         for name in a.outputs:
-            np.testing.assert_array_equal(a.outputs[name], b.outputs[name], err_msg=name)
+            np.testing.assert_array_equal(b.outputs[name], c.outputs[name], err_msg=name)
+            np.testing.assert_allclose(b.outputs[name], a.outputs[name], rtol=1e-13,
+                                       atol=1e-9 if name == "Q_surface" else 0.0, err_msg=name)
+    for name in deferred[2][-1]:
+        np.testing.assert_array_equal(deferred[2][-1][name], unread[2][-1][name])
     for a, b in zip(now[2], deferred[2], strict=True):
         for name in a:
-            np.testing.assert_array_equal(a[name], b[name], err_msg=name)
+            np.testing.assert_allclose(b[name], a[name], rtol=1e-13, err_msg=name)
     profile = deferred[2][-1]["T_profile"]         # the state holds the reported nodes
     np.testing.assert_array_equal(profile[:, -1], deferred[1][-1].outputs["T_surface"])
     np.testing.assert_array_equal(profile[:, 0], deferred[1][-1].outputs["T_centre"])
@@ -109,38 +117,13 @@ def test_deferred_steps_give_the_same_results_bit_for_bit(kind):
                                deferred[1][-1].outputs["T_mean"], rtol=1e-13)
 
 
-def test_the_reply_first_step_agrees_with_the_checked_product():
-    """Outputs first and the whole checked product (the bound switched off) agree."""
-    rng = np.random.default_rng(8)
-    n = 300
-    data = [{"T_fluid": rng.uniform(300.0, 900.0, n)} for _ in range(4)]
-    first = make_system(16, n, T0=700.0, integrator="exact")
-    checked = make_system(16, n, T0=700.0, integrator="exact")
-    limit = exact.OUTPUTS_FIRST_CLASSES
-    for d in data:
-        a = first.advance(np.arange(n), 1e-3, d)
-        exact.OUTPUTS_FIRST_CLASSES = 0
-        try:
-            b = checked.advance(np.arange(n), 1e-3, d)
-        finally:
-            exact.OUTPUTS_FIRST_CLASSES = limit
-        assert a.report.counters.get("outputs_first") and \
-            not b.report.counters.get("outputs_first")
-        for name in a.outputs:
-            np.testing.assert_allclose(a.outputs[name], b.outputs[name], rtol=1e-13,
-                                       atol=1e-9 if name == "Q_surface" else 0.0)
-    np.testing.assert_allclose(first.outputs(np.arange(n), ["T_profile"])["T_profile"],
-                               checked.outputs(np.arange(n), ["T_profile"])["T_profile"],
-                               rtol=1e-13)
-
-
 def test_what_cannot_wait_is_not_deferred():
     """A profile asked for, a step the bound cannot prove, another integrator: the new
     state is there when advance returns."""
     system = make_system(12, 50, T0=500.0, integrator="exact")
     ids = np.arange(50)
     res = system.advance(ids, 1e-3, outputs=["T_mean", "T_profile"], defer=True)
-    assert not res.deferred and res.report.counters.get("outputs_first")
+    assert not res.deferred and not res.report.counters.get("outputs_first")
     np.testing.assert_array_equal(res.outputs["T_profile"],
                                   system.store.T[system.store.rows(ids)])
     q = np.where(ids == 7, -1e9, 0.0)                   # drives particle 7 below 0 K
@@ -163,8 +146,8 @@ def test_every_method_of_the_system_finishes_a_deferred_step_first():
         "advance": lambda s: s.advance(np.arange(5), 1e-3, t=1e-3),
     }
     reference = make_system(12, 5, T0=500.0, integrator="exact")
-    reference.advance(np.arange(5), 1e-3)
-    want = reference.store.T.copy()
+    reference.advance(np.arange(5), 1e-3, defer=True)
+    want = reference.outputs(np.arange(5), ["T_profile"])["T_profile"]
     for name, call in calls.items():
         system = make_system(12, 5, T0=500.0, integrator="exact")
         assert system.advance(np.arange(5), 1e-3, defer=True).deferred
@@ -178,7 +161,8 @@ def test_every_method_of_the_system_finishes_a_deferred_step_first():
 
 def stepped(mode, kind, n, radii, order, steps=4, q_scale=0.0):
     """``steps`` steps of ``n`` particles of cycling ``radii``, ids sent in ``order(k)``;
-    mode: "defer", "now" or "checked" (outputs first switched off). Outputs by id."""
+    mode: "defer", "now" (not deferred: checked) or "checked" (deferred, but outputs
+    first switched off). Outputs by id."""
     rng = np.random.default_rng(2)
     radius = np.asarray(radii)[np.arange(n) % len(radii)]
     system = make_system(12, n, radius=radius, T0=600.0, kind=kind, integrator="exact")
@@ -188,13 +172,14 @@ def stepped(mode, kind, n, radii, order, steps=4, q_scale=0.0):
     for k in range(steps):
         ids = order(n, k)
         d = {"T_wall": rng.uniform(300, 900, n)} if kind == "dirichlet" else {
-            "T_fluid": rng.uniform(300, 900, n), "h_fluid": rng.choice([50.0, 80.0], n),
+            "T_fluid": rng.uniform(300, 900, n),
+            "h_fluid": np.where(np.arange(n) % 4 < 2, 50.0, 80.0),    # 6 classes
             "Q_contact": np.where(small, q_scale, 0.0)}
         if mode == "checked":
             exact.OUTPUTS_FIRST_CLASSES = 0
         try:
             res = system.advance(ids, 1e-3, {key: v[ids] for key, v in d.items()},
-                                 defer=mode == "defer")
+                                 defer=mode != "now")
         finally:
             exact.OUTPUTS_FIRST_CLASSES = limit
         back = np.argsort(ids)
@@ -213,19 +198,21 @@ ORDERS = {"ids": lambda n, k: np.arange(n),
 @pytest.mark.parametrize("order", ORDERS)
 def test_several_classes_in_any_order_agree_with_the_checked_product(kind, order):
     """Three classes (gathered on the first step, blocks after the store sorted them), ids
-    in store order or shuffled: deferred = undeferred bit for bit, both = checked."""
+    in store order or shuffled: deferred and checked agree to round-off; the checked
+    step is the undeferred one."""
     n, radii = CHUNK + 50, [1e-3, 2e-3, 5e-3]
     runs = {mode: stepped(mode, kind, n, radii, ORDERS[order]) for mode in
             ("defer", "now", "checked")}
-    assert all(first for first, *_ in runs["defer"][0])
-    assert not any(first for first, *_ in runs["checked"][0])
+    firsts = [first for first, *_ in runs["defer"][0]]
+    assert not firsts[0] and all(firsts[1:])      # gathered first, then blocks
+    assert not any(first for mode in ("now", "checked") for first, *_ in runs[mode][0])
     for step in range(4):
         for name, value in runs["now"][0][step][2].items():
-            np.testing.assert_array_equal(runs["defer"][0][step][2][name], value)
-            np.testing.assert_allclose(runs["checked"][0][step][2][name], value, rtol=1e-12,
+            np.testing.assert_array_equal(runs["checked"][0][step][2][name], value)
+            np.testing.assert_allclose(runs["defer"][0][step][2][name], value, rtol=1e-12,
                                        atol=1e-9 if name == "Q_surface" else 0.0)
-    np.testing.assert_array_equal(runs["defer"][1]["T_profile"], runs["now"][1]["T_profile"])
-    np.testing.assert_allclose(runs["checked"][1]["T_profile"], runs["now"][1]["T_profile"],
+    np.testing.assert_array_equal(runs["checked"][1]["T_profile"], runs["now"][1]["T_profile"])
+    np.testing.assert_allclose(runs["defer"][1]["T_profile"], runs["now"][1]["T_profile"],
                                rtol=1e-12)
 
 

@@ -83,7 +83,7 @@ def test_steps_finished_after_their_reply_are_identical_to_the_core(server):
         for k in range(12):
             bc = {"T_fluid": rng.uniform(300, 900, ids.size), "Q_contact": rng.normal(0, .01, 60)}
             remote = c.step(t, 1e-3, ids, outputs=OUT, **bc)
-            local = direct.advance(ids, 1e-3, bc, outputs=OUT).outputs
+            local = direct.advance(ids, 1e-3, bc, outputs=OUT, defer=True).outputs
             t += 1e-3
             for name in OUT:
                 np.testing.assert_array_equal(remote[name], local[name])

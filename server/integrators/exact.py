@@ -256,17 +256,18 @@ class ExactIntegrator(BatchIntegrator):
         are scratch: the step's inputs in ``state``, its side outputs in
         ``next_state``, so that each chunk is one product read straight from the store.
 
-        Outputs first: when the ranges of the start nodes and of the inputs prove that
-        every particle steps to a valid state (:meth:`Propagator.proves_valid`, for up to
-        :data:`OUTPUTS_FIRST_CLASSES` classes), only the rows :data:`FIRST_OUTPUTS` are
-        computed at once (``known`` holds ``T_surface``, ``T_centre`` and ``T_mean``), and
-        the new state's product is the report's ``finish``: run before return, or, with
-        ``defer``, left to the caller, who must run it before anything reads
-        ``next_state`` or writes ``state`` (a server replies in between). The new state's
-        surface and centre nodes are the reported ones, bit for bit. Otherwise the whole
-        product is computed and checked particle by particle, as :meth:`advance` does.
-        Only steps whose classes are blocks of rows are deferred (``finish`` allocates
-        nothing: the products write into ``next_state``).
+        With ``defer``, outputs first: when the ranges of the start nodes and of the
+        inputs prove that every particle steps to a valid state
+        (:meth:`Propagator.proves_valid`, for up to :data:`OUTPUTS_FIRST_CLASSES` classes,
+        each a block of rows), only the rows :data:`FIRST_OUTPUTS` are computed
+        (``known`` holds ``T_surface``, ``T_centre`` and ``T_mean``), and the new state's
+        product is the report's ``finish``, left to the caller, who must run it before
+        anything reads ``next_state`` or writes ``state`` (a server replies in between;
+        ``finish`` allocates nothing). The new state's surface and centre nodes are the
+        reported ones, bit for bit; the results agree with the undeferred step's to
+        round-off (the output rows are a product of their own). Otherwise the whole
+        product is computed and checked particle by particle, as :meth:`advance` does:
+        the fastest whole step.
         """
         start = time.perf_counter()
         m = self.model.n_nodes
@@ -284,36 +285,23 @@ class ExactIntegrator(BatchIntegrator):
         self.model.surface_input(radius, bc, out=x[m])
         x[m + 1] = bc["q_source"]
         counters = {"classes": len(groups), "classes_built": built}
-        if len(groups) <= OUTPUTS_FIRST_CLASSES and self._proven_valid(P, groups, x, m):
-            first = np.empty((len(FIRST_OUTPUTS), n))
-            for c, rows in enumerate(groups):
-                if isinstance(rows, slice):
-                    for a in range(rows.start, rows.stop, CHUNK):
-                        cols = slice(a, min(a + CHUNK, rows.stop))
-                        np.matmul(P[c].outputs, x[:, cols], out=first[:, cols])
-                else:
-                    first[:, rows] = P[c].outputs @ x[:, rows]
-
+        first = self._outputs_first(P, groups, x, m) if defer and len(groups) <= \
+            OUTPUTS_FIRST_CLASSES and all(isinstance(r, slice) for r in groups) else None
+        if first is not None:
             def finish() -> None:
                 for c, rows in enumerate(groups):
-                    if isinstance(rows, slice):
-                        for a in range(rows.start, rows.stop, CHUNK):
-                            cols = slice(a, min(a + CHUNK, rows.stop))
-                            np.matmul(P[c].state, x[:, cols], out=y[:m, cols])
-                    else:
-                        y[:m, rows] = P[c].state @ x[:, rows]
+                    for a in range(rows.start, rows.stop, CHUNK):
+                        cols = slice(a, min(a + CHUNK, rows.stop))
+                        np.matmul(P[c].state, x[:, cols], out=y[:m, cols])
                 y[m - 1] = first[0]      # the nodes the caller was given
                 y[0] = first[1]
 
-            later = defer and all(isinstance(rows, slice) for rows in groups)
-            if not later:
-                finish()
             result = StepResult(next_state[:, :m], first[2], np.ones(n, bool),
                                 {**counters, "outputs_first": 1}, checked=True,
                                 known={"T_surface": first[0], "T_centre": first[1],
                                        "T_mean": first[3]})
             report = self.report_in_place(result, start)
-            report.finish = finish if later else None
+            report.finish = finish
             return report
         ok = np.ones(n, bool)
         with np.errstate(invalid="ignore", over="ignore"):
@@ -335,25 +323,34 @@ class ExactIntegrator(BatchIntegrator):
         return self.report_in_place(result, start)
 
     @staticmethod
-    def _proven_valid(P: list[Propagator], groups: list, x: np.ndarray, m: int) -> bool:
-        """Whether the start nodes' range and each class's input range prove the step valid.
+    def _outputs_first(P: list[Propagator], groups: list[slice], x: np.ndarray,
+                       m: int) -> np.ndarray | None:
+        """The rows :data:`FIRST_OUTPUTS` of the step (4, n), if the ranges prove it valid.
 
-        ``x`` is the node-major state with its two input rows (M + 2, n); reductions along
-        the contiguous rows first.
+        ``x`` is the node-major state with its two input rows (M + 2, n). Chunk by chunk,
+        the ranges of its rows (reduced along the contiguous rows) and then, from the
+        cache, the output rows: one pass over the state. None when a class's ranges of
+        start nodes and inputs do not prove all its new states valid
+        (:meth:`Propagator.proves_valid`; a non-finite range proves nothing).
         """
-        low = np.minimum.reduce(x, axis=1).tolist()     # per row: nodes, then the inputs
-        high = np.maximum.reduce(x, axis=1).tolist()
-        T_low, T_high = min(low[:m]), max(high[:m])
-        if not (T_low > 0.0 and T_high < math.inf):     # (NaN fails)
-            return False
-        if len(groups) == 1:
-            return P[0].proves_valid(T_low, T_high, low[m:], high[m:])
-        for prop, rows in zip(P, groups, strict=True):
-            u = x[m:, rows]
-            if not prop.proves_valid(T_low, T_high, np.minimum.reduce(u, axis=1).tolist(),
-                                     np.maximum.reduce(u, axis=1).tolist()):
-                return False
-        return True
+        first = np.empty((len(FIRST_OUTPUTS), x.shape[1]))
+        for prop, rows in zip(P, groups, strict=True):    # a class's own ranges decide it
+            T_low, T_high = math.inf, -math.inf
+            u_low, u_high = [math.inf, math.inf], [-math.inf, -math.inf]
+            for a in range(rows.start, rows.stop, CHUNK):
+                cols = slice(a, min(a + CHUNK, rows.stop))
+                block = x[:, cols]
+                low = np.minimum.reduce(block, axis=1).tolist()
+                high = np.maximum.reduce(block, axis=1).tolist()
+                if not math.isfinite(sum(low) + sum(high)):   # (overflow too: not proven)
+                    return None
+                T_low, T_high = min(T_low, *low[:m]), max(T_high, *high[:m])
+                u_low = [min(a, b) for a, b in zip(u_low, low[m:], strict=True)]
+                u_high = [max(a, b) for a, b in zip(u_high, high[m:], strict=True)]
+                np.matmul(prop.outputs, block, out=first[:, cols])
+            if not (T_low > 0.0 and prop.proves_valid(T_low, T_high, u_low, u_high)):
+                return None
+        return first
 
     def _product(self, P: Propagator, T: np.ndarray, u: np.ndarray, T_new: np.ndarray,
                  side: np.ndarray, ok: np.ndarray, cols: slice | np.ndarray) -> None:
