@@ -531,8 +531,9 @@ class ParticleSystem:
         ``defer``: the integrator may leave the new state to :meth:`finish_step`.
 
         A step of the whole store by an integrator that can (the exact propagator, for a
-        store that fits its :meth:`~ExactIntegrator.swaps`) goes from the state into the
-        store's second buffer, which then becomes the state.
+        store that fits its :meth:`~ExactIntegrator.swaps`, or of any size when the step
+        may be deferred) goes from the state into the store's second buffer, which then
+        becomes the state.
         """
         store = self.store
         view = isinstance(sel, slice)
@@ -549,7 +550,7 @@ class ParticleSystem:
         ledger = {k: store.extra(k)[sel] for k in self.ledger}   # updated in place
         swaps = getattr(self.integrator, "swaps", None)
         if view and sel.stop - sel.start == store.n and not ledger and swaps is not None and \
-                store.spare_nodes == self.integrator.spare_nodes and swaps(store.n):
+                store.spare_nodes == self.integrator.spare_nodes and (defer or swaps(store.n)):
             report = self.integrator.advance_buffers(*store.state_buffers(), radius, bc, dt,
                                                      defer=defer)
             if report.finish is None:

@@ -257,3 +257,28 @@ def test_a_failure_while_finishing_after_the_reply_is_logged_and_serving_goes_on
     handler.after_reply()                                 # does not raise
     assert handler.errors == {"INTERNAL": 1} and not system._pending
     assert "finishing a step after its reply" in caplog.text
+
+
+def test_stores_too_large_to_swap_still_defer(monkeypatch):
+    """Beyond the swap size the undeferred step works in place; a deferred one uses the
+    two buffers anyway (the new state after the reply), and they agree to round-off."""
+    monkeypatch.setattr(exact, "SWAP_MAX_BYTES", 0)
+    rng = np.random.default_rng(6)
+    n = CHUNK + 3
+    data = [{"T_fluid": rng.uniform(300.0, 900.0, n)} for _ in range(3)]
+    runs = {}
+    for defer in (False, True):
+        system = make_system(12, n, T0=700.0, integrator="exact")
+        buffers, replies = set(), []
+        for d in data:
+            replies.append(system.advance(np.arange(n), 1e-3, d, defer=defer))
+            system.finish_step()
+            buffers.add(system.store.T.__array_interface__["data"][0])
+        assert [r.deferred for r in replies] == [defer] * 3
+        assert len(buffers) == (2 if defer else 1)
+        runs[defer] = replies, system.outputs(np.arange(n), ["T_profile"])["T_profile"]
+    for a, b in zip(runs[False][0], runs[True][0], strict=True):
+        for name in a.outputs:
+            np.testing.assert_allclose(b.outputs[name], a.outputs[name], rtol=1e-13,
+                                       atol=1e-9 if name == "Q_surface" else 0.0)
+    np.testing.assert_allclose(runs[True][1], runs[False][1], rtol=1e-13)
