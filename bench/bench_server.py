@@ -116,6 +116,7 @@ PING_REPEATS = {"full": 500, "quick": 100}
 ADVANCE, HANDLER, TCP, IPC = "in-process advance", "in-process handler", "tcp", "ipc"
 ECHO = "raw pyzmq echo"
 COUPLED = "coupled"
+OVERLAPPED = "step_start"
 LANES = (ADVANCE, HANDLER, TCP, IPC, ECHO)
 SOCKETS = "server socket calls + zmq transit + wake-ups"
 PARTS = ("solve", "server decode/validate/encode", "client encode+decode",
@@ -379,10 +380,16 @@ class ServerLane(Lane):
 
 class CoupledLane:
     """A DEM client coupling every step: ``Client.step``, then ``dem`` s of busy-waited DEM
-    work, again and again. Steps the particles (and the time) of a ``ServerLane``."""
+    work, again and again. Steps the particles (and the time) of a ``ServerLane``.
 
-    def __init__(self, base: ServerLane, dem: float) -> None:
-        self.base, self.dem, self.name = base, dem, f"{base.name} {COUPLED}"
+    ``overlap``: ``Client.step_start``, the DEM work, then ``PendingStep.result()`` (a DEM
+    doing what does not need the outputs while the server integrates); the call time is
+    then the client's time in the two calls.
+    """
+
+    def __init__(self, base: ServerLane, dem: float, overlap: bool = False) -> None:
+        self.base, self.dem, self.overlap = base, dem, overlap
+        self.name = f"{base.name} {COUPLED}" + (f" {OVERLAPPED}" if overlap else "")
 
     def setup(self, ids, boundary) -> None:     # after base.setup, which adds the particles
         self.call: list[float] = []              # each Client.step call, s
@@ -407,14 +414,26 @@ class CoupledLane:
         wall = time.perf_counter()
         for _ in range(steps):
             start = time.perf_counter()
-            b.client.step(b.t, DT, b.ids, outputs=OUTPUTS, **b.boundary)
-            stop = time.perf_counter()
+            if self.overlap:
+                pending = b.client.step_start(b.t, DT, b.ids, outputs=OUTPUTS, **b.boundary)
+                sent = time.perf_counter()
+                cpu = time.thread_time()
+                self.busy(sent + self.dem)      # the DEM's work while the server integrates
+                dem_cpu += time.thread_time() - cpu
+                worked = time.perf_counter()
+                pending.result()
+                stop = time.perf_counter()
+                calls.append((sent - start) + (stop - worked))
+            else:
+                b.client.step(b.t, DT, b.ids, outputs=OUTPUTS, **b.boundary)
+                stop = time.perf_counter()
+                calls.append(stop - start)
             b.t += DT
-            calls.append(stop - start)
             solves.append(b.client.last_step_info.get("solve_time", np.nan))
-            cpu = time.thread_time()             # the core time the DEM work actually got
-            self.busy(stop + self.dem)
-            dem_cpu += time.thread_time() - cpu
+            if not self.overlap:
+                cpu = time.thread_time()         # the core time the DEM work actually got
+                self.busy(stop + self.dem)
+                dem_cpu += time.thread_time() - cpu
         wall = time.perf_counter() - wall
         if record:              # the last step's deferred part is done by the stats reply
             for k, v in self.server().items():
@@ -619,7 +638,9 @@ def measure_all(mode: str, out_dir: Path, dem: float) -> dict:
             stack.callback(lane.client.close)              # closes before its server stops
         lanes[ECHO] = echo = EchoLane(out_dir / f"echo-{tag}.log")
         stack.callback(echo.stop)
-        coupled = {c.name: c for c in (CoupledLane(lanes[name], dem) for name in servers)}
+        coupled = {c.name: c for c in (
+            *(CoupledLane(lanes[name], dem) for name in servers),
+            CoupledLane(lanes[TCP], dem, overlap=True))}
         res["ping_ms"] = {name: lanes[name].ping(PING_REPEATS[mode]) for name in servers}
         ours = [os.getpid(), *(s.proc.pid for s in servers.values())]
         (busy0, steal0), ours0 = machine_busy(), sum(map(process_cpu, ours))
@@ -763,7 +784,20 @@ def coupled_verdict(label: str, cfg: dict) -> tuple[bool, list[str]]:
         f"{b2b['median']:.3f} ms); the `Client.step` call itself takes "
         f"{tcp['call_loop_mean_ms']['median']:.3f} ms (loop means, median); the DEM work had "
         f"a core for {tcp['cpu']['dem_cpu_over_dem']:.2f} of its D, the server's CPU over the "
-        f"loops' wall time is {tcp['cpu']['server_cpu_over_wall']:.2f}."]
+        f"loops' wall time is {tcp['cpu']['server_cpu_over_wall']:.2f}.",
+        overlap_line(label, row)]
+
+
+def overlap_line(label: str, row: dict) -> str:
+    """The verdict of the coupled loop with ``Client.step_start`` (work overlapped)."""
+    e = row["coupled"][f"{TCP} {COUPLED} {OVERLAPPED}"]
+    added = e["added_ms"]
+    ok = added["median"] < TARGET_MS
+    return (f"**{'PASS' if ok else 'FAIL'}** ({label}, with `Client.step_start`: the DEM's "
+            f"{e['dem_step_ms']:g} ms of work between sending and fetching): coupling adds "
+            f"{added['median']:.3f} ms per coupled step at N = 1e4 (min {added['min']:.3f}, "
+            f"max {added['max']:.3f}; the client's time in its two calls "
+            f"{e['call_loop_mean_ms']['median']:.3f} ms), against < {TARGET_MS:g} ms.")
 
 
 def _f(x: float) -> str:

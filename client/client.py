@@ -1,4 +1,9 @@
-"""The library a DEM code calls: numpy arrays in, numpy arrays out, one round trip per step."""
+"""The library a DEM code calls: numpy arrays in, numpy arrays out, one round trip per step.
+
+:meth:`Client.step` sends and waits; :meth:`Client.step_start` sends and returns a
+:class:`PendingStep`, so that a DEM can do work that does not need the outputs (its
+neighbour lists, pair forces) while the server integrates, and fetch them after.
+"""
 
 from __future__ import annotations
 
@@ -88,6 +93,7 @@ class Client:
         self._req = itertools.count(1 if routing_id is None else time.time_ns() // 1000)
         self.server_info: dict[str, Any] = {}
         self.last_step_info: dict[str, Any] = {}
+        self._pending: PendingStep | None = None
         try:
             self.server_info = self.call(Op.HELLO, {"protocol": PROTOCOL_VERSION,
                                                     "client": name}).params
@@ -119,11 +125,27 @@ class Client:
 
     def call(self, op: Op | str, params: Mapping[str, Any] | None = None,
              arrays: Mapping[str, np.ndarray] | None = None) -> Reply:
-        """Send one request and return its (ok) reply; raises the server's error otherwise."""
+        """Send one request and return its (ok) reply; raises the server's error otherwise.
+
+        A step started by :meth:`step_start` and not yet fetched is received first (its
+        outcome kept for its :meth:`PendingStep.result`).
+        """
+        return self._receive(*self._send(op, params, arrays))
+
+    def _send(self, op: Op | str, params: Mapping[str, Any] | None,
+              arrays: Mapping[str, np.ndarray] | None) -> tuple[Request, list]:
+        if self._pending is not None:
+            self._pending._settle()
         request = Request(op, next(self._req), dict(params or {}), dict(arrays or {}))
         frames = encode_request(request)
-        for _attempt in range(self.retries + 1):
-            self.socket.send_multipart(frames, copy=False)
+        self.socket.send_multipart(frames, copy=False)
+        return request, frames
+
+    def _receive(self, request: Request, frames: list) -> Reply:
+        """The reply to ``request`` (already sent once), re-sending it up to ``retries`` times."""
+        for attempt in range(self.retries + 1):
+            if attempt:
+                self.socket.send_multipart(frames, copy=False)
             reply = self._wait(request.req)
             if reply is not None:
                 return reply.raise_for_error()
@@ -212,6 +234,31 @@ class Client:
         self.last_step_info = reply.params
         return dict(reply.arrays)
 
+    def step_start(self, t: float, dt: float, ids: ArrayLike, *,
+                   outputs: Iterable[str] = DEFAULT_OUTPUTS,
+                   **boundary: ArrayLike) -> PendingStep:
+        """:meth:`step`, but return once the request is sent; fetch the outputs later.
+
+        The arrays are copied before sending, so the caller may change its own at once.
+        The server integrates while the caller works; :meth:`PendingStep.result` waits
+        for the reply (retrying, timing out and raising like :meth:`step`). Any other
+        request of this client first receives the pending step's reply.
+
+        Examples
+        --------
+        >>> pending = c.step_start(t, dt, ids, T_fluid=T_f, Q_contact=q)  # doctest: +SKIP
+        >>> dem.neighbours_and_forces()              # what does not need the outputs
+        >>> out = pending.result()
+
+        """
+        ids = _ids(ids).copy()
+        arrays = {"ids": ids, **{name: value.copy() for name, value in
+                                 self._boundary_arrays(boundary, ids.size).items()}}
+        request, frames = self._send(Op.STEP, {"t": float(t), "dt": float(dt),
+                                               "outputs": list(outputs)}, arrays)
+        self._pending = PendingStep(self, request, frames)
+        return self._pending
+
     def get(self, ids: ArrayLike, fields: Iterable[str] = ("T_profile",)) -> dict[str, np.ndarray]:
         """Output fields of held particles without stepping (``T_profile`` has shape (n, M))."""
         return dict(self.call(Op.GET, {"fields": list(fields)}, {"ids": _ids(ids)}).arrays)
@@ -262,6 +309,43 @@ class Client:
     def shutdown(self) -> None:
         """Ask the server to stop."""
         self.call(Op.SHUTDOWN)
+
+
+class PendingStep:
+    """A step sent by :meth:`Client.step_start` whose reply has not been fetched yet."""
+
+    def __init__(self, client: Client, request: Request, frames: list) -> None:
+        self._client, self._request, self._frames = client, request, frames
+        self._outputs: dict[str, np.ndarray] | None = None
+        self._error: BaseException | None = None
+        self._received = False
+
+    def done(self) -> bool:
+        """Whether the reply has been received (or is waiting in the socket)."""
+        return self._received or bool(self._client.socket.poll(0, zmq.POLLIN))
+
+    def result(self) -> dict[str, np.ndarray]:
+        """The outputs, as :meth:`Client.step` returns them; raises what it would raise."""
+        self._settle()
+        if self._error is not None:
+            raise self._error
+        return self._outputs
+
+    def _settle(self) -> None:
+        """Receive the reply (once), keeping the outputs or the error."""
+        if self._received:
+            return
+        client = self._client
+        try:
+            reply = client._receive(self._request, self._frames)
+        except (ParscaleError, ClientTimeout) as err:
+            self._error = err
+        else:
+            client.last_step_info = reply.params
+            self._outputs = dict(reply.arrays)
+        self._received, self._frames = True, None
+        if client._pending is self:
+            client._pending = None
 
 
 def _check_routing_id(routing_id: bytes | None) -> bytes | None:
