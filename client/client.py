@@ -312,10 +312,14 @@ class Client:
 
 
 class PendingStep:
-    """A step sent by :meth:`Client.step_start` whose reply has not been fetched yet."""
+    """A step sent by :meth:`Client.step_start` whose reply has not been fetched yet.
+
+    ``info``: the reply's params (``methods``, ``solve_time``, ...) once received.
+    """
 
     def __init__(self, client: Client, request: Request, frames: list) -> None:
         self._client, self._request, self._frames = client, request, frames
+        self.info: dict[str, Any] = {}
         self._outputs: dict[str, np.ndarray] | None = None
         self._error: BaseException | None = None
         self._received = False
@@ -341,7 +345,7 @@ class PendingStep:
         except (ParscaleError, ClientTimeout) as err:
             self._error = err
         else:
-            client.last_step_info = reply.params
+            client.last_step_info = self.info = reply.params
             self._outputs = dict(reply.arrays)
         self._received, self._frames = True, None
         if client._pending is self:

@@ -215,20 +215,24 @@ class Coupling:
         self._totals["migrations"] += int(((old >= 0) & (old != ranks)).sum())
         old[:] = ranks
         t_server = d.array("t_server")
+        started = []          # every rank sends first (as MPI ranks would, at once) ...
         for r, client in enumerate(self.clients):
             own = np.flatnonzero(ranks == r)
             for t_s in np.unique(t_server[own]):
                 rows = own[t_server[own] == t_s]
                 if t_c - t_s <= 0:
                     continue
-                out = self._advance(client, d.ids[rows], t_s, t_c - t_s,
-                                    d.heat[rows], d.T_fluid[rows], d.h_fluid[rows])
-                d.T[rows] = out["T_surface"]
-                for name in ("T_mean", "T_centre", "energy"):
-                    d.array(name)[rows] = out[name]
-                d.heat[rows] = 0.0
-                t_server[rows] = t_c
-                d.array("stepped")[rows] += t_c - t_s
+                started.append((rows, t_s, self._start(client, d.ids[rows], t_s, t_c - t_s,
+                                                       d.heat[rows], d.T_fluid[rows],
+                                                       d.h_fluid[rows])))
+        for rows, t_s, step in started:       # ... then takes its outputs
+            out = self._finish(step)
+            d.T[rows] = out["T_surface"]
+            for name in ("T_mean", "T_centre", "energy"):
+                d.array(name)[rows] = out[name]
+            d.heat[rows] = 0.0
+            t_server[rows] = t_c
+            d.array("stepped")[rows] += t_c - t_s
         self._since_coupling = 0
         self._record()
 
@@ -284,12 +288,25 @@ class Coupling:
     def _advance(self, client: Client, ids: np.ndarray, t: float, dt: float, heat: np.ndarray,
                  T_fluid: np.ndarray, h_fluid: np.ndarray) -> dict[str, np.ndarray]:
         """Step ``ids`` on the server from ``t`` by ``dt`` with the mean contact flow."""
+        return self._finish(self._start(client, ids, t, dt, heat, T_fluid, h_fluid))
+
+    def _start(self, client: Client, ids: np.ndarray, t: float, dt: float, heat: np.ndarray,
+               T_fluid: np.ndarray, h_fluid: np.ndarray) -> tuple:
+        """Send the step of :meth:`_advance`; :meth:`_finish` takes its outputs."""
         q_contact = heat / dt
         start = time.perf_counter()
-        out = client.step(t, dt, ids, outputs=OUTPUTS, T_fluid=T_fluid, h_fluid=h_fluid,
-                          Q_contact=q_contact)
+        pending = client.step_start(t, dt, ids, outputs=OUTPUTS, T_fluid=T_fluid,
+                                    h_fluid=h_fluid, Q_contact=q_contact)
         self.timing["client"] += time.perf_counter() - start
-        self.timing["server_solve"] += float(client.last_step_info.get("solve_time", 0.0))
+        return pending, t, dt, q_contact
+
+    def _finish(self, step: tuple) -> dict[str, np.ndarray]:
+        """The outputs of a step :meth:`_start` sent; its heat goes into the totals."""
+        pending, t, dt, q_contact = step
+        start = time.perf_counter()
+        out = pending.result()
+        self.timing["client"] += time.perf_counter() - start
+        self.timing["server_solve"] += float(pending.info.get("solve_time", 0.0))
         if out["failed_ids"].size:
             raise RuntimeError(f"the server failed to integrate particles "
                                f"{out['failed_ids'][:10].tolist()} from t = {t} s")

@@ -166,6 +166,10 @@ class RecordingClient(Client):
         self.log.append((self.rank, float(t), float(dt), np.array(ids)))
         return super().step(t, dt, ids, **kw)
 
+    def step_start(self, t, dt, ids, **kw):          # what the coupling driver calls
+        self.log.append((self.rank, float(t), float(dt), np.array(ids)))
+        return super().step_start(t, dt, ids, **kw)
+
 
 def test_migrating_particles_are_never_lost_or_stepped_twice(server):
     """3 ranks (x-slabs), drift across them, insertion and removal mid-interval."""
