@@ -227,10 +227,7 @@ class Client:
             whose step failed; they kept their state and time).
 
         """
-        ids = _ids(ids)
-        arrays = {"ids": ids, **self._boundary_arrays(boundary, ids.size)}
-        reply = self.call(Op.STEP, {"t": float(t), "dt": float(dt), "outputs": list(outputs)},
-                          arrays)
+        reply = self.call(Op.STEP, *self._step_request(t, dt, ids, outputs, boundary))
         self.last_step_info = reply.params
         return dict(reply.arrays)
 
@@ -251,13 +248,18 @@ class Client:
         >>> out = pending.result()
 
         """
-        ids = _ids(ids).copy()
-        arrays = {"ids": ids, **{name: value.copy() for name, value in
-                                 self._boundary_arrays(boundary, ids.size).items()}}
-        request, frames = self._send(Op.STEP, {"t": float(t), "dt": float(dt),
-                                               "outputs": list(outputs)}, arrays)
+        params, arrays = self._step_request(t, dt, ids, outputs, boundary)
+        request, frames = self._send(Op.STEP, params,
+                                     {name: a.copy() for name, a in arrays.items()})
         self._pending = PendingStep(self, request, frames)
         return self._pending
+
+    def _step_request(self, t: float, dt: float, ids: ArrayLike, outputs: Iterable[str],
+                      boundary: dict[str, ArrayLike]) -> tuple[dict, dict[str, np.ndarray]]:
+        """The params and arrays of a ``step`` request."""
+        ids = _ids(ids)
+        return ({"t": float(t), "dt": float(dt), "outputs": list(outputs)},
+                {"ids": ids, **self._boundary_arrays(boundary, ids.size)})
 
     def get(self, ids: ArrayLike, fields: Iterable[str] = ("T_profile",)) -> dict[str, np.ndarray]:
         """Output fields of held particles without stepping (``T_profile`` has shape (n, M))."""

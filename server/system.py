@@ -395,7 +395,6 @@ class ParticleSystem:
 
     def check_time(self, ids: np.ndarray, rows: np.ndarray, t) -> None:
         """Refuse the request if the client's time ``t`` differs from the particles' times."""
-        self.finish_step()
         t = per_particle("t", t, ids.size, ids)
         own = self.store.time[rows]
         bad = np.abs(own - t) > 1e-9 * np.maximum(1.0, np.abs(own))
@@ -486,11 +485,9 @@ class ParticleSystem:
                 self._pending.append(lambda: self._keep_groups_together(sel))
             else:
                 self._keep_groups_together(sel)
-        deferred = bool(self._pending) and defer
-        if not deferred:
-            self.finish_step()
         return AdvanceResult(request_ids, ok, out, report,
-                             request_ids[:0].copy() if all_ok else request_ids[~ok], deferred)
+                             request_ids[:0].copy() if all_ok else request_ids[~ok],
+                             bool(self._pending))     # (only a deferred step leaves any)
 
     def finish_step(self) -> float:
         """Run the rest of a step :meth:`advance` deferred; returns its wall time in s (0: none)."""

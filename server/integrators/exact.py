@@ -345,8 +345,8 @@ class ExactIntegrator(BatchIntegrator):
                 if not math.isfinite(sum(low) + sum(high)):   # (overflow too: not proven)
                     return None
                 T_low, T_high = min(T_low, *low[:m]), max(T_high, *high[:m])
-                u_low = [min(a, b) for a, b in zip(u_low, low[m:], strict=True)]
-                u_high = [max(a, b) for a, b in zip(u_high, high[m:], strict=True)]
+                u_low = [min(u, v) for u, v in zip(u_low, low[m:], strict=True)]
+                u_high = [max(u, v) for u, v in zip(u_high, high[m:], strict=True)]
                 np.matmul(prop.outputs, block, out=first[:, cols])
             if not (T_low > 0.0 and prop.proves_valid(T_low, T_high, u_low, u_high)):
                 return None
