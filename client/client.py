@@ -7,8 +7,10 @@ neighbour lists, pair forces) while the server integrates, and fetch them after.
 
 from __future__ import annotations
 
+import contextlib
 import itertools
 import os
+import re
 import time
 from collections.abc import Iterable, Mapping
 from typing import Any
@@ -17,12 +19,19 @@ import numpy as np
 import zmq
 import zmq.auth
 from numpy.typing import ArrayLike
-from parscale.protocol.codec import decode_reply, encode_request
+from parscale.protocol.codec import decode_reply, decode_request, encode_request
 from parscale.protocol.errors import ErrorCode, ParscaleError
 from parscale.protocol.fields import BOUNDARY_FIELDS
 from parscale.protocol.messages import DEFAULT_ENDPOINT, PROTOCOL_VERSION, Op, Reply, Request
+from parscale.protocol.segment import SEGMENT_DIR, Segment
 
 DEFAULT_OUTPUTS = ("T_surface", "T_centre", "T_mean", "Q_surface")
+#: A request with at least this many bytes of arrays makes a client share memory with a
+#: server on its machine (``shared_memory``); once shared, all its arrays go that way.
+SHARE_MIN_BYTES = 64 * 1024
+#: Smallest area of a segment.
+SEGMENT_MIN_BYTES = 1 << 20
+_LOCAL = re.compile(r"(ipc|inproc)://|tcp://(127\.[0-9.]+|localhost|\[::1\]):")
 
 
 class ClientTimeout(TimeoutError):
@@ -60,6 +69,14 @@ class Client:
         (``NAME.key_secret``, which holds both keys); required with ``curve_server_key``.
     curve_public_key : bytes or str, optional
         This client's CURVE public key (Z85); read from the certificate file if not given.
+    shared_memory : bool, optional
+        Send and receive arrays through a memory segment shared with the server
+        (``attach``; protocol/README.md 2.5) instead of ZeroMQ frames: for large
+        arrays a round trip then costs about what an empty one does. ``None``
+        (default): once a request carries :data:`SHARE_MIN_BYTES` of arrays, if the
+        address is on this machine (``ipc://``, ``tcp://127.*``, ``localhost``) and
+        the server offers it; frames otherwise, and whenever sharing fails. ``True``:
+        the same, but failing to share raises. ``False``: frames always.
 
     Raises
     ------
@@ -81,7 +98,8 @@ class Client:
                  routing_id: bytes | None = None,
                  curve_server_key: bytes | str | os.PathLike | None = None,
                  curve_secret_key: bytes | str | os.PathLike | None = None,
-                 curve_public_key: bytes | str | None = None) -> None:
+                 curve_public_key: bytes | str | None = None,
+                 shared_memory: bool | None = None) -> None:
         self.address = address
         self.timeout = float(timeout)
         self.retries = int(retries)
@@ -94,12 +112,34 @@ class Client:
         self.server_info: dict[str, Any] = {}
         self.last_step_info: dict[str, Any] = {}
         self._pending: PendingStep | None = None
+        self._segment: Segment | None = None
+        self._reply_need = 0          # bytes of the last reply that came as frames
+        self._share_required = shared_memory is True
+        self._share = False           # decided once the server said whether it offers it
         try:
             self.server_info = self.call(Op.HELLO, {"protocol": PROTOCOL_VERSION,
                                                     "client": name}).params
+            self._share = shared_memory is not False and self._can_share()
         except BaseException:
             self.close()
             raise
+
+    @property
+    def shares_memory(self) -> bool:
+        """Whether arrays currently travel through a segment shared with the server."""
+        return self._segment is not None
+
+    def _can_share(self) -> bool:
+        """Whether this client may share memory with its server (raises if required)."""
+        reasons = [why for failed, why in (
+            (not self.server_info.get("shared_memory"), "the server does not offer it"),
+            (SEGMENT_DIR is None, "this machine has no /dev/shm"),
+            (not _LOCAL.match(self.address), f"{self.address} is not on this machine"))
+            if failed]
+        if reasons and self._share_required:
+            raise ParscaleError(ErrorCode.INVALID_VALUE, "cannot share memory: "
+                                + "; ".join(reasons), "shared_memory")
+        return not reasons
 
     # -- plumbing ----------------------------------------------------------------
     def _connect(self) -> zmq.Socket:
@@ -118,10 +158,13 @@ class Client:
         Replies still queued on the old socket are lost. The request counter goes on, so
         re-sending a request after a reconnect reuses its id: with a stable
         ``routing_id`` the server answers it from its reply cache, without one it is a
-        new client's request (a repeated ``step`` is then refused with TIME_MISMATCH).
+        new client's request (a repeated ``step`` is then refused with TIME_MISMATCH,
+        and a shared segment is attached anew when next needed).
         """
         self.socket.close()
         self.socket = self._connect()
+        if self.routing_id is None:
+            self._drop_segment()
 
     def call(self, op: Op | str, params: Mapping[str, Any] | None = None,
              arrays: Mapping[str, np.ndarray] | None = None) -> Reply:
@@ -133,13 +176,65 @@ class Client:
         return self._receive(*self._send(op, params, arrays))
 
     def _send(self, op: Op | str, params: Mapping[str, Any] | None,
-              arrays: Mapping[str, np.ndarray] | None) -> tuple[Request, list]:
+              arrays: Mapping[str, np.ndarray] | None, copy: bool = False
+              ) -> tuple[Request, list]:
+        """Send a request; ``copy``: the frames must not refer to the caller's arrays."""
         if self._pending is not None:
             self._pending._settle()
         request = Request(op, next(self._req), dict(params or {}), dict(arrays or {}))
-        frames = encode_request(request)
+        if self._share and request.arrays:
+            self._share_enough(request.arrays)
+        frames = encode_request(request, self._segment.request_area
+                                if self._segment is not None else None)
+        if copy and len(frames) > 1:     # (arrays in the segment are copies already)
+            frames = [frames[0], *(bytes(f) for f in frames[1:])]
         self.socket.send_multipart(frames, copy=False)
         return request, frames
+
+    def _share_enough(self, arrays: Mapping[str, np.ndarray]) -> None:
+        """Attach a segment (anew, larger) if these arrays or the last reply need one."""
+        need = sum(np.asarray(a).nbytes + 64 for a in arrays.values())
+        segment = self._segment
+        if segment is None and need < SHARE_MIN_BYTES:
+            return
+        have = (0, 0) if segment is None else (segment.request_bytes, segment.reply_bytes)
+        if need <= have[0] and self._reply_need <= have[1]:
+            return
+        request_bytes = max(have[0], _area_size(need))
+        self._attach(request_bytes, max(have[1], request_bytes, _area_size(self._reply_need)))
+
+    def _attach(self, request_bytes: int, reply_bytes: int) -> None:
+        """Share a new segment of these area sizes; on failure go on with frames."""
+        self._reply_need = 0
+        try:
+            segment = Segment.create(request_bytes, reply_bytes)
+        except OSError as exc:
+            return self._no_share(f"cannot create a segment of {request_bytes + reply_bytes} "
+                                  f"bytes: {exc}")
+        try:
+            self.call(Op.ATTACH, {"path": segment.path, "request_bytes": request_bytes,
+                                  "reply_bytes": reply_bytes})
+        except ParscaleError as err:
+            segment.close()
+            return self._no_share(f"the server refused the segment: {err}")
+        except BaseException:
+            segment.close()
+            raise
+        finally:
+            segment.unlink()      # both peers hold it now (or the attach failed)
+        self._drop_segment()
+        self._segment = segment
+
+    def _no_share(self, why: str) -> None:
+        if self._share_required:
+            raise ParscaleError(ErrorCode.INVALID_VALUE, f"cannot share memory: {why}",
+                                "shared_memory")
+        self._share = False
+
+    def _drop_segment(self) -> None:
+        if self._segment is not None:
+            self._segment.close()
+            self._segment = None
 
     def _receive(self, request: Request, frames: list) -> Reply:
         """The reply to ``request`` (already sent once), re-sending it up to ``retries`` times."""
@@ -147,24 +242,54 @@ class Client:
             if attempt:
                 self.socket.send_multipart(frames, copy=False)
             reply = self._wait(request.req)
+            if reply is not None and not reply.ok and self._segment is not None and \
+                    len(frames) == 1 and reply.error.code is ErrorCode.MALFORMED and \
+                    "no shared-memory segment" in reply.error.message:
+                # a server that lost the segment (restarted, say): the same request as frames
+                frames = self._unshare(frames)
+                self.socket.send_multipart(frames, copy=False)
+                reply = self._wait(request.req)
             if reply is not None:
                 return reply.raise_for_error()
         raise ClientTimeout(f"no reply to {request.op.value!r} (request {request.req}) from "
                             f"{self.address} within {self.timeout} s")
 
+    def _unshare(self, frames: list) -> list:
+        """The request sent in ``frames`` re-encoded with its arrays as frames; no segment."""
+        request = decode_request(frames, area=self._segment.request_area)
+        self._drop_segment()
+        return encode_request(request)
+
     def _wait(self, req: int) -> Reply | None:
         deadline_ms = int(self.timeout * 1000)
+        area = None if self._segment is None else self._segment.reply_area
         while self.socket.poll(deadline_ms, zmq.POLLIN):
-            reply = decode_reply(self.socket.recv_multipart(copy=False))
+            frames = self.socket.recv_multipart(copy=False)
+            reply = decode_reply(frames, area=area)
+            if area is not None and len(frames) > 1:   # did not fit: a larger area next time
+                self._reply_need = max(self._reply_need,
+                                       sum(len(f) + 64 for f in frames[1:]))
             if reply.req == req or reply.req == -1:
                 return reply
             # a late reply to an earlier, timed-out request: drop it
         return None
 
     def close(self) -> None:
-        """Close the socket (and the context if the client made it)."""
+        """Close the socket (and the context if the client made it).
+
+        With a shared segment, a ``detach`` is sent first, waiting at most 0.1 s for its
+        reply (the server unmaps the segment; it would also once it forgets this client).
+        """
         if not self.socket.closed:
+            if self._segment is not None and self._pending is None:
+                with contextlib.suppress(zmq.ZMQError, ParscaleError):
+                    self.socket.send_multipart(encode_request(Request(Op.DETACH,
+                                                                      next(self._req))),
+                                               flags=zmq.NOBLOCK)
+                    if self.socket.poll(100, zmq.POLLIN):
+                        self.socket.recv_multipart()
             self.socket.close()
+        self._drop_segment()
         if self._own_context:
             self.context.term()
 
@@ -248,9 +373,8 @@ class Client:
         >>> out = pending.result()
 
         """
-        params, arrays = self._step_request(t, dt, ids, outputs, boundary)
-        request, frames = self._send(Op.STEP, params,
-                                     {name: a.copy() for name, a in arrays.items()})
+        request, frames = self._send(Op.STEP, *self._step_request(t, dt, ids, outputs,
+                                                                  boundary), copy=True)
         self._pending = PendingStep(self, request, frames)
         return self._pending
 
@@ -352,6 +476,11 @@ class PendingStep:
         self._received, self._frames = True, None
         if client._pending is self:
             client._pending = None
+
+
+def _area_size(need: int) -> int:
+    """An area for ``need`` bytes with room to grow: a power of two, at least 1 MiB."""
+    return max(SEGMENT_MIN_BYTES, 1 << (max(int(need * 1.25), 1) - 1).bit_length())
 
 
 def _check_routing_id(routing_id: bytes | None) -> bytes | None:

@@ -17,6 +17,11 @@ it looks at any content or builds any array:
 and only then wraps each frame with :func:`numpy.frombuffer` (zero-copy,
 read-only). Every failure is a :class:`~parscale.protocol.errors.ParscaleError`;
 nothing else escapes, whatever the bytes.
+
+Peers on one machine may share a memory area (:mod:`parscale.protocol.segment`): an
+array declared ``[name, dtype, shape, offset]`` lies in the area at that byte offset
+and has no frame. The encoder puts arrays there when given an area they fit in; the
+decoder checks the offset (aligned, inside the area) and copies the array out.
 """
 
 from __future__ import annotations
@@ -36,6 +41,7 @@ from parscale.protocol.messages import (
     as_op,
     error_reply,
 )
+from parscale.protocol.segment import ALIGN
 
 __all__ = [
     "DEFAULT_MAX_BYTES",
@@ -158,8 +164,21 @@ def _frame(arr: np.ndarray) -> bytes | memoryview:
     return memoryview(flat) if flat.nbytes >= ZERO_COPY_BYTES else flat.tobytes()
 
 
+def _lay_out(wire: dict[str, np.ndarray], area: memoryview | None) -> list[int] | None:
+    """Offsets of the arrays packed into ``area`` (aligned), or None if they do not fit."""
+    if area is None or not wire:
+        return None
+    offsets, end = [], 0
+    for a in wire.values():
+        start = -(-end // ALIGN) * ALIGN
+        offsets.append(start)
+        end = start + a.nbytes
+    return offsets if end <= area.nbytes else None
+
+
 def _encode(header: dict[str, Any], params: Mapping[str, Any],
-            arrays: Mapping[str, Any]) -> list[bytes | memoryview]:
+            arrays: Mapping[str, Any], area: memoryview | None = None
+            ) -> list[bytes | memoryview]:
     if not isinstance(params, Mapping):
         raise ParscaleError(ErrorCode.INVALID_VALUE,
                             f"expected a map of parameters, got {_type_name(params)}", "params")
@@ -168,6 +187,11 @@ def _encode(header: dict[str, Any], params: Mapping[str, Any],
     wire = {name: _wire_array(name, value) for name, value in arrays.items()}
     header["params"] = _plain(dict(params), "")
     header["arrays"] = [[name, a.dtype.str, list(a.shape)] for name, a in wire.items()]
+    offsets = _lay_out(wire, area)
+    if offsets is not None:
+        for spec, a, offset in zip(header["arrays"], wire.values(), offsets, strict=True):
+            np.frombuffer(area, np.uint8, a.nbytes, offset)[:] = a.reshape(-1).view(np.uint8)
+            spec.append(offset)
     try:
         packed = msgpack.packb(header, use_bin_type=True)
     except (TypeError, ValueError, OverflowError) as exc:  # pragma: no cover - _plain guards
@@ -176,6 +200,8 @@ def _encode(header: dict[str, Any], params: Mapping[str, Any],
         raise ParscaleError(ErrorCode.TOO_LARGE,
                             f"expected a header of at most {MAX_HEADER_BYTES} bytes, got "
                             f"{len(packed)}", "header")
+    if offsets is not None:
+        return [packed]
     return [packed, *(_frame(a) for a in wire.values())]
 
 
@@ -191,7 +217,8 @@ def _check_v(v: object) -> int:
     return v
 
 
-def encode_request(request: Request) -> list[bytes | memoryview]:
+def encode_request(request: Request, area: memoryview | None = None
+                   ) -> list[bytes | memoryview]:
     """Encode a request into frames.
 
     Arrays are converted to little-endian, C-contiguous form if needed (else
@@ -203,6 +230,10 @@ def encode_request(request: Request) -> list[bytes | memoryview]:
     request : Request
         The request. Its content is not checked against the op table (see
         :func:`~parscale.protocol.messages.validate_request`), only its encodability.
+    area : memoryview, optional
+        A shared-memory area (a segment's request area): if all arrays fit, they are
+        copied into it, each at an offset that is a multiple of
+        :data:`~parscale.protocol.segment.ALIGN`, and the message is the header alone.
 
     Returns
     -------
@@ -219,11 +250,11 @@ def encode_request(request: Request) -> list[bytes | memoryview]:
     """
     header = {"v": _check_v(request.v), "op": as_op(request.op).value,
               "req": _check_req(request.req, 0)}
-    return _encode(header, request.params, request.arrays)
+    return _encode(header, request.params, request.arrays, area)
 
 
-def encode_reply(reply: Reply) -> list[bytes | memoryview]:
-    """Encode a reply into frames (see :func:`encode_request` for arrays).
+def encode_reply(reply: Reply, area: memoryview | None = None) -> list[bytes | memoryview]:
+    """Encode a reply into frames (see :func:`encode_request` for arrays and ``area``).
 
     An error carrying more than :data:`MAX_ERROR_IDS` ids is cut to the first
     ones, and its message says how many there were.
@@ -232,6 +263,8 @@ def encode_reply(reply: Reply) -> list[bytes | memoryview]:
     ----------
     reply : Reply
         The reply; ``error`` must be set exactly when ``ok`` is false.
+    area : memoryview, optional
+        A segment's reply area, as for :func:`encode_request`.
 
     Returns
     -------
@@ -257,7 +290,7 @@ def encode_reply(reply: Reply) -> list[bytes | memoryview]:
                                  f"{len(error['ids'])})")
             error["ids"] = error["ids"][:MAX_ERROR_IDS]
         header["error"] = error
-    return _encode(header, reply.params, reply.arrays)
+    return _encode(header, reply.params, reply.arrays, area)
 
 
 # ---------------------------------------------------------------------------
@@ -321,17 +354,21 @@ def _check_plain(value: Any, path: str, depth: int = 0) -> None:
                          f"{_type_name(value)}", path or "params")
 
 
-def _array_specs(declared: object) -> list[tuple[str, np.dtype, tuple[int, ...]]]:
+Spec = tuple[str, np.dtype, tuple[int, ...], int | None]
+
+
+def _array_specs(declared: object) -> list[Spec]:
+    """``(name, dtype, shape, offset)`` per declared array; offset None for a frame."""
     if not isinstance(declared, list):
         raise _malformed(f"expected a list of [name, dtype, shape], got {_type_name(declared)}",
                          "arrays")
-    specs: list[tuple[str, np.dtype, tuple[int, ...]]] = []
+    specs: list[Spec] = []
     seen: set[str] = set()
     for i, entry in enumerate(declared):
-        if not isinstance(entry, list) or len(entry) != 3:
-            raise _malformed(f"expected arrays[{i}] to be [name, dtype, shape], got {entry!r}",
-                             "arrays")
-        name, dtype, shape = entry
+        if not isinstance(entry, list) or len(entry) not in (3, 4):
+            raise _malformed(f"expected arrays[{i}] to be [name, dtype, shape] or [name, "
+                             f"dtype, shape, offset], got {entry!r}", "arrays")
+        name, dtype, shape = entry[:3]
         if not isinstance(name, str) or not name:
             raise _malformed(f"expected arrays[{i}] to have a non-empty str name, got {name!r}",
                              "arrays")
@@ -347,31 +384,58 @@ def _array_specs(declared: object) -> list[tuple[str, np.dtype, tuple[int, ...]]
             raise ParscaleError(ErrorCode.SHAPE_MISMATCH,
                                 f"expected a shape of at most {MAX_NDIM} non-negative ints, "
                                 f"got {shape!r}", name)
-        specs.append((name, np.dtype(dtype), tuple(shape)))
+        offset = entry[3] if len(entry) == 4 else None
+        if offset is not None and not (_is_int(offset) and offset >= 0 and
+                                       offset % ALIGN == 0):
+            raise _malformed(f"expected a shared-memory offset that is a non-negative "
+                             f"multiple of {ALIGN}, got {offset!r}", name)
+        specs.append((name, np.dtype(dtype), tuple(shape), offset))
     return specs
 
 
-def _arrays(specs: list[tuple[str, np.dtype, tuple[int, ...]]], frames: list[object],
-            max_bytes: int) -> dict[str, np.ndarray]:
-    """Check sizes, frame count and frame lengths, then wrap each frame (zero-copy)."""
-    sizes = [math.prod(shape) * dtype.itemsize for _, dtype, shape in specs]  # Python ints
+def _arrays(specs: list[Spec], frames: list[object], max_bytes: int,
+            area: memoryview | None) -> dict[str, np.ndarray]:
+    """Check sizes, frame count, frame lengths and area bounds, then wrap or copy each array.
+
+    A frame is wrapped (zero-copy); an array in the shared area is copied out, so
+    that what the peer writes there later changes nothing.
+    """
+    sizes = [math.prod(shape) * dtype.itemsize for _, dtype, shape, _ in specs]  # Python ints
     if sum(sizes) > max_bytes:
         largest = specs[sizes.index(max(sizes))][0]
         raise ParscaleError(ErrorCode.TOO_LARGE,
                             f"expected at most {max_bytes} bytes of arrays, got {sum(sizes)} "
                             f"declared (largest: {largest!r})", largest)
-    if len(frames) != 1 + len(specs):
-        raise _malformed(f"expected {1 + len(specs)} frames (the header and one per declared "
-                         f"array), got {len(frames)}", "arrays")
-    views = [_buffer(f, i) for i, f in enumerate(frames[1:], start=1)]
-    for (name, dtype, shape), size, view in zip(specs, sizes, views, strict=True):
-        if view.nbytes != size:
+    framed = [s for s in specs if s[3] is None]
+    if len(frames) != 1 + len(framed):
+        raise _malformed(f"expected {1 + len(framed)} frames (the header and one per declared "
+                         f"array not in shared memory), got {len(frames)}", "arrays")
+    views = iter([_buffer(f, i) for i, f in enumerate(frames[1:], start=1)])
+    placed = []
+    for (name, dtype, shape, offset), size in zip(specs, sizes, strict=True):
+        if offset is None:
+            view = next(views)
+            if view.nbytes != size:
+                raise ParscaleError(ErrorCode.SHAPE_MISMATCH,
+                                    f"expected {size} bytes (shape {list(shape)} of "
+                                    f"{dtype.str}, {dtype.itemsize} bytes each), got "
+                                    f"{view.nbytes}", name)
+        elif area is None:
+            raise _malformed("expected a frame: no shared-memory segment is attached "
+                             "(attach one first, or declare [name, dtype, shape])", name)
+        elif offset + size > area.nbytes:
             raise ParscaleError(ErrorCode.SHAPE_MISMATCH,
-                                f"expected {size} bytes (shape {list(shape)} of {dtype.str}, "
-                                f"{dtype.itemsize} bytes each), got {view.nbytes}", name)
+                                f"expected bytes [{offset}, {offset + size}) inside the "
+                                f"shared area of {area.nbytes} bytes", name)
+        else:
+            view = None
+        placed.append(view)
     out = {}
-    for (name, dtype, shape), view in zip(specs, views, strict=True):
-        arr = np.frombuffer(view, dtype=dtype).reshape(shape)
+    for (name, dtype, shape, offset), size, view in zip(specs, sizes, placed, strict=True):
+        if view is None:
+            arr = np.frombuffer(area, np.uint8, size, offset).view(dtype).reshape(shape).copy()
+        else:
+            arr = np.frombuffer(view, dtype=dtype).reshape(shape)
         arr.flags.writeable = False
         out[name] = arr
     return out
@@ -403,7 +467,8 @@ def _envelope(header: dict[str, Any], reply: bool) -> ParscaleError | None:
     return _error(header.get("error"))
 
 
-def _decode(frames: object, max_bytes: int, reply: bool) -> Request | Reply:
+def _decode(frames: object, max_bytes: int, reply: bool,
+            area: memoryview | None = None) -> Request | Reply:
     frame_list = _frames(frames)
     header = _unpack_header(frame_list[0])
     if "v" not in header:
@@ -416,7 +481,7 @@ def _decode(frames: object, max_bytes: int, reply: bool) -> Request | Reply:
             raise _malformed(f"expected a map, got {_type_name(params)}", "params")
         _check_plain(params, "")
         specs = _array_specs(header.get("arrays", []))
-        arrays = _arrays(specs, frame_list, max_bytes)
+        arrays = _arrays(specs, frame_list, max_bytes, area)
         # framing has passed: now the content
         if reply:
             return Reply(header["op"], header["req"], header["ok"], params, arrays, error, v)
@@ -430,7 +495,8 @@ def _decode(frames: object, max_bytes: int, reply: bool) -> Request | Reply:
                             "v") from None
 
 
-def decode_request(frames: Sequence[object], max_bytes: int = DEFAULT_MAX_BYTES) -> Request:
+def decode_request(frames: Sequence[object], max_bytes: int = DEFAULT_MAX_BYTES,
+                   area: memoryview | None = None) -> Request:
     """Decode a request, checking all framing before any content.
 
     Parameters
@@ -439,13 +505,16 @@ def decode_request(frames: Sequence[object], max_bytes: int = DEFAULT_MAX_BYTES)
         ``[header, array frames...]`` (bytes, bytearray, memoryview, zmq.Frame, ...).
     max_bytes : int
         Limit on the declared bytes of all arrays together.
+    area : memoryview, optional
+        The sender's shared-memory area (a segment's request area), for arrays declared
+        with an offset; without one such arrays are MALFORMED.
 
     Returns
     -------
     Request
         With ``v`` as sent: the caller checks it with
         :func:`~parscale.protocol.messages.check_version`. Arrays are read-only
-        views of the frames.
+        views of the frames (copies of what lay in ``area``).
 
     Raises
     ------
@@ -455,10 +524,11 @@ def decode_request(frames: Sequence[object], max_bytes: int = DEFAULT_MAX_BYTES)
         rest does not decode as this one. Never any other exception.
 
     """
-    return _decode(frames, max_bytes, reply=False)  # type: ignore[return-value]
+    return _decode(frames, max_bytes, reply=False, area=area)  # type: ignore[return-value]
 
 
-def decode_reply(frames: Sequence[object], max_bytes: int = DEFAULT_MAX_BYTES) -> Reply:
+def decode_reply(frames: Sequence[object], max_bytes: int = DEFAULT_MAX_BYTES,
+                 area: memoryview | None = None) -> Reply:
     """Decode a reply, checking all framing before any content.
 
     Parameters
@@ -467,6 +537,8 @@ def decode_reply(frames: Sequence[object], max_bytes: int = DEFAULT_MAX_BYTES) -
         ``[header, array frames...]``.
     max_bytes : int
         Limit on the declared bytes of all arrays together.
+    area : memoryview, optional
+        The segment's reply area, for arrays declared with an offset.
 
     Returns
     -------
@@ -482,7 +554,7 @@ def decode_reply(frames: Sequence[object], max_bytes: int = DEFAULT_MAX_BYTES) -
         (see :meth:`~parscale.protocol.messages.Reply.raise_for_error`).
 
     """
-    return _decode(frames, max_bytes, reply=True)  # type: ignore[return-value]
+    return _decode(frames, max_bytes, reply=True, area=area)  # type: ignore[return-value]
 
 
 def _error(error: object) -> ParscaleError:

@@ -45,6 +45,8 @@ class Op(str, Enum):  # noqa: UP042 - the wire value is the str; StrEnum changes
     STATS = "stats"
     PING = "ping"
     SHUTDOWN = "shutdown"
+    ATTACH = "attach"
+    DETACH = "detach"
 
 
 def as_op(op: Op | str) -> Op:
@@ -360,7 +362,9 @@ OPS: dict[Op, OpSpec] = _ops(
                    Param("client", Kind.STR, False, doc="free-form client name, for logs")),
            reply_params=(Param("server", Kind.STR, doc='always "parscale"'),
                          Param("protocol", Kind.INT, doc="protocol version the server speaks"),
-                         Param("scene", Kind.MAP, doc="the scene the server runs"))),
+                         Param("scene", Kind.MAP, doc="the scene the server runs"),
+                         Param("shared_memory", Kind.BOOL, False,
+                               doc="whether the server accepts `attach` (2.5)"))),
     OpSpec(Op.ADD, "Add new particles.",
            params=(Param("time", Kind.FLOAT, False, "s",
                          "start time of every new particle (default 0)"),),
@@ -412,6 +416,17 @@ OPS: dict[Op, OpSpec] = _ops(
                                "skipped or lumped in their last step)"))),
     OpSpec(Op.PING, "Liveness check; changes nothing."),
     OpSpec(Op.SHUTDOWN, "Ask the server to stop after replying."),
+    OpSpec(Op.ATTACH, "Share a memory segment with the server (same machine, same user): "
+           "arrays declared with an offset then travel through it (2.5).",
+           params=(Param("path", Kind.STR, doc="the segment file, /dev/shm/parscale-<32 hex "
+                         "digits>, created by the client"),
+                   Param("request_bytes", Kind.INT, unit="B",
+                         doc="size of the request area (the file's first bytes)"),
+                   Param("reply_bytes", Kind.INT, unit="B",
+                         doc="size of the reply area (the rest of the file)")),
+           reply_params=(Param("request_bytes", Kind.INT, unit="B", doc="as requested"),
+                         Param("reply_bytes", Kind.INT, unit="B", doc="as requested"))),
+    OpSpec(Op.DETACH, "Stop sharing memory: the server unmaps this client's segment."),
 )
 
 

@@ -105,6 +105,10 @@ def _build_parser() -> argparse.ArgumentParser:
     serve.add_argument("--curve-allowed", type=Path, metavar="DIR",
                        help="directory of the client public keys (*.key) the server admits; "
                        "any other client gets no reply")
+    serve.add_argument("--no-shared-memory", action="store_true",
+                       help="refuse 'attach': clients on this machine then send their arrays "
+                       "as ZeroMQ frames too (default: they may share a /dev/shm segment, "
+                       "checked to be this user's file)")
     serve.add_argument("--log-level", default="INFO",
                        choices=("DEBUG", "INFO", "WARNING", "ERROR"), help="stderr log level")
 
@@ -150,7 +154,7 @@ def _serve(args: argparse.Namespace) -> int:
 
     from parscale.server.case import Case, example_path
     from parscale.server.checkpoint import Checkpointer, restore_system
-    from parscale.server.clients import ClientTable
+    from parscale.server.clients import ClientTable, SegmentTable
     from parscale.server.handler import RequestHandler
     from parscale.server.scene import Scene
     from parscale.server.service import Service, ServiceOptions
@@ -176,7 +180,9 @@ def _serve(args: argparse.Namespace) -> int:
                              curve_secret_key=args.curve_secret_key,
                              curve_allowed=args.curve_allowed)
     handler = RequestHandler(system, ClientTable(timeout=args.client_timeout),
-                             max_bytes=options.max_message_bytes, checkpointer=checkpointer)
+                             max_bytes=options.max_message_bytes, checkpointer=checkpointer,
+                             segments=SegmentTable(not args.no_shared_memory,
+                                                   options.max_message_bytes))
     service = Service(handler, options)
     service.install_signal_handlers()
     service.serve_forever()

@@ -27,7 +27,7 @@ from parscale.protocol.messages import (
     validate_request,
 )
 from parscale.server.checkpoint import Checkpointer
-from parscale.server.clients import ClientRecord, ClientTable, ReplyCache
+from parscale.server.clients import ClientRecord, ClientTable, ReplyCache, SegmentTable
 from parscale.server.system import ParticleSystem
 
 log = logging.getLogger("parscale.server")
@@ -51,17 +51,21 @@ class RequestHandler:
     checkpointer : Checkpointer, optional
         Where and when checkpoints are written (default: only where a ``checkpoint``
         request says).
+    segments : SegmentTable, optional
+        The clients' shared-memory segments (default: accepted where /dev/shm exists).
 
     """
 
     def __init__(self, system: ParticleSystem, clients: ClientTable | None = None,
                  cache: ReplyCache | None = None, max_bytes: int = 1 << 30,
-                 checkpointer: Checkpointer | None = None) -> None:
+                 checkpointer: Checkpointer | None = None,
+                 segments: SegmentTable | None = None) -> None:
         self.system = system
         self.checkpointer = checkpointer if checkpointer is not None else Checkpointer()
         self.clients = clients if clients is not None else ClientTable()
         self.cache = cache if cache is not None else ReplyCache()
         self.max_bytes = int(max_bytes)
+        self.segments = segments if segments is not None else SegmentTable(True, max_bytes)
         self.stop_requested = False
         self.requests: dict[str, int] = {}
         self.errors: dict[str, int] = {}
@@ -74,25 +78,31 @@ class RequestHandler:
             Op.HELLO: self._hello, Op.ADD: self._add, Op.REMOVE: self._remove,
             Op.STEP: self._step, Op.GET: self._get, Op.SET: self._set,
             Op.CHECKPOINT: self._checkpoint, Op.STATS: self._stats, Op.PING: self._ping,
-            Op.SHUTDOWN: self._shutdown,
+            Op.SHUTDOWN: self._shutdown, Op.ATTACH: self._attach, Op.DETACH: self._detach,
         }
 
     def handle(self, identity: bytes, frames: Sequence[bytes]) -> list:
-        """Answer one message from client ``identity``; returns the reply frames."""
+        """Answer one message from client ``identity``; returns the reply frames.
+
+        With a segment attached, the client's arrays may lie in its request area and an
+        ok reply's arrays go into its reply area when they fit (else as frames).
+        """
         start = time.perf_counter()
         record = self.clients.seen(identity)
+        segment = self.segments.get(identity)
         try:
-            request = decode_request(frames, self.max_bytes)
+            request = decode_request(frames, self.max_bytes,
+                                     None if segment is None else segment.request_area)
         except ParscaleError as err:
             op, req = peek_header(frames)
             return self._refuse(record, op, req, err, start)
         # a retry repeats the header (op, req, params, array specs) byte for byte
         digest = hashlib.blake2b(bytes(frames[0]), digest_size=16).digest()
         cached = self.cache.get(identity, request.req, digest)
-        if cached is not None:
+        if cached is not None:   # as frames: the reply area may hold a later reply by now
             log.info("client %s: request %d retried, answered from cache", identity.hex(),
                      request.req)
-            return cached
+            return encode_reply(cached)
         try:
             check_version(request.v)
             validate_request(request)
@@ -106,8 +116,10 @@ class RequestHandler:
             err = ParscaleError(ErrorCode.INTERNAL, f"{type(exc).__name__}: {exc}")
             reply = self._error(record, request.op.value, err)
             reply.req = request.req
-        out = encode_reply(reply)
-        self.cache.put(identity, request.req, out, digest)
+        segment = self.segments.get(identity)    # (attach and detach change it)
+        out = encode_reply(reply, segment.reply_area if segment is not None and reply.ok
+                           else None)
+        self.cache.put(identity, request.req, reply, digest)
         self.requests[request.op.value] = self.requests.get(request.op.value, 0) + 1
         self.handle_time += time.perf_counter() - start
         return out
@@ -126,8 +138,9 @@ class RequestHandler:
         return error_reply(op, -1, err)
 
     def forget(self, identity: bytes) -> None:
-        """Drop cached replies of a client that is gone."""
+        """Drop cached replies and the segment of a client that is gone."""
         self.cache.forget(identity)
+        self.segments.detach(identity)
 
     # -- checkpoints outside requests -----------------------------------------------
     def after_reply(self) -> None:
@@ -210,7 +223,20 @@ class RequestHandler:
         record.name = str(request.params.get("client", ""))
         log.info("client %s (%s) connected", record.identity.hex(), record.name or "unnamed")
         return {"server": SERVER_NAME, "protocol": PROTOCOL_VERSION,
-                "scene": self.scene_summary()}, {}
+                "scene": self.scene_summary(), "shared_memory": self.segments.enabled}, {}
+
+    def _attach(self, request: Request, record: ClientRecord) -> Handled:
+        p = request.params
+        segment = self.segments.attach(record.identity, p["path"], p["request_bytes"],
+                                       p["reply_bytes"])
+        log.info("client %s (%s) shares memory: %s, %d + %d bytes", record.identity.hex(),
+                 record.name or "unnamed", segment.path, segment.request_bytes,
+                 segment.reply_bytes)
+        return {"request_bytes": segment.request_bytes, "reply_bytes": segment.reply_bytes}, {}
+
+    def _detach(self, request: Request, record: ClientRecord) -> Handled:
+        self.segments.detach(record.identity)
+        return {}, {}
 
     def _add(self, request: Request, record: ClientRecord) -> Handled:
         a = request.arrays
@@ -270,6 +296,7 @@ class RequestHandler:
             + self.socket_time,
             "deferred_steps": self.deferred_steps, "deferred_time": self.finish_time,
             "cache_hits": self.cache.hits, "clients": self.clients.summary(),
+            "shared_memory": self.segments.summary(),
             "checkpoint": self.checkpointer.summary(),
             **({"accuracy": s["accuracy"]} if "accuracy" in s else {}),
         }, {}

@@ -144,6 +144,7 @@ class Service:
         if not self.socket.closed:
             self.socket.close()
             log.info("parscale server stopped")
+        self.handler.segments.close()
         if self._auth is not None:
             self._auth.stop()
             self._auth = None

@@ -36,7 +36,8 @@ from parscale.server.system import SPECIES_OUTPUTS, ParticleSystem
 
 NODES = 6
 HELD = np.array([0, 7, 14, 21, 28, 35], np.int64)   # ids 0, 7, 14 at t = 1 ms, the rest at 0
-READ_ONLY = {Op.HELLO, Op.GET, Op.STATS, Op.PING, Op.SHUTDOWN, Op.CHECKPOINT}
+READ_ONLY = {Op.HELLO, Op.GET, Op.STATS, Op.PING, Op.SHUTDOWN, Op.CHECKPOINT, Op.ATTACH,
+             Op.DETACH}   # (attach and detach map and unmap memory, never particles)
 # the ops that may change particle state when they succeed: add, remove, step, set
 assert READ_ONLY | {Op.ADD, Op.REMOVE, Op.STEP, Op.SET} == set(Op)
 

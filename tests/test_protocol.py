@@ -102,6 +102,9 @@ REQUESTS: dict[Op, Request] = {
     Op.STATS: Request(Op.STATS, 6),
     Op.PING: Request(Op.PING, 7),
     Op.SHUTDOWN: Request(Op.SHUTDOWN, 2**63 - 1),
+    Op.ATTACH: Request(Op.ATTACH, 9, {"path": "/dev/shm/parscale-" + "0f" * 16,
+                                      "request_bytes": 1 << 20, "reply_bytes": 1 << 21}),
+    Op.DETACH: Request(Op.DETACH, 10),
 }
 
 OUTPUTS = {name: (PROFILE if f.shape == "n,M" else np.array([1.0, 2.0, 3.0]) * (k + 1))
@@ -121,6 +124,8 @@ REPLIES: dict[Op, Reply] = {
     Op.STATS: Reply(Op.STATS, 6, params={"particles": 3, "steps": 10, "methods": {}}),
     Op.PING: Reply(Op.PING, 7),
     Op.SHUTDOWN: Reply(Op.SHUTDOWN, 2**63 - 1),
+    Op.ATTACH: Reply(Op.ATTACH, 9, params={"request_bytes": 1 << 20, "reply_bytes": 1 << 21}),
+    Op.DETACH: Reply(Op.DETACH, 10),
 }
 
 
@@ -634,14 +639,17 @@ def test_validate_request_accepts_variants():
 
 
 def test_protocol_package_is_pure():
+    """No sockets, no ZeroMQ, no server: only the segment module maps files (os, mmap)."""
     allowed = {"__future__", "collections", "dataclasses", "difflib", "enum", "math", "typing",
                "msgpack", "numpy", "parscale"}
+    allowed_in = {"segment.py": {"mmap", "os", "pathlib", "re", "secrets", "stat"}}
     for path in PROTOCOL_DIR.glob("*.py"):
         for node in ast.walk(ast.parse(path.read_text())):
             names = ([a.name for a in node.names] if isinstance(node, ast.Import)
                      else [node.module or ""] if isinstance(node, ast.ImportFrom) else [])
             for name in names:
-                assert name.split(".")[0] in allowed, f"{path.name} imports {name}"
+                assert name.split(".")[0] in allowed | allowed_in.get(path.name, set()), \
+                    f"{path.name} imports {name}"
 
 
 def render_fields() -> str:

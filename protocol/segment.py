@@ -1,0 +1,171 @@
+"""Shared-memory segments: the arrays of a client and a server on one machine, without frames.
+
+A segment is one file in a shared-memory directory (``/dev/shm``), mapped by both
+peers and split into a *request area* (the client writes its request's arrays,
+the server reads them) and a *reply area* (the server writes, the client reads).
+The messages still travel over ZeroMQ, but an array in an area is declared in the
+header as ``[name, dtype, shape, offset]`` and sent as no frame at all: for large
+arrays the ZeroMQ copies and wake-ups of big frames are what a round trip costs.
+
+The client creates the file (:meth:`Segment.create`), the server maps it on an
+``attach`` request (:meth:`Segment.open`, which checks the name, owner, type and
+size), and the client then removes the name (:meth:`Segment.unlink`): the memory
+lives as long as either mapping, and nothing is left behind if a peer dies. Only
+one request is in flight per client, so the areas are never written by both at
+once; the receiver copies what it reads out of an area before using it.
+This module knows nothing of sockets or messages (the codec lays arrays out).
+"""
+
+from __future__ import annotations
+
+import mmap
+import os
+import re
+import secrets
+import stat
+from pathlib import Path
+
+from parscale.protocol.errors import ErrorCode, ParscaleError
+
+__all__ = ["ALIGN", "SEGMENT_DIR", "Segment", "segment_name_ok"]
+
+#: Where segments live: a RAM-backed directory on Linux; None where there is none.
+SEGMENT_DIR: Path | None = Path("/dev/shm") if Path("/dev/shm").is_dir() else None
+#: Every array in an area starts at a multiple of this many bytes.
+ALIGN = 64
+#: File names the server accepts: nothing but a client's random segment.
+NAME_PATTERN = re.compile(r"parscale-[0-9a-f]{32}\Z")
+
+
+def segment_name_ok(path: str) -> bool:
+    """Whether ``path`` names a segment file directly in :data:`SEGMENT_DIR`."""
+    if SEGMENT_DIR is None or not isinstance(path, str) or "\0" in path:
+        return False
+    p = Path(path)
+    return p.is_absolute() and p.parent == SEGMENT_DIR and \
+        NAME_PATTERN.match(p.name) is not None
+
+
+class Segment:
+    """One mapped segment file: a request area and a reply area (bytes).
+
+    Attributes
+    ----------
+    path : str
+        The file's path (removed from the directory once both peers hold it).
+    request_bytes, reply_bytes : int
+        Sizes of the two areas; the file holds the request area first.
+
+    """
+
+    def __init__(self, mapping: mmap.mmap | None, path: str, request_bytes: int,
+                 reply_bytes: int) -> None:
+        self._mapping = mapping
+        self.path = path
+        self.request_bytes = request_bytes
+        self.reply_bytes = reply_bytes
+        view = memoryview(mapping) if mapping is not None else memoryview(b"")
+        self._view = view
+        self.request_area = view[:request_bytes]
+        self.reply_area = view[request_bytes:request_bytes + reply_bytes]
+
+    @property
+    def bytes(self) -> int:
+        """Size of the whole segment."""
+        return self.request_bytes + self.reply_bytes
+
+    @classmethod
+    def create(cls, request_bytes: int, reply_bytes: int) -> Segment:
+        """A new segment file of the two sizes in :data:`SEGMENT_DIR`, mapped (client side).
+
+        Raises
+        ------
+        OSError
+            No shared-memory directory, or it cannot hold the file.
+
+        """
+        if SEGMENT_DIR is None:
+            raise OSError("no shared-memory directory (/dev/shm) on this machine")
+        path = str(SEGMENT_DIR / f"parscale-{secrets.token_hex(16)}")
+        size = request_bytes + reply_bytes
+        fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_EXCL | os.O_CLOEXEC, 0o600)
+        try:
+            os.ftruncate(fd, size)
+            os.posix_fallocate(fd, 0, size)   # the pages exist now: no SIGBUS when tmpfs is full
+            mapping = mmap.mmap(fd, size)
+        except BaseException:
+            os.close(fd)
+            os.unlink(path)
+            raise
+        os.close(fd)
+        return cls(mapping, path, request_bytes, reply_bytes)
+
+    @classmethod
+    def open(cls, path: object, request_bytes: object, reply_bytes: object,
+             max_bytes: int) -> Segment:
+        """Map a client's segment file (server side), checking everything first.
+
+        Parameters
+        ----------
+        path : str
+            Absolute path of a ``parscale-<32 hex digits>`` file in :data:`SEGMENT_DIR`.
+        request_bytes, reply_bytes : int
+            The areas' sizes; the file must be exactly their sum, each at most ``max_bytes``.
+        max_bytes : int
+            Largest area accepted (the server's message limit).
+
+        Raises
+        ------
+        ParscaleError
+            INVALID_VALUE naming ``path`` (no such directory, wrong name, missing file,
+            not a regular file, another owner, wrong size) or the size field.
+
+        """
+        for name, value in (("request_bytes", request_bytes), ("reply_bytes", reply_bytes)):
+            if not isinstance(value, int) or isinstance(value, bool) or \
+                    not 0 <= value <= max_bytes:
+                raise ParscaleError(ErrorCode.INVALID_VALUE, f"expected an int in [0, "
+                                    f"{max_bytes}] bytes, got {value!r}", name)
+        if SEGMENT_DIR is None:
+            raise ParscaleError(ErrorCode.INVALID_VALUE, "this server has no shared-memory "
+                                "directory (/dev/shm): send arrays as frames", "path")
+        if not segment_name_ok(path):
+            raise ParscaleError(ErrorCode.INVALID_VALUE, f"expected a path "
+                                f"{SEGMENT_DIR}/parscale-<32 hex digits>, got {path!r}", "path")
+        try:
+            fd = os.open(path, os.O_RDWR | os.O_NOFOLLOW | os.O_CLOEXEC)
+        except OSError as exc:
+            raise ParscaleError(ErrorCode.INVALID_VALUE, f"cannot open the segment {path!r} "
+                                f"({exc.strerror}); is the client on another machine or "
+                                "in another container? Send arrays as frames", "path") from None
+        try:
+            info = os.fstat(fd)
+            size = request_bytes + reply_bytes
+            problem = ("not a regular file" if not stat.S_ISREG(info.st_mode) else
+                       f"owned by uid {info.st_uid}, not this server's {os.geteuid()}"
+                       if info.st_uid != os.geteuid() else
+                       f"{info.st_size} bytes, not request_bytes + reply_bytes = {size}"
+                       if info.st_size != size else None)
+            if problem is not None:
+                raise ParscaleError(ErrorCode.INVALID_VALUE,
+                                    f"the segment {path!r} is {problem}", "path")
+            mapping = mmap.mmap(fd, size) if size else None
+        finally:
+            os.close(fd)
+        return cls(mapping, path, request_bytes, reply_bytes)
+
+    def unlink(self) -> None:
+        """Remove the file's name; the mappings keep the memory (idempotent)."""
+        try:
+            os.unlink(self.path)
+        except FileNotFoundError:
+            pass
+
+    def close(self) -> None:
+        """Unmap (idempotent). Arrays read out of the areas are copies and stay valid."""
+        self.request_area.release()
+        self.reply_area.release()
+        self._view.release()
+        if self._mapping is not None:
+            self._mapping.close()
+            self._mapping = None

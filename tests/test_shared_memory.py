@@ -1,0 +1,304 @@
+"""Arrays through a shared-memory segment (protocol/README.md 2.5): codec, server, client.
+
+The codec and handler tests map real segment files in /dev/shm; the client tests run a
+real ``parscale serve`` and compare a sharing client with one sending frames, bit for bit.
+"""
+
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from conftest import ServerProcess, make_system
+from parscale.client import Client, ErrorCode, ParscaleError
+from parscale.protocol.codec import decode_reply, decode_request, encode_reply, encode_request
+from parscale.protocol.messages import Op, Reply, Request
+from parscale.protocol.segment import ALIGN, SEGMENT_DIR, Segment
+from parscale.server.clients import SegmentTable
+from parscale.server.handler import RequestHandler
+
+pytestmark = pytest.mark.skipif(SEGMENT_DIR is None, reason="no /dev/shm on this machine")
+OUT = ["T_surface", "T_centre", "T_mean", "Q_surface"]
+
+
+def leftover_segments() -> set[str]:
+    return {p.name for p in SEGMENT_DIR.glob("parscale-*")}
+
+
+@pytest.fixture
+def segment():
+    seg = Segment.create(1 << 16, 1 << 16)
+    yield seg
+    seg.unlink()
+    seg.close()
+
+
+def step_request(req: int, ids: np.ndarray, t: float, T_fluid: np.ndarray) -> Request:
+    return Request(Op.STEP, req, {"t": t, "dt": 1e-3, "outputs": OUT},
+                   {"ids": ids, "T_fluid": T_fluid, "Q_contact": np.full(ids.size, 0.01)})
+
+
+# -- codec ----------------------------------------------------------------------------
+
+
+def test_arrays_in_an_area_round_trip_as_copies(segment):
+    arrays = {"ids": np.arange(5, dtype=np.int64), "radius": np.full(5, 1e-3),
+              "T_initial": np.linspace(300, 400, 5 * 7).reshape(5, 7)}
+    frames = encode_request(Request(Op.ADD, 4, {}, arrays), segment.request_area)
+    assert len(frames) == 1                               # the header alone
+    got = decode_request([bytes(frames[0])], area=segment.request_area)
+    for name, a in arrays.items():
+        assert got.arrays[name].dtype == a.dtype and got.arrays[name].shape == a.shape
+        np.testing.assert_array_equal(got.arrays[name], a)
+        assert not got.arrays[name].flags.writeable
+    np.frombuffer(segment.request_area, np.uint8)[:] = 0xFF  # the peer writes again
+    np.testing.assert_array_equal(got.arrays["radius"], 1e-3)  # what was read is a copy
+    header = decode_request([bytes(frames[0])], area=segment.request_area)  # (all NaN now)
+    assert np.isnan(header.arrays["radius"]).all()
+
+
+def test_offsets_are_aligned_and_too_large_arrays_go_as_frames(segment):
+    arrays = {"a": np.arange(3, dtype=np.int32), "b": np.arange(5.0), "c": np.zeros(0)}
+    frames = encode_reply(Reply(Op.GET, 1, arrays=arrays), segment.reply_area)
+    import msgpack
+    specs = msgpack.unpackb(frames[0])["arrays"]
+    assert [s[3] for s in specs] == [0, ALIGN, 2 * ALIGN]
+    big = {"T_profile": np.zeros((1 << 13) + 1)}           # 8 B more than the area
+    framed = encode_reply(Reply(Op.GET, 2, arrays=big), segment.reply_area)
+    assert len(framed) == 2
+    np.testing.assert_array_equal(decode_reply(framed).arrays["T_profile"], 0.0)
+
+
+@pytest.mark.parametrize("spec, code, field", [
+    (["ids", "<i8", [2], 0], ErrorCode.MALFORMED, "ids"),         # no area given
+])
+def test_an_offset_without_a_segment_is_malformed(spec, code, field):
+    import msgpack
+    header = msgpack.packb({"v": 1, "op": "remove", "req": 1, "arrays": [spec]})
+    with pytest.raises(ParscaleError) as info:
+        decode_request([header])
+    assert info.value.code == code and info.value.field == field
+    assert "no shared-memory segment is attached" in info.value.message
+
+
+@pytest.mark.parametrize("spec, frames, code", [
+    (["ids", "<i8", [2], 3], 0, ErrorCode.MALFORMED),              # not aligned
+    (["ids", "<i8", [2], -64], 0, ErrorCode.MALFORMED),            # negative
+    (["ids", "<i8", [2], "0"], 0, ErrorCode.MALFORMED),            # not an int
+    (["ids", "<i8", [2], 1 << 16], 0, ErrorCode.SHAPE_MISMATCH),   # past the end
+    (["ids", "<i8", [8193], 0], 0, ErrorCode.SHAPE_MISMATCH),      # runs past the end
+    (["ids", "<i8", [1 << 40], 0], 0, ErrorCode.TOO_LARGE),        # declared too large
+    (["ids", "<i8", [2], 0], 1, ErrorCode.MALFORMED),              # and a frame too many
+    (["ids", "<i8", [2], 0, 0], 0, ErrorCode.MALFORMED),           # five entries
+])
+def test_bad_offsets_are_refused_before_anything_is_read(segment, spec, frames, code):
+    import msgpack
+    header = msgpack.packb({"v": 1, "op": "remove", "req": 1, "arrays": [spec]})
+    with pytest.raises(ParscaleError) as info:
+        decode_request([header, *([b"\0" * 16] * frames)], max_bytes=1 << 30,
+                       area=segment.request_area)
+    assert info.value.code == code, info.value
+
+
+# -- segment files ----------------------------------------------------------------------
+
+
+def test_the_server_maps_only_a_clients_segment_file(segment, tmp_path):
+    def refused(path, request_bytes=1 << 16, reply_bytes=1 << 16, field="path"):
+        with pytest.raises(ParscaleError) as info:
+            Segment.open(path, request_bytes, reply_bytes, max_bytes=1 << 20)
+        assert info.value.code == ErrorCode.INVALID_VALUE and info.value.field == field
+        return info.value.message
+
+    opened = Segment.open(segment.path, 1 << 16, 1 << 16, max_bytes=1 << 20)
+    np.frombuffer(segment.request_area, np.uint8)[:4] = [1, 2, 3, 4]
+    assert bytes(opened.request_area[:4]) == b"\x01\x02\x03\x04"   # the same memory
+    opened.close()
+    assert "bytes, not" in refused(segment.path, 1 << 16, 1 << 15)   # wrong size
+    refused(segment.path, -1, 1 << 16, field="request_bytes")
+    refused(segment.path, 1 << 16, 1 << 21, field="reply_bytes")      # beyond the limit
+    refused(segment.path, True, 1 << 16, field="request_bytes")
+    refused(str(tmp_path / Path(segment.path).name))                  # another directory
+    refused(str(SEGMENT_DIR / "parscale-xyz"))                        # not a client's name
+    refused(str(SEGMENT_DIR / ".." / "shm" / Path(segment.path).name))
+    refused(7)
+    missing = str(SEGMENT_DIR / ("parscale-" + "ab" * 16))
+    assert "another machine" in refused(missing)
+    link = SEGMENT_DIR / ("parscale-" + "cd" * 16)
+    link.symlink_to(segment.path)
+    try:
+        refused(str(link))                                            # no symlinks
+    finally:
+        link.unlink()
+    directory = SEGMENT_DIR / ("parscale-" + "ef" * 16)
+    directory.mkdir()
+    try:
+        refused(str(directory), 0, 0)
+    finally:
+        directory.rmdir()
+    if os.geteuid() == 0:                                             # root can chown
+        os.chown(segment.path, 12345, -1)
+        assert "owned by uid 12345" in refused(segment.path)
+
+
+def test_unlinking_leaves_the_mappings(segment):
+    other = Segment.open(segment.path, 1 << 16, 1 << 16, max_bytes=1 << 20)
+    segment.unlink()
+    assert not Path(segment.path).exists()
+    np.frombuffer(other.reply_area, np.uint8)[-1] = 7
+    assert segment.reply_area[-1] == 7
+    other.close()
+    other.close()                                                     # idempotent
+
+
+# -- handler (no sockets) ------------------------------------------------------------
+
+
+def drive(handler: RequestHandler, request: Request, area_in=None, area_out=None) -> Reply:
+    frames = handler.handle(b"dem", [bytes(f) for f in encode_request(request, area_in)])
+    handler.after_reply()
+    return decode_reply([bytes(f) for f in frames], area=area_out), len(frames)
+
+
+def test_a_shared_step_equals_a_framed_one_and_a_retry_comes_as_frames(segment):
+    n = 300
+    shared, framed = (RequestHandler(make_system(8, n, T0=700.0)) for _ in range(2))
+    reply, _ = drive(shared, Request(Op.ATTACH, 1, {"path": segment.path,
+                                                    "request_bytes": 1 << 16,
+                                                    "reply_bytes": 1 << 16}))
+    assert reply.ok and reply.params == {"request_bytes": 1 << 16, "reply_bytes": 1 << 16}
+    rng = np.random.default_rng(1)
+    ids = rng.permutation(n)
+    for k in range(3):
+        request = step_request(10 + k, ids, k * 1e-3, rng.uniform(300, 900, n))
+        got, count = drive(shared, request, segment.request_area, segment.reply_area)
+        want, _ = drive(framed, request)
+        assert count == 1 and got.ok
+        for name in (*OUT, "failed_ids"):
+            np.testing.assert_array_equal(got.arrays[name], want.arrays[name])
+    retried, count = drive(shared, request, segment.request_area, segment.reply_area)
+    assert count > 1 and shared.cache.hits == 1        # frames: the area may hold newer data
+    for name in OUT:
+        np.testing.assert_array_equal(retried.arrays[name], want.arrays[name])
+    np.testing.assert_array_equal(shared.system.store.T, framed.system.store.T)
+    assert shared.segments.summary() == {"enabled": True, "segments": 1, "bytes": 1 << 17}
+
+
+def test_after_detach_offsets_are_refused_and_nothing_changes(segment):
+    handler = RequestHandler(make_system(6, 4))
+    drive(handler, Request(Op.ATTACH, 1, {"path": segment.path, "request_bytes": 1 << 16,
+                                          "reply_bytes": 1 << 16}))
+    assert drive(handler, Request(Op.DETACH, 2))[0].ok
+    before = handler.system.store.T.copy()
+    reply, _ = drive(handler, step_request(3, np.arange(4), 0.0, np.full(4, 900.0)),
+                     segment.request_area)
+    assert not reply.ok and reply.error.code == ErrorCode.MALFORMED
+    np.testing.assert_array_equal(handler.system.store.T, before)
+    handler.forget(b"dem")                             # (nothing left to unmap)
+    assert handler.segments.summary()["segments"] == 0
+
+
+def test_a_server_without_shared_memory_refuses_attach(segment):
+    handler = RequestHandler(make_system(6, 1), segments=SegmentTable(enabled=False))
+    assert drive(handler, Request(Op.HELLO, 1, {"protocol": 1}))[0].params[
+        "shared_memory"] is False
+    reply, _ = drive(handler, Request(Op.ATTACH, 2, {"path": segment.path,
+                                                     "request_bytes": 1 << 16,
+                                                     "reply_bytes": 1 << 16}))
+    assert reply.error.code == ErrorCode.INVALID_VALUE and reply.error.field == "path"
+
+
+# -- client and server over real sockets ------------------------------------------------
+
+
+def run_pair(address: str, n: int, steps: int, first_id: int = 0, **share):
+    """A sharing client and a framed one stepping equal particle sets on one server."""
+    rng = np.random.default_rng(5)
+    a, b = np.arange(n) + first_id, np.arange(n) + first_id + 10 * n
+    with Client(address, name="shares", **share) as c, \
+            Client(address, shared_memory=False, name="frames") as f:
+        c.add(a, 1e-3, 700.0)
+        f.add(b, 1e-3, 700.0)
+        for k in range(steps):
+            T_fluid = rng.uniform(300.0, 900.0, n)
+            pending = c.step_start(k * 1e-3, 1e-3, a, outputs=OUT, T_fluid=T_fluid,
+                                   Q_contact=0.01)
+            sent = T_fluid.copy()
+            T_fluid[:] = 1e6                              # the caller reuses its buffer
+            framed = f.step(k * 1e-3, 1e-3, b, outputs=OUT, T_fluid=sent, Q_contact=0.01)
+            shared = pending.result()
+            for name in OUT:
+                np.testing.assert_array_equal(shared[name], framed[name])
+        profiles = c.get(a, ["T_profile"])["T_profile"], f.get(b, ["T_profile"])["T_profile"]
+        np.testing.assert_array_equal(*profiles)
+        stats = c.stats()
+        assert c.shares_memory and not f.shares_memory
+    return stats
+
+
+def test_a_client_shares_memory_by_itself_and_gets_what_frames_get(tmp_path):
+    server = ServerProcess(tmp_path, nodes=12)
+    try:
+        before = leftover_segments()
+        stats = run_pair(server.address, 6000, 4)
+        shared = stats["shared_memory"]
+        assert shared["enabled"] and shared["segments"] == 1
+        assert shared["bytes"] >= 2 << 20      # profiles (576 kB) grew the reply area
+        assert leftover_segments() <= before   # no name left behind
+        with Client(server.address) as c:
+            deadline = time.monotonic() + 5
+            while c.stats()["shared_memory"]["segments"] and time.monotonic() < deadline:
+                time.sleep(0.05)               # (the closed client's detach)
+            assert c.stats()["shared_memory"]["segments"] == 0
+        assert "shares memory" in server.log()
+    finally:
+        assert server.stop() == 0
+
+
+def test_small_messages_stay_frames_and_ipc_shares_too(tmp_path):
+    server = ServerProcess(tmp_path, nodes=6, bind=f"ipc://{tmp_path}/ps.sock")
+    try:
+        with Client(server.address) as c:
+            c.add(np.arange(100), 1e-3, 500.0)
+            c.step(0.0, 1e-3, np.arange(100), T_fluid=900.0)
+            assert not c.shares_memory                  # 100 particles: not worth it
+        run_pair(server.address, 3000, 2, first_id=1000, shared_memory=True)
+    finally:
+        server.stop()
+
+
+def test_required_sharing_with_a_server_that_refuses_raises(tmp_path):
+    server = ServerProcess(tmp_path, nodes=6, extra=["--no-shared-memory"])
+    try:
+        with pytest.raises(ParscaleError) as info:
+            Client(server.address, shared_memory=True)
+        assert info.value.field == "shared_memory" and "does not offer" in info.value.message
+        with Client(server.address) as c:               # by default: frames, silently
+            c.add(np.arange(5000), 1e-3, 500.0)
+            c.step(0.0, 1e-3, np.arange(5000), T_fluid=900.0)
+            assert not c.shares_memory
+    finally:
+        server.stop()
+
+
+def test_a_restarted_server_gets_the_request_again_as_frames(tmp_path):
+    """The new server knows no segment: the client resends the refused request as frames,
+    then shares a new segment."""
+    n = 5000
+    first = ServerProcess(tmp_path, nodes=6, name="first")
+    address = first.address
+    with Client(address, timeout=20.0) as c:
+        c.add(np.arange(n), 1e-3, 500.0)
+        assert c.shares_memory
+        first.stop()
+        second = ServerProcess(tmp_path, nodes=6, bind=address, name="second")
+        try:
+            c.add(np.arange(n), 1e-3, 500.0)            # refused by segment, then as frames
+            assert not c.shares_memory
+            out = c.step(0.0, 1e-3, np.arange(n), outputs=["T_mean"], T_fluid=500.0)
+            assert c.shares_memory                      # attached anew
+            np.testing.assert_allclose(out["T_mean"], 500.0, rtol=1e-12)
+            assert "no shared-memory segment is attached" in second.log()
+        finally:
+            second.stop()
