@@ -8,6 +8,7 @@ changes anything; errors name the field, the ids and what was expected.
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field, replace
@@ -393,8 +394,19 @@ class ParticleSystem:
         store.extra("E_resize")[rows] += energy
         store.radius[rows] = R_new
 
-    def check_time(self, ids: np.ndarray, rows: np.ndarray, t) -> None:
-        """Refuse the request if the client's time ``t`` differs from the particles' times."""
+    def check_time(self, ids: np.ndarray, rows: np.ndarray, t,
+                   sel: slice | np.ndarray | None = None) -> None:
+        """Refuse the request if the client's time ``t`` differs from the particles' times.
+
+        A particle's time differs when ``|time - t| > 1e-9 max(1, |time|)`` s. For one
+        time ``t`` of all, the range of the particles' times (read through ``sel``, the
+        rows as a slice when they are one block) settles it without a pass per particle.
+        """
+        if isinstance(t, float | int) and math.isfinite(t) and ids.size:
+            own = self.store.time[rows if sel is None else sel]
+            off = max(float(own.max()) - t, t - float(own.min()))
+            if off <= 1e-9 * max(1.0, abs(t) - off):   # then every particle is within
+                return
         t = per_particle("t", t, ids.size, ids)
         own = self.store.time[rows]
         bad = np.abs(own - t) > 1e-9 * np.maximum(1.0, np.abs(own))
@@ -442,7 +454,7 @@ class ParticleSystem:
         outputs = self._check_outputs(outputs)
         values = self._validated_boundary(ids, boundary or {})
         if t is not None:
-            self.check_time(ids, rows, t)
+            self.check_time(ids, rows, t, sel)
         # everything is valid: from here on, state changes (sel: a slice for a contiguous
         # block of rows, read and written through views, no gathers)
         self.store.extra("E_resize")[sel] = 0.0     # changes since the previous step

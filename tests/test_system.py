@@ -509,3 +509,27 @@ def test_huge_finite_boundary_values_are_accepted_without_warnings():
         with pytest.raises(ParscaleError) as info:
             system._validated_boundary(np.arange(3), {"Q_imposed": [np.inf, -np.inf, 1.0]})
     assert info.value.field == "Q_imposed" and info.value.ids == [0, 1]
+
+
+@pytest.mark.parametrize("t", [0.0, 1e-3, 0.7, 3.0e4])
+def test_one_client_time_is_checked_as_particle_by_particle(t):
+    """check_time's range shortcut for one time refuses exactly the ids the per-particle
+    rule |time - t| > 1e-9 max(1, |time|) names (times spread around the tolerance)."""
+    rng = np.random.default_rng(11)
+    system = make_system(4, 400)
+    tol = 1e-9 * max(1.0, abs(t))
+    for spread in (0.0, 0.3 * tol, 0.999 * tol, 1.001 * tol, 5 * tol):
+        times = t + rng.uniform(-spread, spread, 400)
+        times[:2] = t - spread, t + spread
+        system.store.time[:] = times
+        own = system.store.time
+        bad = np.abs(own - t) > 1e-9 * np.maximum(1.0, np.abs(own))
+        rows, sel = system.store.lookup(np.arange(400))
+        for ids_rows_sel in ((np.arange(400), rows, sel), (np.arange(400), rows, None)):
+            if bad.any():
+                with pytest.raises(ParscaleError) as info:
+                    system.check_time(*ids_rows_sel[:2], t, ids_rows_sel[2])
+                assert info.value.code == ErrorCode.TIME_MISMATCH
+                assert sorted(info.value.ids) == np.flatnonzero(bad).tolist()
+            else:
+                system.check_time(*ids_rows_sel[:2], t, ids_rows_sel[2])
