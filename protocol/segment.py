@@ -18,6 +18,7 @@ This module knows nothing of sockets or messages (the codec lays arrays out).
 
 from __future__ import annotations
 
+import contextlib
 import mmap
 import os
 import re
@@ -149,7 +150,11 @@ class Segment:
             if problem is not None:
                 raise ParscaleError(ErrorCode.INVALID_VALUE,
                                     f"the segment {path!r} is {problem}", "path")
-            mapping = mmap.mmap(fd, size) if size else None
+            try:
+                mapping = mmap.mmap(fd, size) if size else None
+            except OSError as exc:
+                raise ParscaleError(ErrorCode.INVALID_VALUE, f"cannot map the segment {path!r} "
+                                    f"({exc.strerror})", "path") from None
         finally:
             os.close(fd)
         return cls(mapping, path, request_bytes, reply_bytes)
@@ -162,10 +167,15 @@ class Segment:
             pass
 
     def close(self) -> None:
-        """Unmap (idempotent). Arrays read out of the areas are copies and stay valid."""
-        self.request_area.release()
-        self.reply_area.release()
-        self._view.release()
+        """Unmap (idempotent; never raises). Arrays read out of the areas are copies.
+
+        While a view of an area is still alive somewhere (a numpy array on it, say), the
+        memory is unmapped only once that view is gone.
+        """
+        for view in (self.request_area, self.reply_area, self._view):
+            with contextlib.suppress(BufferError):
+                view.release()
         if self._mapping is not None:
-            self._mapping.close()
+            with contextlib.suppress(BufferError):
+                self._mapping.close()
             self._mapping = None

@@ -642,7 +642,8 @@ def test_protocol_package_is_pure():
     """No sockets, no ZeroMQ, no server: only the segment module maps files (os, mmap)."""
     allowed = {"__future__", "collections", "dataclasses", "difflib", "enum", "math", "typing",
                "msgpack", "numpy", "parscale"}
-    allowed_in = {"segment.py": {"mmap", "os", "pathlib", "re", "secrets", "stat"}}
+    allowed_in = {"segment.py": {"contextlib", "mmap", "os", "pathlib", "re", "secrets",
+                                 "stat"}}
     for path in PROTOCOL_DIR.glob("*.py"):
         for node in ast.walk(ast.parse(path.read_text())):
             names = ([a.name for a in node.names] if isinstance(node, ast.Import)

@@ -152,6 +152,14 @@ def test_unlinking_leaves_the_mappings(segment):
     other.close()                                                     # idempotent
 
 
+def test_closing_under_a_live_view_does_not_raise(segment):
+    other = Segment.open(segment.path, 1 << 16, 1 << 16, max_bytes=1 << 20)
+    held = np.frombuffer(other.reply_area, np.float64)      # someone still looks at it
+    segment.reply_area[:8] = np.float64(2.5).tobytes()
+    other.close()                                           # no BufferError
+    assert held[0] == 2.5                                   # unmapped only when it goes
+
+
 # -- handler (no sockets) ------------------------------------------------------------
 
 
@@ -244,7 +252,7 @@ def test_a_client_shares_memory_by_itself_and_gets_what_frames_get(tmp_path):
         stats = run_pair(server.address, 6000, 4)
         shared = stats["shared_memory"]
         assert shared["enabled"] and shared["segments"] == 1
-        assert shared["bytes"] >= 2 << 20      # profiles (576 kB) grew the reply area
+        assert shared["bytes"] == 2 << 20      # two areas of 1 MiB (profiles: 576 kB)
         assert leftover_segments() <= before   # no name left behind
         with Client(server.address) as c:
             deadline = time.monotonic() + 5
@@ -302,3 +310,80 @@ def test_a_restarted_server_gets_the_request_again_as_frames(tmp_path):
             assert "no shared-memory segment is attached" in second.log()
         finally:
             second.stop()
+
+
+def test_a_reply_too_large_for_the_area_comes_as_frames_then_the_area_grows(tmp_path):
+    server = ServerProcess(tmp_path, nodes=12)
+    n = 12_000                                      # profiles: 1.15 MB, areas of 1 MiB
+    try:
+        with Client(server.address) as c, Client(server.address, shared_memory=False) as f:
+            ids = np.arange(n)
+            c.add(ids, 1e-3, np.linspace(300.0, 900.0, n))
+            assert c.stats()["shared_memory"]["bytes"] == 2 << 20
+            framed = f.get(ids, ["T_profile"])["T_profile"]
+            first = c.get(ids, ["T_profile"])["T_profile"]   # did not fit: as frames
+            again = c.get(ids, ["T_profile"])["T_profile"]   # through a larger segment
+            assert c.stats()["shared_memory"] == {"enabled": True, "segments": 1,
+                                                  "bytes": (1 << 20) + (2 << 20)}
+            np.testing.assert_array_equal(first, framed)
+            np.testing.assert_array_equal(again, framed)
+            assert server.log().count("shares memory") == 2
+    finally:
+        server.stop()
+
+
+def test_hostile_offsets_and_area_contents_change_nothing(segment):
+    """Random specs with offsets (aligned or not, inside, across or past the end, any dtype
+    and length) over random area bytes (NaN, inf, huge): never an exception out of the
+    handler, and a refused request leaves the particles as they were."""
+    import msgpack
+    from hypothesis import HealthCheck, given, settings
+    from hypothesis import strategies as st
+
+    handler = RequestHandler(make_system(6, 8))
+    drive(handler, Request(Op.ATTACH, 1, {"path": segment.path, "request_bytes": 1 << 16,
+                                          "reply_bytes": 1 << 16}))
+    area = np.frombuffer(segment.request_area, np.uint8)
+    names = {"step": ["ids", "T_fluid", "h_fluid", "Q_contact", "T_reset"],
+             "set": ["ids", "T_fluid", "T_reset"], "add": ["ids", "radius", "T_initial"],
+             "remove": ["ids"], "get": ["ids"]}
+    req = iter(range(10, 10**9))
+
+    @settings(max_examples=150, deadline=None, suppress_health_check=list(HealthCheck))
+    @given(data=st.data())
+    def run(data):
+        op = data.draw(st.sampled_from(sorted(names)))
+        fill = data.draw(st.sampled_from(["ids", "floats", "bytes"]))
+        if fill == "ids":
+            area.view(np.int64)[:] = np.resize(np.arange(8), area.size // 8)
+        elif fill == "floats":
+            area.view(np.float64)[:] = data.draw(st.sampled_from(
+                [300.0, np.nan, np.inf, -1.0, 1e308, 5e-324]))
+        else:
+            area[:] = np.frombuffer(data.draw(st.binary(min_size=64, max_size=64)) * 1024,
+                                    np.uint8)
+        specs = []
+        for name in data.draw(st.lists(st.sampled_from(names[op]), min_size=1, max_size=4,
+                                       unique=True)):
+            n = data.draw(st.sampled_from([0, 1, 8, 9, 1 << 13, 1 << 20]))
+            dtype = "<i8" if name == "ids" else data.draw(st.sampled_from(
+                ["<f8", "<f8", "<f8", "<i8", "<f4"]))
+            offset = data.draw(st.sampled_from([0, 64, 128, 4096, (1 << 16) - 64, 1 << 16,
+                                                3, -64, 1 << 40]))
+            specs.append([name, dtype, [n], offset])
+        params = {"t": 0.0, "dt": 1e-3, "outputs": ["T_mean"]} if op == "step" else \
+            {"fields": ["T_mean"]} if op == "get" else {}
+        header = msgpack.packb({"v": 1, "op": op, "req": next(req), "params": params,
+                                "arrays": specs})
+        before = (handler.system.store.ids.copy(), handler.system.store.T.copy(),
+                  handler.system.store.time.copy())
+        frames = handler.handle(b"dem", [header])
+        handler.after_reply()
+        reply = decode_reply([bytes(f) for f in frames], area=segment.reply_area)
+        if not reply.ok:
+            after = (handler.system.store.ids, handler.system.store.T,
+                     handler.system.store.time)
+            for a, b in zip(before, after, strict=True):
+                np.testing.assert_array_equal(a, b)
+
+    run()
