@@ -19,7 +19,7 @@ import numpy as np
 import zmq
 import zmq.auth
 from numpy.typing import ArrayLike
-from parscale.protocol.codec import decode_reply, decode_request, encode_request
+from parscale.protocol.codec import decode_reply, decode_request, encode_request, peek_header
 from parscale.protocol.errors import ErrorCode, ParscaleError
 from parscale.protocol.fields import BOUNDARY_FIELDS
 from parscale.protocol.messages import DEFAULT_ENDPOINT, PROTOCOL_VERSION, Op, Reply, Request
@@ -251,6 +251,10 @@ class Client:
                 reply = self._wait(request.req)
             if reply is not None:
                 return reply.raise_for_error()
+        if self._segment is not None and len(frames) == 1 and request.arrays:
+            # the server may still read this request's arrays from the area: never write
+            # there again (a later request attaches a new segment)
+            self._drop_segment()
         raise ClientTimeout(f"no reply to {request.op.value!r} (request {request.req}) from "
                             f"{self.address} within {self.timeout} s")
 
@@ -265,7 +269,12 @@ class Client:
         area = None if self._segment is None else self._segment.reply_area
         while self.socket.poll(deadline_ms, zmq.POLLIN):
             frames = self.socket.recv_multipart(copy=False)
-            reply = decode_reply(frames, area=area)
+            try:
+                reply = decode_reply(frames, area=area)
+            except ParscaleError:
+                if peek_header(frames)[1] in (req, -1):
+                    raise
+                continue          # a late reply in a segment this client has dropped
             if area is not None and len(frames) > 1:   # did not fit: a larger area next time
                 self._reply_need = max(self._reply_need,
                                        sum(len(f) + 64 for f in frames[1:]))

@@ -387,3 +387,66 @@ def test_hostile_offsets_and_area_contents_change_nothing(segment):
                 np.testing.assert_array_equal(a, b)
 
     run()
+
+
+def test_after_a_timeout_the_area_of_the_unanswered_request_is_never_written_again():
+    """A server too slow for the client's timeout reads the request's arrays late: it must
+    find them as sent, not the next request's (the client attaches a new segment)."""
+    import threading
+
+    import zmq
+    from parscale.client import ClientTimeout
+    from parscale.protocol.messages import PROTOCOL_VERSION
+
+    n = 5000
+    ctx = zmq.Context()
+    router = ctx.socket(zmq.ROUTER)
+    port = router.bind_to_random_port("tcp://127.0.0.1")
+    seen: dict[float, np.ndarray] = {}
+
+    def slow_server():
+        segment = None
+        while router.poll(1500):        # hello, attach, step A, attach, step B
+            ident, *frames = router.recv_multipart()
+            req = decode_request(frames, area=None if segment is None
+                                 else segment.request_area) \
+                if len(frames) > 1 or b"step" not in frames[0] else None
+            if req is None:             # a step: answer late, then read its arrays
+                time.sleep(0.8)
+                req = decode_request(frames, area=segment.request_area)
+                seen[req.params["t"]] = req.arrays["T_fluid"].copy()
+                params, arrays = {"methods": {}, "solve_time": 0.0}, {
+                    "T_mean": req.arrays["T_fluid"], "failed_ids": np.zeros(0, np.int64)}
+            elif req.op is Op.ATTACH:
+                if segment is not None:
+                    segment.close()
+                p = req.params
+                segment = Segment.open(p["path"], p["request_bytes"], p["reply_bytes"], 1 << 30)
+                params, arrays = {"request_bytes": p["request_bytes"],
+                                  "reply_bytes": p["reply_bytes"]}, {}
+            else:
+                params, arrays = {"server": "parscale", "protocol": PROTOCOL_VERSION,
+                                  "scene": {}, "shared_memory": True}, {}
+            router.send_multipart([ident, *encode_reply(Reply(req.op, req.req, True, params,
+                                                              arrays), segment.reply_area
+                                                        if arrays else None)])
+        segment.close()
+
+    thread = threading.Thread(target=slow_server)
+    thread.start()
+    try:
+        with Client(f"tcp://127.0.0.1:{port}", timeout=0.3, context=ctx) as c:
+            ids = np.arange(n)
+            with pytest.raises(ClientTimeout):
+                c.step(0.0, 1e-3, ids, outputs=["T_mean"], T_fluid=np.full(n, 301.0))
+            assert not c.shares_memory
+            c.timeout = 5.0
+            out = c.step(1.0, 1e-3, ids, outputs=["T_mean"], T_fluid=np.full(n, 302.0))
+            assert c.shares_memory                  # a new segment
+            np.testing.assert_array_equal(out["T_mean"], 302.0)   # not the late reply
+    finally:
+        thread.join(10)
+        router.close(0)
+        ctx.term()
+    np.testing.assert_array_equal(seen[0.0], 301.0)   # as sent, though read late
+    np.testing.assert_array_equal(seen[1.0], 302.0)
