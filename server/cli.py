@@ -207,12 +207,13 @@ def _ping(args: argparse.Namespace) -> int:
     try:
         with Client(args.server, timeout=args.timeout, name="parscale ping") as client:
             client.ping()
-            info = client.scene
+            info, shared = client.scene, client.server_info.get("shared_memory")
     except ClientTimeout as exc:
         print(f"parscale: {exc}", file=sys.stderr)
         return 1
     print(f"{args.server}: parscale server, {info.get('nodes')} nodes, "
-          f"{info.get('surface')} surface")
+          f"{info.get('surface')} surface; shared memory for clients on its machine: "
+          f"{'offered' if shared else 'off'}")
     return 0
 
 

@@ -312,6 +312,7 @@ def test_ipc_endpoint_and_ping_command(tmp_path):
         proc = subprocess.run([sys.executable, "-m", "parscale.server.cli", "ping", "--server",
                                address], capture_output=True, text=True, timeout=20)
         assert proc.returncode == 0 and "12 nodes" in proc.stdout
+        assert "shared memory for clients on its machine: offered" in proc.stdout
     finally:
         srv.stop()
     proc = subprocess.run([sys.executable, "-m", "parscale.server.cli", "ping", "--server",

@@ -286,6 +286,11 @@ def test_required_sharing_with_a_server_that_refuses_raises(tmp_path):
             c.add(np.arange(5000), 1e-3, 500.0)
             c.step(0.0, 1e-3, np.arange(5000), T_fluid=900.0)
             assert not c.shares_memory
+        import subprocess
+        import sys
+        ping = subprocess.run([sys.executable, "-m", "parscale.server.cli", "ping", "--server",
+                               server.address], capture_output=True, text=True, timeout=20)
+        assert "shared memory for clients on its machine: off" in ping.stdout
     finally:
         server.stop()
 
