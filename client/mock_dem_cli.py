@@ -206,7 +206,9 @@ def summary(coupling: Coupling, args: argparse.Namespace) -> str:
         f"{b['residual']:.2e} J ({b['relative']:.1e} relative), contact sum "
         f"{b['contact_relative']:.1e} of the contact flows",
         f"  wall time: DEM {t['dem']:.2f} s, client round trips {t['client']:.2f} s "
-        f"(server solving before its replies {t['server_solve']:.2f} s)",
+        f"(server solving before its replies {t['server_solve']:.2f} s); arrays through "
+        f"shared memory: {sum(bool(getattr(c, 'shares_memory', False)) for c in coupling.clients)}"
+        f" of {len(coupling.clients)} rank(s)",
     ])
 
 

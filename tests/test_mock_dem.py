@@ -332,6 +332,7 @@ def test_cli_writes_results_and_reports_the_balance(server, tmp_path, capsys):
     assert run(args) == 0
     text = capsys.readouterr().out
     assert "energy balance" in text and "relative" in text
+    assert "arrays through shared memory: 0 of 2 rank(s)" in text   # 60 particles: frames
     data = np.load(out / "mock_dem.npz")
     assert data["time"].size == 31 and (out / "mock_dem.png").stat().st_size > 1000
     change = data["energy"] - data["energy_added"] + data["energy_removed"]
