@@ -455,3 +455,35 @@ def test_after_a_timeout_the_area_of_the_unanswered_request_is_never_written_aga
         ctx.term()
     np.testing.assert_array_equal(seen[0.0], 301.0)   # as sent, though read late
     np.testing.assert_array_equal(seen[1.0], 302.0)
+
+
+def test_a_coupled_mock_dem_run_is_the_same_through_shared_memory(tmp_path):
+    """Two ranks x ~2500 particles of a touching lattice (contact heat flows), coupled
+    every 4 DEM steps: the server's final profiles equal a framed run's bit for bit."""
+    from parscale.client.coupling import Coupling
+    from parscale.client.mock_dem import Box, MockDEM
+
+    k, R, gap = 17, 1e-3, 1.98e-3
+    grid = (np.arange(k) + 0.5) * gap
+    x = np.stack(np.meshgrid(grid, grid, grid, indexing="ij"), -1).reshape(-1, 3)
+    T0 = np.random.default_rng(2).uniform(300.0, 900.0, len(x))
+    results = {}
+    for share in (True, False):
+        server = ServerProcess(tmp_path, nodes=8, name=f"server-{share}")
+        try:
+            dem = MockDEM(Box((k * gap,) * 3), dt=1e-5, density=2500.0, frozen=True)
+            dem.insert(x, R, T=T0, conductivity=2.0, T_fluid=300.0, h_fluid=50.0)
+            clients = [Client(server.address, shared_memory=share, name=f"rank{r}")
+                       for r in range(2)]
+            try:
+                coupling = Coupling(dem, clients, couple_every=4)
+                coupling.run(40)
+                assert all(c.shares_memory == share for c in clients)
+                assert np.abs(dem.Q_contact).max() > 0
+                results[share] = clients[0].get(dem.ids, ["T_profile"])["T_profile"]
+            finally:
+                for c in clients:
+                    c.close()
+        finally:
+            server.stop()
+    np.testing.assert_array_equal(results[True], results[False])
