@@ -76,7 +76,8 @@ class Client:
         (default): once a request carries :data:`SHARE_MIN_BYTES` of arrays, if the
         address is on this machine (``ipc://``, ``tcp://127.*``, ``localhost``) and
         the server offers it; frames otherwise, and whenever sharing fails. ``True``:
-        the same, but failing to share raises. ``False``: frames always.
+        share from the first request with arrays, and raise where sharing fails.
+        ``False``: frames always.
 
     Raises
     ------
@@ -195,7 +196,7 @@ class Client:
         """Attach a segment (anew, larger) if these arrays or the last reply need one."""
         need = sum(np.asarray(a).nbytes + 64 for a in arrays.values())
         segment = self._segment
-        if segment is None and need < SHARE_MIN_BYTES:
+        if segment is None and need < SHARE_MIN_BYTES and not self._share_required:
             return
         have = (0, 0) if segment is None else (segment.request_bytes, segment.reply_bytes)
         if need <= have[0] and self._reply_need <= have[1]:

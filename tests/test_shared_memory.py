@@ -271,6 +271,9 @@ def test_small_messages_stay_frames_and_ipc_shares_too(tmp_path):
             c.add(np.arange(100), 1e-3, 500.0)
             c.step(0.0, 1e-3, np.arange(100), T_fluid=900.0)
             assert not c.shares_memory                  # 100 particles: not worth it
+        with Client(server.address, shared_memory=True) as c:
+            c.step(1e-3, 1e-3, np.arange(100), T_fluid=900.0)
+            assert c.shares_memory                      # asked for: from the first request
         run_pair(server.address, 3000, 2, first_id=1000, shared_memory=True)
     finally:
         server.stop()
