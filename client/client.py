@@ -215,11 +215,12 @@ class Client:
         try:
             self.call(Op.ATTACH, {"path": segment.path, "request_bytes": request_bytes,
                                   "reply_bytes": reply_bytes})
-        except ParscaleError as err:
+        except ParscaleError as err:      # refused: the server kept the previous segment
             segment.close()
             return self._no_share(f"the server refused the segment: {err}")
-        except BaseException:
+        except BaseException:             # (a timeout, say) the server may have either one
             segment.close()
+            self._forget_segment()
             raise
         finally:
             segment.unlink()      # both peers hold it now (or the attach failed)
@@ -236,6 +237,18 @@ class Client:
         if self._segment is not None:
             self._segment.close()
             self._segment = None
+
+    def _forget_segment(self) -> None:
+        """Stop using the segment and have the server unmap its own without waiting.
+
+        The ``detach`` queues behind any request still unanswered (the server reads that
+        one's arrays first); its reply is dropped as a late one.
+        """
+        if self._segment is not None:
+            self._drop_segment()
+            with contextlib.suppress(zmq.ZMQError, ParscaleError):
+                self.socket.send_multipart(encode_request(Request(Op.DETACH, next(self._req))),
+                                           flags=zmq.NOBLOCK)
 
     def _receive(self, request: Request, frames: list) -> Reply:
         """The reply to ``request`` (already sent once), re-sending it up to ``retries`` times."""
@@ -254,8 +267,8 @@ class Client:
                 return reply.raise_for_error()
         if self._segment is not None and len(frames) == 1 and request.arrays:
             # the server may still read this request's arrays from the area: never write
-            # there again (a later request attaches a new segment)
-            self._drop_segment()
+            # there again (frames, or a new segment, from the next request on)
+            self._forget_segment()
         raise ClientTimeout(f"no reply to {request.op.value!r} (request {request.req}) from "
                             f"{self.address} within {self.timeout} s")
 
@@ -287,17 +300,19 @@ class Client:
     def close(self) -> None:
         """Close the socket (and the context if the client made it).
 
-        With a shared segment, a ``detach`` is sent first, waiting at most 0.1 s for its
-        reply (the server unmaps the segment; it would also once it forgets this client).
+        With a shared segment, a ``detach`` is sent first (behind a pending step, if any),
+        waiting at most 0.1 s per reply (the server unmaps the segment; it would also
+        once it forgets this client).
         """
         if not self.socket.closed:
-            if self._segment is not None and self._pending is None:
+            if self._segment is not None:
                 with contextlib.suppress(zmq.ZMQError, ParscaleError):
                     self.socket.send_multipart(encode_request(Request(Op.DETACH,
                                                                       next(self._req))),
                                                flags=zmq.NOBLOCK)
-                    if self.socket.poll(100, zmq.POLLIN):
-                        self.socket.recv_multipart()
+                    for _ in range(1 if self._pending is None else 2):
+                        if self.socket.poll(100, zmq.POLLIN):
+                            self.socket.recv_multipart()
             self.socket.close()
         self._drop_segment()
         if self._own_context:

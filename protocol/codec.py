@@ -9,7 +9,8 @@ it looks at any content or builds any array:
    msgpack limits) to a map with the declared keys and types;
 2. every ``[name, dtype, shape]`` triple is well formed, names are unique, the
    dtype is in :data:`WIRE_DTYPES`, the shape has at most :data:`MAX_NDIM`
-   non-negative ints;
+   non-negative ints (an empty one's non-zero ones multiplying to at most
+   :data:`MAX_ELEMENTS`, else TOO_LARGE);
 3. the declared total bytes (Python ints, no overflow) are within ``max_bytes``;
 4. the frame count is ``1 + len(arrays)`` and every frame length equals
    ``prod(shape) * itemsize``;
@@ -45,6 +46,7 @@ from parscale.protocol.segment import ALIGN
 
 __all__ = [
     "DEFAULT_MAX_BYTES",
+    "MAX_ELEMENTS",
     "MAX_ERROR_IDS",
     "MAX_HEADER_BYTES",
     "MAX_NDIM",
@@ -77,6 +79,9 @@ MAX_NDIM = 3
 ZERO_COPY_BYTES = 64 * 1024
 #: An error reply carries at most this many ids (the message says how many were cut).
 MAX_ERROR_IDS = 65536
+#: Largest product of an array's non-zero dimensions (numpy refuses larger shapes even
+#: when another dimension is 0).
+MAX_ELEMENTS = 1 << 40
 #: Deepest nesting of lists and maps allowed in ``params``.
 MAX_DEPTH = 8
 
@@ -190,7 +195,8 @@ def _encode(header: dict[str, Any], params: Mapping[str, Any],
     offsets = _lay_out(wire, area)
     if offsets is not None:
         for spec, a, offset in zip(header["arrays"], wire.values(), offsets, strict=True):
-            np.frombuffer(area, np.uint8, a.nbytes, offset)[:] = a.reshape(-1).view(np.uint8)
+            if a.nbytes:
+                np.frombuffer(area, np.uint8, a.nbytes, offset)[:] = a.reshape(-1).view(np.uint8)
             spec.append(offset)
     try:
         packed = msgpack.packb(header, use_bin_type=True)
@@ -384,6 +390,11 @@ def _array_specs(declared: object) -> list[Spec]:
             raise ParscaleError(ErrorCode.SHAPE_MISMATCH,
                                 f"expected a shape of at most {MAX_NDIM} non-negative ints, "
                                 f"got {shape!r}", name)
+        if 0 in shape and math.prod(max(s, 1) for s in shape) > MAX_ELEMENTS:
+            # (0 bytes pass the byte limit below, but numpy refuses such a shape)
+            raise ParscaleError(ErrorCode.TOO_LARGE,
+                                f"expected a shape whose non-zero dimensions multiply to at "
+                                f"most {MAX_ELEMENTS}, got {shape!r}", name)
         offset = entry[3] if len(entry) == 4 else None
         if offset is not None and not (_is_int(offset) and offset >= 0 and
                                        offset % ALIGN == 0):

@@ -9,8 +9,8 @@ arrays the ZeroMQ copies and wake-ups of big frames are what a round trip costs.
 
 The client creates the file (:meth:`Segment.create`), the server maps it on an
 ``attach`` request (:meth:`Segment.open`, which checks the name, owner, type and
-size), and the client then removes the name (:meth:`Segment.unlink`): the memory
-lives as long as either mapping, and nothing is left behind if a peer dies. Only
+size, allocates every page and removes the name): the memory lives as long as either
+mapping, and nothing is left behind if a peer dies after that. Only
 one request is in flight per client, so the areas are never written by both at
 once; the receiver copies what it reads out of an area before using it.
 This module knows nothing of sockets or messages (the codec lays arrays out).
@@ -111,7 +111,8 @@ class Segment:
         path : str
             Absolute path of a ``parscale-<32 hex digits>`` file in :data:`SEGMENT_DIR`.
         request_bytes, reply_bytes : int
-            The areas' sizes; the file must be exactly their sum, each at most ``max_bytes``.
+            The areas' sizes; the file must be exactly their sum, each in
+            [:data:`ALIGN`, ``max_bytes``].
         max_bytes : int
             Largest area accepted (the server's message limit).
 
@@ -124,8 +125,8 @@ class Segment:
         """
         for name, value in (("request_bytes", request_bytes), ("reply_bytes", reply_bytes)):
             if not isinstance(value, int) or isinstance(value, bool) or \
-                    not 0 <= value <= max_bytes:
-                raise ParscaleError(ErrorCode.INVALID_VALUE, f"expected an int in [0, "
+                    not ALIGN <= value <= max_bytes:
+                raise ParscaleError(ErrorCode.INVALID_VALUE, f"expected an int in [{ALIGN}, "
                                     f"{max_bytes}] bytes, got {value!r}", name)
         if SEGMENT_DIR is None:
             raise ParscaleError(ErrorCode.INVALID_VALUE, "this server has no shared-memory "
@@ -150,14 +151,17 @@ class Segment:
             if problem is not None:
                 raise ParscaleError(ErrorCode.INVALID_VALUE,
                                     f"the segment {path!r} is {problem}", "path")
-            try:
-                mapping = mmap.mmap(fd, size) if size else None
+            try:   # every page allocated now, or a full /dev/shm would be a SIGBUS later
+                os.posix_fallocate(fd, 0, size)
+                mapping = mmap.mmap(fd, size)
             except OSError as exc:
                 raise ParscaleError(ErrorCode.INVALID_VALUE, f"cannot map the segment {path!r} "
                                     f"({exc.strerror})", "path") from None
         finally:
             os.close(fd)
-        return cls(mapping, path, request_bytes, reply_bytes)
+        segment = cls(mapping, path, request_bytes, reply_bytes)
+        segment.unlink()            # mapped by both now: no name left if the client dies
+        return segment
 
     def unlink(self) -> None:
         """Remove the file's name; the mappings keep the memory (idempotent)."""

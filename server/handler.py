@@ -96,6 +96,11 @@ class RequestHandler:
         except ParscaleError as err:
             op, req = peek_header(frames)
             return self._refuse(record, op, req, err, start)
+        except Exception as exc:  # a bug in the codec: report it, keep serving
+            log.exception("internal error while decoding a message")
+            op, req = peek_header(frames)
+            return self._refuse(record, op, req, ParscaleError(
+                ErrorCode.INTERNAL, f"{type(exc).__name__}: {exc}"), start)
         # a retry repeats the header (op, req, params, array specs) byte for byte
         digest = hashlib.blake2b(bytes(frames[0]), digest_size=16).digest()
         cached = self.cache.get(identity, request.req, digest)
@@ -116,9 +121,18 @@ class RequestHandler:
             err = ParscaleError(ErrorCode.INTERNAL, f"{type(exc).__name__}: {exc}")
             reply = self._error(record, request.op.value, err)
             reply.req = request.req
-        segment = self.segments.get(identity)    # (attach and detach change it)
-        out = encode_reply(reply, segment.reply_area if segment is not None and reply.ok
-                           else None)
+        # the reply area only for a request that came through the request area (a client
+        # that dropped its segment sends frames); attach and detach change the segment
+        segment = self.segments.get(identity)
+        shared = segment is not None and reply.ok and bool(request.arrays) and len(frames) == 1
+        try:
+            out = encode_reply(reply, segment.reply_area if shared else None)
+        except Exception as exc:  # a bug: report it, keep serving
+            log.exception("internal error while encoding the reply to %s", request.op.value)
+            reply = self._error(record, request.op.value, ParscaleError(
+                ErrorCode.INTERNAL, f"{type(exc).__name__}: {exc}"))
+            reply.req = request.req
+            out = encode_reply(reply)
         self.cache.put(identity, request.req, reply, digest)
         self.requests[request.op.value] = self.requests.get(request.op.value, 0) + 1
         self.handle_time += time.perf_counter() - start
@@ -221,6 +235,7 @@ class RequestHandler:
     def _hello(self, request: Request, record: ClientRecord) -> Handled:
         check_version(request.params["protocol"], "protocol")
         record.name = str(request.params.get("client", ""))
+        self.segments.detach(record.identity)   # a new client under an old routing id
         log.info("client %s (%s) connected", record.identity.hex(), record.name or "unnamed")
         return {"server": SERVER_NAME, "protocol": PROTOCOL_VERSION,
                 "scene": self.scene_summary(), "shared_memory": self.segments.enabled}, {}

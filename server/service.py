@@ -120,7 +120,12 @@ class Service:
         t1 = time.thread_time()
         identity = message[0].bytes
         frames = [f.buffer for f in message[1:]]
-        reply = self.handler.handle(identity, frames)
+        try:
+            reply = self.handler.handle(identity, frames)
+        except Exception:  # handle() never raises by design; if it does, keep serving
+            log.exception("internal error while handling a message of client %s: no reply",
+                          identity.hex())
+            return
         t2 = time.thread_time()
         try:  # never block on one client: a full queue means it stopped reading
             self.socket.send_multipart([identity, *reply], copy=False, flags=zmq.NOBLOCK)

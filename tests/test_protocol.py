@@ -755,7 +755,7 @@ def test_readme_lists_every_error_code_op_and_dtype():
         assert f"| `{dtype.replace('|', chr(92) + '|')}` |" in text, dtype
     assert f"PROTOCOL_VERSION = {PROTOCOL_VERSION}" in text
     for constant in ("DEFAULT_MAX_BYTES", "MAX_HEADER_BYTES", "MAX_NDIM", "ZERO_COPY_BYTES",
-                     "MAX_ERROR_IDS"):
+                     "MAX_ERROR_IDS", "MAX_ELEMENTS"):
         assert f"{constant} = {getattr(codec, constant)}" in text, constant
 
 

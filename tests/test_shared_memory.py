@@ -91,6 +91,8 @@ def test_an_offset_without_a_segment_is_malformed(spec, code, field):
     (["ids", "<i8", [1 << 40], 0], 0, ErrorCode.TOO_LARGE),        # declared too large
     (["ids", "<i8", [2], 0], 1, ErrorCode.MALFORMED),              # and a frame too many
     (["ids", "<i8", [2], 0, 0], 0, ErrorCode.MALFORMED),           # five entries
+    (["ids", "<i8", [0, 1 << 62], 0], 0, ErrorCode.TOO_LARGE),       # 0 bytes, huge shape
+    (["ids", "<i8", [0, 1 << 62]], 1, ErrorCode.TOO_LARGE),          # the same, framed
 ])
 def test_bad_offsets_are_refused_before_anything_is_read(segment, spec, frames, code):
     import msgpack
@@ -111,11 +113,9 @@ def test_the_server_maps_only_a_clients_segment_file(segment, tmp_path):
         assert info.value.code == ErrorCode.INVALID_VALUE and info.value.field == field
         return info.value.message
 
-    opened = Segment.open(segment.path, 1 << 16, 1 << 16, max_bytes=1 << 20)
-    np.frombuffer(segment.request_area, np.uint8)[:4] = [1, 2, 3, 4]
-    assert bytes(opened.request_area[:4]) == b"\x01\x02\x03\x04"   # the same memory
-    opened.close()
     assert "bytes, not" in refused(segment.path, 1 << 16, 1 << 15)   # wrong size
+    refused(segment.path, 0, 1 << 16, field="request_bytes")         # (an area of 0 bytes)
+    refused(segment.path, 1 << 16, ALIGN - 1, field="reply_bytes")
     refused(segment.path, -1, 1 << 16, field="request_bytes")
     refused(segment.path, 1 << 16, 1 << 21, field="reply_bytes")      # beyond the limit
     refused(segment.path, True, 1 << 16, field="request_bytes")
@@ -131,20 +131,43 @@ def test_the_server_maps_only_a_clients_segment_file(segment, tmp_path):
         refused(str(link))                                            # no symlinks
     finally:
         link.unlink()
-    directory = SEGMENT_DIR / ("parscale-" + "ef" * 16)
-    directory.mkdir()
+    fifo = SEGMENT_DIR / ("parscale-" + "ef" * 16)
+    os.mkfifo(fifo)
     try:
-        refused(str(directory), 0, 0)
+        fd = os.open(fifo, os.O_RDONLY | os.O_NONBLOCK)   # (a reader, so that open returns)
+        assert "not a regular file" in refused(str(fifo), ALIGN, ALIGN)
+        os.close(fd)
     finally:
-        directory.rmdir()
+        fifo.unlink()
     if os.geteuid() == 0:                                             # root can chown
         os.chown(segment.path, 12345, -1)
         assert "owned by uid 12345" in refused(segment.path)
+        os.chown(segment.path, 0, -1)
+    opened = Segment.open(segment.path, 1 << 16, 1 << 16, max_bytes=1 << 20)
+    assert not Path(segment.path).exists()            # the server removed the name
+    np.frombuffer(segment.request_area, np.uint8)[:4] = [1, 2, 3, 4]
+    assert bytes(opened.request_area[:4]) == b"\x01\x02\x03\x04"   # the same memory
+    opened.close()
+
+
+def test_a_sparse_file_gets_its_pages_before_it_is_mapped():
+    """A client that only truncated its file (shm_open + ftruncate): the server allocates
+    the pages itself, so writing the reply area later cannot hit a full /dev/shm."""
+    path = SEGMENT_DIR / ("parscale-" + "12" * 16)
+    fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_EXCL, 0o600)
+    try:
+        os.ftruncate(fd, 1 << 20)
+        assert os.fstat(fd).st_blocks == 0
+        opened = Segment.open(str(path), 1 << 19, 1 << 19, max_bytes=1 << 20)
+        assert os.fstat(fd).st_blocks * 512 >= 1 << 20
+        opened.close()
+    finally:
+        os.close(fd)
+        path.unlink(missing_ok=True)
 
 
 def test_unlinking_leaves_the_mappings(segment):
     other = Segment.open(segment.path, 1 << 16, 1 << 16, max_bytes=1 << 20)
-    segment.unlink()
     assert not Path(segment.path).exists()
     np.frombuffer(other.reply_area, np.uint8)[-1] = 7
     assert segment.reply_area[-1] == 7
@@ -191,6 +214,21 @@ def test_a_shared_step_equals_a_framed_one_and_a_retry_comes_as_frames(segment):
         np.testing.assert_array_equal(retried.arrays[name], want.arrays[name])
     np.testing.assert_array_equal(shared.system.store.T, framed.system.store.T)
     assert shared.segments.summary() == {"enabled": True, "segments": 1, "bytes": 1 << 17}
+
+
+def test_a_framed_request_gets_a_framed_reply_and_empty_arrays_share(segment):
+    """The reply area only answers a request that came through the request area: a client
+    that dropped its segment sends frames and can read the reply."""
+    handler = RequestHandler(make_system(6, 4, T0=650.0))
+    drive(handler, Request(Op.ATTACH, 1, {"path": segment.path, "request_bytes": 1 << 16,
+                                          "reply_bytes": 1 << 16}))
+    get = Request(Op.GET, 2, {"fields": ["T_mean"]}, {"ids": np.arange(4)})
+    reply, count = drive(handler, get)                      # frames in, frames out
+    assert count == 2 and reply.ok
+    np.testing.assert_allclose(reply.arrays["T_mean"], 650.0)
+    empty = Request(Op.GET, 3, {"fields": ["T_mean"]}, {"ids": np.zeros(0, np.int64)})
+    reply, count = drive(handler, empty, segment.request_area, segment.reply_area)
+    assert count == 1 and reply.ok and reply.arrays["T_mean"].shape == (0,)
 
 
 def test_after_detach_offsets_are_refused_and_nothing_changes(segment):
@@ -373,24 +411,26 @@ def test_hostile_offsets_and_area_contents_change_nothing(segment):
         specs = []
         for name in data.draw(st.lists(st.sampled_from(names[op]), min_size=1, max_size=4,
                                        unique=True)):
-            n = data.draw(st.sampled_from([0, 1, 8, 9, 1 << 13, 1 << 20]))
+            shape = data.draw(st.sampled_from([[0], [1], [8], [9], [1 << 13], [1 << 20],
+                                               [8, 6], [0, 1 << 62], [1 << 62, 0]]))
             dtype = "<i8" if name == "ids" else data.draw(st.sampled_from(
                 ["<f8", "<f8", "<f8", "<i8", "<f4"]))
             offset = data.draw(st.sampled_from([0, 64, 128, 4096, (1 << 16) - 64, 1 << 16,
                                                 3, -64, 1 << 40]))
-            specs.append([name, dtype, [n], offset])
+            specs.append([name, dtype, shape, offset])
         params = {"t": 0.0, "dt": 1e-3, "outputs": ["T_mean"]} if op == "step" else \
             {"fields": ["T_mean"]} if op == "get" else {}
         header = msgpack.packb({"v": 1, "op": op, "req": next(req), "params": params,
                                 "arrays": specs})
-        before = (handler.system.store.ids.copy(), handler.system.store.T.copy(),
-                  handler.system.store.time.copy())
+        store = handler.system.store
+        before = [a.copy() for a in (store.ids, store.T, store.time,
+                                     *(store.boundary(k) for k in store.boundary_names))]
         frames = handler.handle(b"dem", [header])
         handler.after_reply()
         reply = decode_reply([bytes(f) for f in frames], area=segment.reply_area)
         if not reply.ok:
-            after = (handler.system.store.ids, handler.system.store.T,
-                     handler.system.store.time)
+            after = [store.ids, store.T, store.time,
+                     *(store.boundary(k) for k in store.boundary_names)]
             for a, b in zip(before, after, strict=True):
                 np.testing.assert_array_equal(a, b)
 
@@ -490,3 +530,85 @@ def test_a_coupled_mock_dem_run_is_the_same_through_shared_memory(tmp_path):
         finally:
             server.stop()
     np.testing.assert_array_equal(results[True], results[False])
+
+
+class ThreadServer:
+    """A real RequestHandler behind a ROUTER socket in a thread; ``delays[op]`` s of
+    sleep before serving that op once (a server busy with others)."""
+
+    def __init__(self, handler: RequestHandler) -> None:
+        import threading
+
+        import zmq
+        self.handler, self.delays = handler, {}
+        self.ctx = zmq.Context()
+        self.router = self.ctx.socket(zmq.ROUTER)
+        self.address = f"tcp://127.0.0.1:{self.router.bind_to_random_port('tcp://127.0.0.1')}"
+        self.done = threading.Event()
+        self.thread = threading.Thread(target=self._serve)
+        self.thread.start()
+
+    def _serve(self) -> None:
+        from parscale.protocol.codec import peek_header
+        while not self.done.is_set():
+            if self.router.poll(20):
+                identity, *frames = self.router.recv_multipart()
+                op, _ = peek_header(frames)
+                if op in self.delays:
+                    time.sleep(self.delays.pop(op))
+                self.router.send_multipart([identity, *self.handler.handle(identity, frames)])
+                self.handler.after_reply()
+
+    def stop(self) -> None:
+        self.done.set()
+        self.thread.join(10)
+        self.router.close(0)
+        self.ctx.term()
+        self.handler.segments.close()
+
+
+def test_after_a_timeout_small_requests_go_as_frames_and_the_server_unmaps():
+    from parscale.client import ClientTimeout
+
+    n = 5000
+    server = ThreadServer(RequestHandler(make_system(6, n, T0=500.0)))
+    try:
+        with Client(server.address, timeout=0.3) as c:
+            server.delays["step"] = 0.8
+            with pytest.raises(ClientTimeout):
+                c.step(0.0, 1e-3, np.arange(n), outputs=["T_mean"], T_fluid=900.0)
+            c.timeout = 5.0
+            got = c.get([1, 2], ["time"])["time"]           # frames: the step was applied
+            np.testing.assert_allclose(got, 1e-3, rtol=1e-12)
+            assert not c.shares_memory
+            assert server.handler.segments.summary()["segments"] == 0   # (its detach)
+    finally:
+        server.stop()
+
+
+def test_an_attach_that_timed_out_leaves_no_segment_in_use():
+    """The server mapped the new segment, the client never heard: both stop using either
+    (before the fix the client wrote its ids to the old area, the server read the new
+    one's zeros)."""
+    from conftest import make_scene
+    from parscale.client import ClientTimeout
+    from parscale.server.system import ParticleSystem
+    n = 12_000
+    server = ThreadServer(RequestHandler(ParticleSystem(make_scene(12))))
+    ids = np.arange(n)
+    T0 = np.linspace(300.0, 900.0, n)
+    try:
+        with Client(server.address, timeout=0.3) as c:
+            c.add(ids, 1e-3, T0)                            # shares 1 MiB + 1 MiB
+            assert c.shares_memory
+            c.get(ids, ["T_profile"])                       # 1.15 MB: came as frames
+            server.delays["attach"] = 0.8                   # the larger segment's attach
+            with pytest.raises(ClientTimeout):
+                c.get(ids[[5, 9]], ["T_mean"])
+            c.timeout = 5.0
+            got = c.get(ids[[5, 9]], ["T_mean"])["T_mean"]
+            np.testing.assert_allclose(got, T0[[5, 9]], rtol=1e-12)
+            assert not c.shares_memory
+            assert server.handler.segments.summary()["segments"] == 0
+    finally:
+        server.stop()
