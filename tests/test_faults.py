@@ -371,3 +371,34 @@ def test_client_that_stops_reading_does_not_block_the_server(server):
     finally:
         flood.close()
     assert server.alive()
+
+
+def test_the_service_loop_survives_a_handler_that_raises():
+    """handle() never raises by design; should a bug make it, the message goes unanswered
+    and the service keeps serving the next ones."""
+    from conftest import make_system
+    from parscale.client import ClientTimeout
+    from parscale.server.handler import RequestHandler
+    from parscale.server.service import Service, ServiceOptions
+
+    class Flaky(RequestHandler):
+        def handle(self, identity, frames):
+            if b"ping" in bytes(frames[0]) and not getattr(self, "raised", False):
+                self.raised = True
+                raise RuntimeError("a bug")
+            return super().handle(identity, frames)
+
+    service = Service(Flaky(make_system(6, 2)), ServiceOptions(bind="tcp://127.0.0.1:*",
+                                                               poll_interval=0.02))
+    thread = threading.Thread(target=service.serve_forever)
+    thread.start()
+    try:
+        with Client(service.endpoint, timeout=0.5) as c:
+            with pytest.raises(ClientTimeout):
+                c.ping()                                  # the bug: no reply
+            assert c.ping()["time"] > 0                   # served again
+            assert c.stats()["particles"] == 2
+    finally:
+        service.stop()
+        thread.join(10)
+    assert not thread.is_alive()

@@ -612,3 +612,4 @@ def test_an_attach_that_timed_out_leaves_no_segment_in_use():
             assert server.handler.segments.summary()["segments"] == 0
     finally:
         server.stop()
+
