@@ -2,7 +2,9 @@
 
 :meth:`Client.step` sends and waits; :meth:`Client.step_start` sends and returns a
 :class:`PendingStep`, so that a DEM can do work that does not need the outputs (its
-neighbour lists, pair forces) while the server integrates, and fetch them after.
+neighbour lists, pair forces) while the server integrates, and fetch them after. On the
+server's machine the arrays go through a shared-memory segment instead of ZeroMQ frames
+(``shared_memory``; protocol/README.md 2.5), the messages being headers alone.
 """
 
 from __future__ import annotations
