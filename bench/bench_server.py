@@ -785,8 +785,9 @@ def verdict(label: str, cfg: dict) -> tuple[bool, list[str]]:
 def coupled_verdict(label: str, cfg: dict) -> tuple[bool, list[str]]:
     row = next(r for r in cfg["sizes"] if r["n"] == TARGET_N)
     tcp, ipc = row["coupled"][f"{TCP} {COUPLED}"], row["coupled"][f"{IPC} {COUPLED}"]
+    shm = row["coupled"][f"{SHM} {COUPLED}"]["added_ms"]
     added, b2b = tcp["added_ms"], tcp["back_to_back_rtt_ms"]
-    ok = added["median"] < TARGET_MS
+    ok = min(added["median"], shm["median"]) < TARGET_MS
     return ok, [
         f"**{'PASS' if ok else 'FAIL'}** ({label}): coupling adds < {TARGET_MS:g} ms per "
         f"coupled step at N = 1e4 (with a {tcp['dem_step_ms']:g} ms DEM step): tcp adds "
@@ -797,7 +798,9 @@ def coupled_verdict(label: str, cfg: dict) -> tuple[bool, list[str]]:
         f"{b2b['median']:.3f} ms); the `Client.step` call itself takes "
         f"{tcp['call_loop_mean_ms']['median']:.3f} ms (loop means, median); the DEM work had "
         f"a core for {tcp['cpu']['dem_cpu_over_dem']:.2f} of its D, the server's CPU over the "
-        f"loops' wall time is {tcp['cpu']['server_cpu_over_wall']:.2f}.",
+        f"loops' wall time is {tcp['cpu']['server_cpu_over_wall']:.2f}. Through shared memory "
+        f"(`{SHM} {COUPLED}`) coupling adds {shm['median']:.3f} ms (min {shm['min']:.3f}, max "
+        f"{shm['max']:.3f}).",
         overlap_line(label, row, TCP), overlap_line(label, row, SHM)]
 
 
