@@ -15,6 +15,7 @@ from parscale.client import Client, ClientTimeout
 from parscale.protocol.codec import decode_reply, encode_request
 from parscale.protocol.errors import ErrorCode, ParscaleError
 from parscale.protocol.messages import Op, Request
+from parscale.protocol.segment import SEGMENT_DIR
 from parscale.server.scene import Scene
 from parscale.server.system import ParticleSystem
 
@@ -312,7 +313,8 @@ def test_ipc_endpoint_and_ping_command(tmp_path):
         proc = subprocess.run([sys.executable, "-m", "parscale.server.cli", "ping", "--server",
                                address], capture_output=True, text=True, timeout=20)
         assert proc.returncode == 0 and "12 nodes" in proc.stdout
-        assert "shared memory for clients on its machine: offered" in proc.stdout
+        offered = "offered" if SEGMENT_DIR is not None else "off"      # (no /dev/shm: off)
+        assert f"shared memory for clients on its machine: {offered}" in proc.stdout
     finally:
         srv.stop()
     proc = subprocess.run([sys.executable, "-m", "parscale.server.cli", "ping", "--server",
