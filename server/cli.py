@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import sys
 from pathlib import Path
@@ -32,6 +33,17 @@ heat flows and stored energy, integrated per particle in batches.
   parscale liggghts IN --server ADDR --couple-every N
                                         run a LIGGGHTS input coupled to a server
 """
+
+
+def _spin_ms(text: str) -> float:
+    """``--spin``: milliseconds, 0 to 1000."""
+    try:
+        value = float(text)
+    except ValueError:
+        value = math.nan
+    if not 0.0 <= value <= 1000.0:
+        raise argparse.ArgumentTypeError(f"expected milliseconds in [0, 1000], got {text!r}")
+    return value
 
 
 def _build_parser() -> argparse.ArgumentParser:
@@ -105,6 +117,11 @@ def _build_parser() -> argparse.ArgumentParser:
     serve.add_argument("--curve-allowed", type=Path, metavar="DIR",
                        help="directory of the client public keys (*.key) the server admits; "
                        "any other client gets no reply")
+    serve.add_argument("--spin", type=_spin_ms, default=0.0, metavar="MS",
+                       help="after each message, busy-poll for MS milliseconds before "
+                       "sleeping (default 0): a DEM coupling every few ms then meets a "
+                       "server that is awake; keeps a core busy, so only for a server with "
+                       "a core of its own")
     serve.add_argument("--no-shared-memory", action="store_true",
                        help="refuse 'attach': clients on this machine then send their arrays "
                        "as ZeroMQ frames too (default: they may share a /dev/shm segment, "
@@ -178,7 +195,7 @@ def _serve(args: argparse.Namespace) -> int:
                              heartbeat_timeout=5 * args.heartbeat,
                              client_timeout=args.client_timeout,
                              curve_secret_key=args.curve_secret_key,
-                             curve_allowed=args.curve_allowed)
+                             curve_allowed=args.curve_allowed, spin=args.spin / 1000.0)
     handler = RequestHandler(system, ClientTable(timeout=args.client_timeout),
                              max_bytes=options.max_message_bytes, checkpointer=checkpointer,
                              segments=SegmentTable(not args.no_shared_memory,

@@ -38,6 +38,7 @@ class ServiceOptions:
     client_timeout: float = 300.0
     linger: float = 1.0
     poll_interval: float = 0.2
+    spin: float = 0.0         # s of busy-polling after each message (0: block at once)
     curve_secret_key: Path | None = None  # server's NAME.key_secret: CURVE on (security.py)
     curve_allowed: Path | None = None     # directory of allowed client public keys (*.key)
 
@@ -94,15 +95,27 @@ class Service:
         signal.signal(signal.SIGINT, handler)
 
     def serve_forever(self) -> None:
-        """Receive, handle and reply until :meth:`stop` or a ``shutdown`` request."""
+        """Receive, handle and reply until :meth:`stop` or a ``shutdown`` request.
+
+        With ``options.spin`` > 0 the loop busy-polls the socket for that long after each
+        message before it blocks: a client coupling every few ms then never meets a server
+        whose core went idle (on a virtual machine a wake-up can cost a millisecond), at the
+        price of a core kept busy. For a server with a core of its own.
+        """
         poller = zmq.Poller()
         poller.register(self.socket, zmq.POLLIN)
         timeout_ms = int(self.options.poll_interval * 1000)
         next_expire = time.monotonic() + self.options.poll_interval
+        spin, spin_until = self.options.spin, 0.0
         try:
             while not self._stop and not self.handler.stop_requested:
-                if poller.poll(timeout_ms):
+                if spin and time.monotonic() < spin_until:
+                    ready = self.socket.poll(0, zmq.POLLIN)     # spinning: no sleep
+                else:
+                    ready = poller.poll(timeout_ms)
+                if ready:
                     self._serve_one()
+                    spin_until = time.monotonic() + spin
                 if time.monotonic() >= next_expire:   # also while other clients keep it busy
                     self._expire()
                     next_expire = time.monotonic() + self.options.poll_interval

@@ -359,3 +359,34 @@ accuracy = 0.1
         assert acc["cheap"] >= 5
     finally:
         server.stop()
+
+
+def test_a_spinning_server_serves_stops_and_sleeps_when_idle(tmp_path):
+    """--spin 5: busy-polls 5 ms after each message, then blocks: a second without
+    messages costs (almost) no CPU; SIGTERM stops it cleanly while it spins."""
+    import os
+
+    def cpu_seconds(pid: int) -> float:
+        fields = open(f"/proc/{pid}/stat").read().rsplit(")", 1)[1].split()
+        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+    srv = ServerProcess(tmp_path, extra=["--spin", "5"])
+    try:
+        with Client(srv.address) as c:
+            c.add(np.arange(50), 1e-3, 500.0)
+            t = 0.0
+            for _ in range(20):
+                out = c.step(t, 1e-3, np.arange(50), outputs=["T_mean"], T_fluid=300.0)
+                t += 1e-3
+            assert (out["T_mean"] < 500.0).all()
+            time.sleep(0.3)
+            before = cpu_seconds(srv.proc.pid)
+            time.sleep(1.0)
+            assert cpu_seconds(srv.proc.pid) - before < 0.2       # asleep, not spinning
+            c.ping()                                             # and spinning again
+        assert srv.stop() == 0
+    finally:
+        srv.stop()
+    proc = subprocess.run([sys.executable, "-m", "parscale.server.cli", "serve", "--spin",
+                           "-1"], capture_output=True, text=True, timeout=20)
+    assert proc.returncode == 2 and "--spin: expected milliseconds" in proc.stderr
