@@ -9,7 +9,6 @@ server's machine the arrays go through a shared-memory segment instead of ZeroMQ
 
 from __future__ import annotations
 
-import contextlib
 import itertools
 import os
 import re
@@ -25,7 +24,7 @@ from parscale.protocol.codec import decode_reply, decode_request, encode_request
 from parscale.protocol.errors import ErrorCode, ParscaleError
 from parscale.protocol.fields import BOUNDARY_FIELDS
 from parscale.protocol.messages import DEFAULT_ENDPOINT, PROTOCOL_VERSION, Op, Reply, Request
-from parscale.protocol.segment import SEGMENT_DIR, Segment
+from parscale.protocol.segment import ALIGN, SEGMENT_DIR, Segment
 
 DEFAULT_OUTPUTS = ("T_surface", "T_centre", "T_mean", "Q_surface")
 #: A request with at least this many bytes of arrays makes a client share memory with a
@@ -196,7 +195,7 @@ class Client:
 
     def _share_enough(self, arrays: Mapping[str, np.ndarray]) -> None:
         """Attach a segment (anew, larger) if these arrays or the last reply need one."""
-        need = sum(np.asarray(a).nbytes + 64 for a in arrays.values())
+        need = sum(np.asarray(a).nbytes + ALIGN for a in arrays.values())
         segment = self._segment
         if segment is None and need < SHARE_MIN_BYTES and not self._share_required:
             return
@@ -248,9 +247,16 @@ class Client:
         """
         if self._segment is not None:
             self._drop_segment()
-            with contextlib.suppress(zmq.ZMQError, ParscaleError):
-                self.socket.send_multipart(encode_request(Request(Op.DETACH, next(self._req))),
-                                           flags=zmq.NOBLOCK)
+            self._send_detach()
+
+    def _send_detach(self) -> bool:
+        """Send ``detach`` without waiting (its reply, if awaited, is the caller's)."""
+        try:
+            self.socket.send_multipart(encode_request(Request(Op.DETACH, next(self._req))),
+                                       flags=zmq.NOBLOCK)
+        except zmq.ZMQError:
+            return False
+        return True
 
     def _receive(self, request: Request, frames: list) -> Reply:
         """The reply to ``request`` (already sent once), re-sending it up to ``retries`` times."""
@@ -293,7 +299,7 @@ class Client:
                 continue          # a late reply in a segment this client has dropped
             if area is not None and len(frames) > 1:   # did not fit: a larger area next time
                 self._reply_need = max(self._reply_need,
-                                       sum(len(f) + 64 for f in frames[1:]))
+                                       sum(len(f) + ALIGN for f in frames[1:]))
             if reply.req == req or reply.req == -1:
                 return reply
             # a late reply to an earlier, timed-out request: drop it
@@ -307,14 +313,10 @@ class Client:
         once it forgets this client).
         """
         if not self.socket.closed:
-            if self._segment is not None:
-                with contextlib.suppress(zmq.ZMQError, ParscaleError):
-                    self.socket.send_multipart(encode_request(Request(Op.DETACH,
-                                                                      next(self._req))),
-                                               flags=zmq.NOBLOCK)
-                    for _ in range(1 if self._pending is None else 2):
-                        if self.socket.poll(100, zmq.POLLIN):
-                            self.socket.recv_multipart()
+            if self._segment is not None and self._send_detach():
+                for _ in range(1 if self._pending is None else 2):
+                    if self.socket.poll(100, zmq.POLLIN):
+                        self.socket.recv_multipart()
             self.socket.close()
         self._drop_segment()
         if self._own_context:

@@ -59,14 +59,13 @@ class Segment:
 
     """
 
-    def __init__(self, mapping: mmap.mmap | None, path: str, request_bytes: int,
+    def __init__(self, mapping: mmap.mmap, path: str, request_bytes: int,
                  reply_bytes: int) -> None:
-        self._mapping = mapping
+        self._mapping: mmap.mmap | None = mapping
         self.path = path
         self.request_bytes = request_bytes
         self.reply_bytes = reply_bytes
-        view = memoryview(mapping) if mapping is not None else memoryview(b"")
-        self._view = view
+        view = self._view = memoryview(mapping)
         self.request_area = view[:request_bytes]
         self.reply_area = view[request_bytes:request_bytes + reply_bytes]
 
@@ -165,10 +164,8 @@ class Segment:
 
     def unlink(self) -> None:
         """Remove the file's name; the mappings keep the memory (idempotent)."""
-        try:
+        with contextlib.suppress(FileNotFoundError):
             os.unlink(self.path)
-        except FileNotFoundError:
-            pass
 
     def close(self) -> None:
         """Unmap (idempotent; never raises). Arrays read out of the areas are copies.

@@ -99,8 +99,7 @@ class RequestHandler:
         except Exception as exc:  # a bug in the codec: report it, keep serving
             log.exception("internal error while decoding a message")
             op, req = peek_header(frames)
-            return self._refuse(record, op, req, ParscaleError(
-                ErrorCode.INTERNAL, f"{type(exc).__name__}: {exc}"), start)
+            return self._refuse(record, op, req, _internal(exc), start)
         # a retry repeats the header (op, req, params, array specs) byte for byte
         digest = hashlib.blake2b(bytes(frames[0]), digest_size=16).digest()
         cached = self.cache.get(identity, request.req, digest)
@@ -114,13 +113,10 @@ class RequestHandler:
             params, arrays = self._dispatch[request.op](request, record)
             reply = Reply(request.op, request.req, True, params, arrays)
         except ParscaleError as err:
-            reply = self._error(record, request.op.value, err)
-            reply.req = request.req
+            reply = self._error(record, request.op.value, err, request.req)
         except Exception as exc:  # a bug: report it, keep serving
             log.exception("internal error while serving %s", request.op.value)
-            err = ParscaleError(ErrorCode.INTERNAL, f"{type(exc).__name__}: {exc}")
-            reply = self._error(record, request.op.value, err)
-            reply.req = request.req
+            reply = self._error(record, request.op.value, _internal(exc), request.req)
         # the reply area only for a request that came through the request area (a client
         # that dropped its segment sends frames); attach and detach change the segment
         segment = self.segments.get(identity)
@@ -129,9 +125,7 @@ class RequestHandler:
             out = encode_reply(reply, segment.reply_area if shared else None)
         except Exception as exc:  # a bug: report it, keep serving
             log.exception("internal error while encoding the reply to %s", request.op.value)
-            reply = self._error(record, request.op.value, ParscaleError(
-                ErrorCode.INTERNAL, f"{type(exc).__name__}: {exc}"))
-            reply.req = request.req
+            reply = self._error(record, request.op.value, _internal(exc), request.req)
             out = encode_reply(reply)
         self.cache.put(identity, request.req, reply, digest)
         self.requests[request.op.value] = self.requests.get(request.op.value, 0) + 1
@@ -140,16 +134,15 @@ class RequestHandler:
 
     def _refuse(self, record: ClientRecord, op: str, req: int, err: ParscaleError,
                 start: float) -> list:
-        reply = self._error(record, op, err)
-        reply.req = req
+        reply = self._error(record, op, err, req)
         self.handle_time += time.perf_counter() - start
         return encode_reply(reply)
 
-    def _error(self, record: ClientRecord, op: str, err: ParscaleError) -> Reply:
+    def _error(self, record: ClientRecord, op: str, err: ParscaleError, req: int) -> Reply:
         record.errors += 1
         self.errors[err.code.name] = self.errors.get(err.code.name, 0) + 1
         log.warning("client %s: %s refused: %s", record.identity.hex(), op or "?", err)
-        return error_reply(op, -1, err)
+        return error_reply(op, req, err)
 
     def forget(self, identity: bytes) -> None:
         """Drop cached replies and the segment of a client that is gone."""
@@ -323,3 +316,8 @@ class RequestHandler:
         log.info("shutdown requested by client %s", record.identity.hex())
         self.stop_requested = True
         return {}, {}
+
+
+def _internal(exc: Exception) -> ParscaleError:
+    """The INTERNAL error reporting a bug (an exception no check foresaw)."""
+    return ParscaleError(ErrorCode.INTERNAL, f"{type(exc).__name__}: {exc}")
