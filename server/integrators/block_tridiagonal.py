@@ -145,13 +145,15 @@ class BlockThomas:
         self.b = ws.get("thomas.b", (m, v, n))
         np.multiply(upper.transpose(1, 2, 0), s, out=self.b)
         self.inv = ws.get("thomas.inv", (m, v, v, n))
+        #: E_i = W_i^{-1} diag(b_i), the back substitution's matrices (i < M - 1)
+        self.E = ws.get("thomas.E", (m - 1, v, v, n))
         ok = np.ones(n, bool)
         W = ws.get("thomas.W", (v, v, n))
         work = ws.get("thomas.work", (v, v, n))
         for i in range(m):
             if i:   # Schur complement: W_i = A_i - diag(a_i) W_{i-1}^{-1} diag(b_{i-1})
-                np.multiply(self.a[i][:, None, :], self.inv[i - 1], out=W)
-                W *= self.b[i - 1][None, :, :]
+                np.multiply(self.inv[i - 1], self.b[i - 1][None, :, :], out=self.E[i - 1])
+                np.multiply(self.a[i][:, None, :], self.E[i - 1], out=W)
                 np.subtract(A[i], W, out=W)
             else:
                 W[...] = A[0]
@@ -170,15 +172,14 @@ class BlockThomas:
         rt[...] = r.transpose(1, 2, 0)
         z = ws.get("thomas.z", (m, self.v, self.n))
         w = ws.get("thomas.w", (self.v, self.n))
-        inv, a, b = self.inv, self.a, self.b
+        inv, a, E = self.inv, self.a, self.E
         _matvec(inv[0], rt[0], z[0])
         for i in range(1, m):
             np.multiply(a[i], z[i - 1], out=w)
             np.subtract(rt[i], w, out=w)
             _matvec(inv[i], w, z[i])
         for i in range(m - 2, -1, -1):
-            np.multiply(b[i], z[i + 1], out=w)
-            _matvec(inv[i], w, rt[i])
+            _matvec(E[i], z[i + 1], rt[i])
             z[i] -= rt[i]
         if out is None:
             return np.ascontiguousarray(z.transpose(2, 0, 1))
