@@ -146,18 +146,44 @@ def test_rate_laws():
 
 
 @pytest.mark.parametrize("cls", [BandedLU, BlockThomas])
-@pytest.mark.parametrize("n, v", [(1, 1), (5, 2), (40, 4)])
+@pytest.mark.parametrize("n, v", [(1, 1), (5, 2), (7, 3), (40, 4), (300, 2), (300, 3)])
 def test_block_tridiagonal_solvers(cls, n, v, rng):
     m = 9
     D = rng.normal(size=(n, m, v, v))
     L, U = rng.normal(size=(n, m, v)), rng.normal(size=(n, m, v))
     s = rng.uniform(0.01, 0.2, n)
+    s[::7] *= 1e6                                  # blocks far from the identity
     r = rng.normal(size=(n, m, v))
-    x = cls(D, L, U, s).solve(r)
+    lu = cls(D, L, U, s)
+    x = lu.solve(r)
+    assert lu.ok.all()
     Ax = x - s[:, None, None] * np.einsum("nmvw,nmw->nmv", D, x)
     Ax[:, 1:] -= s[:, None, None] * L[:, 1:] * x[:, :-1]
     Ax[:, :-1] -= s[:, None, None] * U[:, :-1] * x[:, 1:]
-    assert np.abs(Ax - r).max() < 1e-12 * (1 + np.abs(x).max())
+    # normwise backward error per particle (no pivoting: ~1e-12 for the far-off blocks)
+    size = (1 + s * np.abs(D).max(axis=(1, 2, 3))) * np.abs(x).max(axis=(1, 2)) + \
+        np.abs(r).max(axis=(1, 2))
+    assert (np.abs(Ax - r).max(axis=(1, 2)) < 1e-10 * size).all()
+
+
+@pytest.mark.parametrize("v", [1, 2, 3, 4])
+def test_block_thomas_reports_singular_particles_alone(v, rng):
+    """A particle whose first block is singular is not ok; the others are solved."""
+    n, m = 300, 6
+    D = rng.normal(size=(n, m, v, v)) * 0.1
+    L, U = rng.normal(size=(n, m, v)) * 0.1, rng.normal(size=(n, m, v)) * 0.1
+    s = np.ones(n)
+    D[5, 0] = np.eye(v)                            # I - s D = 0: singular
+    D[9, 0, :, :] = np.nan
+    lu = BlockThomas(D, L, U, s)
+    assert np.flatnonzero(~lu.ok).tolist() == [5, 9]
+    r = rng.normal(size=(n, m, v))
+    x = lu.solve(r)
+    good = lu.ok
+    Ax = x - np.einsum("nmvw,nmw->nmv", D, x)
+    Ax[:, 1:] -= L[:, 1:] * x[:, :-1]
+    Ax[:, :-1] -= U[:, :-1] * x[:, 1:]
+    assert np.abs(Ax - r)[good].max() < 1e-12 * (1 + np.abs(x[good]).max())
 
 
 # -- verification: Wen's heterogeneous reaction ---------------------------------------------

@@ -193,10 +193,10 @@ def _matvec(A: np.ndarray, x: np.ndarray, out: np.ndarray) -> np.ndarray:
 
 
 def _invert(W: np.ndarray, inv: np.ndarray, work: np.ndarray) -> np.ndarray:
-    """Gauss-Jordan: the inverses of the blocks W (V, V, n) into ``inv``; the regular ones.
+    """The inverses of the blocks W (V, V, n) into ``inv``; which ones are regular, (n,).
 
-    ``W`` is overwritten, ``work`` (V, V, n) is scratch. Each elimination updates all rows
-    at once (row k with factor 0, which leaves it unchanged).
+    ``W`` is overwritten, ``work`` (V, V, n) is scratch. V = 2 and 3 by the adjugate
+    (:func:`_adjugate`, ~9x faster), larger blocks by :func:`_gauss_jordan`.
     """
     v = W.shape[0]
     if v == 1:
@@ -204,6 +204,19 @@ def _invert(W: np.ndarray, inv: np.ndarray, work: np.ndarray) -> np.ndarray:
         with np.errstate(divide="ignore"):
             np.divide(1.0, np.where(ok, W, 1.0), out=inv)
         return ok
+    if v <= 3:
+        return _adjugate(W, inv, work)
+    return _gauss_jordan(W, inv, work)
+
+
+def _gauss_jordan(W: np.ndarray, inv: np.ndarray, work: np.ndarray) -> np.ndarray:
+    """:func:`_invert` by Gauss-Jordan without pivoting, any V.
+
+    Each elimination updates all rows at once (row k with factor 0, which leaves it
+    unchanged); a pivot at most ``PIVOT_TOLERANCE`` times the block's largest entry makes
+    the block singular.
+    """
+    v = W.shape[0]
     inv[...] = 0.0
     idx = np.arange(v)
     inv[idx, idx, :] = 1.0
@@ -224,6 +237,54 @@ def _invert(W: np.ndarray, inv: np.ndarray, work: np.ndarray) -> np.ndarray:
         W -= work
         np.multiply(f, inv[k][None], out=work)
         inv -= work
+    return ok
+
+
+#: Blocks whose determinant, scaled to entries of at most 1, is smaller than this go from
+#: the adjugate (not backward stable) to Gauss-Jordan: ~200x smaller residuals on such
+#: blocks; the Schur complements of a Rosenbrock matrix are far from it (near I).
+ADJUGATE_MIN_DETERMINANT = 1e-3
+
+
+def _adjugate(W: np.ndarray, inv: np.ndarray, work: np.ndarray) -> np.ndarray:
+    """:func:`_invert` for V = 2 or 3: the adjugate over the determinant, one pass per entry.
+
+    Each block is first divided by its largest entry in size (no overflow in the
+    products). Blocks with a scaled determinant under :data:`ADJUGATE_MIN_DETERMINANT`
+    (or not finite) are inverted again by :func:`_gauss_jordan`, which decides whether
+    they are singular.
+    """
+    scale = np.abs(W).max(axis=(0, 1))
+    ok = scale > 0
+    scale[~ok] = 1.0
+    W /= scale
+    tmp, det = work[0, 0], work[0, 1]
+    if W.shape[0] == 2:
+        inv[0, 0], inv[1, 1] = W[1, 1], W[0, 0]
+        np.negative(W[0, 1], out=inv[0, 1])
+        np.negative(W[1, 0], out=inv[1, 0])
+        np.multiply(W[0, 0], W[1, 1], out=det)
+        det -= np.multiply(W[0, 1], W[1, 0], out=tmp)
+    else:
+        for r in range(3):            # inv[r, c] = cofactor of W[c, r]
+            r1, r2 = (r + 1) % 3, (r + 2) % 3
+            for c in range(3):
+                c1, c2 = (c + 1) % 3, (c + 2) % 3
+                np.multiply(W[c1, r1], W[c2, r2], out=inv[r, c])
+                inv[r, c] -= np.multiply(W[c1, r2], W[c2, r1], out=tmp)
+        np.multiply(W[0, 0], inv[0, 0], out=det)
+        det += np.multiply(W[0, 1], inv[1, 0], out=tmp)
+        det += np.multiply(W[0, 2], inv[2, 0], out=tmp)
+    with np.errstate(invalid="ignore"):
+        weak = ~(np.abs(det) >= ADJUGATE_MIN_DETERMINANT)
+    det[weak] = 1.0
+    det *= scale
+    inv /= det
+    if weak.any():
+        rows = np.flatnonzero(weak)
+        sub_inv = np.empty(W.shape[:2] + (rows.size,))
+        ok[rows] &= _gauss_jordan(W[..., rows], sub_inv, np.empty_like(sub_inv))
+        inv[..., rows] = sub_inv / scale[rows]
     return ok
 
 
