@@ -1,13 +1,17 @@
 """Skipping what a scene does not need: a mixed scene, resolved vs auto with an accuracy target.
 
-Two scenes, each with half the particles small and half large, interleaved by id, driven
+Three scenes, each with half the particles small and half large, interleaved by id, driven
 like a DEM client (T_fluid changing per particle and step, dt = 1 ms, M = 20):
 
-* ``linear``: convection only, Bi = 1e-3 and 0.5 at h = 100; resolved = the exact
-  propagator for everyone;
+* ``linear``: convection only, Bi = 1e-3 and 0.5 at h = 100 held; resolved = the exact
+  propagator for everyone. ``auto`` takes it too: the exact step of a cached class costs
+  less than the look for cheap particles alone, so the ratio is ~1 by design;
+* ``linear, h per step``: the same with h per particle new every step (10 % spread, as a
+  Nusselt correlation of each particle's slip velocity gives): there is no exact path
+  (every step would need new propagator classes), so resolved = batch CVODE;
 * ``radiating``: 1000 K particles in 1000 K gas, walls at 900 K (emissivity 0.8), Bi about
   2e-3 and 0.4 with radiation; resolved = what ``auto`` does without an accuracy target
-  (a nonlinear scene: batch CVODE).
+  (a nonlinear scene: ros2 and batch CVODE).
 
 Each against ``auto`` with ``solver.accuracy`` = 0.1 K, which skips and lumps the particles
 whose error ledger allows. Reports cost per particle-step (min / median / max of repeats,
@@ -45,18 +49,21 @@ ROOT = Path(__file__).resolve().parent.parent
 TARGET_RATIO = 0.6
 ACCURACY = 0.1
 
-#: scene name -> (material, boundary, (small, large) radius m, initial K, T_fluid mean K)
+#: scene name -> (material, boundary, (small, large) radius m, initial K, T_fluid mean K,
+#: relative spread of h per particle and step; 0: held)
 SCENES = {
     "linear": ({"density": 1000.0, "heat_capacity": 300.0, "conductivity": 1.0},
-               {"h_fluid": 100.0}, (1e-5, 5e-3), 600.0, 600.0),
+               {"h_fluid": 100.0}, (1e-5, 5e-3), 600.0, 600.0, 0.0),
+    "linear, h per step": ({"density": 1000.0, "heat_capacity": 300.0, "conductivity": 1.0},
+                           {"h_fluid": 100.0}, (1e-5, 5e-3), 600.0, 600.0, 0.1),
     "radiating": ({"density": 2000.0, "heat_capacity": 800.0, "conductivity": 2.0,
                    "emissivity": 0.8},
-                  {"h_fluid": 50.0, "T_radiation": 900.0}, (2e-5, 5e-3), 1000.0, 1000.0),
+                  {"h_fluid": 50.0, "T_radiation": 900.0}, (2e-5, 5e-3), 1000.0, 1000.0, 0.0),
 }
 
 
 def make(scene: str, n: int, accuracy: float | None) -> ParticleSystem:
-    material, boundary, (small, large), T0, _ = SCENES[scene]
+    material, boundary, (small, large), T0, _, _ = SCENES[scene]
     solver = {"integrator": "auto", **({"accuracy": accuracy} if accuracy else {})}
     system = ParticleSystem(Scene.from_dict({"grid": {"nodes": 20}, "material": material,
                                              "boundary": boundary, "solver": solver}))
@@ -64,12 +71,18 @@ def make(scene: str, n: int, accuracy: float | None) -> ParticleSystem:
     return system
 
 
-def drive(systems, n, steps, T_fluid, seed=0):
-    """Advance all systems with the same data; return per-system wall/cpu and max deviations."""
+def drive(systems, n, steps, T_fluid, h_spread=0.0, seed=0):
+    """Advance all systems with the same data; return per-system wall/cpu and max deviations.
+
+    ``h_spread``: h per particle new every step, ``h (1 + h_spread N(0, 1))`` (0: held).
+    """
     rng = np.random.default_rng(seed)
     ids = np.arange(n)
     data = [{"T_fluid": T_fluid + 5.0 * np.sin(0.01 * k) + rng.normal(0, 0.5, n)}
             for k in range(steps)]
+    if h_spread:
+        for bc in data:
+            bc["h_fluid"] = 100.0 * np.clip(1.0 + h_spread * rng.normal(size=n), 0.5, 1.5)
     outs = {}
     for name, system in systems.items():
         def run(system=system):
@@ -91,7 +104,7 @@ def measure(scene: str, n: int, steps: int, repeats: int, clock: Clock) -> dict:
         systems = {"resolved": make(scene, n, None), "auto": make(scene, n, ACCURACY)}
         for s in systems.values():                  # warm-up: propagators, row order
             s.advance(np.arange(n), 1e-3, {"T_fluid": SCENES[scene][4]})
-        out = drive(systems, n, steps, SCENES[scene][4], seed=r)
+        out = drive(systems, n, steps, SCENES[scene][4], SCENES[scene][5], seed=r)
         for name in walls:
             walls[name].append(out[name][0] / (n * steps))
             cpus[name].append(out[name][1] / (n * steps))
@@ -119,6 +132,7 @@ def main(argv=None) -> int:
     clock = Clock()
     n = 1000 if args.quick else 10000
     plan = {"linear": (100, 3) if args.quick else (200, 5),
+            "linear, h per step": (20, 2) if args.quick else (40, 3),
             "radiating": (30, 2) if args.quick else (60, 3)}
     results = {scene: measure(scene, n, *plan[scene], clock) for scene in SCENES}
     sections = ["# Skipping: mixed scenes, resolved vs auto with an accuracy target",
@@ -126,20 +140,24 @@ def main(argv=None) -> int:
                 f"dt = 1 ms; solver.accuracy = {ACCURACY} K; T_fluid = mean + 5 sin(0.01 k) "
                 "+ N(0, 0.5) K per particle and step."]
     for scene, res in results.items():
-        material, boundary, (small, large), T0, _ = SCENES[scene]
+        material, boundary, (small, large), T0, _, h_spread = SCENES[scene]
         rows = [[name, *(format_time(summary(res["walls"][name])[k])
                          for k in ("min", "median", "max")),
                  format_time(summary(res["cpus"][name])["median"])] for name in res["walls"]]
         sections += [
             f"## {scene}",
-            f"Material {material}, boundary {boundary}, radii {small:g} / {large:g} m, "
-            f"T0 = {T0:g} K; {res['steps']} steps x {res['repeats']} repeats.",
+            f"Material {material}, boundary {boundary}"
+            + (f" (h x (1 + {h_spread:g} N(0, 1)) per particle and step)" if h_spread else "")
+            + f", radii {small:g} / {large:g} m, T0 = {T0:g} K; {res['steps']} steps x "
+            f"{res['repeats']} repeats.",
             markdown_table(["run", "min", "median", "max", "CPU median"], rows),
             f"{scene}: auto / resolved median {res['median_ratio']:.3f} (wall), "
             f"{summary(res['cpu_ratio'])['median']:.3f} (CPU); target <= {TARGET_RATIO}. "
             f"Max deviation from the resolved run: {res['max_deviation_K']:.3g} K (target "
             f"{ACCURACY} K). Methods: resolved {res['methods']['resolved']}, auto "
-            f"{res['methods']['auto']}. **{res['verdict']}**"]
+            f"{res['methods']['auto']}. **{res['verdict']}**"
+            + (" (the exact path is cheaper than any lumping: auto takes it for everyone)"
+               if res["methods"]["auto"].keys() == {"exact"} else "")]
     sections.append("Machine: " + json.dumps(machine_info(("numpy", "scipy", "scikit-sundae"),
                                                           ROOT)))
     report = "\n\n".join(sections)

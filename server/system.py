@@ -558,10 +558,11 @@ class ParticleSystem:
             T[:, -1] = bc["T_wall"]
         ledger = {k: store.extra(k)[sel] for k in self.ledger}   # updated in place
         swaps = getattr(self.integrator, "swaps", None)
-        if view and sel.stop - sel.start == store.n and not ledger and swaps is not None and \
-                store.spare_nodes == self.integrator.spare_nodes and (defer or swaps(store.n)):
+        if view and sel.stop - sel.start == store.n and swaps is not None and \
+                store.spare_nodes == self.integrator.spare_nodes > 0 and \
+                (defer or swaps(store.n)):
             report = self.integrator.advance_buffers(*store.state_buffers(), radius, bc, dt,
-                                                     defer=defer)
+                                                     defer=defer, **ledger)
             if report.finish is None:
                 store.swap_state()
                 T = store.T

@@ -592,9 +592,10 @@ def test_the_accuracy_ledger_of_auto_is_saved_and_the_run_continues_bit_for_bit(
     """auto with solver.accuracy keeps a per-particle ledger of the error its skipping and
     lumping spent (and sorts its rows into blocks): both survive a checkpoint, so the
     restored run makes the same choices; without the ledger it would not."""
-    scene = Scene.from_dict({"grid": {"nodes": 12}, "boundary": {"h_fluid": 100.0},
+    scene = Scene.from_dict({"grid": {"nodes": 12},          # radiating: auto looks
+                             "boundary": {"h_fluid": 100.0, "T_radiation": 600.0},
                              "material": {"density": 1000.0, "heat_capacity": 300.0,
-                                          "conductivity": 1.0},
+                                          "conductivity": 1.0, "emissivity": 0.5},
                              "solver": {"accuracy": 0.1}})
     n = 600
     rng = np.random.default_rng(8)
@@ -616,5 +617,5 @@ def test_the_accuracy_ledger_of_auto_is_saved_and_the_run_continues_bit_for_bit(
         assert ra.report.methods == rb.report.methods
         for name in OUTPUTS:
             assert np.array_equal(ra.outputs[name], rb.outputs[name]), name
-    exact = restore_system(tmp_path / "a.npz", integrator="exact")   # no ledger there
-    assert "accuracy_spent" not in exact.store.extra_names
+    cvode = restore_system(tmp_path / "a.npz", integrator="cvode")   # no ledger there
+    assert "accuracy_spent" not in cvode.store.extra_names

@@ -342,9 +342,11 @@ nodes = 8
 density = 1000.0
 heat_capacity = 300.0
 conductivity = 1.0
+emissivity = 0.5
 [boundary]
 h_fluid = 100.0
 T_fluid = 600.0
+T_radiation = 600.0
 [solver]
 accuracy = 0.1
 """

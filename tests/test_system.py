@@ -155,8 +155,9 @@ def test_auto_lumps_particles_within_the_accuracy_target_and_stays_within_it():
     mixed, resolved = system("auto", target), system("exact")
     names = ["T_surface", "T_centre", "T_mean", "energy"]
     lumped_steps = 0
-    for _ in range(100):
-        bc = {"T_fluid": rng.uniform(300, 900, n), "Q_contact": rng.normal(0, 1e-6, n)}
+    for _ in range(100):   # h per particle, new every step: no exact path, so auto looks
+        bc = {"T_fluid": rng.uniform(300, 900, n), "Q_contact": rng.normal(0, 1e-6, n),
+              "h_fluid": rng.uniform(0.8, 1.2, n)}
         a = mixed.advance(np.arange(n), 1e-2, bc, outputs=names)
         b = resolved.advance(np.arange(n), 1e-2, bc, outputs=names)
         lumped_steps += a.report.methods.get("lumped", 0)
@@ -166,6 +167,15 @@ def test_auto_lumps_particles_within_the_accuracy_target_and_stays_within_it():
     # small enough for its bound to fit the target
     assert 100 * 3 * n // 4 <= lumped_steps < 0.85 * 100 * n
     assert a.report.methods["lumped"] >= 3 * n // 4 and a.report.methods["exact"] > 0
+    # with the classes cached (h held), the exact path is cheaper than the look: everyone
+    # takes it (within the target of the resolved run: the state keeps what lumping left)
+    bc = {"T_fluid": rng.uniform(300, 900, n), "h_fluid": 1.0}
+    for _ in range(3):
+        a = mixed.advance(np.arange(n), 1e-2, bc, outputs=names)
+        b = resolved.advance(np.arange(n), 1e-2, bc, outputs=names)
+    assert a.report.methods == {"exact": n}
+    for k in ("T_surface", "T_centre", "T_mean"):
+        np.testing.assert_allclose(a.outputs[k], b.outputs[k], rtol=0, atol=0.1)
 
 
 def test_lumped_model_conserves_energy_and_matches_the_exact_mean():
@@ -192,10 +202,12 @@ def test_auto_skips_particles_in_equilibrium_until_their_data_change():
     from parscale.server.scene import Scene
     from parscale.server.system import ParticleSystem
 
+    # radiating (nonlinear): auto looks for cheap particles every step
     scene = Scene.from_dict({"grid": {"nodes": 12},
                              "material": {"density": 1000.0, "heat_capacity": 300.0,
-                                          "conductivity": 1.0},
-                             "boundary": {"h_fluid": 20.0, "T_fluid": 400.0},
+                                          "conductivity": 1.0, "emissivity": 0.5},
+                             "boundary": {"h_fluid": 20.0, "T_fluid": 400.0,
+                                          "T_radiation": 400.0},
                              "solver": {"accuracy": 0.05}})
     s = ParticleSystem(scene)
     s.add(np.arange(4), 5e-3, [400.0, 400.01, 420.0, 400.0])
@@ -206,7 +218,7 @@ def test_auto_skips_particles_in_equilibrium_until_their_data_change():
     np.testing.assert_array_equal(res.outputs["Q_surface"][:2], 0.0)
     dE = s.outputs(np.arange(4), ["energy"])["energy"] - E0
     np.testing.assert_allclose(dE, res.outputs["Q_surface"] * 1e-2, rtol=1e-10, atol=1e-15)
-    res = s.advance(np.arange(4), 1e-2, {"T_fluid": 500.0})        # data change: integrated
+    res = s.advance(np.arange(4), 1e-2, {"T_fluid": 500.0, "T_radiation": 500.0})   # integrated
     assert "skipped" not in res.report.methods
     np.testing.assert_array_equal(s.store.time, 2e-2)
 
@@ -267,7 +279,8 @@ def test_rows_of_one_propagator_class_are_kept_together_and_results_do_not_chang
 
 
 def test_auto_keeps_lumped_and_resolved_rows_apart_and_stays_within_its_accuracy():
-    """A large mixed batch (3/4 at Bi 1e-3, 1/4 at Bi 0.5, interleaved by id): the store is
+    """A large mixed batch (3/4 at Bi 1e-3, 1/4 at Bi 0.5, interleaved by id), h per
+    particle new every step (no exact path: the resolved rows take CVODE): the store is
     sorted into a lumped and a resolved block, and every output stays within
     solver.accuracy of the exact propagator over steps with fluctuating fluid temperatures."""
     from parscale.server.scene import Scene
@@ -290,7 +303,8 @@ def test_auto_keeps_lumped_and_resolved_rows_apart_and_stays_within_its_accuracy
     names = ["T_surface", "T_centre", "T_mean"]
     worst = 0.0
     for k in range(60):
-        bc = {"T_fluid": 600.0 + 5.0 * np.sin(0.05 * k) + rng.normal(0, 0.5, n)}
+        bc = {"T_fluid": 600.0 + 5.0 * np.sin(0.05 * k) + rng.normal(0, 0.5, n),
+              "h_fluid": rng.uniform(95.0, 105.0, n)}
         a = auto.advance(ids, 1e-3, bc, outputs=names)
         b = exact.advance(ids, 1e-3, bc, outputs=names)
         worst = max(worst, max(np.abs(a.outputs[m] - b.outputs[m]).max() for m in names))
@@ -298,19 +312,9 @@ def test_auto_keeps_lumped_and_resolved_rows_apart_and_stays_within_its_accuracy
     small = auto.store.radius < 1e-4            # interleaved by id: n runs before the sort
     assert np.count_nonzero(np.diff(small)) < 8, "lumped and resolved rows should be blocks"
     assert a.report.methods.get("lumped", 0) + a.report.methods.get("skipped", 0) >= 3 * n // 4
-    assert a.report.methods["exact"] == n // 4
+    assert a.report.methods["cvode"] == n // 4
 
-    # half and half: lumping does not pay against the exact path, so after one look auto
-    # resolves everyone for PLAN_EVERY steps, then looks again
-    from parscale.server.integrators.auto import PLAN_EVERY
-
-    radius[:] = np.where(np.arange(n) % 2 == 0, 1e-5, 5e-3)
-    half = system("auto", 0.1)
-    runs = [half.advance(ids, 1e-3, {"T_fluid": 650.0 + rng.normal(0, 0.5, n)}).report.methods
-            for _ in range(PLAN_EVERY + 2)]                 # the large ones are far off
-    assert "lumped" in runs[0] and "lumped" in runs[PLAN_EVERY + 1]
-    assert all(r == {"exact": n} for r in runs[1:PLAN_EVERY + 1])
-    assert half.stats()["accuracy"]["bound_max"] <= 0.1
+    assert auto.stats()["accuracy"]["bound_max"] <= 0.1
 
 
 def test_auto_takes_ros2_for_nonlinear_scenes_unless_it_would_take_many_steps():

@@ -302,7 +302,11 @@ def test_accuracy_target_holds_with_the_reaction_heat_as_a_source():
     a volumetric source of the heat step, which the lumped bound includes; small burning
     particles are lumped, every temperature stays within the target of the resolved run,
     and energy closes."""
-    data = {"grid": {"nodes": 8}, "shrinking_core": {**CORE, "c_fluid": 1e-4}, **HEAT}
+    # radiating: auto looks for cheap particles every step (a linear scene takes the
+    # exact path, cheaper than the look)
+    data = {"grid": {"nodes": 8}, "shrinking_core": {**CORE, "c_fluid": 1e-4},
+            "material": {**HEAT["material"], "emissivity": 0.5},
+            "boundary": {**HEAT["boundary"], "T_radiation": 900.0}}
     resolved = ParticleSystem(Scene.from_dict(data))
     target = ParticleSystem(Scene.from_dict({**data, "solver": {"accuracy": 0.5}}))
     n = 8

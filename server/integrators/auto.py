@@ -7,7 +7,9 @@ Cached classes are reused in later steps, so a few new classes per step are alwa
 worth building. Nonlinear scenes (radiation, temperature laws) use ``ros2``, which
 with data changing every step costs a fraction of batch CVODE
 (``bench/bench_nonlinear.py``). With ``solver.accuracy`` particles are also skipped
-or lumped (see :meth:`AutoIntegrator.advance`).
+or lumped (see :meth:`AutoIntegrator.advance`) wherever that is cheaper than resolving
+them: always in nonlinear scenes, and in linear ones in the steps that cannot take the
+exact path (the exact step of a cached class costs less than the look alone).
 """
 
 from __future__ import annotations
@@ -45,11 +47,11 @@ ROS2_MAX_STEPS = 8.0
 ROS2_RETRY = 32
 #: Coupling steps longer than this many diffusion times of the smallest particle go to CVODE.
 ROS2_MAX_DIFFUSION_TIMES = 8.0
-#: Linear scenes: below this fraction of particles skipped or lumped, lumping costs more
-#: than it saves (bench_skip: exact ~65 ns, the look ~40 ns, lumped ~25 ns per particle)...
-CHEAP_FRACTION_MIN = 0.75
-#: ... and auto resolves everyone for this many steps before it looks again.
-PLAN_EVERY = 16
+#: The cost of a particle-step, ns at N = 1e4 (bench_skip, bench_heat): the exact step of
+#: a cached class ~55, the look for particles to skip or lump plus the lumped step 80-100,
+#: CVODE and ros2 1000-5000. So a linear scene looks only when the exact path is not
+#: available (CVODE: many new classes, h per particle changing every step), and a
+#: nonlinear one always.
 #: What ``auto_choice`` (``AutoIntegrator._state``) holds at each index.
 ROS2_STEPS, CVODE_STREAK, ROS2_WAIT, CHEAP_FRACTION, SINCE_LOOK = range(5)
 
@@ -101,6 +103,19 @@ class _Combined:
         """One ``auto`` report (``start``: its perf_counter start time)."""
         return StepReport("auto", self.ok, self.q, self.methods, self.counters,
                           time.perf_counter() - start, self.messages, known=known or {})
+
+
+def node_spread(T: np.ndarray, rows: slice | np.ndarray) -> np.ndarray:
+    """``max T - min T`` over the nodes of the rows ``rows`` of ``T`` (n, M), K.
+
+    Many rows of a node-major state: reduced over the whole state, node by node, then
+    taken (7x faster than reducing the gathered rows at N = 1e4 and half the rows).
+    """
+    size = rows.stop - rows.start if isinstance(rows, slice) else rows.size
+    if size * 8 < T.shape[0]:
+        nodes = T[rows]
+        return nodes.max(axis=1) - nodes.min(axis=1)
+    return (T.max(axis=1) - T.min(axis=1))[rows]
 
 
 def on_rows(T: np.ndarray, rows: slice | np.ndarray, step):
@@ -277,11 +292,12 @@ class AutoIntegrator(BatchIntegrator):
                 episode_error: np.ndarray | None = None) -> StepReport:
         """Advance with the chosen method(s); ``report.methods`` counts particles per method.
 
-        With ``solver.accuracy`` set, particles are skipped (state unchanged, no heat
-        flow: no imposed or contact flow, no source, every node near ``T_fluid``) or
-        lumped where the error this costs, added to what earlier skipping or lumping
-        left in the profile, stays within the accuracy; the rest take the resolved
-        method. The ledger (:data:`ACCURACY_STATE`, K, shape (n,), updated in place):
+        With ``solver.accuracy`` set, in nonlinear scenes and in the steps of linear ones
+        that cannot take the exact path (:meth:`_resolved_method`), particles are skipped
+        (state unchanged, no heat flow: no imposed or contact flow, no source, every node
+        near ``T_fluid``) or lumped where the error this costs, added to what earlier
+        skipping or lumping left in the profile, stays within the accuracy; the rest take
+        the resolved method. The ledger (:data:`ACCURACY_STATE`, K, shape (n,), updated in place):
 
         * ``accuracy_spent``: bound on what earlier cheap episodes left in the state.
           Entering an episode adds the node spread ``max T - min T`` the parabola may
@@ -296,36 +312,51 @@ class AutoIntegrator(BatchIntegrator):
         Without the ledger arrays every particle counts as entering afresh.
         """
         n = T.shape[0]
-        if self.lumped is not None and n and self._worth_planning():
-            plan = self._plan(T, radius, bc, dt, accuracy_spent, episode_error)
-            self._state[[CHEAP_FRACTION, SINCE_LOOK]] = (
-                np.count_nonzero(plan.skip | plan.lump) / n, 0.0)
-            if plan.skip.any() or plan.lump.any():
-                report = self._partition(plan, T, radius, bc, dt)
-                plan.settle()
-                return report
-            plan.settle()
-        elif self.lumped is not None and n and accuracy_spent is not None:
-            self._resolve_all(radius, bc, dt, accuracy_spent, episode_error)
-        report, self._labels = self._resolve(T, radius, bc, dt)
+        if self.lumped is None or not n:
+            report, self._labels = self._resolve(T, radius, bc, dt)
+            return report
+        method = self._resolved_method(radius, bc, dt)
+        if method is None or method is not self.exact:
+            return self._planned(T, radius, bc, dt, accuracy_spent, episode_error, method)
+        self._resolve_all(radius, bc, dt, accuracy_spent, episode_error)
+        report = self._run(method, T, radius, bc, dt)
+        self._labels = method.row_labels()
         return report
 
-    def _worth_planning(self) -> bool:
-        """Whether to look for particles to skip or lump in this step.
+    def _resolved_method(self, radius: np.ndarray, bc: Boundary,
+                         dt: float) -> BatchIntegrator | None:
+        """With an accuracy target: :meth:`choose` in linear scenes, None in nonlinear ones.
 
-        Always in nonlinear scenes. In linear ones the exact path costs about as much per
-        particle as the look (``bench/bench_skip.py``), so after a look found fewer than
-        :data:`CHEAP_FRACTION_MIN` of the particles cheap, everyone is resolved for the
-        next :data:`PLAN_EVERY` steps (resolving is always within the accuracy).
+        Everyone takes the exact path when it is available: it costs less per particle
+        than the look for particles to skip or lump alone (see the costs above), and is
+        exact. Otherwise auto looks.
         """
-        if self.exact is None or self._state[CHEAP_FRACTION] >= CHEAP_FRACTION_MIN or \
-                self._state[SINCE_LOOK] >= PLAN_EVERY:
-            return True
-        self._state[SINCE_LOOK] += 1
-        return False
+        return self.choose(radius, bc, dt) if self.exact is not None else None
+
+    def _planned(self, T, radius, bc, dt, spent, episode,
+                 method: BatchIntegrator | None = None) -> StepReport:
+        """A step that looks for particles to skip or lump (see :meth:`advance`).
+
+        ``method``: what resolves the whole batch if nobody is cheap (None: :meth:`_resolve`).
+        """
+        plan = self._plan(T, radius, bc, dt, spent, episode)
+        self._state[[CHEAP_FRACTION, SINCE_LOOK]] = (
+            np.count_nonzero(plan.skip | plan.lump) / T.shape[0], 0.0)
+        if plan.skip.any() or plan.lump.any():
+            report = self._partition(plan, T, radius, bc, dt)
+        elif method is not None:
+            report = self._run(method, T, radius, bc, dt)
+            self._labels = method.row_labels()
+        else:
+            report, self._labels = self._resolve(T, radius, bc, dt)
+        plan.settle()
+        return report
 
     def _resolve_all(self, radius, bc, dt, spent, episode) -> None:
         """The ledger of a step without a look: open episodes close, spent errors decay."""
+        self._state[SINCE_LOOK] += 1
+        if spent is None:
+            return
         if episode.size and episode.max() >= 0.0:
             spent += np.maximum(episode, 0.0)
             episode[...] = -1.0
@@ -349,8 +380,7 @@ class AutoIntegrator(BatchIntegrator):
         base = np.where(entering, np.inf, 0.0)
         rows = row_block(np.flatnonzero(entering & fits))
         if not isinstance(rows, slice) or rows.stop > rows.start:
-            nodes = T[rows]
-            base[rows] = nodes.max(axis=1) - nodes.min(axis=1)
+            base[rows] = node_spread(T, rows)
         base += spent
         room = acc - base - np.maximum(so_far, lump_error)     # left for the time error
         skip_error = self.equilibrium_error(T, bc, T_mean, acc - base)
@@ -399,24 +429,33 @@ class AutoIntegrator(BatchIntegrator):
 
     @property
     def spare_nodes(self) -> int:
-        """The exact part's spare state columns, in linear scenes without an accuracy target."""
-        return self.exact.spare_nodes if self.exact is not None and self.lumped is None else 0
+        """The exact part's spare state columns, in linear scenes."""
+        return self.exact.spare_nodes if self.exact is not None else 0
 
     def swaps(self, n: int) -> bool:
         """Whether a whole store of ``n`` is best stepped by :meth:`advance_buffers`."""
         return self.spare_nodes > 0 and self.exact.swaps(n)
 
     def advance_buffers(self, state: np.ndarray, next_state: np.ndarray, radius: np.ndarray,
-                        bc: Boundary, dt: float, defer: bool = False) -> StepReport:
+                        bc: Boundary, dt: float, defer: bool = False,
+                        accuracy_spent: np.ndarray | None = None,
+                        episode_error: np.ndarray | None = None) -> StepReport:
         """``ExactIntegrator.advance_buffers`` when :meth:`choose` picks the exact path.
 
-        Otherwise the state is copied into ``next_state`` and advanced there in place
-        (nothing deferred).
+        Otherwise (CVODE, or a step of an accuracy target that looks for particles to
+        skip or lump) the state is copied into ``next_state`` and advanced there in place
+        (nothing deferred). The ledger arrays are those of :meth:`advance`.
         """
         if not self.spare_nodes:
-            raise ValueError("auto steps buffers only in linear scenes without an accuracy target")
+            raise ValueError("auto steps buffers only in linear scenes")
         n, m = state.shape[0], self.model.n_nodes
         method = self.choose(radius, bc, dt) if n else self.cvode
+        if self.lumped is not None and n:
+            if method is not self.exact:
+                next_state[:, :m] = state[:, :m]
+                return self._planned(next_state[:, :m], radius, bc, dt, accuracy_spent,
+                                     episode_error, method)
+            self._resolve_all(radius, bc, dt, accuracy_spent, episode_error)
         if method is self.exact:
             report = self._count(method, method.advance_buffers(state, next_state, radius,
                                                                 bc, dt, defer), n)
