@@ -207,7 +207,7 @@ def test_auto_would_choose_differently_without_its_memory(tmp_path):
     forgetful = ParticleSystem.from_state(stored.scene, stored.state.__class__(
         **{**stored.state.__dict__, "integrator_state": {}}))
     run_a, run_f = drive(a, ids, 7, 9, "flux"), drive(forgetful, ids, 7, 9, "flux")
-    assert run_a[0][0] == {"exact": ids.size} and run_f[0][0] == {"cvode": ids.size}
+    assert run_a[0][0] == {"exact": ids.size} and run_f[0][0] == {"ros2": ids.size}
     assert not np.array_equal(run_a[-1][1]["T_profile"], run_f[-1][1]["T_profile"])
 
 

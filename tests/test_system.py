@@ -111,23 +111,27 @@ def test_auto_reports_its_choice():
     system = make_system(8, n=3)
     res = system.advance(np.arange(3), 1e-3, {"h_fluid": 10.0})
     assert res.report.method == "exact"
-    # h per particle changing every step, many particles: building propagators does not pay
+    # h per particle changing every step, many particles: building propagators does not
+    # pay; ros2 integrates them (CVODE those whose step spans many diffusion times)
     n = 2000
     many = make_system(8, n=n)
     rng = np.random.default_rng(1)
     res = many.advance(np.arange(n), 1e-3, {"h_fluid": rng.uniform(1, 100, n)})
+    assert res.report.method == "ros2"
+    assert many.stats()["methods"] == {"ros2": n}
+    tiny = make_system(8, n=n, radius=1e-5)             # dt = 33 diffusion times
+    res = tiny.advance(np.arange(n), 1e-3, {"h_fluid": rng.uniform(1, 100, n)})
     assert res.report.method == "cvode"
-    assert many.stats()["methods"] == {"cvode": n}
     assert make_system(8, emissivity=0.5).advance([0], 1e-3).report.method == "ros2"
 
 
 def test_auto_builds_recurring_classes_for_continuous_radii():
-    """300 distinct radii with steady h: CVODE for the first step, exact from then on."""
+    """300 distinct radii with steady h: ros2 for the first step, exact from then on."""
     rng = np.random.default_rng(5)
     n = 300
     system = make_system(8, n=n, radius=rng.uniform(5e-4, 2e-3, n), h_fluid=50.0)
     methods = [system.advance(np.arange(n), 1e-3).report.method for _ in range(4)]
-    assert methods == ["cvode", "exact", "exact", "exact"]
+    assert methods == ["ros2", "exact", "exact", "exact"]
 
 
 def test_auto_lumps_particles_within_the_accuracy_target_and_stays_within_it():
@@ -280,7 +284,7 @@ def test_rows_of_one_propagator_class_are_kept_together_and_results_do_not_chang
 
 def test_auto_keeps_lumped_and_resolved_rows_apart_and_stays_within_its_accuracy():
     """A large mixed batch (3/4 at Bi 1e-3, 1/4 at Bi 0.5, interleaved by id), h per
-    particle new every step (no exact path: the resolved rows take CVODE): the store is
+    particle new every step (no exact path: the resolved rows take ros2): the store is
     sorted into a lumped and a resolved block, and every output stays within
     solver.accuracy of the exact propagator over steps with fluctuating fluid temperatures."""
     from parscale.server.scene import Scene
@@ -312,7 +316,7 @@ def test_auto_keeps_lumped_and_resolved_rows_apart_and_stays_within_its_accuracy
     small = auto.store.radius < 1e-4            # interleaved by id: n runs before the sort
     assert np.count_nonzero(np.diff(small)) < 8, "lumped and resolved rows should be blocks"
     assert a.report.methods.get("lumped", 0) + a.report.methods.get("skipped", 0) >= 3 * n // 4
-    assert a.report.methods["cvode"] == n // 4
+    assert a.report.methods["ros2"] == n // 4
 
     assert auto.stats()["accuracy"]["bound_max"] <= 0.1
 
@@ -457,8 +461,8 @@ def test_whole_store_exact_steps_swap_buffers_and_match_the_in_place_steps(kind,
         np.testing.assert_allclose(runs["swap"][1][name], runs["in place"][1][name], rtol=1e-13)
 
 
-def test_auto_whole_store_steps_that_choose_cvode_match_the_in_place_steps(monkeypatch):
-    """A whole store that auto gives to CVODE (h differs per particle and step) advances
+def test_auto_whole_store_steps_without_an_exact_path_match_the_in_place_steps(monkeypatch):
+    """A whole store that auto gives to ros2 (h differs per particle and step) advances
     as it does in place, when the state is copied into the second buffer first."""
     from parscale.server.integrators import exact
     n = 40
@@ -470,7 +474,7 @@ def test_auto_whole_store_steps_that_choose_cvode_match_the_in_place_steps(monke
         monkeypatch.setattr(exact, "SWAP_MAX_BYTES", limit)
         system = make_system(12, n, T0=600.0, integrator="auto")
         results = [system.advance(np.arange(n), 1e-3, d) for d in data]
-        assert all(r.report.methods == {"cvode": n} for r in results)
+        assert all(r.report.methods == {"ros2": n} for r in results)
         runs.append((results, system.outputs(np.arange(n), ["T_profile"])["T_profile"]))
     for a, b in zip(runs[0][0], runs[1][0], strict=True):
         for name in a.outputs:

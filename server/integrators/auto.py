@@ -2,7 +2,9 @@
 
 Linear scenes use the exact propagator unless a step needs so many propagator
 classes (radius, h) that are not cached yet that building them would cost more
-than CVODE (h set per particle and changing every step, say); then batch CVODE.
+than integrating (h set per particle and changing every step, say); then ``ros2``
+and batch CVODE as in nonlinear scenes (ros2: 2.0 us per particle-step at N = 2e3
+against CVODE's 12 us, and closer to the exact solution).
 Cached classes are reused in later steps, so a few new classes per step are always
 worth building. Nonlinear scenes (radiation, temperature laws) use ``ros2``, which
 with data changing every step costs a fraction of batch CVODE
@@ -170,7 +172,7 @@ class AutoIntegrator(BatchIntegrator):
         super().__init__(model, solver)
         self.exact = ExactIntegrator(model, solver) if model.is_linear else None
         self.cvode = CvodeIntegrator(model, solver)
-        self.ros2 = None if model.is_linear else Ros2Integrator(model, solver)
+        self.ros2 = Ros2Integrator(model, solver)
         self.lumped = (LumpedIntegrator(model, solver) if solver.accuracy is not None
                        and not model.dirichlet and model.conductivity_law is None
                        and model.capacity_law is None else None)
@@ -180,13 +182,13 @@ class AutoIntegrator(BatchIntegrator):
         #: the fraction skipped or lumped when last planned, steps since
         self._state = np.array([0.0, 0.0, ROS2_RETRY, 1.0, 0.0])
 
-    def choose(self, radius: np.ndarray, bc: Boundary, dt: float) -> BatchIntegrator:
-        """The integrator this batch will use.
+    def choose(self, radius: np.ndarray, bc: Boundary, dt: float) -> BatchIntegrator | None:
+        """The exact propagator if this batch of a linear scene takes it, else None.
 
-        Linear scenes (nonlinear ones split by :meth:`_ros2_rows`): many uncached classes
-        go to CVODE, unless they are the same classes as in the previous step (continuous
-        radii with steady h, say): those recur, so building them once pays for itself in
-        the following steps.
+        Many uncached classes have no exact path (their batch is split between ros2
+        and CVODE by :meth:`_ros2_rows`, as in nonlinear scenes), unless they are the
+        same classes as in the previous step (continuous radii with steady h, say):
+        those recur, so building them once pays for itself in the following steps.
         """
         if self.exact is None:
             raise ValueError("a nonlinear scene's batch is split by _ros2_rows, not chosen")
@@ -195,11 +197,11 @@ class AutoIntegrator(BatchIntegrator):
                      and keys.shape[0] <= self.exact.cache_size)
         self._last_keys = keys
         if new > max(FREE_CLASSES, radius.size / CLASS_BUILD_COST) and not recurring:
-            return self.cvode
+            return None
         return self.exact
 
     def _ros2_rows(self, radius: np.ndarray, dt: float) -> np.ndarray:
-        """The particles ``ros2`` takes in a nonlinear scene (the rest: CVODE), shape (n,) bool.
+        """The particles ``ros2`` takes without an exact path (the rest: CVODE), (n,) bool.
 
         A step longer than :data:`ROS2_MAX_DIFFUSION_TIMES` diffusion times
         ``R^2 rho c / lambda`` of a particle goes to CVODE (its higher order crosses a
@@ -221,19 +223,21 @@ class AutoIntegrator(BatchIntegrator):
             self._state[CVODE_STREAK] = 0.0
         return fast
 
-    def _resolve(self, T: np.ndarray, radius: np.ndarray, bc: Boundary,
-                 dt: float) -> tuple[StepReport, np.ndarray | None]:
+    def _resolve(self, T: np.ndarray, radius: np.ndarray, bc: Boundary, dt: float,
+                 chosen: bool = False) -> tuple[StepReport, np.ndarray | None]:
         """The resolved step of a batch, and its row labels.
 
-        Linear scenes: one method (:meth:`choose`). Nonlinear ones: ``ros2`` for the
+        Linear scenes: the exact propagator when :meth:`choose` gives it (``chosen``:
+        it was asked for this batch and said no). Otherwise ``ros2`` for the
         particles :meth:`_ros2_rows` gives it, CVODE for the others, each as its own
         sub-batch (a block of rows once the system has sorted them by the labels,
         0 = ros2, 1 = CVODE); one report.
         """
         n = T.shape[0]
-        if self.exact is not None or n == 0:
-            method = self.choose(radius, bc, dt) if n else self.cvode
-            return self._run(method, T, radius, bc, dt), method.row_labels()
+        if n == 0:
+            return self._run(self.cvode, T, radius, bc, dt), None
+        if self.exact is not None and not chosen and self.choose(radius, bc, dt):
+            return self._run(self.exact, T, radius, bc, dt), self.exact.row_labels()
         fast = self._ros2_rows(radius, dt)
         if fast.all() or not fast.any():
             method = self.ros2 if fast.all() else self.cvode
@@ -315,40 +319,25 @@ class AutoIntegrator(BatchIntegrator):
         if self.lumped is None or not n:
             report, self._labels = self._resolve(T, radius, bc, dt)
             return report
-        method = self._resolved_method(radius, bc, dt)
-        if method is None or method is not self.exact:
-            return self._planned(T, radius, bc, dt, accuracy_spent, episode_error, method)
+        if self.exact is None or self.choose(radius, bc, dt) is None:
+            return self._planned(T, radius, bc, dt, accuracy_spent, episode_error)
         self._resolve_all(radius, bc, dt, accuracy_spent, episode_error)
-        report = self._run(method, T, radius, bc, dt)
-        self._labels = method.row_labels()
+        report = self._run(self.exact, T, radius, bc, dt)
+        self._labels = self.exact.row_labels()
         return report
 
-    def _resolved_method(self, radius: np.ndarray, bc: Boundary,
-                         dt: float) -> BatchIntegrator | None:
-        """With an accuracy target: :meth:`choose` in linear scenes, None in nonlinear ones.
-
-        Everyone takes the exact path when it is available: it costs less per particle
-        than the look for particles to skip or lump alone (see the costs above), and is
-        exact. Otherwise auto looks.
-        """
-        return self.choose(radius, bc, dt) if self.exact is not None else None
-
-    def _planned(self, T, radius, bc, dt, spent, episode,
-                 method: BatchIntegrator | None = None) -> StepReport:
+    def _planned(self, T, radius, bc, dt, spent, episode) -> StepReport:
         """A step that looks for particles to skip or lump (see :meth:`advance`).
 
-        ``method``: what resolves the whole batch if nobody is cheap (None: :meth:`_resolve`).
+        Linear scenes look only when the batch has no exact path (:meth:`choose`).
         """
         plan = self._plan(T, radius, bc, dt, spent, episode)
         self._state[[CHEAP_FRACTION, SINCE_LOOK]] = (
             np.count_nonzero(plan.skip | plan.lump) / T.shape[0], 0.0)
         if plan.skip.any() or plan.lump.any():
             report = self._partition(plan, T, radius, bc, dt)
-        elif method is not None:
-            report = self._run(method, T, radius, bc, dt)
-            self._labels = method.row_labels()
         else:
-            report, self._labels = self._resolve(T, radius, bc, dt)
+            report, self._labels = self._resolve(T, radius, bc, dt, chosen=True)
         plan.settle()
         return report
 
@@ -442,27 +431,27 @@ class AutoIntegrator(BatchIntegrator):
                         episode_error: np.ndarray | None = None) -> StepReport:
         """``ExactIntegrator.advance_buffers`` when :meth:`choose` picks the exact path.
 
-        Otherwise (CVODE, or a step of an accuracy target that looks for particles to
-        skip or lump) the state is copied into ``next_state`` and advanced there in place
-        (nothing deferred). The ledger arrays are those of :meth:`advance`.
+        Otherwise (no exact path: ros2 and CVODE, and with an accuracy target a look for
+        particles to skip or lump) the state is copied into ``next_state`` and advanced
+        there in place (nothing deferred). The ledger arrays are those of :meth:`advance`.
         """
         if not self.spare_nodes:
             raise ValueError("auto steps buffers only in linear scenes")
         n, m = state.shape[0], self.model.n_nodes
-        method = self.choose(radius, bc, dt) if n else self.cvode
-        if self.lumped is not None and n:
-            if method is not self.exact:
-                next_state[:, :m] = state[:, :m]
-                return self._planned(next_state[:, :m], radius, bc, dt, accuracy_spent,
-                                     episode_error, method)
-            self._resolve_all(radius, bc, dt, accuracy_spent, episode_error)
-        if method is self.exact:
-            report = self._count(method, method.advance_buffers(state, next_state, radius,
-                                                                bc, dt, defer), n)
-        else:
+        exact = self.choose(radius, bc, dt) if n else None
+        if exact is None:
             next_state[:, :m] = state[:, :m]
-            report = self._run(method, next_state[:, :m], radius, bc, dt)
-        self._labels = method.row_labels()
+            if self.lumped is not None and n:
+                return self._planned(next_state[:, :m], radius, bc, dt, accuracy_spent,
+                                     episode_error)
+            report, self._labels = self._resolve(next_state[:, :m], radius, bc, dt,
+                                                 chosen=True)
+            return report
+        if self.lumped is not None:
+            self._resolve_all(radius, bc, dt, accuracy_spent, episode_error)
+        report = self._count(exact, exact.advance_buffers(state, next_state, radius, bc, dt,
+                                                          defer), n)
+        self._labels = exact.row_labels()
         return report
 
     def _partition(self, plan: _Plan, T: np.ndarray, radius: np.ndarray, bc: Boundary,
