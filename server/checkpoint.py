@@ -124,8 +124,9 @@ ARRAYS: dict[str, ArraySpec] = {
     "integrator.auto_choice": ArraySpec(
         "<f8", "(5,)", "1", "what steers `auto`'s next choices: ros2's internal steps per "
         "particle-step when it last ran, the steps batch CVODE has run since ros2 took too "
-        "many, the steps to wait before ros2 is tried again; the fraction of particles "
-        "skipped or lumped when it last looked, and the steps since", required=False),
+        "many, the steps to wait before ros2 is tried again; then, as a record that steers "
+        "nothing, the fraction of particles skipped or lumped when it last looked, and "
+        "the steps since", required=False),
     "integrator.auto_last_keys": ArraySpec(
         "<f8", "(k,2)", "m, W/(m^2 K)",
         "(radius, h) of the classes `auto` saw in its last step", required=False),

@@ -134,6 +134,27 @@ def test_auto_builds_recurring_classes_for_continuous_radii():
     assert methods == ["ros2", "exact", "exact", "exact"]
 
 
+def test_auto_with_an_accuracy_target_builds_recurring_classes_too():
+    """The same with solver.accuracy and half the particles small enough to lump: the first
+    step lumps them and resolves the others without an exact path; the classes recur, so
+    from the next step on everyone takes the exact path (the resolved sub-batch's classes
+    do not count as the step's)."""
+    from parscale.server.scene import Scene
+    from parscale.server.system import ParticleSystem
+
+    rng = np.random.default_rng(5)
+    n = 300
+    radius = np.concatenate([rng.uniform(1e-4, 2e-4, n // 2), rng.uniform(3e-3, 5e-3, n // 2)])
+    system = ParticleSystem(Scene.from_dict({
+        "grid": {"nodes": 8}, "boundary": {"h_fluid": 10.0, "T_fluid": 300.0},
+        "material": {"density": 1000.0, "heat_capacity": 300.0, "conductivity": 1.0},
+        "solver": {"accuracy": 0.05}}))
+    system.add(np.arange(n), radius, 305.0)
+    methods = [system.advance(np.arange(n), 1e-3).report.methods for _ in range(3)]
+    assert methods[0] == {"lumped": n // 2, "ros2": n // 2}
+    assert methods[1:] == [{"exact": n}] * 2
+
+
 def test_auto_lumps_particles_within_the_accuracy_target_and_stays_within_it():
     """Three quarters of the particles at tiny Biot number take the lumped model; every output
     stays within solver.accuracy of the fully resolved run, with data changing every step."""

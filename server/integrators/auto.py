@@ -182,20 +182,25 @@ class AutoIntegrator(BatchIntegrator):
         #: the fraction skipped or lumped when last planned, steps since
         self._state = np.array([0.0, 0.0, ROS2_RETRY, 1.0, 0.0])
 
-    def choose(self, radius: np.ndarray, bc: Boundary, dt: float) -> BatchIntegrator | None:
+    def choose(self, radius: np.ndarray, bc: Boundary, dt: float,
+               remember: bool = True) -> BatchIntegrator | None:
         """The exact propagator if this batch of a linear scene takes it, else None.
 
         Many uncached classes have no exact path (their batch is split between ros2
         and CVODE by :meth:`_ros2_rows`, as in nonlinear scenes), unless they are the
         same classes as in the previous step (continuous radii with steady h, say):
         those recur, so building them once pays for itself in the following steps.
+        ``remember=False`` (a sub-batch of a step whose whole batch was asked): the
+        classes are not kept as the step's, so the next step still compares its classes
+        with this one's.
         """
         if self.exact is None:
             raise ValueError("a nonlinear scene's batch is split by _ros2_rows, not chosen")
         keys, new = self.exact.classes_needed(radius, bc, dt)
         recurring = (self._last_keys is not None and np.array_equal(keys, self._last_keys)
                      and keys.shape[0] <= self.exact.cache_size)
-        self._last_keys = keys
+        if remember:
+            self._last_keys = keys
         if new > max(FREE_CLASSES, radius.size / CLASS_BUILD_COST) and not recurring:
             return None
         return self.exact
@@ -224,11 +229,13 @@ class AutoIntegrator(BatchIntegrator):
         return fast
 
     def _resolve(self, T: np.ndarray, radius: np.ndarray, bc: Boundary, dt: float,
-                 chosen: bool = False) -> tuple[StepReport, np.ndarray | None]:
+                 chosen: bool = False, sub_batch: bool = False
+                 ) -> tuple[StepReport, np.ndarray | None]:
         """The resolved step of a batch, and its row labels.
 
         Linear scenes: the exact propagator when :meth:`choose` gives it (``chosen``:
-        it was asked for this batch and said no). Otherwise ``ros2`` for the
+        it was asked for this batch and said no; ``sub_batch``: the batch is part of a
+        step's, which was asked first). Otherwise ``ros2`` for the
         particles :meth:`_ros2_rows` gives it, CVODE for the others, each as its own
         sub-batch (a block of rows once the system has sorted them by the labels,
         0 = ros2, 1 = CVODE); one report.
@@ -236,7 +243,8 @@ class AutoIntegrator(BatchIntegrator):
         n = T.shape[0]
         if n == 0:
             return self._run(self.cvode, T, radius, bc, dt), None
-        if self.exact is not None and not chosen and self.choose(radius, bc, dt):
+        if self.exact is not None and not chosen and \
+                self.choose(radius, bc, dt, remember=not sub_batch):
             return self._run(self.exact, T, radius, bc, dt), self.exact.row_labels()
         fast = self._ros2_rows(radius, dt)
         if fast.all() or not fast.any():
@@ -257,9 +265,9 @@ class AutoIntegrator(BatchIntegrator):
         ``auto_last_keys`` are the (radius, h) classes of the last step; with the cache
         they steer the next choice. ``auto_choice``: ros2's internal steps per
         particle-step when it last ran, the steps CVODE has run since it took too many,
-        how many to wait before ros2 is tried again; the fraction of particles skipped
-        or lumped when auto last planned, and the steps since. (The CVODE part saves
-        nothing, but starts cold next.)
+        how many to wait before ros2 is tried again; then, as a record that steers
+        nothing, the fraction of particles skipped or lumped when auto last looked, and
+        the steps since. (The CVODE part saves nothing, but starts cold next.)
         """
         memory = self.exact.export_memory() if self.exact is not None else {}
         memory.update(self.cvode.export_memory())
@@ -297,7 +305,7 @@ class AutoIntegrator(BatchIntegrator):
         """Advance with the chosen method(s); ``report.methods`` counts particles per method.
 
         With ``solver.accuracy`` set, in nonlinear scenes and in the steps of linear ones
-        that cannot take the exact path (:meth:`_resolved_method`), particles are skipped
+        that cannot take the exact path (:meth:`choose`), particles are skipped
         (state unchanged, no heat flow: no imposed or contact flow, no source, every node
         near ``T_fluid``) or lumped where the error this costs, added to what earlier
         skipping or lumping left in the profile, stays within the accuracy; the rest take
@@ -505,7 +513,7 @@ class AutoIntegrator(BatchIntegrator):
         rows = row_block(np.flatnonzero(~cheap))
         if not isinstance(rows, slice) or rows.stop > rows.start:
             report, sub_labels = on_rows(T, rows, lambda sub_T: self._resolve(
-                sub_T, radius[rows], RowsOf(bc, rows), dt))
+                sub_T, radius[rows], RowsOf(bc, rows), dt, sub_batch=True))
             combined.add(rows, report, "resolved")
             if "T_mean" in report.known:
                 mean_new[rows] = report.known["T_mean"]
