@@ -49,11 +49,12 @@ ROS2_MAX_STEPS = 8.0
 ROS2_RETRY = 32
 #: Coupling steps longer than this many diffusion times of the smallest particle go to CVODE.
 ROS2_MAX_DIFFUSION_TIMES = 8.0
-#: The cost of a particle-step, ns at N = 1e4 (bench_skip, bench_heat): the exact step of
-#: a cached class ~55, the look for particles to skip or lump plus the lumped step 80-100,
-#: CVODE and ros2 1000-5000. So a linear scene looks only when the exact path is not
-#: available (CVODE: many new classes, h per particle changing every step), and a
-#: nonlinear one always.
+# The cost of a particle-step, ns at N = 1e4 (bench_skip, bench_heat): the exact step of a
+# cached class ~55, the look for particles to skip or lump plus the lumped step 80-100,
+# ros2 and CVODE 1000-5000. So with an accuracy target a linear scene looks only when the
+# exact path is not available (many new classes: h per particle changing every step),
+# and a nonlinear one always.
+
 #: What ``auto_choice`` (``AutoIntegrator._state``) holds at each index.
 ROS2_STEPS, CVODE_STREAK, ROS2_WAIT, CHEAP_FRACTION, SINCE_LOOK = range(5)
 
