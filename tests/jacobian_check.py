@@ -25,6 +25,7 @@ def assert_jacobian_matches(model, Y, batch, rel_step=1e-5, capped=None):
     differences.
     """
     D, L, U, G = model.jacobian(Y, batch)
+    G = G.dense() if hasattr(G, "dense") else G
     J = full_jacobian(D, L, U)
     m, v = Y.shape[1:]
     for i in range(m):

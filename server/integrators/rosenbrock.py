@@ -91,7 +91,6 @@ class RosenbrockIntegrator(BatchIntegrator):
             clipped = hb < h[rows]
             # -- one RODAS4 step for every active particle ------------------------------
             D, L, U_, Gq = model.jacobian(yb, sub)
-            Gq = _Gradient(Gq)
             lu = factor(D, L, U_, GAMMA * hb, self._layouts, self._work)
             y_new, z_new, err = self._rodas4(yb, sub, hb, lu, Gq)
             with np.errstate(all="ignore"):
@@ -167,30 +166,8 @@ class RosenbrockIntegrator(BatchIntegrator):
                     g += np.tensordot(STAGE[i][-1], Uz[:i - 1], axes=1)
                 u_i = lu.solve(f.reshape(y.shape), out=U[i - 1].reshape(y.shape))
                 Uz[i - 1] = g
-                Uz[i - 1] += gh[:, None] * _directional(Gq, u_i)
+                Uz[i - 1] += gh[:, None] * Gq.directional(u_i)
         # Y_6 = y + sum(a_5j U_j) + U_5 and y_{n+1} = Y_6 + U_6; the same for the quadratures
         z_new = np.tensordot(A_COEF_5_Z, Uz, axes=1)
         err = U[5].reshape(y.shape)
         return Y + err, z_new, err
-
-
-class _Gradient:
-    """The quadratures' gradient (n, M, V, n_quad), stored by its structure.
-
-    The boundary flows depend on the two outermost nodes only; the reaction heat
-    (column 1) on every node. Keeping those two parts makes the directional
-    derivative O(n (M V + 2 V q)) instead of O(n M V q).
-    """
-
-    def __init__(self, G: np.ndarray) -> None:
-        self.rxn = np.ascontiguousarray(G[..., 1])                     # (n, M, V)
-        surface = G[:, -2:].copy()                                     # (n, 2, V, q)
-        surface[..., 1] = 0.0
-        self.surface = surface
-
-
-def _directional(G: _Gradient, k: np.ndarray) -> np.ndarray:
-    """``sum_{m, v} G[n, m, v, q] k[n, m, v]``: the quadratures' change along ``k``, (n, q)."""
-    out = np.einsum("nmv,nmvq->nq", k[:, -2:], G.surface)
-    out[:, 1] += np.einsum("nmv,nmv->n", k, G.rxn)
-    return out

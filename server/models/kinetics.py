@@ -208,13 +208,13 @@ def _mass_action(T, C, A, beta, E, orders, involved, c_minimum, derivatives):
     k, dk = arrhenius(T, A, beta, E, derivatives)
     active = np.flatnonzero(involved)
     terms = [order_term(C[..., i], float(orders[i]), c_minimum) for i in active]
-    prod = k.copy()
-    for g, _ in terms:
+    prod = np.multiply(k, terms[0][0]) if terms else k.copy()
+    for g, _ in terms[1:]:
         prod *= g
     if not derivatives:
         return (prod,)
-    dprod_dT = dk.copy()
-    for g, _ in terms:
+    dprod_dT = np.multiply(dk, terms[0][0]) if terms else dk.copy()
+    for g, _ in terms[1:]:
         dprod_dT *= g
     dC = np.zeros((*T.shape, C.shape[-1]))
     for a, i in enumerate(active):

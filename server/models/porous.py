@@ -108,7 +108,7 @@ from parscale.server.models.material import (
     STEFAN_BOLTZMANN,
     Material,
 )
-from parscale.server.models.porous_batch import PorousBatch, StepStart
+from parscale.server.models.porous_batch import PorousBatch, QuadratureGradient, StepStart
 from parscale.server.models.species import Chemistry
 
 
@@ -474,8 +474,8 @@ class PorousParticle:
             d f_i / d Y_i.
         lower, upper : ndarray, shape (n, M, V)
             d f_{i,v} / d Y_{i-1,v} and d f_{i,v} / d Y_{i+1,v} (diagonal couplings).
-        quad : ndarray, shape (n, M, V, n_quad)
-            d quadrature rate / d Y.
+        quad : QuadratureGradient
+            d quadrature rate / d Y, (n, M, V, n_quad) by its structure.
 
         """
         n, m, v = Y.shape
@@ -516,10 +516,12 @@ class PorousParticle:
             lam = self._node_conductivity(T, batch)
             G = G.copy()
             G[..., 0] *= 0.5 * (lam[:, 1:] + lam[:, :-1])
-        lower = np.zeros((n, m, v))
-        upper = np.zeros((n, m, v))
+        lower = np.empty((n, m, v))
+        upper = np.empty((n, m, v))
         upper[:, :-1, :] = G
+        upper[:, -1, :] = 0.0
         lower[:, 1:, :] = G
+        lower[:, 0, :] = 0.0
         on_diag = diag.reshape(n, m, v * v)[:, :, :: v + 1]    # a view of the block diagonals
         on_diag[:, :-1] -= G
         on_diag[:, 1:] -= G
@@ -530,8 +532,7 @@ class PorousParticle:
             upper[:, :-1, 0] += a * slope[:, 1:]
             lower[:, 1:, 0] -= a * slope[:, :-1]
             on_diag[:, 1:, 0] -= a * slope[:, 1:]
-        quad = np.zeros((n, m, v, self.n_quad))
-        quad[..., 1] = rxn_heat
+        quad = np.zeros((n, 2, v, self.n_quad))   # the last two nodes' boundary columns
         d_surf = batch.surface_coeff.copy()
         if batch.radiation is not None:
             Ts = X[:, -1, 0]
@@ -560,8 +561,9 @@ class PorousParticle:
             diag *= sc[:, :, None, :]
             lower[:, 1:] *= sc[:, :-1]
             upper[:, :-1] *= sc[:, 1:]
-            quad *= sc[..., None]
-        return diag, lower, upper, quad
+            rxn_heat *= sc
+            quad *= sc[:, -2:, :, None]
+        return diag, lower, upper, QuadratureGradient(rxn_heat, quad)
 
     def _column_scale(self, T: np.ndarray, batch: PorousBatch) -> np.ndarray | None:
         """``dX/dY`` per node and variable (n, M, V), or None for the identity.

@@ -1,7 +1,8 @@
 """What the porous-particle model computes once per coupling step (see :mod:`.porous`).
 
 :class:`StepStart` is what the step's constants depend on besides the boundary data;
-:class:`PorousBatch` holds those constants for a batch of particles.
+:class:`PorousBatch` holds those constants for a batch of particles;
+:class:`QuadratureGradient` is the gradient of the quadrature rates the Jacobian returns.
 """
 
 from __future__ import annotations
@@ -48,3 +49,32 @@ class PorousBatch:
         """The constants of a subset of the batch's particles."""
         return PorousBatch(**{f.name: None if (a := getattr(self, f.name)) is None else a[rows]
                               for f in fields(self)})
+
+
+@dataclass
+class QuadratureGradient:
+    """The quadrature rates' gradient ``d q / d Y`` (n, M, V, n_quad), stored by its structure.
+
+    The boundary flows (columns 0 and 2..) depend on the two outermost nodes only, the
+    reaction heat (column 1) on every node: ``rxn`` (n, M, V) is column 1, ``surface``
+    (n, 2, V, n_quad) the other columns at the last two nodes (its column 1 is 0). The
+    directional derivative then costs O(n (M V + 2 V q)), not O(n M V q), and the dense
+    array is never built in a step.
+    """
+
+    rxn: np.ndarray
+    surface: np.ndarray
+
+    def directional(self, k: np.ndarray) -> np.ndarray:
+        """``sum_{m, v} G[n, m, v, q] k[n, m, v]``: the quadratures' change along ``k``, (n, q)."""
+        out = np.einsum("nmv,nmvq->nq", k[:, -2:], self.surface)
+        out[:, 1] += np.einsum("nmv,nmv->n", k, self.rxn)
+        return out
+
+    def dense(self) -> np.ndarray:
+        """The whole gradient, (n, M, V, n_quad)."""
+        n, m, v = self.rxn.shape
+        G = np.zeros((n, m, v, self.surface.shape[-1]))
+        G[:, -2:] = self.surface
+        G[..., 1] = self.rxn
+        return G
