@@ -166,6 +166,22 @@ def test_block_tridiagonal_solvers(cls, n, v, rng):
     assert (np.abs(Ax - r).max(axis=(1, 2)) < 1e-10 * size).all()
 
 
+def test_quadrature_gradient_by_its_structure_is_the_dense_gradient(rng):
+    """The Jacobian's structured quadrature gradient: its directional derivative equals the
+    dense gradient's contraction, and the dense array has the documented zeros."""
+    from parscale.server.models.porous_batch import QuadratureGradient
+
+    n, m, v, q = 5, 7, 3, 4
+    surface = rng.normal(size=(n, 2, v, q))
+    surface[..., 1] = 0.0
+    G = QuadratureGradient(rng.normal(size=(n, m, v)), surface)
+    dense = G.dense()
+    assert (dense[:, :-2][..., [0, 2, 3]] == 0.0).all()
+    k = rng.normal(size=(n, m, v))
+    np.testing.assert_allclose(G.directional(k), np.einsum("nmv,nmvq->nq", k, dense),
+                               rtol=1e-13, atol=1e-13)
+
+
 @pytest.mark.parametrize("v", [1, 2, 3, 4])
 def test_block_thomas_reports_singular_particles_alone(v, rng):
     """A particle whose first block is singular is not ok; the others are solved."""

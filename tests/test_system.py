@@ -134,6 +134,19 @@ def test_auto_builds_recurring_classes_for_continuous_radii():
     assert methods == ["ros2", "exact", "exact", "exact"]
 
 
+@pytest.mark.parametrize("order", ["C", "F"])
+def test_node_spread_of_few_and_many_rows(order):
+    """auto's node spread (max - min over the nodes) of some rows: gathered for few rows,
+    reduced over the whole state for many; the same numbers either way."""
+    from parscale.server.integrators.auto import node_spread
+
+    rng = np.random.default_rng(2)
+    T = np.asarray(rng.uniform(300.0, 900.0, (400, 12)), order=order)
+    for rows in (np.array([3, 17, 250]), np.arange(0, 400, 2), slice(10, 20), slice(0, 300)):
+        expected = T[rows].max(axis=1) - T[rows].min(axis=1)
+        np.testing.assert_array_equal(node_spread(T, rows), expected)
+
+
 def test_auto_with_an_accuracy_target_builds_recurring_classes_too():
     """The same with solver.accuracy and half the particles small enough to lump: the first
     step lumps them and resolves the others without an exact path; the classes recur, so
