@@ -8,7 +8,8 @@ like a DEM client (T_fluid changing per particle and step, dt = 1 ms, M = 20):
   less than the look for cheap particles alone, so the ratio is ~1 by design;
 * ``linear, h per step``: the same with h per particle new every step (10 % spread, as a
   Nusselt correlation of each particle's slip velocity gives): there is no exact path
-  (every step would need new propagator classes), so resolved = batch CVODE;
+  (every step would need new propagator classes), so resolved = what ``auto`` does without
+  an accuracy target (ros2, and batch CVODE for the small particles);
 * ``radiating``: 1000 K particles in 1000 K gas, walls at 900 K (emissivity 0.8), Bi about
   2e-3 and 0.4 with radiation; resolved = what ``auto`` does without an accuracy target
   (a nonlinear scene: ros2 and batch CVODE).
@@ -71,10 +72,11 @@ def make(scene: str, n: int, accuracy: float | None) -> ParticleSystem:
     return system
 
 
-def drive(systems, n, steps, T_fluid, h_spread=0.0, seed=0):
+def drive(systems, n, steps, T_fluid, h_fluid, h_spread=0.0, seed=0):
     """Advance all systems with the same data; return per-system wall/cpu and max deviations.
 
-    ``h_spread``: h per particle new every step, ``h (1 + h_spread N(0, 1))`` (0: held).
+    ``h_spread``: h per particle new every step, ``h_fluid (1 + h_spread N(0, 1))`` (0: the
+    scene's h held).
     """
     rng = np.random.default_rng(seed)
     ids = np.arange(n)
@@ -82,7 +84,7 @@ def drive(systems, n, steps, T_fluid, h_spread=0.0, seed=0):
             for k in range(steps)]
     if h_spread:
         for bc in data:
-            bc["h_fluid"] = 100.0 * np.clip(1.0 + h_spread * rng.normal(size=n), 0.5, 1.5)
+            bc["h_fluid"] = h_fluid * np.clip(1.0 + h_spread * rng.normal(size=n), 0.5, 1.5)
     outs = {}
     for name, system in systems.items():
         def run(system=system):
@@ -104,7 +106,8 @@ def measure(scene: str, n: int, steps: int, repeats: int, clock: Clock) -> dict:
         systems = {"resolved": make(scene, n, None), "auto": make(scene, n, ACCURACY)}
         for s in systems.values():                  # warm-up: propagators, row order
             s.advance(np.arange(n), 1e-3, {"T_fluid": SCENES[scene][4]})
-        out = drive(systems, n, steps, SCENES[scene][4], SCENES[scene][5], seed=r)
+        _, boundary, _, _, T_fluid, h_spread = SCENES[scene]
+        out = drive(systems, n, steps, T_fluid, boundary["h_fluid"], h_spread, seed=r)
         for name in walls:
             walls[name].append(out[name][0] / (n * steps))
             cpus[name].append(out[name][1] / (n * steps))

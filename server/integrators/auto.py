@@ -230,22 +230,20 @@ class AutoIntegrator(BatchIntegrator):
         return fast
 
     def _resolve(self, T: np.ndarray, radius: np.ndarray, bc: Boundary, dt: float,
-                 chosen: bool = False, sub_batch: bool = False
-                 ) -> tuple[StepReport, np.ndarray | None]:
-        """The resolved step of a batch, and its row labels.
+                 sub_batch: bool = False) -> tuple[StepReport, np.ndarray | None]:
+        """The resolved step of a batch without an exact path, and its row labels.
 
-        Linear scenes: the exact propagator when :meth:`choose` gives it (``chosen``:
-        it was asked for this batch and said no; ``sub_batch``: the batch is part of a
-        step's, which was asked first). Otherwise ``ros2`` for the
-        particles :meth:`_ros2_rows` gives it, CVODE for the others, each as its own
-        sub-batch (a block of rows once the system has sorted them by the labels,
-        0 = ros2, 1 = CVODE); one report.
+        ``ros2`` for the particles :meth:`_ros2_rows` gives it, CVODE for the others,
+        each as its own sub-batch (a block of rows once the system has sorted them by the
+        labels, 0 = ros2, 1 = CVODE); one report. ``sub_batch``: the resolved part of a
+        step whose whole batch :meth:`choose` said no to, which in a linear scene may
+        still take the exact path (asked without recording its classes as the step's).
         """
         n = T.shape[0]
         if n == 0:
             return self._run(self.cvode, T, radius, bc, dt), None
-        if self.exact is not None and not chosen and \
-                self.choose(radius, bc, dt, remember=not sub_batch):
+        if sub_batch and self.exact is not None and \
+                self.choose(radius, bc, dt, remember=False):
             return self._run(self.exact, T, radius, bc, dt), self.exact.row_labels()
         fast = self._ros2_rows(radius, dt)
         if fast.all() or not fast.any():
@@ -324,15 +322,23 @@ class AutoIntegrator(BatchIntegrator):
 
         Without the ledger arrays every particle counts as entering afresh.
         """
-        n = T.shape[0]
-        if self.lumped is None or not n:
-            report, self._labels = self._resolve(T, radius, bc, dt)
-            return report
-        if self.exact is None or self.choose(radius, bc, dt) is None:
-            return self._planned(T, radius, bc, dt, accuracy_spent, episode_error)
-        self._resolve_all(radius, bc, dt, accuracy_spent, episode_error)
-        report = self._run(self.exact, T, radius, bc, dt)
-        self._labels = self.exact.row_labels()
+        exact = self.choose(radius, bc, dt) if self.exact is not None and T.shape[0] else None
+        if exact is None:
+            return self._without_exact(T, radius, bc, dt, accuracy_spent, episode_error)
+        if self.lumped is not None:
+            self._resolve_all(radius, bc, dt, accuracy_spent, episode_error)
+        report = self._run(exact, T, radius, bc, dt)
+        self._labels = exact.row_labels()
+        return report
+
+    def _without_exact(self, T, radius, bc, dt, spent, episode) -> StepReport:
+        """A batch without an exact path (:meth:`choose` said no, or a nonlinear scene).
+
+        With an accuracy target a look for particles to skip or lump, else ros2 and CVODE.
+        """
+        if self.lumped is not None and T.shape[0]:
+            return self._planned(T, radius, bc, dt, spent, episode)
+        report, self._labels = self._resolve(T, radius, bc, dt)
         return report
 
     def _planned(self, T, radius, bc, dt, spent, episode) -> StepReport:
@@ -346,7 +352,7 @@ class AutoIntegrator(BatchIntegrator):
         if plan.skip.any() or plan.lump.any():
             report = self._partition(plan, T, radius, bc, dt)
         else:
-            report, self._labels = self._resolve(T, radius, bc, dt, chosen=True)
+            report, self._labels = self._resolve(T, radius, bc, dt)
         plan.settle()
         return report
 
@@ -450,12 +456,8 @@ class AutoIntegrator(BatchIntegrator):
         exact = self.choose(radius, bc, dt) if n else None
         if exact is None:
             next_state[:, :m] = state[:, :m]
-            if self.lumped is not None and n:
-                return self._planned(next_state[:, :m], radius, bc, dt, accuracy_spent,
-                                     episode_error)
-            report, self._labels = self._resolve(next_state[:, :m], radius, bc, dt,
-                                                 chosen=True)
-            return report
+            return self._without_exact(next_state[:, :m], radius, bc, dt, accuracy_spent,
+                                       episode_error)
         if self.lumped is not None:
             self._resolve_all(radius, bc, dt, accuracy_spent, episode_error)
         report = self._count(exact, exact.advance_buffers(state, next_state, radius, bc, dt,
