@@ -1,7 +1,10 @@
 """Helpers shared by the benchmarks: timing with repeats, machine facts, markdown tables.
 
 Nothing here knows about parscale's physics; a benchmark script imports it as a sibling
-module (``bench/`` is put on ``sys.path`` by running the script from there).
+module (``bench/`` is put on ``sys.path`` by running the script from there). Importing it
+keeps freed memory in the process, as the ``parscale`` command does
+(:mod:`parscale.server.allocator`; ``PARSCALE_RETAIN_MEMORY=0`` measures glibc's
+defaults), and :func:`machine_info` reports which.
 """
 
 from __future__ import annotations
@@ -17,8 +20,13 @@ import time
 from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
 
+from parscale.server.allocator import retain_freed_memory
+
 #: Environment variables that set the thread count of the BLAS / OpenMP libraries.
 THREAD_VARIABLES = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
+#: What this process's allocator does with freed memory (set once, here).
+ALLOCATOR = ("freed memory kept for reuse (parscale.server.allocator)" if retain_freed_memory()
+             else "C library defaults")
 
 
 class Clock:
@@ -120,6 +128,7 @@ def machine_info(packages: Iterable[str] = (), repo: Path | None = None) -> dict
         "python": sys.version.split()[0],
         "versions": {name: package_version(name) for name in packages},
         "threads": {name: os.environ.get(name, "(unset)") for name in THREAD_VARIABLES},
+        "allocator": ALLOCATOR,
         "load_average": load_average(),
     }
     if repo is not None:

@@ -614,6 +614,7 @@ def _section_machine(data: dict) -> list[str]:
             *[[k, v] for k, v in info["versions"].items()],
             ["parscale commit", info.get("git", "unknown")],
             ["BLAS threads", ", ".join(f"{k}={v}" for k, v in info["threads"].items())],
+            ["allocator", info["allocator"]],
             ["load average (1/5/15 min) at start", _load(info["load_average"])],
             ["load average at end", _load(data["load_average_end"])],
             ["run time", f"{data['wall_s']:.0f} s wall, {data['cpu_s']:.0f} s CPU"],

@@ -252,6 +252,7 @@ def report(data: dict, path: Path) -> str:
             ["python", info["python"]], *[[k, v] for k, v in info["versions"].items()],
             ["parscale commit", info.get("git", "unknown")],
             ["BLAS threads", ", ".join(f"{k}={v}" for k, v in info["threads"].items())],
+            ["allocator", info["allocator"]],
             ["load average at start", str(info["load_average"])],
             ["load average at end", str(data["load_average_end"])],
             ["run time", f"{data['wall_s']:.0f} s"]], align="ll"), "",

@@ -16,6 +16,7 @@ for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
 
 from parscale.protocol.errors import ParscaleError  # noqa: E402
 from parscale.protocol.messages import DEFAULT_ENDPOINT  # noqa: E402
+from parscale.server.allocator import retain_freed_memory  # noqa: E402
 from parscale.server.scene import INTEGRATORS  # noqa: E402
 
 DESCRIPTION = """\
@@ -289,6 +290,7 @@ def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``parscale`` command."""
     parser = _build_parser()
     args = parser.parse_args(argv)
+    retain_freed_memory()     # each step's temporaries reuse the last step's pages
     try:
         if args.command == "run":
             return _run(args)
