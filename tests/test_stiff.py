@@ -230,3 +230,13 @@ def test_cvode_batch_moves_at_the_pace_of_its_stiffest_particle():
     ros = _batch("rosenbrock")[0].report.counters["steps"]
     cvode_particle_steps = probe_steps * N_BATCH
     assert ros < cvode_particle_steps, (ros, cvode_particle_steps)
+
+
+@pytest.mark.parametrize("k", [1, 2, 3, 5])
+def test_rodas4_stage_sums_are_the_coefficient_products(k, rng):
+    """The stage sums by outer products (few increments) or GEMM equal ``rows @ U``."""
+    from parscale.server.integrators.rosenbrock import STAGE, stage_sums
+
+    rows = STAGE[k + 1]
+    U = rng.normal(size=(k, 300))
+    np.testing.assert_allclose(stage_sums(rows, U), rows @ U, rtol=1e-14, atol=1e-13)

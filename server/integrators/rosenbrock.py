@@ -53,6 +53,22 @@ GROW, SHRINK, SAFETY, EXPONENT = 6.0, 0.2, 0.9, 0.25
 MIN_STEP_FRACTION = 1e-12
 
 
+#: Stage sums over at most this many increments are outer products, not a GEMM: numpy's
+#: GEMM with an inner dimension of 1 or 2 took 9x and 1.3x the time at N = 4e3, M V = 60.
+OUTER_MAX_TERMS = 2
+
+
+def stage_sums(rows: np.ndarray, U: np.ndarray) -> np.ndarray:
+    """``rows @ U`` for coefficient rows (r, k) and stacked increments U (k, size)."""
+    k = rows.shape[1]
+    if k > OUTER_MAX_TERMS:
+        return rows @ U
+    out = np.multiply.outer(rows[:, 0], U[0])
+    for j in range(1, k):
+        out += np.multiply.outer(rows[:, j], U[j])
+    return out
+
+
 class RosenbrockIntegrator(BatchIntegrator):
     """Batched RODAS4 with per-particle adaptive steps (reactive models)."""
 
@@ -152,7 +168,7 @@ class RosenbrockIntegrator(BatchIntegrator):
             for i in range(1, 7):
                 if i > 1:
                     # rows: a_ij (stages 2-5), gamma C_ij; one pass over the increments
-                    sums = STAGE[i] @ U[:i - 1].reshape(i - 1, n * width)
+                    sums = stage_sums(STAGE[i], U[:i - 1].reshape(i - 1, n * width))
                     if i <= 5:
                         Y = (sums[0].reshape(n, width) + flat).reshape(y.shape)
                     else:
