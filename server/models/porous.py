@@ -430,8 +430,8 @@ class PorousParticle:
             flow[..., 0] *= 0.5 * (lam[:, 1:] + lam[:, :-1])
         net = source_terms(q, self._source_matrix)
         if batch.kirchhoff is not None:   # reaction heats at T_0: dH + dcp (T_0 - T_ref)
-            net[..., 0] -= batch.kirchhoff * (q.reshape(n * m, -1)
-                                              @ self._capacity_change).reshape(n, m)
+            net[..., 0] -= batch.kirchhoff * source_terms(
+                q, self._capacity_change[:, None])[..., 0]
         net[:, :-1, :] += flow
         net[:, 1:, :] -= flow
         quad = np.empty((n, self.n_quad))
