@@ -179,7 +179,7 @@ class RosenbrockIntegrator(BatchIntegrator):
                 g *= gh[:, None]
                 if i > 1:
                     f += sums[-1].reshape(n, width)
-                    g += np.tensordot(STAGE[i][-1], Uz[:i - 1], axes=1)
+                    g += stage_sums(STAGE[i][-1:], Uz[:i - 1].reshape(i - 1, -1)).reshape(g.shape)
                 u_i = lu.solve(f.reshape(y.shape), out=U[i - 1].reshape(y.shape))
                 Uz[i - 1] = g
                 Uz[i - 1] += gh[:, None] * Gq.directional(u_i)
