@@ -840,12 +840,13 @@ class Ros2Integrator(BatchIntegrator):
         grown = accept & (hb < h_prev)           # clipped to the end: keep the longer step
         if grown.any():
             h_next[grown] = np.maximum(h_next[grown], h_prev[grown])
+        at = slice(None) if idx is run.rows else idx   # every row: views, not gathers
         if every:
-            run.Tt[:, idx] = T_new
+            run.Tt[:, at] = T_new
             if run.y is not None:
-                run.y[:, idx] += dy
-            run.z[idx] += dz
-            run.t[idx] += hb
+                run.y[:, at] += dy
+            run.z[at] += dz
+            run.t[at] += hb
         elif accept.any():
             acc = idx[accept]
             run.Tt[:, acc] = T_new[:, accept]
@@ -853,11 +854,11 @@ class Ros2Integrator(BatchIntegrator):
                 run.y[:, acc] += dy[:, accept]
             run.z[acc] += dz[accept]
             run.t[acc] += hb[accept]
-        run.h[idx] = h_next
-        steps = run.steps[idx]
+        run.h[at] = h_next
+        steps = run.steps[at]
         steps += 1
-        run.steps[idx] = steps
-        done = dt - run.t[idx] <= 1e-12 * dt
+        run.steps[at] = steps
+        done = dt - run.t[at] <= 1e-12 * dt
         run.t[idx[done]] = dt
         stuck = ~done & ((h_next < MIN_STEP_FRACTION * dt) | (steps >= self.solver.max_steps))
         if stuck.any():
