@@ -32,6 +32,10 @@ cell that ignites at ~10 s; ``--rtol`` overrides):
   they ignite over steps 59-135, every step one ``advance`` with per-particle ``T_fluid``. Cost
   per particle-step (wall min / median / max, CPU), failed particle-steps, ignitions, and
   ignition-time errors on 32 particles against cvode at rtol 1e-10; a verdict per method.
+  The largest N runs once more per method in a child process with glibc's allocator defaults
+  (``PARSCALE_RETAIN_MEMORY=0``; this process keeps freed memory, as the ``parscale`` command
+  does): its cost and page faults against the repeats', a ratio measured in the same run
+  (``--no-allocator-probe`` skips it).
 
 Outputs in ``--out`` (default ``bench/out/stiff``): ``report.md`` (machine, tables),
 ``results.json`` (raw numbers), ``stiff_ignition.png`` (T_centre(t) of the igniting particles
@@ -48,7 +52,9 @@ import argparse
 import gc
 import json
 import os
+import resource
 import statistics
+import subprocess
 import sys
 import time
 from pathlib import Path
@@ -63,6 +69,7 @@ sys.path.insert(0, str(Path(__file__).parent))
 sys.path.insert(0, str(ROOT / "tests"))
 import stiff_cases as sc  # noqa: E402
 from _common import (  # noqa: E402
+    ALLOCATOR,
     Clock,
     format_time,
     machine_info,
@@ -205,6 +212,59 @@ def run_batches(sizes, repeats, clock) -> list[dict]:
 TARGET_US = 10.0
 
 
+def timed_target(n: int, method: str):
+    """One target run with the garbage collector off; the run and its minor page faults."""
+    gc.collect()
+    gc.disable()
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+    try:
+        run = sc.simulate_target(n, method)
+    finally:
+        gc.enable()
+    return run, resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before
+
+
+def probe_target(spec: str) -> None:
+    """Child process of :func:`allocator_probe`: one target run, its numbers as JSON."""
+    n, method = spec.split(":")
+    run, faults = timed_target(int(n), method)
+    print(json.dumps({"allocator": ALLOCATOR, "wall": run.wall / run.particle_steps,
+                      "cpu": run.cpu / run.particle_steps, "failed": run.failed,
+                      "faults": faults / run.particle_steps}))
+
+
+def allocator_probe(row: dict, clock) -> None:
+    """The target at ``row``'s N once per method in a child with glibc's allocator defaults."""
+    probe = row["allocator_probe"] = {}
+    for method in row["methods"]:
+        proc = subprocess.run([sys.executable, __file__, "--probe-target",
+                               f"{row['N']}:{method}"], capture_output=True, text=True,
+                              env={**os.environ, "PARSCALE_RETAIN_MEMORY": "0"}, check=True)
+        probe[method] = json.loads(proc.stdout.splitlines()[-1])
+        kept = statistics.median(row["methods"][method]["wall"])
+        clock.log(f"target N = {row['N']} {method} with glibc's defaults (child): "
+                  f"{format_time(probe[method]['wall'])}/particle-step; freed memory kept "
+                  f"(median above): {kept / probe[method]['wall']:.2f}x")
+
+
+def allocator_text(row: dict) -> list[str]:
+    """The probe's table: the repeats (freed memory kept) against the child's defaults."""
+    lines = []
+    for method, child in row["allocator_probe"].items():
+        v = row["methods"][method]
+        kept = statistics.median(v["wall"])
+        lines.append([method, format_time(kept), format_time(child["wall"]),
+                      f"{kept / child['wall']:.2f}",
+                      f"{statistics.median(v['faults']):.2f} / {child['faults']:.2f}"])
+    return [f"Allocator, same run: N = {row['N']} once more per method in a child process with "
+            "glibc's allocator defaults (`PARSCALE_RETAIN_MEMORY=0`, the child says: "
+            f"{row['allocator_probe'][next(iter(row['allocator_probe']))]['allocator']}); the "
+            f"repeats above ran with: {ALLOCATOR}. Wall per particle-step.",
+            markdown_table(["method", "freed memory kept (median)", "glibc defaults (1 run)",
+                            "kept / defaults", "minor page faults per particle-step"], lines,
+                           "lrrrr")]
+
+
 def run_target(sizes, repeats, clock) -> list[dict]:
     """Per N: a reference on a 32-particle subset, then ``repeats`` x (rosenbrock, cvode)."""
     rows = []
@@ -218,16 +278,13 @@ def run_target(sizes, repeats, clock) -> list[dict]:
             "methods": {}}
         for r in range(repeats):
             for method in sc.METHODS:
-                gc.collect()
-                gc.disable()
-                try:
-                    run = sc.simulate_target(n, method)
-                finally:
-                    gc.enable()
-                v = row["methods"].setdefault(method, {"wall": [], "cpu": [], "failed": []})
+                run, faults = timed_target(n, method)
+                v = row["methods"].setdefault(method, {"wall": [], "cpu": [], "failed": [],
+                                                       "faults": []})
                 v["wall"].append(run.wall / run.particle_steps)
                 v["cpu"].append(run.cpu / run.particle_steps)
                 v["failed"].append(run.failed)
+                v["faults"].append(faults / run.particle_steps)
                 if r:
                     continue
                 d = np.abs(run.t_ign[subset] - ref.t_ign)
@@ -308,7 +365,7 @@ def target_text(rows, repeats) -> list[str]:
         "particles of the whole batch whose T_centre crossed the threshold.",
         target_table(rows),
         f"**Target verdict at N = {big['N']}: {verdict}.**",
-    ]
+    ] + (allocator_text(big) if "allocator_probe" in big else [])
 
 
 # -- report ---------------------------------------------------------------------------------------
@@ -458,7 +515,13 @@ def main(argv=None) -> int:
                         help="run only these sections (default all)")
     parser.add_argument("--out", type=Path, default=ROOT / "bench" / "out" / "stiff",
                         help="output folder (default bench/out/stiff)")
+    parser.add_argument("--no-allocator-probe", action="store_true",
+                        help="skip the target's run with glibc's allocator defaults")
+    parser.add_argument("--probe-target", metavar="N:METHOD", help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
+    if args.probe_target:
+        probe_target(args.probe_target)
+        return 0
     clock = Clock()
     repeats = args.repeats or (2 if args.quick else 3)
     sizes = args.batch or ([1, 8, 32] if args.quick else [1, 8, 32, 128, 512])
@@ -468,6 +531,8 @@ def main(argv=None) -> int:
     results = run_matrix(cells, repeats, args.rtol, clock) if "matrix" in args.only else {}
     batches = run_batches(sizes, repeats, clock) if "batch" in args.only else []
     target = run_target(targets, repeats, clock) if "target" in args.only else []
+    if target and not args.no_allocator_probe:
+        allocator_probe(target[-1], clock)
     args.out.mkdir(parents=True, exist_ok=True)
     png = args.out / "stiff_ignition.png"
     parts = ["# Stiff-stability stress suite"]
