@@ -49,6 +49,7 @@ HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent
 sys.path.insert(0, str(HERE))
 from _common import (  # noqa: E402
+    ALLOCATOR,
     Clock,
     format_time,
     machine_info,
@@ -81,6 +82,8 @@ QUICK = dict(ns=(1, 10, 100, 1_000, 10_000), max_n={"cvode": 10_000},
              n_acc_baseline=1, wp_nodes=(10, 20, 40), wp_rtols=(1e-4, 1e-6, 1e-8),
              n_change=10_000, full_repeats=1)
 N_TARGET = 10_000
+#: N of the allocator probe (the #6 target's N): the temporaries there are 0.8 MB or more.
+N_ALLOCATOR = 100_000
 TARGETS = {"exact": 100e-9, "cvode": 1e-6}   # s per particle-step at N = 1e4 (the issue)
 #: (method, N, s per particle-step, issue, measurement): every target row of the report.
 #: "full run" is the original's own measurement (N = 1e4, 1011 coupling steps from t = 0,
@@ -357,9 +360,26 @@ def probe(spec: str) -> None:
     n = int(n)
     result = timed_loop(make_driver(method, n), n, [constant_boundary(n)], float(target),
                         int(repeats))
-    print(json.dumps({"threads": os.environ.get("OPENBLAS_NUM_THREADS"),
+    print(json.dumps({"threads": os.environ.get("OPENBLAS_NUM_THREADS"), "allocator": ALLOCATOR,
                       "per_particle_step": result["per_particle_step"],
                       "cpu_per_particle_step": result["cpu_per_particle_step"]}))
+
+
+def child_probe(clock: Clock, n: int, cfg: dict, env: dict[str, str], what: str) -> dict | None:
+    """The exact path's scaling loop at N = n in a child process with ``env`` changed."""
+    out = subprocess.run([sys.executable, str(Path(__file__).resolve()), "--probe",
+                          f"exact:{n}:{cfg['target']}:{cfg['repeats']}"],
+                         env={**os.environ, **env}, capture_output=True, text=True,
+                         check=False)
+    if out.returncode != 0:
+        clock.log(f"{what} probe failed: {out.stderr.strip()[-300:]}")
+        return None
+    result = json.loads(out.stdout.strip().splitlines()[-1])
+    result["n"] = n
+    clock.log(f"exact N={n} with {what}: median "
+              f"{format_time(result['per_particle_step']['median'])} per particle-step (CPU "
+              f"{format_time(result['cpu_per_particle_step']['median'])})")
+    return result
 
 
 def blas_threads_probe(clock: Clock, n: int, cfg: dict) -> dict | None:
@@ -367,20 +387,16 @@ def blas_threads_probe(clock: Clock, n: int, cfg: dict) -> dict | None:
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
     if not cores or cores < 2:
         return None
-    env = dict(os.environ)
-    for name in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
-        env[name] = str(cores)
-    out = subprocess.run([sys.executable, str(Path(__file__).resolve()), "--probe",
-                          f"exact:{n}:{cfg['target']}:{cfg['repeats']}"],
-                         env=env, capture_output=True, text=True, check=False)
-    if out.returncode != 0:
-        clock.log(f"BLAS-threads probe failed: {out.stderr.strip()[-300:]}")
-        return None
-    result = json.loads(out.stdout.strip().splitlines()[-1])
-    clock.log(f"exact N={n} with {cores} BLAS threads: median "
-              f"{format_time(result['per_particle_step']['median'])} per particle-step (CPU "
-              f"{format_time(result['cpu_per_particle_step']['median'])})")
-    return result
+    return child_probe(clock, n, cfg, {name: str(cores) for name in
+                                       ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS",
+                                        "MKL_NUM_THREADS")}, f"{cores} BLAS threads")
+
+
+def allocator_probe(clock: Clock, cfg: dict) -> dict | None:
+    """The exact path at N = 1e5 (quick: the largest N) with glibc's allocator defaults."""
+    n = N_ALLOCATOR if N_ALLOCATOR in cfg["ns"] else max(cfg["ns"])
+    return child_probe(clock, n, cfg, {"PARSCALE_RETAIN_MEMORY": "0"},
+                       "glibc's allocator defaults")
 
 
 # -- the benchmark --------------------------------------------------------------------------------
@@ -798,6 +814,16 @@ def write_report(path: Path, data: dict) -> str:
                   f"{data['blas_probe']['threads']} (child process, same loop): wall median "
                   f"{ns(p['median'])} [{ns(p['min'])} .. {ns(p['max'])}], CPU {ns(c['median'])} "
                   f"per particle-step, against {ns(one)} wall with the setting above.", ""]
+    if data.get("allocator_probe"):
+        probe_ = data["allocator_probe"]
+        p, n = probe_["per_particle_step"], probe_["n"]
+        kept = median_of(data["scaling"], "exact", n) or float("nan")
+        lines += ["## Allocator", "",
+                  f"exact at N = {n:g} in a child process with `PARSCALE_RETAIN_MEMORY=0` "
+                  f"({probe_['allocator']}; same loop): wall median {ns(p['median'])} "
+                  f"[{ns(p['min'])} .. {ns(p['max'])}] per particle-step, against {ns(kept)} "
+                  f"in the scaling loop above ({data['machine']['allocator']}): "
+                  f"{kept / p['median']:.2f}x.", ""]
     lines += ["## Figures", "", "![scaling](heat_scaling.png)", "",
               "![work-precision](heat_work_precision.png)", ""]
     text = "\n".join(lines)
@@ -825,6 +851,9 @@ def main(argv: list[str] | None = None) -> int:
                         help="output folder (default bench/out/heat)")
     parser.add_argument("--no-blas-probe", action="store_true",
                         help="skip the child-process run of exact with threaded BLAS")
+    parser.add_argument("--no-allocator-probe", action="store_true",
+                        help="skip the child-process run of exact with glibc's allocator "
+                        "defaults")
     parser.add_argument("--probe", help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     if args.probe:
@@ -843,9 +872,11 @@ def main(argv: list[str] | None = None) -> int:
     changing = run_changing(cfg, clock)
     work_precision = run_work_precision(cfg, clock)
     blas = None if args.no_blas_probe else blas_threads_probe(clock, N_TARGET, cfg)
+    allocator = None if args.no_allocator_probe else allocator_probe(clock, cfg)
     data = {"argv": list(argv if argv is not None else sys.argv[1:]), "config": cfg,
             "machine": info, "full": full, "scaling": scaling, "changing": changing,
             "ratios": ratios(scaling), "work_precision": work_precision, "blas_probe": blas,
+            "allocator_probe": allocator,
             "targets": {m: {"limit": v, "full_run_median": median_of(full, m, N_TARGET),
                             "loop_median": median_of(scaling, m, N_TARGET)}
                         for m, v in TARGETS.items()},
