@@ -32,10 +32,11 @@ cell that ignites at ~10 s; ``--rtol`` overrides):
   they ignite over steps 59-135, every step one ``advance`` with per-particle ``T_fluid``. Cost
   per particle-step (wall min / median / max, CPU), failed particle-steps, ignitions, and
   ignition-time errors on 32 particles against cvode at rtol 1e-10; a verdict per method.
-  The largest N runs once more per method in a child process with glibc's allocator defaults
-  (``PARSCALE_RETAIN_MEMORY=0``; this process keeps freed memory, as the ``parscale`` command
-  does): its cost and page faults against the repeats', a ratio measured in the same run
-  (``--no-allocator-probe`` skips it).
+  The largest N runs twice more per method in a child process with glibc's allocator
+  defaults (``PARSCALE_RETAIN_MEMORY=0``; this process keeps freed memory, as the ``parscale``
+  command does): the first run in a fresh process, the second in its steady state; cost and
+  page faults against the repeats', measured in the same run (``--no-allocator-probe`` skips
+  it).
 
 Outputs in ``--out`` (default ``bench/out/stiff``): ``report.md`` (machine, tables),
 ``results.json`` (raw numbers), ``stiff_ignition.png`` (T_centre(t) of the igniting particles
@@ -225,44 +226,64 @@ def timed_target(n: int, method: str):
 
 
 def probe_target(spec: str) -> None:
-    """Child process of :func:`allocator_probe`: one target run, its numbers as JSON."""
+    """Child process of :func:`allocator_probe`: two target runs, their numbers as JSON.
+
+    The first run meets a fresh process (glibc's mmap threshold still adapts to the
+    step's sizes); the second is the steady state of a long-running server, as the
+    parent's repeats are.
+    """
     n, method = spec.split(":")
-    run, faults = timed_target(int(n), method)
-    print(json.dumps({"allocator": ALLOCATOR, "wall": run.wall / run.particle_steps,
-                      "cpu": run.cpu / run.particle_steps, "failed": run.failed,
-                      "faults": faults / run.particle_steps}))
+    runs = []
+    for _ in range(2):
+        run, faults = timed_target(int(n), method)
+        runs.append({"wall": run.wall / run.particle_steps, "cpu": run.cpu / run.particle_steps,
+                     "failed": run.failed, "faults": faults / run.particle_steps})
+    print(json.dumps({"allocator": ALLOCATOR, "runs": runs}))
 
 
 def allocator_probe(row: dict, clock) -> None:
-    """The target at ``row``'s N once per method in a child with glibc's allocator defaults."""
+    """The target at ``row``'s N twice per method in a child with glibc's allocator defaults."""
     probe = row["allocator_probe"] = {}
     for method in row["methods"]:
         proc = subprocess.run([sys.executable, __file__, "--probe-target",
                                f"{row['N']}:{method}"], capture_output=True, text=True,
-                              env={**os.environ, "PARSCALE_RETAIN_MEMORY": "0"}, check=True)
+                              env={**os.environ, "PARSCALE_RETAIN_MEMORY": "0"}, check=False)
+        if proc.returncode != 0:
+            clock.log(f"allocator probe of {method} failed: {proc.stderr.strip()[-300:]}")
+            continue
         probe[method] = json.loads(proc.stdout.splitlines()[-1])
         kept = statistics.median(row["methods"][method]["wall"])
+        first, second = (r["wall"] for r in probe[method]["runs"])
         clock.log(f"target N = {row['N']} {method} with glibc's defaults (child): "
-                  f"{format_time(probe[method]['wall'])}/particle-step; freed memory kept "
-                  f"(median above): {kept / probe[method]['wall']:.2f}x")
+                  f"{format_time(first)} first run, {format_time(second)} second; freed "
+                  f"memory kept (median above): {kept / second:.2f}x the second")
 
 
 def allocator_text(row: dict) -> list[str]:
     """The probe's table: the repeats (freed memory kept) against the child's defaults."""
+    probe = row["allocator_probe"]
+    if not probe:
+        return []
     lines = []
-    for method, child in row["allocator_probe"].items():
+    for method, child in probe.items():
         v = row["methods"][method]
         kept = statistics.median(v["wall"])
-        lines.append([method, format_time(kept), format_time(child["wall"]),
-                      f"{kept / child['wall']:.2f}",
-                      f"{statistics.median(v['faults']):.2f} / {child['faults']:.2f}"])
-    return [f"Allocator, same run: N = {row['N']} once more per method in a child process with "
-            "glibc's allocator defaults (`PARSCALE_RETAIN_MEMORY=0`, the child says: "
-            f"{row['allocator_probe'][next(iter(row['allocator_probe']))]['allocator']}); the "
-            f"repeats above ran with: {ALLOCATOR}. Wall per particle-step.",
-            markdown_table(["method", "freed memory kept (median)", "glibc defaults (1 run)",
-                            "kept / defaults", "minor page faults per particle-step"], lines,
-                           "lrrrr")]
+        first, second = child["runs"]
+        lines.append([method, format_time(kept), format_time(first["wall"]),
+                      format_time(second["wall"]), f"{kept / second['wall']:.2f}",
+                      f"{statistics.median(v['faults']):.3f} / {first['faults']:.3f} / "
+                      f"{second['faults']:.3f}"])
+    child_says = next(iter(probe.values()))["allocator"]
+    return [f"Allocator, same run: N = {row['N']} twice more per method in a child process with "
+            f"glibc's allocator defaults (`PARSCALE_RETAIN_MEMORY=0`; the child says: "
+            f"{child_says}). The repeats above ran with: {ALLOCATOR}, each after earlier runs "
+            "in the same process, as in a long-running server; so does the child's second run, "
+            "while its first meets a fresh process (glibc's mmap threshold still adapting). "
+            "Wall per particle-step; one run each on the child's side.",
+            markdown_table(["method", "freed memory kept (median)", "defaults, first run",
+                            "defaults, second run", "kept / defaults second run",
+                            "minor page faults per particle-step (kept / first / second)"],
+                           lines, "lrrrrr")]
 
 
 def run_target(sizes, repeats, clock) -> list[dict]:

@@ -5,10 +5,12 @@ N = 1e4. With glibc's defaults, blocks above 128 kB (the threshold then adapts u
 and the heap's free top goes back to the kernel beyond twice that) are mapped for each
 allocation and unmapped when freed, so the next step faults every page in again and the
 kernel zeroes it. On the virtual machines the benchmarks run on, a fault costs ~3 us per
-4 kB page: the reactive target scene at N = 1e4 took 1.4 million faults and 4.4 s of
-system time in 38 s, and 23.6 against 17.5 us per particle-step with freed memory kept
-(same commit, back to back). The heap then stays at its peak size, which the next step
-reuses.
+4 kB page: the reactive target scene at N = 1e4, run in a fresh process, took 1.4 million
+faults and 4.4 s of system time in 38 s, and 23.6 against 17.5 us per particle-step with
+freed memory kept (same commit, back to back). Once glibc's threshold has adapted to the
+step's sizes (a second run in the same process) the defaults fault far less; kept memory
+then gains less: 13.0 against 14.6 us (0.89x). The heap stays at its peak size, which
+the next step reuses.
 
 :func:`retain_freed_memory` is process-wide: the ``parscale`` command calls it before it
 runs anything (``PARSCALE_RETAIN_MEMORY=0`` keeps glibc's defaults), the benchmarks

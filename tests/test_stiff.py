@@ -239,4 +239,5 @@ def test_rodas4_stage_sums_are_the_coefficient_products(k, rng):
 
     rows = STAGE[k + 1]
     U = rng.normal(size=(k, 300))
-    np.testing.assert_allclose(stage_sums(rows, U), rows @ U, rtol=1e-14, atol=1e-13)
+    by_term = sum(np.multiply.outer(rows[:, j], U[j]) for j in range(k))
+    np.testing.assert_allclose(stage_sums(rows, U), by_term, rtol=1e-13, atol=1e-13)

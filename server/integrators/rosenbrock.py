@@ -152,9 +152,10 @@ class RosenbrockIntegrator(BatchIntegrator):
         Returns the new state, the quadrature increments (n, n_quad) and the error
         estimate (n, M, V). Stage values may be unphysical; only the result is checked.
 
-        The stage sums are one small GEMM each over the stacked increments (``STAGE``:
-        ``a_ij`` and ``gamma C_ij``), and the solve takes ``gamma h f + gamma sum C_ij U_j``,
-        i.e. ``gamma h`` times the stage equation's right-hand side (the solve is linear).
+        The stage sums are one small product each over the stacked increments
+        (:func:`stage_sums` of ``STAGE``: ``a_ij`` and ``gamma C_ij``), and the solve takes
+        ``gamma h f + gamma sum C_ij U_j``, i.e. ``gamma h`` times the stage equation's
+        right-hand side (the solve is linear).
         """
         model = self.model
         n = y.shape[0]
