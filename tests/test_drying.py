@@ -427,3 +427,44 @@ def test_wet_checkpoint_restores_the_gas_state_bit_for_bit(tmp_path):
         out_b = b.advance([0, 1], 0.01, outputs=["c_profile", "N_surface"]).outputs
         for name in out_a:
             np.testing.assert_array_equal(out_a[name], out_b[name], err_msg=name)
+
+
+def test_cvode_hands_the_rows_it_cannot_keep_physical_to_rosenbrock():
+    """A slow evaporation (k = 1e3) at rtol 1e-6: when a node's liquid runs out, CVODE's
+    BDF overshoots below -c_floor (by up to its tolerance); without the fallback such a
+    particle was refused at every later step (measured: 147 of 150 particle-steps). The
+    retried rows step by rosenbrock: every step ok, the moles balance, and the profile is
+    rosenbrock's own (measured: 1.6e-10 C_LIQUID off a rosenbrock run at rtol 1e-10)."""
+    radius, ids = np.array([R, 0.9 * R, 1.1 * R]), [0, 1, 2]
+
+    def run(integrator, rtol, fallback=True):
+        data = copy.deepcopy(DRYING)
+        data["evaporation"][0]["k"] = 1e3
+        data["solver"].update(integrator=integrator, rtol=rtol, atol_concentration=1e-10)
+        s = ParticleSystem(Scene.from_dict(data))
+        if not fallback:
+            s.integrator.fallback = None
+        s.add(ids, radius, T_DRY)
+        n0 = s.model.amounts(s.store.extra("C"), s.store.radius).sum()
+        failed, retried, by, moles = 0, 0, {}, 0.0
+        for _ in range(50):
+            res = s.advance(ids, 0.01, outputs=["c_profile", "N_surface"])
+            failed += res.failed_ids.size
+            retried += res.report.counters.get("fallback", 0)
+            for name, count in res.report.methods.items():
+                by[name] = by.get(name, 0) + count
+            moles += res.outputs["N_surface"].sum() * 0.01
+            assert (s.store.extra("C") >= -s.model.c_floor).all()
+        balance = (s.model.amounts(s.store.extra("C"), s.store.radius).sum() - n0 - moles) / n0
+        return res.outputs, failed, retried, by, balance
+
+    assert run("cvode", 1e-6, fallback=False)[1] > 100     # the defect the fallback cures
+    out, failed, retried, by, balance = run("cvode", 1e-6)
+    assert failed == 0 and retried > 0 and by["rosenbrock"] == retried
+    assert by["cvode"] + by["rosenbrock"] == 150
+    assert abs(balance) < 1e-6      # CVODE's quadratures are outside its error test: 1.2e-7
+    ref, _, _, _, balance = run("rosenbrock", 1e-10)
+    assert abs(balance) < 1e-12
+    np.testing.assert_allclose(out["c_profile"][..., 1], ref["c_profile"][..., 1],
+                               atol=1e-8 * C_LIQUID)
+    np.testing.assert_allclose(out["N_surface"], ref["N_surface"], rtol=1e-4)

@@ -307,26 +307,31 @@ def test_rosenbrock_error_shrinks_with_tolerance():
 def test_fast_reaction_keeps_concentrations_non_negative():
     """A sharp front (Thiele ~ 50) at a loose tolerance: rosenbrock rejects any step that
     goes negative and succeeds; loose CVODE does produce negative concentrations, which
-    the server refuses (the particle is reported failed), never returns."""
+    the server never returns: the row is stepped again by rosenbrock (measured: particle 2
+    at step 21), and without that fallback it is reported failed."""
     data = copy.deepcopy(WEN)
     data["reactions"][0]["A"] = 2e6
-    failures = {}
-    for integ in ("rosenbrock", "cvode"):
-        s = ParticleSystem(scene(data, integrator=integ, rtol=1e-3, atol_concentration=1e-6))
+    failures, retried = {}, {}
+    for integ in ("rosenbrock", "cvode", "cvode alone"):
+        s = ParticleSystem(scene(data, integrator=integ.split()[0], rtol=1e-3,
+                                 atol_concentration=1e-6))
+        if integ == "cvode alone":
+            s.integrator.fallback = None
         s.add([1, 2], [5e-4, 1e-3], 300.0)
-        failures[integ] = 0
+        failures[integ] = retried[integ] = 0
         for _ in range(30):
-            if integ == "cvode":    # restart every step (as when the data jump): CVODE
+            if integ != "rosenbrock":    # restart every step (as when the data jump): CVODE
                 s.integrator.export_memory()   # warm across steady data does not go negative
             res = s.advance([1, 2], 5e-2, outputs=["c_profile", "c_mean", "c_surface",
                                                    "conversion"])
             failures[integ] += res.failed_ids.size
+            retried[integ] += res.report.counters.get("fallback", 0)
             for name, arr in res.outputs.items():
                 assert np.isfinite(arr).all() and (arr >= 0).all(), name
             assert (s.store.extra("C") >= -s.model.c_floor).all()
-    assert failures["rosenbrock"] == 0
-    assert failures["cvode"] > 0      # measured: particle 2 at step 21; if CVODE stops
-    #                                   doing that, this test no longer shows the contrast
+    assert failures["rosenbrock"] == failures["cvode"] == 0
+    assert retried["cvode"] > 0          # if CVODE stops overshooting, this test no longer
+    assert failures["cvode alone"] > 0   # shows the contrast
 
 
 def test_failing_particle_is_reported_and_the_others_advance():
@@ -338,6 +343,20 @@ def test_failing_particle_is_reported_and_the_others_advance():
     assert "no acceptable step" in " ".join(res.report.messages)
     assert res.outputs["time"].tolist() == [3.5, 0.0]          # 2 kept its start state
     assert res.outputs["conversion"][1, 0] == 0.0
+
+
+def test_cvode_reports_a_particle_its_rosenbrock_retry_fails_too():
+    """The same with CVODE: the failing row is retried by rosenbrock, which fails too; the
+    messages name the row of the batch for both (the retry ran on a sub-batch)."""
+    s = ParticleSystem(scene(WEN, integrator="cvode", max_steps=10))
+    s.add([1, 2], 5e-4, 300.0)
+    res = s.advance([1, 2], 3.5, {"k_mass": [[0.0], [10.0]]}, outputs=["time"])
+    assert res.ok.tolist() == [True, False] and res.failed_ids.tolist() == [2]
+    assert res.report.counters["fallback"] == 1 and res.report.methods == {"cvode": 1}
+    assert any(m.startswith("row 1: CVODE failed") for m in res.report.messages)
+    assert any(m.startswith("row 1: rosenbrock retry: no acceptable step")
+               for m in res.report.messages), res.report.messages
+    assert res.outputs["time"].tolist() == [3.5, 0.0]
     again = s.advance([1], 1.0, outputs=["time"])              # and 1 keeps going
     assert again.ok.all() and again.outputs["time"][0] == 4.5
 

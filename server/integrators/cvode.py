@@ -25,12 +25,24 @@ size and interpolates back (its dense output, accurate to the tolerance), and a 
 whose data then change starts cold. If the batch fails, it is retried cold, then
 bisected so that only the particles that really fail are reported and the others
 still advance.
+
+Species scenes: a row CVODE cannot step to a physical state is stepped again by
+``rosenbrock`` (:meth:`CvodeIntegrator.advance`). A liquid or a reactant that runs out at a
+node makes BDF overshoot below zero by up to its error tolerance, far more than the
+``-c_floor`` a state may reach; CVODE's remedy, inequality constraints, cannot be passed
+through scikit-sundae (1.2 leaves its constraint vector uninitialised). Without the retry
+such a particle was refused at every step and never advanced. Rosenbrock rejects every
+step that leaves the physical range and retries it smaller; the report counts the retried
+rows (``fallback``) and gives rosenbrock's particles under its name in ``methods``.
 """
 
 from __future__ import annotations
 
+import re
+
 import numpy as np
-from parscale.server.integrators.base import BatchIntegrator, StepResult
+from parscale.server.integrators.base import BatchIntegrator, StepReport, StepResult
+from parscale.server.integrators.rosenbrock import RosenbrockIntegrator
 from parscale.server.models.heat import Boundary
 from sksundae.cvode import CVODE
 
@@ -39,6 +51,8 @@ from sksundae.cvode import CVODE
 JUMP_FRACTION = 0.1
 #: Warm steps after which CVODE's clock is restarted (its t + dt keeps dt to ~1e-10).
 CLOCK_STEPS = 2**20
+#: A diagnostic's row number, as every integrator begins it.
+_ROW = re.compile(r"^row (\d+):")
 
 
 class CvodeIntegrator(BatchIntegrator):
@@ -49,6 +63,56 @@ class CvodeIntegrator(BatchIntegrator):
     def __init__(self, model, solver) -> None:
         super().__init__(model, solver)
         self._contexts: dict[int, _SolverContext] = {}
+        #: species scenes: steps the rows CVODE could not (see the module docstring)
+        self.fallback = RosenbrockIntegrator(model, solver) if getattr(
+            model, "n_species", 0) else None
+
+    def advance(self, T: np.ndarray, radius: np.ndarray, bc: Boundary, dt: float,
+                **context) -> StepReport:
+        """:meth:`BatchIntegrator.advance`; in species scenes its failed rows by rosenbrock."""
+        report = super().advance(T, radius, bc, dt, **context)
+        if self.fallback is None or report.ok.all():
+            return report
+        return self._retry(report, T, radius, bc, dt, context)
+
+    def _retry(self, report: StepReport, T: np.ndarray, radius: np.ndarray, bc: Boundary,
+               dt: float, context: dict) -> StepReport:
+        """The failed rows of ``report`` (at their start state in ``T``) by the fallback.
+
+        ``T`` and a ``step_hint`` in ``context`` are updated in place for the rows the
+        fallback steps; the merged report keeps CVODE's name, with the fallback's
+        particles under its own in ``methods`` and its counters prefixed by its name.
+        """
+        rows = np.flatnonzero(~report.ok)
+        sub_T = T[rows]
+        sub = {k: None if v is None else v[rows] for k, v in context.items()}
+        retry = self.fallback.advance(sub_T, radius[rows], {k: v[rows] for k, v in bc.items()},
+                                      dt, **sub)
+        T[rows] = sub_T
+        if sub.get("step_hint") is not None:
+            context["step_hint"][rows] = sub["step_hint"]
+        ok = report.ok.copy()
+        ok[rows] = retry.ok
+        q = report.Q_mean.copy()
+        q[rows] = retry.Q_mean
+        extra = None
+        if report.extra is not None:
+            extra = report.extra.copy()
+            extra[rows] = retry.extra
+        methods = dict(report.methods)
+        for name, count in retry.methods.items():
+            methods[name] = methods.get(name, 0) + count
+        name = self.fallback.name
+        counters = {**report.counters, "fallback": int(rows.size),
+                    **{f"{name}.{k}": v for k, v in retry.counters.items()}}
+        self._add_totals({k: v for k, v in counters.items() if k not in report.counters})
+        still = set(rows[~retry.ok].tolist())
+        messages = [m for m in report.messages
+                    if (hit := _ROW.match(m)) is None or int(hit.group(1)) in still]
+        messages += [_ROW.sub(lambda hit: f"row {int(rows[int(hit.group(1))])}: {name} "
+                              "retry:", m) for m in retry.messages]
+        return StepReport(report.method, ok, q, methods, counters,
+                          report.wall_time + retry.wall_time, messages, extra, {})
 
     def _step(self, T: np.ndarray, radius: np.ndarray, bc: Boundary, dt: float,
               **context) -> StepResult:
