@@ -1,0 +1,286 @@
+"""What a compiled kernel would buy the exact heat step: the evidence behind #6's 20 ns target.
+
+    python bench/probe_compiled.py [--quick] [--particles N] [--out DIR]
+                                   (default DIR: bench/out/compiled)
+
+parscale's exact step is a chunked (M + 2) x (M + 2) numpy product per particle
+(``ExactIntegrator``); at M = 20 that is 968 flops, whose cost at this core's BLAS rate is
+already above the issue's 20 ns per particle-step. The same step in the propagator's
+eigenbasis is diagonal: ``z' = mu z + g u_s + k q`` and four output rows, about 240 flops,
+but numpy can only do it in separate passes over the state. A compiled loop does it in one.
+numba is **not** a dependency of parscale (the design card lists numpy, scipy,
+scikit-sundae, pyzmq, msgpack): this probe measures what adding it would buy, and runs
+its numba rows only where ``import numba`` works (``pip install numba``).
+
+In one run, at N particles (default 1e5), M = 20, the paper's cooled sphere (R = 5 mm,
+rho c = 3e5 J/(m^3 K), lambda = 1 W/(m K), h = 100 W/(m^2 K), Bi = 0.5) and dt = 1 ms, the
+propagator built by ``ExactIntegrator.build``, inputs new every step, cost per particle-step
+of: the numpy product (the baseline, what parscale runs), the modal step in numpy passes,
+the modal step fused in numba (particle-major state, all outputs in the same pass), and a
+copy of the state (the memory traffic floor). Min / median / max over repeats, each a
+ratio to the baseline's median of the same run. Before timing, the modal steps are
+checked against the product over 200 steps (the largest relative difference of the node
+temperatures, and of the four outputs relative to their largest size); a probe whose modal
+step disagrees beyond 1e-10 fails. Writes DIR/report.md and DIR/results.json.
+
+The kernels here measure the step alone: parscale's ``advance`` adds the boundary input,
+the validity checks and the outputs' assembly (about 25 ns at N = 1e5 in ``bench_heat``),
+which a compiled path would fuse into the same pass.
+"""
+
+from __future__ import annotations
+
+import os
+
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")      # cost per core, as the other benchmarks
+
+import argparse  # noqa: E402
+import json  # noqa: E402
+import statistics  # noqa: E402
+import sys  # noqa: E402
+import time  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import numpy as np  # noqa: E402
+from parscale.server.integrators.exact import CHUNK, ExactIntegrator  # noqa: E402
+from parscale.server.scene import Scene  # noqa: E402
+from parscale.server.system import ParticleSystem  # noqa: E402
+
+HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE))
+from _common import Clock, format_time, machine_info, markdown_table  # noqa: E402
+
+try:
+    import numba
+except ImportError:              # the numpy rows still run
+    numba = None
+
+#: The paper's cooled sphere (Table 1), as bench_heat builds it.
+RADIUS, H, DT, NODES = 5e-3, 100.0, 1e-3, 20
+SCENE = {"grid": {"nodes": NODES},
+         "material": {"density": 1000.0, "heat_capacity": 300.0, "conductivity": 1.0},
+         "boundary": {"kind": "flux", "T_fluid": 300.0, "h_fluid": H},
+         "solver": {"integrator": "exact"}}
+#: The modal steps must agree with the product to this (relative, nodes and outputs).
+AGREEMENT = 1e-10
+#: The issue's target for the exact heat step at N = 1e5, s per particle-step.
+TARGET = 20e-9
+
+
+def propagator() -> tuple[np.ndarray, object]:
+    """The node-major step matrix (M + 2, M + 2) of the scene's class (R, h, dt), the model."""
+    system = ParticleSystem(Scene.from_dict(SCENE), "exact")
+    integrator = system.integrator
+    if not isinstance(integrator, ExactIntegrator):      # pragma: no cover - scene above
+        raise TypeError("expected the exact integrator")
+    P = integrator.build(np.array([RADIUS]), np.array([H]), DT)[0].T
+    return np.ascontiguousarray(P), system.model
+
+
+class Modal:
+    """The step in the eigenbasis of its state block, from the node-major matrix ``P``.
+
+    The basis is the one ``ExactIntegrator.build`` diagonalises in: ``T = V z`` with
+    ``V = C^{-1/2} Q``, ``Q`` the orthonormal eigenvectors of ``C^{-1/2} K C^{-1/2}``
+    (``model``: capacities C, conduction matrix K). A step is ``z' = mu z + G u`` with
+    ``u = [u_s, q_source]``; the output rows (new T_surface, new T_centre, Q_mean over the
+    step, new T_mean) are ``Wz z + Wu u`` on the start state.
+    """
+
+    def __init__(self, P: np.ndarray, model) -> None:
+        m = P.shape[0] - 2
+        radius = np.array([RADIUS])
+        A, _ = model.linear_system(radius, np.array([H]))
+        C = model.capacity(radius)[0]
+        s = 1.0 / np.sqrt(C)
+        lam, Q = np.linalg.eigh(s[:, None] * (-A[0] * C[:, None]) * s[None, :])
+        self.mu = np.exp(-np.clip(lam, 0.0, None) * DT)
+        self.V = s[:, None] * Q
+        self.Vinv = Q.T / s[None, :]
+        self.G = self.Vinv @ P[:m, m:]                           # (M, 2)
+        rows = P[[m - 1, 0, m, m + 1]]                           # (4, M + 2)
+        self.Wz = rows[:, :m] @ self.V                           # (4, M)
+        self.Wu = rows[:, m:]                                    # (4, 2)
+
+
+def dense_step(P: np.ndarray, x: np.ndarray, y: np.ndarray) -> None:
+    """parscale's exact step: ``y = P x`` in chunks, x and y node-major (M + 2, n)."""
+    n = x.shape[1]
+    for a in range(0, n, CHUNK):
+        np.matmul(P, x[:, a:a + CHUNK], out=y[:, a:a + CHUNK])
+
+
+def numpy_modal_step(mod: Modal, z: np.ndarray, u: np.ndarray, out: np.ndarray,
+                     work: np.ndarray) -> None:
+    """The modal step in numpy passes, node-major z (M, n), in chunks; outputs (4, n)."""
+    n = z.shape[1]
+    for a in range(0, n, CHUNK):
+        s = slice(a, min(a + CHUNK, n))
+        zc, uc, w = z[:, s], u[:, s], work[:, :s.stop - s.start]
+        np.matmul(mod.Wz, zc, out=out[:, s])
+        out[:, s] += mod.Wu @ uc
+        zc *= mod.mu[:, None]
+        np.matmul(mod.G, uc, out=w)
+        zc += w
+
+
+def fused_kernel():
+    """The numba kernel (particle-major z (n, M); u (n, 2); outputs (n, 4)), or None."""
+    if numba is None:
+        return None
+
+    @numba.njit(fastmath=True, cache=False)
+    def fused(z, u, mu, gu, gq, w0, w1, w2, w3, wu, out):   # pragma: no cover - compiled
+        n, m = z.shape
+        for j in range(n):
+            us, qs = u[j, 0], u[j, 1]
+            a0 = wu[0, 0] * us + wu[0, 1] * qs
+            a1 = wu[1, 0] * us + wu[1, 1] * qs
+            a2 = wu[2, 0] * us + wu[2, 1] * qs
+            a3 = wu[3, 0] * us + wu[3, 1] * qs
+            for k in range(m):
+                zk = z[j, k]
+                a0 += w0[k] * zk
+                a1 += w1[k] * zk
+                a2 += w2[k] * zk
+                a3 += w3[k] * zk
+                z[j, k] = mu[k] * zk + gu[k] * us + gq[k] * qs
+            out[j, 0] = a0
+            out[j, 1] = a1
+            out[j, 2] = a2
+            out[j, 3] = a3
+
+    def step(z, u, mu, G, Wz, Wu, out):
+        """Contiguous coefficient vectors for the compiled loop (it vectorises over k)."""
+        c = np.ascontiguousarray
+        fused(z, u, mu, c(G[:, 0]), c(G[:, 1]), c(Wz[0]), c(Wz[1]), c(Wz[2]), c(Wz[3]), Wu,
+              out)
+
+    return step
+
+
+def inputs(rng: np.random.Generator, n: int) -> np.ndarray:
+    """One step's inputs (2, n): u_s = h A T_fluid (W) for T_fluid in 290-310 K, no source."""
+    area = 4.0 * np.pi * RADIUS ** 2
+    return np.stack([H * area * rng.uniform(290.0, 310.0, n), np.zeros(n)])
+
+
+def agreement(P: np.ndarray, mod: Modal, kernel, n: int = 500, steps: int = 200) -> dict:
+    """Largest relative differences of the modal steps from the product over ``steps``."""
+    rng = np.random.default_rng(1)
+    m = NODES
+    x = np.empty((m + 2, n))
+    x[:m] = rng.uniform(300.0, 800.0, (1, n))
+    y = np.empty_like(x)
+    z = mod.Vinv @ x[:m]
+    zp = np.ascontiguousarray(z.T)
+    out, outp, work = np.empty((4, n)), np.empty((n, 4)), np.empty((m, CHUNK))
+    worst = {"numpy modal": 0.0, "numba modal": 0.0 if kernel else None}
+    for _ in range(steps):
+        x[m:] = inputs(rng, n)
+        reference = P[[m - 1, 0, m, m + 1]] @ x
+        dense_step(P, x, y)
+        numpy_modal_step(mod, z, x[m:], out, work)
+        scale = np.abs(reference).max(axis=1, keepdims=True)     # Q_mean may cross 0
+        err = max((np.abs(out - reference) / scale).max(), np.abs(mod.V @ z / y[:m] - 1).max())
+        worst["numpy modal"] = max(worst["numpy modal"], float(err))
+        if kernel is not None:
+            kernel(zp, np.ascontiguousarray(x[m:].T), mod.mu, mod.G, mod.Wz, mod.Wu, outp)
+            err = max((np.abs(outp.T - reference) / scale).max(),
+                      np.abs(mod.V @ zp.T / y[:m] - 1).max())
+            worst["numba modal"] = max(worst["numba modal"], float(err))
+        x, y = y, x
+    return worst
+
+
+def timed(run, steps: int, repeats: int, n: int) -> list[float]:
+    """Seconds per particle-step of ``steps`` calls of ``run``, ``repeats`` times."""
+    out = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        for _ in range(steps):
+            run()
+        out.append((time.perf_counter() - start) / (steps * n))
+    return out
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+                                     formatter_class=argparse.RawDescriptionHelpFormatter,
+                                     epilog=__doc__.split("\n\n", 2)[2])
+    parser.add_argument("--quick", action="store_true", help="N = 1e4, fewer repeats")
+    parser.add_argument("--particles", type=int, help="N (default 1e5; quick 1e4)")
+    parser.add_argument("--out", type=Path, default=HERE / "out" / "compiled")
+    args = parser.parse_args(argv)
+    n = args.particles or (10_000 if args.quick else 100_000)
+    steps, repeats = (20, 3) if args.quick else (50, 7)
+    clock = Clock()
+    P, model = propagator()
+    mod = Modal(P, model)
+    kernel = fused_kernel()
+    worst = agreement(P, mod, kernel)
+    clock.log("modal steps against the product over 200 steps, largest relative difference: "
+              + ", ".join(f"{k} {v:.1e}" for k, v in worst.items() if v is not None))
+    bad = [k for k, v in worst.items() if v is not None and not v <= AGREEMENT]
+    if bad:
+        print(f"FAIL: {', '.join(bad)} disagree with the product beyond {AGREEMENT:g}")
+        return 1
+    rng = np.random.default_rng(2)
+    m = NODES
+    x = np.empty((m + 2, n))
+    x[:m] = rng.uniform(300.0, 800.0, (1, n))
+    x[m:] = inputs(rng, n)
+    y = np.empty_like(x)
+    z = mod.Vinv @ x[:m]
+    zp = np.ascontiguousarray(z.T)
+    up = np.ascontiguousarray(x[m:].T)
+    out, outp, work = np.empty((4, n)), np.empty((n, 4)), np.empty((m, CHUNK))
+    runs = {"numpy product (parscale's exact step)": lambda: dense_step(P, x, y),
+            "numpy modal, separate passes": lambda: numpy_modal_step(mod, z, x[m:], out, work)}
+    if kernel is not None:
+        kernel(zp, up, mod.mu, mod.G, mod.Wz, mod.Wu, outp)      # compile
+        runs["numba modal, one fused pass"] = lambda: kernel(zp, up, mod.mu, mod.G, mod.Wz,
+                                                             mod.Wu, outp)
+    runs["copy of the state (memory floor)"] = lambda: np.copyto(y, x)
+    times = {name: [] for name in runs}
+    for r in range(repeats):              # interleaved: every repeat runs every variant
+        for name, run in runs.items():
+            times[name] += timed(run, steps, 1, n)
+        clock.log(f"repeat {r + 1}/{repeats}: " + ", ".join(
+            f"{name.split(',')[0].split(' (')[0]} {format_time(times[name][-1])}"
+            for name in runs))
+    base = statistics.median(times["numpy product (parscale's exact step)"])
+    rows = []
+    for name, t in times.items():
+        rows.append([name, format_time(min(t)), format_time(statistics.median(t)),
+                     format_time(max(t)), f"{statistics.median(t) / base:.2f}",
+                     "PASS" if statistics.median(t) <= TARGET else "FAIL"])
+    args.out.mkdir(parents=True, exist_ok=True)
+    info = machine_info(["numpy", "scipy", "numba"], HERE.parent)
+    lines = [
+        "# What a compiled kernel would buy the exact heat step", "",
+        f"N = {n}, M = {m}, the paper's cooled sphere (Bi 0.5), dt = {DT:g} s, inputs new "
+        f"every step; {steps} steps per repeat, {repeats} repeats interleaved. Cost per "
+        "particle-step of the step alone (no boundary input, checks or output assembly); "
+        "ratio: median to the numpy product's median, same run. Target column: the issue's "
+        f"{format_time(TARGET)} for the whole exact step at N = 1e5.", "",
+        markdown_table(["step", "min", "median", "max", "ratio", f"<= {format_time(TARGET)}"],
+                       rows, "lrrrrl"), "",
+        "Agreement with the product over 200 steps (largest relative difference of the nodes, "
+        "and of the four outputs relative to their largest size): "
+        + ", ".join(f"{k} {v:.1e}" for k, v in worst.items() if v is not None) + ".", "",
+        ("numba: not installed, its row is missing (`pip install numba`)." if kernel is None
+         else f"numba {numba.__version__}, `fastmath=True` (sums reassociated)."), "",
+        f"Machine: {json.dumps(info)}", ""]
+    (args.out / "report.md").write_text("\n".join(lines), encoding="utf-8")
+    (args.out / "results.json").write_text(json.dumps(
+        {"N": n, "M": m, "steps": steps, "times": times, "agreement": worst,
+         "machine": info}, indent=1), encoding="utf-8")
+    print("\n".join(lines))
+    clock.log(f"done; report in {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
