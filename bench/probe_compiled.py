@@ -26,6 +26,10 @@ step disagrees beyond 1e-10 fails. Writes DIR/report.md and DIR/results.json.
 The kernels here measure the step alone: parscale's ``advance`` adds the boundary input,
 the validity checks and the outputs' assembly (about 25 ns at N = 1e5 in ``bench_heat``),
 which a compiled path would fuse into the same pass.
+
+A second section does the same for the reactive step's block Thomas solve (N / 10
+particles, M = 20, V = 3): parscale's ``BlockThomas.solve`` against the sweeps fused in
+numba, on the same factorisation, checked to agree before timing.
 """
 
 from __future__ import annotations
@@ -205,6 +209,74 @@ def timed(run, steps: int, repeats: int, n: int) -> list[float]:
     return out
 
 
+def thomas_kernel():
+    """The block Thomas solve of V = 3 blocks fused in numba (particles last), or None."""
+    if numba is None:
+        return None
+
+    @numba.njit(fastmath=True, cache=False)
+    def solve(inv, a, E, rt, z):   # pragma: no cover - compiled
+        m, v, _, n = inv.shape
+        for i in range(m):
+            for j in range(n):
+                if i:
+                    w0 = rt[i, 0, j] - a[i, 0, j] * z[i - 1, 0, j]
+                    w1 = rt[i, 1, j] - a[i, 1, j] * z[i - 1, 1, j]
+                    w2 = rt[i, 2, j] - a[i, 2, j] * z[i - 1, 2, j]
+                else:
+                    w0, w1, w2 = rt[0, 0, j], rt[0, 1, j], rt[0, 2, j]
+                z[i, 0, j] = inv[i, 0, 0, j] * w0 + inv[i, 0, 1, j] * w1 + inv[i, 0, 2, j] * w2
+                z[i, 1, j] = inv[i, 1, 0, j] * w0 + inv[i, 1, 1, j] * w1 + inv[i, 1, 2, j] * w2
+                z[i, 2, j] = inv[i, 2, 0, j] * w0 + inv[i, 2, 1, j] * w1 + inv[i, 2, 2, j] * w2
+        for i in range(m - 2, -1, -1):
+            for j in range(n):
+                x0, x1, x2 = z[i + 1, 0, j], z[i + 1, 1, j], z[i + 1, 2, j]
+                z[i, 0, j] -= E[i, 0, 0, j] * x0 + E[i, 0, 1, j] * x1 + E[i, 0, 2, j] * x2
+                z[i, 1, j] -= E[i, 1, 0, j] * x0 + E[i, 1, 1, j] * x1 + E[i, 1, 2, j] * x2
+                z[i, 2, j] -= E[i, 2, 0, j] * x0 + E[i, 2, 1, j] * x1 + E[i, 2, 2, j] * x2
+
+    return solve
+
+
+def thomas_section(n: int, repeats: int, clock: Clock) -> dict:
+    """The reactive step's block solve (~27 % of the target scene's run): numpy and numba.
+
+    ``BlockThomas.solve`` (parscale's, with its two transposes) against the fused loop on
+    the same factorisation of ``I - s J`` for n particles, M = 20 nodes, V = 3 variables
+    (the target scene's heat, gas and solid), random diagonally dominant blocks.
+    """
+    from parscale.server.integrators.block_tridiagonal import BlockThomas
+
+    rng = np.random.default_rng(3)
+    m, v = NODES, 3
+    diag = 0.1 * rng.normal(size=(n, m, v, v))
+    diag[..., range(v), range(v)] -= 3.0
+    lu = BlockThomas(diag, rng.uniform(0.0, 1.0, (n, m, v)), rng.uniform(0.0, 1.0, (n, m, v)),
+                     np.full(n, 0.2))
+    r = rng.normal(size=(n, m, v))
+    out = np.empty_like(r)
+    reference = lu.solve(r)
+    runs = {"numpy BlockThomas.solve": lambda: lu.solve(r, out=out)}
+    result = {"N": n, "times": {}, "agreement": None}
+    kernel = thomas_kernel()
+    if kernel is not None:
+        rt = np.ascontiguousarray(r.transpose(1, 2, 0))
+        z = np.empty_like(rt)
+        kernel(lu.inv, lu.a, lu.E, rt, z)
+        result["agreement"] = float(np.abs(z.transpose(2, 0, 1) - reference).max()
+                                    / np.abs(reference).max())
+        if not result["agreement"] <= AGREEMENT:
+            raise AssertionError(f"the fused solve disagrees: {result['agreement']:.1e}")
+        runs["numba, fused"] = lambda: kernel(lu.inv, lu.a, lu.E, rt, z)
+    times = result["times"] = {name: [] for name in runs}
+    for _ in range(repeats):
+        for name, run in runs.items():
+            times[name] += timed(run, 10, 1, n)
+    clock.log("block solve: " + ", ".join(f"{k} {format_time(statistics.median(t))}"
+                                          for k, t in times.items()))
+    return result
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                      formatter_class=argparse.RawDescriptionHelpFormatter,
@@ -250,6 +322,8 @@ def main(argv=None) -> int:
         clock.log(f"repeat {r + 1}/{repeats}: " + ", ".join(
             f"{name.split(',')[0].split(' (')[0]} {format_time(times[name][-1])}"
             for name in runs))
+    solve = thomas_section(n // 10, repeats, clock)
+    solve_base = statistics.median(solve["times"]["numpy BlockThomas.solve"])
     base = statistics.median(times["numpy product (parscale's exact step)"])
     rows = []
     for name, t in times.items():
@@ -272,10 +346,21 @@ def main(argv=None) -> int:
         + ", ".join(f"{k} {v:.1e}" for k, v in worst.items() if v is not None) + ".", "",
         ("numba: not installed, its row is missing (`pip install numba`)." if kernel is None
          else f"numba {numba.__version__}, `fastmath=True` (sums reassociated)."), "",
+        "## The reactive step's block solve", "",
+        f"The block Thomas solve of `I - s J` (N = {solve['N']}, M = {m}, V = 3: the reactive "
+        "target scene's heat, gas and solid; a quarter of its run, six solves per RODAS4 step): "
+        "parscale's `BlockThomas.solve` against the same sweeps fused in numba, per particle "
+        "and solve; ratio to numpy's median.", "",
+        markdown_table(["solve", "min", "median", "max", "ratio"], [
+            [k, format_time(min(t)), format_time(statistics.median(t)), format_time(max(t)),
+             f"{statistics.median(t) / solve_base:.2f}"]
+            for k, t in solve["times"].items()], "lrrrr"), "",
+        "Agreement (largest difference relative to the largest entry): "
+        + ("-" if solve["agreement"] is None else f"{solve['agreement']:.1e}") + ".", "",
         f"Machine: {json.dumps(info)}", ""]
     (args.out / "report.md").write_text("\n".join(lines), encoding="utf-8")
     (args.out / "results.json").write_text(json.dumps(
-        {"N": n, "M": m, "steps": steps, "times": times, "agreement": worst,
+        {"N": n, "M": m, "steps": steps, "times": times, "agreement": worst, "solve": solve,
          "machine": info}, indent=1), encoding="utf-8")
     print("\n".join(lines))
     clock.log(f"done; report in {args.out}")
