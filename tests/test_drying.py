@@ -448,9 +448,15 @@ def test_cvode_hands_the_rows_it_cannot_keep_physical_to_rosenbrock():
         n0 = s.model.amounts(s.store.extra("C"), s.store.radius).sum()
         failed, retried, by, moles = 0, 0, {}, 0.0
         for _ in range(50):
+            hint = s.store.extra("step_hint").copy()
             res = s.advance(ids, 0.01, outputs=["c_profile", "N_surface"])
             failed += res.failed_ids.size
-            retried += res.report.counters.get("fallback", 0)
+            if res.report.counters.get("fallback", 0) and res.ok.all():
+                retried += res.report.counters["fallback"]
+                assert res.report.messages == []        # CVODE's complaint was cured
+                # rosenbrock's step sizes are kept for the retried rows, CVODE's rows keep theirs
+                assert (s.store.extra("step_hint") != hint).sum() == \
+                    res.report.counters["fallback"]
             for name, count in res.report.methods.items():
                 by[name] = by.get(name, 0) + count
             moles += res.outputs["N_surface"].sum() * 0.01

@@ -343,6 +343,8 @@ def test_failing_particle_is_reported_and_the_others_advance():
     assert "no acceptable step" in " ".join(res.report.messages)
     assert res.outputs["time"].tolist() == [3.5, 0.0]          # 2 kept its start state
     assert res.outputs["conversion"][1, 0] == 0.0
+    again = s.advance([1], 1.0, outputs=["time"])              # and 1 keeps going
+    assert again.ok.all() and again.outputs["time"][0] == 4.5
 
 
 def test_cvode_reports_a_particle_its_rosenbrock_retry_fails_too():

@@ -32,8 +32,9 @@ node makes BDF overshoot below zero by up to its error tolerance, far more than 
 ``-c_floor`` a state may reach; CVODE's remedy, inequality constraints, cannot be passed
 through scikit-sundae (1.2 leaves its constraint vector uninitialised). Without the retry
 such a particle was refused at every step and never advanced. Rosenbrock rejects every
-step that leaves the physical range and retries it smaller; the report counts the retried
-rows (``fallback``) and gives rosenbrock's particles under its name in ``methods``.
+step that leaves the physical range and retries it smaller; the report (its ``method``
+still ``cvode``) counts the retried rows (``fallback``, also those the retry fails too) and
+gives the particles rosenbrock advanced under its name in ``methods``.
 """
 
 from __future__ import annotations
