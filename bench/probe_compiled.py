@@ -164,10 +164,30 @@ def fused_kernel():
     return step
 
 
+def dense_kernel():
+    """The dense step compiled (particle-major x, y (n, M + 2)), or None: the gain of
+    compiling alone, without the modal basis."""
+    if numba is None:
+        return None
+
+    @numba.njit(fastmath=True, cache=False)
+    def step(P, x, y):   # pragma: no cover - compiled
+        n, w = x.shape
+        for j in range(n):
+            for i in range(w):
+                acc = 0.0
+                for k in range(w):
+                    acc += P[i, k] * x[j, k]
+                y[j, i] = acc
+
+    return step
+
+
 def inputs(rng: np.random.Generator, n: int) -> np.ndarray:
-    """One step's inputs (2, n): u_s = h A T_fluid (W) for T_fluid in 290-310 K, no source."""
+    """One step's inputs (2, n): u_s = h A T_fluid (W) for T_fluid in 290-310 K, and a
+    source of +-1e5 W/m^3 (+-0.33 K/s), so that both input columns are exercised."""
     area = 4.0 * np.pi * RADIUS ** 2
-    return np.stack([H * area * rng.uniform(290.0, 310.0, n), np.zeros(n)])
+    return np.stack([H * area * rng.uniform(290.0, 310.0, n), rng.uniform(-1e5, 1e5, n)])
 
 
 def agreement(P: np.ndarray, mod: Modal, kernel, n: int = 500, steps: int = 200) -> dict:
@@ -175,7 +195,7 @@ def agreement(P: np.ndarray, mod: Modal, kernel, n: int = 500, steps: int = 200)
     rng = np.random.default_rng(1)
     m = NODES
     x = np.empty((m + 2, n))
-    x[:m] = rng.uniform(300.0, 800.0, (1, n))
+    x[:m] = rng.uniform(300.0, 800.0, (m, n))        # rough profiles: every mode excited
     y = np.empty_like(x)
     z = mod.Vinv @ x[:m]
     zp = np.ascontiguousarray(z.T)
@@ -268,6 +288,13 @@ def thomas_section(n: int, repeats: int, clock: Clock) -> dict:
         if not result["agreement"] <= AGREEMENT:
             raise AssertionError(f"the fused solve disagrees: {result['agreement']:.1e}")
         runs["numba, fused"] = lambda: kernel(lu.inv, lu.a, lu.E, rt, z)
+
+        def with_transposes():
+            rt[...] = r.transpose(1, 2, 0)
+            kernel(lu.inv, lu.a, lu.E, rt, z)
+            out[...] = z.transpose(2, 0, 1)
+
+        runs["numba, fused, with the solver's two transposes"] = with_transposes
     times = result["times"] = {name: [] for name in runs}
     for _ in range(repeats):
         for name, run in runs.items():
@@ -314,6 +341,14 @@ def main(argv=None) -> int:
         kernel(zp, up, mod.mu, mod.G, mod.Wz, mod.Wu, outp)      # compile
         runs["numba modal, one fused pass"] = lambda: kernel(zp, up, mod.mu, mod.G, mod.Wz,
                                                              mod.Wu, outp)
+        dense = dense_kernel()
+        xp, yp = np.ascontiguousarray(x.T), np.empty((n, m + 2))
+        dense(P, xp, yp)                                          # compile
+        expect = P @ x
+        if not (np.abs(yp.T - expect) <= 1e-13 * np.abs(expect).max(axis=1,
+                                                                   keepdims=True)).all():
+            raise AssertionError("the compiled dense product disagrees with numpy's")
+        runs["numba dense product, particle by particle"] = lambda: dense(P, xp, yp)
     runs["copy of the state (memory floor)"] = lambda: np.copyto(y, x)
     times = {name: [] for name in runs}
     for r in range(repeats):              # interleaved: every repeat runs every variant
@@ -328,8 +363,7 @@ def main(argv=None) -> int:
     rows = []
     for name, t in times.items():
         rows.append([name, format_time(min(t)), format_time(statistics.median(t)),
-                     format_time(max(t)), f"{statistics.median(t) / base:.2f}",
-                     "PASS" if statistics.median(t) <= TARGET else "FAIL"])
+                     format_time(max(t)), f"{statistics.median(t) / base:.2f}"])
     args.out.mkdir(parents=True, exist_ok=True)
     info = machine_info(["numpy", "scipy", "numba"], HERE.parent)
     lines = [
@@ -337,10 +371,13 @@ def main(argv=None) -> int:
         f"N = {n}, M = {m}, the paper's cooled sphere (Bi 0.5), dt = {DT:g} s, inputs new "
         f"every step; {steps} steps per repeat, {repeats} repeats interleaved. Cost per "
         "particle-step of the step alone (no boundary input, checks or output assembly); "
-        "ratio: median to the numpy product's median, same run. Target column: the issue's "
-        f"{format_time(TARGET)} for the whole exact step at N = 1e5.", "",
-        markdown_table(["step", "min", "median", "max", "ratio", f"<= {format_time(TARGET)}"],
-                       rows, "lrrrrl"), "",
+        "ratio: median to the numpy product's median, same run. The issue's target, "
+        f"{format_time(TARGET)} at N = 1e5, is for the whole exact step, these kernels "
+        "included. The modal rows keep the state in the eigenbasis: node temperatures (a "
+        "profile output, a per-node check) cost a product V z when asked for; validity "
+        "would come from bounds on the inputs' ranges, as parscale's reply-first step proves "
+        "it (`Propagator.proves_valid`).", "",
+        markdown_table(["step", "min", "median", "max", "ratio"], rows, "lrrrr"), "",
         "Agreement with the product over 200 steps (largest relative difference of the nodes, "
         "and of the four outputs relative to their largest size): "
         + ", ".join(f"{k} {v:.1e}" for k, v in worst.items() if v is not None) + ".", "",
@@ -349,8 +386,10 @@ def main(argv=None) -> int:
         "## The reactive step's block solve", "",
         f"The block Thomas solve of `I - s J` (N = {solve['N']}, M = {m}, V = 3: the reactive "
         "target scene's heat, gas and solid; a quarter of its run, six solves per RODAS4 step): "
-        "parscale's `BlockThomas.solve` against the same sweeps fused in numba, per particle "
-        "and solve; ratio to numpy's median.", "",
+        "parscale's `BlockThomas.solve` (it copies the right-hand side into a particles-last "
+        "layout and the solution back) against the same sweeps fused in numba, on data already "
+        "particles-last (as a compiled solver would keep them) and with the same two copies; "
+        "per particle and solve; ratio to numpy's median.", "",
         markdown_table(["solve", "min", "median", "max", "ratio"], [
             [k, format_time(min(t)), format_time(statistics.median(t)), format_time(max(t)),
              f"{statistics.median(t) / solve_base:.2f}"]
