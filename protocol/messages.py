@@ -413,7 +413,13 @@ OPS: dict[Op, OpSpec] = _ops(
                                doc="with `solver.accuracy` under `auto`: `target` (K), "
                                "`bound_max` and `bound_mean` (K, the error bound of the "
                                "particles' skipping and lumping so far), `cheap` (particles "
-                               "skipped or lumped in their last step)"))),
+                               "skipped or lumped in their last step); in a scene with "
+                               "species and `solver.accuracy_concentration`: `target` (K, "
+                               "with a heat equation), `target_concentration` (kmol/m^3), "
+                               "`used_max` and `used_mean` (the fraction of the targets the "
+                               "particles' skipping has used: a bound on the error it left "
+                               "in them), `skipping` (particles skipped in their last "
+                               "step)"))),
     OpSpec(Op.PING, "Liveness check; changes nothing."),
     OpSpec(Op.SHUTDOWN, "Ask the server to stop after replying."),
     OpSpec(Op.ATTACH, "Share a memory segment with the server (same machine, same user): "

@@ -117,6 +117,13 @@ ARRAYS: dict[str, ArraySpec] = {
                                      "largest error bound of the particle's current skipped "
                                      "or lumped episode, -1 = resolved (-1 if absent)",
                                      required=False),
+    "state.accuracy_used": ArraySpec("<f8", "(n,)", "1", "`auto` in a scene with species "
+                                     "and `solver.accuracy_concentration`: the fraction of "
+                                     "the accuracy targets skipping has used in the particle "
+                                     "(0 if absent)", required=False),
+    "state.skipped_time": ArraySpec("<f8", "(n,)", "s", "`auto` in a scene with species and "
+                                    "`solver.accuracy_concentration`: the time the particle "
+                                    "has been skipped in a row (0 if absent)", required=False),
     "integrator.exact_cache": ArraySpec(
         "<f8", "(c,3)", "s, m, W/(m^2 K)",
         "(dt, radius, h) of the exact propagator classes cached, least recently used first",
@@ -331,7 +338,8 @@ def read_checkpoint(path: str | os.PathLike) -> Checkpoint:
     expected = {"ids": (n,), "radius": (n,), "time": (n,), "T": (n, m), "Q_surface": (n,),
                 **{_BOUNDARY_PREFIX + b: (n, gas) if b in SPECIES_BOUNDARY_DEFAULTS else (n,)
                    for b in boundary}}
-    for name in ("state.E_resize", "state.accuracy_spent", "state.episode_error"):
+    for name in ("state.E_resize", "state.accuracy_spent", "state.episode_error",
+                 "state.accuracy_used", "state.skipped_time"):
         if name in members:               # absent from files written before they existed
             expected[name] = (n,)
     if chem is not None:

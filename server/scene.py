@@ -26,6 +26,9 @@ Example::
     rtol = 1e-6
     atol = 1e-6               # K
     atol_concentration = 1e-10   # kmol/m^3 (scenes with species)
+    accuracy_concentration = 1e-4  # kmol/m^3, scenes with species, optional (with accuracy
+                              # if the scene has a heat equation): auto skips particles in
+                              # equilibrium within both
 
 A porous particle with species and reactions adds (``[material]`` optional: without it
 the scene is isothermal; see :mod:`~parscale.server.models.species`,
@@ -174,6 +177,9 @@ class SolverSpec:
     max_steps: int = 10000
     accuracy: float | None = None   # K: ``auto`` skips and lumps particles within it
     atol_concentration: float = 1e-10   # kmol/m^3, reactive scenes
+    #: kmol/m^3, scenes with species: ``auto`` skips particles in equilibrium within it
+    #: (and within ``accuracy`` in K, which a scene with a heat equation then needs too)
+    accuracy_concentration: float | None = None
 
 
 @dataclass(frozen=True)
@@ -277,6 +283,9 @@ class Scene:
             if solver_t.has("accuracy") else None,
             atol_concentration=solver_t.number("atol_concentration", 1e-10, minimum=0.0,
                                                exclusive=True),
+            accuracy_concentration=solver_t.number("accuracy_concentration", None,
+                                                   minimum=0.0, exclusive=True)
+            if solver_t.has("accuracy_concentration") else None,
         )
         solver_t.done()
         root.done()
@@ -299,6 +308,9 @@ class Scene:
 def _check_integrator(scene: Scene, key: str) -> None:
     """Refuse an integrator that cannot run the scene, saying what to use instead."""
     solver, material, boundary = scene.solver, scene.material, scene.boundary
+    if solver.accuracy_concentration is not None and not scene.reactive:
+        raise config_error("solver.accuracy_concentration", "is for porous scenes with "
+                           "[species] tables; use solver.accuracy (K) in heat conduction")
     if scene.core is not None and material is None:
         if solver.integrator not in ("auto", "exact"):
             raise config_error(key, "an isothermal shrinking-core scene is stepped exactly "
@@ -319,9 +331,23 @@ def _check_integrator(scene: Scene, key: str) -> None:
         if solver.integrator in ("exact", "lumped", "ros2"):
             raise config_error(key, f"{solver.integrator!r} is for plain heat conduction; a "
                                "scene with species needs 'rosenbrock', 'cvode' or 'auto'")
-        if solver.accuracy is not None:
-            raise config_error("solver.accuracy", "model skipping by accuracy is for plain heat "
-                               "conduction scenes; remove it from a scene with species")
+        skipping = solver.accuracy is not None or solver.accuracy_concentration is not None
+        if skipping and solver.integrator != "auto":
+            raise config_error(key, "skipping particles in equilibrium (solver.accuracy, "
+                               "solver.accuracy_concentration) is done by 'auto'")
+        if material is None and solver.accuracy is not None:
+            raise config_error("solver.accuracy", "an isothermal scene (no [material]) has no "
+                               "temperatures to skip within; set solver.accuracy_concentration "
+                               "(kmol/m^3) alone")
+        if solver.accuracy is not None and solver.accuracy_concentration is None:
+            raise config_error("solver.accuracy_concentration", "a scene with species skips "
+                               "particles within solver.accuracy (K) and this (kmol/m^3); set "
+                               "both")
+        if material is not None and solver.accuracy_concentration is not None and \
+                solver.accuracy is None:
+            raise config_error("solver.accuracy", "a scene with species and a heat equation "
+                               "skips particles within this (K) and "
+                               "solver.accuracy_concentration; set both")
         return
     if solver.integrator == "rosenbrock":
         raise config_error(key, "'rosenbrock' is for scenes with species; use 'auto', "

@@ -19,6 +19,7 @@ from parscale.protocol.errors import ErrorCode, ParscaleError
 from parscale.protocol.fields import OUTPUT_FIELDS
 from parscale.server.integrators import INTEGRATORS, StepReport
 from parscale.server.integrators.auto import ACCURACY_STATE
+from parscale.server.integrators.equilibrium import LEDGER_STATE, EquilibriumSkipIntegrator
 from parscale.server.integrators.shrinking_core import ShrinkingCoreIntegrator
 from parscale.server.models.heat import HeatConduction
 from parscale.server.models.porous import PorousParticle
@@ -167,8 +168,10 @@ class ParticleSystem:
             surface = "flux" if scene.isothermal else scene.boundary.kind
             self.model = PorousParticle(scene.grid, chem, scene.material, surface,
                                         c_floor=100.0 * scene.solver.atol_concentration)
-            name = "rosenbrock" if name == "auto" else name
-            if name not in REACTIVE_INTEGRATORS:
+            # auto: rosenbrock, skipping the particles in equilibrium with an accuracy target
+            if name == "auto" and scene.solver.accuracy_concentration is None:
+                name = "rosenbrock"
+            if name not in REACTIVE_INTEGRATORS and name != "auto":
                 raise ParscaleError(ErrorCode.CONFIG, f"integrator {name!r} cannot run a scene "
                                     f"with species; use one of {', '.join(REACTIVE_INTEGRATORS)}"
                                     " or auto", "solver.integrator")
@@ -196,11 +199,14 @@ class ParticleSystem:
                                 "shrinking-core scene; the heat equation needs a heat "
                                 "integrator", "solver.integrator")
         self.integrator = self.core_stepper if name == "shrinking_core" else \
-            INTEGRATORS[name](self.model, scene.solver)
-        #: the per-particle ledger of ``auto``'s accuracy target, if it keeps one
-        self.ledger = tuple(ACCURACY_STATE) if getattr(self.integrator, "tracks_accuracy",
-                                                       False) else ()
-        extras.update({k: ((), ACCURACY_STATE[k]) for k in self.ledger})
+            EquilibriumSkipIntegrator(self.model, scene.solver) if self.reactive and \
+            name == "auto" else INTEGRATORS[name](self.model, scene.solver)
+        #: the per-particle ledger of ``auto``'s accuracy target (store arrays and their
+        #: initial values), if it keeps one
+        self.ledger_state: dict[str, float] = dict(getattr(self.integrator, "ledger_state",
+                                                           None) or {})
+        self.ledger = tuple(self.ledger_state)
+        extras.update({k: ((), v) for k, v in self.ledger_state.items()})
         self.store = ParticleStore(scene.grid.nodes, defaults, extras=extras,
                                    spare_nodes=self._swap_columns())
         #: boundary fields this scene accepts (``T_reset`` always)
@@ -598,8 +604,11 @@ class ParticleSystem:
             jump = model.impose_held(Y, radius, bc)
         start = model.start_temperature(Y, T_fixed) if model.stores_energy else None
         hint = store.extra("step_hint")[sel].copy()
+        ledger = {k: store.extra(k)[sel].copy() for k in self.ledger}    # updated in place
         report = self.integrator.advance(Y.reshape(Y.shape[0], -1), radius, bc, dt,
-                                         T_fixed=T_fixed, step_hint=hint)
+                                         T_fixed=T_fixed, step_hint=hint, **ledger)
+        for name, values in ledger.items():
+            store.extra(name)[sel] = values
         ok = report.ok
         means = np.concatenate([report.Q_mean[:, None], report.extra], axis=1) + jump / dt
         done = sel if ok.all() else rows[ok]
@@ -758,12 +767,8 @@ class ParticleSystem:
             "counters": dict(self.integrator.totals),
         }
         if self.ledger:
-            episode = self.store.extra("episode_error")
-            bound = self.store.extra("accuracy_spent") + np.maximum(episode, 0.0)
-            stats["accuracy"] = {"target": float(self.scene.solver.accuracy),
-                                 "bound_max": float(bound.max()) if bound.size else 0.0,
-                                 "bound_mean": float(bound.mean()) if bound.size else 0.0,
-                                 "cheap": int(np.count_nonzero(episode >= 0.0))}
+            stats["accuracy"] = self.integrator.accuracy_stats(
+                {name: self.store.extra(name) for name in self.ledger})
         return stats
 
     # -- checkpoint support --------------------------------------------------------
@@ -810,11 +815,12 @@ class ParticleSystem:
                                 f"expected shape ({ids.size}, {scene.grid.nodes}), got {T.shape}",
                                 "T")
         extras = dict(state.extras)
-        for name, initial in ACCURACY_STATE.items():   # a ledger only where it is kept
-            if name in system.ledger:
-                extras.setdefault(name, np.full(ids.size, initial))
-            else:
-                extras.pop(name, None)
+        for ledger in (ACCURACY_STATE, LEDGER_STATE):   # a ledger only where it is kept
+            for name, initial in ledger.items():
+                if name in system.ledger:
+                    extras.setdefault(name, np.full(ids.size, initial))
+                else:
+                    extras.pop(name, None)
         if set(extras) != set(system.store.extra_names):
             raise ParscaleError(ErrorCode.CONFIG, "expected the state arrays "
                                 f"{', '.join(system.store.extra_names)} for this "

@@ -298,6 +298,24 @@ class AutoIntegrator(BatchIntegrator):
         """Whether this integrator keeps the per-particle :data:`ACCURACY_STATE`."""
         return self.lumped is not None
 
+    @property
+    def ledger_state(self) -> dict[str, float]:
+        """The per-particle ledger the system keeps for this integrator (name: initial)."""
+        return ACCURACY_STATE if self.tracks_accuracy else {}
+
+    def accuracy_stats(self, ledger: dict[str, np.ndarray]) -> dict:
+        """``stats``'s ``accuracy``: the target and the bounds of the particles' errors, K.
+
+        Each particle's bound on the error its skipping and lumping has cost so far is
+        what it spent plus its current episode's.
+        """
+        episode = ledger["episode_error"]
+        bound = ledger["accuracy_spent"] + np.maximum(episode, 0.0)
+        return {"target": float(self.solver.accuracy),
+                "bound_max": float(bound.max()) if bound.size else 0.0,
+                "bound_mean": float(bound.mean()) if bound.size else 0.0,
+                "cheap": int(np.count_nonzero(episode >= 0.0))}
+
     def advance(self, T: np.ndarray, radius: np.ndarray, bc: Boundary, dt: float,
                 accuracy_spent: np.ndarray | None = None,
                 episode_error: np.ndarray | None = None) -> StepReport:

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import re
+
 import numpy as np
 from parscale.protocol.errors import ErrorCode, ParscaleError
 from parscale.server.validation import row_block
@@ -54,3 +56,33 @@ def check_class_keys(name: str, keys: np.ndarray, width: int) -> np.ndarray:
         raise ParscaleError(ErrorCode.CONFIG, f"expected finite class keys of shape (c, {width})"
                             " with dt, radius > 0 and h >= 0", name)
     return keys
+
+
+#: A diagnostic's row number, as every integrator begins it.
+_ROW = re.compile(r"^row (\d+):")
+
+
+def advance_rows(method, rows: np.ndarray, T: np.ndarray, radius: np.ndarray, bc,
+                 dt: float, context: dict):
+    """``method.advance`` on the rows ``rows`` (int, (k,)) of a batch, written back in place.
+
+    The rows of the state ``T`` and of a ``step_hint`` in ``context`` are gathered,
+    advanced and written back (failed rows: their start state, as ``advance`` leaves
+    them). Returns the sub-batch's report, its messages numbered by the batch's rows.
+    """
+    sub_T = T[rows]
+    sub = {k: None if v is None else v[rows] for k, v in context.items()}
+    report = method.advance(sub_T, radius[rows], {k: v[rows] for k, v in bc.items()}, dt,
+                            **sub)
+    T[rows] = sub_T
+    if sub.get("step_hint") is not None:
+        context["step_hint"][rows] = sub["step_hint"]
+    report.messages = [_ROW.sub(lambda hit: f"row {int(rows[int(hit.group(1))])}:", m)
+                       for m in report.messages]
+    return report
+
+
+def message_row(message: str) -> int | None:
+    """The batch row a diagnostic names (``row N: ...``), or None."""
+    hit = _ROW.match(message)
+    return None if hit is None else int(hit.group(1))

@@ -39,10 +39,9 @@ gives the particles rosenbrock advanced under its name in ``methods``.
 
 from __future__ import annotations
 
-import re
-
 import numpy as np
 from parscale.server.integrators.base import BatchIntegrator, StepReport, StepResult
+from parscale.server.integrators.common import advance_rows, message_row
 from parscale.server.integrators.rosenbrock import RosenbrockIntegrator
 from parscale.server.models.heat import Boundary
 from sksundae.cvode import CVODE
@@ -52,8 +51,6 @@ from sksundae.cvode import CVODE
 JUMP_FRACTION = 0.1
 #: Warm steps after which CVODE's clock is restarted (its t + dt keeps dt to ~1e-10).
 CLOCK_STEPS = 2**20
-#: A diagnostic's row number, as every integrator begins it.
-_ROW = re.compile(r"^row (\d+):")
 
 
 class CvodeIntegrator(BatchIntegrator):
@@ -85,13 +82,7 @@ class CvodeIntegrator(BatchIntegrator):
         particles under its own in ``methods`` and its counters prefixed by its name.
         """
         rows = np.flatnonzero(~report.ok)
-        sub_T = T[rows]
-        sub = {k: None if v is None else v[rows] for k, v in context.items()}
-        retry = self.fallback.advance(sub_T, radius[rows], {k: v[rows] for k, v in bc.items()},
-                                      dt, **sub)
-        T[rows] = sub_T
-        if sub.get("step_hint") is not None:
-            context["step_hint"][rows] = sub["step_hint"]
+        retry = advance_rows(self.fallback, rows, T, radius, bc, dt, context)
         ok = report.ok.copy()
         ok[rows] = retry.ok
         q = report.Q_mean.copy()
@@ -108,10 +99,8 @@ class CvodeIntegrator(BatchIntegrator):
                     **{f"{name}.{k}": v for k, v in retry.counters.items()}}
         self._add_totals({k: v for k, v in counters.items() if k not in report.counters})
         still = set(rows[~retry.ok].tolist())
-        messages = [m for m in report.messages
-                    if (hit := _ROW.match(m)) is None or int(hit.group(1)) in still]
-        messages += [_ROW.sub(lambda hit: f"row {int(rows[int(hit.group(1))])}: {name} "
-                              "retry:", m) for m in retry.messages]
+        messages = [m for m in report.messages if message_row(m) in still | {None}]
+        messages += [m.replace(":", f": {name} retry:", 1) for m in retry.messages]
         return StepReport(report.method, ok, q, methods, counters,
                           report.wall_time + retry.wall_time, messages, extra, {})
 

@@ -577,6 +577,15 @@ class PorousParticle:
         sc[..., 0] = 1.0 / (self.material.volumetric_heat_capacity_at(T) + batch.heat_offset)
         return sc
 
+    def potential_scale(self, Y: np.ndarray, batch: PorousBatch) -> np.ndarray | None:
+        """``dX/dY`` (n, M, V) of the state ``Y`` (n, M, V), or None for the identity.
+
+        The potentials ``X`` are what the outputs report: T in K, gas per m^3 of pore gas,
+        solids and liquids per m^3 of particle; a change ``dY`` of the state moves them by
+        ``scale dY``.
+        """
+        return self._column_scale(self.temperature(Y, batch), batch)
+
     # -- the interface the integrators use ---------------------------------------
     def start_temperature(self, Y: np.ndarray, T_fixed: np.ndarray | None
                           ) -> np.ndarray | StepStart:

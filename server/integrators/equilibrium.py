@@ -1,0 +1,182 @@
+"""``auto`` in scenes with species: particles in equilibrium are skipped, the rest resolved.
+
+With ``solver.accuracy_concentration`` (kmol/m^3; and ``solver.accuracy`` in K when the
+scene has a heat equation) a particle is *skipped* for a step (its state held, its time
+advanced, its surface flows and reaction heat reported as they are at the held state)
+when the step cannot move it by more than the room left in its ledger. Three checks, in
+units of the targets (weights ``w = 1 / accuracy`` on each potential: T in K, gas per
+m^3 of pore gas, solids and liquids per m^3 of particle):
+
+* **drift**: one right-hand side at the held state with the step's data; its largest
+  weighted rate ``d`` (1/s). Holding the state for ``dt`` leaves out ``d dt`` of the
+  targets as long as the rates stay what they are.
+* **growth**: they do, to 5 %, while the weighted logarithmic norm of the Jacobian,
+  ``mu = max_i (J_ii + sum_{j != i} |J_ij| w_i / w_j)`` (an upper bound on how fast any
+  perturbation grows in the weighted max norm), times the particle's time skipped in a
+  row stays at most :data:`GROWTH_MAX`: the drift is then at most
+  ``(e^x - 1) / x <= 1.052`` times ``d t``. Conduction and diffusion add nothing to
+  ``mu`` (their rows sum to 0 or less), so this refuses exactly the particles whose
+  reactions could run away, such as an exothermic one with reactant left, even while
+  their rates are still small. Checked only for the particles the drift lets through.
+* **ledger**: ``accuracy_used`` (per particle, a fraction of the targets) adds
+  :data:`DRIFT_MARGIN` ``d dt`` for every skipped step and is never refunded; a step is
+  skipped only if it stays at most 1. ``skipped_time`` (s) is the time skipped in a row;
+  a resolved step resets it.
+
+So what skipping leaves in a particle's state is bounded by ``accuracy_used`` times the
+targets (``stats`` reports it). A particle in equilibrium (flat at the gas temperature and
+composition, its reactions at rest) has ``d`` near 0 and is skipped until its data
+change: a new ``T_fluid`` gives a large ``d`` at once. The other particles are stepped by
+``rosenbrock`` as one sub-batch.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+from parscale.server.integrators.base import BatchIntegrator, StepReport, StepResult
+from parscale.server.integrators.common import advance_rows
+from parscale.server.integrators.rosenbrock import RosenbrockIntegrator
+
+#: The skipped time in a row times the growth bound stays below this: drift <= 1.052 d t.
+GROWTH_MAX = 0.1
+#: What a skipped step adds to the ledger, per unit of ``d dt``: (e^0.1 - 1) / 0.1.
+DRIFT_MARGIN = float(np.expm1(GROWTH_MAX) / GROWTH_MAX)
+#: The per-particle ledger (store arrays and their initial values): the fraction of the
+#: targets skipping has used, and the time skipped in a row (s).
+LEDGER_STATE = {"accuracy_used": 0.0, "skipped_time": 0.0}
+
+
+def weighted_growth(diag: np.ndarray, lower: np.ndarray, upper: np.ndarray,
+                    w: np.ndarray) -> np.ndarray:
+    """Weighted logarithmic norm (max norm) of a block-tridiagonal Jacobian, 1/s, (n,).
+
+    ``diag`` (n, M, V, V) are the diagonal blocks (row, column), ``lower`` and ``upper``
+    (n, M, V) a node's coupling to its inner and outer neighbour (same variable; entries
+    0 and M - 1 unused), ``w`` (n, M, V) > 0 the weights of the variables.
+    """
+    v = diag.shape[-1]
+    idx = np.arange(v)
+    ratio = w[..., :, None] / w[..., None, :]                  # w_i / w_j within a node
+    off = np.abs(diag) * ratio
+    off[..., idx, idx] = 0.0
+    row = diag[..., idx, idx] + off.sum(axis=-1)               # (n, M, V)
+    row[:, 1:] += np.abs(lower[:, 1:]) * (w[:, 1:] / w[:, :-1])
+    row[:, :-1] += np.abs(upper[:, :-1]) * (w[:, :-1] / w[:, 1:])
+    return row.max(axis=(1, 2))
+
+
+class EquilibriumSkipIntegrator(BatchIntegrator):
+    """Skips the particles in equilibrium (see the module docstring); rosenbrock the rest."""
+
+    name = "auto"
+    ledger_state = LEDGER_STATE
+
+    def __init__(self, model, solver) -> None:
+        super().__init__(model, solver)
+        if solver.accuracy_concentration is None or (model.heat and solver.accuracy is None):
+            raise ValueError("skipping needs solver.accuracy_concentration (and accuracy "
+                             "with a heat equation)")
+        self.resolved = RosenbrockIntegrator(model, solver)
+        accuracy = np.full(model.n_vars, float(solver.accuracy_concentration))
+        if model.heat:
+            accuracy[0] = float(solver.accuracy)
+        self.accuracy = accuracy           # per variable: K, then kmol/m^3
+
+    def advance(self, T: np.ndarray, radius: np.ndarray, bc, dt: float, *, T_fixed=None,
+                step_hint=None, accuracy_used=None, skipped_time=None) -> StepReport:
+        """Advance ``T`` (the flattened reactive state, (n, M V)); the ledger in place.
+
+        ``accuracy_used`` and ``skipped_time`` (n,) are :data:`LEDGER_STATE`; without
+        them every particle starts a fresh ledger.
+        """
+        context = {"T_fixed": T_fixed, "step_hint": step_hint}
+        n = T.shape[0]
+        if n == 0 or not (np.isfinite(dt) and dt > 0):
+            return self._named(self.resolved.advance(T, radius, bc, dt, **context))
+        start = time.perf_counter()
+        used = np.zeros(n) if accuracy_used is None else accuracy_used
+        skipped = np.zeros(n) if skipped_time is None else skipped_time
+        skip, rates, held, counters = self._plan(T, radius, bc, dt, T_fixed, used, skipped)
+        resolve = np.flatnonzero(~skip)
+        k = n - resolve.size
+        if k == 0:                                  # nothing to skip: the whole batch
+            report = self.resolved.advance(T, radius, bc, dt, **context)
+        elif resolve.size:
+            report = advance_rows(self.resolved, resolve, T, radius, bc, dt, context)
+        else:
+            report = None
+        skipped[~skip] = 0.0
+        used[skip] += DRIFT_MARGIN * rates[skip] * dt
+        skipped[skip] += dt
+        if report is not None:
+            counters.update({f"{self.resolved.name}.{c}": v for c, v in report.counters.items()})
+        self._add_totals(counters)
+        if k == 0:
+            report.counters = counters
+            return self._named(report, time.perf_counter() - start)
+        ok = np.ones(n, bool)
+        Q, extra = held[:, 0].copy(), held[:, 1:].copy()     # skipped: the rates they hold
+        methods = {"skipped": k}
+        messages: list[str] = []
+        if report is not None:
+            ok[resolve] = report.ok
+            Q[resolve] = report.Q_mean
+            extra[resolve] = report.extra
+            methods.update(report.methods)
+            messages = report.messages
+        return StepReport(self.name, ok, Q, methods, counters, time.perf_counter() - start,
+                          messages, extra)
+
+    def _plan(self, T, radius, bc, dt, T_fixed, used, skipped):
+        """Which particles to skip; the weighted drift rates d (1/s); the rest, the counters.
+
+        The rest: the quadrature rates at the held state (n, n_quad: surface heat flow W,
+        reaction heat W, gas inflows kmol/s).
+        """
+        model = self.model
+        n = T.shape[0]
+        Y = T.reshape(n, model.n_nodes, model.n_vars)
+        batch = model.prepare(radius, bc, model.start_temperature(T, T_fixed))
+        with np.errstate(all="ignore"):
+            f, quad = model.rhs(Y, batch)
+            scale = model.potential_scale(Y, batch)
+            w = (np.ones_like(Y) if scale is None else np.abs(scale)) / self.accuracy
+            d = np.abs(f * w).max(axis=(1, 2))
+            candidate = used + DRIFT_MARGIN * d * dt <= 1.0
+        skip = np.zeros(n, bool)
+        rows = np.flatnonzero(candidate)
+        if rows.size:
+            whole = rows.size == n
+            sub = batch if whole else batch.take(rows)
+            diag, lower, upper, _ = model.jacobian(Y if whole else Y[rows], sub)
+            with np.errstate(all="ignore"):
+                mu = weighted_growth(diag, lower, upper, w if whole else w[rows])
+                skip[rows] = np.maximum(mu, 0.0) * (skipped[rows] + dt) <= GROWTH_MAX
+        return skip, d, quad, {"skipped": int(skip.sum()), "candidates": int(rows.size)}
+
+    def _named(self, report: StepReport, wall: float | None = None) -> StepReport:
+        """``report`` as this integrator's (its methods say who did the work)."""
+        report.method = self.name
+        if wall is not None:
+            report.wall_time = wall
+        return report
+
+    def accuracy_stats(self, ledger: dict[str, np.ndarray]) -> dict:
+        """``stats``'s ``accuracy``: the targets and the bounds skipping has used."""
+        used = ledger["accuracy_used"]
+        out = {"target_concentration": float(self.accuracy[-1]),
+               "used_max": float(used.max()) if used.size else 0.0,
+               "used_mean": float(used.mean()) if used.size else 0.0,
+               "skipping": int(np.count_nonzero(ledger["skipped_time"] > 0.0))}
+        if self.model.heat:
+            out["target"] = float(self.accuracy[0])
+        return out
+
+    def export_memory(self) -> dict[str, np.ndarray]:
+        """Nothing: the ledger is the store's, saved with the state."""
+        return {}
+
+    def _step(self, T, radius, bc, dt, **context) -> StepResult:  # pragma: no cover
+        raise NotImplementedError("advance overrides the base class's loop")

@@ -1,0 +1,177 @@
+"""Skipping reactive particles in equilibrium (``auto`` with ``solver.accuracy_concentration``).
+
+The scene is the stiff suite's decomposition S -> A (exothermic, T_act 15000 K, dT_ad
+1000 K, Bi 1, M = 20: ``stiff_cases.TARGET_SCENE``); every claim is checked against the
+same scene fully resolved by rosenbrock.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import stiff_cases as sc
+from parscale.protocol.errors import ParscaleError
+from parscale.server.checkpoint import restore_system, write_checkpoint
+from parscale.server.integrators.equilibrium import GROWTH_MAX, weighted_growth
+from parscale.server.scene import Scene
+from parscale.server.system import ParticleSystem
+
+OUTPUTS = ("T_centre", "T_mean", "conversion", "Q_surface", "Q_reaction", "N_surface")
+
+
+def mapping(accuracy=0.1, accuracy_concentration=1e-4, **solver):
+    m = sc.scene_mapping(**sc.TARGET_SCENE, rtol=sc.RTOL_RUN, integrator="auto")
+    if accuracy is not None:
+        m["solver"]["accuracy"] = accuracy
+    if accuracy_concentration is not None:
+        m["solver"]["accuracy_concentration"] = accuracy_concentration
+    m["solver"].update(solver)
+    return m
+
+
+def mixed_system(n, skip=True):
+    """``n`` particles: the first half heat up and ignite (the target's spread), the second
+    half burnt out at their gas temperature (equilibrium)."""
+    T0, Tf = sc.target_data(n)
+    half = n // 2
+    T0[half:] = Tf[half:]
+    s = ParticleSystem(Scene.from_dict(mapping() if skip else mapping(None, None)))
+    s.add(np.arange(half), sc.R_REF, T0[:half])
+    s.add(np.arange(half, n), sc.R_REF, T0[half:], c_initial=np.zeros((n - half, 2)))
+    return s, Tf
+
+
+def run(s, Tf, steps, dt=1e-3):
+    ids = np.arange(Tf.size)
+    out, skipped = [], 0
+    for _ in range(steps):
+        res = s.advance(ids, dt, {"T_fluid": Tf}, outputs=OUTPUTS)
+        assert res.ok.all(), res.report.messages
+        skipped += res.report.methods.get("skipped", 0)
+        out.append(res.outputs)
+    return out, skipped
+
+
+@pytest.mark.parametrize("edit, key", [
+    (dict(accuracy_concentration=None), "solver.accuracy_concentration"),
+    (dict(accuracy=None), "solver.accuracy"),
+    (dict(integrator="rosenbrock"), "solver.integrator"),
+])
+def test_skipping_needs_both_targets_and_auto(edit, key):
+    data = mapping(**{k: v for k, v in edit.items() if k != "integrator"})
+    if "integrator" in edit:
+        data["solver"]["integrator"] = edit["integrator"]
+    with pytest.raises(ParscaleError) as err:
+        Scene.from_dict(data)
+    assert err.value.field == key
+
+
+def test_concentration_target_is_refused_where_there_are_no_species():
+    data = {"grid": {"nodes": 10}, "material": {"density": 1000.0, "heat_capacity": 300.0,
+                                                "conductivity": 1.0},
+            "solver": {"accuracy": 0.1, "accuracy_concentration": 1e-4}}
+    with pytest.raises(ParscaleError) as err:
+        Scene.from_dict(data)
+    assert err.value.field == "solver.accuracy_concentration"
+    iso = mapping()
+    del iso["material"], iso["boundary"]              # isothermal: no temperatures to skip
+    with pytest.raises(ParscaleError) as err:
+        Scene.from_dict(iso)
+    assert err.value.field == "solver.accuracy"
+    del iso["solver"]["accuracy"]
+    assert Scene.from_dict(iso).solver.accuracy_concentration == 1e-4
+
+
+def test_weighted_growth_bounds_every_eigenvalue(rng):
+    """The weighted log norm is an upper bound on the real parts of the Jacobian's
+    eigenvalues, for any positive weights (here random blocks, M = 6, V = 3)."""
+    n, m, v = 20, 6, 3
+    diag = rng.normal(size=(n, m, v, v))
+    lower, upper = rng.normal(size=(n, m, v)), rng.normal(size=(n, m, v))
+    w = rng.uniform(0.1, 10.0, (n, m, v))
+    mu = weighted_growth(diag, lower, upper, w)
+    for p in range(n):
+        J = np.zeros((m * v, m * v))
+        for i in range(m):
+            J[i * v:(i + 1) * v, i * v:(i + 1) * v] = diag[p, i]
+            for k in range(v):
+                if i:
+                    J[i * v + k, (i - 1) * v + k] = lower[p, i, k]
+                if i < m - 1:
+                    J[i * v + k, (i + 1) * v + k] = upper[p, i, k]
+        assert np.linalg.eigvals(J).real.max() <= mu[p] + 1e-12
+        W = np.diag(w[p].ravel())                        # the same, spelled out
+        A = W @ J @ np.linalg.inv(W)
+        row = np.diag(A) + np.abs(A).sum(axis=1) - np.abs(np.diag(A))
+        assert mu[p] == pytest.approx(row.max(), rel=1e-12)
+
+
+def test_burnt_out_particles_are_skipped_and_the_answer_stays_within_the_targets():
+    """Half of 40 particles ignite over the 160 steps, half sit burnt out at their gas
+    temperature. The burnt-out ones are skipped in runs of steps (their weighted growth
+    bound, ~20-50 /s from the solid's rate constant, ends a run after 2-5 ms, see the
+    module docstring of ``equilibrium``), the others are resolved exactly as without
+    skipping."""
+    n = 40
+    skip, Tf = mixed_system(n)
+    full, _ = mixed_system(n, skip=False)
+    got, skipped = run(skip, Tf, 160)
+    ref, none = run(full, Tf, 160)
+    assert none == 0 and skipped > 0.5 * 160 * n / 2        # measured: 73 % of them
+    half = n // 2
+    for a, b in zip(got, ref, strict=True):
+        for name in OUTPUTS:
+            np.testing.assert_allclose(a[name][:half], b[name][:half], rtol=1e-9, atol=1e-12)
+        assert np.abs(a["T_centre"][half:] - b["T_centre"][half:]).max() <= 0.1
+        assert np.abs(a["conversion"][half:] - b["conversion"][half:]).max() <= 1e-4 / 10.0
+    stats = skip.stats()["accuracy"]
+    assert stats["target"] == 0.1 and stats["target_concentration"] == 1e-4
+    assert 0.0 <= stats["used_max"] <= 1.0
+    assert (skip.store.extra("accuracy_used") <= 1.0).all()
+
+
+def test_new_boundary_data_resume_integration():
+    """A burnt-out particle is skipped while its gas stays; a hotter gas ends that."""
+    s = ParticleSystem(Scene.from_dict(mapping()))
+    s.add([0], sc.R_REF, 1250.0, c_initial=np.zeros((1, 2)))
+    first = s.advance([0], 1e-3, {"T_fluid": [1250.0]})
+    assert first.report.methods == {"skipped": 1}
+    hot = s.advance([0], 1e-3, {"T_fluid": [1300.0]}, outputs=["T_surface"])
+    assert hot.report.methods == {"rosenbrock": 1} and hot.outputs["T_surface"][0] > 1250.5
+    assert s.store.extra("skipped_time")[0] == 0.0
+
+
+def test_a_self_heating_particle_keeps_within_loose_targets():
+    """Loose targets (20 K, 10 kmol/m^3) on a particle in gas at its own 1000 K whose
+    reaction heats it slowly: skipping is refused once its growth bound times the time
+    skipped in a row would pass GROWTH_MAX, so the skipped run stays within the
+    targets of the resolved one (measured: 16.9 K at most over 0.6 s; 29 of 42
+    candidate steps skipped)."""
+    out = {}
+    for accuracy in (None, 20.0):
+        data = mapping(accuracy, None if accuracy is None else 10.0)
+        s = ParticleSystem(Scene.from_dict(data))
+        s.add([0], sc.R_REF, 1000.0)
+        out[accuracy] = np.array([s.advance([0], 1e-3, {"T_fluid": [1000.0]},
+                                            outputs=["T_centre"]).outputs["T_centre"][0]
+                                  for _ in range(600)])
+        if accuracy is not None:
+            totals = s.integrator.totals
+            assert 0 < totals["skipped"] < totals["candidates"]   # the guard refused some
+    assert np.abs(out[20.0] - out[None]).max() <= 20.0
+    assert GROWTH_MAX == 0.1
+
+
+def test_checkpoint_keeps_the_ledger_and_continues_bit_for_bit(tmp_path):
+    a, Tf = mixed_system(20)
+    run(a, Tf, 30)
+    assert (a.store.extra("skipped_time") > 0).any()
+    write_checkpoint(tmp_path / "a.npz", a)
+    b = restore_system(tmp_path / "a.npz")
+    assert b.integrator.name == "auto"
+    np.testing.assert_array_equal(b.store.extra("accuracy_used"), a.store.extra("accuracy_used"))
+    for ra, rb in zip(run(a, Tf, 20)[0], run(b, Tf, 20)[0], strict=True):
+        for name in OUTPUTS:
+            np.testing.assert_array_equal(ra[name], rb[name])
+    plain = restore_system(tmp_path / "a.npz", integrator="rosenbrock")   # no ledger there
+    assert "accuracy_used" not in plain.store.extra_names
