@@ -15,7 +15,13 @@ like a DEM client (T_fluid changing per particle and step, dt = 1 ms, M = 20):
   (a nonlinear scene: ros2 and batch CVODE).
 
 Each against ``auto`` with ``solver.accuracy`` = 0.1 K, which skips and lumps the particles
-whose error ledger allows. Reports cost per particle-step (min / median / max of repeats,
+whose error ledger allows. A fourth, ``reactive``: the stiff suite's target scene
+(decomposition S -> A, T_act 15000 K, dT_ad 1000 K, Bi 1, rtol 1e-4, 160 steps), half of the
+particles heating up and igniting at different times as in ``bench_stiff``'s target, half
+burnt out at their gas temperature (equilibrium); resolved = rosenbrock (what ``auto`` does
+there without targets), against ``auto`` with ``solver.accuracy`` = 0.1 K and
+``solver.accuracy_concentration`` = 1e-4 kmol/m^3, which skips particles in equilibrium.
+Reports cost per particle-step (min / median / max of repeats,
 wall and CPU), the ratio to the resolved run measured in the same run, and the max
 difference of T_surface / T_centre / T_mean against the resolved run.
 
@@ -47,8 +53,13 @@ from parscale.server.scene import Scene  # noqa: E402
 from parscale.server.system import ParticleSystem  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT / "tests"))
+import stiff_cases as sc  # noqa: E402
+
 TARGET_RATIO = 0.6
 ACCURACY = 0.1
+#: The reactive scene's concentration target, kmol/m^3 (the solid starts at 10).
+ACCURACY_CONCENTRATION = 1e-4
 
 #: scene name -> (material, boundary, (small, large) radius m, initial K, T_fluid mean K,
 #: relative spread of h per particle and step; 0: held)
@@ -126,6 +137,59 @@ def measure(scene: str, n: int, steps: int, repeats: int, clock: Clock) -> dict:
             "verdict": "PASS" if med <= TARGET_RATIO and dev <= ACCURACY else "FAIL"}
 
 
+def make_reactive(n: int, skip: bool) -> tuple[ParticleSystem, np.ndarray]:
+    """The reactive mixed scene: the first half ignite, the second sit burnt out."""
+    data = sc.scene_mapping(**sc.TARGET_SCENE, rtol=sc.RTOL_RUN, integrator="auto")
+    if skip:
+        data["solver"].update(accuracy=ACCURACY, accuracy_concentration=ACCURACY_CONCENTRATION)
+    T0, T_fluid = sc.target_data(n)
+    half = n // 2
+    T0[half:] = T_fluid[half:]
+    system = ParticleSystem(Scene.from_dict(data))
+    system.add(np.arange(half), sc.R_REF, T0[:half])
+    system.add(np.arange(half, n), sc.R_REF, T0[half:], c_initial=np.zeros((n - half, 2)))
+    return system, T_fluid
+
+
+def measure_reactive(n: int, steps: int, repeats: int, clock: Clock) -> dict:
+    """Repeats of the resolved and the skipping run of the reactive mixed scene."""
+    walls = {"resolved": [], "auto": []}
+    cpus = {"resolved": [], "auto": []}
+    dev_T = dev_c = 0.0
+    methods = {}
+    ids = np.arange(n)
+    outputs = ("T_centre", "conversion")
+    for r in range(repeats):
+        systems = {"resolved": make_reactive(n, False), "auto": make_reactive(n, True)}
+        trace = {}
+        for name, (system, T_fluid) in systems.items():
+            bc = {"T_fluid": T_fluid}
+            got = []
+
+            def run(system=system, bc=bc, got=got):
+                for _ in range(steps):
+                    got.append(system.advance(ids, sc.TARGET_DT, bc, outputs=outputs).outputs)
+            wall, cpu = time_repeats(run, 1)
+            walls[name].append(wall[0] / (n * steps))
+            cpus[name].append(cpu[0] / (n * steps))
+            trace[name] = got
+            methods[name] = dict(system.method_counts)
+        for a, b in zip(trace["auto"], trace["resolved"], strict=True):
+            dev_T = max(dev_T, float(np.abs(a["T_centre"] - b["T_centre"]).max()))
+            dev_c = max(dev_c, float(np.abs(a["conversion"] - b["conversion"]).max()))
+        clock.log(f"reactive repeat {r + 1}/{repeats}: resolved "
+                  f"{format_time(walls['resolved'][-1])}, auto {format_time(walls['auto'][-1])}"
+                  " per particle-step")
+    ratio = [a / b for a, b in zip(walls["auto"], walls["resolved"], strict=True)]
+    cpu_ratio = [a / b for a, b in zip(cpus["auto"], cpus["resolved"], strict=True)]
+    med = summary(ratio)["median"]
+    within = dev_T <= ACCURACY and dev_c * sc.C_SOLID <= ACCURACY_CONCENTRATION
+    return {"walls": walls, "cpus": cpus, "ratio": ratio, "cpu_ratio": cpu_ratio,
+            "median_ratio": med, "max_deviation_K": dev_T, "max_deviation_conversion": dev_c,
+            "methods": methods, "steps": steps, "repeats": repeats,
+            "verdict": "PASS" if med <= TARGET_RATIO and within else "FAIL"}
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -138,6 +202,8 @@ def main(argv=None) -> int:
             "linear, h per step": (20, 2) if args.quick else (40, 3),
             "radiating": (30, 2) if args.quick else (60, 3)}
     results = {scene: measure(scene, n, *plan[scene], clock) for scene in SCENES}
+    reactive = measure_reactive(n, 60 if args.quick else sc.TARGET_STEPS,
+                                2 if args.quick else 3, clock)
     sections = ["# Skipping: mixed scenes, resolved vs auto with an accuracy target",
                 f"N = {n}, half small and half large particles interleaved by id, M = 20, "
                 f"dt = 1 ms; solver.accuracy = {ACCURACY} K; T_fluid = mean + 5 sin(0.01 k) "
@@ -161,6 +227,24 @@ def main(argv=None) -> int:
             f"{res['methods']['auto']}. **{res['verdict']}**"
             + (" (the exact path is cheaper than any lumping: auto takes it for everyone)"
                if res["methods"]["auto"].keys() == {"exact"} else "")]
+    res = reactive
+    rows = [[name, *(format_time(summary(res["walls"][name])[k]) for k in ("min", "median", "max")),
+             format_time(summary(res["cpus"][name])["median"])] for name in res["walls"]]
+    sections += [
+        "## reactive",
+        f"The stiff suite's target scene (Bi 1, Da 1, rtol {sc.RTOL_RUN:g}), half igniting over "
+        "the run, half burnt out at their gas temperature; auto with solver.accuracy = "
+        f"{ACCURACY} K and accuracy_concentration = {ACCURACY_CONCENTRATION:g} kmol/m^3 "
+        f"against rosenbrock for all; {res['steps']} steps x {res['repeats']} repeats.",
+        markdown_table(["run", "min", "median", "max", "CPU median"], rows),
+        f"reactive: auto / resolved median {res['median_ratio']:.3f} (wall), "
+        f"{summary(res['cpu_ratio'])['median']:.3f} (CPU); target <= {TARGET_RATIO} (the "
+        "issue's, set for the heat scene). Max deviation from the resolved run over every "
+        f"step: T_centre {res['max_deviation_K']:.3g} K (target {ACCURACY} K), conversion "
+        f"{res['max_deviation_conversion']:.3g} (target {ACCURACY_CONCENTRATION / sc.C_SOLID:g}"
+        f"). Methods: resolved {res['methods']['resolved']}, auto {res['methods']['auto']}. "
+        f"**{res['verdict']}**"]
+    results["reactive"] = reactive
     sections.append("Machine: " + json.dumps(machine_info(("numpy", "scipy", "scikit-sundae"),
                                                           ROOT)))
     report = "\n\n".join(sections)
