@@ -12,7 +12,11 @@ import pytest
 import stiff_cases as sc
 from parscale.protocol.errors import ParscaleError
 from parscale.server.checkpoint import restore_system, write_checkpoint
-from parscale.server.integrators.equilibrium import GROWTH_MAX, weighted_growth
+from parscale.server.integrators.equilibrium import (
+    GROWTH_MAX,
+    one_way_boosts,
+    weighted_growth,
+)
 from parscale.server.scene import Scene
 from parscale.server.system import ParticleSystem
 
@@ -104,20 +108,45 @@ def test_weighted_growth_bounds_every_eigenvalue(rng):
         A = W @ J @ np.linalg.inv(W)
         row = np.diag(A) + np.abs(A).sum(axis=1) - np.abs(np.diag(A))
         assert mu[p] == pytest.approx(row.max(), rel=1e-12)
+    beta = one_way_boosts(diag, w, rng.uniform(0.0, 1.0, (n, v)))     # still a bound
+    assert (beta >= 1.0).all()
+    boosted = weighted_growth(diag, lower, upper, w * beta[:, None, :])
+    assert np.isfinite(boosted).all()
+
+
+def test_one_way_coupling_gets_a_tight_bound():
+    """A solid S decaying at k = 50/s into a gas A that diffuses away: every eigenvalue
+    is negative, but with equal weights the bound sees +k (A is fed by S). Weighting S
+    up removes that: the bound drops to the transport's (<= 0)."""
+    k, g, m = 50.0, 400.0, 4                        # 1/s: rate, diffusion coupling
+    diag = np.zeros((1, m, 2, 2))
+    diag[..., 0, 0] = -k                            # S
+    diag[..., 1, 0] = k                             # A from S
+    diag[..., 1, 1] = -2 * g                        # A: diffusion
+    diag[:, -1, 1, 1] = -3 * g                      # ... and the surface film
+    lower = np.zeros((1, m, 2))
+    upper = np.zeros((1, m, 2))
+    lower[..., 1], upper[..., 1] = g, g
+    diag[:, 0, 1, 1] = -g                           # the centre has one neighbour
+    w = np.ones((1, m, 2))
+    assert weighted_growth(diag, lower, upper, w)[0] == pytest.approx(k)
+    beta = one_way_boosts(diag, w, np.array([[1e-9, 1e-3]]))   # S's drift: tiny
+    assert beta[0, 0] > 1e4 and beta[0, 1] == 1.0
+    assert weighted_growth(diag, lower, upper, w * beta[:, None, :])[0] <= 1e-2
 
 
 def test_burnt_out_particles_are_skipped_and_the_answer_stays_within_the_targets():
     """Half of 40 particles ignite over the 160 steps, half sit burnt out at their gas
-    temperature. The burnt-out ones are skipped in runs of steps (their weighted growth
-    bound, ~20-50 /s from the solid's rate constant, ends a run after 2-5 ms, see the
-    module docstring of ``equilibrium``), the others are resolved exactly as without
-    skipping."""
+    temperature. The burnt-out ones are skipped at every step (with the target weights
+    alone their growth bound would be the solid's rate constant, 20-50 /s, and end each
+    run of skipped steps after 2-5 ms: 73 % skipped; the boosted weights see that the
+    solid only decays), the others are resolved exactly as without skipping."""
     n = 40
     skip, Tf = mixed_system(n)
     full, _ = mixed_system(n, skip=False)
     got, skipped = run(skip, Tf, 160)
     ref, none = run(full, Tf, 160)
-    assert none == 0 and skipped > 0.5 * 160 * n / 2        # measured: 73 % of them
+    assert none == 0 and skipped >= 0.9 * 160 * n / 2       # measured: all of them
     half = n // 2
     for a, b in zip(got, ref, strict=True):
         for name in OUTPUTS:
@@ -145,7 +174,7 @@ def test_a_self_heating_particle_keeps_within_loose_targets():
     """Loose targets (20 K, 10 kmol/m^3) on a particle in gas at its own 1000 K whose
     reaction heats it slowly: skipping is refused once its growth bound times the time
     skipped in a row would pass GROWTH_MAX, so the skipped run stays within the
-    targets of the resolved one (measured: 16.9 K at most over 0.6 s; 29 of 42
+    targets of the resolved one (measured: 12.4 K at most over 0.6 s; 19 of 600
     candidate steps skipped)."""
     out = {}
     for accuracy in (None, 20.0):

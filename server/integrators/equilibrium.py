@@ -18,6 +18,10 @@ m^3 of pore gas, solids and liquids per m^3 of particle):
   ``mu`` (their rows sum to 0 or less), so this refuses exactly the particles whose
   reactions could run away, such as an exothermic one with reactant left, even while
   their rates are still small. Checked only for the particles the drift lets through.
+  Any positive weights give a valid bound, so a variable that drives others without
+  being driven back (the solid of a burnt-out particle, which only decays) is weighted
+  up (:func:`one_way_boosts`) until its own row or its drift would say otherwise; the
+  drift ``d`` and the ledger then use the same weights.
 * **ledger**: ``accuracy_used`` (per particle, a fraction of the targets) adds
   :data:`DRIFT_MARGIN` ``d dt`` for every skipped step and is never refunded; a step is
   skipped only if it stays at most 1. ``skipped_time`` (s) is the time skipped in a row;
@@ -43,6 +47,8 @@ from parscale.server.integrators.rosenbrock import RosenbrockIntegrator
 GROWTH_MAX = 0.1
 #: What a skipped step adds to the ledger, per unit of ``d dt``: (e^0.1 - 1) / 0.1.
 DRIFT_MARGIN = float(np.expm1(GROWTH_MAX) / GROWTH_MAX)
+#: The largest factor :func:`one_way_boosts` puts on a variable's weight.
+MAX_BOOST = 1e8
 #: The per-particle ledger (store arrays and their initial values): the fraction of the
 #: targets skipping has used, and the time skipped in a row (s).
 LEDGER_STATE = {"accuracy_used": 0.0, "skipped_time": 0.0}
@@ -56,15 +62,34 @@ def weighted_growth(diag: np.ndarray, lower: np.ndarray, upper: np.ndarray,
     (n, M, V) a node's coupling to its inner and outer neighbour (same variable; entries
     0 and M - 1 unused), ``w`` (n, M, V) > 0 the weights of the variables.
     """
-    v = diag.shape[-1]
-    idx = np.arange(v)
-    ratio = w[..., :, None] / w[..., None, :]                  # w_i / w_j within a node
-    off = np.abs(diag) * ratio
-    off[..., idx, idx] = 0.0
-    row = diag[..., idx, idx] + off.sum(axis=-1)               # (n, M, V)
+    idx = np.arange(diag.shape[-1])
+    own = diag[..., idx, idx]
+    row = own - np.abs(own) + w * (np.abs(diag) * (1.0 / w)[..., None, :]).sum(axis=-1)
     row[:, 1:] += np.abs(lower[:, 1:]) * (w[:, 1:] / w[:, :-1])
     row[:, :-1] += np.abs(upper[:, :-1]) * (w[:, :-1] / w[:, 1:])
     return row.max(axis=(1, 2))
+
+
+def one_way_boosts(diag: np.ndarray, w: np.ndarray, a: np.ndarray) -> np.ndarray:
+    """Per-variable factors (n, V) >= 1 on the weights that tighten :func:`weighted_growth`.
+
+    Any positive weights give a valid bound; the target weights ``w`` (n, M, V) give a
+    loose one where a variable drives others but is not driven back: the solid of a
+    burnt-out particle (rate constant k) adds ``k`` to the gas and heat rows although it
+    only decays. Weighting such a variable ``beta`` times more divides its column's terms
+    by ``beta`` and multiplies its own row's cross terms by it, so ``beta`` goes up to
+    where that row still sums to at most 0 (``-J_vv`` over its cross terms, the least over
+    the nodes; 1 where ``J_vv >= 0``), to :data:`MAX_BOOST`, and to where its weighted
+    drift ``a`` (n, V), 1/s, reaches the particle's largest: the drift is not raised.
+    """
+    idx = np.arange(diag.shape[-1])
+    own = diag[..., idx, idx]
+    cross = w * (np.abs(diag) * (1.0 / w)[..., None, :]).sum(axis=-1) - np.abs(own)
+    with np.errstate(divide="ignore", invalid="ignore"):      # x / 0: no limit there
+        room = np.where(own < 0.0, -own / cross, 1.0).min(axis=1)
+        d = a.max(axis=1, keepdims=True)
+        cap = np.where(a > 0.0, d / a, MAX_BOOST)
+    return np.clip(np.fmin(room, cap), 1.0, MAX_BOOST)
 
 
 class EquilibriumSkipIntegrator(BatchIntegrator):
@@ -143,7 +168,8 @@ class EquilibriumSkipIntegrator(BatchIntegrator):
             f, quad = model.rhs(Y, batch)
             scale = model.potential_scale(Y, batch)
             w = (np.ones_like(Y) if scale is None else np.abs(scale)) / self.accuracy
-            d = np.abs(f * w).max(axis=(1, 2))
+            a = np.abs(f * w).max(axis=1)                  # per variable, (n, V)
+            d = a.max(axis=1)
             candidate = used + DRIFT_MARGIN * d * dt <= 1.0
         skip = np.zeros(n, bool)
         rows = np.flatnonzero(candidate)
@@ -151,9 +177,13 @@ class EquilibriumSkipIntegrator(BatchIntegrator):
             whole = rows.size == n
             sub = batch if whole else batch.take(rows)
             diag, lower, upper, _ = model.jacobian(Y if whole else Y[rows], sub)
+            w, a = (w, a) if whole else (w[rows], a[rows])
             with np.errstate(all="ignore"):
-                mu = weighted_growth(diag, lower, upper, w if whole else w[rows])
-                skip[rows] = np.maximum(mu, 0.0) * (skipped[rows] + dt) <= GROWTH_MAX
+                beta = one_way_boosts(diag, w, a)
+                mu = weighted_growth(diag, lower, upper, w * beta[:, None, :])
+                d[rows] = (a * beta).max(axis=1)           # the drift in those weights
+                skip[rows] = (np.maximum(mu, 0.0) * (skipped[rows] + dt) <= GROWTH_MAX) & (
+                    used[rows] + DRIFT_MARGIN * d[rows] * dt <= 1.0)
         return skip, d, quad, {"skipped": int(skip.sum()), "candidates": int(rows.size)}
 
     def _named(self, report: StepReport, wall: float | None = None) -> StepReport:
