@@ -137,21 +137,25 @@ def measure(scene: str, n: int, steps: int, repeats: int, clock: Clock) -> dict:
             "verdict": "PASS" if med <= TARGET_RATIO and dev <= ACCURACY else "FAIL"}
 
 
-def make_reactive(n: int, skip: bool) -> tuple[ParticleSystem, np.ndarray]:
-    """The reactive mixed scene: the first half ignite, the second sit burnt out."""
+def make_reactive(n: int, skip: bool, igniting: float = 0.5) -> tuple[ParticleSystem,
+                                                                       np.ndarray]:
+    """The reactive mixed scene: the first ``igniting`` of the particles heat up and ignite,
+    the others sit burnt out at their gas temperature."""
     data = sc.scene_mapping(**sc.TARGET_SCENE, rtol=sc.RTOL_RUN, integrator="auto")
     if skip:
         data["solver"].update(accuracy=ACCURACY, accuracy_concentration=ACCURACY_CONCENTRATION)
     T0, T_fluid = sc.target_data(n)
-    half = n // 2
+    half = int(round(igniting * n))
     T0[half:] = T_fluid[half:]
     system = ParticleSystem(Scene.from_dict(data))
-    system.add(np.arange(half), sc.R_REF, T0[:half])
+    if half:
+        system.add(np.arange(half), sc.R_REF, T0[:half])
     system.add(np.arange(half, n), sc.R_REF, T0[half:], c_initial=np.zeros((n - half, 2)))
     return system, T_fluid
 
 
-def measure_reactive(n: int, steps: int, repeats: int, clock: Clock) -> dict:
+def measure_reactive(n: int, steps: int, repeats: int, clock: Clock,
+                     igniting: float = 0.5) -> dict:
     """Repeats of the resolved and the skipping run of the reactive mixed scene."""
     walls = {"resolved": [], "auto": []}
     cpus = {"resolved": [], "auto": []}
@@ -160,7 +164,8 @@ def measure_reactive(n: int, steps: int, repeats: int, clock: Clock) -> dict:
     ids = np.arange(n)
     outputs = ("T_centre", "conversion")
     for r in range(repeats):
-        systems = {"resolved": make_reactive(n, False), "auto": make_reactive(n, True)}
+        systems = {"resolved": make_reactive(n, False, igniting),
+                   "auto": make_reactive(n, True, igniting)}
         trace = {}
         for name, (system, T_fluid) in systems.items():
             bc = {"T_fluid": T_fluid}
@@ -177,7 +182,7 @@ def measure_reactive(n: int, steps: int, repeats: int, clock: Clock) -> dict:
         for a, b in zip(trace["auto"], trace["resolved"], strict=True):
             dev_T = max(dev_T, float(np.abs(a["T_centre"] - b["T_centre"]).max()))
             dev_c = max(dev_c, float(np.abs(a["conversion"] - b["conversion"]).max()))
-        clock.log(f"reactive repeat {r + 1}/{repeats}: resolved "
+        clock.log(f"reactive ({igniting:.0%} igniting) repeat {r + 1}/{repeats}: resolved "
                   f"{format_time(walls['resolved'][-1])}, auto {format_time(walls['auto'][-1])}"
                   " per particle-step")
     ratio = [a / b for a, b in zip(walls["auto"], walls["resolved"], strict=True)]
@@ -186,7 +191,7 @@ def measure_reactive(n: int, steps: int, repeats: int, clock: Clock) -> dict:
     within = dev_T <= ACCURACY and dev_c * sc.C_SOLID <= ACCURACY_CONCENTRATION
     return {"walls": walls, "cpus": cpus, "ratio": ratio, "cpu_ratio": cpu_ratio,
             "median_ratio": med, "max_deviation_K": dev_T, "max_deviation_conversion": dev_c,
-            "methods": methods, "steps": steps, "repeats": repeats,
+            "methods": methods, "steps": steps, "repeats": repeats, "igniting": igniting,
             "verdict": "PASS" if med <= TARGET_RATIO and within else "FAIL"}
 
 
@@ -202,8 +207,9 @@ def main(argv=None) -> int:
             "linear, h per step": (20, 2) if args.quick else (40, 3),
             "radiating": (30, 2) if args.quick else (60, 3)}
     results = {scene: measure(scene, n, *plan[scene], clock) for scene in SCENES}
-    reactive = measure_reactive(n, 60 if args.quick else sc.TARGET_STEPS,
-                                2 if args.quick else 3, clock)
+    reactive = {share: measure_reactive(n, 60 if args.quick else sc.TARGET_STEPS,
+                                        2 if args.quick else 3, clock, share)
+                for share in (0.5, 0.0)}
     sections = ["# Skipping: mixed scenes, resolved vs auto with an accuracy target",
                 f"N = {n}, half small and half large particles interleaved by id, M = 20, "
                 f"dt = 1 ms; solver.accuracy = {ACCURACY} K; T_fluid = mean + 5 sin(0.01 k) "
@@ -227,24 +233,29 @@ def main(argv=None) -> int:
             f"{res['methods']['auto']}. **{res['verdict']}**"
             + (" (the exact path is cheaper than any lumping: auto takes it for everyone)"
                if res["methods"]["auto"].keys() == {"exact"} else "")]
-    res = reactive
-    rows = [[name, *(format_time(summary(res["walls"][name])[k]) for k in ("min", "median", "max")),
-             format_time(summary(res["cpus"][name])["median"])] for name in res["walls"]]
-    sections += [
-        "## reactive",
-        f"The stiff suite's target scene (Bi 1, Da 1, rtol {sc.RTOL_RUN:g}), half igniting over "
-        "the run, half burnt out at their gas temperature; auto with solver.accuracy = "
-        f"{ACCURACY} K and accuracy_concentration = {ACCURACY_CONCENTRATION:g} kmol/m^3 "
-        f"against rosenbrock for all; {res['steps']} steps x {res['repeats']} repeats.",
-        markdown_table(["run", "min", "median", "max", "CPU median"], rows),
-        f"reactive: auto / resolved median {res['median_ratio']:.3f} (wall), "
-        f"{summary(res['cpu_ratio'])['median']:.3f} (CPU); target <= {TARGET_RATIO} (the "
-        "issue's, set for the heat scene). Max deviation from the resolved run over every "
-        f"step: T_centre {res['max_deviation_K']:.3g} K (target {ACCURACY} K), conversion "
-        f"{res['max_deviation_conversion']:.3g} (target {ACCURACY_CONCENTRATION / sc.C_SOLID:g}"
-        f"). Methods: resolved {res['methods']['resolved']}, auto {res['methods']['auto']}. "
-        f"**{res['verdict']}**"]
-    results["reactive"] = reactive
+    for share, res in reactive.items():
+        rows = [[name, *(format_time(summary(res["walls"][name])[k])
+                         for k in ("min", "median", "max")),
+                 format_time(summary(res["cpus"][name])["median"])] for name in res["walls"]]
+        what = (f"{share:.0%} of the particles igniting over the run, the others burnt out "
+                "at their gas temperature" if share else "every particle burnt out at its "
+                "gas temperature (what skipping one costs against resolving it)")
+        sections += [
+            f"## reactive, {share:.0%} igniting",
+            f"The stiff suite's target scene (Bi 1, Da 1, rtol {sc.RTOL_RUN:g}), {what}; auto "
+            f"with solver.accuracy = {ACCURACY} K and accuracy_concentration = "
+            f"{ACCURACY_CONCENTRATION:g} kmol/m^3 against rosenbrock for all; {res['steps']} "
+            f"steps x {res['repeats']} repeats.",
+            markdown_table(["run", "min", "median", "max", "CPU median"], rows),
+            f"reactive, {share:.0%} igniting: auto / resolved median {res['median_ratio']:.3f} "
+            f"(wall), {summary(res['cpu_ratio'])['median']:.3f} (CPU); target <= "
+            f"{TARGET_RATIO} (the issue's, set for the heat scene). Max deviation from the "
+            f"resolved run over every step: T_centre {res['max_deviation_K']:.3g} K (target "
+            f"{ACCURACY} K), conversion {res['max_deviation_conversion']:.3g} (target "
+            f"{ACCURACY_CONCENTRATION / sc.C_SOLID:g}). Methods: resolved "
+            f"{res['methods']['resolved']}, auto {res['methods']['auto']}. "
+            f"**{res['verdict']}**"]
+    results.update({f"reactive {share:.0%} igniting": res for share, res in reactive.items()})
     sections.append("Machine: " + json.dumps(machine_info(("numpy", "scipy", "scikit-sundae"),
                                                           ROOT)))
     report = "\n\n".join(sections)

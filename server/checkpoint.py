@@ -124,6 +124,18 @@ ARRAYS: dict[str, ArraySpec] = {
     "state.skipped_time": ArraySpec("<f8", "(n,)", "s", "`auto` in a scene with species and "
                                     "`solver.accuracy_concentration`: the time the particle "
                                     "has been skipped in a row (0 if absent)", required=False),
+    "state.skip_growth": ArraySpec("<f8", "(n,)", "1/s", "`auto` in a scene with species "
+                                   "and `solver.accuracy_concentration`: the growth bound of "
+                                   "the particle's held state, -1 = none (-1 if absent)",
+                                   required=False),
+    "state.skip_signature": ArraySpec("<f8", "(n,)", "", "`auto` in a scene with species and "
+                                      "`solver.accuracy_concentration`: the signature of the "
+                                      "state the growth bound holds for (0 if absent)",
+                                      required=False),
+    "state.skip_boost": ArraySpec("<f8", "(n,V)", "1", "`auto` in a scene with species and "
+                                  "`solver.accuracy_concentration`: the factors on the "
+                                  "weights of the state's V variables the growth bound was "
+                                  "computed with (1 if absent)", required=False),
     "integrator.exact_cache": ArraySpec(
         "<f8", "(c,3)", "s, m, W/(m^2 K)",
         "(dt, radius, h) of the exact propagator classes cached, least recently used first",
@@ -339,9 +351,12 @@ def read_checkpoint(path: str | os.PathLike) -> Checkpoint:
                 **{_BOUNDARY_PREFIX + b: (n, gas) if b in SPECIES_BOUNDARY_DEFAULTS else (n,)
                    for b in boundary}}
     for name in ("state.E_resize", "state.accuracy_spent", "state.episode_error",
-                 "state.accuracy_used", "state.skipped_time"):
+                 "state.accuracy_used", "state.skipped_time", "state.skip_growth",
+                 "state.skip_signature"):
         if name in members:               # absent from files written before they existed
             expected[name] = (n,)
+    if "state.skip_boost" in members and chem is not None:
+        expected["state.skip_boost"] = (n, len(chem.species) + (scene.material is not None))
     if chem is not None:
         expected.update({"state.C": (n, m, len(chem.species)), "state.Q_reaction": (n,),
                          "state.N_surface": (n, gas), "state.step_hint": (n,),

@@ -51,6 +51,8 @@ HEAT_ONLY_OUTPUTS = ("energy", "E_resize")
 PROFILE_SPECIES_OUTPUTS = ("c_mean", "c_surface", "c_profile", "N_resize")
 #: Integrators that run scenes with species (``auto`` means ``rosenbrock`` there).
 REACTIVE_INTEGRATORS = ("rosenbrock", "cvode")
+#: Every per-particle ledger an integrator may keep (``ledger_specs``), for restores.
+LEDGER_NAMES = (*ACCURACY_STATE, *LEDGER_STATE)
 #: Blocks of at least this many rows are kept sorted by the integrator's row labels.
 GROUP_MIN_ROWS = 256
 #: ... when their groups are split into more than (2 per label + 1 per this many rows) runs:
@@ -203,10 +205,10 @@ class ParticleSystem:
             name == "auto" else INTEGRATORS[name](self.model, scene.solver)
         #: the per-particle ledger of ``auto``'s accuracy target (store arrays and their
         #: initial values), if it keeps one
-        self.ledger_state: dict[str, float] = dict(getattr(self.integrator, "ledger_state",
-                                                           None) or {})
-        self.ledger = tuple(self.ledger_state)
-        extras.update({k: ((), v) for k, v in self.ledger_state.items()})
+        self.ledger_specs: dict[str, tuple[tuple[int, ...], float]] = dict(
+            getattr(self.integrator, "ledger_specs", None) or {})
+        self.ledger = tuple(self.ledger_specs)
+        extras.update(self.ledger_specs)
         self.store = ParticleStore(scene.grid.nodes, defaults, extras=extras,
                                    spare_nodes=self._swap_columns())
         #: boundary fields this scene accepts (``T_reset`` always)
@@ -815,12 +817,12 @@ class ParticleSystem:
                                 f"expected shape ({ids.size}, {scene.grid.nodes}), got {T.shape}",
                                 "T")
         extras = dict(state.extras)
-        for ledger in (ACCURACY_STATE, LEDGER_STATE):   # a ledger only where it is kept
-            for name, initial in ledger.items():
-                if name in system.ledger:
-                    extras.setdefault(name, np.full(ids.size, initial))
-                else:
-                    extras.pop(name, None)
+        for name in LEDGER_NAMES:                        # a ledger only where it is kept
+            if name in system.ledger:
+                shape, initial = system.ledger_specs[name]
+                extras.setdefault(name, np.full((ids.size, *shape), initial))
+            else:
+                extras.pop(name, None)
         if set(extras) != set(system.store.extra_names):
             raise ParscaleError(ErrorCode.CONFIG, "expected the state arrays "
                                 f"{', '.join(system.store.extra_names)} for this "

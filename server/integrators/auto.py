@@ -299,9 +299,9 @@ class AutoIntegrator(BatchIntegrator):
         return self.lumped is not None
 
     @property
-    def ledger_state(self) -> dict[str, float]:
-        """The per-particle ledger the system keeps for this integrator (name: initial)."""
-        return ACCURACY_STATE if self.tracks_accuracy else {}
+    def ledger_specs(self) -> dict[str, tuple[tuple[int, ...], float]]:
+        """The per-particle ledger the system keeps: per array, entry shape and initial value."""
+        return {k: ((), v) for k, v in ACCURACY_STATE.items()} if self.tracks_accuracy else {}
 
     def accuracy_stats(self, ledger: dict[str, np.ndarray]) -> dict:
         """``stats``'s ``accuracy``: the target and the bounds of the particles' errors, K.

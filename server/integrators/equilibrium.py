@@ -37,6 +37,7 @@ change: a new ``T_fluid`` gives a large ``d`` at once. The other particles are s
 from __future__ import annotations
 
 import time
+from dataclasses import replace
 
 import numpy as np
 from parscale.server.integrators.base import BatchIntegrator, StepReport, StepResult
@@ -50,27 +51,46 @@ DRIFT_MARGIN = float(np.expm1(GROWTH_MAX) / GROWTH_MAX)
 #: The largest factor :func:`one_way_boosts` puts on a variable's weight.
 MAX_BOOST = 1e8
 #: The per-particle ledger (store arrays and their initial values): the fraction of the
-#: targets skipping has used, and the time skipped in a row (s).
-LEDGER_STATE = {"accuracy_used": 0.0, "skipped_time": 0.0}
+#: targets skipping has used, the time skipped in a row (s); and the growth bound of the
+#: held state (1/s, -1: none), the state's signature it holds for, and the weights'
+#: factors (per variable) it was computed with.
+LEDGER_STATE = {"accuracy_used": 0.0, "skipped_time": 0.0, "skip_growth": -1.0,
+                "skip_signature": 0.0, "skip_boost": 1.0}
+
+
+def cross_sums(size: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """``sum_{u != v} size_vu w_v / w_u`` per row (n, M, V) of blocks ``size`` (n, M, V, V).
+
+    One product per column (numpy's reductions over an axis of 2-4 are slow).
+    """
+    idx = np.arange(size.shape[-1])
+    inv = 1.0 / w
+    out = size[..., :, 0] * inv[..., 0, None]
+    for u in range(1, size.shape[-1]):
+        out += size[..., :, u] * inv[..., u, None]
+    out *= w
+    out -= size[..., idx, idx]
+    return out
 
 
 def weighted_growth(diag: np.ndarray, lower: np.ndarray, upper: np.ndarray,
-                    w: np.ndarray) -> np.ndarray:
+                    w: np.ndarray, size: np.ndarray | None = None) -> np.ndarray:
     """Weighted logarithmic norm (max norm) of a block-tridiagonal Jacobian, 1/s, (n,).
 
     ``diag`` (n, M, V, V) are the diagonal blocks (row, column), ``lower`` and ``upper``
     (n, M, V) a node's coupling to its inner and outer neighbour (same variable; entries
-    0 and M - 1 unused), ``w`` (n, M, V) > 0 the weights of the variables.
+    0 and M - 1 unused), ``w`` (n, M, V) > 0 the weights of the variables; ``size``, if
+    given, is ``abs(diag)``.
     """
     idx = np.arange(diag.shape[-1])
-    own = diag[..., idx, idx]
-    row = own - np.abs(own) + w * (np.abs(diag) * (1.0 / w)[..., None, :]).sum(axis=-1)
+    row = diag[..., idx, idx] + cross_sums(np.abs(diag) if size is None else size, w)
     row[:, 1:] += np.abs(lower[:, 1:]) * (w[:, 1:] / w[:, :-1])
     row[:, :-1] += np.abs(upper[:, :-1]) * (w[:, :-1] / w[:, 1:])
     return row.max(axis=(1, 2))
 
 
-def one_way_boosts(diag: np.ndarray, w: np.ndarray, a: np.ndarray) -> np.ndarray:
+def one_way_boosts(diag: np.ndarray, w: np.ndarray, a: np.ndarray,
+                   size: np.ndarray | None = None) -> np.ndarray:
     """Per-variable factors (n, V) >= 1 on the weights that tighten :func:`weighted_growth`.
 
     Any positive weights give a valid bound; the target weights ``w`` (n, M, V) give a
@@ -81,10 +101,11 @@ def one_way_boosts(diag: np.ndarray, w: np.ndarray, a: np.ndarray) -> np.ndarray
     where that row still sums to at most 0 (``-J_vv`` over its cross terms, the least over
     the nodes; 1 where ``J_vv >= 0``), to :data:`MAX_BOOST`, and to where its weighted
     drift ``a`` (n, V), 1/s, reaches the particle's largest: the drift is not raised.
+    ``size``, if given, is ``abs(diag)``.
     """
     idx = np.arange(diag.shape[-1])
     own = diag[..., idx, idx]
-    cross = w * (np.abs(diag) * (1.0 / w)[..., None, :]).sum(axis=-1) - np.abs(own)
+    cross = cross_sums(np.abs(diag) if size is None else size, w)
     with np.errstate(divide="ignore", invalid="ignore"):      # x / 0: no limit there
         room = np.where(own < 0.0, -own / cross, 1.0).min(axis=1)
         d = a.max(axis=1, keepdims=True)
@@ -96,7 +117,6 @@ class EquilibriumSkipIntegrator(BatchIntegrator):
     """Skips the particles in equilibrium (see the module docstring); rosenbrock the rest."""
 
     name = "auto"
-    ledger_state = LEDGER_STATE
 
     def __init__(self, model, solver) -> None:
         super().__init__(model, solver)
@@ -108,22 +128,33 @@ class EquilibriumSkipIntegrator(BatchIntegrator):
         if model.heat:
             accuracy[0] = float(solver.accuracy)
         self.accuracy = accuracy           # per variable: K, then kmol/m^3
+        #: the signature's weights: a fixed pseudo-random vector over a particle's state
+        self._probe = np.random.default_rng(20261221).uniform(
+            0.5, 1.5, model.n_nodes * model.n_vars)
+
+    @property
+    def ledger_specs(self) -> dict[str, tuple[tuple[int, ...], float]]:
+        """The ledger the system keeps (:data:`LEDGER_STATE`): shape per particle, initial."""
+        return {k: ((self.model.n_vars,) if k == "skip_boost" else (), v)
+                for k, v in LEDGER_STATE.items()}
 
     def advance(self, T: np.ndarray, radius: np.ndarray, bc, dt: float, *, T_fixed=None,
-                step_hint=None, accuracy_used=None, skipped_time=None) -> StepReport:
+                step_hint=None, **ledger) -> StepReport:
         """Advance ``T`` (the flattened reactive state, (n, M V)); the ledger in place.
 
-        ``accuracy_used`` and ``skipped_time`` (n,) are :data:`LEDGER_STATE`; without
-        them every particle starts a fresh ledger.
+        ``ledger``: the arrays of :data:`LEDGER_STATE` ((n,), ``skip_boost`` (n, V));
+        without them every particle starts a fresh ledger.
         """
         context = {"T_fixed": T_fixed, "step_hint": step_hint}
         n = T.shape[0]
         if n == 0 or not (np.isfinite(dt) and dt > 0):
             return self._named(self.resolved.advance(T, radius, bc, dt, **context))
         start = time.perf_counter()
-        used = np.zeros(n) if accuracy_used is None else accuracy_used
-        skipped = np.zeros(n) if skipped_time is None else skipped_time
-        skip, rates, held, counters = self._plan(T, radius, bc, dt, T_fixed, used, skipped)
+        for name, (shape, initial) in self.ledger_specs.items():
+            if ledger.get(name) is None:
+                ledger[name] = np.full((n, *shape), initial)
+        used, skipped = ledger["accuracy_used"], ledger["skipped_time"]
+        skip, rates, held, counters = self._plan(T, radius, bc, dt, T_fixed, ledger)
         resolve = np.flatnonzero(~skip)
         k = n - resolve.size
         if k == 0:                                  # nothing to skip: the whole batch
@@ -154,14 +185,19 @@ class EquilibriumSkipIntegrator(BatchIntegrator):
         return StepReport(self.name, ok, Q, methods, counters, time.perf_counter() - start,
                           messages, extra)
 
-    def _plan(self, T, radius, bc, dt, T_fixed, used, skipped):
+    def _plan(self, T, radius, bc, dt, T_fixed, ledger):
         """Which particles to skip; the weighted drift rates d (1/s); the rest, the counters.
 
         The rest: the quadrature rates at the held state (n, n_quad: surface heat flow W,
-        reaction heat W, gas inflows kmol/s).
+        reaction heat W, gas inflows kmol/s). The growth bound of a held state is kept in
+        the ledger with the state's signature (a fixed weighted sum of its values, plus
+        the radius) and reused while the signature is the same: it is computed without
+        the surface's film and radiation terms, which only add negative amounts to the
+        diagonal, so it holds whatever ``h`` and ``k_mass`` the later steps bring.
         """
         model = self.model
         n = T.shape[0]
+        used, skipped = ledger["accuracy_used"], ledger["skipped_time"]
         Y = T.reshape(n, model.n_nodes, model.n_vars)
         batch = model.prepare(radius, bc, model.start_temperature(T, T_fixed))
         with np.errstate(all="ignore"):
@@ -173,18 +209,35 @@ class EquilibriumSkipIntegrator(BatchIntegrator):
             candidate = used + DRIFT_MARGIN * d * dt <= 1.0
         skip = np.zeros(n, bool)
         rows = np.flatnonzero(candidate)
+        fresh = rows[:0]
         if rows.size:
-            whole = rows.size == n
-            sub = batch if whole else batch.take(rows)
-            diag, lower, upper, _ = model.jacobian(Y if whole else Y[rows], sub)
-            w, a = (w, a) if whole else (w[rows], a[rows])
+            signature = T[rows] @ self._probe + radius[rows]
+            fresh = rows[~((ledger["skip_signature"][rows] == signature)
+                           & (ledger["skip_growth"][rows] >= 0.0))]
+            if fresh.size:
+                self._growth(Y, batch, w, a, fresh, ledger)
+                ledger["skip_signature"][fresh] = T[fresh] @ self._probe + radius[fresh]
+            mu, beta = ledger["skip_growth"][rows], ledger["skip_boost"][rows]
             with np.errstate(all="ignore"):
-                beta = one_way_boosts(diag, w, a)
-                mu = weighted_growth(diag, lower, upper, w * beta[:, None, :])
-                d[rows] = (a * beta).max(axis=1)           # the drift in those weights
-                skip[rows] = (np.maximum(mu, 0.0) * (skipped[rows] + dt) <= GROWTH_MAX) & (
+                d[rows] = (a[rows] * beta).max(axis=1)    # the drift in those weights
+                skip[rows] = (mu * (skipped[rows] + dt) <= GROWTH_MAX) & (
                     used[rows] + DRIFT_MARGIN * d[rows] * dt <= 1.0)
-        return skip, d, quad, {"skipped": int(skip.sum()), "candidates": int(rows.size)}
+        return skip, d, quad, {"skipped": int(skip.sum()), "candidates": int(rows.size),
+                               "growth_bounds": int(fresh.size)}
+
+    def _growth(self, Y, batch, w, a, rows, ledger) -> None:
+        """The growth bound (>= 0) and the weights' factors of ``rows``, into the ledger."""
+        whole = rows.size == Y.shape[0]
+        sub = batch if whole else batch.take(rows)
+        inner = replace(sub, surface_coeff=np.zeros_like(sub.surface_coeff), radiation=None)
+        diag, lower, upper, _ = self.model.jacobian(Y if whole else Y[rows], inner)
+        w, a = (w, a) if whole else (w[rows], a[rows])
+        with np.errstate(all="ignore"):
+            size = np.abs(diag)
+            beta = one_way_boosts(diag, w, a, size)
+            mu = weighted_growth(diag, lower, upper, w * beta[:, None, :], size)
+        ledger["skip_growth"][rows] = np.where(np.isfinite(mu), np.maximum(mu, 0.0), np.inf)
+        ledger["skip_boost"][rows] = beta
 
     def _named(self, report: StepReport, wall: float | None = None) -> StepReport:
         """``report`` as this integrator's (its methods say who did the work)."""
