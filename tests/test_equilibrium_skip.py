@@ -7,6 +7,8 @@ same scene fully resolved by rosenbrock.
 
 from __future__ import annotations
 
+import copy
+
 import numpy as np
 import pytest
 import stiff_cases as sc
@@ -204,3 +206,52 @@ def test_checkpoint_keeps_the_ledger_and_continues_bit_for_bit(tmp_path):
             np.testing.assert_array_equal(ra[name], rb[name])
     plain = restore_system(tmp_path / "a.npz", integrator="rosenbrock")   # no ledger there
     assert "accuracy_used" not in plain.store.extra_names
+
+
+def test_isothermal_scene_skips_within_the_concentration_target():
+    """No heat equation: accuracy_concentration alone. A particle whose solid is used up
+    is skipped, one still reacting is not; both agree with the resolved run."""
+    data = sc.scene_mapping(**sc.TARGET_SCENE, heat=False, rtol=sc.RTOL_RUN,
+                            integrator="auto")
+    runs = {}
+    for target in (None, 1e-4):
+        d = copy.deepcopy(data)
+        if target:
+            d["solver"]["accuracy_concentration"] = target
+        s = ParticleSystem(Scene.from_dict(d))
+        s.add([0], sc.R_REF, 1250.0)                               # reacting
+        s.add([1], sc.R_REF, 1250.0, c_initial=np.zeros((1, 2)))   # used up
+        got, skipped = [], {0: 0, 1: 0}
+        for _ in range(40):
+            before = s.store.extra("skipped_time").copy() if target else None
+            res = s.advance([0, 1], 1e-3, outputs=["conversion", "c_mean"])
+            got.append(res.outputs)
+            if target:
+                after = s.store.extra("skipped_time")
+                for row, pid in enumerate(s.store.ids.tolist()):
+                    skipped[pid] += int(after[row] > before[row])
+        runs[target] = got, skipped
+    (got, skipped), (ref, _) = runs[1e-4], runs[None]
+    assert skipped[1] == 40 and skipped[0] == 0
+    for a, b in zip(got, ref, strict=True):
+        np.testing.assert_allclose(a["conversion"], b["conversion"], atol=1e-5)
+        np.testing.assert_allclose(a["c_mean"], b["c_mean"], atol=1e-4)
+
+
+def test_the_growth_bound_is_recomputed_when_the_state_radius_or_held_temperature_changes():
+    s = ParticleSystem(Scene.from_dict(mapping()))
+    integ = s.integrator
+    rng = np.random.default_rng(3)
+    T = rng.uniform(300.0, 900.0, (4, s.model.n_nodes * s.model.n_vars))
+    radius = np.full(4, 1e-3)
+    rows = np.arange(4)
+    base = integ._signature(T, radius, None, rows)
+    T2 = T.copy()
+    T2[2, 17] += 1e-9                                   # one value of one particle
+    assert (integ._signature(T2, radius, None, rows) != base).tolist() == [0, 0, 1, 0]
+    assert (integ._signature(T, radius * (1 + 1e-12), None, rows) != base).all()
+    held = rng.uniform(300.0, 900.0, (4, s.model.n_nodes))
+    held2 = held.copy()
+    held2[0, 3] += 1e-6
+    assert (integ._signature(T, radius, held2, rows)
+            != integ._signature(T, radius, held, rows)).tolist() == [1, 0, 0, 0]

@@ -48,6 +48,8 @@ from parscale.server.integrators.rosenbrock import RosenbrockIntegrator
 GROWTH_MAX = 0.1
 #: What a skipped step adds to the ledger, per unit of ``d dt``: (e^0.1 - 1) / 0.1.
 DRIFT_MARGIN = float(np.expm1(GROWTH_MAX) / GROWTH_MAX)
+#: The weight of ln(radius) in a state's signature (see ``_signature``).
+SIGNATURE_RADIUS = 1e4
 #: The largest factor :func:`one_way_boosts` puts on a variable's weight.
 MAX_BOOST = 1e8
 #: The per-particle ledger (store arrays and their initial values): the fraction of the
@@ -129,8 +131,10 @@ class EquilibriumSkipIntegrator(BatchIntegrator):
             accuracy[0] = float(solver.accuracy)
         self.accuracy = accuracy           # per variable: K, then kmol/m^3
         #: the signature's weights: a fixed pseudo-random vector over a particle's state
-        self._probe = np.random.default_rng(20261221).uniform(
-            0.5, 1.5, model.n_nodes * model.n_vars)
+        probe = np.random.default_rng(20261221).uniform(0.5, 1.5, model.n_nodes *
+                                                           (model.n_vars + 1))
+        self._probe = probe[:model.n_nodes * model.n_vars]
+        self._probe_T = probe[model.n_nodes * model.n_vars:]  # held T of isothermal scenes
 
     @property
     def ledger_specs(self) -> dict[str, tuple[tuple[int, ...], float]]:
@@ -211,12 +215,13 @@ class EquilibriumSkipIntegrator(BatchIntegrator):
         rows = np.flatnonzero(candidate)
         fresh = rows[:0]
         if rows.size:
-            signature = T[rows] @ self._probe + radius[rows]
-            fresh = rows[~((ledger["skip_signature"][rows] == signature)
-                           & (ledger["skip_growth"][rows] >= 0.0))]
+            signature = self._signature(T, radius, T_fixed, rows)
+            stale = ~((ledger["skip_signature"][rows] == signature)
+                      & (ledger["skip_growth"][rows] >= 0.0))
+            fresh = rows[stale]
             if fresh.size:
                 self._growth(Y, batch, w, a, fresh, ledger)
-                ledger["skip_signature"][fresh] = T[fresh] @ self._probe + radius[fresh]
+                ledger["skip_signature"][fresh] = signature[stale]
             mu, beta = ledger["skip_growth"][rows], ledger["skip_boost"][rows]
             with np.errstate(all="ignore"):
                 d[rows] = (a[rows] * beta).max(axis=1)    # the drift in those weights
@@ -224,6 +229,20 @@ class EquilibriumSkipIntegrator(BatchIntegrator):
                     used[rows] + DRIFT_MARGIN * d[rows] * dt <= 1.0)
         return skip, d, quad, {"skipped": int(skip.sum()), "candidates": int(rows.size),
                                "growth_bounds": int(fresh.size)}
+
+    def _signature(self, T, radius, T_fixed, rows) -> np.ndarray:
+        """What the growth bound of ``rows`` depends on, in one number each (n_rows,).
+
+        A fixed pseudo-random weighted sum of the state, plus ``1e4 ln R`` (a relative
+        change of the radius moves it by ``1e4`` times as much, far above the sum's
+        round-off) and, in an isothermal scene, a weighted sum of the held temperatures
+        (its reactions follow them). A change of the state below the sum's resolution
+        (~1e-16 of it) changes the bound by about as little.
+        """
+        signature = T[rows] @ self._probe + SIGNATURE_RADIUS * np.log(radius[rows])
+        if T_fixed is not None:
+            signature += T_fixed[rows] @ self._probe_T
+        return signature
 
     def _growth(self, Y, batch, w, a, rows, ledger) -> None:
         """The growth bound (>= 0) and the weights' factors of ``rows``, into the ledger."""
