@@ -107,6 +107,20 @@ def drive(systems, n, steps, T_fluid, h_fluid, h_spread=0.0, seed=0):
     return outs
 
 
+def ratios(walls: dict, cpus: dict) -> dict:
+    """Per repeat auto / resolved, wall and CPU, and the wall ratios' median."""
+    ratio = [a / b for a, b in zip(walls["auto"], walls["resolved"], strict=True)]
+    cpu_ratio = [a / b for a, b in zip(cpus["auto"], cpus["resolved"], strict=True)]
+    return {"walls": walls, "cpus": cpus, "ratio": ratio, "cpu_ratio": cpu_ratio,
+            "median_ratio": summary(ratio)["median"]}
+
+
+def log_repeat(clock: Clock, what: str, r: int, repeats: int, walls: dict) -> None:
+    """One progress line: the repeat's cost per particle-step, resolved and auto."""
+    clock.log(f"{what} repeat {r + 1}/{repeats}: resolved {format_time(walls['resolved'][-1])}"
+              f", auto {format_time(walls['auto'][-1])} per particle-step")
+
+
 def measure(scene: str, n: int, steps: int, repeats: int, clock: Clock) -> dict:
     """Repeats of the resolved and the auto run of one scene, with the same data."""
     walls = {"resolved": [], "auto": []}
@@ -125,14 +139,10 @@ def measure(scene: str, n: int, steps: int, repeats: int, clock: Clock) -> dict:
         dev = max(dev, max(np.abs(out["auto"][2][k] - out["resolved"][2][k]).max()
                            for k in out["auto"][2]))
         methods = {"resolved": out["resolved"][3], "auto": out["auto"][3]}
-        clock.log(f"{scene} repeat {r + 1}/{repeats}: resolved "
-                  f"{format_time(walls['resolved'][-1])}, auto {format_time(walls['auto'][-1])}"
-                  " per particle-step")
-    ratio = [a / b for a, b in zip(walls["auto"], walls["resolved"], strict=True)]
-    cpu_ratio = [a / b for a, b in zip(cpus["auto"], cpus["resolved"], strict=True)]
-    med = summary(ratio)["median"]
-    return {"walls": walls, "cpus": cpus, "ratio": ratio, "cpu_ratio": cpu_ratio,
-            "median_ratio": med, "max_deviation_K": dev, "methods": methods, "steps": steps,
+        log_repeat(clock, scene, r, repeats, walls)
+    result = ratios(walls, cpus)
+    med = result["median_ratio"]
+    return {**result, "max_deviation_K": dev, "methods": methods, "steps": steps,
             "repeats": repeats,
             "verdict": "PASS" if med <= TARGET_RATIO and dev <= ACCURACY else "FAIL"}
 
@@ -182,17 +192,12 @@ def measure_reactive(n: int, steps: int, repeats: int, clock: Clock,
         for a, b in zip(trace["auto"], trace["resolved"], strict=True):
             dev_T = max(dev_T, float(np.abs(a["T_centre"] - b["T_centre"]).max()))
             dev_c = max(dev_c, float(np.abs(a["conversion"] - b["conversion"]).max()))
-        clock.log(f"reactive ({igniting:.0%} igniting) repeat {r + 1}/{repeats}: resolved "
-                  f"{format_time(walls['resolved'][-1])}, auto {format_time(walls['auto'][-1])}"
-                  " per particle-step")
-    ratio = [a / b for a, b in zip(walls["auto"], walls["resolved"], strict=True)]
-    cpu_ratio = [a / b for a, b in zip(cpus["auto"], cpus["resolved"], strict=True)]
-    med = summary(ratio)["median"]
+        log_repeat(clock, f"reactive ({igniting:.0%} igniting)", r, repeats, walls)
+    result = ratios(walls, cpus)
     within = dev_T <= ACCURACY and dev_c * sc.C_SOLID <= ACCURACY_CONCENTRATION
-    return {"walls": walls, "cpus": cpus, "ratio": ratio, "cpu_ratio": cpu_ratio,
-            "median_ratio": med, "max_deviation_K": dev_T, "max_deviation_conversion": dev_c,
+    return {**result, "max_deviation_K": dev_T, "max_deviation_conversion": dev_c,
             "methods": methods, "steps": steps, "repeats": repeats, "igniting": igniting,
-            "verdict": "PASS" if med <= TARGET_RATIO and within else "FAIL"}
+            "within": within}
 
 
 def main(argv=None) -> int:
@@ -248,13 +253,13 @@ def main(argv=None) -> int:
             f"steps x {res['repeats']} repeats.",
             markdown_table(["run", "min", "median", "max", "CPU median"], rows),
             f"reactive, {share:.0%} igniting: auto / resolved median {res['median_ratio']:.3f} "
-            f"(wall), {summary(res['cpu_ratio'])['median']:.3f} (CPU); target <= "
-            f"{TARGET_RATIO} (the issue's, set for the heat scene). Max deviation from the "
+            f"(wall), {summary(res['cpu_ratio'])['median']:.3f} (CPU); the issue sets no "
+            "target for reactive scenes (its 0.6 is the heat scene's). Max deviation from the "
             f"resolved run over every step: T_centre {res['max_deviation_K']:.3g} K (target "
             f"{ACCURACY} K), conversion {res['max_deviation_conversion']:.3g} (target "
-            f"{ACCURACY_CONCENTRATION / sc.C_SOLID:g}). Methods: resolved "
-            f"{res['methods']['resolved']}, auto {res['methods']['auto']}. "
-            f"**{res['verdict']}**"]
+            f"{ACCURACY_CONCENTRATION / sc.C_SOLID:g}): "
+            f"**{'within' if res['within'] else 'NOT within'} the targets**. Methods: "
+            f"resolved {res['methods']['resolved']}, auto {res['methods']['auto']}."]
     results.update({f"reactive {share:.0%} igniting": res for share, res in reactive.items()})
     sections.append("Machine: " + json.dumps(machine_info(("numpy", "scipy", "scikit-sundae"),
                                                           ROOT)))
