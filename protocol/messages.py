@@ -417,9 +417,9 @@ OPS: dict[Op, OpSpec] = _ops(
                                "species and `solver.accuracy_concentration`: `target` (K, "
                                "with a heat equation), `target_concentration` (kmol/m^3), "
                                "`used_max` and `used_mean` (the fraction of the targets the "
-                               "particles' skipping has used: a bound on the error it left "
-                               "in them), `skipping` (particles skipped in their last "
-                               "step)"))),
+                               "particles' skipping has used: a bound on the local errors "
+                               "it left, each run of skipped steps' when it ended), "
+                               "`skipping` (particles skipped in their last step)"))),
     OpSpec(Op.PING, "Liveness check; changes nothing."),
     OpSpec(Op.SHUTDOWN, "Ask the server to stop after replying."),
     OpSpec(Op.ATTACH, "Share a memory segment with the server (same machine, same user): "

@@ -132,6 +132,9 @@ ARRAYS: dict[str, ArraySpec] = {
                                       "`solver.accuracy_concentration`: the signature of the "
                                       "state the growth bound holds for (0 if absent)",
                                       required=False),
+    "state.skip_radius": ArraySpec("<f8", "(n,)", "m", "`auto` in a scene with species and "
+                                   "`solver.accuracy_concentration`: the radius the growth "
+                                   "bound holds for (0 if absent)", required=False),
     "state.skip_boost": ArraySpec("<f8", "(n,V)", "1", "`auto` in a scene with species and "
                                   "`solver.accuracy_concentration`: the factors on the "
                                   "weights of the state's V variables the growth bound was "
@@ -352,7 +355,7 @@ def read_checkpoint(path: str | os.PathLike) -> Checkpoint:
                    for b in boundary}}
     for name in ("state.E_resize", "state.accuracy_spent", "state.episode_error",
                  "state.accuracy_used", "state.skipped_time", "state.skip_growth",
-                 "state.skip_signature"):
+                 "state.skip_signature", "state.skip_radius"):
         if name in members:               # absent from files written before they existed
             expected[name] = (n,)
     if "state.skip_boost" in members and chem is not None:

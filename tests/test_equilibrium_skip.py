@@ -16,6 +16,7 @@ from parscale.protocol.errors import ParscaleError
 from parscale.server.checkpoint import restore_system, write_checkpoint
 from parscale.server.integrators.equilibrium import (
     GROWTH_MAX,
+    MAX_SKIP_GROWTH,
     one_way_boosts,
     weighted_growth,
 )
@@ -110,7 +111,7 @@ def test_weighted_growth_bounds_every_eigenvalue(rng):
         A = W @ J @ np.linalg.inv(W)
         row = np.diag(A) + np.abs(A).sum(axis=1) - np.abs(np.diag(A))
         assert mu[p] == pytest.approx(row.max(), rel=1e-12)
-    beta = one_way_boosts(diag, w, rng.uniform(0.0, 1.0, (n, v)))     # still a bound
+    beta = one_way_boosts(diag, lower, upper, w, rng.uniform(0.0, 1.0, (n, v)))  # a bound
     assert (beta >= 1.0).all()
     boosted = weighted_growth(diag, lower, upper, w * beta[:, None, :])
     assert np.isfinite(boosted).all()
@@ -132,7 +133,7 @@ def test_one_way_coupling_gets_a_tight_bound():
     diag[:, 0, 1, 1] = -g                           # the centre has one neighbour
     w = np.ones((1, m, 2))
     assert weighted_growth(diag, lower, upper, w)[0] == pytest.approx(k)
-    beta = one_way_boosts(diag, w, np.array([[1e-9, 1e-3]]))   # S's drift: tiny
+    beta = one_way_boosts(diag, lower, upper, w, np.array([[1e-9, 1e-3]]))  # S: tiny drift
     assert beta[0, 0] > 1e4 and beta[0, 1] == 1.0
     assert weighted_growth(diag, lower, upper, w * beta[:, None, :])[0] <= 1e-2
 
@@ -172,24 +173,27 @@ def test_new_boundary_data_resume_integration():
     assert s.store.extra("skipped_time")[0] == 0.0
 
 
-def test_a_self_heating_particle_keeps_within_loose_targets():
-    """Loose targets (20 K, 10 kmol/m^3) on a particle in gas at its own 1000 K whose
-    reaction heats it slowly: skipping is refused once its growth bound times the time
-    skipped in a row would pass GROWTH_MAX, so the skipped run stays within the
-    targets of the resolved one (measured: 12.4 K at most over 0.6 s; 19 of 600
-    candidate steps skipped)."""
+def test_a_particle_that_can_run_away_is_never_skipped():
+    """Loose targets (2 K, 1 kmol/m^3) on a particle in gas at its own 1050 K whose reaction
+    heats it slowly until it ignites (step ~110): its drift is small enough to make it a
+    candidate at many steps before, but its growth bound exceeds MAX_SKIP_GROWTH, so it is never
+    held: the run equals the resolved one. (A reviewer showed that without that cap a
+    skipped run, within its ledger before ignition, deviated 7.6 K afterwards: ignition
+    amplifies what skipping left.)"""
     out = {}
-    for accuracy in (None, 20.0):
-        data = mapping(accuracy, None if accuracy is None else 10.0)
+    for accuracy in (None, 2.0):
+        data = mapping(accuracy, None if accuracy is None else 1.0)
         s = ParticleSystem(Scene.from_dict(data))
-        s.add([0], sc.R_REF, 1000.0)
-        out[accuracy] = np.array([s.advance([0], 1e-3, {"T_fluid": [1000.0]},
+        s.add([0], sc.R_REF, 1050.0)
+        out[accuracy] = np.array([s.advance([0], 1e-3, {"T_fluid": [1050.0]},
                                             outputs=["T_centre"]).outputs["T_centre"][0]
-                                  for _ in range(600)])
+                                  for _ in range(300)])
         if accuracy is not None:
             totals = s.integrator.totals
-            assert 0 < totals["skipped"] < totals["candidates"]   # the guard refused some
-    assert np.abs(out[20.0] - out[None]).max() <= 20.0
+            assert totals["candidates"] > 50 and totals["skipped"] == 0   # measured: 96
+            assert (s.store.extra("skip_growth") > MAX_SKIP_GROWTH).all()
+    assert out[None].max() > 1050.0 + 250.0                 # it does ignite
+    np.testing.assert_array_equal(out[2.0], out[None])
     assert GROWTH_MAX == 0.1
 
 
@@ -200,7 +204,9 @@ def test_checkpoint_keeps_the_ledger_and_continues_bit_for_bit(tmp_path):
     write_checkpoint(tmp_path / "a.npz", a)
     b = restore_system(tmp_path / "a.npz")
     assert b.integrator.name == "auto"
-    np.testing.assert_array_equal(b.store.extra("accuracy_used"), a.store.extra("accuracy_used"))
+    for name in ("accuracy_used", "skipped_time", "skip_growth", "skip_signature",
+                 "skip_radius", "skip_boost"):
+        np.testing.assert_array_equal(b.store.extra(name), a.store.extra(name))
     for ra, rb in zip(run(a, Tf, 20)[0], run(b, Tf, 20)[0], strict=True):
         for name in OUTPUTS:
             np.testing.assert_array_equal(ra[name], rb[name])
@@ -238,20 +244,35 @@ def test_isothermal_scene_skips_within_the_concentration_target():
         np.testing.assert_allclose(a["c_mean"], b["c_mean"], atol=1e-4)
 
 
-def test_the_growth_bound_is_recomputed_when_the_state_radius_or_held_temperature_changes():
+def test_the_growth_bound_is_recomputed_when_the_state_or_held_temperature_changes():
     s = ParticleSystem(Scene.from_dict(mapping()))
     integ = s.integrator
     rng = np.random.default_rng(3)
     T = rng.uniform(300.0, 900.0, (4, s.model.n_nodes * s.model.n_vars))
     radius = np.full(4, 1e-3)
     rows = np.arange(4)
-    base = integ._signature(T, radius, None, rows)
+    w = np.broadcast_to(1.0 / integ.accuracy, (4, s.model.n_nodes, s.model.n_vars))
+    base = integ._signature(T, w, radius, None, rows)
     T2 = T.copy()
-    T2[2, 17] += 1e-9                                   # one value of one particle
-    assert (integ._signature(T2, radius, None, rows) != base).tolist() == [0, 0, 1, 0]
-    assert (integ._signature(T, radius * (1 + 1e-12), None, rows) != base).all()
+    T2[2, 17] += 1e-3 * 1e-4             # a thousandth of the concentration target, one node
+    assert (integ._signature(T2, w, radius, None, rows) != base).tolist() == [0, 0, 1, 0]
     held = rng.uniform(300.0, 900.0, (4, s.model.n_nodes))
     held2 = held.copy()
     held2[0, 3] += 1e-6
-    assert (integ._signature(T, radius, held2, rows)
-            != integ._signature(T, radius, held, rows)).tolist() == [1, 0, 0, 0]
+    assert (integ._signature(T, w, radius, held2, rows)
+            != integ._signature(T, w, radius, held, rows)).tolist() == [1, 0, 0, 0]
+
+
+def test_the_growth_bound_is_kept_while_the_held_state_stays_and_renewed_when_it_changes():
+    """A burnt-out particle: its growth bound is computed at the first step, reused at the
+    next (the held state and radius are the same), and computed again after the DEM sends
+    a new radius (the remapped profile is as flat, so only the radius tells)."""
+    s = ParticleSystem(Scene.from_dict(mapping()))
+    s.add([0], sc.R_REF, 1250.0, c_initial=np.zeros((1, 2)))
+    counts = []
+    for bc in ({}, {}, {"radius": [1.1 * sc.R_REF]}, {}):
+        res = s.advance([0], 1e-3, {"T_fluid": [1250.0], **bc})
+        assert res.report.methods == {"skipped": 1}
+        counts.append(res.report.counters["growth_bounds"])
+    assert counts == [1, 0, 1, 0]
+    assert s.store.extra("skip_radius")[0] == pytest.approx(1.1 * sc.R_REF)

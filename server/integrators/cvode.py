@@ -100,7 +100,8 @@ class CvodeIntegrator(BatchIntegrator):
         self._add_totals({k: v for k, v in counters.items() if k not in report.counters})
         still = set(rows[~retry.ok].tolist())
         messages = [m for m in report.messages if message_row(m) in still | {None}]
-        messages += [m.replace(":", f": {name} retry:", 1) for m in retry.messages]
+        messages += [m.replace(":", f": {name} retry:", 1) if message_row(m) is not None
+                     else f"{name} retry: {m}" for m in retry.messages]
         return StepReport(report.method, ok, q, methods, counters,
                           report.wall_time + retry.wall_time, messages, extra, {})
 

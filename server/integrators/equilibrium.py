@@ -3,35 +3,41 @@
 With ``solver.accuracy_concentration`` (kmol/m^3; and ``solver.accuracy`` in K when the
 scene has a heat equation) a particle is *skipped* for a step (its state held, its time
 advanced, its surface flows and reaction heat reported as they are at the held state)
-when the step cannot move it by more than the room left in its ledger. Three checks, in
-units of the targets (weights ``w = 1 / accuracy`` on each potential: T in K, gas per
-m^3 of pore gas, solids and liquids per m^3 of particle):
+when holding it cannot leave more than the room in its ledger. Three checks, in units of
+the targets (weights ``w = 1 / accuracy`` on each potential: T in K, gas per m^3 of pore
+gas, solids and liquids per m^3 of particle):
 
 * **drift**: one right-hand side at the held state with the step's data; its largest
   weighted rate ``d`` (1/s). Holding the state for ``dt`` leaves out ``d dt`` of the
   targets as long as the rates stay what they are.
-* **growth**: they do, to 5 %, while the weighted logarithmic norm of the Jacobian,
-  ``mu = max_i (J_ii + sum_{j != i} |J_ij| w_i / w_j)`` (an upper bound on how fast any
-  perturbation grows in the weighted max norm), times the particle's time skipped in a
-  row stays at most :data:`GROWTH_MAX`: the drift is then at most
-  ``(e^x - 1) / x <= 1.052`` times ``d t``. Conduction and diffusion add nothing to
-  ``mu`` (their rows sum to 0 or less), so this refuses exactly the particles whose
-  reactions could run away, such as an exothermic one with reactant left, even while
-  their rates are still small. Checked only for the particles the drift lets through.
-  Any positive weights give a valid bound, so a variable that drives others without
-  being driven back (the solid of a burnt-out particle, which only decays) is weighted
-  up (:func:`one_way_boosts`) until its own row or its drift would say otherwise; the
-  drift ``d`` and the ledger then use the same weights.
+* **growth**: they stay so, to ``e^0.1``, while the weighted logarithmic norm of the
+  Jacobian, ``mu = max_i (J_ii + sum_{j != i} |J_ij| w_i / w_j)`` (an upper bound on how
+  fast any perturbation grows in the weighted max norm), times the particle's time
+  skipped in a row stays at most :data:`GROWTH_MAX`; and a particle whose ``mu`` exceeds
+  :data:`MAX_SKIP_GROWTH` is not skipped at all: its dynamics could amplify what skipping
+  leaves (a reaction that can run away, such as an exothermic one with reactant left,
+  even while its rates are still small). Conduction and diffusion add nothing to ``mu``
+  (their rows sum to 0 or less). Any positive weights give a valid bound, so a variable
+  that drives others without being driven back (the solid of a burnt-out particle, which
+  only decays) is weighted up (:func:`one_way_boosts`) where that lowers the bound; the
+  drift ``d`` and the ledger then use the same weights. The bound of a held state is kept
+  (see :meth:`EquilibriumSkipIntegrator._plan`); a new one starts a new run.
 * **ledger**: ``accuracy_used`` (per particle, a fraction of the targets) adds
   :data:`DRIFT_MARGIN` ``d dt`` for every skipped step and is never refunded; a step is
   skipped only if it stays at most 1. ``skipped_time`` (s) is the time skipped in a row;
   a resolved step resets it.
 
-So what skipping leaves in a particle's state is bounded by ``accuracy_used`` times the
-targets (``stats`` reports it). A particle in equilibrium (flat at the gas temperature and
-composition, its reactions at rest) has ``d`` near 0 and is skipped until its data
-change: a new ``T_fluid`` gives a large ``d`` at once. The other particles are stepped by
-``rosenbrock`` as one sub-batch.
+So ``accuracy_used`` times the targets bounds the sum of what each run of skipped steps
+left in the particle when the run ended (``stats`` reports it): a local error, like an
+integrator's tolerance, which the particle's dynamics then carry on as they carry any
+perturbation (the growth cap keeps skipping to particles whose dynamics amplify it by at
+most ``e^(MAX_SKIP_GROWTH t)``). A particle in equilibrium (flat at the gas temperature
+and composition, its reactions at rest) has ``d`` near 0 and is skipped until its data
+change: a new ``T_fluid`` gives a large ``d`` at once. Data that keep changing by a little
+(a DEM's gas temperature) fill the ledger by a little each step; once it is full the
+particle is resolved from then on. The energy and mole balances of a skipped particle hold
+to within what its ledger says (it reports the held state's flows). The other particles
+are stepped by ``rosenbrock`` as one sub-batch.
 """
 
 from __future__ import annotations
@@ -44,20 +50,23 @@ from parscale.server.integrators.base import BatchIntegrator, StepReport, StepRe
 from parscale.server.integrators.common import advance_rows
 from parscale.server.integrators.rosenbrock import RosenbrockIntegrator
 
-#: The skipped time in a row times the growth bound stays below this: drift <= 1.052 d t.
+#: The skipped time in a row times the growth bound stays below this.
 GROWTH_MAX = 0.1
-#: What a skipped step adds to the ledger, per unit of ``d dt``: (e^0.1 - 1) / 0.1.
-DRIFT_MARGIN = float(np.expm1(GROWTH_MAX) / GROWTH_MAX)
-#: The weight of ln(radius) in a state's signature (see ``_signature``).
-SIGNATURE_RADIUS = 1e4
+#: What a skipped step adds to the ledger, per unit of ``d dt``: e^0.1, the most the
+#: run's later steps can amplify what this one left.
+DRIFT_MARGIN = float(np.exp(GROWTH_MAX))
+#: Particles whose growth bound exceeds this (1/s) are never skipped.
+MAX_SKIP_GROWTH = 1.0
+#: What the ledger stores for a growth bound that is not finite (a finite checkpoint).
+NO_BOUND = 1e300
 #: The largest factor :func:`one_way_boosts` puts on a variable's weight.
 MAX_BOOST = 1e8
 #: The per-particle ledger (store arrays and their initial values): the fraction of the
 #: targets skipping has used, the time skipped in a row (s); and the growth bound of the
-#: held state (1/s, -1: none), the state's signature it holds for, and the weights'
-#: factors (per variable) it was computed with.
+#: held state (1/s, -1: none), the state's signature and the radius (m) it holds for, and
+#: the weights' factors (per variable) it was computed with.
 LEDGER_STATE = {"accuracy_used": 0.0, "skipped_time": 0.0, "skip_growth": -1.0,
-                "skip_signature": 0.0, "skip_boost": 1.0}
+                "skip_signature": 0.0, "skip_radius": 0.0, "skip_boost": 1.0}
 
 
 def cross_sums(size: np.ndarray, w: np.ndarray) -> np.ndarray:
@@ -91,8 +100,8 @@ def weighted_growth(diag: np.ndarray, lower: np.ndarray, upper: np.ndarray,
     return row.max(axis=(1, 2))
 
 
-def one_way_boosts(diag: np.ndarray, w: np.ndarray, a: np.ndarray,
-                   size: np.ndarray | None = None) -> np.ndarray:
+def one_way_boosts(diag: np.ndarray, lower: np.ndarray, upper: np.ndarray, w: np.ndarray,
+                   a: np.ndarray, size: np.ndarray | None = None) -> np.ndarray:
     """Per-variable factors (n, V) >= 1 on the weights that tighten :func:`weighted_growth`.
 
     Any positive weights give a valid bound; the target weights ``w`` (n, M, V) give a
@@ -100,13 +109,17 @@ def one_way_boosts(diag: np.ndarray, w: np.ndarray, a: np.ndarray,
     burnt-out particle (rate constant k) adds ``k`` to the gas and heat rows although it
     only decays. Weighting such a variable ``beta`` times more divides its column's terms
     by ``beta`` and multiplies its own row's cross terms by it, so ``beta`` goes up to
-    where that row still sums to at most 0 (``-J_vv`` over its cross terms, the least over
-    the nodes; 1 where ``J_vv >= 0``), to :data:`MAX_BOOST`, and to where its weighted
-    drift ``a`` (n, V), 1/s, reaches the particle's largest: the drift is not raised.
-    ``size``, if given, is ``abs(diag)``.
+    where that row, with its neighbour couplings (``lower``, ``upper``: same variable,
+    unchanged by a factor on all its nodes), still sums to at most 0 (what is left of
+    ``-J_vv`` after the neighbours, over its cross terms, the least over the nodes; 1
+    where nothing is left), to :data:`MAX_BOOST`, and to where its weighted drift ``a``
+    (n, V), 1/s, reaches the particle's largest: the drift is not raised. ``size``, if
+    given, is ``abs(diag)``.
     """
     idx = np.arange(diag.shape[-1])
-    own = diag[..., idx, idx]
+    own = diag[..., idx, idx].copy()
+    own[:, 1:] += np.abs(lower[:, 1:]) * (w[:, 1:] / w[:, :-1])
+    own[:, :-1] += np.abs(upper[:, :-1]) * (w[:, :-1] / w[:, 1:])
     cross = cross_sums(np.abs(diag) if size is None else size, w)
     with np.errstate(divide="ignore", invalid="ignore"):      # x / 0: no limit there
         room = np.where(own < 0.0, -own / cross, 1.0).min(axis=1)
@@ -194,8 +207,8 @@ class EquilibriumSkipIntegrator(BatchIntegrator):
 
         The rest: the quadrature rates at the held state (n, n_quad: surface heat flow W,
         reaction heat W, gas inflows kmol/s). The growth bound of a held state is kept in
-        the ledger with the state's signature (a fixed weighted sum of its values, plus
-        the radius) and reused while the signature is the same: it is computed without
+        the ledger with the state's signature (a fixed weighted sum of its values) and
+        its radius, and reused while both are the same: it is computed without
         the surface's film and radiation terms, which only add negative amounts to the
         diagonal, so it holds whatever ``h`` and ``k_mass`` the later steps bring.
         """
@@ -215,31 +228,36 @@ class EquilibriumSkipIntegrator(BatchIntegrator):
         rows = np.flatnonzero(candidate)
         fresh = rows[:0]
         if rows.size:
-            signature = self._signature(T, radius, T_fixed, rows)
+            with np.errstate(all="ignore"):
+                signature = self._signature(T, w, radius, T_fixed, rows)
             stale = ~((ledger["skip_signature"][rows] == signature)
+                      & (ledger["skip_radius"][rows] == radius[rows])
                       & (ledger["skip_growth"][rows] >= 0.0))
             fresh = rows[stale]
             if fresh.size:
                 self._growth(Y, batch, w, a, fresh, ledger)
                 ledger["skip_signature"][fresh] = signature[stale]
+                ledger["skip_radius"][fresh] = radius[fresh]
+                skipped[fresh] = 0.0                      # a new bound: a new run
             mu, beta = ledger["skip_growth"][rows], ledger["skip_boost"][rows]
             with np.errstate(all="ignore"):
                 d[rows] = (a[rows] * beta).max(axis=1)    # the drift in those weights
-                skip[rows] = (mu * (skipped[rows] + dt) <= GROWTH_MAX) & (
+                skip[rows] = (mu <= MAX_SKIP_GROWTH) & (
+                    mu * (skipped[rows] + dt) <= GROWTH_MAX) & (
                     used[rows] + DRIFT_MARGIN * d[rows] * dt <= 1.0)
         return skip, d, quad, {"skipped": int(skip.sum()), "candidates": int(rows.size),
                                "growth_bounds": int(fresh.size)}
 
-    def _signature(self, T, radius, T_fixed, rows) -> np.ndarray:
+    def _signature(self, T, w, radius, T_fixed, rows) -> np.ndarray:
         """What the growth bound of ``rows`` depends on, in one number each (n_rows,).
 
-        A fixed pseudo-random weighted sum of the state, plus ``1e4 ln R`` (a relative
-        change of the radius moves it by ``1e4`` times as much, far above the sum's
-        round-off) and, in an isothermal scene, a weighted sum of the held temperatures
-        (its reactions follow them). A change of the state below the sum's resolution
-        (~1e-16 of it) changes the bound by about as little.
+        A fixed pseudo-random weighted sum of the state in units of the targets (``w``,
+        (n, M, V)), so that a change of a thousandth of a target at one node moves it far
+        above its round-off, and, in an isothermal scene, of the held temperatures (its
+        reactions follow them). (The radius is kept as it is, ``skip_radius``.)
         """
-        signature = T[rows] @ self._probe + SIGNATURE_RADIUS * np.log(radius[rows])
+        scaled = T[rows] * w[rows].reshape(rows.size, -1)
+        signature = scaled @ self._probe
         if T_fixed is not None:
             signature += T_fixed[rows] @ self._probe_T
         return signature
@@ -253,9 +271,13 @@ class EquilibriumSkipIntegrator(BatchIntegrator):
         w, a = (w, a) if whole else (w[rows], a[rows])
         with np.errstate(all="ignore"):
             size = np.abs(diag)
-            beta = one_way_boosts(diag, w, a, size)
+            beta = one_way_boosts(diag, lower, upper, w, a, size)
             mu = weighted_growth(diag, lower, upper, w * beta[:, None, :], size)
-        ledger["skip_growth"][rows] = np.where(np.isfinite(mu), np.maximum(mu, 0.0), np.inf)
+            plain = weighted_growth(diag, lower, upper, w, size)
+            better = ~(mu <= plain)                      # the boosts did not help: none
+            beta[better] = 1.0
+            mu = np.where(better, plain, mu)
+        ledger["skip_growth"][rows] = np.where(np.isfinite(mu), np.maximum(mu, 0.0), NO_BOUND)
         ledger["skip_boost"][rows] = beta
 
     def _named(self, report: StepReport, wall: float | None = None) -> StepReport:
