@@ -23,7 +23,7 @@ from dataclasses import dataclass
 import numpy as np
 from parscale.protocol.errors import ErrorCode, ParscaleError
 from parscale.server.integrators.base import BatchIntegrator, StepReport, StepResult
-from parscale.server.integrators.common import check_class_keys
+from parscale.server.integrators.common import check_class_keys, prefixed
 from parscale.server.integrators.cvode import CvodeIntegrator
 from parscale.server.integrators.exact import ExactIntegrator
 from parscale.server.integrators.lumped import (
@@ -99,7 +99,7 @@ class _Combined:
         for name, count in report.methods.items():
             self.methods[name] = self.methods.get(name, 0) + count
         self.counters.update(report.counters if report.method == "auto" else
-                             {f"{report.method}.{k}": v for k, v in report.counters.items()})
+                             prefixed(report.method, report.counters))
         self.messages += [f"{m} (of the {what} sub-batch)" for m in report.messages]
 
     def report(self, start: float, known: dict[str, np.ndarray] | None = None) -> StepReport:

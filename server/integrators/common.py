@@ -82,6 +82,26 @@ def advance_rows(method, rows: np.ndarray, T: np.ndarray, radius: np.ndarray, bc
     return report
 
 
+def overlay_rows(rows: np.ndarray, sub, ok: np.ndarray, Q: np.ndarray,
+                 extra: np.ndarray | None, methods: dict[str, int]) -> None:
+    """Write the report ``sub`` of the sub-batch ``rows`` into a batch's arrays, in place.
+
+    ``ok``, ``Q`` (mean surface heat flow) and ``extra`` (further rates, or None) get the
+    sub-batch's values at ``rows``; its particles per method are added to ``methods``.
+    """
+    ok[rows] = sub.ok
+    Q[rows] = sub.Q_mean
+    if extra is not None:
+        extra[rows] = sub.extra
+    for name, count in sub.methods.items():
+        methods[name] = methods.get(name, 0) + count
+
+
+def prefixed(name: str, counters: dict[str, int]) -> dict[str, int]:
+    """A sub-integrator's counters under its name: ``{"name.key": value}``."""
+    return {f"{name}.{k}": v for k, v in counters.items()}
+
+
 def message_row(message: str) -> int | None:
     """The batch row a diagnostic names (``row N: ...``), or None."""
     hit = _ROW.match(message)

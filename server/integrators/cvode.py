@@ -41,7 +41,12 @@ from __future__ import annotations
 
 import numpy as np
 from parscale.server.integrators.base import BatchIntegrator, StepReport, StepResult
-from parscale.server.integrators.common import advance_rows, message_row
+from parscale.server.integrators.common import (
+    advance_rows,
+    message_row,
+    overlay_rows,
+    prefixed,
+)
 from parscale.server.integrators.rosenbrock import RosenbrockIntegrator
 from parscale.server.models.heat import Boundary
 from sksundae.cvode import CVODE
@@ -83,20 +88,13 @@ class CvodeIntegrator(BatchIntegrator):
         """
         rows = np.flatnonzero(~report.ok)
         retry = advance_rows(self.fallback, rows, T, radius, bc, dt, context)
-        ok = report.ok.copy()
-        ok[rows] = retry.ok
-        q = report.Q_mean.copy()
-        q[rows] = retry.Q_mean
-        extra = None
-        if report.extra is not None:
-            extra = report.extra.copy()
-            extra[rows] = retry.extra
+        ok, q = report.ok.copy(), report.Q_mean.copy()
+        extra = None if report.extra is None else report.extra.copy()
         methods = dict(report.methods)
-        for name, count in retry.methods.items():
-            methods[name] = methods.get(name, 0) + count
+        overlay_rows(rows, retry, ok, q, extra, methods)
         name = self.fallback.name
         counters = {**report.counters, "fallback": int(rows.size),
-                    **{f"{name}.{k}": v for k, v in retry.counters.items()}}
+                    **prefixed(name, retry.counters)}
         self._add_totals({k: v for k, v in counters.items() if k not in report.counters})
         still = set(rows[~retry.ok].tolist())
         messages = [m for m in report.messages if message_row(m) in still | {None}]

@@ -47,7 +47,7 @@ from dataclasses import replace
 
 import numpy as np
 from parscale.server.integrators.base import BatchIntegrator, StepReport, StepResult
-from parscale.server.integrators.common import advance_rows
+from parscale.server.integrators.common import advance_rows, overlay_rows, prefixed
 from parscale.server.integrators.rosenbrock import RosenbrockIntegrator
 
 #: The skipped time in a row times the growth bound stays below this.
@@ -84,20 +84,40 @@ def cross_sums(size: np.ndarray, w: np.ndarray) -> np.ndarray:
     return out
 
 
+def own_rows(diag: np.ndarray, lower: np.ndarray, upper: np.ndarray,
+             w: np.ndarray) -> np.ndarray:
+    """Each row's own diagonal entry plus its neighbour couplings, weighted, (n, M, V).
+
+    ``lower`` and ``upper`` (n, M, V) couple a node to its inner and outer neighbour (same
+    variable; entries 0 and M - 1 unused): ``|J_i,i-1| w_i / w_i-1`` and the like. A
+    factor on all nodes of a variable leaves them as they are.
+    """
+    idx = np.arange(diag.shape[-1])
+    row = diag[..., idx, idx].copy()
+    row[:, 1:] += np.abs(lower[:, 1:]) * (w[:, 1:] / w[:, :-1])
+    row[:, :-1] += np.abs(upper[:, :-1]) * (w[:, :-1] / w[:, 1:])
+    return row
+
+
 def weighted_growth(diag: np.ndarray, lower: np.ndarray, upper: np.ndarray,
                     w: np.ndarray, size: np.ndarray | None = None) -> np.ndarray:
     """Weighted logarithmic norm (max norm) of a block-tridiagonal Jacobian, 1/s, (n,).
 
     ``diag`` (n, M, V, V) are the diagonal blocks (row, column), ``lower`` and ``upper``
-    (n, M, V) a node's coupling to its inner and outer neighbour (same variable; entries
-    0 and M - 1 unused), ``w`` (n, M, V) > 0 the weights of the variables; ``size``, if
-    given, is ``abs(diag)``.
+    as for :func:`own_rows`, ``w`` (n, M, V) > 0 the weights of the variables; ``size``,
+    if given, is ``abs(diag)``.
     """
-    idx = np.arange(diag.shape[-1])
-    row = diag[..., idx, idx] + cross_sums(np.abs(diag) if size is None else size, w)
-    row[:, 1:] += np.abs(lower[:, 1:]) * (w[:, 1:] / w[:, :-1])
-    row[:, :-1] += np.abs(upper[:, :-1]) * (w[:, :-1] / w[:, 1:])
-    return row.max(axis=(1, 2))
+    size = np.abs(diag) if size is None else size
+    return (own_rows(diag, lower, upper, w) + cross_sums(size, w)).max(axis=(1, 2))
+
+
+def boosts(own: np.ndarray, cross: np.ndarray, a: np.ndarray) -> np.ndarray:
+    """:func:`one_way_boosts` from the rows' own parts and cross sums (n, M, V) each."""
+    with np.errstate(divide="ignore", invalid="ignore"):      # x / 0: no limit there
+        room = np.where(own < 0.0, -own / cross, 1.0).min(axis=1)
+        d = a.max(axis=1, keepdims=True)
+        cap = np.where(a > 0.0, d / a, MAX_BOOST)
+    return np.clip(np.fmin(room, cap), 1.0, MAX_BOOST)
 
 
 def one_way_boosts(diag: np.ndarray, lower: np.ndarray, upper: np.ndarray, w: np.ndarray,
@@ -109,23 +129,14 @@ def one_way_boosts(diag: np.ndarray, lower: np.ndarray, upper: np.ndarray, w: np
     burnt-out particle (rate constant k) adds ``k`` to the gas and heat rows although it
     only decays. Weighting such a variable ``beta`` times more divides its column's terms
     by ``beta`` and multiplies its own row's cross terms by it, so ``beta`` goes up to
-    where that row, with its neighbour couplings (``lower``, ``upper``: same variable,
-    unchanged by a factor on all its nodes), still sums to at most 0 (what is left of
-    ``-J_vv`` after the neighbours, over its cross terms, the least over the nodes; 1
-    where nothing is left), to :data:`MAX_BOOST`, and to where its weighted drift ``a``
-    (n, V), 1/s, reaches the particle's largest: the drift is not raised. ``size``, if
-    given, is ``abs(diag)``.
+    where that row, with its neighbour couplings (:func:`own_rows`), still sums to at
+    most 0 (what is left of ``-J_vv`` after the neighbours, over its cross terms, the
+    least over the nodes; 1 where nothing is left), to :data:`MAX_BOOST`, and to where its
+    weighted drift ``a`` (n, V), 1/s, reaches the particle's largest: the drift is not
+    raised. ``size``, if given, is ``abs(diag)``.
     """
-    idx = np.arange(diag.shape[-1])
-    own = diag[..., idx, idx].copy()
-    own[:, 1:] += np.abs(lower[:, 1:]) * (w[:, 1:] / w[:, :-1])
-    own[:, :-1] += np.abs(upper[:, :-1]) * (w[:, :-1] / w[:, 1:])
-    cross = cross_sums(np.abs(diag) if size is None else size, w)
-    with np.errstate(divide="ignore", invalid="ignore"):      # x / 0: no limit there
-        room = np.where(own < 0.0, -own / cross, 1.0).min(axis=1)
-        d = a.max(axis=1, keepdims=True)
-        cap = np.where(a > 0.0, d / a, MAX_BOOST)
-    return np.clip(np.fmin(room, cap), 1.0, MAX_BOOST)
+    size = np.abs(diag) if size is None else size
+    return boosts(own_rows(diag, lower, upper, w), cross_sums(size, w), a)
 
 
 class EquilibriumSkipIntegrator(BatchIntegrator):
@@ -184,7 +195,7 @@ class EquilibriumSkipIntegrator(BatchIntegrator):
         used[skip] += DRIFT_MARGIN * rates[skip] * dt
         skipped[skip] += dt
         if report is not None:
-            counters.update({f"{self.resolved.name}.{c}": v for c, v in report.counters.items()})
+            counters.update(prefixed(self.resolved.name, report.counters))
         self._add_totals(counters)
         if k == 0:
             report.counters = counters
@@ -192,15 +203,10 @@ class EquilibriumSkipIntegrator(BatchIntegrator):
         ok = np.ones(n, bool)
         Q, extra = held[:, 0].copy(), held[:, 1:].copy()     # skipped: the rates they hold
         methods = {"skipped": k}
-        messages: list[str] = []
         if report is not None:
-            ok[resolve] = report.ok
-            Q[resolve] = report.Q_mean
-            extra[resolve] = report.extra
-            methods.update(report.methods)
-            messages = report.messages
+            overlay_rows(resolve, report, ok, Q, extra, methods)
         return StepReport(self.name, ok, Q, methods, counters, time.perf_counter() - start,
-                          messages, extra)
+                          [] if report is None else report.messages, extra)
 
     def _plan(self, T, radius, bc, dt, T_fixed, ledger):
         """Which particles to skip; the weighted drift rates d (1/s); the rest, the counters.
@@ -271,12 +277,14 @@ class EquilibriumSkipIntegrator(BatchIntegrator):
         w, a = (w, a) if whole else (w[rows], a[rows])
         with np.errstate(all="ignore"):
             size = np.abs(diag)
-            beta = one_way_boosts(diag, lower, upper, w, a, size)
-            mu = weighted_growth(diag, lower, upper, w * beta[:, None, :], size)
-            plain = weighted_growth(diag, lower, upper, w, size)
-            better = ~(mu <= plain)                      # the boosts did not help: none
-            beta[better] = 1.0
-            mu = np.where(better, plain, mu)
+            own = own_rows(diag, lower, upper, w)        # the same under the boosts
+            cross = cross_sums(size, w)
+            plain = (own + cross).max(axis=(1, 2))
+            beta = boosts(own, cross, a)
+            mu = (own + cross_sums(size, w * beta[:, None, :])).max(axis=(1, 2))
+            worse = ~(mu <= plain)                       # the boosts did not help: none
+            beta[worse] = 1.0
+            mu = np.where(worse, plain, mu)
         ledger["skip_growth"][rows] = np.where(np.isfinite(mu), np.maximum(mu, 0.0), NO_BOUND)
         ledger["skip_boost"][rows] = beta
 
