@@ -116,6 +116,52 @@ class Propagator:
         return low > 1e-12 * bound
 
 
+def conserve(state: np.ndarray, q_mean: np.ndarray, q_size: np.ndarray,
+             capacity: np.ndarray, volume: np.ndarray, dt: float, free: int) -> None:
+    """Make each propagator's energy balance exact, in place.
+
+    For every input ``j`` of a class (a start node, ``u_s`` or ``q_source``) the energy
+    of the new state, ``sum_i C_i state[j, i]``, must equal the energy it started with
+    (``C_j`` for a node, 0 for an input) plus what enters over the step,
+    ``dt (q_mean[j] + [j = q_source] V)``. The eigendecomposition leaves a residual
+    of round-off; it is shared between the two sides in proportion to the squares of
+    the sizes of their terms (round-off is proportional to them: the least-squares
+    split; ``q_mean`` is a difference of terms of size ``q_size``): a
+    stiff particle (``lambda dt / (rho c R^2)`` large) over a short step puts it into
+    the new state, as one uniform temperature shift of the ``free`` (not held) nodes
+    per input; a step much longer than the particle's time scale into ``q_mean``.
+
+    Parameters
+    ----------
+    state : ndarray, shape (k, M + 2, M)
+        The new nodes per input, updated in place.
+    q_mean : ndarray, shape (k, M + 2)
+        The mean surface heat flow per input, W per unit input, updated in place.
+    q_size : ndarray, shape (k, M + 2)
+        The sum of the magnitudes of the terms ``q_mean`` was computed from.
+    capacity : ndarray, shape (k, M)
+        Node capacities, J/K.
+    volume : ndarray, shape (k,)
+        Particle volumes, m^3.
+    dt : float
+        Step, s.
+    free : int
+        Nodes that move (M, or M - 1 with a held surface node).
+
+    """
+    m = capacity.shape[1]
+    target = dt * q_mean
+    target[:, :m] += capacity
+    target[:, m + 1] += dt * volume
+    residual = target - np.einsum("kji,ki->kj", state, capacity)
+    a = np.einsum("kji,ki->kj", np.abs(state), capacity) ** 2
+    b = (dt * q_size) ** 2
+    to_state = np.divide(a, a + b, out=np.ones_like(a), where=a + b > 0.0)
+    state[:, :, :free] += (to_state * residual / capacity[:, :free].sum(axis=1)[:, None]
+                           )[:, :, None]
+    q_mean -= (1.0 - to_state) * residual / dt
+
+
 def keep_failed(out_T: np.ndarray, out_side: np.ndarray, start: np.ndarray, ok: np.ndarray,
                 cols: slice | np.ndarray) -> None:
     """Give the columns of a product that failed their start state back, clear them in ``ok``.
@@ -480,11 +526,17 @@ class ExactIntegrator(BatchIntegrator):
         P = np.swapaxes(np.concatenate([full_T, full_U], axis=2), 1, 2)   # (k, M+2, M+2)
         state, mean_s, mean_in = P[:, :, :m], P[:, :, m], P[:, :, m + 1]
         if model.dirichlet:    # what the held node conducts inward, less the source it absorbs
-            q_mean = (radius * model.conductance_unit[-1])[:, None] * (mean_s - mean_in)
+            g = (radius * model.conductance_unit[-1])[:, None]
+            q_mean = g * (mean_s - mean_in)
+            q_size = g * (np.abs(mean_s) + np.abs(mean_in))
             q_mean[:, m + 1] -= cube(radius) * model.grid.volume[-1]
+            q_size[:, m + 1] += cube(radius) * model.grid.volume[-1]
         else:                  # u_s - h A T_s
             q_mean = -(model.grid.surface_area * radius**2 * h)[:, None] * mean_s
+            q_size = np.abs(q_mean)
             q_mean[:, m] += 1.0
+            q_size[:, m] += 1.0
+        conserve(state, q_mean, q_size, C, cube(radius) * model.grid.total_volume, dt, mi)
         weights = model.grid.volume / model.grid.total_volume
         outputs = np.stack([q_mean, state @ weights], axis=2)
         return np.ascontiguousarray(np.concatenate([state, outputs], axis=2))
