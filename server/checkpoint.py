@@ -36,7 +36,7 @@ from parscale.protocol.errors import ErrorCode, ParscaleError
 from parscale.protocol.messages import PROTOCOL_VERSION
 from parscale.server.integrators import INTEGRATORS
 from parscale.server.models.species import SPECIES_BOUNDARY_DEFAULTS
-from parscale.server.scene import IMPLIED_INTEGRATORS, Scene
+from parscale.server.scene import Scene
 from parscale.server.system import ParticleSystem, SystemState
 
 #: Value of the header's ``format`` key.
@@ -469,7 +469,7 @@ def _read_header(raw: np.ndarray | None,
     checks = {
         "particles": lambda v: isinstance(v, int) and not isinstance(v, bool) and v >= 0,
         "nodes": lambda v: isinstance(v, int) and not isinstance(v, bool) and v >= 1,
-        "integrator": lambda v: v in (*INTEGRATORS, *IMPLIED_INTEGRATORS),
+        "integrator": lambda v: v in ("auto", *INTEGRATORS),
         "scene": lambda v: isinstance(v, dict),
         "boundary_fields": lambda v: isinstance(v, list) and all(isinstance(b, str) for b in v)
         and len(set(v)) == len(v),

@@ -17,7 +17,7 @@ for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
 from parscale.protocol.errors import ParscaleError  # noqa: E402
 from parscale.protocol.messages import DEFAULT_ENDPOINT  # noqa: E402
 from parscale.server.allocator import retain_freed_memory  # noqa: E402
-from parscale.server.scene import INTEGRATORS  # noqa: E402
+from parscale.server.integrators import SELECTABLE as INTEGRATORS  # noqa: E402
 
 DESCRIPTION = """\
 parscale resolves what happens inside DEM particles: radial temperature profiles,

@@ -116,6 +116,7 @@ from typing import Any
 from parscale.protocol.fields import BOUNDARY_FIELDS
 from parscale.server.config import Table, config_error
 from parscale.server.grid import SphericalGrid
+from parscale.server.integrators import SELECTABLE, refusal
 from parscale.server.models.material import Material
 from parscale.server.models.shrinking_core import (
     SHRINKING_CORE_BOUNDARY,
@@ -127,11 +128,9 @@ from parscale.server.models.species import (
     Chemistry,
     read_chemistry,
 )
+from parscale.server.solver import SolverSpec
 
 SURFACE_KINDS = ("flux", "dirichlet")   # "isothermal" is set, never read
-INTEGRATORS = ("auto", "exact", "cvode", "lumped", "ros2", "rosenbrock")
-#: Integrators a scene implies and no user chooses (an isothermal shrinking core).
-IMPLIED_INTEGRATORS = ("shrinking_core",)
 
 #: Boundary fields a scene of each kind accepts, and their default values.
 _FLUX_DEFAULTS = {"T_fluid": 300.0, "h_fluid": 0.0, "Q_contact": 0.0, "Q_imposed": 0.0,
@@ -165,21 +164,6 @@ class BoundarySpec:
     def fields(self) -> tuple[str, ...]:
         """Boundary fields this scene accepts (``T_reset`` and ``radius`` always: they act once)."""
         return (*self.defaults, "T_reset", "radius")
-
-
-@dataclass(frozen=True)
-class SolverSpec:
-    """Integrator choice and tolerances (rtol relative, atol in K)."""
-
-    integrator: str = "auto"
-    rtol: float = 1e-6
-    atol: float = 1e-6
-    max_steps: int = 10000
-    accuracy: float | None = None   # K: ``auto`` skips and lumps particles within it
-    atol_concentration: float = 1e-10   # kmol/m^3, reactive scenes
-    #: kmol/m^3, scenes with species: ``auto`` skips particles in equilibrium within it
-    #: (and within ``accuracy`` in K, which a scene with a heat equation then needs too)
-    accuracy_concentration: float | None = None
 
 
 @dataclass(frozen=True)
@@ -275,7 +259,7 @@ class Scene:
             boundary = _read_boundary(root.table("boundary", {}))
         solver_t = root.table("solver", {})
         solver = SolverSpec(
-            integrator=solver_t.choice("integrator", INTEGRATORS, "auto"),
+            integrator=solver_t.choice("integrator", SELECTABLE, "auto"),
             rtol=solver_t.number("rtol", 1e-6, minimum=1e-14, maximum=1e-1),
             atol=solver_t.number("atol", 1e-6, minimum=0.0, exclusive=True),
             max_steps=solver_t.integer("max_steps", 10000, minimum=10),
@@ -306,62 +290,50 @@ class Scene:
 
 
 def _check_integrator(scene: Scene, key: str) -> None:
-    """Refuse an integrator that cannot run the scene, saying what to use instead."""
-    solver, material, boundary = scene.solver, scene.material, scene.boundary
+    """Refuse solver settings that cannot run the scene, saying what to use instead.
+
+    What each integrator refuses is its own (:func:`parscale.server.integrators.refusal`);
+    here are the rules of the scene's other keys.
+    """
+    solver, material = scene.solver, scene.material
     if solver.accuracy_concentration is not None and not scene.reactive:
         raise config_error("solver.accuracy_concentration", "is for porous scenes with "
                            "[species] tables; use solver.accuracy (K) in heat conduction")
+    reason = refusal(solver.integrator, scene)
+    if reason is not None:
+        raise config_error(key, reason)
     if scene.core is not None and material is None:
-        if solver.integrator not in ("auto", "exact"):
-            raise config_error(key, "an isothermal shrinking-core scene is stepped exactly "
-                               "in time; leave solver.integrator at 'auto'")
         return
     if material is not None and material.reference_temperature is not None and not (
             scene.reactive and any(s.heat_capacity for s in scene.chemistry.species)):
         raise config_error("material.reference_temperature", "sets where species enthalpies "
                            "apply when species carry heat capacities; this scene has none, "
                            "remove it")
-    if scene.reactive:
-        if material is None:
-            for s in scene.chemistry.species:
-                for name in ("heat_capacity", "conductivity"):
-                    if getattr(s, name):
-                        raise config_error(f"species.{s.name}.{name}", "an isothermal scene "
-                                           "(no [material]) has no heat equation; remove it")
-        if solver.integrator in ("exact", "lumped", "ros2"):
-            raise config_error(key, f"{solver.integrator!r} is for plain heat conduction; a "
-                               "scene with species needs 'rosenbrock', 'cvode' or 'auto'")
-        skipping = solver.accuracy is not None or solver.accuracy_concentration is not None
-        if skipping and solver.integrator != "auto":
-            raise config_error(key, "skipping particles in equilibrium (solver.accuracy, "
-                               "solver.accuracy_concentration) is done by 'auto'")
-        if material is None and solver.accuracy is not None:
-            raise config_error("solver.accuracy", "an isothermal scene (no [material]) has no "
-                               "temperatures to skip within; set solver.accuracy_concentration "
-                               "(kmol/m^3) alone")
-        if solver.accuracy is not None and solver.accuracy_concentration is None:
-            raise config_error("solver.accuracy_concentration", "a scene with species skips "
-                               "particles within solver.accuracy (K) and this (kmol/m^3); set "
-                               "both")
-        if material is not None and solver.accuracy_concentration is not None and \
-                solver.accuracy is None:
-            raise config_error("solver.accuracy", "a scene with species and a heat equation "
-                               "skips particles within this (K) and "
-                               "solver.accuracy_concentration; set both")
+    if not scene.reactive:
         return
-    if solver.integrator == "rosenbrock":
-        raise config_error(key, "'rosenbrock' is for scenes with species; use 'auto', "
-                           "'exact', 'ros2' or 'cvode' for plain heat conduction")
-    if solver.integrator in ("exact", "lumped") and not material.constant:
-        raise config_error(key, f"{solver.integrator!r} needs constant properties, but the "
-                           "material has a law of temperature; use 'cvode' or 'auto'")
-    if solver.integrator == "exact" and boundary.kind == "flux" and material.radiates:
-        raise config_error(key, "'exact' needs a linear scene, but material.emissivity > 0 "
-                           "makes the radiation boundary nonlinear; use 'cvode' or 'auto'")
-    if solver.integrator == "lumped" and boundary.kind != "flux":
-        raise config_error(key, "'lumped' needs a flux scene (no Dirichlet surface); use "
-                           "'auto' with solver.accuracy instead")
-
+    if material is None:
+        for s in scene.chemistry.species:
+            for name in ("heat_capacity", "conductivity"):
+                if getattr(s, name):
+                    raise config_error(f"species.{s.name}.{name}", "an isothermal scene "
+                                       "(no [material]) has no heat equation; remove it")
+    skipping = solver.accuracy is not None or solver.accuracy_concentration is not None
+    if skipping and solver.integrator != "auto":
+        raise config_error(key, "skipping particles in equilibrium (solver.accuracy, "
+                           "solver.accuracy_concentration) is done by 'auto'")
+    if material is None and solver.accuracy is not None:
+        raise config_error("solver.accuracy", "an isothermal scene (no [material]) has no "
+                           "temperatures to skip within; set solver.accuracy_concentration "
+                           "(kmol/m^3) alone")
+    if solver.accuracy is not None and solver.accuracy_concentration is None:
+        raise config_error("solver.accuracy_concentration", "a scene with species skips "
+                           "particles within solver.accuracy (K) and this (kmol/m^3); set "
+                           "both")
+    if material is not None and solver.accuracy_concentration is not None and \
+            solver.accuracy is None:
+        raise config_error("solver.accuracy", "a scene with species and a heat equation "
+                           "skips particles within this (K) and "
+                           "solver.accuracy_concentration; set both")
 
 def _read_isothermal_boundary(root: Table) -> BoundarySpec:
     """An isothermal scene has no heat boundary; only ``T_reset`` sets temperatures."""

@@ -17,15 +17,10 @@ from typing import Any
 import numpy as np
 from parscale.protocol.errors import ErrorCode, ParscaleError
 from parscale.protocol.fields import OUTPUT_FIELDS
-from parscale.server.integrators import INTEGRATORS, StepReport
-from parscale.server.integrators.auto import ACCURACY_STATE
-from parscale.server.integrators.equilibrium import LEDGER_STATE, EquilibriumSkipIntegrator
-from parscale.server.integrators.shrinking_core import ShrinkingCoreIntegrator
-from parscale.server.models.heat import HeatConduction
-from parscale.server.models.porous import PorousParticle
-from parscale.server.models.shrinking_core import SHRINKING_CORE_BOUNDARY
+from parscale.server.bindings import MODELS
+from parscale.server.bindings.base import take
+from parscale.server.integrators import LEDGER_NAMES, StepReport
 from parscale.server.models.species import SPECIES_BOUNDARY_DEFAULTS
-from parscale.server.remap import remap
 from parscale.server.scene import NON_NEGATIVE, TEMPERATURES, Scene
 from parscale.server.store import ParticleStore, as_id_array
 from parscale.server.validation import (
@@ -43,16 +38,6 @@ DEFAULT_OUTPUTS = ("T_surface", "T_centre", "T_mean", "Q_surface")
 AFTER_REPLY_OUTPUTS = frozenset({"Q_surface", "time", "radius", "E_resize"})
 #: What a deferred step can answer: those, and what the exact step computes first.
 DEFERRABLE_OUTPUTS = AFTER_REPLY_OUTPUTS | {"T_surface", "T_centre", "T_mean"}
-#: Outputs of scenes with species only, and those that need a heat equation.
-SPECIES_OUTPUTS = ("N_surface", "Q_reaction", "conversion", "c_mean", "c_surface", "c_profile",
-                   "N_resize")
-HEAT_ONLY_OUTPUTS = ("energy", "E_resize")
-#: Outputs of the resolved species model that a shrinking core does not have.
-PROFILE_SPECIES_OUTPUTS = ("c_mean", "c_surface", "c_profile", "N_resize")
-#: Integrators that run scenes with species (``auto`` means ``rosenbrock`` there).
-REACTIVE_INTEGRATORS = ("rosenbrock", "cvode")
-#: Every per-particle ledger an integrator may keep (``ledger_specs``), for restores.
-LEDGER_NAMES = (*ACCURACY_STATE, *LEDGER_STATE)
 #: Blocks of at least this many rows are kept sorted by the integrator's row labels.
 GROUP_MIN_ROWS = 256
 #: ... when their groups are split into more than (2 per label + 1 per this many rows) runs:
@@ -150,79 +135,46 @@ class ParticleSystem:
 
     def __init__(self, scene: Scene, integrator: str | None = None) -> None:
         self.scene = scene
-        name = integrator or scene.solver.integrator
-        #: the shrinking-core model and its exact step (None unless the scene has one)
-        self.core = scene.core
-        self.core_stepper = None if self.core is None else \
-            ShrinkingCoreIntegrator(self.core, scene.solver)
-        if self.core is not None and scene.isothermal and name in ("auto", "exact",
-                                                                   "shrinking_core"):
-            name = "shrinking_core"
-        elif name not in INTEGRATORS:
-            raise ParscaleError(ErrorCode.CONFIG, f"unknown integrator {name!r}; known: "
-                                f"{', '.join(INTEGRATORS)}", "solver.integrator")
-        defaults: dict[str, Any] = dict(scene.boundary.defaults)
-        extras: dict[str, tuple[tuple[int, ...], float]] = {"E_resize": ((), 0.0)}
-        self.reactive = scene.reactive
-        self.n_gas = 0
-        if self.reactive:
-            chem = scene.chemistry
-            surface = "flux" if scene.isothermal else scene.boundary.kind
-            self.model = PorousParticle(scene.grid, chem, scene.material, surface,
-                                        c_floor=100.0 * scene.solver.atol_concentration)
-            # auto: rosenbrock, skipping the particles in equilibrium with an accuracy target
-            if name == "auto" and scene.solver.accuracy_concentration is None:
-                name = "rosenbrock"
-            if name not in REACTIVE_INTEGRATORS and name != "auto":
-                raise ParscaleError(ErrorCode.CONFIG, f"integrator {name!r} cannot run a scene "
-                                    f"with species; use one of {', '.join(REACTIVE_INTEGRATORS)}"
-                                    " or auto", "solver.integrator")
-            self.n_gas = len(chem.gas)
-            if self.n_gas:
-                defaults.update({f: chem.boundary_defaults(f) for f in SPECIES_BOUNDARY_DEFAULTS})
-            m, k = scene.grid.nodes, len(chem.species)
-            extras.update({"C": ((m, k), 0.0), "Q_reaction": ((), 0.0),
-                           "N_surface": ((self.n_gas,), 0.0), "step_hint": ((), 0.0),
-                           "N_resize": ((k,), 0.0)})
-        elif self.core is not None:
-            self.n_gas = len(scene.gas_names)
-            defaults.update({f: self.core.boundary_defaults(f) for f in SHRINKING_CORE_BOUNDARY})
-            extras.update({"core_fraction": ((), 1.0), "Q_reaction": ((), 0.0),
-                           "N_surface": ((self.n_gas,), 0.0)})
-            self.model = None if scene.isothermal else \
-                HeatConduction(scene.grid, scene.material, scene.boundary.kind)
-        else:
-            self.model = HeatConduction(scene.grid, scene.material, scene.boundary.kind)
-        if name == "rosenbrock" and not self.reactive:
-            raise ParscaleError(ErrorCode.CONFIG, "'rosenbrock' is for scenes with species",
-                                "solver.integrator")
-        if name == "shrinking_core" and self.model is not None:
-            raise ParscaleError(ErrorCode.CONFIG, "'shrinking_core' is implied by an isothermal "
-                                "shrinking-core scene; the heat equation needs a heat "
-                                "integrator", "solver.integrator")
-        self.integrator = self.core_stepper if name == "shrinking_core" else \
-            EquilibriumSkipIntegrator(self.model, scene.solver) if self.reactive and \
-            name == "auto" else INTEGRATORS[name](self.model, scene.solver)
-        #: the per-particle ledger of ``auto``'s accuracy target (store arrays and their
-        #: initial values), if it keeps one
-        self.ledger_specs: dict[str, tuple[tuple[int, ...], float]] = dict(
-            getattr(self.integrator, "ledger_specs", None) or {})
-        self.ledger = tuple(self.ledger_specs)
-        extras.update(self.ledger_specs)
-        self.store = ParticleStore(scene.grid.nodes, defaults, extras=extras,
-                                   spare_nodes=self._swap_columns())
+        #: the scene's model family: its model, integrator, state arrays and outputs
+        self.binding = MODELS[scene.model_name](scene, integrator or scene.solver.integrator)
+        #: every per-particle array the store keeps beyond the state (see StateArray)
+        self.arrays = self.binding.state_arrays()
+        #: the integrator's per-particle ledger (names of ``arrays``)
+        self.ledger = tuple(self.integrator.ledger_arrays())
+        self.store = ParticleStore(scene.grid.nodes, self.binding.boundary_defaults(),
+                                   extras={k: (a.shape, a.initial)
+                                           for k, a in self.arrays.items()},
+                                   spare_nodes=self.binding.spare_nodes)
         #: boundary fields this scene accepts (``T_reset`` always)
         self.boundary_fields = scene.boundary_fields
-        excluded = (HEAT_ONLY_OUTPUTS if scene.isothermal else ()) + (
-            () if self.reactive else PROFILE_SPECIES_OUTPUTS if self.core is not None
-            else SPECIES_OUTPUTS)
         #: outputs this scene can return
-        self.output_names = tuple(n for n in OUTPUT_FIELDS if n not in excluded)
+        self.output_names = tuple(n for n in OUTPUT_FIELDS
+                                  if n not in self.binding.missing_outputs)
+        self._getters = {**self._common_getters(), **self.binding.output_getters()}
         self.steps = 0
         self.particle_steps = 0
         self.method_counts: dict[str, int] = {}
         #: the rest of a deferred step (see :meth:`advance`), run by :meth:`finish_step`
         self._pending: list[Callable[[], None]] = []
+
+    @property
+    def model(self):
+        """The physical model the integrator steps (None: an isothermal shrinking core)."""
+        return self.binding.model
+
+    @property
+    def integrator(self):
+        """The integrator of the scene's model family."""
+        return self.binding.integrator
+
+    @integrator.setter
+    def integrator(self, integrator) -> None:
+        self.binding.use(integrator)
+
+    @property
+    def n_gas(self) -> int:
+        """Gas species of the scene (the columns of per-gas-species fields)."""
+        return len(self.scene.gas_names)
 
     @property
     def n(self) -> int:
@@ -269,43 +221,10 @@ class ParticleSystem:
         if bad.any():
             raise ParscaleError(ErrorCode.INVALID_VALUE, "expected finite temperatures > 0 K",
                                 "T_initial", ids[bad])
-        C = self._initial_concentrations(ids, c_initial)
+        initial = self.binding.initial_arrays(ids, c_initial)
         rows = self.store.add(ids, radius, np.broadcast_to(flat, (k, m)), time)
-        if C is not None:
-            self.store.extra("C")[rows] = C
-
-    def _initial_concentrations(self, ids: np.ndarray, c_initial) -> np.ndarray | None:
-        """Validated initial concentrations (k, M, K), or None for scenes without species."""
-        if not self.reactive:
-            if c_initial is not None:
-                raise ParscaleError(ErrorCode.UNKNOWN_FIELD, "this scene declares no species",
-                                    "c_initial")
-            return None
-        k, m, n_k = ids.size, self.scene.grid.nodes, self.model.n_species
-        if c_initial is None:
-            return np.broadcast_to(self.model.c0, (k, m, n_k))
-        C = np.asarray(c_initial, dtype=float)
-        if C.shape == (k, n_k):
-            C = C[:, None, :]
-        elif C.shape != (k, m, n_k):
-            names = ", ".join(self.model.chemistry.names)
-            raise ParscaleError(ErrorCode.SHAPE_MISMATCH, f"expected shape ({k}, {n_k}) or "
-                                f"({k}, {m}, {n_k}) (species {names}), got {C.shape}",
-                                "c_initial")
-        bad = ~(np.isfinite(C) & (C >= 0)).all(axis=(1, 2))
-        if bad.any():
-            raise ParscaleError(ErrorCode.INVALID_VALUE, "expected finite concentrations >= 0",
-                                "c_initial", ids[bad])
-        C = np.broadcast_to(C, (k, m, n_k))
-        if self.model.wet:    # gas given per m^3 of pore gas; the state holds amounts
-            chem = self.model.chemistry
-            filled = (C @ chem.molar_volumes > chem.pores.porosity).any(axis=1)
-            if filled.any():
-                raise ParscaleError(ErrorCode.INVALID_VALUE, "expected liquid volumes within "
-                                    f"the pores (porosity {chem.pores.porosity:g})",
-                                    "c_initial", ids[filled])
-            C = self.model.state_from_pore_gas(C)
-        return C
+        for name, values in initial.items():
+            self.store.extra(name)[rows] = values
 
     def remove(self, ids) -> None:
         """Remove particles by id (all must exist)."""
@@ -330,22 +249,11 @@ class ParticleSystem:
                 check_positive(name, arr, ids, strict=True)
             elif name == "radius":
                 check_radius(arr, ids)
-                if self.core is not None:
-                    self._check_core_radius(arr, ids)
             elif name in NON_NEGATIVE:
                 check_positive(name, arr, ids, strict=False)
+            self.binding.check_boundary(name, arr, ids, self.store)
             values[name] = arr
         return values
-
-    def _check_core_radius(self, radius: np.ndarray, ids: np.ndarray) -> None:
-        """A shrinking-core particle's radius is the server's: only its own may be sent."""
-        bad = radius != self.store.radius[self.store.rows(ids)]
-        if bad.any():
-            what = "its radius follows its burning core" if self.core.shrinking else \
-                "its core fraction is relative to its radius"
-            raise ParscaleError(ErrorCode.INVALID_VALUE, f"a shrinking-core particle keeps "
-                                f"the server's radius ({what}): expected the current radius "
-                                "(the radius output)", "radius", ids[bad])
 
     def set_boundary(self, ids, **boundary) -> None:
         """Set held boundary values of the given particles (``T_reset`` resets now)."""
@@ -361,46 +269,11 @@ class ParticleSystem:
         for name, arr in values.items():
             if name == "T_reset":
                 self.store.T[rows] = arr[:, None]
-            elif name == "radius":
-                if self.core is None:         # a core's radius was checked to be unchanged
-                    self._resize(np.arange(rows.start, rows.stop) if isinstance(rows, slice)
-                                 else rows, arr)     # (gathers: it reads old and new)
+            elif name == "radius":            # (gathers: it reads old and new)
+                self.binding.apply_radius(self.store, np.arange(rows.start, rows.stop)
+                                          if isinstance(rows, slice) else rows, arr)
             else:
                 self.store.boundary(name)[rows] = arr
-
-    def _resize(self, rows: np.ndarray, R_new: np.ndarray) -> None:
-        """Set new radii, remapping profiles conservatively (see :mod:`parscale.server.remap`).
-
-        The energy (J) and moles (kmol) that enter (+) or leave (-) with the change are
-        added to ``E_resize`` and ``N_resize``.
-        """
-        store, grid = self.store, self.scene.grid
-        R_old = store.radius[rows]
-        T = store.T[rows]
-        energy = np.zeros(rows.size)
-        if self.reactive:
-            C_old = store.extra("C")[rows]
-            C, dn = remap(C_old, R_old, R_new, grid)
-            store.extra("C")[rows] = C
-            store.extra("N_resize")[rows] += dn * self.model.amount_weight
-            if self.model.stores_energy:     # remap the energy density, then T from it
-                density, de = remap(self.model.energy_density(T, C_old)[:, :, None], R_old,
-                                    R_new, grid)
-                store.T[rows] = self.model.temperature_from_energy(density[:, :, 0], C, T)
-                energy = de[:, 0]
-            elif self.model.heat:
-                T_new, dT = remap(T[:, :, None], R_old, R_new, grid)
-                store.T[rows] = T_new[:, :, 0]
-                energy = dT[:, 0] * self.scene.material.volumetric_heat_capacity
-        else:
-            model = self.model            # T, or rho H(T) with a heat-capacity law
-            density, de = remap(model.to_cvode(T)[:, :, None], R_old, R_new, grid)
-            store.T[rows] = model.from_cvode(density[:, :, 0], T)
-            scale = 1.0 if model.capacity_law is not None else \
-                self.scene.material.volumetric_heat_capacity
-            energy = de[:, 0] * scale
-        store.extra("E_resize")[rows] += energy
-        store.radius[rows] = R_new
 
     def check_time(self, ids: np.ndarray, rows: np.ndarray, t,
                    sel: slice | np.ndarray | None = None) -> None:
@@ -465,9 +338,9 @@ class ParticleSystem:
             self.check_time(ids, rows, t, sel)
         # everything is valid: from here on, state changes (sel: a slice for a contiguous
         # block of rows, read and written through views, no gathers)
-        self.store.extra("E_resize")[sel] = 0.0     # changes since the previous step
-        if self.reactive:
-            self.store.extra("N_resize")[sel] = 0.0
+        for name, array in self.arrays.items():    # changes since the previous step
+            if array.per_step:
+                self.store.extra(name)[sel] = array.initial
         self._apply_boundary(sel, values)
         request_ids, position = ids, None
         if not isinstance(sel, slice):    # the rows of a block in another order: step the block
@@ -476,13 +349,9 @@ class ParticleSystem:
                 sel, position = block, rows - block.start
                 rows = np.arange(block.start, block.stop)
                 ids = self.store.ids[sel].copy()
-        if self.reactive:
-            report = self._advance_reactive(rows, sel, dt)
-        elif self.core is not None:
-            report = self._advance_core(rows, sel, dt)
-        else:
-            report = self._advance_heat(rows, sel, dt,
-                                        defer=defer and set(outputs) <= DEFERRABLE_OUTPUTS)
+        report = self.binding.advance(self.store, rows, sel, dt,
+                                      defer and set(outputs) <= DEFERRABLE_OUTPUTS,
+                                      self._pending)
         ok = report.ok
         all_ok = bool(ok.all())
         self.steps += 1
@@ -536,154 +405,6 @@ class ParticleSystem:
             return
         self.store.permute(block.start, np.argsort(labels, kind="stable"))
 
-    def _swap_columns(self) -> int:
-        """Spare state columns the store keeps for the integrator's buffer-to-buffer steps."""
-        return getattr(self.integrator, "spare_nodes", 0) if not self.reactive and \
-            self.core is None else 0
-
-    def _advance_heat(self, rows: np.ndarray, sel: slice | np.ndarray, dt: float,
-                      heat_source: np.ndarray | None = None, defer: bool = False) -> StepReport:
-        """Heat scenes; ``heat_source`` (W/m^3, per row) adds to ``q_source`` for the step.
-
-        ``defer``: the integrator may leave the new state to :meth:`finish_step`.
-
-        A step of the whole store by an integrator that can (the exact propagator, for a
-        store that fits its :meth:`~ExactIntegrator.swaps`, or of any size when the step
-        may be deferred) goes from the state into the store's second buffer, which then
-        becomes the state.
-        """
-        store = self.store
-        view = isinstance(sel, slice)
-        T = store.T[sel]
-        radius = store.radius[sel]
-        bc = {name: store.boundary(name)[sel] for name in store.boundary_names}
-        if heat_source is not None:
-            bc["q_source"] = bc["q_source"] + heat_source
-        jump = 0.0
-        if self.model.dirichlet:
-            surface_start = T[:, -1].copy()
-            jump = self.model.surface_energy_jump(radius, surface_start, bc["T_wall"])
-            T[:, -1] = bc["T_wall"]
-        ledger = {k: store.extra(k)[sel] for k in self.ledger}   # updated in place
-        swaps = getattr(self.integrator, "swaps", None)
-        if view and sel.stop - sel.start == store.n and swaps is not None and \
-                store.spare_nodes == self.integrator.spare_nodes > 0 and \
-                (defer or swaps(store.n)):
-            report = self.integrator.advance_buffers(*store.state_buffers(), radius, bc, dt,
-                                                     defer=defer, **ledger)
-            if report.finish is None:
-                store.swap_state()
-                T = store.T
-            else:                         # the new state later (see advance's defer)
-                self._pending += [report.finish, store.swap_state]
-                report.finish = None      # queued once
-        else:
-            report = self.integrator.advance(T, radius, bc, dt, **ledger)   # successful rows
-        ok = report.ok
-        all_ok = bool(ok.all())
-        if not all_ok and self.model.dirichlet:
-            T[~ok, -1] = surface_start[~ok]
-        q_mean = report.Q_mean + jump / dt if self.model.dirichlet else report.Q_mean
-        if not view:
-            store.T[rows] = T
-            for name, values in ledger.items():
-                store.extra(name)[rows] = values
-        done = sel if all_ok else rows[ok]
-        store.Q_surface[done] = q_mean if all_ok else q_mean[ok]
-        store.time[done] += dt
-        return report
-
-    def _advance_reactive(self, rows: np.ndarray, sel: slice | np.ndarray,
-                          dt: float) -> StepReport:
-        store, model = self.store, self.model
-        T = store.T[sel]
-        radius = store.radius[sel]
-        bc = {name: store.boundary(name)[sel] for name in store.boundary_names}
-        Y = model.pack(T, store.extra("C")[sel])
-        T_fixed = None if model.heat else T
-        jump = 0.0
-        if model.any_held:
-            jump = model.impose_held(Y, radius, bc)
-        start = model.start_temperature(Y, T_fixed) if model.stores_energy else None
-        hint = store.extra("step_hint")[sel].copy()
-        ledger = {k: store.extra(k)[sel].copy() for k in self.ledger}    # updated in place
-        report = self.integrator.advance(Y.reshape(Y.shape[0], -1), radius, bc, dt,
-                                         T_fixed=T_fixed, step_hint=hint, **ledger)
-        for name, values in ledger.items():
-            store.extra(name)[sel] = values
-        ok = report.ok
-        means = np.concatenate([report.Q_mean[:, None], report.extra], axis=1) + jump / dt
-        done = sel if ok.all() else rows[ok]
-        T_new = model.end_temperature(Y, start) if model.heat else None   # T, not u
-        if not ok.all():
-            Y, means, hint = Y[ok], means[ok], hint[ok]
-            T_new = None if T_new is None else T_new[ok]
-        if model.heat:
-            store.T[done] = T_new
-        store.extra("C")[done] = Y[..., model.species]
-        store.Q_surface[done] = means[:, 0]
-        store.extra("Q_reaction")[done] = means[:, 1]
-        store.extra("N_surface")[done] = means[:, 2:]
-        store.extra("step_hint")[done] = hint
-        store.time[done] += dt
-        return report
-
-    # -- outputs -----------------------------------------------------------------
-    def _advance_core(self, rows: np.ndarray, sel: slice | np.ndarray,
-                      dt: float) -> StepReport:
-        """Shrinking-core scenes: the exact core step, then heat with the reaction heat.
-
-        The core is stepped at the particle's mean temperature at the start of the
-        step; its mean reaction heat over the step is a uniform source of the heat
-        step, so the energy balance closes exactly (the temperature dependence of the
-        surface rate lags by one step). A shrinking particle then takes its new
-        radius, the heat profile remapped (what the burnt shell held leaves as
-        ``E_resize``). A particle whose heat step fails keeps its start state, core
-        included.
-        """
-        store = self.store
-        radius = store.radius[sel]
-        bc = {name: store.boundary(name)[sel] for name in SHRINKING_CORE_BOUNDARY}
-        fraction = store.extra("core_fraction")[sel][:, None].copy()
-        T_particle = self.scene.grid.volume_average(store.T[sel])
-        core_report = self.core_stepper.advance(fraction, radius, bc, dt,
-                                                T_particle=T_particle)
-        ok = core_report.ok
-        Q_reaction = core_report.extra[:, 0]
-        if self.model is None:                       # isothermal: temperatures are held
-            done = rows[ok]
-            store.time[done] += dt
-            report = core_report
-        else:
-            source = Q_reaction / self.model.volume(radius)
-            core_ok_rows = np.flatnonzero(ok)
-            all_core_ok = core_ok_rows.size == rows.size
-            heat = self._advance_heat(rows if all_core_ok else rows[core_ok_rows],
-                                      sel if all_core_ok else row_block(rows[core_ok_rows]), dt,
-                                      source if all_core_ok else source[core_ok_rows])
-            ok = np.zeros(rows.size, bool)
-            ok[core_ok_rows] = heat.ok
-            done = rows[ok]
-            methods = {**heat.methods, self.core_stepper.name: int(ok.sum())}
-            q_mean = np.zeros(rows.size)
-            q_mean[core_ok_rows] = heat.Q_mean
-            report = StepReport(heat.method, ok, q_mean, methods,
-                                {**core_report.counters, **heat.counters},
-                                core_report.wall_time + heat.wall_time,
-                                core_report.messages + heat.messages,
-                                known=heat.known if all_core_ok and not self.core.shrinking else {})
-        u_old = store.extra("core_fraction")[done]
-        store.extra("core_fraction")[done] = fraction[ok, 0]
-        store.extra("Q_reaction")[done] = Q_reaction[ok]
-        store.extra("N_surface")[done] = core_report.extra[ok, 1:]
-        if self.core.shrinking:          # the particle shrinks with its core
-            R_new = self.core.radius_after(u_old, fraction[ok, 0], radius[ok])
-            if self.model is None:
-                store.radius[done] = R_new
-            else:                         # the heat of the burnt shell leaves: E_resize
-                self._resize(done, R_new)
-        return report
-
     def _check_outputs(self, names: Iterable[str]) -> tuple[str, ...]:
         names = tuple(names)
         for name in names:
@@ -713,44 +434,26 @@ class ParticleSystem:
         if rows is None:
             ids = as_id_array(ids)
             rows = self.store.rows(ids)
-        s = self.store
-        if sel is None:
+        if sel is None:           # a contiguous block: read the store through views
             sel = row_block(rows)
-        view = isinstance(sel, slice)
-        # a contiguous block: read the store through views (copies only what leaves)
-        take = (lambda a: a[sel].copy()) if view else (lambda a: a[rows])
-        T = s.T[sel] if view else None
-
-        def profile() -> np.ndarray:
-            return T if T is not None else s.T[rows]
-
-        def conc() -> np.ndarray:       # no negative concentration leaves the server
-            state = np.maximum(s.extra("C")[sel] if view else s.extra("C")[rows], 0.0)
-            return self.model.pore_gas_concentration(state)   # gas per m^3 of pore gas
-
-        getters = {
-            "T_surface": lambda: take(s.T[:, -1]),
-            "T_centre": lambda: take(s.T[:, 0]),
-            "T_mean": lambda: self.scene.grid.volume_average(profile()),
-            "Q_surface": lambda: take(s.Q_surface),
-            "energy": lambda: self.model.energy(profile(), s.radius[sel], *(
-                (s.extra("C")[sel],) if self.reactive else ())),
-            "time": lambda: take(s.time),
-            "radius": lambda: take(s.radius),
-            "T_profile": lambda: take(s.T),
-            "N_surface": lambda: take(s.extra("N_surface")),
-            "Q_reaction": lambda: take(s.extra("Q_reaction")),
-            "conversion": lambda: self.core.conversion(take(s.extra("core_fraction")))
-            if self.core is not None else self.model.conversion(conc()),
-            "c_mean": lambda: self.model.mean_concentration(conc()),
-            "c_surface": lambda: conc()[:, -1, :],
-            "c_profile": conc,
-            "E_resize": lambda: take(s.extra("E_resize")),
-            "N_resize": lambda: take(s.extra("N_resize")),
-        }
         known = known or {}
-        return {name: np.ascontiguousarray(known[name] if name in known else getters[name]())
+        return {name: np.ascontiguousarray(known[name] if name in known else
+                                           self._getters[name](self.store, rows, sel))
                 for name in names}
+
+    def _common_getters(self) -> dict:
+        """Getters ``(store, rows, sel) -> array`` of the outputs every family has."""
+        volume_average = self.scene.grid.volume_average
+        return {
+            "T_surface": lambda s, rows, sel: take(s.T[:, -1], rows, sel),
+            "T_centre": lambda s, rows, sel: take(s.T[:, 0], rows, sel),
+            "T_mean": lambda s, rows, sel: volume_average(s.T[sel]),
+            "Q_surface": lambda s, rows, sel: take(s.Q_surface, rows, sel),
+            "time": lambda s, rows, sel: take(s.time, rows, sel),
+            "radius": lambda s, rows, sel: take(s.radius, rows, sel),
+            "T_profile": lambda s, rows, sel: take(s.T, rows, sel),
+            "E_resize": lambda s, rows, sel: take(s.extra("E_resize"), rows, sel),
+        }
 
     def stats(self) -> dict:
         """Counts and integrator totals; with ``auto``'s accuracy ledger its error bounds.
@@ -819,8 +522,8 @@ class ParticleSystem:
         extras = dict(state.extras)
         for name in LEDGER_NAMES:                        # a ledger only where it is kept
             if name in system.ledger:
-                shape, initial = system.ledger_specs[name]
-                extras.setdefault(name, np.full((ids.size, *shape), initial))
+                array = system.arrays[name]
+                extras.setdefault(name, np.full((ids.size, *array.shape), array.initial))
             else:
                 extras.pop(name, None)
         if set(extras) != set(system.store.extra_names):
@@ -839,17 +542,7 @@ class ParticleSystem:
                 raise ParscaleError(ErrorCode.INVALID_VALUE, f"expected finite values of "
                                     f"shape {(ids.size, *shape)}, got {arr.shape}", name)
             system.store.extra(name)[:] = arr
-        if system.reactive and not system.model.valid_rows(
-                system.model.pack(system.store.T, system.store.extra("C"))).all():
-            raise ParscaleError(ErrorCode.INVALID_VALUE, "expected concentrations >= "
-                                f"-{system.model.c_floor:g} kmol/m^3", "C")
-        if system.core is not None and not system.core.valid_rows(
-                system.store.extra("core_fraction")).all():
-            raise ParscaleError(ErrorCode.INVALID_VALUE, "expected core fractions in [0, 1] "
-                                "(a shrinking particle: in (0, 1])", "core_fraction")
-        if system.reactive and (system.store.extra("step_hint") < 0).any():
-            raise ParscaleError(ErrorCode.INVALID_VALUE, "expected step sizes >= 0",
-                                "step_hint")
+        system.binding.check_restored(system.store)
         c = state.counters
         system.steps = int(c.get("steps", 0))
         system.particle_steps = int(c.get("particle_steps", 0))

@@ -26,6 +26,7 @@ from parscale.protocol.errors import ErrorCode, ParscaleError
 from parscale.protocol.fields import OUTPUT_FIELDS
 from parscale.protocol.messages import PROTOCOL_VERSION, Op, Request
 from parscale.server import checkpoint as ckpt
+from parscale.server.bindings import HeatBinding
 from parscale.server.checkpoint import (
     ARRAYS,
     FORMAT_VERSION,
@@ -38,10 +39,10 @@ from parscale.server.checkpoint import (
 from parscale.server.cli import main
 from parscale.server.handler import RequestHandler
 from parscale.server.scene import Scene
-from parscale.server.system import SPECIES_OUTPUTS, ParticleSystem
+from parscale.server.system import ParticleSystem
 
 DOC = Path(__file__).resolve().parent.parent / "server" / "CHECKPOINT.md"
-OUTPUTS = [f for f in OUTPUT_FIELDS if f not in SPECIES_OUTPUTS]   # a heat scene
+OUTPUTS = [f for f in OUTPUT_FIELDS if f not in HeatBinding.missing_outputs]   # a heat scene
 DT = 1e-3
 
 

@@ -31,8 +31,9 @@ from parscale.protocol.codec import WIRE_DTYPES, decode_reply, decode_request, e
 from parscale.protocol.errors import ErrorCode
 from parscale.protocol.fields import OUTPUT_FIELDS
 from parscale.protocol.messages import OPS, Op, Request
+from parscale.server.bindings import HeatBinding
 from parscale.server.handler import RequestHandler
-from parscale.server.system import SPECIES_OUTPUTS, ParticleSystem
+from parscale.server.system import ParticleSystem
 
 NODES = 6
 HELD = np.array([0, 7, 14, 21, 28, 35], np.int64)   # ids 0, 7, 14 at t = 1 ms, the rest at 0
@@ -394,7 +395,7 @@ def _soak(server):
     with Client(server.address, timeout=30) as c:
         c.add(held, np.linspace(5e-4, 3e-3, held.size), 500.0)
         c.step(0.0, 1e-3, held[:20], T_fluid=800.0)
-        fields = [f for f in OUTPUT_FIELDS if f not in SPECIES_OUTPUTS]   # a heat scene
+        fields = [f for f in OUTPUT_FIELDS if f not in HeatBinding.missing_outputs]   # a heat scene
         before = {k: v.copy() for k, v in c.get(held, fields).items()}
     templates = _templates(held)
     ctx = zmq.Context.instance()

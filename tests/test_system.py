@@ -80,7 +80,7 @@ class FailOdd(BatchIntegrator):
 
     name = "fail-odd"
 
-    def _step(self, T, radius, bc, dt):
+    def _step(self, T, radius, bc, dt, ctx):
         T_new = T - 1.0
         T_new[1::2] = np.nan
         return StepResult(T_new, np.zeros(T.shape[0]), np.ones(T.shape[0], bool))

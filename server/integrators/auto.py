@@ -17,13 +17,17 @@ exact path (the exact step of a cached class costs less than the look alone).
 from __future__ import annotations
 
 import time
-from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
 
 import numpy as np
 from parscale.protocol.errors import ErrorCode, ParscaleError
-from parscale.server.integrators.base import BatchIntegrator, StepReport, StepResult
-from parscale.server.integrators.common import check_class_keys, prefixed
+from parscale.server.integrators.base import (
+    BatchIntegrator,
+    StepContext,
+    StepReport,
+    StepResult,
+)
+from parscale.server.integrators.common import RowsOf, SubBatches, as_result, check_class_keys
 from parscale.server.integrators.cvode import CvodeIntegrator
 from parscale.server.integrators.exact import ExactIntegrator
 from parscale.server.integrators.lumped import (
@@ -34,7 +38,8 @@ from parscale.server.integrators.lumped import (
 )
 from parscale.server.integrators.ros2 import Ros2Integrator
 from parscale.server.models.heat import Boundary, HeatConduction
-from parscale.server.scene import SolverSpec
+from parscale.server.models.state import StateArray
+from parscale.server.solver import SolverSpec
 from parscale.server.validation import row_block
 
 #: Building one propagator class costs about as much as this many particle-steps of CVODE.
@@ -59,53 +64,13 @@ ROS2_MAX_DIFFUSION_TIMES = 8.0
 ROS2_STEPS, CVODE_STREAK, ROS2_WAIT, CHEAP_FRACTION, SINCE_LOOK = range(5)
 
 
-#: Per-particle ledger of the accuracy target (see :meth:`AutoIntegrator.advance`): the
-#: store arrays and their initial values.
-ACCURACY_STATE = {"accuracy_spent": 0.0, "episode_error": -1.0}
-
-
-class RowsOf(Mapping):
-    """The boundary arrays of some rows of a batch, each gathered on first use."""
-
-    def __init__(self, bc: Boundary, rows: np.ndarray) -> None:
-        self._bc, self._rows, self._taken = bc, rows, {}
-
-    def __getitem__(self, name: str) -> np.ndarray:
-        taken = self._taken.get(name)
-        if taken is None:
-            taken = self._taken[name] = self._bc[name][self._rows]
-        return taken
-
-    def __iter__(self) -> Iterator[str]:
-        return iter(self._bc)
-
-    def __len__(self) -> int:
-        return len(self._bc)
-
-
-class _Combined:
-    """The reports of a batch's sub-batches merged into one, arrays over the whole batch."""
-
-    def __init__(self, n: int) -> None:
-        self.ok = np.ones(n, bool)
-        self.q = np.zeros(n)                      # rows no method touched: no heat flow
-        self.methods: dict[str, int] = {}
-        self.counters: dict[str, int] = {}
-        self.messages: list[str] = []
-
-    def add(self, rows: slice | np.ndarray, report: StepReport, what: str) -> None:
-        """Take ``report`` of the sub-batch ``rows`` (``what``: its name in messages)."""
-        self.ok[rows], self.q[rows] = report.ok, report.Q_mean
-        for name, count in report.methods.items():
-            self.methods[name] = self.methods.get(name, 0) + count
-        self.counters.update(report.counters if report.method == "auto" else
-                             prefixed(report.method, report.counters))
-        self.messages += [f"{m} (of the {what} sub-batch)" for m in report.messages]
-
-    def report(self, start: float, known: dict[str, np.ndarray] | None = None) -> StepReport:
-        """One ``auto`` report (``start``: its perf_counter start time)."""
-        return StepReport("auto", self.ok, self.q, self.methods, self.counters,
-                          time.perf_counter() - start, self.messages, known=known or {})
+#: Per-particle ledger of the accuracy target (see :meth:`HeatAuto._step`).
+ACCURACY_LEDGER = {
+    "accuracy_spent": StateArray((), 0.0, "K", "bound on what earlier skipped or lumped "
+                                 "episodes left in the profile (auto with solver.accuracy)"),
+    "episode_error": StateArray((), -1.0, "K", "largest per-step error bound of the current "
+                                "skipped or lumped episode (-1: resolved)"),
+}
 
 
 def node_spread(T: np.ndarray, rows: slice | np.ndarray) -> np.ndarray:
@@ -119,18 +84,6 @@ def node_spread(T: np.ndarray, rows: slice | np.ndarray) -> np.ndarray:
         nodes = T[rows]
         return nodes.max(axis=1) - nodes.min(axis=1)
     return (T.max(axis=1) - T.min(axis=1))[rows]
-
-
-def on_rows(T: np.ndarray, rows: slice | np.ndarray, step):
-    """``step(sub_T)`` on some rows of the state ``T``, which it may update in place.
-
-    A block of rows is passed as a view; other rows are gathered and written back.
-    """
-    sub_T = T[rows]
-    result = step(sub_T)
-    if not isinstance(rows, slice):
-        T[rows] = sub_T
-    return result
 
 
 @dataclass
@@ -164,10 +117,15 @@ class _Plan:
         self.episode[...] = np.where(cheap, np.maximum(self.so_far, self.error), -1.0)
 
 
-class AutoIntegrator(BatchIntegrator):
-    """Picks ``exact``, ``cvode`` or ``ros2`` (and ``lumped``) and says which in the report."""
+class HeatAuto(BatchIntegrator):
+    """``auto`` in heat scenes: picks ``exact``, ``cvode`` or ``ros2`` (and ``lumped``).
+
+    The report says which: its method when one did all the work, else ``auto`` with
+    the particles per method.
+    """
 
     name = "auto"
+    models = frozenset({"heat"})
 
     def __init__(self, model: HeatConduction, solver: SolverSpec) -> None:
         super().__init__(model, solver)
@@ -250,13 +208,12 @@ class AutoIntegrator(BatchIntegrator):
             method = self.ros2 if fast.all() else self.cvode
             return self._run(method, T, radius, bc, dt), None
         start = time.perf_counter()
-        combined = _Combined(n)
+        parts = SubBatches(n, own=self.name)
         for mask, method in ((fast, self.ros2), (~fast, self.cvode)):
             rows = row_block(np.flatnonzero(mask))
-            report = on_rows(T, rows, lambda sub_T, method=method, rows=rows: self._run(
-                method, sub_T, radius[rows], RowsOf(bc, rows), dt))
-            combined.add(rows, report, method.name)
-        return combined.report(start), (~fast).astype(np.int64)
+            self._count(method, parts.run(method, rows, T, radius, bc, dt, StepContext()),
+                        rows.stop - rows.start if isinstance(rows, slice) else rows.size)
+        return parts.report(start), (~fast).astype(np.int64)
 
     def export_memory(self) -> dict[str, np.ndarray]:
         """The exact part's cache, ``auto_last_keys`` (k, 2) and ``auto_choice`` (5,).
@@ -295,13 +252,12 @@ class AutoIntegrator(BatchIntegrator):
 
     @property
     def tracks_accuracy(self) -> bool:
-        """Whether this integrator keeps the per-particle :data:`ACCURACY_STATE`."""
+        """Whether this integrator keeps the per-particle :data:`ACCURACY_LEDGER`."""
         return self.lumped is not None
 
-    @property
-    def ledger_specs(self) -> dict[str, tuple[tuple[int, ...], float]]:
-        """The per-particle ledger the system keeps: per array, entry shape and initial value."""
-        return {k: ((), v) for k, v in ACCURACY_STATE.items()} if self.tracks_accuracy else {}
+    def ledger_arrays(self) -> dict[str, StateArray]:
+        """:data:`ACCURACY_LEDGER` with an accuracy target, else none."""
+        return dict(ACCURACY_LEDGER) if self.tracks_accuracy else {}
 
     def accuracy_stats(self, ledger: dict[str, np.ndarray]) -> dict:
         """``stats``'s ``accuracy``: the target and the bounds of the particles' errors, K.
@@ -316,9 +272,8 @@ class AutoIntegrator(BatchIntegrator):
                 "bound_mean": float(bound.mean()) if bound.size else 0.0,
                 "cheap": int(np.count_nonzero(episode >= 0.0))}
 
-    def advance(self, T: np.ndarray, radius: np.ndarray, bc: Boundary, dt: float,
-                accuracy_spent: np.ndarray | None = None,
-                episode_error: np.ndarray | None = None) -> StepReport:
+    def _step(self, T: np.ndarray, radius: np.ndarray, bc: Boundary, dt: float,
+              ctx: StepContext) -> StepResult:
         """Advance with the chosen method(s); ``report.methods`` counts particles per method.
 
         With ``solver.accuracy`` set, in nonlinear scenes and in the steps of linear ones
@@ -326,7 +281,8 @@ class AutoIntegrator(BatchIntegrator):
         (state unchanged, no heat flow: no imposed or contact flow, no source, every node
         near ``T_fluid``) or lumped where the error this costs, added to what earlier
         skipping or lumping left in the profile, stays within the accuracy; the rest take
-        the resolved method. The ledger (:data:`ACCURACY_STATE`, K, shape (n,), updated in place):
+        the resolved method. The ledger (:data:`ACCURACY_LEDGER`, K, shape (n,), in
+        ``ctx.ledger``, updated in place):
 
         * ``accuracy_spent``: bound on what earlier cheap episodes left in the state.
           Entering an episode adds the node spread ``max T - min T`` the parabola may
@@ -340,14 +296,15 @@ class AutoIntegrator(BatchIntegrator):
 
         Without the ledger arrays every particle counts as entering afresh.
         """
-        exact = self.choose(radius, bc, dt) if self.exact is not None and T.shape[0] else None
+        spent, episode = ctx.ledger.get("accuracy_spent"), ctx.ledger.get("episode_error")
+        exact = self.choose(radius, bc, dt) if self.exact is not None else None
         if exact is None:
-            return self._without_exact(T, radius, bc, dt, accuracy_spent, episode_error)
+            return as_result(self._without_exact(T, radius, bc, dt, spent, episode), T)
         if self.lumped is not None:
-            self._resolve_all(radius, bc, dt, accuracy_spent, episode_error)
+            self._resolve_all(radius, bc, dt, spent, episode)
         report = self._run(exact, T, radius, bc, dt)
         self._labels = exact.row_labels()
-        return report
+        return as_result(report, T)
 
     def _without_exact(self, T, radius, bc, dt, spent, episode) -> StepReport:
         """A batch without an exact path (:meth:`choose` said no, or a nonlinear scene).
@@ -460,14 +417,15 @@ class AutoIntegrator(BatchIntegrator):
 
     def advance_buffers(self, state: np.ndarray, next_state: np.ndarray, radius: np.ndarray,
                         bc: Boundary, dt: float, defer: bool = False,
-                        accuracy_spent: np.ndarray | None = None,
-                        episode_error: np.ndarray | None = None) -> StepReport:
+                        ctx: StepContext | None = None) -> StepReport:
         """``ExactIntegrator.advance_buffers`` when :meth:`choose` picks the exact path.
 
         Otherwise (no exact path: ros2 and CVODE, and with an accuracy target a look for
         particles to skip or lump) the state is copied into ``next_state`` and advanced
-        there in place (nothing deferred). The ledger arrays are those of :meth:`advance`.
+        there in place (nothing deferred). The ledger arrays are those of :meth:`_step`.
         """
+        ledger = {} if ctx is None else ctx.ledger
+        accuracy_spent, episode_error = ledger.get("accuracy_spent"), ledger.get("episode_error")
         if not self.spare_nodes:
             raise ValueError("auto steps buffers only in linear scenes")
         n, m = state.shape[0], self.model.n_nodes
@@ -497,9 +455,9 @@ class AutoIntegrator(BatchIntegrator):
         start = time.perf_counter()
         skip, lump, T_mean = plan.skip, plan.lump, plan.T_mean
         n = T.shape[0]
-        combined = _Combined(n)                   # skipped: no heat flow, state unchanged
+        parts = SubBatches(n, own=self.name)      # skipped: no heat flow, state unchanged
         if skip.any():
-            combined.methods["skipped"] = int(skip.sum())
+            parts.methods["skipped"] = int(skip.sum())
         mean_new = T_mean.copy()
         known = True
         labels = np.zeros(n, np.int64)            # 0: lumped or skipped, 1 + class: resolved
@@ -526,27 +484,28 @@ class AutoIntegrator(BatchIntegrator):
                 T[rows[taken]] = self.lumped.profile(T1[taken], amplitude[taken])
             if not taken[mine].all():
                 lump[np.arange(n)[rows][mine & ~taken]] = False
-            combined.q[rows] = np.where(taken, q_lump, 0.0)
+            parts.q[rows] = np.where(taken, q_lump, 0.0)
             mean_new[rows] = np.where(taken, T1, mean_new[rows])
             if taken.any():
-                combined.methods["lumped"] = int(taken.sum())
+                parts.methods["lumped"] = int(taken.sum())
         cheap = skip | lump
         rows = row_block(np.flatnonzero(~cheap))
         if not isinstance(rows, slice) or rows.stop > rows.start:
-            report, sub_labels = on_rows(T, rows, lambda sub_T: self._resolve(
-                sub_T, radius[rows], RowsOf(bc, rows), dt, sub_batch=True))
-            combined.add(rows, report, "resolved")
+            sub_T = T[rows]
+            report, sub_labels = self._resolve(sub_T, radius[rows], RowsOf(bc, rows), dt,
+                                               sub_batch=True)
+            if not isinstance(rows, slice):
+                T[rows] = sub_T
+            parts.add(rows, report)
             if "T_mean" in report.known:
                 mean_new[rows] = report.known["T_mean"]
             else:
                 known = False
             labels[rows] = 1 if sub_labels is None else 1 + sub_labels
         self._labels = labels
-        return combined.report(start, {"T_mean": mean_new} if known else None)
+        return parts.report(start, {"T_mean": mean_new} if known else None)
 
     def row_labels(self) -> np.ndarray | None:
         """0 for rows lumped or skipped in the last step; 1 + the resolved method's label."""
         return self._labels
 
-    def _step(self, T, radius, bc, dt) -> StepResult:  # pragma: no cover - advance overrides
-        raise NotImplementedError

@@ -1,9 +1,13 @@
 """Base class of the batched integrators: bookkeeping, corner cases, result checks.
 
-A method file subclasses :class:`BatchIntegrator` and implements only
-:meth:`BatchIntegrator._step`. The base handles empty batches and ``dt = 0``,
-validates every result (finite, T > 0) before it can leave the server, keeps
-failed particles at their start state, and times the call.
+A method file subclasses :class:`BatchIntegrator`, declares on the class what it
+serves (``name``, ``models``, ``refuses``) and what it can do (``spare_nodes``,
+``swaps``, ``ledger_arrays``), and implements only :meth:`BatchIntegrator._step`.
+The base's :meth:`~BatchIntegrator.advance`, which no method overrides, handles empty
+batches and ``dt = 0``, validates every result (finite, T > 0) before it can leave the
+server, keeps failed particles at their start state, and times the call. Composite
+methods (``auto``, the equilibrium skip, cvode's fallback) step sub-batches through
+:class:`~parscale.server.integrators.common.SubBatches` inside their ``_step``.
 
 Numerical failure is data (the ``ok`` mask of :class:`StepReport`); only misuse
 raises.
@@ -15,10 +19,95 @@ import time
 from abc import ABC, abstractmethod
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, ClassVar, final
 
 import numpy as np
-from parscale.server.models.heat import Boundary, HeatConduction
-from parscale.server.scene import SolverSpec
+from parscale.server.models.heat import Boundary
+from parscale.server.models.state import StateArray
+from parscale.server.solver import SolverSpec
+
+if TYPE_CHECKING:
+    from parscale.server.scene import Scene
+
+
+class Diagnostic(str):
+    """Why a particle (``row`` of the batch) or a whole batch (``row`` None) failed.
+
+    A string (``"row 3: ..."``, as clients and logs see it) that carries its row and
+    text as data, so a composite renumbers a sub-batch's rows without parsing.
+    """
+
+    row: int | None
+    text: str
+
+    def __new__(cls, row: int | None, text: str) -> Diagnostic:  # noqa: D102
+        self = super().__new__(cls, text if row is None else f"row {row}: {text}")
+        self.row, self.text = row, text
+        return self
+
+    def __reduce__(self):  # noqa: D105
+        return (Diagnostic, (self.row, self.text))
+
+    def moved(self, rows: np.ndarray | slice) -> Diagnostic:
+        """The diagnostic with its row numbered in the batch whose ``rows`` it stepped."""
+        if self.row is None:
+            return self
+        row = self.row + (rows.start or 0) if isinstance(rows, slice) else int(rows[self.row])
+        return Diagnostic(row, self.text)
+
+    def prefixed(self, prefix: str) -> Diagnostic:
+        """The same diagnostic, its text behind ``prefix``."""
+        return Diagnostic(self.row, prefix + self.text)
+
+
+@dataclass
+class StepContext:
+    """Per-particle inputs of a step beyond the state, radius and boundary data.
+
+    Attributes
+    ----------
+    T_fixed : ndarray, shape (n, M), or None
+        Held temperatures, K: scenes with species and no heat equation.
+    step_hint : ndarray, shape (n,), or None
+        Each particle's next internal step, s (0: none yet); read and updated in place.
+    ledger : dict of str to ndarray
+        The integrator's per-particle ledger (:meth:`BatchIntegrator.ledger_arrays`),
+        updated in place; missing arrays start fresh.
+    T_particle : ndarray, shape (n,), or None
+        The particle's mean temperature, K: the shrinking-core step's surface rate.
+
+    """
+
+    T_fixed: np.ndarray | None = None
+    step_hint: np.ndarray | None = None
+    ledger: dict[str, np.ndarray] = field(default_factory=dict)
+    T_particle: np.ndarray | None = None
+
+    def model_inputs(self) -> dict[str, np.ndarray]:
+        """What the model's ``prepare``-like hooks take besides the data.
+
+        ``T_fixed`` (scenes with species) and ``T_particle`` (the shrinking core), if set.
+        """
+        inputs = {} if self.T_fixed is None else {"T_fixed": self.T_fixed}
+        if self.T_particle is not None:
+            inputs["T_particle"] = self.T_particle
+        return inputs
+
+    def take(self, rows: slice | np.ndarray) -> StepContext:
+        """The context of some rows (gathered: indices; views: a slice)."""
+        def sub(a):
+            return None if a is None else a[rows]
+        return StepContext(sub(self.T_fixed), sub(self.step_hint),
+                           {k: v[rows] for k, v in self.ledger.items()}, sub(self.T_particle))
+
+    def put(self, rows: slice | np.ndarray, sub: StepContext) -> None:
+        """Write what a step of ``take(rows)`` updated back (step hints and the ledger)."""
+        if isinstance(rows, slice):
+            return                             # views: written in place already
+        if self.step_hint is not None:
+            self.step_hint[rows] = sub.step_hint
+        for name, values in self.ledger.items():
+            values[rows] = sub.ledger[name]
 
 
 @dataclass
@@ -39,8 +128,8 @@ class StepReport:
         Work counters (rhs evaluations, steps, classes built, ...).
     wall_time : float
         Seconds spent in the call.
-    messages : list of str
-        Diagnostics for failed particles.
+    messages : list of Diagnostic
+        Diagnostics for failed particles, each naming its row.
     extra : ndarray, shape (n, k), or None
         Mean rates of the model's further quadratures over the step (reactive
         models: reaction heat in W, then the molar flow of each gas species into
@@ -62,7 +151,7 @@ class StepReport:
     methods: dict[str, int]
     counters: dict[str, int] = field(default_factory=dict)
     wall_time: float = 0.0
-    messages: list[str] = field(default_factory=list)
+    messages: list[Diagnostic] = field(default_factory=list)
     extra: np.ndarray | None = None
     known: dict[str, np.ndarray] = field(default_factory=dict)
     finish: Callable[[], None] | None = None
@@ -79,17 +168,25 @@ class StepResult:
     establishes the validity of its rows itself sets ``checked`` (``ok`` is then
     final; the base skips the model's whole-state check) and may return
     ``known`` outputs of the new state (see :class:`StepReport`).
+
+    Composites (methods that step sub-batches by other methods) also say which
+    ``methods`` advanced how many particles, may name the ``method`` that did the work
+    (when one did all of it), and set ``counted`` when they added their counters to
+    the totals themselves (under their sub-methods' names).
     """
 
     T: np.ndarray
     Q_mean: np.ndarray
     ok: np.ndarray
     counters: dict[str, int] = field(default_factory=dict)
-    messages: list[str] = field(default_factory=list)
+    messages: list[Diagnostic] = field(default_factory=list)
     start: np.ndarray | None = None
     extra: np.ndarray | None = None
     checked: bool = False
     known: dict[str, np.ndarray] = field(default_factory=dict)
+    methods: dict[str, int] | None = None
+    method: str | None = None
+    counted: bool = False
 
 
 class BatchIntegrator(ABC):
@@ -97,55 +194,93 @@ class BatchIntegrator(ABC):
 
     Parameters
     ----------
-    model : HeatConduction or PorousParticle
+    model : HeatConduction, PorousParticle or ShrinkingCore
         The physics: it supplies ``valid_rows(state)`` and
-        ``instant_rates(state, radius, bc, **context)``.
+        ``instant_rates(state, radius, bc, **inputs)``.
     solver : SolverSpec
         Tolerances and limits.
 
+    Class attributes declare what a method serves and can do; the registry
+    (:mod:`parscale.server.integrators`) and the system read them, never probe.
+
     """
 
-    name: str = "base"
+    #: name in ``solver.integrator``, reports and checkpoints
+    name: ClassVar[str] = "base"
+    #: model families it steps (``heat``, ``porous``, ``shrinking_core``)
+    models: ClassVar[frozenset[str]] = frozenset()
+    #: whether a user may choose it by name (False: a scene implies it)
+    selectable: ClassVar[bool] = True
+    #: spare state columns the store keeps for :meth:`advance_buffers` (0: none)
+    spare_nodes: int = 0
 
-    def __init__(self, model: HeatConduction, solver: SolverSpec) -> None:
+    def __init__(self, model, solver: SolverSpec) -> None:
         self.model = model
         self.solver = solver
         self.totals: dict[str, int] = {}
 
-    def advance(self, T: np.ndarray, radius: np.ndarray, bc: Boundary, dt: float,
-                **context) -> StepReport:
-        """Advance the state ``T`` (updated in place for particles that succeed) by ``dt``.
+    # -- what the method serves and keeps -------------------------------------------
+    @classmethod
+    def refuses(cls, scene: Scene) -> str | None:
+        """Why this method cannot run ``scene`` (what to use instead), or None.
+
+        Only called for scenes of a model family in :attr:`models`.
+        """
+        return None
+
+    def ledger_arrays(self) -> dict[str, StateArray]:
+        """The per-particle ledger the store keeps for this method (in the step context)."""
+        return {}
+
+    def accuracy_stats(self, ledger: dict[str, np.ndarray]) -> dict:
+        """``stats``'s ``accuracy`` from the ledger (:meth:`ledger_arrays`); {} without one."""
+        return {}
+
+    def swaps(self, n: int) -> bool:
+        """Whether a whole store of ``n`` particles is best stepped by :meth:`advance_buffers`."""
+        return False
+
+    def advance_buffers(self, state: np.ndarray, next_state: np.ndarray, radius: np.ndarray,
+                        bc: Boundary, dt: float, defer: bool = False,
+                        ctx: StepContext | None = None) -> StepReport:
+        """Step ``state`` into ``next_state`` (both (n, M + spare_nodes)); see ``swaps``."""
+        raise NotImplementedError(f"{self.name} does not step buffers")
+
+    # -- the step ---------------------------------------------------------------------
+    @final
+    def advance(self, state: np.ndarray, radius: np.ndarray, bc: Boundary, dt: float,
+                ctx: StepContext | None = None) -> StepReport:
+        """Advance ``state`` (updated in place for particles that succeed) by ``dt``.
 
         Parameters
         ----------
-        T : ndarray, shape (n, width)
-            The state: node temperatures in K, shape (n, M), for heat models; the
-            flattened node-interleaved state for reactive models.
+        state : ndarray, shape (n, width)
+            Node temperatures in K, shape (n, M), for heat models; the flattened
+            node-interleaved state for reactive models; core fractions (n, 1).
         radius : ndarray, shape (n,)
             Radii in m.
         bc : mapping of str to ndarray, shape (n,)
             Boundary values of the scene's surface kind.
         dt : float
             Step in s (>= 0).
-        **context
-            Further per-particle inputs a model needs (reactive models: ``T_fixed``,
-            the held temperatures of isothermal scenes, and ``step_hint``, a per-particle
-            internal step size the integrator reads and updates).
+        ctx : StepContext, optional
+            Further per-particle inputs (held temperatures, step hints, the ledger).
 
         """
         if not np.isfinite(dt) or dt < 0:
             raise ValueError(f"dt must be finite and >= 0, got {dt}")
+        ctx = StepContext() if ctx is None else ctx
         start = time.perf_counter()
-        n = T.shape[0]
+        n = state.shape[0]
         if n == 0 or dt == 0.0:
-            q, extra = self.model.instant_rates(T, radius, bc, **context)
+            q, extra = self.model.instant_rates(state, radius, bc, **ctx.model_inputs())
             return StepReport(self.name, np.ones(n, bool), q, {self.name: n} if n else {},
                               wall_time=time.perf_counter() - start, extra=extra)
-        result = self._step(T, radius, bc, dt, **context)
+        result = self._step(state, radius, bc, dt, ctx)
         if result.checked and result.extra is None and result.ok.all() and \
                 np.isfinite(result.Q_mean).all():          # the common case, in short
-            if result.T is not T:
-                T[...] = result.T
+            if result.T is not state:
+                state[...] = result.T
             return self.report_in_place(result, start)
         ok = result.ok if result.checked else result.ok & self.model.valid_rows(result.T)
         ok = ok & np.isfinite(result.Q_mean)
@@ -154,25 +289,24 @@ class BatchIntegrator(ABC):
             ok &= np.isfinite(extra).all(axis=1)
         unphysical = np.flatnonzero(result.ok & ~ok)
         messages = list(result.messages) + [
-            f"row {int(r)}: {self.name} returned a state that is not physical (non-finite, "
-            "T <= 0 K or a negative concentration)" for r in unphysical[:10]]
+            Diagnostic(int(r), f"{self.name} returned a state that is not physical "
+                       "(non-finite, T <= 0 K or a negative concentration)")
+            for r in unphysical[:10]]
         n_ok = int(ok.sum())
-        if result.T is T:                 # updated in place: put failed rows back
+        if result.T is state:             # updated in place: put failed rows back
             if n_ok < n and result.start is not None:
-                T[~ok] = result.start[~ok]
+                state[~ok] = result.start[~ok]
             elif n_ok < n and not (result.checked and np.array_equal(ok, result.ok)):
                 raise RuntimeError(f"{self.name} updated the state in place without a start "
                                    "copy, and rows it did not put back are not valid")
         elif n_ok == n:
-            T[...] = result.T
+            state[...] = result.T
         else:
-            T[ok] = result.T[ok]
+            state[ok] = result.T[ok]
         q = np.where(ok, result.Q_mean, 0.0)
         if extra is not None:
             extra = np.where(ok[:, None], extra, 0.0)
-        self._add_totals(result.counters)
-        return StepReport(self.name, ok, q, {self.name: n_ok} if n_ok else {}, result.counters,
-                          time.perf_counter() - start, messages, extra, result.known)
+        return self._report(result, ok, q, messages, extra, start)
 
     def report_in_place(self, result: StepResult, start: float) -> StepReport:
         """The report of a ``checked`` result whose state is where it belongs.
@@ -184,14 +318,37 @@ class BatchIntegrator(ABC):
         if not result.checked or result.extra is not None:
             raise ValueError("report_in_place needs a checked result without extra rates")
         ok = result.ok
-        n, n_ok = ok.size, int(ok.sum())
         q = result.Q_mean.copy()
-        if n_ok < n:
+        if not ok.all():
             q[~ok] = 0.0
-        self._add_totals(result.counters)
-        return StepReport(self.name, ok, q, {self.name: n_ok} if n_ok else {},
-                          result.counters, time.perf_counter() - start,
-                          list(result.messages), None, result.known)
+        return self._report(result, ok, q, list(result.messages), None, start)
+
+    def _report(self, result: StepResult, ok: np.ndarray, q: np.ndarray,
+                messages: list[Diagnostic], extra: np.ndarray | None,
+                start: float) -> StepReport:
+        n_ok = int(ok.sum())
+        if n_ok < ok.size:                 # every failed row is named by a diagnostic
+            named = {m.row for m in messages}
+            messages = messages + [
+                Diagnostic(int(r), f"{self.name} could not step the particle to a physical "
+                           "state; start state kept")
+                for r in np.flatnonzero(~ok)[:10] if int(r) not in named]
+        if result.methods is None:
+            methods = {self.name: n_ok} if n_ok else {}
+        elif n_ok == int(result.ok.sum()):
+            methods = result.methods
+        else:                              # rows the base refused after all: not advanced
+            methods = dict(result.methods)
+            lost = int(result.ok.sum()) - n_ok
+            for key in sorted(methods, key=methods.get, reverse=True):
+                cut = min(lost, methods[key])
+                methods[key] -= cut
+                lost -= cut
+            methods = {k: v for k, v in methods.items() if v}
+        if not result.counted:
+            self._add_totals(result.counters)
+        return StepReport(result.method or self.name, ok, q, methods, result.counters,
+                          time.perf_counter() - start, messages, extra, result.known)
 
     def _add_totals(self, counters: dict[str, int]) -> None:
         for key, value in counters.items():
@@ -218,6 +375,6 @@ class BatchIntegrator(ABC):
         """Restore :meth:`export_memory` (validated; raises CONFIG naming a bad entry)."""
 
     @abstractmethod
-    def _step(self, T: np.ndarray, radius: np.ndarray, bc: Boundary, dt: float,
-              **context) -> StepResult:
-        """Return the state after ``dt``; must not modify ``T`` unless ``start`` is set."""
+    def _step(self, state: np.ndarray, radius: np.ndarray, bc: Boundary, dt: float,
+              ctx: StepContext) -> StepResult:
+        """Return the state after ``dt``; must not modify ``state`` unless ``start`` is set."""

@@ -94,7 +94,15 @@ class BandedLU:
         rows = 2 * self.kl + self.ku + 1
         ab = np.zeros((rows, size))
         d_idx, l_idx, u_idx = band_indices(n, m, v, layouts)
-        s = -scale
+        # the batch is one banded matrix: a particle's NaN or zero pivot would reach its
+        # neighbours through zero couplings (0 * NaN), so such particles are factored as
+        # the identity and reported not ok
+        finite = np.isfinite(diag).all(axis=(1, 2, 3)) & np.isfinite(scale) & \
+            np.isfinite(lower).all(axis=(1, 2)) & np.isfinite(upper).all(axis=(1, 2))
+        s = np.where(finite, -scale, 0.0)
+        if not finite.all():
+            diag, lower, upper = (np.where(finite.reshape(-1, *(1,) * (a.ndim - 1)), a, 0.0)
+                                  for a in (diag, lower, upper))
         flat = ab.reshape(-1)
         flat[d_idx] = (diag * s[:, None, None, None]).ravel()
         flat[l_idx] = (lower[:, 1:, :] * s[:, None, None]).ravel()
@@ -104,13 +112,19 @@ class BandedLU:
         if info < 0:   # pragma: no cover - argument error, a bug here
             raise RuntimeError(f"dgbtrf: illegal argument {-info}")
         diag_u = self.lu[self.kl + self.ku].reshape(n, m * v)
-        self.ok = (diag_u != 0.0).all(axis=1)
+        self.ok = (diag_u != 0.0).all(axis=1) & finite
+        if not self.ok.all():          # no division by a zero pivot in the solves
+            diag_u[diag_u == 0.0] = 1.0
 
     def solve(self, r: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
         """Solve ``(I - s J) x = r`` for ``r`` of shape (n, M, V); returns x, same shape.
 
         ``out`` (n, M, V), if given, receives x.
         """
+        finite = np.isfinite(r).all(axis=(1, 2))
+        if not (finite.all() and self.ok.all()):   # keep bad rows out of the others' solve
+            self.ok &= finite
+            r = np.where(self.ok[:, None, None], r, 0.0)
         x, info = lapack.dgbtrs(self.lu, self.kl, self.ku, r.reshape(-1), self.piv)
         if info < 0:   # pragma: no cover
             raise RuntimeError(f"dgbtrs: illegal argument {-info}")

@@ -2,11 +2,18 @@
 
 from __future__ import annotations
 
-import re
+import time
+from collections.abc import Iterator, Mapping
+from typing import TYPE_CHECKING
 
 import numpy as np
 from parscale.protocol.errors import ErrorCode, ParscaleError
+from parscale.server.integrators.base import Diagnostic, StepContext, StepReport, StepResult
+from parscale.server.models.heat import Boundary
 from parscale.server.validation import row_block
+
+if TYPE_CHECKING:
+    from parscale.server.integrators.base import BatchIntegrator
 
 
 def phi_functions(x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -58,43 +65,23 @@ def check_class_keys(name: str, keys: np.ndarray, width: int) -> np.ndarray:
     return keys
 
 
-#: A diagnostic's row number, as every integrator begins it.
-_ROW = re.compile(r"^row (\d+):")
+class RowsOf(Mapping):
+    """The boundary arrays of some rows of a batch, each gathered on first use."""
 
+    def __init__(self, bc: Boundary, rows: np.ndarray) -> None:
+        self._bc, self._rows, self._taken = bc, rows, {}
 
-def advance_rows(method, rows: np.ndarray, T: np.ndarray, radius: np.ndarray, bc,
-                 dt: float, context: dict):
-    """``method.advance`` on the rows ``rows`` (int, (k,)) of a batch, written back in place.
+    def __getitem__(self, name: str) -> np.ndarray:
+        taken = self._taken.get(name)
+        if taken is None:
+            taken = self._taken[name] = self._bc[name][self._rows]
+        return taken
 
-    The rows of the state ``T`` and of a ``step_hint`` in ``context`` are gathered,
-    advanced and written back (failed rows: their start state, as ``advance`` leaves
-    them). Returns the sub-batch's report, its messages numbered by the batch's rows.
-    """
-    sub_T = T[rows]
-    sub = {k: None if v is None else v[rows] for k, v in context.items()}
-    report = method.advance(sub_T, radius[rows], {k: v[rows] for k, v in bc.items()}, dt,
-                            **sub)
-    T[rows] = sub_T
-    if sub.get("step_hint") is not None:
-        context["step_hint"][rows] = sub["step_hint"]
-    report.messages = [_ROW.sub(lambda hit: f"row {int(rows[int(hit.group(1))])}:", m)
-                       for m in report.messages]
-    return report
+    def __iter__(self) -> Iterator[str]:
+        return iter(self._bc)
 
-
-def overlay_rows(rows: np.ndarray, sub, ok: np.ndarray, Q: np.ndarray,
-                 extra: np.ndarray | None, methods: dict[str, int]) -> None:
-    """Write the report ``sub`` of the sub-batch ``rows`` into a batch's arrays, in place.
-
-    ``ok``, ``Q`` (mean surface heat flow) and ``extra`` (further rates, or None) get the
-    sub-batch's values at ``rows``; its particles per method are added to ``methods``.
-    """
-    ok[rows] = sub.ok
-    Q[rows] = sub.Q_mean
-    if extra is not None:
-        extra[rows] = sub.extra
-    for name, count in sub.methods.items():
-        methods[name] = methods.get(name, 0) + count
+    def __len__(self) -> int:
+        return len(self._bc)
 
 
 def prefixed(name: str, counters: dict[str, int]) -> dict[str, int]:
@@ -102,7 +89,92 @@ def prefixed(name: str, counters: dict[str, int]) -> dict[str, int]:
     return {f"{name}.{k}": v for k, v in counters.items()}
 
 
-def message_row(message: str) -> int | None:
-    """The batch row a diagnostic names (``row N: ...``), or None."""
-    hit = _ROW.match(message)
-    return None if hit is None else int(hit.group(1))
+class SubBatches:
+    """A batch stepped in parts by other methods, merged into one result.
+
+    The one mechanism of the composite methods (``auto``, the equilibrium skip,
+    cvode's fallback): :meth:`run` steps some rows of the batch by a method, through
+    views for a block of rows, else gathered and written back (state, step hints,
+    ledger); the parts' ok masks, heat flows, further rates, methods, counters
+    (under each method's name) and diagnostics (renumbered to the batch's rows) are
+    merged. Rows no part takes keep their state and report no flow unless set.
+
+    Parameters
+    ----------
+    n : int
+        Rows of the batch.
+    n_extra : int
+        Columns of the further rates (0: none).
+    own : str
+        The composite's name: counters of its own reports (a nested part) are taken as
+        they are, those of other methods under the method's name.
+
+    """
+
+    def __init__(self, n: int, n_extra: int = 0, own: str = "") -> None:
+        self.own = own
+        self.ok = np.ones(n, bool)
+        self.q = np.zeros(n)
+        self.extra = np.zeros((n, n_extra)) if n_extra else None
+        self.methods: dict[str, int] = {}
+        self.counters: dict[str, int] = {}
+        self.messages: list[Diagnostic] = []
+
+    def run(self, method: BatchIntegrator, rows: slice | np.ndarray, state: np.ndarray,
+            radius: np.ndarray, bc: Boundary, dt: float, ctx: StepContext,
+            prefix: str = "") -> StepReport:
+        """``method.advance`` on ``rows`` of the batch, merged; returns its report.
+
+        ``prefix`` goes before the text of the part's diagnostics.
+        """
+        view = isinstance(rows, slice)
+        sub_state = state[rows]
+        sub_ctx = ctx.take(rows)
+        report = method.advance(sub_state, radius[rows],
+                                {k: v[rows] for k, v in bc.items()} if view else
+                                RowsOf(bc, rows), dt, sub_ctx)
+        if not view:
+            state[rows] = sub_state
+            ctx.put(rows, sub_ctx)
+        self.add(rows, report, prefix)
+        return report
+
+    def add(self, rows: slice | np.ndarray, report: StepReport, prefix: str = "") -> None:
+        """Take the ``report`` of the part ``rows`` (its diagnostics renumbered)."""
+        self.ok[rows] = report.ok
+        self.q[rows] = report.Q_mean
+        if self.extra is not None:
+            self.extra[rows] = report.extra
+        for name, count in report.methods.items():
+            self.methods[name] = self.methods.get(name, 0) + count
+        self.counters.update(report.counters if report.method == self.own else
+                             prefixed(report.method, report.counters))
+        self.messages += [m.moved(rows).prefixed(prefix) if prefix else m.moved(rows)
+                          for m in report.messages]
+
+    def report(self, start: float, known: dict[str, np.ndarray] | None = None) -> StepReport:
+        """The merged parts as one report of the composite (``start``: its perf_counter)."""
+        return StepReport(self.own, self.ok, self.q, self.methods, self.counters,
+                          time.perf_counter() - start, self.messages, self.extra,
+                          known=known or {})
+
+    def result(self, state: np.ndarray, counters: dict[str, int] | None = None,
+               known: dict[str, np.ndarray] | None = None) -> StepResult:
+        """The merged, checked result (``state`` updated in place by the parts).
+
+        ``counters`` go first, then the parts' (prefixed) ones.
+        """
+        return StepResult(state, self.q, self.ok, {**(counters or {}), **self.counters},
+                          self.messages, extra=self.extra, checked=True, known=known or {},
+                          methods=self.methods)
+
+
+def as_result(report: StepReport, state: np.ndarray) -> StepResult:
+    """A composite's finished report (``state`` updated in place) as its ``_step``'s result.
+
+    Its method, methods and counters stand as they are (the composite added the
+    counters to its totals itself).
+    """
+    return StepResult(state, report.Q_mean, report.ok, report.counters, report.messages,
+                      extra=report.extra, checked=True, known=report.known,
+                      methods=report.methods, method=report.method, counted=True)

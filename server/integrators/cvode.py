@@ -40,13 +40,8 @@ gives the particles rosenbrock advanced under its name in ``methods``.
 from __future__ import annotations
 
 import numpy as np
-from parscale.server.integrators.base import BatchIntegrator, StepReport, StepResult
-from parscale.server.integrators.common import (
-    advance_rows,
-    message_row,
-    overlay_rows,
-    prefixed,
-)
+from parscale.server.integrators.base import BatchIntegrator, Diagnostic, StepContext, StepResult
+from parscale.server.integrators.common import SubBatches
 from parscale.server.integrators.rosenbrock import RosenbrockIntegrator
 from parscale.server.models.heat import Boundary
 from sksundae.cvode import CVODE
@@ -62,49 +57,58 @@ class CvodeIntegrator(BatchIntegrator):
     """Batch CVODE-BDF with the band solver, warm across steps where that is safe."""
 
     name = "cvode"
+    models = frozenset({"heat", "porous"})
 
     def __init__(self, model, solver) -> None:
         super().__init__(model, solver)
         self._contexts: dict[int, _SolverContext] = {}
         #: species scenes: steps the rows CVODE could not (see the module docstring)
-        self.fallback = RosenbrockIntegrator(model, solver) if getattr(
-            model, "n_species", 0) else None
-
-    def advance(self, T: np.ndarray, radius: np.ndarray, bc: Boundary, dt: float,
-                **context) -> StepReport:
-        """:meth:`BatchIntegrator.advance`; in species scenes its failed rows by rosenbrock."""
-        report = super().advance(T, radius, bc, dt, **context)
-        if self.fallback is None or report.ok.all():
-            return report
-        return self._retry(report, T, radius, bc, dt, context)
-
-    def _retry(self, report: StepReport, T: np.ndarray, radius: np.ndarray, bc: Boundary,
-               dt: float, context: dict) -> StepReport:
-        """The failed rows of ``report`` (at their start state in ``T``) by the fallback.
-
-        ``T`` and a ``step_hint`` in ``context`` are updated in place for the rows the
-        fallback steps; the merged report keeps CVODE's name, with the fallback's
-        particles under its own in ``methods`` and its counters prefixed by its name.
-        """
-        rows = np.flatnonzero(~report.ok)
-        retry = advance_rows(self.fallback, rows, T, radius, bc, dt, context)
-        ok, q = report.ok.copy(), report.Q_mean.copy()
-        extra = None if report.extra is None else report.extra.copy()
-        methods = dict(report.methods)
-        overlay_rows(rows, retry, ok, q, extra, methods)
-        name = self.fallback.name
-        counters = {**report.counters, "fallback": int(rows.size),
-                    **prefixed(name, retry.counters)}
-        self._add_totals({k: v for k, v in counters.items() if k not in report.counters})
-        still = set(rows[~retry.ok].tolist())
-        messages = [m for m in report.messages if message_row(m) in still | {None}]
-        messages += [m.replace(":", f": {name} retry:", 1) if message_row(m) is not None
-                     else f"{name} retry: {m}" for m in retry.messages]
-        return StepReport(report.method, ok, q, methods, counters,
-                          report.wall_time + retry.wall_time, messages, extra, {})
+        self.fallback = RosenbrockIntegrator(model, solver) if model.n_species else None
 
     def _step(self, T: np.ndarray, radius: np.ndarray, bc: Boundary, dt: float,
-              **context) -> StepResult:
+              ctx: StepContext) -> StepResult:
+        result = self._cvode(T, radius, bc, dt, ctx.model_inputs())
+        if self.fallback is None:
+            return result
+        ok = result.ok & self.model.valid_rows(result.T) & np.isfinite(result.Q_mean) & \
+            np.isfinite(result.extra).all(axis=1)
+        if ok.all():
+            result.checked = True
+            return result
+        return self._retry(result, ok, T, radius, bc, dt, ctx)
+
+    def _retry(self, result: StepResult, ok: np.ndarray, T: np.ndarray, radius: np.ndarray,
+               bc: Boundary, dt: float, ctx: StepContext) -> StepResult:
+        """The rows not ``ok`` in CVODE's ``result`` stepped again by the fallback.
+
+        They start again from ``T``; a ``step_hint`` in ``ctx`` is updated for them. The
+        result keeps CVODE's name, with the fallback's particles under its own in
+        ``methods``, its counters prefixed by its name, and CVODE's diagnostics only for
+        the rows the fallback could not step either.
+        """
+        rows = np.flatnonzero(~ok)
+        state = np.array(result.T)        # (CVODE's output is its history: not written)
+        state[rows] = T[rows]
+        parts = SubBatches(T.shape[0], result.extra.shape[1])
+        parts.ok[:] = ok
+        parts.q[:] = np.where(ok, result.Q_mean, 0.0)
+        parts.extra[:] = np.where(ok[:, None], result.extra, 0.0)
+        if ok.any():
+            parts.methods[self.name] = int(ok.sum())
+        name = self.fallback.name
+        retry = parts.run(self.fallback, rows, state, radius, bc, dt, ctx, f"{name} retry: ")
+        still = set(rows[~retry.ok].tolist())
+        unphysical = [Diagnostic(int(r), f"{self.name} returned a state that is not "
+                                 "physical (non-finite, T <= 0 K or a negative "
+                                 "concentration)")
+                      for r in np.flatnonzero(result.ok & ~ok)[:10]]
+        parts.messages = [m for m in [*result.messages, *unphysical]
+                          if m.row is None or m.row in still] + parts.messages
+        return parts.result(state, {**result.counters, "fallback": int(rows.size)})
+
+    def _cvode(self, T: np.ndarray, radius: np.ndarray, bc: Boundary, dt: float,
+               context: dict) -> StepResult:
+        """CVODE on the batch: the whole of it, else bisected to find the failing rows."""
         counters = {"rhs": 0, "jac": 0, "solves": 0, "warm": 0, "bisections": 0}
         n = T.shape[0]
         # copies: the prepared constants keep them, and the store's arrays change next step
@@ -119,7 +123,7 @@ class CvodeIntegrator(BatchIntegrator):
         T_new = T.copy()
         quad = np.zeros((n, self.model.n_quad))
         ok = np.zeros(n, bool)
-        messages: list[str] = []
+        messages: list[Diagnostic] = []
         self._isolate(np.arange(n), msg, T, radius, bc, dt, context, T_new, quad, ok, counters,
                       messages)
         return StepResult(T_new, quad[:, 0], ok, counters, messages,
@@ -144,7 +148,7 @@ class CvodeIntegrator(BatchIntegrator):
                  messages) -> None:
         """After ``rows`` failed together: report a single particle, else solve each half."""
         if rows.size == 1:
-            messages.append(f"row {int(rows[0])}: CVODE failed: {msg}")
+            messages.append(Diagnostic(int(rows[0]), f"CVODE failed: {msg}"))
             return
         counters["bisections"] += 1
         half = rows.size // 2
@@ -215,7 +219,7 @@ class CvodeIntegrator(BatchIntegrator):
         The same data, and a model whose per-step constants follow the data alone
         (``model.constants_follow_state`` false).
         """
-        return not getattr(self.model, "constants_follow_state", True) and bool(
+        return not self.model.constants_follow_state and bool(
             context.inputs) and all(np.array_equal(v, context.inputs.get(k))
                                     for k, v in inputs.items())
 

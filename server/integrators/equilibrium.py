@@ -42,13 +42,14 @@ are stepped by ``rosenbrock`` as one sub-batch.
 
 from __future__ import annotations
 
-import time
 from dataclasses import replace
 
 import numpy as np
-from parscale.server.integrators.base import BatchIntegrator, StepReport, StepResult
-from parscale.server.integrators.common import advance_rows, overlay_rows, prefixed
+from parscale.server.integrators.base import BatchIntegrator, StepContext, StepResult
+from parscale.server.integrators.common import SubBatches
 from parscale.server.integrators.rosenbrock import RosenbrockIntegrator
+from parscale.server.models.state import StateArray
+from parscale.server.validation import row_block
 
 #: The skipped time in a row times the growth bound stays below this.
 GROWTH_MAX = 0.1
@@ -61,12 +62,18 @@ MAX_SKIP_GROWTH = 1.0
 NO_BOUND = 1e300
 #: The largest factor :func:`one_way_boosts` puts on a variable's weight.
 MAX_BOOST = 1e8
-#: The per-particle ledger (store arrays and their initial values): the fraction of the
-#: targets skipping has used, the time skipped in a row (s); and the growth bound of the
-#: held state (1/s, -1: none), the state's signature and the radius (m) it holds for, and
-#: the weights' factors (per variable) it was computed with.
-LEDGER_STATE = {"accuracy_used": 0.0, "skipped_time": 0.0, "skip_growth": -1.0,
-                "skip_signature": 0.0, "skip_radius": 0.0, "skip_boost": 1.0}
+#: The per-particle ledger (``skip_boost`` has one value per variable of a node).
+SKIP_LEDGER = {
+    "accuracy_used": StateArray((), 0.0, "1", "fraction of the accuracy targets skipping "
+                                "has used (never refunded)"),
+    "skipped_time": StateArray((), 0.0, "s", "time skipped in a row"),
+    "skip_growth": StateArray((), -1.0, "1/s", "growth bound of the held state (-1: none)"),
+    "skip_signature": StateArray((), 0.0, "1", "signature of the state the growth bound "
+                                 "holds for"),
+    "skip_radius": StateArray((), 0.0, "m", "radius the growth bound holds for"),
+    "skip_boost": StateArray(("V",), 1.0, "1", "factors on the variables' weights the "
+                             "growth bound was computed with, one per variable of a node"),
+}
 
 
 def cross_sums(size: np.ndarray, w: np.ndarray) -> np.ndarray:
@@ -139,10 +146,14 @@ def one_way_boosts(diag: np.ndarray, lower: np.ndarray, upper: np.ndarray, w: np
     return boosts(own_rows(diag, lower, upper, w), cross_sums(size, w), a)
 
 
-class EquilibriumSkipIntegrator(BatchIntegrator):
-    """Skips the particles in equilibrium (see the module docstring); rosenbrock the rest."""
+class PorousAuto(BatchIntegrator):
+    """``auto`` with accuracy targets in scenes with species: skips what is in equilibrium.
+
+    See the module docstring; rosenbrock steps the rest.
+    """
 
     name = "auto"
+    models = frozenset({"porous"})
 
     def __init__(self, model, solver) -> None:
         super().__init__(model, solver)
@@ -160,53 +171,36 @@ class EquilibriumSkipIntegrator(BatchIntegrator):
         self._probe = probe[:model.n_nodes * model.n_vars]
         self._probe_T = probe[model.n_nodes * model.n_vars:]  # held T of isothermal scenes
 
-    @property
-    def ledger_specs(self) -> dict[str, tuple[tuple[int, ...], float]]:
-        """The ledger the system keeps (:data:`LEDGER_STATE`): shape per particle, initial."""
-        return {k: ((self.model.n_vars,) if k == "skip_boost" else (), v)
-                for k, v in LEDGER_STATE.items()}
+    def ledger_arrays(self) -> dict[str, StateArray]:
+        """:data:`SKIP_LEDGER`, ``skip_boost`` with this model's variables per node."""
+        return {k: replace(v, shape=(self.model.n_vars,)) if v.shape == ("V",) else v
+                for k, v in SKIP_LEDGER.items()}
 
-    def advance(self, T: np.ndarray, radius: np.ndarray, bc, dt: float, *, T_fixed=None,
-                step_hint=None, **ledger) -> StepReport:
+    def _step(self, T: np.ndarray, radius: np.ndarray, bc, dt: float,
+              ctx: StepContext) -> StepResult:
         """Advance ``T`` (the flattened reactive state, (n, M V)); the ledger in place.
 
-        ``ledger``: the arrays of :data:`LEDGER_STATE` ((n,), ``skip_boost`` (n, V));
+        ``ctx.ledger``: the arrays of :data:`SKIP_LEDGER` ((n,), ``skip_boost`` (n, V));
         without them every particle starts a fresh ledger.
         """
-        context = {"T_fixed": T_fixed, "step_hint": step_hint}
         n = T.shape[0]
-        if n == 0 or not (np.isfinite(dt) and dt > 0):
-            return self._named(self.resolved.advance(T, radius, bc, dt, **context))
-        start = time.perf_counter()
-        for name, (shape, initial) in self.ledger_specs.items():
+        ledger = ctx.ledger
+        for name, spec in self.ledger_arrays().items():
             if ledger.get(name) is None:
-                ledger[name] = np.full((n, *shape), initial)
+                ledger[name] = np.full((n, *spec.shape), spec.initial)
         used, skipped = ledger["accuracy_used"], ledger["skipped_time"]
-        skip, rates, held, counters = self._plan(T, radius, bc, dt, T_fixed, ledger)
+        skip, rates, held, counters = self._plan(T, radius, bc, dt, ctx.T_fixed, ledger)
         resolve = np.flatnonzero(~skip)
-        k = n - resolve.size
-        if k == 0:                                  # nothing to skip: the whole batch
-            report = self.resolved.advance(T, radius, bc, dt, **context)
-        elif resolve.size:
-            report = advance_rows(self.resolved, resolve, T, radius, bc, dt, context)
-        else:
-            report = None
+        parts = SubBatches(n, held.shape[1] - 1, own=self.name)
+        parts.q[:], parts.extra[:] = held[:, 0], held[:, 1:]   # skipped: the rates they hold
+        if resolve.size < n:
+            parts.methods["skipped"] = n - resolve.size
+        if resolve.size:
+            parts.run(self.resolved, row_block(resolve), T, radius, bc, dt, ctx)
         skipped[~skip] = 0.0
         used[skip] += DRIFT_MARGIN * rates[skip] * dt
         skipped[skip] += dt
-        if report is not None:
-            counters.update(prefixed(self.resolved.name, report.counters))
-        self._add_totals(counters)
-        if k == 0:
-            report.counters = counters
-            return self._named(report, time.perf_counter() - start)
-        ok = np.ones(n, bool)
-        Q, extra = held[:, 0].copy(), held[:, 1:].copy()     # skipped: the rates they hold
-        methods = {"skipped": k}
-        if report is not None:
-            overlay_rows(resolve, report, ok, Q, extra, methods)
-        return StepReport(self.name, ok, Q, methods, counters, time.perf_counter() - start,
-                          [] if report is None else report.messages, extra)
+        return parts.result(T, counters)
 
     def _plan(self, T, radius, bc, dt, T_fixed, ledger):
         """Which particles to skip; the weighted drift rates d (1/s); the rest, the counters.
@@ -288,13 +282,6 @@ class EquilibriumSkipIntegrator(BatchIntegrator):
         ledger["skip_growth"][rows] = np.where(np.isfinite(mu), np.maximum(mu, 0.0), NO_BOUND)
         ledger["skip_boost"][rows] = beta
 
-    def _named(self, report: StepReport, wall: float | None = None) -> StepReport:
-        """``report`` as this integrator's (its methods say who did the work)."""
-        report.method = self.name
-        if wall is not None:
-            report.wall_time = wall
-        return report
-
     def accuracy_stats(self, ledger: dict[str, np.ndarray]) -> dict:
         """``stats``'s ``accuracy``: the targets and the bounds skipping has used."""
         used = ledger["accuracy_used"]
@@ -309,6 +296,3 @@ class EquilibriumSkipIntegrator(BatchIntegrator):
     def export_memory(self) -> dict[str, np.ndarray]:
         """Nothing: the ledger is the store's, saved with the state."""
         return {}
-
-    def _step(self, T, radius, bc, dt, **context) -> StepResult:  # pragma: no cover
-        raise NotImplementedError("advance overrides the base class's loop")

@@ -24,10 +24,16 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
-from parscale.server.integrators.base import BatchIntegrator, StepReport, StepResult
+from parscale.server.integrators.base import (
+    BatchIntegrator,
+    Diagnostic,
+    StepContext,
+    StepReport,
+    StepResult,
+)
 from parscale.server.integrators.common import check_class_keys, group_rows, phi_functions
 from parscale.server.models.heat import Boundary, HeatConduction, cube
-from parscale.server.scene import SolverSpec
+from parscale.server.solver import SolverSpec
 
 #: Columns the propagator computes besides the new state: the mean surface heat flow over
 #: the step (W), the mean temperature of the new state (an output a DEM client asks for
@@ -185,10 +191,10 @@ def keep_failed(out_T: np.ndarray, out_side: np.ndarray, start: np.ndarray, ok: 
         ok[cols] &= ~bad
 
 
-def failure_messages(ok: np.ndarray) -> list[str]:
+def failure_messages(ok: np.ndarray) -> list[Diagnostic]:
     """Diagnostics for the first ten particles whose exact step was not physical."""
-    return [f"row {int(r)}: exact's new state is not physical (a node not finite or "
-            "<= 0 K, or a non-finite heat flow or mean); start state kept"
+    return [Diagnostic(int(r), "exact's new state is not physical (a node not finite or "
+                       "<= 0 K, or a non-finite heat flow or mean); start state kept")
             for r in np.flatnonzero(~ok)[:10]]
 
 
@@ -207,6 +213,7 @@ class ExactIntegrator(BatchIntegrator):
     """
 
     name = "exact"
+    models = frozenset({"heat"})
     #: Spare state columns :meth:`advance_buffers` needs: the inputs of a step in the
     #: state, its side outputs in the next one.
     spare_nodes = len(SIDE_COLUMNS)
@@ -262,7 +269,19 @@ class ExactIntegrator(BatchIntegrator):
             labels[rows] = c
         return labels
 
-    def _step(self, T: np.ndarray, radius: np.ndarray, bc: Boundary, dt: float) -> StepResult:
+    @classmethod
+    def refuses(cls, scene) -> str | None:
+        """Constant properties and no radiation: a linear scene."""
+        if not scene.material.constant:
+            return ("'exact' needs constant properties, but the material has a law of "
+                    "temperature; use 'cvode' or 'auto'")
+        if scene.boundary.kind == "flux" and scene.material.radiates:
+            return ("'exact' needs a linear scene, but material.emissivity > 0 makes the "
+                    "radiation boundary nonlinear; use 'cvode' or 'auto'")
+        return None
+
+    def _step(self, T: np.ndarray, radius: np.ndarray, bc: Boundary, dt: float,
+              ctx: StepContext) -> StepResult:
         m = self.model.n_nodes
         keys, groups = self._grouping(*self.class_keys(radius, bc))
         P, built = self._propagators(keys, dt)
@@ -293,7 +312,8 @@ class ExactIntegrator(BatchIntegrator):
         return 2 * n * (self.model.n_nodes + self.spare_nodes) * 8 <= SWAP_MAX_BYTES
 
     def advance_buffers(self, state: np.ndarray, next_state: np.ndarray, radius: np.ndarray,
-                        bc: Boundary, dt: float, defer: bool = False) -> StepReport:
+                        bc: Boundary, dt: float, defer: bool = False,
+                        ctx: StepContext | None = None) -> StepReport:
         """:meth:`advance` from ``state`` into ``next_state`` (see ``ParticleStore.state_buffers``).
 
         Both have shape (n, M + 2), node-major; the first M columns of ``state`` (the

@@ -22,11 +22,11 @@ from __future__ import annotations
 from dataclasses import dataclass, fields
 
 import numpy as np
-from parscale.server.integrators.base import BatchIntegrator, StepResult
+from parscale.server.integrators.base import BatchIntegrator, StepContext, StepResult
 from parscale.server.integrators.common import phi_functions
 from parscale.server.models.heat import Boundary, HeatConduction, fourth
 from parscale.server.models.material import STEFAN_BOLTZMANN
-from parscale.server.scene import SolverSpec
+from parscale.server.solver import SolverSpec
 
 #: Error of the corrected model against the resolved profile: right after a jump in the
 #: convective drive the parabola is already there while the resolved profile has not
@@ -191,6 +191,18 @@ class LumpedIntegrator(BatchIntegrator):
     """One exact exponential per particle; the profile is the quasi-steady parabola."""
 
     name = "lumped"
+    models = frozenset({"heat"})
+
+    @classmethod
+    def refuses(cls, scene) -> str | None:
+        """A flux scene with constant properties."""
+        if not scene.material.constant:
+            return ("'lumped' needs constant properties, but the material has a law of "
+                    "temperature; use 'cvode' or 'auto'")
+        if scene.boundary.kind != "flux":
+            return ("'lumped' needs a flux scene (no Dirichlet surface); use 'auto' with "
+                    "solver.accuracy instead")
+        return None
 
     def __init__(self, model: HeatConduction, solver: SolverSpec) -> None:
         if model.dirichlet or model.conductivity_law is not None or \
@@ -248,7 +260,8 @@ class LumpedIntegrator(BatchIntegrator):
             ends = np.minimum(amplitude * self.shape[0], amplitude * self.shape[-1])
             return np.isfinite(T_mean) & np.isfinite(amplitude) & (T_mean + ends > 0.0)
 
-    def _step(self, T: np.ndarray, radius: np.ndarray, bc: Boundary, dt: float) -> StepResult:
+    def _step(self, T: np.ndarray, radius: np.ndarray, bc: Boundary, dt: float,
+              ctx: StepContext) -> StepResult:
         c = self.constants(radius, bc["h_fluid"], dt)
         T1, flux_in, q_mean, _ = self.step(self.model.mean_temperature(T), radius, bc, c, dt)
         amplitude = self.amplitude(flux_in, radius)

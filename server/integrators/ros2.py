@@ -50,7 +50,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from parscale.server.integrators.base import BatchIntegrator, StepResult
+from parscale.server.integrators.base import BatchIntegrator, Diagnostic, StepContext, StepResult
 from parscale.server.models.heat import Boundary, HeatConduction
 from parscale.server.models.material import STEFAN_BOLTZMANN, PropertyLaw
 from scipy.linalg.lapack import dgttrf, dgttrs
@@ -186,6 +186,7 @@ class Ros2Integrator(BatchIntegrator):
     """Batched ROS2 with per-particle adaptive steps for heat scenes."""
 
     name = "ros2"
+    models = frozenset({"heat"})
 
     def __init__(self, model: HeatConduction, solver) -> None:
         if not isinstance(model, HeatConduction):
@@ -749,7 +750,7 @@ class Ros2Integrator(BatchIntegrator):
 
     # -- the coupling step -----------------------------------------------------------------------
     def _step(self, T: np.ndarray, radius: np.ndarray, bc: Boundary, dt: float,
-              **context) -> StepResult:
+              ctx: StepContext) -> StepResult:
         n = T.shape[0]
         Q = np.empty(n)
         ok = np.empty(n, bool)
@@ -863,9 +864,10 @@ class Ros2Integrator(BatchIntegrator):
         stuck = ~done & ((h_next < MIN_STEP_FRACTION * dt) | (steps >= self.solver.max_steps))
         if stuck.any():
             for r in idx[stuck][:10]:
-                messages.append(f"row {int(r) + offset}: ros2 found no acceptable step at "
-                                f"t = {run.t[r]:.6g} s of {dt:.6g} s (step {run.h[r]:.3g} s "
-                                f"after {int(run.steps[r])} steps)")
+                messages.append(Diagnostic(int(r) + offset, "ros2 found no acceptable step at "
+                                           f"t = {run.t[r]:.6g} s of {dt:.6g} s (step "
+                                           f"{run.h[r]:.3g} s after {int(run.steps[r])} "
+                                           "steps)"))
             run.failed[idx[stuck]] = True
             return idx[~done & ~stuck]
         return idx[~done]

@@ -26,7 +26,12 @@ rows, so conservation holds to round-off. ``J`` is block tridiagonal; see
 from __future__ import annotations
 
 import numpy as np
-from parscale.server.integrators.base import BatchIntegrator, StepResult
+from parscale.server.integrators.base import (
+    BatchIntegrator,
+    Diagnostic,
+    StepContext,
+    StepResult,
+)
 from parscale.server.integrators.block_tridiagonal import Workspace, factor
 
 #: RODAS4: gamma, a_ij (stages 2-5) and C_ij (stages 2-6), from Hairer & Wanner's rodas.f.
@@ -73,15 +78,16 @@ class RosenbrockIntegrator(BatchIntegrator):
     """Batched RODAS4 with per-particle adaptive steps (reactive models)."""
 
     name = "rosenbrock"
+    models = frozenset({"porous"})
 
     def __init__(self, model, solver) -> None:
         super().__init__(model, solver)
         self._layouts: dict = {}     # band index arrays per batch shape
         self._work = Workspace()     # stage increments and factorisation scratch
 
-    def _step(self, Y: np.ndarray, radius: np.ndarray, bc, dt: float, *, T_fixed=None,
-              step_hint=None) -> StepResult:
-        model = self.model
+    def _step(self, Y: np.ndarray, radius: np.ndarray, bc, dt: float,
+              ctx: StepContext) -> StepResult:
+        model, T_fixed, step_hint = self.model, ctx.T_fixed, ctx.step_hint
         n, m, v, nq = Y.shape[0], model.n_nodes, model.n_vars, model.n_quad
         y = Y.reshape(n, m, v).copy()
         batch = model.prepare(radius, bc, model.start_temperature(Y, T_fixed))
@@ -137,8 +143,9 @@ class RosenbrockIntegrator(BatchIntegrator):
             stuck = ~done & ((h_next < MIN_STEP_FRACTION * dt)
                              | (steps[rows] >= self.solver.max_steps))
             for r in idx[stuck][:10]:
-                messages.append(f"row {int(r)}: no acceptable step at t = {t[r]:.6g} s "
-                                f"of {dt:.6g} s (step {h[r]:.3g} s after {int(steps[r])} steps)")
+                messages.append(Diagnostic(int(r), f"no acceptable step at t = {t[r]:.6g} s of "
+                                           f"{dt:.6g} s (step {h[r]:.3g} s after "
+                                           f"{int(steps[r])} steps)"))
             failed[idx[stuck]] = True
             active = idx[~done & ~stuck]
         if step_hint is not None:

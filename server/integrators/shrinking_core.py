@@ -12,18 +12,20 @@ implies it.
 from __future__ import annotations
 
 import numpy as np
-from parscale.server.integrators.base import BatchIntegrator, StepResult
+from parscale.server.integrators.base import BatchIntegrator, StepContext, StepResult
 
 
 class ShrinkingCoreIntegrator(BatchIntegrator):
     """Batched exact step of :class:`~parscale.server.models.shrinking_core.ShrinkingCore`."""
 
     name = "shrinking_core"
+    models = frozenset({"shrinking_core"})
+    selectable = False
 
-    def _step(self, U: np.ndarray, radius: np.ndarray, bc, dt: float, *,
-              T_particle: np.ndarray) -> StepResult:
-        """``U`` (n, 1) core fractions; ``T_particle`` (n,) K sets the surface rate."""
-        res = self.model.step(U[:, 0], radius, bc, T_particle, dt)
+    def _step(self, U: np.ndarray, radius: np.ndarray, bc, dt: float,
+              ctx: StepContext) -> StepResult:
+        """``U`` (n, 1) core fractions; ``ctx.T_particle`` (n,) K sets the surface rate."""
+        res = self.model.step(U[:, 0], radius, bc, ctx.T_particle, dt)
         extra = np.column_stack([res.Q_reaction, res.N_surface])
         return StepResult(res.core[:, None], np.zeros(U.shape[0]), res.ok,
                           {"iterations": res.iterations}, extra=extra)

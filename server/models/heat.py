@@ -141,6 +141,8 @@ class HeatConduction:
         return 0.5 * (lam[:, 1:] + lam[:, :-1]) * geometry
 
     # -- the interface the integrators' base and CVODE use ----------------------
+    #: species carried per node (heat conduction: none)
+    n_species = 0
     #: quadratures CVODE carries per particle: the heat that entered, J
     n_quad = 1
     #: lower and upper bandwidth of one particle's [T_0 .. T_{M-1}, E_in]
