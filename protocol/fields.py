@@ -34,6 +34,10 @@ class Field:
         One-line meaning.
     liggghts : str
         The matching LIGGGHTS / original ParScale per-atom name, or ``""``.
+    role : str
+        What the server does with the field beyond its name, or ``""``: ``"heat_flow"``
+        is a heat flow (W, + into the particle) that every heat model adds to its
+        surface flow (see :data:`HEAT_FLOWS`).
 
     """
 
@@ -42,6 +46,7 @@ class Field:
     shape: str
     doc: str
     liggghts: str = ""
+    role: str = ""
 
 
 def _table(*fields: Field) -> dict[str, Field]:
@@ -59,8 +64,10 @@ RADIUS_RANGE = (1e-9, 1e3)
 BOUNDARY_FIELDS: dict[str, Field] = _table(
     Field("T_fluid", "K", "n", "ambient fluid temperature for convection", "heatFluid"),
     Field("h_fluid", "W/(m^2 K)", "n", "convective heat-transfer coefficient", "heatTransCoeff"),
-    Field("Q_contact", "W", "n", "contact-conduction heat flow, + into the particle", "heatFlux"),
-    Field("Q_imposed", "W", "n", "extra imposed (Neumann) heat flow, + into the particle"),
+    Field("Q_contact", "W", "n", "contact-conduction heat flow, + into the particle", "heatFlux",
+          role="heat_flow"),
+    Field("Q_imposed", "W", "n", "extra imposed (Neumann) heat flow, + into the particle",
+          role="heat_flow"),
     Field("T_wall", "K", "n", "imposed surface temperature (Dirichlet scenes only)"),
     Field("T_radiation", "K", "n", "radiation temperature of the surroundings"),
     Field("q_source", "W/m^3", "n", "uniform volumetric heat source in the particle"),
@@ -79,6 +86,11 @@ BOUNDARY_FIELDS: dict[str, Field] = _table(
     Field("c_wall", "kmol/m^3", "n,G", "held surface concentration (gas species declared "
           "surface = \"dirichlet\")"),
 )
+
+#: The boundary heat flows (W, + into the particle), in table order: the fields with
+#: ``role="heat_flow"``. Every heat model adds their sum to its surface flow.
+HEAT_FLOWS: tuple[str, ...] = tuple(f.name for f in BOUNDARY_FIELDS.values()
+                                    if f.role == "heat_flow")
 
 #: Shape rules of the per-species fields and the scene size they count.
 SPECIES_SHAPES = {"n,G": "gas species", "n,S": "solid species", "n,K": "species",

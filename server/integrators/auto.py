@@ -33,7 +33,7 @@ from parscale.server.integrators.lumped import (
     has_flows,
 )
 from parscale.server.integrators.ros2 import Ros2Integrator
-from parscale.server.models.heat import Boundary, HeatConduction
+from parscale.server.models.heat import Boundary, HeatConduction, no_heat_flow
 from parscale.server.scene import SolverSpec
 from parscale.server.validation import row_block
 
@@ -428,7 +428,7 @@ class AutoIntegrator(BatchIntegrator):
             deviation = np.maximum(deviation, np.abs(T_mean - T_amb))
         quiet = 2.0 * deviation <= within
         if has_flows(bc) and quiet.any():
-            quiet &= (bc["Q_contact"] == 0.0) & (bc["Q_imposed"] == 0.0) & (bc["q_source"] == 0.0)
+            quiet &= no_heat_flow(bc) & (bc["q_source"] == 0.0)
         error = np.full(T.shape[0], np.inf)
         rows = np.flatnonzero(quiet)
         if rows.size:

@@ -4,9 +4,11 @@ For a quasi-steady parabolic profile the surface sits ``F_in R / (5 lambda)`` aw
 from the volume mean, ``F_in`` being the heat flux into the surface. With
 convection that gives (Bi = h R / lambda)::
 
-    F_in = [h (T_fluid - T_mean) + (Q_contact + Q_imposed) / A] / (1 + Bi / 5)
+    F_in = [h (T_fluid - T_mean) + Q_flows / A] / (1 + Bi / 5)
     C dT_mean/dt = A F_in + q_source V
 
+(``Q_flows`` the sum of the boundary heat flows, :data:`~parscale.protocol.fields.HEAT_FLOWS`;
+the surface law comes from :class:`~parscale.server.models.heat.SurfaceTerms`),
 a linear ODE integrated exactly over the coupling step. With radiation the flux gains
 ``emissivity sigma (T_radiation^4 - T_s^4)`` at ``T_s = T_mean + F_in R / (5 lambda)``
 (solved by Newton) and the step is exponential Euler, second order, with an
@@ -24,7 +26,15 @@ from dataclasses import dataclass, fields
 import numpy as np
 from parscale.server.integrators.base import BatchIntegrator, StepResult
 from parscale.server.integrators.common import phi_functions
-from parscale.server.models.heat import Boundary, HeatConduction, fourth
+from parscale.server.models.heat import (
+    Boundary,
+    HeatConduction,
+    SurfaceTerms,
+    fourth,
+    has_heat_flow,
+    heat_flow,
+    surface_terms,
+)
 from parscale.server.models.material import STEFAN_BOLTZMANN
 from parscale.server.scene import SolverSpec
 
@@ -83,15 +93,15 @@ class LumpedConstants:
 
 
 def has_flows(bc: Boundary) -> bool:
-    """Whether any particle has a contact or imposed heat flow or a volumetric source."""
-    return bool(bc["Q_contact"].any() or bc["Q_imposed"].any() or bc["q_source"].any())
+    """Whether any particle has a boundary heat flow or a volumetric source."""
+    return bool(has_heat_flow(bc) or bc["q_source"].any())
 
 
 def drive_error(radius: np.ndarray, bc: Boundary, T_mean: np.ndarray,
                 c: LumpedConstants, emissive: float = 0.0) -> np.ndarray:
     """Bound on the lumped model's error from its drive, K, shape (n,).
 
-    ``0.35 Bi |T_fluid - T_mean| + 0.6 (|Q_contact + Q_imposed| / A + |q| R / 3) R / lambda``:
+    ``0.35 Bi |T_fluid - T_mean| + 0.6 (|Q_flows| / A + |q| R / 3) R / lambda``:
     what a jump of the boundary data to their current values can cost before the
     quasi-steady profile forms (see the constants above). Radiation
     (``emissive`` = emissivity sigma, W/(m^2 K^4)) drives like convection:
@@ -104,7 +114,7 @@ def drive_error(radius: np.ndarray, bc: Boundary, T_mean: np.ndarray,
         error += (CONVECTIVE_ERROR * emissive) * c.resistance * np.abs(
             fourth(bc["T_radiation"]) - T2 * T2)
     if has_flows(bc):
-        flux = np.abs(bc["Q_contact"] + bc["Q_imposed"]) / c.area + \
+        flux = np.abs(heat_flow(bc)) / c.area + \
             np.abs(bc["q_source"]) * radius / 3
         error += FLUX_ERROR * c.resistance * flux
     return error
@@ -118,17 +128,14 @@ def lumped_step(T_mean: np.ndarray, bc: Boundary, c: LumpedConstants,
     (W/m^2, into the particle) that shapes the profile, and the mean surface heat flow
     over the step (W), each of shape (n,). ``c`` holds the constants for ``dt``.
     """
-    q_extra = bc["Q_contact"] + bc["Q_imposed"]
-    drive = c.hA * bc["T_fluid"]
-    drive += q_extra                                                 # W
-    drive *= c.corr
+    terms = surface_terms(c.hA, bc)
+    drive = terms.q_const * c.corr                                   # W
     source = bc["q_source"] * c.volume                               # W
     rate = (drive + source) / c.capacity                             # K/s at T = 0
     T1 = c.decay * T_mean
     T1 += c.gain * rate                                              # exact for constant data
-    flux_in = (bc["T_fluid"] - T1) * (c.hA / c.area)
-    flux_in += q_extra / c.area
-    flux_in *= c.corr
+    flux_in = terms.flow(T1)
+    flux_in *= c.corr / c.area
     # mean surface flow over the step from the model's own energy balance
     q_mean = (T1 - T_mean) * (c.capacity / dt)
     q_mean -= source
@@ -139,28 +146,23 @@ def lumped_step(T_mean: np.ndarray, bc: Boundary, c: LumpedConstants,
 SURFACE_NEWTON = 6
 
 
-def surface_state(T_mean: np.ndarray, bc: Boundary, c: LumpedConstants, emissive: float,
+def surface_state(T_mean: np.ndarray, terms: SurfaceTerms, c: LumpedConstants,
                   beta: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Surface temperature, flux into the surface and its effective h of a radiating particle.
 
-    Solves ``T_s = T_mean + beta F(T_s)`` with ``beta = R / (5 lambda)`` and
-    ``F = h (T_fluid - T_s) + emissive (T_radiation^4 - T_s^4) + (Q_contact + Q_imposed) / A``
-    by Newton (the residual is increasing and convex in ``T_s``, so the iterates
+    Solves ``T_s = T_mean + beta F(T_s)`` with ``beta = R / (5 lambda)`` and the surface
+    law ``F = terms.flow(T_s) / A`` (``h (T_fluid - T_s) + emissive (T_radiation^4 - T_s^4)
+    + Q_flows / A``) by Newton (the residual is increasing and convex in ``T_s``, so the iterates
     converge monotonically after the first). Returns ``T_s`` (K), ``F`` (W/m^2) and
     ``h + 4 emissive T_s^3`` (W/(m^2 K)), shape (n,).
     """
-    h = c.hA / c.area
-    extra = (bc["Q_contact"] + bc["Q_imposed"]) / c.area
-    T_rad4 = fourth(bc["T_radiation"])
+    inv_area = 1.0 / c.area
     Ts = T_mean.copy()
     for _ in range(SURFACE_NEWTON):
-        Ts2 = Ts * Ts
-        F = h * (bc["T_fluid"] - Ts) + emissive * (T_rad4 - Ts2 * Ts2) + extra
-        slope = 1.0 + beta * (h + 4.0 * emissive * Ts2 * Ts)
+        F = terms.flow(Ts) * inv_area
+        slope = 1.0 - beta * inv_area * terms.slope(Ts)
         Ts = np.maximum(Ts - (Ts - T_mean - beta * F) / slope, 1e-3)
-    Ts2 = Ts * Ts
-    F = h * (bc["T_fluid"] - Ts) + emissive * (T_rad4 - Ts2 * Ts2) + extra
-    return Ts, F, h + 4.0 * emissive * Ts2 * Ts
+    return Ts, terms.flow(Ts) * inv_area, -inv_area * terms.slope(Ts)
 
 
 def radiating_step(T_mean: np.ndarray, bc: Boundary, c: LumpedConstants, dt: float,
@@ -174,12 +176,13 @@ def radiating_step(T_mean: np.ndarray, bc: Boundary, c: LumpedConstants, dt: flo
     ``dt |f(T_1) - f(T_0) - J (T_1 - T_0)| / 2``.
     """
     source = bc["q_source"] * c.volume                               # W
-    _, F0, h0 = surface_state(T_mean, bc, c, emissive, beta)
+    terms = surface_terms(c.hA, bc, emissive * c.area)
+    _, F0, h0 = surface_state(T_mean, terms, c, beta)
     rate = (c.area * F0 + source) / c.capacity                       # K/s
     jac = -(c.area / c.capacity) * h0 / (1.0 + beta * h0)            # 1/s
     _, p1, _ = phi_functions(jac * dt)
     T1 = T_mean + dt * p1 * rate
-    _, F1, _ = surface_state(T1, bc, c, emissive, beta)
+    _, F1, _ = surface_state(T1, terms, c, beta)
     rate1 = (c.area * F1 + source) / c.capacity
     time_error = 0.5 * dt * np.abs(rate1 - rate - jac * (T1 - T_mean))
     q_mean = (T1 - T_mean) * (c.capacity / dt)

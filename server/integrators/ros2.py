@@ -52,7 +52,7 @@ import math
 import numpy as np
 from parscale.server.integrators.base import BatchIntegrator, StepResult
 from parscale.server.models.heat import Boundary, HeatConduction
-from parscale.server.models.material import STEFAN_BOLTZMANN, PropertyLaw
+from parscale.server.models.material import PropertyLaw
 from scipy.linalg.lapack import dgttrf, dgttrs
 
 GAMMA = 1.0 + 1.0 / np.sqrt(2.0)
@@ -148,19 +148,13 @@ class _Batch:
         r3 = radius * radius * radius
         q_src = bc["q_source"]
         self.source = (q_src / c0) if np.any(q_src != 0.0) else None    # y units per s
+        terms = model.surface_terms(radius, bc)
+        self.q_const = terms.q_const
         if model.dirichlet:
             # Q_in = R k_{M-2} F'_{M-2} - R^3 v_{M-1} q_source
-            self.q_scale = radius * model_face_half(model)[-1]
-            self.q_const = -r3 * grid.volume[-1] * q_src
+            self.q_scale = 0.5 * terms.face
         else:
-            area = grid.surface_area * radius * radius
-            self.hA = area * bc["h_fluid"]
-            self.q_const = self.hA * bc["T_fluid"] + bc["Q_contact"] + bc["Q_imposed"]
-            self.rad = None
-            if model.radiates:
-                self.rad = model.material.emissivity * STEFAN_BOLTZMANN * area
-                T_r2 = bc["T_radiation"] * bc["T_radiation"]
-                self.q_const = self.q_const + self.rad * T_r2 * T_r2
+            self.hA, self.rad = terms.hA, terms.rad
             #: from the surface flow (W) to the surface node's dy/dt
             self.cs = 1.0 / (c0 * grid.volume[-1] * r3)
 

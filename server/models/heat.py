@@ -12,12 +12,18 @@ discretised with vertex-centred conservative finite volumes on
 Interior face flows cancel in the sum, so the stored energy changes exactly by
 ``Q_in + q_source V``. The surface flow ``Q_in`` (W, + into the particle) is
 
-* ``flux`` scenes: ``h 4 pi R^2 (T_fluid - T_s) + Q_contact + Q_imposed
-  + emissivity sigma 4 pi R^2 (T_radiation^4 - T_s^4)`` (all terms add, unlike the
-  original, which dropped the contact flow in convective mode);
+* ``flux`` scenes: ``h 4 pi R^2 (T_fluid - T_s) + sum of the heat flows
+  + emissivity sigma 4 pi R^2 (T_radiation^4 - T_s^4)``, the heat flows being the
+  boundary fields the protocol table marks ``role="heat_flow"``
+  (:data:`~parscale.protocol.fields.HEAT_FLOWS`: ``Q_contact``, ``Q_imposed``). All
+  terms add, unlike the original, which dropped the contact flow in convective mode;
 * ``dirichlet`` scenes: the surface node is held at ``T_wall`` and ``Q_in`` is what
   it conducts into the interior less the source released in its own half cell,
   ``G_{M-2} (T_s - T_{M-2}) - R^3 v_{M-1} q_source``.
+
+Every integrator takes this law from :class:`SurfaceTerms` (:meth:`HeatConduction.surface_terms`,
+or :func:`surface_terms` for the porous model); the nodes x particles form of the model is
+:mod:`~parscale.server.models.heat_nodemajor`.
 
 Arrays: ``T`` has shape (n, M) in K, centre first; per-particle data shape (n,).
 """
@@ -28,6 +34,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 
 import numpy as np
+from parscale.protocol.fields import HEAT_FLOWS
 from parscale.server.grid import SphericalGrid
 from parscale.server.models.material import STEFAN_BOLTZMANN, Material
 
@@ -56,6 +63,86 @@ def fourth(x: np.ndarray) -> np.ndarray:
     """``x**4`` by multiplication."""
     x2 = x * x
     return x2 * x2
+
+
+def heat_flow(bc: Boundary) -> np.ndarray:
+    """Sum of the boundary heat flows (:data:`HEAT_FLOWS`), W, shape (n,), + inward."""
+    total = np.array(bc[HEAT_FLOWS[0]], dtype=float)
+    for name in HEAT_FLOWS[1:]:
+        total += bc[name]
+    return total
+
+
+def has_heat_flow(bc: Boundary) -> bool:
+    """Whether any particle has a nonzero boundary heat flow."""
+    return any(bc[name].any() for name in HEAT_FLOWS)
+
+
+def no_heat_flow(bc: Boundary) -> np.ndarray:
+    """Particles (bool, shape (n,)) whose every boundary heat flow is zero."""
+    quiet = bc[HEAT_FLOWS[0]] == 0.0
+    for name in HEAT_FLOWS[1:]:
+        quiet &= bc[name] == 0.0
+    return quiet
+
+
+@dataclass(frozen=True)
+class SurfaceTerms:
+    """The surface heat law of one coupling step, per particle (arrays of shape (n,)).
+
+    ``flux`` scenes: ``Q_in = q_const - hA T_s - rad T_s^4`` (W, + into the particle)
+    at the surface temperature ``T_s``; ``dirichlet`` scenes (``hA`` and ``rad`` None):
+    ``Q_in = q_const + face lambda_f (T_s - T_{M-2})``, ``lambda_f`` the conductivity of
+    the outer face (the mean of its two nodes' values).
+
+    Attributes
+    ----------
+    q_const : ndarray
+        W. Flux: ``hA T_fluid + sum(bc[f] for f in HEAT_FLOWS) + rad T_radiation^4``;
+        Dirichlet: ``-R^3 v_{M-1} q_source``, the source the held node's half cell
+        releases.
+    hA : ndarray or None
+        Convective conductance ``h 4 pi R^2``, W/K.
+    rad : ndarray or None
+        ``emissivity sigma 4 pi R^2``, W/K^4; None without radiation.
+    face : ndarray or None
+        Dirichlet: the outer face's conductance per unit conductivity ``R a_{M-2} /
+        dxi``, m.
+
+    """
+
+    q_const: np.ndarray
+    hA: np.ndarray | None
+    rad: np.ndarray | None = None
+    face: np.ndarray | None = None
+
+    def flow(self, T_s: np.ndarray) -> np.ndarray:
+        """``Q_in`` (W) of a flux scene at surface temperatures ``T_s`` (K)."""
+        q = self.q_const - self.hA * T_s
+        if self.rad is not None:
+            q -= self.rad * fourth(T_s)
+        return q
+
+    def slope(self, T_s: np.ndarray) -> np.ndarray:
+        """``dQ_in / dT_s`` (W/K) of a flux scene."""
+        if self.rad is None:
+            return -self.hA
+        return -self.hA - 4.0 * self.rad * cube(T_s)
+
+
+def surface_terms(hA: np.ndarray, bc: Boundary, rad: np.ndarray | None = None,
+                  out: np.ndarray | None = None) -> SurfaceTerms:
+    """:class:`SurfaceTerms` of a flux surface from ``hA`` (W/K) and ``rad`` (W/K^4).
+
+    ``q_const`` is written into ``out`` if given, without temporaries when ``rad`` is
+    None (the exact propagator's input at every step).
+    """
+    q = np.multiply(hA, bc["T_fluid"], out=out)
+    for name in HEAT_FLOWS:
+        q += bc[name]
+    if rad is not None:
+        q += rad * fourth(bc["T_radiation"])
+    return SurfaceTerms(q, hA, rad)
 
 
 @dataclass
@@ -226,21 +313,33 @@ class HeatConduction:
     #: the per-step constants depend on the boundary data only (see CvodeIntegrator)
     constants_follow_state = False
 
+    def surface_terms(self, radius: np.ndarray, bc: Boundary,
+                      out: np.ndarray | None = None) -> SurfaceTerms:
+        """The surface heat law for radii ``radius`` (m) and boundary data ``bc``.
+
+        ``out`` (shape (n,)) receives ``q_const`` if given.
+        """
+        if self.dirichlet:   # what the held node conducts inward, less the source it absorbs
+            q = np.multiply(cube(radius), -self.grid.volume[-1], out=out)
+            q *= bc["q_source"]
+            return SurfaceTerms(q, None, None, radius * self.face_unit[-1])
+        area = np.multiply(radius, self.grid.surface_area, out=out)
+        area *= radius
+        rad = area * (self.material.emissivity * STEFAN_BOLTZMANN) if self.radiates else None
+        hA = area * bc["h_fluid"] if out is None else np.multiply(area, bc["h_fluid"])
+        return surface_terms(hA, bc, rad, out=out)
+
     def surface_flow(self, T: np.ndarray, radius: np.ndarray, bc: Boundary) -> np.ndarray:
         """Instantaneous heat flow into the particle through its surface, W, shape (n,)."""
-        Ts = T[:, -1]
-        if self.dirichlet:   # what the held node conducts inward, less the source it absorbs
-            g = radius * self.conductance_unit[-1]
-            if self.conductivity_law is not None:
-                lam = self.conductivity_law(T[:, -2:])
-                g = radius * self.face_unit[-1] * 0.5 * (lam[:, 0] + lam[:, 1])
-            return g * (Ts - T[:, -2]) - cube(radius) * self.grid.volume[-1] * bc["q_source"]
-        area = self.grid.surface_area * radius**2
-        q = area * bc["h_fluid"] * (bc["T_fluid"] - Ts) + bc["Q_contact"] + bc["Q_imposed"]
-        if self.radiates:
-            q = q + (self.material.emissivity * STEFAN_BOLTZMANN) * area * (
-                fourth(bc["T_radiation"]) - fourth(Ts))
-        return q
+        terms = self.surface_terms(radius, bc)
+        if not self.dirichlet:
+            return terms.flow(T[:, -1])
+        if self.conductivity_law is not None:
+            lam = self.conductivity_law(T[:, -2:])
+            g = terms.face * (0.5 * (lam[:, 0] + lam[:, 1]))
+        else:
+            g = terms.face * self.material.conductivity
+        return g * (T[:, -1] - T[:, -2]) + terms.q_const
 
     def prepare(self, radius: np.ndarray, bc: Boundary) -> HeatBatch:
         """Per-batch constants of the right-hand side, computed once per coupling step."""
@@ -290,8 +389,9 @@ class HeatConduction:
     def linear_system(self, radius: np.ndarray, h: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Matrices of ``dT/dt = A T + B u`` with inputs ``u = [u_s, q_source]``.
 
-        ``u_s = h 4 pi R^2 T_fluid + Q_contact + Q_imposed`` (W) for flux scenes and
-        0 for Dirichlet scenes (the held surface node carries ``T_wall``).
+        ``u_s = h 4 pi R^2 T_fluid + sum of the heat flows`` (W; :class:`SurfaceTerms`'s
+        ``q_const`` without radiation) for flux scenes and 0 for Dirichlet scenes (the
+        held surface node carries ``T_wall``).
 
         Parameters
         ----------
@@ -335,13 +435,10 @@ class HeatConduction:
                 return np.zeros_like(radius)
             out[...] = 0.0
             return out
-        u = np.multiply(radius, radius, out=out)      # in place: no temporaries
-        u *= self.grid.surface_area
-        u *= bc["h_fluid"]
-        u *= bc["T_fluid"]
-        u += bc["Q_contact"]
-        u += bc["Q_imposed"]
-        return u
+        u = np.multiply(radius, self.grid.surface_area, out=out)   # in place: no temporaries
+        u *= radius
+        u *= bc["h_fluid"]                                           # hA
+        return surface_terms(u, bc, out=u).q_const                   # no radiation: linear
 
     # -- outputs --------------------------------------------------------------
     def mean_temperature(self, T: np.ndarray) -> np.ndarray:

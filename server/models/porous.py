@@ -102,7 +102,7 @@ import math
 
 import numpy as np
 from parscale.server.grid import SphericalGrid
-from parscale.server.models.heat import cube, fourth
+from parscale.server.models.heat import cube, fourth, surface_terms
 from parscale.server.models.material import (
     ENTHALPY_REFERENCE_TEMPERATURE,
     STEFAN_BOLTZMANN,
@@ -330,12 +330,11 @@ class PorousParticle:
         source = None
         if self.heat:
             if self.surface == "flux":
-                s_in[:, 0] = (area * bc["h_fluid"] * bc["T_fluid"] + bc["Q_contact"]
-                              + bc["Q_imposed"])
-                s_co[:, 0] = -area * bc["h_fluid"]
                 if self.radiates:
                     radiation = self.material.emissivity * STEFAN_BOLTZMANN * area
-                    s_in[:, 0] += radiation * fourth(bc["T_radiation"])
+                terms = surface_terms(area * bc["h_fluid"], bc, radiation)
+                s_in[:, 0] = terms.q_const
+                s_co[:, 0] = -terms.hA
             if np.any(bc["q_source"] != 0.0):
                 source = volume * bc["q_source"][:, None]
         if self.n_gas:
