@@ -415,13 +415,13 @@ def test_predicted_first_steps_replace_rejected_ones(monkeypatch):
 def test_lapack_and_thomas_agree_to_round_off(case, rng, monkeypatch):
     """The small-batch path (LAPACK dgttrf/dgttrs on the batch as one tridiagonal system)
     and the Thomas sweep give the same steps, and temperatures and heat to ~1e-13."""
-    from parscale.server.integrators import ros2
+    from parscale.server.integrators import tridiagonal
 
     n = 12
     scene, model, T0, radius, bc = random_batch(case, n, rng)
     out = {}
-    for name, limit in (("lapack", ros2.LAPACK_MAX), ("thomas", 0)):
-        monkeypatch.setattr(ros2, "LAPACK_MAX", limit)
+    for name, limit in (("lapack", tridiagonal.THOMAS_MIN_PARTICLES), ("thomas", 0)):
+        monkeypatch.setattr(tridiagonal, "THOMAS_MIN_PARTICLES", limit)
         ig = Ros2Integrator(model, scene.solver)
         T = T0.copy()
         report = ig.advance(T, radius, bc, 2e-3)

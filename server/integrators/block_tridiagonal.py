@@ -22,14 +22,16 @@ neighbouring nodes). Two factorisations, same interface, chosen by :func:`factor
 from __future__ import annotations
 
 import numpy as np
+from parscale.server.integrators import tridiagonal
 from scipy.linalg import lapack
 
 #: Pivots smaller than this (relative to the block's largest entry) count as singular.
 PIVOT_TOLERANCE = 1e-12
 
 
-#: From this many particles on, :func:`factor` uses the block Thomas algorithm.
-THOMAS_MIN_PARTICLES = 256
+#: From this many particles on, :func:`factor` uses the block Thomas algorithm (the rule
+#: of the scalar solver, :mod:`~parscale.server.integrators.tridiagonal`).
+THOMAS_MIN_PARTICLES = tridiagonal.THOMAS_MIN_PARTICLES
 
 
 def factor(diag: np.ndarray, lower: np.ndarray, upper: np.ndarray, scale: np.ndarray,

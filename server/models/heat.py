@@ -123,6 +123,11 @@ class SurfaceTerms:
             q -= self.rad * fourth(T_s)
         return q
 
+    def __getitem__(self, rows) -> SurfaceTerms:
+        """The terms of some particles."""
+        return SurfaceTerms(*(None if v is None else v[rows]
+                              for v in (self.q_const, self.hA, self.rad, self.face)))
+
     def slope(self, T_s: np.ndarray) -> np.ndarray:
         """``dQ_in / dT_s`` (W/K) of a flux scene."""
         if self.rad is None:
@@ -439,6 +444,11 @@ class HeatConduction:
         u *= radius
         u *= bc["h_fluid"]                                           # hA
         return surface_terms(u, bc, out=u).q_const                   # no radiation: linear
+
+    def node_major(self):
+        """The same model in the nodes x particles layout (:mod:`.heat_nodemajor`)."""
+        from parscale.server.models.heat_nodemajor import NodeMajorHeat  # imports this module
+        return NodeMajorHeat(self)
 
     # -- outputs --------------------------------------------------------------
     def mean_temperature(self, T: np.ndarray) -> np.ndarray:
