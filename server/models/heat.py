@@ -42,7 +42,7 @@ Boundary = Mapping[str, np.ndarray]
 
 
 def cube(x: np.ndarray) -> np.ndarray:
-    """``x**3`` by multiplication (numpy's pow for exponent 3 is ~100x slower)."""
+    """``x**3`` by multiplication (numpy's pow for exponent 3 is far slower)."""
     return x * x * x
 
 

@@ -34,13 +34,11 @@ formed with ``eps_g`` taken at the start of each coupling step, in the face
 diffusivities, the surface film, the reactions and the evaporation drive alike
 (a lag, like that of the Knudsen diffusivities, that keeps the off-diagonal
 Jacobian blocks diagonal; moles still balance to round-off). It matters only at the
-drying front, where a node's porosity changes within a few coupling steps: in the
-original's drying case the time to 99.9 % dry moves by 1e-4 relative between 0.02
-and 0.005 s steps at 21 nodes, 1.2e-4 and 2.3e-4 from the sharp-front value at 41
-and 81 nodes with 0.01 s steps (tests/test_drying.py). The face gas porosity is the
-larger of its two nodes' (a receding front lies inside the wetter node's shell, so
-the face is on its dry side; the mean would halve the conductance at the front and
-lengthen that drying time by 11 % at 21 nodes). Nodes the liquid fills completely
+drying front, where a node's porosity changes within a few coupling steps;
+tests/test_drying.py bounds its effect on the original's drying case. The face gas
+porosity is the larger of its two nodes' (a receding front lies inside the wetter
+node's shell, so the face is on its dry side; the mean would halve the conductance
+at the front). Nodes the liquid fills completely
 keep the floor porosity, ``GAS_POROSITY_FLOOR eps``, holding saturated vapour
 (about 1e-3 of a dry node's) and passing almost none. Scenes with a liquid phase
 store gas species as these amounts; what crosses the system's boundary
