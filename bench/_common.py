@@ -1,10 +1,12 @@
 """Helpers shared by the benchmarks: timing with repeats, machine facts, markdown tables.
 
-Nothing here knows about parscale's physics; a benchmark script imports it as a sibling
-module (``bench/`` is put on ``sys.path`` by running the script from there). Importing it
-keeps freed memory in the process, as the ``parscale`` command does
-(:mod:`parscale.server.allocator`; ``PARSCALE_RETAIN_MEMORY=0`` measures glibc's
-defaults), and :func:`machine_info` reports which.
+Nothing here knows about parscale's physics. The benchmarks are modules of the ``bench``
+package, run from the repository root as ``python -m bench.<name>`` (``bench.run_all``
+runs them all), so that they import this module and ``tests.support`` normally. Each calls
+:func:`limit_threads` once at the start of its run. Importing this module keeps freed
+memory in the process, as the ``parscale`` command does (:mod:`parscale.server.allocator`;
+``PARSCALE_RETAIN_MEMORY=0`` measures glibc's defaults), and :func:`machine_info` reports
+which.
 """
 
 from __future__ import annotations
@@ -21,12 +23,39 @@ from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
 
 from parscale.server.allocator import retain_freed_memory
+from threadpoolctl import threadpool_info, threadpool_limits
 
-#: Environment variables that set the thread count of the BLAS / OpenMP libraries.
-THREAD_VARIABLES = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
+#: The repository root: the working directory of the benchmarks' child processes.
+ROOT = Path(__file__).resolve().parent.parent
+#: Environment variable with the BLAS / OpenMP thread count of a run (as ``parscale serve``
+#: reads it; servers started by a benchmark inherit it). Unset: one thread.
+BLAS_THREADS = "PARSCALE_BLAS_THREADS"
 #: What this process's allocator does with freed memory (set once, here).
 ALLOCATOR = ("freed memory kept for reuse (parscale.server.allocator)" if retain_freed_memory()
              else "C library defaults")
+
+
+def limit_threads() -> dict[str, int]:
+    """Limit the BLAS / OpenMP thread pools to ``$PARSCALE_BLAS_THREADS`` (default 1).
+
+    One thread unless the caller says otherwise: the cost per core is the number that
+    matters, and a threaded BLAS on a shared 2-core machine measures the neighbours' load.
+    Called once at the start of a run (threadpoolctl changes the loaded libraries' pools, so
+    it need not come before numpy's import); returns :func:`thread_counts`.
+    """
+    threadpool_limits(int(os.environ.get(BLAS_THREADS, "1")))
+    return thread_counts()
+
+
+def thread_counts() -> dict[str, int]:
+    """Threads of each loaded BLAS / OpenMP library, by its threadpoolctl API name."""
+    return {f"{lib['internal_api']} ({Path(lib['filepath']).name})": lib["num_threads"]
+            for lib in threadpool_info()}
+
+
+def module_command(module: str, *args: str) -> list[str]:
+    """``python -m module args...``; run it with ``cwd=ROOT``."""
+    return [sys.executable, "-m", module, *args]
 
 
 class Clock:
@@ -127,7 +156,7 @@ def machine_info(packages: Iterable[str] = (), repo: Path | None = None) -> dict
         "platform": platform.platform(),
         "python": sys.version.split()[0],
         "versions": {name: package_version(name) for name in packages},
-        "threads": {name: os.environ.get(name, "(unset)") for name in THREAD_VARIABLES},
+        "threads": thread_counts(),
         "allocator": ALLOCATOR,
         "load_average": load_average(),
     }

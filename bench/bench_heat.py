@@ -15,48 +15,44 @@ arrays passed every step. Measured here:
 * accuracy and work-precision: max node error against Crank's series at t = 1 s for
   M = 10, 20, 40 (CVODE and baseline at rtol 1e-4, 1e-6, 1e-8).
 
-Run ``python bench/bench_heat.py [--quick] [--out DIR]``; see ``bench/README.md``.
+Run ``python -m bench.bench_heat [--quick] [--out DIR]``; see ``bench/README.md``.
 """
 
 from __future__ import annotations
 
+import argparse
+import gc
+import itertools
+import json
 import os
+import subprocess
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
 
-# One BLAS thread unless the caller sets otherwise (before numpy loads OpenBLAS): the cost
-# per core is the number that matters, and a threaded BLAS on a shared 2-core machine
-# measures the neighbours' load. The report states the setting; ``--probe`` measures both.
-for _name in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
-    os.environ.setdefault(_name, "1")
+import numpy as np
+from parscale.server.models.heat import HeatConduction
+from parscale.server.scene import Scene
+from parscale.server.system import ParticleSystem
+from sksundae.cvode import CVODE
 
-import argparse  # noqa: E402
-import gc  # noqa: E402
-import importlib.util  # noqa: E402
-import itertools  # noqa: E402
-import json  # noqa: E402
-import subprocess  # noqa: E402
-import sys  # noqa: E402
-import time  # noqa: E402
-from collections.abc import Callable  # noqa: E402
-from pathlib import Path  # noqa: E402
-
-import numpy as np  # noqa: E402
-from parscale.server.models.heat import HeatConduction  # noqa: E402
-from parscale.server.scene import Scene  # noqa: E402
-from parscale.server.system import ParticleSystem  # noqa: E402
-from sksundae.cvode import CVODE  # noqa: E402
-
-HERE = Path(__file__).resolve().parent
-ROOT = HERE.parent
-sys.path.insert(0, str(HERE))
-from _common import (  # noqa: E402
+from bench._common import (
     ALLOCATOR,
+    BLAS_THREADS,
+    ROOT,
     Clock,
     format_time,
+    limit_threads,
     machine_info,
     markdown_table,
+    module_command,
     summary,
     time_repeats,
 )
+from tests.support import analytic
+
+HERE = ROOT / "bench"
 
 # -- the case (paper, Table 1) ------------------------------------------------------------
 RADIUS, DENSITY, HEAT_CAPACITY, CONDUCTIVITY, H_FLUID = 5e-3, 1000.0, 300.0, 1.0, 100.0
@@ -101,21 +97,11 @@ ORIGINAL_CPP = {"nodes": 25, "cost": (7e-6, 11e-6), "max_error": 0.039,
                 "ladder": [(10, 4e-6, 0.31), (25, 9e-6, 0.039), (40, 10.5e-6, 0.024)]}
 
 
-def load_analytic():
-    """tests/analytic.py (numpy/scipy only, independent of parscale), loaded by path."""
-    spec = importlib.util.spec_from_file_location("parscale_tests_analytic",
-                                                  ROOT / "tests" / "analytic.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
-ANALYTIC = load_analytic()
 
 
 def crank(xi: np.ndarray, t: float) -> np.ndarray:
     """Crank's series for the cooled sphere at nodes ``xi`` and time ``t``, K."""
-    return ANALYTIC.robin_sphere(xi, t, radius=RADIUS, diffusivity=DIFFUSIVITY, biot=BIOT,
+    return analytic.robin_sphere(xi, t, radius=RADIUS, diffusivity=DIFFUSIVITY, biot=BIOT,
                                  T0=T0, T_env=T_FLUID)
 
 
@@ -360,16 +346,16 @@ def probe(spec: str) -> None:
     n = int(n)
     result = timed_loop(make_driver(method, n), n, [constant_boundary(n)], float(target),
                         int(repeats))
-    print(json.dumps({"threads": os.environ.get("OPENBLAS_NUM_THREADS"), "allocator": ALLOCATOR,
+    print(json.dumps({"threads": os.environ.get(BLAS_THREADS, "1"), "allocator": ALLOCATOR,
                       "per_particle_step": result["per_particle_step"],
                       "cpu_per_particle_step": result["cpu_per_particle_step"]}))
 
 
 def child_probe(clock: Clock, n: int, cfg: dict, env: dict[str, str], what: str) -> dict | None:
     """The exact path's scaling loop at N = n in a child process with ``env`` changed."""
-    out = subprocess.run([sys.executable, str(Path(__file__).resolve()), "--probe",
-                          f"exact:{n}:{cfg['target']}:{cfg['repeats']}"],
-                         env={**os.environ, **env}, capture_output=True, text=True,
+    out = subprocess.run(module_command("bench.bench_heat", "--probe",
+                                        f"exact:{n}:{cfg['target']}:{cfg['repeats']}"),
+                         cwd=ROOT, env={**os.environ, **env}, capture_output=True, text=True,
                          check=False)
     if out.returncode != 0:
         clock.log(f"{what} probe failed: {out.stderr.strip()[-300:]}")
@@ -387,9 +373,7 @@ def blas_threads_probe(clock: Clock, n: int, cfg: dict) -> dict | None:
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
     if not cores or cores < 2:
         return None
-    return child_probe(clock, n, cfg, {name: str(cores) for name in
-                                       ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS",
-                                        "MKL_NUM_THREADS")}, f"{cores} BLAS threads")
+    return child_probe(clock, n, cfg, {BLAS_THREADS: str(cores)}, f"{cores} BLAS threads")
 
 
 def allocator_probe(clock: Clock, cfg: dict) -> dict | None:
@@ -607,7 +591,7 @@ def _section_machine(data: dict) -> list[str]:
     return [
         "# Heat scene benchmark",
         "",
-        "`" + " ".join(["python bench/bench_heat.py", *data["argv"]]) + "`",
+        "`" + " ".join(["python -m bench.bench_heat", *data["argv"]]) + "`",
         "",
         "The paper's cooled sphere (R = 5 mm, rho = 1000 kg/m3, c = 300 J/(kg K), "
         "lambda = 1 W/(m K), h = 100 W/(m2 K), Bi = 0.5, T0 = 800 K, T_fluid = 300 K), "
@@ -810,7 +794,7 @@ def write_report(path: Path, data: dict) -> str:
         p, c = data["blas_probe"]["per_particle_step"], data["blas_probe"]["cpu_per_particle_step"]
         one = median_of(data["scaling"], "exact", N_TARGET)
         lines += ["## BLAS threads", "",
-                  f"exact at N = {N_TARGET:g} with OPENBLAS_NUM_THREADS = "
+                  f"exact at N = {N_TARGET:g} with PARSCALE_BLAS_THREADS = "
                   f"{data['blas_probe']['threads']} (child process, same loop): wall median "
                   f"{ns(p['median'])} [{ns(p['min'])} .. {ns(p['max'])}], CPU {ns(c['median'])} "
                   f"per particle-step, against {ns(one)} wall with the setting above.", ""]
@@ -856,6 +840,7 @@ def main(argv: list[str] | None = None) -> int:
                         "defaults")
     parser.add_argument("--probe", help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
+    limit_threads()
     if args.probe:
         probe(args.probe)
         return 0

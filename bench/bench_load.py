@@ -1,6 +1,6 @@
 """Load: many DEM client processes stepping their particles against one ``parscale serve``.
 
-    python bench/bench_load.py [--quick] [--clients 16] [--particles 10000] [--steps 1000]
+    python -m bench.bench_load [--quick] [--clients 16] [--particles 10000] [--steps 1000]
                                [--out DIR]                    (default DIR: bench/out/load)
 
 Each client is its own process (multiprocessing, spawn) with its own ``Client``: it adds
@@ -25,45 +25,39 @@ the end, also on errors, Ctrl-C or SIGTERM.
 
 from __future__ import annotations
 
+import argparse
+import contextlib
+import json
+import multiprocessing as mp
 import os
+import queue
+import signal
+import sys
+import tempfile
+import time
+import traceback
+from pathlib import Path
 
-# One BLAS thread per process, like 'parscale serve': 16 clients and a server share 2 cores.
-# Set before numpy is imported; spawned clients inherit it.
-for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
-    os.environ.setdefault(_var, "1")
+import numpy as np
+from parscale.client import Client
 
-import argparse  # noqa: E402
-import contextlib  # noqa: E402
-import json  # noqa: E402
-import multiprocessing as mp  # noqa: E402
-import queue  # noqa: E402
-import signal  # noqa: E402
-import sys  # noqa: E402
-import tempfile  # noqa: E402
-import time  # noqa: E402
-import traceback  # noqa: E402
-from pathlib import Path  # noqa: E402
-
-import numpy as np  # noqa: E402
-from parscale.client import Client  # noqa: E402
-
-HERE = Path(__file__).resolve().parent
-sys.path.insert(0, str(HERE))
-from _common import THREAD_VARIABLES, Clock, format_time, markdown_table  # noqa: E402
-from bench_server import (  # noqa: E402
+from bench._common import Clock, format_time, limit_threads, markdown_table, thread_counts
+from bench.bench_server import (
     DT,
     OUTPUTS,
     RADIUS,
     SCENE_TOML,
     T0,
+    BenchServer,
     H,
-    ServerProcess,
     load,
     machine,
     machine_busy,
     noise_sample,
     process_cpu,
 )
+
+HERE = Path(__file__).resolve().parent
 
 SIZES = {"full": (16, 10_000, 1000), "quick": (4, 2_000, 100)}
 PERCENTILES = (50, 90, 99)
@@ -87,6 +81,7 @@ def now() -> float:
 # -- one client process -----------------------------------------------------------------
 def client_main(k: int, address: str, n: int, steps: int, go, results) -> None:
     """Client ``k``: add ``n`` particles, wait for ``go``, step ``steps`` times, report."""
+    limit_threads()                 # a spawned process: one BLAS thread, like the server's
     try:
         rng = np.random.default_rng(1000 + k)
         ids = k * n + np.arange(n, dtype=np.int64)            # disjoint global id blocks
@@ -132,7 +127,7 @@ def client_main(k: int, address: str, n: int, steps: int, go, results) -> None:
 
 
 # -- the run ------------------------------------------------------------------------------
-def wait_for(results, kind: str, procs: list, server: ServerProcess, expected: int,
+def wait_for(results, kind: str, procs: list, server: BenchServer, expected: int,
              timeout: float | None) -> dict:
     """Collect ``expected`` ``kind`` messages from the clients; raise on an error, a dead
     client or a dead server."""
@@ -169,7 +164,7 @@ def run(clients: int, n: int, steps: int, out_dir: Path, clock: Clock) -> dict:
     with tempfile.TemporaryDirectory(prefix="psload") as tmp, contextlib.ExitStack() as stack:
         scene_path = Path(tmp) / "scene.toml"
         scene_path.write_text(SCENE_TOML)
-        server = ServerProcess(scene_path, "tcp://127.0.0.1:*", out_dir / "server.log")
+        server = BenchServer(scene_path, "tcp://127.0.0.1:*", out_dir / "server.log")
         stack.callback(server.stop)                  # last out: after the clients are gone
 
         def cleanup() -> None:                       # only our own client processes
@@ -453,7 +448,7 @@ def report(res: dict, ana: dict, path: Path) -> list[str]:
     if ana["think_ms"]:
         parts.append(("client gap between its requests (builds arrays)", ana["think_ms"]))
     parts = [(name, *(_f(s[q]) for q in keys)) for name, s in parts]
-    cmd = "python bench/bench_load.py" + {"quick": " --quick", "full": ""}.get(
+    cmd = "python -m bench.bench_load" + {"quick": " --quick", "full": ""}.get(
         res["mode"], f" --clients {c} --particles {n} --steps {steps}")
     out = [f"# Load: {c} clients x {n:,} particles x {steps} steps, one server ({res['mode']})",
            "", f"`{cmd}`, {res['elapsed_s']:.0f} s in all ({t['span_s']:.0f} s stepping).", "",
@@ -519,6 +514,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", type=Path, default=HERE / "out" / "load", metavar="DIR",
                         help="output directory (default bench/out/load)")
     args = parser.parse_args(argv)
+    limit_threads()
     mode = "quick" if args.quick else "full"
     dc, dn, ds = SIZES[mode]
     c, n, steps = (args.clients or dc, args.particles or dn, args.steps or ds)
@@ -530,7 +526,7 @@ def main(argv: list[str] | None = None) -> int:
     args.out.mkdir(parents=True, exist_ok=True)
     clock = Clock()
     info = machine()
-    info["threads"] = {k: os.environ.get(k, "(unset)") for k in THREAD_VARIABLES}
+    info["threads"] = thread_counts()
     res = run(c, n, steps, args.out, clock)
     res.update(mode=mode, machine=info, scene_toml=SCENE_TOML, elapsed_s=clock())
     ana = analyse(res)

@@ -21,44 +21,40 @@ boundary)`` with the boundary arrays passed every step. Measured here:
 Outputs in ``--out`` (default ``bench/out/models``): ``report.md``, ``results.json``,
 ``models_work_precision.png``, ``models_scaling.png``.
 
-    python bench/bench_models.py            # ~4 min on a 2-core machine
-    python bench/bench_models.py --quick    # M up to 20 (reference M = 40), N up to 1e4 (< 1 min)
+    python -m bench.bench_models            # ~4 min on a 2-core machine
+    python -m bench.bench_models --quick    # M up to 20 (reference M = 40), N up to 1e4 (< 1 min)
 """
 
 from __future__ import annotations
 
-import os
+import argparse
+import gc
+import json
+import math
+import sys
+import time
+from collections import Counter
+from collections.abc import Callable
+from pathlib import Path
 
-for _name in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
-    os.environ.setdefault(_name, "1")
+import numpy as np
+from parscale.server.models.shrinking_core import conversion_time, time_scales
+from parscale.server.scene import Scene
+from parscale.server.system import ParticleSystem
+from scipy.interpolate import PchipInterpolator
 
-import argparse  # noqa: E402
-import gc  # noqa: E402
-import json  # noqa: E402
-import math  # noqa: E402
-import sys  # noqa: E402
-import time  # noqa: E402
-from collections import Counter  # noqa: E402
-from collections.abc import Callable  # noqa: E402
-from pathlib import Path  # noqa: E402
-
-import numpy as np  # noqa: E402
-from parscale.server.models.shrinking_core import conversion_time, time_scales  # noqa: E402
-from parscale.server.scene import Scene  # noqa: E402
-from parscale.server.system import ParticleSystem  # noqa: E402
-from scipy.interpolate import PchipInterpolator  # noqa: E402
-
-HERE = Path(__file__).resolve().parent
-ROOT = HERE.parent
-sys.path.insert(0, str(HERE))
-from _common import (  # noqa: E402
+from bench._common import (
     Clock,
     format_time,
+    limit_threads,
     machine_info,
     markdown_table,
     summary,
     time_repeats,
 )
+
+HERE = Path(__file__).resolve().parent
+ROOT = HERE.parent
 
 # -- the case (tests/test_shrinking_core.py) --------------------------------------------------
 # R m, D_e m^2/s, k_m m/s, c_Ag kmol/m^3, rho_B kmol/m^3, b kmol S per kmol A
@@ -640,6 +636,7 @@ def main(argv=None) -> int:
     parser.add_argument("--out", type=Path, default=ROOT / "bench" / "out" / "models",
                         help="output folder (default bench/out/models)")
     args = parser.parse_args(argv)
+    limit_threads()
     cfg = dict(QUICK if args.quick else FULL)
     cfg["repeats"] = args.repeats or cfg["repeats"]
     cfg["resolved_max_n"] = args.resolved_max_n or cfg["resolved_max_n"]

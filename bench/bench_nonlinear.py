@@ -18,37 +18,34 @@ same steps with the same data. Measured:
 * the verdict against the issue target: ros2 <= 300 ns per particle-step at N = 1e4 at
   its default tolerance.
 
-Run ``python bench/bench_nonlinear.py [--quick] [--out DIR]``.
+Run ``python -m bench.bench_nonlinear [--quick] [--out DIR]``.
 """
 
 from __future__ import annotations
 
+import argparse
+import gc
+import json
 import os
+import sys
+from pathlib import Path
 
-for _name in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
-    os.environ.setdefault(_name, "1")
+import numpy as np
+from parscale.server.scene import Scene
+from parscale.server.system import ParticleSystem
 
-import argparse  # noqa: E402
-import gc  # noqa: E402
-import json  # noqa: E402
-import sys  # noqa: E402
-from pathlib import Path  # noqa: E402
-
-import numpy as np  # noqa: E402
-from parscale.server.scene import Scene  # noqa: E402
-from parscale.server.system import ParticleSystem  # noqa: E402
-
-HERE = Path(__file__).resolve().parent
-ROOT = HERE.parent
-sys.path.insert(0, str(HERE))
-from _common import (  # noqa: E402
+from bench._common import (
     Clock,
     format_time,
+    limit_threads,
     machine_info,
     markdown_table,
     summary,
     time_repeats,
 )
+
+HERE = Path(__file__).resolve().parent
+ROOT = HERE.parent
 
 RADIUS, DENSITY, H_FLUID, T0, T_FLUID = 5e-3, 1000.0, 100.0, 800.0, 300.0
 CONDUCTIVITY = {"polynomial": [0.7, 1e-3]}           # 1 + 1e-3 (T - 300) W/(m K)
@@ -235,7 +232,7 @@ def report(data: dict, path: Path) -> str:
                       f"{predicted / (r['n'] * r['steps_total']):.3f}"])
     lines = [
         "# Nonlinear heat scene benchmark: ros2 against batch CVODE", "",
-        "`" + " ".join(["python bench/bench_nonlinear.py", *data["argv"]]) + "`", "",
+        "`" + " ".join(["python -m bench.bench_nonlinear", *data["argv"]]) + "`", "",
         "Cooled sphere R = 5 mm, rho = 1000 kg/m3, lambda(T) = 1 + 1e-3 (T - 300) W/(m K), "
         "c_p(T) = 200 + 0.25 T + 1e-4 T^2 J/(kg K), h = 100 W/(m2 K), M = 20, dt = 1 ms, "
         "T_fluid = 300 + 50 sin(phase_p + 2 pi k / 16) K per particle and step; every run "
@@ -274,6 +271,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", type=Path, default=ROOT / "bench" / "out" / "nonlinear",
                         help="output folder (default bench/out/nonlinear)")
     args = parser.parse_args(argv)
+    limit_threads()
     cfg = dict(QUICK if args.quick else FULL)
     clock = Clock()
     args.out.mkdir(parents=True, exist_ok=True)

@@ -1,6 +1,6 @@
 """Server round trip: what one DEM coupling step costs through a real ``parscale serve``.
 
-    python bench/bench_server.py [--quick] [--out DIR] [--dem-step-ms D]
+    python -m bench.bench_server [--quick] [--out DIR] [--dem-step-ms D]
                                                       (default DIR: bench/out/server, D: 3)
 
 A DEM client calls ``Client.step`` once per coupling step: three boundary arrays in
@@ -49,48 +49,44 @@ that coupling every step adds well under half of that (< 1 ms per coupled step).
 
 from __future__ import annotations
 
+import argparse
+import contextlib
+import gc
+import json
 import os
+import platform
+import signal
+import struct
+import subprocess
+import sys
+import tempfile
+import time
+import tomllib
+from pathlib import Path
 
-# Like `parscale serve` (server/cli.py): one BLAS thread unless PARSCALE_BLAS_THREADS or the
-# variables themselves say otherwise, set before numpy loads, so that the in-process lanes run
-# like the servers (which inherit this environment). The "threaded BLAS" configuration sets
-# them to the core count instead.
-for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
-    os.environ.setdefault(_var, os.environ.get("PARSCALE_BLAS_THREADS", "1"))
+import numpy as np
+import zmq
+from parscale.client import Client
+from parscale.protocol.codec import decode_reply, encode_request
+from parscale.protocol.messages import Op, Request
+from parscale.server.handler import RequestHandler
+from parscale.server.scene import Scene
+from parscale.server.system import ParticleSystem
 
-import argparse  # noqa: E402
-import contextlib  # noqa: E402
-import gc  # noqa: E402
-import json  # noqa: E402
-import platform  # noqa: E402
-import re  # noqa: E402
-import signal  # noqa: E402
-import struct  # noqa: E402
-import subprocess  # noqa: E402
-import sys  # noqa: E402
-import tempfile  # noqa: E402
-import time  # noqa: E402
-import tomllib  # noqa: E402
-from pathlib import Path  # noqa: E402
-
-import numpy as np  # noqa: E402
-import zmq  # noqa: E402
-from parscale.client import Client  # noqa: E402
-from parscale.protocol.codec import decode_reply, encode_request  # noqa: E402
-from parscale.protocol.messages import Op, Request  # noqa: E402
-from parscale.server.handler import RequestHandler  # noqa: E402
-from parscale.server.scene import Scene  # noqa: E402
-from parscale.server.system import ParticleSystem  # noqa: E402
-
-HERE = Path(__file__).resolve().parent
-sys.path.insert(0, str(HERE))
-from _common import (  # noqa: E402
-    THREAD_VARIABLES,
+from bench._common import (
+    BLAS_THREADS,
+    ROOT,
     Clock,
+    limit_threads,
     load_average,
     machine_info,
     markdown_table,
+    module_command,
+    thread_counts,
 )
+from tests.support.server import ServerProcess
+
+HERE = Path(__file__).resolve().parent
 
 SCENE_TOML = """\
 # cooled sphere (ParScale paper, Table 1)
@@ -183,46 +179,25 @@ def process_cpu(pid: int) -> float:
 
 
 # -- server process ----------------------------------------------------------------------
-class ServerProcess:
-    """A real ``parscale serve`` subprocess, stopped with the ``shutdown`` op."""
+class BenchServer(ServerProcess):
+    """A real ``parscale serve`` subprocess (tests.support's), logging at INFO to ``log_path``
+    in its own session (Ctrl-C reaches only the bench), stopped with the ``shutdown`` op."""
 
     def __init__(self, scene_path: Path, bind: str, log_path: Path) -> None:
-        self.log_path = log_path
-        self._log = open(log_path, "w")  # closed in stop()
-        self.proc = subprocess.Popen(
-            [sys.executable, "-m", "parscale.server.cli", "serve", "--scene", str(scene_path),
-             "--bind", bind, "--log-level", "INFO"],
-            stdout=subprocess.DEVNULL, stderr=self._log,
-            start_new_session=True)  # Ctrl-C reaches only the bench, which sends 'shutdown'
-        self.address = ""
-        self.stopped_by = ""
-        deadline = time.monotonic() + 30
-        while time.monotonic() < deadline and self.proc.poll() is None:
-            found = re.search(r"listening on (\S+)", log_path.read_text())
-            if found:
-                self.address = found.group(1)
-                return
-            time.sleep(0.05)
-        self.stop()
-        raise RuntimeError(f"server did not start:\n{log_path.read_text()}")
+        super().__init__(log_path.parent, bind=bind, args=["--scene", str(scene_path)],
+                         name=log_path.stem, log_level="INFO", new_session=True,
+                         startup_timeout=30.0)
 
-    def stop(self) -> None:
-        if self.proc.poll() is None:
+    def stop(self, sig=None) -> int:
+        if sig is None and self.proc.poll() is None:
             try:
                 with Client(self.address, timeout=10.0, name="bench shutdown") as c:
                     c.shutdown()
                 self.proc.wait(10)
                 self.stopped_by = "shutdown op"
-            except Exception:  # fall back to a signal, then kill
-                self.proc.terminate()
-                try:
-                    self.proc.wait(10)
-                    self.stopped_by = "SIGTERM"
-                except subprocess.TimeoutExpired:
-                    self.proc.kill()
-                    self.proc.wait()
-                    self.stopped_by = "SIGKILL"
-        self._log.close()
+            except Exception:  # noqa: BLE001 - fall back to a signal, then kill
+                pass
+        return super().stop(sig)
 
 
 class TimedSocket:
@@ -480,7 +455,8 @@ class EchoLane(Lane):
 
     def __init__(self, log_path: Path) -> None:
         self._log = open(log_path, "w")  # closed in stop()
-        self.proc = subprocess.Popen([sys.executable, __file__, "--echo-server"],
+        self.proc = subprocess.Popen(module_command("bench.bench_server", "--echo-server"),
+                                     cwd=ROOT,
                                      stdout=subprocess.PIPE, stderr=self._log, text=True,
                                      start_new_session=True)
         address = self.proc.stdout.readline().strip()
@@ -628,17 +604,18 @@ def measure_all(mode: str, out_dir: Path, dem: float) -> dict:
     """Everything for one thread environment; runs in a child process."""
     plan, blocks = PLANS[mode]
     clock = Clock()
-    threads = {name: os.environ.get(name, "(unset)") for name in THREAD_VARIABLES}
+    blas = os.environ.get(BLAS_THREADS, "1")
+    threads = {BLAS_THREADS: blas, **thread_counts()}
     res: dict = {"threads": threads, "load_start": load(), "sizes": []}
-    tag = f"blas-{threads['OPENBLAS_NUM_THREADS'].strip('()')}"
+    tag = f"blas-{blas}"
     noise = noise_sample()
-    servers: dict[str, ServerProcess] = {}
+    servers: dict[str, BenchServer] = {}
     with tempfile.TemporaryDirectory(prefix="psb") as tmp, contextlib.ExitStack() as stack:
         scene_path = Path(tmp) / "scene.toml"
         scene_path.write_text(SCENE_TOML)
         for name, bind in ((TCP, "tcp://127.0.0.1:*"), (IPC, f"ipc://{tmp}/parscale.sock"),
                            (SHM, "tcp://127.0.0.1:*")):
-            servers[name] = ServerProcess(scene_path, bind, out_dir / f"server-{name}-{tag}.log")
+            servers[name] = BenchServer(scene_path, bind, out_dir / f"server-{name}-{tag}.log")
             stack.callback(servers[name].stop)
         lanes: dict[str, Lane] = {ADVANCE: AdvanceLane(), HANDLER: HandlerLane()}
         for name, server in servers.items():
@@ -654,7 +631,7 @@ def measure_all(mode: str, out_dir: Path, dem: float) -> dict:
         (busy0, steal0), ours0 = machine_busy(), sum(map(process_cpu, ours))
         wall0 = time.perf_counter()
         for n, steps in plan.items():
-            clock.log(f"OPENBLAS_NUM_THREADS {threads['OPENBLAS_NUM_THREADS']}: N = {n}, "
+            clock.log(f"{BLAS_THREADS} {blas}: N = {n}, "
                       f"{steps} steps per lane")
             row = measure_n(n, steps, blocks, lanes, coupled)
             res["sizes"].append(row)
@@ -682,11 +659,12 @@ def measure_all(mode: str, out_dir: Path, dem: float) -> dict:
 def run_child(mode: str, out_dir: Path, threads: str | None, dem_ms: float) -> dict:
     env = dict(os.environ)
     if threads is not None:
-        env.update(dict.fromkeys(THREAD_VARIABLES, threads), PARSCALE_BLAS_THREADS=threads)
+        env[BLAS_THREADS] = threads
     with tempfile.NamedTemporaryFile(suffix=".json") as tmp:
-        proc = subprocess.Popen([sys.executable, __file__, "--out", str(out_dir),
-                                 *(["--quick"] if mode == "quick" else []),
-                                 "--dem-step-ms", repr(dem_ms), "--child", tmp.name], env=env)
+        proc = subprocess.Popen(module_command("bench.bench_server", "--out", str(out_dir),
+                                               *(["--quick"] if mode == "quick" else []),
+                                               "--dem-step-ms", repr(dem_ms), "--child",
+                                               tmp.name), cwd=ROOT, env=env)
         try:
             code = proc.wait()
         except KeyboardInterrupt:        # let the child stop its servers ('shutdown' op)
@@ -841,7 +819,7 @@ def report(results: dict, path: Path) -> list[str]:
     for label, cfg in results["configs"].items():
         verdict_lines += [*verdict(label, cfg)[1], *coupled_verdict(label, cfg)[1], ""]
     out = [f"# Server round trip ({results['mode']})", "",
-           f"`python bench/bench_server.py{' --quick' if results['mode'] == 'quick' else ''}`, "
+           f"`python -m bench.bench_server{' --quick' if results['mode'] == 'quick' else ''}`, "
            f"{results['elapsed_s']:.0f} s in all.", "",
            markdown_table(["machine", ""], facts, "ll"), "",
            "## Verdict (target: whole round trip < 1 ms at N = 1e4)", "", *verdict_lines,
@@ -961,6 +939,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--child", metavar="JSON", help=argparse.SUPPRESS)
     parser.add_argument("--echo-server", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
+    limit_threads()
     if args.echo_server:
         echo_server()
         return 0
@@ -976,7 +955,7 @@ def main(argv: list[str] | None = None) -> int:
     clock = Clock()
     cores = str(os.cpu_count())
     configs: dict[str, str | None] = {"parscale default": None}   # the values: in the report
-    if any(os.environ.get(k) != cores for k in THREAD_VARIABLES):
+    if os.environ.get(BLAS_THREADS, "1") != cores:
         configs[f"threaded BLAS ({cores})"] = cores
     results = {"mode": mode, "machine": machine(), "scene_toml": SCENE_TOML,
                "dem_step_ms": args.dem_step_ms,

@@ -25,36 +25,32 @@ Reports cost per particle-step (min / median / max of repeats,
 wall and CPU), the ratio to the resolved run measured in the same run, and the max
 difference of T_surface / T_centre / T_mean against the resolved run.
 
-    python bench/bench_skip.py [--quick] [--out DIR]
+    python -m bench.bench_skip [--quick] [--out DIR]
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 from pathlib import Path
 
-os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+import numpy as np
+from parscale.server.scene import Scene
+from parscale.server.system import ParticleSystem
 
-import numpy as np  # noqa: E402
-
-sys.path.insert(0, str(Path(__file__).parent))
-from _common import (  # noqa: E402
+from bench._common import (
     Clock,
     format_time,
+    limit_threads,
     machine_info,
     markdown_table,
     summary,
     time_repeats,
 )
-from parscale.server.scene import Scene  # noqa: E402
-from parscale.server.system import ParticleSystem  # noqa: E402
+from tests.support import stiff_cases as sc
 
 ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT / "tests"))
-import stiff_cases as sc  # noqa: E402
 
 TARGET_RATIO = 0.6
 ACCURACY = 0.1
@@ -206,6 +202,7 @@ def main(argv=None) -> int:
     parser.add_argument("--quick", action="store_true", help="N = 1e3, fewer steps")
     parser.add_argument("--out", type=Path, default=ROOT / "bench" / "out" / "skip")
     args = parser.parse_args(argv)
+    limit_threads()
     clock = Clock()
     n = 1000 if args.quick else 10000
     plan = {"linear": (100, 3) if args.quick else (200, 5),

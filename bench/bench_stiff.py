@@ -42,9 +42,9 @@ Outputs in ``--out`` (default ``bench/out/stiff``): ``report.md`` (machine, tabl
 ``results.json`` (raw numbers), ``stiff_ignition.png`` (T_centre(t) of the igniting particles
 vs the reference for one cell; ignition-time errors of every cell against the tolerance).
 
-    python bench/bench_stiff.py            # all cells, 3 repeats, N up to 512   (~8 min)
-    python bench/bench_stiff.py --quick    # default-test cells, 2 repeats, N up to 32 (~2 min)
-    python bench/bench_stiff.py --only target --target 10000   # the target alone
+    python -m bench.bench_stiff            # all cells, 3 repeats, N up to 512   (~8 min)
+    python -m bench.bench_stiff --quick    # default-test cells, 2 repeats, N up to 32 (~2 min)
+    python -m bench.bench_stiff --only target --target 10000   # the target alone
 """
 
 from __future__ import annotations
@@ -60,23 +60,20 @@ import sys
 import time
 from pathlib import Path
 
-os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
-os.environ.setdefault("OMP_NUM_THREADS", "1")
+import numpy as np
 
-import numpy as np  # noqa: E402
-
-ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(Path(__file__).parent))
-sys.path.insert(0, str(ROOT / "tests"))
-import stiff_cases as sc  # noqa: E402
-from _common import (  # noqa: E402
+from bench._common import (
     ALLOCATOR,
+    ROOT,
     Clock,
     format_time,
+    limit_threads,
     machine_info,
     markdown_table,
+    module_command,
     summary,
 )
+from tests.support import stiff_cases as sc
 
 PLOT_CELL = "quench"
 
@@ -245,8 +242,9 @@ def allocator_probe(row: dict, clock) -> None:
     """The target at ``row``'s N twice per method in a child with glibc's allocator defaults."""
     probe = row["allocator_probe"] = {}
     for method in row["methods"]:
-        proc = subprocess.run([sys.executable, __file__, "--probe-target",
-                               f"{row['N']}:{method}"], capture_output=True, text=True,
+        proc = subprocess.run(module_command("bench.bench_stiff", "--probe-target",
+                                             f"{row['N']}:{method}"),
+                              cwd=ROOT, capture_output=True, text=True,
                               env={**os.environ, "PARSCALE_RETAIN_MEMORY": "0"}, check=False)
         if proc.returncode != 0:
             clock.log(f"allocator probe of {method} failed: {proc.stderr.strip()[-300:]}")
@@ -540,6 +538,7 @@ def main(argv=None) -> int:
                         help="skip the target's run with glibc's allocator defaults")
     parser.add_argument("--probe-target", metavar="N:METHOD", help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
+    limit_threads()
     if args.probe_target:
         probe_target(args.probe_target)
         return 0

@@ -1,6 +1,6 @@
 """What a compiled kernel would buy the exact heat step: the evidence behind #6's 20 ns target.
 
-    python bench/probe_compiled.py [--quick] [--particles N] [--out DIR]
+    python -m bench.probe_compiled [--quick] [--particles N] [--out DIR]
                                    (default DIR: bench/out/compiled)
 
 parscale's exact step is a chunked (M + 2) x (M + 2) numpy product per particle
@@ -34,26 +34,21 @@ numba, on the same factorisation, checked to agree before timing.
 
 from __future__ import annotations
 
-import os
+import argparse
+import json
+import statistics
+import sys
+import time
+from pathlib import Path
 
-for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
-    os.environ.setdefault(_var, "1")      # cost per core, as the other benchmarks
+import numpy as np
+from parscale.server.integrators.exact import CHUNK, ExactIntegrator
+from parscale.server.scene import Scene
+from parscale.server.system import ParticleSystem
 
-import argparse  # noqa: E402
-import json  # noqa: E402
-import statistics  # noqa: E402
-import sys  # noqa: E402
-import time  # noqa: E402
-from pathlib import Path  # noqa: E402
-
-import numpy as np  # noqa: E402
-from parscale.server.integrators.exact import CHUNK, ExactIntegrator  # noqa: E402
-from parscale.server.scene import Scene  # noqa: E402
-from parscale.server.system import ParticleSystem  # noqa: E402
+from bench._common import Clock, format_time, limit_threads, machine_info, markdown_table
 
 HERE = Path(__file__).resolve().parent
-sys.path.insert(0, str(HERE))
-from _common import Clock, format_time, machine_info, markdown_table  # noqa: E402
 
 try:
     import numba
@@ -312,6 +307,7 @@ def main(argv=None) -> int:
     parser.add_argument("--particles", type=int, help="N (default 1e5; quick 1e4)")
     parser.add_argument("--out", type=Path, default=HERE / "out" / "compiled")
     args = parser.parse_args(argv)
+    limit_threads()
     n = args.particles or (10_000 if args.quick else 100_000)
     steps, repeats = (20, 3) if args.quick else (50, 7)
     clock = Clock()

@@ -6,7 +6,7 @@ report, plots and raw numbers under ``OUT/<name>/``, then writes ``OUT/report.md
 the machine, how long each script took, whether it finished, and every verdict line
 (PASS / FAIL against the issue targets) copied from the scripts' own reports, with links.
 
-    python bench/run_all.py [--quick] [--out DIR] [--only NAME ...]
+    python -m bench.run_all [--quick] [--out DIR] [--only NAME ...]
 
 ``--quick`` passes ``--quick`` to every script (the whole suite then takes a few
 minutes; the full suite about half an hour on a quiet 2-core machine).
@@ -20,9 +20,9 @@ import sys
 import time
 from pathlib import Path
 
+from bench._common import ROOT, machine_info, module_command
+
 HERE = Path(__file__).resolve().parent
-sys.path.insert(0, str(HERE))
-from _common import machine_info  # noqa: E402
 
 #: name -> (script, what it measures); the run order.
 SUITE = {
@@ -67,19 +67,19 @@ def main(argv: list[str] | None = None) -> int:
     for i, name in enumerate(names, 1):
         script, what = SUITE[name]
         out = args.out / name
-        cmd = [sys.executable, str(HERE / script), "--out", str(out)]
+        cmd = module_command(f"bench.{Path(script).stem}", "--out", str(out))
         if args.quick:
             cmd.append("--quick")
         (out / "report.md").unlink(missing_ok=True)     # no stale verdicts if it crashes
         print(f"[{i}/{len(names)}] {name}: {' '.join(cmd[1:])}", flush=True)
         t0 = time.perf_counter()
-        rc = subprocess.call(cmd)
+        rc = subprocess.call(cmd, cwd=ROOT)
         seconds = time.perf_counter() - t0
         print(f"[{i}/{len(names)}] {name}: exit {rc} after {seconds:.0f} s", flush=True)
         rows.append((name, what, rc, seconds, verdicts(out / "report.md")))
     total = time.perf_counter() - start
     lines = ["# parscale benchmark suite", "",
-             f"`python bench/run_all.py{' --quick' if args.quick else ''}`, "
+             f"`python -m bench.run_all{' --quick' if args.quick else ''}`, "
              f"{total:.0f} s in all.", "", "## Machine", ""]
     lines += [f"- {k}: {v}" for k, v in machine_info().items()]
     lines += ["", "## Scripts", "", "| script | measures | exit | seconds | report |",

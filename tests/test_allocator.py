@@ -8,6 +8,8 @@ import sys
 
 import pytest
 
+pytestmark = pytest.mark.integration
+
 #: Allocates, touches and frees two 4 MB arrays 50 times after a warm-up; prints whether
 #: the setting took effect and the minor page faults of the loop. numpy's request for huge
 #: pages (arrays of 4 MiB and more) is off, so that a page faulted in is 4 kB whatever the

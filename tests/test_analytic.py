@@ -20,10 +20,7 @@ import pytest
 import scipy.sparse as sp
 from scipy.integrate import solve_ivp
 
-try:  # tests/ on sys.path (pytest "prepend" import mode, no tests/__init__.py)
-    import analytic as an
-except ImportError:  # pragma: no cover - tests/ is a package
-    from tests import analytic as an
+from tests.support import analytic as an
 
 # ---------------------------------------------------------------------------
 # Independent numerical reference: method of lines on w = xi * theta

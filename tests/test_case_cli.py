@@ -5,9 +5,12 @@ import sys
 
 import numpy as np
 import pytest
-from analytic import robin_sphere
 from parscale.protocol.errors import ParscaleError
 from parscale.server.case import BoundaryTable, Case, example_path
+
+from tests.support.analytic import robin_sphere
+
+pytestmark = pytest.mark.integration
 
 CLI = [sys.executable, "-m", "parscale.server.cli"]
 

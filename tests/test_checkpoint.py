@@ -19,7 +19,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import SCENE_TOML, ServerProcess, make_scene
 from parscale.client import Client
 from parscale.protocol.codec import decode_reply, encode_request
 from parscale.protocol.errors import ErrorCode, ParscaleError
@@ -39,6 +38,9 @@ from parscale.server.cli import main
 from parscale.server.handler import RequestHandler
 from parscale.server.scene import Scene
 from parscale.server.system import SPECIES_OUTPUTS, ParticleSystem
+
+from tests.support.scenes import make_scene
+from tests.support.server import SCENE_TOML, ServerProcess
 
 DOC = Path(__file__).resolve().parent.parent / "server" / "CHECKPOINT.md"
 OUTPUTS = [f for f in OUTPUT_FIELDS if f not in SPECIES_OUTPUTS]   # a heat scene
@@ -408,6 +410,7 @@ def test_periodic_write_failure_is_logged_and_serving_goes_on(tmp_path, monkeypa
     assert list(tmp_path.iterdir()) == []
 
 
+@pytest.mark.integration
 def test_checkpointer_refuses_bad_settings(tmp_path):
     for kwargs, field in [({"every": 5}, "--checkpoint-every"),
                           ({"path": tmp_path, "every": 0}, "--checkpoint"),
@@ -443,6 +446,7 @@ def client_steps(client: Client, ids: np.ndarray, radius, k0: int, k1: int) -> l
     return record
 
 
+@pytest.mark.integration
 def test_restored_server_is_bit_identical_and_sigterm_writes_a_checkpoint(tmp_path):
     scene = write_scene(tmp_path)
     rng = np.random.default_rng(9)
@@ -474,8 +478,7 @@ def test_restored_server_is_bit_identical_and_sigterm_writes_a_checkpoint(tmp_pa
 
 KILL_CLIENT = """
 import sys, numpy as np
-sys.path.insert(0, sys.argv[2])
-from test_checkpoint import DT, boundary_at
+from tests.test_checkpoint import DT, boundary_at
 from parscale.client import Client
 c = Client(sys.argv[1], timeout=5)
 ids = np.arange(40)
@@ -489,12 +492,14 @@ while True:
 
 
 @pytest.mark.slow
+@pytest.mark.integration
 def test_sigkill_loses_only_the_steps_since_the_last_checkpoint(tmp_path):
     scene, path, every = write_scene(tmp_path), tmp_path / "run.npz", 7
     a = Serve(tmp_path, "--scene", str(scene), "--checkpoint", str(path),
               "--checkpoint-every", str(every), name="a")
-    dem = subprocess.Popen([sys.executable, "-c", KILL_CLIENT, a.address,
-                            str(Path(__file__).parent)], stdout=subprocess.PIPE, text=True)
+    dem = subprocess.Popen([sys.executable, "-c", KILL_CLIENT, a.address],  # cwd: the root
+                           cwd=Path(__file__).resolve().parent.parent,
+                           stdout=subprocess.PIPE, text=True)
     try:
         deadline = time.monotonic() + 20
         while a.log().count("periodic checkpoint written") < 3 and time.monotonic() < deadline:

@@ -9,6 +9,8 @@ from parscale.client import Client, ClientTimeout, ErrorCode, ParscaleError
 from parscale.protocol.codec import decode_request, encode_reply
 from parscale.protocol.messages import PROTOCOL_VERSION, Op, Reply
 
+pytestmark = pytest.mark.integration
+
 OUT = ["T_surface", "T_centre", "T_mean", "Q_surface"]
 
 

@@ -7,9 +7,12 @@ import sys
 import numpy as np
 import pytest
 import zmq.auth
-from conftest import ServerProcess
 from parscale.client import Client, ClientTimeout
 from parscale.protocol.errors import ErrorCode, ParscaleError
+
+from tests.support.server import ServerProcess
+
+pytestmark = pytest.mark.integration
 
 
 def parscale(*args, check=True):

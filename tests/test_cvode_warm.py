@@ -9,8 +9,9 @@ propagator on the same semi-discrete system.
 
 import numpy as np
 import pytest
-from conftest import make_system
 from parscale.server.system import ParticleSystem
+
+from tests.support.scenes import make_system
 
 DT = 1e-3
 N = 6
@@ -120,8 +121,9 @@ def test_the_unchanged_data_shortcut_only_where_the_constants_follow_the_data():
     """Review finding: porous step constants may depend on the start state (wet porosity,
     Knudsen and D(T) diffusivities, composition): there the jump is always checked."""
     from parscale.server.models.heat import HeatConduction
-    from test_drying import drying_scene
-    from test_porous import RICH, scene
+
+    from tests.test_drying import drying_scene
+    from tests.test_porous import RICH, scene
     assert HeatConduction.constants_follow_state is False
     assert ParticleSystem(drying_scene(11)).model.constants_follow_state is True
     assert ParticleSystem(scene(RICH)).model.constants_follow_state in (True, False)

@@ -4,6 +4,9 @@ import subprocess
 import sys
 
 import numpy as np
+import pytest
+
+pytestmark = pytest.mark.integration
 
 
 def test_demo_runs_server_and_mock_dem_end_to_end(tmp_path):

@@ -4,14 +4,19 @@ import copy
 
 import numpy as np
 import pytest
-from jacobian_check import assert_jacobian_matches
 from parscale.protocol.errors import ErrorCode, ParscaleError
 from parscale.server.models.evaporation import saturation_concentration
 from parscale.server.models.kinetics import GAS_CONSTANT
 from parscale.server.models.porous import PorousParticle
 from parscale.server.scene import Scene
 from parscale.server.system import ParticleSystem
-from reference_drying import quasi_steady_profile, quasi_steady_time, sharp_front_drying
+
+from tests.support.jacobian_check import assert_jacobian_matches
+from tests.support.reference_drying import (
+    quasi_steady_profile,
+    quasi_steady_time,
+    sharp_front_drying,
+)
 
 #: The original's drying case: ethanol, 350 K, wet core r_c/R = 0.5 with full pores.
 #: The liquid density times the tortuosity that reproduce its estimate of 3.773 s is
@@ -351,6 +356,7 @@ def test_evaporation_needs_species():
     assert err.value.field == "evaporation"
 
 
+@pytest.mark.integration
 def test_example_case_runs(tmp_path):
     import subprocess
     import sys

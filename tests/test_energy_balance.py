@@ -8,7 +8,8 @@ flows cancel and that each integrator is consistent with its own boundary flow.
 
 import numpy as np
 import pytest
-from conftest import make_system
+
+from tests.support.scenes import make_system
 
 
 def drive(system, n, steps, dt, rng, kind="flux"):

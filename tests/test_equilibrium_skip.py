@@ -11,7 +11,6 @@ import copy
 
 import numpy as np
 import pytest
-import stiff_cases as sc
 from parscale.protocol.errors import ParscaleError
 from parscale.server.checkpoint import restore_system, write_checkpoint
 from parscale.server.integrators.equilibrium import (
@@ -22,6 +21,8 @@ from parscale.server.integrators.equilibrium import (
 )
 from parscale.server.scene import Scene
 from parscale.server.system import ParticleSystem
+
+from tests.support import stiff_cases as sc
 
 OUTPUTS = ("T_centre", "T_mean", "conversion", "Q_surface", "Q_reaction", "N_surface")
 

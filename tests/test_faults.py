@@ -18,13 +18,16 @@ import time
 import numpy as np
 import pytest
 import zmq
-from conftest import ServerProcess
 from parscale.client import Client
 from parscale.protocol.codec import decode_reply, encode_request
 from parscale.protocol.errors import ErrorCode, ParscaleError
 from parscale.protocol.messages import Op, Request
 from parscale.server.scene import Scene
 from parscale.server.system import ParticleSystem
+
+from tests.support.server import ServerProcess
+
+pytestmark = pytest.mark.integration
 
 DT = 1e-3
 
@@ -376,10 +379,11 @@ def test_client_that_stops_reading_does_not_block_the_server(server):
 def test_the_service_loop_survives_a_handler_that_raises():
     """handle() never raises by design; should a bug make it, the message goes unanswered
     and the service keeps serving the next ones."""
-    from conftest import make_system
     from parscale.client import ClientTimeout
     from parscale.server.handler import RequestHandler
     from parscale.server.service import Service, ServiceOptions
+
+    from tests.support.scenes import make_system
 
     class Flaky(RequestHandler):
         def handle(self, identity, frames):

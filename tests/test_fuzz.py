@@ -23,7 +23,6 @@ import msgpack
 import numpy as np
 import pytest
 import zmq
-from conftest import ServerProcess, make_scene
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from parscale.client import Client
@@ -33,6 +32,9 @@ from parscale.protocol.fields import OUTPUT_FIELDS
 from parscale.protocol.messages import OPS, Op, Request
 from parscale.server.handler import RequestHandler
 from parscale.server.system import SPECIES_OUTPUTS, ParticleSystem
+
+from tests.support.scenes import make_scene
+from tests.support.server import ServerProcess
 
 NODES = 6
 HELD = np.array([0, 7, 14, 21, 28, 35], np.int64)   # ids 0, 7, 14 at t = 1 ms, the rest at 0
@@ -377,6 +379,7 @@ def _mutate(rng: np.random.Generator, frames: list[bytes], req: int) -> list[byt
     return [head, *rest]
 
 
+@pytest.mark.integration
 def test_soak_malformed_messages_over_a_socket(tmp_path):   # ~6 s: not marked slow
     """>= 10,000 malformed or mutated messages, pipelined: every one is answered with a
     structured error; only messages beyond the transport limit are dropped (by ZeroMQ,

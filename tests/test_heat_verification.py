@@ -7,8 +7,9 @@ scale like (M - 1)^-2.
 
 import numpy as np
 import pytest
-from analytic import dirichlet_sphere, flux_sphere, robin_sphere, robin_sphere_mean
-from conftest import COOLED, make_system
+
+from tests.support.analytic import dirichlet_sphere, flux_sphere, robin_sphere, robin_sphere_mean
+from tests.support.scenes import COOLED, make_system
 
 TIMES = (2.0, 5.0, 8.0, 10.0)
 

@@ -19,9 +19,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import ServerProcess
 from parscale.client import Client
 from parscale.client.liggghts import last_error
+
+from tests.support.server import ServerProcess
+
+pytestmark = [pytest.mark.liggghts, pytest.mark.integration]
 
 DATA = Path(__file__).parent / "data"
 BED = DATA / "liggghts_bed.in"

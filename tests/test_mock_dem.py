@@ -1,6 +1,6 @@
 """The mock DEM as a real client of a real server: energy balance, migration, lumped limit.
 
-Every coupled test runs ``parscale serve`` in a subprocess (conftest.ServerProcess /
+Every coupled test runs ``parscale serve`` in a subprocess (tests.support.server.ServerProcess /
 SceneServer) and talks to it over loopback ZeroMQ through parscale.client.Client.
 """
 
@@ -8,11 +8,14 @@ import argparse
 
 import numpy as np
 import pytest
-from conftest import SceneServer
 from parscale.client import Client
 from parscale.client.coupling import Coupling
 from parscale.client.mock_dem import Box, ContactLaw, MockDEM
 from parscale.client.mock_dem_cli import add_parser, run
+
+from tests.support.server import SceneServer
+
+pytestmark = pytest.mark.integration
 
 # -- the DEM alone ---------------------------------------------------------------------
 

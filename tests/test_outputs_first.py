@@ -10,9 +10,10 @@ between, and the undeferred (checked) step's to round-off.
 
 import numpy as np
 import pytest
-from conftest import make_system
 from parscale.server.integrators import exact
 from parscale.server.integrators.exact import CHUNK, Propagator
+
+from tests.support.scenes import make_system
 
 N_CHECK = 400
 

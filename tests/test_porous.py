@@ -4,7 +4,6 @@ import copy
 
 import numpy as np
 import pytest
-from jacobian_check import assert_jacobian_matches
 from parscale.protocol.errors import ErrorCode, ParscaleError
 from parscale.server.integrators.block_tridiagonal import BandedLU, BlockThomas
 from parscale.server.models.kinetics import GAS_CONSTANT
@@ -12,6 +11,8 @@ from parscale.server.models.porous import PorousParticle
 from parscale.server.scene import Scene
 from parscale.server.system import ParticleSystem
 from scipy.linalg import null_space
+
+from tests.support.jacobian_check import assert_jacobian_matches
 
 #: The original's heterogeneous-reaction case (Wen 1968), isothermal.
 WEN = {
@@ -364,7 +365,7 @@ def test_cvode_reports_a_particle_its_rosenbrock_retry_fails_too():
 
 
 def test_effectiveness_factor_matches_the_sinh_solution():
-    from reference_porous import effectiveness_factor
+    from tests.support.reference_porous import effectiveness_factor
 
     for thiele in (0.1, 1.0, 3.0, 10.0):
         errs = []
@@ -380,7 +381,7 @@ def test_effectiveness_factor_matches_the_sinh_solution():
 
 def steady_effectiveness(thiele, nodes, sherwood=20.0):
     """eta from the steady exchange of a first-order sink A -> (nothing)."""
-    from reference_porous import effectiveness_factor
+    from tests.support.reference_porous import effectiveness_factor
 
     R, De, eps, cf = 1e-3, 1e-6, 0.5, 1.0
     k = thiele**2 * De / R**2
@@ -431,7 +432,7 @@ def test_checkpoint_of_a_reactive_scene_continues_bit_for_bit(tmp_path, integ):
 
 # -- the coupled non-isothermal model against an independent solver ---------------------------
 def ignition_scene(nodes, integrator, rtol):
-    from reference_porous import IGNITION_CASE as P
+    from tests.support.reference_porous import IGNITION_CASE as P
 
     return Scene.from_dict({
         "grid": {"nodes": nodes},
@@ -451,8 +452,8 @@ def ignition_scene(nodes, integrator, rtol):
 
 def ignition_time(nodes, integrator, rtol, dt=1e-3):
     """First crossing of the reference's threshold by T_centre, interpolated in time."""
-    from reference_porous import IGNITION_CASE as P
-    from reference_porous import IGNITION_THRESHOLD
+    from tests.support.reference_porous import IGNITION_CASE as P
+    from tests.support.reference_porous import IGNITION_THRESHOLD
 
     s = ParticleSystem(ignition_scene(nodes, integrator, rtol))
     s.add([0], P["R"], P["T0"])
@@ -471,7 +472,7 @@ def test_ignition_time_converges_to_the_independent_reference():
     """Exothermic gas-solid ignition (activation temperature 15,000 K, adiabatic rise
     1,000 K) against tests/reference_porous.py: cell-centred FV on 400-1600 cells with
     scipy BDF, ignition at 1.3795252 s. Measured errors: 6.85 ms (M = 20), 1.79 ms (40)."""
-    from reference_porous import IGNITION_TIME
+    from tests.support.reference_porous import IGNITION_TIME
 
     times = {m: ignition_time(m, "cvode", 1e-8) for m in (20, 40)}
     errors = [abs(times[m] - IGNITION_TIME) for m in (20, 40)]

@@ -19,15 +19,16 @@ from functools import cache
 
 import numpy as np
 import pytest
-from jacobian_check import assert_jacobian_matches
 from parscale.protocol.errors import ErrorCode, ParscaleError
 from parscale.server.models.kinetics import GAS_CONSTANT
 from parscale.server.models.porous import PorousParticle
 from parscale.server.scene import Scene
 from parscale.server.system import ParticleSystem
 from scipy.integrate import solve_ivp
-from test_drying import DRYING
-from test_manufactured import (
+
+from tests.support.jacobian_check import assert_jacobian_matches
+from tests.test_drying import DRYING
+from tests.test_manufactured import (
     CP,
     DT,
     H_FLUID,
@@ -43,7 +44,7 @@ from test_manufactured import (
     shell_quadrature,
     source,
 )
-from test_porous import RICH
+from tests.test_porous import RICH
 
 #: RICH with every new option: c_p(T) and lambda(T) laws, a solid carrying heat
 #: capacity and conductivity, D(T) for one gas.
@@ -441,7 +442,7 @@ def test_uniform_composition_equals_the_mixed_material():
 
 
 def test_diffusivity_law_at_twice_its_reference_temperature_doubles_it():
-    from test_porous import WEN
+    from tests.test_porous import WEN
     law = copy.deepcopy(WEN)
     law["species"]["A"].update(diffusivity_exponent=1.0, diffusivity_T_ref=150.0)
     doubled = copy.deepcopy(WEN)

@@ -18,10 +18,7 @@ import numpy as np
 import pytest
 from scipy.integrate import simpson, solve_bvp
 
-try:  # tests/ on sys.path (pytest "prepend" import mode, no tests/__init__.py)
-    import reference_porous as rp
-except ImportError:  # pragma: no cover - tests/ is a package
-    from tests import reference_porous as rp
+from tests.support import reference_porous as rp
 
 GL_X, GL_W = np.polynomial.legendre.leggauss(80)
 GL_X, GL_W = 0.5 * (GL_X + 1.0), 0.5 * GL_W  # Gauss-Legendre on [0, 1]

@@ -9,7 +9,8 @@ from parscale.server.grid import SphericalGrid
 from parscale.server.remap import remap
 from parscale.server.scene import Scene
 from parscale.server.system import ParticleSystem
-from test_porous import RICH, scene
+
+from tests.test_porous import RICH, scene
 
 
 def heat_scene(**material):
@@ -95,7 +96,7 @@ def test_bad_radius_is_refused_and_changes_nothing():
 def test_radius_outside_its_range_is_refused_and_changes_nothing(radius):
     """Found by the fuzz test: a resize to 1e-110 m or 1e120 m made NaN profiles (the
     shell volumes under- or overflow); radii are held to 1 nm .. 1 km."""
-    from conftest import make_scene
+    from tests.support.scenes import make_scene
     system = ParticleSystem(make_scene(8, h_fluid=50.0))
     system.add([1, 2], [1e-3, 2e-3], 500.0)
     system.advance([1, 2], 1e-3, {"T_fluid": 800.0})

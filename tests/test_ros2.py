@@ -9,14 +9,15 @@ through its right-hand side; hostile particles failing alone; per-particle subst
 
 import numpy as np
 import pytest
-import test_manufactured as mms
-from jacobian_check import assert_jacobian_matches
 from parscale.server.integrators.cvode import CvodeIntegrator
 from parscale.server.integrators.ros2 import Ros2Integrator
 from parscale.server.models.heat import HeatConduction
 from parscale.server.scene import Scene, SolverSpec
 from parscale.server.system import ParticleSystem
 from scipy.integrate import solve_ivp
+
+from tests import test_manufactured as mms
+from tests.support.jacobian_check import assert_jacobian_matches
 
 CP_POLY = {"polynomial": [600.0, 0.5, 2e-4]}                # J/(kg K): 1128 at 800 K
 CP_TABLE = {"T": [300.0, 700.0, 1100.0], "value": [600.0, 1400.0, 900.0]}

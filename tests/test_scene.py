@@ -1,9 +1,10 @@
 import numpy as np
 import pytest
-from conftest import make_scene
 from parscale.protocol.errors import ErrorCode, ParscaleError
 from parscale.server.grid import SphericalGrid
 from parscale.server.scene import Scene
+
+from tests.support.scenes import make_scene
 
 BASE = {"grid": {"nodes": 10},
         "material": {"density": 1000.0, "heat_capacity": 300.0, "conductivity": 1.0}}

@@ -10,7 +10,6 @@ import msgpack
 import numpy as np
 import pytest
 import zmq
-from conftest import ServerProcess
 from parscale.client import Client, ClientTimeout
 from parscale.protocol.codec import decode_reply, encode_request
 from parscale.protocol.errors import ErrorCode, ParscaleError
@@ -18,6 +17,10 @@ from parscale.protocol.messages import Op, Request
 from parscale.protocol.segment import SEGMENT_DIR
 from parscale.server.scene import Scene
 from parscale.server.system import ParticleSystem
+
+from tests.support.server import ServerProcess
+
+pytestmark = pytest.mark.integration
 
 OUT = ["T_surface", "T_centre", "T_mean", "Q_surface"]
 

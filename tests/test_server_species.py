@@ -2,11 +2,14 @@
 
 import numpy as np
 import pytest
-from conftest import ServerProcess
 from parscale.client import Client
 from parscale.protocol.errors import ErrorCode, ParscaleError
 from parscale.server.scene import Scene
 from parscale.server.system import ParticleSystem
+
+from tests.support.server import ServerProcess
+
+pytestmark = pytest.mark.integration
 
 SCENE = """
 [grid]

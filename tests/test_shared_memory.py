@@ -10,13 +10,15 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import ServerProcess, make_system
 from parscale.client import Client, ErrorCode, ParscaleError
 from parscale.protocol.codec import decode_reply, decode_request, encode_reply, encode_request
 from parscale.protocol.messages import Op, Reply, Request
 from parscale.protocol.segment import ALIGN, SEGMENT_DIR, Segment
 from parscale.server.clients import SegmentTable
 from parscale.server.handler import RequestHandler
+
+from tests.support.scenes import make_system
+from tests.support.server import ServerProcess
 
 pytestmark = pytest.mark.skipif(SEGMENT_DIR is None, reason="no /dev/shm on this machine")
 OUT = ["T_surface", "T_centre", "T_mean", "Q_surface"]
@@ -245,6 +247,7 @@ def test_after_detach_offsets_are_refused_and_nothing_changes(segment):
     assert handler.segments.summary()["segments"] == 0
 
 
+@pytest.mark.integration
 def test_a_server_without_shared_memory_refuses_attach(segment):
     handler = RequestHandler(make_system(6, 1), segments=SegmentTable(enabled=False))
     assert drive(handler, Request(Op.HELLO, 1, {"protocol": 1}))[0].params[
@@ -283,6 +286,7 @@ def run_pair(address: str, n: int, steps: int, first_id: int = 0, **share):
     return stats
 
 
+@pytest.mark.integration
 def test_a_client_shares_memory_by_itself_and_gets_what_frames_get(tmp_path):
     server = ServerProcess(tmp_path, nodes=12)
     try:
@@ -302,6 +306,7 @@ def test_a_client_shares_memory_by_itself_and_gets_what_frames_get(tmp_path):
         assert server.stop() == 0
 
 
+@pytest.mark.integration
 def test_small_messages_stay_frames_and_ipc_shares_too(tmp_path):
     server = ServerProcess(tmp_path, nodes=6, bind=f"ipc://{tmp_path}/ps.sock")
     try:
@@ -317,6 +322,7 @@ def test_small_messages_stay_frames_and_ipc_shares_too(tmp_path):
         server.stop()
 
 
+@pytest.mark.integration
 def test_required_sharing_with_a_server_that_refuses_raises(tmp_path):
     server = ServerProcess(tmp_path, nodes=6, extra=["--no-shared-memory"])
     try:
@@ -336,6 +342,7 @@ def test_required_sharing_with_a_server_that_refuses_raises(tmp_path):
         server.stop()
 
 
+@pytest.mark.integration
 def test_a_restarted_server_gets_the_request_again_as_frames(tmp_path):
     """The new server knows no segment: the client resends the refused request as frames,
     then shares a new segment."""
@@ -358,6 +365,7 @@ def test_a_restarted_server_gets_the_request_again_as_frames(tmp_path):
             second.stop()
 
 
+@pytest.mark.integration
 def test_a_reply_too_large_for_the_area_comes_as_frames_then_the_area_grows(tmp_path):
     server = ServerProcess(tmp_path, nodes=12)
     n = 12_000                                      # profiles: 1.15 MB, areas of 1 MiB
@@ -437,6 +445,7 @@ def test_hostile_offsets_and_area_contents_change_nothing(segment):
     run()
 
 
+@pytest.mark.integration
 def test_after_a_timeout_the_area_of_the_unanswered_request_is_never_written_again():
     """A server too slow for the client's timeout reads the request's arrays late: it must
     find them as sent, not the next request's (the client attaches a new segment)."""
@@ -500,6 +509,7 @@ def test_after_a_timeout_the_area_of_the_unanswered_request_is_never_written_aga
     np.testing.assert_array_equal(seen[1.0], 302.0)
 
 
+@pytest.mark.integration
 def test_a_coupled_mock_dem_run_is_the_same_through_shared_memory(tmp_path):
     """Two ranks x ~2500 particles of a touching lattice (contact heat flows), coupled
     every 4 DEM steps: the server's final profiles equal a framed run's bit for bit."""
@@ -567,6 +577,7 @@ class ThreadServer:
         self.handler.segments.close()
 
 
+@pytest.mark.integration
 def test_after_a_timeout_small_requests_go_as_frames_and_the_server_unmaps():
     from parscale.client import ClientTimeout
 
@@ -586,13 +597,15 @@ def test_after_a_timeout_small_requests_go_as_frames_and_the_server_unmaps():
         server.stop()
 
 
+@pytest.mark.integration
 def test_an_attach_that_timed_out_leaves_no_segment_in_use():
     """The server mapped the new segment, the client never heard: both stop using either
     (before the fix the client wrote its ids to the old area, the server read the new
     one's zeros)."""
-    from conftest import make_scene
     from parscale.client import ClientTimeout
     from parscale.server.system import ParticleSystem
+
+    from tests.support.scenes import make_scene
     n = 12_000
     server = ThreadServer(RequestHandler(ParticleSystem(make_scene(12))))
     ids = np.arange(n)

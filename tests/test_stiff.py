@@ -17,9 +17,10 @@ import functools
 
 import numpy as np
 import pytest
-import stiff_cases as sc
 from parscale.server.scene import Scene
 from parscale.server.system import ParticleSystem
+
+from tests.support import stiff_cases as sc
 
 
 def _param(c: sc.Cell):

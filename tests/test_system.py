@@ -2,9 +2,10 @@
 
 import numpy as np
 import pytest
-from conftest import make_system
 from parscale.protocol.errors import ErrorCode, ParscaleError
 from parscale.server.integrators.base import BatchIntegrator, StepResult
+
+from tests.support.scenes import make_system
 
 
 def snapshot(system):

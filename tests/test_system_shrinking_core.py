@@ -8,13 +8,14 @@ close with boundary data changing every step, and that bad input is refused whol
 
 import numpy as np
 import pytest
-from conftest import ServerProcess
 from parscale.client import Client
 from parscale.protocol.errors import ErrorCode, ParscaleError
 from parscale.server.case import Case, run_case
 from parscale.server.checkpoint import restore_system, write_checkpoint
 from parscale.server.scene import Scene
 from parscale.server.system import ParticleSystem
+
+from tests.support.server import ServerProcess
 
 CORE = {"gas": "O2", "solid": "C", "b": 1.0, "rho_B": 20.0, "D_e": 3e-5, "k_s": 0.3,
         "enthalpy": -3.9e8, "products": {"CO2": 1.0}, "c_fluid": 0.01, "k_mass": 0.5}
@@ -157,6 +158,7 @@ def test_standalone_run_of_the_example(tmp_path):
     assert "shrinking core: O2 + 1 C" in (tmp_path / "summary.txt").read_text()
 
 
+@pytest.mark.integration
 def test_through_a_real_server(tmp_path):
     toml = """
 [grid]

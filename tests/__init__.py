@@ -1,0 +1,1 @@
+"""parscale's test suite (a package, so that ``tests.support`` imports normally)."""
