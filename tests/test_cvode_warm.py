@@ -126,7 +126,8 @@ def test_the_unchanged_data_shortcut_only_where_the_constants_follow_the_data():
     from tests.test_porous import RICH, scene
     assert HeatConduction.constants_follow_state is False
     assert ParticleSystem(drying_scene(11)).model.constants_follow_state is True
-    assert ParticleSystem(scene(RICH)).model.constants_follow_state in (True, False)
+    # RICH: Knudsen diffusion in 50 nm pores and a heat equation (T-dependent constants)
+    assert ParticleSystem(scene(RICH)).model.constants_follow_state is True
 
 
 def test_single_particle_mean_is_not_overwritten_by_the_next_step():

@@ -278,9 +278,8 @@ def test_last_error_reads_the_screen_file(tmp_path):
 def test_registered_in_the_parscale_command():
     proc = subprocess.run([sys.executable, "-m", "parscale.server.cli", "liggghts", "--help"],
                           capture_output=True, text=True)
-    if proc.returncode != 0 and "invalid choice" in proc.stderr:
-        pytest.skip("'liggghts' is not yet registered in parscale.server.cli")
-    assert proc.returncode == 0 and "--couple-every" in proc.stdout
+    assert proc.returncode == 0, proc.stderr           # registered: no "invalid choice"
+    assert "--couple-every" in proc.stdout
 
 
 def test_a_crash_without_error_line_is_reported_with_the_signal(tmp_path, capsys):

@@ -66,9 +66,24 @@ def build_scene(nodes: int, kind: str) -> Scene:
         "boundary": boundary, "solver": {"integrator": "cvode"}})
 
 
-_MATERIAL = build_scene(5, "flux").material
-conductivity, heat_capacity = _MATERIAL.conductivity_law, _MATERIAL.heat_capacity_law
 _DLAMBDA = np.polynomial.polynomial.polyder(LAMBDA)
+
+
+# The property laws from their formula (the scene's polynomial coefficients), not from the
+# code's law objects: a wrong law in the code then makes the source wrong for it.
+def conductivity(T):
+    """lambda(T) = sum_j LAMBDA[j] T^j, W/(m K)."""
+    return np.polynomial.polynomial.polyval(T, LAMBDA)
+
+
+def heat_capacity(T):
+    """c_p(T) = sum_j CP[j] T^j, J/(kg K)."""
+    return np.polynomial.polynomial.polyval(T, CP)
+
+
+def enthalpy(T):
+    """H(T) = int_0^T c_p, J/kg (the antiderivative of the polynomial)."""
+    return np.polynomial.polynomial.polyval(T, np.polynomial.polynomial.polyint(CP))
 
 
 def conductivity_slope(T):
@@ -158,8 +173,7 @@ def test_source_against_finite_differences_of_the_exact_solution():
     x, wx = np.polynomial.legendre.leggauss(40)
     r, wr = 0.5 * R * (x + 1.0), 0.5 * R * wx * 4.0 * np.pi * (0.5 * R * (x + 1.0))**2
     tq, wt = 0.5 * T_END * (x + 1.0), 0.5 * T_END * wx
-    stored = RHO * (heat_capacity.integral(exact(r / R, T_END))
-                    - heat_capacity.integral(exact(r / R, 0.0))) @ wr
+    stored = RHO * (enthalpy(exact(r / R, T_END)) - enthalpy(exact(r / R, 0.0))) @ wr
     supplied = (surface_heat_flow(tq) + source(r[None, :] / R, tq[:, None]) @ wr) @ wt
     assert supplied == pytest.approx(stored, rel=1e-12)
 
