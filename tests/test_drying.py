@@ -6,11 +6,11 @@ import numpy as np
 import pytest
 from parscale.protocol.errors import ErrorCode, ParscaleError
 from parscale.server.models.evaporation import saturation_concentration
-from parscale.server.models.kinetics import GAS_CONSTANT
 from parscale.server.models.porous import PorousParticle
 from parscale.server.scene import Scene
 from parscale.server.system import ParticleSystem
 
+from tests.support.constants import GAS_CONSTANT
 from tests.support.jacobian_check import assert_jacobian_matches
 from tests.support.reference_drying import (
     quasi_steady_profile,

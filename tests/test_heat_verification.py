@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from tests.support.analytic import dirichlet_sphere, flux_sphere, robin_sphere, robin_sphere_mean
+from tests.support.constants import STEFAN_BOLTZMANN
 from tests.support.scenes import COOLED, make_system
 
 TIMES = (2.0, 5.0, 8.0, 10.0)
@@ -169,8 +170,6 @@ def test_radiation_lumped_limit(integrator, tol):
     dT/dt = -k (T^4 - Tr^4) with k = 3 eps sigma / (rho c R); its exact inverse is
     t(T) = [ln((T+Tr)/(T-Tr)) + 2 atan(T/Tr)] / (4 k Tr^3) + const.
     """
-    from parscale.server.models.material import STEFAN_BOLTZMANN
-
     R, rho, c, eps, Tr, T0 = 1e-3, 2000.0, 500.0, 0.8, 300.0, 1000.0
     system = make_system(10, radius=R, T0=T0, rho=rho, c=c, lam=200.0, emissivity=eps,
                          integrator=integrator, rtol=tol, atol=tol)

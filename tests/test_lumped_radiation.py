@@ -3,11 +3,12 @@ to round-off, and ``auto`` with an accuracy target in a radiating scene."""
 
 import numpy as np
 import pytest
-from parscale.server.models.material import STEFAN_BOLTZMANN
 from parscale.server.scene import Scene
 from parscale.server.system import ParticleSystem
 from scipy.integrate import solve_ivp
 from scipy.optimize import brentq
+
+from tests.support.constants import STEFAN_BOLTZMANN
 
 RHO, CP, LAM, EPS, H = 2000.0, 800.0, 2.0, 0.8, 20.0
 

@@ -6,12 +6,12 @@ import numpy as np
 import pytest
 from parscale.protocol.errors import ErrorCode, ParscaleError
 from parscale.server.integrators.block_tridiagonal import BandedLU, BlockThomas
-from parscale.server.models.kinetics import GAS_CONSTANT
 from parscale.server.models.porous import PorousParticle
 from parscale.server.scene import Scene
 from parscale.server.system import ParticleSystem
 from scipy.linalg import null_space
 
+from tests.support.constants import GAS_CONSTANT
 from tests.support.jacobian_check import assert_jacobian_matches
 
 #: The original's heterogeneous-reaction case (Wen 1968), isothermal.

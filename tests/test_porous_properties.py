@@ -20,12 +20,12 @@ from functools import cache
 import numpy as np
 import pytest
 from parscale.protocol.errors import ErrorCode, ParscaleError
-from parscale.server.models.kinetics import GAS_CONSTANT
 from parscale.server.models.porous import PorousParticle
 from parscale.server.scene import Scene
 from parscale.server.system import ParticleSystem
 from scipy.integrate import solve_ivp
 
+from tests.support.constants import GAS_CONSTANT
 from tests.support.jacobian_check import assert_jacobian_matches
 from tests.test_drying import DRYING
 from tests.test_manufactured import (
