@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import datetime as _dt
 import importlib.metadata
+import json
 import os
 import platform
 import statistics
@@ -56,6 +57,37 @@ def thread_counts() -> dict[str, int]:
 def module_command(module: str, *args: str) -> list[str]:
     """``python -m module args...``; run it with ``cwd=ROOT``."""
     return [sys.executable, "-m", module, *args]
+
+
+#: How a verdict compares its value with its limit.
+_SENSES = {"<": float.__lt__, "<=": float.__le__, ">": float.__gt__, ">=": float.__ge__}
+
+
+def make_verdict(target: str, value: float, limit: float, sense: str = "<=",
+            **extra: object) -> dict[str, object]:
+    """One machine-readable verdict: ``{"target", "value", "limit", "sense", "pass", ...}``.
+
+    ``pass`` is ``value <sense> limit``; a value that is not finite (not measured) fails.
+    ``extra`` adds context (units, N, how a baseline was obtained). :func:`write_results`
+    puts the list into ``results.json``, which ``bench.run_all`` collects.
+    """
+    value, limit = float(value), float(limit)
+    ok = value == value and abs(value) != float("inf") and _SENSES[sense](value, limit)
+    return {"target": target, "value": value, "limit": limit, "sense": sense,
+            "pass": bool(ok), **extra}
+
+
+def write_results(path: Path, results: dict, verdicts: list[dict[str, object]],
+                  default: Callable[[object], object] | None = None) -> None:
+    """Write ``results`` with its ``verdicts`` (a list of :func:`make_verdict`) as JSON."""
+    results["verdicts"] = verdicts
+    path.write_text(json.dumps(results, indent=1, default=default), encoding="utf-8")
+
+
+def verdict_line(v: dict[str, object]) -> str:
+    """A verdict as one markdown line: '**PASS** target: value <= limit'."""
+    return (f"**{'PASS' if v['pass'] else 'FAIL'}** {v['target']}: {v['value']:.4g} "
+            f"{v['sense']} {v['limit']:.4g}" + (f" {v['unit']}" if v.get("unit") else ""))
 
 
 class Clock:

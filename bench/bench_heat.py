@@ -45,10 +45,12 @@ from bench._common import (
     format_time,
     limit_threads,
     machine_info,
+    make_verdict,
     markdown_table,
     module_command,
     summary,
     time_repeats,
+    write_results,
 )
 from tests.support import analytic
 
@@ -92,7 +94,8 @@ TARGET_ROWS = [("exact", N_TARGET, 100e-9, "#2", "full run"),
 FULL_RUN_STEPS = 1011
 #: The full run samples the profile (untimed) this many times to give its max error.
 FULL_RUN_SAMPLES = 10
-#: The original C++ ParScale, measured on this machine kind (reference/parscale-original.md).
+#: The original C++ ParScale, measured once on this machine kind: not in this run. Source:
+#: bench/REFERENCE.md (copied from reference/parscale-original.md, with its provenance).
 ORIGINAL_CPP = {"nodes": 25, "cost": (7e-6, 11e-6), "max_error": 0.039,
                 "ladder": [(10, 4e-6, 0.31), (25, 9e-6, 0.039), (40, 10.5e-6, 0.024)]}
 
@@ -470,9 +473,13 @@ def ratios(scaling: list[dict]) -> list[dict]:
             continue
         b, b_cpu = base.get(n, base[largest])
         cost, cpu = row["per_particle_step"]["median"], row["cpu_per_particle_step"]["median"]
+        how = (f"measured at N = {n:g} in this run" if n in base else
+               f"measured at N = {largest:g} in this run and carried over to N = {n:g} "
+               "(extrapolated: a serial loop costs the same per particle-step at any N)")
         out.append({"method": row["method"], "n": n, "baseline": b, "baseline_cpu": b_cpu,
                     "method_cost": cost, "method_cpu": cpu, "ratio": b / cost,
-                    "cpu_ratio": b_cpu / cpu, "extrapolated": n not in base})
+                    "cpu_ratio": b_cpu / cpu, "extrapolated": n not in base,
+                    "baseline_obtained": how})
     return out
 
 
@@ -631,6 +638,21 @@ def _load(load) -> str:
     return "-" if not load else " / ".join(f"{v:.2f}" for v in load)
 
 
+def heat_verdicts(data: dict) -> list[dict]:
+    """The issue targets as machine-readable verdicts (rows not measured in this run, such
+    as N = 1e5 in a quick run, are left out and named in the report's table)."""
+    out = []
+    for method, n, limit, issue, measurement in TARGET_ROWS:
+        source = data["full"] if measurement == "full run" else data["scaling"]
+        for key, what in (("per_particle_step", "wall"), ("cpu_per_particle_step", "CPU")):
+            value = median_of(source, method, n, key)
+            if value is not None:
+                out.append(make_verdict(f"{method}, N = {n:g}, {measurement}: {what} time per "
+                                        f"particle-step (issue {issue})", value, limit,
+                                        unit="s"))
+    return out
+
+
 def _section_targets(scaling: list[dict], full: list[dict]) -> list[str]:
     rows = []
     for method, n, limit, issue, measurement in TARGET_ROWS:
@@ -704,7 +726,8 @@ def _section_scaling(scaling: list[dict]) -> list[str]:
 def _section_ratios(data: dict) -> list[str]:
     scaling = data["scaling"]
     lo_c, hi_c = ORIGINAL_CPP["cost"]
-    rows = [[r["method"], f"{r['n']:g}" + ("*" if r["extrapolated"] else ""),
+    rows = [[r["method"], f"{r['n']:g}" + (" (baseline extrapolated)" if r["extrapolated"]
+                                            else ""),
              ns(r["baseline"]), ns(r["method_cost"]), f"{r['ratio']:.3g}",
              f"{r['cpu_ratio']:.3g}"] for r in data["ratios"]]
     cpp_rows = []
@@ -727,7 +750,7 @@ def _section_ratios(data: dict) -> list[str]:
         markdown_table(["method", "N", "baseline (wall)", "method (wall)",
                         "baseline / method (wall)", "(CPU)"], rows),
         "",
-        "Context, quoted from reference/parscale-original.md (not measured here): the original "
+        "Context, quoted from bench/REFERENCE.md (not measured in this run): the original "
         f"C++ ParScale costs {format_time(lo_c)} - {format_time(hi_c)} CPU per particle-step "
         f"at {ORIGINAL_CPP['nodes']} nodes (linear in the particle count), max error "
         f"{ORIGINAL_CPP['max_error']} K over 1 s.",
@@ -872,7 +895,7 @@ def main(argv: list[str] | None = None) -> int:
     data["load_average_end"] = os.getloadavg() if hasattr(os, "getloadavg") else None
     data["wall_s"] = clock()
     data["cpu_s"] = time.process_time()
-    (out / "results.json").write_text(json.dumps(jsonable(data), indent=1))
+    write_results(out / "results.json", jsonable(data), heat_verdicts(data))
     text = write_report(out / "report.md", data)
     print()
     print(text)

@@ -27,7 +27,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import json
 import multiprocessing as mp
 import os
 import queue
@@ -41,7 +40,15 @@ from pathlib import Path
 import numpy as np
 from parscale.client import Client
 
-from bench._common import Clock, format_time, limit_threads, markdown_table, thread_counts
+from bench._common import (
+    Clock,
+    format_time,
+    limit_threads,
+    make_verdict,
+    markdown_table,
+    thread_counts,
+    write_results,
+)
 from bench.bench_server import (
     DT,
     OUTPUTS,
@@ -538,7 +545,9 @@ def main(argv: list[str] | None = None) -> int:
                               for k, d in res["per_client"].items()},
                "notes": "per_client t_start / t_end: s since the start signal (CLOCK_MONOTONIC);"
                         " solve: the server's solve_time of that request, s"}
-    (args.out / "results.json").write_text(json.dumps(_jsonable(results), indent=1))
+    write_results(args.out / "results.json", _jsonable(results),
+                  [make_verdict(f"exactly once: {k}", float(bool(v)), 1.0, ">=")
+                   for k, v in ana["checks"].items()])
     print("\n".join(line for line in verdict if not line.startswith("|")))
     print(f"wrote {args.out}/report.md, results.json, load_latency.png ({clock():.0f} s)")
     return 0 if ana["exactly_once"] else 1

@@ -25,7 +25,6 @@ from __future__ import annotations
 
 import argparse
 import gc
-import json
 import os
 import sys
 from pathlib import Path
@@ -39,9 +38,11 @@ from bench._common import (
     format_time,
     limit_threads,
     machine_info,
+    make_verdict,
     markdown_table,
     summary,
     time_repeats,
+    write_results,
 )
 
 HERE = Path(__file__).resolve().parent
@@ -165,6 +166,18 @@ def find(rows, method, rtol, n):
     return None
 
 
+def nonlinear_verdicts(rows: list[dict], n: int) -> list[dict]:
+    """ros2's cost at its default tolerance against the target (machine-readable); a run
+    at another N than the target's fails, as the report says."""
+    ros2 = find(rows, "ros2", DEFAULT_RTOL, n)
+    v = make_verdict(f"ros2 at rtol {DEFAULT_RTOL:g}, N = {n:g}: wall time per particle-step "
+                     "(median)", ros2["per_particle_step"]["median"], TARGET, unit="s", n=n)
+    if n != N_TARGET:
+        v.update({"pass": False, "note": f"measured at N = {n:g}, not the target's "
+                                         f"{N_TARGET:g}"})
+    return [v]
+
+
 def verdict(rows: list[dict], n: int) -> str:
     ros2, cvode = find(rows, "ros2", DEFAULT_RTOL, n), find(rows, "cvode", DEFAULT_RTOL, n)
     cost = ros2["per_particle_step"]["median"]
@@ -283,7 +296,8 @@ def main(argv: list[str] | None = None) -> int:
     data["load_average_end"] = os.getloadavg() if hasattr(os, "getloadavg") else None
     data["wall_s"] = clock()
     plot(data["rows"], cfg["n"], args.out / "nonlinear_work_precision.png")
-    (args.out / "results.json").write_text(json.dumps(data, indent=1, default=float))
+    write_results(args.out / "results.json", data, nonlinear_verdicts(data["rows"], cfg["n"]),
+                  default=float)
     text = report(data, args.out / "report.md")
     print()
     print(text)

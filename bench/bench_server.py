@@ -80,9 +80,11 @@ from bench._common import (
     limit_threads,
     load_average,
     machine_info,
+    make_verdict,
     markdown_table,
     module_command,
     thread_counts,
+    write_results,
 )
 from tests.support.server import ServerProcess
 
@@ -733,7 +735,8 @@ def verdict(label: str, cfg: dict) -> tuple[bool, list[str]]:
     tcp = row["lanes"][TCP]
     med = tcp["rtt_ms"]["median"]
     shm = row["lanes"][SHM]["rtt_ms"]
-    ok = min(med, shm["median"]) < TARGET_MS
+    ok = med < TARGET_MS                 # each transport judged on its own figure
+    ok_shm = shm["median"] < TARGET_MS
     p = tcp["parts_mean_ms"]
     total = tcp["rtt_ms"]["mean"]
     solve = row["lanes"][ADVANCE]["rtt_ms"]["median"]
@@ -742,8 +745,9 @@ def verdict(label: str, cfg: dict) -> tuple[bool, list[str]]:
         f"**{'PASS' if ok else 'FAIL'}** ({label}): median tcp round trip at N = {TARGET_N} is "
         f"{med:.3f} ms (min {tcp['rtt_ms']['min']:.3f}, p90 {tcp['rtt_ms']['p90']:.3f}; ipc "
         f"median {row['lanes'][IPC]['rtt_ms']['median']:.3f}) against the {TARGET_MS} ms "
-        f"target; {tcp['ratio_to_in_process']:.2f}x the in-process solve. Through shared "
-        f"memory (`{SHM}`, a client on the server's machine) the median is "
+        f"target; {tcp['ratio_to_in_process']:.2f}x the in-process solve. "
+        f"**{'PASS' if ok_shm else 'FAIL'}** through shared "
+        f"memory (`{SHM}`, a client on the server's machine): the median is "
         f"{shm['median']:.3f} ms (min {shm['min']:.3f}, p90 {shm['p90']:.3f}), "
         f"{shm['median'] / med:.2f}x the frames'.",
         f"Mean tcp round trip {total:.3f} ms = " + " + ".join(
@@ -765,9 +769,10 @@ def coupled_verdict(label: str, cfg: dict) -> tuple[bool, list[str]]:
     tcp, ipc = row["coupled"][f"{TCP} {COUPLED}"], row["coupled"][f"{IPC} {COUPLED}"]
     shm = row["coupled"][f"{SHM} {COUPLED}"]["added_ms"]
     added, b2b = tcp["added_ms"], tcp["back_to_back_rtt_ms"]
-    ok = min(added["median"], shm["median"]) < TARGET_MS
+    ok = added["median"] < TARGET_MS     # each transport judged on its own figure
+    ok_shm = shm["median"] < TARGET_MS
     return ok, [
-        f"**{'PASS' if ok else 'FAIL'}** ({label}): coupling adds < {TARGET_MS:g} ms per "
+        f"**{'PASS' if ok else 'FAIL'}** ({label}, tcp): coupling adds < {TARGET_MS:g} ms per "
         f"coupled step at N = 1e4 (with a {tcp['dem_step_ms']:g} ms DEM step): tcp adds "
         f"{added['median']:.3f} ms (median of {tcp['loops']} loops of {tcp['steps_per_loop']} "
         f"steps; min {added['min']:.3f}, max {added['max']:.3f}; ipc median "
@@ -776,10 +781,29 @@ def coupled_verdict(label: str, cfg: dict) -> tuple[bool, list[str]]:
         f"{b2b['median']:.3f} ms); the `Client.step` call itself takes "
         f"{tcp['call_loop_mean_ms']['median']:.3f} ms (loop means, median); the DEM work had "
         f"a core for {tcp['cpu']['dem_cpu_over_dem']:.2f} of its D, the server's CPU over the "
-        f"loops' wall time is {tcp['cpu']['server_cpu_over_wall']:.2f}. Through shared memory "
-        f"(`{SHM} {COUPLED}`) coupling adds {shm['median']:.3f} ms (min {shm['min']:.3f}, max "
+        f"loops' wall time is {tcp['cpu']['server_cpu_over_wall']:.2f}. "
+        f"**{'PASS' if ok_shm else 'FAIL'}** through shared memory "
+        f"(`{SHM} {COUPLED}`): coupling adds {shm['median']:.3f} ms (min {shm['min']:.3f}, max "
         f"{shm['max']:.3f}).",
         overlap_line(label, row, TCP), overlap_line(label, row, SHM)]
+
+
+def machine_verdicts(results: dict) -> list[dict]:
+    """The verdicts of every configuration, one per transport and target (results.json)."""
+    out = []
+    for label, cfg in results["configs"].items():
+        row = next(r for r in cfg["sizes"] if r["n"] == TARGET_N)
+        for lane in (TCP, SHM):
+            out.append(make_verdict(f"median round trip, {lane}, N = {TARGET_N} ({label})",
+                               row["lanes"][lane]["rtt_ms"]["median"], TARGET_MS, "<",
+                               unit="ms"))
+        for lane in (TCP, SHM):
+            for kind in (COUPLED, f"{COUPLED} {OVERLAPPED}"):
+                out.append(make_verdict(f"coupling adds per step, {lane} {kind}, N = {TARGET_N} "
+                                   f"({label})",
+                                   row["coupled"][f"{lane} {kind}"]["added_ms"]["median"],
+                                   TARGET_MS, "<", unit="ms"))
+    return out
 
 
 def overlap_line(label: str, row: dict, lane: str) -> str:
@@ -965,7 +989,7 @@ def main(argv: list[str] | None = None) -> int:
     results["pass"] = {label: verdict(label, cfg)[0] for label, cfg in results["configs"].items()}
     results["pass_coupled"] = {label: coupled_verdict(label, cfg)[0]
                                for label, cfg in results["configs"].items()}
-    (args.out / "results.json").write_text(json.dumps(results, indent=1))
+    write_results(args.out / "results.json", results, machine_verdicts(results))
     plot(results, args.out / "server_roundtrip.png")
     print("\n".join(report(results, args.out / "report.md")))
     print(f"wrote {args.out}/report.md, results.json, server_roundtrip.png "

@@ -44,9 +44,11 @@ from bench._common import (
     format_time,
     limit_threads,
     machine_info,
+    make_verdict,
     markdown_table,
     summary,
     time_repeats,
+    write_results,
 )
 from tests.support import stiff_cases as sc
 
@@ -80,7 +82,8 @@ def make(scene: str, n: int, accuracy: float | None) -> ParticleSystem:
 
 
 def drive(systems, n, steps, T_fluid, h_fluid, h_spread=0.0, seed=0):
-    """Advance all systems with the same data; return per-system wall/cpu and max deviations.
+    """Advance all systems with the same data; per system: wall, cpu, every step's outputs
+    and the method counts.
 
     ``h_spread``: h per particle new every step, ``h_fluid (1 + h_spread N(0, 1))`` (0: the
     scene's h held).
@@ -94,12 +97,14 @@ def drive(systems, n, steps, T_fluid, h_fluid, h_spread=0.0, seed=0):
             bc["h_fluid"] = h_fluid * np.clip(1.0 + h_spread * rng.normal(size=n), 0.5, 1.5)
     outs = {}
     for name, system in systems.items():
-        def run(system=system):
+        got = []
+
+        def run(system=system, got=got):
             for bc in data:
-                system.advance(ids, 1e-3, bc, outputs=("T_surface", "T_centre", "T_mean"))
+                got.append(system.advance(ids, 1e-3, bc,
+                                          outputs=("T_surface", "T_centre", "T_mean")).outputs)
         wall, cpu = time_repeats(run, 1)
-        outs[name] = (wall[0], cpu[0], system.outputs(ids, ("T_surface", "T_centre", "T_mean")),
-                      dict(system.method_counts))
+        outs[name] = (wall[0], cpu[0], got, dict(system.method_counts))
     return outs
 
 
@@ -132,8 +137,8 @@ def measure(scene: str, n: int, steps: int, repeats: int, clock: Clock) -> dict:
         for name in walls:
             walls[name].append(out[name][0] / (n * steps))
             cpus[name].append(out[name][1] / (n * steps))
-        dev = max(dev, max(np.abs(out["auto"][2][k] - out["resolved"][2][k]).max()
-                           for k in out["auto"][2]))
+        for a, b in zip(out["auto"][2], out["resolved"][2], strict=True):   # every step
+            dev = max(dev, max(float(np.abs(a[k] - b[k]).max()) for k in a))
         methods = {"resolved": out["resolved"][3], "auto": out["auto"][3]}
         log_repeat(clock, scene, r, repeats, walls)
     result = ratios(walls, cpus)
@@ -196,6 +201,25 @@ def measure_reactive(n: int, steps: int, repeats: int, clock: Clock,
             "within": within}
 
 
+def skip_verdicts(results: dict) -> list[dict]:
+    """Machine-readable verdicts: each heat scene's cost ratio and deviation, each reactive
+    run's deviations (the issue sets no cost target for reactive scenes)."""
+    out = []
+    for name, res in results.items():
+        if name.startswith("reactive"):
+            out += [make_verdict(f"{name}: max |T_centre - resolved| over every step",
+                                 res["max_deviation_K"], ACCURACY, unit="K"),
+                    make_verdict(f"{name}: max |conversion - resolved| c_solid over every step",
+                                 res["max_deviation_conversion"] * sc.C_SOLID,
+                                 ACCURACY_CONCENTRATION, unit="kmol/m^3")]
+        elif isinstance(res, dict) and "median_ratio" in res:
+            out += [make_verdict(f"{name}: auto / resolved wall time (median)",
+                                 res["median_ratio"], TARGET_RATIO),
+                    make_verdict(f"{name}: max deviation from resolved over every step",
+                                 res["max_deviation_K"], ACCURACY, unit="K")]
+    return out
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -230,7 +254,8 @@ def main(argv=None) -> int:
             markdown_table(["run", "min", "median", "max", "CPU median"], rows),
             f"{scene}: auto / resolved median {res['median_ratio']:.3f} (wall), "
             f"{summary(res['cpu_ratio'])['median']:.3f} (CPU); target <= {TARGET_RATIO}. "
-            f"Max deviation from the resolved run: {res['max_deviation_K']:.3g} K (target "
+            f"Max deviation from the resolved run over every step: "
+            f"{res['max_deviation_K']:.3g} K (target "
             f"{ACCURACY} K). Methods: resolved {res['methods']['resolved']}, auto "
             f"{res['methods']['auto']}. **{res['verdict']}**"
             + (" (the exact path is cheaper than any lumping: auto takes it for everyone)"
@@ -263,7 +288,7 @@ def main(argv=None) -> int:
     report = "\n\n".join(sections)
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "report.md").write_text(report + "\n")
-    (args.out / "results.json").write_text(json.dumps(results, indent=1))
+    write_results(args.out / "results.json", results, skip_verdicts(results))
     print(report)
     return 0
 

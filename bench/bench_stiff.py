@@ -69,9 +69,11 @@ from bench._common import (
     format_time,
     limit_threads,
     machine_info,
+    make_verdict,
     markdown_table,
     module_command,
     summary,
+    write_results,
 )
 from tests.support import stiff_cases as sc
 
@@ -568,12 +570,31 @@ def main(argv=None) -> int:
     for e in results.values():
         e.pop("runs")
         e.pop("reference_run")
-    (args.out / "results.json").write_text(json.dumps(
-        {"cells": results, "batches": batches, "target": target, "repeats": repeats,
-         "rtol": args.rtol}, indent=1, default=float))
+    write_results(args.out / "results.json",
+                  {"cells": results, "batches": batches, "target": target, "repeats": repeats,
+                   "rtol": args.rtol}, stiff_verdicts(results, target), default=float)
     print(report)
     clock.log(f"done; report in {args.out}")
     return 0
+
+
+def stiff_verdicts(cells: dict, target: list[dict]) -> list[dict]:
+    """Machine-readable verdicts: every matrix cell's checks per method (value: how many
+    failed), and the target rows' cost (wall median against TARGET_US; their pass also
+    needs no failures, every ignition within its tolerance and all particles ignited)."""
+    out = []
+    for cell, e in cells.items():
+        for method, v in e["methods"].items():
+            out.append(make_verdict(f"{cell}, {method}: checks failed "
+                                    f"({', '.join(v['failed_checks']) or 'none'})",
+                                    len(v["failed_checks"]), 0))
+    for row in target:
+        for method, v in row["methods"].items():
+            wall_us = statistics.median(v["wall"]) * 1e6
+            out.append({**make_verdict(f"target scene N = {row['N']:g}, {method}: wall per "
+                                       "particle-step, no failures, ignition times",
+                                       wall_us, TARGET_US, unit="us"), "pass": bool(v["pass"])})
+    return out
 
 
 def matrix_text(results, cells, repeats, rtol, png) -> list[str]:

@@ -2,9 +2,11 @@
 
 Runs every benchmark script of this folder in its own process (one after another: the
 machine has two cores and each script measures cost per core), each writing its own
-report, plots and raw numbers under ``OUT/<name>/``, then writes ``OUT/report.md``:
-the machine, how long each script took, whether it finished, and every verdict line
-(PASS / FAIL against the issue targets) copied from the scripts' own reports, with links.
+report, plots and raw numbers under ``OUT/<name>/``, then writes ``OUT/report.md`` and
+``OUT/verdicts.json``: the machine, how long each script took, whether it finished, and
+every verdict (target, value, limit, pass) read from the scripts' ``results.json``, with
+links. The exit status is non-zero if a script failed, wrote no results.json, or any
+verdict failed.
 
     python -m bench.run_all [--quick] [--out DIR] [--only NAME ...]
 
@@ -15,12 +17,13 @@ minutes; the full suite about half an hour on a quiet 2-core machine).
 from __future__ import annotations
 
 import argparse
+import json
 import subprocess
 import sys
 import time
 from pathlib import Path
 
-from bench._common import ROOT, machine_info, module_command
+from bench._common import ROOT, machine_info, module_command, verdict_line
 
 HERE = Path(__file__).resolve().parent
 
@@ -42,12 +45,12 @@ SUITE = {
 }
 
 
-def verdicts(report: Path) -> list[str]:
-    """Lines of a script's report that state a verdict (PASS / FAIL)."""
-    if not report.is_file():
-        return []
-    lines = report.read_text(encoding="utf-8").splitlines()
-    return [line.strip() for line in lines if "PASS" in line or "FAIL" in line]
+def verdicts(results: Path) -> list[dict] | None:
+    """The ``verdicts`` list of a script's results.json (None: no file or no list)."""
+    if not results.is_file():
+        return None
+    found = json.loads(results.read_text(encoding="utf-8")).get("verdicts")
+    return None if found is None else list(found)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -70,34 +73,42 @@ def main(argv: list[str] | None = None) -> int:
         cmd = module_command(f"bench.{Path(script).stem}", "--out", str(out))
         if args.quick:
             cmd.append("--quick")
-        (out / "report.md").unlink(missing_ok=True)     # no stale verdicts if it crashes
+        (out / "results.json").unlink(missing_ok=True)  # no stale verdicts if it crashes
         print(f"[{i}/{len(names)}] {name}: {' '.join(cmd[1:])}", flush=True)
         t0 = time.perf_counter()
         rc = subprocess.call(cmd, cwd=ROOT)
         seconds = time.perf_counter() - t0
         print(f"[{i}/{len(names)}] {name}: exit {rc} after {seconds:.0f} s", flush=True)
-        rows.append((name, what, rc, seconds, verdicts(out / "report.md")))
+        rows.append((name, what, rc, seconds, verdicts(out / "results.json")))
     total = time.perf_counter() - start
     lines = ["# parscale benchmark suite", "",
              f"`python -m bench.run_all{' --quick' if args.quick else ''}`, "
              f"{total:.0f} s in all.", "", "## Machine", ""]
     lines += [f"- {k}: {v}" for k, v in machine_info().items()]
-    lines += ["", "## Scripts", "", "| script | measures | exit | seconds | report |",
-              "| :--- | :--- | ---: | ---: | :--- |"]
-    for name, what, rc, seconds, _ in rows:
-        lines.append(f"| {name} | {what} | {rc} | {seconds:.0f} | [{name}/report.md]"
-                     f"({name}/report.md) |")
+    lines += ["", "## Scripts", "", "| script | measures | exit | seconds | verdicts | "
+              "report |", "| :--- | :--- | ---: | ---: | ---: | :--- |"]
+    for name, what, rc, seconds, found in rows:
+        count = "-" if found is None else f"{sum(v['pass'] for v in found)}/{len(found)} pass"
+        lines.append(f"| {name} | {what} | {rc} | {seconds:.0f} | {count} | "
+                     f"[{name}/report.md]({name}/report.md) |")
     lines += ["", "## Verdicts against the targets", ""]
     for name, _, rc, _, found in rows:
-        lines.append(f"### {name}")
-        lines.append("")
-        lines += [f"- {v}" for v in found] or [
-            "- (no PASS/FAIL lines: see the report)" if rc == 0 else f"- the script failed "
-            f"(exit {rc}): see its output above"]
+        lines += [f"### {name}", ""]
+        if rc != 0:
+            lines.append(f"- the script failed (exit {rc}): see its output above")
+        if found is None:
+            lines.append("- no verdicts in results.json")
+        lines += [f"- {verdict_line(v)}" for v in found or []]
         lines.append("")
     (args.out / "report.md").write_text("\n".join(lines) + "\n", encoding="utf-8")
-    print(f"report: {args.out / 'report.md'}")
-    return 0 if all(rc == 0 for _, _, rc, _, _ in rows) else 1
+    collected = [{"script": name, **v} for name, _, _, _, found in rows for v in found or []]
+    (args.out / "verdicts.json").write_text(json.dumps(collected, indent=1), encoding="utf-8")
+    failed = [v for v in collected if not v["pass"]]
+    broken = [name for name, _, rc, _, found in rows if rc != 0 or found is None]
+    print(f"report: {args.out / 'report.md'}; {len(collected) - len(failed)} of "
+          f"{len(collected)} verdicts pass" + (f"; failed: {', '.join(broken)}" if broken
+                                               else ""))
+    return 0 if not failed and not broken else 1
 
 
 if __name__ == "__main__":
