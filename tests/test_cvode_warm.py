@@ -95,8 +95,9 @@ def test_warm_is_cheaper_and_more_accurate_than_cold_restarts():
     (rhs_w, err_w), (rhs_c, err_c) = results["warm"], results["cold"]
     # steady data: CVODE steps past the coupling times with its own step size and
     # interpolates back (measured 65 vs 1896 rhs over 300 steps), within its tolerance
-    assert rhs_w < rhs_c / 10, results
-    assert err_w < min(err_c, 10 * rtol * 800.0), results   # measured 6e-4 vs 5e-3 K
+    assert 15 * rhs_w <= rhs_c, results          # measured 29x fewer right-hand sides
+    assert err_w < 10 * rtol * 800.0, results
+    assert 5 * err_w <= err_c, results      # measured 6.2e-4 vs 4.6e-3 K: 7.4x closer
 
 
 def test_data_changing_after_a_steady_stretch_starts_cold_and_stays_accurate():

@@ -116,7 +116,7 @@ def test_drying_time_and_mole_balance():
     the sharp-front reference (measured +5.5e-4), and liquid + vapour + what left through
     the surface balance to round-off (measured 1e-15)."""
     t, balance, _, _ = run_drying(21, 1e6, 0.01)
-    assert abs(t / T_SHARP_1E3 - 1) < 1e-3
+    assert abs(t / T_SHARP_1E3 - 1) < 6e-4       # measured +5.5e-4
     assert abs(balance) < 1e-12
 
 

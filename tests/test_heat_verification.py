@@ -182,4 +182,5 @@ def test_radiation_lumped_limit(integrator, tol):
         return (np.log((T + Tr) / (T - Tr)) + 2 * np.arctan(T / Tr)) / (4 * k * Tr**3)
 
     T_mean = system.outputs([0], ["T_mean"])["T_mean"][0]
-    assert t_of(T_mean) - t_of(T0) == pytest.approx(10.0, rel=2e-3)
+    # measured -7.2e-5 (cvode) and -7.6e-5 (ros2) relative in time
+    assert t_of(T_mean) - t_of(T0) == pytest.approx(10.0, rel=2e-4)

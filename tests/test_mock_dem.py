@@ -143,7 +143,8 @@ def test_energy_balance_closes_with_insertion_and_removal(server):
     np.testing.assert_allclose(final["time"], dem.time, rtol=1e-13)
     dE = stored - h["energy_added"][-1] + h["energy_removed"][-1]
     heat = h["heat_convective"][-1] + h["heat_contact"][-1]
-    assert abs(dE - heat) <= 1e-9 * abs(dE), (dE, heat, abs(dE - heat) / abs(dE))
+    # README: 1.4e-11 measured (with insertion, removal and migration); asserted 1e-10
+    assert abs(dE - heat) <= 1e-10 * abs(dE), (dE, heat, abs(dE - heat) / abs(dE))
     # contact parts sum to zero; they are not negligible, so the check has teeth
     assert abs(h["heat_contact"][-1]) <= 1e-12 * h["heat_contact_abs"][-1]
     assert h["heat_contact_abs"][-1] > 0.05 * abs(h["heat_convective"][-1])

@@ -302,7 +302,7 @@ def test_resolved_model_at_thiele_30_is_film_plus_ash_control_plus_a_start_up_de
     resolved = resolved_times(phi)
     ash = shrinking_core_times(1e30)
     ratio = (resolved - ash) / front_delay(phi)
-    assert np.all(np.abs(ratio - 1.0) < 0.2), ratio
+    assert np.all(np.abs(ratio - 1.0) < 0.15), ratio     # measured 3.0, 9.5, 12.6 %
     assert np.all(np.abs(resolved - ash - front_delay(phi)) < 1.5e-3 * resolved)
     naive = shrinking_core_times(phi * DE / R)
     assert np.all(np.abs(naive - resolved) > 10 * np.abs(resolved - ash - front_delay(phi)))
