@@ -15,48 +15,46 @@ arrays passed every step. Measured here:
 * accuracy and work-precision: max node error against Crank's series at t = 1 s for
   M = 10, 20, 40 (CVODE and baseline at rtol 1e-4, 1e-6, 1e-8).
 
-Run ``python bench/bench_heat.py [--quick] [--out DIR]``; see ``bench/README.md``.
+Run ``python -m bench.bench_heat [--quick] [--out DIR]``; see ``bench/README.md``.
 """
 
 from __future__ import annotations
 
+import argparse
+import gc
+import itertools
+import json
 import os
+import subprocess
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
 
-# One BLAS thread unless the caller sets otherwise (before numpy loads OpenBLAS): the cost
-# per core is the number that matters, and a threaded BLAS on a shared 2-core machine
-# measures the neighbours' load. The report states the setting; ``--probe`` measures both.
-for _name in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
-    os.environ.setdefault(_name, "1")
+import numpy as np
+from parscale.server.models.heat import HeatConduction
+from parscale.server.scene import Scene
+from parscale.server.system import ParticleSystem
+from sksundae.cvode import CVODE
 
-import argparse  # noqa: E402
-import gc  # noqa: E402
-import importlib.util  # noqa: E402
-import itertools  # noqa: E402
-import json  # noqa: E402
-import subprocess  # noqa: E402
-import sys  # noqa: E402
-import time  # noqa: E402
-from collections.abc import Callable  # noqa: E402
-from pathlib import Path  # noqa: E402
-
-import numpy as np  # noqa: E402
-from parscale.server.models.heat import HeatConduction  # noqa: E402
-from parscale.server.scene import Scene  # noqa: E402
-from parscale.server.system import ParticleSystem  # noqa: E402
-from sksundae.cvode import CVODE  # noqa: E402
-
-HERE = Path(__file__).resolve().parent
-ROOT = HERE.parent
-sys.path.insert(0, str(HERE))
-from _common import (  # noqa: E402
+from bench._common import (
     ALLOCATOR,
+    BLAS_THREADS,
+    ROOT,
     Clock,
     format_time,
+    limit_threads,
     machine_info,
+    make_verdict,
     markdown_table,
+    module_command,
     summary,
     time_repeats,
+    write_results,
 )
+from tests.support import analytic
+
+HERE = ROOT / "bench"
 
 # -- the case (paper, Table 1) ------------------------------------------------------------
 RADIUS, DENSITY, HEAT_CAPACITY, CONDUCTIVITY, H_FLUID = 5e-3, 1000.0, 300.0, 1.0, 100.0
@@ -96,26 +94,17 @@ TARGET_ROWS = [("exact", N_TARGET, 100e-9, "#2", "full run"),
 FULL_RUN_STEPS = 1011
 #: The full run samples the profile (untimed) this many times to give its max error.
 FULL_RUN_SAMPLES = 10
-#: The original C++ ParScale, measured on this machine kind (reference/parscale-original.md).
+#: The original C++ ParScale, measured once on this machine kind: not in this run. Source:
+#: bench/REFERENCE.md (copied from reference/parscale-original.md, with its provenance).
 ORIGINAL_CPP = {"nodes": 25, "cost": (7e-6, 11e-6), "max_error": 0.039,
                 "ladder": [(10, 4e-6, 0.31), (25, 9e-6, 0.039), (40, 10.5e-6, 0.024)]}
 
 
-def load_analytic():
-    """tests/analytic.py (numpy/scipy only, independent of parscale), loaded by path."""
-    spec = importlib.util.spec_from_file_location("parscale_tests_analytic",
-                                                  ROOT / "tests" / "analytic.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
-ANALYTIC = load_analytic()
 
 
 def crank(xi: np.ndarray, t: float) -> np.ndarray:
     """Crank's series for the cooled sphere at nodes ``xi`` and time ``t``, K."""
-    return ANALYTIC.robin_sphere(xi, t, radius=RADIUS, diffusivity=DIFFUSIVITY, biot=BIOT,
+    return analytic.robin_sphere(xi, t, radius=RADIUS, diffusivity=DIFFUSIVITY, biot=BIOT,
                                  T0=T0, T_env=T_FLUID)
 
 
@@ -360,16 +349,16 @@ def probe(spec: str) -> None:
     n = int(n)
     result = timed_loop(make_driver(method, n), n, [constant_boundary(n)], float(target),
                         int(repeats))
-    print(json.dumps({"threads": os.environ.get("OPENBLAS_NUM_THREADS"), "allocator": ALLOCATOR,
+    print(json.dumps({"threads": os.environ.get(BLAS_THREADS, "1"), "allocator": ALLOCATOR,
                       "per_particle_step": result["per_particle_step"],
                       "cpu_per_particle_step": result["cpu_per_particle_step"]}))
 
 
 def child_probe(clock: Clock, n: int, cfg: dict, env: dict[str, str], what: str) -> dict | None:
     """The exact path's scaling loop at N = n in a child process with ``env`` changed."""
-    out = subprocess.run([sys.executable, str(Path(__file__).resolve()), "--probe",
-                          f"exact:{n}:{cfg['target']}:{cfg['repeats']}"],
-                         env={**os.environ, **env}, capture_output=True, text=True,
+    out = subprocess.run(module_command("bench.bench_heat", "--probe",
+                                        f"exact:{n}:{cfg['target']}:{cfg['repeats']}"),
+                         cwd=ROOT, env={**os.environ, **env}, capture_output=True, text=True,
                          check=False)
     if out.returncode != 0:
         clock.log(f"{what} probe failed: {out.stderr.strip()[-300:]}")
@@ -387,9 +376,7 @@ def blas_threads_probe(clock: Clock, n: int, cfg: dict) -> dict | None:
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
     if not cores or cores < 2:
         return None
-    return child_probe(clock, n, cfg, {name: str(cores) for name in
-                                       ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS",
-                                        "MKL_NUM_THREADS")}, f"{cores} BLAS threads")
+    return child_probe(clock, n, cfg, {BLAS_THREADS: str(cores)}, f"{cores} BLAS threads")
 
 
 def allocator_probe(clock: Clock, cfg: dict) -> dict | None:
@@ -486,9 +473,13 @@ def ratios(scaling: list[dict]) -> list[dict]:
             continue
         b, b_cpu = base.get(n, base[largest])
         cost, cpu = row["per_particle_step"]["median"], row["cpu_per_particle_step"]["median"]
+        how = (f"measured at N = {n:g} in this run" if n in base else
+               f"measured at N = {largest:g} in this run and carried over to N = {n:g} "
+               "(extrapolated: a serial loop costs the same per particle-step at any N)")
         out.append({"method": row["method"], "n": n, "baseline": b, "baseline_cpu": b_cpu,
                     "method_cost": cost, "method_cpu": cpu, "ratio": b / cost,
-                    "cpu_ratio": b_cpu / cpu, "extrapolated": n not in base})
+                    "cpu_ratio": b_cpu / cpu, "extrapolated": n not in base,
+                    "baseline_obtained": how})
     return out
 
 
@@ -607,7 +598,7 @@ def _section_machine(data: dict) -> list[str]:
     return [
         "# Heat scene benchmark",
         "",
-        "`" + " ".join(["python bench/bench_heat.py", *data["argv"]]) + "`",
+        "`" + " ".join(["python -m bench.bench_heat", *data["argv"]]) + "`",
         "",
         "The paper's cooled sphere (R = 5 mm, rho = 1000 kg/m3, c = 300 J/(kg K), "
         "lambda = 1 W/(m K), h = 100 W/(m2 K), Bi = 0.5, T0 = 800 K, T_fluid = 300 K), "
@@ -645,6 +636,21 @@ def _section_machine(data: dict) -> list[str]:
 
 def _load(load) -> str:
     return "-" if not load else " / ".join(f"{v:.2f}" for v in load)
+
+
+def heat_verdicts(data: dict) -> list[dict]:
+    """The issue targets as machine-readable verdicts (rows not measured in this run, such
+    as N = 1e5 in a quick run, are left out and named in the report's table)."""
+    out = []
+    for method, n, limit, issue, measurement in TARGET_ROWS:
+        source = data["full"] if measurement == "full run" else data["scaling"]
+        for key, what in (("per_particle_step", "wall"), ("cpu_per_particle_step", "CPU")):
+            value = median_of(source, method, n, key)
+            if value is not None:
+                out.append(make_verdict(f"{method}, N = {n:g}, {measurement}: {what} time per "
+                                        f"particle-step (issue {issue})", value, limit,
+                                        unit="s"))
+    return out
 
 
 def _section_targets(scaling: list[dict], full: list[dict]) -> list[str]:
@@ -720,7 +726,8 @@ def _section_scaling(scaling: list[dict]) -> list[str]:
 def _section_ratios(data: dict) -> list[str]:
     scaling = data["scaling"]
     lo_c, hi_c = ORIGINAL_CPP["cost"]
-    rows = [[r["method"], f"{r['n']:g}" + ("*" if r["extrapolated"] else ""),
+    rows = [[r["method"], f"{r['n']:g}" + (" (baseline extrapolated)" if r["extrapolated"]
+                                            else ""),
              ns(r["baseline"]), ns(r["method_cost"]), f"{r['ratio']:.3g}",
              f"{r['cpu_ratio']:.3g}"] for r in data["ratios"]]
     cpp_rows = []
@@ -743,7 +750,7 @@ def _section_ratios(data: dict) -> list[str]:
         markdown_table(["method", "N", "baseline (wall)", "method (wall)",
                         "baseline / method (wall)", "(CPU)"], rows),
         "",
-        "Context, quoted from reference/parscale-original.md (not measured here): the original "
+        "Context, quoted from bench/REFERENCE.md (not measured in this run): the original "
         f"C++ ParScale costs {format_time(lo_c)} - {format_time(hi_c)} CPU per particle-step "
         f"at {ORIGINAL_CPP['nodes']} nodes (linear in the particle count), max error "
         f"{ORIGINAL_CPP['max_error']} K over 1 s.",
@@ -810,7 +817,7 @@ def write_report(path: Path, data: dict) -> str:
         p, c = data["blas_probe"]["per_particle_step"], data["blas_probe"]["cpu_per_particle_step"]
         one = median_of(data["scaling"], "exact", N_TARGET)
         lines += ["## BLAS threads", "",
-                  f"exact at N = {N_TARGET:g} with OPENBLAS_NUM_THREADS = "
+                  f"exact at N = {N_TARGET:g} with PARSCALE_BLAS_THREADS = "
                   f"{data['blas_probe']['threads']} (child process, same loop): wall median "
                   f"{ns(p['median'])} [{ns(p['min'])} .. {ns(p['max'])}], CPU {ns(c['median'])} "
                   f"per particle-step, against {ns(one)} wall with the setting above.", ""]
@@ -856,6 +863,7 @@ def main(argv: list[str] | None = None) -> int:
                         "defaults")
     parser.add_argument("--probe", help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
+    limit_threads()
     if args.probe:
         probe(args.probe)
         return 0
@@ -887,7 +895,7 @@ def main(argv: list[str] | None = None) -> int:
     data["load_average_end"] = os.getloadavg() if hasattr(os, "getloadavg") else None
     data["wall_s"] = clock()
     data["cpu_s"] = time.process_time()
-    (out / "results.json").write_text(json.dumps(jsonable(data), indent=1))
+    write_results(out / "results.json", jsonable(data), heat_verdicts(data))
     text = write_report(out / "report.md", data)
     print()
     print(text)

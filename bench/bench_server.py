@@ -1,6 +1,6 @@
 """Server round trip: what one DEM coupling step costs through a real ``parscale serve``.
 
-    python bench/bench_server.py [--quick] [--out DIR] [--dem-step-ms D]
+    python -m bench.bench_server [--quick] [--out DIR] [--dem-step-ms D]
                                                       (default DIR: bench/out/server, D: 3)
 
 A DEM client calls ``Client.step`` once per coupling step: three boundary arrays in
@@ -49,48 +49,46 @@ that coupling every step adds well under half of that (< 1 ms per coupled step).
 
 from __future__ import annotations
 
+import argparse
+import contextlib
+import gc
+import json
 import os
+import platform
+import signal
+import struct
+import subprocess
+import sys
+import tempfile
+import time
+import tomllib
+from pathlib import Path
 
-# Like `parscale serve` (server/cli.py): one BLAS thread unless PARSCALE_BLAS_THREADS or the
-# variables themselves say otherwise, set before numpy loads, so that the in-process lanes run
-# like the servers (which inherit this environment). The "threaded BLAS" configuration sets
-# them to the core count instead.
-for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
-    os.environ.setdefault(_var, os.environ.get("PARSCALE_BLAS_THREADS", "1"))
+import numpy as np
+import zmq
+from parscale.client import Client
+from parscale.protocol.codec import decode_reply, encode_request
+from parscale.protocol.messages import Op, Request
+from parscale.server.handler import RequestHandler
+from parscale.server.scene import Scene
+from parscale.server.system import ParticleSystem
 
-import argparse  # noqa: E402
-import contextlib  # noqa: E402
-import gc  # noqa: E402
-import json  # noqa: E402
-import platform  # noqa: E402
-import re  # noqa: E402
-import signal  # noqa: E402
-import struct  # noqa: E402
-import subprocess  # noqa: E402
-import sys  # noqa: E402
-import tempfile  # noqa: E402
-import time  # noqa: E402
-import tomllib  # noqa: E402
-from pathlib import Path  # noqa: E402
-
-import numpy as np  # noqa: E402
-import zmq  # noqa: E402
-from parscale.client import Client  # noqa: E402
-from parscale.protocol.codec import decode_reply, encode_request  # noqa: E402
-from parscale.protocol.messages import Op, Request  # noqa: E402
-from parscale.server.handler import RequestHandler  # noqa: E402
-from parscale.server.scene import Scene  # noqa: E402
-from parscale.server.system import ParticleSystem  # noqa: E402
-
-HERE = Path(__file__).resolve().parent
-sys.path.insert(0, str(HERE))
-from _common import (  # noqa: E402
-    THREAD_VARIABLES,
+from bench._common import (
+    BLAS_THREADS,
+    ROOT,
     Clock,
+    limit_threads,
     load_average,
     machine_info,
+    make_verdict,
     markdown_table,
+    module_command,
+    thread_counts,
+    write_results,
 )
+from tests.support.server import ServerProcess
+
+HERE = Path(__file__).resolve().parent
 
 SCENE_TOML = """\
 # cooled sphere (ParScale paper, Table 1)
@@ -183,46 +181,25 @@ def process_cpu(pid: int) -> float:
 
 
 # -- server process ----------------------------------------------------------------------
-class ServerProcess:
-    """A real ``parscale serve`` subprocess, stopped with the ``shutdown`` op."""
+class BenchServer(ServerProcess):
+    """A real ``parscale serve`` subprocess (tests.support's), logging at INFO to ``log_path``
+    in its own session (Ctrl-C reaches only the bench), stopped with the ``shutdown`` op."""
 
     def __init__(self, scene_path: Path, bind: str, log_path: Path) -> None:
-        self.log_path = log_path
-        self._log = open(log_path, "w")  # closed in stop()
-        self.proc = subprocess.Popen(
-            [sys.executable, "-m", "parscale.server.cli", "serve", "--scene", str(scene_path),
-             "--bind", bind, "--log-level", "INFO"],
-            stdout=subprocess.DEVNULL, stderr=self._log,
-            start_new_session=True)  # Ctrl-C reaches only the bench, which sends 'shutdown'
-        self.address = ""
-        self.stopped_by = ""
-        deadline = time.monotonic() + 30
-        while time.monotonic() < deadline and self.proc.poll() is None:
-            found = re.search(r"listening on (\S+)", log_path.read_text())
-            if found:
-                self.address = found.group(1)
-                return
-            time.sleep(0.05)
-        self.stop()
-        raise RuntimeError(f"server did not start:\n{log_path.read_text()}")
+        super().__init__(log_path.parent, bind=bind, args=["--scene", str(scene_path)],
+                         name=log_path.stem, log_level="INFO", new_session=True,
+                         startup_timeout=30.0)
 
-    def stop(self) -> None:
-        if self.proc.poll() is None:
+    def stop(self, sig=None) -> int:
+        if sig is None and self.proc.poll() is None:
             try:
                 with Client(self.address, timeout=10.0, name="bench shutdown") as c:
                     c.shutdown()
                 self.proc.wait(10)
                 self.stopped_by = "shutdown op"
-            except Exception:  # fall back to a signal, then kill
-                self.proc.terminate()
-                try:
-                    self.proc.wait(10)
-                    self.stopped_by = "SIGTERM"
-                except subprocess.TimeoutExpired:
-                    self.proc.kill()
-                    self.proc.wait()
-                    self.stopped_by = "SIGKILL"
-        self._log.close()
+            except Exception:  # noqa: BLE001 - fall back to a signal, then kill
+                pass
+        return super().stop(sig)
 
 
 class TimedSocket:
@@ -480,7 +457,8 @@ class EchoLane(Lane):
 
     def __init__(self, log_path: Path) -> None:
         self._log = open(log_path, "w")  # closed in stop()
-        self.proc = subprocess.Popen([sys.executable, __file__, "--echo-server"],
+        self.proc = subprocess.Popen(module_command("bench.bench_server", "--echo-server"),
+                                     cwd=ROOT,
                                      stdout=subprocess.PIPE, stderr=self._log, text=True,
                                      start_new_session=True)
         address = self.proc.stdout.readline().strip()
@@ -628,17 +606,18 @@ def measure_all(mode: str, out_dir: Path, dem: float) -> dict:
     """Everything for one thread environment; runs in a child process."""
     plan, blocks = PLANS[mode]
     clock = Clock()
-    threads = {name: os.environ.get(name, "(unset)") for name in THREAD_VARIABLES}
+    blas = os.environ.get(BLAS_THREADS, "1")
+    threads = {BLAS_THREADS: blas, **thread_counts()}
     res: dict = {"threads": threads, "load_start": load(), "sizes": []}
-    tag = f"blas-{threads['OPENBLAS_NUM_THREADS'].strip('()')}"
+    tag = f"blas-{blas}"
     noise = noise_sample()
-    servers: dict[str, ServerProcess] = {}
+    servers: dict[str, BenchServer] = {}
     with tempfile.TemporaryDirectory(prefix="psb") as tmp, contextlib.ExitStack() as stack:
         scene_path = Path(tmp) / "scene.toml"
         scene_path.write_text(SCENE_TOML)
         for name, bind in ((TCP, "tcp://127.0.0.1:*"), (IPC, f"ipc://{tmp}/parscale.sock"),
                            (SHM, "tcp://127.0.0.1:*")):
-            servers[name] = ServerProcess(scene_path, bind, out_dir / f"server-{name}-{tag}.log")
+            servers[name] = BenchServer(scene_path, bind, out_dir / f"server-{name}-{tag}.log")
             stack.callback(servers[name].stop)
         lanes: dict[str, Lane] = {ADVANCE: AdvanceLane(), HANDLER: HandlerLane()}
         for name, server in servers.items():
@@ -654,7 +633,7 @@ def measure_all(mode: str, out_dir: Path, dem: float) -> dict:
         (busy0, steal0), ours0 = machine_busy(), sum(map(process_cpu, ours))
         wall0 = time.perf_counter()
         for n, steps in plan.items():
-            clock.log(f"OPENBLAS_NUM_THREADS {threads['OPENBLAS_NUM_THREADS']}: N = {n}, "
+            clock.log(f"{BLAS_THREADS} {blas}: N = {n}, "
                       f"{steps} steps per lane")
             row = measure_n(n, steps, blocks, lanes, coupled)
             res["sizes"].append(row)
@@ -682,11 +661,12 @@ def measure_all(mode: str, out_dir: Path, dem: float) -> dict:
 def run_child(mode: str, out_dir: Path, threads: str | None, dem_ms: float) -> dict:
     env = dict(os.environ)
     if threads is not None:
-        env.update(dict.fromkeys(THREAD_VARIABLES, threads), PARSCALE_BLAS_THREADS=threads)
+        env[BLAS_THREADS] = threads
     with tempfile.NamedTemporaryFile(suffix=".json") as tmp:
-        proc = subprocess.Popen([sys.executable, __file__, "--out", str(out_dir),
-                                 *(["--quick"] if mode == "quick" else []),
-                                 "--dem-step-ms", repr(dem_ms), "--child", tmp.name], env=env)
+        proc = subprocess.Popen(module_command("bench.bench_server", "--out", str(out_dir),
+                                               *(["--quick"] if mode == "quick" else []),
+                                               "--dem-step-ms", repr(dem_ms), "--child",
+                                               tmp.name), cwd=ROOT, env=env)
         try:
             code = proc.wait()
         except KeyboardInterrupt:        # let the child stop its servers ('shutdown' op)
@@ -755,7 +735,8 @@ def verdict(label: str, cfg: dict) -> tuple[bool, list[str]]:
     tcp = row["lanes"][TCP]
     med = tcp["rtt_ms"]["median"]
     shm = row["lanes"][SHM]["rtt_ms"]
-    ok = min(med, shm["median"]) < TARGET_MS
+    ok = med < TARGET_MS                 # each transport judged on its own figure
+    ok_shm = shm["median"] < TARGET_MS
     p = tcp["parts_mean_ms"]
     total = tcp["rtt_ms"]["mean"]
     solve = row["lanes"][ADVANCE]["rtt_ms"]["median"]
@@ -764,8 +745,9 @@ def verdict(label: str, cfg: dict) -> tuple[bool, list[str]]:
         f"**{'PASS' if ok else 'FAIL'}** ({label}): median tcp round trip at N = {TARGET_N} is "
         f"{med:.3f} ms (min {tcp['rtt_ms']['min']:.3f}, p90 {tcp['rtt_ms']['p90']:.3f}; ipc "
         f"median {row['lanes'][IPC]['rtt_ms']['median']:.3f}) against the {TARGET_MS} ms "
-        f"target; {tcp['ratio_to_in_process']:.2f}x the in-process solve. Through shared "
-        f"memory (`{SHM}`, a client on the server's machine) the median is "
+        f"target; {tcp['ratio_to_in_process']:.2f}x the in-process solve. "
+        f"**{'PASS' if ok_shm else 'FAIL'}** through shared "
+        f"memory (`{SHM}`, a client on the server's machine): the median is "
         f"{shm['median']:.3f} ms (min {shm['min']:.3f}, p90 {shm['p90']:.3f}), "
         f"{shm['median'] / med:.2f}x the frames'.",
         f"Mean tcp round trip {total:.3f} ms = " + " + ".join(
@@ -787,9 +769,10 @@ def coupled_verdict(label: str, cfg: dict) -> tuple[bool, list[str]]:
     tcp, ipc = row["coupled"][f"{TCP} {COUPLED}"], row["coupled"][f"{IPC} {COUPLED}"]
     shm = row["coupled"][f"{SHM} {COUPLED}"]["added_ms"]
     added, b2b = tcp["added_ms"], tcp["back_to_back_rtt_ms"]
-    ok = min(added["median"], shm["median"]) < TARGET_MS
+    ok = added["median"] < TARGET_MS     # each transport judged on its own figure
+    ok_shm = shm["median"] < TARGET_MS
     return ok, [
-        f"**{'PASS' if ok else 'FAIL'}** ({label}): coupling adds < {TARGET_MS:g} ms per "
+        f"**{'PASS' if ok else 'FAIL'}** ({label}, tcp): coupling adds < {TARGET_MS:g} ms per "
         f"coupled step at N = 1e4 (with a {tcp['dem_step_ms']:g} ms DEM step): tcp adds "
         f"{added['median']:.3f} ms (median of {tcp['loops']} loops of {tcp['steps_per_loop']} "
         f"steps; min {added['min']:.3f}, max {added['max']:.3f}; ipc median "
@@ -798,10 +781,29 @@ def coupled_verdict(label: str, cfg: dict) -> tuple[bool, list[str]]:
         f"{b2b['median']:.3f} ms); the `Client.step` call itself takes "
         f"{tcp['call_loop_mean_ms']['median']:.3f} ms (loop means, median); the DEM work had "
         f"a core for {tcp['cpu']['dem_cpu_over_dem']:.2f} of its D, the server's CPU over the "
-        f"loops' wall time is {tcp['cpu']['server_cpu_over_wall']:.2f}. Through shared memory "
-        f"(`{SHM} {COUPLED}`) coupling adds {shm['median']:.3f} ms (min {shm['min']:.3f}, max "
+        f"loops' wall time is {tcp['cpu']['server_cpu_over_wall']:.2f}. "
+        f"**{'PASS' if ok_shm else 'FAIL'}** through shared memory "
+        f"(`{SHM} {COUPLED}`): coupling adds {shm['median']:.3f} ms (min {shm['min']:.3f}, max "
         f"{shm['max']:.3f}).",
         overlap_line(label, row, TCP), overlap_line(label, row, SHM)]
+
+
+def machine_verdicts(results: dict) -> list[dict]:
+    """The verdicts of every configuration, one per transport and target (results.json)."""
+    out = []
+    for label, cfg in results["configs"].items():
+        row = next(r for r in cfg["sizes"] if r["n"] == TARGET_N)
+        for lane in (TCP, SHM):
+            out.append(make_verdict(f"median round trip, {lane}, N = {TARGET_N} ({label})",
+                               row["lanes"][lane]["rtt_ms"]["median"], TARGET_MS, "<",
+                               unit="ms"))
+        for lane in (TCP, SHM):
+            for kind in (COUPLED, f"{COUPLED} {OVERLAPPED}"):
+                out.append(make_verdict(f"coupling adds per step, {lane} {kind}, N = {TARGET_N} "
+                                   f"({label})",
+                                   row["coupled"][f"{lane} {kind}"]["added_ms"]["median"],
+                                   TARGET_MS, "<", unit="ms"))
+    return out
 
 
 def overlap_line(label: str, row: dict, lane: str) -> str:
@@ -841,7 +843,7 @@ def report(results: dict, path: Path) -> list[str]:
     for label, cfg in results["configs"].items():
         verdict_lines += [*verdict(label, cfg)[1], *coupled_verdict(label, cfg)[1], ""]
     out = [f"# Server round trip ({results['mode']})", "",
-           f"`python bench/bench_server.py{' --quick' if results['mode'] == 'quick' else ''}`, "
+           f"`python -m bench.bench_server{' --quick' if results['mode'] == 'quick' else ''}`, "
            f"{results['elapsed_s']:.0f} s in all.", "",
            markdown_table(["machine", ""], facts, "ll"), "",
            "## Verdict (target: whole round trip < 1 ms at N = 1e4)", "", *verdict_lines,
@@ -961,6 +963,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--child", metavar="JSON", help=argparse.SUPPRESS)
     parser.add_argument("--echo-server", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
+    limit_threads()
     if args.echo_server:
         echo_server()
         return 0
@@ -976,7 +979,7 @@ def main(argv: list[str] | None = None) -> int:
     clock = Clock()
     cores = str(os.cpu_count())
     configs: dict[str, str | None] = {"parscale default": None}   # the values: in the report
-    if any(os.environ.get(k) != cores for k in THREAD_VARIABLES):
+    if os.environ.get(BLAS_THREADS, "1") != cores:
         configs[f"threaded BLAS ({cores})"] = cores
     results = {"mode": mode, "machine": machine(), "scene_toml": SCENE_TOML,
                "dem_step_ms": args.dem_step_ms,
@@ -986,7 +989,7 @@ def main(argv: list[str] | None = None) -> int:
     results["pass"] = {label: verdict(label, cfg)[0] for label, cfg in results["configs"].items()}
     results["pass_coupled"] = {label: coupled_verdict(label, cfg)[0]
                                for label, cfg in results["configs"].items()}
-    (args.out / "results.json").write_text(json.dumps(results, indent=1))
+    write_results(args.out / "results.json", results, machine_verdicts(results))
     plot(results, args.out / "server_roundtrip.png")
     print("\n".join(report(results, args.out / "report.md")))
     print(f"wrote {args.out}/report.md, results.json, server_roundtrip.png "

@@ -9,8 +9,9 @@ propagator on the same semi-discrete system.
 
 import numpy as np
 import pytest
-from conftest import make_system
 from parscale.server.system import ParticleSystem
+
+from tests.support.scenes import make_system
 
 DT = 1e-3
 N = 6
@@ -94,8 +95,9 @@ def test_warm_is_cheaper_and_more_accurate_than_cold_restarts():
     (rhs_w, err_w), (rhs_c, err_c) = results["warm"], results["cold"]
     # steady data: CVODE steps past the coupling times with its own step size and
     # interpolates back (measured 65 vs 1896 rhs over 300 steps), within its tolerance
-    assert rhs_w < rhs_c / 10, results
-    assert err_w < min(err_c, 10 * rtol * 800.0), results   # measured 6e-4 vs 5e-3 K
+    assert 15 * rhs_w <= rhs_c, results          # measured 29x fewer right-hand sides
+    assert err_w < 10 * rtol * 800.0, results
+    assert 5 * err_w <= err_c, results      # measured 6.2e-4 vs 4.6e-3 K: 7.4x closer
 
 
 def test_data_changing_after_a_steady_stretch_starts_cold_and_stays_accurate():
@@ -120,11 +122,13 @@ def test_the_unchanged_data_shortcut_only_where_the_constants_follow_the_data():
     """Review finding: porous step constants may depend on the start state (wet porosity,
     Knudsen and D(T) diffusivities, composition): there the jump is always checked."""
     from parscale.server.models.heat import HeatConduction
-    from test_drying import drying_scene
-    from test_porous import RICH, scene
+
+    from tests.test_drying import drying_scene
+    from tests.test_porous import RICH, scene
     assert HeatConduction.constants_follow_state is False
     assert ParticleSystem(drying_scene(11)).model.constants_follow_state is True
-    assert ParticleSystem(scene(RICH)).model.constants_follow_state in (True, False)
+    # RICH: Knudsen diffusion in 50 nm pores and a heat equation (T-dependent constants)
+    assert ParticleSystem(scene(RICH)).model.constants_follow_state is True
 
 
 def test_single_particle_mean_is_not_overwritten_by_the_next_step():

@@ -9,7 +9,6 @@ the stored energy by exactly ``Q_test dt``.
 
 import numpy as np
 import pytest
-from conftest import make_scene
 from parscale.protocol import fields
 from parscale.server import scene as scene_module
 from parscale.server.models import heat
@@ -17,6 +16,8 @@ from parscale.server.models.heat import HeatConduction
 from parscale.server.models.material import STEFAN_BOLTZMANN
 from parscale.server.scene import Scene
 from parscale.server.system import ParticleSystem
+
+from tests.support.scenes import make_scene
 
 #: Round-off of a sum of a few terms of size ``scale``.
 ROUND_OFF = 1e-13
