@@ -1,0 +1,37 @@
+"""The import layers of DESIGN.md: client -> protocol <- server; numerics free of sockets."""
+
+import ast
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+#: folder -> import prefixes its modules may not use
+FORBIDDEN = {
+    "protocol": ("parscale.server", "parscale.client", "zmq"),
+    "server/models": ("zmq", "parscale.client"),
+    "server/integrators": ("zmq", "parscale.client"),
+    "server/bindings": ("zmq", "parscale.client"),
+    "server/store.py": ("zmq", "parscale.client"),
+    "server/system.py": ("zmq", "parscale.client"),
+    "server/scene.py": ("zmq", "parscale.client"),
+}
+
+
+def imports(path: Path):
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.Import):
+            yield from (a.name for a in node.names)
+        elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
+            yield node.module
+
+
+@pytest.mark.parametrize("where", sorted(FORBIDDEN))
+def test_layer_does_not_import_what_it_must_not(where):
+    target = ROOT / where
+    files = [target] if target.suffix == ".py" else sorted(target.rglob("*.py"))
+    assert files
+    bad = [f"{f.relative_to(ROOT)}: {name}" for f in files for name in imports(f)
+           if name.startswith(FORBIDDEN[where])]
+    assert not bad, "forbidden imports:\n" + "\n".join(bad)
