@@ -179,6 +179,7 @@ class HeatBatch:
     flow: np.ndarray
     face_geometry: np.ndarray | None = None   # (n, M-1) R a_f / dxi, m: variable conductivity
     T_guess: np.ndarray | None = None         # last temperatures, for the enthalpy inversion
+    surface: SurfaceTerms | None = None       # the surface law of the step
 
 
 class HeatConduction:
@@ -336,7 +337,10 @@ class HeatConduction:
 
     def surface_flow(self, T: np.ndarray, radius: np.ndarray, bc: Boundary) -> np.ndarray:
         """Instantaneous heat flow into the particle through its surface, W, shape (n,)."""
-        terms = self.surface_terms(radius, bc)
+        return self._surface_flow(T, self.surface_terms(radius, bc))
+
+    def _surface_flow(self, T: np.ndarray, terms: SurfaceTerms) -> np.ndarray:
+        """:meth:`surface_flow` with the step's :class:`SurfaceTerms`."""
         if not self.dirichlet:
             return terms.flow(T[:, -1])
         if self.conductivity_law is not None:
@@ -361,7 +365,7 @@ class HeatConduction:
         return HeatBatch(radius=radius, bc=bc, conductance=self.conductance(radius),
                          inv_capacity=inv_capacity, source=source,
                          flow=np.empty((radius.size, self.n_nodes - 1)),
-                         face_geometry=geometry)
+                         face_geometry=geometry, surface=self.surface_terms(radius, bc))
 
     def rhs(self, T: np.ndarray, radius: np.ndarray, bc: Boundary,
             out: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
@@ -382,7 +386,7 @@ class HeatConduction:
         out[:, 1:] -= flow
         if batch.source is not None:
             out += batch.source
-        q_in = self.surface_flow(T, batch.radius, batch.bc)
+        q_in = self._surface_flow(T, batch.surface)
         if self.dirichlet:
             out[:, -1] = 0.0                 # the held surface node does not change
         else:
