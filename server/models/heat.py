@@ -140,7 +140,8 @@ def surface_terms(hA: np.ndarray, bc: Boundary, rad: np.ndarray | None = None,
     """:class:`SurfaceTerms` of a flux surface from ``hA`` (W/K) and ``rad`` (W/K^4).
 
     ``q_const`` is written into ``out`` if given, without temporaries when ``rad`` is
-    None (the exact propagator's input at every step).
+    None (the exact propagator's input at every step). ``out`` may be ``hA`` itself;
+    then only ``q_const`` of the result is meaningful (:meth:`HeatConduction.surface_input`).
     """
     q = np.multiply(hA, bc["T_fluid"], out=out)
     for name in HEAT_FLOWS:
