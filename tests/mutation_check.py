@@ -91,7 +91,7 @@ def run_one(m: Mutation, extra: list[str], timeout: float) -> str:
         path.write_text(original.replace(m.search, m.replace), encoding="utf-8")
         with tempfile.TemporaryDirectory(prefix="mutation") as cache:
             env["NUMBA_CACHE_DIR"] = cache          # no compiled kernel of the original
-            cmd = [sys.executable, "-m", "pytest", "-x", "-q", "-p", "no:cacheprovider",
+            cmd = [sys.executable, "-m", "pytest", "-x", "-q", "-rf", "-p", "no:cacheprovider",
                    *m.tests, *extra]
             try:
                 proc = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True,
@@ -101,12 +101,13 @@ def run_one(m: Mutation, extra: list[str], timeout: float) -> str:
     finally:
         path.write_text(original, encoding="utf-8")
     tail = (proc.stdout.strip().splitlines() or ["(no output)"])[-1]
-    if proc.returncode == 1:
-        failed = [line for line in proc.stdout.splitlines() if line.startswith("FAILED")]
-        return "caught: " + (failed[0][7:] if failed else tail)
+    failed = [line for line in proc.stdout.splitlines() if line.startswith("FAILED")]
+    if proc.returncode == 1 and failed:      # a test failed (not pytest missing, say)
+        return "caught: " + failed[0][7:]
     if proc.returncode == 0:
         return "survived: " + tail
-    return f"error: pytest exit {proc.returncode}: {tail}"
+    err = (proc.stderr.strip().splitlines() or [""])[-1]
+    return f"error: pytest exit {proc.returncode}: {tail} {err}".rstrip()
 
 
 def main(argv: list[str] | None = None) -> int:
