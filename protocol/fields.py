@@ -38,6 +38,12 @@ class Field:
         What the server does with the field beyond its name, or ``""``: ``"heat_flow"``
         is a heat flow (W, + into the particle) that every heat model adds to its
         surface flow (see :data:`HEAT_FLOWS`).
+    surfaces : tuple of str
+        Boundary fields: the surface kinds of heat scenes that hold the field (``flux``,
+        ``dirichlet``); empty for fields that act once or belong to species.
+    default : float
+        Boundary fields held by a surface kind: the value a scene starts from unless it
+        sets one (``[boundary]``).
 
     """
 
@@ -47,6 +53,8 @@ class Field:
     doc: str
     liggghts: str = ""
     role: str = ""
+    surfaces: tuple[str, ...] = ()
+    default: float = 0.0
 
 
 def _table(*fields: Field) -> dict[str, Field]:
@@ -62,15 +70,20 @@ RADIUS_RANGE = (1e-9, 1e3)
 #: Boundary data a DEM client pushes each coupling step. A value, once sent,
 #: holds until it is sent again (``T_reset`` acts once).
 BOUNDARY_FIELDS: dict[str, Field] = _table(
-    Field("T_fluid", "K", "n", "ambient fluid temperature for convection", "heatFluid"),
-    Field("h_fluid", "W/(m^2 K)", "n", "convective heat-transfer coefficient", "heatTransCoeff"),
+    Field("T_fluid", "K", "n", "ambient fluid temperature for convection", "heatFluid",
+          surfaces=("flux",), default=300.0),
+    Field("h_fluid", "W/(m^2 K)", "n", "convective heat-transfer coefficient", "heatTransCoeff",
+          surfaces=("flux",)),
     Field("Q_contact", "W", "n", "contact-conduction heat flow, + into the particle", "heatFlux",
-          role="heat_flow"),
+          role="heat_flow", surfaces=("flux",)),
     Field("Q_imposed", "W", "n", "extra imposed (Neumann) heat flow, + into the particle",
-          role="heat_flow"),
-    Field("T_wall", "K", "n", "imposed surface temperature (Dirichlet scenes only)"),
-    Field("T_radiation", "K", "n", "radiation temperature of the surroundings"),
-    Field("q_source", "W/m^3", "n", "uniform volumetric heat source in the particle"),
+          role="heat_flow", surfaces=("flux",)),
+    Field("T_wall", "K", "n", "imposed surface temperature (Dirichlet scenes only)",
+          surfaces=("dirichlet",), default=300.0),
+    Field("T_radiation", "K", "n", "radiation temperature of the surroundings",
+          surfaces=("flux",), default=300.0),
+    Field("q_source", "W/m^3", "n", "uniform volumetric heat source in the particle",
+          surfaces=("flux", "dirichlet")),
     Field("T_reset", "K", "n", "set every node to this value before the step (acts once)",
           "heatReset"),
     Field("radius", "m", "n", f"set the particle radius ({RADIUS_RANGE[0]:g} .. "

@@ -132,10 +132,16 @@ from parscale.server.solver import SolverSpec
 
 SURFACE_KINDS = ("flux", "dirichlet")   # "isothermal" is set, never read
 
-#: Boundary fields a scene of each kind accepts, and their default values.
-_FLUX_DEFAULTS = {"T_fluid": 300.0, "h_fluid": 0.0, "Q_contact": 0.0, "Q_imposed": 0.0,
-                  "T_radiation": 300.0, "q_source": 0.0}
-_DIRICHLET_DEFAULTS = {"T_wall": 300.0, "q_source": 0.0}
+
+
+def held_defaults(kind: str) -> dict[str, float]:
+    """The boundary fields a heat scene of surface ``kind`` holds, with their defaults.
+
+    From the field table's ``surfaces`` and ``default`` columns, in table order.
+    """
+    return {f.name: f.default for f in BOUNDARY_FIELDS.values() if kind in f.surfaces}
+
+
 #: Fields that may not be negative.
 NON_NEGATIVE = frozenset({"h_fluid"})
 #: Temperatures: must be > 0 K.
@@ -346,7 +352,7 @@ def _read_isothermal_boundary(root: Table) -> BoundarySpec:
 
 def _read_boundary(table: Table) -> BoundarySpec:
     kind = table.choice("kind", SURFACE_KINDS, "flux")
-    defaults = dict(_FLUX_DEFAULTS if kind == "flux" else _DIRICHLET_DEFAULTS)
+    defaults = held_defaults(kind)
     for name in defaults:
         lower = 0.0 if name in NON_NEGATIVE else None
         exclusive = name in TEMPERATURES

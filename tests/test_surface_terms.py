@@ -117,17 +117,15 @@ def test_heat_flows_come_from_the_field_table():
 # -- a new heat flow reaches every integrator -------------------------------------------------
 @pytest.fixture
 def q_test(monkeypatch):
-    """A made-up boundary heat flow ``Q_test``: one field-table line plus its default."""
+    """A made-up boundary heat flow ``Q_test``: one field-table line (its default 0 W)."""
     field = fields.Field("Q_test", "W", "n", "a made-up heat flow, + into the particle",
-                         role="heat_flow")
+                         role="heat_flow", surfaces=("flux",))
     table = {**fields.BOUNDARY_FIELDS, field.name: field}
     flows = tuple(f.name for f in table.values() if f.role == "heat_flow")
     for module in (fields, scene_module):
         monkeypatch.setattr(module, "BOUNDARY_FIELDS", table)
-    for module in (fields, heat):
+    for module in (fields, heat):      # (derived from the table as the modules load)
         monkeypatch.setattr(module, "HEAT_FLOWS", flows)
-    monkeypatch.setattr(scene_module, "_FLUX_DEFAULTS",
-                        {**scene_module._FLUX_DEFAULTS, field.name: 0.0})
     return field.name
 
 
