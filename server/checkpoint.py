@@ -34,10 +34,12 @@ from typing import IO, Any
 import numpy as np
 from parscale.protocol.errors import ErrorCode, ParscaleError
 from parscale.protocol.messages import PROTOCOL_VERSION
+from parscale.server.bindings import MODELS, STATE_DECLARATIONS
 from parscale.server.integrators import INTEGRATORS
 from parscale.server.models.species import SPECIES_BOUNDARY_DEFAULTS
+from parscale.server.records import SystemState
 from parscale.server.scene import Scene
-from parscale.server.system import ParticleSystem, SystemState
+from parscale.server.system import ParticleSystem
 
 #: Value of the header's ``format`` key.
 FORMAT = "parscale-checkpoint"
@@ -76,6 +78,17 @@ class ArraySpec:
     required: bool = True
 
 
+def _state_specs() -> dict[str, ArraySpec]:
+    """The ``state.<name>`` rows, generated from the declared per-particle arrays."""
+    specs = {}
+    for name, a in STATE_DECLARATIONS.items():
+        shape = "(" + ",".join(("n", *map(str, a.shape))) + ("," if not a.shape else "") + ")"
+        where = f"{a.scenes}: " if a.scenes else ""
+        specs[name] = ArraySpec("<f8", shape, a.unit, f"{where}{a.doc} ({a.initial:g} if "
+                                "absent)", required=False)
+    return specs
+
+
 #: Member arrays, in writing order; ``boundary.<name>`` stands for one per boundary field.
 ARRAYS: dict[str, ArraySpec] = {
     "header": ArraySpec("|u1", "(b,)", "", "UTF-8 JSON object with the header keys"),
@@ -88,57 +101,7 @@ ARRAYS: dict[str, ArraySpec] = {
     "boundary.<name>": ArraySpec("<f8", "(n,) or (n,G)", "of the field",
                                  "held value of the boundary field named after the dot "
                                  "(protocol/README.md §5); (n,G) for per-gas-species fields"),
-    "state.E_resize": ArraySpec("<f8", "(n,)", "J", "energy added or removed by radius "
-                                "changes since the particle's previous step (0 if absent)",
-                                required=False),
-    "state.C": ArraySpec("<f8", "(n,M,K)", "kmol/m^3", "the species state at every node "
-                         "(scenes with species only): concentrations, gas per m^3 of pore "
-                         "gas; in scenes with a liquid, gas as amounts per m^3 of particle "
-                         "(eps_g c)", required=False),
-    "state.Q_reaction": ArraySpec("<f8", "(n,)", "W", "mean reaction heat over the last "
-                                  "step (scenes with species or a shrinking core)", required=False),
-    "state.N_surface": ArraySpec("<f8", "(n,G)", "kmol/s", "mean molar flow of each gas "
-                                 "species into the particle over the last step (scenes "
-                                 "with species or a shrinking core)", required=False),
-    "state.core_fraction": ArraySpec("<f8", "(n,)", "", "shrinking-core scenes only: core "
-                                     "radius / particle radius, 1 = unreacted (a shrinking "
-                                     "particle: radius / initial radius, > 0)",
-                                     required=False),
-    "state.step_hint": ArraySpec("<f8", "(n,)", "s", "the integrator's next internal step "
-                                 "per particle, 0 = none yet (scenes with species only)",
-                                 required=False),
-    "state.N_resize": ArraySpec("<f8", "(n,K)", "kmol", "moles added or removed by radius "
-                                "changes since the previous step (scenes with species only)",
-                                required=False),
-    "state.accuracy_spent": ArraySpec("<f8", "(n,)", "K", "`auto` with `solver.accuracy`: "
-                                      "bound on the error earlier skipping or lumping left "
-                                      "in the particle (0 if absent)", required=False),
-    "state.episode_error": ArraySpec("<f8", "(n,)", "K", "`auto` with `solver.accuracy`: "
-                                     "largest error bound of the particle's current skipped "
-                                     "or lumped episode, -1 = resolved (-1 if absent)",
-                                     required=False),
-    "state.accuracy_used": ArraySpec("<f8", "(n,)", "1", "`auto` in a scene with species "
-                                     "and `solver.accuracy_concentration`: the fraction of "
-                                     "the accuracy targets skipping has used in the particle "
-                                     "(0 if absent)", required=False),
-    "state.skipped_time": ArraySpec("<f8", "(n,)", "s", "`auto` in a scene with species and "
-                                    "`solver.accuracy_concentration`: the time the particle "
-                                    "has been skipped in a row (0 if absent)", required=False),
-    "state.skip_growth": ArraySpec("<f8", "(n,)", "1/s", "`auto` in a scene with species "
-                                   "and `solver.accuracy_concentration`: the growth bound of "
-                                   "the particle's held state, -1 = none (-1 if absent)",
-                                   required=False),
-    "state.skip_signature": ArraySpec("<f8", "(n,)", "", "`auto` in a scene with species and "
-                                      "`solver.accuracy_concentration`: the signature of the "
-                                      "state the growth bound holds for (0 if absent)",
-                                      required=False),
-    "state.skip_radius": ArraySpec("<f8", "(n,)", "m", "`auto` in a scene with species and "
-                                   "`solver.accuracy_concentration`: the radius the growth "
-                                   "bound holds for (0 if absent)", required=False),
-    "state.skip_boost": ArraySpec("<f8", "(n,V)", "1", "`auto` in a scene with species and "
-                                  "`solver.accuracy_concentration`: the factors on the "
-                                  "weights of the state's V variables the growth bound was "
-                                  "computed with (1 if absent)", required=False),
+    **{f"state.{name}": spec for name, spec in _state_specs().items()},
     "integrator.exact_cache": ArraySpec(
         "<f8", "(c,3)", "s, m, W/(m^2 K)",
         "(dt, radius, h) of the exact propagator classes cached, least recently used first",
@@ -348,25 +311,22 @@ def read_checkpoint(path: str | os.PathLike) -> Checkpoint:
         raise fail(f"the stored scene is invalid: {err}") from None
     if scene.grid.nodes != m:
         raise fail(f"header says {m} nodes but the stored scene has {scene.grid.nodes}")
-    chem = scene.chemistry
     gas = len(scene.gas_names)
     expected = {"ids": (n,), "radius": (n,), "time": (n,), "T": (n, m), "Q_surface": (n,),
                 **{_BOUNDARY_PREFIX + b: (n, gas) if b in SPECIES_BOUNDARY_DEFAULTS else (n,)
                    for b in boundary}}
-    for name in ("state.E_resize", "state.accuracy_spent", "state.episode_error",
-                 "state.accuracy_used", "state.skipped_time", "state.skip_growth",
-                 "state.skip_signature", "state.skip_radius"):
-        if name in members:               # absent from files written before they existed
-            expected[name] = (n,)
-    if "state.skip_boost" in members and chem is not None:
-        expected["state.skip_boost"] = (n, len(chem.species) + (scene.material is not None))
-    if chem is not None:
-        expected.update({"state.C": (n, m, len(chem.species)), "state.Q_reaction": (n,),
-                         "state.N_surface": (n, gas), "state.step_hint": (n,),
-                         "state.N_resize": (n, len(chem.species))})
-    if scene.core is not None:
-        expected.update({"state.core_fraction": (n,), "state.Q_reaction": (n,),
-                         "state.N_surface": (n, gas)})
+    try:
+        binding = MODELS[scene.model_name](scene, header["integrator"])
+    except ParscaleError as err:
+        raise fail(f"the stored integrator cannot run the stored scene: {err}") from None
+    sizes = binding.sizes()
+    for name, a in binding.model_arrays().items():     # the family's: required
+        expected[_STATE_PREFIX + name] = (n, *a.shape)
+    for name, a in STATE_DECLARATIONS.items():         # the rest where present (absent
+        key = _STATE_PREFIX + name                     # from older files, or another
+        if key in members and key not in expected and \
+                all(not isinstance(d, str) or d in sizes for d in a.shape):   # integrator's)
+            expected[key] = (n, *a.sized(sizes).shape)
     for name in members:
         known = name in expected or name.startswith(_INTEGRATOR_PREFIX) and name in ARRAYS
         if not known:

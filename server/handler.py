@@ -210,19 +210,7 @@ class RequestHandler:
                     ("conductivity", m.conductivity_law),
                     ("heat_capacity", m.heat_capacity_law)) if law is not None}},
         }
-        summary["model"] = scene.model_name
-        if scene.chemistry is not None:
-            chem = scene.chemistry
-            summary["species"] = list(chem.names)
-            summary["liquid_species"] = list(scene.liquid_names)
-            summary["reactions"] = [r.name for r in chem.network.reactions]
-            summary["evaporation"] = [e.name for e in chem.evaporation.processes]
-        elif scene.core is not None:
-            summary["species"] = [*scene.gas_names, *scene.solid_names]
-            summary["size"] = "shrinking" if scene.core.shrinking else "unchanging"
-        if scene.chemistry is not None or scene.core is not None:
-            summary["gas_species"] = list(scene.gas_names)
-            summary["solid_species"] = list(scene.solid_names)
+        summary.update(system.binding.summary())
         return summary
 
     def _hello(self, request: Request, record: ClientRecord) -> Handled:

@@ -11,16 +11,15 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable, Iterable, Mapping
-from dataclasses import dataclass, field, replace
-from typing import Any
+from dataclasses import replace
 
 import numpy as np
 from parscale.protocol.errors import ErrorCode, ParscaleError
-from parscale.protocol.fields import OUTPUT_FIELDS
+from parscale.protocol.fields import BOUNDARY_FIELDS, OUTPUT_FIELDS
 from parscale.server.bindings import MODELS
 from parscale.server.bindings.base import take
-from parscale.server.integrators import LEDGER_NAMES, StepReport
-from parscale.server.models.species import SPECIES_BOUNDARY_DEFAULTS
+from parscale.server.integrators import LEDGER_NAMES
+from parscale.server.records import AdvanceResult, SystemState
 from parscale.server.scene import NON_NEGATIVE, TEMPERATURES, Scene
 from parscale.server.store import ParticleStore, as_id_array
 from parscale.server.validation import (
@@ -44,81 +43,6 @@ GROUP_MIN_ROWS = 256
 #: rows that change group now and then (or two integrators' labels that differ in a few
 #: rows) cost no sort.
 GROUP_SORT_SLACK = 32
-
-
-@dataclass
-class AdvanceResult:
-    """Outcome of :meth:`ParticleSystem.advance` for the ids given, in their order.
-
-    Attributes
-    ----------
-    ids : ndarray of int64, shape (k,)
-    ok : ndarray of bool, shape (k,)
-        False where the integrator failed; those particles kept their start state and time.
-    outputs : dict of str to ndarray
-        Requested outputs (see :data:`parscale.protocol.fields.OUTPUT_FIELDS`).
-    report : StepReport
-        Integrator report (method, counters, wall time).
-    failed_ids : ndarray of int64
-        The ids not ok.
-    deferred : bool
-        The new state is not computed yet: :meth:`ParticleSystem.finish_step` (which
-        every other method of the system runs first) computes it.
-
-    """
-
-    ids: np.ndarray
-    ok: np.ndarray
-    outputs: dict[str, np.ndarray]
-    report: StepReport
-    failed_ids: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
-    deferred: bool = False
-
-
-@dataclass
-class SystemState:
-    """Everything needed to continue a :class:`ParticleSystem` bit for bit (arrays in row order).
-
-    Attributes
-    ----------
-    ids : ndarray of int64, shape (n,)
-    radius : ndarray, shape (n,)
-        m.
-    time : ndarray, shape (n,)
-        Each particle's own time, s.
-    T : ndarray, shape (n, M)
-        Node temperatures, K, centre first.
-    Q_surface : ndarray, shape (n,)
-        Mean heat flow into each particle over its last step, W.
-    boundary : dict of str to ndarray, shape (n,)
-        Held boundary values, one entry per boundary field of the scene.
-    integrator : str
-        Integrator name in use.
-    integrator_state : dict of str to ndarray
-        What the integrator remembers between steps and bases its choices on:
-        ``exact_cache`` (c, 3) = (dt s, radius m, h W/(m^2 K)) of the cached propagator
-        classes, least recently used first; ``auto_last_keys`` (k, 2) = (radius, h) of
-        the classes ``auto`` saw in its last step. Missing when the integrator has none.
-    counters : dict
-        ``steps``, ``particle_steps``, ``methods`` (dict) and ``integrator_totals`` (dict).
-    extras : dict of str to ndarray
-        ``E_resize`` (n,) J; scenes with species add ``C`` (n, M, K) concentrations in
-        kmol/m^3, ``Q_reaction`` (n,) W and ``N_surface`` (n, G) kmol/s over the last
-        step, ``N_resize`` (n, K) kmol, and ``step_hint`` (n,) s, the integrator's next
-        internal step per particle. Per-gas-species boundary fields have shape (n, G).
-
-    """
-
-    ids: np.ndarray
-    radius: np.ndarray
-    time: np.ndarray
-    T: np.ndarray
-    Q_surface: np.ndarray
-    boundary: dict[str, np.ndarray]
-    integrator: str
-    integrator_state: dict[str, np.ndarray] = field(default_factory=dict)
-    counters: dict[str, Any] = field(default_factory=dict)
-    extras: dict[str, np.ndarray] = field(default_factory=dict)
 
 
 class ParticleSystem:
@@ -241,7 +165,7 @@ class ParticleSystem:
                 raise ParscaleError(ErrorCode.UNKNOWN_FIELD,
                                     f"not a boundary field of this {self.scene.boundary.kind!r} "
                                     f"scene; accepted: {', '.join(accepted)}", name)
-            if name in SPECIES_BOUNDARY_DEFAULTS:
+            if BOUNDARY_FIELDS[name].shape == "n,G":
                 values[name] = per_gas_species(name, value, ids, self.scene.gas_names)
                 continue
             arr = per_particle(name, value, ids.size, ids)

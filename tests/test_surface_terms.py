@@ -10,7 +10,6 @@ the stored energy by exactly ``Q_test dt``.
 import numpy as np
 import pytest
 from parscale.protocol import fields
-from parscale.server import scene as scene_module
 from parscale.server.models import heat
 from parscale.server.models.heat import HeatConduction
 from parscale.server.models.material import STEFAN_BOLTZMANN
@@ -120,10 +119,8 @@ def q_test(monkeypatch):
     """A made-up boundary heat flow ``Q_test``: one field-table line (its default 0 W)."""
     field = fields.Field("Q_test", "W", "n", "a made-up heat flow, + into the particle",
                          role="heat_flow", surfaces=("flux",))
-    table = {**fields.BOUNDARY_FIELDS, field.name: field}
-    flows = tuple(f.name for f in table.values() if f.role == "heat_flow")
-    for module in (fields, scene_module):
-        monkeypatch.setattr(module, "BOUNDARY_FIELDS", table)
+    monkeypatch.setitem(fields.BOUNDARY_FIELDS, field.name, field)    # the one table line
+    flows = tuple(f.name for f in fields.BOUNDARY_FIELDS.values() if f.role == "heat_flow")
     for module in (fields, heat):      # (derived from the table as the modules load)
         monkeypatch.setattr(module, "HEAT_FLOWS", flows)
     return field.name

@@ -17,7 +17,7 @@ from typing import ClassVar
 import numpy as np
 from parscale.protocol.errors import ErrorCode, ParscaleError
 from parscale.server.integrators import BatchIntegrator, StepReport, resolve
-from parscale.server.models.state import StateArray
+from parscale.server.models.state import StateArray, sized
 from parscale.server.scene import Scene
 from parscale.server.store import ParticleStore
 
@@ -25,6 +25,14 @@ from parscale.server.store import ParticleStore
 COMMON_ARRAYS = {
     "E_resize": StateArray((), 0.0, "J", "energy added (+) or removed (-) by radius changes "
                            "since the particle's previous step", per_step=True),
+}
+#: Arrays of the families with reactions (the porous model and the shrinking core).
+REACTION_ARRAYS = {
+    "Q_reaction": StateArray((), 0.0, "W", "mean reaction heat over the last step",
+                             scenes="scenes with species or a shrinking core"),
+    "N_surface": StateArray(("G",), 0.0, "kmol/s", "mean molar inflow of each gas species "
+                            "over the last step",
+                            scenes="scenes with species or a shrinking core"),
 }
 
 #: An output getter: ``(store, rows, sel) -> array`` in the order of ``rows``.
@@ -52,6 +60,8 @@ class ModelBinding(ABC):
     name: ClassVar[str]
     #: outputs of :data:`~parscale.protocol.fields.OUTPUT_FIELDS` this family lacks
     missing_outputs: ClassVar[tuple[str, ...]] = ()
+    #: the family's own per-particle arrays (shapes with the scene's sizes as letters)
+    ARRAYS: ClassVar[dict[str, StateArray]] = {}
 
     def __init__(self, scene: Scene, integrator: str) -> None:
         self.scene = scene
@@ -74,8 +84,13 @@ class ModelBinding(ABC):
         return {**COMMON_ARRAYS, **self.model_arrays(), **self.integrator.ledger_arrays()}
 
     def model_arrays(self) -> dict[str, StateArray]:
-        """The family's own arrays (see :meth:`state_arrays`)."""
-        return {}
+        """The family's own arrays (:attr:`ARRAYS`) with this scene's sizes."""
+        return sized(self.ARRAYS, self.sizes())
+
+    def sizes(self) -> dict[str, int]:
+        """The scene's sizes the letters of array shapes stand for."""
+        scene = self.scene
+        return {"M": scene.grid.nodes, "G": len(scene.gas_names)}
 
     def boundary_defaults(self) -> dict[str, float | np.ndarray]:
         """Default of every held boundary field."""

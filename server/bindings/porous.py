@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 from parscale.protocol.errors import ErrorCode, ParscaleError
-from parscale.server.bindings.base import Getter, ModelBinding, take
+from parscale.server.bindings.base import REACTION_ARRAYS, Getter, ModelBinding, take
 from parscale.server.integrators import BatchIntegrator, StepContext, StepReport
 from parscale.server.models.porous import PorousParticle
 from parscale.server.models.species import SPECIES_BOUNDARY_DEFAULTS
@@ -17,6 +17,18 @@ class PorousBinding(ModelBinding):
     """The resolved porous-particle model (``[species]`` tables)."""
 
     name = "porous"
+    ARRAYS = {
+        "C": StateArray(("M", "K"), 0.0, "kmol/m^3", "the species state at every node: "
+                        "concentrations, gas per m^3 of pore gas; in scenes with a liquid, "
+                        "gas as amounts per m^3 of particle (eps_g c); solid and liquid per "
+                        "m^3 of particle", scenes="scenes with species"),
+        **REACTION_ARRAYS,
+        "step_hint": StateArray((), 0.0, "s", "the integrator's next internal step (0: none "
+                                "yet)", scenes="scenes with species"),
+        "N_resize": StateArray(("K",), 0.0, "kmol", "moles added (+) or removed (-) by radius "
+                               "changes since the previous step", per_step=True,
+                               scenes="scenes with species"),
+    }
 
     def make_integrator(self, cls: type[BatchIntegrator]) -> BatchIntegrator:
         scene = self.scene
@@ -27,21 +39,8 @@ class PorousBinding(ModelBinding):
             self.missing_outputs = ("energy", "E_resize")
         return cls(self.model, scene.solver)
 
-    def model_arrays(self) -> dict[str, StateArray]:
-        m, k = self.scene.grid.nodes, self.model.n_species
-        g = len(self.scene.chemistry.gas)
-        return {
-            "C": StateArray((m, k), 0.0, "kmol/m^3", "amounts per node and species (gas per "
-                            "m^3 of particle in wet scenes, else per m^3 of pore gas; solid "
-                            "and liquid per m^3 of particle)"),
-            "Q_reaction": StateArray((), 0.0, "W", "mean reaction heat over the last step"),
-            "N_surface": StateArray((g,), 0.0, "kmol/s", "mean molar inflow of each gas "
-                                    "species over the last step"),
-            "step_hint": StateArray((), 0.0, "s", "the integrator's next internal step "
-                                    "(0: none yet)"),
-            "N_resize": StateArray((k,), 0.0, "kmol", "moles added (+) or removed (-) by "
-                                   "radius changes since the previous step", per_step=True),
-        }
+    def sizes(self) -> dict[str, int]:
+        return {**super().sizes(), "K": self.model.n_species, "V": self.model.n_vars}
 
     def boundary_defaults(self) -> dict:
         defaults = super().boundary_defaults()
@@ -161,6 +160,14 @@ class PorousBinding(ModelBinding):
 
     def energy(self, store: ParticleStore, sel: slice | np.ndarray) -> np.ndarray:
         return self.model.energy(store.T[sel], store.radius[sel], store.extra("C")[sel])
+
+    def summary(self) -> dict:
+        scene, chem = self.scene, self.scene.chemistry
+        return {"model": self.name, "species": list(chem.names),
+                "liquid_species": list(scene.liquid_names),
+                "reactions": [r.name for r in chem.network.reactions],
+                "evaporation": [e.name for e in chem.evaporation.processes],
+                "gas_species": list(scene.gas_names), "solid_species": list(scene.solid_names)}
 
     def check_restored(self, store: ParticleStore) -> None:
         model = self.model

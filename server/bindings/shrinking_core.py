@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 from parscale.protocol.errors import ErrorCode, ParscaleError
-from parscale.server.bindings.base import Getter, ModelBinding, take
+from parscale.server.bindings.base import REACTION_ARRAYS, Getter, ModelBinding, take
 from parscale.server.bindings.heat import HeatSteps
 from parscale.server.integrators import (
     BatchIntegrator,
@@ -27,6 +27,12 @@ class ShrinkingCoreBinding(ModelBinding):
     """
 
     name = "shrinking_core"
+    ARRAYS = {
+        "core_fraction": StateArray((), 1.0, "1", "core radius / particle radius, 1 = "
+                                    "unreacted (a shrinking particle: radius / initial "
+                                    "radius, > 0)", scenes="shrinking-core scenes"),
+        **REACTION_ARRAYS,
+    }
 
     def make_integrator(self, cls: type[BatchIntegrator]) -> BatchIntegrator:
         scene = self.scene
@@ -47,15 +53,6 @@ class ShrinkingCoreBinding(ModelBinding):
             self.heat.integrator = integrator
         else:
             self.core_stepper = integrator
-
-    def model_arrays(self) -> dict[str, StateArray]:
-        g = len(self.scene.gas_names)
-        return {
-            "core_fraction": StateArray((), 1.0, "1", "core radius over particle radius"),
-            "Q_reaction": StateArray((), 0.0, "W", "mean reaction heat over the last step"),
-            "N_surface": StateArray((g,), 0.0, "kmol/s", "mean molar inflow of each gas "
-                                    "species over the last step"),
-        }
 
     def boundary_defaults(self) -> dict:
         return {**super().boundary_defaults(),
@@ -150,6 +147,12 @@ class ShrinkingCoreBinding(ModelBinding):
 
     def energy(self, store: ParticleStore, sel: slice | np.ndarray) -> np.ndarray:
         return self.heat.model.energy(store.T[sel], store.radius[sel])
+
+    def summary(self) -> dict:
+        scene = self.scene
+        return {"model": self.name, "species": [*scene.gas_names, *scene.solid_names],
+                "size": "shrinking" if self.core.shrinking else "unchanging",
+                "gas_species": list(scene.gas_names), "solid_species": list(scene.solid_names)}
 
     def check_restored(self, store: ParticleStore) -> None:
         if not self.core.valid_rows(store.extra("core_fraction")).all():

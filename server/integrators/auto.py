@@ -17,7 +17,7 @@ exact path (the exact step of a cached class costs less than the look alone).
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from parscale.protocol.errors import ErrorCode, ParscaleError
@@ -71,6 +71,8 @@ ACCURACY_LEDGER = {
     "episode_error": StateArray((), -1.0, "K", "largest per-step error bound of the current "
                                 "skipped or lumped episode (-1: resolved)"),
 }
+ACCURACY_LEDGER = {k: replace(v, scenes="`auto` with `solver.accuracy` in heat scenes")
+                   for k, v in ACCURACY_LEDGER.items()}
 
 
 def node_spread(T: np.ndarray, rows: slice | np.ndarray) -> np.ndarray:

@@ -48,7 +48,7 @@ import numpy as np
 from parscale.server.integrators.base import BatchIntegrator, StepContext, StepResult
 from parscale.server.integrators.common import SubBatches
 from parscale.server.integrators.rosenbrock import RosenbrockIntegrator
-from parscale.server.models.state import StateArray
+from parscale.server.models.state import StateArray, sized
 from parscale.server.validation import row_block
 
 #: The skipped time in a row times the growth bound stays below this.
@@ -74,6 +74,8 @@ SKIP_LEDGER = {
     "skip_boost": StateArray(("V",), 1.0, "1", "factors on the variables' weights the "
                              "growth bound was computed with, one per variable of a node"),
 }
+SKIP_LEDGER = {k: replace(v, scenes="`auto` in a scene with species and "
+                          "`solver.accuracy_concentration`") for k, v in SKIP_LEDGER.items()}
 
 
 def cross_sums(size: np.ndarray, w: np.ndarray) -> np.ndarray:
@@ -173,8 +175,7 @@ class PorousAuto(BatchIntegrator):
 
     def ledger_arrays(self) -> dict[str, StateArray]:
         """:data:`SKIP_LEDGER`, ``skip_boost`` with this model's variables per node."""
-        return {k: replace(v, shape=(self.model.n_vars,)) if v.shape == ("V",) else v
-                for k, v in SKIP_LEDGER.items()}
+        return sized(SKIP_LEDGER, {"V": self.model.n_vars})
 
     def _step(self, T: np.ndarray, radius: np.ndarray, bc, dt: float,
               ctx: StepContext) -> StepResult:
