@@ -1,17 +1,24 @@
 """The whole benchmark suite in one command, and one index report.
 
-Runs every benchmark script of this folder in its own process (one after another: the
+Runs every benchmark script of :data:`SUITE` in its own process (one after another: the
 machine has two cores and each script measures cost per core), each writing its own
 report, plots and raw numbers under ``OUT/<name>/``, then writes ``OUT/report.md`` and
 ``OUT/verdicts.json``: the machine, how long each script took, whether it finished, and
-every verdict (target, value, limit, pass) read from the scripts' ``results.json``, with
-links. The exit status is non-zero if a script failed, wrote no results.json, or any
-verdict failed.
+every verdict (target, value, limit, sense, pass) read from the scripts' ``results.json``,
+with links.
 
-    python -m bench.run_all [--quick] [--out DIR] [--only NAME ...]
+The contract: a script of the suite writes ``OUT/<name>/results.json`` with a non-empty
+``verdicts`` list of ``{"target", "value", "limit", "sense", "pass"}``
+(``bench._common.make_verdict``). The exit status is non-zero if a script exited non-zero,
+wrote no results.json, wrote no verdicts or a malformed one, or any verdict failed. A
+*probe* (:data:`PROBES`) measures a design decision rather than parscale: it is listed
+here, not run by the suite and not required to write verdicts.
+
+    python -m bench.run_all [--quick] [--out DIR] [--only NAME ...] [--collect]
 
 ``--quick`` passes ``--quick`` to every script (the whole suite then takes a few
-minutes; the full suite about half an hour on a quiet 2-core machine).
+minutes; the full suite about half an hour on a quiet 2-core machine). ``--collect`` runs
+nothing and judges the results already in ``OUT`` (say of scripts run one by one).
 """
 
 from __future__ import annotations
@@ -44,13 +51,78 @@ SUITE = {
     "load": ("bench_load.py", "many clients against one server: throughput, exactly-once"),
 }
 
+#: name -> (script, what it measures): not run by the suite, no verdicts required.
+PROBES = {
+    "compiled": ("probe_compiled.py", "what a compiled kernel would buy the exact heat step "
+                 "and the block Thomas solve (a design decision, not a parscale target)"),
+}
 
-def verdicts(results: Path) -> list[dict] | None:
-    """The ``verdicts`` list of a script's results.json (None: no file or no list)."""
+#: The keys every verdict carries.
+VERDICT_KEYS = ("target", "value", "limit", "sense", "pass")
+
+
+def verdicts(results: Path) -> tuple[list[dict], str | None]:
+    """The verdicts of a script's results.json and what breaks the contract, if anything."""
     if not results.is_file():
-        return None
-    found = json.loads(results.read_text(encoding="utf-8")).get("verdicts")
-    return None if found is None else list(found)
+        return [], "no results.json"
+    try:
+        found = json.loads(results.read_text(encoding="utf-8")).get("verdicts")
+    except (OSError, ValueError, AttributeError) as exc:
+        return [], f"unreadable results.json: {exc}"
+    if not isinstance(found, list) or not found:
+        return [], "no verdicts in results.json"
+    bad = [i for i, v in enumerate(found)
+           if not isinstance(v, dict) or any(k not in v for k in VERDICT_KEYS)]
+    if bad:
+        return [], f"verdicts {bad} lack one of {', '.join(VERDICT_KEYS)}"
+    return list(found), None
+
+
+def run_script(name: str, out: Path, quick: bool) -> int:
+    """Run the suite's script ``name`` into ``out`` in a child process; its exit status."""
+    cmd = module_command(f"bench.{Path(SUITE[name][0]).stem}", "--out", str(out))
+    if quick:
+        cmd.append("--quick")
+    print(f"{name}: {' '.join(cmd[1:])}", flush=True)
+    return subprocess.call(cmd, cwd=ROOT)
+
+
+def write_index(out: Path, rows: list[tuple], command: str, total: float) -> int:
+    """``report.md`` and ``verdicts.json`` of ``rows``; the exit status (0: all pass).
+
+    A row is ``(name, what, exit status or None if not run, seconds, verdicts, problem)``.
+    """
+    lines = ["# parscale benchmark suite", "", f"`{command}`, {total:.0f} s in all.", "",
+             "## Machine", ""]
+    lines += [f"- {k}: {v}" for k, v in machine_info().items()]
+    lines += ["", "## Scripts", "", "| script | measures | exit | seconds | verdicts | "
+              "report |", "| :--- | :--- | ---: | ---: | ---: | :--- |"]
+    for name, what, rc, seconds, found, problem in rows:
+        count = problem or f"{sum(bool(v['pass']) for v in found)}/{len(found)} pass"
+        lines.append(f"| {name} | {what} | {'-' if rc is None else rc} | "
+                     f"{'-' if seconds is None else f'{seconds:.0f}'} | {count} | "
+                     f"[{name}/report.md]({name}/report.md) |")
+    lines += ["", "Probes (not run by the suite, no verdicts required): "
+              + "; ".join(f"`{name}`: `python -m bench.{Path(script).stem}`, {what}"
+                          for name, (script, what) in PROBES.items()) + ".", "",
+              "## Verdicts against the targets", ""]
+    for name, _, rc, _, found, problem in rows:
+        lines += [f"### {name}", ""]
+        if rc:
+            lines.append(f"- the script failed (exit {rc}): see its output above")
+        if problem:
+            lines.append(f"- {problem}")
+        lines += [f"- {verdict_line(v)}" for v in found]
+        lines.append("")
+    (out / "report.md").write_text("\n".join(lines) + "\n", encoding="utf-8")
+    collected = [{"script": row[0], **v} for row in rows for v in row[4]]
+    (out / "verdicts.json").write_text(json.dumps(collected, indent=1), encoding="utf-8")
+    failed = [f"{v['script']}: {v['target']}" for v in collected if not v["pass"]]
+    broken = [row[0] for row in rows if row[2] or row[5]]
+    print(f"report: {out / 'report.md'}; {len(collected) - len(failed)} of {len(collected)} "
+          "verdicts pass" + (f"; broken: {', '.join(broken)}" if broken else "")
+          + "".join(f"\n  FAIL {f}" for f in failed))
+    return 0 if not failed and not broken else 1
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -62,53 +134,27 @@ def main(argv: list[str] | None = None) -> int:
                         help="output folder (default bench/out)")
     parser.add_argument("--only", nargs="+", choices=list(SUITE), metavar="NAME",
                         help=f"run only these ({', '.join(SUITE)})")
+    parser.add_argument("--collect", action="store_true",
+                        help="run nothing: judge the results already in DIR")
     args = parser.parse_args(argv)
     names = args.only or list(SUITE)
     args.out.mkdir(parents=True, exist_ok=True)
     rows = []
     start = time.perf_counter()
     for i, name in enumerate(names, 1):
-        script, what = SUITE[name]
         out = args.out / name
-        cmd = module_command(f"bench.{Path(script).stem}", "--out", str(out))
-        if args.quick:
-            cmd.append("--quick")
-        (out / "results.json").unlink(missing_ok=True)  # no stale verdicts if it crashes
-        print(f"[{i}/{len(names)}] {name}: {' '.join(cmd[1:])}", flush=True)
-        t0 = time.perf_counter()
-        rc = subprocess.call(cmd, cwd=ROOT)
-        seconds = time.perf_counter() - t0
-        print(f"[{i}/{len(names)}] {name}: exit {rc} after {seconds:.0f} s", flush=True)
-        rows.append((name, what, rc, seconds, verdicts(out / "results.json")))
-    total = time.perf_counter() - start
-    lines = ["# parscale benchmark suite", "",
-             f"`python -m bench.run_all{' --quick' if args.quick else ''}`, "
-             f"{total:.0f} s in all.", "", "## Machine", ""]
-    lines += [f"- {k}: {v}" for k, v in machine_info().items()]
-    lines += ["", "## Scripts", "", "| script | measures | exit | seconds | verdicts | "
-              "report |", "| :--- | :--- | ---: | ---: | ---: | :--- |"]
-    for name, what, rc, seconds, found in rows:
-        count = "-" if found is None else f"{sum(v['pass'] for v in found)}/{len(found)} pass"
-        lines.append(f"| {name} | {what} | {rc} | {seconds:.0f} | {count} | "
-                     f"[{name}/report.md]({name}/report.md) |")
-    lines += ["", "## Verdicts against the targets", ""]
-    for name, _, rc, _, found in rows:
-        lines += [f"### {name}", ""]
-        if rc != 0:
-            lines.append(f"- the script failed (exit {rc}): see its output above")
-        if found is None:
-            lines.append("- no verdicts in results.json")
-        lines += [f"- {verdict_line(v)}" for v in found or []]
-        lines.append("")
-    (args.out / "report.md").write_text("\n".join(lines) + "\n", encoding="utf-8")
-    collected = [{"script": name, **v} for name, _, _, _, found in rows for v in found or []]
-    (args.out / "verdicts.json").write_text(json.dumps(collected, indent=1), encoding="utf-8")
-    failed = [v for v in collected if not v["pass"]]
-    broken = [name for name, _, rc, _, found in rows if rc != 0 or found is None]
-    print(f"report: {args.out / 'report.md'}; {len(collected) - len(failed)} of "
-          f"{len(collected)} verdicts pass" + (f"; failed: {', '.join(broken)}" if broken
-                                               else ""))
-    return 0 if not failed and not broken else 1
+        rc = seconds = None
+        if not args.collect:
+            (out / "results.json").unlink(missing_ok=True)  # no stale verdicts if it crashes
+            print(f"[{i}/{len(names)}] ", end="")
+            t0 = time.perf_counter()
+            rc = run_script(name, out, args.quick)
+            seconds = time.perf_counter() - t0
+            print(f"[{i}/{len(names)}] {name}: exit {rc} after {seconds:.0f} s", flush=True)
+        rows.append((name, SUITE[name][1], rc, seconds, *verdicts(out / "results.json")))
+    command = "python -m bench.run_all" + "".join(
+        f" {flag}" for flag, on in (("--quick", args.quick), ("--collect", args.collect)) if on)
+    return write_index(args.out, rows, command, time.perf_counter() - start)
 
 
 if __name__ == "__main__":
