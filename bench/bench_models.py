@@ -48,9 +48,12 @@ from bench._common import (
     format_time,
     limit_threads,
     machine_info,
+    make_verdict,
     markdown_table,
     summary,
     time_repeats,
+    verdict_line,
+    write_results,
 )
 
 HERE = Path(__file__).resolve().parent
@@ -69,6 +72,15 @@ HEAT = {"material": {"density": 1500.0, "heat_capacity": 1000.0, "conductivity":
         "boundary": {"T_fluid": 900.0, "h_fluid": 100.0}}
 ENTHALPY = -1e6
 SCALING_SCENE = {"phi": 30.0, "nodes": 20, "rtol": 1e-6}    # resolved scene of the scaling
+#: Verdict limits. The grid is second order in space (docs/models.md): the max |X - X_ref|
+#: over the run must fall at order >= 1.5 from the ladder's coarsest M to its finest (half
+#: an order below 2 for the kinks in X(t) where a node's solid runs out). The shrinking
+#: core's difference from the resolved model falls like 1/phi^2 (the test's claim): order
+#: >= 1.5 from phi = 30 to 100. The rtols must agree to the looser one at every coupling
+#: time (the time error is far below the grid's). PCHIP's t(X) must err by < 1e-6 s, ten
+#: times below the smallest time error measured (~1e-5 s). The shrinking core must be at
+#: least an order of magnitude cheaper than the resolved model it replaces.
+MIN_GRID_ORDER, MIN_PHI_ORDER, MAX_INTERPOLATION_S, MIN_SPEEDUP = 1.5, 1.5, 1e-6, 10.0
 
 FULL = dict(phis=(30.0, 100.0), nodes=(10, 20, 40, 80), rtols=(1e-4, 1e-6), ref_nodes=160,
             ref_rtol=1e-8, ns=(1, 10, 100, 1_000, 10_000, 100_000), resolved_max_n=10_000,
@@ -615,13 +627,65 @@ def write_report(args, cfg: dict, wp: dict, rows: list[dict], clock: Clock) -> s
         "## Machine", "```json\n" + json.dumps(machine_info(("numpy", "scipy", "matplotlib"),
                                                             ROOT), indent=1) + "\n```",
     ]
+    found = models_verdicts(wp, rat)
+    sections[2:2] = ["## Verdicts", "Every accuracy verdict is against the reference of this "
+                     "run, every speed verdict a ratio of two scenes measured in this run.",
+                     "\n".join(f"- {verdict_line(v)}" for v in found)]
     report = "\n\n".join(sections) + "\n"
     (args.out / "report.md").write_text(report)
-    (args.out / "results.json").write_text(json.dumps(
-        {"config": cfg, "quick": args.quick, "work_precision": {str(k): v for k, v in wp.items()},
-         "scaling": rows, "ratios": rat}, indent=1,
-        default=lambda o: o.tolist() if isinstance(o, np.ndarray) else float(o)))
+    write_results(args.out / "results.json",
+                  {"config": cfg, "quick": args.quick, "mode": "quick" if args.quick else "full",
+                   "work_precision": {str(k): v for k, v in wp.items()}, "scaling": rows,
+                   "ratios": rat}, found,
+                  default=lambda o: o.tolist() if isinstance(o, np.ndarray) else float(o))
     return report
+
+
+def _order(coarse: float, fine: float, ratio: float) -> float:
+    """Observed order of an error falling from ``coarse`` to ``fine`` over a ``ratio``."""
+    return math.log(coarse / fine) / math.log(ratio) if coarse > 0 and fine > 0 else math.nan
+
+
+def models_verdicts(wp: dict, rat: list[dict]) -> list[dict]:
+    """Machine-readable verdicts: accuracy against this run's reference (failed steps, grid
+    order, rtol agreement at every coupling time, the t(X) interpolation, the 1/phi^2 law)
+    and the same-run ratio resolved / shrinking core at every N."""
+    out = []
+    for phi, entry in wp.items():
+        res = [r for r in entry["rows"] if r["model"] == "resolved"]
+        failed = sum(r["failed"] for r in entry["rows"]) + entry["reference"]["failed"]
+        out.append(make_verdict(f"phi = {phi:g}: failed coupling steps, every accuracy run "
+                                "and the reference", failed, 0))
+        lo, hi = min(r["nodes"] for r in res), max(r["nodes"] for r in res)
+        for rtol in sorted({r["rtol"] for r in res}):
+            e = {r["nodes"]: r["max_dX"] for r in res if r["rtol"] == rtol}
+            out.append(make_verdict(
+                f"phi = {phi:g}, rtol {rtol:g}: observed grid order of max |X - X_ref| over "
+                f"every coupling step, M = {lo} -> {hi}", _order(e[lo], e[hi], hi / lo),
+                MIN_GRID_ORDER, ">=", reference=f"resolved M = {entry['reference']['nodes']}, "
+                f"rtol {entry['reference']['rtol']:g}, same run"))
+        loose = max(r["rtol"] for r in res)
+        dX = max(float(np.abs(a["X"] - b["X"]).max()) for a in res for b in res
+                 if a["nodes"] == b["nodes"] and a["rtol"] != b["rtol"])
+        out.append(make_verdict(f"phi = {phi:g}: max |X(rtol a) - X(rtol b)| over every "
+                                "coupling step and M", dX, loose))
+        out.append(make_verdict(f"phi = {phi:g}: error of t(X) interpolated from the coupling "
+                                "outputs (shrinking core against Levenspiel's closed form)",
+                                entry["interpolation_error_s"], MAX_INTERPOLATION_S, unit="s"))
+    phis = sorted(wp)
+    if len(phis) > 1:
+        core = [next(r for r in wp[p]["rows"] if r["model"] == "shrinking_core") for p in phis]
+        out.append(make_verdict(
+            f"shrinking core against the resolved reference: observed order in phi of max "
+            f"|X - X_ref|, phi = {phis[0]:g} -> {phis[-1]:g}",
+            _order(core[0]["max_dX"], core[-1]["max_dX"], phis[-1] / phis[0]), MIN_PHI_ORDER,
+            ">="))
+    for r in rat:
+        for key in ("resolved / shrinking core", "resolved / shrinking core + heat"):
+            out.append(make_verdict(f"{key}, CPU per particle-step (medians, changing data), "
+                                    f"N = {r['n']:g}", r[key], MIN_SPEEDUP, ">=",
+                                    baseline="both measured in this run"))
+    return out
 
 
 def main(argv=None) -> int:
