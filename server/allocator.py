@@ -4,14 +4,11 @@ A step allocates its temporaries afresh: numpy arrays of N x M values, megabytes
 N = 1e4. With glibc's defaults, blocks above 128 kB (the threshold then adapts upwards,
 and the heap's free top goes back to the kernel beyond twice that) are mapped for each
 allocation and unmapped when freed, so the next step faults every page in again and the
-kernel zeroes it. On the virtual machines the benchmarks run on, a fault costs ~3 us per
-4 kB page: the reactive target scene at N = 1e4, run in a fresh process, took 1.4 million
-faults and 4.4 s of system time in 38 s, and 23.6 against 17.5 us per particle-step with
-freed memory kept (same commit, back to back). Once glibc's threshold has adapted to the
-step's sizes (a second run in the same process) the defaults fault far less, and kept
-memory gains little there: 0.89-1.03x in three same-run comparisons. Where the sizes
-keep the defaults faulting every step, it stays: the exact heat step at N = 1e5 costs
-0.77x (81 against 106 ns). The heap stays at its peak size, which the next step reuses.
+kernel zeroes it. Keeping freed memory removes those faults; the gain is largest in a
+fresh process and where a step's sizes keep glibc's adaptive threshold faulting
+(``bench/bench_stiff.py`` and ``bench/bench_heat.py`` measure it against glibc's defaults
+in a child process, same run). The heap stays at its peak size, which the next step
+reuses.
 
 :func:`retain_freed_memory` is process-wide: the ``parscale`` command calls it before it
 runs anything (``PARSCALE_RETAIN_MEMORY=0`` keeps glibc's defaults), the benchmarks

@@ -45,9 +45,8 @@ def check_unique(ids: np.ndarray, field: str = "ids") -> None:
 LOOKUP_CACHE_MIN = 64
 #: Row capacities that are multiples of this are padded by ``CAPACITY_PAD`` rows: the
 #: node-major state's column stride would be a multiple of 2 or 4 KiB, so the rows of a
-#: propagator product would share cache sets (products at N = 1e4, M = 20, per particle:
-#: 39-52 ns for capacities 10240, 16384, 32768 (4 KiB), 35-39 ns for 10496, 18688 (2 KiB),
-#: 30-32 ns for 10000, 10560, 16448, 20000). Doubling from 64, as a store filled by many
+#: propagator product would share cache sets and the product slows down (the exact step's
+#: scaling rows in ``bench/bench_heat.py``). Doubling from 64, as a store filled by many
 #: small adds does, hits them all.
 ALIASING_ROWS = 256
 CAPACITY_PAD = 64

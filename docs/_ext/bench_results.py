@@ -28,21 +28,27 @@ RESULT_DIRS = (ROOT / "docs" / "performance", BENCH / "out")
 
 
 def suite() -> dict[str, tuple[str, str]]:
-    """``name -> (script, what it measures)`` from ``bench/run_all.py``, else the scripts."""
-    out: dict[str, tuple[str, str]] = {}
+    """``name -> (script, what it measures)`` from ``bench/run_all.py``, else the scripts.
+
+    The probes ``run_all.py`` lists (``PROBES``: design measurements, no verdicts) are
+    left out.
+    """
+    tables: dict[str, dict[str, tuple[str, str]]] = {"SUITE": {}, "PROBES": {}}
     run_all = BENCH / "run_all.py"
     if run_all.exists():
         for node in ast.parse(run_all.read_text()).body:
             target = node.targets[0] if isinstance(node, ast.Assign) and node.targets else \
                 getattr(node, "target", None)
-            if isinstance(target, ast.Name) and target.id == "SUITE" and node.value:
+            if isinstance(target, ast.Name) and target.id in tables and node.value:
                 try:
-                    out = {k: tuple(v) for k, v in ast.literal_eval(node.value).items()}
+                    tables[target.id] = {k: tuple(v)
+                                         for k, v in ast.literal_eval(node.value).items()}
                 except ValueError:
-                    out = {}
+                    pass
+    out = tables["SUITE"]
+    known = {s for s, _ in (*out.values(), *tables["PROBES"].values())}
     for script in sorted(BENCH.glob("*.py")):
-        if script.stem.startswith(("bench_", "probe_")) and \
-                script.name not in {s for s, _ in out.values()}:
+        if script.stem.startswith("bench_") and script.name not in known:
             out[script.stem.removeprefix("bench_")] = (script.name, "")
     return out
 

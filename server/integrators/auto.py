@@ -3,13 +3,13 @@
 Linear scenes use the exact propagator unless a step needs so many propagator
 classes (radius, h) that are not cached yet that building them would cost more
 than integrating (h set per particle and changing every step, say); then ``ros2``
-and batch CVODE as in nonlinear scenes (ros2: 2.0 us per particle-step at N = 2e3
-against CVODE's 12 us, and closer to the exact solution).
+and batch CVODE as in nonlinear scenes (ros2 costs a fraction of CVODE there and is
+closer to the exact solution: ``bench/bench_heat.py``).
 Cached classes are reused in later steps, so a few new classes per step are always
 worth building. Nonlinear scenes (radiation, temperature laws) use ``ros2``, which
 with data changing every step costs a fraction of batch CVODE
 (``bench/bench_nonlinear.py``). With ``solver.accuracy`` particles are also skipped
-or lumped (see :meth:`AutoIntegrator.advance`) wherever that is cheaper than resolving
+or lumped (see :meth:`HeatAuto._step`) wherever that is cheaper than resolving
 them: always in nonlinear scenes, and in linear ones in the steps that cannot take the
 exact path (the exact step of a cached class costs less than the look alone).
 """
@@ -48,19 +48,19 @@ CLASS_BUILD_COST = 64.0
 FREE_CLASSES = 16
 #: ros2 internal steps per particle-step above which batch CVODE (higher order) is
 #: cheaper: one ros2 step costs about a tenth of a cold CVODE particle-step
-#: (bench_nonlinear, N = 1e4: 2.3 us against 21 us).
+#: (``bench/bench_nonlinear.py`` measures both).
 ROS2_MAX_STEPS = 8.0
 #: After ros2 took more steps than that, CVODE runs this many steps before ros2 again.
 ROS2_RETRY = 32
 #: Coupling steps longer than this many diffusion times of the smallest particle go to CVODE.
 ROS2_MAX_DIFFUSION_TIMES = 8.0
-# The cost of a particle-step, ns at N = 1e4 (bench_skip, bench_heat): the exact step of a
-# cached class ~55, the look for particles to skip or lump plus the lumped step 80-100,
-# ros2 and CVODE 1000-5000. So with an accuracy target a linear scene looks only when the
+# The cost of a particle-step (bench/bench_skip.py, bench/bench_heat.py): the exact step of
+# a cached class costs less than the look for particles to skip or lump, and both far
+# less than ros2 or CVODE. So with an accuracy target a linear scene looks only when the
 # exact path is not available (many new classes: h per particle changing every step),
 # and a nonlinear one always.
 
-#: What ``auto_choice`` (``AutoIntegrator._state``) holds at each index.
+#: What ``auto_choice`` (``HeatAuto._state``) holds at each index.
 ROS2_STEPS, CVODE_STREAK, ROS2_WAIT, CHEAP_FRACTION, SINCE_LOOK = range(5)
 
 

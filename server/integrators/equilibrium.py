@@ -21,7 +21,7 @@ gas, solids and liquids per m^3 of particle):
   that drives others without being driven back (the solid of a burnt-out particle, which
   only decays) is weighted up (:func:`one_way_boosts`) where that lowers the bound; the
   drift ``d`` and the ledger then use the same weights. The bound of a held state is kept
-  (see :meth:`EquilibriumSkipIntegrator._plan`); a new one starts a new run.
+  (see :meth:`PorousAuto._plan`); a new one starts a new run.
 * **ledger**: ``accuracy_used`` (per particle, a fraction of the targets) adds
   :data:`DRIFT_MARGIN` ``d dt`` for every skipped step and is never refunded; a step is
   skipped only if it stays at most 1. ``skipped_time`` (s) is the time skipped in a row;

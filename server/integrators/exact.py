@@ -42,13 +42,9 @@ SIDE_COLUMNS = ("Q_mean", "T_mean")
 #: A step of the whole store goes from its state into a second buffer (no copy of the
 #: start state, one product for state and side rows) while the rows it reads and writes
 #: in both take at most this many bytes; beyond, they stream from memory and the chunked
-#: product in place wins.
-#: Products alone at M = 20: 39 against 60 ns per particle-step at N = 1e4 and 5e4,
-#: 70 against 61 at 1e5 (the crossing lies between 5e4 and 7e4).
+#: product in place wins (the crossing: ``bench/bench_heat.py``'s scaling rows).
 SWAP_MAX_BYTES = 16 * 2**20
-#: Particles per product: a chunk's work array stays in the core's cache (2 MB of L2
-#: here: the products alone take 0.8x at N = 1e4 and 0.5x at N = 1e5 the time of one
-#: product over the batch; whole steps 0.66x at N = 1e5, the same within noise at 1e4).
+#: Particles per product: a chunk's work array stays in the core's cache.
 CHUNK = 2048
 #: The reply-first step (:meth:`ExactIntegrator.advance_buffers` with ``defer``) is taken
 #: for batches of at most this many propagator classes (one check per class).
@@ -113,7 +109,7 @@ class Propagator:
             return False
         size = max(T_high, *map(abs, u_low), *map(abs, u_high))
         bound = self.magnitude * size
-        if not bound < 1e300:     # (in Python floats: scalar numpy costs ~10 us a call)
+        if not bound < 1e300:     # (in Python floats: scalar numpy calls cost far more)
             return False
         low = self.keep_min * T_low - self.mix_max * T_high
         for lo, hi, g_lo, g_hi in zip(u_low, u_high, self.gain_min, self.gain_max,

@@ -58,8 +58,8 @@ GROW, SHRINK, SAFETY, EXPONENT = 6.0, 0.2, 0.9, 0.25
 MIN_STEP_FRACTION = 1e-12
 
 
-#: Stage sums over at most this many increments are outer products, not a GEMM: numpy's
-#: GEMM with an inner dimension of 1 or 2 took 9x and 1.3x the time at N = 4e3, M V = 60.
+#: Stage sums over at most this many increments are outer products, not a GEMM (numpy's
+#: GEMM with an inner dimension of 1 or 2 is far slower than the outer products).
 OUTER_MAX_TERMS = 2
 
 
