@@ -98,6 +98,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
                    help="seconds to wait for each server reply (default 30)")
     p.add_argument("--no-plot", action="store_true", help="do not write mock_dem.png")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=run)
     return p
 
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import importlib
 import math
 import os
 import sys
@@ -36,6 +37,13 @@ heat flows and stored energy, integrated per particle in batches.
 """
 
 
+#: Subcommands that run a client (each module has ``add_parser(subparsers)``, which sets
+#: the ``func`` it runs): imported by name when the parser is built, so the server
+#: package has no import edge to the client package.
+CLIENT_COMMANDS = ("parscale.client.demo_cli", "parscale.client.ping_cli",
+                   "parscale.client.mock_dem_cli", "parscale.client.liggghts_cli")
+
+
 def _spin_ms(text: str) -> float:
     """``--spin``: milliseconds, 0 to 1000."""
     try:
@@ -67,19 +75,10 @@ def _build_parser() -> argparse.ArgumentParser:
     run.add_argument("--no-plot", action="store_true", help="do not write plot.png")
     run.add_argument("--quiet", action="store_true", help="no progress bar")
 
-    sub.add_parser("examples", help="list the built-in example cases")
+    run.set_defaults(func=_run)
 
-    demo = sub.add_parser(
-        "demo", help="start a server and couple the mock DEM to it (a complete coupled run)",
-        description="Start 'parscale serve' on a free loopback port with the scene of a built-in "
-        "example, run 'parscale mock-dem' against it, then shut the server down. Writes "
-        "DIR/mock_dem.npz, DIR/mock_dem.png and DIR/server.log.")
-    demo.add_argument("--out", type=Path, default=Path("demo"), metavar="DIR",
-                      help="output directory (default: ./demo)")
-    demo.add_argument("--example", default="heated_bed", metavar="NAME",
-                      help="example whose scene the server runs (default: heated_bed)")
-    demo.add_argument("mock_dem_args", nargs=argparse.REMAINDER,
-                      help="further options for mock-dem (see 'parscale mock-dem --help')")
+    sub.add_parser("examples", help="list the built-in example cases").set_defaults(
+        func=lambda args: _examples())
 
     serve = sub.add_parser(
         "serve", help="start the coupling server (ZeroMQ ROUTER) for DEM clients",
@@ -129,6 +128,7 @@ def _build_parser() -> argparse.ArgumentParser:
                        "checked to be this user's file)")
     serve.add_argument("--log-level", default="INFO",
                        choices=("DEBUG", "INFO", "WARNING", "ERROR"), help="stderr log level")
+    serve.set_defaults(func=_serve)
 
     keys = sub.add_parser(
         "keys", help="write a CURVE keypair: DIR/NAME.key (public) and DIR/NAME.key_secret",
@@ -137,17 +137,10 @@ def _build_parser() -> argparse.ArgumentParser:
         "copy each client's NAME.key into the server's --curve-allowed directory.")
     keys.add_argument("dir", type=Path, metavar="DIR", help="directory to write to")
     keys.add_argument("name", metavar="NAME", help="base name, e.g. server or rank0")
+    keys.set_defaults(func=_keys)
 
-    ping = sub.add_parser("ping", help="check that a server answers (exit 0) or not (exit 1)")
-    ping.add_argument("--server", default=DEFAULT_ENDPOINT, metavar="ADDR",
-                      help=f"server endpoint (default {DEFAULT_ENDPOINT})")
-    ping.add_argument("--timeout", type=float, default=3.0, metavar="S", help="seconds to wait")
-
-    from parscale.client.liggghts_cli import add_parser as add_liggghts_parser
-    from parscale.client.mock_dem_cli import add_parser as add_mock_dem_parser
-
-    add_mock_dem_parser(sub)
-    add_liggghts_parser(sub)
+    for module in CLIENT_COMMANDS:      # the client side: imported by name, not by the server
+        importlib.import_module(module).add_parser(sub)
     return parser
 
 
@@ -219,64 +212,6 @@ def _keys(args: argparse.Namespace) -> int:
     return 0
 
 
-def _ping(args: argparse.Namespace) -> int:
-    from parscale.client import Client, ClientTimeout
-
-    try:
-        with Client(args.server, timeout=args.timeout, name="parscale ping") as client:
-            client.ping()
-            info, shared = client.scene, client.server_info.get("shared_memory")
-    except ClientTimeout as exc:
-        print(f"parscale: {exc}", file=sys.stderr)
-        return 1
-    print(f"{args.server}: parscale server, {info.get('nodes')} nodes, "
-          f"{info.get('surface')} surface; shared memory for clients on its machine: "
-          f"{'offered' if shared else 'off'}")
-    return 0
-
-
-#: mock-dem options of the demo (later options given by the user win).
-DEMO_DEFAULTS = ("--steps", "20000", "--couple-every", "20", "--ranks", "2", "--h", "1000",
-                 "--insert", "40@0.05")
-
-
-def _demo(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
-    import re
-    import subprocess
-    import time
-
-    from parscale.client.mock_dem_cli import run as run_mock_dem
-
-    args.out.mkdir(parents=True, exist_ok=True)
-    log_path = args.out / "server.log"
-    with open(log_path, "w") as log:
-        server = subprocess.Popen(
-            [sys.executable, "-m", "parscale.server.cli", "serve", "--example", args.example,
-             "--bind", "tcp://127.0.0.1:*", "--log-level", "INFO"],
-            stdout=subprocess.DEVNULL, stderr=log)
-    try:
-        address = None
-        deadline = time.monotonic() + 30
-        while address is None and time.monotonic() < deadline and server.poll() is None:
-            match = re.search(r"listening on (\S+)", log_path.read_text())
-            address = match.group(1) if match else time.sleep(0.05)
-        if address is None:
-            print(f"parscale: error: the server did not start; see {log_path}:\n"
-                  f"{log_path.read_text()}", file=sys.stderr)
-            return 1
-        print(f"server: {address} (scene of example {args.example!r}, log {log_path})")
-        extra = [a for a in args.mock_dem_args if a != "--"]
-        mock_args = parser.parse_args(["mock-dem", "--server", address, "--out",
-                                       str(args.out), *DEMO_DEFAULTS, *extra])
-        return run_mock_dem(mock_args)
-    finally:
-        server.terminate()
-        try:
-            server.wait(10)
-        except subprocess.TimeoutExpired:
-            server.kill()
-
-
 def _examples() -> int:
     from parscale.server.case import EXAMPLES_DIR
 
@@ -291,30 +226,15 @@ def main(argv: list[str] | None = None) -> int:
     parser = _build_parser()
     args = parser.parse_args(argv)
     retain_freed_memory()     # each step's temporaries reuse the last step's pages
+    func = getattr(args, "func", None)
+    if func is None:
+        parser.print_help()
+        return 1
     try:
-        if args.command == "run":
-            return _run(args)
-        if args.command == "examples":
-            return _examples()
-        if args.command == "demo":
-            return _demo(args, parser)
-        if args.command == "serve":
-            return _serve(args)
-        if args.command == "ping":
-            return _ping(args)
-        if args.command == "keys":
-            return _keys(args)
-        if args.command == "liggghts":
-            return args.func(args)
-        if args.command == "mock-dem":
-            from parscale.client.mock_dem_cli import run as run_mock_dem
-
-            return run_mock_dem(args)
+        return func(args)
     except ParscaleError as exc:
         print(f"parscale: error: {exc}", file=sys.stderr)
         return 2
-    parser.print_help()
-    return 1
 
 
 if __name__ == "__main__":

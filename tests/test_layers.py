@@ -10,6 +10,7 @@ ROOT = Path(__file__).resolve().parents[1]
 #: folder -> import prefixes its modules may not use
 FORBIDDEN = {
     "protocol": ("parscale.server", "parscale.client", "zmq"),
+    "server": ("parscale.client",),      # the CLI names client commands, never imports them
     "server/models": ("zmq", "parscale.client"),
     "server/integrators": ("zmq", "parscale.client"),
     "server/bindings": ("zmq", "parscale.client"),
@@ -25,6 +26,7 @@ def imports(path: Path):
             yield from (a.name for a in node.names)
         elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
             yield node.module
+            yield from (f"{node.module}.{a.name}" for a in node.names)
 
 
 @pytest.mark.parametrize("where", sorted(FORBIDDEN))
