@@ -435,14 +435,16 @@ class Client:
                 out[name] = _floats(value, n)
         return out
 
-    def checkpoint(self, path: str | os.PathLike | None = None) -> dict[str, Any]:
+    def checkpoint(self, name: str | None = None) -> dict[str, Any]:
         """Have the server write its whole particle state to a checkpoint file now.
 
         Parameters
         ----------
-        path : str or path-like, optional
-            File on the *server's* machine (relative paths: to the server's working
-            directory); default: the server's ``--checkpoint`` file.
+        name : str, optional
+            A plain file name ending in ``.npz`` (no ``/``, no ``..``) inside the
+            directory of the server's ``--checkpoint`` file; an existing file of that
+            name is replaced only if it is a checkpoint. Default: the server's
+            ``--checkpoint`` file. A server without ``--checkpoint`` writes none.
 
         Returns
         -------
@@ -450,7 +452,7 @@ class Client:
             ``path`` (absolute), ``particles``, ``bytes`` (file size), ``seconds`` (write time).
 
         """
-        params = {} if path is None else {"path": os.fspath(path)}
+        params = {} if name is None else {"name": name}
         return self.call(Op.CHECKPOINT, params).params
 
     def stats(self) -> dict[str, Any]:

@@ -169,6 +169,21 @@ def _frame(arr: np.ndarray) -> bytes | memoryview:
     return memoryview(flat) if flat.nbytes >= ZERO_COPY_BYTES else flat.tobytes()
 
 
+def _read_area(area: Any, offset: int, size: int, name: str) -> np.ndarray:
+    """A copy of ``size`` bytes at ``offset`` of a shared area (a memoryview or a file area)."""
+    if isinstance(area, memoryview):
+        return np.frombuffer(area, np.uint8, size, offset).copy()
+    return area.read(offset, size, name)     # FileArea: ParscaleError if the file shrank
+
+
+def _write_area(area: Any, offset: int, data: np.ndarray) -> None:
+    """Write the bytes ``data`` at ``offset`` of a shared area (a memoryview or a file area)."""
+    if isinstance(area, memoryview):
+        np.frombuffer(area, np.uint8, data.nbytes, offset)[:] = data
+    else:
+        area.write(offset, data)
+
+
 def _lay_out(wire: dict[str, np.ndarray], area: memoryview | None) -> list[int] | None:
     """Offsets of the arrays packed into ``area`` (aligned), or None if they do not fit."""
     if area is None or not wire:
@@ -196,7 +211,7 @@ def _encode(header: dict[str, Any], params: Mapping[str, Any],
     if offsets is not None:
         for spec, a, offset in zip(header["arrays"], wire.values(), offsets, strict=True):
             if a.nbytes:
-                np.frombuffer(area, np.uint8, a.nbytes, offset)[:] = a.reshape(-1).view(np.uint8)
+                _write_area(area, offset, a.reshape(-1).view(np.uint8))
             spec.append(offset)
     try:
         packed = msgpack.packb(header, use_bin_type=True)
@@ -444,7 +459,7 @@ def _arrays(specs: list[Spec], frames: list[object], max_bytes: int,
     out = {}
     for (name, dtype, shape, offset), size, view in zip(specs, sizes, placed, strict=True):
         if view is None:
-            arr = np.frombuffer(area, np.uint8, size, offset).view(dtype).reshape(shape).copy()
+            arr = _read_area(area, offset, size, name).view(dtype).reshape(shape)
         else:
             arr = np.frombuffer(view, dtype=dtype).reshape(shape)
         arr.flags.writeable = False

@@ -397,9 +397,9 @@ OPS: dict[Op, OpSpec] = _ops(
     OpSpec(Op.SET, "Set held boundary values now (T_reset resets the profile at once).",
            arrays=(IDS, *_BOUNDARY_ARRAYS), reply_params=(N_REPLY,)),
     OpSpec(Op.CHECKPOINT, "Write the whole particle state to a checkpoint file now, atomically.",
-           params=(Param("path", Kind.STR, False,
-                         doc="file on the server's machine; default: the server's "
-                         "--checkpoint file"),),
+           params=(Param("name", Kind.STR, False,
+                         doc="a plain file name (*.npz, no '/', no '..') in the directory "
+                         "of the server's --checkpoint file; default: that file"),),
            reply_params=(Param("path", Kind.STR, doc="absolute path of the file written"),
                          Param("particles", Kind.INT, doc="particles written"),
                          Param("bytes", Kind.INT, doc="size of the file in bytes"),

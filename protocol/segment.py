@@ -26,9 +26,10 @@ import secrets
 import stat
 from pathlib import Path
 
+import numpy as np
 from parscale.protocol.errors import ErrorCode, ParscaleError
 
-__all__ = ["ALIGN", "SEGMENT_DIR", "Segment", "segment_name_ok"]
+__all__ = ["ALIGN", "SEGMENT_DIR", "FileArea", "FileSegment", "Segment", "segment_name_ok"]
 
 #: Where segments live: a RAM-backed directory on Linux; None where there is none.
 SEGMENT_DIR: Path | None = Path("/dev/shm") if Path("/dev/shm").is_dir() else None
@@ -103,7 +104,38 @@ class Segment:
     @classmethod
     def open(cls, path: object, request_bytes: object, reply_bytes: object,
              max_bytes: int) -> Segment:
-        """Map a client's segment file (server side), checking everything first.
+        """Map a client's segment file, checking everything first (see :meth:`open_file`).
+
+        A mapping faults (SIGBUS) if the client later shrinks the file: the server uses
+        :meth:`open_file` instead; this is for peers that trust each other (tests).
+
+        Raises
+        ------
+        ParscaleError
+            As :meth:`open_file`.
+
+        """
+        fd, path, size = _open_checked(path, request_bytes, reply_bytes, max_bytes)
+        try:
+            try:
+                mapping = mmap.mmap(fd, size)
+            except OSError as exc:
+                raise ParscaleError(ErrorCode.INVALID_VALUE, f"cannot map the segment {path!r} "
+                                    f"({exc.strerror})", "path") from None
+        finally:
+            os.close(fd)
+        segment = cls(mapping, path, request_bytes, reply_bytes)
+        segment.unlink()            # mapped by both now: no name left if the client dies
+        return segment
+
+    @staticmethod
+    def open_file(path: object, request_bytes: object, reply_bytes: object,
+                  max_bytes: int) -> FileSegment:
+        """Open a client's segment file for the server, checking everything first.
+
+        The server keeps the descriptor and reads and writes the areas through it
+        (:class:`FileArea`), never mapping the file: nothing the client does to the
+        file can crash the server.
 
         Parameters
         ----------
@@ -122,44 +154,9 @@ class Segment:
             not a regular file, another owner, wrong size) or the size field.
 
         """
-        for name, value in (("request_bytes", request_bytes), ("reply_bytes", reply_bytes)):
-            if not isinstance(value, int) or isinstance(value, bool) or \
-                    not ALIGN <= value <= max_bytes:
-                raise ParscaleError(ErrorCode.INVALID_VALUE, f"expected an int in [{ALIGN}, "
-                                    f"{max_bytes}] bytes, got {value!r}", name)
-        if SEGMENT_DIR is None:
-            raise ParscaleError(ErrorCode.INVALID_VALUE, "this server has no shared-memory "
-                                "directory (/dev/shm): send arrays as frames", "path")
-        if not segment_name_ok(path):
-            raise ParscaleError(ErrorCode.INVALID_VALUE, f"expected a path "
-                                f"{SEGMENT_DIR}/parscale-<32 hex digits>, got {path!r}", "path")
-        try:
-            fd = os.open(path, os.O_RDWR | os.O_NOFOLLOW | os.O_CLOEXEC)
-        except OSError as exc:
-            raise ParscaleError(ErrorCode.INVALID_VALUE, f"cannot open the segment {path!r} "
-                                f"({exc.strerror}); is the client on another machine or "
-                                "in another container? Send arrays as frames", "path") from None
-        try:
-            info = os.fstat(fd)
-            size = request_bytes + reply_bytes
-            problem = ("not a regular file" if not stat.S_ISREG(info.st_mode) else
-                       f"owned by uid {info.st_uid}, not this server's {os.geteuid()}"
-                       if info.st_uid != os.geteuid() else
-                       f"{info.st_size} bytes, not request_bytes + reply_bytes = {size}"
-                       if info.st_size != size else None)
-            if problem is not None:
-                raise ParscaleError(ErrorCode.INVALID_VALUE,
-                                    f"the segment {path!r} is {problem}", "path")
-            try:   # every page allocated now, or a full /dev/shm would be a SIGBUS later
-                os.posix_fallocate(fd, 0, size)
-                mapping = mmap.mmap(fd, size)
-            except OSError as exc:
-                raise ParscaleError(ErrorCode.INVALID_VALUE, f"cannot map the segment {path!r} "
-                                    f"({exc.strerror})", "path") from None
-        finally:
-            os.close(fd)
-        segment = cls(mapping, path, request_bytes, reply_bytes)
-        segment.unlink()            # mapped by both now: no name left if the client dies
+        fd, path, _ = _open_checked(path, request_bytes, reply_bytes, max_bytes)
+        segment = FileSegment(fd, path, request_bytes, reply_bytes)
+        segment.unlink()            # held by both now: no name left if the client dies
         return segment
 
     def unlink(self) -> None:
@@ -180,3 +177,136 @@ class Segment:
             with contextlib.suppress(BufferError):
                 self._mapping.close()
             self._mapping = None
+
+
+def _open_checked(path: object, request_bytes: object, reply_bytes: object,
+                  max_bytes: int) -> tuple[int, str, int]:
+    """Open and check a client's segment file: (descriptor, path, size); every page allocated."""
+    for name, value in (("request_bytes", request_bytes), ("reply_bytes", reply_bytes)):
+        if not isinstance(value, int) or isinstance(value, bool) or \
+                not ALIGN <= value <= max_bytes:
+            raise ParscaleError(ErrorCode.INVALID_VALUE, f"expected an int in [{ALIGN}, "
+                                f"{max_bytes}] bytes, got {value!r}", name)
+    if SEGMENT_DIR is None:
+        raise ParscaleError(ErrorCode.INVALID_VALUE, "this server has no shared-memory "
+                            "directory (/dev/shm): send arrays as frames", "path")
+    if not segment_name_ok(path):
+        raise ParscaleError(ErrorCode.INVALID_VALUE, f"expected a path "
+                            f"{SEGMENT_DIR}/parscale-<32 hex digits>, got {path!r}", "path")
+    try:
+        fd = os.open(path, os.O_RDWR | os.O_NOFOLLOW | os.O_CLOEXEC)
+    except OSError as exc:
+        raise ParscaleError(ErrorCode.INVALID_VALUE, f"cannot open the segment {path!r} "
+                            f"({exc.strerror}); is the client on another machine or "
+                            "in another container? Send arrays as frames", "path") from None
+    try:
+        info = os.fstat(fd)
+        size = request_bytes + reply_bytes
+        problem = ("not a regular file" if not stat.S_ISREG(info.st_mode) else
+                   f"owned by uid {info.st_uid}, not this server's {os.geteuid()}"
+                   if info.st_uid != os.geteuid() else
+                   f"{info.st_size} bytes, not request_bytes + reply_bytes = {size}"
+                   if info.st_size != size else None)
+        if problem is not None:
+            raise ParscaleError(ErrorCode.INVALID_VALUE,
+                                f"the segment {path!r} is {problem}", "path")
+        try:   # every page allocated now: a full /dev/shm is refused here, not later
+            os.posix_fallocate(fd, 0, size)
+        except OSError as exc:
+            raise ParscaleError(ErrorCode.INVALID_VALUE, f"cannot allocate the segment "
+                                f"{path!r} ({exc.strerror})", "path") from None
+    except BaseException:
+        os.close(fd)
+        raise
+    return fd, path, size
+
+
+class FileArea:
+    """One area of a segment file, read and written through the file descriptor.
+
+    The server never maps a client's file: a client that truncates it (or punches
+    holes, or unmaps its own mapping) would otherwise make the server's next access
+    a SIGBUS. ``pread``/``pwrite`` cannot fault: a read past the file's end comes back
+    short and is refused (INVALID_VALUE), a write past it grows the file again. The
+    copy they make replaces the copy the decoder made out of a mapping.
+
+    Attributes
+    ----------
+    nbytes : int
+        Size of the area.
+
+    """
+
+    def __init__(self, owner: FileSegment, start: int, nbytes: int) -> None:
+        self._owner = owner
+        self._start = start
+        self.nbytes = nbytes
+
+    def read(self, offset: int, size: int, name: str = "path") -> np.ndarray:
+        """A private copy (uint8, writable) of ``size`` bytes at ``offset``."""
+        out = np.empty(size, np.uint8)
+        got = self._owner.io(os.preadv, [out], self._start + offset, name) if size else 0
+        if got != size:
+            raise ParscaleError(ErrorCode.INVALID_VALUE, f"expected {size} bytes at offset "
+                                f"{offset} of the shared segment, read {got}: the client "
+                                "shrank or replaced its segment file (attach a new one, or "
+                                "send frames)", name)
+        return out
+
+    def write(self, offset: int, data: np.ndarray) -> None:
+        """Write the bytes of ``data`` (uint8, contiguous) at ``offset``."""
+        done = 0
+        while done < data.nbytes:    # a short write (a full /dev/shm): an error, no fault
+            n = self._owner.io(os.pwritev, [data[done:]], self._start + offset + done, "path")
+            if n <= 0:
+                raise ParscaleError(ErrorCode.INVALID_VALUE, "the shared segment cannot be "
+                                    "written (no space)", "path")
+            done += n
+
+
+class FileSegment:
+    """A client's segment as the server holds it: an open descriptor, never a mapping.
+
+    Same attributes as :class:`Segment` (``path``, ``request_bytes``, ``reply_bytes``,
+    ``request_area``, ``reply_area``); the areas are :class:`FileArea` objects. Made by
+    :meth:`Segment.open_file`.
+    """
+
+    def __init__(self, fd: int, path: str, request_bytes: int, reply_bytes: int) -> None:
+        self._fd: int | None = fd
+        self.path = path
+        self.request_bytes = request_bytes
+        self.reply_bytes = reply_bytes
+        self.request_area = FileArea(self, 0, request_bytes)
+        self.reply_area = FileArea(self, request_bytes, reply_bytes)
+
+    @property
+    def bytes(self) -> int:
+        """Size of the whole segment."""
+        return self.request_bytes + self.reply_bytes
+
+    def io(self, call, buffers: list, position: int, name: str) -> int:
+        """``call(fd, buffers, position)`` (preadv or pwritev) on the open descriptor.
+
+        Raises INVALID_VALUE once closed (never a descriptor number reused for another
+        file) or when the call fails.
+        """
+        if self._fd is None:
+            raise ParscaleError(ErrorCode.INVALID_VALUE, "the shared segment is detached", name)
+        try:
+            return call(self._fd, buffers, position)
+        except OSError as exc:
+            raise ParscaleError(ErrorCode.INVALID_VALUE, f"the shared segment cannot be "
+                                f"accessed ({exc.strerror})", name) from None
+
+    def unlink(self) -> None:
+        """Remove the file's name; the descriptor keeps the memory (idempotent)."""
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(self.path)
+
+    def close(self) -> None:
+        """Close the descriptor (idempotent; never raises)."""
+        fd, self._fd = self._fd, None
+        if fd is not None:
+            with contextlib.suppress(OSError):
+                os.close(fd)

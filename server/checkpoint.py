@@ -21,7 +21,9 @@ import errno
 import functools
 import json
 import os
+import re
 import secrets
+import stat
 import time
 import zipfile
 from collections.abc import Callable
@@ -507,6 +509,80 @@ def _check_array(name: str, value: np.ndarray, dtype: str, shape: tuple[int, ...
 # ---------------------------------------------------------------------------
 
 
+#: Names a ``checkpoint`` request may give: a plain ``.npz`` file name, no separators,
+#: not starting with a dot (temporary files do), at most 128 characters.
+NAME_PATTERN = re.compile(r"[A-Za-z0-9_][A-Za-z0-9._-]{0,123}\.npz\Z")
+#: The temporary files :func:`atomic_write` creates: ``.NAME.<12 hex digits>.tmp``.
+TEMPORARY_PATTERN = re.compile(r"\.(?P<name>.+)\.[0-9a-f]{12}\.tmp\Z")
+
+
+def checkpoint_name(name: object) -> str:
+    """``name`` if it is a valid checkpoint file name (:data:`NAME_PATTERN`), else INVALID_VALUE.
+
+    No path ever comes from the wire: a request names at most a file inside the
+    directory of the server's ``--checkpoint`` file.
+    """
+    if not isinstance(name, str) or NAME_PATTERN.match(name) is None or ".." in name:
+        raise ParscaleError(ErrorCode.INVALID_VALUE, "expected a plain file name ending in "
+                            "'.npz' (letters, digits, '_', '-', '.'; no '/', no '..', not "
+                            f"starting with '.'; at most 128 characters), got {name!r}",
+                            "name")
+    return name
+
+
+def is_checkpoint_file(path: Path) -> bool:
+    """Whether ``path`` is a regular file of this user holding a parscale checkpoint header.
+
+    Only such a file may be replaced by a named ``checkpoint`` request. Reads the
+    archive's directory and its ``header`` member, nothing else; never raises.
+    """
+    try:
+        info = path.lstat()
+        if not stat.S_ISREG(info.st_mode) or info.st_uid != os.geteuid():
+            return False
+        with open(path, "rb") as f:
+            if f.read(4) != ZIP_MAGIC:
+                return False
+            with zipfile.ZipFile(f) as archive:
+                member = archive.getinfo("header.npy")
+                if member.file_size > 1 << 26:
+                    return False
+                with archive.open(member) as raw:
+                    header = np.lib.format.read_array(raw, allow_pickle=False)
+        return json.loads(header.tobytes().decode("utf-8")).get("format") == FORMAT
+    except Exception:  # anything unreadable is not one of ours
+        return False
+
+
+def remove_stale_temporaries(directory: Path, own: str = "") -> list[Path]:
+    """Remove the temporary files of checkpoint writes killed in ``directory``.
+
+    A write that is killed (SIGKILL, power loss) leaves its ``.NAME.<hex>.tmp``
+    behind; only files of that pattern, for a valid checkpoint ``NAME`` or the
+    server's own file name ``own``, regular and owned by this user, are removed.
+    Call at start, before any write. Returns the files removed (a file that cannot
+    be removed is skipped).
+    """
+    removed = []
+    try:
+        entries = list(os.scandir(directory))
+    except OSError:
+        return removed
+    for entry in entries:
+        match = TEMPORARY_PATTERN.match(entry.name)
+        if match is None or (match["name"] != own and
+                             NAME_PATTERN.match(match["name"]) is None):
+            continue
+        try:
+            info = entry.stat(follow_symlinks=False)
+            if stat.S_ISREG(info.st_mode) and info.st_uid == os.geteuid():
+                os.unlink(entry.path)
+                removed.append(Path(entry.path))
+        except OSError:
+            continue
+    return removed
+
+
 class Checkpointer:
     """Where and when a server writes checkpoints.
 
@@ -514,11 +590,14 @@ class Checkpointer:
     ----------
     path : path-like, optional
         The server's checkpoint file (``--checkpoint``): periodic and final checkpoints,
-        and the ``checkpoint`` operation without a ``path``, write here.
+        and the ``checkpoint`` operation without a ``name``, write here. Its directory
+        is the only place a ``checkpoint`` request may write (:meth:`write`). Without
+        it the server writes no checkpoints at all.
     every : int
         Write ``path`` after every ``every`` successful step requests (0: never
         periodically). Counted since the last write of ``path`` by any trigger; a
         failed write restarts the count too (the next attempt is ``every`` steps later).
+        A step request that advanced no particle does not count.
 
     """
 
@@ -530,6 +609,7 @@ class Checkpointer:
             raise ParscaleError(ErrorCode.CONFIG, "periodic checkpoints need a file "
                                 "(--checkpoint FILE)", "--checkpoint-every")
         self.path = None if path is None else Path(os.path.abspath(path))
+        self.removed: list[Path] = []   # stale temporary files removed at start
         if self.path is not None:
             if self.path.is_dir():
                 raise ParscaleError(ErrorCode.CONFIG, f"{self.path} is a directory; expected "
@@ -537,28 +617,55 @@ class Checkpointer:
             if not self.path.parent.is_dir():
                 raise ParscaleError(ErrorCode.CONFIG, f"directory {self.path.parent} does not "
                                     "exist", "--checkpoint")
+            self.removed = remove_stale_temporaries(self.path.parent, self.path.name)
         self.every = every
         self.written = 0
         self.failed = 0
         self.since = 0   # successful step requests since the last write of self.path
         self.last: CheckpointInfo | None = None
 
-    def step_done(self) -> None:
-        """Count one successful step request."""
-        self.since += 1
+    @property
+    def directory(self) -> Path | None:
+        """The only directory checkpoints are written to (that of ``--checkpoint``)."""
+        return None if self.path is None else self.path.parent
+
+    def step_done(self, advanced: int = 1) -> None:
+        """Count one successful step request that advanced ``advanced`` particles (0: none)."""
+        if advanced:
+            self.since += 1
 
     @property
     def due(self) -> bool:
         """Whether a periodic checkpoint should be written now."""
         return bool(self.every) and self.since >= self.every
 
-    def write(self, system: ParticleSystem,
-              path: str | os.PathLike | None = None) -> CheckpointInfo:
-        """Write a checkpoint to ``path`` (default: the server's file); raises ParscaleError."""
-        if path is None and self.path is None:
-            raise ParscaleError(ErrorCode.MISSING_FIELD, "no path given and the server was "
-                                "started without --checkpoint FILE", "path")
-        target = self.path if path is None else file_path(path)
+    def target(self, name: object = None) -> Path:
+        """The file a ``checkpoint`` request for ``name`` writes (None: the server's file).
+
+        Raises
+        ------
+        ParscaleError
+            INVALID_VALUE naming ``name``: no ``--checkpoint`` (the server writes no
+            files), a name that is not a plain ``.npz`` file name, or a file of that
+            name that exists and is not a checkpoint (never replaced).
+
+        """
+        if self.path is None:
+            raise ParscaleError(ErrorCode.INVALID_VALUE, "this server was started without "
+                                "--checkpoint FILE: it writes no checkpoint files", "name")
+        if name is None:
+            return self.path
+        target = self.path.parent / checkpoint_name(name)
+        if target != self.path and os.path.lexists(target) and not is_checkpoint_file(target):
+            raise ParscaleError(ErrorCode.INVALID_VALUE, f"{name!r} exists in the checkpoint "
+                                f"directory {self.path.parent} and is not a parscale "
+                                "checkpoint of this user: not replaced; choose another "
+                                "name", "name")
+        return target
+
+    def write(self, system: ParticleSystem, name: object = None) -> CheckpointInfo:
+        """Write a checkpoint to the file :meth:`target` names; raises ParscaleError."""
+        target = self.target(name)
         own = target == self.path
         try:
             info = write_checkpoint(target, system)
@@ -577,6 +684,7 @@ class Checkpointer:
         """Counters for ``stats``."""
         last = self.last
         return {"path": None if self.path is None else str(self.path), "every": self.every,
+                "stale_removed": len(self.removed),
                 "written": self.written, "failed": self.failed,
                 "steps_since": self.since,
                 "last_path": None if last is None else str(last.path),

@@ -136,7 +136,7 @@ class SegmentTable:
             raise ParscaleError(ErrorCode.INVALID_VALUE, "this server does not share memory "
                                 "(--no-shared-memory, or no /dev/shm): send arrays as "
                                 "frames", "path")
-        segment = Segment.open(path, request_bytes, reply_bytes, self.max_bytes)
+        segment = Segment.open_file(path, request_bytes, reply_bytes, self.max_bytes)
         self.detach(identity)
         self._segments[identity] = segment
         return segment

@@ -123,6 +123,10 @@ class RequestHandler:
         shared = segment is not None and reply.ok and bool(request.arrays) and len(frames) == 1
         try:
             out = encode_reply(reply, segment.reply_area if shared else None)
+        except ParscaleError as err:   # the client's segment cannot take it: frames instead
+            log.warning("client %s: reply area unusable (%s); replying in frames",
+                        identity.hex(), err)
+            out = encode_reply(reply)
         except Exception as exc:  # a bug: report it, keep serving
             log.exception("internal error while encoding the reply to %s", request.op.value)
             reply = self._error(record, request.op.value, _internal(exc), request.req)
@@ -284,7 +288,7 @@ class RequestHandler:
         return {"n": int(ids.size)}, {}
 
     def _checkpoint(self, request: Request, record: ClientRecord) -> Handled:
-        info = self.checkpointer.write(self.system, request.params.get("path"))
+        info = self.checkpointer.write(self.system, request.params.get("name"))
         log.info("checkpoint written on request of client %s: %s (%d particles, %d bytes, "
                  "%.3f s)", record.identity.hex(), info.path, info.particles, info.bytes,
                  info.seconds)

@@ -366,7 +366,7 @@ def test_checkpoint_operation_and_periodic_trigger(tmp_path):
         assert own.exists() == (k >= 2)
     np.testing.assert_array_equal(read_checkpoint(own).state.time, 3 * DT)   # after step 3
     other = tmp_path / "other.npz"
-    reply = call(handler, Op.CHECKPOINT, 10, {"path": str(other)})
+    reply = call(handler, Op.CHECKPOINT, 10, {"name": other.name})
     assert reply.ok and reply.params["path"] == str(other) and reply.params["particles"] == 4
     assert reply.params["bytes"] == other.stat().st_size and reply.params["seconds"] >= 0
     np.testing.assert_array_equal(read_checkpoint(other).state.time, 5 * DT)
@@ -381,18 +381,18 @@ def test_checkpoint_operation_and_periodic_trigger(tmp_path):
 def test_checkpoint_operation_refusals(tmp_path):
     system = ParticleSystem(make_scene(6))
     handler = RequestHandler(system)
-    reply = call(handler, Op.CHECKPOINT, 1)
-    assert reply.error.code == ErrorCode.MISSING_FIELD and reply.error.field == "path"
-    missing_dir = tmp_path / "no" / "such" / "dir.npz"
-    reply = call(handler, Op.CHECKPOINT, 2, {"path": str(missing_dir)})
-    assert reply.error.code == ErrorCode.INVALID_VALUE and reply.error.field == "path"
-    assert str(missing_dir) in reply.error.message
-    reply = call(handler, Op.CHECKPOINT, 3, {"path": 7})
+    reply = call(handler, Op.CHECKPOINT, 1)     # no --checkpoint: no file at all
+    assert reply.error.code == ErrorCode.INVALID_VALUE and reply.error.field == "name"
+    handler = RequestHandler(system, checkpointer=Checkpointer(tmp_path / "own.npz"))
+    reply = call(handler, Op.CHECKPOINT, 2, {"name": 7})
     assert reply.error.code == ErrorCode.INVALID_VALUE and "expected str" in reply.error.message
-    for req, bad in enumerate(["", str(tmp_path / "a\0b.npz")], start=4):
-        reply = call(handler, Op.CHECKPOINT, req, {"path": bad})
-        assert reply.error.code == ErrorCode.INVALID_VALUE and reply.error.field == "path"
-        assert "expected a file path" in reply.error.message
+    for req, bad in enumerate(["", "a\0b.npz", "no/such.npz", "../up.npz", "x.txt",
+                               str(tmp_path / "abs.npz")], start=4):
+        reply = call(handler, Op.CHECKPOINT, req, {"name": bad})
+        assert reply.error.code == ErrorCode.INVALID_VALUE and reply.error.field == "name"
+        assert "expected a plain file name" in reply.error.message
+    reply = call(handler, Op.CHECKPOINT, 20, {"path": str(tmp_path / "x.npz")})
+    assert reply.error.code == ErrorCode.UNKNOWN_FIELD and reply.error.field == "path"
     assert list(tmp_path.iterdir()) == []
 
 
@@ -453,7 +453,7 @@ def test_restored_server_is_bit_identical_and_sigterm_writes_a_checkpoint(tmp_pa
         with Client(a.address) as c:
             c.add(ids, radius, 700.0)
             client_steps(c, ids, radius, 0, 6)
-            reply = c.checkpoint(mid)
+            reply = c.checkpoint(mid.name)
             assert reply["path"] == str(mid) and reply["particles"] == 50
             run_a = client_steps(c, ids, radius, 6, 14)
     finally:

@@ -114,11 +114,9 @@ def _plausible_param(draw, name: str, times: list[float], checkpoint_dir) -> obj
     if name in ("outputs", "fields"):
         return draw(st.lists(st.sampled_from(list(OUTPUT_FIELDS)), max_size=4, unique=True)
                     if draw(sometimes(0.9)) else _names)
-    if name == "path":   # only ever inside the test's directory: a checkpoint writes a file
-        return draw(st.sampled_from([str(checkpoint_dir / "fuzz.npz"),
-                                     str(checkpoint_dir / "no" / "such" / "dir.npz"),
-                                     str(checkpoint_dir / "a\x00b.npz"),
-                                     str(checkpoint_dir)]))
+    if name == "name":   # a checkpoint name (the handler has no checkpoint directory)
+        return draw(st.sampled_from(["fuzz.npz", "no/such/dir.npz", "a\x00b.npz", "..",
+                                     str(checkpoint_dir / "fuzz.npz")]))
     return draw(st.text(max_size=10))
 
 
@@ -129,7 +127,7 @@ def _params(draw, op: Op, times: list[float], checkpoint_dir) -> dict:
             continue                                            # missing
         if draw(sometimes(0.08)):                               # a value of any type
             junk = draw(_junk)
-            params[p.name] = [junk] if p.name == "path" and isinstance(junk, str) else junk
+            params[p.name] = [junk] if p.name == "name" and isinstance(junk, str) else junk
         else:
             params[p.name] = _plausible_param(draw, p.name, times, checkpoint_dir)
     if draw(sometimes(0.1)):
@@ -260,9 +258,9 @@ def check_one(handler: RequestHandler, identity: bytes, frames: list[bytes], req
 def test_checkpoint_path_with_a_nul_byte_is_refused_as_invalid(tmp_path):
     """Found by the fuzz below: such a path raised ValueError and escaped as INTERNAL."""
     handler = new_handler()
-    frames = encode_request(Request(Op.CHECKPOINT, 1, {"path": str(tmp_path / "a\x00b.npz")}))
+    frames = encode_request(Request(Op.CHECKPOINT, 1, {"name": "a\x00b.npz"}))
     reply = decode_reply(wire(handler.handle(b"\x00\x01", wire(frames))))
-    assert reply.error.code == ErrorCode.INVALID_VALUE and reply.error.field == "path"
+    assert reply.error.code == ErrorCode.INVALID_VALUE and reply.error.field == "name"
 
 
 @pytest.fixture(scope="module")

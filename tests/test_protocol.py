@@ -98,7 +98,7 @@ REQUESTS: dict[Op, Request] = {
                      {"ids": IDS, **BOUNDARY}),
     Op.GET: Request(Op.GET, 4, {"fields": ["T_profile", "time"]}, {"ids": IDS}),
     Op.SET: Request(Op.SET, 5, arrays={"ids": IDS, "T_reset": np.full(3, 310.0)}),
-    Op.CHECKPOINT: Request(Op.CHECKPOINT, 8, {"path": "/var/tmp/run.npz"}),
+    Op.CHECKPOINT: Request(Op.CHECKPOINT, 8, {"name": "run.npz"}),
     Op.STATS: Request(Op.STATS, 6),
     Op.PING: Request(Op.PING, 7),
     Op.SHUTDOWN: Request(Op.SHUTDOWN, 2**63 - 1),
