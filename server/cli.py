@@ -47,6 +47,19 @@ def _spin_ms(text: str) -> float:
     return value
 
 
+def _positive(kind: type) -> object:
+    """An argparse type: a number of ``kind`` > 0."""
+    def parse(text: str) -> float | int:
+        try:
+            value = kind(text)
+        except ValueError:
+            value = 0
+        if not value > 0 or not math.isfinite(value):
+            raise argparse.ArgumentTypeError(f"expected a {kind.__name__} > 0, got {text!r}")
+        return value
+    return parse
+
+
 def _build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="parscale", description=DESCRIPTION,
@@ -127,6 +140,25 @@ def _build_parser() -> argparse.ArgumentParser:
                        help="refuse 'attach': clients on this machine then send their arrays "
                        "as ZeroMQ frames too (default: they may share a /dev/shm segment, "
                        "checked to be this user's file)")
+    limits = serve.add_argument_group(
+        "limits", "bounds on what clients can make the server hold (docs/security.md); "
+        "beyond one a request gets a TOO_LARGE refusal or, for queues, its reply is dropped")
+    limits.add_argument("--reply-cache-mb", type=_positive(float), default=64.0, metavar="MB",
+                        help="array bytes of all cached replies, oldest dropped first "
+                        "(default 64)")
+    limits.add_argument("--max-clients", type=_positive(int), default=1024, metavar="N",
+                        help="routing ids held at once (default 1024)")
+    limits.add_argument("--max-particles", type=_positive(int), default=10_000_000,
+                        metavar="N", help="particles held (default 1e7)")
+    limits.add_argument("--send-hwm", type=_positive(int), default=8, metavar="N",
+                        help="replies queued per client that does not read them; later "
+                        "ones are dropped (default 8)")
+    limits.add_argument("--recv-hwm", type=_positive(int), default=8, metavar="N",
+                        help="requests queued per client before its connection is no "
+                        "longer read (default 8)")
+    limits.add_argument("--shared-memory-mb", type=_positive(float), default=4096.0,
+                        metavar="MB", help="all attached shared-memory segments together "
+                        "(default 4096)")
     serve.add_argument("--log-level", default="INFO",
                        choices=("DEBUG", "INFO", "WARNING", "ERROR"), help="stderr log level")
 
@@ -172,7 +204,7 @@ def _serve(args: argparse.Namespace) -> int:
 
     from parscale.server.case import Case, example_path
     from parscale.server.checkpoint import Checkpointer, restore_system
-    from parscale.server.clients import ClientTable, SegmentTable
+    from parscale.server.clients import ClientTable, ReplyCache, SegmentTable
     from parscale.server.handler import RequestHandler
     from parscale.server.scene import Scene
     from parscale.server.service import Service, ServiceOptions
@@ -196,11 +228,16 @@ def _serve(args: argparse.Namespace) -> int:
                              heartbeat_timeout=5 * args.heartbeat,
                              client_timeout=args.client_timeout,
                              curve_secret_key=args.curve_secret_key,
-                             curve_allowed=args.curve_allowed, spin=args.spin / 1000.0)
-    handler = RequestHandler(system, ClientTable(timeout=args.client_timeout),
+                             curve_allowed=args.curve_allowed, spin=args.spin / 1000.0,
+                             send_hwm=args.send_hwm, recv_hwm=args.recv_hwm)
+    handler = RequestHandler(system, ClientTable(timeout=args.client_timeout,
+                                                 max_clients=args.max_clients),
+                             ReplyCache(max_bytes=int(args.reply_cache_mb * 2**20)),
                              max_bytes=options.max_message_bytes, checkpointer=checkpointer,
                              segments=SegmentTable(not args.no_shared_memory,
-                                                   options.max_message_bytes))
+                                                   options.max_message_bytes,
+                                                   int(args.shared_memory_mb * 2**20)),
+                             max_particles=args.max_particles)
     service = Service(handler, options)
     service.install_signal_handlers()
     service.serve_forever()

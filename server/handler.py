@@ -53,14 +53,20 @@ class RequestHandler:
         request says).
     segments : SegmentTable, optional
         The clients' shared-memory segments (default: accepted where /dev/shm exists).
+    max_particles : int
+        Most particles held; an ``add`` beyond is refused (TOO_LARGE, field ``ids``).
 
     """
 
     def __init__(self, system: ParticleSystem, clients: ClientTable | None = None,
                  cache: ReplyCache | None = None, max_bytes: int = 1 << 30,
                  checkpointer: Checkpointer | None = None,
-                 segments: SegmentTable | None = None) -> None:
+                 segments: SegmentTable | None = None,
+                 max_particles: int = 10_000_000) -> None:
         self.system = system
+        self.max_particles = int(max_particles)
+        #: transport limits the service adds (high-water marks), reported by ``stats``
+        self.transport_limits: dict[str, int] = {}
         self.checkpointer = checkpointer if checkpointer is not None else Checkpointer()
         self.clients = clients if clients is not None else ClientTable()
         self.cache = cache if cache is not None else ReplyCache()
@@ -81,14 +87,22 @@ class RequestHandler:
             Op.SHUTDOWN: self._shutdown, Op.ATTACH: self._attach, Op.DETACH: self._detach,
         }
 
-    def handle(self, identity: bytes, frames: Sequence[bytes]) -> list:
+    def handle(self, identity: bytes, frames: Sequence[bytes], key: str = "") -> list:
         """Answer one message from client ``identity``; returns the reply frames.
 
-        With a segment attached, the client's arrays may lie in its request area and an
-        ok reply's arrays go into its reply area when they fit (else as frames).
+        ``key`` is the client's CURVE public key (Z85; "" without CURVE): a routing id
+        belongs to the key that first used it, and another key is refused before
+        anything else (it never sees the owner's cached replies). With a segment
+        attached, the client's arrays may lie in its request area and an ok reply's
+        arrays go into its reply area when they fit (else as frames).
         """
         start = time.perf_counter()
-        record = self.clients.seen(identity)
+        try:
+            record = self.clients.seen(identity, key)
+        except ParscaleError as err:   # too many clients, or another key's routing id
+            op, req = peek_header(frames)
+            log.warning("client %s (key %s): refused: %s", identity.hex(), key or "-", err)
+            return self._refuse(ClientRecord(identity, key=key), op, req, err, start)
         segment = self.segments.get(identity)
         try:
             request = decode_request(frames, self.max_bytes,
@@ -252,6 +266,10 @@ class RequestHandler:
 
     def _add(self, request: Request, record: ClientRecord) -> Handled:
         a = request.arrays
+        if self.system.n + a["ids"].size > self.max_particles:
+            raise ParscaleError(ErrorCode.TOO_LARGE, f"expected at most {self.max_particles} "
+                                f"particles held (--max-particles), have {self.system.n}, got "
+                                f"{a['ids'].size} more", "ids")
         self.system.add(a["ids"], a["radius"], a["T_initial"], request.params.get("time", 0.0),
                         a.get("c_initial"))
         return {"n": int(a["ids"].size)}, {}
@@ -275,7 +293,7 @@ class RequestHandler:
                   "failed": int(result.failed_ids.size)}
         if result.report.messages:
             params["messages"] = result.report.messages[:10]
-        self.checkpointer.step_done()
+        self.checkpointer.step_done(int(ids.size) - int(result.failed_ids.size))
         return params, {**result.outputs, "failed_ids": result.failed_ids}
 
     def _get(self, request: Request, record: ClientRecord) -> Handled:
@@ -308,10 +326,20 @@ class RequestHandler:
             + self.socket_time,
             "deferred_steps": self.deferred_steps, "deferred_time": self.finish_time,
             "cache_hits": self.cache.hits, "clients": self.clients.summary(),
+            "reply_cache": self.cache.summary(), "limits": self.limits(),
             "shared_memory": self.segments.summary(),
             "checkpoint": self.checkpointer.summary(),
             **({"accuracy": s["accuracy"]} if "accuracy" in s else {}),
         }, {}
+
+    def limits(self) -> dict[str, int]:
+        """The configured bounds on what clients can make the server hold (for ``stats``)."""
+        return {"max_message_bytes": self.max_bytes, "max_particles": self.max_particles,
+                "max_clients": self.clients.max_clients,
+                "reply_cache_bytes": self.cache.max_bytes,
+                "replies_per_client": self.cache.per_client,
+                "shared_memory_bytes": self.segments.max_total_bytes,
+                **self.transport_limits}
 
     def _ping(self, request: Request, record: ClientRecord) -> Handled:
         return {"time": time.time()}, {}

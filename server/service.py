@@ -41,6 +41,8 @@ class ServiceOptions:
     spin: float = 0.0         # s of busy-polling after each message (0: block at once)
     curve_secret_key: Path | None = None  # server's NAME.key_secret: CURVE on (security.py)
     curve_allowed: Path | None = None     # directory of allowed client public keys (*.key)
+    send_hwm: int = 8         # replies queued per client before the next is dropped
+    recv_hwm: int = 8         # requests queued per client before ZeroMQ stops reading it
 
 
 class Service:
@@ -69,10 +71,20 @@ class Service:
         self.socket = self.context.socket(zmq.ROUTER)
         self._auth = enable_curve_server(self.context, self.socket, curve) if curve else None
         self.socket.setsockopt(zmq.MAXMSGSIZE, int(o.max_message_bytes) + (1 << 20))
+        # per-peer queues, in messages: a client that stops reading holds at most
+        # send_hwm replies here (then they are dropped, see _serve_one), one that floods
+        # at most recv_hwm requests (then ZeroMQ stops reading its connection)
+        self.socket.setsockopt(zmq.SNDHWM, int(o.send_hwm))
+        self.socket.setsockopt(zmq.RCVHWM, int(o.recv_hwm))
+        handler.transport_limits.update(send_hwm=int(o.send_hwm), recv_hwm=int(o.recv_hwm))
         self.socket.setsockopt(zmq.ROUTER_MANDATORY, 1)
         # a client reconnecting with its stable routing id takes it over at once; without
-        # this, the new connection is ignored while the server still holds the old one
-        self.socket.setsockopt(zmq.ROUTER_HANDOVER, 1)
+        # this, the new connection is ignored while the server still holds the old one.
+        # Under CURVE another key could take a live client's routing id that way: there a
+        # held routing id is never handed over (a reconnect waits for the heartbeat to drop
+        # the old connection), and the handler refuses a routing id used by another key
+        self.socket.setsockopt(zmq.ROUTER_HANDOVER, 0 if curve else 1)
+        self._curve = curve is not None
         self.socket.setsockopt(zmq.LINGER, int(o.linger * 1000))
         self.socket.setsockopt(zmq.HEARTBEAT_IVL, int(o.heartbeat_interval * 1000))
         self.socket.setsockopt(zmq.HEARTBEAT_TIMEOUT, int(o.heartbeat_timeout * 1000))
@@ -133,8 +145,12 @@ class Service:
         t1 = time.thread_time()
         identity = message[0].bytes
         frames = [f.buffer for f in message[1:]]
+        try:   # under CURVE, the authenticator's user id is the client's public key (Z85)
+            key = message[-1].get("User-Id") if self._curve else ""
+        except zmq.ZMQError:
+            key = ""
         try:
-            reply = self.handler.handle(identity, frames)
+            reply = self.handler.handle(identity, frames, key)
         except Exception:  # handle() never raises by design; if it does, keep serving
             log.exception("internal error while handling a message of client %s: no reply",
                           identity.hex())
