@@ -34,6 +34,11 @@ class Field:
         One-line meaning.
     liggghts : str
         The matching LIGGGHTS / original ParScale per-atom name, or ``""``.
+    minimum, maximum : float or None
+        Physical bounds of an input, in ``unit`` (None: none); a value outside is
+        refused with the field and the ids. Inputs only (outputs leave them None).
+    exclusive_minimum : bool
+        Whether ``minimum`` itself is excluded (temperatures: > 0 K).
 
     """
 
@@ -42,6 +47,16 @@ class Field:
     shape: str
     doc: str
     liggghts: str = ""
+    minimum: float | None = None
+    maximum: float | None = None
+    exclusive_minimum: bool = False
+
+    def bounds_text(self) -> str:
+        """The bounds as text, e.g. ``"0 < T_fluid <= 1e+04 K"`` ("" without bounds)."""
+        lower = "" if self.minimum is None else \
+            f"{self.minimum:g} {'<' if self.exclusive_minimum else '<='} "
+        upper = "" if self.maximum is None else f" <= {self.maximum:g}"
+        return f"{lower}{self.name}{upper} {self.unit}" if lower or upper else ""
 
 
 def _table(*fields: Field) -> dict[str, Field]:
@@ -53,31 +68,50 @@ def _table(*fields: Field) -> dict[str, Field]:
 
 #: Radii a particle may have, m: 1 nm to 1 km (a ``radius`` outside is refused).
 RADIUS_RANGE = (1e-9, 1e3)
+#: Temperatures any input may have, K: above 0, at most 1e4 (above every boiling point).
+T_MAX = 1e4
+#: Bounds shared by several inputs (keyword arguments of :class:`Field`).
+_KELVIN = {"minimum": 0.0, "maximum": T_MAX, "exclusive_minimum": True}
+_HEAT_FLOW = {"minimum": -1e12, "maximum": 1e12}               # W
+_CONCENTRATION = {"minimum": 0.0, "maximum": 1e5}              # kmol/m^3
 
 #: Boundary data a DEM client pushes each coupling step. A value, once sent,
 #: holds until it is sent again (``T_reset`` acts once).
 BOUNDARY_FIELDS: dict[str, Field] = _table(
-    Field("T_fluid", "K", "n", "ambient fluid temperature for convection", "heatFluid"),
-    Field("h_fluid", "W/(m^2 K)", "n", "convective heat-transfer coefficient", "heatTransCoeff"),
-    Field("Q_contact", "W", "n", "contact-conduction heat flow, + into the particle", "heatFlux"),
-    Field("Q_imposed", "W", "n", "extra imposed (Neumann) heat flow, + into the particle"),
-    Field("T_wall", "K", "n", "imposed surface temperature (Dirichlet scenes only)"),
-    Field("T_radiation", "K", "n", "radiation temperature of the surroundings"),
-    Field("q_source", "W/m^3", "n", "uniform volumetric heat source in the particle"),
+    Field("T_fluid", "K", "n", "ambient fluid temperature for convection", "heatFluid",
+          **_KELVIN),
+    Field("h_fluid", "W/(m^2 K)", "n", "convective heat-transfer coefficient", "heatTransCoeff",
+          minimum=0.0, maximum=1e8),
+    Field("Q_contact", "W", "n", "contact-conduction heat flow, + into the particle", "heatFlux",
+          **_HEAT_FLOW),
+    Field("Q_imposed", "W", "n", "extra imposed (Neumann) heat flow, + into the particle",
+          **_HEAT_FLOW),
+    Field("T_wall", "K", "n", "imposed surface temperature (Dirichlet scenes only)", **_KELVIN),
+    Field("T_radiation", "K", "n", "radiation temperature of the surroundings", **_KELVIN),
+    Field("q_source", "W/m^3", "n", "uniform volumetric heat source in the particle",
+          minimum=-1e15, maximum=1e15),
     Field("T_reset", "K", "n", "set every node to this value before the step (acts once)",
-          "heatReset"),
+          "heatReset", **_KELVIN),
     Field("radius", "m", "n", f"set the particle radius ({RADIUS_RANGE[0]:g} .. "
           f"{RADIUS_RANGE[1]:g} m) now (acts once): "
           "profiles are remapped conservatively, material beyond a smaller radius leaves, a "
-          "larger one adds surface material", "radius"),
+          "larger one adds surface material", "radius", minimum=RADIUS_RANGE[0],
+          maximum=RADIUS_RANGE[1]),
     Field("c_fluid", "kmol/m^3", "n,G", "ambient concentration of each gas species",
-          "<species>Fluid"),
+          "<species>Fluid", **_CONCENTRATION),
     Field("k_mass", "m/s", "n,G", "film mass-transfer coefficient of each gas species",
-          "<species>TransCoeff"),
+          "<species>TransCoeff", minimum=0.0, maximum=1e6),
     Field("N_imposed", "kmol/s", "n,G", "imposed molar flow of each gas species, + into "
-          "the particle", "<species>Flux"),
+          "the particle", "<species>Flux", minimum=-1e6, maximum=1e6),
     Field("c_wall", "kmol/m^3", "n,G", "held surface concentration (gas species declared "
-          "surface = \"dirichlet\")"),
+          "surface = \"dirichlet\")", **_CONCENTRATION),
+)
+
+#: Initial values ``add`` takes (arrays of the request, not held boundary data).
+INITIAL_FIELDS: dict[str, Field] = _table(
+    Field("T_initial", "K", "n", "uniform initial temperature, or a profile (n,M)", **_KELVIN),
+    Field("c_initial", "kmol/m^3", "n,K", "initial concentrations, or profiles (n,M,K)",
+          **_CONCENTRATION),
 )
 
 #: Shape rules of the per-species fields and the scene size they count.

@@ -150,12 +150,15 @@ def _build_parser() -> argparse.ArgumentParser:
                         help="routing ids held at once (default 1024)")
     limits.add_argument("--max-particles", type=_positive(int), default=10_000_000,
                         metavar="N", help="particles held (default 1e7)")
-    limits.add_argument("--send-hwm", type=_positive(int), default=8, metavar="N",
+    limits.add_argument("--send-hwm", type=_positive(int), default=256, metavar="N",
                         help="replies queued per client that does not read them; later "
-                        "ones are dropped (default 8)")
-    limits.add_argument("--recv-hwm", type=_positive(int), default=8, metavar="N",
+                        "ones are dropped (default 256)")
+    limits.add_argument("--send-queue-mb", type=_positive(float), default=64.0, metavar="MB",
+                        help="bytes of large replies (>= 64 kB) queued per client that does "
+                        "not read them; later ones are dropped (default 64)")
+    limits.add_argument("--recv-hwm", type=_positive(int), default=256, metavar="N",
                         help="requests queued per client before its connection is no "
-                        "longer read (default 8)")
+                        "longer read (default 256)")
     limits.add_argument("--shared-memory-mb", type=_positive(float), default=4096.0,
                         metavar="MB", help="all attached shared-memory segments together "
                         "(default 4096)")
@@ -229,7 +232,8 @@ def _serve(args: argparse.Namespace) -> int:
                              client_timeout=args.client_timeout,
                              curve_secret_key=args.curve_secret_key,
                              curve_allowed=args.curve_allowed, spin=args.spin / 1000.0,
-                             send_hwm=args.send_hwm, recv_hwm=args.recv_hwm)
+                             send_hwm=args.send_hwm, recv_hwm=args.recv_hwm,
+                             send_queue_bytes=int(args.send_queue_mb * 2**20))
     handler = RequestHandler(system, ClientTable(timeout=args.client_timeout,
                                                  max_clients=args.max_clients),
                              ReplyCache(max_bytes=int(args.reply_cache_mb * 2**20)),

@@ -16,6 +16,7 @@ from __future__ import annotations
 import logging
 import signal
 import time
+from collections import deque
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -41,8 +42,9 @@ class ServiceOptions:
     spin: float = 0.0         # s of busy-polling after each message (0: block at once)
     curve_secret_key: Path | None = None  # server's NAME.key_secret: CURVE on (security.py)
     curve_allowed: Path | None = None     # directory of allowed client public keys (*.key)
-    send_hwm: int = 8         # replies queued per client before the next is dropped
-    recv_hwm: int = 8         # requests queued per client before ZeroMQ stops reading it
+    send_hwm: int = 256       # replies queued per client before the next is dropped
+    recv_hwm: int = 256       # requests queued per client before ZeroMQ stops reading it
+    send_queue_bytes: int = 64 << 20   # large-reply bytes queued per client, ditto
 
 
 class Service:
@@ -76,7 +78,10 @@ class Service:
         # at most recv_hwm requests (then ZeroMQ stops reading its connection)
         self.socket.setsockopt(zmq.SNDHWM, int(o.send_hwm))
         self.socket.setsockopt(zmq.RCVHWM, int(o.recv_hwm))
-        handler.transport_limits.update(send_hwm=int(o.send_hwm), recv_hwm=int(o.recv_hwm))
+        handler.transport_limits.update(send_hwm=int(o.send_hwm), recv_hwm=int(o.recv_hwm),
+                                        send_queue_bytes=int(o.send_queue_bytes))
+        # the zero-copy frames of replies ZeroMQ still holds, per client: (tracker, bytes)
+        self._queued: dict[bytes, deque[tuple[zmq.MessageTracker, int]]] = {}
         self.socket.setsockopt(zmq.ROUTER_MANDATORY, 1)
         # a client reconnecting with its stable routing id takes it over at once; without
         # this, the new connection is ignored while the server still holds the old one.
@@ -156,8 +161,14 @@ class Service:
                           identity.hex())
             return
         t2 = time.thread_time()
+        large = sum(f.nbytes for f in reply if isinstance(f, memoryview))   # zero-copy
         try:  # never block on one client: a full queue means it stopped reading
-            self.socket.send_multipart([identity, *reply], copy=False, flags=zmq.NOBLOCK)
+            if large and self._queued_bytes(identity) + large > self.options.send_queue_bytes:
+                raise zmq.Again
+            tracker = self.socket.send_multipart([identity, *reply], copy=False,
+                                                 flags=zmq.NOBLOCK, track=bool(large))
+            if large:
+                self._queued.setdefault(identity, deque()).append((tracker, large))
         except zmq.Again:
             log.warning("client %s not reading its replies (send queue full): reply dropped; "
                         "a retry is answered from the cache", identity.hex())
@@ -166,6 +177,18 @@ class Service:
             self.handler.forget(identity)
         self.handler.socket_time += (t1 - t0) + (time.thread_time() - t2)
         self.handler.after_reply()   # a periodic checkpoint, once the client has its reply
+
+    def _queued_bytes(self, identity: bytes) -> int:
+        """Bytes of large replies to ``identity`` that ZeroMQ has not written out yet."""
+        queue = self._queued.get(identity)
+        if not queue:
+            return 0
+        while queue and queue[0][0].done:
+            queue.popleft()
+        if not queue:
+            del self._queued[identity]
+            return 0
+        return sum(n for tracker, n in queue if not tracker.done)
 
     def _expire(self) -> None:
         for record in self.handler.clients.expire():

@@ -8,7 +8,6 @@ changes anything; errors name the field, the ids and what was expected.
 
 from __future__ import annotations
 
-import math
 import time
 from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field, replace
@@ -17,6 +16,7 @@ from typing import Any
 import numpy as np
 from parscale.protocol.errors import ErrorCode, ParscaleError
 from parscale.protocol.fields import OUTPUT_FIELDS
+from parscale.server import clock
 from parscale.server.integrators import INTEGRATORS, StepReport
 from parscale.server.integrators.auto import ACCURACY_STATE
 from parscale.server.integrators.equilibrium import LEDGER_STATE, EquilibriumSkipIntegrator
@@ -26,10 +26,10 @@ from parscale.server.models.porous import PorousParticle
 from parscale.server.models.shrinking_core import SHRINKING_CORE_BOUNDARY
 from parscale.server.models.species import SPECIES_BOUNDARY_DEFAULTS
 from parscale.server.remap import remap
-from parscale.server.scene import NON_NEGATIVE, TEMPERATURES, Scene
+from parscale.server.scene import Scene
 from parscale.server.store import ParticleStore, as_id_array
 from parscale.server.validation import (
-    check_positive,
+    check_bounds,
     check_radius,
     per_gas_species,
     per_particle,
@@ -255,6 +255,7 @@ class ParticleSystem:
         radius = per_particle("radius", radius, k, ids)
         check_radius(radius, ids)
         time = per_particle("time", time, k, ids)
+        clock.check_start_times(time, ids)
         T = np.asarray(T_initial, dtype=float)
         m = self.scene.grid.nodes
         if T.ndim == 2:
@@ -265,10 +266,7 @@ class ParticleSystem:
             flat = T
         else:
             flat = per_particle("T_initial", T, k, ids)[:, None]
-        bad = ~(np.isfinite(flat) & (flat > 0)).all(axis=1)
-        if bad.any():
-            raise ParscaleError(ErrorCode.INVALID_VALUE, "expected finite temperatures > 0 K",
-                                "T_initial", ids[bad])
+        check_bounds("T_initial", flat, ids)
         C = self._initial_concentrations(ids, c_initial)
         rows = self.store.add(ids, radius, np.broadcast_to(flat, (k, m)), time)
         if C is not None:
@@ -292,10 +290,7 @@ class ParticleSystem:
             raise ParscaleError(ErrorCode.SHAPE_MISMATCH, f"expected shape ({k}, {n_k}) or "
                                 f"({k}, {m}, {n_k}) (species {names}), got {C.shape}",
                                 "c_initial")
-        bad = ~(np.isfinite(C) & (C >= 0)).all(axis=(1, 2))
-        if bad.any():
-            raise ParscaleError(ErrorCode.INVALID_VALUE, "expected finite concentrations >= 0",
-                                "c_initial", ids[bad])
+        check_bounds("c_initial", C, ids)
         C = np.broadcast_to(C, (k, m, n_k))
         if self.model.wet:    # gas given per m^3 of pore gas; the state holds amounts
             chem = self.model.chemistry
@@ -324,16 +319,12 @@ class ParticleSystem:
                                     f"scene; accepted: {', '.join(accepted)}", name)
             if name in SPECIES_BOUNDARY_DEFAULTS:
                 values[name] = per_gas_species(name, value, ids, self.scene.gas_names)
+                check_bounds(name, values[name], ids)
                 continue
             arr = per_particle(name, value, ids.size, ids)
-            if name in TEMPERATURES:
-                check_positive(name, arr, ids, strict=True)
-            elif name == "radius":
-                check_radius(arr, ids)
-                if self.core is not None:
-                    self._check_core_radius(arr, ids)
-            elif name in NON_NEGATIVE:
-                check_positive(name, arr, ids, strict=False)
+            check_bounds(name, arr, ids)          # the field table's physical bounds
+            if name == "radius" and self.core is not None:
+                self._check_core_radius(arr, ids)
             values[name] = arr
         return values
 
@@ -403,25 +394,13 @@ class ParticleSystem:
         store.radius[rows] = R_new
 
     def check_time(self, ids: np.ndarray, rows: np.ndarray, t,
-                   sel: slice | np.ndarray | None = None) -> None:
-        """Refuse the request if the client's time ``t`` differs from the particles' times.
+                   sel: slice | np.ndarray | None = None, dt: float = 1.0) -> None:
+        """Refuse a step of ``dt`` from ``t`` (None: not given) that does not fit the times.
 
-        A particle's time differs when ``|time - t| > 1e-9 max(1, |time|)`` s. For one
-        time ``t`` of all, the range of the particles' times (read through ``sel``, the
-        rows as a slice when they are one block) settles it without a pass per particle.
+        See :func:`parscale.server.clock.check_step`; ``sel``: the rows as a slice when
+        they are one block (read as a view).
         """
-        if isinstance(t, float | int) and math.isfinite(t) and ids.size:
-            own = self.store.time[rows if sel is None else sel]
-            off = max(float(own.max()) - t, t - float(own.min()))
-            if off <= 1e-9 * max(1.0, abs(t) - off):   # then every particle is within
-                return
-        t = per_particle("t", t, ids.size, ids)
-        own = self.store.time[rows]
-        bad = np.abs(own - t) > 1e-9 * np.maximum(1.0, np.abs(own))
-        if bad.any():
-            raise ParscaleError(ErrorCode.TIME_MISMATCH,
-                                f"client time {t[bad][0]!r} s differs from the particle time "
-                                f"{own[bad][0]!r} s", "t", ids[bad])
+        clock.check_step(self.store.time[rows if sel is None else sel], t, dt, ids)
 
     # -- stepping ----------------------------------------------------------------
     def advance(self, ids, dt: float, boundary: Mapping[str, object] | None = None, *,
@@ -454,15 +433,10 @@ class ParticleSystem:
         self.finish_step()
         ids = as_id_array(ids)
         rows, sel = self.store.lookup(ids)
-        if isinstance(dt, bool) or not isinstance(dt, int | float | np.floating) or \
-                not np.isfinite(dt) or dt <= 0:
-            raise ParscaleError(ErrorCode.INVALID_VALUE, f"expected a finite dt > 0 s, got {dt!r}",
-                                "dt")
-        dt = float(dt)
+        dt = clock.checked_dt(dt)
         outputs = self._check_outputs(outputs)
         values = self._validated_boundary(ids, boundary or {})
-        if t is not None:
-            self.check_time(ids, rows, t, sel)
+        self.check_time(ids, rows, t, sel, dt)
         # everything is valid: from here on, state changes (sel: a slice for a contiguous
         # block of rows, read and written through views, no gathers)
         self.store.extra("E_resize")[sel] = 0.0     # changes since the previous step
@@ -590,7 +564,7 @@ class ParticleSystem:
                 store.extra(name)[rows] = values
         done = sel if all_ok else rows[ok]
         store.Q_surface[done] = q_mean if all_ok else q_mean[ok]
-        store.time[done] += dt
+        clock.advance(store.time, done, dt)
         return report
 
     def _advance_reactive(self, rows: np.ndarray, sel: slice | np.ndarray,
@@ -625,7 +599,7 @@ class ParticleSystem:
         store.extra("Q_reaction")[done] = means[:, 1]
         store.extra("N_surface")[done] = means[:, 2:]
         store.extra("step_hint")[done] = hint
-        store.time[done] += dt
+        clock.advance(store.time, done, dt)
         return report
 
     # -- outputs -----------------------------------------------------------------
@@ -652,7 +626,7 @@ class ParticleSystem:
         Q_reaction = core_report.extra[:, 0]
         if self.model is None:                       # isothermal: temperatures are held
             done = rows[ok]
-            store.time[done] += dt
+            clock.advance(store.time, done, dt)
             report = core_report
         else:
             source = Q_reaction / self.model.volume(radius)

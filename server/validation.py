@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 from parscale.protocol.errors import ErrorCode, ParscaleError
-from parscale.protocol.fields import RADIUS_RANGE
+from parscale.protocol.fields import BOUNDARY_FIELDS, INITIAL_FIELDS, RADIUS_RANGE
 
 #: Per-species boundary fields that may not be negative (N_imposed may).
 NON_NEGATIVE_SPECIES = ("c_fluid", "k_mass", "c_wall")
@@ -113,3 +113,31 @@ def per_gas_species(name: str, value, ids: np.ndarray,
             raise ParscaleError(ErrorCode.INVALID_VALUE, f"expected >= 0, got "
                                 f"{arr[bad][:3].tolist()}", name, ids[bad])
     return arr
+
+
+def check_bounds(name: str, arr: np.ndarray, ids: np.ndarray) -> None:
+    """Raise INVALID_VALUE naming the ids where ``arr`` leaves the field's physical bounds.
+
+    The bounds are the field table's (``minimum``, ``maximum``, ``exclusive_minimum``
+    of :data:`~parscale.protocol.fields.BOUNDARY_FIELDS` or ``INITIAL_FIELDS``); one
+    row per id (``arr`` of shape (k,) or (k, ...)). Two reductions when all are within.
+    """
+    field = BOUNDARY_FIELDS.get(name) or INITIAL_FIELDS.get(name)
+    if field is None or not arr.size:
+        return
+    lo, hi = field.minimum, field.maximum
+    low, high = np.minimum.reduce(arr, axis=None), np.maximum.reduce(arr, axis=None)
+    if (lo is None or low > lo or (low == lo and not field.exclusive_minimum)) and \
+            (hi is None or high <= hi):
+        return
+    flat = arr.reshape(arr.shape[0], -1)
+    bad = np.zeros(flat.shape[0], bool)
+    if lo is not None:
+        bad |= ((flat <= lo) if field.exclusive_minimum else (flat < lo)).any(axis=1)
+    if hi is not None:
+        bad |= (flat > hi).any(axis=1)
+    bad |= ~np.isfinite(flat).all(axis=1)
+    if bad.any():
+        raise ParscaleError(ErrorCode.INVALID_VALUE, f"expected finite values, "
+                            f"{field.bounds_text()}, got {flat[bad][:3, :4].tolist()}", name,
+                            ids[bad])

@@ -81,9 +81,10 @@ def test_reply_cache_is_bounded_in_bytes_over_all_clients(big_server):
     assert grown < 64, f"server RSS grew by {grown:.0f} MB"
 
 
-@pytest.mark.parametrize("big_server", [["--send-hwm", "4", "--reply-cache-mb", "8"]],
-                         indirect=True)
-def test_a_client_that_never_reads_holds_at_most_send_hwm_replies(big_server):
+@pytest.mark.parametrize("big_server", [["--send-queue-mb", "6", "--reply-cache-mb", "8"],
+                                        ["--send-hwm", "4", "--reply-cache-mb", "8"]],
+                         indirect=True, ids=["bytes", "messages"])
+def test_a_client_that_never_reads_holds_a_bounded_queue(big_server):
     """The probe: 300 requests for 1.6 MB replies, never read (+233 MB)."""
     pid = big_server.proc.pid
     before = rss_mb(pid)
@@ -98,14 +99,15 @@ def test_a_client_that_never_reads_holds_at_most_send_hwm_replies(big_server):
                 time.sleep(0.2)
             grown = rss_mb(pid) - before
             stats = c.stats()
-            assert stats["limits"]["send_hwm"] == 4
+            assert {stats["limits"]["send_hwm"], stats["limits"]["send_queue_bytes"]} & \
+                {4, 6 * 2**20}
             np.testing.assert_array_equal(c.get([0, 1], ["T_mean"])["T_mean"], 800.0)
     finally:
         sock.close()
         ctx.term()
     assert stats["requests"]["get"] >= 301
     assert "not reading its replies" in big_server.log()
-    # 4 queued replies of 1.6 MB, the cache's 8 MB, kernel buffers are not ours
+    # 6 MB or 4 queued replies of 1.6 MB, the cache's 8 MB; kernel buffers are not ours
     print(f"never-reading client: RSS +{grown:.1f} MB")
     assert grown < 48, f"server RSS grew by {grown:.0f} MB"
 

@@ -529,8 +529,8 @@ def test_an_exact_step_that_overflows_one_node_fails_and_keeps_its_state(path, m
     overflowing = np.logspace(290, 308, 400)
     found = 0
     for q in overflowing:                                 # the largest flows overflow a node
-        res = system.advance(np.arange(n), dt, {"Q_imposed": np.array([0.0, q, 0.0])},
-                             outputs=["T_profile", "T_mean", "time"])
+        system.store.boundary("Q_imposed")[1] = q         # beyond the field's bounds (#26)
+        res = system.advance(np.arange(n), dt, outputs=["T_profile", "T_mean", "time"])
         assert np.isfinite(res.outputs["T_profile"]).all()    # no inf leaves the server
         if res.failed_ids.size:
             np.testing.assert_array_equal(res.failed_ids, [1])
@@ -541,37 +541,40 @@ def test_an_exact_step_that_overflows_one_node_fails_and_keeps_its_state(path, m
     assert times[0] == times[2] > times[1] > 0.0
 
 
-def test_huge_finite_boundary_values_are_accepted_without_warnings():
+def test_huge_finite_boundary_values_are_refused_by_their_bounds_without_warnings():
     import warnings
     system = make_system(6, 3, integrator="exact")
     with warnings.catch_warnings():
         warnings.simplefilter("error")
-        values = system._validated_boundary(np.arange(3), {"Q_imposed": [1.7e308, 1.7e308, 1.0]})
-        np.testing.assert_array_equal(values["Q_imposed"], [1.7e308, 1.7e308, 1.0])
-        with pytest.raises(ParscaleError) as info:
-            system._validated_boundary(np.arange(3), {"Q_imposed": [np.inf, -np.inf, 1.0]})
-    assert info.value.field == "Q_imposed" and info.value.ids == [0, 1]
+        values = system._validated_boundary(np.arange(3), {"Q_imposed": [1e12, -1e12, 1.0]})
+        np.testing.assert_array_equal(values["Q_imposed"], [1e12, -1e12, 1.0])
+        for bad in ([1.7e308, -1.7e308, 1.0], [np.inf, -np.inf, 1.0]):
+            with pytest.raises(ParscaleError) as info:
+                system._validated_boundary(np.arange(3), {"Q_imposed": bad})
+            assert info.value.field == "Q_imposed" and info.value.ids == [0, 1]
 
 
 @pytest.mark.parametrize("t", [0.0, 1e-3, 0.7, 3.0e4])
 def test_one_client_time_is_checked_as_particle_by_particle(t):
     """check_time's range shortcut for one time refuses exactly the ids the per-particle
-    rule |time - t| > 1e-9 max(1, |time|) names (times spread around the tolerance)."""
+    rule |time - t| > MATCH dt names (times spread around the tolerance; issue #26)."""
+    from parscale.server.clock import MATCH
     rng = np.random.default_rng(11)
     system = make_system(4, 400)
-    tol = 1e-9 * max(1.0, abs(t))
+    dt = 1e-3
+    tol = MATCH * dt
     for spread in (0.0, 0.3 * tol, 0.999 * tol, 1.001 * tol, 5 * tol):
         times = t + rng.uniform(-spread, spread, 400)
         times[:2] = t - spread, t + spread
         system.store.time[:] = times
         own = system.store.time
-        bad = np.abs(own - t) > 1e-9 * np.maximum(1.0, np.abs(own))
+        bad = np.abs(own - t) > tol
         rows, sel = system.store.lookup(np.arange(400))
         for ids_rows_sel in ((np.arange(400), rows, sel), (np.arange(400), rows, None)):
             if bad.any():
                 with pytest.raises(ParscaleError) as info:
-                    system.check_time(*ids_rows_sel[:2], t, ids_rows_sel[2])
+                    system.check_time(*ids_rows_sel[:2], t, ids_rows_sel[2], dt)
                 assert info.value.code == ErrorCode.TIME_MISMATCH
                 assert sorted(info.value.ids) == np.flatnonzero(bad).tolist()
             else:
-                system.check_time(*ids_rows_sel[:2], t, ids_rows_sel[2])
+                system.check_time(*ids_rows_sel[:2], t, ids_rows_sel[2], dt)
