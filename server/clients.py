@@ -235,5 +235,4 @@ class SegmentTable:
     def summary(self) -> dict:
         """For ``stats``: whether enabled, segments mapped and their bytes."""
         return {"enabled": self.enabled, "segments": len(self._segments),
-                "bytes": sum(s.bytes for s in self._segments.values()),
-                "max_total_bytes": self.max_total_bytes}
+                "bytes": sum(s.bytes for s in self._segments.values())}

@@ -155,7 +155,8 @@ class Service:
         except zmq.ZMQError:
             key = ""
         try:
-            reply = self.handler.handle(identity, frames, key)
+            reply = (self.handler.handle(identity, frames, key) if self._curve
+                     else self.handler.handle(identity, frames))
         except Exception:  # handle() never raises by design; if it does, keep serving
             log.exception("internal error while handling a message of client %s: no reply",
                           identity.hex())
