@@ -16,6 +16,7 @@ from __future__ import annotations
 import logging
 import signal
 import time
+from collections import deque
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -41,6 +42,9 @@ class ServiceOptions:
     spin: float = 0.0         # s of busy-polling after each message (0: block at once)
     curve_secret_key: Path | None = None  # server's NAME.key_secret: CURVE on (security.py)
     curve_allowed: Path | None = None     # directory of allowed client public keys (*.key)
+    send_hwm: int = 256       # replies queued per client before the next is dropped
+    recv_hwm: int = 256       # requests queued per client before ZeroMQ stops reading it
+    send_queue_bytes: int = 64 << 20   # large-reply bytes queued per client, ditto
 
 
 class Service:
@@ -69,10 +73,23 @@ class Service:
         self.socket = self.context.socket(zmq.ROUTER)
         self._auth = enable_curve_server(self.context, self.socket, curve) if curve else None
         self.socket.setsockopt(zmq.MAXMSGSIZE, int(o.max_message_bytes) + (1 << 20))
+        # per-peer queues, in messages: a client that stops reading holds at most
+        # send_hwm replies here (then they are dropped, see _serve_one), one that floods
+        # at most recv_hwm requests (then ZeroMQ stops reading its connection)
+        self.socket.setsockopt(zmq.SNDHWM, int(o.send_hwm))
+        self.socket.setsockopt(zmq.RCVHWM, int(o.recv_hwm))
+        handler.transport_limits.update(send_hwm=int(o.send_hwm), recv_hwm=int(o.recv_hwm),
+                                        send_queue_bytes=int(o.send_queue_bytes))
+        # the zero-copy frames of replies ZeroMQ still holds, per client: (tracker, bytes)
+        self._queued: dict[bytes, deque[tuple[zmq.MessageTracker, int]]] = {}
         self.socket.setsockopt(zmq.ROUTER_MANDATORY, 1)
         # a client reconnecting with its stable routing id takes it over at once; without
-        # this, the new connection is ignored while the server still holds the old one
-        self.socket.setsockopt(zmq.ROUTER_HANDOVER, 1)
+        # this, the new connection is ignored while the server still holds the old one.
+        # Under CURVE another key could take a live client's routing id that way: there a
+        # held routing id is never handed over (a reconnect waits for the heartbeat to drop
+        # the old connection), and the handler refuses a routing id used by another key
+        self.socket.setsockopt(zmq.ROUTER_HANDOVER, 0 if curve else 1)
+        self._curve = curve is not None
         self.socket.setsockopt(zmq.LINGER, int(o.linger * 1000))
         self.socket.setsockopt(zmq.HEARTBEAT_IVL, int(o.heartbeat_interval * 1000))
         self.socket.setsockopt(zmq.HEARTBEAT_TIMEOUT, int(o.heartbeat_timeout * 1000))
@@ -133,15 +150,26 @@ class Service:
         t1 = time.thread_time()
         identity = message[0].bytes
         frames = [f.buffer for f in message[1:]]
+        try:   # under CURVE, the authenticator's user id is the client's public key (Z85)
+            key = message[-1].get("User-Id") if self._curve else ""
+        except zmq.ZMQError:
+            key = ""
         try:
-            reply = self.handler.handle(identity, frames)
+            reply = (self.handler.handle(identity, frames, key) if self._curve
+                     else self.handler.handle(identity, frames))
         except Exception:  # handle() never raises by design; if it does, keep serving
             log.exception("internal error while handling a message of client %s: no reply",
                           identity.hex())
             return
         t2 = time.thread_time()
+        large = sum(f.nbytes for f in reply if isinstance(f, memoryview))   # zero-copy
         try:  # never block on one client: a full queue means it stopped reading
-            self.socket.send_multipart([identity, *reply], copy=False, flags=zmq.NOBLOCK)
+            if large and self._queued_bytes(identity) + large > self.options.send_queue_bytes:
+                raise zmq.Again
+            tracker = self.socket.send_multipart([identity, *reply], copy=False,
+                                                 flags=zmq.NOBLOCK, track=bool(large))
+            if large:
+                self._queued.setdefault(identity, deque()).append((tracker, large))
         except zmq.Again:
             log.warning("client %s not reading its replies (send queue full): reply dropped; "
                         "a retry is answered from the cache", identity.hex())
@@ -150,6 +178,18 @@ class Service:
             self.handler.forget(identity)
         self.handler.socket_time += (t1 - t0) + (time.thread_time() - t2)
         self.handler.after_reply()   # a periodic checkpoint, once the client has its reply
+
+    def _queued_bytes(self, identity: bytes) -> int:
+        """Bytes of large replies to ``identity`` that ZeroMQ has not written out yet."""
+        queue = self._queued.get(identity)
+        if not queue:
+            return 0
+        while queue and queue[0][0].done:
+            queue.popleft()
+        if not queue:
+            del self._queued[identity]
+            return 0
+        return sum(n for tracker, n in queue if not tracker.done)
 
     def _expire(self) -> None:
         for record in self.handler.clients.expire():

@@ -8,7 +8,6 @@ changes anything; errors name the field, the ids and what was expected.
 
 from __future__ import annotations
 
-import math
 import time
 from collections.abc import Callable, Iterable, Mapping
 from dataclasses import replace
@@ -16,14 +15,15 @@ from dataclasses import replace
 import numpy as np
 from parscale.protocol.errors import ErrorCode, ParscaleError
 from parscale.protocol.fields import BOUNDARY_FIELDS, OUTPUT_FIELDS
+from parscale.server import clock
 from parscale.server.bindings import MODELS
 from parscale.server.bindings.base import take
 from parscale.server.integrators import LEDGER_NAMES
 from parscale.server.records import AdvanceResult, SystemState
-from parscale.server.scene import NON_NEGATIVE, TEMPERATURES, Scene
+from parscale.server.scene import Scene
 from parscale.server.store import ParticleStore, as_id_array
 from parscale.server.validation import (
-    check_positive,
+    check_bounds,
     check_radius,
     per_gas_species,
     per_particle,
@@ -131,6 +131,7 @@ class ParticleSystem:
         radius = per_particle("radius", radius, k, ids)
         check_radius(radius, ids)
         time = per_particle("time", time, k, ids)
+        clock.check_start_times(time, ids)
         T = np.asarray(T_initial, dtype=float)
         m = self.scene.grid.nodes
         if T.ndim == 2:
@@ -141,10 +142,7 @@ class ParticleSystem:
             flat = T
         else:
             flat = per_particle("T_initial", T, k, ids)[:, None]
-        bad = ~(np.isfinite(flat) & (flat > 0)).all(axis=1)
-        if bad.any():
-            raise ParscaleError(ErrorCode.INVALID_VALUE, "expected finite temperatures > 0 K",
-                                "T_initial", ids[bad])
+        check_bounds("T_initial", flat, ids)
         initial = self.binding.initial_arrays(ids, c_initial)
         rows = self.store.add(ids, radius, np.broadcast_to(flat, (k, m)), time)
         for name, values in initial.items():
@@ -167,14 +165,10 @@ class ParticleSystem:
                                     f"scene; accepted: {', '.join(accepted)}", name)
             if BOUNDARY_FIELDS[name].shape == "n,G":
                 values[name] = per_gas_species(name, value, ids, self.scene.gas_names)
+                check_bounds(name, values[name], ids)
                 continue
             arr = per_particle(name, value, ids.size, ids)
-            if name in TEMPERATURES:
-                check_positive(name, arr, ids, strict=True)
-            elif name == "radius":
-                check_radius(arr, ids)
-            elif name in NON_NEGATIVE:
-                check_positive(name, arr, ids, strict=False)
+            check_bounds(name, arr, ids)          # the field table's physical bounds
             self.binding.check_boundary(name, arr, ids, self.store)
             values[name] = arr
         return values
@@ -200,25 +194,13 @@ class ParticleSystem:
                 self.store.boundary(name)[rows] = arr
 
     def check_time(self, ids: np.ndarray, rows: np.ndarray, t,
-                   sel: slice | np.ndarray | None = None) -> None:
-        """Refuse the request if the client's time ``t`` differs from the particles' times.
+                   sel: slice | np.ndarray | None = None, dt: float = 1.0) -> None:
+        """Refuse a step of ``dt`` from ``t`` (None: not given) that does not fit the times.
 
-        A particle's time differs when ``|time - t| > 1e-9 max(1, |time|)`` s. For one
-        time ``t`` of all, the range of the particles' times (read through ``sel``, the
-        rows as a slice when they are one block) settles it without a pass per particle.
+        See :func:`parscale.server.clock.check_step`; ``sel``: the rows as a slice when
+        they are one block (read as a view).
         """
-        if isinstance(t, float | int) and math.isfinite(t) and ids.size:
-            own = self.store.time[rows if sel is None else sel]
-            off = max(float(own.max()) - t, t - float(own.min()))
-            if off <= 1e-9 * max(1.0, abs(t) - off):   # then every particle is within
-                return
-        t = per_particle("t", t, ids.size, ids)
-        own = self.store.time[rows]
-        bad = np.abs(own - t) > 1e-9 * np.maximum(1.0, np.abs(own))
-        if bad.any():
-            raise ParscaleError(ErrorCode.TIME_MISMATCH,
-                                f"client time {t[bad][0]!r} s differs from the particle time "
-                                f"{own[bad][0]!r} s", "t", ids[bad])
+        clock.check_step(self.store.time[rows if sel is None else sel], t, dt, ids)
 
     # -- stepping ----------------------------------------------------------------
     def advance(self, ids, dt: float, boundary: Mapping[str, object] | None = None, *,
@@ -251,15 +233,10 @@ class ParticleSystem:
         self.finish_step()
         ids = as_id_array(ids)
         rows, sel = self.store.lookup(ids)
-        if isinstance(dt, bool) or not isinstance(dt, int | float | np.floating) or \
-                not np.isfinite(dt) or dt <= 0:
-            raise ParscaleError(ErrorCode.INVALID_VALUE, f"expected a finite dt > 0 s, got {dt!r}",
-                                "dt")
-        dt = float(dt)
+        dt = clock.checked_dt(dt)
         outputs = self._check_outputs(outputs)
         values = self._validated_boundary(ids, boundary or {})
-        if t is not None:
-            self.check_time(ids, rows, t, sel)
+        self.check_time(ids, rows, t, sel, dt)
         # everything is valid: from here on, state changes (sel: a slice for a contiguous
         # block of rows, read and written through views, no gathers)
         for name, array in self.arrays.items():    # changes since the previous step

@@ -5,6 +5,7 @@ from __future__ import annotations
 from collections.abc import Callable
 
 import numpy as np
+from parscale.server import clock
 from parscale.server.bindings.base import Getter, ModelBinding, take
 from parscale.server.integrators import BatchIntegrator, StepContext, StepReport
 from parscale.server.models.heat import HeatConduction
@@ -69,7 +70,7 @@ class HeatSteps:
                 store.extra(name)[rows] = values
         done = sel if all_ok else rows[ok]
         store.Q_surface[done] = q_mean if all_ok else q_mean[ok]
-        store.time[done] += dt
+        clock.advance(store.time, done, dt)
         return report
 
     def resize(self, store: ParticleStore, rows: np.ndarray, R_new: np.ndarray) -> None:

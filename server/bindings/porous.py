@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 from parscale.protocol.errors import ErrorCode, ParscaleError
+from parscale.server import clock
 from parscale.server.bindings.base import REACTION_ARRAYS, Getter, ModelBinding, take
 from parscale.server.integrators import BatchIntegrator, StepContext, StepReport
 from parscale.server.models.porous import PorousParticle
@@ -11,6 +12,7 @@ from parscale.server.models.species import SPECIES_BOUNDARY_DEFAULTS
 from parscale.server.models.state import StateArray
 from parscale.server.remap import remap
 from parscale.server.store import ParticleStore
+from parscale.server.validation import check_bounds
 
 
 class PorousBinding(ModelBinding):
@@ -63,10 +65,7 @@ class PorousBinding(ModelBinding):
             raise ParscaleError(ErrorCode.SHAPE_MISMATCH, f"expected shape ({k}, {n_k}) or "
                                 f"({k}, {m}, {n_k}) (species {names}), got {C.shape}",
                                 "c_initial")
-        bad = ~(np.isfinite(C) & (C >= 0)).all(axis=(1, 2))
-        if bad.any():
-            raise ParscaleError(ErrorCode.INVALID_VALUE, "expected finite concentrations >= 0",
-                                "c_initial", ids[bad])
+        check_bounds("c_initial", C, ids)
         C = np.broadcast_to(C, (k, m, n_k))
         if model.wet:    # gas given per m^3 of pore gas; the state holds amounts
             chem = model.chemistry
@@ -129,7 +128,7 @@ class PorousBinding(ModelBinding):
         store.extra("Q_reaction")[done] = means[:, 1]
         store.extra("N_surface")[done] = means[:, 2:]
         store.extra("step_hint")[done] = hint
-        store.time[done] += dt
+        clock.advance(store.time, done, dt)
         return report
 
     def concentrations(self, store: ParticleStore, rows, sel) -> np.ndarray:

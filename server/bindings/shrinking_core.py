@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 from parscale.protocol.errors import ErrorCode, ParscaleError
+from parscale.server import clock
 from parscale.server.bindings.base import REACTION_ARRAYS, Getter, ModelBinding, take
 from parscale.server.bindings.heat import HeatSteps
 from parscale.server.integrators import (
@@ -100,7 +101,7 @@ class ShrinkingCoreBinding(ModelBinding):
         Q_reaction = core_report.extra[:, 0]
         if self.heat is None:                       # isothermal: temperatures are held
             done = rows[ok]
-            store.time[done] += dt
+            clock.advance(store.time, done, dt)
             report = core_report
         else:
             source = Q_reaction / self.heat.model.volume(radius)
