@@ -206,8 +206,9 @@ def solve(nodes: int, kind: str) -> dict:
         if model.dirichlet:
             bc["T_wall"][0] = exact(1.0, t)
             Y[0, -1] = model.to_cvode(bc["T_wall"])[0]
-        else:
+        else:     # the batch holds a step's constant surface law: renew it for this t
             bc["T_fluid"][0] = fluid_temperature(t)
+            batch.surface = model.surface_terms(radius, bc)
         model.cvode_rhs(Y, batch, out, out_quad)
         heat = (w_q * source(r_q / R, t)).sum(axis=1)          # W per control volume
         heat[m:] = 0.0                                          # the held node's own
