@@ -27,6 +27,7 @@ heat flows and stored energy, integrated per particle in batches.
   parscale run CASE.toml --out DIR      stand-alone run of a case file
   parscale run --example cooled_sphere  run a built-in example (see 'parscale examples')
   parscale examples                     list the built-in examples
+  parscale verify [--quick] --out DIR   run the verification cases on this install
   parscale serve --scene SCENE.toml     start the coupling server for DEM clients
   parscale ping [--server ADDR]         check that a server answers
   parscale keys DIR NAME                write a CURVE keypair (for serve --curve-*)
@@ -68,6 +69,21 @@ def _build_parser() -> argparse.ArgumentParser:
     run.add_argument("--quiet", action="store_true", help="no progress bar")
 
     sub.add_parser("examples", help="list the built-in example cases")
+
+    verify = sub.add_parser(
+        "verify", help="run the verification cases on this install (exit 1 on a failure)",
+        description="Run the verification cases (the cooled sphere against Crank's series, "
+        "Wen's reaction against Wen's table, the energy balance, a coupled mock-DEM run) "
+        "and write DIR/verification.md (error against tolerance, pass/fail), "
+        "DIR/verification.json and, with matplotlib, one figure per case.")
+    verify.add_argument("--out", type=Path, default=Path("verification"), metavar="DIR",
+                        help="output directory (default: ./verification)")
+    verify.add_argument("--quick", action="store_true",
+                        help="only the checks that take seconds (no convergence orders)")
+    verify.add_argument("--case", action="append", metavar="NAME",
+                        help="run only this case (repeatable): cooled_sphere, wen_reaction, "
+                        "energy_balance, coupled_mock_dem")
+    verify.add_argument("--quiet", action="store_true", help="no progress lines")
 
     demo = sub.add_parser(
         "demo", help="start a server and couple the mock DEM to it (a complete coupled run)",
@@ -296,6 +312,10 @@ def main(argv: list[str] | None = None) -> int:
             return _run(args)
         if args.command == "examples":
             return _examples()
+        if args.command == "verify":
+            from parscale.server.verify import main as verify_main
+
+            return verify_main(args)
         if args.command == "demo":
             return _demo(args, parser)
         if args.command == "serve":
