@@ -15,12 +15,18 @@ Example (``parscale run CASE.toml --out DIR``)::
     T_fluid = 300.0
     h_fluid = { t = [0.0, 5.0], value = [100.0, 50.0] }   # piecewise linear in time
     c_fluid = [0.01, 0.0]           # scenes with species: one value per gas species
+    [output]                        # optional
+    format = "hdf5"                 # "npz", "hdf5" (streamed) or "auto" (the default)
+    profiles = [0, 3]               # ids whose radial profiles are written (default: all)
+    profile_every = 10              # profiles at every 10th output time (default 1)
 
 Boundary tables are evaluated at the middle of each coupling step and held
 constant over it (second order for ramps), exactly as a DEM client drives the
 server. Per-gas-species fields (``c_fluid``, ``k_mass``, ``N_imposed``, ``c_wall``)
 are constants: one number for all species or a list with one per gas species.
-Results go to ``DIR/results.npz`` and ``DIR/summary.txt``.
+Results go to ``DIR/results.npz`` (all in memory, written at the end) or, streamed
+as the run goes in bounded memory, ``DIR/results.h5`` (``parscale[io]``); ``auto``
+picks HDF5 once the record would exceed 256 MiB. Then ``DIR/summary.txt``.
 """
 
 from __future__ import annotations
@@ -33,6 +39,13 @@ from typing import Any, TextIO
 import numpy as np
 from parscale.server.config import Table, check_number, config_error
 from parscale.server.models.species import SPECIES_BOUNDARY_DEFAULTS
+from parscale.server.output import (
+    FORMATS,
+    SOURCE,
+    OutputLayout,
+    choose_format,
+    open_writer,
+)
 from parscale.server.progress import Progress
 from parscale.server.scene import Scene
 from parscale.server.system import ParticleSystem
@@ -53,6 +66,15 @@ class BoundaryTable:
 
 
 @dataclass(frozen=True)
+class OutputSpec:
+    """What a run writes: ``format``, the profile ids (``None``: all) and interval."""
+
+    format: str = "auto"
+    profile_ids: np.ndarray | None = None
+    profile_every: int = 1
+
+
+@dataclass(frozen=True)
 class Case:
     """A validated stand-alone case."""
 
@@ -64,6 +86,7 @@ class Case:
     dt: float
     output_steps: np.ndarray
     boundary: dict[str, np.ndarray | BoundaryTable]
+    output: OutputSpec = OutputSpec()
 
     @property
     def n_steps(self) -> int:
@@ -95,8 +118,9 @@ class Case:
         ids, radius, T0 = _read_particles(root.table("particles"))
         end, dt, output_steps = _read_time(root.table("time"))
         boundary = _read_boundary(root.table("boundary", {}), scene, ids.size)
+        output = _read_output(root.table("output", {}), ids)
         root.done()
-        return cls(scene, ids, radius, T0, end, dt, output_steps, boundary)
+        return cls(scene, ids, radius, T0, end, dt, output_steps, boundary, output)
 
     def boundary_at(self, t: float) -> dict[str, np.ndarray | float]:
         """Boundary values for the step starting at ``t`` (tables at the step middle)."""
@@ -164,6 +188,26 @@ def _read_time(t: Table) -> tuple[float, float, np.ndarray]:
     return end, dt, steps
 
 
+def _read_output(t: Table, ids: np.ndarray) -> OutputSpec:
+    fmt = t.raw("format") if t.has("format") else "auto"
+    if fmt not in FORMATS:
+        raise config_error(t.key("format"), f"expected one of {', '.join(FORMATS)}, got {fmt!r}")
+    profile_ids = None
+    if t.has("profiles"):
+        raw = t.raw("profiles")
+        if not isinstance(raw, list) or not all(
+                isinstance(i, int) and not isinstance(i, bool) for i in raw):
+            raise config_error(t.key("profiles"), "expected a list of particle ids")
+        missing = sorted(set(raw) - set(ids.tolist()))
+        if missing:
+            raise config_error(t.key("profiles"), f"ids {missing[:10]} are not particles of "
+                               "this case")
+        profile_ids = np.unique(np.array(raw, dtype=np.int64))
+    every = t.integer("profile_every", 1, minimum=1)
+    t.done()
+    return OutputSpec(fmt, profile_ids, every)
+
+
 def _read_boundary(t: Table, scene: Scene, n: int) -> dict[str, np.ndarray | BoundaryTable]:
     accepted = scene.boundary_fields
     out: dict[str, np.ndarray | BoundaryTable] = {}
@@ -202,67 +246,107 @@ def _read_boundary(t: Table, scene: Scene, n: int) -> dict[str, np.ndarray | Bou
 
 
 def run_case(case: Case, out_dir: str | Path, *, integrator: str | None = None,
-             progress: TextIO | None = None) -> dict[str, np.ndarray]:
-    """Run a case, write ``results.npz`` and ``summary.txt`` to ``out_dir``, return the results.
+             progress: TextIO | None = None, fmt: str | None = None) -> dict[str, np.ndarray]:
+    """Run a case, write its results and ``summary.txt`` to ``out_dir``.
+
+    Parameters
+    ----------
+    case : Case
+        The validated case.
+    out_dir : str or Path
+        Output directory (created).
+    integrator : str, optional
+        Overrides the scene's ``solver.integrator``.
+    progress : file, optional
+        Where the progress bar goes (``None``: none).
+    fmt : str, optional
+        ``npz``, ``hdf5`` or ``auto``; overrides the case's ``[output] format``.
 
     Returns
     -------
     dict
-        ``times`` (n_t,), ``ids`` (n_p,), ``xi`` (M,), ``T`` (n_t, n_p, M) and
-        ``T_mean``, ``T_surface``, ``T_centre``, ``Q_surface`` (n_t, n_p); K, W, s.
-        Scenes with species add ``species`` (K,) names, ``c`` (n_t, n_p, M, K) kmol/m^3,
-        ``conversion`` (n_t, n_p, S), ``N_surface`` (n_t, n_p, G) kmol/s and
-        ``Q_reaction`` (n_t, n_p) W.
+        For ``npz``, everything in ``results.npz``: ``times`` (n_t,), ``ids`` (n_p,),
+        ``xi`` (M,), ``T`` (n_t, n_p, M) and ``T_mean``, ``T_surface``, ``T_centre``,
+        ``Q_surface`` (n_t, n_p); K, W, s. Scenes with species add ``species`` (K,)
+        names, ``c`` (n_t, n_p, M, K) kmol/m^3, ``conversion`` (n_t, n_p, S),
+        ``N_surface`` (n_t, n_p, G) kmol/s and ``Q_reaction`` (n_t, n_p) W. With a
+        profile subset or interval ``T`` and ``c`` hold those (``profile_ids``,
+        ``profile_times``). For ``hdf5`` (``results.h5``), the same for the first six
+        particles only.
 
     """
     system = ParticleSystem(case.scene, integrator)
     system.add(case.ids, case.radius, case.T_initial)
-    names = ("T_profile", "T_mean", "T_surface", "T_centre", "Q_surface")
-    if case.scene.reactive:
-        names += ("c_profile", "conversion", "N_surface", "Q_reaction")
-    elif case.scene.core is not None:
-        names += ("conversion", "N_surface", "Q_reaction")
-    n_out = case.output_steps.size
-    first = system.outputs(case.ids, names)
-    record = {k: np.empty((n_out, *v.shape)) for k, v in first.items()}
-
-    def save(j: int, values: dict[str, np.ndarray]) -> None:
-        for k in names:
-            record[k][j] = values[k]
-
-    save(0, first)
-    bar = Progress(case.n_steps, "parscale run", progress)
-    failures = 0
-    j = 1
-    for step in range(case.n_steps):
-        result = system.advance(case.ids, case.dt, case.boundary_at(step * case.dt),
-                                outputs=names if step + 1 == case.output_steps[j] else ())
-        failures += int((~result.ok).sum())
-        if step + 1 == case.output_steps[j]:
-            save(j, result.outputs)
-            j += 1
-        bar.update(step + 1, f"t = {(step + 1) * case.dt:.4g} s")
-    results = {
-        "times": case.output_steps * case.dt,
-        "ids": case.ids,
-        "xi": np.asarray(case.scene.grid.xi),
-        "T": record["T_profile"],
-        **{k: record[k] for k in names if k not in ("T_profile", "c_profile")},
-    }
-    if case.scene.reactive:
-        results["c"] = record["c_profile"]
-        results["species"] = np.array(case.scene.chemistry.names)
-    elif case.scene.core is not None:
-        results["species"] = np.array([*case.scene.gas_names, *case.scene.solid_names])
+    layout = _layout(case)
+    names = tuple(k for k in ("T_mean", "T_surface", "T_centre", "Q_surface", "conversion",
+                              "N_surface", "Q_reaction") if k in layout.values)
+    profile_names = tuple(SOURCE[k] for k in layout.profiles)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    np.savez(out / "results.npz", **results)
-    (out / "summary.txt").write_text(summary(case, system, results, failures))
+    writer = open_writer(choose_format(fmt or case.output.format, layout), out, layout)
+    profile_at = set(layout.profile_outputs.tolist())
+    prof_ids = case.ids[layout.profile_rows]
+    means = {k: np.empty(case.output_steps.size) for k in ("T_mean", "T_surface", "T_centre",
+                                                          "Q_surface", "X")}
+
+    def save(j: int, values: dict[str, np.ndarray]) -> None:
+        profiles = None
+        if j in profile_at:
+            got = system.outputs(prof_ids, profile_names)
+            profiles = {k: got[SOURCE[k]] for k in layout.profiles}
+        writer.write(j, {k: values[k] for k in names}, profiles)
+        for k in ("T_mean", "T_surface", "T_centre", "Q_surface"):
+            means[k][j] = values[k].mean()
+        means["X"][j] = values["conversion"][:, 0].mean() if case.scene.solid_names else np.nan
+
+    try:
+        save(0, system.outputs(case.ids, names))
+        bar = Progress(case.n_steps, "parscale run", progress)
+        failures = 0
+        j = 1
+        for step in range(case.n_steps):
+            due = step + 1 == case.output_steps[j]
+            result = system.advance(case.ids, case.dt, case.boundary_at(step * case.dt),
+                                    outputs=names if due else ())
+            failures += int((~result.ok).sum())
+            if due:
+                save(j, result.outputs)
+                j += 1
+            bar.update(step + 1, f"t = {(step + 1) * case.dt:.4g} s")
+    finally:
+        results = writer.close()
+    (out / "summary.txt").write_text(summary(case, system, layout.times, means, failures,
+                                             writer.path))
     return results
 
 
-def summary(case: Case, system: ParticleSystem, results: dict[str, np.ndarray],
-            failures: int) -> str:
+def _layout(case: Case) -> OutputLayout:
+    """Shapes of the values and profiles of ``case``."""
+    scene = case.scene
+    M = scene.grid.nodes
+    values: dict[str, tuple[int, ...]] = dict.fromkeys(
+        ("T_mean", "T_surface", "T_centre", "Q_surface"), ())
+    profiles: dict[str, tuple[int, ...]] = {"T": (M,)}
+    species = None
+    if scene.reactive:
+        species = np.array(scene.chemistry.names)
+        profiles["c"] = (M, len(species))
+    elif scene.core is not None:
+        species = np.array([*scene.gas_names, *scene.solid_names])
+    if scene.reactive or scene.core is not None:
+        values.update(conversion=(len(scene.solid_names),), N_surface=(len(scene.gas_names),),
+                      Q_reaction=())
+    spec = case.output
+    rows = (np.arange(case.ids.size) if spec.profile_ids is None
+            else np.flatnonzero(np.isin(case.ids, spec.profile_ids)))
+    n_t = case.output_steps.size
+    outputs = np.unique(np.r_[np.arange(0, n_t, spec.profile_every), n_t - 1])
+    return OutputLayout(case.output_steps * case.dt, case.ids, np.asarray(scene.grid.xi),
+                        values, profiles, rows, outputs, species)
+
+
+def summary(case: Case, system: ParticleSystem, times: np.ndarray,
+            means: dict[str, np.ndarray], failures: int, path: Path | None = None) -> str:
     """Short human-readable account of a finished run."""
     s = system.stats()
     m = case.scene.material
@@ -286,17 +370,19 @@ def summary(case: Case, system: ParticleSystem, results: dict[str, np.ndarray],
         f"integrator: {s['integrator']}, used: "
         + ", ".join(f"{k} ({v} particle-steps)" for k, v in s["methods"].items()),
         f"failed particle-steps: {failures}",
+        *([f"results: {path}"] if path is not None else []),
         "",
         f"{'t (s)':>10} {'T_centre':>12} {'T_mean':>12} {'T_surface':>12} {'Q_surface':>12}"
         + (f" {'X_' + solids[0]:>12}" if solids else "")
         + "   (particle-averaged; K, W, conversion of the first solid)",
     ]
-    for j, t in enumerate(results["times"]):
-        row = (f"{t:10.4g} {results['T_centre'][j].mean():12.4f} "
-               f"{results['T_mean'][j].mean():12.4f} {results['T_surface'][j].mean():12.4f} "
-               f"{results['Q_surface'][j].mean():12.5g}")
+    rows = range(times.size) if times.size <= 60 else np.unique(
+        np.linspace(0, times.size - 1, 21).round().astype(int))
+    for j in rows:
+        row = (f"{times[j]:10.4g} {means['T_centre'][j]:12.4f} {means['T_mean'][j]:12.4f} "
+               f"{means['T_surface'][j]:12.4f} {means['Q_surface'][j]:12.5g}")
         if solids:
-            row += f" {results['conversion'][j, :, 0].mean():12.5f}"
+            row += f" {means['X'][j]:12.5f}"
         lines.append(row)
     return "\n".join(lines) + "\n"
 

@@ -56,8 +56,9 @@ def _build_parser() -> argparse.ArgumentParser:
 
     run = sub.add_parser(
         "run", help="run a stand-alone case (scene + particles + time + boundary values)",
-        description="Run a case file and write DIR/results.npz (times, ids, xi, T, T_mean, "
-        "T_surface, T_centre, Q_surface), DIR/summary.txt and, with matplotlib, DIR/plot.png.")
+        description="Run a case file and write DIR/results.npz or DIR/results.h5 (times, ids, "
+        "xi, T, T_mean, T_surface, T_centre, Q_surface), DIR/summary.txt and, with "
+        "matplotlib, DIR/plot.png.")
     src = run.add_mutually_exclusive_group(required=True)
     src.add_argument("case", nargs="?", type=Path, help="case TOML file")
     src.add_argument("--example", metavar="NAME", help="a built-in example case instead")
@@ -65,6 +66,10 @@ def _build_parser() -> argparse.ArgumentParser:
                      help="output directory (default: ./results)")
     run.add_argument("--integrator", choices=INTEGRATORS,
                      help="override the scene's solver.integrator")
+    run.add_argument("--format", choices=("auto", "npz", "hdf5"),
+                     help="results.npz (in memory, written at the end) or results.h5 "
+                     "(streamed, bounded memory; needs parscale[io]); default: the case's "
+                     "[output] format, else auto = npz up to 256 MiB of results")
     run.add_argument("--no-plot", action="store_true", help="do not write plot.png")
     run.add_argument("--quiet", action="store_true", help="no progress bar")
 
@@ -174,12 +179,11 @@ def _run(args: argparse.Namespace) -> int:
     path = example_path(args.example) if args.example else args.case
     case = Case.from_file(path)
     results = run_case(case, args.out, integrator=args.integrator,
-                       progress=None if args.quiet else sys.stderr)
+                       progress=None if args.quiet else sys.stderr, fmt=args.format)
     print((args.out / "summary.txt").read_text(), end="")
     if not args.no_plot:
         png = plot_results(results, args.out / "plot.png")
         print(f"plot: {png}" if png else "plot: skipped (pip install 'parscale[plot]')")
-    print(f"results: {args.out / 'results.npz'}")
     return 0
 
 
