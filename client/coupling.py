@@ -171,7 +171,8 @@ class Coupling:
                                                                           "t_insert")}))
         self._record()
 
-    def run(self, n_steps: int, progress: TextIO | None = None) -> History:
+    def run(self, n_steps: int, progress: TextIO | None = None,
+            after_coupling: Callable[[Coupling], None] | None = None) -> History:
         """Run ``n_steps`` DEM steps, coupling every ``couple_every`` and at the end.
 
         Parameters
@@ -180,10 +181,15 @@ class Coupling:
             DEM steps.
         progress : file, optional
             Where the progress bar goes (``None``: no bar).
+        after_coupling : callable, optional
+            Called with this coupling after every coupling step (and once at the start),
+            e.g. to write output frames.
 
         """
         if not self._started:
             self.start()
+            if after_coupling is not None:
+                after_coupling(self)
         bar = Progress(-(-n_steps // self.couple_every), "mock-dem", progress)
         done = 0
         for k in range(n_steps):
@@ -191,6 +197,8 @@ class Coupling:
             if k == n_steps - 1 and self._since_coupling:
                 self.couple()                  # the remainder: a shorter last coupling step
             if self._since_coupling == 0:
+                if after_coupling is not None:
+                    after_coupling(self)
                 done += 1
                 bar.update(done, f"T_mean {self.history.last()['T_mean']:.1f} K")
         return self.history

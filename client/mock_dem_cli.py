@@ -14,6 +14,7 @@ import numpy as np
 from parscale.client.client import Client, ClientTimeout
 from parscale.client.coupling import COLUMNS, Coupling, History
 from parscale.client.mock_dem import AREA_LAWS, Box, ContactLaw, MockDEM
+from parscale.client.vtk_series import INSTALL_IO, VtkSeries, meshio_available
 from parscale.protocol.messages import DEFAULT_ENDPOINT
 
 DESCRIPTION = """\
@@ -27,8 +28,9 @@ returned surface temperature drives the next contacts.
 
 Writes DIR/mock_dem.npz (one row per coupling step: time, particles, stored energy,
 cumulative added/removed energy, convective and contact heat, mean/surface/centre
-temperature averages, migrations) and, with matplotlib, DIR/mock_dem.png, and
-prints the energy balance: stored change = convective + contact heat.
+temperature averages, migrations), with matplotlib DIR/mock_dem.png, with
+--vtk-every a ParaView series DIR/paraview/particles.pvd, and prints the energy
+balance: stored change = convective + contact heat.
 
 example:
   parscale serve --example cooled_sphere &
@@ -96,6 +98,11 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
     p.add_argument("--seed", type=int, default=1, help="random seed (default 1)")
     p.add_argument("--timeout", type=float, default=30.0, metavar="S",
                    help="seconds to wait for each server reply (default 30)")
+    p.add_argument("--vtk-every", type=int, default=0, metavar="K",
+                   help="write the particles (position, radius, surface, mean and centre "
+                   "temperature, rank) for ParaView every K coupling steps: "
+                   "DIR/paraview/particles.pvd indexing particles_NNNNN.vtu (default 0: off; "
+                   "needs parscale[io])")
     p.add_argument("--no-plot", action="store_true", help="do not write mock_dem.png")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     return p
@@ -166,7 +173,9 @@ def run(args: argparse.Namespace) -> int:
             clients.append(Client(args.server, timeout=args.timeout, name=f"mock-dem-rank{r}"))
         dem = build_dem(args, clients[0].scene["material"])
         coupling = Coupling(dem, clients, args.couple_every)
-        history = coupling.run(args.steps, progress=None if args.quiet else sys.stderr)
+        frames = paraview_frames(args)
+        history = coupling.run(args.steps, progress=None if args.quiet else sys.stderr,
+                               after_coupling=frames)
     except ClientTimeout as exc:
         print(f"parscale mock-dem: {exc}", file=sys.stderr)
         return 1
@@ -181,8 +190,40 @@ def run(args: argparse.Namespace) -> int:
     if not args.no_plot:
         png = plot_history(history, args.out / "mock_dem.png")
         print(f"plot: {png}" if png else "plot: skipped (pip install 'parscale[plot]')")
+    if args.vtk_every > 0:
+        print(f"paraview: {frames.series.index} ({len(frames.series.frames)} frames)"
+              if frames else f"paraview: skipped ({INSTALL_IO})")
     print(f"results: {npz}")
     return 0
+
+
+class _Frames:
+    """Write every ``every``-th coupling step's particles to a :class:`VtkSeries`."""
+
+    def __init__(self, series: VtkSeries, every: int) -> None:
+        self.series, self.every, self._k = series, every, 0
+
+    def __call__(self, coupling: Coupling) -> None:
+        if self._k % self.every == 0:
+            d = coupling.dem
+            self.series.write(d.time, d.x, particle_fields(d))
+        self._k += 1
+
+
+def particle_fields(dem: MockDEM) -> dict[str, np.ndarray]:
+    """The per-particle fields of a frame (particles not yet stepped: their uniform T)."""
+    T = dem.T
+    return {"id": dem.ids, "radius": dem.radius, "velocity": dem.v, "T_surface": T,
+            "T_mean": np.where(np.isnan(dem.array("T_mean")), T, dem.array("T_mean")),
+            "T_centre": np.where(np.isnan(dem.array("T_centre")), T, dem.array("T_centre")),
+            "rank": dem.array("rank")}
+
+
+def paraview_frames(args: argparse.Namespace) -> _Frames | None:
+    """The frame writer of ``--vtk-every``, or ``None`` (off, or meshio missing)."""
+    if args.vtk_every <= 0 or not meshio_available():
+        return None
+    return _Frames(VtkSeries(args.out / "paraview"), args.vtk_every)
 
 
 def summary(coupling: Coupling, args: argparse.Namespace) -> str:

@@ -94,7 +94,8 @@ def _build_parser() -> argparse.ArgumentParser:
         "demo", help="start a server and couple the mock DEM to it (a complete coupled run)",
         description="Start 'parscale serve' on a free loopback port with the scene of a built-in "
         "example, run 'parscale mock-dem' against it, then shut the server down. Writes "
-        "DIR/mock_dem.npz, DIR/mock_dem.png and DIR/server.log.")
+        "DIR/mock_dem.npz, DIR/mock_dem.png, DIR/server.log and, with parscale[io], the "
+        "ParaView series DIR/paraview/particles.pvd.")
     demo.add_argument("--out", type=Path, default=Path("demo"), metavar="DIR",
                       help="output directory (default: ./demo)")
     demo.add_argument("--example", default="heated_bed", metavar="NAME",
@@ -257,7 +258,7 @@ def _ping(args: argparse.Namespace) -> int:
 
 #: mock-dem options of the demo (later options given by the user win).
 DEMO_DEFAULTS = ("--steps", "20000", "--couple-every", "20", "--ranks", "2", "--h", "1000",
-                 "--insert", "40@0.05")
+                 "--insert", "40@0.05", "--vtk-every", "20")
 
 
 def _demo(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
