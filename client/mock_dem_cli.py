@@ -29,8 +29,8 @@ returned surface temperature drives the next contacts.
 Writes DIR/mock_dem.npz (one row per coupling step: time, particles, stored energy,
 cumulative added/removed energy, convective and contact heat, mean/surface/centre
 temperature averages, migrations), with matplotlib DIR/mock_dem.png, with
---vtk-every a ParaView series DIR/paraview/particles.pvd, and prints the energy
-balance: stored change = convective + contact heat.
+--vtk-every a ParaView series DIR/paraview/particles.pvd, and prints the
+energy balance: stored change = convective + contact heat.
 
 example:
   parscale serve --example cooled_sphere &
