@@ -148,8 +148,9 @@ CASES: list[dict[str, Any]] = [
     _case(SCENES[0], {"count": 2, "radius": 5e-3, "T_initial": 800.0},
           {"end": 1.0, "dt": 1e-3, "output_every": 0.5},
           {"T_fluid": 300.0, "h_fluid": {"t": [0.0, 1.0], "value": [100.0, 50.0]}}),
-    _case(SCENES[0], {"ids": [3, 7], "radius": [1e-3, 2e-3], "T_initial": [800.0, 700.0]},
-          {"end": 2.0, "dt": 1e-3, "output": [0.5]}, {}),
+    {**_case(SCENES[0], {"ids": [3, 7], "radius": [1e-3, 2e-3], "T_initial": [800.0, 700.0]},
+             {"end": 2.0, "dt": 1e-3, "output": [0.5]}, {}),
+     "output": {"format": "npz", "profiles": [3], "profile_every": 2}},
     _case(SCENES[0], {"count": 1, "radius": 5e-3, "T_initial": 800.0},
           {"end": 2.0, "dt": 1e-3}, {}),
 ]
