@@ -14,7 +14,7 @@ from parscale.client.mock_dem_cli import run as run_mock_dem
 
 #: mock-dem options of the demo (later options given by the user win).
 DEMO_DEFAULTS = ("--steps", "20000", "--couple-every", "20", "--ranks", "2", "--h", "1000",
-                 "--insert", "40@0.05")
+                 "--insert", "40@0.05", "--vtk-every", "20")
 
 
 def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
@@ -23,7 +23,8 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
         "demo", help="start a server and couple the mock DEM to it (a complete coupled run)",
         description="Start 'parscale serve' on a free loopback port with the scene of a built-in "
         "example, run 'parscale mock-dem' against it, then shut the server down. Writes "
-        "DIR/mock_dem.npz, DIR/mock_dem.png and DIR/server.log.")
+        "DIR/mock_dem.npz, DIR/mock_dem.png, DIR/server.log and, with parscale[io], the "
+        "ParaView series DIR/paraview/particles.pvd.")
     demo.add_argument("--out", type=Path, default=Path("demo"), metavar="DIR",
                       help="output directory (default: ./demo)")
     demo.add_argument("--example", default="heated_bed", metavar="NAME",

@@ -28,6 +28,7 @@ heat flows and stored energy, integrated per particle in batches.
   parscale run CASE.toml --out DIR      stand-alone run of a case file
   parscale run --example cooled_sphere  run a built-in example (see 'parscale examples')
   parscale examples                     list the built-in examples
+  parscale verify [--quick] --out DIR   run the verification cases on this install
   parscale serve --scene SCENE.toml     start the coupling server for DEM clients
   parscale ping [--server ADDR]         check that a server answers
   parscale keys DIR NAME                write a CURVE keypair (for serve --curve-*)
@@ -76,8 +77,9 @@ def _build_parser() -> argparse.ArgumentParser:
 
     run = sub.add_parser(
         "run", help="run a stand-alone case (scene + particles + time + boundary values)",
-        description="Run a case file and write DIR/results.npz (times, ids, xi, T, T_mean, "
-        "T_surface, T_centre, Q_surface), DIR/summary.txt and, with matplotlib, DIR/plot.png.")
+        description="Run a case file and write DIR/results.npz or DIR/results.h5 (times, ids, "
+        "xi, T, T_mean, T_surface, T_centre, Q_surface), DIR/summary.txt and, with "
+        "matplotlib, DIR/plot.png.")
     src = run.add_mutually_exclusive_group(required=True)
     src.add_argument("case", nargs="?", type=Path, help="case TOML file")
     src.add_argument("--example", metavar="NAME", help="a built-in example case instead")
@@ -85,6 +87,10 @@ def _build_parser() -> argparse.ArgumentParser:
                      help="output directory (default: ./results)")
     run.add_argument("--integrator", choices=INTEGRATORS,
                      help="override the scene's solver.integrator")
+    run.add_argument("--format", choices=("auto", "npz", "hdf5"),
+                     help="results.npz (in memory, written at the end) or results.h5 "
+                     "(streamed, bounded memory; needs parscale[io]); default: the case's "
+                     "[output] format, else auto = npz up to 256 MiB of results")
     run.add_argument("--no-plot", action="store_true", help="do not write plot.png")
     run.add_argument("--quiet", action="store_true", help="no progress bar")
 
@@ -92,6 +98,22 @@ def _build_parser() -> argparse.ArgumentParser:
 
     sub.add_parser("examples", help="list the built-in example cases").set_defaults(
         func=lambda args: _examples())
+
+    verify = sub.add_parser(
+        "verify", help="run the verification cases on this install (exit 1 on a failure)",
+        description="Run the verification cases (the cooled sphere against Crank's series, "
+        "Wen's reaction against Wen's table, the energy balance, a coupled mock-DEM run) "
+        "and write DIR/verification.md (error against tolerance, pass/fail), "
+        "DIR/verification.json and, with matplotlib, one figure per case.")
+    verify.add_argument("--out", type=Path, default=Path("verification"), metavar="DIR",
+                        help="output directory (default: ./verification)")
+    verify.add_argument("--quick", action="store_true",
+                        help="only the checks that take seconds (no convergence orders)")
+    verify.add_argument("--case", action="append", metavar="NAME",
+                        help="run only this case (repeatable): cooled_sphere, wen_reaction, "
+                        "energy_balance, coupled_mock_dem")
+    verify.add_argument("--quiet", action="store_true", help="no progress lines")
+    verify.set_defaults(func=_verify)
 
     serve = sub.add_parser(
         "serve", help="start the coupling server (ZeroMQ ROUTER) for DEM clients",
@@ -186,12 +208,11 @@ def _run(args: argparse.Namespace) -> int:
     path = example_path(args.example) if args.example else args.case
     case = Case.from_file(path)
     results = run_case(case, args.out, integrator=args.integrator,
-                       progress=None if args.quiet else sys.stderr)
+                       progress=None if args.quiet else sys.stderr, fmt=args.format)
     print((args.out / "summary.txt").read_text(), end="")
     if not args.no_plot:
         png = plot_results(results, args.out / "plot.png")
         print(f"plot: {png}" if png else "plot: skipped (pip install 'parscale[plot]')")
-    print(f"results: {args.out / 'results.npz'}")
     return 0
 
 
@@ -251,6 +272,12 @@ def _keys(args: argparse.Namespace) -> int:
     public, secret = write_keypair(args.dir, args.name)
     print(f"public key: {public}\nsecret key: {secret} (keep it private)")
     return 0
+
+
+def _verify(args: argparse.Namespace) -> int:
+    from parscale.server.verify import main as verify_main
+
+    return verify_main(args)
 
 
 def _examples() -> int:
