@@ -35,7 +35,7 @@ from __future__ import annotations
 import ctypes
 import math
 import time
-from collections.abc import Iterable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -551,12 +551,27 @@ class LiggghtsCoupling:
         h.dem_seconds.append(dem)
         h.exchange_seconds.append(exchange)
 
-    def run(self, steps: int) -> None:
-        """Run ``steps`` DEM steps (a multiple of ``N``) as ``steps / N`` coupling steps."""
+    def run(self, steps: int,
+            after_coupling: Callable[[LiggghtsCoupling], None] | None = None) -> None:
+        """Run ``steps`` DEM steps (a multiple of ``N``) as ``steps / N`` coupling steps.
+
+        ``after_coupling(self)``, if given, runs after every coupling step (a ParaView
+        frame writer, say).
+        """
         if steps % self.N:
             raise ValueError(f"steps ({steps}) must be a multiple of couple_every ({self.N})")
         for _ in range(steps // self.N):
             self.advance()
+            if after_coupling is not None:
+                after_coupling(self)
+
+    def particle_fields(self) -> dict[str, np.ndarray]:
+        """The atoms' fields of a ParaView frame: id, radius (m), temperatures (K)."""
+        lmp = self.lmp
+        return {"id": lmp.ids().astype(np.int64), "radius": lmp.atom_vector("radius").copy(),
+                "T_surface": lmp.fix_vector("Temp").copy(),
+                "T_mean": lmp.fix_vector("heatAv").copy(),
+                "T_centre": lmp.fix_vector("TempMin").copy()}
 
     # -- results -----------------------------------------------------------------
     def results(self) -> dict[str, np.ndarray]:

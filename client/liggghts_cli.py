@@ -95,6 +95,10 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
                    help="seconds to wait for each server reply (default 60)")
     p.add_argument("--library", default="libliggghts.so.3", metavar="LIB",
                    help="LIGGGHTS shared library (default libliggghts.so.3)")
+    p.add_argument("--vtk-every", type=int, default=0, metavar="K",
+                   help="every K-th coupling step, write the atoms (id, radius, surface, mean "
+                   "and centre temperature) as a ParaView series DIR/paraview/particles.pvd "
+                   "(needs parscale[io]; default 0: none)")
     p.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     p.set_defaults(func=run)
     return p
@@ -146,6 +150,8 @@ def _worker_argv(args: argparse.Namespace) -> list[str]:
         argv += ["--var", name, value]
     if args.lumped:
         argv.append("--lumped")
+    if args.vtk_every:
+        argv += ["--vtk-every", str(args.vtk_every)]
     return argv
 
 
@@ -215,7 +221,7 @@ def _work(args: argparse.Namespace) -> int:
         coupling.setup()
         for warning in coupling.warnings:
             print(f"parscale liggghts: warning: {warning}", file=sys.stderr, flush=True)
-        coupling.run(args.steps)
+        coupling.run(args.steps, after_coupling=_paraview_frames(args))
         np.savez(args.out / RESULTS, **coupling.results())
         summary = coupling.summary()
         (args.out / SUMMARY).write_text(summary)
@@ -233,6 +239,26 @@ def _work(args: argparse.Namespace) -> int:
         if client is not None:
             client.close()
     return EXIT_OK
+
+
+def _paraview_frames(args: argparse.Namespace):
+    """The ``--vtk-every`` frame writer (None: off); without meshio, a warning and None."""
+    if args.vtk_every <= 0:
+        return None
+    from parscale.client.vtk_series import INSTALL_IO, VtkSeries, meshio_available
+
+    if not meshio_available():
+        print(f"parscale liggghts: warning: no ParaView series ({INSTALL_IO})",
+              file=sys.stderr, flush=True)
+        return None
+    series, count = VtkSeries(args.out / "paraview"), [0]
+
+    def frame(coupling) -> None:
+        if count[0] % args.vtk_every == 0:
+            series.write(coupling.time, coupling.lmp.positions(), coupling.particle_fields())
+        count[0] += 1
+
+    return frame
 
 
 def main(argv: list[str] | None = None) -> int:

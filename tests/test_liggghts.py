@@ -146,6 +146,27 @@ def test_contact_heat_flows_hot_to_cold_and_energy_is_conserved(tmp_path, server
 
 
 @needs_liggghts
+def test_a_coupled_run_writes_a_series_paraview_reads(tmp_path, servers):
+    """--vtk-every: the atoms' positions and temperatures as a .vtu/.pvd series that VTK's
+    own XML reader opens; the last frame holds what the run's results hold."""
+    from tests.test_vtk import read_series
+
+    srv = servers(1.0)
+    out = tmp_path / "out"
+    (proc,) = run_all(cli(BED, out, "--couple-every", 10, "--steps", 50, "--vtk-every", 2,
+                          server=srv))
+    check_ok(proc)
+    frames = read_series(out / "paraview" / "particles.pvd")
+    assert len(frames) == 3                                 # after couplings 1, 3, 5
+    r = np.load(out / "results.npz")
+    t, points, data, cells = frames[-1]
+    assert cells == r["ids"].size and points.shape == (r["ids"].size, 3)
+    assert t == pytest.approx(50 * 1e-5)                   # after the 5th coupling
+    assert set(data) == {"id", "radius", "T_surface", "T_mean", "T_centre"}
+    assert (data["T_mean"] >= 300.0 - 1e-9).all() and (data["T_mean"] <= 600.0 + 1e-9).all()
+
+
+@needs_liggghts
 @pytest.mark.slow
 def test_tiny_biot_matches_liggghts_lumped_update(tmp_path, servers):
     """lambda = 1e5 W/(m K): flat profiles, so coupling must reproduce LIGGGHTS' own update.
