@@ -9,6 +9,11 @@ The coupling is the one the LIGGGHTS driver does, step for step:
   advances them from the particles' time ``t`` to the DEM time;
 * the returned ``T_surface`` is written into the DEM's ``T``: the temperature that
   drives the next contacts (LIGGGHTS ``Temp``); ``T_mean`` and ``T_centre`` are kept too;
+* in a scene with species (its ``outputs`` offer them) the steps also return
+  ``conversion`` (one column per solid species), ``c_mean`` (one per species) and
+  ``Q_reaction``; the DEM keeps the last ``conversion`` and ``c_mean`` of each particle
+  (inserted ones: their initial values, asked from the server with their energy). A
+  heat-only scene is asked for nothing more;
 * inserted particles are added with their insertion time (``add(..., time=t_insert)``)
   and their first server step is correspondingly shorter; a removed particle is first
   stepped to its removal time with the contact heat it got since its last server step,
@@ -18,9 +23,12 @@ The coupling is the one the LIGGGHTS driver does, step for step:
 
 Bookkeeping (all in J, cumulative from the start): energy brought in by added
 particles (their stored energy at insertion, from the server), taken away by removed
-ones (at removal), convective heat ``sum (Q_surface - Q_contact) dt`` and contact heat
-``sum Q_contact dt``. Then ``E_stored = added - removed + convective + contact``
-closes to round-off, and ``contact`` is zero to round-off.
+ones (at removal), convective heat ``sum (Q_surface - Q_contact) dt``, contact heat
+``sum Q_contact dt`` and (scenes with species) reaction heat ``sum Q_reaction dt``
+(reactions and evaporation; zero in heat scenes). Then ``E_stored = added - removed +
+convective + contact + reaction`` closes to round-off, and ``contact`` is zero to
+round-off. The stored energy is the server's ``energy``: an isothermal scene (no
+``[material]``) has none, and :func:`coupling_outputs` refuses it.
 """
 
 from __future__ import annotations
@@ -35,14 +43,55 @@ from parscale.client.client import Client
 from parscale.client.mock_dem import MockDEM, ParticleBatch
 from parscale.server.progress import Progress
 
-#: Outputs requested with every coupling step.
+#: Outputs requested with every coupling step (all of a heat scene's coupling).
 OUTPUTS = ("T_surface", "T_mean", "T_centre", "Q_surface", "energy")
+#: Per-particle species outputs kept in the DEM -> the scene summary's list naming their
+#: columns: ``conversion`` (n, S) per solid species, ``c_mean`` (n, K) per species, kmol/m^3.
+SPECIES_OUTPUTS = {"conversion": "solid_species", "c_mean": "species"}
 #: Columns of :class:`History`, with units.
 COLUMNS = {
     "time": "s", "particles": "", "energy": "J", "energy_added": "J", "energy_removed": "J",
-    "heat_convective": "J", "heat_contact": "J", "heat_contact_abs": "J",
+    "heat_convective": "J", "heat_contact": "J", "heat_contact_abs": "J", "heat_reaction": "J",
     "T_mean": "K", "T_surface": "K", "T_centre": "K", "migrations": "",
 }
+
+
+def coupling_outputs(scene: dict) -> tuple[str, ...]:
+    """The outputs every coupling step requests from a server with this scene summary.
+
+    :data:`OUTPUTS`, plus, where the scene offers them, the :data:`SPECIES_OUTPUTS` whose
+    column names it lists and ``Q_reaction`` (for the energy balance): a heat scene
+    offers neither, so its coupling requests :data:`OUTPUTS` only. An empty summary
+    (a server that sends none) gets :data:`OUTPUTS`.
+
+    Parameters
+    ----------
+    scene : dict
+        The server's scene summary (:attr:`Client.scene <parscale.client.Client.scene>`).
+
+    Raises
+    ------
+    ValueError
+        If the scene lacks an output of :data:`OUTPUTS` (an isothermal scene has no
+        ``energy``): the message names what is missing.
+
+    """
+    offered = scene.get("outputs")
+    if offered is None:
+        return OUTPUTS
+    missing = [name for name in OUTPUTS if name not in offered]
+    if missing:
+        what = "is isothermal (no [material]): it" if missing == ["energy"] else \
+            f"(model {scene.get('model', '?')!r})"
+        raise ValueError(f"the server's scene {what} offers no "
+                         f"{', '.join(map(repr, missing))} output, and the mock DEM couples "
+                         "contact heat and balances the stored energy: serve a scene with a "
+                         "heat equation (a [material] table)")
+    extra = [name for name, names in SPECIES_OUTPUTS.items()
+             if name in offered and scene.get(names)]
+    if "Q_reaction" in offered:                       # scenes with species only
+        extra.append("Q_reaction")
+    return OUTPUTS + tuple(extra)
 
 
 def slab_ranks(n_ranks: int, length: float) -> Callable[[np.ndarray], np.ndarray]:
@@ -93,17 +142,19 @@ class History:
         -------
         dict
             ``stored_change`` (stored energy less what added/removed particles brought
-            and took), ``convective``, ``contact``, ``residual`` (stored_change minus the
-            two heats), ``relative`` (|residual| / |stored_change|) and
-            ``contact_relative`` (|contact| / sum of |contact flows|).
+            and took), ``convective``, ``contact``, ``reaction`` (0 in heat scenes),
+            ``residual`` (stored_change minus the three heats), ``relative``
+            (|residual| / |stored_change|) and ``contact_relative`` (|contact| / sum of
+            |contact flows|).
 
         """
         last = self.last()
         change = last["energy"] - last["energy_added"] + last["energy_removed"]
-        heat = last["heat_convective"] + last["heat_contact"]
+        heat = last["heat_convective"] + last["heat_contact"] + last["heat_reaction"]
         residual = change - heat
         return {"stored_change": change, "convective": last["heat_convective"],
-                "contact": last["heat_contact"], "residual": residual,
+                "contact": last["heat_contact"], "reaction": last["heat_reaction"],
+                "residual": residual,
                 "relative": abs(residual) / max(abs(change), 1e-300),
                 "contact_relative": abs(last["heat_contact"]) /
                 max(last["heat_contact_abs"], 1e-300)}
@@ -125,6 +176,12 @@ class Coupling:
 
     Attributes
     ----------
+    outputs : tuple of str
+        What every step requests (:func:`coupling_outputs` of the first client's scene).
+    species : dict of str to list of str
+        The :data:`SPECIES_OUTPUTS` requested -> their column names (solid species for
+        ``conversion``, species for ``c_mean``); each is a DEM array of shape
+        (n, columns). Empty in a heat scene.
     history : History
         The records.
     removed : list of dict
@@ -145,15 +202,22 @@ class Coupling:
         self.clients = list(clients)
         self.couple_every = int(couple_every)
         self.rank_of = rank_of or slab_ranks(len(self.clients), dem.box.size[0])
+        scene = self.clients[0].scene or {}
+        self.outputs = coupling_outputs(scene)
+        self.species = {name: [str(s) for s in scene[names]]
+                        for name, names in SPECIES_OUTPUTS.items() if name in self.outputs}
         for name, default, dtype in (("T_mean", np.nan, float), ("T_centre", np.nan, float),
                                      ("energy", np.nan, float), ("t_server", np.nan, float),
                                      ("stepped", 0.0, float), ("rank", -1, np.int64)):
             dem.register(name, default, dtype)
+        for name, columns in self.species.items():
+            dem.register(name, np.nan, float, shape=(len(columns),))
         self.history = History()
         self.removed: list[dict[str, np.ndarray | float]] = []
         self.timing = {"dem": 0.0, "client": 0.0, "server_solve": 0.0}
         self._totals = dict.fromkeys(("energy_added", "energy_removed", "heat_convective",
-                                      "heat_contact", "heat_contact_abs", "migrations"), 0.0)
+                                      "heat_contact", "heat_contact_abs", "heat_reaction",
+                                      "migrations"), 0.0)
         self._since_coupling = 0
         self._started = False
 
@@ -236,7 +300,7 @@ class Coupling:
         for rows, t_s, step in started:       # ... then takes its outputs
             out = self._finish(step)
             d.T[rows] = out["T_surface"]
-            for name in ("T_mean", "T_centre", "energy"):
+            for name in ("T_mean", "T_centre", "energy", *self.species):
                 d.array(name)[rows] = out[name]
             d.heat[rows] = 0.0
             t_server[rows] = t_c
@@ -248,6 +312,8 @@ class Coupling:
     def _on_insert(self, batch: ParticleBatch) -> None:
         ranks = self.rank_of(batch.data["x"])
         energy = 0.0
+        initial = {name: np.full((batch.ids.size, len(cols)), np.nan)
+                   for name, cols in self.species.items()}
         for r, client in enumerate(self.clients):
             sel = ranks == r
             if not sel.any():
@@ -255,14 +321,19 @@ class Coupling:
             ids = batch.ids[sel]
             start = time.perf_counter()
             client.add(ids, batch.data["radius"][sel], batch.data["T"][sel], time=batch.time)
-            energy += float(client.get(ids, ["energy"])["energy"].sum())
+            got = client.get(ids, ["energy", *self.species])
             self.timing["client"] += time.perf_counter() - start
+            energy += float(got["energy"].sum())
+            for name, values in initial.items():
+                values[sel] = got[name]
         self._totals["energy_added"] += energy
         present = np.isin(batch.ids, self.dem.ids)
         if present.any():
             rows = self.dem.rows(batch.ids[present])
             self.dem.array("t_server")[rows] = batch.time
             self.dem.array("rank")[rows] = ranks[present]
+            for name, values in initial.items():
+                self.dem.array(name)[rows] = values[present]
 
     def _on_remove(self, batch: ParticleBatch) -> None:
         data = batch.data
@@ -303,7 +374,7 @@ class Coupling:
         """Send the step of :meth:`_advance`; :meth:`_finish` takes its outputs."""
         q_contact = heat / dt
         start = time.perf_counter()
-        pending = client.step_start(t, dt, ids, outputs=OUTPUTS, T_fluid=T_fluid,
+        pending = client.step_start(t, dt, ids, outputs=self.outputs, T_fluid=T_fluid,
                                     h_fluid=h_fluid, Q_contact=q_contact)
         self.timing["client"] += time.perf_counter() - start
         return pending, t, dt, q_contact
@@ -322,6 +393,8 @@ class Coupling:
         tot["heat_convective"] += float(((out["Q_surface"] - q_contact) * dt).sum())
         tot["heat_contact"] += float((q_contact * dt).sum())
         tot["heat_contact_abs"] += float(np.abs(q_contact * dt).sum())
+        if "Q_reaction" in out:
+            tot["heat_reaction"] += float((out["Q_reaction"] * dt).sum())
         return out
 
     def _record(self) -> None:

@@ -350,11 +350,16 @@ class MockDEM:
     heat = property(lambda self: self._data["heat"],
                     doc="Contact heat accumulated since the last reset, J, shape (n,).")
 
-    def register(self, name: str, default: float = 0.0, dtype: type = float) -> None:
-        """Add a per-particle array (like LIGGGHTS ``fix property/atom``) set to ``default``."""
+    def register(self, name: str, default: float = 0.0, dtype: type = float,
+                 shape: tuple[int, ...] = ()) -> None:
+        """Add a per-particle array (like LIGGGHTS ``fix property/atom``) set to ``default``.
+
+        ``shape`` is the trailing shape of each particle's value: ``(k,)`` for ``k``
+        components (e.g. one per species), ``()`` for a scalar.
+        """
         if name in self._data:
             raise ValueError(f"per-particle array {name!r} exists already")
-        self._data[name] = np.full(self.n, default, dtype)
+        self._data[name] = np.full((self.n, *shape), default, dtype)
         self._defaults[name] = default
 
     def rows(self, ids: ArrayLike) -> np.ndarray:

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 from parscale.client.client import Client, ClientTimeout
-from parscale.client.coupling import COLUMNS, Coupling, History
+from parscale.client.coupling import COLUMNS, Coupling, History, coupling_outputs
 from parscale.client.mock_dem import AREA_LAWS, Box, ContactLaw, MockDEM
 from parscale.client.vtk_series import INSTALL_IO, VtkSeries, meshio_available
 from parscale.protocol.messages import DEFAULT_ENDPOINT
@@ -24,13 +24,16 @@ conduction with the LIGGGHTS heat/gran/conduction law, convective cooling by a
 fluid at --T-fluid with coefficient --h. Every --couple-every DEM steps each of
 --ranks connections (x-slabs, like DEM MPI ranks; particles change rank as they
 move) sends its particles' mean contact heat flow, T_fluid and h_fluid, and the
-returned surface temperature drives the next contacts.
+returned surface temperature drives the next contacts. Against a scene with species
+and a heat equation ([material]) the steps also return each particle's conversion and
+mean concentrations, and the reaction heat enters the energy balance; an isothermal
+scene is refused.
 
 Writes DIR/mock_dem.npz (one row per coupling step: time, particles, stored energy,
-cumulative added/removed energy, convective and contact heat, mean/surface/centre
-temperature averages, migrations), with matplotlib DIR/mock_dem.png, with
---vtk-every a ParaView series DIR/paraview/particles.pvd, and prints the
-energy balance: stored change = convective + contact heat.
+cumulative added/removed energy, convective, contact and reaction heat,
+mean/surface/centre temperature averages, migrations), with matplotlib
+DIR/mock_dem.png, with --vtk-every a ParaView series DIR/paraview/particles.pvd,
+and prints the energy balance: stored change = convective + contact (+ reaction) heat.
 
 example:
   parscale serve --example cooled_sphere &
@@ -100,7 +103,8 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
                    help="seconds to wait for each server reply (default 30)")
     p.add_argument("--vtk-every", type=int, default=0, metavar="K",
                    help="write the particles (position, radius, surface, mean and centre "
-                   "temperature, rank) for ParaView every K coupling steps: "
+                   "temperature, rank; in scenes with species conversion_SOLID and "
+                   "c_SPECIES) for ParaView every K coupling steps: "
                    "DIR/paraview/particles.pvd indexing particles_NNNNN.vtu (default 0: off; "
                    "needs parscale[io])")
     p.add_argument("--no-plot", action="store_true", help="do not write mock_dem.png")
@@ -172,6 +176,10 @@ def run(args: argparse.Namespace) -> int:
     try:
         for r in range(args.ranks):
             clients.append(Client(args.server, timeout=args.timeout, name=f"mock-dem-rank{r}"))
+        try:
+            coupling_outputs(clients[0].scene)
+        except ValueError as exc:
+            raise SystemExit(f"parscale mock-dem: {exc}") from None
         dem = build_dem(args, clients[0].scene["material"])
         coupling = Coupling(dem, clients, args.couple_every)
         frames = paraview_frames(args)
@@ -207,17 +215,33 @@ class _Frames:
     def __call__(self, coupling: Coupling) -> None:
         if self._k % self.every == 0:
             d = coupling.dem
-            self.series.write(d.time, d.x, particle_fields(d))
+            self.series.write(d.time, d.x, particle_fields(d, coupling.species))
         self._k += 1
 
 
-def particle_fields(dem: MockDEM) -> dict[str, np.ndarray]:
-    """The per-particle fields of a frame (particles not yet stepped: their uniform T)."""
+#: Frame array name prefix of each species output: ``conversion_<solid>``, ``c_<species>``.
+SPECIES_PREFIX = {"conversion": "conversion_", "c_mean": "c_"}
+
+
+def particle_fields(dem: MockDEM, species: dict[str, list[str]] | None = None
+                    ) -> dict[str, np.ndarray]:
+    """The per-particle fields of a frame (particles not yet stepped: their uniform T).
+
+    ``species`` (:attr:`Coupling.species`) adds one scalar array per column of each
+    species output the DEM keeps: ``conversion_<solid>`` (-) and ``c_<species>``
+    (kmol/m^3), named by species. Scalars, not one (n, K) array: meshio writes no VTK
+    component names, and ParaView would show a 3-component array as a vector.
+    """
     T = dem.T
-    return {"id": dem.ids, "radius": dem.radius, "velocity": dem.v, "T_surface": T,
-            "T_mean": np.where(np.isnan(dem.array("T_mean")), T, dem.array("T_mean")),
-            "T_centre": np.where(np.isnan(dem.array("T_centre")), T, dem.array("T_centre")),
-            "rank": dem.array("rank")}
+    fields = {"id": dem.ids, "radius": dem.radius, "velocity": dem.v, "T_surface": T,
+              "T_mean": np.where(np.isnan(dem.array("T_mean")), T, dem.array("T_mean")),
+              "T_centre": np.where(np.isnan(dem.array("T_centre")), T, dem.array("T_centre")),
+              "rank": dem.array("rank")}
+    for name, columns in (species or {}).items():
+        values = dem.array(name)
+        for j, column in enumerate(columns):
+            fields[SPECIES_PREFIX[name] + column] = values[:, j]
+    return fields
 
 
 def paraview_frames(args: argparse.Namespace) -> _Frames | None:
@@ -236,6 +260,12 @@ def summary(coupling: Coupling, args: argparse.Namespace) -> str:
     removed = sum(r["ids"].size for r in coupling.removed)
     t = coupling.timing
     no_room = f" ({dem.shortfall} found no room)" if dem.shortfall else ""
+    reaction = f" + reaction {b['reaction']:.6e} J" if "Q_reaction" in coupling.outputs else ""
+    species = []
+    if "conversion" in coupling.species and dem.n:
+        mean = np.nanmean(dem.array("conversion"), axis=0)
+        species.append("  mean conversion: " + ", ".join(
+            f"{s} {x:.4g}" for s, x in zip(coupling.species["conversion"], mean, strict=True)))
     return "\n".join([
         f"mock-dem: {args.particles} particles (+{inserted} inserted{no_room}, -{removed} removed, "
         f"{dem.n} at the end), {dem.n_steps} DEM steps of {dem.dt:.3g} s, "
@@ -244,9 +274,10 @@ def summary(coupling: Coupling, args: argparse.Namespace) -> str:
         f"  t = {h['time'][-1]:.4g} s: T_mean {h['T_mean'][0]:.2f} -> {h['T_mean'][-1]:.2f} K, "
         f"T_surface {h['T_surface'][-1]:.2f} K, T_centre {h['T_centre'][-1]:.2f} K",
         f"  energy balance: stored change {b['stored_change']:.6e} J = convective "
-        f"{b['convective']:.6e} J + contact {b['contact']:.3e} J; residual "
+        f"{b['convective']:.6e} J + contact {b['contact']:.3e} J{reaction}; residual "
         f"{b['residual']:.2e} J ({b['relative']:.1e} relative), contact sum "
         f"{b['contact_relative']:.1e} of the contact flows",
+        *species,
         f"  wall time: DEM {t['dem']:.2f} s, client round trips {t['client']:.2f} s "
         f"(server solving before its replies {t['server_solve']:.2f} s); arrays through "
         f"shared memory: {sum(bool(getattr(c, 'shares_memory', False)) for c in coupling.clients)}"
@@ -271,8 +302,8 @@ def plot_history(history: History, path: Path) -> Path | None:
     ax_t.legend()
     change = h["energy"] - h["energy_added"] + h["energy_removed"]
     ax_e.plot(h["time"], change, label="stored change")
-    ax_e.plot(h["time"], h["heat_convective"] + h["heat_contact"], "--",
-              label="convective + contact heat")
+    ax_e.plot(h["time"], h["heat_convective"] + h["heat_contact"] + h["heat_reaction"], "--",
+              label="convective + contact (+ reaction) heat")
     ax_e.plot(h["time"], h["heat_contact"], ":", label="contact heat (sums to 0)")
     ax_e.set(xlabel="t (s)", ylabel="J", title="energy balance")
     ax_e.legend()

@@ -71,7 +71,8 @@ class VtkSeries:
             Particle centres, m.
         fields : dict of str to ndarray
             Point data, each shape (n,) or (n, k): e.g. ``id``, ``radius`` (m),
-            ``T_surface``, ``T_mean``, ``T_centre`` (K), ``conversion`` (-), species (kmol/m^3).
+            ``T_surface``, ``T_mean``, ``T_centre`` (K), ``conversion_C`` (-), ``c_O2``
+            (kmol/m^3): a 3-column field shows in ParaView as a vector.
 
         Returns
         -------
