@@ -32,8 +32,11 @@ ROOT = Path(__file__).resolve().parent.parent
 #: reads it; servers started by a benchmark inherit it). Unset: one thread.
 BLAS_THREADS = "PARSCALE_BLAS_THREADS"
 #: What this process's allocator does with freed memory (set once, here).
-ALLOCATOR = ("freed memory kept for reuse (parscale.server.allocator)" if retain_freed_memory()
-             else "C library defaults")
+ALLOCATOR = (
+    "freed memory kept for reuse (parscale.server.allocator)"
+    if retain_freed_memory()
+    else "C library defaults"
+)
 
 
 def limit_threads() -> dict[str, int]:
@@ -50,8 +53,10 @@ def limit_threads() -> dict[str, int]:
 
 def thread_counts() -> dict[str, int]:
     """Threads of each loaded BLAS / OpenMP library, by its threadpoolctl API name."""
-    return {f"{lib['internal_api']} ({Path(lib['filepath']).name})": lib["num_threads"]
-            for lib in threadpool_info()}
+    return {
+        f"{lib['internal_api']} ({Path(lib['filepath']).name})": lib["num_threads"]
+        for lib in threadpool_info()
+    }
 
 
 def module_command(module: str, *args: str) -> list[str]:
@@ -63,8 +68,9 @@ def module_command(module: str, *args: str) -> list[str]:
 _SENSES = {"<": float.__lt__, "<=": float.__le__, ">": float.__gt__, ">=": float.__ge__}
 
 
-def make_verdict(target: str, value: float, limit: float, sense: str = "<=",
-            **extra: object) -> dict[str, object]:
+def make_verdict(
+    target: str, value: float, limit: float, sense: str = "<=", **extra: object
+) -> dict[str, object]:
     """One machine-readable verdict: ``{"target", "value", "limit", "sense", "pass", ...}``.
 
     ``pass`` is ``value <sense> limit``; a value that is not finite (not measured) fails.
@@ -73,12 +79,22 @@ def make_verdict(target: str, value: float, limit: float, sense: str = "<=",
     """
     value, limit = float(value), float(limit)
     ok = value == value and abs(value) != float("inf") and _SENSES[sense](value, limit)
-    return {"target": target, "value": value, "limit": limit, "sense": sense,
-            "pass": bool(ok), **extra}
+    return {
+        "target": target,
+        "value": value,
+        "limit": limit,
+        "sense": sense,
+        "pass": bool(ok),
+        **extra,
+    }
 
 
-def write_results(path: Path, results: dict, verdicts: list[dict[str, object]],
-                  default: Callable[[object], object] | None = None) -> None:
+def write_results(
+    path: Path,
+    results: dict,
+    verdicts: list[dict[str, object]],
+    default: Callable[[object], object] | None = None,
+) -> None:
     """Write ``results`` with its ``verdicts`` (a list of :func:`make_verdict`) as JSON."""
     results["verdicts"] = verdicts
     path.write_text(json.dumps(results, indent=1, default=default), encoding="utf-8")
@@ -86,8 +102,10 @@ def write_results(path: Path, results: dict, verdicts: list[dict[str, object]],
 
 def verdict_line(v: dict[str, object]) -> str:
     """A verdict as one markdown line: '**PASS** target: value <= limit'."""
-    return (f"**{'PASS' if v['pass'] else 'FAIL'}** {v['target']}: {v['value']:.4g} "
-            f"{v['sense']} {v['limit']:.4g}" + (f" {v['unit']}" if v.get("unit") else ""))
+    return (
+        f"**{'PASS' if v['pass'] else 'FAIL'}** {v['target']}: {v['value']:.4g} "
+        f"{v['sense']} {v['limit']:.4g}" + (f" {v['unit']}" if v.get("unit") else "")
+    )
 
 
 class Clock:
@@ -122,8 +140,12 @@ def time_repeats(run: Callable[[], object], repeats: int) -> tuple[list[float], 
 def summary(samples: Sequence[float], scale: float = 1.0) -> dict[str, float]:
     """Min, median and max of ``samples`` times ``scale`` (e.g. 1 / work units)."""
     values = [s * scale for s in samples]
-    return {"min": min(values), "median": statistics.median(values), "max": max(values),
-            "n": len(values)}
+    return {
+        "min": min(values),
+        "median": statistics.median(values),
+        "max": max(values),
+        "n": len(values),
+    }
 
 
 def format_time(seconds: float) -> str:
@@ -159,11 +181,18 @@ def package_version(name: str) -> str:
 def git_revision(repo: Path) -> str:
     """Commit of ``repo`` ('+dirty' if the work tree has changes), or 'unknown'."""
     try:
-        rev = subprocess.run(["git", "-C", str(repo), "rev-parse", "--short", "HEAD"],
-                             capture_output=True, text=True, check=True).stdout.strip()
-        dirty = subprocess.run(["git", "-C", str(repo), "status", "--porcelain",
-                                "--untracked-files=no"],
-                               capture_output=True, text=True, check=True).stdout.strip()
+        rev = subprocess.run(
+            ["git", "-C", str(repo), "rev-parse", "--short", "HEAD"],
+            capture_output=True,
+            text=True,
+            check=True,
+        ).stdout.strip()
+        dirty = subprocess.run(
+            ["git", "-C", str(repo), "status", "--porcelain", "--untracked-files=no"],
+            capture_output=True,
+            text=True,
+            check=True,
+        ).stdout.strip()
     except (OSError, subprocess.CalledProcessError):
         return "unknown"
     return rev + ("+dirty" if dirty else "")
@@ -183,7 +212,8 @@ def machine_info(packages: Iterable[str] = (), repo: Path | None = None) -> dict
         "date": _dt.datetime.now(_dt.UTC).strftime("%Y-%m-%d %H:%M:%S UTC"),
         "cpu": cpu_model(),
         "logical_cores": os.cpu_count(),
-        "usable_cores": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity")
+        "usable_cores": len(os.sched_getaffinity(0))
+        if hasattr(os, "sched_getaffinity")
         else os.cpu_count(),
         "platform": platform.platform(),
         "python": sys.version.split()[0],
@@ -197,12 +227,15 @@ def machine_info(packages: Iterable[str] = (), repo: Path | None = None) -> dict
     return info
 
 
-def markdown_table(headers: Sequence[str], rows: Iterable[Sequence[object]],
-                   align: str | None = None) -> str:
+def markdown_table(
+    headers: Sequence[str], rows: Iterable[Sequence[object]], align: str | None = None
+) -> str:
     """A GitHub markdown table; ``align`` has one of 'l', 'r', 'c' per column (default 'r')."""
     align = align or "l" + "r" * (len(headers) - 1)
     marks = {"l": ":---", "r": "---:", "c": ":---:"}
-    lines = ["| " + " | ".join(map(str, headers)) + " |",
-             "| " + " | ".join(marks[a] for a in align) + " |"]
+    lines = [
+        "| " + " | ".join(map(str, headers)) + " |",
+        "| " + " | ".join(marks[a] for a in align) + " |",
+    ]
     lines += ["| " + " | ".join(map(str, row)) + " |" for row in rows]
     return "\n".join(lines)

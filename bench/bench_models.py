@@ -62,16 +62,18 @@ ROOT = HERE.parent
 # -- the case (tests/test_shrinking_core.py) --------------------------------------------------
 # R m, D_e m^2/s, k_m m/s, c_Ag kmol/m^3, rho_B kmol/m^3, b kmol S per kmol A
 R, DE, KM, CA, RHO, B = 5e-4, 1e-4, 10.0, 2.12e-3, 14.1, 2.0
-K_S_LARGE = 1e30                 # m/s: no surface-reaction resistance (film + ash control)
-TAU_ASH = RHO * R**2 / (6 * B * DE * CA)          # 1.386 s
-DT, STEPS = 1e-2, 150            # coupling step s, steps of the accuracy runs (t_end 1.5 s)
-TARGETS = (0.5, 0.9)             # conversions whose times are compared
-T_PARTICLE = 300.0               # K (isothermal scenes)
+K_S_LARGE = 1e30  # m/s: no surface-reaction resistance (film + ash control)
+TAU_ASH = RHO * R**2 / (6 * B * DE * CA)  # 1.386 s
+DT, STEPS = 1e-2, 150  # coupling step s, steps of the accuracy runs (t_end 1.5 s)
+TARGETS = (0.5, 0.9)  # conversions whose times are compared
+T_PARTICLE = 300.0  # K (isothermal scenes)
 #: heat scene of the shrinking core: material, gas, reaction enthalpy (J per kmol of A)
-HEAT = {"material": {"density": 1500.0, "heat_capacity": 1000.0, "conductivity": 0.5},
-        "boundary": {"T_fluid": 900.0, "h_fluid": 100.0}}
+HEAT = {
+    "material": {"density": 1500.0, "heat_capacity": 1000.0, "conductivity": 0.5},
+    "boundary": {"T_fluid": 900.0, "h_fluid": 100.0},
+}
 ENTHALPY = -1e6
-SCALING_SCENE = {"phi": 30.0, "nodes": 20, "rtol": 1e-6}    # resolved scene of the scaling
+SCALING_SCENE = {"phi": 30.0, "nodes": 20, "rtol": 1e-6}  # resolved scene of the scaling
 #: Verdict limits. The grid is second order in space (docs/models.md): the max |X - X_ref|
 #: over the run must fall at order >= 1.5 from the ladder's coarsest M to its finest (half
 #: an order below 2 for the kinks in X(t) where a node's solid runs out). The shrinking
@@ -82,37 +84,80 @@ SCALING_SCENE = {"phi": 30.0, "nodes": 20, "rtol": 1e-6}    # resolved scene of 
 #: least an order of magnitude cheaper than the resolved model it replaces.
 MIN_GRID_ORDER, MIN_PHI_ORDER, MAX_INTERPOLATION_S, MIN_SPEEDUP = 1.5, 1.5, 1e-6, 10.0
 
-FULL = dict(phis=(30.0, 100.0), nodes=(10, 20, 40, 80), rtols=(1e-4, 1e-6), ref_nodes=160,
-            ref_rtol=1e-8, ns=(1, 10, 100, 1_000, 10_000, 100_000), resolved_max_n=10_000,
-            repeats=5, target=0.3, max_steps=10, cover=75)
-QUICK = dict(phis=(30.0, 100.0), nodes=(10, 20), rtols=(1e-4, 1e-6), ref_nodes=40,
-             ref_rtol=1e-8, ns=(1, 10, 100, 1_000, 10_000), resolved_max_n=1_000,
-             repeats=3, target=0.05, max_steps=10, cover=30)
-BATCH = STEPS                    # particles of the work-precision cost batch: one per stage
-REBUILD_LIMIT = 1.0              # s: cheaper builds start every repeat from a fresh system
-SLOW_STEP = 1.0                  # s: points whose loop takes longer get at most 3 repeats
+FULL = dict(
+    phis=(30.0, 100.0),
+    nodes=(10, 20, 40, 80),
+    rtols=(1e-4, 1e-6),
+    ref_nodes=160,
+    ref_rtol=1e-8,
+    ns=(1, 10, 100, 1_000, 10_000, 100_000),
+    resolved_max_n=10_000,
+    repeats=5,
+    target=0.3,
+    max_steps=10,
+    cover=75,
+)
+QUICK = dict(
+    phis=(30.0, 100.0),
+    nodes=(10, 20),
+    rtols=(1e-4, 1e-6),
+    ref_nodes=40,
+    ref_rtol=1e-8,
+    ns=(1, 10, 100, 1_000, 10_000),
+    resolved_max_n=1_000,
+    repeats=3,
+    target=0.05,
+    max_steps=10,
+    cover=30,
+)
+BATCH = STEPS  # particles of the work-precision cost batch: one per stage
+REBUILD_LIMIT = 1.0  # s: cheaper builds start every repeat from a fresh system
+SLOW_STEP = 1.0  # s: points whose loop takes longer get at most 3 repeats
 
 
 # -- scenes ------------------------------------------------------------------------------------
 
+
 def resolved_scene(phi: float, nodes: int, rtol: float) -> Scene:
     """The resolved Wen-like particle at Thiele modulus ``phi = R sqrt(k_A / D_e)``."""
     k_A = phi**2 * DE / R**2
-    return Scene.from_dict({
-        "grid": {"nodes": nodes}, "pores": {"porosity": 0.5, "tortuosity": 1.0},
-        "species": {"A": {"phase": "gas", "diffusivity": 2 * DE, "c_fluid": CA, "k_mass": KM},
-                    "S": {"phase": "solid", "initial": RHO}},
-        "reactions": [{"stoichiometry": {"A": -1 / B, "S": -1.0}, "orders": {"A": 1.0, "S": 0.0},
-                       "A": B * k_A, "c_minimum": 1e-3}],
-        "solver": {"integrator": "rosenbrock", "rtol": rtol, "atol_concentration": 1e-10}})
+    return Scene.from_dict(
+        {
+            "grid": {"nodes": nodes},
+            "pores": {"porosity": 0.5, "tortuosity": 1.0},
+            "species": {
+                "A": {"phase": "gas", "diffusivity": 2 * DE, "c_fluid": CA, "k_mass": KM},
+                "S": {"phase": "solid", "initial": RHO},
+            },
+            "reactions": [
+                {
+                    "stoichiometry": {"A": -1 / B, "S": -1.0},
+                    "orders": {"A": 1.0, "S": 0.0},
+                    "A": B * k_A,
+                    "c_minimum": 1e-3,
+                }
+            ],
+            "solver": {"integrator": "rosenbrock", "rtol": rtol, "atol_concentration": 1e-10},
+        }
+    )
 
 
 def core_scene(heat: bool) -> Scene:
     """The shrinking-core particle with film + ash control, isothermal or with heat."""
-    core = {"gas": "A", "solid": "S", "b": B, "rho_B": RHO, "D_e": DE, "k_s": K_S_LARGE,
-            "c_fluid": CA, "k_mass": KM, "enthalpy": ENTHALPY}
-    return Scene.from_dict({"grid": {"nodes": 20}, "shrinking_core": core,
-                            **(HEAT if heat else {})})
+    core = {
+        "gas": "A",
+        "solid": "S",
+        "b": B,
+        "rho_B": RHO,
+        "D_e": DE,
+        "k_s": K_S_LARGE,
+        "c_fluid": CA,
+        "k_mass": KM,
+        "enthalpy": ENTHALPY,
+    }
+    return Scene.from_dict(
+        {"grid": {"nodes": 20}, "shrinking_core": core, **(HEAT if heat else {})}
+    )
 
 
 def boundaries(n: int, heat: bool, vary: bool, seed: int = 0, count: int = 4) -> list[dict]:
@@ -134,6 +179,7 @@ def boundaries(n: int, heat: bool, vary: bool, seed: int = 0, count: int = 4) ->
 
 # -- accuracy runs -------------------------------------------------------------------------------
 
+
 def accuracy_run(system: ParticleSystem, profiles: bool) -> dict:
     """One particle from X = 0 for ``STEPS`` coupling steps; X at every coupling time."""
     ids = np.array([0])
@@ -154,15 +200,21 @@ def accuracy_run(system: ParticleSystem, profiles: bool) -> dict:
         if profiles:
             snaps.append(res.outputs["c_profile"][0])
     wall, cpu = time.perf_counter() - start, time.process_time() - start_cpu
-    return {"X": np.array(X), "snapshots": np.array(snaps[:-1]) if profiles else None,
-            "wall": wall / STEPS, "cpu": cpu / STEPS, "counters": dict(counters),
-            "failed": failed, "messages": messages[:3]}
+    return {
+        "X": np.array(X),
+        "snapshots": np.array(snaps[:-1]) if profiles else None,
+        "wall": wall / STEPS,
+        "cpu": cpu / STEPS,
+        "counters": dict(counters),
+        "failed": failed,
+        "messages": messages[:3],
+    }
 
 
 def conversion_times(X: np.ndarray) -> np.ndarray:
     """Times (s) at which X reaches ``TARGETS``: PCHIP of t(X) through the coupling outputs."""
     t = np.arange(X.size) * DT
-    keep = X > np.maximum.accumulate(np.concatenate([[-np.inf], X[:-1]]))   # strictly rising
+    keep = X > np.maximum.accumulate(np.concatenate([[-np.inf], X[:-1]]))  # strictly rising
     return PchipInterpolator(X[keep], t[keep])(TARGETS)
 
 
@@ -227,9 +279,11 @@ def warm(groups: list[Group]) -> float:
     return time.perf_counter() - start
 
 
-def resolved_builder(phi: float, nodes: int, rtol: float, snapshots: np.ndarray,
-                     vary: bool, cover: int) -> Builder:
+def resolved_builder(
+    phi: float, nodes: int, rtol: float, snapshots: np.ndarray, vary: bool, cover: int
+) -> Builder:
     """Resolved particles started from the accuracy run's profiles at their stages."""
+
     def build(n: int):
         groups = []
         for k, stage in enumerate(stages(n, cover)):
@@ -239,6 +293,7 @@ def resolved_builder(phi: float, nodes: int, rtol: float, snapshots: np.ndarray,
             system.add(ids, R, T_PARTICLE, c_initial=snapshots[pick])
             groups.append((system, ids, boundaries(n, False, vary, seed=k)))
         return groups, warm(groups)
+
     return build
 
 
@@ -248,6 +303,7 @@ def core_builder(heat: bool, vary: bool, cover: int) -> Builder:
     All three Levenspiel times scale with 1 / c_Ag, so one exact step of ``STEPS * DT`` with
     ``c_fluid = s c_Ag`` puts a particle where a particle at c_Ag is at stage ``s``.
     """
+
     def build(n: int):
         groups = []
         for k, stage in enumerate(stages(n, cover)):
@@ -259,6 +315,7 @@ def core_builder(heat: bool, vary: bool, cover: int) -> Builder:
             system.advance(ids, STEPS * DT, stagger, outputs=["conversion"])
             groups.append((system, ids, boundaries(n, heat, vary, seed=k)))
         return groups, warm(groups)
+
     return build
 
 
@@ -276,7 +333,7 @@ def measure(build: Builder, n: int, repeats: int, target: float, max_steps: int)
     if step_time * steps > SLOW_STEP:
         repeats = min(repeats, 3)
     walls, cpus, counters, methods = [], [], Counter(), Counter()
-    turn = [1]                           # boundary set of the next step (warm-up: set 0)
+    turn = [1]  # boundary set of the next step (warm-up: set 0)
 
     def loop():
         for _ in range(steps):
@@ -299,13 +356,21 @@ def measure(build: Builder, n: int, repeats: int, target: float, max_steps: int)
             gc.enable()
         walls.append(wall[0] / work)
         cpus.append(cpu[0] / work)
-    return {"n": n, "calls": len(groups), "steps": steps, "repeats": repeats,
-            "fresh_each_repeat": rebuild, "wall": walls, "cpu": cpus, "methods": dict(methods),
-            "internal_steps": counters["steps"] / (work * repeats) if "steps" in counters
-            else None}
+    return {
+        "n": n,
+        "calls": len(groups),
+        "steps": steps,
+        "repeats": repeats,
+        "fresh_each_repeat": rebuild,
+        "wall": walls,
+        "cpu": cpus,
+        "methods": dict(methods),
+        "internal_steps": counters["steps"] / (work * repeats) if "steps" in counters else None,
+    }
 
 
 # -- the two parts -------------------------------------------------------------------------------
+
 
 def work_precision(cfg: dict, clock: Clock, snapshots: dict) -> dict:
     """Accuracy runs, references and batch costs for every phi, M and rtol.
@@ -314,71 +379,129 @@ def work_precision(cfg: dict, clock: Clock, snapshots: dict) -> dict:
     """
     out = {}
     for phi in cfg["phis"]:
-        ref = accuracy_run(ParticleSystem(resolved_scene(phi, cfg["ref_nodes"], cfg["ref_rtol"])),
-                           profiles=False)
-        clock.log(f"phi {phi:g}: reference M = {cfg['ref_nodes']}, rtol {cfg['ref_rtol']:g}: "
-                  f"t(X) = {np.round(conversion_times(ref['X']), 5)} s")
+        ref = accuracy_run(
+            ParticleSystem(resolved_scene(phi, cfg["ref_nodes"], cfg["ref_rtol"])), profiles=False
+        )
+        clock.log(
+            f"phi {phi:g}: reference M = {cfg['ref_nodes']}, rtol {cfg['ref_rtol']:g}: "
+            f"t(X) = {np.round(conversion_times(ref['X']), 5)} s"
+        )
         rows = []
         for nodes in cfg["nodes"]:
             for rtol in cfg["rtols"]:
                 run = accuracy_run(ParticleSystem(resolved_scene(phi, nodes, rtol)), True)
                 snapshots[phi, nodes, rtol] = run["snapshots"]
-                cost = measure(resolved_builder(phi, nodes, rtol, run["snapshots"], False, BATCH),
-                               BATCH, cfg["repeats"], cfg["target"], cfg["max_steps"])
-                rows.append({"model": "resolved", "nodes": nodes, "rtol": rtol,
-                             **errors(run["X"], ref["X"]), "cost": cost, "X": run["X"],
-                             **{k: run[k] for k in ("cpu", "wall", "counters", "failed",
-                                                    "messages")}})
-                clock.log(f"phi {phi:g}: resolved M = {nodes}, rtol {rtol:g}: t0.9 error "
-                          f"{rows[-1]['t0.9']:.2e}, max dX {rows[-1]['max_dX']:.2e}, "
-                          f"{format_time(summary(cost['cpu'])['median'])} CPU/particle-step")
+                cost = measure(
+                    resolved_builder(phi, nodes, rtol, run["snapshots"], False, BATCH),
+                    BATCH,
+                    cfg["repeats"],
+                    cfg["target"],
+                    cfg["max_steps"],
+                )
+                rows.append(
+                    {
+                        "model": "resolved",
+                        "nodes": nodes,
+                        "rtol": rtol,
+                        **errors(run["X"], ref["X"]),
+                        "cost": cost,
+                        "X": run["X"],
+                        **{k: run[k] for k in ("cpu", "wall", "counters", "failed", "messages")},
+                    }
+                )
+                clock.log(
+                    f"phi {phi:g}: resolved M = {nodes}, rtol {rtol:g}: t0.9 error "
+                    f"{rows[-1]['t0.9']:.2e}, max dX {rows[-1]['max_dX']:.2e}, "
+                    f"{format_time(summary(cost['cpu'])['median'])} CPU/particle-step"
+                )
         core = accuracy_run(ParticleSystem(core_scene(False)), profiles=False)
-        cost = measure(core_builder(False, False, BATCH), BATCH, cfg["repeats"], cfg["target"],
-                       cfg["max_steps"])
-        rows.append({"model": "shrinking_core", "nodes": None, "rtol": None,
-                     **errors(core["X"], ref["X"]), "cost": cost, "X": core["X"],
-                     **{k: core[k] for k in ("cpu", "wall", "counters", "failed", "messages")}})
+        cost = measure(
+            core_builder(False, False, BATCH),
+            BATCH,
+            cfg["repeats"],
+            cfg["target"],
+            cfg["max_steps"],
+        )
+        rows.append(
+            {
+                "model": "shrinking_core",
+                "nodes": None,
+                "rtol": None,
+                **errors(core["X"], ref["X"]),
+                "cost": cost,
+                "X": core["X"],
+                **{k: core[k] for k in ("cpu", "wall", "counters", "failed", "messages")},
+            }
+        )
         a = [x * RHO / (B * CA) for x in time_scales(R, KM, DE, K_S_LARGE)]
-        interpolation = np.abs(conversion_times(core["X"]) -
-                               conversion_time(np.array(TARGETS), *a)).max()
-        out[phi] = {"reference": {"nodes": cfg["ref_nodes"], "rtol": cfg["ref_rtol"],
-                                  "t": conversion_times(ref["X"]).tolist(), "X": ref["X"],
-                                  "cpu": ref["cpu"], "counters": ref["counters"],
-                                  "failed": ref["failed"]},
-                    "rows": rows, "delay_relation": delay_relation(phi, ref["X"]),
-                    "interpolation_error_s": float(interpolation)}
-        clock.log(f"phi {phi:g}: shrinking core: t0.9 error {rows[-1]['t0.9']:.2e}, "
-                  f"{format_time(summary(cost['cpu'])['median'])} CPU/particle-step")
+        interpolation = np.abs(
+            conversion_times(core["X"]) - conversion_time(np.array(TARGETS), *a)
+        ).max()
+        out[phi] = {
+            "reference": {
+                "nodes": cfg["ref_nodes"],
+                "rtol": cfg["ref_rtol"],
+                "t": conversion_times(ref["X"]).tolist(),
+                "X": ref["X"],
+                "cpu": ref["cpu"],
+                "counters": ref["counters"],
+                "failed": ref["failed"],
+            },
+            "rows": rows,
+            "delay_relation": delay_relation(phi, ref["X"]),
+            "interpolation_error_s": float(interpolation),
+        }
+        clock.log(
+            f"phi {phi:g}: shrinking core: t0.9 error {rows[-1]['t0.9']:.2e}, "
+            f"{format_time(summary(cost['cpu'])['median'])} CPU/particle-step"
+        )
     return out
 
 
-SCALING_SCENES = ("shrinking core, isothermal", "shrinking core + heat (M = 20)",
-                  "resolved, M = 20", "resolved, M = 20, constant data")
+SCALING_SCENES = (
+    "shrinking core, isothermal",
+    "shrinking core + heat (M = 20)",
+    "resolved, M = 20",
+    "resolved, M = 20, constant data",
+)
 
 
 def scaling(cfg: dict, snapshots: np.ndarray, clock: Clock) -> list[dict]:
     """Cost per particle-step against N; boundary data changing except where named."""
     resolved = (SCALING_SCENE["phi"], SCALING_SCENE["nodes"], SCALING_SCENE["rtol"], snapshots)
     cover = cfg["cover"]
-    builders = dict(zip(SCALING_SCENES, (core_builder(False, True, cover),
-                                         core_builder(True, True, cover),
-                                         resolved_builder(*resolved, True, cover),
-                                         resolved_builder(*resolved, False, cover)), strict=True))
+    builders = dict(
+        zip(
+            SCALING_SCENES,
+            (
+                core_builder(False, True, cover),
+                core_builder(True, True, cover),
+                resolved_builder(*resolved, True, cover),
+                resolved_builder(*resolved, False, cover),
+            ),
+            strict=True,
+        )
+    )
     rows = []
     for n in cfg["ns"]:
         for name, build in builders.items():
             if name.startswith("resolved") and n > cfg["resolved_max_n"]:
                 continue
-            row = {"scene": name, **measure(build, n, cfg["repeats"], cfg["target"],
-                                            cfg["max_steps"])}
+            row = {
+                "scene": name,
+                **measure(build, n, cfg["repeats"], cfg["target"], cfg["max_steps"]),
+            }
             rows.append(row)
-            clock.log(f"N = {n:>6}: {name}: {format_time(summary(row['cpu'])['median'])} "
-                      f"CPU/particle-step ({row['calls']} calls x {row['steps']} steps x "
-                      f"{row['repeats']})")
+            clock.log(
+                f"N = {n:>6}: {name}: {format_time(summary(row['cpu'])['median'])} "
+                f"CPU/particle-step ({row['calls']} calls x {row['steps']} steps x "
+                f"{row['repeats']})"
+            )
     return rows
 
 
 # -- report --------------------------------------------------------------------------------------
+
 
 def _t(samples: list[float]) -> str:
     s = summary(samples)
@@ -398,39 +521,87 @@ def wp_table(entry: dict) -> str:
     for r in entry["rows"]:
         internal = r["counters"].get("steps", 0) / STEPS
         med = summary(r["cost"]["cpu"])["median"]
-        lines.append([_label(r), *(f"{r[k]:.2e}" for k in ("t0.5", "t0.9", "max_dX")),
-                      _t(r["cost"]["cpu"]), format_time(summary(r["cost"]["wall"])["median"]),
-                      f"{med / core_cpu:.3g}", format_time(r["cpu"]),
-                      f"{internal:.1f}" if internal else "-", r["failed"]])
+        lines.append(
+            [
+                _label(r),
+                *(f"{r[k]:.2e}" for k in ("t0.5", "t0.9", "max_dX")),
+                _t(r["cost"]["cpu"]),
+                format_time(summary(r["cost"]["wall"])["median"]),
+                f"{med / core_cpu:.3g}",
+                format_time(r["cpu"]),
+                f"{internal:.1f}" if internal else "-",
+                r["failed"],
+            ]
+        )
     d = entry["delay_relation"]
-    lines.append(["film + ash + start-up delay 3 tau_ash/phi^2 (analytic, not a scene)",
-                  *(f"{d[k]:.2e}" for k in ("t0.5", "t0.9", "max_dX")), "-", "-", "-", "-", "-",
-                  "-"])
-    return markdown_table(["model", "rel. error t(X=0.5)", "rel. error t(X=0.9)", "max abs dX",
-                           f"CPU / particle-step, N = {BATCH} (min / median / max)",
-                           "wall median", "cost / shrinking core", "CPU, N = 1 (accuracy run)",
-                           "internal steps / coupling step", "failed steps"], lines)
+    lines.append(
+        [
+            "film + ash + start-up delay 3 tau_ash/phi^2 (analytic, not a scene)",
+            *(f"{d[k]:.2e}" for k in ("t0.5", "t0.9", "max_dX")),
+            "-",
+            "-",
+            "-",
+            "-",
+            "-",
+            "-",
+        ]
+    )
+    return markdown_table(
+        [
+            "model",
+            "rel. error t(X=0.5)",
+            "rel. error t(X=0.9)",
+            "max abs dX",
+            f"CPU / particle-step, N = {BATCH} (min / median / max)",
+            "wall median",
+            "cost / shrinking core",
+            "CPU, N = 1 (accuracy run)",
+            "internal steps / coupling step",
+            "failed steps",
+        ],
+        lines,
+    )
 
 
 def scaling_table(rows: list[dict]) -> str:
     lines = []
     for r in rows:
         internal = "-" if r["internal_steps"] is None else f"{r['internal_steps']:.1f}"
-        lines.append([r["scene"], r["n"], _t(r["cpu"]), _t(r["wall"]),
-                      f"{r['calls']} x {r['steps']} x {r['repeats']}"
-                      + ("" if r["fresh_each_repeat"] else " *"), internal,
-                      ", ".join(f"{k} {v}" for k, v in r["methods"].items())])
-    return markdown_table(["scene", "N", "CPU / particle-step (min / median / max)",
-                           "wall (min / median / max)", "calls x steps x repeats",
-                           "RODAS4 steps / particle-step", "particle-steps by method"], lines,
-                          "lrrrrrl")
+        lines.append(
+            [
+                r["scene"],
+                r["n"],
+                _t(r["cpu"]),
+                _t(r["wall"]),
+                f"{r['calls']} x {r['steps']} x {r['repeats']}"
+                + ("" if r["fresh_each_repeat"] else " *"),
+                internal,
+                ", ".join(f"{k} {v}" for k, v in r["methods"].items()),
+            ]
+        )
+    return markdown_table(
+        [
+            "scene",
+            "N",
+            "CPU / particle-step (min / median / max)",
+            "wall (min / median / max)",
+            "calls x steps x repeats",
+            "RODAS4 steps / particle-step",
+            "particle-steps by method",
+        ],
+        lines,
+        "lrrrrrl",
+    )
 
 
-RATIOS = {"resolved / shrinking core": ("resolved, M = 20", "shrinking core, isothermal"),
-          "resolved / shrinking core + heat": ("resolved, M = 20",
-                                               "shrinking core + heat (M = 20)"),
-          "resolved, constant data / shrinking core": ("resolved, M = 20, constant data",
-                                                       "shrinking core, isothermal")}
+RATIOS = {
+    "resolved / shrinking core": ("resolved, M = 20", "shrinking core, isothermal"),
+    "resolved / shrinking core + heat": ("resolved, M = 20", "shrinking core + heat (M = 20)"),
+    "resolved, constant data / shrinking core": (
+        "resolved, M = 20, constant data",
+        "shrinking core, isothermal",
+    ),
+}
 
 
 def ratios(rows: list[dict]) -> list[dict]:
@@ -445,11 +616,15 @@ def ratios(rows: list[dict]) -> list[dict]:
 
 def plot_work_precision(wp: dict, path: Path) -> None:
     import matplotlib
+
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    metrics = (("t0.5", "relative error of t(X = 0.5)"), ("t0.9", "relative error of t(X = 0.9)"),
-               ("max_dX", "max |X - X_ref| over the run"))
+    metrics = (
+        ("t0.5", "relative error of t(X = 0.5)"),
+        ("t0.9", "relative error of t(X = 0.9)"),
+        ("max_dX", "max |X - X_ref| over the run"),
+    )
     fig, axes = plt.subplots(len(wp), 3, figsize=(16, 5 * len(wp)), squeeze=False)
     for axrow, (phi, entry) in zip(axes, wp.items(), strict=True):
         res = [r for r in entry["rows"] if r["model"] == "resolved"]
@@ -461,18 +636,36 @@ def plot_work_precision(wp: dict, path: Path) -> None:
                 y = [max(r[key], 1e-16) for r in items]
                 ax.loglog(x, y, "os"[i % 2] + "-", color=f"C{i}", label=f"resolved, rtol {rtol:g}")
                 for xi, yi, r in zip(x, y, items, strict=True):
-                    ax.annotate(f"M={r['nodes']}", (xi, yi), textcoords="offset points",
-                                xytext=(4, 4 - 12 * i), fontsize=7, color=f"C{i}")
+                    ax.annotate(
+                        f"M={r['nodes']}",
+                        (xi, yi),
+                        textcoords="offset points",
+                        xytext=(4, 4 - 12 * i),
+                        fontsize=7,
+                        color=f"C{i}",
+                    )
             xc = summary(core["cost"]["cpu"])["median"]
             ax.loglog(xc, core[key], "*", ms=14, color="C3", label="shrinking core (film + ash)")
-            ax.loglog(xc, entry["delay_relation"][key], "*", ms=14, mfc="none", color="C3",
-                      label="+ start-up delay 3 tau_ash/phi^2 (analytic)")
-            ax.set(xlabel=f"CPU time per particle-step, batch of {BATCH} [s]", ylabel=label,
-                   title=f"phi = {phi:g}: {label}")
+            ax.loglog(
+                xc,
+                entry["delay_relation"][key],
+                "*",
+                ms=14,
+                mfc="none",
+                color="C3",
+                label="+ start-up delay 3 tau_ash/phi^2 (analytic)",
+            )
+            ax.set(
+                xlabel=f"CPU time per particle-step, batch of {BATCH} [s]",
+                ylabel=label,
+                title=f"phi = {phi:g}: {label}",
+            )
             ax.grid(True, which="both", alpha=0.3)
         axrow[0].legend(fontsize=8)
-    fig.suptitle(f"Wen-like particle, dt = {DT * 1e3:g} ms; reference: resolved M = "
-                 f"{entry['reference']['nodes']}, rtol {entry['reference']['rtol']:g}")
+    fig.suptitle(
+        f"Wen-like particle, dt = {DT * 1e3:g} ms; reference: resolved M = "
+        f"{entry['reference']['nodes']}, rtol {entry['reference']['rtol']:g}"
+    )
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
@@ -480,6 +673,7 @@ def plot_work_precision(wp: dict, path: Path) -> None:
 
 def plot_scaling(rows: list[dict], rat: list[dict], path: Path) -> None:
     import matplotlib
+
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
@@ -493,16 +687,23 @@ def plot_scaling(rows: list[dict], rat: list[dict], path: Path) -> None:
         ax.errorbar(n, med, yerr=err, marker="o", capsize=3, color=f"C{i}", label=f"{scene} (CPU)")
         ax.plot(n, [summary(r["wall"])["median"] for r in items], "x--", lw=0.8, color=f"C{i}")
     ax.plot([], [], "kx--", lw=0.8, label="wall median, same loops")
-    ax.set(xscale="log", yscale="log", xlabel="particles per advance call, N",
-           ylabel="time per particle-step (median, bars min..max)",
-           title="cost per particle-step, dt = 10 ms, boundary arrays every step")
+    ax.set(
+        xscale="log",
+        yscale="log",
+        xlabel="particles per advance call, N",
+        ylabel="time per particle-step (median, bars min..max)",
+        title="cost per particle-step, dt = 10 ms, boundary arrays every step",
+    )
     ax.grid(True, which="both", alpha=0.3)
     ax.legend(fontsize=8)
     n = [r["n"] for r in rat]
     for key, marker in zip(RATIOS, "os^", strict=True):
         rx.loglog(n, [r[key] for r in rat], marker + "-", label=key)
-    rx.set(xlabel="particles per advance call, N", ylabel="CPU ratio (medians)",
-           title="resolved (M = 20, rtol 1e-6) over shrinking core")
+    rx.set(
+        xlabel="particles per advance call, N",
+        ylabel="CPU ratio (medians)",
+        title="resolved (M = 20, rtol 1e-6) over shrinking core",
+    )
     rx.grid(True, which="both", alpha=0.3)
     rx.legend(fontsize=8)
     fig.tight_layout()
@@ -515,19 +716,23 @@ def _wp_sentence(phi: float, entry: dict) -> str:
     core = next(r for r in entry["rows"] if r["model"] == "shrinking_core")
     core_cpu = summary(core["cost"]["cpu"])["median"]
     d = entry["delay_relation"]
-    text = (f"**phi = {phi:g}.** The shrinking core (film + ash control) misses the reference "
-            f"by {core['t0.5']:.2g} / {core['t0.9']:.2g} (relative error of t at X = 0.5 / "
-            f"0.9) and by {core['max_dX']:.2g} in X; shifted by the start-up delay 3 "
-            f"tau_ash/phi^2 = {d['delay'] * 1e3:.3g} ms it would miss by {d['t0.5']:.2g} / "
-            f"{d['t0.9']:.2g} and {d['max_dX']:.2g}. ")
+    text = (
+        f"**phi = {phi:g}.** The shrinking core (film + ash control) misses the reference "
+        f"by {core['t0.5']:.2g} / {core['t0.9']:.2g} (relative error of t at X = 0.5 / "
+        f"0.9) and by {core['max_dX']:.2g} in X; shifted by the start-up delay 3 "
+        f"tau_ash/phi^2 = {d['delay'] * 1e3:.3g} ms it would miss by {d['t0.5']:.2g} / "
+        f"{d['t0.9']:.2g} and {d['max_dX']:.2g}. "
+    )
     keys = ("t0.5", "t0.9", "max_dX")
     better = [r for r in res if all(r[k] < core[k] for k in keys)]
     if better:
         best = min(better, key=lambda r: summary(r["cost"]["cpu"])["median"])
-        text += (f"The cheapest resolved run more accurate in all three is M = {best['nodes']}, "
-                 f"rtol {best['rtol']:g} ({', '.join(f'{best[k]:.2g}' for k in keys)}), at "
-                 f"{summary(best['cost']['cpu'])['median'] / core_cpu:.3g} x the shrinking "
-                 "core's cost per particle-step. ")
+        text += (
+            f"The cheapest resolved run more accurate in all three is M = {best['nodes']}, "
+            f"rtol {best['rtol']:g} ({', '.join(f'{best[k]:.2g}' for k in keys)}), at "
+            f"{summary(best['cost']['cpu'])['median'] / core_cpu:.3g} x the shrinking "
+            "core's cost per particle-step. "
+        )
     else:
         text += "No resolved run of the ladder is more accurate in all three. "
     return text
@@ -536,34 +741,46 @@ def _wp_sentence(phi: float, entry: dict) -> str:
 def interpretation(wp: dict, rat: list[dict], rows: list[dict]) -> list[str]:
     """Sentences with the numbers of this run."""
     out = [_wp_sentence(phi, entry) for phi, entry in wp.items()]
-    pairs = [(a, b) for e in wp.values() for a in e["rows"] for b in e["rows"]
-             if a["model"] == b["model"] == "resolved" and a["nodes"] == b["nodes"]
-             and a["rtol"] < b["rtol"]]
+    pairs = [
+        (a, b)
+        for e in wp.values()
+        for a in e["rows"]
+        for b in e["rows"]
+        if a["model"] == b["model"] == "resolved"
+        and a["nodes"] == b["nodes"]
+        and a["rtol"] < b["rtol"]
+    ]
     if pairs:
         dX = max(np.abs(a["X"] - b["X"]).max() for a, b in pairs)
-        cost = [summary(a["cost"]["cpu"])["median"] / summary(b["cost"]["cpu"])["median"]
-                for a, b in pairs]
-        out.append(f"**Tolerance.** The rtols of the ladder differ by at most {dX:.2g} in X at "
-                   "any coupling time and M: the time-integration error is far below the "
-                   "grid's, so the tighter rtol only costs (tighter / looser: "
-                   f"{min(cost):.2f} .. {max(cost):.2f} x). With constant data the gas is in "
-                   "quasi-steady state between the steps in which a node's solid runs out, and "
-                   "the solid falls linearly in time, which RODAS4 integrates almost exactly: "
-                   "one RODAS4 step for such a coupling step, ~25 for one with a node running "
-                   "out (M = 20).")
+        cost = [
+            summary(a["cost"]["cpu"])["median"] / summary(b["cost"]["cpu"])["median"]
+            for a, b in pairs
+        ]
+        out.append(
+            f"**Tolerance.** The rtols of the ladder differ by at most {dX:.2g} in X at "
+            "any coupling time and M: the time-integration error is far below the "
+            "grid's, so the tighter rtol only costs (tighter / looser: "
+            f"{min(cost):.2f} .. {max(cost):.2f} x). With constant data the gas is in "
+            "quasi-steady state between the steps in which a node's solid runs out, and "
+            "the solid falls linearly in time, which RODAS4 integrates almost exactly: "
+            "one RODAS4 step for such a coupling step, ~25 for one with a node running "
+            "out (M = 20)."
+        )
     if rat:
         med = {(r["scene"], r["n"]): r for r in rows}
         big = rat[-1]["n"]
         steps = {s: med[s, big]["internal_steps"] for s in SCALING_SCENES[2:]}
-        out.append("**Scaling.** Resolved / shrinking core per particle-step (CPU medians, "
-                   "changing data): " + ", ".join(f"{r['resolved / shrinking core']:.3g} at "
-                                                  f"N = {r['n']:g}" for r in rat)
-                   + f". Changing boundary data (c_fluid +-1 % per step) cost the resolved "
-                   f"model {steps[SCALING_SCENES[2]]:.1f} RODAS4 steps per particle-step at "
-                   f"N = {big:g} against {steps[SCALING_SCENES[3]]:.1f} with constant data: "
-                   "each jump restarts the fast transient of the pore gas (reaction time "
-                   "1/k_A ~ 3 us at phi = 30 against dt = 10 ms). At small N both models pay "
-                   "mostly the fixed cost of an `advance` call.")
+        out.append(
+            "**Scaling.** Resolved / shrinking core per particle-step (CPU medians, "
+            "changing data): "
+            + ", ".join(f"{r['resolved / shrinking core']:.3g} at N = {r['n']:g}" for r in rat)
+            + f". Changing boundary data (c_fluid +-1 % per step) cost the resolved "
+            f"model {steps[SCALING_SCENES[2]]:.1f} RODAS4 steps per particle-step at "
+            f"N = {big:g} against {steps[SCALING_SCENES[3]]:.1f} with constant data: "
+            "each jump restarts the fast transient of the pore gas (reaction time "
+            "1/k_A ~ 3 us at phi = 30 against dt = 10 ms). At small N both models pay "
+            "mostly the fixed cost of an `advance` call."
+        )
     return out
 
 
@@ -597,11 +814,14 @@ def write_report(args, cfg: dict, wp: dict, rows: list[dict], clock: Clock) -> s
         "steps*: RODAS4 steps (accepted + rejected) per coupling step of the accuracy run.",
     ]
     for phi, entry in wp.items():
-        sections += [f"### phi = {phi:g}", wp_table(entry),
-                     f"Reference t(X = 0.5, 0.9) = "
-                     f"{', '.join(f'{t:.5f}' for t in entry['reference']['t'])} s; "
-                     f"interpolation error of t(X) from the coupling outputs (shrinking-core run "
-                     f"against Levenspiel's closed form): {entry['interpolation_error_s']:.1e} s."]
+        sections += [
+            f"### phi = {phi:g}",
+            wp_table(entry),
+            f"Reference t(X = 0.5, 0.9) = "
+            f"{', '.join(f'{t:.5f}' for t in entry['reference']['t'])} s; "
+            f"interpolation error of t(X) from the coupling outputs (shrinking-core run "
+            f"against Levenspiel's closed form): {entry['interpolation_error_s']:.1e} s.",
+        ]
     sections += [
         "![work-precision](models_work_precision.png)",
         "## Scaling",
@@ -620,24 +840,37 @@ def write_report(args, cfg: dict, wp: dict, rows: list[dict], clock: Clock) -> s
         scaling_table(rows),
         "CPU medians; the shrinking-core rows are those with changing data (exact in time, "
         "the data do not change its cost).",
-        markdown_table(["N", *RATIOS], [[r["n"], *(f"{r[k]:.3g}" for k in RATIOS)]
-                                        for r in rat]),
+        markdown_table(["N", *RATIOS], [[r["n"], *(f"{r[k]:.3g}" for k in RATIOS)] for r in rat]),
         "![scaling](models_scaling.png)",
-        "## Interpretation", *interpretation(wp, rat, rows),
-        "## Machine", "```json\n" + json.dumps(machine_info(("numpy", "scipy", "matplotlib"),
-                                                            ROOT), indent=1) + "\n```",
+        "## Interpretation",
+        *interpretation(wp, rat, rows),
+        "## Machine",
+        "```json\n"
+        + json.dumps(machine_info(("numpy", "scipy", "matplotlib"), ROOT), indent=1)
+        + "\n```",
     ]
     found = models_verdicts(wp, rat)
-    sections[2:2] = ["## Verdicts", "Every accuracy verdict is against the reference of this "
-                     "run, every speed verdict a ratio of two scenes measured in this run.",
-                     "\n".join(f"- {verdict_line(v)}" for v in found)]
+    sections[2:2] = [
+        "## Verdicts",
+        "Every accuracy verdict is against the reference of this "
+        "run, every speed verdict a ratio of two scenes measured in this run.",
+        "\n".join(f"- {verdict_line(v)}" for v in found),
+    ]
     report = "\n\n".join(sections) + "\n"
     (args.out / "report.md").write_text(report)
-    write_results(args.out / "results.json",
-                  {"config": cfg, "quick": args.quick, "mode": "quick" if args.quick else "full",
-                   "work_precision": {str(k): v for k, v in wp.items()}, "scaling": rows,
-                   "ratios": rat}, found,
-                  default=lambda o: o.tolist() if isinstance(o, np.ndarray) else float(o))
+    write_results(
+        args.out / "results.json",
+        {
+            "config": cfg,
+            "quick": args.quick,
+            "mode": "quick" if args.quick else "full",
+            "work_precision": {str(k): v for k, v in wp.items()},
+            "scaling": rows,
+            "ratios": rat,
+        },
+        found,
+        default=lambda o: o.tolist() if isinstance(o, np.ndarray) else float(o),
+    )
     return report
 
 
@@ -654,51 +887,98 @@ def models_verdicts(wp: dict, rat: list[dict]) -> list[dict]:
     for phi, entry in wp.items():
         res = [r for r in entry["rows"] if r["model"] == "resolved"]
         failed = sum(r["failed"] for r in entry["rows"]) + entry["reference"]["failed"]
-        out.append(make_verdict(f"phi = {phi:g}: failed coupling steps, every accuracy run "
-                                "and the reference", failed, 0))
+        out.append(
+            make_verdict(
+                f"phi = {phi:g}: failed coupling steps, every accuracy run and the reference",
+                failed,
+                0,
+            )
+        )
         lo, hi = min(r["nodes"] for r in res), max(r["nodes"] for r in res)
         for rtol in sorted({r["rtol"] for r in res}):
             e = {r["nodes"]: r["max_dX"] for r in res if r["rtol"] == rtol}
-            out.append(make_verdict(
-                f"phi = {phi:g}, rtol {rtol:g}: observed grid order of max |X - X_ref| over "
-                f"every coupling step, M = {lo} -> {hi}", _order(e[lo], e[hi], hi / lo),
-                MIN_GRID_ORDER, ">=", reference=f"resolved M = {entry['reference']['nodes']}, "
-                f"rtol {entry['reference']['rtol']:g}, same run"))
+            out.append(
+                make_verdict(
+                    f"phi = {phi:g}, rtol {rtol:g}: observed grid order of max |X - X_ref| over "
+                    f"every coupling step, M = {lo} -> {hi}",
+                    _order(e[lo], e[hi], hi / lo),
+                    MIN_GRID_ORDER,
+                    ">=",
+                    reference=f"resolved M = {entry['reference']['nodes']}, "
+                    f"rtol {entry['reference']['rtol']:g}, same run",
+                )
+            )
         loose = max(r["rtol"] for r in res)
-        dX = max(float(np.abs(a["X"] - b["X"]).max()) for a in res for b in res
-                 if a["nodes"] == b["nodes"] and a["rtol"] != b["rtol"])
-        out.append(make_verdict(f"phi = {phi:g}: max |X(rtol a) - X(rtol b)| over every "
-                                "coupling step and M", dX, loose))
-        out.append(make_verdict(f"phi = {phi:g}: error of t(X) interpolated from the coupling "
-                                "outputs (shrinking core against Levenspiel's closed form)",
-                                entry["interpolation_error_s"], MAX_INTERPOLATION_S, unit="s"))
+        dX = max(
+            float(np.abs(a["X"] - b["X"]).max())
+            for a in res
+            for b in res
+            if a["nodes"] == b["nodes"] and a["rtol"] != b["rtol"]
+        )
+        out.append(
+            make_verdict(
+                f"phi = {phi:g}: max |X(rtol a) - X(rtol b)| over every coupling step and M",
+                dX,
+                loose,
+            )
+        )
+        out.append(
+            make_verdict(
+                f"phi = {phi:g}: error of t(X) interpolated from the coupling "
+                "outputs (shrinking core against Levenspiel's closed form)",
+                entry["interpolation_error_s"],
+                MAX_INTERPOLATION_S,
+                unit="s",
+            )
+        )
     phis = sorted(wp)
     if len(phis) > 1:
         core = [next(r for r in wp[p]["rows"] if r["model"] == "shrinking_core") for p in phis]
-        out.append(make_verdict(
-            f"shrinking core against the resolved reference: observed order in phi of max "
-            f"|X - X_ref|, phi = {phis[0]:g} -> {phis[-1]:g}",
-            _order(core[0]["max_dX"], core[-1]["max_dX"], phis[-1] / phis[0]), MIN_PHI_ORDER,
-            ">="))
+        out.append(
+            make_verdict(
+                f"shrinking core against the resolved reference: observed order in phi of max "
+                f"|X - X_ref|, phi = {phis[0]:g} -> {phis[-1]:g}",
+                _order(core[0]["max_dX"], core[-1]["max_dX"], phis[-1] / phis[0]),
+                MIN_PHI_ORDER,
+                ">=",
+            )
+        )
     for r in rat:
         for key in ("resolved / shrinking core", "resolved / shrinking core + heat"):
-            out.append(make_verdict(f"{key}, CPU per particle-step (medians, changing data), "
-                                    f"N = {r['n']:g}", r[key], MIN_SPEEDUP, ">=",
-                                    baseline="both measured in this run"))
+            out.append(
+                make_verdict(
+                    f"{key}, CPU per particle-step (medians, changing data), N = {r['n']:g}",
+                    r[key],
+                    MIN_SPEEDUP,
+                    ">=",
+                    baseline="both measured in this run",
+                )
+            )
     return out
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--quick", action="store_true",
-                        help="M = 10, 20 (reference M = 40), N up to 1e4 (resolved 1e3), "
-                        "3 repeats, short loops")
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument(
+        "--quick",
+        action="store_true",
+        help="M = 10, 20 (reference M = 40), N up to 1e4 (resolved 1e3), 3 repeats, short loops",
+    )
     parser.add_argument("--repeats", type=int, default=None, help="timed repeats (5, quick 3)")
-    parser.add_argument("--resolved-max-n", type=int, default=None,
-                        help="largest N of the resolved model in the scaling (1e4, quick 1e3)")
-    parser.add_argument("--out", type=Path, default=ROOT / "bench" / "out" / "models",
-                        help="output folder (default bench/out/models)")
+    parser.add_argument(
+        "--resolved-max-n",
+        type=int,
+        default=None,
+        help="largest N of the resolved model in the scaling (1e4, quick 1e3)",
+    )
+    parser.add_argument(
+        "--out",
+        type=Path,
+        default=ROOT / "bench" / "out" / "models",
+        help="output folder (default bench/out/models)",
+    )
     args = parser.parse_args(argv)
     limit_threads()
     cfg = dict(QUICK if args.quick else FULL)

@@ -49,7 +49,7 @@ HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent
 
 RADIUS, DENSITY, H_FLUID, T0, T_FLUID = 5e-3, 1000.0, 100.0, 800.0, 300.0
-CONDUCTIVITY = {"polynomial": [0.7, 1e-3]}           # 1 + 1e-3 (T - 300) W/(m K)
+CONDUCTIVITY = {"polynomial": [0.7, 1e-3]}  # 1 + 1e-3 (T - 300) W/(m K)
 HEAT_CAPACITY = {"polynomial": [200.0, 0.25, 1e-4]}  # J/(kg K)
 DT, NODES, T_START = 1e-3, 20, 0.1
 TARGET, N_TARGET, DEFAULT_RTOL = 300e-9, 10_000, 1e-6
@@ -59,14 +59,19 @@ QUICK = dict(n=1_000, n_small=10, repeats=3, steps=5, n_ref=8)
 
 
 def make_scene(rtol: float) -> Scene:
-    return Scene.from_dict({
-        "grid": {"nodes": NODES},
-        "material": {"density": DENSITY, "heat_capacity": HEAT_CAPACITY,
-                     "conductivity": CONDUCTIVITY},
-        "boundary": {"kind": "flux", "T_fluid": T_FLUID, "h_fluid": H_FLUID},
-        # scene files cannot name ros2 yet: the method is given to ParticleSystem
-        "solver": {"integrator": "cvode", "rtol": rtol, "atol": rtol},
-    })
+    return Scene.from_dict(
+        {
+            "grid": {"nodes": NODES},
+            "material": {
+                "density": DENSITY,
+                "heat_capacity": HEAT_CAPACITY,
+                "conductivity": CONDUCTIVITY,
+            },
+            "boundary": {"kind": "flux", "T_fluid": T_FLUID, "h_fluid": H_FLUID},
+            # scene files cannot name ros2 yet: the method is given to ParticleSystem
+            "solver": {"integrator": "cvode", "rtol": rtol, "atol": rtol},
+        }
+    )
 
 
 def start_profile() -> np.ndarray:
@@ -81,12 +86,19 @@ def start_profile() -> np.ndarray:
 def boundaries(n: int, count: int = 16) -> list[dict[str, np.ndarray]]:
     phase = np.random.default_rng(1).uniform(0.0, 2 * np.pi, n)
     h, q = np.full(n, H_FLUID), np.zeros(n)
-    return [{"T_fluid": T_FLUID + 50.0 * np.sin(phase + 2 * np.pi * k / count),
-             "h_fluid": h, "Q_contact": q} for k in range(count)]
+    return [
+        {
+            "T_fluid": T_FLUID + 50.0 * np.sin(phase + 2 * np.pi * k / count),
+            "h_fluid": h,
+            "Q_contact": q,
+        }
+        for k in range(count)
+    ]
 
 
-def run(method: str, rtol: float, n: int, profile: np.ndarray, cfg: dict,
-        timed: bool = True) -> dict:
+def run(
+    method: str, rtol: float, n: int, profile: np.ndarray, cfg: dict, timed: bool = True
+) -> dict:
     """Warm-up (2 steps) then ``repeats`` timed loops of ``steps`` steps; the end state."""
     system = ParticleSystem(make_scene(rtol), integrator=method)
     ids = np.arange(n)
@@ -114,10 +126,18 @@ def run(method: str, rtol: float, n: int, profile: np.ndarray, cfg: dict,
         gc.enable()
     work = n * cfg["steps"]
     T = system.outputs(ids, ["T_profile"])["T_profile"]
-    return {"method": method, "rtol": rtol, "n": n, "steps_total": k[0], "wall_s": wall,
-            "cpu_s": cpu, "per_particle_step": summary(wall, 1.0 / work),
-            "cpu_per_particle_step": summary(cpu, 1.0 / work), "T": T,
-            "counters": dict(system.integrator.totals)}
+    return {
+        "method": method,
+        "rtol": rtol,
+        "n": n,
+        "steps_total": k[0],
+        "wall_s": wall,
+        "cpu_s": cpu,
+        "per_particle_step": summary(wall, 1.0 / work),
+        "cpu_per_particle_step": summary(cpu, 1.0 / work),
+        "T": T,
+        "counters": dict(system.integrator.totals),
+    }
 
 
 def reference(rows: np.ndarray, n: int, steps: int, profile: np.ndarray) -> np.ndarray:
@@ -133,18 +153,21 @@ def reference(rows: np.ndarray, n: int, steps: int, profile: np.ndarray) -> np.n
 
 def measure(cfg: dict, clock: Clock) -> dict:
     profile = start_profile()
-    clock.log(f"start profile at t = {T_START} s: centre {profile[0]:.2f} K, surface "
-              f"{profile[-1]:.2f} K")
+    clock.log(
+        f"start profile at t = {T_START} s: centre {profile[0]:.2f} K, surface {profile[-1]:.2f} K"
+    )
     rows = []
     refs: dict[int, tuple[np.ndarray, np.ndarray]] = {}
     for n in (cfg["n"], cfg["n_small"]):
         sub = np.unique(np.linspace(0, n - 1, min(cfg["n_ref"], n)).astype(int))
         steps_total = 2 + cfg["repeats"] * cfg["steps"]
         refs[n] = (sub, reference(sub, n, steps_total, profile))
-        clock.log(f"reference N={n}: CVODE rtol 1e-10 on {sub.size} particles, "
-                  f"{steps_total} steps")
-        plan = [(m, r) for m in ("ros2", "cvode") for r in RTOLS] if n == cfg["n"] else \
-            [("ros2", DEFAULT_RTOL), ("cvode", DEFAULT_RTOL)]
+        clock.log(f"reference N={n}: CVODE rtol 1e-10 on {sub.size} particles, {steps_total} steps")
+        plan = (
+            [(m, r) for m in ("ros2", "cvode") for r in RTOLS]
+            if n == cfg["n"]
+            else [("ros2", DEFAULT_RTOL), ("cvode", DEFAULT_RTOL)]
+        )
         for method, rtol in plan:
             row = run(method, rtol, n, profile, cfg)
             sub, ref = refs[n]
@@ -152,10 +175,12 @@ def measure(cfg: dict, clock: Clock) -> dict:
             row["max_error"] = float(np.abs(row.pop("T")[sub] - ref).max())
             rows.append(row)
             s, c = row["per_particle_step"], row["cpu_per_particle_step"]
-            clock.log(f"{method:5s} rtol={rtol:.0e} N={n:<6d} median {format_time(s['median'])}"
-                      f" [{format_time(s['min'])} .. {format_time(s['max'])}] per particle-"
-                      f"step, CPU {format_time(c['median'])}; max error {row['max_error']:.2e}"
-                      f" K; {row['counters']}")
+            clock.log(
+                f"{method:5s} rtol={rtol:.0e} N={n:<6d} median {format_time(s['median'])}"
+                f" [{format_time(s['min'])} .. {format_time(s['max'])}] per particle-"
+                f"step, CPU {format_time(c['median'])}; max error {row['max_error']:.2e}"
+                f" K; {row['counters']}"
+            )
     return {"rows": rows, "profile": profile.tolist()}
 
 
@@ -170,11 +195,15 @@ def nonlinear_verdicts(rows: list[dict], n: int) -> list[dict]:
     """ros2's cost at its default tolerance against the target (machine-readable); a run
     at another N than the target's fails, as the report says."""
     ros2 = find(rows, "ros2", DEFAULT_RTOL, n)
-    v = make_verdict(f"ros2 at rtol {DEFAULT_RTOL:g}, N = {n:g}: wall time per particle-step "
-                     "(median)", ros2["per_particle_step"]["median"], TARGET, unit="s", n=n)
+    v = make_verdict(
+        f"ros2 at rtol {DEFAULT_RTOL:g}, N = {n:g}: wall time per particle-step (median)",
+        ros2["per_particle_step"]["median"],
+        TARGET,
+        unit="s",
+        n=n,
+    )
     if n != N_TARGET:
-        v.update({"pass": False, "note": f"measured at N = {n:g}, not the target's "
-                                         f"{N_TARGET:g}"})
+        v.update({"pass": False, "note": f"measured at N = {n:g}, not the target's {N_TARGET:g}"})
     return [v]
 
 
@@ -183,14 +212,16 @@ def verdict(rows: list[dict], n: int) -> str:
     cost = ros2["per_particle_step"]["median"]
     word = "PASS" if cost <= TARGET and n == N_TARGET else "FAIL"
     note = "" if n == N_TARGET else f" (measured at N = {n:g}, not the target's 1e4)"
-    return (f"**{word}**: ros2 at its default tolerance (rtol = atol = 1e-6) costs "
-            f"{format_time(cost)} per particle-step (median wall; CPU "
-            f"{format_time(ros2['cpu_per_particle_step']['median'])}) at N = {n:g}{note} "
-            f"against the <= {format_time(TARGET)} target; max error "
-            f"{ros2['max_error']:.2e} K against CVODE rtol 1e-10; batch CVODE at the same "
-            f"tolerance costs {format_time(cvode['per_particle_step']['median'])} "
-            f"(ros2 / cvode = {cost / cvode['per_particle_step']['median']:.3f}), max error "
-            f"{cvode['max_error']:.2e} K.")
+    return (
+        f"**{word}**: ros2 at its default tolerance (rtol = atol = 1e-6) costs "
+        f"{format_time(cost)} per particle-step (median wall; CPU "
+        f"{format_time(ros2['cpu_per_particle_step']['median'])}) at N = {n:g}{note} "
+        f"against the <= {format_time(TARGET)} target; max error "
+        f"{ros2['max_error']:.2e} K against CVODE rtol 1e-10; batch CVODE at the same "
+        f"tolerance costs {format_time(cvode['per_particle_step']['median'])} "
+        f"(ros2 / cvode = {cost / cvode['per_particle_step']['median']:.3f}), max error "
+        f"{cvode['max_error']:.2e} K."
+    )
 
 
 def plot(rows: list[dict], n: int, path: Path) -> None:
@@ -202,16 +233,23 @@ def plot(rows: list[dict], n: int, path: Path) -> None:
 
     fig, ax = plt.subplots(figsize=(8.5, 5.5))
     for method, colour in (("ros2", "C0"), ("cvode", "C1")):
-        items = sorted((r for r in rows if r["method"] == method and r["n"] == n),
-                       key=lambda r: -r["rtol"])
+        items = sorted(
+            (r for r in rows if r["method"] == method and r["n"] == n), key=lambda r: -r["rtol"]
+        )
         x = [r["per_particle_step"]["median"] for r in items]
         lo = [r["per_particle_step"]["median"] - r["per_particle_step"]["min"] for r in items]
         hi = [r["per_particle_step"]["max"] - r["per_particle_step"]["median"] for r in items]
         y = [max(r["max_error"], 1e-14) for r in items]
         ax.errorbar(x, y, xerr=[lo, hi], marker="o", color=colour, capsize=3, label=method)
         for xi, yi, r in zip(x, y, items, strict=True):
-            ax.annotate(f"rtol {r['rtol']:.0e}", (xi, yi), textcoords="offset points",
-                        xytext=(5, 5), fontsize=8, color=colour)
+            ax.annotate(
+                f"rtol {r['rtol']:.0e}",
+                (xi, yi),
+                textcoords="offset points",
+                xytext=(5, 5),
+                fontsize=8,
+                color=colour,
+            )
     ax.axvline(TARGET, color="C0", ls=":", label="target ros2 <= 300 ns")
     ax.set_xscale("log")
     ax.set_yscale("log")
@@ -235,44 +273,82 @@ def report(data: dict, path: Path) -> str:
         cv = find(rows, "cvode", r["rtol"], r["n"])
         steps = r["counters"].get("steps")
         rejected, predicted = r["counters"].get("rejected"), r["counters"].get("predicted")
-        table.append([r["method"], f"{r['rtol']:.0e}", f"{r['n']:g}", format_time(s["min"]),
-                      format_time(s["median"]), format_time(s["max"]), format_time(c["median"]),
-                      f"{r['max_error']:.2e}",
-                      f"{s['median'] / cv['per_particle_step']['median']:.3f}" if cv else "-",
-                      "-" if steps is None else f"{steps / (r['n'] * r['steps_total']):.2f}",
-                      "-" if rejected is None or not steps else f"{rejected / steps:.3f}",
-                      "-" if predicted is None else
-                      f"{predicted / (r['n'] * r['steps_total']):.3f}"])
+        table.append(
+            [
+                r["method"],
+                f"{r['rtol']:.0e}",
+                f"{r['n']:g}",
+                format_time(s["min"]),
+                format_time(s["median"]),
+                format_time(s["max"]),
+                format_time(c["median"]),
+                f"{r['max_error']:.2e}",
+                f"{s['median'] / cv['per_particle_step']['median']:.3f}" if cv else "-",
+                "-" if steps is None else f"{steps / (r['n'] * r['steps_total']):.2f}",
+                "-" if rejected is None or not steps else f"{rejected / steps:.3f}",
+                "-" if predicted is None else f"{predicted / (r['n'] * r['steps_total']):.3f}",
+            ]
+        )
     lines = [
-        "# Nonlinear heat scene benchmark: ros2 against batch CVODE", "",
-        "`" + " ".join(["python -m bench.bench_nonlinear", *data["argv"]]) + "`", "",
+        "# Nonlinear heat scene benchmark: ros2 against batch CVODE",
+        "",
+        "`" + " ".join(["python -m bench.bench_nonlinear", *data["argv"]]) + "`",
+        "",
         "Cooled sphere R = 5 mm, rho = 1000 kg/m3, lambda(T) = 1 + 1e-3 (T - 300) W/(m K), "
         "c_p(T) = 200 + 0.25 T + 1e-4 T^2 J/(kg K), h = 100 W/(m2 K), M = 20, dt = 1 ms, "
         "T_fluid = 300 + 50 sin(phase_p + 2 pi k / 16) K per particle and step; every run "
         f"starts from the profile at t = {T_START} s (CVODE rtol 1e-10), is warmed up 2 steps "
         f"and then timed {cfg['repeats']} x {cfg['steps']} steps (garbage collector off); "
         "atol = rtol (K). Error: max over nodes of the end state against CVODE at rtol 1e-10 "
-        f"on {cfg['n_ref']} of the particles with the same data.", "",
-        "## Verdict (issue target: ros2 <= 300 ns per particle-step at N = 1e4)", "",
-        verdict(rows, n), "",
-        "## Machine", "",
-        markdown_table(["", ""], [
-            ["date", info["date"]], ["CPU", info["cpu"]],
-            ["cores", f"{info['logical_cores']} logical, {info['usable_cores']} usable"],
-            ["python", info["python"]], *[[k, v] for k, v in info["versions"].items()],
-            ["parscale commit", info.get("git", "unknown")],
-            ["BLAS threads", ", ".join(f"{k}={v}" for k, v in info["threads"].items())],
-            ["allocator", info["allocator"]],
-            ["load average at start", str(info["load_average"])],
-            ["load average at end", str(data["load_average_end"])],
-            ["run time", f"{data['wall_s']:.0f} s"]], align="ll"), "",
-        "## Cost and error", "",
-        markdown_table(["method", "rtol", "N", "wall min", "wall median", "wall max",
-                        "CPU median", "max error, K", "wall / cvode (same rtol, N)",
-                        "internal steps per particle-step", "rejected / steps",
-                        "first step shortened by the prediction, per particle-step"],
-                       table), "",
-        "![work-precision](nonlinear_work_precision.png)", ""]
+        f"on {cfg['n_ref']} of the particles with the same data.",
+        "",
+        "## Verdict (issue target: ros2 <= 300 ns per particle-step at N = 1e4)",
+        "",
+        verdict(rows, n),
+        "",
+        "## Machine",
+        "",
+        markdown_table(
+            ["", ""],
+            [
+                ["date", info["date"]],
+                ["CPU", info["cpu"]],
+                ["cores", f"{info['logical_cores']} logical, {info['usable_cores']} usable"],
+                ["python", info["python"]],
+                *[[k, v] for k, v in info["versions"].items()],
+                ["parscale commit", info.get("git", "unknown")],
+                ["BLAS threads", ", ".join(f"{k}={v}" for k, v in info["threads"].items())],
+                ["allocator", info["allocator"]],
+                ["load average at start", str(info["load_average"])],
+                ["load average at end", str(data["load_average_end"])],
+                ["run time", f"{data['wall_s']:.0f} s"],
+            ],
+            align="ll",
+        ),
+        "",
+        "## Cost and error",
+        "",
+        markdown_table(
+            [
+                "method",
+                "rtol",
+                "N",
+                "wall min",
+                "wall median",
+                "wall max",
+                "CPU median",
+                "max error, K",
+                "wall / cvode (same rtol, N)",
+                "internal steps per particle-step",
+                "rejected / steps",
+                "first step shortened by the prediction, per particle-step",
+            ],
+            table,
+        ),
+        "",
+        "![work-precision](nonlinear_work_precision.png)",
+        "",
+    ]
     text = "\n".join(lines)
     path.write_text(text)
     return text
@@ -281,23 +357,34 @@ def report(data: dict, path: Path) -> str:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="N = 1e3, fewer repeats")
-    parser.add_argument("--out", type=Path, default=ROOT / "bench" / "out" / "nonlinear",
-                        help="output folder (default bench/out/nonlinear)")
+    parser.add_argument(
+        "--out",
+        type=Path,
+        default=ROOT / "bench" / "out" / "nonlinear",
+        help="output folder (default bench/out/nonlinear)",
+    )
     args = parser.parse_args(argv)
     limit_threads()
     cfg = dict(QUICK if args.quick else FULL)
     clock = Clock()
     args.out.mkdir(parents=True, exist_ok=True)
     info = machine_info(("numpy", "scipy", "scikit-sundae", "parscale"), ROOT)
-    clock.log(f"{info['cpu']}, load {info['load_average']}; "
-              f"{'quick' if args.quick else 'full'} run -> {args.out}")
-    data = {"argv": list(argv if argv is not None else sys.argv[1:]), "config": cfg,
-            "machine": info, **measure(cfg, clock)}
+    clock.log(
+        f"{info['cpu']}, load {info['load_average']}; "
+        f"{'quick' if args.quick else 'full'} run -> {args.out}"
+    )
+    data = {
+        "argv": list(argv if argv is not None else sys.argv[1:]),
+        "config": cfg,
+        "machine": info,
+        **measure(cfg, clock),
+    }
     data["load_average_end"] = os.getloadavg() if hasattr(os, "getloadavg") else None
     data["wall_s"] = clock()
     plot(data["rows"], cfg["n"], args.out / "nonlinear_work_precision.png")
-    write_results(args.out / "results.json", data, nonlinear_verdicts(data["rows"], cfg["n"]),
-                  default=float)
+    write_results(
+        args.out / "results.json", data, nonlinear_verdicts(data["rows"], cfg["n"]), default=float
+    )
     text = report(data, args.out / "report.md")
     print()
     print(text)

@@ -82,6 +82,7 @@ PLOT_CELL = "quench"
 
 # -- the matrix ---------------------------------------------------------------------------------
 
+
 def verdict(run: sc.Run, ref: sc.Run) -> dict:
     """Pass/fail of one run with the test's criteria, and the numbers behind it."""
     d = sc.compare(run, ref)
@@ -99,19 +100,26 @@ def verdict(run: sc.Run, ref: sc.Run) -> dict:
         "all ok": bool(run.ok.all()),
         "ignition pattern": same,
         "ignition time": bool((d_lit <= d["tol_ign"][ignites]).all()) if same else False,
-        "state": bool((np.nan_to_num(dT) <= sc.STATE_TOL_T) and
-                      (np.nan_to_num(dX) <= sc.STATE_TOL_X)),
+        "state": bool(
+            (np.nan_to_num(dT) <= sc.STATE_TOL_T) and (np.nan_to_num(dX) <= sc.STATE_TOL_X)
+        ),
     }
     return {
-        "pass": all(checks.values()), "failed_checks": [k for k, v in checks.items() if not v],
-        "ignited": int((~np.isnan(d["t_ign"])).sum()), "ignited_ref": int(ignites.sum()),
-        "t_ign": d["t_ign"].tolist(), "t_ign_ref": d["t_ign_ref"].tolist(),
+        "pass": all(checks.values()),
+        "failed_checks": [k for k, v in checks.items() if not v],
+        "ignited": int((~np.isnan(d["t_ign"])).sum()),
+        "ignited_ref": int(ignites.sum()),
+        "t_ign": d["t_ign"].tolist(),
+        "t_ign_ref": d["t_ign_ref"].tolist(),
         "max_d_ign": float(d_lit.max()) if d_lit.size else float("nan"),
         "tol_ign": float(d["tol_ign"][ignites].min()) if ignites.any() else float("nan"),
-        "max_dT_quiet": dT, "max_dX_quiet": dX,
-        "failed_particle_steps": int((~run.ok).sum()), "error": run.error,
+        "max_dT_quiet": dT,
+        "max_dX_quiet": dX,
+        "failed_particle_steps": int((~run.ok).sum()),
+        "error": run.error,
         "failures": [(k, ids, msgs[:2]) for k, ids, msgs in run.failed[:5]],
-        "min_T": float(run.min_T.min()), "min_c": float(run.min_c.min()),
+        "min_T": float(run.min_T.min()),
+        "min_c": float(run.min_c.min()),
         "min_c_state": float(run.min_c_state.min()),
     }
 
@@ -122,9 +130,17 @@ def run_matrix(cells, repeats, rtol, clock) -> dict:
     for c in cells:
         ref = sc.reference(c.name)
         clock.log(f"{c.name}: reference {ref.wall:.2f} s, ignition {np.round(ref.ignition(), 6)}")
-        entry = {"reference": {"wall": ref.wall, "counters": ref.counters, "error": ref.error,
-                               "ok": bool(ref.ok.all()), "t_ign": ref.ignition().tolist()},
-                 "methods": {}, "runs": {}}
+        entry = {
+            "reference": {
+                "wall": ref.wall,
+                "counters": ref.counters,
+                "error": ref.error,
+                "ok": bool(ref.ok.all()),
+                "t_ign": ref.ignition().tolist(),
+            },
+            "methods": {},
+            "runs": {},
+        }
         walls = {m: [] for m in sc.METHODS}
         cpus = {m: [] for m in sc.METHODS}
         for r in range(repeats):
@@ -139,25 +155,33 @@ def run_matrix(cells, repeats, rtol, clock) -> dict:
                 cpus[method].append(run.cpu / run.particle_steps)
                 if r == 0:
                     entry["methods"][method] = {
-                        **verdict(run, ref), "rtol": run.rtol, "counters": run.counters,
-                        "internal_steps_per_particle_step":
-                            run.counters.get("steps", float("nan")) / run.particle_steps}
+                        **verdict(run, ref),
+                        "rtol": run.rtol,
+                        "counters": run.counters,
+                        "internal_steps_per_particle_step": run.counters.get("steps", float("nan"))
+                        / run.particle_steps,
+                    }
                     entry["runs"][method] = run
         for method in sc.METHODS:
             entry["methods"][method]["wall"] = walls[method]
             entry["methods"][method]["cpu"] = cpus[method]
-        entry["ratio"] = [a / b for a, b in zip(walls["rosenbrock"], walls["cvode"],
-                                                strict=True)]
+        entry["ratio"] = [a / b for a, b in zip(walls["rosenbrock"], walls["cvode"], strict=True)]
         entry["reference_run"] = ref
         m = entry["methods"]
-        clock.log(f"{c.name}: " + ", ".join(
-            f"{k} {'PASS' if v['pass'] else 'FAIL'} {format_time(summary(v['wall'])['median'])}"
-            f"/particle-step" for k, v in m.items()))
+        clock.log(
+            f"{c.name}: "
+            + ", ".join(
+                f"{k} {'PASS' if v['pass'] else 'FAIL'} {format_time(summary(v['wall'])['median'])}"
+                f"/particle-step"
+                for k, v in m.items()
+            )
+        )
         out[c.name] = entry
     return out
 
 
 # -- one igniting particle in a quiet batch -------------------------------------------------------
+
 
 def run_batches(sizes, repeats, clock) -> list[dict]:
     rows = []
@@ -184,24 +208,35 @@ def run_batches(sizes, repeats, clock) -> list[dict]:
                     alone, _ = sc.quiet_batch(n, method, quiet=False)
                     one = alone.advance(np.array([0]), sc.BATCH_DT).report.counters["steps"]
                     c = res.report.counters
-                    row["rosenbrock"] = {"particle_steps": c["steps"], "igniting": one,
-                                         "quiet_per_particle": (c["steps"] - one) / max(n - 1, 1),
-                                         "iterations": c["iterations"], "rhs": c["rhs"],
-                                         "rejected": c["rejected"]}
+                    row["rosenbrock"] = {
+                        "particle_steps": c["steps"],
+                        "igniting": one,
+                        "quiet_per_particle": (c["steps"] - one) / max(n - 1, 1),
+                        "iterations": c["iterations"],
+                        "rhs": c["rhs"],
+                        "rejected": c["rejected"],
+                    }
                 else:
                     state = sc.held_state(system, ids)
-                    row["cvode"] = {"batch_steps": steps, "particle_steps": steps * n,
-                                    "rhs_batch": res.report.counters["rhs"],
-                                    "probe_matches": bool(np.allclose(probe_state, state,
-                                                                      rtol=1e-12, atol=1e-12))}
+                    row["cvode"] = {
+                        "batch_steps": steps,
+                        "particle_steps": steps * n,
+                        "rhs_batch": res.report.counters["rhs"],
+                        "probe_matches": bool(
+                            np.allclose(probe_state, state, rtol=1e-12, atol=1e-12)
+                        ),
+                    }
                 row.setdefault("T_centre", {})[method] = float(res.outputs["T_centre"][0])
         row["work_ratio"] = row["rosenbrock"]["particle_steps"] / row["cvode"]["particle_steps"]
-        row["wall_ratio"] = [a / b for a, b in zip(row["wall"]["rosenbrock"], row["wall"]["cvode"],
-                                                   strict=True)]
-        clock.log(f"batch N = {n}: particle-steps rosenbrock {row['rosenbrock']['particle_steps']}"
-                  f", cvode {row['cvode']['batch_steps']} x {n}; wall rosenbrock "
-                  f"{format_time(statistics.median(row['wall']['rosenbrock']))}, cvode "
-                  f"{format_time(statistics.median(row['wall']['cvode']))}")
+        row["wall_ratio"] = [
+            a / b for a, b in zip(row["wall"]["rosenbrock"], row["wall"]["cvode"], strict=True)
+        ]
+        clock.log(
+            f"batch N = {n}: particle-steps rosenbrock {row['rosenbrock']['particle_steps']}"
+            f", cvode {row['cvode']['batch_steps']} x {n}; wall rosenbrock "
+            f"{format_time(statistics.median(row['wall']['rosenbrock']))}, cvode "
+            f"{format_time(statistics.median(row['wall']['cvode']))}"
+        )
         rows.append(row)
     return rows
 
@@ -235,8 +270,14 @@ def probe_target(spec: str) -> None:
     runs = []
     for _ in range(2):
         run, faults = timed_target(int(n), method)
-        runs.append({"wall": run.wall / run.particle_steps, "cpu": run.cpu / run.particle_steps,
-                     "failed": run.failed, "faults": faults / run.particle_steps})
+        runs.append(
+            {
+                "wall": run.wall / run.particle_steps,
+                "cpu": run.cpu / run.particle_steps,
+                "failed": run.failed,
+                "faults": faults / run.particle_steps,
+            }
+        )
     print(json.dumps({"allocator": ALLOCATOR, "runs": runs}))
 
 
@@ -244,19 +285,25 @@ def allocator_probe(row: dict, clock) -> None:
     """The target at ``row``'s N twice per method in a child with glibc's allocator defaults."""
     probe = row["allocator_probe"] = {}
     for method in row["methods"]:
-        proc = subprocess.run(module_command("bench.bench_stiff", "--probe-target",
-                                             f"{row['N']}:{method}"),
-                              cwd=ROOT, capture_output=True, text=True,
-                              env={**os.environ, "PARSCALE_RETAIN_MEMORY": "0"}, check=False)
+        proc = subprocess.run(
+            module_command("bench.bench_stiff", "--probe-target", f"{row['N']}:{method}"),
+            cwd=ROOT,
+            capture_output=True,
+            text=True,
+            env={**os.environ, "PARSCALE_RETAIN_MEMORY": "0"},
+            check=False,
+        )
         if proc.returncode != 0:
             clock.log(f"allocator probe of {method} failed: {proc.stderr.strip()[-300:]}")
             continue
         probe[method] = json.loads(proc.stdout.splitlines()[-1])
         kept = statistics.median(row["methods"][method]["wall"])
         first, second = (r["wall"] for r in probe[method]["runs"])
-        clock.log(f"target N = {row['N']} {method} with glibc's defaults (child): "
-                  f"{format_time(first)} first run, {format_time(second)} second; freed "
-                  f"memory kept (median above): {kept / second:.2f}x the second")
+        clock.log(
+            f"target N = {row['N']} {method} with glibc's defaults (child): "
+            f"{format_time(first)} first run, {format_time(second)} second; freed "
+            f"memory kept (median above): {kept / second:.2f}x the second"
+        )
 
 
 def allocator_text(row: dict) -> list[str]:
@@ -269,21 +316,38 @@ def allocator_text(row: dict) -> list[str]:
         v = row["methods"][method]
         kept = statistics.median(v["wall"])
         first, second = child["runs"]
-        lines.append([method, format_time(kept), format_time(first["wall"]),
-                      format_time(second["wall"]), f"{kept / second['wall']:.2f}",
-                      f"{statistics.median(v['faults']):.3f} / {first['faults']:.3f} / "
-                      f"{second['faults']:.3f}"])
+        lines.append(
+            [
+                method,
+                format_time(kept),
+                format_time(first["wall"]),
+                format_time(second["wall"]),
+                f"{kept / second['wall']:.2f}",
+                f"{statistics.median(v['faults']):.3f} / {first['faults']:.3f} / "
+                f"{second['faults']:.3f}",
+            ]
+        )
     child_says = next(iter(probe.values()))["allocator"]
-    return [f"Allocator, same run: N = {row['N']} twice more per method in a child process with "
-            f"glibc's allocator defaults (`PARSCALE_RETAIN_MEMORY=0`; the child says: "
-            f"{child_says}). The repeats above ran with: {ALLOCATOR}, each after earlier runs "
-            "in the same process, as in a long-running server; so does the child's second run, "
-            "while its first meets a fresh process (glibc's mmap threshold still adapting). "
-            "Wall per particle-step; one run each on the child's side.",
-            markdown_table(["method", "freed memory kept (median)", "defaults, first run",
-                            "defaults, second run", "kept / defaults second run",
-                            "minor page faults per particle-step (kept / first / second)"],
-                           lines, "lrrrrr")]
+    return [
+        f"Allocator, same run: N = {row['N']} twice more per method in a child process with "
+        f"glibc's allocator defaults (`PARSCALE_RETAIN_MEMORY=0`; the child says: "
+        f"{child_says}). The repeats above ran with: {ALLOCATOR}, each after earlier runs "
+        "in the same process, as in a long-running server; so does the child's second run, "
+        "while its first meets a fresh process (glibc's mmap threshold still adapting). "
+        "Wall per particle-step; one run each on the child's side.",
+        markdown_table(
+            [
+                "method",
+                "freed memory kept (median)",
+                "defaults, first run",
+                "defaults, second run",
+                "kept / defaults second run",
+                "minor page faults per particle-step (kept / first / second)",
+            ],
+            lines,
+            "lrrrrr",
+        ),
+    ]
 
 
 def run_target(sizes, repeats, clock) -> list[dict]:
@@ -293,15 +357,24 @@ def run_target(sizes, repeats, clock) -> list[dict]:
         subset = sc.target_subset(n)
         ref = sc.simulate_target(n, sc.REFERENCE_METHOD, sc.RTOL_REFERENCE, subset=subset)
         tol = sc.ignition_tolerance(ref.t_ign)
-        row = {"N": n, "subset": subset.size, "reference": {
-            "wall": ref.wall, "failed": ref.failed, "ignited": int(np.isfinite(ref.t_ign).sum()),
-            "t_ign_min": float(np.nanmin(ref.t_ign)), "t_ign_max": float(np.nanmax(ref.t_ign))},
-            "methods": {}}
+        row = {
+            "N": n,
+            "subset": subset.size,
+            "reference": {
+                "wall": ref.wall,
+                "failed": ref.failed,
+                "ignited": int(np.isfinite(ref.t_ign).sum()),
+                "t_ign_min": float(np.nanmin(ref.t_ign)),
+                "t_ign_max": float(np.nanmax(ref.t_ign)),
+            },
+            "methods": {},
+        }
         for r in range(repeats):
             for method in sc.METHODS:
                 run, faults = timed_target(n, method)
-                v = row["methods"].setdefault(method, {"wall": [], "cpu": [], "failed": [],
-                                                       "faults": []})
+                v = row["methods"].setdefault(
+                    method, {"wall": [], "cpu": [], "failed": [], "faults": []}
+                )
                 v["wall"].append(run.wall / run.particle_steps)
                 v["cpu"].append(run.cpu / run.particle_steps)
                 v["failed"].append(run.failed)
@@ -311,26 +384,41 @@ def run_target(sizes, repeats, clock) -> list[dict]:
                 d = np.abs(run.t_ign[subset] - ref.t_ign)
                 d[np.isnan(run.t_ign[subset]) != np.isnan(ref.t_ign)] = np.inf
                 lit = np.isfinite(ref.t_ign)
-                v.update(ignited=int(np.isfinite(run.t_ign).sum()),
-                         t_ign_min=float(np.nanmin(run.t_ign)),
-                         t_ign_max=float(np.nanmax(run.t_ign)),
-                         max_d_ign=float(np.max(d[lit])) if lit.any() else float("nan"),
-                         ign_ok=bool((d[lit] <= tol[lit]).all()
-                                     and np.isnan(run.t_ign[subset][~lit]).all()),
-                         tol_ign=float(tol[lit].min()) if lit.any() else float("nan"),
-                         counters=run.counters, messages=run.messages[:3],
-                         internal_steps_per_particle_step=run.counters.get(
-                             "steps", float("nan")) / run.particle_steps)
+                v.update(
+                    ignited=int(np.isfinite(run.t_ign).sum()),
+                    t_ign_min=float(np.nanmin(run.t_ign)),
+                    t_ign_max=float(np.nanmax(run.t_ign)),
+                    max_d_ign=float(np.max(d[lit])) if lit.any() else float("nan"),
+                    ign_ok=bool(
+                        (d[lit] <= tol[lit]).all() and np.isnan(run.t_ign[subset][~lit]).all()
+                    ),
+                    tol_ign=float(tol[lit].min()) if lit.any() else float("nan"),
+                    counters=run.counters,
+                    messages=run.messages[:3],
+                    internal_steps_per_particle_step=run.counters.get("steps", float("nan"))
+                    / run.particle_steps,
+                )
         for v in row["methods"].values():
-            v["pass"] = bool(statistics.median(v["wall"]) * 1e6 <= TARGET_US
-                             and max(v["failed"]) == 0 and v["ign_ok"]
-                             and v["ignited"] == n)
-        row["ratio"] = [a / b for a, b in zip(row["methods"]["rosenbrock"]["wall"],
-                                              row["methods"]["cvode"]["wall"], strict=True)]
-        clock.log(f"target N = {n}: " + ", ".join(
-            f"{m} {format_time(statistics.median(v['wall']))}/particle-step, "
-            f"{max(v['failed'])} failed, max dt_ign {v['max_d_ign'] * 1e3:.3g} ms"
-            for m, v in row["methods"].items()))
+            v["pass"] = bool(
+                statistics.median(v["wall"]) * 1e6 <= TARGET_US
+                and max(v["failed"]) == 0
+                and v["ign_ok"]
+                and v["ignited"] == n
+            )
+        row["ratio"] = [
+            a / b
+            for a, b in zip(
+                row["methods"]["rosenbrock"]["wall"], row["methods"]["cvode"]["wall"], strict=True
+            )
+        ]
+        clock.log(
+            f"target N = {n}: "
+            + ", ".join(
+                f"{m} {format_time(statistics.median(v['wall']))}/particle-step, "
+                f"{max(v['failed'])} failed, max dt_ign {v['max_d_ign'] * 1e3:.3g} ms"
+                for m, v in row["methods"].items()
+            )
+        )
         rows.append(row)
     return rows
 
@@ -340,19 +428,42 @@ def target_table(rows) -> str:
     for r in rows:
         for method, v in r["methods"].items():
             w, cpu = summary(v["wall"]), summary(v["cpu"])
-            out.append([r["N"], method, *(format_time(w[k]) for k in ("min", "median", "max")),
-                        format_time(cpu["median"]),
-                        _g(v["internal_steps_per_particle_step"], "{:.2f}"), max(v["failed"]),
-                        f"{v['ignited']}/{r['N']}",
-                        f"{v['t_ign_min'] * 1e3:.1f}-{v['t_ign_max'] * 1e3:.1f}",
-                        _g(v["max_d_ign"] * 1e3), _g(v["tol_ign"] * 1e3),
-                        f"{statistics.median(r['ratio']):.2f}" if method == "rosenbrock" else "",
-                        "PASS" if v["pass"] else "FAIL"])
-    return markdown_table(["N", "method", "wall min", "median", "max", "CPU median",
-                           "internal steps / particle-step", "failed particle-steps",
-                           "ignited", "t_ign ms", "max abs dt_ign ms (subset)", "tol ms",
-                           "rosenbrock / cvode (median)", "<= 10 us, 0 failed, t_ign"], out,
-                          "rlrrrrrrrrrrrl")
+            out.append(
+                [
+                    r["N"],
+                    method,
+                    *(format_time(w[k]) for k in ("min", "median", "max")),
+                    format_time(cpu["median"]),
+                    _g(v["internal_steps_per_particle_step"], "{:.2f}"),
+                    max(v["failed"]),
+                    f"{v['ignited']}/{r['N']}",
+                    f"{v['t_ign_min'] * 1e3:.1f}-{v['t_ign_max'] * 1e3:.1f}",
+                    _g(v["max_d_ign"] * 1e3),
+                    _g(v["tol_ign"] * 1e3),
+                    f"{statistics.median(r['ratio']):.2f}" if method == "rosenbrock" else "",
+                    "PASS" if v["pass"] else "FAIL",
+                ]
+            )
+    return markdown_table(
+        [
+            "N",
+            "method",
+            "wall min",
+            "median",
+            "max",
+            "CPU median",
+            "internal steps / particle-step",
+            "failed particle-steps",
+            "ignited",
+            "t_ign ms",
+            "max abs dt_ign ms (subset)",
+            "tol ms",
+            "rosenbrock / cvode (median)",
+            "<= 10 us, 0 failed, t_ign",
+        ],
+        out,
+        "rlrrrrrrrrrrrl",
+    )
 
 
 def target_text(rows, repeats) -> list[str]:
@@ -361,10 +472,12 @@ def target_text(rows, repeats) -> list[str]:
     lo, hi = sc.TARGET_T0
     flo, fhi = sc.TARGET_T_FLUID
     ref = big["reference"]
-    verdict = ", ".join(f"{m} {'PASS' if v['pass'] else 'FAIL'} "
-                        f"({statistics.median(v['wall']) * 1e6:.1f} us, {max(v['failed'])} "
-                        f"failed, max dt_ign {v['max_d_ign'] * 1e3:.2g} ms)"
-                        for m, v in big["methods"].items())
+    verdict = ", ".join(
+        f"{m} {'PASS' if v['pass'] else 'FAIL'} "
+        f"({statistics.median(v['wall']) * 1e6:.1f} us, {max(v['failed'])} "
+        f"failed, max dt_ign {v['max_d_ign'] * 1e3:.2g} ms)"
+        for m, v in big["methods"].items()
+    )
     k = sc.TARGET_SCENE
     return [
         "## Target: N particles igniting at different times",
@@ -391,6 +504,7 @@ def target_text(rows, repeats) -> list[str]:
 
 # -- report ---------------------------------------------------------------------------------------
 
+
 def _g(x, fmt="{:.3g}"):
     return "-" if x is None or (isinstance(x, float) and np.isnan(x)) else fmt.format(x)
 
@@ -400,31 +514,90 @@ def matrix_table(cells) -> str:
     for c in cells:
         k = c.knobs
         nums = sc.numbers(c.scene)
-        schedule = "; ".join(f"step {i}: " + ", ".join(f"{n} {v:g}" for n, v in b.items())
-                             for i, b in sorted(c.schedule.items()))
-        rows.append([c.name, _g(c.dt), c.steps, _g(c.t_end), _g(nums.get("biot")),
-                     _g(nums.get("thiele")), _g(k.get("speed", 1.0)), _g(k.get("T_act", 15000.0)),
-                     _g(nums.get("dT_ad")), ", ".join(f"{t:g}" for t in c.T0), schedule,
-                     "slow" if c.slow else "default", c.note])
-    return markdown_table(["cell", "dt s", "steps", "t_end s", "Bi", "Thiele", "Da", "T_act K",
-                           "dT_ad K", "T0 K", "schedule", "test", "what it stresses"], rows,
-                          "lrrrrrrrrllll")
+        schedule = "; ".join(
+            f"step {i}: " + ", ".join(f"{n} {v:g}" for n, v in b.items())
+            for i, b in sorted(c.schedule.items())
+        )
+        rows.append(
+            [
+                c.name,
+                _g(c.dt),
+                c.steps,
+                _g(c.t_end),
+                _g(nums.get("biot")),
+                _g(nums.get("thiele")),
+                _g(k.get("speed", 1.0)),
+                _g(k.get("T_act", 15000.0)),
+                _g(nums.get("dT_ad")),
+                ", ".join(f"{t:g}" for t in c.T0),
+                schedule,
+                "slow" if c.slow else "default",
+                c.note,
+            ]
+        )
+    return markdown_table(
+        [
+            "cell",
+            "dt s",
+            "steps",
+            "t_end s",
+            "Bi",
+            "Thiele",
+            "Da",
+            "T_act K",
+            "dT_ad K",
+            "T0 K",
+            "schedule",
+            "test",
+            "what it stresses",
+        ],
+        rows,
+        "lrrrrrrrrllll",
+    )
 
 
 def pass_table(results) -> str:
     rows = []
     for name, e in results.items():
         for method, v in e["methods"].items():
-            rows.append([name, method, _g(v["rtol"]), f"{v['ignited']}/{v['ignited_ref']}",
-                         _g(v["max_d_ign"] * 1e3), _g(v["tol_ign"] * 1e3),
-                         _g(v["max_dT_quiet"]), _g(v["max_dX_quiet"]),
-                         v["failed_particle_steps"], "yes" if v["error"] else "no",
-                         _g(v["min_T"], "{:.1f}"), _g(v["min_c"]), _g(v["min_c_state"]),
-                         "PASS" if v["pass"] else "**FAIL** " + ", ".join(v["failed_checks"])])
-    return markdown_table(["cell", "method", "rtol", "ignited run/ref", "max abs dt_ign ms",
-                           "tol ms", "max dT quiet K", "max dX quiet", "failed particle-steps",
-                           "crash", "min T K", "min c out", "min c state", "verdict"], rows,
-                          "llrrrrrrrrrrrl")
+            rows.append(
+                [
+                    name,
+                    method,
+                    _g(v["rtol"]),
+                    f"{v['ignited']}/{v['ignited_ref']}",
+                    _g(v["max_d_ign"] * 1e3),
+                    _g(v["tol_ign"] * 1e3),
+                    _g(v["max_dT_quiet"]),
+                    _g(v["max_dX_quiet"]),
+                    v["failed_particle_steps"],
+                    "yes" if v["error"] else "no",
+                    _g(v["min_T"], "{:.1f}"),
+                    _g(v["min_c"]),
+                    _g(v["min_c_state"]),
+                    "PASS" if v["pass"] else "**FAIL** " + ", ".join(v["failed_checks"]),
+                ]
+            )
+    return markdown_table(
+        [
+            "cell",
+            "method",
+            "rtol",
+            "ignited run/ref",
+            "max abs dt_ign ms",
+            "tol ms",
+            "max dT quiet K",
+            "max dX quiet",
+            "failed particle-steps",
+            "crash",
+            "min T K",
+            "min c out",
+            "min c state",
+            "verdict",
+        ],
+        rows,
+        "llrrrrrrrrrrrl",
+    )
 
 
 def cost_table(results) -> str:
@@ -432,13 +605,30 @@ def cost_table(results) -> str:
     for name, e in results.items():
         for method, v in e["methods"].items():
             w, cpu = summary(v["wall"]), summary(v["cpu"])
-            rows.append([name, method, *(format_time(w[k]) for k in ("min", "median", "max")),
-                         format_time(cpu["median"]),
-                         _g(v["internal_steps_per_particle_step"], "{:.1f}"),
-                         f"{statistics.median(e['ratio']):.2f}" if method == "rosenbrock" else ""])
-    return markdown_table(["cell", "method", "min", "median", "max", "CPU median",
-                           "internal steps / particle-step", "rosenbrock / cvode (median)"], rows,
-                          "llrrrrrr")
+            rows.append(
+                [
+                    name,
+                    method,
+                    *(format_time(w[k]) for k in ("min", "median", "max")),
+                    format_time(cpu["median"]),
+                    _g(v["internal_steps_per_particle_step"], "{:.1f}"),
+                    f"{statistics.median(e['ratio']):.2f}" if method == "rosenbrock" else "",
+                ]
+            )
+    return markdown_table(
+        [
+            "cell",
+            "method",
+            "min",
+            "median",
+            "max",
+            "CPU median",
+            "internal steps / particle-step",
+            "rosenbrock / cvode (median)",
+        ],
+        rows,
+        "llrrrrrr",
+    )
 
 
 def batch_table(rows) -> str:
@@ -446,22 +636,44 @@ def batch_table(rows) -> str:
     for r in rows:
         ros, cv = r["rosenbrock"], r["cvode"]
         wr, wc = summary(r["wall"]["rosenbrock"]), summary(r["wall"]["cvode"])
-        out.append([r["N"], ros["particle_steps"], ros["igniting"],
-                    f"{ros['quiet_per_particle']:.1f}", ros["iterations"],
-                    cv["batch_steps"], cv["particle_steps"], f"{r['work_ratio']:.3f}",
-                    " / ".join(format_time(wr[k]) for k in ("min", "median", "max")),
-                    " / ".join(format_time(wc[k]) for k in ("min", "median", "max")),
-                    f"{statistics.median(r['wall_ratio']):.2f}",
-                    "yes" if cv["probe_matches"] else "NO"])
-    return markdown_table(["N", "rosenbrock particle-steps", "of which igniting",
-                           "per quiet particle", "rosenbrock iterations", "cvode batch steps",
-                           "cvode particle-steps (x N)", "work rosenbrock / cvode",
-                           "wall rosenbrock min/med/max", "wall cvode min/med/max",
-                           "wall ratio (median)", "probe = advance"], out)
+        out.append(
+            [
+                r["N"],
+                ros["particle_steps"],
+                ros["igniting"],
+                f"{ros['quiet_per_particle']:.1f}",
+                ros["iterations"],
+                cv["batch_steps"],
+                cv["particle_steps"],
+                f"{r['work_ratio']:.3f}",
+                " / ".join(format_time(wr[k]) for k in ("min", "median", "max")),
+                " / ".join(format_time(wc[k]) for k in ("min", "median", "max")),
+                f"{statistics.median(r['wall_ratio']):.2f}",
+                "yes" if cv["probe_matches"] else "NO",
+            ]
+        )
+    return markdown_table(
+        [
+            "N",
+            "rosenbrock particle-steps",
+            "of which igniting",
+            "per quiet particle",
+            "rosenbrock iterations",
+            "cvode batch steps",
+            "cvode particle-steps (x N)",
+            "work rosenbrock / cvode",
+            "wall rosenbrock min/med/max",
+            "wall cvode min/med/max",
+            "wall ratio (median)",
+            "probe = advance",
+        ],
+        out,
+    )
 
 
 def plot(results, path: Path) -> None:
     import matplotlib
+
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
@@ -472,23 +684,48 @@ def plot(results, path: Path) -> None:
     colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
     for p in range(ref.cell.n):
         col = colours[p % len(colours)]
-        ax.plot(ref.time[:, p] * 1e3, ref.T_centre[:, p], "-", color=col, lw=2.5, alpha=0.4,
-                label=f"reference, {ref.cell.radius[p] * 1e3:g} mm / {ref.cell.T0[p]:g} K")
+        ax.plot(
+            ref.time[:, p] * 1e3,
+            ref.T_centre[:, p],
+            "-",
+            color=col,
+            lw=2.5,
+            alpha=0.4,
+            label=f"reference, {ref.cell.radius[p] * 1e3:g} mm / {ref.cell.T0[p]:g} K",
+        )
         for method, style in (("rosenbrock", "--"), ("cvode", ":")):
             run = e["runs"][method]
-            ax.plot(run.time[:, p] * 1e3, run.T_centre[:, p], style, color=col, lw=1.2,
-                    label=method if p == 0 else None)
+            ax.plot(
+                run.time[:, p] * 1e3,
+                run.T_centre[:, p],
+                style,
+                color=col,
+                lw=1.2,
+                label=method if p == 0 else None,
+            )
             rows = min(len(run.time), len(ref.time))
-            dx.plot(ref.time[:rows, p] * 1e3, run.T_centre[:rows, p] - ref.T_centre[:rows, p],
-                    style, color=col, lw=1.2, label=f"{method}, particle {p}")
+            dx.plot(
+                ref.time[:rows, p] * 1e3,
+                run.T_centre[:rows, p] - ref.T_centre[:rows, p],
+                style,
+                color=col,
+                lw=1.2,
+                label=f"{method}, particle {p}",
+            )
     if ref.cell.T_ignition:
         ax.axhline(ref.cell.T_ignition, color="k", lw=0.8, ls="-.", label="ignition threshold")
     rtol = e["runs"]["rosenbrock"].rtol
-    ax.set(xlabel="t [ms]", ylabel="T_centre [K]",
-           title=f"{name}: T_centre at rtol {rtol:g} vs reference (cvode 1e-10)")
+    ax.set(
+        xlabel="t [ms]",
+        ylabel="T_centre [K]",
+        title=f"{name}: T_centre at rtol {rtol:g} vs reference (cvode 1e-10)",
+    )
     ax.legend(fontsize=7)
-    dx.set(xlabel="t [ms]", ylabel="T_centre - reference [K]",
-           title="difference at the coupling outputs (large where T jumps: a time shift)")
+    dx.set(
+        xlabel="t [ms]",
+        ylabel="T_centre - reference [K]",
+        title="difference at the coupling outputs (large where T jumps: a time shift)",
+    )
     dx.legend(fontsize=7)
     labels, x, labelled = [], 0, set()
     for cname, ce in results.items():
@@ -497,12 +734,17 @@ def plot(results, path: Path) -> None:
             d = np.abs(np.asarray(v["t_ign"], dtype=float) - ref_t)
             lit = ~np.isnan(ref_t)
             if lit.any():
-                bx.semilogy(np.full(lit.sum(), x + 0.3 * m), np.maximum(d[lit], 1e-12),
-                            "o" if m == 0 else "s", color=colours[m],
-                            label=None if method in labelled else method)
+                bx.semilogy(
+                    np.full(lit.sum(), x + 0.3 * m),
+                    np.maximum(d[lit], 1e-12),
+                    "o" if m == 0 else "s",
+                    color=colours[m],
+                    label=None if method in labelled else method,
+                )
                 labelled.add(method)
-                bx.semilogy([x - 0.3, x + 0.6], [sc.ignition_tolerance(ref_t[lit]).min()] * 2,
-                            "k-", lw=1)
+                bx.semilogy(
+                    [x - 0.3, x + 0.6], [sc.ignition_tolerance(ref_t[lit]).min()] * 2, "k-", lw=1
+                )
         labels.append(cname)
         x += 1
     bx.set_xticks(range(len(labels)), labels, rotation=60, ha="right", fontsize=7)
@@ -514,30 +756,68 @@ def plot(results, path: Path) -> None:
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--quick", action="store_true",
-                        help="only the cells of the default test subset, 2 repeats, N up to 32")
-    parser.add_argument("--repeats", type=int, default=None,
-                        help="timed repeats per cell and method (default 3, quick 2)")
-    parser.add_argument("--cells", nargs="+", metavar="NAME", choices=sc.CELL_NAMES,
-                        help=f"run only these cells ({', '.join(sc.CELL_NAMES)})")
-    parser.add_argument("--rtol", type=float, default=None,
-                        help="rtol of every run instead of each cell's own (reference stays "
-                        "at 1e-10)")
-    parser.add_argument("--batch", type=int, nargs="+", metavar="N", default=None,
-                        help="batch sizes of the one-igniting-particle measurement "
-                        "(default 1 8 32 128 512, quick 1 8 32)")
-    parser.add_argument("--target", type=int, nargs="+", metavar="N", default=None,
-                        help="particle counts of the target measurement (default 1000 10000, "
-                        "quick 1000)")
-    parser.add_argument("--only", nargs="+", choices=("matrix", "batch", "target"),
-                        default=("matrix", "batch", "target"),
-                        help="run only these sections (default all)")
-    parser.add_argument("--out", type=Path, default=ROOT / "bench" / "out" / "stiff",
-                        help="output folder (default bench/out/stiff)")
-    parser.add_argument("--no-allocator-probe", action="store_true",
-                        help="skip the target's run with glibc's allocator defaults")
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument(
+        "--quick",
+        action="store_true",
+        help="only the cells of the default test subset, 2 repeats, N up to 32",
+    )
+    parser.add_argument(
+        "--repeats",
+        type=int,
+        default=None,
+        help="timed repeats per cell and method (default 3, quick 2)",
+    )
+    parser.add_argument(
+        "--cells",
+        nargs="+",
+        metavar="NAME",
+        choices=sc.CELL_NAMES,
+        help=f"run only these cells ({', '.join(sc.CELL_NAMES)})",
+    )
+    parser.add_argument(
+        "--rtol",
+        type=float,
+        default=None,
+        help="rtol of every run instead of each cell's own (reference stays at 1e-10)",
+    )
+    parser.add_argument(
+        "--batch",
+        type=int,
+        nargs="+",
+        metavar="N",
+        default=None,
+        help="batch sizes of the one-igniting-particle measurement "
+        "(default 1 8 32 128 512, quick 1 8 32)",
+    )
+    parser.add_argument(
+        "--target",
+        type=int,
+        nargs="+",
+        metavar="N",
+        default=None,
+        help="particle counts of the target measurement (default 1000 10000, quick 1000)",
+    )
+    parser.add_argument(
+        "--only",
+        nargs="+",
+        choices=("matrix", "batch", "target"),
+        default=("matrix", "batch", "target"),
+        help="run only these sections (default all)",
+    )
+    parser.add_argument(
+        "--out",
+        type=Path,
+        default=ROOT / "bench" / "out" / "stiff",
+        help="output folder (default bench/out/stiff)",
+    )
+    parser.add_argument(
+        "--no-allocator-probe",
+        action="store_true",
+        help="skip the target's run with glibc's allocator defaults",
+    )
     parser.add_argument("--probe-target", metavar="N:METHOD", help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     limit_threads()
@@ -547,8 +827,11 @@ def main(argv=None) -> int:
     clock = Clock()
     repeats = args.repeats or (2 if args.quick else 3)
     sizes = args.batch or ([1, 8, 32] if args.quick else [1, 8, 32, 128, 512])
-    cells = [sc.cell(n) for n in args.cells] if args.cells else [
-        c for c in sc.CELLS if not (args.quick and c.slow)]
+    cells = (
+        [sc.cell(n) for n in args.cells]
+        if args.cells
+        else [c for c in sc.CELLS if not (args.quick and c.slow)]
+    )
     targets = args.target or ([1000] if args.quick else [1000, 10000])
     results = run_matrix(cells, repeats, args.rtol, clock) if "matrix" in args.only else {}
     batches = run_batches(sizes, repeats, clock) if "batch" in args.only else []
@@ -570,9 +853,18 @@ def main(argv=None) -> int:
     for e in results.values():
         e.pop("runs")
         e.pop("reference_run")
-    write_results(args.out / "results.json",
-                  {"cells": results, "batches": batches, "target": target, "repeats": repeats,
-                   "rtol": args.rtol}, stiff_verdicts(results, target), default=float)
+    write_results(
+        args.out / "results.json",
+        {
+            "cells": results,
+            "batches": batches,
+            "target": target,
+            "repeats": repeats,
+            "rtol": args.rtol,
+        },
+        stiff_verdicts(results, target),
+        default=float,
+    )
     print(report)
     clock.log(f"done; report in {args.out}")
     return 0
@@ -585,15 +877,28 @@ def stiff_verdicts(cells: dict, target: list[dict]) -> list[dict]:
     out = []
     for cell, e in cells.items():
         for method, v in e["methods"].items():
-            out.append(make_verdict(f"{cell}, {method}: checks failed "
-                                    f"({', '.join(v['failed_checks']) or 'none'})",
-                                    len(v["failed_checks"]), 0))
+            out.append(
+                make_verdict(
+                    f"{cell}, {method}: checks failed ({', '.join(v['failed_checks']) or 'none'})",
+                    len(v["failed_checks"]),
+                    0,
+                )
+            )
     for row in target:
         for method, v in row["methods"].items():
             wall_us = statistics.median(v["wall"]) * 1e6
-            out.append({**make_verdict(f"target scene N = {row['N']:g}, {method}: wall per "
-                                       "particle-step, no failures, ignition times",
-                                       wall_us, TARGET_US, unit="us"), "pass": bool(v["pass"])})
+            out.append(
+                {
+                    **make_verdict(
+                        f"target scene N = {row['N']:g}, {method}: wall per "
+                        "particle-step, no failures, ignition times",
+                        wall_us,
+                        TARGET_US,
+                        unit="us",
+                    ),
+                    "pass": bool(v["pass"]),
+                }
+            )
     return out
 
 
@@ -611,8 +916,10 @@ def matrix_text(results, cells, repeats, rtol, png) -> list[str]:
         "interpolated between coupling outputs; tolerance min(1 ms, 1 % t_ign_ref). "
         "Matrix and definitions: `tests/stiff_cases.py`.",
         f"**{passed}/{total} cell-method runs pass.**",
-        "## Matrix", matrix_table(cells),
-        "## Pass / fail", pass_table(results),
+        "## Matrix",
+        matrix_table(cells),
+        "## Pass / fail",
+        pass_table(results),
         "## Cost per particle-step",
         "Time in `advance` calls / (particles x coupling steps): wall min / median / max over "
         "the repeats, CPU median. *internal steps / particle-step*: rosenbrock's "

@@ -52,15 +52,17 @@ HERE = Path(__file__).resolve().parent
 
 try:
     import numba
-except ImportError:              # the numpy rows still run
+except ImportError:  # the numpy rows still run
     numba = None
 
 #: The paper's cooled sphere (Table 1), as bench_heat builds it.
 RADIUS, H, DT, NODES = 5e-3, 100.0, 1e-3, 20
-SCENE = {"grid": {"nodes": NODES},
-         "material": {"density": 1000.0, "heat_capacity": 300.0, "conductivity": 1.0},
-         "boundary": {"kind": "flux", "T_fluid": 300.0, "h_fluid": H},
-         "solver": {"integrator": "exact"}}
+SCENE = {
+    "grid": {"nodes": NODES},
+    "material": {"density": 1000.0, "heat_capacity": 300.0, "conductivity": 1.0},
+    "boundary": {"kind": "flux", "T_fluid": 300.0, "h_fluid": H},
+    "solver": {"integrator": "exact"},
+}
 #: The modal steps must agree with the product to this (relative, nodes and outputs).
 AGREEMENT = 1e-10
 #: The issue's target for the exact heat step at N = 1e5, s per particle-step.
@@ -71,7 +73,7 @@ def propagator() -> tuple[np.ndarray, object]:
     """The node-major step matrix (M + 2, M + 2) of the scene's class (R, h, dt), the model."""
     system = ParticleSystem(Scene.from_dict(SCENE), "exact")
     integrator = system.integrator
-    if not isinstance(integrator, ExactIntegrator):      # pragma: no cover - scene above
+    if not isinstance(integrator, ExactIntegrator):  # pragma: no cover - scene above
         raise TypeError("expected the exact integrator")
     P = integrator.build(np.array([RADIUS]), np.array([H]), DT)[0].T
     return np.ascontiguousarray(P), system.model
@@ -97,26 +99,27 @@ class Modal:
         self.mu = np.exp(-np.clip(lam, 0.0, None) * DT)
         self.V = s[:, None] * Q
         self.Vinv = Q.T / s[None, :]
-        self.G = self.Vinv @ P[:m, m:]                           # (M, 2)
-        rows = P[[m - 1, 0, m, m + 1]]                           # (4, M + 2)
-        self.Wz = rows[:, :m] @ self.V                           # (4, M)
-        self.Wu = rows[:, m:]                                    # (4, 2)
+        self.G = self.Vinv @ P[:m, m:]  # (M, 2)
+        rows = P[[m - 1, 0, m, m + 1]]  # (4, M + 2)
+        self.Wz = rows[:, :m] @ self.V  # (4, M)
+        self.Wu = rows[:, m:]  # (4, 2)
 
 
 def dense_step(P: np.ndarray, x: np.ndarray, y: np.ndarray) -> None:
     """parscale's exact step: ``y = P x`` in chunks, x and y node-major (M + 2, n)."""
     n = x.shape[1]
     for a in range(0, n, CHUNK):
-        np.matmul(P, x[:, a:a + CHUNK], out=y[:, a:a + CHUNK])
+        np.matmul(P, x[:, a : a + CHUNK], out=y[:, a : a + CHUNK])
 
 
-def numpy_modal_step(mod: Modal, z: np.ndarray, u: np.ndarray, out: np.ndarray,
-                     work: np.ndarray) -> None:
+def numpy_modal_step(
+    mod: Modal, z: np.ndarray, u: np.ndarray, out: np.ndarray, work: np.ndarray
+) -> None:
     """The modal step in numpy passes, node-major z (M, n), in chunks; outputs (4, n)."""
     n = z.shape[1]
     for a in range(0, n, CHUNK):
         s = slice(a, min(a + CHUNK, n))
-        zc, uc, w = z[:, s], u[:, s], work[:, :s.stop - s.start]
+        zc, uc, w = z[:, s], u[:, s], work[:, : s.stop - s.start]
         np.matmul(mod.Wz, zc, out=out[:, s])
         out[:, s] += mod.Wu @ uc
         zc *= mod.mu[:, None]
@@ -130,7 +133,7 @@ def fused_kernel():
         return None
 
     @numba.njit(fastmath=True, cache=False)
-    def fused(z, u, mu, gu, gq, w0, w1, w2, w3, wu, out):   # pragma: no cover - compiled
+    def fused(z, u, mu, gu, gq, w0, w1, w2, w3, wu, out):  # pragma: no cover - compiled
         n, m = z.shape
         for j in range(n):
             us, qs = u[j, 0], u[j, 1]
@@ -153,8 +156,7 @@ def fused_kernel():
     def step(z, u, mu, G, Wz, Wu, out):
         """Contiguous coefficient vectors for the compiled loop (it vectorises over k)."""
         c = np.ascontiguousarray
-        fused(z, u, mu, c(G[:, 0]), c(G[:, 1]), c(Wz[0]), c(Wz[1]), c(Wz[2]), c(Wz[3]), Wu,
-              out)
+        fused(z, u, mu, c(G[:, 0]), c(G[:, 1]), c(Wz[0]), c(Wz[1]), c(Wz[2]), c(Wz[3]), Wu, out)
 
     return step
 
@@ -166,7 +168,7 @@ def dense_kernel():
         return None
 
     @numba.njit(fastmath=True, cache=False)
-    def step(P, x, y):   # pragma: no cover - compiled
+    def step(P, x, y):  # pragma: no cover - compiled
         n, w = x.shape
         for j in range(n):
             for i in range(w):
@@ -181,7 +183,7 @@ def dense_kernel():
 def inputs(rng: np.random.Generator, n: int) -> np.ndarray:
     """One step's inputs (2, n): u_s = h A T_fluid (W) for T_fluid in 290-310 K, and a
     source of +-1e5 W/m^3 (+-0.33 K/s), so that both input columns are exercised."""
-    area = 4.0 * np.pi * RADIUS ** 2
+    area = 4.0 * np.pi * RADIUS**2
     return np.stack([H * area * rng.uniform(290.0, 310.0, n), rng.uniform(-1e5, 1e5, n)])
 
 
@@ -190,7 +192,7 @@ def agreement(P: np.ndarray, mod: Modal, kernel, n: int = 500, steps: int = 200)
     rng = np.random.default_rng(1)
     m = NODES
     x = np.empty((m + 2, n))
-    x[:m] = rng.uniform(300.0, 800.0, (m, n))        # rough profiles: every mode excited
+    x[:m] = rng.uniform(300.0, 800.0, (m, n))  # rough profiles: every mode excited
     y = np.empty_like(x)
     z = mod.Vinv @ x[:m]
     zp = np.ascontiguousarray(z.T)
@@ -201,13 +203,14 @@ def agreement(P: np.ndarray, mod: Modal, kernel, n: int = 500, steps: int = 200)
         reference = P[[m - 1, 0, m, m + 1]] @ x
         dense_step(P, x, y)
         numpy_modal_step(mod, z, x[m:], out, work)
-        scale = np.abs(reference).max(axis=1, keepdims=True)     # Q_mean may cross 0
+        scale = np.abs(reference).max(axis=1, keepdims=True)  # Q_mean may cross 0
         err = max((np.abs(out - reference) / scale).max(), np.abs(mod.V @ z / y[:m] - 1).max())
         worst["numpy modal"] = max(worst["numpy modal"], float(err))
         if kernel is not None:
             kernel(zp, np.ascontiguousarray(x[m:].T), mod.mu, mod.G, mod.Wz, mod.Wu, outp)
-            err = max((np.abs(outp.T - reference) / scale).max(),
-                      np.abs(mod.V @ zp.T / y[:m] - 1).max())
+            err = max(
+                (np.abs(outp.T - reference) / scale).max(), np.abs(mod.V @ zp.T / y[:m] - 1).max()
+            )
             worst["numba modal"] = max(worst["numba modal"], float(err))
         x, y = y, x
     return worst
@@ -230,7 +233,7 @@ def thomas_kernel():
         return None
 
     @numba.njit(fastmath=True, cache=False)
-    def solve(inv, a, E, rt, z):   # pragma: no cover - compiled
+    def solve(inv, a, E, rt, z):  # pragma: no cover - compiled
         m, v, _, n = inv.shape
         for i in range(m):
             for j in range(n):
@@ -266,8 +269,9 @@ def thomas_section(n: int, repeats: int, clock: Clock) -> dict:
     m, v = NODES, 3
     diag = 0.1 * rng.normal(size=(n, m, v, v))
     diag[..., range(v), range(v)] -= 3.0
-    lu = BlockThomas(diag, rng.uniform(0.0, 1.0, (n, m, v)), rng.uniform(0.0, 1.0, (n, m, v)),
-                     np.full(n, 0.2))
+    lu = BlockThomas(
+        diag, rng.uniform(0.0, 1.0, (n, m, v)), rng.uniform(0.0, 1.0, (n, m, v)), np.full(n, 0.2)
+    )
     r = rng.normal(size=(n, m, v))
     out = np.empty_like(r)
     reference = lu.solve(r)
@@ -278,8 +282,9 @@ def thomas_section(n: int, repeats: int, clock: Clock) -> dict:
         rt = np.ascontiguousarray(r.transpose(1, 2, 0))
         z = np.empty_like(rt)
         kernel(lu.inv, lu.a, lu.E, rt, z)
-        result["agreement"] = float(np.abs(z.transpose(2, 0, 1) - reference).max()
-                                    / np.abs(reference).max())
+        result["agreement"] = float(
+            np.abs(z.transpose(2, 0, 1) - reference).max() / np.abs(reference).max()
+        )
         if not result["agreement"] <= AGREEMENT:
             raise AssertionError(f"the fused solve disagrees: {result['agreement']:.1e}")
         runs["numba, fused"] = lambda: kernel(lu.inv, lu.a, lu.E, rt, z)
@@ -294,15 +299,19 @@ def thomas_section(n: int, repeats: int, clock: Clock) -> dict:
     for _ in range(repeats):
         for name, run in runs.items():
             times[name] += timed(run, 10, 1, n)
-    clock.log("block solve: " + ", ".join(f"{k} {format_time(statistics.median(t))}"
-                                          for k, t in times.items()))
+    clock.log(
+        "block solve: "
+        + ", ".join(f"{k} {format_time(statistics.median(t))}" for k, t in times.items())
+    )
     return result
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
-                                     formatter_class=argparse.RawDescriptionHelpFormatter,
-                                     epilog=__doc__.split("\n\n", 2)[2])
+    parser = argparse.ArgumentParser(
+        description=__doc__.split("\n\n")[0],
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog=__doc__.split("\n\n", 2)[2],
+    )
     parser.add_argument("--quick", action="store_true", help="N = 1e4, fewer repeats")
     parser.add_argument("--particles", type=int, help="N (default 1e5; quick 1e4)")
     parser.add_argument("--out", type=Path, default=HERE / "out" / "compiled")
@@ -315,8 +324,10 @@ def main(argv=None) -> int:
     mod = Modal(P, model)
     kernel = fused_kernel()
     worst = agreement(P, mod, kernel)
-    clock.log("modal steps against the product over 200 steps, largest relative difference: "
-              + ", ".join(f"{k} {v:.1e}" for k, v in worst.items() if v is not None))
+    clock.log(
+        "modal steps against the product over 200 steps, largest relative difference: "
+        + ", ".join(f"{k} {v:.1e}" for k, v in worst.items() if v is not None)
+    )
     bad = [k for k, v in worst.items() if v is not None and not v <= AGREEMENT]
     if bad:
         print(f"FAIL: {', '.join(bad)} disagree with the product beyond {AGREEMENT:g}")
@@ -331,39 +342,53 @@ def main(argv=None) -> int:
     zp = np.ascontiguousarray(z.T)
     up = np.ascontiguousarray(x[m:].T)
     out, outp, work = np.empty((4, n)), np.empty((n, 4)), np.empty((m, CHUNK))
-    runs = {"numpy product (parscale's exact step)": lambda: dense_step(P, x, y),
-            "numpy modal, separate passes": lambda: numpy_modal_step(mod, z, x[m:], out, work)}
+    runs = {
+        "numpy product (parscale's exact step)": lambda: dense_step(P, x, y),
+        "numpy modal, separate passes": lambda: numpy_modal_step(mod, z, x[m:], out, work),
+    }
     if kernel is not None:
-        kernel(zp, up, mod.mu, mod.G, mod.Wz, mod.Wu, outp)      # compile
-        runs["numba modal, one fused pass"] = lambda: kernel(zp, up, mod.mu, mod.G, mod.Wz,
-                                                             mod.Wu, outp)
+        kernel(zp, up, mod.mu, mod.G, mod.Wz, mod.Wu, outp)  # compile
+        runs["numba modal, one fused pass"] = lambda: kernel(
+            zp, up, mod.mu, mod.G, mod.Wz, mod.Wu, outp
+        )
         dense = dense_kernel()
         xp, yp = np.ascontiguousarray(x.T), np.empty((n, m + 2))
-        dense(P, xp, yp)                                          # compile
+        dense(P, xp, yp)  # compile
         expect = P @ x
-        if not (np.abs(yp.T - expect) <= 1e-13 * np.abs(expect).max(axis=1,
-                                                                   keepdims=True)).all():
+        if not (np.abs(yp.T - expect) <= 1e-13 * np.abs(expect).max(axis=1, keepdims=True)).all():
             raise AssertionError("the compiled dense product disagrees with numpy's")
         runs["numba dense product, particle by particle"] = lambda: dense(P, xp, yp)
     runs["copy of the state (memory floor)"] = lambda: np.copyto(y, x)
     times = {name: [] for name in runs}
-    for r in range(repeats):              # interleaved: every repeat runs every variant
+    for r in range(repeats):  # interleaved: every repeat runs every variant
         for name, run in runs.items():
             times[name] += timed(run, steps, 1, n)
-        clock.log(f"repeat {r + 1}/{repeats}: " + ", ".join(
-            f"{name.split(',')[0].split(' (')[0]} {format_time(times[name][-1])}"
-            for name in runs))
+        clock.log(
+            f"repeat {r + 1}/{repeats}: "
+            + ", ".join(
+                f"{name.split(',')[0].split(' (')[0]} {format_time(times[name][-1])}"
+                for name in runs
+            )
+        )
     solve = thomas_section(n // 10, repeats, clock)
     solve_base = statistics.median(solve["times"]["numpy BlockThomas.solve"])
     base = statistics.median(times["numpy product (parscale's exact step)"])
     rows = []
     for name, t in times.items():
-        rows.append([name, format_time(min(t)), format_time(statistics.median(t)),
-                     format_time(max(t)), f"{statistics.median(t) / base:.2f}"])
+        rows.append(
+            [
+                name,
+                format_time(min(t)),
+                format_time(statistics.median(t)),
+                format_time(max(t)),
+                f"{statistics.median(t) / base:.2f}",
+            ]
+        )
     args.out.mkdir(parents=True, exist_ok=True)
     info = machine_info(["numpy", "scipy", "numba"], HERE.parent)
     lines = [
-        "# What a compiled kernel would buy the exact heat step", "",
+        "# What a compiled kernel would buy the exact heat step",
+        "",
         f"N = {n}, M = {m}, the paper's cooled sphere (Bi 0.5), dt = {DT:g} s, inputs new "
         f"every step; {steps} steps per repeat, {repeats} repeats interleaved. Cost per "
         "particle-step of the step alone (no boundary input, checks or output assembly); "
@@ -372,31 +397,68 @@ def main(argv=None) -> int:
         "included. The modal rows keep the state in the eigenbasis: node temperatures (a "
         "profile output, a per-node check) cost a product V z when asked for; validity "
         "would come from bounds on the inputs' ranges, as parscale's reply-first step proves "
-        "it (`Propagator.proves_valid`).", "",
-        markdown_table(["step", "min", "median", "max", "ratio"], rows, "lrrrr"), "",
+        "it (`Propagator.proves_valid`).",
+        "",
+        markdown_table(["step", "min", "median", "max", "ratio"], rows, "lrrrr"),
+        "",
         "Agreement with the product over 200 steps (largest relative difference of the nodes, "
         "and of the four outputs relative to their largest size): "
-        + ", ".join(f"{k} {v:.1e}" for k, v in worst.items() if v is not None) + ".", "",
-        ("numba: not installed, its row is missing (`pip install numba`)." if kernel is None
-         else f"numba {numba.__version__}, `fastmath=True` (sums reassociated)."), "",
-        "## The reactive step's block solve", "",
+        + ", ".join(f"{k} {v:.1e}" for k, v in worst.items() if v is not None)
+        + ".",
+        "",
+        (
+            "numba: not installed, its row is missing (`pip install numba`)."
+            if kernel is None
+            else f"numba {numba.__version__}, `fastmath=True` (sums reassociated)."
+        ),
+        "",
+        "## The reactive step's block solve",
+        "",
         f"The block Thomas solve of `I - s J` (N = {solve['N']}, M = {m}, V = 3: the reactive "
         "target scene's heat, gas and solid; a quarter of its run, six solves per RODAS4 step): "
         "parscale's `BlockThomas.solve` (it copies the right-hand side into a particles-last "
         "layout and the solution back) against the same sweeps fused in numba, on data already "
         "particles-last (as a compiled solver would keep them) and with the same two copies; "
-        "per particle and solve; ratio to numpy's median.", "",
-        markdown_table(["solve", "min", "median", "max", "ratio"], [
-            [k, format_time(min(t)), format_time(statistics.median(t)), format_time(max(t)),
-             f"{statistics.median(t) / solve_base:.2f}"]
-            for k, t in solve["times"].items()], "lrrrr"), "",
+        "per particle and solve; ratio to numpy's median.",
+        "",
+        markdown_table(
+            ["solve", "min", "median", "max", "ratio"],
+            [
+                [
+                    k,
+                    format_time(min(t)),
+                    format_time(statistics.median(t)),
+                    format_time(max(t)),
+                    f"{statistics.median(t) / solve_base:.2f}",
+                ]
+                for k, t in solve["times"].items()
+            ],
+            "lrrrr",
+        ),
+        "",
         "Agreement (largest difference relative to the largest entry): "
-        + ("-" if solve["agreement"] is None else f"{solve['agreement']:.1e}") + ".", "",
-        f"Machine: {json.dumps(info)}", ""]
+        + ("-" if solve["agreement"] is None else f"{solve['agreement']:.1e}")
+        + ".",
+        "",
+        f"Machine: {json.dumps(info)}",
+        "",
+    ]
     (args.out / "report.md").write_text("\n".join(lines), encoding="utf-8")
-    (args.out / "results.json").write_text(json.dumps(
-        {"N": n, "M": m, "steps": steps, "times": times, "agreement": worst, "solve": solve,
-         "machine": info}, indent=1), encoding="utf-8")
+    (args.out / "results.json").write_text(
+        json.dumps(
+            {
+                "N": n,
+                "M": m,
+                "steps": steps,
+                "times": times,
+                "agreement": worst,
+                "solve": solve,
+                "machine": info,
+            },
+            indent=1,
+        ),
+        encoding="utf-8",
+    )
     print("\n".join(lines))
     clock.log(f"done; report in {args.out}")
     return 0

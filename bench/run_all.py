@@ -36,25 +36,44 @@ HERE = Path(__file__).resolve().parent
 
 #: name -> (script, what it measures); the run order.
 SUITE = {
-    "heat": ("bench_heat.py", "heat scene: cost per particle-step against N and against "
-             "accuracy for every integrator, the original's pattern as baseline"),
-    "nonlinear": ("bench_nonlinear.py", "nonlinear heat scene (lambda(T), c_p(T)): ros2 "
-                  "against batch CVODE, cost per particle-step against error"),
-    "skip": ("bench_skip.py", "skipping: a mixed scene, auto with an accuracy target against "
-             "the fully resolved run"),
-    "stiff": ("bench_stiff.py", "reactive stiff scenes: ignition at different times, failures, "
-              "rosenbrock against batch CVODE"),
-    "models": ("bench_models.py", "reactive particle models: shrinking core against the "
-               "resolved porous model, run time against error"),
-    "server": ("bench_server.py", "round trip of one step through the server, split into "
-               "transport and solve"),
+    "heat": (
+        "bench_heat.py",
+        "heat scene: cost per particle-step against N and against "
+        "accuracy for every integrator, the original's pattern as baseline",
+    ),
+    "nonlinear": (
+        "bench_nonlinear.py",
+        "nonlinear heat scene (lambda(T), c_p(T)): ros2 "
+        "against batch CVODE, cost per particle-step against error",
+    ),
+    "skip": (
+        "bench_skip.py",
+        "skipping: a mixed scene, auto with an accuracy target against the fully resolved run",
+    ),
+    "stiff": (
+        "bench_stiff.py",
+        "reactive stiff scenes: ignition at different times, failures, "
+        "rosenbrock against batch CVODE",
+    ),
+    "models": (
+        "bench_models.py",
+        "reactive particle models: shrinking core against the "
+        "resolved porous model, run time against error",
+    ),
+    "server": (
+        "bench_server.py",
+        "round trip of one step through the server, split into transport and solve",
+    ),
     "load": ("bench_load.py", "many clients against one server: throughput, exactly-once"),
 }
 
 #: name -> (script, what it measures): not run by the suite, no verdicts required.
 PROBES = {
-    "compiled": ("probe_compiled.py", "what a compiled kernel would buy the exact heat step "
-                 "and the block Thomas solve (a design decision, not a parscale target)"),
+    "compiled": (
+        "probe_compiled.py",
+        "what a compiled kernel would buy the exact heat step "
+        "and the block Thomas solve (a design decision, not a parscale target)",
+    ),
 }
 
 #: The keys every verdict carries.
@@ -71,8 +90,11 @@ def verdicts(results: Path) -> tuple[list[dict], str | None]:
         return [], f"unreadable results.json: {exc}"
     if not isinstance(found, list) or not found:
         return [], "no verdicts in results.json"
-    bad = [i for i, v in enumerate(found)
-           if not isinstance(v, dict) or any(k not in v for k in VERDICT_KEYS)]
+    bad = [
+        i
+        for i, v in enumerate(found)
+        if not isinstance(v, dict) or any(k not in v for k in VERDICT_KEYS)
+    ]
     if bad:
         return [], f"verdicts {bad} lack one of {', '.join(VERDICT_KEYS)}"
     return list(found), None
@@ -92,20 +114,41 @@ def write_index(out: Path, rows: list[tuple], command: str, total: float) -> int
 
     A row is ``(name, what, exit status or None if not run, seconds, verdicts, problem)``.
     """
-    lines = ["# parscale benchmark suite", "", f"`{command}`, {total:.0f} s in all.", "",
-             "## Machine", ""]
+    lines = [
+        "# parscale benchmark suite",
+        "",
+        f"`{command}`, {total:.0f} s in all.",
+        "",
+        "## Machine",
+        "",
+    ]
     lines += [f"- {k}: {v}" for k, v in machine_info().items()]
-    lines += ["", "## Scripts", "", "| script | measures | exit | seconds | verdicts | "
-              "report |", "| :--- | :--- | ---: | ---: | ---: | :--- |"]
+    lines += [
+        "",
+        "## Scripts",
+        "",
+        "| script | measures | exit | seconds | verdicts | report |",
+        "| :--- | :--- | ---: | ---: | ---: | :--- |",
+    ]
     for name, what, rc, seconds, found, problem in rows:
         count = problem or f"{sum(bool(v['pass']) for v in found)}/{len(found)} pass"
-        lines.append(f"| {name} | {what} | {'-' if rc is None else rc} | "
-                     f"{'-' if seconds is None else f'{seconds:.0f}'} | {count} | "
-                     f"[{name}/report.md]({name}/report.md) |")
-    lines += ["", "Probes (not run by the suite, no verdicts required): "
-              + "; ".join(f"`{name}`: `python -m bench.{Path(script).stem}`, {what}"
-                          for name, (script, what) in PROBES.items()) + ".", "",
-              "## Verdicts against the targets", ""]
+        lines.append(
+            f"| {name} | {what} | {'-' if rc is None else rc} | "
+            f"{'-' if seconds is None else f'{seconds:.0f}'} | {count} | "
+            f"[{name}/report.md]({name}/report.md) |"
+        )
+    lines += [
+        "",
+        "Probes (not run by the suite, no verdicts required): "
+        + "; ".join(
+            f"`{name}`: `python -m bench.{Path(script).stem}`, {what}"
+            for name, (script, what) in PROBES.items()
+        )
+        + ".",
+        "",
+        "## Verdicts against the targets",
+        "",
+    ]
     for name, _, rc, _, found, problem in rows:
         lines += [f"### {name}", ""]
         if rc:
@@ -119,23 +162,39 @@ def write_index(out: Path, rows: list[tuple], command: str, total: float) -> int
     (out / "verdicts.json").write_text(json.dumps(collected, indent=1), encoding="utf-8")
     failed = [f"{v['script']}: {v['target']}" for v in collected if not v["pass"]]
     broken = [row[0] for row in rows if row[2] or row[5]]
-    print(f"report: {out / 'report.md'}; {len(collected) - len(failed)} of {len(collected)} "
-          "verdicts pass" + (f"; broken: {', '.join(broken)}" if broken else "")
-          + "".join(f"\n  FAIL {f}" for f in failed))
+    print(
+        f"report: {out / 'report.md'}; {len(collected) - len(failed)} of {len(collected)} "
+        "verdicts pass"
+        + (f"; broken: {', '.join(broken)}" if broken else "")
+        + "".join(f"\n  FAIL {f}" for f in failed)
+    )
     return 0 if not failed and not broken else 1
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
-                                     formatter_class=argparse.RawDescriptionHelpFormatter,
-                                     epilog=__doc__.split("\n\n", 1)[1])
+    parser = argparse.ArgumentParser(
+        description=__doc__.split("\n\n")[0],
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog=__doc__.split("\n\n", 1)[1],
+    )
     parser.add_argument("--quick", action="store_true", help="pass --quick to every script")
-    parser.add_argument("--out", type=Path, default=HERE / "out", metavar="DIR",
-                        help="output folder (default bench/out)")
-    parser.add_argument("--only", nargs="+", choices=list(SUITE), metavar="NAME",
-                        help=f"run only these ({', '.join(SUITE)})")
-    parser.add_argument("--collect", action="store_true",
-                        help="run nothing: judge the results already in DIR")
+    parser.add_argument(
+        "--out",
+        type=Path,
+        default=HERE / "out",
+        metavar="DIR",
+        help="output folder (default bench/out)",
+    )
+    parser.add_argument(
+        "--only",
+        nargs="+",
+        choices=list(SUITE),
+        metavar="NAME",
+        help=f"run only these ({', '.join(SUITE)})",
+    )
+    parser.add_argument(
+        "--collect", action="store_true", help="run nothing: judge the results already in DIR"
+    )
     args = parser.parse_args(argv)
     names = args.only or list(SUITE)
     args.out.mkdir(parents=True, exist_ok=True)
@@ -153,7 +212,8 @@ def main(argv: list[str] | None = None) -> int:
             print(f"[{i}/{len(names)}] {name}: exit {rc} after {seconds:.0f} s", flush=True)
         rows.append((name, SUITE[name][1], rc, seconds, *verdicts(out / "results.json")))
     command = "python -m bench.run_all" + "".join(
-        f" {flag}" for flag, on in (("--quick", args.quick), ("--collect", args.collect)) if on)
+        f" {flag}" for flag, on in (("--quick", args.quick), ("--collect", args.collect)) if on
+    )
     return write_index(args.out, rows, command, time.perf_counter() - start)
 
 

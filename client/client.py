@@ -95,13 +95,20 @@ class Client:
 
     """
 
-    def __init__(self, address: str = DEFAULT_ENDPOINT, *, timeout: float = 30.0,
-                 retries: int = 0, name: str = "", context: zmq.Context | None = None,
-                 routing_id: bytes | None = None,
-                 curve_server_key: bytes | str | os.PathLike | None = None,
-                 curve_secret_key: bytes | str | os.PathLike | None = None,
-                 curve_public_key: bytes | str | None = None,
-                 shared_memory: bool | None = None) -> None:
+    def __init__(
+        self,
+        address: str = DEFAULT_ENDPOINT,
+        *,
+        timeout: float = 30.0,
+        retries: int = 0,
+        name: str = "",
+        context: zmq.Context | None = None,
+        routing_id: bytes | None = None,
+        curve_server_key: bytes | str | os.PathLike | None = None,
+        curve_secret_key: bytes | str | os.PathLike | None = None,
+        curve_public_key: bytes | str | None = None,
+        shared_memory: bool | None = None,
+    ) -> None:
         self.address = address
         self.timeout = float(timeout)
         self.retries = int(retries)
@@ -115,12 +122,13 @@ class Client:
         self.last_step_info: dict[str, Any] = {}
         self._pending: PendingStep | None = None
         self._segment: Segment | None = None
-        self._reply_need = 0          # bytes of the last reply that came as frames
+        self._reply_need = 0  # bytes of the last reply that came as frames
         self._share_required = shared_memory is True
-        self._share = False           # decided once the server said whether it offers it
+        self._share = False  # decided once the server said whether it offers it
         try:
-            self.server_info = self.call(Op.HELLO, {"protocol": PROTOCOL_VERSION,
-                                                    "client": name}).params
+            self.server_info = self.call(
+                Op.HELLO, {"protocol": PROTOCOL_VERSION, "client": name}
+            ).params
             self._share = shared_memory is not False and self._can_share()
         except BaseException:
             self.close()
@@ -133,14 +141,21 @@ class Client:
 
     def _can_share(self) -> bool:
         """Whether this client may share memory with its server (raises if required)."""
-        reasons = [why for failed, why in (
-            (not self.server_info.get("shared_memory"), "the server does not offer it"),
-            (SEGMENT_DIR is None, "this machine has no /dev/shm"),
-            (not _LOCAL.match(self.address), f"{self.address} is not on this machine"))
-            if failed]
+        reasons = [
+            why
+            for failed, why in (
+                (not self.server_info.get("shared_memory"), "the server does not offer it"),
+                (SEGMENT_DIR is None, "this machine has no /dev/shm"),
+                (not _LOCAL.match(self.address), f"{self.address} is not on this machine"),
+            )
+            if failed
+        ]
         if reasons and self._share_required:
-            raise ParscaleError(ErrorCode.INVALID_VALUE, "cannot share memory: "
-                                + "; ".join(reasons), "shared_memory")
+            raise ParscaleError(
+                ErrorCode.INVALID_VALUE,
+                "cannot share memory: " + "; ".join(reasons),
+                "shared_memory",
+            )
         return not reasons
 
     # -- plumbing ----------------------------------------------------------------
@@ -168,8 +183,12 @@ class Client:
         if self.routing_id is None:
             self._drop_segment()
 
-    def call(self, op: Op | str, params: Mapping[str, Any] | None = None,
-             arrays: Mapping[str, np.ndarray] | None = None) -> Reply:
+    def call(
+        self,
+        op: Op | str,
+        params: Mapping[str, Any] | None = None,
+        arrays: Mapping[str, np.ndarray] | None = None,
+    ) -> Reply:
         """Send one request and return its (ok) reply; raises the server's error otherwise.
 
         A step started by :meth:`step_start` and not yet fetched is received first (its
@@ -177,18 +196,23 @@ class Client:
         """
         return self._receive(*self._send(op, params, arrays))
 
-    def _send(self, op: Op | str, params: Mapping[str, Any] | None,
-              arrays: Mapping[str, np.ndarray] | None, copy: bool = False
-              ) -> tuple[Request, list]:
+    def _send(
+        self,
+        op: Op | str,
+        params: Mapping[str, Any] | None,
+        arrays: Mapping[str, np.ndarray] | None,
+        copy: bool = False,
+    ) -> tuple[Request, list]:
         """Send a request; ``copy``: the frames must not refer to the caller's arrays."""
         if self._pending is not None:
             self._pending._settle()
         request = Request(op, next(self._req), dict(params or {}), dict(arrays or {}))
         if self._share and request.arrays:
             self._share_enough(request.arrays)
-        frames = encode_request(request, self._segment.request_area
-                                if self._segment is not None else None)
-        if copy and len(frames) > 1:     # (arrays in the segment are copies already)
+        frames = encode_request(
+            request, self._segment.request_area if self._segment is not None else None
+        )
+        if copy and len(frames) > 1:  # (arrays in the segment are copies already)
             frames = [frames[0], *(bytes(f) for f in frames[1:])]
         self.socket.send_multipart(frames, copy=False)
         return request, frames
@@ -211,27 +235,31 @@ class Client:
         try:
             segment = Segment.create(request_bytes, reply_bytes)
         except OSError as exc:
-            return self._no_share(f"cannot create a segment of {request_bytes + reply_bytes} "
-                                  f"bytes: {exc}")
+            return self._no_share(
+                f"cannot create a segment of {request_bytes + reply_bytes} bytes: {exc}"
+            )
         try:
-            self.call(Op.ATTACH, {"path": segment.path, "request_bytes": request_bytes,
-                                  "reply_bytes": reply_bytes})
-        except ParscaleError as err:      # refused: the server kept the previous segment
+            self.call(
+                Op.ATTACH,
+                {"path": segment.path, "request_bytes": request_bytes, "reply_bytes": reply_bytes},
+            )
+        except ParscaleError as err:  # refused: the server kept the previous segment
             segment.close()
             return self._no_share(f"the server refused the segment: {err}")
-        except BaseException:             # (a timeout, say) the server may have either one
+        except BaseException:  # (a timeout, say) the server may have either one
             segment.close()
             self._forget_segment()
             raise
         finally:
-            segment.unlink()      # both peers hold it now (or the attach failed)
+            segment.unlink()  # both peers hold it now (or the attach failed)
         self._drop_segment()
         self._segment = segment
 
     def _no_share(self, why: str) -> None:
         if self._share_required:
-            raise ParscaleError(ErrorCode.INVALID_VALUE, f"cannot share memory: {why}",
-                                "shared_memory")
+            raise ParscaleError(
+                ErrorCode.INVALID_VALUE, f"cannot share memory: {why}", "shared_memory"
+            )
         self._share = False
 
     def _drop_segment(self) -> None:
@@ -252,8 +280,9 @@ class Client:
     def _send_detach(self) -> bool:
         """Send ``detach`` without waiting (its reply, if awaited, is the caller's)."""
         try:
-            self.socket.send_multipart(encode_request(Request(Op.DETACH, next(self._req))),
-                                       flags=zmq.NOBLOCK)
+            self.socket.send_multipart(
+                encode_request(Request(Op.DETACH, next(self._req))), flags=zmq.NOBLOCK
+            )
         except zmq.ZMQError:
             return False
         return True
@@ -264,9 +293,14 @@ class Client:
             if attempt:
                 self.socket.send_multipart(frames, copy=False)
             reply = self._wait(request.req)
-            if reply is not None and not reply.ok and self._segment is not None and \
-                    len(frames) == 1 and reply.error.code is ErrorCode.MALFORMED and \
-                    "no shared-memory segment" in reply.error.message:
+            if (
+                reply is not None
+                and not reply.ok
+                and self._segment is not None
+                and len(frames) == 1
+                and reply.error.code is ErrorCode.MALFORMED
+                and "no shared-memory segment" in reply.error.message
+            ):
                 # a server that lost the segment (restarted, say): the same request as frames
                 frames = self._unshare(frames)
                 self.socket.send_multipart(frames, copy=False)
@@ -277,8 +311,10 @@ class Client:
             # the server may still read this request's arrays from the area: never write
             # there again (frames, or a new segment, from the next request on)
             self._forget_segment()
-        raise ClientTimeout(f"no reply to {request.op.value!r} (request {request.req}) from "
-                            f"{self.address} within {self.timeout} s")
+        raise ClientTimeout(
+            f"no reply to {request.op.value!r} (request {request.req}) from "
+            f"{self.address} within {self.timeout} s"
+        )
 
     def _unshare(self, frames: list) -> list:
         """The request sent in ``frames`` re-encoded with its arrays as frames; no segment."""
@@ -296,10 +332,9 @@ class Client:
             except ParscaleError:
                 if peek_header(frames)[1] in (req, -1):
                     raise
-                continue          # a late reply in a segment this client has dropped
-            if area is not None and len(frames) > 1:   # did not fit: a larger area next time
-                self._reply_need = max(self._reply_need,
-                                       sum(len(f) + ALIGN for f in frames[1:]))
+                continue  # a late reply in a segment this client has dropped
+            if area is not None and len(frames) > 1:  # did not fit: a larger area next time
+                self._reply_need = max(self._reply_need, sum(len(f) + ALIGN for f in frames[1:]))
             if reply.req == req or reply.req == -1:
                 return reply
             # a late reply to an earlier, timed-out request: drop it
@@ -334,8 +369,14 @@ class Client:
         """The server's scene summary (nodes, surface kind, boundary fields, outputs)."""
         return self.server_info.get("scene", {})
 
-    def add(self, ids: ArrayLike, radius: ArrayLike, T_initial: ArrayLike,
-            time: float = 0.0, c_initial: ArrayLike | None = None) -> int:
+    def add(
+        self,
+        ids: ArrayLike,
+        radius: ArrayLike,
+        T_initial: ArrayLike,
+        time: float = 0.0,
+        c_initial: ArrayLike | None = None,
+    ) -> int:
         """Add particles: ids (n,), radius (m, scalar or (n,)), T_initial (K, (n,) or (n, M)).
 
         ``c_initial`` (scenes with species): kmol/m^3, shape (n, K) or (n, M, K), species
@@ -343,9 +384,13 @@ class Client:
         """
         ids = _ids(ids)
         n = ids.size
-        arrays = {"ids": ids, "radius": _floats(radius, n),
-                  "T_initial": np.asarray(T_initial, np.float64)
-                  if np.ndim(T_initial) == 2 else _floats(T_initial, n)}
+        arrays = {
+            "ids": ids,
+            "radius": _floats(radius, n),
+            "T_initial": np.asarray(T_initial, np.float64)
+            if np.ndim(T_initial) == 2
+            else _floats(T_initial, n),
+        }
         if c_initial is not None:
             arrays["c_initial"] = np.ascontiguousarray(c_initial, dtype=np.float64)
         return self.call(Op.ADD, {"time": float(time)}, arrays).params["n"]
@@ -354,9 +399,15 @@ class Client:
         """Remove particles by id."""
         return self.call(Op.REMOVE, {}, {"ids": _ids(ids)}).params["n"]
 
-    def step(self, t: float, dt: float, ids: ArrayLike, *,
-             outputs: Iterable[str] = DEFAULT_OUTPUTS,
-             **boundary: ArrayLike) -> dict[str, np.ndarray]:
+    def step(
+        self,
+        t: float,
+        dt: float,
+        ids: ArrayLike,
+        *,
+        outputs: Iterable[str] = DEFAULT_OUTPUTS,
+        **boundary: ArrayLike,
+    ) -> dict[str, np.ndarray]:
         """Push boundary values, advance ``ids`` from time ``t`` by ``dt``, return outputs.
 
         Parameters
@@ -385,9 +436,15 @@ class Client:
         self.last_step_info = reply.params
         return dict(reply.arrays)
 
-    def step_start(self, t: float, dt: float, ids: ArrayLike, *,
-                   outputs: Iterable[str] = DEFAULT_OUTPUTS,
-                   **boundary: ArrayLike) -> PendingStep:
+    def step_start(
+        self,
+        t: float,
+        dt: float,
+        ids: ArrayLike,
+        *,
+        outputs: Iterable[str] = DEFAULT_OUTPUTS,
+        **boundary: ArrayLike,
+    ) -> PendingStep:
         """:meth:`step`, but return once the request is sent; fetch the outputs later.
 
         The arrays are copied before sending, so the caller may change its own at once.
@@ -402,17 +459,26 @@ class Client:
         >>> out = pending.result()
 
         """
-        request, frames = self._send(Op.STEP, *self._step_request(t, dt, ids, outputs,
-                                                                  boundary), copy=True)
+        request, frames = self._send(
+            Op.STEP, *self._step_request(t, dt, ids, outputs, boundary), copy=True
+        )
         self._pending = PendingStep(self, request, frames)
         return self._pending
 
-    def _step_request(self, t: float, dt: float, ids: ArrayLike, outputs: Iterable[str],
-                      boundary: dict[str, ArrayLike]) -> tuple[dict, dict[str, np.ndarray]]:
+    def _step_request(
+        self,
+        t: float,
+        dt: float,
+        ids: ArrayLike,
+        outputs: Iterable[str],
+        boundary: dict[str, ArrayLike],
+    ) -> tuple[dict, dict[str, np.ndarray]]:
         """The params and arrays of a ``step`` request."""
         ids = _ids(ids)
-        return ({"t": float(t), "dt": float(dt), "outputs": list(outputs)},
-                {"ids": ids, **self._boundary_arrays(boundary, ids.size)})
+        return (
+            {"t": float(t), "dt": float(dt), "outputs": list(outputs)},
+            {"ids": ids, **self._boundary_arrays(boundary, ids.size)},
+        )
 
     def get(self, ids: ArrayLike, fields: Iterable[str] = ("T_profile",)) -> dict[str, np.ndarray]:
         """Output fields of held particles without stepping (``T_profile`` has shape (n, M))."""
@@ -517,15 +583,18 @@ def _area_size(need: int) -> int:
 def _check_routing_id(routing_id: bytes | None) -> bytes | None:
     if routing_id is None:
         return None
-    if not isinstance(routing_id, bytes) or not 1 <= len(routing_id) <= 255 or \
-            routing_id[0] == 0:
-        raise ParscaleError(ErrorCode.INVALID_VALUE, "expected 1 to 255 bytes not starting "
-                            f"with a zero byte, got {routing_id!r}", "routing_id")
+    if not isinstance(routing_id, bytes) or not 1 <= len(routing_id) <= 255 or routing_id[0] == 0:
+        raise ParscaleError(
+            ErrorCode.INVALID_VALUE,
+            f"expected 1 to 255 bytes not starting with a zero byte, got {routing_id!r}",
+            "routing_id",
+        )
     return routing_id
 
 
-def _curve_key(value: bytes | str | os.PathLike, field: str,
-               secret: bool) -> tuple[bytes, bytes | None]:
+def _curve_key(
+    value: bytes | str | os.PathLike, field: str, secret: bool
+) -> tuple[bytes, bytes | None]:
     """A Z85 key given as such, or the (public, secret) keys of a certificate file."""
     if isinstance(value, bytes | str) and len(value) == 40 and not os.path.exists(value):
         key = value.encode() if isinstance(value, str) else value
@@ -533,11 +602,17 @@ def _curve_key(value: bytes | str | os.PathLike, field: str,
     try:
         public, secret_key = zmq.auth.load_certificate(value)
     except (OSError, ValueError) as exc:
-        raise ParscaleError(ErrorCode.INVALID_VALUE, "expected a 40-character Z85 key or a "
-                            f"certificate file, got {value!r} ({exc})", field) from None
+        raise ParscaleError(
+            ErrorCode.INVALID_VALUE,
+            f"expected a 40-character Z85 key or a certificate file, got {value!r} ({exc})",
+            field,
+        ) from None
     if secret and secret_key is None:
-        raise ParscaleError(ErrorCode.INVALID_VALUE, f"expected a secret certificate file "
-                            f"(NAME.key_secret), got the public one {value!r}", field)
+        raise ParscaleError(
+            ErrorCode.INVALID_VALUE,
+            f"expected a secret certificate file (NAME.key_secret), got the public one {value!r}",
+            field,
+        )
     return public, secret_key
 
 
@@ -545,28 +620,37 @@ def _curve_keys(server_key, secret_key, public_key) -> tuple[bytes, bytes, bytes
     """(server public, client public, client secret) Z85 keys, or None without CURVE."""
     if server_key is None:
         if secret_key is not None or public_key is not None:
-            raise ParscaleError(ErrorCode.INVALID_VALUE, "expected the server's public key "
-                                "too, got only client keys", "curve_server_key")
+            raise ParscaleError(
+                ErrorCode.INVALID_VALUE,
+                "expected the server's public key too, got only client keys",
+                "curve_server_key",
+            )
         return None
     if secret_key is None:
-        raise ParscaleError(ErrorCode.INVALID_VALUE, "expected this client's secret key or "
-                            "certificate file with curve_server_key, got none",
-                            "curve_secret_key")
+        raise ParscaleError(
+            ErrorCode.INVALID_VALUE,
+            "expected this client's secret key or certificate file with curve_server_key, got none",
+            "curve_secret_key",
+        )
     server, _ = _curve_key(server_key, "curve_server_key", secret=False)
     own_public, own_secret = _curve_key(secret_key, "curve_secret_key", secret=True)
     if public_key is not None:
         own_public = public_key.encode() if isinstance(public_key, str) else public_key
     if len(own_public) != 40:
-        raise ParscaleError(ErrorCode.INVALID_VALUE, "expected this client's 40-character "
-                            f"Z85 public key, got {own_public!r}", "curve_public_key")
+        raise ParscaleError(
+            ErrorCode.INVALID_VALUE,
+            f"expected this client's 40-character Z85 public key, got {own_public!r}",
+            "curve_public_key",
+        )
     return server, own_public, own_secret
 
 
 def _ids(ids: ArrayLike) -> np.ndarray:
     arr = np.asarray(ids)
     if arr.size and not np.issubdtype(arr.dtype, np.integer):
-        raise ParscaleError(ErrorCode.SHAPE_MISMATCH, f"expected integer ids, got {arr.dtype}",
-                            "ids")
+        raise ParscaleError(
+            ErrorCode.SHAPE_MISMATCH, f"expected integer ids, got {arr.dtype}", "ids"
+        )
     return np.ascontiguousarray(arr.astype(np.int64, copy=False).ravel())
 
 

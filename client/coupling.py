@@ -50,9 +50,19 @@ OUTPUTS = ("T_surface", "T_mean", "T_centre", "Q_surface", "energy")
 SPECIES_OUTPUTS = {"conversion": "solid_species", "c_mean": "species"}
 #: Columns of :class:`History`, with units.
 COLUMNS = {
-    "time": "s", "particles": "", "energy": "J", "energy_added": "J", "energy_removed": "J",
-    "heat_convective": "J", "heat_contact": "J", "heat_contact_abs": "J", "heat_reaction": "J",
-    "T_mean": "K", "T_surface": "K", "T_centre": "K", "migrations": "",
+    "time": "s",
+    "particles": "",
+    "energy": "J",
+    "energy_added": "J",
+    "energy_removed": "J",
+    "heat_convective": "J",
+    "heat_contact": "J",
+    "heat_contact_abs": "J",
+    "heat_reaction": "J",
+    "T_mean": "K",
+    "T_surface": "K",
+    "T_centre": "K",
+    "migrations": "",
 }
 
 
@@ -81,15 +91,21 @@ def coupling_outputs(scene: dict) -> tuple[str, ...]:
         return OUTPUTS
     missing = [name for name in OUTPUTS if name not in offered]
     if missing:
-        what = "is isothermal (no [material]): it" if missing == ["energy"] else \
-            f"(model {scene.get('model', '?')!r})"
-        raise ValueError(f"the server's scene {what} offers no "
-                         f"{', '.join(map(repr, missing))} output, and the mock DEM couples "
-                         "contact heat and balances the stored energy: serve a scene with a "
-                         "heat equation (a [material] table)")
-    extra = [name for name, names in SPECIES_OUTPUTS.items()
-             if name in offered and scene.get(names)]
-    if "Q_reaction" in offered:                       # scenes with species only
+        what = (
+            "is isothermal (no [material]): it"
+            if missing == ["energy"]
+            else f"(model {scene.get('model', '?')!r})"
+        )
+        raise ValueError(
+            f"the server's scene {what} offers no "
+            f"{', '.join(map(repr, missing))} output, and the mock DEM couples "
+            "contact heat and balances the stored energy: serve a scene with a "
+            "heat equation (a [material] table)"
+        )
+    extra = [
+        name for name, names in SPECIES_OUTPUTS.items() if name in offered and scene.get(names)
+    ]
+    if "Q_reaction" in offered:  # scenes with species only
         extra.append("Q_reaction")
     return OUTPUTS + tuple(extra)
 
@@ -105,9 +121,11 @@ def slab_ranks(n_ranks: int, length: float) -> Callable[[np.ndarray], np.ndarray
         Box length along x, m.
 
     """
+
     def rank_of(x: np.ndarray) -> np.ndarray:
         r = np.floor(x[:, 0] * (n_ranks / length)).astype(np.int64)
         return np.clip(r, 0, n_ranks - 1)
+
     return rank_of
 
 
@@ -152,12 +170,15 @@ class History:
         change = last["energy"] - last["energy_added"] + last["energy_removed"]
         heat = last["heat_convective"] + last["heat_contact"] + last["heat_reaction"]
         residual = change - heat
-        return {"stored_change": change, "convective": last["heat_convective"],
-                "contact": last["heat_contact"], "reaction": last["heat_reaction"],
-                "residual": residual,
-                "relative": abs(residual) / max(abs(change), 1e-300),
-                "contact_relative": abs(last["heat_contact"]) /
-                max(last["heat_contact_abs"], 1e-300)}
+        return {
+            "stored_change": change,
+            "convective": last["heat_convective"],
+            "contact": last["heat_contact"],
+            "reaction": last["heat_reaction"],
+            "residual": residual,
+            "relative": abs(residual) / max(abs(change), 1e-300),
+            "contact_relative": abs(last["heat_contact"]) / max(last["heat_contact_abs"], 1e-300),
+        }
 
 
 class Coupling:
@@ -192,8 +213,14 @@ class Coupling:
 
     """
 
-    def __init__(self, dem: MockDEM, clients: Sequence[Client], couple_every: int, *,
-                 rank_of: Callable[[np.ndarray], np.ndarray] | None = None) -> None:
+    def __init__(
+        self,
+        dem: MockDEM,
+        clients: Sequence[Client],
+        couple_every: int,
+        *,
+        rank_of: Callable[[np.ndarray], np.ndarray] | None = None,
+    ) -> None:
         if couple_every < 1:
             raise ValueError(f"couple_every must be >= 1, got {couple_every}")
         if not clients:
@@ -204,20 +231,37 @@ class Coupling:
         self.rank_of = rank_of or slab_ranks(len(self.clients), dem.box.size[0])
         scene = self.clients[0].scene or {}
         self.outputs = coupling_outputs(scene)
-        self.species = {name: [str(s) for s in scene[names]]
-                        for name, names in SPECIES_OUTPUTS.items() if name in self.outputs}
-        for name, default, dtype in (("T_mean", np.nan, float), ("T_centre", np.nan, float),
-                                     ("energy", np.nan, float), ("t_server", np.nan, float),
-                                     ("stepped", 0.0, float), ("rank", -1, np.int64)):
+        self.species = {
+            name: [str(s) for s in scene[names]]
+            for name, names in SPECIES_OUTPUTS.items()
+            if name in self.outputs
+        }
+        for name, default, dtype in (
+            ("T_mean", np.nan, float),
+            ("T_centre", np.nan, float),
+            ("energy", np.nan, float),
+            ("t_server", np.nan, float),
+            ("stepped", 0.0, float),
+            ("rank", -1, np.int64),
+        ):
             dem.register(name, default, dtype)
         for name, columns in self.species.items():
             dem.register(name, np.nan, float, shape=(len(columns),))
         self.history = History()
         self.removed: list[dict[str, np.ndarray | float]] = []
         self.timing = {"dem": 0.0, "client": 0.0, "server_solve": 0.0}
-        self._totals = dict.fromkeys(("energy_added", "energy_removed", "heat_convective",
-                                      "heat_contact", "heat_contact_abs", "heat_reaction",
-                                      "migrations"), 0.0)
+        self._totals = dict.fromkeys(
+            (
+                "energy_added",
+                "energy_removed",
+                "heat_convective",
+                "heat_contact",
+                "heat_contact_abs",
+                "heat_reaction",
+                "migrations",
+            ),
+            0.0,
+        )
         self._since_coupling = 0
         self._started = False
 
@@ -227,16 +271,25 @@ class Coupling:
         if self._started:
             raise RuntimeError("the coupling has already started")
         self._started = True
-        self.dem.pop_events()       # the present particles are added below, once
+        self.dem.pop_events()  # the present particles are added below, once
         d = self.dem
         if d.n:
-            self._on_insert(ParticleBatch("insert", d.time, d.ids.copy(),
-                                          {k: d.array(k).copy() for k in ("x", "radius", "T",
-                                                                          "t_insert")}))
+            self._on_insert(
+                ParticleBatch(
+                    "insert",
+                    d.time,
+                    d.ids.copy(),
+                    {k: d.array(k).copy() for k in ("x", "radius", "T", "t_insert")},
+                )
+            )
         self._record()
 
-    def run(self, n_steps: int, progress: TextIO | None = None,
-            after_coupling: Callable[[Coupling], None] | None = None) -> History:
+    def run(
+        self,
+        n_steps: int,
+        progress: TextIO | None = None,
+        after_coupling: Callable[[Coupling], None] | None = None,
+    ) -> History:
         """Run ``n_steps`` DEM steps, coupling every ``couple_every`` and at the end.
 
         Parameters
@@ -259,7 +312,7 @@ class Coupling:
         for k in range(n_steps):
             self.step()
             if k == n_steps - 1 and self._since_coupling:
-                self.couple()                  # the remainder: a shorter last coupling step
+                self.couple()  # the remainder: a shorter last coupling step
             if self._since_coupling == 0:
                 if after_coupling is not None:
                     after_coupling(self)
@@ -287,17 +340,29 @@ class Coupling:
         self._totals["migrations"] += int(((old >= 0) & (old != ranks)).sum())
         old[:] = ranks
         t_server = d.array("t_server")
-        started = []          # every rank sends first (as MPI ranks would, at once) ...
+        started = []  # every rank sends first (as MPI ranks would, at once) ...
         for r, client in enumerate(self.clients):
             own = np.flatnonzero(ranks == r)
             for t_s in np.unique(t_server[own]):
                 rows = own[t_server[own] == t_s]
                 if t_c - t_s <= 0:
                     continue
-                started.append((rows, t_s, self._start(client, d.ids[rows], t_s, t_c - t_s,
-                                                       d.heat[rows], d.T_fluid[rows],
-                                                       d.h_fluid[rows])))
-        for rows, t_s, step in started:       # ... then takes its outputs
+                started.append(
+                    (
+                        rows,
+                        t_s,
+                        self._start(
+                            client,
+                            d.ids[rows],
+                            t_s,
+                            t_c - t_s,
+                            d.heat[rows],
+                            d.T_fluid[rows],
+                            d.h_fluid[rows],
+                        ),
+                    )
+                )
+        for rows, t_s, step in started:  # ... then takes its outputs
             out = self._finish(step)
             d.T[rows] = out["T_surface"]
             for name in ("T_mean", "T_centre", "energy", *self.species):
@@ -312,8 +377,10 @@ class Coupling:
     def _on_insert(self, batch: ParticleBatch) -> None:
         ranks = self.rank_of(batch.data["x"])
         energy = 0.0
-        initial = {name: np.full((batch.ids.size, len(cols)), np.nan)
-                   for name, cols in self.species.items()}
+        initial = {
+            name: np.full((batch.ids.size, len(cols)), np.nan)
+            for name, cols in self.species.items()
+        }
         for r, client in enumerate(self.clients):
             sel = ranks == r
             if not sel.any():
@@ -349,8 +416,15 @@ class Coupling:
                 ids = batch.ids[rows]
                 dt = batch.time - t_s
                 if dt > 0:
-                    out = self._advance(client, ids, t_s, dt, data["heat"][rows],
-                                        data["T_fluid"][rows], data["h_fluid"][rows])
+                    out = self._advance(
+                        client,
+                        ids,
+                        t_s,
+                        dt,
+                        data["heat"][rows],
+                        data["T_fluid"][rows],
+                        data["h_fluid"][rows],
+                    )
                     stepped[rows] += dt
                     server_time[rows] = t_s + dt
                 else:
@@ -360,22 +434,46 @@ class Coupling:
                 client.remove(ids)
                 self.timing["client"] += time.perf_counter() - start
         self._totals["energy_removed"] += energy
-        self.removed.append({"ids": batch.ids, "time": batch.time, "server_time": server_time,
-                             "t_insert": data["t_insert"], "stepped": stepped})
+        self.removed.append(
+            {
+                "ids": batch.ids,
+                "time": batch.time,
+                "server_time": server_time,
+                "t_insert": data["t_insert"],
+                "stepped": stepped,
+            }
+        )
 
     # -- one server step -------------------------------------------------------------
-    def _advance(self, client: Client, ids: np.ndarray, t: float, dt: float, heat: np.ndarray,
-                 T_fluid: np.ndarray, h_fluid: np.ndarray) -> dict[str, np.ndarray]:
+    def _advance(
+        self,
+        client: Client,
+        ids: np.ndarray,
+        t: float,
+        dt: float,
+        heat: np.ndarray,
+        T_fluid: np.ndarray,
+        h_fluid: np.ndarray,
+    ) -> dict[str, np.ndarray]:
         """Step ``ids`` on the server from ``t`` by ``dt`` with the mean contact flow."""
         return self._finish(self._start(client, ids, t, dt, heat, T_fluid, h_fluid))
 
-    def _start(self, client: Client, ids: np.ndarray, t: float, dt: float, heat: np.ndarray,
-               T_fluid: np.ndarray, h_fluid: np.ndarray) -> tuple:
+    def _start(
+        self,
+        client: Client,
+        ids: np.ndarray,
+        t: float,
+        dt: float,
+        heat: np.ndarray,
+        T_fluid: np.ndarray,
+        h_fluid: np.ndarray,
+    ) -> tuple:
         """Send the step of :meth:`_advance`; :meth:`_finish` takes its outputs."""
         q_contact = heat / dt
         start = time.perf_counter()
-        pending = client.step_start(t, dt, ids, outputs=self.outputs, T_fluid=T_fluid,
-                                    h_fluid=h_fluid, Q_contact=q_contact)
+        pending = client.step_start(
+            t, dt, ids, outputs=self.outputs, T_fluid=T_fluid, h_fluid=h_fluid, Q_contact=q_contact
+        )
         self.timing["client"] += time.perf_counter() - start
         return pending, t, dt, q_contact
 
@@ -387,8 +485,10 @@ class Coupling:
         self.timing["client"] += time.perf_counter() - start
         self.timing["server_solve"] += float(pending.info.get("solve_time", 0.0))
         if out["failed_ids"].size:
-            raise RuntimeError(f"the server failed to integrate particles "
-                               f"{out['failed_ids'][:10].tolist()} from t = {t} s")
+            raise RuntimeError(
+                f"the server failed to integrate particles "
+                f"{out['failed_ids'][:10].tolist()} from t = {t} s"
+            )
         tot = self._totals
         tot["heat_convective"] += float(((out["Q_surface"] - q_contact) * dt).sum())
         tot["heat_contact"] += float((q_contact * dt).sum())
@@ -405,8 +505,15 @@ class Coupling:
         T_mean = np.where(np.isnan(d.array("T_mean")), d.T, d.array("T_mean"))
         T_centre = np.where(np.isnan(d.array("T_centre")), d.T, d.array("T_centre"))
         energy = float(d.array("energy")[known].sum()) + self._unstepped_energy(~known)
-        self.history.append(time=d.time, particles=d.n, energy=energy, T_mean=mean(T_mean),
-                            T_surface=mean(d.T), T_centre=mean(T_centre), **self._totals)
+        self.history.append(
+            time=d.time,
+            particles=d.n,
+            energy=energy,
+            T_mean=mean(T_mean),
+            T_surface=mean(d.T),
+            T_centre=mean(T_centre),
+            **self._totals,
+        )
 
     def _unstepped_energy(self, mask: np.ndarray) -> float:
         """Stored energy of particles never stepped yet (asked from the server), J."""

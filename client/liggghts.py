@@ -98,8 +98,10 @@ def load_library(name: str = LIBRARY) -> ctypes.CDLL:
     try:
         lib = ctypes.CDLL(name, mode=ctypes.RTLD_GLOBAL)
     except OSError as exc:
-        raise LiggghtsError(f"cannot load {name}: {exc} (Debian: apt-get install "
-                            "--no-install-recommends liggghts libliggghts3)") from None
+        raise LiggghtsError(
+            f"cannot load {name}: {exc} (Debian: apt-get install "
+            "--no-install-recommends liggghts libliggghts3)"
+        ) from None
     vp, cp = ctypes.c_void_p, ctypes.c_char_p
     lib.lammps_open_no_mpi.argtypes = [ctypes.c_int, ctypes.POINTER(cp), ctypes.POINTER(vp)]
     lib.lammps_open_no_mpi.restype = None
@@ -112,8 +114,14 @@ def load_library(name: str = LIBRARY) -> ctypes.CDLL:
     for fn in (lib.lammps_extract_global, lib.lammps_extract_atom):
         fn.argtypes = [vp, cp]
         fn.restype = vp
-    lib.lammps_extract_fix.argtypes = [vp, cp, ctypes.c_int, ctypes.c_int, ctypes.c_int,
-                                       ctypes.c_int]
+    lib.lammps_extract_fix.argtypes = [
+        vp,
+        cp,
+        ctypes.c_int,
+        ctypes.c_int,
+        ctypes.c_int,
+        ctypes.c_int,
+    ]
     lib.lammps_extract_fix.restype = vp
     _libraries[name] = lib
     return lib
@@ -166,7 +174,7 @@ def last_error(screen: str | Path, context: int = 4) -> str | None:
     starts = [i for i, line in enumerate(lines) if line.lstrip().startswith("ERROR")]
     if not starts:
         return None
-    tail = [line.rstrip() for line in lines[starts[-1]:starts[-1] + 1 + context]]
+    tail = [line.rstrip() for line in lines[starts[-1] : starts[-1] + 1 + context]]
     keep = [tail[0]]
     for line in tail[1:]:
         if not line.strip():
@@ -198,12 +206,23 @@ class Liggghts:
 
     """
 
-    def __init__(self, screen: str | Path, log: str | Path | None = None,
-                 args: Sequence[str] = (), library: str = LIBRARY) -> None:
+    def __init__(
+        self,
+        screen: str | Path,
+        log: str | Path | None = None,
+        args: Sequence[str] = (),
+        library: str = LIBRARY,
+    ) -> None:
         self.lib = load_library(library)
         self.screen = Path(screen)
-        argv = ["liggghts", "-screen", str(screen), "-log",
-                "none" if log is None else str(log), *args]
+        argv = [
+            "liggghts",
+            "-screen",
+            str(screen),
+            "-log",
+            "none" if log is None else str(log),
+            *args,
+        ]
         c_argv = (ctypes.c_char_p * len(argv))(*(a.encode() for a in argv))
         self._handle = ctypes.c_void_p()
         self.lib.lammps_open_no_mpi(len(argv), c_argv, ctypes.byref(self._handle))
@@ -277,7 +296,7 @@ class Liggghts:
         ptr = self.lib.lammps_extract_atom(self._handle, b"x")
         if not ptr or self.nlocal == 0:
             return self._view(None, ctypes.c_double, "x", 3)
-        rows = ctypes.cast(ptr, ctypes.POINTER(_c_double_p))    # double**; rows contiguous
+        rows = ctypes.cast(ptr, ctypes.POINTER(_c_double_p))  # double**; rows contiguous
         return self._view(ctypes.cast(rows[0], ctypes.c_void_p).value, ctypes.c_double, "x", 3)
 
     def _fix_ptr(self, fix_id: str) -> int | None:
@@ -422,14 +441,18 @@ class LiggghtsCoupling:
         """
         lmp = self.lmp
         if lmp.nlocal == 0:
-            raise LiggghtsError("the input file left no atoms; insert them before coupling "
-                                "(atoms inserted later are picked up, but the fix checks "
-                                "below need some)")
+            raise LiggghtsError(
+                "the input file left no atoms; insert them before coupling "
+                "(atoms inserted later are picked up, but the fix checks "
+                "below need some)"
+            )
         if not lmp.has_fix("Temp") or not lmp.has_fix("heatFlux"):
-            raise LiggghtsError("the input defines no per-atom Temp/heatFlux: add "
-                                "'fix heattransfer all heat/gran/conduction "
-                                "initial_temperature T0' (with thermalConductivity and "
-                                "thermalCapacity)")
+            raise LiggghtsError(
+                "the input defines no per-atom Temp/heatFlux: add "
+                "'fix heattransfer all heat/gran/conduction "
+                "initial_temperature T0' (with thermalConductivity and "
+                "thermalCapacity)"
+            )
         defaults = {"heatFluid": 300.0, "heatTransCoeff": 0.0, "heatAv": 0.0, "TempMin": 0.0}
         if self.coupled:
             scene = self.client.scene
@@ -437,22 +460,31 @@ class LiggghtsCoupling:
             missing = {"Q_contact", "T_fluid", "h_fluid"} - accepted
             if missing:
                 from parscale.protocol.errors import ErrorCode, ParscaleError
-                raise ParscaleError(ErrorCode.CONFIG,
-                                    f"the server's {scene.get('surface')!r} scene does not "
-                                    f"accept {', '.join(sorted(missing))}; LIGGGHTS coupling "
-                                    "needs a 'flux' scene", "boundary")
+
+                raise ParscaleError(
+                    ErrorCode.CONFIG,
+                    f"the server's {scene.get('surface')!r} scene does not "
+                    f"accept {', '.join(sorted(missing))}; LIGGGHTS coupling "
+                    "needs a 'flux' scene",
+                    "boundary",
+                )
             bd = scene.get("boundary_defaults", {})
             defaults["heatFluid"] = float(bd.get("T_fluid", 300.0))
             defaults["heatTransCoeff"] = float(bd.get("h_fluid", 0.0))
             lmp.command(f"fix_modify {STE_FIX} integrate stop")
         for fix_id in COUPLING_FIXES:
             if not lmp.has_fix(fix_id):
-                lmp.command(f"fix {fix_id} all property/atom {fix_id} scalar yes no no "
-                            f"{defaults[fix_id]!r}")
+                lmp.command(
+                    f"fix {fix_id} all property/atom {fix_id} scalar yes no no {defaults[fix_id]!r}"
+                )
         # the averaging fix must come after reset_timestep (it keeps its next output step)
-        lmp.commands(["reset_timestep 0",
-                      f"fix {QAVG_FIX} all ave/atom 1 {self.N} {self.N} f_heatFlux",
-                      "run 0 post no"])
+        lmp.commands(
+            [
+                "reset_timestep 0",
+                f"fix {QAVG_FIX} all ave/atom 1 {self.N} {self.N} f_heatFlux",
+                "run 0 post no",
+            ]
+        )
         self.dt = lmp.dt
         ids = lmp.ids().astype(np.int64)
         radius = lmp.atom_vector("radius").copy()
@@ -476,10 +508,12 @@ class LiggghtsCoupling:
         rho = self.lmp.atom_vector("rmass") / (4.0 / 3.0 * np.pi * radius**3)
         worst = float(np.max(np.abs(rho / density - 1.0)))
         if worst > 1e-6:
-            self.warnings.append(f"LIGGGHTS particle density {rho.min():.6g}..{rho.max():.6g} "
-                                 f"kg/m^3 differs from the server scene's {density:.6g}: "
-                                 "stored energies and temperatures will not match "
-                                 "LIGGGHTS' m c_p")
+            self.warnings.append(
+                f"LIGGGHTS particle density {rho.min():.6g}..{rho.max():.6g} "
+                f"kg/m^3 differs from the server scene's {density:.6g}: "
+                "stored energies and temperatures will not match "
+                "LIGGGHTS' m c_p"
+            )
 
     # -- stepping ----------------------------------------------------------------
     def advance(self) -> None:
@@ -490,8 +524,10 @@ class LiggghtsCoupling:
         lmp.command(f"run {self.N} pre no post no")
         t1 = time.perf_counter()
         if lmp.dt != self.dt:
-            raise LiggghtsError(f"the DEM time step changed from {self.dt} to {lmp.dt} s; "
-                                "the coupling needs a constant one")
+            raise LiggghtsError(
+                f"the DEM time step changed from {self.dt} to {lmp.dt} s; "
+                "the coupling needs a constant one"
+            )
         self.chunks += 1
         ids = lmp.ids().astype(np.int64)
         temp = lmp.fix_vector("Temp")
@@ -511,23 +547,30 @@ class LiggghtsCoupling:
             if old is not None:
                 q = lmp.fix_vector(QAVG_FIX)
                 out = self.client.step(
-                    t_start, self.coupling_dt, ids[old],
-                    outputs=self.OUTPUTS, Q_contact=q[old],
+                    t_start,
+                    self.coupling_dt,
+                    ids[old],
+                    outputs=self.OUTPUTS,
+                    Q_contact=q[old],
                     T_fluid=lmp.fix_vector("heatFluid")[old],
-                    h_fluid=lmp.fix_vector("heatTransCoeff")[old])
+                    h_fluid=lmp.fix_vector("heatTransCoeff")[old],
+                )
                 if out["failed_ids"].size:
                     from parscale.protocol.errors import ErrorCode, ParscaleError
-                    raise ParscaleError(ErrorCode.SOLVER_FAILURE,
-                                        f"the server failed to step {out['failed_ids'].size} "
-                                        f"particles at t = {self.time:.6g} s", "step",
-                                        out["failed_ids"])
+
+                    raise ParscaleError(
+                        ErrorCode.SOLVER_FAILURE,
+                        f"the server failed to step {out['failed_ids'].size} "
+                        f"particles at t = {self.time:.6g} s",
+                        "step",
+                        out["failed_ids"],
+                    )
                 temp[old] = out["T_surface"]
                 lmp.fix_vector("heatAv")[old] = out["T_mean"]
                 lmp.fix_vector("TempMin")[old] = out["T_centre"]
                 energy = float(out["energy"].sum())
             if n_new:
-                self.client.add(ids[new], lmp.atom_vector("radius")[new], temp[new],
-                                time=self.time)
+                self.client.add(ids[new], lmp.atom_vector("radius")[new], temp[new], time=self.time)
         else:
             # LIGGGHTS integrated Temp itself: the mean and centre are Temp (lumped)
             lmp.fix_vector("heatAv")[:] = temp
@@ -536,11 +579,20 @@ class LiggghtsCoupling:
             lmp.fix_vector("heatAv")[new] = temp[new]
             lmp.fix_vector("TempMin")[new] = temp[new]
         self._ids = ids
-        self._record(ids.size, n_new, int(lost.size), energy, temp, t1 - t0,
-                     time.perf_counter() - t1)
+        self._record(
+            ids.size, n_new, int(lost.size), energy, temp, t1 - t0, time.perf_counter() - t1
+        )
 
-    def _record(self, n: int, added: int, removed: int, energy: float, temp: np.ndarray,
-                dem: float, exchange: float) -> None:
+    def _record(
+        self,
+        n: int,
+        added: int,
+        removed: int,
+        energy: float,
+        temp: np.ndarray,
+        dem: float,
+        exchange: float,
+    ) -> None:
         h = self.history
         h.t.append(self.time)
         h.n.append(n)
@@ -551,8 +603,9 @@ class LiggghtsCoupling:
         h.dem_seconds.append(dem)
         h.exchange_seconds.append(exchange)
 
-    def run(self, steps: int,
-            after_coupling: Callable[[LiggghtsCoupling], None] | None = None) -> None:
+    def run(
+        self, steps: int, after_coupling: Callable[[LiggghtsCoupling], None] | None = None
+    ) -> None:
         """Run ``steps`` DEM steps (a multiple of ``N``) as ``steps / N`` coupling steps.
 
         ``after_coupling(self)``, if given, runs after every coupling step (a ParaView
@@ -568,10 +621,13 @@ class LiggghtsCoupling:
     def particle_fields(self) -> dict[str, np.ndarray]:
         """The atoms' fields of a ParaView frame: id, radius (m), temperatures (K)."""
         lmp = self.lmp
-        return {"id": lmp.ids().astype(np.int64), "radius": lmp.atom_vector("radius").copy(),
-                "T_surface": lmp.fix_vector("Temp").copy(),
-                "T_mean": lmp.fix_vector("heatAv").copy(),
-                "T_centre": lmp.fix_vector("TempMin").copy()}
+        return {
+            "id": lmp.ids().astype(np.int64),
+            "radius": lmp.atom_vector("radius").copy(),
+            "T_surface": lmp.fix_vector("Temp").copy(),
+            "T_mean": lmp.fix_vector("heatAv").copy(),
+            "T_centre": lmp.fix_vector("TempMin").copy(),
+        }
 
     # -- results -----------------------------------------------------------------
     def results(self) -> dict[str, np.ndarray]:
@@ -588,15 +644,20 @@ class LiggghtsCoupling:
 
         """
         lmp = self.lmp
-        out = {"ids": lmp.ids().astype(np.int64), "radius": lmp.atom_vector("radius").copy(),
-               "x": lmp.positions().copy(), "Temp": lmp.fix_vector("Temp").copy(),
-               "T_mean": lmp.fix_vector("heatAv").copy(),
-               "T_centre": lmp.fix_vector("TempMin").copy(),
-               "Q_contact": lmp.fix_vector(QAVG_FIX).copy()}
+        out = {
+            "ids": lmp.ids().astype(np.int64),
+            "radius": lmp.atom_vector("radius").copy(),
+            "x": lmp.positions().copy(),
+            "Temp": lmp.fix_vector("Temp").copy(),
+            "T_mean": lmp.fix_vector("heatAv").copy(),
+            "T_centre": lmp.fix_vector("TempMin").copy(),
+            "Q_contact": lmp.fix_vector(QAVG_FIX).copy(),
+        }
         out.update({f"{k}0": v for k, v in self.initial.items()})
         out.update(self.history.arrays())
-        out.update(dt=np.float64(self.dt), couple_every=np.int64(self.N),
-                   coupled=np.bool_(self.coupled))
+        out.update(
+            dt=np.float64(self.dt), couple_every=np.int64(self.N), coupled=np.bool_(self.coupled)
+        )
         return out
 
     def summary(self) -> str:
@@ -616,8 +677,10 @@ class LiggghtsCoupling:
         if self.coupled:
             lines.append(f"server energy    {h.energy[0]:.10g} J -> {h.energy[-1]:.10g} J")
         per_step = 1e3 / max(steps, 1)
-        lines.append(f"wall time        DEM {dem:.3f} s ({dem * per_step:.4f} ms/step), "
-                     f"exchange {exch:.3f} s ({exch * 1e3 / max(self.chunks, 1):.4f} ms per "
-                     "coupling step)")
+        lines.append(
+            f"wall time        DEM {dem:.3f} s ({dem * per_step:.4f} ms/step), "
+            f"exchange {exch:.3f} s ({exch * 1e3 / max(self.chunks, 1):.4f} ms per "
+            "coupling step)"
+        )
         lines.extend(f"warning          {w}" for w in self.warnings)
         return "\n".join(lines) + "\n"

@@ -74,31 +74,70 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
 
     """
     p = subparsers.add_parser(
-        "liggghts", help="run a LIGGGHTS input file coupled to a parscale server",
-        description=DESCRIPTION, formatter_class=argparse.RawDescriptionHelpFormatter)
+        "liggghts",
+        help="run a LIGGGHTS input file coupled to a parscale server",
+        description=DESCRIPTION,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     p.add_argument("in_file", type=Path, metavar="IN_FILE", help="LIGGGHTS input script")
-    p.add_argument("--server", default=DEFAULT_ENDPOINT, metavar="ADDR",
-                   help=f"server endpoint (default {DEFAULT_ENDPOINT})")
-    p.add_argument("--couple-every", type=int, required=True, metavar="N",
-                   help="DEM steps per coupling step")
-    p.add_argument("--steps", type=int, metavar="S",
-                   help="DEM steps to run after the input file, a multiple of N "
-                   "(default 100 N)")
-    p.add_argument("--out", type=Path, default=Path("results-liggghts"), metavar="DIR",
-                   help="output directory (default ./results-liggghts)")
-    p.add_argument("--lumped", action="store_true",
-                   help="no server: keep LIGGGHTS' own lumped temperature update (a "
-                   "reference run with the same chunks and fixes)")
-    p.add_argument("--var", nargs=2, action="append", default=[], metavar=("NAME", "VALUE"),
-                   help="pass '-var NAME VALUE' to LIGGGHTS (repeatable)")
-    p.add_argument("--timeout", type=float, default=60.0, metavar="S",
-                   help="seconds to wait for each server reply (default 60)")
-    p.add_argument("--library", default="libliggghts.so.3", metavar="LIB",
-                   help="LIGGGHTS shared library (default libliggghts.so.3)")
-    p.add_argument("--vtk-every", type=int, default=0, metavar="K",
-                   help="every K-th coupling step, write the atoms (id, radius, surface, mean "
-                   "and centre temperature) as a ParaView series DIR/paraview/particles.pvd "
-                   "(needs parscale[io]; default 0: none)")
+    p.add_argument(
+        "--server",
+        default=DEFAULT_ENDPOINT,
+        metavar="ADDR",
+        help=f"server endpoint (default {DEFAULT_ENDPOINT})",
+    )
+    p.add_argument(
+        "--couple-every", type=int, required=True, metavar="N", help="DEM steps per coupling step"
+    )
+    p.add_argument(
+        "--steps",
+        type=int,
+        metavar="S",
+        help="DEM steps to run after the input file, a multiple of N (default 100 N)",
+    )
+    p.add_argument(
+        "--out",
+        type=Path,
+        default=Path("results-liggghts"),
+        metavar="DIR",
+        help="output directory (default ./results-liggghts)",
+    )
+    p.add_argument(
+        "--lumped",
+        action="store_true",
+        help="no server: keep LIGGGHTS' own lumped temperature update (a "
+        "reference run with the same chunks and fixes)",
+    )
+    p.add_argument(
+        "--var",
+        nargs=2,
+        action="append",
+        default=[],
+        metavar=("NAME", "VALUE"),
+        help="pass '-var NAME VALUE' to LIGGGHTS (repeatable)",
+    )
+    p.add_argument(
+        "--timeout",
+        type=float,
+        default=60.0,
+        metavar="S",
+        help="seconds to wait for each server reply (default 60)",
+    )
+    p.add_argument(
+        "--library",
+        default="libliggghts.so.3",
+        metavar="LIB",
+        help="LIGGGHTS shared library (default libliggghts.so.3)",
+    )
+    p.add_argument(
+        "--vtk-every",
+        type=int,
+        default=0,
+        metavar="K",
+        help="every K-th coupling step, write the atoms (id, radius, surface, mean "
+        "and centre temperature) as a ParaView series DIR/paraview/particles.pvd "
+        "(needs parscale[io]; default 0: none)",
+    )
     p.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     p.set_defaults(func=run)
     return p
@@ -135,17 +174,34 @@ def _check(args: argparse.Namespace) -> str:
     if args.steps is None:
         args.steps = 100 * args.couple_every
     if args.steps < 0 or args.steps % args.couple_every:
-        return (f"--steps must be a non-negative multiple of --couple-every "
-                f"({args.couple_every}), got {args.steps}")
+        return (
+            f"--steps must be a non-negative multiple of --couple-every "
+            f"({args.couple_every}), got {args.steps}"
+        )
     return ""
 
 
 def _worker_argv(args: argparse.Namespace) -> list[str]:
-    argv = [sys.executable, "-m", "parscale.client.liggghts_cli", "liggghts",
-            str(args.in_file.resolve()), "--server", args.server,
-            "--couple-every", str(args.couple_every), "--steps", str(args.steps),
-            "--out", str(args.out.resolve()), "--timeout", repr(args.timeout),
-            "--library", args.library, "--worker"]
+    argv = [
+        sys.executable,
+        "-m",
+        "parscale.client.liggghts_cli",
+        "liggghts",
+        str(args.in_file.resolve()),
+        "--server",
+        args.server,
+        "--couple-every",
+        str(args.couple_every),
+        "--steps",
+        str(args.steps),
+        "--out",
+        str(args.out.resolve()),
+        "--timeout",
+        repr(args.timeout),
+        "--library",
+        args.library,
+        "--worker",
+    ]
     for name, value in args.var:
         argv += ["--var", name, value]
     if args.lumped:
@@ -158,7 +214,7 @@ def _worker_argv(args: argparse.Namespace) -> list[str]:
 def _supervise(args: argparse.Namespace) -> int:
     args.out.mkdir(parents=True, exist_ok=True)
     screen = args.out / SCREEN
-    screen.unlink(missing_ok=True)          # never report a stale ERROR of an earlier run
+    screen.unlink(missing_ok=True)  # never report a stale ERROR of an earlier run
     proc = subprocess.Popen(_worker_argv(args))
     forwarded = {}
 
@@ -168,7 +224,7 @@ def _supervise(args: argparse.Namespace) -> int:
     for sig in (signal.SIGINT, signal.SIGTERM):
         try:
             forwarded[sig] = signal.signal(sig, forward)
-        except ValueError:                   # not the main thread: no forwarding
+        except ValueError:  # not the main thread: no forwarding
             pass
     try:
         rc = proc.wait()
@@ -185,12 +241,14 @@ def _report(rc: int, screen: Path, pid: int) -> int:
 
     error = last_error(screen)
     if rc in (EXIT_PARSCALE, EXIT_BUG) and error is None:
-        return rc                             # the worker has said what went wrong
-    how = (f"was killed by signal {signal.Signals(-rc).name}" if rc < 0
-           else f"exited with code {rc}")
+        return rc  # the worker has said what went wrong
+    how = f"was killed by signal {signal.Signals(-rc).name}" if rc < 0 else f"exited with code {rc}"
     text = error if error is not None else f"no ERROR line in {screen}{_tail(screen)}"
-    print(f"parscale liggghts: error: LIGGGHTS (worker pid {pid}) {how}; "
-          f"its screen file {screen} says:\n{text}", file=sys.stderr)
+    print(
+        f"parscale liggghts: error: LIGGGHTS (worker pid {pid}) {how}; "
+        f"its screen file {screen} says:\n{text}",
+        file=sys.stderr,
+    )
     return EXIT_LIGGGHTS
 
 
@@ -211,11 +269,17 @@ def _work(args: argparse.Namespace) -> int:
     client = None
     try:
         if not args.lumped:
-            client = Client(args.server, timeout=args.timeout,
-                            name=f"liggghts {args.in_file.name} pid {os.getpid()}")
-        lmp = Liggghts(args.out / SCREEN, args.out / LOG,
-                       [a for name, value in args.var for a in ("-var", name, value)],
-                       library=args.library)
+            client = Client(
+                args.server,
+                timeout=args.timeout,
+                name=f"liggghts {args.in_file.name} pid {os.getpid()}",
+            )
+        lmp = Liggghts(
+            args.out / SCREEN,
+            args.out / LOG,
+            [a for name, value in args.var for a in ("-var", name, value)],
+            library=args.library,
+        )
         lmp.file(args.in_file)
         coupling = LiggghtsCoupling(lmp, client, args.couple_every)
         coupling.setup()
@@ -230,7 +294,7 @@ def _work(args: argparse.Namespace) -> int:
     except (ParscaleError, ClientTimeout, LiggghtsError, ValueError) as exc:
         print(f"parscale liggghts: error: {exc}", file=sys.stderr)
         return EXIT_PARSCALE
-    except Exception:                       # unexpected: traceback, distinct exit code
+    except Exception:  # unexpected: traceback, distinct exit code
         import traceback
 
         traceback.print_exc()
@@ -248,8 +312,11 @@ def _paraview_frames(args: argparse.Namespace):
     from parscale.client.vtk_series import INSTALL_IO, VtkSeries, meshio_available
 
     if not meshio_available():
-        print(f"parscale liggghts: warning: no ParaView series ({INSTALL_IO})",
-              file=sys.stderr, flush=True)
+        print(
+            f"parscale liggghts: warning: no ParaView series ({INSTALL_IO})",
+            file=sys.stderr,
+            flush=True,
+        )
         return None
     series, count = VtkSeries(args.out / "paraview"), [0]
 

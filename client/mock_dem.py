@@ -50,10 +50,19 @@ from scipy.spatial import cKDTree
 AREA_LAWS = ("overlap", "hertz")
 #: Per-particle arrays every particle has: name -> (trailing shape, dtype).
 BUILTIN = {
-    "id": ((), np.int64), "x": ((3,), float), "v": ((3,), float), "force": ((3,), float),
-    "radius": ((), float), "mass": ((), float), "conductivity": ((), float),
-    "T": ((), float), "T_fluid": ((), float), "h_fluid": ((), float),
-    "Q_contact": ((), float), "heat": ((), float), "t_insert": ((), float),
+    "id": ((), np.int64),
+    "x": ((3,), float),
+    "v": ((3,), float),
+    "force": ((3,), float),
+    "radius": ((), float),
+    "mass": ((), float),
+    "conductivity": ((), float),
+    "T": ((), float),
+    "T_fluid": ((), float),
+    "h_fluid": ((), float),
+    "Q_contact": ((), float),
+    "heat": ((), float),
+    "t_insert": ((), float),
 }
 
 
@@ -81,8 +90,11 @@ class Box:
             raise ValueError(f"periodic must have 3 entries, got {self.periodic}")
         object.__setattr__(self, "size", size)
         object.__setattr__(self, "periodic", tuple(bool(p) for p in self.periodic))
-        object.__setattr__(self, "_axes", (np.flatnonzero(self.periodic),
-                                           np.flatnonzero(~np.asarray(self.periodic))))
+        object.__setattr__(
+            self,
+            "_axes",
+            (np.flatnonzero(self.periodic), np.flatnonzero(~np.asarray(self.periodic))),
+        )
 
     @property
     def lengths(self) -> np.ndarray:
@@ -116,7 +128,7 @@ class Box:
         if per.size == 3:
             L = self.lengths
             np.mod(w, L, out=w)
-            w[w >= L] -= np.broadcast_to(L, w.shape)[w >= L]     # mod can round up to L
+            w[w >= L] -= np.broadcast_to(L, w.shape)[w >= L]  # mod can round up to L
         else:
             L = self.lengths[per]
             sub = np.mod(w[:, per], L)
@@ -283,12 +295,21 @@ class MockDEM:
 
     """
 
-    def __init__(self, box: Box, dt: float, *, density: float,
-                 contact: ContactLaw | None = None, gravity: Sequence[float] = (0.0, 0.0, 0.0),
-                 frozen: bool = False,
-                 keep: tuple[Sequence[float], Sequence[float]] | None = None,
-                 skin: float | None = None, seed: int | None = None, time: float = 0.0,
-                 first_id: int = 0) -> None:
+    def __init__(
+        self,
+        box: Box,
+        dt: float,
+        *,
+        density: float,
+        contact: ContactLaw | None = None,
+        gravity: Sequence[float] = (0.0, 0.0, 0.0),
+        frozen: bool = False,
+        keep: tuple[Sequence[float], Sequence[float]] | None = None,
+        skin: float | None = None,
+        seed: int | None = None,
+        time: float = 0.0,
+        first_id: int = 0,
+    ) -> None:
         if not (np.isfinite(dt) and dt > 0):
             raise ValueError(f"dt must be > 0 s, got {dt}")
         if not (np.isfinite(density) and density > 0):
@@ -299,22 +320,23 @@ class MockDEM:
         self.contact = contact or ContactLaw()
         self.gravity = np.asarray(gravity, float).reshape(3)
         self.frozen = bool(frozen)
-        self.keep = None if keep is None else (np.asarray(keep[0], float),
-                                               np.asarray(keep[1], float))
+        self.keep = (
+            None if keep is None else (np.asarray(keep[0], float), np.asarray(keep[1], float))
+        )
         self.skin = skin
         self.rng = np.random.default_rng(seed)
         self.t_start = float(time)
         self.n_steps = 0
         self.first_id = int(first_id)
         self.next_id = self.first_id
-        self.shortfall = 0     # scheduled insertions that found no room
+        self.shortfall = 0  # scheduled insertions that found no room
         self._data = {k: np.zeros((0, *shape), dtype) for k, (shape, dtype) in BUILTIN.items()}
         self._defaults: dict[str, float] = {}
         self._events: list[ParticleBatch] = []
         self._insertions: list[_Insertion] = []
         self._removals: list[_Removal] = []
-        self._pairs: np.ndarray | None = None       # candidate pairs (p, 2)
-        self._moved = np.zeros((0, 3))               # displacement since the list was built
+        self._pairs: np.ndarray | None = None  # candidate pairs (p, 2)
+        self._moved = np.zeros((0, 3))  # displacement since the list was built
         self._frozen_contacts: Contacts | None = None
         self._force_stale = True
 
@@ -338,20 +360,30 @@ class MockDEM:
     v = property(lambda self: self._data["v"], doc="Velocities, m/s, shape (n, 3).")
     radius = property(lambda self: self._data["radius"], doc="Radii, m, shape (n,).")
     mass = property(lambda self: self._data["mass"], doc="Masses, kg, shape (n,).")
-    T = property(lambda self: self._data["T"],
-                 doc="Temperature driving contact conduction (LIGGGHTS Temp), K, shape (n,).")
+    T = property(
+        lambda self: self._data["T"],
+        doc="Temperature driving contact conduction (LIGGGHTS Temp), K, shape (n,).",
+    )
     T_fluid = property(lambda self: self._data["T_fluid"], doc="Fluid temperature, K, (n,).")
-    h_fluid = property(lambda self: self._data["h_fluid"],
-                       doc="Heat-transfer coefficient, W/(m^2 K), shape (n,).")
-    conductivity = property(lambda self: self._data["conductivity"],
-                            doc="Thermal conductivity of each particle, W/(m K), (n,).")
-    Q_contact = property(lambda self: self._data["Q_contact"],
-                         doc="Contact heat flow of the last step, W, + into the particle, (n,).")
-    heat = property(lambda self: self._data["heat"],
-                    doc="Contact heat accumulated since the last reset, J, shape (n,).")
+    h_fluid = property(
+        lambda self: self._data["h_fluid"], doc="Heat-transfer coefficient, W/(m^2 K), shape (n,)."
+    )
+    conductivity = property(
+        lambda self: self._data["conductivity"],
+        doc="Thermal conductivity of each particle, W/(m K), (n,).",
+    )
+    Q_contact = property(
+        lambda self: self._data["Q_contact"],
+        doc="Contact heat flow of the last step, W, + into the particle, (n,).",
+    )
+    heat = property(
+        lambda self: self._data["heat"],
+        doc="Contact heat accumulated since the last reset, J, shape (n,).",
+    )
 
-    def register(self, name: str, default: float = 0.0, dtype: type = float,
-                 shape: tuple[int, ...] = ()) -> None:
+    def register(
+        self, name: str, default: float = 0.0, dtype: type = float, shape: tuple[int, ...] = ()
+    ) -> None:
         """Add a per-particle array (like LIGGGHTS ``fix property/atom``) set to ``default``.
 
         ``shape`` is the trailing shape of each particle's value: ``(k,)`` for ``k``
@@ -374,9 +406,18 @@ class MockDEM:
         return rows
 
     # -- insertion and removal ---------------------------------------------------
-    def insert(self, x: ArrayLike, radius: ArrayLike, *, v: ArrayLike = 0.0, T: ArrayLike = 300.0,
-               conductivity: ArrayLike = 1.0, T_fluid: ArrayLike = 300.0,
-               h_fluid: ArrayLike = 0.0, **extra: ArrayLike) -> np.ndarray:
+    def insert(
+        self,
+        x: ArrayLike,
+        radius: ArrayLike,
+        *,
+        v: ArrayLike = 0.0,
+        T: ArrayLike = 300.0,
+        conductivity: ArrayLike = 1.0,
+        T_fluid: ArrayLike = 300.0,
+        h_fluid: ArrayLike = 0.0,
+        **extra: ArrayLike,
+    ) -> np.ndarray:
         """Insert particles now; returns their new global ids.
 
         Parameters
@@ -394,8 +435,11 @@ class MockDEM:
             Values of registered arrays (others get their default).
 
         """
-        x = np.asarray(x, float).reshape(-1, 3) if np.size(x) == 0 else \
-            np.atleast_2d(np.asarray(x, float))
+        x = (
+            np.asarray(x, float).reshape(-1, 3)
+            if np.size(x) == 0
+            else np.atleast_2d(np.asarray(x, float))
+        )
         k = x.shape[0]
         if x.shape != (k, 3) or not np.isfinite(x).all():
             raise ValueError(f"x must be finite with shape (k, 3), got {x.shape}")
@@ -406,11 +450,18 @@ class MockDEM:
             self.skin = 0.3 * float(r.mean()) if k else None
         new = {
             "id": np.arange(self.next_id, self.next_id + k, dtype=np.int64),
-            "x": self.box.wrap(x), "v": np.broadcast_to(np.asarray(v, float), (k, 3)),
-            "force": np.zeros((k, 3)), "radius": r,
-            "mass": self.density * 4.0 / 3.0 * np.pi * r**3, "T": T,
-            "conductivity": conductivity, "T_fluid": T_fluid, "h_fluid": h_fluid,
-            "Q_contact": 0.0, "heat": 0.0, "t_insert": self.time,
+            "x": self.box.wrap(x),
+            "v": np.broadcast_to(np.asarray(v, float), (k, 3)),
+            "force": np.zeros((k, 3)),
+            "radius": r,
+            "mass": self.density * 4.0 / 3.0 * np.pi * r**3,
+            "T": T,
+            "conductivity": conductivity,
+            "T_fluid": T_fluid,
+            "h_fluid": h_fluid,
+            "Q_contact": 0.0,
+            "heat": 0.0,
+            "t_insert": self.time,
         }
         unknown = set(extra) - set(self._defaults)
         if unknown:
@@ -426,8 +477,9 @@ class MockDEM:
         self._changed()
         rows = np.arange(self.n - k, self.n)
         if k:
-            self._events.append(ParticleBatch("insert", self.time, self.ids[rows].copy(),
-                                              self._snapshot(rows)))
+            self._events.append(
+                ParticleBatch("insert", self.time, self.ids[rows].copy(), self._snapshot(rows))
+            )
         return self.ids[rows].copy()
 
     def remove(self, ids: ArrayLike) -> ParticleBatch:
@@ -445,10 +497,17 @@ class MockDEM:
         self._events.append(batch)
         return batch
 
-    def fill(self, count: int, radius: float | Sequence[float], *,
-             region: tuple[Sequence[float], Sequence[float]] | None = None,
-             velocity: Sequence[float] = (0.0, 0.0, 0.0), speed: float = 0.0,
-             strict: bool = True, **values: ArrayLike) -> np.ndarray:
+    def fill(
+        self,
+        count: int,
+        radius: float | Sequence[float],
+        *,
+        region: tuple[Sequence[float], Sequence[float]] | None = None,
+        velocity: Sequence[float] = (0.0, 0.0, 0.0),
+        speed: float = 0.0,
+        strict: bool = True,
+        **values: ArrayLike,
+    ) -> np.ndarray:
         """Insert ``count`` particles at random free places of ``region`` (default: the box).
 
         ``radius`` is one value or a discrete distribution: values (m) drawn with equal
@@ -465,8 +524,10 @@ class MockDEM:
         sites = self._free_sites(r_max, region, count)
         if sites.shape[0] < count:
             if strict:
-                raise ValueError(f"room for {sites.shape[0]} particles of radius {r_max} m in "
-                                 f"the region, {count} requested: enlarge the box")
+                raise ValueError(
+                    f"room for {sites.shape[0]} particles of radius {r_max} m in "
+                    f"the region, {count} requested: enlarge the box"
+                )
             self.shortfall += count - sites.shape[0]
         k = min(count, sites.shape[0])
         chosen = sites[self.rng.choice(sites.shape[0], k, replace=False)]
@@ -474,15 +535,22 @@ class MockDEM:
         v = np.asarray(velocity, float) + speed * self.rng.standard_normal((k, 3))
         return self.insert(chosen, r, v=v, **values)
 
-    def schedule_insert(self, time: float, count: int, radius: float | Sequence[float], *,
-                        region: tuple[Sequence[float], Sequence[float]] | None = None,
-                        **values: object) -> None:
+    def schedule_insert(
+        self,
+        time: float,
+        count: int,
+        radius: float | Sequence[float],
+        *,
+        region: tuple[Sequence[float], Sequence[float]] | None = None,
+        **values: object,
+    ) -> None:
         """Insert ``count`` particles (see :meth:`fill`) at the first DEM step from ``time`` (s).
 
         Particles that do not fit are counted in :attr:`shortfall`.
         """
-        reg = None if region is None else (np.asarray(region[0], float),
-                                           np.asarray(region[1], float))
+        reg = (
+            None if region is None else (np.asarray(region[0], float), np.asarray(region[1], float))
+        )
         self._insertions.append(_Insertion(float(time), int(count), radius, reg, dict(values)))
 
     def schedule_remove(self, time: float, ids: ArrayLike | None = None, count: int = 0) -> None:
@@ -490,8 +558,9 @@ class MockDEM:
 
         They are removed at the end of the DEM step that reaches ``time``.
         """
-        self._removals.append(_Removal(float(time), None if ids is None else
-                                       np.asarray(ids, np.int64), int(count)))
+        self._removals.append(
+            _Removal(float(time), None if ids is None else np.asarray(ids, np.int64), int(count))
+        )
 
     def pop_events(self) -> list[ParticleBatch]:
         """Insertions and removals since the last call, in the order they happened."""
@@ -575,21 +644,22 @@ class MockDEM:
             self._frozen_contacts = contacts
         return contacts
 
-    def _contact_radius_sq(self, ri: np.ndarray, rj: np.ndarray, d: np.ndarray,
-                           overlap: np.ndarray) -> np.ndarray:
+    def _contact_radius_sq(
+        self, ri: np.ndarray, rj: np.ndarray, d: np.ndarray, overlap: np.ndarray
+    ) -> np.ndarray:
         """Squared contact radius a^2 (m^2) of the conduction area law."""
         if self.contact.area == "hertz":
             return ri * rj / (ri + rj) * overlap
         a2 = -(d - ri - rj) * (d + ri - rj) * (d - ri + rj) * (d + ri + rj) / (4.0 * d * d)
         r_min = np.minimum(ri, rj)
-        inside = d <= np.abs(ri - rj)          # one sphere inside the other
+        inside = d <= np.abs(ri - rj)  # one sphere inside the other
         return np.where(inside, r_min**2, np.clip(a2, 0.0, r_min**2))
 
     def contact_heat(self, contacts: Contacts | None = None) -> np.ndarray:
         """Contact heat flow into each particle, ``sum_j q_ij``, W, shape (n,)."""
         c = self.contacts() if contacts is None else contacts
         T = self.T
-        q = (T[c.j] - T[c.i]) * c.conductance            # into i, out of j
+        q = (T[c.j] - T[c.i]) * c.conductance  # into i, out of j
         out = np.zeros(self.n)
         out += np.bincount(c.i, q, self.n)
         out -= np.bincount(c.j, q, self.n)
@@ -601,16 +671,16 @@ class MockDEM:
         zeta = self.contact.damping_ratio
         m, v, x, r = self.mass, self.v, self.x, self.radius
         m_eff = m[c.i] * m[c.j] / (m[c.i] + m[c.j])
-        v_n = np.einsum("ij,ij->i", v[c.j] - v[c.i], c.normal)       # < 0 approaching
+        v_n = np.einsum("ij,ij->i", v[c.j] - v[c.i], c.normal)  # < 0 approaching
         f_n = np.maximum(k * c.overlap - 2.0 * zeta * np.sqrt(m_eff * k) * v_n, 0.0)
-        w = (f_n[:, None] * c.normal).ravel()                          # on j, minus on i
+        w = (f_n[:, None] * c.normal).ravel()  # on j, minus on i
         xyz = np.arange(3)
         f = np.zeros(3 * n)
         f += np.bincount((3 * c.j[:, None] + xyz).ravel(), w, 3 * n)
         f -= np.bincount((3 * c.i[:, None] + xyz).ravel(), w, 3 * n)
         f = f.reshape(n, 3)
         walls = self.box.wall_axes
-        if walls.size:                                                 # floor and ceiling
+        if walls.size:  # floor and ceiling
             gamma_w = (2.0 * zeta * np.sqrt(m * k))[:, None]
             xw, vw = x[:, walls], v[:, walls]
             lo = np.maximum(r[:, None] - xw, 0.0)
@@ -624,15 +694,17 @@ class MockDEM:
     def _candidates(self) -> np.ndarray:
         """Pairs closer than 2 R_max + skin when the list was built (rebuilt when stale)."""
         skin = self.skin or 0.0
-        if self._pairs is not None and (self.frozen or self.n == 0 or
-                                        np.abs(self._moved).max() * np.sqrt(3) < 0.5 * skin):
+        if self._pairs is not None and (
+            self.frozen or self.n == 0 or np.abs(self._moved).max() * np.sqrt(3) < 0.5 * skin
+        ):
             return self._pairs
         if self.n < 2:
             self._pairs = np.zeros((0, 2), np.intp)
         else:
             tree = cKDTree(self.x, boxsize=self.box.tree_boxsize)
-            self._pairs = tree.query_pairs(2.0 * float(self.radius.max()) + skin,
-                                           output_type="ndarray")
+            self._pairs = tree.query_pairs(
+                2.0 * float(self.radius.max()) + skin, output_type="ndarray"
+            )
         self._moved[:] = 0.0
         return self._pairs
 
@@ -644,15 +716,19 @@ class MockDEM:
     def _snapshot(self, rows: np.ndarray) -> dict[str, np.ndarray]:
         return {name: arr[rows].copy() for name, arr in self._data.items()}
 
-    def _free_sites(self, r_max: float, region: tuple[Sequence[float], Sequence[float]] | None,
-                    count: int) -> np.ndarray:
+    def _free_sites(
+        self, r_max: float, region: tuple[Sequence[float], Sequence[float]] | None, count: int
+    ) -> np.ndarray:
         """Places (m, shape (s, 3)) where spheres of radius r_max fit without touching."""
         L = self.box.lengths
-        lo, hi = (np.zeros(3), L) if region is None else (np.asarray(region[0], float),
-                                                        np.asarray(region[1], float))
+        lo, hi = (
+            (np.zeros(3), L)
+            if region is None
+            else (np.asarray(region[0], float), np.asarray(region[1], float))
+        )
         spacing = 2.04 * r_max
         jitter = 0.5 * (spacing - 2.0 * r_max)
-        full = np.asarray(self.box.periodic) & (lo <= 0) & (hi >= L)   # periodic lattice
+        full = np.asarray(self.box.periodic) & (lo <= 0) & (hi >= L)  # periodic lattice
         axes = []
         for a in range(3):
             if full[a]:
@@ -666,17 +742,18 @@ class MockDEM:
         lattice += self.rng.uniform(-jitter, jitter, lattice.shape)
         inner_lo = np.where(full, 0.0, lo + r_max)
         inner_hi = np.where(full, L, hi - r_max)
-        extra = self.rng.uniform(inner_lo, np.maximum(inner_hi, inner_lo),
-                                 (20 * count, 3))
+        extra = self.rng.uniform(inner_lo, np.maximum(inner_hi, inner_lo), (20 * count, 3))
         sites = self.box.wrap(np.concatenate([lattice, extra]))
         if sites.shape[0] and self.n:
             tree = cKDTree(self.x, boxsize=self.box.tree_boxsize)
-            near = tree.query_ball_point(sites, r_max + float(self.radius.max()),
-                                         return_length=True)
+            near = tree.query_ball_point(
+                sites, r_max + float(self.radius.max()), return_length=True
+            )
             sites = sites[np.asarray(near) == 0]
-        if sites.shape[0] > 1:       # candidates touching an earlier one are dropped
+        if sites.shape[0] > 1:  # candidates touching an earlier one are dropped
             pairs = cKDTree(sites, boxsize=self.box.tree_boxsize).query_pairs(
-                2.0 * r_max, output_type="ndarray")
+                2.0 * r_max, output_type="ndarray"
+            )
             keep = np.ones(sites.shape[0], bool)
             keep[pairs.max(axis=1)] = False
             sites = sites[keep]

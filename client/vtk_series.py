@@ -86,23 +86,32 @@ class VtkSeries:
         for key, value in fields.items():
             a = np.asarray(value)
             if a.shape[:1] != (n,):
-                raise ValueError(f"field {key!r}: expected {n} rows (one per particle), "
-                                 f"got shape {a.shape}")
-            data[key] = np.ascontiguousarray(a, dtype=np.int64 if a.dtype.kind in "iu"
-                                             else np.float64)
+                raise ValueError(
+                    f"field {key!r}: expected {n} rows (one per particle), got shape {a.shape}"
+                )
+            data[key] = np.ascontiguousarray(
+                a, dtype=np.int64 if a.dtype.kind in "iu" else np.float64
+            )
         frame = f"{self.name}_{len(self.frames):05d}.vtu"
-        self._meshio.write_points_cells(self.directory / frame, x,
-                                        [("vertex", np.arange(n).reshape(-1, 1))],
-                                        point_data=data, binary=True)
+        self._meshio.write_points_cells(
+            self.directory / frame,
+            x,
+            [("vertex", np.arange(n).reshape(-1, 1))],
+            point_data=data,
+            binary=True,
+        )
         self.frames.append((float(time), frame))
         self._write_index()
         return self.directory / frame
 
     def _write_index(self) -> None:
-        rows = "\n".join(f'    <DataSet timestep="{t!r}" part="0" file={quoteattr(f)}/>'
-                         for t, f in self.frames)
-        text = ('<?xml version="1.0"?>\n<VTKFile type="Collection" version="0.1">\n'
-                f"  <Collection>\n{rows}\n  </Collection>\n</VTKFile>\n")
+        rows = "\n".join(
+            f'    <DataSet timestep="{t!r}" part="0" file={quoteattr(f)}/>' for t, f in self.frames
+        )
+        text = (
+            '<?xml version="1.0"?>\n<VTKFile type="Collection" version="0.1">\n'
+            f"  <Collection>\n{rows}\n  </Collection>\n</VTKFile>\n"
+        )
         tmp = self.index.with_suffix(".pvd.tmp")
         tmp.write_text(text)
         os.replace(tmp, self.index)

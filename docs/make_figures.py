@@ -19,14 +19,27 @@ HERE = Path(__file__).resolve().parent
 TIMES = (2.0, 5.0, 8.0, 10.0)
 
 
-def crank(xi: np.ndarray, t: float, *, Bi: float, a: float, R: float, T0: float,
-          T_inf: float, terms: int = 200) -> np.ndarray:
+def crank(
+    xi: np.ndarray,
+    t: float,
+    *,
+    Bi: float,
+    a: float,
+    R: float,
+    T0: float,
+    T_inf: float,
+    terms: int = 200,
+) -> np.ndarray:
     """Crank's series for a convectively cooled sphere at radii ``xi = r/R``, K."""
-    beta = np.array([brentq(lambda b: b / np.tan(b) - 1.0 + Bi, (n - 1) * np.pi + 1e-9,
-                            n * np.pi - 1e-9) for n in range(1, terms + 1)])
+    beta = np.array(
+        [
+            brentq(lambda b: b / np.tan(b) - 1.0 + Bi, (n - 1) * np.pi + 1e-9, n * np.pi - 1e-9)
+            for n in range(1, terms + 1)
+        ]
+    )
     C = 4.0 * (np.sin(beta) - beta * np.cos(beta)) / (2.0 * beta - np.sin(2.0 * beta))
     x = np.maximum(np.asarray(xi, float), 1e-12)[:, None]
-    terms_ = C * np.exp(-beta**2 * a * t / R**2) * np.sin(beta * x) / (beta * x)
+    terms_ = C * np.exp(-(beta**2) * a * t / R**2) * np.sin(beta * x) / (beta * x)
     return T_inf + (T0 - T_inf) * terms_.sum(axis=1)
 
 
@@ -58,19 +71,25 @@ def cooled_sphere(out: Path) -> None:
     fine = np.linspace(0.0, 1.0, 200)
     for n, when in enumerate(TIMES):
         colour = f"C{n}"
-        ax.plot(fine, crank(fine, when, Bi=Bi, a=a, R=R, T0=T0, T_inf=T_inf), color=colour,
-                lw=1.2, label=f"t = {when:g} s")
+        ax.plot(
+            fine,
+            crank(fine, when, Bi=Bi, a=a, R=R, T0=T0, T_inf=T_inf),
+            color=colour,
+            lw=1.2,
+            label=f"t = {when:g} s",
+        )
         ax.plot(xi, profiles[when], "o", color=colour, ms=3.5, mfc="none")
     ax.set_xlabel("r / R")
     ax.set_ylabel("T (K)")
-    ax.set_title("Cooled sphere, Bi = 0.5: parscale (circles), Crank's series (lines)",
-                 fontsize=9)
+    ax.set_title("Cooled sphere, Bi = 0.5: parscale (circles), Crank's series (lines)", fontsize=9)
     ax.legend(fontsize=8, frameon=False)
     fig.tight_layout()
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out)
-    err = max(np.max(np.abs(profiles[w] - crank(xi, w, Bi=Bi, a=a, R=R, T0=T0,
-                                                  T_inf=T_inf))) for w in TIMES)
+    err = max(
+        np.max(np.abs(profiles[w] - crank(xi, w, Bi=Bi, a=a, R=R, T0=T0, T_inf=T_inf)))
+        for w in TIMES
+    )
     print(f"wrote {out} (largest node difference to the series: {err:.3g} K)")
 
 

@@ -125,8 +125,11 @@ def _plain(value: Any, path: str, depth: int = 0) -> Any:
         return value
     if isinstance(value, int):
         if not _INT64[0] <= value <= _INT64[1]:
-            raise ParscaleError(ErrorCode.INVALID_VALUE,
-                                f"expected an integer in [-2**63, 2**64), got {value}", path)
+            raise ParscaleError(
+                ErrorCode.INVALID_VALUE,
+                f"expected an integer in [-2**63, 2**64), got {value}",
+                path,
+            )
         return value
     if isinstance(value, list | tuple):
         return [_plain(v, f"{path}[{i}]", depth + 1) for i, v in enumerate(value)]
@@ -134,14 +137,18 @@ def _plain(value: Any, path: str, depth: int = 0) -> Any:
         out = {}
         for k, v in value.items():
             if not isinstance(k, str):
-                raise ParscaleError(ErrorCode.INVALID_VALUE,
-                                    f"expected str keys, got {_type_name(k)} {k!r}",
-                                    path or "params")
+                raise ParscaleError(
+                    ErrorCode.INVALID_VALUE,
+                    f"expected str keys, got {_type_name(k)} {k!r}",
+                    path or "params",
+                )
             out[k] = _plain(v, f"{path}.{k}" if path else k, depth + 1)
         return out
-    raise ParscaleError(ErrorCode.INVALID_VALUE,
-                        f"expected nil, bool, int, float, str, list or map, got "
-                        f"{_type_name(value)}", path)
+    raise ParscaleError(
+        ErrorCode.INVALID_VALUE,
+        f"expected nil, bool, int, float, str, list or map, got {_type_name(value)}",
+        path,
+    )
 
 
 def _wire_array(name: object, value: Any) -> np.ndarray:
@@ -152,15 +159,21 @@ def _wire_array(name: object, value: Any) -> np.ndarray:
         arr = np.asarray(value)
         target = arr.dtype.newbyteorder("<")
     except (TypeError, ValueError) as exc:
-        raise ParscaleError(ErrorCode.SHAPE_MISMATCH, f"expected an array, got {exc}",
-                            name) from None
+        raise ParscaleError(
+            ErrorCode.SHAPE_MISMATCH, f"expected an array, got {exc}", name
+        ) from None
     if target.str not in WIRE_DTYPES:
-        raise ParscaleError(ErrorCode.SHAPE_MISMATCH,
-                            f"expected a dtype in {', '.join(WIRE_DTYPES)}, got "
-                            f"{arr.dtype.str} ({arr.dtype})", name)
+        raise ParscaleError(
+            ErrorCode.SHAPE_MISMATCH,
+            f"expected a dtype in {', '.join(WIRE_DTYPES)}, got {arr.dtype.str} ({arr.dtype})",
+            name,
+        )
     if arr.ndim > MAX_NDIM:
-        raise ParscaleError(ErrorCode.SHAPE_MISMATCH,
-                            f"expected at most {MAX_NDIM} dimensions, got shape {arr.shape}", name)
+        raise ParscaleError(
+            ErrorCode.SHAPE_MISMATCH,
+            f"expected at most {MAX_NDIM} dimensions, got shape {arr.shape}",
+            name,
+        )
     return arr.astype(target, order="C", copy=False)
 
 
@@ -173,7 +186,7 @@ def _read_area(area: Any, offset: int, size: int, name: str) -> np.ndarray:
     """A copy of ``size`` bytes at ``offset`` of a shared area (a memoryview or a file area)."""
     if isinstance(area, memoryview):
         return np.frombuffer(area, np.uint8, size, offset).copy()
-    return area.read(offset, size, name)     # FileArea: ParscaleError if the file shrank
+    return area.read(offset, size, name)  # FileArea: ParscaleError if the file shrank
 
 
 def _write_area(area: Any, offset: int, data: np.ndarray) -> None:
@@ -196,12 +209,18 @@ def _lay_out(wire: dict[str, np.ndarray], area: memoryview | None) -> list[int] 
     return offsets if end <= area.nbytes else None
 
 
-def _encode(header: dict[str, Any], params: Mapping[str, Any],
-            arrays: Mapping[str, Any], area: memoryview | None = None
-            ) -> list[bytes | memoryview]:
+def _encode(
+    header: dict[str, Any],
+    params: Mapping[str, Any],
+    arrays: Mapping[str, Any],
+    area: memoryview | None = None,
+) -> list[bytes | memoryview]:
     if not isinstance(params, Mapping):
-        raise ParscaleError(ErrorCode.INVALID_VALUE,
-                            f"expected a map of parameters, got {_type_name(params)}", "params")
+        raise ParscaleError(
+            ErrorCode.INVALID_VALUE,
+            f"expected a map of parameters, got {_type_name(params)}",
+            "params",
+        )
     if not isinstance(arrays, Mapping):
         raise _malformed(f"expected a map of arrays, got {_type_name(arrays)}", "arrays")
     wire = {name: _wire_array(name, value) for name, value in arrays.items()}
@@ -218,9 +237,11 @@ def _encode(header: dict[str, Any], params: Mapping[str, Any],
     except (TypeError, ValueError, OverflowError) as exc:  # pragma: no cover - _plain guards
         raise ParscaleError(ErrorCode.INVALID_VALUE, f"header does not pack: {exc}") from None
     if len(packed) > MAX_HEADER_BYTES:
-        raise ParscaleError(ErrorCode.TOO_LARGE,
-                            f"expected a header of at most {MAX_HEADER_BYTES} bytes, got "
-                            f"{len(packed)}", "header")
+        raise ParscaleError(
+            ErrorCode.TOO_LARGE,
+            f"expected a header of at most {MAX_HEADER_BYTES} bytes, got {len(packed)}",
+            "header",
+        )
     if offsets is not None:
         return [packed]
     return [packed, *(_frame(a) for a in wire.values())]
@@ -238,8 +259,7 @@ def _check_v(v: object) -> int:
     return v
 
 
-def encode_request(request: Request, area: memoryview | None = None
-                   ) -> list[bytes | memoryview]:
+def encode_request(request: Request, area: memoryview | None = None) -> list[bytes | memoryview]:
     """Encode a request into frames.
 
     Arrays are converted to little-endian, C-contiguous form if needed (else
@@ -269,8 +289,11 @@ def encode_request(request: Request, area: memoryview | None = None
         parameter) or TOO_LARGE (header).
 
     """
-    header = {"v": _check_v(request.v), "op": as_op(request.op).value,
-              "req": _check_req(request.req, 0)}
+    header = {
+        "v": _check_v(request.v),
+        "op": as_op(request.op).value,
+        "req": _check_req(request.req, 0),
+    }
     return _encode(header, request.params, request.arrays, area)
 
 
@@ -298,17 +321,22 @@ def encode_reply(reply: Reply, area: memoryview | None = None) -> list[bytes | m
         raise _malformed(f"expected an operation name, got {_type_name(op)}", "op")
     if not isinstance(reply.ok, bool):
         raise _malformed(f"expected a bool, got {_type_name(reply.ok)}", "ok")
-    header: dict[str, Any] = {"v": _check_v(reply.v), "op": op,
-                              "req": _check_req(reply.req, 0 if reply.ok else -1),
-                              "ok": reply.ok}
+    header: dict[str, Any] = {
+        "v": _check_v(reply.v),
+        "op": op,
+        "req": _check_req(reply.req, 0 if reply.ok else -1),
+        "ok": reply.ok,
+    }
     if reply.ok != (reply.error is None):
-        raise _malformed("expected an error exactly when ok is false, got "
-                         f"ok={reply.ok} and error={reply.error!r}", "error")
+        raise _malformed(
+            "expected an error exactly when ok is false, got "
+            f"ok={reply.ok} and error={reply.error!r}",
+            "error",
+        )
     if reply.error is not None:
         error = reply.error.to_dict()
         if len(error["ids"]) > MAX_ERROR_IDS:
-            error["message"] += (f" (ids cut to the first {MAX_ERROR_IDS} of "
-                                 f"{len(error['ids'])})")
+            error["message"] += f" (ids cut to the first {MAX_ERROR_IDS} of {len(error['ids'])})"
             error["ids"] = error["ids"][:MAX_ERROR_IDS]
         header["error"] = error
     return _encode(header, reply.params, reply.arrays, area)
@@ -327,13 +355,13 @@ def _buffer(frame: object, index: int) -> memoryview:
         view = memoryview(frame)  # type: ignore[arg-type]
         return view if view.ndim == 1 and view.format == "B" else view.cast("B")
     except (TypeError, ValueError) as exc:
-        raise _malformed(f"expected frame {index} to be bytes-like, got "
-                         f"{_type_name(frame)} ({exc})") from None
+        raise _malformed(
+            f"expected frame {index} to be bytes-like, got {_type_name(frame)} ({exc})"
+        ) from None
 
 
 def _frames(frames: object) -> list[object]:
-    if isinstance(frames, bytes | bytearray | memoryview | str) or \
-            not isinstance(frames, Sequence):
+    if isinstance(frames, bytes | bytearray | memoryview | str) or not isinstance(frames, Sequence):
         raise _malformed(f"expected a list of frames, got {_type_name(frames)}")
     if not frames:
         raise _malformed("expected at least a header frame, got 0 frames")
@@ -343,18 +371,24 @@ def _frames(frames: object) -> list[object]:
 def _unpack_header(frame: object) -> dict[str, Any]:
     view = _buffer(frame, 0)
     if view.nbytes > MAX_HEADER_BYTES:
-        raise ParscaleError(ErrorCode.TOO_LARGE,
-                            f"expected a header of at most {MAX_HEADER_BYTES} bytes, got "
-                            f"{view.nbytes}", "header")
+        raise ParscaleError(
+            ErrorCode.TOO_LARGE,
+            f"expected a header of at most {MAX_HEADER_BYTES} bytes, got {view.nbytes}",
+            "header",
+        )
     try:
-        header = msgpack.unpackb(view, raw=False, strict_map_key=True, use_list=True,
-                                 **_UNPACK_LIMITS)
+        header = msgpack.unpackb(
+            view, raw=False, strict_map_key=True, use_list=True, **_UNPACK_LIMITS
+        )
     except Exception as exc:  # noqa: BLE001 - any failure on garbage is MALFORMED
-        raise _malformed(f"expected a msgpack header, got undecodable bytes "
-                         f"({type(exc).__name__}: {exc})", "header") from None
+        raise _malformed(
+            f"expected a msgpack header, got undecodable bytes ({type(exc).__name__}: {exc})",
+            "header",
+        ) from None
     if not isinstance(header, dict):
-        raise _malformed(f"expected the header to be a msgpack map, got {_type_name(header)}",
-                         "header")
+        raise _malformed(
+            f"expected the header to be a msgpack map, got {_type_name(header)}", "header"
+        )
     return header
 
 
@@ -371,8 +405,10 @@ def _check_plain(value: Any, path: str, depth: int = 0) -> None:
                 raise _malformed(f"expected str keys, got {_type_name(k)}", path or "params")
             _check_plain(v, f"{path}.{k}" if path else k, depth + 1)
     elif not (value is None or isinstance(value, bool | int | float | str)):
-        raise _malformed(f"expected nil, bool, int, float, str, list or map, got "
-                         f"{_type_name(value)}", path or "params")
+        raise _malformed(
+            f"expected nil, bool, int, float, str, list or map, got {_type_name(value)}",
+            path or "params",
+        )
 
 
 Spec = tuple[str, np.dtype, tuple[int, ...], int | None]
@@ -381,46 +417,64 @@ Spec = tuple[str, np.dtype, tuple[int, ...], int | None]
 def _array_specs(declared: object) -> list[Spec]:
     """``(name, dtype, shape, offset)`` per declared array; offset None for a frame."""
     if not isinstance(declared, list):
-        raise _malformed(f"expected a list of [name, dtype, shape], got {_type_name(declared)}",
-                         "arrays")
+        raise _malformed(
+            f"expected a list of [name, dtype, shape], got {_type_name(declared)}", "arrays"
+        )
     specs: list[Spec] = []
     seen: set[str] = set()
     for i, entry in enumerate(declared):
         if not isinstance(entry, list) or len(entry) not in (3, 4):
-            raise _malformed(f"expected arrays[{i}] to be [name, dtype, shape] or [name, "
-                             f"dtype, shape, offset], got {entry!r}", "arrays")
+            raise _malformed(
+                f"expected arrays[{i}] to be [name, dtype, shape] or [name, "
+                f"dtype, shape, offset], got {entry!r}",
+                "arrays",
+            )
         name, dtype, shape = entry[:3]
         if not isinstance(name, str) or not name:
-            raise _malformed(f"expected arrays[{i}] to have a non-empty str name, got {name!r}",
-                             "arrays")
+            raise _malformed(
+                f"expected arrays[{i}] to have a non-empty str name, got {name!r}", "arrays"
+            )
         if name in seen:
             raise _malformed(f"expected unique array names, got {name!r} twice", name)
         seen.add(name)
         if not isinstance(dtype, str) or dtype not in WIRE_DTYPES:
-            raise ParscaleError(ErrorCode.SHAPE_MISMATCH,
-                                f"expected a dtype in {', '.join(WIRE_DTYPES)}, got {dtype!r}",
-                                name)
-        if not isinstance(shape, list) or len(shape) > MAX_NDIM or \
-                not all(_is_int(s) and s >= 0 for s in shape):
-            raise ParscaleError(ErrorCode.SHAPE_MISMATCH,
-                                f"expected a shape of at most {MAX_NDIM} non-negative ints, "
-                                f"got {shape!r}", name)
+            raise ParscaleError(
+                ErrorCode.SHAPE_MISMATCH,
+                f"expected a dtype in {', '.join(WIRE_DTYPES)}, got {dtype!r}",
+                name,
+            )
+        if (
+            not isinstance(shape, list)
+            or len(shape) > MAX_NDIM
+            or not all(_is_int(s) and s >= 0 for s in shape)
+        ):
+            raise ParscaleError(
+                ErrorCode.SHAPE_MISMATCH,
+                f"expected a shape of at most {MAX_NDIM} non-negative ints, got {shape!r}",
+                name,
+            )
         if 0 in shape and math.prod(max(s, 1) for s in shape) > MAX_ELEMENTS:
             # (0 bytes pass the byte limit below, but numpy refuses such a shape)
-            raise ParscaleError(ErrorCode.TOO_LARGE,
-                                f"expected a shape whose non-zero dimensions multiply to at "
-                                f"most {MAX_ELEMENTS}, got {shape!r}", name)
+            raise ParscaleError(
+                ErrorCode.TOO_LARGE,
+                f"expected a shape whose non-zero dimensions multiply to at "
+                f"most {MAX_ELEMENTS}, got {shape!r}",
+                name,
+            )
         offset = entry[3] if len(entry) == 4 else None
-        if offset is not None and not (_is_int(offset) and offset >= 0 and
-                                       offset % ALIGN == 0):
-            raise _malformed(f"expected a shared-memory offset that is a non-negative "
-                             f"multiple of {ALIGN}, got {offset!r}", name)
+        if offset is not None and not (_is_int(offset) and offset >= 0 and offset % ALIGN == 0):
+            raise _malformed(
+                f"expected a shared-memory offset that is a non-negative "
+                f"multiple of {ALIGN}, got {offset!r}",
+                name,
+            )
         specs.append((name, np.dtype(dtype), tuple(shape), offset))
     return specs
 
 
-def _arrays(specs: list[Spec], frames: list[object], max_bytes: int,
-            area: memoryview | None) -> dict[str, np.ndarray]:
+def _arrays(
+    specs: list[Spec], frames: list[object], max_bytes: int, area: memoryview | None
+) -> dict[str, np.ndarray]:
     """Check sizes, frame count, frame lengths and area bounds, then wrap or copy each array.
 
     A frame is wrapped (zero-copy); an array in the shared area is copied out, so
@@ -429,30 +483,45 @@ def _arrays(specs: list[Spec], frames: list[object], max_bytes: int,
     sizes = [math.prod(shape) * dtype.itemsize for _, dtype, shape, _ in specs]  # Python ints
     if sum(sizes) > max_bytes:
         largest = specs[sizes.index(max(sizes))][0]
-        raise ParscaleError(ErrorCode.TOO_LARGE,
-                            f"expected at most {max_bytes} bytes of arrays, got {sum(sizes)} "
-                            f"declared (largest: {largest!r})", largest)
+        raise ParscaleError(
+            ErrorCode.TOO_LARGE,
+            f"expected at most {max_bytes} bytes of arrays, got {sum(sizes)} "
+            f"declared (largest: {largest!r})",
+            largest,
+        )
     framed = [s for s in specs if s[3] is None]
     if len(frames) != 1 + len(framed):
-        raise _malformed(f"expected {1 + len(framed)} frames (the header and one per declared "
-                         f"array not in shared memory), got {len(frames)}", "arrays")
+        raise _malformed(
+            f"expected {1 + len(framed)} frames (the header and one per declared "
+            f"array not in shared memory), got {len(frames)}",
+            "arrays",
+        )
     views = iter([_buffer(f, i) for i, f in enumerate(frames[1:], start=1)])
     placed = []
     for (name, dtype, shape, offset), size in zip(specs, sizes, strict=True):
         if offset is None:
             view = next(views)
             if view.nbytes != size:
-                raise ParscaleError(ErrorCode.SHAPE_MISMATCH,
-                                    f"expected {size} bytes (shape {list(shape)} of "
-                                    f"{dtype.str}, {dtype.itemsize} bytes each), got "
-                                    f"{view.nbytes}", name)
+                raise ParscaleError(
+                    ErrorCode.SHAPE_MISMATCH,
+                    f"expected {size} bytes (shape {list(shape)} of "
+                    f"{dtype.str}, {dtype.itemsize} bytes each), got "
+                    f"{view.nbytes}",
+                    name,
+                )
         elif area is None:
-            raise _malformed("expected a frame: no shared-memory segment is attached "
-                             "(attach one first, or declare [name, dtype, shape])", name)
+            raise _malformed(
+                "expected a frame: no shared-memory segment is attached "
+                "(attach one first, or declare [name, dtype, shape])",
+                name,
+            )
         elif offset + size > area.nbytes:
-            raise ParscaleError(ErrorCode.SHAPE_MISMATCH,
-                                f"expected bytes [{offset}, {offset + size}) inside the "
-                                f"shared area of {area.nbytes} bytes", name)
+            raise ParscaleError(
+                ErrorCode.SHAPE_MISMATCH,
+                f"expected bytes [{offset}, {offset + size}) inside the "
+                f"shared area of {area.nbytes} bytes",
+                name,
+            )
         else:
             view = None
         placed.append(view)
@@ -472,8 +541,10 @@ def _envelope(header: dict[str, Any], reply: bool) -> ParscaleError | None:
     keys = _REPLY_KEYS if reply else _REQUEST_KEYS
     for key in header:
         if key not in keys:
-            raise _malformed(f"unknown header key; expected: {', '.join(sorted(keys))}",
-                             key if isinstance(key, str) else repr(key))
+            raise _malformed(
+                f"unknown header key; expected: {', '.join(sorted(keys))}",
+                key if isinstance(key, str) else repr(key),
+            )
     for key in ("op", "req", "ok") if reply else ("op", "req"):
         if key not in header:
             raise _malformed(f"expected header key {key!r}, got none", key)
@@ -493,8 +564,9 @@ def _envelope(header: dict[str, Any], reply: bool) -> ParscaleError | None:
     return _error(header.get("error"))
 
 
-def _decode(frames: object, max_bytes: int, reply: bool,
-            area: memoryview | None = None) -> Request | Reply:
+def _decode(
+    frames: object, max_bytes: int, reply: bool, area: memoryview | None = None
+) -> Request | Reply:
     frame_list = _frames(frames)
     header = _unpack_header(frame_list[0])
     if "v" not in header:
@@ -515,14 +587,17 @@ def _decode(frames: object, max_bytes: int, reply: bool,
     except ParscaleError as exc:
         if v == PROTOCOL_VERSION:
             raise
-        raise ParscaleError(ErrorCode.VERSION_MISMATCH,
-                            f"expected protocol version {PROTOCOL_VERSION}, got {v}, and the "
-                            f"message does not decode as version {PROTOCOL_VERSION}: {exc}",
-                            "v") from None
+        raise ParscaleError(
+            ErrorCode.VERSION_MISMATCH,
+            f"expected protocol version {PROTOCOL_VERSION}, got {v}, and the "
+            f"message does not decode as version {PROTOCOL_VERSION}: {exc}",
+            "v",
+        ) from None
 
 
-def decode_request(frames: Sequence[object], max_bytes: int = DEFAULT_MAX_BYTES,
-                   area: memoryview | None = None) -> Request:
+def decode_request(
+    frames: Sequence[object], max_bytes: int = DEFAULT_MAX_BYTES, area: memoryview | None = None
+) -> Request:
     """Decode a request, checking all framing before any content.
 
     Parameters
@@ -553,8 +628,9 @@ def decode_request(frames: Sequence[object], max_bytes: int = DEFAULT_MAX_BYTES,
     return _decode(frames, max_bytes, reply=False, area=area)  # type: ignore[return-value]
 
 
-def decode_reply(frames: Sequence[object], max_bytes: int = DEFAULT_MAX_BYTES,
-                 area: memoryview | None = None) -> Reply:
+def decode_reply(
+    frames: Sequence[object], max_bytes: int = DEFAULT_MAX_BYTES, area: memoryview | None = None
+) -> Reply:
     """Decode a reply, checking all framing before any content.
 
     Parameters
@@ -585,12 +661,16 @@ def decode_reply(frames: Sequence[object], max_bytes: int = DEFAULT_MAX_BYTES,
 
 def _error(error: object) -> ParscaleError:
     if not isinstance(error, dict):
-        raise _malformed(f"expected an error map in a reply with ok = false, got "
-                         f"{_type_name(error)}", "error")
+        raise _malformed(
+            f"expected an error map in a reply with ok = false, got {_type_name(error)}", "error"
+        )
     missing = _ERROR_KEYS - set(error)
     if missing:
-        raise _malformed(f"expected error keys {', '.join(sorted(_ERROR_KEYS))}, missing "
-                         f"{', '.join(sorted(missing))}", "error")
+        raise _malformed(
+            f"expected error keys {', '.join(sorted(_ERROR_KEYS))}, missing "
+            f"{', '.join(sorted(missing))}",
+            "error",
+        )
     checks = {
         "code": _is_int(error["code"]),
         "name": isinstance(error["name"], str),
@@ -600,8 +680,9 @@ def _error(error: object) -> ParscaleError:
     }
     for key, ok in checks.items():
         if not ok:
-            raise _malformed(f"expected a well-typed error.{key}, got {error[key]!r}",
-                             f"error.{key}")
+            raise _malformed(
+                f"expected a well-typed error.{key}, got {error[key]!r}", f"error.{key}"
+            )
     return ParscaleError.from_dict(error)
 
 
@@ -617,5 +698,7 @@ def peek_header(frames: object) -> tuple[str, int]:
         return "", -1
     op = header.get("op")
     req = header.get("req")
-    return (op if isinstance(op, str) else "",
-            req if _is_int(req) and 0 <= req <= _INT64[1] else -1)
+    return (
+        op if isinstance(op, str) else "",
+        req if _is_int(req) and 0 <= req <= _INT64[1] else -1,
+    )

@@ -55,9 +55,11 @@ def as_op(op: Op | str) -> Op:
         return Op(op)
     except ValueError:
         known = [o.value for o in Op]
-        raise ParscaleError(ErrorCode.UNKNOWN_OPERATION,
-                            f"expected one of {', '.join(known)}, got {op!r}"
-                            f"{_suggest(str(op), known)}", "op") from None
+        raise ParscaleError(
+            ErrorCode.UNKNOWN_OPERATION,
+            f"expected one of {', '.join(known)}, got {op!r}{_suggest(str(op), known)}",
+            "op",
+        ) from None
 
 
 # ---------------------------------------------------------------------------
@@ -128,15 +130,21 @@ class Reply:
     v: int = PROTOCOL_VERSION
 
     def __post_init__(self) -> None:
-        if isinstance(self.op, str) and not isinstance(self.op, Op) and \
-                self.op in Op._value2member_map_:
+        if (
+            isinstance(self.op, str)
+            and not isinstance(self.op, Op)
+            and self.op in Op._value2member_map_
+        ):
             self.op = Op(self.op)
 
     def raise_for_error(self) -> Reply:
         """Raise :attr:`error` if the reply is not ok; return the reply otherwise."""
         if not self.ok:
-            raise self.error if self.error is not None else ParscaleError(
-                ErrorCode.INTERNAL, "reply has ok = false but no error")
+            raise (
+                self.error
+                if self.error is not None
+                else ParscaleError(ErrorCode.INTERNAL, "reply has ok = false but no error")
+            )
         return self
 
 
@@ -168,9 +176,11 @@ def check_version(version: object, field: str = "v") -> None:
 
     """
     if isinstance(version, bool) or not isinstance(version, int) or version != PROTOCOL_VERSION:
-        raise ParscaleError(ErrorCode.VERSION_MISMATCH,
-                            f"expected protocol version {PROTOCOL_VERSION}, got {version!r}",
-                            field)
+        raise ParscaleError(
+            ErrorCode.VERSION_MISMATCH,
+            f"expected protocol version {PROTOCOL_VERSION}, got {version!r}",
+            field,
+        )
 
 
 # ---------------------------------------------------------------------------
@@ -229,28 +239,37 @@ class Param:
             Kind.FLOAT: lambda: isinstance(value, int | float) and not isinstance(value, bool),
             Kind.BOOL: lambda: isinstance(value, bool),
             Kind.STR: lambda: isinstance(value, str),
-            Kind.STR_LIST: lambda: isinstance(value, list | tuple)
-            and all(isinstance(v, str) for v in value),
+            Kind.STR_LIST: lambda: (
+                isinstance(value, list | tuple) and all(isinstance(v, str) for v in value)
+            ),
             Kind.MAP: lambda: isinstance(value, Mapping),
         }[self.kind]()
         if not ok:
-            raise ParscaleError(ErrorCode.INVALID_VALUE,
-                                f"expected {self.kind.value}, got {_type_name(value)} {value!r}",
-                                self.name)
+            raise ParscaleError(
+                ErrorCode.INVALID_VALUE,
+                f"expected {self.kind.value}, got {_type_name(value)} {value!r}",
+                self.name,
+            )
         if self.kind is Kind.FLOAT and not math.isfinite(value):
-            raise ParscaleError(ErrorCode.INVALID_VALUE,
-                                f"expected a finite number, got {value!r}", self.name)
+            raise ParscaleError(
+                ErrorCode.INVALID_VALUE, f"expected a finite number, got {value!r}", self.name
+            )
         if self.choices is not None:
             for item in value:
                 if item not in self.choices:
-                    raise ParscaleError(ErrorCode.UNKNOWN_FIELD,
-                                        f"expected names from {', '.join(self.choices)}, "
-                                        f"got {item!r}{_suggest(item, self.choices)}", self.name)
+                    raise ParscaleError(
+                        ErrorCode.UNKNOWN_FIELD,
+                        f"expected names from {', '.join(self.choices)}, "
+                        f"got {item!r}{_suggest(item, self.choices)}",
+                        self.name,
+                    )
             if len(set(value)) != len(value):
                 repeated = sorted({v for v in value if list(value).count(v) > 1})
-                raise ParscaleError(ErrorCode.INVALID_VALUE,
-                                    f"expected each name once, got {', '.join(repeated)} repeated",
-                                    self.name)
+                raise ParscaleError(
+                    ErrorCode.INVALID_VALUE,
+                    f"expected each name once, got {', '.join(repeated)} repeated",
+                    self.name,
+                )
 
 
 @dataclass(frozen=True)
@@ -287,28 +306,45 @@ class Array:
     def check(self, value: Any) -> None:
         """Raise SHAPE_MISMATCH naming this array if ``value`` has the wrong dtype or ndim."""
         if not isinstance(value, np.ndarray):
-            raise ParscaleError(ErrorCode.SHAPE_MISMATCH,
-                                f"expected an ndarray, got {_type_name(value)}", self.name)
+            raise ParscaleError(
+                ErrorCode.SHAPE_MISMATCH, f"expected an ndarray, got {_type_name(value)}", self.name
+            )
         if value.dtype.str != self.dtype:
-            raise ParscaleError(ErrorCode.SHAPE_MISMATCH,
-                                f"expected dtype {self.dtype} ({np.dtype(self.dtype)}), got "
-                                f"{value.dtype.str} ({value.dtype})", self.name)
+            raise ParscaleError(
+                ErrorCode.SHAPE_MISMATCH,
+                f"expected dtype {self.dtype} ({np.dtype(self.dtype)}), got "
+                f"{value.dtype.str} ({value.dtype})",
+                self.name,
+            )
         if value.ndim not in self.ndims:
-            raise ParscaleError(ErrorCode.SHAPE_MISMATCH,
-                                f"expected shape {self.shape}, got {value.shape}", self.name)
+            raise ParscaleError(
+                ErrorCode.SHAPE_MISMATCH,
+                f"expected shape {self.shape}, got {value.shape}",
+                self.name,
+            )
 
 
 def field_array(f: Field, required: bool = False) -> Array:
     """Return the wire :class:`Array` of a per-particle field (float64; shape by its rule)."""
-    shape = {"n": ((1,), "(n,)"), "n,M": ((2,), "(n,M)"), "n,G": ((1, 2), "(n,G) or (n,)"),
-             "n,S": ((2,), "(n,S)"), "n,K": ((2,), "(n,K)"),
-             "n,M,K": ((3,), "(n,M,K)")}[f.shape]
+    shape = {
+        "n": ((1,), "(n,)"),
+        "n,M": ((2,), "(n,M)"),
+        "n,G": ((1, 2), "(n,G) or (n,)"),
+        "n,S": ((2,), "(n,S)"),
+        "n,K": ((2,), "(n,K)"),
+        "n,M,K": ((3,), "(n,M,K)"),
+    }[f.shape]
     return Array(f.name, "<f8", shape[0], shape[1], required, f.unit, f.doc)
 
 
 IDS = Array("ids", "<i8", (1,), "(n,)", doc="global particle ids, unique within the message")
-FAILED_IDS = Array("failed_ids", "<i8", (1,), "(k,)",
-                   doc="ids whose step failed; they kept their start state and time")
+FAILED_IDS = Array(
+    "failed_ids",
+    "<i8",
+    (1,),
+    "(k,)",
+    doc="ids whose step failed; they kept their start state and time",
+)
 N_REPLY = Param("n", Kind.INT, doc="number of particles affected")
 _BOUNDARY_ARRAYS = tuple(field_array(f) for f in BOUNDARY_FIELDS.values())
 _OUTPUT_ARRAYS = tuple(field_array(f) for f in OUTPUT_FIELDS.values())
@@ -357,81 +393,167 @@ def _ops(*specs: OpSpec) -> dict[Op, OpSpec]:
 
 #: The op table: one entry per :class:`Op`.
 OPS: dict[Op, OpSpec] = _ops(
-    OpSpec(Op.HELLO, "Check the protocol version and learn the scene; send first.",
-           params=(Param("protocol", Kind.INT, doc="protocol version the client speaks"),
-                   Param("client", Kind.STR, False, doc="free-form client name, for logs")),
-           reply_params=(Param("server", Kind.STR, doc='always "parscale"'),
-                         Param("protocol", Kind.INT, doc="protocol version the server speaks"),
-                         Param("scene", Kind.MAP, doc="the scene the server runs"),
-                         Param("shared_memory", Kind.BOOL, False,
-                               doc="whether the server accepts `attach` (2.5)"))),
-    OpSpec(Op.ADD, "Add new particles.",
-           params=(Param("time", Kind.FLOAT, False, "s",
-                         "start time of every new particle (default 0)"),),
-           arrays=(IDS,
-                   Array("radius", "<f8", (1,), "(n,)", unit="m", doc="radius, 1e-9 .. 1e3"),
-                   Array("T_initial", "<f8", (1, 2), "(n,) or (n,M)", unit="K",
-                         doc="uniform initial temperature, or a full profile (centre first)"),
-                   Array("c_initial", "<f8", (2, 3), "(n,K) or (n,M,K)", False, "kmol/m^3",
-                         doc="scenes with species: uniform initial concentrations, or full "
-                         "profiles (default: the scene's initial values)")),
-           reply_params=(N_REPLY,)),
-    OpSpec(Op.REMOVE, "Remove particles (all ids must be held).",
-           arrays=(IDS,), reply_params=(N_REPLY,)),
-    OpSpec(Op.STEP, "Push boundary values, advance by dt from t, return the requested outputs.",
-           params=(Param("t", Kind.FLOAT, unit="s",
-                         doc="time the client believes its particles are at"),
-                   Param("dt", Kind.FLOAT, unit="s", doc="coupling step, > 0"),
-                   Param("outputs", Kind.STR_LIST, doc="output fields to return",
-                         choices=_OUTPUT_NAMES)),
-           arrays=(IDS, *_BOUNDARY_ARRAYS),
-           reply_params=(Param("methods", Kind.MAP, doc="particles advanced per method"),
-                         Param("solve_time", Kind.FLOAT, unit="s",
-                               doc="server wall time spent integrating before the reply "
-                                   "(see 6. Semantics: the reply comes first)")),
-           reply_arrays=(*_OUTPUT_ARRAYS, FAILED_IDS)),
-    OpSpec(Op.GET, "Return output fields of held particles without stepping.",
-           params=(Param("fields", Kind.STR_LIST, doc="output fields to return",
-                         choices=_OUTPUT_NAMES),),
-           arrays=(IDS,), reply_arrays=_OUTPUT_ARRAYS),
-    OpSpec(Op.SET, "Set held boundary values now (T_reset resets the profile at once).",
-           arrays=(IDS, *_BOUNDARY_ARRAYS), reply_params=(N_REPLY,)),
-    OpSpec(Op.CHECKPOINT, "Write the whole particle state to a checkpoint file now, atomically.",
-           params=(Param("name", Kind.STR, False,
-                         doc="a plain file name (*.npz, no '/', no '..') in the directory "
-                         "of the server's --checkpoint file; default: that file"),),
-           reply_params=(Param("path", Kind.STR, doc="absolute path of the file written"),
-                         Param("particles", Kind.INT, doc="particles written"),
-                         Param("bytes", Kind.INT, doc="size of the file in bytes"),
-                         Param("seconds", Kind.FLOAT, unit="s",
-                               doc="server wall time spent writing"))),
-    OpSpec(Op.STATS, "Counters: particles held, steps, integrator work.",
-           reply_params=(Param("particles", Kind.INT, doc="particles held"),
-                         Param("steps", Kind.INT, doc="step requests served"),
-                         Param("methods", Kind.MAP, doc="particle steps per method"),
-                         Param("accuracy", Kind.MAP, False,
-                               doc="with `solver.accuracy` under `auto`: `target` (K), "
-                               "`bound_max` and `bound_mean` (K, the error bound of the "
-                               "particles' skipping and lumping so far), `cheap` (particles "
-                               "skipped or lumped in their last step); in a scene with "
-                               "species and `solver.accuracy_concentration`: `target` (K, "
-                               "with a heat equation), `target_concentration` (kmol/m^3), "
-                               "`used_max` and `used_mean` (the fraction of the targets the "
-                               "particles' skipping has used: a bound on the local errors "
-                               "it left, each run of skipped steps' when it ended), "
-                               "`skipping` (particles skipped in their last step)"))),
+    OpSpec(
+        Op.HELLO,
+        "Check the protocol version and learn the scene; send first.",
+        params=(
+            Param("protocol", Kind.INT, doc="protocol version the client speaks"),
+            Param("client", Kind.STR, False, doc="free-form client name, for logs"),
+        ),
+        reply_params=(
+            Param("server", Kind.STR, doc='always "parscale"'),
+            Param("protocol", Kind.INT, doc="protocol version the server speaks"),
+            Param("scene", Kind.MAP, doc="the scene the server runs"),
+            Param(
+                "shared_memory", Kind.BOOL, False, doc="whether the server accepts `attach` (2.5)"
+            ),
+        ),
+    ),
+    OpSpec(
+        Op.ADD,
+        "Add new particles.",
+        params=(
+            Param("time", Kind.FLOAT, False, "s", "start time of every new particle (default 0)"),
+        ),
+        arrays=(
+            IDS,
+            Array("radius", "<f8", (1,), "(n,)", unit="m", doc="radius, 1e-9 .. 1e3"),
+            Array(
+                "T_initial",
+                "<f8",
+                (1, 2),
+                "(n,) or (n,M)",
+                unit="K",
+                doc="uniform initial temperature, or a full profile (centre first)",
+            ),
+            Array(
+                "c_initial",
+                "<f8",
+                (2, 3),
+                "(n,K) or (n,M,K)",
+                False,
+                "kmol/m^3",
+                doc="scenes with species: uniform initial concentrations, or full "
+                "profiles (default: the scene's initial values)",
+            ),
+        ),
+        reply_params=(N_REPLY,),
+    ),
+    OpSpec(
+        Op.REMOVE,
+        "Remove particles (all ids must be held).",
+        arrays=(IDS,),
+        reply_params=(N_REPLY,),
+    ),
+    OpSpec(
+        Op.STEP,
+        "Push boundary values, advance by dt from t, return the requested outputs.",
+        params=(
+            Param("t", Kind.FLOAT, unit="s", doc="time the client believes its particles are at"),
+            Param("dt", Kind.FLOAT, unit="s", doc="coupling step, > 0"),
+            Param("outputs", Kind.STR_LIST, doc="output fields to return", choices=_OUTPUT_NAMES),
+        ),
+        arrays=(IDS, *_BOUNDARY_ARRAYS),
+        reply_params=(
+            Param("methods", Kind.MAP, doc="particles advanced per method"),
+            Param(
+                "solve_time",
+                Kind.FLOAT,
+                unit="s",
+                doc="server wall time spent integrating before the reply "
+                "(see 6. Semantics: the reply comes first)",
+            ),
+        ),
+        reply_arrays=(*_OUTPUT_ARRAYS, FAILED_IDS),
+    ),
+    OpSpec(
+        Op.GET,
+        "Return output fields of held particles without stepping.",
+        params=(
+            Param("fields", Kind.STR_LIST, doc="output fields to return", choices=_OUTPUT_NAMES),
+        ),
+        arrays=(IDS,),
+        reply_arrays=_OUTPUT_ARRAYS,
+    ),
+    OpSpec(
+        Op.SET,
+        "Set held boundary values now (T_reset resets the profile at once).",
+        arrays=(IDS, *_BOUNDARY_ARRAYS),
+        reply_params=(N_REPLY,),
+    ),
+    OpSpec(
+        Op.CHECKPOINT,
+        "Write the whole particle state to a checkpoint file now, atomically.",
+        params=(
+            Param(
+                "name",
+                Kind.STR,
+                False,
+                doc="a plain file name (*.npz, no '/', no '..') in the directory "
+                "of the server's --checkpoint file; default: that file",
+            ),
+        ),
+        reply_params=(
+            Param("path", Kind.STR, doc="absolute path of the file written"),
+            Param("particles", Kind.INT, doc="particles written"),
+            Param("bytes", Kind.INT, doc="size of the file in bytes"),
+            Param("seconds", Kind.FLOAT, unit="s", doc="server wall time spent writing"),
+        ),
+    ),
+    OpSpec(
+        Op.STATS,
+        "Counters: particles held, steps, integrator work.",
+        reply_params=(
+            Param("particles", Kind.INT, doc="particles held"),
+            Param("steps", Kind.INT, doc="step requests served"),
+            Param("methods", Kind.MAP, doc="particle steps per method"),
+            Param(
+                "accuracy",
+                Kind.MAP,
+                False,
+                doc="with `solver.accuracy` under `auto`: `target` (K), "
+                "`bound_max` and `bound_mean` (K, the error bound of the "
+                "particles' skipping and lumping so far), `cheap` (particles "
+                "skipped or lumped in their last step); in a scene with "
+                "species and `solver.accuracy_concentration`: `target` (K, "
+                "with a heat equation), `target_concentration` (kmol/m^3), "
+                "`used_max` and `used_mean` (the fraction of the targets the "
+                "particles' skipping has used: a bound on the local errors "
+                "it left, each run of skipped steps' when it ended), "
+                "`skipping` (particles skipped in their last step)",
+            ),
+        ),
+    ),
     OpSpec(Op.PING, "Liveness check; changes nothing."),
     OpSpec(Op.SHUTDOWN, "Ask the server to stop after replying."),
-    OpSpec(Op.ATTACH, "Share a memory segment with the server (same machine, same user): "
-           "arrays declared with an offset then travel through it (2.5).",
-           params=(Param("path", Kind.STR, doc="the segment file, /dev/shm/parscale-<32 hex "
-                         "digits>, created by the client"),
-                   Param("request_bytes", Kind.INT, unit="B",
-                         doc="size of the request area (the file's first bytes)"),
-                   Param("reply_bytes", Kind.INT, unit="B",
-                         doc="size of the reply area (the rest of the file)")),
-           reply_params=(Param("request_bytes", Kind.INT, unit="B", doc="as requested"),
-                         Param("reply_bytes", Kind.INT, unit="B", doc="as requested"))),
+    OpSpec(
+        Op.ATTACH,
+        "Share a memory segment with the server (same machine, same user): "
+        "arrays declared with an offset then travel through it (2.5).",
+        params=(
+            Param(
+                "path",
+                Kind.STR,
+                doc="the segment file, /dev/shm/parscale-<32 hex digits>, created by the client",
+            ),
+            Param(
+                "request_bytes",
+                Kind.INT,
+                unit="B",
+                doc="size of the request area (the file's first bytes)",
+            ),
+            Param(
+                "reply_bytes",
+                Kind.INT,
+                unit="B",
+                doc="size of the reply area (the rest of the file)",
+            ),
+        ),
+        reply_params=(
+            Param("request_bytes", Kind.INT, unit="B", doc="as requested"),
+            Param("reply_bytes", Kind.INT, unit="B", doc="as requested"),
+        ),
+    ),
     OpSpec(Op.DETACH, "Stop sharing memory: the server unmaps this client's segment."),
 )
 
@@ -441,19 +563,25 @@ def _suggest(name: str, known: Any) -> str:
     return f" (did you mean {' or '.join(repr(c) for c in close)}?)" if close else ""
 
 
-def _check_names(op: Op, what: str, given: Mapping[str, Any],
-                 declared: tuple[Param, ...] | tuple[Array, ...]) -> None:
+def _check_names(
+    op: Op, what: str, given: Mapping[str, Any], declared: tuple[Param, ...] | tuple[Array, ...]
+) -> None:
     known = [d.name for d in declared]
     for name in given:
         if name not in known:
             expected = ", ".join(known) if known else "none"
-            raise ParscaleError(ErrorCode.UNKNOWN_FIELD,
-                                f"unknown {what} of {op.value!r}{_suggest(name, known)}; "
-                                f"expected: {expected}", name)
+            raise ParscaleError(
+                ErrorCode.UNKNOWN_FIELD,
+                f"unknown {what} of {op.value!r}{_suggest(name, known)}; expected: {expected}",
+                name,
+            )
     for d in declared:
         if d.required and d.name not in given:
-            raise ParscaleError(ErrorCode.MISSING_FIELD,
-                                f"{op.value!r} requires {what} {d.name!r}, got none", d.name)
+            raise ParscaleError(
+                ErrorCode.MISSING_FIELD,
+                f"{op.value!r} requires {what} {d.name!r}, got none",
+                d.name,
+            )
 
 
 def validate_request(request: Request) -> OpSpec:

@@ -44,8 +44,7 @@ def segment_name_ok(path: str) -> bool:
     if SEGMENT_DIR is None or not isinstance(path, str) or "\0" in path:
         return False
     p = Path(path)
-    return p.is_absolute() and p.parent == SEGMENT_DIR and \
-        NAME_PATTERN.match(p.name) is not None
+    return p.is_absolute() and p.parent == SEGMENT_DIR and NAME_PATTERN.match(p.name) is not None
 
 
 class Segment:
@@ -60,15 +59,14 @@ class Segment:
 
     """
 
-    def __init__(self, mapping: mmap.mmap, path: str, request_bytes: int,
-                 reply_bytes: int) -> None:
+    def __init__(self, mapping: mmap.mmap, path: str, request_bytes: int, reply_bytes: int) -> None:
         self._mapping: mmap.mmap | None = mapping
         self.path = path
         self.request_bytes = request_bytes
         self.reply_bytes = reply_bytes
         view = self._view = memoryview(mapping)
         self.request_area = view[:request_bytes]
-        self.reply_area = view[request_bytes:request_bytes + reply_bytes]
+        self.reply_area = view[request_bytes : request_bytes + reply_bytes]
 
     @property
     def bytes(self) -> int:
@@ -92,7 +90,7 @@ class Segment:
         fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_EXCL | os.O_CLOEXEC, 0o600)
         try:
             os.ftruncate(fd, size)
-            os.posix_fallocate(fd, 0, size)   # the pages exist now: no SIGBUS when tmpfs is full
+            os.posix_fallocate(fd, 0, size)  # the pages exist now: no SIGBUS when tmpfs is full
             mapping = mmap.mmap(fd, size)
         except BaseException:
             os.close(fd)
@@ -102,8 +100,9 @@ class Segment:
         return cls(mapping, path, request_bytes, reply_bytes)
 
     @classmethod
-    def open(cls, path: object, request_bytes: object, reply_bytes: object,
-             max_bytes: int) -> Segment:
+    def open(
+        cls, path: object, request_bytes: object, reply_bytes: object, max_bytes: int
+    ) -> Segment:
         """Map a client's segment file, checking everything first (see :meth:`open_file`).
 
         A mapping faults (SIGBUS) if the client later shrinks the file: the server uses
@@ -120,17 +119,21 @@ class Segment:
             try:
                 mapping = mmap.mmap(fd, size)
             except OSError as exc:
-                raise ParscaleError(ErrorCode.INVALID_VALUE, f"cannot map the segment {path!r} "
-                                    f"({exc.strerror})", "path") from None
+                raise ParscaleError(
+                    ErrorCode.INVALID_VALUE,
+                    f"cannot map the segment {path!r} ({exc.strerror})",
+                    "path",
+                ) from None
         finally:
             os.close(fd)
         segment = cls(mapping, path, request_bytes, reply_bytes)
-        segment.unlink()            # mapped by both now: no name left if the client dies
+        segment.unlink()  # mapped by both now: no name left if the client dies
         return segment
 
     @staticmethod
-    def open_file(path: object, request_bytes: object, reply_bytes: object,
-                  max_bytes: int) -> FileSegment:
+    def open_file(
+        path: object, request_bytes: object, reply_bytes: object, max_bytes: int
+    ) -> FileSegment:
         """Open a client's segment file for the server, checking everything first.
 
         The server keeps the descriptor and reads and writes the areas through it
@@ -156,7 +159,7 @@ class Segment:
         """
         fd, path, _ = _open_checked(path, request_bytes, reply_bytes, max_bytes)
         segment = FileSegment(fd, path, request_bytes, reply_bytes)
-        segment.unlink()            # held by both now: no name left if the client dies
+        segment.unlink()  # held by both now: no name left if the client dies
         return segment
 
     def unlink(self) -> None:
@@ -179,42 +182,63 @@ class Segment:
             self._mapping = None
 
 
-def _open_checked(path: object, request_bytes: object, reply_bytes: object,
-                  max_bytes: int) -> tuple[int, str, int]:
+def _open_checked(
+    path: object, request_bytes: object, reply_bytes: object, max_bytes: int
+) -> tuple[int, str, int]:
     """Open and check a client's segment file: (descriptor, path, size); every page allocated."""
     for name, value in (("request_bytes", request_bytes), ("reply_bytes", reply_bytes)):
-        if not isinstance(value, int) or isinstance(value, bool) or \
-                not ALIGN <= value <= max_bytes:
-            raise ParscaleError(ErrorCode.INVALID_VALUE, f"expected an int in [{ALIGN}, "
-                                f"{max_bytes}] bytes, got {value!r}", name)
+        if not isinstance(value, int) or isinstance(value, bool) or not ALIGN <= value <= max_bytes:
+            raise ParscaleError(
+                ErrorCode.INVALID_VALUE,
+                f"expected an int in [{ALIGN}, {max_bytes}] bytes, got {value!r}",
+                name,
+            )
     if SEGMENT_DIR is None:
-        raise ParscaleError(ErrorCode.INVALID_VALUE, "this server has no shared-memory "
-                            "directory (/dev/shm): send arrays as frames", "path")
+        raise ParscaleError(
+            ErrorCode.INVALID_VALUE,
+            "this server has no shared-memory directory (/dev/shm): send arrays as frames",
+            "path",
+        )
     if not segment_name_ok(path):
-        raise ParscaleError(ErrorCode.INVALID_VALUE, f"expected a path "
-                            f"{SEGMENT_DIR}/parscale-<32 hex digits>, got {path!r}", "path")
+        raise ParscaleError(
+            ErrorCode.INVALID_VALUE,
+            f"expected a path {SEGMENT_DIR}/parscale-<32 hex digits>, got {path!r}",
+            "path",
+        )
     try:
         fd = os.open(path, os.O_RDWR | os.O_NOFOLLOW | os.O_CLOEXEC)
     except OSError as exc:
-        raise ParscaleError(ErrorCode.INVALID_VALUE, f"cannot open the segment {path!r} "
-                            f"({exc.strerror}); is the client on another machine or "
-                            "in another container? Send arrays as frames", "path") from None
+        raise ParscaleError(
+            ErrorCode.INVALID_VALUE,
+            f"cannot open the segment {path!r} "
+            f"({exc.strerror}); is the client on another machine or "
+            "in another container? Send arrays as frames",
+            "path",
+        ) from None
     try:
         info = os.fstat(fd)
         size = request_bytes + reply_bytes
-        problem = ("not a regular file" if not stat.S_ISREG(info.st_mode) else
-                   f"owned by uid {info.st_uid}, not this server's {os.geteuid()}"
-                   if info.st_uid != os.geteuid() else
-                   f"{info.st_size} bytes, not request_bytes + reply_bytes = {size}"
-                   if info.st_size != size else None)
+        problem = (
+            "not a regular file"
+            if not stat.S_ISREG(info.st_mode)
+            else f"owned by uid {info.st_uid}, not this server's {os.geteuid()}"
+            if info.st_uid != os.geteuid()
+            else f"{info.st_size} bytes, not request_bytes + reply_bytes = {size}"
+            if info.st_size != size
+            else None
+        )
         if problem is not None:
-            raise ParscaleError(ErrorCode.INVALID_VALUE,
-                                f"the segment {path!r} is {problem}", "path")
-        try:   # every page allocated now: a full /dev/shm is refused here, not later
+            raise ParscaleError(
+                ErrorCode.INVALID_VALUE, f"the segment {path!r} is {problem}", "path"
+            )
+        try:  # every page allocated now: a full /dev/shm is refused here, not later
             os.posix_fallocate(fd, 0, size)
         except OSError as exc:
-            raise ParscaleError(ErrorCode.INVALID_VALUE, f"cannot allocate the segment "
-                                f"{path!r} ({exc.strerror})", "path") from None
+            raise ParscaleError(
+                ErrorCode.INVALID_VALUE,
+                f"cannot allocate the segment {path!r} ({exc.strerror})",
+                "path",
+            ) from None
     except BaseException:
         os.close(fd)
         raise
@@ -247,20 +271,27 @@ class FileArea:
         out = np.empty(size, np.uint8)
         got = self._owner.io(os.preadv, [out], self._start + offset, name) if size else 0
         if got != size:
-            raise ParscaleError(ErrorCode.INVALID_VALUE, f"expected {size} bytes at offset "
-                                f"{offset} of the shared segment, read {got}: the client "
-                                "shrank or replaced its segment file (attach a new one, or "
-                                "send frames)", name)
+            raise ParscaleError(
+                ErrorCode.INVALID_VALUE,
+                f"expected {size} bytes at offset "
+                f"{offset} of the shared segment, read {got}: the client "
+                "shrank or replaced its segment file (attach a new one, or "
+                "send frames)",
+                name,
+            )
         return out
 
     def write(self, offset: int, data: np.ndarray) -> None:
         """Write the bytes of ``data`` (uint8, contiguous) at ``offset``."""
         done = 0
-        while done < data.nbytes:    # a short write (a full /dev/shm): an error, no fault
+        while done < data.nbytes:  # a short write (a full /dev/shm): an error, no fault
             n = self._owner.io(os.pwritev, [data[done:]], self._start + offset + done, "path")
             if n <= 0:
-                raise ParscaleError(ErrorCode.INVALID_VALUE, "the shared segment cannot be "
-                                    "written (no space)", "path")
+                raise ParscaleError(
+                    ErrorCode.INVALID_VALUE,
+                    "the shared segment cannot be written (no space)",
+                    "path",
+                )
             done += n
 
 
@@ -296,8 +327,11 @@ class FileSegment:
         try:
             return call(self._fd, buffers, position)
         except OSError as exc:
-            raise ParscaleError(ErrorCode.INVALID_VALUE, f"the shared segment cannot be "
-                                f"accessed ({exc.strerror})", name) from None
+            raise ParscaleError(
+                ErrorCode.INVALID_VALUE,
+                f"the shared segment cannot be accessed ({exc.strerror})",
+                name,
+            ) from None
 
     def unlink(self) -> None:
         """Remove the file's name; the descriptor keeps the memory (idempotent)."""

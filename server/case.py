@@ -125,8 +125,9 @@ class Case:
     def boundary_at(self, t: float) -> dict[str, np.ndarray | float]:
         """Boundary values for the step starting at ``t`` (tables at the step middle)."""
         mid = t + 0.5 * self.dt
-        return {k: (v(mid) if isinstance(v, BoundaryTable) else v)
-                for k, v in self.boundary.items()}
+        return {
+            k: (v(mid) if isinstance(v, BoundaryTable) else v) for k, v in self.boundary.items()
+        }
 
 
 def _per_particle(table: Table, name: str, n: int, *, minimum: float) -> np.ndarray:
@@ -135,8 +136,12 @@ def _per_particle(table: Table, name: str, n: int, *, minimum: float) -> np.ndar
     if isinstance(value, list):
         if len(value) != n:
             raise config_error(key, f"expected {n} values (one per particle), got {len(value)}")
-        return np.array([check_number(f"{key}[{i}]", v, minimum=minimum, exclusive=True)
-                         for i, v in enumerate(value)])
+        return np.array(
+            [
+                check_number(f"{key}[{i}]", v, minimum=minimum, exclusive=True)
+                for i, v in enumerate(value)
+            ]
+        )
     return np.full(n, check_number(key, value, minimum=minimum, exclusive=True))
 
 
@@ -147,8 +152,11 @@ def _read_particles(t: Table) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         ids = np.arange(t.integer("count", minimum=1), dtype=np.int64)
     else:
         raw = t.raw("ids")
-        if not isinstance(raw, list) or not raw or not all(
-                isinstance(i, int) and not isinstance(i, bool) for i in raw):
+        if (
+            not isinstance(raw, list)
+            or not raw
+            or not all(isinstance(i, int) and not isinstance(i, bool) for i in raw)
+        ):
             raise config_error(t.key("ids"), "expected a non-empty list of integers")
         ids = np.array(raw, dtype=np.int64)
         if np.unique(ids).size != ids.size:
@@ -171,8 +179,10 @@ def _read_time(t: Table) -> tuple[float, float, np.ndarray]:
         raw = t.raw("output")
         if not isinstance(raw, list):
             raise config_error(t.key("output"), "expected a list of times in s")
-        times = [check_number(f"{t.key('output')}[{i}]", v, minimum=0.0, maximum=end)
-                 for i, v in enumerate(raw)]
+        times = [
+            check_number(f"{t.key('output')}[{i}]", v, minimum=0.0, maximum=end)
+            for i, v in enumerate(raw)
+        ]
     else:
         every = t.number("output_every", end, minimum=0.0, exclusive=True)
         times = list(np.arange(1, int(np.floor(end / every * (1 + 1e-12))) + 1) * every)
@@ -180,8 +190,9 @@ def _read_time(t: Table) -> tuple[float, float, np.ndarray]:
     for i, time_ in enumerate(times):
         k = round(time_ / dt)
         if abs(k * dt - time_) > 1e-9 * max(time_, dt):
-            raise config_error(f"{t.key('output')}[{i}]",
-                               f"output time {time_} s is not a multiple of dt = {dt} s")
+            raise config_error(
+                f"{t.key('output')}[{i}]", f"output time {time_} s is not a multiple of dt = {dt} s"
+            )
         steps.append(k)
     steps = np.unique(np.array([0, *steps, n_steps], dtype=np.int64))
     t.done()
@@ -196,12 +207,14 @@ def _read_output(t: Table, ids: np.ndarray) -> OutputSpec:
     if t.has("profiles"):
         raw = t.raw("profiles")
         if not isinstance(raw, list) or not all(
-                isinstance(i, int) and not isinstance(i, bool) for i in raw):
+            isinstance(i, int) and not isinstance(i, bool) for i in raw
+        ):
             raise config_error(t.key("profiles"), "expected a list of particle ids")
         missing = sorted(set(raw) - set(ids.tolist()))
         if missing:
-            raise config_error(t.key("profiles"), f"ids {missing[:10]} are not particles of "
-                               "this case")
+            raise config_error(
+                t.key("profiles"), f"ids {missing[:10]} are not particles of this case"
+            )
         profile_ids = np.unique(np.array(raw, dtype=np.int64))
     every = t.integer("profile_every", 1, minimum=1)
     t.done()
@@ -215,15 +228,20 @@ def _read_boundary(t: Table, scene: Scene, n: int) -> dict[str, np.ndarray | Bou
         key = t.key(name)
         if name not in accepted or name == "T_reset":
             allowed = ", ".join(f for f in accepted if f != "T_reset")
-            raise config_error(key, f"not a boundary field of this {scene.boundary.kind!r} "
-                               f"scene; accepted: {allowed}")
+            raise config_error(
+                key,
+                f"not a boundary field of this {scene.boundary.kind!r} scene; accepted: {allowed}",
+            )
         value = t.raw(name)
         if name in SPECIES_BOUNDARY_DEFAULTS:
             gas = list(scene.gas_names)
             values = value if isinstance(value, list) else [value] * len(gas)
             if len(values) != len(gas):
-                raise config_error(key, f"expected one number or {len(gas)} (one per gas "
-                                   f"species: {', '.join(gas)}), got {len(values)}")
+                raise config_error(
+                    key,
+                    f"expected one number or {len(gas)} (one per gas "
+                    f"species: {', '.join(gas)}), got {len(values)}",
+                )
             row = [check_number(f"{key}[{i}]", v) for i, v in enumerate(values)]
             out[name] = np.tile(row, (n, 1))
         elif isinstance(value, dict):
@@ -232,8 +250,10 @@ def _read_boundary(t: Table, scene: Scene, n: int) -> dict[str, np.ndarray | Bou
             values = np.array([check_number(f"{key}.value", v) for v in tab.raw("value")])
             tab.done()
             if times.size == 0 or times.size != values.size or np.any(np.diff(times) <= 0):
-                raise config_error(key, "a table needs equally long 't' and 'value' lists with "
-                                   "strictly increasing 't'")
+                raise config_error(
+                    key,
+                    "a table needs equally long 't' and 'value' lists with strictly increasing 't'",
+                )
             out[name] = BoundaryTable(times, values)
         elif isinstance(value, list):
             if len(value) != n:
@@ -245,8 +265,14 @@ def _read_boundary(t: Table, scene: Scene, n: int) -> dict[str, np.ndarray | Bou
     return out
 
 
-def run_case(case: Case, out_dir: str | Path, *, integrator: str | None = None,
-             progress: TextIO | None = None, fmt: str | None = None) -> dict[str, np.ndarray]:
+def run_case(
+    case: Case,
+    out_dir: str | Path,
+    *,
+    integrator: str | None = None,
+    progress: TextIO | None = None,
+    fmt: str | None = None,
+) -> dict[str, np.ndarray]:
     """Run a case, write its results and ``summary.txt`` to ``out_dir``.
 
     Parameters
@@ -278,16 +304,29 @@ def run_case(case: Case, out_dir: str | Path, *, integrator: str | None = None,
     system = ParticleSystem(case.scene, integrator)
     system.add(case.ids, case.radius, case.T_initial)
     layout = _layout(case)
-    names = tuple(k for k in ("T_mean", "T_surface", "T_centre", "Q_surface", "conversion",
-                              "N_surface", "Q_reaction") if k in layout.values)
+    names = tuple(
+        k
+        for k in (
+            "T_mean",
+            "T_surface",
+            "T_centre",
+            "Q_surface",
+            "conversion",
+            "N_surface",
+            "Q_reaction",
+        )
+        if k in layout.values
+    )
     profile_names = tuple(SOURCE[k] for k in layout.profiles)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     writer = open_writer(choose_format(fmt or case.output.format, layout), out, layout)
     profile_at = set(layout.profile_outputs.tolist())
     prof_ids = case.ids[layout.profile_rows]
-    means = {k: np.empty(case.output_steps.size) for k in ("T_mean", "T_surface", "T_centre",
-                                                          "Q_surface", "X")}
+    means = {
+        k: np.empty(case.output_steps.size)
+        for k in ("T_mean", "T_surface", "T_centre", "Q_surface", "X")
+    }
 
     def save(j: int, values: dict[str, np.ndarray]) -> None:
         profiles = None
@@ -306,8 +345,9 @@ def run_case(case: Case, out_dir: str | Path, *, integrator: str | None = None,
         j = 1
         for step in range(case.n_steps):
             due = step + 1 == case.output_steps[j]
-            result = system.advance(case.ids, case.dt, case.boundary_at(step * case.dt),
-                                    outputs=names if due else ())
+            result = system.advance(
+                case.ids, case.dt, case.boundary_at(step * case.dt), outputs=names if due else ()
+            )
             failures += int((~result.ok).sum())
             if due:
                 save(j, result.outputs)
@@ -315,8 +355,9 @@ def run_case(case: Case, out_dir: str | Path, *, integrator: str | None = None,
             bar.update(step + 1, f"t = {(step + 1) * case.dt:.4g} s")
     finally:
         results = writer.close()
-    (out / "summary.txt").write_text(summary(case, system, layout.times, means, failures,
-                                             writer.path))
+    (out / "summary.txt").write_text(
+        summary(case, system, layout.times, means, failures, writer.path)
+    )
     return results
 
 
@@ -325,7 +366,8 @@ def _layout(case: Case) -> OutputLayout:
     scene = case.scene
     M = scene.grid.nodes
     values: dict[str, tuple[int, ...]] = dict.fromkeys(
-        ("T_mean", "T_surface", "T_centre", "Q_surface"), ())
+        ("T_mean", "T_surface", "T_centre", "Q_surface"), ()
+    )
     profiles: dict[str, tuple[int, ...]] = {"T": (M,)}
     species = None
     if scene.reactive:
@@ -334,19 +376,37 @@ def _layout(case: Case) -> OutputLayout:
     elif scene.core is not None:
         species = np.array([*scene.gas_names, *scene.solid_names])
     if scene.reactive or scene.core is not None:
-        values.update(conversion=(len(scene.solid_names),), N_surface=(len(scene.gas_names),),
-                      Q_reaction=())
+        values.update(
+            conversion=(len(scene.solid_names),), N_surface=(len(scene.gas_names),), Q_reaction=()
+        )
     spec = case.output
-    rows = (np.arange(case.ids.size) if spec.profile_ids is None
-            else np.flatnonzero(np.isin(case.ids, spec.profile_ids)))
+    rows = (
+        np.arange(case.ids.size)
+        if spec.profile_ids is None
+        else np.flatnonzero(np.isin(case.ids, spec.profile_ids))
+    )
     n_t = case.output_steps.size
     outputs = np.unique(np.r_[np.arange(0, n_t, spec.profile_every), n_t - 1])
-    return OutputLayout(case.output_steps * case.dt, case.ids, np.asarray(scene.grid.xi),
-                        values, profiles, rows, outputs, species)
+    return OutputLayout(
+        case.output_steps * case.dt,
+        case.ids,
+        np.asarray(scene.grid.xi),
+        values,
+        profiles,
+        rows,
+        outputs,
+        species,
+    )
 
 
-def summary(case: Case, system: ParticleSystem, times: np.ndarray,
-            means: dict[str, np.ndarray], failures: int, path: Path | None = None) -> str:
+def summary(
+    case: Case,
+    system: ParticleSystem,
+    times: np.ndarray,
+    means: dict[str, np.ndarray],
+    failures: int,
+    path: Path | None = None,
+) -> str:
     """Short human-readable account of a finished run."""
     s = system.stats()
     m = case.scene.material
@@ -357,15 +417,29 @@ def summary(case: Case, system: ParticleSystem, times: np.ndarray,
         "parscale stand-alone run",
         f"particles: {case.ids.size}, nodes: {case.scene.grid.nodes}, "
         f"surface: {case.scene.boundary.kind}",
-        "material: none (isothermal)" if m is None else
-        f"material: rho = {m.density:g} kg/m^3, c_p = {m.heat_capacity:g} J/(kg K), "
+        "material: none (isothermal)"
+        if m is None
+        else f"material: rho = {m.density:g} kg/m^3, c_p = {m.heat_capacity:g} J/(kg K), "
         f"lambda = {m.conductivity:g} W/(m K), emissivity = {m.emissivity:g}",
-        *([f"species: {', '.join(chem.names)}; reactions: "
-           f"{', '.join(r.name for r in chem.network.reactions) or 'none'}"] if chem else []),
-        *([f"shrinking particle: {core.gas} + {core.b:g} {core.solid} (film, surface "
-           "reaction; no ash layer)" if core.shrinking else
-           f"shrinking core: {core.gas} + {core.b:g} {core.solid} (film, ash layer "
-           f"D_e = {core.D_e:g} m^2/s, surface reaction)"] if core else []),
+        *(
+            [
+                f"species: {', '.join(chem.names)}; reactions: "
+                f"{', '.join(r.name for r in chem.network.reactions) or 'none'}"
+            ]
+            if chem
+            else []
+        ),
+        *(
+            [
+                f"shrinking particle: {core.gas} + {core.b:g} {core.solid} (film, surface "
+                "reaction; no ash layer)"
+                if core.shrinking
+                else f"shrinking core: {core.gas} + {core.b:g} {core.solid} (film, ash layer "
+                f"D_e = {core.D_e:g} m^2/s, surface reaction)"
+            ]
+            if core
+            else []
+        ),
         f"time: 0 .. {case.end:g} s in {case.n_steps} steps of {case.dt:g} s",
         f"integrator: {s['integrator']}, used: "
         + ", ".join(f"{k} ({v} particle-steps)" for k, v in s["methods"].items()),
@@ -376,11 +450,16 @@ def summary(case: Case, system: ParticleSystem, times: np.ndarray,
         + (f" {'X_' + solids[0]:>12}" if solids else "")
         + "   (particle-averaged; K, W, conversion of the first solid)",
     ]
-    rows = range(times.size) if times.size <= 60 else np.unique(
-        np.linspace(0, times.size - 1, 21).round().astype(int))
+    rows = (
+        range(times.size)
+        if times.size <= 60
+        else np.unique(np.linspace(0, times.size - 1, 21).round().astype(int))
+    )
     for j in rows:
-        row = (f"{times[j]:10.4g} {means['T_centre'][j]:12.4f} {means['T_mean'][j]:12.4f} "
-               f"{means['T_surface'][j]:12.4f} {means['Q_surface'][j]:12.5g}")
+        row = (
+            f"{times[j]:10.4g} {means['T_centre'][j]:12.4f} {means['T_mean'][j]:12.4f} "
+            f"{means['T_surface'][j]:12.4f} {means['Q_surface'][j]:12.5g}"
+        )
         if solids:
             row += f" {means['X'][j]:12.5f}"
         lines.append(row)

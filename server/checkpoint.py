@@ -58,14 +58,14 @@ HEADER_KEYS: dict[str, str] = {
     "parscale_version": "parscale package version that wrote the file (information)",
     "created": "UTC time of writing, ISO 8601",
     "integrator": "integrator in use: auto, exact, cvode, lumped or rosenbrock (after any "
-                  "`--integrator` override), or shrinking_core (isothermal shrinking-core "
-                  "scenes)",
+    "`--integrator` override), or shrinking_core (isothermal shrinking-core "
+    "scenes)",
     "scene": "the scene as its TOML mapping, a JSON object; rebuilt with `Scene.from_dict`",
     "particles": "number of particles n",
     "nodes": "radial nodes M of the scene",
     "boundary_fields": "names of the held boundary fields, one `boundary.<name>` array each",
     "counters": "`steps`, `particle_steps`, `methods` (map), `integrator_totals` (map), "
-                "for `stats`",
+    "for `stats`",
 }
 
 
@@ -86,8 +86,9 @@ def _state_specs() -> dict[str, ArraySpec]:
     for name, a in STATE_DECLARATIONS.items():
         shape = "(" + ",".join(("n", *map(str, a.shape))) + ("," if not a.shape else "") + ")"
         where = f"{a.scenes}: " if a.scenes else ""
-        specs[name] = ArraySpec("<f8", shape, a.unit, f"{where}{a.doc} ({a.initial:g} if "
-                                "absent)", required=False)
+        specs[name] = ArraySpec(
+            "<f8", shape, a.unit, f"{where}{a.doc} ({a.initial:g} if absent)", required=False
+        )
     return specs
 
 
@@ -98,25 +99,42 @@ ARRAYS: dict[str, ArraySpec] = {
     "radius": ArraySpec("<f8", "(n,)", "m", "particle radius"),
     "time": ArraySpec("<f8", "(n,)", "s", "each particle's own time"),
     "T": ArraySpec("<f8", "(n,M)", "K", "node temperatures, centre first"),
-    "Q_surface": ArraySpec("<f8", "(n,)", "W",
-                           "mean heat flow into the particle over its last step"),
-    "boundary.<name>": ArraySpec("<f8", "(n,) or (n,G)", "of the field",
-                                 "held value of the boundary field named after the dot "
-                                 "(protocol/README.md §5); (n,G) for per-gas-species fields"),
+    "Q_surface": ArraySpec(
+        "<f8", "(n,)", "W", "mean heat flow into the particle over its last step"
+    ),
+    "boundary.<name>": ArraySpec(
+        "<f8",
+        "(n,) or (n,G)",
+        "of the field",
+        "held value of the boundary field named after the dot "
+        "(protocol/README.md §5); (n,G) for per-gas-species fields",
+    ),
     **{f"state.{name}": spec for name, spec in _state_specs().items()},
     "integrator.exact_cache": ArraySpec(
-        "<f8", "(c,3)", "s, m, W/(m^2 K)",
+        "<f8",
+        "(c,3)",
+        "s, m, W/(m^2 K)",
         "(dt, radius, h) of the exact propagator classes cached, least recently used first",
-        required=False),
+        required=False,
+    ),
     "integrator.auto_choice": ArraySpec(
-        "<f8", "(5,)", "1", "what steers `auto`'s next choices: ros2's internal steps per "
+        "<f8",
+        "(5,)",
+        "1",
+        "what steers `auto`'s next choices: ros2's internal steps per "
         "particle-step when it last ran, the steps batch CVODE has run since ros2 took too "
         "many, the steps to wait before ros2 is tried again; then, as a record that steers "
         "nothing, the fraction of particles skipped or lumped when it last looked, and "
-        "the steps since", required=False),
+        "the steps since",
+        required=False,
+    ),
     "integrator.auto_last_keys": ArraySpec(
-        "<f8", "(k,2)", "m, W/(m^2 K)",
-        "(radius, h) of the classes `auto` saw in its last step", required=False),
+        "<f8",
+        "(k,2)",
+        "m, W/(m^2 K)",
+        "(radius, h) of the classes `auto` saw in its last step",
+        required=False,
+    ),
 }
 _INTEGRATOR_PREFIX = "integrator."
 _BOUNDARY_PREFIX = "boundary."
@@ -166,13 +184,20 @@ def write_checkpoint(path: str | os.PathLike, system: ParticleSystem) -> Checkpo
     try:
         size = atomic_write(path, lambda f: np.savez(f, allow_pickle=False, **arrays))
     except NotDurableError as exc:
-        raise ParscaleError(ErrorCode.INVALID_VALUE, f"checkpoint {path} was written, but "
-                            f"fsync of its directory failed: {exc.strerror or exc}; it may "
-                            "not survive a power loss", "path") from None
+        raise ParscaleError(
+            ErrorCode.INVALID_VALUE,
+            f"checkpoint {path} was written, but "
+            f"fsync of its directory failed: {exc.strerror or exc}; it may "
+            "not survive a power loss",
+            "path",
+        ) from None
     except OSError as exc:
-        raise ParscaleError(ErrorCode.INVALID_VALUE,
-                            f"cannot write checkpoint {path}: {exc.strerror or exc}; any "
-                            "previous file there is unchanged", "path") from None
+        raise ParscaleError(
+            ErrorCode.INVALID_VALUE,
+            f"cannot write checkpoint {path}: {exc.strerror or exc}; any "
+            "previous file there is unchanged",
+            "path",
+        ) from None
     return CheckpointInfo(path, int(state.ids.size), size, time.perf_counter() - start)
 
 
@@ -180,16 +205,19 @@ def file_path(path: str | os.PathLike) -> Path:
     """``path`` made absolute; INVALID_VALUE (field ``path``) if empty or holding a NUL byte."""
     text = os.fspath(path)
     if not text or "\0" in str(text):
-        raise ParscaleError(ErrorCode.INVALID_VALUE, f"expected a file path, got {text!r}",
-                            "path")
+        raise ParscaleError(ErrorCode.INVALID_VALUE, f"expected a file path, got {text!r}", "path")
     return Path(os.path.abspath(text))
 
 
 def _arrays(system: ParticleSystem, state: SystemState) -> dict[str, np.ndarray]:
     scene = system.scene
     if not scene.source:
-        raise ParscaleError(ErrorCode.CONFIG, "the scene was not built from a mapping "
-                            "(Scene.from_dict); there is no scene to write back", "scene")
+        raise ParscaleError(
+            ErrorCode.CONFIG,
+            "the scene was not built from a mapping "
+            "(Scene.from_dict); there is no scene to write back",
+            "scene",
+        )
     header = {
         "format": FORMAT,
         "format_version": FORMAT_VERSION,
@@ -206,17 +234,23 @@ def _arrays(system: ParticleSystem, state: SystemState) -> dict[str, np.ndarray]
     try:
         text = json.dumps(header, allow_nan=False, separators=(",", ":"))
     except (TypeError, ValueError) as exc:
-        raise ParscaleError(ErrorCode.CONFIG, f"the scene mapping cannot be written as "
-                            f"JSON: {exc}", "scene") from None
+        raise ParscaleError(
+            ErrorCode.CONFIG, f"the scene mapping cannot be written as JSON: {exc}", "scene"
+        ) from None
     f8 = "<f8"  # no copy on little-endian hosts
-    arrays = {"header": np.frombuffer(text.encode("utf-8"), np.uint8),
-              "ids": np.asarray(state.ids, "<i8"), "radius": np.asarray(state.radius, f8),
-              "time": np.asarray(state.time, f8), "T": np.asarray(state.T, f8),
-              "Q_surface": np.asarray(state.Q_surface, f8)}
+    arrays = {
+        "header": np.frombuffer(text.encode("utf-8"), np.uint8),
+        "ids": np.asarray(state.ids, "<i8"),
+        "radius": np.asarray(state.radius, f8),
+        "time": np.asarray(state.time, f8),
+        "T": np.asarray(state.T, f8),
+        "Q_surface": np.asarray(state.Q_surface, f8),
+    }
     arrays.update({_BOUNDARY_PREFIX + k: np.asarray(v, f8) for k, v in state.boundary.items()})
     arrays.update({_STATE_PREFIX + k: np.asarray(v, f8) for k, v in state.extras.items()})
-    arrays.update({_INTEGRATOR_PREFIX + k: np.asarray(v, f8)
-                   for k, v in state.integrator_state.items()})
+    arrays.update(
+        {_INTEGRATOR_PREFIX + k: np.asarray(v, f8) for k, v in state.integrator_state.items()}
+    )
     return arrays
 
 
@@ -314,20 +348,31 @@ def read_checkpoint(path: str | os.PathLike) -> Checkpoint:
     if scene.grid.nodes != m:
         raise fail(f"header says {m} nodes but the stored scene has {scene.grid.nodes}")
     gas = len(scene.gas_names)
-    expected = {"ids": (n,), "radius": (n,), "time": (n,), "T": (n, m), "Q_surface": (n,),
-                **{_BOUNDARY_PREFIX + b: (n, gas) if b in SPECIES_BOUNDARY_DEFAULTS else (n,)
-                   for b in boundary}}
+    expected = {
+        "ids": (n,),
+        "radius": (n,),
+        "time": (n,),
+        "T": (n, m),
+        "Q_surface": (n,),
+        **{
+            _BOUNDARY_PREFIX + b: (n, gas) if b in SPECIES_BOUNDARY_DEFAULTS else (n,)
+            for b in boundary
+        },
+    }
     try:
         binding = MODELS[scene.model_name](scene, header["integrator"])
     except ParscaleError as err:
         raise fail(f"the stored integrator cannot run the stored scene: {err}") from None
     sizes = binding.sizes()
-    for name, a in binding.model_arrays().items():     # the family's: required
+    for name, a in binding.model_arrays().items():  # the family's: required
         expected[_STATE_PREFIX + name] = (n, *a.shape)
-    for name, a in STATE_DECLARATIONS.items():         # the rest where present (absent
-        key = _STATE_PREFIX + name                     # from older files, or another
-        if key in members and key not in expected and \
-                all(not isinstance(d, str) or d in sizes for d in a.shape):   # integrator's)
+    for name, a in STATE_DECLARATIONS.items():  # the rest where present (absent
+        key = _STATE_PREFIX + name  # from older files, or another
+        if (
+            key in members
+            and key not in expected
+            and all(not isinstance(d, str) or d in sizes for d in a.shape)
+        ):  # integrator's)
             expected[key] = (n, *a.sized(sizes).shape)
     for name in members:
         known = name in expected or name.startswith(_INTEGRATOR_PREFIX) and name in ARRAYS
@@ -339,23 +384,34 @@ def read_checkpoint(path: str | os.PathLike) -> Checkpoint:
         spec = ARRAYS.get(name, ARRAYS["boundary.<name>"])
         _check_array(name, members[name], spec.dtype, shape, fail)
     if "integrator.auto_choice" in members:
-        _check_array("integrator.auto_choice", members["integrator.auto_choice"], "<f8",
-                     (5,), fail)
+        _check_array("integrator.auto_choice", members["integrator.auto_choice"], "<f8", (5,), fail)
     for name, width in (("integrator.exact_cache", 3), ("integrator.auto_last_keys", 2)):
         if name in members:
             rows = members[name].shape[0] if members[name].ndim else 0
             _check_array(name, members[name], "<f8", (rows, width), fail)
     state = SystemState(
-        ids=members["ids"], radius=members["radius"], time=members["time"], T=members["T"],
+        ids=members["ids"],
+        radius=members["radius"],
+        time=members["time"],
+        T=members["T"],
         Q_surface=members["Q_surface"],
         boundary={b: members[_BOUNDARY_PREFIX + b] for b in boundary},
         integrator=header["integrator"],
-        integrator_state={k[len(_INTEGRATOR_PREFIX):]: v for k, v in members.items()
-                          if k.startswith(_INTEGRATOR_PREFIX)},
+        integrator_state={
+            k[len(_INTEGRATOR_PREFIX) :]: v
+            for k, v in members.items()
+            if k.startswith(_INTEGRATOR_PREFIX)
+        },
         counters=header["counters"],
-        extras={"E_resize": np.zeros(n),
-                **{k[len(_STATE_PREFIX):]: v for k, v in members.items()
-                   if k.startswith(_STATE_PREFIX)}})
+        extras={
+            "E_resize": np.zeros(n),
+            **{
+                k[len(_STATE_PREFIX) :]: v
+                for k, v in members.items()
+                if k.startswith(_STATE_PREFIX)
+            },
+        },
+    )
     return Checkpoint(path, header, scene, state)
 
 
@@ -370,10 +426,13 @@ def restore_system(path: str | os.PathLike, integrator: str | None = None) -> Pa
     try:
         return ParticleSystem.from_state(ckpt.scene, ckpt.state, integrator)
     except ParscaleError as err:
-        name = {"T_initial": "T"}.get(err.field, err.field)   # add() names T T_initial
-        raise ParscaleError(ErrorCode.CONFIG, f"the stored state is invalid: array {name!r}: "
-                            f"[{err.code.name}] {err.message}", str(ckpt.path),
-                            err.ids) from None
+        name = {"T_initial": "T"}.get(err.field, err.field)  # add() names T T_initial
+        raise ParscaleError(
+            ErrorCode.CONFIG,
+            f"the stored state is invalid: array {name!r}: [{err.code.name}] {err.message}",
+            str(ckpt.path),
+            err.ids,
+        ) from None
 
 
 def _load_members(path: Path, fail: Callable[[str], ParscaleError]) -> dict[str, np.ndarray]:
@@ -385,15 +444,17 @@ def _load_members(path: Path, fail: Callable[[str], ParscaleError]) -> dict[str,
     except OSError as exc:
         raise fail(f"cannot read the checkpoint: {exc.strerror or exc}") from None
     if magic != ZIP_MAGIC:
-        raise fail(f"not a .npz archive (expected the zip signature {ZIP_MAGIC!r}, got "
-                   f"{magic!r}); empty, truncated at the start or not a checkpoint")
+        raise fail(
+            f"not a .npz archive (expected the zip signature {ZIP_MAGIC!r}, got "
+            f"{magic!r}); empty, truncated at the start or not a checkpoint"
+        )
     members = {}
     try:
         with np.load(path, allow_pickle=False) as npz:
             for name in npz.files:
                 try:
                     members[name] = npz[name]
-                except ValueError as exc:   # object arrays (pickle) and bad .npy headers
+                except ValueError as exc:  # object arrays (pickle) and bad .npy headers
                     raise fail(f"array {name!r} cannot be read: {exc}") from None
     except ParscaleError:
         raise
@@ -402,13 +463,13 @@ def _load_members(path: Path, fail: Callable[[str], ParscaleError]) -> dict[str,
     return members
 
 
-def _read_header(raw: np.ndarray | None,
-                 fail: Callable[[str], ParscaleError]) -> dict[str, Any]:
+def _read_header(raw: np.ndarray | None, fail: Callable[[str], ParscaleError]) -> dict[str, Any]:
     if raw is None:
         raise fail("no 'header' array: not a parscale checkpoint")
     if raw.dtype.str != "|u1" or raw.ndim != 1:
-        raise fail(f"array 'header': expected dtype |u1 and shape (b,), got {raw.dtype.str} "
-                   f"{raw.shape}")
+        raise fail(
+            f"array 'header': expected dtype |u1 and shape (b,), got {raw.dtype.str} {raw.shape}"
+        )
     try:
         header = json.loads(raw.tobytes().decode("utf-8"))
     except (UnicodeDecodeError, json.JSONDecodeError) as exc:
@@ -419,9 +480,11 @@ def _read_header(raw: np.ndarray | None,
     version = header.get("format_version")
     if version != FORMAT_VERSION or isinstance(version, bool):
         newer = isinstance(version, int) and version > FORMAT_VERSION
-        raise fail(f"format version {version!r}" + (" (written by a newer parscale)" if newer
-                                                    else "") +
-                   f"; this parscale reads format version {FORMAT_VERSION}")
+        raise fail(
+            f"format version {version!r}"
+            + (" (written by a newer parscale)" if newer else "")
+            + f"; this parscale reads format version {FORMAT_VERSION}"
+        )
     for key in header:
         if key not in HEADER_KEYS:
             raise fail(f"unknown header key {key!r}")
@@ -433,8 +496,9 @@ def _read_header(raw: np.ndarray | None,
         "nodes": lambda v: isinstance(v, int) and not isinstance(v, bool) and v >= 1,
         "integrator": lambda v: v in ("auto", *INTEGRATORS),
         "scene": lambda v: isinstance(v, dict),
-        "boundary_fields": lambda v: isinstance(v, list) and all(isinstance(b, str) for b in v)
-        and len(set(v)) == len(v),
+        "boundary_fields": lambda v: (
+            isinstance(v, list) and all(isinstance(b, str) for b in v) and len(set(v)) == len(v)
+        ),
         "counters": _valid_counters,
     }
     for key, ok in checks.items():
@@ -450,14 +514,23 @@ def _valid_counters(value: Any) -> bool:
     def counts(v: Any) -> bool:
         return isinstance(v, dict) and all(count(x) for x in v.values())
 
-    return (isinstance(value, dict) and set(value) == {"steps", "particle_steps", "methods",
-                                                       "integrator_totals"}
-            and count(value["steps"]) and count(value["particle_steps"])
-            and counts(value["methods"]) and counts(value["integrator_totals"]))
+    return (
+        isinstance(value, dict)
+        and set(value) == {"steps", "particle_steps", "methods", "integrator_totals"}
+        and count(value["steps"])
+        and count(value["particle_steps"])
+        and counts(value["methods"])
+        and counts(value["integrator_totals"])
+    )
 
 
-def _check_array(name: str, value: np.ndarray, dtype: str, shape: tuple[int, ...],
-                 fail: Callable[[str], ParscaleError]) -> None:
+def _check_array(
+    name: str,
+    value: np.ndarray,
+    dtype: str,
+    shape: tuple[int, ...],
+    fail: Callable[[str], ParscaleError],
+) -> None:
     if value.dtype.str != dtype:
         raise fail(f"array {name!r}: expected dtype {dtype}, got {value.dtype.str}")
     if value.shape != shape:
@@ -483,10 +556,13 @@ def checkpoint_name(name: object) -> str:
     directory of the server's ``--checkpoint`` file.
     """
     if not isinstance(name, str) or NAME_PATTERN.match(name) is None or ".." in name:
-        raise ParscaleError(ErrorCode.INVALID_VALUE, "expected a plain file name ending in "
-                            "'.npz' (letters, digits, '_', '-', '.'; no '/', no '..', not "
-                            f"starting with '.'; at most 128 characters), got {name!r}",
-                            "name")
+        raise ParscaleError(
+            ErrorCode.INVALID_VALUE,
+            "expected a plain file name ending in "
+            "'.npz' (letters, digits, '_', '-', '.'; no '/', no '..', not "
+            f"starting with '.'; at most 128 characters), got {name!r}",
+            "name",
+        )
     return name
 
 
@@ -530,8 +606,7 @@ def remove_stale_temporaries(directory: Path, own: str = "") -> list[Path]:
         return removed
     for entry in entries:
         match = TEMPORARY_PATTERN.match(entry.name)
-        if match is None or (match["name"] != own and
-                             NAME_PATTERN.match(match["name"]) is None):
+        if match is None or (match["name"] != own and NAME_PATTERN.match(match["name"]) is None):
             continue
         try:
             info = entry.stat(follow_symlinks=False)
@@ -563,25 +638,33 @@ class Checkpointer:
 
     def __init__(self, path: str | os.PathLike | None = None, every: int = 0) -> None:
         if isinstance(every, bool) or not isinstance(every, int) or every < 0:
-            raise ParscaleError(ErrorCode.CONFIG, f"expected an int >= 0, got {every!r}",
-                                "--checkpoint-every")
+            raise ParscaleError(
+                ErrorCode.CONFIG, f"expected an int >= 0, got {every!r}", "--checkpoint-every"
+            )
         if every and path is None:
-            raise ParscaleError(ErrorCode.CONFIG, "periodic checkpoints need a file "
-                                "(--checkpoint FILE)", "--checkpoint-every")
+            raise ParscaleError(
+                ErrorCode.CONFIG,
+                "periodic checkpoints need a file (--checkpoint FILE)",
+                "--checkpoint-every",
+            )
         self.path = None if path is None else Path(os.path.abspath(path))
-        self.removed: list[Path] = []   # stale temporary files removed at start
+        self.removed: list[Path] = []  # stale temporary files removed at start
         if self.path is not None:
             if self.path.is_dir():
-                raise ParscaleError(ErrorCode.CONFIG, f"{self.path} is a directory; expected "
-                                    "a file name", "--checkpoint")
+                raise ParscaleError(
+                    ErrorCode.CONFIG,
+                    f"{self.path} is a directory; expected a file name",
+                    "--checkpoint",
+                )
             if not self.path.parent.is_dir():
-                raise ParscaleError(ErrorCode.CONFIG, f"directory {self.path.parent} does not "
-                                    "exist", "--checkpoint")
+                raise ParscaleError(
+                    ErrorCode.CONFIG, f"directory {self.path.parent} does not exist", "--checkpoint"
+                )
             self.removed = remove_stale_temporaries(self.path.parent, self.path.name)
         self.every = every
         self.written = 0
         self.failed = 0
-        self.since = 0   # successful step requests since the last write of self.path
+        self.since = 0  # successful step requests since the last write of self.path
         self.last: CheckpointInfo | None = None
 
     @property
@@ -611,16 +694,23 @@ class Checkpointer:
 
         """
         if self.path is None:
-            raise ParscaleError(ErrorCode.INVALID_VALUE, "this server was started without "
-                                "--checkpoint FILE: it writes no checkpoint files", "name")
+            raise ParscaleError(
+                ErrorCode.INVALID_VALUE,
+                "this server was started without --checkpoint FILE: it writes no checkpoint files",
+                "name",
+            )
         if name is None:
             return self.path
         target = self.path.parent / checkpoint_name(name)
         if target != self.path and os.path.lexists(target) and not is_checkpoint_file(target):
-            raise ParscaleError(ErrorCode.INVALID_VALUE, f"{name!r} exists in the checkpoint "
-                                f"directory {self.path.parent} and is not a parscale "
-                                "checkpoint of this user: not replaced; choose another "
-                                "name", "name")
+            raise ParscaleError(
+                ErrorCode.INVALID_VALUE,
+                f"{name!r} exists in the checkpoint "
+                f"directory {self.path.parent} and is not a parscale "
+                "checkpoint of this user: not replaced; choose another "
+                "name",
+                "name",
+            )
         return target
 
     def write(self, system: ParticleSystem, name: object = None) -> CheckpointInfo:
@@ -643,9 +733,13 @@ class Checkpointer:
     def summary(self) -> dict[str, Any]:
         """Counters for ``stats``."""
         last = self.last
-        return {"path": None if self.path is None else str(self.path), "every": self.every,
-                "stale_removed": len(self.removed),
-                "written": self.written, "failed": self.failed,
-                "steps_since": self.since,
-                "last_path": None if last is None else str(last.path),
-                "last_seconds": None if last is None else last.seconds}
+        return {
+            "path": None if self.path is None else str(self.path),
+            "every": self.every,
+            "stale_removed": len(self.removed),
+            "written": self.written,
+            "failed": self.failed,
+            "steps_since": self.since,
+            "last_path": None if last is None else str(last.path),
+            "last_seconds": None if last is None else last.seconds,
+        }

@@ -20,7 +20,7 @@ class ClientRecord:
     last_seen: float = 0.0
     requests: int = 0
     errors: int = 0
-    key: str = ""          # the CURVE public key (Z85) that first used this routing id
+    key: str = ""  # the CURVE public key (Z85) that first used this routing id
 
 
 class ClientTable:
@@ -38,8 +38,9 @@ class ClientTable:
 
     """
 
-    def __init__(self, timeout: float = 60.0, clock=time.monotonic,
-                 max_clients: int = 1024) -> None:
+    def __init__(
+        self, timeout: float = 60.0, clock=time.monotonic, max_clients: int = 1024
+    ) -> None:
         self.timeout = float(timeout)
         self.clock = clock
         self.max_clients = int(max_clients)
@@ -64,15 +65,23 @@ class ClientTable:
                 self.expire()
             if len(self._clients) >= self.max_clients:
                 self.refused += 1
-                raise ParscaleError(ErrorCode.TOO_LARGE, f"expected at most "
-                                    f"{self.max_clients} clients at once (--max-clients), "
-                                    "all held; retry once one has gone", "clients")
+                raise ParscaleError(
+                    ErrorCode.TOO_LARGE,
+                    f"expected at most "
+                    f"{self.max_clients} clients at once (--max-clients), "
+                    "all held; retry once one has gone",
+                    "clients",
+                )
             rec = self._clients[identity] = ClientRecord(identity, first_seen=now, key=key)
         elif rec.key != key:
             self.refused += 1
-            raise ParscaleError(ErrorCode.INVALID_VALUE, "this routing id belongs to another "
-                                "CURVE key: expected the key that first used it; choose "
-                                "another routing id", "identity")
+            raise ParscaleError(
+                ErrorCode.INVALID_VALUE,
+                "this routing id belongs to another "
+                "CURVE key: expected the key that first used it; choose "
+                "another routing id",
+                "identity",
+            )
         rec.last_seen = now
         rec.requests += 1
         return rec
@@ -91,9 +100,16 @@ class ClientTable:
     def summary(self) -> list[dict]:
         """One map per client for ``stats``."""
         now = self.clock()
-        return [{"identity": r.identity.hex(), "name": r.name, "requests": r.requests,
-                 "errors": r.errors, "idle_s": round(now - r.last_seen, 3)}
-                for r in self._clients.values()]
+        return [
+            {
+                "identity": r.identity.hex(),
+                "name": r.name,
+                "requests": r.requests,
+                "errors": r.errors,
+                "idle_s": round(now - r.last_seen, 3),
+            }
+            for r in self._clients.values()
+        ]
 
 
 class ReplyCache:
@@ -118,7 +134,7 @@ class ReplyCache:
         self.per_client = int(per_client)
         self.max_bytes = int(max_bytes)
         self._cache: dict[bytes, OrderedDict[int, tuple[bytes, object, int]]] = {}
-        self._order: OrderedDict[tuple[bytes, int], int] = OrderedDict()   # oldest first
+        self._order: OrderedDict[tuple[bytes, int], int] = OrderedDict()  # oldest first
         self.bytes = 0
         self.hits = 0
         self.evicted = 0
@@ -138,8 +154,9 @@ class ReplyCache:
     def put(self, identity: bytes, req: int, reply: object, digest: bytes = b"") -> None:
         """Remember the reply to ``(identity, req)`` for the request ``digest``."""
         self._drop(identity, req)
-        size = self.OVERHEAD + sum(int(getattr(a, "nbytes", 0)) for a in
-                                   (getattr(reply, "arrays", None) or {}).values())
+        size = self.OVERHEAD + sum(
+            int(getattr(a, "nbytes", 0)) for a in (getattr(reply, "arrays", None) or {}).values()
+        )
         if size > self.max_bytes:
             self.evicted += 1
             return
@@ -171,8 +188,13 @@ class ReplyCache:
 
     def summary(self) -> dict:
         """For ``stats``: replies and bytes kept, the bound, replies dropped, hits."""
-        return {"replies": len(self._order), "bytes": self.bytes, "max_bytes": self.max_bytes,
-                "evicted": self.evicted, "hits": self.hits}
+        return {
+            "replies": len(self._order),
+            "bytes": self.bytes,
+            "max_bytes": self.max_bytes,
+            "evicted": self.evicted,
+            "hits": self.hits,
+        }
 
 
 class SegmentTable:
@@ -190,8 +212,9 @@ class SegmentTable:
 
     """
 
-    def __init__(self, enabled: bool = True, max_bytes: int = 1 << 30,
-                 max_total_bytes: int = 4 << 30) -> None:
+    def __init__(
+        self, enabled: bool = True, max_bytes: int = 1 << 30, max_total_bytes: int = 4 << 30
+    ) -> None:
         self.enabled = bool(enabled) and SEGMENT_DIR is not None
         self.max_bytes = int(max_bytes)
         self.max_total_bytes = int(max_total_bytes)
@@ -201,20 +224,32 @@ class SegmentTable:
         """The client's segment, or None."""
         return self._segments.get(identity)
 
-    def attach(self, identity: bytes, path: object, request_bytes: object,
-               reply_bytes: object) -> FileSegment:
+    def attach(
+        self, identity: bytes, path: object, request_bytes: object, reply_bytes: object
+    ) -> FileSegment:
         """Map a client's segment (replacing its previous one); raises ParscaleError."""
         if not self.enabled:
-            raise ParscaleError(ErrorCode.INVALID_VALUE, "this server does not share memory "
-                                "(--no-shared-memory, or no /dev/shm): send arrays as "
-                                "frames", "path")
+            raise ParscaleError(
+                ErrorCode.INVALID_VALUE,
+                "this server does not share memory "
+                "(--no-shared-memory, or no /dev/shm): send arrays as "
+                "frames",
+                "path",
+            )
         held = sum(s.bytes for i, s in self._segments.items() if i != identity)
-        if isinstance(request_bytes, int) and isinstance(reply_bytes, int) and \
-                held + request_bytes + reply_bytes > self.max_total_bytes:
-            raise ParscaleError(ErrorCode.TOO_LARGE, f"expected segments of at most "
-                                f"{self.max_total_bytes} bytes in all (--shared-memory-mb), "
-                                f"{held} held; got {request_bytes} + {reply_bytes}: send "
-                                "arrays as frames", "request_bytes")
+        if (
+            isinstance(request_bytes, int)
+            and isinstance(reply_bytes, int)
+            and held + request_bytes + reply_bytes > self.max_total_bytes
+        ):
+            raise ParscaleError(
+                ErrorCode.TOO_LARGE,
+                f"expected segments of at most "
+                f"{self.max_total_bytes} bytes in all (--shared-memory-mb), "
+                f"{held} held; got {request_bytes} + {reply_bytes}: send "
+                "arrays as frames",
+                "request_bytes",
+            )
         segment = Segment.open_file(path, request_bytes, reply_bytes, self.max_bytes)
         self.detach(identity)
         self._segments[identity] = segment
@@ -234,5 +269,8 @@ class SegmentTable:
 
     def summary(self) -> dict:
         """For ``stats``: whether enabled, segments mapped and their bytes."""
-        return {"enabled": self.enabled, "segments": len(self._segments),
-                "bytes": sum(s.bytes for s in self._segments.values())}
+        return {
+            "enabled": self.enabled,
+            "segments": len(self._segments),
+            "bytes": sum(s.bytes for s in self._segments.values()),
+        }

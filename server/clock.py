@@ -34,17 +34,22 @@ DT_MIN = 1e-18
 #: A particle's time matches a client's ``t`` within this fraction of ``dt``.
 MATCH = 1e-3
 #: ``dt`` must be at least this fraction of the particles' ``|time|`` (2**-40: 4096 ulp).
-RESOLUTION = 2.0 ** -40
+RESOLUTION = 2.0**-40
 #: Start times (``add``'s ``time``) accepted, s: about +-31,700 years.
 TIME_RANGE = (-1e12, 1e12)
 
 
 def checked_dt(dt: object) -> float:
     """``dt`` as a float if it is a finite number >= :data:`DT_MIN`, else INVALID_VALUE."""
-    if isinstance(dt, bool) or not isinstance(dt, int | float | np.floating) or \
-            not math.isfinite(dt) or not dt >= DT_MIN:
-        raise ParscaleError(ErrorCode.INVALID_VALUE, f"expected a finite dt >= {DT_MIN:g} s, "
-                            f"got {dt!r}", "dt")
+    if (
+        isinstance(dt, bool)
+        or not isinstance(dt, int | float | np.floating)
+        or not math.isfinite(dt)
+        or not dt >= DT_MIN
+    ):
+        raise ParscaleError(
+            ErrorCode.INVALID_VALUE, f"expected a finite dt >= {DT_MIN:g} s, got {dt!r}", "dt"
+        )
     return float(dt)
 
 
@@ -53,8 +58,12 @@ def check_start_times(time: np.ndarray, ids: np.ndarray) -> None:
     lo, hi = TIME_RANGE
     bad = ~((time >= lo) & (time <= hi))
     if bad.any():
-        raise ParscaleError(ErrorCode.INVALID_VALUE, f"expected {lo:g} s <= time <= {hi:g} s, "
-                            f"got {time[bad][:3].tolist()}", "time", ids[bad])
+        raise ParscaleError(
+            ErrorCode.INVALID_VALUE,
+            f"expected {lo:g} s <= time <= {hi:g} s, got {time[bad][:3].tolist()}",
+            "time",
+            ids[bad],
+        )
 
 
 def check_step(own: np.ndarray, t: object, dt: float, ids: np.ndarray) -> None:
@@ -75,21 +84,36 @@ def check_step(own: np.ndarray, t: object, dt: float, ids: np.ndarray) -> None:
     lo, hi = float(own.min()), float(own.max())
     if dt < RESOLUTION * max(abs(lo), abs(hi)):
         bad = dt < RESOLUTION * np.abs(own)
-        raise ParscaleError(ErrorCode.INVALID_VALUE, f"expected dt >= {RESOLUTION:.3g} |time| "
-                            f"(the resolution of the particle time {own[bad][0]!r} s), got "
-                            f"{dt!r}", "dt", ids[bad])
+        raise ParscaleError(
+            ErrorCode.INVALID_VALUE,
+            f"expected dt >= {RESOLUTION:.3g} |time| "
+            f"(the resolution of the particle time {own[bad][0]!r} s), got "
+            f"{dt!r}",
+            "dt",
+            ids[bad],
+        )
     if t is None:
         return
     tol = MATCH * dt
-    if isinstance(t, float | int) and not isinstance(t, bool) and math.isfinite(t) and \
-            hi - t <= tol and t - lo <= tol:          # one t for all: the range settles it
+    if (
+        isinstance(t, float | int)
+        and not isinstance(t, bool)
+        and math.isfinite(t)
+        and hi - t <= tol
+        and t - lo <= tol
+    ):  # one t for all: the range settles it
         return
     t = per_particle("t", t, ids.size, ids)
     bad = ~(np.abs(own - t) <= tol)
     if bad.any():
-        raise ParscaleError(ErrorCode.TIME_MISMATCH, f"client time {t[bad][0]!r} s differs "
-                            f"from the particle time {own[bad][0]!r} s by more than "
-                            f"{MATCH:g} dt = {tol:.3g} s", "t", ids[bad])
+        raise ParscaleError(
+            ErrorCode.TIME_MISMATCH,
+            f"client time {t[bad][0]!r} s differs "
+            f"from the particle time {own[bad][0]!r} s by more than "
+            f"{MATCH:g} dt = {tol:.3g} s",
+            "t",
+            ids[bad],
+        )
 
 
 def advance(time: np.ndarray, done: slice | np.ndarray, dt: float) -> None:

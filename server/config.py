@@ -58,15 +58,29 @@ class Table:
         self._read.add(name)
         return self._data[name]
 
-    def number(self, name: str, default: Any = ..., *, minimum: float | None = None,
-               exclusive: bool = False, maximum: float | None = None) -> float:
+    def number(
+        self,
+        name: str,
+        default: Any = ...,
+        *,
+        minimum: float | None = None,
+        exclusive: bool = False,
+        maximum: float | None = None,
+    ) -> float:
         """Return a finite float, checked against ``minimum`` (``exclusive``: >) and ``maximum``."""
         value = self.raw(name, default)
-        return check_number(self.key(name), value, minimum=minimum, exclusive=exclusive,
-                            maximum=maximum)
+        return check_number(
+            self.key(name), value, minimum=minimum, exclusive=exclusive, maximum=maximum
+        )
 
-    def integer(self, name: str, default: Any = ..., *, minimum: int | None = None,
-                maximum: int | None = None) -> int:
+    def integer(
+        self,
+        name: str,
+        default: Any = ...,
+        *,
+        minimum: int | None = None,
+        maximum: int | None = None,
+    ) -> int:
         """Return an int within ``[minimum, maximum]``."""
         value = self.raw(name, default)
         if isinstance(value, bool) or not isinstance(value, int):
@@ -82,8 +96,9 @@ class Table:
         options = tuple(options)
         value = self.raw(name, default)
         if value not in options:
-            raise config_error(self.key(name),
-                               f"expected one of {', '.join(map(repr, options))}, got {value!r}")
+            raise config_error(
+                self.key(name), f"expected one of {', '.join(map(repr, options))}, got {value!r}"
+            )
         return value
 
     def table(self, name: str, default: Any = ...) -> Table:
@@ -99,13 +114,26 @@ class Table:
         for name in self._data:
             if name not in self._declared:
                 close = difflib.get_close_matches(name, sorted(self._declared), n=3)
-                hint = f"; did you mean {' or '.join(map(repr, close))}?" if close else (
-                    f"; known keys: {', '.join(sorted(self._declared))}" if self._declared else "")
+                hint = (
+                    f"; did you mean {' or '.join(map(repr, close))}?"
+                    if close
+                    else (
+                        f"; known keys: {', '.join(sorted(self._declared))}"
+                        if self._declared
+                        else ""
+                    )
+                )
                 raise config_error(self.key(name), f"unknown key{hint}")
 
 
-def check_number(path: str, value: Any, *, minimum: float | None = None,
-                 exclusive: bool = False, maximum: float | None = None) -> float:
+def check_number(
+    path: str,
+    value: Any,
+    *,
+    minimum: float | None = None,
+    exclusive: bool = False,
+    maximum: float | None = None,
+) -> float:
     """Check that ``value`` is a finite real number within bounds and return it as float."""
     if isinstance(value, bool) or not isinstance(value, int | float):
         raise config_error(path, f"expected a number, got {value!r}")

@@ -51,8 +51,7 @@ class SphericalGrid:
         faces = 0.5 * (xi[:-1] + xi[1:])
         edges = np.concatenate(([0.0], faces, [1.0]))
         volume = (4.0 * np.pi / 3.0) * np.diff(edges**3)
-        for name, value in (("xi", xi), ("volume", volume),
-                            ("face_area", 4.0 * np.pi * faces**2)):
+        for name, value in (("xi", xi), ("volume", volume), ("face_area", 4.0 * np.pi * faces**2)):
             value.setflags(write=False)
             object.__setattr__(self, name, value)
         object.__setattr__(self, "dxi", dxi)
@@ -64,9 +63,11 @@ class SphericalGrid:
 
     def volume_average(self, values: np.ndarray) -> np.ndarray:
         """Volume average over the nodes (axis 1) of ``values`` (n, M, ...), shape (n, ...)."""
-        return np.tensordot(values, self.volume / self.total_volume, axes=([1], [0])) \
-            if values.ndim == 2 else np.einsum("m,nm...->n...", self.volume / self.total_volume,
-                                               values)
+        return (
+            np.tensordot(values, self.volume / self.total_volume, axes=([1], [0]))
+            if values.ndim == 2
+            else np.einsum("m,nm...->n...", self.volume / self.total_volume, values)
+        )
 
     @property
     def total_volume(self) -> float:

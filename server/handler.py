@@ -58,11 +58,16 @@ class RequestHandler:
 
     """
 
-    def __init__(self, system: ParticleSystem, clients: ClientTable | None = None,
-                 cache: ReplyCache | None = None, max_bytes: int = 1 << 30,
-                 checkpointer: Checkpointer | None = None,
-                 segments: SegmentTable | None = None,
-                 max_particles: int = 10_000_000) -> None:
+    def __init__(
+        self,
+        system: ParticleSystem,
+        clients: ClientTable | None = None,
+        cache: ReplyCache | None = None,
+        max_bytes: int = 1 << 30,
+        checkpointer: Checkpointer | None = None,
+        segments: SegmentTable | None = None,
+        max_particles: int = 10_000_000,
+    ) -> None:
         self.system = system
         self.max_particles = int(max_particles)
         #: transport limits the service adds (high-water marks), reported by ``stats``
@@ -75,16 +80,24 @@ class RequestHandler:
         self.stop_requested = False
         self.requests: dict[str, int] = {}
         self.errors: dict[str, int] = {}
-        self.solve_time = 0.0    # s integrating
-        self.finish_time = 0.0   # s of it finishing deferred steps after their replies
+        self.solve_time = 0.0  # s integrating
+        self.finish_time = 0.0  # s of it finishing deferred steps after their replies
         self.deferred_steps = 0  # steps whose new state was computed after the reply
-        self.handle_time = 0.0   # s in handle(): decode + validate + solve + encode
-        self.socket_time = 0.0   # CPU s in socket send/receive (the service adds it)
+        self.handle_time = 0.0  # s in handle(): decode + validate + solve + encode
+        self.socket_time = 0.0  # CPU s in socket send/receive (the service adds it)
         self._dispatch: dict[Op, Callable[[Request, ClientRecord], Handled]] = {
-            Op.HELLO: self._hello, Op.ADD: self._add, Op.REMOVE: self._remove,
-            Op.STEP: self._step, Op.GET: self._get, Op.SET: self._set,
-            Op.CHECKPOINT: self._checkpoint, Op.STATS: self._stats, Op.PING: self._ping,
-            Op.SHUTDOWN: self._shutdown, Op.ATTACH: self._attach, Op.DETACH: self._detach,
+            Op.HELLO: self._hello,
+            Op.ADD: self._add,
+            Op.REMOVE: self._remove,
+            Op.STEP: self._step,
+            Op.GET: self._get,
+            Op.SET: self._set,
+            Op.CHECKPOINT: self._checkpoint,
+            Op.STATS: self._stats,
+            Op.PING: self._ping,
+            Op.SHUTDOWN: self._shutdown,
+            Op.ATTACH: self._attach,
+            Op.DETACH: self._detach,
         }
 
     def handle(self, identity: bytes, frames: Sequence[bytes], key: str = "") -> list:
@@ -99,14 +112,15 @@ class RequestHandler:
         start = time.perf_counter()
         try:
             record = self.clients.seen(identity, key)
-        except ParscaleError as err:   # too many clients, or another key's routing id
+        except ParscaleError as err:  # too many clients, or another key's routing id
             op, req = peek_header(frames)
             log.warning("client %s (key %s): refused: %s", identity.hex(), key or "-", err)
             return self._refuse(ClientRecord(identity, key=key), op, req, err, start)
         segment = self.segments.get(identity)
         try:
-            request = decode_request(frames, self.max_bytes,
-                                     None if segment is None else segment.request_area)
+            request = decode_request(
+                frames, self.max_bytes, None if segment is None else segment.request_area
+            )
         except ParscaleError as err:
             op, req = peek_header(frames)
             return self._refuse(record, op, req, err, start)
@@ -117,9 +131,10 @@ class RequestHandler:
         # a retry repeats the header (op, req, params, array specs) byte for byte
         digest = hashlib.blake2b(bytes(frames[0]), digest_size=16).digest()
         cached = self.cache.get(identity, request.req, digest)
-        if cached is not None:   # as frames: the reply area may hold a later reply by now
-            log.info("client %s: request %d retried, answered from cache", identity.hex(),
-                     request.req)
+        if cached is not None:  # as frames: the reply area may hold a later reply by now
+            log.info(
+                "client %s: request %d retried, answered from cache", identity.hex(), request.req
+            )
             return encode_reply(cached)
         try:
             check_version(request.v)
@@ -137,9 +152,10 @@ class RequestHandler:
         shared = segment is not None and reply.ok and bool(request.arrays) and len(frames) == 1
         try:
             out = encode_reply(reply, segment.reply_area if shared else None)
-        except ParscaleError as err:   # the client's segment cannot take it: frames instead
-            log.warning("client %s: reply area unusable (%s); replying in frames",
-                        identity.hex(), err)
+        except ParscaleError as err:  # the client's segment cannot take it: frames instead
+            log.warning(
+                "client %s: reply area unusable (%s); replying in frames", identity.hex(), err
+            )
             out = encode_reply(reply)
         except Exception as exc:  # a bug: report it, keep serving
             log.exception("internal error while encoding the reply to %s", request.op.value)
@@ -150,8 +166,9 @@ class RequestHandler:
         self.handle_time += time.perf_counter() - start
         return out
 
-    def _refuse(self, record: ClientRecord, op: str, req: int, err: ParscaleError,
-                start: float) -> list:
+    def _refuse(
+        self, record: ClientRecord, op: str, req: int, err: ParscaleError, start: float
+    ) -> list:
         reply = self._error(record, op, err, req)
         self.handle_time += time.perf_counter() - start
         return encode_reply(reply)
@@ -203,8 +220,15 @@ class RequestHandler:
         except ParscaleError as err:
             log.error("%s checkpoint failed: %s", reason, err)
             return False
-        log.info("%s checkpoint written: %s (%d particles, %d bytes, %.3f s, after %d steps)",
-                 reason, info.path, info.particles, info.bytes, info.seconds, self.system.steps)
+        log.info(
+            "%s checkpoint written: %s (%d particles, %d bytes, %.3f s, after %d steps)",
+            reason,
+            info.path,
+            info.particles,
+            info.bytes,
+            info.seconds,
+            self.system.steps,
+        )
         return True
 
     # -- operations -------------------------------------------------------------
@@ -217,16 +241,25 @@ class RequestHandler:
             "nodes": scene.grid.nodes,
             "surface": scene.boundary.kind,
             "boundary_fields": list(system.boundary_fields),
-            "boundary_defaults": {k: v.tolist() for k, v in
-                                  system.store.boundary_defaults.items()},
+            "boundary_defaults": {k: v.tolist() for k, v in system.store.boundary_defaults.items()},
             "outputs": list(system.output_names),
             "integrator": system.integrator.name,
-            "material": None if m is None else {
-                "density": m.density, "heat_capacity": m.heat_capacity,
-                "conductivity": m.conductivity, "emissivity": m.emissivity,
-                **{f"{name}_law": law.describe() for name, law in (
-                    ("conductivity", m.conductivity_law),
-                    ("heat_capacity", m.heat_capacity_law)) if law is not None}},
+            "material": None
+            if m is None
+            else {
+                "density": m.density,
+                "heat_capacity": m.heat_capacity,
+                "conductivity": m.conductivity,
+                "emissivity": m.emissivity,
+                **{
+                    f"{name}_law": law.describe()
+                    for name, law in (
+                        ("conductivity", m.conductivity_law),
+                        ("heat_capacity", m.heat_capacity_law),
+                    )
+                    if law is not None
+                },
+            },
         }
         summary.update(system.binding.summary())
         return summary
@@ -234,18 +267,28 @@ class RequestHandler:
     def _hello(self, request: Request, record: ClientRecord) -> Handled:
         check_version(request.params["protocol"], "protocol")
         record.name = str(request.params.get("client", ""))
-        self.segments.detach(record.identity)   # a new client under an old routing id
+        self.segments.detach(record.identity)  # a new client under an old routing id
         log.info("client %s (%s) connected", record.identity.hex(), record.name or "unnamed")
-        return {"server": SERVER_NAME, "protocol": PROTOCOL_VERSION,
-                "scene": self.scene_summary(), "shared_memory": self.segments.enabled}, {}
+        return {
+            "server": SERVER_NAME,
+            "protocol": PROTOCOL_VERSION,
+            "scene": self.scene_summary(),
+            "shared_memory": self.segments.enabled,
+        }, {}
 
     def _attach(self, request: Request, record: ClientRecord) -> Handled:
         p = request.params
-        segment = self.segments.attach(record.identity, p["path"], p["request_bytes"],
-                                       p["reply_bytes"])
-        log.info("client %s (%s) shares memory: %s, %d + %d bytes", record.identity.hex(),
-                 record.name or "unnamed", segment.path, segment.request_bytes,
-                 segment.reply_bytes)
+        segment = self.segments.attach(
+            record.identity, p["path"], p["request_bytes"], p["reply_bytes"]
+        )
+        log.info(
+            "client %s (%s) shares memory: %s, %d + %d bytes",
+            record.identity.hex(),
+            record.name or "unnamed",
+            segment.path,
+            segment.request_bytes,
+            segment.reply_bytes,
+        )
         return {"request_bytes": segment.request_bytes, "reply_bytes": segment.reply_bytes}, {}
 
     def _detach(self, request: Request, record: ClientRecord) -> Handled:
@@ -255,11 +298,20 @@ class RequestHandler:
     def _add(self, request: Request, record: ClientRecord) -> Handled:
         a = request.arrays
         if self.system.n + a["ids"].size > self.max_particles:
-            raise ParscaleError(ErrorCode.TOO_LARGE, f"expected at most {self.max_particles} "
-                                f"particles held (--max-particles), have {self.system.n}, got "
-                                f"{a['ids'].size} more", "ids")
-        self.system.add(a["ids"], a["radius"], a["T_initial"], request.params.get("time", 0.0),
-                        a.get("c_initial"))
+            raise ParscaleError(
+                ErrorCode.TOO_LARGE,
+                f"expected at most {self.max_particles} "
+                f"particles held (--max-particles), have {self.system.n}, got "
+                f"{a['ids'].size} more",
+                "ids",
+            )
+        self.system.add(
+            a["ids"],
+            a["radius"],
+            a["T_initial"],
+            request.params.get("time", 0.0),
+            a.get("c_initial"),
+        )
         return {"n": int(a["ids"].size)}, {}
 
     def _remove(self, request: Request, record: ClientRecord) -> Handled:
@@ -272,13 +324,17 @@ class RequestHandler:
         p = request.params
         start = time.perf_counter()
         # the reply goes out before the rest of the step (after_reply, or the next request)
-        result = self.system.advance(ids, p["dt"], arrays, t=p["t"], outputs=p["outputs"],
-                                     defer=True)
+        result = self.system.advance(
+            ids, p["dt"], arrays, t=p["t"], outputs=p["outputs"], defer=True
+        )
         elapsed = time.perf_counter() - start
         self.solve_time += elapsed
         self.deferred_steps += result.deferred
-        params = {"methods": dict(result.report.methods), "solve_time": elapsed,
-                  "failed": int(result.failed_ids.size)}
+        params = {
+            "methods": dict(result.report.methods),
+            "solve_time": elapsed,
+            "failed": int(result.failed_ids.size),
+        }
         if result.report.messages:
             params["messages"] = result.report.messages[:10]
         self.checkpointer.step_done(int(ids.size) - int(result.failed_ids.size))
@@ -295,26 +351,43 @@ class RequestHandler:
 
     def _checkpoint(self, request: Request, record: ClientRecord) -> Handled:
         info = self.checkpointer.write(self.system, request.params.get("name"))
-        log.info("checkpoint written on request of client %s: %s (%d particles, %d bytes, "
-                 "%.3f s)", record.identity.hex(), info.path, info.particles, info.bytes,
-                 info.seconds)
-        return {"path": str(info.path), "particles": info.particles, "bytes": info.bytes,
-                "seconds": info.seconds}, {}
+        log.info(
+            "checkpoint written on request of client %s: %s (%d particles, %d bytes, %.3f s)",
+            record.identity.hex(),
+            info.path,
+            info.particles,
+            info.bytes,
+            info.seconds,
+        )
+        return {
+            "path": str(info.path),
+            "particles": info.particles,
+            "bytes": info.bytes,
+            "seconds": info.seconds,
+        }, {}
 
     def _stats(self, request: Request, record: ClientRecord) -> Handled:
         s = self.system.stats()
         return {
-            "particles": s["particles"], "steps": s["steps"], "methods": s["methods"],
-            "particle_steps": s["particle_steps"], "integrator": s["integrator"],
-            "counters": s["counters"], "requests": dict(self.requests),
-            "errors": dict(self.errors), "solve_time": self.solve_time,
+            "particles": s["particles"],
+            "steps": s["steps"],
+            "methods": s["methods"],
+            "particle_steps": s["particle_steps"],
+            "integrator": s["integrator"],
+            "counters": s["counters"],
+            "requests": dict(self.requests),
+            "errors": dict(self.errors),
+            "solve_time": self.solve_time,
             "handle_time": self.handle_time,
             "socket_time": self.socket_time,
             "transport_time": max(self.handle_time - self.solve_time + self.finish_time, 0.0)
             + self.socket_time,
-            "deferred_steps": self.deferred_steps, "deferred_time": self.finish_time,
-            "cache_hits": self.cache.hits, "clients": self.clients.summary(),
-            "reply_cache": self.cache.summary(), "limits": self.limits(),
+            "deferred_steps": self.deferred_steps,
+            "deferred_time": self.finish_time,
+            "cache_hits": self.cache.hits,
+            "clients": self.clients.summary(),
+            "reply_cache": self.cache.summary(),
+            "limits": self.limits(),
             "shared_memory": self.segments.summary(),
             "checkpoint": self.checkpointer.summary(),
             **({"accuracy": s["accuracy"]} if "accuracy" in s else {}),
@@ -322,12 +395,15 @@ class RequestHandler:
 
     def limits(self) -> dict[str, int]:
         """The configured bounds on what clients can make the server hold (for ``stats``)."""
-        return {"max_message_bytes": self.max_bytes, "max_particles": self.max_particles,
-                "max_clients": self.clients.max_clients,
-                "reply_cache_bytes": self.cache.max_bytes,
-                "replies_per_client": self.cache.per_client,
-                "shared_memory_bytes": self.segments.max_total_bytes,
-                **self.transport_limits}
+        return {
+            "max_message_bytes": self.max_bytes,
+            "max_particles": self.max_particles,
+            "max_clients": self.clients.max_clients,
+            "reply_cache_bytes": self.cache.max_bytes,
+            "replies_per_client": self.cache.per_client,
+            "shared_memory_bytes": self.segments.max_total_bytes,
+            **self.transport_limits,
+        }
 
     def _ping(self, request: Request, record: ClientRecord) -> Handled:
         return {"time": time.time()}, {}

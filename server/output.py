@@ -84,8 +84,9 @@ class Writer(Protocol):
 
     path: Path
 
-    def write(self, j: int, values: dict[str, np.ndarray],
-              profiles: dict[str, np.ndarray] | None) -> None:
+    def write(
+        self, j: int, values: dict[str, np.ndarray], profiles: dict[str, np.ndarray] | None
+    ) -> None:
         """Output ``j``: per-particle ``values`` and, at profile outputs, ``profiles``."""
 
     def close(self) -> dict[str, np.ndarray]:
@@ -109,6 +110,8 @@ def open_writer(fmt: str, out_dir: Path, layout: OutputLayout) -> Writer:
         from parscale.server.output_hdf5 import Hdf5Writer
     except ImportError:
         raise config_error(
-            "output.format", f"HDF5 output needs h5py: {INSTALL_IO} (or format \"npz\" if "
-            f"the run's record, {layout.nbytes() / 2**20:.0f} MiB, fits in memory)") from None
+            "output.format",
+            f'HDF5 output needs h5py: {INSTALL_IO} (or format "npz" if '
+            f"the run's record, {layout.nbytes() / 2**20:.0f} MiB, fits in memory)",
+        ) from None
     return Hdf5Writer(out_dir / "results.h5", layout)

@@ -48,8 +48,9 @@ class Hdf5Writer:
         g.create_dataset("ids", data=layout.ids[layout.profile_rows])
         g.create_dataset("times", data=layout.times[layout.profile_outputs]).attrs["unit"] = "s"
         n_tp, n_pp = layout.profile_outputs.size, layout.profile_rows.size
-        self._profiles = {k: self._dataset(g, k, (n_tp, n_pp, *s), unit(k))
-                          for k, s in layout.profiles.items()}
+        self._profiles = {
+            k: self._dataset(g, k, (n_tp, n_pp, *s), unit(k)) for k, s in layout.profiles.items()
+        }
         self._k = 0
         self._preview = {k: [] for k in layout.values}
         self._preview_profiles = {k: [] for k in layout.profiles}
@@ -57,14 +58,19 @@ class Hdf5Writer:
     @staticmethod
     def _dataset(group, name: str, shape: tuple[int, ...], unit_: str | None = None):
         chunk = (1, max(1, min(shape[1], CHUNK_PARTICLES)), *shape[2:])
-        ds = group.create_dataset(name, shape=shape, dtype="f8",
-                                  chunks=chunk if shape[1] else None,
-                                  **(COMPRESSION if shape[1] else {}))
+        ds = group.create_dataset(
+            name,
+            shape=shape,
+            dtype="f8",
+            chunks=chunk if shape[1] else None,
+            **(COMPRESSION if shape[1] else {}),
+        )
         ds.attrs["unit"] = unit_ or unit(name)
         return ds
 
-    def write(self, j: int, values: dict[str, np.ndarray],
-              profiles: dict[str, np.ndarray] | None) -> None:
+    def write(
+        self, j: int, values: dict[str, np.ndarray], profiles: dict[str, np.ndarray] | None
+    ) -> None:
         """Write output ``j`` to the file now (and keep a few particles for the preview)."""
         for k, v in values.items():
             self._values[k][j] = v
@@ -82,10 +88,15 @@ class Hdf5Writer:
         self.file.close()
         lay = self.layout
         rows = lay.profile_rows[:PREVIEW]
-        preview = {"times": lay.times, "ids": lay.ids[:PREVIEW], "xi": lay.xi,
-                   "profile_ids": lay.ids[rows], "profile_times": lay.times[lay.profile_outputs],
-                   **{k: np.array(v) for k, v in self._preview.items()},
-                   **{k: np.array(v) for k, v in self._preview_profiles.items()}}
+        preview = {
+            "times": lay.times,
+            "ids": lay.ids[:PREVIEW],
+            "xi": lay.xi,
+            "profile_ids": lay.ids[rows],
+            "profile_times": lay.times[lay.profile_outputs],
+            **{k: np.array(v) for k, v in self._preview.items()},
+            **{k: np.array(v) for k, v in self._preview_profiles.items()},
+        }
         if lay.species is not None:
             preview["species"] = lay.species
         return preview

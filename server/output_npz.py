@@ -26,8 +26,9 @@ class NpzWriter:
         self._profiles = {k: np.empty((n_tp, n_pp, *s)) for k, s in layout.profiles.items()}
         self._k = 0
 
-    def write(self, j: int, values: dict[str, np.ndarray],
-              profiles: dict[str, np.ndarray] | None) -> None:
+    def write(
+        self, j: int, values: dict[str, np.ndarray], profiles: dict[str, np.ndarray] | None
+    ) -> None:
         """Keep output ``j``."""
         for k, v in values.items():
             self._values[k][j] = v
@@ -39,10 +40,14 @@ class NpzWriter:
     def close(self) -> dict[str, np.ndarray]:
         """Write ``results.npz``; return everything in it."""
         lay = self.layout
-        results = {"times": lay.times, "ids": lay.ids, "xi": lay.xi, **self._profiles,
-                   **self._values}
-        whole = (lay.profile_rows.size == lay.ids.size
-                 and lay.profile_outputs.size == lay.times.size)
+        results = {
+            "times": lay.times,
+            "ids": lay.ids,
+            "xi": lay.xi,
+            **self._profiles,
+            **self._values,
+        }
+        whole = lay.profile_rows.size == lay.ids.size and lay.profile_outputs.size == lay.times.size
         if not whole:
             results["profile_ids"] = lay.ids[lay.profile_rows]
             results["profile_times"] = lay.times[lay.profile_outputs]

@@ -23,8 +23,13 @@ class Progress:
 
     """
 
-    def __init__(self, total: int, label: str = "", stream: TextIO | None = sys.stderr,
-                 interval: float = 0.25) -> None:
+    def __init__(
+        self,
+        total: int,
+        label: str = "",
+        stream: TextIO | None = sys.stderr,
+        interval: float = 0.25,
+    ) -> None:
         self.total = max(int(total), 1)
         self.label = label
         self.stream = stream
@@ -58,5 +63,7 @@ class Progress:
         elapsed = now - self.start
         eta = elapsed * (1 - frac) / frac if frac > 0 else float("nan")
         bar = "#" * int(30 * frac) + "-" * (30 - int(30 * frac))
-        return (f"{self.label} [{bar}] {100 * frac:5.1f}%  {elapsed:6.1f} s elapsed, "
-                f"ETA {eta:6.1f} s {extra}")
+        return (
+            f"{self.label} [{bar}] {100 * frac:5.1f}%  {elapsed:6.1f} s elapsed, "
+            f"ETA {eta:6.1f} s {extra}"
+        )

@@ -15,9 +15,10 @@ import numpy as np
 __all__ = ["WEN_TABLE", "effectiveness_factor", "steady_profile"]
 
 #: Wen's pseudo-steady solid conversion X at t = 0.5, 1.0, ..., 4.5 s.
-WEN_TABLE = (np.arange(1, 10) * 0.5,
-             np.array([0.12825, 0.25647, 0.38469, 0.51291, 0.64111, 0.76933, 0.89482,
-                       0.96980, 0.99762]))
+WEN_TABLE = (
+    np.arange(1, 10) * 0.5,
+    np.array([0.12825, 0.25647, 0.38469, 0.51291, 0.64111, 0.76933, 0.89482, 0.96980, 0.99762]),
+)
 
 
 # --------------------------------------------------------------------------------------
@@ -52,8 +53,11 @@ def effectiveness_factor(thiele, sherwood=math.inf):
     sh = np.asarray(sherwood, dtype=float)
     p2 = phi * phi
     small = phi < 0.05
-    eta0 = np.where(small, 1.0 - p2 / 15.0 * (1.0 - p2 * 2.0 / 21.0),
-                    3.0 * _phi_coth_m1(phi) / np.where(small, 1.0, p2))
+    eta0 = np.where(
+        small,
+        1.0 - p2 / 15.0 * (1.0 - p2 * 2.0 / 21.0),
+        3.0 * _phi_coth_m1(phi) / np.where(small, 1.0, p2),
+    )
     eta = 1.0 / (1.0 / eta0 + p2 / (3.0 * sh))
     return float(eta) if eta.ndim == 0 else eta
 

@@ -26,8 +26,9 @@ def cell_edges(grid: SphericalGrid) -> np.ndarray:
     return np.concatenate(([0.0], 0.5 * (xi[:-1] + xi[1:]), [1.0]))
 
 
-def remap(values: np.ndarray, R_old: np.ndarray, R_new: np.ndarray,
-          grid: SphericalGrid) -> tuple[np.ndarray, np.ndarray]:
+def remap(
+    values: np.ndarray, R_old: np.ndarray, R_new: np.ndarray, grid: SphericalGrid
+) -> tuple[np.ndarray, np.ndarray]:
     """Remap per-volume ``values`` (n, M, K) from radii ``R_old`` to ``R_new`` (both (n,), m).
 
     Returns
@@ -40,22 +41,22 @@ def remap(values: np.ndarray, R_old: np.ndarray, R_new: np.ndarray,
 
     """
     e = cell_edges(grid)
-    old = np.multiply.outer(R_old, e)                       # (n, M+1) physical edges
+    old = np.multiply.outer(R_old, e)  # (n, M+1) physical edges
     new = np.multiply.outer(R_new, e)
-    lo = np.maximum(new[:, :-1, None], old[:, None, :-1])   # (n, M_new, M_old)
+    lo = np.maximum(new[:, :-1, None], old[:, None, :-1])  # (n, M_new, M_old)
     hi = np.minimum(new[:, 1:, None], old[:, None, 1:])
     overlap = (4.0 * np.pi / 3.0) * np.clip(hi * hi * hi - lo * lo * lo, 0.0, None)
-    content = np.einsum("nij,njk->nik", overlap, values)    # from the old cells
+    content = np.einsum("nij,njk->nik", overlap, values)  # from the old cells
     # growth: the part of each new cell beyond the old radius takes the surface value
     beyond_lo = np.maximum(new[:, :-1], R_old[:, None])
-    beyond = (4.0 * np.pi / 3.0) * np.clip(new[:, 1:] ** 3 - beyond_lo ** 3, 0.0, None)
+    beyond = (4.0 * np.pi / 3.0) * np.clip(new[:, 1:] ** 3 - beyond_lo**3, 0.0, None)
     added = beyond[..., None] * values[:, -1:, :]
     content += added
-    volume_new = (4.0 * np.pi / 3.0) * np.diff(new ** 3, axis=1)
+    volume_new = (4.0 * np.pi / 3.0) * np.diff(new**3, axis=1)
     result = content / volume_new[..., None]
     # shrinkage: the part of each old cell beyond the new radius leaves
     cut_lo = np.maximum(old[:, :-1], R_new[:, None])
-    cut = (4.0 * np.pi / 3.0) * np.clip(old[:, 1:] ** 3 - cut_lo ** 3, 0.0, None)
+    cut = (4.0 * np.pi / 3.0) * np.clip(old[:, 1:] ** 3 - cut_lo**3, 0.0, None)
     change = added.sum(axis=1) - np.einsum("nj,njk->nk", cut, values)
     same = R_new == R_old
     result[same] = values[same]

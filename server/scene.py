@@ -130,8 +130,7 @@ from parscale.server.models.species import (
 )
 from parscale.server.solver import SolverSpec
 
-SURFACE_KINDS = ("flux", "dirichlet")   # "isothermal" is set, never read
-
+SURFACE_KINDS = ("flux", "dirichlet")  # "isothermal" is set, never read
 
 
 def held_defaults(kind: str) -> dict[str, float]:
@@ -195,9 +194,12 @@ class Scene:
 
         Constant properties, no radiation; a shrinking core only adds a source to it.
         """
-        return self.chemistry is None and self.material is not None and \
-            self.material.constant and not (self.boundary.kind == "flux"
-                                            and self.material.radiates)
+        return (
+            self.chemistry is None
+            and self.material is not None
+            and self.material.constant
+            and not (self.boundary.kind == "flux" and self.material.radiates)
+        )
 
     @property
     def gas_names(self) -> tuple[str, ...]:
@@ -221,8 +223,13 @@ class Scene:
     @property
     def model_name(self) -> str:
         """``heat``, ``porous`` (resolved species) or ``shrinking_core``."""
-        return "porous" if self.chemistry is not None else \
-            "shrinking_core" if self.core is not None else "heat"
+        return (
+            "porous"
+            if self.chemistry is not None
+            else "shrinking_core"
+            if self.core is not None
+            else "heat"
+        )
 
     @property
     def reactive(self) -> bool:
@@ -253,12 +260,15 @@ class Scene:
         core = None
         if root.has("shrinking_core"):
             if chemistry is not None:
-                raise config_error(root.key("shrinking_core"), "a scene has either resolved "
-                                   "species ([species], [[reactions]]) or a shrinking core, "
-                                   "not both")
+                raise config_error(
+                    root.key("shrinking_core"),
+                    "a scene has either resolved "
+                    "species ([species], [[reactions]]) or a shrinking core, "
+                    "not both",
+                )
             core = read_shrinking_core(root.table("shrinking_core"))
         if (chemistry is not None or core is not None) and not root.has("material"):
-            material = None                     # isothermal: no heat equation
+            material = None  # isothermal: no heat equation
             boundary = _read_isothermal_boundary(root)
         else:
             material = Material.from_table(root.table("material"))
@@ -270,17 +280,22 @@ class Scene:
             atol=solver_t.number("atol", 1e-6, minimum=0.0, exclusive=True),
             max_steps=solver_t.integer("max_steps", 10000, minimum=10),
             accuracy=solver_t.number("accuracy", None, minimum=0.0, exclusive=True)
-            if solver_t.has("accuracy") else None,
-            atol_concentration=solver_t.number("atol_concentration", 1e-10, minimum=0.0,
-                                               exclusive=True),
-            accuracy_concentration=solver_t.number("accuracy_concentration", None,
-                                                   minimum=0.0, exclusive=True)
-            if solver_t.has("accuracy_concentration") else None,
+            if solver_t.has("accuracy")
+            else None,
+            atol_concentration=solver_t.number(
+                "atol_concentration", 1e-10, minimum=0.0, exclusive=True
+            ),
+            accuracy_concentration=solver_t.number(
+                "accuracy_concentration", None, minimum=0.0, exclusive=True
+            )
+            if solver_t.has("accuracy_concentration")
+            else None,
         )
         solver_t.done()
         root.done()
-        scene = cls(SphericalGrid(nodes), material, boundary, solver, copy.deepcopy(data),
-                    chemistry, core)
+        scene = cls(
+            SphericalGrid(nodes), material, boundary, solver, copy.deepcopy(data), chemistry, core
+        )
         _check_integrator(scene, root.key("solver.integrator"))
         return scene
 
@@ -303,50 +318,80 @@ def _check_integrator(scene: Scene, key: str) -> None:
     """
     solver, material = scene.solver, scene.material
     if solver.accuracy_concentration is not None and not scene.reactive:
-        raise config_error("solver.accuracy_concentration", "is for porous scenes with "
-                           "[species] tables; use solver.accuracy (K) in heat conduction")
+        raise config_error(
+            "solver.accuracy_concentration",
+            "is for porous scenes with "
+            "[species] tables; use solver.accuracy (K) in heat conduction",
+        )
     reason = refusal(solver.integrator, scene)
     if reason is not None:
         raise config_error(key, reason)
     if scene.core is not None and material is None:
         return
-    if material is not None and material.reference_temperature is not None and not (
-            scene.reactive and any(s.heat_capacity for s in scene.chemistry.species)):
-        raise config_error("material.reference_temperature", "sets where species enthalpies "
-                           "apply when species carry heat capacities; this scene has none, "
-                           "remove it")
+    if (
+        material is not None
+        and material.reference_temperature is not None
+        and not (scene.reactive and any(s.heat_capacity for s in scene.chemistry.species))
+    ):
+        raise config_error(
+            "material.reference_temperature",
+            "sets where species enthalpies "
+            "apply when species carry heat capacities; this scene has none, "
+            "remove it",
+        )
     if not scene.reactive:
         return
     if material is None:
         for s in scene.chemistry.species:
             for name in ("heat_capacity", "conductivity"):
                 if getattr(s, name):
-                    raise config_error(f"species.{s.name}.{name}", "an isothermal scene "
-                                       "(no [material]) has no heat equation; remove it")
+                    raise config_error(
+                        f"species.{s.name}.{name}",
+                        "an isothermal scene (no [material]) has no heat equation; remove it",
+                    )
     skipping = solver.accuracy is not None or solver.accuracy_concentration is not None
     if skipping and solver.integrator != "auto":
-        raise config_error(key, "skipping particles in equilibrium (solver.accuracy, "
-                           "solver.accuracy_concentration) is done by 'auto'")
+        raise config_error(
+            key,
+            "skipping particles in equilibrium (solver.accuracy, "
+            "solver.accuracy_concentration) is done by 'auto'",
+        )
     if material is None and solver.accuracy is not None:
-        raise config_error("solver.accuracy", "an isothermal scene (no [material]) has no "
-                           "temperatures to skip within; set solver.accuracy_concentration "
-                           "(kmol/m^3) alone")
+        raise config_error(
+            "solver.accuracy",
+            "an isothermal scene (no [material]) has no "
+            "temperatures to skip within; set solver.accuracy_concentration "
+            "(kmol/m^3) alone",
+        )
     if solver.accuracy is not None and solver.accuracy_concentration is None:
-        raise config_error("solver.accuracy_concentration", "a scene with species skips "
-                           "particles within solver.accuracy (K) and this (kmol/m^3); set "
-                           "both")
-    if material is not None and solver.accuracy_concentration is not None and \
-            solver.accuracy is None:
-        raise config_error("solver.accuracy", "a scene with species and a heat equation "
-                           "skips particles within this (K) and "
-                           "solver.accuracy_concentration; set both")
+        raise config_error(
+            "solver.accuracy_concentration",
+            "a scene with species skips "
+            "particles within solver.accuracy (K) and this (kmol/m^3); set "
+            "both",
+        )
+    if (
+        material is not None
+        and solver.accuracy_concentration is not None
+        and solver.accuracy is None
+    ):
+        raise config_error(
+            "solver.accuracy",
+            "a scene with species and a heat equation "
+            "skips particles within this (K) and "
+            "solver.accuracy_concentration; set both",
+        )
+
 
 def _read_isothermal_boundary(root: Table) -> BoundarySpec:
     """An isothermal scene has no heat boundary; only ``T_reset`` sets temperatures."""
     if root.has("boundary"):
-        raise config_error(root.key("boundary"), "an isothermal scene (species or a shrinking "
-                           "core, no [material]) has no heat boundary; per-species boundaries "
-                           "go in [species.<name>] or [shrinking_core]")
+        raise config_error(
+            root.key("boundary"),
+            "an isothermal scene (species or a shrinking "
+            "core, no [material]) has no heat boundary; per-species boundaries "
+            "go in [species.<name>] or [shrinking_core]",
+        )
     return BoundarySpec(kind="isothermal", defaults=MappingProxyType({}))
 
 
@@ -361,8 +406,9 @@ def _read_boundary(table: Table) -> BoundarySpec:
         defaults[name] = table.number(name, defaults[name], minimum=lower, exclusive=exclusive)
     for name in table.names():
         if name in BOUNDARY_FIELDS and name not in defaults and name != "kind":
-            raise config_error(table.key(name),
-                               f"not a boundary field of a {kind!r} scene; "
-                               f"accepted: {', '.join(defaults)}")
+            raise config_error(
+                table.key(name),
+                f"not a boundary field of a {kind!r} scene; accepted: {', '.join(defaults)}",
+            )
     table.done()
     return BoundarySpec(kind=kind, defaults=MappingProxyType(defaults))

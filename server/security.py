@@ -75,8 +75,9 @@ class CurveServerKeys:
     allowed: Path
 
     @classmethod
-    def load(cls, secret_file: str | os.PathLike | None,
-             allowed_dir: str | os.PathLike | None) -> CurveServerKeys:
+    def load(
+        cls, secret_file: str | os.PathLike | None, allowed_dir: str | os.PathLike | None
+    ) -> CurveServerKeys:
         """Read the server's secret certificate and check the allow-list directory.
 
         Raises
@@ -88,33 +89,44 @@ class CurveServerKeys:
             client).
 
         """
-        for value, field, other in ((secret_file, "curve_secret_key", "curve_allowed"),
-                                    (allowed_dir, "curve_allowed", "curve_secret_key")):
+        for value, field, other in (
+            (secret_file, "curve_secret_key", "curve_allowed"),
+            (allowed_dir, "curve_allowed", "curve_secret_key"),
+        ):
             if value is None:
-                raise _config_error(f"CURVE needs both {field} and {other}, got only "
-                                    f"{other}", field)
+                raise _config_error(
+                    f"CURVE needs both {field} and {other}, got only {other}", field
+                )
         try:
             public, secret = zmq.auth.load_certificate(secret_file)
         except (OSError, ValueError) as exc:
-            raise _config_error(f"expected a CURVE certificate file, got {exc}",
-                                "curve_secret_key") from None
+            raise _config_error(
+                f"expected a CURVE certificate file, got {exc}", "curve_secret_key"
+            ) from None
         if secret is None:
-            raise _config_error(f"expected the secret certificate (NAME.key_secret), got "
-                                f"{secret_file}, which holds only a public key",
-                                "curve_secret_key")
+            raise _config_error(
+                f"expected the secret certificate (NAME.key_secret), got "
+                f"{secret_file}, which holds only a public key",
+                "curve_secret_key",
+            )
         allowed = Path(allowed_dir)
         if not allowed.is_dir():
-            raise _config_error(f"expected a directory of client public keys, got "
-                                f"{allowed}", "curve_allowed")
+            raise _config_error(
+                f"expected a directory of client public keys, got {allowed}", "curve_allowed"
+            )
         keys = sorted(allowed.glob("*.key"))
         if not keys:
-            raise _config_error(f"expected client public keys (*.key) in {allowed}, found "
-                                "none: every client would be refused", "curve_allowed")
+            raise _config_error(
+                f"expected client public keys (*.key) in {allowed}, found "
+                "none: every client would be refused",
+                "curve_allowed",
+            )
         return cls(public, secret, allowed)
 
 
-def enable_curve_server(context: zmq.Context, socket: zmq.Socket,
-                        keys: CurveServerKeys) -> ThreadAuthenticator:
+def enable_curve_server(
+    context: zmq.Context, socket: zmq.Socket, keys: CurveServerKeys
+) -> ThreadAuthenticator:
     """Make ``socket`` a CURVE server that admits only the allowed client keys.
 
     Call before the socket binds. Starts a ZAP authenticator thread on ``context``
@@ -134,6 +146,10 @@ def enable_curve_server(context: zmq.Context, socket: zmq.Socket,
     socket.curve_publickey = keys.public
     socket.curve_server = True
     n = len(list(keys.allowed.glob("*.key")))
-    log.info("CURVE on: server public key %s, %d allowed client key(s) from %s",
-             keys.public.decode(), n, keys.allowed)
+    log.info(
+        "CURVE on: server public key %s, %d allowed client key(s) from %s",
+        keys.public.decode(),
+        n,
+        keys.allowed,
+    )
     return auth

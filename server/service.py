@@ -39,12 +39,12 @@ class ServiceOptions:
     client_timeout: float = 300.0
     linger: float = 1.0
     poll_interval: float = 0.2
-    spin: float = 0.0         # s of busy-polling after each message (0: block at once)
+    spin: float = 0.0  # s of busy-polling after each message (0: block at once)
     curve_secret_key: Path | None = None  # server's NAME.key_secret: CURVE on (security.py)
-    curve_allowed: Path | None = None     # directory of allowed client public keys (*.key)
-    send_hwm: int = 256       # replies queued per client before the next is dropped
-    recv_hwm: int = 256       # requests queued per client before ZeroMQ stops reading it
-    send_queue_bytes: int = 64 << 20   # large-reply bytes queued per client, ditto
+    curve_allowed: Path | None = None  # directory of allowed client public keys (*.key)
+    send_hwm: int = 256  # replies queued per client before the next is dropped
+    recv_hwm: int = 256  # requests queued per client before ZeroMQ stops reading it
+    send_queue_bytes: int = 64 << 20  # large-reply bytes queued per client, ditto
 
 
 class Service:
@@ -61,13 +61,20 @@ class Service:
 
     """
 
-    def __init__(self, handler: RequestHandler, options: ServiceOptions = ServiceOptions(),
-                 context: zmq.Context | None = None) -> None:
+    def __init__(
+        self,
+        handler: RequestHandler,
+        options: ServiceOptions = ServiceOptions(),
+        context: zmq.Context | None = None,
+    ) -> None:
         self.handler = handler
         self.options = options
         o = options
-        curve = (CurveServerKeys.load(o.curve_secret_key, o.curve_allowed)
-                 if o.curve_secret_key is not None or o.curve_allowed is not None else None)
+        curve = (
+            CurveServerKeys.load(o.curve_secret_key, o.curve_allowed)
+            if o.curve_secret_key is not None or o.curve_allowed is not None
+            else None
+        )
         self._own_context = context is None
         self.context = context or zmq.Context()
         self.socket = self.context.socket(zmq.ROUTER)
@@ -78,8 +85,11 @@ class Service:
         # at most recv_hwm requests (then ZeroMQ stops reading its connection)
         self.socket.setsockopt(zmq.SNDHWM, int(o.send_hwm))
         self.socket.setsockopt(zmq.RCVHWM, int(o.recv_hwm))
-        handler.transport_limits.update(send_hwm=int(o.send_hwm), recv_hwm=int(o.recv_hwm),
-                                        send_queue_bytes=int(o.send_queue_bytes))
+        handler.transport_limits.update(
+            send_hwm=int(o.send_hwm),
+            recv_hwm=int(o.recv_hwm),
+            send_queue_bytes=int(o.send_queue_bytes),
+        )
         # the zero-copy frames of replies ZeroMQ still holds, per client: (tracker, bytes)
         self._queued: dict[bytes, deque[tuple[zmq.MessageTracker, int]]] = {}
         self.socket.setsockopt(zmq.ROUTER_MANDATORY, 1)
@@ -105,9 +115,11 @@ class Service:
 
     def install_signal_handlers(self) -> None:
         """Stop cleanly on SIGTERM and SIGINT (call from the main thread)."""
+
         def handler(signum, frame):
             log.info("signal %d received, stopping", signum)
             self.stop()
+
         signal.signal(signal.SIGTERM, handler)
         signal.signal(signal.SIGINT, handler)
 
@@ -127,13 +139,13 @@ class Service:
         try:
             while not self._stop and not self.handler.stop_requested:
                 if spin and time.monotonic() < spin_until:
-                    ready = self.socket.poll(0, zmq.POLLIN)     # spinning: no sleep
+                    ready = self.socket.poll(0, zmq.POLLIN)  # spinning: no sleep
                 else:
                     ready = poller.poll(timeout_ms)
                 if ready:
                     self._serve_one()
                     spin_until = time.monotonic() + spin
-                if time.monotonic() >= next_expire:   # also while other clients keep it busy
+                if time.monotonic() >= next_expire:  # also while other clients keep it busy
                     self._expire()
                     next_expire = time.monotonic() + self.options.poll_interval
         finally:
@@ -150,34 +162,42 @@ class Service:
         t1 = time.thread_time()
         identity = message[0].bytes
         frames = [f.buffer for f in message[1:]]
-        try:   # under CURVE, the authenticator's user id is the client's public key (Z85)
+        try:  # under CURVE, the authenticator's user id is the client's public key (Z85)
             key = message[-1].get("User-Id") if self._curve else ""
         except zmq.ZMQError:
             key = ""
         try:
-            reply = (self.handler.handle(identity, frames, key) if self._curve
-                     else self.handler.handle(identity, frames))
+            reply = (
+                self.handler.handle(identity, frames, key)
+                if self._curve
+                else self.handler.handle(identity, frames)
+            )
         except Exception:  # handle() never raises by design; if it does, keep serving
-            log.exception("internal error while handling a message of client %s: no reply",
-                          identity.hex())
+            log.exception(
+                "internal error while handling a message of client %s: no reply", identity.hex()
+            )
             return
         t2 = time.thread_time()
-        large = sum(f.nbytes for f in reply if isinstance(f, memoryview))   # zero-copy
+        large = sum(f.nbytes for f in reply if isinstance(f, memoryview))  # zero-copy
         try:  # never block on one client: a full queue means it stopped reading
             if large and self._queued_bytes(identity) + large > self.options.send_queue_bytes:
                 raise zmq.Again
-            tracker = self.socket.send_multipart([identity, *reply], copy=False,
-                                                 flags=zmq.NOBLOCK, track=bool(large))
+            tracker = self.socket.send_multipart(
+                [identity, *reply], copy=False, flags=zmq.NOBLOCK, track=bool(large)
+            )
             if large:
                 self._queued.setdefault(identity, deque()).append((tracker, large))
         except zmq.Again:
-            log.warning("client %s not reading its replies (send queue full): reply dropped; "
-                        "a retry is answered from the cache", identity.hex())
+            log.warning(
+                "client %s not reading its replies (send queue full): reply dropped; "
+                "a retry is answered from the cache",
+                identity.hex(),
+            )
         except zmq.ZMQError as exc:  # EHOSTUNREACH: the client vanished before the reply
             log.warning("client %s gone before its reply: %s", identity.hex(), exc)
             self.handler.forget(identity)
         self.handler.socket_time += (t1 - t0) + (time.thread_time() - t2)
-        self.handler.after_reply()   # a periodic checkpoint, once the client has its reply
+        self.handler.after_reply()  # a periodic checkpoint, once the client has its reply
 
     def _queued_bytes(self, identity: bytes) -> int:
         """Bytes of large replies to ``identity`` that ZeroMQ has not written out yet."""
@@ -193,8 +213,12 @@ class Service:
 
     def _expire(self) -> None:
         for record in self.handler.clients.expire():
-            log.info("client %s (%s) silent for %.0f s: dropped", record.identity.hex(),
-                     record.name or "unnamed", self.options.client_timeout)
+            log.info(
+                "client %s (%s) silent for %.0f s: dropped",
+                record.identity.hex(),
+                record.name or "unnamed",
+                self.options.client_timeout,
+            )
             self.handler.forget(record.identity)
 
     def close(self) -> None:

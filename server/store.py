@@ -23,11 +23,13 @@ def as_id_array(ids, field: str = "ids") -> np.ndarray:
     """Return ``ids`` as a 1-D int64 array, refusing non-integers (duplicates: see rows)."""
     arr = np.asarray(ids)
     if arr.ndim != 1:
-        raise ParscaleError(ErrorCode.SHAPE_MISMATCH,
-                            f"expected a 1-D array of ids, got shape {arr.shape}", field)
+        raise ParscaleError(
+            ErrorCode.SHAPE_MISMATCH, f"expected a 1-D array of ids, got shape {arr.shape}", field
+        )
     if arr.size and not np.issubdtype(arr.dtype, np.integer):
-        raise ParscaleError(ErrorCode.SHAPE_MISMATCH,
-                            f"expected integer ids, got dtype {arr.dtype}", field)
+        raise ParscaleError(
+            ErrorCode.SHAPE_MISMATCH, f"expected integer ids, got dtype {arr.dtype}", field
+        )
     return arr.astype(np.int64, copy=False)
 
 
@@ -37,8 +39,7 @@ def check_unique(ids: np.ndarray, field: str = "ids") -> None:
         s = np.sort(ids)
         dup = s[1:][s[1:] == s[:-1]]
         if dup.size:
-            raise ParscaleError(ErrorCode.DUPLICATE_ID, "ids must be unique", field,
-                                np.unique(dup))
+            raise ParscaleError(ErrorCode.DUPLICATE_ID, "ids must be unique", field, np.unique(dup))
 
 
 #: Look-ups of at least this many ids are remembered until the next change of the rows.
@@ -78,17 +79,20 @@ class ParticleStore:
 
     """
 
-    def __init__(self, n_nodes: int, boundary_defaults: Mapping[str, float | np.ndarray],
-                 capacity: int = 64,
-                 extras: Mapping[str, tuple[tuple[int, ...], float]] | None = None,
-                 spare_nodes: int = 0) -> None:
+    def __init__(
+        self,
+        n_nodes: int,
+        boundary_defaults: Mapping[str, float | np.ndarray],
+        capacity: int = 64,
+        extras: Mapping[str, tuple[tuple[int, ...], float]] | None = None,
+        spare_nodes: int = 0,
+    ) -> None:
         self.n_nodes = int(n_nodes)
         self.spare_nodes = int(spare_nodes)
         self.boundary_defaults = {k: np.asarray(v, float) for k, v in boundary_defaults.items()}
         self.extra_defaults = {k: float(d) for k, (_, d) in (extras or {}).items()}
         #: shape of one particle's entry and default of each extra array
-        self.extra_specs = {k: (tuple(shape), float(d)) for k, (shape, d) in
-                            (extras or {}).items()}
+        self.extra_specs = {k: (tuple(shape), float(d)) for k, (shape, d) in (extras or {}).items()}
         self.n = 0
         self.version = 0  # bumped on every add/remove (row layout change)
         cap = padded_capacity(max(int(capacity), 1))
@@ -191,8 +195,7 @@ class ParticleStore:
         """
         return self.lookup(ids, field)[0]
 
-    def lookup(self, ids: np.ndarray, field: str = "ids") -> tuple[np.ndarray,
-                                                                    slice | np.ndarray]:
+    def lookup(self, ids: np.ndarray, field: str = "ids") -> tuple[np.ndarray, slice | np.ndarray]:
         """:meth:`rows` and :func:`~parscale.server.validation.row_block` of them.
 
         All ids in store order (a DEM client's common case) are the block of all rows
@@ -214,13 +217,17 @@ class ParticleStore:
             self._sorted_ids, self._sorted_rows = self.ids[order], order
         pos = np.searchsorted(self._sorted_ids, ids)
         pos_c = np.minimum(pos, max(self.n - 1, 0))
-        found = (pos < self.n) & (self._sorted_ids[pos_c] == ids) if self.n else \
-            np.zeros(ids.size, bool)
+        found = (
+            (pos < self.n) & (self._sorted_ids[pos_c] == ids)
+            if self.n
+            else np.zeros(ids.size, bool)
+        )
         if not found.all():
-            raise ParscaleError(ErrorCode.UNKNOWN_ID, "no particle with these ids", field,
-                                ids[~found])
+            raise ParscaleError(
+                ErrorCode.UNKNOWN_ID, "no particle with these ids", field, ids[~found]
+            )
         rows = self._sorted_rows[pos_c]
-        if ids.size >= LOOKUP_CACHE_MIN:      # a DEM rank sends the same ids step after step
+        if ids.size >= LOOKUP_CACHE_MIN:  # a DEM rank sends the same ids step after step
             self._last_lookup = (ids.copy(), rows.copy())
         return rows
 
@@ -234,15 +241,20 @@ class ParticleStore:
         return s[pos] == ids
 
     # -- changes -------------------------------------------------------------
-    def add(self, ids: np.ndarray, radius: np.ndarray, T: np.ndarray,
-            time: np.ndarray) -> np.ndarray:
+    def add(
+        self, ids: np.ndarray, radius: np.ndarray, T: np.ndarray, time: np.ndarray
+    ) -> np.ndarray:
         """Append particles (inputs already validated); return their rows."""
         k = ids.size
         check_unique(ids)
         present = self.contains(ids)
         if present.any():
-            raise ParscaleError(ErrorCode.DUPLICATE_ID, "particles with these ids already exist",
-                                "ids", ids[present])
+            raise ParscaleError(
+                ErrorCode.DUPLICATE_ID,
+                "particles with these ids already exist",
+                "ids",
+                ids[present],
+            )
         self._reserve(self.n + k)
         rows = np.arange(self.n, self.n + k)
         self._ids[rows] = ids
@@ -286,8 +298,15 @@ class ParticleStore:
         self._changed()
 
     def _arrays(self) -> list[np.ndarray]:
-        return [self._ids, self._radius, self._time, self._T[:, : self.n_nodes], self._q_surface,
-                *self._boundary.values(), *self._extras.values()]
+        return [
+            self._ids,
+            self._radius,
+            self._time,
+            self._T[:, : self.n_nodes],
+            self._q_surface,
+            *self._boundary.values(),
+            *self._extras.values(),
+        ]
 
     def _reserve(self, n: int) -> None:
         cap = self._ids.shape[0]

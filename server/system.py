@@ -65,15 +65,16 @@ class ParticleSystem:
         self.arrays = self.binding.state_arrays()
         #: the integrator's per-particle ledger (names of ``arrays``)
         self.ledger = tuple(self.integrator.ledger_arrays())
-        self.store = ParticleStore(scene.grid.nodes, self.binding.boundary_defaults(),
-                                   extras={k: (a.shape, a.initial)
-                                           for k, a in self.arrays.items()},
-                                   spare_nodes=self.binding.spare_nodes)
+        self.store = ParticleStore(
+            scene.grid.nodes,
+            self.binding.boundary_defaults(),
+            extras={k: (a.shape, a.initial) for k, a in self.arrays.items()},
+            spare_nodes=self.binding.spare_nodes,
+        )
         #: boundary fields this scene accepts (``T_reset`` always)
         self.boundary_fields = scene.boundary_fields
         #: outputs this scene can return
-        self.output_names = tuple(n for n in OUTPUT_FIELDS
-                                  if n not in self.binding.missing_outputs)
+        self.output_names = tuple(n for n in OUTPUT_FIELDS if n not in self.binding.missing_outputs)
         self._getters = {**self._common_getters(), **self.binding.output_getters()}
         self.steps = 0
         self.particle_steps = 0
@@ -136,9 +137,11 @@ class ParticleSystem:
         m = self.scene.grid.nodes
         if T.ndim == 2:
             if T.shape != (k, m):
-                raise ParscaleError(ErrorCode.SHAPE_MISMATCH,
-                                    f"expected shape ({k}, {m}) for a profile, got {T.shape}",
-                                    "T_initial")
+                raise ParscaleError(
+                    ErrorCode.SHAPE_MISMATCH,
+                    f"expected shape ({k}, {m}) for a profile, got {T.shape}",
+                    "T_initial",
+                )
             flat = T
         else:
             flat = per_particle("T_initial", T, k, ids)[:, None]
@@ -154,21 +157,25 @@ class ParticleSystem:
         self.store.remove(as_id_array(ids))
 
     # -- boundary data ---------------------------------------------------------
-    def _validated_boundary(self, ids: np.ndarray,
-                            boundary: Mapping[str, object]) -> dict[str, np.ndarray]:
+    def _validated_boundary(
+        self, ids: np.ndarray, boundary: Mapping[str, object]
+    ) -> dict[str, np.ndarray]:
         accepted = self.boundary_fields
         values = {}
         for name, value in boundary.items():
             if name not in accepted:
-                raise ParscaleError(ErrorCode.UNKNOWN_FIELD,
-                                    f"not a boundary field of this {self.scene.boundary.kind!r} "
-                                    f"scene; accepted: {', '.join(accepted)}", name)
+                raise ParscaleError(
+                    ErrorCode.UNKNOWN_FIELD,
+                    f"not a boundary field of this {self.scene.boundary.kind!r} "
+                    f"scene; accepted: {', '.join(accepted)}",
+                    name,
+                )
             if BOUNDARY_FIELDS[name].shape == "n,G":
                 values[name] = per_gas_species(name, value, ids, self.scene.gas_names)
                 check_bounds(name, values[name], ids)
                 continue
             arr = per_particle(name, value, ids.size, ids)
-            check_bounds(name, arr, ids)          # the field table's physical bounds
+            check_bounds(name, arr, ids)  # the field table's physical bounds
             self.binding.check_boundary(name, arr, ids, self.store)
             values[name] = arr
         return values
@@ -181,20 +188,28 @@ class ParticleSystem:
         values = self._validated_boundary(ids, boundary)
         self._apply_boundary(rows, values)
 
-    def _apply_boundary(self, rows: np.ndarray | slice,
-                        values: Mapping[str, np.ndarray]) -> None:
+    def _apply_boundary(self, rows: np.ndarray | slice, values: Mapping[str, np.ndarray]) -> None:
         """Write validated boundary values (in the order of ``rows``: indices or a block)."""
         for name, arr in values.items():
             if name == "T_reset":
                 self.store.T[rows] = arr[:, None]
-            elif name == "radius":            # (gathers: it reads old and new)
-                self.binding.apply_radius(self.store, np.arange(rows.start, rows.stop)
-                                          if isinstance(rows, slice) else rows, arr)
+            elif name == "radius":  # (gathers: it reads old and new)
+                self.binding.apply_radius(
+                    self.store,
+                    np.arange(rows.start, rows.stop) if isinstance(rows, slice) else rows,
+                    arr,
+                )
             else:
                 self.store.boundary(name)[rows] = arr
 
-    def check_time(self, ids: np.ndarray, rows: np.ndarray, t,
-                   sel: slice | np.ndarray | None = None, dt: float = 1.0) -> None:
+    def check_time(
+        self,
+        ids: np.ndarray,
+        rows: np.ndarray,
+        t,
+        sel: slice | np.ndarray | None = None,
+        dt: float = 1.0,
+    ) -> None:
         """Refuse a step of ``dt`` from ``t`` (None: not given) that does not fit the times.
 
         See :func:`parscale.server.clock.check_step`; ``sel``: the rows as a slice when
@@ -203,9 +218,16 @@ class ParticleSystem:
         clock.check_step(self.store.time[rows if sel is None else sel], t, dt, ids)
 
     # -- stepping ----------------------------------------------------------------
-    def advance(self, ids, dt: float, boundary: Mapping[str, object] | None = None, *,
-                t=None, outputs: Iterable[str] = DEFAULT_OUTPUTS,
-                defer: bool = False) -> AdvanceResult:
+    def advance(
+        self,
+        ids,
+        dt: float,
+        boundary: Mapping[str, object] | None = None,
+        *,
+        t=None,
+        outputs: Iterable[str] = DEFAULT_OUTPUTS,
+        defer: bool = False,
+    ) -> AdvanceResult:
         """Advance the given particles by one coupling step ``dt``.
 
         Parameters
@@ -239,20 +261,20 @@ class ParticleSystem:
         self.check_time(ids, rows, t, sel, dt)
         # everything is valid: from here on, state changes (sel: a slice for a contiguous
         # block of rows, read and written through views, no gathers)
-        for name, array in self.arrays.items():    # changes since the previous step
+        for name, array in self.arrays.items():  # changes since the previous step
             if array.per_step:
                 self.store.extra(name)[sel] = array.initial
         self._apply_boundary(sel, values)
         request_ids, position = ids, None
-        if not isinstance(sel, slice):    # the rows of a block in another order: step the block
+        if not isinstance(sel, slice):  # the rows of a block in another order: step the block
             block = permuted_block(rows)  # through views, reorder only per-particle results
             if block is not None:
                 sel, position = block, rows - block.start
                 rows = np.arange(block.start, block.stop)
                 ids = self.store.ids[sel].copy()
-        report = self.binding.advance(self.store, rows, sel, dt,
-                                      defer and set(outputs) <= DEFERRABLE_OUTPUTS,
-                                      self._pending)
+        report = self.binding.advance(
+            self.store, rows, sel, dt, defer and set(outputs) <= DEFERRABLE_OUTPUTS, self._pending
+        )
         ok = report.ok
         all_ok = bool(ok.all())
         self.steps += 1
@@ -260,24 +282,34 @@ class ParticleSystem:
         for method, count in report.methods.items():
             self.method_counts[method] = self.method_counts.get(method, 0) + count
         known = report.known if report.known and all_ok else None
-        if self._pending and not (known is not None and
-                                  set(outputs) <= AFTER_REPLY_OUTPUTS.union(known)):
+        if self._pending and not (
+            known is not None and set(outputs) <= AFTER_REPLY_OUTPUTS.union(known)
+        ):
             self.finish_step()
         out = self._outputs(ids, outputs, rows=rows, sel=sel, known=known)
-        if position is not None:          # back to the order of the request
+        if position is not None:  # back to the order of the request
             out = {name: np.ascontiguousarray(value[position]) for name, value in out.items()}
-            report = replace(report, ok=ok[position], Q_mean=report.Q_mean[position],
-                             extra=None if report.extra is None else report.extra[position],
-                             known={k: v[position] for k, v in report.known.items()})
+            report = replace(
+                report,
+                ok=ok[position],
+                Q_mean=report.Q_mean[position],
+                extra=None if report.extra is None else report.extra[position],
+                known={k: v[position] for k, v in report.known.items()},
+            )
             ok = report.ok
         if isinstance(sel, slice):
             if self._pending:
                 self._pending.append(lambda: self._keep_groups_together(sel))
             else:
                 self._keep_groups_together(sel)
-        return AdvanceResult(request_ids, ok, out, report,
-                             request_ids[:0].copy() if all_ok else request_ids[~ok],
-                             bool(self._pending))     # (only a deferred step leaves any)
+        return AdvanceResult(
+            request_ids,
+            ok,
+            out,
+            report,
+            request_ids[:0].copy() if all_ok else request_ids[~ok],
+            bool(self._pending),
+        )  # (only a deferred step leaves any)
 
     def finish_step(self) -> float:
         """Run the rest of a step :meth:`advance` deferred; returns its wall time in s (0: none)."""
@@ -310,15 +342,23 @@ class ParticleSystem:
         names = tuple(names)
         for name in names:
             if name not in self.output_names:
-                what = "not an output of this scene" if name in OUTPUT_FIELDS else \
-                    "unknown output"
-                raise ParscaleError(ErrorCode.UNKNOWN_FIELD,
-                                    f"{what}; available: {', '.join(self.output_names)}", name)
+                what = "not an output of this scene" if name in OUTPUT_FIELDS else "unknown output"
+                raise ParscaleError(
+                    ErrorCode.UNKNOWN_FIELD,
+                    f"{what}; available: {', '.join(self.output_names)}",
+                    name,
+                )
         return names
 
-    def outputs(self, ids, names: Iterable[str] = DEFAULT_OUTPUTS, *,
-                rows: np.ndarray | None = None, sel: slice | np.ndarray | None = None,
-                known: Mapping[str, np.ndarray] | None = None) -> dict[str, np.ndarray]:
+    def outputs(
+        self,
+        ids,
+        names: Iterable[str] = DEFAULT_OUTPUTS,
+        *,
+        rows: np.ndarray | None = None,
+        sel: slice | np.ndarray | None = None,
+        known: Mapping[str, np.ndarray] | None = None,
+    ) -> dict[str, np.ndarray]:
         """Current per-particle outputs for ``ids`` (see ``OUTPUT_FIELDS``), in the order of ids.
 
         ``known`` holds outputs of the current state that the last step already computed
@@ -327,20 +367,29 @@ class ParticleSystem:
         self.finish_step()
         return self._outputs(ids, names, rows=rows, sel=sel, known=known)
 
-    def _outputs(self, ids, names: Iterable[str], *, rows: np.ndarray | None = None,
-                 sel: slice | np.ndarray | None = None,
-                 known: Mapping[str, np.ndarray] | None = None) -> dict[str, np.ndarray]:
+    def _outputs(
+        self,
+        ids,
+        names: Iterable[str],
+        *,
+        rows: np.ndarray | None = None,
+        sel: slice | np.ndarray | None = None,
+        known: Mapping[str, np.ndarray] | None = None,
+    ) -> dict[str, np.ndarray]:
         """:meth:`outputs` without finishing a deferred step (its names must allow that)."""
         names = self._check_outputs(names)
         if rows is None:
             ids = as_id_array(ids)
             rows = self.store.rows(ids)
-        if sel is None:           # a contiguous block: read the store through views
+        if sel is None:  # a contiguous block: read the store through views
             sel = row_block(rows)
         known = known or {}
-        return {name: np.ascontiguousarray(known[name] if name in known else
-                                           self._getters[name](self.store, rows, sel))
-                for name in names}
+        return {
+            name: np.ascontiguousarray(
+                known[name] if name in known else self._getters[name](self.store, rows, sel)
+            )
+            for name in names
+        }
 
     def _common_getters(self) -> dict:
         """Getters ``(store, rows, sel) -> array`` of the outputs every family has."""
@@ -374,7 +423,8 @@ class ParticleSystem:
         }
         if self.ledger:
             stats["accuracy"] = self.integrator.accuracy_stats(
-                {name: self.store.extra(name) for name in self.ledger})
+                {name: self.store.extra(name) for name in self.ledger}
+            )
         return stats
 
     # -- checkpoint support --------------------------------------------------------
@@ -383,19 +433,27 @@ class ParticleSystem:
         self.finish_step()
         s = self.store
         return SystemState(
-            ids=s.ids.copy(), radius=s.radius.copy(), time=s.time.copy(), T=s.T.copy(),
+            ids=s.ids.copy(),
+            radius=s.radius.copy(),
+            time=s.time.copy(),
+            T=s.T.copy(),
             Q_surface=s.Q_surface.copy(),
             boundary={name: s.boundary(name).copy() for name in s.boundary_names},
             integrator=self.integrator.name,
             integrator_state=self.integrator.export_memory(),
-            counters={"steps": self.steps, "particle_steps": self.particle_steps,
-                      "methods": dict(self.method_counts),
-                      "integrator_totals": dict(self.integrator.totals)},
-            extras={name: s.extra(name).copy() for name in s.extra_names})
+            counters={
+                "steps": self.steps,
+                "particle_steps": self.particle_steps,
+                "methods": dict(self.method_counts),
+                "integrator_totals": dict(self.integrator.totals),
+            },
+            extras={name: s.extra(name).copy() for name in s.extra_names},
+        )
 
     @classmethod
-    def from_state(cls, scene: Scene, state: SystemState,
-                   integrator: str | None = None) -> ParticleSystem:
+    def from_state(
+        cls, scene: Scene, state: SystemState, integrator: str | None = None
+    ) -> ParticleSystem:
         """A new system holding ``state``, validated as strictly as ``add`` and ``set``.
 
         Rows keep their order, so a restored system steps bit for bit like the one
@@ -411,26 +469,36 @@ class ParticleSystem:
         system = cls(scene, integrator or state.integrator)
         names = system.store.boundary_names
         if set(state.boundary) != set(names):
-            raise ParscaleError(ErrorCode.CONFIG, f"expected the boundary fields of a "
-                                f"{scene.boundary.kind!r} scene ({', '.join(names)}), got "
-                                f"{', '.join(state.boundary) or 'none'}", "boundary")
+            raise ParscaleError(
+                ErrorCode.CONFIG,
+                f"expected the boundary fields of a "
+                f"{scene.boundary.kind!r} scene ({', '.join(names)}), got "
+                f"{', '.join(state.boundary) or 'none'}",
+                "boundary",
+            )
         ids = as_id_array(state.ids)
         T = np.asarray(state.T, dtype=float)
         if T.ndim != 2:
-            raise ParscaleError(ErrorCode.SHAPE_MISMATCH,
-                                f"expected shape ({ids.size}, {scene.grid.nodes}), got {T.shape}",
-                                "T")
+            raise ParscaleError(
+                ErrorCode.SHAPE_MISMATCH,
+                f"expected shape ({ids.size}, {scene.grid.nodes}), got {T.shape}",
+                "T",
+            )
         extras = dict(state.extras)
-        for name in LEDGER_NAMES:                        # a ledger only where it is kept
+        for name in LEDGER_NAMES:  # a ledger only where it is kept
             if name in system.ledger:
                 array = system.arrays[name]
                 extras.setdefault(name, np.full((ids.size, *array.shape), array.initial))
             else:
                 extras.pop(name, None)
         if set(extras) != set(system.store.extra_names):
-            raise ParscaleError(ErrorCode.CONFIG, "expected the state arrays "
-                                f"{', '.join(system.store.extra_names)} for this "
-                                f"scene, got {', '.join(extras) or 'none'}", "state")
+            raise ParscaleError(
+                ErrorCode.CONFIG,
+                "expected the state arrays "
+                f"{', '.join(system.store.extra_names)} for this "
+                f"scene, got {', '.join(extras) or 'none'}",
+                "state",
+            )
         system.add(ids, state.radius, T, state.time)  # C is the state itself: set below
         values = system._validated_boundary(ids, state.boundary)
         q = per_particle("Q_surface", state.Q_surface, ids.size, ids)
@@ -440,17 +508,20 @@ class ParticleSystem:
         for name, (shape, _) in system.store.extra_specs.items():
             arr = np.asarray(extras[name], dtype=float)
             if arr.shape != (ids.size, *shape) or not np.isfinite(arr).all():
-                raise ParscaleError(ErrorCode.INVALID_VALUE, f"expected finite values of "
-                                    f"shape {(ids.size, *shape)}, got {arr.shape}", name)
+                raise ParscaleError(
+                    ErrorCode.INVALID_VALUE,
+                    f"expected finite values of shape {(ids.size, *shape)}, got {arr.shape}",
+                    name,
+                )
             system.store.extra(name)[:] = arr
         system.binding.check_restored(system.store)
         c = state.counters
         system.steps = int(c.get("steps", 0))
         system.particle_steps = int(c.get("particle_steps", 0))
         system.method_counts = {str(k): int(v) for k, v in c.get("methods", {}).items()}
-        system.integrator.totals = {str(k): int(v)
-                                    for k, v in c.get("integrator_totals", {}).items()}
+        system.integrator.totals = {
+            str(k): int(v) for k, v in c.get("integrator_totals", {}).items()
+        }
         if system.integrator.name == state.integrator:
             system.integrator.import_memory(state.integrator_state)
         return system
-

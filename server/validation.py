@@ -20,8 +20,11 @@ def row_block(rows: np.ndarray) -> slice | np.ndarray:
     A DEM rank sends its particles in the order it added them, so its rows are one
     block and the store can be read and written through views instead of gathers.
     """
-    if rows.size and rows[-1] - rows[0] + 1 == rows.size and (
-            rows.size == 1 or bool((rows[1:] - rows[:-1] == 1).all())):
+    if (
+        rows.size
+        and rows[-1] - rows[0] + 1 == rows.size
+        and (rows.size == 1 or bool((rows[1:] - rows[:-1] == 1).all()))
+    ):
         return slice(int(rows[0]), int(rows[-1]) + 1)
     return rows
 
@@ -40,18 +43,26 @@ def per_particle(name: str, value, k: int, ids: np.ndarray | None = None) -> np.
     if arr.ndim == 0:
         arr = np.full(k, float(arr))
     if arr.shape != (k,):
-        raise ParscaleError(ErrorCode.SHAPE_MISMATCH,
-                            f"expected shape ({k},) (one value per id), got {arr.shape}", name)
+        raise ParscaleError(
+            ErrorCode.SHAPE_MISMATCH,
+            f"expected shape ({k},) (one value per id), got {arr.shape}",
+            name,
+        )
     if arr.dtype.kind not in "fiu":
-        raise ParscaleError(ErrorCode.SHAPE_MISMATCH, f"expected real numbers, got {arr.dtype}",
-                            name)
+        raise ParscaleError(
+            ErrorCode.SHAPE_MISMATCH, f"expected real numbers, got {arr.dtype}", name
+        )
     arr = arr.astype(float, copy=False)
     # two reductions in the common case, no temporaries: NaN propagates into the minimum
     if arr.size and not (-np.inf < np.minimum.reduce(arr) and np.maximum.reduce(arr) < np.inf):
         bad = ~np.isfinite(arr)
         if bad.any():
-            raise ParscaleError(ErrorCode.INVALID_VALUE, "expected finite values, got NaN or "
-                                "inf", name, ids[bad] if ids is not None else None)
+            raise ParscaleError(
+                ErrorCode.INVALID_VALUE,
+                "expected finite values, got NaN or inf",
+                name,
+                ids[bad] if ids is not None else None,
+            )
     return arr
 
 
@@ -64,8 +75,12 @@ def check_radius(arr: np.ndarray, ids: np.ndarray) -> None:
     lo, hi = RADIUS_RANGE
     bad = ~((arr >= lo) & (arr <= hi))
     if bad.any():
-        raise ParscaleError(ErrorCode.INVALID_VALUE, f"expected {lo:g} m <= radius <= {hi:g} m,"
-                            f" got {arr[bad][:3].tolist()}", "radius", ids[bad])
+        raise ParscaleError(
+            ErrorCode.INVALID_VALUE,
+            f"expected {lo:g} m <= radius <= {hi:g} m, got {arr[bad][:3].tolist()}",
+            "radius",
+            ids[bad],
+        )
 
 
 def check_positive(name: str, arr: np.ndarray, ids: np.ndarray, strict: bool) -> None:
@@ -81,12 +96,15 @@ def check_positive(name: str, arr: np.ndarray, ids: np.ndarray, strict: bool) ->
     bad = arr <= 0 if strict else arr < 0
     if bad.any():
         relation = "> 0" if strict else ">= 0"
-        raise ParscaleError(ErrorCode.INVALID_VALUE,
-                            f"expected {relation}, got {arr[bad][:5].tolist()}", name, ids[bad])
+        raise ParscaleError(
+            ErrorCode.INVALID_VALUE,
+            f"expected {relation}, got {arr[bad][:5].tolist()}",
+            name,
+            ids[bad],
+        )
 
 
-def per_gas_species(name: str, value, ids: np.ndarray,
-                    gas_names: tuple[str, ...]) -> np.ndarray:
+def per_gas_species(name: str, value, ids: np.ndarray, gas_names: tuple[str, ...]) -> np.ndarray:
     """A per-gas-species boundary array as shape (k, G) (G = ``len(gas_names)``), validated.
 
     A scalar broadcasts; (k,) is accepted for a single gas species.
@@ -99,19 +117,28 @@ def per_gas_species(name: str, value, ids: np.ndarray,
         arr = arr[:, None]
     if arr.shape != (k, g) or arr.dtype.kind not in "fiu":
         gas = ", ".join(gas_names)
-        raise ParscaleError(ErrorCode.SHAPE_MISMATCH, f"expected real numbers of shape "
-                            f"({k}, {g}) (one column per gas species: {gas}), got "
-                            f"{arr.shape} {arr.dtype}", name)
+        raise ParscaleError(
+            ErrorCode.SHAPE_MISMATCH,
+            f"expected real numbers of shape "
+            f"({k}, {g}) (one column per gas species: {gas}), got "
+            f"{arr.shape} {arr.dtype}",
+            name,
+        )
     arr = arr.astype(float, copy=False)
     bad = ~np.isfinite(arr).all(axis=1)
     if bad.any():
-        raise ParscaleError(ErrorCode.INVALID_VALUE, "expected finite values, got NaN or inf",
-                            name, ids[bad])
+        raise ParscaleError(
+            ErrorCode.INVALID_VALUE, "expected finite values, got NaN or inf", name, ids[bad]
+        )
     if name in NON_NEGATIVE_SPECIES:
         bad = (arr < 0).any(axis=1)
         if bad.any():
-            raise ParscaleError(ErrorCode.INVALID_VALUE, f"expected >= 0, got "
-                                f"{arr[bad][:3].tolist()}", name, ids[bad])
+            raise ParscaleError(
+                ErrorCode.INVALID_VALUE,
+                f"expected >= 0, got {arr[bad][:3].tolist()}",
+                name,
+                ids[bad],
+            )
     return arr
 
 
@@ -127,8 +154,9 @@ def check_bounds(name: str, arr: np.ndarray, ids: np.ndarray) -> None:
         return
     lo, hi = field.minimum, field.maximum
     low, high = np.minimum.reduce(arr, axis=None), np.maximum.reduce(arr, axis=None)
-    if (lo is None or low > lo or (low == lo and not field.exclusive_minimum)) and \
-            (hi is None or high <= hi):
+    if (lo is None or low > lo or (low == lo and not field.exclusive_minimum)) and (
+        hi is None or high <= hi
+    ):
         return
     flat = arr.reshape(arr.shape[0], -1)
     bad = np.zeros(flat.shape[0], bool)
@@ -138,6 +166,9 @@ def check_bounds(name: str, arr: np.ndarray, ids: np.ndarray) -> None:
         bad |= (flat > hi).any(axis=1)
     bad |= ~np.isfinite(flat).all(axis=1)
     if bad.any():
-        raise ParscaleError(ErrorCode.INVALID_VALUE, f"expected finite values, "
-                            f"{field.bounds_text()}, got {flat[bad][:3, :4].tolist()}", name,
-                            ids[bad])
+        raise ParscaleError(
+            ErrorCode.INVALID_VALUE,
+            f"expected finite values, {field.bounds_text()}, got {flat[bad][:3, :4].tolist()}",
+            name,
+            ids[bad],
+        )

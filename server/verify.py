@@ -27,7 +27,7 @@ class Check:
     error: float
     tolerance: float
     unit: str
-    test: str          # the test that asserts the same tolerance
+    test: str  # the test that asserts the same tolerance
 
     @property
     def passed(self) -> bool:
@@ -58,12 +58,16 @@ CaseFn = Callable[[Path, bool, "TextIO | None"], CaseResult]
 
 def table(results: list[CaseResult]) -> str:
     """The Markdown table of every check: error against tolerance, pass or fail."""
-    rows = ["| case | quantity | error | tolerance | unit | result | asserted by |",
-            "|---|---|---:|---:|---|---|---|"]
+    rows = [
+        "| case | quantity | error | tolerance | unit | result | asserted by |",
+        "|---|---|---:|---:|---|---|---|",
+    ]
     for r in results:
         for c in r.checks:
-            rows.append(f"| {r.title} | {c.quantity} | {c.error:.3g} | {c.tolerance:.3g} | "
-                        f"{c.unit} | {'pass' if c.passed else '**FAIL**'} | `{c.test}` |")
+            rows.append(
+                f"| {r.title} | {c.quantity} | {c.error:.3g} | {c.tolerance:.3g} | "
+                f"{c.unit} | {'pass' if c.passed else '**FAIL**'} | `{c.test}` |"
+            )
     return "\n".join(rows) + "\n"
 
 
@@ -71,17 +75,26 @@ def report(results: list[CaseResult], quick: bool, seconds: float) -> str:
     """``verification.md``: the table, then each figure with its caption."""
     n_checks = sum(len(r.checks) for r in results)
     n_failed = sum(not c.passed for r in results for c in r.checks)
-    lines = [f"# parscale verify{' --quick' if quick else ''}", "",
-             f"{n_checks - n_failed} of {n_checks} checks passed in {seconds:.1f} s.", "",
-             table(results)]
+    lines = [
+        f"# parscale verify{' --quick' if quick else ''}",
+        "",
+        f"{n_checks - n_failed} of {n_checks} checks passed in {seconds:.1f} s.",
+        "",
+        table(results),
+    ]
     for r in results:
         if r.figure:
             lines += [f"![{r.title}]({r.figure})", "", f"*{r.caption}*", ""]
     return "\n".join(lines)
 
 
-def run_verification(out: Path, *, quick: bool = False, cases: list[str] | None = None,
-                     progress: TextIO | None = sys.stderr) -> list[CaseResult]:
+def run_verification(
+    out: Path,
+    *,
+    quick: bool = False,
+    cases: list[str] | None = None,
+    progress: TextIO | None = sys.stderr,
+) -> list[CaseResult]:
     """Run the verification cases and write their report to ``out``.
 
     Parameters
@@ -118,31 +131,51 @@ def run_verification(out: Path, *, quick: bool = False, cases: list[str] | None 
         result.seconds = time.perf_counter() - t0
         results.append(result)
         if progress is not None:
-            progress.write(f"[{k}/{len(names)}] {name}: {'pass' if result.passed else 'FAIL'} "
-                           f"({result.seconds:.1f} s)\n")
+            progress.write(
+                f"[{k}/{len(names)}] {name}: {'pass' if result.passed else 'FAIL'} "
+                f"({result.seconds:.1f} s)\n"
+            )
             progress.flush()
     seconds = time.perf_counter() - start
     (out / "verification.md").write_text(report(results, quick, seconds))
-    (out / "verification.json").write_text(json.dumps(
-        {"quick": quick, "seconds": seconds, "passed": all(r.passed for r in results),
-         "cases": [{**asdict(r), "passed": r.passed,
-                    "checks": [{**asdict(c), "passed": c.passed} for c in r.checks]}
-                   for r in results]}, indent=2))
+    (out / "verification.json").write_text(
+        json.dumps(
+            {
+                "quick": quick,
+                "seconds": seconds,
+                "passed": all(r.passed for r in results),
+                "cases": [
+                    {
+                        **asdict(r),
+                        "passed": r.passed,
+                        "checks": [{**asdict(c), "passed": c.passed} for c in r.checks],
+                    }
+                    for r in results
+                ],
+            },
+            indent=2,
+        )
+    )
     return results
 
 
 def main(args) -> int:
     """``parscale verify``: run, print the table, exit 0 only if every check passed."""
-    results = run_verification(args.out, quick=args.quick, cases=args.case or None,
-                               progress=None if args.quiet else sys.stderr)
+    results = run_verification(
+        args.out,
+        quick=args.quick,
+        cases=args.case or None,
+        progress=None if args.quiet else sys.stderr,
+    )
     print(table(results), end="")
     if not any(r.figure for r in results):
         print("figures: skipped (pip install 'parscale[plot]')")
     failed = [c.quantity for r in results for c in r.checks if not c.passed]
     print(f"report: {args.out / 'verification.md'}")
     if failed:
-        print(f"parscale verify: {len(failed)} check(s) FAILED: {'; '.join(failed)}",
-              file=sys.stderr)
+        print(
+            f"parscale verify: {len(failed)} check(s) FAILED: {'; '.join(failed)}", file=sys.stderr
+        )
         return 1
     print("parscale verify: all checks passed")
     return 0

@@ -25,15 +25,24 @@ COOLED = dict(radius=5e-3, rho=1000.0, c=300.0, lam=1.0, h=100.0, T0=800.0, T_en
 COOLED_TIMES = (2.0, 5.0, 8.0, 10.0)
 
 
-def heat_scene(nodes: int, integrator: str, *, rho: float = 1000.0, c: float = 300.0,
-               lam: float = 1.0, rtol: float = 1e-6) -> Scene:
+def heat_scene(
+    nodes: int,
+    integrator: str,
+    *,
+    rho: float = 1000.0,
+    c: float = 300.0,
+    lam: float = 1.0,
+    rtol: float = 1e-6,
+) -> Scene:
     """A constant-property heat scene with a convective (flux) surface."""
-    return Scene.from_dict({
-        "grid": {"nodes": nodes},
-        "material": {"density": rho, "heat_capacity": c, "conductivity": lam},
-        "boundary": {"kind": "flux"},
-        "solver": {"integrator": integrator, "rtol": rtol, "atol": rtol},
-    })
+    return Scene.from_dict(
+        {
+            "grid": {"nodes": nodes},
+            "material": {"density": rho, "heat_capacity": c, "conductivity": lam},
+            "boundary": {"kind": "flux"},
+            "solver": {"integrator": integrator, "rtol": rtol, "atol": rtol},
+        }
+    )
 
 
 def _figure(ncols: int):
@@ -76,8 +85,15 @@ def _cooled_run(nodes: int, dt: float) -> tuple[np.ndarray, dict[float, np.ndarr
 
 def _crank(xi: np.ndarray, t: float) -> np.ndarray:
     c = COOLED
-    return robin_sphere(xi, t, radius=c["radius"], diffusivity=c["lam"] / (c["rho"] * c["c"]),
-                        biot=c["h"] * c["radius"] / c["lam"], T0=c["T0"], T_env=c["T_env"])
+    return robin_sphere(
+        xi,
+        t,
+        radius=c["radius"],
+        diffusivity=c["lam"] / (c["rho"] * c["c"]),
+        biot=c["h"] * c["radius"] / c["lam"],
+        T0=c["T0"],
+        T_env=c["T_env"],
+    )
 
 
 def cooled_sphere(out: Path, quick: bool, progress: TextIO | None) -> CaseResult:
@@ -88,10 +104,17 @@ def cooled_sphere(out: Path, quick: bool, progress: TextIO | None) -> CaseResult
     err = max(np.abs(prof[t] - _crank(xi, t)).max() for t in COOLED_TIMES)
     test = "tests/test_heat_verification.py::test_cooled_sphere_table1_values_at_M20"
     res.checks.append(Check("node temperatures, M = 20, t = 2, 5, 8, 10 s", err, 0.06, "K", test))
-    exact_mean = robin_sphere_mean(10.0, radius=c["radius"], T0=c["T0"], T_env=c["T_env"],
-                                   diffusivity=c["lam"] / (c["rho"] * c["c"]), biot=0.5)
-    res.checks.append(Check("mean temperature at t = 10 s, M = 20", abs(mean - exact_mean), 0.03,
-                            "K", test))
+    exact_mean = robin_sphere_mean(
+        10.0,
+        radius=c["radius"],
+        T0=c["T0"],
+        T_env=c["T_env"],
+        diffusivity=c["lam"] / (c["rho"] * c["c"]),
+        biot=0.5,
+    )
+    res.checks.append(
+        Check("mean temperature at t = 10 s, M = 20", abs(mean - exact_mean), 0.03, "K", test)
+    )
     if not quick:
         test = "tests/test_heat_verification.py::test_cooled_sphere_second_order_exact_propagator"
         errors = {}
@@ -99,31 +122,35 @@ def cooled_sphere(out: Path, quick: bool, progress: TextIO | None) -> CaseResult
             x, p, _ = _cooled_run(nodes, 1e-3)
             errors[nodes] = max(np.abs(p[t] - _crank(x, t)).max() for t in COOLED_TIMES)
         order = np.log(errors[20] / errors[40]) / np.log(39 / 19)
-        res.checks += [Check("node temperatures, M = 20, dt = 1 ms", errors[20], 20 / 19**2, "K",
-                             test),
-                       Check("node temperatures, M = 40, dt = 1 ms", errors[40], 20 / 39**2, "K",
-                             test),
-                       Check("order in space, 2 - observed (>= 1.8 asserted)", 2.0 - order, 0.2,
-                             "-", test)]
+        res.checks += [
+            Check("node temperatures, M = 20, dt = 1 ms", errors[20], 20 / 19**2, "K", test),
+            Check("node temperatures, M = 40, dt = 1 ms", errors[40], 20 / 39**2, "K", test),
+            Check("order in space, 2 - observed (>= 1.8 asserted)", 2.0 - order, 0.2, "-", test),
+        ]
     made = _figure(2)
     if made:
         fig, (ax, ax_e) = made
         fine = np.linspace(0.0, 1.0, 101)
         for t in COOLED_TIMES:
-            line, = ax.plot(fine, _crank(fine, t), lw=1, label=f"t = {t:g} s")
+            (line,) = ax.plot(fine, _crank(fine, t), lw=1, label=f"t = {t:g} s")
             ax.plot(xi, prof[t], "o", ms=3, color=line.get_color())
             ax_e.plot(xi, prof[t] - _crank(xi, t), "o-", ms=3, color=line.get_color())
         ax.set(xlabel="r / R (-)", ylabel="T (K)", title="nodes (o) and Crank's series (-)")
         ax.legend(fontsize=8)
         ax_e.axhline(0.06, color="k", ls=":", lw=0.8)
         ax_e.axhline(-0.06, color="k", ls=":", lw=0.8)
-        ax_e.set(xlabel="r / R (-)", ylabel="T - T_series (K)",
-                 title="error at the nodes (tolerance dotted)")
+        ax_e.set(
+            xlabel="r / R (-)",
+            ylabel="T - T_series (K)",
+            title="error at the nodes (tolerance dotted)",
+        )
         res.figure = _save(fig, out / "cooled_sphere.png")
-        res.caption = ("The paper's cooled sphere: R = 5 mm, Bi = 0.5, 800 K into a 300 K fluid, "
-                       "exact propagator, M = 20 nodes, dt = 10 ms. Left: node temperatures (K) "
-                       "against Crank's series over r/R at t = 2, 5, 8 and 10 s; right: their "
-                       "difference (K) and the 0.06 K tolerance.")
+        res.caption = (
+            "The paper's cooled sphere: R = 5 mm, Bi = 0.5, 800 K into a 300 K fluid, "
+            "exact propagator, M = 20 nodes, dt = 10 ms. Left: node temperatures (K) "
+            "against Crank's series over r/R at t = 2, 5, 8 and 10 s; right: their "
+            "difference (K) and the 0.06 K tolerance."
+        )
     return res
 
 
@@ -136,22 +163,26 @@ WEN = {
         "A": {"phase": "gas", "diffusivity": 2e-4, "c_fluid": 2.12e-3, "k_mass": 10.0},
         "S": {"phase": "solid", "initial": 14.1},
     },
-    "reactions": [{"stoichiometry": {"A": -0.5, "S": -1.0}, "orders": {"A": 1.0, "S": 0.0},
-                   "A": 2000.0, "c_minimum": 1e-3}],
+    "reactions": [
+        {
+            "stoichiometry": {"A": -0.5, "S": -1.0},
+            "orders": {"A": 1.0, "S": 0.0},
+            "A": 2000.0,
+            "c_minimum": 1e-3,
+        }
+    ],
     "solver": {"integrator": "rosenbrock", "rtol": 1e-5, "atol_concentration": 1e-8},
 }
 
 
 def _wen_run(nodes: int, integrator: str, progress: TextIO | None):
-    data = {**WEN, "grid": {"nodes": nodes},
-            "solver": {**WEN["solver"], "integrator": integrator}}
+    data = {**WEN, "grid": {"nodes": nodes}, "solver": {**WEN["solver"], "integrator": integrator}}
     system = ParticleSystem(Scene.from_dict(data))
     system.add([7], 5e-4, 300.0)
     bar = Progress(450, f"  wen {integrator} M = {nodes}", progress)
     X, profiles = [], []
     for k in range(1, 451):
-        res = system.advance([7], 1e-2, outputs=["conversion", "c_profile"] if k % 50 == 0
-                             else ())
+        res = system.advance([7], 1e-2, outputs=["conversion", "c_profile"] if k % 50 == 0 else ())
         if not res.ok.all():
             return np.full(9, np.nan), np.asarray(system.scene.grid.xi), []
         if k % 50 == 0:
@@ -166,16 +197,23 @@ def wen_reaction(out: Path, quick: bool, progress: TextIO | None) -> CaseResult:
     res = CaseResult("wen_reaction", "Wen's reaction (Figures 3-4)")
     times, wen_x = WEN_TABLE
     X, xi, profiles = _wen_run(18, "rosenbrock", progress)
-    res.checks.append(Check("conversion, rosenbrock, M = 18, t = 0.5 .. 4.5 s",
-                            float(np.abs(X - wen_x).max()), 6e-4, "-",
-                            "tests/test_porous.py::test_wen_conversion_at_18_nodes_rosenbrock"))
+    res.checks.append(
+        Check(
+            "conversion, rosenbrock, M = 18, t = 0.5 .. 4.5 s",
+            float(np.abs(X - wen_x).max()),
+            6e-4,
+            "-",
+            "tests/test_porous.py::test_wen_conversion_at_18_nodes_rosenbrock",
+        )
+    )
     if not quick:
         test = "tests/test_porous.py::test_wen_conversion_converges_with_nodes_cvode"
         e18 = float(np.abs(_wen_run(18, "cvode", progress)[0] - wen_x).max())
         e36 = float(np.abs(_wen_run(36, "cvode", progress)[0] - wen_x).max())
-        res.checks += [Check("conversion, cvode, M = 18", e18, 2e-3, "-", test),
-                       Check("conversion, cvode, M = 36, relative to M = 18", e36 / e18, 0.5, "-",
-                             test)]
+        res.checks += [
+            Check("conversion, cvode, M = 18", e18, 2e-3, "-", test),
+            Check("conversion, cvode, M = 36, relative to M = 18", e36 / e18, 0.5, "-", test),
+        ]
     made = _figure(2)
     if made and profiles:
         fig, (ax, ax_c) = made
@@ -186,15 +224,20 @@ def wen_reaction(out: Path, quick: bool, progress: TextIO | None) -> CaseResult:
         colours = [matplotlib_colour(j / len(profiles)) for j in range(len(profiles))]
         for j, (t, c) in enumerate(zip(times, profiles, strict=True)):
             ax_c.plot(xi, c[:, 1], color=colours[j], lw=1, label=f"{t:g} s")
-        ax_c.set(xlabel="r / R (-)", ylabel="c_S (kmol/m^3 of particle)",
-                 title="solid S: the reaction front")
+        ax_c.set(
+            xlabel="r / R (-)",
+            ylabel="c_S (kmol/m^3 of particle)",
+            title="solid S: the reaction front",
+        )
         ax_c.legend(fontsize=6, ncol=2)
         res.figure = _save(fig, out / "wen_reaction.png")
-        res.caption = ("Wen's heterogeneous reaction A + 2 S (Thiele modulus 1.58, Sherwood "
-                       "number 50), R = 0.5 mm, rosenbrock, M = 18, dt = 10 ms. Left: solid "
-                       "conversion X (-) over t (s) against Wen's pseudo-steady values; right: "
-                       "solid concentration c_S (kmol/m^3) over r/R at t = 0.5 .. 4.5 s: "
-                       "uniform-rate stage 1, then the front moving inwards.")
+        res.caption = (
+            "Wen's heterogeneous reaction A + 2 S (Thiele modulus 1.58, Sherwood "
+            "number 50), R = 0.5 mm, rosenbrock, M = 18, dt = 10 ms. Left: solid "
+            "conversion X (-) over t (s) against Wen's pseudo-steady values; right: "
+            "solid concentration c_S (kmol/m^3) over r/R at t = 0.5 .. 4.5 s: "
+            "uniform-rate stage 1, then the front moving inwards."
+        )
     return res
 
 
@@ -215,13 +258,19 @@ def _balance(integrator: str, rng: np.random.Generator, steps: int = 200, n: int
     integrated, residual = np.zeros(n), []
     V = 4 / 3 * np.pi * radius**3
     for _ in range(steps):
-        bc = {"T_fluid": rng.uniform(250, 1200, n), "h_fluid": rng.uniform(0, 500, n),
-              "Q_contact": rng.normal(0, 0.05, n), "Q_imposed": rng.normal(0, 0.02, n),
-              "q_source": rng.uniform(0, 1e5, n)}
+        bc = {
+            "T_fluid": rng.uniform(250, 1200, n),
+            "h_fluid": rng.uniform(0, 500, n),
+            "Q_contact": rng.normal(0, 0.05, n),
+            "Q_imposed": rng.normal(0, 0.02, n),
+            "q_source": rng.uniform(0, 1e5, n),
+        }
         r = system.advance(ids, 1e-3, bc, outputs=["Q_surface", "energy"])
         integrated += (r.outputs["Q_surface"] + bc["q_source"] * V) * 1e-3
-        residual.append(np.abs(r.outputs["energy"] - E0 - integrated).max()
-                        / max(np.abs(integrated).max(), 1e-300))
+        residual.append(
+            np.abs(r.outputs["energy"] - E0 - integrated).max()
+            / max(np.abs(integrated).max(), 1e-300)
+        )
     return np.array(residual)
 
 
@@ -232,24 +281,36 @@ def energy_balance(out: Path, quick: bool, progress: TextIO | None) -> CaseResul
     curves = {}
     for integrator in ("exact", "cvode") if quick else ("exact", "cvode", "ros2", "auto"):
         curves[integrator] = _balance(integrator, np.random.default_rng(24))
-        res.checks.append(Check(f"stored change - integrated flows, relative, {integrator}",
-                                float(curves[integrator][-1]), 1e-10, "-", test))
+        res.checks.append(
+            Check(
+                f"stored change - integrated flows, relative, {integrator}",
+                float(curves[integrator][-1]),
+                1e-10,
+                "-",
+                test,
+            )
+        )
     made = _figure(1)
     if made:
         fig, (ax,) = made
         for name, curve in curves.items():
             ax.semilogy(np.arange(1, curve.size + 1), np.maximum(curve, 1e-17), label=name)
         ax.axhline(1e-10, color="k", ls=":", lw=0.8, label="tolerance")
-        ax.set(xlabel="coupling step (dt = 1 ms)", ylabel="relative residual (-)",
-               title="energy balance, data changing every step")
+        ax.set(
+            xlabel="coupling step (dt = 1 ms)",
+            ylabel="relative residual (-)",
+            title="energy balance, data changing every step",
+        )
         ax.legend(fontsize=8)
         res.figure = _save(fig, out / "energy_balance.png")
-        res.caption = ("Energy balance of 8 particles (R = 0.5 .. 5 mm, M = 16) under random "
-                       "fluid temperature, heat-transfer coefficient, contact and imposed "
-                       "flows and volumetric source, new every 1 ms step: the stored-energy "
-                       "change minus the time integral of Q_surface and the source (J), "
-                       "relative to the largest integral, per step (-), with the 1e-10 "
-                       "tolerance.")
+        res.caption = (
+            "Energy balance of 8 particles (R = 0.5 .. 5 mm, M = 16) under random "
+            "fluid temperature, heat-transfer coefficient, contact and imposed "
+            "flows and volumetric source, new every 1 ms step: the stored-energy "
+            "change minus the time integral of Q_surface and the source (J), "
+            "relative to the largest integral, per step (-), with the 1e-10 "
+            "tolerance."
+        )
     return res
 
 
@@ -274,10 +335,12 @@ class _LocalServer:
         from parscale.server.service import Service, ServiceOptions
 
         try:
-            self._service = Service(RequestHandler(ParticleSystem(scene)),
-                                    ServiceOptions(bind="tcp://127.0.0.1:*", poll_interval=0.05))
+            self._service = Service(
+                RequestHandler(ParticleSystem(scene)),
+                ServiceOptions(bind="tcp://127.0.0.1:*", poll_interval=0.05),
+            )
             self.address = self._service.endpoint
-        except BaseException as exc:   # reported by __init__
+        except BaseException as exc:  # reported by __init__
             self._error = exc
             return
         finally:
@@ -300,12 +363,22 @@ def coupled_mock_dem(out: Path, quick: bool, progress: TextIO | None) -> CaseRes
     res = CaseResult("coupled_mock_dem", "coupled mock DEM")
     L, n = 10.5e-3, 80
     rng = np.random.default_rng(7)
-    dem = MockDEM(Box((L, L, L)), dt=5e-6, density=2500.0, seed=7,
-                  keep=((0, 0, 0), (0.95 * L, L, L)))
-    dem.fill(n, [0.8e-3, 1e-3], velocity=(0.3, 0, 0), speed=0.3, T=rng.choice([350.0, 900.0], n),
-             conductivity=1.0, T_fluid=300.0, h_fluid=rng.choice([10.0, 40.0], n))
-    dem.schedule_insert(23.2 * dem.dt, 6, 0.8e-3, T=500.0, conductivity=1.0, T_fluid=300.0,
-                        h_fluid=100.0)
+    dem = MockDEM(
+        Box((L, L, L)), dt=5e-6, density=2500.0, seed=7, keep=((0, 0, 0), (0.95 * L, L, L))
+    )
+    dem.fill(
+        n,
+        [0.8e-3, 1e-3],
+        velocity=(0.3, 0, 0),
+        speed=0.3,
+        T=rng.choice([350.0, 900.0], n),
+        conductivity=1.0,
+        T_fluid=300.0,
+        h_fluid=rng.choice([10.0, 40.0], n),
+    )
+    dem.schedule_insert(
+        23.2 * dem.dt, 6, 0.8e-3, T=500.0, conductivity=1.0, T_fluid=300.0, h_fluid=100.0
+    )
     dem.schedule_remove(311.6 * dem.dt, count=7)
     server = _LocalServer(heat_scene(12, "auto"))
     try:
@@ -320,10 +393,14 @@ def coupled_mock_dem(out: Path, quick: bool, progress: TextIO | None) -> CaseRes
         server.stop()
     b = history.balance()
     test = "tests/test_mock_dem.py::test_energy_balance_closes_with_insertion_and_removal"
-    res.checks += [Check("stored change - (convective + contact heat), relative", b["relative"],
-                         1e-10, "-", test),
-                   Check("sum of contact heat / sum of its magnitudes", b["contact_relative"],
-                         1e-12, "-", test)]
+    res.checks += [
+        Check(
+            "stored change - (convective + contact heat), relative", b["relative"], 1e-10, "-", test
+        ),
+        Check(
+            "sum of contact heat / sum of its magnitudes", b["contact_relative"], 1e-12, "-", test
+        ),
+    ]
     made = _figure(2)
     if made:
         fig, (ax_t, ax_e) = made
@@ -334,16 +411,22 @@ def coupled_mock_dem(out: Path, quick: bool, progress: TextIO | None) -> CaseRes
         ax_t.legend(fontsize=8)
         change = h["energy"] - h["energy_added"] + h["energy_removed"]
         ax_e.plot(h["time"] * 1e3, change * 1e3, label="stored change")
-        ax_e.plot(h["time"] * 1e3, (h["heat_convective"] + h["heat_contact"]) * 1e3, "--",
-                  label="convective + contact heat")
+        ax_e.plot(
+            h["time"] * 1e3,
+            (h["heat_convective"] + h["heat_contact"]) * 1e3,
+            "--",
+            label="convective + contact heat",
+        )
         ax_e.set(xlabel="t (ms)", ylabel="energy (mJ)", title="energy balance")
         ax_e.legend(fontsize=8)
         res.figure = _save(fig, out / "coupled_mock_dem.png")
-        res.caption = ("The mock DEM (80 particles of 0.8 and 1 mm at 350 or 900 K in a "
-                       "periodic 10.5 mm box, drifting across two ranks, 6 inserted and 7 "
-                       "removed mid-interval) coupled every 7 DEM steps to a parscale server "
-                       "over loopback TCP. Left: mean, surface and centre temperature (K) over "
-                       "t (ms); right: stored-energy change and the heat that came in (mJ).")
+        res.caption = (
+            "The mock DEM (80 particles of 0.8 and 1 mm at 350 or 900 K in a "
+            "periodic 10.5 mm box, drifting across two ranks, 6 inserted and 7 "
+            "removed mid-interval) coupled every 7 DEM steps to a parscale server "
+            "over loopback TCP. Left: mean, surface and centre temperature (K) over "
+            "t (ms); right: stored-energy change and the heat that came in (mJ)."
+        )
     return res
 
 

@@ -33,41 +33,54 @@ ROOT = Path(__file__).resolve().parent.parent
 @dataclass(frozen=True)
 class Mutation:
     name: str
-    file: str           # relative to the repository root
-    search: str         # literal text, must occur exactly once
+    file: str  # relative to the repository root
+    search: str  # literal text, must occur exactly once
     replace: str
-    tests: tuple[str, ...]   # pytest node ids or files
+    tests: tuple[str, ...]  # pytest node ids or files
     why: str
 
 
 MUTATIONS = [
     Mutation(
-        "skip-ledger-not-charged", "server/integrators/equilibrium.py",
+        "skip-ledger-not-charged",
+        "server/integrators/equilibrium.py",
         search="used[skip] += DRIFT_MARGIN * rates[skip] * dt",
         replace="pass  # mutation: the ledger is never charged",
         tests=("tests/test_ledgers.py", "tests/test_equilibrium_skip.py"),
-        why="the reactive skip ledger (accuracy_used) never charged"),
+        why="the reactive skip ledger (accuracy_used) never charged",
+    ),
     Mutation(
-        "heat-ledger-leaving-charge", "server/integrators/auto.py",
+        "heat-ledger-leaving-charge",
+        "server/integrators/auto.py",
         search="spent += np.where(leaving, self.so_far, 0.0)",
         replace="pass  # mutation: leaving an episode charges nothing",
         tests=("tests/test_ledgers.py", "tests/test_system.py", "tests/test_lumped_radiation.py"),
-        why="the heat ledger's charge on leaving an episode dropped"),
+        why="the heat ledger's charge on leaving an episode dropped",
+    ),
     Mutation(
-        "growth-cap", "server/integrators/equilibrium.py",
+        "growth-cap",
+        "server/integrators/equilibrium.py",
         search="skip[rows] = (mu <= MAX_SKIP_GROWTH) & (",
         replace="skip[rows] = (",
-        tests=("tests/test_ledgers.py",
-               "tests/test_equilibrium_skip.py::"
-               "test_burnt_out_particles_are_skipped_and_the_answer_stays_within_the_targets"),
-        why="the growth cap (MAX_SKIP_GROWTH) removed from the skip decision"),
+        tests=(
+            "tests/test_ledgers.py",
+            "tests/test_equilibrium_skip.py::"
+            "test_burnt_out_particles_are_skipped_and_the_answer_stays_within_the_targets",
+        ),
+        why="the growth cap (MAX_SKIP_GROWTH) removed from the skip decision",
+    ),
     Mutation(
-        "stefan-boltzmann-x1.01", "server/models/material.py",
+        "stefan-boltzmann-x1.01",
+        "server/models/material.py",
         search="STEFAN_BOLTZMANN = 5.670374419e-8",
         replace="STEFAN_BOLTZMANN = 1.01 * 5.670374419e-8",
-        tests=("tests/test_constants.py", "tests/test_lumped_radiation.py",
-               "tests/test_heat_verification.py::test_radiation_lumped_limit"),
-        why="the Stefan-Boltzmann constant times 1.01"),
+        tests=(
+            "tests/test_constants.py",
+            "tests/test_lumped_radiation.py",
+            "tests/test_heat_verification.py::test_radiation_lumped_limit",
+        ),
+        why="the Stefan-Boltzmann constant times 1.01",
+    ),
 ]
 
 
@@ -90,19 +103,30 @@ def run_one(m: Mutation, extra: list[str], timeout: float) -> str:
     try:
         path.write_text(original.replace(m.search, m.replace), encoding="utf-8")
         with tempfile.TemporaryDirectory(prefix="mutation") as cache:
-            env["NUMBA_CACHE_DIR"] = cache          # no compiled kernel of the original
-            cmd = [sys.executable, "-m", "pytest", "-x", "-q", "-rf", "-p", "no:cacheprovider",
-                   *m.tests, *extra]
+            env["NUMBA_CACHE_DIR"] = cache  # no compiled kernel of the original
+            cmd = [
+                sys.executable,
+                "-m",
+                "pytest",
+                "-x",
+                "-q",
+                "-rf",
+                "-p",
+                "no:cacheprovider",
+                *m.tests,
+                *extra,
+            ]
             try:
-                proc = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True,
-                                      timeout=timeout)
+                proc = subprocess.run(
+                    cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=timeout
+                )
             except subprocess.TimeoutExpired:
                 return f"error: the tests took longer than {timeout:.0f} s"
     finally:
         path.write_text(original, encoding="utf-8")
     tail = (proc.stdout.strip().splitlines() or ["(no output)"])[-1]
     failed = [line for line in proc.stdout.splitlines() if line.startswith("FAILED")]
-    if proc.returncode == 1 and failed:      # a test failed (not pytest missing, say)
+    if proc.returncode == 1 and failed:  # a test failed (not pytest missing, say)
         return "caught: " + failed[0][7:]
     if proc.returncode == 0:
         return "survived: " + tail
@@ -115,14 +139,20 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("names", nargs="*", help="mutations to run (default: all)")
     parser.add_argument("--list", action="store_true", help="print the table and exit")
     parser.add_argument("--timeout", type=float, default=900.0, help="per mutation, s")
-    parser.add_argument("--pytest", nargs=argparse.REMAINDER, default=[],
-                        help="extra pytest arguments (the rest of the command line)")
+    parser.add_argument(
+        "--pytest",
+        nargs=argparse.REMAINDER,
+        default=[],
+        help="extra pytest arguments (the rest of the command line)",
+    )
     args = parser.parse_args(argv)
     table = {m.name: m for m in MUTATIONS}
     if args.list:
         for m in MUTATIONS:
-            print(f"{m.name}: {m.why}\n    {m.file}: {m.search!r} -> {m.replace!r}\n"
-                  f"    tests: {' '.join(m.tests)}")
+            print(
+                f"{m.name}: {m.why}\n    {m.file}: {m.search!r} -> {m.replace!r}\n"
+                f"    tests: {' '.join(m.tests)}"
+            )
         return 0
     unknown = [n for n in args.names if n not in table]
     if unknown:

@@ -36,9 +36,13 @@ print(int(took), resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before)
 
 def probe(retain: bool, **env: str) -> tuple[bool, int]:
     inherited = {k: v for k, v in os.environ.items() if k != "PARSCALE_RETAIN_MEMORY"}
-    out = subprocess.run([sys.executable, "-c", PROBE, "1" if retain else "0"],
-                         capture_output=True, text=True, check=True,
-                         env={**inherited, **env}).stdout.split()
+    out = subprocess.run(
+        [sys.executable, "-c", PROBE, "1" if retain else "0"],
+        capture_output=True,
+        text=True,
+        check=True,
+        env={**inherited, **env},
+    ).stdout.split()
     return out[0] == "1", int(out[1])
 
 
@@ -47,8 +51,8 @@ def test_freed_blocks_are_reused_without_faulting_their_pages_in_again():
     took, faults = probe(True)
     _, faults_default = probe(False)
     assert took
-    pages = 50 * 2 * (4 * 2**20 // 4096)           # what faulting each block in afresh costs
-    assert faults_default > pages / 4, faults_default   # the default gives them back
+    pages = 50 * 2 * (4 * 2**20 // 4096)  # what faulting each block in afresh costs
+    assert faults_default > pages / 4, faults_default  # the default gives them back
     assert faults < pages / 20 and 20 * faults < faults_default, (faults, faults_default)
 
 

@@ -23,8 +23,10 @@ def write(out, name, verdicts=None, *, drop=None):
     (folder / "results.json").write_text(json.dumps(data), encoding="utf-8")
 
 
-PASSING = [make_verdict("cost per particle-step", 0.5, 1.0, unit="s"),
-           make_verdict("speed-up against the same-run baseline", 30.0, 10.0, ">=")]
+PASSING = [
+    make_verdict("cost per particle-step", 0.5, 1.0, unit="s"),
+    make_verdict("speed-up against the same-run baseline", 30.0, 10.0, ">="),
+]
 
 
 def collect(out, *names):
@@ -66,13 +68,14 @@ def test_a_script_without_verdicts_gives_a_non_zero_exit(tmp_path, case):
 
 
 def test_a_script_exiting_non_zero_fails_the_suite_and_stale_results_are_not_read(
-        tmp_path, monkeypatch):
-    write(tmp_path, "heat", PASSING)           # left by an earlier run
+    tmp_path, monkeypatch
+):
+    write(tmp_path, "heat", PASSING)  # left by an earlier run
     calls = []
 
     def crash(name, out, quick):
         calls.append((name, quick))
-        return 3                               # writes nothing
+        return 3  # writes nothing
 
     monkeypatch.setattr(run_all, "run_script", crash)
     assert run_all.main(["--out", str(tmp_path), "--only", "heat", "--quick"]) == 1
@@ -81,8 +84,9 @@ def test_a_script_exiting_non_zero_fails_the_suite_and_stale_results_are_not_rea
 
 
 def test_scripts_that_write_passing_verdicts_give_exit_0(tmp_path, monkeypatch):
-    monkeypatch.setattr(run_all, "run_script",
-                        lambda name, out, quick: write(out.parent, name, PASSING) or 0)
+    monkeypatch.setattr(
+        run_all, "run_script", lambda name, out, quick: write(out.parent, name, PASSING) or 0
+    )
     assert run_all.main(["--out", str(tmp_path), "--only", "skip", "stiff"]) == 0
 
 
@@ -91,6 +95,5 @@ def test_every_suite_script_exists_and_probes_are_not_in_the_suite():
         assert (run_all.HERE / script).is_file(), script
     assert not {s for s, _ in run_all.PROBES.values()} & {s for s, _ in run_all.SUITE.values()}
     listed = {s for s, _ in [*run_all.SUITE.values(), *run_all.PROBES.values()]}
-    on_disk = {p.name for p in run_all.HERE.glob("*.py")
-               if p.name.startswith(("bench_", "probe_"))}
-    assert on_disk == listed                   # a new script is either in the suite or a probe
+    on_disk = {p.name for p in run_all.HERE.glob("*.py") if p.name.startswith(("bench_", "probe_"))}
+    assert on_disk == listed  # a new script is either in the suite or a probe

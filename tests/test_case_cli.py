@@ -18,17 +18,19 @@ CLI = [sys.executable, "-m", "parscale.server.cli"]
 def test_help_explains_commands():
     out = subprocess.run([*CLI, "--help"], capture_output=True, text=True, check=True).stdout
     assert "run" in out and "examples" in out
-    out = subprocess.run([*CLI, "run", "--help"], capture_output=True, text=True,
-                         check=True).stdout
+    out = subprocess.run([*CLI, "run", "--help"], capture_output=True, text=True, check=True).stdout
     assert "results.npz" in out and "--example" in out
 
 
 def test_run_example_writes_results(tmp_path):
     out_dir = tmp_path / "res"
-    proc = subprocess.run([*CLI, "run", "--example", "cooled_sphere", "--out", str(out_dir),
-                           "--no-plot"], capture_output=True, text=True)
+    proc = subprocess.run(
+        [*CLI, "run", "--example", "cooled_sphere", "--out", str(out_dir), "--no-plot"],
+        capture_output=True,
+        text=True,
+    )
     assert proc.returncode == 0, proc.stderr
-    assert "100.0%" in proc.stderr                     # progress reached the end
+    assert "100.0%" in proc.stderr  # progress reached the end
     assert "integrator: auto, used: exact" in proc.stdout
     r = np.load(out_dir / "results.npz")
     n_t, M = 5, 20
@@ -36,8 +38,9 @@ def test_run_example_writes_results(tmp_path):
     assert r["T"].shape == (n_t, 1, M) and r["xi"].shape == (M,)
     for k in ("T_mean", "T_surface", "T_centre", "Q_surface"):
         assert r[k].shape == (n_t, 1)
-    ref = robin_sphere(r["xi"], r["times"][1:], radius=5e-3, diffusivity=1 / 3e5, biot=0.5,
-                       T0=800.0, T_env=300.0)
+    ref = robin_sphere(
+        r["xi"], r["times"][1:], radius=5e-3, diffusivity=1 / 3e5, biot=0.5, T0=800.0, T_env=300.0
+    )
     assert np.abs(r["T"][1:, 0] - ref).max() < 0.06
     np.testing.assert_allclose(r["T_surface"], r["T"][:, :, -1])
     assert (out_dir / "summary.txt").read_text().startswith("parscale stand-alone run")
@@ -45,8 +48,11 @@ def test_run_example_writes_results(tmp_path):
 
 def test_examples_all_run(tmp_path):
     for name in ("three_phase", "heated_bed"):
-        proc = subprocess.run([*CLI, "run", "--example", name, "--out", str(tmp_path / name),
-                               "--quiet"], capture_output=True, text=True)
+        proc = subprocess.run(
+            [*CLI, "run", "--example", name, "--out", str(tmp_path / name), "--quiet"],
+            capture_output=True,
+            text=True,
+        )
         assert proc.returncode == 0, proc.stderr
     assert (tmp_path / "heated_bed" / "plot.png").stat().st_size > 1000
 
@@ -54,8 +60,11 @@ def test_examples_all_run(tmp_path):
 def test_reaction_example_reproduces_wen(tmp_path):
     """The built-in Wen example: conversion against Wen's pseudo-steady table (2e-3)."""
     out = tmp_path / "wen"
-    proc = subprocess.run([*CLI, "run", "--example", "wen_reaction", "--out", str(out),
-                           "--quiet"], capture_output=True, text=True)
+    proc = subprocess.run(
+        [*CLI, "run", "--example", "wen_reaction", "--out", str(out), "--quiet"],
+        capture_output=True,
+        text=True,
+    )
     assert proc.returncode == 0, proc.stderr
     res = np.load(out / "results.npz")
     assert list(res["species"]) == ["A", "S"] and res["c"].shape == (13, 1, 18, 2)
@@ -68,8 +77,9 @@ def test_reaction_example_reproduces_wen(tmp_path):
 def test_bad_case_gives_named_error_and_exit_code(tmp_path):
     case = tmp_path / "bad.toml"
     case.write_text(example_path("cooled_sphere").read_text().replace("h_fluid", "h_fluidd"))
-    proc = subprocess.run([*CLI, "run", str(case), "--out", str(tmp_path / "o")],
-                          capture_output=True, text=True)
+    proc = subprocess.run(
+        [*CLI, "run", str(case), "--out", str(tmp_path / "o")], capture_output=True, text=True
+    )
     assert proc.returncode == 2
     assert "boundary.h_fluidd" in proc.stderr and "h_fluid" in proc.stderr
     proc = subprocess.run([*CLI, "run", "--example", "nope"], capture_output=True, text=True)
@@ -77,10 +87,14 @@ def test_bad_case_gives_named_error_and_exit_code(tmp_path):
 
 
 def base_case(**time):
-    return {"scene": {"grid": {"nodes": 6}, "material": {"density": 1.0, "heat_capacity": 1.0,
-                                                          "conductivity": 1.0}},
-            "particles": {"count": 2, "radius": 1e-3, "T_initial": [300.0, 310.0]},
-            "time": {"end": 1.0, "dt": 0.1, **time}}
+    return {
+        "scene": {
+            "grid": {"nodes": 6},
+            "material": {"density": 1.0, "heat_capacity": 1.0, "conductivity": 1.0},
+        },
+        "particles": {"count": 2, "radius": 1e-3, "T_initial": [300.0, 310.0]},
+        "time": {"end": 1.0, "dt": 0.1, **time},
+    }
 
 
 def test_output_times_must_be_multiples_of_dt():
@@ -93,12 +107,14 @@ def test_output_times_must_be_multiples_of_dt():
 
 def test_boundary_tables_are_evaluated_mid_step():
     data = base_case()
-    data["boundary"] = {"T_fluid": {"t": [0.0, 1.0], "value": [300.0, 400.0]},
-                        "h_fluid": [1.0, 2.0]}
+    data["boundary"] = {
+        "T_fluid": {"t": [0.0, 1.0], "value": [300.0, 400.0]},
+        "h_fluid": [1.0, 2.0],
+    }
     c = Case.from_dict(data)
     assert isinstance(c.boundary["T_fluid"], BoundaryTable)
     assert c.boundary_at(0.2)["T_fluid"] == pytest.approx(325.0)
-    assert c.boundary_at(5.0)["T_fluid"] == 400.0            # held beyond the table
+    assert c.boundary_at(5.0)["T_fluid"] == 400.0  # held beyond the table
     np.testing.assert_array_equal(c.boundary_at(0.0)["h_fluid"], [1.0, 2.0])
     data["boundary"] = {"h_fluid": [1.0]}
     with pytest.raises(ParscaleError) as info:

@@ -44,7 +44,7 @@ from tests.support.scenes import make_scene
 from tests.support.server import SCENE_TOML, ServerProcess
 
 DOC = Path(__file__).resolve().parent.parent / "server" / "CHECKPOINT.md"
-OUTPUTS = [f for f in OUTPUT_FIELDS if f not in HeatBinding.missing_outputs]   # a heat scene
+OUTPUTS = [f for f in OUTPUT_FIELDS if f not in HeatBinding.missing_outputs]  # a heat scene
 DT = 1e-3
 
 
@@ -59,7 +59,7 @@ def boundary_at(kind: str, k: int, n: int) -> dict[str, np.ndarray]:
     if kind == "dirichlet":
         return {"T_wall": rng.uniform(300.0, 900.0, n), "q_source": rng.uniform(0.0, 1e5, n)}
     bc = {"T_fluid": rng.uniform(300.0, 900.0, n), "Q_contact": rng.normal(0.0, 0.01, n)}
-    if k % 3 == 0:   # h changes now and then, between two values: propagator classes recur
+    if k % 3 == 0:  # h changes now and then, between two values: propagator classes recur
         bc["h_fluid"] = np.where(np.arange(n) % 2, 50.0, 200.0)
     return bc
 
@@ -96,8 +96,12 @@ def assert_same_run(a: list, b: list) -> None:
 
 def same_scene(a: Scene, b: Scene) -> bool:
     """Scenes compare field by field (the grid holds arrays, so == on Scene raises)."""
-    return (a.grid.nodes, a.material, a.boundary, a.solver) == \
-        (b.grid.nodes, b.material, b.boundary, b.solver)
+    return (a.grid.nodes, a.material, a.boundary, a.solver) == (
+        b.grid.nodes,
+        b.material,
+        b.boundary,
+        b.solver,
+    )
 
 
 def rewrite(path: Path, drop=(), allow_pickle=False, **replace) -> None:
@@ -140,10 +144,12 @@ def saved(tmp_path) -> tuple[Path, ParticleSystem]:
 
 
 def test_scene_keeps_its_source_mapping_apart_from_comparison():
-    data = {"grid": {"nodes": 6}, "material": {"density": 1.0, "heat_capacity": 2.0,
-                                               "conductivity": 3.0}}
+    data = {
+        "grid": {"nodes": 6},
+        "material": {"density": 1.0, "heat_capacity": 2.0, "conductivity": 3.0},
+    }
     scene = Scene.from_dict(data)
-    data["grid"]["nodes"] = 99                       # the caller's dict is not aliased
+    data["grid"]["nodes"] = 99  # the caller's dict is not aliased
     assert scene.source == {"grid": {"nodes": 6}, "material": data["material"]}
     again = Scene.from_dict(scene.source)
     assert same_scene(again, scene) and again.source == scene.source
@@ -165,12 +171,17 @@ def test_round_trip_keeps_every_field(saved):
         assert np.array_equal(got.state.boundary[name], value), name
     h = got.header
     assert set(h) == set(HEADER_KEYS)
-    assert (h["format_version"], h["protocol_version"], h["integrator"], h["particles"],
-            h["nodes"]) == (FORMAT_VERSION, PROTOCOL_VERSION, "auto", 10, 8)
+    assert (
+        h["format_version"],
+        h["protocol_version"],
+        h["integrator"],
+        h["particles"],
+        h["nodes"],
+    ) == (FORMAT_VERSION, PROTOCOL_VERSION, "auto", 10, 8)
     assert h["counters"]["steps"] == 4 and h["counters"]["methods"]
     restored = restore_system(path)
     assert restored.stats() == system.stats()
-    assert np.array_equal(restored.store.ids, system.store.ids)      # row order kept
+    assert np.array_equal(restored.store.ids, system.store.ids)  # row order kept
     assert len(restored.integrator.exact._cache) == len(system.integrator.exact._cache)
 
 
@@ -178,9 +189,13 @@ SCENES = {
     "auto, continuous radii": dict(integrator="auto", h_fluid=100.0),
     "exact, dirichlet": dict(integrator="exact", kind="dirichlet"),
     "cvode, radiation": dict(integrator="auto", emissivity=0.6, h_fluid=20.0),
-    "ros2, radiation, laws": dict(integrator="ros2", emissivity=0.6, h_fluid=20.0,
-                                  c={"polynomial": [600.0, 0.5, 2e-4]},
-                                  lam={"polynomial": [0.7, 1e-3]}),
+    "ros2, radiation, laws": dict(
+        integrator="ros2",
+        emissivity=0.6,
+        h_fluid=20.0,
+        c={"polynomial": [600.0, 0.5, 2e-4]},
+        lam={"polynomial": [0.7, 1e-3]},
+    ),
 }
 
 
@@ -207,8 +222,9 @@ def test_auto_would_choose_differently_without_its_memory(tmp_path):
     write_checkpoint(tmp_path / "a.npz", a)
     stored = read_checkpoint(tmp_path / "a.npz")
     assert set(stored.state.integrator_state) == {"exact_cache", "auto_last_keys", "auto_choice"}
-    forgetful = ParticleSystem.from_state(stored.scene, stored.state.__class__(
-        **{**stored.state.__dict__, "integrator_state": {}}))
+    forgetful = ParticleSystem.from_state(
+        stored.scene, stored.state.__class__(**{**stored.state.__dict__, "integrator_state": {}})
+    )
     run_a, run_f = drive(a, ids, 7, 9, "flux"), drive(forgetful, ids, 7, 9, "flux")
     assert run_a[0][0] == {"exact": ids.size} and run_f[0][0] == {"ros2": ids.size}
     assert not np.array_equal(run_a[-1][1]["T_profile"], run_f[-1][1]["T_profile"])
@@ -221,8 +237,8 @@ def test_propagators_do_not_depend_on_the_batch_they_are_built_in():
     radius, h = rng.uniform(5e-4, 3e-3, 40), rng.uniform(0.0, 500.0, 40)
     batch = exact.build(radius, h, DT)
     for i in range(0, 40, 3):
-        assert np.array_equal(exact.build(radius[i:i + 1], h[i:i + 1], DT)[0], batch[i])
-        assert np.array_equal(exact.build(radius[i:i + 4], h[i:i + 4], DT)[0], batch[i])
+        assert np.array_equal(exact.build(radius[i : i + 1], h[i : i + 1], DT)[0], batch[i])
+        assert np.array_equal(exact.build(radius[i : i + 4], h[i : i + 4], DT)[0], batch[i])
 
 
 def test_integrator_override_on_restore(saved):
@@ -250,8 +266,10 @@ def test_failed_write_keeps_the_previous_checkpoint(saved, monkeypatch, failure)
     if failure == "savez":
         monkeypatch.setattr(ckpt.np, "savez", _half_write_then_fail)
     else:
+
         def broken(*args, **kwargs):
             raise OSError(errno.EIO, "Input/output error")
+
         monkeypatch.setattr(ckpt.os, failure, broken)
     with pytest.raises(ParscaleError) as info:
         write_checkpoint(path, system)
@@ -260,7 +278,7 @@ def test_failed_write_keeps_the_previous_checkpoint(saved, monkeypatch, failure)
     assert err.code == ErrorCode.INVALID_VALUE and err.field == "path"
     assert str(path) in err.message and "unchanged" in err.message
     assert path.read_bytes() == good
-    assert sorted(p.name for p in path.parent.iterdir()) == ["run.npz"]   # no temp left
+    assert sorted(p.name for p in path.parent.iterdir()) == ["run.npz"]  # no temp left
     read_checkpoint(path)
 
 
@@ -270,7 +288,7 @@ def test_write_leaves_a_normal_file_and_handles_an_empty_system(tmp_path):
     assert info.particles == 0 and info.bytes == path.stat().st_size
     umask = os.umask(0o022)
     os.umask(umask)
-    assert path.stat().st_mode & 0o777 == 0o666 & ~umask    # not mkstemp's 0600
+    assert path.stat().st_mode & 0o777 == 0o666 & ~umask  # not mkstemp's 0600
     restored = restore_system(path)
     assert restored.n == 0 and restored.store.T.shape == (0, 5)
 
@@ -287,7 +305,7 @@ def _truncate(path):
 
 def _flip_a_bit_of_T(path):
     data = bytearray(path.read_bytes())
-    at = data.index(b"T.npy") + 200      # inside the T member's data
+    at = data.index(b"T.npy") + 200  # inside the T member's data
     data[at] ^= 0x10
     path.write_bytes(bytes(data))
 
@@ -295,8 +313,8 @@ def _flip_a_bit_of_T(path):
 def _edit_header(**changes):
     def edit(path):
         header = {**header_of(path), **changes}
-        rewrite(path, header=encode_header({k: v for k, v in header.items()
-                                            if v is not None}))
+        rewrite(path, header=encode_header({k: v for k, v in header.items() if v is not None}))
+
     return edit
 
 
@@ -307,29 +325,39 @@ CORRUPTIONS = {
     "truncated": (_truncate, "truncated or corrupt"),
     "bit flip": (_flip_a_bit_of_T, "CRC"),
     "no header": (lambda p: rewrite(p, drop=["header"]), "no 'header' array"),
-    "header not json": (lambda p: rewrite(p, header=np.frombuffer(b"{oops", np.uint8)),
-                        "not valid UTF-8 JSON"),
+    "header not json": (
+        lambda p: rewrite(p, header=np.frombuffer(b"{oops", np.uint8)),
+        "not valid UTF-8 JSON",
+    ),
     "other format": (_edit_header(format="something"), "not a parscale checkpoint"),
-    "newer version": (_edit_header(format_version=FORMAT_VERSION + 1),
-                      "written by a newer parscale"),
+    "newer version": (
+        _edit_header(format_version=FORMAT_VERSION + 1),
+        "written by a newer parscale",
+    ),
     "header key missing": (_edit_header(nodes=None), "header key 'nodes' is missing"),
     "unknown header key": (_edit_header(colour="red"), "unknown header key 'colour'"),
     "bad counters": (_edit_header(counters={"steps": "many"}), "'counters'"),
     "array missing": (lambda p: rewrite(p, drop=["Q_surface"]), "'Q_surface' is missing"),
     "unknown array": (lambda p: rewrite(p, extra=np.zeros(3)), "unknown array 'extra'"),
-    "wrong dtype": (lambda p: rewrite(p, T=np.ones((10, 8), np.float32) * 300),
-                    "array 'T': expected dtype <f8, got <f4"),
-    "wrong shape": (lambda p: rewrite(p, T=np.full((10, 9), 300.0)),
-                    "expected shape (10, 8), got (10, 9)"),
-    "pickled objects": (lambda p: rewrite(p, allow_pickle=True,
-                                          ids=np.array([object()] * 10, dtype=object)),
-                        "array 'ids' cannot be read"),
+    "wrong dtype": (
+        lambda p: rewrite(p, T=np.ones((10, 8), np.float32) * 300),
+        "array 'T': expected dtype <f8, got <f4",
+    ),
+    "wrong shape": (
+        lambda p: rewrite(p, T=np.full((10, 9), 300.0)),
+        "expected shape (10, 8), got (10, 9)",
+    ),
+    "pickled objects": (
+        lambda p: rewrite(p, allow_pickle=True, ids=np.array([object()] * 10, dtype=object)),
+        "array 'ids' cannot be read",
+    ),
     "invalid scene": (_edit_header(scene={"grid": {"nodes": 2}}), "stored scene is invalid"),
-    "nan temperature": (lambda p: rewrite(p, T=np.full((10, 8), np.nan)),
-                        "stored state is invalid: array 'T': [INVALID_VALUE] expected finite"),
+    "nan temperature": (
+        lambda p: rewrite(p, T=np.full((10, 8), np.nan)),
+        "stored state is invalid: array 'T': [INVALID_VALUE] expected finite",
+    ),
     "duplicate ids": (lambda p: rewrite(p, ids=np.zeros(10, np.int64)), "DUPLICATE_ID"),
-    "negative h": (lambda p: rewrite(p, **{"boundary.h_fluid": np.full(10, -1.0)}),
-                   "h_fluid"),
+    "negative h": (lambda p: rewrite(p, **{"boundary.h_fluid": np.full(10, -1.0)}), "h_fluid"),
 }
 
 
@@ -367,15 +395,15 @@ def test_checkpoint_operation_and_periodic_trigger(tmp_path):
         reply = call(handler, Op.STEP, k + 1, {"t": k * DT, "dt": DT, "outputs": []}, ids)
         assert reply.ok
         assert own.exists() == (k >= 2)
-    np.testing.assert_array_equal(read_checkpoint(own).state.time, 3 * DT)   # after step 3
+    np.testing.assert_array_equal(read_checkpoint(own).state.time, 3 * DT)  # after step 3
     other = tmp_path / "other.npz"
     reply = call(handler, Op.CHECKPOINT, 10, {"name": other.name})
     assert reply.ok and reply.params["path"] == str(other) and reply.params["particles"] == 4
     assert reply.params["bytes"] == other.stat().st_size and reply.params["seconds"] >= 0
     np.testing.assert_array_equal(read_checkpoint(other).state.time, 5 * DT)
-    call(handler, Op.STEP, 11, {"t": 5 * DT, "dt": DT, "outputs": []}, ids)   # 3rd since own
+    call(handler, Op.STEP, 11, {"t": 5 * DT, "dt": DT, "outputs": []}, ids)  # 3rd since own
     np.testing.assert_array_equal(read_checkpoint(own).state.time, 6 * DT)
-    reply = call(handler, Op.CHECKPOINT, 12)                                   # default path
+    reply = call(handler, Op.CHECKPOINT, 12)  # default path
     assert reply.ok and reply.params["path"] == str(own)
     stats = call(handler, Op.STATS, 13).params["checkpoint"]
     assert (stats["written"], stats["failed"], stats["steps_since"]) == (4, 0, 0)
@@ -384,13 +412,14 @@ def test_checkpoint_operation_and_periodic_trigger(tmp_path):
 def test_checkpoint_operation_refusals(tmp_path):
     system = ParticleSystem(make_scene(6))
     handler = RequestHandler(system)
-    reply = call(handler, Op.CHECKPOINT, 1)     # no --checkpoint: no file at all
+    reply = call(handler, Op.CHECKPOINT, 1)  # no --checkpoint: no file at all
     assert reply.error.code == ErrorCode.INVALID_VALUE and reply.error.field == "name"
     handler = RequestHandler(system, checkpointer=Checkpointer(tmp_path / "own.npz"))
     reply = call(handler, Op.CHECKPOINT, 2, {"name": 7})
     assert reply.error.code == ErrorCode.INVALID_VALUE and "expected str" in reply.error.message
-    for req, bad in enumerate(["", "a\0b.npz", "no/such.npz", "../up.npz", "x.txt",
-                               str(tmp_path / "abs.npz")], start=4):
+    for req, bad in enumerate(
+        ["", "a\0b.npz", "no/such.npz", "../up.npz", "x.txt", str(tmp_path / "abs.npz")], start=4
+    ):
         reply = call(handler, Op.CHECKPOINT, req, {"name": bad})
         assert reply.error.code == ErrorCode.INVALID_VALUE and reply.error.field == "name"
         assert "expected a plain file name" in reply.error.message
@@ -404,8 +433,9 @@ def test_periodic_write_failure_is_logged_and_serving_goes_on(tmp_path, monkeypa
     system.add([1], 1e-3, 500.0)
     handler = RequestHandler(system, checkpointer=Checkpointer(tmp_path / "c.npz", every=1))
     monkeypatch.setattr(ckpt.np, "savez", _half_write_then_fail)
-    reply = call(handler, Op.STEP, 1, {"t": 0.0, "dt": DT, "outputs": ["time"]},
-                 {"ids": np.array([1])})
+    reply = call(
+        handler, Op.STEP, 1, {"t": 0.0, "dt": DT, "outputs": ["time"]}, {"ids": np.array([1])}
+    )
     assert reply.ok and "periodic checkpoint failed" in caplog.text
     assert handler.checkpointer.failed == 1 and not (tmp_path / "c.npz").exists()
     assert list(tmp_path.iterdir()) == []
@@ -413,10 +443,12 @@ def test_periodic_write_failure_is_logged_and_serving_goes_on(tmp_path, monkeypa
 
 @pytest.mark.integration
 def test_checkpointer_refuses_bad_settings(tmp_path):
-    for kwargs, field in [({"every": 5}, "--checkpoint-every"),
-                          ({"path": tmp_path, "every": 0}, "--checkpoint"),
-                          ({"path": tmp_path / "x" / "c.npz"}, "--checkpoint"),
-                          ({"path": tmp_path / "c.npz", "every": -1}, "--checkpoint-every")]:
+    for kwargs, field in [
+        ({"every": 5}, "--checkpoint-every"),
+        ({"path": tmp_path, "every": 0}, "--checkpoint"),
+        ({"path": tmp_path / "x" / "c.npz"}, "--checkpoint"),
+        ({"path": tmp_path / "c.npz", "every": -1}, "--checkpoint-every"),
+    ]:
         with pytest.raises(ParscaleError) as info:
             Checkpointer(**kwargs)
         assert info.value.code == ErrorCode.CONFIG and info.value.field == field
@@ -496,16 +528,27 @@ while True:
 @pytest.mark.integration
 def test_sigkill_loses_only_the_steps_since_the_last_checkpoint(tmp_path):
     scene, path, every = write_scene(tmp_path), tmp_path / "run.npz", 7
-    a = Serve(tmp_path, "--scene", str(scene), "--checkpoint", str(path),
-              "--checkpoint-every", str(every), name="a")
-    dem = subprocess.Popen([sys.executable, "-c", KILL_CLIENT, a.address],  # cwd: the root
-                           cwd=Path(__file__).resolve().parent.parent,
-                           stdout=subprocess.PIPE, text=True)
+    a = Serve(
+        tmp_path,
+        "--scene",
+        str(scene),
+        "--checkpoint",
+        str(path),
+        "--checkpoint-every",
+        str(every),
+        name="a",
+    )
+    dem = subprocess.Popen(
+        [sys.executable, "-c", KILL_CLIENT, a.address],  # cwd: the root
+        cwd=Path(__file__).resolve().parent.parent,
+        stdout=subprocess.PIPE,
+        text=True,
+    )
     try:
         deadline = time.monotonic() + 20
         while a.log().count("periodic checkpoint written") < 3 and time.monotonic() < deadline:
             time.sleep(0.01)
-        a.proc.send_signal(signal.SIGKILL)       # mid-run: the DEM is stepping
+        a.proc.send_signal(signal.SIGKILL)  # mid-run: the DEM is stepping
         a.proc.wait(10)
     finally:
         dem.kill()
@@ -517,7 +560,7 @@ def test_sigkill_loses_only_the_steps_since_the_last_checkpoint(tmp_path):
     # at most K steps lost (-1: the DEM may die between a reply and printing it)
     assert -1 <= replied[-1] - k_saved <= every
 
-    reference = ParticleSystem(Scene.from_file(scene))   # the run that never stopped
+    reference = ParticleSystem(Scene.from_file(scene))  # the run that never stopped
     ids = np.arange(40)
     reference.add(ids, np.linspace(5e-4, 3e-3, 40), 700.0)
     for k in range(k_saved):
@@ -526,23 +569,37 @@ def test_sigkill_loses_only_the_steps_since_the_last_checkpoint(tmp_path):
     try:
         with Client(b.address) as c:
             times = c.get(ids, ["time", "T_profile"])
-            assert np.array_equal(times["time"], saved.state.time)   # the client can tell
+            assert np.array_equal(times["time"], saved.state.time)  # the client can tell
             assert np.array_equal(times["T_profile"], reference.store.T)
             k0 = round(times["time"][0] / DT)
-            for k in range(k0, k0 + 5):                               # ... and resume
-                out = c.step(k * DT, DT, ids, outputs=["T_profile"],
-                             **boundary_at("flux", k, ids.size))
-                ref = reference.advance(ids, DT, boundary_at("flux", k, ids.size),
-                                        outputs=["T_profile"])
+            for k in range(k0, k0 + 5):  # ... and resume
+                out = c.step(
+                    k * DT, DT, ids, outputs=["T_profile"], **boundary_at("flux", k, ids.size)
+                )
+                ref = reference.advance(
+                    ids, DT, boundary_at("flux", k, ids.size), outputs=["T_profile"]
+                )
                 assert np.array_equal(out["T_profile"], ref.outputs["T_profile"])
     finally:
         b.stop()
 
 
 def serve_fails(tmp_path: Path, *args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "parscale.server.cli", "serve", "--bind",
-                           "tcp://127.0.0.1:*", *args], capture_output=True, text=True,
-                          timeout=30, cwd=tmp_path)
+    return subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "parscale.server.cli",
+            "serve",
+            "--bind",
+            "tcp://127.0.0.1:*",
+            *args,
+        ],
+        capture_output=True,
+        text=True,
+        timeout=30,
+        cwd=tmp_path,
+    )
 
 
 def test_cli_refuses_bad_restores_before_starting(saved, tmp_path):
@@ -559,12 +616,16 @@ def test_cli_refuses_conflicting_options(tmp_path, capsys):
     with pytest.raises(SystemExit) as info:
         main(["serve", "--restore", "run.npz", "--scene", str(scene)])
     assert info.value.code == 2
-    assert re.search(r"argument --(restore|scene): not allowed with argument --(scene|restore)",
-                     capsys.readouterr().err)
+    assert re.search(
+        r"argument --(restore|scene): not allowed with argument --(scene|restore)",
+        capsys.readouterr().err,
+    )
     assert main(["serve", "--scene", str(scene), "--checkpoint-every", "5"]) == 2
     assert "--checkpoint FILE" in capsys.readouterr().err
-    assert main(["serve", "--scene", str(scene), "--checkpoint",
-                 str(tmp_path / "no" / "run.npz")]) == 2
+    assert (
+        main(["serve", "--scene", str(scene), "--checkpoint", str(tmp_path / "no" / "run.npz")])
+        == 2
+    )
     assert "does not exist" in capsys.readouterr().err
 
 
@@ -574,39 +635,53 @@ def test_generated_doc_tables_match_the_code():
         pattern = rf"<!-- BEGIN GENERATED {name} -->\n(.*?)\n<!-- END GENERATED {name} -->"
         found = re.search(pattern, text, re.S)
         assert found and found.group(1) == block, (
-            f"server/CHECKPOINT.md block {name!r} is out of date; replace it with:\n\n{block}")
+            f"server/CHECKPOINT.md block {name!r} is out of date; replace it with:\n\n{block}"
+        )
 
 
 def generated_blocks() -> dict[str, str]:
-    header = ["| key | meaning |", "|---|---|",
-              *(f"| `{k}` | {v} |" for k, v in HEADER_KEYS.items())]
+    header = [
+        "| key | meaning |",
+        "|---|---|",
+        *(f"| `{k}` | {v} |" for k, v in HEADER_KEYS.items()),
+    ]
     arrays = ["| array | dtype | shape | unit | required | meaning |", "|---|---|---|---|---|---|"]
     for name, a in ARRAYS.items():
         dtype = a.dtype.replace("|", "\\|")
-        arrays.append(f"| `{name}` | `{dtype}` | {a.shape} | {a.unit} | "
-                      f"{'yes' if a.required else 'no'} | {a.doc} |")
+        arrays.append(
+            f"| `{name}` | `{dtype}` | {a.shape} | {a.unit} | "
+            f"{'yes' if a.required else 'no'} | {a.doc} |"
+        )
     return {"header": "\n".join(header), "arrays": "\n".join(arrays)}
 
 
 if __name__ == "__main__":  # print the generated blocks of server/CHECKPOINT.md
     for block_name, block in generated_blocks().items():
-        print(f"<!-- BEGIN GENERATED {block_name} -->\n{block}\n"
-              f"<!-- END GENERATED {block_name} -->\n")
+        print(
+            f"<!-- BEGIN GENERATED {block_name} -->\n{block}\n<!-- END GENERATED {block_name} -->\n"
+        )
 
 
 def test_the_accuracy_ledger_of_auto_is_saved_and_the_run_continues_bit_for_bit(tmp_path):
     """auto with solver.accuracy keeps a per-particle ledger of the error its skipping and
     lumping spent (and sorts its rows into blocks): both survive a checkpoint, so the
     restored run makes the same choices; without the ledger it would not."""
-    scene = Scene.from_dict({"grid": {"nodes": 12},          # radiating: auto looks
-                             "boundary": {"h_fluid": 100.0, "T_radiation": 600.0},
-                             "material": {"density": 1000.0, "heat_capacity": 300.0,
-                                          "conductivity": 1.0, "emissivity": 0.5},
-                             "solver": {"accuracy": 0.1}})
+    scene = Scene.from_dict(
+        {
+            "grid": {"nodes": 12},  # radiating: auto looks
+            "boundary": {"h_fluid": 100.0, "T_radiation": 600.0},
+            "material": {
+                "density": 1000.0,
+                "heat_capacity": 300.0,
+                "conductivity": 1.0,
+                "emissivity": 0.5,
+            },
+            "solver": {"accuracy": 0.1},
+        }
+    )
     n = 600
     rng = np.random.default_rng(8)
-    data = [{"T_fluid": 600.0 + 3.0 * np.sin(0.3 * k) + rng.normal(0.0, 0.3, n)}
-            for k in range(30)]
+    data = [{"T_fluid": 600.0 + 3.0 * np.sin(0.3 * k) + rng.normal(0.0, 0.3, n)} for k in range(30)]
 
     def run(system, k0, k1):
         return [system.advance(np.arange(n), DT, data[k], outputs=OUTPUTS) for k in range(k0, k1)]
@@ -616,12 +691,13 @@ def test_the_accuracy_ledger_of_auto_is_saved_and_the_run_continues_bit_for_bit(
     run(a, 0, 15)
     assert (a.store.extra("accuracy_spent") > 0).any()
     write_checkpoint(tmp_path / "a.npz", a)
-    assert {"accuracy_spent", "episode_error"} <= set(read_checkpoint(tmp_path / "a.npz")
-                                                      .state.extras)
+    assert {"accuracy_spent", "episode_error"} <= set(
+        read_checkpoint(tmp_path / "a.npz").state.extras
+    )
     b = restore_system(tmp_path / "a.npz")
     for ra, rb in zip(run(a, 15, 30), run(b, 15, 30), strict=True):
         assert ra.report.methods == rb.report.methods
         for name in OUTPUTS:
             assert np.array_equal(ra.outputs[name], rb.outputs[name]), name
-    cvode = restore_system(tmp_path / "a.npz", integrator="cvode")   # no ledger there
+    cvode = restore_system(tmp_path / "a.npz", integrator="cvode")  # no ledger there
     assert "accuracy_spent" not in cvode.store.extra_names

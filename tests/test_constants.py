@@ -12,8 +12,7 @@ from tests.support import constants
 
 
 def test_stefan_boltzmann_from_the_defining_constants_is_codata_2018():
-    assert constants.STEFAN_BOLTZMANN == pytest.approx(constants.STEFAN_BOLTZMANN_CODATA,
-                                                       rel=1e-9)
+    assert constants.STEFAN_BOLTZMANN == pytest.approx(constants.STEFAN_BOLTZMANN_CODATA, rel=1e-9)
 
 
 def test_the_code_uses_the_published_stefan_boltzmann_constant():

@@ -16,8 +16,12 @@ pytestmark = pytest.mark.integration
 
 
 def parscale(*args, check=True):
-    proc = subprocess.run([sys.executable, "-m", "parscale.server.cli", *map(str, args)],
-                          capture_output=True, text=True, timeout=60)
+    proc = subprocess.run(
+        [sys.executable, "-m", "parscale.server.cli", *map(str, args)],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert not check or proc.returncode == 0, proc.stderr
     return proc
 
@@ -38,15 +42,21 @@ def keys(tmp_path_factory):
 @pytest.fixture
 def curve_server(tmp_path, keys):
     key_dir, allowed = keys
-    srv = ServerProcess(tmp_path, extra=["--curve-secret-key", key_dir / "server.key_secret",
-                                         "--curve-allowed", allowed])
+    srv = ServerProcess(
+        tmp_path,
+        extra=["--curve-secret-key", key_dir / "server.key_secret", "--curve-allowed", allowed],
+    )
     yield srv
     srv.stop()
 
 
 def alice(address, key_dir, **kw):
-    return Client(address, curve_server_key=key_dir / "server.key",
-                  curve_secret_key=key_dir / "alice.key_secret", **kw)
+    return Client(
+        address,
+        curve_server_key=key_dir / "server.key",
+        curve_secret_key=key_dir / "alice.key_secret",
+        **kw,
+    )
 
 
 def test_keys_command_writes_a_private_keypair_and_never_overwrites(keys):
@@ -68,8 +78,12 @@ def test_allowed_client_works_others_get_no_reply(curve_server, keys):
         np.testing.assert_allclose(out["time"], 1e-3)
     # an unknown key: the handshake is refused (ZAP), no request is ever read
     with pytest.raises(ClientTimeout):
-        Client(curve_server.address, timeout=1.0, curve_server_key=key_dir / "server.key",
-               curve_secret_key=key_dir / "mallory.key_secret")
+        Client(
+            curve_server.address,
+            timeout=1.0,
+            curve_server_key=key_dir / "server.key",
+            curve_secret_key=key_dir / "mallory.key_secret",
+        )
     # no CURVE at all: the security mechanisms differ, refused the same way
     with pytest.raises(ClientTimeout):
         Client(curve_server.address, timeout=1.0)
@@ -77,26 +91,38 @@ def test_allowed_client_works_others_get_no_reply(curve_server, keys):
     # the server kept serving: raw Z85 keys work as well as certificate files
     server_public, _ = zmq.auth.load_certificate(key_dir / "server.key")
     public, secret = zmq.auth.load_certificate(key_dir / "alice.key_secret")
-    with Client(curve_server.address, timeout=10, curve_server_key=server_public,
-                curve_secret_key=secret, curve_public_key=public) as c:
+    with Client(
+        curve_server.address,
+        timeout=10,
+        curve_server_key=server_public,
+        curve_secret_key=secret,
+        curve_public_key=public,
+    ) as c:
         np.testing.assert_allclose(c.get([1, 2], ["time"])["time"], 1e-3)
-        assert c.stats()["steps"] == 1                  # nothing of the refused ones arrived
+        assert c.stats()["steps"] == 1  # nothing of the refused ones arrived
     log = curve_server.log()
     assert "CURVE on: server public key " + server_public.decode() in log
-    assert "DENIED" in log                              # the authenticator refused mallory
+    assert "DENIED" in log  # the authenticator refused mallory
 
 
 def test_server_refuses_an_incomplete_curve_configuration(tmp_path, keys):
     key_dir, allowed = keys
     scene = tmp_path / "scene.toml"
-    scene.write_text("[grid]\nnodes = 4\n[material]\ndensity = 1.0\nheat_capacity = 1.0\n"
-                     "conductivity = 1.0\n")
+    scene.write_text(
+        "[grid]\nnodes = 4\n[material]\ndensity = 1.0\nheat_capacity = 1.0\nconductivity = 1.0\n"
+    )
     base = ("serve", "--scene", scene, "--bind", "tcp://127.0.0.1:*")
-    cases = [(["--curve-allowed", allowed], "curve_secret_key"),
-             (["--curve-secret-key", key_dir / "server.key", "--curve-allowed", allowed],
-              "holds only a public key"),
-             (["--curve-secret-key", key_dir / "server.key_secret", "--curve-allowed",
-               tmp_path], "found none")]
+    cases = [
+        (["--curve-allowed", allowed], "curve_secret_key"),
+        (
+            ["--curve-secret-key", key_dir / "server.key", "--curve-allowed", allowed],
+            "holds only a public key",
+        ),
+        (
+            ["--curve-secret-key", key_dir / "server.key_secret", "--curve-allowed", tmp_path],
+            "found none",
+        ),
+    ]
     for extra, text in cases:
         proc = parscale(*base, *extra, check=False)
         assert proc.returncode == 2 and "[CONFIG]" in proc.stderr and text in proc.stderr
@@ -104,12 +130,21 @@ def test_server_refuses_an_incomplete_curve_configuration(tmp_path, keys):
 
 def test_client_refuses_incomplete_curve_keys(keys):
     key_dir, _ = keys
-    cases = [({"curve_server_key": key_dir / "server.key"}, "curve_secret_key"),
-             ({"curve_secret_key": key_dir / "alice.key_secret"}, "curve_server_key"),
-             ({"curve_server_key": key_dir / "server.key",
-               "curve_secret_key": key_dir / "alice.key"}, "curve_secret_key"),
-             ({"curve_server_key": key_dir / "nothing.key",
-               "curve_secret_key": key_dir / "alice.key_secret"}, "curve_server_key")]
+    cases = [
+        ({"curve_server_key": key_dir / "server.key"}, "curve_secret_key"),
+        ({"curve_secret_key": key_dir / "alice.key_secret"}, "curve_server_key"),
+        (
+            {"curve_server_key": key_dir / "server.key", "curve_secret_key": key_dir / "alice.key"},
+            "curve_secret_key",
+        ),
+        (
+            {
+                "curve_server_key": key_dir / "nothing.key",
+                "curve_secret_key": key_dir / "alice.key_secret",
+            },
+            "curve_server_key",
+        ),
+    ]
     for kw, field in cases:
         with pytest.raises(ParscaleError) as info:
             Client("tcp://127.0.0.1:9", **kw)

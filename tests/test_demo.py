@@ -11,9 +11,23 @@ pytestmark = pytest.mark.integration
 
 def test_demo_runs_server_and_mock_dem_end_to_end(tmp_path):
     out = tmp_path / "demo"
-    proc = subprocess.run([sys.executable, "-m", "parscale.server.cli", "demo", "--out",
-                           str(out), "--", "--steps", "400", "--quiet"],
-                          capture_output=True, text=True, timeout=180)
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "parscale.server.cli",
+            "demo",
+            "--out",
+            str(out),
+            "--",
+            "--steps",
+            "400",
+            "--quiet",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=180,
+    )
     assert proc.returncode == 0, proc.stdout + proc.stderr
     assert "energy balance" in proc.stdout
     assert (out / "mock_dem.png").stat().st_size > 1000

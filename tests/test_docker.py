@@ -22,7 +22,7 @@ def instruction(name: str) -> list[str]:
     assert match, f"no {name} in the Dockerfile"
     body = match.group(1)
     if name == "HEALTHCHECK":
-        body = body[body.index("CMD") + 3:]
+        body = body[body.index("CMD") + 3 :]
     value = json.loads(body.strip())
     assert isinstance(value, list), f"{name} must use the exec form"
     return value

@@ -24,22 +24,39 @@ from tests.support.reference_drying import (
 R, R_CORE, T_DRY = 1e-3, 5e-4, 350.0
 ANTOINE = (8.20417, 1642.89, -42.85)
 M_ETOH, RHO_L, EPS, D_GAS = 46.07, 774.4, 0.9, 1.1307e-5
-C_LIQUID = EPS * RHO_L / M_ETOH                  # kmol/m^3 of particle in the core
+C_LIQUID = EPS * RHO_L / M_ETOH  # kmol/m^3 of particle in the core
 C_SAT = 133.32 * 10 ** (ANTOINE[0] - ANTOINE[1] / (ANTOINE[2] + T_DRY)) / (GAS_CONSTANT * T_DRY)
-D_EFF = EPS * D_GAS                              # tau = 1
+D_EFF = EPS * D_GAS  # tau = 1
 T_ESTIMATE = quasi_steady_time(R, R_CORE, C_LIQUID, C_SAT, D_EFF)
 
 DRYING = {
     "grid": {"nodes": 21},
     "pores": {"porosity": EPS, "tortuosity": 1.0},
     "species": {
-        "EtOH": {"phase": "gas", "diffusivity": D_GAS, "molar_mass": M_ETOH,
-                 "surface": "dirichlet", "c_wall": 0.0},
-        "EtOH_l": {"phase": "liquid", "molar_mass": M_ETOH, "density": RHO_L,
-                   "initial": C_LIQUID, "core_radius": R_CORE / R},
+        "EtOH": {
+            "phase": "gas",
+            "diffusivity": D_GAS,
+            "molar_mass": M_ETOH,
+            "surface": "dirichlet",
+            "c_wall": 0.0,
+        },
+        "EtOH_l": {
+            "phase": "liquid",
+            "molar_mass": M_ETOH,
+            "density": RHO_L,
+            "initial": C_LIQUID,
+            "core_radius": R_CORE / R,
+        },
     },
-    "evaporation": [{"liquid": "EtOH_l", "vapour": "EtOH", "antoine": list(ANTOINE),
-                     "k": 1e6, "latent_heat": 3.9e7}],
+    "evaporation": [
+        {
+            "liquid": "EtOH_l",
+            "vapour": "EtOH",
+            "antoine": list(ANTOINE),
+            "k": 1e6,
+            "latent_heat": 3.9e7,
+        }
+    ],
     "solver": {"integrator": "rosenbrock", "rtol": 1e-6, "atol_concentration": 1e-7},
 }
 
@@ -106,8 +123,7 @@ T_SHARP_1E3 = 3.716797
 
 
 def test_reference_time_to_a_thousandth():
-    t = sharp_front_drying(R, R_CORE, C_LIQUID, C_SAT, D_EFF, EPS, end_fraction=0.1,
-                           complete=False)
+    t = sharp_front_drying(R, R_CORE, C_LIQUID, C_SAT, D_EFF, EPS, end_fraction=0.1, complete=False)
     assert t == pytest.approx(T_SHARP_1E3, abs=2e-6)
 
 
@@ -116,7 +132,7 @@ def test_drying_time_and_mole_balance():
     the sharp-front reference (measured +5.5e-4), and liquid + vapour + what left through
     the surface balance to round-off (measured 1e-15)."""
     t, balance, _, _ = run_drying(21, 1e6, 0.01)
-    assert abs(t / T_SHARP_1E3 - 1) < 6e-4       # measured +5.5e-4
+    assert abs(t / T_SHARP_1E3 - 1) < 6e-4  # measured +5.5e-4
     assert abs(balance) < 1e-12
 
 
@@ -156,7 +172,7 @@ def test_vapour_profile_is_the_quasi_steady_one():
     r_f = R_CORE * (model.amounts(C, s.store.radius)[0, 1] / n0) ** (1 / 3)
     assert r_f == pytest.approx(0.4 * R, rel=1e-3)
     r = model.grid.xi * R
-    shell = r > r_f + 0.5 * R / 40                 # beyond the front node
+    shell = r > r_f + 0.5 * R / 40  # beyond the front node
     c = model.pore_gas_concentration(C)[0, shell, 0]
     error = np.abs(c - quasi_steady_profile(r[shell], r_f, R, C_SAT)).max()
     assert error < 1.5e-3 * C_SAT
@@ -174,8 +190,9 @@ def test_saturation_concentration_and_its_slope():
     np.testing.assert_allclose(c, p / (GAS_CONSTANT * T), rtol=1e-14)
     assert c[1] == pytest.approx(0.0328355, rel=1e-5)
     h = 1e-4
-    fd = (saturation_concentration(T + h, *ANTOINE)[0]
-          - saturation_concentration(T - h, *ANTOINE)[0]) / (2 * h)
+    fd = (
+        saturation_concentration(T + h, *ANTOINE)[0] - saturation_concentration(T - h, *ANTOINE)[0]
+    ) / (2 * h)
     np.testing.assert_allclose(dc, fd, rtol=1e-8)
     # the original's slope lacked B ln10 / (C + T)^2: 12x too small at 350 K
     assert dc[1] / (c[1] * -1.0 / 350.0) < -10
@@ -185,25 +202,59 @@ def test_saturation_concentration_and_its_slope():
 #: a liquid, a solid, a reaction that consumes the liquid, radiation.
 WET_RICH = {
     "grid": {"nodes": 9},
-    "material": {"density": 1200.0, "heat_capacity": 1000.0, "conductivity": 0.8,
-                 "emissivity": 0.5},
+    "material": {
+        "density": 1200.0,
+        "heat_capacity": 1000.0,
+        "conductivity": 0.8,
+        "emissivity": 0.5,
+    },
     "boundary": {"T_fluid": 380.0, "h_fluid": 60.0, "T_radiation": 400.0},
     "pores": {"porosity": 0.6, "tortuosity": 1.5, "pore_radius": 1e-7},
     "species": {
-        "W": {"phase": "gas", "diffusivity": 2.5e-5, "molar_mass": 18.0, "c_fluid": 0.002,
-              "k_mass": 0.1},
-        "N2": {"phase": "gas", "diffusivity": 2e-5, "molar_mass": 28.0, "c_fluid": 0.03,
-               "k_mass": 0.1, "initial": 0.03},
+        "W": {
+            "phase": "gas",
+            "diffusivity": 2.5e-5,
+            "molar_mass": 18.0,
+            "c_fluid": 0.002,
+            "k_mass": 0.1,
+        },
+        "N2": {
+            "phase": "gas",
+            "diffusivity": 2e-5,
+            "molar_mass": 28.0,
+            "c_fluid": 0.03,
+            "k_mass": 0.1,
+            "initial": 0.03,
+        },
         "S": {"phase": "solid", "initial": 5.0},
-        "W_l": {"phase": "liquid", "molar_mass": 18.0, "density": 1000.0, "initial": 20.0,
-                "core_radius": 0.7},
+        "W_l": {
+            "phase": "liquid",
+            "molar_mass": 18.0,
+            "density": 1000.0,
+            "initial": 20.0,
+            "core_radius": 0.7,
+        },
     },
-    "reactions": [{"stoichiometry": {"W_l": -1.0, "S": -1.0}, "orders": {"W_l": 1.0},
-                   "A": 0.05, "E": 2e7, "enthalpy": -1e7}],
-    "evaporation": [{"liquid": "W_l", "vapour": "W", "antoine": [8.07131, 1730.63, -39.724],
-                     "k": 200.0, "latent_heat": 4.07e7, "c_minimum": 1e-2}],
-    "solver": {"integrator": "rosenbrock", "rtol": 1e-4, "atol": 1e-3,
-               "atol_concentration": 1e-7},
+    "reactions": [
+        {
+            "stoichiometry": {"W_l": -1.0, "S": -1.0},
+            "orders": {"W_l": 1.0},
+            "A": 0.05,
+            "E": 2e7,
+            "enthalpy": -1e7,
+        }
+    ],
+    "evaporation": [
+        {
+            "liquid": "W_l",
+            "vapour": "W",
+            "antoine": [8.07131, 1730.63, -39.724],
+            "k": 200.0,
+            "latent_heat": 4.07e7,
+            "c_minimum": 1e-2,
+        }
+    ],
+    "solver": {"integrator": "rosenbrock", "rtol": 1e-4, "atol": 1e-3, "atol_concentration": 1e-7},
 }
 
 
@@ -220,14 +271,21 @@ def test_jacobian_matches_finite_differences(dirichlet, rng):
     Y[..., 0] = rng.uniform(320, 400, (n, m))
     Y[..., 1:3] = rng.uniform(1e-3, 3e-2, (n, m, 2))
     Y[..., 3] = rng.uniform(1.0, 5.0, (n, m))
-    Y[..., 4] = rng.uniform(0.5, 30.0, (n, m))         # eps_g from 0.06 to 0.59
-    Y[0, 2, 4] = 4e-3                                  # inside the ramp, below c_minimum
+    Y[..., 4] = rng.uniform(0.5, 30.0, (n, m))  # eps_g from 0.06 to 0.59
+    Y[0, 2, 4] = 4e-3  # inside the ramp, below c_minimum
     radius = np.array([1e-3, 2e-3, 5e-4])
-    bc = {k: np.full((n, *np.shape(val)), val) for k, val in
-          {**sc.boundary.defaults, "c_fluid": [0.002, 0.03], "k_mass": [0.1, 0.1],
-           "N_imposed": [1e-12, 0.0], "c_wall": [0.001, 0.0]}.items()}
+    bc = {
+        k: np.full((n, *np.shape(val)), val)
+        for k, val in {
+            **sc.boundary.defaults,
+            "c_fluid": [0.002, 0.03],
+            "k_mass": [0.1, 0.1],
+            "N_imposed": [1e-12, 0.0],
+            "c_wall": [0.001, 0.0],
+        }.items()
+    }
     batch = model.prepare(radius, bc, model.start_temperature(Y.reshape(n, -1), None))
-    assert_jacobian_matches(model, Y, batch, 1e-6, capped={(2, 4): 1e-9})   # the ramp
+    assert_jacobian_matches(model, Y, batch, 1e-6, capped={(2, 4): 1e-9})  # the ramp
 
 
 def drive_wet(steps=12, adiabatic=False):
@@ -247,9 +305,13 @@ def drive_wet(steps=12, adiabatic=False):
     rng = np.random.default_rng(5)
     for _ in range(steps):
         dt = rng.uniform(0.02, 0.08)
-        c_fluid = rng.uniform(0.0, [0.01, 0.03], (3, 2))    # W: c*(330 K) = 0.0063
-        res = s.advance(ids, dt, {"c_fluid": c_fluid},
-                        outputs=["Q_surface", "Q_reaction", "N_surface", "energy", "T_mean"])
+        c_fluid = rng.uniform(0.0, [0.01, 0.03], (3, 2))  # W: c*(330 K) = 0.0063
+        res = s.advance(
+            ids,
+            dt,
+            {"c_fluid": c_fluid},
+            outputs=["Q_surface", "Q_reaction", "N_surface", "energy", "T_mean"],
+        )
         assert res.ok.all(), res.report.messages
         heat += (res.outputs["Q_surface"] + res.outputs["Q_reaction"]) * dt
         rxn_heat += res.outputs["Q_reaction"] * dt
@@ -264,7 +326,7 @@ def test_energy_and_mole_balances_of_a_wet_particle():
     and nitrogen change only by their surface flows."""
     out, dE, heat, _, dn, moles = drive_wet()
     assert np.abs(dE - heat).max() <= 1e-10 * np.abs(heat).max()
-    water = dn[:, 0] + dn[:, 3] - dn[:, 2]              # the reaction takes one S per W_l
+    water = dn[:, 0] + dn[:, 3] - dn[:, 2]  # the reaction takes one S per W_l
     assert np.abs(water - moles[:, 0]).max() <= 1e-10 * np.abs(moles[:, 0]).max()
     assert np.abs(dn[:, 1] - moles[:, 1]).max() <= 1e-10 * np.abs(moles[:, 1]).max()
 
@@ -321,25 +383,32 @@ def test_wet_core_starts_with_the_exact_amount():
     liquid = model.c0[:, 1] @ sc.grid.volume
     assert liquid == pytest.approx(4 / 3 * np.pi * 0.5**3 * C_LIQUID, rel=1e-14)
     assert model.c0[9, 1] == C_LIQUID and model.c0[11, 1] == 0.0
-    assert 0 < model.c0[10, 1] < C_LIQUID                  # the node on the core's edge
+    assert 0 < model.c0[10, 1] < C_LIQUID  # the node on the core's edge
 
 
 # -- scene validation ----------------------------------------------------------------------
-@pytest.mark.parametrize("edit, key", [
-    (lambda d: d["species"]["EtOH_l"].pop("density"), "species.EtOH_l.density"),
-    (lambda d: d["species"]["EtOH_l"].update(diffusivity=1e-5), "species.EtOH_l.diffusivity"),
-    (lambda d: d["species"]["EtOH_l"].update(initial=20.0), "species.EtOH_l"),
-    (lambda d: d["evaporation"][0].update(liquid="EtOH"), "evaporation[0].liquid"),
-    (lambda d: d["evaporation"][0].update(vapour="EtOH_l"), "evaporation[0].vapour"),
-    (lambda d: d["evaporation"][0].update(vapour="H2O"), "evaporation[0].vapour"),
-    (lambda d: d["evaporation"][0].update(antoine=[1.0, 2.0]), "evaporation[0].antoine"),
-    (lambda d: d["evaporation"][0].update(antoine=[1.0, 2.0, "x"]),
-     "evaporation[0].antoine[2]"),
-    (lambda d: d["evaporation"][0].update(rate=1.0), "evaporation[0].rate"),
-    (lambda d: d["evaporation"].append(copy.deepcopy(d["evaporation"][0])),
-     "evaporation[1].liquid"),
-    (lambda d: d["species"]["EtOH_l"].update(core_radius=1.5), "species.EtOH_l.core_radius"),
-])
+@pytest.mark.parametrize(
+    "edit, key",
+    [
+        (lambda d: d["species"]["EtOH_l"].pop("density"), "species.EtOH_l.density"),
+        (lambda d: d["species"]["EtOH_l"].update(diffusivity=1e-5), "species.EtOH_l.diffusivity"),
+        (lambda d: d["species"]["EtOH_l"].update(initial=20.0), "species.EtOH_l"),
+        (lambda d: d["evaporation"][0].update(liquid="EtOH"), "evaporation[0].liquid"),
+        (lambda d: d["evaporation"][0].update(vapour="EtOH_l"), "evaporation[0].vapour"),
+        (lambda d: d["evaporation"][0].update(vapour="H2O"), "evaporation[0].vapour"),
+        (lambda d: d["evaporation"][0].update(antoine=[1.0, 2.0]), "evaporation[0].antoine"),
+        (
+            lambda d: d["evaporation"][0].update(antoine=[1.0, 2.0, "x"]),
+            "evaporation[0].antoine[2]",
+        ),
+        (lambda d: d["evaporation"][0].update(rate=1.0), "evaporation[0].rate"),
+        (
+            lambda d: d["evaporation"].append(copy.deepcopy(d["evaporation"][0])),
+            "evaporation[1].liquid",
+        ),
+        (lambda d: d["species"]["EtOH_l"].update(core_radius=1.5), "species.EtOH_l.core_radius"),
+    ],
+)
 def test_bad_drying_scenes_name_the_key(edit, key):
     data = copy.deepcopy(DRYING)
     edit(data)
@@ -350,9 +419,13 @@ def test_bad_drying_scenes_name_the_key(edit, key):
 
 def test_evaporation_needs_species():
     with pytest.raises(ParscaleError) as err:
-        Scene.from_dict({"grid": {"nodes": 5}, "material": {"density": 1.0,
-                         "heat_capacity": 1.0, "conductivity": 1.0},
-                         "evaporation": []})
+        Scene.from_dict(
+            {
+                "grid": {"nodes": 5},
+                "material": {"density": 1.0, "heat_capacity": 1.0, "conductivity": 1.0},
+                "evaporation": [],
+            }
+        )
     assert err.value.field == "evaporation"
 
 
@@ -364,9 +437,21 @@ def test_example_case_runs(tmp_path):
     from parscale.server.case import Case, example_path
 
     out = tmp_path / "dry"
-    proc = subprocess.run([sys.executable, "-m", "parscale.server.cli", "run", "--example",
-                           "drying", "--out", str(out), "--quiet"], capture_output=True,
-                          text=True)
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "parscale.server.cli",
+            "run",
+            "--example",
+            "drying",
+            "--out",
+            str(out),
+            "--quiet",
+        ],
+        capture_output=True,
+        text=True,
+    )
     assert proc.returncode == 0, proc.stderr
     res = np.load(out / "results.npz")
     liquid = res["c"][:, 0, :, 1] @ Case.from_file(example_path("drying")).scene.grid.volume
@@ -386,10 +471,12 @@ def test_cvode_agrees_with_rosenbrock_on_the_drying_particle():
             res = s.advance([0], 0.05, outputs=["c_profile", "N_surface"])
             assert res.ok.all(), res.report.messages
         out[integ] = res.outputs
-    np.testing.assert_allclose(out["cvode"]["c_profile"][..., 1],
-                               out["rosenbrock"]["c_profile"][..., 1], atol=1e-5 * C_LIQUID)
-    np.testing.assert_allclose(out["cvode"]["N_surface"], out["rosenbrock"]["N_surface"],
-                               rtol=1e-4)
+    np.testing.assert_allclose(
+        out["cvode"]["c_profile"][..., 1],
+        out["rosenbrock"]["c_profile"][..., 1],
+        atol=1e-5 * C_LIQUID,
+    )
+    np.testing.assert_allclose(out["cvode"]["N_surface"], out["rosenbrock"]["N_surface"], rtol=1e-4)
 
 
 def test_gas_crosses_the_system_boundary_per_pore_volume_in_wet_scenes():
@@ -401,18 +488,18 @@ def test_gas_crosses_the_system_boundary_per_pore_volume_in_wet_scenes():
     c_pore = np.array([[0.5 * C_SAT, 0.5 * C_LIQUID]])
     s.add([4], R, T_DRY, c_initial=c_pore)
     got = s.outputs([4], ["c_profile", "c_mean", "c_surface"])
-    np.testing.assert_allclose(got["c_profile"][0], np.broadcast_to(c_pore, (21, 2)),
-                               rtol=1e-15)
+    np.testing.assert_allclose(got["c_profile"][0], np.broadcast_to(c_pore, (21, 2)), rtol=1e-15)
     eps_g = EPS - 0.5 * C_LIQUID * M_ETOH / RHO_L
     np.testing.assert_allclose(s.store.extra("C")[0, :, 0], eps_g * 0.5 * C_SAT, rtol=1e-15)
     for _ in range(3):
         got = s.advance([4], 0.01, outputs=["c_profile", "c_mean", "c_surface"]).outputs
     C = s.store.extra("C")[0]
-    np.testing.assert_allclose(got["c_profile"][0, :, 0] * s.model.gas_porosity(C[None])[0],
-                               C[:, 0], rtol=1e-14)
+    np.testing.assert_allclose(
+        got["c_profile"][0, :, 0] * s.model.gas_porosity(C[None])[0], C[:, 0], rtol=1e-14
+    )
     np.testing.assert_allclose(got["c_surface"], got["c_profile"][:, -1], rtol=0)
-    assert got["c_profile"][0, 0, 0] == pytest.approx(C_SAT, rel=1e-3)   # wet: saturated
-    with pytest.raises(ParscaleError) as err:              # more liquid than pore volume
+    assert got["c_profile"][0, 0, 0] == pytest.approx(C_SAT, rel=1e-3)  # wet: saturated
+    with pytest.raises(ParscaleError) as err:  # more liquid than pore volume
         s.add([5], R, T_DRY, c_initial=[[0.0, 1.1 * C_LIQUID]])
     assert err.value.field == "c_initial" and list(err.value.ids) == [5]
 
@@ -421,6 +508,7 @@ def test_wet_checkpoint_restores_the_gas_state_bit_for_bit(tmp_path):
     """Review finding: the restore used to treat the stored gas amounts as pore-gas
     concentrations and multiply them by eps_g again."""
     from parscale.server.checkpoint import restore_system, write_checkpoint
+
     a = ParticleSystem(drying_scene(11))
     a.add([0, 1], R, T_DRY)
     for _ in range(20):
@@ -459,10 +547,9 @@ def test_cvode_hands_the_rows_it_cannot_keep_physical_to_rosenbrock():
             failed += res.failed_ids.size
             if res.report.counters.get("fallback", 0) and res.ok.all():
                 retried += res.report.counters["fallback"]
-                assert res.report.messages == []        # CVODE's complaint was cured
+                assert res.report.messages == []  # CVODE's complaint was cured
                 # rosenbrock's step sizes are kept for the retried rows, CVODE's rows keep theirs
-                assert (s.store.extra("step_hint") != hint).sum() == \
-                    res.report.counters["fallback"]
+                assert (s.store.extra("step_hint") != hint).sum() == res.report.counters["fallback"]
             for name, count in res.report.methods.items():
                 by[name] = by.get(name, 0) + count
             moles += res.outputs["N_surface"].sum() * 0.01
@@ -470,13 +557,14 @@ def test_cvode_hands_the_rows_it_cannot_keep_physical_to_rosenbrock():
         balance = (s.model.amounts(s.store.extra("C"), s.store.radius).sum() - n0 - moles) / n0
         return res.outputs, failed, retried, by, balance
 
-    assert run("cvode", 1e-6, fallback=False)[1] > 100     # the defect the fallback cures
+    assert run("cvode", 1e-6, fallback=False)[1] > 100  # the defect the fallback cures
     out, failed, retried, by, balance = run("cvode", 1e-6)
     assert failed == 0 and retried > 0 and by["rosenbrock"] == retried
     assert by["cvode"] + by["rosenbrock"] == 150
-    assert abs(balance) < 1e-6      # CVODE's quadratures are outside its error test: 1.2e-7
+    assert abs(balance) < 1e-6  # CVODE's quadratures are outside its error test: 1.2e-7
     ref, _, _, _, balance = run("rosenbrock", 1e-10)
     assert abs(balance) < 1e-12
-    np.testing.assert_allclose(out["c_profile"][..., 1], ref["c_profile"][..., 1],
-                               atol=1e-8 * C_LIQUID)
+    np.testing.assert_allclose(
+        out["c_profile"][..., 1], ref["c_profile"][..., 1], atol=1e-8 * C_LIQUID
+    )
     np.testing.assert_allclose(out["N_surface"], ref["N_surface"], rtol=1e-4)

@@ -18,9 +18,13 @@ def drive(system, n, steps, dt, rng, kind="flux"):
     integrated = np.zeros(n)
     for _ in range(steps):
         if kind == "flux":
-            bc = {"T_fluid": rng.uniform(250, 1200, n), "h_fluid": rng.uniform(0, 500, n),
-                  "Q_contact": rng.normal(0, 0.05, n), "Q_imposed": rng.normal(0, 0.02, n),
-                  "q_source": rng.uniform(0, 1e5, n)}
+            bc = {
+                "T_fluid": rng.uniform(250, 1200, n),
+                "h_fluid": rng.uniform(0, 500, n),
+                "Q_contact": rng.normal(0, 0.05, n),
+                "Q_imposed": rng.normal(0, 0.02, n),
+                "q_source": rng.uniform(0, 1e5, n),
+            }
         else:
             bc = {"T_wall": rng.uniform(250, 1200, n), "q_source": rng.uniform(0, 1e5, n)}
         res = system.advance(ids, dt, bc, outputs=["Q_surface"])
@@ -36,8 +40,9 @@ def drive(system, n, steps, dt, rng, kind="flux"):
 def test_energy_balance_changing_data(integrator, kind, rng):
     n = 8
     radius = rng.uniform(5e-4, 5e-3, n)
-    system = make_system(16, n=n, radius=radius, T0=rng.uniform(300, 900, n),
-                         integrator=integrator, kind=kind)
+    system = make_system(
+        16, n=n, radius=radius, T0=rng.uniform(300, 900, n), integrator=integrator, kind=kind
+    )
     dE, integrated = drive(system, n, 200, 1e-3, rng, kind)
     scale = np.abs(integrated).max()
     assert np.abs(dE - integrated).max() <= 1e-10 * scale, np.abs(dE - integrated).max() / scale
@@ -51,8 +56,12 @@ def test_energy_balance_with_radiation(rng, integrator):
     E0 = system.outputs(ids, ["energy"])["energy"]
     total = np.zeros(n)
     for _ in range(100):
-        res = system.advance(ids, 1e-2, {"T_radiation": rng.uniform(300, 1500, n),
-                                         "h_fluid": 20.0}, outputs=["Q_surface"])
+        res = system.advance(
+            ids,
+            1e-2,
+            {"T_radiation": rng.uniform(300, 1500, n), "h_fluid": 20.0},
+            outputs=["Q_surface"],
+        )
         total += res.outputs["Q_surface"] * 1e-2
     assert res.report.method == integrator or integrator == "auto"
     dE = system.outputs(ids, ["energy"])["energy"] - E0

@@ -60,11 +60,14 @@ def run(s, Tf, steps, dt=1e-3):
     return out, skipped
 
 
-@pytest.mark.parametrize("edit, key", [
-    (dict(accuracy_concentration=None), "solver.accuracy_concentration"),
-    (dict(accuracy=None), "solver.accuracy"),
-    (dict(integrator="rosenbrock"), "solver.integrator"),
-])
+@pytest.mark.parametrize(
+    "edit, key",
+    [
+        (dict(accuracy_concentration=None), "solver.accuracy_concentration"),
+        (dict(accuracy=None), "solver.accuracy"),
+        (dict(integrator="rosenbrock"), "solver.integrator"),
+    ],
+)
 def test_skipping_needs_both_targets_and_auto(edit, key):
     data = mapping(**{k: v for k, v in edit.items() if k != "integrator"})
     if "integrator" in edit:
@@ -75,14 +78,16 @@ def test_skipping_needs_both_targets_and_auto(edit, key):
 
 
 def test_concentration_target_is_refused_where_there_are_no_species():
-    data = {"grid": {"nodes": 10}, "material": {"density": 1000.0, "heat_capacity": 300.0,
-                                                "conductivity": 1.0},
-            "solver": {"accuracy": 0.1, "accuracy_concentration": 1e-4}}
+    data = {
+        "grid": {"nodes": 10},
+        "material": {"density": 1000.0, "heat_capacity": 300.0, "conductivity": 1.0},
+        "solver": {"accuracy": 0.1, "accuracy_concentration": 1e-4},
+    }
     with pytest.raises(ParscaleError) as err:
         Scene.from_dict(data)
     assert err.value.field == "solver.accuracy_concentration"
     iso = mapping()
-    del iso["material"], iso["boundary"]              # isothermal: no temperatures to skip
+    del iso["material"], iso["boundary"]  # isothermal: no temperatures to skip
     with pytest.raises(ParscaleError) as err:
         Scene.from_dict(iso)
     assert err.value.field == "solver.accuracy"
@@ -101,14 +106,14 @@ def test_weighted_growth_bounds_every_eigenvalue(rng):
     for p in range(n):
         J = np.zeros((m * v, m * v))
         for i in range(m):
-            J[i * v:(i + 1) * v, i * v:(i + 1) * v] = diag[p, i]
+            J[i * v : (i + 1) * v, i * v : (i + 1) * v] = diag[p, i]
             for k in range(v):
                 if i:
                     J[i * v + k, (i - 1) * v + k] = lower[p, i, k]
                 if i < m - 1:
                     J[i * v + k, (i + 1) * v + k] = upper[p, i, k]
         assert np.linalg.eigvals(J).real.max() <= mu[p] + 1e-12
-        W = np.diag(w[p].ravel())                        # the same, spelled out
+        W = np.diag(w[p].ravel())  # the same, spelled out
         A = W @ J @ np.linalg.inv(W)
         row = np.diag(A) + np.abs(A).sum(axis=1) - np.abs(np.diag(A))
         assert mu[p] == pytest.approx(row.max(), rel=1e-12)
@@ -122,16 +127,16 @@ def test_one_way_coupling_gets_a_tight_bound():
     """A solid S decaying at k = 50/s into a gas A that diffuses away: every eigenvalue
     is negative, but with equal weights the bound sees +k (A is fed by S). Weighting S
     up removes that: the bound drops to the transport's (<= 0)."""
-    k, g, m = 50.0, 400.0, 4                        # 1/s: rate, diffusion coupling
+    k, g, m = 50.0, 400.0, 4  # 1/s: rate, diffusion coupling
     diag = np.zeros((1, m, 2, 2))
-    diag[..., 0, 0] = -k                            # S
-    diag[..., 1, 0] = k                             # A from S
-    diag[..., 1, 1] = -2 * g                        # A: diffusion
-    diag[:, -1, 1, 1] = -3 * g                      # ... and the surface film
+    diag[..., 0, 0] = -k  # S
+    diag[..., 1, 0] = k  # A from S
+    diag[..., 1, 1] = -2 * g  # A: diffusion
+    diag[:, -1, 1, 1] = -3 * g  # ... and the surface film
     lower = np.zeros((1, m, 2))
     upper = np.zeros((1, m, 2))
     lower[..., 1], upper[..., 1] = g, g
-    diag[:, 0, 1, 1] = -g                           # the centre has one neighbour
+    diag[:, 0, 1, 1] = -g  # the centre has one neighbour
     w = np.ones((1, m, 2))
     assert weighted_growth(diag, lower, upper, w)[0] == pytest.approx(k)
     beta = one_way_boosts(diag, lower, upper, w, np.array([[1e-9, 1e-3]]))  # S: tiny drift
@@ -150,7 +155,7 @@ def test_burnt_out_particles_are_skipped_and_the_answer_stays_within_the_targets
     full, _ = mixed_system(n, skip=False)
     got, skipped = run(skip, Tf, 160)
     ref, none = run(full, Tf, 160)
-    assert none == 0 and skipped >= 0.9 * 160 * n / 2       # measured: all of them
+    assert none == 0 and skipped >= 0.9 * 160 * n / 2  # measured: all of them
     half = n // 2
     for a, b in zip(got, ref, strict=True):
         for name in OUTPUTS:
@@ -186,14 +191,19 @@ def test_a_particle_that_can_run_away_is_never_skipped():
         data = mapping(accuracy, None if accuracy is None else 1.0)
         s = ParticleSystem(Scene.from_dict(data))
         s.add([0], sc.R_REF, 1050.0)
-        out[accuracy] = np.array([s.advance([0], 1e-3, {"T_fluid": [1050.0]},
-                                            outputs=["T_centre"]).outputs["T_centre"][0]
-                                  for _ in range(300)])
+        out[accuracy] = np.array(
+            [
+                s.advance([0], 1e-3, {"T_fluid": [1050.0]}, outputs=["T_centre"]).outputs[
+                    "T_centre"
+                ][0]
+                for _ in range(300)
+            ]
+        )
         if accuracy is not None:
             totals = s.integrator.totals
-            assert totals["candidates"] > 50 and totals["skipped"] == 0   # measured: 96
+            assert totals["candidates"] > 50 and totals["skipped"] == 0  # measured: 96
             assert (s.store.extra("skip_growth") > MAX_SKIP_GROWTH).all()
-    assert out[None].max() > 1050.0 + 250.0                 # it does ignite
+    assert out[None].max() > 1050.0 + 250.0  # it does ignite
     np.testing.assert_array_equal(out[2.0], out[None])
     assert GROWTH_MAX == 0.1
 
@@ -205,29 +215,34 @@ def test_checkpoint_keeps_the_ledger_and_continues_bit_for_bit(tmp_path):
     write_checkpoint(tmp_path / "a.npz", a)
     b = restore_system(tmp_path / "a.npz")
     assert b.integrator.name == "auto"
-    for name in ("accuracy_used", "skipped_time", "skip_growth", "skip_signature",
-                 "skip_radius", "skip_boost"):
+    for name in (
+        "accuracy_used",
+        "skipped_time",
+        "skip_growth",
+        "skip_signature",
+        "skip_radius",
+        "skip_boost",
+    ):
         np.testing.assert_array_equal(b.store.extra(name), a.store.extra(name))
     for ra, rb in zip(run(a, Tf, 20)[0], run(b, Tf, 20)[0], strict=True):
         for name in OUTPUTS:
             np.testing.assert_array_equal(ra[name], rb[name])
-    plain = restore_system(tmp_path / "a.npz", integrator="rosenbrock")   # no ledger there
+    plain = restore_system(tmp_path / "a.npz", integrator="rosenbrock")  # no ledger there
     assert "accuracy_used" not in plain.store.extra_names
 
 
 def test_isothermal_scene_skips_within_the_concentration_target():
     """No heat equation: accuracy_concentration alone. A particle whose solid is used up
     is skipped, one still reacting is not; both agree with the resolved run."""
-    data = sc.scene_mapping(**sc.TARGET_SCENE, heat=False, rtol=sc.RTOL_RUN,
-                            integrator="auto")
+    data = sc.scene_mapping(**sc.TARGET_SCENE, heat=False, rtol=sc.RTOL_RUN, integrator="auto")
     runs = {}
     for target in (None, 1e-4):
         d = copy.deepcopy(data)
         if target:
             d["solver"]["accuracy_concentration"] = target
         s = ParticleSystem(Scene.from_dict(d))
-        s.add([0], sc.R_REF, 1250.0)                               # reacting
-        s.add([1], sc.R_REF, 1250.0, c_initial=np.zeros((1, 2)))   # used up
+        s.add([0], sc.R_REF, 1250.0)  # reacting
+        s.add([1], sc.R_REF, 1250.0, c_initial=np.zeros((1, 2)))  # used up
         got, skipped = [], {0: 0, 1: 0}
         for _ in range(40):
             before = s.store.extra("skipped_time").copy() if target else None
@@ -255,13 +270,14 @@ def test_the_growth_bound_is_recomputed_when_the_state_or_held_temperature_chang
     w = np.broadcast_to(1.0 / integ.accuracy, (4, s.model.n_nodes, s.model.n_vars))
     base = integ._signature(T, w, radius, None, rows)
     T2 = T.copy()
-    T2[2, 17] += 1e-3 * 1e-4             # a thousandth of the concentration target, one node
+    T2[2, 17] += 1e-3 * 1e-4  # a thousandth of the concentration target, one node
     assert (integ._signature(T2, w, radius, None, rows) != base).tolist() == [0, 0, 1, 0]
     held = rng.uniform(300.0, 900.0, (4, s.model.n_nodes))
     held2 = held.copy()
     held2[0, 3] += 1e-6
-    assert (integ._signature(T, w, radius, held2, rows)
-            != integ._signature(T, w, radius, held, rows)).tolist() == [1, 0, 0, 0]
+    assert (
+        integ._signature(T, w, radius, held2, rows) != integ._signature(T, w, radius, held, rows)
+    ).tolist() == [1, 0, 0, 0]
 
 
 def test_the_growth_bound_is_kept_while_the_held_state_stays_and_renewed_when_it_changes():

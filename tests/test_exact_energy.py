@@ -19,11 +19,14 @@ def isolated(lam: float, kind: str = "flux") -> ParticleSystem:
         boundary.update(h_fluid=0.0, T_fluid=300.0)
     else:
         boundary.update(T_wall=800.0)
-    scene = Scene.from_dict({"grid": {"nodes": 20},
-                             "material": {"density": 1000.0, "heat_capacity": 300.0,
-                                          "conductivity": lam},
-                             "boundary": boundary,
-                             "solver": {"integrator": "exact"}})
+    scene = Scene.from_dict(
+        {
+            "grid": {"nodes": 20},
+            "material": {"density": 1000.0, "heat_capacity": 300.0, "conductivity": lam},
+            "boundary": boundary,
+            "solver": {"integrator": "exact"},
+        }
+    )
     system = ParticleSystem(scene)
     system.add(np.arange(3), np.array([4e-3, 1e-3, 2.5e-4]), 800.0)
     return system
@@ -53,10 +56,16 @@ def test_stiff_energy_balance_with_inputs(lam, kind, rng):
     integrated = np.zeros(3)
     V = 4 / 3 * np.pi * system.store.radius**3
     for _ in range(300):
-        bc = {"T_fluid": rng.uniform(300, 1000, 3), "h_fluid": rng.uniform(0, 500, 3),
-              "Q_contact": rng.normal(0, 1e-2, 3), "q_source": rng.uniform(0, 1e6, 3)} \
-            if kind == "flux" else {"T_wall": rng.uniform(300, 1000, 3),
-                                    "q_source": rng.uniform(0, 1e6, 3)}
+        bc = (
+            {
+                "T_fluid": rng.uniform(300, 1000, 3),
+                "h_fluid": rng.uniform(0, 500, 3),
+                "Q_contact": rng.normal(0, 1e-2, 3),
+                "q_source": rng.uniform(0, 1e6, 3),
+            }
+            if kind == "flux"
+            else {"T_wall": rng.uniform(300, 1000, 3), "q_source": rng.uniform(0, 1e6, 3)}
+        )
         res = system.advance(ids, 2.5e-4, bc, outputs=["Q_surface"])
         assert res.ok.all()
         integrated += (res.outputs["Q_surface"] + bc["q_source"] * V) * 2.5e-4

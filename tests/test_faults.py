@@ -65,12 +65,24 @@ for _ in sys.stdin:
 """
 
 
-def start_worker(address, ids, *, mode, name="worker", t=0.0, timeout=30.0, retries=0,
-                 steps=0):
-    cfg = {"address": address, "ids": [int(i) for i in ids], "mode": mode, "name": name,
-           "t": t, "dt": DT, "timeout": timeout, "retries": retries, "steps": steps}
-    proc = subprocess.Popen([sys.executable, "-c", WORKER, json.dumps(cfg)],
-                            stdin=subprocess.PIPE, stdout=subprocess.PIPE, bufsize=0)
+def start_worker(address, ids, *, mode, name="worker", t=0.0, timeout=30.0, retries=0, steps=0):
+    cfg = {
+        "address": address,
+        "ids": [int(i) for i in ids],
+        "mode": mode,
+        "name": name,
+        "t": t,
+        "dt": DT,
+        "timeout": timeout,
+        "retries": retries,
+        "steps": steps,
+    }
+    proc = subprocess.Popen(
+        [sys.executable, "-c", WORKER, json.dumps(cfg)],
+        stdin=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+        bufsize=0,
+    )
     assert read_line(proc, 20) == "ready"
     return proc
 
@@ -136,7 +148,7 @@ def test_client_killed_mid_step_is_applied_once_or_not_at_all(slow_server, delay
         c.add(ids, rng.uniform(5e-4, 3e-3, ids.size), 700.0)
     victim = start_worker(server.address, ids, mode="loop", name="victim", steps=3)
     try:
-        while (line := read_line(victim)) != f"sending {2 * DT!r}":   # two steps acknowledged
+        while (line := read_line(victim)) != f"sending {2 * DT!r}":  # two steps acknowledged
             assert line.split()[0] in ("sending", "done"), line
         time.sleep(delay)
         os.kill(victim.pid, signal.SIGKILL)
@@ -149,13 +161,13 @@ def test_client_killed_mid_step_is_applied_once_or_not_at_all(slow_server, delay
         assert np.unique(times).size == 1
         t = float(times[0])
         assert t in (pytest.approx(2 * DT), pytest.approx(3 * DT))
-        if delay > 0:          # the request had reached the server: applied exactly once
+        if delay > 0:  # the request had reached the server: applied exactly once
             assert t == pytest.approx(3 * DT)
-        out = c.step(t, DT, ids, outputs=["time"])      # the survivors carry on from there
+        out = c.step(t, DT, ids, outputs=["time"])  # the survivors carry on from there
         np.testing.assert_allclose(out["time"], t + DT, rtol=1e-12)
         assert c.stats()["particles"] == ids.size
     assert server.alive()
-    if delay > 0:   # the reply had nowhere to go: logged, dropped, the server went on
+    if delay > 0:  # the reply had nowhere to go: logged, dropped, the server went on
         deadline = time.monotonic() + 5
         while "gone before its reply" not in server.log() and time.monotonic() < deadline:
             time.sleep(0.05)
@@ -174,8 +186,9 @@ def test_hung_client_is_dropped_and_works_again_after_sigcont(tmp_path):
     try:
         with Client(srv.address, timeout=10, name="other") as other:
             other.add(np.concatenate([own_ids, hung_ids]), 1e-3, 500.0)
-            hung = start_worker(srv.address, hung_ids, mode="stdin", name="hung", timeout=5,
-                                retries=1)
+            hung = start_worker(
+                srv.address, hung_ids, mode="stdin", name="hung", timeout=5, retries=1
+            )
             assert command(hung) == f"done {DT!r}"
             assert "hung" in client_names(other)
             hung.send_signal(signal.SIGSTOP)
@@ -199,8 +212,7 @@ def test_hung_client_is_dropped_and_works_again_after_sigcont(tmp_path):
             start = time.monotonic()
             assert command(hung) == f"done {2 * DT!r}"
             assert time.monotonic() - start < 4.0
-            np.testing.assert_allclose(other.get(hung_ids, ["time"])["time"], 2 * DT,
-                                       rtol=1e-12)
+            np.testing.assert_allclose(other.get(hung_ids, ["time"])["time"], 2 * DT, rtol=1e-12)
             np.testing.assert_allclose(other.get(own_ids, ["time"])["time"], t, rtol=1e-12)
         assert srv.alive()
     finally:
@@ -215,8 +227,9 @@ def test_hung_client_is_dropped_and_works_again_after_sigcont(tmp_path):
 
 
 def _step_frames(req, ids, t=0.0):
-    return encode_request(Request(Op.STEP, req, {"t": t, "dt": DT, "outputs": ["T_mean", "time"]},
-                                  {"ids": ids}))
+    return encode_request(
+        Request(Op.STEP, req, {"t": t, "dt": DT, "outputs": ["T_mean", "time"]}, {"ids": ids})
+    )
 
 
 def _send_and_lose_reply(client, frames):
@@ -233,15 +246,15 @@ def test_retry_after_reconnect_with_stable_routing_id_is_answered_from_cache(ser
         frames = _step_frames(10**17, ids)
         lost = _send_and_lose_reply(c, frames)
         hits = c.stats()["cache_hits"]
-        c.reconnect()                                   # a new DEALER, the same routing id
-        c.socket.send_multipart(frames)                 # the retry, same request id
+        c.reconnect()  # a new DEALER, the same routing id
+        c.socket.send_multipart(frames)  # the retry, same request id
         assert c.socket.poll(10_000)
         again = c.socket.recv_multipart()
-        assert again == lost                            # the cached reply, byte for byte
+        assert again == lost  # the cached reply, byte for byte
         assert decode_reply(again).ok
         np.testing.assert_allclose(c.get(ids, ["time"])["time"], DT, rtol=1e-12)  # once
         assert c.stats()["cache_hits"] == hits + 1
-        out = c.step(DT, DT, ids, outputs=["time"])     # and the client goes on normally
+        out = c.step(DT, DT, ids, outputs=["time"])  # and the client goes on normally
         np.testing.assert_allclose(out["time"], 2 * DT, rtol=1e-12)
 
 
@@ -252,7 +265,7 @@ def test_retry_after_reconnect_without_routing_id_is_a_new_request(server):
         frames = _step_frames(10**17, ids)
         assert decode_reply(_send_and_lose_reply(c, frames)).ok
         before = state(c, ids)
-        c.reconnect()                                   # a new DEALER: a new routing id
+        c.reconnect()  # a new DEALER: a new routing id
         c.socket.send_multipart(frames)
         assert c.socket.poll(10_000)
         retry = decode_reply(c.socket.recv_multipart())
@@ -273,7 +286,7 @@ def test_restarted_client_with_the_same_routing_id_gets_fresh_replies(server):
     try:
         old.add(ids, 1e-3, 400.0)
         old.step(0.0, DT, ids)
-        with Client(server.address, timeout=5, routing_id=rid) as new:   # old still open
+        with Client(server.address, timeout=5, routing_id=rid) as new:  # old still open
             out = new.step(DT, DT, ids, outputs=["time", "T_mean"])
             np.testing.assert_allclose(out["time"], 2 * DT, rtol=1e-12)
             assert out["T_mean"].shape == (3,)
@@ -289,7 +302,7 @@ def test_restarted_client_with_the_same_routing_id_gets_fresh_replies(server):
 
 def test_two_clients_stepping_the_same_particles_one_wins(server):
     ids = np.arange(50)
-    fluid = {"A": 900.0, "B": 310.0}      # tells from the state whose step was applied
+    fluid = {"A": 900.0, "B": 310.0}  # tells from the state whose step was applied
     rounds = 25
     direct = ParticleSystem(Scene.from_file(server.scene_path))
     direct.add(ids, 1e-3, 500.0)
@@ -308,8 +321,9 @@ def test_two_clients_stepping_the_same_particles_one_wins(server):
                     outcome[key].append(err)
                 barrier.wait(10)
 
-        threads = [threading.Thread(target=rank, args=(cl, key))
-                   for cl, key in ((a, "A"), (b, "B"))]
+        threads = [
+            threading.Thread(target=rank, args=(cl, key)) for cl, key in ((a, "A"), (b, "B"))
+        ]
         for th in threads:
             th.start()
         for th in threads:
@@ -322,8 +336,8 @@ def test_two_clients_stepping_the_same_particles_one_wins(server):
             winner = "A" if errors[0] is None else "B"
             direct.advance(ids, DT, {"T_fluid": fluid[winner]})
         got = a.get(ids, ["T_profile", "time"])
-        np.testing.assert_allclose(got["time"], rounds * DT, rtol=1e-12)   # never twice
-        np.testing.assert_array_equal(got["T_profile"], direct.store.T)    # winners only
+        np.testing.assert_allclose(got["time"], rounds * DT, rtol=1e-12)  # never twice
+        np.testing.assert_array_equal(got["T_profile"], direct.store.T)  # winners only
 
         # overlapping, not equal, sets: the later request is refused as a whole
         a.step(rounds * DT, DT, ids[:30])
@@ -332,7 +346,7 @@ def test_two_clients_stepping_the_same_particles_one_wins(server):
         assert info.value.code == ErrorCode.TIME_MISMATCH and info.value.ids == list(range(20, 30))
         times = a.get(ids, ["time"])["time"]
         np.testing.assert_allclose(times[:30], (rounds + 1) * DT, rtol=1e-12)
-        np.testing.assert_allclose(times[30:], rounds * DT, rtol=1e-12)   # nothing of B's
+        np.testing.assert_allclose(times[30:], rounds * DT, rtol=1e-12)  # nothing of B's
 
 
 # ---------------------------------------------------------------------------
@@ -352,23 +366,25 @@ def test_client_that_stops_reading_does_not_block_the_server(server):
     try:
         n = 6000
         for req in range(1, n + 1):
-            flood.send_multipart(encode_request(Request(Op.GET, req, {"fields": ["T_profile"]},
-                                                        {"ids": ids})))
+            flood.send_multipart(
+                encode_request(Request(Op.GET, req, {"fields": ["T_profile"]}, {"ids": ids}))
+            )
         time.sleep(1.0)
-        with Client(server.address, timeout=5) as c:    # served while the flooder is stuck
+        with Client(server.address, timeout=5) as c:  # served while the flooder is stuck
             assert c.ping()
         deadline = time.monotonic() + 60
         while "not reading its replies" not in server.log() and time.monotonic() < deadline:
             time.sleep(0.1)
         assert "not reading its replies" in server.log()
-        received = 0                                    # drain what did arrive
+        received = 0  # drain what did arrive
         while flood.poll(1000):
             flood.recv_multipart()
             received += 1
         assert 0 < received < n
-        flood.send_multipart(encode_request(Request(Op.GET, n, {"fields": ["T_profile"]},
-                                                    {"ids": ids})))
-        assert flood.poll(5000)                         # a retry gets the cached reply
+        flood.send_multipart(
+            encode_request(Request(Op.GET, n, {"fields": ["T_profile"]}, {"ids": ids}))
+        )
+        assert flood.poll(5000)  # a retry gets the cached reply
         reply = decode_reply(flood.recv_multipart())
         assert reply.ok and reply.req == n and reply.arrays["T_profile"].shape == (200, 12)
     finally:
@@ -392,15 +408,16 @@ def test_the_service_loop_survives_a_handler_that_raises():
                 raise RuntimeError("a bug")
             return super().handle(identity, frames)
 
-    service = Service(Flaky(make_system(6, 2)), ServiceOptions(bind="tcp://127.0.0.1:*",
-                                                               poll_interval=0.02))
+    service = Service(
+        Flaky(make_system(6, 2)), ServiceOptions(bind="tcp://127.0.0.1:*", poll_interval=0.02)
+    )
     thread = threading.Thread(target=service.serve_forever)
     thread.start()
     try:
         with Client(service.endpoint, timeout=0.5) as c:
             with pytest.raises(ClientTimeout):
-                c.ping()                                  # the bug: no reply
-            assert c.ping()["time"] > 0                   # served again
+                c.ping()  # the bug: no reply
+            assert c.ping()["time"] > 0  # served again
             assert c.stats()["particles"] == 2
     finally:
         service.stop()

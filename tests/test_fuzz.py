@@ -38,9 +38,17 @@ from tests.support.scenes import make_scene
 from tests.support.server import ServerProcess
 
 NODES = 6
-HELD = np.array([0, 7, 14, 21, 28, 35], np.int64)   # ids 0, 7, 14 at t = 1 ms, the rest at 0
-READ_ONLY = {Op.HELLO, Op.GET, Op.STATS, Op.PING, Op.SHUTDOWN, Op.CHECKPOINT, Op.ATTACH,
-             Op.DETACH}   # (attach and detach map and unmap memory, never particles)
+HELD = np.array([0, 7, 14, 21, 28, 35], np.int64)  # ids 0, 7, 14 at t = 1 ms, the rest at 0
+READ_ONLY = {
+    Op.HELLO,
+    Op.GET,
+    Op.STATS,
+    Op.PING,
+    Op.SHUTDOWN,
+    Op.CHECKPOINT,
+    Op.ATTACH,
+    Op.DETACH,
+}  # (attach and detach map and unmap memory, never particles)
 # the ops that may change particle state when they succeed: add, remove, step, set
 assert READ_ONLY | {Op.ADD, Op.REMOVE, Op.STEP, Op.SET} == set(Op)
 
@@ -57,8 +65,14 @@ def checksum(system: ParticleSystem) -> str:
     held boundary values), in store order."""
     s = system.store
     h = hashlib.sha256(str(s.n).encode())
-    for arr in (s.ids, s.radius, s.time, s.T, s.Q_surface,
-                *(s.boundary(name) for name in s.boundary_names)):
+    for arr in (
+        s.ids,
+        s.radius,
+        s.time,
+        s.T,
+        s.Q_surface,
+        *(s.boundary(name) for name in s.boundary_names),
+    ):
         h.update(np.ascontiguousarray(arr).tobytes())
     return h.hexdigest()
 
@@ -87,20 +101,26 @@ def sometimes(p: float) -> st.SearchStrategy[bool]:
 _SPECIAL = [math.nan, math.inf, -math.inf, 0.0, -0.0, -1.0, 5e-324, 1e-300, 1e300, 1.7e308]
 _any_float = st.sampled_from(_SPECIAL) | st.floats(allow_nan=True, allow_infinity=True)
 _junk = st.recursive(
-    st.none() | st.booleans() | st.integers(-(2**63), 2**64 - 1) | _any_float
-    | st.text(max_size=6),
-    lambda inner: st.lists(inner, max_size=3) | st.dictionaries(st.text(max_size=4), inner,
-                                                                 max_size=3),
-    max_leaves=6)
+    st.none() | st.booleans() | st.integers(-(2**63), 2**64 - 1) | _any_float | st.text(max_size=6),
+    lambda inner: (
+        st.lists(inner, max_size=3) | st.dictionaries(st.text(max_size=4), inner, max_size=3)
+    ),
+    max_leaves=6,
+)
 _names = st.lists(st.sampled_from([*OUTPUT_FIELDS, "T_surf", "", "ids"]), max_size=5)
 
 #: Plausible values per array (in range); the special floats are mixed in on purpose.
 _ARRAY_VALUES = {
-    "radius": st.floats(1e-4, 1e-2), "T_initial": st.floats(250.0, 1000.0),
-    "T_fluid": st.floats(250.0, 1000.0), "h_fluid": st.floats(0.0, 1000.0),
-    "Q_contact": st.floats(-1.0, 1.0), "Q_imposed": st.floats(-1.0, 1.0),
-    "T_wall": st.floats(250.0, 1000.0), "T_radiation": st.floats(250.0, 1000.0),
-    "q_source": st.floats(-1e6, 1e6), "T_reset": st.floats(250.0, 1000.0),
+    "radius": st.floats(1e-4, 1e-2),
+    "T_initial": st.floats(250.0, 1000.0),
+    "T_fluid": st.floats(250.0, 1000.0),
+    "h_fluid": st.floats(0.0, 1000.0),
+    "Q_contact": st.floats(-1.0, 1.0),
+    "Q_imposed": st.floats(-1.0, 1.0),
+    "T_wall": st.floats(250.0, 1000.0),
+    "T_radiation": st.floats(250.0, 1000.0),
+    "q_source": st.floats(-1e6, 1e6),
+    "T_reset": st.floats(250.0, 1000.0),
 }
 
 
@@ -112,14 +132,29 @@ def _plausible_param(draw, name: str, times: list[float], checkpoint_dir) -> obj
             return draw(st.sampled_from(times))
         return draw(st.sampled_from([0.0, 1e-3, 1e-3 + 1e-15, -1e-3, 1e300]) | _any_float)
     if name == "dt":
-        return draw(st.floats(1e-6, 10.0) if draw(sometimes(0.9))
-                    else st.sampled_from(_SPECIAL) | st.integers(-2, 2))
+        return draw(
+            st.floats(1e-6, 10.0)
+            if draw(sometimes(0.9))
+            else st.sampled_from(_SPECIAL) | st.integers(-2, 2)
+        )
     if name in ("outputs", "fields"):
-        return draw(st.lists(st.sampled_from(list(OUTPUT_FIELDS)), max_size=4, unique=True)
-                    if draw(sometimes(0.9)) else _names)
-    if name == "name":   # a checkpoint name (the handler has no checkpoint directory)
-        return draw(st.sampled_from(["fuzz.npz", "no/such/dir.npz", "a\x00b.npz", "..",
-                                     str(checkpoint_dir / "fuzz.npz")]))
+        return draw(
+            st.lists(st.sampled_from(list(OUTPUT_FIELDS)), max_size=4, unique=True)
+            if draw(sometimes(0.9))
+            else _names
+        )
+    if name == "name":  # a checkpoint name (the handler has no checkpoint directory)
+        return draw(
+            st.sampled_from(
+                [
+                    "fuzz.npz",
+                    "no/such/dir.npz",
+                    "a\x00b.npz",
+                    "..",
+                    str(checkpoint_dir / "fuzz.npz"),
+                ]
+            )
+        )
     return draw(st.text(max_size=10))
 
 
@@ -127,8 +162,8 @@ def _params(draw, op: Op, times: list[float], checkpoint_dir) -> dict:
     params = {}
     for p in OPS[op].params:
         if not draw(sometimes(0.95 if p.required else 0.5)):
-            continue                                            # missing
-        if draw(sometimes(0.08)):                               # a value of any type
+            continue  # missing
+        if draw(sometimes(0.08)):  # a value of any type
             junk = draw(_junk)
             params[p.name] = [junk] if p.name == "name" and isinstance(junk, str) else junk
         else:
@@ -148,11 +183,11 @@ def _array_bytes(draw, name: str, dtype: str, shape: tuple[int, ...]) -> bytes:
         with np.errstate(over="ignore"):
             return np.array(values, np.float64).astype(dt).tobytes()
     if dt.kind == "b":
-        return np.array(draw(st.lists(st.booleans(), min_size=size, max_size=size)),
-                        dt).tobytes()
+        return np.array(draw(st.lists(st.booleans(), min_size=size, max_size=size)), dt).tobytes()
     info = np.iinfo(dt)
-    return np.array(draw(st.lists(st.integers(int(info.min), int(info.max)), min_size=size,
-                                  max_size=size)), dt).tobytes()
+    return np.array(
+        draw(st.lists(st.integers(int(info.min), int(info.max)), min_size=size, max_size=size)), dt
+    ).tobytes()
 
 
 def _ids(draw, op: Op, system: ParticleSystem, n: int) -> tuple[np.ndarray, list[float]]:
@@ -173,8 +208,15 @@ def _ids(draw, op: Op, system: ParticleSystem, n: int) -> tuple[np.ndarray, list
     elif kind == "duplicates" and held:
         chosen = draw(st.lists(st.sampled_from(held), min_size=n, max_size=n))
     else:
-        chosen = draw(st.lists(st.integers(-(2**63), 2**63 - 1) | st.integers(-3, 40)
-                               | st.sampled_from(held or [0]), min_size=n, max_size=n))
+        chosen = draw(
+            st.lists(
+                st.integers(-(2**63), 2**63 - 1)
+                | st.integers(-3, 40)
+                | st.sampled_from(held or [0]),
+                min_size=n,
+                max_size=n,
+            )
+        )
     ids = np.array(chosen, np.int64)
     times = sorted({float(t) for t in s.time[np.isin(s.ids, ids)]})
     return ids, times
@@ -200,7 +242,7 @@ def _arrays(draw, op: Op, system: ParticleSystem):
         else:
             frame = _array_bytes(draw, a.name, dtype, shape)
         out.append((a.name, dtype, shape, frame))
-    if draw(sometimes(0.1)):                                   # an undeclared array
+    if draw(sometimes(0.1)):  # an undeclared array
         name = draw(st.sampled_from(["T_fuild", "bogus", "T_profile", "time"]))
         if name not in {x[0] for x in out}:
             out.append((name, "<f8", (n,), np.full(n, 300.0).tobytes()))
@@ -210,24 +252,30 @@ def _arrays(draw, op: Op, system: ParticleSystem):
 @st.composite
 def messages(draw, op: Op, system: ParticleSystem, checkpoint_dir, reqs: list[int]):
     """(frames, req) of one request for ``op``, valid or mutated."""
-    op_name = op.value if not draw(sometimes(0.05)) else draw(st.sampled_from(["explode",
-                                                                              "STEP", ""]))
-    req = draw(st.sampled_from(reqs) if reqs and draw(sometimes(0.15))
-               else st.integers(0, 2**64 - 1))
+    op_name = (
+        op.value if not draw(sometimes(0.05)) else draw(st.sampled_from(["explode", "STEP", ""]))
+    )
+    req = draw(
+        st.sampled_from(reqs) if reqs and draw(sometimes(0.15)) else st.integers(0, 2**64 - 1)
+    )
     arrays, times = _arrays(draw, op, system)
-    header = {"v": 1 if not draw(sometimes(0.05)) else draw(st.sampled_from([2, 0, "1", True])),
-              "op": op_name, "req": req, "params": _params(draw, op, times, checkpoint_dir),
-              "arrays": [[name, dtype, list(shape)] for name, dtype, shape, _ in arrays]}
+    header = {
+        "v": 1 if not draw(sometimes(0.05)) else draw(st.sampled_from([2, 0, "1", True])),
+        "op": op_name,
+        "req": req,
+        "params": _params(draw, op, times, checkpoint_dir),
+        "arrays": [[name, dtype, list(shape)] for name, dtype, shape, _ in arrays],
+    }
     if draw(sometimes(0.05)):
         header["extra"] = 1
     frames = [msgpack.packb(header, use_bin_type=True), *(f for *_, f in arrays)]
     framing = draw(st.sampled_from(["none"] * 17 + ["drop", "add", "cut"]))
     if framing == "drop" and len(frames) > 1:
-        frames.pop()                                           # a frame missing
+        frames.pop()  # a frame missing
     elif framing == "add":
-        frames.append(b"\x00" * 8)                             # one too many
+        frames.append(b"\x00" * 8)  # one too many
     elif framing == "cut" and len(frames) > 1 and frames[-1]:
-        frames[-1] = frames[-1][:-1]                           # truncated
+        frames[-1] = frames[-1][:-1]  # truncated
     return frames, req
 
 
@@ -236,19 +284,20 @@ def messages(draw, op: Op, system: ParticleSystem, checkpoint_dir, reqs: list[in
 # ---------------------------------------------------------------------------
 
 
-def check_one(handler: RequestHandler, identity: bytes, frames: list[bytes], req: int,
-              op: Op) -> None:
+def check_one(
+    handler: RequestHandler, identity: bytes, frames: list[bytes], req: int, op: Op
+) -> None:
     system = handler.system
     before, hits = checksum(system), handler.cache.hits
-    out = handler.handle(identity, frames)                     # never raises
-    reply = decode_reply(wire(out))                            # always decodable
+    out = handler.handle(identity, frames)  # never raises
+    reply = decode_reply(wire(out))  # always decodable
     assert reply.req == req
     after = checksum(system)
     if not reply.ok:
         assert reply.error.code in ErrorCode.__members__.values()
         assert reply.error.code != ErrorCode.INTERNAL, reply.error
         assert after == before, f"refused ({reply.error}) but the state changed"
-    from_cache = handler.cache.hits > hits    # a reused req: the earlier reply, whatever op
+    from_cache = handler.cache.hits > hits  # a reused req: the earlier reply, whatever op
     if from_cache or op in READ_ONLY or reply.op not in (Op.ADD, Op.REMOVE, Op.STEP, Op.SET):
         assert after == before, "a cached reply or a read-only op changed the state"
     s = system.store
@@ -271,8 +320,12 @@ def checkpoint_dir(tmp_path_factory):
     return tmp_path_factory.mktemp("fuzz-checkpoints")
 
 
-FUZZ = settings(max_examples=120, deadline=None, database=None,
-                suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
+FUZZ = settings(
+    max_examples=120,
+    deadline=None,
+    database=None,
+    suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large],
+)
 
 
 @pytest.mark.parametrize("op", list(Op), ids=lambda o: o.value)
@@ -306,7 +359,7 @@ def test_random_sequences_of_operations(data, checkpoint_dir):
 # ---------------------------------------------------------------------------
 
 SOAK_MESSAGES = 12_000
-SOAK_WINDOW = 200          # requests in flight at once: pipelined, under every HWM
+SOAK_WINDOW = 200  # requests in flight at once: pipelined, under every HWM
 
 
 def _templates(held: np.ndarray) -> list[list[bytes]]:
@@ -316,18 +369,37 @@ def _templates(held: np.ndarray) -> list[list[bytes]]:
     unknown = np.arange(10**12, 10**12 + 4)
     ok_ids = held[:4]
     reqs = [
-        Request(Op.STEP, 1, {"t": 123.0, "dt": 1e-3, "outputs": ["T_mean"]},
-                {"ids": ok_ids, "T_fluid": np.full(4, 350.0)}),
-        Request(Op.STEP, 1, {"t": 0.0, "dt": 1e-3, "outputs": ["T_surface"]},
-                {"ids": unknown, "h_fluid": np.full(4, 10.0)}),
+        Request(
+            Op.STEP,
+            1,
+            {"t": 123.0, "dt": 1e-3, "outputs": ["T_mean"]},
+            {"ids": ok_ids, "T_fluid": np.full(4, 350.0)},
+        ),
+        Request(
+            Op.STEP,
+            1,
+            {"t": 0.0, "dt": 1e-3, "outputs": ["T_surface"]},
+            {"ids": unknown, "h_fluid": np.full(4, 10.0)},
+        ),
         Request(Op.SET, 1, {}, {"ids": unknown, "T_reset": np.full(4, 400.0)}),
         Request(Op.REMOVE, 1, {}, {"ids": unknown}),
-        Request(Op.ADD, 1, {"time": 0.0}, {"ids": np.concatenate([unknown[:2], held[:2]]),
-                                            "radius": np.full(4, 1e-3),
-                                            "T_initial": np.full(4, 300.0)}),
+        Request(
+            Op.ADD,
+            1,
+            {"time": 0.0},
+            {
+                "ids": np.concatenate([unknown[:2], held[:2]]),
+                "radius": np.full(4, 1e-3),
+                "T_initial": np.full(4, 300.0),
+            },
+        ),
         Request(Op.GET, 1, {"fields": ["T_profile", "time"]}, {"ids": unknown}),
-        Request(Op.STEP, 1, {"t": 0.0, "dt": 1e-3, "outputs": []},
-                {"ids": held[20:24], "T_fluid": np.array([350.0, np.nan, 350.0, -np.inf])}),
+        Request(
+            Op.STEP,
+            1,
+            {"t": 0.0, "dt": 1e-3, "outputs": []},
+            {"ids": held[20:24], "T_fluid": np.array([350.0, np.nan, 350.0, -np.inf])},
+        ),
         Request(Op.HELLO, 1, {"protocol": 2}),
     ]
     return [wire(encode_request(r)) for r in reqs]
@@ -335,8 +407,16 @@ def _templates(held: np.ndarray) -> list[list[bytes]]:
 
 #: Every BIG_EVERY-th message declares 1.25 MB of arrays, beyond the server's 1 MB.
 BIG_EVERY = 97
-BIG = wire(encode_request(Request(Op.STEP, 1, {"t": 0.0, "dt": 1e-3, "outputs": []},
-                                  {"ids": np.arange(10**12, 10**12 + 2**17)})))
+BIG = wire(
+    encode_request(
+        Request(
+            Op.STEP,
+            1,
+            {"t": 0.0, "dt": 1e-3, "outputs": []},
+            {"ids": np.arange(10**12, 10**12 + 2**17)},
+        )
+    )
+)
 
 
 def _mutate(rng: np.random.Generator, frames: list[bytes], req: int) -> list[bytes]:
@@ -346,13 +426,13 @@ def _mutate(rng: np.random.Generator, frames: list[bytes], req: int) -> list[byt
     message has its own (the reply cache would otherwise answer some)."""
     header = msgpack.unpackb(frames[0])
     header["req"] = req
-    kind = rng.integers(0, 10)                         # 8, 9: as they are
-    if kind == 6:                                      # a key of the header replaced
+    kind = rng.integers(0, 10)  # 8, 9: as they are
+    if kind == 6:  # a key of the header replaced
         key = rng.choice(["v", "op", "params", "arrays"])
         header[str(key)] = [None, 3.5, "x", [[1, 2, 3]], {"t": "0"}, -1][rng.integers(0, 6)]
     head = msgpack.packb(header, use_bin_type=True)
     rest = list(frames[1:])
-    if kind == 0:                                      # bytes flipped (the req bytes kept)
+    if kind == 0:  # bytes flipped (the req bytes kept)
         b = bytearray(head)
         for _ in range(rng.integers(1, 5)):
             i = int(rng.integers(0, len(b)))
@@ -362,24 +442,38 @@ def _mutate(rng: np.random.Generator, frames: list[bytes], req: int) -> list[byt
         head = head[: int(rng.integers(0, len(head)))]
     elif kind == 2 and rest:
         i = int(rng.integers(0, len(rest)))
-        rest[i] = rest[i][: int(rng.integers(0, len(rest[i])))] if rng.integers(0, 2) \
+        rest[i] = (
+            rest[i][: int(rng.integers(0, len(rest[i])))]
+            if rng.integers(0, 2)
             else rest[i] + rng.bytes(int(rng.integers(1, 9)))
+        )
     elif kind == 3 and rest:
         rest.pop(int(rng.integers(0, len(rest))))
     elif kind == 4:
         rest.append(rng.bytes(int(rng.integers(0, 16))))
     elif kind == 5:
         return [rng.bytes(int(rng.integers(1, 64))) for _ in range(rng.integers(1, 4))]
-    elif kind == 7:                                    # a random, well-formed header
-        head = msgpack.packb({"v": 1, "op": str(rng.choice(["step", "get", "add", "zzz"])),
-                              "req": req, "params": {"t": float(rng.normal())},
-                              "arrays": [["ids", str(rng.choice(list(WIRE_DTYPES))),
-                                          [int(rng.choice([3, 2**10, 2**40]))]]]})
+    elif kind == 7:  # a random, well-formed header
+        head = msgpack.packb(
+            {
+                "v": 1,
+                "op": str(rng.choice(["step", "get", "add", "zzz"])),
+                "req": req,
+                "params": {"t": float(rng.normal())},
+                "arrays": [
+                    [
+                        "ids",
+                        str(rng.choice(list(WIRE_DTYPES))),
+                        [int(rng.choice([3, 2**10, 2**40]))],
+                    ]
+                ],
+            }
+        )
     return [head, *rest]
 
 
 @pytest.mark.integration
-def test_soak_malformed_messages_over_a_socket(tmp_path):   # ~6 s: not marked slow
+def test_soak_malformed_messages_over_a_socket(tmp_path):  # ~6 s: not marked slow
     """>= 10,000 malformed or mutated messages, pipelined: every one is answered with a
     structured error; only messages beyond the transport limit are dropped (by ZeroMQ,
     which closes that connection); the particle state is unchanged afterwards."""
@@ -396,7 +490,7 @@ def _soak(server):
     with Client(server.address, timeout=30) as c:
         c.add(held, np.linspace(5e-4, 3e-3, held.size), 500.0)
         c.step(0.0, 1e-3, held[:20], T_fluid=800.0)
-        fields = [f for f in OUTPUT_FIELDS if f not in HeatBinding.missing_outputs]   # a heat scene
+        fields = [f for f in OUTPUT_FIELDS if f not in HeatBinding.missing_outputs]  # a heat scene
         before = {k: v.copy() for k, v in c.get(held, fields).items()}
     templates = _templates(held)
     ctx = zmq.Context.instance()
@@ -414,11 +508,11 @@ def _soak(server):
                 sock.send_multipart(_mutate(rng, template, 10_000 + sent))
                 sent += 1
             if not sock.poll(10_000):
-                break                                   # the rest were dropped
+                break  # the rest were dropped
             reply = decode_reply(sock.recv_multipart())
             answered += 1
             unreadable += reply.req == -1
-            if reply.ok:                                # a mutation that made a valid read
+            if reply.ok:  # a mutation that made a valid read
                 ok_ops[str(reply.op)] = ok_ops.get(str(reply.op), 0) + 1
             else:
                 codes[reply.error.code.name] = codes.get(reply.error.code.name, 0) + 1
@@ -431,25 +525,39 @@ def _soak(server):
     big.connect(server.address)
     oversized = 3
     for req in range(oversized):
-        big.send_multipart(encode_request(Request(Op.GET, req, {"fields": ["time"]},
-                                                  {"ids": np.arange(2**19)})))
-    transport_drops = oversized - sum(1 for _ in iter(lambda: big.poll(2000), 0)
-                                      if big.recv_multipart())
+        big.send_multipart(
+            encode_request(Request(Op.GET, req, {"fields": ["time"]}, {"ids": np.arange(2**19)}))
+        )
+    transport_drops = oversized - sum(
+        1 for _ in iter(lambda: big.poll(2000), 0) if big.recv_multipart()
+    )
     big.close()
     elapsed = time.perf_counter() - start
-    print(f"soak: {sent} sent, {answered} answered ({unreadable} with req -1, ok: {ok_ops}), "
-          f"{sent - answered} dropped; {oversized} oversized sent, {transport_drops} dropped by "
-          f"the transport; {elapsed:.1f} s; errors {codes}")
+    print(
+        f"soak: {sent} sent, {answered} answered ({unreadable} with req -1, ok: {ok_ops}), "
+        f"{sent - answered} dropped; {oversized} oversized sent, {transport_drops} dropped by "
+        f"the transport; {elapsed:.1f} s; errors {codes}"
+    )
     assert sent >= 10_000
-    assert answered == sent                              # no drops below the transport limit
+    assert answered == sent  # no drops below the transport limit
     assert sum(codes.values()) + sum(ok_ops.values()) == answered
-    assert set(ok_ops) <= {"hello", "get", "stats", "ping"}   # read-only, and rare
+    assert set(ok_ops) <= {"hello", "get", "stats", "ping"}  # read-only, and rare
     assert sum(ok_ops.values()) < answered / 1000
     assert "INTERNAL" not in codes
-    for code in ("MALFORMED", "SHAPE_MISMATCH", "TIME_MISMATCH", "UNKNOWN_ID", "DUPLICATE_ID",
-                 "VERSION_MISMATCH", "INVALID_VALUE", "TOO_LARGE", "UNKNOWN_OPERATION",
-                 "MISSING_FIELD", "UNKNOWN_FIELD"):
-        assert codes.get(code, 0) > 0, (code, codes)     # every category the mutations aim at
+    for code in (
+        "MALFORMED",
+        "SHAPE_MISMATCH",
+        "TIME_MISMATCH",
+        "UNKNOWN_ID",
+        "DUPLICATE_ID",
+        "VERSION_MISMATCH",
+        "INVALID_VALUE",
+        "TOO_LARGE",
+        "UNKNOWN_OPERATION",
+        "MISSING_FIELD",
+        "UNKNOWN_FIELD",
+    ):
+        assert codes.get(code, 0) > 0, (code, codes)  # every category the mutations aim at
     assert 0 < unreadable < answered
     assert transport_drops == oversized
     assert server.alive()

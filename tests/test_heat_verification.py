@@ -18,8 +18,16 @@ TIMES = (2.0, 5.0, 8.0, 10.0)
 def run_cooled(nodes, integrator, dt=1e-3, times=TIMES, **kw):
     """Cooled sphere; return {t: profile} at the requested times."""
     c = COOLED
-    system = make_system(nodes, radius=c["radius"], T0=c["T0"], integrator=integrator,
-                         rho=c["rho"], c=c["c"], lam=c["lam"], **kw)
+    system = make_system(
+        nodes,
+        radius=c["radius"],
+        T0=c["T0"],
+        integrator=integrator,
+        rho=c["rho"],
+        c=c["c"],
+        lam=c["lam"],
+        **kw,
+    )
     ids = np.arange(1)
     bc = {"T_fluid": np.array([c["T_env"]]), "h_fluid": np.array([c["h"]])}
     out, step = {}, 0
@@ -33,8 +41,15 @@ def run_cooled(nodes, integrator, dt=1e-3, times=TIMES, **kw):
 
 def crank(xi, t):
     c = COOLED
-    return robin_sphere(xi, t, radius=c["radius"], diffusivity=c["lam"] / (c["rho"] * c["c"]),
-                        biot=c["h"] * c["radius"] / c["lam"], T0=c["T0"], T_env=c["T_env"])
+    return robin_sphere(
+        xi,
+        t,
+        radius=c["radius"],
+        diffusivity=c["lam"] / (c["rho"] * c["c"]),
+        biot=c["h"] * c["radius"] / c["lam"],
+        T0=c["T0"],
+        T_env=c["T_env"],
+    )
 
 
 @pytest.mark.slow
@@ -57,12 +72,18 @@ def test_cooled_sphere_table1_values_at_M20():
     xi = system.scene.grid.xi
     for t in TIMES:
         err = np.abs(profiles[t] - crank(xi, t))
-        assert err.max() < 0.06, (t, err.max())      # 2.3e-4 of the 500 K span
+        assert err.max() < 0.06, (t, err.max())  # 2.3e-4 of the 500 K span
     # the mean follows the exact mean series to the same order
     mean = system.outputs([0], ["T_mean"])["T_mean"][0]
     c = COOLED
-    exact_mean = robin_sphere_mean(10.0, radius=c["radius"], T0=c["T0"], T_env=c["T_env"],
-                                   diffusivity=c["lam"] / (c["rho"] * c["c"]), biot=0.5)
+    exact_mean = robin_sphere_mean(
+        10.0,
+        radius=c["radius"],
+        T0=c["T0"],
+        T_env=c["T_env"],
+        diffusivity=c["lam"] / (c["rho"] * c["c"]),
+        biot=0.5,
+    )
     assert abs(mean - exact_mean) < 0.03
 
 
@@ -91,12 +112,12 @@ def test_constant_surface_temperature():
     """Dirichlet surface (Crank 6.18) at second order."""
     errors = {}
     for nodes in (20, 40):
-        system = make_system(nodes, T0=800.0, kind="dirichlet", integrator="exact",
-                             T_wall=300.0)
+        system = make_system(nodes, T0=800.0, kind="dirichlet", integrator="exact", T_wall=300.0)
         for _ in range(100):
             system.advance([0], 0.05)
-        ref = dirichlet_sphere(system.scene.grid.xi, 5.0, radius=5e-3, diffusivity=1 / 3e5,
-                               T0=800.0, T_surface=300.0)
+        ref = dirichlet_sphere(
+            system.scene.grid.xi, 5.0, radius=5e-3, diffusivity=1 / 3e5, T0=800.0, T_surface=300.0
+        )
         errors[nodes] = np.abs(system.store.T[0] - ref).max()
     order = np.log(errors[20] / errors[40]) / np.log(39 / 19)
     assert errors[20] < 20.0 / 19**2
@@ -107,8 +128,15 @@ def test_constant_surface_temperature():
 def test_constant_imposed_flux_mean_is_exact(integrator):
     """A conservative scheme gives the mean temperature T0 + Q t / (rho c V) to round-off."""
     Q = 2.5  # W into the particle
-    system = make_system(20, n=3, radius=np.array([1e-3, 5e-3, 2e-2]), T0=300.0,
-                         integrator=integrator, rtol=1e-9, atol=1e-9)
+    system = make_system(
+        20,
+        n=3,
+        radius=np.array([1e-3, 5e-3, 2e-2]),
+        T0=300.0,
+        integrator=integrator,
+        rtol=1e-9,
+        atol=1e-9,
+    )
     for _ in range(200):
         system.advance(np.arange(3), 0.01, {"Q_imposed": Q})
     R = np.array([1e-3, 5e-3, 2e-2])
@@ -117,8 +145,9 @@ def test_constant_imposed_flux_mean_is_exact(integrator):
     np.testing.assert_allclose(mean, expected, rtol=1e-12 if integrator == "exact" else 1e-10)
     # and the profile follows Carslaw & Jaeger at second order: error <= C (F R / lambda) / (M-1)^2
     # (measured C = 0.17)
-    prof = flux_sphere(system.scene.grid.xi, 2.0, radius=5e-3, conductivity=1.0,
-                       diffusivity=1 / 3e5, Q=Q, T0=300.0)
+    prof = flux_sphere(
+        system.scene.grid.xi, 2.0, radius=5e-3, conductivity=1.0, diffusivity=1 / 3e5, Q=Q, T0=300.0
+    )
     scale = Q / (4 * np.pi * 5e-3**2) * 5e-3 / 1.0
     assert np.abs(system.store.T[1] - prof).max() < 0.25 * scale / 19**2
 
@@ -151,8 +180,15 @@ def test_three_phase_repository_case():
     exact = np.array([703.57817, 699.94311, 689.19441])  # .19441 K from the Crank series)
     errs = {}
     for nodes in (25, 49):
-        system = make_system(nodes, radius=5e-3, T0=800.0, rho=m.density, c=m.heat_capacity,
-                             lam=m.conductivity, integrator="exact")
+        system = make_system(
+            nodes,
+            radius=5e-3,
+            T0=800.0,
+            rho=m.density,
+            c=m.heat_capacity,
+            lam=m.conductivity,
+            integrator="exact",
+        )
         for _ in range(10):
             system.advance([0], 0.1, {"T_fluid": 400.0, "h_fluid": 100.0})
         T = system.store.T[0]
@@ -160,7 +196,7 @@ def test_three_phase_repository_case():
         errs[nodes] = np.abs(got - exact).max()
         if nodes == 25:
             assert np.abs(got - reference).max() < 0.01
-    assert errs[49] < errs[25] / 3.5   # second order: (48/24)^2 = 4
+    assert errs[49] < errs[25] / 3.5  # second order: (48/24)^2 = 4
 
 
 @pytest.mark.parametrize("integrator, tol", [("cvode", 1e-9), ("ros2", 1e-6)])
@@ -171,8 +207,18 @@ def test_radiation_lumped_limit(integrator, tol):
     t(T) = [ln((T+Tr)/(T-Tr)) + 2 atan(T/Tr)] / (4 k Tr^3) + const.
     """
     R, rho, c, eps, Tr, T0 = 1e-3, 2000.0, 500.0, 0.8, 300.0, 1000.0
-    system = make_system(10, radius=R, T0=T0, rho=rho, c=c, lam=200.0, emissivity=eps,
-                         integrator=integrator, rtol=tol, atol=tol)
+    system = make_system(
+        10,
+        radius=R,
+        T0=T0,
+        rho=rho,
+        c=c,
+        lam=200.0,
+        emissivity=eps,
+        integrator=integrator,
+        rtol=tol,
+        atol=tol,
+    )
     for _ in range(100):
         report = system.advance([0], 0.1, {"T_radiation": Tr}).report
     assert report.method == integrator

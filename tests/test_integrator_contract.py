@@ -16,29 +16,62 @@ from parscale.server.integrators import AUTO, INTEGRATORS, StepContext, refusal
 from parscale.server.scene import Scene
 from parscale.server.system import ParticleSystem
 
-HEAT = {"grid": {"nodes": 10},
-        "material": {"density": 1000.0, "heat_capacity": 300.0, "conductivity": 1.0},
-        "boundary": {"T_fluid": 300.0, "h_fluid": 100.0}}
+HEAT = {
+    "grid": {"nodes": 10},
+    "material": {"density": 1000.0, "heat_capacity": 300.0, "conductivity": 1.0},
+    "boundary": {"T_fluid": 300.0, "h_fluid": 100.0},
+}
 POROUS = {
     "grid": {"nodes": 8},
     "material": {"density": 1200.0, "heat_capacity": 1000.0, "conductivity": 0.8},
     "boundary": {"T_fluid": 800.0, "h_fluid": 80.0},
     "pores": {"porosity": 0.4, "tortuosity": 2.0, "pore_radius": 5e-8},
     "species": {
-        "O2": {"phase": "gas", "diffusivity": 2e-5, "molar_mass": 32.0, "c_fluid": 0.01,
-               "k_mass": 0.2, "initial": 0.01},
-        "CO2": {"phase": "gas", "diffusivity": 1.6e-5, "molar_mass": 44.0, "c_fluid": 0.002,
-                "k_mass": 0.15, "initial": 0.002},
+        "O2": {
+            "phase": "gas",
+            "diffusivity": 2e-5,
+            "molar_mass": 32.0,
+            "c_fluid": 0.01,
+            "k_mass": 0.2,
+            "initial": 0.01,
+        },
+        "CO2": {
+            "phase": "gas",
+            "diffusivity": 1.6e-5,
+            "molar_mass": 44.0,
+            "c_fluid": 0.002,
+            "k_mass": 0.15,
+            "initial": 0.002,
+        },
         "C": {"phase": "solid", "initial": 20.0},
     },
-    "reactions": [{"name": "burn", "stoichiometry": {"O2": -1.0, "C": -1.0, "CO2": 1.0},
-                   "orders": {"O2": 1.0}, "A": 3e4, "E": 8e7, "enthalpy": -3.9e8}],
+    "reactions": [
+        {
+            "name": "burn",
+            "stoichiometry": {"O2": -1.0, "C": -1.0, "CO2": 1.0},
+            "orders": {"O2": 1.0},
+            "A": 3e4,
+            "E": 8e7,
+            "enthalpy": -3.9e8,
+        }
+    ],
     "solver": {"rtol": 1e-6, "atol": 1e-5, "atol_concentration": 1e-9},
 }
-CORE = {"grid": {"nodes": 8},
-        "shrinking_core": {"gas": "O2", "solid": "C", "b": 1.0, "rho_B": 20.0, "D_e": 3e-5,
-                           "k_s": 0.3, "enthalpy": -3.9e8, "products": {"CO2": 1.0},
-                           "c_fluid": 0.01, "k_mass": 0.5}}
+CORE = {
+    "grid": {"nodes": 8},
+    "shrinking_core": {
+        "gas": "O2",
+        "solid": "C",
+        "b": 1.0,
+        "rho_B": 20.0,
+        "D_e": 3e-5,
+        "k_s": 0.3,
+        "enthalpy": -3.9e8,
+        "products": {"CO2": 1.0},
+        "c_fluid": 0.01,
+        "k_mass": 0.5,
+    },
+}
 SCENES = {"heat": HEAT, "porous": POROUS, "shrinking_core": CORE}
 #: auto in scenes with species skips particles only with accuracy targets: both kinds
 SKIPPING = {"accuracy": 0.1, "accuracy_concentration": 1e-4}
@@ -97,8 +130,7 @@ def inputs_of(system):
     bc = {k: s.boundary(k).copy() for k in s.boundary_names}
     ctx = StepContext()
     if system.binding.name == "porous":
-        ctx = StepContext(None if system.model.heat else s.T.copy(),
-                          s.extra("step_hint").copy())
+        ctx = StepContext(None if system.model.heat else s.T.copy(), s.extra("step_hint").copy())
     elif system.binding.name == "shrinking_core" and system.model is None:
         ctx = StepContext(T_particle=system.scene.grid.volume_average(s.T))
     return s.radius.copy(), bc, ctx
@@ -110,8 +142,9 @@ def test_empty_batch_and_zero_step(name, model, solver):
     integ = system.integrator
     state = state_of(system)
     radius, bc, ctx = inputs_of(system)
-    empty = integ.advance(state[:0], radius[:0], {k: v[:0] for k, v in bc.items()}, 1e-3,
-                          ctx.take(slice(0, 0)))
+    empty = integ.advance(
+        state[:0], radius[:0], {k: v[:0] for k, v in bc.items()}, 1e-3, ctx.take(slice(0, 0))
+    )
     assert empty.ok.shape == (0,) and empty.methods == {}
     before = state.copy()
     zero = integ.advance(state, radius, bc, 0.0, ctx)
@@ -130,7 +163,7 @@ def test_a_poisoned_row_fails_alone_and_keeps_its_state(name, model, solver):
     start = state.copy()
     report = integ.advance(state, radius, bc, 1e-3, ctx)
     np.testing.assert_array_equal(report.ok, [True, False, True, True])
-    np.testing.assert_array_equal(state[1], start[1])          # NaN stays as it was
+    np.testing.assert_array_equal(state[1], start[1])  # NaN stays as it was
     assert not np.array_equal(state[[0, 2, 3]], start[[0, 2, 3]])
     assert sum(report.methods.values()) == 3
     assert report.Q_mean[1] == 0.0 and np.isfinite(report.Q_mean).all()
@@ -155,12 +188,16 @@ def energy_drive(system, steps, rng):
     V = 4 / 3 * np.pi * system.store.radius**3
     reactive = "Q_reaction" in system.output_names
     for _ in range(steps):
-        bc = {"T_fluid": rng.uniform(300, 1000, n), "h_fluid": rng.uniform(0, 300, n),
-              "Q_contact": rng.normal(0, 1e-3, n)}
+        bc = {
+            "T_fluid": rng.uniform(300, 1000, n),
+            "h_fluid": rng.uniform(0, 300, n),
+            "Q_contact": rng.normal(0, 1e-3, n),
+        }
         if not reactive:
             bc["q_source"] = rng.uniform(0, 1e5, n)
-        res = system.advance(ids, 1e-3, bc, outputs=["Q_surface", "Q_reaction"] if reactive
-                             else ["Q_surface"])
+        res = system.advance(
+            ids, 1e-3, bc, outputs=["Q_surface", "Q_reaction"] if reactive else ["Q_surface"]
+        )
         assert res.ok.all()
         integrated += res.outputs["Q_surface"] * 1e-3
         if reactive and system.binding.name == "porous":
@@ -205,8 +242,11 @@ def test_memory_round_trip(name, model, solver):
     field = "T_fluid" if "T_fluid" in a.boundary_fields else "c_fluid"
 
     def data():
-        return {field: rng.uniform(300, 1000, 4) if field == "T_fluid" else
-                rng.uniform(1e-3, 2e-2, (4, len(a.scene.gas_names)))}
+        return {
+            field: rng.uniform(300, 1000, 4)
+            if field == "T_fluid"
+            else rng.uniform(1e-3, 2e-2, (4, len(a.scene.gas_names)))
+        }
 
     for _ in range(3):
         a.advance(ids, 1e-3, data())
@@ -220,7 +260,6 @@ def test_memory_round_trip(name, model, solver):
     want = a.advance(ids, 1e-3, bc, outputs=["T_profile"])
     got = restored.advance(ids, 1e-3, bc, outputs=["T_profile"])
     if "cvode" in want.report.methods:
-        np.testing.assert_allclose(got.outputs["T_profile"], want.outputs["T_profile"],
-                                   rtol=1e-5)
+        np.testing.assert_allclose(got.outputs["T_profile"], want.outputs["T_profile"], rtol=1e-5)
     else:
         np.testing.assert_array_equal(got.outputs["T_profile"], want.outputs["T_profile"])

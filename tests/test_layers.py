@@ -10,7 +10,7 @@ ROOT = Path(__file__).resolve().parents[1]
 #: folder -> import prefixes its modules may not use
 FORBIDDEN = {
     "protocol": ("parscale.server", "parscale.client", "zmq"),
-    "server": ("parscale.client",),      # the CLI names client commands, never imports them
+    "server": ("parscale.client",),  # the CLI names client commands, never imports them
     "server/models": ("zmq", "parscale.client"),
     "server/integrators": ("zmq", "parscale.client"),
     "server/bindings": ("zmq", "parscale.client"),
@@ -42,8 +42,14 @@ def test_layer_does_not_import_what_it_must_not(where):
     target = ROOT / where
     files = [target] if target.suffix == ".py" else sorted(target.rglob("*.py"))
     assert files
-    bad = [f"{f.relative_to(ROOT)}: {name}" for f in files for name in imports(f)
-           if name.startswith(FORBIDDEN[where]) and not any(
-               f.relative_to(ROOT).as_posix() == file and name.startswith(prefix)
-               for file, prefix in ALLOWED)]
+    bad = [
+        f"{f.relative_to(ROOT)}: {name}"
+        for f in files
+        for name in imports(f)
+        if name.startswith(FORBIDDEN[where])
+        and not any(
+            f.relative_to(ROOT).as_posix() == file and name.startswith(prefix)
+            for file, prefix in ALLOWED
+        )
+    ]
     assert not bad, "forbidden imports:\n" + "\n".join(bad)

@@ -76,7 +76,7 @@ def test_burnt_out_particles_in_a_slowly_warming_gas_stay_within_the_target_at_e
             worst = np.abs(a.outputs[name] - b.outputs[name]).max()
             assert worst <= target, f"step {k}: {name} {worst:.3g} K off the resolved run"
     used = by_id(runs[True], "accuracy_used", ids)
-    assert 0 < skipped < 0.5 * n * steps            # the ledger decided: held, then resolved
+    assert 0 < skipped < 0.5 * n * steps  # the ledger decided: held, then resolved
     assert used.max() > 0.5 and (used <= 1.0).all()
 
 
@@ -94,19 +94,27 @@ def test_a_self_heating_particle_before_ignition_is_within_its_target_at_every_s
             res = s.advance([0], 1e-3, {"T_fluid": [1050.0]}, outputs=["T_centre", "T_mean"])
             rows.append([res.outputs["T_centre"][0], res.outputs["T_mean"][0]])
         out[bool(targets)] = np.array(rows)
-    assert out[False][:, 0].max() > 1050.0 + 250.0          # it does ignite
+    assert out[False][:, 0].max() > 1050.0 + 250.0  # it does ignite
     deviation = np.abs(out[True] - out[False]).max(axis=1)
     assert (deviation <= 2.0).all(), f"first off at step {np.argmax(deviation > 2.0)}"
 
 
 # -- the heat ledger (lumped and skipped episodes) --------------------------------------------
 def heat(integrator, n, accuracy=None):
-    s = ParticleSystem(Scene.from_dict({
-        "grid": {"nodes": 20}, "boundary": {"h_fluid": 100.0, "T_fluid": 600.0},
-        "material": {"density": 1000.0, "heat_capacity": 300.0, "conductivity": 1.0},
-        "solver": {"integrator": integrator,
-                   **({"accuracy": accuracy} if accuracy is not None else {})}}))
-    s.add(np.arange(n), 5e-3, 600.0)                 # Bi = h R / lambda = 0.5
+    s = ParticleSystem(
+        Scene.from_dict(
+            {
+                "grid": {"nodes": 20},
+                "boundary": {"h_fluid": 100.0, "T_fluid": 600.0},
+                "material": {"density": 1000.0, "heat_capacity": 300.0, "conductivity": 1.0},
+                "solver": {
+                    "integrator": integrator,
+                    **({"accuracy": accuracy} if accuracy is not None else {}),
+                },
+            }
+        )
+    )
+    s.add(np.arange(n), 5e-3, 600.0)  # Bi = h R / lambda = 0.5
     return s
 
 
@@ -130,17 +138,22 @@ def test_a_particle_near_its_biot_limit_stays_within_its_ledger_and_target_at_ev
         cycle_step = k % 4
         if cycle_step == 0:
             level = T_mean + 0.5
-        bc = {"T_fluid": level, "h_fluid": rng.uniform(99.9, 100.1, n),
-              "Q_contact": np.full(n, 0.05 if cycle_step == 3 else 0.0)}
+        bc = {
+            "T_fluid": level,
+            "h_fluid": rng.uniform(99.9, 100.1, n),
+            "Q_contact": np.full(n, 0.05 if cycle_step == 3 else 0.0),
+        }
         a = cheap.advance(ids, dt, bc, outputs=["T_profile", "T_mean"])
         b = exact.advance(ids, dt, bc, outputs=["T_profile"])
         lumped += a.report.methods.get("lumped", 0)
         deviation = np.abs(a.outputs["T_profile"] - b.outputs["T_profile"]).max(axis=1)
-        bound = (by_id(cheap, "accuracy_spent", ids)
-                 + np.maximum(by_id(cheap, "episode_error", ids), 0.0))
+        bound = by_id(cheap, "accuracy_spent", ids) + np.maximum(
+            by_id(cheap, "episode_error", ids), 0.0
+        )
         assert deviation.max() <= target, f"step {k}: {deviation.max():.3g} K"
         assert (deviation <= bound + 1e-12).all(), (
-            f"step {k}: {(deviation - bound).max():.3g} K beyond the ledger's bound")
+            f"step {k}: {(deviation - bound).max():.3g} K beyond the ledger's bound"
+        )
         T_mean = a.outputs["T_mean"]
-    assert lumped >= 3 * n                           # the first cycle's lumped steps at least
+    assert lumped >= 3 * n  # the first cycle's lumped steps at least
     assert cheap.stats()["accuracy"]["bound_max"] <= target

@@ -49,16 +49,24 @@ integrator = "exact"
 
 def _library_loads() -> tuple[bool, str]:
     # in a subprocess: keep LIGGGHTS' MPI out of the pytest process
-    proc = subprocess.run([sys.executable, "-c", "import ctypes; "
-                           "ctypes.CDLL('libliggghts.so.3', mode=ctypes.RTLD_GLOBAL)"],
-                          capture_output=True, text=True)
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-c",
+            "import ctypes; ctypes.CDLL('libliggghts.so.3', mode=ctypes.RTLD_GLOBAL)",
+        ],
+        capture_output=True,
+        text=True,
+    )
     return proc.returncode == 0, proc.stderr.strip().splitlines()[-1:] or [""]
 
 
 _OK, _WHY = _library_loads()
 needs_liggghts = pytest.mark.skipif(
-    not _OK, reason=f"libliggghts.so.3 cannot be loaded ({_WHY[0]}); install it with "
-    "'apt-get install --no-install-recommends liggghts libliggghts3' (CI does)")
+    not _OK,
+    reason=f"libliggghts.so.3 cannot be loaded ({_WHY[0]}); install it with "
+    "'apt-get install --no-install-recommends liggghts libliggghts3' (CI does)",
+)
 
 
 def start_server(path: Path, conductivity: float, nodes: int = 12) -> ServerProcess:
@@ -75,8 +83,10 @@ def cli(in_file, out, *options, server=None):
 
 def run_all(*argvs, timeout=120):
     """Run CLI processes concurrently; return their CompletedProcess-like results."""
-    procs = [subprocess.Popen(a, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-             for a in argvs]
+    procs = [
+        subprocess.Popen(a, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        for a in argvs
+    ]
     results = []
     for p, a in zip(procs, argvs, strict=True):
         out, err = p.communicate(timeout=timeout)
@@ -112,7 +122,7 @@ def test_contact_heat_flows_hot_to_cold_and_energy_is_conserved(tmp_path, server
     check_ok(proc)
     assert "coupled to parscale" in proc.stdout
     r = np.load(out / "results.npz")
-    np.testing.assert_array_equal(r["ids"], r["ids0"])            # nothing inserted or lost
+    np.testing.assert_array_equal(r["ids"], r["ids0"])  # nothing inserted or lost
     hot = r["Temp0"] > 450.0
     assert 100 < hot.sum() < 200 and set(np.unique(r["Temp0"])) == {300.0, 600.0}
     # heat flows from the hot layer to the cold one (observed 600 -> 586.4, 300 -> 313.4 K)
@@ -153,15 +163,16 @@ def test_a_coupled_run_writes_a_series_paraview_reads(tmp_path, servers):
 
     srv = servers(1.0)
     out = tmp_path / "out"
-    (proc,) = run_all(cli(BED, out, "--couple-every", 10, "--steps", 50, "--vtk-every", 2,
-                          server=srv))
+    (proc,) = run_all(
+        cli(BED, out, "--couple-every", 10, "--steps", 50, "--vtk-every", 2, server=srv)
+    )
     check_ok(proc)
     frames = read_series(out / "paraview" / "particles.pvd")
-    assert len(frames) == 3                                 # after couplings 1, 3, 5
+    assert len(frames) == 3  # after couplings 1, 3, 5
     r = np.load(out / "results.npz")
     t, points, data, cells = frames[-1]
     assert cells == r["ids"].size and points.shape == (r["ids"].size, 3)
-    assert t == pytest.approx(50 * 1e-5)                   # after the 5th coupling
+    assert t == pytest.approx(50 * 1e-5)  # after the 5th coupling
     assert set(data) == {"id", "radius", "T_surface", "T_mean", "T_centre"}
     assert (data["T_mean"] >= 300.0 - 1e-9).all() and (data["T_mean"] <= 600.0 + 1e-9).all()
 
@@ -187,27 +198,28 @@ def test_tiny_biot_matches_liggghts_lumped_update(tmp_path, servers):
     """
     lumped, out1, out10, out20 = (tmp_path / d for d in ("lumped", "n1", "n10", "n20"))
     s1, s10, s20 = servers(1e5, "s1"), servers(1e5, "s10"), servers(1e5, "s20")
-    procs = run_all(cli(BED, lumped, "--lumped", "--couple-every", 10, "--steps", STEPS),
-                    cli(BED, out1, "--couple-every", 1, "--steps", STEPS, server=s1),
-                    cli(BED, out10, "--couple-every", 10, "--steps", STEPS, server=s10),
-                    cli(BED, out20, "--couple-every", 20, "--steps", STEPS, server=s20))
+    procs = run_all(
+        cli(BED, lumped, "--lumped", "--couple-every", 10, "--steps", STEPS),
+        cli(BED, out1, "--couple-every", 1, "--steps", STEPS, server=s1),
+        cli(BED, out10, "--couple-every", 10, "--steps", STEPS, server=s10),
+        cli(BED, out20, "--couple-every", 20, "--steps", STEPS, server=s20),
+    )
     for proc in procs:
         check_ok(proc)
     ref = np.load(lumped / "results.npz")
     moved = np.abs(ref["Temp"] - ref["Temp0"]).max()
-    assert 50.0 < moved < 150.0                    # the reference run did move heat
+    assert 50.0 < moved < 150.0  # the reference run did move heat
     err = {}
     for n, out in ((1, out1), (10, out10), (20, out20)):
         r = np.load(out / "results.npz")
         np.testing.assert_array_equal(r["ids"], ref["ids"])
-        np.testing.assert_array_equal(r["x"], ref["x"])          # same DEM trajectories
+        np.testing.assert_array_equal(r["x"], ref["x"])  # same DEM trajectories
         # the lumped Temp is an energy-equivalent mean temperature: compare both
-        err[n] = max(np.abs(r["T_mean"] - ref["Temp"]).max(),
-                     np.abs(r["Temp"] - ref["Temp"]).max())
-    assert err[1] < 5e-3                            # ~Bi/5 x 105 K = 1e-3 K
-    assert err[10] < 0.5                            # ~(N-1) dt/(2 tau) x 105 K = 0.14 K
-    assert err[10] > 20 * err[1]                    # the lag, not Bi, dominates at N = 10
-    assert err[20] / err[10] == pytest.approx(19 / 9, rel=0.1)   # first order in N - 1
+        err[n] = max(np.abs(r["T_mean"] - ref["Temp"]).max(), np.abs(r["Temp"] - ref["Temp"]).max())
+    assert err[1] < 5e-3  # ~Bi/5 x 105 K = 1e-3 K
+    assert err[10] < 0.5  # ~(N-1) dt/(2 tau) x 105 K = 0.14 K
+    assert err[10] > 20 * err[1]  # the lag, not Bi, dominates at N = 10
+    assert err[20] / err[10] == pytest.approx(19 / 9, rel=0.1)  # first order in N - 1
 
 
 @needs_liggghts
@@ -220,17 +232,20 @@ def test_liggghts_dying_is_reported_with_its_error(tmp_path, servers):
     #     chunk end after the particles are on the server
     falls = tmp_path / "falls.in"
     falls.write_text(f"include {BED}\nunfix floor\nthermo_modify lost error\n")
-    p1, p2 = run_all(cli(bad, tmp_path / "o1", "--couple-every", 10, server=srv),
-                     cli(falls, tmp_path / "o2", "--couple-every", 10, "--steps", STEPS,
-                         server=srv))
-    for proc, message in ((p1, "ERROR: Unknown command: bogus_command 1 2"),
-                          (p2, "ERROR: Lost atoms")):
+    p1, p2 = run_all(
+        cli(bad, tmp_path / "o1", "--couple-every", 10, server=srv),
+        cli(falls, tmp_path / "o2", "--couple-every", 10, "--steps", STEPS, server=srv),
+    )
+    for proc, message in (
+        (p1, "ERROR: Unknown command: bogus_command 1 2"),
+        (p2, "ERROR: Lost atoms"),
+    ):
         assert proc.returncode == 1, proc.stderr
         assert "LIGGGHTS (worker pid" in proc.stderr and "exited with code 1" in proc.stderr
         assert message in proc.stderr
     assert not (tmp_path / "o2" / "results.npz").exists()
     assert srv.alive()
-    with Client(srv.address) as c:             # the falling bed died mid-run
+    with Client(srv.address) as c:  # the falling bed died mid-run
         assert c.stats()["particles"] == 300
         t = c.get(np.arange(1, 301), ["time"])["time"]
     assert 0.0 < t.min() == t.max() < STEPS * 1e-5
@@ -246,19 +261,20 @@ def test_inserted_and_lost_particles_follow_on_the_server(tmp_path, servers):
         "region top block 0. 0.008 0. 0.008 0.009 0.0115 units box\n"
         "fix ins2 all insert/rate/region seed 86028157 distributiontemplate pdd1 "
         "nparticles 200 particlerate 20000 insert_every 300 overlapcheck yes "
-        "vel constant 0. 0. -0.5 region top\n")
-    (proc,) = run_all(cli(flow, tmp_path / "o", "--couple-every", 10, "--steps", STEPS,
-                          server=srv))
+        "vel constant 0. 0. -0.5 region top\n"
+    )
+    (proc,) = run_all(cli(flow, tmp_path / "o", "--couple-every", 10, "--steps", STEPS, server=srv))
     check_ok(proc)
     r = np.load(tmp_path / "o" / "results.npz")
     added, removed = r["history_added"][1:].sum(), r["history_removed"].sum()
     assert added > 50 and removed > 50 and r["ids"].size == 300 + added - removed
-    np.testing.assert_array_equal(np.cumsum(r["history_added"][1:] - r["history_removed"][1:]),
-                                  r["history_n"][1:] - 300)
+    np.testing.assert_array_equal(
+        np.cumsum(r["history_added"][1:] - r["history_removed"][1:]), r["history_n"][1:] - 300
+    )
     new = ~np.isin(r["ids"], r["ids0"])
     assert new.any() and (r["T_mean"][new] >= 300.0 - 1e-9).all()
     with Client(srv.address) as c:
-        assert c.stats()["particles"] == r["ids"].size          # exactly LIGGGHTS' atoms
+        assert c.stats()["particles"] == r["ids"].size  # exactly LIGGGHTS' atoms
         got = c.get(r["ids"], ["time", "T_surface", "radius"])
     np.testing.assert_allclose(got["time"], STEPS * 1e-5, rtol=1e-12)
     np.testing.assert_array_equal(got["T_surface"], r["Temp"])
@@ -267,19 +283,37 @@ def test_inserted_and_lost_particles_follow_on_the_server(tmp_path, servers):
 
 # -- no LIGGGHTS needed --------------------------------------------------------------
 def test_options_are_checked_before_anything_starts(tmp_path):
-    proc = subprocess.run([*CLI, str(BED), "--couple-every", "10", "--steps", "15",
-                           "--out", str(tmp_path / "o")], capture_output=True, text=True)
+    proc = subprocess.run(
+        [*CLI, str(BED), "--couple-every", "10", "--steps", "15", "--out", str(tmp_path / "o")],
+        capture_output=True,
+        text=True,
+    )
     assert proc.returncode == 2 and "multiple of --couple-every (10)" in proc.stderr
-    proc = subprocess.run([*CLI, str(tmp_path / "nope.in"), "--couple-every", "1"],
-                          capture_output=True, text=True)
+    proc = subprocess.run(
+        [*CLI, str(tmp_path / "nope.in"), "--couple-every", "1"], capture_output=True, text=True
+    )
     assert proc.returncode == 2 and "not found" in proc.stderr
     assert not (tmp_path / "o").exists()
 
 
 def test_unreachable_server_fails_before_liggghts_starts(tmp_path):
-    proc = subprocess.run([*CLI, str(BED), "--couple-every", "10", "--out", str(tmp_path),
-                           "--server", "tcp://127.0.0.1:1", "--timeout", "0.5"],
-                          capture_output=True, text=True, timeout=60)
+    proc = subprocess.run(
+        [
+            *CLI,
+            str(BED),
+            "--couple-every",
+            "10",
+            "--out",
+            str(tmp_path),
+            "--server",
+            "tcp://127.0.0.1:1",
+            "--timeout",
+            "0.5",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert proc.returncode == 2 and "no reply to 'hello'" in proc.stderr
     assert not (tmp_path / "liggghts.screen").exists()
 
@@ -287,19 +321,25 @@ def test_unreachable_server_fails_before_liggghts_starts(tmp_path):
 def test_last_error_reads_the_screen_file(tmp_path):
     screen = tmp_path / "screen"
     assert last_error(screen) is None
-    screen.write_text("LIGGGHTS (Version 3.8.0)\nERROR: first (a.cpp:1)\nStep\n"
-                      "ERROR: Unable to calculate region volume. Possible sources:\n"
-                      "  - a region without bounds\n\nLoop time\n")
-    assert last_error(screen) == ("ERROR: Unable to calculate region volume. Possible "
-                                  "sources:\n  - a region without bounds")
+    screen.write_text(
+        "LIGGGHTS (Version 3.8.0)\nERROR: first (a.cpp:1)\nStep\n"
+        "ERROR: Unable to calculate region volume. Possible sources:\n"
+        "  - a region without bounds\n\nLoop time\n"
+    )
+    assert last_error(screen) == (
+        "ERROR: Unable to calculate region volume. Possible sources:\n  - a region without bounds"
+    )
     screen.write_text("all fine\n")
     assert last_error(screen) is None
 
 
 def test_registered_in_the_parscale_command():
-    proc = subprocess.run([sys.executable, "-m", "parscale.server.cli", "liggghts", "--help"],
-                          capture_output=True, text=True)
-    assert proc.returncode == 0, proc.stderr           # registered: no "invalid choice"
+    proc = subprocess.run(
+        [sys.executable, "-m", "parscale.server.cli", "liggghts", "--help"],
+        capture_output=True,
+        text=True,
+    )
+    assert proc.returncode == 0, proc.stderr  # registered: no "invalid choice"
     assert "--couple-every" in proc.stdout
 
 

@@ -14,13 +14,23 @@ RHO, CP, LAM, EPS, H = 2000.0, 800.0, 2.0, 0.8, 20.0
 
 
 def scene(integrator="lumped", accuracy=None, **solver):
-    return Scene.from_dict({
-        "grid": {"nodes": 12},
-        "material": {"density": RHO, "heat_capacity": CP, "conductivity": LAM,
-                     "emissivity": EPS},
-        "boundary": {"h_fluid": H, "T_fluid": 300.0, "T_radiation": 300.0},
-        "solver": {"integrator": integrator, **({"accuracy": accuracy} if accuracy else {}),
-                   **solver}})
+    return Scene.from_dict(
+        {
+            "grid": {"nodes": 12},
+            "material": {
+                "density": RHO,
+                "heat_capacity": CP,
+                "conductivity": LAM,
+                "emissivity": EPS,
+            },
+            "boundary": {"h_fluid": H, "T_fluid": 300.0, "T_radiation": 300.0},
+            "solver": {
+                "integrator": integrator,
+                **({"accuracy": accuracy} if accuracy else {}),
+                **solver,
+            },
+        }
+    )
 
 
 def reference_mean(R, T0, T_fluid, T_rad, t_end):
@@ -43,8 +53,9 @@ def lumped_mean(R, T0, T_fluid, T_rad, t_end, steps):
     s = ParticleSystem(scene())
     s.add([0], R, T0)
     for _ in range(steps):
-        res = s.advance([0], t_end / steps, {"T_fluid": T_fluid, "T_radiation": T_rad},
-                        outputs=["T_mean"])
+        res = s.advance(
+            [0], t_end / steps, {"T_fluid": T_fluid, "T_radiation": T_rad}, outputs=["T_mean"]
+        )
     return res.outputs["T_mean"][0]
 
 
@@ -69,10 +80,17 @@ def test_radiating_lumped_model_conserves_energy_with_data_changing_every_step()
     total = np.zeros(n)
     for _ in range(50):
         dt = rng.uniform(0.01, 0.5)
-        res = s.advance(np.arange(n), dt, {
-            "T_fluid": rng.uniform(300.0, 1200.0, n), "T_radiation": rng.uniform(300.0, 1500.0, n),
-            "h_fluid": rng.uniform(5.0, 50.0, n), "Q_contact": rng.normal(0.0, 1e-3, n)},
-            outputs=["Q_surface"])
+        res = s.advance(
+            np.arange(n),
+            dt,
+            {
+                "T_fluid": rng.uniform(300.0, 1200.0, n),
+                "T_radiation": rng.uniform(300.0, 1500.0, n),
+                "h_fluid": rng.uniform(5.0, 50.0, n),
+                "Q_contact": rng.normal(0.0, 1e-3, n),
+            },
+            outputs=["Q_surface"],
+        )
         assert res.ok.all()
         total += res.outputs["Q_surface"] * dt
     dE = s.outputs(np.arange(n), ["energy"])["energy"] - E0
@@ -98,8 +116,10 @@ def test_auto_lumps_radiating_small_particles_within_its_accuracy_against_resolv
     heat = np.zeros(n)
     lumped = 0
     for k in range(60):
-        bc = {"T_fluid": 1000.0 + 50.0 * np.sin(0.2 * k) + rng.normal(0.0, 2.0, n),
-              "T_radiation": np.full(n, 900.0 + 100.0 * np.cos(0.1 * k))}
+        bc = {
+            "T_fluid": 1000.0 + 50.0 * np.sin(0.2 * k) + rng.normal(0.0, 2.0, n),
+            "T_radiation": np.full(n, 900.0 + 100.0 * np.cos(0.1 * k)),
+        }
         a = auto.advance(ids, 0.01, bc, outputs=names + ["Q_surface"])
         b = ref.advance(ids, 0.01, bc, outputs=names)
         heat += a.outputs["Q_surface"] * 0.01
@@ -121,6 +141,6 @@ def test_a_lumped_step_whose_time_error_is_too_large_is_handed_to_the_resolved_m
     bc = {"T_fluid": 300.0, "T_radiation": 300.0}
     a = auto.advance([0, 1], 2.0, bc, outputs=["T_mean"])
     b = ref.advance([0, 1], 2.0, bc, outputs=["T_mean"])
-    assert a.report.methods.get("cvode", 0) == 1   # the hot one (2 s: too long for ros2)
-    assert a.report.methods.get("skipped", 0) == 1        # the cold one is in equilibrium
+    assert a.report.methods.get("cvode", 0) == 1  # the hot one (2 s: too long for ros2)
+    assert a.report.methods.get("skipped", 0) == 1  # the cold one is in equilibrium
     assert a.outputs["T_mean"] == pytest.approx(b.outputs["T_mean"], abs=0.1)

@@ -43,27 +43,37 @@ from parscale.server.models.heat import HeatConduction
 from parscale.server.scene import Scene
 from scipy.integrate import solve_ivp
 
-R, RHO = 5e-3, 1000.0                   # m, kg/m^3
-LAMBDA = (0.5, 2e-3, 3e-6)              # lambda(T) = sum c_j T^j, W/(m K)
-CP = (400.0, 0.8, 2e-4)                 # c_p(T), J/(kg K)
-T0, DT, K = 600.0, 300.0, 2.5           # K, K, 1
-H_FLUID = 2000.0                        # W/(m^2 K)
+R, RHO = 5e-3, 1000.0  # m, kg/m^3
+LAMBDA = (0.5, 2e-3, 3e-6)  # lambda(T) = sum c_j T^j, W/(m K)
+CP = (400.0, 0.8, 2e-4)  # c_p(T), J/(kg K)
+T0, DT, K = 600.0, 300.0, 2.5  # K, K, 1
+H_FLUID = 2000.0  # W/(m^2 K)
 #: diffusion time R^2 / alpha(T0), s (8.6 s)
 T_END = R**2 * RHO * np.polyval(CP[::-1], T0) / np.polyval(LAMBDA[::-1], T0)
 LADDER = (10, 20, 40, 80)
 #: the temperature range of the manufactured solution, K (for relative errors)
 RANGE = DT * (1.0 - np.cos(K))
-RTOL = 1e-10                            # solve_ivp; its time error is ~4e-8 K here
+RTOL = 1e-10  # solve_ivp; its time error is ~4e-8 K here
 
 
 def build_scene(nodes: int, kind: str) -> Scene:
-    boundary = ({"kind": "dirichlet", "T_wall": T0} if kind == "dirichlet"
-                else {"kind": "flux", "T_fluid": T0, "h_fluid": H_FLUID})
-    return Scene.from_dict({
-        "grid": {"nodes": nodes},
-        "material": {"density": RHO, "heat_capacity": {"polynomial": list(CP)},
-                     "conductivity": {"polynomial": list(LAMBDA)}},
-        "boundary": boundary, "solver": {"integrator": "cvode"}})
+    boundary = (
+        {"kind": "dirichlet", "T_wall": T0}
+        if kind == "dirichlet"
+        else {"kind": "flux", "T_fluid": T0, "h_fluid": H_FLUID}
+    )
+    return Scene.from_dict(
+        {
+            "grid": {"nodes": nodes},
+            "material": {
+                "density": RHO,
+                "heat_capacity": {"polynomial": list(CP)},
+                "conductivity": {"polynomial": list(LAMBDA)},
+            },
+            "boundary": boundary,
+            "solver": {"integrator": "cvode"},
+        }
+    )
 
 
 _DLAMBDA = np.polynomial.polynomial.polyder(LAMBDA)
@@ -114,8 +124,11 @@ def source(xi, t):
     """The manufactured source S(r = R xi, t), W/m^3 (formula in the module docstring)."""
     T = exact(xi, t)
     laplacian = -DT * w(t) * K**2 * (np.cos(K * xi) + 2.0 * np.sinc(K * xi / np.pi)) / R**2
-    return (RHO * heat_capacity(T) * DT * dw(t) * np.cos(K * xi)
-            - conductivity(T) * laplacian - conductivity_slope(T) * gradient(xi, t)**2)
+    return (
+        RHO * heat_capacity(T) * DT * dw(t) * np.cos(K * xi)
+        - conductivity(T) * laplacian
+        - conductivity_slope(T) * gradient(xi, t) ** 2
+    )
 
 
 def surface_heat_flow(t):
@@ -143,14 +156,17 @@ def shell_quadrature(grid, points=4):
 def residual_by_differences(xi, t, e):
     """``rho c_p(T) T_t - (1/r^2) d/dr(r^2 lambda(T) T_r)`` (W/m^3) by central differences of
     :func:`exact` alone, nested for the conduction term; steps ``e`` in xi, ``e t_end`` in t."""
-    def flux(x):                       # r^2 lambda(T) dT/dr, with dT/dr by differences
-        dTdr = (exact(x + e, t) - exact(x - e, t)) / (2 * e * R)
-        return (R * x)**2 * conductivity(exact(x, t)) * dTdr
 
-    conduction = (flux(xi + e) - flux(xi - e)) / (2 * e * R) / (R * xi)**2
+    def flux(x):  # r^2 lambda(T) dT/dr, with dT/dr by differences
+        dTdr = (exact(x + e, t) - exact(x - e, t)) / (2 * e * R)
+        return (R * x) ** 2 * conductivity(exact(x, t)) * dTdr
+
+    conduction = (flux(xi + e) - flux(xi - e)) / (2 * e * R) / (R * xi) ** 2
     tau = e * T_END
-    return RHO * heat_capacity(exact(xi, t)) * (exact(xi, t + tau)
-                                               - exact(xi, t - tau)) / (2 * tau) - conduction
+    return (
+        RHO * heat_capacity(exact(xi, t)) * (exact(xi, t + tau) - exact(xi, t - tau)) / (2 * tau)
+        - conduction
+    )
 
 
 def test_source_against_finite_differences_of_the_exact_solution():
@@ -161,17 +177,18 @@ def test_source_against_finite_differences_of_the_exact_solution():
     """
     xi = np.linspace(0.05, 1.0, 40)
     t = np.linspace(0.1, 0.95, 7)[:, None] * T_END
-    by_differences = (4.0 * residual_by_differences(xi, t, 1e-3)
-                      - residual_by_differences(xi, t, 2e-3)) / 3.0
+    by_differences = (
+        4.0 * residual_by_differences(xi, t, 1e-3) - residual_by_differences(xi, t, 2e-3)
+    ) / 3.0
     S = source(xi, t)
     scale = np.abs(S).max()
     assert np.abs(by_differences - S).max() <= 1e-7 * scale
     # the lambda'(T) T_r^2 term matters: dropping it would fail the check above
-    assert np.abs(conductivity_slope(exact(xi, t)) * gradient(xi, t)**2).max() > 0.1 * scale
+    assert np.abs(conductivity_slope(exact(xi, t)) * gradient(xi, t) ** 2).max() > 0.1 * scale
     assert source(0.0, t) == pytest.approx(source(1e-6, t), rel=1e-9)
     # integral form: stored energy rho H(T) over the sphere against the heat put in
     x, wx = np.polynomial.legendre.leggauss(40)
-    r, wr = 0.5 * R * (x + 1.0), 0.5 * R * wx * 4.0 * np.pi * (0.5 * R * (x + 1.0))**2
+    r, wr = 0.5 * R * (x + 1.0), 0.5 * R * wx * 4.0 * np.pi * (0.5 * R * (x + 1.0)) ** 2
     tq, wt = 0.5 * T_END * (x + 1.0), 0.5 * T_END * wx
     stored = RHO * (enthalpy(exact(r / R, T_END)) - enthalpy(exact(r / R, 0.0))) @ wr
     supplied = (surface_heat_flow(tq) + source(r[None, :] / R, tq[:, None]) @ wr) @ wt
@@ -190,11 +207,20 @@ def solve(nodes: int, kind: str) -> dict:
     """
     scene = build_scene(nodes, kind)
     model = HeatConduction(scene.grid, scene.material, scene.boundary.kind)
-    m = nodes - 1 if model.dirichlet else nodes        # integrated nodes
+    m = nodes - 1 if model.dirichlet else nodes  # integrated nodes
     radius = np.array([R])
-    bc = ({"T_wall": np.array([T0]), "q_source": np.zeros(1)} if model.dirichlet else
-          {"T_fluid": np.array([T0]), "h_fluid": np.array([H_FLUID]), "Q_contact": np.zeros(1),
-           "Q_imposed": np.zeros(1), "T_radiation": np.array([T0]), "q_source": np.zeros(1)})
+    bc = (
+        {"T_wall": np.array([T0]), "q_source": np.zeros(1)}
+        if model.dirichlet
+        else {
+            "T_fluid": np.array([T0]),
+            "h_fluid": np.array([H_FLUID]),
+            "Q_contact": np.zeros(1),
+            "Q_imposed": np.zeros(1),
+            "T_radiation": np.array([T0]),
+            "q_source": np.zeros(1),
+        }
+    )
     T_start = np.full((1, nodes), T0)
     batch = model.cvode_prepare(T_start, radius, bc)
     r_q, w_q = shell_quadrature(scene.grid)
@@ -206,36 +232,50 @@ def solve(nodes: int, kind: str) -> dict:
         if model.dirichlet:
             bc["T_wall"][0] = exact(1.0, t)
             Y[0, -1] = model.to_cvode(bc["T_wall"])[0]
-        else:     # the batch holds a step's constant surface law: renew it for this t
+        else:  # the batch holds a step's constant surface law: renew it for this t
             bc["T_fluid"][0] = fluid_temperature(t)
             batch.surface = model.surface_terms(radius, bc)
         model.cvode_rhs(Y, batch, out, out_quad)
-        heat = (w_q * source(r_q / R, t)).sum(axis=1)          # W per control volume
-        heat[m:] = 0.0                                          # the held node's own
-        return np.concatenate((out[0, :m] + heat[:m] * batch.inv_capacity[0, :m],
-                               [out_quad[0, 0], heat.sum()]))
+        heat = (w_q * source(r_q / R, t)).sum(axis=1)  # W per control volume
+        heat[m:] = 0.0  # the held node's own
+        return np.concatenate(
+            (out[0, :m] + heat[:m] * batch.inv_capacity[0, :m], [out_quad[0, 0], heat.sum()])
+        )
 
     sparsity = np.zeros((m + 2, m + 2))
     i = np.arange(m)
     sparsity[i, i] = 1.0
     sparsity[i[1:], i[:-1]] = sparsity[i[:-1], i[1:]] = 1.0
-    sparsity[m, m - 1] = 1.0                       # Q_in sees the last integrated node
+    sparsity[m, m - 1] = 1.0  # Q_in sees the last integrated node
     times = T_END * np.array([0.25, 0.5, 0.75, 1.0])
     y0 = np.concatenate((Y[0, :m], [0.0, 0.0]))
-    sol = solve_ivp(f, (0.0, T_END), y0, method="BDF", t_eval=times, rtol=RTOL,
-                    atol=np.concatenate((np.full(m, 1e-12 * y0[0]), [1e-12, 1e-12])),
-                    jac_sparsity=sparsity)
+    sol = solve_ivp(
+        f,
+        (0.0, T_END),
+        y0,
+        method="BDF",
+        t_eval=times,
+        rtol=RTOL,
+        atol=np.concatenate((np.full(m, 1e-12 * y0[0]), [1e-12, 1e-12])),
+        jac_sparsity=sparsity,
+    )
     assert sol.success, sol.message
     error = 0.0
     for j, t in enumerate(times):
         Y[0, :m] = sol.y[:m, j]
-        Y[0, m:] = model.to_cvode(exact(1.0, t))       # the held node (Dirichlet) only
+        Y[0, m:] = model.to_cvode(exact(1.0, t))  # the held node (Dirichlet) only
         T = model.from_cvode(Y, np.full((1, nodes), T0))
         error = max(error, np.abs(T[0] - exact(scene.grid.xi, t)).max())
-    jump = (model.surface_energy_jump(radius, np.array([T0]), T[:, -1])[0]
-            if model.dirichlet else 0.0)
-    return {"error": error, "dE": (model.energy(T, radius) - model.energy(T_start, radius))[0],
-            "E_in": sol.y[m, -1], "E_source": sol.y[m + 1, -1], "jump": jump}
+    jump = (
+        model.surface_energy_jump(radius, np.array([T0]), T[:, -1])[0] if model.dirichlet else 0.0
+    )
+    return {
+        "error": error,
+        "dE": (model.energy(T, radius) - model.energy(T_start, radius))[0],
+        "E_in": sol.y[m, -1],
+        "E_source": sol.y[m + 1, -1],
+        "jump": jump,
+    }
 
 
 @pytest.mark.parametrize("kind", ["flux", "dirichlet"])
@@ -253,7 +293,7 @@ def test_second_order_with_temperature_dependent_properties(kind):
     errors = np.array([solve(m, kind)["error"] for m in LADDER])
     orders = np.log2(errors[:-1] / errors[1:])
     assert (orders >= 1.8).all(), (errors, orders)
-    assert errors[-1] < 3.7e-5 * RANGE, errors       # 0.02 K
+    assert errors[-1] < 3.7e-5 * RANGE, errors  # 0.02 K
 
 
 @pytest.mark.parametrize("kind", ["flux", "dirichlet"])

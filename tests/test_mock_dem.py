@@ -21,10 +21,15 @@ pytestmark = pytest.mark.integration
 
 
 def two_spheres(d, r1=1e-3, r2=0.6e-3, area="overlap"):
-    dem = MockDEM(Box((0.02, 0.02, 0.02)), dt=1e-6, density=2500.0,
-                  contact=ContactLaw(area=area), frozen=True)
-    dem.insert([[0.01, 0.01, 0.01], [0.01 + d, 0.01, 0.01]], [r1, r2],
-               T=[900.0, 300.0], conductivity=[2.0, 0.5])
+    dem = MockDEM(
+        Box((0.02, 0.02, 0.02)), dt=1e-6, density=2500.0, contact=ContactLaw(area=area), frozen=True
+    )
+    dem.insert(
+        [[0.01, 0.01, 0.01], [0.01 + d, 0.01, 0.01]],
+        [r1, r2],
+        T=[900.0, 300.0],
+        conductivity=[2.0, 0.5],
+    )
     return dem
 
 
@@ -36,11 +41,11 @@ def test_contact_law_is_the_liggghts_one():
     assert c.count == 1 and c.overlap[0] == pytest.approx(delta, rel=1e-9)
     # LIGGGHTS-PUBLIC fix_heat_gran_conduction.cpp, contact_area overlap
     area = -np.pi / 4 * (d - r1 - r2) * (d + r1 - r2) * (d - r1 + r2) * (d + r1 + r2) / d**2
-    a2_circle = r1**2 - ((d**2 + r1**2 - r2**2) / (2 * d)) ** 2    # intersection circle
+    a2_circle = r1**2 - ((d**2 + r1**2 - r2**2) / (2 * d)) ** 2  # intersection circle
     assert c.area[0] == pytest.approx(area, rel=1e-12)
     assert c.area[0] == pytest.approx(np.pi * a2_circle, rel=1e-9)
     r_eff = r1 * r2 / (r1 + r2)
-    assert c.area[0] == pytest.approx(2 * np.pi * r_eff * delta, rel=1e-2)   # small overlap
+    assert c.area[0] == pytest.approx(2 * np.pi * r_eff * delta, rel=1e-2)  # small overlap
     q = (300.0 - 900.0) * 4 * 2.0 * 0.5 / 2.5 * np.sqrt(area)
     np.testing.assert_allclose(dem.contact_heat(), [q, -q], rtol=1e-12)
     hertz = two_spheres(d, area="hertz").contacts()
@@ -51,8 +56,14 @@ def test_contact_law_is_the_liggghts_one():
 def test_contact_flows_cancel_and_momentum_is_kept(rng):
     L = 12e-3
     dem = MockDEM(Box((L, L, L)), dt=5e-6, density=2500.0, seed=3)
-    dem.fill(120, [0.8e-3, 1e-3], speed=0.3, velocity=(0.5, 0, 0),
-             T=rng.uniform(300, 900, 120), conductivity=rng.uniform(0.5, 5, 120))
+    dem.fill(
+        120,
+        [0.8e-3, 1e-3],
+        speed=0.3,
+        velocity=(0.5, 0, 0),
+        T=rng.uniform(300, 900, 120),
+        conductivity=rng.uniform(0.5, 5, 120),
+    )
     p0 = (dem.mass[:, None] * dem.v).sum(axis=0)
     worst, contacts = 0.0, 0
     for _ in range(400):
@@ -67,16 +78,26 @@ def test_contact_flows_cancel_and_momentum_is_kept(rng):
 
 
 def test_restitution_and_settled_bed():
-    dem = MockDEM(Box((0.02, 0.02, 0.02)), dt=4e-6, density=2500.0,
-                  contact=ContactLaw(stiffness=2000.0, restitution=0.5))
+    dem = MockDEM(
+        Box((0.02, 0.02, 0.02)),
+        dt=4e-6,
+        density=2500.0,
+        contact=ContactLaw(stiffness=2000.0, restitution=0.5),
+    )
     dem.insert([[0.009, 0.01, 0.01], [0.011, 0.01, 0.01]], 0.9e-3, v=[[0.1, 0, 0], [-0.1, 0, 0]])
     for _ in range(400):
         dem.step()
     e = (dem.v[1, 0] - dem.v[0, 0]) / 0.2
-    assert 0.5 <= e < 0.56          # linear spring-dashpot; the no-tension cut adds a little
-    L = 8.2e-3                           # a bed falls onto the floor and comes to rest
-    bed = MockDEM(Box((L, L, 3 * L), (True, True, False)), dt=1.5e-5, density=2500.0,
-                  contact=ContactLaw(restitution=0.2), gravity=(0, 0, -9.81), seed=1)
+    assert 0.5 <= e < 0.56  # linear spring-dashpot; the no-tension cut adds a little
+    L = 8.2e-3  # a bed falls onto the floor and comes to rest
+    bed = MockDEM(
+        Box((L, L, 3 * L), (True, True, False)),
+        dt=1.5e-5,
+        density=2500.0,
+        contact=ContactLaw(restitution=0.2),
+        gravity=(0, 0, -9.81),
+        seed=1,
+    )
     bed.fill(32, 1e-3, region=((0, 0, 0), (L, L, 0.6 * L)))
     z0 = bed.x[:, 2].mean()
     for _ in range(1500):
@@ -84,14 +105,15 @@ def test_restitution_and_settled_bed():
     assert bed.x[:, 2].min() > 0.95e-3 and bed.x[:, 2].mean() < z0
     kinetic = 0.5 * (bed.mass[:, None] * bed.v**2).sum()
     released = (bed.mass * 9.81 * (z0 - bed.x[:, 2])).sum()
-    assert kinetic < 0.25 * released                            # the dashpots dissipated it
-    assert bed.contacts().count >= 10                           # a bed, not a gas
+    assert kinetic < 0.25 * released  # the dashpots dissipated it
+    assert bed.contacts().count >= 10  # a bed, not a gas
 
 
 def test_insertion_and_removal_keep_ids_global():
     L = 10e-3
-    dem = MockDEM(Box((L, L, L)), dt=1e-5, density=2500.0, keep=((0, 0, 0), (0.9 * L, L, L)),
-                  seed=5)
+    dem = MockDEM(
+        Box((L, L, L)), dt=1e-5, density=2500.0, keep=((0, 0, 0), (0.9 * L, L, L)), seed=5
+    )
     dem.fill(30, 1e-3, region=((0, 0, 0), (0.9 * L, L, L)), velocity=(1.0, 0, 0))
     dem.schedule_insert(dem.time + 10 * dem.dt, 5, 1e-3)
     dem.schedule_remove(dem.time + 20 * dem.dt, ids=[0, 1])
@@ -102,7 +124,7 @@ def test_insertion_and_removal_keep_ids_global():
     inserted = np.concatenate([e.ids for e in events if e.kind == "insert"])
     removed = np.concatenate([e.ids for e in events if e.kind == "remove"])
     assert inserted.size == 5 and not seen & set(inserted.tolist())
-    assert {0, 1} <= set(removed.tolist()) and removed.size > 2      # and some left the region
+    assert {0, 1} <= set(removed.tolist()) and removed.size > 2  # and some left the region
     assert np.array_equal(np.sort(dem.ids), np.setdiff1d(np.arange(35), removed))
     assert (dem.x[:, 0] < 0.9 * L).all()
 
@@ -114,9 +136,16 @@ def moving_box(n=80, L=10.5e-3, drift=0.3, seed=7, **kw):
     """A dense periodic granular gas, radii 0.8/1.0 mm, hot and cold particles."""
     rng = np.random.default_rng(seed)
     dem = MockDEM(Box((L, L, L)), dt=5e-6, density=2500.0, seed=seed, **kw)
-    dem.fill(n, [0.8e-3, 1e-3], velocity=(drift, 0, 0), speed=0.3,
-             T=rng.choice([350.0, 900.0], n), conductivity=1.0, T_fluid=300.0,
-             h_fluid=rng.choice([10.0, 40.0], n))
+    dem.fill(
+        n,
+        [0.8e-3, 1e-3],
+        velocity=(drift, 0, 0),
+        speed=0.3,
+        T=rng.choice([350.0, 900.0], n),
+        conductivity=1.0,
+        T_fluid=300.0,
+        h_fluid=rng.choice([10.0, 40.0], n),
+    )
     return dem
 
 
@@ -125,9 +154,10 @@ def test_energy_balance_closes_with_insertion_and_removal(server):
     L = 10.5e-3
     dem = moving_box(L=L, keep=((0, 0, 0), (0.95 * L, L, L)))
     dt = dem.dt
-    dem.schedule_insert(23.2 * dt, 6, 0.8e-3, T=500.0, conductivity=1.0, T_fluid=300.0,
-                        h_fluid=100.0)            # mid coupling interval
-    dem.schedule_remove(311.6 * dt, count=7)       # mid coupling interval too
+    dem.schedule_insert(
+        23.2 * dt, 6, 0.8e-3, T=500.0, conductivity=1.0, T_fluid=300.0, h_fluid=100.0
+    )  # mid coupling interval
+    dem.schedule_remove(311.6 * dt, count=7)  # mid coupling interval too
     with Client(server.address) as c:
         coupling = Coupling(dem, [c], couple_every=7)
         history = coupling.run(600)
@@ -136,7 +166,7 @@ def test_energy_balance_closes_with_insertion_and_removal(server):
         assert c.stats()["particles"] == dem.n
     h = history.arrays()
     removed = np.concatenate([r["ids"] for r in coupling.removed])
-    assert dem.next_id > 80 and removed.size > 7       # inserted; removed on time and by region
+    assert dem.next_id > 80 and removed.size > 7  # inserted; removed on time and by region
     # the stored energy asked from the server now, independently of the records
     stored = final["energy"].sum()
     assert stored == pytest.approx(h["energy"][-1], rel=1e-14)
@@ -149,9 +179,11 @@ def test_energy_balance_closes_with_insertion_and_removal(server):
     assert abs(h["heat_contact"][-1]) <= 1e-12 * h["heat_contact_abs"][-1]
     assert h["heat_contact_abs"][-1] > 0.05 * abs(h["heat_convective"][-1])
     b = history.balance()
-    print(f"closure {b['relative']:.1e} of dE = {dE:.4e} J; contact sum "
-          f"{b['contact_relative']:.1e} of the contact flows "
-          f"({h['heat_contact_abs'][-1] / abs(h['heat_convective'][-1]):.2f} of convection)")
+    print(
+        f"closure {b['relative']:.1e} of dE = {dE:.4e} J; contact sum "
+        f"{b['contact_relative']:.1e} of the contact flows "
+        f"({h['heat_contact_abs'][-1] / abs(h['heat_convective'][-1]):.2f} of convection)"
+    )
     assert b["relative"] <= 1e-9 and b["contact_relative"] <= 1e-12
     # the balance closes at every coupling step, not only at the end
     change = h["energy"] - h["energy_added"] + h["energy_removed"]
@@ -170,7 +202,7 @@ class RecordingClient(Client):
         self.log.append((self.rank, float(t), float(dt), np.array(ids)))
         return super().step(t, dt, ids, **kw)
 
-    def step_start(self, t, dt, ids, **kw):          # what the coupling driver calls
+    def step_start(self, t, dt, ids, **kw):  # what the coupling driver calls
         self.log.append((self.rank, float(t), float(dt), np.array(ids)))
         return super().step_start(t, dt, ids, **kw)
 
@@ -182,11 +214,10 @@ def test_migrating_particles_are_never_lost_or_stepped_twice(server):
     dem.schedule_insert(101.3 * dt, 6, 0.8e-3, T=500.0, T_fluid=300.0, h_fluid=100.0)
     dem.schedule_remove(402.7 * dt, count=9)
     log = []
-    clients = [RecordingClient(server.address, log=log, rank=r, name=f"rank{r}")
-               for r in range(3)]
+    clients = [RecordingClient(server.address, log=log, rank=r, name=f"rank{r}") for r in range(3)]
     try:
         coupling = Coupling(dem, clients, couple_every=10)
-        coupling.run(1203)                                   # the last coupling is shorter
+        coupling.run(1203)  # the last coupling is shorter
         got = clients[0].get(dem.ids, ["time"])["time"]
         held = clients[1].stats()["particles"]
     finally:
@@ -194,7 +225,7 @@ def test_migrating_particles_are_never_lost_or_stepped_twice(server):
             c.close()
     t_end = dem.time
     t_insert = dem.array("t_insert")
-    assert np.unique(t_insert).size == 2                   # initial and one insertion time
+    assert np.unique(t_insert).size == 2  # initial and one insertion time
     # the server's own clock of every particle, and the time each was integrated over
     np.testing.assert_allclose(got, t_end, rtol=1e-12)
     np.testing.assert_allclose(dem.array("stepped"), t_end - t_insert, rtol=1e-10)
@@ -247,7 +278,7 @@ def reference_conductances(x, R, L, lam):
     d -= L * np.round(d / L)
     dist = np.sqrt((d**2).sum(-1))
     np.fill_diagonal(dist, np.inf)
-    a2 = np.where(dist < 2 * R, R**2 - (dist / 2) ** 2, 0.0)         # equal spheres
+    a2 = np.where(dist < 2 * R, R**2 - (dist / 2) ** 2, 0.0)  # equal spheres
     return 4 * lam * lam / (2 * lam) * np.sqrt(np.pi * a2)
 
 
@@ -277,7 +308,7 @@ def test_small_biot_limit_matches_an_independent_lumped_model(tmp_path):
             coupling = Coupling(dem, [client], couple_every=8)
             coupling.start()
             T_server, times = [], []
-            for _ in range(150):                                  # 3 s, coupling dt 0.02 s
+            for _ in range(150):  # 3 s, coupling dt 0.02 s
                 for _ in range(coupling.couple_every):
                     coupling.step()
                 T_server.append(dem.array("T_mean").copy())
@@ -286,7 +317,7 @@ def test_small_biot_limit_matches_an_independent_lumped_model(tmp_path):
         srv.stop()
     C = rho * c * 4 / 3 * np.pi * R**3
     hA = h * 4 * np.pi * R**2
-    bi = (hA + G.sum(axis=1)) * R / (lam * 4 * np.pi * R**2)      # surface conductance Biot
+    bi = (hA + G.sum(axis=1)) * R / (lam * 4 * np.pi * R**2)  # surface conductance Biot
     assert 5e-4 < bi.min() and bi.max() < 2e-3 and (G > 0).sum() == 6 * n
 
     def lumped(corrected):
@@ -296,7 +327,7 @@ def test_small_biot_limit_matches_an_independent_lumped_model(tmp_path):
         hA_eff = hA / (1 + beta * hA)
         T, T_s, out = T0.copy(), T0.copy(), []
         for _ in times:
-            q = G @ T_s - G.sum(axis=1) * T_s                     # held over the step
+            q = G @ T_s - G.sum(axis=1) * T_s  # held over the step
             T_inf = T_f - beta * q + q / hA_eff
             T = T_inf + (T - T_inf) * np.exp(-hA_eff * 0.02 / C)
             T_s = (T + beta * hA * T_f + beta * q) / (1 + beta * hA)
@@ -309,12 +340,14 @@ def test_small_biot_limit_matches_an_independent_lumped_model(tmp_path):
     err_corrected = np.abs(T_server - lumped(True)).max()
     no_contacts = np.abs(lumped(False) - _without_contacts(T0, T_f, hA, C, times)).max()
     tol = 0.2 * bi.max() * dT
-    print(f"Bi {bi.min():.2e}..{bi.max():.2e}, dT {dT:.0f} K: lumped error {err:.4f} K "
-          f"= {err / (bi.max() * dT):.3f} Bi dT (tolerance {tol:.4f} K), Bi/5-corrected "
-          f"{err_corrected:.2e} K, contacts change T by {no_contacts:.1f} K")
+    print(
+        f"Bi {bi.min():.2e}..{bi.max():.2e}, dT {dT:.0f} K: lumped error {err:.4f} K "
+        f"= {err / (bi.max() * dT):.3f} Bi dT (tolerance {tol:.4f} K), Bi/5-corrected "
+        f"{err_corrected:.2e} K, contacts change T by {no_contacts:.1f} K"
+    )
     assert err <= tol, (err, tol, err / (bi.max() * dT))
-    assert err_corrected <= bi.max() ** 2 * dT, (err_corrected, err)    # O(Bi^2) left
-    assert no_contacts > 100 * tol                # the contact network matters
+    assert err_corrected <= bi.max() ** 2 * dT, (err_corrected, err)  # O(Bi^2) left
+    assert no_contacts > 100 * tol  # the contact network matters
 
 
 def _without_contacts(T0, T_f, hA, C, times):
@@ -329,14 +362,34 @@ def test_cli_writes_results_and_reports_the_balance(server, tmp_path, capsys):
     parser = argparse.ArgumentParser(prog="parscale")
     add_parser(parser.add_subparsers(dest="command"))
     out = tmp_path / "out"
-    args = parser.parse_args(["mock-dem", "--server", server.address, "--particles", "60",
-                              "--steps", "300", "--couple-every", "10", "--ranks", "2",
-                              "--insert", "5@1e-4", "--remove", "5@5e-4", "--out", str(out),
-                              "--quiet", "--fraction", "0.15"])
+    args = parser.parse_args(
+        [
+            "mock-dem",
+            "--server",
+            server.address,
+            "--particles",
+            "60",
+            "--steps",
+            "300",
+            "--couple-every",
+            "10",
+            "--ranks",
+            "2",
+            "--insert",
+            "5@1e-4",
+            "--remove",
+            "5@5e-4",
+            "--out",
+            str(out),
+            "--quiet",
+            "--fraction",
+            "0.15",
+        ]
+    )
     assert run(args) == 0
     text = capsys.readouterr().out
     assert "energy balance" in text and "relative" in text
-    assert "arrays through shared memory: 0 of 2 rank(s)" in text   # 60 particles: frames
+    assert "arrays through shared memory: 0 of 2 rank(s)" in text  # 60 particles: frames
     data = np.load(out / "mock_dem.npz")
     assert data["time"].size == 31 and (out / "mock_dem.png").stat().st_size > 1000
     change = data["energy"] - data["energy_added"] + data["energy_removed"]

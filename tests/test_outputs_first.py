@@ -33,7 +33,7 @@ def test_the_bound_never_accepts_a_step_that_fails_and_accepts_physical_data():
     accepted = refused = refused_valid = 0
     for prop in props:
         m = prop.state.shape[0]
-        g_surface = float(prop.gain_max[0])           # K per W of u_s on the surface node
+        g_surface = float(prop.gain_max[0])  # K per W of u_s on the surface node
         for _ in range(150):
             T_low = 10.0 ** rng.uniform(-3, 3)
             T = rng.uniform(T_low, T_low * rng.uniform(1, 20), (m, N_CHECK))
@@ -44,17 +44,18 @@ def test_the_bound_never_accepts_a_step_that_fails_and_accepts_physical_data():
             x = np.vstack([T, u_s, q])
             new = prop.full @ x
             valid = bool((new[:m] > 0).all() and np.isfinite(new).all())
-            claim = prop.proves_valid(float(T.min()), float(T.max()),
-                                      x[m:].min(axis=1), x[m:].max(axis=1))
+            claim = prop.proves_valid(
+                float(T.min()), float(T.max()), x[m:].min(axis=1), x[m:].max(axis=1)
+            )
             if claim:
                 assert valid, "the bound accepted a step in which a particle fails"
                 accepted += 1
             else:
                 refused += 1
                 refused_valid += valid
-    assert accepted > 50 and refused > 50           # both sides of the edge were sampled
-    assert refused_valid < refused                  # and some refused ones do fail
-    for prop in props:                              # physical data: cooling and heating
+    assert accepted > 50 and refused > 50  # both sides of the edge were sampled
+    assert refused_valid < refused  # and some refused ones do fail
+    for prop in props:  # physical data: cooling and heating
         u = lambda T_f, Q: np.array([100.0 * T_f + Q, 0.0])  # noqa: E731 (any h A > 0)
         assert prop.proves_valid(300.0, 800.0, u(300.0, -1.0), u(900.0, 1.0))
         assert prop.proves_valid(300.0, 300.0, u(300.0, 0.0), u(300.0, 0.0))
@@ -63,12 +64,14 @@ def test_the_bound_never_accepts_a_step_that_fails_and_accepts_physical_data():
 @pytest.mark.parametrize("T_high, u", [(1e306, 0.0), (500.0, 1e307), (500.0, -1e307)])
 def test_the_bound_refuses_sizes_that_may_overflow(T_high, u):
     prop = propagators([5e-3], [100.0], 1e-3)[0]
-    assert not prop.proves_valid(300.0, T_high, np.array([min(u, 0.0), 0.0]),
-                                 np.array([max(u, 0.0), 0.0]))
+    assert not prop.proves_valid(
+        300.0, T_high, np.array([min(u, 0.0), 0.0]), np.array([max(u, 0.0), 0.0])
+    )
 
 
-def run(defer, data, kind="flux", outputs=("T_surface", "T_centre", "T_mean", "Q_surface"),
-        reads=True):
+def run(
+    defer, data, kind="flux", outputs=("T_surface", "T_centre", "T_mean", "Q_surface"), reads=True
+):
     """Steps of two interleaved radius classes over two chunks; profiles read in between
     (every second step, if ``reads``) and at the end."""
     n = CHUNK + 9
@@ -79,7 +82,7 @@ def run(defer, data, kind="flux", outputs=("T_surface", "T_centre", "T_mean", "Q
     for k, d in enumerate(data):
         res = system.advance(ids, 1e-3, d, outputs=list(outputs), defer=defer)
         replies.append(res)
-        if reads and k % 2:                       # a read right after a (deferred) step
+        if reads and k % 2:  # a read right after a (deferred) step
             held.append(system.outputs(ids, ["T_profile", "energy", "time"]))
     held.append(system.outputs(ids, ["T_profile", "energy", "time"]))
     return system, replies, held
@@ -89,9 +92,16 @@ def run(defer, data, kind="flux", outputs=("T_surface", "T_centre", "T_mean", "Q
 def test_deferred_steps_do_not_depend_on_reads_and_agree_with_undeferred_ones(kind):
     rng = np.random.default_rng(4)
     n = CHUNK + 9
-    data = [{"T_fluid": rng.uniform(300.0, 900.0, n), "h_fluid": np.full(n, 80.0),
-             "Q_contact": rng.uniform(-0.1, 0.1, n)} if kind == "flux"
-            else {"T_wall": rng.uniform(300.0, 900.0, n)} for _ in range(5)]
+    data = [
+        {
+            "T_fluid": rng.uniform(300.0, 900.0, n),
+            "h_fluid": np.full(n, 80.0),
+            "Q_contact": rng.uniform(-0.1, 0.1, n),
+        }
+        if kind == "flux"
+        else {"T_wall": rng.uniform(300.0, 900.0, n)}
+        for _ in range(5)
+    ]
     now, deferred = run(False, data, kind), run(True, data, kind)
     unread = run(True, data, kind, reads=False)
     assert not any(r.deferred or r.report.counters.get("outputs_first") for r in now[1])
@@ -103,19 +113,26 @@ def test_deferred_steps_do_not_depend_on_reads_and_agree_with_undeferred_ones(ki
         assert a.ok.all() and b.ok.all()
         for name in a.outputs:
             np.testing.assert_array_equal(b.outputs[name], c.outputs[name], err_msg=name)
-            np.testing.assert_allclose(b.outputs[name], a.outputs[name], rtol=1e-13,
-                                       atol=1e-9 if name == "Q_surface" else 0.0, err_msg=name)
+            np.testing.assert_allclose(
+                b.outputs[name],
+                a.outputs[name],
+                rtol=1e-13,
+                atol=1e-9 if name == "Q_surface" else 0.0,
+                err_msg=name,
+            )
     for name in deferred[2][-1]:
         np.testing.assert_array_equal(deferred[2][-1][name], unread[2][-1][name])
     for a, b in zip(now[2], deferred[2], strict=True):
         for name in a:
             np.testing.assert_allclose(b[name], a[name], rtol=1e-13, err_msg=name)
-    profile = deferred[2][-1]["T_profile"]         # the state holds the reported nodes
+    profile = deferred[2][-1]["T_profile"]  # the state holds the reported nodes
     np.testing.assert_array_equal(profile[:, -1], deferred[1][-1].outputs["T_surface"])
     np.testing.assert_array_equal(profile[:, 0], deferred[1][-1].outputs["T_centre"])
-    np.testing.assert_allclose(profile @ deferred[0].scene.grid.volume /
-                               deferred[0].scene.grid.total_volume,
-                               deferred[1][-1].outputs["T_mean"], rtol=1e-13)
+    np.testing.assert_allclose(
+        profile @ deferred[0].scene.grid.volume / deferred[0].scene.grid.total_volume,
+        deferred[1][-1].outputs["T_mean"],
+        rtol=1e-13,
+    )
 
 
 def test_what_cannot_wait_is_not_deferred():
@@ -125,9 +142,8 @@ def test_what_cannot_wait_is_not_deferred():
     ids = np.arange(50)
     res = system.advance(ids, 1e-3, outputs=["T_mean", "T_profile"], defer=True)
     assert not res.deferred and not res.report.counters.get("outputs_first")
-    np.testing.assert_array_equal(res.outputs["T_profile"],
-                                  system.store.T[system.store.rows(ids)])
-    q = np.where(ids == 7, -1e9, 0.0)                   # drives particle 7 below 0 K
+    np.testing.assert_array_equal(res.outputs["T_profile"], system.store.T[system.store.rows(ids)])
+    q = np.where(ids == 7, -1e9, 0.0)  # drives particle 7 below 0 K
     res = system.advance(ids, 1e-3, {"Q_contact": q}, t=1e-3, defer=True)
     assert not res.deferred and not res.report.counters.get("outputs_first")
     np.testing.assert_array_equal(res.failed_ids, [7])
@@ -156,8 +172,7 @@ def test_every_method_of_the_system_finishes_a_deferred_step_first():
         assert not system._pending, name
         rows = system.store.rows(np.array([0, 1, 2, 4]))
         if name != "advance":
-            np.testing.assert_array_equal(system.store.T[rows], want[[0, 1, 2, 4]],
-                                          err_msg=name)
+            np.testing.assert_array_equal(system.store.T[rows], want[[0, 1, 2, 4]], err_msg=name)
 
 
 def stepped(mode, kind, n, radii, order, steps=4, q_scale=0.0):
@@ -172,27 +187,40 @@ def stepped(mode, kind, n, radii, order, steps=4, q_scale=0.0):
     results = []
     for k in range(steps):
         ids = order(n, k)
-        d = {"T_wall": rng.uniform(300, 900, n)} if kind == "dirichlet" else {
-            "T_fluid": rng.uniform(300, 900, n),
-            "h_fluid": np.where(np.arange(n) % 4 < 2, 50.0, 80.0),    # 6 classes
-            "Q_contact": np.where(small, q_scale, 0.0)}
+        d = (
+            {"T_wall": rng.uniform(300, 900, n)}
+            if kind == "dirichlet"
+            else {
+                "T_fluid": rng.uniform(300, 900, n),
+                "h_fluid": np.where(np.arange(n) % 4 < 2, 50.0, 80.0),  # 6 classes
+                "Q_contact": np.where(small, q_scale, 0.0),
+            }
+        )
         if mode == "checked":
             exact.OUTPUTS_FIRST_CLASSES = 0
         try:
-            res = system.advance(ids, 1e-3, {key: v[ids] for key, v in d.items()},
-                                 defer=mode != "now")
+            res = system.advance(
+                ids, 1e-3, {key: v[ids] for key, v in d.items()}, defer=mode != "now"
+            )
         finally:
             exact.OUTPUTS_FIRST_CLASSES = limit
         back = np.argsort(ids)
-        results.append((res.report.counters.get("outputs_first"), np.sort(res.failed_ids),
-                        {key: v[back] for key, v in res.outputs.items()}))
+        results.append(
+            (
+                res.report.counters.get("outputs_first"),
+                np.sort(res.failed_ids),
+                {key: v[back] for key, v in res.outputs.items()},
+            )
+        )
         if mode == "defer" and k == steps - 1:
             system.finish_step()
     return results, system.outputs(np.arange(n), ["T_profile", "time"])
 
 
-ORDERS = {"ids": lambda n, k: np.arange(n),
-          "shuffled": lambda n, k: np.random.default_rng(k).permutation(n)}
+ORDERS = {
+    "ids": lambda n, k: np.arange(n),
+    "shuffled": lambda n, k: np.random.default_rng(k).permutation(n),
+}
 
 
 @pytest.mark.parametrize("kind", ["flux", "dirichlet"])
@@ -202,33 +230,42 @@ def test_several_classes_in_any_order_agree_with_the_checked_product(kind, order
     in store order or shuffled: deferred and checked agree to round-off; the checked
     step is the undeferred one."""
     n, radii = CHUNK + 50, [1e-3, 2e-3, 5e-3]
-    runs = {mode: stepped(mode, kind, n, radii, ORDERS[order]) for mode in
-            ("defer", "now", "checked")}
+    runs = {
+        mode: stepped(mode, kind, n, radii, ORDERS[order]) for mode in ("defer", "now", "checked")
+    }
     firsts = [first for first, *_ in runs["defer"][0]]
-    assert not firsts[0] and all(firsts[1:])      # gathered first, then blocks
+    assert not firsts[0] and all(firsts[1:])  # gathered first, then blocks
     assert not any(first for mode in ("now", "checked") for first, *_ in runs[mode][0])
     for step in range(4):
         for name, value in runs["now"][0][step][2].items():
             np.testing.assert_array_equal(runs["checked"][0][step][2][name], value)
-            np.testing.assert_allclose(runs["defer"][0][step][2][name], value, rtol=1e-12,
-                                       atol=1e-9 if name == "Q_surface" else 0.0)
+            np.testing.assert_allclose(
+                runs["defer"][0][step][2][name],
+                value,
+                rtol=1e-12,
+                atol=1e-9 if name == "Q_surface" else 0.0,
+            )
     np.testing.assert_array_equal(runs["checked"][1]["T_profile"], runs["now"][1]["T_profile"])
-    np.testing.assert_allclose(runs["defer"][1]["T_profile"], runs["now"][1]["T_profile"],
-                               rtol=1e-12)
+    np.testing.assert_allclose(
+        runs["defer"][1]["T_profile"], runs["now"][1]["T_profile"], rtol=1e-12
+    )
 
 
 def test_a_class_driven_below_zero_is_caught_whatever_the_other_classes():
     """The small particles' contact flow takes them below 0 K, the large ones' not: the bound
     of the small class refuses, the step is checked, they fail alone, as in the checked path."""
     prop = propagators([1e-3], [80.0], 1e-3)[0]
-    q = -2.0 * 900.0 / prop.gain_max[0]                  # twice what empties its surface
-    runs = {mode: stepped(mode, "flux", 300, [1e-3, 5e-3], ORDERS["ids"], q_scale=q)
-            for mode in ("defer", "checked")}
-    for (first, failed, out), (_, want_failed, want) in zip(*(runs[m][0] for m in runs),
-                                                            strict=True):
+    q = -2.0 * 900.0 / prop.gain_max[0]  # twice what empties its surface
+    runs = {
+        mode: stepped(mode, "flux", 300, [1e-3, 5e-3], ORDERS["ids"], q_scale=q)
+        for mode in ("defer", "checked")
+    }
+    for (first, failed, out), (_, want_failed, want) in zip(
+        *(runs[m][0] for m in runs), strict=True
+    ):
         assert not first
         np.testing.assert_array_equal(failed, want_failed)
-        assert failed.size == 150                          # the small ones, every step
+        assert failed.size == 150  # the small ones, every step
         for name, value in want.items():
             np.testing.assert_allclose(out[name], value, rtol=1e-12, atol=1e-9)
     assert (runs["defer"][1]["T_profile"] > 0.0).all()
@@ -242,20 +279,21 @@ def test_subnormal_temperatures_are_not_proven_valid():
     res = system.advance(np.arange(3), 1.0, defer=True)
     assert not res.report.counters.get("outputs_first") and not res.deferred
     np.testing.assert_array_equal(res.failed_ids, [0, 1, 2])
-    np.testing.assert_array_equal(system.outputs(np.arange(3), ["T_profile"])["T_profile"],
-                                  5e-324)
+    np.testing.assert_array_equal(system.outputs(np.arange(3), ["T_profile"])["T_profile"], 5e-324)
 
 
 def test_a_failure_while_finishing_after_the_reply_is_logged_and_serving_goes_on(caplog):
     from parscale.server.handler import RequestHandler
+
     system = make_system(12, 5, T0=500.0, integrator="exact")
     handler = RequestHandler(system)
     assert system.advance(np.arange(5), 1e-3, defer=True).deferred
 
     def broken():
         raise RuntimeError("simulated")
+
     system._pending[0] = broken
-    handler.after_reply()                                 # does not raise
+    handler.after_reply()  # does not raise
     assert handler.errors == {"INTERNAL": 1} and not system._pending
     assert "finishing a step after its reply" in caplog.text
 
@@ -280,6 +318,10 @@ def test_stores_too_large_to_swap_still_defer(monkeypatch):
         runs[defer] = replies, system.outputs(np.arange(n), ["T_profile"])["T_profile"]
     for a, b in zip(runs[False][0], runs[True][0], strict=True):
         for name in a.outputs:
-            np.testing.assert_allclose(b.outputs[name], a.outputs[name], rtol=1e-13,
-                                       atol=1e-9 if name == "Q_surface" else 0.0)
+            np.testing.assert_allclose(
+                b.outputs[name],
+                a.outputs[name],
+                rtol=1e-13,
+                atol=1e-9 if name == "Q_surface" else 0.0,
+            )
     np.testing.assert_allclose(runs[True][1], runs[False][1], rtol=1e-13)

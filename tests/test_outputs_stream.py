@@ -60,7 +60,7 @@ def test_hdf5_layout_units_and_values_equal_the_npz_run(tmp_path):
         for k in ("T_mean", "T_surface", "T_centre", "Q_surface"):
             assert f[k].shape == (n_t, 7) and f[k].chunks[0] == 1
             assert f[k].compression == "gzip" and f[k].shuffle
-            np.testing.assert_array_equal(f[k][:], npz[k])       # the same numbers, bit for bit
+            np.testing.assert_array_equal(f[k][:], npz[k])  # the same numbers, bit for bit
         assert f["Q_surface"].attrs["unit"] == "W" and f["T_mean"].attrs["unit"] == "K"
         assert f["profiles/ids"][:].tolist() == [1, 4, 6]
         np.testing.assert_array_equal(f["profiles/times"][:], npz["times"][::10])
@@ -74,8 +74,17 @@ def test_hdf5_layout_units_and_values_equal_the_npz_run(tmp_path):
 
 def test_reactive_case_streams_concentrations_and_species(tmp_path):
     case = Case.from_file(example_path("wen_reaction"))
-    case = Case(case.scene, case.ids, case.radius, case.T_initial, 1.0, case.dt,
-                np.array([0, 50, 100]), case.boundary, case.output)
+    case = Case(
+        case.scene,
+        case.ids,
+        case.radius,
+        case.T_initial,
+        1.0,
+        case.dt,
+        np.array([0, 50, 100]),
+        case.boundary,
+        case.output,
+    )
     npz = run_case(case, tmp_path / "npz", fmt="npz")
     run_case(case, tmp_path / "h5", fmt="hdf5")
     with h5py.File(tmp_path / "h5" / "results.h5", "r") as f:
@@ -87,9 +96,12 @@ def test_reactive_case_streams_concentrations_and_species(tmp_path):
 
 
 def test_output_table_is_validated_naming_the_key(tmp_path):
-    for output, key in (('format = "csv"', "output.format"), ("profiles = [99]", "output.profiles"),
-                        ("profile_every = 0", "output.profile_every"),
-                        ("profils = [1]", "output.profils")):
+    for output, key in (
+        ('format = "csv"', "output.format"),
+        ("profiles = [99]", "output.profiles"),
+        ("profile_every = 0", "output.profile_every"),
+        ("profils = [1]", "output.profils"),
+    ):
         with pytest.raises(ParscaleError) as err:
             Case.from_file(write_case(tmp_path, output=output))
         assert err.value.field == key, (output, err.value)
@@ -120,12 +132,16 @@ def test_peak_memory_of_a_streamed_run_does_not_grow_with_the_outputs(tmp_path):
     n, peaks = 5_000, {}
     for k in (500, 1500):
         output = f'format = "hdf5"\nprofiles = [{", ".join(map(str, range(0, n, 50)))}]'
-        path = write_case(tmp_path, count=n, nodes=20, end=k * 1e-2, output=output,
-                          name=f"c{k}.toml")
-        proc = subprocess.run([sys.executable, "-c", textwrap.dedent(PEAK), str(path),
-                               str(tmp_path / f"o{k}")], capture_output=True, text=True,
-                              check=True)
-        peaks[k] = json.loads(proc.stdout.splitlines()[-1]) / 1024      # MiB
+        path = write_case(
+            tmp_path, count=n, nodes=20, end=k * 1e-2, output=output, name=f"c{k}.toml"
+        )
+        proc = subprocess.run(
+            [sys.executable, "-c", textwrap.dedent(PEAK), str(path), str(tmp_path / f"o{k}")],
+            capture_output=True,
+            text=True,
+            check=True,
+        )
+        peaks[k] = json.loads(proc.stdout.splitlines()[-1]) / 1024  # MiB
         with h5py.File(tmp_path / f"o{k}" / "results.h5", "r") as f:
             assert f["T_mean"].shape == (k + 1, n) and f["profiles/T"].shape == (k + 1, 100, 20)
     grown = peaks[1500] - peaks[500]

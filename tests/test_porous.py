@@ -22,39 +22,73 @@ WEN = {
         "A": {"phase": "gas", "diffusivity": 2e-4, "c_fluid": 2.12e-3, "k_mass": 10.0},
         "S": {"phase": "solid", "initial": 14.1},
     },
-    "reactions": [{"stoichiometry": {"A": -0.5, "S": -1.0}, "orders": {"A": 1.0, "S": 0.0},
-                   "A": 2000.0, "c_minimum": 1e-3}],
+    "reactions": [
+        {
+            "stoichiometry": {"A": -0.5, "S": -1.0},
+            "orders": {"A": 1.0, "S": 0.0},
+            "A": 2000.0,
+            "c_minimum": 1e-3,
+        }
+    ],
     "solver": {"integrator": "rosenbrock", "rtol": 1e-5, "atol_concentration": 1e-8},
 }
 #: Wen's pseudo-steady conversion at t = 0.5, 1, ..., 4.5 s (reference file).
 WEN_TIMES = np.arange(1, 10) * 0.5
-WEN_X = np.array([0.12825, 0.25647, 0.38469, 0.51291, 0.64111, 0.76933, 0.89482, 0.96980,
-                  0.99762])
+WEN_X = np.array([0.12825, 0.25647, 0.38469, 0.51291, 0.64111, 0.76933, 0.89482, 0.96980, 0.99762])
 
 #: Non-isothermal scene with two gas species, a solid and two reactions (one reversible,
 #: one with a grain model): exercises every term of the model at once.
 RICH = {
     "grid": {"nodes": 10},
-    "material": {"density": 1200.0, "heat_capacity": 1000.0, "conductivity": 0.8,
-                 "emissivity": 0.6},
+    "material": {
+        "density": 1200.0,
+        "heat_capacity": 1000.0,
+        "conductivity": 0.8,
+        "emissivity": 0.6,
+    },
     "boundary": {"T_fluid": 800.0, "h_fluid": 80.0, "T_radiation": 900.0},
     "pores": {"porosity": 0.4, "tortuosity": 2.0, "pore_radius": 5e-8},
     "species": {
-        "O2": {"phase": "gas", "diffusivity": 2e-5, "molar_mass": 32.0, "c_fluid": 0.01,
-               "k_mass": 0.2, "initial": 0.01},
-        "CO2": {"phase": "gas", "diffusivity": 1.6e-5, "molar_mass": 44.0, "c_fluid": 0.002,
-                "k_mass": 0.15, "initial": 0.002},
+        "O2": {
+            "phase": "gas",
+            "diffusivity": 2e-5,
+            "molar_mass": 32.0,
+            "c_fluid": 0.01,
+            "k_mass": 0.2,
+            "initial": 0.01,
+        },
+        "CO2": {
+            "phase": "gas",
+            "diffusivity": 1.6e-5,
+            "molar_mass": 44.0,
+            "c_fluid": 0.002,
+            "k_mass": 0.15,
+            "initial": 0.002,
+        },
         "C": {"phase": "solid", "initial": 20.0},
     },
     "reactions": [
-        {"name": "burn", "stoichiometry": {"O2": -1.0, "C": -1.0, "CO2": 1.0},
-         "orders": {"O2": 1.0}, "A": 3e4, "E": 8e7, "enthalpy": -3.9e8,
-         "grain_model": "randomPore", "psi0": 2.0},
-        {"name": "swap", "stoichiometry": {"O2": -0.5, "CO2": 0.5}, "A": 50.0, "beta": 0.5,
-         "reversible": True, "reverse_A": 20.0, "enthalpy": 1e7},
+        {
+            "name": "burn",
+            "stoichiometry": {"O2": -1.0, "C": -1.0, "CO2": 1.0},
+            "orders": {"O2": 1.0},
+            "A": 3e4,
+            "E": 8e7,
+            "enthalpy": -3.9e8,
+            "grain_model": "randomPore",
+            "psi0": 2.0,
+        },
+        {
+            "name": "swap",
+            "stoichiometry": {"O2": -0.5, "CO2": 0.5},
+            "A": 50.0,
+            "beta": 0.5,
+            "reversible": True,
+            "reverse_A": 20.0,
+            "enthalpy": 1e7,
+        },
     ],
-    "solver": {"integrator": "rosenbrock", "rtol": 1e-6, "atol": 1e-5,
-               "atol_concentration": 1e-9},
+    "solver": {"integrator": "rosenbrock", "rtol": 1e-6, "atol": 1e-5, "atol_concentration": 1e-9},
 }
 
 
@@ -77,18 +111,25 @@ def run_wen(nodes, integrator):
 
 
 # -- scene validation ----------------------------------------------------------------
-@pytest.mark.parametrize("edit, key", [
-    (lambda d: d["species"]["A"].update(diffusivty=1.0), "species.A.diffusivty"),
-    (lambda d: d["reactions"][0]["stoichiometry"].update(B=1.0),
-     "reactions[0].stoichiometry.B"),
-    (lambda d: d["reactions"][0].update(grain_model="volumetric", grain_solid="A"),
-     "reactions[0].grain_solid"),
-    (lambda d: d["species"]["S"].update(k_mass=1.0), "species.S.k_mass"),
-    (lambda d: d["solver"].update(integrator="exact"), "solver.integrator"),
-    (lambda d: d.update(boundary={"T_fluid": 300.0}), "boundary"),
-    (lambda d: d["pores"].update(porosity=1.5), "pores.porosity"),
-    (lambda d: d["pores"].update(pore_radius=1e-8), "species.A.molar_mass"),
-])
+@pytest.mark.parametrize(
+    "edit, key",
+    [
+        (lambda d: d["species"]["A"].update(diffusivty=1.0), "species.A.diffusivty"),
+        (
+            lambda d: d["reactions"][0]["stoichiometry"].update(B=1.0),
+            "reactions[0].stoichiometry.B",
+        ),
+        (
+            lambda d: d["reactions"][0].update(grain_model="volumetric", grain_solid="A"),
+            "reactions[0].grain_solid",
+        ),
+        (lambda d: d["species"]["S"].update(k_mass=1.0), "species.S.k_mass"),
+        (lambda d: d["solver"].update(integrator="exact"), "solver.integrator"),
+        (lambda d: d.update(boundary={"T_fluid": 300.0}), "boundary"),
+        (lambda d: d["pores"].update(porosity=1.5), "pores.porosity"),
+        (lambda d: d["pores"].update(pore_radius=1e-8), "species.A.molar_mass"),
+    ],
+)
 def test_bad_reactive_scenes_name_the_key(edit, key):
     data = copy.deepcopy(WEN)
     edit(data)
@@ -103,19 +144,21 @@ def test_scene_without_material_is_isothermal_and_orders_species_gas_first():
     assert sc.chemistry.names == ("A", "S")
     s = ParticleSystem(sc)
     assert "energy" not in s.output_names and "conversion" in s.output_names
-    assert s.integrator.name == "rosenbrock"            # what auto means with species
+    assert s.integrator.name == "rosenbrock"  # what auto means with species
 
 
 # -- kinetics and the Jacobian the Rosenbrock method relies on ----------------------------
-@pytest.mark.parametrize("grain", ["none", "volumetric", "grainClassical", "randomPore",
-                                   "powerLaw"])
+@pytest.mark.parametrize(
+    "grain", ["none", "volumetric", "grainClassical", "randomPore", "powerLaw"]
+)
 def test_jacobian_matches_finite_differences(grain, rng):
     data = copy.deepcopy(RICH)
     data["reactions"][0]["grain_model"] = grain
     data["reactions"][0].pop("psi0")
-    data["reactions"][0].update({"randomPore": {"psi0": 2.0}, "powerLaw": {"alpha": 0.7}}
-                                .get(grain, {}))
-    data["reactions"][1]["orders"] = {"O2": 0.5}      # order < 1: the cMinimum ramp
+    data["reactions"][0].update(
+        {"randomPore": {"psi0": 2.0}, "powerLaw": {"alpha": 0.7}}.get(grain, {})
+    )
+    data["reactions"][1]["orders"] = {"O2": 0.5}  # order < 1: the cMinimum ramp
     sc = Scene.from_dict(data)
     model = PorousParticle(sc.grid, sc.chemistry, sc.material)
     n, m, v = 3, sc.grid.nodes, model.n_vars
@@ -123,13 +166,21 @@ def test_jacobian_matches_finite_differences(grain, rng):
     Y[..., 0] = rng.uniform(700, 1100, (n, m))
     Y[..., 1:3] = rng.uniform(1e-4, 1e-2, (n, m, 2))
     Y[..., 3] = rng.uniform(2.0, 18.0, (n, m))
-    Y[0, 2, 1] = 2e-7                                 # inside the ramp, below c_minimum
+    Y[0, 2, 1] = 2e-7  # inside the ramp, below c_minimum
     radius = np.array([1e-3, 2e-3, 5e-4])
-    bc = {k: np.full((n, *np.shape(val)), val) for k, val in
-          {**sc.boundary.defaults, "c_fluid": [0.01, 0.002], "k_mass": [0.2, 0.15],
-           "N_imposed": [1e-12, 0.0], "c_wall": [0.0, 0.0]}.items()}
+    bc = {
+        k: np.full((n, *np.shape(val)), val)
+        for k, val in {
+            **sc.boundary.defaults,
+            "c_fluid": [0.01, 0.002],
+            "k_mass": [0.2, 0.15],
+            "N_imposed": [1e-12, 0.0],
+            "c_wall": [0.0, 0.0],
+        }.items()
+    }
     batch = model.prepare(radius, bc, Y[..., 0])
-    assert_jacobian_matches(model, Y, batch, 1e-5, capped={(2, 1): 1e-9})   # the ramp
+    assert_jacobian_matches(model, Y, batch, 1e-5, capped={(2, 1): 1e-9})  # the ramp
+
 
 def test_rate_laws():
     sc = Scene.from_dict(RICH)
@@ -138,10 +189,9 @@ def test_rate_laws():
     C = np.array([[[0.01, 0.002, 20.0]]])
     q = net.rates(T, C)[0, 0]
     k_burn = 3e4 * np.exp(-8e7 / (GAS_CONSTANT * 800.0))
-    assert q[0] == pytest.approx(k_burn * 0.01 * 1.0, rel=1e-12)        # X = 0: f = 1
-    assert q[1] == pytest.approx(50.0 * 800 ** 0.5 * 0.01 ** 0.5 - 20.0 * 0.002 ** 0.5,
-                                 rel=1e-12)
-    half = np.array([[[0.01, 0.002, 10.0]]])                             # X = 0.5
+    assert q[0] == pytest.approx(k_burn * 0.01 * 1.0, rel=1e-12)  # X = 0: f = 1
+    assert q[1] == pytest.approx(50.0 * 800**0.5 * 0.01**0.5 - 20.0 * 0.002**0.5, rel=1e-12)
+    half = np.array([[[0.01, 0.002, 10.0]]])  # X = 0.5
     f = 0.5 * np.sqrt(1.0 - 2.0 * np.log(0.5))
     assert net.rates(T, half)[0, 0, 0] == pytest.approx(k_burn * 0.01 * f, rel=1e-12)
 
@@ -153,7 +203,7 @@ def test_block_tridiagonal_solvers(cls, n, v, rng):
     D = rng.normal(size=(n, m, v, v))
     L, U = rng.normal(size=(n, m, v)), rng.normal(size=(n, m, v))
     s = rng.uniform(0.01, 0.2, n)
-    s[::7] *= 1e6                                  # blocks far from the identity
+    s[::7] *= 1e6  # blocks far from the identity
     r = rng.normal(size=(n, m, v))
     lu = cls(D, L, U, s)
     x = lu.solve(r)
@@ -162,8 +212,9 @@ def test_block_tridiagonal_solvers(cls, n, v, rng):
     Ax[:, 1:] -= s[:, None, None] * L[:, 1:] * x[:, :-1]
     Ax[:, :-1] -= s[:, None, None] * U[:, :-1] * x[:, 1:]
     # normwise backward error per particle (no pivoting: ~1e-12 for the far-off blocks)
-    size = (1 + s * np.abs(D).max(axis=(1, 2, 3))) * np.abs(x).max(axis=(1, 2)) + \
-        np.abs(r).max(axis=(1, 2))
+    size = (1 + s * np.abs(D).max(axis=(1, 2, 3))) * np.abs(x).max(axis=(1, 2)) + np.abs(r).max(
+        axis=(1, 2)
+    )
     assert (np.abs(Ax - r).max(axis=(1, 2)) < 1e-10 * size).all()
 
 
@@ -179,8 +230,9 @@ def test_quadrature_gradient_by_its_structure_is_the_dense_gradient(rng):
     dense = G.dense()
     assert (dense[:, :-2][..., [0, 2, 3]] == 0.0).all()
     k = rng.normal(size=(n, m, v))
-    np.testing.assert_allclose(G.directional(k), np.einsum("nmv,nmvq->nq", k, dense),
-                               rtol=1e-13, atol=1e-13)
+    np.testing.assert_allclose(
+        G.directional(k), np.einsum("nmv,nmvq->nq", k, dense), rtol=1e-13, atol=1e-13
+    )
 
 
 @pytest.mark.parametrize("v", [1, 2, 3, 4])
@@ -190,7 +242,7 @@ def test_block_thomas_reports_singular_particles_alone(v, rng):
     D = rng.normal(size=(n, m, v, v)) * 0.1
     L, U = rng.normal(size=(n, m, v)) * 0.1, rng.normal(size=(n, m, v)) * 0.1
     s = np.ones(n)
-    D[5, 0] = np.eye(v)                            # I - s D = 0: singular
+    D[5, 0] = np.eye(v)  # I - s D = 0: singular
     D[9, 0, :, :] = np.nan
     lu = BlockThomas(D, L, U, s)
     assert np.flatnonzero(~lu.ok).tolist() == [5, 9]
@@ -207,13 +259,13 @@ def test_block_thomas_reports_singular_particles_alone(v, rng):
 def test_wen_conversion_at_18_nodes_rosenbrock():
     err = np.abs(run_wen(18, "rosenbrock") - WEN_X)
     assert err.max() < 2e-3
-    assert err.max() < 6e-4          # measured 4.4e-4 (the original: 4.2e-4)
+    assert err.max() < 6e-4  # measured 4.4e-4 (the original: 4.2e-4)
 
 
 def test_wen_conversion_converges_with_nodes_cvode():
     e18 = np.abs(run_wen(18, "cvode") - WEN_X).max()
     e36 = np.abs(run_wen(36, "cvode") - WEN_X).max()
-    assert e18 < 2e-3 and e36 < 0.5 * e18   # measured 4.4e-4 -> 9.3e-5
+    assert e18 < 2e-3 and e36 < 0.5 * e18  # measured 4.4e-4 -> 9.3e-5
 
 
 # -- balances ---------------------------------------------------------------------------------
@@ -224,8 +276,9 @@ def drive_rich(integrator, steps=15, dirichlet=False):
         data["boundary"] = {"kind": "dirichlet", "T_wall": 850.0}
         data["material"]["emissivity"] = 0.0
     # conservation holds to round-off whatever the tolerance: a loose one keeps it quick
-    s = ParticleSystem(scene(data, integrator=integrator, rtol=1e-4, atol=1e-3,
-                             atol_concentration=1e-7))
+    s = ParticleSystem(
+        scene(data, integrator=integrator, rtol=1e-4, atol=1e-3, atol_concentration=1e-7)
+    )
     ids = np.arange(4)
     radius = np.array([1e-3, 2e-3, 5e-4, 1.5e-3])
     s.add(ids, radius, np.array([700.0, 750.0, 800.0, 900.0]))
@@ -237,8 +290,7 @@ def drive_rich(integrator, steps=15, dirichlet=False):
     moles = np.zeros((4, 2))
     for _ in range(steps):
         dt = rng.uniform(5e-3, 2e-2)
-        bc = {"c_fluid": rng.uniform(1e-3, 0.02, (4, 2)),
-              "k_mass": rng.uniform(0.05, 0.3, (4, 2))}
+        bc = {"c_fluid": rng.uniform(1e-3, 0.02, (4, 2)), "k_mass": rng.uniform(0.05, 0.3, (4, 2))}
         if not dirichlet:
             bc.update(T_fluid=rng.uniform(600, 1000, 4), Q_contact=rng.uniform(-0.05, 0.05, 4))
         res = s.advance(ids, dt, bc, outputs=["Q_surface", "Q_reaction", "N_surface", "energy"])
@@ -275,8 +327,9 @@ def test_balances_with_cvode_within_its_tolerance():
 
 
 def run_rich(integ, rtol, steps=4):
-    s = ParticleSystem(scene(RICH, integrator=integ, rtol=rtol, atol=rtol,
-                             atol_concentration=rtol * 1e-5))
+    s = ParticleSystem(
+        scene(RICH, integrator=integ, rtol=rtol, atol=rtol, atol_concentration=rtol * 1e-5)
+    )
     s.add([1, 2], [1e-3, 2e-3], [700.0, 900.0])
     for _ in range(steps):
         res = s.advance([1, 2], 2e-2, outputs=["T_profile", "c_profile"])
@@ -301,7 +354,7 @@ def test_rosenbrock_error_shrinks_with_tolerance():
     ref = run_rich("cvode", 1e-11)["T_profile"]
     errors = [np.abs(run_rich("rosenbrock", r)["T_profile"] - ref).max() for r in (1e-5, 1e-7)]
     assert errors[0] < 1e-5 * 900 / 10
-    assert errors[1] < errors[0] / 20, errors     # 100x tighter: ~64x measured
+    assert errors[1] < errors[0] / 20, errors  # 100x tighter: ~64x measured
 
 
 # -- positivity and failure isolation ---------------------------------------------------------
@@ -314,25 +367,27 @@ def test_fast_reaction_keeps_concentrations_non_negative():
     data["reactions"][0]["A"] = 2e6
     failures, retried = {}, {}
     for integ in ("rosenbrock", "cvode", "cvode alone"):
-        s = ParticleSystem(scene(data, integrator=integ.split()[0], rtol=1e-3,
-                                 atol_concentration=1e-6))
+        s = ParticleSystem(
+            scene(data, integrator=integ.split()[0], rtol=1e-3, atol_concentration=1e-6)
+        )
         if integ == "cvode alone":
             s.integrator.fallback = None
         s.add([1, 2], [5e-4, 1e-3], 300.0)
         failures[integ] = retried[integ] = 0
         for _ in range(30):
-            if integ != "rosenbrock":    # restart every step (as when the data jump): CVODE
-                s.integrator.export_memory()   # warm across steady data does not go negative
-            res = s.advance([1, 2], 5e-2, outputs=["c_profile", "c_mean", "c_surface",
-                                                   "conversion"])
+            if integ != "rosenbrock":  # restart every step (as when the data jump): CVODE
+                s.integrator.export_memory()  # warm across steady data does not go negative
+            res = s.advance(
+                [1, 2], 5e-2, outputs=["c_profile", "c_mean", "c_surface", "conversion"]
+            )
             failures[integ] += res.failed_ids.size
             retried[integ] += res.report.counters.get("fallback", 0)
             for name, arr in res.outputs.items():
                 assert np.isfinite(arr).all() and (arr >= 0).all(), name
             assert (s.store.extra("C") >= -s.model.c_floor).all()
     assert failures["rosenbrock"] == failures["cvode"] == 0
-    assert retried["cvode"] > 0          # if CVODE stops overshooting, this test no longer
-    assert failures["cvode alone"] > 0   # shows the contrast
+    assert retried["cvode"] > 0  # if CVODE stops overshooting, this test no longer
+    assert failures["cvode alone"] > 0  # shows the contrast
 
 
 def test_failing_particle_is_reported_and_the_others_advance():
@@ -342,9 +397,9 @@ def test_failing_particle_is_reported_and_the_others_advance():
     res = s.advance([1, 2], 3.5, {"k_mass": [[0.0], [10.0]]}, outputs=["time", "conversion"])
     assert res.ok.tolist() == [True, False] and res.failed_ids.tolist() == [2]
     assert "no acceptable step" in " ".join(res.report.messages)
-    assert res.outputs["time"].tolist() == [3.5, 0.0]          # 2 kept its start state
+    assert res.outputs["time"].tolist() == [3.5, 0.0]  # 2 kept its start state
     assert res.outputs["conversion"][1, 0] == 0.0
-    again = s.advance([1], 1.0, outputs=["time"])              # and 1 keeps going
+    again = s.advance([1], 1.0, outputs=["time"])  # and 1 keeps going
     assert again.ok.all() and again.outputs["time"][0] == 4.5
 
 
@@ -357,10 +412,11 @@ def test_cvode_reports_a_particle_its_rosenbrock_retry_fails_too():
     assert res.ok.tolist() == [True, False] and res.failed_ids.tolist() == [2]
     assert res.report.counters["fallback"] == 1 and res.report.methods == {"cvode": 1}
     assert any(m.startswith("row 1: CVODE failed") for m in res.report.messages)
-    assert any(m.startswith("row 1: rosenbrock retry: no acceptable step")
-               for m in res.report.messages), res.report.messages
+    assert any(
+        m.startswith("row 1: rosenbrock retry: no acceptable step") for m in res.report.messages
+    ), res.report.messages
     assert res.outputs["time"].tolist() == [3.5, 0.0]
-    again = s.advance([1], 1.0, outputs=["time"])              # and 1 keeps going
+    again = s.advance([1], 1.0, outputs=["time"])  # and 1 keeps going
     assert again.ok.all() and again.outputs["time"][0] == 4.5
 
 
@@ -385,11 +441,21 @@ def steady_effectiveness(thiele, nodes, sherwood=20.0):
 
     R, De, eps, cf = 1e-3, 1e-6, 0.5, 1.0
     k = thiele**2 * De / R**2
-    data = {"grid": {"nodes": nodes}, "pores": {"porosity": eps, "tortuosity": 1.0},
-            "species": {"A": {"phase": "gas", "diffusivity": De / eps, "c_fluid": cf,
-                              "k_mass": sherwood * De / R, "initial": cf}},
-            "reactions": [{"stoichiometry": {"A": -1.0}, "A": k}],
-            "solver": {"integrator": "cvode", "rtol": 1e-10, "atol_concentration": 1e-14}}
+    data = {
+        "grid": {"nodes": nodes},
+        "pores": {"porosity": eps, "tortuosity": 1.0},
+        "species": {
+            "A": {
+                "phase": "gas",
+                "diffusivity": De / eps,
+                "c_fluid": cf,
+                "k_mass": sherwood * De / R,
+                "initial": cf,
+            }
+        },
+        "reactions": [{"stoichiometry": {"A": -1.0}, "A": k}],
+        "solver": {"integrator": "cvode", "rtol": 1e-10, "atol_concentration": 1e-14},
+    }
     s = ParticleSystem(Scene.from_dict(data))
     s.add([0], R, 300.0)
     tau = eps * R**2 / De / (1 + thiele**2)
@@ -410,8 +476,9 @@ def test_checkpoint_of_a_reactive_scene_continues_bit_for_bit(tmp_path, integ):
     outs = ["T_profile", "c_profile", "N_surface", "Q_reaction", "conversion", "Q_surface"]
 
     def build():
-        s = ParticleSystem(scene(RICH, integrator=integ, rtol=1e-4, atol=1e-3,
-                                 atol_concentration=1e-7))
+        s = ParticleSystem(
+            scene(RICH, integrator=integ, rtol=1e-4, atol=1e-3, atol_concentration=1e-7)
+        )
         s.add(ids, [1e-3, 2e-3, 5e-4], [700.0, 800.0, 900.0])
         for _ in range(3):
             s.advance(ids, 1e-2, bc)
@@ -421,8 +488,9 @@ def test_checkpoint_of_a_reactive_scene_continues_bit_for_bit(tmp_path, integ):
     write_checkpoint(tmp_path / "r.npz", original)
     restored = restore_system(tmp_path / "r.npz")
     assert restored.integrator.name == integ and restored.n_gas == 2
-    np.testing.assert_array_equal(restored.store.extra("step_hint"),
-                                  original.store.extra("step_hint"))
+    np.testing.assert_array_equal(
+        restored.store.extra("step_hint"), original.store.extra("step_hint")
+    )
     for _ in range(2):
         a = original.advance(ids, 1e-2, bc, outputs=outs).outputs
         b = restored.advance(ids, 1e-2, bc, outputs=outs).outputs
@@ -434,20 +502,43 @@ def test_checkpoint_of_a_reactive_scene_continues_bit_for_bit(tmp_path, integ):
 def ignition_scene(nodes, integrator, rtol):
     from tests.support.reference_porous import IGNITION_CASE as P
 
-    return Scene.from_dict({
-        "grid": {"nodes": nodes},
-        "material": {"density": P["rho_cp"] / 1000.0, "heat_capacity": 1000.0,
-                     "conductivity": P["lam"]},
-        "boundary": {"T_fluid": P["T_fluid"], "h_fluid": P["h"]},
-        "pores": {"porosity": P["eps"], "tortuosity": P["tau"]},
-        "species": {"A": {"phase": "gas", "diffusivity": P["D"], "c_fluid": P["c_fluid"],
-                          "k_mass": P["k_m"], "initial": P["c0"]},
-                    "S": {"phase": "solid", "initial": P["cS0"]}},
-        "reactions": [{"stoichiometry": {"A": P["nu_A"], "S": P["nu_S"]},
-                       "orders": {"A": P["nA"], "S": 1.0}, "A": P["A"], "E": P["E"],
-                       "enthalpy": P["dH"]}],
-        "solver": {"integrator": integrator, "rtol": rtol, "atol": 1e-6,
-                   "atol_concentration": 1e-12}})
+    return Scene.from_dict(
+        {
+            "grid": {"nodes": nodes},
+            "material": {
+                "density": P["rho_cp"] / 1000.0,
+                "heat_capacity": 1000.0,
+                "conductivity": P["lam"],
+            },
+            "boundary": {"T_fluid": P["T_fluid"], "h_fluid": P["h"]},
+            "pores": {"porosity": P["eps"], "tortuosity": P["tau"]},
+            "species": {
+                "A": {
+                    "phase": "gas",
+                    "diffusivity": P["D"],
+                    "c_fluid": P["c_fluid"],
+                    "k_mass": P["k_m"],
+                    "initial": P["c0"],
+                },
+                "S": {"phase": "solid", "initial": P["cS0"]},
+            },
+            "reactions": [
+                {
+                    "stoichiometry": {"A": P["nu_A"], "S": P["nu_S"]},
+                    "orders": {"A": P["nA"], "S": 1.0},
+                    "A": P["A"],
+                    "E": P["E"],
+                    "enthalpy": P["dH"],
+                }
+            ],
+            "solver": {
+                "integrator": integrator,
+                "rtol": rtol,
+                "atol": 1e-6,
+                "atol_concentration": 1e-12,
+            },
+        }
+    )
 
 
 def ignition_time(nodes, integrator, rtol, dt=1e-3):

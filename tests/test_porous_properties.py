@@ -49,9 +49,11 @@ from tests.test_porous import RICH
 #: RICH with every new option: c_p(T) and lambda(T) laws, a solid carrying heat
 #: capacity and conductivity, D(T) for one gas.
 LAWS = copy.deepcopy(RICH)
-LAWS["material"].update(heat_capacity={"polynomial": [600.0, 0.6]},
-                        conductivity={"T": [600.0, 800.0, 1200.0], "value": [0.5, 0.9, 1.1]},
-                        reference_temperature=500.0)
+LAWS["material"].update(
+    heat_capacity={"polynomial": [600.0, 0.6]},
+    conductivity={"T": [600.0, 800.0, 1200.0], "value": [0.5, 0.9, 1.1]},
+    reference_temperature=500.0,
+)
 LAWS["species"]["C"].update(heat_capacity=1.5e4, conductivity=0.2)
 LAWS["species"]["O2"].update(diffusivity_exponent=1.75, diffusivity_T_ref=300.0)
 
@@ -65,25 +67,42 @@ def with_solver(data, **solver):
 # -- manufactured solution ------------------------------------------------------------
 #: A passive solid adds a constant heat capacity and conductivity to the laws of
 #: tests/test_manufactured.py: rho c_p = rho c(T) + BETA, lambda = lambda(T) + KAPPA.
-C_SOLID, CP_SOLID, KAPPA = 5.0, 4e4, 0.4          # kmol/m^3, J/(kmol K), W/(m K)
-BETA = C_SOLID * CP_SOLID                          # 2e5 J/(m^3 K), a third of rho c
+C_SOLID, CP_SOLID, KAPPA = 5.0, 4e4, 0.4  # kmol/m^3, J/(kmol K), W/(m K)
+BETA = C_SOLID * CP_SOLID  # 2e5 J/(m^3 K), a third of rho c
 
 
 def manufactured_scene(nodes):
-    return Scene.from_dict({
-        "grid": {"nodes": nodes},
-        "material": {"density": RHO, "heat_capacity": {"polynomial": list(CP)},
-                     "conductivity": {"polynomial": list(LAMBDA)}},
-        "boundary": {"T_fluid": T0, "h_fluid": H_FLUID},
-        "species": {"S": {"phase": "solid", "initial": C_SOLID, "heat_capacity": CP_SOLID,
-                          "conductivity": KAPPA}},
-        "solver": {"integrator": "rosenbrock"}})
+    return Scene.from_dict(
+        {
+            "grid": {"nodes": nodes},
+            "material": {
+                "density": RHO,
+                "heat_capacity": {"polynomial": list(CP)},
+                "conductivity": {"polynomial": list(LAMBDA)},
+            },
+            "boundary": {"T_fluid": T0, "h_fluid": H_FLUID},
+            "species": {
+                "S": {
+                    "phase": "solid",
+                    "initial": C_SOLID,
+                    "heat_capacity": CP_SOLID,
+                    "conductivity": KAPPA,
+                }
+            },
+            "solver": {"integrator": "rosenbrock"},
+        }
+    )
 
 
 def porous_source(xi, t):
     """The source of test_manufactured plus the offsets' share, W/m^3."""
-    laplacian = -DT * np.sin(0.5 * np.pi * t / T_END) * K**2 * (
-        np.cos(K * xi) + 2.0 * np.sinc(K * xi / np.pi)) / R**2
+    laplacian = (
+        -DT
+        * np.sin(0.5 * np.pi * t / T_END)
+        * K**2
+        * (np.cos(K * xi) + 2.0 * np.sinc(K * xi / np.pi))
+        / R**2
+    )
     T_t = DT * 0.5 * np.pi / T_END * np.cos(0.5 * np.pi * t / T_END) * np.cos(K * xi)
     return source(xi, t) + BETA * T_t - KAPPA * laplacian
 
@@ -114,7 +133,7 @@ def manufactured(nodes):
         Y[0, :, 0] = y[:nodes]
         batch.surface_in[0, 0] = area_h * porous_fluid_temperature(t)
         dY, quad = model.rhs(Y, batch)
-        heat = (w_q * porous_source(r_q / R, t)).sum(axis=1)     # W per control volume
+        heat = (w_q * porous_source(r_q / R, t)).sum(axis=1)  # W per control volume
         return np.concatenate((dY[0, :, 0] + heat * heat_per_volume, [quad[0, 0], heat.sum()]))
 
     i = np.arange(nodes)
@@ -123,9 +142,16 @@ def manufactured(nodes):
     sparsity[nodes, nodes - 1] = 1.0
     times = T_END * np.array([0.25, 0.5, 0.75, 1.0])
     y0 = np.concatenate((Y[0, :, 0], [0.0, 0.0]))
-    sol = solve_ivp(f, (0.0, T_END), y0, method="BDF", t_eval=times, rtol=1e-10,
-                    atol=np.concatenate((np.full(nodes, 1e-12 * y0[0]), [1e-12, 1e-12])),
-                    jac_sparsity=sparsity)
+    sol = solve_ivp(
+        f,
+        (0.0, T_END),
+        y0,
+        method="BDF",
+        t_eval=times,
+        rtol=1e-10,
+        atol=np.concatenate((np.full(nodes, 1e-12 * y0[0]), [1e-12, 1e-12])),
+        jac_sparsity=sparsity,
+    )
     assert sol.success, sol.message
     error = 0.0
     for j, t in enumerate(times):
@@ -134,8 +160,12 @@ def manufactured(nodes):
         error = max(error, np.abs(T[0] - exact(sc.grid.xi, t)).max())
     C = Y[..., 1:]
     dE = (model.energy(T, radius, C) - model.energy(T_start, radius, C))[0]
-    return {"error": error, "dE": dE, "supplied": sol.y[nodes, -1] + sol.y[nodes + 1, -1],
-            "scale": abs(sol.y[nodes + 1, -1])}
+    return {
+        "error": error,
+        "dE": dE,
+        "supplied": sol.y[nodes, -1] + sol.y[nodes + 1, -1],
+        "scale": abs(sol.y[nodes + 1, -1]),
+    }
 
 
 def test_manufactured_source_includes_the_offsets():
@@ -144,11 +174,14 @@ def test_manufactured_source_includes_the_offsets():
     e = 1e-4
     T_t = (exact(xi, t + e * T_END) - exact(xi, t - e * T_END)) / (2 * e * T_END)
     r = R * xi
-    lap = ((r + e * R)**2 * gradient(xi + e, t) - (r - e * R)**2 * gradient(xi - e, t)) / (
-        2 * e * R) / r**2
+    lap = (
+        ((r + e * R) ** 2 * gradient(xi + e, t) - (r - e * R) ** 2 * gradient(xi - e, t))
+        / (2 * e * R)
+        / r**2
+    )
     added = porous_source(xi, t) - source(xi, t)
     expected = BETA * T_t - KAPPA * lap
-    assert np.abs(added - expected).max() <= 1e-6 * np.abs(expected).max()   # O(e^2)
+    assert np.abs(added - expected).max() <= 1e-6 * np.abs(expected).max()  # O(e^2)
 
 
 def test_manufactured_solution_is_second_order_and_closes_energy():
@@ -165,12 +198,19 @@ def test_manufactured_solution_is_second_order_and_closes_energy():
 
 
 # -- energy balances ----------------------------------------------------------------
-def drive(data, integrator, *, steps=12, dirichlet=False, resize=False, T_start=None,
-          radius=(1e-3, 2e-3, 5e-4, 1.5e-3)):
+def drive(
+    data,
+    integrator,
+    *,
+    steps=12,
+    dirichlet=False,
+    resize=False,
+    T_start=None,
+    radius=(1e-3, 2e-3, 5e-4, 1.5e-3),
+):
     """Step four particles through random boundary data; return the change of stored
     energy and what crossed the surface, came from reactions or with a resize (J)."""
-    data = with_solver(data, integrator=integrator, rtol=1e-4, atol=1e-3,
-                       atol_concentration=1e-7)
+    data = with_solver(data, integrator=integrator, rtol=1e-4, atol=1e-3, atol_concentration=1e-7)
     gas = [n for n, sp in data["species"].items() if sp["phase"] == "gas"]
     if dirichlet:
         data["boundary"] = {"kind": "dirichlet", "T_wall": 850.0}
@@ -183,10 +223,15 @@ def drive(data, integrator, *, steps=12, dirichlet=False, resize=False, T_start=
     supplied = np.zeros(4)
     for k in range(steps):
         dt = rng.uniform(5e-3, 2e-2)
-        bc = {"c_fluid": rng.uniform(1e-3, 0.02, (4, len(gas))),
-              "k_mass": rng.uniform(0.05, 0.3, (4, len(gas)))}
-        bc.update({"T_wall": rng.uniform(700, 1000, 4)} if dirichlet else
-                  {"T_fluid": rng.uniform(600, 1000, 4), "Q_contact": rng.uniform(-0.05, 0.05, 4)})
+        bc = {
+            "c_fluid": rng.uniform(1e-3, 0.02, (4, len(gas))),
+            "k_mass": rng.uniform(0.05, 0.3, (4, len(gas))),
+        }
+        bc.update(
+            {"T_wall": rng.uniform(700, 1000, 4)}
+            if dirichlet
+            else {"T_fluid": rng.uniform(600, 1000, 4), "Q_contact": rng.uniform(-0.05, 0.05, 4)}
+        )
         if resize and k == steps // 2:
             bc["radius"] = s.store.radius * rng.uniform(0.8, 1.2, 4)
         res = s.advance(ids, dt, bc, outputs=["Q_surface", "Q_reaction", "energy", "E_resize"])
@@ -218,12 +263,19 @@ def test_energy_closes_to_round_off_with_laws_and_composition_cvode():
 
 
 WET = copy.deepcopy(DRYING)
-WET.update(material={"density": 300.0, "heat_capacity": {"polynomial": [800.0, 0.5]},
-                     "conductivity": {"polynomial": [0.05, 1e-4]}, "reference_temperature": 350.0},
-           boundary={"T_fluid": 420.0, "h_fluid": 200.0})
+WET.update(
+    material={
+        "density": 300.0,
+        "heat_capacity": {"polynomial": [800.0, 0.5]},
+        "conductivity": {"polynomial": [0.05, 1e-4]},
+        "reference_temperature": 350.0,
+    },
+    boundary={"T_fluid": 420.0, "h_fluid": 200.0},
+)
 WET["species"]["EtOH_l"].update(heat_capacity=1.12e5, conductivity=0.17)
-WET["species"]["EtOH"].update(diffusivity_exponent=1.75, diffusivity_T_ref=350.0,
-                              surface="flux", k_mass=0.05, c_fluid=0.0)
+WET["species"]["EtOH"].update(
+    diffusivity_exponent=1.75, diffusivity_T_ref=350.0, surface="flux", k_mass=0.05, c_fluid=0.0
+)
 WET["species"]["EtOH"].pop("c_wall")
 
 
@@ -240,7 +292,7 @@ def test_energy_closes_to_round_off_while_a_liquid_with_heat_capacity_dries():
         assert res.ok.all(), res.report.messages
         supplied += (res.outputs["Q_surface"] + res.outputs["Q_reaction"]) * 0.05
     liquid = s.store.extra("C")[..., 1]
-    assert liquid.min() < 0.5 * liquid.max()                 # a front has moved in
+    assert liquid.min() < 0.5 * liquid.max()  # a front has moved in
     dE = res.outputs["energy"] - E0
     assert np.abs(dE - supplied).max() <= 1e-10 * np.abs(supplied).max()
 
@@ -249,8 +301,11 @@ def test_rosenbrock_and_cvode_agree_with_laws():
     """Both integrators on the energy state, tight tolerances: measured 7e-10 K, 2e-11 kmol/m^3."""
     results = []
     for integ in ("rosenbrock", "cvode"):
-        s = ParticleSystem(Scene.from_dict(with_solver(LAWS, integrator=integ, rtol=1e-9,
-                                                       atol=1e-7, atol_concentration=1e-12)))
+        s = ParticleSystem(
+            Scene.from_dict(
+                with_solver(LAWS, integrator=integ, rtol=1e-9, atol=1e-7, atol_concentration=1e-12)
+            )
+        )
         s.add([0, 1], np.array([1e-3, 2e-3]), np.array([750.0, 900.0]))
         for _ in range(5):
             assert s.advance([0, 1], 0.02).ok.all()
@@ -284,11 +339,18 @@ def test_jacobian_with_laws_composition_and_diffusivity_law(surface, rng):
     assert model.stores_energy and model.conductivity_law is not None
     n, m = 3, sc.grid.nodes
     T = rng.uniform(700, 1100, (n, m))
-    C = np.concatenate((rng.uniform(1e-4, 1e-2, (n, m, 2)), rng.uniform(2.0, 18.0, (n, m, 1))),
-                       axis=2)
+    C = np.concatenate(
+        (rng.uniform(1e-4, 1e-2, (n, m, 2)), rng.uniform(2.0, 18.0, (n, m, 1))), axis=2
+    )
     Y = model.pack(T, C)
-    bc = boundary(sc, n, c_fluid=[0.01, 0.002], k_mass=[0.2, 0.15], N_imposed=[1e-12, 0.0],
-                  c_wall=[0.0, 0.003])
+    bc = boundary(
+        sc,
+        n,
+        c_fluid=[0.01, 0.002],
+        k_mass=[0.2, 0.15],
+        N_imposed=[1e-12, 0.0],
+        c_wall=[0.0, 0.003],
+    )
     if surface == "dirichlet":
         model.impose_held(Y, np.array([1e-3, 2e-3, 5e-4]), bc)
     check_jacobian(model, Y, np.array([1e-3, 2e-3, 5e-4]), bc)
@@ -303,30 +365,55 @@ def test_jacobian_of_a_drying_particle_with_laws(rng):
     liquid = rng.uniform(0.0, 0.9, (n, m)) * 0.9 * 774.4 / 46.07
     eps_g = sc.chemistry.gas_porosity(np.stack((np.zeros((n, m)), liquid), axis=-1))
     C = np.stack((rng.uniform(1e-3, 5e-3, (n, m)) * eps_g, liquid), axis=-1)
-    check_jacobian(model, model.pack(T, C), np.array([1e-3, 6e-4]), boundary(
-        sc, n, c_fluid=[0.0], k_mass=[0.05], N_imposed=[0.0], c_wall=[0.0]))
+    check_jacobian(
+        model,
+        model.pack(T, C),
+        np.array([1e-3, 6e-4]),
+        boundary(sc, n, c_fluid=[0.0], k_mass=[0.05], N_imposed=[0.0], c_wall=[0.0]),
+    )
 
 
 # -- composition-dependent heat capacity: the adiabatic Kirchhoff case -------------------------
 #: S -> P (solids) in an adiabatic particle, uniform: T follows from the stored energy
 #: rho c T + (c_S cp_S + c_P cp_P)(T - T_ref) = e_0 - dH (c_S0 - c_S) alone.
-KIRCHHOFF = dict(rho_c=1.5e6, cp_S=3e4, cp_P=1e4, c_S0=20.0, dH=-1.5e6, T_ref=300.0,
-                 A=12.0, E=2e7, T0=500.0)
+KIRCHHOFF = dict(
+    rho_c=1.5e6, cp_S=3e4, cp_P=1e4, c_S0=20.0, dH=-1.5e6, T_ref=300.0, A=12.0, E=2e7, T0=500.0
+)
 
 
 def kirchhoff_scene():
     k = KIRCHHOFF
-    return Scene.from_dict({
-        "grid": {"nodes": 4},
-        "material": {"density": 1000.0, "heat_capacity": k["rho_c"] / 1000.0,
-                     "conductivity": 1.0, "reference_temperature": k["T_ref"]},
-        "boundary": {"h_fluid": 0.0},
-        "species": {"S": {"phase": "solid", "initial": k["c_S0"], "heat_capacity": k["cp_S"]},
-                    "P": {"phase": "solid", "heat_capacity": k["cp_P"]}},
-        "reactions": [{"stoichiometry": {"S": -1.0, "P": 1.0}, "orders": {"S": 1.0},
-                       "A": k["A"], "E": k["E"], "enthalpy": k["dH"]}],
-        "solver": {"integrator": "rosenbrock", "rtol": 1e-10, "atol": 1e-8,
-                   "atol_concentration": 1e-12}})
+    return Scene.from_dict(
+        {
+            "grid": {"nodes": 4},
+            "material": {
+                "density": 1000.0,
+                "heat_capacity": k["rho_c"] / 1000.0,
+                "conductivity": 1.0,
+                "reference_temperature": k["T_ref"],
+            },
+            "boundary": {"h_fluid": 0.0},
+            "species": {
+                "S": {"phase": "solid", "initial": k["c_S0"], "heat_capacity": k["cp_S"]},
+                "P": {"phase": "solid", "heat_capacity": k["cp_P"]},
+            },
+            "reactions": [
+                {
+                    "stoichiometry": {"S": -1.0, "P": 1.0},
+                    "orders": {"S": 1.0},
+                    "A": k["A"],
+                    "E": k["E"],
+                    "enthalpy": k["dH"],
+                }
+            ],
+            "solver": {
+                "integrator": "rosenbrock",
+                "rtol": 1e-10,
+                "atol": 1e-8,
+                "atol_concentration": 1e-12,
+            },
+        }
+    )
 
 
 def kirchhoff_temperature(c_S):
@@ -343,8 +430,9 @@ def kirchhoff_reference(times):
     def rate(t, c):
         return -k["A"] * np.exp(-k["E"] / (GAS_CONSTANT * kirchhoff_temperature(c))) * c
 
-    sol = solve_ivp(rate, (0.0, times[-1]), [k["c_S0"]], method="LSODA", t_eval=times,
-                    rtol=1e-12, atol=1e-14)
+    sol = solve_ivp(
+        rate, (0.0, times[-1]), [k["c_S0"]], method="LSODA", t_eval=times, rtol=1e-12, atol=1e-14
+    )
     return sol.y[0]
 
 
@@ -376,15 +464,18 @@ def test_kirchhoff_adiabatic_case_converges_with_the_coupling_step():
     errors = np.array(errors)
     assert 0.3 < 1.0 - c_ref[-1] / KIRCHHOFF["c_S0"] < 0.4
     assert errors[0] < 5e-5
-    assert (errors[1:] < 0.3 * errors[:-1]).all(), errors       # order >= 1.7
+    assert (errors[1:] < 0.3 * errors[:-1]).all(), errors  # order >= 1.7
 
 
 # -- limits -----------------------------------------------------------------------------
 def run(data, steps=6, T_start=(750.0, 900.0)):
     s = ParticleSystem(Scene.from_dict(data))
     s.add([0, 1], np.array([1e-3, 2e-3]), np.array(T_start))
-    names = [n for n in ("T_profile", "c_profile", "Q_surface", "Q_reaction", "energy")
-             if n in s.output_names]
+    names = [
+        n
+        for n in ("T_profile", "c_profile", "Q_surface", "Q_reaction", "energy")
+        if n in s.output_names
+    ]
     out = None
     for _ in range(steps):
         res = s.advance([0, 1], 0.02, outputs=names)
@@ -396,8 +487,9 @@ def run(data, steps=6, T_start=(750.0, 900.0)):
 def test_constant_laws_reproduce_the_constant_properties_to_round_off():
     """c_p as a constant polynomial, lambda as a one-point table: measured 2e-14 relative."""
     data = copy.deepcopy(RICH)
-    data["material"].update(heat_capacity={"polynomial": [1000.0]},
-                            conductivity={"T": [300.0], "value": [0.8]})
+    data["material"].update(
+        heat_capacity={"polynomial": [1000.0]}, conductivity={"T": [300.0], "value": [0.8]}
+    )
     a, b = run(RICH), run(data)
     for name in a:
         assert np.abs(a[name] - b[name]).max() <= 1e-11 * np.abs(a[name]).max(), name
@@ -415,34 +507,43 @@ def test_uniform_composition_equals_the_mixed_material():
     """A solid that never reacts adds c cp to rho c_p and its conductivity to lambda; a
     liquid its volume fraction times its conductivity: the same particle as a material
     with those constants (to round-off; measured 7e-16)."""
-    base = {"grid": {"nodes": 8},
-            "material": {"density": 1000.0, "heat_capacity": 800.0, "conductivity": 0.5},
-            "boundary": {"T_fluid": 1000.0, "h_fluid": 300.0},
-            "pores": {"porosity": 0.5},
-            "species": {"A": {"phase": "gas", "diffusivity": 1e-5, "k_mass": 0.1},
-                        "S": {"phase": "solid", "initial": 4.0},
-                        "L": {"phase": "liquid", "initial": 5.0, "molar_mass": 18.0,
-                              "density": 1000.0}},
-            "solver": {"integrator": "rosenbrock", "rtol": 1e-6, "atol": 1e-4,
-                       "atol_concentration": 1e-10}}
+    base = {
+        "grid": {"nodes": 8},
+        "material": {"density": 1000.0, "heat_capacity": 800.0, "conductivity": 0.5},
+        "boundary": {"T_fluid": 1000.0, "h_fluid": 300.0},
+        "pores": {"porosity": 0.5},
+        "species": {
+            "A": {"phase": "gas", "diffusivity": 1e-5, "k_mass": 0.1},
+            "S": {"phase": "solid", "initial": 4.0},
+            "L": {"phase": "liquid", "initial": 5.0, "molar_mass": 18.0, "density": 1000.0},
+        },
+        "solver": {
+            "integrator": "rosenbrock",
+            "rtol": 1e-6,
+            "atol": 1e-4,
+            "atol_concentration": 1e-10,
+        },
+    }
     mixed = copy.deepcopy(base)
     mixed["species"]["S"].update(heat_capacity=5e4, conductivity=0.3)
     mixed["species"]["L"].update(conductivity=0.6)
-    mixed["material"].update(heat_capacity={"polynomial": [800.0]})   # an energy state
+    mixed["material"].update(heat_capacity={"polynomial": [800.0]})  # an energy state
     flat = copy.deepcopy(base)
-    flat["material"].update(heat_capacity=800.0 + 4.0 * 5e4 / 1000.0,
-                            conductivity=0.5 + 0.3 + 5.0 * 18.0 / 1000.0 * 0.6)
+    flat["material"].update(
+        heat_capacity=800.0 + 4.0 * 5e4 / 1000.0, conductivity=0.5 + 0.3 + 5.0 * 18.0 / 1000.0 * 0.6
+    )
     a, b = run(mixed, T_start=(400.0, 600.0)), run(flat, T_start=(400.0, 600.0))
     for name in ("T_profile", "c_profile", "Q_surface"):
         assert np.abs(a[name] - b[name]).max() <= 1e-11 * np.abs(a[name]).max(), name
     # the stored energy differs by the solid's c cp T_ref (its sensible heat is counted
     # from the reference temperature)
-    volume = 4.0 / 3.0 * np.pi * np.array([1e-3, 2e-3])**3
+    volume = 4.0 / 3.0 * np.pi * np.array([1e-3, 2e-3]) ** 3
     assert a["energy"] - b["energy"] == pytest.approx(-4.0 * 5e4 * 298.15 * volume, rel=1e-9)
 
 
 def test_diffusivity_law_at_twice_its_reference_temperature_doubles_it():
     from tests.test_porous import WEN
+
     law = copy.deepcopy(WEN)
     law["species"]["A"].update(diffusivity_exponent=1.0, diffusivity_T_ref=150.0)
     doubled = copy.deepcopy(WEN)
@@ -452,27 +553,50 @@ def test_diffusivity_law_at_twice_its_reference_temperature_doubles_it():
 
 
 # -- configuration errors -----------------------------------------------------------------------
-@pytest.mark.parametrize("edit, key", [
-    (lambda d: d["species"]["O2"].update(heat_capacity=3e4), "species.O2.heat_capacity"),
-    (lambda d: d["species"]["O2"].update(conductivity=0.03), "species.O2.conductivity"),
-    (lambda d: d["species"]["C"].update(initial=0.0, conductivity=0.1),
-     "species.C.conductivity"),
-    (lambda d: d["species"]["C"].update(heat_capacity=-1.0), "species.C.heat_capacity"),
-    (lambda d: d["species"]["C"].update(diffusivity_exponent=1.0),
-     "species.C.diffusivity_exponent"),
-    (lambda d: d["species"]["O2"].update(diffusivity_exponent=1.75),
-     "species.O2.diffusivity_T_ref"),
-    (lambda d: d["species"]["O2"].update(diffusivity_T_ref=300.0),
-     "species.O2.diffusivity_T_ref"),
-    (lambda d: d["species"]["O2"].update(diffusivity_exponent=9.0, diffusivity_T_ref=300.0),
-     "species.O2.diffusivity_exponent"),
-    (lambda d: d["material"].update(reference_temperature=298.0),
-     "material.reference_temperature"),
-    (lambda d: d["material"].update(heat_capacity={"polynomial": [100.0, -1.0]}),
-     "material.heat_capacity"),
-    (lambda d: (d.pop("material"), d.pop("boundary"),
-                d["species"]["C"].update(heat_capacity=1e4)), "species.C.heat_capacity"),
-])
+@pytest.mark.parametrize(
+    "edit, key",
+    [
+        (lambda d: d["species"]["O2"].update(heat_capacity=3e4), "species.O2.heat_capacity"),
+        (lambda d: d["species"]["O2"].update(conductivity=0.03), "species.O2.conductivity"),
+        (
+            lambda d: d["species"]["C"].update(initial=0.0, conductivity=0.1),
+            "species.C.conductivity",
+        ),
+        (lambda d: d["species"]["C"].update(heat_capacity=-1.0), "species.C.heat_capacity"),
+        (
+            lambda d: d["species"]["C"].update(diffusivity_exponent=1.0),
+            "species.C.diffusivity_exponent",
+        ),
+        (
+            lambda d: d["species"]["O2"].update(diffusivity_exponent=1.75),
+            "species.O2.diffusivity_T_ref",
+        ),
+        (
+            lambda d: d["species"]["O2"].update(diffusivity_T_ref=300.0),
+            "species.O2.diffusivity_T_ref",
+        ),
+        (
+            lambda d: d["species"]["O2"].update(diffusivity_exponent=9.0, diffusivity_T_ref=300.0),
+            "species.O2.diffusivity_exponent",
+        ),
+        (
+            lambda d: d["material"].update(reference_temperature=298.0),
+            "material.reference_temperature",
+        ),
+        (
+            lambda d: d["material"].update(heat_capacity={"polynomial": [100.0, -1.0]}),
+            "material.heat_capacity",
+        ),
+        (
+            lambda d: (
+                d.pop("material"),
+                d.pop("boundary"),
+                d["species"]["C"].update(heat_capacity=1e4),
+            ),
+            "species.C.heat_capacity",
+        ),
+    ],
+)
 def test_bad_property_options_name_the_key(edit, key):
     data = copy.deepcopy(RICH)
     edit(data)
@@ -483,7 +607,15 @@ def test_bad_property_options_name_the_key(edit, key):
 
 def test_a_heat_scene_refuses_the_enthalpy_reference():
     with pytest.raises(ParscaleError) as err:
-        Scene.from_dict({"grid": {"nodes": 5}, "material": {
-            "density": 1.0, "heat_capacity": 1.0, "conductivity": 1.0,
-            "reference_temperature": 300.0}})
+        Scene.from_dict(
+            {
+                "grid": {"nodes": 5},
+                "material": {
+                    "density": 1.0,
+                    "heat_capacity": 1.0,
+                    "conductivity": 1.0,
+                    "reference_temperature": 300.0,
+                },
+            }
+        )
     assert err.value.field == "material.reference_temperature"

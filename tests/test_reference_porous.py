@@ -66,8 +66,9 @@ def test_effectiveness_factor_matches_bvp(phi, sh):
     eta_num = sol.sol(1.0)[2]
     assert rp.effectiveness_factor(phi, sh) == pytest.approx(eta_num, rel=1e-8, abs=0)
     xi = np.linspace(0.0, 1.0, 41)
-    np.testing.assert_allclose(rp.steady_profile(xi, phi, sh), sol.sol(xi)[0], rtol=1e-8,
-                               atol=1e-10)
+    np.testing.assert_allclose(
+        rp.steady_profile(xi, phi, sh), sol.sol(xi)[0], rtol=1e-8, atol=1e-10
+    )
     # closed-form profile is consistent with the closed-form eta (volume mean)
     mean = rp.steady_profile(GL_X, phi, sh) @ (3.0 * GL_X**2 * GL_W)
     assert mean == pytest.approx(rp.effectiveness_factor(phi, sh), rel=1e-12)
@@ -123,8 +124,9 @@ def test_transient_second_order_reaction_matches_bvp():
     eta = bvp_steady(phi, sh, rate=lambda u: u * u).sol(1.0)[2]  # mean rate / rate(c_f)
     vol = 4.0 / 3.0 * math.pi * p["R"] ** 3
     scale = vol * -p["nu_A"] * p["A"] * p["c_fluid"] ** 2
-    flows = [rp.solve_reactive_sphere(p, [0.05], nodes=n)["molar_flow"][0] / scale
-             for n in (100, 200)]
+    flows = [
+        rp.solve_reactive_sphere(p, [0.05], nodes=n)["molar_flow"][0] / scale for n in (100, 200)
+    ]
     assert abs(flows[1] - eta) < 1e-5  # observed 3e-6
     assert abs(richardson(*flows) - eta) < 1e-8
 
@@ -203,23 +205,32 @@ IGN_T = np.linspace(0.125, 1.375, 11)
 
 
 def test_ignition_case_transient_converged():
-    a, b = (rp.solve_reactive_sphere(rp.IGNITION_CASE, IGN_T, nodes=n, rtol=1e-10)
-            for n in (400, 800))
+    a, b = (
+        rp.solve_reactive_sphere(rp.IGNITION_CASE, IGN_T, nodes=n, rtol=1e-10) for n in (400, 800)
+    )
     # observed max |800 cells - 400 cells| over 0.125 ... 1.375 s (all at 1.375 s except
     # c_mean): T_centre 9.1e-4 K, T_surface 4.5e-2 K (of 436.8 K), T_mean 1.7e-2 K,
     # X 1.8e-5 (of 0.0328), c_mean 1.1e-7 kmol/m^3, heat_flow 2.8e-5 W (of 0.291 W),
     # molar_flow 6.6e-12 kmol/s (of 5.18e-9); second order, so the 800-cell error is ~1/3 of
     # these.  Limits: ~1.5x the observed differences.
-    limits = dict(T_centre=1.5e-3, T_surface=0.07, T_mean=0.03, X=3e-5, c_mean=2e-7,
-                  heat_flow=4.5e-5, molar_flow=1e-11)
+    limits = dict(
+        T_centre=1.5e-3,
+        T_surface=0.07,
+        T_mean=0.03,
+        X=3e-5,
+        c_mean=2e-7,
+        heat_flow=4.5e-5,
+        molar_flow=1e-11,
+    )
     for key, lim in limits.items():
         assert np.max(np.abs(a[key] - b[key])) < lim, key
     assert np.all(np.diff(b["T_centre"]) > 0) and b["T_surface"][-1] > 430.0
 
 
 def test_ignition_time_converged():
-    t400, t800 = (rp.ignition_time(rp.IGNITION_CASE, rp.IGNITION_THRESHOLD, nodes=n)
-                  for n in (400, 800))
+    t400, t800 = (
+        rp.ignition_time(rp.IGNITION_CASE, rp.IGNITION_THRESHOLD, nodes=n) for n in (400, 800)
+    )
     # observed: 1.3795379712 (400), 1.3795284174 (800), 1.3795260276 (1600) s; second
     # order (ratio 4.0), Richardson 400/800 and 800/1600 agree to 2e-9 s
     assert abs(t400 - t800) < 1.5e-5
@@ -230,7 +241,8 @@ def test_ignition_time_converged():
 
 @pytest.mark.slow
 def test_ignition_time_fine():
-    t800, t1600 = (rp.ignition_time(rp.IGNITION_CASE, rp.IGNITION_THRESHOLD, nodes=n)
-                   for n in (800, 1600))
+    t800, t1600 = (
+        rp.ignition_time(rp.IGNITION_CASE, rp.IGNITION_THRESHOLD, nodes=n) for n in (800, 1600)
+    )
     assert abs(t1600 - rp.IGNITION_TIME) < 2e-6
     assert richardson(t800, t1600) == pytest.approx(rp.IGNITION_TIME, abs=1e-7)

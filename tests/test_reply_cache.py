@@ -5,11 +5,11 @@ def test_reply_cache_answers_only_a_true_retry():
     cache = ReplyCache(per_client=2)
     cache.put(b"a", 1, [b"reply-1"], b"h1")
     assert cache.get(b"a", 1, b"h1") == [b"reply-1"]
-    assert cache.get(b"a", 1, b"other request, same id") is None   # e.g. a restarted client
+    assert cache.get(b"a", 1, b"other request, same id") is None  # e.g. a restarted client
     assert cache.get(b"b", 1, b"h1") is None
     cache.put(b"a", 2, [b"reply-2"], b"h2")
     cache.put(b"a", 3, [b"reply-3"], b"h3")
-    assert cache.get(b"a", 1, b"h1") is None                      # oldest dropped
+    assert cache.get(b"a", 1, b"h1") is None  # oldest dropped
     assert cache.hits == 1
     cache.forget(b"a")
     assert cache.get(b"a", 3, b"h3") is None

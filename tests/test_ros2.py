@@ -19,21 +19,40 @@ from scipy.integrate import solve_ivp
 from tests import test_manufactured as mms
 from tests.support.jacobian_check import assert_jacobian_matches
 
-CP_POLY = {"polynomial": [600.0, 0.5, 2e-4]}                # J/(kg K): 1128 at 800 K
+CP_POLY = {"polynomial": [600.0, 0.5, 2e-4]}  # J/(kg K): 1128 at 800 K
 CP_TABLE = {"T": [300.0, 700.0, 1100.0], "value": [600.0, 1400.0, 900.0]}
-LAMBDA_POLY = {"polynomial": [0.7, 1e-3]}                    # 1 + 1e-3 (T - 300) W/(m K)
+LAMBDA_POLY = {"polynomial": [0.7, 1e-3]}  # 1 + 1e-3 (T - 300) W/(m K)
 
 
-def heat_scene(kind="flux", cp=CP_POLY, lam=LAMBDA_POLY, emissivity=0.0, nodes=20,
-               rtol=1e-6, atol=1e-6, **boundary):
-    bnd = ({"kind": "flux", "T_fluid": 300.0, "h_fluid": 100.0} if kind == "flux"
-           else {"kind": "dirichlet", "T_wall": 500.0})
+def heat_scene(
+    kind="flux",
+    cp=CP_POLY,
+    lam=LAMBDA_POLY,
+    emissivity=0.0,
+    nodes=20,
+    rtol=1e-6,
+    atol=1e-6,
+    **boundary,
+):
+    bnd = (
+        {"kind": "flux", "T_fluid": 300.0, "h_fluid": 100.0}
+        if kind == "flux"
+        else {"kind": "dirichlet", "T_wall": 500.0}
+    )
     bnd.update(boundary)
-    return Scene.from_dict({"grid": {"nodes": nodes},
-                            "material": {"density": 1000.0, "heat_capacity": cp,
-                                         "conductivity": lam, "emissivity": emissivity},
-                            "boundary": bnd,
-                            "solver": {"integrator": "cvode", "rtol": rtol, "atol": atol}})
+    return Scene.from_dict(
+        {
+            "grid": {"nodes": nodes},
+            "material": {
+                "density": 1000.0,
+                "heat_capacity": cp,
+                "conductivity": lam,
+                "emissivity": emissivity,
+            },
+            "boundary": bnd,
+            "solver": {"integrator": "cvode", "rtol": rtol, "atol": atol},
+        }
+    )
 
 
 def model_of(scene):
@@ -64,11 +83,15 @@ CASES = {
 
 def bc_for(scene, n, rng):
     if scene.boundary.kind == "flux":
-        return boundary(scene, n, T_fluid=rng.uniform(300, 1000, n),
-                        h_fluid=rng.uniform(10, 500, n), Q_contact=rng.uniform(-0.2, 0.2, n),
-                        T_radiation=rng.uniform(300, 1200, n))
-    return boundary(scene, n, T_wall=rng.uniform(400, 900, n),
-                    q_source=rng.uniform(0.0, 1e7, n))
+        return boundary(
+            scene,
+            n,
+            T_fluid=rng.uniform(300, 1000, n),
+            h_fluid=rng.uniform(10, 500, n),
+            Q_contact=rng.uniform(-0.2, 0.2, n),
+            T_radiation=rng.uniform(300, 1200, n),
+        )
+    return boundary(scene, n, T_wall=rng.uniform(400, 900, n), q_source=rng.uniform(0.0, 1e7, n))
 
 
 def random_batch(case, n, rng, held=True):
@@ -138,8 +161,13 @@ def smooth_start(scene, n, t=1.0):
     """Cooled-sphere profiles after ``t`` s of CVODE (smooth in time), and their data."""
     model = model_of(scene)
     radius = np.linspace(4e-3, 6e-3, n)
-    bc = boundary(scene, n, T_fluid=np.linspace(300, 400, n),
-                  T_radiation=np.linspace(500, 300, n), Q_contact=np.linspace(0.02, -0.02, n))
+    bc = boundary(
+        scene,
+        n,
+        T_fluid=np.linspace(300, 400, n),
+        T_radiation=np.linspace(500, 300, n),
+        Q_contact=np.linspace(0.02, -0.02, n),
+    )
     T = np.full((n, scene.grid.nodes), 800.0)
     CvodeIntegrator(model, SolverSpec(rtol=1e-10, atol=1e-10)).advance(T, radius, bc, t)
     return model, T, radius, bc
@@ -166,8 +194,7 @@ def test_second_order_in_time_with_both_laws_and_radiation():
     model, T0, radius, bc = smooth_start(scene, 3)
     dt = 0.2
     T_ref = T0.copy()
-    ref = CvodeIntegrator(model, SolverSpec(rtol=1e-12, atol=1e-10)).advance(T_ref, radius,
-                                                                              bc, dt)
+    ref = CvodeIntegrator(model, SolverSpec(rtol=1e-12, atol=1e-10)).advance(T_ref, radius, bc, dt)
     errors, heat_errors = [], []
     for k in (4, 8, 16, 32):
         T, heat = fixed_steps(model, T0, radius, bc, dt, k)
@@ -188,8 +215,9 @@ def run_system(scene, integrator, steps, n, seed, T0=800.0, outputs=("T_profile"
     rng = np.random.default_rng(seed)
     phase = rng.uniform(0, 2 * np.pi, n)
     for k in range(steps):
-        res = system.advance(ids, 1e-3, {"T_fluid": 300.0 + 50.0 * np.sin(phase + 0.05 * k)},
-                             outputs=list(outputs))
+        res = system.advance(
+            ids, 1e-3, {"T_fluid": 300.0 + 50.0 * np.sin(phase + 0.05 * k)}, outputs=list(outputs)
+        )
         assert res.ok.all(), res.report.messages
     return res.outputs["T_profile"], system
 
@@ -223,14 +251,14 @@ def test_linear_scene_matches_the_exact_propagator():
 
 # -- energy ----------------------------------------------------------------------------------
 @pytest.mark.parametrize("kind", ["flux", "dirichlet"])
-@pytest.mark.parametrize("cp", [CP_POLY, CP_TABLE, 1000.0], ids=["cp poly", "cp table",
-                                                                 "cp const"])
+@pytest.mark.parametrize("cp", [CP_POLY, CP_TABLE, 1000.0], ids=["cp poly", "cp table", "cp const"])
 def test_energy_balance_with_data_changing_every_step(kind, cp):
     """Stored-energy change = integrated surface heat + source to 1e-10 of the heat moved
     (measured ~1e-13), with T_fluid, h, Q_contact, T_radiation (or T_wall, q_source)
     drawn anew every step, dt from 1 ms to 20 ms, laws and radiation; rtol 1e-4."""
-    scene = heat_scene(kind=kind, cp=cp, emissivity=0.6 if kind == "flux" else 0.0,
-                       rtol=1e-4, atol=1e-4)
+    scene = heat_scene(
+        kind=kind, cp=cp, emissivity=0.6 if kind == "flux" else 0.0, rtol=1e-4, atol=1e-4
+    )
     system = ParticleSystem(scene, integrator="ros2")
     ids = np.arange(3)
     radius = np.array([1e-3, 3e-3, 5e-3])
@@ -241,9 +269,12 @@ def test_energy_balance_with_data_changing_every_step(kind, cp):
     for _ in range(30):
         dt = rng.uniform(1e-3, 2e-2)
         if kind == "flux":
-            data = {"T_fluid": rng.uniform(300, 1100, 3), "h_fluid": rng.uniform(10, 500, 3),
-                    "Q_contact": rng.uniform(-0.2, 0.2, 3),
-                    "T_radiation": rng.uniform(300, 1200, 3)}
+            data = {
+                "T_fluid": rng.uniform(300, 1100, 3),
+                "h_fluid": rng.uniform(10, 500, 3),
+                "Q_contact": rng.uniform(-0.2, 0.2, 3),
+                "T_radiation": rng.uniform(300, 1200, 3),
+            }
         else:
             q = rng.uniform(0.0, 1e7, 3)
             data = {"T_wall": rng.uniform(400, 1000, 3), "q_source": q}
@@ -272,14 +303,34 @@ def test_manufactured_solution_second_order_in_space(kind):
         ig = Ros2Integrator(model, scene.solver)
         m = nodes - 1 if model.dirichlet else nodes
         radius = np.array([mms.R])
-        bc = boundary(scene, 1, **({"T_wall": [mms.T0]} if model.dirichlet else
-                                   {"T_fluid": [mms.T0], "h_fluid": [mms.H_FLUID]}))
+        bc = boundary(
+            scene,
+            1,
+            **(
+                {"T_wall": [mms.T0]}
+                if model.dirichlet
+                else {"T_fluid": [mms.T0], "h_fluid": [mms.H_FLUID]}
+            ),
+        )
         r_q, w_q = mms.shell_quadrature(scene.grid)
         rho = model.material.density
         T_guess = np.full((nodes, 1), mms.T0)
 
-        def f(t, y, bc=bc, ig=ig, m=m, model=model, r_q=r_q, w_q=w_q, radius=radius,
-              T_guess=T_guess, nodes=nodes, rho=rho, volume=scene.grid.volume):
+        def f(
+            t,
+            y,
+            bc=bc,
+            ig=ig,
+            m=m,
+            model=model,
+            r_q=r_q,
+            w_q=w_q,
+            radius=radius,
+            T_guess=T_guess,
+            nodes=nodes,
+            rho=rho,
+            volume=scene.grid.volume,
+        ):
             Y = np.empty((nodes, 1))
             Y[:m, 0] = y
             if model.dirichlet:
@@ -291,12 +342,13 @@ def test_manufactured_solution_second_order_in_space(kind):
             T_guess[...] = T
             dy, _ = ig.rhs(T, ig.prepare(radius, bc))
             heat = (w_q * mms.source(r_q / mms.R, t)).sum(axis=1)
-            return dy[:m, 0] + heat[:m] / (radius[0]**3 * volume[:m])
+            return dy[:m, 0] + heat[:m] / (radius[0] ** 3 * volume[:m])
 
         y0 = model.to_cvode(np.full((1, nodes), mms.T0))[0, :m]
         times = mms.T_END * np.array([0.25, 0.5, 0.75, 1.0])
-        sol = solve_ivp(f, (0.0, mms.T_END), y0, method="BDF", t_eval=times, rtol=1e-10,
-                        atol=1e-12 * y0[0])
+        sol = solve_ivp(
+            f, (0.0, mms.T_END), y0, method="BDF", t_eval=times, rtol=1e-10, atol=1e-12 * y0[0]
+        )
         assert sol.success
         err = 0.0
         for j, t in enumerate(times):
@@ -333,7 +385,7 @@ def test_hostile_particles_fail_alone():
     assert report.ok.tolist() == [True, False, True, True, True]
     assert any("row 1" in m for m in report.messages)
     np.testing.assert_allclose(T[[0, 2, 4]], clean[[0, 2, 4]], rtol=1e-14)
-    assert np.isnan(T[1, 4]) and (np.delete(T[1], 4) == 800.0).all()   # start state kept
+    assert np.isnan(T[1, 4]) and (np.delete(T[1], 4) == 800.0).all()  # start state kept
     assert abs(T[3, -1] - 300.0) < 1.0 and np.isfinite(T[3]).all()
     assert report.Q_mean[1] == 0.0
 
@@ -351,18 +403,22 @@ def test_one_hard_particle_takes_substeps_alone():
     h[7] = 1e6
     T0 = np.full((n, 20), 700.0)
     warm = Ros2Integrator(model, scene.solver)
-    warm.advance(T0, radius, boundary(scene, n, h_fluid=h), 0.05)     # past the start
+    warm.advance(T0, radius, boundary(scene, n, h_fluid=h), 0.05)  # past the start
     h[7] = 1e7
     steps = {}
-    for name, rows in (("batch", np.arange(n)), ("hard", np.array([7])),
-                       ("easy", np.delete(np.arange(n), 7))):
+    for name, rows in (
+        ("batch", np.arange(n)),
+        ("hard", np.array([7])),
+        ("easy", np.delete(np.arange(n), 7)),
+    ):
         ig = Ros2Integrator(model, scene.solver)
         T = T0[rows].copy()
-        assert ig.advance(T, radius[rows], boundary(scene, rows.size, h_fluid=h[rows]),
-                          1e-3).ok.all()
+        assert ig.advance(
+            T, radius[rows], boundary(scene, rows.size, h_fluid=h[rows]), 1e-3
+        ).ok.all()
         steps[name] = ig.totals["steps"]
     print(steps)
-    assert steps["easy"] == n - 1 and steps["hard"] >= 3     # 3: its first step predicted
+    assert steps["easy"] == n - 1 and steps["hard"] >= 3  # 3: its first step predicted
     assert steps["batch"] == steps["easy"] + steps["hard"]
 
 
@@ -385,7 +441,7 @@ def test_prediction_is_the_error_estimate_for_an_affine_scene(rng):
     _, _, _, err = ig._stage2(T, None, batch, h, z1, grad, node, w, counters)
     actual = ig._norm(err, w["iw"])
     print(predicted, actual)
-    assert predicted.min() > 1.0                           # the test is not vacuous
+    assert predicted.min() > 1.0  # the test is not vacuous
     np.testing.assert_allclose(predicted, actual, rtol=1e-9)
 
 
@@ -430,5 +486,6 @@ def test_lapack_and_thomas_agree_to_round_off(case, rng, monkeypatch):
         out[name] = (T, report.Q_mean, ig.totals["steps"])
     assert out["lapack"][2] == out["thomas"][2]
     np.testing.assert_allclose(out["lapack"][0], out["thomas"][0], rtol=1e-13)
-    np.testing.assert_allclose(out["lapack"][1], out["thomas"][1], rtol=1e-11,
-                               atol=1e-13 * np.abs(out["thomas"][1]).max())
+    np.testing.assert_allclose(
+        out["lapack"][1], out["thomas"][1], rtol=1e-11, atol=1e-13 * np.abs(out["thomas"][1]).max()
+    )

@@ -6,8 +6,10 @@ from parscale.server.scene import Scene
 
 from tests.support.scenes import make_scene
 
-BASE = {"grid": {"nodes": 10},
-        "material": {"density": 1000.0, "heat_capacity": 300.0, "conductivity": 1.0}}
+BASE = {
+    "grid": {"nodes": 10},
+    "material": {"density": 1000.0, "heat_capacity": 300.0, "conductivity": 1.0},
+}
 
 
 def scene_error(data) -> ParscaleError:
@@ -36,32 +38,42 @@ def test_missing_key_names_full_path():
     assert "missing" in err.message
 
 
-@pytest.mark.parametrize("patch, field", [
-    ({"grid": {"nodes": 1}}, "grid.nodes"),
-    ({"grid": {"nodes": 10.5}}, "grid.nodes"),
-    ({"material": {"density": -1.0, "heat_capacity": 1.0, "conductivity": 1.0}},
-     "material.density"),
-    ({"boundary": {"kind": "robin"}}, "boundary.kind"),
-    ({"boundary": {"h_fluid": -3.0}}, "boundary.h_fluid"),
-    ({"boundary": {"kind": "dirichlet", "h_fluid": 3.0}}, "boundary.h_fluid"),
-    ({"solver": {"integrator": "rk4"}}, "solver.integrator"),
-    ({"topping": 1}, "topping"),
-])
+@pytest.mark.parametrize(
+    "patch, field",
+    [
+        ({"grid": {"nodes": 1}}, "grid.nodes"),
+        ({"grid": {"nodes": 10.5}}, "grid.nodes"),
+        (
+            {"material": {"density": -1.0, "heat_capacity": 1.0, "conductivity": 1.0}},
+            "material.density",
+        ),
+        ({"boundary": {"kind": "robin"}}, "boundary.kind"),
+        ({"boundary": {"h_fluid": -3.0}}, "boundary.h_fluid"),
+        ({"boundary": {"kind": "dirichlet", "h_fluid": 3.0}}, "boundary.h_fluid"),
+        ({"solver": {"integrator": "rk4"}}, "solver.integrator"),
+        ({"topping": 1}, "topping"),
+    ],
+)
 def test_bad_values_name_their_key(patch, field):
     assert scene_error({**BASE, **patch}).field == field
 
 
 def test_exact_refused_for_radiation():
-    err = scene_error({**BASE, "material": {**BASE["material"], "emissivity": 0.5},
-                       "solver": {"integrator": "exact"}})
+    err = scene_error(
+        {
+            **BASE,
+            "material": {**BASE["material"], "emissivity": 0.5},
+            "solver": {"integrator": "exact"},
+        }
+    )
     assert err.field == "solver.integrator"
 
 
 def test_porous_phases_are_volume_averaged():
-    phases = {"solid": {"fraction": 0.8, "density": 2000.0, "heat_capacity": 800.0,
-                        "conductivity": 2.0},
-              "gas": {"fraction": 0.2, "density": 1.0, "heat_capacity": 1000.0,
-                      "conductivity": 0.05}}
+    phases = {
+        "solid": {"fraction": 0.8, "density": 2000.0, "heat_capacity": 800.0, "conductivity": 2.0},
+        "gas": {"fraction": 0.2, "density": 1.0, "heat_capacity": 1000.0, "conductivity": 0.05},
+    }
     scene = Scene.from_dict({"grid": {"nodes": 5}, "material": {"phases": phases}})
     m = scene.material
     assert m.conductivity == pytest.approx(0.8 * 2.0 + 0.2 * 0.05)
@@ -77,5 +89,9 @@ def test_defaults_and_linearity():
     assert s.boundary.kind == "flux" and s.is_linear
     assert set(s.boundary.fields) >= {"T_fluid", "h_fluid", "Q_contact", "T_reset"}
     assert not make_scene(emissivity=0.3).is_linear
-    assert make_scene(kind="dirichlet").boundary.fields == ("T_wall", "q_source", "T_reset",
-                                                           "radius")
+    assert make_scene(kind="dirichlet").boundary.fields == (
+        "T_wall",
+        "q_source",
+        "T_reset",
+        "radius",
+    )

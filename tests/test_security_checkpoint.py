@@ -29,7 +29,7 @@ def test_checkpoint_request_cannot_write_a_file_the_client_names(tmp_path):
     victim.write_bytes(b"ssh-ed25519 AAAA honest@host\n")
     store = tmp_path / "ckpt"
     store.mkdir()
-    notes = store / "notes.npz"          # in the directory, but not a checkpoint
+    notes = store / "notes.npz"  # in the directory, but not a checkpoint
     notes.write_bytes(b"the operator's own file\n")
     line = b"ssh-ed25519 AAAAC3Nza evil@attacker\n".ljust(40, b" ")
     ids = np.frombuffer(line, "<i8")
@@ -38,8 +38,15 @@ def test_checkpoint_request_cannot_write_a_file_the_client_names(tmp_path):
         with Client(server.address, timeout=10) as c:
             c.add(ids, 1e-3, 800.0)
             _refused(c, {"path": str(victim)}, ErrorCode.UNKNOWN_FIELD, "path")
-            for bad in (str(victim), "../home/.ssh/authorized_keys", "a/b.npz", "..",
-                        ".hidden.npz", "authorized_keys", "x.npz\0"):
+            for bad in (
+                str(victim),
+                "../home/.ssh/authorized_keys",
+                "a/b.npz",
+                "..",
+                ".hidden.npz",
+                "authorized_keys",
+                "x.npz\0",
+            ):
                 err = _refused(c, {"name": bad}, ErrorCode.INVALID_VALUE, "name")
                 assert "expected a plain file name" in err.message
             err = _refused(c, {"name": "notes.npz"}, ErrorCode.INVALID_VALUE, "name")
@@ -47,7 +54,7 @@ def test_checkpoint_request_cannot_write_a_file_the_client_names(tmp_path):
             assert c.checkpoint()["path"] == str(store / "own.npz")
             mid = c.checkpoint("mid.npz")
             assert mid["path"] == str(store / "mid.npz")
-            assert c.checkpoint("mid.npz")["path"] == mid["path"]   # its own file: replaced
+            assert c.checkpoint("mid.npz")["path"] == mid["path"]  # its own file: replaced
             assert server.alive()
     finally:
         server.stop()

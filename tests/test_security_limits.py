@@ -18,7 +18,7 @@ from tests.support.server import ServerProcess
 
 pytestmark = pytest.mark.integration  # real servers over loopback sockets
 
-N, NODES = 10_000, 20                 # a T_profile reply: N * NODES * 8 = 1.6 MB
+N, NODES = 10_000, 20  # a T_profile reply: N * NODES * 8 = 1.6 MB
 
 
 def rss_mb(pid: int) -> float:
@@ -42,8 +42,9 @@ def dealer(ctx: zmq.Context, address: str, identity: bytes | None = None, **opts
 
 
 def get_profile(req: int) -> list:
-    return encode_request(Request(Op.GET, req, {"fields": ["T_profile"]},
-                                  {"ids": np.arange(N, dtype=np.int64)}))
+    return encode_request(
+        Request(Op.GET, req, {"fields": ["T_profile"]}, {"ids": np.arange(N, dtype=np.int64)})
+    )
 
 
 @pytest.fixture
@@ -51,7 +52,7 @@ def big_server(tmp_path, request):
     server = ServerProcess(tmp_path, nodes=NODES, extra=list(request.param))
     with Client(server.address, timeout=20) as c:
         c.add(np.arange(N), 1e-3, 800.0)
-        c.get(np.arange(N), ["T_profile"])        # the first big reply's buffers
+        c.get(np.arange(N), ["T_profile"])  # the first big reply's buffers
     yield server
     server.stop()
 
@@ -76,17 +77,24 @@ def test_reply_cache_is_bounded_in_bytes_over_all_clients(big_server):
             sock.close()
         ctx.term()
     cache = stats["reply_cache"]
-    assert cache["bytes"] <= 16 * 2**20 == cache["max_bytes"] == stats["limits"][
-        "reply_cache_bytes"]
-    assert cache["evicted"] >= 240 - 10            # at most 10 of 1.6 MB fit in 16 MB
+    assert (
+        cache["bytes"] <= 16 * 2**20 == cache["max_bytes"] == stats["limits"]["reply_cache_bytes"]
+    )
+    assert cache["evicted"] >= 240 - 10  # at most 10 of 1.6 MB fit in 16 MB
     print(f"reply cache: RSS +{grown:.1f} MB, {cache}")
     # 240 replies of 1.6 MB would be 384 MB; the bound is 16 MB plus a reply in flight
     assert grown < 64, f"server RSS grew by {grown:.0f} MB"
 
 
-@pytest.mark.parametrize("big_server", [["--send-queue-mb", "6", "--reply-cache-mb", "8"],
-                                        ["--send-hwm", "4", "--reply-cache-mb", "8"]],
-                         indirect=True, ids=["bytes", "messages"])
+@pytest.mark.parametrize(
+    "big_server",
+    [
+        ["--send-queue-mb", "6", "--reply-cache-mb", "8"],
+        ["--send-hwm", "4", "--reply-cache-mb", "8"],
+    ],
+    indirect=True,
+    ids=["bytes", "messages"],
+)
 def test_a_client_that_never_reads_holds_a_bounded_queue(big_server):
     """The probe: 300 requests for 1.6 MB replies, never read (+233 MB)."""
     pid = big_server.proc.pid
@@ -102,8 +110,10 @@ def test_a_client_that_never_reads_holds_a_bounded_queue(big_server):
                 time.sleep(0.2)
             grown = rss_mb(pid) - before
             stats = c.stats()
-            assert {stats["limits"]["send_hwm"], stats["limits"]["send_queue_bytes"]} & \
-                {4, 6 * 2**20}
+            assert {stats["limits"]["send_hwm"], stats["limits"]["send_queue_bytes"]} & {
+                4,
+                6 * 2**20,
+            }
             np.testing.assert_array_equal(c.get([0, 1], ["T_mean"])["T_mean"], 800.0)
     finally:
         sock.close()
@@ -134,7 +144,7 @@ def test_identities_beyond_max_clients_are_refused(tmp_path):
                 refused += 1
         assert refused == 180
         assert rss_mb(server.proc.pid) - before < 16
-        for sock in socks[:5]:          # gone clients make room (here: the held ones)
+        for sock in socks[:5]:  # gone clients make room (here: the held ones)
             sock.send_multipart(encode_request(Request(Op.PING, 8)))
             assert decode_reply(sock.recv_multipart()).ok
     finally:
@@ -169,9 +179,9 @@ def test_reply_cache_unit_bounds():
     assert cache.summary()["replies"] == 3 and cache.get(b"a", 9, b"d") is not None
     for i in range(10):
         cache.put(bytes([i]), 1, R(2000), b"d")
-    assert cache.bytes <= 10_000 and cache.get(b"a", 9, b"d") is None    # oldest first
+    assert cache.bytes <= 10_000 and cache.get(b"a", 9, b"d") is None  # oldest first
     assert cache.get(bytes([9]), 1, b"d") is not None
-    cache.put(b"big", 1, R(20_000), b"d")                                 # never kept
+    cache.put(b"big", 1, R(20_000), b"d")  # never kept
     assert cache.get(b"big", 1, b"d") is None and cache.bytes <= 10_000
     for i in range(10):
         cache.forget(bytes([i]))

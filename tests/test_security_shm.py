@@ -18,8 +18,10 @@ from parscale.protocol.segment import ALIGN, SEGMENT_DIR, Segment
 
 from tests.support.server import ServerProcess
 
-pytestmark = [pytest.mark.integration,
-              pytest.mark.skipif(SEGMENT_DIR is None, reason="no /dev/shm")]
+pytestmark = [
+    pytest.mark.integration,
+    pytest.mark.skipif(SEGMENT_DIR is None, reason="no /dev/shm"),
+]
 
 
 def _dealer(ctx: zmq.Context, address: str) -> zmq.Socket:
@@ -35,7 +37,7 @@ def _call(sock: zmq.Socket, request: Request, area=None, reply_area=None):
     return decode_reply(sock.recv_multipart(), area=reply_area)
 
 
-@pytest.mark.parametrize("size_after", [0, 16])   # ids: 32 bytes at offset 0
+@pytest.mark.parametrize("size_after", [0, 16])  # ids: 32 bytes at offset 0
 def test_truncating_the_segment_after_attach_is_refused_not_a_crash(tmp_path, size_after):
     server = ServerProcess(tmp_path)
     ctx = zmq.Context()
@@ -48,17 +50,26 @@ def test_truncating_the_segment_after_attach_is_refused_not_a_crash(tmp_path, si
             assert _call(sock, Request(Op.HELLO, 1, {"protocol": PROTOCOL_VERSION})).ok
             size = 1 << 16
             os.ftruncate(fd, 2 * size)
-            mapping = memoryview(mmap.mmap(fd, 2 * size))               # this client's
-            reply = _call(sock, Request(Op.ATTACH, 2, {"path": path, "request_bytes": size,
-                                                       "reply_bytes": size}))
+            mapping = memoryview(mmap.mmap(fd, 2 * size))  # this client's
+            reply = _call(
+                sock,
+                Request(Op.ATTACH, 2, {"path": path, "request_bytes": size, "reply_bytes": size}),
+            )
             assert reply.ok, reply
             ids = {"ids": np.arange(4, dtype=np.int64)}
-            reply = _call(sock, Request(Op.GET, 3, {"fields": ["T_mean"]}, ids),
-                          mapping[:size], mapping[size:])
+            reply = _call(
+                sock,
+                Request(Op.GET, 3, {"fields": ["T_mean"]}, ids),
+                mapping[:size],
+                mapping[size:],
+            )
             assert reply.ok and reply.arrays["T_mean"].tolist() == [800.0] * 4
-            os.ftruncate(fd, size_after)               # the hostile part
-            reply = _call(sock, Request(Op.GET, 4, {"fields": ["T_mean"]}, ids),
-                          memoryview(bytearray(2 * size)))   # declares offsets, as before
+            os.ftruncate(fd, size_after)  # the hostile part
+            reply = _call(
+                sock,
+                Request(Op.GET, 4, {"fields": ["T_mean"]}, ids),
+                memoryview(bytearray(2 * size)),
+            )  # declares offsets, as before
             assert not reply.ok and reply.error.code == ErrorCode.INVALID_VALUE
             assert "shrank" in reply.error.message and reply.error.field == "ids"
             assert _call(sock, Request(Op.PING, 5)).ok
@@ -89,7 +100,7 @@ def test_file_area_write_after_truncation_does_not_fault(tmp_path):
         assert os.fstat(fd).st_size == ALIGN * 16 + 72
         assert os.pread(fd, 8, ALIGN * 16 + 64) == bytes(range(8))
         held.close()
-        with pytest.raises(Exception) as info:        # never a reused descriptor number
+        with pytest.raises(Exception) as info:  # never a reused descriptor number
             held.request_area.read(0, 8, "ids")
         assert "detached" in info.value.message
     finally:

@@ -64,7 +64,7 @@ def test_results_identical_to_driving_the_core(server):
         c.add(ids, radius, 700.0)
         t = 0.0
         for _ in range(20):
-            bc = {"T_fluid": rng.uniform(300, 900, ids.size), "Q_contact": rng.normal(0, .01, 40)}
+            bc = {"T_fluid": rng.uniform(300, 900, ids.size), "Q_contact": rng.normal(0, 0.01, 40)}
             remote = c.step(t, 1e-3, ids, outputs=OUT, **bc)
             local = direct.advance(ids, 1e-3, bc, outputs=OUT).outputs
             t += 1e-3
@@ -77,7 +77,7 @@ def test_steps_finished_after_their_reply_are_identical_to_the_core(server):
     every reply, and every profile a later request reads, equals the core's bit for bit."""
     rng = np.random.default_rng(9)
     ids = np.arange(60)
-    radius = np.where(ids < 25, 1e-3, 2e-3)    # two blocks (classes interleaved: gathered)
+    radius = np.where(ids < 25, 1e-3, 2e-3)  # two blocks (classes interleaved: gathered)
     direct = ParticleSystem(Scene.from_file(server.scene_path))
     direct.add(ids, radius, 700.0)
     with Client(server.address) as c, Client(server.address) as other:
@@ -85,16 +85,17 @@ def test_steps_finished_after_their_reply_are_identical_to_the_core(server):
         before = c.stats()["deferred_steps"]
         t = 0.0
         for k in range(12):
-            bc = {"T_fluid": rng.uniform(300, 900, ids.size), "Q_contact": rng.normal(0, .01, 60)}
+            bc = {"T_fluid": rng.uniform(300, 900, ids.size), "Q_contact": rng.normal(0, 0.01, 60)}
             remote = c.step(t, 1e-3, ids, outputs=OUT, **bc)
             local = direct.advance(ids, 1e-3, bc, outputs=OUT, defer=True).outputs
             t += 1e-3
             for name in OUT:
                 np.testing.assert_array_equal(remote[name], local[name])
-            if k % 3 == 0:    # another client reads right after the reply
+            if k % 3 == 0:  # another client reads right after the reply
                 got = other.get(ids, ["T_profile", "time"])
-                np.testing.assert_array_equal(got["T_profile"],
-                                              direct.outputs(ids, ["T_profile"])["T_profile"])
+                np.testing.assert_array_equal(
+                    got["T_profile"], direct.outputs(ids, ["T_profile"])["T_profile"]
+                )
                 np.testing.assert_array_equal(got["T_profile"][:, -1], remote["T_surface"])
         s = c.stats()
     assert s["deferred_steps"] - before == 12 and s["deferred_time"] > 0.0
@@ -110,14 +111,14 @@ def test_clients_step_disjoint_sets_and_particles_migrate(server):
         own = {"A": np.arange(10), "B": np.arange(10, 20)}
         t = 0.0
         for step in range(30):
-            if step == 15:   # migration: nothing to tell the server, B simply sends them now
+            if step == 15:  # migration: nothing to tell the server, B simply sends them now
                 own = {"A": np.arange(5), "B": np.arange(5, 20)}
             for client, key in ((a, "A"), (b, "B")):
                 client.step(t, 1e-3, own[key], T_fluid=900.0, outputs=["T_mean"])
             direct.advance(ids, 1e-3, {"T_fluid": 900.0})
             t += 1e-3
         got = a.get(ids, ["T_profile", "time"])
-    np.testing.assert_allclose(got["time"], 30e-3, rtol=1e-12)    # every particle stepped 30x
+    np.testing.assert_allclose(got["time"], 30e-3, rtol=1e-12)  # every particle stepped 30x
     np.testing.assert_array_equal(got["T_profile"], direct.store.T)
 
 
@@ -154,28 +155,30 @@ def test_retried_request_is_answered_from_cache_not_applied_twice(server):
     hello = Request(Op.HELLO, 1, {"protocol": 1})
     sock.send_multipart(encode_request(hello))
     assert recv(sock).ok
-    step = Request(Op.STEP, 2, {"t": 0.0, "dt": 1e-3, "outputs": ["T_mean", "time"]},
-                   {"ids": np.array([1])})
+    step = Request(
+        Op.STEP, 2, {"t": 0.0, "dt": 1e-3, "outputs": ["T_mean", "time"]}, {"ids": np.array([1])}
+    )
     frames = encode_request(step)
     sock.send_multipart(frames)
     assert sock.poll(5000)
     first_bytes = sock.recv_multipart()
     first = decode_reply(first_bytes)
-    for _ in range(2):                  # the retries after a "lost" reply
+    for _ in range(2):  # the retries after a "lost" reply
         sock.send_multipart(frames)
         assert sock.poll(5000)
-        assert sock.recv_multipart() == first_bytes   # the cached bytes, not a recomputation
+        assert sock.recv_multipart() == first_bytes  # the cached bytes, not a recomputation
     assert first.ok and first.arrays["time"][0] == 1e-3
     # a refused request is cached too: its retry gets the same error, nothing changes
-    wrong_t = encode_request(Request(Op.STEP, 3, {"t": 5.0, "dt": 1e-3, "outputs": []},
-                                     {"ids": np.array([1])}))
+    wrong_t = encode_request(
+        Request(Op.STEP, 3, {"t": 5.0, "dt": 1e-3, "outputs": []}, {"ids": np.array([1])})
+    )
     sock.send_multipart(wrong_t)
     refused = sock.recv_multipart() if sock.poll(5000) else None
     sock.send_multipart(wrong_t)
     assert sock.poll(5000) and sock.recv_multipart() == refused
     assert decode_reply(refused).error.code == ErrorCode.TIME_MISMATCH
     with Client(server.address) as c:
-        assert c.get([1], ["time"])["time"][0] == 1e-3   # applied once
+        assert c.get([1], ["time"])["time"][0] == 1e-3  # applied once
         assert c.stats()["cache_hits"] == 3
     # the cache holds the last 8 replies per client: after 8 newer requests, a retry of
     # request 2 is a new request, and the time check refuses it (still applied once)
@@ -195,24 +198,75 @@ HOSTILE = [
     [b""],
     [],
     [msgpack.packb([1, 2, 3])],
-    [msgpack.packb({"v": 1, "op": "step", "req": 5, "params": {},
-                    "arrays": [["ids", "<i8", [2**40, 2**40]]]}), b"\x00" * 16],
-    [msgpack.packb({"v": 1, "op": "add", "req": 6, "params": {},
-                    "arrays": [["ids", ">c16", [1]]]}), b"\x00" * 16],
-    [msgpack.packb({"v": 1, "op": "get", "req": 7, "params": {"fields": ["T_mean"]},
-                    "arrays": [["ids", "<i8", [3]]]}), b"\x00" * 7],          # truncated
-    [msgpack.packb({"v": 1, "op": "get", "req": 8, "params": {"fields": ["T_mean"]},
-                    "arrays": [["ids", "<i8", [1]]]})],                      # frame missing
+    [
+        msgpack.packb(
+            {
+                "v": 1,
+                "op": "step",
+                "req": 5,
+                "params": {},
+                "arrays": [["ids", "<i8", [2**40, 2**40]]],
+            }
+        ),
+        b"\x00" * 16,
+    ],
+    [
+        msgpack.packb(
+            {"v": 1, "op": "add", "req": 6, "params": {}, "arrays": [["ids", ">c16", [1]]]}
+        ),
+        b"\x00" * 16,
+    ],
+    [
+        msgpack.packb(
+            {
+                "v": 1,
+                "op": "get",
+                "req": 7,
+                "params": {"fields": ["T_mean"]},
+                "arrays": [["ids", "<i8", [3]]],
+            }
+        ),
+        b"\x00" * 7,
+    ],  # truncated
+    [
+        msgpack.packb(
+            {
+                "v": 1,
+                "op": "get",
+                "req": 8,
+                "params": {"fields": ["T_mean"]},
+                "arrays": [["ids", "<i8", [1]]],
+            }
+        )
+    ],  # frame missing
     [msgpack.packb({"v": 99, "op": "ping", "req": 9, "params": {}, "arrays": []})],
     [msgpack.packb({"v": 1, "op": "explode", "req": 10, "params": {}, "arrays": []})],
-    [msgpack.packb({"v": 1, "op": "step", "req": 11,
-                    "params": {"t": 0.0, "dt": 1e-3, "outputs": ["T_mean"]},
-                    "arrays": [["ids", "<i8", [1]], ["T_fluid", "<f8", [1]]]}),
-     np.array([1], "<i8").tobytes(), np.array([np.nan]).tobytes()],
-    [msgpack.packb({"v": 1, "op": "step", "req": 12,
-                    "params": {"t": 0.0, "dt": 1e-3, "outputs": ["T_mean"]},
-                    "arrays": [["ids", "<i8", [2]], ["h_fluid", "<f8", [2]]]}),
-     np.array([1, 2], "<i8").tobytes(), np.array([1.0, -5.0]).tobytes()],
+    [
+        msgpack.packb(
+            {
+                "v": 1,
+                "op": "step",
+                "req": 11,
+                "params": {"t": 0.0, "dt": 1e-3, "outputs": ["T_mean"]},
+                "arrays": [["ids", "<i8", [1]], ["T_fluid", "<f8", [1]]],
+            }
+        ),
+        np.array([1], "<i8").tobytes(),
+        np.array([np.nan]).tobytes(),
+    ],
+    [
+        msgpack.packb(
+            {
+                "v": 1,
+                "op": "step",
+                "req": 12,
+                "params": {"t": 0.0, "dt": 1e-3, "outputs": ["T_mean"]},
+                "arrays": [["ids", "<i8", [2]], ["h_fluid", "<f8", [2]]],
+            }
+        ),
+        np.array([1, 2], "<i8").tobytes(),
+        np.array([1.0, -5.0]).tobytes(),
+    ],
 ]
 
 
@@ -223,12 +277,14 @@ def test_hostile_messages_get_errors_and_change_nothing(server):
         before = fingerprint(c, [1, 2])
     sock = raw_dealer(server.address)
     rng = np.random.default_rng(3)
-    messages = HOSTILE + [[rng.bytes(int(rng.integers(1, 200))) for _ in range(rng.integers(1, 4))]
-                          for _ in range(200)]
+    messages = HOSTILE + [
+        [rng.bytes(int(rng.integers(1, 200))) for _ in range(rng.integers(1, 4))]
+        for _ in range(200)
+    ]
     answered = 0
     for frames in messages:
         if not frames:
-            continue   # ZeroMQ cannot send an empty multipart message
+            continue  # ZeroMQ cannot send an empty multipart message
         sock.send_multipart(frames)
         if sock.poll(2000):
             reply = decode_reply(sock.recv_multipart())
@@ -284,8 +340,9 @@ while True:
 
 
 def test_client_killed_mid_run_does_not_disturb_the_others(server):
-    victim = subprocess.Popen([sys.executable, "-c", CLIENT_LOOP, server.address],
-                              stdout=subprocess.PIPE, text=True)
+    victim = subprocess.Popen(
+        [sys.executable, "-c", CLIENT_LOOP, server.address], stdout=subprocess.PIPE, text=True
+    )
     try:
         assert victim.stdout.readline().strip() == "ready"
         time.sleep(0.3)
@@ -313,21 +370,37 @@ def test_ipc_endpoint_and_ping_command(tmp_path):
     address = f"ipc://{tmp_path}/parscale.sock"
     srv = ServerProcess(tmp_path, bind=address)
     try:
-        proc = subprocess.run([sys.executable, "-m", "parscale.server.cli", "ping", "--server",
-                               address], capture_output=True, text=True, timeout=20)
+        proc = subprocess.run(
+            [sys.executable, "-m", "parscale.server.cli", "ping", "--server", address],
+            capture_output=True,
+            text=True,
+            timeout=20,
+        )
         assert proc.returncode == 0 and "12 nodes" in proc.stdout
-        offered = "offered" if SEGMENT_DIR is not None else "off"      # (no /dev/shm: off)
+        offered = "offered" if SEGMENT_DIR is not None else "off"  # (no /dev/shm: off)
         assert f"shared memory for clients on its machine: {offered}" in proc.stdout
     finally:
         srv.stop()
-    proc = subprocess.run([sys.executable, "-m", "parscale.server.cli", "ping", "--server",
-                           address, "--timeout", "0.5"], capture_output=True, text=True)
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "parscale.server.cli",
+            "ping",
+            "--server",
+            address,
+            "--timeout",
+            "0.5",
+        ],
+        capture_output=True,
+        text=True,
+    )
     assert proc.returncode == 1
 
 
 def test_client_timeout_is_raised():
     ctx = zmq.Context()
-    router = ctx.socket(zmq.ROUTER)       # a peer that never answers
+    router = ctx.socket(zmq.ROUTER)  # a peer that never answers
     port = router.bind_to_random_port("tcp://127.0.0.1")
     with pytest.raises(ClientTimeout):
         Client(f"tcp://127.0.0.1:{port}", timeout=0.3, retries=1, context=ctx)
@@ -387,11 +460,15 @@ def test_a_spinning_server_serves_stops_and_sleeps_when_idle(tmp_path):
             time.sleep(0.3)
             before = cpu_seconds(srv.proc.pid)
             time.sleep(1.0)
-            assert cpu_seconds(srv.proc.pid) - before < 0.2       # asleep, not spinning
-            c.ping()                                             # and spinning again
+            assert cpu_seconds(srv.proc.pid) - before < 0.2  # asleep, not spinning
+            c.ping()  # and spinning again
         assert srv.stop() == 0
     finally:
         srv.stop()
-    proc = subprocess.run([sys.executable, "-m", "parscale.server.cli", "serve", "--spin",
-                           "-1"], capture_output=True, text=True, timeout=20)
+    proc = subprocess.run(
+        [sys.executable, "-m", "parscale.server.cli", "serve", "--spin", "-1"],
+        capture_output=True,
+        text=True,
+        timeout=20,
+    )
     assert proc.returncode == 2 and "--spin: expected milliseconds" in proc.stderr

@@ -58,8 +58,7 @@ atol = 1e-4
 atol_concentration = 1e-9
 """
 
-OUT = ["T_surface", "Q_surface", "N_surface", "Q_reaction", "conversion", "c_mean",
-       "c_profile"]
+OUT = ["T_surface", "Q_surface", "N_surface", "Q_reaction", "conversion", "c_mean", "c_profile"]
 
 
 @pytest.fixture
@@ -93,7 +92,7 @@ def test_species_fields_round_trip_and_match_the_core(species_server, tmp_path):
         assert got["N_surface"].shape == (3, 2) and got["conversion"].shape == (3, 1)
         assert got["c_profile"].shape == (3, 8, 3) and (got["c_profile"] >= 0).all()
         assert (got["conversion"] > 0).all() and (got["Q_reaction"] > 0).all()
-        assert (got["N_surface"][:, 0] > 0).all()          # oxygen flows in
+        assert (got["N_surface"][:, 0] > 0).all()  # oxygen flows in
         # bad species input: wrong number of columns, negative k_mass -> named errors
         with pytest.raises(ParscaleError) as err:
             c.step(t, 0.05, ids, c_fluid=np.zeros((3, 3)))

@@ -37,8 +37,13 @@ def bc_of(n, c=CA, km=KM):
 
 
 # -- the Levenspiel relations, regime by regime ---------------------------------------------
-REGIMES = {"film": (2.0, 0.0, 0.0), "ash": (0.0, 3.0, 0.0), "reaction": (0.0, 0.0, 1.5),
-           "combined": (0.4, 1.1, 0.7), "ash+reaction": (0.0, 2.0, 0.05)}
+REGIMES = {
+    "film": (2.0, 0.0, 0.0),
+    "ash": (0.0, 3.0, 0.0),
+    "reaction": (0.0, 0.0, 1.5),
+    "combined": (0.4, 1.1, 0.7),
+    "ash+reaction": (0.0, 2.0, 0.05),
+}
 
 
 @pytest.mark.parametrize("regime", REGIMES)
@@ -49,12 +54,12 @@ def test_one_step_lands_on_levenspiel_to_round_off(regime):
     total = sum(a)
     t = total * np.concatenate([np.linspace(0.0, 1.0, 41), [1.0 - 1e-9, 1.5]])
     d, ok, iters = core_decrease(np.ones_like(t), t, *a)
-    assert ok.all() and iters <= 8                      # measured: 1 (reaction) to 6
+    assert ok.all() and iters <= 8  # measured: 1 (reaction) to 6
     u = 1.0 - d
     assert (u >= 0).all()
     err = np.abs(scaled_time(u, *a) - np.minimum(t, total))
-    assert err.max() <= 4 * EPS * total, err.max() / (EPS * total)   # measured <= 1.3 eps
-    assert (u[t >= total] == 0.0).all()                 # capped at full conversion
+    assert err.max() <= 4 * EPS * total, err.max() / (EPS * total)  # measured <= 1.3 eps
+    assert (u[t >= total] == 0.0).all()  # capped at full conversion
     # closed-form inverses where they exist: X = t/tau (film), u = 1 - t/tau (reaction)
     X = 1.0 - u**3
     tt = np.minimum(t, total) / total
@@ -68,8 +73,7 @@ def test_conversion_time_matches_the_u_form_and_levenspiel_limits():
     X = np.linspace(0.0, 1.0, 11)
     u = np.cbrt(1 - X)
     a = REGIMES["combined"]
-    np.testing.assert_allclose(conversion_time(X, *a), scaled_time(u, *a), rtol=1e-14,
-                               atol=1e-15)
+    np.testing.assert_allclose(conversion_time(X, *a), scaled_time(u, *a), rtol=1e-14, atol=1e-15)
     # full conversion: t = tau_film + tau_ash + tau_rxn with Levenspiel's taus
     m = wen_like(k_s=0.05)
     taus = m.levenspiel_times(np.array([R]), bc_of(1), np.array([300.0]))
@@ -82,12 +86,23 @@ def test_conversion_time_matches_the_u_form_and_levenspiel_limits():
 
 def mixed_batch(n, rng):
     """A model with an Arrhenius k_s and n particles with assorted data."""
-    m = ShrinkingCore("O2", b=1.5, rho_B=20.0, D_e=3e-6, A=40.0, beta=0.5, E=6e7,
-                      enthalpy=-2e8, products=(("CO2", 0.8), ("CO", 0.4)))
+    m = ShrinkingCore(
+        "O2",
+        b=1.5,
+        rho_B=20.0,
+        D_e=3e-6,
+        A=40.0,
+        beta=0.5,
+        E=6e7,
+        enthalpy=-2e8,
+        products=(("CO2", 0.8), ("CO", 0.4)),
+    )
     radius = rng.uniform(2e-4, 3e-3, n)
     T = rng.uniform(700.0, 1100.0, n)
-    bc = {"c_fluid": np.tile(rng.uniform(2e-3, 1e-2, (n, 1)), (1, 3)),
-          "k_mass": np.tile(rng.uniform(0.02, 2.0, (n, 1)), (1, 3))}
+    bc = {
+        "c_fluid": np.tile(rng.uniform(2e-3, 1e-2, (n, 1)), (1, 3)),
+        "k_mass": np.tile(rng.uniform(0.02, 2.0, (n, 1)), (1, 3)),
+    }
     return m, radius, T, bc
 
 
@@ -95,7 +110,7 @@ def test_many_small_steps_equal_one_big_step(rng):
     n = 50
     m, radius, T, bc = mixed_batch(n, rng)
     t_full = m.time_to_conversion(np.ones(n), radius, bc, T)
-    horizon = 0.7 * np.median(t_full)                 # some particles finish, some not
+    horizon = 0.7 * np.median(t_full)  # some particles finish, some not
     dts = rng.uniform(0.5, 1.5, 1000)
     dts *= horizon / dts.sum()
     u = np.ones(n)
@@ -131,8 +146,9 @@ def test_step_agrees_with_an_independent_ode_integration(rng):
 
     t_full = m.time_to_conversion(np.ones(n), radius, bc, T)
     times = np.linspace(0, 0.95, 20)[1:] * t_full.min()
-    sol = solve_ivp(rhs, (0, times[-1]), np.zeros(n), method="Radau", t_eval=times,
-                    rtol=1e-12, atol=1e-14)
+    sol = solve_ivp(
+        rhs, (0, times[-1]), np.zeros(n), method="Radau", t_eval=times, rtol=1e-12, atol=1e-14
+    )
     assert sol.success
     u, t_prev = np.ones(n), 0.0
     for k, t in enumerate(times):
@@ -156,8 +172,10 @@ def test_mole_and_energy_balance_with_changing_boundary_data(rng):
         dt = rng.uniform(0.5, 1.5) * np.median(t_full) / 40
         c = rng.uniform(0.0, 2e-2, n) * (rng.uniform(size=n) > 0.1)
         km = rng.uniform(0.0, 3.0, n) * (rng.uniform(size=n) > 0.1)
-        step_bc = {"c_fluid": np.column_stack([c, rng.uniform(0, 1e-2, (n, 2))]),
-                   "k_mass": np.column_stack([km, np.zeros((n, 2))])}
+        step_bc = {
+            "c_fluid": np.column_stack([c, rng.uniform(0, 1e-2, (n, 2))]),
+            "k_mass": np.column_stack([km, np.zeros((n, 2))]),
+        }
         step = m.step(u, radius, step_bc, rng.uniform(700, 1100, n), dt)
         blocked = (c == 0) | (km == 0)
         assert (step.core[blocked] == u[blocked]).all()
@@ -167,7 +185,7 @@ def test_mole_and_energy_balance_with_changing_boundary_data(rng):
     assert (u == 0).sum() > 3 and (u > 0).sum() > 3
     consumed_B = N0 - m.amount(u, radius)
     err = np.abs(consumed_B - m.b * integral[:, 0]) / N0
-    assert err.max() <= 20 * EPS, err.max() / EPS            # measured: 5 eps
+    assert err.max() <= 20 * EPS, err.max() / EPS  # measured: 5 eps
     # products and heat are fixed multiples of N_A in every step (sums of 60 roundings)
     np.testing.assert_allclose(integral[:, 1:], -integral[:, :1] * [0.8, 0.4], rtol=60 * EPS)
     np.testing.assert_allclose(heat, 2e8 * integral[:, 0], rtol=60 * EPS)
@@ -185,8 +203,17 @@ def test_mean_flow_tends_to_the_instantaneous_flow(rng):
     assert m.molar_flow(np.zeros(1), radius[:1], bc_of(1), T[:1])[0] == 0.0
     # the flow matches the resistance formula with r_c = u R
     rc, ks = u * radius, m.surface_rate(T)
-    expect = 4 * np.pi * radius**2 * bc["c_fluid"][:, 0] / (
-        1 / bc["k_mass"][:, 0] + radius * (radius - rc) / (rc * m.D_e) + radius**2 / (rc**2 * ks))
+    expect = (
+        4
+        * np.pi
+        * radius**2
+        * bc["c_fluid"][:, 0]
+        / (
+            1 / bc["k_mass"][:, 0]
+            + radius * (radius - rc) / (rc * m.D_e)
+            + radius**2 / (rc**2 * ks)
+        )
+    )
     np.testing.assert_allclose(flow, expect, rtol=1e-13)
 
 
@@ -197,8 +224,13 @@ def test_corner_cases_and_misuse():
     done = m.step(np.zeros(2), np.full(2, R), bc_of(2), 300.0, 1.0)
     assert (done.core == 0).all() and (done.consumed == 0).all()
     assert m.conversion(np.array([1.0, 0.5, 0.0]))[:, 0].tolist() == [0.0, 0.875, 1.0]
-    assert m.valid_rows(np.array([1.0, 0.0, -1e-3, np.nan, 1.2])).tolist() == \
-        [True, True, False, False, False]
+    assert m.valid_rows(np.array([1.0, 0.0, -1e-3, np.nan, 1.2])).tolist() == [
+        True,
+        True,
+        False,
+        False,
+        False,
+    ]
     assert m.state_extras() == {"core_fraction": ((), 1.0)}
     with pytest.raises(ValueError, match="dt"):
         m.step(np.ones(2), np.full(2, R), bc_of(2), 300.0, -1.0)
@@ -211,8 +243,19 @@ def test_corner_cases_and_misuse():
 
 
 # -- reading the scene table ------------------------------------------------------------------
-GOOD = {"gas": "O2", "solid": "C", "b": 1.0, "rho_B": 20.0, "D_e": 3e-6, "A": 40.0, "E": 6e7,
-        "enthalpy": -3.9e8, "products": {"CO2": 1.0}, "c_fluid": 0.01, "k_mass": 0.5}
+GOOD = {
+    "gas": "O2",
+    "solid": "C",
+    "b": 1.0,
+    "rho_B": 20.0,
+    "D_e": 3e-6,
+    "A": 40.0,
+    "E": 6e7,
+    "enthalpy": -3.9e8,
+    "products": {"CO2": 1.0},
+    "c_fluid": 0.01,
+    "k_mass": 0.5,
+}
 
 
 def test_reads_a_table():
@@ -226,21 +269,27 @@ def test_reads_a_table():
     assert m2.surface_rate(np.array([300.0, 900.0])).tolist() == [0.3, 0.3]
 
 
-@pytest.mark.parametrize("edit, key, words", [
-    (lambda d: d.update(D_eff=1.0), "shrinking_core.D_eff", "did you mean 'D_e'"),
-    (lambda d: d.pop("rho_B"), "shrinking_core.rho_B", "missing"),
-    (lambda d: d.pop("gas"), "shrinking_core.gas", "missing"),
-    (lambda d: d.update(gas=3), "shrinking_core.gas", "species name"),
-    (lambda d: d.update(k_s=1.0), "shrinking_core.k_s", "not both"),
-    (lambda d: d.pop("A"), "shrinking_core.k_s", "either"),
-    (lambda d: (d.pop("A"), d.pop("E"), d.update(k_s=1.0, beta=1.0)),
-     "shrinking_core.beta", "Arrhenius"),
-    (lambda d: d.update(D_e=0.0), "shrinking_core.D_e", "> 0"),
-    (lambda d: d.update(b=float("nan")), "shrinking_core.b", "finite"),
-    (lambda d: d.update(c_fluid=-1.0), "shrinking_core.c_fluid", ">= 0"),
-    (lambda d: d.update(products={"O2": 1.0}), "shrinking_core.products.O2", "reactant"),
-    (lambda d: d.update(products={"CO2": 0.0}), "shrinking_core.products.CO2", "> 0"),
-])
+@pytest.mark.parametrize(
+    "edit, key, words",
+    [
+        (lambda d: d.update(D_eff=1.0), "shrinking_core.D_eff", "did you mean 'D_e'"),
+        (lambda d: d.pop("rho_B"), "shrinking_core.rho_B", "missing"),
+        (lambda d: d.pop("gas"), "shrinking_core.gas", "missing"),
+        (lambda d: d.update(gas=3), "shrinking_core.gas", "species name"),
+        (lambda d: d.update(k_s=1.0), "shrinking_core.k_s", "not both"),
+        (lambda d: d.pop("A"), "shrinking_core.k_s", "either"),
+        (
+            lambda d: (d.pop("A"), d.pop("E"), d.update(k_s=1.0, beta=1.0)),
+            "shrinking_core.beta",
+            "Arrhenius",
+        ),
+        (lambda d: d.update(D_e=0.0), "shrinking_core.D_e", "> 0"),
+        (lambda d: d.update(b=float("nan")), "shrinking_core.b", "finite"),
+        (lambda d: d.update(c_fluid=-1.0), "shrinking_core.c_fluid", ">= 0"),
+        (lambda d: d.update(products={"O2": 1.0}), "shrinking_core.products.O2", "reactant"),
+        (lambda d: d.update(products={"CO2": 0.0}), "shrinking_core.products.CO2", "> 0"),
+    ],
+)
 def test_bad_tables_name_the_key(edit, key, words):
     data = {**GOOD, "products": dict(GOOD["products"])}
     edit(data)
@@ -251,7 +300,7 @@ def test_bad_tables_name_the_key(edit, key, words):
 
 
 # -- against the resolved porous model where a sharp front forms --------------------------------
-TAU_ASH = RHO * R**2 / (6 * B * DE * CA)          # 1.386 s
+TAU_ASH = RHO * R**2 / (6 * B * DE * CA)  # 1.386 s
 TARGETS = np.array([0.5, 0.9, 0.99])
 
 
@@ -260,13 +309,23 @@ def resolved_times(phi, nodes=40, dt=1e-2):
     solid zero order with the c_minimum ramp) at Thiele modulus phi = R sqrt(k_A / D_e),
     k_A = 0.5 k the volumetric rate constant of A."""
     k_A = phi**2 * DE / R**2
-    data = {"grid": {"nodes": nodes}, "pores": {"porosity": 0.5, "tortuosity": 1.0},
-            "species": {"A": {"phase": "gas", "diffusivity": 2 * DE, "c_fluid": CA,
-                              "k_mass": KM},
-                        "S": {"phase": "solid", "initial": RHO}},
-            "reactions": [{"stoichiometry": {"A": -1 / B, "S": -1.0},
-                           "orders": {"A": 1.0, "S": 0.0}, "A": B * k_A, "c_minimum": 1e-3}],
-            "solver": {"integrator": "rosenbrock", "rtol": 1e-5, "atol_concentration": 1e-10}}
+    data = {
+        "grid": {"nodes": nodes},
+        "pores": {"porosity": 0.5, "tortuosity": 1.0},
+        "species": {
+            "A": {"phase": "gas", "diffusivity": 2 * DE, "c_fluid": CA, "k_mass": KM},
+            "S": {"phase": "solid", "initial": RHO},
+        },
+        "reactions": [
+            {
+                "stoichiometry": {"A": -1 / B, "S": -1.0},
+                "orders": {"A": 1.0, "S": 0.0},
+                "A": B * k_A,
+                "c_minimum": 1e-3,
+            }
+        ],
+        "solver": {"integrator": "rosenbrock", "rtol": 1e-5, "atol_concentration": 1e-10},
+    }
     s = ParticleSystem(Scene.from_dict(data))
     s.add([0], R, 300.0)
     t, X = [0.0], [0.0]
@@ -280,8 +339,12 @@ def resolved_times(phi, nodes=40, dt=1e-2):
 
 def shrinking_core_times(k_s):
     m = wen_like(k_s=k_s)
-    return np.array([m.time_to_conversion(np.array([x]), np.array([R]), bc_of(1),
-                                          np.array([300.0]))[0] for x in TARGETS])
+    return np.array(
+        [
+            m.time_to_conversion(np.array([x]), np.array([R]), bc_of(1), np.array([300.0]))[0]
+            for x in TARGETS
+        ]
+    )
 
 
 def front_delay(phi):
@@ -302,7 +365,7 @@ def test_resolved_model_at_thiele_30_is_film_plus_ash_control_plus_a_start_up_de
     resolved = resolved_times(phi)
     ash = shrinking_core_times(1e30)
     ratio = (resolved - ash) / front_delay(phi)
-    assert np.all(np.abs(ratio - 1.0) < 0.15), ratio     # measured 3.0, 9.5, 12.6 %
+    assert np.all(np.abs(ratio - 1.0) < 0.15), ratio  # measured 3.0, 9.5, 12.6 %
     assert np.all(np.abs(resolved - ash - front_delay(phi)) < 1.5e-3 * resolved)
     naive = shrinking_core_times(phi * DE / R)
     assert np.all(np.abs(naive - resolved) > 10 * np.abs(resolved - ash - front_delay(phi)))
@@ -320,7 +383,7 @@ def test_difference_from_film_plus_ash_control_shrinks_like_one_over_thiele_squa
     phis = np.array([10.0, 30.0, 100.0])
     ash = shrinking_core_times(1e30)
     rel = np.array([(resolved_times(p) - ash) / ash for p in phis])
-    assert (rel > 0).all()                              # the resolved particle lags
+    assert (rel > 0).all()  # the resolved particle lags
     order = np.log(rel[:-1] / rel[1:]) / np.log(phis[1:] / phis[:-1])[:, None]
     assert np.all((order[:, :2] > 1.8) & (order[:, :2] < 2.3)), order
     assert rel[-1].max() < 3e-3

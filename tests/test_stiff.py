@@ -42,6 +42,7 @@ def _failures(run: sc.Run) -> str:
 
 # -- the matrix ------------------------------------------------------------------------------
 
+
 @pytest.mark.parametrize("name", CELLS)
 def test_reference_is_sound_and_the_cell_tests_what_it_says(name):
     c, ref = sc.cell(name), sc.reference(name)
@@ -49,11 +50,12 @@ def test_reference_is_sound_and_the_cell_tests_what_it_says(name):
     assert ref.ok.all(), _failures(ref)
     ignition = ref.ignition()
     assert tuple(~np.isnan(ignition)) == c.ignites, (
-        f"reference ignition times {ignition} s, the cell expects {c.ignites}")
+        f"reference ignition times {ignition} s, the cell expects {c.ignites}"
+    )
     lit = np.sort(ignition[~np.isnan(ignition)])
-    if lit.size > 1:          # particles ignite at different times, well resolved apart
+    if lit.size > 1:  # particles ignite at different times, well resolved apart
         assert np.diff(lit).min() > 3 * sc.ignition_tolerance(lit).max(), lit
-    if c.heat:                # the +1000 K jump of the gas (or -1000 K) is in the schedule
+    if c.heat:  # the +1000 K jump of the gas (or -1000 K) is in the schedule
         T_fluid = [b["T_fluid"] for _, b in sorted(c.schedule.items()) if "T_fluid" in b]
         assert np.abs(np.diff(T_fluid)).max() == sc.JUMP, T_fluid
 
@@ -84,9 +86,11 @@ def test_ignition_time_matches_reference(name, method):
     d = sc.compare(run, ref)
     ignites = ~np.isnan(d["t_ign_ref"])
     assert np.array_equal(~np.isnan(d["t_ign"]), ignites), (
-        f"ignition times {d['t_ign']} s, reference {d['t_ign_ref']} s")
+        f"ignition times {d['t_ign']} s, reference {d['t_ign_ref']} s"
+    )
     assert (d["d_ign"][ignites] <= d["tol_ign"][ignites]).all(), (
-        f"|t_ign - t_ref| = {d['d_ign']} s > {d['tol_ign']} s (t_ref {d['t_ign_ref']} s)")
+        f"|t_ign - t_ref| = {d['d_ign']} s > {d['tol_ign']} s (t_ref {d['t_ign_ref']} s)"
+    )
     quiet = ~ignites
     if c.heat:
         assert (d["dT"][quiet] <= sc.STATE_TOL_T).all(), f"max |dT_centre| {d['dT']} K"
@@ -110,7 +114,7 @@ def test_scene_numbers_are_what_the_knobs_say(name):
     if "thiele" in name:
         assert got["thiele"] == pytest.approx(1e3)
     k1 = got["k"] * (c.scene["species"]["A"]["c_fluid"] if "thiele" in got else 1.0)
-    assert k1 * 0.05 == pytest.approx(1.0)        # Da = k1(T_HOT) t_heat
+    assert k1 * 0.05 == pytest.approx(1.0)  # Da = k1(T_HOT) t_heat
 
 
 @pytest.mark.slow
@@ -119,8 +123,9 @@ def test_reference_agrees_with_the_other_integrator():
     rosenbrock converges to it (error ~ rtol: 2nd order, ~10x per decade) and at rtol 1e-6
     is within 1e-3 of the ignition tolerance. One particle of ignite_dt1e-5 (950 K)."""
     base = sc.cell("ignite_dt1e-5")
-    one = dataclasses.replace(base, name="one_particle", radius=base.radius[2:],
-                              T0=base.T0[2:], ignites=(True,), steps=40)
+    one = dataclasses.replace(
+        base, name="one_particle", radius=base.radius[2:], T0=base.T0[2:], ignites=(True,), steps=40
+    )
     ref = sc.simulate(one, "cvode", sc.RTOL_REFERENCE)
     assert ref.ok.all() and tuple(~np.isnan(ref.ignition())) == (True,)
     errors = []
@@ -135,6 +140,7 @@ def test_reference_agrees_with_the_other_integrator():
 
 # -- failures are per particle -----------------------------------------------------------------
 
+
 @pytest.mark.parametrize("method", sc.METHODS)
 def test_impossible_particle_fails_alone(method):
     """max_steps = 10 (the smallest a scene allows): the particle that ignites during the step
@@ -148,7 +154,7 @@ def test_impossible_particle_fails_alone(method):
         s.set_boundary(ids[rows], T_fluid=T_fluid[rows])
         return s
 
-    ids = np.array([40, 17, 3, 25])                # not in row order: failures map back by id
+    ids = np.array([40, 17, 3, 25])  # not in row order: failures map back by id
     radius = sc.R_REF * np.array([1.0, 0.8, 1.0, 1.25])
     T0 = np.array([300.0, 300.0, sc.T_HOT - 50.0, 300.0])
     T_fluid = np.array([sc.T_COLD, sc.T_COLD, sc.T_HOT, sc.T_COLD])
@@ -169,14 +175,12 @@ def test_impossible_particle_fails_alone(method):
     alone = system(keep)
     ref = alone.advance(ids[keep], sc.BATCH_DT, outputs=names)
     assert ref.ok.all()
-    tol = 0.0 if method == "rosenbrock" else 1e-6   # cvode's bisected batch is another batch
-    assert np.allclose(res.outputs["T_profile"][keep], ref.outputs["T_profile"], rtol=tol,
-                       atol=tol)
+    tol = 0.0 if method == "rosenbrock" else 1e-6  # cvode's bisected batch is another batch
+    assert np.allclose(res.outputs["T_profile"][keep], ref.outputs["T_profile"], rtol=tol, atol=tol)
     # and the next step goes on the same way: still one failure, the others at 2 dt
     res2 = s.advance(ids, sc.BATCH_DT, outputs=("time",))
     assert res2.failed_ids.tolist() == [3]
-    assert res2.outputs["time"].tolist() == [2 * sc.BATCH_DT, 2 * sc.BATCH_DT, 0.0,
-                                             2 * sc.BATCH_DT]
+    assert res2.outputs["time"].tolist() == [2 * sc.BATCH_DT, 2 * sc.BATCH_DT, 0.0, 2 * sc.BATCH_DT]
 
 
 # -- per-particle step control -----------------------------------------------------------------
@@ -197,14 +201,14 @@ def test_rosenbrock_one_igniting_particle_does_not_set_the_batch_step():
     res, state, _ = _batch("rosenbrock")
     assert res.ok.all(), res.report.messages
     T = res.outputs["T_centre"]
-    assert T[0] > sc.T_HOT + 250.0 and (T[1:] < 400.0).all(), T    # one ignited, others quiet
-    total = res.report.counters["steps"]                           # particle-steps
-    iterations = res.report.counters["iterations"]                 # = steps of the slowest
+    assert T[0] > sc.T_HOT + 250.0 and (T[1:] < 400.0).all(), T  # one ignited, others quiet
+    total = res.report.counters["steps"]  # particle-steps
+    iterations = res.report.counters["iterations"]  # = steps of the slowest
     alone, state_alone, _ = _batch("rosenbrock", quiet=False)
     rest, state_rest, _ = _batch("rosenbrock", igniting=False)
     ignite_steps = alone.report.counters["steps"]
     quiet_steps = total - ignite_steps
-    assert ignite_steps >= 50                                      # the stiff one works hard
+    assert ignite_steps >= 50  # the stiff one works hard
     assert iterations == ignite_steps
     # the quiet particles take what they take alone, not the igniting particle's count
     # (equal today, bit for bit; 2 % leaves room for a rounding-level change in a solver)
@@ -223,11 +227,11 @@ def test_cvode_batch_moves_at_the_pace_of_its_stiffest_particle():
     res, state, batch_steps = _batch("cvode")
     assert res.ok.all(), res.report.messages
     probe_steps, probe_state = batch_steps
-    assert np.allclose(probe_state, state, rtol=1e-12, atol=1e-12)   # the probe is the run
+    assert np.allclose(probe_state, state, rtol=1e-12, atol=1e-12)  # the probe is the run
     _, _, (alone_steps, _) = _batch("cvode", quiet=False)
     _, _, (quiet_steps, _) = _batch("cvode", igniting=False)
     assert probe_steps >= 0.5 * alone_steps
-    assert probe_steps >= 3 * quiet_steps                           # the quiet ones pay
+    assert probe_steps >= 3 * quiet_steps  # the quiet ones pay
     ros = _batch("rosenbrock")[0].report.counters["steps"]
     cvode_particle_steps = probe_steps * N_BATCH
     assert ros < cvode_particle_steps, (ros, cvode_particle_steps)

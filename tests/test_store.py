@@ -58,11 +58,11 @@ def test_state_buffers_swap_into_the_state_and_keep_the_spare_columns_out_of_it(
     s = ParticleStore(4, {"T_fluid": 300.0}, capacity=2, spare_nodes=2)
     ids = np.arange(5)
     s.add(ids, np.ones(5), np.arange(20.0).reshape(5, 4) + 300, np.zeros(5))
-    assert s.T.shape == (5, 4) and s.T.strides[0] == s.T.itemsize    # node-major, no spares
+    assert s.T.shape == (5, 4) and s.T.strides[0] == s.T.itemsize  # node-major, no spares
     state, nxt = s.state_buffers()
     assert state.shape == nxt.shape == (5, 6) and nxt.strides[0] == nxt.itemsize
     np.testing.assert_array_equal(state[:, :4], s.T)
-    state[:, 4:] = -1.0                                  # scratch: never part of T
+    state[:, 4:] = -1.0  # scratch: never part of T
     nxt[:, :4] = s.T + 1.0
     before = s.T.copy()
     s.swap_state()
@@ -74,7 +74,7 @@ def test_state_buffers_swap_into_the_state_and_keep_the_spare_columns_out_of_it(
     for i, row in zip(s.ids, s.T, strict=True):
         expected = 900.0 if i >= 10 else before[i] + 1.0
         np.testing.assert_array_equal(row, expected)
-    state, nxt = s.state_buffers()                       # the second buffer grew with the store
+    state, nxt = s.state_buffers()  # the second buffer grew with the store
     assert state.shape == nxt.shape == (14, 6)
 
 
@@ -88,11 +88,13 @@ def test_a_store_without_spare_nodes_has_no_second_buffer():
 
 def test_capacities_never_make_the_state_columns_a_multiple_of_4_kib_apart():
     from parscale.server.store import ALIASING_ROWS
+
     s = ParticleStore(3, {"T_fluid": 300.0}, capacity=ALIASING_ROWS, spare_nodes=2)
     strides = set()
-    for k in range(40):                                  # small adds: the capacity doubles
-        s.add(np.arange(100 * k, 100 * k + 100), np.ones(100), np.full((100, 3), 300.0),
-              np.zeros(100))
+    for k in range(40):  # small adds: the capacity doubles
+        s.add(
+            np.arange(100 * k, 100 * k + 100), np.ones(100), np.full((100, 3), 300.0), np.zeros(100)
+        )
         for buffer in s.state_buffers():
             strides.add(buffer.strides[1])
     assert len(strides) > 3 and all(stride % 4096 != 0 for stride in strides)
@@ -103,13 +105,13 @@ def test_swap_state_only_right_after_state_buffers():
     s = ParticleStore(4, {"T_fluid": 300.0}, capacity=2, spare_nodes=2)
     s.add(np.arange(3), np.ones(3), np.full((3, 4), 300.0), np.zeros(3))
     with pytest.raises(ValueError, match="swap_state"):
-        s.swap_state()                                   # never handed out
+        s.swap_state()  # never handed out
     s.state_buffers()
     s.add(np.array([7]), np.ones(1), np.full((1, 4), 400.0), np.zeros(1))
     with pytest.raises(ValueError, match="swap_state"):
-        s.swap_state()                                   # the rows changed since
+        s.swap_state()  # the rows changed since
     s.state_buffers()[1][:, :4] = 500.0
     s.swap_state()
     np.testing.assert_array_equal(s.T, 500.0)
     with pytest.raises(ValueError, match="swap_state"):
-        s.swap_state()                                   # once per hand-out
+        s.swap_state()  # once per hand-out

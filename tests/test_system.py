@@ -10,8 +10,13 @@ from tests.support.scenes import make_system
 
 def snapshot(system):
     s = system.store
-    return (s.ids.copy(), s.T.copy(), s.time.copy(), s.Q_surface.copy(),
-            {k: s.boundary(k).copy() for k in s.boundary_names})
+    return (
+        s.ids.copy(),
+        s.T.copy(),
+        s.time.copy(),
+        s.Q_surface.copy(),
+        {k: s.boundary(k).copy() for k in s.boundary_names},
+    )
 
 
 def assert_unchanged(system, snap):
@@ -25,26 +30,41 @@ def assert_unchanged(system, snap):
         np.testing.assert_array_equal(s.boundary(k), bc[k])
 
 
-@pytest.mark.parametrize("call, code, field, ids", [
-    (lambda s: s.advance([0, 1, 2], 1e-3, {"T_fluid": [300.0, np.nan, 300.0]}),
-     ErrorCode.INVALID_VALUE, "T_fluid", [1]),
-    (lambda s: s.advance([0, 1, 2], 1e-3, {"h_fluid": [1.0, -2.0, -3.0]}),
-     ErrorCode.INVALID_VALUE, "h_fluid", [1, 2]),
-    (lambda s: s.advance([0, 1, 2], 1e-3, {"T_fluid": [300.0, 300.0]}),
-     ErrorCode.SHAPE_MISMATCH, "T_fluid", []),
-    (lambda s: s.advance([0, 7], 1e-3), ErrorCode.UNKNOWN_ID, "ids", [7]),
-    (lambda s: s.advance([0, 0], 1e-3), ErrorCode.DUPLICATE_ID, "ids", [0]),
-    (lambda s: s.advance([0], 1e-3, {"T_wall": 300.0}), ErrorCode.UNKNOWN_FIELD, "T_wall", []),
-    (lambda s: s.advance([0], -1e-3), ErrorCode.INVALID_VALUE, "dt", []),
-    (lambda s: s.advance([0], float("nan")), ErrorCode.INVALID_VALUE, "dt", []),
-    (lambda s: s.advance([0], 1e-3, outputs=["T_max"]), ErrorCode.UNKNOWN_FIELD, "T_max", []),
-    (lambda s: s.advance([0, 1], 1e-3, t=[1e-3, 0.5]), ErrorCode.TIME_MISMATCH, "t", [1]),
-    (lambda s: s.advance([0], 1e-3, {"T_reset": 0.0}), ErrorCode.INVALID_VALUE, "T_reset", [0]),
-    (lambda s: s.add([5, 6], [1e-3, -1e-3], 300.0), ErrorCode.INVALID_VALUE, "radius", [6]),
-    (lambda s: s.add([5], 1e-3, np.inf), ErrorCode.INVALID_VALUE, "T_initial", [5]),
-    (lambda s: s.add([2], 1e-3, 300.0), ErrorCode.DUPLICATE_ID, "ids", [2]),
-    (lambda s: s.remove([1, 9]), ErrorCode.UNKNOWN_ID, "ids", [9]),
-])
+@pytest.mark.parametrize(
+    "call, code, field, ids",
+    [
+        (
+            lambda s: s.advance([0, 1, 2], 1e-3, {"T_fluid": [300.0, np.nan, 300.0]}),
+            ErrorCode.INVALID_VALUE,
+            "T_fluid",
+            [1],
+        ),
+        (
+            lambda s: s.advance([0, 1, 2], 1e-3, {"h_fluid": [1.0, -2.0, -3.0]}),
+            ErrorCode.INVALID_VALUE,
+            "h_fluid",
+            [1, 2],
+        ),
+        (
+            lambda s: s.advance([0, 1, 2], 1e-3, {"T_fluid": [300.0, 300.0]}),
+            ErrorCode.SHAPE_MISMATCH,
+            "T_fluid",
+            [],
+        ),
+        (lambda s: s.advance([0, 7], 1e-3), ErrorCode.UNKNOWN_ID, "ids", [7]),
+        (lambda s: s.advance([0, 0], 1e-3), ErrorCode.DUPLICATE_ID, "ids", [0]),
+        (lambda s: s.advance([0], 1e-3, {"T_wall": 300.0}), ErrorCode.UNKNOWN_FIELD, "T_wall", []),
+        (lambda s: s.advance([0], -1e-3), ErrorCode.INVALID_VALUE, "dt", []),
+        (lambda s: s.advance([0], float("nan")), ErrorCode.INVALID_VALUE, "dt", []),
+        (lambda s: s.advance([0], 1e-3, outputs=["T_max"]), ErrorCode.UNKNOWN_FIELD, "T_max", []),
+        (lambda s: s.advance([0, 1], 1e-3, t=[1e-3, 0.5]), ErrorCode.TIME_MISMATCH, "t", [1]),
+        (lambda s: s.advance([0], 1e-3, {"T_reset": 0.0}), ErrorCode.INVALID_VALUE, "T_reset", [0]),
+        (lambda s: s.add([5, 6], [1e-3, -1e-3], 300.0), ErrorCode.INVALID_VALUE, "radius", [6]),
+        (lambda s: s.add([5], 1e-3, np.inf), ErrorCode.INVALID_VALUE, "T_initial", [5]),
+        (lambda s: s.add([2], 1e-3, 300.0), ErrorCode.DUPLICATE_ID, "ids", [2]),
+        (lambda s: s.remove([1, 9]), ErrorCode.UNKNOWN_ID, "ids", [9]),
+    ],
+)
 def test_bad_input_is_refused_and_changes_nothing(call, code, field, ids):
     system = make_system(8, n=3)
     system.advance([0, 1, 2], 1e-3, {"T_fluid": 350.0, "h_fluid": 20.0})
@@ -73,7 +93,7 @@ def test_subset_steps_and_per_particle_time():
     out = system.outputs([0, 1, 2, 3], ["time", "T_surface"])
     np.testing.assert_array_equal(out["time"], [0, 1e-3, 0, 1e-3])
     assert out["T_surface"][1] < 800.0 and out["T_surface"][0] == 800.0
-    system.advance([1], 1e-3, t=1e-3)                       # matching time accepted
+    system.advance([1], 1e-3, t=1e-3)  # matching time accepted
 
 
 class FailOdd(BatchIntegrator):
@@ -120,7 +140,7 @@ def test_auto_reports_its_choice():
     res = many.advance(np.arange(n), 1e-3, {"h_fluid": rng.uniform(1, 100, n)})
     assert res.report.method == "ros2"
     assert many.stats()["methods"] == {"ros2": n}
-    tiny = make_system(8, n=n, radius=1e-5)             # dt = 33 diffusion times
+    tiny = make_system(8, n=n, radius=1e-5)  # dt = 33 diffusion times
     res = tiny.advance(np.arange(n), 1e-3, {"h_fluid": rng.uniform(1, 100, n)})
     assert res.report.method == "cvode"
     assert make_system(8, emissivity=0.5).advance([0], 1e-3).report.method == "ros2"
@@ -159,10 +179,16 @@ def test_auto_with_an_accuracy_target_builds_recurring_classes_too():
     rng = np.random.default_rng(5)
     n = 300
     radius = np.concatenate([rng.uniform(1e-4, 2e-4, n // 2), rng.uniform(3e-3, 5e-3, n // 2)])
-    system = ParticleSystem(Scene.from_dict({
-        "grid": {"nodes": 8}, "boundary": {"h_fluid": 10.0, "T_fluid": 300.0},
-        "material": {"density": 1000.0, "heat_capacity": 300.0, "conductivity": 1.0},
-        "solver": {"accuracy": 0.05}}))
+    system = ParticleSystem(
+        Scene.from_dict(
+            {
+                "grid": {"nodes": 8},
+                "boundary": {"h_fluid": 10.0, "T_fluid": 300.0},
+                "material": {"density": 1000.0, "heat_capacity": 300.0, "conductivity": 1.0},
+                "solver": {"accuracy": 0.05},
+            }
+        )
+    )
     system.add(np.arange(n), radius, 305.0)
     methods = [system.advance(np.arange(n), 1e-3).report.methods for _ in range(3)]
     assert methods[0] == {"lumped": n // 2, "ros2": n // 2}
@@ -177,15 +203,16 @@ def test_auto_lumps_particles_within_the_accuracy_target_and_stays_within_it():
 
     rng = np.random.default_rng(9)
     n = 40
-    radius = np.where(np.arange(n) % 4 != 0, 2e-4, 5e-3)       # Bi 2e-4 and 5e-3 at h = 1
+    radius = np.where(np.arange(n) % 4 != 0, 2e-4, 5e-3)  # Bi 2e-4 and 5e-3 at h = 1
     T0 = rng.uniform(300, 900, n)
 
     def system(integrator, accuracy=None):
-        data = {"grid": {"nodes": 16},
-                "material": {"density": 1000.0, "heat_capacity": 300.0, "conductivity": 1.0},
-                "boundary": {"h_fluid": 1.0},
-                "solver": {"integrator": integrator,
-                           **({"accuracy": accuracy} if accuracy else {})}}
+        data = {
+            "grid": {"nodes": 16},
+            "material": {"density": 1000.0, "heat_capacity": 300.0, "conductivity": 1.0},
+            "boundary": {"h_fluid": 1.0},
+            "solver": {"integrator": integrator, **({"accuracy": accuracy} if accuracy else {})},
+        }
         s = ParticleSystem(Scene.from_dict(data))
         s.add(np.arange(n), radius, T0)
         return s
@@ -194,9 +221,12 @@ def test_auto_lumps_particles_within_the_accuracy_target_and_stays_within_it():
     mixed, resolved = system("auto", target), system("exact")
     names = ["T_surface", "T_centre", "T_mean", "energy"]
     lumped_steps = 0
-    for _ in range(100):   # h per particle, new every step: no exact path, so auto looks
-        bc = {"T_fluid": rng.uniform(300, 900, n), "Q_contact": rng.normal(0, 1e-6, n),
-              "h_fluid": rng.uniform(0.8, 1.2, n)}
+    for _ in range(100):  # h per particle, new every step: no exact path, so auto looks
+        bc = {
+            "T_fluid": rng.uniform(300, 900, n),
+            "Q_contact": rng.normal(0, 1e-6, n),
+            "h_fluid": rng.uniform(0.8, 1.2, n),
+        }
         a = mixed.advance(np.arange(n), 1e-2, bc, outputs=names)
         b = resolved.advance(np.arange(n), 1e-2, bc, outputs=names)
         lumped_steps += a.report.methods.get("lumped", 0)
@@ -218,13 +248,18 @@ def test_auto_lumps_particles_within_the_accuracy_target_and_stays_within_it():
 
 
 def test_lumped_model_conserves_energy_and_matches_the_exact_mean():
-    system = make_system(10, n=3, radius=np.array([1e-4, 2e-4, 3e-4]), T0=800.0,
-                         integrator="lumped")
+    system = make_system(
+        10, n=3, radius=np.array([1e-4, 2e-4, 3e-4]), T0=800.0, integrator="lumped"
+    )
     E0 = system.outputs(np.arange(3), ["energy"])["energy"]
     total = np.zeros(3)
     for _ in range(50):
-        res = system.advance(np.arange(3), 1e-2, {"T_fluid": 300.0, "h_fluid": 50.0,
-                                                  "Q_contact": 1e-3}, outputs=["Q_surface"])
+        res = system.advance(
+            np.arange(3),
+            1e-2,
+            {"T_fluid": 300.0, "h_fluid": 50.0, "Q_contact": 1e-3},
+            outputs=["Q_surface"],
+        )
         total += res.outputs["Q_surface"] * 1e-2
     dE = system.outputs(np.arange(3), ["energy"])["energy"] - E0
     np.testing.assert_allclose(dE, total, rtol=1e-10)
@@ -242,22 +277,29 @@ def test_auto_skips_particles_in_equilibrium_until_their_data_change():
     from parscale.server.system import ParticleSystem
 
     # radiating (nonlinear): auto looks for cheap particles every step
-    scene = Scene.from_dict({"grid": {"nodes": 12},
-                             "material": {"density": 1000.0, "heat_capacity": 300.0,
-                                          "conductivity": 1.0, "emissivity": 0.5},
-                             "boundary": {"h_fluid": 20.0, "T_fluid": 400.0,
-                                          "T_radiation": 400.0},
-                             "solver": {"accuracy": 0.05}})
+    scene = Scene.from_dict(
+        {
+            "grid": {"nodes": 12},
+            "material": {
+                "density": 1000.0,
+                "heat_capacity": 300.0,
+                "conductivity": 1.0,
+                "emissivity": 0.5,
+            },
+            "boundary": {"h_fluid": 20.0, "T_fluid": 400.0, "T_radiation": 400.0},
+            "solver": {"accuracy": 0.05},
+        }
+    )
     s = ParticleSystem(scene)
     s.add(np.arange(4), 5e-3, [400.0, 400.01, 420.0, 400.0])
     E0 = s.outputs(np.arange(4), ["energy"])["energy"]
     res = s.advance(np.arange(4), 1e-2, {"Q_contact": [0.0, 0.0, 0.0, 1e-3]})
-    assert res.report.methods["skipped"] == 2                   # ids 0 and 1
+    assert res.report.methods["skipped"] == 2  # ids 0 and 1
     np.testing.assert_array_equal(s.store.T[:2], [[400.0] * 12, [400.01] * 12])
     np.testing.assert_array_equal(res.outputs["Q_surface"][:2], 0.0)
     dE = s.outputs(np.arange(4), ["energy"])["energy"] - E0
     np.testing.assert_allclose(dE, res.outputs["Q_surface"] * 1e-2, rtol=1e-10, atol=1e-15)
-    res = s.advance(np.arange(4), 1e-2, {"T_fluid": 500.0, "T_radiation": 500.0})   # integrated
+    res = s.advance(np.arange(4), 1e-2, {"T_fluid": 500.0, "T_radiation": 500.0})  # integrated
     assert "skipped" not in res.report.methods
     np.testing.assert_array_equal(s.store.time, 2e-2)
 
@@ -311,8 +353,9 @@ def test_rows_of_one_propagator_class_are_kept_together_and_results_do_not_chang
             runs = np.count_nonzero(np.diff(mixed.store.radius)) + 1
             assert runs == 2, "the classes should now be blocks"
         for name in names:
-            np.testing.assert_allclose(ra.outputs[name], rb.outputs[name], rtol=1e-13,
-                                       atol=1e-13, err_msg=name)
+            np.testing.assert_allclose(
+                ra.outputs[name], rb.outputs[name], rtol=1e-13, atol=1e-13, err_msg=name
+            )
     np.testing.assert_array_equal(mixed.outputs(ids, ["radius"])["radius"], radius)
     assert ra.report.counters["classes"] == 2
 
@@ -330,10 +373,19 @@ def test_auto_keeps_lumped_and_resolved_rows_apart_and_stays_within_its_accuracy
     radius = np.where(np.arange(n) % 4 != 0, 1e-5, 5e-3)
 
     def system(integrator, accuracy=None):
-        s = ParticleSystem(Scene.from_dict({
-            "grid": {"nodes": 20}, "boundary": {"h_fluid": 100.0},
-            "material": {"density": 1000.0, "heat_capacity": 300.0, "conductivity": 1.0},
-            "solver": {"integrator": integrator, **({"accuracy": accuracy} if accuracy else {})}}))
+        s = ParticleSystem(
+            Scene.from_dict(
+                {
+                    "grid": {"nodes": 20},
+                    "boundary": {"h_fluid": 100.0},
+                    "material": {"density": 1000.0, "heat_capacity": 300.0, "conductivity": 1.0},
+                    "solver": {
+                        "integrator": integrator,
+                        **({"accuracy": accuracy} if accuracy else {}),
+                    },
+                }
+            )
+        )
         s.add(np.arange(n), radius, 600.0)
         return s
 
@@ -342,13 +394,15 @@ def test_auto_keeps_lumped_and_resolved_rows_apart_and_stays_within_its_accuracy
     names = ["T_surface", "T_centre", "T_mean"]
     worst = 0.0
     for k in range(60):
-        bc = {"T_fluid": 600.0 + 5.0 * np.sin(0.05 * k) + rng.normal(0, 0.5, n),
-              "h_fluid": rng.uniform(95.0, 105.0, n)}
+        bc = {
+            "T_fluid": 600.0 + 5.0 * np.sin(0.05 * k) + rng.normal(0, 0.5, n),
+            "h_fluid": rng.uniform(95.0, 105.0, n),
+        }
         a = auto.advance(ids, 1e-3, bc, outputs=names)
         b = exact.advance(ids, 1e-3, bc, outputs=names)
         worst = max(worst, max(np.abs(a.outputs[m] - b.outputs[m]).max() for m in names))
     assert worst <= 0.1
-    small = auto.store.radius < 1e-4            # interleaved by id: n runs before the sort
+    small = auto.store.radius < 1e-4  # interleaved by id: n runs before the sort
     assert np.count_nonzero(np.diff(small)) < 8, "lumped and resolved rows should be blocks"
     assert a.report.methods.get("lumped", 0) + a.report.methods.get("skipped", 0) >= 3 * n // 4
     assert a.report.methods["ros2"] == n // 4
@@ -364,16 +418,16 @@ def test_auto_takes_ros2_for_nonlinear_scenes_unless_it_would_take_many_steps():
 
     system = make_system(8, n=3, radius=1e-3, T0=900.0, emissivity=0.8, h_fluid=20.0)
     assert system.advance(np.arange(3), 1e-3).report.method == "ros2"
-    assert system.advance(np.arange(3), 100.0).report.method == "cvode"   # tau ~ 0.3 s
+    assert system.advance(np.arange(3), 100.0).report.method == "cvode"  # tau ~ 0.3 s
     auto = system.integrator
     auto._state[:3] = (ROS2_MAX_STEPS + 1, 0, ROS2_RETRY)
     methods = [system.advance(np.arange(3), 1e-3).report.method for _ in range(ROS2_RETRY + 1)]
     assert methods == ["cvode"] * ROS2_RETRY + ["ros2"]
     assert auto._state[0] <= ROS2_MAX_STEPS
     np.testing.assert_array_equal(auto.export_memory()["auto_choice"][1:3], [0, ROS2_RETRY])
-    auto._state[:3] = (ROS2_MAX_STEPS + 1, ROS2_RETRY, ROS2_RETRY)   # a retry still slow:
+    auto._state[:3] = (ROS2_MAX_STEPS + 1, ROS2_RETRY, ROS2_RETRY)  # a retry still slow:
     assert auto._ros2_rows(np.full(3, 1e-3), 1e-3).all()
-    assert auto._state[2] == 2 * ROS2_RETRY                           # waits twice as long
+    assert auto._state[2] == 2 * ROS2_RETRY  # waits twice as long
 
 
 def test_a_profile_hot_inside_is_not_lumped_although_its_ends_agree():
@@ -384,10 +438,19 @@ def test_a_profile_hot_inside_is_not_lumped_although_its_ends_agree():
     from parscale.server.system import ParticleSystem
 
     def system(integrator, accuracy=None):
-        s = ParticleSystem(Scene.from_dict({
-            "grid": {"nodes": 12}, "boundary": {"h_fluid": 1.0, "T_fluid": 500.0},
-            "material": {"density": 1000.0, "heat_capacity": 300.0, "conductivity": 1.0},
-            "solver": {"integrator": integrator, **({"accuracy": accuracy} if accuracy else {})}}))
+        s = ParticleSystem(
+            Scene.from_dict(
+                {
+                    "grid": {"nodes": 12},
+                    "boundary": {"h_fluid": 1.0, "T_fluid": 500.0},
+                    "material": {"density": 1000.0, "heat_capacity": 300.0, "conductivity": 1.0},
+                    "solver": {
+                        "integrator": integrator,
+                        **({"accuracy": accuracy} if accuracy else {}),
+                    },
+                }
+            )
+        )
         xi = np.linspace(0.0, 1.0, 12)
         s.add([0, 1], [1e-4, 1e-4], np.stack([500.0 + 5.0 * np.sin(np.pi * xi)] * 2))
         return s
@@ -407,7 +470,7 @@ def test_auto_splits_a_nonlinear_batch_between_ros2_and_cvode_by_diffusion_time(
     from parscale.server.system import GROUP_MIN_ROWS
 
     n = 2 * GROUP_MIN_ROWS
-    radius = np.where(np.arange(n) % 2 == 0, 5e-3, 2e-5)     # tau 7.5 s and 1.2e-4 s
+    radius = np.where(np.arange(n) % 2 == 0, 5e-3, 2e-5)  # tau 7.5 s and 1.2e-4 s
     kw = dict(T0=1000.0, emissivity=0.8, h_fluid=20.0, T_radiation=900.0)
     auto = make_system(10, n=0, **kw)
     tight = make_system(10, n=0, integrator="cvode", rtol=1e-9, atol=1e-9, **kw)
@@ -425,7 +488,7 @@ def test_auto_splits_a_nonlinear_batch_between_ros2_and_cvode_by_diffusion_time(
         assert a.report.methods == {"ros2": n // 2, "cvode": n // 2}
         for name in ("T_mean", "T_surface"):
             np.testing.assert_allclose(a.outputs[name], b.outputs[name], atol=1e-2)  # 10 rtol T
-    assert np.count_nonzero(np.diff(auto.store.radius)) == 1      # two blocks
+    assert np.count_nonzero(np.diff(auto.store.radius)) == 1  # two blocks
     np.testing.assert_allclose(auto.outputs(ids, ["energy"])["energy"] - E0, heat, rtol=1e-9)
 
 
@@ -433,15 +496,16 @@ def test_auto_splits_a_nonlinear_batch_between_ros2_and_cvode_by_diffusion_time(
 def test_exact_failures_keep_their_start_state_in_every_chunk(case):
     """Particles the exact step would drive to T <= 0 fail alone, in any chunk and layout."""
     from parscale.server.integrators.exact import CHUNK
+
     n = 2 * CHUNK + 7
-    radius = np.where(np.arange(n) % 2 == 0, 5e-3, 1e-3) if case == "two radii interleaved" \
-        else 5e-3
+    radius = (
+        np.where(np.arange(n) % 2 == 0, 5e-3, 1e-3) if case == "two radii interleaved" else 5e-3
+    )
     ids = np.arange(n) if case != "gathered" else np.arange(0, n, 2)
-    bad = ids[[0, 3, ids.size // 2, -1]]                  # first, second and last chunk
+    bad = ids[[0, 3, ids.size // 2, -1]]  # first, second and last chunk
     q = np.zeros(ids.size)
-    q[np.isin(ids, bad)] = -1e9                           # W: far more than the heat held
-    systems = [make_system(20, n, radius=radius, T0=500.0, integrator="exact")
-               for _ in range(2)]
+    q[np.isin(ids, bad)] = -1e9  # W: far more than the heat held
+    systems = [make_system(20, n, radius=radius, T0=500.0, integrator="exact") for _ in range(2)]
     res = systems[0].advance(ids, 1e-3, {"Q_contact": q})
     ref = systems[1].advance(ids, 1e-3, {"Q_contact": np.where(q < 0, 0.0, q)})
     np.testing.assert_array_equal(res.failed_ids, np.sort(bad))
@@ -452,23 +516,29 @@ def test_exact_failures_keep_their_start_state_in_every_chunk(case):
     np.testing.assert_array_equal(held["time"], np.where(good, 1e-3, 0.0))
     expected = systems[1].outputs(ids, ["T_profile"])["T_profile"]
     np.testing.assert_allclose(held["T_profile"][good], expected[good], rtol=1e-14)
-    np.testing.assert_allclose(res.outputs["T_mean"][good], ref.outputs["T_mean"][good],
-                               rtol=1e-14)
+    np.testing.assert_allclose(res.outputs["T_mean"][good], ref.outputs["T_mean"][good], rtol=1e-14)
 
 
-@pytest.mark.parametrize(("kind", "integrator"),
-                         [("flux", "exact"), ("dirichlet", "exact"), ("flux", "auto")])
-def test_whole_store_exact_steps_swap_buffers_and_match_the_in_place_steps(kind, integrator,
-                                                                           monkeypatch):
+@pytest.mark.parametrize(
+    ("kind", "integrator"), [("flux", "exact"), ("dirichlet", "exact"), ("flux", "auto")]
+)
+def test_whole_store_exact_steps_swap_buffers_and_match_the_in_place_steps(
+    kind, integrator, monkeypatch
+):
     """The exact step of the whole store (state into the second buffer, then swapped) gives
     the chunked in-place step's states, heat flows, means and failures to round-off."""
     from parscale.server.integrators import exact
-    n = exact.CHUNK + 5                                   # two chunks, two interleaved classes
+
+    n = exact.CHUNK + 5  # two chunks, two interleaved classes
     radius = np.where(np.arange(n) % 3 == 0, 2e-3, 5e-3)
     rng = np.random.default_rng(3)
-    data = [{"T_fluid": rng.uniform(300.0, 900.0, n), "h_fluid": np.full(n, 80.0)}
-            if kind == "flux" else {"T_wall": rng.uniform(300.0, 900.0, n)} for _ in range(6)]
-    if kind == "flux":                                    # one particle driven below 0 K
+    data = [
+        {"T_fluid": rng.uniform(300.0, 900.0, n), "h_fluid": np.full(n, 80.0)}
+        if kind == "flux"
+        else {"T_wall": rng.uniform(300.0, 900.0, n)}
+        for _ in range(6)
+    ]
+    if kind == "flux":  # one particle driven below 0 K
         data[3]["Q_contact"] = np.where(np.arange(n) == 7, -1e9, 0.0)
     runs = {}
     for label, limit in (("swap", exact.SWAP_MAX_BYTES), ("in place", 0)):
@@ -477,10 +547,13 @@ def test_whole_store_exact_steps_swap_buffers_and_match_the_in_place_steps(kind,
         assert system.integrator.swaps(n) == (label == "swap")
         results, buffers = [], set()
         for d in data:
-            results.append(system.advance(np.arange(n), 1e-3, d, outputs=[
-                "T_mean", "Q_surface", "T_surface", "T_profile"]))
+            results.append(
+                system.advance(
+                    np.arange(n), 1e-3, d, outputs=["T_mean", "Q_surface", "T_surface", "T_profile"]
+                )
+            )
             buffers.add(system.store.T.__array_interface__["data"][0])
-        assert len(buffers) == (2 if label == "swap" else 1)   # the state moves, or not
+        assert len(buffers) == (2 if label == "swap" else 1)  # the state moves, or not
         assert all(r.report.methods == {"exact": n - r.failed_ids.size} for r in results)
         runs[label] = (results, system.outputs(np.arange(n), ["T_profile", "time", "energy"]))
     for a, b in zip(runs["swap"][0], runs["in place"][0], strict=True):
@@ -488,8 +561,12 @@ def test_whole_store_exact_steps_swap_buffers_and_match_the_in_place_steps(kind,
         assert a.report.messages == b.report.messages
         assert bool(a.report.messages) == bool(a.failed_ids.size)
         for name in a.outputs:
-            np.testing.assert_allclose(a.outputs[name], b.outputs[name], rtol=1e-13,
-                                       atol=1e-9 if name == "Q_surface" else 0.0)
+            np.testing.assert_allclose(
+                a.outputs[name],
+                b.outputs[name],
+                rtol=1e-13,
+                atol=1e-9 if name == "Q_surface" else 0.0,
+            )
     if kind == "flux":
         np.testing.assert_array_equal(runs["swap"][0][3].failed_ids, [7])
     for name in ("T_profile", "time", "energy"):
@@ -500,10 +577,13 @@ def test_auto_whole_store_steps_without_an_exact_path_match_the_in_place_steps(m
     """A whole store that auto gives to ros2 (h differs per particle and step) advances
     as it does in place, when the state is copied into the second buffer first."""
     from parscale.server.integrators import exact
+
     n = 40
     rng = np.random.default_rng(5)
-    data = [{"T_fluid": rng.uniform(300.0, 900.0, n), "h_fluid": rng.uniform(50.0, 150.0, n)}
-            for _ in range(3)]
+    data = [
+        {"T_fluid": rng.uniform(300.0, 900.0, n), "h_fluid": rng.uniform(50.0, 150.0, n)}
+        for _ in range(3)
+    ]
     runs = []
     for limit in (exact.SWAP_MAX_BYTES, 0):
         monkeypatch.setattr(exact, "SWAP_MAX_BYTES", limit)
@@ -522,17 +602,18 @@ def test_an_exact_step_that_overflows_one_node_fails_and_keeps_its_state(path, m
     """A node that overflows to inf fails its particle, even where the mean (its own
     propagator row) stays finite; the others advance, and a message says which row."""
     from parscale.server.integrators import exact
+
     if path == "in place":
         monkeypatch.setattr(exact, "SWAP_MAX_BYTES", 0)
     radius, n = 1e-9, 3
-    dt = 0.01 * radius**2 * 1000.0 * 300.0                 # 1 % of a diffusion time
+    dt = 0.01 * radius**2 * 1000.0 * 300.0  # 1 % of a diffusion time
     system = make_system(20, n, radius=radius, T0=600.0, integrator="exact")
     overflowing = np.logspace(290, 308, 400)
     found = 0
-    for q in overflowing:                                 # the largest flows overflow a node
-        system.store.boundary("Q_imposed")[1] = q         # beyond the field's bounds (#26)
+    for q in overflowing:  # the largest flows overflow a node
+        system.store.boundary("Q_imposed")[1] = q  # beyond the field's bounds (#26)
         res = system.advance(np.arange(n), dt, outputs=["T_profile", "T_mean", "time"])
-        assert np.isfinite(res.outputs["T_profile"]).all()    # no inf leaves the server
+        assert np.isfinite(res.outputs["T_profile"]).all()  # no inf leaves the server
         if res.failed_ids.size:
             np.testing.assert_array_equal(res.failed_ids, [1])
             assert res.report.messages and res.report.messages[0].startswith("row 1:")
@@ -544,6 +625,7 @@ def test_an_exact_step_that_overflows_one_node_fails_and_keeps_its_state(path, m
 
 def test_huge_finite_boundary_values_are_refused_by_their_bounds_without_warnings():
     import warnings
+
     system = make_system(6, 3, integrator="exact")
     with warnings.catch_warnings():
         warnings.simplefilter("error")
@@ -560,6 +642,7 @@ def test_one_client_time_is_checked_as_particle_by_particle(t):
     """check_time's range shortcut for one time refuses exactly the ids the per-particle
     rule |time - t| > MATCH dt names (times spread around the tolerance; issue #26)."""
     from parscale.server.clock import MATCH
+
     rng = np.random.default_rng(11)
     system = make_system(4, 400)
     dt = 1e-3

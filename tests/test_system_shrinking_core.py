@@ -17,16 +17,29 @@ from parscale.server.system import ParticleSystem
 
 from tests.support.server import ServerProcess
 
-CORE = {"gas": "O2", "solid": "C", "b": 1.0, "rho_B": 20.0, "D_e": 3e-5, "k_s": 0.3,
-        "enthalpy": -3.9e8, "products": {"CO2": 1.0}, "c_fluid": 0.01, "k_mass": 0.5}
-HEAT = {"material": {"density": 1500.0, "heat_capacity": 1000.0, "conductivity": 0.5},
-        "boundary": {"T_fluid": 900.0, "h_fluid": 100.0}}
+CORE = {
+    "gas": "O2",
+    "solid": "C",
+    "b": 1.0,
+    "rho_B": 20.0,
+    "D_e": 3e-5,
+    "k_s": 0.3,
+    "enthalpy": -3.9e8,
+    "products": {"CO2": 1.0},
+    "c_fluid": 0.01,
+    "k_mass": 0.5,
+}
+HEAT = {
+    "material": {"density": 1500.0, "heat_capacity": 1000.0, "conductivity": 0.5},
+    "boundary": {"T_fluid": 900.0, "h_fluid": 100.0},
+}
 RHO_B, R = 20.0, 1e-3
 
 
 def scene(heat: bool = False, **core) -> Scene:
-    return Scene.from_dict({"grid": {"nodes": 8}, "shrinking_core": {**CORE, **core},
-                            **(HEAT if heat else {})})
+    return Scene.from_dict(
+        {"grid": {"nodes": 8}, "shrinking_core": {**CORE, **core}, **(HEAT if heat else {})}
+    )
 
 
 def levenspiel_time(X, c=0.01, k_m=0.5, D_e=3e-5, k_s=0.3, R=R):
@@ -34,8 +47,11 @@ def levenspiel_time(X, c=0.01, k_m=0.5, D_e=3e-5, k_s=0.3, R=R):
     tau_f = RHO_B * R / (3 * k_m * c)
     tau_a = RHO_B * R**2 / (6 * D_e * c)
     tau_r = RHO_B * R / (k_s * c)
-    return tau_f * X + tau_a * (1 - 3 * (1 - X) ** (2 / 3) + 2 * (1 - X)) + \
-        tau_r * (1 - (1 - X) ** (1 / 3))
+    return (
+        tau_f * X
+        + tau_a * (1 - 3 * (1 - X) ** (2 / 3) + 2 * (1 - X))
+        + tau_r * (1 - (1 - X) ** (1 / 3))
+    )
 
 
 def test_isothermal_scene_follows_levenspiel_and_balances_moles(rng):
@@ -50,6 +66,7 @@ def test_isothermal_scene_follows_levenspiel_and_balances_moles(rng):
         got = system.advance(ids, 0.1, outputs=out).outputs
     X = got["conversion"][:, 0]
     np.testing.assert_allclose(levenspiel_time(X), 4.0, rtol=1e-12)
+
     # changing data every step: B consumed = b * integral of N_A, products mirror it
     def moles_B():
         X = system.outputs(ids, ["conversion"])["conversion"][:, 0]
@@ -57,8 +74,10 @@ def test_isothermal_scene_follows_levenspiel_and_balances_moles(rng):
 
     start, inflow, heat = moles_B(), np.zeros(5), np.zeros(5)
     for _ in range(50):
-        bc = {"c_fluid": np.column_stack([rng.uniform(0.0, 0.02, 5), np.zeros(5)]),
-              "k_mass": rng.uniform(0.05, 1.0, (5, 2))}
+        bc = {
+            "c_fluid": np.column_stack([rng.uniform(0.0, 0.02, 5), np.zeros(5)]),
+            "k_mass": rng.uniform(0.05, 1.0, (5, 2)),
+        }
         got = system.advance(ids, 0.1, bc, outputs=out).outputs
         inflow += got["N_surface"][:, 0] * 0.1
         heat += got["Q_reaction"] * 0.1
@@ -80,12 +99,13 @@ def test_reaction_heat_heats_the_particle_and_energy_closes():
         assert got.report.methods == {"exact": 3, "shrinking_core": 3}
         budget += (got.outputs["Q_surface"] + got.outputs["Q_reaction"]) * 0.05
     got = got.outputs
-    assert (got["T_mean"] > 1000.0).all()            # the burning particles run hot
+    assert (got["T_mean"] > 1000.0).all()  # the burning particles run hot
     np.testing.assert_allclose(got["energy"] - e0, budget, rtol=1e-10 * e0.max() / budget.max())
     # constant k_s: the conversion does not depend on the heating
     X = got["conversion"][:, 0]
-    np.testing.assert_allclose(levenspiel_time(X, R=np.array([1e-3, 1.5e-3, 2e-3])), 10.0,
-                               rtol=1e-12)
+    np.testing.assert_allclose(
+        levenspiel_time(X, R=np.array([1e-3, 1.5e-3, 2e-3])), 10.0, rtol=1e-12
+    )
 
 
 def test_bad_input_is_refused_whole():
@@ -94,10 +114,12 @@ def test_bad_input_is_refused_whole():
     system.add(ids, R, 900.0)
     system.advance(ids, 0.1)
     before = system.export_state()
-    cases = [({"radius": [R, 2 * R, R]}, "radius", [1]),
-             ({"c_fluid": [[0.01, 0.0], [-1.0, 0.0], [0.0, 0.0]]}, "c_fluid", [1]),
-             ({"k_mass": [[0.1, 0.1], [np.nan, 0.1], [0.1, 0.1]]}, "k_mass", [1]),
-             ({"N_imposed": 1.0}, "N_imposed", [])]
+    cases = [
+        ({"radius": [R, 2 * R, R]}, "radius", [1]),
+        ({"c_fluid": [[0.01, 0.0], [-1.0, 0.0], [0.0, 0.0]]}, "c_fluid", [1]),
+        ({"k_mass": [[0.1, 0.1], [np.nan, 0.1], [0.1, 0.1]]}, "k_mass", [1]),
+        ({"N_imposed": 1.0}, "N_imposed", []),
+    ]
     for bc, field, bad in cases:
         with pytest.raises(ParscaleError) as err:
             system.advance(ids, 0.1, bc)
@@ -112,14 +134,17 @@ def test_bad_input_is_refused_whole():
     for name, value in before.extras.items():
         np.testing.assert_array_equal(after.extras[name], value, err_msg=name)
     np.testing.assert_array_equal(after.time, before.time)
-    system.advance(ids, 0.1, {"radius": R})      # the same radius is accepted
+    system.advance(ids, 0.1, {"radius": R})  # the same radius is accepted
 
 
-@pytest.mark.parametrize(("data", "key"), [
-    ({"species": {"A": {"phase": "solid"}}}, "shrinking_core"),
-    ({"solver": {"integrator": "cvode"}}, "solver.integrator"),
-    ({"boundary": {"T_fluid": 300.0}}, "boundary"),
-])
+@pytest.mark.parametrize(
+    ("data", "key"),
+    [
+        ({"species": {"A": {"phase": "solid"}}}, "shrinking_core"),
+        ({"solver": {"integrator": "cvode"}}, "solver.integrator"),
+        ({"boundary": {"T_fluid": 300.0}}, "boundary"),
+    ],
+)
 def test_scene_errors_name_the_key(data, key):
     with pytest.raises(ParscaleError) as err:
         Scene.from_dict({"grid": {"nodes": 8}, "shrinking_core": CORE, **data})
@@ -134,8 +159,10 @@ def test_checkpoint_restarts_bit_for_bit(tmp_path, heat):
     out = ["conversion", "N_surface", "Q_reaction", "T_profile"]
 
     def drive(system, k0, k1):
-        return [system.advance(ids, 0.1, {"k_mass": 0.1 + 0.05 * k}, outputs=out).outputs
-                for k in range(k0, k1)]
+        return [
+            system.advance(ids, 0.1, {"k_mass": 0.1 + 0.05 * k}, outputs=out).outputs
+            for k in range(k0, k1)
+        ]
 
     drive(a, 0, 5)
     write_checkpoint(tmp_path / "a.npz", a)
@@ -149,12 +176,13 @@ def test_checkpoint_restarts_bit_for_bit(tmp_path, heat):
 
 def test_standalone_run_of_the_example(tmp_path):
     from parscale.server.case import example_path
+
     case = Case.from_file(example_path("shrinking_core"))
     results = run_case(case, tmp_path)
     X = results["conversion"][:, :, 0]
     assert list(results["species"]) == ["O2", "CO2", "C"]
     np.testing.assert_allclose(levenspiel_time(X[1:-2, 0]), results["times"][1:-2], rtol=1e-9)
-    assert X[-1].min() == 1.0                       # burnt out at 19.1 s
+    assert X[-1].min() == 1.0  # burnt out at 19.1 s
     assert "shrinking core: O2 + 1 C" in (tmp_path / "summary.txt").read_text()
 
 
@@ -205,8 +233,9 @@ SHRINK = {k: v for k, v in CORE.items() if k != "D_e"} | {"size": "shrinking"}
 
 
 def shrinking_scene(heat=False, **core) -> Scene:
-    return Scene.from_dict({"grid": {"nodes": 8}, "shrinking_core": {**SHRINK, **core},
-                            **(HEAT if heat else {})})
+    return Scene.from_dict(
+        {"grid": {"nodes": 8}, "shrinking_core": {**SHRINK, **core}, **(HEAT if heat else {})}
+    )
 
 
 def test_shrinking_particle_reaction_control_is_levenspiel_to_round_off():
@@ -221,9 +250,8 @@ def test_shrinking_particle_reaction_control_is_levenspiel_to_round_off():
         tau = RHO_B * np.array([1e-3, 2e-3]) / (0.3 * 0.01)
         X = got["conversion"][:, 0]
         np.testing.assert_allclose(tau * (1 - (1 - X) ** (1 / 3)), t, rtol=1e-11)
-        np.testing.assert_allclose(got["radius"], [1e-3, 2e-3] * (1 - X) ** (1 / 3),
-                                   rtol=1e-13)
-    with pytest.raises(ParscaleError) as err:                 # D_e makes no sense here
+        np.testing.assert_allclose(got["radius"], [1e-3, 2e-3] * (1 - X) ** (1 / 3), rtol=1e-13)
+    with pytest.raises(ParscaleError) as err:  # D_e makes no sense here
         shrinking_scene(D_e=1e-5)
     assert err.value.field == "shrinking_core.D_e"
 
@@ -233,15 +261,19 @@ def test_shrinking_particle_with_a_size_dependent_film_converges_to_levenspiel()
     small-particle law t = rho_B R0^2 / (2 b c D) (1 - (1 - X)^(2/3)); k_m held over a
     step is first order in dt."""
     D, R0, c = 2e-5, 1e-3, 0.01
-    tau = RHO_B * R0**2 / (2 * c * D)                          # 50 s
+    tau = RHO_B * R0**2 / (2 * c * D)  # 50 s
     errors = []
     for dt in (0.5, 0.25, 0.125):
         system = ParticleSystem(shrinking_scene(k_s=1e12))
         system.add([0], R0, 900.0)
         radius = np.array([R0])
         for _ in range(int(round(25.0 / dt))):
-            got = system.advance([0], dt, {"k_mass": np.array([[D, D]]) / radius[:, None]},
-                                 outputs=["conversion", "radius"]).outputs
+            got = system.advance(
+                [0],
+                dt,
+                {"k_mass": np.array([[D, D]]) / radius[:, None]},
+                outputs=["conversion", "radius"],
+            ).outputs
             radius = got["radius"]
         X = got["conversion"][0, 0]
         errors.append(abs(tau * (1 - (1 - X) ** (2 / 3)) - 25.0) / 25.0)
@@ -254,8 +286,7 @@ def test_shrinking_particle_balances_and_burns_out():
     ids = np.arange(3)
     R0 = np.array([1e-3, 1.5e-3, 2e-3])
     system.add(ids, R0, 900.0)
-    out = ["energy", "Q_surface", "Q_reaction", "E_resize", "N_surface", "conversion",
-           "radius"]
+    out = ["energy", "Q_surface", "Q_reaction", "E_resize", "N_surface", "conversion", "radius"]
     e0 = system.outputs(ids, ["energy"])["energy"]
     budget = np.zeros(3)
     consumed = np.zeros(3)
@@ -265,7 +296,7 @@ def test_shrinking_particle_balances_and_burns_out():
         got = got.outputs
         budget += (got["Q_surface"] + got["Q_reaction"]) * 0.1 + got["E_resize"]
         consumed += got["N_surface"][:, 0] * 0.1
-        assert (got["E_resize"] <= 0).all()                # the burnt shell takes heat away
+        assert (got["E_resize"] <= 0).all()  # the burnt shell takes heat away
     scale = np.abs(e0).max()
     np.testing.assert_allclose(got["energy"] - e0, budget, rtol=0, atol=1e-10 * scale)
     moles = RHO_B * 4 / 3 * np.pi * R0**3 * got["conversion"][:, 0]
@@ -278,16 +309,23 @@ def test_shrinking_particle_balances_and_burns_out():
 def test_shrinking_particle_outputs_and_restore_at_the_floor(tmp_path):
     """Review findings: the step's T_mean is the resized state's; a particle burnt down to
     the 1 nm floor keeps a radius the server itself accepts; u = 0 is refused on restore."""
-    system = ParticleSystem(Scene.from_dict({
-        "grid": {"nodes": 8}, "shrinking_core": {**SHRINK}, **HEAT,
-        "solver": {"integrator": "exact"}}))
+    system = ParticleSystem(
+        Scene.from_dict(
+            {
+                "grid": {"nodes": 8},
+                "shrinking_core": {**SHRINK},
+                **HEAT,
+                "solver": {"integrator": "exact"},
+            }
+        )
+    )
     ids = np.arange(2)
     system.add(ids, [3.3e-7, 1e-3], 900.0)
     for _ in range(30):
         got = system.advance(ids, 0.2, outputs=["T_mean", "T_profile", "radius"]).outputs
-        np.testing.assert_allclose(got["T_mean"],
-                                   system.scene.grid.volume_average(got["T_profile"]),
-                                   rtol=1e-14)
+        np.testing.assert_allclose(
+            got["T_mean"], system.scene.grid.volume_average(got["T_profile"]), rtol=1e-14
+        )
     assert got["radius"][0] >= 1e-9 and got["radius"][0] == pytest.approx(1e-9, rel=1e-12)
     write_checkpoint(tmp_path / "c.npz", system)
     restored = restore_system(tmp_path / "c.npz")
@@ -306,14 +344,17 @@ def test_accuracy_target_holds_with_the_reaction_heat_as_a_source():
     and energy closes."""
     # radiating: auto looks for cheap particles every step (a linear scene takes the
     # exact path, cheaper than the look)
-    data = {"grid": {"nodes": 8}, "shrinking_core": {**CORE, "c_fluid": 1e-4},
-            "material": {**HEAT["material"], "emissivity": 0.5},
-            "boundary": {**HEAT["boundary"], "T_radiation": 900.0}}
+    data = {
+        "grid": {"nodes": 8},
+        "shrinking_core": {**CORE, "c_fluid": 1e-4},
+        "material": {**HEAT["material"], "emissivity": 0.5},
+        "boundary": {**HEAT["boundary"], "T_radiation": 900.0},
+    }
     resolved = ParticleSystem(Scene.from_dict(data))
     target = ParticleSystem(Scene.from_dict({**data, "solver": {"accuracy": 0.5}}))
     n = 8
     ids = np.arange(n)
-    radius = np.geomspace(1e-5, 4e-5, n)           # reaction heat spread q R^2/(6 lambda) < 0.1 K
+    radius = np.geomspace(1e-5, 4e-5, n)  # reaction heat spread q R^2/(6 lambda) < 0.1 K
     for s in (resolved, target):
         s.add(ids, radius, 900.0)
     names = ["T_surface", "T_centre", "T_mean", "Q_surface", "Q_reaction", "energy"]
@@ -330,5 +371,6 @@ def test_accuracy_target_holds_with_the_reaction_heat_as_a_source():
             assert np.abs(a.outputs[m] - b.outputs[m]).max() <= 0.5, (k, m)
     assert lumped > 0.9 * 100 * n
     assert target.stats()["accuracy"]["bound_max"] <= 0.5
-    np.testing.assert_allclose(a.outputs["energy"] - e0, budget,
-                               rtol=1e-10 * e0.max() / np.abs(budget).max())
+    np.testing.assert_allclose(
+        a.outputs["energy"] - e0, budget, rtol=1e-10 * e0.max() / np.abs(budget).max()
+    )

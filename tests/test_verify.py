@@ -42,10 +42,14 @@ def test_quick_verify_passes_and_writes_its_report(tmp_path, capsys):
     assert "all checks passed" in out and "FAIL" not in out
     report = json.loads((tmp_path / "verification.json").read_text())
     assert report["passed"] and [c["name"] for c in report["cases"]] == [
-        "cooled_sphere", "wen_reaction", "energy_balance", "coupled_mock_dem"]
+        "cooled_sphere",
+        "wen_reaction",
+        "energy_balance",
+        "coupled_mock_dem",
+    ]
     for case in report["cases"]:
         assert case["checks"] and all(c["error"] <= c["tolerance"] for c in case["checks"])
-        assert (tmp_path / case["figure"]).stat().st_size > 10_000     # matplotlib: [test]
+        assert (tmp_path / case["figure"]).stat().st_size > 10_000  # matplotlib: [test]
         assert case["caption"]
     md = (tmp_path / "verification.md").read_text()
     assert md.count("| pass |") == sum(len(c["checks"]) for c in report["cases"])
@@ -53,8 +57,14 @@ def test_quick_verify_passes_and_writes_its_report(tmp_path, capsys):
 
 def test_a_failed_check_fails_the_command(tmp_path, monkeypatch, capsys):
     def failing(out, quick, progress):
-        return CaseResult("bad", "bad case", [Check("x", 2.0, 1.0, "K", "tests/x.py::y"),
-                                              Check("nan", math.nan, 1.0, "K", "tests/x.py::y")])
+        return CaseResult(
+            "bad",
+            "bad case",
+            [
+                Check("x", 2.0, 1.0, "K", "tests/x.py::y"),
+                Check("nan", math.nan, 1.0, "K", "tests/x.py::y"),
+            ],
+        )
 
     monkeypatch.setattr("parscale.server.verify_cases.CASES", {"bad": failing})
     assert main(["verify", "--quick", "--quiet", "--out", str(tmp_path)]) == 1

@@ -67,27 +67,38 @@ def read_series(pvd):
         reader.Update()
         grid = reader.GetOutput()
         pd = grid.GetPointData()
-        data = {pd.GetArrayName(i): vtk_to_numpy(pd.GetArray(i))
-                for i in range(pd.GetNumberOfArrays())}
-        frames.append((float(ds.get("timestep")), vtk_to_numpy(grid.GetPoints().GetData()),
-                       data, grid.GetNumberOfCells()))
+        data = {
+            pd.GetArrayName(i): vtk_to_numpy(pd.GetArray(i)) for i in range(pd.GetNumberOfArrays())
+        }
+        frames.append(
+            (
+                float(ds.get("timestep")),
+                vtk_to_numpy(grid.GetPoints().GetData()),
+                data,
+                grid.GetNumberOfCells(),
+            )
+        )
     return frames
 
 
 def test_frames_and_index_round_trip_through_the_vtk_reader(tmp_path, rng):
     series = VtkSeries(tmp_path / "pv")
     written = []
-    for k, n in enumerate((5, 8, 3)):                  # particles come and go
+    for k, n in enumerate((5, 8, 3)):  # particles come and go
         x = rng.uniform(0, 1e-2, (n, 3))
-        fields = {"id": np.arange(n) + 10 * k, "radius": rng.uniform(1e-4, 1e-3, n),
-                  "T_mean": rng.uniform(300, 900, n), "conversion": rng.uniform(0, 1, (n, 2))}
+        fields = {
+            "id": np.arange(n) + 10 * k,
+            "radius": rng.uniform(1e-4, 1e-3, n),
+            "T_mean": rng.uniform(300, 900, n),
+            "conversion": rng.uniform(0, 1, (n, 2)),
+        }
         series.write(0.5 * k, x, fields)
         written.append((x, fields))
     frames = read_series(series.index)
     assert [f[0] for f in frames] == [0.0, 0.5, 1.0]
     for (x, fields), (_, points, data, cells) in zip(written, frames, strict=True):
         np.testing.assert_array_equal(points, x)
-        assert cells == x.shape[0]                     # one vertex cell per particle
+        assert cells == x.shape[0]  # one vertex cell per particle
         for key, value in fields.items():
             np.testing.assert_array_equal(data[key], value)
     assert not list(series.directory.glob("*.tmp"))
@@ -103,10 +114,32 @@ def mock_dem_args(address, out, *extra):
     on 2 ranks, a frame every 5."""
     parser = argparse.ArgumentParser(prog="parscale")
     add_parser(parser.add_subparsers(dest="command"))
-    return parser.parse_args(["mock-dem", "--server", address, "--particles", "40",
-                              "--steps", "200", "--couple-every", "10", "--ranks", "2",
-                              "--insert", "5@1e-4", "--out", str(out), "--quiet",
-                              "--fraction", "0.15", "--no-plot", "--vtk-every", "5", *extra])
+    return parser.parse_args(
+        [
+            "mock-dem",
+            "--server",
+            address,
+            "--particles",
+            "40",
+            "--steps",
+            "200",
+            "--couple-every",
+            "10",
+            "--ranks",
+            "2",
+            "--insert",
+            "5@1e-4",
+            "--out",
+            str(out),
+            "--quiet",
+            "--fraction",
+            "0.15",
+            "--no-plot",
+            "--vtk-every",
+            "5",
+            *extra,
+        ]
+    )
 
 
 @pytest.mark.integration
@@ -116,7 +149,7 @@ def test_mock_dem_writes_a_series_paraview_reads(server, tmp_path, capsys):
     assert run(args) == 0
     assert "paraview: " in capsys.readouterr().out
     frames = read_series(out / "paraview" / "particles.pvd")
-    assert len(frames) == 5                            # couplings 0, 5, 10, 15, 20 of 20
+    assert len(frames) == 5  # couplings 0, 5, 10, 15, 20 of 20
     final = np.load(out / "mock_dem.npz")
     t, points, data, _ = frames[-1]
     assert t == pytest.approx(final["time"][-1])
@@ -139,19 +172,20 @@ def species_server(tmp_path):
 
 
 @pytest.mark.integration
-def test_mock_dem_frames_carry_conversion_and_species_of_the_server(species_server, tmp_path,
-                                                                     capsys):
+def test_mock_dem_frames_carry_conversion_and_species_of_the_server(
+    species_server, tmp_path, capsys
+):
     out = tmp_path / "out"
     assert run(mock_dem_args(species_server.address, out)) == 0
     text = capsys.readouterr().out
     assert "+ reaction" in text and "mean conversion: C " in text
     frames = read_series(out / "paraview" / "particles.pvd")
     assert len(frames) == 5
-    names = {"conversion_C", "c_O2", "c_CO2", "c_C"}     # one scalar array per species
+    names = {"conversion_C", "c_O2", "c_CO2", "c_C"}  # one scalar array per species
     for _, _, data, _ in frames:
         assert names <= set(data) and not {"conversion", "c_mean"} & set(data)
         assert all(data[k].ndim == 1 and np.isfinite(data[k]).all() for k in names)
-    first = frames[0][2]                     # not stepped yet: the server's initial values
+    first = frames[0][2]  # not stepped yet: the server's initial values
     np.testing.assert_array_equal(first["conversion_C"], 0.0)
     np.testing.assert_array_equal(first["c_C"], 20.0)
     np.testing.assert_array_equal(first["c_O2"], 0.01)
@@ -166,8 +200,8 @@ def test_mock_dem_frames_carry_conversion_and_species_of_the_server(species_serv
     np.testing.assert_array_equal(data["conversion_C"], final["conversion"][:, 0])
     for k, name in enumerate(species):
         np.testing.assert_array_equal(data[f"c_{name}"], final["c_mean"][:, k])
-    assert (data["conversion_C"] > 1e-4).all()            # the reaction did run
-    assert np.ptp(data["conversion_C"]) > 0                # and differs between particles
+    assert (data["conversion_C"] > 1e-4).all()  # the reaction did run
+    assert np.ptp(data["conversion_C"]) > 0  # and differs between particles
     # the reaction heat closes the energy balance (it is most of the stored change)
     h = np.load(out / "mock_dem.npz")
     change = h["energy"] - h["energy_added"] + h["energy_removed"]

@@ -37,12 +37,16 @@ def suite() -> dict[str, tuple[str, str]]:
     run_all = BENCH / "run_all.py"
     if run_all.exists():
         for node in ast.parse(run_all.read_text()).body:
-            target = node.targets[0] if isinstance(node, ast.Assign) and node.targets else \
-                getattr(node, "target", None)
+            target = (
+                node.targets[0]
+                if isinstance(node, ast.Assign) and node.targets
+                else getattr(node, "target", None)
+            )
             if isinstance(target, ast.Name) and target.id in tables and node.value:
                 try:
-                    tables[target.id] = {k: tuple(v)
-                                         for k, v in ast.literal_eval(node.value).items()}
+                    tables[target.id] = {
+                        k: tuple(v) for k, v in ast.literal_eval(node.value).items()
+                    }
                 except ValueError:
                     pass
     out = tables["SUITE"]
@@ -89,9 +93,11 @@ def _verdicts(results: dict[str, Any]) -> list[str]:
     for row in rows:
         if not isinstance(row, dict):
             continue
-        lines.append("| " + " | ".join(_fmt(row.get(k)) for k in
-                                        ("target", "value", "limit")) +
-                     f" | {_fmt(bool(row.get('pass')))} |")
+        lines.append(
+            "| "
+            + " | ".join(_fmt(row.get(k)) for k in ("target", "value", "limit"))
+            + f" | {_fmt(bool(row.get('pass')))} |"
+        )
     return lines
 
 

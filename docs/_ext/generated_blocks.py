@@ -33,8 +33,12 @@ def _fill(app, docname: str, source: list[str]) -> None:
     def replace(match: re.Match) -> str:
         name = match[1]
         if name not in _GENERATORS:
-            logger.warning("unknown generated block %r (known: %s)", name,
-                           ", ".join(sorted(_GENERATORS)), location=docname)
+            logger.warning(
+                "unknown generated block %r (known: %s)",
+                name,
+                ", ".join(sorted(_GENERATORS)),
+                location=docname,
+            )
             return ""
         text, problems = _GENERATORS[name]()
         for problem in problems:

@@ -37,94 +37,182 @@ ROOT = Path(__file__).resolve().parents[2]
 GAS, SOLID, LIQUID, VAPOUR, PHASE = "<gas>", "<solid>", "<liquid>", "<vapour>", "<phase>"
 
 _GRID = {"nodes": 20}
-_MATERIAL = {"density": 1000.0, "heat_capacity": 300.0, "conductivity": 1.0,
-             "emissivity": 0.5}
-_FLUX = {"kind": "flux", "T_fluid": 300.0, "h_fluid": 100.0, "Q_contact": 0.0,
-         "Q_imposed": 0.0, "T_radiation": 300.0, "q_source": 0.0}
+_MATERIAL = {"density": 1000.0, "heat_capacity": 300.0, "conductivity": 1.0, "emissivity": 0.5}
+_FLUX = {
+    "kind": "flux",
+    "T_fluid": 300.0,
+    "h_fluid": 100.0,
+    "Q_contact": 0.0,
+    "Q_imposed": 0.0,
+    "T_radiation": 300.0,
+    "q_source": 0.0,
+}
 
 
 def _gas(**extra: Any) -> dict[str, Any]:
-    spec = {"phase": "gas", "diffusivity": 2e-4, "molar_mass": 28.0, "initial": 0.0,
-            "enthalpy": 0.0, "core_radius": 1.0, "surface": "flux", "c_fluid": 1e-3,
-            "k_mass": 10.0, "N_imposed": 0.0, "c_wall": 0.0}
+    spec = {
+        "phase": "gas",
+        "diffusivity": 2e-4,
+        "molar_mass": 28.0,
+        "initial": 0.0,
+        "enthalpy": 0.0,
+        "core_radius": 1.0,
+        "surface": "flux",
+        "c_fluid": 1e-3,
+        "k_mass": 10.0,
+        "N_imposed": 0.0,
+        "c_wall": 0.0,
+    }
     spec.update(extra)
     return spec
 
 
 #: Scenes that together take every branch of the scene readers.
 SCENES: list[dict[str, Any]] = [
-    {   # constant properties, flux surface with radiation, every solver key
-        "grid": _GRID, "material": _MATERIAL, "boundary": _FLUX,
-        "solver": {"integrator": "auto", "rtol": 1e-6, "atol": 1e-6, "max_steps": 10000,
-                   "accuracy": 0.1},
-    },
-    {   # property laws of temperature, Dirichlet surface
+    {  # constant properties, flux surface with radiation, every solver key
         "grid": _GRID,
-        "material": {"density": 1000.0, "emissivity": 0.0,
-                     "conductivity": {"polynomial": [1.0, 1e-3]},
-                     "heat_capacity": {"T": [300.0, 900.0], "value": [300.0, 400.0]}},
+        "material": _MATERIAL,
+        "boundary": _FLUX,
+        "solver": {
+            "integrator": "auto",
+            "rtol": 1e-6,
+            "atol": 1e-6,
+            "max_steps": 10000,
+            "accuracy": 0.1,
+        },
+    },
+    {  # property laws of temperature, Dirichlet surface
+        "grid": _GRID,
+        "material": {
+            "density": 1000.0,
+            "emissivity": 0.0,
+            "conductivity": {"polynomial": [1.0, 1e-3]},
+            "heat_capacity": {"T": [300.0, 900.0], "value": [300.0, 400.0]},
+        },
         "boundary": {"kind": "dirichlet", "T_wall": 300.0, "q_source": 0.0},
         "solver": {"integrator": "cvode"},
     },
-    {   # the same laws the other way round
+    {  # the same laws the other way round
         "grid": _GRID,
-        "material": {"density": 1000.0,
-                     "heat_capacity": {"polynomial": [300.0, 0.1]},
-                     "conductivity": {"T": [300.0, 900.0], "value": [1.0, 2.0]}},
+        "material": {
+            "density": 1000.0,
+            "heat_capacity": {"polynomial": [300.0, 0.1]},
+            "conductivity": {"T": [300.0, 900.0], "value": [1.0, 2.0]},
+        },
         "boundary": {"kind": "flux"},
     },
-    {   # a mixture of phases
+    {  # a mixture of phases
         "grid": _GRID,
-        "material": {"emissivity": 0.0, "phases": {PHASE: {
-            "fraction": 1.0, "density": 1000.0, "heat_capacity": 300.0,
-            "conductivity": 1.0}}},
+        "material": {
+            "emissivity": 0.0,
+            "phases": {
+                PHASE: {
+                    "fraction": 1.0,
+                    "density": 1000.0,
+                    "heat_capacity": 300.0,
+                    "conductivity": 1.0,
+                }
+            },
+        },
     },
-    {   # porous, non-isothermal: every species phase, reactions, evaporation
+    {  # porous, non-isothermal: every species phase, reactions, evaporation
         "grid": _GRID,
         "material": {**_MATERIAL, "reference_temperature": 298.15},
         "pores": {"porosity": 0.5, "tortuosity": 1.0, "pore_radius": 5e-8},
         "species": {
             GAS: _gas(diffusivity_exponent=1.75, diffusivity_T_ref=300.0),
             VAPOUR: _gas(),
-            SOLID: {"phase": "solid", "initial": 10.0, "enthalpy": 0.0, "core_radius": 1.0,
-                    "heat_capacity": 1e4, "conductivity": 0.3},
-            LIQUID: {"phase": "liquid", "molar_mass": 18.0, "density": 998.0,
-                     "initial": 1.0, "enthalpy": 0.0, "core_radius": 0.5,
-                     "heat_capacity": 7.5e4, "conductivity": 0.6},
+            SOLID: {
+                "phase": "solid",
+                "initial": 10.0,
+                "enthalpy": 0.0,
+                "core_radius": 1.0,
+                "heat_capacity": 1e4,
+                "conductivity": 0.3,
+            },
+            LIQUID: {
+                "phase": "liquid",
+                "molar_mass": 18.0,
+                "density": 998.0,
+                "initial": 1.0,
+                "enthalpy": 0.0,
+                "core_radius": 0.5,
+                "heat_capacity": 7.5e4,
+                "conductivity": 0.6,
+            },
         },
         "reactions": [
-            {"name": "r1", "stoichiometry": {GAS: -1.0, SOLID: -1.0}, "orders": {GAS: 1.0},
-             "A": 1.0, "beta": 0.0, "E": 1e7, "reversible": True, "reverse_A": 1.0,
-             "reverse_beta": 0.0, "reverse_E": 0.0, "reverse_orders": {VAPOUR: 1.0},
-             "enthalpy": 0.0, "c_minimum": 1e-3, "grain_model": "randomPore",
-             "grain_solid": SOLID, "psi0": 1.0},
-            {"stoichiometry": {GAS: -1.0, SOLID: -1.0}, "A": 1.0,
-             "grain_model": "powerLaw", "alpha": 0.5},
+            {
+                "name": "r1",
+                "stoichiometry": {GAS: -1.0, SOLID: -1.0},
+                "orders": {GAS: 1.0},
+                "A": 1.0,
+                "beta": 0.0,
+                "E": 1e7,
+                "reversible": True,
+                "reverse_A": 1.0,
+                "reverse_beta": 0.0,
+                "reverse_E": 0.0,
+                "reverse_orders": {VAPOUR: 1.0},
+                "enthalpy": 0.0,
+                "c_minimum": 1e-3,
+                "grain_model": "randomPore",
+                "grain_solid": SOLID,
+                "psi0": 1.0,
+            },
+            {
+                "stoichiometry": {GAS: -1.0, SOLID: -1.0},
+                "A": 1.0,
+                "grain_model": "powerLaw",
+                "alpha": 0.5,
+            },
         ],
         "evaporation": [
-            {"name": "e1", "liquid": LIQUID, "vapour": VAPOUR,
-             "antoine": [8.07131, 1730.63, -39.724], "k": 1e5, "latent_heat": 4.07e7,
-             "c_minimum": 1e-6},
+            {
+                "name": "e1",
+                "liquid": LIQUID,
+                "vapour": VAPOUR,
+                "antoine": [8.07131, 1730.63, -39.724],
+                "k": 1e5,
+                "latent_heat": 4.07e7,
+                "c_minimum": 1e-6,
+            },
         ],
-        "solver": {"integrator": "auto", "atol_concentration": 1e-10, "accuracy": 0.1,
-                   "accuracy_concentration": 1e-4},
+        "solver": {
+            "integrator": "auto",
+            "atol_concentration": 1e-10,
+            "accuracy": 0.1,
+            "accuracy_concentration": 1e-4,
+        },
     },
-    {   # porous, isothermal, a gas held at the surface
+    {  # porous, isothermal, a gas held at the surface
         "grid": _GRID,
         "pores": {"porosity": 0.4},
-        "species": {GAS: _gas(surface="dirichlet"),
-                    SOLID: {"phase": "solid", "initial": 10.0}},
+        "species": {GAS: _gas(surface="dirichlet"), SOLID: {"phase": "solid", "initial": 10.0}},
         "reactions": [{"stoichiometry": {GAS: -1.0, SOLID: -1.0}, "A": 1.0}],
         "solver": {"integrator": "rosenbrock"},
     },
-    {   # shrinking core with a heat equation, Arrhenius rate, products
-        "grid": _GRID, "material": _MATERIAL, "boundary": _FLUX,
-        "shrinking_core": {"gas": GAS, "solid": SOLID, "size": "unchanging", "b": 1.0,
-                           "rho_B": 20.0, "D_e": 3e-6, "A": 0.3, "beta": 0.0, "E": 0.0,
-                           "enthalpy": -3.9e8, "products": {"<product>": 1.0},
-                           "c_fluid": 0.01, "k_mass": 0.5},
+    {  # shrinking core with a heat equation, Arrhenius rate, products
+        "grid": _GRID,
+        "material": _MATERIAL,
+        "boundary": _FLUX,
+        "shrinking_core": {
+            "gas": GAS,
+            "solid": SOLID,
+            "size": "unchanging",
+            "b": 1.0,
+            "rho_B": 20.0,
+            "D_e": 3e-6,
+            "A": 0.3,
+            "beta": 0.0,
+            "E": 0.0,
+            "enthalpy": -3.9e8,
+            "products": {"<product>": 1.0},
+            "c_fluid": 0.01,
+            "k_mass": 0.5,
+        },
     },
-    {   # isothermal shrinking particle with a constant rate
+    {  # isothermal shrinking particle with a constant rate
         "grid": _GRID,
         "shrinking_core": {"gas": GAS, "size": "shrinking", "rho_B": 20.0, "k_s": 0.3},
     },
@@ -138,21 +226,32 @@ SCENES[-1]["species"][LIQUID]["enthalpy"] = -4e7
 SCENES[-1]["species"][SOLID]["enthalpy"] = 1e6
 
 
-def _case(scene: dict[str, Any], particles: dict[str, Any], time: dict[str, Any],
-          boundary: dict[str, Any]) -> dict[str, Any]:
+def _case(
+    scene: dict[str, Any], particles: dict[str, Any], time: dict[str, Any], boundary: dict[str, Any]
+) -> dict[str, Any]:
     return {"scene": scene, "particles": particles, "time": time, "boundary": boundary}
 
 
 #: Cases that together take every branch of the case reader.
 CASES: list[dict[str, Any]] = [
-    _case(SCENES[0], {"count": 2, "radius": 5e-3, "T_initial": 800.0},
-          {"end": 1.0, "dt": 1e-3, "output_every": 0.5},
-          {"T_fluid": 300.0, "h_fluid": {"t": [0.0, 1.0], "value": [100.0, 50.0]}}),
-    {**_case(SCENES[0], {"ids": [3, 7], "radius": [1e-3, 2e-3], "T_initial": [800.0, 700.0]},
-             {"end": 2.0, "dt": 1e-3, "output": [0.5]}, {}),
-     "output": {"format": "npz", "profiles": [3], "profile_every": 2}},
-    _case(SCENES[0], {"count": 1, "radius": 5e-3, "T_initial": 800.0},
-          {"end": 2.0, "dt": 1e-3}, {}),
+    _case(
+        SCENES[0],
+        {"count": 2, "radius": 5e-3, "T_initial": 800.0},
+        {"end": 1.0, "dt": 1e-3, "output_every": 0.5},
+        {"T_fluid": 300.0, "h_fluid": {"t": [0.0, 1.0], "value": [100.0, 50.0]}},
+    ),
+    {
+        **_case(
+            SCENES[0],
+            {"ids": [3, 7], "radius": [1e-3, 2e-3], "T_initial": [800.0, 700.0]},
+            {"end": 2.0, "dt": 1e-3, "output": [0.5]},
+            {},
+        ),
+        "output": {"format": "npz", "profiles": [3], "profile_every": 2},
+    },
+    _case(
+        SCENES[0], {"count": 1, "radius": 5e-3, "T_initial": 800.0}, {"end": 2.0, "dt": 1e-3}, {}
+    ),
 ]
 
 
@@ -167,10 +266,10 @@ class Key:
     exclusive: bool = False
     maximum: float | None = None
     options: tuple[str, ...] = ()
-    guarded: bool = False           # a ``has()`` on the same key came first
+    guarded: bool = False  # a ``has()`` on the same key came first
     sometimes_absent: bool = False  # a table it belongs to was read without it
-    computed: bool = False          # its default differed between reads
-    seen: set[str] = field(default_factory=set)   # TOML types of the values read
+    computed: bool = False  # its default differed between reads
+    seen: set[str] = field(default_factory=set)  # TOML types of the values read
 
 
 def _toml_type(value: Any) -> str:
@@ -183,8 +282,7 @@ def _toml_type(value: Any) -> str:
     if isinstance(value, dict):
         return "table"
     if isinstance(value, list):
-        return "array of tables" if value and all(isinstance(v, dict) for v in value) \
-            else "array"
+        return "array of tables" if value and all(isinstance(v, dict) for v in value) else "array"
     return type(value).__name__
 
 
@@ -198,7 +296,7 @@ class _Recorder:
 
     def __init__(self) -> None:
         self.keys: dict[str, Key] = {}
-        self.instances: dict[int, tuple[str, set[str], Any]] = {}   # id -> path, read, table
+        self.instances: dict[int, tuple[str, set[str], Any]] = {}  # id -> path, read, table
         self._depth = 0
         self._asked: set[str] = set()
 
@@ -212,16 +310,19 @@ class _Recorder:
     def record(self, table: Any, name: str, kind: str, **info: Any) -> None:
         path = self.normalise(table.key(name))
         key = self.keys.setdefault(path, Key(path))
-        entry = self.instances.setdefault(id(table), (self.normalise(table._path), set(),
-                                                      table))
+        entry = self.instances.setdefault(id(table), (self.normalise(table._path), set(), table))
         entry[1].add(path)
         if "default" in info and isinstance(info["default"], str):
             index = re.findall(r"\[(\d+)\]", table._path)
             if index and info["default"].endswith(index[-1]):
                 info["default"] = info["default"][: -len(index[-1])] + "<index>"
         if _RANK[kind] >= _RANK[key.kind]:
-            if _RANK[kind] == _RANK[key.kind] and "default" in info and \
-                    key.default is not ... and info["default"] != key.default:
+            if (
+                _RANK[kind] == _RANK[key.kind]
+                and "default" in info
+                and key.default is not ...
+                and info["default"] != key.default
+            ):
                 key.computed = True
             key.kind = kind
             for attr, value in info.items():
@@ -234,8 +335,9 @@ class _Recorder:
         from parscale.server import config
 
         table = config.Table
-        originals = {n: getattr(table, n) for n in
-                     ("raw", "number", "integer", "choice", "table", "has")}
+        originals = {
+            n: getattr(table, n) for n in ("raw", "number", "integer", "choice", "table", "has")
+        }
         recorder = self
 
         def wrap(kind):
@@ -253,26 +355,30 @@ class _Recorder:
                     if outer and kwargs.get("declared", True):
                         if kind == "raw" and name in self._data:
                             info_type = _toml_type(self._data[name])
-                            recorder.keys.setdefault(recorder.normalise(self.key(name)),
-                                                     Key(recorder.normalise(self.key(name)))
-                                                     ).seen.add(info_type)
+                            recorder.keys.setdefault(
+                                recorder.normalise(self.key(name)),
+                                Key(recorder.normalise(self.key(name))),
+                            ).seen.add(info_type)
                         if kind == "choice":
-                            info = {"options": tuple(args[0] if args else kwargs["options"]),
-                                    "default": args[1] if len(args) > 1 else
-                                    kwargs.get("default", ...)}
+                            info = {
+                                "options": tuple(args[0] if args else kwargs["options"]),
+                                "default": args[1] if len(args) > 1 else kwargs.get("default", ...),
+                            }
                         else:
                             info = {"default": args[0] if args else kwargs.get("default", ...)}
                         if kind in ("number", "integer"):
-                            info.update(minimum=kwargs.get("minimum"),
-                                        maximum=kwargs.get("maximum"),
-                                        exclusive=kwargs.get("exclusive", False))
+                            info.update(
+                                minimum=kwargs.get("minimum"),
+                                maximum=kwargs.get("maximum"),
+                                exclusive=kwargs.get("exclusive", False),
+                            )
                         recorder.record(self, name, kind, **info)
+
             return method
 
         def has(self, name):
             recorder._asked.add(recorder.normalise(self.key(name)))
-            recorder.instances.setdefault(id(self), (recorder.normalise(self._path), set(),
-                                                     self))
+            recorder.instances.setdefault(id(self), (recorder.normalise(self._path), set(), self))
             return originals["has"](self, name)
 
         try:
@@ -321,7 +427,7 @@ def trace_scene_keys() -> tuple[dict[str, Key], list[str]]:
         if path.startswith("scene."):
             continue
         parts = path.split(".")
-        if parts[0] == "boundary" and len(parts) > 1:   # any boundary field of the scene
+        if parts[0] == "boundary" and len(parts) > 1:  # any boundary field of the scene
             parts[1] = "<field>"
             key.path = ".".join(parts)
         keys.setdefault("case:" + key.path, key)
@@ -337,15 +443,21 @@ def _untraced_literals(traced: set[str]) -> list[str]:
             continue
         tree = ast.parse(path.read_text(), str(path))
         for node in ast.walk(tree):
-            if isinstance(node, ast.Call) and isinstance(node.func, ast.Attribute) and \
-                    node.func.attr in ("number", "integer", "choice", "raw", "table") and \
-                    node.args and isinstance(node.args[0], ast.Constant) and \
-                    isinstance(node.args[0].value, str):
+            if (
+                isinstance(node, ast.Call)
+                and isinstance(node.func, ast.Attribute)
+                and node.func.attr in ("number", "integer", "choice", "raw", "table")
+                and node.args
+                and isinstance(node.args[0], ast.Constant)
+                and isinstance(node.args[0].value, str)
+            ):
                 name = node.args[0].value
                 if name not in traced:
-                    found.append(f"{path.relative_to(ROOT)}:{node.lineno}: key {name!r} is "
-                                 "read but not covered by docs/_ext/scene_reference.py "
-                                 "(add it to SCENES or CASES)")
+                    found.append(
+                        f"{path.relative_to(ROOT)}:{node.lineno}: key {name!r} is "
+                        "read but not covered by docs/_ext/scene_reference.py "
+                        "(add it to SCENES or CASES)"
+                    )
     return found
 
 
@@ -391,8 +503,10 @@ def annotations(doc: str, prefix: str = "") -> dict[str, str]:
                 header, entries, last = match[1] + ("[]" if array else ""), [], None
                 continue
             if stripped.startswith("#") and last is not None:
-                entries[last] = (entries[last][0], entries[last][1] + " " +
-                                 stripped.lstrip("#").strip())
+                entries[last] = (
+                    entries[last][0],
+                    entries[last][1] + " " + stripped.lstrip("#").strip(),
+                )
                 continue
             match = re.match(r"^([A-Za-z_][\w]*)\s*=\s*(.*?)(?:\s+#\s*(.*))?$", stripped)
             if match:
@@ -427,8 +541,11 @@ def split_unit(note: str) -> tuple[str, str]:
         used += 1
     bare = unit.rstrip(",:;")
     atoms = re.findall(r"[A-Za-z]+|\b1\b", bare)
-    if not atoms or any(a not in _UNIT_ATOMS for a in atoms) or \
-            not re.fullmatch(r"[A-Za-z0-9^/()* -]+", bare):
+    if (
+        not atoms
+        or any(a not in _UNIT_ATOMS for a in atoms)
+        or not re.fullmatch(r"[A-Za-z0-9^/()* -]+", bare)
+    ):
         return "", note
     rest = " ".join(tokens[used:])
     if rest and bare == unit and not rest.startswith(("of ", "(")):
@@ -444,11 +561,12 @@ PLACEHOLDERS = {
     PHASE: "a phase of the mixture: any name, one table each",
     "<product>": "a gas product: its name and kmol per kmol of the reacting gas",
     "<field>": "a boundary field the scene accepts: a constant, one value per particle, "
-               "or a table { t = [...], value = [...] } in time",
+    "or a table { t = [...], value = [...] } in time",
 }
 
 
 # --- rendering ---------------------------------------------------------------------------
+
 
 def _fmt(value: Any) -> str:
     if isinstance(value, float):
@@ -485,8 +603,13 @@ def _allowed(key: Key) -> str:
     return ", ".join(parts)
 
 
-_TYPES = {"number": "number", "integer": "integer", "choice": "string", "table": "table",
-          "raw": "value"}
+_TYPES = {
+    "number": "number",
+    "integer": "integer",
+    "choice": "string",
+    "table": "table",
+    "raw": "value",
+}
 #: Tables whose keys that are boundary fields take their unit and meaning from the field table.
 _BOUNDARY_TABLES = ("boundary", f"species.{GAS}", "shrinking_core")
 
@@ -522,8 +645,12 @@ def render(which: str = "scene") -> tuple[str, list[str]]:
         groups.setdefault(path.rpartition(".")[0] if "." in path else "", []).append(path)
     out = []
     for parent, paths in groups.items():
-        out += [f"### {_title(parent)}", "", "| key | type | default | allowed | unit | notes |",
-                "|---|---|---|---|---|---|"]
+        out += [
+            f"### {_title(parent)}",
+            "",
+            "| key | type | default | allowed | unit | notes |",
+            "|---|---|---|---|---|---|",
+        ]
         bare_parent = parent.removeprefix("case:")
         for path in paths:
             key = keys[path]
@@ -542,10 +669,19 @@ def render(which: str = "scene") -> tuple[str, list[str]]:
                 unit, note = spec.unit, f"default of `{name}`: {spec.doc}"
             if name in PLACEHOLDERS:
                 default = ""
-                note = PLACEHOLDERS[name] if bare_parent in ("species", "material.phases") \
-                    or name in ("<product>", "<field>") else "a declared species' name"
-            out.append("| " + " | ".join(_cell(c) for c in (
-                f"`{name}`", kind, default, _allowed(key), unit, note)) + " |")
+                note = (
+                    PLACEHOLDERS[name]
+                    if bare_parent in ("species", "material.phases")
+                    or name in ("<product>", "<field>")
+                    else "a declared species' name"
+                )
+            out.append(
+                "| "
+                + " | ".join(
+                    _cell(c) for c in (f"`{name}`", kind, default, _allowed(key), unit, note)
+                )
+                + " |"
+            )
         out.append("")
     return "\n".join(out), problems
 

@@ -56,8 +56,7 @@ def test_role(name, rawtext, text, lineno, inliner, options=None, content=()):
     line, problem = resolve(target)
     env = inliner.document.settings.env
     if problem:
-        logger.warning("test reference %s: %s", target, problem,
-                       location=(env.docname, lineno))
+        logger.warning("test reference %s: %s", target, problem, location=(env.docname, lineno))
     literal = nodes.literal(rawtext, target)
     base = env.config.parscale_source_url
     if base and line:

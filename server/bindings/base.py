@@ -23,16 +23,30 @@ from parscale.server.store import ParticleStore
 
 #: The arrays every model family keeps.
 COMMON_ARRAYS = {
-    "E_resize": StateArray((), 0.0, "J", "energy added (+) or removed (-) by radius changes "
-                           "since the particle's previous step", per_step=True),
+    "E_resize": StateArray(
+        (),
+        0.0,
+        "J",
+        "energy added (+) or removed (-) by radius changes since the particle's previous step",
+        per_step=True,
+    ),
 }
 #: Arrays of the families with reactions (the porous model and the shrinking core).
 REACTION_ARRAYS = {
-    "Q_reaction": StateArray((), 0.0, "W", "mean reaction heat over the last step",
-                             scenes="scenes with species or a shrinking core"),
-    "N_surface": StateArray(("G",), 0.0, "kmol/s", "mean molar inflow of each gas species "
-                            "over the last step",
-                            scenes="scenes with species or a shrinking core"),
+    "Q_reaction": StateArray(
+        (),
+        0.0,
+        "W",
+        "mean reaction heat over the last step",
+        scenes="scenes with species or a shrinking core",
+    ),
+    "N_surface": StateArray(
+        ("G",),
+        0.0,
+        "kmol/s",
+        "mean molar inflow of each gas species over the last step",
+        scenes="scenes with species or a shrinking core",
+    ),
 }
 
 #: An output getter: ``(store, rows, sel) -> array`` in the order of ``rows``.
@@ -105,12 +119,14 @@ class ModelBinding(ABC):
     def initial_arrays(self, ids: np.ndarray, c_initial) -> dict[str, np.ndarray]:
         """Validated initial values of the model's arrays for new particles ``ids``."""
         if c_initial is not None:
-            raise ParscaleError(ErrorCode.UNKNOWN_FIELD, "this scene declares no species",
-                                "c_initial")
+            raise ParscaleError(
+                ErrorCode.UNKNOWN_FIELD, "this scene declares no species", "c_initial"
+            )
         return {}
 
-    def check_boundary(self, name: str, values: np.ndarray, ids: np.ndarray,
-                       store: ParticleStore) -> None:
+    def check_boundary(
+        self, name: str, values: np.ndarray, ids: np.ndarray, store: ParticleStore
+    ) -> None:
         """Refuse boundary values this family cannot take (beyond the field's own checks)."""
         return None
 
@@ -124,8 +140,15 @@ class ModelBinding(ABC):
 
     # -- the step ------------------------------------------------------------------------
     @abstractmethod
-    def advance(self, store: ParticleStore, rows: np.ndarray, sel: slice | np.ndarray,
-                dt: float, defer: bool, pending: list[Callable[[], None]]) -> StepReport:
+    def advance(
+        self,
+        store: ParticleStore,
+        rows: np.ndarray,
+        sel: slice | np.ndarray,
+        dt: float,
+        defer: bool,
+        pending: list[Callable[[], None]],
+    ) -> StepReport:
         """Step the particles of ``rows`` (``sel``: the same as a slice when a block).
 
         Writes the new state, the per-step outputs and each successful particle's time

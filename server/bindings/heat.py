@@ -23,9 +23,17 @@ class HeatSteps:
         self.model = model
         self.integrator = integrator
 
-    def step(self, store: ParticleStore, rows: np.ndarray, sel: slice | np.ndarray, dt: float,
-             ledger: tuple[str, ...], pending: list[Callable[[], None]],
-             heat_source: np.ndarray | None = None, defer: bool = False) -> StepReport:
+    def step(
+        self,
+        store: ParticleStore,
+        rows: np.ndarray,
+        sel: slice | np.ndarray,
+        dt: float,
+        ledger: tuple[str, ...],
+        pending: list[Callable[[], None]],
+        heat_source: np.ndarray | None = None,
+        defer: bool = False,
+    ) -> StepReport:
         """Step the rows; ``heat_source`` (W/m^3, per row) adds to ``q_source``.
 
         A step of the whole store by an integrator that can (the exact propagator, for a
@@ -46,19 +54,23 @@ class HeatSteps:
             jump = model.surface_energy_jump(radius, surface_start, bc["T_wall"])
             T[:, -1] = bc["T_wall"]
         ctx = StepContext(ledger={k: store.extra(k)[sel] for k in ledger})  # views or copies
-        if view and sel.stop - sel.start == store.n and \
-                store.spare_nodes == integrator.spare_nodes > 0 and \
-                (defer or integrator.swaps(store.n)):
-            report = integrator.advance_buffers(*store.state_buffers(), radius, bc, dt,
-                                                defer=defer, ctx=ctx)
+        if (
+            view
+            and sel.stop - sel.start == store.n
+            and store.spare_nodes == integrator.spare_nodes > 0
+            and (defer or integrator.swaps(store.n))
+        ):
+            report = integrator.advance_buffers(
+                *store.state_buffers(), radius, bc, dt, defer=defer, ctx=ctx
+            )
             if report.finish is None:
                 store.swap_state()
                 T = store.T
-            else:                         # the new state later (see the system's defer)
+            else:  # the new state later (see the system's defer)
                 pending += [report.finish, store.swap_state]
-                report.finish = None      # queued once
+                report.finish = None  # queued once
         else:
-            report = integrator.advance(T, radius, bc, dt, ctx)   # successful rows
+            report = integrator.advance(T, radius, bc, dt, ctx)  # successful rows
         ok = report.ok
         all_ok = bool(ok.all())
         if not all_ok and model.dirichlet:
@@ -76,11 +88,11 @@ class HeatSteps:
     def resize(self, store: ParticleStore, rows: np.ndarray, R_new: np.ndarray) -> None:
         """New radii, the profile remapped conservatively (T, or rho H(T) with a law)."""
         model, grid = self.model, self.model.grid
-        density, de = remap(model.to_cvode(store.T[rows])[:, :, None], store.radius[rows],
-                            R_new, grid)
+        density, de = remap(
+            model.to_cvode(store.T[rows])[:, :, None], store.radius[rows], R_new, grid
+        )
         store.T[rows] = model.from_cvode(density[:, :, 0], store.T[rows])
-        scale = 1.0 if model.capacity_law is not None else \
-            model.material.volumetric_heat_capacity
+        scale = 1.0 if model.capacity_law is not None else model.material.volumetric_heat_capacity
         store.extra("E_resize")[rows] += de[:, 0] * scale
         store.radius[rows] = R_new
 
@@ -89,8 +101,15 @@ class HeatBinding(ModelBinding):
     """Plain heat conduction in a sphere."""
 
     name = "heat"
-    missing_outputs = ("N_surface", "Q_reaction", "conversion", "c_mean", "c_surface",
-                       "c_profile", "N_resize")
+    missing_outputs = (
+        "N_surface",
+        "Q_reaction",
+        "conversion",
+        "c_mean",
+        "c_surface",
+        "c_profile",
+        "N_resize",
+    )
 
     def make_integrator(self, cls: type[BatchIntegrator]) -> BatchIntegrator:
         scene = self.scene
@@ -110,12 +129,14 @@ class HeatBinding(ModelBinding):
         self.heat.resize(store, rows, R_new)
 
     def advance(self, store, rows, sel, dt, defer, pending) -> StepReport:
-        return self.heat.step(store, rows, sel, dt, tuple(self.integrator.ledger_arrays()),
-                              pending, defer=defer)
+        return self.heat.step(
+            store, rows, sel, dt, tuple(self.integrator.ledger_arrays()), pending, defer=defer
+        )
 
     def output_getters(self) -> dict[str, Getter]:
-        return {"energy": lambda s, rows, sel: self.energy(s, sel if isinstance(sel, slice)
-                                                           else rows)}
+        return {
+            "energy": lambda s, rows, sel: self.energy(s, sel if isinstance(sel, slice) else rows)
+        }
 
     def energy(self, store: ParticleStore, sel: slice | np.ndarray) -> np.ndarray:
         return self.model.energy(store.T[sel], store.radius[sel])

@@ -25,15 +25,24 @@ if TYPE_CHECKING:
     from parscale.server.scene import Scene
 
 #: Integrator name -> class, for every method but ``auto`` (see :data:`AUTO`).
-INTEGRATORS: dict[str, type[BatchIntegrator]] = {cls.name: cls for cls in (
-    ExactIntegrator, CvodeIntegrator, LumpedIntegrator, Ros2Integrator, RosenbrockIntegrator,
-    ShrinkingCoreIntegrator)}
+INTEGRATORS: dict[str, type[BatchIntegrator]] = {
+    cls.name: cls
+    for cls in (
+        ExactIntegrator,
+        CvodeIntegrator,
+        LumpedIntegrator,
+        Ros2Integrator,
+        RosenbrockIntegrator,
+        ShrinkingCoreIntegrator,
+    )
+}
 
 #: What ``auto`` is in each stepped model family (a function of the scene).
 AUTO: dict[str, Callable[[Scene], type[BatchIntegrator]]] = {
     "heat": lambda scene: HeatAuto,
-    "porous": lambda scene: PorousAuto if scene.solver.accuracy_concentration is not None
-    else RosenbrockIntegrator,
+    "porous": lambda scene: (
+        PorousAuto if scene.solver.accuracy_concentration is not None else RosenbrockIntegrator
+    ),
     "shrinking_core": lambda scene: ShrinkingCoreIntegrator,
 }
 
@@ -61,7 +70,7 @@ def refusal(name: str, scene: Scene) -> str | None:
     """Why ``name`` cannot step ``scene`` (saying what to use instead), or None."""
     model = stepped_model(scene)
     if model == "shrinking_core" and name in ("auto", "exact", "shrinking_core"):
-        return None                     # the core's step is exact in time
+        return None  # the core's step is exact in time
     if name == "auto":
         return None
     cls = INTEGRATORS.get(name)
@@ -69,8 +78,11 @@ def refusal(name: str, scene: Scene) -> str | None:
         return f"unknown integrator {name!r}; known: {', '.join(SELECTABLE)}"
     if model not in cls.models:
         fits = [n for n in SELECTABLE if n == "auto" or model in INTEGRATORS[n].models]
-        what = {"heat": "plain heat conduction", "porous": "a scene with species",
-                "shrinking_core": "an isothermal shrinking-core scene"}[model]
+        what = {
+            "heat": "plain heat conduction",
+            "porous": "a scene with species",
+            "shrinking_core": "an isothermal shrinking-core scene",
+        }[model]
         return f"{name!r} cannot run {what}; use {', '.join(repr(n) for n in fits)}"
     return cls.refuses(scene)
 
@@ -88,11 +100,26 @@ def resolve(name: str, scene: Scene) -> type[BatchIntegrator]:
     if reason is not None:
         raise ParscaleError(ErrorCode.CONFIG, reason, "solver.integrator")
     model = stepped_model(scene)
-    return AUTO[model](scene) if name == "auto" or model == "shrinking_core" else \
-        INTEGRATORS[name]
+    return AUTO[model](scene) if name == "auto" or model == "shrinking_core" else INTEGRATORS[name]
 
 
-__all__ = ["AUTO", "INTEGRATORS", "LEDGER_NAMES", "SELECTABLE", "BatchIntegrator",
-           "CvodeIntegrator", "ExactIntegrator", "HeatAuto", "LumpedIntegrator", "PorousAuto",
-           "Ros2Integrator", "RosenbrockIntegrator", "ShrinkingCoreIntegrator", "StepContext",
-           "StepReport", "refusal", "resolve", "stepped_model"]
+__all__ = [
+    "AUTO",
+    "INTEGRATORS",
+    "LEDGER_NAMES",
+    "SELECTABLE",
+    "BatchIntegrator",
+    "CvodeIntegrator",
+    "ExactIntegrator",
+    "HeatAuto",
+    "LumpedIntegrator",
+    "PorousAuto",
+    "Ros2Integrator",
+    "RosenbrockIntegrator",
+    "ShrinkingCoreIntegrator",
+    "StepContext",
+    "StepReport",
+    "refusal",
+    "resolve",
+    "stepped_model",
+]

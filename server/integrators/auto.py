@@ -66,13 +66,24 @@ ROS2_STEPS, CVODE_STREAK, ROS2_WAIT, CHEAP_FRACTION, SINCE_LOOK = range(5)
 
 #: Per-particle ledger of the accuracy target (see :meth:`HeatAuto._step`).
 ACCURACY_LEDGER = {
-    "accuracy_spent": StateArray((), 0.0, "K", "bound on what earlier skipped or lumped "
-                                 "episodes left in the profile (auto with solver.accuracy)"),
-    "episode_error": StateArray((), -1.0, "K", "largest per-step error bound of the current "
-                                "skipped or lumped episode (-1: resolved)"),
+    "accuracy_spent": StateArray(
+        (),
+        0.0,
+        "K",
+        "bound on what earlier skipped or lumped "
+        "episodes left in the profile (auto with solver.accuracy)",
+    ),
+    "episode_error": StateArray(
+        (),
+        -1.0,
+        "K",
+        "largest per-step error bound of the current skipped or lumped episode (-1: resolved)",
+    ),
 }
-ACCURACY_LEDGER = {k: replace(v, scenes="`auto` with `solver.accuracy` in heat scenes")
-                   for k, v in ACCURACY_LEDGER.items()}
+ACCURACY_LEDGER = {
+    k: replace(v, scenes="`auto` with `solver.accuracy` in heat scenes")
+    for k, v in ACCURACY_LEDGER.items()
+}
 
 
 def node_spread(T: np.ndarray, rows: slice | np.ndarray) -> np.ndarray:
@@ -134,17 +145,23 @@ class HeatAuto(BatchIntegrator):
         self.exact = ExactIntegrator(model, solver) if model.is_linear else None
         self.cvode = CvodeIntegrator(model, solver)
         self.ros2 = Ros2Integrator(model, solver)
-        self.lumped = (LumpedIntegrator(model, solver) if solver.accuracy is not None
-                       and not model.dirichlet and model.conductivity_law is None
-                       and model.capacity_law is None else None)
+        self.lumped = (
+            LumpedIntegrator(model, solver)
+            if solver.accuracy is not None
+            and not model.dirichlet
+            and model.conductivity_law is None
+            and model.capacity_law is None
+            else None
+        )
         self._last_keys: np.ndarray | None = None
         self._labels: np.ndarray | None = None
         #: ros2 steps per particle-step, CVODE steps since, steps to wait before a retry;
         #: the fraction skipped or lumped when last planned, steps since
         self._state = np.array([0.0, 0.0, ROS2_RETRY, 1.0, 0.0])
 
-    def choose(self, radius: np.ndarray, bc: Boundary, dt: float,
-               remember: bool = True) -> BatchIntegrator | None:
+    def choose(
+        self, radius: np.ndarray, bc: Boundary, dt: float, remember: bool = True
+    ) -> BatchIntegrator | None:
         """The exact propagator if this batch of a linear scene takes it, else None.
 
         Many uncached classes have no exact path (their batch is split between ros2
@@ -158,8 +175,11 @@ class HeatAuto(BatchIntegrator):
         if self.exact is None:
             raise ValueError("a nonlinear scene's batch is split by _ros2_rows, not chosen")
         keys, new = self.exact.classes_needed(radius, bc, dt)
-        recurring = (self._last_keys is not None and np.array_equal(keys, self._last_keys)
-                     and keys.shape[0] <= self.exact.cache_size)
+        recurring = (
+            self._last_keys is not None
+            and np.array_equal(keys, self._last_keys)
+            and keys.shape[0] <= self.exact.cache_size
+        )
         if remember:
             self._last_keys = keys
         if new > max(FREE_CLASSES, radius.size / CLASS_BUILD_COST) and not recurring:
@@ -184,13 +204,14 @@ class HeatAuto(BatchIntegrator):
         tau = radius * radius * (material.volumetric_heat_capacity / material.conductivity)
         fast = dt <= ROS2_MAX_DIFFUSION_TIMES * tau
         if fast.any():
-            if steps > ROS2_MAX_STEPS:        # a retry: wait longer if it is still slow
+            if steps > ROS2_MAX_STEPS:  # a retry: wait longer if it is still slow
                 self._state[ROS2_WAIT] = min(2.0 * wait, 64.0 * ROS2_RETRY)
             self._state[CVODE_STREAK] = 0.0
         return fast
 
-    def _resolve(self, T: np.ndarray, radius: np.ndarray, bc: Boundary, dt: float,
-                 sub_batch: bool = False) -> tuple[StepReport, np.ndarray | None]:
+    def _resolve(
+        self, T: np.ndarray, radius: np.ndarray, bc: Boundary, dt: float, sub_batch: bool = False
+    ) -> tuple[StepReport, np.ndarray | None]:
         """The resolved step of a batch without an exact path, and its row labels.
 
         ``ros2`` for the particles :meth:`_ros2_rows` gives it, CVODE for the others,
@@ -202,8 +223,7 @@ class HeatAuto(BatchIntegrator):
         n = T.shape[0]
         if n == 0:
             return self._run(self.cvode, T, radius, bc, dt), None
-        if sub_batch and self.exact is not None and \
-                self.choose(radius, bc, dt, remember=False):
+        if sub_batch and self.exact is not None and self.choose(radius, bc, dt, remember=False):
             return self._run(self.exact, T, radius, bc, dt), self.exact.row_labels()
         fast = self._ros2_rows(radius, dt)
         if fast.all() or not fast.any():
@@ -213,8 +233,11 @@ class HeatAuto(BatchIntegrator):
         parts = SubBatches(n, own=self.name)
         for mask, method in ((fast, self.ros2), (~fast, self.cvode)):
             rows = row_block(np.flatnonzero(mask))
-            self._count(method, parts.run(method, rows, T, radius, bc, dt, StepContext()),
-                        rows.stop - rows.start if isinstance(rows, slice) else rows.size)
+            self._count(
+                method,
+                parts.run(method, rows, T, radius, bc, dt, StepContext()),
+                rows.stop - rows.start if isinstance(rows, slice) else rows.size,
+            )
         return parts.report(start), (~fast).astype(np.int64)
 
     def export_memory(self) -> dict[str, np.ndarray]:
@@ -243,10 +266,13 @@ class HeatAuto(BatchIntegrator):
         if state is not None:
             state = np.asarray(state, dtype=float)
             if state.shape != (5,) or not np.isfinite(state).all() or (state < 0).any():
-                raise ParscaleError(ErrorCode.CONFIG, "expected 5 finite values >= 0 (ros2 "
-                                    "steps per particle-step, CVODE steps since, steps to "
-                                    "wait; fraction skipped or lumped, steps since)",
-                                    "auto_choice")
+                raise ParscaleError(
+                    ErrorCode.CONFIG,
+                    "expected 5 finite values >= 0 (ros2 "
+                    "steps per particle-step, CVODE steps since, steps to "
+                    "wait; fraction skipped or lumped, steps since)",
+                    "auto_choice",
+                )
             self._state = state.copy()
         if self.exact is not None:
             self.exact.import_memory(memory)
@@ -269,13 +295,16 @@ class HeatAuto(BatchIntegrator):
         """
         episode = ledger["episode_error"]
         bound = ledger["accuracy_spent"] + np.maximum(episode, 0.0)
-        return {"target": float(self.solver.accuracy),
-                "bound_max": float(bound.max()) if bound.size else 0.0,
-                "bound_mean": float(bound.mean()) if bound.size else 0.0,
-                "cheap": int(np.count_nonzero(episode >= 0.0))}
+        return {
+            "target": float(self.solver.accuracy),
+            "bound_max": float(bound.max()) if bound.size else 0.0,
+            "bound_mean": float(bound.mean()) if bound.size else 0.0,
+            "cheap": int(np.count_nonzero(episode >= 0.0)),
+        }
 
-    def _step(self, T: np.ndarray, radius: np.ndarray, bc: Boundary, dt: float,
-              ctx: StepContext) -> StepResult:
+    def _step(
+        self, T: np.ndarray, radius: np.ndarray, bc: Boundary, dt: float, ctx: StepContext
+    ) -> StepResult:
         """Advance with the chosen method(s); ``report.methods`` counts particles per method.
 
         With ``solver.accuracy`` set, in nonlinear scenes and in the steps of linear ones
@@ -325,7 +354,9 @@ class HeatAuto(BatchIntegrator):
         """
         plan = self._plan(T, radius, bc, dt, spent, episode)
         self._state[[CHEAP_FRACTION, SINCE_LOOK]] = (
-            np.count_nonzero(plan.skip | plan.lump) / T.shape[0], 0.0)
+            np.count_nonzero(plan.skip | plan.lump) / T.shape[0],
+            0.0,
+        )
         if plan.skip.any() or plan.lump.any():
             report = self._partition(plan, T, radius, bc, dt)
         else:
@@ -356,22 +387,36 @@ class HeatAuto(BatchIntegrator):
         lump_error = drive_error(radius, bc, T_mean, constants, self.lumped.emissive)
         # entering an episode spends the node spread max T - min T, which the parabola may
         # replace; it is looked at only where the episode could fit without it
-        fits = spent + np.maximum(so_far, np.minimum(
-            lump_error, 2.0 * np.abs(T_mean - bc["T_fluid"]))) <= acc
+        fits = (
+            spent + np.maximum(so_far, np.minimum(lump_error, 2.0 * np.abs(T_mean - bc["T_fluid"])))
+            <= acc
+        )
         base = np.where(entering, np.inf, 0.0)
         rows = row_block(np.flatnonzero(entering & fits))
         if not isinstance(rows, slice) or rows.stop > rows.start:
             base[rows] = node_spread(T, rows)
         base += spent
-        room = acc - base - np.maximum(so_far, lump_error)     # left for the time error
+        room = acc - base - np.maximum(so_far, lump_error)  # left for the time error
         skip_error = self.equilibrium_error(T, bc, T_mean, acc - base)
         skip = base + np.maximum(so_far, skip_error) <= acc
         lump = (room >= 0.0) & ~skip
-        return _Plan(skip, lump, T_mean, constants, spent, episode, entering, so_far, base,
-                     np.where(skip, skip_error, lump_error), room)
+        return _Plan(
+            skip,
+            lump,
+            T_mean,
+            constants,
+            spent,
+            episode,
+            entering,
+            so_far,
+            base,
+            np.where(skip, skip_error, lump_error),
+            room,
+        )
 
-    def equilibrium_error(self, T: np.ndarray, bc: Boundary, T_mean: np.ndarray,
-                          within: np.ndarray | float) -> np.ndarray:
+    def equilibrium_error(
+        self, T: np.ndarray, bc: Boundary, T_mean: np.ndarray, within: np.ndarray | float
+    ) -> np.ndarray:
         """Bound on the error of skipping a step, K, shape (n,), where it could fit ``within``.
 
         ``2 max |T - T_ambient|`` over the nodes and the ambient temperatures (``T_fluid``,
@@ -391,8 +436,9 @@ class HeatAuto(BatchIntegrator):
         error = np.full(T.shape[0], np.inf)
         rows = np.flatnonzero(quiet)
         if rows.size:
-            error[rows] = 2.0 * np.max([np.abs(T[rows] - T_amb[rows, None]).max(axis=1)
-                                        for T_amb in ambient], axis=0)
+            error[rows] = 2.0 * np.max(
+                [np.abs(T[rows] - T_amb[rows, None]).max(axis=1) for T_amb in ambient], axis=0
+            )
         return error
 
     def _run(self, method: BatchIntegrator, T, radius, bc, dt) -> StepReport:
@@ -417,9 +463,16 @@ class HeatAuto(BatchIntegrator):
         """Whether a whole store of ``n`` is best stepped by :meth:`advance_buffers`."""
         return self.spare_nodes > 0 and self.exact.swaps(n)
 
-    def advance_buffers(self, state: np.ndarray, next_state: np.ndarray, radius: np.ndarray,
-                        bc: Boundary, dt: float, defer: bool = False,
-                        ctx: StepContext | None = None) -> StepReport:
+    def advance_buffers(
+        self,
+        state: np.ndarray,
+        next_state: np.ndarray,
+        radius: np.ndarray,
+        bc: Boundary,
+        dt: float,
+        defer: bool = False,
+        ctx: StepContext | None = None,
+    ) -> StepReport:
         """``ExactIntegrator.advance_buffers`` when :meth:`choose` picks the exact path.
 
         Otherwise (no exact path: ros2 and CVODE, and with an accuracy target a look for
@@ -434,17 +487,20 @@ class HeatAuto(BatchIntegrator):
         exact = self.choose(radius, bc, dt) if n else None
         if exact is None:
             next_state[:, :m] = state[:, :m]
-            return self._without_exact(next_state[:, :m], radius, bc, dt, accuracy_spent,
-                                       episode_error)
+            return self._without_exact(
+                next_state[:, :m], radius, bc, dt, accuracy_spent, episode_error
+            )
         if self.lumped is not None:
             self._resolve_all(radius, bc, dt, accuracy_spent, episode_error)
-        report = self._count(exact, exact.advance_buffers(state, next_state, radius, bc, dt,
-                                                          defer), n)
+        report = self._count(
+            exact, exact.advance_buffers(state, next_state, radius, bc, dt, defer), n
+        )
         self._labels = exact.row_labels()
         return report
 
-    def _partition(self, plan: _Plan, T: np.ndarray, radius: np.ndarray, bc: Boundary,
-                   dt: float) -> StepReport:
+    def _partition(
+        self, plan: _Plan, T: np.ndarray, radius: np.ndarray, bc: Boundary, dt: float
+    ) -> StepReport:
         """Skipped, lumped and resolved particles, one report.
 
         Lumped particles need only their means: their profiles are written, not read.
@@ -457,26 +513,27 @@ class HeatAuto(BatchIntegrator):
         start = time.perf_counter()
         skip, lump, T_mean = plan.skip, plan.lump, plan.T_mean
         n = T.shape[0]
-        parts = SubBatches(n, own=self.name)      # skipped: no heat flow, state unchanged
+        parts = SubBatches(n, own=self.name)  # skipped: no heat flow, state unchanged
         if skip.any():
             parts.methods["skipped"] = int(skip.sum())
         mean_new = T_mean.copy()
         known = True
-        labels = np.zeros(n, np.int64)            # 0: lumped or skipped, 1 + class: resolved
+        labels = np.zeros(n, np.int64)  # 0: lumped or skipped, 1 + class: resolved
         if lump.any():
             rows = row_block(np.flatnonzero(skip | lump if skip.any() else lump))
             if not isinstance(rows, slice):
                 rows = np.flatnonzero(lump)
-            mine = lump[rows]                     # the lumped ones among these rows
+            mine = lump[rows]  # the lumped ones among these rows
             R = radius[rows]
             T1, flux_in, q_lump, time_error = self.lumped.step(
-                T_mean[rows], R, RowsOf(bc, rows), plan.constants.take(rows), dt)
+                T_mean[rows], R, RowsOf(bc, rows), plan.constants.take(rows), dt
+            )
             amplitude = self.lumped.amplitude(flux_in, R)
             taken = mine & self.lumped.valid(T1, amplitude) & np.isfinite(q_lump)
             if time_error is not None:
                 taken &= time_error <= plan.room[rows]
                 plan.error[rows] += np.where(taken, time_error, 0.0)
-            held = np.flatnonzero(~taken)         # skipped or handed on: keep their state
+            held = np.flatnonzero(~taken)  # skipped or handed on: keep their state
             if isinstance(rows, slice):
                 held += rows.start
                 kept = T[held]
@@ -494,8 +551,9 @@ class HeatAuto(BatchIntegrator):
         rows = row_block(np.flatnonzero(~cheap))
         if not isinstance(rows, slice) or rows.stop > rows.start:
             sub_T = T[rows]
-            report, sub_labels = self._resolve(sub_T, radius[rows], RowsOf(bc, rows), dt,
-                                               sub_batch=True)
+            report, sub_labels = self._resolve(
+                sub_T, radius[rows], RowsOf(bc, rows), dt, sub_batch=True
+            )
             if not isinstance(rows, slice):
                 T[rows] = sub_T
             parts.add(rows, report)
@@ -510,4 +568,3 @@ class HeatAuto(BatchIntegrator):
     def row_labels(self) -> np.ndarray | None:
         """0 for rows lumped or skipped in the last step; 1 + the resolved method's label."""
         return self._labels
-

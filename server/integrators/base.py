@@ -95,15 +95,21 @@ class StepContext:
 
     def take(self, rows: slice | np.ndarray) -> StepContext:
         """The context of some rows (gathered: indices; views: a slice)."""
+
         def sub(a):
             return None if a is None else a[rows]
-        return StepContext(sub(self.T_fixed), sub(self.step_hint),
-                           {k: v[rows] for k, v in self.ledger.items()}, sub(self.T_particle))
+
+        return StepContext(
+            sub(self.T_fixed),
+            sub(self.step_hint),
+            {k: v[rows] for k, v in self.ledger.items()},
+            sub(self.T_particle),
+        )
 
     def put(self, rows: slice | np.ndarray, sub: StepContext) -> None:
         """Write what a step of ``take(rows)`` updated back (step hints and the ledger)."""
         if isinstance(rows, slice):
-            return                             # views: written in place already
+            return  # views: written in place already
         if self.step_hint is not None:
             self.step_hint[rows] = sub.step_hint
         for name, values in self.ledger.items():
@@ -240,16 +246,29 @@ class BatchIntegrator(ABC):
         """Whether a whole store of ``n`` particles is best stepped by :meth:`advance_buffers`."""
         return False
 
-    def advance_buffers(self, state: np.ndarray, next_state: np.ndarray, radius: np.ndarray,
-                        bc: Boundary, dt: float, defer: bool = False,
-                        ctx: StepContext | None = None) -> StepReport:
+    def advance_buffers(
+        self,
+        state: np.ndarray,
+        next_state: np.ndarray,
+        radius: np.ndarray,
+        bc: Boundary,
+        dt: float,
+        defer: bool = False,
+        ctx: StepContext | None = None,
+    ) -> StepReport:
         """Step ``state`` into ``next_state`` (both (n, M + spare_nodes)); see ``swaps``."""
         raise NotImplementedError(f"{self.name} does not step buffers")
 
     # -- the step ---------------------------------------------------------------------
     @final
-    def advance(self, state: np.ndarray, radius: np.ndarray, bc: Boundary, dt: float,
-                ctx: StepContext | None = None) -> StepReport:
+    def advance(
+        self,
+        state: np.ndarray,
+        radius: np.ndarray,
+        bc: Boundary,
+        dt: float,
+        ctx: StepContext | None = None,
+    ) -> StepReport:
         """Advance ``state`` (updated in place for particles that succeed) by ``dt``.
 
         Parameters
@@ -274,11 +293,21 @@ class BatchIntegrator(ABC):
         n = state.shape[0]
         if n == 0 or dt == 0.0:
             q, extra = self.model.instant_rates(state, radius, bc, **ctx.model_inputs())
-            return StepReport(self.name, np.ones(n, bool), q, {self.name: n} if n else {},
-                              wall_time=time.perf_counter() - start, extra=extra)
+            return StepReport(
+                self.name,
+                np.ones(n, bool),
+                q,
+                {self.name: n} if n else {},
+                wall_time=time.perf_counter() - start,
+                extra=extra,
+            )
         result = self._step(state, radius, bc, dt, ctx)
-        if result.checked and result.extra is None and result.ok.all() and \
-                np.isfinite(result.Q_mean).all():          # the common case, in short
+        if (
+            result.checked
+            and result.extra is None
+            and result.ok.all()
+            and np.isfinite(result.Q_mean).all()
+        ):  # the common case, in short
             if result.T is not state:
                 state[...] = result.T
             return self.report_in_place(result, start)
@@ -289,16 +318,22 @@ class BatchIntegrator(ABC):
             ok &= np.isfinite(extra).all(axis=1)
         unphysical = np.flatnonzero(result.ok & ~ok)
         messages = list(result.messages) + [
-            Diagnostic(int(r), f"{self.name} returned a state that is not physical "
-                       "(non-finite, T <= 0 K or a negative concentration)")
-            for r in unphysical[:10]]
+            Diagnostic(
+                int(r),
+                f"{self.name} returned a state that is not physical "
+                "(non-finite, T <= 0 K or a negative concentration)",
+            )
+            for r in unphysical[:10]
+        ]
         n_ok = int(ok.sum())
-        if result.T is state:             # updated in place: put failed rows back
+        if result.T is state:  # updated in place: put failed rows back
             if n_ok < n and result.start is not None:
                 state[~ok] = result.start[~ok]
             elif n_ok < n and not (result.checked and np.array_equal(ok, result.ok)):
-                raise RuntimeError(f"{self.name} updated the state in place without a start "
-                                   "copy, and rows it did not put back are not valid")
+                raise RuntimeError(
+                    f"{self.name} updated the state in place without a start "
+                    "copy, and rows it did not put back are not valid"
+                )
         elif n_ok == n:
             state[...] = result.T
         else:
@@ -323,21 +358,32 @@ class BatchIntegrator(ABC):
             q[~ok] = 0.0
         return self._report(result, ok, q, list(result.messages), None, start)
 
-    def _report(self, result: StepResult, ok: np.ndarray, q: np.ndarray,
-                messages: list[Diagnostic], extra: np.ndarray | None,
-                start: float) -> StepReport:
+    def _report(
+        self,
+        result: StepResult,
+        ok: np.ndarray,
+        q: np.ndarray,
+        messages: list[Diagnostic],
+        extra: np.ndarray | None,
+        start: float,
+    ) -> StepReport:
         n_ok = int(ok.sum())
-        if n_ok < ok.size:                 # every failed row is named by a diagnostic
+        if n_ok < ok.size:  # every failed row is named by a diagnostic
             named = {m.row for m in messages}
             messages = messages + [
-                Diagnostic(int(r), f"{self.name} could not step the particle to a physical "
-                           "state; start state kept")
-                for r in np.flatnonzero(~ok)[:10] if int(r) not in named]
+                Diagnostic(
+                    int(r),
+                    f"{self.name} could not step the particle to a physical "
+                    "state; start state kept",
+                )
+                for r in np.flatnonzero(~ok)[:10]
+                if int(r) not in named
+            ]
         if result.methods is None:
             methods = {self.name: n_ok} if n_ok else {}
         elif n_ok == int(result.ok.sum()):
             methods = result.methods
-        else:                              # rows the base refused after all: not advanced
+        else:  # rows the base refused after all: not advanced
             methods = dict(result.methods)
             lost = int(result.ok.sum()) - n_ok
             for key in sorted(methods, key=methods.get, reverse=True):
@@ -347,8 +393,17 @@ class BatchIntegrator(ABC):
             methods = {k: v for k, v in methods.items() if v}
         if not result.counted:
             self._add_totals(result.counters)
-        return StepReport(result.method or self.name, ok, q, methods, result.counters,
-                          time.perf_counter() - start, messages, extra, result.known)
+        return StepReport(
+            result.method or self.name,
+            ok,
+            q,
+            methods,
+            result.counters,
+            time.perf_counter() - start,
+            messages,
+            extra,
+            result.known,
+        )
 
     def _add_totals(self, counters: dict[str, int]) -> None:
         for key, value in counters.items():
@@ -375,6 +430,7 @@ class BatchIntegrator(ABC):
         """Restore :meth:`export_memory` (validated; raises CONFIG naming a bad entry)."""
 
     @abstractmethod
-    def _step(self, state: np.ndarray, radius: np.ndarray, bc: Boundary, dt: float,
-              ctx: StepContext) -> StepResult:
+    def _step(
+        self, state: np.ndarray, radius: np.ndarray, bc: Boundary, dt: float, ctx: StepContext
+    ) -> StepResult:
         """Return the state after ``dt``; must not modify ``state`` unless ``start`` is set."""

@@ -34,9 +34,14 @@ PIVOT_TOLERANCE = 1e-12
 THOMAS_MIN_PARTICLES = tridiagonal.THOMAS_MIN_PARTICLES
 
 
-def factor(diag: np.ndarray, lower: np.ndarray, upper: np.ndarray, scale: np.ndarray,
-           layouts: dict | None = None, workspace: Workspace | None = None
-           ) -> BandedLU | BlockThomas:
+def factor(
+    diag: np.ndarray,
+    lower: np.ndarray,
+    upper: np.ndarray,
+    scale: np.ndarray,
+    layouts: dict | None = None,
+    workspace: Workspace | None = None,
+) -> BandedLU | BlockThomas:
     """Factor ``I - s J`` with the faster method for the batch size (see module docstring).
 
     ``layouts`` is a cache of band index arrays the caller keeps between calls;
@@ -87,8 +92,14 @@ class BandedLU:
 
     """
 
-    def __init__(self, diag: np.ndarray, lower: np.ndarray, upper: np.ndarray,
-                 scale: np.ndarray, layouts: dict | None = None) -> None:
+    def __init__(
+        self,
+        diag: np.ndarray,
+        lower: np.ndarray,
+        upper: np.ndarray,
+        scale: np.ndarray,
+        layouts: dict | None = None,
+    ) -> None:
         n, m, v, _ = diag.shape
         self.shape = (n, m, v)
         self.kl = self.ku = v
@@ -99,23 +110,29 @@ class BandedLU:
         # the batch is one banded matrix: a particle's NaN or zero pivot would reach its
         # neighbours through zero couplings (0 * NaN), so such particles are factored as
         # the identity and reported not ok
-        finite = np.isfinite(diag).all(axis=(1, 2, 3)) & np.isfinite(scale) & \
-            np.isfinite(lower).all(axis=(1, 2)) & np.isfinite(upper).all(axis=(1, 2))
+        finite = (
+            np.isfinite(diag).all(axis=(1, 2, 3))
+            & np.isfinite(scale)
+            & np.isfinite(lower).all(axis=(1, 2))
+            & np.isfinite(upper).all(axis=(1, 2))
+        )
         s = np.where(finite, -scale, 0.0)
         if not finite.all():
-            diag, lower, upper = (np.where(finite.reshape(-1, *(1,) * (a.ndim - 1)), a, 0.0)
-                                  for a in (diag, lower, upper))
+            diag, lower, upper = (
+                np.where(finite.reshape(-1, *(1,) * (a.ndim - 1)), a, 0.0)
+                for a in (diag, lower, upper)
+            )
         flat = ab.reshape(-1)
         flat[d_idx] = (diag * s[:, None, None, None]).ravel()
         flat[l_idx] = (lower[:, 1:, :] * s[:, None, None]).ravel()
         flat[u_idx] = (upper[:, :-1, :] * s[:, None, None]).ravel()
-        ab[self.kl + self.ku] += 1.0                       # the identity on the main diagonal
+        ab[self.kl + self.ku] += 1.0  # the identity on the main diagonal
         self.lu, self.piv, info = lapack.dgbtrf(ab, self.kl, self.ku, overwrite_ab=True)
-        if info < 0:   # pragma: no cover - argument error, a bug here
+        if info < 0:  # pragma: no cover - argument error, a bug here
             raise RuntimeError(f"dgbtrf: illegal argument {-info}")
         diag_u = self.lu[self.kl + self.ku].reshape(n, m * v)
         self.ok = (diag_u != 0.0).all(axis=1) & finite
-        if not self.ok.all():          # no division by a zero pivot in the solves
+        if not self.ok.all():  # no division by a zero pivot in the solves
             diag_u[diag_u == 0.0] = 1.0
 
     def solve(self, r: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
@@ -124,11 +141,11 @@ class BandedLU:
         ``out`` (n, M, V), if given, receives x.
         """
         finite = np.isfinite(r).all(axis=(1, 2))
-        if not (finite.all() and self.ok.all()):   # keep bad rows out of the others' solve
+        if not (finite.all() and self.ok.all()):  # keep bad rows out of the others' solve
             self.ok &= finite
             r = np.where(self.ok[:, None, None], r, 0.0)
         x, info = lapack.dgbtrs(self.lu, self.kl, self.ku, r.reshape(-1), self.piv)
-        if info < 0:   # pragma: no cover
+        if info < 0:  # pragma: no cover
             raise RuntimeError(f"dgbtrs: illegal argument {-info}")
         x = x.reshape(self.shape)
         if not self.ok.all():
@@ -146,8 +163,14 @@ class BlockThomas:
     operation of the loops over nodes is one contiguous pass without temporaries.
     """
 
-    def __init__(self, diag: np.ndarray, lower: np.ndarray, upper: np.ndarray,
-                 scale: np.ndarray, workspace: Workspace | None = None) -> None:
+    def __init__(
+        self,
+        diag: np.ndarray,
+        lower: np.ndarray,
+        upper: np.ndarray,
+        scale: np.ndarray,
+        workspace: Workspace | None = None,
+    ) -> None:
         n, m, v, _ = diag.shape
         s = -scale
         ws = self._ws = workspace or Workspace()
@@ -167,7 +190,7 @@ class BlockThomas:
         W = ws.get("thomas.W", (v, v, n))
         work = ws.get("thomas.work", (v, v, n))
         for i in range(m):
-            if i:   # Schur complement: W_i = A_i - diag(a_i) W_{i-1}^{-1} diag(b_{i-1})
+            if i:  # Schur complement: W_i = A_i - diag(a_i) W_{i-1}^{-1} diag(b_{i-1})
                 np.multiply(self.inv[i - 1], self.b[i - 1][None, :, :], out=self.E[i - 1])
                 np.multiply(self.a[i][:, None, :], self.E[i - 1], out=W)
                 np.subtract(A[i], W, out=W)
@@ -184,7 +207,7 @@ class BlockThomas:
         """
         m = self.m
         ws = self._ws
-        rt = ws.get("thomas.r", (m, self.v, self.n))   # (M, V, n), a copy: scratch below
+        rt = ws.get("thomas.r", (m, self.v, self.n))  # (M, V, n), a copy: scratch below
         rt[...] = r.transpose(1, 2, 0)
         z = ws.get("thomas.z", (m, self.v, self.n))
         w = ws.get("thomas.w", (self.v, self.n))
@@ -282,7 +305,7 @@ def _adjugate(W: np.ndarray, inv: np.ndarray, work: np.ndarray) -> np.ndarray:
         np.multiply(W[0, 0], W[1, 1], out=det)
         det -= np.multiply(W[0, 1], W[1, 0], out=tmp)
     else:
-        for r in range(3):            # inv[r, c] = cofactor of W[c, r]
+        for r in range(3):  # inv[r, c] = cofactor of W[c, r]
             r1, r2 = (r + 1) % 3, (r + 2) % 3
             for c in range(3):
                 c1, c2 = (c + 1) % 3, (c + 2) % 3
@@ -316,12 +339,12 @@ def band_indices(n: int, m: int, v: int, cache: dict | None = None) -> tuple[np.
         return hit
     size = n * m * v
     off = 2 * v
-    base = (np.arange(n)[:, None] * m + np.arange(m)[None, :]) * v          # (n, M)
+    base = (np.arange(n)[:, None] * m + np.arange(m)[None, :]) * v  # (n, M)
     a = np.arange(v)
-    r = base[:, :, None, None] + a[None, None, :, None]                      # row
-    c = base[:, :, None, None] + a[None, None, None, :]                      # column
+    r = base[:, :, None, None] + a[None, None, :, None]  # row
+    c = base[:, :, None, None] + a[None, None, None, :]  # column
     d_idx = ((off + r - c) * size + c).ravel()
-    rl = (base[:, 1:, None] + a).ravel()                                     # rows of nodes 1..
+    rl = (base[:, 1:, None] + a).ravel()  # rows of nodes 1..
     l_idx = (off + v) * size + (rl - v)
     ru = (base[:, :-1, None] + a).ravel()
     u_idx = (off - v) * size + (ru + v)

@@ -26,7 +26,7 @@ def phi_functions(x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     xs = np.where(small, 1.0, x)
     em1 = np.expm1(xs)
     x2 = x * x
-    x3 = x2 * x           # not x**3: numpy's pow for exponent 3 is ~100x slower
+    x3 = x2 * x  # not x**3: numpy's pow for exponent 3 is ~100x slower
     phi1 = np.where(small, 1.0 + x / 2 + x2 / 6 + x3 / 24, em1 / xs)
     phi2 = np.where(small, 0.5 + x / 6 + x2 / 24 + x3 / 120, (em1 - xs) / (xs * xs))
     return np.exp(x), phi1, phi2
@@ -49,7 +49,7 @@ def group_rows(*columns: np.ndarray) -> tuple[np.ndarray, list[slice | np.ndarra
     inverse = inverse.ravel()
     order = np.argsort(inverse, kind="stable")
     bounds = np.searchsorted(inverse[order], np.arange(unique.shape[0] + 1))
-    return unique, [row_block(order[bounds[i]:bounds[i + 1]]) for i in range(unique.shape[0])]
+    return unique, [row_block(order[bounds[i] : bounds[i + 1]]) for i in range(unique.shape[0])]
 
 
 def check_class_keys(name: str, keys: np.ndarray, width: int) -> np.ndarray:
@@ -58,10 +58,18 @@ def check_class_keys(name: str, keys: np.ndarray, width: int) -> np.ndarray:
     Expected: shape (c, width), finite, every column but the last > 0, the last (h) >= 0.
     """
     keys = np.asarray(keys, dtype=float)
-    if keys.ndim != 2 or keys.shape[1] != width or not np.isfinite(keys).all() or \
-            (keys[:, :-1] <= 0).any() or (keys[:, -1] < 0).any():
-        raise ParscaleError(ErrorCode.CONFIG, f"expected finite class keys of shape (c, {width})"
-                            " with dt, radius > 0 and h >= 0", name)
+    if (
+        keys.ndim != 2
+        or keys.shape[1] != width
+        or not np.isfinite(keys).all()
+        or (keys[:, :-1] <= 0).any()
+        or (keys[:, -1] < 0).any()
+    ):
+        raise ParscaleError(
+            ErrorCode.CONFIG,
+            f"expected finite class keys of shape (c, {width}) with dt, radius > 0 and h >= 0",
+            name,
+        )
     return keys
 
 
@@ -120,9 +128,17 @@ class SubBatches:
         self.counters: dict[str, int] = {}
         self.messages: list[Diagnostic] = []
 
-    def run(self, method: BatchIntegrator, rows: slice | np.ndarray, state: np.ndarray,
-            radius: np.ndarray, bc: Boundary, dt: float, ctx: StepContext,
-            prefix: str = "") -> StepReport:
+    def run(
+        self,
+        method: BatchIntegrator,
+        rows: slice | np.ndarray,
+        state: np.ndarray,
+        radius: np.ndarray,
+        bc: Boundary,
+        dt: float,
+        ctx: StepContext,
+        prefix: str = "",
+    ) -> StepReport:
         """``method.advance`` on ``rows`` of the batch, merged; returns its report.
 
         ``prefix`` goes before the text of the part's diagnostics.
@@ -130,9 +146,13 @@ class SubBatches:
         view = isinstance(rows, slice)
         sub_state = state[rows]
         sub_ctx = ctx.take(rows)
-        report = method.advance(sub_state, radius[rows],
-                                {k: v[rows] for k, v in bc.items()} if view else
-                                RowsOf(bc, rows), dt, sub_ctx)
+        report = method.advance(
+            sub_state,
+            radius[rows],
+            {k: v[rows] for k, v in bc.items()} if view else RowsOf(bc, rows),
+            dt,
+            sub_ctx,
+        )
         if not view:
             state[rows] = sub_state
             ctx.put(rows, sub_ctx)
@@ -147,26 +167,50 @@ class SubBatches:
             self.extra[rows] = report.extra
         for name, count in report.methods.items():
             self.methods[name] = self.methods.get(name, 0) + count
-        self.counters.update(report.counters if report.method == self.own else
-                             prefixed(report.method, report.counters))
-        self.messages += [m.moved(rows).prefixed(prefix) if prefix else m.moved(rows)
-                          for m in report.messages]
+        self.counters.update(
+            report.counters
+            if report.method == self.own
+            else prefixed(report.method, report.counters)
+        )
+        self.messages += [
+            m.moved(rows).prefixed(prefix) if prefix else m.moved(rows) for m in report.messages
+        ]
 
     def report(self, start: float, known: dict[str, np.ndarray] | None = None) -> StepReport:
         """The merged parts as one report of the composite (``start``: its perf_counter)."""
-        return StepReport(self.own, self.ok, self.q, self.methods, self.counters,
-                          time.perf_counter() - start, self.messages, self.extra,
-                          known=known or {})
+        return StepReport(
+            self.own,
+            self.ok,
+            self.q,
+            self.methods,
+            self.counters,
+            time.perf_counter() - start,
+            self.messages,
+            self.extra,
+            known=known or {},
+        )
 
-    def result(self, state: np.ndarray, counters: dict[str, int] | None = None,
-               known: dict[str, np.ndarray] | None = None) -> StepResult:
+    def result(
+        self,
+        state: np.ndarray,
+        counters: dict[str, int] | None = None,
+        known: dict[str, np.ndarray] | None = None,
+    ) -> StepResult:
         """The merged, checked result (``state`` updated in place by the parts).
 
         ``counters`` go first, then the parts' (prefixed) ones.
         """
-        return StepResult(state, self.q, self.ok, {**(counters or {}), **self.counters},
-                          self.messages, extra=self.extra, checked=True, known=known or {},
-                          methods=self.methods)
+        return StepResult(
+            state,
+            self.q,
+            self.ok,
+            {**(counters or {}), **self.counters},
+            self.messages,
+            extra=self.extra,
+            checked=True,
+            known=known or {},
+            methods=self.methods,
+        )
 
 
 def as_result(report: StepReport, state: np.ndarray) -> StepResult:
@@ -175,6 +219,16 @@ def as_result(report: StepReport, state: np.ndarray) -> StepResult:
     Its method, methods and counters stand as they are (the composite added the
     counters to its totals itself).
     """
-    return StepResult(state, report.Q_mean, report.ok, report.counters, report.messages,
-                      extra=report.extra, checked=True, known=report.known,
-                      methods=report.methods, method=report.method, counted=True)
+    return StepResult(
+        state,
+        report.Q_mean,
+        report.ok,
+        report.counters,
+        report.messages,
+        extra=report.extra,
+        checked=True,
+        known=report.known,
+        methods=report.methods,
+        method=report.method,
+        counted=True,
+    )

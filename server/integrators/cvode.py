@@ -65,20 +65,33 @@ class CvodeIntegrator(BatchIntegrator):
         #: species scenes: steps the rows CVODE could not (see the module docstring)
         self.fallback = RosenbrockIntegrator(model, solver) if model.n_species else None
 
-    def _step(self, T: np.ndarray, radius: np.ndarray, bc: Boundary, dt: float,
-              ctx: StepContext) -> StepResult:
+    def _step(
+        self, T: np.ndarray, radius: np.ndarray, bc: Boundary, dt: float, ctx: StepContext
+    ) -> StepResult:
         result = self._cvode(T, radius, bc, dt, ctx.model_inputs())
         if self.fallback is None:
             return result
-        ok = result.ok & self.model.valid_rows(result.T) & np.isfinite(result.Q_mean) & \
-            np.isfinite(result.extra).all(axis=1)
+        ok = (
+            result.ok
+            & self.model.valid_rows(result.T)
+            & np.isfinite(result.Q_mean)
+            & np.isfinite(result.extra).all(axis=1)
+        )
         if ok.all():
             result.checked = True
             return result
         return self._retry(result, ok, T, radius, bc, dt, ctx)
 
-    def _retry(self, result: StepResult, ok: np.ndarray, T: np.ndarray, radius: np.ndarray,
-               bc: Boundary, dt: float, ctx: StepContext) -> StepResult:
+    def _retry(
+        self,
+        result: StepResult,
+        ok: np.ndarray,
+        T: np.ndarray,
+        radius: np.ndarray,
+        bc: Boundary,
+        dt: float,
+        ctx: StepContext,
+    ) -> StepResult:
         """The rows not ``ok`` in CVODE's ``result`` stepped again by the fallback.
 
         They start again from ``T``; a ``step_hint`` in ``ctx`` is updated for them. The
@@ -87,7 +100,7 @@ class CvodeIntegrator(BatchIntegrator):
         the rows the fallback could not step either.
         """
         rows = np.flatnonzero(~ok)
-        state = np.array(result.T)        # (CVODE's output is its history: not written)
+        state = np.array(result.T)  # (CVODE's output is its history: not written)
         state[rows] = T[rows]
         parts = SubBatches(T.shape[0], result.extra.shape[1])
         parts.ok[:] = ok
@@ -98,54 +111,74 @@ class CvodeIntegrator(BatchIntegrator):
         name = self.fallback.name
         retry = parts.run(self.fallback, rows, state, radius, bc, dt, ctx, f"{name} retry: ")
         still = set(rows[~retry.ok].tolist())
-        unphysical = [Diagnostic(int(r), f"{self.name} returned a state that is not "
-                                 "physical (non-finite, T <= 0 K or a negative "
-                                 "concentration)")
-                      for r in np.flatnonzero(result.ok & ~ok)[:10]]
-        parts.messages = [m for m in [*result.messages, *unphysical]
-                          if m.row is None or m.row in still] + parts.messages
+        unphysical = [
+            Diagnostic(
+                int(r),
+                f"{self.name} returned a state that is not "
+                "physical (non-finite, T <= 0 K or a negative "
+                "concentration)",
+            )
+            for r in np.flatnonzero(result.ok & ~ok)[:10]
+        ]
+        parts.messages = [
+            m for m in [*result.messages, *unphysical] if m.row is None or m.row in still
+        ] + parts.messages
         return parts.result(state, {**result.counters, "fallback": int(rows.size)})
 
-    def _cvode(self, T: np.ndarray, radius: np.ndarray, bc: Boundary, dt: float,
-               context: dict) -> StepResult:
+    def _cvode(
+        self, T: np.ndarray, radius: np.ndarray, bc: Boundary, dt: float, context: dict
+    ) -> StepResult:
         """CVODE on the batch: the whole of it, else bisected to find the failing rows."""
         counters = {"rhs": 0, "jac": 0, "solves": 0, "warm": 0, "bisections": 0}
         n = T.shape[0]
         # copies: the prepared constants keep them, and the store's arrays change next step
         extra = {k: v.copy() for k, v in context.items() if v is not None}
-        success, state, q, msg = self._solve_batch(T, radius,
-                                                   {k: v.copy() for k, v in bc.items()},
-                                                   dt, extra, counters)
-        if success:                      # the common case: the whole batch, no gathers
+        success, state, q, msg = self._solve_batch(
+            T, radius, {k: v.copy() for k, v in bc.items()}, dt, extra, counters
+        )
+        if success:  # the common case: the whole batch, no gathers
             q = q / dt
-            return StepResult(state, q[:, 0], np.ones(n, bool), counters,
-                              extra=q[:, 1:] if q.shape[1] > 1 else None)
+            return StepResult(
+                state,
+                q[:, 0],
+                np.ones(n, bool),
+                counters,
+                extra=q[:, 1:] if q.shape[1] > 1 else None,
+            )
         T_new = T.copy()
         quad = np.zeros((n, self.model.n_quad))
         ok = np.zeros(n, bool)
         messages: list[Diagnostic] = []
-        self._isolate(np.arange(n), msg, T, radius, bc, dt, context, T_new, quad, ok, counters,
-                      messages)
-        return StepResult(T_new, quad[:, 0], ok, counters, messages,
-                          extra=quad[:, 1:] if quad.shape[1] > 1 else None)
+        self._isolate(
+            np.arange(n), msg, T, radius, bc, dt, context, T_new, quad, ok, counters, messages
+        )
+        return StepResult(
+            T_new,
+            quad[:, 0],
+            ok,
+            counters,
+            messages,
+            extra=quad[:, 1:] if quad.shape[1] > 1 else None,
+        )
 
-    def _solve(self, rows, T, radius, bc, dt, context, T_new, quad, ok, counters,
-               messages) -> None:
+    def _solve(self, rows, T, radius, bc, dt, context, T_new, quad, ok, counters, messages) -> None:
         # failure isolation: bisect a failing batch (a per-particle loop only on failure)
         sub = {k: v[rows] for k, v in context.items() if v is not None}
-        success, state, q, msg = self._solve_batch(T[rows], radius[rows],
-                                                   {k: v[rows] for k, v in bc.items()}, dt,
-                                                   sub, counters)
+        success, state, q, msg = self._solve_batch(
+            T[rows], radius[rows], {k: v[rows] for k, v in bc.items()}, dt, sub, counters
+        )
         if success:
             T_new[rows] = state
             quad[rows] = q / dt
             ok[rows] = True
         else:
-            self._isolate(rows, msg, T, radius, bc, dt, context, T_new, quad, ok, counters,
-                          messages)
+            self._isolate(
+                rows, msg, T, radius, bc, dt, context, T_new, quad, ok, counters, messages
+            )
 
-    def _isolate(self, rows, msg, T, radius, bc, dt, context, T_new, quad, ok, counters,
-                 messages) -> None:
+    def _isolate(
+        self, rows, msg, T, radius, bc, dt, context, T_new, quad, ok, counters, messages
+    ) -> None:
         """After ``rows`` failed together: report a single particle, else solve each half."""
         if rows.size == 1:
             messages.append(Diagnostic(int(rows[0]), f"CVODE failed: {msg}"))
@@ -155,8 +188,9 @@ class CvodeIntegrator(BatchIntegrator):
         for part in (rows[:half], rows[half:]):
             self._solve(part, T, radius, bc, dt, context, T_new, quad, ok, counters, messages)
 
-    def _solve_batch(self, T, radius, bc, dt, extra, counters
-                     ) -> tuple[bool, np.ndarray | None, np.ndarray | None, str]:
+    def _solve_batch(
+        self, T, radius, bc, dt, extra, counters
+    ) -> tuple[bool, np.ndarray | None, np.ndarray | None, str]:
         """One CVODE solve of a batch: (success, new state, quadratures, message).
 
         The new state and quadratures are views of CVODE's output (a fresh array per
@@ -171,11 +205,18 @@ class CvodeIntegrator(BatchIntegrator):
         # the same data on the same particles: the last step's constants still hold (with a
         # heat-capacity law the kept batch also keeps its last Newton guess for T(rho H),
         # which changes the result only within the Newton tolerance)
-        batch = context.batch = context.previous if steady and continues else \
-            self.model.cvode_prepare(T, radius, bc, **extra)
-        warm = continues and context.t <= CLOCK_STEPS * dt and (
-            steady if context.overshot else
-            steady or self._jump_is_small(context, dt, counters))
+        batch = context.batch = (
+            context.previous
+            if steady and continues
+            else self.model.cvode_prepare(T, radius, bc, **extra)
+        )
+        warm = (
+            continues
+            and context.t <= CLOCK_STEPS * dt
+            and (
+                steady if context.overshot else steady or self._jump_is_small(context, dt, counters)
+            )
+        )
         try:
             for attempt in ("warm", "cold") if warm else ("cold",):
                 if attempt == "cold":
@@ -191,7 +232,7 @@ class CvodeIntegrator(BatchIntegrator):
                     res = context.solver.step(t_end, tstop=tstop)
                 except Exception as exc:  # sundials errors surface as RuntimeError etc.
                     res, msg = None, f"{type(exc).__name__}: {exc}"
-                if res is not None:   # CVODE counts since its last initialisation
+                if res is not None:  # CVODE counts since its last initialisation
                     counts = (int(getattr(res, "nfev", 0) or 0), int(getattr(res, "njev", 0) or 0))
                     counters["rhs"] += counts[0] - context.counts[0]
                     counters["jac"] += counts[1] - context.counts[1]
@@ -219,9 +260,11 @@ class CvodeIntegrator(BatchIntegrator):
         The same data, and a model whose per-step constants follow the data alone
         (``model.constants_follow_state`` false).
         """
-        return not self.model.constants_follow_state and bool(
-            context.inputs) and all(np.array_equal(v, context.inputs.get(k))
-                                    for k, v in inputs.items())
+        return (
+            not self.model.constants_follow_state
+            and bool(context.inputs)
+            and all(np.array_equal(v, context.inputs.get(k)) for k, v in inputs.items())
+        )
 
     def _jump_is_small(self, context: _SolverContext, dt: float, counters: dict) -> bool:
         """Whether the new boundary data change the right-hand side by less than the tolerance.
@@ -232,7 +275,7 @@ class CvodeIntegrator(BatchIntegrator):
         for every state value at the start (checked with two right-hand sides): the
         jump's effect over a whole step is then a small part of the tolerance.
         """
-        y = context.y[:, :self.model.width]
+        y = context.y[:, : self.model.width]
         f_old, f_new = np.empty_like(y), np.empty_like(y)
         q = np.empty((y.shape[0], self.model.n_quad))
         self.model.cvode_rhs(y, context.previous, f_old, q)
@@ -259,12 +302,19 @@ class CvodeIntegrator(BatchIntegrator):
             tol = self.solver
             atol = np.full((n, width), tol.atol)
             atol[:, : self.model.width] = self.model.absolute_tolerance(tol)
-            atol[:, self.model.width:] = 1e30  # the quadratures do not steer the step size
+            atol[:, self.model.width :] = 1e30  # the quadratures do not steer the step size
             lband, uband = self.model.cvode_band
             context.atol = atol[:, : self.model.width]
-            context.solver = CVODE(context.rhs, method="BDF", linsolver="band", lband=lband,
-                                   uband=uband, rtol=tol.rtol, atol=atol.ravel(),
-                                   max_num_steps=tol.max_steps)
+            context.solver = CVODE(
+                context.rhs,
+                method="BDF",
+                linsolver="band",
+                lband=lband,
+                uband=uband,
+                rtol=tol.rtol,
+                atol=atol.ravel(),
+                max_num_steps=tol.max_steps,
+            )
         self._contexts[n] = context
         while len(self._contexts) > 4:
             self._contexts.pop(next(iter(self._contexts)))
@@ -284,24 +334,34 @@ class _SolverContext:
         self.n, self.width = n, width
         self.batch = None
         self.solver: CVODE | None = None
-        self.atol: np.ndarray | None = None   # (n, model width)
+        self.atol: np.ndarray | None = None  # (n, model width)
         self.t = 0.0
-        self.counts = (0, 0)            # CVODE's rhs and Jacobian counts at ``t``
+        self.counts = (0, 0)  # CVODE's rhs and Jacobian counts at ``t``
         self.quad: np.ndarray | None = None
-        self.y: np.ndarray | None = None         # CVODE's state at ``t``
+        self.y: np.ndarray | None = None  # CVODE's state at ``t``
         self.state: np.ndarray | None = None
         self.radius: np.ndarray | None = None
         self.inputs: dict[str, np.ndarray] = {}  # boundary data of the last solve
-        self.previous = None                     # and its prepared batch
-        self.overshot = False     # CVODE's own time may lie past ``t`` (steady data)
+        self.previous = None  # and its prepared batch
+        self.overshot = False  # CVODE's own time may lie past ``t`` (steady data)
 
     def continues(self, state: np.ndarray, radius: np.ndarray) -> bool:
         """Whether a batch starting at ``state`` with ``radius`` is where this one ended."""
-        return self.state is not None and np.array_equal(self.state, state) and \
-            np.array_equal(self.radius, radius)
+        return (
+            self.state is not None
+            and np.array_equal(self.state, state)
+            and np.array_equal(self.radius, radius)
+        )
 
-    def remember(self, t: float, y: np.ndarray, state: np.ndarray, radius: np.ndarray,
-                 inputs: dict[str, np.ndarray], batch) -> None:
+    def remember(
+        self,
+        t: float,
+        y: np.ndarray,
+        state: np.ndarray,
+        radius: np.ndarray,
+        inputs: dict[str, np.ndarray],
+        batch,
+    ) -> None:
         """Record where a successful solve ended (CVODE's ``y``, the model state, its data).
 
         ``y`` and ``state`` (a view of ``y`` or computed from it) are CVODE's fresh output,

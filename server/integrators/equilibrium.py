@@ -64,18 +64,25 @@ NO_BOUND = 1e300
 MAX_BOOST = 1e8
 #: The per-particle ledger (``skip_boost`` has one value per variable of a node).
 SKIP_LEDGER = {
-    "accuracy_used": StateArray((), 0.0, "1", "fraction of the accuracy targets skipping "
-                                "has used (never refunded)"),
+    "accuracy_used": StateArray(
+        (), 0.0, "1", "fraction of the accuracy targets skipping has used (never refunded)"
+    ),
     "skipped_time": StateArray((), 0.0, "s", "time skipped in a row"),
     "skip_growth": StateArray((), -1.0, "1/s", "growth bound of the held state (-1: none)"),
-    "skip_signature": StateArray((), 0.0, "1", "signature of the state the growth bound "
-                                 "holds for"),
+    "skip_signature": StateArray((), 0.0, "1", "signature of the state the growth bound holds for"),
     "skip_radius": StateArray((), 0.0, "m", "radius the growth bound holds for"),
-    "skip_boost": StateArray(("V",), 1.0, "1", "factors on the variables' weights the "
-                             "growth bound was computed with, one per variable of a node"),
+    "skip_boost": StateArray(
+        ("V",),
+        1.0,
+        "1",
+        "factors on the variables' weights the "
+        "growth bound was computed with, one per variable of a node",
+    ),
 }
-SKIP_LEDGER = {k: replace(v, scenes="`auto` in a scene with species and "
-                          "`solver.accuracy_concentration`") for k, v in SKIP_LEDGER.items()}
+SKIP_LEDGER = {
+    k: replace(v, scenes="`auto` in a scene with species and `solver.accuracy_concentration`")
+    for k, v in SKIP_LEDGER.items()
+}
 
 
 def cross_sums(size: np.ndarray, w: np.ndarray) -> np.ndarray:
@@ -93,8 +100,7 @@ def cross_sums(size: np.ndarray, w: np.ndarray) -> np.ndarray:
     return out
 
 
-def own_rows(diag: np.ndarray, lower: np.ndarray, upper: np.ndarray,
-             w: np.ndarray) -> np.ndarray:
+def own_rows(diag: np.ndarray, lower: np.ndarray, upper: np.ndarray, w: np.ndarray) -> np.ndarray:
     """Each row's own diagonal entry plus its neighbour couplings, weighted, (n, M, V).
 
     ``lower`` and ``upper`` (n, M, V) couple a node to its inner and outer neighbour (same
@@ -108,8 +114,13 @@ def own_rows(diag: np.ndarray, lower: np.ndarray, upper: np.ndarray,
     return row
 
 
-def weighted_growth(diag: np.ndarray, lower: np.ndarray, upper: np.ndarray,
-                    w: np.ndarray, size: np.ndarray | None = None) -> np.ndarray:
+def weighted_growth(
+    diag: np.ndarray,
+    lower: np.ndarray,
+    upper: np.ndarray,
+    w: np.ndarray,
+    size: np.ndarray | None = None,
+) -> np.ndarray:
     """Weighted logarithmic norm (max norm) of a block-tridiagonal Jacobian, 1/s, (n,).
 
     ``diag`` (n, M, V, V) are the diagonal blocks (row, column), ``lower`` and ``upper``
@@ -122,15 +133,21 @@ def weighted_growth(diag: np.ndarray, lower: np.ndarray, upper: np.ndarray,
 
 def boosts(own: np.ndarray, cross: np.ndarray, a: np.ndarray) -> np.ndarray:
     """:func:`one_way_boosts` from the rows' own parts and cross sums (n, M, V) each."""
-    with np.errstate(divide="ignore", invalid="ignore"):      # x / 0: no limit there
+    with np.errstate(divide="ignore", invalid="ignore"):  # x / 0: no limit there
         room = np.where(own < 0.0, -own / cross, 1.0).min(axis=1)
         d = a.max(axis=1, keepdims=True)
         cap = np.where(a > 0.0, d / a, MAX_BOOST)
     return np.clip(np.fmin(room, cap), 1.0, MAX_BOOST)
 
 
-def one_way_boosts(diag: np.ndarray, lower: np.ndarray, upper: np.ndarray, w: np.ndarray,
-                   a: np.ndarray, size: np.ndarray | None = None) -> np.ndarray:
+def one_way_boosts(
+    diag: np.ndarray,
+    lower: np.ndarray,
+    upper: np.ndarray,
+    w: np.ndarray,
+    a: np.ndarray,
+    size: np.ndarray | None = None,
+) -> np.ndarray:
     """Per-variable factors (n, V) >= 1 on the weights that tighten :func:`weighted_growth`.
 
     Any positive weights give a valid bound; the target weights ``w`` (n, M, V) give a
@@ -160,25 +177,28 @@ class PorousAuto(BatchIntegrator):
     def __init__(self, model, solver) -> None:
         super().__init__(model, solver)
         if solver.accuracy_concentration is None or (model.heat and solver.accuracy is None):
-            raise ValueError("skipping needs solver.accuracy_concentration (and accuracy "
-                             "with a heat equation)")
+            raise ValueError(
+                "skipping needs solver.accuracy_concentration (and accuracy with a heat equation)"
+            )
         self.resolved = RosenbrockIntegrator(model, solver)
         accuracy = np.full(model.n_vars, float(solver.accuracy_concentration))
         if model.heat:
             accuracy[0] = float(solver.accuracy)
-        self.accuracy = accuracy           # per variable: K, then kmol/m^3
+        self.accuracy = accuracy  # per variable: K, then kmol/m^3
         #: the signature's weights: a fixed pseudo-random vector over a particle's state
-        probe = np.random.default_rng(20261221).uniform(0.5, 1.5, model.n_nodes *
-                                                           (model.n_vars + 1))
-        self._probe = probe[:model.n_nodes * model.n_vars]
-        self._probe_T = probe[model.n_nodes * model.n_vars:]  # held T of isothermal scenes
+        probe = np.random.default_rng(20261221).uniform(
+            0.5, 1.5, model.n_nodes * (model.n_vars + 1)
+        )
+        self._probe = probe[: model.n_nodes * model.n_vars]
+        self._probe_T = probe[model.n_nodes * model.n_vars :]  # held T of isothermal scenes
 
     def ledger_arrays(self) -> dict[str, StateArray]:
         """:data:`SKIP_LEDGER`, ``skip_boost`` with this model's variables per node."""
         return sized(SKIP_LEDGER, {"V": self.model.n_vars})
 
-    def _step(self, T: np.ndarray, radius: np.ndarray, bc, dt: float,
-              ctx: StepContext) -> StepResult:
+    def _step(
+        self, T: np.ndarray, radius: np.ndarray, bc, dt: float, ctx: StepContext
+    ) -> StepResult:
         """Advance ``T`` (the flattened reactive state, (n, M V)); the ledger in place.
 
         ``ctx.ledger``: the arrays of :data:`SKIP_LEDGER` ((n,), ``skip_boost`` (n, V));
@@ -193,7 +213,7 @@ class PorousAuto(BatchIntegrator):
         skip, rates, held, counters = self._plan(T, radius, bc, dt, ctx.T_fixed, ledger)
         resolve = np.flatnonzero(~skip)
         parts = SubBatches(n, held.shape[1] - 1, own=self.name)
-        parts.q[:], parts.extra[:] = held[:, 0], held[:, 1:]   # skipped: the rates they hold
+        parts.q[:], parts.extra[:] = held[:, 0], held[:, 1:]  # skipped: the rates they hold
         if resolve.size < n:
             parts.methods["skipped"] = n - resolve.size
         if resolve.size:
@@ -222,7 +242,7 @@ class PorousAuto(BatchIntegrator):
             f, quad = model.rhs(Y, batch)
             scale = model.potential_scale(Y, batch)
             w = (np.ones_like(Y) if scale is None else np.abs(scale)) / self.accuracy
-            a = np.abs(f * w).max(axis=1)                  # per variable, (n, V)
+            a = np.abs(f * w).max(axis=1)  # per variable, (n, V)
             d = a.max(axis=1)
             candidate = used + DRIFT_MARGIN * d * dt <= 1.0
         skip = np.zeros(n, bool)
@@ -231,23 +251,35 @@ class PorousAuto(BatchIntegrator):
         if rows.size:
             with np.errstate(all="ignore"):
                 signature = self._signature(T, w, radius, T_fixed, rows)
-            stale = ~((ledger["skip_signature"][rows] == signature)
-                      & (ledger["skip_radius"][rows] == radius[rows])
-                      & (ledger["skip_growth"][rows] >= 0.0))
+            stale = ~(
+                (ledger["skip_signature"][rows] == signature)
+                & (ledger["skip_radius"][rows] == radius[rows])
+                & (ledger["skip_growth"][rows] >= 0.0)
+            )
             fresh = rows[stale]
             if fresh.size:
                 self._growth(Y, batch, w, a, fresh, ledger)
                 ledger["skip_signature"][fresh] = signature[stale]
                 ledger["skip_radius"][fresh] = radius[fresh]
-                skipped[fresh] = 0.0                      # a new bound: a new run
+                skipped[fresh] = 0.0  # a new bound: a new run
             mu, beta = ledger["skip_growth"][rows], ledger["skip_boost"][rows]
             with np.errstate(all="ignore"):
-                d[rows] = (a[rows] * beta).max(axis=1)    # the drift in those weights
-                skip[rows] = (mu <= MAX_SKIP_GROWTH) & (
-                    mu * (skipped[rows] + dt) <= GROWTH_MAX) & (
-                    used[rows] + DRIFT_MARGIN * d[rows] * dt <= 1.0)
-        return skip, d, quad, {"skipped": int(skip.sum()), "candidates": int(rows.size),
-                               "growth_bounds": int(fresh.size)}
+                d[rows] = (a[rows] * beta).max(axis=1)  # the drift in those weights
+                skip[rows] = (
+                    (mu <= MAX_SKIP_GROWTH)
+                    & (mu * (skipped[rows] + dt) <= GROWTH_MAX)
+                    & (used[rows] + DRIFT_MARGIN * d[rows] * dt <= 1.0)
+                )
+        return (
+            skip,
+            d,
+            quad,
+            {
+                "skipped": int(skip.sum()),
+                "candidates": int(rows.size),
+                "growth_bounds": int(fresh.size),
+            },
+        )
 
     def _signature(self, T, w, radius, T_fixed, rows) -> np.ndarray:
         """What the growth bound of ``rows`` depends on, in one number each (n_rows,).
@@ -272,12 +304,12 @@ class PorousAuto(BatchIntegrator):
         w, a = (w, a) if whole else (w[rows], a[rows])
         with np.errstate(all="ignore"):
             size = np.abs(diag)
-            own = own_rows(diag, lower, upper, w)        # the same under the boosts
+            own = own_rows(diag, lower, upper, w)  # the same under the boosts
             cross = cross_sums(size, w)
             plain = (own + cross).max(axis=(1, 2))
             beta = boosts(own, cross, a)
             mu = (own + cross_sums(size, w * beta[:, None, :])).max(axis=(1, 2))
-            worse = ~(mu <= plain)                       # the boosts did not help: none
+            worse = ~(mu <= plain)  # the boosts did not help: none
             beta[worse] = 1.0
             mu = np.where(worse, plain, mu)
         ledger["skip_growth"][rows] = np.where(np.isfinite(mu), np.maximum(mu, 0.0), NO_BOUND)
@@ -286,10 +318,12 @@ class PorousAuto(BatchIntegrator):
     def accuracy_stats(self, ledger: dict[str, np.ndarray]) -> dict:
         """``stats``'s ``accuracy``: the targets and the bounds skipping has used."""
         used = ledger["accuracy_used"]
-        out = {"target_concentration": float(self.accuracy[-1]),
-               "used_max": float(used.max()) if used.size else 0.0,
-               "used_mean": float(used.mean()) if used.size else 0.0,
-               "skipping": int(np.count_nonzero(ledger["skipped_time"] > 0.0))}
+        out = {
+            "target_concentration": float(self.accuracy[-1]),
+            "used_max": float(used.max()) if used.size else 0.0,
+            "used_mean": float(used.mean()) if used.size else 0.0,
+            "skipping": int(np.count_nonzero(ledger["skipped_time"] > 0.0)),
+        }
         if self.model.heat:
             out["target"] = float(self.accuracy[0])
         return out

@@ -86,16 +86,21 @@ class Propagator:
         """Parts and bounds of the node-major step matrix ``P_t`` (M + 2, M + 2)."""
         m = P_t.shape[0] - 2
         block, gains = P_t[:m, :m], P_t[:m, m:]
-        return cls(np.ascontiguousarray(P_t), np.ascontiguousarray(P_t[:m]),
-                   np.ascontiguousarray(P_t[m:]),
-                   np.ascontiguousarray(P_t[[m - 1, 0, m, m + 1]]),
-                   float(np.maximum(block, 0.0).sum(axis=1).min()),
-                   float(np.maximum(-block, 0.0).sum(axis=1).max()),
-                   tuple(gains.min(axis=0).tolist()), tuple(gains.max(axis=0).tolist()),
-                   float(np.abs(P_t).sum(axis=1).max()))
+        return cls(
+            np.ascontiguousarray(P_t),
+            np.ascontiguousarray(P_t[:m]),
+            np.ascontiguousarray(P_t[m:]),
+            np.ascontiguousarray(P_t[[m - 1, 0, m, m + 1]]),
+            float(np.maximum(block, 0.0).sum(axis=1).min()),
+            float(np.maximum(-block, 0.0).sum(axis=1).max()),
+            tuple(gains.min(axis=0).tolist()),
+            tuple(gains.max(axis=0).tolist()),
+            float(np.abs(P_t).sum(axis=1).max()),
+        )
 
-    def proves_valid(self, T_low: float, T_high: float, u_low: Sequence[float],
-                     u_high: Sequence[float]) -> bool:
+    def proves_valid(
+        self, T_low: float, T_high: float, u_low: Sequence[float], u_high: Sequence[float]
+    ) -> bool:
         """Whether all particles of these ranges step to finite nodes > 0 K and side outputs.
 
         Ranges: the start nodes in [T_low, T_high] K, the inputs in [u_low, u_high]
@@ -109,17 +114,23 @@ class Propagator:
             return False
         size = max(T_high, *map(abs, u_low), *map(abs, u_high))
         bound = self.magnitude * size
-        if not bound < 1e300:     # (in Python floats: scalar numpy calls cost far more)
+        if not bound < 1e300:  # (in Python floats: scalar numpy calls cost far more)
             return False
         low = self.keep_min * T_low - self.mix_max * T_high
-        for lo, hi, g_lo, g_hi in zip(u_low, u_high, self.gain_min, self.gain_max,
-                                      strict=True):
+        for lo, hi, g_lo, g_hi in zip(u_low, u_high, self.gain_min, self.gain_max, strict=True):
             low += min(lo * g_lo, lo * g_hi, hi * g_lo, hi * g_hi)
         return low > 1e-12 * bound
 
 
-def conserve(state: np.ndarray, q_mean: np.ndarray, q_size: np.ndarray,
-             capacity: np.ndarray, volume: np.ndarray, dt: float, free: int) -> None:
+def conserve(
+    state: np.ndarray,
+    q_mean: np.ndarray,
+    q_size: np.ndarray,
+    capacity: np.ndarray,
+    volume: np.ndarray,
+    dt: float,
+    free: int,
+) -> None:
     """Make each propagator's energy balance exact, in place.
 
     For every input ``j`` of a class (a start node, ``u_s`` or ``q_source``) the energy
@@ -159,13 +170,19 @@ def conserve(state: np.ndarray, q_mean: np.ndarray, q_size: np.ndarray,
     a = np.einsum("kji,ki->kj", np.abs(state), capacity) ** 2
     b = (dt * q_size) ** 2
     to_state = np.divide(a, a + b, out=np.ones_like(a), where=a + b > 0.0)
-    state[:, :, :free] += (to_state * residual / capacity[:, :free].sum(axis=1)[:, None]
-                           )[:, :, None]
+    state[:, :, :free] += (to_state * residual / capacity[:, :free].sum(axis=1)[:, None])[
+        :, :, None
+    ]
     q_mean -= (1.0 - to_state) * residual / dt
 
 
-def keep_failed(out_T: np.ndarray, out_side: np.ndarray, start: np.ndarray, ok: np.ndarray,
-                cols: slice | np.ndarray) -> None:
+def keep_failed(
+    out_T: np.ndarray,
+    out_side: np.ndarray,
+    start: np.ndarray,
+    ok: np.ndarray,
+    cols: slice | np.ndarray,
+) -> None:
     """Give the columns of a product that failed their start state back, clear them in ``ok``.
 
     ``out_T`` (M, k) is the new state and ``out_side`` (2, k) the side rows, node-major,
@@ -178,20 +195,30 @@ def keep_failed(out_T: np.ndarray, out_side: np.ndarray, start: np.ndarray, ok: 
     propagator is entrywise non-negative, but a particle added at 1e-300 K underflows.
     Call it under ``np.errstate(invalid="ignore", over="ignore")``: the sums may overflow.
     """
-    if not (np.minimum.reduce(np.minimum.reduce(out_T, axis=1)) > 0.0 and
-            np.maximum.reduce(np.maximum.reduce(out_T, axis=1)) < np.inf and
-            np.isfinite(np.add.reduce(out_side, axis=1)).all()):
-        bad = ~((out_T.min(axis=0) > 0.0) & np.isfinite(out_T).all(axis=0) &
-                np.isfinite(out_side).all(axis=0))
+    if not (
+        np.minimum.reduce(np.minimum.reduce(out_T, axis=1)) > 0.0
+        and np.maximum.reduce(np.maximum.reduce(out_T, axis=1)) < np.inf
+        and np.isfinite(np.add.reduce(out_side, axis=1)).all()
+    ):
+        bad = ~(
+            (out_T.min(axis=0) > 0.0)
+            & np.isfinite(out_T).all(axis=0)
+            & np.isfinite(out_side).all(axis=0)
+        )
         out_T[:, bad] = start[:, bad]
         ok[cols] &= ~bad
 
 
 def failure_messages(ok: np.ndarray) -> list[Diagnostic]:
     """Diagnostics for the first ten particles whose exact step was not physical."""
-    return [Diagnostic(int(r), "exact's new state is not physical (a node not finite or "
-                       "<= 0 K, or a non-finite heat flow or mean); start state kept")
-            for r in np.flatnonzero(~ok)[:10]]
+    return [
+        Diagnostic(
+            int(r),
+            "exact's new state is not physical (a node not finite or "
+            "<= 0 K, or a non-finite heat flow or mean); start state kept",
+        )
+        for r in np.flatnonzero(~ok)[:10]
+    ]
 
 
 class ExactIntegrator(BatchIntegrator):
@@ -221,8 +248,8 @@ class ExactIntegrator(BatchIntegrator):
         self.cache_size = int(cache_size)
         self._cache: OrderedDict[tuple[float, float, float], Propagator] = OrderedDict()
         self._buffers = [np.empty((0, 0)), np.empty((0, 0)), np.empty((0, 0))]
-        self._grouped: tuple | None = None      # the last multi-class grouping
-        self._last_groups: list = []              # the groups of the last batch, and its size
+        self._grouped: tuple | None = None  # the last multi-class grouping
+        self._last_groups: list = []  # the groups of the last batch, and its size
         self._last_size = 0
 
     def class_keys(self, radius: np.ndarray, bc: Boundary) -> tuple[np.ndarray, np.ndarray]:
@@ -230,8 +257,7 @@ class ExactIntegrator(BatchIntegrator):
         h = np.zeros_like(radius) if self.model.dirichlet else bc["h_fluid"]
         return radius, h
 
-    def classes_needed(self, radius: np.ndarray, bc: Boundary,
-                       dt: float) -> tuple[np.ndarray, int]:
+    def classes_needed(self, radius: np.ndarray, bc: Boundary, dt: float) -> tuple[np.ndarray, int]:
         """Class keys the batch needs (shape (c, 2)) and how many are not cached yet."""
         keys, _ = self._grouping(*self.class_keys(radius, bc))
         missing = sum((float(dt), float(r), float(h)) not in self._cache for r, h in keys)
@@ -245,8 +271,9 @@ class ExactIntegrator(BatchIntegrator):
         across single-class batches in between, as ``auto``'s sub-batches are).
         """
         last = self._grouped
-        if last is not None and all(np.array_equal(a, b)
-                                    for a, b in zip(last[0], columns, strict=True)):
+        if last is not None and all(
+            np.array_equal(a, b) for a, b in zip(last[0], columns, strict=True)
+        ):
             self._last_groups, self._last_size = last[2], columns[0].shape[0]
             return last[1], last[2]
         keys, groups = group_rows(*columns)
@@ -269,20 +296,25 @@ class ExactIntegrator(BatchIntegrator):
     def refuses(cls, scene) -> str | None:
         """Constant properties and no radiation: a linear scene."""
         if not scene.material.constant:
-            return ("'exact' needs constant properties, but the material has a law of "
-                    "temperature; use 'cvode' or 'auto'")
+            return (
+                "'exact' needs constant properties, but the material has a law of "
+                "temperature; use 'cvode' or 'auto'"
+            )
         if scene.boundary.kind == "flux" and scene.material.radiates:
-            return ("'exact' needs a linear scene, but material.emissivity > 0 makes the "
-                    "radiation boundary nonlinear; use 'cvode' or 'auto'")
+            return (
+                "'exact' needs a linear scene, but material.emissivity > 0 makes the "
+                "radiation boundary nonlinear; use 'cvode' or 'auto'"
+            )
         return None
 
-    def _step(self, T: np.ndarray, radius: np.ndarray, bc: Boundary, dt: float,
-              ctx: StepContext) -> StepResult:
+    def _step(
+        self, T: np.ndarray, radius: np.ndarray, bc: Boundary, dt: float, ctx: StepContext
+    ) -> StepResult:
         m = self.model.n_nodes
         keys, groups = self._grouping(*self.class_keys(radius, bc))
         P, built = self._propagators(keys, dt)
         n = T.shape[0]
-        u = self._scratch(2, n)                  # the inputs u_s (W) and q_source (W/m^3)
+        u = self._scratch(2, n)  # the inputs u_s (W) and q_source (W/m^3)
         self.model.surface_input(radius, bc, out=u[0])
         u[1] = bc["q_source"]
         side = self._scratch(len(SIDE_COLUMNS), n, 1)
@@ -290,26 +322,39 @@ class ExactIntegrator(BatchIntegrator):
         in_place = T.strides[0] == T.itemsize
         T_new = T.T if in_place else np.empty((m, n))
         ok = np.ones(n, bool)
-        with np.errstate(invalid="ignore", over="ignore"):   # inf and NaN are found, not warned
+        with np.errstate(invalid="ignore", over="ignore"):  # inf and NaN are found, not warned
             for c, rows in enumerate(groups):
-                if isinstance(rows, slice):      # a block of rows: views, no gather
+                if isinstance(rows, slice):  # a block of rows: views, no gather
                     for a in range(rows.start, rows.stop, CHUNK):
-                        self._product(P[c], T.T, u, T_new, side, ok,
-                                      slice(a, min(a + CHUNK, rows.stop)))
+                        self._product(
+                            P[c], T.T, u, T_new, side, ok, slice(a, min(a + CHUNK, rows.stop))
+                        )
                 else:
                     self._product(P[c], T.T, u, T_new, side, ok, rows)
-        return StepResult(T if in_place else T_new.T, side[0].copy(), ok,
-                          {"classes": len(groups), "classes_built": built},
-                          [] if ok.all() else failure_messages(ok), checked=True,
-                          known={"T_mean": side[1].copy()})
+        return StepResult(
+            T if in_place else T_new.T,
+            side[0].copy(),
+            ok,
+            {"classes": len(groups), "classes_built": built},
+            [] if ok.all() else failure_messages(ok),
+            checked=True,
+            known={"T_mean": side[1].copy()},
+        )
 
     def swaps(self, n: int) -> bool:
         """Whether a whole store of ``n`` particles is best stepped by :meth:`advance_buffers`."""
         return 2 * n * (self.model.n_nodes + self.spare_nodes) * 8 <= SWAP_MAX_BYTES
 
-    def advance_buffers(self, state: np.ndarray, next_state: np.ndarray, radius: np.ndarray,
-                        bc: Boundary, dt: float, defer: bool = False,
-                        ctx: StepContext | None = None) -> StepReport:
+    def advance_buffers(
+        self,
+        state: np.ndarray,
+        next_state: np.ndarray,
+        radius: np.ndarray,
+        bc: Boundary,
+        dt: float,
+        defer: bool = False,
+        ctx: StepContext | None = None,
+    ) -> StepReport:
         """:meth:`advance` from ``state`` into ``next_state`` (see ``ParticleStore.state_buffers``).
 
         Both have shape (n, M + 2), node-major; the first M columns of ``state`` (the
@@ -334,10 +379,15 @@ class ExactIntegrator(BatchIntegrator):
         start = time.perf_counter()
         m = self.model.n_nodes
         n = state.shape[0]
-        if state.shape != (n, m + self.spare_nodes) or next_state.shape != state.shape or \
-                state.strides[0] != state.itemsize or next_state.strides[0] != state.itemsize:
-            raise ValueError(f"expected two node-major buffers of shape (n, M + "
-                             f"{self.spare_nodes})")
+        if (
+            state.shape != (n, m + self.spare_nodes)
+            or next_state.shape != state.shape
+            or state.strides[0] != state.itemsize
+            or next_state.strides[0] != state.itemsize
+        ):
+            raise ValueError(
+                f"expected two node-major buffers of shape (n, M + {self.spare_nodes})"
+            )
         if n == 0 or dt == 0.0 or not np.isfinite(dt) or dt < 0:
             next_state[:, :m] = state[:, :m]
             return self.advance(next_state[:, :m], radius, bc, dt)
@@ -347,21 +397,31 @@ class ExactIntegrator(BatchIntegrator):
         self.model.surface_input(radius, bc, out=x[m])
         x[m + 1] = bc["q_source"]
         counters = {"classes": len(groups), "classes_built": built}
-        first = self._outputs_first(P, groups, x, m) if defer and len(groups) <= \
-            OUTPUTS_FIRST_CLASSES and all(isinstance(r, slice) for r in groups) else None
+        first = (
+            self._outputs_first(P, groups, x, m)
+            if defer
+            and len(groups) <= OUTPUTS_FIRST_CLASSES
+            and all(isinstance(r, slice) for r in groups)
+            else None
+        )
         if first is not None:
+
             def finish() -> None:
                 for c, rows in enumerate(groups):
                     for a in range(rows.start, rows.stop, CHUNK):
                         cols = slice(a, min(a + CHUNK, rows.stop))
                         np.matmul(P[c].state, x[:, cols], out=y[:m, cols])
-                y[m - 1] = first[0]      # the nodes the caller was given
+                y[m - 1] = first[0]  # the nodes the caller was given
                 y[0] = first[1]
 
-            result = StepResult(next_state[:, :m], first[2], np.ones(n, bool),
-                                {**counters, "outputs_first": 1}, checked=True,
-                                known={"T_surface": first[0], "T_centre": first[1],
-                                       "T_mean": first[3]})
+            result = StepResult(
+                next_state[:, :m],
+                first[2],
+                np.ones(n, bool),
+                {**counters, "outputs_first": 1},
+                checked=True,
+                known={"T_surface": first[0], "T_centre": first[1], "T_mean": first[3]},
+            )
             report = self.report_in_place(result, start)
             report.finish = finish
             return report
@@ -379,14 +439,21 @@ class ExactIntegrator(BatchIntegrator):
                     out = P[c].full @ start_x
                     keep_failed(out[:m], out[m:], start_x[:m], ok, rows)
                     y[:, rows] = out
-        result = StepResult(next_state[:, :m], y[m].copy(), ok, counters,
-                            [] if ok.all() else failure_messages(ok), checked=True,
-                            known={"T_mean": y[m + 1].copy()})
+        result = StepResult(
+            next_state[:, :m],
+            y[m].copy(),
+            ok,
+            counters,
+            [] if ok.all() else failure_messages(ok),
+            checked=True,
+            known={"T_mean": y[m + 1].copy()},
+        )
         return self.report_in_place(result, start)
 
     @staticmethod
-    def _outputs_first(P: list[Propagator], groups: list[slice], x: np.ndarray,
-                       m: int) -> np.ndarray | None:
+    def _outputs_first(
+        P: list[Propagator], groups: list[slice], x: np.ndarray, m: int
+    ) -> np.ndarray | None:
         """The rows :data:`FIRST_OUTPUTS` of the step (4, n), if the ranges prove it valid.
 
         ``x`` is the node-major state with its two input rows (M + 2, n). Chunk by chunk,
@@ -396,7 +463,7 @@ class ExactIntegrator(BatchIntegrator):
         (:meth:`Propagator.proves_valid`; a non-finite range proves nothing).
         """
         first = np.empty((len(FIRST_OUTPUTS), x.shape[1]))
-        for prop, rows in zip(P, groups, strict=True):    # a class's own ranges decide it
+        for prop, rows in zip(P, groups, strict=True):  # a class's own ranges decide it
             T_low, T_high = math.inf, -math.inf
             u_low, u_high = [math.inf, math.inf], [-math.inf, -math.inf]
             for a in range(rows.start, rows.stop, CHUNK):
@@ -404,7 +471,7 @@ class ExactIntegrator(BatchIntegrator):
                 block = x[:, cols]
                 low = np.minimum.reduce(block, axis=1).tolist()
                 high = np.maximum.reduce(block, axis=1).tolist()
-                if not math.isfinite(sum(low) + sum(high)):   # (overflow too: not proven)
+                if not math.isfinite(sum(low) + sum(high)):  # (overflow too: not proven)
                     return None
                 T_low, T_high = min(T_low, *low[:m]), max(T_high, *high[:m])
                 u_low = [min(u, v) for u, v in zip(u_low, low[m:], strict=True)]
@@ -414,8 +481,16 @@ class ExactIntegrator(BatchIntegrator):
                 return None
         return first
 
-    def _product(self, P: Propagator, T: np.ndarray, u: np.ndarray, T_new: np.ndarray,
-                 side: np.ndarray, ok: np.ndarray, cols: slice | np.ndarray) -> None:
+    def _product(
+        self,
+        P: Propagator,
+        T: np.ndarray,
+        u: np.ndarray,
+        T_new: np.ndarray,
+        side: np.ndarray,
+        ok: np.ndarray,
+        cols: slice | np.ndarray,
+    ) -> None:
         """``T_new[:, cols], side[:, cols] = P^T [T; u][:, cols]`` (all node-major).
 
         ``[T; u]`` is copied into a work array first (the product may write over ``T``);
@@ -423,8 +498,11 @@ class ExactIntegrator(BatchIntegrator):
         """
         m = T.shape[0]
         block = isinstance(cols, slice)
-        x = self._scratch(m + 2, cols.stop - cols.start, 2) if block else \
-            np.empty((m + 2, cols.size))
+        x = (
+            self._scratch(m + 2, cols.stop - cols.start, 2)
+            if block
+            else np.empty((m + 2, cols.size))
+        )
         x[:m] = T[:, cols]
         x[m:] = u[:, cols]
         if block:
@@ -451,7 +529,7 @@ class ExactIntegrator(BatchIntegrator):
         """
         if memory.get("exact_cache") is None:
             return
-        keys = check_class_keys("exact_cache", memory["exact_cache"], 3)[-self.cache_size:]
+        keys = check_class_keys("exact_cache", memory["exact_cache"], 3)[-self.cache_size :]
         for dt in dict.fromkeys(keys[:, 0].tolist()):
             self._propagators(keys[keys[:, 0] == dt, 1:], dt)
         for key in keys.tolist():
@@ -468,7 +546,7 @@ class ExactIntegrator(BatchIntegrator):
         return buf[:, :n]
 
     def _propagators(self, keys: np.ndarray, dt: float) -> tuple[list[Propagator], int]:
-        if keys.shape[0] == 1:                   # one cached class: the common case, in short
+        if keys.shape[0] == 1:  # one cached class: the common case, in short
             key = (float(dt), float(keys[0, 0]), float(keys[0, 1]))
             entry = self._cache.get(key)
             if entry is not None:
@@ -478,7 +556,7 @@ class ExactIntegrator(BatchIntegrator):
         missing = [i for i, k in enumerate(wanted) if k not in self._cache]
         if missing:
             built = self.build(keys[missing, 0], keys[missing, 1], dt)
-            for j, i in enumerate(missing):   # node-major: P^T and its parts
+            for j, i in enumerate(missing):  # node-major: P^T and its parts
                 self._cache[wanted[i]] = Propagator.from_matrix(built[j].T)
         out = []
         for k in wanted:
@@ -504,16 +582,16 @@ class ExactIntegrator(BatchIntegrator):
         k = radius.size
         A, _ = model.linear_system(radius, h)
         C = model.capacity(radius)
-        K = -A * C[:, :, None]                      # symmetric conduction (+ Robin) matrix
+        K = -A * C[:, :, None]  # symmetric conduction (+ Robin) matrix
         mi = m - 1 if model.dirichlet else m
-        s = 1.0 / np.sqrt(C[:, :mi])                # C^{-1/2}
+        s = 1.0 / np.sqrt(C[:, :mi])  # C^{-1/2}
         lam, Q = np.linalg.eigh(s[:, :, None] * K[:, :mi, :mi] * s[:, None, :])
         _, p1, p2 = phi_functions(-np.clip(lam, 0.0, None) * dt)
         e = np.exp(-np.clip(lam, 0.0, None) * dt)
-        left = s[:, :, None] * Q                    # C^{-1/2} Q
+        left = s[:, :, None] * Q  # C^{-1/2} Q
         Qt = np.swapaxes(Q, 1, 2)
-        state_right = Qt / s[:, None, :]            # Q^T C^{1/2}
-        force_right = Qt * s[:, None, :]            # Q^T C^{-1/2}
+        state_right = Qt / s[:, None, :]  # Q^T C^{1/2}
+        force_right = Qt * s[:, None, :]  # Q^T C^{-1/2}
         Phi = (left * e[:, None, :]) @ state_right
         Psi = (left * p1[:, None, :]) @ state_right
         Gam = (left * (dt * p1)[:, None, :]) @ force_right
@@ -523,7 +601,7 @@ class ExactIntegrator(BatchIntegrator):
         F[:, :, 1] = np.multiply.outer(cube(radius), model.grid.volume[:mi])
         if not model.dirichlet:
             F[:, -1, 0] = 1.0
-        full_T = np.zeros((k, m + 2, m))            # rows: T(dt) nodes, mean T_s, mean T_{M-2}
+        full_T = np.zeros((k, m + 2, m))  # rows: T(dt) nodes, mean T_s, mean T_{M-2}
         full_U = np.zeros((k, m + 2, 2))
         full_T[:, :mi, :mi] = Phi
         full_U[:, :mi] = Gam @ F
@@ -531,7 +609,7 @@ class ExactIntegrator(BatchIntegrator):
         mean_U = np.zeros((k, m, 2))
         mean_T[:, :mi, :mi] = Psi
         mean_U[:, :mi] = Xi @ F
-        if model.dirichlet:                         # held surface node drives the interior
+        if model.dirichlet:  # held surface node drives the interior
             f_s = -K[:, :mi, m - 1]
             full_T[:, :mi, m - 1] = (Gam @ f_s[:, :, None])[:, :, 0]
             full_T[:, m - 1, m - 1] = 1.0
@@ -539,15 +617,15 @@ class ExactIntegrator(BatchIntegrator):
             mean_T[:, m - 1, m - 1] = 1.0
         full_T[:, m:] = mean_T[:, [m - 1, m - 2]]
         full_U[:, m:] = mean_U[:, [m - 1, m - 2]]
-        P = np.swapaxes(np.concatenate([full_T, full_U], axis=2), 1, 2)   # (k, M+2, M+2)
+        P = np.swapaxes(np.concatenate([full_T, full_U], axis=2), 1, 2)  # (k, M+2, M+2)
         state, mean_s, mean_in = P[:, :, :m], P[:, :, m], P[:, :, m + 1]
-        if model.dirichlet:    # what the held node conducts inward, less the source it absorbs
+        if model.dirichlet:  # what the held node conducts inward, less the source it absorbs
             g = (radius * model.conductance_unit[-1])[:, None]
             q_mean = g * (mean_s - mean_in)
             q_size = g * (np.abs(mean_s) + np.abs(mean_in))
             q_mean[:, m + 1] -= cube(radius) * model.grid.volume[-1]
             q_size[:, m + 1] += cube(radius) * model.grid.volume[-1]
-        else:                  # u_s - h A T_s
+        else:  # u_s - h A T_s
             q_mean = -(model.grid.surface_area * radius**2 * h)[:, None] * mean_s
             q_size = np.abs(q_mean)
             q_mean[:, m] += 1.0

@@ -73,8 +73,9 @@ class LumpedConstants:
     resistance: np.ndarray
 
     @classmethod
-    def build(cls, model: HeatConduction, radius: np.ndarray, h: np.ndarray,
-              dt: float) -> LumpedConstants:
+    def build(
+        cls, model: HeatConduction, radius: np.ndarray, h: np.ndarray, dt: float
+    ) -> LumpedConstants:
         """The constants for radii ``radius`` (m), ``h`` (W/(m^2 K)) and ``dt`` (s)."""
         lam = model.material.conductivity
         R = radius
@@ -97,8 +98,9 @@ def has_flows(bc: Boundary) -> bool:
     return bool(has_heat_flow(bc) or bc["q_source"].any())
 
 
-def drive_error(radius: np.ndarray, bc: Boundary, T_mean: np.ndarray,
-                c: LumpedConstants, emissive: float = 0.0) -> np.ndarray:
+def drive_error(
+    radius: np.ndarray, bc: Boundary, T_mean: np.ndarray, c: LumpedConstants, emissive: float = 0.0
+) -> np.ndarray:
     """Bound on the lumped model's error from its drive, K, shape (n,).
 
     ``0.35 Bi |T_fluid - T_mean| + 0.6 (|Q_flows| / A + |q| R / 3) R / lambda``:
@@ -111,17 +113,20 @@ def drive_error(radius: np.ndarray, bc: Boundary, T_mean: np.ndarray,
     error *= c.drive_factor
     if emissive:
         T2 = T_mean * T_mean
-        error += (CONVECTIVE_ERROR * emissive) * c.resistance * np.abs(
-            fourth(bc["T_radiation"]) - T2 * T2)
+        error += (
+            (CONVECTIVE_ERROR * emissive)
+            * c.resistance
+            * np.abs(fourth(bc["T_radiation"]) - T2 * T2)
+        )
     if has_flows(bc):
-        flux = np.abs(heat_flow(bc)) / c.area + \
-            np.abs(bc["q_source"]) * radius / 3
+        flux = np.abs(heat_flow(bc)) / c.area + np.abs(bc["q_source"]) * radius / 3
         error += FLUX_ERROR * c.resistance * flux
     return error
 
 
-def lumped_step(T_mean: np.ndarray, bc: Boundary, c: LumpedConstants,
-                dt: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def lumped_step(
+    T_mean: np.ndarray, bc: Boundary, c: LumpedConstants, dt: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """One exact step of the corrected lumped model from the mean temperatures ``T_mean`` (K).
 
     Returns the new mean temperature (K), the surface flux at the end of the step
@@ -129,11 +134,11 @@ def lumped_step(T_mean: np.ndarray, bc: Boundary, c: LumpedConstants,
     over the step (W), each of shape (n,). ``c`` holds the constants for ``dt``.
     """
     terms = surface_terms(c.hA, bc)
-    drive = terms.q_const * c.corr                                   # W
-    source = bc["q_source"] * c.volume                               # W
-    rate = (drive + source) / c.capacity                             # K/s at T = 0
+    drive = terms.q_const * c.corr  # W
+    source = bc["q_source"] * c.volume  # W
+    rate = (drive + source) / c.capacity  # K/s at T = 0
     T1 = c.decay * T_mean
-    T1 += c.gain * rate                                              # exact for constant data
+    T1 += c.gain * rate  # exact for constant data
     flux_in = terms.flow(T1)
     flux_in *= c.corr / c.area
     # mean surface flow over the step from the model's own energy balance
@@ -146,8 +151,9 @@ def lumped_step(T_mean: np.ndarray, bc: Boundary, c: LumpedConstants,
 SURFACE_NEWTON = 6
 
 
-def surface_state(T_mean: np.ndarray, terms: SurfaceTerms, c: LumpedConstants,
-                  beta: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def surface_state(
+    T_mean: np.ndarray, terms: SurfaceTerms, c: LumpedConstants, beta: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Surface temperature, flux into the surface and its effective h of a radiating particle.
 
     Solves ``T_s = T_mean + beta F(T_s)`` with ``beta = R / (5 lambda)`` and the surface
@@ -165,9 +171,14 @@ def surface_state(T_mean: np.ndarray, terms: SurfaceTerms, c: LumpedConstants,
     return Ts, terms.flow(Ts) * inv_area, -inv_area * terms.slope(Ts)
 
 
-def radiating_step(T_mean: np.ndarray, bc: Boundary, c: LumpedConstants, dt: float,
-                   emissive: float, beta: np.ndarray
-                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+def radiating_step(
+    T_mean: np.ndarray,
+    bc: Boundary,
+    c: LumpedConstants,
+    dt: float,
+    emissive: float,
+    beta: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """One exponential-Euler step of the corrected lumped model with radiation.
 
     ``C dT/dt = A F(T_s(T)) + q V`` linearised at the start, ``T_1 = T_0 + dt phi1(J dt)
@@ -175,11 +186,11 @@ def radiating_step(T_mean: np.ndarray, bc: Boundary, c: LumpedConstants, dt: flo
     :func:`lumped_step`'s three arrays and an estimate of the step's time error, K:
     ``dt |f(T_1) - f(T_0) - J (T_1 - T_0)| / 2``.
     """
-    source = bc["q_source"] * c.volume                               # W
+    source = bc["q_source"] * c.volume  # W
     terms = surface_terms(c.hA, bc, emissive * c.area)
     _, F0, h0 = surface_state(T_mean, terms, c, beta)
-    rate = (c.area * F0 + source) / c.capacity                       # K/s
-    jac = -(c.area / c.capacity) * h0 / (1.0 + beta * h0)            # 1/s
+    rate = (c.area * F0 + source) / c.capacity  # K/s
+    jac = -(c.area / c.capacity) * h0 / (1.0 + beta * h0)  # 1/s
     _, p1, _ = phi_functions(jac * dt)
     T1 = T_mean + dt * p1 * rate
     _, F1, _ = surface_state(T1, terms, c, beta)
@@ -200,16 +211,19 @@ class LumpedIntegrator(BatchIntegrator):
     def refuses(cls, scene) -> str | None:
         """A flux scene with constant properties."""
         if not scene.material.constant:
-            return ("'lumped' needs constant properties, but the material has a law of "
-                    "temperature; use 'cvode' or 'auto'")
+            return (
+                "'lumped' needs constant properties, but the material has a law of "
+                "temperature; use 'cvode' or 'auto'"
+            )
         if scene.boundary.kind != "flux":
-            return ("'lumped' needs a flux scene (no Dirichlet surface); use 'auto' with "
-                    "solver.accuracy instead")
+            return (
+                "'lumped' needs a flux scene (no Dirichlet surface); use 'auto' with "
+                "solver.accuracy instead"
+            )
         return None
 
     def __init__(self, model: HeatConduction, solver: SolverSpec) -> None:
-        if model.dirichlet or model.conductivity_law is not None or \
-                model.capacity_law is not None:
+        if model.dirichlet or model.conductivity_law is not None or model.capacity_law is not None:
             raise ValueError("the lumped model needs a flux scene with constant properties")
         super().__init__(model, solver)
         #: emissivity sigma, W/(m^2 K^4) (0: no radiation, the step is exact)
@@ -223,16 +237,20 @@ class LumpedIntegrator(BatchIntegrator):
     def constants(self, radius: np.ndarray, h: np.ndarray, dt: float) -> LumpedConstants:
         """:class:`LumpedConstants`, kept while radii, h and dt stay the same."""
         last = self._constants
-        if last is not None and last[2] == dt and np.array_equal(last[0], radius) and \
-                np.array_equal(last[1], h):
+        if (
+            last is not None
+            and last[2] == dt
+            and np.array_equal(last[0], radius)
+            and np.array_equal(last[1], h)
+        ):
             return last[3]
         c = LumpedConstants.build(self.model, radius, h, dt)
         self._constants = (radius.copy(), h.copy(), dt, c)
         return c
 
-    def step(self, T_mean: np.ndarray, radius: np.ndarray, bc: Boundary,
-             c: LumpedConstants, dt: float
-             ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]:
+    def step(
+        self, T_mean: np.ndarray, radius: np.ndarray, bc: Boundary, c: LumpedConstants, dt: float
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]:
         """:func:`lumped_step`, or :func:`radiating_step` with radiation.
 
         Returns the new mean (K), the end-of-step surface flux (W/m^2), the mean surface
@@ -247,8 +265,9 @@ class LumpedIntegrator(BatchIntegrator):
         """Parabola amplitude ``F_in R / (2 lambda)`` in K for the surface flux ``F_in``."""
         return flux_in * radius * (0.5 / self.model.material.conductivity)
 
-    def profile(self, T_mean: np.ndarray, amplitude: np.ndarray,
-                out: np.ndarray | None = None) -> np.ndarray:
+    def profile(
+        self, T_mean: np.ndarray, amplitude: np.ndarray, out: np.ndarray | None = None
+    ) -> np.ndarray:
         """Node temperatures (n, M) of the parabola with mean ``T_mean`` and ``amplitude``, K.
 
         One product ``[T_mean, amplitude] @ [1, shape]`` (BLAS writes the rows far faster
@@ -263,10 +282,16 @@ class LumpedIntegrator(BatchIntegrator):
             ends = np.minimum(amplitude * self.shape[0], amplitude * self.shape[-1])
             return np.isfinite(T_mean) & np.isfinite(amplitude) & (T_mean + ends > 0.0)
 
-    def _step(self, T: np.ndarray, radius: np.ndarray, bc: Boundary, dt: float,
-              ctx: StepContext) -> StepResult:
+    def _step(
+        self, T: np.ndarray, radius: np.ndarray, bc: Boundary, dt: float, ctx: StepContext
+    ) -> StepResult:
         c = self.constants(radius, bc["h_fluid"], dt)
         T1, flux_in, q_mean, _ = self.step(self.model.mean_temperature(T), radius, bc, c, dt)
         amplitude = self.amplitude(flux_in, radius)
-        return StepResult(self.profile(T1, amplitude), q_mean, self.valid(T1, amplitude),
-                          checked=True, known={"T_mean": T1})
+        return StepResult(
+            self.profile(T1, amplitude),
+            q_mean,
+            self.valid(T1, amplitude),
+            checked=True,
+            known={"T_mean": T1},
+        )

@@ -92,14 +92,34 @@ class Ros2Integrator(BatchIntegrator):
         cap, flat, work = self._work.get(pool, (0, None, None))
         if cap < n:
             m = self.m
-            names = ("lam", "c", "d1", "ne", "q2", "U1", "U2", "T2", "Wd", "inv", "tmp",
-                     "tmp2", "Tn", "yn", "y", "Tt", "sd1", "hf", "Tb", "iw")
+            names = (
+                "lam",
+                "c",
+                "d1",
+                "ne",
+                "q2",
+                "U1",
+                "U2",
+                "T2",
+                "Wd",
+                "inv",
+                "tmp",
+                "tmp2",
+                "Tn",
+                "yn",
+                "y",
+                "Tt",
+                "sd1",
+                "hf",
+                "Tb",
+                "iw",
+            )
             face = ("dT", "S", "F", "Wl", "Wu", "mult", "ftmp")
             flat = {name: (m, np.empty(m * n)) for name in names}
             flat.update({name: (m - 1, np.empty((m - 1) * n)) for name in face})
             cap, work = n, None
         if work is None or work["Tt"].shape[1] != n:
-            work = {name: buf[:rows * n].reshape(rows, n) for name, (rows, buf) in flat.items()}
+            work = {name: buf[: rows * n].reshape(rows, n) for name, (rows, buf) in flat.items()}
         self._work[pool] = (cap, flat, work)
         return work
 
@@ -112,8 +132,9 @@ class Ros2Integrator(BatchIntegrator):
         """``dy/dt`` (M, n) and the surface flow (W, (n,)) at temperatures ``T`` (M, n)."""
         return self.heat.rhs(T, batch, self._buffers(T.shape[1]))
 
-    def jacobian(self, T: np.ndarray, batch: NodeMajorBatch
-                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    def jacobian(
+        self, T: np.ndarray, batch: NodeMajorBatch
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """The heat model's tridiagonal ``J = df/dy`` and ``dQ/dy`` (``NodeMajorHeat.jacobian``)."""
         return self.heat.jacobian(T, batch, self._buffers(T.shape[1]))
 
@@ -146,7 +167,7 @@ class Ros2Integrator(BatchIntegrator):
         hf, q1 = heat.h_rhs(T, F, batch, h, hs, w, w["hf"])
         Wd, Wl, Wu, grad, node = heat.assemble(T, batch, w, col, identity=True)
         if heat.cp_law is not None:
-            grad = grad * w["d1"][node]                          # dQ/dy
+            grad = grad * w["d1"][node]  # dQ/dy
         self._factor(Wd, Wl, Wu, w)
         self._solve(hf, w, out=U1)
         z1 = h * q1 + GAMMA * h * grad * U1[node]
@@ -185,7 +206,7 @@ class Ros2Integrator(BatchIntegrator):
         It turns a state error into its weighted size; needs :meth:`_stage1` at ``T``
         first (which leaves ``dT/dy``).
         """
-        iw = np.multiply(T, self.solver.rtol, out=w["iw"])         # T > 0: |T| = T
+        iw = np.multiply(T, self.solver.rtol, out=w["iw"])  # T > 0: |T| = T
         iw += self.solver.atol
         return np.divide(w["d1"] if self.heat.cp_law is not None else 1.0, iw, out=iw)
 
@@ -195,8 +216,17 @@ class Ros2Integrator(BatchIntegrator):
             err *= iw
         return np.sqrt(np.einsum("ij,ij->j", err, err) / err.shape[0])
 
-    def _shorten(self, late: np.ndarray, dt: float, q1: np.ndarray, grad: np.ndarray,
-                 node: int, run: _Run, w: dict, counters: dict) -> np.ndarray:
+    def _shorten(
+        self,
+        late: np.ndarray,
+        dt: float,
+        q1: np.ndarray,
+        grad: np.ndarray,
+        node: int,
+        run: _Run,
+        w: dict,
+        counters: dict,
+    ) -> np.ndarray:
         """Redo :meth:`_stage1` with ``h = dt / k`` for the ``late`` columns (n,) bool.
 
         ``k`` is the fewest equal substeps with a predicted error norm within
@@ -227,8 +257,18 @@ class Ros2Integrator(BatchIntegrator):
         h *= ratio
         return h * q1 + GAMMA * h * grad * U1[node]
 
-    def _stage2(self, T: np.ndarray, y: np.ndarray | None, batch: NodeMajorBatch, h: np.ndarray,
-                z1: np.ndarray, grad: np.ndarray, node: int, w: dict, counters: dict):
+    def _stage2(
+        self,
+        T: np.ndarray,
+        y: np.ndarray | None,
+        batch: NodeMajorBatch,
+        h: np.ndarray,
+        z1: np.ndarray,
+        grad: np.ndarray,
+        node: int,
+        w: dict,
+        counters: dict,
+    ):
         """Second stage and the step's result, after :meth:`_stage1` (state in ``w``).
 
         ``y`` is the state ``rho H(T)`` for a table heat-capacity law (else unused).
@@ -257,15 +297,23 @@ class Ros2Integrator(BatchIntegrator):
         counters["rhs"] += h.size
         return heat.new_temperature(T, y, dy, w), dy, dz, err
 
-    def _ros2(self, T: np.ndarray, y: np.ndarray | None, batch: NodeMajorBatch, h: np.ndarray,
-              w: dict, counters: dict):
+    def _ros2(
+        self,
+        T: np.ndarray,
+        y: np.ndarray | None,
+        batch: NodeMajorBatch,
+        h: np.ndarray,
+        w: dict,
+        counters: dict,
+    ):
         """One step of size ``h`` (n,) from ``T`` (M, n): :meth:`_stage1`, :meth:`_stage2`."""
         z1, grad, node, _ = self._stage1(T, batch, h, w, counters)
         return self._stage2(T, y, batch, h, z1, grad, node, w, counters)
 
     # -- the coupling step -----------------------------------------------------------------------
-    def _step(self, T: np.ndarray, radius: np.ndarray, bc: Boundary, dt: float,
-              ctx: StepContext) -> StepResult:
+    def _step(
+        self, T: np.ndarray, radius: np.ndarray, bc: Boundary, dt: float, ctx: StepContext
+    ) -> StepResult:
         n = T.shape[0]
         Q = np.empty(n)
         ok = np.empty(n, bool)
@@ -278,12 +326,20 @@ class Ros2Integrator(BatchIntegrator):
         for start in range(0, n, size):
             rows = slice(start, min(start + size, n))
             sub = batch if size == n else batch.take(rows)
-            out[rows], Q[rows], ok[rows] = self._advance(T[rows], sub, dt, counters,
-                                                        messages, start)
+            out[rows], Q[rows], ok[rows] = self._advance(
+                T[rows], sub, dt, counters, messages, start
+            )
         return StepResult(out, Q, ok, counters, messages, checked=True)
 
-    def _advance(self, T: np.ndarray, batch: NodeMajorBatch, dt: float, counters: dict,
-                 messages: list, offset: int):
+    def _advance(
+        self,
+        T: np.ndarray,
+        batch: NodeMajorBatch,
+        dt: float,
+        counters: dict,
+        messages: list,
+        offset: int,
+    ):
         """Advance one chunk (T: (n, M)) by ``dt``; returns (T_new.T, Q_mean, ok).
 
         The first attempt (``h = dt`` for all) is predicted from its first stage
@@ -295,7 +351,7 @@ class Ros2Integrator(BatchIntegrator):
         n = T.shape[0]
         w_full = self._buffers(n)
         Tt = w_full["Tt"]
-        np.copyto(Tt, T.T)                                    # (M, n)
+        np.copyto(Tt, T.T)  # (M, n)
         table = self.heat.table
         y = self.heat.cp_law.integral(Tt, w_full["y"]) if table else None
         run = _Run(n, dt, Tt, y)
@@ -303,19 +359,30 @@ class Ros2Integrator(BatchIntegrator):
         h = run.h
         with np.errstate(all="ignore"):
             z1, grad, node, q1 = self._stage1(Tt, batch, h, w_full, counters)
-            late = self._predict(Tt, w_full) > PREDICT_LIMIT     # NaN: tried (and rejected)
+            late = self._predict(Tt, w_full) > PREDICT_LIMIT  # NaN: tried (and rejected)
             if late.any():
                 z1 = self._shorten(late, dt, q1, grad, node, run, w_full, counters)
-            T_new, dy, dz, err = self._stage2(Tt, y, batch, h, z1, grad, node, w_full,
-                                              counters)
+            T_new, dy, dz, err = self._stage2(Tt, y, batch, h, z1, grad, node, w_full, counters)
             norm = self._norm(err, w_full["iw"])
         valid = self.model.valid_rows(T_new.T) & np.isfinite(norm) & np.isfinite(dz)
         if not late.any() and valid.all() and (norm <= 1.0).all():
             counters["steps"] += n
             counters["iterations"] += 1
-            return T_new.T, dz / dt, np.ones(n, bool)       # the common case: one step
-        active = self._settle(run, run.rows, h.copy(), h.copy(), T_new, dy, dz, valid, norm,
-                              counters, messages, offset)
+            return T_new.T, dz / dt, np.ones(n, bool)  # the common case: one step
+        active = self._settle(
+            run,
+            run.rows,
+            h.copy(),
+            h.copy(),
+            T_new,
+            dy,
+            dz,
+            valid,
+            norm,
+            counters,
+            messages,
+            offset,
+        )
         # the particles that need more steps, each with its own step size
         while active.size:
             w = self._buffers(active.size, "sub")
@@ -327,13 +394,26 @@ class Ros2Integrator(BatchIntegrator):
                 T_new, dy, dz, err = self._ros2(Tb, yb, batch.take(active), hb, w, counters)
                 norm = self._norm(err, self._weights(Tb, w))
             valid = self.model.valid_rows(T_new.T) & np.isfinite(norm) & np.isfinite(dz)
-            active = self._settle(run, active, hb, h_prev, T_new, dy, dz, valid, norm,
-                                  counters, messages, offset)
+            active = self._settle(
+                run, active, hb, h_prev, T_new, dy, dz, valid, norm, counters, messages, offset
+            )
         return Tt.T, run.z / dt, ~run.failed
 
-    def _settle(self, run: _Run, idx: np.ndarray, hb: np.ndarray, h_prev: np.ndarray,
-                T_new: np.ndarray, dy: np.ndarray, dz: np.ndarray, valid: np.ndarray,
-                norm: np.ndarray, counters: dict, messages: list, offset: int) -> np.ndarray:
+    def _settle(
+        self,
+        run: _Run,
+        idx: np.ndarray,
+        hb: np.ndarray,
+        h_prev: np.ndarray,
+        T_new: np.ndarray,
+        dy: np.ndarray,
+        dz: np.ndarray,
+        valid: np.ndarray,
+        norm: np.ndarray,
+        counters: dict,
+        messages: list,
+        offset: int,
+    ) -> np.ndarray:
         """Accept or reject the steps ``hb`` of the rows ``idx``; the rows still going on.
 
         ``h_prev`` is the step size the rows had before ``hb`` was clipped to the end.
@@ -353,10 +433,10 @@ class Ros2Integrator(BatchIntegrator):
         if not valid.all():
             grow[~valid] = 0.25
         h_next = np.multiply(hb, grow, out=grow)
-        grown = accept & (hb < h_prev)           # clipped to the end: keep the longer step
+        grown = accept & (hb < h_prev)  # clipped to the end: keep the longer step
         if grown.any():
             h_next[grown] = np.maximum(h_next[grown], h_prev[grown])
-        at = slice(None) if idx is run.rows else idx   # every row: views, not gathers
+        at = slice(None) if idx is run.rows else idx  # every row: views, not gathers
         if every:
             run.Tt[:, at] = T_new
             if run.y is not None:
@@ -379,10 +459,15 @@ class Ros2Integrator(BatchIntegrator):
         stuck = ~done & ((h_next < MIN_STEP_FRACTION * dt) | (steps >= self.solver.max_steps))
         if stuck.any():
             for r in idx[stuck][:10]:
-                messages.append(Diagnostic(int(r) + offset, "ros2 found no acceptable step at "
-                                           f"t = {run.t[r]:.6g} s of {dt:.6g} s (step "
-                                           f"{run.h[r]:.3g} s after {int(run.steps[r])} "
-                                           "steps)"))
+                messages.append(
+                    Diagnostic(
+                        int(r) + offset,
+                        "ros2 found no acceptable step at "
+                        f"t = {run.t[r]:.6g} s of {dt:.6g} s (step "
+                        f"{run.h[r]:.3g} s after {int(run.steps[r])} "
+                        "steps)",
+                    )
+                )
             run.failed[idx[stuck]] = True
             return idx[~done & ~stuck]
         return idx[~done]
@@ -394,8 +479,8 @@ class _Run:
     def __init__(self, n: int, dt: float, Tt: np.ndarray, y: np.ndarray | None) -> None:
         self.dt, self.Tt, self.y = dt, Tt, y
         self.rows = np.arange(n)
-        self.z = np.zeros(n)                     # surface heat so far, J
-        self.t = np.zeros(n)                     # time reached, s
-        self.h = np.full(n, dt)                  # next step size, s
+        self.z = np.zeros(n)  # surface heat so far, J
+        self.t = np.zeros(n)  # time reached, s
+        self.h = np.full(n, dt)  # next step size, s
         self.steps = np.zeros(n, np.int64)
         self.failed = np.zeros(n, bool)

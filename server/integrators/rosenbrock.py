@@ -36,20 +36,31 @@ from parscale.server.integrators.block_tridiagonal import Workspace, factor
 
 #: RODAS4: gamma, a_ij (stages 2-5) and C_ij (stages 2-6), from Hairer & Wanner's rodas.f.
 GAMMA = 0.25
-A_COEF = {2: (1.544000000000000,),
-          3: (0.9466785280815826, 0.2557011698983284),
-          4: (3.314825187068521, 2.896124015972201, 0.9986419139977817),
-          5: (1.221224509226641, 6.019134481288629, 12.53708332932087, -0.6878860361058950)}
-C_COEF = {2: (-5.668800000000000,),
-          3: (-2.430093356833875, -0.2063599157091915),
-          4: (-0.1073529058151375, -9.594562251023355, -20.47028614809616),
-          5: (7.496443313967647, -10.24680431464352, -33.99990352819905, 11.70890893206160),
-          6: (8.083246795921522, -7.981132988064893, -31.52159432874371, 16.31930543123136,
-              -6.058818238834054)}
+A_COEF = {
+    2: (1.544000000000000,),
+    3: (0.9466785280815826, 0.2557011698983284),
+    4: (3.314825187068521, 2.896124015972201, 0.9986419139977817),
+    5: (1.221224509226641, 6.019134481288629, 12.53708332932087, -0.6878860361058950),
+}
+C_COEF = {
+    2: (-5.668800000000000,),
+    3: (-2.430093356833875, -0.2063599157091915),
+    4: (-0.1073529058151375, -9.594562251023355, -20.47028614809616),
+    5: (7.496443313967647, -10.24680431464352, -33.99990352819905, 11.70890893206160),
+    6: (
+        8.083246795921522,
+        -7.981132988064893,
+        -31.52159432874371,
+        16.31930543123136,
+        -6.058818238834054,
+    ),
+}
 #: Per stage i >= 2, the rows multiplying the stacked increments U_1..U_{i-1}: a_ij
 #: (stages 2-5) and gamma C_ij.
-STAGE = {i: np.array(([A_COEF[i]] if i <= 5 else []) + [[GAMMA * c for c in C_COEF[i]]])
-         for i in range(2, 7)}
+STAGE = {
+    i: np.array(([A_COEF[i]] if i <= 5 else []) + [[GAMMA * c for c in C_COEF[i]]])
+    for i in range(2, 7)
+}
 #: z_{n+1} - z_n = sum(a_5j Uz_j) + Uz_5 + Uz_6, as weights of Uz_1..Uz_6.
 A_COEF_5_Z = np.array([*A_COEF[5], 1.0, 1.0])
 #: Step-size change limits per step, the safety factor, and the estimate's order + 1.
@@ -82,11 +93,12 @@ class RosenbrockIntegrator(BatchIntegrator):
 
     def __init__(self, model, solver) -> None:
         super().__init__(model, solver)
-        self._layouts: dict = {}     # band index arrays per batch shape
-        self._work = Workspace()     # stage increments and factorisation scratch
+        self._layouts: dict = {}  # band index arrays per batch shape
+        self._work = Workspace()  # stage increments and factorisation scratch
 
-    def _step(self, Y: np.ndarray, radius: np.ndarray, bc, dt: float,
-              ctx: StepContext) -> StepResult:
+    def _step(
+        self, Y: np.ndarray, radius: np.ndarray, bc, dt: float, ctx: StepContext
+    ) -> StepResult:
         model, T_fixed, step_hint = self.model, ctx.T_fixed, ctx.step_hint
         n, m, v, nq = Y.shape[0], model.n_nodes, model.n_vars, model.n_quad
         y = Y.reshape(n, m, v).copy()
@@ -118,7 +130,7 @@ class RosenbrockIntegrator(BatchIntegrator):
             with np.errstate(all="ignore"):
                 scale = atol + rtol * np.maximum(np.abs(yb), np.abs(y_new))
                 norm = np.sqrt(np.mean((err / scale) ** 2, axis=(1, 2)))
-            valid = lu.ok & model.valid_rows(y_new) & np.isfinite(norm)   # after the solves
+            valid = lu.ok & model.valid_rows(y_new) & np.isfinite(norm)  # after the solves
             accept = valid & (norm <= 1.0)
             # -- bookkeeping per particle ----------------------------------------------
             idx = np.arange(n)[rows]
@@ -127,8 +139,11 @@ class RosenbrockIntegrator(BatchIntegrator):
             z[acc] += z_new[accept]
             t[acc] += hb[accept]
             with np.errstate(divide="ignore"):
-                grow = np.where(valid, np.clip(SAFETY * np.maximum(norm, 1e-10) ** -EXPONENT,
-                                                 SHRINK, GROW), 0.25)
+                grow = np.where(
+                    valid,
+                    np.clip(SAFETY * np.maximum(norm, 1e-10) ** -EXPONENT, SHRINK, GROW),
+                    0.25,
+                )
             h_next = hb * grow
             h_next = np.where(accept & clipped, np.maximum(h_next, h[rows]), h_next)
             h[rows] = h_next
@@ -140,18 +155,25 @@ class RosenbrockIntegrator(BatchIntegrator):
             counters["iterations"] += 1
             done = dt - t[rows] <= 1e-12 * dt
             t[idx[done]] = dt
-            stuck = ~done & ((h_next < MIN_STEP_FRACTION * dt)
-                             | (steps[rows] >= self.solver.max_steps))
+            stuck = ~done & (
+                (h_next < MIN_STEP_FRACTION * dt) | (steps[rows] >= self.solver.max_steps)
+            )
             for r in idx[stuck][:10]:
-                messages.append(Diagnostic(int(r), f"no acceptable step at t = {t[r]:.6g} s of "
-                                           f"{dt:.6g} s (step {h[r]:.3g} s after "
-                                           f"{int(steps[r])} steps)"))
+                messages.append(
+                    Diagnostic(
+                        int(r),
+                        f"no acceptable step at t = {t[r]:.6g} s of "
+                        f"{dt:.6g} s (step {h[r]:.3g} s after "
+                        f"{int(steps[r])} steps)",
+                    )
+                )
             failed[idx[stuck]] = True
             active = idx[~done & ~stuck]
         if step_hint is not None:
             step_hint[~failed] = h[~failed]
-        return StepResult(y.reshape(n, m * v), z[:, 0] / dt, ~failed, counters, messages,
-                          extra=z[:, 1:] / dt)
+        return StepResult(
+            y.reshape(n, m * v), z[:, 0] / dt, ~failed, counters, messages, extra=z[:, 1:] / dt
+        )
 
     def _rodas4(self, y, batch, h, lu, Gq):
         """One RODAS4 step of size ``h`` (n,) from ``y`` (n, M, V).
@@ -168,7 +190,7 @@ class RosenbrockIntegrator(BatchIntegrator):
         n = y.shape[0]
         width = y[0].size
         gh = GAMMA * h
-        U = self._work.get("U", (6, n, width))        # stage increments, flattened per particle
+        U = self._work.get("U", (6, n, width))  # stage increments, flattened per particle
         Uz = self._work.get("Uz", (6, n, model.n_quad))
         flat = y.reshape(n, width)
         Y = y
@@ -176,18 +198,18 @@ class RosenbrockIntegrator(BatchIntegrator):
             for i in range(1, 7):
                 if i > 1:
                     # rows: a_ij (stages 2-5), gamma C_ij; one pass over the increments
-                    sums = stage_sums(STAGE[i], U[:i - 1].reshape(i - 1, n * width))
+                    sums = stage_sums(STAGE[i], U[: i - 1].reshape(i - 1, n * width))
                     if i <= 5:
                         Y = (sums[0].reshape(n, width) + flat).reshape(y.shape)
                     else:
-                        Y = Y + U[4].reshape(y.shape)              # Y_6 = Y_5 + U_5
+                        Y = Y + U[4].reshape(y.shape)  # Y_6 = Y_5 + U_5
                 f, g = model.rhs(Y, batch)
                 f = f.reshape(n, width)
                 f *= gh[:, None]
                 g *= gh[:, None]
                 if i > 1:
                     f += sums[-1].reshape(n, width)
-                    g += stage_sums(STAGE[i][-1:], Uz[:i - 1].reshape(i - 1, -1)).reshape(g.shape)
+                    g += stage_sums(STAGE[i][-1:], Uz[: i - 1].reshape(i - 1, -1)).reshape(g.shape)
                 u_i = lu.solve(f.reshape(y.shape), out=U[i - 1].reshape(y.shape))
                 Uz[i - 1] = g
                 Uz[i - 1] += gh[:, None] * Gq.directional(u_i)

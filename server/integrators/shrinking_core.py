@@ -22,10 +22,16 @@ class ShrinkingCoreIntegrator(BatchIntegrator):
     models = frozenset({"shrinking_core"})
     selectable = False
 
-    def _step(self, U: np.ndarray, radius: np.ndarray, bc, dt: float,
-              ctx: StepContext) -> StepResult:
+    def _step(
+        self, U: np.ndarray, radius: np.ndarray, bc, dt: float, ctx: StepContext
+    ) -> StepResult:
         """``U`` (n, 1) core fractions; ``ctx.T_particle`` (n,) K sets the surface rate."""
         res = self.model.step(U[:, 0], radius, bc, ctx.T_particle, dt)
         extra = np.column_stack([res.Q_reaction, res.N_surface])
-        return StepResult(res.core[:, None], np.zeros(U.shape[0]), res.ok,
-                          {"iterations": res.iterations}, extra=extra)
+        return StepResult(
+            res.core[:, None],
+            np.zeros(U.shape[0]),
+            res.ok,
+            {"iterations": res.iterations},
+            extra=extra,
+        )

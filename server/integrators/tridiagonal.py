@@ -31,9 +31,12 @@ from scipy.linalg.lapack import dgttrf, dgttrs
 THOMAS_MIN_PARTICLES = 256
 
 
-def factor(diag: np.ndarray, lower: np.ndarray, upper: np.ndarray,
-           work: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
-           ) -> LapackTridiagonal | ThomasTridiagonal:
+def factor(
+    diag: np.ndarray,
+    lower: np.ndarray,
+    upper: np.ndarray,
+    work: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
+) -> LapackTridiagonal | ThomasTridiagonal:
     """Factor the tridiagonal matrices with the faster method for the batch size.
 
     Parameters
@@ -58,8 +61,13 @@ def factor(diag: np.ndarray, lower: np.ndarray, upper: np.ndarray,
 class ThomasTridiagonal:
     """Thomas factorisation: inverse pivots and multipliers (see :func:`factor`)."""
 
-    def __init__(self, diag: np.ndarray, lower: np.ndarray, upper: np.ndarray,
-                 work: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None) -> None:
+    def __init__(
+        self,
+        diag: np.ndarray,
+        lower: np.ndarray,
+        upper: np.ndarray,
+        work: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
+    ) -> None:
         if work is None:
             work = (np.empty_like(diag), np.empty_like(lower), np.empty(diag.shape[1]))
         inv, mult, piv = work
@@ -67,7 +75,7 @@ class ThomasTridiagonal:
         np.divide(1.0, diag[0], out=inv[0])
         for i in range(1, diag.shape[0]):
             mi = np.multiply(lower[i - 1], inv[i - 1], out=mult[i - 1])
-            np.multiply(mi, upper[i - 1], out=piv)                 # the matrix is kept
+            np.multiply(mi, upper[i - 1], out=piv)  # the matrix is kept
             np.subtract(diag[i], piv, out=piv)
             np.divide(1.0, piv, out=inv[i])
 
@@ -102,8 +110,9 @@ class LapackTridiagonal:
         self._thomas: ThomasTridiagonal | None = None
 
     @classmethod
-    def of(cls, diag: np.ndarray, lower: np.ndarray, upper: np.ndarray,
-           work=None) -> LapackTridiagonal | None:
+    def of(
+        cls, diag: np.ndarray, lower: np.ndarray, upper: np.ndarray, work=None
+    ) -> LapackTridiagonal | None:
         """The factorisation, or None if LAPACK finds an exactly singular pivot."""
         m, n = diag.shape
         d = diag.T.copy()
@@ -111,8 +120,9 @@ class LapackTridiagonal:
         dl[:, :-1] = lower.T
         du = np.zeros((n, m))
         du[:, :-1] = upper.T
-        dl, d, du, du2, ipiv, info = dgttrf(dl.reshape(-1)[:-1], d.reshape(-1),
-                                            du.reshape(-1)[:-1], 1, 1, 1)
+        dl, d, du, du2, ipiv, info = dgttrf(
+            dl.reshape(-1)[:-1], d.reshape(-1), du.reshape(-1)[:-1], 1, 1, 1
+        )
         if info != 0:
             return None
         return cls((dl, d, du, du2, ipiv), (diag, lower, upper), work)

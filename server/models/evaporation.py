@@ -74,8 +74,9 @@ class Evaporation:
     c_minimum: float = 1e-6
 
 
-def saturation_concentration(T: np.ndarray, A: float, B: float, C: float
-                             ) -> tuple[np.ndarray, np.ndarray]:
+def saturation_concentration(
+    T: np.ndarray, A: float, B: float, C: float
+) -> tuple[np.ndarray, np.ndarray]:
     """Saturation concentration ``c* = p*/(R T)`` (kmol/m^3) and ``dc*/dT`` (kmol/(m^3 K))."""
     T = np.asarray(T, dtype=float)
     arg = 1.0 / (C + T)
@@ -139,12 +140,14 @@ class EvaporationSet:
         return (q, dT, dC) if derivatives else q
 
 
-def read_evaporation(items, phases: dict[str, str], enthalpies: dict[str, float],
-                     key: str) -> list[Evaporation]:
+def read_evaporation(
+    items, phases: dict[str, str], enthalpies: dict[str, float], key: str
+) -> list[Evaporation]:
     """Read ``[[evaporation]]`` tables against the declared species (name -> phase)."""
     if not isinstance(items, list):
-        raise config_error(key, f"expected an array of tables [[{key}]], got "
-                           f"{type(items).__name__}")
+        raise config_error(
+            key, f"expected an array of tables [[{key}]], got {type(items).__name__}"
+        )
     index = {name: i for i, name in enumerate(phases)}
     out = []
     seen: set[str] = set()
@@ -156,30 +159,35 @@ def read_evaporation(items, phases: dict[str, str], enthalpies: dict[str, float]
         liquid = _species_name(t, "liquid", phases, "liquid")
         vapour = _species_name(t, "vapour", phases, "gas")
         if liquid in seen:
-            raise config_error(t.key("liquid"), f"liquid {liquid!r} already evaporates in an "
-                               "earlier [[evaporation]] table")
+            raise config_error(
+                t.key("liquid"),
+                f"liquid {liquid!r} already evaporates in an earlier [[evaporation]] table",
+            )
         seen.add(liquid)
         raw = t.raw("antoine")
         if not isinstance(raw, list) or len(raw) != 3:
-            raise config_error(t.key("antoine"), f"expected [A, B, C] (p* = 133.32 * "
-                               f"10^(A - B/(C + T)) Pa), got {raw!r}")
+            raise config_error(
+                t.key("antoine"),
+                f"expected [A, B, C] (p* = 133.32 * 10^(A - B/(C + T)) Pa), got {raw!r}",
+            )
         antoine = tuple(check_number(t.key(f"antoine[{i}]"), v) for i, v in enumerate(raw))
         k = t.number("k", minimum=0.0)
         latent = t.number("latent_heat", enthalpies[vapour] - enthalpies[liquid])
         c_minimum = t.number("c_minimum", 1e-6, minimum=0.0, exclusive=True)
         t.done()
-        out.append(Evaporation(name, index[liquid], index[vapour], antoine, k, latent,
-                               c_minimum))
+        out.append(Evaporation(name, index[liquid], index[vapour], antoine, k, latent, c_minimum))
     return out
 
 
 def _species_name(t: Table, field: str, phases: dict[str, str], phase: str) -> str:
     name = t.raw(field)
     if name not in phases:
-        raise config_error(t.key(field), f"unknown species {name!r}; declared: "
-                           f"{', '.join(phases)}")
+        raise config_error(t.key(field), f"unknown species {name!r}; declared: {', '.join(phases)}")
     if phases[name] != phase:
         of_phase = [s for s, p in phases.items() if p == phase]
-        raise config_error(t.key(field), f"expected a {phase} species, got {name!r} "
-                           f"({phases[name]}); {phase} species: {', '.join(of_phase) or 'none'}")
+        raise config_error(
+            t.key(field),
+            f"expected a {phase} species, got {name!r} "
+            f"({phases[name]}); {phase} species: {', '.join(of_phase) or 'none'}",
+        )
     return name

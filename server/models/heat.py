@@ -55,8 +55,11 @@ def valid_temperatures(T: np.ndarray) -> np.ndarray:
     with np.errstate(invalid="ignore", over="ignore"):
         if T.size and T.min() > 0.0 and np.isfinite(T.sum()):
             return np.ones(T.shape[0], bool)
-        return (T.min(axis=1) > 0.0) & np.isfinite(T.sum(axis=1)) if T.size else \
-            np.ones(T.shape[0], bool)
+        return (
+            (T.min(axis=1) > 0.0) & np.isfinite(T.sum(axis=1))
+            if T.size
+            else np.ones(T.shape[0], bool)
+        )
 
 
 def fourth(x: np.ndarray) -> np.ndarray:
@@ -125,8 +128,9 @@ class SurfaceTerms:
 
     def __getitem__(self, rows) -> SurfaceTerms:
         """The terms of some particles."""
-        return SurfaceTerms(*(None if v is None else v[rows]
-                              for v in (self.q_const, self.hA, self.rad, self.face)))
+        return SurfaceTerms(
+            *(None if v is None else v[rows] for v in (self.q_const, self.hA, self.rad, self.face))
+        )
 
     def slope(self, T_s: np.ndarray) -> np.ndarray:
         """``dQ_in / dT_s`` (W/K) of a flux scene."""
@@ -135,8 +139,9 @@ class SurfaceTerms:
         return -self.hA - 4.0 * self.rad * cube(T_s)
 
 
-def surface_terms(hA: np.ndarray, bc: Boundary, rad: np.ndarray | None = None,
-                  out: np.ndarray | None = None) -> SurfaceTerms:
+def surface_terms(
+    hA: np.ndarray, bc: Boundary, rad: np.ndarray | None = None, out: np.ndarray | None = None
+) -> SurfaceTerms:
     """:class:`SurfaceTerms` of a flux surface from ``hA`` (W/K) and ``rad`` (W/K^4).
 
     ``q_const`` is written into ``out`` if given, without temporaries when ``rad`` is
@@ -178,9 +183,9 @@ class HeatBatch:
     inv_capacity: np.ndarray
     source: np.ndarray | None
     flow: np.ndarray
-    face_geometry: np.ndarray | None = None   # (n, M-1) R a_f / dxi, m: variable conductivity
-    T_guess: np.ndarray | None = None         # last temperatures, for the enthalpy inversion
-    surface: SurfaceTerms | None = None       # the surface law of the step
+    face_geometry: np.ndarray | None = None  # (n, M-1) R a_f / dxi, m: variable conductivity
+    T_guess: np.ndarray | None = None  # last temperatures, for the enthalpy inversion
+    surface: SurfaceTerms | None = None  # the surface law of the step
 
 
 class HeatConduction:
@@ -252,8 +257,9 @@ class HeatConduction:
         """Rows that are finite and > 0 K everywhere."""
         return valid_temperatures(T)
 
-    def instant_rates(self, T: np.ndarray, radius: np.ndarray,
-                      bc: Boundary) -> tuple[np.ndarray, None]:
+    def instant_rates(
+        self, T: np.ndarray, radius: np.ndarray, bc: Boundary
+    ) -> tuple[np.ndarray, None]:
         """Heat flow into each particle now (W) and no further rates."""
         return (self.surface_flow(T, radius, bc) if T.shape[0] else np.zeros(0)), None
 
@@ -281,8 +287,9 @@ class HeatConduction:
         batch.T_guess = T.copy()
         return batch
 
-    def cvode_rhs(self, Y: np.ndarray, batch: HeatBatch, out: np.ndarray,
-                  out_quad: np.ndarray) -> None:
+    def cvode_rhs(
+        self, Y: np.ndarray, batch: HeatBatch, out: np.ndarray, out_quad: np.ndarray
+    ) -> None:
         """Write the state's derivative into ``out`` and the heat flow (W) into ``out_quad``."""
         T = Y
         if self.capacity_law is not None:
@@ -306,8 +313,9 @@ class HeatConduction:
             return cube(radius) * (H @ (self.material.density * self.grid.volume))
         return cube(radius) * (T @ self.capacity_unit)
 
-    def surface_energy_jump(self, radius: np.ndarray, T_old: np.ndarray,
-                            T_new: np.ndarray) -> np.ndarray:
+    def surface_energy_jump(
+        self, radius: np.ndarray, T_old: np.ndarray, T_new: np.ndarray
+    ) -> np.ndarray:
         """Energy (J) that setting the surface node from ``T_old`` to ``T_new`` adds."""
         if self.capacity_law is not None:
             dH = self.capacity_law.integral(T_new) - self.capacity_law.integral(T_old)
@@ -322,13 +330,14 @@ class HeatConduction:
     #: the per-step constants depend on the boundary data only (see CvodeIntegrator)
     constants_follow_state = False
 
-    def surface_terms(self, radius: np.ndarray, bc: Boundary,
-                      out: np.ndarray | None = None) -> SurfaceTerms:
+    def surface_terms(
+        self, radius: np.ndarray, bc: Boundary, out: np.ndarray | None = None
+    ) -> SurfaceTerms:
         """The surface heat law for radii ``radius`` (m) and boundary data ``bc``.
 
         ``out`` (shape (n,)) receives ``q_const`` if given.
         """
-        if self.dirichlet:   # what the held node conducts inward, less the source it absorbs
+        if self.dirichlet:  # what the held node conducts inward, less the source it absorbs
             q = np.multiply(cube(radius), -self.grid.volume[-1], out=out)
             q *= bc["q_source"]
             return SurfaceTerms(q, None, None, radius * self.face_unit[-1])
@@ -361,29 +370,40 @@ class HeatConduction:
             source = np.multiply.outer(r3 * bc["q_source"], self.grid.volume)
             if self.dirichlet:
                 source[:, -1] = 0.0
-        geometry = (np.multiply.outer(radius, self.face_unit)
-                    if self.conductivity_law is not None else None)
-        inv_capacity = (1.0 / np.multiply.outer(r3, self.grid.volume)   # -> d(rho H)/dt
-                        if self.capacity_law is not None else 1.0 / self.capacity(radius))
-        return HeatBatch(radius=radius, bc=bc, conductance=self.conductance(radius),
-                         inv_capacity=inv_capacity, source=source,
-                         flow=np.empty((radius.size, self.n_nodes - 1)),
-                         face_geometry=geometry, surface=self.surface_terms(radius, bc))
+        geometry = (
+            np.multiply.outer(radius, self.face_unit) if self.conductivity_law is not None else None
+        )
+        inv_capacity = (
+            1.0 / np.multiply.outer(r3, self.grid.volume)  # -> d(rho H)/dt
+            if self.capacity_law is not None
+            else 1.0 / self.capacity(radius)
+        )
+        return HeatBatch(
+            radius=radius,
+            bc=bc,
+            conductance=self.conductance(radius),
+            inv_capacity=inv_capacity,
+            source=source,
+            flow=np.empty((radius.size, self.n_nodes - 1)),
+            face_geometry=geometry,
+            surface=self.surface_terms(radius, bc),
+        )
 
-    def rhs(self, T: np.ndarray, radius: np.ndarray, bc: Boundary,
-            out: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    def rhs(
+        self, T: np.ndarray, radius: np.ndarray, bc: Boundary, out: np.ndarray | None = None
+    ) -> tuple[np.ndarray, np.ndarray]:
         """Time derivative ``dT/dt`` (K/s, shape (n, M)) and the surface flow ``Q_in`` (W, (n,))."""
-        return self.rhs_batch(T, self.prepare(radius, bc), np.empty_like(T) if out is None
-                              else out)
+        return self.rhs_batch(T, self.prepare(radius, bc), np.empty_like(T) if out is None else out)
 
-    def rhs_batch(self, T: np.ndarray, batch: HeatBatch,
-                  out: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def rhs_batch(
+        self, T: np.ndarray, batch: HeatBatch, out: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
         """:meth:`rhs` with the constants of :meth:`prepare`; ``out`` may be a strided view."""
         flow = np.subtract(T[:, 1:], T[:, :-1], out=batch.flow)
         if batch.face_geometry is not None:
             flow *= self.face_conductance(T, batch.face_geometry)
         else:
-            flow *= batch.conductance        # W from node i+1 into node i
+            flow *= batch.conductance  # W from node i+1 into node i
         out[:, :-1] = flow
         out[:, -1] = 0.0
         out[:, 1:] -= flow
@@ -391,7 +411,7 @@ class HeatConduction:
             out += batch.source
         q_in = self._surface_flow(T, batch.surface)
         if self.dirichlet:
-            out[:, -1] = 0.0                 # the held surface node does not change
+            out[:, -1] = 0.0  # the held surface node does not change
         else:
             out[:, -1] += q_in
         out *= batch.inv_capacity
@@ -417,17 +437,19 @@ class HeatConduction:
 
         """
         if not self.is_linear:
-            raise ValueError("radiation or a temperature-dependent conductivity makes the "
-                             "heat equation nonlinear: no linear system")
+            raise ValueError(
+                "radiation or a temperature-dependent conductivity makes the "
+                "heat equation nonlinear: no linear system"
+            )
         k, m = radius.size, self.n_nodes
-        g = self.conductance(radius)                       # (k, M-1)
+        g = self.conductance(radius)  # (k, M-1)
         lap = np.zeros((k, m, m))
         i = np.arange(m - 1)
         lap[:, i, i] += g
         lap[:, i + 1, i + 1] += g
         lap[:, i, i + 1] -= g
         lap[:, i + 1, i] -= g
-        inv_c = 1.0 / self.capacity(radius)                # (k, M)
+        inv_c = 1.0 / self.capacity(radius)  # (k, M)
         B = np.zeros((k, m, 2))
         B[:, :, 1] = 1.0 / self.material.volumetric_heat_capacity
         if self.dirichlet:
@@ -439,22 +461,24 @@ class HeatConduction:
         A = -lap * inv_c[:, :, None]
         return A, B
 
-    def surface_input(self, radius: np.ndarray, bc: Boundary,
-                      out: np.ndarray | None = None) -> np.ndarray:
+    def surface_input(
+        self, radius: np.ndarray, bc: Boundary, out: np.ndarray | None = None
+    ) -> np.ndarray:
         """The input ``u_s`` of :meth:`linear_system` in W, shape (n,) (into ``out`` if given)."""
         if self.dirichlet:
             if out is None:
                 return np.zeros_like(radius)
             out[...] = 0.0
             return out
-        u = np.multiply(radius, self.grid.surface_area, out=out)   # in place: no temporaries
+        u = np.multiply(radius, self.grid.surface_area, out=out)  # in place: no temporaries
         u *= radius
-        u *= bc["h_fluid"]                                           # hA
-        return surface_terms(u, bc, out=u).q_const                   # no radiation: linear
+        u *= bc["h_fluid"]  # hA
+        return surface_terms(u, bc, out=u).q_const  # no radiation: linear
 
     def node_major(self):
         """The same model in the nodes x particles layout (:mod:`.heat_nodemajor`)."""
         from parscale.server.models.heat_nodemajor import NodeMajorHeat  # imports this module
+
         return NodeMajorHeat(self)
 
     # -- outputs --------------------------------------------------------------

@@ -39,6 +39,7 @@ if TYPE_CHECKING:
 #: Newton on ``rho H(T) = y`` stops when its remaining error is below this relative size.
 NEWTON_TOLERANCE = 1e-14
 
+
 class Law:
     """A property law evaluated into buffers (polynomials by Horner, tables by the law)."""
 
@@ -49,8 +50,9 @@ class Law:
         if self.poly:
             c = np.asarray(law.coefficients, float)
             self.value_c = scale * c
-            self.slope_c = scale * np.polynomial.polynomial.polyder(c) if c.size > 1 \
-                else np.zeros(1)
+            self.slope_c = (
+                scale * np.polynomial.polynomial.polyder(c) if c.size > 1 else np.zeros(1)
+            )
             self.integral_c = scale * np.polynomial.polynomial.polyint(c)
 
     @staticmethod
@@ -106,7 +108,7 @@ class NodeMajorBatch:
         self.radius = radius
         self.inv_r2 = 1.0 / (radius * radius)
         q_src = bc["q_source"]
-        self.source = (q_src / c0) if np.any(q_src != 0.0) else None    # y units per s
+        self.source = (q_src / c0) if np.any(q_src != 0.0) else None  # y units per s
         self.surface = model.surface_terms(radius, bc)
         if model.dirichlet:
             # Q_in = R k_{M-2} F'_{M-2} - R^3 v_{M-1} q_source
@@ -119,8 +121,9 @@ class NodeMajorBatch:
         """The constants of ``rows``."""
         out = object.__new__(NodeMajorBatch)
         for key, value in self.__dict__.items():
-            out.__dict__[key] = value[rows] if isinstance(value, np.ndarray | SurfaceTerms) \
-                else value
+            out.__dict__[key] = (
+                value[rows] if isinstance(value, np.ndarray | SurfaceTerms) else value
+            )
         return out
 
 
@@ -143,11 +146,11 @@ class NodeMajorHeat:
         self.model = model
         self.dirichlet = model.dirichlet
         mat = model.material
-        self.cp_law = None if model.capacity_law is None else Law(model.capacity_law,
-                                                                  mat.density)
+        self.cp_law = None if model.capacity_law is None else Law(model.capacity_law, mat.density)
         #: rho c_p / 2 (its slope is q_2; the factor 1/2 is exact in the coefficients)
-        self.cp_half = None if model.capacity_law is None else Law(model.capacity_law,
-                                                                   0.5 * mat.density)
+        self.cp_half = (
+            None if model.capacity_law is None else Law(model.capacity_law, 0.5 * mat.density)
+        )
         # y = rho H(T) (J/m^3) with a heat-capacity law, else T: c0 converts W/m^3 to dy/dt
         self.c0 = 1.0 if self.cp_law is not None else mat.volumetric_heat_capacity
         self.lam_law = None if model.conductivity_law is None else Law(model.conductivity_law)
@@ -155,7 +158,7 @@ class NodeMajorHeat:
         self.lam_slope = None
         if self.lam_law is not None and self.lam_law.poly and self.lam_law.slope_c.size == 1:
             self.lam_slope = float(self.lam_law.slope_c[0])
-        k = 0.5 * model.face_unit                       # (M-1,): face_area / (2 dxi)
+        k = 0.5 * model.face_unit  # (M-1,): face_area / (2 dxi)
         v = model.grid.volume
         # Phi_i = alpha_i F'_i - beta_i F'_{i-1}, F'_i = (lambda_i + lambda_{i+1})(T_{i+1} - T_i)
         # (times 1/R^2: dy/dt of the conduction); a constant lambda is folded in
@@ -163,18 +166,18 @@ class NodeMajorHeat:
         self.alpha = (self.lam2 * k / (v[:-1] * self.c0))[:, None]
         beta = self.lam2 * k / (v[1:] * self.c0)
         if model.dirichlet:
-            beta[-1] = 0.0                              # the held node does not change
+            beta[-1] = 0.0  # the held node does not change
         self.beta = beta[:, None]
         self.neg_beta = -self.beta
         # the heat-capacity law's Taylor coefficients (see inverse): polynomials only
         self.taylor = None
         if self.cp_law is not None and self.cp_law.poly:
-            c = self.cp_law.value_c                     # rho c_p
+            c = self.cp_law.value_c  # rho c_p
             derivs, d = [], c
-            for j in range(c.size):                     # q_{j+1} = rho c_p^(j) / (j+1)!
+            for j in range(c.size):  # q_{j+1} = rho c_p^(j) / (j+1)!
                 derivs.append(d / math.factorial(j + 1))
                 d = np.polynomial.polynomial.polyder(d) if d.size > 1 else np.zeros(1)
-            self.taylor = derivs                        # coefficient polynomials of q_1..q_K
+            self.taylor = derivs  # coefficient polynomials of q_1..q_K
         self.cp_bound = None if self.cp_law is None else self.cp_law.curvature_bound()
 
     # -- the model in the nodes x particles layout -------------------------------------------
@@ -214,8 +217,7 @@ class NodeMajorHeat:
             out[-1] += h * batch.cs * q
         return out, q
 
-    def rhs(self, T: np.ndarray, batch: NodeMajorBatch, w: dict
-            ) -> tuple[np.ndarray, np.ndarray]:
+    def rhs(self, T: np.ndarray, batch: NodeMajorBatch, w: dict) -> tuple[np.ndarray, np.ndarray]:
         """``dy/dt`` (M, n) and the surface flow (W, (n,)) at temperatures ``T`` (M, n)."""
         F = self.flows(T, w)
         one = np.ones(T.shape[1])
@@ -235,8 +237,9 @@ class NodeMajorHeat:
         """Whether the state ``rho H(T)`` is kept beside T (a table heat-capacity law)."""
         return self.cp_law is not None and self.taylor is None
 
-    def jacobian(self, T: np.ndarray, batch: NodeMajorBatch, w: dict
-                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    def jacobian(
+        self, T: np.ndarray, batch: NodeMajorBatch, w: dict
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Tridiagonal ``J = df/dy`` at temperatures ``T`` (M, n), 1/s, and ``dQ/dy``.
 
         Returns diag (M, n), lower (M-1, n) (``lower[i - 1]`` couples row i to node
@@ -252,17 +255,24 @@ class NodeMajorHeat:
         Wd, Wl, Wu, grad, node = self.assemble(T, batch, w, col, identity=False)
         G = np.zeros_like(T)
         G[node] = grad * d1[node]
-        if self.dirichlet:         # Q_in also follows the held node (which never moves)
-            lam = self.lam_law.value(T[-2:], np.empty((2, T.shape[1]))) \
-                if self.lam_law is not None else np.full((2, T.shape[1]), 0.5)
-            slope = self.lam_law.slope(T[-2:], np.empty((2, T.shape[1]))) \
-                if self.lam_law is not None else np.zeros((2, T.shape[1]))
+        if self.dirichlet:  # Q_in also follows the held node (which never moves)
+            lam = (
+                self.lam_law.value(T[-2:], np.empty((2, T.shape[1])))
+                if self.lam_law is not None
+                else np.full((2, T.shape[1]), 0.5)
+            )
+            slope = (
+                self.lam_law.slope(T[-2:], np.empty((2, T.shape[1])))
+                if self.lam_law is not None
+                else np.zeros((2, T.shape[1]))
+            )
             b = lam[0] + lam[1] + slope[1] * (T[-1] - T[-2])
             G[-1] = batch.q_scale * self.lam2 * b * d1[-1]
         return Wd.copy(), Wl.copy(), Wu.copy(), G
 
-    def assemble(self, T: np.ndarray, batch: NodeMajorBatch, w: dict, col: np.ndarray,
-                  identity: bool):
+    def assemble(
+        self, T: np.ndarray, batch: NodeMajorBatch, w: dict, col: np.ndarray, identity: bool
+    ):
         """``[I +] (R^2 J) diag(col)``: tridiagonal, in ``w["Wd"]``, ``w["Wl"]``, ``w["Wu"]``.
 
         ``col`` (M, n) or (n,) scales the columns: ``-gamma h / R^2 dT/dy`` gives the step's
@@ -273,7 +283,7 @@ class NodeMajorHeat:
         dT = w["dT"]
         if self.lam_law is not None:
             S = w["S"]
-            if self.lam_slope is not None:              # a = s dT - S, b = s dT + S
+            if self.lam_slope is not None:  # a = s dT - S, b = s dT + S
                 t = np.multiply(dT, self.lam_slope, out=w["ftmp"])
                 a = np.subtract(t, S, out=w["Wl"])
                 b = np.add(t, S, out=w["Wu"])
@@ -281,7 +291,7 @@ class NodeMajorHeat:
                 dlam = self.lam_law.slope(T, w["tmp"])
                 a = np.multiply(dlam[:-1], dT, out=w["Wl"])  # dF'_i/dT_i
                 a -= S
-                b = np.multiply(dlam[1:], dT, out=w["Wu"])   # dF'_i/dT_{i+1}
+                b = np.multiply(dlam[1:], dT, out=w["Wu"])  # dF'_i/dT_{i+1}
                 b += S
             a_last = a[-1].copy()
         else:
@@ -314,7 +324,6 @@ class NodeMajorHeat:
             Wd += 1.0
         return Wd, Wl, Wu, grad, node
 
-
     def column_scale(self, T: np.ndarray, scale: np.ndarray, w: dict) -> np.ndarray:
         """``scale dT/dy`` (M, n), or ``scale`` itself without a heat-capacity law.
 
@@ -325,18 +334,19 @@ class NodeMajorHeat:
         cp = self.cp_law
         if cp is None:
             return scale
-        c = cp.value(T, w["c"])                              # rho c_p = q_1
-        d1 = np.divide(1.0, c, out=w["d1"])                  # dT/dy
-        q2 = self.cp_half.slope(T, w["q2"])                  # q_2 = rho c_p' / 2
+        c = cp.value(T, w["c"])  # rho c_p = q_1
+        d1 = np.divide(1.0, c, out=w["d1"])  # dT/dy
+        q2 = self.cp_half.slope(T, w["q2"])  # q_2 = rho c_p' / 2
         ne = np.multiply(q2, d1, out=w["ne"])
-        ne *= d1                                             # T(y + u) = T + u d1 (1 - ne u)
+        ne *= d1  # T(y + u) = T + u d1 (1 - ne u)
         col = np.multiply(d1, scale, out=w["sd1"])
         if self.taylor is not None:
             self._taylor_coefficients(T, c, q2, w)
         return col
 
-    def stage_temperature(self, T: np.ndarray, U: np.ndarray, w: dict, out: np.ndarray
-                          ) -> np.ndarray:
+    def stage_temperature(
+        self, T: np.ndarray, U: np.ndarray, w: dict, out: np.ndarray
+    ) -> np.ndarray:
         """``T(y + U)`` into ``out``: exact without a law, else its second-order expansion.
 
         Needs :meth:`column_scale` at ``T`` first; uses ``w["tmp"]``.
@@ -349,8 +359,9 @@ class NodeMajorHeat:
         u *= w["d1"]
         return np.add(T, u, out=out)
 
-    def new_temperature(self, T: np.ndarray, y: np.ndarray | None, dy: np.ndarray, w: dict
-                        ) -> np.ndarray:
+    def new_temperature(
+        self, T: np.ndarray, y: np.ndarray | None, dy: np.ndarray, w: dict
+    ) -> np.ndarray:
         """The temperatures (a buffer of ``w``) of the state ``y + dy`` (``T`` at ``y``)."""
         if self.cp_law is None:
             return np.add(T, dy, out=w["Tn"])
@@ -359,11 +370,9 @@ class NodeMajorHeat:
             T_new[-1] = T[-1]
         return T_new
 
-
     # -- from the state back to temperatures ----------------------------------------------
     # -- from the state back to temperatures ----------------------------------------------
-    def inverse(self, T: np.ndarray, y: np.ndarray | None, dy: np.ndarray, w: dict
-                 ) -> np.ndarray:
+    def inverse(self, T: np.ndarray, y: np.ndarray | None, dy: np.ndarray, w: dict) -> np.ndarray:
         """``T_new`` with ``rho H(T_new) = rho H(T) + dy`` (M, n), NaN where not converged.
 
         Polynomial ``c_p``: ``rho H(T + d) - rho H(T) = sum_k q_k d^k`` exactly (``q_k`` the
@@ -382,8 +391,10 @@ class NodeMajorHeat:
         tol = NEWTON_TOLERANCE * w["T_min"]
         for _ in range(30):
             dmax = _absmax(d)
-            rate = sum(k * qmax * dmax ** (k - 1) for k, qmax in enumerate(w["q_max"], 1)
-                       if k > 1) / w["q1_min"]
+            rate = (
+                sum(k * qmax * dmax ** (k - 1) for k, qmax in enumerate(w["q_max"], 1) if k > 1)
+                / w["q1_min"]
+            )
             if not rate < 0.5:
                 break
             self._chord(d, dy, q, d1, r)
@@ -403,7 +414,7 @@ class NodeMajorHeat:
     @staticmethod
     def _chord(d: np.ndarray, dy: np.ndarray, q: list, d1: np.ndarray, r: np.ndarray) -> None:
         """One chord step ``d -= (P(d) - dy) d1`` (``r`` gets the step)."""
-        np.multiply(d, q[-1], out=r)                 # P(d) by Horner, q[-1] a constant
+        np.multiply(d, q[-1], out=r)  # P(d) by Horner, q[-1] a constant
         for qk in q[-2:0:-1]:
             r += qk
             r *= d
@@ -420,8 +431,10 @@ class NodeMajorHeat:
         r = np.empty_like(T)
         converged = np.zeros(T.shape[1], bool)
         for _ in range(30):
-            rate = sum(k * np.abs(qk) * np.abs(d) ** (k - 1) for k, qk in enumerate(q, 1)
-                       if k > 1) / q[0]
+            rate = (
+                sum(k * np.abs(qk) * np.abs(d) ** (k - 1) for k, qk in enumerate(q, 1) if k > 1)
+                / q[0]
+            )
             self._chord(d, dy, q, d1, r)
             good = (rate < 0.5) & (np.abs(r) * rate <= (1.0 - rate) * NEWTON_TOLERANCE * T)
             converged = good.all(axis=0)
@@ -453,9 +466,7 @@ class NodeMajorHeat:
         T[:, ~converged] = np.nan
         return T
 
-
-    def _taylor_coefficients(self, T: np.ndarray, c: np.ndarray, q2: np.ndarray, w: dict
-                             ) -> None:
+    def _taylor_coefficients(self, T: np.ndarray, c: np.ndarray, q2: np.ndarray, w: dict) -> None:
         """``q_k`` of ``rho H(T + d) - rho H(T)`` (q_1 = c, q_2 = q2, higher ones evaluated)."""
         polys = self.taylor
         q = [c]
@@ -467,10 +478,9 @@ class NodeMajorHeat:
                 q.append(float(p[0]))
             else:
                 q.append(Law._horner(p, T, w.setdefault(f"q{j + 1}", np.empty_like(T))))
-        if not isinstance(q[-1], float):     # the top coefficient is a constant
+        if not isinstance(q[-1], float):  # the top coefficient is a constant
             q.append(0.0)
         w["taylor_q"] = q
         w["q_max"] = [_absmax(qk) if not isinstance(qk, float) else abs(qk) for qk in q]
         w["q1_min"] = float(np.fmin.reduce(c, axis=None))
         w["T_min"] = float(np.fmin.reduce(T, axis=None))
-

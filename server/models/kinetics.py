@@ -82,13 +82,14 @@ class Reaction:
     grain_parameter: float = 0.0
 
 
-def arrhenius(T: np.ndarray, A: float, beta: float, E: float,
-              derivative: bool = True) -> tuple[np.ndarray, np.ndarray | None]:
+def arrhenius(
+    T: np.ndarray, A: float, beta: float, E: float, derivative: bool = True
+) -> tuple[np.ndarray, np.ndarray | None]:
     """Rate constant ``A T^beta exp(-E/(R T))`` and its derivative ``dk/dT`` (None unless asked)."""
     if E == 0.0:
         k = np.full_like(T, A)
     else:
-        k = np.multiply(T, GAS_CONSTANT / -E)          # -R T / E, then its reciprocal
+        k = np.multiply(T, GAS_CONSTANT / -E)  # -R T / E, then its reciprocal
         np.reciprocal(k, out=k)
         np.exp(k, out=k)
         k *= A
@@ -152,8 +153,11 @@ class ReactionNetwork:
         self.reactions = tuple(reactions)
         self.n_species = n_species
         #: stoichiometric matrix, shape (K, n_reactions)
-        self.nu = (np.stack([r.nu for r in self.reactions], axis=1) if self.reactions
-                   else np.zeros((n_species, 0)))
+        self.nu = (
+            np.stack([r.nu for r in self.reactions], axis=1)
+            if self.reactions
+            else np.zeros((n_species, 0))
+        )
         #: reaction enthalpies dH_r, J/kmol, shape (n_reactions,)
         self.enthalpy = np.array([r.enthalpy for r in self.reactions])
         self.exothermic_heat = -self.enthalpy
@@ -175,18 +179,27 @@ class ReactionNetwork:
         dT = np.zeros((*shape, n_r)) if derivatives else None
         dC = np.zeros((*shape, n_r, self.n_species)) if derivatives else None
         for j, r in enumerate(self.reactions):
-            fwd = _mass_action(T, C, r.A, r.beta, r.E, r.orders, (r.nu < 0) | (r.orders > 0),
-                               r.c_minimum, derivatives)
+            fwd = _mass_action(
+                T,
+                C,
+                r.A,
+                r.beta,
+                r.E,
+                r.orders,
+                (r.nu < 0) | (r.orders > 0),
+                r.c_minimum,
+                derivatives,
+            )
             if r.reverse is not None:
                 A, beta, E, orders = r.reverse
-                rev = _mass_action(T, C, A, beta, E, orders, (r.nu > 0) | (orders > 0),
-                                   r.c_minimum, derivatives)
+                rev = _mass_action(
+                    T, C, A, beta, E, orders, (r.nu > 0) | (orders > 0), r.c_minimum, derivatives
+                )
                 net = [a - b for a, b in zip(fwd, rev, strict=True)]
             else:
                 net = list(fwd)
             if r.grain != "none":
-                f, df = grain_factor(C[..., r.grain_solid] / r.grain_c0, r.grain,
-                                     r.grain_parameter)
+                f, df = grain_factor(C[..., r.grain_solid] / r.grain_c0, r.grain, r.grain_parameter)
                 if derivatives:
                     net[1] = net[1] * f
                     net[2] = net[2] * f[..., None]
@@ -226,12 +239,19 @@ def _mass_action(T, C, A, beta, E, orders, involved, c_minimum, derivatives):
     return prod, dprod_dT, dC
 
 
-def read_reactions(items, species: list[str], solid: set[str], initial: dict[str, float],
-                   enthalpies: dict[str, float], key: str) -> list[Reaction]:
+def read_reactions(
+    items,
+    species: list[str],
+    solid: set[str],
+    initial: dict[str, float],
+    enthalpies: dict[str, float],
+    key: str,
+) -> list[Reaction]:
     """Read ``[[reactions]]`` tables against the declared species names."""
     if not isinstance(items, list):
-        raise config_error(key, f"expected an array of tables [[{key}]], got "
-                           f"{type(items).__name__}")
+        raise config_error(
+            key, f"expected an array of tables [[{key}]], got {type(items).__name__}"
+        )
     index = {name: i for i, name in enumerate(species)}
     out = []
     for n, item in enumerate(items):
@@ -251,10 +271,15 @@ def read_reactions(items, species: list[str], solid: set[str], initial: dict[str
         E = t.number("E", 0.0, minimum=0.0)
         reverse = None
         if t.raw("reversible", False):
-            rev_orders = _species_vector(t, "reverse_orders", index,
-                                         default=np.where(nu > 0, nu, 0.0))
-            reverse = (t.number("reverse_A", minimum=0.0), t.number("reverse_beta", 0.0),
-                       t.number("reverse_E", 0.0, minimum=0.0), rev_orders)
+            rev_orders = _species_vector(
+                t, "reverse_orders", index, default=np.where(nu > 0, nu, 0.0)
+            )
+            reverse = (
+                t.number("reverse_A", minimum=0.0),
+                t.number("reverse_beta", 0.0),
+                t.number("reverse_E", 0.0, minimum=0.0),
+                rev_orders,
+            )
         if t.has("enthalpy"):
             dH = t.number("enthalpy")
         else:
@@ -267,30 +292,58 @@ def read_reactions(items, species: list[str], solid: set[str], initial: dict[str
             if solid_name is None:
                 consumed = [s for s in species if s in solid and nu[index[s]] < 0]
                 if len(consumed) != 1:
-                    raise config_error(t.key("grain_solid"),
-                                       "required: name the solid whose conversion drives "
-                                       f"the grain model (consumed solids: {consumed})")
+                    raise config_error(
+                        t.key("grain_solid"),
+                        "required: name the solid whose conversion drives "
+                        f"the grain model (consumed solids: {consumed})",
+                    )
                 solid_name = consumed[0]
             if solid_name not in solid:
-                raise config_error(t.key("grain_solid"),
-                                   f"expected a solid species, got {solid_name!r}; solids: "
-                                   f"{', '.join(sorted(solid))}")
+                raise config_error(
+                    t.key("grain_solid"),
+                    f"expected a solid species, got {solid_name!r}; solids: "
+                    f"{', '.join(sorted(solid))}",
+                )
             grain_solid, c0 = index[solid_name], initial[solid_name]
             if c0 <= 0:
-                raise config_error(t.key("grain_solid"), f"solid {solid_name!r} needs an "
-                                   "initial concentration > 0 for its conversion to be defined")
+                raise config_error(
+                    t.key("grain_solid"),
+                    f"solid {solid_name!r} needs an "
+                    "initial concentration > 0 for its conversion to be defined",
+                )
             if grain == "randomPore":
                 parameter = t.number("psi0", minimum=0.0)
             elif grain == "powerLaw":
                 parameter = t.number("alpha", minimum=0.0, exclusive=True)
         t.done()
-        out.append(Reaction(name, nu, orders, A, beta, E, reverse, dH, c_minimum, grain,
-                            grain_solid, c0, parameter))
+        out.append(
+            Reaction(
+                name,
+                nu,
+                orders,
+                A,
+                beta,
+                E,
+                reverse,
+                dH,
+                c_minimum,
+                grain,
+                grain_solid,
+                c0,
+                parameter,
+            )
+        )
     return out
 
 
-def _species_vector(t: Table, name: str, index: dict[str, int], *, required: bool = False,
-                    default: np.ndarray | None = None) -> np.ndarray:
+def _species_vector(
+    t: Table,
+    name: str,
+    index: dict[str, int],
+    *,
+    required: bool = False,
+    default: np.ndarray | None = None,
+) -> np.ndarray:
     raw = t.raw(name, ... if required else None)
     if raw is None:
         return default
@@ -299,8 +352,7 @@ def _species_vector(t: Table, name: str, index: dict[str, int], *, required: boo
     for species in sub.names():
         if species not in index:
             sub.has(species)
-            raise config_error(sub.key(species),
-                               f"unknown species; declared: {', '.join(index)}")
+            raise config_error(sub.key(species), f"unknown species; declared: {', '.join(index)}")
         vec[index[species]] = sub.number(species)
     sub.done()
     return vec

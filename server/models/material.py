@@ -33,8 +33,9 @@ REFERENCE_TEMPERATURE = 300.0
 ENTHALPY_REFERENCE_TEMPERATURE = 298.15
 
 
-def newton_inverse(law: PropertyLaw, y: np.ndarray, T: np.ndarray, iterations: int,
-                   scale: float = 1.0, offset=0.0) -> np.ndarray:
+def newton_inverse(
+    law: PropertyLaw, y: np.ndarray, T: np.ndarray, iterations: int, scale: float = 1.0, offset=0.0
+) -> np.ndarray:
     """``T`` with ``scale integral(T) + offset T = y``, by Newton from ``T`` (updated).
 
     ``law`` > 0 and ``offset`` >= 0 make the left side increasing. Entries that have
@@ -69,7 +70,7 @@ class PropertyLaw:
         if self.kind == "table":
             return np.interp(T, self.T, self.values)
         out = np.full(np.shape(T), self.coefficients[-1])
-        for c in self.coefficients[-2::-1]:        # Horner
+        for c in self.coefficients[-2::-1]:  # Horner
             out = out * T + c
         return out
 
@@ -79,13 +80,17 @@ class PropertyLaw:
         if self.kind == "polynomial":
             out = np.zeros_like(T)
             for k in range(self.coefficients.size - 1, -1, -1):
-                out = (out + self.coefficients[k] / (k + 1)) * T if k else \
-                    (out + self.coefficients[0]) * T
+                out = (
+                    (out + self.coefficients[k] / (k + 1)) * T
+                    if k
+                    else (out + self.coefficients[0]) * T
+                )
             return out
         Tp, v = self.T, self.values
         # cumulative integral at the table points: v[0] T below the first point, trapezoids
         at_points = v[0] * Tp[0] + np.concatenate(
-            ([0.0], np.cumsum(0.5 * (v[1:] + v[:-1]) * np.diff(Tp))))
+            ([0.0], np.cumsum(0.5 * (v[1:] + v[:-1]) * np.diff(Tp)))
+        )
         j = np.clip(np.searchsorted(Tp, T, side="right") - 1, 0, Tp.size - 1)
         dT = T - Tp[j]
         slope = np.zeros_like(T)
@@ -106,7 +111,7 @@ class PropertyLaw:
         if self.kind == "polynomial":
             c = self.coefficients
             out = np.full(T.shape, (c.size - 1) * c[-1] if c.size > 1 else 0.0)
-            for k in range(c.size - 2, 0, -1):     # Horner on sum k c_k T^(k-1)
+            for k in range(c.size - 2, 0, -1):  # Horner on sum k c_k T^(k-1)
                 out = out * T + k * c[k]
             return out
         Tp, v = self.T, self.values
@@ -138,29 +143,37 @@ class PropertyLaw:
         """
         t = Table(value, key)
         if t.has("polynomial") == t.has("T"):
-            raise config_error(key, "give either { polynomial = [a0, a1, ...] } or "
-                               "{ T = [...], value = [...] }")
+            raise config_error(
+                key, "give either { polynomial = [a0, a1, ...] } or { T = [...], value = [...] }"
+            )
         if t.has("polynomial"):
             raw = t.raw("polynomial")
             if not isinstance(raw, list) or not raw:
                 raise config_error(t.key("polynomial"), "expected a non-empty list of numbers")
-            coef = np.array([check_number(f"{key}.polynomial[{i}]", v)
-                             for i, v in enumerate(raw)])
+            coef = np.array([check_number(f"{key}.polynomial[{i}]", v) for i, v in enumerate(raw)])
             t.done()
             law = cls("polynomial", coefficients=coef)
             probe = law(np.linspace(1.0, 5000.0, 5000))
             if (probe <= minimum).any():
-                raise config_error(key, f"the polynomial must stay > {minimum:g} for "
-                                   "1 K <= T <= 5000 K")
+                raise config_error(
+                    key, f"the polynomial must stay > {minimum:g} for 1 K <= T <= 5000 K"
+                )
             return law
         Ts, vals = t.raw("T"), t.raw("value")
-        if not isinstance(Ts, list) or not isinstance(vals, list) or len(Ts) != len(vals) or \
-                not Ts:
+        if not isinstance(Ts, list) or not isinstance(vals, list) or len(Ts) != len(vals) or not Ts:
             raise config_error(key, "a table needs equally long, non-empty 'T' and 'value' lists")
-        T = np.array([check_number(f"{key}.T[{i}]", v, minimum=0.0, exclusive=True)
-                      for i, v in enumerate(Ts)])
-        v = np.array([check_number(f"{key}.value[{i}]", x, minimum=minimum, exclusive=True)
-                      for i, x in enumerate(vals)])
+        T = np.array(
+            [
+                check_number(f"{key}.T[{i}]", v, minimum=0.0, exclusive=True)
+                for i, v in enumerate(Ts)
+            ]
+        )
+        v = np.array(
+            [
+                check_number(f"{key}.value[{i}]", x, minimum=minimum, exclusive=True)
+                for i, x in enumerate(vals)
+            ]
+        )
         t.done()
         if np.any(np.diff(T) <= 0):
             raise config_error(t.key("T"), "temperatures must increase strictly")
@@ -248,8 +261,9 @@ class Material:
             return np.full(np.shape(T), self.volumetric_heat_capacity)
         return self.density * self.heat_capacity_law(T)
 
-    def solve_energy_density(self, y: np.ndarray, offset: np.ndarray,
-                             T_guess: np.ndarray | None = None) -> np.ndarray:
+    def solve_energy_density(
+        self, y: np.ndarray, offset: np.ndarray, T_guess: np.ndarray | None = None
+    ) -> np.ndarray:
         """``T`` with ``rho H(T) + offset T = y`` (J/m^3; ``offset`` >= 0 in J/(m^3 K)).
 
         Exact for a constant heat capacity; Newton from ``T_guess`` (default: the
@@ -258,8 +272,11 @@ class Material:
         """
         if self.heat_capacity_law is None:
             return y / (self.volumetric_heat_capacity + offset)
-        T = y / (self.volumetric_heat_capacity + offset) if T_guess is None else \
-            np.array(T_guess, float, copy=True)
+        T = (
+            y / (self.volumetric_heat_capacity + offset)
+            if T_guess is None
+            else np.array(T_guess, float, copy=True)
+        )
         with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
             return newton_inverse(self.heat_capacity_law, y, T, 50, self.density, offset)
 
@@ -267,13 +284,17 @@ class Material:
     def from_table(cls, table: Table) -> Material:
         """Read ``[material]``: either the three constants or ``[material.phases.*]``."""
         emissivity = table.number("emissivity", 0.0, minimum=0.0, maximum=1.0)
-        reference = table.number("reference_temperature", minimum=0.0, exclusive=True) \
-            if table.has("reference_temperature") else None
+        reference = (
+            table.number("reference_temperature", minimum=0.0, exclusive=True)
+            if table.has("reference_temperature")
+            else None
+        )
         if table.has("phases"):
             for name in ("density", "heat_capacity", "conductivity"):
                 if table.has(name):
-                    raise config_error(table.key(name),
-                                       "give either constant properties or phases, not both")
+                    raise config_error(
+                        table.key(name), "give either constant properties or phases, not both"
+                    )
             material = cls._mixture(table.table("phases"), emissivity)
         else:
             laws, values = {}, {}
@@ -302,26 +323,36 @@ class Material:
         phases = []
         for name in phases_table.names():
             t = phases_table.table(name)
-            phases.append(Phase(
-                name=name,
-                fraction=t.number("fraction", minimum=0.0, maximum=1.0),
-                density=t.number("density", minimum=0.0),
-                heat_capacity=t.number("heat_capacity", minimum=0.0),
-                conductivity=t.number("conductivity", minimum=0.0),
-            ))
+            phases.append(
+                Phase(
+                    name=name,
+                    fraction=t.number("fraction", minimum=0.0, maximum=1.0),
+                    density=t.number("density", minimum=0.0),
+                    heat_capacity=t.number("heat_capacity", minimum=0.0),
+                    conductivity=t.number("conductivity", minimum=0.0),
+                )
+            )
             t.done()
         phases_table.done()
         if not phases:
             raise config_error(phases_table.key(""), "at least one phase is required")
         total = sum(p.fraction for p in phases)
         if abs(total - 1.0) > 1e-9:
-            raise config_error(phases_table.key("fraction"),
-                               f"phase fractions must sum to 1, got {total:.12g}")
+            raise config_error(
+                phases_table.key("fraction"), f"phase fractions must sum to 1, got {total:.12g}"
+            )
         density = sum(p.fraction * p.density for p in phases)
         rho_c = sum(p.fraction * p.density * p.heat_capacity for p in phases)
         conductivity = sum(p.fraction * p.conductivity for p in phases)
         if density <= 0 or rho_c <= 0 or conductivity <= 0:
-            raise config_error(phases_table.key(""),
-                               "the averaged density, heat capacity and conductivity must be > 0")
-        return cls(density=density, heat_capacity=rho_c / density, conductivity=conductivity,
-                   emissivity=emissivity, phases=tuple(phases))
+            raise config_error(
+                phases_table.key(""),
+                "the averaged density, heat capacity and conductivity must be > 0",
+            )
+        return cls(
+            density=density,
+            heat_capacity=rho_c / density,
+            conductivity=conductivity,
+            emissivity=emissivity,
+            phases=tuple(phases),
+        )

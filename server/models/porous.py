@@ -126,8 +126,14 @@ class PorousParticle:
 
     """
 
-    def __init__(self, grid: SphericalGrid, chemistry: Chemistry, material: Material | None,
-                 heat_surface: str = "flux", c_floor: float = 1e-9) -> None:
+    def __init__(
+        self,
+        grid: SphericalGrid,
+        chemistry: Chemistry,
+        material: Material | None,
+        heat_surface: str = "flux",
+        c_floor: float = 1e-9,
+    ) -> None:
         self.grid = grid
         self.chemistry = chemistry
         self.network = chemistry.network
@@ -158,19 +164,27 @@ class PorousParticle:
         #: lambda(T), or None for a constant conductivity
         self.conductivity_law = material.conductivity_law if self.heat else None
         #: whether the heat variable of the state is the energy density u (J/m^3), not T
-        self.stores_energy = self.heat and (material.heat_capacity_law is not None
-                                            or self.capacity_follows_composition)
+        self.stores_energy = self.heat and (
+            material.heat_capacity_law is not None or self.capacity_follows_composition
+        )
         #: what the step's constants need of its start besides T (see StepStart)
-        self.needs_composition = self.wet or self.capacity_follows_composition or \
-            self.conductivity_follows_composition
+        self.needs_composition = (
+            self.wet or self.capacity_follows_composition or self.conductivity_follows_composition
+        )
         #: whether :meth:`prepare` reads the start state, not only the boundary data
         #: (composition, or temperatures for Knudsen and D(T) diffusivities)
-        self.constants_follow_state = self.needs_composition or self.stores_energy or \
-            chemistry.pores.pore_radius is not None or \
-            any(s.diffusivity_exponent != 0.0 for s in chemistry.gas)
+        self.constants_follow_state = (
+            self.needs_composition
+            or self.stores_energy
+            or chemistry.pores.pore_radius is not None
+            or any(s.diffusivity_exponent != 0.0 for s in chemistry.gas)
+        )
         #: K, where reaction and latent enthalpies apply (species heat capacities)
-        self.reference_temperature = ENTHALPY_REFERENCE_TEMPERATURE if not self.heat or \
-            material.reference_temperature is None else material.reference_temperature
+        self.reference_temperature = (
+            ENTHALPY_REFERENCE_TEMPERATURE
+            if not self.heat or material.reference_temperature is None
+            else material.reference_temperature
+        )
         cap = np.ones(self.n_vars)
         cap[self.gas] = 1.0 if self.wet else chemistry.pores.porosity
         if self.heat and not self.stores_energy:
@@ -187,8 +201,9 @@ class PorousParticle:
         #: initial state concentrations, (K,), or (M, K) with cores or a liquid phase
         self.c0 = self._initial_state()
         self._solid = np.array([s.phase == "solid" for s in chemistry.species])
-        self._c_reference = self.c0 if self.c0.ndim == 1 else \
-            self.grid.volume_average(self.c0[None])[0]
+        self._c_reference = (
+            self.c0 if self.c0.ndim == 1 else self.grid.volume_average(self.c0[None])[0]
+        )
         # heat and species sources from reaction and evaporation rates: (n_r + n_e, V)
         nu = self.network.nu.T
         heats = self.network.exothermic_heat.copy()
@@ -217,9 +232,9 @@ class PorousParticle:
             return c0
         xi = self.grid.xi
         edges = np.concatenate(([0.0], 0.5 * (xi[:-1] + xi[1:]), [1.0]))
-        lo, hi = edges[:-1, None], edges[1:, None]                        # (M, 1)
+        lo, hi = edges[:-1, None], edges[1:, None]  # (M, 1)
         inside = np.clip(np.minimum(hi, core) ** 3 - lo**3, 0.0, None) / (hi**3 - lo**3)
-        profile = c0 * inside                                             # (M, K)
+        profile = c0 * inside  # (M, K)
         return self.state_from_pore_gas(profile)
 
     # -- sizes ---------------------------------------------------------------
@@ -292,26 +307,29 @@ class PorousParticle:
         """
         T_start = start.T if isinstance(start, StepStart) else start
         if self.needs_composition and not isinstance(start, StepStart):
-            raise TypeError("this scene's step constants depend on the composition: prepare "
-                            "needs a StepStart (see start_temperature), got an array")
+            raise TypeError(
+                "this scene's step constants depend on the composition: prepare "
+                "needs a StepStart (see start_temperature), got an array"
+            )
         n, m, v = radius.size, self.n_nodes, self.n_vars
         g = self.grid
         area = g.surface_area * radius * radius
-        face = np.multiply.outer(radius, g.face_area / g.dxi)             # (n, M-1)
+        face = np.multiply.outer(radius, g.face_area / g.dxi)  # (n, M-1)
         cond = np.zeros((n, m - 1, v))
         scale = eps_gas = None
         if self.wet:
-            eps_gas = self.chemistry.gas_porosity(start.C)                # (n, M)
+            eps_gas = self.chemistry.gas_porosity(start.C)  # (n, M)
             scale = self._gas_scale(eps_gas)
         thermal = {}
         if self.heat:
             thermal = self._thermal_constants(T_start, start)
             kappa = thermal.get("kappa")
             if self.conductivity_law is not None:
-                cond[..., 0] = face           # times the face conductivity in rhs
+                cond[..., 0] = face  # times the face conductivity in rhs
             elif kappa is not None:
-                cond[..., 0] = face * (self.material.conductivity
-                                       + 0.5 * (kappa[:, 1:] + kappa[:, :-1]))
+                cond[..., 0] = face * (
+                    self.material.conductivity + 0.5 * (kappa[:, 1:] + kappa[:, :-1])
+                )
                 thermal.pop("kappa")
             else:
                 cond[..., 0] = face * self.material.conductivity
@@ -319,8 +337,9 @@ class PorousParticle:
             T_face = 0.5 * (T_start[:, 1:] + T_start[:, :-1])
             eps_face = None if eps_gas is None else np.maximum(eps_gas[:, 1:], eps_gas[:, :-1])
             cond[..., self.gas] = face[..., None] * self.chemistry.effective_diffusivity(
-                T_face, eps_face)
-        volume = np.multiply.outer(cube(radius), g.volume)                # (n, M)
+                T_face, eps_face
+            )
+        volume = np.multiply.outer(cube(radius), g.volume)  # (n, M)
         inv_cap = 1.0 / (volume[..., None] * self.capacity_unit)
         s_in = np.zeros((n, v))
         s_co = np.zeros((n, v))
@@ -340,12 +359,28 @@ class PorousParticle:
             s_in[:, self.gas] = km * bc["c_fluid"] + bc["N_imposed"]
             s_co[:, self.gas] = -km
         offset = thermal.get("heat_offset")
-        held = self._held_values(bc, n, None if scale is None else scale[:, -1],
-                                 None if offset is None else offset[:, -1])
+        held = self._held_values(
+            bc,
+            n,
+            None if scale is None else scale[:, -1],
+            None if offset is None else offset[:, -1],
+        )
         s_in[:, self.held] = 0.0
         s_co[:, self.held] = 0.0
-        return PorousBatch(radius, None if self.heat else T_start, cond, inv_cap, volume,
-                           s_in, s_co, radiation, held, source, scale, **thermal)
+        return PorousBatch(
+            radius,
+            None if self.heat else T_start,
+            cond,
+            inv_cap,
+            volume,
+            s_in,
+            s_co,
+            radiation,
+            held,
+            source,
+            scale,
+            **thermal,
+        )
 
     def _thermal_constants(self, T_start: np.ndarray, start) -> dict[str, np.ndarray]:
         """The heat equation's step constants that follow the composition and c_p(T).
@@ -358,8 +393,9 @@ class PorousParticle:
         out = {}
         C = start.C if isinstance(start, StepStart) else None
         if self.stores_energy:
-            out["heat_offset"] = self._capacity_offset(C) if C is not None else \
-                np.zeros_like(T_start)
+            out["heat_offset"] = (
+                self._capacity_offset(C) if C is not None else np.zeros_like(T_start)
+            )
             if self.material.heat_capacity_law is not None:
                 out["T_guess"] = np.array(T_start, float, copy=True)
         if self.capacity_follows_composition:
@@ -368,8 +404,9 @@ class PorousParticle:
             out["kappa"] = C @ self.species_conductivity
         return out
 
-    def _held_values(self, bc, n: int, scale: np.ndarray | None = None,
-                     offset: np.ndarray | None = None) -> np.ndarray:
+    def _held_values(
+        self, bc, n: int, scale: np.ndarray | None = None, offset: np.ndarray | None = None
+    ) -> np.ndarray:
         """Values of the held (Dirichlet) surface state variables, (n, V); 0 where not held.
 
         ``scale`` (n, V) converts state to potential at the surface node (wet scenes:
@@ -379,9 +416,12 @@ class PorousParticle:
         held = np.zeros((n, self.n_vars))
         if self.held[0] and self.heat:
             T_wall = bc["T_wall"]
-            held[:, 0] = T_wall if not self.stores_energy else \
-                self.material.enthalpy_density(T_wall) + (0.0 if offset is None
-                                                          else offset) * T_wall
+            held[:, 0] = (
+                T_wall
+                if not self.stores_energy
+                else self.material.enthalpy_density(T_wall)
+                + (0.0 if offset is None else offset) * T_wall
+            )
         if self.n_gas:
             held[:, self.gas] = bc["c_wall"]
         if scale is not None:
@@ -401,8 +441,9 @@ class PorousParticle:
         offset = self._capacity_offset(Y[:, -1, self.species]) if self.stores_energy else None
         held = self._held_values(bc, n, scale, offset)
         s = Y[:, -1, :]
-        surface_capacity = np.multiply.outer(cube(radius) * self.grid.volume[-1],
-                                             self.capacity_unit)          # (n, V)
+        surface_capacity = np.multiply.outer(
+            cube(radius) * self.grid.volume[-1], self.capacity_unit
+        )  # (n, V)
         delta = (held - s) * surface_capacity
         delta[:, ~self.held] = 0.0
         jump[:, 0] = delta[:, 0] if self.heat else 0.0
@@ -416,19 +457,18 @@ class PorousParticle:
         T = self.temperature(Y, batch)
         X = self._potentials(Y, T, batch)
         C = X[..., self.species]
-        q = self._rates(T, C)                                             # (n, M, n_r + n_e)
+        q = self._rates(T, C)  # (n, M, n_r + n_e)
         n, m, v = Y.shape
         vol = batch.volume
-        q *= vol[..., None]                                               # kmol/s per node
+        q *= vol[..., None]  # kmol/s per node
         flow = np.subtract(X[:, 1:, :], X[:, :-1, :])
         flow *= batch.conductance
-        if self.conductivity_law is not None:      # lambda of a face: mean of its nodes'
+        if self.conductivity_law is not None:  # lambda of a face: mean of its nodes'
             lam = self._node_conductivity(T, batch)
             flow[..., 0] *= 0.5 * (lam[:, 1:] + lam[:, :-1])
         net = source_terms(q, self._source_matrix)
-        if batch.kirchhoff is not None:   # reaction heats at T_0: dH + dcp (T_0 - T_ref)
-            net[..., 0] -= batch.kirchhoff * source_terms(
-                q, self._capacity_change[:, None])[..., 0]
+        if batch.kirchhoff is not None:  # reaction heats at T_0: dH + dcp (T_0 - T_ref)
+            net[..., 0] -= batch.kirchhoff * source_terms(q, self._capacity_change[:, None])[..., 0]
         net[:, :-1, :] += flow
         net[:, 1:, :] -= flow
         quad = np.empty((n, self.n_quad))
@@ -438,7 +478,7 @@ class PorousParticle:
         surf = batch.surface_in + batch.surface_coeff * X[:, -1, :]
         if batch.radiation is not None:
             surf[:, 0] -= batch.radiation * fourth(X[:, -1, 0])
-        if self.any_held:   # a held node's inflow is what keeps it in balance
+        if self.any_held:  # a held node's inflow is what keeps it in balance
             surf[:, self.held] = -net[:, -1, self.held]
         net[:, -1, :] += surf
         quad[:, 0] = surf[:, 0] if self.heat else 0.0
@@ -481,7 +521,7 @@ class PorousParticle:
         C = X[..., self.species]
         _, dq_dT, dq_dC = self._rates(T, C, derivatives=True)
         vol = batch.volume
-        dq = np.zeros((n, m, self._source_matrix.shape[0], v))           # dq/dX
+        dq = np.zeros((n, m, self._source_matrix.shape[0], v))  # dq/dX
         dq[..., self.species] = dq_dC
         if self.heat:
             dq[..., 0] = dq_dT
@@ -493,8 +533,9 @@ class PorousParticle:
         work = np.empty_like(diag) if len(self._source_matrix) > 1 else None
         rxn_heat = np.zeros((n, m, v))
         first_heat = True
-        for r, (S_r, heat_r) in enumerate(zip(self._source_matrix, self._heat_of_reaction,
-                                             strict=True)):
+        for r, (S_r, heat_r) in enumerate(
+            zip(self._source_matrix, self._heat_of_reaction, strict=True)
+        ):
             dq_r = dq[:, :, r, :]
             outer_product(S_r, dq_r, diag if r == 0 else work)
             if r:
@@ -507,7 +548,8 @@ class PorousParticle:
                     rxn_heat += heat_r * dq_r
         if batch.kirchhoff is not None:
             diag[:, :, 0, :] -= batch.kirchhoff[..., None] * np.einsum(
-                "nmrv,r->nmv", dq, self._capacity_change)
+                "nmrv,r->nmv", dq, self._capacity_change
+            )
         G = batch.conductance
         if self.conductivity_law is not None:
             lam = self._node_conductivity(T, batch)
@@ -519,17 +561,17 @@ class PorousParticle:
         upper[:, -1, :] = 0.0
         lower[:, 1:, :] = G
         lower[:, 0, :] = 0.0
-        on_diag = diag.reshape(n, m, v * v)[:, :, :: v + 1]    # a view of the block diagonals
+        on_diag = diag.reshape(n, m, v * v)[:, :, :: v + 1]  # a view of the block diagonals
         on_diag[:, :-1] -= G
         on_diag[:, 1:] -= G
-        if self.conductivity_law is not None:   # d lambda / dT of both nodes of each face
+        if self.conductivity_law is not None:  # d lambda / dT of both nodes of each face
             slope = self.conductivity_law.derivative(T)
             a = 0.5 * batch.conductance[..., 0] * (T[:, 1:] - T[:, :-1])  # (n, M-1)
             on_diag[:, :-1, 0] += a * slope[:, :-1]
             upper[:, :-1, 0] += a * slope[:, 1:]
             lower[:, 1:, 0] -= a * slope[:, :-1]
             on_diag[:, 1:, 0] -= a * slope[:, 1:]
-        quad = np.zeros((n, 2, v, self.n_quad))   # the last two nodes' boundary columns
+        quad = np.zeros((n, 2, v, self.n_quad))  # the last two nodes' boundary columns
         d_surf = batch.surface_coeff.copy()
         if batch.radiation is not None:
             Ts = X[:, -1, 0]
@@ -554,7 +596,7 @@ class PorousParticle:
         lower *= batch.inv_capacity
         upper *= batch.inv_capacity
         sc = self._column_scale(T, batch)
-        if sc is not None:                # d/dY = d/dX dX/dY: scale the columns
+        if sc is not None:  # d/dY = d/dX dX/dY: scale the columns
             diag *= sc[:, :, None, :]
             lower[:, 1:] *= sc[:, :-1]
             upper[:, :-1] *= sc[:, 1:]
@@ -584,8 +626,9 @@ class PorousParticle:
         return self._column_scale(self.temperature(Y, batch), batch)
 
     # -- the interface the integrators use ---------------------------------------
-    def start_temperature(self, Y: np.ndarray, T_fixed: np.ndarray | None
-                          ) -> np.ndarray | StepStart:
+    def start_temperature(
+        self, Y: np.ndarray, T_fixed: np.ndarray | None
+    ) -> np.ndarray | StepStart:
         """What :meth:`prepare` needs of the state at the start of a step.
 
         The temperatures (n, M), from the state or the held ones; in a scene with a
@@ -595,11 +638,11 @@ class PorousParticle:
         T = Y3[..., 0] if self.heat else T_fixed
         if self.stores_energy:
             T = self.material.solve_energy_density(
-                Y3[..., 0], self._capacity_offset(Y3[..., self.species]))
+                Y3[..., 0], self._capacity_offset(Y3[..., self.species])
+            )
         return StepStart(T, Y3[..., self.species].copy()) if self.needs_composition else T
 
-    def end_temperature(self, Y: np.ndarray, start: np.ndarray | StepStart | None
-                        ) -> np.ndarray:
+    def end_temperature(self, Y: np.ndarray, start: np.ndarray | StepStart | None) -> np.ndarray:
         """Node temperatures (n, M) of the state ``Y`` (n, M, V) at the end of a step.
 
         ``start`` is what :meth:`start_temperature` returned for the step's start (None
@@ -623,12 +666,14 @@ class PorousParticle:
             e = e + self._capacity_offset(C) * (T - self.reference_temperature)
         return e
 
-    def temperature_from_energy(self, e: np.ndarray, C: np.ndarray,
-                                T_guess: np.ndarray | None = None) -> np.ndarray:
+    def temperature_from_energy(
+        self, e: np.ndarray, C: np.ndarray, T_guess: np.ndarray | None = None
+    ) -> np.ndarray:
         """T (n, M) with :meth:`energy_density` ``(T, C) = e`` (Newton from ``T_guess``)."""
         beta = self._capacity_offset(C)
-        return self.material.solve_energy_density(e + beta * self.reference_temperature, beta,
-                                                  T_guess)
+        return self.material.solve_energy_density(
+            e + beta * self.reference_temperature, beta, T_guess
+        )
 
     @staticmethod
     def to_cvode(Y: np.ndarray) -> np.ndarray:
@@ -643,15 +688,17 @@ class PorousParticle:
     def absolute_tolerance(self, solver) -> np.ndarray:
         """Absolute tolerance per state value (K for T, kmol/m^3 for c), shape (M V,)."""
         atol = np.full(self.n_vars, solver.atol_concentration)
-        if self.stores_energy:           # J/m^3: atol in K times a representative capacity
-            atol[0] = solver.atol * (self.material.volumetric_heat_capacity
-                                     + self._capacity_offset(self._c_reference))
+        if self.stores_energy:  # J/m^3: atol in K times a representative capacity
+            atol[0] = solver.atol * (
+                self.material.volumetric_heat_capacity + self._capacity_offset(self._c_reference)
+            )
         elif self.heat:
             atol[0] = solver.atol
         return np.tile(atol, self.n_nodes)
 
-    def instant_rates(self, Y: np.ndarray, radius: np.ndarray, bc, *, T_fixed=None,
-                      step_hint=None) -> tuple[np.ndarray, np.ndarray]:
+    def instant_rates(
+        self, Y: np.ndarray, radius: np.ndarray, bc, *, T_fixed=None, step_hint=None
+    ) -> tuple[np.ndarray, np.ndarray]:
         """Surface heat flow (W) and the further quadrature rates now, (n,), (n, n_quad - 1)."""
         n = Y.shape[0]
         if n == 0:
@@ -661,13 +708,15 @@ class PorousParticle:
         _, quad = self.rhs(Y3, batch)
         return quad[:, 0], quad[:, 1:]
 
-    def cvode_prepare(self, Y: np.ndarray, radius: np.ndarray, bc, *, T_fixed=None,
-                      step_hint=None) -> PorousBatch:
+    def cvode_prepare(
+        self, Y: np.ndarray, radius: np.ndarray, bc, *, T_fixed=None, step_hint=None
+    ) -> PorousBatch:
         """Per-batch constants for :meth:`cvode_rhs`."""
         return self.prepare(radius, bc, self.start_temperature(Y, T_fixed))
 
-    def cvode_rhs(self, Y: np.ndarray, batch: PorousBatch, out: np.ndarray,
-                  out_quad: np.ndarray) -> None:
+    def cvode_rhs(
+        self, Y: np.ndarray, batch: PorousBatch, out: np.ndarray, out_quad: np.ndarray
+    ) -> None:
         """Write the flattened ``dY/dt`` into ``out`` and the quadrature rates into ``out_quad``."""
         n = Y.shape[0]
         f, quad = self.rhs(Y.reshape(n, self.n_nodes, self.n_vars), batch)
@@ -708,7 +757,7 @@ class PorousParticle:
         if not self.wet:
             return C
         out = C.copy()
-        out[..., :self.n_gas] /= self.chemistry.gas_porosity(C)[..., None]
+        out[..., : self.n_gas] /= self.chemistry.gas_porosity(C)[..., None]
         return out
 
     def state_from_pore_gas(self, C: np.ndarray) -> np.ndarray:
@@ -719,7 +768,7 @@ class PorousParticle:
         if not self.wet:
             return C
         out = C.copy()
-        out[..., :self.n_gas] *= self.chemistry.gas_porosity(C)[..., None]
+        out[..., : self.n_gas] *= self.chemistry.gas_porosity(C)[..., None]
         return out
 
     def _gas_scale(self, eps_gas: np.ndarray) -> np.ndarray:
@@ -732,8 +781,7 @@ class PorousParticle:
         """Gas porosity of every node, (n, M), from state concentrations (n, M, K)."""
         return self.chemistry.gas_porosity(C)
 
-    def energy(self, T: np.ndarray, radius: np.ndarray, C: np.ndarray | None = None
-               ) -> np.ndarray:
+    def energy(self, T: np.ndarray, radius: np.ndarray, C: np.ndarray | None = None) -> np.ndarray:
         """Stored thermal energy in J, shape (n,) (heat scenes).
 
         ``sum_i rho c_p V_i T_i``; with an energy state ``sum_i V_i`` :meth:`energy_density`,
@@ -761,7 +809,8 @@ def source_terms(q: np.ndarray, S: np.ndarray) -> np.ndarray:
     """
     if S.shape[0] != 1:
         return (q.reshape(math.prod(q.shape[:-1]), S.shape[0]) @ S).reshape(
-            *q.shape[:-1], S.shape[1])
+            *q.shape[:-1], S.shape[1]
+        )
     out = np.empty((*q.shape[:-1], S.shape[1]))
     for v, s in enumerate(S[0].tolist()):
         np.multiply(q[..., 0], s, out=out[..., v])

@@ -113,8 +113,11 @@ def time_scales(radius, k_mass, D_e, k_s) -> tuple[np.ndarray, np.ndarray, np.nd
     """
     R = np.asarray(radius, float)
     with np.errstate(divide="ignore"):
-        return (R / (3.0 * np.asarray(k_mass, float)), R * R / (6.0 * np.asarray(D_e, float)),
-                R / np.asarray(k_s, float))
+        return (
+            R / (3.0 * np.asarray(k_mass, float)),
+            R * R / (6.0 * np.asarray(D_e, float)),
+            R / np.asarray(k_s, float),
+        )
 
 
 def conversion_time(X, a_film, a_ash, a_rxn) -> np.ndarray:
@@ -131,7 +134,7 @@ def _increment(d, u, a_film, a_ash, a_rxn):
     full relative precision; ``h'(d) = 3 a_film w^2 + 6 a_ash w (1 - w) + a_rxn``.
     """
     w = u - d
-    cubes = d * (3.0 * u * u - 3.0 * u * d + d * d)                 # u^3 - w^3
+    cubes = d * (3.0 * u * u - 3.0 * u * d + d * d)  # u^3 - w^3
     ash = d * (6.0 * u * (1.0 - u) - 3.0 * d * (1.0 - 2.0 * u) - 2.0 * d * d)
     h = a_film * cubes + a_ash * ash + a_rxn * d
     dh = 3.0 * a_film * w * w + 6.0 * a_ash * w * ((1.0 - u) + d) + a_rxn
@@ -184,10 +187,12 @@ def core_decrease(u, target, a_film, a_ash, a_rxn) -> tuple[np.ndarray, np.ndarr
         # a residual or a Newton correction at round-off ends the iteration (the residual
         # is noise there, so the halving test below must not send it back to bisection)
         converged = (np.abs(f) <= 4.0 * _EPS * s[active]) | (
-            inside & (np.abs(correction) <= 4.0 * _EPS * xa))
+            inside & (np.abs(correction) <= 4.0 * _EPS * xa)
+        )
         bisect = ~inside | (np.abs(2.0 * f) > np.abs(step_old[active] * df))
-        x_new = np.where(converged, np.where(inside, newton, xa),
-                         np.where(bisect, 0.5 * (la + ha), newton))
+        x_new = np.where(
+            converged, np.where(inside, newton, xa), np.where(bisect, 0.5 * (la + ha), newton)
+        )
         step = np.abs(x_new - xa)
         converged |= ha - la <= 4.0 * _EPS * ha
         x[active] = x_new
@@ -324,7 +329,7 @@ class ShrinkingCore:
         ks = self.surface_rate(T)
         blocked = (km <= 0.0) | (ks <= 0.0) | (u <= 0.0)
         km_, ks_ = np.where(blocked, 1.0, km), np.where(blocked, 1.0, ks)
-        if self.shrinking:             # R is the current radius, the whole particle reacts
+        if self.shrinking:  # R is the current radius, the whole particle reacts
             blocked |= u <= self._floor(_initial_radius(u, R))
             return np.where(blocked, 0.0, 4.0 * np.pi * R * R * c / (1.0 / km_ + 1.0 / ks_))
         resist = u * u / km_ + R * u * (1.0 - u) / self.D_e + 1.0 / ks_
@@ -373,11 +378,17 @@ class ShrinkingCore:
         a = time_scales(R, np.where(flows, km, 1.0), self.D_e, np.where(flows, ks, 1.0))
         target = np.where(flows, self.b * c * dt / self.rho_B, 0.0)
         d, ok, iterations = core_decrease(u, target, *a)
-        consumed = (self.rho_B / self.b) * (4.0 * np.pi / 3.0) * R**3 * d * (
-            3.0 * u * u - 3.0 * u * d + d * d)
+        consumed = (
+            (self.rho_B / self.b)
+            * (4.0 * np.pi / 3.0)
+            * R**3
+            * d
+            * (3.0 * u * u - 3.0 * u * d + d * d)
+        )
         rate = consumed / dt if dt > 0 else self.molar_flow(u, R, bc, T)
-        return ShrinkingCoreStep(u - d, consumed, rate[:, None] * self.nu_gas,
-                                 -self.enthalpy * rate, ok, iterations)
+        return ShrinkingCoreStep(
+            u - d, consumed, rate[:, None] * self.nu_gas, -self.enthalpy * rate, ok, iterations
+        )
 
     def _shrink(self, u, R, c, km, ks, flows, dt, bc, T) -> ShrinkingCoreStep:
         """The exact step of a shrinking particle: its radius falls linearly in time."""
@@ -385,11 +396,21 @@ class ShrinkingCore:
         km_, ks_ = np.where(flows, km, 1.0), np.where(flows, ks, 1.0)
         speed = np.where(flows, self.b * c / (self.rho_B * (1.0 / km_ + 1.0 / ks_)), 0.0)
         R_new = np.maximum(R - speed * dt, np.minimum(R, self._floor_radius(R0)))
-        consumed = (self.rho_B / self.b) * (4.0 * np.pi / 3.0) * (R - R_new) * (
-            R * R + R * R_new + R_new * R_new)
+        consumed = (
+            (self.rho_B / self.b)
+            * (4.0 * np.pi / 3.0)
+            * (R - R_new)
+            * (R * R + R * R_new + R_new * R_new)
+        )
         rate = consumed / dt if dt > 0 else self.molar_flow(u, R, bc, T)
-        return ShrinkingCoreStep(R_new / R0, consumed, rate[:, None] * self.nu_gas,
-                                 -self.enthalpy * rate, np.ones(u.shape, bool), 0)
+        return ShrinkingCoreStep(
+            R_new / R0,
+            consumed,
+            rate[:, None] * self.nu_gas,
+            -self.enthalpy * rate,
+            np.ones(u.shape, bool),
+            0,
+        )
 
     def radius_after(self, core_before, core_after, radius) -> np.ndarray:
         """The particle radius (m) after a step from ``core_before`` to ``core_after``.
@@ -399,7 +420,7 @@ class ShrinkingCore:
         if not self.shrinking:
             return np.asarray(radius, float)
         R_new = radius * (np.asarray(core_after) / np.asarray(core_before))
-        return np.maximum(R_new, np.minimum(radius, RADIUS_FLOOR))   # round-off at the floor
+        return np.maximum(R_new, np.minimum(radius, RADIUS_FLOOR))  # round-off at the floor
 
     # -- state checks and outputs -----------------------------------------------------
     @staticmethod
@@ -424,8 +445,9 @@ class ShrinkingCore:
             ok = np.isfinite(u) & ((u > 0.0) if self.shrinking else (u >= 0.0)) & (u <= 1.0)
         return ok.all(axis=1) if ok.ndim == 2 else ok
 
-    def instant_rates(self, core, radius, bc: Mapping[str, np.ndarray], *,
-                      T_particle) -> tuple[np.ndarray, np.ndarray]:
+    def instant_rates(
+        self, core, radius, bc: Mapping[str, np.ndarray], *, T_particle
+    ) -> tuple[np.ndarray, np.ndarray]:
         """Rates now, in the integrators' layout.
 
         Zero surface heat flow (n,), and ``[Q_reaction (W), N_surface per gas
@@ -433,19 +455,23 @@ class ShrinkingCore:
         """
         u = np.asarray(core, float).reshape(-1)
         rate = self.molar_flow(u, radius, bc, T_particle) if u.size else np.zeros(0)
-        return np.zeros(u.size), np.column_stack([-self.enthalpy * rate,
-                                                  rate[:, None] * self.nu_gas])
+        return np.zeros(u.size), np.column_stack(
+            [-self.enthalpy * rate, rate[:, None] * self.nu_gas]
+        )
 
     def _column(self, bc: Mapping[str, np.ndarray], name: str, n: int | None = None):
         """The reactant's column of a boundary field given as (n, G) or (n,)."""
         if name not in bc:
-            raise KeyError(f"boundary field {name!r} missing; the shrinking-core model reads "
-                           f"{', '.join(SHRINKING_CORE_BOUNDARY)}")
+            raise KeyError(
+                f"boundary field {name!r} missing; the shrinking-core model reads "
+                f"{', '.join(SHRINKING_CORE_BOUNDARY)}"
+            )
         arr = np.asarray(bc[name], float)
         col = arr[:, 0] if arr.ndim == 2 else arr
         if n is not None and col.shape != (n,):
-            raise ValueError(f"boundary field {name!r}: expected shape ({n}, G) or ({n},), "
-                             f"got {arr.shape}")
+            raise ValueError(
+                f"boundary field {name!r}: expected shape ({n}, G) or ({n},), got {arr.shape}"
+            )
         return col
 
 
@@ -470,13 +496,17 @@ def read_shrinking_core(t: Table) -> ShrinkingCore:
     b = t.number("b", 1.0, minimum=0.0, exclusive=True)
     rho_B = t.number("rho_B", minimum=0.0, exclusive=True)
     if shrinking and t.has("D_e"):
-        raise config_error(t.key("D_e"), 'a shrinking particle (size = "shrinking") has no '
-                           "ash layer: remove D_e")
+        raise config_error(
+            t.key("D_e"), 'a shrinking particle (size = "shrinking") has no ash layer: remove D_e'
+        )
     D_e = np.inf if shrinking else t.number("D_e", minimum=0.0, exclusive=True)
     has_ks, has_A = t.has("k_s"), t.has("A")
     if has_ks == has_A:
-        raise config_error(t.key("k_s"), "give either k_s (m/s) or the Arrhenius A (with "
-                           "optional beta, E)" + (", not both" if has_ks else ""))
+        raise config_error(
+            t.key("k_s"),
+            "give either k_s (m/s) or the Arrhenius A (with "
+            "optional beta, E)" + (", not both" if has_ks else ""),
+        )
     if has_ks:
         for key in ("beta", "E"):
             if t.has(key):
@@ -496,11 +526,14 @@ def read_shrinking_core(t: Table) -> ShrinkingCore:
             products.append((name, pt.number(name, minimum=0.0, exclusive=True)))
         pt.done()
     g = 1 + len(products)
-    defaults = tuple((key, (t.number(key, 0.0, minimum=0.0),) + (0.0,) * (g - 1))
-                     for key in SHRINKING_CORE_BOUNDARY)
+    defaults = tuple(
+        (key, (t.number(key, 0.0, minimum=0.0),) + (0.0,) * (g - 1))
+        for key in SHRINKING_CORE_BOUNDARY
+    )
     t.done()
-    return ShrinkingCore(gas, b, rho_B, D_e, A, beta, E, enthalpy, tuple(products), solid,
-                         defaults, shrinking)
+    return ShrinkingCore(
+        gas, b, rho_B, D_e, A, beta, E, enthalpy, tuple(products), solid, defaults, shrinking
+    )
 
 
 def _name(t: Table, key: str, default) -> str:

@@ -189,8 +189,9 @@ class Chemistry:
         """Default values of a per-gas-species boundary field, shape (G,)."""
         return np.array([dict(s.defaults)[field] for s in self.gas])
 
-    def effective_diffusivity(self, T: np.ndarray, porosity: np.ndarray | None = None
-                              ) -> np.ndarray:
+    def effective_diffusivity(
+        self, T: np.ndarray, porosity: np.ndarray | None = None
+    ) -> np.ndarray:
         """D_eff of every gas species, m^2/s, shape (..., G).
 
         At temperatures ``T`` (any shape, K) and gas porosities ``porosity`` (same
@@ -206,8 +207,11 @@ class Chemistry:
             if r_pore is None:
                 out[..., g] = eps * D / tau
             else:
-                knudsen = (2.0 / 3.0) * r_pore * np.sqrt(
-                    8.0 * GAS_CONSTANT * np.asarray(T) / (np.pi * s.molar_mass))
+                knudsen = (
+                    (2.0 / 3.0)
+                    * r_pore
+                    * np.sqrt(8.0 * GAS_CONSTANT * np.asarray(T) / (np.pi * s.molar_mass))
+                )
                 out[..., g] = eps / (1.0 / knudsen + tau / D)
         return out
 
@@ -233,34 +237,51 @@ def read_chemistry(root: Table) -> Chemistry | None:
     pores = None
     if root.has("pores") or any(s.phase != "solid" for s in species):
         pt = root.table("pores")
-        pores = Pores(porosity=pt.number("porosity", minimum=0.0, exclusive=True, maximum=1.0),
-                      tortuosity=pt.number("tortuosity", 1.0, minimum=1.0),
-                      pore_radius=pt.number("pore_radius", minimum=0.0, exclusive=True)
-                      if pt.has("pore_radius") else None)
+        pores = Pores(
+            porosity=pt.number("porosity", minimum=0.0, exclusive=True, maximum=1.0),
+            tortuosity=pt.number("tortuosity", 1.0, minimum=1.0),
+            pore_radius=pt.number("pore_radius", minimum=0.0, exclusive=True)
+            if pt.has("pore_radius")
+            else None,
+        )
         pt.done()
         if pores.pore_radius is not None:
             for s in species:
                 if s.phase == "gas" and s.molar_mass <= 0:
-                    raise config_error(f"species.{s.name}.molar_mass", "required (> 0) for "
-                                       "Knudsen diffusion, since pores.pore_radius is given")
+                    raise config_error(
+                        f"species.{s.name}.molar_mass",
+                        "required (> 0) for Knudsen diffusion, since pores.pore_radius is given",
+                    )
     else:
         pores = Pores(porosity=1.0)
     filled = sum(s.initial * s.molar_volume for s in species)
     if filled > pores.porosity:
-        raise config_error(table.key([s.name for s in species if s.phase == "liquid"][-1]),
-                           f"the liquids' initial volume fraction {filled:.6g} exceeds "
-                           f"pores.porosity = {pores.porosity:g}")
+        raise config_error(
+            table.key([s.name for s in species if s.phase == "liquid"][-1]),
+            f"the liquids' initial volume fraction {filled:.6g} exceeds "
+            f"pores.porosity = {pores.porosity:g}",
+        )
     names = [s.name for s in species]
-    reactions = read_reactions(root.raw("reactions", []), names,
-                               {s.name for s in species if s.phase == "solid"},
-                               {s.name: s.initial for s in species},
-                               {s.name: s.enthalpy for s in species}, root.key("reactions"))
-    evaporation = read_evaporation(root.raw("evaporation", []),
-                                   {s.name: s.phase for s in species},
-                                   {s.name: s.enthalpy for s in species},
-                                   root.key("evaporation"))
-    return Chemistry(species, pores, ReactionNetwork(reactions, len(species)),
-                     EvaporationSet(evaporation, len(species)))
+    reactions = read_reactions(
+        root.raw("reactions", []),
+        names,
+        {s.name for s in species if s.phase == "solid"},
+        {s.name: s.initial for s in species},
+        {s.name: s.enthalpy for s in species},
+        root.key("reactions"),
+    )
+    evaporation = read_evaporation(
+        root.raw("evaporation", []),
+        {s.name: s.phase for s in species},
+        {s.name: s.enthalpy for s in species},
+        root.key("evaporation"),
+    )
+    return Chemistry(
+        species,
+        pores,
+        ReactionNetwork(reactions, len(species)),
+        EvaporationSet(evaporation, len(species)),
+    )
 
 
 def _read_species(t: Table, name: str) -> Species:
@@ -269,23 +290,37 @@ def _read_species(t: Table, name: str) -> Species:
     enthalpy = t.number("enthalpy", 0.0)
     core = t.number("core_radius", 1.0, minimum=0.0, exclusive=True, maximum=1.0)
     if phase != "gas":
-        fixed = ("diffusivity", "diffusivity_exponent", "diffusivity_T_ref", "surface",
-                 *SPECIES_BOUNDARY_DEFAULTS)
+        fixed = (
+            "diffusivity",
+            "diffusivity_exponent",
+            "diffusivity_T_ref",
+            "surface",
+            *SPECIES_BOUNDARY_DEFAULTS,
+        )
         for key in ("molar_mass", *fixed) if phase == "solid" else fixed:
             if t.has(key):
-                raise config_error(t.key(key), f"{phase} species do not move: no transport "
-                                   "or surface boundary")
-        thermal = {"heat_capacity": t.number("heat_capacity", 0.0, minimum=0.0),
-                   "conductivity": t.number("conductivity", 0.0, minimum=0.0)}
+                raise config_error(
+                    t.key(key), f"{phase} species do not move: no transport or surface boundary"
+                )
+        thermal = {
+            "heat_capacity": t.number("heat_capacity", 0.0, minimum=0.0),
+            "conductivity": t.number("conductivity", 0.0, minimum=0.0),
+        }
         if phase == "solid" and thermal["conductivity"] > 0.0 and initial == 0.0:
-            raise config_error(t.key("conductivity"), "a solid's conductivity is its share at "
-                               "`initial`, which is 0 here; give initial > 0")
+            raise config_error(
+                t.key("conductivity"),
+                "a solid's conductivity is its share at "
+                "`initial`, which is 0 here; give initial > 0",
+            )
     else:
         for key in ("heat_capacity", "conductivity"):
             if t.has(key):
-                raise config_error(t.key(key), "gas species carry no heat capacity or "
-                                   "conductivity of their own (the material's include the "
-                                   "pore gas); give them to solid or liquid species")
+                raise config_error(
+                    t.key(key),
+                    "gas species carry no heat capacity or "
+                    "conductivity of their own (the material's include the "
+                    "pore gas); give them to solid or liquid species",
+                )
     if phase == "solid":
         t.done()
         return Species(name, phase, initial, enthalpy=enthalpy, core_radius=core, **thermal)
@@ -293,8 +328,16 @@ def _read_species(t: Table, name: str) -> Species:
         molar_mass = t.number("molar_mass", minimum=0.0, exclusive=True)
         density = t.number("density", minimum=0.0, exclusive=True)
         t.done()
-        return Species(name, phase, initial, molar_mass=molar_mass, enthalpy=enthalpy,
-                       density=density, core_radius=core, **thermal)
+        return Species(
+            name,
+            phase,
+            initial,
+            molar_mass=molar_mass,
+            enthalpy=enthalpy,
+            density=density,
+            core_radius=core,
+            **thermal,
+        )
     diffusivity = t.number("diffusivity", minimum=0.0, exclusive=True)
     molar_mass = t.number("molar_mass", 0.0, minimum=0.0)
     surface = t.choice("surface", SPECIES_SURFACE_KINDS, "flux")
@@ -303,13 +346,26 @@ def _read_species(t: Table, name: str) -> Species:
         exponent = t.number("diffusivity_exponent", minimum=-5.0, maximum=5.0)
         T_ref = t.number("diffusivity_T_ref", minimum=0.0, exclusive=True)
     elif t.has("diffusivity_T_ref"):
-        raise config_error(t.key("diffusivity_T_ref"), "only with diffusivity_exponent "
-                           "(D(T) = diffusivity (T / diffusivity_T_ref)^diffusivity_exponent)")
+        raise config_error(
+            t.key("diffusivity_T_ref"),
+            "only with diffusivity_exponent "
+            "(D(T) = diffusivity (T / diffusivity_T_ref)^diffusivity_exponent)",
+        )
     defaults = {}
     for key, value in SPECIES_BOUNDARY_DEFAULTS.items():
         lower = None if key == "N_imposed" else 0.0
         defaults[key] = t.number(key, value, minimum=lower)
     t.done()
-    return Species(name, phase, initial, diffusivity, molar_mass, enthalpy, surface,
-                   tuple(defaults.items()), core_radius=core, diffusivity_exponent=exponent,
-                   diffusivity_T_ref=T_ref)
+    return Species(
+        name,
+        phase,
+        initial,
+        diffusivity,
+        molar_mass,
+        enthalpy,
+        surface,
+        tuple(defaults.items()),
+        core_radius=core,
+        diffusivity_exponent=exponent,
+        diffusivity_T_ref=T_ref,
+    )

@@ -39,8 +39,7 @@ class StateArray:
 
     def sized(self, sizes: Mapping[str, int]) -> StateArray:
         """The array with the scene's sizes for the letters of its shape."""
-        return replace(self, shape=tuple(sizes[d] if isinstance(d, str) else d
-                                         for d in self.shape))
+        return replace(self, shape=tuple(sizes[d] if isinstance(d, str) else d for d in self.shape))
 
 
 def sized(arrays: Mapping[str, StateArray], sizes: Mapping[str, int]) -> dict[str, StateArray]:

@@ -7,9 +7,9 @@ wrong constant in the code then cancels out of every check that uses it).
 import math
 
 #: SI defining constants (exact since the 2019 redefinition; CODATA 2018).
-BOLTZMANN = 1.380649e-23          # J/K
-PLANCK = 6.62607015e-34           # J s
-SPEED_OF_LIGHT = 299_792_458.0    # m/s
+BOLTZMANN = 1.380649e-23  # J/K
+PLANCK = 6.62607015e-34  # J s
+SPEED_OF_LIGHT = 299_792_458.0  # m/s
 
 #: Stefan-Boltzmann constant, W/(m^2 K^4): 2 pi^5 k^4 / (15 h^3 c^2) = 5.670374419e-8
 #: (CODATA 2018, exact to the digits quoted).

@@ -39,10 +39,9 @@ def assert_jacobian_matches(model, Y, batch, rel_step=1e-5, capped=None):
             (fp, qp), (fm, qm) = model.rhs(Yp, batch), model.rhs(Ym, batch)
             fd = (fp - fm) / (2 * h[:, None, None])
             scale = np.abs(J[:, :, :, i, w]).max() + np.abs(fd).max()
-            roundoff = 1e-14 * np.abs(fp).max() / h.min()      # big conduction terms
+            roundoff = 1e-14 * np.abs(fp).max() / h.min()  # big conduction terms
             assert np.abs(fd - J[:, :, :, i, w]).max() <= 1e-6 * scale + roundoff, (i, w)
             gd = (qp - qm) / (2 * h[:, None])
             gscale = np.abs(G[:, i, w]).max(axis=0) + np.abs(gd).max(axis=0)
             g_roundoff = 1e-14 * np.abs(qp).max(axis=0) / h.min()
-            assert (np.abs(gd - G[:, i, w]).max(axis=0) <= 1e-6 * gscale + g_roundoff).all(), \
-                (i, w)
+            assert (np.abs(gd - G[:, i, w]).max(axis=0) <= 1e-6 * gscale + g_roundoff).all(), (i, w)

@@ -26,15 +26,18 @@ from scipy.integrate import solve_ivp
 __all__ = ["quasi_steady_profile", "quasi_steady_time", "sharp_front_drying"]
 
 
-def quasi_steady_time(R: float, r_c: float, c_Lp: float, c_sat: float, D_eff: float,
-                      r_f: float = 0.0) -> float:
+def quasi_steady_time(
+    R: float, r_c: float, c_Lp: float, c_sat: float, D_eff: float, r_f: float = 0.0
+) -> float:
     """Pure-diffusion quasi-steady time (s) for the front to recede from ``r_c`` to ``r_f``.
 
     ``t = c_Lp / (D_eff c*) [r^2/2 - r^3/(3R)]_(r_f)^(r_c)``: the liquid of the shell
     between the two radii, removed by the steady flow ``4 pi D_eff c* / (1/r - 1/R)``.
     """
+
     def g(r):
         return r * r / 2.0 - r**3 / (3.0 * R)
+
     return c_Lp / (D_eff * c_sat) * (g(r_c) - g(r_f))
 
 
@@ -43,9 +46,18 @@ def quasi_steady_profile(r: np.ndarray, r_f: float, R: float, c_sat: float) -> n
     return c_sat * (1.0 / r - 1.0 / R) / (1.0 / r_f - 1.0 / R)
 
 
-def sharp_front_drying(R: float, r_c: float, c_Lp: float, c_sat: float, D_eff: float,
-                       eps: float, cells: int = 100, end_fraction: float = 1e-3,
-                       complete: bool = True, rtol: float = 1e-10) -> float:
+def sharp_front_drying(
+    R: float,
+    r_c: float,
+    c_Lp: float,
+    c_sat: float,
+    D_eff: float,
+    eps: float,
+    cells: int = 100,
+    end_fraction: float = 1e-3,
+    complete: bool = True,
+    rtol: float = 1e-10,
+) -> float:
     """Drying time (s) of the sharp-front problem of the module docstring.
 
     ``eps`` is the gas porosity of the dry shell (vapour storage); ``cells`` the
@@ -64,12 +76,11 @@ def sharp_front_drying(R: float, r_c: float, c_Lp: float, c_sat: float, D_eff: f
         r_f, u = y[0], y[1:]
         L = R - r_f
         full = np.concatenate(([r_f * c_sat], u, [0.0]))
-        du0 = (-3.0 * full[0] + 4.0 * full[1] - full[2]) / (2.0 * h) / L    # du/dr at r_f
-        drf = D_eff * (du0 - c_sat) / (r_f * net)         # dc/dr = (du/dr - c)/r; < 0
+        du0 = (-3.0 * full[0] + 4.0 * full[1] - full[2]) / (2.0 * h) / L  # du/dr at r_f
+        drf = D_eff * (du0 - c_sat) / (r_f * net)  # dc/dr = (du/dr - c)/r; < 0
         u_xx = (full[2:] - 2.0 * u + full[:-2]) / (h * h)
         u_x = (full[2:] - full[:-2]) / (2.0 * h)
-        return np.concatenate(([drf], D_eff * u_xx / (eps * L * L)
-                               + u_x * drf * (1.0 - inner) / L))
+        return np.concatenate(([drf], D_eff * u_xx / (eps * L * L) + u_x * drf * (1.0 - inner) / L))
 
     n = cells
     sparsity = np.zeros((n, n), bool)
@@ -78,15 +89,24 @@ def sharp_front_drying(R: float, r_c: float, c_Lp: float, c_sat: float, D_eff: f
     for k in (-1, 0, 1):
         ok = (idx + k >= 1) & (idx + k < n)
         sparsity[idx[ok], idx[ok] + k] = True
-    sparsity[1:, 1:3] = True                               # through dr_f/dt
+    sparsity[1:, 1:3] = True  # through dr_f/dt
 
     def reached(t, y):
         return y[0] - end_fraction * r_c
+
     reached.terminal = True
     y0 = np.concatenate(([r_c], np.zeros(cells - 1)))
     t_guess = 2.0 * quasi_steady_time(R, r_c, c_Lp, c_sat, D_eff)
-    sol = solve_ivp(rhs, (0.0, t_guess), y0, method="Radau", rtol=rtol,
-                    atol=1e-14 * c_sat * R, events=reached, jac_sparsity=sparsity)
+    sol = solve_ivp(
+        rhs,
+        (0.0, t_guess),
+        y0,
+        method="Radau",
+        rtol=rtol,
+        atol=1e-14 * c_sat * R,
+        events=reached,
+        jac_sparsity=sparsity,
+    )
     if sol.status != 1:
         raise RuntimeError(f"the front did not reach {end_fraction} r_c: {sol.message}")
     rest = quasi_steady_time(R, end_fraction * r_c, net, c_sat, D_eff) if complete else 0.0

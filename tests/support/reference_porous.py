@@ -44,10 +44,30 @@ __all__ = [
 R_GAS = 8314.4621  # J/(kmol K)
 
 #: Wen's isothermal gas-solid case (pseudo-steady conversion table in ``WEN_TABLE``).
-WEN_CASE = dict(R=5e-4, eps=0.5, tau=1.0, D=2e-4, k_m=10.0, c_fluid=2.12e-3, c0=0.0,
-                cS0=14.1, nu_A=-0.5, nu_S=-1.0, A=2000.0, beta=0.0, E=0.0, nA=1.0,
-                solid_order=0, c_minimum=1e-3, dH=0.0, rho_cp=1e6, lam=1.0, h=0.0,
-                T_fluid=300.0, T0=300.0)
+WEN_CASE = dict(
+    R=5e-4,
+    eps=0.5,
+    tau=1.0,
+    D=2e-4,
+    k_m=10.0,
+    c_fluid=2.12e-3,
+    c0=0.0,
+    cS0=14.1,
+    nu_A=-0.5,
+    nu_S=-1.0,
+    A=2000.0,
+    beta=0.0,
+    E=0.0,
+    nA=1.0,
+    solid_order=0,
+    c_minimum=1e-3,
+    dH=0.0,
+    rho_cp=1e6,
+    lam=1.0,
+    h=0.0,
+    T_fluid=300.0,
+    T0=300.0,
+)
 
 #: Exothermic ignition case: a cold particle (T0 = 300 K) in hot gas (T_fluid = 900 K).
 #: Chosen: A = 4e18 m^3/(kmol s) (k(350 K) ~ 1) and dH = -1.5e8 J/kmol, so the
@@ -58,10 +78,29 @@ WEN_CASE = dict(R=5e-4, eps=0.5, tau=1.0, D=2e-4, k_m=10.0, c_fluid=2.12e-3, c0=
 #: of the mean temperature roughly triples (57 -> ~165 K/s).  With ``IGNITION_THRESHOLD``
 #: the reference ignition time is ``IGNITION_TIME`` (Richardson-extrapolated from 800 and
 #: 1600 cells; error < 1e-6 s).
-IGNITION_CASE = dict(R=1e-3, eps=0.4, tau=2.0, D=1e-5, k_m=0.05, c_fluid=0.01, c0=0.0,
-                     cS0=10.0, nu_A=-1.0, nu_S=-1.0, A=4e18, beta=0.0, E=15000.0 * R_GAS,
-                     nA=1.0, solid_order=1, dH=-1.5e8, rho_cp=1.5e6, lam=0.5, h=50.0,
-                     T_fluid=900.0, T0=300.0)
+IGNITION_CASE = dict(
+    R=1e-3,
+    eps=0.4,
+    tau=2.0,
+    D=1e-5,
+    k_m=0.05,
+    c_fluid=0.01,
+    c0=0.0,
+    cS0=10.0,
+    nu_A=-1.0,
+    nu_S=-1.0,
+    A=4e18,
+    beta=0.0,
+    E=15000.0 * R_GAS,
+    nA=1.0,
+    solid_order=1,
+    dH=-1.5e8,
+    rho_cp=1.5e6,
+    lam=0.5,
+    h=50.0,
+    T_fluid=900.0,
+    T0=300.0,
+)
 #: Centre temperature [K] defining ignition for ``IGNITION_CASE``.  At this instant the
 #: centre is ~10 K above the inert heat-up curve, the surface is at ~438 K (inert: 386 K)
 #: and the uptake is ~83 % of the film limit.  It is reached before the first shell burns
@@ -129,15 +168,19 @@ class _Sphere:
 
     def rhs(self, _t, y):
         p, n = self.p, self.n
-        c, cs, T = y[:n], y[n:2 * n], y[2 * n:]
+        c, cs, T = y[:n], y[n : 2 * n], y[2 * n :]
         q = self.rate(c, cs, T)[0]
-        return np.concatenate([self.Lc @ c + self.bc + p["nu_A"] * q / p["eps"],
-                               p["nu_S"] * q,
-                               self.LT @ T + self.bT - p["dH"] * q / p["rho_cp"]])
+        return np.concatenate(
+            [
+                self.Lc @ c + self.bc + p["nu_A"] * q / p["eps"],
+                p["nu_S"] * q,
+                self.LT @ T + self.bT - p["dH"] * q / p["rho_cp"],
+            ]
+        )
 
     def jac(self, _t, y):
         p, n = self.p, self.n
-        _, qc, qs, qT = self.rate(y[:n], y[n:2 * n], y[2 * n:])
+        _, qc, qs, qT = self.rate(y[:n], y[n : 2 * n], y[2 * n :])
         rows = [p["nu_A"] / p["eps"], p["nu_S"], -p["dH"] / p["rho_cp"]]
         blocks = [[sp.diags(f * d) for d in (qc, qs, qT)] for f in rows]
         blocks[0][0] = blocks[0][0] + self.Lc
@@ -147,15 +190,19 @@ class _Sphere:
     def outputs(self, y):
         """Derived quantities for states ``y`` of shape (3 n, k)."""
         p, n, R = self.p, self.n, self.p["R"]
-        c, cs, T = y[:n], y[n:2 * n], y[2 * n:]
+        c, cs, T = y[:n], y[n : 2 * n], y[2 * n :]
         heat = 4.0 * np.pi * R**2 * self.g_h * (p["T_fluid"] - T[-1])
         cs_mean = self.vfrac @ cs
         return dict(
             T_centre=(9.0 * T[0] - T[1]) / 8.0,  # even quadratic through first two cells
             T_surface=T[-1] + self.g_h * (p["T_fluid"] - T[-1]) * 0.5 * self.dr / p["lam"],
-            T_mean=self.vfrac @ T, c_mean=self.vfrac @ c, cS_mean=cs_mean,
-            X=1.0 - cs_mean / p["cS0"], heat_flow=heat,
-            molar_flow=4.0 * np.pi * R**2 * self.g_m * (p["c_fluid"] - c[-1]))
+            T_mean=self.vfrac @ T,
+            c_mean=self.vfrac @ c,
+            cS_mean=cs_mean,
+            X=1.0 - cs_mean / p["cS0"],
+            heat_flow=heat,
+            molar_flow=4.0 * np.pi * R**2 * self.g_m * (p["c_fluid"] - c[-1]),
+        )
 
     def solve(self, t_end, rtol, **kw):
         p, n = self.p, self.n
@@ -163,8 +210,9 @@ class _Sphere:
         c_scale = max(p["c_fluid"], p["c0"], 1e-30)
         t_scale = max(p["T_fluid"], p["T0"])
         atol = np.repeat([1e-3 * rtol * c_scale, rtol * p["cS0"], rtol * t_scale], n)
-        sol = solve_ivp(self.rhs, (0.0, t_end), y0, method="BDF", jac=self.jac,
-                        rtol=rtol, atol=atol, **kw)
+        sol = solve_ivp(
+            self.rhs, (0.0, t_end), y0, method="BDF", jac=self.jac, rtol=rtol, atol=atol, **kw
+        )
         if not sol.success:
             raise RuntimeError(sol.message)
         return sol
@@ -199,8 +247,9 @@ def solve_reactive_sphere(params: dict, t_eval, nodes: int = 400, rtol: float = 
     return dict(t=sol.t, **model.outputs(sol.y))
 
 
-def ignition_time(params: dict, threshold: float, t_end: float = 5.0, nodes: int = 800,
-                  rtol: float = 1e-10) -> float:
+def ignition_time(
+    params: dict, threshold: float, t_end: float = 5.0, nodes: int = 800, rtol: float = 1e-10
+) -> float:
     """Ignition time [s]: the first time ``T_centre`` rises through ``threshold`` [K].
 
     Definition chosen over "maximum dT_centre/dt" (a flat maximum, ill-conditioned, and

@@ -8,16 +8,33 @@ from parscale.server.system import ParticleSystem
 COOLED = dict(radius=5e-3, rho=1000.0, c=300.0, lam=1.0, h=100.0, T0=800.0, T_env=300.0)
 
 
-def make_scene(nodes=20, *, kind="flux", integrator="auto", rtol=1e-6, atol=1e-6,
-               rho=1000.0, c=300.0, lam=1.0, emissivity=0.0, **boundary) -> Scene:
+def make_scene(
+    nodes=20,
+    *,
+    kind="flux",
+    integrator="auto",
+    rtol=1e-6,
+    atol=1e-6,
+    rho=1000.0,
+    c=300.0,
+    lam=1.0,
+    emissivity=0.0,
+    **boundary,
+) -> Scene:
     """A constant-property heat scene with the given boundary ``kind`` and solver."""
-    return Scene.from_dict({
-        "grid": {"nodes": nodes},
-        "material": {"density": rho, "heat_capacity": c, "conductivity": lam,
-                     "emissivity": emissivity},
-        "boundary": {"kind": kind, **boundary},
-        "solver": {"integrator": integrator, "rtol": rtol, "atol": atol},
-    })
+    return Scene.from_dict(
+        {
+            "grid": {"nodes": nodes},
+            "material": {
+                "density": rho,
+                "heat_capacity": c,
+                "conductivity": lam,
+                "emissivity": emissivity,
+            },
+            "boundary": {"kind": kind, **boundary},
+            "solver": {"integrator": integrator, "rtol": rtol, "atol": atol},
+        }
+    )
 
 
 def make_system(nodes=20, n=1, *, radius=5e-3, T0=800.0, **scene_kw) -> ParticleSystem:

@@ -27,9 +27,21 @@ integrator = "{integrator}"
 class ServerProcess:
     """A real ``parscale serve`` process on a free loopback port."""
 
-    def __init__(self, tmp_path, nodes=12, integrator="auto", bind="tcp://127.0.0.1:*",
-                 extra=(), scene_toml=None, *, args=None, name="server", log_level="DEBUG",
-                 new_session=False, startup_timeout=20.0):
+    def __init__(
+        self,
+        tmp_path,
+        nodes=12,
+        integrator="auto",
+        bind="tcp://127.0.0.1:*",
+        extra=(),
+        scene_toml=None,
+        *,
+        args=None,
+        name="server",
+        log_level="DEBUG",
+        new_session=False,
+        startup_timeout=20.0,
+    ):
         """``args`` replaces the scene options (e.g. ``["--restore", FILE]``); ``name``
         names the log file (``tmp_path / f"{name}.log"``), so that several servers can share
         ``tmp_path``; ``new_session`` keeps a terminal's Ctrl-C from reaching the server
@@ -38,16 +50,32 @@ class ServerProcess:
         self.stopped_by = ""  # how stop() ended the process: a signal's name, or "" if it had
         if args is None:
             scene = tmp_path / "scene.toml"
-            scene.write_text(scene_toml if scene_toml is not None
-                             else SCENE_TOML.format(nodes=nodes, integrator=integrator))
+            scene.write_text(
+                scene_toml
+                if scene_toml is not None
+                else SCENE_TOML.format(nodes=nodes, integrator=integrator)
+            )
             self.scene_path = scene
             args = ["--scene", str(scene)]
         self.log_path = tmp_path / f"{name}.log"
         self._log = open(self.log_path, "w+")
         self.proc = subprocess.Popen(
-            [sys.executable, "-m", "parscale.server.cli", "serve", *args,
-             "--bind", bind, "--log-level", log_level, *extra],
-            stdout=subprocess.DEVNULL, stderr=self._log, start_new_session=new_session)
+            [
+                sys.executable,
+                "-m",
+                "parscale.server.cli",
+                "serve",
+                *args,
+                "--bind",
+                bind,
+                "--log-level",
+                log_level,
+                *extra,
+            ],
+            stdout=subprocess.DEVNULL,
+            stderr=self._log,
+            start_new_session=new_session,
+        )
         deadline = time.monotonic() + startup_timeout
         self.address = None
         while time.monotonic() < deadline and self.address is None:

@@ -74,15 +74,15 @@ import numpy as np
 from parscale.server.scene import Scene
 from parscale.server.system import ParticleSystem
 
-R_GAS = 8314.4621            # J/(kmol K), as parscale's kinetics
-RHO, CP = 1000.0, 1000.0     # kg/m^3, J/(kg K)
+R_GAS = 8314.4621  # J/(kmol K), as parscale's kinetics
+RHO, CP = 1000.0, 1000.0  # kg/m^3, J/(kg K)
 RHO_CP = RHO * CP
-R_REF = 1e-3                 # m, radius at which the knobs hold
-C_SOLID = 10.0               # kmol/m^3 of particle
+R_REF = 1e-3  # m, radius at which the knobs hold
+C_SOLID = 10.0  # kmol/m^3 of particle
 POROSITY, TORTUOSITY = 0.4, 2.0
-T_COLD = 300.0               # K, gas before the jump and initial particle temperature scale
-JUMP = 1000.0                # K, the boundary jump
-T_HOT = T_COLD + JUMP        # K, gas after the jump: the knobs' reference temperature
+T_COLD = 300.0  # K, gas before the jump and initial particle temperature scale
+JUMP = 1000.0  # K, the boundary jump
+T_HOT = T_COLD + JUMP  # K, gas after the jump: the knobs' reference temperature
 #: Solver tolerances of the runs under test, and of the reference.
 RTOL_RUN = 1e-4
 RTOL_REFERENCE = 1e-10
@@ -93,12 +93,25 @@ REFERENCE_METHOD = "cvode"
 IGNITION_TOL_ABS = 1e-3
 IGNITION_TOL_REL = 1e-2
 #: Cells without ignition: agreement with the reference over the whole run.
-STATE_TOL_T = 3.0            # K, T_centre (0.3 % of the jump)
-STATE_TOL_X = 2e-3           # conversion of the solid
+STATE_TOL_T = 3.0  # K, T_centre (0.3 % of the jump)
+STATE_TOL_X = 2e-3  # conversion of the solid
 #: Every output the driver requests at every coupling step (those the scene has).
-OUTPUTS = ("T_surface", "T_centre", "T_mean", "Q_surface", "energy", "time", "radius",
-           "T_profile", "N_surface", "Q_reaction", "conversion", "c_mean", "c_surface",
-           "c_profile")
+OUTPUTS = (
+    "T_surface",
+    "T_centre",
+    "T_mean",
+    "Q_surface",
+    "energy",
+    "time",
+    "radius",
+    "T_profile",
+    "N_surface",
+    "Q_reaction",
+    "conversion",
+    "c_mean",
+    "c_surface",
+    "c_profile",
+)
 #: Radii (times R_REF) and initial temperatures of the three particles of a cell.
 RADII = (0.8, 1.0, 1.25)
 T_SPREAD = (300.0, 350.0, 400.0)
@@ -108,23 +121,40 @@ T_SPREAD = (300.0, 350.0, 400.0)
 # scenes
 # ------------------------------------------------------------------------------------------
 
+
 def solver_table(rtol: float, integrator: str = "rosenbrock", max_steps: int = 10000) -> dict:
     """``[solver]`` table: ``atol`` = 10 K x rtol, ``atol_concentration`` = 1e-4 kmol/m^3 x rtol.
 
     At ``RTOL_RUN`` = 1e-4 that is 1e-3 K and 1e-8 kmol/m^3, at 1e-10 it is 1e-9 K and 1e-14.
     """
-    return {"integrator": integrator, "rtol": rtol, "atol": 10.0 * rtol,
-            "atol_concentration": 1e-4 * rtol, "max_steps": max_steps}
+    return {
+        "integrator": integrator,
+        "rtol": rtol,
+        "atol": 10.0 * rtol,
+        "atol_concentration": 1e-4 * rtol,
+        "max_steps": max_steps,
+    }
 
 
-def scene_mapping(*, biot: float = 1.0, thiele: float | None = None, T_act: float = 15000.0,
-                  dT_ad: float = 1000.0, speed: float = 1.0, t_heat: float = 0.1,
-                  sherwood: float = 10.0, c_fluid: float = 1.0, nodes: int = 10,
-                  heat: bool = True, rtol: float = RTOL_RUN, integrator: str = "rosenbrock",
-                  max_steps: int = 10000) -> dict:
+def scene_mapping(
+    *,
+    biot: float = 1.0,
+    thiele: float | None = None,
+    T_act: float = 15000.0,
+    dT_ad: float = 1000.0,
+    speed: float = 1.0,
+    t_heat: float = 0.1,
+    sherwood: float = 10.0,
+    c_fluid: float = 1.0,
+    nodes: int = 10,
+    heat: bool = True,
+    rtol: float = RTOL_RUN,
+    integrator: str = "rosenbrock",
+    max_steps: int = 10000,
+) -> dict:
     """Scene mapping (as from TOML) for the knobs of the module docstring."""
     R = R_REF
-    k1 = speed / t_heat                                   # 1/s, solid's rate constant at T_HOT
+    k1 = speed / t_heat  # 1/s, solid's rate constant at T_HOT
     if thiele is None:
         k_ref, d_eff, c_gas = k1, R * R / t_heat, 0.0
         stoichiometry, orders = {"S": -1.0, "A": 1.0}, {"S": 1.0}
@@ -137,13 +167,24 @@ def scene_mapping(*, biot: float = 1.0, thiele: float | None = None, T_act: floa
         "grid": {"nodes": nodes},
         "pores": {"porosity": POROSITY, "tortuosity": TORTUOSITY},
         "species": {
-            "A": {"phase": "gas", "diffusivity": d_eff * TORTUOSITY / POROSITY,
-                  "initial": c_gas, "c_fluid": c_gas, "k_mass": sherwood * d_eff / R},
+            "A": {
+                "phase": "gas",
+                "diffusivity": d_eff * TORTUOSITY / POROSITY,
+                "initial": c_gas,
+                "c_fluid": c_gas,
+                "k_mass": sherwood * d_eff / R,
+            },
             "S": {"phase": "solid", "initial": C_SOLID},
         },
-        "reactions": [{"stoichiometry": stoichiometry, "orders": orders,
-                       "A": k_ref * math.exp(T_act / T_HOT), "E": T_act * R_GAS,
-                       "enthalpy": -dT_ad * RHO_CP / C_SOLID}],
+        "reactions": [
+            {
+                "stoichiometry": stoichiometry,
+                "orders": orders,
+                "A": k_ref * math.exp(T_act / T_HOT),
+                "E": T_act * R_GAS,
+                "enthalpy": -dT_ad * RHO_CP / C_SOLID,
+            }
+        ],
         "solver": solver_table(rtol, integrator, max_steps),
     }
     if heat:
@@ -171,6 +212,7 @@ def numbers(mapping: dict, radius: float = R_REF, T: float = T_HOT) -> dict[str,
 # ------------------------------------------------------------------------------------------
 # cells
 # ------------------------------------------------------------------------------------------
+
 
 @dataclass(frozen=True)
 class Cell:
@@ -219,53 +261,182 @@ def _jump(at: int, down: int | None = None) -> dict[int, dict]:
     return schedule
 
 
-def _cell(name, *, dt, steps, note, ignites=(True, True, True), jump=5, down=None,
-          T0=T_SPREAD, slow=False, rtol=RTOL_RUN, **knobs) -> Cell:
+def _cell(
+    name,
+    *,
+    dt,
+    steps,
+    note,
+    ignites=(True, True, True),
+    jump=5,
+    down=None,
+    T0=T_SPREAD,
+    slow=False,
+    rtol=RTOL_RUN,
+    **knobs,
+) -> Cell:
     """A heated cell: the knobs go to :func:`scene_mapping`, the rest to :class:`Cell`."""
-    return Cell(name, scene_mapping(rtol=rtol, **knobs), dt, steps, _jump(jump, down),
-                tuple(ignites), note, T0=tuple(T0),
-                T_ignition=T_HOT + 0.25 * knobs.get("dT_ad", 1000.0), slow=slow, rtol=rtol,
-                knobs=knobs)
+    return Cell(
+        name,
+        scene_mapping(rtol=rtol, **knobs),
+        dt,
+        steps,
+        _jump(jump, down),
+        tuple(ignites),
+        note,
+        T0=tuple(T0),
+        T_ignition=T_HOT + 0.25 * knobs.get("dT_ad", 1000.0),
+        slow=slow,
+        rtol=rtol,
+        knobs=knobs,
+    )
 
 
 CELLS: tuple[Cell, ...] = (
     # -- default subset: one of each axis (quench: ignition, +1000 K and -1000 K) --------------
-    _cell("ignite_dt1e-5", dt=1e-5, steps=150, t_heat=0.05, biot=1.0, speed=1e3,
-          T0=(850.0, 900.0, 950.0),
-          note="coupling step 1e-5 s: preheated particles (850-950 K), Da 1e3, ignite in 0.2-1 ms"),
-    _cell("ignite_dt1e-1_one_step", dt=1e-1, steps=12, t_heat=0.25, biot=1.0, speed=1.0, jump=1,
-          note="dt = 0.1 s, t_heat 0.25 s: ignition and burn-out take less than a "
-          "coupling step"),
-    _cell("thiele_1e3", dt=1e-3, steps=150, t_heat=0.05, biot=1.0, thiele=1e3, speed=1.0,
-          sherwood=1e3, ignites=(False, False, False),
-          note="gas-solid, Thiele 1e3: reaction only near the surface, gas depleted inside"),
-    _cell("quench", dt=1e-3, steps=150, t_heat=0.05, biot=1.0, speed=1.0, down=100,
-          ignites=(True, True, False),
-          note="+1000 K at step 5, -1000 K at step 100: after the first ignition, while the "
-          "second runs away; the third does not ignite"),
+    _cell(
+        "ignite_dt1e-5",
+        dt=1e-5,
+        steps=150,
+        t_heat=0.05,
+        biot=1.0,
+        speed=1e3,
+        T0=(850.0, 900.0, 950.0),
+        note="coupling step 1e-5 s: preheated particles (850-950 K), Da 1e3, ignite in 0.2-1 ms",
+    ),
+    _cell(
+        "ignite_dt1e-1_one_step",
+        dt=1e-1,
+        steps=12,
+        t_heat=0.25,
+        biot=1.0,
+        speed=1.0,
+        jump=1,
+        note="dt = 0.1 s, t_heat 0.25 s: ignition and burn-out take less than a coupling step",
+    ),
+    _cell(
+        "thiele_1e3",
+        dt=1e-3,
+        steps=150,
+        t_heat=0.05,
+        biot=1.0,
+        thiele=1e3,
+        speed=1.0,
+        sherwood=1e3,
+        ignites=(False, False, False),
+        note="gas-solid, Thiele 1e3: reaction only near the surface, gas depleted inside",
+    ),
+    _cell(
+        "quench",
+        dt=1e-3,
+        steps=150,
+        t_heat=0.05,
+        biot=1.0,
+        speed=1.0,
+        down=100,
+        ignites=(True, True, False),
+        note="+1000 K at step 5, -1000 K at step 100: after the first ignition, while the "
+        "second runs away; the third does not ignite",
+    ),
     # -- slow: the rest of the matrix ----------------------------------------------------------
-    _cell("ignite_dt1e-3", dt=1e-3, steps=150, t_heat=0.05, biot=1.0, speed=1.0, slow=True,
-          note="Bi 1, Da 1, t_heat 50 ms: heat-up by the +1000 K gas, then ignition (the "
-          "quench cell without the quench)"),
-    _cell("ignite_dt1e-1", dt=1e-1, steps=120, t_heat=4.0, biot=1.0, speed=1.0, slow=True,
-          rtol=1e-5, note="dt = 0.1 s resolving ignitions at 7-10 s: 1 ms is 1e-4 relative, so "
-          "this cell asks rtol 1e-5 (at 1e-4 cvode misses by a few %)"),
-    _cell("ignite_dt1e-2", dt=1e-2, steps=80, t_heat=0.2, biot=1.0, speed=1.0, slow=True,
-          note="dt = 0.01 s, t_heat 0.2 s"),
-    _cell("biot_1e-3", dt=1e-3, steps=150, t_heat=0.05, biot=1e-3, speed=1.0, slow=True,
-          note="Bi 1e-3: lumped, uniform particle"),
-    _cell("biot_1e3", dt=1e-3, steps=200, t_heat=0.05, biot=1e3, speed=1.0, slow=True,
-          note="Bi 1e3: surface at T_fluid at once; the surface layer ignites first and the "
-          "front runs inwards"),
-    _cell("thiele_1e-3", dt=1e-3, steps=150, t_heat=0.05, biot=1.0, thiele=1e-3, speed=1.0,
-          slow=True, note="gas-solid, Thiele 1e-3: D_eff huge, gas diffusion extremely stiff"),
-    _cell("thiele_1", dt=1e-3, steps=150, t_heat=0.05, biot=1.0, thiele=1.0, speed=1.0,
-          sherwood=1e3, slow=True, note="gas-solid, Thiele 1: ignition with gas depletion"),
-    _cell("fast_reaction", dt=1e-3, steps=150, t_heat=0.05, biot=1.0, speed=1e3, slow=True,
-          note="Da 1e3: ignites during the heat-up, well below T_fluid"),
-    _cell("slow_reaction", dt=1e-3, steps=150, t_heat=0.05, biot=1.0, speed=1e-3, slow=True,
-          ignites=(False, False, False),
-          note="Da 1e-3: no ignition, a little conversion; compared as states"),
+    _cell(
+        "ignite_dt1e-3",
+        dt=1e-3,
+        steps=150,
+        t_heat=0.05,
+        biot=1.0,
+        speed=1.0,
+        slow=True,
+        note="Bi 1, Da 1, t_heat 50 ms: heat-up by the +1000 K gas, then ignition (the "
+        "quench cell without the quench)",
+    ),
+    _cell(
+        "ignite_dt1e-1",
+        dt=1e-1,
+        steps=120,
+        t_heat=4.0,
+        biot=1.0,
+        speed=1.0,
+        slow=True,
+        rtol=1e-5,
+        note="dt = 0.1 s resolving ignitions at 7-10 s: 1 ms is 1e-4 relative, so "
+        "this cell asks rtol 1e-5 (at 1e-4 cvode misses by a few %)",
+    ),
+    _cell(
+        "ignite_dt1e-2",
+        dt=1e-2,
+        steps=80,
+        t_heat=0.2,
+        biot=1.0,
+        speed=1.0,
+        slow=True,
+        note="dt = 0.01 s, t_heat 0.2 s",
+    ),
+    _cell(
+        "biot_1e-3",
+        dt=1e-3,
+        steps=150,
+        t_heat=0.05,
+        biot=1e-3,
+        speed=1.0,
+        slow=True,
+        note="Bi 1e-3: lumped, uniform particle",
+    ),
+    _cell(
+        "biot_1e3",
+        dt=1e-3,
+        steps=200,
+        t_heat=0.05,
+        biot=1e3,
+        speed=1.0,
+        slow=True,
+        note="Bi 1e3: surface at T_fluid at once; the surface layer ignites first and the "
+        "front runs inwards",
+    ),
+    _cell(
+        "thiele_1e-3",
+        dt=1e-3,
+        steps=150,
+        t_heat=0.05,
+        biot=1.0,
+        thiele=1e-3,
+        speed=1.0,
+        slow=True,
+        note="gas-solid, Thiele 1e-3: D_eff huge, gas diffusion extremely stiff",
+    ),
+    _cell(
+        "thiele_1",
+        dt=1e-3,
+        steps=150,
+        t_heat=0.05,
+        biot=1.0,
+        thiele=1.0,
+        speed=1.0,
+        sherwood=1e3,
+        slow=True,
+        note="gas-solid, Thiele 1: ignition with gas depletion",
+    ),
+    _cell(
+        "fast_reaction",
+        dt=1e-3,
+        steps=150,
+        t_heat=0.05,
+        biot=1.0,
+        speed=1e3,
+        slow=True,
+        note="Da 1e3: ignites during the heat-up, well below T_fluid",
+    ),
+    _cell(
+        "slow_reaction",
+        dt=1e-3,
+        steps=150,
+        t_heat=0.05,
+        biot=1.0,
+        speed=1e-3,
+        slow=True,
+        ignites=(False, False, False),
+        note="Da 1e-3: no ignition, a little conversion; compared as states",
+    ),
 )
 
 
@@ -273,17 +444,42 @@ def _isothermal(name, *, dt, steps, thiele, note, slow=False, **knobs) -> Cell:
     """An isothermal gas-solid cell: T_reset jumps the particles from 300 K to 1300 K."""
     mapping = scene_mapping(thiele=thiele, heat=False, **knobs)
     schedule = {5: {"T_reset": T_HOT}}
-    return Cell(name, mapping, dt, steps, schedule, (False, False, False), note,
-                T0=(T_COLD,) * 3, T_ignition=None, slow=slow,
-                knobs={"thiele": thiele, "heat": False, **knobs})
+    return Cell(
+        name,
+        mapping,
+        dt,
+        steps,
+        schedule,
+        (False, False, False),
+        note,
+        T0=(T_COLD,) * 3,
+        T_ignition=None,
+        slow=slow,
+        knobs={"thiele": thiele, "heat": False, **knobs},
+    )
 
 
 CELLS = CELLS + (
-    _isothermal("isothermal_thiele_1e3", dt=1e-3, steps=100, t_heat=0.05, thiele=1e3, speed=1e3,
-                sherwood=1e3, note="isothermal, T_reset +1000 K: rate x 3e16 at once, "
-                "Thiele 1e3, very fast reaction"),
-    _isothermal("isothermal_thiele_1e-3", dt=1e-2, steps=100, t_heat=0.3, thiele=1e-3, speed=1e-2,
-                slow=True, note="isothermal, T_reset +1000 K, Thiele 1e-3, very slow reaction"),
+    _isothermal(
+        "isothermal_thiele_1e3",
+        dt=1e-3,
+        steps=100,
+        t_heat=0.05,
+        thiele=1e3,
+        speed=1e3,
+        sherwood=1e3,
+        note="isothermal, T_reset +1000 K: rate x 3e16 at once, Thiele 1e3, very fast reaction",
+    ),
+    _isothermal(
+        "isothermal_thiele_1e-3",
+        dt=1e-2,
+        steps=100,
+        t_heat=0.3,
+        thiele=1e-3,
+        speed=1e-2,
+        slow=True,
+        note="isothermal, T_reset +1000 K, Thiele 1e-3, very slow reaction",
+    ),
 )
 
 CELL_NAMES = tuple(c.name for c in CELLS)
@@ -300,6 +496,7 @@ def cell(name: str) -> Cell:
 # ------------------------------------------------------------------------------------------
 # driver
 # ------------------------------------------------------------------------------------------
+
 
 @dataclass
 class Run:
@@ -343,8 +540,9 @@ class Run:
         return ignition_times(self.time, self.T_centre, self.cell.T_ignition)
 
 
-def make_system(c: Cell, method: str, rtol: float | None = None,
-                max_steps: int | None = None) -> ParticleSystem:
+def make_system(
+    c: Cell, method: str, rtol: float | None = None, max_steps: int | None = None
+) -> ParticleSystem:
     """A system for cell ``c`` with its particles added (ids 0..n-1).
 
     ``rtol`` defaults to the cell's; ``max_steps`` to the scene's (10000), or 100000 for a
@@ -374,9 +572,20 @@ def simulate(c: Cell, method: str, rtol: float | None = None) -> Run:
     start = system.outputs(ids, ("time", "T_centre", "conversion"))
     t[0], Tc[0], X[0] = start["time"], start["T_centre"], start["conversion"][:, 0]
     inf = np.full(c.n, np.inf)
-    run = Run(c, method, rtol, t, Tc, X, np.ones((steps, c.n), bool),
-              np.ones((steps, c.n), bool), inf.copy(), inf.copy(), inf.copy())
-    concentrations = system.store.extra("C")       # the held state, (n, M, K)
+    run = Run(
+        c,
+        method,
+        rtol,
+        t,
+        Tc,
+        X,
+        np.ones((steps, c.n), bool),
+        np.ones((steps, c.n), bool),
+        inf.copy(),
+        inf.copy(),
+        inf.copy(),
+    )
+    concentrations = system.store.extra("C")  # the held state, (n, M, K)
     for k in range(steps):
         begin, begin_cpu = time.perf_counter(), time.process_time()
         try:
@@ -452,8 +661,14 @@ def compare(run: Run, ref: Run) -> dict[str, np.ndarray]:
     with np.errstate(invalid="ignore"):
         dT = np.nanmax(np.abs(run.T_centre[:rows] - ref.T_centre[:rows]), axis=0)
         dX = np.nanmax(np.abs(run.conversion[:rows] - ref.conversion[:rows]), axis=0)
-    return {"t_ign": a, "t_ign_ref": b, "d_ign": d, "tol_ign": ignition_tolerance(b),
-            "dT": dT, "dX": dX}
+    return {
+        "t_ign": a,
+        "t_ign_ref": b,
+        "d_ign": d,
+        "tol_ign": ignition_tolerance(b),
+        "dT": dT,
+        "dX": dX,
+    }
 
 
 # ------------------------------------------------------------------------------------------
@@ -467,9 +682,15 @@ BATCH_DT = 0.02
 BATCH_SCENE = dict(biot=1.0, speed=1.0, t_heat=0.05)
 
 
-def quiet_batch(n: int, method: str, *, igniting: bool = True, quiet: bool = True,
-                rtol: float = RTOL_RUN, max_steps: int = 10000) -> tuple[ParticleSystem,
-                                                                          np.ndarray]:
+def quiet_batch(
+    n: int,
+    method: str,
+    *,
+    igniting: bool = True,
+    quiet: bool = True,
+    rtol: float = RTOL_RUN,
+    max_steps: int = 10000,
+) -> tuple[ParticleSystem, np.ndarray]:
     """A system holding the one-igniting batch of ``n`` particles (ids 0..n-1, id 0 ignites).
 
     ``igniting=False`` leaves particle 0 out, ``quiet=False`` the others, so that each part can
@@ -490,8 +711,7 @@ def quiet_batch(n: int, method: str, *, igniting: bool = True, quiet: bool = Tru
     return system, ids
 
 
-def cvode_batch_steps(system: ParticleSystem, ids: np.ndarray, dt: float) -> tuple[int,
-                                                                                   np.ndarray]:
+def cvode_batch_steps(system: ParticleSystem, ids: np.ndarray, dt: float) -> tuple[int, np.ndarray]:
     """Internal steps the server's CVODE takes for one coupling step ``dt`` of ``ids``.
 
     scikit-sundae reports rhs and Jacobian counts but not steps, so this drives the
@@ -577,8 +797,13 @@ class TargetRun:
         return self.ids.size * TARGET_STEPS
 
 
-def simulate_target(n: int, method: str, rtol: float = RTOL_RUN,
-                    subset: np.ndarray | None = None, steps: int = TARGET_STEPS) -> TargetRun:
+def simulate_target(
+    n: int,
+    method: str,
+    rtol: float = RTOL_RUN,
+    subset: np.ndarray | None = None,
+    steps: int = TARGET_STEPS,
+) -> TargetRun:
     """Run ``subset`` (default all) of the target's ``n`` particles with ``method``.
 
     Every step sends each particle's ``T_fluid`` with ``advance``, as a DEM coupling would.
@@ -603,13 +828,14 @@ def simulate_target(n: int, method: str, rtol: float = RTOL_RUN,
         wall += time.perf_counter() - begin
         cpu += time.process_time() - begin_cpu
         failed += int((~res.ok).sum())
-        messages += res.report.messages[:max(0, 5 - len(messages))]
+        messages += res.report.messages[: max(0, 5 - len(messages))]
         t[k + 1], Tc[k + 1] = res.outputs["time"], res.outputs["T_centre"]
         for key, value in res.report.counters.items():
             counters[key] = counters.get(key, 0) + int(value)
     threshold = T_HOT + 0.25 * 1000.0
-    return TargetRun(method, rtol, ids, ignition_times(t, Tc, threshold), failed, wall, cpu,
-                     counters, messages)
+    return TargetRun(
+        method, rtol, ids, ignition_times(t, Tc, threshold), failed, wall, cpu, counters, messages
+    )
 
 
 def target_subset(n: int, k: int = 32) -> np.ndarray:
