@@ -303,7 +303,7 @@ def run_case(
     """
     system = ParticleSystem(case.scene, integrator)
     system.add(case.ids, case.radius, case.T_initial)
-    layout = _layout(case)
+    layout = _layout(case, system)
     names = tuple(
         k
         for k in (
@@ -361,21 +361,20 @@ def run_case(
     return results
 
 
-def _layout(case: Case) -> OutputLayout:
-    """Shapes of the values and profiles of ``case``."""
+def _layout(case: Case, system: ParticleSystem) -> OutputLayout:
+    """Shapes of the values and profiles of ``case``: what the scene's family outputs."""
     scene = case.scene
     M = scene.grid.nodes
     values: dict[str, tuple[int, ...]] = dict.fromkeys(
         ("T_mean", "T_surface", "T_centre", "Q_surface"), ()
     )
     profiles: dict[str, tuple[int, ...]] = {"T": (M,)}
-    species = None
-    if scene.reactive:
-        species = np.array(scene.chemistry.names)
-        profiles["c"] = (M, len(species))
-    elif scene.core is not None:
-        species = np.array([*scene.gas_names, *scene.solid_names])
-    if scene.reactive or scene.core is not None:
+    names = system.output_names
+    listed = system.binding.summary().get("species")
+    species = None if listed is None else np.array(listed)
+    if "c_profile" in names:
+        profiles["c"] = (M, len(listed))
+    if "conversion" in names:
         values.update(
             conversion=(len(scene.solid_names),), N_surface=(len(scene.gas_names),), Q_reaction=()
         )
@@ -410,8 +409,6 @@ def summary(
     """Short human-readable account of a finished run."""
     s = system.stats()
     m = case.scene.material
-    chem = case.scene.chemistry
-    core = case.scene.core
     solids = case.scene.solid_names
     lines = [
         "parscale stand-alone run",
@@ -421,25 +418,7 @@ def summary(
         if m is None
         else f"material: rho = {m.density:g} kg/m^3, c_p = {m.heat_capacity:g} J/(kg K), "
         f"lambda = {m.conductivity:g} W/(m K), emissivity = {m.emissivity:g}",
-        *(
-            [
-                f"species: {', '.join(chem.names)}; reactions: "
-                f"{', '.join(r.name for r in chem.network.reactions) or 'none'}"
-            ]
-            if chem
-            else []
-        ),
-        *(
-            [
-                f"shrinking particle: {core.gas} + {core.b:g} {core.solid} (film, surface "
-                "reaction; no ash layer)"
-                if core.shrinking
-                else f"shrinking core: {core.gas} + {core.b:g} {core.solid} (film, ash layer "
-                f"D_e = {core.D_e:g} m^2/s, surface reaction)"
-            ]
-            if core
-            else []
-        ),
+        *system.binding.describe(),
         f"time: 0 .. {case.end:g} s in {case.n_steps} steps of {case.dt:g} s",
         f"integrator: {s['integrator']}, used: "
         + ", ".join(f"{k} ({v} particle-steps)" for k, v in s["methods"].items()),

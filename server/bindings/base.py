@@ -173,3 +173,7 @@ class ModelBinding(ABC):
     def summary(self) -> dict:
         """What the ``hello`` reply says of the scene's model."""
         return {"model": self.name}
+
+    def describe(self) -> list[str]:
+        """Lines that describe the family's model in a run summary (none for heat)."""
+        return []

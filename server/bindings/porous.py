@@ -200,6 +200,11 @@ class PorousBinding(ModelBinding):
             "solid_species": list(scene.solid_names),
         }
 
+    def describe(self) -> list[str]:
+        chem = self.scene.chemistry
+        reactions = ", ".join(r.name for r in chem.network.reactions) or "none"
+        return [f"species: {', '.join(chem.names)}; reactions: {reactions}"]
+
     def check_restored(self, store: ParticleStore) -> None:
         model = self.model
         if not model.valid_rows(model.pack(store.T, store.extra("C"))).all():

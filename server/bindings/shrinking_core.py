@@ -185,6 +185,18 @@ class ShrinkingCoreBinding(ModelBinding):
             "solid_species": list(scene.solid_names),
         }
 
+    def describe(self) -> list[str]:
+        core = self.core
+        if core.shrinking:
+            return [
+                f"shrinking particle: {core.gas} + {core.b:g} {core.solid} (film, surface "
+                "reaction; no ash layer)"
+            ]
+        return [
+            f"shrinking core: {core.gas} + {core.b:g} {core.solid} (film, ash layer "
+            f"D_e = {core.D_e:g} m^2/s, surface reaction)"
+        ]
+
     def check_restored(self, store: ParticleStore) -> None:
         if not self.core.valid_rows(store.extra("core_fraction")).all():
             raise ParscaleError(
