@@ -7,34 +7,19 @@ import pytest
 from parscale.protocol.errors import ErrorCode, ParscaleError
 from parscale.server.integrators.block_tridiagonal import BandedLU, BlockThomas
 from parscale.server.models.porous import PorousParticle
+from parscale.server.references_porous import WEN_TABLE
 from parscale.server.scene import Scene
 from parscale.server.system import ParticleSystem
+from parscale.server.verify_cases import WEN
 from scipy.linalg import null_space
 
 from tests.support.constants import GAS_CONSTANT
 from tests.support.jacobian_check import assert_jacobian_matches
 
-#: The original's heterogeneous-reaction case (Wen 1968), isothermal.
-WEN = {
-    "grid": {"nodes": 18},
-    "pores": {"porosity": 0.5, "tortuosity": 1.0},
-    "species": {
-        "A": {"phase": "gas", "diffusivity": 2e-4, "c_fluid": 2.12e-3, "k_mass": 10.0},
-        "S": {"phase": "solid", "initial": 14.1},
-    },
-    "reactions": [
-        {
-            "stoichiometry": {"A": -0.5, "S": -1.0},
-            "orders": {"A": 1.0, "S": 0.0},
-            "A": 2000.0,
-            "c_minimum": 1e-3,
-        }
-    ],
-    "solver": {"integrator": "rosenbrock", "rtol": 1e-5, "atol_concentration": 1e-8},
-}
-#: Wen's pseudo-steady conversion at t = 0.5, 1, ..., 4.5 s (reference file).
-WEN_TIMES = np.arange(1, 10) * 0.5
-WEN_X = np.array([0.12825, 0.25647, 0.38469, 0.51291, 0.64111, 0.76933, 0.89482, 0.96980, 0.99762])
+#: The original's heterogeneous-reaction case (Wen 1968), isothermal, and Wen's
+#: pseudo-steady conversion at t = 0.5, 1, ..., 4.5 s (one copy each, shipped for
+#: `parscale verify`)
+WEN_TIMES, WEN_X = WEN_TABLE
 
 #: Non-isothermal scene with two gas species, a solid and two reactions (one reversible,
 #: one with a grain model): exercises every term of the model at once.
