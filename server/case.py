@@ -8,7 +8,7 @@ Example (``parscale run CASE.toml --out DIR``)::
     radius = 5e-3                   # m, scalar or one per particle
     T_initial = 800.0               # K, scalar or one per particle
     [time]
-    end = 10.0                      # s
+    end = 10.0                      # s (any time: the last step is shortened to end there)
     dt = 1e-3                       # coupling step, s
     output = [2.0, 5.0, 8.0, 10.0]  # or output_every = 0.5 (t = 0 is always written)
     [boundary]                      # constants (scalar or per particle), or tables
@@ -20,7 +20,12 @@ Example (``parscale run CASE.toml --out DIR``)::
     profiles = [0, 3]               # ids whose radial profiles are written (default: all)
     profile_every = 10              # profiles at every 10th output time (default 1)
 
-Boundary tables are evaluated at the middle of each coupling step and held
+The run steps on the grid ``k dt``; an output time (or ``end``) between two grid
+points splits that step, as a DEM client does, so that the state is written at
+exactly the requested time (:meth:`Case.schedule`). A time within
+:data:`TIME_MERGE` ``max(t, dt)`` of a grid point or of an earlier output time is
+merged into it, which keeps every step far above the clock's floor (:mod:`clock`).
+Boundary tables are evaluated at the middle of each step and held
 constant over it (second order for ramps), exactly as a DEM client drives the
 server. Per-gas-species fields (``c_fluid``, ``k_mass``, ``N_imposed``, ``c_wall``)
 are constants: one number for all species or a list with one per gas species.
@@ -37,6 +42,7 @@ from pathlib import Path
 from typing import Any, TextIO
 
 import numpy as np
+from parscale.server import clock
 from parscale.server.config import Table, check_number, config_error
 from parscale.server.models.species import SPECIES_BOUNDARY_DEFAULTS
 from parscale.server.output import (
@@ -51,6 +57,10 @@ from parscale.server.scene import Scene
 from parscale.server.system import ParticleSystem
 
 EXAMPLES_DIR = Path(__file__).parent / "examples"
+#: Output times (and ``end``) within this fraction of ``max(t, dt)`` (and at least the
+#: clock's ``DT_MIN``) of a grid point ``k dt`` or of an earlier output time are that
+#: time: 1e-9 is far above the clock's resolution (2**-40 |t|), so every step is valid.
+TIME_MERGE = 1e-9
 
 
 @dataclass(frozen=True)
@@ -84,14 +94,49 @@ class Case:
     T_initial: np.ndarray
     end: float
     dt: float
+    #: grid step ``k`` at or before each output time (0 first, the one of ``end`` last)
     output_steps: np.ndarray
     boundary: dict[str, np.ndarray | BoundaryTable]
     output: OutputSpec = OutputSpec()
+    #: the output times, s (None: ``output_steps * dt``, all on the grid)
+    output_times: np.ndarray | None = None
+
+    @property
+    def times(self) -> np.ndarray:
+        """Output times, s, shape (n_t,): 0 first, ``end`` last."""
+        if self.output_times is None:
+            return self.output_steps * self.dt
+        return self.output_times
 
     @property
     def n_steps(self) -> int:
-        """Number of coupling steps."""
+        """Number of whole coupling steps ``dt`` (before any shortened last one)."""
         return int(self.output_steps[-1])
+
+    def schedule(self) -> list[tuple[float, float, bool]]:
+        """The steps of the run: (start time, length, output due at its end), s.
+
+        Whole steps ``dt`` from ``k dt``; an output time between two grid points
+        splits its step in two (the step to it, then the rest of the step), and an
+        ``end`` off the grid ends the run with a step shorter than ``dt``. On the
+        grid, the steps are exactly those of a run without such times.
+        """
+        dt, times, grid = self.dt, self.times, self.output_steps
+        on_grid = times == grid * dt
+        steps: list[tuple[float, float, bool]] = []
+        j = 1
+        for k in range(self.n_steps + 1):
+            start = k * dt
+            while j < times.size and grid[j] == k and not on_grid[j]:
+                steps.append((start, float(times[j] - start), True))
+                start = float(times[j])
+                j += 1
+            if k == self.n_steps:
+                return steps
+            due = bool(j < times.size and grid[j] == k + 1 and on_grid[j])
+            steps.append((start, dt if start == k * dt else (k + 1) * dt - start, due))
+            j += due
+        return steps
 
     @classmethod
     def from_file(cls, path: str | Path) -> Case:
@@ -116,15 +161,18 @@ class Case:
         else:
             scene = Scene.from_dict(scene_value, "scene")
         ids, radius, T0 = _read_particles(root.table("particles"))
-        end, dt, output_steps = _read_time(root.table("time"))
+        end, dt, output_steps, times = _read_time(root.table("time"))
         boundary = _read_boundary(root.table("boundary", {}), scene, ids.size)
         output = _read_output(root.table("output", {}), ids)
         root.done()
-        return cls(scene, ids, radius, T0, end, dt, output_steps, boundary, output)
+        return cls(scene, ids, radius, T0, end, dt, output_steps, boundary, output, times)
 
-    def boundary_at(self, t: float) -> dict[str, np.ndarray | float]:
-        """Boundary values for the step starting at ``t`` (tables at the step middle)."""
-        mid = t + 0.5 * self.dt
+    def boundary_at(self, t: float, dt: float | None = None) -> dict[str, np.ndarray | float]:
+        """Boundary values for the step of ``dt`` (default the case's) from ``t``.
+
+        Tables are evaluated at the step middle.
+        """
+        mid = t + 0.5 * (self.dt if dt is None else dt)
         return {
             k: (v(mid) if isinstance(v, BoundaryTable) else v) for k, v in self.boundary.items()
         }
@@ -167,12 +215,10 @@ def _read_particles(t: Table) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return ids, radius, T0
 
 
-def _read_time(t: Table) -> tuple[float, float, np.ndarray]:
+def _read_time(t: Table) -> tuple[float, float, np.ndarray, np.ndarray]:
+    """``end``, ``dt``, and each output time's grid step and time (see :meth:`Case.schedule`)."""
     end = t.number("end", minimum=0.0, exclusive=True)
     dt = t.number("dt", minimum=0.0, exclusive=True)
-    n_steps = round(end / dt)
-    if abs(n_steps * dt - end) > 1e-9 * end:
-        raise config_error(t.key("end"), f"must be a whole number of steps dt = {dt}, got {end}")
     if t.has("output") and t.has("output_every"):
         raise config_error(t.key("output"), "give either 'output' or 'output_every', not both")
     if t.has("output"):
@@ -186,17 +232,38 @@ def _read_time(t: Table) -> tuple[float, float, np.ndarray]:
     else:
         every = t.number("output_every", end, minimum=0.0, exclusive=True)
         times = list(np.arange(1, int(np.floor(end / every * (1 + 1e-12))) + 1) * every)
-    steps = []
-    for i, time_ in enumerate(times):
-        k = round(time_ / dt)
-        if abs(k * dt - time_) > 1e-9 * max(time_, dt):
-            raise config_error(
-                f"{t.key('output')}[{i}]", f"output time {time_} s is not a multiple of dt = {dt} s"
-            )
-        steps.append(k)
-    steps = np.unique(np.array([0, *steps, n_steps], dtype=np.int64))
     t.done()
-    return end, dt, steps
+    last = _on_grid(end, dt)
+    if last[1] == 0.0:
+        raise config_error(
+            t.key("end"),
+            f"expected more than {_merge_distance(end, dt):.3g} s "
+            f"({TIME_MERGE:g} dt: the shortest step the run takes), got {end}",
+        )
+    kept = [(0, 0.0)]
+    for step, time_ in sorted((_on_grid(x, dt) for x in times), key=lambda p: p[1]):
+        # merged into the previous time, or into end
+        if time_ - kept[-1][1] > _merge_distance(time_, dt) and (
+            last[1] - time_ > _merge_distance(last[1], dt)
+        ):
+            kept.append((step, time_))
+    kept.append(last)
+    steps, out = zip(*kept, strict=True)
+    return end, dt, np.array(steps, dtype=np.int64), np.array(out)
+
+
+def _merge_distance(time_: float, dt: float) -> float:
+    """Times closer than this to ``time_`` are merged into it, s (see :data:`TIME_MERGE`)."""
+    return max(TIME_MERGE * max(time_, dt), clock.DT_MIN)
+
+
+def _on_grid(time_: float, dt: float) -> tuple[int, float]:
+    """The grid step at or before ``time_`` and the time: ``k dt`` if that close to it."""
+    k = round(time_ / dt)
+    if abs(k * dt - time_) <= _merge_distance(time_, dt):
+        return k, k * dt
+    k = int(np.floor(time_ / dt))
+    return k, float(time_)
 
 
 def _read_output(t: Table, ids: np.ndarray) -> OutputSpec:
@@ -324,8 +391,7 @@ def run_case(
     profile_at = set(layout.profile_outputs.tolist())
     prof_ids = case.ids[layout.profile_rows]
     means = {
-        k: np.empty(case.output_steps.size)
-        for k in ("T_mean", "T_surface", "T_centre", "Q_surface", "X")
+        k: np.empty(case.times.size) for k in ("T_mean", "T_surface", "T_centre", "Q_surface", "X")
     }
 
     def save(j: int, values: dict[str, np.ndarray]) -> None:
@@ -340,19 +406,19 @@ def run_case(
 
     try:
         save(0, system.outputs(case.ids, names))
-        bar = Progress(case.n_steps, "parscale run", progress)
+        schedule = case.schedule()
+        bar = Progress(len(schedule), "parscale run", progress)
         failures = 0
         j = 1
-        for step in range(case.n_steps):
-            due = step + 1 == case.output_steps[j]
+        for step, (start, dt, due) in enumerate(schedule):
             result = system.advance(
-                case.ids, case.dt, case.boundary_at(step * case.dt), outputs=names if due else ()
+                case.ids, dt, case.boundary_at(start, dt), outputs=names if due else ()
             )
             failures += int((~result.ok).sum())
             if due:
                 save(j, result.outputs)
                 j += 1
-            bar.update(step + 1, f"t = {(step + 1) * case.dt:.4g} s")
+            bar.update(step + 1, f"t = {start + dt:.4g} s")
     finally:
         results = writer.close()
     (out / "summary.txt").write_text(
@@ -384,10 +450,10 @@ def _layout(case: Case, system: ParticleSystem) -> OutputLayout:
         if spec.profile_ids is None
         else np.flatnonzero(np.isin(case.ids, spec.profile_ids))
     )
-    n_t = case.output_steps.size
+    n_t = case.times.size
     outputs = np.unique(np.r_[np.arange(0, n_t, spec.profile_every), n_t - 1])
     return OutputLayout(
-        case.output_steps * case.dt,
+        case.times,
         case.ids,
         np.asarray(scene.grid.xi),
         values,
@@ -419,7 +485,7 @@ def summary(
         else f"material: rho = {m.density:g} kg/m^3, c_p = {m.heat_capacity:g} J/(kg K), "
         f"lambda = {m.conductivity:g} W/(m K), emissivity = {m.emissivity:g}",
         *system.binding.describe(),
-        f"time: 0 .. {case.end:g} s in {case.n_steps} steps of {case.dt:g} s",
+        _time_line(case),
         f"integrator: {s['integrator']}, used: "
         + ", ".join(f"{k} ({v} particle-steps)" for k, v in s["methods"].items()),
         f"failed particle-steps: {failures}",
@@ -443,6 +509,15 @@ def summary(
             row += f" {means['X'][j]:12.5f}"
         lines.append(row)
     return "\n".join(lines) + "\n"
+
+
+def _time_line(case: Case) -> str:
+    """``time: 0 .. end s in N steps of dt s`` (and how many were shortened)."""
+    steps = case.schedule()
+    short = sum(dt != case.dt for _, dt, _ in steps)
+    return f"time: 0 .. {case.end:g} s in {len(steps)} steps of {case.dt:g} s" + (
+        f" ({short} of them shorter, to hit the output times and end)" if short else ""
+    )
 
 
 def example_path(name: str) -> Path:

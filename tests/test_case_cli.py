@@ -97,10 +97,9 @@ def base_case(**time):
     }
 
 
-def test_output_times_must_be_multiples_of_dt():
-    with pytest.raises(ParscaleError) as info:
-        Case.from_dict(base_case(output=[0.25]))
-    assert info.value.field == "time.output[0]"
+def test_output_times_off_the_grid_are_accepted():
+    c = Case.from_dict(base_case(output=[0.25]))  # refused before issue #25
+    assert c.times.tolist() == [0.0, 0.25, 1.0] and c.output_steps.tolist() == [0, 2, 10]
     c = Case.from_dict(base_case(output_every=0.5))
     assert c.output_steps.tolist() == [0, 5, 10]
 
