@@ -362,7 +362,9 @@ def run_case(
         ``xi`` (M,), ``T`` (n_t, n_p, M) and ``T_mean``, ``T_surface``, ``T_centre``,
         ``Q_surface`` (n_t, n_p); K, W, s. Scenes with species add ``species`` (K,)
         names, ``c`` (n_t, n_p, M, K) kmol/m^3, ``conversion`` (n_t, n_p, S),
-        ``N_surface`` (n_t, n_p, G) kmol/s and ``Q_reaction`` (n_t, n_p) W. With a
+        ``N_surface`` (n_t, n_p, G) kmol/s, ``Q_reaction`` (n_t, n_p) W, ``c_mean`` and
+        ``c_surface`` (n_t, n_p, K) kmol/m^3, and with liquids ``evaporated``
+        (n_t, n_p, L), the fraction of each liquid evaporated. With a
         profile subset or interval ``T`` and ``c`` hold those (``profile_ids``,
         ``profile_times``). For ``hdf5`` (``results.h5``), the same for the first six
         particles only.
@@ -381,9 +383,12 @@ def run_case(
             "conversion",
             "N_surface",
             "Q_reaction",
+            "c_mean",
+            "c_surface",
         )
         if k in layout.values
     )
+    evaporated = "evaporated" in layout.values  # derived from c_mean
     profile_names = tuple(SOURCE[k] for k in layout.profiles)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -399,10 +404,14 @@ def run_case(
         if j in profile_at:
             got = system.outputs(prof_ids, profile_names)
             profiles = {k: got[SOURCE[k]] for k in layout.profiles}
-        writer.write(j, {k: values[k] for k in names}, profiles)
+        written = {k: values[k] for k in names}
+        if evaporated:
+            written["evaporated"] = system.model.depleted(values["c_mean"], "liquid")
+        writer.write(j, written, profiles)
         for k in ("T_mean", "T_surface", "T_centre", "Q_surface"):
             means[k][j] = values[k].mean()
-        means["X"][j] = values["conversion"][:, 0].mean() if case.scene.solid_names else np.nan
+        X = _summary_fraction(case.scene)[0]
+        means["X"][j] = written[X][:, 0].mean() if X else np.nan
 
     try:
         save(0, system.outputs(case.ids, names))
@@ -444,6 +453,10 @@ def _layout(case: Case, system: ParticleSystem) -> OutputLayout:
         values.update(
             conversion=(len(scene.solid_names),), N_surface=(len(scene.gas_names),), Q_reaction=()
         )
+    if "c_mean" in names:
+        values.update(c_mean=(len(listed),), c_surface=(len(listed),))
+        if scene.liquid_names:
+            values["evaporated"] = (len(scene.liquid_names),)
     spec = case.output
     rows = (
         np.arange(case.ids.size)
@@ -475,7 +488,8 @@ def summary(
     """Short human-readable account of a finished run."""
     s = system.stats()
     m = case.scene.material
-    solids = case.scene.solid_names
+    fraction, heading = _summary_fraction(case.scene)
+    what = {"conversion": ", conversion of the first solid", "evaporated": ", fraction evaporated"}
     lines = [
         "parscale stand-alone run",
         f"particles: {case.ids.size}, nodes: {case.scene.grid.nodes}, "
@@ -492,8 +506,8 @@ def summary(
         *([f"results: {path}"] if path is not None else []),
         "",
         f"{'t (s)':>10} {'T_centre':>12} {'T_mean':>12} {'T_surface':>12} {'Q_surface':>12}"
-        + (f" {'X_' + solids[0]:>12}" if solids else "")
-        + "   (particle-averaged; K, W, conversion of the first solid)",
+        + (f" {heading:>12}" if fraction else "")
+        + f"   (particle-averaged; K, W{what.get(fraction, '')})",
     ]
     rows = (
         range(times.size)
@@ -505,10 +519,22 @@ def summary(
             f"{times[j]:10.4g} {means['T_centre'][j]:12.4f} {means['T_mean'][j]:12.4f} "
             f"{means['T_surface'][j]:12.4f} {means['Q_surface'][j]:12.5g}"
         )
-        if solids:
+        if fraction:
             row += f" {means['X'][j]:12.5f}"
         lines.append(row)
     return "\n".join(lines) + "\n"
+
+
+def _summary_fraction(scene: Scene) -> tuple[str | None, str]:
+    """The result the summary's last column shows (None: none) and its heading.
+
+    The conversion of the first solid, else the fraction evaporated of the first liquid.
+    """
+    if scene.solid_names:
+        return "conversion", f"X_{scene.solid_names[0]}"
+    if scene.liquid_names:
+        return "evaporated", f"evap_{scene.liquid_names[0]}"
+    return None, ""
 
 
 def _time_line(case: Case) -> str:

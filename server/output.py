@@ -20,6 +20,10 @@ from parscale.server.config import config_error
 
 #: result name -> output field it comes from (profiles are stored under short names).
 SOURCE = {"T": "T_profile", "c": "c_profile"}
+#: results the runner derives from output fields (not on the wire) -> unit:
+#: ``evaporated`` (n_t, n_p, L), 1 - mean amount / initial amount of each liquid species
+#: (``PorousParticle.depleted``), computed from ``c_mean``.
+DERIVED = {"evaporated": "1"}
 #: the formats of ``[output] format`` / ``--format``.
 FORMATS = ("auto", "npz", "hdf5")
 #: ``auto`` picks ``hdf5`` once an in-memory record would exceed this, bytes.
@@ -33,6 +37,8 @@ def unit(name: str) -> str:
         return "s"
     if name in ("xi", "ids", "profile_ids", "profile_times", "species"):
         return "1"
+    if name in DERIVED:
+        return DERIVED[name]
     return OUTPUT_FIELDS[SOURCE.get(name, name)].unit
 
 

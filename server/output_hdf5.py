@@ -4,7 +4,8 @@ Layout (every dataset has a ``unit`` attribute)::
 
     /times (n_t,) s          /ids (n_p,)          /xi (M,) r/R
     /T_mean, /T_surface, /T_centre, /Q_surface (n_t, n_p) [, /conversion (n_t, n_p, S),
-        /N_surface (n_t, n_p, G), /Q_reaction (n_t, n_p)]
+        /N_surface (n_t, n_p, G), /Q_reaction (n_t, n_p), /c_mean, /c_surface (n_t, n_p, K),
+        /evaporated (n_t, n_p, L)]
     /profiles/T (n_tp, n_pp, M) K [, /profiles/c (n_tp, n_pp, M, K) kmol/m^3]
     /profiles/ids (n_pp,)    /profiles/times (n_tp,) s
     /species (K,)            root attribute ``complete``: 1 once the run has finished
@@ -58,12 +59,13 @@ class Hdf5Writer:
     @staticmethod
     def _dataset(group, name: str, shape: tuple[int, ...], unit_: str | None = None):
         chunk = (1, max(1, min(shape[1], CHUNK_PARTICLES)), *shape[2:])
+        chunked = all(shape[1:])  # (none for no particles or no columns: no solids, say)
         ds = group.create_dataset(
             name,
             shape=shape,
             dtype="f8",
-            chunks=chunk if shape[1] else None,
-            **(COMPRESSION if shape[1] else {}),
+            chunks=chunk if chunked else None,
+            **(COMPRESSION if chunked else {}),
         )
         ds.attrs["unit"] = unit_ or unit(name)
         return ds

@@ -200,7 +200,10 @@ class PorousParticle:
         self.n_quad = 2 + self.n_gas
         #: initial state concentrations, (K,), or (M, K) with cores or a liquid phase
         self.c0 = self._initial_state()
-        self._solid = np.array([s.phase == "solid" for s in chemistry.species])
+        self._phase = {
+            phase: np.array([s.phase == phase for s in chemistry.species])
+            for phase in ("solid", "liquid")
+        }
         self._c_reference = (
             self.c0 if self.c0.ndim == 1 else self.grid.volume_average(self.c0[None])[0]
         )
@@ -795,8 +798,20 @@ class PorousParticle:
 
     def conversion(self, C: np.ndarray) -> np.ndarray:
         """Conversion ``1 - mean c / c_0`` of each solid species, shape (n, S) (0 if c_0 = 0)."""
-        mean = self.mean_concentration(C)[:, self._solid]
-        c0 = self._c_reference[self._solid]
+        return self.depleted(self.mean_concentration(C), "solid")
+
+    def depleted(self, c_mean: np.ndarray, phase: str = "solid") -> np.ndarray:
+        """``1 - c_mean / c_0`` of each species of ``phase``, from volume averages (n, K).
+
+        ``solid``: the conversion, shape (n, S); ``liquid``: the fraction evaporated
+        (1 - mean amount / initial amount), shape (n, L), columns in the order of
+        ``scene.liquid_names``. 0 where the initial mean ``c_0`` is 0. Liquid and solid
+        concentrations are per m^3 of particle, so ``c_mean`` may come from the state or
+        from the ``c_mean`` output alike.
+        """
+        mask = self._phase[phase]
+        mean = c_mean[:, mask]
+        c0 = self._c_reference[mask]
         return np.where(c0 > 0, 1.0 - mean / np.where(c0 > 0, c0, 1.0), 0.0)
 
 
