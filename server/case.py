@@ -44,6 +44,7 @@ from typing import Any, TextIO
 import numpy as np
 from parscale.server import clock
 from parscale.server.config import Table, check_number, config_error
+from parscale.server.integrators.lumped import PREDICTED_ERROR
 from parscale.server.models.species import SPECIES_BOUNDARY_DEFAULTS
 from parscale.server.output import (
     FORMATS,
@@ -503,6 +504,7 @@ def summary(
         f"integrator: {s['integrator']}, used: "
         + ", ".join(f"{k} ({v} particle-steps)" for k, v in s["methods"].items()),
         f"failed particle-steps: {failures}",
+        *_predicted_error_line(system, s),
         *([f"results: {path}"] if path is not None else []),
         "",
         f"{'t (s)':>10} {'T_centre':>12} {'T_mean':>12} {'T_surface':>12} {'Q_surface':>12}"
@@ -523,6 +525,19 @@ def summary(
             row += f" {means['X'][j]:12.5f}"
         lines.append(row)
     return "\n".join(lines) + "\n"
+
+
+def _predicted_error_line(system: ParticleSystem, stats: dict) -> list[str]:
+    """The largest predicted error of an integrator that reports one (forced ``lumped``)."""
+    mK = stats["counters"].get(PREDICTED_ERROR)
+    if mK is None:
+        return []
+    limit = system.integrator.error_limit
+    return [
+        f"predicted error ({stats['integrator']}): up to {mK / 1e3:.4g} K, "
+        + ("above" if mK > 1e3 * limit else "within")
+        + f" the {limit:g} K limit"
+    ]
 
 
 def _summary_fraction(scene: Scene) -> tuple[str | None, str]:

@@ -17,10 +17,19 @@ parabola ``T_mean + F_in R / (2 lambda) (xi^2 - <xi^2>)``, with ``<xi^2>`` the
 finite-volume mean, so the stored energy is exactly ``C T_mean``. The error against
 the resolved profile is of order Bi^2 of the temperature difference (uncorrected:
 about 0.14 Bi); :func:`drive_error` is the bound ``auto`` uses.
+
+Chosen by name, outside the regime ``auto`` would lump in, the integrator reports what
+that costs: each step's largest bound (``drive_error``, plus the radiating step's time
+error) in its report's counters as :data:`PREDICTED_ERROR` (mK, rounded up), the
+largest of all steps under the same name in its totals (``stats``'s ``counters``: a
+maximum, not a sum), and it logs one warning the first time the bound exceeds
+``solver.accuracy`` (:data:`DEFAULT_ACCURACY` where the scene sets none).
 """
 
 from __future__ import annotations
 
+import logging
+import math
 from dataclasses import dataclass, fields
 
 import numpy as np
@@ -45,6 +54,13 @@ from parscale.server.solver import SolverSpec
 #: After a jump in an imposed flow F: up to 0.53 F R / lambda. The bound uses 0.35, 0.6.
 CONVECTIVE_ERROR = 0.35
 FLUX_ERROR = 0.6
+#: Counter of the predicted error bound, mK: a step's largest in its report, the largest
+#: of all steps in the integrator's totals.
+PREDICTED_ERROR = "predicted_error_mK"
+#: K: the bound above which a forced ``lumped`` warns where the scene sets no accuracy.
+DEFAULT_ACCURACY = 1.0
+
+LOG = logging.getLogger(__name__)
 
 
 def biot(model: HeatConduction, radius: np.ndarray, h: np.ndarray) -> np.ndarray:
@@ -233,6 +249,9 @@ class LumpedIntegrator(BatchIntegrator):
         self.shape = g.xi**2 - float(g.volume @ g.xi**2 / g.total_volume)
         self._basis = np.stack([np.ones_like(self.shape), self.shape])
         self._constants: tuple | None = None
+        #: K: the predicted error above which a run is warned (once)
+        self.error_limit = DEFAULT_ACCURACY if solver.accuracy is None else solver.accuracy
+        self._warned = False
 
     def constants(self, radius: np.ndarray, h: np.ndarray, dt: float) -> LumpedConstants:
         """:class:`LumpedConstants`, kept while radii, h and dt stay the same."""
@@ -286,12 +305,40 @@ class LumpedIntegrator(BatchIntegrator):
         self, T: np.ndarray, radius: np.ndarray, bc: Boundary, dt: float, ctx: StepContext
     ) -> StepResult:
         c = self.constants(radius, bc["h_fluid"], dt)
-        T1, flux_in, q_mean, _ = self.step(self.model.mean_temperature(T), radius, bc, c, dt)
+        T_mean = self.model.mean_temperature(T)
+        T1, flux_in, q_mean, time_error = self.step(T_mean, radius, bc, c, dt)
         amplitude = self.amplitude(flux_in, radius)
+        bound = drive_error(radius, bc, T_mean, c, self.emissive)
+        if time_error is not None:
+            bound += time_error
         return StepResult(
             self.profile(T1, amplitude),
             q_mean,
             self.valid(T1, amplitude),
+            counters=self._predicted(bound, c),
             checked=True,
             known={"T_mean": T1},
+            counted=True,
         )
+
+    def _predicted(self, bound: np.ndarray, c: LumpedConstants) -> dict[str, int]:
+        """The step's counter of its largest bound ``bound`` (K, (n,)); keeps the maximum.
+
+        Warns once, naming the bound, the limit and the largest Biot number, when the
+        bound first exceeds :attr:`error_limit`.
+        """
+        worst = float(bound.max()) if bound.size else 0.0
+        mK = math.ceil(worst * 1e3) if math.isfinite(worst) else 2**62
+        self.totals[PREDICTED_ERROR] = max(self.totals.get(PREDICTED_ERROR, 0), mK)
+        if worst > self.error_limit and not self._warned:
+            self._warned = True
+            LOG.warning(
+                "integrator 'lumped' is outside its regime: predicted error %.3g K "
+                "exceeds %g K (%s; Bi up to %.3g); use 'auto' (with solver.accuracy) to "
+                "resolve the particles that need it",
+                worst,
+                self.error_limit,
+                "solver.accuracy" if self.solver.accuracy is not None else "the default limit",
+                float(c.drive_factor.max()) / CONVECTIVE_ERROR,
+            )
+        return {PREDICTED_ERROR: mK}
