@@ -60,6 +60,35 @@ COUPLING_FIXES = {
     "TempMin": "from server: T_centre (K)",
 }
 
+#: LIGGGHTS' per-atom heat source (W, + into the particle), made by ``fix heat/gran``;
+#: passed to the server as ``Q_imposed``.
+HEAT_SOURCE = "heatSource"
+#: Heat terms LIGGGHTS adds into ``heatFlux`` that the driver cannot pass on as what they
+#: are, by per-atom fix ID (= property name): their presence is refused.
+REFUSED_PER_ATOM = {
+    "convectiveHeatFlux": "CFDEM's convective heat from the fluid (fix couple/cfd/convection)",
+    "radiativeHeatFlux": "CFDEM's radiative heat (fix couple/cfd/radiation)",
+}
+#: Fix styles whose heat LIGGGHTS adds into ``heatFlux`` (or into its own temperature
+#: update), refused when the input defines them.
+REFUSED_STYLES = {
+    "couple/cfd/convection": "CFDEM's convective heat from the fluid",
+    "couple/cfd/convectiveImpl": "CFDEM's implicit convective heat from the fluid",
+    "couple/cfd/speciesConvection": "CFDEM's convective species/heat transfer",
+    "couple/cfd/radiation": "CFDEM's radiative heat",
+}
+#: What to do instead, per refused term.
+_INSTEAD = {
+    "convect": "let the server compute the fluid heat from its own surface temperature: "
+    "put each atom's fluid temperature and heat-transfer coefficient into the per-atom fixes "
+    "heatFluid and heatTransCoeff ('fix heatFluid all property/atom heatFluid scalar yes no "
+    "no T', same for heatTransCoeff), which the driver passes on as T_fluid and h_fluid",
+    "radiat": "use the server scene's emissivity and the T_radiation boundary field instead",
+}
+#: Relative difference of density / heat capacity above which LIGGGHTS and the server
+#: scene count as different materials.
+MATERIAL_RTOL = 1e-6
+
 _c_double_p = ctypes.POINTER(ctypes.c_double)
 _c_int_p = ctypes.POINTER(ctypes.c_int)
 _c_int64_p = ctypes.POINTER(ctypes.c_int64)
@@ -123,6 +152,8 @@ def load_library(name: str = LIBRARY) -> ctypes.CDLL:
         ctypes.c_int,
     ]
     lib.lammps_extract_fix.restype = vp
+    lib.lammps_free.argtypes = [vp]
+    lib.lammps_free.restype = None
     _libraries[name] = lib
     return lib
 
@@ -215,6 +246,7 @@ class Liggghts:
     ) -> None:
         self.lib = load_library(library)
         self.screen = Path(screen)
+        self.log = None if log is None else Path(log)
         argv = [
             "liggghts",
             "-screen",
@@ -248,6 +280,69 @@ class Liggghts:
         if self._handle.value:
             self.lib.lammps_close(self._handle)
             self._handle = ctypes.c_void_p()
+
+    def executed(self) -> list[list[str]] | None:
+        """Every command run so far, as words, read back from the log file.
+
+        LIGGGHTS echoes each command it runs into the log (the default ``echo log``), after
+        variable substitution, with includes and loops expanded. The log is flushed first
+        (``log FILE append``). Comments are stripped.
+
+        Returns
+        -------
+        list of list of str, or None
+            ``[["fix", "ftca", "all", "property/global", "thermalCapacity", ...], ...]``;
+            None without a log file (``log none``: nothing can be read back).
+
+        """
+        if self.log is None:
+            return None
+        self.command(f"log {self.log} append")
+        try:
+            text = self.log.read_text(errors="replace")
+        except OSError:
+            return None
+        lines = (line.split("#", 1)[0].split() for line in text.splitlines())
+        return [words for words in lines if words]
+
+    def executed_fixes(self) -> dict[str, list[str]] | None:
+        """The fixes defined so far (``unfix`` removes them), by ID: the words after the ID.
+
+        Returns
+        -------
+        dict of str to list of str, or None
+            ``{"ftca": ["all", "property/global", "thermalCapacity", "peratomtype",
+            "800."]}``; None without a log file (see :meth:`executed`).
+
+        """
+        commands = self.executed()
+        if commands is None:
+            return None
+        fixes: dict[str, list[str]] = {}
+        for words in commands:
+            if len(words) >= 3 and words[0] == "fix":
+                fixes[words[1]] = words[2:]
+            elif len(words) >= 2 and words[0] == "unfix":
+                fixes.pop(words[1], None)
+        return fixes
+
+    def fix_global_vector(self, fix_id: str, index: int) -> float:
+        """Element ``index`` (0-based) of a fix's global vector (``property/global``).
+
+        An index past the vector's end is a LIGGGHTS ``ERROR`` (the process ends): callers
+        pass only indices they know exist (atom type - 1 of an existing atom).
+        """
+        ptr = self.lib.lammps_extract_fix(self._handle, fix_id.encode(), 0, 1, index, 0)
+        if not ptr:
+            raise LiggghtsError(f"fix {fix_id!r} has no global vector")
+        value = float(ctypes.cast(ptr, _c_double_p)[0])
+        self.lib.lammps_free(ptr)
+        return value
+
+    def types(self) -> np.ndarray:
+        """Atom types of the owned atoms (int32 view)."""
+        ptr = self.lib.lammps_extract_atom(self._handle, b"type")
+        return self._view(ptr, ctypes.c_int, "atom type")
 
     # -- globals -----------------------------------------------------------------
     def _global(self, name: str, ctype: Any) -> Any:
@@ -367,6 +462,29 @@ class History:
         return {f"history_{k}": np.asarray(v) for k, v in vars(self).items()}
 
 
+def check_fresh_server(client: Any) -> None:
+    """Refuse a server that already holds particles, before LIGGGHTS runs its input.
+
+    LIGGGHTS numbers its atoms from 1 in every run, so a second run against the same
+    server would fail with DUPLICATE_ID at the first ``add`` -- after the whole input (a
+    settling of thousands of steps) has run.
+
+    Raises
+    ------
+    LiggghtsError
+        If ``client.stats()["particles"]`` is not 0.
+
+    """
+    held = int(client.stats().get("particles", 0))
+    if held:
+        raise LiggghtsError(
+            f"the server already holds {held} particles (an earlier run's?); LIGGGHTS "
+            "numbers its atoms from 1, so handing them over would fail with DUPLICATE_ID "
+            "after the whole input has run. Restart the server (parscale serve) or point "
+            "--server at a fresh one"
+        )
+
+
 class LiggghtsCoupling:
     """Couple a LIGGGHTS instance (input already run) to a parscale server.
 
@@ -399,7 +517,13 @@ class LiggghtsCoupling:
 
     OUTPUTS = ("T_surface", "T_mean", "T_centre", "energy")
 
-    def __init__(self, lmp: Liggghts, client: Any | None, couple_every: int) -> None:
+    def __init__(
+        self,
+        lmp: Liggghts,
+        client: Any | None,
+        couple_every: int,
+        allow_material_mismatch: bool = False,
+    ) -> None:
         if couple_every < 1:
             raise ValueError(f"couple_every must be >= 1, got {couple_every}")
         self.lmp = lmp
@@ -411,6 +535,13 @@ class LiggghtsCoupling:
         self._ids = np.empty(0, np.int64)
         self.initial: dict[str, np.ndarray] = {}
         self.warnings: list[str] = []
+        self.allow_material_mismatch = bool(allow_material_mismatch)
+        #: whether heatSource is pushed as Q_imposed (set up by :meth:`setup`)
+        self.heat_source = False
+        #: LIGGGHTS' fixes by ID as read back from its log (None: no log)
+        self.fixes: dict[str, list[str]] | None = None
+        # every particle's start: id, Temp and time it was handed to the server
+        self._entered: list[tuple[np.ndarray, np.ndarray, float]] = []
 
     @property
     def coupled(self) -> bool:
@@ -429,12 +560,15 @@ class LiggghtsCoupling:
 
     # -- setup -------------------------------------------------------------------
     def setup(self) -> None:
-        """Add the coupling fixes, restart the clock, hand the particles to the server.
+        """Check the input, add the coupling fixes, restart the clock, hand over the particles.
 
         Raises
         ------
         LiggghtsError
-            If the input defines no atoms or no ``fix heat/gran/conduction``.
+            If the input defines no atoms or no ``fix heat/gran/conduction``, a heat term
+            the coupling cannot pass on (:data:`REFUSED_PER_ATOM`, :data:`REFUSED_STYLES`),
+            or a density or heat capacity that differs from the server scene's (unless
+            ``allow_material_mismatch``).
         parscale.protocol.errors.ParscaleError
             If the server's scene cannot take contact heat flows, or refuses the particles.
 
@@ -453,6 +587,12 @@ class LiggghtsCoupling:
                 "initial_temperature T0' (with thermalConductivity and "
                 "thermalCapacity)"
             )
+        self.fixes = lmp.executed_fixes()
+        if self.fixes is None:
+            self.warnings.append(
+                "LIGGGHTS writes no log: the input's fix styles and its thermalCapacity "
+                "cannot be read back, so neither is checked"
+            )
         defaults = {"heatFluid": 300.0, "heatTransCoeff": 0.0, "heatAv": 0.0, "TempMin": 0.0}
         if self.coupled:
             scene = self.client.scene
@@ -468,6 +608,7 @@ class LiggghtsCoupling:
                     "needs a 'flux' scene",
                     "boundary",
                 )
+            self._check_heat_terms(accepted)
             bd = scene.get("boundary_defaults", {})
             defaults["heatFluid"] = float(bd.get("T_fluid", 300.0))
             defaults["heatTransCoeff"] = float(bd.get("h_fluid", 0.0))
@@ -482,6 +623,7 @@ class LiggghtsCoupling:
             [
                 "reset_timestep 0",
                 f"fix {QAVG_FIX} all ave/atom 1 {self.N} {self.N} f_heatFlux",
+                *self._quiet_commands(),
                 "run 0 post no",
             ]
         )
@@ -492,28 +634,132 @@ class LiggghtsCoupling:
         lmp.fix_vector("heatAv")[:] = temp
         lmp.fix_vector("TempMin")[:] = temp
         self.initial = {"ids": ids, "radius": radius, "Temp": temp.copy()}
+        self._entered.append((ids, temp.copy(), 0.0))
         if self.coupled:
-            self._check_material(radius)
+            self._check_material(slice(None))
             self.client.add(ids, radius, temp, time=0.0)
         energy = math.nan
         if self.coupled:
             energy = float(self.client.get(ids, ["energy"])["energy"].sum())
         self._ids = ids
         self._record(ids.size, ids.size, 0, energy, temp, 0.0, 0.0)
+        if self.fixes is not None:
+            lmp.command("log none")  # the chunks' thermo lines go to the screen only
 
-    def _check_material(self, radius: np.ndarray) -> None:
-        density = self.client.scene.get("material", {}).get("density")
-        if density is None or radius.size == 0:
-            return
-        rho = self.lmp.atom_vector("rmass") / (4.0 / 3.0 * np.pi * radius**3)
-        worst = float(np.max(np.abs(rho / density - 1.0)))
-        if worst > 1e-6:
-            self.warnings.append(
-                f"LIGGGHTS particle density {rho.min():.6g}..{rho.max():.6g} "
-                f"kg/m^3 differs from the server scene's {density:.6g}: "
-                "stored energies and temperatures will not match "
-                "LIGGGHTS' m c_p"
+    def _check_heat_terms(self, accepted: set[str]) -> None:
+        """Refuse every heat term of the input the coupling cannot pass on; plan heatSource."""
+        lmp = self.lmp
+        found = [
+            (f"per-atom fix {fix_id!r}", what)
+            for fix_id, what in REFUSED_PER_ATOM.items()
+            if lmp.has_fix(fix_id)
+        ]
+        for fix_id, words in (self.fixes or {}).items():
+            style = words[1] if len(words) > 1 else ""
+            if style in REFUSED_STYLES:
+                found.append((f"fix {fix_id} ({style})", REFUSED_STYLES[style]))
+            elif style == "property/atom" and len(words) > 2 and fix_id != words[2]:
+                if words[2] in REFUSED_PER_ATOM:  # found by property name, whatever the ID
+                    found.append(
+                        (f"fix {fix_id} (property/atom {words[2]})", REFUSED_PER_ATOM[words[2]])
+                    )
+        if found:
+            where, what = found[0]
+            instead = next(v for k, v in _INSTEAD.items() if k in what)
+            raise LiggghtsError(
+                f"the input has {what}: {where}. LIGGGHTS adds it into heatFlux, which the "
+                "driver passes to the server as contact heat (Q_contact), so it would be "
+                f"misread there; {instead}, and remove it from the input"
+                + (f" (also found: {', '.join(w for w, _ in found[1:])})" if found[1:] else "")
             )
+        self.heat_source = lmp.has_fix(HEAT_SOURCE)
+        if self.heat_source and "Q_imposed" not in accepted:
+            if np.any(lmp.fix_vector(HEAT_SOURCE) != 0.0):
+                raise LiggghtsError(
+                    "the input sets a per-atom heatSource, which the driver passes on as "
+                    "Q_imposed, but the server's scene does not accept Q_imposed; use a "
+                    "'flux' scene"
+                )
+            self.heat_source = False
+
+    def _quiet_commands(self) -> list[str]:
+        """Commands that shrink LIGGGHTS' per-chunk screen output to one thermo column pair.
+
+        Every ``run`` prints a thermo header, its first and last thermo line and a ``Loop
+        time`` line. The driver narrows the thermo line to ``step atoms``; ``thermo_style``
+        resets ``thermo_modify``, so the input's ``lost`` setting is replayed.
+        """
+        commands = self.lmp.executed()
+        if commands is None:
+            return []
+        lost = None
+        for words in commands:
+            if words[0] == "thermo_style":
+                lost = None
+            elif words[0] == "thermo_modify" and "lost" in words[:-1]:
+                lost = words[words.index("lost") + 1]
+        return ["thermo_style custom step atoms"] + ([f"thermo_modify lost {lost}"] if lost else [])
+
+    def _capacity_fixes(self, prop: str) -> list[str]:
+        return [
+            fix_id
+            for fix_id, words in (self.fixes or {}).items()
+            if len(words) >= 3 and words[1] == "property/global" and words[2] == prop
+        ]
+
+    def liggghts_per_type(self, prop: str, types: np.ndarray) -> dict[int, float]:
+        """A ``property/global PROP peratomtype`` value per atom type (``thermalCapacity``).
+
+        Empty when the input's fixes cannot be read back or define no such property.
+        """
+        ids = self._capacity_fixes(prop)
+        if not ids:
+            return {}
+        return {int(t): self.lmp.fix_global_vector(ids[-1], int(t) - 1) for t in types}
+
+    def _check_material(self, which: slice | np.ndarray) -> None:
+        """Compare density and heat capacity of the atoms ``which`` with the server scene."""
+        material = self.client.scene.get("material") or {}
+        lmp = self.lmp
+        radius = lmp.atom_vector("radius")[which]
+        if radius.size == 0:
+            return
+        problems = []
+        density = material.get("density")
+        if density is not None:
+            rho = lmp.atom_vector("rmass")[which] / (4.0 / 3.0 * np.pi * radius**3)
+            worst = float(rho[np.argmax(np.abs(rho - density))])
+            if abs(worst / density - 1.0) > MATERIAL_RTOL:
+                problems.append(
+                    f"density: LIGGGHTS {worst:.6g} kg/m^3 (atoms' rmass / volume, range "
+                    f"{rho.min():.6g}..{rho.max():.6g}), server scene {density:.6g} kg/m^3, "
+                    f"relative difference {worst / density - 1.0:+.3g}"
+                )
+        cp = material.get("heat_capacity")
+        if cp is not None:
+            types = np.unique(lmp.types()[which])
+            for t, value in self.liggghts_per_type("thermalCapacity", types).items():
+                if abs(value / cp - 1.0) > MATERIAL_RTOL:
+                    fix_id = self._capacity_fixes("thermalCapacity")[-1]
+                    problems.append(
+                        f"heat capacity: LIGGGHTS {value:.6g} J/(kg K) (atom type {t}, fix "
+                        f"{fix_id} property/global thermalCapacity), server scene "
+                        f"{cp:.6g} J/(kg K), relative difference {value / cp - 1.0:+.3g}"
+                    )
+        if not problems:
+            return
+        text = (
+            "LIGGGHTS' material differs from the server scene's [material]: "
+            + "; ".join(problems)
+            + ". The server integrates the temperatures with its own rho c_p, so the same "
+            "heat would change them by a different amount than LIGGGHTS' m c_p says"
+        )
+        if not self.allow_material_mismatch:
+            raise LiggghtsError(
+                text + ". Make them equal, or pass --allow-material-mismatch to run anyway"
+            )
+        if text not in self.warnings:
+            self.warnings.append(text + " (allowed by --allow-material-mismatch)")
 
     # -- stepping ----------------------------------------------------------------
     def advance(self) -> None:
@@ -554,6 +800,7 @@ class LiggghtsCoupling:
                     Q_contact=q[old],
                     T_fluid=lmp.fix_vector("heatFluid")[old],
                     h_fluid=lmp.fix_vector("heatTransCoeff")[old],
+                    **({"Q_imposed": lmp.fix_vector(HEAT_SOURCE)[old]} if self.heat_source else {}),
                 )
                 if out["failed_ids"].size:
                     from parscale.protocol.errors import ErrorCode, ParscaleError
@@ -570,6 +817,7 @@ class LiggghtsCoupling:
                 lmp.fix_vector("TempMin")[old] = out["T_centre"]
                 energy = float(out["energy"].sum())
             if n_new:
+                self._check_material(new)
                 self.client.add(ids[new], lmp.atom_vector("radius")[new], temp[new], time=self.time)
         else:
             # LIGGGHTS integrated Temp itself: the mean and centre are Temp (lumped)
@@ -578,6 +826,7 @@ class LiggghtsCoupling:
         if n_new:
             lmp.fix_vector("heatAv")[new] = temp[new]
             lmp.fix_vector("TempMin")[new] = temp[new]
+            self._entered.append((ids[new], temp[new].copy(), self.time))
         self._ids = ids
         self._record(
             ids.size, n_new, int(lost.size), energy, temp, t1 - t0, time.perf_counter() - t1
@@ -638,9 +887,12 @@ class LiggghtsCoupling:
         dict of str to ndarray
             ``ids``, ``radius``, ``x`` (nlocal, 3), ``Temp`` (surface temperature when
             coupled), ``T_mean`` (``heatAv``), ``T_centre`` (``TempMin``), ``Q_contact``
-            (last N-step mean ``heatFlux``, W); ``ids0``, ``radius0``, ``Temp0`` at the
-            start of the coupling; ``history_*`` (see :class:`History`); scalars ``dt``,
-            ``couple_every``, ``coupled``.
+            (last N-step mean ``heatFlux``, W), ``Q_imposed`` (``heatSource``, W);
+            ``Temp0`` and ``t0`` in the order of ``ids``: the temperature each atom was
+            handed to the server with and when (0 for the atoms at the start, the insertion
+            chunk's end for inserted ones); ``ids0``, ``radius0`` and ``Temp_ids0``: the
+            atoms at the start, in their order then; ``history_*`` (see :class:`History`);
+            scalars ``dt``, ``couple_every``, ``coupled``.
 
         """
         lmp = self.lmp
@@ -653,12 +905,30 @@ class LiggghtsCoupling:
             "T_centre": lmp.fix_vector("TempMin").copy(),
             "Q_contact": lmp.fix_vector(QAVG_FIX).copy(),
         }
-        out.update({f"{k}0": v for k, v in self.initial.items()})
+        out["Q_imposed"] = (
+            lmp.fix_vector(HEAT_SOURCE).copy()
+            if lmp.has_fix(HEAT_SOURCE)
+            else np.zeros(out["ids"].size)
+        )
+        out["Temp0"], out["t0"] = self._entry_of(out["ids"])
+        out.update(ids0=self.initial["ids"], radius0=self.initial["radius"])
+        out["Temp_ids0"] = self.initial["Temp"]
         out.update(self.history.arrays())
         out.update(
             dt=np.float64(self.dt), couple_every=np.int64(self.N), coupled=np.bool_(self.coupled)
         )
         return out
+
+    def _entry_of(self, ids: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Temp and time each of ``ids`` was handed to the server with (NaN: never)."""
+        all_ids = np.concatenate([e[0] for e in self._entered])
+        temps = np.concatenate([e[1] for e in self._entered])
+        times = np.concatenate([np.full(e[0].size, e[2]) for e in self._entered])
+        order = np.argsort(all_ids, kind="stable")
+        pos = np.clip(np.searchsorted(all_ids[order], ids), 0, max(all_ids.size - 1, 0))
+        hit = all_ids[order][pos] == ids if all_ids.size else np.zeros(ids.size, bool)
+        rows = order[pos]
+        return np.where(hit, temps[rows], np.nan), np.where(hit, times[rows], np.nan)
 
     def summary(self) -> str:
         """A few lines on what was run and what it cost."""
@@ -682,5 +952,16 @@ class LiggghtsCoupling:
             f"exchange {exch:.3f} s ({exch * 1e3 / max(self.chunks, 1):.4f} ms per "
             "coupling step)"
         )
+        if self.coupled:
+            k = self.liggghts_per_type("thermalConductivity", np.unique(self.lmp.types()))
+            lam = (self.client.scene.get("material") or {}).get("conductivity")
+            lines.append(
+                "conductivity     LIGGGHTS thermalConductivity "
+                + (", ".join(f"type {t}: {v:.6g}" for t, v in k.items()) or "unknown")
+                + f" W/(m K) sets the contact conductance; the server's {lam} W/(m K) "
+                "conducts inside the particles"
+            )
+            if self.heat_source:
+                lines.append("heat source      heatSource passed on as Q_imposed")
         lines.extend(f"warning          {w}" for w in self.warnings)
         return "\n".join(lines) + "\n"

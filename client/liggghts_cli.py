@@ -54,8 +54,10 @@ Inserted atoms are added to the server, lost ones removed.
 
 LIGGGHTS runs in a worker process; if it dies, this command reports the last ERROR of
 DIR/liggghts.screen and exits with code 1. Output: DIR/results.npz (ids, radius, x, Temp,
-T_mean, T_centre, Q_contact, the start state ids0/radius0/Temp0 and history_* per coupling
-step), DIR/summary.txt, DIR/liggghts.screen, DIR/log.liggghts.
+T_mean, T_centre, Q_contact, Q_imposed, Temp0/t0 in ids order, the start state
+ids0/radius0/Temp_ids0 and history_* per coupling step), DIR/summary.txt,
+DIR/liggghts.screen, DIR/log.liggghts (the input and the set-up; the coupling chunks'
+one-column thermo lines go to the screen only).
 """
 
 
@@ -138,6 +140,12 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
         "and centre temperature) as a ParaView series DIR/paraview/particles.pvd "
         "(needs parscale[io]; default 0: none)",
     )
+    p.add_argument(
+        "--allow-material-mismatch",
+        action="store_true",
+        help="run even if LIGGGHTS' particle density or heat capacity differs from the "
+        "server scene's (a warning instead of an error)",
+    )
     p.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     p.set_defaults(func=run)
     return p
@@ -206,6 +214,8 @@ def _worker_argv(args: argparse.Namespace) -> list[str]:
         argv += ["--var", name, value]
     if args.lumped:
         argv.append("--lumped")
+    if args.allow_material_mismatch:
+        argv.append("--allow-material-mismatch")
     if args.vtk_every:
         argv += ["--vtk-every", str(args.vtk_every)]
     return argv
@@ -263,7 +273,12 @@ def _tail(screen: Path, lines: int = 5) -> str:
 def _work(args: argparse.Namespace) -> int:
     import numpy as np
     from parscale.client import Client, ClientTimeout, ParscaleError
-    from parscale.client.liggghts import Liggghts, LiggghtsCoupling, LiggghtsError
+    from parscale.client.liggghts import (
+        Liggghts,
+        LiggghtsCoupling,
+        LiggghtsError,
+        check_fresh_server,
+    )
 
     args.out.mkdir(parents=True, exist_ok=True)
     client = None
@@ -274,6 +289,7 @@ def _work(args: argparse.Namespace) -> int:
                 timeout=args.timeout,
                 name=f"liggghts {args.in_file.name} pid {os.getpid()}",
             )
+            check_fresh_server(client)
         lmp = Liggghts(
             args.out / SCREEN,
             args.out / LOG,
@@ -281,7 +297,9 @@ def _work(args: argparse.Namespace) -> int:
             library=args.library,
         )
         lmp.file(args.in_file)
-        coupling = LiggghtsCoupling(lmp, client, args.couple_every)
+        coupling = LiggghtsCoupling(
+            lmp, client, args.couple_every, allow_material_mismatch=args.allow_material_mismatch
+        )
         coupling.setup()
         for warning in coupling.warnings:
             print(f"parscale liggghts: warning: {warning}", file=sys.stderr, flush=True)

@@ -36,8 +36,8 @@ SCENE = """
 [grid]
 nodes = {nodes}
 [material]
-density = 2500.0
-heat_capacity = 800.0
+density = {density}
+heat_capacity = {heat_capacity}
 conductivity = {conductivity}
 [boundary]
 T_fluid = 300.0
@@ -69,9 +69,18 @@ needs_liggghts = pytest.mark.skipif(
 )
 
 
-def start_server(path: Path, conductivity: float, nodes: int = 12) -> ServerProcess:
+def start_server(
+    path: Path,
+    conductivity: float,
+    nodes: int = 12,
+    density: float = 2500.0,
+    heat_capacity: float = 800.0,
+) -> ServerProcess:
     path.mkdir(parents=True, exist_ok=True)
-    return ServerProcess(path, scene_toml=SCENE.format(conductivity=conductivity, nodes=nodes))
+    scene = SCENE.format(
+        conductivity=conductivity, nodes=nodes, density=density, heat_capacity=heat_capacity
+    )
+    return ServerProcess(path, scene_toml=scene)
 
 
 def cli(in_file, out, *options, server=None):
@@ -102,8 +111,8 @@ def check_ok(proc):
 def servers(tmp_path):
     started = []
 
-    def start(conductivity, name="srv"):
-        srv = start_server(tmp_path / name, conductivity)
+    def start(conductivity, name="srv", **material):
+        srv = start_server(tmp_path / name, conductivity, **material)
         started.append(srv)
         return srv
 
@@ -273,12 +282,170 @@ def test_inserted_and_lost_particles_follow_on_the_server(tmp_path, servers):
     )
     new = ~np.isin(r["ids"], r["ids0"])
     assert new.any() and (r["T_mean"][new] >= 300.0 - 1e-9).all()
+    # Temp0/t0 follow ids: the start state for the first atoms, the insertion for the rest
+    assert (r["Temp0"][new] == 300.0).all() and (r["t0"][new] > 0.0).all()
+    old = np.flatnonzero(~new)
+    at = np.searchsorted(r["ids0"], r["ids"][old])  # ids0 ascending (created in order)
+    np.testing.assert_array_equal(r["Temp0"][old], r["Temp_ids0"][at])
+    assert (r["t0"][old] == 0.0).all()
     with Client(srv.address) as c:
         assert c.stats()["particles"] == r["ids"].size  # exactly LIGGGHTS' atoms
         got = c.get(r["ids"], ["time", "T_surface", "radius"])
     np.testing.assert_allclose(got["time"], STEPS * 1e-5, rtol=1e-12)
     np.testing.assert_array_equal(got["T_surface"], r["Temp"])
     np.testing.assert_array_equal(got["radius"], r["radius"])
+
+
+HEAT_TRANSFER_2 = Path(
+    "/usr/share/doc/liggghts/examples/LIGGGHTS/Tutorials_public/heatTransfer_2/in.heatGran"
+)
+
+
+@needs_liggghts
+def test_heat_source_reaches_the_server_as_q_imposed(tmp_path, servers):
+    """heatSource +0.5 W (hot layer) / -0.25 W (cold): the server's energy changes by
+    exactly sum(heatSource) t, and the particles warm like LIGGGHTS' own update says."""
+    src = tmp_path / "src.in"
+    src.write_text(
+        f"include {BED}\nregion cold block INF INF INF INF INF 0.0022 units box\n"
+        "set region hot property/atom heatSource 0.5\n"
+        "set region cold property/atom heatSource -0.25\n"
+    )
+    srv = servers(1e5)
+    steps = 1000
+    coupled, lumped = run_all(
+        cli(src, tmp_path / "c", "--couple-every", 10, "--steps", steps, server=srv),
+        cli(src, tmp_path / "l", "--lumped", "--couple-every", 10, "--steps", steps),
+    )
+    check_ok(coupled)
+    check_ok(lumped)
+    assert "heatSource passed on as Q_imposed" in coupled.stdout
+    r, ref = np.load(tmp_path / "c" / "results.npz"), np.load(tmp_path / "l" / "results.npz")
+    q = r["Q_imposed"]
+    assert set(np.unique(q)) == {-0.25, 0.5}
+    # contact flows cancel pairwise, the floor is adiabatic: only the sources change the
+    # energy; observed relative error 2.3e-12 of the 0.3675 J gained (round-off of a 141 J bed)
+    energy = r["history_energy"]
+    gained = q.sum() * steps * 1e-5
+    assert energy[-1] - energy[0] == pytest.approx(gained, rel=1e-8)
+    # per layer, as LIGGGHTS' lumped update (Bi ~ 5e-5; the coupling lag): observed
+    # +6.814 / -4.550 K coupled, +6.807 / -4.543 K in LIGGGHTS alone
+    hot = q > 0
+    for layer in (hot, ~hot):
+        d, d_ref = (
+            x["T_mean"][layer] - x["Temp0"][layer] for x in (r, {**ref, "T_mean": ref["Temp"]})
+        )
+        assert d.mean() == pytest.approx(d_ref.mean(), rel=0.02)
+    # the bed's mean temperature rises by the sources' heat over its m c_p (1.17 K)
+    mc = 2500.0 * 4.0 / 3.0 * np.pi * 0.0005**3 * 800.0 * r["ids"].size
+    rise = r["T_mean"].mean() - r["Temp0"].mean()
+    assert rise == pytest.approx(gained / mc, rel=1e-6) and rise > 0.1
+
+
+@needs_liggghts
+@pytest.mark.skipif(not HEAT_TRANSFER_2.is_file(), reason="liggghts-doc is not installed")
+def test_tutorial_heat_transfer_2_heat_sources_are_coupled(tmp_path, servers):
+    """LIGGGHTS' public tutorial heatTransfer_2 (890 steel-like spheres, rho 8000, c_p 10,
+    heatSource +-1.5 W in two side regions), its last 'run 50000 upto' replaced by 4000
+    coupled steps (0.1 s): LIGGGHTS alone moves the sources' particles by +6.89 / -6.91 K,
+    the coupled run must too (it moved them 0.00 K when heatSource was dropped). Observed
+    +6.867 / -6.885 K coupled (0.4 % less: the contacts see the warmer surface), and the
+    server's energy changed by sum(heatSource) t = -0.6 J to a relative 2e-10."""
+    text = HEAT_TRANSFER_2.read_text().splitlines()
+    kept = [ln for ln in text if not ln.startswith("dump") and not ln.startswith("run\t\t50000")]
+    assert len(kept) == len(text) - 2  # the tutorial still has the lines this replaces
+    ht2 = tmp_path / "ht2.in"
+    ht2.write_text("\n".join(kept) + "\n")
+    srv = servers(5.0, density=8000.0, heat_capacity=10.0)
+    coupled, lumped = run_all(
+        cli(ht2, tmp_path / "c", "--couple-every", 10, "--steps", 4000, server=srv),
+        cli(ht2, tmp_path / "l", "--lumped", "--couple-every", 10, "--steps", 4000),
+    )
+    check_ok(coupled)
+    check_ok(lumped)
+    r, ref = np.load(tmp_path / "c" / "results.npz"), np.load(tmp_path / "l" / "results.npz")
+    np.testing.assert_array_equal(r["ids"], ref["ids"])
+    for sign in (1.5, -1.5):
+        m = r["Q_imposed"] == sign
+        assert m.sum() > 100
+        d = (r["T_mean"][m] - r["Temp0"][m]).mean()
+        d_ref = (ref["Temp"][m] - ref["Temp0"][m]).mean()
+        assert abs(d_ref) > 6.5 and d == pytest.approx(d_ref, rel=0.02)
+    energy = r["history_energy"]
+    assert energy[-1] - energy[0] == pytest.approx(r["Q_imposed"].sum() * 0.1, rel=1e-6)
+
+
+@needs_liggghts
+def test_material_mismatch_is_refused_unless_allowed(tmp_path, servers):
+    """The server scene's heat capacity 300 against LIGGGHTS' 800 J/(kg K), density 2400
+    against 2500 kg/m^3: refused naming both values, or run with a warning."""
+    srv = servers(1.0, heat_capacity=300.0, density=2400.0)
+    short = ["--var", "settle", 200, "--couple-every", 10, "--steps", 20]
+    (refused,) = run_all(cli(BED, tmp_path / "a", *short, server=srv))
+    assert refused.returncode == 2, refused.stderr
+    err = refused.stderr
+    assert "heat capacity: LIGGGHTS 800 J/(kg K)" in err and "server scene 300 J/(kg K)" in err
+    assert "relative difference +1.67" in err and "fix ftca property/global thermalCapacity" in err
+    assert "density: LIGGGHTS 2500 kg/m^3" in err and "server scene 2400 kg/m^3" in err
+    assert "--allow-material-mismatch" in err
+    with Client(srv.address) as c:
+        assert c.stats()["particles"] == 0  # refused before anything was handed over
+    (allowed,) = run_all(cli(BED, tmp_path / "b", *short, "--allow-material-mismatch", server=srv))
+    check_ok(allowed)
+    assert "warning: LIGGGHTS' material differs" in allowed.stderr
+
+
+@needs_liggghts
+def test_heat_the_coupling_cannot_pass_on_is_refused(tmp_path, servers):
+    """CFDEM's convective heat (per-atom convectiveHeatFlux, added into heatFlux) would
+    reach the server as contact heat: refused, naming it and the way to do it instead."""
+    srv = servers(1.0)
+    cfd = tmp_path / "cfd.in"
+    cfd.write_text(
+        f"include {BED}\nfix cvf all property/atom convectiveHeatFlux scalar yes no no 0.\n"
+    )
+    (proc,) = run_all(
+        cli(cfd, tmp_path / "o", "--var", "settle", 200, "--couple-every", 10, server=srv)
+    )
+    assert proc.returncode == 2, proc.stderr
+    assert "CFDEM's convective heat from the fluid" in proc.stderr
+    assert "fix cvf (property/atom convectiveHeatFlux)" in proc.stderr
+    assert "heatFluid and heatTransCoeff" in proc.stderr
+
+
+@needs_liggghts
+def test_a_server_holding_particles_is_refused_before_liggghts_runs(tmp_path, servers):
+    srv = servers(1.0)
+    with Client(srv.address) as c:
+        c.add([1, 2], 0.0005, [300.0, 300.0])
+    (proc,) = run_all(cli(BED, tmp_path / "o", "--couple-every", 10, server=srv))
+    assert proc.returncode == 2, proc.stderr
+    assert "already holds 2 particles" in proc.stderr and "DUPLICATE_ID" in proc.stderr
+    assert not (tmp_path / "o" / "liggghts.screen").exists()  # LIGGGHTS never started
+
+
+@needs_liggghts
+def test_coupling_steps_write_one_short_thermo_block_each(tmp_path, servers):
+    """Per coupling step the screen grows by one 'Step Atoms' block and the 'Loop time'
+    line (~160 bytes; before: ~200 on the screen plus ~227 in the log), the log by 0."""
+    srv1, srv2 = servers(1.0, "s1"), servers(1.0, "s2")
+    short = ["--var", "settle", 200, "--couple-every", 10]
+    runs = run_all(
+        cli(BED, tmp_path / "a", *short, "--steps", 100, server=srv1),
+        cli(BED, tmp_path / "b", *short, "--steps", 1100, server=srv2),
+    )
+    for proc in runs:
+        check_ok(proc)
+
+    def size(run, name):
+        return (tmp_path / run / name).stat().st_size
+
+    # the screen is written in 4 KB blocks: compare with +-4 KB over 100 couplings
+    per_step = (size("b", "liggghts.screen") - size("a", "liggghts.screen")) / 100
+    assert 120 < per_step < 200
+    assert abs(size("b", "log.liggghts") - size("a", "log.liggghts")) < 100
+    with Client(srv2.address) as c:  # a lost-atoms setting of the input still holds
+        assert c.stats()["particles"] == 300
 
 
 # -- no LIGGGHTS needed --------------------------------------------------------------
