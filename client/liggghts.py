@@ -736,7 +736,14 @@ class LiggghtsCoupling:
                     f"relative difference {worst / density - 1.0:+.3g}"
                 )
         cp = material.get("heat_capacity")
-        if cp is not None:
+        if cp is not None and not self._capacity_fixes("thermalCapacity"):
+            note = (
+                "no 'property/global thermalCapacity' found in LIGGGHTS' log (echo or log "
+                "off in the input?): the heat capacity is not compared with the scene's"
+            )
+            if note not in self.warnings:
+                self.warnings.append(note)
+        elif cp is not None:
             types = np.unique(lmp.types()[which])
             for t, value in self.liggghts_per_type("thermalCapacity", types).items():
                 if abs(value / cp - 1.0) > MATERIAL_RTOL:
