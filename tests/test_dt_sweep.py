@@ -8,11 +8,11 @@ in units of ``rtol max|T|`` (rtol = atol = 1e-6, max|T| = 800 K):
 
 - ``cvode`` continues warm across the coupling steps and, with steady data, steps past
   them (also from the first, fresh start): its internal steps are those of one
-  integration, so the error is the same for every dt of a window (measured 0.05 to 2.0
+  integration, so the error is the same for every dt of a window (measured 0.01 to 2.6
   rtol max|T|, identical to 1e-9 across dt). Bound: ``CVODE_BOUND``.
 - ``ros2`` starts every coupling step with one step of dt; its error test is on the
   embedded first-order solution (O(h^2)) while it advances with the second-order one
-  (local error O(h^3)), so its error falls as dt shrinks (measured at most 1.1 rtol
+  (local error O(h^3)), so its error falls as dt shrinks (measured at most 2.6 rtol
   max|T|). Bound: ``ROS2_BOUND``.
 
 Each window has one end time (few enough steps for its smallest dt); the error may grow as
@@ -28,7 +28,7 @@ from tests.support.scenes import make_system
 RTOL = 1e-6
 SCALE = RTOL * 800.0  # rtol max|T|, K
 M = 20
-#: error <= BOUND rtol max|T| (measured maxima 2.0 and 1.1, see the module docstring)
+#: error <= BOUND rtol max|T| (measured maxima 2.6 and 2.6, see the module docstring)
 CVODE_BOUND, ROS2_BOUND = 5.0, 3.0
 SLACK, FLOOR = 1.5, 0.05
 #: (end time s, coupling steps s): a window at one end time
