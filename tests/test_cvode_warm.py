@@ -51,7 +51,9 @@ def test_continues_only_across_small_changes_and_stays_within_tolerance(boundary
     warm, cold = drive(cv, 200, boundary)
     drive(ex, 200, boundary)
     if expect_warm:
-        assert (warm, cold) == (199, 1)  # only the very first step is cold
+        # the first step is cold and steps past dt (a fresh start); with data that then
+        # change, the second starts cold from the interpolated state, the rest are warm
+        assert (warm, cold) == ((199, 1) if boundary is constant else (198, 2))
     else:
         assert warm == 0 and cold == 200
     err = np.abs(cv.store.T - ex.store.T).max()

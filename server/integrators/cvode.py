@@ -49,6 +49,9 @@ from sksundae.cvode import CVODE
 #: A change of boundary data whose effect over a step is below this fraction of the
 #: tolerance lets CVODE continue from its history (see :meth:`CvodeIntegrator._jump_is_small`).
 JUMP_FRACTION = 0.1
+#: A cold start that may step past the coupling time takes its first internal step toward
+#: this many coupling steps ahead (see :meth:`CvodeIntegrator._overshoots`).
+FIRST_STEP_REACH = 1e3
 #: Warm steps after which CVODE's clock is restarted (its t + dt keeps dt to ~1e-10).
 CLOCK_STEPS = 2**20
 
@@ -226,9 +229,16 @@ class CvodeIntegrator(BatchIntegrator):
                     context.t, context.quad = 0.0, np.zeros((n, width - m))
                     context.counts = (0, 0)
                 t_end = context.t + dt
-                # steady data: CVODE may step past t_end and interpolate back to it
-                tstop = None if attempt == "warm" and steady else t_end
+                # steady data, or a fresh start (nothing known of the data before): CVODE
+                # may step past t_end and interpolate back to it, so that its steps do not
+                # depend on dt (see ``_overshoots``)
+                tstop = None if self._overshoots(attempt, steady, context) else t_end
                 try:
+                    if tstop is None and attempt == "cold":
+                        # one internal step toward a far time first: CVODE's initial step
+                        # size then follows the problem, not dt (bounded by a tenth of the
+                        # distance to the time asked for)
+                        context.solver.step(t_end + FIRST_STEP_REACH * dt, method="onestep")
                     res = context.solver.step(t_end, tstop=tstop)
                 except Exception as exc:  # sundials errors surface as RuntimeError etc.
                     res, msg = None, f"{type(exc).__name__}: {exc}"
@@ -253,6 +263,22 @@ class CvodeIntegrator(BatchIntegrator):
         context.remember(t_end, y, state, radius, inputs, batch)
         context.overshot = tstop is None
         return True, state, quad, ""
+
+    @staticmethod
+    def _overshoots(attempt: str, steady: bool, context: _SolverContext) -> bool:
+        """Whether a solve may step past the coupling time and interpolate back to it.
+
+        With steady data (warm or cold), and on a fresh start (no record of earlier
+        data: the first step, or after a reset, a resize, a checkpoint). A solve stopped
+        exactly at ``t + dt`` clips its last internal step there, so its step sequence,
+        and with it the error of everything continued warm from it, depends on ``dt``
+        (measured at Bi = 0.01 to 173.6 s: 0.9 to 3.8 rtol |T| for dt from 1.7 to 0.04 s);
+        stepping past it, the internal steps are those of one integration whatever the
+        coupling step (1.98 rtol |T| for every dt). Past ``t + dt`` the right-hand side
+        is this step's; a next step with other data starts cold from the interpolated
+        state, so the cost is a cold start instead of a warm one after a fresh start.
+        """
+        return steady or (attempt == "cold" and not context.inputs)
 
     def _same_right_hand_side(self, context: _SolverContext, inputs: dict) -> bool:
         """Whether this step's right-hand side is the last one's.
