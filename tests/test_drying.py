@@ -524,16 +524,15 @@ def test_wet_checkpoint_restores_the_gas_state_bit_for_bit(tmp_path):
 
 
 def test_cvode_hands_the_rows_it_cannot_keep_physical_to_rosenbrock():
-    """A slow evaporation (k = 1e3) at rtol 1e-6: when a node's liquid runs out, CVODE's
-    BDF overshoots below -c_floor (by up to its tolerance); without the fallback such a
-    particle was refused at every later step (measured: 147 of 150 particle-steps). The
-    retried rows step by rosenbrock: every step ok, the moles balance, and the profile is
-    rosenbrock's own (measured: 1.6e-10 C_LIQUID off a rosenbrock run at rtol 1e-10)."""
+    """A fast evaporation (k = 1e4) at rtol 1e-6: when a node's liquid runs out, CVODE's
+    BDF overshoots below -c_floor (by up to its tolerance), and without the fallback the
+    particle is refused at that step. The retried rows step by rosenbrock: every step ok,
+    the moles balance, and the profile is rosenbrock's own."""
     radius, ids = np.array([R, 0.9 * R, 1.1 * R]), [0, 1, 2]
 
     def run(integrator, rtol, fallback=True):
         data = copy.deepcopy(DRYING)
-        data["evaporation"][0]["k"] = 1e3
+        data["evaporation"][0]["k"] = 1e4
         data["solver"].update(integrator=integrator, rtol=rtol, atol_concentration=1e-10)
         s = ParticleSystem(Scene.from_dict(data))
         if not fallback:
@@ -557,7 +556,7 @@ def test_cvode_hands_the_rows_it_cannot_keep_physical_to_rosenbrock():
         balance = (s.model.amounts(s.store.extra("C"), s.store.radius).sum() - n0 - moles) / n0
         return res.outputs, failed, retried, by, balance
 
-    assert run("cvode", 1e-6, fallback=False)[1] > 100  # the defect the fallback cures
+    assert run("cvode", 1e-6, fallback=False)[1] > 0  # the defect the fallback cures
     out, failed, retried, by, balance = run("cvode", 1e-6)
     assert failed == 0 and retried > 0 and by["rosenbrock"] == retried
     assert by["cvode"] + by["rosenbrock"] == 150

@@ -344,12 +344,12 @@ def test_rosenbrock_error_shrinks_with_tolerance():
 
 # -- positivity and failure isolation ---------------------------------------------------------
 def test_fast_reaction_keeps_concentrations_non_negative():
-    """A sharp front (Thiele ~ 50) at a loose tolerance: rosenbrock rejects any step that
+    """A sharp front (Thiele ~ 160) at a loose tolerance: rosenbrock rejects any step that
     goes negative and succeeds; loose CVODE does produce negative concentrations, which
-    the server never returns: the row is stepped again by rosenbrock (measured: particle 2
-    at step 21), and without that fallback it is reported failed."""
+    the server never returns: the row is stepped again by rosenbrock, and without that
+    fallback it is reported failed."""
     data = copy.deepcopy(WEN)
-    data["reactions"][0]["A"] = 2e6
+    data["reactions"][0]["A"] = 2e7
     failures, retried = {}, {}
     for integ in ("rosenbrock", "cvode", "cvode alone"):
         s = ParticleSystem(

@@ -271,10 +271,9 @@ class CvodeIntegrator(BatchIntegrator):
         With steady data (warm or cold), and on a fresh start (no record of earlier
         data: the first step, or after a reset, a resize, a checkpoint). A solve stopped
         exactly at ``t + dt`` clips its last internal step there, so its step sequence,
-        and with it the error of everything continued warm from it, depends on ``dt``
-        (measured at Bi = 0.01 to 173.6 s: 0.9 to 3.8 rtol |T| for dt from 1.7 to 0.04 s);
+        and with it the error of everything continued warm from it, depends on ``dt``;
         stepping past it, the internal steps are those of one integration whatever the
-        coupling step (1.98 rtol |T| for every dt). Past ``t + dt`` the right-hand side
+        coupling step (tests/test_dt_sweep.py). Past ``t + dt`` the right-hand side
         is this step's; a next step with other data starts cold from the interpolated
         state, so the cost is a cold start instead of a warm one after a fresh start.
         """

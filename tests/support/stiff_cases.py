@@ -71,6 +71,7 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
+from parscale.server.integrators.cvode import FIRST_STEP_REACH
 from parscale.server.scene import Scene
 from parscale.server.system import ParticleSystem
 
@@ -715,10 +716,11 @@ def cvode_batch_steps(system: ParticleSystem, ids: np.ndarray, dt: float) -> tup
     """Internal steps the server's CVODE takes for one coupling step ``dt`` of ``ids``.
 
     scikit-sundae reports rhs and Jacobian counts but not steps, so this drives the
-    server's own CVODE instance for that batch size (same tolerances, band solver and
-    right-hand side as ``advance``) in one-step mode from the held state, counts the steps,
-    and returns them with the final state ``(k, M V)``. The held state is not changed; an
-    ``advance`` afterwards takes the same steps (the caller can check the states agree).
+    server's own CVODE instance for that batch size (same tolerances, band solver,
+    right-hand side and fresh start as ``advance``) in one-step mode from the held state,
+    counts the steps, and returns them with the final state ``(k, M V)``. The held state
+    is not changed; an ``advance`` afterwards takes the same steps (the caller can check
+    the states agree).
     Uses server internals (``integrator._context``, the store), so it is a measurement
     helper, not an API.
     """
@@ -734,11 +736,15 @@ def cvode_batch_steps(system: ParticleSystem, ids: np.ndarray, dt: float) -> tup
     context.solver.init_step(0.0, y0.ravel())
     steps, t = 0, 0.0
     try:
+        # a fresh start steps past dt and interpolates back (as CvodeIntegrator does): its
+        # first internal step aims FIRST_STEP_REACH coupling steps ahead
+        far = dt + FIRST_STEP_REACH * dt
         while t < dt:
-            res = context.solver.step(dt, method="onestep", tstop=dt)
+            res = context.solver.step(far if steps == 0 else dt, method="onestep")
             if not res.success:
                 raise RuntimeError(f"CVODE failed after {steps} steps: {res.message}")
             steps, t = steps + 1, float(res.t)
+        res = context.solver.step(dt)  # interpolated back to dt, no further step
     finally:
         context.batch = None
     return steps, np.asarray(res.y).reshape(n, -1)[:, :width]
