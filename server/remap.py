@@ -21,9 +21,12 @@ from parscale.server.grid import SphericalGrid
 
 
 def cell_edges(grid: SphericalGrid) -> np.ndarray:
-    """Cell boundaries in r/R, shape (M + 1,): 0, the face midpoints, 1."""
-    xi = grid.xi
-    return np.concatenate(([0.0], 0.5 * (xi[:-1] + xi[1:]), [1.0]))
+    """Cell boundaries in r/R, shape (M + 1,) (:meth:`SphericalGrid.cell_edges`).
+
+    Finite volumes: 0, the face midpoints, 1; the spectral grid: the shells that hold its
+    node volumes.
+    """
+    return grid.cell_edges()
 
 
 def remap(

@@ -4,6 +4,8 @@ Example::
 
     [grid]
     nodes = 20
+    scheme = "fv"             # "fv": vertex-centred finite volumes; "spectral": nodal
+                              # Galerkin in (r/R)^2, heat scenes only, at most 64 nodes
 
     [material]                # or [material.phases.<name>] tables
     density = 1000.0          # kg/m^3
@@ -115,7 +117,7 @@ from typing import Any
 
 from parscale.protocol.fields import BOUNDARY_FIELDS
 from parscale.server.config import Table, config_error
-from parscale.server.grid import SphericalGrid
+from parscale.server.grid import SCHEMES, SpectralGrid, SphericalGrid, make_grid
 from parscale.server.integrators import SELECTABLE, refusal
 from parscale.server.models.material import Material
 from parscale.server.models.shrinking_core import (
@@ -130,6 +132,8 @@ from parscale.server.models.species import (
 )
 from parscale.server.solver import SolverSpec
 
+#: Most nodes of a spectral grid (its matrices are dense per particle).
+SPECTRAL_MAX_NODES = 64
 SURFACE_KINDS = ("flux", "dirichlet")  # "isothermal" is set, never read
 
 
@@ -180,7 +184,7 @@ class Scene:
     :meth:`from_dict`. It takes no part in comparison.
     """
 
-    grid: SphericalGrid
+    grid: SphericalGrid | SpectralGrid
     material: Material | None
     boundary: BoundarySpec
     solver: SolverSpec = field(default_factory=SolverSpec)
@@ -255,6 +259,13 @@ class Scene:
         root = Table(data, path)
         grid_t = root.table("grid")
         nodes = grid_t.integer("nodes", minimum=3, maximum=512)
+        scheme = grid_t.choice("scheme", SCHEMES, "fv")
+        if scheme == "spectral" and nodes > SPECTRAL_MAX_NODES:
+            raise config_error(
+                grid_t.key("nodes"),
+                f"grid.scheme = 'spectral' takes at most {SPECTRAL_MAX_NODES} nodes (dense "
+                f"matrices; it converges long before), got {nodes}",
+            )
         grid_t.done()
         chemistry = read_chemistry(root)
         core = None
@@ -273,6 +284,13 @@ class Scene:
         else:
             material = Material.from_table(root.table("material"))
             boundary = _read_boundary(root.table("boundary", {}))
+        if scheme == "spectral" and (chemistry is not None or core is not None):
+            raise config_error(
+                grid_t.key("scheme"),
+                "grid.scheme = 'spectral' serves heat scenes only; a scene with species "
+                "or a shrinking core needs grid.scheme = 'fv' (steep reaction fronts: "
+                "docs/verification.md)",
+            )
         solver_t = root.table("solver", {})
         solver = SolverSpec(
             integrator=solver_t.choice("integrator", SELECTABLE, "auto"),
@@ -294,7 +312,13 @@ class Scene:
         solver_t.done()
         root.done()
         scene = cls(
-            SphericalGrid(nodes), material, boundary, solver, copy.deepcopy(data), chemistry, core
+            make_grid(nodes, scheme),
+            material,
+            boundary,
+            solver,
+            copy.deepcopy(data),
+            chemistry,
+            core,
         )
         _check_integrator(scene, root.key("solver.integrator"))
         return scene

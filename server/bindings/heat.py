@@ -9,6 +9,7 @@ from parscale.server import clock
 from parscale.server.bindings.base import Getter, ModelBinding, take
 from parscale.server.integrators import BatchIntegrator, StepContext, StepReport
 from parscale.server.models.heat import HeatConduction
+from parscale.server.models.heat_spectral import heat_conduction
 from parscale.server.remap import remap
 from parscale.server.store import ParticleStore
 
@@ -113,7 +114,7 @@ class HeatBinding(ModelBinding):
 
     def make_integrator(self, cls: type[BatchIntegrator]) -> BatchIntegrator:
         scene = self.scene
-        self.model = HeatConduction(scene.grid, scene.material, scene.boundary.kind)
+        self.model = heat_conduction(scene.grid, scene.material, scene.boundary.kind)
         self.heat = HeatSteps(self.model, None)
         self.heat.integrator = cls(self.model, scene.solver)
         return self.heat.integrator

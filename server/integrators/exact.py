@@ -619,7 +619,14 @@ class ExactIntegrator(BatchIntegrator):
         full_U[:, m:] = mean_U[:, [m - 1, m - 2]]
         P = np.swapaxes(np.concatenate([full_T, full_U], axis=2), 1, 2)  # (k, M+2, M+2)
         state, mean_s, mean_in = P[:, :, :m], P[:, :, m], P[:, :, m + 1]
-        if model.dirichlet:  # what the held node conducts inward, less the source it absorbs
+        if model.dirichlet and model.grid.scheme != "fv":  # the held node's whole row
+            row = model.surface_row(radius)  # (k, M), W/K
+            mean_all = np.concatenate([mean_T, mean_U], axis=2)  # (k, node, input)
+            q_mean = np.einsum("ki,kij->kj", row, mean_all)
+            q_size = np.einsum("ki,kij->kj", np.abs(row), np.abs(mean_all))
+            q_mean[:, m + 1] -= cube(radius) * model.grid.volume[-1]
+            q_size[:, m + 1] += cube(radius) * model.grid.volume[-1]
+        elif model.dirichlet:  # what the held node conducts inward, less the source it absorbs
             g = (radius * model.conductance_unit[-1])[:, None]
             q_mean = g * (mean_s - mean_in)
             q_size = g * (np.abs(mean_s) + np.abs(mean_in))

@@ -46,6 +46,7 @@ from __future__ import annotations
 import numpy as np
 from parscale.server.integrators import tridiagonal
 from parscale.server.integrators.base import BatchIntegrator, Diagnostic, StepContext, StepResult
+from parscale.server.integrators.dense import DenseInverse
 from parscale.server.models.heat import Boundary, HeatConduction
 from parscale.server.models.heat_nodemajor import NodeMajorBatch
 
@@ -139,9 +140,26 @@ class Ros2Integrator(BatchIntegrator):
         return self.heat.jacobian(T, batch, self._buffers(T.shape[1]))
 
     # -- linear algebra ------------------------------------------------------------------------
-    def _factor(self, Wd: np.ndarray, Wl: np.ndarray, Wu: np.ndarray, w: dict) -> None:
-        """Factorise the tridiagonal W (M, n) into ``w["lu"]`` (:func:`tridiagonal.factor`)."""
+    def _factor(self, Wd: np.ndarray, Wl: np.ndarray | None, Wu: np.ndarray, w: dict) -> None:
+        """Factorise W into ``w["lu"]``: tridiagonal (M, n), or dense (n, M, M).
+
+        Tridiagonal: :func:`tridiagonal.factor`; dense when ``Wl`` is None (the spectral
+        grid): :class:`~parscale.server.integrators.dense.DenseInverse`.
+        """
+        if Wl is None:
+            w["lu"] = DenseInverse(Wd)
+            return
         w["lu"] = tridiagonal.factor(Wd, Wl, Wu, (w["inv"], w["mult"], w["tmp2"][0]))
+
+    @staticmethod
+    def _gain(grad: np.ndarray, U: np.ndarray, node: int | slice) -> np.ndarray:
+        """``dQ/dy . U`` (n,): the surface flow's change for the state change ``U`` (M, n).
+
+        ``grad`` is the gradient at ``node``: one node (n,), or every node (M, n).
+        """
+        if isinstance(node, slice):
+            return np.einsum("ij,ij->j", grad, U[node])
+        return grad * U[node]
 
     @staticmethod
     def _solve(r: np.ndarray, w: dict, out: np.ndarray | None = None) -> np.ndarray:
@@ -170,7 +188,7 @@ class Ros2Integrator(BatchIntegrator):
             grad = grad * w["d1"][node]  # dQ/dy
         self._factor(Wd, Wl, Wu, w)
         self._solve(hf, w, out=U1)
-        z1 = h * q1 + GAMMA * h * grad * U1[node]
+        z1 = h * q1 + GAMMA * h * self._gain(grad, U1, node)
         counters["rhs"] += h.size
         counters["jac"] += h.size
         if np.ndim(grad) == 0:
@@ -243,19 +261,25 @@ class Ros2Integrator(BatchIntegrator):
         ratio[late] = 1.0 / np.minimum(k, MAX_SPLIT)
         counters["predicted"] += int(late.sum())
         counters["jac"] += int(late.sum())
-        Wd, Wl, Wu, U1 = w["Wd"], w["Wl"], w["Wu"], w["U1"]
-        new = np.subtract(Wd, 1.0, out=w["tmp"])
-        new *= ratio
-        new += 1.0
-        np.copyto(Wd, new, where=late)
-        Wl *= ratio
-        Wu *= ratio
+        U1 = w["U1"]
+        if getattr(self.heat, "dense", False):
+            Wd, Wl, Wu = w["W"], None, None
+            eye = self.heat.identity
+            Wd[late] = eye + ratio[late, None, None] * (Wd[late] - eye)
+        else:
+            Wd, Wl, Wu = w["Wd"], w["Wl"], w["Wu"]
+            new = np.subtract(Wd, 1.0, out=w["tmp"])
+            new *= ratio
+            new += 1.0
+            np.copyto(Wd, new, where=late)
+            Wl *= ratio
+            Wu *= ratio
         np.multiply(w["hf"], ratio, out=U1)
         self._factor(Wd, Wl, Wu, w)
         self._solve(U1, w)
         h = run.h
         h *= ratio
-        return h * q1 + GAMMA * h * grad * U1[node]
+        return h * q1 + GAMMA * h * self._gain(grad, U1, node)
 
     def _stage2(
         self,
@@ -286,7 +310,7 @@ class Ros2Integrator(BatchIntegrator):
         hf2 -= U1
         hf2 -= U1
         self._solve(hf2, w)
-        z2 = h * q2_ - 2.0 * z1 + gh * grad * U2[node]
+        z2 = h * q2_ - 2.0 * z1 + gh * self._gain(grad, U2, node)
         dz = 1.5 * z1 + 0.5 * z2
         # error (U1 + U2) / 2 (in U2) and the change 3/2 U1 + 1/2 U2 = U1 + error (in U1)
         err = U2

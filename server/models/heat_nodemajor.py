@@ -111,8 +111,9 @@ class NodeMajorBatch:
         self.source = (q_src / c0) if np.any(q_src != 0.0) else None  # y units per s
         self.surface = model.surface_terms(radius, bc)
         if model.dirichlet:
-            # Q_in = R k_{M-2} F'_{M-2} - R^3 v_{M-1} q_source
-            self.q_scale = 0.5 * self.surface.face
+            if self.surface.face is not None:  # (finite volumes)
+                # Q_in = R k_{M-2} F'_{M-2} - R^3 v_{M-1} q_source
+                self.q_scale = 0.5 * self.surface.face
         else:
             #: from the surface flow (W) to the surface node's dy/dt
             self.cs = 1.0 / (c0 * model.grid.volume[-1] * (radius * radius * radius))
@@ -143,6 +144,22 @@ class NodeMajorHeat:
     """
 
     def __init__(self, model: HeatConduction) -> None:
+        self._init_laws(model)
+        mat = model.material
+        k = 0.5 * model.face_unit  # (M-1,): face_area / (2 dxi)
+        v = model.grid.volume
+        # Phi_i = alpha_i F'_i - beta_i F'_{i-1}, F'_i = (lambda_i + lambda_{i+1})(T_{i+1} - T_i)
+        # (times 1/R^2: dy/dt of the conduction); a constant lambda is folded in
+        self.lam2 = 1.0 if self.lam_law is not None else 2.0 * mat.conductivity
+        self.alpha = (self.lam2 * k / (v[:-1] * self.c0))[:, None]
+        beta = self.lam2 * k / (v[1:] * self.c0)
+        if model.dirichlet:
+            beta[-1] = 0.0  # the held node does not change
+        self.beta = beta[:, None]
+        self.neg_beta = -self.beta
+
+    def _init_laws(self, model: HeatConduction) -> None:
+        """The model, its property laws as :class:`Law` and the state's scale ``c0``."""
         self.model = model
         self.dirichlet = model.dirichlet
         mat = model.material
@@ -158,17 +175,6 @@ class NodeMajorHeat:
         self.lam_slope = None
         if self.lam_law is not None and self.lam_law.poly and self.lam_law.slope_c.size == 1:
             self.lam_slope = float(self.lam_law.slope_c[0])
-        k = 0.5 * model.face_unit  # (M-1,): face_area / (2 dxi)
-        v = model.grid.volume
-        # Phi_i = alpha_i F'_i - beta_i F'_{i-1}, F'_i = (lambda_i + lambda_{i+1})(T_{i+1} - T_i)
-        # (times 1/R^2: dy/dt of the conduction); a constant lambda is folded in
-        self.lam2 = 1.0 if self.lam_law is not None else 2.0 * mat.conductivity
-        self.alpha = (self.lam2 * k / (v[:-1] * self.c0))[:, None]
-        beta = self.lam2 * k / (v[1:] * self.c0)
-        if model.dirichlet:
-            beta[-1] = 0.0  # the held node does not change
-        self.beta = beta[:, None]
-        self.neg_beta = -self.beta
         # the heat-capacity law's Taylor coefficients (see inverse): polynomials only
         self.taylor = None
         if self.cp_law is not None and self.cp_law.poly:
