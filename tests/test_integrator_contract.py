@@ -72,7 +72,26 @@ CORE = {
         "k_mass": 0.5,
     },
 }
-SCENES = {"heat": HEAT, "porous": POROUS, "shrinking_core": CORE}
+#: the heat scene on the spectral grid, and with every nonlinearity (lambda(T), c_p(T),
+#: radiation): the dense Jacobians and CVODE's full band
+HEAT_SPECTRAL = {**HEAT, "grid": {"nodes": 10, "scheme": "spectral"}}
+HEAT_SPECTRAL_NONLINEAR = {
+    **HEAT_SPECTRAL,
+    "material": {
+        "density": 1000.0,
+        "heat_capacity": {"polynomial": [250.0, 0.1]},
+        "conductivity": {"polynomial": [0.5, 1e-3]},
+        "emissivity": 0.8,
+    },
+}
+#: model family (or family/variant) -> scene
+SCENES = {
+    "heat": HEAT,
+    "heat/spectral": HEAT_SPECTRAL,
+    "heat/spectral-nonlinear": HEAT_SPECTRAL_NONLINEAR,
+    "porous": POROUS,
+    "shrinking_core": CORE,
+}
 #: auto in scenes with species skips particles only with accuracy targets: both kinds
 SKIPPING = {"accuracy": 0.1, "accuracy_concentration": 1e-4}
 
@@ -93,7 +112,7 @@ def pairs():
                 out.append((name, model, {}))
         if model == "porous":
             out.append(("auto", model, SKIPPING))
-        if model == "heat":
+        if model.startswith("heat"):
             out.append(("auto", model, {"accuracy": 0.1}))
     return out
 
@@ -103,9 +122,10 @@ IDS = [f"{n}-{m}" + ("-accuracy" if s else "") for n, m, s in PAIRS]
 
 
 def test_every_family_has_an_auto_and_every_pair_is_tested():
-    assert set(AUTO) == set(SCENES)
+    assert set(AUTO) == {m.split("/")[0] for m in SCENES}
     served = {(n, m) for n, cls in INTEGRATORS.items() if cls.selectable for m in cls.models}
-    assert served <= {(n, m) for n, m, _ in PAIRS}
+    assert served <= {(n, m.split("/")[0]) for n, m, _ in PAIRS}
+    assert {n for n, m, _ in PAIRS if m == "heat/spectral"} >= {"exact", "ros2", "cvode"}
 
 
 def system_for(name, model, solver, n=4) -> ParticleSystem:

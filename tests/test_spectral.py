@@ -271,3 +271,25 @@ def test_porous_and_core_scenes_refuse_the_spectral_scheme():
     with pytest.raises(ParscaleError) as info:
         Scene.from_dict({**POROUS, "grid": {"nodes": 8, "scheme": "chebyshev"}})
     assert info.value.field == "grid.scheme"
+
+
+@pytest.mark.parametrize("integrator", ["exact", "ros2", "cvode"])
+def test_held_surface_energy_closes_under_jumping_data(integrator):
+    """A held surface (T_wall and q_source jumping every step): the stored energy changes by
+    the reported surface heat plus the source to 1e-10 (the held node's whole conduction
+    row carries the surface flow)."""
+    system = ParticleSystem(scene(10, "dirichlet", integrator, T_wall=T_ENV))
+    rng = np.random.default_rng(3)
+    n = 4
+    ids = np.arange(n)
+    system.add(ids, rng.uniform(5e-4, 2e-3, n), rng.uniform(600.0, 900.0, n))
+    E0 = system.outputs(ids, ["energy"])["energy"]
+    V = 4 / 3 * np.pi * system.store.radius**3
+    supplied = np.zeros(n)
+    for _ in range(30):
+        bc = {"T_wall": rng.uniform(300, 1000, n), "q_source": rng.uniform(0, 1e5, n)}
+        res = system.advance(ids, 1e-3, bc, outputs=["Q_surface"])
+        assert res.ok.all()
+        supplied += (res.outputs["Q_surface"] + bc["q_source"] * V) * 1e-3
+    dE = system.outputs(ids, ["energy"])["energy"] - E0
+    assert np.abs(dE - supplied).max() <= 1e-10 * np.abs(supplied).max()
