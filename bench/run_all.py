@@ -46,6 +46,12 @@ SUITE = {
         "nonlinear heat scene (lambda(T), c_p(T)): ros2 "
         "against batch CVODE, cost per particle-step against error",
     ),
+    "schemes": (
+        "bench_schemes.py",
+        "radial schemes: finite volumes against spectral, max nodal error against cost "
+        "per particle-step on the cooled sphere, Dirichlet, flux and lambda(T), and Wen's "
+        "reaction on each scheme's operator",
+    ),
     "skip": (
         "bench_skip.py",
         "skipping: a mixed scene, auto with an accuracy target against the fully resolved run",
