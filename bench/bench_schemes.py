@@ -256,12 +256,12 @@ def wen(clock: Clock) -> list[dict]:
     return rows
 
 
-def plot(err: dict, cost: dict, path: Path, n: int) -> None:
+def plot(err: dict, cost: dict, path: Path, cfg: dict) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    from matplotlib.ticker import FuncFormatter
+    from matplotlib.ticker import FuncFormatter, NullFormatter
 
     fig, axes = plt.subplots(2, 2, figsize=(11, 8.5), sharey=True)
     for ax, case in zip(axes.ravel(), RUNS, strict=True):
@@ -277,7 +277,9 @@ def plot(err: dict, cost: dict, path: Path, n: int) -> None:
         ax.set_xscale("log")
         ax.set_yscale("log")
         ax.xaxis.set_major_formatter(FuncFormatter(lambda v, _: format_time(v)))
+        ax.xaxis.set_minor_formatter(NullFormatter())
         integrator = RUNS[case][0]
+        n = cfg["n"] if integrator == "exact" else cfg["n_ros2"]
         ax.set_title(f"{case} ({integrator})", fontsize=10)
         ax.set_xlabel(f"wall time per particle-step (median), N = {n:g}")
         ax.set_ylabel("max nodal error / span")
@@ -393,10 +395,14 @@ def report(data: dict, err: dict, cost: dict, wen_rows: list, check: dict, path:
     ]
     text = "\n".join(lines)
     path.write_text(text)
-    # the same without the title and the figure, one heading level down: docs/verification.md
+    # the same without the title and the figure, headings as bold lines: docs/verification.md
     # includes it (docs/figures/schemes/summary.md, copied with the figure from a full run)
-    body = [line for line in lines[2:] if not line.startswith("![")]
-    summary_text = "\n".join(body).replace("\n## ", "\n### ")
+    body = [
+        f"**{line[3:]}**" if line.startswith("## ") else line
+        for line in lines[2:]
+        if not line.startswith("![")
+    ]
+    summary_text = "\n".join(body)
     (path.parent / "summary.md").write_text(summary_text.lstrip("\n"))
     return text
 
@@ -436,7 +442,7 @@ def main(argv: list[str] | None = None) -> int:
         "wall_s": clock(),
     }
     data["verdicts"] = verdict_list
-    plot(err, cost, args.out / "schemes_work_precision.png", cfg["n"])
+    plot(err, cost, args.out / "schemes_work_precision.png", cfg)
     write_results(args.out / "results.json", data, verdict_list, default=float)
     text = report(data, err, cost, wen_rows, check, args.out / "report.md")
     print()
