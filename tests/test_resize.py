@@ -13,10 +13,10 @@ from parscale.server.system import ParticleSystem
 from tests.test_porous import RICH, scene
 
 
-def heat_scene(**material):
+def heat_scene(scheme="fv", **material):
     return Scene.from_dict(
         {
-            "grid": {"nodes": 12},
+            "grid": {"nodes": 12, "scheme": scheme},
             "material": {
                 "density": 1200.0,
                 "heat_capacity": 800.0,
@@ -45,9 +45,10 @@ def test_remap_conserves_keeps_uniform_and_leaves_an_unchanged_radius_alone(rng)
     assert np.abs(uniform - 7.0).max() < 1e-13
 
 
+@pytest.mark.parametrize("scheme", ["fv", "spectral"])
 @pytest.mark.parametrize("cp", [800.0, {"T": [300.0, 900.0], "value": [600.0, 1500.0]}])
-def test_repeated_resizes_account_for_every_joule(cp):
-    s = ParticleSystem(heat_scene(heat_capacity=cp))
+def test_repeated_resizes_account_for_every_joule(cp, scheme):
+    s = ParticleSystem(heat_scene(scheme, heat_capacity=cp))
     ids = np.arange(3)
     s.add(ids, [1e-3, 2e-3, 3e-3], [900.0, 700.0, 500.0])
     rng = np.random.default_rng(5)
