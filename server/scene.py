@@ -284,13 +284,6 @@ class Scene:
         else:
             material = Material.from_table(root.table("material"))
             boundary = _read_boundary(root.table("boundary", {}))
-        if scheme == "spectral" and (chemistry is not None or core is not None):
-            raise config_error(
-                grid_t.key("scheme"),
-                "grid.scheme = 'spectral' serves heat scenes only; a scene with species "
-                "or a shrinking core needs grid.scheme = 'fv' (steep reaction fronts: "
-                "docs/verification.md)",
-            )
         solver_t = root.table("solver", {})
         solver = SolverSpec(
             integrator=solver_t.choice("integrator", SELECTABLE, "auto"),

@@ -15,6 +15,7 @@ import pytest
 from parscale.server.integrators import AUTO, INTEGRATORS, StepContext, refusal
 from parscale.server.scene import Scene
 from parscale.server.system import ParticleSystem
+from scipy.linalg import null_space
 
 HEAT = {
     "grid": {"nodes": 10},
@@ -84,12 +85,16 @@ HEAT_SPECTRAL_NONLINEAR = {
         "emissivity": 0.8,
     },
 }
+#: the porous scene on the spectral grid: dense blocks in rosenbrock and the skip, CVODE's
+#: band over the particle
+POROUS_SPECTRAL = {**POROUS, "grid": {"nodes": 8, "scheme": "spectral"}}
 #: model family (or family/variant) -> scene
 SCENES = {
     "heat": HEAT,
     "heat/spectral": HEAT_SPECTRAL,
     "heat/spectral-nonlinear": HEAT_SPECTRAL_NONLINEAR,
     "porous": POROUS,
+    "porous/spectral": POROUS_SPECTRAL,
     "shrinking_core": CORE,
 }
 #: auto in scenes with species skips particles only with accuracy targets: both kinds
@@ -110,7 +115,7 @@ def pairs():
         for name in names:
             if refusal(name, scene_for(model, "auto")) is None:
                 out.append((name, model, {}))
-        if model == "porous":
+        if model.startswith("porous"):
             out.append(("auto", model, SKIPPING))
         if model.startswith("heat"):
             out.append(("auto", model, {"accuracy": 0.1}))
@@ -126,6 +131,7 @@ def test_every_family_has_an_auto_and_every_pair_is_tested():
     served = {(n, m) for n, cls in INTEGRATORS.items() if cls.selectable for m in cls.models}
     assert served <= {(n, m.split("/")[0]) for n, m, _ in PAIRS}
     assert {n for n, m, _ in PAIRS if m == "heat/spectral"} >= {"exact", "ros2", "cvode"}
+    assert {n for n, m, _ in PAIRS if m == "porous/spectral"} >= {"auto", "rosenbrock", "cvode"}
 
 
 def system_for(name, model, solver, n=4) -> ParticleSystem:
@@ -239,7 +245,7 @@ def test_energy_closes_under_jumping_data(name, model, solver):
     # cvode's Newton iteration on the porous model stops at its tolerance (and its
     # difference-quotient Jacobian misses the reaction heat's inner dependence):
     # tests/test_porous.py::test_balances_with_cvode_within_its_tolerance
-    tol = 1e-3 if (name == "cvode" and model == "porous") else 1e-10
+    tol = 1e-3 if (name == "cvode" and model.startswith("porous")) else 1e-10
     error = np.abs(dE - integrated)
     if solver.get("accuracy_concentration"):
         # skipped particles report their held state's flows: the balance holds to within
@@ -249,6 +255,45 @@ def test_energy_closes_under_jumping_data(name, model, solver):
         assert (error <= solver["accuracy"] * m.density * m.heat_capacity * V).all()
         return
     assert error.max() <= tol * max(np.abs(integrated).max(), 1e-12 * np.abs(E0).max())
+
+
+@pytest.mark.parametrize(
+    ("name", "model", "solver"),
+    [p for p in PAIRS if p[1].startswith("porous")],
+    ids=[i for i, p in zip(IDS, PAIRS, strict=True) if p[1].startswith("porous")],
+)
+def test_moles_close_under_jumping_data(name, model, solver):
+    """Every combination ``w`` of species with ``w . nu_r = 0`` (oxygen and carbon atoms
+    here) changes by what crosses the surface, under gas data that jump every step."""
+    system = system_for(name, model, solver)
+    ids = np.arange(system.n)
+    n, chem = ids.size, system.scene.chemistry
+    invariants = null_space(chem.network.nu.T).T  # (2, K)
+    assert invariants.shape == (2, 3)
+    radius = system.store.radius.copy()
+    start = system.model.amounts(system.store.extra("C"), radius)
+    exchanged = np.zeros((n, 2))
+    rng = np.random.default_rng(13)
+    for _ in range(30):
+        bc = {
+            "T_fluid": rng.uniform(300, 1000, n),
+            "c_fluid": rng.uniform(1e-3, 3e-2, (n, 2)),
+            "k_mass": rng.uniform(0.0, 0.5, (n, 2)),
+        }
+        res = system.advance(ids, 1e-3, bc, outputs=["N_surface"])
+        assert res.ok.all()
+        exchanged += res.outputs["N_surface"] * 1e-3
+    change = (system.model.amounts(system.store.extra("C"), radius) - start) @ invariants.T
+    inflow = exchanged @ invariants[:, :2].T
+    error = np.abs(change - inflow)
+    if solver.get("accuracy_concentration"):
+        # skipped particles report their held state's flows: within the ledger's room
+        V = 4 / 3 * np.pi * radius**3
+        room = solver["accuracy_concentration"] * V * np.abs(invariants).sum(axis=1)[:, None]
+        assert (error <= room.T).all()
+        return
+    tol = 1e-3 if name == "cvode" else 1e-10
+    assert error.max() <= tol * np.abs(inflow).max()
 
 
 @pytest.mark.parametrize(("name", "model", "solver"), PAIRS, ids=IDS)

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from parscale.protocol.errors import ErrorCode, ParscaleError
 from parscale.server.integrators.block_tridiagonal import BandedLU, BlockThomas
-from parscale.server.models.porous import PorousParticle
+from parscale.server.models.porous_spectral import SpectralPorousParticle, porous_particle
 from parscale.server.references_porous import WEN_TABLE
 from parscale.server.scene import Scene
 from parscale.server.system import ParticleSystem
@@ -133,11 +133,13 @@ def test_scene_without_material_is_isothermal_and_orders_species_gas_first():
 
 
 # -- kinetics and the Jacobian the Rosenbrock method relies on ----------------------------
+@pytest.mark.parametrize("scheme", ["fv", "spectral"])
 @pytest.mark.parametrize(
     "grain", ["none", "volumetric", "grainClassical", "randomPore", "powerLaw"]
 )
-def test_jacobian_matches_finite_differences(grain, rng):
+def test_jacobian_matches_finite_differences(grain, scheme, rng):
     data = copy.deepcopy(RICH)
+    data["grid"]["scheme"] = scheme
     data["reactions"][0]["grain_model"] = grain
     data["reactions"][0].pop("psi0")
     data["reactions"][0].update(
@@ -145,7 +147,8 @@ def test_jacobian_matches_finite_differences(grain, rng):
     )
     data["reactions"][1]["orders"] = {"O2": 0.5}  # order < 1: the cMinimum ramp
     sc = Scene.from_dict(data)
-    model = PorousParticle(sc.grid, sc.chemistry, sc.material)
+    model = porous_particle(sc.grid, sc.chemistry, sc.material)
+    assert isinstance(model, SpectralPorousParticle) == (scheme == "spectral")
     n, m, v = 3, sc.grid.nodes, model.n_vars
     Y = np.empty((n, m, v))
     Y[..., 0] = rng.uniform(700, 1100, (n, m))

@@ -21,6 +21,7 @@ import numpy as np
 import pytest
 from parscale.protocol.errors import ErrorCode, ParscaleError
 from parscale.server.models.porous import PorousParticle
+from parscale.server.models.porous_spectral import porous_particle
 from parscale.server.scene import Scene
 from parscale.server.system import ParticleSystem
 from scipy.integrate import solve_ivp
@@ -327,15 +328,17 @@ def boundary(sc, n, **species):
     return {k: np.full((n, *np.shape(val)), val, float) for k, val in values.items()}
 
 
+@pytest.mark.parametrize("scheme", ["fv", "spectral"])
 @pytest.mark.parametrize("surface", ["flux", "dirichlet"])
-def test_jacobian_with_laws_composition_and_diffusivity_law(surface, rng):
+def test_jacobian_with_laws_composition_and_diffusivity_law(surface, scheme, rng):
     data = copy.deepcopy(LAWS)
+    data["grid"]["scheme"] = scheme
     if surface == "dirichlet":
         data["boundary"] = {"kind": "dirichlet", "T_wall": 850.0}
         data["material"]["emissivity"] = 0.0
         data["species"]["CO2"].update(surface="dirichlet", c_wall=0.003)
     sc = Scene.from_dict(data)
-    model = PorousParticle(sc.grid, sc.chemistry, sc.material, surface)
+    model = porous_particle(sc.grid, sc.chemistry, sc.material, surface)
     assert model.stores_energy and model.conductivity_law is not None
     n, m = 3, sc.grid.nodes
     T = rng.uniform(700, 1100, (n, m))
@@ -356,10 +359,11 @@ def test_jacobian_with_laws_composition_and_diffusivity_law(surface, rng):
     check_jacobian(model, Y, np.array([1e-3, 2e-3, 5e-4]), bc)
 
 
-def test_jacobian_of_a_drying_particle_with_laws(rng):
+@pytest.mark.parametrize("scheme", ["fv", "spectral"])
+def test_jacobian_of_a_drying_particle_with_laws(scheme, rng):
     """Energy state and amount state (1/eps_g) at once."""
-    sc = Scene.from_dict(WET)
-    model = PorousParticle(sc.grid, sc.chemistry, sc.material)
+    sc = Scene.from_dict({**WET, "grid": {**WET["grid"], "scheme": scheme}})
+    model = porous_particle(sc.grid, sc.chemistry, sc.material)
     n, m = 2, sc.grid.nodes
     T = rng.uniform(330, 380, (n, m))
     liquid = rng.uniform(0.0, 0.9, (n, m)) * 0.9 * 774.4 / 46.07

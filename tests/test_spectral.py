@@ -255,16 +255,18 @@ def test_temperature_dependent_properties_converge_spectrally(kind):
         assert abs(s["dE"] - supplied) <= 1e-10 * scale, s
 
 
-def test_porous_and_core_scenes_refuse_the_spectral_scheme():
-    """A scene with species names grid.scheme in its error; too many nodes name grid.nodes."""
+def test_porous_and_core_scenes_take_the_spectral_scheme_and_bad_grids_name_the_key():
+    """Scenes with species or a core accept the spectral scheme (their models on it:
+    tests/test_porous_spectral.py); too many nodes name grid.nodes, an unknown scheme
+    grid.scheme."""
+    from parscale.server.models.porous_spectral import SpectralPorousParticle
+
     from tests.test_integrator_contract import CORE, POROUS
 
     for data in (POROUS, CORE):
-        bad = {**data, "grid": {"nodes": 8, "scheme": "spectral"}}
-        with pytest.raises(ParscaleError) as info:
-            Scene.from_dict(bad)
-        assert info.value.field == "grid.scheme"
-        assert "fv" in str(info.value)
+        Scene.from_dict({**data, "grid": {"nodes": 8, "scheme": "spectral"}})
+    system = ParticleSystem(Scene.from_dict({**POROUS, "grid": {"nodes": 8, "scheme": "spectral"}}))
+    assert isinstance(system.model, SpectralPorousParticle)
     with pytest.raises(ParscaleError) as info:
         scene(65)
     assert info.value.field == "grid.nodes"

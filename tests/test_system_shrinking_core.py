@@ -36,9 +36,13 @@ HEAT = {
 RHO_B, R = 20.0, 1e-3
 
 
-def scene(heat: bool = False, **core) -> Scene:
+def scene(heat: bool = False, scheme: str = "fv", **core) -> Scene:
     return Scene.from_dict(
-        {"grid": {"nodes": 8}, "shrinking_core": {**CORE, **core}, **(HEAT if heat else {})}
+        {
+            "grid": {"nodes": 8, "scheme": scheme},
+            "shrinking_core": {**CORE, **core},
+            **(HEAT if heat else {}),
+        }
     )
 
 
@@ -86,8 +90,11 @@ def test_isothermal_scene_follows_levenspiel_and_balances_moles(rng):
     np.testing.assert_allclose(heat, 3.9e8 * inflow, rtol=1e-14)
 
 
-def test_reaction_heat_heats_the_particle_and_energy_closes():
-    system = ParticleSystem(scene(heat=True))
+@pytest.mark.parametrize("scheme", ["fv", "spectral"])
+def test_reaction_heat_heats_the_particle_and_energy_closes(scheme):
+    """On either radial scheme: the core is exact in time, the particle's heat the heat
+    model's (the spectral one's exact path)."""
+    system = ParticleSystem(scene(heat=True, scheme=scheme))
     assert system.integrator.name == "auto" and system.scene.is_linear
     ids = np.arange(3)
     system.add(ids, [1e-3, 1.5e-3, 2e-3], 900.0)
@@ -232,9 +239,13 @@ k_mass = 0.5
 SHRINK = {k: v for k, v in CORE.items() if k != "D_e"} | {"size": "shrinking"}
 
 
-def shrinking_scene(heat=False, **core) -> Scene:
+def shrinking_scene(heat=False, scheme="fv", **core) -> Scene:
     return Scene.from_dict(
-        {"grid": {"nodes": 8}, "shrinking_core": {**SHRINK, **core}, **(HEAT if heat else {})}
+        {
+            "grid": {"nodes": 8, "scheme": scheme},
+            "shrinking_core": {**SHRINK, **core},
+            **(HEAT if heat else {}),
+        }
     )
 
 
@@ -281,8 +292,10 @@ def test_shrinking_particle_with_a_size_dependent_film_converges_to_levenspiel()
     assert errors[-1] < 2e-3 and (order > 0.9).all(), (errors, order)
 
 
-def test_shrinking_particle_balances_and_burns_out():
-    system = ParticleSystem(shrinking_scene(heat=True))
+@pytest.mark.parametrize("scheme", ["fv", "spectral"])
+def test_shrinking_particle_balances_and_burns_out(scheme):
+    """Also on the spectral grid, whose remap takes the burnt shell's heat (E_resize)."""
+    system = ParticleSystem(shrinking_scene(heat=True, scheme=scheme))
     ids = np.arange(3)
     R0 = np.array([1e-3, 1.5e-3, 2e-3])
     system.add(ids, R0, 900.0)

@@ -7,7 +7,7 @@ from parscale.protocol.errors import ErrorCode, ParscaleError
 from parscale.server import clock
 from parscale.server.bindings.base import REACTION_ARRAYS, Getter, ModelBinding, take
 from parscale.server.integrators import BatchIntegrator, StepContext, StepReport
-from parscale.server.models.porous import PorousParticle
+from parscale.server.models.porous_spectral import porous_particle
 from parscale.server.models.species import SPECIES_BOUNDARY_DEFAULTS
 from parscale.server.models.state import StateArray
 from parscale.server.remap import remap
@@ -51,7 +51,7 @@ class PorousBinding(ModelBinding):
     def make_integrator(self, cls: type[BatchIntegrator]) -> BatchIntegrator:
         scene = self.scene
         surface = "flux" if scene.isothermal else scene.boundary.kind
-        self.model = PorousParticle(
+        self.model = porous_particle(
             scene.grid,
             scene.chemistry,
             scene.material,

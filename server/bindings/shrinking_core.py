@@ -13,7 +13,7 @@ from parscale.server.integrators import (
     StepContext,
     StepReport,
 )
-from parscale.server.models.heat import HeatConduction
+from parscale.server.models.heat_spectral import heat_conduction
 from parscale.server.models.shrinking_core import SHRINKING_CORE_BOUNDARY
 from parscale.server.models.state import StateArray
 from parscale.server.store import ParticleStore
@@ -51,7 +51,7 @@ class ShrinkingCoreBinding(ModelBinding):
         if scene.isothermal:
             self.heat = None
             return self.core_stepper
-        self.model = HeatConduction(scene.grid, scene.material, scene.boundary.kind)
+        self.model = heat_conduction(scene.grid, scene.material, scene.boundary.kind)
         self.heat = HeatSteps(self.model, cls(self.model, scene.solver))
         return self.heat.integrator
 

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import numpy as np
 from parscale.server.integrators import tridiagonal
+from parscale.server.integrators.dense import DenseBlocks
 from scipy.linalg import lapack
 
 #: Pivots smaller than this (relative to the block's largest entry) count as singular.
@@ -41,13 +42,17 @@ def factor(
     scale: np.ndarray,
     layouts: dict | None = None,
     workspace: Workspace | None = None,
-) -> BandedLU | BlockThomas:
+) -> BandedLU | BlockThomas | DenseBlocks:
     """Factor ``I - s J`` with the faster method for the batch size (see module docstring).
 
     ``layouts`` is a cache of band index arrays the caller keeps between calls;
     ``workspace`` one of scratch arrays (the factorisation is valid until the next
-    call with the same workspace).
+    call with the same workspace). ``lower = None`` marks the spectral grid's Jacobian
+    (``upper`` then holds its per-variable couplings, (n, V, M, M)): factored whole per
+    particle by :class:`~parscale.server.integrators.dense.DenseBlocks`.
     """
+    if lower is None:
+        return DenseBlocks(diag, upper, scale)
     if diag.shape[0] >= THOMAS_MIN_PARTICLES:
         return BlockThomas(diag, lower, upper, scale, workspace)
     return BandedLU(diag, lower, upper, scale, layouts)

@@ -114,6 +114,20 @@ def own_rows(diag: np.ndarray, lower: np.ndarray, upper: np.ndarray, w: np.ndarr
     return row
 
 
+def own_rows_dense(diag: np.ndarray, coupling: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """:func:`own_rows` for the spectral grid's Jacobian, (n, M, V).
+
+    ``coupling`` (n, V, M, M) couples each variable to itself at every other node (0 on
+    the diagonal): ``J_vv,ii + sum_{j != i} |J_vv,ij| w_i / w_j``. Unlike the finite
+    volumes' conduction, a high-order transport matrix has off-diagonal entries of both
+    signs, so its rows can add to the bound (the bound stays valid, only less tight).
+    """
+    idx = np.arange(diag.shape[-1])
+    wt = w.transpose(0, 2, 1)  # (n, V, M)
+    off = np.matmul(np.abs(coupling), (1.0 / wt)[..., None])[..., 0] * wt  # (n, V, M)
+    return diag[..., idx, idx] + off.transpose(0, 2, 1)
+
+
 def weighted_growth(
     diag: np.ndarray,
     lower: np.ndarray,
@@ -304,7 +318,11 @@ class PorousAuto(BatchIntegrator):
         w, a = (w, a) if whole else (w[rows], a[rows])
         with np.errstate(all="ignore"):
             size = np.abs(diag)
-            own = own_rows(diag, lower, upper, w)  # the same under the boosts
+            own = (  # the same under the boosts
+                own_rows(diag, lower, upper, w)
+                if lower is not None
+                else own_rows_dense(diag, upper, w)
+            )
             cross = cross_sums(size, w)
             plain = (own + cross).max(axis=(1, 2))
             beta = boosts(own, cross, a)

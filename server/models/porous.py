@@ -233,8 +233,7 @@ class PorousParticle:
         core = np.array([s.core_radius for s in species])
         if (core == 1.0).all() and not self.wet:
             return c0
-        xi = self.grid.xi
-        edges = np.concatenate(([0.0], 0.5 * (xi[:-1] + xi[1:]), [1.0]))
+        edges = self.grid.cell_edges()
         lo, hi = edges[:-1, None], edges[1:, None]  # (M, 1)
         inside = np.clip(np.minimum(hi, core) ** 3 - lo**3, 0.0, None) / (hi**3 - lo**3)
         profile = c0 * inside  # (M, K)
@@ -314,11 +313,9 @@ class PorousParticle:
                 "this scene's step constants depend on the composition: prepare "
                 "needs a StepStart (see start_temperature), got an array"
             )
-        n, m, v = radius.size, self.n_nodes, self.n_vars
+        n, v = radius.size, self.n_vars
         g = self.grid
         area = g.surface_area * radius * radius
-        face = np.multiply.outer(radius, g.face_area / g.dxi)  # (n, M-1)
-        cond = np.zeros((n, m - 1, v))
         scale = eps_gas = None
         if self.wet:
             eps_gas = self.chemistry.gas_porosity(start.C)  # (n, M)
@@ -326,22 +323,7 @@ class PorousParticle:
         thermal = {}
         if self.heat:
             thermal = self._thermal_constants(T_start, start)
-            kappa = thermal.get("kappa")
-            if self.conductivity_law is not None:
-                cond[..., 0] = face  # times the face conductivity in rhs
-            elif kappa is not None:
-                cond[..., 0] = face * (
-                    self.material.conductivity + 0.5 * (kappa[:, 1:] + kappa[:, :-1])
-                )
-                thermal.pop("kappa")
-            else:
-                cond[..., 0] = face * self.material.conductivity
-        if self.n_gas:
-            T_face = 0.5 * (T_start[:, 1:] + T_start[:, :-1])
-            eps_face = None if eps_gas is None else np.maximum(eps_gas[:, 1:], eps_gas[:, :-1])
-            cond[..., self.gas] = face[..., None] * self.chemistry.effective_diffusivity(
-                T_face, eps_face
-            )
+        cond = self._conductance(radius, T_start, eps_gas, thermal)
         volume = np.multiply.outer(cube(radius), g.volume)  # (n, M)
         inv_cap = 1.0 / (volume[..., None] * self.capacity_unit)
         s_in = np.zeros((n, v))
@@ -384,6 +366,39 @@ class PorousParticle:
             scale,
             **thermal,
         )
+
+    def _conductance(
+        self, radius: np.ndarray, T_start: np.ndarray, eps_gas: np.ndarray | None, thermal: dict
+    ) -> np.ndarray:
+        """Face conductances (n, M-1, V): W/K for heat, m^3/s for gas, 0 for the rest.
+
+        ``eps_gas`` (n, M) the start's gas porosities in a scene with a liquid phase;
+        ``thermal`` the :meth:`_thermal_constants`, whose ``kappa`` is folded in here (and
+        removed) for a constant conductivity. With a conductivity law the heat column is
+        the geometry alone, times the face conductivity in :meth:`rhs`.
+        """
+        n, m, v = radius.size, self.n_nodes, self.n_vars
+        g = self.grid
+        face = np.multiply.outer(radius, g.face_area / g.dxi)  # (n, M-1)
+        cond = np.zeros((n, m - 1, v))
+        if self.heat:
+            kappa = thermal.get("kappa")
+            if self.conductivity_law is not None:
+                cond[..., 0] = face  # times the face conductivity in rhs
+            elif kappa is not None:
+                cond[..., 0] = face * (
+                    self.material.conductivity + 0.5 * (kappa[:, 1:] + kappa[:, :-1])
+                )
+                thermal.pop("kappa")
+            else:
+                cond[..., 0] = face * self.material.conductivity
+        if self.n_gas:
+            T_face = 0.5 * (T_start[:, 1:] + T_start[:, :-1])
+            eps_face = None if eps_gas is None else np.maximum(eps_gas[:, 1:], eps_gas[:, :-1])
+            cond[..., self.gas] = face[..., None] * self.chemistry.effective_diffusivity(
+                T_face, eps_face
+            )
+        return cond
 
     def _thermal_constants(self, T_start: np.ndarray, start) -> dict[str, np.ndarray]:
         """The heat equation's step constants that follow the composition and c_p(T).
@@ -464,16 +479,10 @@ class PorousParticle:
         n, m, v = Y.shape
         vol = batch.volume
         q *= vol[..., None]  # kmol/s per node
-        flow = np.subtract(X[:, 1:, :], X[:, :-1, :])
-        flow *= batch.conductance
-        if self.conductivity_law is not None:  # lambda of a face: mean of its nodes'
-            lam = self._node_conductivity(T, batch)
-            flow[..., 0] *= 0.5 * (lam[:, 1:] + lam[:, :-1])
         net = source_terms(q, self._source_matrix)
         if batch.kirchhoff is not None:  # reaction heats at T_0: dH + dcp (T_0 - T_ref)
             net[..., 0] -= batch.kirchhoff * source_terms(q, self._capacity_change[:, None])[..., 0]
-        net[:, :-1, :] += flow
-        net[:, 1:, :] -= flow
+        self._add_transport(net, X, T, batch)
         quad = np.empty((n, self.n_quad))
         quad[:, 1] = source_terms(q, self._heat_of_reaction[:, None])[..., 0].sum(axis=1)
         if batch.source is not None:
@@ -490,6 +499,18 @@ class PorousParticle:
             net[:, -1, self.held] = 0.0
         net *= batch.inv_capacity
         return net, quad
+
+    def _add_transport(
+        self, net: np.ndarray, X: np.ndarray, T: np.ndarray, batch: PorousBatch
+    ) -> None:
+        """Add the conduction and diffusion inflows of every node (n, M, V) to ``net``."""
+        flow = np.subtract(X[:, 1:, :], X[:, :-1, :])
+        flow *= batch.conductance
+        if self.conductivity_law is not None:  # lambda of a face: mean of its nodes'
+            lam = self._node_conductivity(T, batch)
+            flow[..., 0] *= 0.5 * (lam[:, 1:] + lam[:, :-1])
+        net[:, :-1, :] += flow
+        net[:, 1:, :] -= flow
 
     def _rates(self, T: np.ndarray, C: np.ndarray, derivatives: bool = False):
         """Reaction then evaporation rates per m^3 of particle (see ``ReactionNetwork.rates``)."""
@@ -519,40 +540,7 @@ class PorousParticle:
 
         """
         n, m, v = Y.shape
-        T = self.temperature(Y, batch)
-        X = self._potentials(Y, T, batch)
-        C = X[..., self.species]
-        _, dq_dT, dq_dC = self._rates(T, C, derivatives=True)
-        vol = batch.volume
-        dq = np.zeros((n, m, self._source_matrix.shape[0], v))  # dq/dX
-        dq[..., self.species] = dq_dC
-        if self.heat:
-            dq[..., 0] = dq_dT
-        dq *= vol[..., None, None]
-        # d source_v / d Y_w = sum_r S_rv dq_r/dY_w: a short loop over reactions of
-        # products (einsum and stacked matmul are slow for these small blocks)
-        # (the first reaction writes the arrays: no zero fill, no temporary of the blocks' size)
-        diag = np.zeros((n, m, v, v)) if not len(self._source_matrix) else np.empty((n, m, v, v))
-        work = np.empty_like(diag) if len(self._source_matrix) > 1 else None
-        rxn_heat = np.zeros((n, m, v))
-        first_heat = True
-        for r, (S_r, heat_r) in enumerate(
-            zip(self._source_matrix, self._heat_of_reaction, strict=True)
-        ):
-            dq_r = dq[:, :, r, :]
-            outer_product(S_r, dq_r, diag if r == 0 else work)
-            if r:
-                diag += work
-            if heat_r:
-                if first_heat:
-                    np.multiply(heat_r, dq_r, out=rxn_heat)
-                    first_heat = False
-                else:
-                    rxn_heat += heat_r * dq_r
-        if batch.kirchhoff is not None:
-            diag[:, :, 0, :] -= batch.kirchhoff[..., None] * np.einsum(
-                "nmrv,r->nmv", dq, self._capacity_change
-            )
+        T, X, diag, rxn_heat = self._local_jacobian(Y, batch)
         G = batch.conductance
         if self.conductivity_law is not None:
             lam = self._node_conductivity(T, batch)
@@ -606,6 +594,50 @@ class PorousParticle:
             rxn_heat *= sc
             quad *= sc[:, -2:, :, None]
         return diag, lower, upper, QuadratureGradient(rxn_heat, quad)
+
+    def _local_jacobian(self, Y: np.ndarray, batch: PorousBatch):
+        """What happens at each node: ``T``, ``X`` and the reaction blocks of the Jacobian.
+
+        Returns ``(T, X, diag, rxn_heat)``: temperatures (n, M), potentials (n, M, V),
+        ``d source_i / d X_i`` (n, M, V, V, per node, not yet divided by the capacities)
+        and the reaction heat's gradient ``d Q_reaction / d X`` (n, M, V).
+        """
+        n, m, v = Y.shape
+        T = self.temperature(Y, batch)
+        X = self._potentials(Y, T, batch)
+        C = X[..., self.species]
+        _, dq_dT, dq_dC = self._rates(T, C, derivatives=True)
+        vol = batch.volume
+        dq = np.zeros((n, m, self._source_matrix.shape[0], v))  # dq/dX
+        dq[..., self.species] = dq_dC
+        if self.heat:
+            dq[..., 0] = dq_dT
+        dq *= vol[..., None, None]
+        # d source_v / d Y_w = sum_r S_rv dq_r/dY_w: a short loop over reactions of
+        # products (einsum and stacked matmul are slow for these small blocks)
+        # (the first reaction writes the arrays: no zero fill, no temporary of the blocks' size)
+        diag = np.zeros((n, m, v, v)) if not len(self._source_matrix) else np.empty((n, m, v, v))
+        work = np.empty_like(diag) if len(self._source_matrix) > 1 else None
+        rxn_heat = np.zeros((n, m, v))
+        first_heat = True
+        for r, (S_r, heat_r) in enumerate(
+            zip(self._source_matrix, self._heat_of_reaction, strict=True)
+        ):
+            dq_r = dq[:, :, r, :]
+            outer_product(S_r, dq_r, diag if r == 0 else work)
+            if r:
+                diag += work
+            if heat_r:
+                if first_heat:
+                    np.multiply(heat_r, dq_r, out=rxn_heat)
+                    first_heat = False
+                else:
+                    rxn_heat += heat_r * dq_r
+        if batch.kirchhoff is not None:
+            diag[:, :, 0, :] -= batch.kirchhoff[..., None] * np.einsum(
+                "nmrv,r->nmv", dq, self._capacity_change
+            )
+        return T, X, diag, rxn_heat
 
     def _column_scale(self, T: np.ndarray, batch: PorousBatch) -> np.ndarray | None:
         """``dX/dY`` per node and variable (n, M, V), or None for the identity.

@@ -30,7 +30,9 @@ class PorousBatch:
 
     radius: np.ndarray
     T_fixed: np.ndarray | None  # (n, M) K, isothermal scenes
-    conductance: np.ndarray  # (n, M-1, V) per-face conductance, W/K or m^3/s
+    # (n, M-1, V) per-face conductance, W/K or m^3/s; spectral grid: (n, M, V), R times
+    # the node conductivity or diffusivity, W/(m K) m or m^3/s
+    conductance: np.ndarray
     inv_capacity: np.ndarray  # (n, M, V)
     volume: np.ndarray  # (n, M) node volumes, m^3
     surface_in: np.ndarray  # (n, V) constant part of the surface flow
@@ -59,11 +61,12 @@ class PorousBatch:
 class QuadratureGradient:
     """The quadrature rates' gradient ``d q / d Y`` (n, M, V, n_quad), stored by its structure.
 
-    The boundary flows (columns 0 and 2..) depend on the two outermost nodes only, the
-    reaction heat (column 1) on every node: ``rxn`` (n, M, V) is column 1, ``surface``
-    (n, 2, V, n_quad) the other columns at the last two nodes (its column 1 is 0). The
-    directional derivative then costs O(n (M V + 2 V q)), not O(n M V q), and the dense
-    array is never built in a step.
+    The boundary flows (columns 0 and 2..) depend on the outermost nodes only (the two
+    outermost of the finite volumes; every node on the spectral grid, whose surface node
+    conducts to all), the reaction heat (column 1) on every node: ``rxn`` (n, M, V) is
+    column 1, ``surface`` (n, k, V, n_quad) the other columns at the last k nodes (its
+    column 1 is 0). The directional derivative then costs O(n (M V + k V q)), not
+    O(n M V q), and the dense array is never built in a step.
     """
 
     rxn: np.ndarray
@@ -71,7 +74,7 @@ class QuadratureGradient:
 
     def directional(self, k: np.ndarray) -> np.ndarray:
         """``sum_{m, v} G[n, m, v, q] k[n, m, v]``: the quadratures' change along ``k``, (n, q)."""
-        out = np.einsum("nmv,nmvq->nq", k[:, -2:], self.surface)
+        out = np.einsum("nmv,nmvq->nq", k[:, -self.surface.shape[1] :], self.surface)
         out[:, 1] += np.einsum("nmv,nmv->n", k, self.rxn)
         return out
 
@@ -79,6 +82,6 @@ class QuadratureGradient:
         """The whole gradient, (n, M, V, n_quad)."""
         n, m, v = self.rxn.shape
         G = np.zeros((n, m, v, self.surface.shape[-1]))
-        G[:, -2:] = self.surface
+        G[:, -self.surface.shape[1] :] = self.surface
         G[..., 1] = self.rxn
         return G

@@ -1,11 +1,23 @@
-"""The one central-difference check of the porous model's block-tridiagonal Jacobian."""
+"""The one central-difference check of the porous model's Jacobian (either grid)."""
 
 import numpy as np
 
 
 def full_jacobian(D, L, U):
-    """Dense (n, M, V, M, V) Jacobian from the diagonal blocks and the couplings."""
+    """Dense (n, M, V, M, V) Jacobian from the diagonal blocks and the couplings.
+
+    ``L = None``: the spectral grid's structure (``U`` the per-variable couplings
+    (n, V, M, M)), assembled independently of the integrators' ``dense_matrix``.
+    """
     n, m, v, _ = D.shape
+    if L is None:
+        J = np.zeros((n, m, v, m, v))
+        for i in range(m):
+            J[:, i, :, i, :] = D[:, i]
+            for j in range(m):
+                for w in range(v):
+                    J[:, i, w, j, w] += U[:, w, i, j]
+        return J
     J = np.zeros((n, m, v, m, v))
     for i in range(m):
         J[:, i, :, i, :] = D[:, i]
