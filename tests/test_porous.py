@@ -83,8 +83,10 @@ def scene(base, **solver):
     return Scene.from_dict(data)
 
 
-def run_wen(nodes, integrator):
-    s = ParticleSystem(scene({**WEN, "grid": {"nodes": nodes}}, integrator=integrator))
+def run_wen(nodes, integrator, scheme="fv"):
+    s = ParticleSystem(
+        scene({**WEN, "grid": {"nodes": nodes, "scheme": scheme}}, integrator=integrator)
+    )
     s.add([7], 5e-4, 300.0)
     X = []
     for k in range(1, 451):
@@ -257,8 +259,9 @@ def test_wen_conversion_converges_with_nodes_cvode():
 
 
 # -- balances ---------------------------------------------------------------------------------
-def drive_rich(integrator, steps=15, dirichlet=False):
+def drive_rich(integrator, steps=15, dirichlet=False, scheme="fv"):
     data = copy.deepcopy(RICH)
+    data["grid"] = {**data["grid"], "scheme": scheme}
     if dirichlet:
         data["species"]["CO2"].update(surface="dirichlet", c_wall=0.003)
         data["boundary"] = {"kind": "dirichlet", "T_wall": 850.0}
@@ -314,9 +317,10 @@ def test_balances_with_cvode_within_its_tolerance():
     assert np.abs(dn @ w - moles @ w[:2]).max() <= 1e-3 * np.abs(moles @ w[:2]).max()
 
 
-def run_rich(integ, rtol, steps=4):
+def run_rich(integ, rtol, steps=4, scheme="fv"):
+    data = {**RICH, "grid": {**RICH["grid"], "scheme": scheme}}
     s = ParticleSystem(
-        scene(RICH, integrator=integ, rtol=rtol, atol=rtol, atol_concentration=rtol * 1e-5)
+        scene(data, integrator=integ, rtol=rtol, atol=rtol, atol_concentration=rtol * 1e-5)
     )
     s.add([1, 2], [1e-3, 2e-3], [700.0, 900.0])
     for _ in range(steps):
@@ -423,14 +427,14 @@ def test_effectiveness_factor_matches_the_sinh_solution():
     assert effectiveness_factor(1.0, np.inf) < 1.0
 
 
-def steady_effectiveness(thiele, nodes, sherwood=20.0):
+def steady_effectiveness(thiele, nodes, sherwood=20.0, scheme="fv", integrator="cvode"):
     """eta from the steady exchange of a first-order sink A -> (nothing)."""
     from tests.support.reference_porous import effectiveness_factor
 
     R, De, eps, cf = 1e-3, 1e-6, 0.5, 1.0
     k = thiele**2 * De / R**2
     data = {
-        "grid": {"nodes": nodes},
+        "grid": {"nodes": nodes, "scheme": scheme},
         "pores": {"porosity": eps, "tortuosity": 1.0},
         "species": {
             "A": {
@@ -442,7 +446,7 @@ def steady_effectiveness(thiele, nodes, sherwood=20.0):
             }
         },
         "reactions": [{"stoichiometry": {"A": -1.0}, "A": k}],
-        "solver": {"integrator": "cvode", "rtol": 1e-10, "atol_concentration": 1e-14},
+        "solver": {"integrator": integrator, "rtol": 1e-10, "atol_concentration": 1e-14},
     }
     s = ParticleSystem(Scene.from_dict(data))
     s.add([0], R, 300.0)

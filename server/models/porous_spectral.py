@@ -38,6 +38,10 @@ from parscale.server.grid import SpectralGrid
 from parscale.server.models.porous import PorousParticle
 from parscale.server.models.porous_batch import PorousBatch, QuadratureGradient
 
+#: How far below zero, relative to the species' largest node value, a concentration of
+#: the polynomial may go (see :meth:`SpectralPorousParticle.valid_rows`).
+UNDERSHOOT = 0.2
+
 
 def porous_particle(grid, chemistry, material, heat_surface="flux", c_floor=1e-9):
     """The porous model of the grid's scheme: :class:`PorousParticle` or the spectral one."""
@@ -63,6 +67,26 @@ class SpectralPorousParticle(PorousParticle):
         self._moving = np.array(
             ([0] if self.heat else []) + list(range(self.gas.start, self.gas.stop)), int
         )
+
+    def valid_rows(self, Y: np.ndarray) -> np.ndarray:
+        """Rows that are finite, with T > 0 and no concentration far below zero.
+
+        A polynomial through a steep profile dips below zero between the steep part and
+        the rest (an approximation error that shrinks with the nodes, not with the time
+        step): a concentration may go down to ``-c_floor - UNDERSHOOT c_max``, ``c_max``
+        the species' largest node value in the particle. The outputs clip at 0 as on the
+        finite volumes.
+        """
+        Y = Y.reshape(Y.shape[0], self.n_nodes, self.n_vars)
+        with np.errstate(invalid="ignore"):
+            ok = np.isfinite(Y).all(axis=(1, 2))
+            if self.heat:
+                ok &= (Y[..., 0] > 0.0).all(axis=1)
+            if self.n_species:
+                C = Y[..., self.species]
+                floor = -self.c_floor - UNDERSHOOT * np.maximum(C.max(axis=1), 0.0)
+                ok &= (C >= floor[:, None, :]).all(axis=(1, 2))
+        return ok
 
     @property
     def cvode_band(self) -> tuple[int, int]:
