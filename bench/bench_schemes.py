@@ -21,10 +21,15 @@ CPU time per particle-step (min / median / max over repeats) at N = 1e4 particle
 same run, every particle from the profile at the start of the error window. Wen's reaction (steady
 first-order reaction, Thiele 1.58, 3.16, 30, surface concentration held): the
 effectiveness factor and the profile error of each scheme's operator against the
-sinh solution (the spectral scheme is not offered for species scenes; this measures
-whether it would win). Verdicts: the spectral cooled sphere at 16 nodes (the most
-nodes up to 16 within 1e-5 of the span) costs no more CPU time per particle-step than
-FV M = 20 exact.
+sinh solution. Wen's transient case (``wen front``: the original's Wen scene, Sh = 50,
+the rate constant scaled to Thiele 1.58, 3.16 and 30, 4.5 s at dt = 0.01 s by
+rosenbrock at rtol 1e-8): the max error of the conversion over every step against FV at
+M = 160 and 320 (rosenbrock, rtol 1e-10) Richardson-extrapolated, and the CPU time per
+particle-step of N_wen particles from the state at 0.5 s (the front formed); which
+scheme wins at equal cost follows. Verdicts: the spectral cooled sphere at 16 nodes (the
+most nodes up to 16 within 1e-5 of the span) costs no more CPU time per particle-step
+than FV M = 20 exact; the transient Wen references are converged (FV 320 within 1e-5 of
+the extrapolation) and both schemes converge towards them.
 
 Run ``python -m bench.bench_schemes [--quick] [--out DIR]``.
 """
@@ -68,8 +73,13 @@ NODES = {"fv": (10, 20, 40, 80, 160), "spectral": (6, 8, 10, 12, 16)}
 THIELE = (1.58, 3.16, 30.0)
 #: particles of the exact-path cost runs, and of the ros2 ones (lambda(T): 1e3 particles
 #: take ~0.5 s per coupling step at rtol 1e-8)
-FULL = dict(n=10_000, n_ros2=1_000, repeats=5, steps=20)
-QUICK = dict(n=1_000, n_ros2=300, repeats=3, steps=10)
+FULL = dict(n=10_000, n_ros2=1_000, repeats=5, steps=20, n_wen=200, wen_reference=(160, 320))
+QUICK = dict(n=1_000, n_ros2=300, repeats=3, steps=10, n_wen=50, wen_reference=(80, 160))
+#: Wen's transient case: node ladders, the coupling step and end (s), the cost window
+WEN_NODES = {"fv": (10, 20, 40, 80), "spectral": (6, 8, 12, 16, 24)}
+WEN_DT, WEN_END, WEN_COST_FROM, WEN_COST_STEPS = 0.01, 4.5, 0.5, 10
+#: the pre-exponential factor of Wen's scene (Thiele 1.58); Thiele scales with sqrt(A)
+WEN_A, WEN_THIELE = 2000.0, 1.58
 TARGET_SPAN = 1e-5
 
 
@@ -256,6 +266,158 @@ def wen(clock: Clock) -> list[dict]:
     return rows
 
 
+def wen_scene(scheme: str, nodes: int, thiele: float, rtol: float) -> Scene:
+    """Wen's isothermal scene (verify_cases.WEN) at ``thiele``, rosenbrock at ``rtol``
+    (and the scene's atol_concentration, 1e-8 kmol/m^3, down to rtol 1e-8; 1e-12 below)."""
+    from parscale.server.verify_cases import WEN
+
+    reaction = {**WEN["reactions"][0], "A": WEN_A * (thiele / WEN_THIELE) ** 2}
+    solver = {
+        **WEN["solver"],
+        "integrator": "rosenbrock",
+        "rtol": rtol,
+        "atol_concentration": WEN["solver"]["atol_concentration"] if rtol >= 1e-8 else 1e-12,
+    }
+    return Scene.from_dict(
+        {
+            **WEN,
+            "grid": {"nodes": nodes, "scheme": scheme},
+            "reactions": [reaction],
+            "solver": solver,
+        }
+    )
+
+
+def wen_trajectory(scheme: str, nodes: int, thiele: float, rtol: float):
+    """Conversion at every step (n_steps,) of one particle, and the state at the start of
+    the cost window; None where a step failed."""
+    system = ParticleSystem(wen_scene(scheme, nodes, thiele, rtol))
+    system.add(np.arange(1), 5e-4, 300.0)
+    X, start = [], None
+    for k in range(1, int(round(WEN_END / WEN_DT)) + 1):
+        res = system.advance(np.arange(1), WEN_DT, outputs=["conversion"])
+        if not res.ok.all():
+            return None, None
+        X.append(res.outputs["conversion"][0, 0])
+        if start is None and k * WEN_DT >= WEN_COST_FROM - 1e-9:
+            start = (system.store.extra("C")[0].copy(), system.store.extra("step_hint")[0])
+    return np.array(X), start
+
+
+def wen_front(cfg: dict, clock: Clock) -> tuple[list[dict], dict]:
+    """Wen's transient case at each Thiele modulus: error of the conversion against the
+    extrapolated FV reference and cost per particle-step, per scheme and node count."""
+    rows, checks = [], {}
+    coarse, fine = cfg["wen_reference"]
+    n = cfg["n_wen"]
+    ids = np.arange(n)
+    for phi in THIELE:
+        ref = {m: wen_trajectory("fv", m, phi, 1e-10)[0] for m in (coarse, fine)}
+        exact = (4.0 * ref[fine] - ref[coarse]) / 3.0
+        checks[phi] = float(np.abs(ref[fine] - exact).max())
+        clock.log(f"wen front, Thiele {phi}: FV {fine} - extrapolated {checks[phi]:.2e}")
+        for scheme, ladder in WEN_NODES.items():
+            for nodes in ladder:
+                X, start = wen_trajectory(scheme, nodes, phi, 1e-8)
+                row = {"thiele": phi, "scheme": scheme, "nodes": nodes}
+                if X is None:
+                    rows.append({**row, "error": float("nan"), "cpu": float("nan")})
+                    clock.log(f"wen front, Thiele {phi}, {scheme} M = {nodes}: failed")
+                    continue
+                system = ParticleSystem(wen_scene(scheme, nodes, phi, 1e-8))
+                system.add(ids, 5e-4, 300.0)
+
+                def run(system=system, start=start) -> None:
+                    system.store.extra("C")[:] = start[0]
+                    system.store.extra("step_hint")[:] = start[1]
+                    for _ in range(WEN_COST_STEPS):
+                        system.advance(ids, WEN_DT)
+
+                gc.disable()
+                try:
+                    wall, cpu = time_repeats(run, cfg["repeats"])
+                finally:
+                    gc.enable()
+                per = 1.0 / (n * WEN_COST_STEPS)
+                rows.append(
+                    {
+                        **row,
+                        "error": float(np.abs(X - exact).max()),
+                        "cpu": summary(cpu, per)["median"],
+                        "wall": summary(wall, per)["median"],
+                    }
+                )
+                clock.log(
+                    f"wen front, Thiele {phi}, {scheme} M = {nodes}: error "
+                    f"{rows[-1]['error']:.2e}, {format_time(rows[-1]['cpu'])} CPU per "
+                    "particle-step"
+                )
+    return rows, checks
+
+
+def wen_winners(rows: list[dict]) -> dict[float, dict]:
+    """Per Thiele modulus: the best error each scheme reaches within the cost of FV at
+    M = 40, and which scheme that favours (equal cost: the cheaper scheme may use more
+    nodes)."""
+    out = {}
+    for phi in THIELE:
+        mine = [r for r in rows if r["thiele"] == phi and np.isfinite(r["error"])]
+        budget = next(r["cpu"] for r in mine if r["scheme"] == "fv" and r["nodes"] == 40)
+        best = {}
+        for scheme in WEN_NODES:
+            within = [r for r in mine if r["scheme"] == scheme and r["cpu"] <= budget]
+            best[scheme] = min(within, key=lambda r: r["error"]) if within else None
+        fv, sp = best["fv"], best["spectral"]
+        winner = "fv" if sp is None or fv["error"] <= sp["error"] else "spectral"
+        out[phi] = {
+            "budget_cpu": budget,
+            "fv": None if fv is None else {k: fv[k] for k in ("nodes", "error", "cpu")},
+            "spectral": None if sp is None else {k: sp[k] for k in ("nodes", "error", "cpu")},
+            "winner": winner,
+        }
+    return out
+
+
+def plot_wen(rows: list[dict], path: Path, n: int) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.ticker import FuncFormatter, NullFormatter
+
+    fig, axes = plt.subplots(1, len(THIELE), figsize=(13, 4.2), sharey=True)
+    for ax, phi in zip(axes, THIELE, strict=True):
+        for scheme, colour in (("fv", "C1"), ("spectral", "C0")):
+            mine = [
+                r
+                for r in rows
+                if r["thiele"] == phi and r["scheme"] == scheme and np.isfinite(r["error"])
+            ]
+            x = [r["cpu"] for r in mine]
+            y = [max(r["error"], 1e-12) for r in mine]
+            ax.plot(x, y, marker="o", color=colour, label=scheme)
+            for r, xi, yi in zip(mine, x, y, strict=True):
+                ax.annotate(
+                    f"M={r['nodes']}",
+                    (xi, yi),
+                    textcoords="offset points",
+                    xytext=(4, 4),
+                    fontsize=7,
+                )
+        ax.set_xscale("log")
+        ax.set_yscale("log")
+        ax.xaxis.set_major_formatter(FuncFormatter(lambda v, _: format_time(v)))
+        ax.xaxis.set_minor_formatter(NullFormatter())
+        ax.set_title(f"Wen transient, Thiele {phi:g}", fontsize=10)
+        ax.set_xlabel(f"CPU time per particle-step (median), N = {n:g}")
+        ax.grid(True, which="both", alpha=0.3)
+        ax.legend(fontsize=8)
+    axes[0].set_ylabel("max error of the conversion")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
 def plot(err: dict, cost: dict, path: Path, cfg: dict) -> None:
     import matplotlib
 
@@ -326,8 +488,58 @@ def verdicts(err: dict, cost: dict, n: int) -> tuple[list[dict], int | None]:
     return out, chosen
 
 
+def wen_verdicts(rows: list[dict], checks: dict) -> list[dict]:
+    """The transient references are converged, and each scheme's error falls with nodes
+    (the finest at most a fifth of the coarsest; a failed run counts as no error bound)."""
+    out = []
+    for phi in THIELE:
+        out.append(
+            make_verdict(
+                f"wen front, Thiele {phi:g}: reference, |FV fine - extrapolated| conversion",
+                checks[phi],
+                1e-5,
+            )
+        )
+        for scheme, ladder in WEN_NODES.items():
+            err = {
+                r["nodes"]: r["error"] for r in rows if r["thiele"] == phi and r["scheme"] == scheme
+            }
+            out.append(
+                make_verdict(
+                    f"wen front, Thiele {phi:g}, {scheme}: error at M = {ladder[-1]} / at "
+                    f"M = {ladder[0]}",
+                    err[ladder[-1]] / err[ladder[0]],
+                    0.2,
+                )
+            )
+    return out
+
+
 def report(data: dict, err: dict, cost: dict, wen_rows: list, check: dict, path: Path) -> str:
     n = data["config"]["n"]
+    front = data["wen_front"]
+    front_table = [
+        [
+            f"{r['thiele']:g}",
+            r["scheme"],
+            r["nodes"],
+            f"{r['error']:.2e}" if np.isfinite(r["error"]) else "failed",
+            format_time(r["cpu"]) if np.isfinite(r["cpu"]) else "-",
+        ]
+        for r in front["rows"]
+    ]
+    winners = []
+    for phi, w in front["winners"].items():
+        parts = [
+            f"{scheme} {w[scheme]['error']:.2e} (M = {w[scheme]['nodes']})"
+            if w[scheme]
+            else f"{scheme}: none"
+            for scheme in ("fv", "spectral")
+        ]
+        winners.append(
+            f"- Thiele {float(phi):g}: within FV M = 40's CPU time "
+            f"({format_time(w['budget_cpu'])}): {', '.join(parts)}: **{w['winner']}** wins"
+        )
     rows = []
     for case in RUNS:
         for scheme, ladder in NODES.items():
@@ -392,6 +604,23 @@ def report(data: dict, err: dict, cost: dict, wen_rows: list, check: dict, path:
         "",
         markdown_table(["Thiele", "scheme", "M", "eta error", "profile error"], wen_table),
         "",
+        "## Wen's reaction (transient: the moving front)",
+        "",
+        f"Max error of the conversion over 4.5 s (every 0.01 s step, rosenbrock rtol 1e-8) "
+        f"against FV M = {front['reference'][0]} and {front['reference'][1]} "
+        f"Richardson-extrapolated (rtol 1e-10); CPU time per particle-step at N = "
+        f"{data['config']['n_wen']:g} from the state at 0.5 s. Reference check, "
+        "|FV fine - extrapolated|: "
+        + ", ".join(f"Thiele {float(k):g}: {v:.1e}" for k, v in front["checks"].items()),
+        "",
+        markdown_table(["Thiele", "scheme", "M", "conversion error", "CPU"], front_table),
+        "",
+        "![wen front](wen_front_work_precision.png)",
+        "",
+        "At equal cost:",
+        "",
+        *winners,
+        "",
     ]
     text = "\n".join(lines)
     path.write_text(text)
@@ -426,7 +655,10 @@ def main(argv: list[str] | None = None) -> int:
     err, check, start = errors(clock)
     cost = costs(cfg, start, clock)
     wen_rows = wen(clock)
+    front_rows, front_checks = wen_front(cfg, clock)
+    winners = wen_winners(front_rows)
     verdict_list, chosen = verdicts(err, cost, cfg["n"])
+    verdict_list += wen_verdicts(front_rows, front_checks)
     data = {
         "argv": list(argv if argv is not None else sys.argv[1:]),
         "config": cfg,
@@ -436,6 +668,12 @@ def main(argv: list[str] | None = None) -> int:
         ],
         "costs": [{"case": c, "scheme": s, "nodes": m, **v} for (c, s, m), v in cost.items()],
         "wen": wen_rows,
+        "wen_front": {
+            "rows": front_rows,
+            "checks": front_checks,
+            "winners": winners,
+            "reference": list(cfg["wen_reference"]),
+        },
         "reference_check": check,
         "chosen_spectral_nodes": chosen,
         "load_average_end": os.getloadavg() if hasattr(os, "getloadavg") else None,
@@ -443,6 +681,7 @@ def main(argv: list[str] | None = None) -> int:
     }
     data["verdicts"] = verdict_list
     plot(err, cost, args.out / "schemes_work_precision.png", cfg)
+    plot_wen(front_rows, args.out / "wen_front_work_precision.png", cfg["n_wen"])
     write_results(args.out / "results.json", data, verdict_list, default=float)
     text = report(data, err, cost, wen_rows, check, args.out / "report.md")
     print()

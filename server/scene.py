@@ -5,7 +5,12 @@ Example::
     [grid]
     nodes = 20
     scheme = "fv"             # "fv": vertex-centred finite volumes; "spectral": nodal
-                              # Galerkin in (r/R)^2, heat scenes only, at most 64 nodes
+                              # Galerkin in (r/R)^2, at most 64 nodes. Spectral wins for
+                              # smooth profiles (heat, steady or slow reactions); for a
+                              # moving reaction front (a solid used up, Wen's case) it
+                              # converges at second order only and costs more per node:
+                              # keep "fv" there (docs/verification.md). Its equilibrium
+                              # skip's growth bound counts the transport: it rarely skips
 
     [material]                # or [material.phases.<name>] tables
     density = 1000.0          # kg/m^3

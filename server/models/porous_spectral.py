@@ -63,6 +63,11 @@ class SpectralPorousParticle(PorousParticle):
         self._DT = np.ascontiguousarray(grid.derivative.T)
         #: the conduction form's weights at the nodes, (M, 1)
         self._a = grid.flux_weight[:, None]
+        #: d/ds and its transpose on a particle's flattened state (M V,): one GEMM per
+        #: batch instead of one small product per particle
+        eye = np.eye(self.n_vars)
+        self._D_flat = np.ascontiguousarray(np.kron(grid.derivative, eye).T)
+        self._DT_flat = np.ascontiguousarray(np.kron(grid.derivative.T, eye).T)
         #: which variables move (heat, gas), by index
         self._moving = np.array(
             ([0] if self.heat else []) + list(range(self.gas.start, self.gas.stop)), int
@@ -128,10 +133,11 @@ class SpectralPorousParticle(PorousParticle):
         self, net: np.ndarray, X: np.ndarray, T: np.ndarray, batch: PorousBatch
     ) -> None:
         """Subtract ``R D^T (a k D X)`` of every variable from ``net`` (n, M, V)."""
-        G = np.matmul(self._D, X)  # (n, M, V): d/ds at the nodes
+        n = X.shape[0]
+        G = (X.reshape(n, -1) @ self._D_flat).reshape(X.shape)  # (n, M, V): d/ds at the nodes
         G *= self._coefficients(T, batch)
         G *= self._a
-        net -= np.matmul(self._DT, G)
+        net -= (G.reshape(n, -1) @ self._DT_flat).reshape(X.shape)
 
     def _transport_matrices(self, T: np.ndarray, X: np.ndarray, batch: PorousBatch):
         """``d (outflow_i) / d X_j`` per variable, (n, V, M, M), W/K or m^3/s.
