@@ -71,9 +71,11 @@ def test_repeated_resizes_account_for_every_joule(cp, scheme):
     assert np.abs(resize).max() > 1e-3 * np.abs(E0).max()  # the remap did something
 
 
-def test_resize_of_a_reactive_particle_accounts_for_every_mole():
+@pytest.mark.parametrize("scheme", ["fv", "spectral"])
+def test_resize_of_a_reactive_particle_accounts_for_every_mole(scheme):
+    data = {**RICH, "grid": {**RICH["grid"], "scheme": scheme}}
     s = ParticleSystem(
-        scene(RICH, integrator="rosenbrock", rtol=1e-4, atol=1e-3, atol_concentration=1e-7)
+        scene(data, integrator="rosenbrock", rtol=1e-4, atol=1e-3, atol_concentration=1e-7)
     )
     ids = np.array([3, 8])
     s.add(ids, [1e-3, 2e-3], [800.0, 900.0])

@@ -61,9 +61,11 @@ atol_concentration = 1e-9
 OUT = ["T_surface", "Q_surface", "N_surface", "Q_reaction", "conversion", "c_mean", "c_profile"]
 
 
-@pytest.fixture
-def species_server(tmp_path):
-    proc = ServerProcess(tmp_path, scene_toml=SCENE)
+@pytest.fixture(params=["fv", "spectral"])
+def species_server(tmp_path, request):
+    """The scene on either radial scheme (the spectral one's dense blocks, bit for bit)."""
+    toml = SCENE.replace("nodes = 8", f'nodes = 8\nscheme = "{request.param}"')
+    proc = ServerProcess(tmp_path, scene_toml=toml)
     yield proc
     proc.stop()
 
