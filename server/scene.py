@@ -8,9 +8,8 @@ Example::
                               # Galerkin in (r/R)^2, at most 64 nodes. Spectral wins for
                               # smooth profiles (heat, steady or slow reactions); for a
                               # moving reaction front (a solid used up, Wen's case) it
-                              # converges at second order only and costs more per node:
-                              # keep "fv" there (docs/verification.md). Its equilibrium
-                              # skip's growth bound counts the transport: it rarely skips
+                              # converges at second order only: measured in
+                              # docs/verification.md, keep "fv" where it wins there
 
     [material]                # or [material.phases.<name>] tables
     density = 1000.0          # kg/m^3

@@ -231,10 +231,13 @@ def test_checkpoint_keeps_the_ledger_and_continues_bit_for_bit(tmp_path):
     assert "accuracy_used" not in plain.store.extra_names
 
 
-def test_isothermal_scene_skips_within_the_concentration_target():
+@pytest.mark.parametrize("scheme", ["fv", "spectral"])
+def test_isothermal_scene_skips_within_the_concentration_target(scheme):
     """No heat equation: accuracy_concentration alone. A particle whose solid is used up
-    is skipped, one still reacting is not; both agree with the resolved run."""
+    is skipped, one still reacting is not; both agree with the resolved run. On the
+    spectral grid too (its growth bound in the volume-weighted 2-norm)."""
     data = sc.scene_mapping(**sc.TARGET_SCENE, heat=False, rtol=sc.RTOL_RUN, integrator="auto")
+    data["grid"] = {**data["grid"], "scheme": scheme, "nodes": 12}
     runs = {}
     for target in (None, 1e-4):
         d = copy.deepcopy(data)

@@ -152,6 +152,45 @@ def test_growth_bound_of_the_dense_structure_bounds_every_eigenvalue(rng):
         assert mu[p] == pytest.approx(row.max(), rel=1e-12)
 
 
+def test_volume_weighted_growth_bounds_the_eigenvalues_and_sees_no_growth_in_transport(rng):
+    """The skip's spectral bound: a log norm (>= every eigenvalue's real part) in a norm
+    kappa away from the weighted max norm; the Galerkin transport alone adds nothing."""
+    from parscale.server.grid import SpectralGrid
+    from parscale.server.integrators.equilibrium import norm_equivalence, volume_weighted_growth
+
+    grid = SpectralGrid(8)
+    n, m, v = 6, grid.nodes, 2
+    diag = rng.normal(size=(n, m, v, v))
+    coupling = rng.normal(size=(n, v, m, m))
+    coupling[:, :, np.arange(m), np.arange(m)] = 0.0
+    w = rng.uniform(0.1, 10.0, (n, m, v))
+    mu = volume_weighted_growth(diag, coupling, w, grid.volume)
+    J = dense_matrix(diag, coupling)
+    for p in range(n):
+        assert np.linalg.eigvals(J[p]).real.max() <= mu[p] + 1e-10
+    # transport only: -V^-1 K per variable, uniform weights -> at most 0 (round-off)
+    K = grid.stiffness / grid.volume[:, None]
+    T = np.zeros((1, v, m, m))
+    T[0] = -K * np.array([1.0, 3.0])[:, None, None]
+    own = np.zeros((1, m, v, v))
+    own[0][:, np.arange(v), np.arange(v)] = np.diagonal(T[0], axis1=1, axis2=2).T
+    T[0][:, np.arange(m), np.arange(m)] = 0.0
+    flat_w = np.ones((1, m, v)) * np.array([1.0, 5.0])
+    mu_t = volume_weighted_growth(own, T, flat_w, grid.volume)[0]
+    assert mu_t <= 1e-9 * np.abs(K).max()
+    # the max-norm bound of the same transport is far from 0
+    assert (own_rows_dense(own, T, flat_w) > 1.0).any()
+    # kappa: ||x||_inf,w <= kappa ||x||_V,w / sqrt(sum V n_vars) and the reverse
+    kappa = norm_equivalence(grid.volume, v)
+    for _ in range(20):
+        x = rng.normal(size=(m, v))
+        inf = np.abs(flat_w[0] * x).max()
+        two = np.sqrt((grid.volume[:, None] * (flat_w[0] * x) ** 2).sum())
+        assert inf <= two / np.sqrt(grid.volume.min()) + 1e-12
+        assert two <= np.sqrt(v * grid.volume.sum()) * inf + 1e-12
+    assert kappa == pytest.approx(np.sqrt(v * grid.volume.sum() / grid.volume.min()))
+
+
 def test_scene_accepts_the_spectral_scheme_for_species_and_wen_runs_through_a_system():
     scene = Scene.from_dict({**WEN, "grid": {"nodes": 8, "scheme": "spectral"}})
     system = ParticleSystem(scene)

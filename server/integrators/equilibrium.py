@@ -38,6 +38,15 @@ change: a new ``T_fluid`` gives a large ``d`` at once. Data that keep changing b
 particle is resolved from then on. The energy and mole balances of a skipped particle hold
 to within what its ledger says (it reports the held state's flows). The other particles
 are stepped by ``rosenbrock`` as one sub-batch.
+
+On the spectral grid the transport matrix has off-diagonal entries of both signs, so the
+max-norm bound above would count the diffusion as growth (orders of magnitude above
+:data:`MAX_SKIP_GROWTH`). There the growth bound is the logarithmic norm in the
+volume-weighted 2-norm with the same weights (:func:`volume_weighted_growth`), in which
+the Galerkin transport is dissipative, and the drift ``d`` (and so the ledger) is taken
+``kappa`` times larger (:func:`norm_equivalence`: the constant between that norm and the
+weighted max norm, a grid constant of tens), so that the max-norm statement above still
+holds, more conservatively.
 """
 
 from __future__ import annotations
@@ -47,6 +56,7 @@ from dataclasses import replace
 import numpy as np
 from parscale.server.integrators.base import BatchIntegrator, StepContext, StepResult
 from parscale.server.integrators.common import SubBatches
+from parscale.server.integrators.dense import dense_matrix
 from parscale.server.integrators.rosenbrock import RosenbrockIntegrator
 from parscale.server.models.state import StateArray, sized
 from parscale.server.validation import row_block
@@ -128,6 +138,40 @@ def own_rows_dense(diag: np.ndarray, coupling: np.ndarray, w: np.ndarray) -> np.
     return diag[..., idx, idx] + off.transpose(0, 2, 1)
 
 
+def volume_weighted_growth(
+    diag: np.ndarray, coupling: np.ndarray, w: np.ndarray, volume: np.ndarray
+) -> np.ndarray:
+    """Logarithmic norm (1/s, (n,)) of the spectral grid's Jacobian in a weighted 2-norm.
+
+    The norm is ``||x||^2 = sum_i V_i sum_v (w_iv x_iv)^2`` (``volume`` (M,) the node
+    volumes, ``w`` (n, M, V) > 0): the largest eigenvalue of the symmetric part of
+    ``S J S^-1``, ``S = diag(sqrt(V_i) w_iv)``. The Galerkin transport is symmetric and
+    dissipative in the node-volume inner product, so with weights constant over the nodes
+    it adds nothing, as the finite volumes' transport adds nothing to the max-norm bound;
+    the local blocks add the largest eigenvalue of their weighted symmetric part.
+    """
+    n = diag.shape[0]
+    S = (np.sqrt(volume)[None, :, None] * w).reshape(n, -1)
+    A = dense_matrix(diag, coupling)
+    A *= S[:, :, None]
+    A /= S[:, None, :]
+    A += A.transpose(0, 2, 1)
+    A *= 0.5
+    return np.linalg.eigvalsh(A)[:, -1]
+
+
+def norm_equivalence(volume: np.ndarray, n_vars: int) -> float:
+    """``kappa = sqrt(n_vars sum V / min V)``, from the node volumes ``volume`` (M,).
+
+    With ``||x||_inf <= ||x||_V / sqrt(min V)`` and ``||x||_V <= sqrt(n_vars sum V)
+    ||x||_inf``, the product of the two constants between the weighted max norm of the drift and the
+    volume-weighted 2-norm of :func:`volume_weighted_growth` (same weights): a perturbation
+    that grows at most like ``e^(mu t)`` in the one grows at most like ``kappa e^(mu t)``
+    in the other.
+    """
+    return float(np.sqrt(n_vars * volume.sum() / volume.min()))
+
+
 def weighted_growth(
     diag: np.ndarray,
     lower: np.ndarray,
@@ -205,6 +249,9 @@ class PorousAuto(BatchIntegrator):
         )
         self._probe = probe[: model.n_nodes * model.n_vars]
         self._probe_T = probe[model.n_nodes * model.n_vars :]  # held T of isothermal scenes
+        #: the spectral grid: growth in the volume-weighted 2-norm, the drift times kappa
+        self.dense = getattr(model.grid, "scheme", "fv") == "spectral"
+        self.norm_factor = norm_equivalence(model.grid.volume, model.n_vars) if self.dense else 1.0
 
     def ledger_arrays(self) -> dict[str, StateArray]:
         """:data:`SKIP_LEDGER`, ``skip_boost`` with this model's variables per node."""
@@ -257,7 +304,7 @@ class PorousAuto(BatchIntegrator):
             scale = model.potential_scale(Y, batch)
             w = (np.ones_like(Y) if scale is None else np.abs(scale)) / self.accuracy
             a = np.abs(f * w).max(axis=1)  # per variable, (n, V)
-            d = a.max(axis=1)
+            d = self.norm_factor * a.max(axis=1)
             candidate = used + DRIFT_MARGIN * d * dt <= 1.0
         skip = np.zeros(n, bool)
         rows = np.flatnonzero(candidate)
@@ -278,7 +325,7 @@ class PorousAuto(BatchIntegrator):
                 skipped[fresh] = 0.0  # a new bound: a new run
             mu, beta = ledger["skip_growth"][rows], ledger["skip_boost"][rows]
             with np.errstate(all="ignore"):
-                d[rows] = (a[rows] * beta).max(axis=1)  # the drift in those weights
+                d[rows] = self.norm_factor * (a[rows] * beta).max(axis=1)  # in those weights
                 skip[rows] = (
                     (mu <= MAX_SKIP_GROWTH)
                     & (mu * (skipped[rows] + dt) <= GROWTH_MAX)
@@ -314,8 +361,13 @@ class PorousAuto(BatchIntegrator):
         whole = rows.size == Y.shape[0]
         sub = batch if whole else batch.take(rows)
         inner = replace(sub, surface_coeff=np.zeros_like(sub.surface_coeff), radiation=None)
-        diag, lower, upper, _ = self.model.jacobian(Y if whole else Y[rows], inner)
         w, a = (w, a) if whole else (w[rows], a[rows])
+        if self.dense:
+            mu, beta = self._dense_growth(Y if whole else Y[rows], inner, w, a)
+            ledger["skip_growth"][rows] = np.where(np.isfinite(mu), np.maximum(mu, 0.0), NO_BOUND)
+            ledger["skip_boost"][rows] = beta
+            return
+        diag, lower, upper, _ = self.model.jacobian(Y if whole else Y[rows], inner)
         with np.errstate(all="ignore"):
             size = np.abs(diag)
             own = (  # the same under the boosts
@@ -332,6 +384,36 @@ class PorousAuto(BatchIntegrator):
             mu = np.where(worse, plain, mu)
         ledger["skip_growth"][rows] = np.where(np.isfinite(mu), np.maximum(mu, 0.0), NO_BOUND)
         ledger["skip_boost"][rows] = beta
+
+    def _dense_growth(self, Y, batch, w, a) -> tuple[np.ndarray, np.ndarray]:
+        """The spectral grid's growth bound (n,) and weight factors (n, V).
+
+        :func:`volume_weighted_growth` of the whole Jacobian, with the factors of
+        :func:`boosts` from the node blocks without the transport (which the norm keeps
+        dissipative), kept only where they lower the bound.
+        """
+        diag, _, coupling, _, own = self.model.jacobian(Y, batch, transport_diagonal=True)
+        volume = self.model.grid.volume
+        idx = np.arange(diag.shape[-1])
+        with np.errstate(all="ignore"):
+            local = diag.copy()
+            local[..., idx, idx] -= own
+            size = np.abs(local)
+            beta = boosts(local[..., idx, idx], cross_sums(size, w), a)
+            finite = np.isfinite(diag).all(axis=(1, 2, 3)) & np.isfinite(coupling).all(
+                axis=(1, 2, 3)
+            )
+            mu = np.full(diag.shape[0], np.inf)
+            beta[~finite] = 1.0
+            if finite.any():
+                d, c, wf, bf = diag[finite], coupling[finite], w[finite], beta[finite]
+                plain = volume_weighted_growth(d, c, wf, volume)
+                boosted = volume_weighted_growth(d, c, wf * bf[:, None, :], volume)
+                worse = ~(boosted <= plain)
+                bf[worse] = 1.0
+                beta[finite] = bf
+                mu[finite] = np.where(worse, plain, boosted)
+        return mu, beta
 
     def accuracy_stats(self, ledger: dict[str, np.ndarray]) -> dict:
         """``stats``'s ``accuracy``: the targets and the bounds skipping has used."""

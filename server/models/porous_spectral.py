@@ -155,8 +155,11 @@ class SpectralPorousParticle(PorousParticle):
             )
         return K
 
-    def jacobian(self, Y: np.ndarray, batch: PorousBatch):
+    def jacobian(self, Y: np.ndarray, batch: PorousBatch, transport_diagonal: bool = False):
         """The Jacobian of :meth:`rhs` by its structure, and the quadratures' gradient.
+
+        With ``transport_diagonal``, a fifth value: the transport's share of ``diag``'s
+        diagonals, (n, M, V) (what the node blocks hold beyond the local terms).
 
         Returns
         -------
@@ -176,7 +179,8 @@ class SpectralPorousParticle(PorousParticle):
         K = self._transport_matrices(T, X, batch)
         idx = np.arange(m)
         on_diag = diag.reshape(n, m, v * v)[:, :, :: v + 1]  # a view of the block diagonals
-        on_diag -= K[:, :, idx, idx].transpose(0, 2, 1)
+        own = np.negative(K[:, :, idx, idx].transpose(0, 2, 1))  # (n, M, V)
+        on_diag += own
         coupling = np.negative(K, out=K)
         coupling[:, :, idx, idx] = 0.0
         quad = np.zeros((n, m, v, self.n_quad))
@@ -200,12 +204,16 @@ class SpectralPorousParticle(PorousParticle):
         if self.any_held:
             diag[:, -1, self.held, :] = 0.0
             coupling[:, self.held, -1, :] = 0.0
+            own[:, -1, self.held] = 0.0
         diag *= batch.inv_capacity[..., None]
         coupling *= batch.inv_capacity.transpose(0, 2, 1)[..., None]
+        own *= batch.inv_capacity
         sc = self._column_scale(T, batch)
         if sc is not None:  # d/dY = d/dX dX/dY: scale the columns
             diag *= sc[:, :, None, :]
             coupling *= sc.transpose(0, 2, 1)[:, :, None, :]
             rxn_heat *= sc
             quad *= sc[..., None]
-        return diag, None, coupling, QuadratureGradient(rxn_heat, quad)
+            own *= sc
+        out = (diag, None, coupling, QuadratureGradient(rxn_heat, quad))
+        return (*out, own) if transport_diagonal else out
