@@ -459,17 +459,20 @@ def steady_effectiveness(thiele, nodes, sherwood=20.0, scheme="fv", integrator="
 
 
 # -- checkpoints ------------------------------------------------------------------------------
+@pytest.mark.parametrize("scheme", ["fv", "spectral"])
 @pytest.mark.parametrize("integ", ["rosenbrock", "cvode"])
-def test_checkpoint_of_a_reactive_scene_continues_bit_for_bit(tmp_path, integ):
+def test_checkpoint_of_a_reactive_scene_continues_bit_for_bit(tmp_path, integ, scheme):
     from parscale.server.checkpoint import restore_system, write_checkpoint
 
     ids = np.array([4, 1, 8])
     bc = {"c_fluid": [[0.01, 0.001], [0.02, 0.0], [0.005, 0.003]], "T_fluid": 850.0}
     outs = ["T_profile", "c_profile", "N_surface", "Q_reaction", "conversion", "Q_surface"]
 
+    data = {**RICH, "grid": {**RICH["grid"], "scheme": scheme}}
+
     def build():
         s = ParticleSystem(
-            scene(RICH, integrator=integ, rtol=1e-4, atol=1e-3, atol_concentration=1e-7)
+            scene(data, integrator=integ, rtol=1e-4, atol=1e-3, atol_concentration=1e-7)
         )
         s.add(ids, [1e-3, 2e-3, 5e-4], [700.0, 800.0, 900.0])
         for _ in range(3):
@@ -480,6 +483,7 @@ def test_checkpoint_of_a_reactive_scene_continues_bit_for_bit(tmp_path, integ):
     write_checkpoint(tmp_path / "r.npz", original)
     restored = restore_system(tmp_path / "r.npz")
     assert restored.integrator.name == integ and restored.n_gas == 2
+    assert restored.scene.grid.scheme == scheme
     np.testing.assert_array_equal(
         restored.store.extra("step_hint"), original.store.extra("step_hint")
     )
