@@ -25,11 +25,12 @@ sinh solution. Wen's transient case (``wen front``: the original's Wen scene, Sh
 the rate constant scaled to Thiele 1.58, 3.16 and 30, 4.5 s at dt = 0.01 s by
 rosenbrock at rtol 1e-8): the max error of the conversion over every step against FV at
 M = 160 and 320 (rosenbrock, rtol 1e-10) Richardson-extrapolated, and the CPU time per
-particle-step of N_wen particles from the state at 0.5 s (the front formed); which
+particle-step of N_wen particles over windows of 10 steps from where the reference's
+conversion first reaches 0.1, 0.3, 0.5, 0.7 and 0.9 (the front at several depths); which
 scheme wins at equal cost follows. Verdicts: the spectral cooled sphere at 16 nodes (the
 most nodes up to 16 within 1e-5 of the span) costs no more CPU time per particle-step
-than FV M = 20 exact; the transient Wen references are converged (FV 320 within 1e-5 of
-the extrapolation) and both schemes converge towards them.
+than FV M = 20 exact; the transient Wen references are converged (their own error a
+tenth of the smallest they judge) and both schemes converge towards them.
 
 Run ``python -m bench.bench_schemes [--quick] [--out DIR]``.
 """
@@ -73,11 +74,17 @@ NODES = {"fv": (10, 20, 40, 80, 160), "spectral": (6, 8, 10, 12, 16)}
 THIELE = (1.58, 3.16, 30.0)
 #: particles of the exact-path cost runs, and of the ros2 ones (lambda(T): 1e3 particles
 #: take ~0.5 s per coupling step at rtol 1e-8)
-FULL = dict(n=10_000, n_ros2=1_000, repeats=5, steps=20, n_wen=200, wen_reference=(160, 320))
-QUICK = dict(n=1_000, n_ros2=300, repeats=3, steps=10, n_wen=50, wen_reference=(80, 160))
-#: Wen's transient case: node ladders, the coupling step and end (s), the cost window
+FULL = dict(
+    n=10_000, n_ros2=1_000, repeats=5, steps=20, n_wen=200, wen_repeats=3, wen_reference=(160, 320)
+)
+QUICK = dict(
+    n=1_000, n_ros2=300, repeats=3, steps=10, n_wen=50, wen_repeats=1, wen_reference=(80, 160)
+)
+#: Wen's transient case: node ladders, the coupling step and end (s), the cost windows
+#: (each WEN_COST_STEPS steps from where the reference conversion first reaches a level)
 WEN_NODES = {"fv": (10, 20, 40, 80), "spectral": (6, 8, 12, 16, 24)}
-WEN_DT, WEN_END, WEN_COST_FROM, WEN_COST_STEPS = 0.01, 4.5, 0.5, 10
+WEN_DT, WEN_END, WEN_COST_STEPS = 0.01, 4.5, 10
+WEN_COST_LEVELS = (0.1, 0.3, 0.5, 0.7, 0.9)
 #: the pre-exponential factor of Wen's scene (Thiele 1.58); Thiele scales with sqrt(A)
 WEN_A, WEN_THIELE = 2000.0, 1.58
 TARGET_SPAN = 1e-5
@@ -289,19 +296,18 @@ def wen_scene(scheme: str, nodes: int, thiele: float, rtol: float) -> Scene:
 
 
 def wen_trajectory(scheme: str, nodes: int, thiele: float, rtol: float):
-    """Conversion at every step (n_steps,) of one particle, and the state at the start of
-    the cost window; None where a step failed."""
+    """Conversion after every step (n_steps,) of one particle and its state before every
+    step (concentrations, step hint); None where a step failed."""
     system = ParticleSystem(wen_scene(scheme, nodes, thiele, rtol))
     system.add(np.arange(1), 5e-4, 300.0)
-    X, start = [], None
-    for k in range(1, int(round(WEN_END / WEN_DT)) + 1):
+    X, states = [], []
+    for _ in range(int(round(WEN_END / WEN_DT))):
+        states.append((system.store.extra("C")[0].copy(), system.store.extra("step_hint")[0]))
         res = system.advance(np.arange(1), WEN_DT, outputs=["conversion"])
         if not res.ok.all():
             return None, None
         X.append(res.outputs["conversion"][0, 0])
-        if start is None and k * WEN_DT >= WEN_COST_FROM - 1e-9:
-            start = (system.store.extra("C")[0].copy(), system.store.extra("step_hint")[0])
-    return np.array(X), start
+    return np.array(X), states
 
 
 def wen_front(cfg: dict, clock: Clock) -> tuple[list[dict], dict]:
@@ -316,9 +322,11 @@ def wen_front(cfg: dict, clock: Clock) -> tuple[list[dict], dict]:
         exact = (4.0 * ref[fine] - ref[coarse]) / 3.0
         checks[phi] = float(np.abs(ref[fine] - exact).max())
         clock.log(f"wen front, Thiele {phi}: FV {fine} - extrapolated {checks[phi]:.2e}")
+        # the cost windows: the front at several depths (the reference's conversion levels)
+        windows = [int(np.argmax(exact >= level)) for level in WEN_COST_LEVELS]
         for scheme, ladder in WEN_NODES.items():
             for nodes in ladder:
-                X, start = wen_trajectory(scheme, nodes, phi, 1e-8)
+                X, states = wen_trajectory(scheme, nodes, phi, 1e-8)
                 row = {"thiele": phi, "scheme": scheme, "nodes": nodes}
                 if X is None:
                     rows.append({**row, "error": float("nan"), "cpu": float("nan")})
@@ -327,18 +335,19 @@ def wen_front(cfg: dict, clock: Clock) -> tuple[list[dict], dict]:
                 system = ParticleSystem(wen_scene(scheme, nodes, phi, 1e-8))
                 system.add(ids, 5e-4, 300.0)
 
-                def run(system=system, start=start) -> None:
-                    system.store.extra("C")[:] = start[0]
-                    system.store.extra("step_hint")[:] = start[1]
-                    for _ in range(WEN_COST_STEPS):
-                        system.advance(ids, WEN_DT)
+                def run(system=system, states=states, windows=windows) -> None:
+                    for k in windows:
+                        system.store.extra("C")[:] = states[k][0]
+                        system.store.extra("step_hint")[:] = states[k][1]
+                        for _ in range(WEN_COST_STEPS):
+                            system.advance(ids, WEN_DT)
 
                 gc.disable()
                 try:
-                    wall, cpu = time_repeats(run, cfg["repeats"])
+                    wall, cpu = time_repeats(run, cfg["wen_repeats"])
                 finally:
                     gc.enable()
-                per = 1.0 / (n * WEN_COST_STEPS)
+                per = 1.0 / (n * WEN_COST_STEPS * len(windows))
                 rows.append(
                     {
                         **row,
@@ -489,15 +498,17 @@ def verdicts(err: dict, cost: dict, n: int) -> tuple[list[dict], int | None]:
 
 
 def wen_verdicts(rows: list[dict], checks: dict) -> list[dict]:
-    """The transient references are converged, and each scheme's error falls with nodes
-    (the finest at most a fifth of the coarsest; a failed run counts as no error bound)."""
+    """The transient references are converged (their own error, |FV fine - extrapolated|,
+    at most a tenth of the smallest error they judge), and each scheme's error falls with
+    nodes (the finest at most a fifth of the coarsest; a failed run counts as no bound)."""
     out = []
     for phi in THIELE:
+        smallest = min(r["error"] for r in rows if r["thiele"] == phi)
         out.append(
             make_verdict(
-                f"wen front, Thiele {phi:g}: reference, |FV fine - extrapolated| conversion",
-                checks[phi],
-                1e-5,
+                f"wen front, Thiele {phi:g}: reference's own error / smallest error judged",
+                checks[phi] / smallest,
+                0.1,
             )
         )
         for scheme, ladder in WEN_NODES.items():
@@ -609,7 +620,9 @@ def report(data: dict, err: dict, cost: dict, wen_rows: list, check: dict, path:
         f"Max error of the conversion over 4.5 s (every 0.01 s step, rosenbrock rtol 1e-8) "
         f"against FV M = {front['reference'][0]} and {front['reference'][1]} "
         f"Richardson-extrapolated (rtol 1e-10); CPU time per particle-step at N = "
-        f"{data['config']['n_wen']:g} from the state at 0.5 s. Reference check, "
+        f"{data['config']['n_wen']:g}, {WEN_COST_STEPS} steps from each state where the "
+        f"reference's conversion first reaches {', '.join(f'{x:g}' for x in WEN_COST_LEVELS)} "
+        "(the front at several depths). Reference check, "
         "|FV fine - extrapolated|: "
         + ", ".join(f"Thiele {float(k):g}: {v:.1e}" for k, v in front["checks"].items()),
         "",

@@ -49,8 +49,8 @@ SUITE = {
     "schemes": (
         "bench_schemes.py",
         "radial schemes: finite volumes against spectral, max nodal error against cost "
-        "per particle-step on the cooled sphere, Dirichlet, flux and lambda(T), and Wen's "
-        "reaction on each scheme's operator",
+        "per particle-step on the cooled sphere, Dirichlet, flux and lambda(T), Wen's "
+        "reaction on each scheme's operator, and Wen's transient front at equal cost",
     ),
     "skip": (
         "bench_skip.py",
