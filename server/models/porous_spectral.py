@@ -68,10 +68,6 @@ class SpectralPorousParticle(PorousParticle):
         eye = np.eye(self.n_vars)
         self._D_flat = np.ascontiguousarray(np.kron(grid.derivative, eye).T)
         self._DT_flat = np.ascontiguousarray(np.kron(grid.derivative.T, eye).T)
-        #: which variables move (heat, gas), by index
-        self._moving = np.array(
-            ([0] if self.heat else []) + list(range(self.gas.start, self.gas.stop)), int
-        )
 
     def valid_rows(self, Y: np.ndarray) -> np.ndarray:
         """Rows that are finite, with T > 0 and no concentration far below zero.
@@ -139,7 +135,7 @@ class SpectralPorousParticle(PorousParticle):
         G *= self._a
         net -= (G.reshape(n, -1) @ self._DT_flat).reshape(X.shape)
 
-    def _transport_matrices(self, T: np.ndarray, X: np.ndarray, batch: PorousBatch):
+    def _transport_matrices(self, T: np.ndarray, batch: PorousBatch):
         """``d (outflow_i) / d X_j`` per variable, (n, V, M, M), W/K or m^3/s.
 
         ``R D^T diag(a k_v) D``; with lambda(T) the heat's also carries
@@ -176,7 +172,7 @@ class SpectralPorousParticle(PorousParticle):
         """
         n, m, v = Y.shape
         T, X, diag, rxn_heat = self._local_jacobian(Y, batch)
-        K = self._transport_matrices(T, X, batch)
+        K = self._transport_matrices(T, batch)
         idx = np.arange(m)
         on_diag = diag.reshape(n, m, v * v)[:, :, :: v + 1]  # a view of the block diagonals
         own = np.negative(K[:, :, idx, idx].transpose(0, 2, 1))  # (n, M, V)
