@@ -9,7 +9,8 @@ Example::
                               # smooth profiles (heat, steady or slow reactions); for a
                               # moving reaction front (a solid used up, Wen's case) it
                               # converges at second order only: measured in
-                              # docs/verification.md, keep "fv" where it wins there
+                              # docs/verification.md, keep "fv" where it wins there.
+                              # Scenes with a liquid phase (drying) need "fv"
 
     [material]                # or [material.phases.<name>] tables
     density = 1000.0          # kg/m^3
@@ -288,6 +289,13 @@ class Scene:
         else:
             material = Material.from_table(root.table("material"))
             boundary = _read_boundary(root.table("boundary", {}))
+        if scheme == "spectral" and chemistry is not None and chemistry.liquid:
+            raise config_error(
+                grid_t.key("scheme"),
+                "grid.scheme = 'spectral' does not serve scenes with a liquid phase: the "
+                "drying front's gas porosity jumps by 1e3 across one node, which a "
+                "polynomial does not follow (docs/models.md); use grid.scheme = 'fv'",
+            )
         solver_t = root.table("solver", {})
         solver = SolverSpec(
             integrator=solver_t.choice("integrator", SELECTABLE, "auto"),

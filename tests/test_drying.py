@@ -288,9 +288,8 @@ def test_jacobian_matches_finite_differences(dirichlet, rng):
     assert_jacobian_matches(model, Y, batch, 1e-6, capped={(2, 4): 1e-9})  # the ramp
 
 
-def drive_wet(steps=12, adiabatic=False, scheme="fv"):
+def drive_wet(steps=12, adiabatic=False):
     data = copy.deepcopy(WET_RICH)
-    data["grid"] = {**data["grid"], "scheme": scheme}
     if adiabatic:
         data["boundary"] = {"h_fluid": 0.0}
         data["material"]["emissivity"] = 0.0

@@ -20,6 +20,7 @@ from functools import cache
 import numpy as np
 import pytest
 from parscale.protocol.errors import ErrorCode, ParscaleError
+from parscale.server.grid import SpectralGrid
 from parscale.server.models.porous import PorousParticle
 from parscale.server.models.porous_spectral import porous_particle
 from parscale.server.scene import Scene
@@ -361,9 +362,11 @@ def test_jacobian_with_laws_composition_and_diffusivity_law(surface, scheme, rng
 
 @pytest.mark.parametrize("scheme", ["fv", "spectral"])
 def test_jacobian_of_a_drying_particle_with_laws(scheme, rng):
-    """Energy state and amount state (1/eps_g) at once."""
-    sc = Scene.from_dict({**WET, "grid": {**WET["grid"], "scheme": scheme}})
-    model = porous_particle(sc.grid, sc.chemistry, sc.material)
+    """Energy state and amount state (1/eps_g) at once; the spectral model's too, built on
+    its grid directly (scenes with a liquid refuse that scheme)."""
+    sc = Scene.from_dict(WET)
+    grid = sc.grid if scheme == "fv" else SpectralGrid(sc.grid.nodes)
+    model = porous_particle(grid, sc.chemistry, sc.material)
     n, m = 2, sc.grid.nodes
     T = rng.uniform(330, 380, (n, m))
     liquid = rng.uniform(0.0, 0.9, (n, m)) * 0.9 * 774.4 / 46.07

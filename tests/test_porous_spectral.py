@@ -3,7 +3,7 @@
 Verified here: the steady first-order reaction with a film against the sinh solution's
 effectiveness factor, converging spectrally (error against nodes); Wen's transient
 reaction against Wen's table; the energy and mole balances to round-off with the
-integrators' dense blocks (flux and held surfaces, a drying particle); rosenbrock and
+integrators' dense blocks (flux and held surfaces); the refusal of a liquid phase; rosenbrock and
 CVODE against a tight reference; the dense factorisation and the skip's growth bound on
 their own. The transient fronts at Thiele 1.58 / 3.16 / 30 against converged finite
 volumes, with costs, are bench/bench_schemes.py's (docs/verification.md).
@@ -20,7 +20,6 @@ from parscale.server.scene import Scene
 from parscale.server.system import ParticleSystem
 from parscale.server.verify_cases import WEN
 
-from tests.test_drying import drive_wet
 from tests.test_porous import RICH, drive_rich, run_rich, run_wen, steady_effectiveness
 
 WEN_TIMES, WEN_X = WEN_TABLE
@@ -87,14 +86,17 @@ def test_balances_with_cvode_within_its_tolerance():
     assert np.abs(dn @ w - moles @ w[:2]).max() <= 1e-3 * np.abs(moles @ w[:2]).max()
 
 
-def test_a_drying_particle_balances_to_round_off():
-    """Liquid, evaporation, laws and an energy state on the spectral grid (the gas porosity
-    at the nodes, not the faces' larger one): energy, water and nitrogen close."""
-    _, dE, heat, _, dn, moles = drive_wet(scheme="spectral")
-    assert np.abs(dE - heat).max() <= 1e-10 * np.abs(heat).max()
-    water = dn[:, 0] + dn[:, 3] - dn[:, 2]
-    assert np.abs(water - moles[:, 0]).max() <= 1e-10 * np.abs(moles[:, 0]).max()
-    assert np.abs(dn[:, 1] - moles[:, 1]).max() <= 1e-10 * np.abs(moles[:, 1]).max()
+def test_a_scene_with_a_liquid_refuses_the_spectral_scheme():
+    """A drying front's gas porosity jumps by 1e3 across one node: with it at the nodes the
+    polynomial choked the vapour (the original's drying time 17x too long at M = 8, 7.9x
+    at 12, no acceptable step at 16), so such scenes name grid.scheme and 'fv'."""
+    from parscale.protocol.errors import ParscaleError
+
+    from tests.test_drying import DRYING
+
+    with pytest.raises(ParscaleError) as info:
+        Scene.from_dict({**DRYING, "grid": {"nodes": 12, "scheme": "spectral"}})
+    assert info.value.field == "grid.scheme" and "fv" in str(info.value)
 
 
 def test_rosenbrock_and_cvode_agree_with_a_tight_reference():
