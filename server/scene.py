@@ -6,11 +6,11 @@ Example::
     nodes = 20
     scheme = "fv"             # "fv": vertex-centred finite volumes; "spectral": nodal
                               # Galerkin in (r/R)^2, at most 64 nodes. Spectral wins for
-                              # smooth profiles (heat, steady or slow reactions); for a
-                              # moving reaction front (a solid used up, Wen's case) it
-                              # converges at second order only: measured in
-                              # docs/verification.md, keep "fv" where it wins there.
-                              # Scenes with a liquid phase (drying) need "fv"
+                              # smooth profiles (heat, steady reactions); a moving reaction
+                              # front (a solid used up, Wen's case) converges at second
+                              # order only, and FV wins there at equal cost for moderate
+                              # Thiele moduli (docs/verification.md): keep "fv" for such
+                              # scenes. Scenes with a liquid phase (drying) need "fv"
 
     [material]                # or [material.phases.<name>] tables
     density = 1000.0          # kg/m^3
