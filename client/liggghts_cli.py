@@ -1,4 +1,9 @@
-"""``parscale liggghts``: run a LIGGGHTS input coupled to a parscale server.
+"""``parscale liggghts``: run a LIGGGHTS input script whose ``fix parscale`` line couples it.
+
+The input script holds one extra line, ``fix ID all parscale couple_every N``
+(:mod:`parscale.client.liggghts_fix`); every ``run`` it makes is then coupled to the
+server every ``N`` steps, with the script's own commands between runs. Under ``mpirun -np
+K parscale liggghts ...`` every rank couples its own atoms.
 
 Process layout. LIGGGHTS ends its whole process with ``exit(1)`` on any ``ERROR`` (no
 exception reaches Python), so the command never loads LIGGGHTS itself:
@@ -6,17 +11,17 @@ exception reaches Python), so the command never loads LIGGGHTS itself:
 * the **parent** (the ``parscale liggghts`` command) checks the options, creates the
   output directory, starts the **worker** ``python -m parscale.client.liggghts_cli
   liggghts ... --worker`` and waits for it, forwarding SIGINT/SIGTERM;
-* the **worker** connects to the server (``hello`` first, so a wrong address fails before
-  the expensive DEM set-up), loads ``libliggghts.so.3`` with ctypes, runs the input file
-  with ``-screen DIR/liggghts.screen``, then couples (:class:`LiggghtsCoupling`) and writes
-  ``DIR/results.npz`` and ``DIR/summary.txt``;
+* the **worker** builds the fix's shim if needed, connects to the server (``hello`` first,
+  so a wrong address fails before the expensive DEM set-up), opens LIGGGHTS with
+  ``-screen DIR/liggghts.screen``, registers the fix style and runs the input file; then
+  writes ``DIR/results.npz`` and ``DIR/summary.txt``;
 * if the worker dies, the parent reports its exit code (or signal) and the last ``ERROR``
   message of the screen file, and exits non-zero.
 
 Exit codes: 0 done; 1 LIGGGHTS died (its ``ERROR``, or a signal such as a segfault);
 2 a parscale-side error (bad option, server unreachable or refusing a request, input
-without the fixes the coupling needs); 3 an unexpected error in the worker (traceback on
-stderr).
+without the fix or the heat fixes the coupling needs); 3 an unexpected error in the worker
+(traceback on stderr).
 
 Without the ``parscale`` entry point the same command is
 ``python -m parscale.client.liggghts_cli liggghts IN_FILE ...``.
@@ -42,22 +47,26 @@ SUMMARY = "summary.txt"
 EXIT_OK, EXIT_LIGGGHTS, EXIT_PARSCALE, EXIT_BUG = 0, 1, 2, 3
 
 DESCRIPTION = """\
-Run a LIGGGHTS 3.8 input file (libliggghts.so.3, Debian package libliggghts3) as a DEM
-client of a parscale server. The input sets up atoms, materials and
-'fix heat/gran/conduction'; the command then switches LIGGGHTS' own temperature update off
-('fix_modify ste_heattransfer integrate stop'), defines the per-atom fixes heatFluid,
-heatTransCoeff, heatAv and TempMin unless the input did (fix ID = property name), restarts
-the step counter at 0, and every N steps pushes the N-step mean contact heat flow
-(heatFlux), heatFluid and heatTransCoeff of every atom to the server and writes the
-server's surface, mean and centre temperatures back into Temp, heatAv and TempMin.
-Inserted atoms are added to the server, lost ones removed.
+Run a LIGGGHTS 3.8 input script (libliggghts.so.3, Debian package libliggghts3) coupled
+to a parscale server by one line in it:
 
-LIGGGHTS runs in a worker process; if it dies, this command reports the last ERROR of
-DIR/liggghts.screen and exits with code 1. Output: DIR/results.npz (ids, radius, x, Temp,
-T_mean, T_centre, Q_contact, Q_imposed, Temp0/t0 in ids order, the start state
-ids0/radius0/Temp_ids0 and history_* per coupling step), DIR/summary.txt,
-DIR/liggghts.screen, DIR/log.liggghts (the input and the set-up; the coupling chunks'
-one-column thermo lines go to the screen only).
+    fix ps all parscale couple_every N
+
+after 'fix ... heat/gran/conduction' and before the first run (ParScale's 'fix ID all
+couple/pascal couple_every N' is read the same way). The fix switches LIGGGHTS' own
+temperature update off and every N steps of every run pushes each atom's mean contact heat
+(heatFlux), heatSource and, where the script defines them, heatTransCoeff / heatFluid to
+the server, and writes the server's surface temperature into Temp; the per-atom fixes
+Tsurf, Tmean and Tcentre hold the surface, mean and centre temperature for dumps
+('dump ... f_Tsurf f_Tmean f_Tcentre'). 'set ... property/atom Temp T' between runs
+resets those atoms' profiles to T. Inserted atoms are added, lost ones removed. Under
+'mpirun -np K parscale liggghts ...' each rank couples its own atoms.
+
+The fix is a small C++ shim compiled at first use (needs g++, libliggghts-dev and
+libopenmpi-dev). LIGGGHTS runs in a worker process; if it dies, this command reports the
+last ERROR of DIR/liggghts.screen and exits with code 1. Output: DIR/results.npz (all
+ranks' atoms in id order: ids, radius, x, Temp, T_surface, T_mean, T_centre, Q_imposed,
+Temp0/t0, history_* per exchange), DIR/summary.txt, DIR/liggghts.screen, DIR/log.liggghts.
 """
 
 
@@ -88,15 +97,8 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
         metavar="ADDR",
         help=f"server endpoint (default {DEFAULT_ENDPOINT})",
     )
-    p.add_argument(
-        "--couple-every", type=int, required=True, metavar="N", help="DEM steps per coupling step"
-    )
-    p.add_argument(
-        "--steps",
-        type=int,
-        metavar="S",
-        help="DEM steps to run after the input file, a multiple of N (default 100 N)",
-    )
+    p.add_argument("--couple-every", type=int, help=argparse.SUPPRESS)
+    p.add_argument("--steps", type=int, help=argparse.SUPPRESS)
     p.add_argument(
         "--out",
         type=Path,
@@ -107,8 +109,8 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
     p.add_argument(
         "--lumped",
         action="store_true",
-        help="no server: keep LIGGGHTS' own lumped temperature update (a "
-        "reference run with the same chunks and fixes)",
+        help="no server: keep LIGGGHTS' own lumped temperature update; the fix only "
+        "copies Temp into Tsurf/Tmean/Tcentre (a reference run of the same script)",
     )
     p.add_argument(
         "--var",
@@ -136,9 +138,9 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
         type=int,
         default=0,
         metavar="K",
-        help="every K-th coupling step, write the atoms (id, radius, surface, mean "
-        "and centre temperature) as a ParaView series DIR/paraview/particles.pvd "
-        "(needs parscale[io]; default 0: none)",
+        help="every K-th exchange, write the atoms (id, radius, surface, mean and "
+        "centre temperature) as a ParaView series DIR/paraview/particles.pvd (one "
+        "series per rank under MPI: paraview-rankR; needs parscale[io]; default 0: none)",
     )
     p.add_argument(
         "--allow-material-mismatch",
@@ -175,17 +177,16 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _check(args: argparse.Namespace) -> str:
+    if args.couple_every is not None or args.steps is not None:
+        return (
+            "--couple-every and --steps are gone: the coupling now runs inside the input "
+            "script's own runs; add 'fix ps all parscale couple_every N' to it (after the "
+            "heat/gran fix, before the first run)"
+        )
     if not args.in_file.is_file():
         return f"input file {str(args.in_file)!r} not found"
-    if args.couple_every < 1:
-        return f"--couple-every must be >= 1, got {args.couple_every}"
-    if args.steps is None:
-        args.steps = 100 * args.couple_every
-    if args.steps < 0 or args.steps % args.couple_every:
-        return (
-            f"--steps must be a non-negative multiple of --couple-every "
-            f"({args.couple_every}), got {args.steps}"
-        )
+    if args.vtk_every < 0:
+        return f"--vtk-every must be >= 0, got {args.vtk_every}"
     return ""
 
 
@@ -198,10 +199,6 @@ def _worker_argv(args: argparse.Namespace) -> list[str]:
         str(args.in_file.resolve()),
         "--server",
         args.server,
-        "--couple-every",
-        str(args.couple_every),
-        "--steps",
-        str(args.steps),
         "--out",
         str(args.out.resolve()),
         "--timeout",
@@ -221,10 +218,19 @@ def _worker_argv(args: argparse.Namespace) -> list[str]:
     return argv
 
 
+def _mpi_rank() -> int:
+    """The rank of this process under mpirun (0 without it), from the launcher's environment."""
+    for name in ("OMPI_COMM_WORLD_RANK", "PMI_RANK", "PMIX_RANK"):
+        if os.environ.get(name, "").isdigit():
+            return int(os.environ[name])
+    return 0
+
+
 def _supervise(args: argparse.Namespace) -> int:
     args.out.mkdir(parents=True, exist_ok=True)
     screen = args.out / SCREEN
-    screen.unlink(missing_ok=True)  # never report a stale ERROR of an earlier run
+    if _mpi_rank() == 0:  # LIGGGHTS' rank 0 writes the screen file
+        screen.unlink(missing_ok=True)  # never report a stale ERROR of an earlier run
     proc = subprocess.Popen(_worker_argv(args))
     forwarded = {}
 
@@ -271,23 +277,19 @@ def _tail(screen: Path, lines: int = 5) -> str:
 
 
 def _work(args: argparse.Namespace) -> int:
-    import numpy as np
     from parscale.client import Client, ClientTimeout, ParscaleError
-    from parscale.client.liggghts import (
-        Liggghts,
-        LiggghtsCoupling,
-        LiggghtsError,
-        check_fresh_server,
-    )
+    from parscale.client import liggghts_native as native
+    from parscale.client.liggghts import Liggghts, LiggghtsError, check_fresh_server
 
     args.out.mkdir(parents=True, exist_ok=True)
     client = None
     try:
+        native.build()  # before the server and LIGGGHTS: a missing compiler fails first
         if not args.lumped:
             client = Client(
                 args.server,
                 timeout=args.timeout,
-                name=f"liggghts {args.in_file.name} pid {os.getpid()}",
+                name=f"liggghts {args.in_file.name} rank {_mpi_rank()} pid {os.getpid()}",
             )
             check_fresh_server(client)
         lmp = Liggghts(
@@ -296,20 +298,36 @@ def _work(args: argparse.Namespace) -> int:
             [a for name, value in args.var for a in ("-var", name, value)],
             library=args.library,
         )
-        lmp.file(args.in_file)
-        coupling = LiggghtsCoupling(
-            lmp, client, args.couple_every, allow_material_mismatch=args.allow_material_mismatch
+        from parscale.client.liggghts_fix import FixCoupling
+
+        coupling = FixCoupling(
+            lmp,
+            client,
+            allow_material_mismatch=args.allow_material_mismatch,
+            after_coupling=_paraview_frames(args),
         )
-        coupling.setup()
-        for warning in coupling.warnings:
-            print(f"parscale liggghts: warning: {warning}", file=sys.stderr, flush=True)
-        coupling.run(args.steps, after_coupling=_paraview_frames(args))
-        np.savez(args.out / RESULTS, **coupling.results())
-        summary = coupling.summary()
-        (args.out / SUMMARY).write_text(summary)
-        print(summary, end="", flush=True)
+        lmp.file(args.in_file)
+        if coupling.runs == 0:
+            raise LiggghtsError(
+                f"{args.in_file} has no 'fix ID all parscale couple_every N' line before its "
+                "last run: nothing was coupled. Add it after the heat/gran fix"
+            )
+        from parscale.client.liggghts_results import gather, summary
+
+        merged = gather(coupling, args.out / RESULTS)
+        if merged is not None:
+            text = summary(coupling, merged)
+            (args.out / SUMMARY).write_text(text)
+            print(text, end="", flush=True)
         lmp.close()
-    except (ParscaleError, ClientTimeout, LiggghtsError, ValueError) as exc:
+        coupling.shim.parscale_finalize()
+    except (
+        ParscaleError,
+        ClientTimeout,
+        LiggghtsError,
+        native.NativeBuildError,
+        ValueError,
+    ) as exc:  # noqa: E501
         print(f"parscale liggghts: error: {exc}", file=sys.stderr)
         return EXIT_PARSCALE
     except Exception:  # unexpected: traceback, distinct exit code
@@ -336,11 +354,24 @@ def _paraview_frames(args: argparse.Namespace):
             flush=True,
         )
         return None
-    series, count = VtkSeries(args.out / "paraview"), [0]
+    series, count = {}, [0]
 
     def frame(coupling) -> None:
         if count[0] % args.vtk_every == 0:
-            series.write(coupling.time, coupling.lmp.positions(), coupling.particle_fields())
+            name = "paraview" if coupling.nprocs == 1 else f"paraview-rank{coupling.rank}"
+            writer = series.setdefault(name, VtkSeries(args.out / name))
+            lmp = coupling.lmp
+            writer.write(
+                coupling.time,
+                lmp.positions(),
+                {
+                    "id": lmp.ids().astype("int64"),
+                    "radius": lmp.atom_vector("radius").copy(),
+                    "T_surface": lmp.fix_vector("Tsurf").copy(),
+                    "T_mean": lmp.fix_vector("Tmean").copy(),
+                    "T_centre": lmp.fix_vector("Tcentre").copy(),
+                },
+            )
         count[0] += 1
 
     return frame

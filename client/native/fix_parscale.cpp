@@ -1,0 +1,342 @@
+// fix parscale: couple a running LIGGGHTS 3.8 to a parscale server from inside its time loop.
+//
+// Built at first use by parscale.client.liggghts_native against Debian's libliggghts-dev
+// (g++, headers under /usr/include/liggghts, Open MPI's mpi.h) and loaded with ctypes into
+// the process that opens LIGGGHTS through its library interface. parscale_register() adds
+// the fix styles "parscale" and "couple/pascal" (ParScale's name) to the instance's style
+// table, so the user's input script creates the fix with one line:
+//
+//     fix ID all parscale couple_every N
+//
+// The fix does the per-step work in C++ (accumulating each atom's contact heat, heat
+// source and fluid terms over the coupling interval in per-atom properties, which migrate
+// with the atoms between MPI ranks) and calls back into the launcher at the start of every
+// run (SETUP) and every N steps (COUPLE), where the launcher talks to the server.
+//
+// Debian's LIGGGHTS has no plugin loading and Modify::fix_map is private; the style is
+// entered through the standard explicit-instantiation access to a private member (legal
+// C++: access is not checked in explicit instantiations), with the layout of the very
+// headers the library was built from.
+
+#include <cmath>
+#include <cstdio>
+#include <cstdlib>
+#include <cstring>
+#include <map>
+#include <string>
+#include <vector>
+
+#include "atom.h"
+#include "comm.h"
+#include "error.h"
+#include "fix.h"
+#include "fix_property_atom.h"
+#include "fix_property_global.h"
+#include "lammps.h"
+#include "modify.h"
+#include "mpi.h"
+#include "update.h"
+
+using namespace LAMMPS_NS;
+
+// ---------------------------------------------------------------------------------------
+// access to Modify::fix_map
+typedef Fix *(*ParscaleFixCreator)(LAMMPS *, int, char **);
+typedef std::map<std::string, ParscaleFixCreator> ParscaleFixMap;
+
+struct FixMapTag {
+  typedef ParscaleFixMap *Modify::*type;
+  friend type get_member(FixMapTag);
+};
+template <typename Tag, typename Tag::type Member>
+struct Robber {
+  friend typename Tag::type get_member(Tag) { return Member; }
+};
+template struct Robber<FixMapTag, &Modify::fix_map>;
+
+// ... and to FixPropertyAtom::variablename (the property name, e.g. convectiveHeatFlux)
+struct VariableNameTag {
+  typedef char *FixPropertyAtom::*type;
+  friend type get_member(VariableNameTag);
+};
+template struct Robber<VariableNameTag, &FixPropertyAtom::variablename>;
+
+// ---------------------------------------------------------------------------------------
+// what the launcher registers
+extern "C" {
+//: event codes passed to the callback
+enum { PARSCALE_SETUP = 1, PARSCALE_COUPLE = 2 };
+//: callback(ctx, event, elapsed seconds since the last exchange) -> 0 ok, else the launcher
+//: has reported the error and the fix stops LIGGGHTS
+typedef int (*parscale_callback)(void *ctx, int event, double elapsed);
+}
+
+namespace {
+
+struct Registration {
+  parscale_callback callback;
+  void *ctx;
+  int lumped;  // 1: keep LIGGGHTS' own temperature update (reference run, no server)
+};
+std::map<LAMMPS *, Registration> registrations;
+std::string last_error;
+
+//: per-atom properties the fix creates: ID, default (all scalars, restart yes, no ghosts)
+const char *const OWN_PROPERTIES[][2] = {
+    {"Tsurf", "0."},              // server's surface temperature, K (written into Temp)
+    {"Tmean", "0."},              // server's volume-mean temperature, K
+    {"Tcentre", "0."},            // server's centre temperature, K
+    {"parscale_held", "0."},      // 1 once the server holds the atom
+    {"parscale_Qcontact", "0."},  // sum heatFlux dt since the last exchange, J
+    {"parscale_Qsource", "0."},   // sum heatSource dt, J
+    {"parscale_h", "0."},         // sum heatTransCoeff dt, W s/(m^2 K)
+    {"parscale_hTfluid", "0."},   // sum heatTransCoeff heatFluid dt, W s/m^2
+    {"parscale_Tfluid", "0."},    // sum heatFluid dt, K s
+};
+const int N_OWN = sizeof(OWN_PROPERTIES) / sizeof(OWN_PROPERTIES[0]);
+enum { P_TSURF, P_TMEAN, P_TCENTRE, P_HELD, P_QCONTACT, P_QSOURCE, P_H, P_HTF, P_TF };
+
+}  // namespace
+
+class FixParscale : public Fix {
+ public:
+  FixParscale(LAMMPS *lmp, int narg, char **arg) : Fix(lmp, narg, arg) {
+    couple_every = -1;
+    elapsed = 0.0;
+    for (int i = 0; i < N_OWN; i++) own[i] = NULL;
+    temp = heat_flux = heat_source = htc = tfluid = NULL;
+    if (registrations.find(lmp) == registrations.end())
+      error->all(FLERR, "fix parscale: run the input with 'parscale liggghts IN_FILE "
+                        "--server ADDR' (the fix talks to the server through it)");
+    if (strcmp(arg[1], "all") != 0)
+      error->all(FLERR, "fix parscale: the group must be 'all' (the server holds every atom)");
+    for (int iarg = 3; iarg < narg; iarg++) {
+      if (strcmp(arg[iarg], "couple_every") == 0 && iarg + 1 < narg) {
+        couple_every = atoi(arg[++iarg]);
+      } else if (strcmp(arg[iarg], "reneighbor_at_least_every") == 0 && iarg + 1 < narg) {
+        ++iarg;  // ParScale's couple/pascal keyword; no meaning here
+      } else {
+        char msg[512];
+        snprintf(msg, sizeof msg,
+                 "fix %s: unknown keyword '%s'; expected 'fix ID all %s couple_every N'", style,
+                 arg[iarg], style);
+        error->all(FLERR, msg);
+      }
+    }
+    if (couple_every < 1)
+      error->all(FLERR, "fix parscale: needs 'couple_every N' with N >= 1 (DEM steps per "
+                        "coupling step)");
+    nevery = 1;  // end_of_step every step: the accumulation
+    time_depend = 1;
+    for (int f = 0; f < modify->nfix; f++)
+      if (modify->fix[f] && modify->fix[f] != this &&
+          (strcmp(modify->fix[f]->style, "parscale") == 0 ||
+           strcmp(modify->fix[f]->style, "couple/pascal") == 0))
+        error->all(FLERR, "fix parscale: only one parscale fix per input");
+  }
+
+  int setmask() { return FixConst::END_OF_STEP; }
+
+  void post_create() {
+    for (int p = 0; p < N_OWN; p++) {
+      const char *args[9] = {OWN_PROPERTIES[p][0], "all", "property/atom", OWN_PROPERTIES[p][0],
+                             "scalar", "yes", "no", "no", OWN_PROPERTIES[p][1]};
+      if (!modify->find_fix_property(OWN_PROPERTIES[p][0], "property/atom", "scalar", 0, 0,
+                                     style, false))
+        modify->add_fix_property_atom(9, const_cast<char **>(args), style);
+    }
+  }
+
+  void init() {
+    find_pointers();
+    if (!temp || !heat_flux)
+      error->all(FLERR, "fix parscale: no per-atom Temp/heatFlux; define 'fix heattransfer all "
+                        "heat/gran/conduction initial_temperature T0' (with thermalConductivity "
+                        "and thermalCapacity) before the first run");
+    if (!registrations[lmp].lumped) {
+      int ste = modify->find_fix("ste_heattransfer");
+      if (ste < 0)
+        error->all(FLERR, "fix parscale: no fix ste_heattransfer (made by heat/gran) to switch "
+                          "LIGGGHTS' own temperature update off");
+      const char *stop[2] = {"integrate", "stop"};
+      modify->fix[ste]->modify_param(2, const_cast<char **>(stop));
+    }
+  }
+
+  void setup(int) { call(PARSCALE_SETUP); }
+
+  void end_of_step() {
+    find_pointers();
+    const double dt = update->dt;
+    const int nlocal = atom->nlocal;
+    double *qc = own[P_QCONTACT], *qs = own[P_QSOURCE];
+    for (int i = 0; i < nlocal; i++) qc[i] += heat_flux[i] * dt;
+    if (heat_source)
+      for (int i = 0; i < nlocal; i++) qs[i] += heat_source[i] * dt;
+    if (htc && tfluid) {
+      double *h = own[P_H], *htf = own[P_HTF], *tf = own[P_TF];
+      for (int i = 0; i < nlocal; i++) {
+        h[i] += htc[i] * dt;
+        htf[i] += htc[i] * tfluid[i] * dt;
+        tf[i] += tfluid[i] * dt;
+      }
+    }
+    elapsed += dt;
+    if (update->ntimestep % couple_every == 0) couple();
+  }
+
+  void post_run() {
+    if (elapsed > 0.0) couple();  // a run ending between coupling steps: exchange now
+  }
+
+  double elapsed;  // s since the last exchange (the same on every rank)
+  int couple_every;
+
+ private:
+  void couple() {
+    call(PARSCALE_COUPLE);
+    elapsed = 0.0;
+    find_pointers();
+    const int nlocal = atom->nlocal;
+    for (int p = P_QCONTACT; p <= P_TF; p++)
+      for (int i = 0; i < nlocal; i++) own[p][i] = 0.0;
+  }
+
+  void call(int event) {
+    Registration &r = registrations[lmp];
+    if (r.callback(r.ctx, event, elapsed) != 0) {
+      // the launcher has printed the error; say it on the screen too, then stop everyone
+      const char *text = last_error.empty() ? "parscale: coupling failed" : last_error.c_str();
+      if (screen) {
+        fprintf(screen, "ERROR on proc %d: %s\n", comm->me, text);
+        fflush(screen);
+      }
+      error->one(FLERR, text);
+    }
+  }
+
+  double *property(const char *name) {
+    Fix *f = modify->find_fix_property(name, "property/atom", "scalar", 0, 0, style, false);
+    return f ? f->vector_atom : NULL;
+  }
+
+  void find_pointers() {  // arrays move when atoms are inserted: every time
+    for (int p = 0; p < N_OWN; p++) own[p] = property(OWN_PROPERTIES[p][0]);
+    temp = property("Temp");
+    heat_flux = property("heatFlux");
+    heat_source = property("heatSource");
+    htc = property("heatTransCoeff");
+    tfluid = property("heatFluid");
+  }
+
+  double *own[N_OWN];
+  double *temp, *heat_flux, *heat_source, *htc, *tfluid;
+};
+
+static Fix *create_fix_parscale(LAMMPS *lmp, int narg, char **arg) {
+  return new FixParscale(lmp, narg, arg);
+}
+
+// ---------------------------------------------------------------------------------------
+// the C interface the launcher loads with ctypes
+extern "C" {
+
+//: Add the fix styles "parscale" and "couple/pascal" to the LIGGGHTS instance ``handle``
+//: (the pointer lammps_open_no_mpi gave), with the callback the fix calls.
+int parscale_register(void *handle, parscale_callback callback, void *ctx, int lumped) {
+  LAMMPS *lmp = static_cast<LAMMPS *>(handle);
+  ParscaleFixMap *map = lmp->modify->*get_member(FixMapTag());
+  (*map)["parscale"] = &create_fix_parscale;
+  (*map)["couple/pascal"] = &create_fix_parscale;
+  Registration r = {callback, ctx, lumped};
+  registrations[lmp] = r;
+  return 0;
+}
+
+//: The message the fix stops LIGGGHTS with after a failed callback.
+void parscale_set_error(const char *text) { last_error = text ? text : ""; }
+
+static FixParscale *find_parscale(LAMMPS *lmp) {
+  for (int f = 0; f < lmp->modify->nfix; f++) {
+    FixParscale *fix = dynamic_cast<FixParscale *>(lmp->modify->fix[f]);
+    if (fix) return fix;
+  }
+  return NULL;
+}
+
+//: couple_every of the parscale fix, or 0 when the input defines none (yet).
+int parscale_couple_every(void *handle) {
+  FixParscale *fix = find_parscale(static_cast<LAMMPS *>(handle));
+  return fix ? fix->couple_every : 0;
+}
+
+//: The fixes defined now, one line each: "ID STYLE [property name]".
+//: The returned string lives until the next call.
+const char *parscale_fixes(void *handle) {
+  static std::string text;
+  LAMMPS *lmp = static_cast<LAMMPS *>(handle);
+  text.clear();
+  for (int f = 0; f < lmp->modify->nfix; f++) {
+    Fix *fix = lmp->modify->fix[f];
+    text += fix->id;
+    text += " ";
+    text += fix->style;
+    FixPropertyAtom *pa = dynamic_cast<FixPropertyAtom *>(fix);
+    char *name = pa ? pa->*get_member(VariableNameTag()) : NULL;
+    if (name) {
+      text += " ";
+      text += name;
+    }
+    text += "\n";
+  }
+  return text.c_str();
+}
+
+//: Value of a ``property/global NAME peratomtype`` for atom type ``type`` (from 1); NaN
+//: when no such property exists or the type is past its end.
+double parscale_peratomtype(void *handle, const char *name, int type) {
+  LAMMPS *lmp = static_cast<LAMMPS *>(handle);
+  Fix *f = lmp->modify->find_fix_property(name, "property/global", "peratomtype", 0, 0,
+                                          "parscale", false);
+  FixPropertyGlobal *g = dynamic_cast<FixPropertyGlobal *>(f);
+  if (!g || type < 1 || type > g->size_vector) return NAN;
+  return g->compute_vector(type - 1);
+}
+
+int parscale_rank(void *handle) { return static_cast<LAMMPS *>(handle)->comm->me; }
+int parscale_nprocs(void *handle) { return static_cast<LAMMPS *>(handle)->comm->nprocs; }
+
+//: Sum of ``n`` doubles over all ranks, in place.
+void parscale_allreduce_sum(void *handle, double *values, int n) {
+  LAMMPS *lmp = static_cast<LAMMPS *>(handle);
+  std::vector<double> in(values, values + n);
+  MPI_Allreduce(in.data(), values, n, MPI_DOUBLE, MPI_SUM, lmp->world);
+}
+
+//: All ranks' ``ids`` concatenated in rank order; ``*out`` is malloc'd (parscale_free).
+int parscale_allgather_ids(void *handle, const int *ids, int n, int **out) {
+  LAMMPS *lmp = static_cast<LAMMPS *>(handle);
+  int nprocs = lmp->comm->nprocs;
+  std::vector<int> counts(nprocs), displs(nprocs);
+  MPI_Allgather(&n, 1, MPI_INT, counts.data(), 1, MPI_INT, lmp->world);
+  int total = 0;
+  for (int r = 0; r < nprocs; r++) {
+    displs[r] = total;
+    total += counts[r];
+  }
+  *out = static_cast<int *>(malloc(sizeof(int) * (total > 0 ? total : 1)));
+  MPI_Allgatherv(const_cast<int *>(ids), n, MPI_INT, *out, counts.data(), displs.data(), MPI_INT,
+                 lmp->world);
+  return total;
+}
+
+void parscale_free(void *p) { free(p); }
+
+//: MPI_Finalize unless done (under mpirun a rank must finalize before it exits).
+void parscale_finalize() {
+  int done = 0;
+  MPI_Finalized(&done);
+  if (!done) MPI_Finalize();
+}
+
+}  // extern "C"
