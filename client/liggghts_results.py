@@ -78,8 +78,9 @@ def gather(coupling: Any, path: Path) -> dict[str, np.ndarray] | None:
     """
     mine = coupling.results()
     if coupling.nprocs == 1:
-        np.savez(path, **mine)
-        return mine
+        merged = merge([mine])
+        np.savez(path, **merged)
+        return merged
     np.savez(rank_file(path, coupling.rank), **mine)
     barrier = np.zeros(1)
     coupling.shim.parscale_allreduce_sum(

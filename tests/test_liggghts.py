@@ -1,4 +1,4 @@
-"""Real LIGGGHTS 3.8 (Debian libliggghts3) as a DEM client of a real ``parscale serve``.
+"""Real LIGGGHTS 3.8 (Debian libliggghts3) coupled by ``fix parscale`` to a real server.
 
 The bed (tests/data/liggghts_bed.in): 300 spheres, r = 0.5 mm, rho = 2500 kg/m^3,
 c_p = 800 J/(kg K), settled for 5000 steps (dt = 1e-5 s) on an adiabatic floor in a
@@ -6,13 +6,16 @@ periodic 8 x 8 mm box; atoms above z = 2.2 mm (149 of them) at 600 K, the rest a
 LIGGGHTS' thermalConductivity 100 W/(m K) sets the contact conductance (about 0.01 W/K
 per contact, up to ~0.03 W/K per particle, so m c_p / G >= ~0.035 s); the server scene
 uses the same rho and c_p (energies agree with LIGGGHTS' m c_p) and its own particle
-conductivity, chosen per test. The coupled run of 2000 steps (0.02 s) moves up to ~105 K.
+conductivity, chosen per test. Each test's script adds the fix line and its own runs.
 
 Every LIGGGHTS run is a ``parscale liggghts`` subprocess (via
 ``python -m parscale.client.liggghts_cli``, the same command before it is registered in
-``parscale.server.cli``): LIGGGHTS exits the whole process on an error.
+``parscale.server.cli``): LIGGGHTS exits the whole process on an error. The fix's shim is
+built once per source into a per-session cache (``PARSCALE_NATIVE_CACHE``).
 """
 
+import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -30,6 +33,9 @@ DATA = Path(__file__).parent / "data"
 BED = DATA / "liggghts_bed.in"
 CLI = [sys.executable, "-m", "parscale.client.liggghts_cli", "liggghts"]
 STEPS = 2000
+TUTORIALS = Path("/usr/share/doc/liggghts/examples/LIGGGHTS/Tutorials_public")
+#: mpirun as root in a container needs these; harmless otherwise
+MPI_ENV = {"OMPI_ALLOW_RUN_AS_ROOT": "1", "OMPI_ALLOW_RUN_AS_ROOT_CONFIRM": "1"}
 
 #: The server scene: LIGGGHTS' particle density and heat capacity, no fluid (h = 0).
 SCENE = """
@@ -83,17 +89,20 @@ def start_server(
     return ServerProcess(path, scene_toml=scene)
 
 
-def cli(in_file, out, *options, server=None):
+def cli(in_file, out, *options, server=None, ranks=1):
     argv = [*CLI, str(in_file), "--out", str(out), *map(str, options)]
     if server is not None:
         argv += ["--server", server.address]
+    if ranks > 1:
+        argv = ["mpirun", "--oversubscribe", "-np", str(ranks), *argv]
     return argv
 
 
-def run_all(*argvs, timeout=120):
+def run_all(*argvs, timeout=300):
     """Run CLI processes concurrently; return their CompletedProcess-like results."""
+    env = {**os.environ, **MPI_ENV}
     procs = [
-        subprocess.Popen(a, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        subprocess.Popen(a, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
         for a in argvs
     ]
     results = []
@@ -105,6 +114,27 @@ def run_all(*argvs, timeout=120):
 
 def check_ok(proc):
     assert proc.returncode == 0, f"exit {proc.returncode}\n{proc.stdout}\n{proc.stderr}"
+
+
+@pytest.fixture(scope="session", autouse=True)
+def native_cache(tmp_path_factory):
+    """One shim build per session, in a cache of its own."""
+    old = os.environ.get("PARSCALE_NATIVE_CACHE")
+    os.environ["PARSCALE_NATIVE_CACHE"] = str(tmp_path_factory.mktemp("native"))
+    yield
+    if old is None:
+        os.environ.pop("PARSCALE_NATIVE_CACHE")
+    else:
+        os.environ["PARSCALE_NATIVE_CACHE"] = old
+
+
+def bed(tmp_path, body, couple_every=10, name="bed.in", before=""):
+    """The test bed (settled, hot top layer) + ``before`` + the fix line + ``body``."""
+    path = tmp_path / name
+    path.write_text(
+        f"include {BED}\n{before}fix ps all parscale couple_every {couple_every}\n{body}\n"
+    )
+    return path
 
 
 @pytest.fixture
@@ -124,44 +154,114 @@ def servers(tmp_path):
 # ---------------------------------------------------------------------------
 @needs_liggghts
 def test_contact_heat_flows_hot_to_cold_and_energy_is_conserved(tmp_path, servers):
-    """h = 0: heat moves only by contact; lambda = 1 W/(m K) gives Bi ~ 5 inside."""
+    """h = 0: heat moves only by contact; lambda = 1 W/(m K) gives Bi ~ 5 inside. The
+    script's own dump writes the fix's per-atom Tsurf/Tmean/Tcentre."""
     srv = servers(1.0)
     out = tmp_path / "out"
-    (proc,) = run_all(cli(BED, out, "--couple-every", 10, "--steps", STEPS, server=srv))
+    script = bed(
+        tmp_path,
+        f"dump d all custom 1000 {tmp_path}/dump.txt id f_Tsurf f_Tmean f_Tcentre f_Temp[0]\n"
+        f"run {STEPS}",
+    )
+    (proc,) = run_all(cli(script, out, server=srv))
     check_ok(proc)
     assert "coupled to parscale" in proc.stdout
     r = np.load(out / "results.npz")
-    np.testing.assert_array_equal(r["ids"], r["ids0"])  # nothing inserted or lost
+    assert r["history_added"].sum() == 300 and r["history_removed"].sum() == 0
     hot = r["Temp0"] > 450.0
     assert 100 < hot.sum() < 200 and set(np.unique(r["Temp0"])) == {300.0, 600.0}
     # heat flows from the hot layer to the cold one (observed 600 -> 586.4, 300 -> 313.4 K)
     assert r["T_mean"][hot].mean() < 595.0 and r["T_mean"][~hot].mean() > 305.0
     assert r["T_mean"].max() <= 600.0 + 1e-9 and r["T_mean"].min() >= 300.0 - 1e-9
-    # inside the particles (Bi ~ 5): the hot layer is cooled from its surface, the cold one
-    # heated through it, so the surface leads and the centre lags
+    # Bi ~ 5: the hot layer is cooled from its surface, the cold one heated through it
     for layer, sign in ((hot, 1.0), (~hot, -1.0)):
         centre, mean, surface = (r[k][layer].mean() for k in ("T_centre", "T_mean", "Temp"))
         assert sign * (centre - mean) > 1.0 and sign * (mean - surface) > 1.0
-    # energy: contact flows are antisymmetric pairwise (sum/abs-sum observed 4e-15), and the
-    # exact propagator conserves each particle's energy given its Q dt to round-off, so the
-    # server's total stays constant to round-off: observed max |E - E0| / E0 = 4e-14 over
-    # 200 coupling steps of a 141 J bed; the 1e-12 bound leaves a factor 25.
-    q = r["Q_contact"]
-    assert abs(q.sum()) <= 1e-12 * np.abs(q).sum()
+    # contact flows cancel pairwise and the exact propagator conserves each particle's
+    # energy given its Q dt: observed max |E - E0| / E0 = 1.8e-15 over 200 exchanges
     energy = r["history_energy"]
-    assert energy.size == STEPS // 10 + 1
+    assert energy.size == 1 + STEPS // 10 and (np.diff(r["history_step"][1:]) == 10).all()
     assert np.abs(energy - energy[0]).max() <= 1e-12 * energy[0]
-    # the server holds exactly what LIGGGHTS was given back, at the coupling end time
-    with Client(srv.address) as c:
-        got = c.get(r["ids"], ["T_surface", "T_mean", "T_centre", "time", "energy"])
-        assert c.stats()["particles"] == r["ids"].size
+    np.testing.assert_array_equal(r["Temp"], r["T_surface"])  # Temp holds the surface
+    with Client(srv.address) as c:  # the server holds what LIGGGHTS was given back
+        got = c.get(r["ids"], ["T_surface", "T_mean", "T_centre", "time"])
+        assert c.stats()["particles"] == 300
     np.testing.assert_array_equal(got["T_surface"], r["Temp"])
-    # the exact propagator computes the step's T_mean in its matrix product (a different
-    # summation order than the volume average of the stored profile): equal to round-off
     np.testing.assert_allclose(got["T_mean"], r["T_mean"], rtol=1e-15, atol=0)
     np.testing.assert_array_equal(got["T_centre"], r["T_centre"])
     np.testing.assert_allclose(got["time"], STEPS * 1e-5, rtol=1e-12)
-    assert got["energy"].sum() == pytest.approx(energy[-1], rel=1e-14)
+    # the dump at the last step holds the same numbers (written after the exchange)
+    text = (tmp_path / "dump.txt").read_text()
+    assert text.count("ITEM: TIMESTEP") == 3  # steps 5000 (set-up), 6000, 7000
+    rows = np.array([line.split() for line in text.split("ITEM: ATOMS")[-1].splitlines()[1:]])
+    rows = rows.astype(float)[np.argsort(rows[:, 0].astype(int))]
+    np.testing.assert_array_equal(rows[:, 0], r["ids"])
+    for col, key in ((1, "T_surface"), (2, "T_mean"), (3, "T_centre"), (4, "Temp")):
+        np.testing.assert_allclose(rows[:, col], r[key], rtol=1e-5)  # dump: 6 digits
+
+
+def _mpi_bed(tmp_path):
+    """A bed read from a data file (identical on any rank count) that translates
+    rigidly in x (floor shearing with it) while heat flows: atoms cross rank borders."""
+    text = BED.read_text()
+    (tmp_path / "settle.in").write_text(text.split("region hot")[0] + "write_data bed.data\n")
+    subprocess.run(
+        ["liggghts", "-in", "settle.in", "-screen", "settle.screen", "-log", "none"],
+        cwd=tmp_path,
+        check=True,
+        capture_output=True,
+    )
+    setup = text[text.index("neighbor") : text.index("fix pts1")].replace(
+        "zplane 0.0", "zplane 0.0 shear x 0.05"
+    )
+    script = tmp_path / "mpi.in"
+    script.write_text(
+        text.split("region domain")[0].replace("boundary p p f", "boundary p p f\nprocessors * * 1")
+        + f"read_data {tmp_path}/bed.data\n"
+        + setup
+        + "fix integr all nve/sphere\n"
+        + "fix ps all parscale couple_every 10\n"
+        + "run 0\n"  # 'set' needs a run after the property/atom fixes
+        + "region hot block INF INF INF INF 0.0022 INF units box\n"
+        + "set region hot property/atom Temp 600.\n"  # between runs: resets on the server
+        + "velocity all set 0.05 0. 0. sum no units box\n"
+        + "run 1000\n"
+    )
+    return script
+
+
+@needs_liggghts
+@pytest.mark.slow
+def test_two_and_four_mpi_ranks_equal_one_rank(tmp_path, servers):
+    """mpirun -np 2 and 4: each rank couples its own atoms; ~40 of them migrate between
+    ranks (the bed moves 0.5 mm in x across the rank borders). Energy closes to round-off
+    (observed 1e-15) and every result equals the 1-rank run: positions to 3e-15 m (the
+    force sums' order differs per rank), temperatures to 8e-9 K -- the contact conductance
+    goes with sqrt(overlap), so a 3e-15 m position round-off moves it by ~1e-9 relative."""
+    script = _mpi_bed(tmp_path)
+    results = {}
+    for ranks in (1, 2, 4):
+        srv = servers(1.0, f"s{ranks}")
+        (proc,) = run_all(cli(script, tmp_path / f"o{ranks}", server=srv, ranks=ranks))
+        check_ok(proc)
+        results[ranks] = r = np.load(tmp_path / f"o{ranks}" / "results.npz")
+        assert r["nprocs"] == ranks and np.bincount(r["owner"]).size == ranks
+        assert r["history_reset"].sum() == 149  # the script's 'set ... Temp 600.'
+        energy = r["history_energy"][2:]  # after the reset
+        assert np.abs(energy - energy[0]).max() <= 1e-12 * energy[0]
+        with Client(srv.address) as c:
+            assert c.stats()["particles"] == 300
+            np.testing.assert_array_equal(c.get(r["ids"], ["T_surface"])["T_surface"], r["Temp"])
+    one = results[1]
+    assert np.abs(one["T_mean"] - one["Temp0"]).max() > 30.0  # heat did move
+    for ranks in (2, 4):
+        r = results[ranks]
+        assert r["history_arrived"].sum() > 20  # atoms did change ranks
+        np.testing.assert_array_equal(r["ids"], one["ids"])
+        np.testing.assert_allclose(r["x"], one["x"], rtol=0, atol=1e-13)
+        for key in ("Temp", "T_mean", "T_centre"):
+            np.testing.assert_allclose(r[key], one[key], rtol=0, atol=1e-7)
+        np.testing.assert_allclose(r["history_energy"], one["history_energy"], rtol=1e-13)
 
 
 @needs_liggghts
@@ -172,79 +272,26 @@ def test_a_coupled_run_writes_a_series_paraview_reads(tmp_path, servers):
 
     srv = servers(1.0)
     out = tmp_path / "out"
-    (proc,) = run_all(
-        cli(BED, out, "--couple-every", 10, "--steps", 50, "--vtk-every", 2, server=srv)
-    )
+    (proc,) = run_all(cli(bed(tmp_path, "run 50"), out, "--vtk-every", 2, server=srv))
     check_ok(proc)
     frames = read_series(out / "paraview" / "particles.pvd")
-    assert len(frames) == 3  # after couplings 1, 3, 5
+    assert len(frames) == 3  # after exchanges 1, 3, 5
     r = np.load(out / "results.npz")
     t, points, data, cells = frames[-1]
     assert cells == r["ids"].size and points.shape == (r["ids"].size, 3)
-    assert t == pytest.approx(50 * 1e-5)  # after the 5th coupling
+    assert t == pytest.approx(50 * 1e-5)
     assert set(data) == {"id", "radius", "T_surface", "T_mean", "T_centre"}
     assert (data["T_mean"] >= 300.0 - 1e-9).all() and (data["T_mean"] <= 600.0 + 1e-9).all()
 
 
 @needs_liggghts
-@pytest.mark.slow
-def test_tiny_biot_matches_liggghts_lumped_update(tmp_path, servers):
-    """lambda = 1e5 W/(m K): flat profiles, so coupling must reproduce LIGGGHTS' own update.
-
-    The server's conductivity is unrelated to LIGGGHTS' thermalConductivity (100, which
-    sets the contact conductance G <= ~0.03 W/K per particle): Bi = G / (4 pi R lambda)
-    <= ~5e-5. Two effects separate the runs (the DEM trajectories are identical: positions
-    agree exactly):
-
-    * Bi: contacts see the surface temperature, which sits Q R/(5 lambda 4 pi R^2) off
-      the mean, i.e. an effective conductance lower by a relative Bi/5; over a run moving
-      up to ~105 K that is ~1e-3 K. Observed at N = 1: 7e-4 K, and 100x less at
-      lambda = 1e7 (checked by hand), so it is the Bi effect and not round-off.
-    * the coupling lag: Temp is frozen for N DEM steps while LIGGGHTS' lumped update
-      (explicit Euler per step) moves it every step, an O((N - 1) dt / (2 tau)) relative
-      error with tau = m c_p / G >= ~0.035 s: ~1.3e-3 x 105 K = 0.14 K at N = 10. Observed
-      0.140 K at N = 10 and 0.295 K at N = 20: linear in N - 1 (ratio 2.11 = 19/9).
-    """
-    lumped, out1, out10, out20 = (tmp_path / d for d in ("lumped", "n1", "n10", "n20"))
-    s1, s10, s20 = servers(1e5, "s1"), servers(1e5, "s10"), servers(1e5, "s20")
-    procs = run_all(
-        cli(BED, lumped, "--lumped", "--couple-every", 10, "--steps", STEPS),
-        cli(BED, out1, "--couple-every", 1, "--steps", STEPS, server=s1),
-        cli(BED, out10, "--couple-every", 10, "--steps", STEPS, server=s10),
-        cli(BED, out20, "--couple-every", 20, "--steps", STEPS, server=s20),
-    )
-    for proc in procs:
-        check_ok(proc)
-    ref = np.load(lumped / "results.npz")
-    moved = np.abs(ref["Temp"] - ref["Temp0"]).max()
-    assert 50.0 < moved < 150.0  # the reference run did move heat
-    err = {}
-    for n, out in ((1, out1), (10, out10), (20, out20)):
-        r = np.load(out / "results.npz")
-        np.testing.assert_array_equal(r["ids"], ref["ids"])
-        np.testing.assert_array_equal(r["x"], ref["x"])  # same DEM trajectories
-        # the lumped Temp is an energy-equivalent mean temperature: compare both
-        err[n] = max(np.abs(r["T_mean"] - ref["Temp"]).max(), np.abs(r["Temp"] - ref["Temp"]).max())
-    assert err[1] < 5e-3  # ~Bi/5 x 105 K = 1e-3 K
-    assert err[10] < 0.5  # ~(N-1) dt/(2 tau) x 105 K = 0.14 K
-    assert err[10] > 20 * err[1]  # the lag, not Bi, dominates at N = 10
-    assert err[20] / err[10] == pytest.approx(19 / 9, rel=0.1)  # first order in N - 1
-
-
-@needs_liggghts
 def test_liggghts_dying_is_reported_with_its_error(tmp_path, servers):
     srv = servers(1.0)
-    # (1) an unknown command: LIGGGHTS exits while reading the input
-    bad = tmp_path / "bad.in"
+    bad = tmp_path / "bad.in"  # an unknown command: LIGGGHTS exits while reading it
     bad.write_text("atom_style granular\nbogus_command 1 2\n")
-    # (2) mid-run: the floor goes, the bed falls out of the box, 'lost error' fires at a
-    #     chunk end after the particles are on the server
-    falls = tmp_path / "falls.in"
-    falls.write_text(f"include {BED}\nunfix floor\nthermo_modify lost error\n")
-    p1, p2 = run_all(
-        cli(bad, tmp_path / "o1", "--couple-every", 10, server=srv),
-        cli(falls, tmp_path / "o2", "--couple-every", 10, "--steps", STEPS, server=srv),
-    )
+    # mid-run: the floor goes, the bed falls out of the box, 'lost error' fires
+    falls = bed(tmp_path, f"unfix floor\nthermo_modify lost error\nrun {STEPS}", name="f.in")
+    p1, p2 = run_all(cli(bad, tmp_path / "o1", server=srv), cli(falls, tmp_path / "o2", server=srv))
     for proc, message in (
         (p1, "ERROR: Unknown command: bogus_command 1 2"),
         (p2, "ERROR: Lost atoms"),
@@ -254,25 +301,24 @@ def test_liggghts_dying_is_reported_with_its_error(tmp_path, servers):
         assert message in proc.stderr
     assert not (tmp_path / "o2" / "results.npz").exists()
     assert srv.alive()
-    with Client(srv.address) as c:  # the falling bed died mid-run
-        assert c.stats()["particles"] == 300
-        t = c.get(np.arange(1, 301), ["time"])["time"]
-    assert 0.0 < t.min() == t.max() < STEPS * 1e-5
+    with Client(srv.address) as c:  # the falling bed died mid-run, at a thermo step
+        held = c.stats()["particles"]  # atoms that fell out before were removed
+    assert 0 < held < 300
 
 
 @needs_liggghts
 def test_inserted_and_lost_particles_follow_on_the_server(tmp_path, servers):
     """Bed falls out through the open bottom (lost silently) while new atoms pour in."""
     srv = servers(1.0)
-    flow = tmp_path / "flow.in"
-    flow.write_text(
-        f"include {BED}\nunfix floor\nthermo_modify lost ignore norm no\n"
+    flow = bed(
+        tmp_path,
+        "unfix floor\nthermo_modify lost ignore norm no\n"
         "region top block 0. 0.008 0. 0.008 0.009 0.0115 units box\n"
         "fix ins2 all insert/rate/region seed 86028157 distributiontemplate pdd1 "
         "nparticles 200 particlerate 20000 insert_every 300 overlapcheck yes "
-        "vel constant 0. 0. -0.5 region top\n"
+        f"vel constant 0. 0. -0.5 region top\nrun {STEPS}",
     )
-    (proc,) = run_all(cli(flow, tmp_path / "o", "--couple-every", 10, "--steps", STEPS, server=srv))
+    (proc,) = run_all(cli(flow, tmp_path / "o", server=srv))
     check_ok(proc)
     r = np.load(tmp_path / "o" / "results.npz")
     added, removed = r["history_added"][1:].sum(), r["history_removed"].sum()
@@ -280,14 +326,10 @@ def test_inserted_and_lost_particles_follow_on_the_server(tmp_path, servers):
     np.testing.assert_array_equal(
         np.cumsum(r["history_added"][1:] - r["history_removed"][1:]), r["history_n"][1:] - 300
     )
-    new = ~np.isin(r["ids"], r["ids0"])
+    new = r["ids"] > 300
     assert new.any() and (r["T_mean"][new] >= 300.0 - 1e-9).all()
-    # Temp0/t0 follow ids: the start state for the first atoms, the insertion for the rest
     assert (r["Temp0"][new] == 300.0).all() and (r["t0"][new] > 0.0).all()
-    old = np.flatnonzero(~new)
-    at = np.searchsorted(r["ids0"], r["ids"][old])  # ids0 ascending (created in order)
-    np.testing.assert_array_equal(r["Temp0"][old], r["Temp_ids0"][at])
-    assert (r["t0"][old] == 0.0).all()
+    assert (r["t0"][~new] == 0.0).all()
     with Client(srv.address) as c:
         assert c.stats()["particles"] == r["ids"].size  # exactly LIGGGHTS' atoms
         got = c.get(r["ids"], ["time", "T_surface", "radius"])
@@ -296,83 +338,42 @@ def test_inserted_and_lost_particles_follow_on_the_server(tmp_path, servers):
     np.testing.assert_array_equal(got["radius"], r["radius"])
 
 
-HEAT_TRANSFER_2 = Path(
-    "/usr/share/doc/liggghts/examples/LIGGGHTS/Tutorials_public/heatTransfer_2/in.heatGran"
-)
-
-
 @needs_liggghts
 def test_heat_source_reaches_the_server_as_q_imposed(tmp_path, servers):
-    """heatSource +0.5 W (hot layer) / -0.25 W (cold): the server's energy changes by
-    exactly sum(heatSource) t, and the particles warm like LIGGGHTS' own update says."""
-    src = tmp_path / "src.in"
-    src.write_text(
-        f"include {BED}\nregion cold block INF INF INF INF INF 0.0022 units box\n"
-        "set region hot property/atom heatSource 0.5\n"
-        "set region cold property/atom heatSource -0.25\n"
+    """heatSource +0.5 W (hot layer) / -0.25 W (cold), set between runs of a label/jump
+    loop of 'run 100' (the script's own loop): the server's energy changes by exactly
+    sum(heatSource) t, and the particles warm like LIGGGHTS' own update says."""
+    loop = (
+        "group hotg region hot\ngroup coldg subtract all hotg\n"
+        "variable a loop 10\nlabel again\n"
+        "set group hotg property/atom heatSource 0.5\n"
+        "set group coldg property/atom heatSource -0.25\n"
+        "run 100 post no\nnext a\njump SELF again\n"
     )
     srv = servers(1e5)
-    steps = 1000
+    script = bed(tmp_path, loop)
     coupled, lumped = run_all(
-        cli(src, tmp_path / "c", "--couple-every", 10, "--steps", steps, server=srv),
-        cli(src, tmp_path / "l", "--lumped", "--couple-every", 10, "--steps", steps),
+        cli(script, tmp_path / "c", server=srv), cli(script, tmp_path / "l", "--lumped")
     )
     check_ok(coupled)
     check_ok(lumped)
     assert "heatSource passed on as Q_imposed" in coupled.stdout
+    assert "runs             10 " in coupled.stdout
     r, ref = np.load(tmp_path / "c" / "results.npz"), np.load(tmp_path / "l" / "results.npz")
     q = r["Q_imposed"]
     assert set(np.unique(q)) == {-0.25, 0.5}
     # contact flows cancel pairwise, the floor is adiabatic: only the sources change the
-    # energy; observed relative error 2.3e-12 of the 0.3675 J gained (round-off of a 141 J bed)
+    # energy (observed relative error 2e-12 of the 0.3675 J gained)
     energy = r["history_energy"]
-    gained = q.sum() * steps * 1e-5
+    gained = q.sum() * 1000 * 1e-5
     assert energy[-1] - energy[0] == pytest.approx(gained, rel=1e-8)
-    # per layer, as LIGGGHTS' lumped update (Bi ~ 5e-5; the coupling lag): observed
-    # +6.814 / -4.550 K coupled, +6.807 / -4.543 K in LIGGGHTS alone
-    hot = q > 0
+    hot = q > 0  # per layer as LIGGGHTS' lumped update (Bi ~ 5e-5, the coupling lag)
     for layer in (hot, ~hot):
-        d, d_ref = (
-            x["T_mean"][layer] - x["Temp0"][layer] for x in (r, {**ref, "T_mean": ref["Temp"]})
-        )
-        assert d.mean() == pytest.approx(d_ref.mean(), rel=0.02)
-    # the bed's mean temperature rises by the sources' heat over its m c_p (1.17 K)
+        d = (r["T_mean"] - r["Temp0"])[layer].mean()
+        d_ref = (ref["Temp"] - ref["Temp0"])[layer].mean()
+        assert abs(d_ref) > 1.0 and d == pytest.approx(d_ref, rel=0.02)
     mc = 2500.0 * 4.0 / 3.0 * np.pi * 0.0005**3 * 800.0 * r["ids"].size
-    rise = r["T_mean"].mean() - r["Temp0"].mean()
-    assert rise == pytest.approx(gained / mc, rel=1e-6) and rise > 0.1
-
-
-@needs_liggghts
-@pytest.mark.skipif(not HEAT_TRANSFER_2.is_file(), reason="liggghts-doc is not installed")
-def test_tutorial_heat_transfer_2_heat_sources_are_coupled(tmp_path, servers):
-    """LIGGGHTS' public tutorial heatTransfer_2 (890 steel-like spheres, rho 8000, c_p 10,
-    heatSource +-1.5 W in two side regions), its last 'run 50000 upto' replaced by 4000
-    coupled steps (0.1 s): LIGGGHTS alone moves the sources' particles by +6.89 / -6.91 K,
-    the coupled run must too (it moved them 0.00 K when heatSource was dropped). Observed
-    +6.867 / -6.885 K coupled (0.4 % less: the contacts see the warmer surface), and the
-    server's energy changed by sum(heatSource) t = -0.6 J to a relative 2e-10."""
-    text = HEAT_TRANSFER_2.read_text().splitlines()
-    kept = [ln for ln in text if not ln.startswith("dump") and not ln.startswith("run\t\t50000")]
-    assert len(kept) == len(text) - 2  # the tutorial still has the lines this replaces
-    ht2 = tmp_path / "ht2.in"
-    ht2.write_text("\n".join(kept) + "\n")
-    srv = servers(5.0, density=8000.0, heat_capacity=10.0)
-    coupled, lumped = run_all(
-        cli(ht2, tmp_path / "c", "--couple-every", 10, "--steps", 4000, server=srv),
-        cli(ht2, tmp_path / "l", "--lumped", "--couple-every", 10, "--steps", 4000),
-    )
-    check_ok(coupled)
-    check_ok(lumped)
-    r, ref = np.load(tmp_path / "c" / "results.npz"), np.load(tmp_path / "l" / "results.npz")
-    np.testing.assert_array_equal(r["ids"], ref["ids"])
-    for sign in (1.5, -1.5):
-        m = r["Q_imposed"] == sign
-        assert m.sum() > 100
-        d = (r["T_mean"][m] - r["Temp0"][m]).mean()
-        d_ref = (ref["Temp"][m] - ref["Temp0"][m]).mean()
-        assert abs(d_ref) > 6.5 and d == pytest.approx(d_ref, rel=0.02)
-    energy = r["history_energy"]
-    assert energy[-1] - energy[0] == pytest.approx(r["Q_imposed"].sum() * 0.1, rel=1e-6)
+    assert r["T_mean"].mean() - r["Temp0"].mean() == pytest.approx(gained / mc, rel=1e-6)
 
 
 @needs_liggghts
@@ -380,17 +381,19 @@ def test_material_mismatch_is_refused_unless_allowed(tmp_path, servers):
     """The server scene's heat capacity 300 against LIGGGHTS' 800 J/(kg K), density 2400
     against 2500 kg/m^3: refused naming both values, or run with a warning."""
     srv = servers(1.0, heat_capacity=300.0, density=2400.0)
-    short = ["--var", "settle", 200, "--couple-every", 10, "--steps", 20]
-    (refused,) = run_all(cli(BED, tmp_path / "a", *short, server=srv))
+    script = bed(tmp_path, "run 20")
+    (refused,) = run_all(cli(script, tmp_path / "a", "--var", "settle", 200, server=srv))
     assert refused.returncode == 2, refused.stderr
     err = refused.stderr
     assert "heat capacity: LIGGGHTS 800 J/(kg K)" in err and "server scene 300 J/(kg K)" in err
-    assert "relative difference +1.67" in err and "fix ftca property/global thermalCapacity" in err
+    assert "relative difference +1.67" in err and "property/global thermalCapacity" in err
     assert "density: LIGGGHTS 2500 kg/m^3" in err and "server scene 2400 kg/m^3" in err
     assert "--allow-material-mismatch" in err
     with Client(srv.address) as c:
         assert c.stats()["particles"] == 0  # refused before anything was handed over
-    (allowed,) = run_all(cli(BED, tmp_path / "b", *short, "--allow-material-mismatch", server=srv))
+    (allowed,) = run_all(
+        cli(script, tmp_path / "b", "--var", "settle", 200, "--allow-material-mismatch", server=srv)
+    )
     check_ok(allowed)
     assert "warning: LIGGGHTS' material differs" in allowed.stderr
 
@@ -400,13 +403,11 @@ def test_heat_the_coupling_cannot_pass_on_is_refused(tmp_path, servers):
     """CFDEM's convective heat (per-atom convectiveHeatFlux, added into heatFlux) would
     reach the server as contact heat: refused, naming it and the way to do it instead."""
     srv = servers(1.0)
-    cfd = tmp_path / "cfd.in"
-    cfd.write_text(
-        f"include {BED}\nfix cvf all property/atom convectiveHeatFlux scalar yes no no 0.\n"
+    cfd = bed(
+        tmp_path,
+        "fix cvf all property/atom convectiveHeatFlux scalar yes no no 0.\nrun 10",
     )
-    (proc,) = run_all(
-        cli(cfd, tmp_path / "o", "--var", "settle", 200, "--couple-every", 10, server=srv)
-    )
+    (proc,) = run_all(cli(cfd, tmp_path / "o", "--var", "settle", 200, server=srv))
     assert proc.returncode == 2, proc.stderr
     assert "CFDEM's convective heat from the fluid" in proc.stderr
     assert "fix cvf (property/atom convectiveHeatFlux)" in proc.stderr
@@ -418,71 +419,138 @@ def test_a_server_holding_particles_is_refused_before_liggghts_runs(tmp_path, se
     srv = servers(1.0)
     with Client(srv.address) as c:
         c.add([1, 2], 0.0005, [300.0, 300.0])
-    (proc,) = run_all(cli(BED, tmp_path / "o", "--couple-every", 10, server=srv))
+    (proc,) = run_all(cli(bed(tmp_path, "run 10"), tmp_path / "o", server=srv))
     assert proc.returncode == 2, proc.stderr
     assert "already holds 2 particles" in proc.stderr and "DUPLICATE_ID" in proc.stderr
     assert not (tmp_path / "o" / "liggghts.screen").exists()  # LIGGGHTS never started
 
 
 @needs_liggghts
-def test_coupling_steps_write_one_short_thermo_block_each(tmp_path, servers):
-    """Per coupling step the screen grows by one 'Step Atoms' block and the 'Loop time'
-    line (~160 bytes; before: ~200 on the screen plus ~227 in the log), the log by 0."""
-    srv1, srv2 = servers(1.0, "s1"), servers(1.0, "s2")
-    short = ["--var", "settle", 200, "--couple-every", 10]
-    runs = run_all(
-        cli(BED, tmp_path / "a", *short, "--steps", 100, server=srv1),
-        cli(BED, tmp_path / "b", *short, "--steps", 1100, server=srv2),
+def test_an_input_without_the_fix_line_is_refused(tmp_path, servers):
+    """The issue's first complaint: a run that couples nothing must not exit 0."""
+    srv = servers(1.0)
+    plain = tmp_path / "plain.in"
+    plain.write_text(f"include {BED}\nrun 10\n")
+    (proc,) = run_all(cli(plain, tmp_path / "o", "--var", "settle", 200, server=srv))
+    assert proc.returncode == 2, proc.stderr
+    assert "has no 'fix ID all parscale couple_every N' line" in proc.stderr
+    assert "nothing was coupled" in proc.stderr
+    bad = bed(tmp_path, "run 10", name="bad.in").read_text().replace("couple_every 10", "every 10")
+    (tmp_path / "bad.in").write_text(bad)
+    (proc,) = run_all(cli(tmp_path / "bad.in", tmp_path / "o2", server=srv))
+    assert proc.returncode == 1 and "unknown keyword 'every'" in proc.stderr
+
+
+# -- the tutorials of liggghts-doc, as their users have them -------------------------
+def _tutorial(tmp_path, folder, after, line):
+    """The tutorial's input in a copy of its folder, ``line`` added after ``after``."""
+    src = TUTORIALS / folder
+    if not src.is_dir():
+        pytest.skip(f"liggghts-doc is not installed ({src} missing)")
+    dst = tmp_path / Path(folder).name
+    shutil.copytree(src, dst)
+    (dst / "post").mkdir(exist_ok=True)
+    name = next(p for p in dst.glob("in.*") if p.name != "in.pascal")
+    text = name.read_text()
+    assert text.count(after) == 1, f"the tutorial no longer has {after!r}"
+    name.write_text(text.replace(after, after + "\n" + line))
+    return name
+
+
+HEAT_FIX = "fix             heattransfer all heat/gran initial_temperature 300."
+
+
+@needs_liggghts
+@pytest.mark.slow
+def test_tutorial_heat_transfer_1_matches_liggghts_at_small_biot(tmp_path, servers):
+    """heatTransfer_1 (in.heatGran) with the one added line, couple_every 1, and the
+    documented scene (its rho 8000 kg/m^3 and c_p 10 J/(kg K), lambda = 1e5 W/(m K), so
+    Bi ~ 1e-6): the coupled run must reproduce LIGGGHTS' own lumped update (the same
+    script with --lumped) to 2e-4 of the temperature moved (the half bed set to 800 K
+    between runs, against 300 K)."""
+    script = _tutorial(tmp_path, "heatTransfer_1", HEAT_FIX, "fix ps all parscale couple_every 1")
+    srv = servers(1e5, density=8000.0, heat_capacity=10.0)
+    coupled, lumped = run_all(
+        cli(script, tmp_path / "c", server=srv),
+        cli(script, tmp_path / "l", "--lumped"),
+        timeout=1800,
     )
-    for proc in runs:
-        check_ok(proc)
+    check_ok(coupled)
+    check_ok(lumped)
+    r, ref = np.load(tmp_path / "c" / "results.npz"), np.load(tmp_path / "l" / "results.npz")
+    np.testing.assert_array_equal(r["ids"], ref["ids"])
+    np.testing.assert_array_equal(r["x"], ref["x"])  # the fix does not touch the DEM
+    assert r["history_reset"].sum() > 300  # the script's 'set region halfbed ... Temp 800.'
+    moved = np.abs(ref["Temp"] - ref["Temp0"]).max()
+    assert moved > 50.0
+    err = max(np.abs(r[k] - ref["Temp"]).max() for k in ("T_mean", "Temp"))
+    assert err <= 2e-4 * moved
+    after = r["history_step"] > r["history_step"][np.flatnonzero(r["history_reset"])[-1]]
+    energy = r["history_energy"][after]
+    assert np.abs(energy - energy[0]).max() <= 1e-10 * energy[0]
 
-    def size(run, name):
-        return (tmp_path / run / name).stat().st_size
 
-    # the screen is written in 4 KB blocks: compare with +-4 KB over 100 couplings
-    per_step = (size("b", "liggghts.screen") - size("a", "liggghts.screen")) / 100
-    assert 120 < per_step < 200
-    assert abs(size("b", "log.liggghts") - size("a", "log.liggghts")) < 100
-    with Client(srv2.address) as c:  # a lost-atoms setting of the input still holds
-        assert c.stats()["particles"] == 300
+@needs_liggghts
+@pytest.mark.slow
+def test_tutorial_heat_transfer_2_heat_sources_balance(tmp_path, servers):
+    """heatTransfer_2 with the one added line (couple_every 10): heatSource +-1.5 W in two
+    side regions, set by the script between its runs. The server's energy changes by
+    sum(heatSource) t exactly, and the sources' particles move like LIGGGHTS alone."""
+    script = _tutorial(tmp_path, "heatTransfer_2", HEAT_FIX, "fix ps all parscale couple_every 10")
+    srv = servers(5.0, density=8000.0, heat_capacity=10.0)
+    coupled, lumped = run_all(
+        cli(script, tmp_path / "c", server=srv),
+        cli(script, tmp_path / "l", "--lumped"),
+        timeout=1800,
+    )
+    check_ok(coupled)
+    check_ok(lumped)
+    r, ref = np.load(tmp_path / "c" / "results.npz"), np.load(tmp_path / "l" / "results.npz")
+    np.testing.assert_array_equal(r["ids"], ref["ids"])
+    step, energy = r["history_step"], r["history_energy"]
+    on = step >= 30000  # the sources are set after 'run 30000 upto' (the settling)
+    t_on = (step[-1] - step[on][0]) * 2.5e-5
+    assert energy[-1] - energy[on][0] == pytest.approx(r["Q_imposed"].sum() * t_on, rel=1e-8)
+    for sign in (1.5, -1.5):
+        m = r["Q_imposed"] == sign
+        assert m.sum() > 50
+        d = (r["T_mean"] - r["Temp0"])[m].mean()
+        d_ref = (ref["Temp"] - ref["Temp0"])[m].mean()
+        assert abs(d_ref) > 5.0 and d == pytest.approx(d_ref, rel=0.02)
 
 
 # -- no LIGGGHTS needed --------------------------------------------------------------
-def test_options_are_checked_before_anything_starts(tmp_path):
+def test_old_options_say_where_the_coupling_went(tmp_path):
     proc = subprocess.run(
-        [*CLI, str(BED), "--couple-every", "10", "--steps", "15", "--out", str(tmp_path / "o")],
+        [*CLI, str(BED), "--couple-every", "10", "--out", str(tmp_path / "o")],
         capture_output=True,
         text=True,
     )
-    assert proc.returncode == 2 and "multiple of --couple-every (10)" in proc.stderr
-    proc = subprocess.run(
-        [*CLI, str(tmp_path / "nope.in"), "--couple-every", "1"], capture_output=True, text=True
-    )
+    assert proc.returncode == 2 and "fix ps all parscale couple_every N" in proc.stderr
+    proc = subprocess.run([*CLI, str(tmp_path / "nope.in")], capture_output=True, text=True)
     assert proc.returncode == 2 and "not found" in proc.stderr
     assert not (tmp_path / "o").exists()
 
 
 def test_unreachable_server_fails_before_liggghts_starts(tmp_path):
+    argv = [*CLI, str(BED), "--out", str(tmp_path), "--server", "tcp://127.0.0.1:1"]
+    proc = subprocess.run([*argv, "--timeout", "0.5"], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2, proc.stderr
+    assert "no reply to 'hello'" in proc.stderr or "cannot build fix parscale" in proc.stderr
+    assert not (tmp_path / "liggghts.screen").exists()
+
+
+def test_a_missing_compiler_names_the_packages(tmp_path):
+    """Without mpicxx the shim cannot be built: the error names the Debian packages."""
+    env = {**os.environ, "PATH": str(tmp_path), "PARSCALE_NATIVE_CACHE": str(tmp_path / "c")}
     proc = subprocess.run(
-        [
-            *CLI,
-            str(BED),
-            "--couple-every",
-            "10",
-            "--out",
-            str(tmp_path),
-            "--server",
-            "tcp://127.0.0.1:1",
-            "--timeout",
-            "0.5",
-        ],
+        [sys.executable, "-c", "from parscale.client.liggghts_native import build; build()"],
         capture_output=True,
         text=True,
-        timeout=60,
+        env=env,
     )
-    assert proc.returncode == 2 and "no reply to 'hello'" in proc.stderr
-    assert not (tmp_path / "liggghts.screen").exists()
+    assert proc.returncode != 0
+    assert "mpicxx not found" in proc.stderr and "libliggghts-dev libopenmpi-dev" in proc.stderr
 
 
 def test_last_error_reads_the_screen_file(tmp_path):
@@ -507,7 +575,7 @@ def test_registered_in_the_parscale_command():
         text=True,
     )
     assert proc.returncode == 0, proc.stderr  # registered: no "invalid choice"
-    assert "--couple-every" in proc.stdout
+    assert "fix ps all parscale couple_every N" in proc.stdout
 
 
 def test_a_crash_without_error_line_is_reported_with_the_signal(tmp_path, capsys):
