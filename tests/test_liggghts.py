@@ -265,6 +265,38 @@ def test_two_and_four_mpi_ranks_equal_one_rank(tmp_path, servers):
 
 
 @needs_liggghts
+@pytest.mark.slow
+def test_tiny_biot_matches_liggghts_lumped_update(tmp_path, servers):
+    """lambda = 1e5 W/(m K): flat profiles (Bi <= ~5e-5), so the coupled bed must follow
+    LIGGGHTS' own update (the same script with --lumped); the DEM trajectories are
+    identical. At couple_every 1 only Bi separates them (~Bi/5 x 105 K = 1e-3 K); at N > 1
+    the coupling lag (Temp held for N steps), first order in N - 1 (observed before the
+    fix existed: 0.140 K at N = 10, 0.295 K at N = 20)."""
+    lumped = bed(tmp_path, f"run {STEPS}", name="lumped.in")
+    procs = [cli(lumped, tmp_path / "lumped", "--lumped")]
+    for n in (1, 10, 20):
+        procs.append(
+            cli(
+                bed(tmp_path, f"run {STEPS}", n, f"n{n}.in"),
+                tmp_path / f"n{n}",
+                server=servers(1e5, f"s{n}"),
+            )
+        )
+    for proc in run_all(*procs):
+        check_ok(proc)
+    ref = np.load(tmp_path / "lumped" / "results.npz")
+    assert 50.0 < np.abs(ref["Temp"] - ref["Temp0"]).max() < 150.0
+    err = {}
+    for n in (1, 10, 20):
+        r = np.load(tmp_path / f"n{n}" / "results.npz")
+        np.testing.assert_array_equal(r["x"], ref["x"])  # same DEM trajectories
+        err[n] = max(np.abs(r[k] - ref["Temp"]).max() for k in ("T_mean", "Temp"))
+    assert err[1] < 5e-3
+    assert err[10] < 0.5 and err[10] > 20 * err[1]  # the lag, not Bi, dominates at N = 10
+    assert err[20] / err[10] == pytest.approx(19 / 9, rel=0.1)  # first order in N - 1
+
+
+@needs_liggghts
 def test_a_coupled_run_writes_a_series_paraview_reads(tmp_path, servers):
     """--vtk-every: the atoms' positions and temperatures as a .vtu/.pvd series that VTK's
     own XML reader opens; the last frame holds what the run's results hold."""
