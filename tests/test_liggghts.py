@@ -98,11 +98,14 @@ def cli(in_file, out, *options, server=None, ranks=1):
     return argv
 
 
-def run_all(*argvs, timeout=300):
-    """Run CLI processes concurrently; return their CompletedProcess-like results."""
+def run_all(*argvs, timeout=300, cwd=None):
+    """Run CLI processes concurrently (in ``cwd``: where the scripts' relative dump paths
+    point); return their CompletedProcess-like results."""
     env = {**os.environ, **MPI_ENV}
     procs = [
-        subprocess.Popen(a, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+        subprocess.Popen(
+            a, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env, cwd=cwd
+        )
         for a in argvs
     ]
     results = []
@@ -506,6 +509,7 @@ def test_tutorial_heat_transfer_1_matches_liggghts_at_small_biot(tmp_path, serve
         cli(script, tmp_path / "c", server=srv),
         cli(script, tmp_path / "l", "--lumped"),
         timeout=1800,
+        cwd=script.parent,
     )
     check_ok(coupled)
     check_ok(lumped)
@@ -534,6 +538,7 @@ def test_tutorial_heat_transfer_2_heat_sources_balance(tmp_path, servers):
         cli(script, tmp_path / "c", server=srv),
         cli(script, tmp_path / "l", "--lumped"),
         timeout=1800,
+        cwd=script.parent,
     )
     check_ok(coupled)
     check_ok(lumped)
