@@ -302,6 +302,14 @@ def _build_parser() -> argparse.ArgumentParser:
         help="all attached shared-memory segments together (default 4096)",
     )
     serve.add_argument(
+        "--rebalance-every",
+        type=int,
+        default=0,
+        metavar="N",
+        help="under mpirun (several shards): balance the shards' work after every N step "
+        "requests of rank 0 (default 0: never; docs/cluster.md)",
+    )
+    serve.add_argument(
         "--log-level",
         default="INFO",
         choices=("DEBUG", "INFO", "WARNING", "ERROR"),
@@ -348,21 +356,23 @@ def _run(args: argparse.Namespace) -> int:
 def _serve(args: argparse.Namespace) -> int:
     import logging
 
-    from parscale.server.case import Case, example_path
-    from parscale.server.checkpoint import Checkpointer, restore_system
-    from parscale.server.clients import ClientTable, ReplyCache, SegmentTable
+    from parscale.server import shards
+    from parscale.server.checkpoint import restore_system
     from parscale.server.handler import RequestHandler
-    from parscale.server.scene import Scene
-    from parscale.server.service import Service, ServiceOptions
-    from parscale.server.system import ParticleSystem
+    from parscale.server.service import Service
 
+    if shards.mpi_world_size() > 1:  # under mpirun / srun: one shard per rank
+        from parscale.server.mpi_shards import serve_sharded
+
+        options, kwargs = _service_options(args), _handler_kwargs(args)
+        return serve_sharded(args, options, kwargs, lambda: _new_system(args))
     logging.basicConfig(
         level=args.log_level,
         stream=sys.stderr,
         format="%(asctime)s %(levelname)s %(name)s: %(message)s",
     )
     # everything is read and checked before the socket is bound: a bad file starts nothing
-    checkpointer = Checkpointer(args.checkpoint, args.checkpoint_every)
+    kwargs = _handler_kwargs(args)
     if args.restore:
         system = restore_system(args.restore, args.integrator)
         logging.getLogger("parscale.server").info(
@@ -372,13 +382,41 @@ def _serve(args: argparse.Namespace) -> int:
             args.restore,
         )
     else:
-        scene = (
-            Case.from_file(example_path(args.example)).scene
-            if args.example
-            else Scene.from_file(args.scene)
+        system = _new_system(args)
+    options = _service_options(args)
+    handler = RequestHandler(system, **kwargs)
+    service = Service(handler, options)
+    service.install_signal_handlers()
+    service.serve_forever()
+    if not handler.final_checkpoint():
+        print(
+            f"parscale: error: the last checkpoint could not be written to {args.checkpoint} "
+            "(see the log); the previous one there, if any, is unchanged",
+            file=sys.stderr,
         )
-        system = ParticleSystem(scene, args.integrator)
-    options = ServiceOptions(
+        return 1
+    return 0
+
+
+def _new_system(args: argparse.Namespace):
+    """The empty system of ``serve --scene`` or ``--example``."""
+    from parscale.server.case import Case, example_path
+    from parscale.server.scene import Scene
+    from parscale.server.system import ParticleSystem
+
+    scene = (
+        Case.from_file(example_path(args.example)).scene
+        if args.example
+        else Scene.from_file(args.scene)
+    )
+    return ParticleSystem(scene, args.integrator)
+
+
+def _service_options(args: argparse.Namespace):
+    """The transport settings of ``serve``."""
+    from parscale.server.service import ServiceOptions
+
+    return ServiceOptions(
         bind=args.bind,
         max_message_bytes=int(args.max_message_mb * 2**20),
         heartbeat_interval=args.heartbeat,
@@ -391,28 +429,24 @@ def _serve(args: argparse.Namespace) -> int:
         recv_hwm=args.recv_hwm,
         send_queue_bytes=int(args.send_queue_mb * 2**20),
     )
-    handler = RequestHandler(
-        system,
-        ClientTable(timeout=args.client_timeout, max_clients=args.max_clients),
-        ReplyCache(max_bytes=int(args.reply_cache_mb * 2**20)),
-        max_bytes=options.max_message_bytes,
-        checkpointer=checkpointer,
+
+
+def _handler_kwargs(args: argparse.Namespace) -> dict:
+    """What ``serve`` gives its :class:`RequestHandler` besides the system."""
+    from parscale.server.checkpoint import Checkpointer
+    from parscale.server.clients import ClientTable, ReplyCache, SegmentTable
+
+    max_bytes = int(args.max_message_mb * 2**20)
+    return dict(
+        clients=ClientTable(timeout=args.client_timeout, max_clients=args.max_clients),
+        cache=ReplyCache(max_bytes=int(args.reply_cache_mb * 2**20)),
+        max_bytes=max_bytes,
+        checkpointer=Checkpointer(args.checkpoint, args.checkpoint_every),
         segments=SegmentTable(
-            not args.no_shared_memory, options.max_message_bytes, int(args.shared_memory_mb * 2**20)
+            not args.no_shared_memory, max_bytes, int(args.shared_memory_mb * 2**20)
         ),
         max_particles=args.max_particles,
     )
-    service = Service(handler, options)
-    service.install_signal_handlers()
-    service.serve_forever()
-    if not handler.final_checkpoint():
-        print(
-            f"parscale: error: the last checkpoint could not be written to {args.checkpoint} "
-            "(see the log); the previous one there, if any, is unchanged",
-            file=sys.stderr,
-        )
-        return 1
-    return 0
 
 
 def _keys(args: argparse.Namespace) -> int:
