@@ -41,11 +41,13 @@ class ServerProcess:
         log_level="DEBUG",
         new_session=False,
         startup_timeout=20.0,
+        launcher=(),
     ):
         """``args`` replaces the scene options (e.g. ``["--restore", FILE]``); ``name``
         names the log file (``tmp_path / f"{name}.log"``), so that several servers can share
         ``tmp_path``; ``new_session`` keeps a terminal's Ctrl-C from reaching the server
-        (the benchmarks stop it themselves)."""
+        (the benchmarks stop it themselves); ``launcher`` goes in front of the command
+        (``mpirun -np K ...``: tests/support/mpi.py)."""
         self.scene_path = None
         self.stopped_by = ""  # how stop() ended the process: a signal's name, or "" if it had
         if args is None:
@@ -61,6 +63,7 @@ class ServerProcess:
         self._log = open(self.log_path, "w+")
         self.proc = subprocess.Popen(
             [
+                *launcher,
                 sys.executable,
                 "-m",
                 "parscale.server.cli",

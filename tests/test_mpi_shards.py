@@ -1,0 +1,223 @@
+"""A sharded server (``mpirun -np K parscale serve``) against one server, bit for bit.
+
+The same mock-DEM run (P = 3 DEM ranks whose x-slabs slide along the box, so particles
+change rank every few coupling steps; insertions and removals) is coupled once to a
+single ``parscale serve`` and once to K = 2 and K = 4 shards, each DEM rank talking to
+its own shard (``rank % K``). Every coupling output, the energy books and the final
+profiles must be identical to the last bit: the state that moves between shards is the
+whole state, and a step is applied once. A checkpoint taken at K = 4 and restored at
+K = 2 continues the run bit for bit too.
+
+One output is compared to 4 ulp instead of bit for bit: ``energy`` (and the energy books
+summed from it). The heat model computes it as a matrix-vector product (``T @ w``, BLAS
+gemv) whose rounding depends on whether a request's rows form one block of the store
+(a strided view) or are gathered, so its last bit follows the row layout: on one server
+too it changes when rows move (an insertion, a removal). The state is bit-identical.
+"""
+
+import numpy as np
+import pytest
+from parscale.client import Client
+from parscale.client.coupling import Coupling
+from parscale.client.mock_dem import Box, ContactLaw, MockDEM
+from parscale.client.shards import connect_shard
+
+from tests.support.mpi import ShardedServer, needs_mpi
+from tests.support.server import ServerProcess
+
+pytestmark = [pytest.mark.integration, pytest.mark.mpi, pytest.mark.slow, needs_mpi]
+
+SCENE = """
+[grid]
+nodes = 10
+[material]
+density = 2500.0
+heat_capacity = 800.0
+conductivity = 2.0
+[boundary]
+T_fluid = 300.0
+h_fluid = 150.0
+[solver]
+integrator = "exact"
+"""
+DEM_RANKS = 3
+COUPLE_EVERY = 5
+FIRST, SECOND = 150, 150  # DEM steps before and after the checkpoint
+REBALANCE = []
+SLIDE = 1 / 9  # slab shift per coupling step, box lengths: a new rank every 3 couplings
+
+
+def make_dem() -> MockDEM:
+    L = 8e-3
+    dem = MockDEM(Box((L, L, L)), dt=1.0, density=2500.0, contact=ContactLaw(), seed=11)
+    rng = np.random.default_rng(5)
+    dem.fill(
+        60,
+        [0.7e-3, 0.8e-3],
+        speed=0.2,
+        velocity=(0.3, 0.0, 0.0),
+        T=rng.uniform(350.0, 900.0, 60),
+        conductivity=2.0,
+        T_fluid=300.0,
+        h_fluid=150.0,
+    )
+    dem.dt = dem.collision_time() / 20.0
+    values = dict(conductivity=2.0, T_fluid=320.0, h_fluid=150.0, T=700.0)
+    dem.schedule_insert(40 * dem.dt, 6, 0.7e-3, **values)
+    dem.schedule_insert(210 * dem.dt, 5, 0.7e-3, **values)
+    dem.schedule_remove(90 * dem.dt, count=4)
+    dem.schedule_remove(260 * dem.dt, count=3)
+    return dem
+
+
+def sliding_slabs(dem: MockDEM):
+    """Rank of each particle by x-slabs moving along x: every particle changes rank."""
+    L = dem.box.size[0]
+
+    def rank_of(x):
+        shifted = np.mod(x[:, 0] + SLIDE * L * (dem.n_steps // COUPLE_EVERY), L)
+        return np.minimum((shifted * (DEM_RANKS / L)).astype(np.int64), DEM_RANKS - 1)
+
+    return rank_of
+
+
+#: Results compared to a few ulp (see the module docstring), not bit for bit.
+ENERGY = ("energy", "history.energy", "history.energy_added", "history.energy_removed")
+
+
+class RecordingCoupling(Coupling):
+    """A coupling that keeps every step reply's outputs, in the order received."""
+
+    def __init__(self, *args, **kw):
+        super().__init__(*args, **kw)
+        self.replies: list[dict] = []
+
+    def _finish(self, step):
+        out = super()._finish(step)
+        self.replies.append({k: v.copy() for k, v in out.items()})
+        return out
+
+
+def start(dem, clients) -> RecordingCoupling:
+    coupling = RecordingCoupling(dem, clients, COUPLE_EVERY, rank_of=sliding_slabs(dem))
+    coupling.start()
+    return coupling
+
+
+def snapshot(coupling: RecordingCoupling, client: Client) -> dict:
+    d = coupling.dem
+    out = client.get(d.ids, ["T_profile", "time", "radius", "Q_surface", "energy"])
+    replies = {
+        f"reply{i}.{k}": v for i, reply in enumerate(coupling.replies) for k, v in reply.items()
+    }
+    return {
+        **{f"history.{k}": v for k, v in coupling.history.arrays().items()},
+        **replies,
+        "ids": d.ids.copy(),
+        "T_dem": d.T.copy(),
+        **out,
+    }
+
+
+def assert_identical(got: dict, want: dict) -> None:
+    assert got.keys() == want.keys()
+    for key in want:
+        assert got[key].shape == want[key].shape, key
+    differ = {
+        key: float(np.max(np.abs(got[key] - want[key])))
+        for key in want
+        if not key.endswith(ENERGY) and not np.array_equal(got[key], want[key])
+    }
+    assert not differ, f"not bit-identical (max |difference|): {differ}"
+    for key in want:
+        if key.endswith(ENERGY):
+            np.testing.assert_array_max_ulp(got[key], want[key], maxulp=4)
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory):
+    """The run on one server: after FIRST DEM steps and at the end."""
+    tmp = tmp_path_factory.mktemp("single")
+    server = ServerProcess(tmp, scene_toml=SCENE, log_level="INFO")
+    try:
+        clients = [Client(server.address, name=f"rank{r}") for r in range(DEM_RANKS)]
+        coupling = start(make_dem(), clients)
+        coupling.run(FIRST)
+        middle = snapshot(coupling, clients[0])
+        coupling.run(SECOND)
+        end = snapshot(coupling, clients[0])
+        for c in clients:
+            c.close()
+    finally:
+        server.stop()
+    assert end["history.migrations"][-1] > 10 * len(end["ids"])  # ranks change often
+    inserted = int(end["ids"].max()) + 1 - 60
+    assert inserted >= 8 and len(end["ids"]) == 60 + inserted - 7  # 4 + 3 removed
+    return middle, end
+
+
+def shard_clients(server: ShardedServer) -> list[Client]:
+    return [connect_shard(server.endpoints[0], r, name=f"rank{r}") for r in range(DEM_RANKS)]
+
+
+@pytest.mark.parametrize("shards", [2, 4])
+def test_sharded_run_is_bit_identical_to_one_server(tmp_path, reference, shards):
+    server = ShardedServer(tmp_path, shards, scene_toml=SCENE, extra=REBALANCE)
+    try:
+        clients = shard_clients(server)
+        assert [c.address for c in clients] == [
+            server.endpoints[r % shards] for r in range(DEM_RANKS)
+        ]
+        coupling = start(make_dem(), clients)
+        coupling.run(FIRST + SECOND)
+        assert_identical(snapshot(coupling, clients[0]), reference[1])
+        stats = clients[1].stats()
+        links = [s["shard"] for s in stats["shards"]]
+        assert stats["particles"] == len(coupling.dem.ids)
+        assert stats["shard_count"] == shards
+        assert sum(s["moved_in"] for s in links) > len(coupling.dem.ids)  # particles moved
+        assert sum(s["directory_entries"] for s in links) == len(coupling.dem.ids)
+        ping = clients[2].ping()
+        assert ping["ranks"] == list(range(shards))
+        assert sum(ping["particles"]) == len(coupling.dem.ids)
+        for c in clients:
+            c.close()
+    finally:
+        code = server.shutdown()
+    assert code == 0, server.log()
+    log = server.log()
+    assert "[rank 1/" in log and "INTERNAL" not in log
+
+
+def test_checkpoint_at_four_shards_restored_at_two(tmp_path, reference):
+    ckpt = tmp_path / "job.npz"
+    server = ShardedServer(
+        tmp_path, 4, scene_toml=SCENE, extra=["--checkpoint", str(ckpt)], name="four"
+    )
+    try:
+        clients = shard_clients(server)
+        coupling = start(make_dem(), clients)
+        coupling.run(FIRST)
+        assert_identical(snapshot(coupling, clients[0]), reference[0])
+        info = clients[1].checkpoint()
+        assert info["path"] == str(tmp_path / "job.shards.json")
+        assert info["particles"] == len(coupling.dem.ids)
+        for c in clients:
+            c.close()
+    finally:
+        assert server.shutdown() == 0
+    parts = sorted(p.name for p in tmp_path.glob("job.part-*.npz"))
+    assert parts == [f"job.part-{r:04d}-of-0004.npz" for r in range(4)]
+    restored = ShardedServer(
+        tmp_path, 2, args=["--restore", str(tmp_path / "job.shards.json")], name="two"
+    )
+    try:
+        clients = shard_clients(restored)
+        assert sum(clients[0].ping()["particles"]) == len(coupling.dem.ids)
+        coupling.clients = clients
+        coupling.run(SECOND)
+        assert_identical(snapshot(coupling, clients[0]), reference[1])
+        for c in clients:
+            c.close()
+    finally:
+        assert restored.shutdown() == 0
