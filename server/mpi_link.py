@@ -107,14 +107,16 @@ class ShardLink:
         self.system = system
         self.idle_sleep = idle_sleep
         self.directory = sh.OwnerDirectory()
-        #: ids of the request in progress: a ``send`` of any of them waits until it is done
+        #: ids of the requests in progress: a ``send`` of any of them waits until it is done
         self.locked = np.zeros(0, np.int64)
+        self._locks: list[np.ndarray] = []
         self.frozen = False
         self.stop_requested = False
         self._busy = 0  # nesting depth of operations in progress
         self._deferred_sends: list[tuple[int, dict, dict]] = []
         self._deferred_freeze: list[int] = []  # coordinators waiting for this shard
         self._jobs: list[tuple[int, dict, dict]] = []  # rank 0: job requests queued
+        self._calls: list[tuple[int, dict, dict]] = []  # requests of other shards, queued
         self._outgoing: list[tuple[Any, bytearray]] = []
         self._waits: dict[int, _Wait] = {}
         self._ops = itertools.count(1)
@@ -123,6 +125,9 @@ class ShardLink:
         self.job_handlers: dict[str, Callable[[dict], dict]] = {}
         #: what this shard answers to a ``gather`` of each kind (set by the handler)
         self.gather_handlers: dict[str, Callable[[dict], dict]] = {}
+        #: requests another shard hands over (:meth:`call`): (params, arrays) -> (params,
+        #: arrays); run between this shard's own requests, never while frozen
+        self.call_handler: Callable[[dict, dict], tuple[dict, dict]] | None = None
         #: counters for ``stats``: particles received / sent, messages, wait time (s)
         self.counters = {
             "claims": 0,
@@ -149,6 +154,8 @@ class ShardLink:
             "frozen": self._on_reply,
             "thaw": self._on_thaw,
             "stop": self._on_stop,
+            "call": self._on_call,
+            "answer": self._on_answer,
         }
 
     # -- plumbing -----------------------------------------------------------------------
@@ -203,14 +210,15 @@ class ShardLink:
     def begin(self, ids: np.ndarray | None = None) -> None:
         """A request starts: a ``send`` of ``ids`` waits until :meth:`end`."""
         self._busy += 1
-        if ids is not None:
-            self.locked = np.asarray(ids, np.int64)
+        self._locks.append(np.zeros(0, np.int64) if ids is None else np.asarray(ids, np.int64))
+        self.locked = np.concatenate(self._locks)
 
     def end(self) -> None:
         """The request is done: deferred sends go out, a waiting coordinator is answered."""
         self._busy -= 1
+        self._locks.pop()
+        self.locked = np.concatenate(self._locks) if self._locks else np.zeros(0, np.int64)
         if not self._busy:
-            self.locked = np.zeros(0, np.int64)
             self._idle_work()
 
     def _idle_work(self) -> None:
@@ -220,7 +228,9 @@ class ShardLink:
                 self._on_send(source, params, arrays)
         while self._deferred_freeze:
             self._freeze_for(self._deferred_freeze.pop(0))
-        if self._jobs and self.rank == 0 and not self.frozen:
+        while self._calls and not self.frozen and not self._busy:
+            self._serve_call(*self._calls.pop(0))
+        if self._jobs and self.rank == 0 and not self.frozen and not self._busy:
             self._run_job(*self._jobs.pop(0))
 
     # -- particles: claim, route, send, state ---------------------------------------------
@@ -294,6 +304,28 @@ class ShardLink:
             w.arrived += 1
             if gone.size:
                 w.unknown.append(np.array(gone))
+
+    # -- requests handed to another shard ----------------------------------------------
+    def call(self, dest: int, params: dict, arrays: dict) -> tuple[dict, dict]:
+        """Have shard ``dest`` serve a request (:attr:`call_handler`); returns its answer."""
+        op, w = self._new_wait()
+        self.post(dest, "call", {"op": op, "request": params}, arrays)
+        self.wait(lambda: bool(w.replies))
+        del self._waits[op]
+        return w.replies[dest]
+
+    def _on_call(self, source: int, params: dict, arrays: dict) -> None:
+        self._calls.append((source, params, {k: np.array(v) for k, v in arrays.items()}))
+        if not self._busy and not self.frozen:
+            self._idle_work()
+
+    def _serve_call(self, source: int, params: dict, arrays: dict) -> None:
+        answer, out = self.call_handler(params["request"], arrays)
+        self.post(source, "answer", {"op": params["op"], "answer": answer}, out)
+        self.system.finish_step()  # the rest of a deferred step, once the answer is out
+
+    def _on_answer(self, source: int, params: dict, arrays: dict) -> None:
+        self._waits[params["op"]].replies[source] = (params["answer"], dict(arrays))
 
     # -- membership: register, unregister --------------------------------------------------
     def register(self, ids: np.ndarray) -> np.ndarray:

@@ -74,14 +74,23 @@ class ShardHandler(RequestHandler):
         self.rebalance_every = int(rebalance_every)
         self.rebalances = 0
         self._steps_since_balance = 0
-        self._work_mark = 0.0  # solve_time at the last balance
+        #: clients whose requests another shard serves: routing id -> that shard's rank
+        self.forward: dict[bytes, int] = {}
+        #: integration time (s) of each client's requests served here since the last
+        #: balance, keyed "ORIGIN:ROUTING_ID_HEX"
+        self.client_work: dict[str, float] = {}
+        #: the operations on particles, served here
+        self._local_ops = {
+            Op.ADD: self._shard_add,
+            Op.REMOVE: self._with_particles(self._shard_remove),
+            Op.STEP: self._with_particles(self._step),
+            Op.GET: self._with_particles(self._get),
+            Op.SET: self._with_particles(self._set),
+        }
         d = self._dispatch
+        for op in self._local_ops:
+            d[op] = self._routed(op)
         d[Op.HELLO] = self._shard_hello
-        d[Op.ADD] = self._shard_add
-        d[Op.REMOVE] = self._with_particles(self._shard_remove)
-        d[Op.STEP] = self._with_particles(self._step)
-        d[Op.GET] = self._with_particles(self._get)
-        d[Op.SET] = self._with_particles(self._set)
         d[Op.CHECKPOINT] = self._shard_checkpoint
         d[Op.STATS] = self._shard_stats
         d[Op.PING] = self._shard_ping
@@ -90,13 +99,74 @@ class ShardHandler(RequestHandler):
             stats=lambda p: self._local_stats(),
             ping=lambda p: {"rank": link.rank, "time": time.time(), "particles": system.n},
             write_part=self._write_part,
-            work=lambda p: {"work": self.solve_time - self._work_mark, "particles": system.n},
-            work_mark=self._mark_work,
+            work=lambda p: dict(self.client_work),
+            retarget=self._retarget,
         )
         link.job_handlers.update(checkpoint=self._job_checkpoint, rebalance=self._job_rebalance)
+        link.call_handler = self._serve_handed_over
 
-    def _mark_work(self, params: dict) -> dict:
-        self._work_mark = self.solve_time
+    # -- load balance: requests served on another shard -----------------------------------
+    def _routed(self, op: Op):
+        """Serve ``op`` here, or on the shard this client's requests were handed to."""
+        local = self._local_ops[op]
+
+        def serve(request: Request, record: ClientRecord) -> Handled:
+            target = self.forward.get(record.identity)
+            if target is None:
+                return self._timed(local, request, record, self.link.rank)
+            answer, arrays = self.link.call(
+                target,
+                {
+                    "op": op.value,
+                    "params": request.params,
+                    "client": record.identity.hex(),
+                    "origin": self.link.rank,
+                },
+                request.arrays,
+            )
+            if "error" in answer:
+                e = answer["error"]
+                raise ParscaleError(ErrorCode(e["code"]), e["message"], e["field"], e["ids"])
+            return answer["params"], arrays
+
+        return serve
+
+    def _timed(self, serve, request: Request, record: ClientRecord, origin: int) -> Handled:
+        """``serve`` the request, adding its work (:func:`work_done`) to the client's."""
+        before = _work_counters(self.system)
+        try:
+            return serve(request, record)
+        finally:
+            key = f"{origin}:{record.identity.hex()}"
+            done = work_done(before, _work_counters(self.system))
+            self.client_work[key] = self.client_work.get(key, 0.0) + done
+
+    def _serve_handed_over(self, params: dict, arrays: dict) -> tuple[dict, dict]:
+        """A request another shard handed over (its client's requests are served here)."""
+        op = Op(params["op"])
+        record = ClientRecord(bytes.fromhex(params["client"]), name=f"via {params['origin']}")
+        try:
+            out, arrays = self._timed(
+                self._local_ops[op],
+                Request(op, 0, params["params"], arrays),
+                record,
+                params["origin"],
+            )
+        except ParscaleError as err:
+            return {"error": _error_map(err)}, {}
+        self.requests[op.value] = self.requests.get(op.value, 0) + 1
+        return {"params": out}, arrays
+
+    def _retarget(self, params: dict) -> dict:
+        """Apply the moves of a balance that concern this shard's clients; restart the count."""
+        for key, target in params["moves"]:
+            origin, identity = key.split(":")
+            if int(origin) == self.link.rank:
+                if target == self.link.rank:
+                    self.forward.pop(bytes.fromhex(identity), None)
+                else:
+                    self.forward[bytes.fromhex(identity)] = target
+        self.client_work = {}
         self.rebalances += 1
         return {}
 
@@ -230,13 +300,13 @@ class ShardHandler(RequestHandler):
         }
 
     def _job_rebalance(self, params: dict) -> dict:
-        """Rank 0, every shard frozen: measure each shard's work, move particles."""
-        loads = self.link.gather("work")
-        plan = sh.balance_plan([w["work"] for w in loads], [w["particles"] for w in loads])
-        moved = self.link.lend(plan)
-        self.link.gather("work_mark")
-        log.info("rebalance: work %s s -> %d particles moved (%s)", loads, moved, plan)
-        return {"moved": moved, "transfers": len(plan)}
+        """Rank 0, every shard frozen: each shard's work per client, then the moves."""
+        work = self.link.gather("work")
+        plan = sh.client_plan(work)
+        self.link.gather("retarget", {"moves": [[m.client, m.target] for m in plan]})
+        loads = [round(sum(w.values()), 6) for w in work]
+        log.info("rebalance: work per shard %s (particle-steps x RHS); %d clients moved %s", loads, len(plan), plan)
+        return {"moves": len(plan)}
 
     def final_checkpoint(self) -> bool:
         """Collective at stop: every shard writes its part, rank 0 the manifest."""
@@ -257,6 +327,32 @@ class ShardHandler(RequestHandler):
             info = sc.write_manifest(self.checkpointer.path, parts)
             log.info("final job checkpoint written: %s", info.path)
         return True
+
+
+def _work_counters(system: ParticleSystem) -> tuple[int, int]:
+    """Particle-steps so far, and right-hand-side evaluations of the integrator so far."""
+    rhs = sum(v for k, v in system.integrator.totals.items() if k.split(".")[-1] == "rhs")
+    return system.particle_steps, rhs
+
+
+def work_done(before: tuple[int, int], after: tuple[int, int]) -> float:
+    """Work between two :func:`_work_counters`: particle-steps x (1 + RHS evaluations).
+
+    From the step reports' counters, so the same run always balances the same way: an
+    exact step costs one unit per particle, a CVODE or Rosenbrock batch one per particle
+    and right-hand side it evaluated (stiff, igniting particles need many).
+    """
+    return float((after[0] - before[0]) * (1 + after[1] - before[1]))
+
+
+def _error_map(err: ParscaleError) -> dict:
+    """A ParscaleError as a map for a shard message (at most 100 ids)."""
+    return {
+        "code": int(err.code),
+        "message": err.message,
+        "field": err.field,
+        "ids": [int(i) for i in np.asarray(err.ids).ravel()[:100]],
+    }
 
 
 def _info(p: dict) -> CheckpointInfo:

@@ -13,8 +13,8 @@ This module holds what they agree on, free of transport:
   particles out of one system and into another (what migrates between shards);
 * :func:`merge_states` and :func:`restore_share`, how the parts of a checkpoint
   written by K shards are dealt out to K' shards;
-* :func:`balance_plan`, which shard hands how many particles to which, from the
-  measured work of each;
+* :func:`client_plan`, which clients' requests a busy shard hands to an idle one, from
+  the measured work of each;
 * :func:`merge_stats`, ``stats`` of the whole job from the shards' own.
 """
 
@@ -296,58 +296,60 @@ def merge_counters(counters: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
 
 
 @dataclass(frozen=True)
-class Transfer:
-    """Shard ``source`` lends ``count`` particles to shard ``target``."""
+class Move:
+    """A client's requests go from shard ``source`` to shard ``target``.
 
+    ``client`` is ``"ORIGIN:ROUTING_ID_HEX"``, ``work`` what its requests cost (s).
+    """
+
+    client: str
     source: int
     target: int
-    count: int
+    work: float
 
 
-def balance_plan(
-    work: Sequence[float], particles: Sequence[int], tolerance: float = 0.1
-) -> list[Transfer]:
-    """Transfers that even out the shards' work.
+def client_plan(work: Sequence[Mapping[str, float]], tolerance: float = 0.1) -> list[Move]:
+    """Which clients' requests to serve elsewhere so that the shards' work evens out.
 
     Parameters
     ----------
-    work : sequence of float
-        Each shard's measured work since the last balance (s of integration).
-    particles : sequence of int
-        Particles each shard holds.
+    work : sequence of mapping of str to float
+        Per shard (in rank order): the integration time (s) each client's requests
+        cost there since the last balance, keyed ``"ORIGIN:ROUTING_ID_HEX"`` (ORIGIN: the
+        shard the client is connected to).
     tolerance : float
-        No transfer while every shard's work is within this fraction of the mean.
+        A move must lower the larger load of the two shards by at least this fraction.
 
-    Each shard's work per particle is taken as uniform over its particles; a shard above
-    the mean hands ``(work - mean) / (work per particle)`` particles to those below it,
-    the largest excess to the largest deficit first. Particles of a shard that did no
-    work cost nothing to take, so idle shards receive and never give.
-
+    Greedy: the most loaded shard hands the least loaded one the client whose work is
+    closest to half their difference, while that lowers the larger of the two loads by
+    ``tolerance`` or more.
+    Whole clients move, never part of a request: a request is one batch, and results
+    depend on the batch (a CVODE batch is one ODE system), so a moved client's results
+    stay bit for bit those of one server.
     """
-    work = np.asarray(work, float)
-    n = np.asarray(particles, np.int64)
-    mean = float(work.mean()) if work.size else 0.0
-    if mean <= 0.0 or np.all(np.abs(work - mean) <= tolerance * mean):
-        return []
-    per = np.where(n > 0, work / np.maximum(n, 1), 0.0)
-    excess = np.where(work > mean, work - mean, 0.0)
-    deficit = np.where(work < mean, mean - work, 0.0)
-    plan = []
-    for s in np.argsort(-excess):
-        while excess[s] > 0 and per[s] > 0:
-            t = int(np.argmax(deficit))
-            move = min(excess[s], deficit[t])
-            if move <= 0:
-                break
-            count = int(round(move / per[s]))
-            count = min(count, int(n[s]) - 1)
-            if count <= 0:
-                break
-            plan.append(Transfer(int(s), t, count))
-            n[s] -= count
-            excess[s] -= count * per[s]
-            deficit[t] -= count * per[s]
-    return plan
+    load = np.array([float(sum(w.values())) for w in work])
+    pool = [dict(w) for w in work]
+    mean = float(load.mean()) if load.size else 0.0
+    moves: list[Move] = []
+    if mean <= 0.0:
+        return moves
+    for _ in range(sum(len(w) for w in pool)):
+        s, t = int(np.argmax(load)), int(np.argmin(load))
+        gap = load[s] - load[t]
+        best = min(
+            ((abs(gap / 2 - w), key, w) for key, w in pool[s].items() if w > 0.0),
+            default=None,
+        )
+        if best is None:
+            break
+        _, key, w = best
+        if max(load[s] - w, load[t] + w) > (1.0 - tolerance) * load[s]:
+            break
+        moves.append(Move(key, s, t, w))
+        pool[t][key] = pool[s].pop(key)
+        load[s] -= w
+        load[t] += w
+    return moves
 
 
 # -- stats of the whole job ---------------------------------------------------------------

@@ -43,7 +43,7 @@ integrator = "exact"
 DEM_RANKS = 3
 COUPLE_EVERY = 5
 FIRST, SECOND = 150, 150  # DEM steps before and after the checkpoint
-REBALANCE = []
+REBALANCE = ["--rebalance-every", "12"]
 SLIDE = 1 / 9  # slab shift per coupling step, box lengths: a new rank every 3 couplings
 
 
@@ -70,13 +70,17 @@ def make_dem() -> MockDEM:
     return dem
 
 
+#: Where the DEM ranks' x-slabs end, box lengths: rank 0 has half the particles.
+SLAB_ENDS = np.array([0.5, 0.75])
+
+
 def sliding_slabs(dem: MockDEM):
     """Rank of each particle by x-slabs moving along x: every particle changes rank."""
     L = dem.box.size[0]
 
     def rank_of(x):
-        shifted = np.mod(x[:, 0] + SLIDE * L * (dem.n_steps // COUPLE_EVERY), L)
-        return np.minimum((shifted * (DEM_RANKS / L)).astype(np.int64), DEM_RANKS - 1)
+        shifted = np.mod(x[:, 0] / L + SLIDE * (dem.n_steps // COUPLE_EVERY), 1.0)
+        return np.searchsorted(SLAB_ENDS, shifted, side="right").astype(np.int64)
 
     return rank_of
 
@@ -177,6 +181,9 @@ def test_sharded_run_is_bit_identical_to_one_server(tmp_path, reference, shards)
         assert stats["shard_count"] == shards
         assert sum(s["moved_in"] for s in links) > len(coupling.dem.ids)  # particles moved
         assert sum(s["directory_entries"] for s in links) == len(coupling.dem.ids)
+        assert sum(s["rebalances"] for s in links) >= shards  # every shard took part
+        if shards == 2:  # rank 0 serves DEM ranks 0 and 2, 3/4 of the work: it hands one over
+            assert "1 clients moved" in server.log()
         ping = clients[2].ping()
         assert ping["ranks"] == list(range(shards))
         assert sum(ping["particles"]) == len(coupling.dem.ids)

@@ -21,7 +21,9 @@ def mpi_available() -> bool:
 
 
 #: Skip a test where MPI is not installed.
-needs_mpi = pytest.mark.skipif(not mpi_available(), reason="needs mpirun and mpi4py (parscale[mpi])")
+needs_mpi = pytest.mark.skipif(
+    not mpi_available(), reason="needs mpirun and mpi4py (parscale[mpi])"
+)
 
 
 def mpirun(ranks: int) -> list[str]:
