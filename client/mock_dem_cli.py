@@ -14,6 +14,7 @@ import numpy as np
 from parscale.client.client import Client, ClientTimeout
 from parscale.client.coupling import COLUMNS, Coupling, History, coupling_outputs
 from parscale.client.mock_dem import AREA_LAWS, Box, ContactLaw, MockDEM
+from parscale.client.shards import connect_shard
 from parscale.client.vtk_series import INSTALL_IO, VtkSeries, meshio_available
 from parscale.protocol.messages import DEFAULT_ENDPOINT
 
@@ -76,7 +77,8 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
         type=int,
         default=1,
         metavar="R",
-        help="client connections, one per x-slab (default 1)",
+        help="client connections, one per x-slab (default 1); with a sharded server, "
+        "rank r talks to the shard on this machine r %% L, else r %% K (docs/cluster.md)",
     )
     p.add_argument(
         "--dt",
@@ -310,8 +312,10 @@ def run(args: argparse.Namespace) -> int:
         )
     clients: list[Client] = []
     try:
-        for r in range(args.ranks):
-            clients.append(Client(args.server, timeout=args.timeout, name=f"mock-dem-rank{r}"))
+        for r in range(args.ranks):  # a sharded server: each rank talks to its own shard
+            clients.append(
+                connect_shard(args.server, r, timeout=args.timeout, name=f"mock-dem-rank{r}")
+            )
         try:
             coupling_outputs(clients[0].scene)
         except ValueError as exc:

@@ -17,6 +17,10 @@ FORBIDDEN = {
     "server/store.py": ("zmq", "parscale.client"),
     "server/system.py": ("zmq", "parscale.client"),
     "server/scene.py": ("zmq", "parscale.client"),
+    # the sharded server's logic and checkpoints: neither MPI nor sockets (mpi_link.py is
+    # the one module that talks MPI)
+    "server/shards.py": ("zmq", "mpi4py", "parscale.client"),
+    "server/shard_checkpoint.py": ("zmq", "mpi4py", "parscale.client"),
 }
 
 
@@ -53,3 +57,13 @@ def test_layer_does_not_import_what_it_must_not(where):
         )
     ]
     assert not bad, "forbidden imports:\n" + "\n".join(bad)
+
+
+def test_only_the_shard_modules_import_mpi():
+    users = sorted(
+        f.relative_to(ROOT).as_posix()
+        for folder in ("protocol", "server", "client")
+        for f in (ROOT / folder).rglob("*.py")
+        if any(name.startswith("mpi4py") for name in imports(f))
+    )
+    assert users == ["server/mpi_link.py", "server/mpi_shards.py"]
