@@ -65,6 +65,11 @@ SUITE = {
         "round trip of one step through the server, split into transport and solve",
     ),
     "load": ("bench_load.py", "many clients against one server: throughput, exactly-once"),
+    "shards": (
+        "bench_shards.py",
+        "a sharded server (mpirun -np 2): reactive throughput against one server, the cost "
+        "of moving a particle between shards and of the directory, a 256-shard model",
+    ),
 }
 
 #: name -> (script, what it measures): not run by the suite, no verdicts required.
