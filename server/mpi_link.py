@@ -113,6 +113,7 @@ class ShardLink:
         self.frozen = False
         self.stop_requested = False
         self._busy = 0  # nesting depth of operations in progress
+        self._gathering = 0  # > 0 while a request waits for its particles
         self._deferred_sends: list[tuple[int, dict, dict]] = []
         self._deferred_freeze: list[int] = []  # coordinators waiting for this shard
         self._jobs: list[tuple[int, dict, dict]] = []  # rank 0: job requests queued
@@ -131,6 +132,7 @@ class ShardLink:
         #: counters for ``stats``: particles received / sent, messages, wait time (s)
         self.counters = {
             "claims": 0,
+            "yielded": 0,
             "moved_in": 0,
             "moved_out": 0,
             "messages_sent": 0,
@@ -235,20 +237,35 @@ class ShardLink:
 
     # -- particles: claim, route, send, state ---------------------------------------------
     def gather_here(self, ids: np.ndarray) -> np.ndarray:
-        """Bring every particle of ``ids`` to this shard; returns the ids nobody holds."""
+        """Bring every particle of ``ids`` to this shard; returns the ids nobody holds.
+
+        Two requests on different shards that each hold particles the other needs would
+        wait for each other; the one on the lower rank wins: a shard gathering particles
+        hands its own over to a lower rank that asks (:meth:`_on_send`) and claims them
+        again afterwards. The lower rank's request is then applied first (the other one,
+        from the same ``t``, is refused with TIME_MISMATCH, as on one server).
+        """
         ids = np.asarray(ids, np.int64)
-        missing = ids[~self.system.store.contains(ids)] if ids.size else ids
-        if missing.size == 0:
-            return missing
-        self.counters["claims"] += 1
-        op, w = self._new_wait()
-        homes = sh.home_of(missing, self.size)
-        targets = np.unique(homes)
-        for home in targets:
-            self.post(int(home), "claim", {"op": op}, {"ids": missing[homes == home]})
-        self.wait(lambda: w.routes == targets.size and w.arrived == w.expect)
-        del self._waits[op]
-        return np.concatenate(w.unknown) if w.unknown else missing[:0]
+        unknown: list[np.ndarray] = []
+        while True:
+            missing = ids[~self.system.store.contains(ids)] if ids.size else ids
+            if unknown:
+                missing = missing[~np.isin(missing, np.concatenate(unknown))]
+            if missing.size == 0:
+                return np.concatenate(unknown) if unknown else missing
+            self.counters["claims"] += 1
+            op, w = self._new_wait()
+            homes = sh.home_of(missing, self.size)
+            targets = np.unique(homes)
+            self._gathering += 1
+            try:
+                for home in targets:
+                    self.post(int(home), "claim", {"op": op}, {"ids": missing[homes == home]})
+                self.wait(lambda w=w, n=targets.size: w.routes == n and w.arrived == w.expect)
+            finally:
+                self._gathering -= 1
+                del self._waits[op]
+            unknown += w.unknown
 
     def _on_claim(self, source: int, params: dict, arrays: dict) -> None:
         ids = arrays["ids"]
@@ -279,6 +296,9 @@ class ShardLink:
         ids = arrays["ids"]
         held = self.system.store.contains(ids)
         in_use = bool(self.locked.size) and bool(np.isin(ids, self.locked).any())
+        if in_use and self._gathering and params["to"] < self.rank:
+            in_use = False  # a lower rank needs them: it goes first (see gather_here)
+            self.counters["yielded"] += 1
         if in_use or (not held.all() and self._busy):
             # in use by the request in progress, or on their way here: after the request
             self._deferred_sends.append((source, params, {"ids": np.array(ids)}))
@@ -304,6 +324,10 @@ class ShardLink:
             w.arrived += 1
             if gone.size:
                 w.unknown.append(np.array(gone))
+        if self._deferred_sends and self._gathering:  # a lower rank may wait for these
+            pending, self._deferred_sends = self._deferred_sends, []
+            for args in pending:
+                self._on_send(*args)
 
     # -- requests handed to another shard ----------------------------------------------
     def call(self, dest: int, params: dict, arrays: dict) -> tuple[dict, dict]:

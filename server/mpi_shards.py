@@ -305,7 +305,12 @@ class ShardHandler(RequestHandler):
         plan = sh.client_plan(work)
         self.link.gather("retarget", {"moves": [[m.client, m.target] for m in plan]})
         loads = [round(sum(w.values()), 6) for w in work]
-        log.info("rebalance: work per shard %s (particle-steps x RHS); %d clients moved %s", loads, len(plan), plan)
+        log.info(
+            "rebalance: work per shard %s (particle-steps x (1 + RHS)); %d clients moved %s",
+            loads,
+            len(plan),
+            plan,
+        )
         return {"moves": len(plan)}
 
     def final_checkpoint(self) -> bool:

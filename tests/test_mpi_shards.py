@@ -17,7 +17,7 @@ too it changes when rows move (an insertion, a removal). The state is bit-identi
 
 import numpy as np
 import pytest
-from parscale.client import Client
+from parscale.client import Client, ErrorCode, ParscaleError
 from parscale.client.coupling import Coupling
 from parscale.client.mock_dem import Box, ContactLaw, MockDEM
 from parscale.client.shards import connect_shard
@@ -228,3 +228,37 @@ def test_checkpoint_at_four_shards_restored_at_two(tmp_path, reference):
             c.close()
     finally:
         assert restored.shutdown() == 0
+
+
+def test_two_shards_stepping_the_same_particles_at_once_one_wins(tmp_path):
+    """Each shard holds half of the particles the other's request needs: no one waits forever.
+
+    As on one server, one request is applied and the other is refused with TIME_MISMATCH.
+    """
+    server = ShardedServer(tmp_path, 2, scene_toml=SCENE)
+    try:
+        a, b = (Client(e, timeout=20) for e in server.endpoints)
+        a.add(np.arange(0, 40), 7e-4, 600.0)
+        b.add(np.arange(40, 80), 7e-4, 600.0)
+        both, dt = np.arange(80), 1e-3
+        for k in range(25):
+            pending = [a.step_start(k * dt, dt, both), b.step_start(k * dt, dt, both[::-1])]
+            won = []
+            for p in pending:
+                try:
+                    p.result()
+                    won.append(True)
+                except ParscaleError as err:
+                    assert err.code is ErrorCode.TIME_MISMATCH
+                    won.append(False)
+            assert sum(won) == 1
+            times = np.concatenate(
+                [a.get(both[:40], ["time"])["time"], b.get(both[40:], ["time"])["time"]]
+            )
+            assert np.allclose(times, (k + 1) * dt, rtol=0, atol=1e-12)  # and split them again
+        yielded = [s["shard"]["yielded"] for s in a.stats()["shards"]]
+        assert yielded[0] == 0 and yielded[1] > 0  # they met, and the lower rank went first
+        a.close()
+        b.close()
+    finally:
+        assert server.shutdown() == 0
