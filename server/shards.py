@@ -32,9 +32,14 @@ from parscale.server.records import SystemState
 from parscale.server.store import as_id_array
 from parscale.server.system import ParticleSystem
 
-#: Environment variables that give the number of ranks of an MPI job (Open MPI, MPICH /
-#: Intel MPI / Slurm's PMI, MVAPICH); the first one set is used.
-WORLD_SIZE_VARIABLES = ("OMPI_COMM_WORLD_SIZE", "PMI_SIZE", "MV2_COMM_WORLD_SIZE")
+#: Environment variables that give the number of ranks of an MPI job (Open MPI's mpirun,
+#: MPICH / Intel MPI / PMI2, MVAPICH, a Slurm job step); the first one set is used.
+WORLD_SIZE_VARIABLES = (
+    "OMPI_COMM_WORLD_SIZE",
+    "PMI_SIZE",
+    "MV2_COMM_WORLD_SIZE",
+    "SLURM_STEP_NUM_TASKS",
+)
 
 
 def mpi_world_size(environ: Mapping[str, str] = os.environ) -> int:

@@ -34,6 +34,7 @@ def test_world_size_comes_from_the_launcher_environment():
     assert sh.mpi_world_size({"OMPI_COMM_WORLD_SIZE": "4"}) == 4
     assert sh.mpi_world_size({"PMI_SIZE": "16"}) == 16
     assert sh.mpi_world_size({"OMPI_COMM_WORLD_SIZE": "x"}) == 1
+    assert sh.mpi_world_size({"SLURM_STEP_NUM_TASKS": "8"}) == 8
 
 
 def test_directory_claims_registers_and_drops():
