@@ -102,6 +102,30 @@ def _coupling_steps(clients: list[Client], n: int, t: float, steps: int) -> tupl
     return time.perf_counter() - start, t
 
 
+def _cpu_seconds(pids: list[int]) -> list[float]:
+    """User + system CPU time (s) of each process, from /proc (Linux)."""
+    import os
+
+    tick = os.sysconf("SC_CLK_TCK")
+    out = []
+    for pid in pids:
+        with open(f"/proc/{pid}/stat") as f:
+            fields = f.read().rsplit(")", 1)[1].split()
+        out.append((int(fields[11]) + int(fields[12])) / tick)
+    return out
+
+
+def _server_pids(server: ServerProcess) -> list[int]:
+    """The serving processes: the server itself, or the ranks mpirun started."""
+    pid = server.proc.pid
+    children = []
+    for task in Path(f"/proc/{pid}/task").iterdir():
+        text = (task / "children").read_text().split()
+        children += [int(c) for c in text]
+    ranks = [c for c in children if "parscale.server.cli" in Path(f"/proc/{c}/cmdline").read_text()]
+    return sorted(ranks) if ranks else [pid]
+
+
 def _shard_counters(client: Client) -> list[tuple[float, int]]:
     """(solve_time s, particle_steps) of every shard (one entry for a single server)."""
     stats = client.stats()
@@ -126,6 +150,48 @@ def state_bytes(scene_args: list[str] | None = None, scene_toml: str | None = No
     return sum(a.nbytes for a in sh.state_arrays(state).values()) // 10
 
 
+def worker(n: int, steps: int) -> None:
+    """``--worker``: step n reactive particles in this process; print the timed wall s."""
+    from parscale.server.case import Case, example_path
+    from parscale.server.system import ParticleSystem
+
+    system = ParticleSystem(Case.from_file(example_path("wen_reaction")).scene)
+    ids = np.arange(n)
+    system.add(ids, 5e-4, 300.0)
+    t = 0.0
+    for _ in range(2):  # as the servers: the first steps start the reaction
+        system.advance(ids, DT, {}, t=t)
+        t += DT
+    start = time.perf_counter()
+    for _ in range(steps):
+        system.advance(ids, DT, {}, t=t)
+        t += DT
+    print(time.perf_counter() - start, flush=True)
+
+
+def machine_parallelism(n: int, steps: int, clock: Clock) -> dict:
+    """What two cores give this run: one solve alone against two at once (no parscale I/O).
+
+    The same work as a shard's (n particles of the reactive scene), in plain processes; the
+    ratio 2 x alone / together is the most any two shards can gain on this machine now.
+    """
+    import subprocess
+
+    from bench._common import ROOT, module_command
+
+    def run(copies: int) -> float:
+        cmd = module_command("bench.bench_shards", "--worker", str(n), str(steps))
+        procs = [
+            subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, text=True)
+            for _ in range(copies)
+        ]
+        return max(float(p.communicate()[0].split()[-1]) for p in procs)
+
+    alone, together = run(1), run(2)
+    clock.log(f"machine: one solve {alone:.3f} s alone, two at once {together:.3f} s")
+    return {"alone_s": alone, "together_s": together, "speedup": 2 * alone / together}
+
+
 def throughput(n: int, steps: int, blocks: int, tmp: Path, clock: Clock) -> dict:
     """Particle-steps per second at K = 1 and K = 2, blocks interleaved."""
     clock.log(f"throughput: N = {n}, starting K = 1 and K = 2 servers")
@@ -141,6 +207,8 @@ def throughput(n: int, steps: int, blocks: int, tmp: Path, clock: Clock) -> dict
             _, t[k] = _coupling_steps(clients, n, t[k], 2)
             clock.log(f"  {k}: warmed up")
         before = {k: _shard_counters(clients[0]) for k, (_, clients) in lanes.items()}
+        pids = {k: _server_pids(server) for k, (server, _) in lanes.items()}
+        cpu_before = {k: _cpu_seconds(p) for k, p in pids.items()}
         walls: dict[str, list[float]] = {k: [] for k in lanes}
         for b in range(blocks):
             for k, (_, clients) in lanes.items():
@@ -148,8 +216,12 @@ def throughput(n: int, steps: int, blocks: int, tmp: Path, clock: Clock) -> dict
                 walls[k].append(wall / steps)
                 clock.log(f"  block {b}: {k} {wall / steps:.3f} s per coupling step")
         solve = {}  # per shard: s of integration per particle-step in the timed blocks
+        cpu = {}  # per serving process: CPU s per particle-step it served
         for k, (_, clients) in lanes.items():
             after = _shard_counters(clients[0])
+            used = [a - b for a, b in zip(_cpu_seconds(pids[k]), cpu_before[k], strict=True)]
+            served = [a[1] - b[1] for a, b in zip(after, before[k], strict=True)]
+            cpu[k] = [u / max(n_, 1) for u, n_ in zip(used, served, strict=True)]
             solve[k] = [
                 (a[0] - b[0]) / max(a[1] - b[1], 1) for a, b in zip(after, before[k], strict=True)
             ]
@@ -166,6 +238,7 @@ def throughput(n: int, steps: int, blocks: int, tmp: Path, clock: Clock) -> dict
         "wall_per_step_s": walls,
         "particle_steps_per_s": rate,
         "solve_per_particle_step_s": solve,
+        "cpu_per_particle_step_s": cpu,
         "speedup": rate["K=2"] / rate["K=1"],
     }
 
@@ -270,6 +343,13 @@ def report(res: dict, path: Path) -> list[dict]:
             unit="x",
         ),
         make_verdict(
+            "K = 2 / K = 1 throughput over what two plain processes gain on this machine now",
+            tp["speedup"] / res["machine_parallelism"]["speedup"],
+            0.85,
+            ">=",
+            machine_speedup=res["machine_parallelism"]["speedup"],
+        ),
+        make_verdict(
             "cost of moving one particle between shards (heat, M = 12)",
             mv["us_per_particle"],
             20.0,
@@ -309,20 +389,33 @@ def report(res: dict, path: Path) -> list[dict]:
         "## Throughput (wall s per coupling step, each block)",
         "",
         markdown_table(
-            ["lane", "blocks", "particle-steps/s", "solve us per particle-step, each shard"],
+            [
+                "lane",
+                "blocks",
+                "particle-steps/s",
+                "solve us per particle-step, each shard",
+                "CPU us per particle-step, each process",
+            ],
             [
                 [
                     k,
                     " ".join(f"{w:.3f}" for w in tp["wall_per_step_s"][k]),
                     f"{tp['particle_steps_per_s'][k]:.0f}",
                     " ".join(f"{x * 1e6:.1f}" for x in tp["solve_per_particle_step_s"][k]),
+                    " ".join(f"{x * 1e6:.1f}" for x in tp["cpu_per_particle_step_s"][k]),
                 ]
                 for k in tp["wall_per_step_s"]
             ],
         ),
         "",
-        "A shard that integrates more slowly per particle-step than the single server did "
-        "not have a core to itself (the machine's other jobs: see the load above).",
+        "A shard whose solve (wall) time per particle-step exceeds its CPU time did not "
+        "have a core to itself (the machine's other jobs: see the load above).",
+        "",
+        f"Two plain processes doing one shard's work each (no server): "
+        f"{res['machine_parallelism']['speedup']:.2f}x over one alone (before: "
+        f"{res['machine_parallelism']['before']['speedup']:.2f}, after: "
+        f"{res['machine_parallelism']['after']['speedup']:.2f}): the most two shards could "
+        "gain on this machine during the run.",
         "",
         "## Moving particles between two shards",
         "",
@@ -379,6 +472,7 @@ def load_average() -> list[float]:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="N = 4e3, fewer steps")
+    parser.add_argument("--worker", nargs=2, type=int, help=argparse.SUPPRESS)
     parser.add_argument(
         "--out",
         type=Path,
@@ -387,6 +481,10 @@ def main(argv: list[str] | None = None) -> int:
         help="output directory (default bench/out/shards)",
     )
     args = parser.parse_args(argv)
+    if args.worker:
+        limit_threads()
+        worker(*args.worker)
+        return 0
     if not mpi_available():
         print("bench_shards: needs mpirun and mpi4py (pip install 'parscale[mpi]')")
         return 1
@@ -400,7 +498,14 @@ def main(argv: list[str] | None = None) -> int:
     info = machine_info(["numpy", "pyzmq", "mpi4py"])
     info["threads"] = thread_counts()
     res = {"mode": mode, "machine": info, "load_start": load_average()}
+    before = machine_parallelism(n // 2, steps * blocks, clock)
     res["throughput"] = throughput(n, steps, blocks, tmp, clock)
+    after = machine_parallelism(n // 2, steps * blocks, clock)
+    res["machine_parallelism"] = {
+        "before": before,
+        "after": after,
+        "speedup": statistics.median([before["speedup"], after["speedup"]]),
+    }
     res["moves"] = moves(tmp, clock)
     res["directory"] = directory_lookup()
     heat_bytes, reactive_bytes = state_bytes(scene_toml=HEAT_SCENE), state_bytes()

@@ -17,6 +17,7 @@ from parscale.client.mock_dem import AREA_LAWS, Box, ContactLaw, MockDEM
 from parscale.client.shards import connect_shard
 from parscale.client.vtk_series import INSTALL_IO, VtkSeries, meshio_available
 from parscale.protocol.messages import DEFAULT_ENDPOINT
+from parscale.server.mpi_env import mpi_world_size
 
 DESCRIPTION = """\
 Run the Python mock DEM as a real client of a parscale server: soft spheres in a
@@ -310,6 +311,8 @@ def run(args: argparse.Namespace) -> int:
         raise SystemExit(
             "parscale mock-dem: --particles, --steps, --couple-every and --ranks must be >= 1"
         )
+    if mpi_world_size() > 1:  # under mpirun: this process is one DEM rank of P
+        return _run_mpi(args)
     clients: list[Client] = []
     try:
         for r in range(args.ranks):  # a sharded server: each rank talks to its own shard
@@ -332,6 +335,49 @@ def run(args: argparse.Namespace) -> int:
     finally:
         for c in clients:
             c.close()
+    _write_outputs(args, coupling, history, frames)
+    return 0
+
+
+def _run_mpi(args: argparse.Namespace) -> int:
+    """``mpirun -np P parscale mock-dem``: this process is DEM rank ``r`` of P.
+
+    Every process runs the same DEM and couples its own slab's particles through its own
+    connection (to its shard of a sharded server); rank 0 writes the outputs.
+    """
+    from mpi4py import MPI
+    from parscale.client.mpi_coupling import MPICoupling
+
+    comm = MPI.COMM_WORLD
+    rank = comm.Get_rank()
+    if args.ranks != 1 and args.ranks != comm.Get_size():
+        raise SystemExit("parscale mock-dem: under mpirun the ranks are the MPI processes")
+    client = None
+    try:
+        client = connect_shard(args.server, rank, timeout=args.timeout, name=f"mock-dem-mpi{rank}")
+        dem = build_dem(args, client.scene["material"])
+        coupling = MPICoupling(dem, client, args.couple_every, comm)
+        frames = paraview_frames(args) if rank == 0 else None
+        history = coupling.run(
+            args.steps,
+            progress=None if args.quiet or rank else sys.stderr,
+            after_coupling=frames,
+        )
+    except ClientTimeout as exc:
+        print(f"parscale mock-dem (rank {rank}): {exc}", file=sys.stderr)
+        comm.Abort(1)
+        return 1
+    finally:
+        if client is not None:
+            client.close()
+    if rank == 0:
+        _write_outputs(args, coupling, history, frames)
+    return 0
+
+
+def _write_outputs(args, coupling: Coupling, history: History, frames) -> None:
+    """mock_dem.npz, the summary, the plot and the ParaView series' index."""
+    dem = coupling.dem
     args.out.mkdir(parents=True, exist_ok=True)
     npz = args.out / "mock_dem.npz"
     np.savez(
@@ -353,7 +399,6 @@ def run(args: argparse.Namespace) -> int:
             else f"paraview: skipped ({INSTALL_IO})"
         )
     print(f"results: {npz}")
-    return 0
 
 
 class _Frames:

@@ -356,12 +356,12 @@ def _run(args: argparse.Namespace) -> int:
 def _serve(args: argparse.Namespace) -> int:
     import logging
 
-    from parscale.server import shards
+    from parscale.server import mpi_env
     from parscale.server.checkpoint import restore_system
     from parscale.server.handler import RequestHandler
     from parscale.server.service import Service
 
-    if shards.mpi_world_size() > 1:  # under mpirun / srun: one shard per rank
+    if mpi_env.mpi_world_size() > 1:  # under mpirun / srun: one shard per rank
         from parscale.server.mpi_shards import serve_sharded
 
         options, kwargs = _service_options(args), _handler_kwargs(args)

@@ -20,7 +20,6 @@ This module holds what they agree on, free of transport:
 
 from __future__ import annotations
 
-import os
 import re
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
@@ -28,31 +27,10 @@ from typing import Any
 
 import numpy as np
 from parscale.protocol.errors import ErrorCode, ParscaleError
+from parscale.server.mpi_env import WORLD_SIZE_VARIABLES, mpi_world_size  # noqa: F401
 from parscale.server.records import SystemState
 from parscale.server.store import as_id_array
 from parscale.server.system import ParticleSystem
-
-#: Environment variables that give the number of ranks of an MPI job (Open MPI's mpirun,
-#: MPICH / Intel MPI / PMI2, MVAPICH, a Slurm job step); the first one set is used.
-WORLD_SIZE_VARIABLES = (
-    "OMPI_COMM_WORLD_SIZE",
-    "PMI_SIZE",
-    "MV2_COMM_WORLD_SIZE",
-    "SLURM_STEP_NUM_TASKS",
-)
-
-
-def mpi_world_size(environ: Mapping[str, str] = os.environ) -> int:
-    """Ranks of the MPI job this process was started in (1: not started by mpirun/srun).
-
-    Read from the launcher's environment, so that a process outside MPI never loads it.
-    """
-    for name in WORLD_SIZE_VARIABLES:
-        value = environ.get(name, "")
-        if value.isdigit():
-            return int(value)
-    return 1
-
 
 _TCP = re.compile(r"tcp://(?P<host>\[[^\]]+\]|[^:/]+):(?P<port>\d+|\*)\Z")
 
