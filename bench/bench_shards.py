@@ -357,11 +357,11 @@ def report(res: dict, path: Path) -> list[dict]:
             unit="us/particle",
         ),
         make_verdict(
-            "directory claim per id (1e6 entries)",
-            dr["claim_ns_per_id"],
-            1000.0,
+            "directory claim per id (1e6 entries) / cost of moving a particle",
+            dr["claim_ns_per_id"] * 1e-3 / mv["us_per_particle"],
+            0.5,
             "<=",
-            unit="ns/id",
+            claim_ns_per_id=dr["claim_ns_per_id"],
         ),
         make_verdict(
             "model: parallel efficiency of 1e7 reactive particles on 256 shards",
