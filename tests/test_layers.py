@@ -66,4 +66,9 @@ def test_only_the_shard_modules_import_mpi():
         for f in (ROOT / folder).rglob("*.py")
         if any(name.startswith("mpi4py") for name in imports(f))
     )
-    assert users == ["server/mpi_link.py", "server/mpi_shards.py"]
+    assert users == [
+        "client/mock_dem_cli.py",  # under mpirun only, inside the function that runs it
+        "client/mpi_coupling.py",
+        "server/mpi_link.py",
+        "server/mpi_shards.py",
+    ]

@@ -15,6 +15,9 @@ gemv) whose rounding depends on whether a request's rows form one block of the s
 too it changes when rows move (an insertion, a removal). The state is bit-identical.
 """
 
+import subprocess
+import sys
+
 import numpy as np
 import pytest
 from parscale.client import Client, ErrorCode, ParscaleError
@@ -22,7 +25,7 @@ from parscale.client.coupling import Coupling
 from parscale.client.mock_dem import Box, ContactLaw, MockDEM
 from parscale.client.shards import connect_shard
 
-from tests.support.mpi import ShardedServer, needs_mpi
+from tests.support.mpi import ShardedServer, mpirun, needs_mpi
 from tests.support.server import ServerProcess
 
 pytestmark = [pytest.mark.integration, pytest.mark.mpi, pytest.mark.slow, needs_mpi]
@@ -262,3 +265,48 @@ def test_two_shards_stepping_the_same_particles_at_once_one_wins(tmp_path):
         b.close()
     finally:
         assert server.shutdown() == 0
+
+
+MOCK_DEM = [
+    "--particles", "60", "--steps", "300", "--couple-every", "5", "--drift", "3", "--speed", "1",
+    "--fraction", "0.15", "--insert", "6@2e-4", "--remove", "4@4e-4", "--no-plot", "--quiet",
+]  # fmt: skip
+
+
+def test_mock_dem_under_mpirun_matches_one_process(tmp_path):
+    """``mpirun -np 3 parscale mock-dem`` (3 DEM processes) against 2 shards, bit for bit
+    the run of one mock-DEM process with 3 connections to one server."""
+    single = ServerProcess(tmp_path, scene_toml=SCENE, log_level="INFO", name="single")
+    try:
+        subprocess.run(
+            [sys.executable, "-m", "parscale.server.cli", "mock-dem", "--server",
+             single.address, "--ranks", "3", "--out", str(tmp_path / "one"), *MOCK_DEM],
+            check=True, capture_output=True, timeout=120,
+        )  # fmt: skip
+    finally:
+        single.stop()
+    server = ShardedServer(tmp_path, 2, scene_toml=SCENE, name="sharded")
+    try:
+        done = subprocess.run(
+            [*mpirun(3), sys.executable, "-m", "parscale.server.cli", "mock-dem", "--server",
+             server.endpoints[0], "--out", str(tmp_path / "mpi"), *MOCK_DEM],
+            capture_output=True, text=True, timeout=180,
+        )  # fmt: skip
+        assert done.returncode == 0, done.stderr
+        stats = Client(server.endpoints[1]).stats()
+    finally:
+        assert server.shutdown() == 0
+    assert "3 rank(s)" in done.stdout and done.stdout.count("mock-dem:") == 1  # rank 0 writes
+    names = [{c["name"] for c in shard["clients"]} for shard in stats["shards"]]
+    assert {"mock-dem-mpi0", "mock-dem-mpi2"} <= names[0] and "mock-dem-mpi1" in names[1]
+    one, mpi = (
+        np.load(tmp_path / "one" / "mock_dem.npz"),
+        np.load(tmp_path / "mpi" / "mock_dem.npz"),
+    )
+    assert mpi["migrations"][-1] > 30 and mpi["particles"][-1] != 60  # ranks change, in and out
+    for key in one.files:
+        if key in ("energy", "energy_added", "energy_removed", "heat_convective", "heat_contact",
+                   "heat_contact_abs", "heat_reaction"):  # fmt: skip
+            np.testing.assert_allclose(mpi[key], one[key], rtol=1e-12, atol=1e-18, err_msg=key)
+        else:  # summed per process first: the books agree to round-off; the rest bit for bit
+            assert np.array_equal(mpi[key], one[key]), key
