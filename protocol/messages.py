@@ -407,6 +407,13 @@ OPS: dict[Op, OpSpec] = _ops(
             Param(
                 "shared_memory", Kind.BOOL, False, doc="whether the server accepts `attach` (2.5)"
             ),
+            Param(
+                "shards",
+                Kind.MAP,
+                False,
+                doc="a sharded server (`mpirun -np K parscale serve`): this shard's `rank`, "
+                "the `size` K and every shard's `endpoints`, in rank order",
+            ),
         ),
     ),
     OpSpec(
