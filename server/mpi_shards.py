@@ -318,16 +318,25 @@ class ShardHandler(RequestHandler):
         if self.checkpointer.path is None:
             return True
         part = self._write_part({})
-        ok = np.array([0.0 if "error" in part else 1.0])
-        everyone = np.zeros(self.link.size)
-        self.link.comm.Allgather(ok, everyone)
-        if not everyone.all():
+        mine = np.array(
+            [0.0, 0.0, 0.0, 0.0]
+            if "error" in part
+            else [1.0, part["particles"], part["bytes"], part["seconds"]]
+        )
+        everyone = np.zeros((self.link.size, 4))
+        self.link.comm.Allgather(mine, everyone)
+        if not everyone[:, 0].all():
             log.error("final checkpoint: a shard could not write its part: %s", part)
             return False
         if self.link.rank == 0:
             parts = [
-                CheckpointInfo(sc.part_path(self.checkpointer.path, r, self.link.size), 0, 0, 0.0)
-                for r in range(self.link.size)
+                CheckpointInfo(
+                    sc.part_path(self.checkpointer.path, r, self.link.size),
+                    int(row[1]),
+                    int(row[2]),
+                    float(row[3]),
+                )
+                for r, row in enumerate(everyone)
             ]
             info = sc.write_manifest(self.checkpointer.path, parts)
             log.info("final job checkpoint written: %s", info.path)
