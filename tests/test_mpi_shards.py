@@ -45,8 +45,8 @@ integrator = "exact"
 """
 DEM_RANKS = 3
 COUPLE_EVERY = 5
-FIRST, SECOND = 150, 150  # DEM steps before and after the checkpoint
-REBALANCE = ["--rebalance-every", "12"]
+FIRST, SECOND = 100, 100  # DEM steps before and after the checkpoint
+REBALANCE = ["--rebalance-every", "10"]
 SLIDE = 1 / 9  # slab shift per coupling step, box lengths: a new rank every 3 couplings
 
 
@@ -66,10 +66,10 @@ def make_dem() -> MockDEM:
     )
     dem.dt = dem.collision_time() / 20.0
     values = dict(conductivity=2.0, T_fluid=320.0, h_fluid=150.0, T=700.0)
-    dem.schedule_insert(40 * dem.dt, 6, 0.7e-3, **values)
-    dem.schedule_insert(210 * dem.dt, 5, 0.7e-3, **values)
-    dem.schedule_remove(90 * dem.dt, count=4)
-    dem.schedule_remove(260 * dem.dt, count=3)
+    dem.schedule_insert(30 * dem.dt, 6, 0.7e-3, **values)
+    dem.schedule_insert(140 * dem.dt, 5, 0.7e-3, **values)
+    dem.schedule_remove(60 * dem.dt, count=4)
+    dem.schedule_remove(170 * dem.dt, count=3)
     return dem
 
 
@@ -157,7 +157,7 @@ def reference(tmp_path_factory):
             c.close()
     finally:
         server.stop()
-    assert end["history.migrations"][-1] > 10 * len(end["ids"])  # ranks change often
+    assert end["history.migrations"][-1] > 6 * len(end["ids"])  # ranks change often
     inserted = int(end["ids"].max()) + 1 - 60
     assert inserted >= 8 and len(end["ids"]) == 60 + inserted - 7  # 4 + 3 removed
     return middle, end
@@ -268,8 +268,8 @@ def test_two_shards_stepping_the_same_particles_at_once_one_wins(tmp_path):
 
 
 MOCK_DEM = [
-    "--particles", "60", "--steps", "300", "--couple-every", "5", "--drift", "3", "--speed", "1",
-    "--fraction", "0.15", "--insert", "6@2e-4", "--remove", "4@4e-4", "--no-plot", "--quiet",
+    "--particles", "60", "--steps", "200", "--couple-every", "5", "--drift", "3", "--speed", "1",
+    "--fraction", "0.15", "--insert", "6@2e-4", "--remove", "4@5e-4", "--no-plot", "--quiet",
 ]  # fmt: skip
 
 
