@@ -310,6 +310,15 @@ def _build_parser() -> argparse.ArgumentParser:
         "requests of rank 0 (default 0: never; docs/cluster.md)",
     )
     serve.add_argument(
+        "--mpi-poll-ms",
+        type=_positive(float),
+        default=1.0,
+        metavar="MS",
+        help="under mpirun: a shard waiting for ZeroMQ messages looks at MPI every MS (>= 1) "
+        "milliseconds (default 1): the latency another shard's claim can wait, against "
+        "the CPU an idle shard spends",
+    )
+    serve.add_argument(
         "--log-level",
         default="INFO",
         choices=("DEBUG", "INFO", "WARNING", "ERROR"),

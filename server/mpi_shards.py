@@ -386,7 +386,7 @@ class ShardService(Service):
         link: ShardLink = self.handler.link
         poller = zmq.Poller()
         poller.register(self.socket, zmq.POLLIN)
-        timeout_ms = max(int(self.mpi_poll * 1000), 1)
+        timeout_ms = max(round(self.mpi_poll * 1000), 1)  # whole ms (zmq_poll)
         next_expire = time.monotonic() + self.options.poll_interval
         try:
             while not self._stop and not link.stop_requested:
@@ -471,6 +471,7 @@ def serve_sharded(args, options: ServiceOptions, handler_kwargs: dict, new_syste
         service = ShardService(
             handler, replace(options, bind=sh.shard_endpoint(options.bind, rank))
         )
+        service.mpi_poll = getattr(args, "mpi_poll_ms", 1.0) / 1000.0
         handler.endpoints = _all_endpoints(comm, service.endpoint)
     except ParscaleError as exc:
         print(f"parscale: error (rank {rank}): {exc}", file=sys.stderr)
