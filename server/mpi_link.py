@@ -156,6 +156,8 @@ class ShardLink:
             "frozen": self._on_reply,
             "thaw": self._on_thaw,
             "stop": self._on_stop,
+            "locate": self._on_locate,
+            "located": self._on_reply,
             "call": self._on_call,
             "answer": self._on_answer,
         }
@@ -190,6 +192,8 @@ class ShardLink:
             self._outgoing = [(r, b) for r, b in self._outgoing if not r.Test()]
         if not self._busy:
             self._idle_work()
+        elif self._calls:
+            self._serve_calls()
         return done
 
     def _handle(self, source: int, kind: str, params: dict, arrays: dict) -> None:
@@ -230,8 +234,7 @@ class ShardLink:
                 self._on_send(source, params, arrays)
         while self._deferred_freeze:
             self._freeze_for(self._deferred_freeze.pop(0))
-        while self._calls and not self.frozen and not self._busy:
-            self._serve_call(*self._calls.pop(0))
+        self._serve_calls()
         if self._jobs and self.rank == 0 and not self.frozen and not self._busy:
             self._run_job(*self._jobs.pop(0))
 
@@ -329,6 +332,28 @@ class ShardLink:
             for args in pending:
                 self._on_send(*args)
 
+    # -- where particles are, without moving them ------------------------------------------
+    def locate(self, ids: np.ndarray) -> np.ndarray:
+        """The shard holding each id now (-1: nobody), from the ids' homes."""
+        ids = np.asarray(ids, np.int64)
+        owners = np.full(ids.size, -1, np.int64)
+        if ids.size == 0:
+            return owners
+        op, w = self._new_wait()
+        homes = sh.home_of(ids, self.size)
+        targets = [int(h) for h in np.unique(homes)]
+        for home in targets:
+            self.post(home, "locate", {"op": op}, {"ids": ids[homes == home]})
+        self.wait(lambda: len(w.replies) == len(targets))
+        del self._waits[op]
+        for home in targets:
+            owners[homes == home] = w.replies[home]
+        return owners
+
+    def _on_locate(self, source: int, params: dict, arrays: dict) -> None:
+        owners = self.directory.lookup(arrays["ids"])
+        self.post(source, "located", {"op": params["op"], "rank": self.rank}, {"payload": owners})
+
     # -- requests handed to another shard ----------------------------------------------
     def call(self, dest: int, params: dict, arrays: dict) -> tuple[dict, dict]:
         """Have shard ``dest`` serve a request (:attr:`call_handler`); returns its answer."""
@@ -339,9 +364,21 @@ class ShardLink:
         return w.replies[dest]
 
     def _on_call(self, source: int, params: dict, arrays: dict) -> None:
-        self._calls.append((source, params, {k: np.array(v) for k, v in arrays.items()}))
-        if not self._busy and not self.frozen:
-            self._idle_work()
+        arrays = {k: np.array(v) for k, v in arrays.items()}
+        if params["request"].get("op") == "read":  # reads change nothing: answered at once
+            self._serve_call(source, params, arrays)
+            return
+        self._calls.append((source, params, arrays))
+        self._serve_calls()
+
+    def _serve_calls(self) -> None:
+        """Serve handed-over requests while this shard holds no particles for one of its own.
+
+        Also while it waits for another shard's answer to a request it handed over: two
+        shards that hand each other requests at the same time then do not wait forever.
+        """
+        while self._calls and not self.frozen and not self.locked.size and not self._gathering:
+            self._serve_call(*self._calls.pop(0))
 
     def _serve_call(self, source: int, params: dict, arrays: dict) -> None:
         answer, out = self.call_handler(params["request"], arrays)

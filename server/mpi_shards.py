@@ -84,7 +84,7 @@ class ShardHandler(RequestHandler):
             Op.ADD: self._shard_add,
             Op.REMOVE: self._with_particles(self._shard_remove),
             Op.STEP: self._with_particles(self._step),
-            Op.GET: self._with_particles(self._get),
+            Op.GET: self._shard_get,
             Op.SET: self._with_particles(self._set),
         }
         d = self._dispatch
@@ -143,6 +143,11 @@ class ShardHandler(RequestHandler):
 
     def _serve_handed_over(self, params: dict, arrays: dict) -> tuple[dict, dict]:
         """A request another shard handed over (its client's requests are served here)."""
+        if params["op"] == "read":  # outputs of particles held here (see _shard_get)
+            ids = arrays["ids"]
+            if not self.system.store.contains(ids).all():
+                return {"missing": True}, {}
+            return {}, self.system.outputs(ids, params["fields"])
         op = Op(params["op"])
         record = ClientRecord(bytes.fromhex(params["client"]), name=f"via {params['origin']}")
         try:
@@ -219,6 +224,53 @@ class ShardHandler(RequestHandler):
                 raise
         finally:
             self.link.end()
+
+    def _shard_get(self, request: Request, record: ClientRecord) -> Handled:
+        """``get`` without moving particles: each holder answers for its own.
+
+        Reading moves nothing, so a client that reads every particle (output, monitoring)
+        does not pull them all to its shard. The particles held here stay here meanwhile;
+        one that moves between the look-up and the read is looked up again.
+        """
+        ids = request.arrays["ids"]
+        check_unique(ids)
+        fields = request.params["fields"]
+        held = self.system.store.contains(ids)
+        if held.all():
+            return self._get(request, record)
+        self.link.begin(ids[held])
+        try:
+            parts = [(np.flatnonzero(held), self.system.outputs(ids[held], fields))]
+            todo = np.flatnonzero(~held)
+            for attempt in range(20):  # a particle on its way is read where it arrives
+                owners = self.link.locate(ids[todo])
+                if (owners < 0).any():
+                    raise ParscaleError(
+                        ErrorCode.UNKNOWN_ID,
+                        "no particle with these ids",
+                        "ids",
+                        ids[todo][owners < 0],
+                    )
+                moved = []
+                for owner in np.unique(owners):
+                    at = todo[owners == owner]
+                    answer, out = self.link.call(
+                        int(owner), {"op": "read", "fields": fields}, {"ids": ids[at]}
+                    )
+                    if "missing" in answer:
+                        moved.append(at)
+                        continue
+                    parts.append((at, out))
+                if not moved:
+                    break
+                todo = np.concatenate(moved)
+                pause = time.perf_counter() + 1e-3 * (attempt + 1)
+                self.link.wait(lambda pause=pause: time.perf_counter() > pause)
+            else:
+                raise ParscaleError(ErrorCode.INTERNAL, "particles kept moving while read", "ids")
+        finally:
+            self.link.end()
+        return {}, _assemble(ids.size, parts, fields)
 
     def _shard_remove(self, request: Request, record: ClientRecord) -> Handled:
         out = self._remove(request, record)
@@ -357,6 +409,18 @@ def work_done(before: tuple[int, int], after: tuple[int, int]) -> float:
     and right-hand side it evaluated (stiff, igniting particles need many).
     """
     return float((after[0] - before[0]) * (1 + after[1] - before[1]))
+
+
+def _assemble(n: int, parts: list[tuple[np.ndarray, dict]], fields: list[str]) -> dict:
+    """Outputs for ``n`` ids from pieces ``(positions, outputs)``, in the request's order."""
+    out = {}
+    for name in fields:
+        first = next(values[name] for _, values in parts if name in values)
+        whole = np.empty((n, *first.shape[1:]), first.dtype)
+        for at, values in parts:
+            whole[at] = values[name]
+        out[name] = whole
+    return out
 
 
 def _error_map(err: ParscaleError) -> dict:

@@ -310,3 +310,40 @@ def test_mock_dem_under_mpirun_matches_one_process(tmp_path):
             np.testing.assert_allclose(mpi[key], one[key], rtol=1e-12, atol=1e-18, err_msg=key)
         else:  # summed per process first: the books agree to round-off; the rest bit for bit
             assert np.array_equal(mpi[key], one[key]), key
+
+
+def test_reading_particles_of_other_shards_moves_nothing(tmp_path):
+    """``get`` is answered by each holder: a client reading everything pulls nothing to its
+    shard, and two shards reading each other's particles at once both get their answer."""
+    server = ShardedServer(tmp_path, 3, scene_toml=SCENE)
+    try:
+        clients = [Client(e, timeout=20) for e in server.endpoints]
+        for r, c in enumerate(clients):
+            c.add(np.arange(20 * r, 20 * r + 20), 7e-4, 400.0 + 100 * r)
+            c.step(0.0, 1e-3, np.arange(20 * r, 20 * r + 20))
+        every = np.arange(60)[::-1]
+        own = [c.get(np.arange(20 * r, 20 * r + 20), ["T_profile"]) for r, c in enumerate(clients)]
+        pending = [c.step_start(1e-3, 1e-3, np.arange(20 * r, 20 * r + 20)) for r, c in
+                   enumerate(clients)]  # fmt: skip
+        for p in pending:
+            p.result()
+        for _ in range(10):  # every shard reads every particle, all at once
+            got = _get_at_once(clients, every, ["time", "T_profile"])
+            for g in got:
+                assert np.array_equal(g["time"], np.full(60, 2e-3))
+                assert np.array_equal(g["T_profile"], got[0]["T_profile"])
+        assert clients[0].ping()["particles"] == [20, 20, 20]  # nothing moved
+        assert not np.array_equal(own[0]["T_profile"], got[0]["T_profile"][-20:])  # stepped
+        for c in clients:
+            c.close()
+    finally:
+        assert server.shutdown() == 0
+
+
+def _get_at_once(clients, ids, fields):
+    """``get`` on every client at once, one thread each (each shard reads from the others
+    while they read from it)."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    with ThreadPoolExecutor(len(clients)) as pool:
+        return list(pool.map(lambda c: c.get(ids, fields), clients))
