@@ -7,9 +7,10 @@ there exactly like a single server. :class:`ShardHandler` adds what makes the K 
 one server (docs/cluster.md):
 
 * ``hello`` returns the map of all shards' endpoints (``shards``);
-* a request naming particles another shard holds first brings them here with their
-  state (:meth:`~parscale.server.mpi_link.ShardLink.gather_here`), then runs as on a
-  single server: a step is applied once, per-particle time refuses a second one;
+* a ``step``, ``set`` or ``remove`` naming particles another shard holds first brings
+  them here with their state (:meth:`~parscale.server.mpi_link.ShardLink.gather_here`),
+  then runs as on a single server: a step is applied once, per-particle time refuses a
+  second one; a ``get`` is answered by each holder and moves nothing;
 * ``add`` enters new ids in the directory (DUPLICATE_ID across all shards);
 * ``stats`` and ``ping`` answer for the whole job; ``checkpoint`` writes every shard's
   part and a manifest (:mod:`~parscale.server.shard_checkpoint`); ``shutdown`` stops
