@@ -18,6 +18,19 @@ from dataclasses import dataclass, field
 import numpy as np
 
 
+def node_sum(values: np.ndarray, weights: np.ndarray) -> np.ndarray:
+    """``sum_m weights[m] values[:, m, ...]``, shape (n, ...), in a fixed order.
+
+    Summed node by node, so each particle's bits depend on its own row only, not on how
+    many rows the batch has or where they lie in memory (a BLAS product does not promise
+    that; a particle must read the same on one server and on a shard).
+    """
+    out = values[:, 0] * weights[0]
+    for m in range(1, weights.size):
+        out += values[:, m] * weights[m]
+    return out
+
+
 @dataclass(frozen=True)
 class SphericalGrid:
     """Geometry of the dimensionless radial grid.
@@ -68,11 +81,7 @@ class SphericalGrid:
 
     def volume_average(self, values: np.ndarray) -> np.ndarray:
         """Volume average over the nodes (axis 1) of ``values`` (n, M, ...), shape (n, ...)."""
-        return (
-            np.tensordot(values, self.volume / self.total_volume, axes=([1], [0]))
-            if values.ndim == 2
-            else np.einsum("m,nm...->n...", self.volume / self.total_volume, values)
-        )
+        return node_sum(values, self.volume / self.total_volume)
 
     @property
     def total_volume(self) -> float:

@@ -8,11 +8,10 @@ profiles must be identical to the last bit: the state that moves between shards 
 whole state, and a step is applied once. A checkpoint taken at K = 4 and restored at
 K = 2 continues the run bit for bit too.
 
-One output is compared to 4 ulp instead of bit for bit: ``energy`` (and the energy books
-summed from it). The heat model computes it as a matrix-vector product (``T @ w``, BLAS
-gemv) whose rounding depends on whether a request's rows form one block of the store
-(a strided view) or are gathered, so its last bit follows the row layout: on one server
-too it changes when rows move (an insertion, a removal). The state is bit-identical.
+The energy books (``history.energy*``, sums over all particles) are compared to 4 ulp
+instead of bit for bit: a sum over particles is added up per shard first. Each
+particle's ``energy`` is bit-identical (the model sums its nodes in a fixed order,
+:func:`parscale.server.grid.node_sum`), and so is the state.
 """
 
 import subprocess
@@ -89,7 +88,7 @@ def sliding_slabs(dem: MockDEM):
 
 
 #: Results compared to a few ulp (see the module docstring), not bit for bit.
-ENERGY = ("energy", "history.energy", "history.energy_added", "history.energy_removed")
+ENERGY = ("history.energy", "history.energy_added", "history.energy_removed")
 
 
 class RecordingCoupling(Coupling):

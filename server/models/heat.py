@@ -35,7 +35,7 @@ from dataclasses import dataclass
 
 import numpy as np
 from parscale.protocol.fields import HEAT_FLOWS
-from parscale.server.grid import SphericalGrid
+from parscale.server.grid import SphericalGrid, node_sum
 from parscale.server.models.material import STEFAN_BOLTZMANN, Material
 
 Boundary = Mapping[str, np.ndarray]
@@ -310,8 +310,8 @@ class HeatConduction:
         """Stored energy ``sum_i rho V_i H(T_i)`` in J, shape (n,) (``H = c_p T`` if constant)."""
         if self.capacity_law is not None:
             H = self.capacity_law.integral(T)
-            return cube(radius) * (H @ (self.material.density * self.grid.volume))
-        return cube(radius) * (T @ self.capacity_unit)
+            return cube(radius) * node_sum(H, self.material.density * self.grid.volume)
+        return cube(radius) * node_sum(T, self.capacity_unit)
 
     def surface_energy_jump(
         self, radius: np.ndarray, T_old: np.ndarray, T_new: np.ndarray
