@@ -80,8 +80,12 @@ class SphericalGrid:
         return 4.0 * np.pi
 
     def volume_average(self, values: np.ndarray) -> np.ndarray:
-        """Volume average over the nodes (axis 1) of ``values`` (n, M, ...), shape (n, ...)."""
-        return node_sum(values, self.volume / self.total_volume)
+        """Volume average over the nodes (axis 1) of ``values`` (n, M, ...), shape (n, ...).
+
+        Taken about the centre value, so a uniform profile averages to its value exactly.
+        """
+        centre = values[:, 0]
+        return centre + node_sum(values - values[:, :1], self.volume / self.total_volume)
 
     @property
     def total_volume(self) -> float:
