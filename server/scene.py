@@ -5,7 +5,12 @@ Example::
     [grid]
     nodes = 20
     scheme = "fv"             # "fv": vertex-centred finite volumes; "spectral": nodal
-                              # Galerkin in (r/R)^2, heat scenes only, at most 64 nodes
+                              # Galerkin in (r/R)^2, at most 64 nodes. Spectral wins for
+                              # smooth profiles (heat, steady reactions); a moving reaction
+                              # front (a solid used up, Wen's case) converges at second
+                              # order only, and FV wins there at equal cost for moderate
+                              # Thiele moduli (docs/verification.md): keep "fv" for such
+                              # scenes. Scenes with a liquid phase (drying) need "fv"
 
     [material]                # or [material.phases.<name>] tables
     density = 1000.0          # kg/m^3
@@ -284,12 +289,12 @@ class Scene:
         else:
             material = Material.from_table(root.table("material"))
             boundary = _read_boundary(root.table("boundary", {}))
-        if scheme == "spectral" and (chemistry is not None or core is not None):
+        if scheme == "spectral" and chemistry is not None and chemistry.liquid:
             raise config_error(
                 grid_t.key("scheme"),
-                "grid.scheme = 'spectral' serves heat scenes only; a scene with species "
-                "or a shrinking core needs grid.scheme = 'fv' (steep reaction fronts: "
-                "docs/verification.md)",
+                "grid.scheme = 'spectral' does not serve scenes with a liquid phase: the "
+                "drying front's gas porosity jumps by 1e3 across one node, which a "
+                "polynomial does not follow (docs/models.md); use grid.scheme = 'fv'",
             )
         solver_t = root.table("solver", {})
         solver = SolverSpec(

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from parscale.protocol.errors import ErrorCode, ParscaleError
 from parscale.server.integrators.block_tridiagonal import BandedLU, BlockThomas
-from parscale.server.models.porous import PorousParticle
+from parscale.server.models.porous_spectral import SpectralPorousParticle, porous_particle
 from parscale.server.references_porous import WEN_TABLE
 from parscale.server.scene import Scene
 from parscale.server.system import ParticleSystem
@@ -83,8 +83,10 @@ def scene(base, **solver):
     return Scene.from_dict(data)
 
 
-def run_wen(nodes, integrator):
-    s = ParticleSystem(scene({**WEN, "grid": {"nodes": nodes}}, integrator=integrator))
+def run_wen(nodes, integrator, scheme="fv"):
+    s = ParticleSystem(
+        scene({**WEN, "grid": {"nodes": nodes, "scheme": scheme}}, integrator=integrator)
+    )
     s.add([7], 5e-4, 300.0)
     X = []
     for k in range(1, 451):
@@ -133,11 +135,13 @@ def test_scene_without_material_is_isothermal_and_orders_species_gas_first():
 
 
 # -- kinetics and the Jacobian the Rosenbrock method relies on ----------------------------
+@pytest.mark.parametrize("scheme", ["fv", "spectral"])
 @pytest.mark.parametrize(
     "grain", ["none", "volumetric", "grainClassical", "randomPore", "powerLaw"]
 )
-def test_jacobian_matches_finite_differences(grain, rng):
+def test_jacobian_matches_finite_differences(grain, scheme, rng):
     data = copy.deepcopy(RICH)
+    data["grid"]["scheme"] = scheme
     data["reactions"][0]["grain_model"] = grain
     data["reactions"][0].pop("psi0")
     data["reactions"][0].update(
@@ -145,7 +149,8 @@ def test_jacobian_matches_finite_differences(grain, rng):
     )
     data["reactions"][1]["orders"] = {"O2": 0.5}  # order < 1: the cMinimum ramp
     sc = Scene.from_dict(data)
-    model = PorousParticle(sc.grid, sc.chemistry, sc.material)
+    model = porous_particle(sc.grid, sc.chemistry, sc.material)
+    assert isinstance(model, SpectralPorousParticle) == (scheme == "spectral")
     n, m, v = 3, sc.grid.nodes, model.n_vars
     Y = np.empty((n, m, v))
     Y[..., 0] = rng.uniform(700, 1100, (n, m))
@@ -254,8 +259,9 @@ def test_wen_conversion_converges_with_nodes_cvode():
 
 
 # -- balances ---------------------------------------------------------------------------------
-def drive_rich(integrator, steps=15, dirichlet=False):
+def drive_rich(integrator, steps=15, dirichlet=False, scheme="fv"):
     data = copy.deepcopy(RICH)
+    data["grid"] = {**data["grid"], "scheme": scheme}
     if dirichlet:
         data["species"]["CO2"].update(surface="dirichlet", c_wall=0.003)
         data["boundary"] = {"kind": "dirichlet", "T_wall": 850.0}
@@ -311,9 +317,10 @@ def test_balances_with_cvode_within_its_tolerance():
     assert np.abs(dn @ w - moles @ w[:2]).max() <= 1e-3 * np.abs(moles @ w[:2]).max()
 
 
-def run_rich(integ, rtol, steps=4):
+def run_rich(integ, rtol, steps=4, scheme="fv"):
+    data = {**RICH, "grid": {**RICH["grid"], "scheme": scheme}}
     s = ParticleSystem(
-        scene(RICH, integrator=integ, rtol=rtol, atol=rtol, atol_concentration=rtol * 1e-5)
+        scene(data, integrator=integ, rtol=rtol, atol=rtol, atol_concentration=rtol * 1e-5)
     )
     s.add([1, 2], [1e-3, 2e-3], [700.0, 900.0])
     for _ in range(steps):
@@ -420,14 +427,14 @@ def test_effectiveness_factor_matches_the_sinh_solution():
     assert effectiveness_factor(1.0, np.inf) < 1.0
 
 
-def steady_effectiveness(thiele, nodes, sherwood=20.0):
+def steady_effectiveness(thiele, nodes, sherwood=20.0, scheme="fv", integrator="cvode"):
     """eta from the steady exchange of a first-order sink A -> (nothing)."""
     from tests.support.reference_porous import effectiveness_factor
 
     R, De, eps, cf = 1e-3, 1e-6, 0.5, 1.0
     k = thiele**2 * De / R**2
     data = {
-        "grid": {"nodes": nodes},
+        "grid": {"nodes": nodes, "scheme": scheme},
         "pores": {"porosity": eps, "tortuosity": 1.0},
         "species": {
             "A": {
@@ -439,7 +446,7 @@ def steady_effectiveness(thiele, nodes, sherwood=20.0):
             }
         },
         "reactions": [{"stoichiometry": {"A": -1.0}, "A": k}],
-        "solver": {"integrator": "cvode", "rtol": 1e-10, "atol_concentration": 1e-14},
+        "solver": {"integrator": integrator, "rtol": 1e-10, "atol_concentration": 1e-14},
     }
     s = ParticleSystem(Scene.from_dict(data))
     s.add([0], R, 300.0)
@@ -452,17 +459,20 @@ def steady_effectiveness(thiele, nodes, sherwood=20.0):
 
 
 # -- checkpoints ------------------------------------------------------------------------------
+@pytest.mark.parametrize("scheme", ["fv", "spectral"])
 @pytest.mark.parametrize("integ", ["rosenbrock", "cvode"])
-def test_checkpoint_of_a_reactive_scene_continues_bit_for_bit(tmp_path, integ):
+def test_checkpoint_of_a_reactive_scene_continues_bit_for_bit(tmp_path, integ, scheme):
     from parscale.server.checkpoint import restore_system, write_checkpoint
 
     ids = np.array([4, 1, 8])
     bc = {"c_fluid": [[0.01, 0.001], [0.02, 0.0], [0.005, 0.003]], "T_fluid": 850.0}
     outs = ["T_profile", "c_profile", "N_surface", "Q_reaction", "conversion", "Q_surface"]
 
+    data = {**RICH, "grid": {**RICH["grid"], "scheme": scheme}}
+
     def build():
         s = ParticleSystem(
-            scene(RICH, integrator=integ, rtol=1e-4, atol=1e-3, atol_concentration=1e-7)
+            scene(data, integrator=integ, rtol=1e-4, atol=1e-3, atol_concentration=1e-7)
         )
         s.add(ids, [1e-3, 2e-3, 5e-4], [700.0, 800.0, 900.0])
         for _ in range(3):
@@ -473,6 +483,7 @@ def test_checkpoint_of_a_reactive_scene_continues_bit_for_bit(tmp_path, integ):
     write_checkpoint(tmp_path / "r.npz", original)
     restored = restore_system(tmp_path / "r.npz")
     assert restored.integrator.name == integ and restored.n_gas == 2
+    assert restored.scene.grid.scheme == scheme
     np.testing.assert_array_equal(
         restored.store.extra("step_hint"), original.store.extra("step_hint")
     )
