@@ -39,8 +39,9 @@ class HeatSteps:
         An integrator that keeps the store's state in modal coordinates (the exact
         propagator: :meth:`~parscale.server.integrators.BatchIntegrator.modal_step`)
         steps it there; the others step node temperatures (a modal state is left
-        first). ``defer`` and ``pending`` are for integrators that leave part of a step
-        to the caller (none does now).
+        first). An integrator may leave the rest of a step to the caller (its report's
+        ``finish``, appended to ``pending``: the system runs it before anything reads the
+        state); none does now, whatever ``defer`` allows.
         """
         integrator = self.integrator
         view = isinstance(sel, slice)
@@ -52,6 +53,9 @@ class HeatSteps:
         )
         if report is None:
             report = self._node_step(store, sel, dt, ctx, heat_source)
+        if report.finish is not None:  # the rest later (see the system's defer)
+            pending.append(report.finish)
+            report.finish = None  # queued once
         if not view:
             for name, values in ctx.ledger.items():
                 store.extra(name)[rows] = values

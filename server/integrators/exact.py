@@ -579,8 +579,11 @@ class ExactIntegrator(BatchIntegrator):
         V, V_inv = bases
         k, m = V.shape[0], V.shape[1]
         coef = np.zeros((k, len(kernels.ROWS), m))
-        decay = coef[:, kernels.DECAY]  # mu - 1
-        decay[:, :mi] = decay_dt  # a held node stays: 0
+        keep = coef[:, kernels.KEEP]  # slow modes step in increments (see the kernel)
+        keep[:, :mi] = decay_dt >= -0.5
+        keep[:, mi:] = 1.0  # a held node stays
+        decay = coef[:, kernels.DECAY]  # mu - keep
+        decay[:, :mi] = np.where(keep[:, :mi] > 0.0, decay_dt, 1.0 + decay_dt)
         free = np.zeros(m)
         free[:mi] = 1.0
         shift = coef[:, kernels.A]
@@ -600,9 +603,9 @@ class ExactIntegrator(BatchIntegrator):
             return to_state * residual / capacity[:, None], (1.0 - to_state) * residual / dt
 
         flow = (q_mean[:, None, :m] @ V)[:, 0]  # W per unit of each mode
-        change = w * decay  # of the energy, J per unit of each mode
+        change = w * (decay + keep - 1.0)  # of the energy, J per unit of each mode
         change[:, m - 1] += held_energy
-        new_size = np.abs(w * (1.0 + decay))
+        new_size = np.abs(w * (decay + keep))
         new_size[:, m - 1] += (np.abs(w) * np.abs(d)).sum(axis=1)
         r, q_fix = split(dt * flow, change, new_size, (q_size[:, None, :m] @ np.abs(V))[:, 0])
         coef[:, kernels.R] = r

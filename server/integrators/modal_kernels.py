@@ -4,10 +4,11 @@ A particle's state is ``z`` with ``T = V z`` (``V`` the basis of its propagator 
 see :class:`~parscale.server.integrators.exact.ModalClasses`). One step of a class is
 diagonal up to two low-rank terms::
 
-    z'_k = z_k + [(mu_k - 1) z_k + a_k (r . z) + d_k z_h + g_k u_s + e_k q_source]
+    z'_k = c_k z_k + [(mu_k - c_k) z_k + a_k (r . z) + d_k z_h + g_k u_s + e_k q_source]
 
-(in increments: a mode that hardly changes, such as an isolated particle's uniform one,
-does not drift by a rounding per step),
+(``c_k`` 1 for slow modes, ``mu_k >= 1/2``: in increments, so that a mode that hardly
+changes, such as an isolated particle's uniform one, does not drift by a rounding per
+step; 0 for fast ones, whose new value is no difference of large terms),
 (``r . z`` the energy correction of the node propagator, ``z_h`` the held surface node of
 a Dirichlet scene, 0 otherwise), with the reply rows on the way: the mean surface heat flow
 over the step ``w_q . z + (p, s) . (u_s, q_source)`` (W), the new mean temperature
@@ -28,8 +29,8 @@ import numba
 import numpy as np
 
 #: Rows of a class's coefficient block (shape (c, len(ROWS), M)).
-ROWS = ("decay", "a", "d", "g_s", "g_q", "r", "w_q", "mean", "bound")
-DECAY, A, D, G_S, G_Q, R, W_Q, MEAN, BOUND = range(len(ROWS))
+ROWS = ("keep", "decay", "a", "d", "g_s", "g_q", "r", "w_q", "mean", "bound")
+KEEP, DECAY, A, D, G_S, G_Q, R, W_Q, MEAN, BOUND = range(len(ROWS))
 #: Floating-point freedoms the kernels take: sums may be reassociated and fused (so that
 #: they vectorise over modes); no assumption about NaN, inf or signed zeros.
 FASTMATH = {"reassoc", "contract"}
@@ -139,7 +140,7 @@ def modal_step(
         mean = 0.0
         spread = 0.0
         for k in range(last):
-            v = row[k] + (
+            v = cf[KEEP, k] * row[k] + (
                 cf[DECAY, k] * row[k]
                 + cf[A, k] * corr
                 + cf[D, k] * zh
@@ -149,7 +150,7 @@ def modal_step(
             new[k] = v
             mean += cf[MEAN, k] * v
             spread += cf[BOUND, k] * abs(v)
-        v = zh + (
+        v = cf[KEEP, last] * zh + (
             cf[DECAY, last] * zh + cf[A, last] * corr + cf[G_S, last] * us + cf[G_Q, last] * qs
         )
         new[last] = v
