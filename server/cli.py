@@ -15,7 +15,7 @@ from pathlib import Path
 for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, os.environ.get("PARSCALE_BLAS_THREADS", "1"))
 
-from parscale.protocol.errors import ParscaleError  # noqa: E402
+from parscale.protocol.errors import ErrorCode, ParscaleError  # noqa: E402
 from parscale.protocol.messages import DEFAULT_ENDPOINT  # noqa: E402
 from parscale.server.allocator import retain_freed_memory  # noqa: E402
 from parscale.server.integrators import SELECTABLE as INTEGRATORS  # noqa: E402
@@ -75,6 +75,26 @@ def _positive(kind: type) -> object:
     return parse
 
 
+def _threads_option(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--threads",
+        type=_positive(int),
+        metavar="N",
+        help="threads of the compiled loops over particles (default: every core this "
+        "process may run on; results are the same for any N)",
+    )
+
+
+def _use_threads(args: argparse.Namespace) -> int:
+    """Set ``--threads`` (or the default) before anything is stepped; returns the count."""
+    from parscale.server.threads import set_threads
+
+    try:
+        return set_threads(args.threads)
+    except ValueError as exc:
+        raise ParscaleError(ErrorCode.CONFIG, str(exc), "threads") from None
+
+
 def _build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="parscale",
@@ -112,6 +132,7 @@ def _build_parser() -> argparse.ArgumentParser:
     )
     run.add_argument("--no-plot", action="store_true", help="do not write plot.png")
     run.add_argument("--quiet", action="store_true", help="no progress bar")
+    _threads_option(run)
 
     run.set_defaults(func=_run)
 
@@ -307,6 +328,7 @@ def _build_parser() -> argparse.ArgumentParser:
         choices=("DEBUG", "INFO", "WARNING", "ERROR"),
         help="stderr log level",
     )
+    _threads_option(serve)
     serve.set_defaults(func=_serve)
 
     keys = sub.add_parser(
@@ -328,6 +350,8 @@ def _build_parser() -> argparse.ArgumentParser:
 def _run(args: argparse.Namespace) -> int:
     from parscale.server.case import Case, example_path, run_case
     from parscale.server.plots import plot_results
+
+    _use_threads(args)
 
     path = example_path(args.example) if args.example else args.case
     case = Case.from_file(path)
@@ -361,6 +385,8 @@ def _serve(args: argparse.Namespace) -> int:
         stream=sys.stderr,
         format="%(asctime)s %(levelname)s %(name)s: %(message)s",
     )
+    threads = _use_threads(args)
+    logging.getLogger("parscale.server").info("compiled loops on %d threads", threads)
     # everything is read and checked before the socket is bound: a bad file starts nothing
     checkpointer = Checkpointer(args.checkpoint, args.checkpoint_every)
     if args.restore:
