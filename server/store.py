@@ -103,6 +103,7 @@ class ParticleStore:
         self._z: np.ndarray | None = None
         self._z_key: np.ndarray | None = None
         self._z_changed: np.ndarray | None = None  # rows stepped since their nodes were read
+        self._z_edges: np.ndarray | None = None  # their surface and centre nodes as reported
         self._modal_owner: object | None = None
         self._to_nodes: Callable[..., None] | None = None
         self._nodes_stale = False
@@ -161,7 +162,8 @@ class ParticleStore:
     ) -> tuple[np.ndarray, np.ndarray]:
         """Hold the state in ``owner``'s modal coordinates from now on.
 
-        Returns the modal state ``z`` (n, M, C order) and each row's class key (n, 2),
+        Returns the modal state ``z`` (n, M, C order: each particle's row contiguous)
+        and each row's class key (n, 2),
         for the caller to fill from :attr:`T` (still valid until :meth:`modal_changed`).
         ``to_nodes(z, key, T, rows)`` writes the node temperatures ``T`` (n, M) of the
         modal states where ``rows`` (n,) is set, only those of rows that changed. The rows
@@ -173,6 +175,7 @@ class ParticleStore:
             self._z = np.empty((self._T.shape[0], self.n_nodes))
             self._z_key = np.empty((self._T.shape[0], 2))
             self._z_changed = np.zeros(self._T.shape[0], bool)
+            self._z_edges = np.empty((self._T.shape[0], 2))
         self._z_changed[: self.n] = False
         self._modal_owner, self._to_nodes = owner, to_nodes
         return self.modal_state()
@@ -183,11 +186,20 @@ class ParticleStore:
             raise ValueError("the store holds node temperatures, not a modal state")
         return self._z[: self.n], self._z_key[: self.n]
 
-    def modal_changed(self, rows: slice | np.ndarray) -> None:
-        """The modal states of ``rows`` were stepped: their nodes are computed when next read."""
+    def modal_changed(
+        self, rows: slice | np.ndarray, surface: np.ndarray, centre: np.ndarray
+    ) -> None:
+        """The modal states of ``rows`` were stepped: their nodes are computed when next read.
+
+        ``surface`` and ``centre`` (K, per row) are the surface and centre nodes the step
+        reported; the nodes read are these, bit for bit (the others from the modal state).
+        """
         if self._modal_owner is None:
             raise ValueError("the store holds node temperatures, not a modal state")
-        self._z_changed[: self.n][rows] = True
+        n = self.n
+        self._z_changed[:n][rows] = True
+        self._z_edges[:n, 0][rows] = surface
+        self._z_edges[:n, 1][rows] = centre
         self._nodes_stale = True
 
     def leave_modal(self) -> None:
@@ -197,11 +209,12 @@ class ParticleStore:
         self._modal_owner = self._to_nodes = None
 
     def _materialise(self) -> None:
-        n = self.n
-        self._to_nodes(
-            self._z[:n], self._z_key[:n], self._T[:n, : self.n_nodes], self._z_changed[:n]
-        )
-        self._z_changed[:n] = False
+        n, changed = self.n, self._z_changed[: self.n]
+        T = self._T[:n, : self.n_nodes]
+        self._to_nodes(self._z[:n], self._z_key[:n], T, changed)
+        rows = np.flatnonzero(changed)
+        T[rows, -1], T[rows, 0] = self._z_edges[rows, 0], self._z_edges[rows, 1]
+        changed[:] = False
         self._nodes_stale = False
 
     @property
@@ -344,7 +357,11 @@ class ParticleStore:
         self._changed()
 
     def _arrays(self) -> list[np.ndarray]:
-        modal = [self._z, self._z_key, self._z_changed] if self._modal_owner is not None else []
+        modal = (
+            [self._z, self._z_key, self._z_changed, self._z_edges]
+            if self._modal_owner is not None
+            else []
+        )
         return [
             self._ids,
             self._radius,
@@ -371,7 +388,7 @@ class ParticleStore:
         self._T, self._q_surface = grow(self._T, "F"), grow(self._q_surface)
         if self._z is not None:
             self._z, self._z_key = grow(self._z), grow(self._z_key)
-            self._z_changed = grow(self._z_changed)
+            self._z_changed, self._z_edges = grow(self._z_changed), grow(self._z_edges)
         self._boundary = {k: grow(v) for k, v in self._boundary.items()}
         self._extras = {k: grow(v) for k, v in self._extras.items()}
 

@@ -73,6 +73,12 @@ def modal(store, to_nodes):
     return z, key
 
 
+def changed(store, z, rows, offset=0.0):
+    """``modal_changed`` of ``rows``, the surface and centre reported as the toy basis's."""
+    nodes = (z * store.radius[:, None])[rows]
+    store.modal_changed(rows, nodes[:, -1] + offset, nodes[:, 0] + offset)
+
+
 def test_a_modal_state_gives_read_only_nodes_computed_once_per_change():
     s = filled()
     to_nodes = Doubling()
@@ -83,8 +89,10 @@ def test_a_modal_state_gives_read_only_nodes_computed_once_per_change():
         s.T[0, 0] = 1.0
     assert to_nodes.calls == 0  # nothing changed yet: the nodes are current
     z[1:] += 1.0
-    s.modal_changed(slice(1, s.n))
-    np.testing.assert_allclose(s.T[1:], before[1:] + s.radius[1:, None])
+    changed(s, z, slice(1, s.n), offset=0.5)  # reported surface and centre: +0.5 K
+    expected = before[1:] + s.radius[1:, None]
+    expected[:, [0, -1]] += 0.5
+    np.testing.assert_allclose(s.T[1:], expected)  # the reported ones, the others computed
     np.testing.assert_array_equal(s.T[0], before[0])  # not stepped: not computed
     s.T  # noqa: B018 - a second read computes nothing
     assert to_nodes.calls == 1
@@ -101,11 +109,11 @@ def test_modal_rows_keep_their_particles_through_remove_permute_and_growth():
     to_nodes = Doubling()
     z, _ = modal(s, to_nodes)
     z += 1.0  # each particle's nodes + its radius
-    s.modal_changed(slice(0, s.n))
+    changed(s, z, slice(0, s.n))
     expected = {int(i): s.T[k].copy() for k, i in enumerate(s.ids)}
     z, _ = s.modal_state()
     z += 1.0
-    s.modal_changed(np.arange(s.n))
+    changed(s, z, np.arange(s.n))
     s.remove(np.array([11, 14]))
     s.permute(0, np.array([3, 2, 1, 0]))
     for i, row, r in zip(s.ids, s.T, s.radius, strict=True):
@@ -117,7 +125,7 @@ def test_modal_rows_keep_their_particles_through_remove_permute_and_growth():
     np.testing.assert_array_equal(s.T[4:], 900.0)
     z, _ = modal(s, to_nodes)  # and entered again after growing
     z *= 2.0
-    s.modal_changed(slice(0, s.n))
+    changed(s, z, slice(0, s.n))
     np.testing.assert_array_equal(s.T[4:], 1800.0)
 
 

@@ -38,7 +38,6 @@ from parscale.server.integrators.base import (
 from parscale.server.integrators.common import check_class_keys, group_rows, phi_functions
 from parscale.server.models.heat import Boundary, HeatConduction, cube
 from parscale.server.solver import SolverSpec
-from parscale.server.threads import pool_size
 
 #: Columns the node-space propagator computes besides the new state: the mean surface
 #: heat flow over the step (W), the mean temperature of the new state (K).
@@ -263,13 +262,15 @@ class ExactIntegrator(BatchIntegrator):
         bc: Boundary,
         held: np.ndarray | None,
     ) -> tuple[np.ndarray, dict[str, np.ndarray], np.ndarray]:
-        """The compiled step of the modal states ``z`` (n, M) in place: Q_mean, known, ok."""
-        n = z.shape[0]
+        """The compiled step of the modal states ``z`` (n, M, C order), in place.
+
+        Returns Q_mean, the known outputs and ok.
+        """
+        n = labels.shape[0]
         u_s = self.model.surface_input(radius, bc)
         q_source = np.ascontiguousarray(bc["q_source"], dtype=float)
         out = np.empty((4, n))
         ok = np.empty(n, bool)
-        scratch = np.empty((pool_size(), z.shape[1]))  # a row per thread id
         kernels.modal_step(
             z,
             labels,
@@ -277,14 +278,11 @@ class ExactIntegrator(BatchIntegrator):
             q_source,
             u_s if held is None else np.ascontiguousarray(held, dtype=float),
             held is not None,
+            self.model.dirichlet,
             classes.coef,
             classes.coef_u,
             classes.V,
-            scratch,
-            out[0],
-            out[1],
-            out[2],
-            out[3],
+            out,
             ok,
         )
         return out[0], dict(zip(KNOWN_OUTPUTS, out[1:], strict=True)), ok
@@ -296,9 +294,7 @@ class ExactIntegrator(BatchIntegrator):
         classes, labels, count, built = self._classes(radius, bc, dt)
         n, m = T.shape
         z = np.empty((n, m))
-        everything = np.ones(n, bool)
-        with np.errstate(invalid="ignore", over="ignore"):
-            kernels.apply_basis(classes.V_inv, labels, T, z, everything)
+        kernels.apply_basis(classes.V_inv, labels, T, z, np.ones(n, bool))
         q_mean, known, ok = self._run(z, labels, classes, radius, bc, None)
         kernels.apply_basis(classes.V, labels, z, T, ok)  # failed rows keep their start
         return StepResult(
@@ -345,11 +341,12 @@ class ExactIntegrator(BatchIntegrator):
             q_mean += np.where(ok, jump / dt, 0.0)
         if not isinstance(sel, slice):  # gathered: back into the store
             z_all[sel], key_all[sel] = z, key
+        surface, centre = known["T_surface"], known["T_centre"]
         if ok.all():
-            store.modal_changed(sel)
+            store.modal_changed(sel, surface, centre)
         else:  # failed rows kept their state: their nodes too
             rows = np.arange(sel.start, sel.stop) if isinstance(sel, slice) else sel
-            store.modal_changed(rows[ok])
+            store.modal_changed(rows[ok], surface[ok], centre[ok])
         result = StepResult(
             z,
             q_mean,
@@ -372,8 +369,7 @@ class ExactIntegrator(BatchIntegrator):
         r_key, h_key = self.class_keys(radius, bc)
         key[:, 0], key[:, 1] = r_key, h_key
         V, V_inv, labels = self._bases_of(key)
-        with np.errstate(invalid="ignore", over="ignore"):
-            kernels.apply_basis(V_inv, labels, T, z, np.ones(T.shape[0], bool))
+        kernels.apply_basis(V_inv, labels, T, z, np.ones(T.shape[0], bool))
 
     def _rebase(
         self,
@@ -389,8 +385,7 @@ class ExactIntegrator(BatchIntegrator):
         new_key = np.stack([radius, h], axis=1)
         V, V_inv, labels = self._bases_of(new_key)
         moved = np.empty_like(T)
-        with np.errstate(invalid="ignore", over="ignore"):
-            kernels.apply_basis(V_inv, labels, T, moved, np.ones(rows.size, bool))
+        kernels.apply_basis(V_inv, labels, T, moved, np.ones(rows.size, bool))
         z[rows], key[rows] = moved, new_key
 
     def to_nodes(self, z: np.ndarray, key: np.ndarray, T: np.ndarray, rows: np.ndarray) -> None:
@@ -574,7 +569,8 @@ class ExactIntegrator(BatchIntegrator):
         node propagator's (the same split between the new state and ``Q_mean``), with
         the energy of a modal state ``w . z``, ``w = C V``: its correction of the state
         is the rank-one term ``a (r . z)`` (``a`` a uniform shift of the free nodes) and,
-        for the inputs, a part of their gains.
+        for the inputs, a part of their gains. The new surface and centre nodes are
+        ``P``'s, of the start state.
         """
         V, V_inv = bases
         k, m = V.shape[0], V.shape[1]
@@ -623,9 +619,14 @@ class ExactIntegrator(BatchIntegrator):
         mean = weights @ V  # (k, M): the mean temperature of a modal state
         coef[:, kernels.MEAN] = mean
         coef[:, kernels.BOUND] = np.abs(V - mean[:, None, :]).max(axis=1)
+        coef_u = np.zeros((k, len(kernels.INPUTS)))
+        coef_u[:, :2] = q_mean[:, m:] - q_fix  # W per unit input
+        for row, col, node in ((kernels.W_SURFACE, 2, m - 1), (kernels.W_CENTRE, 4, 0)):
+            coef[:, row] = (P[:, None, :m, node] @ V)[:, 0]  # per unit of a start mode
+            coef_u[:, col : col + 2] = P[:, m:, node]
         return ModalClasses(
             np.ascontiguousarray(coef),
-            np.ascontiguousarray(q_mean[:, m:] - q_fix),
+            np.ascontiguousarray(coef_u),
             np.ascontiguousarray(V),
             np.ascontiguousarray(V_inv),
         )

@@ -2,25 +2,31 @@
 
 A particle's state is ``z`` with ``T = V z`` (``V`` the basis of its propagator class,
 see :class:`~parscale.server.integrators.exact.ModalClasses`). One step of a class is
-diagonal up to two low-rank terms::
+diagonal but for a Dirichlet scene's held surface node ``z_h`` (the last coordinate)::
 
     z'_k = c_k z_k + [(mu_k - c_k) z_k + a_k (r . z) + d_k z_h + g_k u_s + e_k q_source]
 
-(``c_k`` 1 for slow modes, ``mu_k >= 1/2``: in increments, so that a mode that hardly
-changes, such as an isolated particle's uniform one, does not drift by a rounding per
-step; 0 for fast ones, whose new value is no difference of large terms),
-(``r . z`` the energy correction of the node propagator, ``z_h`` the held surface node of
-a Dirichlet scene, 0 otherwise), with the reply rows on the way: the mean surface heat flow
-over the step ``w_q . z + (p, s) . (u_s, q_source)`` (W), the new mean temperature
-``m . z'`` and the new surface and centre nodes ``V[M - 1] . z'`` and ``V[0] . z'`` (K), and
-the validity check (every node finite and > 0 K: proven from ``m . z' -+ b . |z'|``, and
-node by node where that bound cannot prove it). One pass over each particle's row; the loop
-over particles runs on the threads numba is given (:mod:`parscale.server.threads`), each
-particle computed alone, so the results do not depend on the thread count.
+(``r . z`` the energy correction, a uniform shift ``a`` of the nodes that closes each
+step's energy balance as :func:`~parscale.server.integrators.exact.conserve` closes the
+node propagator's; the held node's row the identity, ``z'_h = z_h``; ``c_k`` 1 for slow
+modes, ``mu_k >= 1/2``: in increments, so that a mode that hardly changes, such as an
+isolated particle's uniform one, does not drift by a rounding per step; 0 for fast ones,
+whose new value is no difference of large terms). In the same pass, the
+reply rows, each a row of the node propagator on the start state and inputs: the mean
+surface heat flow over the step (W), the new surface and centre nodes (K); the new mean
+temperature ``m . z'`` (K); and the validity check: every node finite and > 0 K, proven
+from ``m . z' -+ b . |z'|`` and, where that bound cannot prove it, node by node.
+
+One pass over each particle's row (``z`` particle-major, shape (n, M)); particles of one
+class in a row of the batch share their coefficient rows; the loop over blocks of
+:data:`BLOCK` particles runs on numba's threads (:mod:`parscale.server.threads`). Each
+particle is computed alone by the same instructions, so the results do not depend on the
+thread count or on the other particles.
 
 Compiled with numba, cached on disk (``NUMBA_CACHE_DIR``); ``NUMBA_DISABLE_JIT=1`` runs
-this same source in Python (slowly) for debugging. The sums over modes may be reassociated
-(vectorised) but not the special values: NaN and inf stay visible to the checks.
+this same source in Python (slowly) for debugging. The sums over modes may be reordered
+and fused (``reassoc``, ``contract``, ``nsz``: so that they vectorise); NaN and inf are
+kept (no ``nnan``, ``ninf``), so the checks see them.
 """
 
 from __future__ import annotations
@@ -28,30 +34,33 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-#: Rows of a class's coefficient block (shape (c, len(ROWS), M)).
-ROWS = ("keep", "decay", "a", "d", "g_s", "g_q", "r", "w_q", "mean", "bound")
-KEEP, DECAY, A, D, G_S, G_Q, R, W_Q, MEAN, BOUND = range(len(ROWS))
-#: Floating-point freedoms the kernels take: sums may be reassociated and fused (so that
-#: they vectorise over modes); no assumption about NaN, inf or signed zeros.
-FASTMATH = {"reassoc", "contract"}
-
+#: Rows of a class's coefficient block (shape (c, len(ROWS), M)): the step, then the
+#: mean surface heat flow, new surface and centre node per unit of each start mode, then
+#: the new mean per unit of each new mode and the bound's weights.
+ROWS = (
+    "keep", "decay", "a", "d", "g_s", "g_q", "r", "w_q", "w_surface", "w_centre", "mean",
+    "bound",
+)  # fmt: skip
+KEEP, DECAY, A, D, G_S, G_Q, R, W_Q, W_SURFACE, W_CENTRE, MEAN, BOUND = range(len(ROWS))
+#: Columns of a class's input block (shape (c, 6)): the mean surface heat flow, the new
+#: surface and the new centre node per unit ``u_s`` and ``q_source``.
+INPUTS = ("q_s", "q_q", "surface_s", "surface_q", "centre_s", "centre_q")
+#: Particles per block of the parallel loop.
+BLOCK = 256
 #: The bound proves the nodes positive only with this margin above its round-off.
 MARGIN = 1e-12
 #: ... and finite only below this (K).
 HUGE = 1e300
-
-#: The bound proves the nodes positive only with this margin above its round-off.
-MARGIN = 1e-12
-#: ... and finite only below this (K).
-HUGE = 1e300
+#: What the compiled sums may do (see the module doc).
+FASTMATH = {"reassoc", "contract", "nsz"}
 
 jit = numba.njit(cache=True, fastmath=FASTMATH, nogil=True)
 parallel_jit = numba.njit(cache=True, fastmath=FASTMATH, nogil=True, parallel=True)
 
 
 @jit
-def node_value(basis: np.ndarray, i: int, z: np.ndarray) -> float:
-    """Node ``i`` of the state ``z`` (M,) in ``basis`` (M, M): ``basis[i] . z`` (K)."""
+def node_value(basis, i, z):  # pragma: no cover - compiled
+    """Node ``i`` of the modal state ``z`` (M,) in ``basis`` (M, M): ``basis[i] . z`` (K)."""
     acc = 0.0
     for k in range(z.shape[0]):
         acc += basis[i, k] * z[k]
@@ -62,10 +71,10 @@ def node_value(basis: np.ndarray, i: int, z: np.ndarray) -> float:
 def apply_basis(
     bases: np.ndarray, labels: np.ndarray, src: np.ndarray, dst: np.ndarray, keep: np.ndarray
 ) -> None:
-    """``dst[j] = bases[labels[j]] @ src[j]`` for the rows ``j`` where ``keep[j]``.
+    """``dst[j] = bases[labels[j]] @ src[j]`` for the particles ``j`` where ``keep[j]``.
 
-    Node temperatures from modal states (``bases``: the classes' ``V``) or back
-    (their ``V^-1``); ``src`` and ``dst`` (n, M) in any layout, ``labels`` (n,) int.
+    Node temperatures from modal states (``bases``: the classes' ``V``) or back (their
+    ``V^-1``); ``src`` and ``dst`` (n, M) in any layout; ``labels`` and ``keep`` (n,).
     """
     n, m = src.shape
     for j in numba.prange(n):
@@ -76,6 +85,83 @@ def apply_basis(
                 dst[j, i] = node_value(basis, i, row)
 
 
+@jit
+def _check(basis, new, flow, surface, centre, mean, spread):  # pragma: no cover - compiled
+    """Whether a new state (M,) is valid: finite nodes > 0 K and a finite heat flow."""
+    if not (np.isfinite(flow) and surface > 0.0 and centre > 0.0):
+        return False
+    if mean - spread > MARGIN * (mean + spread) and mean + spread < HUGE:
+        return surface < np.inf and centre < np.inf
+    for i in range(new.shape[0]):  # the bound proves nothing: every node
+        node = node_value(basis, i, new)
+        if not (node > 0.0 and node < np.inf):
+            return False
+    return surface < np.inf and centre < np.inf
+
+
+@jit
+def _step_rows(  # noqa: PLR0913 - the kernel's operands  # pragma: no cover - compiled
+    z, a, b, cf, cu, basis, u_s, q_source, held, has_held, drives, new, out, ok
+):
+    """:func:`modal_step` of the particles ``a..b``, all of the class of ``cf``, ``cu``."""
+    m = z.shape[1]
+    last = m - 1
+    keep, decay, drive, g_s, g_q = cf[KEEP], cf[DECAY], cf[D], cf[G_S], cf[G_Q]
+    shift, r = cf[A], cf[R]
+    w_q, w_surface, w_centre, w_mean, w_bound = (
+        cf[W_Q],
+        cf[W_SURFACE],
+        cf[W_CENTRE],
+        cf[MEAN],
+        cf[BOUND],
+    )
+    for j in range(a, b):
+        start_h = z[j, last]
+        if has_held:  # (Dirichlet) the surface node jumps to the held value: z_h
+            z[j, last] = held[j]
+        zh = z[j, last]
+        us, qs = u_s[j], q_source[j]
+        flow = cu[0] * us + cu[1] * qs
+        surface = cu[2] * us + cu[3] * qs
+        centre = cu[4] * us + cu[5] * qs
+        corr = 0.0  # the energy correction of the start state
+        for k in range(m):
+            corr += r[k] * z[j, k]
+        mean = 0.0
+        spread = 0.0
+        if drives:  # (one loop over every mode: no remainder iterations)
+            for k in range(m):
+                x = z[j, k]
+                v = keep[k] * x + (
+                    decay[k] * x + shift[k] * corr + drive[k] * zh + g_s[k] * us + g_q[k] * qs
+                )
+                new[k] = v
+                flow += w_q[k] * x
+                surface += w_surface[k] * x
+                centre += w_centre[k] * x
+                mean += w_mean[k] * v
+                spread += w_bound[k] * abs(v)
+        else:  # (no held surface node: nothing driven)
+            for k in range(m):
+                x = z[j, k]
+                v = keep[k] * x + (decay[k] * x + shift[k] * corr + g_s[k] * us + g_q[k] * qs)
+                new[k] = v
+                flow += w_q[k] * x
+                surface += w_surface[k] * x
+                centre += w_centre[k] * x
+                mean += w_mean[k] * v
+                spread += w_bound[k] * abs(v)
+        valid = _check(basis, new, flow, surface, centre, mean, spread)
+        ok[j] = valid
+        if valid:
+            for k in range(m):
+                z[j, k] = new[k]
+            out[0, j], out[1, j], out[2, j], out[3, j] = flow, surface, centre, mean
+        else:
+            z[j, last] = start_h
+            out[0, j], out[1, j], out[2, j], out[3, j] = 0.0, np.nan, np.nan, np.nan
+
+
 @parallel_jit
 def modal_step(
     z: np.ndarray,
@@ -84,99 +170,55 @@ def modal_step(
     q_source: np.ndarray,
     held: np.ndarray,
     has_held: bool,
+    drives: bool,
     coef: np.ndarray,
     coef_u: np.ndarray,
     bases: np.ndarray,
-    scratch: np.ndarray,
-    q_mean: np.ndarray,
-    T_surface: np.ndarray,
-    T_centre: np.ndarray,
-    T_mean: np.ndarray,
+    out: np.ndarray,
     ok: np.ndarray,
 ) -> None:
-    """One exact step of every row of ``z`` (n, M), in place; reply rows and validity.
+    """One exact step of every particle of ``z``, in place; their reply rows and validity.
 
     Parameters
     ----------
     z : ndarray, shape (n, M)
-        Modal states (C order), updated in place where the step is valid.
+        Modal states, particle-major (C order), updated in place where the step is valid.
     labels : ndarray of int, shape (n,)
-        Each row's class (index into ``coef``, ``coef_u`` and ``bases``).
+        Each particle's class (index into ``coef``, ``coef_u`` and ``bases``).
     u_s, q_source : ndarray, shape (n,)
         Surface input (W) and volumetric source (W/m^3), held over the step.
     held : ndarray, shape (n,)
-        The surface node a Dirichlet scene holds (K; read if ``has_held``).
+        The surface node a Dirichlet scene holds (K): it replaces the last coordinate as
+        the step begins, if ``has_held`` (else that coordinate is the held value already).
+    drives : bool
+        Whether the last coordinate drives the others (a Dirichlet scene: row ``d``).
     coef : ndarray, shape (c, len(ROWS), M)
         Each class's rows :data:`ROWS`.
-    coef_u : ndarray, shape (c, 2)
-        The mean surface heat flow per unit ``u_s`` (1) and ``q_source`` (m^3).
+    coef_u : ndarray, shape (c, len(INPUTS))
+        Each class's columns :data:`INPUTS`.
     bases : ndarray, shape (c, M, M)
         Each class's ``V`` (node temperatures ``T = V z``).
-    scratch : ndarray, shape (threads, M)
-        A row per thread of numba's pool for the new state before it is checked.
-    q_mean, T_surface, T_centre, T_mean : ndarray, shape (n,)
-        Written: mean surface heat flow over the step (W), new surface, centre and mean
-        temperature (K); meaningful where ``ok``.
+    out : ndarray, shape (4, n)
+        Written: the mean surface heat flow over the step (W), the new surface, centre and
+        mean temperature (K); where not ``ok``: 0 W and NaN.
     ok : ndarray of bool, shape (n,)
-        Written: whether the row stepped to finite nodes > 0 K and a finite heat flow;
-        the other rows keep their state.
+        Written: whether the particle stepped to finite nodes > 0 K and a finite heat
+        flow; the others keep their state.
 
     """
     n, m = z.shape
-    last = m - 1
-    for j in numba.prange(n):
-        c = labels[j]
-        cf = coef[c]
-        row = z[j]
-        zh = held[j] if has_held else row[last]
-        us, qs = u_s[j], q_source[j]
-        # the start state's energy correction and mean heat flow (the held node replaced)
-        corr = cf[R, last] * zh
-        flow = coef_u[c, 0] * us + coef_u[c, 1] * qs + cf[W_Q, last] * zh
-        for k in range(last):
-            corr += cf[R, k] * row[k]
-            flow += cf[W_Q, k] * row[k]
-        new = scratch[numba.get_thread_id()]
-        mean = 0.0
-        spread = 0.0
-        for k in range(last):
-            v = cf[KEEP, k] * row[k] + (
-                cf[DECAY, k] * row[k]
-                + cf[A, k] * corr
-                + cf[D, k] * zh
-                + cf[G_S, k] * us
-                + cf[G_Q, k] * qs
-            )
-            new[k] = v
-            mean += cf[MEAN, k] * v
-            spread += cf[BOUND, k] * abs(v)
-        v = cf[KEEP, last] * zh + (
-            cf[DECAY, last] * zh + cf[A, last] * corr + cf[G_S, last] * us + cf[G_Q, last] * qs
-        )
-        new[last] = v
-        mean += cf[MEAN, last] * v
-        spread += cf[BOUND, last] * abs(v)
-        basis = bases[c]
-        surface = node_value(basis, last, new)
-        centre = node_value(basis, 0, new)
-        valid = np.isfinite(flow) and surface > 0.0 and centre > 0.0
-        if valid and not (mean - spread > MARGIN * (mean + spread) and mean + spread < HUGE):
-            for i in range(1, last):  # the bound proves nothing: every node
-                t = node_value(basis, i, new)
-                if not (t > 0.0 and t < np.inf):
-                    valid = False
-                    break
-            valid = valid and surface < np.inf and centre < np.inf
-        ok[j] = valid
-        if valid:
-            for k in range(m):
-                row[k] = new[k]
-            q_mean[j] = flow
-            T_surface[j] = surface
-            T_centre[j] = centre
-            T_mean[j] = mean
-        else:
-            q_mean[j] = 0.0
-            T_surface[j] = np.nan
-            T_centre[j] = np.nan
-            T_mean[j] = np.nan
+    for block in numba.prange((n + BLOCK - 1) // BLOCK):
+        j0 = block * BLOCK
+        j1 = min(j0 + BLOCK, n)
+        new = np.empty(m)
+        a = j0
+        while a < j1:  # runs of one class
+            c = labels[a]
+            b = a + 1
+            while b < j1 and labels[b] == c:
+                b += 1
+            _step_rows(
+                z, a, b, coef[c], coef_u[c], bases[c], u_s, q_source, held, has_held, drives, new,
+                out, ok,
+            )  # fmt: skip
+            a = b
