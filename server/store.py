@@ -173,9 +173,9 @@ class ParticleStore:
         self.leave_modal()
         if self._z is None or self._z.shape[0] != self._T.shape[0]:
             self._z = np.empty((self._T.shape[0], self.n_nodes))
-            self._z_key = np.empty((self._T.shape[0], 2))
+            self._z_key = np.empty((self._T.shape[0], 2), order="F")  # (columns contiguous)
             self._z_changed = np.zeros(self._T.shape[0], bool)
-            self._z_edges = np.empty((self._T.shape[0], 2))
+            self._z_edges = np.empty((self._T.shape[0], 2), order="F")
         self._z_changed[: self.n] = False
         self._modal_owner, self._to_nodes = owner, to_nodes
         return self.modal_state()
@@ -387,8 +387,8 @@ class ParticleStore:
         self._ids, self._radius, self._time = grow(self._ids), grow(self._radius), grow(self._time)
         self._T, self._q_surface = grow(self._T, "F"), grow(self._q_surface)
         if self._z is not None:
-            self._z, self._z_key = grow(self._z), grow(self._z_key)
-            self._z_changed, self._z_edges = grow(self._z_changed), grow(self._z_edges)
+            self._z, self._z_key = grow(self._z), grow(self._z_key, "F")
+            self._z_changed, self._z_edges = grow(self._z_changed), grow(self._z_edges, "F")
         self._boundary = {k: grow(v) for k, v in self._boundary.items()}
         self._extras = {k: grow(v) for k, v in self._extras.items()}
 

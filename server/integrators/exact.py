@@ -328,9 +328,9 @@ class ExactIntegrator(BatchIntegrator):
         bc = {name: store.boundary(name)[sel] for name in store.boundary_names}
         r_key, h_key = self.class_keys(radius, bc)
         z, key = z_all[sel], key_all[sel]
-        moved = np.flatnonzero((key[:, 0] != r_key) | (key[:, 1] != h_key))
-        if moved.size:  # into the basis of the class now
-            self._rebase(z, key, moved, r_key[moved], h_key[moved])
+        if not (np.array_equal(key[:, 0], r_key) and np.array_equal(key[:, 1], h_key)):
+            moved = np.flatnonzero((key[:, 0] != r_key) | (key[:, 1] != h_key))
+            self._rebase(z, key, moved, r_key[moved], h_key[moved])  # into their new bases
         classes, labels, count, built = self._classes(radius, bc, dt)
         held = None
         if self.model.dirichlet:
