@@ -32,6 +32,7 @@ heat flows and stored energy, integrated per particle in batches.
   parscale serve --scene SCENE.toml     start the coupling server for DEM clients
   parscale ping [--server ADDR]         check that a server answers
   parscale keys DIR NAME                write a CURVE keypair (for serve --curve-*)
+  parscale compile                      compile the kernels into numba's cache
   parscale mock-dem --server ADDR       a small Python DEM coupled to a server
   parscale liggghts IN --server ADDR --couple-every N
                                         run a LIGGGHTS input coupled to a server
@@ -331,6 +332,11 @@ def _build_parser() -> argparse.ArgumentParser:
     _threads_option(serve)
     serve.set_defaults(func=_serve)
 
+    sub.add_parser(
+        "compile",
+        help="compile the numba kernels into the cache (NUMBA_CACHE_DIR), e.g. at image build",
+    ).set_defaults(func=_compile)
+
     keys = sub.add_parser(
         "keys",
         help="write a CURVE keypair: DIR/NAME.key (public) and DIR/NAME.key_secret",
@@ -438,6 +444,13 @@ def _serve(args: argparse.Namespace) -> int:
             file=sys.stderr,
         )
         return 1
+    return 0
+
+
+def _compile(args: argparse.Namespace) -> int:
+    from parscale.server.integrators.modal_kernels import compile_kernels
+
+    print(f"compiled (or loaded from the cache) in {compile_kernels():.2f} s")
     return 0
 
 

@@ -321,8 +321,9 @@ class ExactIntegrator(BatchIntegrator):
         """
         start = time.perf_counter()
         if store.modal_owner is not self:
+            T = store.T_for_update()  # (leaves another owner's modal state first)
             z, key = store.enter_modal(self, self.to_nodes)
-            self._project(store.T, store.radius, self._store_bc(store), z, key)
+            self._project(T, store.radius, self._store_bc(store), z, key)
         z_all, key_all = store.modal_state()
         radius = store.radius[sel]
         bc = {name: store.boundary(name)[sel] for name in store.boundary_names}

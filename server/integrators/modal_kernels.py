@@ -23,13 +23,18 @@ class in a row of the batch share their coefficient rows; the loop over blocks o
 particle is computed alone by the same instructions, so the results do not depend on the
 thread count or on the other particles.
 
-Compiled with numba, cached on disk (``NUMBA_CACHE_DIR``); ``NUMBA_DISABLE_JIT=1`` runs
-this same source in Python (slowly) for debugging. The sums over modes may be reordered
+Compiled with numba when first called (each kernel for one signature; :func:`compile_kernels`
+does it ahead), cached on disk (``NUMBA_CACHE_DIR``; a warm cache loads in about a second);
+``NUMBA_DISABLE_JIT=1`` runs this same source in Python (slowly) for debugging. The sums
+over modes may be reordered
 and fused (``reassoc``, ``contract``, ``nsz``: so that they vectorise); NaN and inf are
 kept (no ``nnan``, ``ninf``), so the checks see them.
 """
 
 from __future__ import annotations
+
+import functools
+import time
 
 import numba
 import numpy as np
@@ -55,7 +60,37 @@ HUGE = 1e300
 FASTMATH = {"reassoc", "contract", "nsz"}
 
 jit = numba.njit(cache=True, fastmath=FASTMATH, nogil=True)
-parallel_jit = numba.njit(cache=True, fastmath=FASTMATH, nogil=True, parallel=True)
+
+
+def parallel_jit(signature: str):
+    """A kernel compiled for ``signature`` only, when first called.
+
+    One version whatever layouts it is given, compiled (or loaded from the cache) when it
+    is first called or :func:`compile_kernels` runs, not at import: a server answers
+    ``hello`` before anything is compiled.
+    """
+
+    def wrap(func):
+        compiled = []
+
+        @functools.wraps(func)
+        def kernel(*args):
+            if not compiled:
+                compiled.append(
+                    numba.njit(signature, cache=True, fastmath=FASTMATH, nogil=True, parallel=True)(
+                        func
+                    )
+                )
+            return compiled[0](*args)
+
+        KERNELS.append(kernel)
+        return kernel
+
+    return wrap
+
+
+#: The kernels of :func:`parallel_jit`, for :func:`compile_kernels`.
+KERNELS: list = []
 
 
 @jit
@@ -67,7 +102,7 @@ def node_value(basis, i, z):  # pragma: no cover - compiled
     return acc
 
 
-@parallel_jit
+@parallel_jit("void(f8[:, :, ::1], i8[::1], f8[:, :], f8[:, :], b1[::1])")
 def apply_basis(
     bases: np.ndarray, labels: np.ndarray, src: np.ndarray, dst: np.ndarray, keep: np.ndarray
 ) -> None:
@@ -162,7 +197,10 @@ def _step_rows(  # noqa: PLR0913 - the kernel's operands  # pragma: no cover - c
             out[0, j], out[1, j], out[2, j], out[3, j] = 0.0, np.nan, np.nan, np.nan
 
 
-@parallel_jit
+@parallel_jit(
+    "void(f8[:, ::1], i8[::1], f8[::1], f8[::1], f8[::1], b1, b1, f8[:, :, ::1], f8[:, ::1],"
+    " f8[:, :, ::1], f8[:, ::1], b1[::1])"
+)
 def modal_step(
     z: np.ndarray,
     labels: np.ndarray,
@@ -222,3 +260,23 @@ def modal_step(
                 out, ok,
             )  # fmt: skip
             a = b
+
+
+def compile_kernels() -> float:
+    """Compile every kernel (or load it from the cache) and run it once; seconds taken.
+
+    For a fresh install (a Docker image's build, a CI job that fills ``NUMBA_CACHE_DIR``):
+    after this, a first step compiles nothing.
+    """
+    start = time.perf_counter()
+    m, n = 3, 2
+    z = np.ones((n, m))
+    labels = np.zeros(n, np.int64)
+    ones = np.ones(n)
+    coef = np.zeros((1, len(ROWS), m))
+    bases = np.eye(m)[None].copy()
+    ok = np.ones(n, bool)
+    modal_step(z, labels, ones, ones, ones, False, False, coef, np.zeros((1, 6)), bases,
+               np.empty((4, n)), ok)  # fmt: skip
+    apply_basis(bases, labels, z, np.empty((n, m), order="F"), ok)
+    return time.perf_counter() - start
