@@ -1,7 +1,7 @@
 """What a compiled kernel would buy the exact heat step: the evidence behind #6's 20 ns target.
 
     python -m bench.probe_compiled [--quick] [--particles N] [--out DIR]
-                                   (default DIR: bench/out/compiled)
+                                   (default DIR: bench/out/probe_compiled)
 
 parscale's exact step is a chunked (M + 2) x (M + 2) numpy product per particle
 (``ExactIntegrator``); at M = 20 that is 968 flops, whose cost at this core's BLAS rate is
@@ -314,7 +314,7 @@ def main(argv=None) -> int:
     )
     parser.add_argument("--quick", action="store_true", help="N = 1e4, fewer repeats")
     parser.add_argument("--particles", type=int, help="N (default 1e5; quick 1e4)")
-    parser.add_argument("--out", type=Path, default=HERE / "out" / "compiled")
+    parser.add_argument("--out", type=Path, default=HERE / "out" / "probe_compiled")
     args = parser.parse_args(argv)
     limit_threads()
     n = args.particles or (10_000 if args.quick else 100_000)

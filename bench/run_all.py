@@ -65,11 +65,16 @@ SUITE = {
         "round trip of one step through the server, split into transport and solve",
     ),
     "load": ("bench_load.py", "many clients against one server: throughput, exactly-once"),
+    "compiled": (
+        "bench_compiled.py",
+        "the compiled exact heat path: whole advance against the numpy path it replaced, "
+        "two threads against one, error against Crank's series, cold and warm start-up",
+    ),
 }
 
 #: name -> (script, what it measures): not run by the suite, no verdicts required.
 PROBES = {
-    "compiled": (
+    "probe_compiled": (
         "probe_compiled.py",
         "what a compiled kernel would buy the exact heat step "
         "and the block Thomas solve (a design decision, not a parscale target)",
