@@ -391,8 +391,13 @@ def _serve(args: argparse.Namespace) -> int:
         stream=sys.stderr,
         format="%(asctime)s %(levelname)s %(name)s: %(message)s",
     )
+    from parscale.server.integrators.modal_kernels import compile_kernels
+
     threads = _use_threads(args)
-    logging.getLogger("parscale.server").info("compiled loops on %d threads", threads)
+    log = logging.getLogger("parscale.server")
+    log.info("compiled loops on %d threads", threads)
+    # before the socket: the first step does not stall (a cold numba cache compiles here)
+    log.info("kernels compiled or loaded in %.2f s", compile_kernels())
     # everything is read and checked before the socket is bound: a bad file starts nothing
     checkpointer = Checkpointer(args.checkpoint, args.checkpoint_every)
     if args.restore:

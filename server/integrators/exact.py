@@ -167,6 +167,7 @@ class ExactIntegrator(BatchIntegrator):
         super().__init__(model, solver)
         self.cache_size = int(cache_size)
         self._cache: OrderedDict[tuple[float, float, float], ModalClasses] = OrderedDict()
+        self._bases: OrderedDict[tuple[float, float], tuple] = OrderedDict()  # (r, h): V, V^-1
         self._grouped: tuple | None = None  # the last multi-class grouping
         self._last_groups: list = []  # the groups of the last batch, and its size
         self._last_size = 0
@@ -446,9 +447,23 @@ class ExactIntegrator(BatchIntegrator):
 
         ``V = C^{-1/2} Q`` on the solved nodes (``Q`` the orthonormal eigenvectors of
         ``C^{-1/2} K C^{-1/2}``, eigenvalues ascending) and the identity on a held
-        surface node; built alone or in a batch, bit for bit the same.
+        surface node; built alone or in a batch, bit for bit the same, so they are kept
+        per class (the last :attr:`cache_size`) and built only where missing.
         """
-        return self._eigen(radius, h)[3:]
+        wanted = list(zip(radius.tolist(), h.tolist(), strict=True))
+        missing = [i for i, key in enumerate(wanted) if key not in self._bases]
+        if missing:
+            V, V_inv = self._eigen(radius[missing], h[missing])[3:]
+            for j, i in enumerate(missing):
+                self._bases[wanted[i]] = (V[j], V_inv[j])
+        for key in wanted:
+            self._bases.move_to_end(key)
+        while len(self._bases) > max(self.cache_size, len(wanted)):
+            self._bases.popitem(last=False)
+        return (
+            np.stack([self._bases[key][0] for key in wanted]),
+            np.stack([self._bases[key][1] for key in wanted]),
+        )
 
     def _eigen(self, radius: np.ndarray, h: np.ndarray) -> tuple[np.ndarray, ...]:
         """``K``, ``C``, the eigenvalues (k, mi), and the bases ``V``, ``V^-1`` (k, M, M)."""
