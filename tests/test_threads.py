@@ -10,6 +10,7 @@ import sys
 
 import numpy as np
 import pytest
+from parscale.server.integrators.modal_kernels import PARALLEL_MIN
 from parscale.server.threads import available_cores, pool_size, set_threads, thread_count
 
 from tests.support.scenes import make_system
@@ -18,11 +19,11 @@ pytestmark = pytest.mark.skipif(pool_size() < 2, reason="numba's pool has one th
 
 
 def drive(threads: int, kind: str) -> list[dict]:
-    """Five steps of 4099 particles in six classes, ids shuffled, one particle failing."""
+    """Five steps of PARALLEL_MIN + 3 particles in six classes, ids shuffled, one failing."""
     before = thread_count()
     set_threads(threads)
     try:
-        n = 4099
+        n = PARALLEL_MIN + 3  # the parallel loop, in blocks of 256
         rng = np.random.default_rng(8)
         radius = rng.choice([1e-3, 2e-3, 5e-3], n)
         system = make_system(20, n, radius=radius, T0=600.0, kind=kind, integrator="exact")

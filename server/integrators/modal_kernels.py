@@ -52,6 +52,8 @@ KEEP, DECAY, A, D, G_S, G_Q, R, W_Q, W_SURFACE, W_CENTRE, MEAN, BOUND = range(le
 INPUTS = ("q_s", "q_q", "surface_s", "surface_q", "centre_s", "centre_q")
 #: Particles per block of the parallel loop.
 BLOCK = 256
+#: Calls of fewer particles than this run on one thread (see :func:`parallel_jit`).
+PARALLEL_MIN = 4096
 #: The bound proves the nodes positive only with this margin above its round-off.
 MARGIN = 1e-12
 #: ... and finite only below this (K).
@@ -62,12 +64,14 @@ FASTMATH = {"reassoc", "contract", "nsz"}
 jit = numba.njit(cache=True, fastmath=FASTMATH, nogil=True)
 
 
-def parallel_jit(signature: str):
+def parallel_jit(signature: str, size: int):
     """A kernel compiled for ``signature`` only, when first called.
 
     One version whatever layouts it is given, compiled (or loaded from the cache) when it
     is first called or :func:`compile_kernels` runs, not at import: a server answers
-    ``hello`` before anything is compiled.
+    ``hello`` before anything is compiled. A call whose argument ``size`` has fewer than
+    :data:`PARALLEL_MIN` rows runs on the calling thread alone (waking numba's other threads
+    costs more than they save; the results are the same for any thread count).
     """
 
     def wrap(func):
@@ -81,7 +85,14 @@ def parallel_jit(signature: str):
                         func
                     )
                 )
-            return compiled[0](*args)
+            if args[size].shape[0] >= PARALLEL_MIN:
+                return compiled[0](*args)
+            threads = numba.get_num_threads()
+            numba.set_num_threads(1)
+            try:
+                return compiled[0](*args)
+            finally:
+                numba.set_num_threads(threads)
 
         KERNELS.append(kernel)
         return kernel
@@ -102,7 +113,7 @@ def node_value(basis, i, z):  # pragma: no cover - compiled
     return acc
 
 
-@parallel_jit("void(f8[:, :, ::1], i8[::1], f8[:, :], f8[:, :], b1[::1])")
+@parallel_jit("void(f8[:, :, ::1], i8[::1], f8[:, :], f8[:, :], b1[::1])", size=2)
 def apply_basis(
     bases: np.ndarray, labels: np.ndarray, src: np.ndarray, dst: np.ndarray, keep: np.ndarray
 ) -> None:
@@ -199,7 +210,8 @@ def _step_rows(  # noqa: PLR0913 - the kernel's operands  # pragma: no cover - c
 
 @parallel_jit(
     "void(f8[:, ::1], i8[::1], f8[::1], f8[::1], f8[::1], b1, b1, f8[:, :, ::1], f8[:, ::1],"
-    " f8[:, :, ::1], f8[:, ::1], b1[::1])"
+    " f8[:, :, ::1], f8[:, ::1], b1[::1])",
+    size=0,
 )
 def modal_step(
     z: np.ndarray,
