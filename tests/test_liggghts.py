@@ -556,6 +556,147 @@ def test_tutorial_heat_transfer_2_heat_sources_balance(tmp_path, servers):
         assert abs(d_ref) > 5.0 and d == pytest.approx(d_ref, rel=0.02)
 
 
+PASCAL = "ParScale/heatTransferBed_paScal"
+#: Debian's LIGGGHTS-PUBLIC 3.8 knows only 'constant' radii ("invalid radius random style"
+#: for the tutorial's 'gaussian', a LIGGGHTS-PRO style): the two templates at their means
+PUBLIC_RADII = {
+    "radius gaussian number 0.008 2.5e-3": "radius constant 0.008",
+    "radius gaussian number 0.002 0.1e-3": "radius constant 0.002",
+}
+
+
+def pascal_scene(folder: Path, nodes: int | None = None) -> str:
+    """The parscale scene of a ParScale case folder's ``pascal/`` settings (see
+    docs/liggghts.md): nGridPoints -> [grid] nodes, the solid's constant density, heat
+    capacity and thermal conductivity -> [material]; the heat-transfer coefficient's
+    model value -> [boundary] h_fluid (the default only: the coupling passes LIGGGHTS'
+    per-atom heatTransCoeff / heatFluid every exchange)."""
+    import json
+
+    def const(name):
+        text = (folder / "pascal" / "settings" / f"model_{name}.json").read_text()
+        return float(json.loads(text)["properties"]["const_value"])
+
+    words = (folder / "pascal" / "in.pascal").read_text().split()
+    grid = int(words[words.index("nGridPoints") + 1])
+    return (
+        f"[grid]\nnodes = {nodes or grid}\n[material]\n"
+        f"density = {const('heatDensity_solid')}\n"
+        f"heat_capacity = {const('heatCapacity_solid')}\n"
+        f"conductivity = {const('heatThermalConductivity_solid')}\n"
+        f"[boundary]\nT_fluid = 350.0\nh_fluid = {const('heatTransferCoeff')}\n"
+        '[solver]\nintegrator = "exact"\n'
+    )
+
+
+def _pascal_tutorial(tmp_path, loops):
+    """heatTransferBed_paScal in a copy of its folder, its own 'couple/pascal' line, its
+    'variable a loop 8000' (not overridable by -var: a loop variable) cut to ``loops``."""
+    src = TUTORIALS / PASCAL
+    if not src.is_dir():
+        pytest.skip(f"liggghts-doc is not installed ({src} missing)")
+    dst = tmp_path / src.name
+    shutil.copytree(src, dst)
+    (dst / "post").mkdir(exist_ok=True)
+    script = dst / "in.liggghts"
+    text = script.read_text()
+    assert "fix         coupling_pascal all couple/pascal reneighbor_at_least_every 1 " in text
+    for old, new in {**PUBLIC_RADII, "variable a loop 8000": f"variable a loop {loops}"}.items():
+        assert text.count(old) == 1, f"the tutorial no longer has {old!r}"
+        text = text.replace(old, new)
+    script.write_text(text)
+    return script
+
+
+@needs_liggghts
+def test_pascal_tutorial_radii_need_liggghts_pro(tmp_path):
+    """Why the test changes the tutorial's radii: plain LIGGGHTS 3.8 refuses them."""
+    src = TUTORIALS / PASCAL
+    if not src.is_dir():
+        pytest.skip(f"liggghts-doc is not installed ({src} missing)")
+    proc = subprocess.run(
+        ["liggghts", "-in", str(src / "in.liggghts"), "-log", "none"],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        errors="replace",  # LIGGGHTS prints freed memory after this message
+    )
+    assert proc.returncode != 0 and "invalid radius random style" in proc.stdout
+
+
+@needs_liggghts
+@pytest.mark.slow
+def test_tutorial_heat_transfer_bed_pascal_matches_crank(tmp_path):
+    """ParScale's heatTransferBed_paScal with its own 'couple/pascal ... couple_every 1'
+    line and the scene of its pascal/ JSON files (10 nodes, rho 1000 kg/m^3, c_p 3920
+    J/(kg K), lambda 2 W/(m K)), cut to 300 loops of 'run 10' (0.03 s; the tutorial:
+    8000). Its thermalConductivity is 0: no contact heat, every particle is an isolated
+    sphere at LIGGGHTS' initial 800 K in a fluid at h = 800 W/(m^2 K) (its heatTransCoeff)
+    and 400 K, or 500 K in x > 0.1 m (its heatFluid, re-set by region every 10 steps).
+    LIGGGHTS has no lumped reference for that (heat/gran ignores heatTransCoeff), so the
+    reference is Crank's series for a convectively heated sphere (eq. 6.39, Bi = 0.8 and
+    3.2 for r = 2 and 8 mm) per particle. The particles fall freely for 0.03 s (x is
+    fixed); the same run at 40 nodes shows the grid error and its order. LIGGGHTS'
+    thermalCapacity 10 differs from the JSON's 3920 (refused without
+    --allow-material-mismatch); it enters nothing here (no contact conductance, LIGGGHTS'
+    own update off). Observed (0.03 s): surface 3.7 / 0.15 K off at 10 / 40 nodes for
+    r = 2 mm (order 2.3), 16 / 4.3 K for r = 8 mm (pre-asymptotic: a 0.12 mm skin);
+    mean within 1.4 % / 0.11 % (2 mm) and 3.0 % / 1.3 % (8 mm) of the change."""
+    from parscale.server.references_heat import robin_sphere, robin_sphere_mean
+
+    script = _pascal_tutorial(tmp_path, loops=300)
+    runs = {}
+    for nodes in (10, 40):
+        path = tmp_path / f"s{nodes}"
+        path.mkdir()
+        srv = ServerProcess(path, scene_toml=pascal_scene(script.parent, nodes))
+        runs[nodes] = (srv, tmp_path / f"o{nodes}")
+    try:
+        procs = run_all(
+            *(cli(script, out, "--allow-material-mismatch", server=s) for s, out in runs.values()),
+            timeout=1800,
+            cwd=script.parent,
+        )
+    finally:
+        for srv, _ in runs.values():
+            srv.stop()
+    for proc in procs:
+        check_ok(proc)
+        assert "heat capacity: LIGGGHTS 10 J/(kg K)" in proc.stderr
+        assert "heatTransCoeff / heatFluid passed on as h_fluid / T_fluid" in proc.stdout
+    diffusivity = 2.0 / (1000.0 * 3920.0)
+    err = {}
+    for nodes, (_, out) in runs.items():
+        r = np.load(out / "results.npz")
+        assert r["ids"].size == 800 and r["couple_every"] == 1
+        assert set(np.unique(r["Temp0"])) == {800.0}
+        t, x = float(r["time"]), r["x"][:, 0]
+        assert t == pytest.approx(300 * 10 * 1e-5, rel=1e-12)
+        assert np.abs(x - 0.1).min() > 1e-5  # no particle on the region's border
+        for radius in (0.002, 0.008):
+            for t_fluid, side in ((500.0, x > 0.1), (400.0, x < 0.1)):
+                group = (r["radius"] == radius) & side
+                assert group.sum() > 100
+                kw = dict(radius=radius, diffusivity=diffusivity, biot=800.0 * radius / 2.0)
+                kw.update(T0=800.0, T_env=t_fluid, n_terms=4000)  # Fo >= 2e-4: converged
+                surface, centre = robin_sphere([1.0, 0.0], t, **kw)
+                mean = robin_sphere_mean(t, **kw)
+                # isolated particles: every one of the group has the same history
+                assert np.ptp(r["T_mean"][group]) < 1e-9
+                np.testing.assert_allclose(r["T_centre"][group], centre, atol=1e-3)
+                err[nodes, radius, t_fluid] = (
+                    np.abs(r["Temp"][group] - surface).max(),
+                    np.abs(r["T_mean"][group] - mean).max() / (800.0 - mean),
+                )
+    for radius in (0.002, 0.008):
+        for t_fluid in (400.0, 500.0):
+            (s10, m10), (s40, m40) = err[10, radius, t_fluid], err[40, radius, t_fluid]
+            assert m10 < 0.04 and m40 < 0.02 and m40 < m10 / 2.0  # mean: share of change
+            assert s40 < s10 / 2.0
+            if radius == 0.002:  # resolved: second order in the node spacing
+                assert s40 < 0.3 and np.log(s10 / s40) / np.log(4.0) > 1.9
+
+
 # -- no LIGGGHTS needed --------------------------------------------------------------
 def test_old_options_say_where_the_coupling_went(tmp_path):
     proc = subprocess.run(
