@@ -25,6 +25,7 @@ Facts this module relies on (checked on LIGGGHTS-PUBLIC 3.8.0, Debian 12):
 from __future__ import annotations
 
 import ctypes
+import re
 from collections.abc import Iterable, Sequence
 from pathlib import Path
 from typing import Any
@@ -339,24 +340,39 @@ class Liggghts:
         return self._view(self._fix_ptr(fix_id), ctypes.c_double, f"per-atom fix {fix_id!r}")
 
 
-def check_fresh_server(client: Any) -> None:
+def reads_restart(in_file: Path) -> bool:
+    """Whether the input script (not its ``include`` files) has a ``read_restart`` line."""
+    text = Path(in_file).read_text(errors="replace")
+    return re.search(r"^\s*read_restart\s", text, re.MULTILINE) is not None
+
+
+def check_fresh_server(client: Any, restart: bool = False) -> int:
     """Refuse a server that already holds particles, before LIGGGHTS runs its input.
 
     LIGGGHTS numbers its atoms from 1 in every run, so a second run against the same
     server would fail with DUPLICATE_ID at the first ``add`` -- after the whole input (a
-    settling of thousands of steps) has run.
+    settling of thousands of steps) has run. An input that reads a LIGGGHTS restart file
+    (``restart``) may resume a coupled run against a server restored from its checkpoint;
+    ``fix parscale`` checks the restored atoms at its first run.
+
+    Returns
+    -------
+    int
+        The particles the server holds (0 unless ``restart``).
 
     Raises
     ------
     LiggghtsError
-        If ``client.stats()["particles"]`` is not 0.
+        If ``client.stats()["particles"]`` is not 0 and ``restart`` is false.
 
     """
     held = int(client.stats().get("particles", 0))
-    if held:
+    if held and not restart:
         raise LiggghtsError(
             f"the server already holds {held} particles (an earlier run's?); LIGGGHTS "
             "numbers its atoms from 1, so handing them over would fail with DUPLICATE_ID "
             "after the whole input has run. Restart the server (parscale serve) or point "
-            "--server at a fresh one"
+            "--server at a fresh one (to resume a coupled run: read_restart in the input, "
+            "against a server started with --restore)"
         )
+    return held

@@ -279,10 +279,16 @@ def _tail(screen: Path, lines: int = 5) -> str:
 def _work(args: argparse.Namespace) -> int:
     from parscale.client import Client, ClientTimeout, ParscaleError
     from parscale.client import liggghts_native as native
-    from parscale.client.liggghts import Liggghts, LiggghtsError, check_fresh_server
+    from parscale.client.liggghts import (
+        Liggghts,
+        LiggghtsError,
+        check_fresh_server,
+        reads_restart,
+    )
 
     args.out.mkdir(parents=True, exist_ok=True)
     client = None
+    restoring = 0
     try:
         native.build()  # before the server and LIGGGHTS: a missing compiler fails first
         if not args.lumped:
@@ -291,7 +297,7 @@ def _work(args: argparse.Namespace) -> int:
                 timeout=args.timeout,
                 name=f"liggghts {args.in_file.name} rank {_mpi_rank()} pid {os.getpid()}",
             )
-            check_fresh_server(client)
+            restoring = check_fresh_server(client, restart=reads_restart(args.in_file))
         lmp = Liggghts(
             args.out / SCREEN,
             args.out / LOG,
@@ -305,6 +311,7 @@ def _work(args: argparse.Namespace) -> int:
             client,
             allow_material_mismatch=args.allow_material_mismatch,
             after_coupling=_paraview_frames(args),
+            restoring=restoring,
         )
         lmp.file(args.in_file)
         if coupling.runs == 0:

@@ -16,6 +16,13 @@ migrate with the atoms between MPI ranks, and calls :class:`FixCoupling` back
   ``Tcentre`` its ``T_mean`` and ``T_centre`` (also ``heatAv`` / ``TempMin``, ParScale's
   names, where the script defines them).
 
+* when LIGGGHTS writes a restart file (``CHECKPOINT``): the server writes its checkpoint
+  (rank 0 asks; the restart file gets the fix's coupling clock and its per-atom
+  properties). A script that reads that restart file and defines the fix again (same ID
+  and style) resumes against a server restored from that checkpoint (``parscale serve
+  --restore``): the atoms the restart file marks as held are checked against the server's
+  particles (ids and times) at the first run instead of being added again.
+
 Every MPI rank couples its own atoms as a client of its own. An atom that moves to another
 rank keeps its server state (the server keys particles by id); one that disappears from
 every rank (lost, deleted) is removed from the server. Atoms inserted during an interval
@@ -113,6 +120,10 @@ class FixCoupling:
         server scene's.
     after_coupling : callable, optional
         ``after_coupling(self)`` after every exchange (a ParaView frame writer, say).
+    restoring : int
+        Particles the server held before LIGGGHTS started (a server restored from a
+        checkpoint, for an input that reads a LIGGGHTS restart file); checked against
+        the restart file's atoms at the first run.
 
     """
 
@@ -124,11 +135,14 @@ class FixCoupling:
         client: Any | None,
         allow_material_mismatch: bool = False,
         after_coupling: Callable[[FixCoupling], None] | None = None,
+        restoring: int = 0,
     ) -> None:
         self.lmp = lmp
         self.client = client
         self.allow_material_mismatch = bool(allow_material_mismatch)
         self.after_coupling = after_coupling
+        self.restoring = int(restoring)
+        self.checkpoints: list[dict[str, Any]] = []
         self.shim = liggghts_native.load()
         handle = lmp._handle
         self._callback_ref = liggghts_native.CALLBACK(self._callback)
@@ -156,6 +170,8 @@ class FixCoupling:
         try:
             if event == liggghts_native.SETUP:
                 self.setup()
+            elif event == liggghts_native.CHECKPOINT:
+                self.checkpoint()
             else:
                 self.couple(elapsed)
             return 0
@@ -181,14 +197,99 @@ class FixCoupling:
         """At the start of every run: check the fixes, take in new atoms, apply resets."""
         self.runs += 1
         self.couple_every = int(self.shim.parscale_couple_every(self.lmp._handle))
+        restored = ctypes.c_int(0)
+        self.time = float(self.shim.parscale_time(self.lmp._handle, ctypes.byref(restored)))
         if self.coupled:
             self._check_fixes()
+        if self.runs == 1 and self.coupled and (self.restoring or restored.value):
+            self._check_restore(bool(restored.value))
         t0 = time.perf_counter()
         ids, new, removed, arrived = self._reconcile()
         reset = self._apply_resets(~new) if self.coupled else 0
         self._add(ids, new)
         if self.runs == 1 or new.any() or removed or reset:
             self._record(ids, int(new.sum()), removed, arrived, reset, self._energy(ids), t0)
+
+    def checkpoint(self) -> None:
+        """LIGGGHTS writes a restart file: rank 0 has the server write its checkpoint."""
+        if not self.coupled or self.rank != 0:
+            return
+        from parscale.client import ParscaleError
+
+        step = self.lmp.ntimestep
+        try:
+            reply = self.client.checkpoint()
+        except ParscaleError as exc:  # the restart file is still written (a DEM restart)
+            text = (
+                f"LIGGGHTS wrote a restart file at step {step}, but the server wrote no "
+                f"checkpoint with it ({exc}); the coupled run cannot resume from that "
+                "restart file. Start the server with --checkpoint FILE"
+            )
+            self.warnings.append(text)
+            print(f"parscale liggghts: warning: {text}", file=sys.stderr, flush=True)
+            return
+        self.checkpoints.append({"step": step, "time": self.time, **reply})
+        print(
+            f"parscale liggghts: step {step}, t = {self.time:.9g} s: server checkpoint "
+            f"{reply['path']} ({reply['particles']} particles) with LIGGGHTS' restart file",
+            flush=True,
+        )
+
+    def _check_restore(self, restored: bool) -> None:
+        """Check the first run after ``read_restart`` against the restored server.
+
+        The server must hold exactly the atoms the restart file marks as held, at the
+        restart file's coupling time.
+        """
+        from parscale.protocol.errors import ErrorCode, ParscaleError
+
+        lmp = self.lmp
+        ids = lmp.ids().astype(np.int64)
+        held = ids[lmp.fix_vector(HELD) != 0.0]
+        counts = np.array([held.size], np.float64)
+        if self.nprocs > 1:
+            self.shim.parscale_allreduce_sum(
+                lmp._handle, counts.ctypes.data_as(ctypes.POINTER(ctypes.c_double)), 1
+            )
+        total = int(counts[0])
+        server = int(self.client.stats().get("particles", 0))
+        fix = "the fix's clock and per-atom properties from a LIGGGHTS restart file"
+        if not restored or total == 0:
+            raise LiggghtsError(
+                f"the server already holds {server} particles (an earlier run's?), and the "
+                f"input did not resume a coupled run ({fix} were not found: read_restart "
+                "of a file written by a coupled run, then the same 'fix ID all parscale' "
+                "line, same ID and style). LIGGGHTS numbers its atoms from 1, so handing "
+                "them over would fail with DUPLICATE_ID. Restart the server (parscale "
+                "serve) or point --server at a fresh one"
+            )
+        if server != total:
+            raise LiggghtsError(
+                f"LIGGGHTS' restart file marks {total} atoms as held by the server, but the "
+                f"server holds {server} particles: start it with 'parscale serve --restore' "
+                "from the checkpoint written with that restart file"
+            )
+        if held.size:
+            try:
+                times = self.client.get(held, ["time"])["time"]
+            except ParscaleError as exc:
+                raise LiggghtsError(
+                    "LIGGGHTS' restart file and the server's checkpoint hold different "
+                    f"particles: {exc}"
+                ) from exc
+            off = np.abs(times - self.time) > 1e-12 * max(abs(self.time), 1e-300)
+            if off.any():
+                raise ParscaleError(
+                    ErrorCode.INVALID_VALUE,
+                    f"the server's checkpoint is at another time than LIGGGHTS' restart "
+                    f"file: particles at t = {times[off][0]:.12g} s, the restart file's "
+                    f"coupling clock t = {self.time:.12g} s ({int(off.sum())} particles of "
+                    "this rank); restore the checkpoint written with this restart file",
+                    "time",
+                    held[off],
+                )
+        self._held = held
+        self.restoring = 0
 
     def couple(self, elapsed: float) -> None:
         """Step the held atoms by ``elapsed`` s with the interval's mean heat flows."""

@@ -27,8 +27,8 @@ INCLUDE = Path("/usr/include/liggghts")
 PACKAGES = "g++ libliggghts-dev libopenmpi-dev"
 #: The callback type the fix calls: (ctx, event, elapsed s) -> 0 ok.
 CALLBACK = ctypes.CFUNCTYPE(ctypes.c_int, ctypes.c_void_p, ctypes.c_int, ctypes.c_double)
-#: Event codes of the callback (fix_parscale.cpp's PARSCALE_SETUP / PARSCALE_COUPLE).
-SETUP, COUPLE = 1, 2
+#: Event codes of the callback (fix_parscale.cpp's PARSCALE_SETUP / _COUPLE / _CHECKPOINT).
+SETUP, COUPLE, CHECKPOINT = 1, 2, 3
 
 
 class NativeBuildError(RuntimeError):
@@ -115,6 +115,7 @@ def load() -> ctypes.CDLL:
         ("parscale_register", [vp, CALLBACK, vp, ip], ip),
         ("parscale_set_error", [ctypes.c_char_p], None),
         ("parscale_couple_every", [vp], ip),
+        ("parscale_time", [vp, ctypes.POINTER(ip)], dp),
         ("parscale_fixes", [vp], ctypes.c_char_p),
         ("parscale_peratomtype", [vp, ctypes.c_char_p, ip], dp),
         ("parscale_rank", [vp], ip),

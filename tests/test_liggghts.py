@@ -476,6 +476,112 @@ def test_an_input_without_the_fix_line_is_refused(tmp_path, servers):
     assert proc.returncode == 1 and "unknown keyword 'every'" in proc.stderr
 
 
+def _restart_script(tmp_path, restart_file, steps):
+    """Read ``restart_file`` and define again what the restart file does not hold (the
+    bed's fixes, pair style, newton, the fix line with the same ID and style), then run
+    with the atoms held in place."""
+    text = BED.read_text()
+    script = tmp_path / "resume.in"
+    script.write_text(
+        text[: text.index("atom_style")]  # the -var defaults
+        + "atom_modify map array sort 0 0\n"
+        + f"read_restart {restart_file}\n"
+        + "newton off\ncommunicate single vel yes\n"
+        + text[text.index("neighbor") : text.index("fix pts1")]
+        + "fix ps all parscale couple_every 10\n"  # no nve/sphere: the bed stays put
+        + f"thermo 1000\nrun {steps}\n"
+    )
+    return script
+
+
+@needs_liggghts
+def test_restart_file_and_checkpoint_resume_the_coupled_run(tmp_path):
+    """Run A: 400 steps straight. Run B: 200 steps + 'write_restart' (the fix has the
+    server write its checkpoint with it), then a new LIGGGHTS reads the restart file and
+    runs 200 more against a server restored from the checkpoint ('parscale serve
+    --restore'). B ends where A does to round-off: the restart file's atoms and clock
+    match the server's particles and times, none is added twice. The settled bed is held
+    in place (no nve/sphere after the settling): LIGGGHTS' own restart of a moving bed
+    is not exact (observed: positions 4e-7 m apart after 200 steps; parscale does not
+    touch the forces, so that is LIGGGHTS' own), which would move the contact
+    conductances. The same restart against a
+    server restored from A's last checkpoint (t = 4 ms, not 2 ms) or against a fresh
+    server is refused before a step is made."""
+    half = 200
+    scene = SCENE.format(conductivity=1.0, nodes=12, density=2500.0, heat_capacity=800.0)
+    srv_a, srv_b = (
+        ServerProcess(d, scene_toml=scene, extra=["--checkpoint", str(d / f"{d.name}.npz")])
+        for d in (tmp_path / "a", tmp_path / "b")
+        if d.mkdir() is None
+    )
+    restart = tmp_path / "bed.restart"
+    started = [srv_a, srv_b]
+    try:
+        run_a, run_b1 = run_all(
+            cli(
+                bed(tmp_path, f"unfix integr\nrun {2 * half}", name="a.in"),
+                tmp_path / "oa",
+                server=srv_a,
+            ),
+            cli(
+                bed(tmp_path, f"unfix integr\nrun {half}\nwrite_restart {restart}", name="b.in"),
+                tmp_path / "ob1",
+                server=srv_b,
+            ),
+        )
+        check_ok(run_a)
+        check_ok(run_b1)
+        assert "server checkpoint" in run_b1.stdout and "(300 particles)" in run_b1.stdout
+        srv_a.stop()
+        srv_b.stop()
+        resume = _restart_script(tmp_path, restart, half)
+        restored = {}
+        for name, ckpt in (("b2", tmp_path / "b" / "b.npz"), ("late", tmp_path / "a" / "a.npz")):
+            (tmp_path / name).mkdir()
+            restored[name] = ServerProcess(tmp_path / name, args=["--restore", str(ckpt)])
+            started.append(restored[name])
+        (tmp_path / "fresh").mkdir()
+        fresh = ServerProcess(tmp_path / "fresh", scene_toml=scene)
+        started.append(fresh)
+        run_b2, late, empty = run_all(
+            cli(resume, tmp_path / "ob2", server=restored["b2"]),
+            cli(resume, tmp_path / "olate", server=restored["late"]),
+            cli(resume, tmp_path / "oempty", server=fresh),
+        )
+        check_ok(run_b2)
+        for proc, message in (
+            (late, "the server's checkpoint is at another time than LIGGGHTS' restart file"),
+            (empty, "restart file marks 300 atoms as held by the server, but the server holds 0"),
+        ):
+            assert proc.returncode == 2, proc.stderr
+            assert message in proc.stderr
+        assert "particles at t = 0.004 s, the restart file's coupling clock t = 0.002 s" in (
+            late.stderr
+        )
+        with Client(fresh.address) as c:
+            assert c.stats()["particles"] == 0  # nothing was added
+        with Client(restored["b2"].address) as c:
+            got = c.get(np.arange(1, 301), ["time", "T_surface"])
+    finally:
+        for srv in started:
+            srv.stop()
+    a, b1, b2 = (np.load(tmp_path / o / "results.npz") for o in ("oa", "ob1", "ob2"))
+    assert b2["history_added"].sum() == 0 and b2["history_reset"].sum() == 0
+    assert b1["history_added"].sum() == 300
+    assert float(b2["time"]) == pytest.approx(2 * half * 1e-5, rel=1e-12)
+    np.testing.assert_allclose(got["time"], 2 * half * 1e-5, rtol=1e-12)
+    np.testing.assert_array_equal(got["T_surface"], b2["Temp"])
+    np.testing.assert_array_equal(b2["ids"], a["ids"])
+    assert np.abs(a["T_mean"] - a["Temp0"]).max() > 5.0  # heat did move
+    np.testing.assert_array_equal(b2["x"], a["x"])  # (binary in the restart file)
+    for key in ("Temp", "T_mean", "T_centre"):
+        np.testing.assert_allclose(b2[key], a[key], rtol=1e-13, atol=0)
+    # A's exchanges after step 200 are B2's (B2's first row: its set-up at t = 2 ms)
+    second = a["history_t"] > half * 1e-5 + 1e-12
+    np.testing.assert_allclose(b2["history_t"][1:], a["history_t"][second], rtol=1e-12)
+    np.testing.assert_allclose(b2["history_energy"][1:], a["history_energy"][second], rtol=1e-13)
+
+
 # -- the tutorials of liggghts-doc, as their users have them -------------------------
 def _tutorial(tmp_path, folder, after, line):
     """The tutorial's input in a copy of its folder, ``line`` added after ``after``."""

@@ -11,7 +11,11 @@
 // The fix does the per-step work in C++ (accumulating each atom's contact heat, heat
 // source and fluid terms over the coupling interval in per-atom properties, which migrate
 // with the atoms between MPI ranks) and calls back into the launcher at the start of every
-// run (SETUP) and every N steps (COUPLE), where the launcher talks to the server.
+// run (SETUP) and every N steps (COUPLE), where the launcher talks to the server, and when
+// LIGGGHTS writes a restart file (CHECKPOINT: the server writes its checkpoint with it).
+// The restart file holds the fix's coupling clock and interval (global) and its per-atom
+// properties, so a script that reads it and defines the fix again (same ID and style)
+// resumes the coupling against a server restored from that checkpoint.
 //
 // Debian's LIGGGHTS has no plugin loading and Modify::fix_map is private; the style is
 // entered through the standard explicit-instantiation access to a private member (legal
@@ -65,7 +69,7 @@ template struct Robber<VariableNameTag, &FixPropertyAtom::variablename>;
 // what the launcher registers
 extern "C" {
 //: event codes passed to the callback
-enum { PARSCALE_SETUP = 1, PARSCALE_COUPLE = 2 };
+enum { PARSCALE_SETUP = 1, PARSCALE_COUPLE = 2, PARSCALE_CHECKPOINT = 3 };
 //: callback(ctx, event, elapsed seconds since the last exchange) -> 0 ok, else the launcher
 //: has reported the error and the fix stops LIGGGHTS
 typedef int (*parscale_callback)(void *ctx, int event, double elapsed);
@@ -103,6 +107,9 @@ class FixParscale : public Fix {
   FixParscale(LAMMPS *lmp, int narg, char **arg) : Fix(lmp, narg, arg) {
     couple_every = -1;
     elapsed = 0.0;
+    coupling_time = 0.0;
+    restored = 0;
+    restart_global = 1;  // the clock goes into restart files
     for (int i = 0; i < N_OWN; i++) own[i] = NULL;
     temp = heat_flux = heat_source = htc = tfluid = NULL;
     if (registrations.find(lmp) == registrations.end())
@@ -189,12 +196,35 @@ class FixParscale : public Fix {
     if (elapsed > 0.0) couple();  // a run ending between coupling steps: exchange now
   }
 
-  double elapsed;  // s since the last exchange (the same on every rank)
+  // restart files: the server writes its checkpoint now (every rank's last exchange is
+  // done: the barrier), the file gets the coupling clock and the open interval's length
+  void write_restart(FILE *fp) {
+    MPI_Barrier(world);
+    call(PARSCALE_CHECKPOINT);
+    if (comm->me == 0) {
+      double list[2] = {coupling_time, elapsed};
+      int size = 2 * sizeof(double);
+      fwrite(&size, sizeof(int), 1, fp);
+      fwrite(list, sizeof(double), 2, fp);
+    }
+  }
+
+  void restart(char *buf) {
+    double *list = reinterpret_cast<double *>(buf);
+    coupling_time = list[0];
+    elapsed = list[1];
+    restored = 1;
+  }
+
+  double elapsed;        // s since the last exchange (the same on every rank)
+  double coupling_time;  // s coupled since the fix was first defined (restart files keep it)
+  int restored;          // 1: clock and per-atom properties came from a restart file
   int couple_every;
 
  private:
   void couple() {
     call(PARSCALE_COUPLE);
+    coupling_time += elapsed;
     elapsed = 0.0;
     find_pointers();
     const int nlocal = atom->nlocal;
@@ -268,6 +298,14 @@ static FixParscale *find_parscale(LAMMPS *lmp) {
 int parscale_couple_every(void *handle) {
   FixParscale *fix = find_parscale(static_cast<LAMMPS *>(handle));
   return fix ? fix->couple_every : 0;
+}
+
+//: The parscale fix's coupling clock, s (0 without a fix); ``*restored`` 1 when it came
+//: from a LIGGGHTS restart file.
+double parscale_time(void *handle, int *restored) {
+  FixParscale *fix = find_parscale(static_cast<LAMMPS *>(handle));
+  *restored = fix ? fix->restored : 0;
+  return fix ? fix->coupling_time : 0.0;
 }
 
 //: The fixes defined now, one line each: "ID STYLE [property name]".
