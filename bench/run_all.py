@@ -76,6 +76,11 @@ SUITE = {
         "a sharded server (mpirun -np 2): reactive throughput against one server, the cost "
         "of moving a particle between shards and of the directory, a 256-shard model",
     ),
+    "liggghts": (
+        "bench_liggghts.py",
+        "fix parscale in LIGGGHTS (1e4 atoms, one rank): coupling every 10 steps and every "
+        "step against the same script uncoupled, and where an exchange's time goes",
+    ),
 }
 
 #: name -> (script, what it measures): not run by the suite, no verdicts required.

@@ -373,9 +373,14 @@ class FixCoupling:
         lmp = self.lmp
         ids = lmp.ids().astype(np.int64)
         held = lmp.fix_vector(HELD) != 0.0
-        known = np.isin(ids, self._held)
-        arrived = held & ~known
-        gone = self._held[~np.isin(self._held, ids)]
+        if ids.size == self._held.size and np.array_equal(ids, self._held):
+            # the same atoms in the same order as at the last exchange (no insertion, loss,
+            # migration or sort since): O(n), where the set operations sort (~0.4 ms at 1e4)
+            arrived = np.zeros(ids.size, bool)
+            gone = self._held[:0]
+        else:
+            arrived = held & ~np.isin(ids, self._held)
+            gone = self._held[~np.isin(self._held, ids)]
         if self.nprocs > 1:
             counts = np.array([gone.size, arrived.sum()], np.float64)
             self.shim.parscale_allreduce_sum(
