@@ -13,7 +13,9 @@ the atoms to the server, is outside it):
   (LIGGGHTS' own lumped update every step): the baseline;
 * **every 10** / **every step**: the same script with ``fix ps all parscale couple_every
   N``, run by ``parscale liggghts`` against a ``parscale serve`` on the same machine (scene:
-  12 nodes, the exact integrator, the bed's rho and c_p).
+  12 nodes, the exact integrator, the bed's rho and c_p);
+* **every step, no server**: the same at N = 1 with ``--lumped`` (the fix, its callback
+  and its arrays, no round trip): what the fix's machinery costs by itself.
 
 Each repeat runs the three one after another (the baseline in the same run as the coupled
 ones: the machine is shared, its load changes). Verdicts, from the issue (#22): coupling
@@ -128,22 +130,29 @@ def run_uncoupled(work: Path, steps: int) -> float:
     return loop_time(log, steps)
 
 
-def run_coupled(work: Path, steps: int, couple_every: int) -> dict:
+def run_coupled(work: Path, steps: int, couple_every: int, lumped: bool = False) -> dict:
     """One coupled run against a fresh server: loop time, the fix's exchange times, the
-    server's solve time."""
+    server's solve time. ``lumped``: no server (``--lumped``: the fix and its callback
+    run, LIGGGHTS' own update integrates), the cost of the fix's machinery alone."""
     from parscale.client import Client
 
     from tests.support.server import ServerProcess
 
-    tag = f"n{couple_every}"
+    tag = f"n{couple_every}" + ("-lumped" if lumped else "")
     srv_dir = work / f"srv-{tag}"
     if srv_dir.exists():
         shutil.rmtree(srv_dir)
     srv_dir.mkdir()
-    server = ServerProcess(srv_dir, scene_toml=SCENE, log_level="INFO", new_session=True)
+    server = (
+        None
+        if lumped
+        else ServerProcess(srv_dir, scene_toml=SCENE, log_level="INFO", new_session=True)
+    )
+    stats = {"solve_time": 0.0, "transport_time": 0.0}
     try:
         script = write_script(work / f"{tag}.in", steps, couple_every)
         out = work / f"out-{tag}"
+        where = ["--lumped"] if lumped else ["--server", server.address]
         proc = subprocess.run(
             [
                 sys.executable,
@@ -151,8 +160,7 @@ def run_coupled(work: Path, steps: int, couple_every: int) -> dict:
                 "parscale.client.liggghts_cli",
                 "liggghts",
                 str(script),
-                "--server",
-                server.address,
+                *where,
                 "--out",
                 str(out),
             ],
@@ -163,10 +171,12 @@ def run_coupled(work: Path, steps: int, couple_every: int) -> dict:
         )
         if proc.returncode != 0:
             raise RuntimeError(f"parscale liggghts failed:\n{proc.stdout}\n{proc.stderr}")
-        with Client(server.address) as c:
-            stats = c.stats()
+        if server is not None:
+            with Client(server.address) as c:
+                stats = c.stats()
     finally:
-        server.stop()
+        if server is not None:
+            server.stop()
     r = np.load(out / "results.npz")
     exchanges = r["history_seconds"][r["history_step"] > r["history_step"][0]]
     exchanges = exchanges[-(steps // couple_every) :]
@@ -177,8 +187,6 @@ def run_coupled(work: Path, steps: int, couple_every: int) -> dict:
         "solve_seconds": float(stats["solve_time"]),
         "server_transport_seconds": float(stats["transport_time"]),
         "particles": int(r["ids"].size),
-        "energy_drift": float(np.ptp(r["history_energy"][-exchanges.size :]))
-        / float(r["history_energy"][-1]),
     }
 
 
@@ -218,11 +226,12 @@ def main(argv=None) -> int:
     work.mkdir(exist_ok=True)
     steps, repeats = (100, 1) if args.quick else (300, 3)
     clock = Clock()
-    rows = {"uncoupled": [], "every_10": [], "every_step": []}
+    rows = {"uncoupled": [], "every_10": [], "every_step": [], "every_step_no_server": []}
     for rep in range(repeats):
         rows["uncoupled"].append(run_uncoupled(work, steps))
         rows["every_10"].append(run_coupled(work, steps, 10))
         rows["every_step"].append(run_coupled(work, steps, 1))
+        rows["every_step_no_server"].append(run_coupled(work, steps, 1, lumped=True))
         clock.log(
             f"repeat {rep + 1}/{repeats}: uncoupled {rows['uncoupled'][-1]:.3f} s, every 10 "
             f"{rows['every_10'][-1]['loop']:.3f} s, every step "
@@ -237,7 +246,7 @@ def main(argv=None) -> int:
         "uncoupled_loop": summary(base),
         "dem_step_seconds": summary(base, 1.0 / steps),
     }
-    for key in ("every_10", "every_step"):
+    for key in ("every_10", "every_step", "every_step_no_server"):
         runs = rows[key]
         overhead = [(r["loop"] - b) / b for r, b in zip(runs, base, strict=True)]
         n = runs[0]["exchanges"]
@@ -273,7 +282,7 @@ def main(argv=None) -> int:
                 f"{1e3 * results[key]['solve_per_exchange_seconds']['median']:.2f}",
                 f"{1e3 * results[key]['outside_exchange_per_step_seconds']['median']:.3f}",
             ]
-            for key in ("every_10", "every_step")
+            for key in ("every_10", "every_step", "every_step_no_server")
         ],
     )
     found = verdicts(results)
