@@ -201,7 +201,7 @@ class FixCoupling:
         self.time = float(self.shim.parscale_time(self.lmp._handle, ctypes.byref(restored)))
         if self.coupled:
             self._check_fixes()
-        if self.runs == 1 and self.coupled and (self.restoring or restored.value):
+        if self.runs == 1 and self.coupled:
             self._check_restore(bool(restored.value))
         t0 = time.perf_counter()
         ids, new, removed, arrived = self._reconcile()
@@ -239,7 +239,8 @@ class FixCoupling:
         """Check the first run after ``read_restart`` against the restored server.
 
         The server must hold exactly the atoms the restart file marks as held, at the
-        restart file's coupling time.
+        restart file's coupling time. Called on every rank at the first run (it sums the
+        held atoms over the ranks); returns at once for a fresh start.
         """
         from parscale.protocol.errors import ErrorCode, ParscaleError
 
@@ -252,8 +253,16 @@ class FixCoupling:
                 lmp._handle, counts.ctypes.data_as(ctypes.POINTER(ctypes.c_double)), 1
             )
         total = int(counts[0])
+        if not (total or restored or self.restoring):
+            return  # a fresh start (every rank takes this branch alike)
         server = int(self.client.stats().get("particles", 0))
         fix = "the fix's clock and per-atom properties from a LIGGGHTS restart file"
+        if not restored and total:
+            raise LiggghtsError(
+                f"LIGGGHTS' restart file marks {total} atoms as held by a server, but the "
+                "fix found no coupling clock of its own in it: define the fix with the same "
+                "ID and style as the run that wrote the restart file"
+            )
         if not restored or total == 0:
             raise LiggghtsError(
                 f"the server already holds {server} particles (an earlier run's?), and the "

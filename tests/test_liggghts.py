@@ -506,7 +506,7 @@ def test_restart_file_and_checkpoint_resume_the_coupled_run(tmp_path):
     touch the forces, so that is LIGGGHTS' own), which would move the contact
     conductances. The same restart against a
     server restored from A's last checkpoint (t = 4 ms, not 2 ms) or against a fresh
-    server is refused before a step is made."""
+    server, or with the fix under another ID, is refused before a step is made."""
     half = 200
     scene = SCENE.format(conductivity=1.0, nodes=12, density=2500.0, heat_capacity=800.0)
     srv_a, srv_b = (
@@ -543,15 +543,19 @@ def test_restart_file_and_checkpoint_resume_the_coupled_run(tmp_path):
         (tmp_path / "fresh").mkdir()
         fresh = ServerProcess(tmp_path / "fresh", scene_toml=scene)
         started.append(fresh)
-        run_b2, late, empty = run_all(
+        renamed = tmp_path / "renamed.in"  # another fix ID: the clock is not found
+        renamed.write_text(resume.read_text().replace("fix ps all", "fix other all"))
+        run_b2, late, empty, other = run_all(
             cli(resume, tmp_path / "ob2", server=restored["b2"]),
             cli(resume, tmp_path / "olate", server=restored["late"]),
             cli(resume, tmp_path / "oempty", server=fresh),
+            cli(renamed, tmp_path / "oother", server=fresh),
         )
         check_ok(run_b2)
         for proc, message in (
             (late, "the server's checkpoint is at another time than LIGGGHTS' restart file"),
             (empty, "restart file marks 300 atoms as held by the server, but the server holds 0"),
+            (other, "found no coupling clock of its own in it: define the fix with the same ID"),
         ):
             assert proc.returncode == 2, proc.stderr
             assert message in proc.stderr
