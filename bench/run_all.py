@@ -81,6 +81,11 @@ SUITE = {
         "the compiled exact heat path: whole advance against the numpy path it replaced, "
         "two threads against one, error against Crank's series, cold and warm start-up",
     ),
+    "liggghts": (
+        "bench_liggghts.py",
+        "fix parscale in LIGGGHTS (1e4 atoms, one rank): coupling every 10 steps and every "
+        "step against the same script uncoupled, and where an exchange's time goes",
+    ),
 }
 
 #: name -> (script, what it measures): not run by the suite, no verdicts required.
