@@ -394,6 +394,12 @@ class Coupling:
             for name, values in initial.items():
                 values[sel] = got[name]
         self._totals["energy_added"] += energy
+        self._record_inserted(batch, ranks, initial)
+
+    def _record_inserted(
+        self, batch: ParticleBatch, ranks: np.ndarray, initial: dict[str, np.ndarray]
+    ) -> None:
+        """Server time, rank and initial outputs of the inserted particles still in the DEM."""
         present = np.isin(batch.ids, self.dem.ids)
         if present.any():
             rows = self.dem.rows(batch.ids[present])

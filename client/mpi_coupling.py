@@ -160,13 +160,7 @@ class MPICoupling(Coupling):
             values[index] = shared[:, at : at + len(cols)]
             initial[name] = values
             at += len(cols)
-        present = np.isin(batch.ids, self.dem.ids)
-        if present.any():
-            rows = self.dem.rows(batch.ids[present])
-            self.dem.array("t_server")[rows] = batch.time
-            self.dem.array("rank")[rows] = ranks[present]
-            for name, values in initial.items():
-                self.dem.array(name)[rows] = values[present]
+        self._record_inserted(batch, ranks, initial)
 
     def _on_remove(self, batch: ParticleBatch) -> None:
         data = batch.data
