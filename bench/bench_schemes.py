@@ -39,6 +39,7 @@ from __future__ import annotations
 
 import argparse
 import gc
+import json
 import os
 import sys
 from pathlib import Path
@@ -47,7 +48,7 @@ import numpy as np
 from parscale.server.grid import make_grid
 from parscale.server.models.heat_spectral import heat_conduction
 from parscale.server.references_heat import dirichlet_sphere, flux_sphere, robin_sphere
-from parscale.server.scene import Scene
+from parscale.server.scene import DEFAULT_GRID, Scene
 from parscale.server.system import ParticleSystem
 
 from bench._common import (
@@ -489,8 +490,24 @@ def verdicts(err: dict, cost: dict, n: int) -> tuple[list[dict], int | None]:
             nodes=chosen,
         ),
     ]
+    scheme, nodes = DEFAULT_GRID["heat"]
+    out += [
+        make_verdict(
+            f"cooled sphere, a heat scene's default grid ({scheme} {nodes} nodes): max "
+            "nodal error from 0.5 s / span",
+            err[("cooled", scheme, nodes)],
+            TARGET_SPAN,
+        ),
+        make_verdict(
+            f"cooled sphere: the default grid ({scheme} {nodes}) / FV M = 20 exact, CPU "
+            "time per particle-step (median)",
+            cost[("cooled", scheme, nodes)]["cpu"]["median"] / fv20,
+            1.0,
+            n=n,
+        ),
+    ]
     if n < FULL["n"]:
-        out[1]["note"] = f"measured at N = {n:g} (--quick)"
+        out[1]["note"] = out[-1]["note"] = f"measured at N = {n:g} (--quick)"
     for case in ("dirichlet", "flux", "lambda(T)"):
         best = min(err[(case, "spectral", m)] for m in NODES["spectral"])
         out.append(make_verdict(f"{case}: spectral, best error / span", best, TARGET_SPAN))
@@ -649,6 +666,30 @@ def report(data: dict, err: dict, cost: dict, wen_rows: list, check: dict, path:
     return text
 
 
+def rejudge(path: Path) -> int:
+    """Recompute the verdicts of the measurements in ``path`` (a results.json of this
+    script) and rewrite it, its report, summary and figures beside it."""
+    data = json.loads(path.read_text())
+    key = ("case", "scheme", "nodes")
+    err = {tuple(r[k] for k in key): r["error"] for r in data["errors"]}
+    cost = {
+        tuple(r[k] for k in key): {k: v for k, v in r.items() if k not in key}
+        for r in data["costs"]
+    }
+    front = data["wen_front"]
+    verdict_list, _ = verdicts(err, cost, data["config"]["n"])
+    checks = {float(k): v for k, v in front["checks"].items()}  # JSON keys are strings
+    verdict_list += wen_verdicts(front["rows"], checks)
+    data["verdicts"] = verdict_list
+    data["verdicts_rejudged"] = machine_info(("numpy",), ROOT)["date"]
+    out = path.parent
+    plot(err, cost, out / "schemes_work_precision.png", data["config"])
+    plot_wen(front["rows"], out / "wen_front_work_precision.png", data["config"]["n_wen"])
+    write_results(path, data, verdict_list, default=float)
+    print(report(data, err, cost, data["wen"], data["reference_check"], out / "report.md"))
+    return 0 if all(v["pass"] for v in verdict_list) else 1
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="N = 1e3, fewer repeats")
@@ -658,7 +699,16 @@ def main(argv: list[str] | None = None) -> int:
         default=ROOT / "bench" / "out" / "schemes",
         help="output folder (default bench/out/schemes)",
     )
+    parser.add_argument(
+        "--verdicts-from",
+        type=Path,
+        metavar="RESULTS",
+        help="judge the measurements of an earlier results.json again (new verdicts, "
+        "same numbers) and rewrite it with its report and figures; measures nothing",
+    )
     args = parser.parse_args(argv)
+    if args.verdicts_from is not None:
+        return rejudge(args.verdicts_from)
     limit_threads()
     cfg = dict(QUICK if args.quick else FULL)
     clock = Clock()

@@ -17,6 +17,7 @@ Pure: files and numpy, no sockets.
 from __future__ import annotations
 
 import contextlib
+import copy
 import errno
 import functools
 import json
@@ -225,7 +226,7 @@ def _arrays(system: ParticleSystem, state: SystemState) -> dict[str, np.ndarray]
         "parscale_version": _package_version(),
         "created": datetime.now(UTC).isoformat(timespec="seconds"),
         "integrator": state.integrator,
-        "scene": scene.source,
+        "scene": _explicit_grid(scene),
         "particles": int(state.ids.size),
         "nodes": scene.grid.nodes,
         "boundary_fields": list(state.boundary),
@@ -342,7 +343,7 @@ def read_checkpoint(path: str | os.PathLike) -> Checkpoint:
     n, m = header["particles"], header["nodes"]
     boundary = header["boundary_fields"]
     try:
-        scene = Scene.from_dict(header["scene"])
+        scene = Scene.from_dict(_grid_of_older_files(header["scene"]))
     except ParscaleError as err:
         raise fail(f"the stored scene is invalid: {err}") from None
     if scene.grid.nodes != m:
@@ -505,6 +506,30 @@ def _read_header(raw: np.ndarray | None, fail: Callable[[str], ParscaleError]) -
         if not ok(header[key]):
             raise fail(f"header key {key!r} has an invalid value {header[key]!r}")
     return header
+
+
+def _explicit_grid(scene: Scene) -> dict[str, Any]:
+    """The scene's mapping with its grid's scheme and node count written out.
+
+    A file then means the same grid whatever the defaults of the parscale reading it.
+    """
+    mapping = copy.deepcopy(dict(scene.source))
+    grid = dict(mapping.get("grid", {}))
+    grid.update(scheme=scene.grid.scheme, nodes=scene.grid.nodes)
+    mapping["grid"] = grid
+    return mapping
+
+
+def _grid_of_older_files(mapping: dict[str, Any]) -> dict[str, Any]:
+    """The stored scene, with ``grid.scheme = "fv"`` where the file names no scheme.
+
+    Files that name no scheme come from parscale before per-model defaults, whose
+    default was finite volumes; newer files always name it (:func:`_explicit_grid`).
+    """
+    grid = mapping.get("grid")
+    if isinstance(grid, dict) and "scheme" not in grid:
+        return {**mapping, "grid": {**grid, "scheme": "fv"}}
+    return mapping
 
 
 def _valid_counters(value: Any) -> bool:

@@ -239,6 +239,8 @@ class RequestHandler:
         m = scene.material
         summary = {
             "nodes": scene.grid.nodes,
+            "scheme": scene.grid.scheme,
+            "node_positions": scene.grid.xi.tolist(),
             "surface": scene.boundary.kind,
             "boundary_fields": list(system.boundary_fields),
             "boundary_defaults": {k: v.tolist() for k, v in system.store.boundary_defaults.items()},

@@ -2,15 +2,16 @@
 
 Example::
 
-    [grid]
-    nodes = 20
-    scheme = "fv"             # "fv": vertex-centred finite volumes; "spectral": nodal
-                              # Galerkin in (r/R)^2, at most 64 nodes. Spectral wins for
-                              # smooth profiles (heat, steady reactions); a moving reaction
-                              # front (a solid used up, Wen's case) converges at second
-                              # order only, and FV wins there at equal cost for moderate
-                              # Thiele moduli (docs/verification.md): keep "fv" for such
-                              # scenes. Scenes with a liquid phase (drying) need "fv"
+    [grid]                    # optional: the defaults follow the scene's model
+    scheme = "spectral"       # "fv": vertex-centred finite volumes; "spectral": nodal
+                              # Galerkin in (r/R)^2, at most 64 nodes. Default: "spectral"
+                              # for heat scenes, "fv" for species and shrinking-core
+                              # scenes. Spectral wins for smooth profiles (heat, steady
+                              # reactions); a moving reaction front (a solid used up, Wen's
+                              # case) converges at second order only, and FV wins there at
+                              # equal cost for moderate Thiele moduli (docs/verification.md).
+                              # Scenes with a liquid phase (drying) need "fv"
+    nodes = 12                # radial nodes, centre to surface; default 12 spectral, 20 fv
 
     [material]                # or [material.phases.<name>] tables
     density = 1000.0          # kg/m^3
@@ -139,6 +140,15 @@ from parscale.server.solver import SolverSpec
 
 #: Most nodes of a spectral grid (its matrices are dense per particle).
 SPECTRAL_MAX_NODES = 64
+#: The radial scheme and node count a scene gets when ``[grid]`` leaves them out, by model
+#: (:attr:`Scene.model_name`), from the work-precision benchmark (bench/bench_schemes.py,
+#: docs/verification.md): heat profiles are smooth, so the spectral scheme reaches 1e-5 of
+#: the temperature span at 10-12 nodes for Bi 0.01-100 at less cost than FV at 20 nodes;
+#: reaction fronts and drying fronts converge at second order on either scheme, where FV
+#: costs less, and a liquid needs FV.
+DEFAULT_GRID = {"heat": ("spectral", 12), "porous": ("fv", 20), "shrinking_core": ("fv", 20)}
+#: Nodes when a scene names a scheme other than its model's default and no node count.
+DEFAULT_NODES = {"fv": 20, "spectral": 12}
 SURFACE_KINDS = ("flux", "dirichlet")  # "isothermal" is set, never read
 
 
@@ -262,16 +272,7 @@ class Scene:
     def from_dict(cls, data: dict[str, Any], path: str = "") -> Scene:
         """Build a scene from a parsed TOML mapping; ``path`` prefixes error keys."""
         root = Table(data, path)
-        grid_t = root.table("grid")
-        nodes = grid_t.integer("nodes", minimum=3, maximum=512)
-        scheme = grid_t.choice("scheme", SCHEMES, "fv")
-        if scheme == "spectral" and nodes > SPECTRAL_MAX_NODES:
-            raise config_error(
-                grid_t.key("nodes"),
-                f"grid.scheme = 'spectral' takes at most {SPECTRAL_MAX_NODES} nodes (dense "
-                f"matrices; it converges long before), got {nodes}",
-            )
-        grid_t.done()
+        grid_t = root.table("grid", {})
         chemistry = read_chemistry(root)
         core = None
         if root.has("shrinking_core"):
@@ -289,6 +290,23 @@ class Scene:
         else:
             material = Material.from_table(root.table("material"))
             boundary = _read_boundary(root.table("boundary", {}))
+        default_scheme, default_nodes = DEFAULT_GRID[
+            "porous" if chemistry is not None else "shrinking_core" if core is not None else "heat"
+        ]
+        scheme = grid_t.choice("scheme", SCHEMES, default_scheme)
+        nodes = grid_t.integer(
+            "nodes",
+            default_nodes if scheme == default_scheme else DEFAULT_NODES[scheme],
+            minimum=3,
+            maximum=512,
+        )
+        if scheme == "spectral" and nodes > SPECTRAL_MAX_NODES:
+            raise config_error(
+                grid_t.key("nodes"),
+                f"grid.scheme = 'spectral' takes at most {SPECTRAL_MAX_NODES} nodes (dense "
+                f"matrices; it converges long before), got {nodes}",
+            )
+        grid_t.done()
         if scheme == "spectral" and chemistry is not None and chemistry.liquid:
             raise config_error(
                 grid_t.key("scheme"),

@@ -33,11 +33,15 @@ def heat_scene(
     c: float = 300.0,
     lam: float = 1.0,
     rtol: float = 1e-6,
+    scheme: str = "fv",
 ) -> Scene:
-    """A constant-property heat scene with a convective (flux) surface."""
+    """A constant-property heat scene with a convective (flux) surface on ``scheme``.
+
+    Finite volumes by default: the cases show their second-order convergence.
+    """
     return Scene.from_dict(
         {
-            "grid": {"nodes": nodes},
+            "grid": {"nodes": nodes, "scheme": scheme},
             "material": {"density": rho, "heat_capacity": c, "conductivity": lam},
             "boundary": {"kind": "flux"},
             "solver": {"integrator": integrator, "rtol": rtol, "atol": rtol},

@@ -33,7 +33,7 @@ def test_run_example_writes_results(tmp_path):
     assert "100.0%" in proc.stderr  # progress reached the end
     assert "integrator: auto, used: exact" in proc.stdout
     r = np.load(out_dir / "results.npz")
-    n_t, M = 5, 20
+    n_t, M = 5, 12  # the example writes out the default grid of a heat scene: spectral 12
     assert r["times"].tolist() == [0.0, 2.0, 5.0, 8.0, 10.0]
     assert r["T"].shape == (n_t, 1, M) and r["xi"].shape == (M,)
     for k in ("T_mean", "T_surface", "T_centre", "Q_surface"):
@@ -41,7 +41,7 @@ def test_run_example_writes_results(tmp_path):
     ref = robin_sphere(
         r["xi"], r["times"][1:], radius=5e-3, diffusivity=1 / 3e5, biot=0.5, T0=800.0, T_env=300.0
     )
-    assert np.abs(r["T"][1:, 0] - ref).max() < 0.06
+    assert np.abs(r["T"][1:, 0] - ref).max() < 5e-3  # 1e-5 of the 500 K span
     np.testing.assert_allclose(r["T_surface"], r["T"][:, :, -1])
     assert (out_dir / "summary.txt").read_text().startswith("parscale stand-alone run")
 

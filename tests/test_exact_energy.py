@@ -13,7 +13,8 @@ from parscale.server.scene import Scene
 from parscale.server.system import ParticleSystem
 
 
-def isolated(lam: float, kind: str = "flux") -> ParticleSystem:
+def isolated(lam: float, kind: str = "flux", scheme: str = "fv") -> ParticleSystem:
+    """Three particles at 800 K, FV at 20 nodes or the spectral default (12)."""
     boundary = {"kind": kind}
     if kind == "flux":
         boundary.update(h_fluid=0.0, T_fluid=300.0)
@@ -21,7 +22,7 @@ def isolated(lam: float, kind: str = "flux") -> ParticleSystem:
         boundary.update(T_wall=800.0)
     scene = Scene.from_dict(
         {
-            "grid": {"nodes": 20},
+            "grid": {"nodes": 20 if scheme == "fv" else 12, "scheme": scheme},
             "material": {"density": 1000.0, "heat_capacity": 300.0, "conductivity": lam},
             "boundary": boundary,
             "solver": {"integrator": "exact"},
@@ -32,9 +33,10 @@ def isolated(lam: float, kind: str = "flux") -> ParticleSystem:
     return system
 
 
+@pytest.mark.parametrize("scheme", ["fv", "spectral"])
 @pytest.mark.parametrize("lam", [1.0, 1e2, 1e4, 1e5, 1e6])
-def test_isolated_particle_keeps_its_energy(lam):
-    system = isolated(lam)
+def test_isolated_particle_keeps_its_energy(lam, scheme):
+    system = isolated(lam, scheme=scheme)
     ids = np.arange(3)
     E0 = system.outputs(ids, ["energy"])["energy"]
     for _ in range(1000):
@@ -46,11 +48,12 @@ def test_isolated_particle_keeps_its_energy(lam):
     assert np.abs(T - 800.0).max() < 1e-9
 
 
+@pytest.mark.parametrize("scheme", ["fv", "spectral"])
 @pytest.mark.parametrize("kind", ["flux", "dirichlet"])
 @pytest.mark.parametrize("lam", [1.0, 1e3, 1e6])
-def test_stiff_energy_balance_with_inputs(lam, kind, rng):
+def test_stiff_energy_balance_with_inputs(lam, kind, scheme, rng):
     """With inputs jumping every step, energy equals the integrated flows to 1e-12."""
-    system = isolated(lam, kind)
+    system = isolated(lam, kind, scheme)
     ids = np.arange(3)
     E0 = system.outputs(ids, ["energy"])["energy"]
     integrated = np.zeros(3)

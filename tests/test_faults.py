@@ -131,8 +131,8 @@ def client_names(client):
 
 @pytest.fixture
 def slow_server(tmp_path):
-    """A server whose steps of 20000 particles of 24 nodes take ~0.5 s."""
-    srv = ServerProcess(tmp_path, nodes=24)
+    """A server whose steps of 20000 particles of 24 FV nodes take ~0.5 s."""
+    srv = ServerProcess(tmp_path, nodes=24, scheme="fv")
     yield srv
     srv.stop()
 

@@ -16,7 +16,7 @@ RHO, CP, LAM, EPS, H = 2000.0, 800.0, 2.0, 0.8, 20.0
 def scene(integrator="lumped", accuracy=None, **solver):
     return Scene.from_dict(
         {
-            "grid": {"nodes": 12},
+            "grid": {"nodes": 12, "scheme": "fv"},
             "material": {
                 "density": RHO,
                 "heat_capacity": CP,

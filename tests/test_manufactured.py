@@ -64,7 +64,7 @@ def build_scene(nodes: int, kind: str) -> Scene:
     )
     return Scene.from_dict(
         {
-            "grid": {"nodes": nodes},
+            "grid": {"nodes": nodes, "scheme": "fv"},
             "material": {
                 "density": RHO,
                 "heat_capacity": {"polynomial": list(CP)},

@@ -19,7 +19,7 @@ def scene(nodes, conductivity, kind="dirichlet", integrator="cvode", rtol=1e-10)
     )
     return Scene.from_dict(
         {
-            "grid": {"nodes": nodes},
+            "grid": {"nodes": nodes, "scheme": "fv"},
             "material": {"density": 1000.0, "heat_capacity": 300.0, "conductivity": conductivity},
             "boundary": boundary,
             "solver": {"integrator": integrator, "rtol": rtol, "atol": 1e-10},
@@ -49,7 +49,7 @@ def kirchhoff_steady(xi, coefficients):
 def test_property_laws():
     poly = Scene.from_dict(
         {
-            "grid": {"nodes": 5},
+            "grid": {"nodes": 5, "scheme": "fv"},
             "material": {
                 "density": 1.0,
                 "heat_capacity": 1.0,
@@ -62,7 +62,7 @@ def test_property_laws():
     assert poly.material.conductivity == pytest.approx(1.6) and not poly.is_linear
     table = Scene.from_dict(
         {
-            "grid": {"nodes": 5},
+            "grid": {"nodes": 5, "scheme": "fv"},
             "material": {
                 "density": 1.0,
                 "heat_capacity": 1.0,
@@ -162,7 +162,7 @@ def test_energy_balance_to_round_off_with_a_varying_conductivity():
 def lumped_scene(cp_law, nodes=8):
     return Scene.from_dict(
         {
-            "grid": {"nodes": nodes},
+            "grid": {"nodes": nodes, "scheme": "fv"},
             "material": {"density": 1000.0, "heat_capacity": cp_law, "conductivity": 5.0},
             "boundary": {"T_fluid": 300.0, "h_fluid": 10.0},
             "solver": {"integrator": "auto", "rtol": 1e-9, "atol": 1e-9},
@@ -202,7 +202,7 @@ def test_energy_balance_to_round_off_with_both_laws():
         system = ParticleSystem(
             Scene.from_dict(
                 {
-                    "grid": {"nodes": 12},
+                    "grid": {"nodes": 12, "scheme": "fv"},
                     "material": {"density": 1500.0, "heat_capacity": cp, "conductivity": lam},
                     "boundary": boundary,
                     "solver": {"integrator": "cvode", "rtol": 1e-6},

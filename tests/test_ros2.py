@@ -42,7 +42,7 @@ def heat_scene(
     bnd.update(boundary)
     return Scene.from_dict(
         {
-            "grid": {"nodes": nodes},
+            "grid": {"nodes": nodes, "scheme": "fv"},
             "material": {
                 "density": 1000.0,
                 "heat_capacity": cp,

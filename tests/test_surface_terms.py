@@ -74,7 +74,7 @@ SURFACES = [
 @pytest.mark.parametrize(("kind", "emissivity", "law"), SURFACES)
 def test_surface_terms_are_the_surface_law(kind, emissivity, law, rng):
     data = {
-        "grid": {"nodes": 9},
+        "grid": {"nodes": 9, "scheme": "fv"},
         "material": {
             "density": 1000.0,
             "heat_capacity": 300.0,
@@ -160,7 +160,7 @@ def q_test(monkeypatch):
 
 
 POROUS = {
-    "grid": {"nodes": 8},
+    "grid": {"nodes": 8, "scheme": "fv"},
     "material": {"density": 1200.0, "heat_capacity": 1000.0, "conductivity": 0.8},
     "boundary": {"T_fluid": 700.0, "h_fluid": 0.0},
     "pores": {"porosity": 0.4, "tortuosity": 2.0},
@@ -183,7 +183,7 @@ CASES = [
         "auto-accuracy",
         lambda: Scene.from_dict(
             {
-                "grid": {"nodes": 8},
+                "grid": {"nodes": 8, "scheme": "fv"},
                 "boundary": {"h_fluid": 0.0, "T_fluid": 700.0},
                 "material": {"density": 1000.0, "heat_capacity": 300.0, "conductivity": 1.0},
                 "solver": {"accuracy": 0.5},

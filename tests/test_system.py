@@ -279,7 +279,7 @@ def test_auto_skips_particles_in_equilibrium_until_their_data_change():
     # radiating (nonlinear): auto looks for cheap particles every step
     scene = Scene.from_dict(
         {
-            "grid": {"nodes": 12},
+            "grid": {"nodes": 12, "scheme": "fv"},
             "material": {
                 "density": 1000.0,
                 "heat_capacity": 300.0,

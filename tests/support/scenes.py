@@ -19,12 +19,17 @@ def make_scene(
     c=300.0,
     lam=1.0,
     emissivity=0.0,
+    scheme="fv",
     **boundary,
 ) -> Scene:
-    """A constant-property heat scene with the given boundary ``kind`` and solver."""
+    """A constant-property heat scene with the given boundary ``kind``, solver and scheme.
+
+    Finite volumes unless ``scheme`` says otherwise: the tests' FV references and
+    tolerances were written for them (heat scenes default to the spectral scheme).
+    """
     return Scene.from_dict(
         {
-            "grid": {"nodes": nodes},
+            "grid": {"nodes": nodes, "scheme": scheme},
             "material": {
                 "density": rho,
                 "heat_capacity": c,

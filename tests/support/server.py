@@ -42,12 +42,14 @@ class ServerProcess:
         new_session=False,
         startup_timeout=20.0,
         launcher=(),
+        scheme=None,
     ):
         """``args`` replaces the scene options (e.g. ``["--restore", FILE]``); ``name``
         names the log file (``tmp_path / f"{name}.log"``), so that several servers can share
         ``tmp_path``; ``new_session`` keeps a terminal's Ctrl-C from reaching the server
         (the benchmarks stop it themselves); ``launcher`` goes in front of the command
-        (``mpirun -np K ...``: tests/support/mpi.py)."""
+        (``mpirun -np K ...``: tests/support/mpi.py); ``scheme`` names the radial scheme
+        of the default scene (else the heat scene's default, spectral)."""
         self.scene_path = None
         self.stopped_by = ""  # how stop() ended the process: a signal's name, or "" if it had
         if args is None:
@@ -55,7 +57,9 @@ class ServerProcess:
             scene.write_text(
                 scene_toml
                 if scene_toml is not None
-                else SCENE_TOML.format(nodes=nodes, integrator=integrator)
+                else SCENE_TOML.format(nodes=nodes, integrator=integrator).replace(
+                    "[grid]\n", "[grid]\n" + (f'scheme = "{scheme}"\n' if scheme else ""), 1
+                )
             )
             self.scene_path = scene
             args = ["--scene", str(scene)]
