@@ -137,7 +137,7 @@ def make_scene(nodes: int, integrator: str, rtol: float = 1e-6, atol: float = 1e
     """The cooled-sphere scene through the same path as a TOML file."""
     return Scene.from_dict(
         {
-            "grid": {"nodes": nodes},
+            "grid": {"nodes": nodes, "scheme": "fv"},  # the original's grid
             "material": {
                 "density": DENSITY,
                 "heat_capacity": HEAT_CAPACITY,

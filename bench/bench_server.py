@@ -91,8 +91,9 @@ from tests.support.server import ServerProcess
 HERE = Path(__file__).resolve().parent
 
 SCENE_TOML = """\
-# cooled sphere (ParScale paper, Table 1)
+# cooled sphere (ParScale paper, Table 1), on the paper's finite-volume grid
 [grid]
+scheme = "fv"
 nodes = 20
 [material]
 density = 1000.0

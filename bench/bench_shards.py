@@ -58,6 +58,7 @@ MOVE_SIZES = (1, 100, 1000, 10000)
 MOVE_STEPS = 15
 HEAT_SCENE = """
 [grid]
+scheme = "fv"
 nodes = 12
 [material]
 density = 2500.0

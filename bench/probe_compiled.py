@@ -58,7 +58,7 @@ except ImportError:  # the numpy rows still run
 #: The paper's cooled sphere (Table 1), as bench_heat builds it.
 RADIUS, H, DT, NODES = 5e-3, 100.0, 1e-3, 20
 SCENE = {
-    "grid": {"nodes": NODES},
+    "grid": {"nodes": NODES, "scheme": "fv"},
     "material": {"density": 1000.0, "heat_capacity": 300.0, "conductivity": 1.0},
     "boundary": {"kind": "flux", "T_fluid": 300.0, "h_fluid": H},
     "solver": {"integrator": "exact"},

@@ -52,6 +52,11 @@ SUITE = {
         "per particle-step on the cooled sphere, Dirichlet, flux and lambda(T), Wen's "
         "reaction on each scheme's operator, and Wen's transient front at equal cost",
     ),
+    "polydisperse": (
+        "bench_polydisperse.py",
+        "radial schemes on a bed of particles of every size (no shared propagator "
+        "class): first and later steps' cost and the error against Crank's series",
+    ),
     "skip": (
         "bench_skip.py",
         "skipping: a mixed scene, auto with an accuracy target against the fully resolved run",
