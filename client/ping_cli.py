@@ -35,7 +35,8 @@ def run(args: argparse.Namespace) -> int:
         print(f"parscale: {exc}", file=sys.stderr)
         return 1
     print(
-        f"{args.server}: parscale server, {info.get('nodes')} nodes, "
+        f"{args.server}: parscale server, {info.get('nodes')} nodes "
+        f"({info.get('scheme', 'fv')}), "
         f"{info.get('surface')} surface; shared memory for clients on its machine: "
         f"{'offered' if shared else 'off'}"
     )

@@ -376,7 +376,7 @@ def test_ipc_endpoint_and_ping_command(tmp_path):
             text=True,
             timeout=20,
         )
-        assert proc.returncode == 0 and "12 nodes" in proc.stdout
+        assert proc.returncode == 0 and "12 nodes (spectral)" in proc.stdout
         offered = "offered" if SEGMENT_DIR is not None else "off"  # (no /dev/shm: off)
         assert f"shared memory for clients on its machine: {offered}" in proc.stdout
     finally:
