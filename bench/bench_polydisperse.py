@@ -13,8 +13,8 @@ steps through ``ParticleSystem.advance`` as a DEM client does. Per scheme and no
 the wall and CPU time of the first step (the stiff start: ros2) and the median of the
 later ones, and the max nodal error at the end against Crank's series for a sample of
 particles, in units of the temperature span (350 K). Baseline: FV at 20 nodes in the
-same run. Verdict: the heat scene's default grid (``DEFAULT_GRID["heat"]``) is at least
-ten times more accurate than the baseline; its cost ratios are reported beside.
+same run. Verdict: the linear heat scene's default grid (``DEFAULT_GRID["linear heat"]``)
+is at least ten times more accurate than the baseline; its cost ratios are reported beside.
 
 Run ``python -m bench.bench_polydisperse [--quick] [--out DIR]``.
 """
@@ -98,11 +98,12 @@ def run(scheme: str, nodes: int, cfg: dict, radius: np.ndarray, clock: Clock) ->
 def verdicts(rows: list[dict]) -> list[dict]:
     """The default heat grid's accuracy against FV at 20 nodes, with the cost ratios."""
     by = {(r["scheme"], r["nodes"]): r for r in rows}
-    base, default = by[("fv", 20)], by[DEFAULT_GRID["heat"]]
-    scheme, nodes = DEFAULT_GRID["heat"]
+    base, default = by[("fv", 20)], by[DEFAULT_GRID["linear heat"]]
+    scheme, nodes = DEFAULT_GRID["linear heat"]
     return [
         make_verdict(
-            f"polydisperse bed: the default heat grid ({scheme} {nodes}) error / FV M = 20 error",
+            f"polydisperse bed: the linear heat default grid ({scheme} {nodes}) error / "
+            "FV M = 20 error",
             default["error"] / base["error"],
             0.1,
             first_step_cpu_ratio=default["first"]["cpu"] / base["first"]["cpu"],

@@ -490,10 +490,10 @@ def verdicts(err: dict, cost: dict, n: int) -> tuple[list[dict], int | None]:
             nodes=chosen,
         ),
     ]
-    scheme, nodes = DEFAULT_GRID["heat"]
+    scheme, nodes = DEFAULT_GRID["linear heat"]
     out += [
         make_verdict(
-            f"cooled sphere, a heat scene's default grid ({scheme} {nodes} nodes): max "
+            f"cooled sphere, a linear heat scene's default grid ({scheme} {nodes} nodes): max "
             "nodal error from 0.5 s / span",
             err[("cooled", scheme, nodes)],
             TARGET_SPAN,

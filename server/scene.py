@@ -2,11 +2,12 @@
 
 Example::
 
-    [grid]                    # optional: the defaults follow the scene's model
+    [grid]                    # optional: the defaults follow the kind of scene
     scheme = "spectral"       # "fv": vertex-centred finite volumes; "spectral": nodal
                               # Galerkin in (r/R)^2, at most 64 nodes. Default: "spectral"
-                              # for heat scenes, "fv" for species and shrinking-core
-                              # scenes. Spectral wins for smooth profiles (heat, steady
+                              # for linear heat scenes (constant properties, no
+                              # radiation), "fv" for the others (DEFAULT_GRID below).
+                              # Spectral wins for smooth profiles (heat, steady
                               # reactions); a moving reaction front (a solid used up, Wen's
                               # case) converges at second order only, and FV wins there at
                               # equal cost for moderate Thiele moduli (docs/verification.md).
@@ -140,13 +141,20 @@ from parscale.server.solver import SolverSpec
 
 #: Most nodes of a spectral grid (its matrices are dense per particle).
 SPECTRAL_MAX_NODES = 64
-#: The radial scheme and node count a scene gets when ``[grid]`` leaves them out, by model
-#: (:attr:`Scene.model_name`), from the work-precision benchmark (bench/bench_schemes.py,
-#: docs/verification.md): heat profiles are smooth, so the spectral scheme reaches 1e-5 of
-#: the temperature span at 10-12 nodes for Bi 0.01-100 at less cost than FV at 20 nodes;
-#: reaction fronts and drying fronts converge at second order on either scheme, where FV
-#: costs less, and a liquid needs FV.
-DEFAULT_GRID = {"heat": ("spectral", 12), "porous": ("fv", 20), "shrinking_core": ("fv", 20)}
+#: The radial scheme and node count a scene gets when ``[grid]`` leaves them out, by kind
+#: of scene, from the work-precision benchmark (bench/bench_schemes.py,
+#: docs/verification.md). Linear heat (the exact path): the spectral scheme reaches 1e-5 of
+#: the temperature span at 10-12 nodes for Bi 0.01-100 at less cost than FV at 20 nodes.
+#: Nonlinear heat (a law of T, radiation: ros2 and CVODE): far more accurate spectral
+#: too, but at several times FV's cost per particle-step on its dense blocks, so FV.
+#: Reaction and drying fronts converge at second order on either scheme, where FV costs
+#: less, and a liquid needs FV.
+DEFAULT_GRID = {
+    "linear heat": ("spectral", 12),
+    "nonlinear heat": ("fv", 20),
+    "porous": ("fv", 20),
+    "shrinking_core": ("fv", 20),
+}
 #: Nodes when a scene names a scheme other than its model's default and no node count.
 DEFAULT_NODES = {"fv": 20, "spectral": 12}
 SURFACE_KINDS = ("flux", "dirichlet")  # "isothermal" is set, never read
@@ -291,7 +299,7 @@ class Scene:
             material = Material.from_table(root.table("material"))
             boundary = _read_boundary(root.table("boundary", {}))
         default_scheme, default_nodes = DEFAULT_GRID[
-            "porous" if chemistry is not None else "shrinking_core" if core is not None else "heat"
+            _grid_kind(chemistry, core, material, boundary)
         ]
         scheme = grid_t.choice("scheme", SCHEMES, default_scheme)
         nodes = grid_t.integer(
@@ -459,3 +467,13 @@ def _read_boundary(table: Table) -> BoundarySpec:
             )
     table.done()
     return BoundarySpec(kind=kind, defaults=MappingProxyType(defaults))
+
+
+def _grid_kind(chemistry, core, material: Material | None, boundary) -> str:
+    """The key of :data:`DEFAULT_GRID` for a scene being read."""
+    if chemistry is not None:
+        return "porous"
+    if core is not None:
+        return "shrinking_core"
+    linear = material.constant and not (boundary.kind == "flux" and material.radiates)
+    return "linear heat" if linear else "nonlinear heat"

@@ -30,13 +30,21 @@ def grid_of(data: dict) -> tuple[str, int]:
 
 def test_defaults_follow_the_model_and_what_the_scene_names():
     heat = {"material": MATERIAL}
-    assert grid_of(heat) == DEFAULT_GRID["heat"] == ("spectral", 12)
+    assert grid_of(heat) == DEFAULT_GRID["linear heat"] == ("spectral", 12)
     assert grid_of({**heat, "grid": {"nodes": 9}}) == ("spectral", 9)
     assert grid_of({**heat, "grid": {"scheme": "fv"}}) == ("fv", 20)
     assert grid_of({**heat, "grid": {"scheme": "fv", "nodes": 33}}) == ("fv", 33)
-    # radiation and a conductivity law are heat scenes too
-    law = {**MATERIAL, "conductivity": {"polynomial": [1.0, 1e-3]}, "emissivity": 0.8}
-    assert grid_of({"material": law}) == ("spectral", 12)
+    held = {"material": MATERIAL, "boundary": {"kind": "dirichlet", "T_wall": 300.0}}
+    assert grid_of(held) == ("spectral", 12)
+    # a law of temperature or radiation: nonlinear heat, FV (ros2 and CVODE)
+    for material in (
+        {**MATERIAL, "conductivity": {"polynomial": [1.0, 1e-3]}},
+        {**MATERIAL, "heat_capacity": {"T": [300.0, 900.0], "value": [300.0, 400.0]}},
+        {**MATERIAL, "emissivity": 0.8},
+    ):
+        assert grid_of({"material": material}) == DEFAULT_GRID["nonlinear heat"] == ("fv", 20)
+    # radiation needs a flux surface: held, the scene is linear
+    assert grid_of({**held, "material": {**MATERIAL, "emissivity": 0.8}}) == ("spectral", 12)
 
 
 @pytest.mark.parametrize(
