@@ -11,10 +11,13 @@ migrate with the atoms between MPI ranks, and calls :class:`FixCoupling` back
   yet are added, atoms whose ``Temp`` the script has changed since the last exchange
   (``set ... property/atom Temp``) get their whole profile reset to it (``T_reset``);
 * every ``N`` steps, and at the end of a run that stops between two (``COUPLE``): the
-  held atoms are stepped by the interval with its mean heat flows; ``Temp`` and ``Tsurf``
-  take the server's ``T_surface`` (what drives the next contacts), ``Tmean`` and
-  ``Tcentre`` its ``T_mean`` and ``T_centre`` (also ``heatAv`` / ``TempMin``, ParScale's
-  names, where the script defines them).
+  held atoms' step by the interval, with its mean heat flows, is sent to the server;
+* when the fix collects it (``COLLECT``): ``Temp`` and ``Tsurf`` take the server's
+  ``T_surface`` (what drives the next contacts), ``Tmean`` and ``Tcentre`` its ``T_mean``
+  and ``T_centre`` (also ``heatAv`` / ``TempMin``, ParScale's names, where the script
+  defines them). With ``overlap yes`` (the default) that is in the next DEM step, just
+  before anything reads a temperature (``native/fix_parscale.cpp`` says when), so the
+  server integrates while LIGGGHTS computes that step's forces; the values are the same.
 
 * when LIGGGHTS writes a restart file (``CHECKPOINT``): the server writes its checkpoint
   (rank 0 asks; the restart file gets the fix's coupling clock and its per-atom
@@ -84,7 +87,13 @@ class History:
     T_avg : list of float
         Mean ``Temp`` of this rank's atoms, K.
     seconds : list of float
-        Wall time of the exchange (arrays and server round trips), s.
+        Wall time the exchange held LIGGGHTS up, s: sending plus collecting (arrays, server
+        round trip; with overlap the server's solve runs during the DEM step in between).
+    wait : list of float
+        Part of ``seconds`` spent waiting for the server's reply at the collection, s.
+    overlapped : list of int
+        1 where the exchange was collected in a later DEM step than it was sent in (the
+        server's solve overlapped LIGGGHTS' work), 0 where at once.
 
     """
 
@@ -98,10 +107,27 @@ class History:
     energy: list = field(default_factory=list)
     T_avg: list = field(default_factory=list)
     seconds: list = field(default_factory=list)
+    wait: list = field(default_factory=list)
+    overlapped: list = field(default_factory=list)
 
     def arrays(self) -> dict[str, np.ndarray]:
         """The history as numpy arrays, keys prefixed ``history_``."""
         return {f"history_{k}": np.asarray(v) for k, v in vars(self).items()}
+
+
+@dataclass
+class _Sent:
+    """An exchange sent by :meth:`FixCoupling.couple`, until :meth:`FixCoupling.collect`."""
+
+    ids: np.ndarray  # this rank's atoms at the sending, in LIGGGHTS' order
+    new: np.ndarray  # mask: not held by the server yet (added at the collection)
+    which: np.ndarray | slice  # the held ones (a slice when all are)
+    removed: int
+    arrived: int
+    elapsed: float  # s of the interval
+    step: int  # LIGGGHTS' time step it ends at
+    pending: Any  # parscale.client.PendingStep, or None (nothing to step)
+    seconds: float  # wall time of the sending, s
 
 
 class FixCoupling:
@@ -159,6 +185,7 @@ class FixCoupling:
         self._held = np.empty(0, np.int64)
         self._entered: list[tuple[np.ndarray, np.ndarray, float]] = []
         self._resets = 0
+        self._sent: _Sent | None = None  # the exchange COUPLE sent, until COLLECT
 
     @property
     def coupled(self) -> bool:
@@ -170,6 +197,8 @@ class FixCoupling:
         try:
             if event == liggghts_native.SETUP:
                 self.setup()
+            elif event == liggghts_native.COLLECT:
+                self.collect()
             elif event == liggghts_native.CHECKPOINT:
                 self.checkpoint()
             else:
@@ -208,7 +237,10 @@ class FixCoupling:
         reset = self._apply_resets(~new) if self.coupled else 0
         self._add(ids, new)
         if self.runs == 1 or new.any() or removed or reset:
-            self._record(ids, int(new.sum()), removed, arrived, reset, self._energy(ids), t0)
+            energy = self._energy(ids)
+            self._record(
+                ids, int(new.sum()), removed, arrived, reset, energy, time.perf_counter() - t0
+            )
 
     def checkpoint(self) -> None:
         """LIGGGHTS writes a restart file: rank 0 has the server write its checkpoint."""
@@ -301,17 +333,56 @@ class FixCoupling:
         self.restoring = 0
 
     def couple(self, elapsed: float) -> None:
-        """Step the held atoms by ``elapsed`` s with the interval's mean heat flows."""
+        """Send the held atoms' step by ``elapsed`` s, with the interval's mean heat flows.
+
+        The reply is taken by :meth:`collect` (the fix calls it in the next DEM step, or at
+        once); atoms are neither added nor removed by LIGGGHTS in between.
+        """
         t0 = time.perf_counter()
-        lmp = self.lmp
         ids, new, removed, arrived = self._reconcile()
         old = ~new
-        energy = math.nan
-        temp = lmp.fix_vector("Temp")
+        # every atom held (the usual case): slices, no boolean gathers and scatters
+        which = slice(None) if not new.any() else old
+        pending = None
         if self.coupled and old.any():
-            out = self.client.step(
-                self.time, elapsed, ids[old], outputs=self.OUTPUTS, **self._boundary(old, elapsed)
+            pending = self.client.step_start(
+                self.time,
+                elapsed,
+                ids[which],
+                outputs=self.OUTPUTS,
+                **self._boundary(which, elapsed),
             )
+        self._sent = _Sent(
+            ids,
+            new,
+            which,
+            removed,
+            arrived,
+            elapsed,
+            self.lmp.ntimestep,
+            pending,
+            time.perf_counter() - t0,
+        )
+
+    def collect(self) -> None:
+        """Write the server's answer to the exchange :meth:`couple` sent into the atoms."""
+        sent, self._sent = self._sent, None
+        if sent is None:
+            raise LiggghtsError("fix parscale collected an exchange that was never sent (a bug)")
+        t0 = time.perf_counter()
+        lmp = self.lmp
+        ids, new, which = sent.ids, sent.new, sent.which
+        if not np.array_equal(lmp.ids(), ids):
+            raise LiggghtsError(
+                "the atoms changed between sending an exchange and collecting it (a bug of "
+                "fix parscale: run with 'overlap no' and report it)"
+            )
+        energy = math.nan
+        wait = 0.0
+        if sent.pending is not None:
+            t_wait = time.perf_counter()
+            out = sent.pending.result()
+            wait = time.perf_counter() - t_wait
             if out["failed_ids"].size:
                 from parscale.protocol.errors import ErrorCode, ParscaleError
 
@@ -322,26 +393,37 @@ class FixCoupling:
                     "step",
                     out["failed_ids"],
                 )
-            temp[old] = out["T_surface"]
-            self._write_outputs(old, out)
+            lmp.fix_vector("Temp")[which] = out["T_surface"]
+            self._write_outputs(which, out)
             energy = float(out["energy"].sum())
         elif not self.coupled:
+            temp = lmp.fix_vector("Temp")
             self._write_outputs(slice(None), {k: temp for k in OUTPUT_FIXES.values()})
-        self.time += elapsed
+        self.time += sent.elapsed
         self._add(ids, new)
         if self.coupled and new.any():
             energy = (0.0 if math.isnan(energy) else energy) + float(
                 self.client.get(ids[new], ["energy"])["energy"].sum()
             )
-        elif self.coupled and not old.any():
+        elif self.coupled and sent.pending is None:
             energy = 0.0
-        self._record(ids, int(new.sum()), removed, arrived, 0, energy, t0)
+        self._record(
+            ids,
+            int(new.sum()),
+            sent.removed,
+            sent.arrived,
+            0,
+            energy,
+            sent.seconds + time.perf_counter() - t0,
+            wait,
+            sent.step,
+        )
         if self.after_coupling is not None:
             self.after_coupling(self)
 
     # -- pieces ------------------------------------------------------------------------
-    def _boundary(self, old: np.ndarray, elapsed: float) -> dict[str, np.ndarray]:
-        """The interval means the server is stepped with, for the atoms ``old``."""
+    def _boundary(self, old: np.ndarray | slice, elapsed: float) -> dict[str, np.ndarray]:
+        """The interval means the server is stepped with, for the atoms ``old`` (mask/slice)."""
         lmp = self.lmp
         sums = {name: lmp.fix_vector(name)[old] for name in SUMS}
         boundary = {"Q_contact": sums["parscale_Qcontact"] / elapsed}
@@ -458,11 +540,16 @@ class FixCoupling:
         arrived: int,
         reset: int,
         energy: float,
-        t0: float,
+        seconds: float,
+        wait: float = 0.0,
+        step: int | None = None,
     ) -> None:
+        """Append a row to :attr:`history` (``step``: the exchange's; default now)."""
         h, temp = self.history, self.lmp.fix_vector("Temp")
         h.t.append(self.time)
-        h.step.append(self.lmp.ntimestep)
+        now = self.lmp.ntimestep
+        h.step.append(now if step is None else step)
+        h.overlapped.append(int(step is not None and step != now))
         h.n.append(int(ids.size))
         h.added.append(added)
         h.removed.append(removed)
@@ -470,7 +557,8 @@ class FixCoupling:
         h.reset.append(reset)
         h.energy.append(energy)
         h.T_avg.append(float(temp.mean()) if temp.size else math.nan)
-        h.seconds.append(time.perf_counter() - t0)
+        h.seconds.append(seconds)
+        h.wait.append(wait)
 
     # -- checks ------------------------------------------------------------------------
     def fixes(self) -> list[list[str]]:

@@ -27,8 +27,10 @@ INCLUDE = Path("/usr/include/liggghts")
 PACKAGES = "g++ libliggghts-dev libopenmpi-dev"
 #: The callback type the fix calls: (ctx, event, elapsed s) -> 0 ok.
 CALLBACK = ctypes.CFUNCTYPE(ctypes.c_int, ctypes.c_void_p, ctypes.c_int, ctypes.c_double)
-#: Event codes of the callback (fix_parscale.cpp's PARSCALE_SETUP / _COUPLE / _CHECKPOINT).
-SETUP, COUPLE, CHECKPOINT = 1, 2, 3
+#: Event codes of the callback (fix_parscale.cpp's PARSCALE_SETUP / _COUPLE / _CHECKPOINT /
+#: _COLLECT): COUPLE sends an interval to the server, COLLECT (the next step, or at once)
+#: writes its answer into the atoms.
+SETUP, COUPLE, CHECKPOINT, COLLECT = 1, 2, 3, 4
 
 
 class NativeBuildError(RuntimeError):

@@ -38,7 +38,7 @@ def merge(parts: list[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
         Per-atom arrays concatenated and sorted by id (with ``Temp0``, ``t0`` and
         ``rank``, the rank that owned each atom at the end); ``history_*`` columns of
         :data:`SUMMED` summed over ranks, ``history_T_avg`` weighted by atoms,
-        ``history_seconds`` the slowest rank's; scalars from rank 0.
+        ``history_seconds`` and ``history_wait`` the slowest rank's; scalars from rank 0.
 
     """
     ids = np.concatenate([p["ids"] for p in parts])
@@ -58,7 +58,7 @@ def merge(parts: list[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
                 n = np.stack([p["history_n"] for p in parts]).astype(np.float64)
                 with np.errstate(invalid="ignore"):
                     out[key] = np.nansum(stack * n, axis=0) / n.sum(axis=0)
-            elif column == "seconds":
+            elif column in ("seconds", "wait"):
                 out[key] = stack.max(axis=0)
             else:
                 out[key] = value

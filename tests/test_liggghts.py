@@ -374,6 +374,36 @@ def test_inserted_and_lost_particles_follow_on_the_server(tmp_path, servers):
 
 
 @needs_liggghts
+def test_overlapped_exchanges_give_the_blocking_results_bit_for_bit(tmp_path, servers):
+    """'overlap yes' collects each exchange in the next DEM step (the server solves while
+    LIGGGHTS computes it), or at once where output is due: the bed that falls out and is
+    refilled (insertion, loss, re-neighbouring) ends exactly as with 'overlap no'."""
+    flow = (
+        "unfix floor\nthermo_modify lost ignore norm no\nthermo 25\n"
+        "region top block 0. 0.008 0. 0.008 0.009 0.0115 units box\n"
+        "fix ins2 all insert/rate/region seed 86028157 distributiontemplate pdd1 "
+        "nparticles 200 particlerate 20000 insert_every 300 overlapcheck yes "
+        "vel constant 0. 0. -0.5 region top\nrun 1500"
+    )
+    results = {}
+    for overlap in ("yes", "no"):
+        srv = servers(1.0, f"s-{overlap}")
+        script = bed(tmp_path, flow, f"5 overlap {overlap}", name=f"{overlap}.in")
+        (proc,) = run_all(cli(script, tmp_path / overlap, server=srv))
+        check_ok(proc)
+        results[overlap] = np.load(tmp_path / overlap / "results.npz")
+    yes, no = results["yes"], results["no"]
+    assert no["history_overlapped"].sum() == 0
+    # 300 exchanges: those at a thermo step (every 25: 60) collected at once, the rest later
+    assert yes["history_overlapped"].sum() == 300 - 60
+    assert yes["history_added"][1:].sum() > 50 and yes["history_removed"].sum() > 50
+    for key in ("ids", "x", "Temp", "T_surface", "T_mean", "T_centre", "Temp0", "t0"):
+        np.testing.assert_array_equal(yes[key], no[key], err_msg=key)
+    for key in ("step", "n", "added", "removed", "energy", "T_avg"):
+        np.testing.assert_array_equal(yes[f"history_{key}"], no[f"history_{key}"], err_msg=key)
+
+
+@needs_liggghts
 def test_heat_source_reaches_the_server_as_q_imposed(tmp_path, servers):
     """heatSource +0.5 W (hot layer) / -0.25 W (cold), set between runs of a label/jump
     loop of 'run 100' (the script's own loop): the server's energy changes by exactly

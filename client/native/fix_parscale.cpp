@@ -11,8 +11,21 @@
 // The fix does the per-step work in C++ (accumulating each atom's contact heat, heat
 // source and fluid terms over the coupling interval in per-atom properties, which migrate
 // with the atoms between MPI ranks) and calls back into the launcher at the start of every
-// run (SETUP) and every N steps (COUPLE), where the launcher talks to the server, and when
-// LIGGGHTS writes a restart file (CHECKPOINT: the server writes its checkpoint with it).
+// run (SETUP), every N steps (COUPLE: the launcher sends the interval to the server; then
+// COLLECT: it writes the server's temperatures into the atoms), and when LIGGGHTS writes a
+// restart file (CHECKPOINT: the server writes its checkpoint with it).
+//
+// Overlap (keyword "overlap yes", the default): COUPLE is called at the end of step n and
+// COLLECT as late as nothing has yet read a temperature the server is computing, i.e. in
+// step n+1 just before its first post_force (where heat/gran computes the contact heat from
+// Temp; this fix's post_force is moved to the front of that list) or its pre_exchange on a
+// re-neighbouring step (before atoms move between ranks or are sorted; also moved to the
+// front). The server integrates while LIGGGHTS does step n+1's integration, neighbouring
+// and pair forces. Every value LIGGGHTS uses is the one the blocking exchange gives, so the
+// results are the same bit for bit. COLLECT follows COUPLE at once when anything could
+// read temperatures in between: output (dump, thermo, restart) due at step n, another
+// end_of_step fix due at step n after this one (fix check/timestep/gran excepted), the end
+// of the run, or "overlap no".
 // The restart file holds the fix's coupling clock and interval (global) and its per-atom
 // properties, so a script that reads it and defines the fix again (same ID and style)
 // resumes the coupling against a server restored from that checkpoint.
@@ -39,6 +52,7 @@
 #include "lammps.h"
 #include "modify.h"
 #include "mpi.h"
+#include "output.h"
 #include "update.h"
 
 using namespace LAMMPS_NS;
@@ -58,6 +72,18 @@ struct Robber {
 };
 template struct Robber<FixMapTag, &Modify::fix_map>;
 
+// ... to the order Modify calls the fixes' post_force and pre_exchange in (protected)
+struct PostForceListTag {
+  typedef int *Modify::*type;
+  friend type get_member(PostForceListTag);
+};
+template struct Robber<PostForceListTag, &Modify::list_post_force>;
+struct PreExchangeListTag {
+  typedef int *Modify::*type;
+  friend type get_member(PreExchangeListTag);
+};
+template struct Robber<PreExchangeListTag, &Modify::list_pre_exchange>;
+
 // ... and to FixPropertyAtom::variablename (the property name, e.g. convectiveHeatFlux)
 struct VariableNameTag {
   typedef char *FixPropertyAtom::*type;
@@ -69,7 +95,7 @@ template struct Robber<VariableNameTag, &FixPropertyAtom::variablename>;
 // what the launcher registers
 extern "C" {
 //: event codes passed to the callback
-enum { PARSCALE_SETUP = 1, PARSCALE_COUPLE = 2, PARSCALE_CHECKPOINT = 3 };
+enum { PARSCALE_SETUP = 1, PARSCALE_COUPLE = 2, PARSCALE_CHECKPOINT = 3, PARSCALE_COLLECT = 4 };
 //: callback(ctx, event, elapsed seconds since the last exchange) -> 0 ok, else the launcher
 //: has reported the error and the fix stops LIGGGHTS
 typedef int (*parscale_callback)(void *ctx, int event, double elapsed);
@@ -109,9 +135,12 @@ class FixParscale : public Fix {
     elapsed = 0.0;
     coupling_time = 0.0;
     restored = 0;
+    overlap = 1;
+    pending = 0;
     restart_global = 1;  // the clock goes into restart files
     for (int i = 0; i < N_OWN; i++) own[i] = NULL;
     temp = heat_flux = heat_source = htc = tfluid = NULL;
+    temp_fix = NULL;
     if (registrations.find(lmp) == registrations.end())
       error->all(FLERR, "fix parscale: run the input with 'parscale liggghts IN_FILE "
                         "--server ADDR' (the fix talks to the server through it)");
@@ -120,13 +149,17 @@ class FixParscale : public Fix {
     for (int iarg = 3; iarg < narg; iarg++) {
       if (strcmp(arg[iarg], "couple_every") == 0 && iarg + 1 < narg) {
         couple_every = atoi(arg[++iarg]);
+      } else if (strcmp(arg[iarg], "overlap") == 0 && iarg + 1 < narg &&
+                 (strcmp(arg[iarg + 1], "yes") == 0 || strcmp(arg[iarg + 1], "no") == 0)) {
+        overlap = strcmp(arg[++iarg], "yes") == 0;
       } else if (strcmp(arg[iarg], "reneighbor_at_least_every") == 0 && iarg + 1 < narg) {
         ++iarg;  // ParScale's couple/pascal keyword; no meaning here
       } else {
         char msg[512];
         snprintf(msg, sizeof msg,
-                 "fix %s: unknown keyword '%s'; expected 'fix ID all %s couple_every N'", style,
-                 arg[iarg], style);
+                 "fix %s: unknown keyword '%s' (or a value missing); expected 'fix ID all %s "
+                 "couple_every N [overlap yes|no]'",
+                 style, arg[iarg], style);
         error->all(FLERR, msg);
       }
     }
@@ -142,7 +175,7 @@ class FixParscale : public Fix {
         error->all(FLERR, "fix parscale: only one parscale fix per input");
   }
 
-  int setmask() { return FixConst::END_OF_STEP; }
+  int setmask() { return FixConst::END_OF_STEP | FixConst::POST_FORCE | FixConst::PRE_EXCHANGE; }
 
   void post_create() {
     for (int p = 0; p < N_OWN; p++) {
@@ -170,7 +203,32 @@ class FixParscale : public Fix {
     }
   }
 
-  void setup(int) { call(PARSCALE_SETUP); }
+  void setup(int) {
+    pending = 0;
+    call(PARSCALE_SETUP);
+    // this fix first in post_force and pre_exchange: a pending exchange is collected
+    // before any other fix of the step reads a temperature (Modify rebuilds both lists at
+    // every run's init, before this setup)
+    int me = -1;
+    for (int f = 0; f < modify->nfix; f++)
+      if (modify->fix[f] == this) me = f;
+    to_front(modify->*get_member(PostForceListTag()), modify->n_post_force, me);
+    to_front(modify->*get_member(PreExchangeListTag()), modify->n_pre_exchange, me);
+  }
+
+  // step n+1 of a pending exchange: collect before atoms move (re-neighbouring) ...
+  void pre_exchange() {
+    if (pending) collect();
+  }
+
+  // ... or before heat/gran's contact heat (and any other post_force) reads Temp; the
+  // ghost atoms' Temp is then sent on again (LIGGGHTS sent it at initial_integrate)
+  void post_force(int) {
+    if (pending) {
+      collect();
+      if (temp_fix) temp_fix->do_forward_comm();
+    }
+  }
 
   void end_of_step() {
     find_pointers();
@@ -189,16 +247,21 @@ class FixParscale : public Fix {
       }
     }
     elapsed += dt;
-    if (update->ntimestep % couple_every == 0) couple();
+    if (update->ntimestep % couple_every == 0) {
+      couple();
+      if (!overlap || read_before_next_step()) collect();
+    }
   }
 
   void post_run() {
     if (elapsed > 0.0) couple();  // a run ending between coupling steps: exchange now
+    if (pending) collect();
   }
 
   // restart files: the server writes its checkpoint now (every rank's last exchange is
   // done: the barrier), the file gets the coupling clock and the open interval's length
   void write_restart(FILE *fp) {
+    if (pending) collect();
     MPI_Barrier(world);
     call(PARSCALE_CHECKPOINT);
     if (comm->me == 0) {
@@ -220,16 +283,53 @@ class FixParscale : public Fix {
   double coupling_time;  // s coupled since the fix was first defined (restart files keep it)
   int restored;          // 1: clock and per-atom properties came from a restart file
   int couple_every;
+  int overlap;  // 1: collect each exchange in the next step (see the top of the file)
+  int pending;  // 1: an exchange is sent and not yet collected
 
  private:
+  // send the interval's sums to the server (the launcher keeps the request pending)
   void couple() {
     call(PARSCALE_COUPLE);
+    pending = 1;
     coupling_time += elapsed;
     elapsed = 0.0;
     find_pointers();
     const int nlocal = atom->nlocal;
     for (int p = P_QCONTACT; p <= P_TF; p++)
       for (int i = 0; i < nlocal; i++) own[p][i] = 0.0;
+  }
+
+  // the server's temperatures into Temp, Tsurf, Tmean, Tcentre
+  void collect() {
+    pending = 0;
+    call(PARSCALE_COLLECT);
+  }
+
+  // whether anything may read temperatures between this end_of_step and the next step's
+  // post_force: output due now, or another end_of_step fix after this one due now
+  bool read_before_next_step() {
+    if (update->ntimestep == output->next) return true;
+    bool after = false;
+    for (int f = 0; f < modify->nfix; f++) {
+      Fix *fix = modify->fix[f];
+      if (fix == this) {
+        after = true;
+      } else if (after && (modify->fmask[f] & FixConst::END_OF_STEP) && fix->nevery > 0 &&
+                 update->ntimestep % fix->nevery == 0 &&
+                 strcmp(fix->style, "check/timestep/gran") != 0) {
+        return true;
+      }
+    }
+    return false;
+  }
+
+  static void to_front(int *list, int n, int fix_index) {
+    for (int k = 1; k < n; k++)
+      if (list[k] == fix_index) {
+        for (int j = k; j > 0; j--) list[j] = list[j - 1];
+        list[0] = fix_index;
+        return;
+      }
   }
 
   void call(int event) {
@@ -252,7 +352,9 @@ class FixParscale : public Fix {
 
   void find_pointers() {  // arrays move when atoms are inserted: every time
     for (int p = 0; p < N_OWN; p++) own[p] = property(OWN_PROPERTIES[p][0]);
-    temp = property("Temp");
+    temp_fix = static_cast<FixPropertyAtom *>(
+        modify->find_fix_property("Temp", "property/atom", "scalar", 0, 0, style, false));
+    temp = temp_fix ? temp_fix->vector_atom : NULL;
     heat_flux = property("heatFlux");
     heat_source = property("heatSource");
     htc = property("heatTransCoeff");
@@ -261,6 +363,7 @@ class FixParscale : public Fix {
 
   double *own[N_OWN];
   double *temp, *heat_flux, *heat_source, *htc, *tfluid;
+  FixPropertyAtom *temp_fix;
 };
 
 static Fix *create_fix_parscale(LAMMPS *lmp, int narg, char **arg) {
