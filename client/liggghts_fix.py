@@ -673,7 +673,9 @@ class FixCoupling:
             ``T_mean``, ``T_centre`` (K), ``Q_imposed`` (``heatSource``, W), ``Temp0`` /
             ``t0``: the temperature each atom was last handed to the server with (added or
             reset) and when; ``history_*`` (:class:`History`); scalars ``time``,
-            ``couple_every``, ``coupled``, ``rank``, ``nprocs``.
+            ``couple_every``, ``coupled``, ``rank``, ``nprocs``; for the script's last run
+            ``last_run_cpu`` (CPU s of this process, all threads) and ``last_run_start`` /
+            ``last_run_end`` (``time.monotonic()`` s).
 
         """
         lmp = self.lmp
@@ -691,6 +693,9 @@ class FixCoupling:
             else np.zeros(ids.size),
         }
         out["Temp0"], out["t0"] = self._entry_of(ids)
+        last = (ctypes.c_double * 3)()
+        self.shim.parscale_last_run(lmp._handle, last)
+        out["last_run_cpu"], out["last_run_start"], out["last_run_end"] = map(np.float64, last)
         out.update(self.history.arrays())
         out.update(
             time=np.float64(self.time),

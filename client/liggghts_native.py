@@ -120,6 +120,7 @@ def load() -> ctypes.CDLL:
         ("parscale_time", [vp, ctypes.POINTER(ip)], dp),
         ("parscale_fixes", [vp], ctypes.c_char_p),
         ("parscale_peratomtype", [vp, ctypes.c_char_p, ip], dp),
+        ("parscale_last_run", [vp, ctypes.POINTER(dp)], None),
         ("parscale_rank", [vp], ip),
         ("parscale_nprocs", [vp], ip),
         ("parscale_allreduce_sum", [vp, ctypes.POINTER(dp), ip], None),

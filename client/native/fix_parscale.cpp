@@ -39,6 +39,7 @@
 #include <cstdio>
 #include <cstdlib>
 #include <cstring>
+#include <ctime>
 #include <map>
 #include <string>
 #include <vector>
@@ -103,6 +104,12 @@ typedef int (*parscale_callback)(void *ctx, int event, double elapsed);
 
 namespace {
 
+double clock_seconds(clockid_t which) {
+  timespec ts;
+  clock_gettime(which, &ts);
+  return ts.tv_sec + 1e-9 * ts.tv_nsec;
+}
+
 struct Registration {
   parscale_callback callback;
   void *ctx;
@@ -137,6 +144,7 @@ class FixParscale : public Fix {
     restored = 0;
     overlap = 1;
     pending = 0;
+    last_run[0] = last_run[1] = last_run[2] = run_start[0] = run_start[1] = 0.0;
     restart_global = 1;  // the clock goes into restart files
     for (int i = 0; i < N_OWN; i++) own[i] = NULL;
     temp = heat_flux = heat_source = htc = tfluid = NULL;
@@ -214,6 +222,8 @@ class FixParscale : public Fix {
       if (modify->fix[f] == this) me = f;
     to_front(modify->*get_member(PostForceListTag()), modify->n_post_force, me);
     to_front(modify->*get_member(PreExchangeListTag()), modify->n_pre_exchange, me);
+    run_start[0] = clock_seconds(CLOCK_PROCESS_CPUTIME_ID);
+    run_start[1] = clock_seconds(CLOCK_MONOTONIC);
   }
 
   // step n+1 of a pending exchange: collect before atoms move (re-neighbouring) ...
@@ -256,6 +266,9 @@ class FixParscale : public Fix {
   void post_run() {
     if (elapsed > 0.0) couple();  // a run ending between coupling steps: exchange now
     if (pending) collect();
+    last_run[0] = clock_seconds(CLOCK_PROCESS_CPUTIME_ID) - run_start[0];
+    last_run[1] = run_start[1];
+    last_run[2] = clock_seconds(CLOCK_MONOTONIC);
   }
 
   // restart files: the server writes its checkpoint now (every rank's last exchange is
@@ -285,6 +298,10 @@ class FixParscale : public Fix {
   int couple_every;
   int overlap;  // 1: collect each exchange in the next step (see the top of the file)
   int pending;  // 1: an exchange is sent and not yet collected
+  //: the last run (setup to post_run): CPU s of this process, CLOCK_MONOTONIC s at its
+  //: start and end
+  double last_run[3];
+  double run_start[2];
 
  private:
   // send the interval's sums to the server (the launcher keeps the request pending)
@@ -442,6 +459,14 @@ double parscale_peratomtype(void *handle, const char *name, int type) {
   FixPropertyGlobal *g = dynamic_cast<FixPropertyGlobal *>(f);
   if (!g || type < 1 || type > g->size_vector) return NAN;
   return g->compute_vector(type - 1);
+}
+
+//: The last run of the parscale fix (its setup to its post_run): ``out[0]`` CPU seconds of
+//: this process (all threads), ``out[1]``, ``out[2]`` CLOCK_MONOTONIC at its start and end
+//: (s); zeros without a fix or a finished run.
+void parscale_last_run(void *handle, double *out) {
+  FixParscale *fix = find_parscale(static_cast<LAMMPS *>(handle));
+  for (int k = 0; k < 3; k++) out[k] = fix ? fix->last_run[k] : 0.0;
 }
 
 int parscale_rank(void *handle) { return static_cast<LAMMPS *>(handle)->comm->me; }
