@@ -707,10 +707,10 @@ PUBLIC_RADII = {
 
 def pascal_scene(folder: Path, nodes: int | None = None) -> str:
     """The parscale scene of a ParScale case folder's ``pascal/`` settings (see
-    docs/liggghts.md): nGridPoints -> [grid] nodes, the solid's constant density, heat
-    capacity and thermal conductivity -> [material]; the heat-transfer coefficient's
-    model value -> [boundary] h_fluid (the default only: the coupling passes LIGGGHTS'
-    per-atom heatTransCoeff / heatFluid every exchange)."""
+    docs/liggghts.md): nGridPoints -> [grid] nodes on finite volumes (ParScale's grid),
+    the solid's constant density, heat capacity and thermal conductivity -> [material];
+    the heat-transfer coefficient's model value -> [boundary] h_fluid (the default only:
+    the coupling passes LIGGGHTS' per-atom heatTransCoeff / heatFluid every exchange)."""
     import json
 
     def const(name):
@@ -720,7 +720,7 @@ def pascal_scene(folder: Path, nodes: int | None = None) -> str:
     words = (folder / "pascal" / "in.pascal").read_text().split()
     grid = int(words[words.index("nGridPoints") + 1])
     return (
-        f"[grid]\nnodes = {nodes or grid}\n[material]\n"
+        f'[grid]\nscheme = "fv"\nnodes = {nodes or grid}\n[material]\n'
         f"density = {const('heatDensity_solid')}\n"
         f"heat_capacity = {const('heatCapacity_solid')}\n"
         f"conductivity = {const('heatThermalConductivity_solid')}\n"
