@@ -1,16 +1,16 @@
 """What a compiled kernel would buy the exact heat step: the evidence behind #6's 20 ns target.
 
     python -m bench.probe_compiled [--quick] [--particles N] [--out DIR]
-                                   (default DIR: bench/out/compiled)
+                                   (default DIR: bench/out/probe_compiled)
 
 parscale's exact step is a chunked (M + 2) x (M + 2) numpy product per particle
 (``ExactIntegrator``); at M = 20 that is 968 flops, whose cost at this core's BLAS rate is
 already above the issue's 20 ns per particle-step. The same step in the propagator's
 eigenbasis is diagonal: ``z' = mu z + g u_s + k q`` and four output rows, about 240 flops,
 but numpy can only do it in separate passes over the state. A compiled loop does it in one.
-numba is **not** a dependency of parscale (the design card lists numpy, scipy,
-scikit-sundae, pyzmq, msgpack): this probe measures what adding it would buy, and runs
-its numba rows only where ``import numba`` works (``pip install numba``).
+This probe measured what adding numba would buy before it became a dependency (issue #21;
+parscale's compiled path is measured by ``bench/bench_compiled.py``); it runs its numba
+rows only where ``import numba`` works.
 
 In one run, at N particles (default 1e5), M = 20, the paper's cooled sphere (R = 5 mm,
 rho c = 3e5 J/(m^3 K), lambda = 1 W/(m K), h = 100 W/(m^2 K), Bi = 0.5) and dt = 1 ms, the
@@ -314,7 +314,7 @@ def main(argv=None) -> int:
     )
     parser.add_argument("--quick", action="store_true", help="N = 1e4, fewer repeats")
     parser.add_argument("--particles", type=int, help="N (default 1e5; quick 1e4)")
-    parser.add_argument("--out", type=Path, default=HERE / "out" / "compiled")
+    parser.add_argument("--out", type=Path, default=HERE / "out" / "probe_compiled")
     args = parser.parse_args(argv)
     limit_threads()
     n = args.particles or (10_000 if args.quick else 100_000)

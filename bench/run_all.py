@@ -76,6 +76,11 @@ SUITE = {
         "a sharded server (mpirun -np 2): reactive throughput against one server, the cost "
         "of moving a particle between shards and of the directory, a 256-shard model",
     ),
+    "compiled": (
+        "bench_compiled.py",
+        "the compiled exact heat path: whole advance against the numpy path it replaced, "
+        "two threads against one, error against Crank's series, cold and warm start-up",
+    ),
     "liggghts": (
         "bench_liggghts.py",
         "fix parscale in LIGGGHTS (1e4 atoms, one rank): coupling every 10 steps and every "
@@ -85,7 +90,7 @@ SUITE = {
 
 #: name -> (script, what it measures): not run by the suite, no verdicts required.
 PROBES = {
-    "compiled": (
+    "probe_compiled": (
         "probe_compiled.py",
         "what a compiled kernel would buy the exact heat step "
         "and the block Thomas solve (a design decision, not a parscale target)",

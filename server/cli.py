@@ -15,7 +15,7 @@ from pathlib import Path
 for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, os.environ.get("PARSCALE_BLAS_THREADS", "1"))
 
-from parscale.protocol.errors import ParscaleError  # noqa: E402
+from parscale.protocol.errors import ErrorCode, ParscaleError  # noqa: E402
 from parscale.protocol.messages import DEFAULT_ENDPOINT  # noqa: E402
 from parscale.server.allocator import retain_freed_memory  # noqa: E402
 from parscale.server.integrators import SELECTABLE as INTEGRATORS  # noqa: E402
@@ -32,6 +32,7 @@ heat flows and stored energy, integrated per particle in batches.
   parscale serve --scene SCENE.toml     start the coupling server for DEM clients
   parscale ping [--server ADDR]         check that a server answers
   parscale keys DIR NAME                write a CURVE keypair (for serve --curve-*)
+  parscale compile                      compile the kernels into numba's cache
   parscale mock-dem --server ADDR       a small Python DEM coupled to a server
   parscale liggghts IN --server ADDR --couple-every N
                                         run a LIGGGHTS input coupled to a server
@@ -75,6 +76,26 @@ def _positive(kind: type) -> object:
     return parse
 
 
+def _threads_option(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--threads",
+        type=_positive(int),
+        metavar="N",
+        help="threads of the compiled loops over particles (default: every core this "
+        "process may run on; results are the same for any N)",
+    )
+
+
+def _use_threads(args: argparse.Namespace) -> int:
+    """Set ``--threads`` (or the default) before anything is stepped; returns the count."""
+    from parscale.server.threads import set_threads
+
+    try:
+        return set_threads(args.threads)
+    except ValueError as exc:
+        raise ParscaleError(ErrorCode.CONFIG, str(exc), "threads") from None
+
+
 def _build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="parscale",
@@ -112,6 +133,7 @@ def _build_parser() -> argparse.ArgumentParser:
     )
     run.add_argument("--no-plot", action="store_true", help="do not write plot.png")
     run.add_argument("--quiet", action="store_true", help="no progress bar")
+    _threads_option(run)
 
     run.set_defaults(func=_run)
 
@@ -324,7 +346,13 @@ def _build_parser() -> argparse.ArgumentParser:
         choices=("DEBUG", "INFO", "WARNING", "ERROR"),
         help="stderr log level",
     )
+    _threads_option(serve)
     serve.set_defaults(func=_serve)
+
+    sub.add_parser(
+        "compile",
+        help="compile the numba kernels into the cache (NUMBA_CACHE_DIR), e.g. at image build",
+    ).set_defaults(func=_compile)
 
     keys = sub.add_parser(
         "keys",
@@ -345,6 +373,8 @@ def _build_parser() -> argparse.ArgumentParser:
 def _run(args: argparse.Namespace) -> int:
     from parscale.server.case import Case, example_path, run_case
     from parscale.server.plots import plot_results
+
+    _use_threads(args)
 
     path = example_path(args.example) if args.example else args.case
     case = Case.from_file(path)
@@ -380,6 +410,13 @@ def _serve(args: argparse.Namespace) -> int:
         stream=sys.stderr,
         format="%(asctime)s %(levelname)s %(name)s: %(message)s",
     )
+    from parscale.server.integrators.modal_kernels import compile_kernels
+
+    threads = _use_threads(args)
+    log = logging.getLogger("parscale.server")
+    log.info("compiled loops on %d threads", threads)
+    # before the socket: the first step does not stall (a cold numba cache compiles here)
+    log.info("kernels compiled or loaded in %.2f s", compile_kernels())
     # everything is read and checked before the socket is bound: a bad file starts nothing
     kwargs = _handler_kwargs(args)
     if args.restore:
@@ -456,6 +493,13 @@ def _handler_kwargs(args: argparse.Namespace) -> dict:
         ),
         max_particles=args.max_particles,
     )
+
+
+def _compile(args: argparse.Namespace) -> int:
+    from parscale.server.integrators.modal_kernels import compile_kernels
+
+    print(f"compiled (or loaded from the cache) in {compile_kernels():.2f} s")
+    return 0
 
 
 def _keys(args: argparse.Namespace) -> int:

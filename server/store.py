@@ -8,11 +8,16 @@ so look-ups are vectorised (no Python loop over particles); the rows of the
 last large look-up are remembered. Row order is internal: the system may
 permute rows (:meth:`ParticleStore.permute`) to keep particles stepped together
 adjacent.
+
+The state may instead live in an integrator's modal coordinates (the exact
+propagator's, :meth:`ParticleStore.enter_modal`): node temperatures are then
+computed when :attr:`ParticleStore.T` is read, read-only; whoever writes them asks
+for :meth:`ParticleStore.T_for_update`, which leaves the modal state.
 """
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 
 import numpy as np
 from parscale.protocol.errors import ErrorCode, ParscaleError
@@ -73,10 +78,6 @@ class ParticleStore:
     extras : mapping of str to (shape, default)
         Further per-particle arrays a scene needs (concentrations, reaction rates,
         step sizes, ...): the shape of one particle's entry and its initial value.
-    spare_nodes : int
-        Scratch columns held after the M node columns of the state (see
-        :meth:`state_buffers`); 0: none, and no second buffer.
-
     """
 
     def __init__(
@@ -85,10 +86,8 @@ class ParticleStore:
         boundary_defaults: Mapping[str, float | np.ndarray],
         capacity: int = 64,
         extras: Mapping[str, tuple[tuple[int, ...], float]] | None = None,
-        spare_nodes: int = 0,
     ) -> None:
         self.n_nodes = int(n_nodes)
-        self.spare_nodes = int(spare_nodes)
         self.boundary_defaults = {k: np.asarray(v, float) for k, v in boundary_defaults.items()}
         self.extra_defaults = {k: float(d) for k, (_, d) in (extras or {}).items()}
         #: shape of one particle's entry and default of each extra array
@@ -99,11 +98,15 @@ class ParticleStore:
         self._ids = np.empty(cap, np.int64)
         self._radius = np.empty(cap)
         self._time = np.empty(cap)
-        # node-major (see ``T``), the spare columns after the nodes; the second buffer of
-        # state_buffers is allocated when first asked for
-        self._T = np.empty((cap, self.n_nodes + self.spare_nodes), order="F")
-        self._T_next: np.ndarray | None = None
-        self._next_handed_out = False
+        self._T = np.empty((cap, self.n_nodes), order="F")  # node-major (see ``T``)
+        # the modal state (see enter_modal): rows of z and of the class key they are in
+        self._z: np.ndarray | None = None
+        self._z_key: np.ndarray | None = None
+        self._z_changed: np.ndarray | None = None  # rows stepped since their nodes were read
+        self._z_edges: np.ndarray | None = None  # their surface and centre nodes as reported
+        self._modal_owner: object | None = None
+        self._to_nodes: Callable[..., None] | None = None
+        self._nodes_stale = False
         self._q_surface = np.zeros(cap)
         self._boundary = {k: np.empty((cap, *v.shape)) for k, v in self.boundary_defaults.items()}
         self._extras = {k: np.empty((cap, *shape)) for k, (shape, _) in (extras or {}).items()}
@@ -129,39 +132,90 @@ class ParticleStore:
 
     @property
     def T(self) -> np.ndarray:
-        """Node temperatures in K, shape (n, M), centre first.
+        """Node temperatures in K, shape (n, M), centre first (read-only in a modal state).
 
         Held node-major (Fortran order: each node's values of all particles are
-        contiguous), so ``T.T`` of a block of rows is a matrix with contiguous rows, the
-        layout in which a batch of propagator products is one fast BLAS call, and the
-        surface and centre columns are contiguous.
+        contiguous), so the surface and centre columns are contiguous. In a modal state
+        (:meth:`enter_modal`) they are computed from it when first read after a step, and
+        the view is read-only: write through :meth:`T_for_update`.
         """
+        if self._nodes_stale:
+            self._materialise()
+        view = self._T[: self.n, : self.n_nodes]
+        if self._modal_owner is not None:
+            view.flags.writeable = False
+        return view
+
+    def T_for_update(self) -> np.ndarray:
+        """:attr:`T`, writable: the store leaves its modal state (:meth:`leave_modal`)."""
+        self.leave_modal()
         return self._T[: self.n, : self.n_nodes]
 
-    def state_buffers(self) -> tuple[np.ndarray, np.ndarray]:
-        """The state with its spare columns and a second buffer, each (n, M + spare).
+    # -- the modal state -------------------------------------------------------------
+    @property
+    def modal_owner(self) -> object | None:
+        """The integrator whose modal coordinates hold the state (None: node temperatures)."""
+        return self._modal_owner
 
-        Both node-major like :attr:`T`. For a step of the whole store that reads the
-        state and writes the next one elsewhere (no copy of the start state): write all
-        rows of the second buffer's first M columns, then call :meth:`swap_state`. The
-        spare columns of both are scratch, and so is the second buffer between steps.
+    def enter_modal(
+        self, owner: object, to_nodes: Callable[..., None]
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Hold the state in ``owner``'s modal coordinates from now on.
+
+        Returns the modal state ``z`` (n, M, C order: each particle's row contiguous)
+        and each row's class key (n, 2),
+        for the caller to fill from :attr:`T` (still valid until :meth:`modal_changed`).
+        ``to_nodes(z, key, T, rows)`` writes the node temperatures ``T`` (n, M) of the
+        modal states where ``rows`` (n,) is set, only those of rows that changed. The rows
+        move with the others (:meth:`remove`, :meth:`permute`); :meth:`add` and
+        :meth:`T_for_update` leave the modal state.
         """
-        if self.spare_nodes == 0:
-            raise ValueError("a store without spare nodes has no second state buffer")
-        if self._T_next is None or self._T_next.shape != self._T.shape:
-            self._T_next = np.empty(self._T.shape, order="F")
-        self._next_handed_out = True
-        return self._T[: self.n], self._T_next[: self.n]
+        self.leave_modal()
+        if self._z is None or self._z.shape[0] != self._T.shape[0]:
+            self._z = np.empty((self._T.shape[0], self.n_nodes))
+            self._z_key = np.empty((self._T.shape[0], 2), order="F")  # (columns contiguous)
+            self._z_changed = np.zeros(self._T.shape[0], bool)
+            self._z_edges = np.empty((self._T.shape[0], 2), order="F")
+        self._z_changed[: self.n] = False
+        self._modal_owner, self._to_nodes = owner, to_nodes
+        return self.modal_state()
 
-    def swap_state(self) -> None:
-        """Make the second buffer of :meth:`state_buffers` the state (views of the old go stale).
+    def modal_state(self) -> tuple[np.ndarray, np.ndarray]:
+        """The modal state (n, M) and class keys (n, 2) of :meth:`enter_modal`, as views."""
+        if self._modal_owner is None:
+            raise ValueError("the store holds node temperatures, not a modal state")
+        return self._z[: self.n], self._z_key[: self.n]
 
-        Only right after :meth:`state_buffers`, with no add, remove or reordering between.
+    def modal_changed(
+        self, rows: slice | np.ndarray, surface: np.ndarray, centre: np.ndarray
+    ) -> None:
+        """The modal states of ``rows`` were stepped: their nodes are computed when next read.
+
+        ``surface`` and ``centre`` (K, per row) are the surface and centre nodes the step
+        reported; the nodes read are these, bit for bit (the others from the modal state).
         """
-        if not self._next_handed_out:
-            raise ValueError("swap_state without state_buffers since the last change")
-        self._T, self._T_next = self._T_next, self._T
-        self._next_handed_out = False
+        if self._modal_owner is None:
+            raise ValueError("the store holds node temperatures, not a modal state")
+        n = self.n
+        self._z_changed[:n][rows] = True
+        self._z_edges[:n, 0][rows] = surface
+        self._z_edges[:n, 1][rows] = centre
+        self._nodes_stale = True
+
+    def leave_modal(self) -> None:
+        """Hold node temperatures again (computed from the modal state if it changed)."""
+        if self._nodes_stale:
+            self._materialise()
+        self._modal_owner = self._to_nodes = None
+
+    def _materialise(self) -> None:
+        n, changed = self.n, self._z_changed[: self.n]
+        T = self._T[:n, : self.n_nodes]
+        self._to_nodes(self._z[:n], self._z_key[:n], T, changed)
+        rows = np.flatnonzero(changed)
+        T[rows, -1], T[rows, 0] = self._z_edges[rows, 0], self._z_edges[rows, 1]
+        changed[:] = False
+        self._nodes_stale = False
 
     @property
     def Q_surface(self) -> np.ndarray:
@@ -244,7 +298,11 @@ class ParticleStore:
     def add(
         self, ids: np.ndarray, radius: np.ndarray, T: np.ndarray, time: np.ndarray
     ) -> np.ndarray:
-        """Append particles (inputs already validated); return their rows."""
+        """Append particles (inputs already validated); return their rows.
+
+        A modal state is left first (:meth:`leave_modal`): the new rows have node
+        temperatures only.
+        """
         k = ids.size
         check_unique(ids)
         present = self.contains(ids)
@@ -255,6 +313,7 @@ class ParticleStore:
                 "ids",
                 ids[present],
             )
+        self.leave_modal()
         self._reserve(self.n + k)
         rows = np.arange(self.n, self.n + k)
         self._ids[rows] = ids
@@ -298,11 +357,17 @@ class ParticleStore:
         self._changed()
 
     def _arrays(self) -> list[np.ndarray]:
+        modal = (
+            [self._z, self._z_key, self._z_changed, self._z_edges]
+            if self._modal_owner is not None
+            else []
+        )
         return [
             self._ids,
             self._radius,
             self._time,
-            self._T[:, : self.n_nodes],
+            self._T,
+            *modal,
             self._q_surface,
             *self._boundary.values(),
             *self._extras.values(),
@@ -321,11 +386,12 @@ class ParticleStore:
 
         self._ids, self._radius, self._time = grow(self._ids), grow(self._radius), grow(self._time)
         self._T, self._q_surface = grow(self._T, "F"), grow(self._q_surface)
-        self._T_next = None
+        if self._z is not None:
+            self._z, self._z_key = grow(self._z), grow(self._z_key, "F")
+            self._z_changed, self._z_edges = grow(self._z_changed), grow(self._z_edges, "F")
         self._boundary = {k: grow(v) for k, v in self._boundary.items()}
         self._extras = {k: grow(v) for k, v in self._extras.items()}
 
     def _changed(self) -> None:
         self.version += 1
-        self._next_handed_out = False
         self._sorted_ids = self._sorted_rows = self._last_lookup = None

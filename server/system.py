@@ -69,7 +69,6 @@ class ParticleSystem:
             scene.grid.nodes,
             self.binding.boundary_defaults(),
             extras={k: (a.shape, a.initial) for k, a in self.arrays.items()},
-            spare_nodes=self.binding.spare_nodes,
         )
         #: boundary fields this scene accepts (``T_reset`` always)
         self.boundary_fields = scene.boundary_fields
@@ -192,7 +191,7 @@ class ParticleSystem:
         """Write validated boundary values (in the order of ``rows``: indices or a block)."""
         for name, arr in values.items():
             if name == "T_reset":
-                self.store.T[rows] = arr[:, None]
+                self.store.T_for_update()[rows] = arr[:, None]
             elif name == "radius":  # (gathers: it reads old and new)
                 self.binding.apply_radius(
                     self.store,
@@ -432,6 +431,7 @@ class ParticleSystem:
         """Copy of the whole state, in store row order (see :class:`SystemState`)."""
         self.finish_step()
         s = self.store
+        s.leave_modal()  # a restored system starts from these nodes: so does this one
         return SystemState(
             ids=s.ids.copy(),
             radius=s.radius.copy(),

@@ -565,6 +565,8 @@ def test_sigkill_loses_only_the_steps_since_the_last_checkpoint(tmp_path):
     reference.add(ids, np.linspace(5e-4, 3e-3, 40), 700.0)
     for k in range(k_saved):
         reference.advance(ids, DT, boundary_at("flux", k, ids.size))
+        if (k + 1) % every == 0:  # a checkpoint: the run goes on from the nodes it saved
+            reference.export_state()
     b = Serve(tmp_path, "--restore", str(path), name="b")
     try:
         with Client(b.address) as c:

@@ -72,9 +72,10 @@ def test_results_identical_to_driving_the_core(server):
                 np.testing.assert_array_equal(remote[k], local[k])
 
 
-def test_steps_finished_after_their_reply_are_identical_to_the_core(server):
-    """Two radius classes: the exact step replies first and finishes the state afterwards;
-    every reply, and every profile a later request reads, equals the core's bit for bit."""
+def test_steps_and_reads_after_their_reply_are_identical_to_the_core(server):
+    """Two radius classes: every reply of the exact step, and every profile another client
+    reads right after it, equals the core's bit for bit; the fused modal step leaves no
+    work past its reply (deferred_steps stays 0)."""
     rng = np.random.default_rng(9)
     ids = np.arange(60)
     radius = np.where(ids < 25, 1e-3, 2e-3)  # two blocks (classes interleaved: gathered)
@@ -98,7 +99,7 @@ def test_steps_finished_after_their_reply_are_identical_to_the_core(server):
                 )
                 np.testing.assert_array_equal(got["T_profile"][:, -1], remote["T_surface"])
         s = c.stats()
-    assert s["deferred_steps"] - before == 12 and s["deferred_time"] > 0.0
+    assert s["deferred_steps"] - before == 0
 
 
 def test_clients_step_disjoint_sets_and_particles_migrate(server):

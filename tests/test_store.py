@@ -54,64 +54,90 @@ def test_remove_everything_then_add():
     assert s.rows(np.array([1]))[0] == 0
 
 
-def test_state_buffers_swap_into_the_state_and_keep_the_spare_columns_out_of_it():
-    s = ParticleStore(4, {"T_fluid": 300.0}, capacity=2, spare_nodes=2)
-    ids = np.arange(5)
-    s.add(ids, np.ones(5), np.arange(20.0).reshape(5, 4) + 300, np.zeros(5))
-    assert s.T.shape == (5, 4) and s.T.strides[0] == s.T.itemsize  # node-major, no spares
-    state, nxt = s.state_buffers()
-    assert state.shape == nxt.shape == (5, 6) and nxt.strides[0] == nxt.itemsize
-    np.testing.assert_array_equal(state[:, :4], s.T)
-    state[:, 4:] = -1.0  # scratch: never part of T
-    nxt[:, :4] = s.T + 1.0
-    before = s.T.copy()
-    s.swap_state()
-    np.testing.assert_array_equal(s.T, before + 1.0)
-    # rows keep their particles through remove, permute and growth, spares or not
-    s.remove(np.array([1]))
-    s.permute(0, np.array([3, 2, 1, 0]))
-    s.add(np.arange(10, 20), np.ones(10), np.full((10, 4), 900.0), np.zeros(10))
-    for i, row in zip(s.ids, s.T, strict=True):
-        expected = 900.0 if i >= 10 else before[i] + 1.0
-        np.testing.assert_array_equal(row, expected)
-    state, nxt = s.state_buffers()  # the second buffer grew with the store
-    assert state.shape == nxt.shape == (14, 6)
+class Doubling:
+    """A toy modal basis: node temperatures are the modal state times the key's radius."""
+
+    def __init__(self):
+        self.calls = 0
+
+    def __call__(self, z, key, T, rows):
+        self.calls += 1
+        T[rows] = (z * key[:, :1])[rows]
 
 
-def test_a_store_without_spare_nodes_has_no_second_buffer():
+def modal(store, to_nodes):
+    """Enter a modal state z = T / radius (the toy basis) and return it."""
+    z, key = store.enter_modal(to_nodes, to_nodes)
+    key[:, 0], key[:, 1] = store.radius, 0.0
+    z[...] = store.T / store.radius[:, None]
+    return z, key
+
+
+def changed(store, z, rows, offset=0.0):
+    """``modal_changed`` of ``rows``, the surface and centre reported as the toy basis's."""
+    nodes = (z * store.radius[:, None])[rows]
+    store.modal_changed(rows, nodes[:, -1] + offset, nodes[:, 0] + offset)
+
+
+def test_a_modal_state_gives_read_only_nodes_computed_once_per_change():
     s = filled()
-    with pytest.raises(ValueError, match="spare"):
-        s.state_buffers()
-    with pytest.raises(ValueError, match="swap_state"):
-        s.swap_state()
+    to_nodes = Doubling()
+    z, _ = modal(s, to_nodes)
+    before = s.T.copy()
+    assert s.modal_owner is to_nodes and not s.T.flags.writeable
+    with pytest.raises(ValueError, match="read-only"):
+        s.T[0, 0] = 1.0
+    assert to_nodes.calls == 0  # nothing changed yet: the nodes are current
+    z[1:] += 1.0
+    changed(s, z, slice(1, s.n), offset=0.5)  # reported surface and centre: +0.5 K
+    expected = before[1:] + s.radius[1:, None]
+    expected[:, [0, -1]] += 0.5
+    np.testing.assert_allclose(s.T[1:], expected)  # the reported ones, the others computed
+    np.testing.assert_array_equal(s.T[0], before[0])  # not stepped: not computed
+    s.T  # noqa: B018 - a second read computes nothing
+    assert to_nodes.calls == 1
+    T = s.T_for_update()  # leaves the modal state, writable
+    assert s.modal_owner is None and T.flags.writeable
+    T[0, 0] = 1.0
+    assert s.T[0, 0] == 1.0
+    with pytest.raises(ValueError, match="node temperatures"):
+        s.modal_state()
+
+
+def test_modal_rows_keep_their_particles_through_remove_permute_and_growth():
+    s = filled()
+    to_nodes = Doubling()
+    z, _ = modal(s, to_nodes)
+    z += 1.0  # each particle's nodes + its radius
+    changed(s, z, slice(0, s.n))
+    expected = {int(i): s.T[k].copy() for k, i in enumerate(s.ids)}
+    z, _ = s.modal_state()
+    z += 1.0
+    changed(s, z, np.arange(s.n))
+    s.remove(np.array([11, 14]))
+    s.permute(0, np.array([3, 2, 1, 0]))
+    for i, row, r in zip(s.ids, s.T, s.radius, strict=True):
+        np.testing.assert_allclose(row, expected[int(i)] + r)
+    s.add(np.arange(100, 200), np.ones(100), np.full((100, 4), 900.0), np.zeros(100))
+    assert s.modal_owner is None  # the new rows have nodes only: the modal state is left
+    for i, row, r in zip(s.ids[:4], s.T[:4], s.radius[:4], strict=True):
+        np.testing.assert_allclose(row, expected[int(i)] + r)
+    np.testing.assert_array_equal(s.T[4:], 900.0)
+    z, _ = modal(s, to_nodes)  # and entered again after growing
+    z *= 2.0
+    changed(s, z, slice(0, s.n))
+    np.testing.assert_array_equal(s.T[4:], 1800.0)
 
 
 def test_capacities_never_make_the_state_columns_a_multiple_of_4_kib_apart():
     from parscale.server.store import ALIASING_ROWS
 
-    s = ParticleStore(3, {"T_fluid": 300.0}, capacity=ALIASING_ROWS, spare_nodes=2)
+    s = ParticleStore(3, {"T_fluid": 300.0}, capacity=ALIASING_ROWS)
     strides = set()
     for k in range(40):  # small adds: the capacity doubles
         s.add(
             np.arange(100 * k, 100 * k + 100), np.ones(100), np.full((100, 3), 300.0), np.zeros(100)
         )
-        for buffer in s.state_buffers():
-            strides.add(buffer.strides[1])
+        strides.add(s.T.strides[1])
     assert len(strides) > 3 and all(stride % 4096 != 0 for stride in strides)
     np.testing.assert_array_equal(s.ids, np.arange(4000))
-
-
-def test_swap_state_only_right_after_state_buffers():
-    s = ParticleStore(4, {"T_fluid": 300.0}, capacity=2, spare_nodes=2)
-    s.add(np.arange(3), np.ones(3), np.full((3, 4), 300.0), np.zeros(3))
-    with pytest.raises(ValueError, match="swap_state"):
-        s.swap_state()  # never handed out
-    s.state_buffers()
-    s.add(np.array([7]), np.ones(1), np.full((1, 4), 400.0), np.zeros(1))
-    with pytest.raises(ValueError, match="swap_state"):
-        s.swap_state()  # the rows changed since
-    s.state_buffers()[1][:, :4] = 500.0
-    s.swap_state()
-    np.testing.assert_array_equal(s.T, 500.0)
-    with pytest.raises(ValueError, match="swap_state"):
-        s.swap_state()  # once per hand-out

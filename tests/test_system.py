@@ -494,10 +494,8 @@ def test_auto_splits_a_nonlinear_batch_between_ros2_and_cvode_by_diffusion_time(
 
 @pytest.mark.parametrize("case", ["block", "gathered", "two radii interleaved"])
 def test_exact_failures_keep_their_start_state_in_every_chunk(case):
-    """Particles the exact step would drive to T <= 0 fail alone, in any chunk and layout."""
-    from parscale.server.integrators.exact import CHUNK
-
-    n = 2 * CHUNK + 7
+    """Particles the exact step would drive to T <= 0 fail alone, in any block and layout."""
+    n = 2 * 2048 + 7  # across the blocks of the threads, and of numpy's old chunks
     radius = (
         np.where(np.arange(n) % 2 == 0, 5e-3, 1e-3) if case == "two radii interleaved" else 5e-3
     )
@@ -519,17 +517,20 @@ def test_exact_failures_keep_their_start_state_in_every_chunk(case):
     np.testing.assert_allclose(res.outputs["T_mean"][good], ref.outputs["T_mean"][good], rtol=1e-14)
 
 
+def node_steps(monkeypatch) -> None:
+    """Make the exact propagator step node temperatures (no modal state in the store)."""
+    from parscale.server.integrators.exact import ExactIntegrator
+
+    monkeypatch.setattr(ExactIntegrator, "modal_step", lambda self, *args: None)
+
+
 @pytest.mark.parametrize(
     ("kind", "integrator"), [("flux", "exact"), ("dirichlet", "exact"), ("flux", "auto")]
 )
-def test_whole_store_exact_steps_swap_buffers_and_match_the_in_place_steps(
-    kind, integrator, monkeypatch
-):
-    """The exact step of the whole store (state into the second buffer, then swapped) gives
-    the chunked in-place step's states, heat flows, means and failures to round-off."""
-    from parscale.server.integrators import exact
-
-    n = exact.CHUNK + 5  # two chunks, two interleaved classes
+def test_modal_steps_of_the_store_match_steps_of_node_temperatures(kind, integrator, monkeypatch):
+    """The exact step of the store's modal state gives the node-temperature step's states,
+    heat flows, means and failures to round-off (two classes, interleaved rows)."""
+    n = 2048 + 5
     radius = np.where(np.arange(n) % 3 == 0, 2e-3, 5e-3)
     rng = np.random.default_rng(3)
     data = [
@@ -541,22 +542,21 @@ def test_whole_store_exact_steps_swap_buffers_and_match_the_in_place_steps(
     if kind == "flux":  # one particle driven below 0 K
         data[3]["Q_contact"] = np.where(np.arange(n) == 7, -1e9, 0.0)
     runs = {}
-    for label, limit in (("swap", exact.SWAP_MAX_BYTES), ("in place", 0)):
-        monkeypatch.setattr(exact, "SWAP_MAX_BYTES", limit)
+    for label in ("modal", "nodes"):
+        if label == "nodes":
+            node_steps(monkeypatch)
         system = make_system(20, n, radius=radius, T0=600.0, kind=kind, integrator=integrator)
-        assert system.integrator.swaps(n) == (label == "swap")
-        results, buffers = [], set()
+        results = []
         for d in data:
             results.append(
                 system.advance(
-                    np.arange(n), 1e-3, d, outputs=["T_mean", "Q_surface", "T_surface", "T_profile"]
+                    np.arange(n), 1e-3, d, outputs=["T_mean", "Q_surface", "T_surface", "T_centre"]
                 )
             )
-            buffers.add(system.store.T.__array_interface__["data"][0])
-        assert len(buffers) == (2 if label == "swap" else 1)  # the state moves, or not
+        assert (system.store.modal_owner is not None) == (label == "modal")
         assert all(r.report.methods == {"exact": n - r.failed_ids.size} for r in results)
         runs[label] = (results, system.outputs(np.arange(n), ["T_profile", "time", "energy"]))
-    for a, b in zip(runs["swap"][0], runs["in place"][0], strict=True):
+    for a, b in zip(runs["modal"][0], runs["nodes"][0], strict=True):
         np.testing.assert_array_equal(a.failed_ids, b.failed_ids)
         assert a.report.messages == b.report.messages
         assert bool(a.report.messages) == bool(a.failed_ids.size)
@@ -568,16 +568,15 @@ def test_whole_store_exact_steps_swap_buffers_and_match_the_in_place_steps(
                 atol=1e-9 if name == "Q_surface" else 0.0,
             )
     if kind == "flux":
-        np.testing.assert_array_equal(runs["swap"][0][3].failed_ids, [7])
+        np.testing.assert_array_equal(runs["modal"][0][3].failed_ids, [7])
     for name in ("T_profile", "time", "energy"):
-        np.testing.assert_allclose(runs["swap"][1][name], runs["in place"][1][name], rtol=1e-13)
+        np.testing.assert_allclose(runs["modal"][1][name], runs["nodes"][1][name], rtol=1e-13)
 
 
-def test_auto_whole_store_steps_without_an_exact_path_match_the_in_place_steps(monkeypatch):
+def test_auto_without_an_exact_path_steps_as_ros2_does():
     """A whole store that auto gives to ros2 (h differs per particle and step) advances
-    as it does in place, when the state is copied into the second buffer first."""
-    from parscale.server.integrators import exact
-
+    as ros2 alone advances it, bit for bit (the modal step declines, the node step runs
+    without choosing again)."""
     n = 40
     rng = np.random.default_rng(5)
     data = [
@@ -585,9 +584,8 @@ def test_auto_whole_store_steps_without_an_exact_path_match_the_in_place_steps(m
         for _ in range(3)
     ]
     runs = []
-    for limit in (exact.SWAP_MAX_BYTES, 0):
-        monkeypatch.setattr(exact, "SWAP_MAX_BYTES", limit)
-        system = make_system(12, n, T0=600.0, integrator="auto")
+    for integrator in ("auto", "ros2"):
+        system = make_system(12, n, T0=600.0, integrator=integrator)
         results = [system.advance(np.arange(n), 1e-3, d) for d in data]
         assert all(r.report.methods == {"ros2": n} for r in results)
         runs.append((results, system.outputs(np.arange(n), ["T_profile"])["T_profile"]))
@@ -597,14 +595,12 @@ def test_auto_whole_store_steps_without_an_exact_path_match_the_in_place_steps(m
     np.testing.assert_array_equal(runs[0][1], runs[1][1])
 
 
-@pytest.mark.parametrize("path", ["swap", "in place"])
+@pytest.mark.parametrize("path", ["modal", "nodes"])
 def test_an_exact_step_that_overflows_one_node_fails_and_keeps_its_state(path, monkeypatch):
-    """A node that overflows to inf fails its particle, even where the mean (its own
-    propagator row) stays finite; the others advance, and a message says which row."""
-    from parscale.server.integrators import exact
-
-    if path == "in place":
-        monkeypatch.setattr(exact, "SWAP_MAX_BYTES", 0)
+    """A node that overflows to inf fails its particle, even where the mean stays finite;
+    the others advance, and a message says which row."""
+    if path == "nodes":
+        node_steps(monkeypatch)
     radius, n = 1e-9, 3
     dt = 0.01 * radius**2 * 1000.0 * 300.0  # 1 % of a diffusion time
     system = make_system(20, n, radius=radius, T0=600.0, integrator="exact")

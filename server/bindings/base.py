@@ -110,11 +110,6 @@ class ModelBinding(ABC):
         """Default of every held boundary field."""
         return dict(self.scene.boundary.defaults)
 
-    @property
-    def spare_nodes(self) -> int:
-        """State columns the store keeps beyond the nodes (the exact step's buffers)."""
-        return 0
-
     # -- membership and data -------------------------------------------------------------
     def initial_arrays(self, ids: np.ndarray, c_initial) -> dict[str, np.ndarray]:
         """Validated initial values of the model's arrays for new particles ``ids``."""

@@ -37,14 +37,51 @@ class HeatSteps:
     ) -> StepReport:
         """Step the rows; ``heat_source`` (W/m^3, per row) adds to ``q_source``.
 
-        A step of the whole store by an integrator that can (the exact propagator, for a
-        store that fits its ``swaps``, or of any size when the step may be deferred)
-        goes from the state into the store's second buffer, which then becomes the
-        state; a deferred one leaves that to ``pending``.
+        An integrator that keeps the store's state in modal coordinates (the exact
+        propagator: :meth:`~parscale.server.integrators.BatchIntegrator.modal_step`)
+        steps it there; the others step node temperatures (a modal state is left
+        first). An integrator may leave the rest of a step to the caller (its report's
+        ``finish``, appended to ``pending``: the system runs it before anything reads the
+        state); none does now, whatever ``defer`` allows.
+        """
+        integrator = self.integrator
+        view = isinstance(sel, slice)
+        ctx = StepContext(ledger={k: store.extra(k)[sel] for k in ledger})  # views or copies
+        report = (
+            integrator.modal_step(store, sel, dt, ctx)
+            if heat_source is None and rows.size and dt > 0.0
+            else None
+        )
+        if report is None:
+            report = self._node_step(store, sel, dt, ctx, heat_source)
+        if report.finish is not None:  # the rest later (see the system's defer)
+            pending.append(report.finish)
+            report.finish = None  # queued once
+        if not view:
+            for name, values in ctx.ledger.items():
+                store.extra(name)[rows] = values
+        ok = report.ok
+        all_ok = bool(ok.all())
+        done = sel if all_ok else rows[ok]
+        store.Q_surface[done] = report.Q_mean if all_ok else report.Q_mean[ok]
+        clock.advance(store.time, done, dt)
+        return report
+
+    def _node_step(
+        self,
+        store: ParticleStore,
+        sel: slice | np.ndarray,
+        dt: float,
+        ctx: StepContext,
+        heat_source: np.ndarray | None,
+    ) -> StepReport:
+        """The step of node temperatures (the store leaves a modal state).
+
+        ``Q_mean`` includes what a Dirichlet surface's jump to ``T_wall`` adds.
         """
         model, integrator = self.model, self.integrator
-        view = isinstance(sel, slice)
-        T = store.T[sel]
+        T_all = store.T_for_update()
+        T = T_all[sel]
         radius = store.radius[sel]
         bc = {name: store.boundary(name)[sel] for name in store.boundary_names}
         if heat_source is not None:
@@ -54,45 +91,22 @@ class HeatSteps:
             surface_start = T[:, -1].copy()
             jump = model.surface_energy_jump(radius, surface_start, bc["T_wall"])
             T[:, -1] = bc["T_wall"]
-        ctx = StepContext(ledger={k: store.extra(k)[sel] for k in ledger})  # views or copies
-        if (
-            view
-            and sel.stop - sel.start == store.n
-            and store.spare_nodes == integrator.spare_nodes > 0
-            and (defer or integrator.swaps(store.n))
-        ):
-            report = integrator.advance_buffers(
-                *store.state_buffers(), radius, bc, dt, defer=defer, ctx=ctx
-            )
-            if report.finish is None:
-                store.swap_state()
-                T = store.T
-            else:  # the new state later (see the system's defer)
-                pending += [report.finish, store.swap_state]
-                report.finish = None  # queued once
-        else:
-            report = integrator.advance(T, radius, bc, dt, ctx)  # successful rows
+        report = integrator.advance(T, radius, bc, dt, ctx)  # successful rows
         ok = report.ok
-        all_ok = bool(ok.all())
-        if not all_ok and model.dirichlet:
-            T[~ok, -1] = surface_start[~ok]
-        q_mean = report.Q_mean + jump / dt if model.dirichlet else report.Q_mean
-        if not view:
-            store.T[rows] = T
-            for name, values in ctx.ledger.items():
-                store.extra(name)[rows] = values
-        done = sel if all_ok else rows[ok]
-        store.Q_surface[done] = q_mean if all_ok else q_mean[ok]
-        clock.advance(store.time, done, dt)
+        if model.dirichlet:
+            if not ok.all():
+                T[~ok, -1] = surface_start[~ok]
+            report.Q_mean = np.where(ok, report.Q_mean + jump / dt, 0.0)
+        if not isinstance(sel, slice):
+            T_all[sel] = T
         return report
 
     def resize(self, store: ParticleStore, rows: np.ndarray, R_new: np.ndarray) -> None:
         """New radii, the profile remapped conservatively (T, or rho H(T) with a law)."""
         model, grid = self.model, self.model.grid
-        density, de = remap(
-            model.to_cvode(store.T[rows])[:, :, None], store.radius[rows], R_new, grid
-        )
-        store.T[rows] = model.from_cvode(density[:, :, 0], store.T[rows])
+        T = store.T_for_update()
+        density, de = remap(model.to_cvode(T[rows])[:, :, None], store.radius[rows], R_new, grid)
+        T[rows] = model.from_cvode(density[:, :, 0], T[rows])
         scale = 1.0 if model.capacity_law is not None else model.material.volumetric_heat_capacity
         store.extra("E_resize")[rows] += de[:, 0] * scale
         store.radius[rows] = R_new
@@ -121,10 +135,6 @@ class HeatBinding(ModelBinding):
 
     def use(self, integrator: BatchIntegrator) -> None:
         self.integrator = self.heat.integrator = integrator
-
-    @property
-    def spare_nodes(self) -> int:
-        return self.integrator.spare_nodes
 
     def resize(self, store: ParticleStore, rows: np.ndarray, R_new: np.ndarray) -> None:
         self.heat.resize(store, rows, R_new)

@@ -155,6 +155,7 @@ class HeatAuto(BatchIntegrator):
         )
         self._last_keys: np.ndarray | None = None
         self._labels: np.ndarray | None = None
+        self._no_exact = False  # the next _step's batch has no exact path (modal_step)
         #: ros2 steps per particle-step, CVODE steps since, steps to wait before a retry;
         #: the fraction skipped or lumped when last planned, steps since
         self._state = np.array([0.0, 0.0, ROS2_RETRY, 1.0, 0.0])
@@ -328,7 +329,10 @@ class HeatAuto(BatchIntegrator):
         Without the ledger arrays every particle counts as entering afresh.
         """
         spent, episode = ctx.ledger.get("accuracy_spent"), ctx.ledger.get("episode_error")
-        exact = self.choose(radius, bc, dt) if self.exact is not None else None
+        if self._no_exact:  # modal_step asked already (see there)
+            self._no_exact, exact = False, None
+        else:
+            exact = self.choose(radius, bc, dt) if self.exact is not None else None
         if exact is None:
             return as_result(self._without_exact(T, radius, bc, dt, spent, episode), T)
         if self.lumped is not None:
@@ -454,49 +458,31 @@ class HeatAuto(BatchIntegrator):
             self.totals[f"{method.name}.{key}"] = self.totals.get(f"{method.name}.{key}", 0) + value
         return report
 
-    @property
-    def spare_nodes(self) -> int:
-        """The exact part's spare state columns, in linear scenes."""
-        return self.exact.spare_nodes if self.exact is not None else 0
+    def modal_step(self, store, sel: slice | np.ndarray, dt: float, ctx: StepContext):
+        """``ExactIntegrator.modal_step`` when :meth:`choose` picks the exact path, else None.
 
-    def swaps(self, n: int) -> bool:
-        """Whether a whole store of ``n`` is best stepped by :meth:`advance_buffers`."""
-        return self.spare_nodes > 0 and self.exact.swaps(n)
-
-    def advance_buffers(
-        self,
-        state: np.ndarray,
-        next_state: np.ndarray,
-        radius: np.ndarray,
-        bc: Boundary,
-        dt: float,
-        defer: bool = False,
-        ctx: StepContext | None = None,
-    ) -> StepReport:
-        """``ExactIntegrator.advance_buffers`` when :meth:`choose` picks the exact path.
-
-        Otherwise (no exact path: ros2 and CVODE, and with an accuracy target a look for
-        particles to skip or lump) the state is copied into ``next_state`` and advanced
-        there in place (nothing deferred). The ledger arrays are those of :meth:`_step`.
+        Without an exact path the batch's step that follows (:meth:`advance` of its node
+        temperatures) takes this choice instead of asking again. The ledger arrays are
+        those of :meth:`_step`.
         """
-        ledger = {} if ctx is None else ctx.ledger
-        accuracy_spent, episode_error = ledger.get("accuracy_spent"), ledger.get("episode_error")
-        if not self.spare_nodes:
-            raise ValueError("auto steps buffers only in linear scenes")
-        n, m = state.shape[0], self.model.n_nodes
-        exact = self.choose(radius, bc, dt) if n else None
+        if self.exact is None:
+            return None
+        radius = store.radius[sel]
+        bc = {name: store.boundary(name)[sel] for name in store.boundary_names}
+        exact = self.choose(radius, bc, dt)
         if exact is None:
-            next_state[:, :m] = state[:, :m]
-            return self._without_exact(
-                next_state[:, :m], radius, bc, dt, accuracy_spent, episode_error
-            )
+            self._no_exact = True
+            return None
+        report = exact.modal_step(store, sel, dt, ctx)
+        if report is None:  # (it steps node temperatures after all: so does auto)
+            return None
         if self.lumped is not None:
-            self._resolve_all(radius, bc, dt, accuracy_spent, episode_error)
-        report = self._count(
-            exact, exact.advance_buffers(state, next_state, radius, bc, dt, defer), n
-        )
+            ledger = ctx.ledger
+            self._resolve_all(
+                radius, bc, dt, ledger.get("accuracy_spent"), ledger.get("episode_error")
+            )
         self._labels = exact.row_labels()
-        return report
+        return self._count(exact, report, radius.size)
 
     def _partition(
         self, plan: _Plan, T: np.ndarray, radius: np.ndarray, bc: Boundary, dt: float

@@ -1,8 +1,8 @@
 """Base class of the batched integrators: bookkeeping, corner cases, result checks.
 
 A method file subclasses :class:`BatchIntegrator`, declares on the class what it
-serves (``name``, ``models``, ``refuses``) and what it can do (``spare_nodes``,
-``swaps``, ``ledger_arrays``), and implements only :meth:`BatchIntegrator._step`.
+serves (``name``, ``models``, ``refuses``) and what it can do (``ledger_arrays``,
+``modal_step``), and implements only :meth:`BatchIntegrator._step`.
 The base's :meth:`~BatchIntegrator.advance`, which no method overrides, handles empty
 batches and ``dt = 0``, validates every result (finite, T > 0) before it can leave the
 server, keeps failed particles at their start state, and times the call. Composite
@@ -145,9 +145,9 @@ class StepReport:
         propagator: ``T_mean``, equal to the state's volume average to round-off),
         so that they need not be computed again; valid for the rows in ``ok``.
     finish : callable or None
-        The rest of the step, left to the caller (``advance_buffers(..., defer=True)``):
-        it writes the new state; nothing may read the state or change the batch before
-        it ran. ``ok``, ``Q_mean`` and ``known`` are final already. None: nothing left.
+        The rest of the step, left to the caller (a method that defers it): it writes
+        the new state; nothing may read the state or change the batch before it ran.
+        ``ok``, ``Q_mean`` and ``known`` are final already. None: nothing left.
 
     """
 
@@ -217,8 +217,6 @@ class BatchIntegrator(ABC):
     models: ClassVar[frozenset[str]] = frozenset()
     #: whether a user may choose it by name (False: a scene implies it)
     selectable: ClassVar[bool] = True
-    #: spare state columns the store keeps for :meth:`advance_buffers` (0: none)
-    spare_nodes: int = 0
 
     def __init__(self, model, solver: SolverSpec) -> None:
         self.model = model
@@ -242,22 +240,16 @@ class BatchIntegrator(ABC):
         """``stats``'s ``accuracy`` from the ledger (:meth:`ledger_arrays`); {} without one."""
         return {}
 
-    def swaps(self, n: int) -> bool:
-        """Whether a whole store of ``n`` particles is best stepped by :meth:`advance_buffers`."""
-        return False
+    def modal_step(
+        self, store, sel: slice | np.ndarray, dt: float, ctx: StepContext
+    ) -> StepReport | None:
+        """Step the rows ``sel`` of ``store`` in its modal state, or None: not this method.
 
-    def advance_buffers(
-        self,
-        state: np.ndarray,
-        next_state: np.ndarray,
-        radius: np.ndarray,
-        bc: Boundary,
-        dt: float,
-        defer: bool = False,
-        ctx: StepContext | None = None,
-    ) -> StepReport:
-        """Step ``state`` into ``next_state`` (both (n, M + spare_nodes)); see ``swaps``."""
-        raise NotImplementedError(f"{self.name} does not step buffers")
+        Methods that keep the particle store's state in modal coordinates (the exact
+        propagator, and ``auto`` when it takes the exact path) step it here; the others
+        step node temperatures (:meth:`advance`). Called for ``dt > 0`` and rows.
+        """
+        return None
 
     # -- the step ---------------------------------------------------------------------
     @final

@@ -1,29 +1,33 @@
-"""Exact propagator for linear, constant-property scenes.
+"""Exact propagator for linear, constant-property scenes, stepped in modal coordinates.
 
 With boundary data held constant over a coupling step, the semi-discrete system
 ``C dT/dt = -K T + f`` is integrated exactly in time through the eigen-
-decomposition of the symmetric matrix ``C^{-1/2} K C^{-1/2}``::
+decomposition of the symmetric matrix ``C^{-1/2} K C^{-1/2}`` (any operator of that
+form: capacities ``C`` and a symmetric ``K`` from the model's ``linear_system``)::
 
     T(dt)   = Phi T(0) + Gamma f            Phi = exp(-C^{-1} K dt)
     mean(T) = Psi T(0) + Xi f               (mean over the step, for Q_mean)
 
-The matrices depend only on (radius, h, dt), so they are built once per class
-and cached; a step is then one matrix product per class, node-major (one column
-per particle, as the store holds T): ``P^T [T; u]``, whose extra rows also give
-the mean temperature of the new state (an output a DEM client asks for every
-step), so the new state need not be read again for it.
+The matrices depend only on (radius, h, dt), so they are built once per class and
+cached, and their energy balance is closed after building (:func:`conserve`). In the
+basis of the eigenvectors, ``T = V z`` with ``V = C^{-1/2} Q``, the step is diagonal up
+to two low-rank terms (the energy correction; a Dirichlet scene's held surface node), so
+a particle's state is kept there: the particle store holds ``z`` and the class it is
+expressed in, and node temperatures are computed when something reads them
+(:meth:`ParticleStore.T <parscale.server.store.ParticleStore.T>`). One compiled pass per
+particle (:mod:`.modal_kernels`) applies the step and its inputs and computes the reply
+rows (surface, centre and mean temperature, mean heat flow) and the validity check.
 Dirichlet scenes solve the interior nodes with the held surface node as input.
 """
 
 from __future__ import annotations
 
-import math
 import time
 from collections import OrderedDict
-from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
+from parscale.server.integrators import modal_kernels as kernels
 from parscale.server.integrators.base import (
     BatchIntegrator,
     Diagnostic,
@@ -35,91 +39,43 @@ from parscale.server.integrators.common import check_class_keys, group_rows, phi
 from parscale.server.models.heat import Boundary, HeatConduction, cube
 from parscale.server.solver import SolverSpec
 
-#: Columns the propagator computes besides the new state: the mean surface heat flow over
-#: the step (W), the mean temperature of the new state (an output a DEM client asks for
-#: every step).
+#: Columns the node-space propagator computes besides the new state: the mean surface
+#: heat flow over the step (W), the mean temperature of the new state (K).
 SIDE_COLUMNS = ("Q_mean", "T_mean")
-#: A step of the whole store goes from its state into a second buffer (no copy of the
-#: start state, one product for state and side rows) while the rows it reads and writes
-#: in both take at most this many bytes; beyond, they stream from memory and the chunked
-#: product in place wins (the crossing: ``bench/bench_heat.py``'s scaling rows).
-SWAP_MAX_BYTES = 16 * 2**20
-#: Particles per product: a chunk's work array stays in the core's cache.
-CHUNK = 2048
-#: The reply-first step (:meth:`ExactIntegrator.advance_buffers` with ``defer``) is taken
-#: for batches of at most this many propagator classes (one check per class).
-OUTPUTS_FIRST_CLASSES = 16
-#: Output rows the reply-first step computes first, in this order: the new surface and
-#: centre node, the mean surface heat flow over the step, the new mean temperature.
-FIRST_OUTPUTS = ("T_surface", "T_centre", "Q_mean", "T_mean")
-#: The bound proves nothing for start nodes below this (K): products of subnormal
-#: temperatures round to 0 K, below any relative margin.
-PROVEN_T_MIN = 1e-100
+#: Outputs a modal step computes for the new state (``StepReport.known``).
+KNOWN_OUTPUTS = ("T_surface", "T_centre", "T_mean")
 
 
 @dataclass(frozen=True)
-class Propagator:
-    """One class's step, node-major: ``[T(dt); Q_mean; T_mean] = full @ [T(0); u_s; q_source]``.
+class ModalClasses:
+    """The modal step of some propagator classes, stacked for the kernel (c classes).
 
-    ``full`` is the transpose of :meth:`ExactIntegrator.build`'s matrix, shape (M + 2, M + 2);
-    ``state`` and ``side`` are its first M and last 2 rows, ``outputs`` its rows
-    :data:`FIRST_OUTPUTS`. The scalars bound the new nodes from ranges of the inputs
-    (:meth:`proves_valid`): ``keep_min`` and ``mix_max`` are the smallest row sum of the
-    state block's positive entries and the largest of its negative ones' magnitudes
-    (round-off: the exact block is non-negative), ``gain_min`` and ``gain_max`` (2,) the
-    smallest and largest node response to a unit ``u_s`` (K/W) and ``q_source``
-    (K m^3/W), ``magnitude`` the largest absolute row sum of ``full``.
+    ``coef`` (c, len(ROWS), M) the rows :data:`~.modal_kernels.ROWS`, ``coef_u`` (c, 2) the
+    mean surface heat flow per unit ``u_s`` and ``q_source``, ``V`` and ``V_inv`` (c, M, M)
+    the bases (``T = V z``, ``z = V_inv T``).
     """
 
-    full: np.ndarray
-    state: np.ndarray
-    side: np.ndarray
-    outputs: np.ndarray
-    keep_min: float
-    mix_max: float
-    gain_min: tuple[float, float]
-    gain_max: tuple[float, float]
-    magnitude: float
+    coef: np.ndarray
+    coef_u: np.ndarray
+    V: np.ndarray
+    V_inv: np.ndarray
 
     @classmethod
-    def from_matrix(cls, P_t: np.ndarray) -> Propagator:
-        """Parts and bounds of the node-major step matrix ``P_t`` (M + 2, M + 2)."""
-        m = P_t.shape[0] - 2
-        block, gains = P_t[:m, :m], P_t[:m, m:]
-        return cls(
-            np.ascontiguousarray(P_t),
-            np.ascontiguousarray(P_t[:m]),
-            np.ascontiguousarray(P_t[m:]),
-            np.ascontiguousarray(P_t[[m - 1, 0, m, m + 1]]),
-            float(np.maximum(block, 0.0).sum(axis=1).min()),
-            float(np.maximum(-block, 0.0).sum(axis=1).max()),
-            tuple(gains.min(axis=0).tolist()),
-            tuple(gains.max(axis=0).tolist()),
-            float(np.abs(P_t).sum(axis=1).max()),
+    def stack(cls, parts: list[ModalClasses]) -> ModalClasses:
+        """One object of several (each of one or more classes), in their order."""
+        if len(parts) == 1:
+            return parts[0]
+        return cls(*(np.concatenate([getattr(p, f) for p in parts]) for f in cls._fields()))
+
+    @staticmethod
+    def _fields() -> tuple[str, ...]:
+        return ("coef", "coef_u", "V", "V_inv")
+
+    def take(self, i: int) -> ModalClasses:
+        """Class ``i`` alone (arrays of leading size 1, contiguous)."""
+        return ModalClasses(
+            *(np.ascontiguousarray(getattr(self, f)[i : i + 1]) for f in self._fields())
         )
-
-    def proves_valid(
-        self, T_low: float, T_high: float, u_low: Sequence[float], u_high: Sequence[float]
-    ) -> bool:
-        """Whether all particles of these ranges step to finite nodes > 0 K and side outputs.
-
-        Ranges: the start nodes in [T_low, T_high] K, the inputs in [u_low, u_high]
-        (``u_s`` W, ``q_source`` W/m^3). Each new node is ``sum_k P_jk T_k + g_j . u``:
-        at least ``keep_min T_low - mix_max T_high`` plus the least of ``g . u`` over the
-        input box (bilinear: attained at a corner of gains and inputs), at most
-        ``magnitude`` times the largest input in size. Positive with a margin far above the
-        products' round-off (``1e-12`` of that size); nothing below :data:`PROVEN_T_MIN`.
-        """
-        if not T_low > PROVEN_T_MIN:
-            return False
-        size = max(T_high, *map(abs, u_low), *map(abs, u_high))
-        bound = self.magnitude * size
-        if not bound < 1e300:  # (in Python floats: scalar numpy calls cost far more)
-            return False
-        low = self.keep_min * T_low - self.mix_max * T_high
-        for lo, hi, g_lo, g_hi in zip(u_low, u_high, self.gain_min, self.gain_max, strict=True):
-            low += min(lo * g_lo, lo * g_hi, hi * g_lo, hi * g_hi)
-        return low > 1e-12 * bound
 
 
 def conserve(
@@ -176,46 +132,13 @@ def conserve(
     q_mean -= (1.0 - to_state) * residual / dt
 
 
-def keep_failed(
-    out_T: np.ndarray,
-    out_side: np.ndarray,
-    start: np.ndarray,
-    ok: np.ndarray,
-    cols: slice | np.ndarray,
-) -> None:
-    """Give the columns of a product that failed their start state back, clear them in ``ok``.
-
-    ``out_T`` (M, k) is the new state and ``out_side`` (2, k) the side rows, node-major,
-    of the particles ``cols`` of the batch; ``start`` (M, k) their start state. A
-    particle fails if a node or a side output is not finite, or a node is not > 0 K.
-    Decided in the common case by the smallest and the largest node (reduced along the
-    contiguous rows first, twice as fast; NaN fails ``> 0``) and the side rows' sums.
-    (``T_mean`` is its own row of the propagator, not the nodes' mean: a node can
-    overflow while it stays finite.) T can reach 0 K from round-off only: the
-    propagator is entrywise non-negative, but a particle added at 1e-300 K underflows.
-    Call it under ``np.errstate(invalid="ignore", over="ignore")``: the sums may overflow.
-    """
-    if not (
-        np.minimum.reduce(np.minimum.reduce(out_T, axis=1)) > 0.0
-        and np.maximum.reduce(np.maximum.reduce(out_T, axis=1)) < np.inf
-        and np.isfinite(np.add.reduce(out_side, axis=1)).all()
-    ):
-        bad = ~(
-            (out_T.min(axis=0) > 0.0)
-            & np.isfinite(out_T).all(axis=0)
-            & np.isfinite(out_side).all(axis=0)
-        )
-        out_T[:, bad] = start[:, bad]
-        ok[cols] &= ~bad
-
-
 def failure_messages(ok: np.ndarray) -> list[Diagnostic]:
     """Diagnostics for the first ten particles whose exact step was not physical."""
     return [
         Diagnostic(
             int(r),
             "exact's new state is not physical (a node not finite or "
-            "<= 0 K, or a non-finite heat flow or mean); start state kept",
+            "<= 0 K, or a non-finite heat flow); start state kept",
         )
         for r in np.flatnonzero(~ok)[:10]
     ]
@@ -231,26 +154,25 @@ class ExactIntegrator(BatchIntegrator):
     solver : SolverSpec
         Unused tolerances (the method is exact in time).
     cache_size : int
-        Classes kept in the LRU cache.
+        Classes kept in the LRU caches (propagators, and bases).
 
     """
 
     name = "exact"
     models = frozenset({"heat"})
-    #: Spare state columns :meth:`advance_buffers` needs: the inputs of a step in the
-    #: state, its side outputs in the next one.
-    spare_nodes = len(SIDE_COLUMNS)
 
     def __init__(self, model: HeatConduction, solver: SolverSpec, cache_size: int = 4096) -> None:
         if not model.is_linear:
             raise ValueError("the exact propagator needs a linear scene (no radiation)")
         super().__init__(model, solver)
         self.cache_size = int(cache_size)
-        self._cache: OrderedDict[tuple[float, float, float], Propagator] = OrderedDict()
-        self._buffers = [np.empty((0, 0)), np.empty((0, 0)), np.empty((0, 0))]
+        self._cache: OrderedDict[tuple[float, float, float], ModalClasses] = OrderedDict()
+        self._bases: OrderedDict[tuple[float, float], tuple] = OrderedDict()  # (r, h): V, V^-1
         self._grouped: tuple | None = None  # the last multi-class grouping
         self._last_groups: list = []  # the groups of the last batch, and its size
         self._last_size = 0
+        self._stacked: tuple | None = None  # the last batch's classes, stacked
+        self._zeros = np.zeros(0, np.int64)
 
     def class_keys(self, radius: np.ndarray, bc: Boundary) -> tuple[np.ndarray, np.ndarray]:
         """Class key columns per particle: radius and h (0 for Dirichlet scenes)."""
@@ -278,19 +200,27 @@ class ExactIntegrator(BatchIntegrator):
             return last[1], last[2]
         keys, groups = group_rows(*columns)
         if len(groups) > 1:
-            self._grouped = ([c.copy() for c in columns], keys, groups)
+            self._grouped = ([c.copy() for c in columns], keys, groups, labels_of(groups))
         self._last_groups, self._last_size = groups, columns[0].shape[0]
         return keys, groups
+
+    def _labels(self, groups: list, n: int) -> np.ndarray:
+        """Each row's class (index into the batch's classes), shape (n,)."""
+        if len(groups) == 1:
+            if self._zeros.size < n:
+                self._zeros = np.zeros(max(n, 2 * self._zeros.size), np.int64)
+            return self._zeros[:n]
+        last = self._grouped
+        if last is not None and last[2] is groups:
+            return last[3]
+        return labels_of(groups)
 
     def row_labels(self) -> np.ndarray | None:
         """The propagator class of each row of the last batch (None: a single class)."""
         groups = self._last_groups
         if len(groups) < 2:
             return None
-        labels = np.empty(self._last_size, np.int64)
-        for c, rows in enumerate(groups):
-            labels[rows] = c
-        return labels
+        return labels_of(groups)
 
     @classmethod
     def refuses(cls, scene) -> str | None:
@@ -307,216 +237,174 @@ class ExactIntegrator(BatchIntegrator):
             )
         return None
 
+    # -- the step ------------------------------------------------------------------------
+    def _classes(
+        self, radius: np.ndarray, bc: Boundary, dt: float
+    ) -> tuple[ModalClasses, np.ndarray, int, int]:
+        """The batch's classes stacked, each row's label, the class count and how many built."""
+        keys, groups = self._grouping(*self.class_keys(radius, bc))
+        stacked = self._stacked
+        if stacked is not None and stacked[0] == dt and stacked[1] is groups:
+            classes, built = stacked[2], 0
+            for key in stacked[3]:
+                self._cache.move_to_end(key)
+        else:
+            parts, built, wanted = self._propagators(keys, dt)
+            classes = ModalClasses.stack(parts)
+            self._stacked = (dt, groups, classes, wanted)
+        return classes, self._labels(groups, radius.shape[0]), len(groups), built
+
+    def _run(
+        self,
+        z: np.ndarray,
+        labels: np.ndarray,
+        classes: ModalClasses,
+        radius: np.ndarray,
+        bc: Boundary,
+        held: np.ndarray | None,
+    ) -> tuple[np.ndarray, dict[str, np.ndarray], np.ndarray]:
+        """The compiled step of the modal states ``z`` (n, M, C order), in place.
+
+        Returns Q_mean, the known outputs and ok.
+        """
+        n = labels.shape[0]
+        u_s = self.model.surface_input(radius, bc)
+        q_source = np.ascontiguousarray(bc["q_source"], dtype=float)
+        out = np.empty((4, n))
+        ok = np.empty(n, bool)
+        kernels.modal_step(
+            z,
+            labels,
+            u_s,
+            q_source,
+            u_s if held is None else np.ascontiguousarray(held, dtype=float),
+            held is not None,
+            self.model.dirichlet,
+            classes.coef,
+            classes.coef_u,
+            classes.V,
+            out,
+            ok,
+        )
+        return out[0], dict(zip(KNOWN_OUTPUTS, out[1:], strict=True)), ok
+
     def _step(
         self, T: np.ndarray, radius: np.ndarray, bc: Boundary, dt: float, ctx: StepContext
     ) -> StepResult:
-        m = self.model.n_nodes
-        keys, groups = self._grouping(*self.class_keys(radius, bc))
-        P, built = self._propagators(keys, dt)
-        n = T.shape[0]
-        u = self._scratch(2, n)  # the inputs u_s (W) and q_source (W/m^3)
-        self.model.surface_input(radius, bc, out=u[0])
-        u[1] = bc["q_source"]
-        side = self._scratch(len(SIDE_COLUMNS), n, 1)
-        # the store keeps T node-major, so T.T is a matrix with contiguous rows: write into it
-        in_place = T.strides[0] == T.itemsize
-        T_new = T.T if in_place else np.empty((m, n))
-        ok = np.ones(n, bool)
-        with np.errstate(invalid="ignore", over="ignore"):  # inf and NaN are found, not warned
-            for c, rows in enumerate(groups):
-                if isinstance(rows, slice):  # a block of rows: views, no gather
-                    for a in range(rows.start, rows.stop, CHUNK):
-                        self._product(
-                            P[c], T.T, u, T_new, side, ok, slice(a, min(a + CHUNK, rows.stop))
-                        )
-                else:
-                    self._product(P[c], T.T, u, T_new, side, ok, rows)
+        """The step of node temperatures ``T`` (n, M): into modal coordinates and back."""
+        classes, labels, count, built = self._classes(radius, bc, dt)
+        n, m = T.shape
+        z = np.empty((n, m))
+        kernels.apply_basis(classes.V_inv, labels, T, z, np.ones(n, bool))
+        q_mean, known, ok = self._run(z, labels, classes, radius, bc, None)
+        kernels.apply_basis(classes.V, labels, z, T, ok)  # failed rows keep their start
         return StepResult(
-            T if in_place else T_new.T,
-            side[0].copy(),
+            T,
+            q_mean,
             ok,
-            {"classes": len(groups), "classes_built": built},
+            {"classes": count, "classes_built": built},
             [] if ok.all() else failure_messages(ok),
             checked=True,
-            known={"T_mean": side[1].copy()},
+            known={"T_mean": known["T_mean"]},
         )
 
-    def swaps(self, n: int) -> bool:
-        """Whether a whole store of ``n`` particles is best stepped by :meth:`advance_buffers`."""
-        return 2 * n * (self.model.n_nodes + self.spare_nodes) * 8 <= SWAP_MAX_BYTES
-
-    def advance_buffers(
-        self,
-        state: np.ndarray,
-        next_state: np.ndarray,
-        radius: np.ndarray,
-        bc: Boundary,
-        dt: float,
-        defer: bool = False,
-        ctx: StepContext | None = None,
+    def modal_step(
+        self, store, sel: slice | np.ndarray, dt: float, ctx: StepContext | None = None
     ) -> StepReport:
-        """:meth:`advance` from ``state`` into ``next_state`` (see ``ParticleStore.state_buffers``).
+        """The step of the store's rows ``sel`` in its modal state (see the module doc).
 
-        Both have shape (n, M + 2), node-major; the first M columns of ``state`` (the
-        node temperatures, K) are left unchanged, the first M of ``next_state`` receive
-        the new state of every row (failed rows: their start state). The spare columns
-        are scratch: the step's inputs in ``state``, its side outputs in
-        ``next_state``, so that each chunk is one product read straight from the store.
-
-        With ``defer``, outputs first: when the ranges of the start nodes and of the
-        inputs prove that every particle steps to a valid state
-        (:meth:`Propagator.proves_valid`, for up to :data:`OUTPUTS_FIRST_CLASSES` classes,
-        each a block of rows), only the rows :data:`FIRST_OUTPUTS` are computed
-        (``known`` holds ``T_surface``, ``T_centre`` and ``T_mean``), and the new state's
-        product is the report's ``finish``, left to the caller, who must run it before
-        anything reads ``next_state`` or writes ``state`` (a server replies in between;
-        ``finish`` allocates nothing). The new state's surface and centre nodes are the
-        reported ones, bit for bit; the results agree with the undeferred step's to
-        round-off (the output rows are a product of their own). Otherwise the whole
-        product is computed and checked particle by particle, as :meth:`advance` does:
-        the fastest whole step.
+        The store enters this integrator's modal state first if it is not in it
+        (every row projected from its node temperatures); rows whose radius or h changed
+        since they were projected are moved into their new class's basis. A Dirichlet
+        scene's surface node jumps to ``T_wall`` as the step begins (its energy is in
+        ``Q_mean``). Failed rows keep their state. ``known`` holds the new surface,
+        centre and mean temperatures. Not for ``dt = 0`` or an empty batch.
         """
         start = time.perf_counter()
-        m = self.model.n_nodes
-        n = state.shape[0]
-        if (
-            state.shape != (n, m + self.spare_nodes)
-            or next_state.shape != state.shape
-            or state.strides[0] != state.itemsize
-            or next_state.strides[0] != state.itemsize
-        ):
-            raise ValueError(
-                f"expected two node-major buffers of shape (n, M + {self.spare_nodes})"
-            )
-        if n == 0 or dt == 0.0 or not np.isfinite(dt) or dt < 0:
-            next_state[:, :m] = state[:, :m]
-            return self.advance(next_state[:, :m], radius, bc, dt)
-        keys, groups = self._grouping(*self.class_keys(radius, bc))
-        P, built = self._propagators(keys, dt)
-        x, y = state.T, next_state.T
-        self.model.surface_input(radius, bc, out=x[m])
-        x[m + 1] = bc["q_source"]
-        counters = {"classes": len(groups), "classes_built": built}
-        first = (
-            self._outputs_first(P, groups, x, m)
-            if defer
-            and len(groups) <= OUTPUTS_FIRST_CLASSES
-            and all(isinstance(r, slice) for r in groups)
-            else None
-        )
-        if first is not None:
-
-            def finish() -> None:
-                for c, rows in enumerate(groups):
-                    for a in range(rows.start, rows.stop, CHUNK):
-                        cols = slice(a, min(a + CHUNK, rows.stop))
-                        np.matmul(P[c].state, x[:, cols], out=y[:m, cols])
-                y[m - 1] = first[0]  # the nodes the caller was given
-                y[0] = first[1]
-
-            result = StepResult(
-                next_state[:, :m],
-                first[2],
-                np.ones(n, bool),
-                {**counters, "outputs_first": 1},
-                checked=True,
-                known={"T_surface": first[0], "T_centre": first[1], "T_mean": first[3]},
-            )
-            report = self.report_in_place(result, start)
-            report.finish = finish
-            return report
-        ok = np.ones(n, bool)
-        with np.errstate(invalid="ignore", over="ignore"):
-            for c, rows in enumerate(groups):
-                if isinstance(rows, slice):
-                    for a in range(rows.start, rows.stop, CHUNK):
-                        cols = slice(a, min(a + CHUNK, rows.stop))
-                        out = y[:, cols]
-                        np.matmul(P[c].full, x[:, cols], out=out)
-                        keep_failed(out[:m], out[m:], x[:m, cols], ok, cols)
-                else:
-                    start_x = x[:, rows]
-                    out = P[c].full @ start_x
-                    keep_failed(out[:m], out[m:], start_x[:m], ok, rows)
-                    y[:, rows] = out
+        if store.modal_owner is not self:
+            T = store.T_for_update()  # (leaves another owner's modal state first)
+            z, key = store.enter_modal(self, self.to_nodes)
+            self._project(T, store.radius, self._store_bc(store), z, key)
+        z_all, key_all = store.modal_state()
+        radius = store.radius[sel]
+        bc = {name: store.boundary(name)[sel] for name in store.boundary_names}
+        r_key, h_key = self.class_keys(radius, bc)
+        z, key = z_all[sel], key_all[sel]
+        if not (np.array_equal(key[:, 0], r_key) and np.array_equal(key[:, 1], h_key)):
+            moved = np.flatnonzero((key[:, 0] != r_key) | (key[:, 1] != h_key))
+            self._rebase(z, key, moved, r_key[moved], h_key[moved])  # into their new bases
+        classes, labels, count, built = self._classes(radius, bc, dt)
+        held = None
+        if self.model.dirichlet:
+            held = bc["T_wall"]
+            jump = self.model.surface_energy_jump(radius, z[:, -1], held)
+        q_mean, known, ok = self._run(z, labels, classes, radius, bc, held)
+        if held is not None:
+            q_mean += np.where(ok, jump / dt, 0.0)
+        if not isinstance(sel, slice):  # gathered: back into the store
+            z_all[sel], key_all[sel] = z, key
+        surface, centre = known["T_surface"], known["T_centre"]
+        if ok.all():
+            store.modal_changed(sel, surface, centre)
+        else:  # failed rows kept their state: their nodes too
+            rows = np.arange(sel.start, sel.stop) if isinstance(sel, slice) else sel
+            store.modal_changed(rows[ok], surface[ok], centre[ok])
         result = StepResult(
-            next_state[:, :m],
-            y[m].copy(),
+            z,
+            q_mean,
             ok,
-            counters,
+            {"classes": count, "classes_built": built},
             [] if ok.all() else failure_messages(ok),
             checked=True,
-            known={"T_mean": y[m + 1].copy()},
+            known=known,
         )
         return self.report_in_place(result, start)
 
     @staticmethod
-    def _outputs_first(
-        P: list[Propagator], groups: list[slice], x: np.ndarray, m: int
-    ) -> np.ndarray | None:
-        """The rows :data:`FIRST_OUTPUTS` of the step (4, n), if the ranges prove it valid.
+    def _store_bc(store) -> Boundary:
+        return {name: store.boundary(name) for name in store.boundary_names}
 
-        ``x`` is the node-major state with its two input rows (M + 2, n). Chunk by chunk,
-        the ranges of its rows (reduced along the contiguous rows) and then, from the
-        cache, the output rows: one pass over the state. None when a class's ranges of
-        start nodes and inputs do not prove all its new states valid
-        (:meth:`Propagator.proves_valid`; a non-finite range proves nothing).
-        """
-        first = np.empty((len(FIRST_OUTPUTS), x.shape[1]))
-        for prop, rows in zip(P, groups, strict=True):  # a class's own ranges decide it
-            T_low, T_high = math.inf, -math.inf
-            u_low, u_high = [math.inf, math.inf], [-math.inf, -math.inf]
-            for a in range(rows.start, rows.stop, CHUNK):
-                cols = slice(a, min(a + CHUNK, rows.stop))
-                block = x[:, cols]
-                low = np.minimum.reduce(block, axis=1).tolist()
-                high = np.maximum.reduce(block, axis=1).tolist()
-                if not math.isfinite(sum(low) + sum(high)):  # (overflow too: not proven)
-                    return None
-                T_low, T_high = min(T_low, *low[:m]), max(T_high, *high[:m])
-                u_low = [min(u, v) for u, v in zip(u_low, low[m:], strict=True)]
-                u_high = [max(u, v) for u, v in zip(u_high, high[m:], strict=True)]
-                np.matmul(prop.outputs, block, out=first[:, cols])
-            if not (T_low > 0.0 and prop.proves_valid(T_low, T_high, u_low, u_high)):
-                return None
-        return first
-
-    def _product(
-        self,
-        P: Propagator,
-        T: np.ndarray,
-        u: np.ndarray,
-        T_new: np.ndarray,
-        side: np.ndarray,
-        ok: np.ndarray,
-        cols: slice | np.ndarray,
+    def _project(
+        self, T: np.ndarray, radius: np.ndarray, bc: Boundary, z: np.ndarray, key: np.ndarray
     ) -> None:
-        """``T_new[:, cols], side[:, cols] = P^T [T; u][:, cols]`` (all node-major).
+        """Modal states ``z`` (n, M) of the node temperatures ``T``; ``key`` their classes."""
+        r_key, h_key = self.class_keys(radius, bc)
+        key[:, 0], key[:, 1] = r_key, h_key
+        V, V_inv, labels = self._bases_of(key)
+        kernels.apply_basis(V_inv, labels, T, z, np.ones(T.shape[0], bool))
 
-        ``[T; u]`` is copied into a work array first (the product may write over ``T``);
-        failed particles keep their start state (:func:`keep_failed`).
+    def _rebase(
+        self,
+        z: np.ndarray,
+        key: np.ndarray,
+        rows: np.ndarray,
+        radius: np.ndarray,
+        h: np.ndarray,
+    ) -> None:
+        """Move the states of ``rows`` of ``z`` into the bases of (radius, h)."""
+        T = np.empty((rows.size, z.shape[1]))
+        self.to_nodes(z[rows], key[rows], T, np.ones(rows.size, bool))
+        new_key = np.stack([radius, h], axis=1)
+        V, V_inv, labels = self._bases_of(new_key)
+        moved = np.empty_like(T)
+        kernels.apply_basis(V_inv, labels, T, moved, np.ones(rows.size, bool))
+        z[rows], key[rows] = moved, new_key
+
+    def to_nodes(self, z: np.ndarray, key: np.ndarray, T: np.ndarray, rows: np.ndarray) -> None:
+        """Node temperatures ``T`` (n, M, any layout) of modal states ``z`` in classes ``key``.
+
+        Only the rows where ``rows`` (n,) is set are written.
         """
-        m = T.shape[0]
-        block = isinstance(cols, slice)
-        x = (
-            self._scratch(m + 2, cols.stop - cols.start, 2)
-            if block
-            else np.empty((m + 2, cols.size))
-        )
-        x[:m] = T[:, cols]
-        x[m:] = u[:, cols]
-        if block:
-            out_T, out_side = T_new[:, cols], side[:, cols]
-            np.matmul(P.state, x, out=out_T)
-            np.matmul(P.side, x, out=out_side)
-        else:
-            out = P.full @ x
-            out_T, out_side = out[:m], out[m:]
-        keep_failed(out_T, out_side, x[:m], ok, cols)
-        if not block:
-            T_new[:, cols] = out_T
-            side[:, cols] = out_side
+        V, _, labels = self._bases_of(key)
+        kernels.apply_basis(V, labels, z, T, rows)
 
+    def _bases_of(self, key: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The bases (V, V^-1) of the classes in ``key`` (n, 2) and each row's label."""
+        keys, groups = group_rows(key[:, 0], key[:, 1])
+        V, V_inv = self.bases(keys[:, 0], keys[:, 1])
+        return V, V_inv, labels_of(groups) if len(groups) > 1 else np.zeros(key.shape[0], int)
+
+    # -- memory --------------------------------------------------------------------------
     def export_memory(self) -> dict[str, np.ndarray]:
         """``exact_cache``: (c, 3) keys (dt s, radius m, h W/(m^2 K)), least recent first."""
         return {"exact_cache": np.array(list(self._cache), dtype=float).reshape(-1, 3)}
@@ -535,63 +423,97 @@ class ExactIntegrator(BatchIntegrator):
         for key in keys.tolist():
             self._cache.move_to_end(tuple(key))
 
-    def _scratch(self, height: int, n: int, which: int = 0) -> np.ndarray:
-        """Reused node-major work arrays (no fresh pages every step), shape (height, n).
-
-        Valid until the next step.
-        """
-        buf = self._buffers[which]
-        if buf.shape[1] < n or buf.shape[0] != height:
-            buf = self._buffers[which] = np.empty((height, max(n, 2 * buf.shape[1])))
-        return buf[:, :n]
-
-    def _propagators(self, keys: np.ndarray, dt: float) -> tuple[list[Propagator], int]:
-        if keys.shape[0] == 1:  # one cached class: the common case, in short
-            key = (float(dt), float(keys[0, 0]), float(keys[0, 1]))
-            entry = self._cache.get(key)
-            if entry is not None:
-                self._cache.move_to_end(key)
-                return [entry], 0
+    def _propagators(
+        self, keys: np.ndarray, dt: float
+    ) -> tuple[list[ModalClasses], int, list[tuple[float, float, float]]]:
+        """The classes of ``keys`` (c, 2) for ``dt``, from the cache or built (one batch)."""
         wanted = [(float(dt), float(r), float(h)) for r, h in keys]
         missing = [i for i, k in enumerate(wanted) if k not in self._cache]
         if missing:
-            built = self.build(keys[missing, 0], keys[missing, 1], dt)
-            for j, i in enumerate(missing):  # node-major: P^T and its parts
-                self._cache[wanted[i]] = Propagator.from_matrix(built[j].T)
+            built = self.build_modal(keys[missing, 0], keys[missing, 1], dt)
+            for j, i in enumerate(missing):
+                self._cache[wanted[i]] = built.take(j)
         out = []
         for k in wanted:
             self._cache.move_to_end(k)
             out.append(self._cache[k])
         while len(self._cache) > max(self.cache_size, len(wanted)):
             self._cache.popitem(last=False)
-        return out, len(missing)
+        return out, len(missing), wanted
 
-    def build(self, radius: np.ndarray, h: np.ndarray, dt: float) -> np.ndarray:
-        """Propagator matrices for classes (radius, h) and step ``dt``.
+    # -- building ------------------------------------------------------------------------
+    def bases(self, radius: np.ndarray, h: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The modal bases of classes (radius, h): ``V`` and ``V^-1``, each (k, M, M).
 
-        Returns
-        -------
-        P : ndarray, shape (k, M + 2, M + 2)
-            Right-multiplies the row ``[T(0), u_s (W), q_source (W/m^3)]`` to give
-            ``T(dt)``, the mean surface heat flow over the step (W) and ``T_mean`` at ``dt``
-            (see :data:`SIDE_COLUMNS`); the step uses its transpose.
-
+        ``V = C^{-1/2} Q`` on the solved nodes (``Q`` the orthonormal eigenvectors of
+        ``C^{-1/2} K C^{-1/2}``, eigenvalues ascending) and the identity on a held
+        surface node; built alone or in a batch, bit for bit the same, so they are kept
+        per class (the last :attr:`cache_size`) and built only where missing.
         """
+        wanted = list(zip(radius.tolist(), h.tolist(), strict=True))
+        missing = [i for i, key in enumerate(wanted) if key not in self._bases]
+        if missing:
+            V, V_inv = self._eigen(radius[missing], h[missing])[3:]
+            for j, i in enumerate(missing):
+                self._bases[wanted[i]] = (V[j], V_inv[j])
+        for key in wanted:
+            self._bases.move_to_end(key)
+        while len(self._bases) > max(self.cache_size, len(wanted)):
+            self._bases.popitem(last=False)
+        return (
+            np.stack([self._bases[key][0] for key in wanted]),
+            np.stack([self._bases[key][1] for key in wanted]),
+        )
+
+    def _eigen(self, radius: np.ndarray, h: np.ndarray) -> tuple[np.ndarray, ...]:
+        """``K``, ``C``, the eigenvalues (k, mi), and the bases ``V``, ``V^-1`` (k, M, M)."""
         model = self.model
         m = model.n_nodes
-        k = radius.size
         A, _ = model.linear_system(radius, h)
         C = model.capacity(radius)
         K = -A * C[:, :, None]  # symmetric conduction (+ Robin) matrix
         mi = m - 1 if model.dirichlet else m
         s = 1.0 / np.sqrt(C[:, :mi])  # C^{-1/2}
         lam, Q = np.linalg.eigh(s[:, :, None] * K[:, :mi, :mi] * s[:, None, :])
+        V = np.zeros((radius.size, m, m))
+        V_inv = np.zeros_like(V)
+        V[:, :mi, :mi] = s[:, :, None] * Q  # C^{-1/2} Q
+        V_inv[:, :mi, :mi] = np.swapaxes(Q, 1, 2) / s[:, None, :]  # Q^T C^{1/2}
+        if model.dirichlet:
+            V[:, m - 1, m - 1] = V_inv[:, m - 1, m - 1] = 1.0
+        return K, C, lam, V, V_inv
+
+    def build(self, radius: np.ndarray, h: np.ndarray, dt: float) -> np.ndarray:
+        """Node-space propagator matrices for classes (radius, h) and step ``dt``.
+
+        Returns
+        -------
+        P : ndarray, shape (k, M + 2, M + 2)
+            Right-multiplies the row ``[T(0), u_s (W), q_source (W/m^3)]`` to give
+            ``T(dt)``, the mean surface heat flow over the step (W) and ``T_mean`` at ``dt``
+            (see :data:`SIDE_COLUMNS`).
+
+        """
+        return self._build(radius, h, dt)[0]
+
+    def build_modal(self, radius: np.ndarray, h: np.ndarray, dt: float) -> ModalClasses:
+        """The modal steps of classes (radius, h) for ``dt`` (see :class:`ModalClasses`).
+
+        The same step as :meth:`build`'s matrices, in the bases of :meth:`bases`:
+        ``V z'`` equals ``P^T [V z; u]``'s nodes to round-off.
+        """
+        return self._build(radius, h, dt)[1]
+
+    def _build(self, radius: np.ndarray, h: np.ndarray, dt: float) -> tuple:
+        model = self.model
+        m = model.n_nodes
+        k = radius.size
+        K, C, lam, V, V_inv = self._eigen(radius, h)
+        mi = m - 1 if model.dirichlet else m
         _, p1, p2 = phi_functions(-np.clip(lam, 0.0, None) * dt)
         e = np.exp(-np.clip(lam, 0.0, None) * dt)
-        left = s[:, :, None] * Q  # C^{-1/2} Q
-        Qt = np.swapaxes(Q, 1, 2)
-        state_right = Qt / s[:, None, :]  # Q^T C^{1/2}
-        force_right = Qt * s[:, None, :]  # Q^T C^{-1/2}
+        left, state_right = V[:, :mi, :mi], V_inv[:, :mi, :mi]  # C^{-1/2} Q, Q^T C^{1/2}
+        force_right = np.swapaxes(left, 1, 2)  # Q^T C^{-1/2}
         Phi = (left * e[:, None, :]) @ state_right
         Psi = (left * p1[:, None, :]) @ state_right
         Gam = (left * (dt * p1)[:, None, :]) @ force_right
@@ -609,9 +531,11 @@ class ExactIntegrator(BatchIntegrator):
         mean_U = np.zeros((k, m, 2))
         mean_T[:, :mi, :mi] = Psi
         mean_U[:, :mi] = Xi @ F
+        drive = np.zeros((k, m))  # what the held node drives, per unit of it (K/K)
         if model.dirichlet:  # held surface node drives the interior
             f_s = -K[:, :mi, m - 1]
-            full_T[:, :mi, m - 1] = (Gam @ f_s[:, :, None])[:, :, 0]
+            drive[:, :mi] = (Gam @ f_s[:, :, None])[:, :, 0]
+            full_T[:, :mi, m - 1] = drive[:, :mi]
             full_T[:, m - 1, m - 1] = 1.0
             mean_T[:, :mi, m - 1] = (Xi @ f_s[:, :, None])[:, :, 0]
             mean_T[:, m - 1, m - 1] = 1.0
@@ -637,7 +561,104 @@ class ExactIntegrator(BatchIntegrator):
             q_size = np.abs(q_mean)
             q_mean[:, m] += 1.0
             q_size[:, m] += 1.0
-        conserve(state, q_mean, q_size, C, cube(radius) * model.grid.total_volume, dt, mi)
+        volume = cube(radius) * model.grid.total_volume
+        conserve(state, q_mean, q_size, C, volume, dt, mi)
         weights = model.grid.volume / model.grid.total_volume
         outputs = np.stack([q_mean, state @ weights], axis=2)
-        return np.ascontiguousarray(np.concatenate([state, outputs], axis=2))
+        P = np.ascontiguousarray(np.concatenate([state, outputs], axis=2))
+        decay = np.expm1(-np.clip(lam, 0.0, None) * dt)
+        modal = self._modal_parts(
+            P, q_mean, q_size, decay, drive, (V, V_inv), C, volume, dt, mi, weights
+        )
+        return P, modal
+
+    @staticmethod
+    def _modal_parts(
+        P: np.ndarray,
+        q_mean: np.ndarray,
+        q_size: np.ndarray,
+        decay_dt: np.ndarray,
+        drive: np.ndarray,
+        bases: tuple[np.ndarray, np.ndarray],
+        C: np.ndarray,
+        volume: np.ndarray,
+        dt: float,
+        mi: int,
+        weights: np.ndarray,
+    ) -> ModalClasses:
+        """The rows :data:`~.modal_kernels.ROWS` of the node propagator ``P`` (conserved).
+
+        The modal step's own energy balance is closed as :func:`conserve` closes the
+        node propagator's (the same split between the new state and ``Q_mean``), with
+        the energy of a modal state ``w . z``, ``w = C V``: its correction of the state
+        is the rank-one term ``a (r . z)`` (``a`` a uniform shift of the free nodes) and,
+        for the inputs, a part of their gains. The new surface and centre nodes are
+        ``P``'s, of the start state.
+        """
+        V, V_inv = bases
+        k, m = V.shape[0], V.shape[1]
+        coef = np.zeros((k, len(kernels.ROWS), m))
+        keep = coef[:, kernels.KEEP]  # slow modes step in increments (see the kernel)
+        keep[:, :mi] = decay_dt >= -0.5
+        keep[:, mi:] = 1.0  # a held node stays
+        decay = coef[:, kernels.DECAY]  # mu - keep
+        decay[:, :mi] = np.where(keep[:, :mi] > 0.0, decay_dt, 1.0 + decay_dt)
+        free = np.zeros(m)
+        free[:mi] = 1.0
+        shift = coef[:, kernels.A]
+        shift[...] = V_inv @ free  # a uniform shift of the free nodes, K per K
+        d = coef[:, kernels.D]
+        d[...] = (V_inv @ drive[:, :, None])[:, :, 0]
+        gains = V_inv @ np.swapaxes(P[:, m:, :m], 1, 2)  # (k, M, 2): per unit input
+        w = (C[:, None, :] @ V)[:, 0]  # J/K per unit of each mode
+        held_energy = (w * d).sum(axis=1)  # of the interior the held node drives
+        capacity = C[:, :mi].sum(axis=1)
+
+        def split(target, change, new_size, q_terms):
+            """What of each residual goes into the state (K per unit input) and Q_mean (W)."""
+            residual = target - change
+            a, b = new_size**2, (dt * q_terms) ** 2
+            to_state = np.divide(a, a + b, out=np.ones_like(a), where=a + b > 0.0)
+            return to_state * residual / capacity[:, None], (1.0 - to_state) * residual / dt
+
+        flow = (q_mean[:, None, :m] @ V)[:, 0]  # W per unit of each mode
+        change = w * (decay + keep - 1.0)  # of the energy, J per unit of each mode
+        change[:, m - 1] += held_energy
+        new_size = np.abs(w * (decay + keep))
+        new_size[:, m - 1] += (np.abs(w) * np.abs(d)).sum(axis=1)
+        r, q_fix = split(dt * flow, change, new_size, (q_size[:, None, :m] @ np.abs(V))[:, 0])
+        coef[:, kernels.R] = r
+        coef[:, kernels.W_Q] = flow - q_fix
+        target = dt * q_mean[:, m:]
+        target[:, 1] += dt * volume
+        to_gain, q_fix = split(
+            target,
+            (w[:, None, :] @ gains)[:, 0],
+            (np.abs(w)[:, None, :] @ np.abs(gains))[:, 0],
+            q_size[:, m:],
+        )
+        gains += shift[:, :, None] * to_gain[:, None, :]
+        coef[:, kernels.G_S], coef[:, kernels.G_Q] = gains[:, :, 0], gains[:, :, 1]
+        mean = weights @ V  # (k, M): the mean temperature of a modal state
+        coef[:, kernels.MEAN] = mean
+        coef[:, kernels.BOUND] = np.abs(V - mean[:, None, :]).max(axis=1)
+        coef_u = np.zeros((k, len(kernels.INPUTS)))
+        coef_u[:, :2] = q_mean[:, m:] - q_fix  # W per unit input
+        for row, col, node in ((kernels.W_SURFACE, 2, m - 1), (kernels.W_CENTRE, 4, 0)):
+            coef[:, row] = (P[:, None, :m, node] @ V)[:, 0]  # per unit of a start mode
+            coef_u[:, col : col + 2] = P[:, m:, node]
+        return ModalClasses(
+            np.ascontiguousarray(coef),
+            np.ascontiguousarray(coef_u),
+            np.ascontiguousarray(V),
+            np.ascontiguousarray(V_inv),
+        )
+
+
+def labels_of(groups: list) -> np.ndarray:
+    """Each row's group index, shape (n,), from :func:`group_rows`' groups."""
+    n = sum(g.stop - g.start if isinstance(g, slice) else g.size for g in groups)
+    labels = np.empty(n, np.int64)
+    for c, rows in enumerate(groups):
+        labels[rows] = c
+    return labels

@@ -1,0 +1,210 @@
+"""The exact step in modal coordinates: validity, reads, classes, and the system's defer.
+
+The particle store holds the exact propagator's modal state; node temperatures are
+computed when read. These tests check that the compiled step's validity decision is the
+node propagator's (every node finite and > 0 K, never accepting a failing particle), that
+reads change nothing (bit for bit) and see the reported nodes, that several classes in
+any row order, class changes and Dirichlet surfaces agree with the node-temperature step,
+and that the system's mechanism for steps finished after their reply still holds.
+"""
+
+import numpy as np
+import pytest
+from parscale.server.integrators.exact import ExactIntegrator
+
+from tests.support.scenes import make_system
+
+
+def node_steps(monkeypatch) -> None:
+    """Make the exact propagator step node temperatures (no modal state in the store)."""
+    monkeypatch.setattr(ExactIntegrator, "modal_step", lambda self, *args: None)
+
+
+def test_validity_is_the_node_propagators_and_never_accepts_a_failing_particle():
+    """Random profiles and surface inputs around the failure edge: a particle is accepted
+    iff every node of the node-space propagator's product is finite and > 0 K (up to
+    round-off at 0 K), in classes of very different stiffness."""
+    rng = np.random.default_rng(11)
+    radii, hs = np.array([5e-3, 2e-4, 1e-6]), np.array([100.0, 1000.0, 10.0])
+    n = 3000
+    system = make_system(20, n, radius=np.repeat(radii, n // 3), T0=500.0, integrator="exact")
+    integ = system.integrator
+    P = integ.build(radii, hs, 1e-3)  # (3, M + 2, M + 2), right-multiplies [T, u_s, q]
+    m = 20
+    T_low = 10.0 ** rng.uniform(-3, 3, n)
+    T = T_low[:, None] * rng.uniform(1.0, rng.uniform(1, 20, n)[:, None], (n, m))
+    gain = P[:, m, :m].max(axis=1)[np.arange(n) // (n // 3)]  # K per W on the hottest node
+    edge = rng.uniform(-3.0, 0.2, n)
+    u_s = (edge + rng.uniform(0, 0.5, n)) * T.min(axis=1) / gain
+    q = rng.normal(0.0, 1.0, n) * 10.0 ** rng.uniform(-3, 10, n)
+    h = np.repeat(hs, n // 3)
+    convected = h * 4 * np.pi * system.store.radius**2 * 300.0  # u_s = h A T_fluid + Q_contact
+    bc = {"T_fluid": 300.0, "h_fluid": h, "Q_contact": u_s - convected, "q_source": q}
+    x = np.concatenate([T, u_s[:, None], q[:, None]], axis=1)
+    new = np.einsum("nj,nji->ni", x, P[np.arange(n) // (n // 3)])[:, :m]
+    scale = np.abs(x[:, :, None] * P[np.arange(n) // (n // 3)]).sum(axis=1)[:, :m].max(axis=1)
+    valid = (new > 0).all(axis=1) & np.isfinite(new).all(axis=1)
+    clear = np.abs(new).min(axis=1) > 1e-9 * scale  # not within round-off of 0 K
+    system.store.T_for_update()[:] = T
+    res = system.advance(np.arange(n), 1e-3, bc, outputs=["T_profile"])
+    np.testing.assert_array_equal(res.ok[clear], valid[clear])
+    assert valid.sum() > 300 and (~valid).sum() > 300  # both sides of the edge were sampled
+    assert (res.outputs["T_profile"][res.ok] > 0).all()
+    np.testing.assert_array_equal(res.outputs["T_profile"][~res.ok], T[~res.ok])  # kept
+    error = np.abs(res.outputs["T_profile"] - new).max(axis=1)[res.ok]
+    # the two steps are round-offs of one eigendecomposition apart: 1e-15 of the terms (K)
+    # for the cooled sphere, up to 1e-11 for 1 um particles 3e3 diffusion times per step
+    assert (error <= 1e-10 * scale[res.ok]).all()
+
+
+def run(data, kind="flux", reads=True, order=None):
+    """Steps of two interleaved radius classes; profiles read every second step if
+    ``reads``, ids in ``order(k)`` if given. Replies (by id) and the held state at the end."""
+    n = data[0][next(iter(data[0]))].size
+    radius = np.where(np.arange(n) % 3 == 0, 2e-3, 5e-3)
+    system = make_system(20, n, radius=radius, T0=600.0, kind=kind, integrator="exact")
+    replies, held = [], []
+    for k, d in enumerate(data):
+        ids = np.arange(n) if order is None else order(n, k)
+        res = system.advance(
+            ids,
+            1e-3,
+            {key: v[ids] for key, v in d.items()},
+            outputs=["T_surface", "T_centre", "T_mean", "Q_surface"],
+        )
+        back = np.argsort(ids)
+        replies.append({key: v[back] for key, v in res.outputs.items()})
+        if reads and k % 2:
+            held.append(system.outputs(np.arange(n), ["T_profile", "energy", "time"]))
+    held.append(system.outputs(np.arange(n), ["T_profile", "energy", "time"]))
+    return system, replies, held
+
+
+def jumping(kind, n, steps=5, seed=4):
+    rng = np.random.default_rng(seed)
+    return [
+        {
+            "T_fluid": rng.uniform(300.0, 900.0, n),
+            "h_fluid": np.where(np.arange(n) % 4 < 2, 50.0, 80.0),  # with the radii: 4 classes
+            "Q_contact": rng.uniform(-0.1, 0.1, n),
+        }
+        if kind == "flux"
+        else {"T_wall": rng.uniform(300.0, 900.0, n)}
+        for _ in range(steps)
+    ]
+
+
+@pytest.mark.parametrize("kind", ["flux", "dirichlet"])
+def test_reads_change_nothing_and_see_the_reported_nodes(kind):
+    data = jumping(kind, 2100)
+    read, unread = run(data, kind), run(data, kind, reads=False)
+    for a, b in zip(read[1], unread[1], strict=True):
+        for name in a:
+            np.testing.assert_array_equal(a[name], b[name], err_msg=name)
+    for name in read[2][-1]:
+        np.testing.assert_array_equal(read[2][-1][name], unread[2][-1][name])
+    profile, last = read[2][-1]["T_profile"], read[1][-1]
+    np.testing.assert_array_equal(profile[:, -1], last["T_surface"])
+    np.testing.assert_array_equal(profile[:, 0], last["T_centre"])
+    grid = read[0].scene.grid
+    np.testing.assert_allclose(
+        profile @ grid.volume / grid.total_volume, last["T_mean"], rtol=1e-13
+    )
+
+
+ORDERS = {
+    "ids": lambda n, k: np.arange(n),
+    "shuffled": lambda n, k: np.random.default_rng(k).permutation(n),
+}
+
+
+@pytest.mark.parametrize("kind", ["flux", "dirichlet"])
+@pytest.mark.parametrize("order", ORDERS)
+def test_classes_in_any_order_agree_with_the_node_step(kind, order, monkeypatch):
+    """Four classes (radius x h), ids in store order or shuffled, h of some particles
+    changing between steps (they move into their new class's basis): the modal step
+    gives the node-temperature step's replies and states to round-off."""
+    n = 1000
+    data = jumping(kind, n)
+    if kind == "flux":
+        for k, d in enumerate(data):  # a tenth of the particles change class each step
+            d["h_fluid"] = np.where(np.arange(n) % 10 == k, 120.0, d["h_fluid"])
+    modal = run(data, kind, order=ORDERS[order])
+    assert modal[0].store.modal_owner is not None
+    node_steps(monkeypatch)
+    nodes = run(data, kind, order=ORDERS[order])
+    assert nodes[0].store.modal_owner is None
+    for a, b in zip(modal[1], nodes[1], strict=True):
+        for name in a:
+            np.testing.assert_allclose(
+                a[name], b[name], rtol=1e-12, atol=1e-9 if name == "Q_surface" else 0.0
+            )
+    for a, b in zip(modal[2], nodes[2], strict=True):
+        for name in a:
+            np.testing.assert_allclose(a[name], b[name], rtol=1e-12, err_msg=name)
+
+
+def test_subnormal_temperatures_fail_and_keep_their_nodes():
+    """Nodes of 5e-324 K round to 0 K over a long step: failed, as the node step fails."""
+    system = make_system(20, 3, T0=5e-324, integrator="exact", h_fluid=0.0)
+    res = system.advance(np.arange(3), 1.0)
+    np.testing.assert_array_equal(res.failed_ids, [0, 1, 2])
+    np.testing.assert_array_equal(system.outputs(np.arange(3), ["T_profile"])["T_profile"], 5e-324)
+
+
+class Deferring(ExactIntegrator):
+    """The exact step with a rest left to the caller: it counts the calls of ``finish``."""
+
+    def modal_step(self, store, sel, dt, ctx=None):
+        report = super().modal_step(store, sel, dt, ctx)
+        report.finish = lambda: self.finished.append(store.n)
+        return report
+
+    finished: list
+
+
+def deferring_system(n=5):
+    system = make_system(12, n, T0=500.0, integrator="exact")
+    integ = Deferring(system.model, system.scene.solver)
+    integ.finished = []
+    system.integrator = integ
+    return system, integ
+
+
+def test_every_method_of_the_system_finishes_a_deferred_step_first():
+    """add, remove, set_boundary, outputs, stats, export_state and advance run the rest of
+    a step an integrator left to the caller before they act."""
+    calls = {
+        "add": lambda s: s.add([99], 5e-3, 400.0, time=1e-3),
+        "remove": lambda s: s.remove([3]),
+        "set_boundary": lambda s: s.set_boundary([1], T_fluid=350.0),
+        "outputs": lambda s: s.outputs([0], ["T_mean"]),
+        "stats": lambda s: s.stats(),
+        "export_state": lambda s: s.export_state(),
+        "advance": lambda s: s.advance(np.arange(5), 1e-3, t=1e-3),
+    }
+    for name, call in calls.items():
+        system, integ = deferring_system()
+        res = system.advance(np.arange(5), 1e-3, defer=True)
+        assert res.deferred and integ.finished == [], name
+        call(system)
+        assert integ.finished[0] == 5, name  # before the call changed anything
+        assert name == "advance" or not system._pending, name  # (advance deferred again)
+    system, integ = deferring_system()  # a profile cannot wait
+    assert not system.advance(np.arange(5), 1e-3, outputs=["T_profile"], defer=True).deferred
+
+
+def test_a_failure_while_finishing_after_the_reply_is_logged_and_serving_goes_on(caplog):
+    from parscale.server.handler import RequestHandler
+
+    system, _ = deferring_system()
+    handler = RequestHandler(system)
+    assert system.advance(np.arange(5), 1e-3, defer=True).deferred
+
+    def broken():
+        raise RuntimeError("simulated")
+
+    system._pending[0] = broken
+    handler.after_reply()  # does not raise
+    assert handler.errors == {"INTERNAL": 1} and not system._pending
+    assert "finishing a step after its reply" in caplog.text
