@@ -468,7 +468,7 @@ OPS: dict[Op, OpSpec] = _ops(
                 Kind.FLOAT,
                 unit="s",
                 doc="server wall time spent integrating before the reply "
-                "(see 6. Semantics: the reply comes first)",
+                "(see 6. Semantics: the reply is the finished step)",
             ),
         ),
         reply_arrays=(*_OUTPUT_ARRAYS, FAILED_IDS),
