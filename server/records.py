@@ -69,6 +69,13 @@ class SystemState:
         kmol/m^3, ``Q_reaction`` (n,) W and ``N_surface`` (n, G) kmol/s over the last
         step, ``N_resize`` (n, K) kmol, and ``step_hint`` (n,) s, the integrator's next
         internal step per particle. Per-gas-species boundary fields have shape (n, G).
+    modal : dict of str to ndarray
+        Particles moved between shards only (:func:`parscale.server.shards.take_particles`):
+        their modal state, ``z`` (n, M), ``key`` (n, 2) and ``inside`` (n,) of
+        :meth:`~parscale.server.store.ParticleStore.take_modal`, so that they step on bit
+        for bit. Empty in checkpoints (they hold node temperatures: a restored particle
+        is projected again at its first exact step, as the saved system's particles are
+        after the checkpoint) and where no particle is in a modal state.
 
     """
 
@@ -82,3 +89,4 @@ class SystemState:
     integrator_state: dict[str, np.ndarray] = field(default_factory=dict)
     counters: dict[str, Any] = field(default_factory=dict)
     extras: dict[str, np.ndarray] = field(default_factory=dict)
+    modal: dict[str, np.ndarray] = field(default_factory=dict)

@@ -150,14 +150,17 @@ def take_particles(system: ParticleSystem, ids: np.ndarray) -> SystemState:
     """Remove ``ids`` from ``system`` and return their whole state (in the order of ids).
 
     Everything a particle carries moves: radius, own time, nodes, held boundary values,
-    last ``Q_surface`` and every per-particle array of the scene (concentrations, the
-    integrator's per-particle hints and ledgers). The integrator's memory of classes is
-    the system's own and stays (it steers speed, not results: see ``integrator_state``).
+    last ``Q_surface``, every per-particle array of the scene (concentrations, the
+    integrator's per-particle hints and ledgers) and its modal state (the exact
+    propagator's ``z`` and class key, ``modal``), so that it steps on bit for bit. The
+    integrator's memory of classes is the system's own and stays (it steers speed, not
+    results: a class built alone is bit-equal to the same class built in a batch).
     """
     system.finish_step()
     ids = as_id_array(ids)
     store = system.store
     rows = store.rows(ids)
+    modal = store.take_modal(rows)  # (first: the nodes below are then current)
     state = SystemState(
         ids=ids.copy(),
         radius=store.radius[rows],
@@ -167,6 +170,7 @@ def take_particles(system: ParticleSystem, ids: np.ndarray) -> SystemState:
         boundary={name: store.boundary(name)[rows] for name in store.boundary_names},
         integrator=system.integrator.name,
         extras={name: store.extra(name)[rows] for name in store.extra_names},
+        modal=modal,
     )
     store.remove(ids)
     return state
@@ -192,10 +196,15 @@ def put_particles(system: ParticleSystem, state: SystemState) -> None:
         store.boundary(name)[rows] = values
     for name, values in state.extras.items():
         store.extra(name)[rows] = values
+    if state.modal:
+        store.put_modal(rows, **state.modal)
 
 
 def state_arrays(state: SystemState) -> dict[str, np.ndarray]:
-    """The per-particle arrays of ``state`` by flat name (``boundary.X``, ``state.X``)."""
+    """The per-particle arrays of ``state`` by flat name (``boundary.X``, ``state.X``, ...).
+
+    ``modal.X`` for the modal state of moved particles.
+    """
     return {
         "ids": state.ids,
         "radius": state.radius,
@@ -204,6 +213,7 @@ def state_arrays(state: SystemState) -> dict[str, np.ndarray]:
         "Q_surface": state.Q_surface,
         **{f"boundary.{k}": v for k, v in state.boundary.items()},
         **{f"state.{k}": v for k, v in state.extras.items()},
+        **{f"modal.{k}": v for k, v in state.modal.items()},
     }
 
 
@@ -218,6 +228,7 @@ def state_from_arrays(arrays: Mapping[str, np.ndarray], integrator: str) -> Syst
         boundary={k[9:]: v for k, v in arrays.items() if k.startswith("boundary.")},
         integrator=integrator,
         extras={k[6:]: v for k, v in arrays.items() if k.startswith("state.")},
+        modal={k[6:]: v for k, v in arrays.items() if k.startswith("modal.")},
     )
 
 

@@ -9,10 +9,16 @@ last large look-up are remembered. Row order is internal: the system may
 permute rows (:meth:`ParticleStore.permute`) to keep particles stepped together
 adjacent.
 
-The state may instead live in an integrator's modal coordinates (the exact
-propagator's, :meth:`ParticleStore.enter_modal`): node temperatures are then
-computed when :attr:`ParticleStore.T` is read, read-only; whoever writes them asks
-for :meth:`ParticleStore.T_for_update`, which leaves the modal state.
+The state of a particle may instead live in an integrator's modal coordinates (the
+exact propagator's, :meth:`ParticleStore.enter_modal`), row by row: a row in the modal
+state holds ``z`` and the key of the class whose basis it is expressed in; its node
+temperatures are computed when :attr:`ParticleStore.T` is read, read-only. Whoever
+writes node temperatures asks for :meth:`ParticleStore.T_for_update` of those rows,
+which leave the modal state (the others keep it). Adding, removing and permuting rows
+and moving particles to another store (:meth:`ParticleStore.take_modal`,
+:meth:`ParticleStore.put_modal`) keep every other row's modal state as it is, so a
+particle's results depend only on what happened to it, not on its neighbours in the
+store: a particle moved between shards steps bit for bit as if it had stayed.
 """
 
 from __future__ import annotations
@@ -102,11 +108,13 @@ class ParticleStore:
         # the modal state (see enter_modal): rows of z and of the class key they are in
         self._z: np.ndarray | None = None
         self._z_key: np.ndarray | None = None
+        self._z_inside: np.ndarray | None = None  # rows whose state is z (not their nodes)
         self._z_changed: np.ndarray | None = None  # rows stepped since their nodes were read
         self._z_edges: np.ndarray | None = None  # their surface and centre nodes as reported
         self._modal_owner: object | None = None
         self._to_nodes: Callable[..., None] | None = None
         self._nodes_stale = False
+        self._held_modal = False  # some row may be in the modal state
         self._q_surface = np.zeros(cap)
         self._boundary = {k: np.empty((cap, *v.shape)) for k, v in self.boundary_defaults.items()}
         self._extras = {k: np.empty((cap, *shape)) for k, (shape, _) in (extras or {}).items()}
@@ -135,56 +143,84 @@ class ParticleStore:
         """Node temperatures in K, shape (n, M), centre first (read-only in a modal state).
 
         Held node-major (Fortran order: each node's values of all particles are
-        contiguous), so the surface and centre columns are contiguous. In a modal state
-        (:meth:`enter_modal`) they are computed from it when first read after a step, and
-        the view is read-only: write through :meth:`T_for_update`.
+        contiguous), so the surface and centre columns are contiguous. Rows in the modal
+        state (:meth:`enter_modal`) are computed from it when first read after a step, and
+        the view is read-only while any row is: write through :meth:`T_for_update`.
         """
         if self._nodes_stale:
             self._materialise()
         view = self._T[: self.n, : self.n_nodes]
-        if self._modal_owner is not None:
+        if self._held_modal:
             view.flags.writeable = False
         return view
 
-    def T_for_update(self) -> np.ndarray:
-        """:attr:`T`, writable: the store leaves its modal state (:meth:`leave_modal`)."""
-        self.leave_modal()
+    def T_for_update(self, rows: slice | np.ndarray | None = None) -> np.ndarray:
+        """:attr:`T`, writable: ``rows`` (None: all) leave the modal state (write only those).
+
+        The other rows keep their modal state, and with it their bits.
+        """
+        if rows is None:
+            self.leave_modal()
+        else:
+            if self._nodes_stale:
+                self._materialise()
+            if self._z_inside is not None:
+                self._z_inside[: self.n][rows] = False
         return self._T[: self.n, : self.n_nodes]
+
+    def nodes_of(self, rows: slice | np.ndarray) -> np.ndarray:
+        """The stored node temperatures of ``rows`` not in the modal state (K, (k, M)).
+
+        No row is computed from its modal state: for the rows an integrator is about to
+        project (:meth:`modal_state`'s ``inside`` unset), whose nodes are their state.
+        """
+        return self._T[: self.n, : self.n_nodes][rows]
 
     # -- the modal state -------------------------------------------------------------
     @property
     def modal_owner(self) -> object | None:
-        """The integrator whose modal coordinates hold the state (None: node temperatures)."""
+        """The integrator whose modal coordinates hold rows' states (None: none does)."""
         return self._modal_owner
 
-    def enter_modal(
-        self, owner: object, to_nodes: Callable[..., None]
-    ) -> tuple[np.ndarray, np.ndarray]:
-        """Hold the state in ``owner``'s modal coordinates from now on.
+    def enter_modal(self, owner: object, to_nodes: Callable[..., None]) -> None:
+        """Let ``owner`` hold rows' states in its modal coordinates from now on.
 
-        Returns the modal state ``z`` (n, M, C order: each particle's row contiguous)
-        and each row's class key (n, 2),
-        for the caller to fill from :attr:`T` (still valid until :meth:`modal_changed`).
-        ``to_nodes(z, key, T, rows)`` writes the node temperatures ``T`` (n, M) of the
-        modal states where ``rows`` (n,) is set, only those of rows that changed. The rows
-        move with the others (:meth:`remove`, :meth:`permute`); :meth:`add` and
-        :meth:`T_for_update` leave the modal state.
+        Rows enter one by one: the owner projects those of :meth:`modal_state`'s
+        ``inside`` unset and sets it. ``to_nodes(z, key, T, rows)`` writes the node
+        temperatures ``T`` (n, M) of the modal states ``z`` (n, M) in classes ``key``
+        (n, 2) where ``rows`` (n,) is set, only those of rows that changed (the keys of
+        the other rows may be anything). Rows that came in the modal state from another
+        store (:meth:`put_modal`) keep it: every owner of a scene has the same bases.
+        Another owner's modal state is left first (:meth:`leave_modal`).
         """
-        self.leave_modal()
-        if self._z is None or self._z.shape[0] != self._T.shape[0]:
-            self._z = np.empty((self._T.shape[0], self.n_nodes))
-            self._z_key = np.empty((self._T.shape[0], 2), order="F")  # (columns contiguous)
-            self._z_changed = np.zeros(self._T.shape[0], bool)
-            self._z_edges = np.empty((self._T.shape[0], 2), order="F")
-        self._z_changed[: self.n] = False
+        if self._modal_owner is owner:
+            return
+        if self._modal_owner is not None:
+            self.leave_modal()
+        self._allocate_modal()
         self._modal_owner, self._to_nodes = owner, to_nodes
-        return self.modal_state()
+        self._held_modal = True
 
-    def modal_state(self) -> tuple[np.ndarray, np.ndarray]:
-        """The modal state (n, M) and class keys (n, 2) of :meth:`enter_modal`, as views."""
+    def _allocate_modal(self) -> None:
+        if self._z is not None:
+            return
+        cap = self._T.shape[0]
+        self._z = np.empty((cap, self.n_nodes))
+        self._z_key = np.zeros((cap, 2), order="F")  # (columns contiguous)
+        self._z_inside = np.zeros(cap, bool)
+        self._z_changed = np.zeros(cap, bool)
+        self._z_edges = np.empty((cap, 2), order="F")
+
+    def modal_state(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The modal state (n, M), class keys (n, 2) and ``inside`` (n,) rows, as views.
+
+        ``z`` and ``key`` are a row's state where ``inside`` is set; the owner sets it when
+        it projects a row's node temperatures (:meth:`nodes_of`).
+        """
         if self._modal_owner is None:
             raise ValueError("the store holds node temperatures, not a modal state")
-        return self._z[: self.n], self._z_key[: self.n]
+        n = self.n
+        return self._z[:n], self._z_key[:n], self._z_inside[:n]
 
     def modal_changed(
         self, rows: slice | np.ndarray, surface: np.ndarray, centre: np.ndarray
@@ -203,10 +239,45 @@ class ParticleStore:
         self._nodes_stale = True
 
     def leave_modal(self) -> None:
-        """Hold node temperatures again (computed from the modal state if it changed)."""
+        """Hold node temperatures again in every row (computed from the modal state)."""
         if self._nodes_stale:
             self._materialise()
+        if self._z_inside is not None:
+            self._z_inside[:] = False
         self._modal_owner = self._to_nodes = None
+        self._held_modal = False
+
+    def take_modal(self, rows: np.ndarray) -> dict[str, np.ndarray]:
+        """The modal state of ``rows`` to move them to another store (:meth:`put_modal`).
+
+        ``z`` (k, M), ``key`` (k, 2) and ``inside`` (k,) copies; empty if no row of the
+        store is in a modal state. Their node temperatures are current after this.
+        """
+        if not self._held_modal:
+            return {}
+        if self._nodes_stale:
+            self._materialise()
+        n = self.n
+        return {
+            "z": self._z[:n][rows],
+            "key": self._z_key[:n][rows],
+            "inside": self._z_inside[:n][rows],
+        }
+
+    def put_modal(
+        self, rows: np.ndarray, z: np.ndarray, key: np.ndarray, inside: np.ndarray
+    ) -> None:
+        """Give ``rows`` the modal state of :meth:`take_modal` (their nodes set already)."""
+        inside = np.asarray(inside, bool)
+        if not inside.any():
+            return
+        self._allocate_modal()
+        n = self.n
+        self._z[:n][rows] = z
+        self._z_key[:n][rows] = key
+        self._z_inside[:n][rows] = inside
+        self._z_changed[:n][rows] = False
+        self._held_modal = True
 
     def _materialise(self) -> None:
         n, changed = self.n, self._z_changed[: self.n]
@@ -300,8 +371,8 @@ class ParticleStore:
     ) -> np.ndarray:
         """Append particles (inputs already validated); return their rows.
 
-        A modal state is left first (:meth:`leave_modal`): the new rows have node
-        temperatures only.
+        The new rows hold node temperatures (not in the modal state); the other rows are
+        untouched.
         """
         k = ids.size
         check_unique(ids)
@@ -313,9 +384,10 @@ class ParticleStore:
                 "ids",
                 ids[present],
             )
-        self.leave_modal()
         self._reserve(self.n + k)
         rows = np.arange(self.n, self.n + k)
+        if self._z is not None:
+            self._z_inside[rows] = self._z_changed[rows] = False
         self._ids[rows] = ids
         self._radius[rows] = radius
         self._time[rows] = time
@@ -358,8 +430,8 @@ class ParticleStore:
 
     def _arrays(self) -> list[np.ndarray]:
         modal = (
-            [self._z, self._z_key, self._z_changed, self._z_edges]
-            if self._modal_owner is not None
+            [self._z, self._z_key, self._z_inside, self._z_changed, self._z_edges]
+            if self._z is not None
             else []
         )
         return [
@@ -388,7 +460,8 @@ class ParticleStore:
         self._T, self._q_surface = grow(self._T, "F"), grow(self._q_surface)
         if self._z is not None:
             self._z, self._z_key = grow(self._z), grow(self._z_key, "F")
-            self._z_changed, self._z_edges = grow(self._z_changed), grow(self._z_edges, "F")
+            self._z_inside, self._z_changed = grow(self._z_inside), grow(self._z_changed)
+            self._z_edges = grow(self._z_edges, "F")
         self._boundary = {k: grow(v) for k, v in self._boundary.items()}
         self._extras = {k: grow(v) for k, v in self._extras.items()}
 

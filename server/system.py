@@ -191,7 +191,7 @@ class ParticleSystem:
         """Write validated boundary values (in the order of ``rows``: indices or a block)."""
         for name, arr in values.items():
             if name == "T_reset":
-                self.store.T_for_update()[rows] = arr[:, None]
+                self.store.T_for_update(rows)[rows] = arr[:, None]
             elif name == "radius":  # (gathers: it reads old and new)
                 self.binding.apply_radius(
                     self.store,

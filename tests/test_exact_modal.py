@@ -11,6 +11,8 @@ and that the system's mechanism for steps finished after their reply still holds
 import numpy as np
 import pytest
 from parscale.server.integrators.exact import ExactIntegrator
+from parscale.server.scene import Scene
+from parscale.server.system import ParticleSystem
 
 from tests.support.scenes import make_system
 
@@ -208,3 +210,68 @@ def test_a_failure_while_finishing_after_the_reply_is_logged_and_serving_goes_on
     handler.after_reply()  # does not raise
     assert handler.errors == {"INTERNAL": 1} and not system._pending
     assert "finishing a step after its reply" in caplog.text
+
+
+@pytest.mark.parametrize("scheme", ["fv", "spectral"])
+@pytest.mark.parametrize("kind", ["flux", "dirichlet"])
+def test_a_class_built_alone_is_bit_equal_to_the_same_class_in_a_batch(kind, scheme):
+    """A shard that receives a particle builds its class alone; the particle's home built
+    it with others: the propagator rows and bases must be the same bits."""
+    scene = Scene.from_dict(
+        {
+            "grid": {"nodes": 10, "scheme": scheme},
+            "material": {"density": 2500.0, "heat_capacity": 800.0, "conductivity": 2.0},
+            "boundary": {"kind": kind},
+            "solver": {"integrator": "exact"},
+        }
+    )
+    integ = ParticleSystem(scene).integrator
+    rng = np.random.default_rng(3)
+    radius = rng.uniform(1e-4, 5e-3, 23)
+    h = np.zeros(23) if kind == "dirichlet" else rng.uniform(10.0, 1e3, 23)
+    batch = integ.build_modal(radius, h, 1e-3)
+    for i in range(23):
+        alone = integ.build_modal(radius[i : i + 1], h[i : i + 1], 1e-3)
+        for name in ("coef", "coef_u", "V", "V_inv"):
+            np.testing.assert_array_equal(
+                getattr(alone, name)[0], getattr(batch, name)[i], err_msg=name
+            )
+
+
+@pytest.mark.parametrize("kind", ["flux", "dirichlet"])
+def test_a_particle_steps_the_same_whatever_happens_to_the_others(kind):
+    """Particles added (a new class, projected alone), reset, resized and removed around
+    them, and batches of other sizes: the untouched particles' replies and profiles are
+    bit for bit those of a run without any of it (no row leaves the modal state but the
+    ones changed)."""
+    n, extra = 300, 60
+    data = jumping(kind, n + extra, steps=6, seed=9)
+    radius = np.where(np.arange(n) % 3 == 0, 2e-3, 5e-3)
+    quiet = make_system(20, n, radius=radius, T0=600.0, kind=kind, integrator="exact")
+    busy = make_system(20, n, radius=radius, T0=600.0, kind=kind, integrator="exact")
+    touched = np.array([5, 6, 7, 8, 9])
+    keep = np.setdiff1d(np.arange(n), touched)
+    fields = ["T_surface", "T_centre", "T_mean", "Q_surface"]
+    for k, d in enumerate(data):
+        if k == 1:
+            busy.add(np.arange(n, n + extra), 1e-3, 450.0)
+        if k == 2:
+            busy.set_boundary(touched[:2], T_reset=np.array([500.0, 510.0]))
+        if k == 3:
+            busy.remove(np.concatenate([touched[2:4], np.arange(n, n + 10)]))
+        if k == 4:
+            busy.set_boundary(touched[4:], radius=np.array([3e-3]))
+        ids = np.arange(n)
+        want = quiet.advance(ids, 1e-3, {key: v[ids] for key, v in d.items()}, outputs=fields)
+        ids = busy.store.ids.copy()  # (not sorted after the removal)
+        got = busy.advance(ids, 1e-3, {key: v[ids] for key, v in d.items()}, outputs=fields)
+        sorter = np.argsort(ids)
+        where = sorter[np.searchsorted(ids, keep, sorter=sorter)]
+        for name in fields:
+            np.testing.assert_array_equal(
+                got.outputs[name][where], want.outputs[name][keep], err_msg=f"step {k} {name}"
+            )
+    a = busy.outputs(keep, ["T_profile", "energy", "time"])
+    b = quiet.outputs(keep, ["T_profile", "energy", "time"])
+    for name in a:
+        np.testing.assert_array_equal(a[name], b[name], err_msg=name)

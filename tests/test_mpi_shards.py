@@ -5,8 +5,12 @@ change rank every few coupling steps; insertions and removals) is coupled once t
 single ``parscale serve`` and once to K = 2 and K = 4 shards, each DEM rank talking to
 its own shard (``rank % K``). Every coupling output, the energy books and the final
 profiles must be identical to the last bit: the state that moves between shards is the
-whole state, and a step is applied once. A checkpoint taken at K = 4 and restored at
-K = 2 continues the run bit for bit too.
+whole state (with the exact propagator's modal state), and a step is applied once. A
+checkpoint taken at K = 4 and restored at K = 2 continues bit for bit as one server that
+took the same checkpoint and went on (a checkpoint holds node temperatures: every
+particle is projected into its modal state again at its next exact step, in the server
+that wrote it as in the one restored from it, so a checkpoint changes a run at round-off,
+1e-11 K, against a run that took none).
 
 The energy books (``history.energy*``, sums over all particles) are compared to 4 ulp
 instead of bit for bit: a sum over particles is added up per shard first. Each
@@ -140,16 +144,18 @@ def assert_identical(got: dict, want: dict) -> None:
             np.testing.assert_array_max_ulp(got[key], want[key], maxulp=4)
 
 
-@pytest.fixture(scope="module")
-def reference(tmp_path_factory):
-    """The run on one server: after FIRST DEM steps and at the end."""
-    tmp = tmp_path_factory.mktemp("single")
-    server = ServerProcess(tmp, scene_toml=SCENE, log_level="INFO")
+def single_server_run(tmp, checkpoint: bool) -> tuple[dict, dict]:
+    """The run on one server: after FIRST DEM steps (a checkpoint then if ``checkpoint``)
+    and at the end."""
+    extra = ["--checkpoint", str(tmp / "single.npz")] if checkpoint else []
+    server = ServerProcess(tmp, scene_toml=SCENE, log_level="INFO", extra=extra)
     try:
         clients = [Client(server.address, name=f"rank{r}") for r in range(DEM_RANKS)]
         coupling = start(make_dem(), clients)
         coupling.run(FIRST)
         middle = snapshot(coupling, clients[0])
+        if checkpoint:
+            clients[0].checkpoint()
         coupling.run(SECOND)
         end = snapshot(coupling, clients[0])
         for c in clients:
@@ -160,6 +166,22 @@ def reference(tmp_path_factory):
     inserted = int(end["ids"].max()) + 1 - 60
     assert inserted >= 8 and len(end["ids"]) == 60 + inserted - 7  # 4 + 3 removed
     return middle, end
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory):
+    """The run on one server: after FIRST DEM steps and at the end."""
+    return single_server_run(tmp_path_factory.mktemp("single"), checkpoint=False)
+
+
+@pytest.fixture(scope="module")
+def checkpointed(tmp_path_factory, reference):
+    """The run on one server that took a checkpoint after FIRST DEM steps."""
+    run = single_server_run(tmp_path_factory.mktemp("single_checkpoint"), checkpoint=True)
+    assert_identical(run[0], reference[0])  # the same run up to the checkpoint
+    # after it, the same to round-off: the particles were projected again
+    np.testing.assert_allclose(run[1]["T_profile"], reference[1]["T_profile"], rtol=0, atol=1e-9)
+    return run
 
 
 def shard_clients(server: ShardedServer) -> list[Client]:
@@ -198,7 +220,7 @@ def test_sharded_run_is_bit_identical_to_one_server(tmp_path, reference, shards)
     assert "[rank 1/" in log and "INTERNAL" not in log
 
 
-def test_checkpoint_at_four_shards_restored_at_two(tmp_path, reference):
+def test_checkpoint_at_four_shards_restored_at_two(tmp_path, checkpointed):
     ckpt = tmp_path / "job.npz"
     server = ShardedServer(
         tmp_path, 4, scene_toml=SCENE, extra=["--checkpoint", str(ckpt)], name="four"
@@ -207,7 +229,7 @@ def test_checkpoint_at_four_shards_restored_at_two(tmp_path, reference):
         clients = shard_clients(server)
         coupling = start(make_dem(), clients)
         coupling.run(FIRST)
-        assert_identical(snapshot(coupling, clients[0]), reference[0])
+        assert_identical(snapshot(coupling, clients[0]), checkpointed[0])
         info = clients[1].checkpoint()
         assert info["path"] == str(tmp_path / "job.shards.json")
         assert info["particles"] == len(coupling.dem.ids)
@@ -225,7 +247,7 @@ def test_checkpoint_at_four_shards_restored_at_two(tmp_path, reference):
         assert sum(clients[0].ping()["particles"]) == len(coupling.dem.ids)
         coupling.clients = clients
         coupling.run(SECOND)
-        assert_identical(snapshot(coupling, clients[0]), reference[1])
+        assert_identical(snapshot(coupling, clients[0]), checkpointed[1])
         for c in clients:
             c.close()
     finally:

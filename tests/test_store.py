@@ -55,22 +55,35 @@ def test_remove_everything_then_add():
 
 
 class Doubling:
-    """A toy modal basis: node temperatures are the modal state times the key's radius."""
+    """A toy modal basis: node temperatures are the modal state times the key's radius.
+
+    It refuses to read the key of a row it is not asked for (a store may hold anything
+    there: rows not in the modal state).
+    """
 
     def __init__(self):
         self.calls = 0
 
     def __call__(self, z, key, T, rows):
         self.calls += 1
+        assert (key[rows, 0] > 0).all()
         T[rows] = (z * key[:, :1])[rows]
+
+
+def project(store, rows=None):
+    """Bring ``rows`` (None: all) into the toy basis's modal state: z = T / radius."""
+    z, key, inside = store.modal_state()
+    rows = np.flatnonzero(~inside) if rows is None else rows
+    z[rows] = store.nodes_of(rows) / store.radius[rows, None]
+    key[rows, 0], key[rows, 1] = store.radius[rows], 0.0
+    inside[rows] = True
+    return z
 
 
 def modal(store, to_nodes):
     """Enter a modal state z = T / radius (the toy basis) and return it."""
-    z, key = store.enter_modal(to_nodes, to_nodes)
-    key[:, 0], key[:, 1] = store.radius, 0.0
-    z[...] = store.T / store.radius[:, None]
-    return z, key
+    store.enter_modal(to_nodes, to_nodes)
+    return project(store)
 
 
 def changed(store, z, rows, offset=0.0):
@@ -82,7 +95,7 @@ def changed(store, z, rows, offset=0.0):
 def test_a_modal_state_gives_read_only_nodes_computed_once_per_change():
     s = filled()
     to_nodes = Doubling()
-    z, _ = modal(s, to_nodes)
+    z = modal(s, to_nodes)
     before = s.T.copy()
     assert s.modal_owner is to_nodes and not s.T.flags.writeable
     with pytest.raises(ValueError, match="read-only"):
@@ -104,29 +117,73 @@ def test_a_modal_state_gives_read_only_nodes_computed_once_per_change():
         s.modal_state()
 
 
-def test_modal_rows_keep_their_particles_through_remove_permute_and_growth():
+def test_rows_written_leave_the_modal_state_alone():
     s = filled()
     to_nodes = Doubling()
-    z, _ = modal(s, to_nodes)
+    z = modal(s, to_nodes)
+    z += 1.0
+    changed(s, z, slice(0, s.n))
+    kept = z[[0, 1, 3, 5]].copy()
+    T = s.T_for_update(np.array([2, 4]))  # only these rows' nodes become the state
+    T[[2, 4]] = 777.0
+    z, key, inside = s.modal_state()
+    assert s.modal_owner is to_nodes and inside.tolist() == [1, 1, 0, 1, 0, 1]
+    np.testing.assert_array_equal(z[[0, 1, 3, 5]], kept)  # untouched, bit for bit
+    project(s)  # the owner projects only the rows that left
+    assert (z[[2, 4]] == 777.0 / s.radius[[2, 4], None]).all()
+    np.testing.assert_array_equal(z[[0, 1, 3, 5]], kept)
+
+
+def test_modal_rows_keep_their_particles_through_add_remove_permute_and_growth():
+    s = filled()
+    to_nodes = Doubling()
+    z = modal(s, to_nodes)
     z += 1.0  # each particle's nodes + its radius
     changed(s, z, slice(0, s.n))
     expected = {int(i): s.T[k].copy() for k, i in enumerate(s.ids)}
-    z, _ = s.modal_state()
+    z, _, _ = s.modal_state()
     z += 1.0
     changed(s, z, np.arange(s.n))
+    states = {int(i): z[k].copy() for k, i in enumerate(s.ids)}
     s.remove(np.array([11, 14]))
     s.permute(0, np.array([3, 2, 1, 0]))
     for i, row, r in zip(s.ids, s.T, s.radius, strict=True):
         np.testing.assert_allclose(row, expected[int(i)] + r)
     s.add(np.arange(100, 200), np.ones(100), np.full((100, 4), 900.0), np.zeros(100))
-    assert s.modal_owner is None  # the new rows have nodes only: the modal state is left
+    z, key, inside = s.modal_state()  # grown; the new rows hold their nodes only
+    assert s.modal_owner is to_nodes and inside.tolist() == [True] * 4 + [False] * 100
+    for k, i in enumerate(s.ids[:4]):  # the old rows' modal states, bit for bit
+        np.testing.assert_array_equal(z[k], states[int(i)])
     for i, row, r in zip(s.ids[:4], s.T[:4], s.radius[:4], strict=True):
         np.testing.assert_allclose(row, expected[int(i)] + r)
     np.testing.assert_array_equal(s.T[4:], 900.0)
-    z, _ = modal(s, to_nodes)  # and entered again after growing
+    z = project(s)  # the new rows projected alone
     z *= 2.0
     changed(s, z, slice(0, s.n))
     np.testing.assert_array_equal(s.T[4:], 1800.0)
+
+
+def test_a_modal_state_moves_to_another_store_as_it_is():
+    source, target = filled(), filled(2)
+    to_nodes = Doubling()
+    z = modal(source, to_nodes)
+    z += 0.25
+    changed(source, z, slice(0, source.n), offset=0.125)  # the reported edges are the nodes
+    rows = np.array([4, 1])
+    nodes, state = source.T[rows].copy(), z[rows].copy()
+    moved = source.take_modal(rows)
+    assert set(moved) == {"z", "key", "inside"}
+    source.remove(source.ids[rows])
+    new = target.add(np.array([90, 91]), np.array([1.8, 1.2]), nodes, np.zeros(2))
+    target.put_modal(new, **moved)
+    assert not target.T.flags.writeable  # rows in a modal state, no owner yet
+    np.testing.assert_array_equal(target.T[new], nodes)  # nothing computed again
+    target.enter_modal(to_nodes, to_nodes)
+    z_t, key_t, inside_t = target.modal_state()
+    assert inside_t.tolist() == [False, False, True, True]
+    np.testing.assert_array_equal(z_t[new], state)
+    np.testing.assert_array_equal(key_t[new, 0], [1.8, 1.2])
+    assert filled().take_modal(rows) == {}  # no modal state: nothing to carry
 
 
 def test_capacities_never_make_the_state_columns_a_multiple_of_4_kib_apart():

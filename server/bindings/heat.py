@@ -39,10 +39,11 @@ class HeatSteps:
 
         An integrator that keeps the store's state in modal coordinates (the exact
         propagator: :meth:`~parscale.server.integrators.BatchIntegrator.modal_step`)
-        steps it there; the others step node temperatures (a modal state is left
-        first). An integrator may leave the rest of a step to the caller (its report's
-        ``finish``, appended to ``pending``: the system runs it before anything reads the
-        state); none does now, whatever ``defer`` allows.
+        steps it there; the others step node temperatures (the rows leave a modal
+        state first, the other rows keep theirs). An integrator may leave the rest of a
+        step to the caller (its report's ``finish``, appended to ``pending``: the system
+        runs it before anything reads the state); none does now, whatever ``defer``
+        allows.
         """
         integrator = self.integrator
         view = isinstance(sel, slice)
@@ -75,12 +76,12 @@ class HeatSteps:
         ctx: StepContext,
         heat_source: np.ndarray | None,
     ) -> StepReport:
-        """The step of node temperatures (the store leaves a modal state).
+        """The step of node temperatures (the rows ``sel`` leave a modal state).
 
         ``Q_mean`` includes what a Dirichlet surface's jump to ``T_wall`` adds.
         """
         model, integrator = self.model, self.integrator
-        T_all = store.T_for_update()
+        T_all = store.T_for_update(sel)
         T = T_all[sel]
         radius = store.radius[sel]
         bc = {name: store.boundary(name)[sel] for name in store.boundary_names}
@@ -104,7 +105,7 @@ class HeatSteps:
     def resize(self, store: ParticleStore, rows: np.ndarray, R_new: np.ndarray) -> None:
         """New radii, the profile remapped conservatively (T, or rho H(T) with a law)."""
         model, grid = self.model, self.model.grid
-        T = store.T_for_update()
+        T = store.T_for_update(rows)
         density, de = remap(model.to_cvode(T[rows])[:, :, None], store.radius[rows], R_new, grid)
         T[rows] = model.from_cvode(density[:, :, 0], T[rows])
         scale = 1.0 if model.capacity_law is not None else model.material.volumetric_heat_capacity

@@ -313,23 +313,30 @@ class ExactIntegrator(BatchIntegrator):
     ) -> StepReport:
         """The step of the store's rows ``sel`` in its modal state (see the module doc).
 
-        The store enters this integrator's modal state first if it is not in it
-        (every row projected from its node temperatures); rows whose radius or h changed
-        since they were projected are moved into their new class's basis. A Dirichlet
-        scene's surface node jumps to ``T_wall`` as the step begins (its energy is in
-        ``Q_mean``). Failed rows keep their state. ``known`` holds the new surface,
+        Rows not in the modal state yet (new, or written as node temperatures since) are
+        projected from their node temperatures first, each alone; rows whose radius or h
+        changed since they were projected are moved into their new class's basis. A
+        Dirichlet scene's surface node jumps to ``T_wall`` as the step begins (its energy
+        is in ``Q_mean``). Failed rows keep their state. ``known`` holds the new surface,
         centre and mean temperatures. Not for ``dt = 0`` or an empty batch.
         """
         start = time.perf_counter()
         if store.modal_owner is not self:
-            T = store.T_for_update()  # (leaves another owner's modal state first)
-            z, key = store.enter_modal(self, self.to_nodes)
-            self._project(T, store.radius, self._store_bc(store), z, key)
-        z_all, key_all = store.modal_state()
+            store.enter_modal(self, self.to_nodes)
+        z_all, key_all, inside_all = store.modal_state()
         radius = store.radius[sel]
         bc = {name: store.boundary(name)[sel] for name in store.boundary_names}
         r_key, h_key = self.class_keys(radius, bc)
         z, key = z_all[sel], key_all[sel]
+        inside = inside_all[sel]
+        if not inside.all():  # into the modal state, each row from its own nodes
+            fresh = np.flatnonzero(~inside)
+            rows = np.arange(sel.start, sel.stop)[fresh] if isinstance(sel, slice) else sel[fresh]
+            z[fresh] = self._project(
+                store.nodes_of(rows), np.stack([r_key[fresh], h_key[fresh]], axis=1)
+            )
+            key[fresh, 0], key[fresh, 1] = r_key[fresh], h_key[fresh]
+            inside_all[rows] = True
         if not (np.array_equal(key[:, 0], r_key) and np.array_equal(key[:, 1], h_key)):
             moved = np.flatnonzero((key[:, 0] != r_key) | (key[:, 1] != h_key))
             self._rebase(z, key, moved, r_key[moved], h_key[moved])  # into their new bases
@@ -360,18 +367,12 @@ class ExactIntegrator(BatchIntegrator):
         )
         return self.report_in_place(result, start)
 
-    @staticmethod
-    def _store_bc(store) -> Boundary:
-        return {name: store.boundary(name) for name in store.boundary_names}
-
-    def _project(
-        self, T: np.ndarray, radius: np.ndarray, bc: Boundary, z: np.ndarray, key: np.ndarray
-    ) -> None:
-        """Modal states ``z`` (n, M) of the node temperatures ``T``; ``key`` their classes."""
-        r_key, h_key = self.class_keys(radius, bc)
-        key[:, 0], key[:, 1] = r_key, h_key
+    def _project(self, T: np.ndarray, key: np.ndarray) -> np.ndarray:
+        """Modal states (k, M) of the node temperatures ``T`` (k, M) in classes ``key`` (k, 2)."""
         V, V_inv, labels = self._bases_of(key)
+        z = np.empty((T.shape[0], T.shape[1]))
         kernels.apply_basis(V_inv, labels, T, z, np.ones(T.shape[0], bool))
+        return z
 
     def _rebase(
         self,
@@ -385,17 +386,22 @@ class ExactIntegrator(BatchIntegrator):
         T = np.empty((rows.size, z.shape[1]))
         self.to_nodes(z[rows], key[rows], T, np.ones(rows.size, bool))
         new_key = np.stack([radius, h], axis=1)
-        V, V_inv, labels = self._bases_of(new_key)
-        moved = np.empty_like(T)
-        kernels.apply_basis(V_inv, labels, T, moved, np.ones(rows.size, bool))
-        z[rows], key[rows] = moved, new_key
+        z[rows], key[rows] = self._project(T, new_key), new_key
 
     def to_nodes(self, z: np.ndarray, key: np.ndarray, T: np.ndarray, rows: np.ndarray) -> None:
         """Node temperatures ``T`` (n, M, any layout) of modal states ``z`` in classes ``key``.
 
-        Only the rows where ``rows`` (n,) is set are written.
+        Only the rows where ``rows`` (n,) is set are written (and only their keys read).
         """
-        V, _, labels = self._bases_of(key)
+        if rows.all():
+            V, _, labels = self._bases_of(key)
+        else:
+            chosen = np.flatnonzero(rows)
+            if chosen.size == 0:
+                return
+            V, _, chosen_labels = self._bases_of(key[chosen])
+            labels = np.zeros(key.shape[0], np.int64)
+            labels[chosen] = chosen_labels
         kernels.apply_basis(V, labels, z, T, rows)
 
     def _bases_of(self, key: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
