@@ -169,6 +169,7 @@ class ExactIntegrator(BatchIntegrator):
         self._cache: OrderedDict[tuple[float, float, float], ModalClasses] = OrderedDict()
         self._bases: OrderedDict[tuple[float, float], tuple] = OrderedDict()  # (r, h): V, V^-1
         self._grouped: tuple | None = None  # the last multi-class grouping
+        self._uniform: tuple | None = None  # the last single-class one
         self._last_groups: list = []  # the groups of the last batch, and its size
         self._last_size = 0
         self._stacked: tuple | None = None  # the last batch's classes, stacked
@@ -203,6 +204,15 @@ class ExactIntegrator(BatchIntegrator):
             self._grouped = ([c.copy() for c in columns], keys, groups, labels_of(groups))
         self._last_groups, self._last_size = groups, columns[0].shape[0]
         return keys, groups
+
+    def _one_class(self, radius: np.ndarray, h: np.ndarray) -> tuple[np.ndarray, list]:
+        """:meth:`_grouping` of a batch known to be one class (the same objects as last time)."""
+        n, key = radius.shape[0], (float(radius[0]), float(h[0]))
+        last = self._uniform
+        if last is None or last[0] != n or last[1] != key:
+            last = self._uniform = (n, key, np.array([key]), [slice(0, n)])
+        self._last_groups, self._last_size = last[3], n
+        return last[2], last[3]
 
     def _labels(self, groups: list, n: int) -> np.ndarray:
         """Each row's class (index into the batch's classes), shape (n,)."""
@@ -239,10 +249,14 @@ class ExactIntegrator(BatchIntegrator):
 
     # -- the step ------------------------------------------------------------------------
     def _classes(
-        self, radius: np.ndarray, bc: Boundary, dt: float
+        self, radius: np.ndarray, bc: Boundary, dt: float, uniform: bool = False
     ) -> tuple[ModalClasses, np.ndarray, int, int]:
-        """The batch's classes stacked, each row's label, the class count and how many built."""
-        keys, groups = self._grouping(*self.class_keys(radius, bc))
+        """The batch's classes stacked, each row's label, the class count and how many built.
+
+        ``uniform``: the caller knows the batch is one class.
+        """
+        columns = self.class_keys(radius, bc)
+        keys, groups = self._one_class(*columns) if uniform else self._grouping(*columns)
         stacked = self._stacked
         if stacked is not None and stacked[0] == dt and stacked[1] is groups:
             classes, built = stacked[2], 0
@@ -329,7 +343,11 @@ class ExactIntegrator(BatchIntegrator):
         r_key, h_key = self.class_keys(radius, bc)
         z, key = z_all[sel], key_all[sel]
         inside = inside_all[sel]
-        if not inside.all():  # into the modal state, each row from its own nodes
+        c = np.ascontiguousarray  # (views of a block of rows are already)
+        all_inside, same, uniform = kernels.class_summary(
+            c(key[:, 0]), c(key[:, 1]), c(radius), c(h_key), c(inside)
+        )
+        if not all_inside:  # into the modal state, each row from its own nodes
             fresh = np.flatnonzero(~inside)
             rows = np.arange(sel.start, sel.stop)[fresh] if isinstance(sel, slice) else sel[fresh]
             z[fresh] = self._project(
@@ -337,10 +355,10 @@ class ExactIntegrator(BatchIntegrator):
             )
             key[fresh, 0], key[fresh, 1] = r_key[fresh], h_key[fresh]
             inside_all[rows] = True
-        if not (np.array_equal(key[:, 0], r_key) and np.array_equal(key[:, 1], h_key)):
+        if not same:
             moved = np.flatnonzero((key[:, 0] != r_key) | (key[:, 1] != h_key))
             self._rebase(z, key, moved, r_key[moved], h_key[moved])  # into their new bases
-        classes, labels, count, built = self._classes(radius, bc, dt)
+        classes, labels, count, built = self._classes(radius, bc, dt, uniform)
         held = None
         if self.model.dirichlet:
             held = bc["T_wall"]

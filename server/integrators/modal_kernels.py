@@ -19,7 +19,9 @@ from ``m . z' -+ b . |z'|`` and, where that bound cannot prove it, node by node.
 
 One pass over each particle's row (``z`` particle-major, shape (n, M)); particles of one
 class in a row of the batch share their coefficient rows; the loop over blocks of
-:data:`BLOCK` particles runs on numba's threads (:mod:`parscale.server.threads`). Each
+:data:`BLOCK` particles runs on numba's threads (:mod:`parscale.server.threads`); the
+node-by-node check, rarely needed, runs after each block's hot loop, so that the hot loop
+stays free of it (and vectorised). Each
 particle is computed alone by the same instructions, so the results do not depend on the
 thread count or on the other particles.
 
@@ -104,6 +106,24 @@ def parallel_jit(signature: str, size: int):
 KERNELS: list = []
 
 
+def lazy_jit(signature: str):
+    """A serial kernel compiled for ``signature`` (any layouts) when first called."""
+
+    def wrap(func):
+        compiled = []
+
+        @functools.wraps(func)
+        def kernel(*args):
+            if not compiled:
+                compiled.append(numba.njit(signature, cache=True, nogil=True)(func))
+            return compiled[0](*args)
+
+        KERNELS.append(kernel)
+        return kernel
+
+    return wrap
+
+
 @jit
 def node_value(basis, i, z):  # pragma: no cover - compiled
     """Node ``i`` of the modal state ``z`` (M,) in ``basis`` (M, M): ``basis[i] . z`` (K)."""
@@ -131,81 +151,91 @@ def apply_basis(
                 dst[j, i] = node_value(basis, i, row)
 
 
+#: Validity of a new state, as the hot loop decides it (:func:`_step_rows`).
+INVALID, VALID, UNPROVEN = 0, 1, 2
+
+
 @jit
-def _check(basis, new, flow, surface, centre, mean, spread):  # pragma: no cover - compiled
-    """Whether a new state (M,) is valid: finite nodes > 0 K and a finite heat flow."""
-    if not (np.isfinite(flow) and surface > 0.0 and centre > 0.0):
-        return False
-    if mean - spread > MARGIN * (mean + spread) and mean + spread < HUGE:
-        return surface < np.inf and centre < np.inf
-    for i in range(new.shape[0]):  # the bound proves nothing: every node
+def _nodes_valid(basis, new):  # pragma: no cover - compiled
+    """Whether every node of the modal state ``new`` (M,) is finite and > 0 K."""
+    for i in range(new.shape[0]):
         node = node_value(basis, i, new)
         if not (node > 0.0 and node < np.inf):
             return False
-    return surface < np.inf and centre < np.inf
+    return True
 
 
 @jit
 def _step_rows(  # noqa: PLR0913 - the kernel's operands  # pragma: no cover - compiled
-    z, a, b, cf, cu, basis, u_s, q_source, held, has_held, drives, new, out, ok
+    z, a, b, cf, cu, u_s, q_source, held, has_held, drives, start, out, status
 ):
-    """:func:`modal_step` of the particles ``a..b``, all of the class of ``cf``, ``cu``."""
+    """:func:`modal_step` of the particles ``a..b``, all of the class of ``cf``, ``cu``.
+
+    Each particle's start row is kept in ``start`` (row ``j - a``); ``status[j - a]`` says
+    whether the new state is valid, not, or not proven by the bound (checked node by node
+    after this loop: the node loop here would keep the compiler from vectorising it).
+    """
     m = z.shape[1]
     last = m - 1
-    keep, decay, drive, g_s, g_q = cf[KEEP], cf[DECAY], cf[D], cf[G_S], cf[G_Q]
-    shift, r = cf[A], cf[R]
-    w_q, w_surface, w_centre, w_mean, w_bound = (
-        cf[W_Q],
-        cf[W_SURFACE],
-        cf[W_CENTRE],
-        cf[MEAN],
-        cf[BOUND],
-    )
     for j in range(a, b):
-        start_h = z[j, last]
-        if has_held:  # (Dirichlet) the surface node jumps to the held value: z_h
-            z[j, last] = held[j]
-        zh = z[j, last]
-        us, qs = u_s[j], q_source[j]
-        flow = cu[0] * us + cu[1] * qs
-        surface = cu[2] * us + cu[3] * qs
-        centre = cu[4] * us + cu[5] * qs
-        corr = 0.0  # the energy correction of the start state
+        row = z[j]
+        kept = start[j - a]
         for k in range(m):
-            corr += r[k] * z[j, k]
+            kept[k] = row[k]
+        if has_held:  # (Dirichlet) the surface node jumps to the held value: z_h
+            row[last] = held[j]
+        zh = row[last]
+        us, qs = u_s[j], q_source[j]
+        corr = 0.0  # the energy correction of the start state
+        flow = 0.0
+        surface = 0.0
+        centre = 0.0
+        for k in range(m):  # what the start state gives (read only: it vectorises)
+            x = row[k]
+            corr += cf[R, k] * x
+            flow += cf[W_Q, k] * x
+            surface += cf[W_SURFACE, k] * x
+            centre += cf[W_CENTRE, k] * x
+        flow += cu[0] * us + cu[1] * qs
+        surface += cu[2] * us + cu[3] * qs
+        centre += cu[4] * us + cu[5] * qs
         mean = 0.0
         spread = 0.0
         if drives:  # (one loop over every mode: no remainder iterations)
             for k in range(m):
-                x = z[j, k]
-                v = keep[k] * x + (
-                    decay[k] * x + shift[k] * corr + drive[k] * zh + g_s[k] * us + g_q[k] * qs
+                x = row[k]
+                v = cf[KEEP, k] * x + (
+                    cf[DECAY, k] * x
+                    + cf[A, k] * corr
+                    + cf[D, k] * zh
+                    + cf[G_S, k] * us
+                    + cf[G_Q, k] * qs
                 )
-                new[k] = v
-                flow += w_q[k] * x
-                surface += w_surface[k] * x
-                centre += w_centre[k] * x
-                mean += w_mean[k] * v
-                spread += w_bound[k] * abs(v)
+                row[k] = v
+                mean += cf[MEAN, k] * v
+                spread += cf[BOUND, k] * abs(v)
         else:  # (no held surface node: nothing driven)
             for k in range(m):
-                x = z[j, k]
-                v = keep[k] * x + (decay[k] * x + shift[k] * corr + g_s[k] * us + g_q[k] * qs)
-                new[k] = v
-                flow += w_q[k] * x
-                surface += w_surface[k] * x
-                centre += w_centre[k] * x
-                mean += w_mean[k] * v
-                spread += w_bound[k] * abs(v)
-        valid = _check(basis, new, flow, surface, centre, mean, spread)
-        ok[j] = valid
-        if valid:
-            for k in range(m):
-                z[j, k] = new[k]
-            out[0, j], out[1, j], out[2, j], out[3, j] = flow, surface, centre, mean
+                x = row[k]
+                v = cf[KEEP, k] * x + (
+                    cf[DECAY, k] * x + cf[A, k] * corr + cf[G_S, k] * us + cf[G_Q, k] * qs
+                )
+                row[k] = v
+                mean += cf[MEAN, k] * v
+                spread += cf[BOUND, k] * abs(v)
+        out[0, j], out[1, j], out[2, j], out[3, j] = flow, surface, centre, mean
+        if not (
+            np.isfinite(flow)
+            and surface > 0.0
+            and centre > 0.0
+            and surface < np.inf
+            and centre < np.inf
+        ):
+            status[j - a] = INVALID
+        elif mean - spread > MARGIN * (mean + spread) and mean + spread < HUGE:
+            status[j - a] = VALID  # the bound proves every node finite and > 0 K
         else:
-            z[j, last] = start_h
-            out[0, j], out[1, j], out[2, j], out[3, j] = 0.0, np.nan, np.nan, np.nan
+            status[j - a] = UNPROVEN
 
 
 @parallel_jit(
@@ -260,7 +290,8 @@ def modal_step(
     for block in numba.prange((n + BLOCK - 1) // BLOCK):
         j0 = block * BLOCK
         j1 = min(j0 + BLOCK, n)
-        new = np.empty(m)
+        start = np.empty((j1 - j0, m))
+        status = np.empty(j1 - j0, np.uint8)
         a = j0
         while a < j1:  # runs of one class
             c = labels[a]
@@ -268,10 +299,40 @@ def modal_step(
             while b < j1 and labels[b] == c:
                 b += 1
             _step_rows(
-                z, a, b, coef[c], coef_u[c], bases[c], u_s, q_source, held, has_held, drives, new,
-                out, ok,
+                z, a, b, coef[c], coef_u[c], u_s, q_source, held, has_held, drives,
+                start[a - j0 :], out, status[a - j0 :],
             )  # fmt: skip
             a = b
+        for j in range(j0, j1):  # the rest of the check, and failed particles' states
+            verdict = status[j - j0]
+            if verdict == UNPROVEN:
+                verdict = VALID if _nodes_valid(bases[labels[j]], z[j]) else INVALID
+            ok[j] = verdict == VALID
+            if verdict == INVALID:
+                for k in range(m):
+                    z[j, k] = start[j - j0, k]
+                out[0, j], out[1, j], out[2, j], out[3, j] = 0.0, np.nan, np.nan, np.nan
+
+
+@lazy_jit("UniTuple(b1, 3)(f8[::1], f8[::1], f8[::1], f8[::1], b1[::1])")
+def class_summary(key_radius, key_h, radius, h, inside):  # pragma: no cover - compiled
+    """One pass over a batch's class columns: what :meth:`ExactIntegrator.modal_step` asks.
+
+    Returns whether every row is ``inside`` the modal state, whether the rows inside are
+    all in the class of their (``radius``, ``h``) (their keys ``key_radius``, ``key_h``),
+    and whether ``radius`` and ``h`` are each one value (a single class); all (n,).
+    """
+    n = radius.shape[0]
+    all_inside = True
+    same = True
+    uniform = True
+    r0, h0 = radius[0], h[0]
+    for j in range(n):  # (without branches: it vectorises)
+        r, hj, held = radius[j], h[j], inside[j]
+        uniform &= (r == r0) & (hj == h0)
+        all_inside &= held
+        same &= (not held) | ((key_radius[j] == r) & (key_h[j] == hj))
+    return all_inside, same, uniform
 
 
 def compile_kernels() -> float:
@@ -291,4 +352,5 @@ def compile_kernels() -> float:
     modal_step(z, labels, ones, ones, ones, False, False, coef, np.zeros((1, 6)), bases,
                np.empty((4, n)), ok)  # fmt: skip
     apply_basis(bases, labels, z, np.empty((n, m), order="F"), ok)
+    class_summary(ones, ones, ones, ones, ok)
     return time.perf_counter() - start
