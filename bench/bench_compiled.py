@@ -15,6 +15,9 @@ interleaved repeats of:
   the chunked product in place and its checks: the old path at this N);
 * N = 1e6 on one thread and on two (the speed-up; on a shared machine it measures the
   neighbours too);
+* where the compiled path's time goes: the kernel (``modal_kernels.modal_step``) timed
+  inside the same advances, the rest of ``advance`` (validation, boundary copies, the
+  surface input, the store's bookkeeping, the reply) beside it;
 * the error column: both paths on the cooled sphere with T_fluid = 300 K for 1 s
   (1000 steps), the max node error against Crank's series (eq. 6.39, 200 terms), and
   the largest difference between the two paths after the timing loops;
@@ -116,6 +119,30 @@ def compare(runs: dict, steps: int, repeats: int, clock: Clock) -> dict:
     return samples
 
 
+def breakdown(s, data, steps: int, repeats: int, counter: list[int]) -> dict[str, float]:
+    """Min CPU s per particle-step of whole advances and of the kernel inside them."""
+    from parscale.server.integrators import exact
+
+    kernel = exact.kernels.modal_step
+    inside = [0.0]
+
+    def timed_kernel(*args):
+        start = time.process_time()
+        kernel(*args)
+        inside[0] += time.process_time() - start
+
+    best = (np.inf, np.inf)
+    exact.kernels.modal_step = timed_kernel
+    try:
+        for _ in range(repeats):
+            inside[0] = 0.0
+            cpu, _ = timed(s, data, steps, counter)
+            best = min(best, (cpu, inside[0] / (steps * s.n)))
+    finally:
+        exact.kernels.modal_step = kernel
+    return {"advance": best[0], "kernel": best[1], "rest": best[0] - best[1]}
+
+
 def crank_error(path: str, n: int = 64, steps: int = 1000) -> float:
     """Max node error (K) against Crank's series after ``steps`` steps at T_fluid = 300 K."""
     s = system(n, path)
@@ -180,6 +207,8 @@ def main(argv=None) -> int:
     data = boundaries(n)
     runs = {path: (system(n, path), data, 1) for path in ("compiled", "baseline")}
     pair = compare(runs, steps, repeats, clock)
+    clock.log("where the compiled path's time goes")
+    parts = breakdown(runs["compiled"][0], data, steps, repeats, [0])
     del runs
     clock.log(f"N = {n_big}: one thread and {two}")
     big_data = boundaries(n_big)
@@ -240,6 +269,15 @@ def main(argv=None) -> int:
         "",
         markdown_table(headers, [row(k, v, base) for k, v in pair.items()], "lrrrr"),
         "",
+        "Where the compiled path's time goes (min CPU over repeats, the kernel timed "
+        "inside the same advances):",
+        "",
+        markdown_table(
+            ["part", "per particle-step"],
+            [[k, format_time(v)] for k, v in parts.items()],
+            "lr",
+        ),
+        "",
         f"## N = {n_big}: threads",
         "",
         markdown_table(
@@ -288,6 +326,7 @@ def main(argv=None) -> int:
             "config": {"N": n, "N_threads": n_big, "M": NODES, "dt": DT, "steps": steps,
                        "repeats": repeats, "threads": two},
             "times": pair,
+            "parts": parts,
             "threads": threads,
             "errors": errors,
             "difference": difference,
