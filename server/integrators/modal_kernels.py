@@ -178,20 +178,19 @@ def _step_rows(  # noqa: PLR0913 - the kernel's operands  # pragma: no cover - c
     m = z.shape[1]
     last = m - 1
     for j in range(a, b):
-        row = z[j]
-        kept = start[j - a]
+        i = j - a
         for k in range(m):
-            kept[k] = row[k]
+            start[i, k] = z[j, k]
         if has_held:  # (Dirichlet) the surface node jumps to the held value: z_h
-            row[last] = held[j]
-        zh = row[last]
+            z[j, last] = held[j]
+        zh = z[j, last]
         us, qs = u_s[j], q_source[j]
         corr = 0.0  # the energy correction of the start state
         flow = 0.0
         surface = 0.0
         centre = 0.0
         for k in range(m):  # what the start state gives (read only: it vectorises)
-            x = row[k]
+            x = z[j, k]
             corr += cf[R, k] * x
             flow += cf[W_Q, k] * x
             surface += cf[W_SURFACE, k] * x
@@ -203,7 +202,7 @@ def _step_rows(  # noqa: PLR0913 - the kernel's operands  # pragma: no cover - c
         spread = 0.0
         if drives:  # (one loop over every mode: no remainder iterations)
             for k in range(m):
-                x = row[k]
+                x = z[j, k]
                 v = cf[KEEP, k] * x + (
                     cf[DECAY, k] * x
                     + cf[A, k] * corr
@@ -211,16 +210,16 @@ def _step_rows(  # noqa: PLR0913 - the kernel's operands  # pragma: no cover - c
                     + cf[G_S, k] * us
                     + cf[G_Q, k] * qs
                 )
-                row[k] = v
+                z[j, k] = v
                 mean += cf[MEAN, k] * v
                 spread += cf[BOUND, k] * abs(v)
         else:  # (no held surface node: nothing driven)
             for k in range(m):
-                x = row[k]
+                x = z[j, k]
                 v = cf[KEEP, k] * x + (
                     cf[DECAY, k] * x + cf[A, k] * corr + cf[G_S, k] * us + cf[G_Q, k] * qs
                 )
-                row[k] = v
+                z[j, k] = v
                 mean += cf[MEAN, k] * v
                 spread += cf[BOUND, k] * abs(v)
         out[0, j], out[1, j], out[2, j], out[3, j] = flow, surface, centre, mean
