@@ -50,8 +50,9 @@ def test_directory_claims_registers_and_drops():
     assert sh.home_of(np.array([0, 5, 7]), 4).tolist() == [0, 1, 3]
 
 
-def _system(n=40, ids=None):
-    scene = make_scene(8, integrator="exact", T_fluid=300.0, h_fluid=120.0)
+def _system(n=40, ids=None, kind="flux", integrator="exact"):
+    boundary = {"T_fluid": 300.0, "h_fluid": 120.0} if kind == "flux" else {"T_wall": 300.0}
+    scene = make_scene(8, integrator=integrator, kind=kind, **boundary)
     system = ParticleSystem(scene)
     rng = np.random.default_rng(2)
     ids = np.arange(n) if ids is None else ids
@@ -59,32 +60,47 @@ def _system(n=40, ids=None):
     return system
 
 
-def test_moved_particles_step_exactly_as_if_they_had_stayed():
-    stay, source, target = _system(), _system(), _system(0)
+@pytest.mark.parametrize(
+    "kind,integrator", [("flux", "exact"), ("dirichlet", "exact"), ("flux", "auto")]
+)
+def test_moved_particles_step_exactly_as_if_they_had_stayed(kind, integrator):
+    """Moved in the exact propagator's modal state (two radius classes, the target building
+    them alone), with particles added to the target before them: every later step and
+    read is bit for bit the stayed particles'."""
+    stay, source, target = (
+        _system(kind=kind),
+        _system(kind=kind),
+        _system(3, np.array([100, 101, 102]), kind),
+    )
     rng = np.random.default_rng(4)
     ids = np.arange(40)
     moving = np.array([3, 17, 29, 30, 31, 8])
+    field = "Q_contact" if kind == "flux" else "T_wall"
     for k in range(6):
-        q = rng.normal(0, 0.05, 40)
+        q = rng.normal(0, 0.05, 40) if kind == "flux" else rng.uniform(300.0, 900.0, 40)
         if k == 3:  # move mid-run, with held boundary values and time
             sh.put_particles(target, sh.take_particles(source, moving))
         keep = ~np.isin(ids, moving) if k >= 3 else np.ones(40, bool)
-        stay.advance(ids[keep], 1e-3, {"Q_contact": q[keep]}, t=k * 1e-3)
+        stay.advance(ids[keep], 1e-3, {field: q[keep]}, t=k * 1e-3)
         if k >= 3:  # the same batches as the moved run
-            stay.advance(ids[~keep], 1e-3, {"Q_contact": q[~keep]}, t=k * 1e-3)
-        source.advance(ids[keep], 1e-3, {"Q_contact": q[keep]}, t=k * 1e-3)
+            stay.advance(ids[~keep], 1e-3, {field: q[~keep]}, t=k * 1e-3)
+        source.advance(ids[keep], 1e-3, {field: q[keep]}, t=k * 1e-3)
         if k >= 3:
-            target.advance(ids[~keep], 1e-3, {"Q_contact": q[~keep]}, t=k * 1e-3)
+            target.advance(ids[~keep], 1e-3, {field: q[~keep]}, t=k * 1e-3)
+        if k == 4:  # the target's own particles, stepped and added after the move
+            target.advance(np.array([100, 101, 102]), 1e-3, t=0.0)
+            target.add(np.array([103]), 7e-4, 500.0)
+    assert target.store.modal_owner is not None  # stepped in the exact path's modal state
     fields = ["T_profile", "time", "Q_surface", "radius"]
     want = stay.outputs(moving, fields)
     got = target.outputs(moving, fields)
     for name in fields:
         assert np.array_equal(got[name], want[name]), name
-    assert source.n == 34 and target.n == 6
-    again = sh.state_from_arrays(sh.state_arrays(target.export_state()), "exact")
+    assert source.n == 34 and target.n == 10
+    again = sh.state_from_arrays(sh.state_arrays(target.export_state()), integrator)
     with pytest.raises(ParscaleError) as err:  # already there: nothing added
         sh.put_particles(target, again)
-    assert err.value.code is ErrorCode.DUPLICATE_ID and target.n == 6
+    assert err.value.code is ErrorCode.DUPLICATE_ID and target.n == 10
 
 
 @pytest.mark.parametrize("parts,shards", [(4, 2), (2, 4), (3, 3), (1, 5), (5, 2)])
