@@ -8,11 +8,22 @@ so look-ups are vectorised (no Python loop over particles); the rows of the
 last large look-up are remembered. Row order is internal: the system may
 permute rows (:meth:`ParticleStore.permute`) to keep particles stepped together
 adjacent.
+
+The state of a particle may instead live in an integrator's modal coordinates (the
+exact propagator's, :meth:`ParticleStore.enter_modal`), row by row: a row in the modal
+state holds ``z`` and the key of the class whose basis it is expressed in; its node
+temperatures are computed when :attr:`ParticleStore.T` is read, read-only. Whoever
+writes node temperatures asks for :meth:`ParticleStore.T_for_update` of those rows,
+which leave the modal state (the others keep it). Adding, removing and permuting rows
+and moving particles to another store (:meth:`ParticleStore.take_modal`,
+:meth:`ParticleStore.put_modal`) keep every other row's modal state as it is, so a
+particle's results depend only on what happened to it, not on its neighbours in the
+store: a particle moved between shards steps bit for bit as if it had stayed.
 """
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 
 import numpy as np
 from parscale.protocol.errors import ErrorCode, ParscaleError
@@ -73,10 +84,6 @@ class ParticleStore:
     extras : mapping of str to (shape, default)
         Further per-particle arrays a scene needs (concentrations, reaction rates,
         step sizes, ...): the shape of one particle's entry and its initial value.
-    spare_nodes : int
-        Scratch columns held after the M node columns of the state (see
-        :meth:`state_buffers`); 0: none, and no second buffer.
-
     """
 
     def __init__(
@@ -85,10 +92,8 @@ class ParticleStore:
         boundary_defaults: Mapping[str, float | np.ndarray],
         capacity: int = 64,
         extras: Mapping[str, tuple[tuple[int, ...], float]] | None = None,
-        spare_nodes: int = 0,
     ) -> None:
         self.n_nodes = int(n_nodes)
-        self.spare_nodes = int(spare_nodes)
         self.boundary_defaults = {k: np.asarray(v, float) for k, v in boundary_defaults.items()}
         self.extra_defaults = {k: float(d) for k, (_, d) in (extras or {}).items()}
         #: shape of one particle's entry and default of each extra array
@@ -99,11 +104,17 @@ class ParticleStore:
         self._ids = np.empty(cap, np.int64)
         self._radius = np.empty(cap)
         self._time = np.empty(cap)
-        # node-major (see ``T``), the spare columns after the nodes; the second buffer of
-        # state_buffers is allocated when first asked for
-        self._T = np.empty((cap, self.n_nodes + self.spare_nodes), order="F")
-        self._T_next: np.ndarray | None = None
-        self._next_handed_out = False
+        self._T = np.empty((cap, self.n_nodes), order="F")  # node-major (see ``T``)
+        # the modal state (see enter_modal): rows of z and of the class key they are in
+        self._z: np.ndarray | None = None
+        self._z_key: np.ndarray | None = None
+        self._z_inside: np.ndarray | None = None  # rows whose state is z (not their nodes)
+        self._z_changed: np.ndarray | None = None  # rows stepped since their nodes were read
+        self._z_edges: np.ndarray | None = None  # their surface and centre nodes as reported
+        self._modal_owner: object | None = None
+        self._to_nodes: Callable[..., None] | None = None
+        self._nodes_stale = False
+        self._held_modal = False  # some row may be in the modal state
         self._q_surface = np.zeros(cap)
         self._boundary = {k: np.empty((cap, *v.shape)) for k, v in self.boundary_defaults.items()}
         self._extras = {k: np.empty((cap, *shape)) for k, (shape, _) in (extras or {}).items()}
@@ -129,39 +140,153 @@ class ParticleStore:
 
     @property
     def T(self) -> np.ndarray:
-        """Node temperatures in K, shape (n, M), centre first.
+        """Node temperatures in K, shape (n, M), centre first (read-only in a modal state).
 
         Held node-major (Fortran order: each node's values of all particles are
-        contiguous), so ``T.T`` of a block of rows is a matrix with contiguous rows, the
-        layout in which a batch of propagator products is one fast BLAS call, and the
-        surface and centre columns are contiguous.
+        contiguous), so the surface and centre columns are contiguous. Rows in the modal
+        state (:meth:`enter_modal`) are computed from it when first read after a step, and
+        the view is read-only while any row is: write through :meth:`T_for_update`.
         """
+        if self._nodes_stale:
+            self._materialise()
+        view = self._T[: self.n, : self.n_nodes]
+        if self._held_modal:
+            view.flags.writeable = False
+        return view
+
+    def T_for_update(self, rows: slice | np.ndarray | None = None) -> np.ndarray:
+        """:attr:`T`, writable: ``rows`` (None: all) leave the modal state (write only those).
+
+        The other rows keep their modal state, and with it their bits.
+        """
+        if rows is None:
+            self.leave_modal()
+        else:
+            if self._nodes_stale:
+                self._materialise()
+            if self._z_inside is not None:
+                self._z_inside[: self.n][rows] = False
         return self._T[: self.n, : self.n_nodes]
 
-    def state_buffers(self) -> tuple[np.ndarray, np.ndarray]:
-        """The state with its spare columns and a second buffer, each (n, M + spare).
+    def nodes_of(self, rows: slice | np.ndarray) -> np.ndarray:
+        """The stored node temperatures of ``rows`` not in the modal state (K, (k, M)).
 
-        Both node-major like :attr:`T`. For a step of the whole store that reads the
-        state and writes the next one elsewhere (no copy of the start state): write all
-        rows of the second buffer's first M columns, then call :meth:`swap_state`. The
-        spare columns of both are scratch, and so is the second buffer between steps.
+        No row is computed from its modal state: for the rows an integrator is about to
+        project (:meth:`modal_state`'s ``inside`` unset), whose nodes are their state.
         """
-        if self.spare_nodes == 0:
-            raise ValueError("a store without spare nodes has no second state buffer")
-        if self._T_next is None or self._T_next.shape != self._T.shape:
-            self._T_next = np.empty(self._T.shape, order="F")
-        self._next_handed_out = True
-        return self._T[: self.n], self._T_next[: self.n]
+        return self._T[: self.n, : self.n_nodes][rows]
 
-    def swap_state(self) -> None:
-        """Make the second buffer of :meth:`state_buffers` the state (views of the old go stale).
+    # -- the modal state -------------------------------------------------------------
+    @property
+    def modal_owner(self) -> object | None:
+        """The integrator whose modal coordinates hold rows' states (None: none does)."""
+        return self._modal_owner
 
-        Only right after :meth:`state_buffers`, with no add, remove or reordering between.
+    def enter_modal(self, owner: object, to_nodes: Callable[..., None]) -> None:
+        """Let ``owner`` hold rows' states in its modal coordinates from now on.
+
+        Rows enter one by one: the owner projects those of :meth:`modal_state`'s
+        ``inside`` unset and sets it. ``to_nodes(z, key, T, rows)`` writes the node
+        temperatures ``T`` (n, M) of the modal states ``z`` (n, M) in classes ``key``
+        (n, 2) where ``rows`` (n,) is set, only those of rows that changed (the keys of
+        the other rows may be anything). Rows that came in the modal state from another
+        store (:meth:`put_modal`) keep it: every owner of a scene has the same bases.
+        Another owner's modal state is left first (:meth:`leave_modal`).
         """
-        if not self._next_handed_out:
-            raise ValueError("swap_state without state_buffers since the last change")
-        self._T, self._T_next = self._T_next, self._T
-        self._next_handed_out = False
+        if self._modal_owner is owner:
+            return
+        if self._modal_owner is not None:
+            self.leave_modal()
+        self._allocate_modal()
+        self._modal_owner, self._to_nodes = owner, to_nodes
+        self._held_modal = True
+
+    def _allocate_modal(self) -> None:
+        if self._z is not None:
+            return
+        cap = self._T.shape[0]
+        self._z = np.empty((cap, self.n_nodes))
+        self._z_key = np.zeros((cap, 2), order="F")  # (columns contiguous)
+        self._z_inside = np.zeros(cap, bool)
+        self._z_changed = np.zeros(cap, bool)
+        self._z_edges = np.empty((cap, 2), order="F")
+
+    def modal_state(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The modal state (n, M), class keys (n, 2) and ``inside`` (n,) rows, as views.
+
+        ``z`` and ``key`` are a row's state where ``inside`` is set; the owner sets it when
+        it projects a row's node temperatures (:meth:`nodes_of`).
+        """
+        if self._modal_owner is None:
+            raise ValueError("the store holds node temperatures, not a modal state")
+        n = self.n
+        return self._z[:n], self._z_key[:n], self._z_inside[:n]
+
+    def modal_changed(
+        self, rows: slice | np.ndarray, surface: np.ndarray, centre: np.ndarray
+    ) -> None:
+        """The modal states of ``rows`` were stepped: their nodes are computed when next read.
+
+        ``surface`` and ``centre`` (K, per row) are the surface and centre nodes the step
+        reported; the nodes read are these, bit for bit (the others from the modal state).
+        """
+        if self._modal_owner is None:
+            raise ValueError("the store holds node temperatures, not a modal state")
+        n = self.n
+        self._z_changed[:n][rows] = True
+        self._z_edges[:n, 0][rows] = surface
+        self._z_edges[:n, 1][rows] = centre
+        self._nodes_stale = True
+
+    def leave_modal(self) -> None:
+        """Hold node temperatures again in every row (computed from the modal state)."""
+        if self._nodes_stale:
+            self._materialise()
+        if self._z_inside is not None:
+            self._z_inside[:] = False
+        self._modal_owner = self._to_nodes = None
+        self._held_modal = False
+
+    def take_modal(self, rows: np.ndarray) -> dict[str, np.ndarray]:
+        """The modal state of ``rows`` to move them to another store (:meth:`put_modal`).
+
+        ``z`` (k, M), ``key`` (k, 2) and ``inside`` (k,) copies; empty if no row of the
+        store is in a modal state. Their node temperatures are current after this.
+        """
+        if not self._held_modal:
+            return {}
+        if self._nodes_stale:
+            self._materialise()
+        n = self.n
+        return {
+            "z": self._z[:n][rows],
+            "key": self._z_key[:n][rows],
+            "inside": self._z_inside[:n][rows],
+        }
+
+    def put_modal(
+        self, rows: np.ndarray, z: np.ndarray, key: np.ndarray, inside: np.ndarray
+    ) -> None:
+        """Give ``rows`` the modal state of :meth:`take_modal` (their nodes set already)."""
+        inside = np.asarray(inside, bool)
+        if not inside.any():
+            return
+        self._allocate_modal()
+        n = self.n
+        self._z[:n][rows] = z
+        self._z_key[:n][rows] = key
+        self._z_inside[:n][rows] = inside
+        self._z_changed[:n][rows] = False
+        self._held_modal = True
+
+    def _materialise(self) -> None:
+        n, changed = self.n, self._z_changed[: self.n]
+        T = self._T[:n, : self.n_nodes]
+        self._to_nodes(self._z[:n], self._z_key[:n], T, changed)
+        rows = np.flatnonzero(changed)
+        T[rows, -1], T[rows, 0] = self._z_edges[rows, 0], self._z_edges[rows, 1]
+        changed[:] = False
+        self._nodes_stale = False
 
     @property
     def Q_surface(self) -> np.ndarray:
@@ -244,7 +369,11 @@ class ParticleStore:
     def add(
         self, ids: np.ndarray, radius: np.ndarray, T: np.ndarray, time: np.ndarray
     ) -> np.ndarray:
-        """Append particles (inputs already validated); return their rows."""
+        """Append particles (inputs already validated); return their rows.
+
+        The new rows hold node temperatures (not in the modal state); the other rows are
+        untouched.
+        """
         k = ids.size
         check_unique(ids)
         present = self.contains(ids)
@@ -257,6 +386,8 @@ class ParticleStore:
             )
         self._reserve(self.n + k)
         rows = np.arange(self.n, self.n + k)
+        if self._z is not None:
+            self._z_inside[rows] = self._z_changed[rows] = False
         self._ids[rows] = ids
         self._radius[rows] = radius
         self._time[rows] = time
@@ -298,11 +429,17 @@ class ParticleStore:
         self._changed()
 
     def _arrays(self) -> list[np.ndarray]:
+        modal = (
+            [self._z, self._z_key, self._z_inside, self._z_changed, self._z_edges]
+            if self._z is not None
+            else []
+        )
         return [
             self._ids,
             self._radius,
             self._time,
-            self._T[:, : self.n_nodes],
+            self._T,
+            *modal,
             self._q_surface,
             *self._boundary.values(),
             *self._extras.values(),
@@ -321,11 +458,13 @@ class ParticleStore:
 
         self._ids, self._radius, self._time = grow(self._ids), grow(self._radius), grow(self._time)
         self._T, self._q_surface = grow(self._T, "F"), grow(self._q_surface)
-        self._T_next = None
+        if self._z is not None:
+            self._z, self._z_key = grow(self._z), grow(self._z_key, "F")
+            self._z_inside, self._z_changed = grow(self._z_inside), grow(self._z_changed)
+            self._z_edges = grow(self._z_edges, "F")
         self._boundary = {k: grow(v) for k, v in self._boundary.items()}
         self._extras = {k: grow(v) for k, v in self._extras.items()}
 
     def _changed(self) -> None:
         self.version += 1
-        self._next_handed_out = False
         self._sorted_ids = self._sorted_rows = self._last_lookup = None

@@ -54,64 +54,147 @@ def test_remove_everything_then_add():
     assert s.rows(np.array([1]))[0] == 0
 
 
-def test_state_buffers_swap_into_the_state_and_keep_the_spare_columns_out_of_it():
-    s = ParticleStore(4, {"T_fluid": 300.0}, capacity=2, spare_nodes=2)
-    ids = np.arange(5)
-    s.add(ids, np.ones(5), np.arange(20.0).reshape(5, 4) + 300, np.zeros(5))
-    assert s.T.shape == (5, 4) and s.T.strides[0] == s.T.itemsize  # node-major, no spares
-    state, nxt = s.state_buffers()
-    assert state.shape == nxt.shape == (5, 6) and nxt.strides[0] == nxt.itemsize
-    np.testing.assert_array_equal(state[:, :4], s.T)
-    state[:, 4:] = -1.0  # scratch: never part of T
-    nxt[:, :4] = s.T + 1.0
-    before = s.T.copy()
-    s.swap_state()
-    np.testing.assert_array_equal(s.T, before + 1.0)
-    # rows keep their particles through remove, permute and growth, spares or not
-    s.remove(np.array([1]))
-    s.permute(0, np.array([3, 2, 1, 0]))
-    s.add(np.arange(10, 20), np.ones(10), np.full((10, 4), 900.0), np.zeros(10))
-    for i, row in zip(s.ids, s.T, strict=True):
-        expected = 900.0 if i >= 10 else before[i] + 1.0
-        np.testing.assert_array_equal(row, expected)
-    state, nxt = s.state_buffers()  # the second buffer grew with the store
-    assert state.shape == nxt.shape == (14, 6)
+class Doubling:
+    """A toy modal basis: node temperatures are the modal state times the key's radius.
+
+    It refuses to read the key of a row it is not asked for (a store may hold anything
+    there: rows not in the modal state).
+    """
+
+    def __init__(self):
+        self.calls = 0
+
+    def __call__(self, z, key, T, rows):
+        self.calls += 1
+        assert (key[rows, 0] > 0).all()
+        T[rows] = (z * key[:, :1])[rows]
 
 
-def test_a_store_without_spare_nodes_has_no_second_buffer():
+def project(store, rows=None):
+    """Bring ``rows`` (None: all) into the toy basis's modal state: z = T / radius."""
+    z, key, inside = store.modal_state()
+    rows = np.flatnonzero(~inside) if rows is None else rows
+    z[rows] = store.nodes_of(rows) / store.radius[rows, None]
+    key[rows, 0], key[rows, 1] = store.radius[rows], 0.0
+    inside[rows] = True
+    return z
+
+
+def modal(store, to_nodes):
+    """Enter a modal state z = T / radius (the toy basis) and return it."""
+    store.enter_modal(to_nodes, to_nodes)
+    return project(store)
+
+
+def changed(store, z, rows, offset=0.0):
+    """``modal_changed`` of ``rows``, the surface and centre reported as the toy basis's."""
+    nodes = (z * store.radius[:, None])[rows]
+    store.modal_changed(rows, nodes[:, -1] + offset, nodes[:, 0] + offset)
+
+
+def test_a_modal_state_gives_read_only_nodes_computed_once_per_change():
     s = filled()
-    with pytest.raises(ValueError, match="spare"):
-        s.state_buffers()
-    with pytest.raises(ValueError, match="swap_state"):
-        s.swap_state()
+    to_nodes = Doubling()
+    z = modal(s, to_nodes)
+    before = s.T.copy()
+    assert s.modal_owner is to_nodes and not s.T.flags.writeable
+    with pytest.raises(ValueError, match="read-only"):
+        s.T[0, 0] = 1.0
+    assert to_nodes.calls == 0  # nothing changed yet: the nodes are current
+    z[1:] += 1.0
+    changed(s, z, slice(1, s.n), offset=0.5)  # reported surface and centre: +0.5 K
+    expected = before[1:] + s.radius[1:, None]
+    expected[:, [0, -1]] += 0.5
+    np.testing.assert_allclose(s.T[1:], expected)  # the reported ones, the others computed
+    np.testing.assert_array_equal(s.T[0], before[0])  # not stepped: not computed
+    s.T  # noqa: B018 - a second read computes nothing
+    assert to_nodes.calls == 1
+    T = s.T_for_update()  # leaves the modal state, writable
+    assert s.modal_owner is None and T.flags.writeable
+    T[0, 0] = 1.0
+    assert s.T[0, 0] == 1.0
+    with pytest.raises(ValueError, match="node temperatures"):
+        s.modal_state()
+
+
+def test_rows_written_leave_the_modal_state_alone():
+    s = filled()
+    to_nodes = Doubling()
+    z = modal(s, to_nodes)
+    z += 1.0
+    changed(s, z, slice(0, s.n))
+    kept = z[[0, 1, 3, 5]].copy()
+    T = s.T_for_update(np.array([2, 4]))  # only these rows' nodes become the state
+    T[[2, 4]] = 777.0
+    z, key, inside = s.modal_state()
+    assert s.modal_owner is to_nodes and inside.tolist() == [1, 1, 0, 1, 0, 1]
+    np.testing.assert_array_equal(z[[0, 1, 3, 5]], kept)  # untouched, bit for bit
+    project(s)  # the owner projects only the rows that left
+    assert (z[[2, 4]] == 777.0 / s.radius[[2, 4], None]).all()
+    np.testing.assert_array_equal(z[[0, 1, 3, 5]], kept)
+
+
+def test_modal_rows_keep_their_particles_through_add_remove_permute_and_growth():
+    s = filled()
+    to_nodes = Doubling()
+    z = modal(s, to_nodes)
+    z += 1.0  # each particle's nodes + its radius
+    changed(s, z, slice(0, s.n))
+    expected = {int(i): s.T[k].copy() for k, i in enumerate(s.ids)}
+    z, _, _ = s.modal_state()
+    z += 1.0
+    changed(s, z, np.arange(s.n))
+    states = {int(i): z[k].copy() for k, i in enumerate(s.ids)}
+    s.remove(np.array([11, 14]))
+    s.permute(0, np.array([3, 2, 1, 0]))
+    for i, row, r in zip(s.ids, s.T, s.radius, strict=True):
+        np.testing.assert_allclose(row, expected[int(i)] + r)
+    s.add(np.arange(100, 200), np.ones(100), np.full((100, 4), 900.0), np.zeros(100))
+    z, key, inside = s.modal_state()  # grown; the new rows hold their nodes only
+    assert s.modal_owner is to_nodes and inside.tolist() == [True] * 4 + [False] * 100
+    for k, i in enumerate(s.ids[:4]):  # the old rows' modal states, bit for bit
+        np.testing.assert_array_equal(z[k], states[int(i)])
+    for i, row, r in zip(s.ids[:4], s.T[:4], s.radius[:4], strict=True):
+        np.testing.assert_allclose(row, expected[int(i)] + r)
+    np.testing.assert_array_equal(s.T[4:], 900.0)
+    z = project(s)  # the new rows projected alone
+    z *= 2.0
+    changed(s, z, slice(0, s.n))
+    np.testing.assert_array_equal(s.T[4:], 1800.0)
+
+
+def test_a_modal_state_moves_to_another_store_as_it_is():
+    source, target = filled(), filled(2)
+    to_nodes = Doubling()
+    z = modal(source, to_nodes)
+    z += 0.25
+    changed(source, z, slice(0, source.n), offset=0.125)  # the reported edges are the nodes
+    rows = np.array([4, 1])
+    nodes, state = source.T[rows].copy(), z[rows].copy()
+    moved = source.take_modal(rows)
+    assert set(moved) == {"z", "key", "inside"}
+    source.remove(source.ids[rows])
+    new = target.add(np.array([90, 91]), np.array([1.8, 1.2]), nodes, np.zeros(2))
+    target.put_modal(new, **moved)
+    assert not target.T.flags.writeable  # rows in a modal state, no owner yet
+    np.testing.assert_array_equal(target.T[new], nodes)  # nothing computed again
+    target.enter_modal(to_nodes, to_nodes)
+    z_t, key_t, inside_t = target.modal_state()
+    assert inside_t.tolist() == [False, False, True, True]
+    np.testing.assert_array_equal(z_t[new], state)
+    np.testing.assert_array_equal(key_t[new, 0], [1.8, 1.2])
+    assert filled().take_modal(rows) == {}  # no modal state: nothing to carry
 
 
 def test_capacities_never_make_the_state_columns_a_multiple_of_4_kib_apart():
     from parscale.server.store import ALIASING_ROWS
 
-    s = ParticleStore(3, {"T_fluid": 300.0}, capacity=ALIASING_ROWS, spare_nodes=2)
+    s = ParticleStore(3, {"T_fluid": 300.0}, capacity=ALIASING_ROWS)
     strides = set()
     for k in range(40):  # small adds: the capacity doubles
         s.add(
             np.arange(100 * k, 100 * k + 100), np.ones(100), np.full((100, 3), 300.0), np.zeros(100)
         )
-        for buffer in s.state_buffers():
-            strides.add(buffer.strides[1])
+        strides.add(s.T.strides[1])
     assert len(strides) > 3 and all(stride % 4096 != 0 for stride in strides)
     np.testing.assert_array_equal(s.ids, np.arange(4000))
-
-
-def test_swap_state_only_right_after_state_buffers():
-    s = ParticleStore(4, {"T_fluid": 300.0}, capacity=2, spare_nodes=2)
-    s.add(np.arange(3), np.ones(3), np.full((3, 4), 300.0), np.zeros(3))
-    with pytest.raises(ValueError, match="swap_state"):
-        s.swap_state()  # never handed out
-    s.state_buffers()
-    s.add(np.array([7]), np.ones(1), np.full((1, 4), 400.0), np.zeros(1))
-    with pytest.raises(ValueError, match="swap_state"):
-        s.swap_state()  # the rows changed since
-    s.state_buffers()[1][:, :4] = 500.0
-    s.swap_state()
-    np.testing.assert_array_equal(s.T, 500.0)
-    with pytest.raises(ValueError, match="swap_state"):
-        s.swap_state()  # once per hand-out
