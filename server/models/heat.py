@@ -34,6 +34,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 
 import numpy as np
+from numba.extending import register_jitable
 from parscale.protocol.fields import HEAT_FLOWS
 from parscale.server.grid import SphericalGrid, node_sum
 from parscale.server.models.material import STEFAN_BOLTZMANN, Material
@@ -41,6 +42,7 @@ from parscale.server.models.material import STEFAN_BOLTZMANN, Material
 Boundary = Mapping[str, np.ndarray]
 
 
+@register_jitable
 def cube(x: np.ndarray) -> np.ndarray:
     """``x**3`` by multiplication (numpy's pow for exponent 3 is far slower)."""
     return x * x * x
@@ -62,10 +64,32 @@ def valid_temperatures(T: np.ndarray) -> np.ndarray:
         )
 
 
+@register_jitable
 def fourth(x: np.ndarray) -> np.ndarray:
     """``x**4`` by multiplication."""
     x2 = x * x
     return x2 * x2
+
+
+@register_jitable
+def flux_surface_flow(q_const, hA, rad, T_s):
+    """``Q_in = q_const - hA T_s - rad T_s^4`` (W) of a flux surface; ``rad`` None: none.
+
+    The surface law of :class:`SurfaceTerms`, written once: arrays here, scalars in the
+    compiled kernels (``register_jitable``; they pass ``rad`` 0 without radiation).
+    """
+    q = q_const - hA * T_s
+    if rad is not None:
+        q = q - rad * fourth(T_s)
+    return q
+
+
+@register_jitable
+def flux_surface_slope(hA, rad, T_s):
+    """``dQ_in / dT_s = -hA - 4 rad T_s^3`` (W/K) of :func:`flux_surface_flow`."""
+    if rad is None:
+        return -hA
+    return -hA - 4.0 * rad * cube(T_s)
 
 
 def heat_flow(bc: Boundary) -> np.ndarray:
@@ -121,10 +145,7 @@ class SurfaceTerms:
 
     def flow(self, T_s: np.ndarray) -> np.ndarray:
         """``Q_in`` (W) of a flux scene at surface temperatures ``T_s`` (K)."""
-        q = self.q_const - self.hA * T_s
-        if self.rad is not None:
-            q -= self.rad * fourth(T_s)
-        return q
+        return flux_surface_flow(self.q_const, self.hA, self.rad, T_s)
 
     def __getitem__(self, rows) -> SurfaceTerms:
         """The terms of some particles."""
@@ -134,9 +155,7 @@ class SurfaceTerms:
 
     def slope(self, T_s: np.ndarray) -> np.ndarray:
         """``dQ_in / dT_s`` (W/K) of a flux scene."""
-        if self.rad is None:
-            return -self.hA
-        return -self.hA - 4.0 * self.rad * cube(T_s)
+        return flux_surface_slope(self.hA, self.rad, T_s)
 
 
 def surface_terms(

@@ -20,7 +20,9 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
 
+import numba
 import numpy as np
+from numba.extending import register_jitable
 from parscale.server.config import Table, check_number, config_error
 
 STEFAN_BOLTZMANN = 5.670374419e-8  # W/(m^2 K^4)
@@ -52,6 +54,139 @@ def newton_inverse(
     return np.where(converged, T, np.nan)
 
 
+# -- the laws, written once: plain Python on arrays, compiled in the numba kernels ----------
+# ``register_jitable``: Python callers run this source unchanged (on arrays or scalars);
+# compiled kernels (:mod:`~parscale.server.integrators.ros2_kernels`) inline the same
+# source for scalars. Polynomials: ``c[k]`` the coefficient of ``T^k``; tables: points
+# ``Tp`` (increasing), ``values`` and :func:`table_points` (the integral at the points).
+@register_jitable
+def poly_value(c: np.ndarray, T):
+    """``sum_k c[k] T^k`` by Horner (a scalar for a constant polynomial)."""
+    acc = c[-1]
+    for k in range(c.size - 2, -1, -1):
+        acc = acc * T + c[k]
+    return acc
+
+
+@register_jitable
+def poly_slope(c: np.ndarray, T):
+    """``sum_k k c[k] T^(k-1)`` by Horner (a scalar for a linear polynomial)."""
+    acc = (c.size - 1) * c[-1] if c.size > 1 else 0.0
+    for k in range(c.size - 2, 0, -1):
+        acc = acc * T + k * c[k]
+    return acc
+
+
+@register_jitable
+def poly_integral(c: np.ndarray, T):
+    """``sum_k c[k] T^(k+1) / (k+1)``, ``int_0^T`` of :func:`poly_value`, by Horner."""
+    acc = 0.0
+    for k in range(c.size - 1, 0, -1):
+        acc = (acc + c[k] / (k + 1)) * T
+    return (acc + c[0]) * T
+
+
+@register_jitable
+def table_segment(Tp: np.ndarray, T: float) -> int:
+    """How many table points are <= ``T``, less one (``searchsorted(.., "right") - 1``).
+
+    NaN counts as above every point, as in numpy's sort order.
+    """
+    if not T == T:
+        return Tp.size - 1
+    lo, hi = 0, Tp.size
+    while lo < hi:
+        mid = (lo + hi) // 2
+        if Tp[mid] <= T:
+            lo = mid + 1
+        else:
+            hi = mid
+    return lo - 1
+
+
+@register_jitable
+def table_value(Tp: np.ndarray, v: np.ndarray, T: float) -> float:
+    """Linear interpolation in ``(Tp, v)``, constant beyond the ends (``np.interp``)."""
+    n = Tp.size
+    if n == 1:
+        return v[0]
+    if not T == T:
+        return T
+    if T <= Tp[0]:
+        return v[0]
+    if T >= Tp[n - 1]:
+        return v[n - 1]
+    j = table_segment(Tp, T)
+    slope = (v[j + 1] - v[j]) / (Tp[j + 1] - Tp[j])
+    return slope * (T - Tp[j]) + v[j]
+
+
+@register_jitable
+def table_slope(Tp: np.ndarray, v: np.ndarray, T: float) -> float:
+    """The slope of ``T``'s segment (the one above a table point); 0 beyond the ends."""
+    n = Tp.size
+    if n < 2 or T < Tp[0] or T >= Tp[n - 1]:
+        return 0.0
+    j = min(max(table_segment(Tp, T), 0), n - 2)
+    return (v[j + 1] - v[j]) / (Tp[j + 1] - Tp[j])
+
+
+@register_jitable
+def table_points(Tp: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """``int_0^Tp[i]`` of the table (``v[0] T`` below the first point, then trapezoids)."""
+    out = np.empty(Tp.size)
+    out[0] = v[0] * Tp[0]
+    acc = 0.0
+    for i in range(1, Tp.size):
+        acc += 0.5 * (v[i] + v[i - 1]) * (Tp[i] - Tp[i - 1])
+        out[i] = v[0] * Tp[0] + acc
+    return out
+
+
+@register_jitable
+def table_integral(Tp: np.ndarray, v: np.ndarray, points: np.ndarray, T: float) -> float:
+    """``int_0^T`` of :func:`table_value`; ``points`` from :func:`table_points`."""
+    n = Tp.size
+    if T < Tp[0]:
+        return v[0] * T
+    j = min(max(table_segment(Tp, T), 0), n - 1)
+    dT = T - Tp[j]
+    slope = 0.0
+    if T > Tp[0] and j < n - 1:
+        slope = (v[j + 1] - v[j]) / (Tp[j + 1] - Tp[j])
+    return points[j] + v[j] * dT + 0.5 * slope * dT * dT
+
+
+#: What :func:`_table_map` evaluates.
+VALUE, SLOPE, INTEGRAL = 0, 1, 2
+
+
+@numba.njit(cache=True)
+def _table_loop(what, Tp, v, T, out):  # pragma: no cover - compiled
+    points = table_points(Tp, v)
+    for i in range(T.size):
+        if what == VALUE:
+            out[i] = table_value(Tp, v, T[i])
+        elif what == SLOPE:
+            out[i] = table_slope(Tp, v, T[i])
+        else:
+            out[i] = table_integral(Tp, v, points, T[i])
+
+
+def _table_map(what: int, Tp: np.ndarray, v: np.ndarray, T) -> np.ndarray:
+    """A table law's value, slope or integral at temperatures ``T`` (any shape)."""
+    T = np.asarray(T, float)
+    flat = np.ascontiguousarray(T).reshape(-1)
+    out = np.empty(flat.size)
+    _table_loop(what, np.ascontiguousarray(Tp, float), np.ascontiguousarray(v, float), flat, out)
+    return out.reshape(T.shape)
+
+
+def _full(value, T) -> np.ndarray:
+    """``value`` in the shape of ``T`` (a constant law's scalar broadcast)."""
+    return np.full(np.shape(T), value) if np.ndim(value) == 0 else value
+
+
 @dataclass(frozen=True)
 class PropertyLaw:
     """A property as a function of temperature: a polynomial or a piecewise-linear table.
@@ -68,38 +203,15 @@ class PropertyLaw:
     def __call__(self, T: np.ndarray) -> np.ndarray:
         """The property at temperatures ``T`` (any shape)."""
         if self.kind == "table":
-            return np.interp(T, self.T, self.values)
-        out = np.full(np.shape(T), self.coefficients[-1])
-        for c in self.coefficients[-2::-1]:  # Horner
-            out = out * T + c
-        return out
+            return _table_map(VALUE, self.T, self.values, T)
+        return _full(poly_value(self.coefficients, T), T)
 
     def integral(self, T: np.ndarray) -> np.ndarray:
         """``int_0^T value dT'`` (the specific enthalpy for a heat capacity), any shape."""
         T = np.asarray(T, float)
         if self.kind == "polynomial":
-            out = np.zeros_like(T)
-            for k in range(self.coefficients.size - 1, -1, -1):
-                out = (
-                    (out + self.coefficients[k] / (k + 1)) * T
-                    if k
-                    else (out + self.coefficients[0]) * T
-                )
-            return out
-        Tp, v = self.T, self.values
-        # cumulative integral at the table points: v[0] T below the first point, trapezoids
-        at_points = v[0] * Tp[0] + np.concatenate(
-            ([0.0], np.cumsum(0.5 * (v[1:] + v[:-1]) * np.diff(Tp)))
-        )
-        j = np.clip(np.searchsorted(Tp, T, side="right") - 1, 0, Tp.size - 1)
-        dT = T - Tp[j]
-        slope = np.zeros_like(T)
-        inner = (T > Tp[0]) & (j < Tp.size - 1)
-        jj = np.minimum(j, Tp.size - 2) if Tp.size > 1 else j
-        if Tp.size > 1:
-            slope = np.where(inner, (v[jj + 1] - v[jj]) / (Tp[jj + 1] - Tp[jj]), 0.0)
-        below = T < Tp[0]
-        return np.where(below, v[0] * T, at_points[j] + v[j] * dT + 0.5 * slope * dT * dT)
+            return _full(poly_integral(self.coefficients, T), T)
+        return _table_map(INTEGRAL, self.T, self.values, T)
 
     def derivative(self, T: np.ndarray) -> np.ndarray:
         """``d value / dT`` at temperatures ``T`` (any shape); a table's is its segment's slope.
@@ -109,17 +221,8 @@ class PropertyLaw:
         """
         T = np.asarray(T, float)
         if self.kind == "polynomial":
-            c = self.coefficients
-            out = np.full(T.shape, (c.size - 1) * c[-1] if c.size > 1 else 0.0)
-            for k in range(c.size - 2, 0, -1):  # Horner on sum k c_k T^(k-1)
-                out = out * T + k * c[k]
-            return out
-        Tp, v = self.T, self.values
-        if Tp.size < 2:
-            return np.zeros_like(T)
-        j = np.clip(np.searchsorted(Tp, T, side="right") - 1, 0, Tp.size - 2)
-        slope = (v[j + 1] - v[j]) / (Tp[j + 1] - Tp[j])
-        return np.where((T < Tp[0]) | (T >= Tp[-1]), 0.0, slope)
+            return _full(poly_slope(self.coefficients, T), T)
+        return _table_map(SLOPE, self.T, self.values, T)
 
     def inverse_integral(self, H: np.ndarray, T_guess: np.ndarray) -> np.ndarray:
         """``T`` with ``integral(T) = H`` (the law must be > 0), by Newton from ``T_guess``.
