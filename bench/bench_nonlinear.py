@@ -44,6 +44,7 @@ from bench._common import (
     time_repeats,
     write_results,
 )
+from bench.baseline_ros2_numpy import Ros2Integrator as BaselineRos2
 
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent
@@ -53,6 +54,8 @@ CONDUCTIVITY = {"polynomial": [0.7, 1e-3]}  # 1 + 1e-3 (T - 300) W/(m K)
 HEAT_CAPACITY = {"polynomial": [200.0, 0.25, 1e-4]}  # J/(kg K)
 DT, NODES, T_START = 1e-3, 20, 0.1
 TARGET, N_TARGET, DEFAULT_RTOL = 300e-9, 10_000, 1e-6
+#: The issue's targets per particle-step at N = 1e4, one thread: rtol -> s.
+TARGETS = {1e-4: 300e-9, 1e-6: 1e-6}
 RTOLS = (1e-4, 1e-6, 1e-8)
 FULL = dict(n=10_000, n_small=10, repeats=5, steps=10, n_ref=16)
 QUICK = dict(n=1_000, n_small=10, repeats=3, steps=5, n_ref=8)
@@ -100,7 +103,9 @@ def run(
     method: str, rtol: float, n: int, profile: np.ndarray, cfg: dict, timed: bool = True
 ) -> dict:
     """Warm-up (2 steps) then ``repeats`` timed loops of ``steps`` steps; the end state."""
-    system = ParticleSystem(make_scene(rtol), integrator=method)
+    system = ParticleSystem(make_scene(rtol), integrator="ros2" if method == "numpy" else method)
+    if method == "numpy":  # the numpy ros2 of the commit before the compiled loop
+        system.integrator = BaselineRos2(system.model, system.scene.solver)
     ids = np.arange(n)
     system.add(ids, RADIUS, np.tile(profile, (n, 1)))
     data = boundaries(n)
@@ -164,7 +169,7 @@ def measure(cfg: dict, clock: Clock) -> dict:
         refs[n] = (sub, reference(sub, n, steps_total, profile))
         clock.log(f"reference N={n}: CVODE rtol 1e-10 on {sub.size} particles, {steps_total} steps")
         plan = (
-            [(m, r) for m in ("ros2", "cvode") for r in RTOLS]
+            [(m, r) for m in ("ros2", "numpy", "cvode") for r in RTOLS]
             if n == cfg["n"]
             else [("ros2", DEFAULT_RTOL), ("cvode", DEFAULT_RTOL)]
         )
@@ -194,17 +199,38 @@ def find(rows, method, rtol, n):
 def nonlinear_verdicts(rows: list[dict], n: int) -> list[dict]:
     """ros2's cost at its default tolerance against the target (machine-readable); a run
     at another N than the target's fails, as the report says."""
-    ros2 = find(rows, "ros2", DEFAULT_RTOL, n)
-    v = make_verdict(
-        f"ros2 at rtol {DEFAULT_RTOL:g}, N = {n:g}: wall time per particle-step (median)",
-        ros2["per_particle_step"]["median"],
-        TARGET,
-        unit="s",
-        n=n,
-    )
-    if n != N_TARGET:
-        v.update({"pass": False, "note": f"measured at N = {n:g}, not the target's {N_TARGET:g}"})
-    return [v]
+    verdicts = []
+    for rtol, target in TARGETS.items():
+        ros2, base = find(rows, "ros2", rtol, n), find(rows, "numpy", rtol, n)
+        v = make_verdict(
+            f"ros2 (compiled, one thread) at rtol {rtol:g}, N = {n:g}: wall time per "
+            "particle-step (median)",
+            ros2["per_particle_step"]["median"],
+            target,
+            unit="s",
+            n=n,
+        )
+        if n != N_TARGET:
+            v.update({"pass": False, "note": f"measured at N = {n:g}, not {N_TARGET:g}"})
+        verdicts.append(v)
+        verdicts.append(
+            make_verdict(
+                f"ros2 compiled / numpy baseline at rtol {rtol:g} (same run, median wall)",
+                ros2["per_particle_step"]["median"] / base["per_particle_step"]["median"],
+                1.0,
+                "<=",
+            )
+        )
+        verdicts.append(
+            make_verdict(
+                f"ros2 max error at rtol {rtol:g}, compiled - numpy baseline",
+                ros2["max_error"] - base["max_error"],
+                10.0 * rtol * T0,
+                "<=",
+                unit="K",
+            )
+        )
+    return verdicts
 
 
 def verdict(rows: list[dict], n: int) -> str:
@@ -365,6 +391,9 @@ def main(argv: list[str] | None = None) -> int:
     )
     args = parser.parse_args(argv)
     limit_threads()
+    from parscale.server.threads import set_threads
+
+    set_threads(1)  # the targets are one core's
     cfg = dict(QUICK if args.quick else FULL)
     clock = Clock()
     args.out.mkdir(parents=True, exist_ok=True)

@@ -426,20 +426,25 @@ def test_one_hard_particle_takes_substeps_alone():
 def test_prediction_is_the_error_estimate_for_an_affine_scene(rng):
     """Constant properties, no radiation (f affine): the predicted error norm of a step
     (one more solve after the first stage) equals the embedded estimate's to round-off."""
+    from parscale.server.integrators import ros2_kernels as kernels
+
     scene = heat_scene(cp=1000.0, lam=1.5, rtol=1e-8, atol=1e-8)
     model = model_of(scene)
     n = 7
-    T = profile(scene, n, rng).T.copy()
+    T = np.ascontiguousarray(profile(scene, n, rng))
     radius = rng.uniform(1e-3, 6e-3, n)
     ig = Ros2Integrator(model, scene.solver)
-    batch = ig.prepare(radius, bc_for(scene, n, rng))
-    w = ig._buffers(n)
-    h = np.full(n, 5e-3)
-    counters = {"rhs": 0, "jac": 0}
-    z1, grad, node, _ = ig._stage1(T, batch, h, w, counters)
-    predicted = ig._predict(T, w).copy()
-    _, _, _, err = ig._stage2(T, None, batch, h, z1, grad, node, w, counters)
-    actual = ig._norm(err, w["iw"])
+    part = ig.particle_operands(radius, bc_for(scene, n, rng))
+    mo = ig._model_operands
+    w = np.empty((kernels.N_ROWS, T.shape[1]))
+    predicted, actual = np.empty(n), np.empty(n)
+    for j in range(n):  # the compiled step of one particle, called from Python
+        h, valid, norm, _, shortened, pred = kernels._attempt(
+            T, j, w, np.empty(1), 5e-3, True, np.inf, *(p[j] for p in part), *mo[:-1],
+            mo[-1], 1e-8, 1e-8,
+        )  # fmt: skip
+        assert valid and not shortened and h == 5e-3
+        predicted[j], actual[j] = pred, norm
     print(predicted, actual)
     assert predicted.min() > 1.0  # the test is not vacuous
     np.testing.assert_allclose(predicted, actual, rtol=1e-9)
@@ -469,23 +474,28 @@ def test_predicted_first_steps_replace_rejected_ones(monkeypatch):
 
 
 @pytest.mark.parametrize("case", CASES)
-def test_lapack_and_thomas_agree_to_round_off(case, rng, monkeypatch):
-    """The small-batch path (LAPACK dgttrf/dgttrs on the batch as one tridiagonal system)
-    and the Thomas sweep give the same steps, and temperatures and heat to ~1e-13."""
-    from parscale.server.integrators import tridiagonal
+def test_one_and_two_threads_agree_bit_for_bit(case, rng):
+    """Every particle is computed alone: 1 and 2 threads (a batch large enough for the
+    parallel loop, some particles taking substeps) give the same bits and steps."""
+    from parscale.server.integrators import ros2_kernels
+    from parscale.server.threads import pool_size, set_threads, thread_count
 
-    n = 12
+    if pool_size() < 2:
+        pytest.skip("numba's pool has one thread")
+    n = 2 * ros2_kernels.PARALLEL_MIN + 3
     scene, model, T0, radius, bc = random_batch(case, n, rng)
+    before = thread_count()
     out = {}
-    for name, limit in (("lapack", tridiagonal.THOMAS_MIN_PARTICLES), ("thomas", 0)):
-        monkeypatch.setattr(tridiagonal, "THOMAS_MIN_PARTICLES", limit)
-        ig = Ros2Integrator(model, scene.solver)
-        T = T0.copy()
-        report = ig.advance(T, radius, bc, 2e-3)
-        assert report.ok.all()
-        out[name] = (T, report.Q_mean, ig.totals["steps"])
-    assert out["lapack"][2] == out["thomas"][2]
-    np.testing.assert_allclose(out["lapack"][0], out["thomas"][0], rtol=1e-13)
-    np.testing.assert_allclose(
-        out["lapack"][1], out["thomas"][1], rtol=1e-11, atol=1e-13 * np.abs(out["thomas"][1]).max()
-    )
+    try:
+        for threads in (1, 2):
+            set_threads(threads)
+            ig = Ros2Integrator(model, scene.solver)
+            T = T0.copy()
+            report = ig.advance(T, radius, bc, 2e-2)
+            assert report.ok.all()
+            out[threads] = (T, report.Q_mean, dict(ig.totals))
+    finally:
+        set_threads(before)
+    assert out[1][2] == out[2][2] and out[1][2]["steps"] > n  # some took substeps
+    assert np.array_equal(out[1][0], out[2][0])
+    assert np.array_equal(out[1][1], out[2][1])
