@@ -435,16 +435,12 @@ def test_prediction_is_the_error_estimate_for_an_affine_scene(rng):
     radius = rng.uniform(1e-3, 6e-3, n)
     ig = Ros2Integrator(model, scene.solver)
     part = ig.particle_operands(radius, bc_for(scene, n, rng))
-    mo = ig._model_operands
-    w = np.empty((kernels.N_ROWS, T.shape[1]))
-    predicted, actual = np.empty(n), np.empty(n)
-    for j in range(n):  # the compiled step of one particle, called from Python
-        h, valid, norm, _, shortened, pred = kernels._attempt(
-            T, j, w, np.empty(1), 5e-3, True, np.inf, *(p[j] for p in part), *mo[:-1],
-            mo[-1], 1e-8, 1e-8,
-        )  # fmt: skip
-        assert valid and not shortened and h == 5e-3
-        predicted[j], actual[j] = pred, norm
+    control = (1e-8, 1e-8, 100, 5e-3, np.inf)  # a first step of 5 ms, never shortened
+    # the compiled first step of every particle, called from Python
+    h, valid, actual, shortened, predicted = kernels.first_attempts(
+        T, part, ig._model_operands, control, 5e-3
+    ).T
+    assert valid.all() and not shortened.any() and (h == 5e-3).all()
     print(predicted, actual)
     assert predicted.min() > 1.0  # the test is not vacuous
     np.testing.assert_allclose(predicted, actual, rtol=1e-9)
@@ -499,3 +495,27 @@ def test_one_and_two_threads_agree_bit_for_bit(case, rng):
     assert out[1][2] == out[2][2] and out[1][2]["steps"] > n  # some took substeps
     assert np.array_equal(out[1][0], out[2][0])
     assert np.array_equal(out[1][1], out[2][1])
+
+
+@pytest.mark.parametrize("case", CASES)
+def test_a_particle_does_not_depend_on_its_lane_or_neighbours(case, rng):
+    """The particles go through the kernel in lanes side by side, a lane taking the next
+    particle when its own is done: a particle alone, reversed and in the full batch (other
+    lanes, other neighbours, other chunks) gives the same bits."""
+    n = 301  # several chunks, a partial last group of lanes
+    scene, model, T0, radius, bc = random_batch(case, n, rng)
+
+    def advance(rows):
+        ig = Ros2Integrator(model, scene.solver)
+        T = T0[rows].copy()
+        report = ig.advance(T, radius[rows], {k: v[rows] for k, v in bc.items()}, 2e-2)
+        assert report.ok.all()
+        return T, report.Q_mean, ig.totals["steps"]
+
+    everything = np.arange(n)
+    T_all, Q_all, steps = advance(everything)
+    assert steps > n  # some took substeps
+    for rows in (everything[::-1], everything[5::7], np.array([n // 2])):
+        T, Q, _ = advance(rows)
+        assert np.array_equal(T, T_all[rows])
+        assert np.array_equal(Q, Q_all[rows])

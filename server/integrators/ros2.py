@@ -31,9 +31,10 @@ Jacobian is the model's exact analytic one.
 
 The whole coupling step of each particle (Jacobian, factorisation, stages, error test,
 step control) is one compiled loop over the particles,
-:func:`~parscale.server.integrators.ros2_kernels.ros2_step`, parallel over particles on
-numba's threads; each particle is computed alone, so results do not depend on the
-thread count.
+:func:`~parscale.server.integrators.ros2_kernels.ros2_step`: the particles side by side
+in SIMD lanes, each lane taking its own steps, parallel over chunks on numba's threads;
+each particle is computed by the same elementwise operations whatever its lane or
+neighbours, so results do not depend on the order, the batch or the thread count.
 
 Step control per particle, as in :mod:`~parscale.server.integrators.rosenbrock`:
 every particle starts the coupling step with one step of ``dt``, whose error is

@@ -78,6 +78,46 @@ def poly_slope(c: np.ndarray, T):
 
 
 @register_jitable
+def poly_lanes(  # noqa: PLR0913 - the values' layout
+    c: np.ndarray, slope: bool, x: np.ndarray, x0: int, out: np.ndarray, o0: int, n: int,
+    rows: int = 1, stride: int = 0,
+):  # fmt: skip
+    """:func:`poly_value` (``slope``: :func:`poly_slope`) of runs of values, in place.
+
+    ``x[x0 : x0 + n]`` into ``out[o0 : o0 + n]``, and the ``rows - 1`` runs of ``n``
+    values ``stride`` further on each into ``out`` as far on.
+
+    The same Horner operations, value by value (bit for bit the same results), with the
+    loop over a run innermost: the compiled kernels' form (SIMD over the lanes of
+    :mod:`~parscale.server.integrators.ros2_kernels`). ``out`` may be ``x`` at other
+    offsets.
+    """
+    size = c.size
+    for r in range(rows):
+        xr, orow = x0 + r * stride, o0 + r * stride
+        top = size - 1
+        if slope:
+            if size < 2:
+                for k in range(n):
+                    out[np.uint64(orow + k)] = 0.0
+                continue
+            first = (size - 1) * c[top]
+            for k in range(n):
+                out[np.uint64(orow + k)] = first
+            top -= 1
+            low = 1
+        else:
+            for k in range(n):
+                out[np.uint64(orow + k)] = c[top]
+            top -= 1
+            low = 0
+        for j in range(top, low - 1, -1):
+            cj = j * c[j] if slope else c[j]
+            for k in range(n):
+                out[np.uint64(orow + k)] = out[np.uint64(orow + k)] * x[np.uint64(xr + k)] + cj
+
+
+@register_jitable
 def poly_integral(c: np.ndarray, T):
     """``sum_k c[k] T^(k+1) / (k+1)``, ``int_0^T`` of :func:`poly_value`, by Horner."""
     acc = 0.0
