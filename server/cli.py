@@ -410,13 +410,11 @@ def _serve(args: argparse.Namespace) -> int:
         stream=sys.stderr,
         format="%(asctime)s %(levelname)s %(name)s: %(message)s",
     )
-    from parscale.server.integrators.modal_kernels import compile_kernels
-
     threads = _use_threads(args)
     log = logging.getLogger("parscale.server")
     log.info("compiled loops on %d threads", threads)
     # before the socket: the first step does not stall (a cold numba cache compiles here)
-    log.info("kernels compiled or loaded in %.2f s", compile_kernels())
+    log.info("kernels compiled or loaded: %s", _describe_compile(_compile_kernels()))
     # everything is read and checked before the socket is bound: a bad file starts nothing
     kwargs = _handler_kwargs(args)
     if args.restore:
@@ -495,10 +493,24 @@ def _handler_kwargs(args: argparse.Namespace) -> dict:
     )
 
 
-def _compile(args: argparse.Namespace) -> int:
-    from parscale.server.integrators.modal_kernels import compile_kernels
+def _compile_kernels() -> dict[str, float]:
+    """Compile (or load from numba's cache) every kernel family; seconds per family."""
+    from parscale.server.integrators import modal_kernels, ros2_kernels
 
-    print(f"compiled (or loaded from the cache) in {compile_kernels():.2f} s")
+    return {
+        "exact heat (modal)": modal_kernels.compile_kernels(),
+        "ros2": ros2_kernels.compile_kernels(),
+    }
+
+
+def _describe_compile(times: dict[str, float]) -> str:
+    """``"name 1.23 s, ...; total 2.34 s"`` of :func:`_compile_kernels`."""
+    parts = ", ".join(f"{name} {seconds:.2f} s" for name, seconds in times.items())
+    return f"{parts}; total {sum(times.values()):.2f} s"
+
+
+def _compile(args: argparse.Namespace) -> int:
+    print(f"compiled (or loaded from the cache): {_describe_compile(_compile_kernels())}")
     return 0
 
 
