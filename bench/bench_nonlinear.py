@@ -15,8 +15,9 @@ same steps with the same data. Measured:
   with the same data;
 * ros2's internal steps per particle-step, the fraction of them rejected, and how often
   its first step was shortened by the prediction (``predicted``);
-* the verdict against the issue target: ros2 <= 300 ns per particle-step at N = 1e4 at
-  its default tolerance.
+* the verdicts against the issue's targets at N = 1e4, one thread: ros2 <= 300 ns per
+  particle-step at rtol 1e-4 and <= 1 us at 1e-6, and its ratio to the numpy ros2 of the
+  commit before the compiled loop (``bench/baseline_ros2_numpy.py``) in the same run.
 
 Run ``python -m bench.bench_nonlinear [--quick] [--out DIR]``.
 """
@@ -234,20 +235,25 @@ def nonlinear_verdicts(rows: list[dict], n: int) -> list[dict]:
 
 
 def verdict(rows: list[dict], n: int) -> str:
-    ros2, cvode = find(rows, "ros2", DEFAULT_RTOL, n), find(rows, "cvode", DEFAULT_RTOL, n)
-    cost = ros2["per_particle_step"]["median"]
-    word = "PASS" if cost <= TARGET and n == N_TARGET else "FAIL"
-    note = "" if n == N_TARGET else f" (measured at N = {n:g}, not the target's 1e4)"
-    return (
-        f"**{word}**: ros2 at its default tolerance (rtol = atol = 1e-6) costs "
-        f"{format_time(cost)} per particle-step (median wall; CPU "
-        f"{format_time(ros2['cpu_per_particle_step']['median'])}) at N = {n:g}{note} "
-        f"against the <= {format_time(TARGET)} target; max error "
-        f"{ros2['max_error']:.2e} K against CVODE rtol 1e-10; batch CVODE at the same "
-        f"tolerance costs {format_time(cvode['per_particle_step']['median'])} "
-        f"(ros2 / cvode = {cost / cvode['per_particle_step']['median']:.3f}), max error "
-        f"{cvode['max_error']:.2e} K."
-    )
+    """The issue's targets (:data:`TARGETS`) in words, with the same-run numpy baseline."""
+    lines = []
+    for rtol, target in TARGETS.items():
+        ros2, base = find(rows, "ros2", rtol, n), find(rows, "numpy", rtol, n)
+        cvode = find(rows, "cvode", rtol, n)
+        cost, cpu = ros2["per_particle_step"]["median"], ros2["cpu_per_particle_step"]["median"]
+        word = "PASS" if cost <= target and n == N_TARGET else "FAIL"
+        note = "" if n == N_TARGET else f" (measured at N = {n:g}, not the target's 1e4)"
+        lines.append(
+            f"- **{word}** at rtol = atol = {rtol:g}: ros2 costs {format_time(cost)} per "
+            f"particle-step (median wall; CPU {format_time(cpu)}) at N = {n:g}{note} "
+            f"against the <= {format_time(target)} target; the numpy "
+            f"baseline of the same run {format_time(base['per_particle_step']['median'])} "
+            f"(ratio {cost / base['per_particle_step']['median']:.2f}); max error "
+            f"{ros2['max_error']:.2e} K (numpy {base['max_error']:.2e} K) against CVODE rtol "
+            f"1e-10; batch CVODE {format_time(cvode['per_particle_step']['median'])}, max error "
+            f"{cvode['max_error']:.2e} K."
+        )
+    return "\n".join(lines)
 
 
 def plot(rows: list[dict], n: int, path: Path) -> None:
@@ -328,7 +334,7 @@ def report(data: dict, path: Path) -> str:
         "atol = rtol (K). Error: max over nodes of the end state against CVODE at rtol 1e-10 "
         f"on {cfg['n_ref']} of the particles with the same data.",
         "",
-        "## Verdict (issue target: ros2 <= 300 ns per particle-step at N = 1e4)",
+        "## Verdict (issue targets: ros2 <= 300 ns at rtol 1e-4, <= 1 us at 1e-6, N = 1e4)",
         "",
         verdict(rows, n),
         "",

@@ -104,6 +104,23 @@ def _at(i, row, k):  # pragma: no cover - compiled
 
 
 @jit
+def _scratch(m, lanes):  # pragma: no cover - compiled
+    """A zero scratch for ``m`` nodes, ``lanes`` (<= :data:`LANES`) of its lanes in use.
+
+    Laid out for :data:`LANES` (:func:`_at`), the lanes in use after the last entry.
+    """
+    w = np.zeros(m * N_ROWS * LANES + 1)
+    w[w.size - 1] = lanes
+    return w
+
+
+@jit
+def _shape(w):  # pragma: no cover - compiled
+    """``(nodes, lanes in use)`` of a scratch from :func:`_scratch`."""
+    return (w.size - 1) // (N_ROWS * LANES), int(w[w.size - 1])
+
+
+@jit
 def _lane(row, k):  # pragma: no cover - compiled
     """Where lane ``k`` of the row ``row`` is in the lanes' scalars ``s`` (as :func:`_at`)."""
     return np.uint64(row * LANES + k)
@@ -116,19 +133,19 @@ def law_rows(kind, c, Tp, v, w, x, value_row, slope_row):  # pragma: no cover - 
 
     The values go into the slab ``value_row``, the slopes into ``slope_row`` (if >= 0).
     """
-    m = w.size // (N_ROWS * LANES)
+    m, lanes = _shape(w)
     if kind == POLYNOMIAL:
         step = N_ROWS * LANES  # from one node to the next
-        poly_lanes(c, False, w, _at(0, x, 0), w, _at(0, value_row, 0), LANES, m, step)
+        poly_lanes(c, False, w, _at(0, x, 0), w, _at(0, value_row, 0), lanes, m, step)
         if slope_row >= 0:
-            poly_lanes(c, True, w, _at(0, x, 0), w, _at(0, slope_row, 0), LANES, m, step)
+            poly_lanes(c, True, w, _at(0, x, 0), w, _at(0, slope_row, 0), lanes, m, step)
     else:
         for i in range(m):
-            for k in range(LANES):
+            for k in range(lanes):
                 w[_at(i, value_row, k)] = table_value(Tp, v, w[_at(i, x, k)])
         if slope_row >= 0:
             for i in range(m):
-                for k in range(LANES):
+                for k in range(lanes):
                     w[_at(i, slope_row, k)] = table_slope(Tp, v, w[_at(i, x, k)])
 
 
@@ -139,11 +156,11 @@ def _flows(w, x, lam_kind, lam_c, lam_Tp, lam_v, slopes):  # pragma: no cover - 
 
     Also ``dT``, ``S``, ``lambda`` and, with ``slopes``, its slope.
     """
-    m = w.size // (N_ROWS * LANES)
+    m, lanes = _shape(w)
     if lam_kind != NO_LAW:
         law_rows(lam_kind, lam_c, lam_Tp, lam_v, w, x, R_LAM, R_DLAM if slopes else -1)
         for i in range(m - 1):
-            for k in range(LANES):
+            for k in range(lanes):
                 d = w[_at(i + 1, x, k)] - w[_at(i, x, k)]
                 s = w[_at(i, R_LAM, k)] + w[_at(i + 1, R_LAM, k)]
                 w[_at(i, R_DT, k)] = d
@@ -151,7 +168,7 @@ def _flows(w, x, lam_kind, lam_c, lam_Tp, lam_v, slopes):  # pragma: no cover - 
                 w[_at(i, R_F, k)] = s * d
     else:
         for i in range(m - 1):
-            for k in range(LANES):
+            for k in range(lanes):
                 d = w[_at(i + 1, x, k)] - w[_at(i, x, k)]
                 w[_at(i, R_DT, k)] = d
                 w[_at(i, R_F, k)] = d
@@ -164,26 +181,26 @@ def _h_rhs(w, s, x, o, q_row, alpha, beta, lam2, dirichlet):  # pragma: no cover
     The surface flow goes into ``s[q_row]``; the step is ``s[S_H]``, ``h / R^2``
     ``s[S_HS]``.
     """
-    m = w.size // (N_ROWS * LANES)
-    for k in range(LANES):
+    m, lanes = _shape(w)
+    for k in range(lanes):
         w[_at(0, o, k)] = (alpha[0] * w[_at(0, R_F, k)]) * s[_lane(S_HS, k)]
     for i in range(1, m - 1):
-        for k in range(LANES):
+        for k in range(lanes):
             w[_at(i, o, k)] = (
                 alpha[i] * w[_at(i, R_F, k)] - beta[i - 1] * w[_at(i - 1, R_F, k)]
             ) * s[_lane(S_HS, k)]
-    for k in range(LANES):
+    for k in range(lanes):
         w[_at(m - 1, o, k)] = (-beta[m - 2] * w[_at(m - 2, R_F, k)]) * s[_lane(S_HS, k)]
     for i in range(m - 1 if dirichlet else m):
-        for k in range(LANES):
+        for k in range(lanes):
             w[_at(i, o, k)] += s[_lane(S_H, k)] * s[_lane(S_SRC, k)]
     if dirichlet:
-        for k in range(LANES):
+        for k in range(lanes):
             s[_lane(q_row, k)] = (
                 s[_lane(S_QS, k)] * lam2 * w[_at(m - 2, R_F, k)] + s[_lane(S_QC, k)]
             )
     else:
-        for k in range(LANES):
+        for k in range(lanes):
             q = flux_surface_flow(
                 s[_lane(S_QC, k)], s[_lane(S_HA, k)], s[_lane(S_RAD, k)], w[_at(m - 1, x, k)]
             )
@@ -194,11 +211,11 @@ def _h_rhs(w, s, x, o, q_row, alpha, beta, lam2, dirichlet):  # pragma: no cover
 @jit
 def _thomas_factor(w):  # pragma: no cover - compiled
     """Inverse pivots and multipliers of the tridiagonal ``W`` in ``w`` (no pivoting)."""
-    m = w.size // (N_ROWS * LANES)
-    for k in range(LANES):
+    m, lanes = _shape(w)
+    for k in range(lanes):
         w[_at(0, R_INV, k)] = 1.0 / w[_at(0, R_WD, k)]
     for i in range(1, m):
-        for k in range(LANES):
+        for k in range(lanes):
             mi = w[_at(i - 1, R_WL, k)] * w[_at(i - 1, R_INV, k)]
             w[_at(i - 1, R_MULT, k)] = mi
             w[_at(i, R_INV, k)] = 1.0 / (w[_at(i, R_WD, k)] - mi * w[_at(i - 1, R_WU, k)])
@@ -207,14 +224,14 @@ def _thomas_factor(w):  # pragma: no cover - compiled
 @jit
 def _thomas_solve(w, x):  # pragma: no cover - compiled
     """Solve ``W u = b`` in place in the slab ``x`` of ``w`` (which holds ``b``)."""
-    m = w.size // (N_ROWS * LANES)
+    m, lanes = _shape(w)
     for i in range(1, m):
-        for k in range(LANES):
+        for k in range(lanes):
             w[_at(i, x, k)] -= w[_at(i - 1, R_MULT, k)] * w[_at(i - 1, x, k)]
-    for k in range(LANES):
+    for k in range(lanes):
         w[_at(m - 1, x, k)] *= w[_at(m - 1, R_INV, k)]
     for i in range(m - 2, -1, -1):
-        for k in range(LANES):
+        for k in range(lanes):
             w[_at(i, x, k)] = (w[_at(i, x, k)] - w[_at(i, R_WU, k)] * w[_at(i + 1, x, k)]) * w[
                 _at(i, R_INV, k)
             ]
@@ -223,14 +240,14 @@ def _thomas_solve(w, x):  # pragma: no cover - compiled
 @jit
 def _rms(w, x, s, o):  # pragma: no cover - compiled
     """RMS over the nodes of the slab ``x`` times the weights ``w[R_IW]``, into ``s[o]``."""
-    m = w.size // (N_ROWS * LANES)
-    for k in range(LANES):
+    m, lanes = _shape(w)
+    for k in range(lanes):
         s[_lane(o, k)] = 0.0
     for i in range(m):
-        for k in range(LANES):
+        for k in range(lanes):
             e = w[_at(i, x, k)] * w[_at(i, R_IW, k)]
             s[_lane(o, k)] += e * e
-    for k in range(LANES):
+    for k in range(lanes):
         s[_lane(o, k)] = math.sqrt(s[_lane(o, k)] / m)
 
 
@@ -245,11 +262,11 @@ def _stage1(  # noqa: PLR0913 - the model's operands  # pragma: no cover - compi
     into ``s[S_Q1]``, ``dQ/dy`` at the surface node (or, with a held surface, the node
     below it) into ``s[S_GRAD]``.
     """
-    m = w.size // (N_ROWS * LANES)
+    m, lanes = _shape(w)
     if cp_kind != NO_LAW:  # dT/dy = 1 / (rho c_p), ne = (rho c_p' / 2) (dT/dy)^2
         law_rows(cp_kind, cp_c, cp_Tp, cp_v, w, R_X, R_Q1, R_Q2)
         for i in range(m):  # q_1 = rho c_p, q_2 = rho c_p' / 2 (Taylor coefficients)
-            for k in range(LANES):
+            for k in range(lanes):
                 inv_c = 1.0 / w[_at(i, R_Q1, k)]
                 q2 = 0.5 * w[_at(i, R_Q2, k)]
                 w[_at(i, R_Q2, k)] = q2
@@ -257,21 +274,21 @@ def _stage1(  # noqa: PLR0913 - the model's operands  # pragma: no cover - compi
                 w[_at(i, R_NE, k)] = q2 * inv_c * inv_c
     else:
         for i in range(m):
-            for k in range(LANES):
+            for k in range(lanes):
                 w[_at(i, R_D1, k)] = 1.0
     for i in range(m):
-        for k in range(LANES):  # T > 0: |T| = T
+        for k in range(lanes):  # T > 0: |T| = T
             w[_at(i, R_IW, k)] = w[_at(i, R_D1, k)] / (rtol * w[_at(i, R_X, k)] + atol)
     _flows(w, R_X, lam_kind, lam_c, lam_Tp, lam_v, True)
-    for k in range(LANES):
+    for k in range(lanes):
         s[_lane(S_HS, k)] = s[_lane(S_H, k)] * s[_lane(S_INV_R2, k)]
     _h_rhs(w, s, R_X, R_HF, S_Q1, alpha, beta, lam2, dirichlet)
     # W = I - gamma h J: [I +] (R^2 J) diag(-gamma h / R^2 dT/dy)
-    for k in range(LANES):
+    for k in range(lanes):
         w[_at(0, R_WD, k)] = 0.0
     if lam_kind != NO_LAW:
         for i in range(m - 1):
-            for k in range(LANES):
+            for k in range(lanes):
                 a = w[_at(i, R_DLAM, k)] * w[_at(i, R_DT, k)] - w[_at(i, R_S, k)]  # dF_i/dT_i
                 b = (
                     w[_at(i + 1, R_DLAM, k)] * w[_at(i, R_DT, k)] + w[_at(i, R_S, k)]
@@ -282,13 +299,13 @@ def _stage1(  # noqa: PLR0913 - the model's operands  # pragma: no cover - compi
                 w[_at(i, R_WL, k)] = -beta[i] * a
     else:
         for i in range(m - 1):
-            for k in range(LANES):
+            for k in range(lanes):
                 w[_at(i, R_WD, k)] += alpha[i] * -1.0
                 w[_at(i + 1, R_WD, k)] = -(beta[i] * 1.0)
                 w[_at(i, R_WU, k)] = alpha[i] * 1.0
                 w[_at(i, R_WL, k)] = -beta[i] * -1.0
     node = m - 2 if dirichlet else m - 1
-    for k in range(LANES):
+    for k in range(lanes):
         if dirichlet:
             a_last = -1.0
             if lam_kind != NO_LAW:
@@ -299,18 +316,18 @@ def _stage1(  # noqa: PLR0913 - the model's operands  # pragma: no cover - compi
             w[_at(m - 1, R_WD, k)] += s[_lane(S_CS, k)] * grad / s[_lane(S_INV_R2, k)]
         s[_lane(S_GRAD, k)] = grad * w[_at(node, R_D1, k)]  # dQ/dy
     for i in range(m):
-        for k in range(LANES):
+        for k in range(lanes):
             w[_at(i, R_WD, k)] = 1.0 + w[_at(i, R_WD, k)] * (
                 (-GAMMA * s[_lane(S_HS, k)]) * w[_at(i, R_D1, k)]
             )
     for i in range(m - 1):
-        for k in range(LANES):
+        for k in range(lanes):
             scale = -GAMMA * s[_lane(S_HS, k)]
             w[_at(i, R_WU, k)] *= scale * w[_at(i + 1, R_D1, k)]
             w[_at(i, R_WL, k)] *= scale * w[_at(i, R_D1, k)]
     _thomas_factor(w)
     for i in range(m):
-        for k in range(LANES):
+        for k in range(lanes):
             w[_at(i, R_U1, k)] = w[_at(i, R_HF, k)]
     _thomas_solve(w, R_U1)
 
@@ -332,39 +349,39 @@ def _inverse_polynomial(w, s, tq, cp_taylor):  # pragma: no cover - compiled
     while others iterate). ``s[S_VALID]`` becomes 0 in a lane with a node whose chord
     iteration does not contract or does not converge in 30 steps.
     """
-    m = w.size // (N_ROWS * LANES)
+    m, lanes = _shape(w)
     k_max = cp_taylor.shape[0]
     for i in range(m):
-        for k in range(LANES):
+        for k in range(lanes):
             tq[_tq(0, i, k, m)] = w[_at(i, R_Q1, k)]
             if k_max > 1:
                 tq[_tq(1, i, k, m)] = w[_at(i, R_Q2, k)]
     for j in range(2, k_max):
         row = cp_taylor[j]
         for i in range(m):
-            poly_lanes(row, False, w, _at(i, R_X, 0), tq, _tq(j, i, 0, m), LANES, 1, 0)
+            poly_lanes(row, False, w, _at(i, R_X, 0), tq, _tq(j, i, 0, m), lanes, 1, 0)
     for i in range(m):  # d in R_T2, the node's state in R_P: 0 iterating, 1 done, -1 failed
-        for k in range(LANES):
+        for k in range(lanes):
             u = w[_at(i, R_U1, k)]
             w[_at(i, R_T2, k)] = u * w[_at(i, R_D1, k)] * (1.0 - w[_at(i, R_NE, k)] * u)
             w[_at(i, R_P, k)] = 0.0
     for _ in range(30):
         iterating = False
         for i in range(m):
-            for k in range(LANES):
+            for k in range(lanes):
                 s[_lane(S_RATE, k)] = 0.0
                 s[_lane(S_POWER, k)] = 1.0
                 s[_lane(S_HORNER, k)] = tq[_tq(k_max - 1, i, k, m)]
             for j in range(1, k_max):
-                for k in range(LANES):
+                for k in range(lanes):
                     power = s[_lane(S_POWER, k)] * abs(w[_at(i, R_T2, k)])
                     s[_lane(S_POWER, k)] = power
                     s[_lane(S_RATE, k)] += (j + 1) * abs(tq[_tq(j, i, k, m)]) * power
             for j in range(k_max - 2, -1, -1):
-                for k in range(LANES):
+                for k in range(lanes):
                     acc = s[_lane(S_HORNER, k)] * w[_at(i, R_T2, k)] + tq[_tq(j, i, k, m)]
                     s[_lane(S_HORNER, k)] = acc
-            for k in range(LANES):
+            for k in range(lanes):
                 state = w[_at(i, R_P, k)]
                 d = w[_at(i, R_T2, k)]
                 d1 = w[_at(i, R_D1, k)]
@@ -382,7 +399,7 @@ def _inverse_polynomial(w, s, tq, cp_taylor):  # pragma: no cover - compiled
         if not iterating:
             break
     for i in range(m):
-        for k in range(LANES):
+        for k in range(lanes):
             w[_at(i, R_TN, k)] = w[_at(i, R_X, k)] + w[_at(i, R_T2, k)]
             if w[_at(i, R_P, k)] != 1.0:
                 s[_lane(S_VALID, k)] = 0.0
@@ -395,7 +412,7 @@ def _inverse_table(w, k, cp_Tp, cp_v, cp_pts, cp_bound):  # pragma: no cover - c
     Newton (``w[R_Y]`` the state) until ``10 bound step^2`` is below
     ``NEWTON_TOLERANCE T``. Returns whether every node converged.
     """
-    m = w.size // (N_ROWS * LANES)
+    m, lanes = _shape(w)
     for i in range(m):
         Ti = w[_at(i, R_X, k)]
         u = w[_at(i, R_U1, k)]
@@ -428,14 +445,14 @@ def _attempt(  # noqa: PLR0913 - the model's operands  # pragma: no cover - comp
     heat of the step, J; the state change in ``w[R_U1]``), ``s[S_SHORT]`` (shortened) and
     ``s[S_PRED]`` (the predicted error norm of a first step; else 0).
     """
-    m = w.size // (N_ROWS * LANES)
+    m, lanes = _shape(w)
     _stage1(
         w, s, alpha, beta, lam2, dirichlet, lam_kind, lam_c, lam_Tp, lam_v, cp_kind, cp_c,
         cp_Tp, cp_v, rtol, atol,
     )  # fmt: skip
     node = m - 2 if dirichlet else m - 1
     any_first = False
-    for k in range(LANES):
+    for k in range(lanes):
         s[_lane(S_SHORT, k)] = 0.0
         s[_lane(S_PRED, k)] = 0.0
         any_first = any_first or s[_lane(S_FIRST, k)] != 0.0
@@ -443,11 +460,11 @@ def _attempt(  # noqa: PLR0913 - the model's operands  # pragma: no cover - comp
         # the error of a step of h predicted from its first stage: exactly
         # (1 - 2 gamma) / (2 gamma) W^-1 (U_1 - h f) for an affine f
         for i in range(m):
-            for k in range(LANES):
+            for k in range(lanes):
                 w[_at(i, R_P, k)] = w[_at(i, R_U1, k)] - w[_at(i, R_HF, k)]
         _rms(w, R_P, s, S_PRED)
         solve = False
-        for k in range(LANES):
+        for k in range(lanes):
             s[_lane(S_PRED, k)] *= abs(PREDICT_FACTOR)
             # without W^-1 (which damps) not small: solve
             solve = solve or (
@@ -456,11 +473,11 @@ def _attempt(  # noqa: PLR0913 - the model's operands  # pragma: no cover - comp
         if solve:
             _thomas_solve(w, R_P)
             _rms(w, R_P, s, S_RATIO)
-            for k in range(LANES):
+            for k in range(lanes):
                 if not s[_lane(S_PRED, k)] <= PROXY_LIMIT:
                     s[_lane(S_PRED, k)] = s[_lane(S_RATIO, k)] * abs(PREDICT_FACTOR)
         shorten = False
-        for k in range(LANES):
+        for k in range(lanes):
             s[_lane(S_RATIO, k)] = 1.0
             if s[_lane(S_FIRST, k)] == 0.0:
                 s[_lane(S_PRED, k)] = 0.0
@@ -471,7 +488,7 @@ def _attempt(  # noqa: PLR0913 - the model's operands  # pragma: no cover - comp
                 shorten = True
         if shorten:
             for i in range(m):
-                for k in range(LANES):
+                for k in range(lanes):
                     r = s[_lane(S_RATIO, k)]
                     short = s[_lane(S_SHORT, k)] != 0.0
                     w[_at(i, R_WD, k)] = (
@@ -479,7 +496,7 @@ def _attempt(  # noqa: PLR0913 - the model's operands  # pragma: no cover - comp
                     )
                     w[_at(i, R_P, k)] = r * w[_at(i, R_HF, k)]
             for i in range(m - 1):
-                for k in range(LANES):
+                for k in range(lanes):
                     r = s[_lane(S_RATIO, k)]
                     short = s[_lane(S_SHORT, k)] != 0.0
                     w[_at(i, R_WL, k)] = w[_at(i, R_WL, k)] * r if short else w[_at(i, R_WL, k)]
@@ -487,14 +504,14 @@ def _attempt(  # noqa: PLR0913 - the model's operands  # pragma: no cover - comp
             _thomas_factor(w)  # unchanged lanes: the same factors again
             _thomas_solve(w, R_P)
             for i in range(m):
-                for k in range(LANES):
+                for k in range(lanes):
                     short = s[_lane(S_SHORT, k)] != 0.0
                     w[_at(i, R_U1, k)] = w[_at(i, R_P, k)] if short else w[_at(i, R_U1, k)]
-            for k in range(LANES):
+            for k in range(lanes):
                 if s[_lane(S_SHORT, k)] != 0.0:
                     s[_lane(S_H, k)] *= s[_lane(S_RATIO, k)]
                     s[_lane(S_HS, k)] = s[_lane(S_H, k)] * s[_lane(S_INV_R2, k)]
-    for k in range(LANES):  # z1 into S_DZ
+    for k in range(lanes):  # z1 into S_DZ
         s[_lane(S_DZ, k)] = (
             s[_lane(S_H, k)] * s[_lane(S_Q1, k)]
             + GAMMA * s[_lane(S_H, k)] * s[_lane(S_GRAD, k)] * w[_at(node, R_U1, k)]
@@ -502,11 +519,11 @@ def _attempt(  # noqa: PLR0913 - the model's operands  # pragma: no cover - comp
     # the stage temperature T(y + U_1): exact without a law, else second order
     if cp_kind == NO_LAW:
         for i in range(m):
-            for k in range(LANES):
+            for k in range(lanes):
                 w[_at(i, R_T2, k)] = w[_at(i, R_X, k)] + w[_at(i, R_U1, k)]
     else:
         for i in range(m):
-            for k in range(LANES):
+            for k in range(lanes):
                 u = w[_at(i, R_U1, k)]
                 w[_at(i, R_T2, k)] = w[_at(i, R_X, k)] + u * w[_at(i, R_D1, k)] * (
                     1.0 - w[_at(i, R_NE, k)] * u
@@ -514,10 +531,10 @@ def _attempt(  # noqa: PLR0913 - the model's operands  # pragma: no cover - comp
     _flows(w, R_T2, lam_kind, lam_c, lam_Tp, lam_v, False)
     _h_rhs(w, s, R_T2, R_U2, S_NORM, alpha, beta, lam2, dirichlet)  # q2 into S_NORM
     for i in range(m):
-        for k in range(LANES):
+        for k in range(lanes):
             w[_at(i, R_U2, k)] -= 2.0 * w[_at(i, R_U1, k)]
     _thomas_solve(w, R_U2)
-    for k in range(LANES):
+    for k in range(lanes):
         h = s[_lane(S_H, k)]
         z1 = s[_lane(S_DZ, k)]
         z2 = (
@@ -528,33 +545,33 @@ def _attempt(  # noqa: PLR0913 - the model's operands  # pragma: no cover - comp
         s[_lane(S_DZ, k)] = 1.5 * z1 + 0.5 * z2
     # error (U1 + U2) / 2 (in U2) and the change 3/2 U1 + 1/2 U2 = U1 + error (in U1)
     for i in range(m):
-        for k in range(LANES):
+        for k in range(lanes):
             e = 0.5 * (w[_at(i, R_U1, k)] + w[_at(i, R_U2, k)])
             w[_at(i, R_U2, k)] = e
             w[_at(i, R_U1, k)] += e
     _rms(w, R_U2, s, S_NORM)
-    for k in range(LANES):
+    for k in range(lanes):
         s[_lane(S_VALID, k)] = 1.0
     if cp_kind == NO_LAW:
         for i in range(m):
-            for k in range(LANES):
+            for k in range(lanes):
                 w[_at(i, R_TN, k)] = w[_at(i, R_X, k)] + w[_at(i, R_U1, k)]
     else:
         if cp_kind == POLYNOMIAL:
             _inverse_polynomial(w, s, taylor, cp_taylor)
         else:
-            for k in range(LANES):
+            for k in range(lanes):
                 if not _inverse_table(w, k, cp_Tp, cp_v, cp_pts, cp_bound):
                     s[_lane(S_VALID, k)] = 0.0
         if dirichlet:
-            for k in range(LANES):
+            for k in range(lanes):
                 w[_at(m - 1, R_TN, k)] = w[_at(m - 1, R_X, k)]
     for i in range(m):  # finite and > 0 K (bitwise logic: no branches over the lanes)
-        for k in range(LANES):
+        for k in range(lanes):
             T_new = w[_at(i, R_TN, k)]
             good = (s[_lane(S_VALID, k)] != 0.0) & (T_new > 0.0) & (T_new < np.inf)
             s[_lane(S_VALID, k)] = 1.0 if good else 0.0
-    for k in range(LANES):
+    for k in range(lanes):
         good = (s[_lane(S_NORM, k)] < np.inf) & (abs(s[_lane(S_DZ, k)]) < np.inf)
         s[_lane(S_VALID, k)] = s[_lane(S_VALID, k)] if good else 0.0
 
@@ -562,7 +579,7 @@ def _attempt(  # noqa: PLR0913 - the model's operands  # pragma: no cover - comp
 @jit
 def _load(w, s, k, j, T, particle, cp_kind, cp_Tp, cp_v, cp_pts, dt):  # pragma: no cover
     """Particle ``j`` of ``T`` and ``particle`` (rows :data:`PARTICLE_ROWS`) into lane ``k``."""
-    m = w.size // (N_ROWS * LANES)
+    m, lanes = _shape(w)
     for i in range(m):
         w[_at(i, R_X, k)] = T[j, i]
     for p in range(len(PARTICLE_ROWS)):
@@ -588,19 +605,18 @@ def _chunk(  # noqa: PLR0913 - the model's operands  # pragma: no cover - compil
     :data:`LANES` particles side by side; a lane whose particle is done takes the next.
     """
     m = T.shape[1]
-    w = np.zeros(m * N_ROWS * LANES)
+    lanes = min(LANES, j1 - j0)  # a small batch does not compute idle lanes
+    w = _scratch(m, lanes)
     s = np.zeros(N_SCALARS * LANES)
     taylor = np.empty(max(cp_taylor.shape[0], 2) * m * LANES)  # q_j at every node
     lane_particle = np.full(LANES, -1)
-    following = j0
-    for k in range(LANES):  # lanes without a particle compute a copy of the first
-        _load(w, s, k, min(following, j1 - 1), T, particle, cp_kind, cp_Tp, cp_v, cp_pts, dt)
-        if following < j1:
-            lane_particle[k] = following
-            following += 1
-    busy = min(LANES, j1 - j0)
+    for k in range(lanes):
+        _load(w, s, k, j0 + k, T, particle, cp_kind, cp_Tp, cp_v, cp_pts, dt)
+        lane_particle[k] = j0 + k
+    following = j0 + lanes
+    busy = lanes
     while busy > 0:
-        for k in range(LANES):
+        for k in range(lanes):
             if s[_lane(S_FIRST, k)] != 0.0:
                 s[_lane(S_H, k)] = dt
             else:
@@ -609,7 +625,7 @@ def _chunk(  # noqa: PLR0913 - the model's operands  # pragma: no cover - compil
             w, s, taylor, predict_limit, alpha, beta, lam2, dirichlet, lam_kind, lam_c, lam_Tp,
             lam_v, cp_kind, cp_c, cp_Tp, cp_v, cp_pts, cp_bound, cp_taylor, rtol, atol,
         )  # fmt: skip
-        for k in range(LANES):
+        for k in range(lanes):
             j = lane_particle[k]
             if j < 0:  # idle: no prediction either
                 s[_lane(S_FIRST, k)] = 0.0
@@ -750,11 +766,12 @@ def _first_attempts(  # noqa: PLR0913 - the model's operands  # pragma: no cover
     cp_Tp, cp_v, cp_pts, cp_bound, cp_taylor, rtol, atol, predict_limit, result,
 ):  # fmt: skip
     n, m = T.shape
-    w = np.zeros(m * N_ROWS * LANES)
+    lanes = min(LANES, n)
+    w = _scratch(m, lanes)
     s = np.zeros(N_SCALARS * LANES)
     taylor = np.empty(max(cp_taylor.shape[0], 2) * m * LANES)  # q_j at every node
     for j0 in range(0, n, LANES):
-        for k in range(LANES):
+        for k in range(lanes):  # past the end: copies of the last particle
             _load(w, s, k, min(j0 + k, n - 1), T, particle, cp_kind, cp_Tp, cp_v, cp_pts, h)
             s[_lane(S_H, k)] = h
         _attempt(
