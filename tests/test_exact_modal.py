@@ -275,3 +275,24 @@ def test_a_particle_steps_the_same_whatever_happens_to_the_others(kind):
     b = quiet.outputs(keep, ["T_profile", "energy", "time"])
     for name in a:
         np.testing.assert_array_equal(a[name], b[name], err_msg=name)
+
+
+@pytest.mark.parametrize("scheme", ["fv", "spectral"])
+def test_the_step_reports_energy_without_computing_node_temperatures(scheme):
+    """The exact step's ``energy`` output is the heat capacity times its mean (no node
+    temperatures computed from the modal state): equal to the energy of the nodes read
+    afterwards to round-off, and the energy balance of the run holds to 1e-12."""
+    system = make_system(12, 200, T0=650.0, integrator="exact", scheme=scheme, h_fluid=80.0)
+    ids = np.arange(200)
+    rng = np.random.default_rng(9)
+    first = system.outputs(ids, ["energy"])["energy"]
+    inflow = np.zeros(200)
+    for _ in range(30):
+        q = rng.normal(0.0, 5e-3, 200)
+        res = system.advance(ids, 2e-3, {"Q_contact": q}, outputs=["energy", "Q_surface"])
+        assert "energy" in res.report.known
+        inflow += res.outputs["Q_surface"] * 2e-3
+    stepped = res.outputs["energy"]
+    from_nodes = system.outputs(ids, ["energy"])["energy"]
+    assert np.abs(stepped / from_nodes - 1.0).max() <= 4e-15
+    assert np.abs(stepped - first - inflow).max() <= 1e-12 * np.abs(first).max()

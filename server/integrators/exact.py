@@ -165,6 +165,14 @@ class ExactIntegrator(BatchIntegrator):
         if not model.is_linear:
             raise ValueError("the exact propagator needs a linear scene (no radiation)")
         super().__init__(model, solver)
+        #: rho c times the node volumes per R^3, summed (J/(K m^3)), where rho c is the same
+        #: at every node (None for layered particles): the energy is that times the mean
+        rho_c = model.capacity_unit / model.grid.volume
+        self._capacity_unit_total = (
+            float(np.sum(model.capacity_unit))
+            if np.allclose(rho_c, rho_c[0], rtol=1e-12, atol=0.0)
+            else None
+        )
         self.cache_size = int(cache_size)
         self._cache: OrderedDict[tuple[float, float, float], ModalClasses] = OrderedDict()
         self._bases: OrderedDict[tuple[float, float], tuple] = OrderedDict()  # (r, h): V, V^-1
@@ -368,6 +376,10 @@ class ExactIntegrator(BatchIntegrator):
             q_mean += np.where(ok, jump / dt, 0.0)
         if not isinstance(sel, slice):  # gathered: back into the store
             z_all[sel], key_all[sel] = z, key
+        # constant properties, one rho c: the energy is the heat capacity times the mean (J),
+        # with no node temperatures computed from the modal state (as reading them would)
+        if self._capacity_unit_total is not None:
+            known["energy"] = cube(radius) * self._capacity_unit_total * known["T_mean"]
         surface, centre = known["T_surface"], known["T_centre"]
         if ok.all():
             store.modal_changed(sel, surface, centre)
