@@ -56,21 +56,24 @@ import numpy as np
 from parscale.server.integrators import tridiagonal
 from parscale.server.integrators.base import BatchIntegrator, Diagnostic, StepContext, StepResult
 from parscale.server.integrators.dense import DenseInverse
+
+# the method and its step control (one definition: the compiled loop's)
+from parscale.server.integrators.ros2_kernels import (
+    EXPONENT,
+    GAMMA,
+    GROW,
+    MAX_SPLIT,
+    MIN_STEP_FRACTION,
+    PREDICT_FACTOR,
+    PROXY_LIMIT,
+    SAFETY,
+    SHRINK,
+)
 from parscale.server.models.heat import Boundary, HeatConduction
 from parscale.server.models.heat_nodemajor import NodeMajorBatch
 
-GAMMA = 1.0 + 1.0 / np.sqrt(2.0)
-#: Step-size change limits per step, the safety factor, and 1 / (estimate's order + 1).
-GROW, SHRINK, SAFETY, EXPONENT = 5.0, 0.2, 0.9, 0.5
-#: The error estimate's factor for affine f (see ``Ros2Integrator._predict``), and the
-#: predicted error norm above which a particle does not attempt the full coupling step.
-PREDICT_FACTOR, PREDICT_LIMIT = (1.0 - 2.0 * GAMMA) / (2.0 * GAMMA), 1.0
-#: The first step of a late particle is at least dt / MAX_SPLIT.
-MAX_SPLIT = 100.0
-#: Below this, the prediction without the solve (W^-1 damps: larger as a rule) is taken.
-PROXY_LIMIT = 0.5
-#: A particle fails when its step falls below this fraction of the coupling step.
-MIN_STEP_FRACTION = 1e-10
+#: The predicted error norm above which a particle does not attempt the full coupling step.
+PREDICT_LIMIT = 1.0
 #: Particles per block: the batch is stepped in blocks of this size (one block up to
 #: 1.5 CHUNK) whose working set stays in the cache; ``bench/bench_nonlinear.py`` at
 #: N = 1e4 measures the choice (flat from 2048 to 8192).
