@@ -203,7 +203,9 @@ def test_hung_client_is_dropped_and_works_again_after_sigcont(tmp_path):
                     dropped = time.monotonic() - start
                     break
             assert dropped is not None, "the hung client was never dropped from the table"
-            assert 1.0 <= dropped < 5.0
+            # the server counts the 1 s from the hung client's last request, which came
+            # before the SIGSTOP that starts this clock (by its reply and a stats call)
+            assert 1.0 - 0.2 <= dropped < 5.0
             assert "(hung) silent for" in srv.log()
             hung.send_signal(signal.SIGCONT)
             # defined outcome: its next request works, as a new client's (the DEALER
