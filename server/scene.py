@@ -221,12 +221,7 @@ class Scene:
 
         Constant properties, no radiation; a shrinking core only adds a source to it.
         """
-        return (
-            self.chemistry is None
-            and self.material is not None
-            and self.material.constant
-            and not (self.boundary.kind == "flux" and self.material.radiates)
-        )
+        return self.chemistry is None and _linear_heat(self.material, self.boundary)
 
     @property
     def gas_names(self) -> tuple[str, ...]:
@@ -475,5 +470,16 @@ def _grid_kind(chemistry, core, material: Material | None, boundary) -> str:
         return "porous"
     if core is not None:
         return "shrinking_core"
-    linear = material.constant and not (boundary.kind == "flux" and material.radiates)
-    return "linear heat" if linear else "nonlinear heat"
+    return "linear heat" if _linear_heat(material, boundary) else "nonlinear heat"
+
+
+def _linear_heat(material: Material | None, boundary) -> bool:
+    """Whether a heat equation is linear: constant properties, no radiation.
+
+    A held (Dirichlet) surface radiates nothing.
+    """
+    return (
+        material is not None
+        and material.constant
+        and not (boundary.kind == "flux" and material.radiates)
+    )
