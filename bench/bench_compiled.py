@@ -21,6 +21,9 @@ interleaved repeats of:
 * the error column: both paths on the cooled sphere with T_fluid = 300 K for 1 s
   (1000 steps), the max node error against Crank's series (eq. 6.39, 200 terms), and
   the largest difference between the two paths after the timing loops;
+* the machine's floor: one compiled pass that reads and writes the whole (M, N) state
+  once, at N = 1e5 on one thread and N = 1e6 on one and two (what a step costs at least,
+  and what a second thread gains when memory is the limit);
 * start-up: ``compile_kernels`` in a fresh process on an empty ``NUMBA_CACHE_DIR``
   (cold: compiles) and again on the filled one (warm: loads), with the import.
 
@@ -143,6 +146,42 @@ def breakdown(s, data, steps: int, repeats: int, counter: list[int]) -> dict[str
     return {"advance": best[0], "kernel": best[1], "rest": best[0] - best[1]}
 
 
+def state_pass():
+    """A compiled pass that reads and writes a mode-major state once, as the step does.
+
+    ``z = a z + b`` over blocks of particles on numba's threads: the machine's floor for
+    a step that touches every value of the state once (memory, not arithmetic).
+    """
+    import numba
+
+    @numba.njit(parallel=True, cache=False)
+    def scaled(zT, a, b):  # pragma: no cover - compiled
+        m, n = zT.shape
+        for block in numba.prange((n + 255) // 256):
+            for k in range(m):
+                row = zT[k]
+                for j in range(block * 256, min(block * 256 + 256, n)):
+                    row[j] = a * row[j] + b
+
+    return scaled
+
+
+def floor(n: int, threads: int, steps: int, repeats: int) -> dict[str, list[float]]:
+    """CPU and wall seconds per particle of :func:`state_pass` on an (M, n) state."""
+    scaled = state_pass()
+    zT = np.full((NODES, n), 500.0)
+    set_threads(threads)
+    scaled(zT, 1.0, 0.0)
+    out = {"cpu": [], "wall": []}
+    for _ in range(repeats):
+        wall, cpu = time.perf_counter(), time.process_time()
+        for _ in range(steps):
+            scaled(zT, 1.0, 1e-9)
+        out["cpu"].append((time.process_time() - cpu) / (steps * n))
+        out["wall"].append((time.perf_counter() - wall) / (steps * n))
+    return out
+
+
 def crank_error(path: str, n: int = 64, steps: int = 1000) -> float:
     """Max node error (K) against Crank's series after ``steps`` steps at T_fluid = 300 K."""
     s = system(n, path)
@@ -218,6 +257,16 @@ def main(argv=None) -> int:
         max(steps // 5, 2), max(repeats // 2, 3), clock,
     )  # fmt: skip
     del big_system, big_data
+    clock.log("the machine's floor: one pass over the state, read and written")
+    floors = {
+        f"N = {n}, 1 thread": floor(n, 1, steps, repeats),
+        f"N = {n_big}, 1 thread": floor(n_big, 1, max(steps // 5, 2), repeats),
+        f"N = {n_big}, {two} threads": floor(n_big, two, max(steps // 5, 2), repeats),
+    }
+    floor_speedup = min(floors[f"N = {n_big}, 1 thread"]["wall"]) / min(
+        floors[f"N = {n_big}, {two} threads"]["wall"]
+    )
+    floor_cost = min(floors[f"N = {n}, 1 thread"]["cpu"])
     set_threads(1)
     # the two paths after the same steps (the timing loops stepped both alike)
     clock.log("errors against Crank's series")
@@ -288,6 +337,30 @@ def main(argv=None) -> int:
         "",
         f"Speed-up of {two} threads over one (min wall): {speedup:.2f}.",
         "",
+        "## The machine's floor",
+        "",
+        "One compiled pass that reads and writes every value of an (M, N) state once "
+        "(`z = a z + b`, blocks of 256 particles on numba's threads): what any step that "
+        "touches the whole state costs at least on this machine, and what a second thread "
+        "gains when memory, not arithmetic, is the limit.",
+        "",
+        markdown_table(
+            ["pass", "min CPU", "median CPU", "min wall"],
+            [
+                [
+                    k,
+                    format_time(min(v["cpu"])),
+                    format_time(statistics.median(v["cpu"])),
+                    format_time(min(v["wall"])),
+                ]
+                for k, v in floors.items()
+            ],  # fmt: skip
+            "lrrr",
+        ),
+        "",
+        f"Speed-up of {two} threads over one for this pass (min wall): {floor_speedup:.2f}; "
+        f"the whole advance at N = {n} costs {cost / floor_cost:.1f}x the pass (min CPU).",
+        "",
         "## Error",
         "",
         markdown_table(
@@ -328,6 +401,8 @@ def main(argv=None) -> int:
             "times": pair,
             "parts": parts,
             "threads": threads,
+            "floor": floors,
+            "floor_speedup": floor_speedup,
             "errors": errors,
             "difference": difference,
             "startup": startup,

@@ -205,7 +205,7 @@ class ParticleStore:
         if self._z is not None:
             return
         cap = self._T.shape[0]
-        self._z = np.empty((cap, self.n_nodes))
+        self._z = np.empty((cap, self.n_nodes), order="F")  # mode-major (modal_columns)
         self._z_key = np.zeros((cap, 2), order="F")  # (columns contiguous)
         self._z_inside = np.zeros(cap, bool)
         self._z_changed = np.zeros(cap, bool)
@@ -221,6 +221,15 @@ class ParticleStore:
             raise ValueError("the store holds node temperatures, not a modal state")
         n = self.n
         return self._z[:n], self._z_key[:n], self._z_inside[:n]
+
+    def modal_columns(self) -> np.ndarray:
+        """The modal state mode-major, (M, capacity), C order (the same memory).
+
+        Row ``i`` is :meth:`modal_state`'s column ``i``; columns past ``n`` are unused.
+        """
+        if self._modal_owner is None:
+            raise ValueError("the store holds node temperatures, not a modal state")
+        return self._z.T
 
     def modal_changed(
         self, rows: slice | np.ndarray, surface: np.ndarray, centre: np.ndarray
@@ -459,7 +468,7 @@ class ParticleStore:
         self._ids, self._radius, self._time = grow(self._ids), grow(self._radius), grow(self._time)
         self._T, self._q_surface = grow(self._T, "F"), grow(self._q_surface)
         if self._z is not None:
-            self._z, self._z_key = grow(self._z), grow(self._z_key, "F")
+            self._z, self._z_key = grow(self._z, "F"), grow(self._z_key, "F")
             self._z_inside, self._z_changed = grow(self._z_inside), grow(self._z_changed)
             self._z_edges = grow(self._z_edges, "F")
         self._boundary = {k: grow(v) for k, v in self._boundary.items()}

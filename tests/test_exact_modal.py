@@ -296,3 +296,49 @@ def test_the_step_reports_energy_without_computing_node_temperatures(scheme):
     from_nodes = system.outputs(ids, ["energy"])["energy"]
     assert np.abs(stepped / from_nodes - 1.0).max() <= 4e-15
     assert np.abs(stepped - first - inflow).max() <= 1e-12 * np.abs(first).max()
+
+
+@pytest.mark.parametrize(("has_held", "has_source"), [(False, False), (True, False), (False, True)])
+def test_the_compiled_step_of_a_particle_does_not_depend_on_its_lane_or_tile(has_held, has_source):
+    """The kernel steps particles side by side in lanes: every particle's new state,
+    reply rows and validity are bit for bit the same whether it is stepped alone, in a
+    full tile, at any lane of a partial one, or behind a particle of another class (a
+    tile ends there), and whatever the column it occupies in the mode-major state."""
+    from parscale.server.integrators import modal_kernels as kernels
+
+    rng = np.random.default_rng(3)
+    n, m, classes = 3 * kernels.LANES + 7, 20, 2
+    coef = rng.uniform(-0.01, 0.01, (classes, len(kernels.ROWS), m))
+    fast = rng.integers(0, 2, (classes, m)) == 1  # (modes stepped whole: c_k = 0)
+    coef[:, kernels.KEEP] = np.where(fast, 0.0, 1.0)
+    coef[:, kernels.DECAY] = np.where(fast, rng.uniform(0.5, 0.9, (classes, m)), 0.0)
+    for row in (kernels.W_SURFACE, kernels.W_CENTRE):
+        coef[:, row] = rng.uniform(0.0, 0.1, (classes, m))
+    coef[:, kernels.MEAN] = rng.uniform(0.0, 0.1, (classes, m))
+    coef[:, kernels.BOUND] = rng.uniform(0.0, 1e-3, (classes, m))
+    coef_u = rng.uniform(0.0, 1e-3, (classes, len(kernels.INPUTS)))
+    bases = np.repeat(np.eye(m)[None], classes, axis=0)
+    z = rng.uniform(1.0, 2.0, (n, m))
+    labels = np.where(np.arange(n) % 11 == 5, 1, 0).astype(np.int64)  # short runs too
+    u_s = rng.uniform(-1.0, 1.0, n)
+    q_source = rng.uniform(0.0, 1e3, n) if has_source else np.zeros(n)
+    held = rng.uniform(1.0, 2.0, n)
+
+    def step(rows: np.ndarray, offset: int):
+        zT = np.zeros((m, offset + rows.size))
+        zT[:, offset:] = z[rows].T
+        out, ok = np.empty((4, rows.size)), np.empty(rows.size, bool)
+        kernels.modal_step(
+            zT, offset, labels[rows], u_s[rows], q_source[rows], held[rows], has_held,
+            has_held, has_source, coef, coef_u, bases, out, ok,
+        )  # fmt: skip
+        return zT[:, offset:].T, out, ok
+
+    batch = step(np.arange(n), 0)
+    for first, size, offset in [(0, 1, 0), (40, 1, 3), (3, 29, 5), (33, 64, 0), (70, n - 70, 17)]:
+        rows = np.arange(first, first + size)
+        alone = step(rows, offset)
+        np.testing.assert_array_equal(alone[0], batch[0][rows])
+        np.testing.assert_array_equal(alone[1], batch[1][:, rows])
+        np.testing.assert_array_equal(alone[2], batch[2][rows])
+    assert batch[2].all()  # (the bound proves these states valid: the hot path is tested)

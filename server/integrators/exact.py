@@ -278,16 +278,17 @@ class ExactIntegrator(BatchIntegrator):
 
     def _run(
         self,
-        z: np.ndarray,
+        zT: np.ndarray,
+        start: int,
         labels: np.ndarray,
         classes: ModalClasses,
         radius: np.ndarray,
         bc: Boundary,
         held: np.ndarray | None,
     ) -> tuple[np.ndarray, dict[str, np.ndarray], np.ndarray]:
-        """The compiled step of the modal states ``z`` (n, M, C order), in place.
+        """The compiled step of the modal states ``zT[:, start:start + n]`` (M, ...), in place.
 
-        Returns Q_mean, the known outputs and ok.
+        ``zT`` mode-major (C order). Returns Q_mean, the known outputs and ok.
         """
         n = labels.shape[0]
         u_s = self.model.surface_input(radius, bc)
@@ -295,13 +296,15 @@ class ExactIntegrator(BatchIntegrator):
         out = np.empty((4, n))
         ok = np.empty(n, bool)
         kernels.modal_step(
-            z,
+            zT,
+            start,
             labels,
             u_s,
             q_source,
             u_s if held is None else np.ascontiguousarray(held, dtype=float),
             held is not None,
             self.model.dirichlet,
+            bool(q_source.any()),
             classes.coef,
             classes.coef_u,
             classes.V,
@@ -316,10 +319,10 @@ class ExactIntegrator(BatchIntegrator):
         """The step of node temperatures ``T`` (n, M): into modal coordinates and back."""
         classes, labels, count, built = self._classes(radius, bc, dt)
         n, m = T.shape
-        z = np.empty((n, m))
-        kernels.apply_basis(classes.V_inv, labels, T, z, np.ones(n, bool))
-        q_mean, known, ok = self._run(z, labels, classes, radius, bc, None)
-        kernels.apply_basis(classes.V, labels, z, T, ok)  # failed rows keep their start
+        zT = np.empty((m, n))  # (mode-major, as the kernel takes it)
+        kernels.apply_basis(classes.V_inv, labels, T, zT.T, np.ones(n, bool))
+        q_mean, known, ok = self._run(zT, 0, labels, classes, radius, bc, None)
+        kernels.apply_basis(classes.V, labels, zT.T, T, ok)  # failed rows keep their start
         return StepResult(
             T,
             q_mean,
@@ -371,11 +374,15 @@ class ExactIntegrator(BatchIntegrator):
         if self.model.dirichlet:
             held = bc["T_wall"]
             jump = self.model.surface_energy_jump(radius, z[:, -1], held)
-        q_mean, known, ok = self._run(z, labels, classes, radius, bc, held)
+        if isinstance(sel, slice):  # a block of the store's columns: stepped where it is
+            zT, first = store.modal_columns(), sel.start
+        else:  # gathered: stepped in a copy, then back into the store
+            zT, first = np.ascontiguousarray(z.T), 0
+        q_mean, known, ok = self._run(zT, first, labels, classes, radius, bc, held)
         if held is not None:
             q_mean += np.where(ok, jump / dt, 0.0)
-        if not isinstance(sel, slice):  # gathered: back into the store
-            z_all[sel], key_all[sel] = z, key
+        if not isinstance(sel, slice):
+            z_all[sel], key_all[sel] = zT.T, key
         # constant properties, one rho c: the energy is the heat capacity times the mean (J),
         # with no node temperatures computed from the modal state (as reading them would)
         if self._capacity_unit_total is not None:

@@ -17,20 +17,23 @@ surface heat flow over the step (W), the new surface and centre nodes (K); the n
 temperature ``m . z'`` (K); and the validity check: every node finite and > 0 K, proven
 from ``m . z' -+ b . |z'|`` and, where that bound cannot prove it, node by node.
 
-One pass over each particle's row (``z`` particle-major, shape (n, M)); particles of one
-class in a row of the batch share their coefficient rows; the loop over blocks of
-:data:`BLOCK` particles runs on numba's threads (:mod:`parscale.server.threads`); the
-node-by-node check, rarely needed, runs after each block's hot loop, so that the hot loop
-stays free of it (and vectorised). Each
-particle is computed alone by the same instructions, so the results do not depend on the
-thread count or on the other particles.
+The particles are columns of a mode-major state ``zT`` (M, capacity): a mode's values of
+consecutive particles are contiguous. Particles of one class in a row of the batch share
+their coefficient rows and go through the compiled loop :data:`LANES` at a time, side by
+side, every loop over the lanes innermost (SIMD; a coefficient is read once per mode for
+all lanes); the loop over blocks of :data:`BLOCK` particles runs on numba's threads
+(:mod:`parscale.server.threads`); the node-by-node check, rarely needed, runs after each
+tile's loops, so that they stay free of it. Each lane takes the same operations in the
+same order (the sums over modes run mode by mode; sums and products may be fused,
+``contract``, and nothing reordered), so a particle's results do not depend on its lane,
+its neighbours, the batch or the thread count.
 
 Compiled with numba when first called (each kernel for one signature; :func:`compile_kernels`
 does it ahead), cached on disk (``NUMBA_CACHE_DIR``; a warm cache loads in about a second);
 ``NUMBA_DISABLE_JIT=1`` runs this same source in Python (slowly) for debugging. The sums
-over modes may be reordered
-and fused (``reassoc``, ``contract``, ``nsz``: so that they vectorise); NaN and inf are
-kept (no ``nnan``, ``ninf``), so the checks see them.
+over a row's modes in :func:`apply_basis` may be reordered and fused (``reassoc``,
+``contract``, ``nsz``: so that they vectorise); NaN and inf are kept everywhere (no
+``nnan``, ``ninf``), so the checks see them.
 """
 
 from __future__ import annotations
@@ -54,6 +57,8 @@ KEEP, DECAY, A, D, G_S, G_Q, R, W_Q, W_SURFACE, W_CENTRE, MEAN, BOUND = range(le
 INPUTS = ("q_s", "q_q", "surface_s", "surface_q", "centre_s", "centre_q")
 #: Particles per block of the parallel loop.
 BLOCK = 256
+#: Particles of one class side by side in the compiled loop (its innermost, SIMD loop).
+LANES = 32
 #: Calls of fewer particles than this run on one thread (see :func:`parallel_jit`).
 PARALLEL_MIN = 4096
 #: The bound proves the nodes positive only with this margin above its round-off.
@@ -63,10 +68,19 @@ HUGE = 1e300
 #: What the compiled sums may do (see the module doc).
 FASTMATH = {"reassoc", "contract", "nsz"}
 
+#: What the step's compiled loops may do: fuse, never reorder (see the module doc).
+LANE_FASTMATH = {"contract"}
+
 jit = numba.njit(cache=True, fastmath=FASTMATH, nogil=True)
+lane_jit = numba.njit(cache=True, fastmath=LANE_FASTMATH, nogil=True, boundscheck=False)
+#: ... and the step's pieces, compiled into it (a call per mode and tile costs more than
+#: the loop it makes).
+lane_piece = numba.njit(
+    cache=True, fastmath=LANE_FASTMATH, nogil=True, boundscheck=False, inline="always"
+)
 
 
-def parallel_jit(signature: str, size: int):
+def parallel_jit(signature: str, size: int, fastmath=FASTMATH):
     """A kernel compiled for ``signature`` only, when first called.
 
     One version whatever layouts it is given, compiled (or loaded from the cache) when it
@@ -83,7 +97,7 @@ def parallel_jit(signature: str, size: int):
         def kernel(*args):
             if not compiled:
                 compiled.append(
-                    numba.njit(signature, cache=True, fastmath=FASTMATH, nogil=True, parallel=True)(
+                    numba.njit(signature, cache=True, fastmath=fastmath, nogil=True, parallel=True)(
                         func
                     )
                 )
@@ -151,78 +165,131 @@ def apply_basis(
                 dst[j, i] = node_value(basis, i, row)
 
 
-#: Validity of a new state, as the hot loop decides it (:func:`_step_rows`).
+#: Validity of a new state, as the hot loop decides it (:func:`_step_lanes`).
 INVALID, VALID, UNPROVEN = 0, 1, 2
+#: Rows (each :data:`LANES` wide) of a tile's scalars: the energy correction, the mean
+#: surface heat flow, the new surface, centre and mean node, the bound's spread, the
+#: surface input, the source, the held surface coordinate and (a held surface) the
+#: last coordinate's start value.
+CORR, FLOW, SURFACE, CENTRE, NEW_MEAN, SPREAD, U_S, Q_SOURCE, Z_HELD, Z_START = range(10)
+N_SCALARS = 10
 
 
-@jit
-def _nodes_valid(basis, new):  # pragma: no cover - compiled
-    """Whether every node of the modal state ``new`` (M,) is finite and > 0 K."""
-    for i in range(new.shape[0]):
-        node = node_value(basis, i, new)
+@lane_piece
+def _lane(row, lane):  # pragma: no cover - compiled
+    """Where ``lane`` of the scalar row ``row`` is in a tile's scalars.
+
+    Unsigned, and a compile-time distance between rows: the compiler proves the rows
+    apart and vectorises the loops over the lanes.
+    """
+    return np.uint64(row * LANES) + lane
+
+
+@lane_jit
+def _column_valid(basis, zT, col):  # pragma: no cover - compiled
+    """Whether every node of the modal state ``zT[:, col]`` is finite and > 0 K."""
+    m = zT.shape[0]
+    for i in range(m):
+        node = 0.0
+        for k in range(m):
+            node += basis[i, k] * zT[k, col]
         if not (node > 0.0 and node < np.inf):
             return False
     return True
 
 
-@jit
-def _step_rows(  # noqa: PLR0913 - the kernel's operands  # pragma: no cover - compiled
-    z, a, b, cf, cu, u_s, q_source, held, has_held, drives, start, out, status
-):
-    """:func:`modal_step` of the particles ``a..b``, all of the class of ``cf``, ``cu``.
+@lane_piece
+def _start_rows(zT, c, n, k, cf, saved, s):  # pragma: no cover - compiled
+    """Mode ``k`` of the start state: kept in ``saved``, into the start rows' sums."""
+    row = zT[k]
+    at = np.uint64(k * LANES)
+    r, wq, ws, wc = cf[R, k], cf[W_Q, k], cf[W_SURFACE, k], cf[W_CENTRE, k]
+    for lane in range(n):
+        x = row[c + lane]
+        saved[at + lane] = x
+        s[_lane(CORR, lane)] += r * x
+        s[_lane(FLOW, lane)] += wq * x
+        s[_lane(SURFACE, lane)] += ws * x
+        s[_lane(CENTRE, lane)] += wc * x
 
-    Each particle's start row is kept in ``start`` (row ``j - a``); ``status[j - a]`` says
-    whether the new state is valid, not, or not proven by the bound (checked node by node
-    after this loop: the node loop here would keep the compiler from vectorising it).
+
+@lane_piece
+def _new_rows(zT, c, n, k, cf, drives, has_source, saved, s):  # pragma: no cover - compiled
+    """Mode ``k`` of the new state: written, into the new mean's and spread's sums."""
+    row = zT[k]
+    at = np.uint64(k * LANES)
+    keep, decay, a, gs, mean, bound = (
+        cf[KEEP, k], cf[DECAY, k], cf[A, k], cf[G_S, k], cf[MEAN, k], cf[BOUND, k]
+    )  # fmt: skip
+    if drives or has_source:
+        d = cf[D, k] if drives else 0.0
+        gq = cf[G_Q, k] if has_source else 0.0
+        for lane in range(n):
+            x = saved[at + lane]
+            v = keep * x + (
+                decay * x
+                + a * s[_lane(CORR, lane)]
+                + gs * s[_lane(U_S, lane)]
+                + d * s[_lane(Z_HELD, lane)]
+                + gq * s[_lane(Q_SOURCE, lane)]
+            )
+            row[c + lane] = v
+            s[_lane(NEW_MEAN, lane)] += mean * v
+            s[_lane(SPREAD, lane)] += bound * abs(v)
+    else:  # (no held node, no source: the common scene)
+        for lane in range(n):
+            x = saved[at + lane]
+            v = keep * x + (decay * x + a * s[_lane(CORR, lane)] + gs * s[_lane(U_S, lane)])
+            row[c + lane] = v
+            s[_lane(NEW_MEAN, lane)] += mean * v
+            s[_lane(SPREAD, lane)] += bound * abs(v)
+
+
+@lane_jit
+def _step_lanes(  # noqa: PLR0913 - the kernel's operands  # pragma: no cover - compiled
+    zT, col, lanes, j, cf, cu, u_s, q_source, held, has_held, drives, has_source,
+    saved, s, out, status,
+):  # fmt: skip
+    """:func:`modal_step` of ``lanes`` particles side by side, all of one class.
+
+    The particles are columns ``col .. col + lanes - 1`` of ``zT`` and entries ``j ..``
+    of the inputs and outputs; their start states go to ``saved`` (M, :data:`LANES`, flat;
+    the last coordinate as held, its start value in ``s``), their validity to ``status``
+    (:data:`VALID`, :data:`INVALID` or :data:`UNPROVEN`: the bound proves nothing, checked
+    node by node after the tile). Every loop over the lanes is innermost: each lane takes
+    the same operations in the same order, whichever lane or tile its particle is in.
     """
-    m = z.shape[1]
-    last = m - 1
-    for j in range(a, b):
-        i = j - a
-        for k in range(m):
-            start[i, k] = z[j, k]
-        if has_held:  # (Dirichlet) the surface node jumps to the held value: z_h
-            z[j, last] = held[j]
-        zh = z[j, last]
-        us, qs = u_s[j], q_source[j]
-        corr = 0.0  # the energy correction of the start state
-        flow = 0.0
-        surface = 0.0
-        centre = 0.0
-        for k in range(m):  # what the start state gives (read only: it vectorises)
-            x = z[j, k]
-            corr += cf[R, k] * x
-            flow += cf[W_Q, k] * x
-            surface += cf[W_SURFACE, k] * x
-            centre += cf[W_CENTRE, k] * x
-        flow += cu[0] * us + cu[1] * qs
-        surface += cu[2] * us + cu[3] * qs
-        centre += cu[4] * us + cu[5] * qs
-        mean = 0.0
-        spread = 0.0
-        if drives:  # (one loop over every mode: no remainder iterations)
-            for k in range(m):
-                x = z[j, k]
-                v = cf[KEEP, k] * x + (
-                    cf[DECAY, k] * x
-                    + cf[A, k] * corr
-                    + cf[D, k] * zh
-                    + cf[G_S, k] * us
-                    + cf[G_Q, k] * qs
-                )
-                z[j, k] = v
-                mean += cf[MEAN, k] * v
-                spread += cf[BOUND, k] * abs(v)
-        else:  # (no held surface node: nothing driven)
-            for k in range(m):
-                x = z[j, k]
-                v = cf[KEEP, k] * x + (
-                    cf[DECAY, k] * x + cf[A, k] * corr + cf[G_S, k] * us + cf[G_Q, k] * qs
-                )
-                z[j, k] = v
-                mean += cf[MEAN, k] * v
-                spread += cf[BOUND, k] * abs(v)
-        out[0, j], out[1, j], out[2, j], out[3, j] = flow, surface, centre, mean
+    m = zT.shape[0]
+    c = np.uint64(col)
+    ju = np.uint64(j)
+    n = np.uint64(lanes)
+    for lane in range(n):
+        us, qs = u_s[ju + lane], q_source[ju + lane]
+        s[_lane(U_S, lane)], s[_lane(Q_SOURCE, lane)] = us, qs
+        s[_lane(CORR, lane)] = 0.0
+        s[_lane(FLOW, lane)] = cu[0] * us + cu[1] * qs
+        s[_lane(SURFACE, lane)] = cu[2] * us + cu[3] * qs
+        s[_lane(CENTRE, lane)] = cu[4] * us + cu[5] * qs
+        s[_lane(NEW_MEAN, lane)] = 0.0
+        s[_lane(SPREAD, lane)] = 0.0
+    if has_held:  # (Dirichlet) the surface node jumps to the held value: z_h
+        row = zT[m - 1]
+        for lane in range(n):
+            s[_lane(Z_START, lane)] = row[c + lane]
+            row[c + lane] = held[ju + lane]
+    for k in range(m):  # what the start state gives, and the start state kept
+        _start_rows(zT, c, n, k, cf, saved, s)
+    held_at = np.uint64((m - 1) * LANES)
+    for lane in range(n):
+        s[_lane(Z_HELD, lane)] = saved[held_at + lane]
+    for k in range(m):  # the step, the new mean and the bound's spread
+        _new_rows(zT, c, n, k, cf, drives, has_source, saved, s)
+    for lane in range(n):
+        i = ju + lane
+        flow, surface = s[_lane(FLOW, lane)], s[_lane(SURFACE, lane)]
+        centre, mean = s[_lane(CENTRE, lane)], s[_lane(NEW_MEAN, lane)]
+        spread = s[_lane(SPREAD, lane)]
+        out[0, i], out[1, i], out[2, i], out[3, i] = flow, surface, centre, mean
         if not (
             np.isfinite(flow)
             and surface > 0.0
@@ -230,38 +297,45 @@ def _step_rows(  # noqa: PLR0913 - the kernel's operands  # pragma: no cover - c
             and surface < np.inf
             and centre < np.inf
         ):
-            status[j - a] = INVALID
+            status[lane] = INVALID
         elif mean - spread > MARGIN * (mean + spread) and mean + spread < HUGE:
-            status[j - a] = VALID  # the bound proves every node finite and > 0 K
+            status[lane] = VALID  # the bound proves every node finite and > 0 K
         else:
-            status[j - a] = UNPROVEN
+            status[lane] = UNPROVEN
 
 
 @parallel_jit(
-    "void(f8[:, ::1], i8[::1], f8[::1], f8[::1], f8[::1], b1, b1, f8[:, :, ::1], f8[:, ::1],"
-    " f8[:, :, ::1], f8[:, ::1], b1[::1])",
-    size=0,
+    "void(f8[:, ::1], i8, i8[::1], f8[::1], f8[::1], f8[::1], b1, b1, b1, f8[:, :, ::1],"
+    " f8[:, ::1], f8[:, :, ::1], f8[:, ::1], b1[::1])",
+    size=2,
+    fastmath=LANE_FASTMATH,
 )
 def modal_step(
-    z: np.ndarray,
+    zT: np.ndarray,
+    start: int,
     labels: np.ndarray,
     u_s: np.ndarray,
     q_source: np.ndarray,
     held: np.ndarray,
     has_held: bool,
     drives: bool,
+    has_source: bool,
     coef: np.ndarray,
     coef_u: np.ndarray,
     bases: np.ndarray,
     out: np.ndarray,
     ok: np.ndarray,
 ) -> None:
-    """One exact step of every particle of ``z``, in place; their reply rows and validity.
+    """One exact step of ``n`` particles' modal states, in place; reply rows and validity.
 
     Parameters
     ----------
-    z : ndarray, shape (n, M)
-        Modal states, particle-major (C order), updated in place where the step is valid.
+    zT : ndarray, shape (M, capacity)
+        Modal states, mode-major (C order: a mode's values of consecutive particles are
+        contiguous); the particles are columns ``start .. start + n - 1``, updated in
+        place where the step is valid.
+    start : int
+        The first particle's column.
     labels : ndarray of int, shape (n,)
         Each particle's class (index into ``coef``, ``coef_u`` and ``bases``).
     u_s, q_source : ndarray, shape (n,)
@@ -271,6 +345,8 @@ def modal_step(
         the step begins, if ``has_held`` (else that coordinate is the held value already).
     drives : bool
         Whether the last coordinate drives the others (a Dirichlet scene: row ``d``).
+    has_source : bool
+        Whether any ``q_source`` is nonzero (else its terms are left out).
     coef : ndarray, shape (c, len(ROWS), M)
         Each class's rows :data:`ROWS`.
     coef_u : ndarray, shape (c, len(INPUTS))
@@ -285,32 +361,37 @@ def modal_step(
         flow; the others keep their state.
 
     """
-    n, m = z.shape
+    m = zT.shape[0]
+    n = labels.shape[0]
     for block in numba.prange((n + BLOCK - 1) // BLOCK):
         j0 = block * BLOCK
         j1 = min(j0 + BLOCK, n)
-        start = np.empty((j1 - j0, m))
-        status = np.empty(j1 - j0, np.uint8)
+        saved = np.empty(m * LANES)  # (one tile's, reused)
+        s = np.empty(N_SCALARS * LANES)
+        status = np.empty(LANES, np.uint8)
         a = j0
-        while a < j1:  # runs of one class
+        while a < j1:  # runs of one class, LANES at a time
             c = labels[a]
             b = a + 1
-            while b < j1 and labels[b] == c:
+            while b < j1 and b - a < LANES and labels[b] == c:
                 b += 1
-            _step_rows(
-                z, a, b, coef[c], coef_u[c], u_s, q_source, held, has_held, drives,
-                start[a - j0 :], out, status[a - j0 :],
+            _step_lanes(
+                zT, start + a, b - a, a, coef[c], coef_u[c], u_s, q_source, held,
+                has_held, drives, has_source, saved, s, out, status,
             )  # fmt: skip
+            for lane in range(b - a):  # the rest of the check, and failed particles' states
+                j = a + lane
+                verdict = status[lane]
+                if verdict == UNPROVEN:
+                    verdict = VALID if _column_valid(bases[c], zT, start + j) else INVALID
+                ok[j] = verdict == VALID
+                if verdict == INVALID:
+                    for k in range(m):
+                        zT[k, start + j] = saved[k * LANES + lane]
+                    if has_held:
+                        zT[m - 1, start + j] = s[Z_START * LANES + lane]
+                    out[0, j], out[1, j], out[2, j], out[3, j] = 0.0, np.nan, np.nan, np.nan
             a = b
-        for j in range(j0, j1):  # the rest of the check, and failed particles' states
-            verdict = status[j - j0]
-            if verdict == UNPROVEN:
-                verdict = VALID if _nodes_valid(bases[labels[j]], z[j]) else INVALID
-            ok[j] = verdict == VALID
-            if verdict == INVALID:
-                for k in range(m):
-                    z[j, k] = start[j - j0, k]
-                out[0, j], out[1, j], out[2, j], out[3, j] = 0.0, np.nan, np.nan, np.nan
 
 
 @lazy_jit("UniTuple(b1, 3)(f8[::1], f8[::1], f8[::1], f8[::1], b1[::1])")
@@ -342,14 +423,14 @@ def compile_kernels() -> float:
     """
     start = time.perf_counter()
     m, n = 3, 2
-    z = np.ones((n, m))
+    z = np.ones((n, m), order="F")
     labels = np.zeros(n, np.int64)
     ones = np.ones(n)
     coef = np.zeros((1, len(ROWS), m))
     bases = np.eye(m)[None].copy()
     ok = np.ones(n, bool)
-    modal_step(z, labels, ones, ones, ones, False, False, coef, np.zeros((1, 6)), bases,
-               np.empty((4, n)), ok)  # fmt: skip
+    modal_step(z.T, 0, labels, ones, ones, ones, False, False, False, coef, np.zeros((1, 6)),
+               bases, np.empty((4, n)), ok)  # fmt: skip
     apply_basis(bases, labels, z, np.empty((n, m), order="F"), ok)
     class_summary(ones, ones, ones, ones, ok)
     return time.perf_counter() - start
