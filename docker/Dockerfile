@@ -16,6 +16,10 @@ RUN pip install --no-cache-dir ".[plot]"
 
 RUN useradd --create-home parscale
 USER parscale
+# numba's cache in the image: the kernels are compiled now, so a container's first step
+# compiles nothing (`parscale compile` prints how long each took)
+ENV NUMBA_CACHE_DIR=/home/parscale/.numba-cache
+RUN parscale compile
 EXPOSE 5557
 
 HEALTHCHECK --interval=10s --timeout=5s --start-period=10s --retries=3 \

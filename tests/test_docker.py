@@ -72,3 +72,16 @@ def test_compose_services_parse_and_point_at_each_other():
     assert client.command == "mock-dem"
     assert client.server == f"tcp://server:{port}"
     assert dem["depends_on"]["server"]["condition"] == "service_healthy"
+
+
+@pytest.mark.parametrize("name", ["Dockerfile", "Dockerfile.liggghts"])
+def test_the_images_compile_the_kernels_at_build_time_into_a_cache_the_user_owns(name):
+    """``parscale compile`` runs at build time as the image's user, with NUMBA_CACHE_DIR in
+    that user's home: a container's first step compiles nothing and can read the cache."""
+    text = (ROOT / "docker" / name).read_text()
+    lines = [line.strip() for line in text.splitlines()]
+    user = lines.index("USER parscale")
+    cache = next(i for i, line in enumerate(lines) if line.startswith("ENV NUMBA_CACHE_DIR="))
+    compiled = lines.index("RUN parscale compile")
+    assert user < cache < compiled
+    assert lines[cache].split("=", 1)[1].startswith("/home/parscale/")
