@@ -58,7 +58,7 @@ INPUTS = ("q_s", "q_q", "surface_s", "surface_q", "centre_s", "centre_q")
 #: Particles per block of the parallel loop.
 BLOCK = 256
 #: Particles of one class side by side in the compiled loop (its innermost, SIMD loop).
-LANES = 32
+LANES = 64
 #: Calls of fewer particles than this run on one thread (see :func:`parallel_jit`).
 PARALLEL_MIN = 4096
 #: The bound proves the nodes positive only with this margin above its round-off.
@@ -214,6 +214,33 @@ def _start_rows(zT, c, n, k, cf, saved, s):  # pragma: no cover - compiled
 
 
 @lane_piece
+def _start_rows4(zT, c, n, k, cf, saved, s):  # pragma: no cover - compiled
+    """:func:`_start_rows` of modes ``k .. k + 3`` in one pass over the lanes.
+
+    (Each sum is read and written once per four modes: the pass is bound by those
+    accesses more than by the arithmetic.)
+    """
+    r0, r1, r2, r3 = zT[k], zT[k + 1], zT[k + 2], zT[k + 3]
+    at = np.uint64(k * LANES)
+    a0, a1, a2, a3 = cf[R, k], cf[R, k + 1], cf[R, k + 2], cf[R, k + 3]
+    b0, b1, b2, b3 = cf[W_Q, k], cf[W_Q, k + 1], cf[W_Q, k + 2], cf[W_Q, k + 3]
+    ws, wc = cf[W_SURFACE], cf[W_CENTRE]
+    e0, e1, e2, e3 = ws[k], ws[k + 1], ws[k + 2], ws[k + 3]
+    f0, f1, f2, f3 = wc[k], wc[k + 1], wc[k + 2], wc[k + 3]
+    step, step2, step3 = np.uint64(LANES), np.uint64(2 * LANES), np.uint64(3 * LANES)
+    for lane in range(n):
+        x0, x1, x2, x3 = r0[c + lane], r1[c + lane], r2[c + lane], r3[c + lane]
+        saved[at + lane] = x0
+        saved[at + step + lane] = x1
+        saved[at + step2 + lane] = x2
+        saved[at + step3 + lane] = x3
+        s[_lane(CORR, lane)] += ((a0 * x0 + a1 * x1) + a2 * x2) + a3 * x3
+        s[_lane(FLOW, lane)] += ((b0 * x0 + b1 * x1) + b2 * x2) + b3 * x3
+        s[_lane(SURFACE, lane)] += ((e0 * x0 + e1 * x1) + e2 * x2) + e3 * x3
+        s[_lane(CENTRE, lane)] += ((f0 * x0 + f1 * x1) + f2 * x2) + f3 * x3
+
+
+@lane_piece
 def _new_rows(zT, c, n, k, cf, drives, has_source, saved, s):  # pragma: no cover - compiled
     """Mode ``k`` of the new state: written, into the new mean's and spread's sums."""
     row = zT[k]
@@ -277,8 +304,14 @@ def _step_lanes(  # noqa: PLR0913 - the kernel's operands  # pragma: no cover - 
         for lane in range(n):
             s[_lane(Z_START, lane)] = row[c + lane]
             row[c + lane] = held[ju + lane]
-    for k in range(m):  # what the start state gives, and the start state kept
-        _start_rows(zT, c, n, k, cf, saved, s)
+    k = 0
+    while k < m:  # what the start state gives, and the start state kept: 4 modes a pass
+        if k + 4 <= m:
+            _start_rows4(zT, c, n, k, cf, saved, s)
+            k += 4
+        else:
+            _start_rows(zT, c, n, k, cf, saved, s)
+            k += 1
     held_at = np.uint64((m - 1) * LANES)
     for lane in range(n):
         s[_lane(Z_HELD, lane)] = saved[held_at + lane]
