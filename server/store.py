@@ -25,9 +25,28 @@ from __future__ import annotations
 
 from collections.abc import Callable, Mapping
 
+import numba
 import numpy as np
 from parscale.protocol.errors import ErrorCode, ParscaleError
 from parscale.server.validation import row_block
+
+
+@numba.njit(cache=True, nogil=True)
+def _equal_ids(a, b):  # pragma: no cover - compiled
+    """Whether the int64 arrays ``a`` and ``b`` (same length) are equal.
+
+    One pass in blocks that vectorise, stopping at the first block that differs.
+    """
+    n = a.shape[0]
+    block = 1024
+    for start in range(0, n, block):
+        stop = min(start + block, n)
+        differ = 0
+        for i in range(start, stop):
+            differ += 1 if a[i] != b[i] else 0
+        if differ:
+            return False
+    return True
 
 
 def as_id_array(ids, field: str = "ids") -> np.ndarray:
@@ -121,6 +140,7 @@ class ParticleStore:
         self._sorted_ids: np.ndarray | None = None
         self._sorted_rows: np.ndarray | None = None
         self._last_lookup: tuple[np.ndarray, np.ndarray] | None = None
+        self._arange: np.ndarray | None = None  # arange(n) (see _all_rows)
 
     # -- views ---------------------------------------------------------------
     @property
@@ -336,10 +356,19 @@ class ParticleStore:
         without looking at the rows again.
         """
         ids = np.asarray(ids, np.int64)
-        if ids.size == self.n and self.n and bool((ids == self.ids).all()):
-            return np.arange(self.n), slice(0, self.n)
+        n = self.n
+        if ids.size == n and n and _equal_ids(ids, self.ids):
+            return self._all_rows(), slice(0, n)
         rows = self._rows_of(ids, field)
         return rows, row_block(rows)
+
+    def _all_rows(self) -> np.ndarray:
+        """``arange(n)``, read-only, kept until the rows change."""
+        rows = self._arange
+        if rows is None or rows.size != self.n:
+            rows = self._arange = np.arange(self.n)
+            rows.flags.writeable = False
+        return rows
 
     def _rows_of(self, ids: np.ndarray, field: str) -> np.ndarray:
         last = self._last_lookup

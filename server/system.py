@@ -8,6 +8,7 @@ changes anything; errors name the field, the ids and what was expected.
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Callable, Iterable, Mapping
 from dataclasses import replace
@@ -23,12 +24,15 @@ from parscale.server.records import AdvanceResult, SystemState
 from parscale.server.scene import Scene
 from parscale.server.store import ParticleStore, as_id_array
 from parscale.server.validation import (
+    FUSED_MIN,
     check_bounds,
     check_radius,
+    checked_field,
     per_gas_species,
     per_particle,
     permuted_block,
     row_block,
+    times_fit,
 )
 
 DEFAULT_OUTPUTS = ("T_surface", "T_centre", "T_mean", "Q_surface")
@@ -173,8 +177,7 @@ class ParticleSystem:
                 values[name] = per_gas_species(name, value, ids, self.scene.gas_names)
                 check_bounds(name, values[name], ids)
                 continue
-            arr = per_particle(name, value, ids.size, ids)
-            check_bounds(name, arr, ids)  # the field table's physical bounds
+            arr = checked_field(name, value, ids)  # finite, the field table's bounds
             self.binding.check_boundary(name, arr, ids, self.store)
             values[name] = arr
         return values
@@ -212,9 +215,20 @@ class ParticleSystem:
         """Refuse a step of ``dt`` from ``t`` (None: not given) that does not fit the times.
 
         See :func:`parscale.server.clock.check_step`; ``sel``: the rows as a slice when
-        they are one block (read as a view).
+        they are one block (read as a view). One compiled pass when every particle fits
+        (``t`` one number or None); the checks that raise otherwise.
         """
-        clock.check_step(self.store.time[rows if sel is None else sel], t, dt, ids)
+        own = self.store.time[rows if sel is None else sel]
+        scalar = t is None or (
+            isinstance(t, float | int) and not isinstance(t, bool) and math.isfinite(t)
+        )
+        if (
+            scalar
+            and own.size >= FUSED_MIN
+            and times_fit(own, dt, clock.RESOLUTION, math.nan if t is None else t, clock.MATCH * dt)
+        ):
+            return
+        clock.check_step(own, t, dt, ids)
 
     # -- stepping ----------------------------------------------------------------
     def advance(

@@ -6,12 +6,61 @@ the ids at fault and what was expected; none changes anything.
 
 from __future__ import annotations
 
+import sys
+
+import numba
 import numpy as np
 from parscale.protocol.errors import ErrorCode, ParscaleError
 from parscale.protocol.fields import BOUNDARY_FIELDS, INITIAL_FIELDS, RADIUS_RANGE
 
 #: Per-species boundary fields that may not be negative (N_imposed may).
 NON_NEGATIVE_SPECIES = ("c_fluid", "k_mass", "c_wall")
+#: Arrays of at least this many values are checked in one compiled pass (smaller ones:
+#: numpy's reductions cost less than the call).
+FUSED_MIN = 512
+LARGEST = sys.float_info.max
+
+
+@numba.njit(cache=True, nogil=True)
+def _all_within(values, lo, hi, open_lo):  # pragma: no cover - compiled
+    """Whether every value lies in ``(lo, hi]`` (``open_lo``) or ``[lo, hi]``: one pass.
+
+    NaN fails every comparison; with finite ``lo`` and ``hi`` so do infinities. Counted
+    rather than and-ed, so that the loop vectorises.
+    """
+    n = values.shape[0]
+    count = 0
+    if open_lo:
+        for i in range(n):
+            x = values[i]
+            count += 1 if (x > lo and x <= hi) else 0
+    else:
+        for i in range(n):
+            x = values[i]
+            count += 1 if (x >= lo and x <= hi) else 0
+    return count == n
+
+
+@numba.njit(cache=True, nogil=True)
+def times_fit(own, dt, resolution, t, tol):  # pragma: no cover - compiled
+    """Whether every particle time fits a step of ``dt`` from ``t``, in one pass.
+
+    Each time ``x`` of ``own`` must have ``dt >= resolution |x|`` and, unless ``t`` is NaN
+    (no time given), ``x - t <= tol`` and ``t - x <= tol``: the tests
+    :func:`parscale.server.clock.check_step` makes of the range, element by element
+    (rounding is monotonic, so the two agree exactly).
+    """
+    n = own.shape[0]
+    count = 0
+    if t != t:
+        for i in range(n):
+            x = own[i]
+            count += 1 if dt >= resolution * abs(x) else 0
+    else:
+        for i in range(n):
+            x = own[i]
+            count += 1 if (dt >= resolution * abs(x) and x - t <= tol and t - x <= tol) else 0
+    return count == n
 
 
 def row_block(rows: np.ndarray) -> slice | np.ndarray:
@@ -63,6 +112,32 @@ def per_particle(name: str, value, k: int, ids: np.ndarray | None = None) -> np.
                 name,
                 ids[bad] if ids is not None else None,
             )
+    return arr
+
+
+def checked_field(name: str, value, ids: np.ndarray) -> np.ndarray:
+    """:func:`per_particle` and :func:`check_bounds` of a per-particle field, fused.
+
+    A float64 array of one value per id is checked in one compiled pass (finite, within
+    the field table's bounds) and returned as it is; anything else, and any array that
+    fails, goes through the two checks, which raise their own errors (same messages).
+    """
+    k = ids.size
+    if (
+        isinstance(value, np.ndarray)
+        and value.dtype == np.float64
+        and value.shape == (k,)
+        and k >= FUSED_MIN
+    ):
+        field = BOUNDARY_FIELDS.get(name) or INITIAL_FIELDS.get(name)
+        # (finite bounds: infinities fail them)
+        lo = -LARGEST if field is None or field.minimum is None else float(field.minimum)
+        hi = LARGEST if field is None or field.maximum is None else float(field.maximum)
+        open_lo = field is not None and field.minimum is not None and field.exclusive_minimum
+        if _all_within(value, max(lo, -LARGEST), min(hi, LARGEST), open_lo):
+            return value
+    arr = per_particle(name, value, k, ids)
+    check_bounds(name, arr, ids)
     return arr
 
 

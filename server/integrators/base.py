@@ -345,10 +345,12 @@ class BatchIntegrator(ABC):
         if not result.checked or result.extra is not None:
             raise ValueError("report_in_place needs a checked result without extra rates")
         ok = result.ok
-        q = result.Q_mean.copy()
-        if not ok.all():
+        all_ok = bool(ok.all())
+        q = result.Q_mean
+        if not all_ok:  # (a copy: the result's own array is left as it was)
+            q = q.copy()
             q[~ok] = 0.0
-        return self._report(result, ok, q, list(result.messages), None, start)
+        return self._report(result, ok, q, list(result.messages), None, start, all_ok)
 
     def _report(
         self,
@@ -358,8 +360,9 @@ class BatchIntegrator(ABC):
         messages: list[Diagnostic],
         extra: np.ndarray | None,
         start: float,
+        all_ok: bool | None = None,
     ) -> StepReport:
-        n_ok = int(ok.sum())
+        n_ok = ok.size if all_ok else int(ok.sum())  # (all_ok: known to the caller)
         if n_ok < ok.size:  # every failed row is named by a diagnostic
             named = {m.row for m in messages}
             messages = messages + [

@@ -33,6 +33,7 @@ from __future__ import annotations
 from collections.abc import Mapping
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 from numba.extending import register_jitable
 from parscale.protocol.fields import HEAT_FLOWS
@@ -46,6 +47,31 @@ Boundary = Mapping[str, np.ndarray]
 def cube(x: np.ndarray) -> np.ndarray:
     """``x**3`` by multiplication (numpy's pow for exponent 3 is far slower)."""
     return x * x * x
+
+
+#: Batches of at least this many particles get the flux input in one compiled pass.
+FUSED_MIN = 512
+
+
+@numba.njit(cache=True, nogil=True)
+def _flux_input(radius, area, h, T_fluid, flow_0, flow_1, out):  # pragma: no cover - compiled
+    """``out = radius area radius h T_fluid + flow_0 + flow_1`` (W) in one pass.
+
+    The operations and their order are those of the numpy form (left to right, no fused
+    multiply-add): the result is bit for bit the same.
+    """
+    for j in range(radius.shape[0]):
+        out[j] = radius[j] * area * radius[j] * h[j] * T_fluid[j] + flow_0[j] + flow_1[j]
+
+
+def _plain_column(a, shape: tuple[int, ...]) -> bool:
+    """Whether ``a`` is a C-contiguous float64 array of ``shape`` (the fused kernels' input)."""
+    return (
+        isinstance(a, np.ndarray)
+        and a.shape == shape
+        and a.dtype == np.float64
+        and a.flags.c_contiguous
+    )
 
 
 def valid_temperatures(T: np.ndarray) -> np.ndarray:
@@ -489,7 +515,23 @@ class HeatConduction:
                 return np.zeros_like(radius)
             out[...] = 0.0
             return out
-        u = np.multiply(radius, self.grid.surface_area, out=out)  # in place: no temporaries
+        columns = (radius, bc["h_fluid"], bc["T_fluid"], *(bc[name] for name in HEAT_FLOWS))
+        fused = (
+            len(columns) == 5
+            and radius.shape[0] >= FUSED_MIN
+            and all(_plain_column(c, radius.shape) for c in columns)
+        )
+        if fused and (out is None or _plain_column(out, radius.shape)):
+            out = np.empty(radius.shape[0]) if out is None else out
+            _flux_input(radius, self.grid.surface_area, *columns[1:], out)
+            return out
+        return self._numpy_surface_input(radius, bc, out)
+
+    def _numpy_surface_input(
+        self, radius: np.ndarray, bc: Boundary, out: np.ndarray | None
+    ) -> np.ndarray:
+        """:meth:`surface_input` of a flux surface with numpy (in place: no temporaries)."""
+        u = np.multiply(radius, self.grid.surface_area, out=out)
         u *= radius
         u *= bc["h_fluid"]  # hA
         return surface_terms(u, bc, out=u).q_const  # no radiation: linear
