@@ -228,9 +228,17 @@ def _encode(
     header["arrays"] = [[name, a.dtype.str, list(a.shape)] for name, a in wire.items()]
     offsets = _lay_out(wire, area)
     if offsets is not None:
-        for spec, a, offset in zip(header["arrays"], wire.values(), offsets, strict=True):
-            if a.nbytes:
-                _write_area(area, offset, a.reshape(-1).view(np.uint8))
+        pieces = [
+            (offset, a.reshape(-1).view(np.uint8))
+            for a, offset in zip(wire.values(), offsets, strict=True)
+            if a.nbytes
+        ]
+        if len(pieces) > 1 and hasattr(area, "write_many"):  # a file area: one system call
+            area.write_many(pieces)
+        else:
+            for offset, data in pieces:
+                _write_area(area, offset, data)
+        for spec, offset in zip(header["arrays"], offsets, strict=True):
             spec.append(offset)
     try:
         packed = msgpack.packb(header, use_bin_type=True)
@@ -525,10 +533,19 @@ def _arrays(
         else:
             view = None
         placed.append(view)
+    shared = [
+        (offset, size, name)
+        for (name, _, _, offset), size, view in zip(specs, sizes, placed, strict=True)
+        if view is None
+    ]
+    if len(shared) > 1 and hasattr(area, "read_many"):  # a file area: one system call
+        read = iter(area.read_many(shared))
+    else:
+        read = iter([_read_area(area, *piece) for piece in shared])
     out = {}
-    for (name, dtype, shape, offset), size, view in zip(specs, sizes, placed, strict=True):
+    for (name, dtype, shape, _), view in zip(specs, placed, strict=True):
         if view is None:
-            arr = _read_area(area, offset, size, name).view(dtype).reshape(shape)
+            arr = next(read).view(dtype).reshape(shape)
         else:
             arr = np.frombuffer(view, dtype=dtype).reshape(shape)
         arr.flags.writeable = False

@@ -281,6 +281,36 @@ class FileArea:
             )
         return out
 
+    def read_many(self, pieces: list[tuple[int, int, str]]) -> list[np.ndarray]:
+        """:meth:`read` of each ``(offset, size, name)``, with one system call if they can.
+
+        Pieces in ascending order with small gaps (an encoder's aligned layout) are read
+        by one ``preadv`` into their own buffers (the gaps into scratch); anything else,
+        and a short read (whose error names its array), piece by piece.
+        """
+        out = [np.empty(size, np.uint8) for _, size, _ in pieces]
+        placed = [(offset, a) for (offset, _, _), a in zip(pieces, out, strict=True)]
+        buffers = _gathered(self._start, placed, np.empty(MAX_GAP, np.uint8))  # (own scratch)
+        if buffers is not None:
+            start, vector, total = buffers
+            if self._owner.io(os.preadv, vector, start, pieces[0][2]) == total:
+                return out
+        return [self.read(offset, size, name) for offset, size, name in pieces]
+
+    def write_many(self, pieces: list[tuple[int, np.ndarray]]) -> None:
+        """:meth:`write` of each ``(offset, data)``, with one system call if they can.
+
+        As :meth:`read_many`: gaps between the pieces are written with zeros (bytes no
+        reader looks at); a short write is finished piece by piece.
+        """
+        buffers = _gathered(self._start, pieces)
+        if buffers is not None:
+            start, vector, total = buffers
+            if self._owner.io(os.pwritev, vector, start, "path") == total:
+                return
+        for offset, data in pieces:
+            self.write(offset, data)
+
     def write(self, offset: int, data: np.ndarray) -> None:
         """Write the bytes of ``data`` (uint8, contiguous) at ``offset``."""
         done = 0
@@ -293,6 +323,37 @@ class FileArea:
                     "path",
                 )
             done += n
+
+
+#: :meth:`FileArea.read_many` and ``write_many`` take pieces in one call up to this many
+#: buffers (IOV_MAX is 1024 on Linux), and gaps up to this many bytes between them.
+MAX_VECTOR, MAX_GAP = 512, 4 * ALIGN
+_ZEROS = np.zeros(MAX_GAP, np.uint8)  # what the gaps are written with
+_ZEROS.flags.writeable = False
+
+
+def _gathered(
+    base: int, pieces: list[tuple[int, np.ndarray]], gap_buffer: np.ndarray = _ZEROS
+) -> tuple[int, list[np.ndarray], int] | None:
+    """One vectored call over ``pieces``: ``(file position, buffers, total bytes)``, or None.
+
+    ``pieces`` are ``(offset in the area, uint8 buffer)``; None if they are not ascending
+    with gaps of at most :data:`MAX_GAP` bytes. The gaps are ``gap_buffer``'s first bytes.
+    """
+    if not pieces or 2 * len(pieces) > MAX_VECTOR:
+        return None
+    vector: list[np.ndarray] = []
+    end = pieces[0][0]
+    for offset, data in pieces:
+        gap = offset - end
+        if not 0 <= gap <= MAX_GAP:
+            return None
+        if gap:
+            vector.append(gap_buffer[:gap])
+        if data.nbytes:
+            vector.append(data)
+        end = offset + data.nbytes
+    return base + pieces[0][0], vector, end - pieces[0][0]
 
 
 class FileSegment:
