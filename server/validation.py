@@ -15,9 +15,9 @@ from parscale.protocol.fields import BOUNDARY_FIELDS, INITIAL_FIELDS, RADIUS_RAN
 
 #: Per-species boundary fields that may not be negative (N_imposed may).
 NON_NEGATIVE_SPECIES = ("c_fluid", "k_mass", "c_wall")
-#: Arrays of at least this many values are checked in one compiled pass (smaller ones:
-#: numpy's reductions cost less than the call).
-FUSED_MIN = 512
+#: Arrays of at least this many values are checked in one compiled pass (the call costs
+#: less than one numpy reduction at any size; fewer values: nothing to check).
+FUSED_MIN = 1
 LARGEST = sys.float_info.max
 
 

@@ -1,9 +1,9 @@
 """The compiled one-pass checks of a step (boundary fields, times, ids, the surface input).
 
-Batches of at least ``FUSED_MIN`` particles take the compiled paths; each test runs both
-sides of that threshold, so a fused check that let bad input through, refused good
-input, named other ids or said something else than the numpy checks would fail here.
-Nothing a refused step touches may change.
+Float64 arrays take the compiled paths, anything else (and any array that fails) the
+numpy checks, which raise the errors: a fused check that let bad input through, refused
+good input, named other ids or said something else than the numpy checks would fail
+here, at small and large sizes. Nothing a refused step touches may change.
 """
 
 from __future__ import annotations
@@ -16,7 +16,7 @@ from parscale.server.validation import FUSED_MIN
 
 from tests.support.scenes import make_system
 
-SIZES = (FUSED_MIN // 2, FUSED_MIN, 3 * FUSED_MIN + 7)
+SIZES = (FUSED_MIN + 4, 64, 1543)
 
 
 def boundary(n: int, rng) -> dict[str, np.ndarray]:
@@ -63,7 +63,7 @@ def test_bad_boundary_value_is_refused_naming_its_ids(n, field, value, message):
     system.advance(ids, 1e-3, boundary(n, rng))
     before = snapshot(system)
     data = boundary(n, rng)
-    bad = np.array([1, n // 2, n - 1])
+    bad = np.unique([1, n // 2, n - 1])
     data[field][bad] = value
     with pytest.raises(ParscaleError) as err:
         system.advance(ids, 1e-3, data)
@@ -126,11 +126,11 @@ def test_time_mismatch_and_resolution_refused(n):
     system.store.time[n // 3] += dt * (1 - 0.5e-3)
     system.advance(ids, dt, t=dt)
     # dt below the resolution of one particle's time
-    system.store.time[7] = 1e30
+    system.store.time[n - 2] = 1e30
     before = snapshot(system)
     with pytest.raises(ParscaleError, match="resolution of the particle time") as err:
         system.advance(ids, dt)
-    assert err.value.field == "dt" and err.value.ids == [7]
+    assert err.value.field == "dt" and err.value.ids == [n - 2]
     assert_unchanged(before, system)
 
 
@@ -154,7 +154,7 @@ def test_ids_in_store_order_or_not(n):
     assert err.value.code is ErrorCode.UNKNOWN_ID and err.value.ids == [10 * n]
 
 
-@pytest.mark.parametrize("n", (INPUT_FUSED_MIN - 1, INPUT_FUSED_MIN, 4 * INPUT_FUSED_MIN))
+@pytest.mark.parametrize("n", (INPUT_FUSED_MIN, 7, 4099))
 def test_surface_input_bit_for_bit_the_numpy_form(n):
     system = make_system(6, 1, integrator="exact")
     model = system.model
@@ -172,3 +172,6 @@ def test_surface_input_bit_for_bit_the_numpy_form(n):
     out = np.empty(n)
     assert model.surface_input(radius, bc, out) is out
     assert np.array_equal(out.view(np.int64), expected.view(np.int64))
+    # strided columns take numpy's path: the same bits
+    strided = model.surface_input(radius[::2], {k: v[::2] for k, v in bc.items()})
+    assert np.array_equal(strided.view(np.int64), expected[::2].view(np.int64))

@@ -49,8 +49,9 @@ def cube(x: np.ndarray) -> np.ndarray:
     return x * x * x
 
 
-#: Batches of at least this many particles get the flux input in one compiled pass.
-FUSED_MIN = 512
+#: Batches of at least this many particles get the flux input in one compiled pass
+#: (cheaper than numpy's four passes at any size).
+FUSED_MIN = 1
 
 
 @numba.njit(cache=True, nogil=True)
