@@ -122,28 +122,85 @@ def compare(runs: dict, steps: int, repeats: int, clock: Clock) -> dict:
     return samples
 
 
+def rest_parts(s) -> list[tuple[object, str, str]]:
+    """``(owner, attribute, part)`` of what ``advance`` calls outside the kernel.
+
+    Only the attributes that exist are timed (the exact path's helpers may move).
+    """
+    from parscale.server import clock
+    from parscale.server.integrators import exact
+
+    parts = [
+        (s.store, "lookup", "ids: look-up"),
+        (s, "_validated_boundary", "boundary: validation"),
+        (s, "check_time", "times: check"),
+        (s, "_apply_boundary", "boundary: copies into the store"),
+        (s.model, "surface_input", "surface input u_s"),
+        (exact.kernels, "class_summary", "class summary"),
+        (exact, "cube", "energy: cube(radius)"),
+        (s.store, "modal_changed", "store: modal_changed"),
+        (s.integrator, "report_in_place", "report"),
+        (clock, "advance", "times: advance"),
+        (s, "_outputs", "outputs"),
+    ]
+    return [(owner, name, label) for owner, name, label in parts if hasattr(owner, name)]
+
+
 def breakdown(s, data, steps: int, repeats: int, counter: list[int]) -> dict[str, float]:
-    """Min CPU s per particle-step of whole advances and of the kernel inside them."""
+    """Min CPU s per particle-step of whole advances, the kernel inside them and the rest.
+
+    The rest is split too (``rest: ...``, from the repeat with the least rest): each part
+    of :func:`rest_parts` timed by a wrapper in the same advances, and what is left
+    (``rest: other``: the Python between them, dictionaries, small numpy calls, the
+    wrappers' own cost).
+    """
     from parscale.server.integrators import exact
 
     kernel = exact.kernels.modal_step
     inside = [0.0]
+    spent: dict[str, float] = {}
 
     def timed_kernel(*args):
         start = time.process_time()
         kernel(*args)
         inside[0] += time.process_time() - start
 
-    best = (np.inf, np.inf)
+    def wrapped(function, label):
+        def call(*args, **kwargs):
+            start = time.process_time()
+            try:
+                return function(*args, **kwargs)
+            finally:
+                spent[label] += time.process_time() - start
+
+        return call
+
+    parts = rest_parts(s)
+    saved = [(owner, name, vars(owner).get(name)) for owner, name, _ in parts]  # None: a method
+    best = (np.inf, np.inf, np.inf, {})
     exact.kernels.modal_step = timed_kernel
+    for owner, name, label in parts:
+        setattr(owner, name, wrapped(getattr(owner, name), label))
     try:
         for _ in range(repeats):
             inside[0] = 0.0
+            spent.update(dict.fromkeys((label for _, _, label in parts), 0.0))
             cpu, _ = timed(s, data, steps, counter)
-            best = min(best, (cpu, inside[0] / (steps * s.n)))
+            k = inside[0] / (steps * s.n)
+            if cpu - k < best[0] - best[1] or not np.isfinite(best[0]):
+                best = (cpu, k, cpu - k, {p: v / (steps * s.n) for p, v in spent.items()})
     finally:
         exact.kernels.modal_step = kernel
-    return {"advance": best[0], "kernel": best[1], "rest": best[0] - best[1]}
+        for owner, name, function in saved:
+            if function is None:
+                delattr(owner, name)  # the class's method again
+            else:
+                setattr(owner, name, function)
+    cpu, k, rest, split = best
+    out = {"advance": cpu, "kernel": k, "rest": rest}
+    out.update({f"rest: {label}": value for label, value in split.items()})
+    out["rest: other"] = rest - sum(split.values())
+    return out
 
 
 def state_pass():

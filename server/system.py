@@ -31,6 +31,7 @@ from parscale.server.validation import (
     per_gas_species,
     per_particle,
     permuted_block,
+    reset,
     row_block,
     times_fit,
 )
@@ -276,7 +277,11 @@ class ParticleSystem:
         # block of rows, read and written through views, no gathers)
         for name, array in self.arrays.items():  # changes since the previous step
             if array.per_step:
-                self.store.extra(name)[sel] = array.initial
+                held = self.store.extra(name)[sel]
+                if isinstance(sel, slice) and held.flags.c_contiguous and held.size:
+                    reset(held.reshape(-1), array.initial)  # (a view: in place)
+                else:
+                    self.store.extra(name)[sel] = array.initial
         self._apply_boundary(sel, values)
         request_ids, position = ids, None
         if not isinstance(sel, slice):  # the rows of a block in another order: step the block

@@ -63,6 +63,22 @@ def times_fit(own, dt, resolution, t, tol):  # pragma: no cover - compiled
     return count == n
 
 
+@numba.njit(cache=True, nogil=True)
+def _reset_bits(values, initial):  # pragma: no cover - compiled
+    for i in range(values.shape[0]):
+        if values[i] != initial:
+            values[i] = initial
+
+
+def reset(values: np.ndarray, initial: float) -> None:
+    """Set the flat float64 array ``values`` to ``initial`` in place, bit for bit.
+
+    Only entries whose bits differ are written: after a step without radius changes,
+    none (one read pass and no writes, where a fill writes every entry).
+    """
+    _reset_bits(values.view(np.int64), np.float64(initial).view(np.int64))
+
+
 def row_block(rows: np.ndarray) -> slice | np.ndarray:
     """``slice(a, b)`` when ``rows`` is the ascending block ``a, a+1, ..., b-1``, else ``rows``.
 
