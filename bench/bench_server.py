@@ -44,7 +44,8 @@ numbers are noisy.
 
 Writes DIR/report.md, DIR/results.json and DIR/server_roundtrip.png. The targets (issue):
 the whole round trip under 1 ms at 1e4 particles, where a LIGGGHTS DEM step costs ~3 ms, so
-that coupling every step adds well under half of that (< 1 ms per coupled step).
+that coupling every step adds well under half of that (< 1 ms per coupled step); issue #21:
+the shared-memory round trip at 1e4 particles, back to back, <= 0.5 ms.
 """
 
 from __future__ import annotations
@@ -112,6 +113,8 @@ DT = 1e-3  # s, coupling step
 H = 100.0  # W/(m^2 K), the same for every particle (one propagator class)
 OUTPUTS = ("T_surface", "T_mean", "Q_surface")
 TARGET_N, TARGET_MS, DEM_STEP_MS = 10_000, 1.0, 3.0
+#: Issue #21's target for the shared-memory round trip at TARGET_N, back to back (ms).
+TARGET_SHM_MS = 0.5
 #: timed steps per lane and N (split into interleaved blocks), blocks
 PLANS = {
     "full": ({1_000: 1600, 10_000: 320, 100_000: 32}, 8),
@@ -809,6 +812,7 @@ def plot(results: dict, path: Path) -> None:
             top = max(max(p90), bottom.max())
             if row["n"] == TARGET_N:
                 ax.axhline(TARGET_MS, color="tab:purple", ls="--", label="target 1 ms")
+                ax.axhline(TARGET_SHM_MS, color="tab:pink", ls="--", label="shm target 0.5 ms")
                 ax.axhline(DEM_STEP_MS, color="tab:brown", ls=":", label="LIGGGHTS step 3 ms")
                 top = max(top, DEM_STEP_MS)
             ax.set_ylim(0, 1.12 * top)
@@ -875,7 +879,9 @@ def verdict(label: str, cfg: dict) -> tuple[bool, list[str]]:
         f"**{'PASS' if ok_shm else 'FAIL'}** through shared "
         f"memory (`{SHM}`, a client on the server's machine): the median is "
         f"{shm['median']:.3f} ms (min {shm['min']:.3f}, p90 {shm['p90']:.3f}), "
-        f"{shm['median'] / med:.2f}x the frames'.",
+        f"{shm['median'] / med:.2f}x the frames'. "
+        f"**{'PASS' if shm['median'] <= TARGET_SHM_MS else 'FAIL'}** against issue #21's "
+        f"{TARGET_SHM_MS} ms for the shared-memory round trip.",
         f"Mean tcp round trip {total:.3f} ms = "
         + " + ".join(f"{k} {v:.3f} ({100 * v / total:.0f} %)" for k, v in p.items())
         + ".",
@@ -936,6 +942,15 @@ def machine_verdicts(results: dict) -> list[dict]:
                     unit="ms",
                 )
             )
+        out.append(
+            make_verdict(
+                f"median round trip, {SHM}, N = {TARGET_N} ({label}): issue #21",
+                row["lanes"][SHM]["rtt_ms"]["median"],
+                TARGET_SHM_MS,
+                "<=",
+                unit="ms",
+            )
+        )
         for lane in (TCP, SHM):
             for kind in (COUPLED, f"{COUPLED} {OVERLAPPED}"):
                 out.append(
