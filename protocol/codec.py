@@ -42,7 +42,7 @@ from parscale.protocol.messages import (
     as_op,
     error_reply,
 )
-from parscale.protocol.segment import ALIGN
+from parscale.protocol.segment import ALIGN, span_of
 
 __all__ = [
     "DEFAULT_MAX_BYTES",
@@ -115,8 +115,46 @@ def _type_name(value: object) -> str:
 # ---------------------------------------------------------------------------
 
 
+class _Unusual(Exception):
+    """Raised by the fast paths below: let the full check decide (and word any error)."""
+
+
+def _plain_fast(value: Any, depth: int) -> Any:
+    """:func:`_plain` of plain values (str keys, lists, dicts, in-range ints), or _Unusual."""
+    kind = type(value)
+    if kind is str or kind is float or kind is bool or value is None:
+        return value
+    if kind is int:
+        if not _INT64[0] <= value <= _INT64[1]:
+            raise _Unusual
+        return value
+    if depth >= MAX_DEPTH:
+        raise _Unusual
+    if kind is list:
+        return [_plain_fast(v, depth + 1) for v in value]
+    if kind is dict:
+        out = {}
+        for k, v in value.items():
+            if type(k) is not str:
+                raise _Unusual
+            out[k] = _plain_fast(v, depth + 1)
+        return out
+    raise _Unusual
+
+
 def _plain(value: Any, path: str, depth: int = 0) -> Any:
     """Return ``value`` as msgpack-ready Python objects (numpy scalars unwrapped)."""
+    if depth == 0:
+        try:
+            return _plain_fast(value, 0)
+        except _Unusual:
+            pass  # numpy scalars, tuples, other mappings, or an error: the full walk
+        except RecursionError:  # pragma: no cover - bounded by MAX_DEPTH
+            pass
+    return _plain_walk(value, path, depth)
+
+
+def _plain_walk(value: Any, path: str, depth: int = 0) -> Any:
     if depth > MAX_DEPTH:
         raise ParscaleError(ErrorCode.INVALID_VALUE, f"nested deeper than {MAX_DEPTH}", path)
     if isinstance(value, np.generic) and not isinstance(value, np.void):
@@ -132,7 +170,7 @@ def _plain(value: Any, path: str, depth: int = 0) -> Any:
             )
         return value
     if isinstance(value, list | tuple):
-        return [_plain(v, f"{path}[{i}]", depth + 1) for i, v in enumerate(value)]
+        return [_plain_walk(v, f"{path}[{i}]", depth + 1) for i, v in enumerate(value)]
     if isinstance(value, Mapping):
         out = {}
         for k, v in value.items():
@@ -142,7 +180,7 @@ def _plain(value: Any, path: str, depth: int = 0) -> Any:
                     f"expected str keys, got {_type_name(k)} {k!r}",
                     path or "params",
                 )
-            out[k] = _plain(v, f"{path}.{k}" if path else k, depth + 1)
+            out[k] = _plain_walk(v, f"{path}.{k}" if path else k, depth + 1)
         return out
     raise ParscaleError(
         ErrorCode.INVALID_VALUE,
@@ -153,6 +191,15 @@ def _plain(value: Any, path: str, depth: int = 0) -> Any:
 
 def _wire_array(name: object, value: Any) -> np.ndarray:
     """Return ``value`` as a little-endian, C-contiguous array of a wire dtype."""
+    if (
+        type(value) is np.ndarray
+        and type(name) is str
+        and name
+        and value.dtype.str in WIRE_DTYPES  # (little-endian or no byte order)
+        and value.ndim <= MAX_NDIM
+        and value.flags.c_contiguous
+    ):
+        return value  # what the checks and the conversion below would give
     if not isinstance(name, str) or not name:
         raise _malformed(f"expected a non-empty str array name, got {name!r}", "arrays")
     try:
@@ -187,6 +234,24 @@ def _read_area(area: Any, offset: int, size: int, name: str) -> np.ndarray:
     if isinstance(area, memoryview):
         return np.frombuffer(area, np.uint8, size, offset).copy()
     return area.read(offset, size, name)  # FileArea: ParscaleError if the file shrank
+
+
+def _read_all(area: Any, pieces: list[tuple[int, int, str]]) -> list[np.ndarray]:
+    """:func:`_read_area` of each ``(offset, size, name)``.
+
+    An encoder's layout is read with one copy (one system call from a file area) into
+    one private buffer, and the arrays are views of it.
+    """
+    if len(pieces) < 2:
+        return [_read_area(area, *piece) for piece in pieces]
+    if not isinstance(area, memoryview):
+        return area.read_many(pieces)  # a file area
+    span = span_of(pieces)
+    if span is None:
+        return [_read_area(area, *piece) for piece in pieces]
+    start, size = span
+    buffer = np.frombuffer(area, np.uint8, size, start).copy()
+    return [buffer[o - start : o - start + n] for o, n, _ in pieces]
 
 
 def _write_area(area: Any, offset: int, data: np.ndarray) -> None:
@@ -400,18 +465,38 @@ def _unpack_header(frame: object) -> dict[str, Any]:
     return header
 
 
+def _plain_ok(value: Any, depth: int) -> bool:
+    """Whether :func:`_check_plain` passes ``value``, without building paths."""
+    kind = type(value)
+    if kind is str or kind is float or kind is bool or kind is int or value is None:
+        return True
+    if depth >= MAX_DEPTH:
+        return False
+    if kind is list:
+        return all(_plain_ok(v, depth + 1) for v in value)
+    if kind is dict:
+        return all(type(k) is str and _plain_ok(v, depth + 1) for k, v in value.items())
+    return False
+
+
 def _check_plain(value: Any, path: str, depth: int = 0) -> None:
     """Refuse what msgpack can carry but a parameter may not (bin, non-str keys, deep nesting)."""
+    if depth == 0 and _plain_ok(value, 0):
+        return
+    _check_plain_walk(value, path, depth)
+
+
+def _check_plain_walk(value: Any, path: str, depth: int = 0) -> None:
     if depth > MAX_DEPTH:
         raise _malformed(f"expected nesting of at most {MAX_DEPTH}, got deeper", path)
     if isinstance(value, list):
         for i, v in enumerate(value):
-            _check_plain(v, f"{path}[{i}]", depth + 1)
+            _check_plain_walk(v, f"{path}[{i}]", depth + 1)
     elif isinstance(value, dict):
         for k, v in value.items():
             if not isinstance(k, str):
                 raise _malformed(f"expected str keys, got {_type_name(k)}", path or "params")
-            _check_plain(v, f"{path}.{k}" if path else k, depth + 1)
+            _check_plain_walk(v, f"{path}.{k}" if path else k, depth + 1)
     elif not (value is None or isinstance(value, bool | int | float | str)):
         raise _malformed(
             f"expected nil, bool, int, float, str, list or map, got {_type_name(value)}",
@@ -422,8 +507,43 @@ def _check_plain(value: Any, path: str, depth: int = 0) -> None:
 Spec = tuple[str, np.dtype, tuple[int, ...], int | None]
 
 
+#: The numpy dtype of each wire dtype string.
+_DTYPES = {code: np.dtype(code) for code in WIRE_DTYPES}
+
+
+def _array_specs_fast(declared: object) -> list[Spec] | None:
+    """:func:`_array_specs` of well-formed declarations (None: let the full check decide)."""
+    if type(declared) is not list:
+        return None
+    specs: list[Spec] = []
+    seen: set[str] = set()
+    for entry in declared:
+        if type(entry) is not list or not 3 <= len(entry) <= 4:
+            return None
+        name, dtype, shape = entry[0], entry[1], entry[2]
+        if type(name) is not str or not name or name in seen or type(shape) is not list:
+            return None
+        seen.add(name)
+        np_dtype = _DTYPES.get(dtype) if type(dtype) is str else None
+        if np_dtype is None or len(shape) > MAX_NDIM:
+            return None
+        for size in shape:
+            if type(size) is not int or size < 0:
+                return None
+        if 0 in shape and math.prod(max(size, 1) for size in shape) > MAX_ELEMENTS:
+            return None
+        offset = entry[3] if len(entry) == 4 else None
+        if offset is not None and (type(offset) is not int or offset < 0 or offset % ALIGN):
+            return None
+        specs.append((name, np_dtype, tuple(shape), offset))
+    return specs
+
+
 def _array_specs(declared: object) -> list[Spec]:
     """``(name, dtype, shape, offset)`` per declared array; offset None for a frame."""
+    fast = _array_specs_fast(declared)
+    if fast is not None:
+        return fast
     if not isinstance(declared, list):
         raise _malformed(
             f"expected a list of [name, dtype, shape], got {_type_name(declared)}", "arrays"
@@ -538,10 +658,7 @@ def _arrays(
         for (name, _, _, offset), size, view in zip(specs, sizes, placed, strict=True)
         if view is None
     ]
-    if len(shared) > 1 and hasattr(area, "read_many"):  # a file area: one system call
-        read = iter(area.read_many(shared))
-    else:
-        read = iter([_read_area(area, *piece) for piece in shared])
+    read = iter(_read_all(area, shared))
     out = {}
     for (name, dtype, shape, _), view in zip(specs, placed, strict=True):
         if view is None:

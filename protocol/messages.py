@@ -203,6 +203,19 @@ def _type_name(value: object) -> str:
     return "nil" if value is None else type(value).__name__
 
 
+#: Whether a value is of a :class:`Kind` (a bool is not a number).
+_KIND_CHECKS = {
+    Kind.INT: lambda value: isinstance(value, int) and not isinstance(value, bool),
+    Kind.FLOAT: lambda value: isinstance(value, int | float) and not isinstance(value, bool),
+    Kind.BOOL: lambda value: isinstance(value, bool),
+    Kind.STR: lambda value: isinstance(value, str),
+    Kind.STR_LIST: lambda value: (
+        isinstance(value, list | tuple) and all(isinstance(v, str) for v in value)
+    ),
+    Kind.MAP: lambda value: isinstance(value, Mapping),
+}
+
+
 @dataclass(frozen=True)
 class Param:
     """One scalar parameter of a request or reply (under ``"params"`` in the header).
@@ -234,17 +247,7 @@ class Param:
 
     def check(self, value: Any) -> None:
         """Raise INVALID_VALUE / UNKNOWN_FIELD naming this parameter if ``value`` is not valid."""
-        ok = {
-            Kind.INT: lambda: isinstance(value, int) and not isinstance(value, bool),
-            Kind.FLOAT: lambda: isinstance(value, int | float) and not isinstance(value, bool),
-            Kind.BOOL: lambda: isinstance(value, bool),
-            Kind.STR: lambda: isinstance(value, str),
-            Kind.STR_LIST: lambda: (
-                isinstance(value, list | tuple) and all(isinstance(v, str) for v in value)
-            ),
-            Kind.MAP: lambda: isinstance(value, Mapping),
-        }[self.kind]()
-        if not ok:
+        if not _KIND_CHECKS[self.kind](value):
             raise ParscaleError(
                 ErrorCode.INVALID_VALUE,
                 f"expected {self.kind.value}, got {_type_name(value)} {value!r}",

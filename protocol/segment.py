@@ -285,16 +285,15 @@ class FileArea:
         """:meth:`read` of each ``(offset, size, name)``, with one system call if they can.
 
         Pieces in ascending order with small gaps (an encoder's aligned layout) are read
-        by one ``preadv`` into their own buffers (the gaps into scratch); anything else,
+        in one call into one private buffer and returned as views of it; anything else,
         and a short read (whose error names its array), piece by piece.
         """
-        out = [np.empty(size, np.uint8) for _, size, _ in pieces]
-        placed = [(offset, a) for (offset, _, _), a in zip(pieces, out, strict=True)]
-        buffers = _gathered(self._start, placed, np.empty(MAX_GAP, np.uint8))  # (own scratch)
-        if buffers is not None:
-            start, vector, total = buffers
-            if self._owner.io(os.preadv, vector, start, pieces[0][2]) == total:
-                return out
+        span = span_of(pieces)
+        if span is not None:
+            start, size = span
+            buffer = np.empty(size, np.uint8)
+            if self._owner.io(os.preadv, [buffer], self._start + start, pieces[0][2]) == size:
+                return [buffer[o - start : o - start + n] for o, n, _ in pieces]
         return [self.read(offset, size, name) for offset, size, name in pieces]
 
     def write_many(self, pieces: list[tuple[int, np.ndarray]]) -> None:
@@ -332,13 +331,28 @@ _ZEROS = np.zeros(MAX_GAP, np.uint8)  # what the gaps are written with
 _ZEROS.flags.writeable = False
 
 
+def span_of(pieces: list[tuple[int, int, str]]) -> tuple[int, int] | None:
+    """``(start, bytes)`` covering ``pieces`` (``(offset, size, name)``), or None.
+
+    None if they are not ascending with gaps of at most :data:`MAX_GAP` bytes.
+    """
+    if not pieces:
+        return None
+    end = start = pieces[0][0]
+    for offset, size, _ in pieces:
+        if not 0 <= offset - end <= MAX_GAP:
+            return None
+        end = offset + size
+    return start, end - start
+
+
 def _gathered(
-    base: int, pieces: list[tuple[int, np.ndarray]], gap_buffer: np.ndarray = _ZEROS
+    base: int, pieces: list[tuple[int, np.ndarray]]
 ) -> tuple[int, list[np.ndarray], int] | None:
     """One vectored call over ``pieces``: ``(file position, buffers, total bytes)``, or None.
 
     ``pieces`` are ``(offset in the area, uint8 buffer)``; None if they are not ascending
-    with gaps of at most :data:`MAX_GAP` bytes. The gaps are ``gap_buffer``'s first bytes.
+    with gaps of at most :data:`MAX_GAP` bytes (written as zeros).
     """
     if not pieces or 2 * len(pieces) > MAX_VECTOR:
         return None
@@ -349,7 +363,7 @@ def _gathered(
         if not 0 <= gap <= MAX_GAP:
             return None
         if gap:
-            vector.append(gap_buffer[:gap])
+            vector.append(_ZEROS[:gap])
         if data.nbytes:
             vector.append(data)
         end = offset + data.nbytes
