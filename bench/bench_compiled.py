@@ -67,6 +67,8 @@ NODES, DT = 20, 1e-3
 #: The issue's targets: whole advance at N = 1e5 on one core (s per particle-step), and
 #: the speed-up of two threads over one at N = 1e6.
 TARGET_COST, TARGET_SPEEDUP = 15e-9, 1.7
+#: What the 15 ns leave beside a ~10 ns kernel for the rest of advance (s per particle-step).
+TARGET_REST = 5e-9
 #: The compiled path's error against Crank's series may exceed the baseline's by this (K).
 ERROR_SLACK = 1e-9
 #: A server must answer hello within this of starting, with a warm cache (s).
@@ -348,6 +350,11 @@ def main(argv=None) -> int:
         ),
         make_verdict(
             "compiled / numpy baseline (same run, min CPU time)", cost / base, 1.0, "<=",
+        ),
+        make_verdict(
+            f"rest of the advance outside the kernel, N = {n} (min CPU, the kernel timed "
+            "inside the same advances)", parts["rest"], TARGET_REST, "<=",
+            unit="s per particle-step",
         ),
         make_verdict(
             f"N = {n_big}, {two} threads against one (wall)", speedup, TARGET_SPEEDUP, ">=",
