@@ -50,6 +50,27 @@ GROUP_MIN_ROWS = 256
 GROUP_SORT_SLACK = 32
 
 
+def compile_step_kernels() -> float:
+    """Compile (or load from the numba cache) the one-pass checks of a step; seconds taken.
+
+    The boundary and time checks, the id comparison, the per-step reset and the flux
+    surface input compile when first called; this does it ahead (a server's start-up, an
+    image's build), as :func:`parscale.server.integrators.modal_kernels.compile_kernels`.
+    """
+    from parscale.server.models.heat import _flux_input
+    from parscale.server.store import _equal_ids
+    from parscale.server.validation import _all_within
+
+    start = time.perf_counter()
+    values, ids = np.ones(2), np.arange(2)
+    _all_within(values, 0.0, 2.0, True)
+    times_fit(values, 1.0, clock.RESOLUTION, 1.0, 1e-3)
+    reset(values.copy(), 1.0)
+    _equal_ids(ids, ids)
+    _flux_input(values, 1.0, values, values, values, values, np.empty(2))
+    return time.perf_counter() - start
+
+
 class ParticleSystem:
     """All particles of one scene.
 

@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 from parscale.protocol.errors import ErrorCode, ParscaleError
 from parscale.server.models.heat import FUSED_MIN as INPUT_FUSED_MIN
+from parscale.server.system import compile_step_kernels
 from parscale.server.validation import FUSED_MIN
 
 from tests.support.scenes import make_system
@@ -175,3 +176,8 @@ def test_surface_input_bit_for_bit_the_numpy_form(n):
     # strided columns take numpy's path: the same bits
     strided = model.surface_input(radius[::2], {k: v[::2] for k, v in bc.items()})
     assert np.array_equal(strided.view(np.int64), expected[::2].view(np.int64))
+
+
+def test_compile_step_kernels_runs_every_kernel():
+    seconds = compile_step_kernels()
+    assert 0.0 < seconds < 120.0
