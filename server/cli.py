@@ -495,11 +495,12 @@ def _handler_kwargs(args: argparse.Namespace) -> dict:
 
 def _compile_kernels() -> dict[str, float]:
     """Compile (or load from numba's cache) every kernel family; seconds per family."""
-    from parscale.server.integrators import modal_kernels, ros2_kernels
+    from parscale.server.integrators import modal_kernels, rodas4_kernels, ros2_kernels
 
     return {
         "exact heat (modal)": modal_kernels.compile_kernels(),
         "ros2": ros2_kernels.compile_kernels(),
+        "rosenbrock (RODAS4)": rodas4_kernels.compile_kernels(),
     }
 
 

@@ -259,8 +259,8 @@ def test_wen_conversion_converges_with_nodes_cvode():
 
 
 # -- balances ---------------------------------------------------------------------------------
-def drive_rich(integrator, steps=15, dirichlet=False, scheme="fv"):
-    data = copy.deepcopy(RICH)
+def drive_rich(integrator, steps=15, dirichlet=False, scheme="fv", base=RICH):
+    data = copy.deepcopy(base)
     data["grid"] = {**data["grid"], "scheme": scheme}
     if dirichlet:
         data["species"]["CO2"].update(surface="dirichlet", c_wall=0.003)
@@ -296,10 +296,15 @@ def drive_rich(integrator, steps=15, dirichlet=False, scheme="fv"):
 @pytest.mark.parametrize("dirichlet", [False, True])
 def test_energy_and_element_balances_to_round_off_rosenbrock(dirichlet):
     dE, heat, dn, moles = drive_rich("rosenbrock", dirichlet=dirichlet)
+    check_balances(dE, heat, dn, moles)
+
+
+def check_balances(dE, heat, dn, moles, base=RICH):
+    """Energy and every conserved species combination of :func:`drive_rich` to round-off."""
     assert np.abs(dE - heat).max() <= 1e-10 * np.abs(heat).max()
     # every species combination w with w . nu_r = 0 for all reactions (here: oxygen atoms,
     # w ~ (2, 2, 0)) changes only by what crosses the surface
-    nu = Scene.from_dict(RICH).chemistry.network.nu
+    nu = Scene.from_dict(base).chemistry.network.nu
     null = null_space(nu.T)
     assert null.shape[1] == 1 and np.allclose(null[:, 0] / null[0, 0], [1.0, 1.0, 0.0])
     for w in null.T:

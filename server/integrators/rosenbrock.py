@@ -17,6 +17,12 @@ step size cut by 4) if it produces a non-finite value, T <= 0 or a concentration
 below ``-c_floor``, so what leaves the integrator is physical. Each particle's last
 step size is remembered for the next coupling step.
 
+Two paths, one method: in the scenes :func:`~.rodas4_kernels.unsupported` accepts
+(constant thermal properties, flux surface, gas and solid species, Arrhenius orders >= 1,
+no grain model; :attr:`RosenbrockIntegrator.compiled`), the whole coupling step of every
+particle is one compiled loop, :func:`~.rodas4_kernels.rodas4_step`; the other scenes take
+the numpy path below, batched over the particles still stepping.
+
 The quadratures (heat and moles that crossed the surface, reaction heat) are
 integrated as extra components of the same method with their exact Jacobian
 rows, so conservation holds to round-off. ``J`` is block tridiagonal; see
@@ -26,6 +32,7 @@ rows, so conservation holds to round-off. ``J`` is block tridiagonal; see
 from __future__ import annotations
 
 import numpy as np
+from parscale.server.integrators import rodas4_kernels as kernels
 from parscale.server.integrators.base import (
     BatchIntegrator,
     Diagnostic,
@@ -34,27 +41,11 @@ from parscale.server.integrators.base import (
 )
 from parscale.server.integrators.block_tridiagonal import Workspace, factor
 
-#: RODAS4: gamma, a_ij (stages 2-5) and C_ij (stages 2-6), from Hairer & Wanner's rodas.f.
-GAMMA = 0.25
-A_COEF = {
-    2: (1.544000000000000,),
-    3: (0.9466785280815826, 0.2557011698983284),
-    4: (3.314825187068521, 2.896124015972201, 0.9986419139977817),
-    5: (1.221224509226641, 6.019134481288629, 12.53708332932087, -0.6878860361058950),
-}
-C_COEF = {
-    2: (-5.668800000000000,),
-    3: (-2.430093356833875, -0.2063599157091915),
-    4: (-0.1073529058151375, -9.594562251023355, -20.47028614809616),
-    5: (7.496443313967647, -10.24680431464352, -33.99990352819905, 11.70890893206160),
-    6: (
-        8.083246795921522,
-        -7.981132988064893,
-        -31.52159432874371,
-        16.31930543123136,
-        -6.058818238834054,
-    ),
-}
+#: RODAS4's coefficients and step control, defined once in the compiled loop.
+GAMMA, A_COEF, C_COEF = kernels.GAMMA, kernels.A_COEF, kernels.C_COEF
+GROW, SHRINK, SAFETY, EXPONENT = kernels.GROW, kernels.SHRINK, kernels.SAFETY, kernels.EXPONENT
+#: A particle fails when its step falls below this fraction of the coupling step.
+MIN_STEP_FRACTION = kernels.MIN_STEP_FRACTION
 #: Per stage i >= 2, the rows multiplying the stacked increments U_1..U_{i-1}: a_ij
 #: (stages 2-5) and gamma C_ij.
 STAGE = {
@@ -62,11 +53,7 @@ STAGE = {
     for i in range(2, 7)
 }
 #: z_{n+1} - z_n = sum(a_5j Uz_j) + Uz_5 + Uz_6, as weights of Uz_1..Uz_6.
-A_COEF_5_Z = np.array([*A_COEF[5], 1.0, 1.0])
-#: Step-size change limits per step, the safety factor, and the estimate's order + 1.
-GROW, SHRINK, SAFETY, EXPONENT = 6.0, 0.2, 0.9, 0.25
-#: A particle fails when its step falls below this fraction of the coupling step.
-MIN_STEP_FRACTION = 1e-12
+A_COEF_5_Z = kernels.A_COEF_5_Z
 
 
 #: Stage sums over at most this many increments are outer products, not a GEMM (numpy's
@@ -95,10 +82,76 @@ class RosenbrockIntegrator(BatchIntegrator):
         super().__init__(model, solver)
         self._layouts: dict = {}  # band index arrays per batch shape
         self._work = Workspace()  # stage increments and factorisation scratch
+        #: why the scene takes the numpy path (None: the compiled one)
+        self.numpy_reason = kernels.unsupported(model)
+        self._model_operands = kernels.model_operands(model) if self.numpy_reason is None else None
+
+    @property
+    def compiled(self) -> bool:
+        """Whether this scene's steps run in the compiled loop (:mod:`.rodas4_kernels`)."""
+        return self._model_operands is not None
 
     def _step(
         self, Y: np.ndarray, radius: np.ndarray, bc, dt: float, ctx: StepContext
     ) -> StepResult:
+        if self._model_operands is not None:
+            return self._compiled_step(Y, radius, bc, dt, ctx)
+        return self._numpy_step(Y, radius, bc, dt, ctx)
+
+    def _compiled_step(
+        self, Y: np.ndarray, radius: np.ndarray, bc, dt: float, ctx: StepContext
+    ) -> StepResult:
+        """The coupling step in :func:`~.rodas4_kernels.rodas4_step`."""
+        model, step_hint = self.model, ctx.step_hint
+        n, m, v, nq = Y.shape[0], model.n_nodes, model.n_vars, model.n_quad
+        y = np.ascontiguousarray(Y, float).reshape(n, m, v)
+        batch = model.prepare(radius, bc, model.start_temperature(Y, ctx.T_fixed))
+        h = np.full(n, float(dt))
+        if step_hint is not None:
+            h = np.where(step_hint > 0, np.minimum(step_hint, dt), dt)
+        out = np.empty_like(y)
+        z = np.empty((n, nq))
+        ok = np.empty(n, bool)
+        stats = np.zeros((n, len(kernels.STATS)), np.int64)
+        fail = np.zeros((n, len(kernels.FAIL)))
+        control = (
+            float(self.solver.rtol),
+            np.ascontiguousarray(model.absolute_tolerance(self.solver).reshape(m, v)),
+            float(model.c_floor),
+            int(self.solver.max_steps),
+            float(dt),
+        )
+        kernels.rodas4_step(
+            y, out, z, h, kernels.particle_operands(batch, n), self._model_operands, control,
+            ok, stats, fail,
+        )  # fmt: skip
+        steps, rejected = (int(x) for x in stats.sum(axis=0))
+        counters = {
+            "steps": steps,
+            "rejected": rejected,
+            "rhs": 6 * steps,
+            "jac": steps,
+            "iterations": int(stats[:, 0].max()),
+        }
+        messages = [
+            Diagnostic(
+                int(r),
+                f"no acceptable step at t = {fail[r, 0]:.6g} s of {dt:.6g} s (step "
+                f"{fail[r, 1]:.3g} s after {int(fail[r, 2])} steps)",
+            )
+            for r in np.flatnonzero(~ok)[:10]
+        ]
+        if step_hint is not None:
+            step_hint[ok] = h[ok]
+        return StepResult(
+            out.reshape(n, m * v), z[:, 0] / dt, ok, counters, messages, extra=z[:, 1:] / dt,
+            checked=True,
+        )  # fmt: skip
+
+    def _numpy_step(
+        self, Y: np.ndarray, radius: np.ndarray, bc, dt: float, ctx: StepContext
+    ) -> StepResult:
+        """The coupling step in numpy, batched over the particles (scenes the kernel lacks)."""
         model, T_fixed, step_hint = self.model, ctx.T_fixed, ctx.step_hint
         n, m, v, nq = Y.shape[0], model.n_nodes, model.n_vars, model.n_quad
         y = Y.reshape(n, m, v).copy()

@@ -29,6 +29,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from numba.extending import register_jitable
 from parscale.server.config import Table, config_error
 
 GAS_CONSTANT = 8314.4621  # J/(kmol K)
@@ -82,22 +83,42 @@ class Reaction:
     grain_parameter: float = 0.0
 
 
+# -- the laws, written once: numpy on arrays here, scalars in the compiled RODAS4 loop -----
+# (``register_jitable``, as :mod:`~parscale.server.models.material` does; see
+# :mod:`~parscale.server.integrators.rodas4_kernels`).
+@register_jitable
+def arrhenius_factor(T, E):
+    """``exp(-E / (R T))`` for ``E != 0`` (the exponent as ``1 / (T (R / -E))``)."""
+    return np.exp(1.0 / (T * (GAS_CONSTANT / -E)))
+
+
+@register_jitable
+def arrhenius_slope(k, T, beta, E):
+    """``dk/dT = k (beta / T + E / (R T^2))`` of a rate constant ``k = A T^beta exp(-E/(R T))``."""
+    return k * (beta / T + E / (GAS_CONSTANT * T * T))
+
+
+@register_jitable
+def order_power(c, order):
+    """``g(c; order)`` and ``dg/dc`` for orders >= 1: ``c`` for order 1, else ``max(c, 0)^n``."""
+    if order == 1.0:
+        return c, 1.0
+    cp = np.maximum(c, 0.0)
+    if order == 2.0:
+        return cp * cp, 2.0 * cp
+    return cp**order, order * cp ** (order - 1.0)
+
+
 def arrhenius(
     T: np.ndarray, A: float, beta: float, E: float, derivative: bool = True
 ) -> tuple[np.ndarray, np.ndarray | None]:
     """Rate constant ``A T^beta exp(-E/(R T))`` and its derivative ``dk/dT`` (None unless asked)."""
-    if E == 0.0:
-        k = np.full_like(T, A)
-    else:
-        k = np.multiply(T, GAS_CONSTANT / -E)  # -R T / E, then its reciprocal
-        np.reciprocal(k, out=k)
-        np.exp(k, out=k)
-        k *= A
+    k = np.full_like(T, A) if E == 0.0 else arrhenius_factor(T, E) * A
     if beta != 0.0:
         k = k * T**beta
     if not derivative:
         return k, None
-    dk = k * (beta / T + E / (GAS_CONSTANT * T * T)) if (beta or E) else np.zeros_like(T)
+    dk = arrhenius_slope(k, T, beta, E) if (beta or E) else np.zeros_like(T)
     return k, dk
 
 
@@ -112,10 +133,7 @@ def order_term(c: np.ndarray, order: float, c_minimum: float) -> tuple[np.ndarra
         dg = order * g / cc
         slope = c_minimum ** (order - 1.0)
         return np.where(lo, slope * c, g), np.where(lo, slope, dg)
-    cp = np.maximum(c, 0.0)
-    if order == 2.0:
-        return cp * cp, 2.0 * cp
-    return cp**order, order * cp ** (order - 1.0)
+    return order_power(c, order)
 
 
 def grain_factor(u: np.ndarray, model: str, parameter: float) -> tuple[np.ndarray, np.ndarray]:
