@@ -26,12 +26,15 @@ cell that ignites at ~10 s; ``--rtol`` overrides):
   one-step mode; the states are checked to agree with ``advance``. Wall time of the ``advance``
   call, min / median / max over the repeats.
 
-* **target: N particles igniting at different times** (the issue's <= 10 us per particle-step
-  with zero failures): the scene of ``stiff_cases.TARGET_SCENE`` (Bi 1, Da 1, M = 20, dt 1 ms,
-  160 steps), N = 1e3 and 1e4 particles whose initial and gas temperatures are spread so that
-  they ignite over steps 59-135, every step one ``advance`` with per-particle ``T_fluid``. Cost
-  per particle-step (wall min / median / max, CPU), failed particle-steps, ignitions, and
+* **target: N particles igniting at different times** (issue #21's <= 3 us per
+  particle-step with zero failures; the first issue's <= 10 us): the scene of
+  ``stiff_cases.TARGET_SCENE`` (Bi 1, Da 1, M = 20, dt 1 ms, 160 steps), N = 1e3 and 1e4
+  particles whose initial and gas temperatures are spread so that they ignite over steps
+  59-135, every step one ``advance`` with per-particle ``T_fluid``. Cost per particle-step (wall min / median / max, CPU), failed particle-steps, ignitions, and
   ignition-time errors on 32 particles against cvode at rtol 1e-10; a verdict per method.
+  Beside ``rosenbrock`` (the compiled RODAS4 loop) and ``cvode`` runs ``numpy``: the numpy
+  RODAS4 of the commit before the compiled loop (``bench/baseline_rodas4_numpy.py``), the
+  same-run baseline of the ratio rosenbrock / numpy (per repeat, median).
   The largest N runs twice more per method in a child process with glibc's allocator
   defaults (``PARSCALE_RETAIN_MEMORY=0``; this process keeps freed memory, as the ``parscale``
   command does): the first run in a fresh process, the second in its steady state; cost and
@@ -61,6 +64,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from parscale.server.integrators import rodas4_kernels
 
 from bench._common import (
     ALLOCATOR,
@@ -75,6 +79,7 @@ from bench._common import (
     summary,
     write_results,
 )
+from bench.baseline_rodas4_numpy import NumpyRosenbrock
 from tests.support import stiff_cases as sc
 
 PLOT_CELL = "quench"
@@ -243,17 +248,26 @@ def run_batches(sizes, repeats, clock) -> list[dict]:
 
 # -- the issue's target: N particles igniting at different times ----------------------------------
 
-#: The issue's target, per particle-step at the largest N (wall, median over the repeats).
-TARGET_US = 10.0
+#: Issue #21's target, per particle-step at the largest N (wall, median over the repeats);
+#: the first issue's was 10 us.
+TARGET_US = 3.0
+#: The target's methods: the scene's integrators and the numpy RODAS4 baseline (same run).
+TARGET_METHODS = (*sc.METHODS, "numpy")
 
 
 def timed_target(n: int, method: str):
-    """One target run with the garbage collector off; the run and its minor page faults."""
+    """One target run with the garbage collector off; the run and its minor page faults.
+
+    ``method`` ``numpy`` is ``rosenbrock`` on the numpy baseline (:class:`NumpyRosenbrock`).
+    """
     gc.collect()
     gc.disable()
     before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
     try:
-        run = sc.simulate_target(n, method)
+        if method == "numpy":
+            run = sc.simulate_target(n, "rosenbrock", integrator=NumpyRosenbrock)
+        else:
+            run = sc.simulate_target(n, method)
     finally:
         gc.enable()
     return run, resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before
@@ -351,7 +365,12 @@ def allocator_text(row: dict) -> list[str]:
 
 
 def run_target(sizes, repeats, clock) -> list[dict]:
-    """Per N: a reference on a 32-particle subset, then ``repeats`` x (rosenbrock, cvode)."""
+    """Per N: a reference on a 32-particle subset, then ``repeats`` x :data:`TARGET_METHODS`.
+
+    The compiled RODAS4 loop is compiled (or loaded from numba's cache) first, as
+    ``parscale serve`` does before it answers.
+    """
+    clock.log(f"rodas4 kernels compiled or loaded in {rodas4_kernels.compile_kernels():.1f} s")
     rows = []
     for n in sizes:
         subset = sc.target_subset(n)
@@ -370,7 +389,7 @@ def run_target(sizes, repeats, clock) -> list[dict]:
             "methods": {},
         }
         for r in range(repeats):
-            for method in sc.METHODS:
+            for method in TARGET_METHODS:
                 run, faults = timed_target(n, method)
                 v = row["methods"].setdefault(
                     method, {"wall": [], "cpu": [], "failed": [], "faults": []}
@@ -405,11 +424,10 @@ def run_target(sizes, repeats, clock) -> list[dict]:
                 and v["ign_ok"]
                 and v["ignited"] == n
             )
-        row["ratio"] = [
-            a / b
-            for a, b in zip(
-                row["methods"]["rosenbrock"]["wall"], row["methods"]["cvode"]["wall"], strict=True
-            )
+        walls = {m: v["wall"] for m, v in row["methods"].items()}
+        row["ratio"] = [a / b for a, b in zip(walls["rosenbrock"], walls["cvode"], strict=True)]
+        row["ratio_numpy"] = [
+            a / b for a, b in zip(walls["rosenbrock"], walls["numpy"], strict=True)
         ]
         clock.log(
             f"target N = {n}: "
@@ -441,6 +459,7 @@ def target_table(rows) -> str:
                     _g(v["max_d_ign"] * 1e3),
                     _g(v["tol_ign"] * 1e3),
                     f"{statistics.median(r['ratio']):.2f}" if method == "rosenbrock" else "",
+                    f"{statistics.median(r['ratio_numpy']):.2f}" if method == "rosenbrock" else "",
                     "PASS" if v["pass"] else "FAIL",
                 ]
             )
@@ -459,10 +478,11 @@ def target_table(rows) -> str:
             "max abs dt_ign ms (subset)",
             "tol ms",
             "rosenbrock / cvode (median)",
-            "<= 10 us, 0 failed, t_ign",
+            "rosenbrock / numpy (median)",
+            f"<= {TARGET_US:g} us, 0 failed, t_ign",
         ],
         out,
-        "rlrrrrrrrrrrrl",
+        "rlrrrrrrrrrrrrl",
     )
 
 
@@ -497,8 +517,13 @@ def target_text(rows, repeats) -> list[str]:
         "particles spread evenly over the ignition order (the same trajectories as in the "
         "batch: particles do not interact); tolerance min(1 ms, 1 % t_ign_ref). *ignited*: "
         "particles of the whole batch whose T_centre crossed the threshold.",
+        "*numpy*: `rosenbrock` on the numpy RODAS4 of the commit before the compiled loop "
+        "(`bench/baseline_rodas4_numpy.py`), the same-run baseline; the ratio rosenbrock / "
+        "numpy is taken per repeat (the methods alternate within each repeat). "
+        f"Machine load (1-minute average) at the end: {os.getloadavg()[0]:.2f}.",
         target_table(rows),
-        f"**Target verdict at N = {big['N']}: {verdict}.**",
+        f"**Target verdict at N = {big['N']}: {verdict}; rosenbrock / numpy "
+        f"{statistics.median(big['ratio_numpy']):.2f} (median, same run).**",
     ] + (allocator_text(big) if "allocator_probe" in big else [])
 
 
@@ -885,7 +910,18 @@ def stiff_verdicts(cells: dict, target: list[dict]) -> list[dict]:
                 )
             )
     for row in target:
+        out.append(
+            make_verdict(
+                f"target scene N = {row['N']:g}: rosenbrock (compiled) / numpy RODAS4 "
+                "baseline, wall per particle-step, same run (median of the repeats' ratios)",
+                statistics.median(row["ratio_numpy"]),
+                1.0,
+                baseline="bench/baseline_rodas4_numpy.py, measured in the same run",
+            )
+        )
         for method, v in row["methods"].items():
+            if method == "numpy":  # the baseline: its ratio above
+                continue
             wall_us = statistics.median(v["wall"]) * 1e6
             out.append(
                 {

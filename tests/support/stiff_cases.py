@@ -809,17 +809,21 @@ def simulate_target(
     rtol: float = RTOL_RUN,
     subset: np.ndarray | None = None,
     steps: int = TARGET_STEPS,
+    integrator: type | None = None,
 ) -> TargetRun:
     """Run ``subset`` (default all) of the target's ``n`` particles with ``method``.
 
     Every step sends each particle's ``T_fluid`` with ``advance``, as a DEM coupling would.
     Particles do not interact, so a subset follows the same trajectories as in the full batch.
+    ``integrator``, if given, is the class that replaces ``method``'s (a baseline).
     """
     T0, T_fluid = target_data(n)
     ids = np.arange(n) if subset is None else np.asarray(subset)
     max_steps = 10000 if rtol >= 1e-6 else 100000
     mapping = scene_mapping(**TARGET_SCENE, rtol=rtol, integrator=method, max_steps=max_steps)
     system = ParticleSystem(Scene.from_dict(mapping), method)
+    if integrator is not None:
+        system.integrator = integrator(system.model, system.scene.solver)
     system.add(ids, R_REF, T0[ids])
     boundary = {"T_fluid": T_fluid[ids]}
     t = np.empty((steps + 1, ids.size))
