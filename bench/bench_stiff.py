@@ -30,7 +30,8 @@ cell that ignites at ~10 s; ``--rtol`` overrides):
   particle-step with zero failures; the first issue's <= 10 us): the scene of
   ``stiff_cases.TARGET_SCENE`` (Bi 1, Da 1, M = 20, dt 1 ms, 160 steps), N = 1e3 and 1e4
   particles whose initial and gas temperatures are spread so that they ignite over steps
-  59-135, every step one ``advance`` with per-particle ``T_fluid``. Cost per particle-step (wall min / median / max, CPU), failed particle-steps, ignitions, and
+  59-135, every step one ``advance`` with per-particle ``T_fluid``. Cost per particle-step
+  (wall min / median / max, CPU), failed particle-steps, ignitions, and
   ignition-time errors on 32 particles against cvode at rtol 1e-10; a verdict per method.
   Beside ``rosenbrock`` (the compiled RODAS4 loop) and ``cvode`` runs ``numpy``: the numpy
   RODAS4 of the commit before the compiled loop (``bench/baseline_rodas4_numpy.py``), the
