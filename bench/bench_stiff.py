@@ -503,7 +503,8 @@ def target_text(rows, repeats) -> list[str]:
     return [
         "## Target: N particles igniting at different times",
         f"The issue's target: <= {TARGET_US:g} us per particle-step (wall, median over "
-        f"{repeats} repeats, one core) at the largest N with zero failed particle-steps and "
+        f"{repeats} repeats, one core, one thread of the compiled loop) at the largest N "
+        "with zero failed particle-steps and "
         "ignition times within the suite's tolerance. Scene: decomposition S -> A (exothermic, "
         f"first order, T_act 15000 K, dT_ad 1000 K), Bi {k['biot']:g}, Da {k['speed']:g}, "
         f"t_heat {k['t_heat'] * 1e3:g} ms, R = 1 mm, M = {k['nodes']} nodes, rtol "
@@ -847,6 +848,9 @@ def main(argv=None) -> int:
     parser.add_argument("--probe-target", metavar="N:METHOD", help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     limit_threads()
+    from parscale.server.threads import set_threads
+
+    set_threads(1)  # the targets are one core's (the compiled loops' threads too)
     if args.probe_target:
         probe_target(args.probe_target)
         return 0
