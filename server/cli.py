@@ -496,8 +496,10 @@ def _handler_kwargs(args: argparse.Namespace) -> dict:
 def _compile_kernels() -> dict[str, float]:
     """Compile (or load from numba's cache) every kernel family; seconds per family."""
     from parscale.server.integrators import modal_kernels, rodas4_kernels, ros2_kernels
+    from parscale.server.system import compile_step_kernels
 
     return {
+        "step checks": compile_step_kernels(),
         "exact heat (modal)": modal_kernels.compile_kernels(),
         "ros2": ros2_kernels.compile_kernels(),
         "rosenbrock (RODAS4)": rodas4_kernels.compile_kernels(),

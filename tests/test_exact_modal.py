@@ -323,14 +323,15 @@ def test_the_compiled_step_of_a_particle_does_not_depend_on_its_lane_or_tile(has
     u_s = rng.uniform(-1.0, 1.0, n)
     q_source = rng.uniform(0.0, 1e3, n) if has_source else np.zeros(n)
     held = rng.uniform(1.0, 2.0, n)
+    radius = rng.uniform(1e-3, 5e-3, n)
 
     def step(rows: np.ndarray, offset: int):
         zT = np.zeros((m, offset + rows.size))
         zT[:, offset:] = z[rows].T
-        out, ok = np.empty((4, rows.size)), np.empty(rows.size, bool)
+        out, ok = np.empty((5, rows.size)), np.empty(rows.size, bool)
         kernels.modal_step(
             zT, offset, labels[rows], u_s[rows], q_source[rows], held[rows], has_held,
-            has_held, has_source, coef, coef_u, bases, out, ok,
+            has_held, has_source, radius[rows], 3.0e5, coef, coef_u, bases, out, ok,
         )  # fmt: skip
         return zT[:, offset:].T, out, ok
 

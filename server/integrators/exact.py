@@ -293,8 +293,9 @@ class ExactIntegrator(BatchIntegrator):
         n = labels.shape[0]
         u_s = self.model.surface_input(radius, bc)
         q_source = np.ascontiguousarray(bc["q_source"], dtype=float)
-        out = np.empty((4, n))
+        out = np.empty((5, n))
         ok = np.empty(n, bool)
+        capacity = self._capacity_unit_total
         kernels.modal_step(
             zT,
             start,
@@ -305,13 +306,18 @@ class ExactIntegrator(BatchIntegrator):
             held is not None,
             self.model.dirichlet,
             bool(q_source.any()),
+            np.ascontiguousarray(radius, dtype=float),
+            np.nan if capacity is None else capacity,
             classes.coef,
             classes.coef_u,
             classes.V,
             out,
             ok,
         )
-        return out[0], dict(zip(KNOWN_OUTPUTS, out[1:], strict=True)), ok
+        known = dict(zip(KNOWN_OUTPUTS, out[1:4], strict=True))
+        if capacity is not None:  # (one rho c: every node's)
+            known["energy"] = out[4]
+        return out[0], known, ok
 
     def _step(
         self, T: np.ndarray, radius: np.ndarray, bc: Boundary, dt: float, ctx: StepContext
@@ -383,10 +389,9 @@ class ExactIntegrator(BatchIntegrator):
             q_mean += np.where(ok, jump / dt, 0.0)
         if not isinstance(sel, slice):
             z_all[sel], key_all[sel] = zT.T, key
-        # constant properties, one rho c: the energy is the heat capacity times the mean (J),
-        # with no node temperatures computed from the modal state (as reading them would)
-        if self._capacity_unit_total is not None:
-            known["energy"] = cube(radius) * self._capacity_unit_total * known["T_mean"]
+        # constant properties, one rho c: the kernel's energy is the heat capacity times the
+        # mean (J), with no node temperatures computed from the modal state (as reading them
+        # would)
         surface, centre = known["T_surface"], known["T_centre"]
         if ok.all():
             store.modal_changed(sel, surface, centre)

@@ -275,7 +275,7 @@ def _new_rows(zT, c, n, k, cf, drives, has_source, saved, s):  # pragma: no cove
 @lane_jit
 def _step_lanes(  # noqa: PLR0913 - the kernel's operands  # pragma: no cover - compiled
     zT, col, lanes, j, cf, cu, u_s, q_source, held, has_held, drives, has_source,
-    saved, s, out, status,
+    radius, capacity, saved, s, out, status,
 ):  # fmt: skip
     """:func:`modal_step` of ``lanes`` particles side by side, all of one class.
 
@@ -323,6 +323,8 @@ def _step_lanes(  # noqa: PLR0913 - the kernel's operands  # pragma: no cover - 
         centre, mean = s[_lane(CENTRE, lane)], s[_lane(NEW_MEAN, lane)]
         spread = s[_lane(SPREAD, lane)]
         out[0, i], out[1, i], out[2, i], out[3, i] = flow, surface, centre, mean
+        r = radius[i]
+        out[4, i] = r * r * r * capacity * mean  # (cube(R) C mean: the order of numpy's)
         if not (
             np.isfinite(flow)
             and surface > 0.0
@@ -338,8 +340,8 @@ def _step_lanes(  # noqa: PLR0913 - the kernel's operands  # pragma: no cover - 
 
 
 @parallel_jit(
-    "void(f8[:, ::1], i8, i8[::1], f8[::1], f8[::1], f8[::1], b1, b1, b1, f8[:, :, ::1],"
-    " f8[:, ::1], f8[:, :, ::1], f8[:, ::1], b1[::1])",
+    "void(f8[:, ::1], i8, i8[::1], f8[::1], f8[::1], f8[::1], b1, b1, b1, f8[::1], f8,"
+    " f8[:, :, ::1], f8[:, ::1], f8[:, :, ::1], f8[:, ::1], b1[::1])",
     size=2,
     fastmath=LANE_FASTMATH,
 )
@@ -353,6 +355,8 @@ def modal_step(
     has_held: bool,
     drives: bool,
     has_source: bool,
+    radius: np.ndarray,
+    capacity: float,
     coef: np.ndarray,
     coef_u: np.ndarray,
     bases: np.ndarray,
@@ -380,15 +384,20 @@ def modal_step(
         Whether the last coordinate drives the others (a Dirichlet scene: row ``d``).
     has_source : bool
         Whether any ``q_source`` is nonzero (else its terms are left out).
+    radius : ndarray, shape (n,)
+        Particle radii (m), for the energy.
+    capacity : float
+        The heat capacity per unit ``R^3`` (J/(K m^3)) of a particle whose rho c is the
+        same at every node: its energy is ``R^3 capacity T_mean`` (NaN: none).
     coef : ndarray, shape (c, len(ROWS), M)
         Each class's rows :data:`ROWS`.
     coef_u : ndarray, shape (c, len(INPUTS))
         Each class's columns :data:`INPUTS`.
     bases : ndarray, shape (c, M, M)
         Each class's ``V`` (node temperatures ``T = V z``).
-    out : ndarray, shape (4, n)
+    out : ndarray, shape (5, n)
         Written: the mean surface heat flow over the step (W), the new surface, centre and
-        mean temperature (K); where not ``ok``: 0 W and NaN.
+        mean temperature (K) and the energy (J); where not ``ok``: 0 W and NaN.
     ok : ndarray of bool, shape (n,)
         Written: whether the particle stepped to finite nodes > 0 K and a finite heat
         flow; the others keep their state.
@@ -410,7 +419,7 @@ def modal_step(
                 b += 1
             _step_lanes(
                 zT, start + a, b - a, a, coef[c], coef_u[c], u_s, q_source, held,
-                has_held, drives, has_source, saved, s, out, status,
+                has_held, drives, has_source, radius, capacity, saved, s, out, status,
             )  # fmt: skip
             for lane in range(b - a):  # the rest of the check, and failed particles' states
                 j = a + lane
@@ -424,6 +433,7 @@ def modal_step(
                     if has_held:
                         zT[m - 1, start + j] = s[Z_START * LANES + lane]
                     out[0, j], out[1, j], out[2, j], out[3, j] = 0.0, np.nan, np.nan, np.nan
+                    out[4, j] = np.nan
             a = b
 
 
@@ -462,8 +472,8 @@ def compile_kernels() -> float:
     coef = np.zeros((1, len(ROWS), m))
     bases = np.eye(m)[None].copy()
     ok = np.ones(n, bool)
-    modal_step(z.T, 0, labels, ones, ones, ones, False, False, False, coef, np.zeros((1, 6)),
-               bases, np.empty((4, n)), ok)  # fmt: skip
+    modal_step(z.T, 0, labels, ones, ones, ones, False, False, False, ones, 1.0, coef,
+               np.zeros((1, 6)), bases, np.empty((5, n)), ok)  # fmt: skip
     apply_basis(bases, labels, z, np.empty((n, m), order="F"), ok)
     class_summary(ones, ones, ones, ones, ok)
     return time.perf_counter() - start
