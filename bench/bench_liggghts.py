@@ -337,6 +337,11 @@ def main(argv=None) -> int:
     )
     parser.add_argument("--quick", action="store_true", help="fewer steps and repeats")
     parser.add_argument("--out", type=Path, default=ROOT / "bench" / "out" / "liggghts")
+    parser.add_argument(
+        "--repeats", type=int, default=None,
+        help="repeats of every configuration (default 5, quick 1): the verdicts take the "
+        "median of the per-repeat ratios, so more repeats settle a noisy machine",
+    )  # fmt: skip
     args = parser.parse_args(argv)
     limit_threads()
     if shutil.which("liggghts") is None:
@@ -346,6 +351,7 @@ def main(argv=None) -> int:
     work = args.out / "work"
     work.mkdir(exist_ok=True)
     steps, repeats = (100, 1) if args.quick else (300, 5)
+    repeats = args.repeats or repeats
     clock = Clock()
     rows = {"uncoupled": [], **{key: [] for key in CONFIGS}}
     loads = []
