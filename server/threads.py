@@ -7,6 +7,7 @@ count; ``parscale serve`` and ``parscale run`` take it as ``--threads``.
 from __future__ import annotations
 
 import os
+from collections.abc import Callable
 
 import numba
 
@@ -48,3 +49,20 @@ def set_threads(count: int | None = None) -> int:
 def thread_count() -> int:
     """Threads the compiled loops use now."""
     return int(numba.get_num_threads())
+
+
+def run_parallel(kernel: Callable[..., object], rows: int, minimum: int, *args) -> object:
+    """``kernel(*args)`` on the pool's threads, or on the calling thread below ``minimum``.
+
+    A call of fewer than ``minimum`` rows runs on the calling thread alone (waking the
+    others costs more than they save). The results are the same either way: every
+    compiled kernel computes each particle alone.
+    """
+    if rows >= minimum:
+        return kernel(*args)
+    threads = numba.get_num_threads()
+    numba.set_num_threads(1)
+    try:
+        return kernel(*args)
+    finally:
+        numba.set_num_threads(threads)

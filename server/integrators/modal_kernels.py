@@ -43,6 +43,7 @@ import time
 
 import numba
 import numpy as np
+from parscale.server.threads import run_parallel
 
 #: Rows of a class's coefficient block (shape (c, len(ROWS), M)): the step, then the
 #: mean surface heat flow, new surface and centre node per unit of each start mode, then
@@ -101,14 +102,7 @@ def parallel_jit(signature: str, size: int, fastmath=FASTMATH):
                         func
                     )
                 )
-            if args[size].shape[0] >= PARALLEL_MIN:
-                return compiled[0](*args)
-            threads = numba.get_num_threads()
-            numba.set_num_threads(1)
-            try:
-                return compiled[0](*args)
-            finally:
-                numba.set_num_threads(threads)
+            return run_parallel(compiled[0], args[size].shape[0], PARALLEL_MIN, *args)
 
         KERNELS.append(kernel)
         return kernel

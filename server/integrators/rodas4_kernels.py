@@ -44,6 +44,7 @@ import numba
 import numpy as np
 from parscale.server.integrators.block_tridiagonal import PIVOT_TOLERANCE
 from parscale.server.models.kinetics import arrhenius_factor, arrhenius_slope, order_power
+from parscale.server.threads import run_parallel
 
 #: RODAS4: gamma, a_ij (stages 2-5) and C_ij (stages 2-6), from Hairer & Wanner's rodas.f.
 GAMMA = 0.25
@@ -680,15 +681,7 @@ def rodas4_step(
     """
     rtol, atol, c_floor, max_steps, dt = control
     args = (Y, out, z, h, particle, model, (rtol, atol, c_floor), max_steps, dt, ok, stats, fail)
-    if Y.shape[0] >= PARALLEL_MIN:
-        _rodas4_parallel(*args)
-        return
-    threads = numba.get_num_threads()
-    numba.set_num_threads(1)
-    try:
-        _rodas4_parallel(*args)
-    finally:
-        numba.set_num_threads(threads)
+    run_parallel(_rodas4_parallel, Y.shape[0], PARALLEL_MIN, *args)
 
 
 def unsupported(model) -> str | None:

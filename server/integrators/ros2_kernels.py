@@ -48,6 +48,7 @@ from parscale.server.models.material import (
     table_slope,
     table_value,
 )
+from parscale.server.threads import run_parallel
 
 GAMMA = 1.0 + 1.0 / math.sqrt(2.0)
 #: Step-size change limits per step, the safety factor, and 1 / (estimate's order + 1).
@@ -749,15 +750,7 @@ def ros2_step(
 
     """
     args = (T, out, np.vstack(particle), *model, *control, Q, ok, stats, fail)
-    if T.shape[0] >= PARALLEL_MIN:
-        _ros2_parallel(*args)
-        return
-    threads = numba.get_num_threads()
-    numba.set_num_threads(1)
-    try:
-        _ros2_parallel(*args)
-    finally:
-        numba.set_num_threads(threads)
+    run_parallel(_ros2_parallel, T.shape[0], PARALLEL_MIN, *args)
 
 
 @jit
