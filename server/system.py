@@ -63,11 +63,16 @@ def compile_step_kernels() -> float:
 
     start = time.perf_counter()
     values, ids = np.ones(2), np.arange(2)
-    _all_within(values, 0.0, 2.0, True)
+    # a request's arrays arrive read-only (views of the message): numba compiles those apart
+    frozen_values, frozen_ids = values.copy(), ids.copy()
+    frozen_values.flags.writeable = frozen_ids.flags.writeable = False
+    for v in (values, frozen_values):
+        _all_within(v, 0.0, 2.0, True)
+        _flux_input(values, 1.0, v, v, v, v, np.empty(2))
     times_fit(values, 1.0, clock.RESOLUTION, 1.0, 1e-3)
     reset(values.copy(), 1.0)
-    _equal_ids(ids, ids)
-    _flux_input(values, 1.0, values, values, values, values, np.empty(2))
+    for i in (ids, frozen_ids):
+        _equal_ids(i, ids)
     return time.perf_counter() - start
 
 
