@@ -342,10 +342,15 @@ class ParticleSystem:
             )
             ok = report.ok
         if isinstance(sel, slice):
+
+            def tidy(sel=sel, position=position):
+                if position is None or not self._adopt_request_order(sel, position):
+                    self._keep_groups_together(sel)
+
             if self._pending:
-                self._pending.append(lambda: self._keep_groups_together(sel))
+                self._pending.append(tidy)
             else:
-                self._keep_groups_together(sel)
+                tidy()
         return AdvanceResult(
             request_ids,
             ok,
@@ -364,6 +369,26 @@ class ParticleSystem:
         for part in pending:
             part()
         return time.perf_counter() - start
+
+    def _adopt_request_order(self, block: slice, position: np.ndarray) -> bool:
+        """Put the rows of ``block`` in the order of the request just stepped; whether done.
+
+        A client that sends its particles in an order of its own (a DEM's atom order, which
+        changes only when it sorts its atoms) then finds them in that order in its next
+        steps, and each is stepped through views without a sorted look-up or gathers. Not
+        done where the integrator groups rows (:meth:`_keep_groups_together` sorts them by
+        :meth:`row_labels`: the two orders would undo each other every step), nor where a
+        row's results could depend on its place in the batch (``rows_independent``: one
+        CVODE over the batch, say), so that no reply changes, not even at round-off.
+        """
+        if not self.integrator.rows_independent():
+            return False
+        labels = self.integrator.row_labels()
+        n = block.stop - block.start
+        if labels is not None and labels.size == n and n and (labels != labels[0]).any():
+            return False
+        self.store.permute(block.start, position)
+        return True
 
     def _keep_groups_together(self, block: slice) -> None:
         """Sort the rows of a stepped block by the integrator's :meth:`row_labels`.

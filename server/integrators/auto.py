@@ -155,6 +155,7 @@ class HeatAuto(BatchIntegrator):
         )
         self._last_keys: np.ndarray | None = None
         self._labels: np.ndarray | None = None
+        self._exact_only = False  # the last step took the exact path for every row
         self._no_exact = False  # the next _step's batch has no exact path (modal_step)
         #: ros2 steps per particle-step, CVODE steps since, steps to wait before a retry;
         #: the fraction skipped or lumped when last planned, steps since
@@ -334,11 +335,12 @@ class HeatAuto(BatchIntegrator):
         else:
             exact = self.choose(radius, bc, dt) if self.exact is not None else None
         if exact is None:
+            self._exact_only = False
             return as_result(self._without_exact(T, radius, bc, dt, spent, episode), T)
         if self.lumped is not None:
             self._resolve_all(radius, bc, dt, spent, episode)
         report = self._run(exact, T, radius, bc, dt)
-        self._labels = exact.row_labels()
+        self._labels, self._exact_only = exact.row_labels(), True
         return as_result(report, T)
 
     def _without_exact(self, T, radius, bc, dt, spent, episode) -> StepReport:
@@ -481,7 +483,7 @@ class HeatAuto(BatchIntegrator):
             self._resolve_all(
                 radius, bc, dt, ledger.get("accuracy_spent"), ledger.get("episode_error")
             )
-        self._labels = exact.row_labels()
+        self._labels, self._exact_only = exact.row_labels(), True
         return self._count(exact, report, radius.size)
 
     def _partition(
@@ -550,6 +552,10 @@ class HeatAuto(BatchIntegrator):
             labels[rows] = 1 if sub_labels is None else 1 + sub_labels
         self._labels = labels
         return parts.report(start, {"T_mean": mean_new} if known else None)
+
+    def rows_independent(self) -> bool:
+        """Whether the last step took the exact path for every row (each stepped alone)."""
+        return self._exact_only
 
     def row_labels(self) -> np.ndarray | None:
         """0 for rows lumped or skipped in the last step; 1 + the resolved method's label."""

@@ -404,6 +404,15 @@ class BatchIntegrator(ABC):
         for key, value in counters.items():
             self.totals[key] = self.totals.get(key, 0) + int(value)
 
+    def rows_independent(self) -> bool:
+        """Whether each row of the last batch was stepped from its own data alone.
+
+        True: a row's results do not depend on the others' or on its place in the batch
+        (bit for bit), so the system may reorder rows freely. False (the default): they
+        may, at round-off (one CVODE over the batch, say).
+        """
+        return False
+
     def row_labels(self) -> np.ndarray | None:
         """Which rows of the last batch were integrated together, shape (n,) int, or None.
 

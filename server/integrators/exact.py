@@ -233,6 +233,10 @@ class ExactIntegrator(BatchIntegrator):
             return last[3]
         return labels_of(groups)
 
+    def rows_independent(self) -> bool:
+        """Always: every particle is stepped alone (the compiled step's lanes)."""
+        return True
+
     def row_labels(self) -> np.ndarray | None:
         """The propagator class of each row of the last batch (None: a single class)."""
         groups = self._last_groups
