@@ -347,6 +347,7 @@ def main(argv=None) -> int:
     if shutil.which("liggghts") is None:
         print("bench_liggghts: the 'liggghts' binary is missing (apt-get install liggghts)")
         return 2
+    args.out = args.out.resolve()  # (LIGGGHTS runs in a work folder: paths must not be relative)
     args.out.mkdir(parents=True, exist_ok=True)
     work = args.out / "work"
     work.mkdir(exist_ok=True)
