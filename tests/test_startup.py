@@ -1,14 +1,19 @@
 """Start-up with numba: a warm cache answers ``hello`` within 3 s, and compiles nothing.
 
-``parscale compile`` fills numba's cache; a server started after it answers ``hello``
+``parscale compile`` fills numba's cache (an empty one; or, where
+``PARSCALE_COMPILED_CACHE`` names a copy of what ``parscale compile`` alone wrote into an
+empty cache, as CI keeps one, that copy: the same files without compiling them again); a
+server started after it answers ``hello``
 within 3 s of its process starting (the kernels are not compiled at import at all) and
 its first exact step loads them instead of compiling them.
 """
 
 import os
+import shutil
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -23,6 +28,9 @@ def test_a_warm_cache_answers_hello_within_3_s_and_its_first_step_compiles_nothi
     tmp_path, monkeypatch
 ):
     cache = tmp_path / "numba-cache"
+    compiled = os.environ.get("PARSCALE_COMPILED_CACHE")
+    if compiled and Path(compiled).is_dir():  # what parscale compile alone wrote (CI)
+        shutil.copytree(compiled, cache)
     monkeypatch.setenv("NUMBA_CACHE_DIR", str(cache))
     done = subprocess.run(
         [sys.executable, "-m", "parscale.server.cli", "compile"],
