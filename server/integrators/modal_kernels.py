@@ -182,11 +182,9 @@ def _lane(row, lane):  # pragma: no cover - compiled
 @lane_jit
 def _column_valid(basis, zT, col):  # pragma: no cover - compiled
     """Whether every node of the modal state ``zT[:, col]`` is finite and > 0 K."""
-    m = zT.shape[0]
-    for i in range(m):
-        node = 0.0
-        for k in range(m):
-            node += basis[i, k] * zT[k, col]
+    z = zT[:, col]
+    for i in range(z.shape[0]):
+        node = node_value(basis, i, z)
         if not (node > 0.0 and node < np.inf):
             return False
     return True

@@ -56,6 +56,15 @@ STAGE = {
 A_COEF_5_Z = kernels.A_COEF_5_Z
 
 
+def stuck(row, t: float, dt: float, h: float, steps) -> Diagnostic:
+    """The diagnostic of a particle that found no acceptable step at ``t`` (s) of ``dt``."""
+    return Diagnostic(
+        int(row),
+        f"no acceptable step at t = {t:.6g} s of {dt:.6g} s (step {h:.3g} s after "
+        f"{int(steps)} steps)",
+    )
+
+
 #: Stage sums over at most this many increments are outer products, not a GEMM (numpy's
 #: GEMM with an inner dimension of 1 or 2 is far slower than the outer products).
 OUTER_MAX_TERMS = 2
@@ -134,12 +143,7 @@ class RosenbrockIntegrator(BatchIntegrator):
             "iterations": int(stats[:, 0].max()),
         }
         messages = [
-            Diagnostic(
-                int(r),
-                f"no acceptable step at t = {fail[r, 0]:.6g} s of {dt:.6g} s (step "
-                f"{fail[r, 1]:.3g} s after {int(fail[r, 2])} steps)",
-            )
-            for r in np.flatnonzero(~ok)[:10]
+            stuck(r, fail[r, 0], dt, fail[r, 1], fail[r, 2]) for r in np.flatnonzero(~ok)[:10]
         ]
         if step_hint is not None:
             step_hint[ok] = h[ok]
@@ -208,20 +212,13 @@ class RosenbrockIntegrator(BatchIntegrator):
             counters["iterations"] += 1
             done = dt - t[rows] <= 1e-12 * dt
             t[idx[done]] = dt
-            stuck = ~done & (
+            out_of_steps = ~done & (
                 (h_next < MIN_STEP_FRACTION * dt) | (steps[rows] >= self.solver.max_steps)
             )
-            for r in idx[stuck][:10]:
-                messages.append(
-                    Diagnostic(
-                        int(r),
-                        f"no acceptable step at t = {t[r]:.6g} s of "
-                        f"{dt:.6g} s (step {h[r]:.3g} s after "
-                        f"{int(steps[r])} steps)",
-                    )
-                )
-            failed[idx[stuck]] = True
-            active = idx[~done & ~stuck]
+            for r in idx[out_of_steps][:10]:
+                messages.append(stuck(r, t[r], dt, h[r], steps[r]))
+            failed[idx[out_of_steps]] = True
+            active = idx[~done & ~out_of_steps]
         if step_hint is not None:
             step_hint[~failed] = h[~failed]
         return StepResult(
