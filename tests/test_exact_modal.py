@@ -314,8 +314,8 @@ def test_the_compiled_step_of_a_particle_does_not_depend_on_its_lane_or_tile(has
     coef[:, kernels.DECAY] = np.where(fast, rng.uniform(0.5, 0.9, (classes, m)), 0.0)
     for row in (kernels.W_SURFACE, kernels.W_CENTRE):
         coef[:, row] = rng.uniform(0.0, 0.1, (classes, m))
-    coef[:, kernels.MEAN] = rng.uniform(0.0, 0.1, (classes, m))
-    coef[:, kernels.BOUND] = rng.uniform(0.0, 1e-3, (classes, m))
+    coef[:, kernels.W_MEAN] = rng.uniform(0.0, 0.1, (classes, m))
+    coef[:, kernels.W_SPREAD] = rng.uniform(0.0, 1e-3, (classes, m))
     coef_u = rng.uniform(0.0, 1e-3, (classes, len(kernels.INPUTS)))
     bases = np.repeat(np.eye(m)[None], classes, axis=0)
     z = rng.uniform(1.0, 2.0, (n, m))

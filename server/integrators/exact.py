@@ -50,9 +50,9 @@ KNOWN_OUTPUTS = ("T_surface", "T_centre", "T_mean")
 class ModalClasses:
     """The modal step of some propagator classes, stacked for the kernel (c classes).
 
-    ``coef`` (c, len(ROWS), M) the rows :data:`~.modal_kernels.ROWS`, ``coef_u`` (c, 2) the
-    mean surface heat flow per unit ``u_s`` and ``q_source``, ``V`` and ``V_inv`` (c, M, M)
-    the bases (``T = V z``, ``z = V_inv T``).
+    ``coef`` (c, len(ROWS), M) the rows :data:`~.modal_kernels.ROWS`, ``coef_u``
+    (c, len(INPUTS)) the columns :data:`~.modal_kernels.INPUTS`, ``V`` and ``V_inv``
+    (c, M, M) the bases (``T = V z``, ``z = V_inv T``).
     """
 
     coef: np.ndarray
@@ -691,14 +691,26 @@ class ExactIntegrator(BatchIntegrator):
         )
         gains += shift[:, :, None] * to_gain[:, None, :]
         coef[:, kernels.G_S], coef[:, kernels.G_Q] = gains[:, :, 0], gains[:, :, 1]
-        mean = weights @ V  # (k, M): the mean temperature of a modal state
-        coef[:, kernels.MEAN] = mean
-        coef[:, kernels.BOUND] = np.abs(V - mean[:, None, :]).max(axis=1)
         coef_u = np.zeros((k, len(kernels.INPUTS)))
         coef_u[:, :2] = q_mean[:, m:] - q_fix  # W per unit input
         for row, col, node in ((kernels.W_SURFACE, 2, m - 1), (kernels.W_CENTRE, 4, 0)):
             coef[:, row] = (P[:, None, :m, node] @ V)[:, 0]  # per unit of a start mode
             coef_u[:, col : col + 2] = P[:, m:, node]
+        # the new mean m . z' and a bound of the nodes' spread about it, of the start
+        # state: z'_k = (c_k + decay_k) z_k + a_k (r . z) + d_k z_h + g_k . (u_s, q)
+        mean = weights @ V  # (k, M): the mean temperature of a modal state
+        bound = np.abs(V - mean[:, None, :]).max(axis=1)  # max_i |T_i - m . z| per |z_k|
+        stays = keep + decay
+        w_mean = mean * stays + (mean * shift).sum(axis=1)[:, None] * r
+        w_mean[:, m - 1] += (mean * d).sum(axis=1)
+        w_spread = bound * np.abs(stays)
+        w_spread[:, m - 1] += (bound * np.abs(d)).sum(axis=1)
+        coef[:, kernels.W_MEAN], coef[:, kernels.W_SPREAD] = w_mean, w_spread
+        coef_u[:, 6] = (mean * gains[:, :, 0]).sum(axis=1)
+        coef_u[:, 7] = (mean * gains[:, :, 1]).sum(axis=1)
+        coef_u[:, 8] = (bound * np.abs(gains[:, :, 0])).sum(axis=1)
+        coef_u[:, 9] = (bound * np.abs(gains[:, :, 1])).sum(axis=1)
+        coef_u[:, 10] = (bound * np.abs(shift)).sum(axis=1)  # per |r . z|
         return ModalClasses(
             np.ascontiguousarray(coef),
             np.ascontiguousarray(coef_u),

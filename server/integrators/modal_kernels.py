@@ -11,11 +11,15 @@ step's energy balance as :func:`~parscale.server.integrators.exact.conserve` clo
 node propagator's; the held node's row the identity, ``z'_h = z_h``; ``c_k`` 1 for slow
 modes, ``mu_k >= 1/2``: in increments, so that a mode that hardly changes, such as an
 isolated particle's uniform one, does not drift by a rounding per step; 0 for fast ones,
-whose new value is no difference of large terms). In the same pass, the
-reply rows, each a row of the node propagator on the start state and inputs: the mean
-surface heat flow over the step (W), the new surface and centre nodes (K); the new mean
-temperature ``m . z'`` (K); and the validity check: every node finite and > 0 K, proven
-from ``m . z' -+ b . |z'|`` and, where that bound cannot prove it, node by node.
+whose new value is no difference of large terms). The reply rows are each a row on the
+start state and inputs, summed in one pass over the start state: the mean surface heat
+flow over the step (W), the new surface and centre nodes (K), the new mean temperature
+``m . z'`` (K; the step's rows folded into one, :data:`W_MEAN`); and the validity check:
+every node finite and > 0 K, proven from ``m . z' - s`` with ``s`` a bound of
+``max_i |T'_i - m . z'|`` from the start state (:data:`W_SPREAD`, ``|z'_k|`` bounded by
+its terms' magnitudes) and, where that bound cannot prove it, node by node. The new
+state is then written in a second pass over the tile, which is in cache by then; only
+the particles the bound does not prove keep a copy of their start state.
 
 The particles are columns of a mode-major state ``zT`` (M, capacity): a mode's values of
 consecutive particles are contiguous. Particles of one class in a row of the batch share
@@ -26,7 +30,9 @@ all lanes); the loop over blocks of :data:`BLOCK` particles runs on numba's thre
 tile's loops, so that they stay free of it. Each lane takes the same operations in the
 same order (the sums over modes run mode by mode; sums and products may be fused,
 ``contract``, and nothing reordered), so a particle's results do not depend on its lane,
-its neighbours, the batch or the thread count.
+its neighbours, the batch or the thread count. Every index in the lane loops is unsigned
+(a signed one carries a negative-index branch that keeps LLVM from vectorising the loops
+around it).
 
 Compiled with numba when first called (each kernel for one signature; :func:`compile_kernels`
 does it ahead), cached on disk (``NUMBA_CACHE_DIR``; a warm cache loads in about a second);
@@ -46,16 +52,20 @@ import numpy as np
 from parscale.server.threads import run_parallel
 
 #: Rows of a class's coefficient block (shape (c, len(ROWS), M)): the step, then the
-#: mean surface heat flow, new surface and centre node per unit of each start mode, then
-#: the new mean per unit of each new mode and the bound's weights.
+#: mean surface heat flow, new surface, centre and mean node per unit of each start mode,
+#: and the spread bound's weight of each start mode's magnitude.
 ROWS = (
-    "keep", "decay", "a", "d", "g_s", "g_q", "r", "w_q", "w_surface", "w_centre", "mean",
-    "bound",
+    "keep", "decay", "a", "d", "g_s", "g_q", "r", "w_q", "w_surface", "w_centre", "w_mean",
+    "w_spread",
 )  # fmt: skip
-KEEP, DECAY, A, D, G_S, G_Q, R, W_Q, W_SURFACE, W_CENTRE, MEAN, BOUND = range(len(ROWS))
-#: Columns of a class's input block (shape (c, 6)): the mean surface heat flow, the new
-#: surface and the new centre node per unit ``u_s`` and ``q_source``.
-INPUTS = ("q_s", "q_q", "surface_s", "surface_q", "centre_s", "centre_q")
+KEEP, DECAY, A, D, G_S, G_Q, R, W_Q, W_SURFACE, W_CENTRE, W_MEAN, W_SPREAD = range(len(ROWS))
+#: Columns of a class's input block (shape (c, len(INPUTS))): the mean surface heat flow,
+#: the new surface, centre and mean node per unit ``u_s`` and ``q_source``, the spread
+#: bound's weights of ``|u_s|``, ``|q_source|`` and of the energy correction's magnitude.
+INPUTS = (
+    "q_s", "q_q", "surface_s", "surface_q", "centre_s", "centre_q", "mean_s", "mean_q",
+    "spread_s", "spread_q", "spread_corr",
+)  # fmt: skip
 #: Particles per block of the parallel loop.
 BLOCK = 256
 #: Particles of one class side by side in the compiled loop (its innermost, SIMD loop).
@@ -191,77 +201,70 @@ def _column_valid(basis, zT, col):  # pragma: no cover - compiled
 
 
 @lane_piece
-def _start_rows(zT, c, n, k, cf, saved, s):  # pragma: no cover - compiled
-    """Mode ``k`` of the start state: kept in ``saved``, into the start rows' sums."""
+def _start_rows(zT, c, n, k, cf, s):  # pragma: no cover - compiled
+    """Mode ``k`` of the start state into the start rows' sums (and the spread's)."""
     row = zT[k]
-    at = np.uint64(k * LANES)
     r, wq, ws, wc = cf[R, k], cf[W_Q, k], cf[W_SURFACE, k], cf[W_CENTRE, k]
+    wm, wb = cf[W_MEAN, k], cf[W_SPREAD, k]
     for lane in range(n):
         x = row[c + lane]
-        saved[at + lane] = x
         s[_lane(CORR, lane)] += r * x
         s[_lane(FLOW, lane)] += wq * x
         s[_lane(SURFACE, lane)] += ws * x
         s[_lane(CENTRE, lane)] += wc * x
+        s[_lane(NEW_MEAN, lane)] += wm * x
+        s[_lane(SPREAD, lane)] += wb * abs(x)
 
 
 @lane_piece
-def _start_rows4(zT, c, n, k, cf, saved, s):  # pragma: no cover - compiled
+def _start_rows4(zT, c, n, k, cf, s):  # pragma: no cover - compiled
     """:func:`_start_rows` of modes ``k .. k + 3`` in one pass over the lanes.
 
     (Each sum is read and written once per four modes: the pass is bound by those
     accesses more than by the arithmetic.)
     """
-    r0, r1, r2, r3 = zT[k], zT[k + 1], zT[k + 2], zT[k + 3]
-    at = np.uint64(k * LANES)
-    a0, a1, a2, a3 = cf[R, k], cf[R, k + 1], cf[R, k + 2], cf[R, k + 3]
-    b0, b1, b2, b3 = cf[W_Q, k], cf[W_Q, k + 1], cf[W_Q, k + 2], cf[W_Q, k + 3]
-    ws, wc = cf[W_SURFACE], cf[W_CENTRE]
-    e0, e1, e2, e3 = ws[k], ws[k + 1], ws[k + 2], ws[k + 3]
-    f0, f1, f2, f3 = wc[k], wc[k + 1], wc[k + 2], wc[k + 3]
-    step, step2, step3 = np.uint64(LANES), np.uint64(2 * LANES), np.uint64(3 * LANES)
+    one = np.uint64(1)
+    k1, k2, k3 = k + one, k + np.uint64(2), k + np.uint64(3)
+    x0s, x1s, x2s, x3s = zT[k], zT[k1], zT[k2], zT[k3]
+    cr, cq, cs, cc, cm, cb = cf[R], cf[W_Q], cf[W_SURFACE], cf[W_CENTRE], cf[W_MEAN], cf[W_SPREAD]
+    a0, a1, a2, a3 = cr[k], cr[k1], cr[k2], cr[k3]
+    b0, b1, b2, b3 = cq[k], cq[k1], cq[k2], cq[k3]
+    e0, e1, e2, e3 = cs[k], cs[k1], cs[k2], cs[k3]
+    f0, f1, f2, f3 = cc[k], cc[k1], cc[k2], cc[k3]
+    g0, g1, g2, g3 = cm[k], cm[k1], cm[k2], cm[k3]
+    h0, h1, h2, h3 = cb[k], cb[k1], cb[k2], cb[k3]
     for lane in range(n):
-        x0, x1, x2, x3 = r0[c + lane], r1[c + lane], r2[c + lane], r3[c + lane]
-        saved[at + lane] = x0
-        saved[at + step + lane] = x1
-        saved[at + step2 + lane] = x2
-        saved[at + step3 + lane] = x3
+        x0, x1, x2, x3 = x0s[c + lane], x1s[c + lane], x2s[c + lane], x3s[c + lane]
         s[_lane(CORR, lane)] += ((a0 * x0 + a1 * x1) + a2 * x2) + a3 * x3
         s[_lane(FLOW, lane)] += ((b0 * x0 + b1 * x1) + b2 * x2) + b3 * x3
         s[_lane(SURFACE, lane)] += ((e0 * x0 + e1 * x1) + e2 * x2) + e3 * x3
         s[_lane(CENTRE, lane)] += ((f0 * x0 + f1 * x1) + f2 * x2) + f3 * x3
+        s[_lane(NEW_MEAN, lane)] += ((g0 * x0 + g1 * x1) + g2 * x2) + g3 * x3
+        s[_lane(SPREAD, lane)] += ((h0 * abs(x0) + h1 * abs(x1)) + h2 * abs(x2)) + h3 * abs(x3)
 
 
 @lane_piece
-def _new_rows(zT, c, n, k, cf, drives, has_source, saved, s):  # pragma: no cover - compiled
-    """Mode ``k`` of the new state: written, into the new mean's and spread's sums."""
+def _new_rows(zT, c, n, k, cf, drives, has_source, s):  # pragma: no cover - compiled
+    """Mode ``k`` of the new state, written over the start state."""
     row = zT[k]
-    at = np.uint64(k * LANES)
-    keep, decay, a, gs, mean, bound = (
-        cf[KEEP, k], cf[DECAY, k], cf[A, k], cf[G_S, k], cf[MEAN, k], cf[BOUND, k]
-    )  # fmt: skip
+    keep, decay, a, gs = cf[KEEP, k], cf[DECAY, k], cf[A, k], cf[G_S, k]
     if drives or has_source:
         d = cf[D, k] if drives else 0.0
         gq = cf[G_Q, k] if has_source else 0.0
         for lane in range(n):
-            x = saved[at + lane]
-            v = keep * x + (
+            x = row[c + lane]
+            row[c + lane] = keep * x + (
                 decay * x
                 + a * s[_lane(CORR, lane)]
                 + gs * s[_lane(U_S, lane)]
                 + d * s[_lane(Z_HELD, lane)]
                 + gq * s[_lane(Q_SOURCE, lane)]
             )
-            row[c + lane] = v
-            s[_lane(NEW_MEAN, lane)] += mean * v
-            s[_lane(SPREAD, lane)] += bound * abs(v)
     else:  # (no held node, no source: the common scene)
         for lane in range(n):
-            x = saved[at + lane]
-            v = keep * x + (decay * x + a * s[_lane(CORR, lane)] + gs * s[_lane(U_S, lane)])
-            row[c + lane] = v
-            s[_lane(NEW_MEAN, lane)] += mean * v
-            s[_lane(SPREAD, lane)] += bound * abs(v)
+            x = row[c + lane]
+            change = decay * x + a * s[_lane(CORR, lane)]
+            row[c + lane] = keep * x + (change + gs * s[_lane(U_S, lane)])
 
 
 @lane_jit
@@ -272,63 +275,70 @@ def _step_lanes(  # noqa: PLR0913 - the kernel's operands  # pragma: no cover - 
     """:func:`modal_step` of ``lanes`` particles side by side, all of one class.
 
     The particles are columns ``col .. col + lanes - 1`` of ``zT`` and entries ``j ..``
-    of the inputs and outputs; their start states go to ``saved`` (M, :data:`LANES`, flat;
-    the last coordinate as held, its start value in ``s``), their validity to ``status``
-    (:data:`VALID`, :data:`INVALID` or :data:`UNPROVEN`: the bound proves nothing, checked
-    node by node after the tile). Every loop over the lanes is innermost: each lane takes
-    the same operations in the same order, whichever lane or tile its particle is in.
+    of the inputs and outputs; their validity goes to ``status`` (:data:`VALID`,
+    :data:`INVALID` or :data:`UNPROVEN`: the bound proves nothing, checked node by node
+    after the tile), the start states of those not :data:`VALID` to ``saved``
+    (M, :data:`LANES`, flat; with a held surface its start value in ``s``). Every loop
+    over the lanes is innermost: each lane takes the same operations in the same order,
+    whichever lane or tile its particle is in. Returns how many are not :data:`VALID`.
     """
-    m = zT.shape[0]
+    m = np.uint64(zT.shape[0])
+    one = np.uint64(1)
     c = np.uint64(col)
     ju = np.uint64(j)
     n = np.uint64(lanes)
+    c0, c1, c2, c3, c4, c5 = cu[0], cu[1], cu[2], cu[3], cu[4], cu[5]
+    c6, c7, c8, c9, spread_corr = cu[6], cu[7], cu[8], cu[9], cu[10]
     for lane in range(n):
         us, qs = u_s[ju + lane], q_source[ju + lane]
-        s[_lane(U_S, lane)], s[_lane(Q_SOURCE, lane)] = us, qs
+        s[_lane(U_S, lane)] = us
+        s[_lane(Q_SOURCE, lane)] = qs
         s[_lane(CORR, lane)] = 0.0
-        s[_lane(FLOW, lane)] = cu[0] * us + cu[1] * qs
-        s[_lane(SURFACE, lane)] = cu[2] * us + cu[3] * qs
-        s[_lane(CENTRE, lane)] = cu[4] * us + cu[5] * qs
-        s[_lane(NEW_MEAN, lane)] = 0.0
-        s[_lane(SPREAD, lane)] = 0.0
+        s[_lane(FLOW, lane)] = c0 * us + c1 * qs
+        s[_lane(SURFACE, lane)] = c2 * us + c3 * qs
+        s[_lane(CENTRE, lane)] = c4 * us + c5 * qs
+        s[_lane(NEW_MEAN, lane)] = c6 * us + c7 * qs
+        s[_lane(SPREAD, lane)] = c8 * abs(us) + c9 * abs(qs)
+    last = zT[m - one]
     if has_held:  # (Dirichlet) the surface node jumps to the held value: z_h
-        row = zT[m - 1]
         for lane in range(n):
-            s[_lane(Z_START, lane)] = row[c + lane]
-            row[c + lane] = held[ju + lane]
-    k = 0
-    while k < m:  # what the start state gives, and the start state kept: 4 modes a pass
-        if k + 4 <= m:
-            _start_rows4(zT, c, n, k, cf, saved, s)
-            k += 4
-        else:
-            _start_rows(zT, c, n, k, cf, saved, s)
-            k += 1
-    held_at = np.uint64((m - 1) * LANES)
+            s[_lane(Z_START, lane)] = last[c + lane]
+            last[c + lane] = held[ju + lane]
+    k = np.uint64(0)
+    four = np.uint64(4)
+    while k + four <= m:  # what the start state gives: 4 modes a pass
+        _start_rows4(zT, c, n, k, cf, s)
+        k += four
+    while k < m:
+        _start_rows(zT, c, n, k, cf, s)
+        k += one
+    not_valid = 0
+    flows, surfaces, centres, means, energies = out[0], out[1], out[2], out[3], out[4]
     for lane in range(n):
-        s[_lane(Z_HELD, lane)] = saved[held_at + lane]
-    for k in range(m):  # the step, the new mean and the bound's spread
-        _new_rows(zT, c, n, k, cf, drives, has_source, saved, s)
-    for lane in range(n):
+        s[_lane(Z_HELD, lane)] = last[c + lane]
         i = ju + lane
         flow, surface = s[_lane(FLOW, lane)], s[_lane(SURFACE, lane)]
         centre, mean = s[_lane(CENTRE, lane)], s[_lane(NEW_MEAN, lane)]
-        spread = s[_lane(SPREAD, lane)]
-        out[0, i], out[1, i], out[2, i], out[3, i] = flow, surface, centre, mean
+        spread = s[_lane(SPREAD, lane)] + spread_corr * abs(s[_lane(CORR, lane)])
+        flows[i], surfaces[i], centres[i], means[i] = flow, surface, centre, mean
         r = radius[i]
-        out[4, i] = r * r * r * capacity * mean  # (cube(R) C mean: the order of numpy's)
-        if not (
-            np.isfinite(flow)
-            and surface > 0.0
-            and centre > 0.0
-            and surface < np.inf
-            and centre < np.inf
-        ):
-            status[lane] = INVALID
-        elif mean - spread > MARGIN * (mean + spread) and mean + spread < HUGE:
-            status[lane] = VALID  # the bound proves every node finite and > 0 K
-        else:
-            status[lane] = UNPROVEN
+        energies[i] = r * r * r * capacity * mean  # (cube(R) C mean: the order of numpy's)
+        finite = (abs(flow) < np.inf) & (surface > 0.0) & (centre > 0.0)
+        finite &= (surface < np.inf) & (centre < np.inf)
+        # the bound proves every node finite and > 0 K
+        proven = (mean - spread > MARGIN * (mean + spread)) & (mean + spread < HUGE)
+        verdict = np.uint8(finite) * (np.uint8(UNPROVEN) - np.uint8(proven))  # (no branches)
+        status[lane] = verdict
+        not_valid += verdict != np.uint8(VALID)
+    if not_valid:  # (rare) the start states of the particles the step may not keep
+        stride = np.uint64(LANES)
+        for lane in range(n):
+            if status[lane] != VALID:
+                for k in range(m):
+                    saved[k * stride + lane] = zT[k, c + lane]
+    for k in range(m):  # the step
+        _new_rows(zT, c, n, k, cf, drives, has_source, s)
+    return not_valid
 
 
 @parallel_jit(
@@ -409,23 +419,26 @@ def modal_step(
             b = a + 1
             while b < j1 and b - a < LANES and labels[b] == c:
                 b += 1
-            _step_lanes(
+            not_valid = _step_lanes(
                 zT, start + a, b - a, a, coef[c], coef_u[c], u_s, q_source, held,
                 has_held, drives, has_source, radius, capacity, saved, s, out, status,
             )  # fmt: skip
-            for lane in range(b - a):  # the rest of the check, and failed particles' states
-                j = a + lane
-                verdict = status[lane]
-                if verdict == UNPROVEN:
-                    verdict = VALID if _column_valid(bases[c], zT, start + j) else INVALID
-                ok[j] = verdict == VALID
-                if verdict == INVALID:
-                    for k in range(m):
-                        zT[k, start + j] = saved[k * LANES + lane]
-                    if has_held:
-                        zT[m - 1, start + j] = s[Z_START * LANES + lane]
-                    out[0, j], out[1, j], out[2, j], out[3, j] = 0.0, np.nan, np.nan, np.nan
-                    out[4, j] = np.nan
+            for lane in range(b - a):
+                ok[a + lane] = True
+            if not_valid:  # the rest of the check, and failed particles' states
+                for lane in range(b - a):
+                    j = a + lane
+                    verdict = status[lane]
+                    if verdict == UNPROVEN:
+                        verdict = VALID if _column_valid(bases[c], zT, start + j) else INVALID
+                    ok[j] = verdict == VALID
+                    if verdict == INVALID:
+                        for k in range(m):
+                            zT[k, start + j] = saved[k * LANES + lane]
+                        if has_held:
+                            zT[m - 1, start + j] = s[Z_START * LANES + lane]
+                        out[0, j], out[1, j], out[2, j] = 0.0, np.nan, np.nan
+                        out[3, j], out[4, j] = np.nan, np.nan
             a = b
 
 
@@ -465,7 +478,7 @@ def compile_kernels() -> float:
     bases = np.eye(m)[None].copy()
     ok = np.ones(n, bool)
     modal_step(z.T, 0, labels, ones, ones, ones, False, False, False, ones, 1.0, coef,
-               np.zeros((1, 6)), bases, np.empty((5, n)), ok)  # fmt: skip
+               np.zeros((1, len(INPUTS))), bases, np.empty((5, n)), ok)  # fmt: skip
     apply_basis(bases, labels, z, np.empty((n, m), order="F"), ok)
     class_summary(ones, ones, ones, ones, ok)
     return time.perf_counter() - start
