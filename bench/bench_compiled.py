@@ -208,19 +208,27 @@ def breakdown(s, data, steps: int, repeats: int, counter: list[int]) -> dict[str
 def state_pass():
     """A compiled pass that reads and writes a mode-major state once, as the step does.
 
-    ``z = a z + b`` over blocks of particles on numba's threads: the machine's floor for
-    a step that touches every value of the state once (memory, not arithmetic).
+    ``z = a z + b`` over tiles of :data:`~parscale.server.integrators.modal_kernels.LANES`
+    particles, mode by mode, blocks of 256 particles on numba's threads: the machine's
+    floor for a step that touches every value of the state once in the step's order
+    (memory, not arithmetic). Unsigned indices, as in the step, so that it vectorises.
     """
     import numba
+    from parscale.server.integrators.modal_kernels import LANES
 
-    @numba.njit(parallel=True, cache=False)
+    @numba.njit(parallel=True, cache=False, boundscheck=False)
     def scaled(zT, a, b):  # pragma: no cover - compiled
-        m, n = zT.shape
+        m, n = np.uint64(zT.shape[0]), zT.shape[1]
         for block in numba.prange((n + 255) // 256):
-            for k in range(m):
-                row = zT[k]
-                for j in range(block * 256, min(block * 256 + 256, n)):
-                    row[j] = a * row[j] + b
+            for t in range(256 // LANES):
+                tile = block * 256 + t * LANES
+                if tile < n:
+                    c = np.uint64(tile)
+                    lanes = np.uint64(min(LANES, n - tile))
+                    for k in range(m):
+                        row = zT[k]
+                        for lane in range(lanes):
+                            row[c + lane] = a * row[c + lane] + b
 
     return scaled
 
