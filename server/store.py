@@ -28,25 +28,41 @@ from collections.abc import Callable, Mapping
 import numba
 import numpy as np
 from parscale.protocol.errors import ErrorCode, ParscaleError
+from parscale.server.passes import CHUNK, light, light_jit
 from parscale.server.validation import row_block
 
 
-@numba.njit(cache=True, nogil=True)
-def _equal_ids(a, b):  # pragma: no cover - compiled
-    """Whether the int64 arrays ``a`` and ``b`` (same length) are equal.
+@light_jit
+def _count_differing(a, b):  # pragma: no cover - compiled
+    """How many entries of the int64 arrays ``a`` and ``b`` (same length) differ."""
+    n = np.uint64(a.shape[0])
+    size = np.uint64(CHUNK)
+    differ = 0
+    for chunk in numba.prange((a.shape[0] + CHUNK - 1) // CHUNK):
+        lo = np.uint64(chunk) * size
+        part = 0
+        for i in range(lo, min(lo + size, n)):
+            part += 1 if a[i] != b[i] else 0
+        differ += part
+    return differ
 
-    One pass in blocks that vectorise, stopping at the first block that differs.
-    """
-    n = a.shape[0]
-    block = 1024
-    for start in range(0, n, block):
-        stop = min(start + block, n)
-        differ = 0
-        for i in range(start, stop):
-            differ += 1 if a[i] != b[i] else 0
-        if differ:
-            return False
-    return True
+
+@light_jit
+def _mark_stepped(changed, edges, surface, centre):  # pragma: no cover - compiled
+    """``changed[:] = True``, ``edges[:, 0] = surface``, ``edges[:, 1] = centre``."""
+    n = np.uint64(changed.shape[0])
+    size = np.uint64(CHUNK)
+    for chunk in numba.prange((changed.shape[0] + CHUNK - 1) // CHUNK):
+        a = np.uint64(chunk) * size
+        for i in range(a, min(a + size, n)):
+            changed[i] = True
+            edges[i, 0] = surface[i]
+            edges[i, 1] = centre[i]
+
+
+def _equal_ids(a: np.ndarray, b: np.ndarray) -> bool:
+    """Whether the int64 arrays ``a`` and ``b`` (same length) are equal: one pass."""
+    return light(_count_differing, a.shape[0], a, b) == 0
 
 
 def as_id_array(ids, field: str = "ids") -> np.ndarray:
@@ -262,9 +278,13 @@ class ParticleStore:
         if self._modal_owner is None:
             raise ValueError("the store holds node temperatures, not a modal state")
         n = self.n
-        self._z_changed[:n][rows] = True
-        self._z_edges[:n, 0][rows] = surface
-        self._z_edges[:n, 1][rows] = centre
+        if isinstance(rows, slice):  # (one block: one compiled pass)
+            changed, edges = self._z_changed[:n][rows], self._z_edges[:n][rows]
+            light(_mark_stepped, changed.shape[0], changed, edges, surface, centre)
+        else:
+            self._z_changed[:n][rows] = True
+            self._z_edges[:n, 0][rows] = surface
+            self._z_edges[:n, 1][rows] = centre
         self._nodes_stale = True
 
     def leave_modal(self) -> None:

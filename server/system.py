@@ -16,7 +16,7 @@ from dataclasses import replace
 import numpy as np
 from parscale.protocol.errors import ErrorCode, ParscaleError
 from parscale.protocol.fields import BOUNDARY_FIELDS, OUTPUT_FIELDS
-from parscale.server import clock
+from parscale.server import clock, passes
 from parscale.server.bindings import MODELS
 from parscale.server.bindings.base import take
 from parscale.server.integrators import LEDGER_NAMES
@@ -58,7 +58,7 @@ def compile_step_kernels() -> float:
     image's build), as :func:`parscale.server.integrators.modal_kernels.compile_kernels`.
     """
     from parscale.server.models.heat import _flux_input
-    from parscale.server.store import _equal_ids
+    from parscale.server.store import _equal_ids, _mark_stepped
     from parscale.server.validation import _all_within
 
     start = time.perf_counter()
@@ -73,6 +73,8 @@ def compile_step_kernels() -> float:
     reset(values.copy(), 1.0)
     for i in (ids, frozen_ids):
         _equal_ids(i, ids)
+    _mark_stepped(np.zeros(2, bool), np.zeros((2, 2)), values, values)
+    passes.compile_passes()
     return time.perf_counter() - start
 
 
@@ -228,6 +230,8 @@ class ParticleSystem:
                     np.arange(rows.start, rows.stop) if isinstance(rows, slice) else rows,
                     arr,
                 )
+            elif isinstance(rows, slice) and arr.ndim == 1:
+                passes.copy(self.store.boundary(name)[rows], arr)
             else:
                 self.store.boundary(name)[rows] = arr
 

@@ -12,6 +12,7 @@ import numba
 import numpy as np
 from parscale.protocol.errors import ErrorCode, ParscaleError
 from parscale.protocol.fields import BOUNDARY_FIELDS, INITIAL_FIELDS, RADIUS_RANGE
+from parscale.server.passes import CHUNK, light, light_jit
 
 #: Per-species boundary fields that may not be negative (N_imposed may).
 NON_NEGATIVE_SPECIES = ("c_fluid", "k_mass", "c_wall")
@@ -21,28 +22,62 @@ FUSED_MIN = 1
 LARGEST = sys.float_info.max
 
 
-@numba.njit(cache=True, nogil=True)
-def _all_within(values, lo, hi, open_lo):  # pragma: no cover - compiled
-    """Whether every value lies in ``(lo, hi]`` (``open_lo``) or ``[lo, hi]``: one pass.
+@light_jit
+def _count_within(values, lo, hi, open_lo):  # pragma: no cover - compiled
+    """How many values lie in ``(lo, hi]`` (``open_lo``) or ``[lo, hi]``: one pass.
 
     NaN fails every comparison; with finite ``lo`` and ``hi`` so do infinities. Counted
-    rather than and-ed, so that the loop vectorises.
+    rather than and-ed, so that the loop vectorises (unsigned indices: see the modal
+    kernels' docstring).
     """
-    n = values.shape[0]
+    n = np.uint64(values.shape[0])
+    size = np.uint64(CHUNK)
     count = 0
-    if open_lo:
-        for i in range(n):
-            x = values[i]
-            count += 1 if (x > lo and x <= hi) else 0
-    else:
-        for i in range(n):
-            x = values[i]
-            count += 1 if (x >= lo and x <= hi) else 0
-    return count == n
+    for chunk in numba.prange((values.shape[0] + CHUNK - 1) // CHUNK):
+        a = np.uint64(chunk) * size
+        b = min(a + size, n)
+        part = 0
+        if open_lo:
+            for i in range(a, b):
+                x = values[i]
+                part += 1 if (x > lo and x <= hi) else 0
+        else:
+            for i in range(a, b):
+                x = values[i]
+                part += 1 if (x >= lo and x <= hi) else 0
+        count += part
+    return count
 
 
-@numba.njit(cache=True, nogil=True)
-def times_fit(own, dt, resolution, t, tol):  # pragma: no cover - compiled
+def _all_within(values: np.ndarray, lo: float, hi: float, open_lo: bool) -> bool:
+    """Whether every value lies in ``(lo, hi]`` (``open_lo``) or ``[lo, hi]``."""
+    n = values.shape[0]
+    return light(_count_within, n, values, lo, hi, open_lo) == n
+
+
+@light_jit
+def _count_fitting(own, dt, resolution, t, tol):  # pragma: no cover - compiled
+    """How many particle times fit a step of ``dt`` from ``t`` (see :func:`times_fit`)."""
+    n = np.uint64(own.shape[0])
+    size = np.uint64(CHUNK)
+    count = 0
+    for chunk in numba.prange((own.shape[0] + CHUNK - 1) // CHUNK):
+        a = np.uint64(chunk) * size
+        b = min(a + size, n)
+        part = 0
+        if t != t:
+            for i in range(a, b):
+                x = own[i]
+                part += 1 if dt >= resolution * abs(x) else 0
+        else:
+            for i in range(a, b):
+                x = own[i]
+                part += 1 if (dt >= resolution * abs(x) and x - t <= tol and t - x <= tol) else 0
+        count += part
+    return count
+
+
+def times_fit(own: np.ndarray, dt: float, resolution: float, t: float, tol: float) -> bool:
     """Whether every particle time fits a step of ``dt`` from ``t``, in one pass.
 
     Each time ``x`` of ``own`` must have ``dt >= resolution |x|`` and, unless ``t`` is NaN
@@ -51,23 +86,18 @@ def times_fit(own, dt, resolution, t, tol):  # pragma: no cover - compiled
     (rounding is monotonic, so the two agree exactly).
     """
     n = own.shape[0]
-    count = 0
-    if t != t:
-        for i in range(n):
-            x = own[i]
-            count += 1 if dt >= resolution * abs(x) else 0
-    else:
-        for i in range(n):
-            x = own[i]
-            count += 1 if (dt >= resolution * abs(x) and x - t <= tol and t - x <= tol) else 0
-    return count == n
+    return light(_count_fitting, n, own, dt, resolution, t, tol) == n
 
 
-@numba.njit(cache=True, nogil=True)
+@light_jit
 def _reset_bits(values, initial):  # pragma: no cover - compiled
-    for i in range(values.shape[0]):
-        if values[i] != initial:
-            values[i] = initial
+    n = np.uint64(values.shape[0])
+    size = np.uint64(CHUNK)
+    for chunk in numba.prange((values.shape[0] + CHUNK - 1) // CHUNK):
+        a = np.uint64(chunk) * size
+        for i in range(a, min(a + size, n)):
+            if values[i] != initial:
+                values[i] = initial
 
 
 def reset(values: np.ndarray, initial: float) -> None:
@@ -76,7 +106,8 @@ def reset(values: np.ndarray, initial: float) -> None:
     Only entries whose bits differ are written: after a step without radius changes,
     none (one read pass and no writes, where a fill writes every entry).
     """
-    _reset_bits(values.view(np.int64), np.float64(initial).view(np.int64))
+    bits = values.view(np.int64)
+    light(_reset_bits, bits.shape[0], bits, np.float64(initial).view(np.int64))
 
 
 def row_block(rows: np.ndarray) -> slice | np.ndarray:

@@ -5,7 +5,7 @@ from __future__ import annotations
 from collections.abc import Callable
 
 import numpy as np
-from parscale.server import clock
+from parscale.server import clock, passes
 from parscale.server.bindings.base import Getter, ModelBinding, take
 from parscale.server.integrators import BatchIntegrator, StepContext, StepReport
 from parscale.server.models.heat import HeatConduction
@@ -64,8 +64,12 @@ class HeatSteps:
         ok = report.ok
         all_ok = bool(ok.all())
         done = sel if all_ok else rows[ok]
-        store.Q_surface[done] = report.Q_mean if all_ok else report.Q_mean[ok]
-        clock.advance(store.time, done, dt)
+        if all_ok and view:  # (one block: compiled passes, on the pool's threads)
+            passes.copy(store.Q_surface[sel], report.Q_mean)
+            passes.add(store.time[sel], dt)
+        else:
+            store.Q_surface[done] = report.Q_mean if all_ok else report.Q_mean[ok]
+            clock.advance(store.time, done, dt)
         return report
 
     def _node_step(

@@ -49,6 +49,7 @@ import time
 
 import numba
 import numpy as np
+from parscale.server.passes import CHUNK, light, light_jit
 from parscale.server.threads import run_parallel
 
 #: Rows of a class's coefficient block (shape (c, len(ROWS), M)): the step, then the
@@ -442,25 +443,38 @@ def modal_step(
             a = b
 
 
-@lazy_jit("UniTuple(b1, 3)(f8[::1], f8[::1], f8[::1], f8[::1], b1[::1])")
-def class_summary(key_radius, key_h, radius, h, inside):  # pragma: no cover - compiled
+@light_jit
+def _class_counts(key, radius, h, inside):  # pragma: no cover - compiled
+    """Rows outside the modal state, rows inside off their class, rows off row 0's key."""
+    n = np.uint64(radius.shape[0])
+    size = np.uint64(CHUNK)
+    r0, h0 = radius[0], h[0]
+    outside = 0
+    off_class = 0
+    off_first = 0
+    for chunk in numba.prange((radius.shape[0] + CHUNK - 1) // CHUNK):
+        a = np.uint64(chunk) * size
+        out_part, class_part, first_part = 0, 0, 0
+        for j in range(a, min(a + size, n)):  # (without branches: it vectorises)
+            r, hj, held = radius[j], h[j], inside[j]
+            first_part += 1 if (r != r0) | (hj != h0) else 0
+            out_part += 0 if held else 1
+            class_part += 1 if held & ((key[j, 0] != r) | (key[j, 1] != hj)) else 0
+        outside += out_part
+        off_class += class_part
+        off_first += first_part
+    return outside, off_class, off_first
+
+
+def class_summary(key, radius, h, inside) -> tuple[bool, bool, bool]:
     """One pass over a batch's class columns: what :meth:`ExactIntegrator.modal_step` asks.
 
     Returns whether every row is ``inside`` the modal state, whether the rows inside are
-    all in the class of their (``radius``, ``h``) (their keys ``key_radius``, ``key_h``),
-    and whether ``radius`` and ``h`` are each one value (a single class); all (n,).
+    all in the class of their (``radius``, ``h``) (their keys ``key``, (n, 2): radius,
+    h), and whether ``radius`` and ``h`` are each one value (a single class); all (n,).
     """
-    n = radius.shape[0]
-    all_inside = True
-    same = True
-    uniform = True
-    r0, h0 = radius[0], h[0]
-    for j in range(n):  # (without branches: it vectorises)
-        r, hj, held = radius[j], h[j], inside[j]
-        uniform &= (r == r0) & (hj == h0)
-        all_inside &= held
-        same &= (not held) | ((key_radius[j] == r) & (key_h[j] == hj))
-    return all_inside, same, uniform
+    outside, off_class, off_first = light(_class_counts, radius.shape[0], key, radius, h, inside)
+    return outside == 0, off_class == 0, off_first == 0
 
 
 def compile_kernels() -> float:
@@ -480,5 +494,5 @@ def compile_kernels() -> float:
     modal_step(z.T, 0, labels, ones, ones, ones, False, False, False, ones, 1.0, coef,
                np.zeros((1, len(INPUTS))), bases, np.empty((5, n)), ok)  # fmt: skip
     apply_basis(bases, labels, z, np.empty((n, m), order="F"), ok)
-    class_summary(ones, ones, ones, ones, ok)
+    class_summary(np.ones((n, 2)), ones, ones, ok)
     return time.perf_counter() - start

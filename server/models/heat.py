@@ -39,6 +39,7 @@ from numba.extending import register_jitable
 from parscale.protocol.fields import HEAT_FLOWS
 from parscale.server.grid import SphericalGrid, node_sum
 from parscale.server.models.material import STEFAN_BOLTZMANN, Material
+from parscale.server.passes import CHUNK, light, light_jit
 
 Boundary = Mapping[str, np.ndarray]
 
@@ -54,15 +55,23 @@ def cube(x: np.ndarray) -> np.ndarray:
 FUSED_MIN = 1
 
 
-@numba.njit(cache=True, nogil=True)
-def _flux_input(radius, area, h, T_fluid, flow_0, flow_1, out):  # pragma: no cover - compiled
+@light_jit
+def _flux_pass(radius, area, h, T_fluid, flow_0, flow_1, out):  # pragma: no cover - compiled
+    n = np.uint64(radius.shape[0])
+    size = np.uint64(CHUNK)
+    for chunk in numba.prange((radius.shape[0] + CHUNK - 1) // CHUNK):
+        a = np.uint64(chunk) * size
+        for j in range(a, min(a + size, n)):
+            out[j] = radius[j] * area * radius[j] * h[j] * T_fluid[j] + flow_0[j] + flow_1[j]
+
+
+def _flux_input(radius, area, h, T_fluid, flow_0, flow_1, out) -> None:
     """``out = radius area radius h T_fluid + flow_0 + flow_1`` (W) in one pass.
 
     The operations and their order are those of the numpy form (left to right, no fused
     multiply-add): the result is bit for bit the same.
     """
-    for j in range(radius.shape[0]):
-        out[j] = radius[j] * area * radius[j] * h[j] * T_fluid[j] + flow_0[j] + flow_1[j]
+    light(_flux_pass, radius.shape[0], radius, area, h, T_fluid, flow_0, flow_1, out)
 
 
 def _plain_column(a, shape: tuple[int, ...]) -> bool:
