@@ -78,17 +78,17 @@ def test_flux_input_is_numpys_bit_for_bit(threads):
 
 def test_class_summary_counts_each_kind_of_row(threads):
     radius, h = np.full(N, 1e-3), np.full(N, 10.0)
-    key = np.stack([radius, h], axis=1)
     inside = np.ones(N, bool)
-    assert modal_kernels.class_summary(key, radius, h, inside) == (True, True, True)
+    summary = modal_kernels.class_summary
+    assert summary(radius, h, radius, h, inside) == (True, True, True)
     for place in PLACES:
-        k, i, r = key.copy(), inside.copy(), radius.copy()
-        k[place, 1] = 20.0  # a row inside whose h changed since it was projected
-        assert modal_kernels.class_summary(k, radius, h, inside) == (True, False, True)
+        k, i, r = h.copy(), inside.copy(), radius.copy()
+        k[place] = 20.0  # a row inside whose h changed since it was projected
+        assert summary(radius, k, radius, h, inside) == (True, False, True)
         i[place] = False  # ... not inside: its key is not read
-        assert modal_kernels.class_summary(k, radius, h, i) == (False, True, True)
+        assert summary(radius, k, radius, h, i) == (False, True, True)
         r[place] = 2e-3  # two classes
-        assert modal_kernels.class_summary(key, r, h, inside) == (True, False, False)
+        assert summary(radius, h, r, h, inside) == (True, False, False)
 
 
 def test_copy_add_and_mark_are_numpys(threads):

@@ -364,8 +364,10 @@ class ExactIntegrator(BatchIntegrator):
         r_key, h_key = self.class_keys(radius, bc)
         z, key = z_all[sel], key_all[sel]
         inside = inside_all[sel]
-        c = np.ascontiguousarray  # (views of a block of rows are already)
-        all_inside, same, uniform = kernels.class_summary(c(key), c(radius), c(h_key), c(inside))
+        c = np.ascontiguousarray  # (views of a block of rows are already: key is F order)
+        all_inside, same, uniform = kernels.class_summary(
+            c(key[:, 0]), c(key[:, 1]), c(radius), c(h_key), c(inside)
+        )
         if not all_inside:  # into the modal state, each row from its own nodes
             fresh = np.flatnonzero(~inside)
             rows = np.arange(sel.start, sel.stop)[fresh] if isinstance(sel, slice) else sel[fresh]

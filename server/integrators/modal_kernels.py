@@ -444,7 +444,7 @@ def modal_step(
 
 
 @light_jit
-def _class_counts(key, radius, h, inside):  # pragma: no cover - compiled
+def _class_counts(key_radius, key_h, radius, h, inside):  # pragma: no cover - compiled
     """Rows outside the modal state, rows inside off their class, rows off row 0's key."""
     n = np.uint64(radius.shape[0])
     size = np.uint64(CHUNK)
@@ -459,21 +459,23 @@ def _class_counts(key, radius, h, inside):  # pragma: no cover - compiled
             r, hj, held = radius[j], h[j], inside[j]
             first_part += 1 if (r != r0) | (hj != h0) else 0
             out_part += 0 if held else 1
-            class_part += 1 if held & ((key[j, 0] != r) | (key[j, 1] != hj)) else 0
+            class_part += 1 if held & ((key_radius[j] != r) | (key_h[j] != hj)) else 0
         outside += out_part
         off_class += class_part
         off_first += first_part
     return outside, off_class, off_first
 
 
-def class_summary(key, radius, h, inside) -> tuple[bool, bool, bool]:
+def class_summary(key_radius, key_h, radius, h, inside) -> tuple[bool, bool, bool]:
     """One pass over a batch's class columns: what :meth:`ExactIntegrator.modal_step` asks.
 
     Returns whether every row is ``inside`` the modal state, whether the rows inside are
-    all in the class of their (``radius``, ``h``) (their keys ``key``, (n, 2): radius,
-    h), and whether ``radius`` and ``h`` are each one value (a single class); all (n,).
+    all in the class of their (``radius``, ``h``) (their keys ``key_radius``, ``key_h``),
+    and whether ``radius`` and ``h`` are each one value (a single class); all (n,).
     """
-    outside, off_class, off_first = light(_class_counts, radius.shape[0], key, radius, h, inside)
+    outside, off_class, off_first = light(
+        _class_counts, radius.shape[0], key_radius, key_h, radius, h, inside
+    )
     return outside == 0, off_class == 0, off_first == 0
 
 
@@ -494,5 +496,5 @@ def compile_kernels() -> float:
     modal_step(z.T, 0, labels, ones, ones, ones, False, False, False, ones, 1.0, coef,
                np.zeros((1, len(INPUTS))), bases, np.empty((5, n)), ok)  # fmt: skip
     apply_basis(bases, labels, z, np.empty((n, m), order="F"), ok)
-    class_summary(np.ones((n, 2)), ones, ones, ok)
+    class_summary(ones, ones, ones, ones, ok)
     return time.perf_counter() - start
