@@ -12,27 +12,75 @@ so that short arrays stay on the calling thread.
 
 from __future__ import annotations
 
+import types
 from collections.abc import Callable
 
 import numba
 import numpy as np
-from parscale.server.threads import run_parallel
 
 #: Rows per chunk of a light pass.
 CHUNK = 1 << 13
-#: A light pass of fewer rows runs on the calling thread alone (waking the pool's other
-#: threads costs about what a thread saves on this many rows).
+#: A light pass of fewer rows runs serially on the calling thread (waking the pool's
+#: other threads costs about what a thread saves on this many rows).
 PARALLEL_MIN = 1 << 15
 
 
-def light_jit(func: Callable[..., object]) -> Callable[..., object]:
-    """Compile ``func``, a light pass over chunks (``numba.prange``), cached on disk."""
-    return numba.njit(cache=True, nogil=True, parallel=True)(func)
+class LightPass:
+    """A light pass compiled twice from its one source: serially and on the pool's threads.
+
+    ``serial`` (``prange`` runs as ``range``: a call costs under a microsecond) takes
+    short arrays, ``parallel`` long ones (see :func:`light`); both cached on disk, apart
+    (each under its own name: numba's cache does not tell compilations of one function
+    apart by their options, and would load one for the other).
+    """
+
+    def __init__(self, func: Callable[..., object]) -> None:
+        self.serial = numba.njit(cache=True, nogil=True)(_named(func, "serial"))
+        self.parallel = numba.njit(cache=True, nogil=True, parallel=True)(_named(func, "parallel"))
+        self.__doc__, self.__name__ = func.__doc__, func.__name__
+        PASSES.append(self)
+
+    def __call__(self, *args):
+        """The serial pass (a direct call: short arrays, compile-ahead warm-ups)."""
+        return self.serial(*args)
+
+    def compile_parallel(self) -> None:
+        """Compile (or load) the parallel pass for every signature the serial one has."""
+        for signature in self.serial.signatures:
+            self.parallel.compile(signature)
 
 
-def light(kernel: Callable[..., object], rows: int, *args) -> object:
-    """``kernel(*args)``, a :func:`light_jit` pass over ``rows`` rows (see the module doc)."""
-    return run_parallel(kernel, rows, PARALLEL_MIN, *args)
+def _named(func: Callable[..., object], kind: str) -> Callable[..., object]:
+    """``func`` again (the same code), under the qualified name ``<name>_<kind>``."""
+    twin = types.FunctionType(
+        func.__code__, func.__globals__, func.__name__, func.__defaults__, func.__closure__
+    )
+    twin.__qualname__ = f"{func.__qualname__}_{kind}"
+    return twin
+
+
+#: Every :class:`LightPass`, for :func:`compile_parallel`.
+PASSES: list[LightPass] = []
+
+
+def light_jit(func: Callable[..., object]) -> LightPass:
+    """``func``, a light pass over chunks in ``numba.prange``, as a :class:`LightPass`."""
+    return LightPass(func)
+
+
+def light(kernel: LightPass, rows: int, *args) -> object:
+    """``kernel`` over ``rows`` rows: serially below :data:`PARALLEL_MIN`, else in parallel."""
+    return kernel.serial(*args) if rows < PARALLEL_MIN else kernel.parallel(*args)
+
+
+def compile_parallel() -> None:
+    """The parallel twin of every light pass, for the signatures compiled so far.
+
+    Called last by the compile-ahead functions, after their warm-up calls compiled the
+    serial passes: a first long step then compiles nothing.
+    """
+    for kernel in PASSES:
+        kernel.compile_parallel()
 
 
 @light_jit
@@ -76,3 +124,4 @@ def compile_passes() -> None:
     for src in (x, frozen):
         copy(np.empty(2), src)
     add(x, 1.0)
+    copy(np.empty(4)[::2], x)  # (a strided destination)

@@ -48,16 +48,16 @@ def _count_differing(a, b):  # pragma: no cover - compiled
 
 
 @light_jit
-def _mark_stepped(changed, edges, surface, centre):  # pragma: no cover - compiled
-    """``changed[:] = True``, ``edges[:, 0] = surface``, ``edges[:, 1] = centre``."""
+def _mark_stepped(changed, surfaces, centres, surface, centre):  # pragma: no cover - compiled
+    """``changed[:] = True``, ``surfaces[:] = surface``, ``centres[:] = centre``."""
     n = np.uint64(changed.shape[0])
     size = np.uint64(CHUNK)
     for chunk in numba.prange((changed.shape[0] + CHUNK - 1) // CHUNK):
         a = np.uint64(chunk) * size
         for i in range(a, min(a + size, n)):
             changed[i] = True
-            edges[i, 0] = surface[i]
-            edges[i, 1] = centre[i]
+            surfaces[i] = surface[i]
+            centres[i] = centre[i]
 
 
 def _equal_ids(a: np.ndarray, b: np.ndarray) -> bool:
@@ -279,8 +279,9 @@ class ParticleStore:
             raise ValueError("the store holds node temperatures, not a modal state")
         n = self.n
         if isinstance(rows, slice):  # (one block: one compiled pass)
-            changed, edges = self._z_changed[:n][rows], self._z_edges[:n][rows]
-            light(_mark_stepped, changed.shape[0], changed, edges, surface, centre)
+            changed = self._z_changed[:n][rows]
+            surfaces, centres = self._z_edges[:n, 0][rows], self._z_edges[:n, 1][rows]  # (F)
+            light(_mark_stepped, changed.shape[0], changed, surfaces, centres, surface, centre)
         else:
             self._z_changed[:n][rows] = True
             self._z_edges[:n, 0][rows] = surface

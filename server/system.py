@@ -73,8 +73,9 @@ def compile_step_kernels() -> float:
     reset(values.copy(), 1.0)
     for i in (ids, frozen_ids):
         _equal_ids(i, ids)
-    _mark_stepped(np.zeros(2, bool), np.zeros((2, 2)), values, values)
+    _mark_stepped(np.zeros(2, bool), np.zeros(2), np.zeros(2), values, values)
     passes.compile_passes()
+    passes.compile_parallel()
     return time.perf_counter() - start
 
 

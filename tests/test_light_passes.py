@@ -104,8 +104,8 @@ def test_copy_add_and_mark_are_numpys(threads):
     expected = times + 1e-3
     passes.add(times, 1e-3)
     np.testing.assert_array_equal(times, expected)
-    changed, edges = np.zeros(N, bool), np.zeros((N, 2))
+    changed, edges = np.zeros(N, bool), np.zeros((N, 2), order="F")
     surface, centre = rng.normal(size=N), rng.normal(size=N)
-    _mark_stepped(changed, edges, surface, centre)
+    _mark_stepped(changed, edges[:, 0], edges[:, 1], surface, centre)
     assert changed.all()
     np.testing.assert_array_equal(edges, np.stack([surface, centre], axis=1))

@@ -49,7 +49,7 @@ import time
 
 import numba
 import numpy as np
-from parscale.server.passes import CHUNK, light, light_jit
+from parscale.server.passes import CHUNK, compile_parallel, light, light_jit
 from parscale.server.threads import run_parallel
 
 #: Rows of a class's coefficient block (shape (c, len(ROWS), M)): the step, then the
@@ -497,4 +497,5 @@ def compile_kernels() -> float:
                np.zeros((1, len(INPUTS))), bases, np.empty((5, n)), ok)  # fmt: skip
     apply_basis(bases, labels, z, np.empty((n, m), order="F"), ok)
     class_summary(ones, ones, ones, ones, ok)
+    compile_parallel()
     return time.perf_counter() - start
