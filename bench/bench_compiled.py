@@ -412,9 +412,10 @@ def main(argv=None) -> int:
         "## The machine's floor",
         "",
         "One compiled pass that reads and writes every value of an (M, N) state once "
-        "(`z = a z + b`, blocks of 256 particles on numba's threads): what any step that "
-        "touches the whole state costs at least on this machine, and what a second thread "
-        "gains when memory, not arithmetic, is the limit.",
+        "(`z = a z + b`, in the step's order: tiles of 64 particles mode by mode, blocks "
+        "of 256 particles on numba's threads, vectorised): what any step that touches the "
+        "whole state costs at least on this machine, and what a second thread gains when "
+        "memory, not arithmetic, is the limit.",
         "",
         markdown_table(
             ["pass", "min CPU", "median CPU", "min wall"],
