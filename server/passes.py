@@ -25,6 +25,19 @@ CHUNK = 1 << 13
 PARALLEL_MIN = 1 << 15
 
 
+@numba.njit(inline="always")
+def chunks(rows):  # pragma: no cover - compiled
+    """How many :data:`CHUNK`-row chunks ``rows`` rows make (the ``prange`` of a pass)."""
+    return (rows + CHUNK - 1) // CHUNK
+
+
+@numba.njit(inline="always")
+def chunk_rows(chunk, rows):  # pragma: no cover - compiled
+    """The rows ``a .. b - 1`` of chunk ``chunk`` of ``rows``, as unsigned ``(a, b)``."""
+    a = np.uint64(chunk) * np.uint64(CHUNK)
+    return a, min(a + np.uint64(CHUNK), np.uint64(rows))
+
+
 class LightPass:
     """A light pass compiled twice from its one source: serially and on the pool's threads.
 
@@ -85,11 +98,10 @@ def compile_parallel() -> None:
 
 @light_jit
 def _copy(dst, src):  # pragma: no cover - compiled
-    n = np.uint64(src.shape[0])
-    size = np.uint64(CHUNK)
-    for chunk in numba.prange((src.shape[0] + CHUNK - 1) // CHUNK):
-        a = np.uint64(chunk) * size
-        for i in range(a, min(a + size, n)):
+    rows = src.shape[0]
+    for chunk in numba.prange(chunks(rows)):
+        a, b = chunk_rows(chunk, rows)
+        for i in range(a, b):
             dst[i] = src[i]
 
 
@@ -103,11 +115,10 @@ def copy(dst: np.ndarray, src: np.ndarray) -> None:
 
 @light_jit
 def _add(values, amount):  # pragma: no cover - compiled
-    n = np.uint64(values.shape[0])
-    size = np.uint64(CHUNK)
-    for chunk in numba.prange((values.shape[0] + CHUNK - 1) // CHUNK):
-        a = np.uint64(chunk) * size
-        for i in range(a, min(a + size, n)):
+    rows = values.shape[0]
+    for chunk in numba.prange(chunks(rows)):
+        a, b = chunk_rows(chunk, rows)
+        for i in range(a, b):
             values[i] += amount
 
 

@@ -28,20 +28,19 @@ from collections.abc import Callable, Mapping
 import numba
 import numpy as np
 from parscale.protocol.errors import ErrorCode, ParscaleError
-from parscale.server.passes import CHUNK, light, light_jit
+from parscale.server.passes import chunk_rows, chunks, light, light_jit
 from parscale.server.validation import row_block
 
 
 @light_jit
 def _count_differing(a, b):  # pragma: no cover - compiled
     """How many entries of the int64 arrays ``a`` and ``b`` (same length) differ."""
-    n = np.uint64(a.shape[0])
-    size = np.uint64(CHUNK)
+    rows = a.shape[0]
     differ = 0
-    for chunk in numba.prange((a.shape[0] + CHUNK - 1) // CHUNK):
-        lo = np.uint64(chunk) * size
+    for chunk in numba.prange(chunks(rows)):
+        lo, hi = chunk_rows(chunk, rows)
         part = 0
-        for i in range(lo, min(lo + size, n)):
+        for i in range(lo, hi):
             part += 1 if a[i] != b[i] else 0
         differ += part
     return differ
@@ -50,11 +49,10 @@ def _count_differing(a, b):  # pragma: no cover - compiled
 @light_jit
 def _mark_stepped(changed, surfaces, centres, surface, centre):  # pragma: no cover - compiled
     """``changed[:] = True``, ``surfaces[:] = surface``, ``centres[:] = centre``."""
-    n = np.uint64(changed.shape[0])
-    size = np.uint64(CHUNK)
-    for chunk in numba.prange((changed.shape[0] + CHUNK - 1) // CHUNK):
-        a = np.uint64(chunk) * size
-        for i in range(a, min(a + size, n)):
+    rows = changed.shape[0]
+    for chunk in numba.prange(chunks(rows)):
+        a, b = chunk_rows(chunk, rows)
+        for i in range(a, b):
             changed[i] = True
             surfaces[i] = surface[i]
             centres[i] = centre[i]

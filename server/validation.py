@@ -12,7 +12,7 @@ import numba
 import numpy as np
 from parscale.protocol.errors import ErrorCode, ParscaleError
 from parscale.protocol.fields import BOUNDARY_FIELDS, INITIAL_FIELDS, RADIUS_RANGE
-from parscale.server.passes import CHUNK, light, light_jit
+from parscale.server.passes import chunk_rows, chunks, light, light_jit
 
 #: Per-species boundary fields that may not be negative (N_imposed may).
 NON_NEGATIVE_SPECIES = ("c_fluid", "k_mass", "c_wall")
@@ -30,12 +30,10 @@ def _count_within(values, lo, hi, open_lo):  # pragma: no cover - compiled
     rather than and-ed, so that the loop vectorises (unsigned indices: see the modal
     kernels' docstring).
     """
-    n = np.uint64(values.shape[0])
-    size = np.uint64(CHUNK)
+    rows = values.shape[0]
     count = 0
-    for chunk in numba.prange((values.shape[0] + CHUNK - 1) // CHUNK):
-        a = np.uint64(chunk) * size
-        b = min(a + size, n)
+    for chunk in numba.prange(chunks(rows)):
+        a, b = chunk_rows(chunk, rows)
         part = 0
         if open_lo:
             for i in range(a, b):
@@ -58,12 +56,10 @@ def _all_within(values: np.ndarray, lo: float, hi: float, open_lo: bool) -> bool
 @light_jit
 def _count_fitting(own, dt, resolution, t, tol):  # pragma: no cover - compiled
     """How many particle times fit a step of ``dt`` from ``t`` (see :func:`times_fit`)."""
-    n = np.uint64(own.shape[0])
-    size = np.uint64(CHUNK)
+    rows = own.shape[0]
     count = 0
-    for chunk in numba.prange((own.shape[0] + CHUNK - 1) // CHUNK):
-        a = np.uint64(chunk) * size
-        b = min(a + size, n)
+    for chunk in numba.prange(chunks(rows)):
+        a, b = chunk_rows(chunk, rows)
         part = 0
         if t != t:
             for i in range(a, b):
@@ -91,11 +87,10 @@ def times_fit(own: np.ndarray, dt: float, resolution: float, t: float, tol: floa
 
 @light_jit
 def _reset_bits(values, initial):  # pragma: no cover - compiled
-    n = np.uint64(values.shape[0])
-    size = np.uint64(CHUNK)
-    for chunk in numba.prange((values.shape[0] + CHUNK - 1) // CHUNK):
-        a = np.uint64(chunk) * size
-        for i in range(a, min(a + size, n)):
+    rows = values.shape[0]
+    for chunk in numba.prange(chunks(rows)):
+        a, b = chunk_rows(chunk, rows)
+        for i in range(a, b):
             if values[i] != initial:
                 values[i] = initial
 

@@ -49,7 +49,7 @@ import time
 
 import numba
 import numpy as np
-from parscale.server.passes import CHUNK, compile_parallel, light, light_jit
+from parscale.server.passes import chunk_rows, chunks, compile_parallel, light, light_jit
 from parscale.server.threads import run_parallel
 
 #: Rows of a class's coefficient block (shape (c, len(ROWS), M)): the step, then the
@@ -446,16 +446,15 @@ def modal_step(
 @light_jit
 def _class_counts(key_radius, key_h, radius, h, inside):  # pragma: no cover - compiled
     """Rows outside the modal state, rows inside off their class, rows off row 0's key."""
-    n = np.uint64(radius.shape[0])
-    size = np.uint64(CHUNK)
+    rows = radius.shape[0]
     r0, h0 = radius[0], h[0]
     outside = 0
     off_class = 0
     off_first = 0
-    for chunk in numba.prange((radius.shape[0] + CHUNK - 1) // CHUNK):
-        a = np.uint64(chunk) * size
+    for chunk in numba.prange(chunks(rows)):
+        a, b = chunk_rows(chunk, rows)
         out_part, class_part, first_part = 0, 0, 0
-        for j in range(a, min(a + size, n)):  # (without branches: it vectorises)
+        for j in range(a, b):  # (without branches: it vectorises)
             r, hj, held = radius[j], h[j], inside[j]
             first_part += 1 if (r != r0) | (hj != h0) else 0
             out_part += 0 if held else 1

@@ -39,7 +39,7 @@ from numba.extending import register_jitable
 from parscale.protocol.fields import HEAT_FLOWS
 from parscale.server.grid import SphericalGrid, node_sum
 from parscale.server.models.material import STEFAN_BOLTZMANN, Material
-from parscale.server.passes import CHUNK, light, light_jit
+from parscale.server.passes import chunk_rows, chunks, light, light_jit
 
 Boundary = Mapping[str, np.ndarray]
 
@@ -57,11 +57,10 @@ FUSED_MIN = 1
 
 @light_jit
 def _flux_pass(radius, area, h, T_fluid, flow_0, flow_1, out):  # pragma: no cover - compiled
-    n = np.uint64(radius.shape[0])
-    size = np.uint64(CHUNK)
-    for chunk in numba.prange((radius.shape[0] + CHUNK - 1) // CHUNK):
-        a = np.uint64(chunk) * size
-        for j in range(a, min(a + size, n)):
+    rows = radius.shape[0]
+    for chunk in numba.prange(chunks(rows)):
+        a, b = chunk_rows(chunk, rows)
+        for j in range(a, b):
             out[j] = radius[j] * area * radius[j] * h[j] * T_fluid[j] + flow_0[j] + flow_1[j]
 
 
