@@ -75,8 +75,21 @@ ERROR_SLACK = 1e-9
 WARM_START = 3.0
 
 
+#: The path of a heat scene that names no grid: the compiled exact path on the default grid.
+DEFAULT_GRID = "compiled, default grid (spectral 12)"
+
+
 def system(n: int, path: str):
-    """N cooled spheres on the compiled path (``"compiled"``) or the baseline."""
+    """N cooled spheres on the compiled path (``"compiled"``), the baseline, or the default grid.
+
+    ``"compiled"`` and ``"baseline"`` run the issue's grid (FV, M = :data:`NODES`);
+    :data:`DEFAULT_GRID` the grid a heat scene gets unless it names one.
+    """
+    if path == DEFAULT_GRID:
+        return make_system(
+            12, n, radius=RADIUS, T0=T0, integrator="exact", h_fluid=H, T_fluid=T_FLUID,
+            scheme="spectral",
+        )  # fmt: skip
     s = make_system(NODES, n, radius=RADIUS, T0=T0, integrator="exact", h_fluid=H, T_fluid=T_FLUID)
     if path == "baseline":
         s.integrator = BaselineExact(s.model, s.scene.solver)
@@ -311,7 +324,7 @@ def main(argv=None) -> int:
     two = min(2, pool_size())
     clock.log(f"N = {n}: compiled against the numpy baseline, one thread")
     data = boundaries(n)
-    runs = {path: (system(n, path), data, 1) for path in ("compiled", "baseline")}
+    runs = {path: (system(n, path), data, 1) for path in ("compiled", "baseline", DEFAULT_GRID)}
     pair = compare(runs, steps, repeats, clock)
     clock.log("where the compiled path's time goes")
     parts = breakdown(runs["compiled"][0], data, steps, repeats, [0])
@@ -337,7 +350,7 @@ def main(argv=None) -> int:
     set_threads(1)
     # the two paths after the same steps (the timing loops stepped both alike)
     clock.log("errors against Crank's series")
-    errors = {path: crank_error(path) for path in ("compiled", "baseline")}
+    errors = {path: crank_error(path) for path in ("compiled", "baseline", DEFAULT_GRID)}
     agreement = {}
     for path in ("compiled", "baseline"):
         s = system(2000, path)
@@ -389,6 +402,10 @@ def main(argv=None) -> int:
         f"## N = {n}, one thread",
         "",
         markdown_table(headers, [row(k, v, base) for k, v in pair.items()], "lrrrr"),
+        "",
+        f"The issue's rows are on FV, M = {NODES}; *{DEFAULT_GRID}* is what a heat scene "
+        "gets when it names no grid (its error against Crank's series is in the Error "
+        "table: run time against error).",
         "",
         "Where the compiled path's time goes (min CPU over repeats, the kernel timed "
         "inside the same advances):",
