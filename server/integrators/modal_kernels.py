@@ -408,24 +408,27 @@ def modal_step(
     """
     m = zT.shape[0]
     n = labels.shape[0]
+    width, one = np.uint64(LANES), np.uint64(1)
     for block in numba.prange((n + BLOCK - 1) // BLOCK):
-        j0 = block * BLOCK
-        j1 = min(j0 + BLOCK, n)
+        j0 = np.uint64(block) * np.uint64(BLOCK)  # (unsigned: see the module doc)
+        j1 = min(j0 + np.uint64(BLOCK), np.uint64(n))
         saved = np.empty(m * LANES)  # (one tile's, reused)
         s = np.empty(N_SCALARS * LANES)
         status = np.empty(LANES, np.uint8)
         a = j0
         while a < j1:  # runs of one class, LANES at a time
             c = labels[a]
-            b = a + 1
-            while b < j1 and b - a < LANES and labels[b] == c:
-                b += 1
+            b = min(a + width, j1)
+            for x in range(a + one, b):
+                if labels[x] != c:
+                    b = x
+                    break
             not_valid = _step_lanes(
                 zT, start + a, b - a, a, coef[c], coef_u[c], u_s, q_source, held,
                 has_held, drives, has_source, radius, capacity, saved, s, out, status,
             )  # fmt: skip
-            for lane in range(b - a):
-                ok[a + lane] = True
+            for j in range(a, b):
+                ok[j] = True
             if not_valid:  # the rest of the check, and failed particles' states
                 for lane in range(b - a):
                     j = a + lane
