@@ -27,6 +27,7 @@ import math
 
 import numpy as np
 from parscale.protocol.errors import ErrorCode, ParscaleError
+from parscale.server import passes
 from parscale.server.validation import per_particle
 
 #: Smallest coupling step accepted, s (the smallest particles, 1 nm, diffuse in ~1e-13 s).
@@ -117,5 +118,11 @@ def check_step(own: np.ndarray, t: object, dt: float, ids: np.ndarray) -> None:
 
 
 def advance(time: np.ndarray, done: slice | np.ndarray, dt: float) -> None:
-    """Move the times of the rows ``done`` (a slice or row indices) on by ``dt``, in place."""
-    time[done] += dt
+    """Move the times of the rows ``done`` (a slice or row indices) on by ``dt``, in place.
+
+    A block of rows (a slice) in one compiled pass, on the pool's threads when long.
+    """
+    if isinstance(done, slice):
+        passes.add(time[done], dt)
+    else:
+        time[done] += dt

@@ -125,14 +125,3 @@ def _add(values, amount):  # pragma: no cover - compiled
 def add(values: np.ndarray, amount: float) -> None:
     """``values += amount`` in place (1-D), bit for bit numpy's."""
     light(_add, values.shape[0], values, amount)
-
-
-def compile_passes() -> None:
-    """Compile (or load) the generic passes for the arrays a step gives them."""
-    x = np.ones(2)
-    frozen = x.copy()
-    frozen.flags.writeable = False
-    for src in (x, frozen):
-        copy(np.empty(2), src)
-    add(x, 1.0)
-    copy(np.empty(4)[::2], x)  # (a strided destination)

@@ -74,7 +74,10 @@ def compile_step_kernels() -> float:
     for i in (ids, frozen_ids):
         _equal_ids(i, ids)
     _mark_stepped(np.zeros(2, bool), np.zeros(2), np.zeros(2), values, values)
-    passes.compile_passes()
+    for src in (values, frozen_values):  # (the copies into the store; a strided one too)
+        passes.copy(np.empty(2), src)
+    passes.copy(np.empty(4)[::2], values)
+    passes.add(values.copy(), 1.0)
     passes.compile_parallel()
     return time.perf_counter() - start
 
@@ -231,7 +234,7 @@ class ParticleSystem:
                     np.arange(rows.start, rows.stop) if isinstance(rows, slice) else rows,
                     arr,
                 )
-            elif isinstance(rows, slice) and arr.ndim == 1:
+            elif isinstance(rows, slice):  # (a view: written in place)
                 passes.copy(self.store.boundary(name)[rows], arr)
             else:
                 self.store.boundary(name)[rows] = arr

@@ -64,12 +64,11 @@ class HeatSteps:
         ok = report.ok
         all_ok = bool(ok.all())
         done = sel if all_ok else rows[ok]
-        if all_ok and view:  # (one block: compiled passes, on the pool's threads)
+        if all_ok and view:  # (one block: a compiled pass, on the pool's threads when long)
             passes.copy(store.Q_surface[sel], report.Q_mean)
-            passes.add(store.time[sel], dt)
         else:
             store.Q_surface[done] = report.Q_mean if all_ok else report.Q_mean[ok]
-            clock.advance(store.time, done, dt)
+        clock.advance(store.time, done, dt)
         return report
 
     def _node_step(

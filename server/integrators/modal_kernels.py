@@ -115,29 +115,6 @@ def parallel_jit(signature: str, size: int, fastmath=FASTMATH):
                 )
             return run_parallel(compiled[0], args[size].shape[0], PARALLEL_MIN, *args)
 
-        KERNELS.append(kernel)
-        return kernel
-
-    return wrap
-
-
-#: The kernels of :func:`parallel_jit`, for :func:`compile_kernels`.
-KERNELS: list = []
-
-
-def lazy_jit(signature: str):
-    """A serial kernel compiled for ``signature`` (any layouts) when first called."""
-
-    def wrap(func):
-        compiled = []
-
-        @functools.wraps(func)
-        def kernel(*args):
-            if not compiled:
-                compiled.append(numba.njit(signature, cache=True, nogil=True)(func))
-            return compiled[0](*args)
-
-        KERNELS.append(kernel)
         return kernel
 
     return wrap
